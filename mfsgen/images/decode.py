@@ -179,8 +179,23 @@ def _decode_transparent(header: Image.Image, data: bytes) -> np.ndarray:
         rgba = np.asarray(ImageOps.exif_transpose(header).convert("RGBA"))
     except (OSError, ValueError, SyntaxError) as error:
         raise _corrupt(data) from error
-    weight = rgba[..., 3:].astype(np.float32) / 255.0
-    return (rgba[..., :3].astype(np.float32) * weight + 255.0 * (1.0 - weight) + 0.5).astype(np.uint8)
+    return composite_over_white(rgba)
+
+
+def composite_over_white(rgba: np.ndarray) -> np.ndarray:
+    """Composite straight (not premultiplied) alpha over white, rounded to nearest.
+
+    rgba: (H, W, 4) uint8. Returns (H, W, 3) uint8 = round((c a + 255 (255 - a)) / 255), which is
+    255 - round((255 - c) a / 255): three uint8 passes in OpenCV, 9x faster than float32 numpy on a
+    13 Mpx PNG, and the same bytes for every (c, a) (tests/images/test_decode_integrity.py checks all 65,536).
+    """
+    rgb = cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)
+    alpha = rgba[..., 3]
+    if alpha.min() == 255:  # an alpha channel that makes nothing transparent (common in PNGs)
+        return rgb
+    cv2.bitwise_not(rgb, dst=rgb)
+    cv2.multiply(rgb, cv2.merge([alpha, alpha, alpha]), dst=rgb, scale=1 / 255)
+    return cv2.bitwise_not(rgb, dst=rgb)
 
 
 def _to_uint8(image: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from mfsgen.common.failures import SampleError
-from mfsgen.images.decode import DEFAULT_MAX_PIXELS, decode_image, read_image_bytes
+from mfsgen.images.decode import DEFAULT_MAX_PIXELS, composite_over_white, decode_image, read_image_bytes
 from mfsgen.images.resize import target_size
 
 RED = (255, 0, 0)
@@ -60,6 +60,17 @@ def test_transparency_of_every_format_is_composited_over_white(data):
     assert tuple(rgb[5, 20]) == RED
     opaque = Image.open(io.BytesIO(data)).mode == "RGB"
     assert tuple(rgb[5, 2]) == (RED if opaque else WHITE)
+
+
+def test_compositing_over_white_rounds_every_colour_and_alpha_exactly():
+    colour, alpha = np.meshgrid(np.arange(256), np.arange(256))
+    rgba = np.stack([colour, 255 - colour, colour // 2, alpha], axis=-1).astype(np.uint8)
+    # round(v / 255) for integers v >= 0 is (v + 127) // 255: halves cannot occur (255 is odd)
+    expected = (rgba[..., :3].astype(np.int64) * alpha[..., None] + 255 * (255 - alpha[..., None]) + 127) // 255
+    assert np.array_equal(composite_over_white(rgba), expected)
+    opaque = rgba.copy()
+    opaque[..., 3] = 255
+    assert np.array_equal(composite_over_white(opaque), rgba[..., :3])
 
 
 def test_transparent_images_keep_their_exif_orientation():
