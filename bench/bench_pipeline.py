@@ -1,10 +1,12 @@
-"""Pipeline benchmark: images/s of `mfsgen run` at n_jobs = 1 and 2, the time split by stage, the
-non-depth cost of one 640×480 image, and the PNG compression level against size.
+"""Pipeline benchmark: the non-depth CPU cost of a sample through `mfsgen run` (one worker, one
+thread) at 640×480 and 1282×1110, the same split measured in memory with today's encoder and the
+new one, images/s of `mfsgen run` at n_jobs = 1 and 2, and the PNG compression level against size.
 
     python bench/bench_pipeline.py [--photos ../shared/data/photos] [--repeats 3]
 
-Baselines measured in the same run: n_jobs = 1 for the 2-worker speed-up, PNG level 3 (zlib's
-usual default) for the chosen level 1. Medians of repeats; the machine is noisy.
+Baselines measured in the same run: one worker for the 2-worker speed-up, OpenCV/zlib encoding at
+full disparity precision for the new encoder, PNG level 3 (zlib's usual default) for level 1.
+Medians of repeats; the machine is noisy.
 """
 
 from __future__ import annotations
@@ -32,53 +34,109 @@ REPO = Path(__file__).resolve().parent.parent
 STAGES = (*STEP_NAMES, "write")  # the names the runner times, in data-flow order
 
 
-def photo_manifest(photos: Path, out: Path, n_jobs: int) -> dict:
+def photo_manifest(photos: Path, out: Path, n_jobs: int, threads: int | None = None, samples_per_shard: int = 4) -> dict:
     return manifest_module.validate(
         {
             "name": "bench",
             "inputs": [{"path": str(photos)}],
             "depth": {"model": "builtin"},
-            "output": {"dir": str(out), "samples_per_shard": 4},
-            "executor": {"backend": "loky", "n_jobs": n_jobs},
+            "output": {"dir": str(out), "samples_per_shard": samples_per_shard},
+            "executor": {"backend": "loky", "n_jobs": n_jobs, "threads": threads},
         }
     )
 
 
+def sized_collection(sources: list[Path], folder: Path, width: int, height: int, count: int) -> None:
+    """`count` JPEGs (quality 92) of exactly width x height: the sources scaled to cover and
+    centre-cropped, cycling through them (each copy flipped or shifted so that none repeats)."""
+    folder.mkdir(parents=True)
+    images = [image for image in (cv2.imread(str(path)) for path in sources) if image is not None and image.ndim == 3]
+    for i in range(count):
+        image = images[i % len(images)]
+        if (i // len(images)) % 2:
+            image = image[:, ::-1]
+        factor = max(width / image.shape[1], height / image.shape[0]) * (1 + 0.05 * (i // len(images)))
+        scaled = cv2.resize(image, (max(width, round(image.shape[1] * factor)), max(height, round(image.shape[0] * factor))))
+        top, left = (scaled.shape[0] - height) // 2, (scaled.shape[1] - width) // 2
+        cv2.imwrite(str(folder / f"{i:03d}.jpg"), scaled[top : top + height, left : left + width], [cv2.IMWRITE_JPEG_QUALITY, 92])
+
+
+NON_DEPTH = ("images", "synthesis", "encode", "write")
+
+
+def bench_sample_cost(photos: Path, repeats: int, sizes=((640, 480), (1282, 1110)), count: int = 48) -> None:
+    print(
+        f"\n## non-depth CPU cost per sample through `mfsgen run` (one worker, one thread, {count} JPEGs of "
+        f"each size, builtin depth; median of {repeats} runs after a warm-up)"
+    )
+    print("Every stage as the runner times it: images = read + decode + resize of the left view; synthesis")
+    print("includes drawing and decoding the fill background (another image of the collection).")
+    sources = sorted(p for p in photos.rglob("*.jpg"))[:24] if photos.is_dir() else []
+    sources = sources or sorted((REPO / "examples" / "images").glob("*.jpg"))
+    print("| size | " + " | ".join(NON_DEPTH) + " | **non-depth total** | depth (not counted) |")
+    print("|---|" + "---|" * (len(NON_DEPTH) + 2))
+    for width, height in sizes:
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = Path(tmp) / "images"
+            sized_collection(sources, folder, width, height, count)
+            per_stage: dict[str, list[float]] = {stage: [] for stage in (*NON_DEPTH, "depth")}
+            for repeat in range(repeats + 1):
+                with tempfile.TemporaryDirectory() as out:
+                    manifest = photo_manifest(folder, Path(out), 1, threads=1, samples_per_shard=16)
+                    manifest["executor"]["backend"] = "sequential"
+                    summary = run(manifest, progress=False)
+                if repeat:
+                    for stage in per_stage:
+                        per_stage[stage].append(summary["stage_seconds"].get(stage, 0.0) / summary["ok"] * 1e3)
+            medians = {stage: statistics.median(values) for stage, values in per_stage.items()}
+            total = sum(medians[stage] for stage in NON_DEPTH)
+            print(
+                f"| {width}×{height} | " + " | ".join(f"{medians[stage]:.1f}" for stage in NON_DEPTH)
+                + f" | **{total:.1f}** | {medians['depth']:.1f} |"
+            )
+    print("target: ≤ 20 ms at 640×480 on one core")
+
+
 def bench_runs(photos: Path, repeats: int) -> None:
     print(f"\n## mfsgen run on {photos} (builtin depth model, 4 images per shard)")
-    rates: dict[int, list[float]] = {1: [], 2: []}
+    # n_jobs 1 with threads null gets both cores for ONNX Runtime and OpenCV (what a user gets);
+    # n_jobs 1 with one thread is the one-core worker that the speed-up of 2 workers is relative to.
+    settings = {"1 worker, 1 thread": (1, 1), "1 worker, threads null (2)": (1, None), "2 workers, 1 thread each": (2, None)}
+    rates: dict[str, list[float]] = {label: [] for label in settings}
     stage_ms: dict[str, list[float]] = {s: [] for s in STAGES}
     # One warm-up run per setting first: worker start-up and JIT cache loading are paid once per
     # process, not per image, and a 600,000-image run amortises them completely.
     for repeat in range(repeats + 1):
-        for n_jobs in (1, 2):
+        for label, (n_jobs, threads) in settings.items():
             with tempfile.TemporaryDirectory() as out:
-                summary = run(photo_manifest(photos, Path(out), n_jobs), progress=False)
+                summary = run(photo_manifest(photos, Path(out), n_jobs, threads), progress=False)
             if repeat == 0:
                 continue
-            rates[n_jobs].append(summary["images"] / summary["seconds"])
-            if n_jobs == 1:
+            rates[label].append(summary["images"] / summary["seconds"])
+            if (n_jobs, threads) == (1, 1):
                 for stage in STAGES:
                     stage_ms[stage].append(summary["stage_seconds"].get(stage, 0.0) / summary["images"] * 1e3)
     ok, failed = summary["ok"], summary["failed"]
     print(f"{summary['images']} images: {ok} samples, {failed} failure rows")
     for reason, count in summary["failures_by_reason"].items():
         print(f"  {count} × {reason}")
-    one, two = statistics.median(rates[1]), statistics.median(rates[2])
-    print("| n_jobs | images/s (median of %d, after a warm-up run) |" % repeats)
+    medians = {label: statistics.median(values) for label, values in rates.items()}
+    print("| executor | images/s (median of %d, after a warm-up run) |" % repeats)
     print("|---|---|")
-    print(f"| 1 | {one:.2f} |")
-    print(f"| 2 | {two:.2f} |")
-    print(f"speed-up 2 workers / 1 worker: {two / one:.2f}× (target ≥ 1.8×)")
-    print("\nper-image time by stage at n_jobs = 1 (ms, median over runs; images of mixed sizes, resized to ≤ 1280)")
+    for label, rate in medians.items():
+        print(f"| {label} | {rate:.2f} |")
+    one, two = medians["1 worker, 1 thread"], medians["2 workers, 1 thread each"]
+    print(f"speed-up 2 workers / 1 worker (one thread each): {two / one:.2f}× (target ≥ 1.9×)")
+    print(f"2 workers / 1 worker with both cores' threads: {two / medians['1 worker, threads null (2)']:.2f}×")
+    print("\nper-image time by stage, 1 worker, 1 thread (ms, median over runs; images of mixed sizes, resized to ≤ 1280)")
     print("| stage | ms/image |")
     print("|---|---|")
     for stage in STAGES:
         print(f"| {stage} | {statistics.median(stage_ms[stage]):.1f} |")
-    medians = {stage: statistics.median(stage_ms[stage]) for stage in STAGES}
-    total = sum(medians.values())
+    stage_medians = {stage: statistics.median(stage_ms[stage]) for stage in STAGES}
+    total = sum(stage_medians.values())
     print(f"| all stages | {total:.1f} |")
-    print(f"share of pipeline time outside depth inference: {1 - medians['depth'] / total:.0%}")
+    print(f"share of pipeline time outside depth inference: {1 - stage_medians['depth'] / total:.0%}")
 
 
 # Today's encoder settings against the new ones (bench/bench_encode.py has the whole study).
@@ -158,6 +216,7 @@ def main() -> None:
     parser.add_argument("--photos", type=Path, default=REPO.parent / "shared" / "data" / "photos")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
+    bench_sample_cost(args.photos, args.repeats)
     bench_one_image(max(args.repeats, 15))
     bench_one_image(max(args.repeats, 5), 1282, 1110)
     if args.photos.is_dir():

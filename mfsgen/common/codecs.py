@@ -2,6 +2,7 @@
 
 Disparity is stored as float32 (half loses up to 0.06 px at 128-256 px) in a single channel named
 ``Y`` with ZIP or PXR24 compression, which OpenCV 4.x (``OPENCV_IO_ENABLE_OPENEXR=1``) can also read.
+PXR24 files are written by ``mfsgen.common.pxr24`` (ISA-L deflate), the others by OpenEXR.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ import cv2
 import numpy as np
 import OpenEXR
 from isal import isal_zlib
+
+from mfsgen.common.pxr24 import encode_pxr24
 
 CHANNEL = "Y"
 
@@ -36,6 +39,8 @@ def encode_exr(values: np.ndarray, compression: str = "zip", attributes: dict[st
     if compression not in EXR_COMPRESSIONS:
         raise ValueError(f"EXR compression must be one of {sorted(EXR_COMPRESSIONS)}, got {compression!r}")
     pixels = np.ascontiguousarray(values, dtype=np.float32)
+    if compression == "pxr24":
+        return encode_pxr24(pixels, CHANNEL, attributes)
     header = {"compression": EXR_COMPRESSIONS[compression], "type": OpenEXR.scanlineimage, **(attributes or {})}
     buffer = io.BytesIO()
     OpenEXR.File(header, {CHANNEL: pixels}).write(buffer)
@@ -103,9 +108,10 @@ def quantise_disparity(disparity: np.ndarray, step: float) -> np.ndarray:
     Returns (H, W) float32 with |result - disparity| <= step / 2 wherever disparity is finite (the
     scaling by a power of two is exact, so the rounding is the only error).
     """
-    values = np.asarray(disparity, dtype=np.float32)
-    scale = np.float32(1.0 / step)
-    return np.rint(values * scale) * np.float32(step)
+    rounded = np.multiply(disparity, np.float32(1.0 / step), dtype=np.float32)
+    np.rint(rounded, out=rounded)
+    rounded *= np.float32(step)
+    return rounded
 
 
 def encode_disparity(disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_PRECISION) -> bytes:
@@ -120,9 +126,12 @@ def encode_disparity(disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_P
     if step is None:
         return encode_exr(disparity)
     rounded = quantise_disparity(disparity, step)
-    finite = np.abs(rounded[np.isfinite(rounded)])
-    fits = finite.size == 0 or float(finite.max()) <= step * 2**_PXR24_SIGNIFICANT_BITS
-    return encode_exr(rounded, "pxr24" if fits else "zip")
+    limit = step * 2**_PXR24_SIGNIFICANT_BITS
+    largest = float(np.abs(rounded).max()) if rounded.size else 0.0
+    if not largest <= limit:  # too large, or NaN/inf present (PXR24 keeps those): look closer
+        finite = np.abs(rounded[np.isfinite(rounded)])
+        largest = float(finite.max()) if finite.size else 0.0
+    return encode_exr(rounded, "pxr24" if largest <= limit else "zip")
 
 
 # Encoding dominates CPU time after depth. Level 1 with the fixed "up" filter (instead of zlib level

@@ -76,6 +76,11 @@ class OutputSettings:
 class ExecutorSettings:
     backend: Literal["loky", "sequential", "dask"] = setting("loky", help="loky (processes), sequential, or dask")
     n_jobs: int = setting(-1, minimum=-1, help="workers; -1: all cores (0 is not allowed)")
+    threads: int | None = setting(
+        None,
+        minimum=1,
+        help="threads per worker for ONNX Runtime and OpenCV; null: the cores divided among the workers",
+    )
     address: str | None = setting(None, help="dask: scheduler address (tcp://host:8786); null starts a local cluster")
     depth: Literal["auto", "inline", "pass"] = setting(
         "auto",

@@ -235,7 +235,7 @@ def run(
     out = storage.absolute(manifest["output"]["dir"])
     executor = manifest["executor"]
     jobs = _effective_jobs(executor["n_jobs"])
-    threads = max(1, (os.cpu_count() or 1) // jobs)
+    threads = executor["threads"] or max(1, (os.cpu_count() or 1) // jobs)
     fingerprint = manifest_module.fingerprint(manifest)
 
     layout = OutputLayout(out)

@@ -58,8 +58,9 @@ def run_mfs(
     background, source = None, None
     if settings.fill == "background":
         background, source = others.draw(background_rng(seed))
-    values = {**settings.to_dict(), "depth_kind": depth_kind}
-    result = synthesize(image, depth, background, rng=np.random.default_rng(seed), focal_px=focal_px, **values)
+    result = synthesize(
+        image, depth, background, rng=np.random.default_rng(seed), depth_kind=depth_kind, focal_px=focal_px, config=settings
+    )
     result.background = source
     return result
 

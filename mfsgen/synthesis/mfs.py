@@ -157,6 +157,7 @@ def synthesize(
     depth_kind: str = "inverse_depth",
     timings: dict[str, float] | None = None,
     focal_px: float | None = None,
+    config: SynthesisSettings | None = None,
     **settings: Any,
 ) -> SynthesisResult:
     """Make a stereo training sample from one image and its monocular depth.
@@ -172,10 +173,14 @@ def synthesize(
     added to it, for benchmarks and the run summary.
     focal_px: the focal length in pixels at the image's resolution, when the depth source gives one
     (Depth Pro, Metric3D); rule ``metric`` uses it, else the ``fov`` setting.
-    settings: fields of ``SynthesisSettings``.
+    config: settings already built (the synthesis step's, checked once per run); or
+    settings: fields of ``SynthesisSettings``, checked here (not both).
     Returns a ``SynthesisResult``.
     """
-    config = SynthesisSettings.from_dict(settings)
+    if config is None:
+        config = SynthesisSettings.from_dict(settings)
+    elif settings:
+        raise ValueError(f"give either config or settings, not both (got config and {sorted(settings)})")
     if depth_kind not in DEPTH_KINDS:
         raise ValueError(f"depth_kind must be one of {DEPTH_KINDS}, got {depth_kind!r}")
     image = as_rgb(image)

@@ -390,3 +390,16 @@ def test_metric_rule_from_a_model_with_a_focal_output(tmp_path):
     plain = run(make_manifest([{"path": str(folder)}], tmp_path / "plain", depth=depth), progress=False)
     assert plain["ok"] == 2
     assert all(r["baseline"] is None for r in pq.read_table(tmp_path / "plain" / "index.parquet").to_pylist())
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+def test_executor_threads_sets_the_threads_of_each_worker(tmp_path, threads):
+    folder = tmp_path / "photos"
+    write_photos(folder, 2)
+    before = cv2.getNumThreads()
+    try:
+        manifest = make_manifest([{"path": str(folder)}], tmp_path / "out", executor={"backend": "sequential", "threads": threads})
+        assert run(manifest, progress=False)["ok"] == 2
+        assert cv2.getNumThreads() == threads  # the sequential backend's worker is this process
+    finally:
+        cv2.setNumThreads(before)

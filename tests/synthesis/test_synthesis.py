@@ -65,6 +65,17 @@ def test_deterministic_given_the_rng(scene, background):
     assert synthesize(image, inverse, background, rng=8).stats["scale"] != a.stats["scale"]
 
 
+def test_built_settings_give_the_same_sample_as_keyword_settings(scene, background):
+    image, inverse = scene
+    config = SynthesisSettings(max_disparity=(20, 40), sharpen_threshold=2.0)
+    built = synthesize(image, inverse, background, rng=3, config=config)
+    keywords = synthesize(image, inverse, background, rng=3, max_disparity=(20, 40), sharpen_threshold=2.0)
+    np.testing.assert_array_equal(built.right, keywords.right)
+    assert built.stats == keywords.stats
+    with pytest.raises(ValueError, match="either config or settings"):
+        synthesize(image, inverse, background, rng=3, config=config, sharpen=False)
+
+
 def test_target_is_the_sharpened_map_used_for_warping(scene, background):
     image, inverse = scene
     plain = synthesize(image, inverse, background, rng=3, sharpen=False)
