@@ -3,7 +3,7 @@ description: >-
   horizontally, disparity linear in y from s_top to s_bottom (larger ~ U[0, d_max], smaller
   ~ U[0, larger]), both views cropped to remove the black border. It has no depth step: the geometry needs no depth.
 steps:
-  - images: {min_size: [608, 320], max_long_side: 1280}
+  - images: {min_size: [608, 320], max_long_side: 1280, background_decode: reduced}
   - synthesis:
       method: affine
       d_max: 225.0

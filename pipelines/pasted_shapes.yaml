@@ -4,7 +4,7 @@ description: >-
   polygons, thin objects) pasted as nearer fronto-parallel layers in both views. It has no depth step: the
   geometry needs no depth.
 steps:
-  - images: {min_size: [608, 320], max_long_side: 1280}
+  - images: {min_size: [608, 320], max_long_side: 1280, background_decode: reduced}
   - synthesis:
       method: pasted_shapes
       d_max: 50.0

@@ -4,7 +4,7 @@ description: >-
   [0, 225], then the mfs forward warp and background fill. Needs mfsgen[baselines]. It has no depth
   step: the geometry needs no depth.
 steps:
-  - images: {min_size: [608, 320], max_long_side: 1280}
+  - images: {min_size: [608, 320], max_long_side: 1280, background_decode: reduced}
   - synthesis:
       method: superpixels
       scale: [50.0, 200.0]

@@ -33,12 +33,24 @@ def target_size(width: int, height: int, min_size: tuple[int, int], max_long_sid
     return max(min_size[0], round(width * scale)), max(min_size[1], round(height * scale))
 
 
+# Below this shrink factor (per side) area averaging is needed against aliasing; above it, a box
+# of at most 1.25 px is nearly bilinear, and OpenCV's area resize at a non-integer factor is 6x
+# slower than bilinear (12 ms against 2 ms for 1282x1110 -> 1280x1108).
+AREA_BELOW_FACTOR = 0.8
+
+
 def resize_image(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Resize (H, W, 3) uint8 to `size` (W, H): area averaging to shrink, bicubic to grow."""
+    """Resize (H, W, 3) uint8 to `size` (W, H): area averaging to shrink by more than 1/0.8,
+    bilinear to shrink by less, bicubic to grow."""
     height, width = image.shape[:2]
     if (width, height) == tuple(size):
         return image
-    shrinking = size[0] * size[1] < width * height
-    interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_CUBIC
+    factor = min(size[0] / width, size[1] / height)
+    if factor < AREA_BELOW_FACTOR:
+        interpolation = cv2.INTER_AREA
+    elif size[0] * size[1] < width * height:
+        interpolation = cv2.INTER_LINEAR
+    else:
+        interpolation = cv2.INTER_CUBIC
     return cv2.resize(image, tuple(size), interpolation=interpolation)
 

@@ -122,6 +122,17 @@ def test_resize_is_isotropic():
     assert out.dtype == np.uint8
 
 
+@pytest.mark.parametrize(
+    ("size", "interpolation"),
+    [((640, 480), cv2.INTER_AREA), ((1280, 1108), cv2.INTER_LINEAR), ((1300, 1126), cv2.INTER_CUBIC)],
+    ids=["halving: area", "a slight shrink: bilinear", "growing: bicubic"],
+)
+def test_resize_filter_follows_the_scale(size, interpolation):
+    """Area averaging where shrinking aliases (below 0.8 per side); bilinear for a slight shrink."""
+    image = np.random.default_rng(1).integers(0, 255, (1110, 1282, 3), dtype=np.uint8)
+    np.testing.assert_array_equal(resize_image(image, size), cv2.resize(image, size, interpolation=interpolation))
+
+
 def test_decode_errors_say_what_the_file_is():
     jpeg = encode(np.zeros((40, 40, 3), np.uint8), ".jpg")
     with pytest.raises(SampleError, match="corrupt or truncated JPEG file"):
@@ -131,22 +142,20 @@ def test_decode_errors_say_what_the_file_is():
 
 
 def test_reduced_decode_is_the_smallest_dct_scale_covering_the_request():
-    import cv2 as _cv2
-
     from mfsgen.images.decode import jpeg_size, reduction_for
 
     rng = np.random.default_rng(3)
-    image = _cv2.GaussianBlur(rng.integers(0, 256, (600, 1000, 3), dtype=np.uint8), (0, 0), 3)
-    jpeg = _cv2.imencode(".jpg", image)[1].tobytes()
+    image = cv2.GaussianBlur(rng.integers(0, 256, (600, 1000, 3), dtype=np.uint8), (0, 0), 3)
+    jpeg = cv2.imencode(".jpg", image)[1].tobytes()
     assert jpeg_size(jpeg) == (1000, 600)
     assert reduction_for(jpeg, (250, 160)) == 2  # 1/4 would be 250 x 150
     assert reduction_for(jpeg, (130, 70)) == 4  # 1/8 would be 125 x 75
     assert reduction_for(jpeg, (60, 40)) == 8
     assert reduction_for(jpeg, (700, 500)) == 1
-    assert reduction_for(_cv2.imencode(".png", image)[1].tobytes(), (10, 10)) == 1
+    assert reduction_for(cv2.imencode(".png", image)[1].tobytes(), (10, 10)) == 1
     reduced = decode_image(jpeg, at_least=(130, 70))
     assert reduced.shape == (150, 250, 3)
-    full = _cv2.resize(decode_image(jpeg), (250, 150), interpolation=_cv2.INTER_AREA)
+    full = cv2.resize(decode_image(jpeg), (250, 150), interpolation=cv2.INTER_AREA)
     assert np.abs(reduced.astype(int) - full).mean() < 2  # close, not identical
     assert decode_image(jpeg, at_least=(700, 500)).shape == (600, 1000, 3)
     assert decode_image(jpeg, at_least=(140, 200)).shape == (300, 500, 3)

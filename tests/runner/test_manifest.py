@@ -20,7 +20,7 @@ def test_defaults_are_filled():
         "min_size": [608, 320],
         "max_long_side": 1280,
         "max_pixels": 64_000_000,
-        "background_decode": "full",
+        "background_decode": "reduced",  # the mfs pipeline sets it
     }
     assert resolved["pipeline"] == "mfs"
     assert resolved["encode"] == {"png_encoder": "isal", "png_level": 1, "disparity_precision": "1/256", "optional_members": []}
