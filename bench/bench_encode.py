@@ -27,7 +27,8 @@ import OpenEXR
 import skimage.data
 from timing import median_ms  # (bench/ is on sys.path when run as a script)
 
-from mfsgen.common.codecs import decode_exr, encode_disparity, encode_mask, encode_png
+from mfsgen.common.codecs import decode_exr, encode_disparity, encode_mask, encode_png, quantise_disparity
+from mfsgen.common.pxr24 import encode_pxr24
 from mfsgen.depth.onnx_model import load_depth_model
 from mfsgen.images.decode import decode_image
 from mfsgen.images.step import ImageLoader, ImageSettings
@@ -162,6 +163,19 @@ def main() -> None:
             return buffer.getvalue()
         data = encode()
         rows.append((f"exact float32, {name}", f"{median_ms(encode, repeats):.2f}", f"{len(data) / raw_bytes:.1%}",
+                     f"{np.abs(decode_exr(data) - disparity).max():.5f}", f"{median_ms(lambda data=data: decode_exr(data), repeats):.2f}"))
+    def openexr_pxr24(values):
+        buffer = io.BytesIO()
+        OpenEXR.File({"compression": OpenEXR.PXR24_COMPRESSION, "type": OpenEXR.scanlineimage}, {"Y": values}).write(buffer)
+        return buffer.getvalue()
+
+    rounded = quantise_disparity(disparity, 1 / 256)
+    for name, encode in (
+        ("exact float32, PXR24 by mfsgen (numba + ISA-L)", lambda: encode_pxr24(disparity)),
+        ("1/256 grid, PXR24 by OpenEXR (before this round)", lambda: openexr_pxr24(rounded)),
+    ):
+        data = encode()
+        rows.append((name, f"{median_ms(encode, repeats):.2f}", f"{len(data) / raw_bytes:.1%}",
                      f"{np.abs(decode_exr(data) - disparity).max():.5f}", f"{median_ms(lambda data=data: decode_exr(data), repeats):.2f}"))
     for precision in PRECISIONS:
         data = encode_disparity(disparity, precision)
