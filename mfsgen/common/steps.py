@@ -43,7 +43,8 @@ class Sample:
     """One input image on its way through a pipeline. Steps fill the fields in data-flow order.
 
     index, key, seed: input position, tar key, per-sample seed. root, source, dataset: where the
-    image comes from. image: (H, W, 3) uint8 RGB left view; orig_size: (W, H) decoded size.
+    image comes from. image: (H, W, 3) uint8 RGB left view; orig_size: (W, H) decoded size;
+    exif_focal_px: the focal length the file's EXIF gives, pixels of ``image`` (None: none).
     depth: (H, W) float32 map of kind ``depth_kind`` (``inverse_depth`` or ``disparity``, pixels);
     depth_info: model, model_sha256, inference_size, depth_cache. result: the synthesis output.
     members: encoded tar members by field. failure: set once a step fails the sample.
@@ -58,6 +59,7 @@ class Sample:
     listing_error: str | None = None
     image: np.ndarray | None = None
     orig_size: tuple[int, int] | None = None
+    exif_focal_px: float | None = None
     depth: np.ndarray | None = None
     depth_kind: str = "inverse_depth"
     depth_info: dict[str, Any] = field(default_factory=dict)

@@ -8,6 +8,7 @@ Problems become :class:`SampleError` with a stable code (``read.missing``, ``rea
 from __future__ import annotations
 
 import io
+import math
 import warnings
 from pathlib import Path
 
@@ -100,6 +101,63 @@ def _header(data: bytes, max_pixels: int) -> Image.Image | None:
         return None  # e.g. float TIFF: OpenCV may still read it
 
 
+# 35 mm equivalent focal lengths are defined on the diagonal of a 36 x 24 mm frame (43.27 mm).
+FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
+_EXIF_IFD = 0x8769
+_FOCAL_LENGTH_35MM = 0xA405  # FocalLengthIn35mmFilm, mm (0: unknown)
+_FOCAL_LENGTH = 0x920A  # FocalLength, mm
+_FOCAL_PLANE_X_RESOLUTION = 0xA20E  # sensor pixels along the image width per resolution unit
+_FOCAL_PLANE_RESOLUTION_UNIT = 0xA210
+# Millimetres per FocalPlaneResolutionUnit: EXIF's 2 (inch, its default) and 3 (cm), and the 4 (mm)
+# and 5 (micrometre) some cameras write; 1 ("no unit") cannot be converted.
+_RESOLUTION_UNIT_MM = {2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
+# Focal lengths, in image diagonals, that a camera can have: 35 mm equivalents of 5 mm (a 154 degree
+# diagonal view) to 2000 mm. Outside is software-written or corrupt EXIF, read as "no focal".
+EXIF_FOCAL_DIAGONALS = (5.0 / FULL_FRAME_DIAGONAL_MM, 2000.0 / FULL_FRAME_DIAGONAL_MM)
+
+
+def _positive(value: object) -> float | None:
+    """An EXIF number (an IFDRational, int or float) as a positive finite float, else None."""
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, ZeroDivisionError):
+        return None
+    return number if math.isfinite(number) and number > 0 else None
+
+
+def exif_focal(header: Image.Image) -> float | None:
+    """The camera's focal length from the EXIF of a lazily opened image, in image diagonals
+    (f_px / hypot(W, H)), or None when absent or implausible.
+
+    A focal length in diagonals is the same at any isotropic resize and under EXIF rotation, so it
+    converts to pixels of the prepared image as ``diagonals * hypot(W, H)`` of that image.
+    FocalLengthIn35mmFilm comes first: f35 / 43.27 (the full-frame diagonal, the convention by
+    which cameras compute it; it survives resizing by software). Else FocalLength (mm) times
+    FocalPlaneXResolution (sensor pixels per mm), which is in pixels of the camera's own image, so
+    only right for a file at the size the camera wrote. Reads the header's EXIF block only: a PNG
+    whose EXIF chunk comes after the pixels (where Pillow would decode them to reach it) and
+    formats Pillow cannot open give None.
+    """
+    if "exif" not in header.info and not hasattr(header, "tag_v2"):  # tag_v2: a TIFF's own IFD
+        return None
+    try:
+        tags = header.getexif().get_ifd(_EXIF_IFD)
+    except (OSError, ValueError, SyntaxError, KeyError, TypeError):  # malformed EXIF: as if none
+        return None
+    focal_35mm = _positive(tags.get(_FOCAL_LENGTH_35MM))
+    if focal_35mm is not None:
+        diagonals = focal_35mm / FULL_FRAME_DIAGONAL_MM
+    else:
+        focal_mm = _positive(tags.get(_FOCAL_LENGTH))
+        per_unit = _positive(tags.get(_FOCAL_PLANE_X_RESOLUTION))
+        unit_mm = _RESOLUTION_UNIT_MM.get(tags.get(_FOCAL_PLANE_RESOLUTION_UNIT, 2))
+        if focal_mm is None or per_unit is None or unit_mm is None:
+            return None
+        diagonals = focal_mm * per_unit / unit_mm / math.hypot(*header.size)
+    low, high = EXIF_FOCAL_DIAGONALS
+    return diagonals if low <= diagonals <= high else None
+
+
 def _check_pixels(width: int, height: int, max_pixels: int) -> None:
     if width * height > max_pixels:
         raise SampleError(
@@ -116,7 +174,15 @@ def _has_transparency(header: Image.Image | None) -> bool:
 def decode_image(
     data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS, at_least: tuple[int, int] | None = None
 ) -> np.ndarray:
-    """Decode image bytes to (H, W, 3) uint8 RGB.
+    """Decode image bytes to (H, W, 3) uint8 RGB (:func:`decode_with_focal` without the focal)."""
+    return decode_with_focal(data, max_pixels, at_least)[0]
+
+
+def decode_with_focal(
+    data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS, at_least: tuple[int, int] | None = None
+) -> tuple[np.ndarray, float | None]:
+    """Decode image bytes to (H, W, 3) uint8 RGB, with the EXIF focal length in image diagonals
+    (:func:`exif_focal`, from the header already parsed for the size check; None: none).
 
     EXIF orientation is applied; grayscale becomes RGB; transparency of any kind (alpha channel,
     palette or colour key) is composited over white, as viewers show it; 16-bit and float images
@@ -145,7 +211,7 @@ def decode_image(
         # OpenCV's assertion texts span lines; the first names the failed check.
         raise SampleError("decode.error", str(error).strip().splitlines()[-1]) from error
     _check_pixels(image.shape[1], image.shape[0], max_pixels)
-    return np.ascontiguousarray(image)
+    return np.ascontiguousarray(image), None if header is None else exif_focal(header)
 
 
 def _corrupt(data: bytes) -> SampleError:

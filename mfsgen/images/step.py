@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 
@@ -14,7 +15,7 @@ from mfsgen.common.settings import setting
 from mfsgen.common.steps import Sample, SampleStep
 from mfsgen.images.decode import (
     DEFAULT_MAX_PIXELS,
-    decode_image,
+    decode_with_focal,
     jpeg_size,
     read_image_bytes,
 )
@@ -45,43 +46,54 @@ class ImageSettings:
     )
 
 
+class PreparedImage(NamedTuple):
+    """image: (H, W, 3) uint8 RGB at its training size. orig_size: (W, H) of the decoded source,
+    as displayed. exif_focal_px: the focal length its EXIF gives, in pixels of ``image`` (None:
+    no usable EXIF focal; ``mfsgen.images.decode.exif_focal``)."""
+
+    image: np.ndarray
+    orig_size: tuple[int, int]
+    exif_focal_px: float | None
+
+
 class ImageLoader:
     """Reads and prepares one input image: (H, W, 3) uint8 RGB at its training size."""
 
     def __init__(self, settings: ImageSettings) -> None:
         self.settings = settings
 
-    def load(self, item: InputImage, reduced: bool = False) -> tuple[np.ndarray, tuple[int, int]]:
-        """The prepared image and the decoded source size (W, H). Raises SampleError.
+    def load(self, item: InputImage, reduced: bool = False) -> PreparedImage:
+        """The prepared image, the decoded source size and the EXIF focal length. Raises SampleError.
 
         reduced: a JPEG may be decoded at 1/2, 1/4 or 1/8 of its size when that still covers the
         prepared size (same shape as without; not bit-identical).
         """
         if item.error:
             raise SampleError(item.error_code or "list.missing", item.error)
-        image, (width, height) = self._decode(read_image_bytes(item.path), reduced)
+        image, (width, height), diagonals = self._decode(read_image_bytes(item.path), reduced)
         size = target_size(width, height, self.settings.min_size, self.settings.max_long_side)
-        return resize_image(image, size), (width, height)
+        focal = None if diagonals is None else diagonals * math.hypot(*size)
+        return PreparedImage(resize_image(image, size), (width, height), focal)
 
-    def _decode(self, data: bytes, reduced: bool) -> tuple[np.ndarray, tuple[int, int]]:
-        """The decoded image and its full size (W, H), as displayed."""
+    def _decode(self, data: bytes, reduced: bool) -> tuple[np.ndarray, tuple[int, int], float | None]:
+        """The decoded image, its full size (W, H), as displayed, and its EXIF focal in diagonals."""
         stored = jpeg_size(data) if reduced else None
         if stored is None:
-            image = decode_image(data, self.settings.max_pixels)
-            return image, (image.shape[1], image.shape[0])
+            image, diagonals = decode_with_focal(data, self.settings.max_pixels)
+            return image, (image.shape[1], image.shape[0]), diagonals
         width, height = stored
         # EXIF orientation may swap the sides: ask for a long and a short side that cover the
         # prepared size either way, in the stored orientation.
         sizes = [target_size(w, h, self.settings.min_size, self.settings.max_long_side) for w, h in (stored, stored[::-1])]
         long_side, short_side = max(max(s) for s in sizes), max(min(s) for s in sizes)
         at_least = (long_side, short_side) if width >= height else (short_side, long_side)
-        image = decode_image(data, self.settings.max_pixels, at_least)
+        image, diagonals = decode_with_focal(data, self.settings.max_pixels, at_least)
         swapped = (image.shape[1] >= image.shape[0]) != (width >= height)
-        return image, ((height, width) if swapped else (width, height))
+        return image, ((height, width) if swapped else (width, height)), diagonals
 
 
 class ImagesStep(SampleStep):
-    """Fills ``sample.image`` (the left view) and ``sample.orig_size``."""
+    """Fills ``sample.image`` (the left view), ``sample.orig_size`` and ``sample.exif_focal_px``."""
 
     name = "images"
     Settings = ImageSettings
@@ -91,7 +103,7 @@ class ImagesStep(SampleStep):
         self.inputs = inputs
 
     def process(self, sample: Sample) -> None:
-        sample.image, sample.orig_size = self.loader.load(self.inputs[sample.index])
+        sample.image, sample.orig_size, sample.exif_focal_px = self.loader.load(self.inputs[sample.index])
 
 
 class CollectionImages:
@@ -116,7 +128,7 @@ class CollectionImages:
     def _image(self, index: int) -> np.ndarray:
         if index not in self._cache:
             reduced = self.loader.settings.background_decode == "reduced"
-            self._cache[index] = self.loader.load(self.inputs[index], reduced=reduced)[0]
+            self._cache[index] = self.loader.load(self.inputs[index], reduced=reduced).image
             if len(self._cache) > OTHER_IMAGE_CACHE:
                 self._cache.popitem(last=False)
         return self._cache[index]

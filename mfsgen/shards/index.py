@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 from mfsgen.common import storage
 from mfsgen.shards.members import ALL_FIELDS, field_column
 from mfsgen.shards.writer import MemberLocation
-from mfsgen.synthesis.mfs import METRIC_STAT_KEYS, STATS_COLUMNS
+from mfsgen.synthesis.mfs import METRIC_STAT_KEYS, METRIC_TEXT_KEYS, STATS_COLUMNS
 
 SCHEMA = pa.schema(
     [
@@ -43,6 +43,7 @@ SCHEMA = pa.schema(
         *[(name, pa.float32()) for name in STATS_COLUMNS],
         ("all_flying", pa.bool_()),
         *[(name, pa.float32()) for name in METRIC_STAT_KEYS],
+        *[(name, pa.string()) for name in METRIC_TEXT_KEYS],
         ("background", pa.string()),
         ("model", pa.string()),
         ("model_sha256", pa.string()),

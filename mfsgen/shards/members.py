@@ -182,7 +182,7 @@ def provenance(
     size: tuple[int, int],
     orig_size: tuple[int, int],
     settings: Mapping[str, Any],
-    stats: Mapping[str, float | bool],
+    stats: Mapping[str, float | bool | str],
     encode: Mapping[str, Any],
     version: str,
 ) -> dict[str, Any]:
@@ -192,7 +192,8 @@ def provenance(
     cannot cast a later ``[50.0, 192.0]`` into a column they typed from ``null``. So an absent text
     (``background`` under ``fill: black``, ``model_sha256`` and ``inference_size`` of precomputed
     depth) is ``""``, ``settings.max_disparity`` is always the resolved ``[low, high]`` range, and
-    numbers keep one type (statistics float, ``all_flying`` bool, seeds and sizes int).
+    values keep one type (statistics float, ``all_flying`` bool, ``focal_source`` text, seeds and
+    sizes int).
 
     size, orig_size: (W, H) of the sample and of the decoded source image. settings: the synthesis
     method's settings (plain JSON values). stats: the per-sample statistics. encode: the encode
@@ -214,7 +215,7 @@ def provenance(
         "size": [int(v) for v in size],
         "orig_size": [int(v) for v in orig_size],
         "settings": _stable_settings(settings),
-        "stats": {k: (bool(v) if k == "all_flying" else float(v)) for k, v in stats.items()},
+        "stats": {k: (bool(v) if k == "all_flying" else v if isinstance(v, str) else float(v)) for k, v in stats.items()},
         "encode": {
             "png_encoder": str(encode["png_encoder"]),
             "png_level": int(encode["png_level"]),

@@ -62,9 +62,9 @@ class EncodeSettings:
         disparity_step(self.disparity_precision)  # ValueError("disparity_precision: ...")
 
 
-def sample_stats(result: Any) -> dict[str, float | bool]:
-    """A synthesis result's statistics as JSON values (all_flying bool, the rest float)."""
-    return {k: (bool(v) if k == "all_flying" else float(v)) for k, v in result.stats.items()}
+def sample_stats(result: Any) -> dict[str, float | bool | str]:
+    """A synthesis result's statistics as JSON values (all_flying bool, texts str, the rest float)."""
+    return {k: (bool(v) if k == "all_flying" else v if isinstance(v, str) else float(v)) for k, v in result.stats.items()}
 
 
 def left_view(sample: Sample) -> Any:

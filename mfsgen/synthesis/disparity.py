@@ -17,9 +17,12 @@ from mfsgen.depth.kinds import to_inverse_depth
 
 ScaleRule = Literal["paper", "released", "width", "metric"]
 Normalise = Literal["max", "minmax"]
+FocalRule = Literal["auto", "exif", "fov"]
+FocalSource = Literal["model", "exif", "fov"]
 
 SCALE_RULES: tuple[str, ...] = ("paper", "released", "width", "metric")
 DISPARITY_NORMALISATIONS: tuple[str, ...] = ("max", "minmax")
+FOCAL_RULES: tuple[str, ...] = ("auto", "exif", "fov")
 
 # Default ranges of s per rule. "width" is in fractions of the image width.
 DEFAULT_RANGES: dict[str, tuple[float, float]] = {
@@ -126,6 +129,30 @@ def focal_from_fov(width: int, fov_degrees: float) -> float:
     if not 0 < fov_degrees < 180:
         raise ValueError(f"field of view must be in (0, 180) degrees, got {fov_degrees}")
     return float(width / 2 / np.tan(np.radians(fov_degrees) / 2))
+
+
+def choose_focal(
+    rule: FocalRule,
+    width: int,
+    fov_degrees: float,
+    model_focal_px: float | None = None,
+    exif_focal_px: float | None = None,
+) -> tuple[float, FocalSource]:
+    """The focal length rule ``metric`` uses, pixels of a ``width``-pixel-wide image, and its source.
+
+    rule ``auto``: the depth model's (a metric model's depth is metric for the focal length it
+    gives or assumes, so f B / Z holds with that pair: Metric3D's depth scales with its canonical
+    focal), else the image's EXIF, else the ``fov_degrees`` pinhole. ``exif``: EXIF, else the
+    field of view, ignoring the model's. ``fov``: the field of view always. model_focal_px,
+    exif_focal_px: pixels of this image, None where there is none.
+    """
+    if rule not in FOCAL_RULES:
+        raise ValueError(f"unknown focal rule {rule!r}; expected one of {FOCAL_RULES}")
+    if rule == "auto" and model_focal_px is not None:
+        return float(model_focal_px), "model"
+    if rule in ("auto", "exif") and exif_focal_px is not None:
+        return float(exif_focal_px), "exif"
+    return focal_from_fov(width, fov_degrees), "fov"
 
 
 def disparity_from_metric_depth(

@@ -7,8 +7,8 @@ It is a name, a frozen settings dataclass whose ``method`` field is that name, a
 
 image: (H, W, 3) uint8 RGB. depth: (H, W) float32 of kind ``depth_kind`` (``inverse_depth``,
 ``metric_depth`` in metres, or ``disparity`` in pixels, used as is). A method may also take the
-keyword ``focal_px``: the focal length (image pixels) the depth source gave, or None (then its
-``Method`` says ``takes_focal=True``). others: draws other images of the collection (for hole
+keywords ``focal_px`` and ``exif_focal_px``: the focal lengths (image pixels) the depth source and
+the image's EXIF gave, or None (then its ``Method`` says ``takes_focal=True``). others: draws other images of the collection (for hole
 fill, pasted regions). seed: the sample's seed; a method derives every random draw from it, so a
 sample is a function of (image, depth, others, seed, settings) alone.
 """
@@ -40,7 +40,7 @@ class Method:
     run: Callable[..., SynthesisResult]
     requires: tuple[str, ...] = ()
     extra: str | None = None
-    takes_focal: bool = False  # run also takes ``focal_px=``: the depth source's focal length or None
+    takes_focal: bool = False  # run also takes ``focal_px=`` and ``exif_focal_px=`` (each a focal length or None)
     uses_depth: bool = True  # False: the method ignores depth, and its pipelines have no depth step
 
 
@@ -52,14 +52,18 @@ def run_mfs(
     seed: int,
     settings: SynthesisSettings,
     focal_px: float | None = None,
+    exif_focal_px: float | None = None,
 ) -> SynthesisResult:
     """The paper's method (SPEC §1): scale (or d = f B / Z for rule "metric"), sharpen, forward
-    warp, background fill. focal_px: the depth model's focal length, image pixels, if it gave one."""
+    warp, background fill. focal_px, exif_focal_px: the depth model's and the EXIF's focal
+    length, image pixels, where there is one."""
     background, source = None, None
     if settings.fill == "background":
         background, source = others.draw(background_rng(seed))
     values = {**settings.to_dict(), "depth_kind": depth_kind}
-    result = synthesize(image, depth, background, rng=np.random.default_rng(seed), focal_px=focal_px, **values)
+    result = synthesize(
+        image, depth, background, rng=np.random.default_rng(seed), focal_px=focal_px, exif_focal_px=exif_focal_px, **values
+    )
     result.background = source
     return result
 

@@ -19,11 +19,12 @@ from mfsgen.depth.kinds import DEPTH_KINDS, to_inverse_depth
 from mfsgen.synthesis.disparity import (
     DEFAULT_BASELINE,
     DEFAULT_FOV_DEGREES,
+    FocalRule,
     Normalise,
     ScaleRule,
+    choose_focal,
     disparity_from_inverse_depth,
     disparity_from_metric_depth,
-    focal_from_fov,
     sample_scale,
 )
 from mfsgen.synthesis.fill import fill_holes
@@ -42,8 +43,10 @@ STATS_COLUMNS = (
 )
 # The per-sample statistics are columns of the index: one list of names for both.
 STAT_KEYS = (*STATS_COLUMNS, "all_flying")
-# Added by rule "metric" only (index columns, null otherwise): the baseline (m) and focal length (px).
+# Added by rule "metric" only (index columns, null otherwise): the baseline (m) and focal length (px),
 METRIC_STAT_KEYS = ("baseline", "focal_px")
+# and where the focal length came from (``model``, ``exif`` or ``fov``: a text column).
+METRIC_TEXT_KEYS = ("focal_source",)
 
 
 @dataclass(frozen=True)
@@ -81,7 +84,12 @@ class SynthesisSettings:
         DEFAULT_FOV_DEGREES,
         exclusiveMinimum=0,
         exclusiveMaximum=180,
-        help="rule metric: horizontal field of view (degrees) giving the focal length when the depth source gives none",
+        help="rule metric: horizontal field of view (degrees) giving the focal length when there is no other",
+    )
+    focal: FocalRule = setting(
+        "auto",
+        help="rule metric: the focal length: auto = the depth model's, else the image's EXIF, else fov; "
+        "exif = EXIF, else fov (ignores the model's); fov = always fov",
     )
 
     def __post_init__(self) -> None:
@@ -110,7 +118,8 @@ class SynthesisSettings:
 class SynthesisResult:
     """right: (H, W, 3) uint8, the synthetic right view. disparity: (H, W) float32, pixels, the
     training target (left view, sharpened). covered: (H, W) bool, right-view pixels reached by warped
-    left pixels (False where filled). stats: the per-sample statistics, keys ``STAT_KEYS``.
+    left pixels (False where filled). stats: the per-sample statistics, keys ``STAT_KEYS`` (rule
+    metric adds ``METRIC_STAT_KEYS`` and ``METRIC_TEXT_KEYS``).
     background: source of the other image the holes were filled from (None: none used).
     left: the left view to store when the method changes it (a crop, pasted regions); None: the
     input image as it is. right_disparity: (H, W) float32 px, the disparity seen from the right
@@ -120,7 +129,7 @@ class SynthesisResult:
     right: np.ndarray
     disparity: np.ndarray
     covered: np.ndarray
-    stats: dict[str, float | bool]
+    stats: dict[str, float | bool | str]
     background: str | None = None
     left: np.ndarray | None = None
     right_disparity: np.ndarray | None = None
@@ -157,6 +166,7 @@ def synthesize(
     depth_kind: str = "inverse_depth",
     timings: dict[str, float] | None = None,
     focal_px: float | None = None,
+    exif_focal_px: float | None = None,
     **settings: Any,
 ) -> SynthesisResult:
     """Make a stereo training sample from one image and its monocular depth.
@@ -171,7 +181,9 @@ def synthesize(
     timings: if given, seconds spent per stage (``disparity``, ``sharpen``, ``warp``, ``fill``) are
     added to it, for benchmarks and the run summary.
     focal_px: the focal length in pixels at the image's resolution, when the depth source gives one
-    (Depth Pro, Metric3D); rule ``metric`` uses it, else the ``fov`` setting.
+    (Depth Pro, Metric3D). exif_focal_px: the one the image's EXIF gives, same pixels. Rule
+    ``metric`` picks one of them or the ``fov`` setting as the ``focal`` setting says
+    (``choose_focal``) and reports which in the ``focal_source`` statistic.
     settings: fields of ``SynthesisSettings``.
     Returns a ``SynthesisResult``.
     """
@@ -187,7 +199,7 @@ def synthesize(
     generator = _generator(rng)
     clock = _StageClock(timings)
 
-    metric_stats: dict[str, float] = {}
+    metric_stats: dict[str, float | str] = {}
     if depth_kind == "disparity":
         disparity = to_inverse_depth(depth, "disparity")
         scale = float(disparity.max())  # no scale is drawn: report the largest input disparity
@@ -195,11 +207,11 @@ def synthesize(
         if depth_kind != "metric_depth":
             # The depth kind comes from the depth source, so this is only known per sample.
             raise ValueError(f"rule 'metric' needs metric depth (a model with output_kind metric_depth), got {depth_kind!r}")
-        focal = float(focal_px) if focal_px is not None else focal_from_fov(width, config.fov)
+        focal, source = choose_focal(config.focal, width, config.fov, focal_px, exif_focal_px)
         drawn = float(generator.uniform(*config.baseline))
         disparity, baseline = disparity_from_metric_depth(depth, focal, drawn, config.max_disparity)
         scale = float(disparity.max())
-        metric_stats = {"baseline": baseline, "focal_px": focal}
+        metric_stats = {"baseline": baseline, "focal_px": focal, "focal_source": source}
     else:
         scale = sample_scale(generator, width, config.rule, config.max_disparity)
         disparity = disparity_from_inverse_depth(to_inverse_depth(depth, depth_kind), scale, config.normalise)
@@ -219,7 +231,7 @@ def synthesize(
         right = fill_holes(right, warp.covered, background, reference=image)
     clock.lap("fill")
 
-    stats: dict[str, float | bool] = {
+    stats: dict[str, float | bool | str] = {
         "scale": scale,
         "disp_min": float(disparity.min()),
         "disp_max": float(disparity.max()),

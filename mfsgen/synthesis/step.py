@@ -28,7 +28,11 @@ class SynthesisStep(SampleStep):
 
     def process(self, sample: Sample) -> None:
         try:
-            focal = {"focal_px": sample.depth_info.get("focal_px")} if self.method.takes_focal else {}
+            focal = (
+                {"focal_px": sample.depth_info.get("focal_px"), "exif_focal_px": sample.exif_focal_px}
+                if self.method.takes_focal
+                else {}
+            )
             sample.result = self.method.run(
                 sample.image,
                 sample.depth,

@@ -290,7 +290,7 @@ def make_focal_output_like(path: Path, size: int = 56, focal: float = 50.0) -> P
     )
 
 
-# The specs that read the two models above as a manifest would (runner and depth-pass tests).
+# The specs that read models above as a manifest would (runner and depth-pass tests).
 NAN_ON_BLACK_SPEC = {
     "input": "image",
     "output": "depth",
@@ -304,4 +304,13 @@ FOCAL_OUTPUT_SPEC = {
     "output_kind": "metric_depth",
     "focal_output": "focallength_px",
     "size": {"policy": "fixed", "size": [56, 56]},
+}
+# The Metric3D-like graph read as a metric model that gives no focal length (Depth Anything V2
+# metric's case), at a small dynamic size.
+METRIC_WITHOUT_FOCAL_SPEC = {
+    "input": "pixel_values",
+    "output": "predicted_depth",
+    "normalisation": "raw255",
+    "output_kind": "metric_depth",
+    "size": {"policy": "multiple", "short_side": 100, "multiple": 2},
 }

@@ -33,8 +33,8 @@ def test_reduced_background_decode_has_the_full_decodes_shape_and_colours(tmp_pa
     write_jpeg(tmp_path / "a.jpg", size, orientation)
     item = InputImage(0, str(tmp_path), "a.jpg", "test")
     loader = ImageLoader(ImageSettings(background_decode="reduced"))
-    full, full_size = loader.load(item)
-    reduced, reduced_size = loader.load(item, reduced=True)
+    full, full_size, _ = loader.load(item)
+    reduced, reduced_size, _ = loader.load(item, reduced=True)
     assert reduced.shape == full.shape and reduced_size == full_size
     if orientation == 6:
         assert full_size == (size[1], size[0])
@@ -50,5 +50,5 @@ def test_collection_images_decode_backgrounds_as_the_setting_says(tmp_path, mode
     loader = ImageLoader(ImageSettings(background_decode=mode))
     background, source = CollectionImages(inputs, loader).for_sample(0).draw(np.random.default_rng(0))
     assert source == "b.jpg"
-    np.testing.assert_array_equal(background, loader.load(inputs[1], reduced=mode == "reduced")[0])
-    assert np.array_equal(background, loader.load(inputs[1])[0]) == (mode == "full")
+    np.testing.assert_array_equal(background, loader.load(inputs[1], reduced=mode == "reduced").image)
+    assert np.array_equal(background, loader.load(inputs[1]).image) == (mode == "full")

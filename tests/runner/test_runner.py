@@ -22,8 +22,8 @@ from mfsgen.common.codecs import decode_exr
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import RunError, run
 from mfsgen.shards.members import FIELDS
-from tests.helpers.onnx_models import FOCAL_OUTPUT_SPEC, NAN_ON_BLACK_SPEC
-from tests.helpers.photos import write_messy_folder, write_photos
+from tests.helpers.onnx_models import FOCAL_OUTPUT_SPEC, METRIC_WITHOUT_FOCAL_SPEC, NAN_ON_BLACK_SPEC
+from tests.helpers.photos import photo, write_messy_folder, write_photos
 from tests.helpers.shards import disparity_tolerance
 
 
@@ -370,6 +370,42 @@ def test_summary_counts_images_per_dataset_and_warns_about_incomplete_recipes(tm
     assert "recipe coco2017 listed 2 images" in caplog.text
 
 
+def test_metric_rule_takes_the_focal_length_from_exif_else_the_fov(tmp_path):
+    from PIL import Image
+
+    from mfsgen.depth.onnx_model import load_depth_model
+    from tests.helpers.onnx_models import make_metric_like
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    exif = Image.Exif()
+    exif[0x8769] = {0xA405: 26}  # FocalLengthIn35mmFilm, as a phone writes it
+    for seed, name, tags in ((3, "exif.jpg", exif.tobytes()), (4, "plain.jpg", b"")):
+        Image.fromarray(cv2.cvtColor(photo(seed), cv2.COLOR_BGR2RGB)).save(folder / name, quality=95, exif=tags)
+    model = make_metric_like(tmp_path / "metric.onnx")
+    depth = {"model": str(model), "spec": METRIC_WITHOUT_FOCAL_SPEC}
+    synthesis = {"rule": "metric", "baseline": [0.1, 0.2], "fill": "black", "sharpen": False, "fov": 60.0}
+    summary = run(make_manifest([{"path": str(folder)}], tmp_path / "out", depth=depth, synthesis=synthesis), progress=False)
+    assert summary["ok"] == 2
+    rows = {r["source"]: r for r in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
+    # 640 x 400 stays as it is: 26 mm on the 43.27 mm full-frame diagonal is 26 / 43.27 of 754.7 px.
+    assert rows["exif.jpg"]["focal_source"] == "exif"
+    assert rows["exif.jpg"]["focal_px"] == pytest.approx(26 * np.hypot(640, 400) / 43.2666, rel=1e-5)
+    assert rows["plain.jpg"]["focal_source"] == "fov"
+    assert rows["plain.jpg"]["focal_px"] == pytest.approx(320 / np.tan(np.radians(30)), rel=1e-6)
+    network = load_depth_model(depth, threads=1)
+    for row in rows.values():
+        with tarfile.open(tmp_path / "out" / row["tar"]) as tar:
+            png = np.frombuffer(tar.extractfile(f"{row['key']}.left.png").read(), np.uint8)
+            left = cv2.cvtColor(cv2.imdecode(png, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            disparity = decode_exr(tar.extractfile(f"{row['key']}.disp.exr").read())
+            provenance = json.loads(tar.extractfile(f"{row['key']}.json").read())
+        assert provenance["stats"]["focal_source"] == row["focal_source"]
+        metres = network.predict([left])[0].depth
+        expected = row["focal_px"] * row["baseline"] / metres  # d = f B / Z
+        np.testing.assert_allclose(disparity, expected, rtol=1e-5, atol=disparity_tolerance(provenance))
+
+
 def test_metric_rule_from_a_model_with_a_focal_output(tmp_path):
     from tests.helpers.onnx_models import make_focal_output_like
 
@@ -383,7 +419,7 @@ def test_metric_rule_from_a_model_with_a_focal_output(tmp_path):
     assert summary["ok"] == 2
     for row in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist():
         # 50 px at the 56-px input's scale is 50 x 640 / 56 px of the 640-px wide image.
-        assert row["focal_px"] == pytest.approx(50 * 640 / 56, rel=1e-6)
+        assert row["focal_px"] == pytest.approx(50 * 640 / 56, rel=1e-6) and row["focal_source"] == "model"
         assert 0.1 * 0.99 <= row["baseline"] <= 0.2
         # The model's depth is >= 1 m, so no disparity exceeds f B / 1 m.
         assert 0 < row["disp_max"] <= row["focal_px"] * row["baseline"] * 1.0001

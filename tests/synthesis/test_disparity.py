@@ -3,6 +3,7 @@ import pytest
 
 from mfsgen.depth.kinds import to_inverse_depth
 from mfsgen.synthesis.disparity import (
+    choose_focal,
     disparity_from_inverse_depth,
     sample_scale,
 )
@@ -155,3 +156,8 @@ def test_largest_disparity_never_exceeds_s():
 def test_bad_disparity_arguments_raise(inverse, scale, normalise, message):
     with pytest.raises(ValueError, match=message):
         disparity_from_inverse_depth(inverse, scale, normalise)
+
+
+def test_an_unknown_focal_rule_raises_even_with_a_focal_to_hand():
+    with pytest.raises(ValueError, match="focal rule 'model'"):
+        choose_focal("model", 640, 60.0, model_focal_px=500.0)

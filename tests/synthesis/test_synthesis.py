@@ -9,6 +9,7 @@ import mfsgen
 from mfsgen.synthesis.fill import reinhard_transfer, resize_to_canvas
 from mfsgen.synthesis.mfs import (
     METRIC_STAT_KEYS,
+    METRIC_TEXT_KEYS,
     STAT_KEYS,
     SynthesisResult,
     SynthesisSettings,
@@ -134,14 +135,35 @@ def test_metric_rule_disparity_is_focal_times_baseline_over_depth():
     result = synthesize(image, depth, None, rng=3, focal_px=200.0, **settings)
     baseline = result.stats["baseline"]
     assert 0.1 <= baseline <= 0.3 and result.stats["focal_px"] == 200.0
-    assert tuple(result.stats) == (*STAT_KEYS, *METRIC_STAT_KEYS)
+    assert tuple(result.stats) == (*STAT_KEYS, *METRIC_STAT_KEYS, *METRIC_TEXT_KEYS)
+    assert result.stats["focal_source"] == "model"
     np.testing.assert_allclose(result.disparity, 200.0 * baseline / depth, rtol=1e-6)
     assert result.disparity[10, 130] == 0.0  # the sky does not move
     assert result.stats["scale"] == pytest.approx(200.0 * baseline / 2.0, rel=1e-6)
     # The same seed draws the same baseline; without a focal from the model the fov setting gives f.
     fallback = synthesize(image, depth, None, rng=3, fov=90.0, **settings)
     assert fallback.stats["baseline"] == baseline and fallback.stats["focal_px"] == pytest.approx(80.0)
+    assert fallback.stats["focal_source"] == "fov"
     np.testing.assert_allclose(fallback.disparity, 80.0 * baseline / depth, rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("rule", "model", "exif", "focal", "source"),
+    [
+        ("auto", 200.0, 150.0, 200.0, "model"),  # a metric model's depth goes with its own focal
+        ("auto", None, 150.0, 150.0, "exif"),
+        ("auto", None, None, 80.0, "fov"),
+        ("exif", 200.0, 150.0, 150.0, "exif"),
+        ("exif", 200.0, None, 80.0, "fov"),
+        ("fov", 200.0, 150.0, 80.0, "fov"),
+    ],
+)
+def test_metric_rule_focal_precedence(rule, model, exif, focal, source):
+    image, depth = _metric_scene()
+    settings = {"rule": "metric", "depth_kind": "metric_depth", "fill": "black", "sharpen": False, "fov": 90.0}
+    result = synthesize(image, depth, None, rng=3, focal_px=model, exif_focal_px=exif, focal=rule, **settings)
+    assert result.stats["focal_px"] == pytest.approx(focal) and result.stats["focal_source"] == source
+    np.testing.assert_allclose(result.disparity, focal * result.stats["baseline"] / depth, rtol=1e-6)
 
 
 def test_metric_rule_is_bounded_by_max_disparity():
