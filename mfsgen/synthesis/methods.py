@@ -8,8 +8,8 @@ It is a name, a frozen settings dataclass whose ``method`` field is that name, a
 image: (H, W, 3) uint8 RGB. depth: (H, W) float32 of kind ``depth_kind`` (``inverse_depth``,
 ``metric_depth`` in metres, or ``disparity`` in pixels, used as is). A method may also take the
 keywords ``focal_px`` and ``exif_focal_px``: the focal lengths (image pixels) the depth source and
-the image's EXIF gave, or None (then its ``Method`` says ``takes_focal=True``). others: draws other images of the collection (for hole
-fill, pasted regions). seed: the sample's seed; a method derives every random draw from it, so a
+the image's EXIF gave, or None (then its ``Method`` says ``takes_focal=True``). others: draws
+other images of the collection (for hole fill, pasted regions). seed: the sample's seed; a method derives every random draw from it, so a
 sample is a function of (image, depth, others, seed, settings) alone.
 """
 
