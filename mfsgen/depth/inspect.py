@@ -103,7 +103,8 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     def describe(value: onnx.ValueInfoProto) -> dict[str, Any]:
         return {"name": value.name, "type": _value_type(value), "shape": list(_value_shape(value))}
 
-    evidence = _baked_normalisation(graph, inputs[0].name) if len(inputs) == 1 else []
+    images = [v for v, t in zip(inputs, signatures, strict=True) if image_like(t)]
+    evidence = _baked_normalisation(graph, images[0].name) if len(images) == 1 else []
     kinds = {e["matches"] for e in evidence}
     baked = "imagenet" if kinds & {"imagenet mean", "imagenet std"} else ("half" if "half" in kinds else None)
     input_range = None
@@ -112,7 +113,8 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     suggestion = None
     if baked is not None:
         suggestion = "raw255" if input_range == "0-255" else "none"
-    spec, notes = _suggest_spec(graph, signatures, [v.name for v in graph.output], suggestion)
+    output_signatures = [TensorSignature(v.name, _value_type(v), _value_shape(v)) for v in graph.output]
+    spec, notes = _suggest_spec(graph, signatures, output_signatures, suggestion)
     return {
         "path": str(path),
         "sha256": zoo.sha256_file(path),
@@ -146,8 +148,13 @@ def _patch_size(graph: onnx.GraphProto) -> int | None:
     return None
 
 
+def _single_value(tensor: TensorSignature) -> bool:
+    """A scalar (or all-ones shape) input that ``spec.extra_inputs`` can feed a constant."""
+    return all(isinstance(d, int) and d == 1 for d in tensor.shape)
+
+
 def _suggest_spec(
-    graph: onnx.GraphProto, inputs: list[TensorSignature], outputs: list[str], normalisation: str | None
+    graph: onnx.GraphProto, inputs: list[TensorSignature], outputs: list[TensorSignature], normalisation: str | None
 ) -> tuple[dict[str, Any] | None, list[str]]:
     """The `ModelSpec` dict that fits the graph (None when no spec can), and notes on what had to
     be guessed."""
@@ -160,14 +167,26 @@ def _suggest_spec(
         )
     notes.append("output_kind cannot be read from a graph: inverse_depth suits MiDaS/DPT/Depth Anything; "
                  "use depth for metric models, disparity for pixel disparity")
-    if len(inputs) != 1 or not image_like(inputs[0]):
+    images = [t for t in inputs if image_like(t)]
+    others = [t for t in inputs if t not in images]
+    if len(images) != 1 or not all(_single_value(t) for t in others):
         names = ", ".join(f"{t.name!r} {list(t.shape)}" for t in inputs) or "none"
         notes.append(f"the graph's inputs ({names}) are not one 4-D image batch: it is not usable as a depth model")
         return None, notes
-    tensor = inputs[0]
+    tensor = images[0]
     spec["input"] = tensor.name
+    for other in others:
+        notes.append(
+            f"the graph also takes {other.name!r} ({other.type} {list(other.shape)}): the spec needs "
+            f"extra_inputs: {{{other.name}: VALUE}}, a constant from the exporter's documentation"
+        )
     if outputs:
-        spec["output"] = outputs[0]
+        spec["output"] = outputs[0].name
+        if len(outputs[0].shape) == 4 and outputs[0].shape[3] == 3:
+            notes.append(
+                f"output {outputs[0].name!r} {list(outputs[0].shape)} is a point map: the spec needs points "
+                "(its mask and scale outputs) and output_kind depth or metric_depth (docs/depth.md)"
+            )
     shape = [d if isinstance(d, int) and d > 0 else None for d in tensor.shape]
     layout = "nhwc" if shape[3] == 3 and shape[1] != 3 else "nchw"
     spec["layout"] = layout
@@ -198,6 +217,9 @@ def spec_yaml(description: dict[str, Any]) -> str:
     if "size" in spec:
         size = ", ".join(f"{k}: {_scalar(v)}" for k, v in spec["size"].items())
         lines.append(f"    size: {{{size}}}")
+    for tensor in description["inputs"]:
+        if tensor["name"] != spec["input"]:
+            lines.append(f"    # extra_inputs: {{{tensor['name']}: VALUE}}   # required: see the notes")
     return "\n".join(lines) + "\n"
 
 

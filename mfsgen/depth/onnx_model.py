@@ -40,6 +40,7 @@ from mfsgen.depth.cache import (
     store_cached,
 )
 from mfsgen.depth.kinds import DepthKind
+from mfsgen.depth.points import PointMapError, points_to_inverse_depth
 from mfsgen.depth.preprocess import (
     DepthError,
     Placement,
@@ -260,7 +261,7 @@ class DepthModel:
         together, ``batch_size`` at a time (1 for a graph with a fixed batch). A non-finite or
         constant output makes that image's prediction carry ``error``; other images are unaffected.
         With the cache on, cached maps are returned without inference and new ones are stored.
-        A spec with ``focal_output`` or ``focal_px`` sets each prediction's ``focal_px``.
+        A spec with ``focal_output``, ``focal_px`` or ``points`` sets each prediction's ``focal_px``.
         """
         if self.cache_dir is None:
             return self.infer(images)
@@ -306,21 +307,59 @@ class DepthModel:
         for i, placement in enumerate(placements):
             groups.setdefault(placement.canvas, []).append(i)
         step = self.bound.max_batch or self.batch_size
-        names = [self.spec.output] + ([self.spec.focal_output] if self.spec.focal_output else [])
+        points = self.spec.points
+        extra = [self.spec.focal_output] if self.spec.focal_output else []
+        if points is not None:
+            extra = [name for name in (points.mask, points.scale) if name is not None]
         for members in groups.values():
             for start in range(0, len(members), step):
                 chunk = members[start : start + step]
                 batch = make_batch([images[i] for i in chunk], [placements[i] for i in chunk], self.bound)
-                outputs = self._run(names, batch)
+                outputs = self._run([self.spec.output, *extra], batch)
+                if points is not None:
+                    found = self._from_points(outputs, [placements[i] for i in chunk], [images[i] for i in chunk])
+                    for i, prediction in zip(chunk, found, strict=True):
+                        results[i] = prediction
+                    continue
                 focals = _focal_values(outputs[1], len(chunk)) if self.spec.focal_output else [self.spec.focal_px] * len(chunk)
                 for i, raw, focal in zip(chunk, split_maps(outputs[0], len(chunk)), focals, strict=True):
                     results[i] = self._finish(raw, placements[i], images[i], focal)
         return results  # type: ignore[return-value]
 
+    def _from_points(
+        self, outputs: list[np.ndarray], placements: Sequence[Placement], images: Sequence[np.ndarray]
+    ) -> list[DepthPrediction]:
+        """Predictions from a point-map graph's outputs (point maps, then mask and scale as the
+        spec names them) for one batch: depth and focal length from the shift-and-focal fit."""
+        points, rest = np.asarray(outputs[0]), list(outputs[1:])
+        batch = len(images)
+        if points.ndim != 4 or points.shape[0] != batch or points.shape[3] != 3:
+            raise ModelSpecError(f"point map output of shape {points.shape} is not (N, H, W, 3) for a batch of {batch}")
+        masks = split_maps(rest.pop(0), batch) if self.spec.points.mask is not None else [None] * batch
+        scales = _focal_values(rest.pop(0), batch) if self.spec.points.scale is not None else [None] * batch
+        predictions = []
+        for raw, mask, scale, placement, image in zip(points, masks, scales, placements, images, strict=True):
+            try:
+                inverse, focal = points_to_inverse_depth(raw, mask, scale)
+                inverse_image = output_to_image(inverse, placement, (image.shape[1], image.shape[0]), "inverse_depth")
+            except (PointMapError, DepthError) as error:
+                predictions.append(DepthPrediction(raw[..., 2], self.kind, placement.canvas, str(error)))
+                continue
+            depth = inverse_image
+            if self.kind == "metric_depth":
+                with np.errstate(divide="ignore"):
+                    depth = np.reciprocal(inverse_image)  # metres; inverse depth 0 (no point) -> +inf
+            focal_canvas = focal * placement.canvas[0] / inverse.shape[1]  # map pixels -> canvas pixels
+            focal_px = focal_to_image(focal_canvas, placement, image.shape[1])
+            predictions.append(DepthPrediction(depth, self.kind, placement.canvas, None, None, focal_px))
+        return predictions
+
     def store(self, prediction: DepthPrediction, path: str | os.PathLike[str]) -> DepthPrediction:
         """Cache a valid prediction at ``path``; returns it with ``cache_path`` set. The focal
-        length is kept only when the model outputs it (a spec's ``focal_px`` is recomputed)."""
-        store_cached(path, prediction.depth, prediction.focal_px if self.spec.focal_output else None)
+        length is kept only when the model outputs it, directly or through its point map (a
+        spec's ``focal_px`` is recomputed)."""
+        outputs_focal = self.spec.focal_output is not None or self.spec.points is not None
+        store_cached(path, prediction.depth, prediction.focal_px if outputs_focal else None)
         return replace(prediction, cache_path=str(path))
 
     def _run(self, names: list[str], batch: np.ndarray) -> list[np.ndarray]:
@@ -328,10 +367,12 @@ class DepthModel:
         the device and copies them back once, after the run (not verified on a GPU here)."""
         session = self.session
         cuda = "CUDAExecutionProvider"
+        feeds = {self.spec.input: batch, **self.bound.extra_feeds}
         if cuda not in self.provider_order or session.get_providers()[0] != cuda:
-            return session.run(names, {self.spec.input: batch})
+            return session.run(names, feeds)
         binding = session.io_binding()
-        binding.bind_cpu_input(self.spec.input, batch)
+        for name, value in feeds.items():
+            binding.bind_cpu_input(name, value)
         for name in names:
             binding.bind_output(name, "cuda")
         session.run_with_iobinding(binding)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -32,7 +32,21 @@ INPUT_NORMALISATIONS: tuple[str, ...] = ("none", "imagenet", "half", "raw255")
 DEFAULT_PAD_VALUE = (124, 116, 104)
 
 
-SPEC_KEYS = ("input", "layout", "size", "normalisation", "output", "output_kind", "focal_output", "focal_px")
+SPEC_KEYS = (
+    "input",
+    "layout",
+    "size",
+    "normalisation",
+    "output",
+    "output_kind",
+    "focal_output",
+    "focal_px",
+    "extra_inputs",
+    "points",
+)
+
+
+POINTS_KEYS = ("mask", "scale")
 
 
 SIZE_KEYS = ("policy", "size", "short_side", "multiple", "pad_value")
@@ -42,6 +56,15 @@ _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "te
 
 
 _OUTPUT_DTYPES = ("tensor(float)", "tensor(float16)", "tensor(double)")
+
+
+# Types a constant extra input may have (MoGe-2's `num_tokens` is an int64 scalar).
+_EXTRA_DTYPES = {
+    "tensor(int64)": np.int64,
+    "tensor(int32)": np.int32,
+    "tensor(float)": np.float32,
+    "tensor(double)": np.float64,
+}
 
 
 class ModelSpecError(ValueError):
@@ -124,6 +147,42 @@ class SizeRule:
 
 
 @dataclass(frozen=True)
+class PointMap:
+    """An output that is an affine point map (N, H, W, 3), not a depth map (MoGe-2).
+
+    Depth is its z after the shift that makes the points project onto their pixels, which also
+    gives the focal length (``mfsgen.depth.points``). mask: the output with each pixel's validity
+    (N, H, W) in [0, 1] (None: every pixel). scale: the output with one metric scale per image
+    (None: relative depth).
+    """
+
+    mask: str | None = None
+    scale: str | None = None
+
+    @classmethod
+    def from_dict(cls, data: Any) -> PointMap:
+        if not isinstance(data, Mapping):
+            raise ModelSpecError(f"spec.points must be a mapping with optional 'mask' and 'scale', got {data!r}")
+        _unknown_keys(data, POINTS_KEYS, "spec.points")
+        for key in POINTS_KEYS:
+            if data.get(key) is not None and not isinstance(data[key], str):
+                raise ModelSpecError(f"spec.points.{key} must be a tensor name, got {data[key]!r}")
+        return cls(data.get("mask"), data.get("scale"))
+
+    def to_dict(self) -> dict[str, str]:
+        return {key: getattr(self, key) for key in POINTS_KEYS if getattr(self, key) is not None}
+
+
+def _extra_inputs(data: Any) -> dict[str, int | float]:
+    if not isinstance(data, Mapping) or not all(isinstance(name, str) for name in data):
+        raise ModelSpecError(f"spec.extra_inputs must map input names to numbers, got {data!r}")
+    for name, value in data.items():
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise ModelSpecError(f"spec.extra_inputs.{name} must be a finite number, got {value!r}")
+    return dict(data)
+
+
+@dataclass(frozen=True)
 class ModelSpec:
     """How to feed a depth network and read its output.
 
@@ -132,7 +191,11 @@ class ModelSpec:
     ``output_kind`` ``metric_depth`` only, the camera the depth is metric for: ``focal_output``
     names an output giving the focal length (pixels at the network input's scale, one value per
     image: Depth Pro's ``focallength_px``); ``focal_px`` is a fixed one (Metric3D's canonical
-    1000 px). Without either, synthesis assumes its ``fov`` setting.
+    1000 px). Without either, synthesis takes the image's EXIF focal length or its ``fov`` setting.
+    ``extra_inputs``: graph inputs other than the image, each fed a constant (MoGe-2's
+    ``num_tokens``). ``points``: the output is an affine point map (:class:`PointMap`); then
+    ``output_kind`` is ``metric_depth`` with a scale output, ``depth`` without, and the focal
+    length comes from the point map.
     """
 
     normalisation: Normalisation
@@ -143,6 +206,8 @@ class ModelSpec:
     output: str | None = None
     focal_output: str | None = None
     focal_px: float | None = None
+    extra_inputs: Mapping[str, int | float] = field(default_factory=dict, hash=False)
+    points: PointMap | None = None
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ModelSpec:
@@ -166,6 +231,21 @@ class ModelSpec:
             )
         if focal_px is not None and data.get("focal_output") is not None:
             raise ModelSpecError("spec has both focal_output and focal_px; give one")
+        points = None if data.get("points") is None else PointMap.from_dict(data["points"])
+        if points is not None:
+            if focal_px is not None or data.get("focal_output") is not None:
+                raise ModelSpecError("spec.points gives the focal length itself: drop focal_output / focal_px")
+            wanted = "metric_depth" if points.scale is not None else "depth"
+            if data["output_kind"] != wanted:
+                raise ModelSpecError(
+                    f"spec.points {'with' if points.scale else 'without'} a scale output is {wanted}; "
+                    f"output_kind is {data['output_kind']!r}"
+                )
+            if isinstance(data.get("size"), Mapping) and data["size"].get("policy") == "pad":
+                raise ModelSpecError(
+                    "spec.points: a point map's camera is centred on the whole input, so padding would move it; "
+                    "use size policy fixed or multiple"
+                )
         return cls(
             normalisation=_choice(data["normalisation"], INPUT_NORMALISATIONS, "spec.normalisation"),
             output_kind=_choice(data["output_kind"], DEPTH_KINDS, "spec.output_kind"),
@@ -175,6 +255,8 @@ class ModelSpec:
             output=data.get("output"),
             focal_output=data.get("focal_output"),
             focal_px=None if focal_px is None else float(focal_px),
+            extra_inputs=_extra_inputs(data.get("extra_inputs") or {}),
+            points=points,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -184,6 +266,10 @@ class ModelSpec:
         for key in ("layout", "input", "output", "focal_output", "focal_px"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
+        if self.extra_inputs:
+            out["extra_inputs"] = dict(self.extra_inputs)
+        if self.points is not None:
+            out["points"] = self.points.to_dict()
         return out
 
 
@@ -203,6 +289,7 @@ class BoundSpec:
     spec: ModelSpec
     input_dtype: type
     max_batch: int | None  # 1 for a graph with a fixed batch of 1, None when batches are free
+    extra_feeds: Mapping[str, np.ndarray] = field(default_factory=dict, compare=False)  # spec.extra_inputs, typed
 
     @property
     def size(self) -> SizeRule:
@@ -241,17 +328,22 @@ def stereo_message(inputs: Sequence[TensorSignature]) -> str | None:
 def bind_spec(spec: ModelSpec, inputs: Sequence[TensorSignature], outputs: Sequence[TensorSignature]) -> BoundSpec:
     """Check ``spec`` against a graph's signature and fill what the graph determines.
 
-    Raises ModelSpecError naming the mismatch: not exactly one input, an input that is not a 4-D
-    image batch, a layout or fixed size that contradicts the graph, an unknown output, an output
-    that is not one map per image.
+    Raises ModelSpecError naming the mismatch: not exactly one input besides ``extra_inputs``, an
+    input that is not a 4-D image batch, a layout or fixed size that contradicts the graph, an
+    unknown output, an output that is not one map (or, with ``points``, one point map) per image.
     """
     stereo = stereo_message(inputs)
     if stereo is not None:
         raise ModelSpecError(stereo)
-    if len(inputs) != 1:
-        names = ", ".join(_describe(t) for t in inputs) or "none"
-        raise ModelSpecError(f"a depth model must take exactly one image input; this graph has {len(inputs)}: {names}")
-    tensor = inputs[0]
+    extra_feeds = _bind_extra_inputs(spec, inputs)
+    images = [t for t in inputs if t.name not in extra_feeds]
+    if len(images) != 1:
+        names = ", ".join(_describe(t) for t in images) or "none"
+        raise ModelSpecError(
+            f"a depth model must take exactly one image input; this graph has {len(images)}: {names} "
+            "(feed other inputs a constant with spec.extra_inputs)"
+        )
+    tensor = images[0]
     if spec.input is not None and spec.input != tensor.name:
         raise ModelSpecError(f"spec.input is {spec.input!r} but the graph's input is {_describe(tensor)}")
     if len(tensor.shape) != 4:
@@ -316,19 +408,66 @@ def bind_spec(spec: ModelSpec, inputs: Sequence[TensorSignature], outputs: Seque
         raise ModelSpecError(f"output {_describe(out)} has rank {rank}; expected (N, H, W), (N, 1, H, W) or (H, W)")
     if rank == 2 and batch != 1:
         raise ModelSpecError(f"output {_describe(out)} has no batch axis, which needs an input with a fixed batch of 1")
-    if rank == 4 and out_dims[1] not in (None, 1) and out_dims[3] not in (None, 1):
-        raise ModelSpecError(f"output {_describe(out)} has several channels; a depth model outputs one map per image")
+    if spec.points is not None:
+        _bind_points(spec.points, out, outputs)
+    elif rank == 4 and (out_dims[3] == 3 or (out_dims[1] not in (None, 1) and out_dims[3] not in (None, 1))):
+        raise ModelSpecError(
+            f"output {_describe(out)} has several channels; a depth model outputs one map per image "
+            "(an (N, H, W, 3) point map needs spec.points)"
+        )
     if spec.focal_output is not None:
-        if spec.focal_output not in names:
-            raise ModelSpecError(f"spec.focal_output {spec.focal_output!r} is not an output of the graph; outputs: {names}")
-        focal = outputs[names.index(spec.focal_output)]
-        focal_dims = [_static(d) for d in focal.shape]
-        if focal.type not in _OUTPUT_DTYPES or len(focal_dims) > 2 or any(d not in (None, 1) for d in focal_dims[1:]):
+        _per_image_value(spec.focal_output, outputs, "spec.focal_output", "focal output")
+    bound = replace(spec, size=size, layout=layout, input=tensor.name, output=out.name)
+    return BoundSpec(bound, _INPUT_DTYPES[tensor.type], 1 if batch == 1 else None, extra_feeds)
+
+
+def _output(name: str, outputs: Sequence[TensorSignature], key: str) -> TensorSignature:
+    names = [t.name for t in outputs]
+    if name not in names:
+        raise ModelSpecError(f"{key} {name!r} is not an output of the graph; outputs: {names}")
+    return outputs[names.index(name)]
+
+
+def _per_image_value(name: str, outputs: Sequence[TensorSignature], key: str, what: str) -> None:
+    tensor = _output(name, outputs, key)
+    dims = [_static(d) for d in tensor.shape]
+    if tensor.type not in _OUTPUT_DTYPES or len(dims) > 2 or any(d not in (None, 1) for d in dims[1:]):
+        raise ModelSpecError(f"{what} {_describe(tensor)} ({tensor.type}) is not one floating-point value per image")
+
+
+def _bind_points(points: PointMap, out: TensorSignature, outputs: Sequence[TensorSignature]) -> None:
+    """Check that ``out`` is an (N, H, W, 3) point map and the mask and scale outputs fit it."""
+    dims = [_static(d) for d in out.shape]
+    if len(dims) != 4 or dims[3] not in (None, 3):
+        raise ModelSpecError(f"output {_describe(out)} is not a point map (N, H, W, 3), as spec.points says")
+    if points.mask is not None:
+        mask = _output(points.mask, outputs, "spec.points.mask")
+        if mask.type not in _OUTPUT_DTYPES or len(mask.shape) != 3:
+            raise ModelSpecError(f"mask output {_describe(mask)} ({mask.type}) is not one floating-point map per image")
+    if points.scale is not None:
+        _per_image_value(points.scale, outputs, "spec.points.scale", "scale output")
+
+
+def _bind_extra_inputs(spec: ModelSpec, inputs: Sequence[TensorSignature]) -> dict[str, np.ndarray]:
+    """spec.extra_inputs as arrays of each input's type and (all-ones) shape."""
+    by_name = {t.name: t for t in inputs}
+    feeds = {}
+    for name, value in spec.extra_inputs.items():
+        if name not in by_name:
             raise ModelSpecError(
-                f"focal output {_describe(focal)} ({focal.type}) is not one floating-point value per image"
+                f"spec.extra_inputs names {name!r}, which is not an input of the graph; inputs: {list(by_name)}"
             )
-    bound = ModelSpec(
-        spec.normalisation, spec.output_kind, size, layout, tensor.name, out.name, spec.focal_output, spec.focal_px
-    )
-    return BoundSpec(bound, _INPUT_DTYPES[tensor.type], 1 if batch == 1 else None)
+        tensor = by_name[name]
+        dims = [_static(d) for d in tensor.shape]
+        if tensor.type not in _EXTRA_DTYPES or any(d not in (None, 1) for d in dims):
+            raise ModelSpecError(
+                f"input {_describe(tensor)} ({tensor.type}) is not a single number that spec.extra_inputs can feed"
+            )
+        dtype = _EXTRA_DTYPES[tensor.type]
+        if np.issubdtype(dtype, np.integer) and value != int(value):
+            raise ModelSpecError(
+                f"spec.extra_inputs.{name} is {value!r}, but input {_describe(tensor)} takes an integer"
+            )
+        feeds[name] = np.full([1] * len(dims), value, dtype)
+    return feeds
 

@@ -82,6 +82,22 @@ _MIDAS_RELEASE = "https://github.com/isl-org/MiDaS/releases/download/v2_1/"
 _MIDAS31_RELEASE = "https://github.com/julienkay/com.doji.midas/releases/download/v1.0.0/"
 # The revision of onnx-community/metric3d-vit-small recorded with its digest (its onnx/ folder changed).
 _METRIC3D_SMALL_REVISION = "ee63b95d92d2f629b3e019e88f57eea7c1e97d4b"
+# Ruicheng/moge-2-vits-normal-onnx at the revision projects pin with this file's digest.
+_MOGE2_VITS_REVISION = "e50ffda41565591092adea54c6ac83d6212e1e23"
+# MoGe-2's ONNX graph (microsoft/MoGe docs/onnx.md, commit 0744441): `image` 0-1 RGB (ImageNet
+# normalisation is inside), a constant `num_tokens` (the ViT grid; its example exports with 1800,
+# `infer` defaults to 3600), and `points`, an affine point map whose depth and focal length come
+# from a shift-and-focal fit that `infer` does outside the graph (mfsgen.depth.points), times
+# `metric_scale`; `mask` marks pixels with no point (sky).
+_MOGE2 = {
+    "output_kind": "metric_depth",
+    "normalisation": "none",
+    "input": "image",
+    "output": "points",
+    "size": _DYNAMIC_518,
+    "extra_inputs": {"num_tokens": 1800},
+    "points": {"mask": "mask", "scale": "metric_scale"},
+}
 _METRIC3D_LICENCE = (
     "code BSD-2-Clause; the Hugging Face repository declares cc0-1.0; upstream states no licence for the weights"
 )
@@ -289,6 +305,17 @@ ZOO: dict[str, ZooEntry] = {
             homepage="https://github.com/YvanYin/Metric3D",
             spec=_METRIC3D,
             size_bytes=825_204_259,
+        ),
+        ZooEntry(
+            name="moge2_vits",
+            description="MoGe-2 ViT-S (normal), metric point map -> depth and focal length",
+            url=f"https://huggingface.co/Ruicheng/moge-2-vits-normal-onnx/resolve/{_MOGE2_VITS_REVISION}/model.onnx",
+            sha256="24eacb5dc7a2c54c7bc98f7de085ffbed79ad006ea5b664c2c2cdc02ff3a52f0",
+            licence="MIT (MoGe; the ONNX repository declares no licence)",
+            non_commercial=False,
+            homepage="https://github.com/microsoft/MoGe",
+            spec=_MOGE2,
+            size_bytes=140_852_051,
         ),
     )
 }

@@ -16,7 +16,7 @@ from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth import onnx_model as onnx_model_module
 from mfsgen.depth import zoo
 from mfsgen.depth.cache import cache_path, load_cached, store_cached
-from mfsgen.depth.inspect import inspect_model
+from mfsgen.depth.inspect import inspect_model, spec_yaml
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model, resolve_providers
 from mfsgen.depth.precomputed import (
     load_precomputed,
@@ -482,6 +482,16 @@ def test_inspect_reports_signature_and_baked_normalisation(models) -> None:
     small = inspect_model(models["midas_small"])
     assert not small["normalisation_baked"] and small["baked_normalisation"] is None
     assert small["sha256"] == zoo.sha256_file(models["midas_small"])
+
+
+def test_inspect_names_what_a_point_map_graph_needs(tmp_path: Path) -> None:
+    description = inspect_model(om.make_moge2_like(tmp_path / "moge.onnx"))
+    assert description["suggested_spec"]["input"] == "image" and description["suggested_spec"]["output"] == "points"
+    notes = " ".join(description["notes"])
+    assert "extra_inputs: {num_tokens: VALUE}" in notes and "is a point map: the spec needs points" in notes
+    assert "# extra_inputs: {num_tokens: VALUE}" in spec_yaml(description)
+    with pytest.raises(ModelSpecError, match="exactly one image input"):  # the suggestion alone does not bind
+        load_depth_model({"model": str(tmp_path / "moge.onnx"), "spec": description["suggested_spec"]}, threads=1)
 
 
 # --- precomputed depth ----------------------------------------------------------------------------

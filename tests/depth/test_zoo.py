@@ -10,12 +10,13 @@ from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from mfsgen.depth import zoo
 from mfsgen.depth.onnx_model import create_session, load_depth_model, signature
-from mfsgen.depth.spec import ModelSpec, bind_spec
+from mfsgen.depth.spec import ModelSpec, ModelSpecError, bind_spec
 from tests.helpers import onnx_models as om
 
 PAYLOAD = np.random.default_rng(0).bytes(300_000)
@@ -281,6 +282,8 @@ EXPORTS = {
     "depth_anything_v2_base_hf": lambda p: om.make_patch14_like(p, *_HF),
     "metric3d_v2_small": lambda p: om.make_metric_like(p, fp16=True),
     "metric3d_v2_large": lambda p: om.make_metric_like(p, fp16=True),
+    # Two inputs (`image`, int64 scalar `num_tokens`), four outputs, the point map first.
+    "moge2_vits": om.make_moge2_like,
 }
 
 
@@ -300,6 +303,82 @@ def test_zoo_specs_bind_to_their_exports_and_run(name: str, tmp_path: Path) -> N
     (prediction,) = model.predict([image])
     assert prediction.error is None and prediction.depth.shape == (60, 80)
     assert prediction.kind == ("metric_depth" if zoo.ZOO[name].spec["output_kind"] == "metric_depth" else "inverse_depth")
+
+
+def test_moge2_depth_and_focal_come_from_its_point_map(tmp_path: Path) -> None:
+    spec = zoo.ZOO["moge2_vits"].spec
+    model = load_depth_model({"model": str(om.make_moge2_like(tmp_path / "moge.onnx")), "spec": spec}, threads=1)
+    assert model.bound.extra_feeds["num_tokens"].dtype == np.int64 and model.bound.extra_feeds["num_tokens"].shape == ()
+    rng = np.random.default_rng(5)
+    image = cv2.resize(rng.integers(0, 200, (12, 16, 3), dtype=np.uint8), (160, 120), interpolation=cv2.INTER_CUBIC)
+    image[:20, :40] = 250  # brighter than the graph's "sky" threshold: masked, no point there
+    (prediction,) = model.predict([image])
+    assert prediction.error is None and prediction.kind == "metric_depth"
+    canvas_w, canvas_h = prediction.inference_size
+    assert (canvas_w, canvas_h) == (686, 518)  # shorter side 518, both sides x14
+    # The graph's depth is 1 + grey (0-1) times its metric scale, num_tokens / 1000 = 1.8: the
+    # z the point map leaves out is found again.
+    expected = 1.8 * (1 + image.astype(np.float32).mean(axis=2) / 255)
+    inner = np.s_[25:-2, 2:-2]
+    np.testing.assert_allclose(prediction.depth[inner], expected[inner], rtol=0.01)
+    assert np.isinf(prediction.depth[2:18, 2:38]).all()  # masked: infinitely far
+    # The focal length, 1.2 half diagonals of the canvas, in pixels of the 160 px wide image.
+    focal_canvas = om.MOGE_FOCAL * np.hypot(canvas_w, canvas_h) / 2
+    assert prediction.focal_px == pytest.approx(focal_canvas * 160 / canvas_w, rel=1e-4)
+    # The depth cache keeps the focal length the point map gave.
+    cached = load_depth_model(
+        {"model": str(model.path), "spec": spec, "cache": True, "cache_dir": str(tmp_path / "cache")}, threads=1
+    )
+    stored = cached.predict([image])[0]
+    again = cached.lookup([image], cached.cache_dir)[0][0]
+    assert again is not None and again.focal_px == stored.focal_px == prediction.focal_px
+    np.testing.assert_array_equal(again.depth, prediction.depth)
+
+
+def test_a_point_map_without_a_scale_is_relative_depth(tmp_path: Path) -> None:
+    spec = {**zoo.ZOO["moge2_vits"].spec, "points": {"mask": "mask"}, "output_kind": "depth"}
+    model = load_depth_model({"model": str(om.make_moge2_like(tmp_path / "moge.onnx")), "spec": spec}, threads=1)
+    image = np.tile(np.arange(40, 200, 2, dtype=np.uint8)[None, :, None], (60, 1, 3))  # 80x60, below the "sky"
+    (prediction,) = model.predict([image])
+    assert prediction.error is None and prediction.kind == "inverse_depth" and model.kind == "inverse_depth"
+    expected = 1 / (1 + image.astype(np.float32).mean(axis=2) / 255)  # 1 / Z, no metric scale
+    np.testing.assert_allclose(prediction.depth[:, 2:-2], expected[:, 2:-2], rtol=0.01)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"extra_inputs": {}}, "exactly one image input; this graph has 2.*spec.extra_inputs"),
+        ({"extra_inputs": {"tokens": 1800}}, "spec.extra_inputs names 'tokens', which is not an input"),
+        ({"extra_inputs": {"num_tokens": 1800.5}}, "takes an integer"),
+        ({"points": {"mask": "mask", "scale": "scale"}}, "spec.points.scale 'scale' is not an output"),
+        ({"points": {"mask": "normal", "scale": "metric_scale"}}, "mask output 'normal'.*not one floating-point map"),
+        ({"output": "mask"}, "not a point map"),
+        ({"points": None, "output_kind": "depth"}, "several channels.*needs spec.points"),
+    ],
+)
+def test_a_moge2_spec_that_does_not_fit_its_graph(change, message, tmp_path: Path) -> None:
+    path = om.make_moge2_like(tmp_path / "moge.onnx")
+    session = create_session(path, ["CPUExecutionProvider"], 1)
+    spec = {**zoo.ZOO["moge2_vits"].spec, **change}
+    with pytest.raises(ModelSpecError, match=message):
+        bind_spec(ModelSpec.from_dict(spec), signature(session.get_inputs()), signature(session.get_outputs()))
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"output_kind": "depth"}, "with a scale output is metric_depth"),
+        ({"points": {"mask": "mask"}}, "without a scale output is depth"),
+        ({"focal_px": 500}, "gives the focal length itself"),
+        ({"size": {"policy": "pad", "size": [518, 518]}}, "padding would move it"),
+        ({"points": {"depth": "points"}}, "spec.points has unknown keys"),
+        ({"extra_inputs": {"num_tokens": True}}, "must be a finite number"),
+    ],
+)
+def test_malformed_point_map_specs(change, message) -> None:
+    with pytest.raises(ModelSpecError, match=message):
+        ModelSpec.from_dict({**zoo.ZOO["moge2_vits"].spec, **change})
 
 
 def test_depth_anything_batch_comes_from_the_graph(tmp_path: Path) -> None:

@@ -290,6 +290,99 @@ def make_focal_output_like(path: Path, size: int = 56, focal: float = 50.0) -> P
     )
 
 
+# The camera and geometry of the MoGe-2-like graph: focal length in half image diagonals, the z
+# shift its affine points leave out, the brightness above which it masks pixels (its "sky").
+MOGE_FOCAL, MOGE_SHIFT, MOGE_SKY = 1.2, 1.5, 0.9
+
+
+def _scalar(name: str, value: float, dtype=np.float32) -> onnx.TensorProto:
+    return numpy_helper.from_array(np.array(value, dtype), name)
+
+
+def make_moge2_like(path: Path) -> Path:
+    """MoGe-2's ONNX export (microsoft/MoGe docs/onnx.md, dynamic shapes): inputs ``image``
+    [batch_size, 3, height, width] in 0-1 and ``num_tokens`` an int64 scalar; outputs ``points``
+    [B, H, W, 3], ``normal`` [B, H, W, 3], ``mask`` [B, H, W] and ``metric_scale`` [B].
+
+    The camera-space depth is Z = 1 + mean_c(image); ``points`` are those of a pinhole camera with
+    focal ``MOGE_FOCAL`` (half diagonals, principal point at the centre), z lowered by
+    ``MOGE_SHIFT``; ``mask`` is off where mean_c(image) > ``MOGE_SKY``; ``metric_scale`` is
+    num_tokens / 1000, so the metric depth is Z num_tokens / 1000.
+    """
+    nodes = [
+        helper.make_node("ReduceMean", ["image"], ["grey"], axes=[1], keepdims=0),  # (B, H, W)
+        helper.make_node("Add", ["grey", "one"], ["depth"]),
+        helper.make_node("Shape", ["image"], ["shape"]),
+        helper.make_node("Gather", ["shape", "axis_h"], ["height_i"]),
+        helper.make_node("Gather", ["shape", "axis_w"], ["width_i"]),
+        helper.make_node("Cast", ["height_i"], ["height"], to=TensorProto.FLOAT),
+        helper.make_node("Cast", ["width_i"], ["width"], to=TensorProto.FLOAT),
+        helper.make_node("Mul", ["height", "height"], ["h2"]),
+        helper.make_node("Mul", ["width", "width"], ["w2"]),
+        helper.make_node("Add", ["h2", "w2"], ["d2"]),
+        helper.make_node("Sqrt", ["d2"], ["diagonal"]),
+        helper.make_node("Mul", ["diagonal", "half"], ["half_diagonal"]),
+        # pixel centres from the image centre, in half diagonals: (i + 0.5 - n / 2) / (d / 2)
+        helper.make_node("Range", ["zero", "width", "one"], ["cols"]),
+        helper.make_node("Range", ["zero", "height", "one"], ["rows"]),
+        helper.make_node("Mul", ["width", "half"], ["cx"]),
+        helper.make_node("Mul", ["height", "half"], ["cy"]),
+        helper.make_node("Add", ["cols", "half"], ["cols_c"]),
+        helper.make_node("Add", ["rows", "half"], ["rows_c"]),
+        helper.make_node("Sub", ["cols_c", "cx"], ["du"]),
+        helper.make_node("Sub", ["rows_c", "cy"], ["dv"]),
+        helper.make_node("Div", ["du", "half_diagonal"], ["u"]),  # (W,)
+        helper.make_node("Div", ["dv", "half_diagonal"], ["v_row"]),
+        helper.make_node("Unsqueeze", ["v_row", "last_axis"], ["v"]),  # (H, 1)
+        helper.make_node("Div", ["depth", "focal"], ["depth_over_f"]),
+        helper.make_node("Mul", ["depth_over_f", "u"], ["x"]),
+        helper.make_node("Mul", ["depth_over_f", "v"], ["y"]),
+        helper.make_node("Sub", ["depth", "shift"], ["z"]),
+        helper.make_node("Unsqueeze", ["x", "last_axis"], ["x1"]),
+        helper.make_node("Unsqueeze", ["y", "last_axis"], ["y1"]),
+        helper.make_node("Unsqueeze", ["z", "last_axis"], ["z1"]),
+        helper.make_node("Concat", ["x1", "y1", "z1"], ["points"], axis=-1),
+        helper.make_node("Div", ["points", "depth_norm"], ["normal"]),
+        helper.make_node("Sub", ["sky", "grey"], ["below_sky"]),
+        helper.make_node("Mul", ["below_sky", "steep"], ["logit"]),
+        helper.make_node("Sigmoid", ["logit"], ["mask"]),
+        helper.make_node("ReduceMean", ["grey"], ["per_image"], axes=[1, 2], keepdims=0),  # (B,)
+        helper.make_node("Mul", ["per_image", "zero"], ["zeros"]),
+        helper.make_node("Cast", ["num_tokens"], ["tokens"], to=TensorProto.FLOAT),
+        helper.make_node("Div", ["tokens", "thousand"], ["tokens_scale"]),
+        helper.make_node("Add", ["zeros", "tokens_scale"], ["metric_scale"]),
+    ]
+    constants = [
+        _scalar("one", 1.0),
+        _scalar("zero", 0.0),
+        _scalar("half", 0.5),
+        _scalar("focal", MOGE_FOCAL),
+        _scalar("shift", MOGE_SHIFT),
+        _scalar("sky", MOGE_SKY),
+        _scalar("steep", 1000.0),
+        _scalar("thousand", 1000.0),
+        _scalar("depth_norm", 10.0),
+        _scalar("axis_h", 2, np.int64),
+        _scalar("axis_w", 3, np.int64),
+        numpy_helper.from_array(np.array([-1], np.int64), "last_axis"),
+    ]
+    return _save(
+        path,
+        nodes,
+        [
+            _image("image", ["batch_size", 3, "height", "width"]),
+            helper.make_tensor_value_info("num_tokens", TensorProto.INT64, []),
+        ],
+        [
+            _image("points", ["batch_size", "height", "width", 3]),
+            _image("normal", ["batch_size", "height", "width", 3]),
+            _image("mask", ["batch_size", "height", "width"]),
+            _image("metric_scale", ["batch_size"]),
+        ],
+        constants,
+    )
+
+
 # The specs that read models above as a manifest would (runner and depth-pass tests).
 NAN_ON_BLACK_SPEC = {
     "input": "image",
