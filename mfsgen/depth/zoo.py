@@ -243,6 +243,12 @@ ZOO: dict[str, ZooEntry] = {
             homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
             spec={**_IMAGENET_518, "size": _DYNAMIC_518},
         ),
+        # The metric files: added after the v2.0.0 tag (3128cb9) to the v2.0.0 release with the
+        # relative head's final ReLU (zeros, issue #16); PR #27 (cb548af, merged as 9abf814 on
+        # 2024-10-03) put the sigmoid back and asked for a re-release. No tag or release follows
+        # v2.0.0 and the maintainer pointed to v2.0.0 for the metric files afterwards (issue #29,
+        # 2024-10-23), so the corrected files are v2.0.0's assets; the exporter publishes no digests
+        # (the indoor one is the digest projects using its metric output pin). docs/depth.md, Zoo.
         ZooEntry(
             name="depth_anything_v2_small_indoor",
             description="Depth Anything V2 small, metric (Hypersim, up to 20 m)",
