@@ -1,4 +1,4 @@
-"""Read image files and decode their bytes to 8-bit RGB.
+"""Read image files and decode their bytes to 8-bit RGB; read the camera's focal length from EXIF.
 
 Problems become :class:`SampleError` with a stable code (``read.missing``, ``read.error``,
 ``decode.empty``, ``decode.not_an_image``, ``decode.truncated``, ``decode.too_many_pixels``,
@@ -150,7 +150,8 @@ def exif_focal(header: Image.Image) -> float | None:
     else:
         focal_mm = _positive(tags.get(_FOCAL_LENGTH))
         per_unit = _positive(tags.get(_FOCAL_PLANE_X_RESOLUTION))
-        unit_mm = _RESOLUTION_UNIT_MM.get(tags.get(_FOCAL_PLANE_RESOLUTION_UNIT, 2))
+        unit = tags.get(_FOCAL_PLANE_RESOLUTION_UNIT, 2)
+        unit_mm = _RESOLUTION_UNIT_MM.get(unit) if isinstance(unit, int) else None
         if focal_mm is None or per_unit is None or unit_mm is None:
             return None
         diagonals = focal_mm * per_unit / unit_mm / math.hypot(*header.size)
