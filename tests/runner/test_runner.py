@@ -406,6 +406,33 @@ def test_metric_rule_takes_the_focal_length_from_exif_else_the_fov(tmp_path):
         np.testing.assert_allclose(disparity, expected, rtol=1e-5, atol=disparity_tolerance(provenance))
 
 
+def test_metric_rule_with_a_point_map_model_uses_its_fitted_focal_over_exif(tmp_path):
+    from PIL import Image
+
+    from mfsgen.depth import zoo
+    from tests.helpers.onnx_models import MOGE_FOCAL, make_moge2_like
+
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    exif = Image.Exif()
+    exif[0x8769] = {0xA405: 26}
+    Image.fromarray(cv2.cvtColor(photo(5), cv2.COLOR_BGR2RGB)).save(folder / "exif.jpg", quality=95, exif=exif.tobytes())
+    depth = {"model": str(make_moge2_like(tmp_path / "moge.onnx")), "spec": zoo.ZOO["moge2_vits"].spec, "cache": True}
+    manifest = make_manifest([{"path": str(folder)}], tmp_path / "out", depth=depth, synthesis={"rule": "metric", "fill": "black"})
+    assert run(manifest, progress=False)["ok"] == 1
+    (row,) = pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()
+    # The 640 x 400 photo runs at 826 x 518 (x14): the graph's camera, 1.2 half diagonals there, in image pixels.
+    assert row["focal_source"] == "model" and row["inference_size"] == "826x518"
+    assert row["focal_px"] == pytest.approx(MOGE_FOCAL * np.hypot(826, 518) / 2 * 640 / 826, rel=1e-4)
+    # Under focal: exif the photo's own 26 mm equivalent is used instead.
+    exif_manifest = make_manifest(
+        [{"path": str(folder)}], tmp_path / "exif", depth=depth, synthesis={"rule": "metric", "fill": "black", "focal": "exif"}
+    )
+    assert run(exif_manifest, progress=False)["ok"] == 1
+    (row,) = pq.read_table(tmp_path / "exif" / "index.parquet").to_pylist()
+    assert row["focal_source"] == "exif" and row["focal_px"] == pytest.approx(26 * np.hypot(640, 400) / 43.2666, rel=1e-5)
+
+
 def test_metric_rule_from_a_model_with_a_focal_output(tmp_path):
     from tests.helpers.onnx_models import make_focal_output_like
 
