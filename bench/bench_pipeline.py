@@ -103,6 +103,10 @@ def bench_runs(photos: Path, repeats: int) -> None:
     # n_jobs 1 with one thread is the one-core worker that the speed-up of 2 workers is relative to.
     settings = {"1 worker, 1 thread": (1, 1), "1 worker, threads null (2)": (1, None), "2 workers, 1 thread each": (2, None)}
     rates: dict[str, list[float]] = {label: [] for label in settings}
+    # Where a speed-up below 2x goes: CPU time in the stages per image (grows when the two cores
+    # slow each other through shared caches and memory) and wall time outside them per run.
+    stage_cpu_ms: dict[str, list[float]] = {label: [] for label in settings}
+    outside_s: dict[str, list[float]] = {label: [] for label in settings}
     stage_ms: dict[str, list[float]] = {s: [] for s in STAGES}
     # One warm-up run per setting first: worker start-up and JIT cache loading are paid once per
     # process, not per image, and a 600,000-image run amortises them completely.
@@ -113,6 +117,9 @@ def bench_runs(photos: Path, repeats: int) -> None:
             if repeat == 0:
                 continue
             rates[label].append(summary["images"] / summary["seconds"])
+            busy = sum(summary["stage_seconds"].values())
+            stage_cpu_ms[label].append(busy / summary["images"] * 1e3)
+            outside_s[label].append(summary["seconds"] - busy / n_jobs)
             if (n_jobs, threads) == (1, 1):
                 for stage in STAGES:
                     stage_ms[stage].append(summary["stage_seconds"].get(stage, 0.0) / summary["images"] * 1e3)
@@ -121,10 +128,10 @@ def bench_runs(photos: Path, repeats: int) -> None:
     for reason, count in summary["failures_by_reason"].items():
         print(f"  {count} × {reason}")
     medians = {label: statistics.median(values) for label, values in rates.items()}
-    print("| executor | images/s (median of %d, after a warm-up run) |" % repeats)
-    print("|---|---|")
+    print(f"| executor | images/s (median of {repeats}, after a warm-up run) | stage time per image, ms | wall time outside the stages per run, s |")
+    print("|---|---|---|---|")
     for label, rate in medians.items():
-        print(f"| {label} | {rate:.2f} |")
+        print(f"| {label} | {rate:.2f} | {statistics.median(stage_cpu_ms[label]):.1f} | {statistics.median(outside_s[label]):.2f} |")
     one, two = medians["1 worker, 1 thread"], medians["2 workers, 1 thread each"]
     print(f"speed-up 2 workers / 1 worker (one thread each): {two / one:.2f}× (target ≥ 1.9×)")
     print(f"2 workers / 1 worker with both cores' threads: {two / medians['1 worker, threads null (2)']:.2f}×")

@@ -41,7 +41,12 @@ def _format_of(data: bytes) -> str | None:
 
 # JPEG start-of-frame markers (baseline, progressive, lossless...; not DHT 0xC4, JPG 0xC8, DAC 0xCC).
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-_REDUCED = ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+# Colour images are decoded straight to RGB (libjpeg-turbo writes RGB itself: no BGR pass after).
+_RGB = cv2.IMREAD_COLOR_RGB
+_REDUCED = tuple(
+    (factor, (flag & ~cv2.IMREAD_COLOR) | _RGB)
+    for factor, flag in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2))
+)
 
 
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
@@ -229,15 +234,13 @@ def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
         image = cv2.imdecode(buffer, dict(_REDUCED)[reduction])
         # EXIF orientation may have swapped the sides; sorted, they still cover at_least's.
         if image is not None and min(image.shape[:2]) >= min(at_least) and max(image.shape[:2]) >= max(at_least):
-            return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-    # OpenCV: IMREAD_COLOR applies EXIF orientation; ANYDEPTH keeps 16-bit precision to round.
-    image = cv2.imdecode(buffer, cv2.IMREAD_COLOR | cv2.IMREAD_ANYDEPTH)
+            return image
+    # OpenCV: colour reads apply EXIF orientation and give 3 channels (gray too); ANYDEPTH keeps
+    # 16-bit precision to round.
+    image = cv2.imdecode(buffer, _RGB | cv2.IMREAD_ANYDEPTH)
     if image is None:
         raise _corrupt(data)
-    image = _to_uint8(image)
-    if image.ndim == 2:
-        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return _to_uint8(image)
 
 
 def _decode_transparent(header: Image.Image, data: bytes) -> np.ndarray:
