@@ -36,7 +36,6 @@ from mfsgen.common.steps import Sample, Timers, run_step
 from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS, DepthModel
 from mfsgen.depth.step import CacheSource, DepthStep, NetworkSource
 from mfsgen.images.step import ImagesStep
-from mfsgen.runner.manifest import step_settings
 from mfsgen.runner.shard import EarlierShard, RunContext
 from mfsgen.shards.layout import OutputLayout, sample_key
 from mfsgen.sources.listing import InputImage
@@ -159,7 +158,7 @@ class DepthPass:
         ahead: int,
     ) -> None:
         self.context, self.info, self.model, self.inputs, self.tasks = context, info, model, inputs, tasks
-        settings = step_settings(context.manifest)
+        settings = context.steps
         self.depth_settings = settings["depth"]
         self.images = ImagesStep(settings["images"], inputs)
         self.ahead = ahead

@@ -249,6 +249,7 @@ def run(
                 f"{out} holds a run of a different manifest; rerun with --overwrite to replace it, "
                 "or choose another --out"
             )
+        steps = step_settings(manifest)
         depth = manifest.get("depth")  # None: the pipeline's method makes geometry without depth
         if depth is not None and depth["model"] == "builtin":
             log.warning(builtin.WARNING)
@@ -258,7 +259,7 @@ def run(
             # Loading binds the spec to the graph and verifies a zoo model's SHA-256: a wrong model
             # fails here, before any image is read, not once per worker.
             try:
-                model = network(step_settings(manifest)["depth"], threads, depth_cache_dir(manifest, layout))
+                model = network(steps["depth"], threads, depth_cache_dir(manifest, layout))
             except (ModelSpecError, FileNotFoundError) as error:
                 raise RunError(f"depth: {error}") from error
         try:
@@ -299,6 +300,7 @@ def run(
             inputs_sha256=inputs_digest(tuple(inputs)),
             threads=threads,
             parent_pid=os.getpid(),
+            steps=steps,
             depth_pass=None
             if depth_mode == "inline"
             else depth_pass.DepthPassInfo(model, depth_cache_dir(manifest, layout) if manifest["depth"]["cache"] else None),

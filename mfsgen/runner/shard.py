@@ -30,7 +30,6 @@ from mfsgen.common.steps import Sample, Step, Timers, run_step
 from mfsgen.depth.onnx_model import DEFAULT_BATCH_SIZE
 from mfsgen.depth.step import DepthSource, DepthStep
 from mfsgen.images.step import CollectionImages, ImagesStep
-from mfsgen.runner.manifest import step_settings
 from mfsgen.runner.pipeline import STEP_NAMES
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, sample_key
@@ -57,6 +56,7 @@ class RunContext:
     inputs_sha256: str
     threads: int
     parent_pid: int  # the process running the run: its workers exit when it is gone
+    steps: dict[str, Any]  # each step's typed settings (``step_settings``), checked once per run
     depth_pass: DepthPassInfo | None = None  # set when a depth pass fills the cache ahead of the workers
 
     @property
@@ -143,7 +143,7 @@ def load_inputs(path: str, inputs_sha256: str) -> tuple[InputImage, ...]:
 def build_steps(context: RunContext, inputs: tuple[InputImage, ...], depth: DepthSource | None = None) -> list[Step]:
     """The pipeline's steps, configured from the resolved manifest's typed settings; depth: where
     maps come from instead of the depth settings' source (a depth pass's cache)."""
-    settings = step_settings(context.manifest)
+    settings = context.steps
     images = ImagesStep(settings["images"], inputs)
     steps = [
         images,
