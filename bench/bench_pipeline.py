@@ -97,8 +97,8 @@ def bench_sample_cost(photos: Path, repeats: int, sizes=((640, 480), (1282, 1110
     print("target: ≤ 20 ms at 640×480 on one core")
 
 
-def bench_runs(photos: Path, repeats: int) -> None:
-    print(f"\n## mfsgen run on {photos} (builtin depth model, 4 images per shard)")
+def bench_runs(photos: Path, repeats: int, per_shard: int = 4, title: str | None = None) -> None:
+    print(f"\n## mfsgen run on {title or photos} (builtin depth model, {per_shard} images per shard)")
     # n_jobs 1 with threads null gets both cores for ONNX Runtime and OpenCV (what a user gets);
     # n_jobs 1 with one thread is the one-core worker that the speed-up of 2 workers is relative to.
     settings = {"1 worker, 1 thread": (1, 1), "1 worker, threads null (2)": (1, None), "2 workers, 1 thread each": (2, None)}
@@ -113,7 +113,7 @@ def bench_runs(photos: Path, repeats: int) -> None:
     for repeat in range(repeats + 1):
         for label, (n_jobs, threads) in settings.items():
             with tempfile.TemporaryDirectory() as out:
-                summary = run(photo_manifest(photos, Path(out), n_jobs, threads), progress=False)
+                summary = run(photo_manifest(photos, Path(out), n_jobs, threads, per_shard), progress=False)
             if repeat == 0:
                 continue
             rates[label].append(summary["images"] / summary["seconds"])
@@ -135,7 +135,13 @@ def bench_runs(photos: Path, repeats: int) -> None:
     one, two = medians["1 worker, 1 thread"], medians["2 workers, 1 thread each"]
     print(f"speed-up 2 workers / 1 worker (one thread each): {two / one:.2f}× (target ≥ 1.9×)")
     print(f"2 workers / 1 worker with both cores' threads: {two / medians['1 worker, threads null (2)']:.2f}×")
-    print("\nper-image time by stage, 1 worker, 1 thread (ms, median over runs; images of mixed sizes, resized to ≤ 1280)")
+    one_stage, two_stage = (statistics.median(stage_cpu_ms[label]) for label in ("1 worker, 1 thread", "2 workers, 1 thread each"))
+    print(
+        f"while busy (stage time per image, 1 worker against each of 2): {2 * one_stage / two_stage:.2f}×; the rest of the "
+        "gap is the time outside the stages: per shard its index, fsyncs and rename, per run the listing, "
+        "index merge and dataset card, and the last shard's tail when one worker finishes first"
+    )
+    print("\nper-image time by stage, 1 worker, 1 thread (ms, median over runs; inputs larger than 1280 px are resized)")
     print("| stage | ms/image |")
     print("|---|---|")
     for stage in STAGES:
@@ -144,6 +150,18 @@ def bench_runs(photos: Path, repeats: int) -> None:
     total = sum(stage_medians.values())
     print(f"| all stages | {total:.1f} |")
     print(f"share of pipeline time outside depth inference: {1 - stage_medians['depth'] / total:.0%}")
+
+
+def bench_scaling(photos: Path, repeats: int, count: int = 384, per_shard: int = 32) -> None:
+    """The worker speed-up on a longer run of equal images: `count` 640x480 JPEGs, `per_shard`
+    per shard (start-up and the final merge weigh less than on the 88 photos; the last shard's
+    tail, up to one shard's time, still counts)."""
+    sources = sorted(p for p in photos.rglob("*.jpg")) if photos.is_dir() else []
+    sources = sources or sorted((REPO / "examples" / "images").glob("*.jpg"))
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "images"
+        sized_collection(sources, folder, 640, 480, count)
+        bench_runs(folder, repeats, per_shard, f"{count} 640×480 JPEGs")
 
 
 # Today's encoder settings against the new ones (bench/bench_encode.py has the whole study).
@@ -226,6 +244,7 @@ def main() -> None:
     bench_sample_cost(args.photos, args.repeats)
     bench_one_image(max(args.repeats, 15))
     bench_one_image(max(args.repeats, 5), 1282, 1110)
+    bench_scaling(args.photos, args.repeats)
     if args.photos.is_dir():
         bench_runs(args.photos, args.repeats)
     else:
