@@ -20,7 +20,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from timing import median_ms  # noqa: E402  (bench/ is on sys.path when run as a script)
+from timing import median_ms  # (bench/ is on sys.path when run as a script)
 
 from mfsgen.images.decode import decode_image
 from mfsgen.runner import manifest as manifest_module
@@ -86,8 +86,8 @@ def bench_sample_cost(photos: Path, repeats: int, sizes=((640, 480), (1282, 1110
                     manifest["executor"]["backend"] = "sequential"
                     summary = run(manifest, progress=False)
                 if repeat:
-                    for stage in per_stage:
-                        per_stage[stage].append(summary["stage_seconds"].get(stage, 0.0) / summary["ok"] * 1e3)
+                    for stage, values in per_stage.items():
+                        values.append(summary["stage_seconds"].get(stage, 0.0) / summary["ok"] * 1e3)
             medians = {stage: statistics.median(values) for stage, values in per_stage.items()}
             total = sum(medians[stage] for stage in NON_DEPTH)
             print(
