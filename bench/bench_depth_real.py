@@ -54,7 +54,7 @@ from mfsgen.depth.onnx_model import load_depth_model
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
 from mfsgen.shards.members import encode_sample
-from mfsgen.synthesis.mfs import synthesize
+from mfsgen.synthesis.mfs import SynthesisSettings, synthesize
 
 BATCH_SIZES = (1, 4, 8)
 CACHE = Path("out/bench")
@@ -267,6 +267,9 @@ def test_images(count: int) -> list[np.ndarray]:
     return images
 
 
+PAPER_SETTINGS = SynthesisSettings()  # built once, as the synthesis step does
+
+
 def end_to_end(model, images: list[np.ndarray], backgrounds: list[np.ndarray]) -> tuple[float, float]:
     """Depth for one batch, then synthesis and encoding of each sample, on this thread.
 
@@ -276,7 +279,7 @@ def end_to_end(model, images: list[np.ndarray], backgrounds: list[np.ndarray]) -
     depth_done = time.process_time()
     for i, (image, prediction) in enumerate(zip(images, predictions, strict=True)):
         assert prediction.error is None, prediction.error
-        result = synthesize(image, prediction.depth, backgrounds[i], rng=i)
+        result = synthesize(image, prediction.depth, backgrounds[i], rng=i, config=PAPER_SETTINGS)
         encode_sample(image, result.right, result.disparity, result.covered, {"stats": result.stats})
     return depth_done - began, time.process_time() - depth_done
 
