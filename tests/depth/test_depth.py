@@ -242,13 +242,7 @@ def test_metric_depth_kind_keeps_metres_and_the_canonical_focal(models) -> None:
 
 def test_focal_output_is_read_scaled_and_cached(tmp_path: Path) -> None:
     path = om.make_focal_output_like(tmp_path / "depth_pro_like.onnx", size=56, focal=50.0)
-    spec = {
-        "normalisation": "half",
-        "output_kind": "metric_depth",
-        "output": "predicted_depth",
-        "focal_output": "focallength_px",
-        "size": {"policy": "fixed", "size": [56, 56]},
-    }
+    spec = om.FOCAL_OUTPUT_SPEC
     model = load(path, spec, batch_size=2, cache=True, cache_dir=str(tmp_path / "cache"))
     images = [smooth_image(112, 84), smooth_image(168, 84), smooth_image(112, 84)]
     predictions = model.predict(images)
