@@ -43,7 +43,10 @@ def lab_statistics(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     worst being nearly flat logos) of full-resolution float CIELAB.
     """
     image = as_rgb(image, "image")
-    mean, std = cv2.meanStdDev(cv2.cvtColor(image[::4, ::4], cv2.COLOR_RGB2Lab))
+    # Whole pixels as 3-byte items: numpy copies every fourth one 2x faster than (h, w, 3) bytes.
+    pixels = image.reshape(image.shape[0], -1).view("V3")[::4, ::4]
+    subsampled = np.ascontiguousarray(pixels).view(np.uint8).reshape(*pixels.shape, 3)
+    mean, std = cv2.meanStdDev(cv2.cvtColor(subsampled, cv2.COLOR_RGB2Lab))
     return mean.ravel() * _LAB8_SCALE - _LAB8_OFFSET, std.ravel() * _LAB8_SCALE
 
 

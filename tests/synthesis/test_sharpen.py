@@ -4,7 +4,7 @@ import pytest
 import scipy.ndimage as ndi
 import skimage.filters
 
-from mfsgen.synthesis.sharpen import sharpen, sobel_magnitude
+from mfsgen.synthesis.sharpen import flying_pixels, sharpen, sobel_magnitude
 
 
 @pytest.mark.parametrize("shape", [(1, 1), (1, 7), (5, 3), (37, 64), (120, 90)])
@@ -120,3 +120,25 @@ def test_threshold_controls_what_is_flying():
 def test_bad_input_raises(disparity, threshold, message):
     with pytest.raises(ValueError, match=message):
         sharpen(disparity, threshold)
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 7), (7, 1), (2, 2), (5, 3), (37, 64), (120, 90)])
+@pytest.mark.parametrize("threshold", [0.0, 3.0, 17.5])
+def test_flying_pixels_are_the_sobel_response_above_the_threshold(shape, threshold):
+    rng = np.random.default_rng(sum(shape))
+    disparity = cv2.GaussianBlur((rng.random(shape) * 120).astype(np.float32), (0, 0), 1.5)
+    disparity[rng.random(shape) < 0.1] += 40.0  # steps as well as slopes
+    response = sobel_magnitude(disparity)
+    flying = flying_pixels(disparity, threshold)
+    clear = np.abs(response - threshold) > 1e-4 * max(threshold, 1.0)  # float32 rounding aside
+    np.testing.assert_array_equal(flying[clear], response[clear] > threshold)
+    assert clear.mean() > 0.95 or shape == (1, 1)  # a 1x1 map responds 0: a tie at threshold 0
+    if min(shape) >= 5 and threshold > 0:  # the comparison saw both answers
+        assert 0 < flying.mean() < 1
+
+
+def test_flying_pixels_rejects_bad_input():
+    with pytest.raises(ValueError, match="NaN"):
+        flying_pixels(np.array([[1.0, np.nan]]), 3.0)
+    with pytest.raises(ValueError, match="threshold"):
+        flying_pixels(np.zeros((2, 2)), -1.0)
