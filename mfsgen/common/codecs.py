@@ -17,7 +17,7 @@ import numpy as np
 import OpenEXR
 from isal import isal_zlib
 
-from mfsgen.common.pxr24 import encode_pxr24
+from mfsgen.common.pxr24 import encode_pxr24, pxr24_planes
 
 CHANNEL = "Y"
 
@@ -106,7 +106,8 @@ def quantise_disparity(disparity: np.ndarray, step: float) -> np.ndarray:
 
     disparity: (H, W) float, pixels. step: a power of two, pixels (``disparity_step``).
     Returns (H, W) float32 with |result - disparity| <= step / 2 wherever disparity is finite (the
-    scaling by a power of two is exact, so the rounding is the only error).
+    scaling by a power of two is exact, so the rounding is the only error), except where
+    |disparity| / step overflows float32 (above 3.4e38 * step: it becomes ±inf).
     """
     rounded = np.multiply(disparity, np.float32(1.0 / step), dtype=np.float32)
     np.rint(rounded, out=rounded)
@@ -125,13 +126,11 @@ def encode_disparity(disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_P
     step = disparity_step(precision)
     if step is None:
         return encode_exr(disparity)
-    rounded = quantise_disparity(disparity, step)
-    limit = step * 2**_PXR24_SIGNIFICANT_BITS
-    largest = float(np.abs(rounded).max()) if rounded.size else 0.0
-    if not largest <= limit:  # too large, or NaN/inf present (PXR24 keeps those): look closer
-        finite = np.abs(rounded[np.isfinite(rounded)])
-        largest = float(finite.max()) if finite.size else 0.0
-    return encode_exr(rounded, "pxr24" if largest <= limit else "zip")
+    # Rounding and PXR24's transform in one pass over the map (its values are quantise_disparity's).
+    rounded = pxr24_planes(np.asarray(disparity), step)
+    if rounded.largest <= step * 2**_PXR24_SIGNIFICANT_BITS:  # NaN and ±inf PXR24 keeps as they are
+        return rounded.encode(CHANNEL)
+    return encode_exr(rounded.values)
 
 
 # Encoding dominates CPU time after depth. Level 1 with the fixed "up" filter (instead of zlib level
@@ -154,9 +153,10 @@ def _check_png_encoder(encoder: str, level: int) -> None:
         raise ValueError(f"PNG level for encoder {encoder!r} must be {levels.start}-{levels.stop - 1}, got {level}")
 
 
-def _png_chunk(kind: bytes, data: bytes) -> bytes:
+def _png_chunk(kind: bytes, data: bytes) -> tuple[bytes, ...]:
+    """A PNG chunk's parts (length, type, data, CRC), for one join of the whole file."""
     crc = isal_zlib.crc32(data, isal_zlib.crc32(kind))
-    return b"".join((struct.pack(">I", len(data)), kind, data, struct.pack(">I", crc)))
+    return struct.pack(">I", len(data)), kind, data, struct.pack(">I", crc)
 
 
 def _isal_png(rows: np.ndarray, width: int, colour_type: int, level: int) -> bytes:
@@ -168,7 +168,7 @@ def _isal_png(rows: np.ndarray, width: int, colour_type: int, level: int) -> byt
     np.subtract(rows[1:], rows[:-1], out=filtered[1:, 1:])
     header = struct.pack(">IIBBBBB", width, height, 8, colour_type, 0, 0, 0)
     idat = isal_zlib.compress(filtered, level)
-    return b"".join((_PNG_SIGNATURE, _png_chunk(b"IHDR", header), _png_chunk(b"IDAT", idat), _png_chunk(b"IEND", b"")))
+    return b"".join((_PNG_SIGNATURE, *_png_chunk(b"IHDR", header), *_png_chunk(b"IDAT", idat), *_png_chunk(b"IEND", b"")))
 
 
 def encode_png(image: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: str = DEFAULT_PNG_ENCODER) -> bytes:

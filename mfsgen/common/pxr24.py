@@ -13,6 +13,7 @@ with OpenEXR's own PXR24 writer. Deflate is ISA-L's level 1: 2.5x faster than Op
 from __future__ import annotations
 
 import struct
+from dataclasses import dataclass
 
 import numpy as np
 from isal import isal_zlib
@@ -72,20 +73,81 @@ def _float24(bits: int) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _planes(bits: np.ndarray, planes: np.ndarray) -> None:
-    """PXR24's transform: per row, differences of consecutive 24-bit codes (mod 2^24, the first
-    against 0) split into high, middle and low byte planes. bits: (H, W) uint32, float32 bits.
-    planes: (H, 3, W) uint8, written."""
-    height, width = bits.shape
+def _planes(values, scale, step, stored, planes):
+    """PXR24's transform of ``values`` (H, W) float32, rounded first to multiples of ``step`` when
+    ``scale`` (1 / step) is not 0: per row, differences of consecutive 24-bit codes (mod 2^24, the
+    first against 0) split into high, middle and low byte planes. Writes ``stored`` (H, W) float32,
+    the values the file holds, and ``planes`` (H, 3, W) uint8; returns the largest magnitude of a
+    finite stored value, as float32 bits."""
+    height, width = values.shape
+    bits = stored.view(np.uint32)
+    largest = 0
     for y in range(height):
+        row, out = values[y], stored[y]
+        if scale != 0:
+            for x in range(width):  # a loop of its own, so that it vectorizes
+                out[x] = np.rint(row[x] * scale) * step  # ties to even, as codecs.quantise_disparity
+        else:
+            out[:] = row
         previous = 0
         for x in range(width):
-            code = _float24(np.int64(bits[y, x]))
+            value_bits = np.int64(bits[y, x])
+            if (value_bits & 0x7F800000) != 0x7F800000:  # finite
+                largest = max(largest, value_bits & 0x7FFFFFFF)
+            code = _float24(value_bits)
             delta = (code - previous) & 0xFFFFFF
             previous = code
             planes[y, 0, x] = delta >> 16
             planes[y, 1, x] = (delta >> 8) & 0xFF
             planes[y, 2, x] = delta & 0xFF
+    return largest
+
+
+@dataclass(frozen=True)
+class Pxr24Planes:
+    """A map ready to write as PXR24. values: (H, W) float32, what the file stores (rounded to the
+    step when one was given); planes: (H, 3, W) uint8, PXR24's byte planes; largest: the largest
+    magnitude of a finite value (0.0 when there is none)."""
+
+    values: np.ndarray
+    planes: np.ndarray
+    largest: float
+
+    def encode(self, channel: str = "Y", attributes: dict[str, float | str] | None = None) -> bytes:
+        """EXR bytes of the one channel; attributes: extra header attributes (name -> text or
+        number; a number is stored as a 32-bit float)."""
+        height, width = self.values.shape
+        header = _header(channel, width, height, attributes or {})
+        starts = range(0, height, _LINES_PER_CHUNK)
+        offset = len(header) + 8 * len(starts)
+        offsets, parts = [], []
+        for y in starts:
+            data = isal_zlib.compress(self.planes[y : y + _LINES_PER_CHUNK], _DEFLATE_LEVEL)
+            uncompressed = self.values[y : y + _LINES_PER_CHUNK]
+            if len(data) >= uncompressed.nbytes:
+                data = uncompressed.tobytes()  # readers take a chunk of the raw size as stored as is
+            offsets.append(offset)
+            parts += (struct.pack("<ii", y, len(data)), data)  # chunk: first line, size, data
+            offset += 8 + len(data)
+        return b"".join((header, struct.pack(f"<{len(offsets)}Q", *offsets), *parts))
+
+
+def pxr24_planes(values: np.ndarray, step: float | None = None) -> Pxr24Planes:
+    """PXR24's transform of a map, in one pass.
+
+    values: (H, W) float, any units, stored as float32 and read back rounded to 24-bit floats
+    (exact for values with at most 16 significant bits). step: a power of two; the values are first
+    rounded to its nearest multiple (ties to even; NaN and ±inf stay), exactly
+    ``codecs.quantise_disparity`` (a test checks it), in the same pass.
+    """
+    if values.ndim != 2 or 0 in values.shape:
+        raise ValueError(f"EXR maps must be non-empty 2-D (H, W), got shape {values.shape}")
+    height, width = values.shape
+    stored = np.empty((height, width), "<f4")
+    planes = np.empty((height, 3, width), np.uint8)
+    scale = 0.0 if step is None else 1.0 / step
+    largest = _planes(np.ascontiguousarray(values, dtype="<f4"), np.float32(scale), np.float32(step or 0), stored, planes)
+    return Pxr24Planes(stored, planes, float(np.uint32(largest).view(np.float32)))
 
 
 def encode_pxr24(values: np.ndarray, channel: str = "Y", attributes: dict[str, float | str] | None = None) -> bytes:
@@ -95,24 +157,4 @@ def encode_pxr24(values: np.ndarray, channel: str = "Y", attributes: dict[str, f
     (exact for values with at most 16 significant bits). attributes: extra header attributes
     (name -> text or number; a number is stored as a 32-bit float).
     """
-    if values.ndim != 2 or 0 in values.shape:
-        raise ValueError(f"EXR maps must be non-empty 2-D (H, W), got shape {values.shape}")
-    height, width = values.shape
-    raw = np.ascontiguousarray(values, dtype="<f4")
-    planes = np.empty((height, 3, width), np.uint8)
-    _planes(raw.view(np.uint32), planes)
-    header = _header(channel, width, height, attributes or {})
-    starts = range(0, height, _LINES_PER_CHUNK)
-    offset = len(header) + 8 * len(starts)
-    offsets, chunks = [], []
-    for y in starts:
-        block = planes[y : y + _LINES_PER_CHUNK]
-        data = isal_zlib.compress(block, _DEFLATE_LEVEL)
-        uncompressed = raw[y : y + _LINES_PER_CHUNK]
-        if len(data) >= uncompressed.nbytes:
-            data = uncompressed.tobytes()  # readers take a chunk of the raw size as stored as is
-        chunk = struct.pack("<ii", y, len(data)) + data
-        offsets.append(offset)
-        chunks.append(chunk)
-        offset += len(chunk)
-    return header + struct.pack(f"<{len(offsets)}Q", *offsets) + b"".join(chunks)
+    return pxr24_planes(values).encode(channel, attributes)

@@ -32,6 +32,7 @@ from typing import Any
 import cv2
 
 from mfsgen.common import storage
+from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import Sample, Timers, run_step
 from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS, DepthModel
 from mfsgen.depth.step import CacheSource, DepthStep, NetworkSource
@@ -225,6 +226,7 @@ class DepthPass:
         # The prefetch threads are the parallelism: OpenCV's own pool would oversubscribe the cores
         # (a process-wide setting; this process runs only the pass, or shards at its own setting).
         cv2.setNumThreads(1)
+        keep_freed_memory()  # every batch allocates the same large arrays again
         pool = ThreadPoolExecutor(PREFETCH_THREADS, thread_name_prefix="mfsgen-prefetch")
         try:
             jobs = self._jobs()

@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from mfsgen.common import storage
+from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import Sample, Step, Timers, run_step
 from mfsgen.depth.onnx_model import DEFAULT_BATCH_SIZE
 from mfsgen.depth.step import DepthSource, DepthStep
@@ -252,6 +253,7 @@ def process_shard(
     exit_with_parent(context.parent_pid)
     # n_jobs workers × `threads` threads each = the machine's cores (ONNX Runtime gets the same)
     cv2.setNumThreads(context.threads)
+    keep_freed_memory()  # every sample allocates the same large arrays again
     configure_storage(context.manifest)
     layout = context.layout
     inputs = load_inputs(layout.inputs, context.inputs_sha256)

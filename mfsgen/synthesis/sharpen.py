@@ -102,6 +102,64 @@ def _flying(values: np.ndarray, threshold: float) -> np.ndarray:
     return flying
 
 
+# The exact search for a flying pixel's nearest solid pixel looks this far (px) ...
+SEARCH_RADIUS = 8
+# ... and gives up after this many candidate pixels in all (about a millisecond), for OpenCV's
+# distance transform: wide flying regions (noise, not blurred edges) are cheaper that way.
+SEARCH_BUDGET = 1_000_000
+
+
+@njit(cache=True, nogil=True)
+def _copy_nearest_solid(flying, values, out, max_radius, budget):
+    """For each flying pixel in raster order, out[y, x] = values at its nearest (Euclidean) solid
+    pixel, searching square rings of growing radius until no farther ring can hold a nearer one
+    (ties: the first found). Returns False, leaving ``out`` partly written, when some pixel has no
+    solid pixel within ``max_radius`` or the search visited more than ``budget`` pixels."""
+    height, width = flying.shape
+    visited = 0
+    for y in range(height):
+        for x in range(width):
+            if not flying[y, x]:
+                continue
+            best, best_y, best_x = (2 * max_radius + 1) ** 2, -1, -1
+            for r in range(1, max_radius + 1):
+                top, bottom, left, right = y - r, y + r, x - r, x + r
+                for cx in range(max(left, 0), min(right, width - 1) + 1):
+                    distance = (cx - x) ** 2 + r * r
+                    if top >= 0 and not flying[top, cx] and distance < best:
+                        best, best_y, best_x = distance, top, cx
+                    if bottom < height and not flying[bottom, cx] and distance < best:
+                        best, best_y, best_x = distance, bottom, cx
+                for cy in range(max(top + 1, 0), min(bottom - 1, height - 1) + 1):
+                    distance = (cy - y) ** 2 + r * r
+                    if left >= 0 and not flying[cy, left] and distance < best:
+                        best, best_y, best_x = distance, cy, left
+                    if right < width and not flying[cy, right] and distance < best:
+                        best, best_y, best_x = distance, cy, right
+                visited += 8 * r
+                if best <= (r + 1) ** 2:  # every pixel of the rings beyond is at least r + 1 away
+                    break
+            if best > (max_radius + 1) ** 2 or visited > budget:
+                return False
+            out[y, x] = values[best_y, best_x]
+    return True
+
+
+def _copy_nearest_by_transform(flying: np.ndarray, values: np.ndarray, out: np.ndarray) -> None:
+    """`_copy_nearest_solid` for any flying region, from OpenCV's 5x5 L2 distance transform with
+    labels (distances within 2 % of exact: nearly equidistant solid pixels may swap)."""
+    # Every flying pixel gets the label of its nearest zero (solid) pixel. OpenCV numbers the zero
+    # pixels 1, 2, ... in raster order (tests/test_sharpen.py checks it), so label k is the k-th solid
+    # pixel; working on the flying pixels' flat indices keeps the gathers small.
+    _, labels = cv2.distanceTransformWithLabels(
+        flying.view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    flying_index = np.flatnonzero(flying)
+    solid_index = np.flatnonzero(~flying)
+    nearest = solid_index[labels.ravel()[flying_index] - 1]
+    out.ravel()[flying_index] = values.ravel()[nearest]
+
+
 def sharpen(
     disparity: np.ndarray, threshold: float = 3.0, dilate: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -110,9 +168,11 @@ def sharpen(
     disparity: (H, W) real, finite, pixels. threshold: Sobel response (``sobel_magnitude``, pixels)
     above which a pixel is flying. dilate: first dilate the map with a 3x3 ellipse (grows the near
     side of every edge by one pixel, as ZeroStereo does).
-    Nearest is Euclidean in image space, from OpenCV's 5x5 L2 distance transform with labels: its
-    distances are within 2 % of exact, so where two surfaces are nearly equidistant either may be
-    taken (scipy's exact transform gives the same maps otherwise and is 6x slower).
+    Nearest is Euclidean in image space. Blurred edges make thin flying bands, whose pixels find
+    their exact nearest solid pixel by a local search (within ``SEARCH_RADIUS`` px, ties to the
+    first found); wider flying regions (a noisy map) use OpenCV's 5x5 L2 distance transform with
+    labels, whose distances are within 2 % of exact, so that there nearly equidistant surfaces
+    may swap.
     Returns (sharpened (H, W) float32 pixels, flying (H, W) bool). When every pixel is flying there
     is no solid pixel to copy from: the input is returned unchanged (not dilated) with an all-True
     mask.
@@ -124,18 +184,7 @@ def sharpen(
     flying = _flying(values, threshold)
     if flying.all():
         return original.copy(), flying
-    if not flying.any():
-        return values.copy(), flying
-    # Every flying pixel gets the label of its nearest zero (solid) pixel. OpenCV numbers the zero
-    # pixels 1, 2, ... in raster order (tests/test_sharpen.py checks it), so label k is the k-th solid
-    # pixel; working on the flying pixels' flat indices keeps the gathers small.
-    _, labels = cv2.distanceTransformWithLabels(
-        flying.view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
-    )
-    flying_index = np.flatnonzero(flying)
-    solid_index = np.flatnonzero(~flying)
-    nearest = solid_index[labels.ravel()[flying_index] - 1]
     sharpened = values.copy()
-    flat = sharpened.ravel()
-    flat[flying_index] = flat[nearest]
+    if not _copy_nearest_solid(flying, values, sharpened, SEARCH_RADIUS, SEARCH_BUDGET):
+        _copy_nearest_by_transform(flying, values, sharpened)
     return sharpened, flying

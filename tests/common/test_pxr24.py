@@ -6,8 +6,8 @@ import numpy as np
 import OpenEXR
 import pytest
 
-from mfsgen.common.codecs import decode_exr, decode_exr_with_header
-from mfsgen.common.pxr24 import encode_pxr24
+from mfsgen.common.codecs import decode_exr, decode_exr_with_header, quantise_disparity
+from mfsgen.common.pxr24 import encode_pxr24, pxr24_planes
 
 
 def openexr_pxr24(values: np.ndarray) -> bytes:
@@ -68,3 +68,19 @@ def test_bad_shapes_raise(shape):
 def test_bad_attribute_raises():
     with pytest.raises(ValueError, match="attribute 'x'"):
         encode_pxr24(np.zeros((2, 2), np.float32), attributes={"x": [1]})
+
+
+@pytest.mark.parametrize("step", [1.0, 1 / 256, 1 / 65536])
+@pytest.mark.parametrize("shape", [(1, 1), (17, 33), (120, 97)])
+def test_rounding_in_the_transform_is_quantise_disparity(shape, step):
+    values = every_kind_of_float(shape, seed=shape[1])
+    rng = np.random.default_rng(1)
+    values.reshape(-1)[-shape[1] :] = (rng.integers(-2000, 2000, shape[1]) + 0.5) * np.float32(step)  # ties
+    planes = pxr24_planes(values, step)
+    with np.errstate(over="ignore"):  # the largest floats overflow to infinity on the grid, both ways
+        expected = quantise_disparity(values, step)
+    np.testing.assert_array_equal(planes.values.view(np.uint32), expected.view(np.uint32))
+    finite = np.abs(planes.values[np.isfinite(planes.values)])
+    assert planes.largest == (finite.max() if finite.size else 0.0)
+    # What is written is PXR24 of the rounded values.
+    np.testing.assert_array_equal(decode_exr(planes.encode()).view(np.uint32), decode_exr(encode_pxr24(planes.values)).view(np.uint32))

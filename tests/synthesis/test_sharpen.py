@@ -4,6 +4,7 @@ import pytest
 import scipy.ndimage as ndi
 import skimage.filters
 
+from mfsgen.synthesis import sharpen as sharpen_module
 from mfsgen.synthesis.sharpen import flying_pixels, sharpen, sobel_magnitude
 
 
@@ -66,6 +67,50 @@ def test_flying_pixels_take_a_nearest_solid_value():
         assert same.any()
         distance = np.hypot(solid_y[same] - y, solid_x[same] - x).min()
         assert distance <= exact[y, x] * 1.02 + 1e-6
+
+
+def _nearest_solid_distances(flying, sharpened, disparity):
+    """Per flying pixel: the distance to the nearest solid pixel carrying its new value, and the
+    exact distance to the nearest solid pixel (brute force)."""
+    ys, xs = np.nonzero(flying)
+    solid_y, solid_x = np.nonzero(~flying)
+    taken, exact = [], []
+    for y, x in zip(ys, xs):
+        distances = np.hypot(solid_y - y, solid_x - x)
+        same = disparity[solid_y, solid_x] == sharpened[y, x]
+        taken.append(distances[same].min() if same.any() else np.inf)
+        exact.append(distances.min())
+    return np.array(taken), np.array(exact)
+
+
+def test_thin_flying_bands_take_the_exact_nearest_solid_value():
+    rng = np.random.default_rng(5)
+    disparity = cv2.resize(rng.random((3, 4)).astype(np.float32) * 40, (80, 60), interpolation=cv2.INTER_NEAREST)
+    disparity += rng.random(disparity.shape).astype(np.float32) * 0.1  # distinct values: a value names its pixel
+    disparity = cv2.GaussianBlur(disparity, (0, 0), 1.0)
+    sharpened, flying = sharpen(disparity)
+    assert 0.02 < flying.mean() < 0.5
+    taken, exact = _nearest_solid_distances(flying, sharpened, disparity)
+    np.testing.assert_array_equal(taken, exact)
+
+
+def test_wide_flying_regions_fall_back_to_the_distance_transform(monkeypatch):
+    rng = np.random.default_rng(6)
+    disparity = cv2.resize(rng.random((4, 5)).astype(np.float32) * 200, (50, 40), interpolation=cv2.INTER_NEAREST)
+    disparity += rng.random(disparity.shape).astype(np.float32)
+    disparity = cv2.GaussianBlur(disparity, (0, 0), 1.2)
+    searched, flying = sharpen(disparity)
+    monkeypatch.setattr(sharpen_module, "SEARCH_BUDGET", 0)  # the search gives up at once
+    transformed, same_flying = sharpen(disparity)
+    np.testing.assert_array_equal(flying, same_flying)
+    np.testing.assert_array_equal(*_nearest_solid_distances(flying, searched, disparity))  # exact
+    taken, exact = _nearest_solid_distances(flying, transformed, disparity)
+    assert (taken <= exact * 1.02 + 1e-6).all()
+    # Both find a nearest solid pixel; they differ only where two are (nearly) equidistant.
+    assert (searched == transformed).mean() > 0.95
+    monkeypatch.setattr(sharpen_module, "SEARCH_BUDGET", 10**9)
+    monkeypatch.setattr(sharpen_module, "SEARCH_RADIUS", 1)  # too short to reach across the bands
+    np.testing.assert_array_equal(sharpen(disparity)[0], transformed)
 
 
 def test_opencv_labels_solid_pixels_in_raster_order():
