@@ -32,24 +32,31 @@ def to_inverse_depth(raw: np.ndarray, kind: DepthKind) -> np.ndarray:
     ``"disparity"``). Raises ValueError when no pixel is valid.
     """
     array = as_map(raw, "depth")
+    # Whether every pixel is valid, from the extremes: NaN anywhere makes them NaN, ±inf shows in
+    # one of them (cheaper than a mask of the map; the mask is built only when some pixel is not).
     if kind == "inverse_depth":
         values = np.array(array, dtype=np.float32)  # a copy: the caller's map is never modified
-        valid = np.isfinite(values)
+        low, high = values.min(), values.max()
+        valid = None if np.isfinite(low) and np.isfinite(high) else np.isfinite(values)
     elif kind in ("depth", "metric_depth"):
         array = array.astype(np.float32, copy=False)
         with np.errstate(divide="ignore"):
             values = np.reciprocal(array)
-        valid = (array > 0) & ~np.isnan(array)  # +inf depth -> inverse depth 0, valid
+        low = None  # of the inverse depth: taken below
+        # +inf depth -> inverse depth 0, valid
+        valid = None if array.min() > 0 else (array > 0) & ~np.isnan(array)
     elif kind == "disparity":
         values = np.array(array, dtype=np.float32)
-        valid = np.isfinite(values) & (values >= 0)
+        low, high = values.min(), values.max()
+        valid = None if np.isfinite(low) and np.isfinite(high) and low >= 0 else np.isfinite(values) & (values >= 0)
     else:
         raise ValueError(f"unknown depth kind {kind!r}; expected one of {DEPTH_KINDS}")
-    all_valid = bool(valid.all())
-    if not all_valid and not valid.any():
+    if valid is not None and not valid.any():
         raise ValueError(f"depth map ({kind}) has no valid pixel: all are non-finite or out of range")
-    farthest = values.min() if all_valid else values[valid].min()
-    if not all_valid:
+    if valid is None:
+        farthest = values.min() if low is None else low
+    else:
+        farthest = values[valid].min()
         values = np.where(valid, values, farthest)
     if kind == "inverse_depth" and farthest < 0:
         values -= farthest

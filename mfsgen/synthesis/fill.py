@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from numba import njit
 
 from mfsgen.common.arrays import as_rgb
 
@@ -106,8 +107,26 @@ def fill_holes(
     holes = np.flatnonzero(~covered)
     if holes.size == 0:
         return filled
-    # Whole pixels as 3-byte items: gathering and scattering these is 2x faster than (N, 3) rows.
-    hole_pixels = background.reshape(-1).view("V3")[holes].view(np.uint8)
+    hole_pixels = _gather_pixels(background.reshape(-1), holes)
     mapped = _transfer_pixels(hole_pixels, lab_statistics(background), lab_statistics(as_rgb(reference, "reference")))
-    filled.reshape(-1).view("V3")[holes] = mapped.reshape(-1).view("V3")
+    _scatter_pixels(mapped, holes, filled.reshape(-1))
     return filled
+
+
+# numpy's fancy indexing of 3-byte pixels goes item by item: these loops take a third less time.
+@njit(cache=True, nogil=True)
+def _gather_pixels(flat, pixels):
+    """(N, 3) uint8: the RGB pixels numbered ``pixels`` (N,) of a flat (H * W * 3,) image."""
+    out = np.empty((pixels.size, 3), np.uint8)
+    for k in range(pixels.size):
+        start = pixels[k] * 3
+        out[k, 0], out[k, 1], out[k, 2] = flat[start], flat[start + 1], flat[start + 2]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _scatter_pixels(values, pixels, flat):
+    """Write (N, 3) uint8 ``values`` to the RGB pixels numbered ``pixels`` of a flat image."""
+    for k in range(pixels.size):
+        start = pixels[k] * 3
+        flat[start], flat[start + 1], flat[start + 2] = values[k, 0], values[k, 1], values[k, 2]
