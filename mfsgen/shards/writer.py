@@ -20,10 +20,13 @@ from pathlib import Path
 from mfsgen.common import storage
 from mfsgen.common.atomic import temporary_path
 
-
 # tarfile copies a member in chunks of 16 KiB by default: one write per member instead saves a
 # third of the write stage (0.5 ms per 640x480 sample).
 _COPY_BUFFER = 1 << 24
+# Linux and the BSDs; not macOS or Windows (there the fsync at close writes the whole shard).
+_ADVISE = getattr(os, "posix_fadvise", None)
+# Writeback starts each time this much more has been added (about 6 samples at 640x480).
+WRITEBACK_BYTES = 8 << 20
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,7 @@ class ShardWriter:
             self._tmp = Path(name)
         self._tar = tarfile.open(self._tmp, mode="w", format=tarfile.USTAR_FORMAT, copybufsize=_COPY_BUFFER)
         self.count = 0
+        self._unwritten = 0  # bytes added since writeback last started
 
     def add(self, key: str, members: Mapping[str, bytes]) -> dict[str, MemberLocation]:
         """Append one sample; returns each field's location for the index."""
@@ -72,7 +76,21 @@ class ShardWriter:
             data_offset = header_offset + tarfile.BLOCKSIZE  # USTAR: one header block for names <= 100
             locations[field] = MemberLocation(data_offset, len(data), hashlib.sha256(data).hexdigest())
         self.count += 1
+        self._unwritten += sum(len(data) for data in members.values())
+        if self._unwritten >= WRITEBACK_BYTES:
+            self._start_writeback()
         return locations
+
+    def _start_writeback(self) -> None:
+        """Start writing what the tar has so far to disk, in the background: POSIX_FADV_DONTNEED
+        starts the writeback of dirty pages (and drops clean ones, which this process never reads).
+        The fsync at close then waits for the last few MiB, not the whole shard (12 ms of a
+        32-sample shard here, 4 % of a run's wall time), and a long run does not fill the page
+        cache with output it does not read."""
+        self._unwritten = 0
+        if _ADVISE is not None:
+            self._tar.fileobj.flush()
+            _ADVISE(self._tar.fileobj.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
 
     def close(self) -> None:
         try:

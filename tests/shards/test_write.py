@@ -1,5 +1,6 @@
 import hashlib
 import json
+import os
 import tarfile
 
 import numpy as np
@@ -8,6 +9,7 @@ import pytest
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.codecs import decode_exr, encode_exr, encode_png
 from mfsgen.shards import index
+from mfsgen.shards import writer as writer_module
 from mfsgen.shards.members import FIELDS, encode_sample
 from mfsgen.shards.writer import ShardWriter
 
@@ -113,3 +115,27 @@ def test_index_has_a_column_for_every_synthesis_statistic():
 
     assert set(STAT_KEYS) == set(index.STATS_COLUMNS) | {"all_flying"}
     assert set(STAT_KEYS) <= set(index.SCHEMA.names)
+
+
+def test_writeback_starts_every_few_megabytes_and_the_shard_stays_whole(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setattr(writer_module, "_ADVISE", lambda fd, offset, length, advice: calls.append((fd, advice)))
+    monkeypatch.setattr(writer_module, "WRITEBACK_BYTES", 3 << 20)
+    payload = np.random.default_rng(0).integers(0, 256, 1 << 20, dtype=np.uint8).tobytes()  # 1 MiB a sample
+    with ShardWriter(tmp_path / "s.tar") as writer:
+        for i in range(10):
+            writer.add(f"{i:09d}", {"bin": payload})
+        fd = writer._tar.fileobj.fileno()
+    assert calls == [(fd, os.POSIX_FADV_DONTNEED)] * 3  # after samples 3, 6 and 9
+    with tarfile.open(tmp_path / "s.tar") as tar:
+        assert [tar.extractfile(m).read() == payload for m in tar.getmembers()] == [True] * 10
+
+
+def test_writeback_with_the_system_call_keeps_the_shard_readable(tmp_path, monkeypatch):
+    monkeypatch.setattr(writer_module, "WRITEBACK_BYTES", 1)  # after every sample
+    with ShardWriter(tmp_path / "s.tar") as writer:
+        locations = [writer.add(f"{i:09d}", {"bin": bytes([i]) * 5000}) for i in range(3)]
+    data = (tmp_path / "s.tar").read_bytes()
+    for i, location in enumerate(locations):
+        member = location["bin"]
+        assert data[member.offset : member.offset + member.size] == bytes([i]) * 5000
