@@ -102,11 +102,15 @@ def _flying(values: np.ndarray, threshold: float) -> np.ndarray:
     return flying
 
 
-# The exact search for a flying pixel's nearest solid pixel looks this far (px) ...
+# The exact search for each flying pixel's nearest solid pixel runs when at most this fraction of
+# the pixels fly (thin bands along blurred edges: then it takes a fraction of the distance
+# transform's millisecond; over a sixth of the pixels both cost the same, ~2.4 ms at 640x480) ...
+SEARCH_MAX_FRACTION = 0.02
+# ... looks this far (px) ...
 SEARCH_RADIUS = 8
-# ... and gives up after this many candidate pixels in all (about a millisecond), for OpenCV's
-# distance transform: wide flying regions (noise, not blurred edges) are cheaper that way.
-SEARCH_BUDGET = 1_000_000
+# ... and gives up, for the distance transform, after visiting this many pixels per flying pixel
+# on average (thin bands need ~50): regions too wide for it cost at most a third of a millisecond.
+SEARCH_VISITS_PER_PIXEL = 64
 
 
 @njit(cache=True, nogil=True)
@@ -168,11 +172,11 @@ def sharpen(
     disparity: (H, W) real, finite, pixels. threshold: Sobel response (``sobel_magnitude``, pixels)
     above which a pixel is flying. dilate: first dilate the map with a 3x3 ellipse (grows the near
     side of every edge by one pixel, as ZeroStereo does).
-    Nearest is Euclidean in image space. Blurred edges make thin flying bands, whose pixels find
-    their exact nearest solid pixel by a local search (within ``SEARCH_RADIUS`` px, ties to the
-    first found); wider flying regions (a noisy map) use OpenCV's 5x5 L2 distance transform with
-    labels, whose distances are within 2 % of exact, so that there nearly equidistant surfaces
-    may swap.
+    Nearest is Euclidean in image space. Where few pixels fly (thin bands along blurred edges,
+    ``SEARCH_MAX_FRACTION``) each finds its exact nearest solid pixel by a local search (within
+    ``SEARCH_RADIUS`` px, ties to the first found); otherwise, or where the bands are too wide for
+    the search, OpenCV's 5x5 L2 distance transform with labels gives it, whose distances are
+    within 2 % of exact, so that there nearly equidistant surfaces may swap.
     Returns (sharpened (H, W) float32 pixels, flying (H, W) bool). When every pixel is flying there
     is no solid pixel to copy from: the input is returned unchanged (not dilated) with an all-True
     mask.
@@ -182,9 +186,15 @@ def sharpen(
         raise ValueError(f"sharpen threshold must be finite and >= 0, got {threshold}")
     values = cv2.dilate(original, _DILATION_KERNEL) if dilate else original
     flying = _flying(values, threshold)
-    if flying.all():
+    count = np.count_nonzero(flying)
+    if count == flying.size:
         return original.copy(), flying
     sharpened = values.copy()
-    if not _copy_nearest_solid(flying, values, sharpened, SEARCH_RADIUS, SEARCH_BUDGET):
+    if count == 0:
+        return sharpened, flying
+    searched = count <= SEARCH_MAX_FRACTION * flying.size and _copy_nearest_solid(
+        flying, values, sharpened, SEARCH_RADIUS, SEARCH_VISITS_PER_PIXEL * count
+    )
+    if not searched:
         _copy_nearest_by_transform(flying, values, sharpened)
     return sharpened, flying

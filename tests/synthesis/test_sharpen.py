@@ -83,32 +83,36 @@ def _nearest_solid_distances(flying, sharpened, disparity):
     return np.array(taken), np.array(exact)
 
 
-def test_thin_flying_bands_take_the_exact_nearest_solid_value():
+def test_few_flying_pixels_take_the_exact_nearest_solid_value():
     rng = np.random.default_rng(5)
-    disparity = cv2.resize(rng.random((3, 4)).astype(np.float32) * 40, (80, 60), interpolation=cv2.INTER_NEAREST)
+    disparity = np.full((240, 240), 10.0, np.float32)
+    disparity[100:130, 90:130] = 40.0  # a near box, its edges blurred into bands a few pixels wide
     disparity += rng.random(disparity.shape).astype(np.float32) * 0.1  # distinct values: a value names its pixel
-    disparity = cv2.GaussianBlur(disparity, (0, 0), 1.0)
+    disparity = cv2.GaussianBlur(disparity, (0, 0), 1.5)
     sharpened, flying = sharpen(disparity)
-    assert 0.02 < flying.mean() < 0.5
+    assert 0.002 < flying.mean() < sharpen_module.SEARCH_MAX_FRACTION  # the search's case
     taken, exact = _nearest_solid_distances(flying, sharpened, disparity)
     np.testing.assert_array_equal(taken, exact)
 
 
-def test_wide_flying_regions_fall_back_to_the_distance_transform(monkeypatch):
+def test_many_or_wide_flying_regions_use_the_distance_transform(monkeypatch):
     rng = np.random.default_rng(6)
     disparity = cv2.resize(rng.random((4, 5)).astype(np.float32) * 200, (50, 40), interpolation=cv2.INTER_NEAREST)
     disparity += rng.random(disparity.shape).astype(np.float32)
     disparity = cv2.GaussianBlur(disparity, (0, 0), 1.2)
-    searched, flying = sharpen(disparity)
-    monkeypatch.setattr(sharpen_module, "SEARCH_BUDGET", 0)  # the search gives up at once
-    transformed, same_flying = sharpen(disparity)
-    np.testing.assert_array_equal(flying, same_flying)
-    np.testing.assert_array_equal(*_nearest_solid_distances(flying, searched, disparity))  # exact
+    transformed, flying = sharpen(disparity)
+    assert flying.mean() > sharpen_module.SEARCH_MAX_FRACTION  # too many for the search
     taken, exact = _nearest_solid_distances(flying, transformed, disparity)
     assert (taken <= exact * 1.02 + 1e-6).all()
+    monkeypatch.setattr(sharpen_module, "SEARCH_MAX_FRACTION", 1.0)  # search whatever flies
+    searched, same_flying = sharpen(disparity)
+    np.testing.assert_array_equal(flying, same_flying)
+    np.testing.assert_array_equal(*_nearest_solid_distances(flying, searched, disparity))  # exact
     # Both find a nearest solid pixel; they differ only where two are (nearly) equidistant.
     assert (searched == transformed).mean() > 0.95
-    monkeypatch.setattr(sharpen_module, "SEARCH_BUDGET", 10**9)
+    monkeypatch.setattr(sharpen_module, "SEARCH_VISITS_PER_PIXEL", 0)  # gives up at once
+    np.testing.assert_array_equal(sharpen(disparity)[0], transformed)
+    monkeypatch.setattr(sharpen_module, "SEARCH_VISITS_PER_PIXEL", 10**6)
     monkeypatch.setattr(sharpen_module, "SEARCH_RADIUS", 1)  # too short to reach across the bands
     np.testing.assert_array_equal(sharpen(disparity)[0], transformed)
 
