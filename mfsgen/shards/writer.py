@@ -89,8 +89,11 @@ class ShardWriter:
         cache with output it does not read."""
         self._unwritten = 0
         if _ADVISE is not None:
-            self._tar.fileobj.flush()
-            _ADVISE(self._tar.fileobj.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+            self._tar.fileobj.flush()  # a full disk raises here, as any write would
+            try:
+                _ADVISE(self._tar.fileobj.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+            except OSError:
+                pass  # a file system without it: only the fsync at close does the writing
 
     def close(self) -> None:
         try:

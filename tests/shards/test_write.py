@@ -139,3 +139,15 @@ def test_writeback_with_the_system_call_keeps_the_shard_readable(tmp_path, monke
     for i, location in enumerate(locations):
         member = location["bin"]
         assert data[member.offset : member.offset + member.size] == bytes([i]) * 5000
+
+
+def test_a_file_system_refusing_the_advice_still_gets_the_shard(tmp_path, monkeypatch):
+    def refuse(fd, offset, length, advice):
+        raise OSError(22, "Invalid argument")
+
+    monkeypatch.setattr(writer_module, "_ADVISE", refuse)
+    monkeypatch.setattr(writer_module, "WRITEBACK_BYTES", 1)
+    with ShardWriter(tmp_path / "s.tar") as writer:
+        writer.add("000000000", {"bin": b"x" * 100})
+    with tarfile.open(tmp_path / "s.tar") as tar:
+        assert tar.extractfile("000000000.bin").read() == b"x" * 100
