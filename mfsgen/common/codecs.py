@@ -127,10 +127,10 @@ def encode_disparity(disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_P
     if step is None:
         return encode_exr(disparity)
     # Rounding and PXR24's transform in one pass over the map (its values are quantise_disparity's).
-    rounded = pxr24_planes(np.asarray(disparity), step)
-    if rounded.largest <= step * 2**_PXR24_SIGNIFICANT_BITS:  # NaN and ±inf PXR24 keeps as they are
-        return rounded.encode(CHANNEL)
-    return encode_exr(rounded.values)
+    transformed = pxr24_planes(np.asarray(disparity), step)
+    if transformed.largest <= step * 2**_PXR24_SIGNIFICANT_BITS:  # NaN and ±inf PXR24 keeps as they are
+        return transformed.encode(CHANNEL)
+    return encode_exr(transformed.values)  # ZIP: some value has more significant bits than PXR24 keeps
 
 
 # Encoding dominates CPU time after depth. Level 1 with the fixed "up" filter (instead of zlib level

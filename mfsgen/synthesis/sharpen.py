@@ -109,7 +109,7 @@ SEARCH_MAX_FRACTION = 0.02
 # ... looks this far (px) ...
 SEARCH_RADIUS = 8
 # ... and gives up, for the distance transform, after visiting this many pixels per flying pixel
-# on average (thin bands need ~50): regions too wide for it cost at most a third of a millisecond.
+# on average (thin bands need ~50): regions too wide for it cost about 0.4 ms at 640x480.
 SEARCH_VISITS_PER_PIXEL = 64
 
 
