@@ -7,6 +7,8 @@ pipeline: ${MFSGEN_PIPELINE:-mfs}
 inputs:
   - path: ${MAPILLARY_ROOT}
     recipe: mapillary_vistas
+images:
+  left_decode: reduced  # its photos are ~4000x3000: decoded at 1/2 by libjpeg, twice as fast
 depth:
   model: ${MFSGEN_DEPTH_MODEL:-midas_v21_large}
   batch_size: 8

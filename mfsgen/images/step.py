@@ -44,6 +44,11 @@ class ImageSettings:
         help="other images (fill backgrounds): full decode, or JPEG DCT-scaled decode at the largest 1/2, 1/4 or 1/8 "
         "still >= their resized size (several times faster on large photos; not bit-identical)",
     )
+    left_decode: Literal["full", "reduced"] = setting(
+        "full",
+        help="the inputs themselves (left views): full decode, or DCT-scaled as background_decode (large photos "
+        "decode 2x faster; within ~1 grey level of full, not bit-identical)",
+    )
 
 
 class PreparedImage(NamedTuple):
@@ -103,7 +108,8 @@ class ImagesStep(SampleStep):
         self.inputs = inputs
 
     def process(self, sample: Sample) -> None:
-        sample.image, sample.orig_size, sample.exif_focal_px = self.loader.load(self.inputs[sample.index])
+        reduced = self.loader.settings.left_decode == "reduced"
+        sample.image, sample.orig_size, sample.exif_focal_px = self.loader.load(self.inputs[sample.index], reduced=reduced)
 
 
 class CollectionImages:

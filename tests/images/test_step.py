@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
+from mfsgen.common.steps import Sample
+from mfsgen.images.step import CollectionImages, ImageLoader, ImagesStep, ImageSettings
 from mfsgen.sources.listing import InputImage
 
 ORIENTATION = 0x0112  # EXIF tag; 6: the stored image is shown rotated 90° clockwise
@@ -52,3 +53,17 @@ def test_collection_images_decode_backgrounds_as_the_setting_says(tmp_path, mode
     assert source == "b.jpg"
     np.testing.assert_array_equal(background, loader.load(inputs[1], reduced=mode == "reduced").image)
     assert np.array_equal(background, loader.load(inputs[1]).image) == (mode == "full")
+
+
+@pytest.mark.parametrize("mode", ["full", "reduced"])
+def test_left_views_decode_as_the_setting_says(tmp_path, mode):
+    write_jpeg(tmp_path / "a.jpg", (3000, 2000), orientation=6, seed=3)
+    items = [InputImage(0, str(tmp_path), "a.jpg", "test")]
+    settings = ImageSettings(left_decode=mode)
+    sample = Sample(0, "000000000", 0, str(tmp_path), "a.jpg", "test")
+    ImagesStep(settings, items).process(sample)
+    full = ImageLoader(settings).load(items[0])
+    assert sample.image.shape == full.image.shape == (1280, 853, 3)  # EXIF-rotated, resized
+    assert sample.orig_size == full.orig_size == (2000, 3000)  # the file's size, as displayed
+    difference = np.abs(sample.image.astype(int) - full.image).mean()
+    assert difference == 0 if mode == "full" else 0 < difference < 2

@@ -1,3 +1,6 @@
+import re
+from pathlib import Path
+
 import pytest
 
 from mfsgen.runner import manifest as m
@@ -21,6 +24,7 @@ def test_defaults_are_filled():
         "max_long_side": 1280,
         "max_pixels": 64_000_000,
         "background_decode": "reduced",  # the mfs pipeline sets it
+        "left_decode": "full",
     }
     assert resolved["pipeline"] == "mfs"
     assert resolved["encode"] == {"png_encoder": "isal", "png_level": 1, "disparity_precision": "1/256", "optional_members": []}
@@ -93,3 +97,14 @@ def test_synthesis_defaults_match_the_synthesis_core():
     resolved = m.validate(minimal())["synthesis"]
     assert SynthesisSettings.from_dict(resolved) == SynthesisSettings()
     assert resolved == SynthesisSettings().to_dict()
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[2] / "manifests").glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_shipped_manifest_loads(path, tmp_path, monkeypatch):
+    text = path.read_text()
+    for name in set(re.findall(r"\$\{([A-Z_][A-Z0-9_]*)\}", text)):  # the ones without a default
+        monkeypatch.setenv(name, str(tmp_path))
+    resolved = m.load(path)
+    assert resolved["name"] == path.stem
+    if path.stem == "mapillary_vistas":  # its large photos are decoded DCT-scaled
+        assert resolved["images"]["left_decode"] == "reduced"
