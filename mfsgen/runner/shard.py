@@ -293,7 +293,7 @@ def process_shard(
     if earlier is not None:
         earlier.close()
     rows.sort(key=lambda r: r["index"])
-    index_stage.write_table(index_stage.rows_to_table(rows), layout.shard_index(shard))
+    index_stage.write_table(index_stage.rows_to_table(rows), layout.shard_index(shard), index_stage.SHARD_INDEX_COMPRESSION)
     failures = Counter(r["error"] for r in rows if r["status"] != index_stage.STATUS_OK)
     stats = {
         "shard": shard,

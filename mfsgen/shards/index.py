@@ -82,10 +82,17 @@ def rows_to_table(rows: Iterable[Mapping[str, Any]]) -> pa.Table:
     return pa.table(columns, schema=SCHEMA)
 
 
-def write_table(table: pa.Table, path: str) -> None:
+# The merged index and the input list: zstd, the smallest. A shard's own index (tens of rows,
+# read once by the merge): snappy, because zstd's set-up for each of its ~50 columns costs 4 ms a
+# shard there (5.4 ms against 1.6 for 32 rows), a tenth of the time a shard spends outside its stages.
+INDEX_COMPRESSION = "zstd"
+SHARD_INDEX_COMPRESSION = "snappy"
+
+
+def write_table(table: pa.Table, path: str, compression: str = INDEX_COMPRESSION) -> None:
     """Write a parquet file atomically (`mfsgen.common.storage.put_bytes`: local path or URL)."""
     buffer = io.BytesIO()
-    pq.write_table(table, buffer, compression="zstd")
+    pq.write_table(table, buffer, compression=compression)
     storage.put_bytes(path, buffer.getvalue())
 
 

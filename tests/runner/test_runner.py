@@ -466,3 +466,14 @@ def test_executor_threads_sets_the_threads_of_each_worker(tmp_path, threads):
         assert cv2.getNumThreads() == threads  # the sequential backend's worker is this process
     finally:
         cv2.setNumThreads(before)
+
+
+def test_shard_indexes_are_snappy_and_the_merged_index_zstd(messy_run):
+    _, out, _ = messy_run
+
+    def compression(path):
+        return pq.ParquetFile(path).metadata.row_group(0).column(0).compression
+
+    shard_indexes = sorted((out / "shards").glob("*.parquet"))
+    assert shard_indexes and {compression(p) for p in shard_indexes} == {"SNAPPY"}
+    assert compression(out / "index.parquet") == "ZSTD"
