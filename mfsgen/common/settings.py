@@ -39,22 +39,35 @@ class SettingsError(ValueError):
     """A setting with a wrong type or value; the message names its key."""
 
 
-def setting(default: Any = dataclasses.MISSING, *, help: str = "", **bounds: Any) -> Any:
-    """A dataclass field with its help text and JSON-schema bounds (``minimum=1``...)."""
+def setting(
+    default: Any = dataclasses.MISSING, *, help: str = "", overrides: type | None = None, hash: bool | None = None, **bounds: Any
+) -> Any:
+    """A dataclass field with its help text and JSON-schema bounds (``minimum=1``...).
+
+    overrides: for a ``dict`` field holding a partial override of settings dataclass
+    ``overrides`` (a model spec merged onto a zoo entry's): its schema is that class's with
+    nothing required, while the value stays the mapping as written. hash: as dataclasses.field's
+    (False for a mapping field of a frozen dataclass that is hashed).
+    """
     unknown = set(bounds) - set(SCHEMA_KEYS)
     if unknown:
         raise TypeError(f"unknown schema keys {sorted(unknown)}")
-    metadata = {"help": help, "schema": bounds}
+    metadata = {"help": help, "schema": bounds, "overrides": overrides}
     if isinstance(default, (list, dict)):
-        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=metadata)
-    return dataclasses.field(default=default, metadata=metadata)
+        return dataclasses.field(default_factory=lambda: type(default)(default), metadata=metadata, hash=hash)
+    return dataclasses.field(default=default, metadata=metadata, hash=hash)
 
 
-def _type_schema(hint: Any, bounds: Mapping[str, Any]) -> dict[str, Any]:
+def _type_schema(hint: Any, bounds: Mapping[str, Any], required: bool = True, overrides: type | None = None) -> dict[str, Any]:
+    """The schema of a field of type ``hint``; required: whether nested dataclasses' fields
+    without a default are required; overrides: see :func:`setting`."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin in (Union, types.UnionType):
-        options = [a for a in args if a is not type(None)]
-        inner = _type_schema(options[0], bounds) if len(options) == 1 else {"anyOf": [_type_schema(a, bounds) for a in options]}
+        kinds = [a for a in args if a is not type(None)]
+        if set(kinds) == {int, float}:
+            kinds = [float]  # a number: every integer is one
+        options = [_type_schema(a, bounds, required, overrides) for a in kinds]
+        inner = options[0] if len(options) == 1 else {"anyOf": options}
         return {"anyOf": [inner, {"type": "null"}]} if type(None) in args else inner
     if origin is Literal:
         return {"enum": list(args)}
@@ -77,10 +90,14 @@ def _type_schema(hint: Any, bounds: Mapping[str, Any]) -> dict[str, Any]:
             "items": _type_schema(args[0], {}),
             **({"minItems": bounds["minItems"]} if "minItems" in bounds else {}),
         }
+    if overrides is not None and (origin is dict or hint is dict):
+        return json_schema(overrides, required=False)
+    if origin in (dict, Mapping) and args:
+        return {"type": "object", "additionalProperties": _type_schema(args[1], bounds, required)}
     if origin is dict or hint is dict:
         return {"type": "object"}
     if isinstance(hint, type) and dataclasses.is_dataclass(hint):
-        return json_schema(hint)
+        return json_schema(hint, required=required)
     if hint is Any:
         return {}
     raise TypeError(f"no JSON schema for settings type {hint!r}")
@@ -97,12 +114,13 @@ def _plain(value: Any) -> Any:
 def json_schema(cls: type, *, required: bool = True) -> dict[str, Any]:
     """The JSON schema of settings dataclass ``cls``: its fields, types, choices, bounds, defaults.
 
-    required=False makes every field optional (for sections that override a pipeline's values).
+    required=False makes every field optional, nested dataclasses' too (for sections that override
+    a pipeline's values or a zoo entry's spec).
     """
     hints = typing.get_type_hints(cls)
     properties, needed = {}, []
     for f in dataclasses.fields(cls):
-        schema = _type_schema(hints[f.name], f.metadata.get("schema", {}))
+        schema = _type_schema(hints[f.name], f.metadata.get("schema", {}), required, f.metadata.get("overrides"))
         if f.metadata.get("help"):
             schema["description"] = f.metadata["help"]
         if f.default is not dataclasses.MISSING:
@@ -136,20 +154,25 @@ def describe(error: jsonschema.ValidationError) -> str:
         return f"{error.instance!r} is not one of {error.validator_value}"
     if error.validator == "type" and error.validator_value == "integer" and isinstance(error.instance, float):
         return f"{error.instance!r} is not an integer: write it without a decimal point"
-    if error.validator == "anyOf" and error.context:
-        # the branch that is not "null": "[0, 4]: 0 is less than or equal to the minimum of 0"
-        real = [e for e in error.context if e.validator != "type" or e.validator_value != "null"]
-        best = jsonschema.exceptions.best_match(real or error.context)
-        inner = "".join(f"[{p}]" for p in best.relative_path)
-        return f"{inner + ': ' if inner else ''}{describe(best)}"
     return str(error.message)
+
+
+def _innermost(error: jsonschema.ValidationError) -> jsonschema.ValidationError:
+    """For an ``anyOf`` (an optional or a str-or-mapping setting), the error inside the branch
+    of the value's type (not "null", not "string" for a mapping), down to the innermost:
+    ``depth.spec.size.policy: 'bogus' is not one of ...``, not ``depth.spec: ... is not of type``."""
+    while error.validator == "anyOf" and error.context:
+        typed = [e for e in error.context if e.validator != "type" or e.relative_path]
+        error = jsonschema.exceptions.best_match(typed or error.context)
+    return error
 
 
 def check(instance: Any, schema: Mapping[str, Any], where: str) -> None:
     """Raise SettingsError naming the first key of ``instance`` that ``schema`` rejects."""
     errors = sorted(_VALIDATOR(schema).iter_errors(instance), key=lambda e: list(e.absolute_path))
     if errors:
-        raise SettingsError(f"{key_path(where, errors[0])}: {describe(errors[0])}")
+        error = _innermost(errors[0])
+        raise SettingsError(f"{key_path(where, error)}: {describe(error)}")
 
 
 def build(cls: type, values: Mapping[str, Any], where: str) -> Any:
@@ -181,17 +204,24 @@ def _typed(hint: Any, value: Any, where: str) -> Any:
         return None
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin in (Union, types.UnionType):
-        for option in (a for a in args if a is not type(None)):
+        options = [a for a in args if a is not type(None)]
+        if len(options) == 1:
+            return _typed(options[0], value, where)
+        for option in options:
             if isinstance(option, type) and dataclasses.is_dataclass(option) and isinstance(value, Mapping):
                 return build(option, value, where)
             if typing.get_origin(option) is tuple and isinstance(value, (list, tuple)):
                 return _typed(option, value, where)
+        if set(options) <= {int, float} and isinstance(value, float) and not math.isfinite(value):
+            raise SettingsError(f"{where}: must be a finite number, got {value!r}")
         return value
     if isinstance(hint, type) and dataclasses.is_dataclass(hint) and isinstance(value, Mapping):
         return build(hint, value, where)
     if origin is tuple and isinstance(value, (list, tuple)):
         kinds = [a for a in args if a is not Ellipsis]
         return tuple(_typed(kinds[min(i, len(kinds) - 1)], v, f"{where}[{i}]") for i, v in enumerate(value))
+    if origin in (dict, Mapping) and args and isinstance(value, Mapping):
+        return {key: _typed(args[1], v, f"{where}.{key}") for key, v in value.items()}
     if hint in (float, int) and isinstance(value, (int, float)) and not math.isfinite(value):
         raise SettingsError(f"{where}: must be a finite number, got {value!r}")
     if hint is float and isinstance(value, int) and not isinstance(value, bool):

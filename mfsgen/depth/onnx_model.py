@@ -513,7 +513,7 @@ def _resolve_model(model: str, override: Mapping[str, Any] | None) -> tuple[Path
     if override is not None and not isinstance(override, Mapping):
         raise ModelSpecError(f"depth.spec must be a mapping, got {override!r}")
     merged = {**(base or {}), **(override or {})}
-    return path, digest, ModelSpec.from_dict(merged)
+    return path, digest, ModelSpec.from_dict(merged, "depth.spec")
 
 
 def load_depth_model(

@@ -8,7 +8,8 @@ from typing import Any, Literal, TypeVar, get_args
 
 import numpy as np
 
-from mfsgen.depth.kinds import DEPTH_KINDS, DepthKind
+from mfsgen.common.settings import SettingsError, build, setting, to_dict
+from mfsgen.depth.kinds import DepthKind
 
 Layout = Literal["nchw", "nhwc"]
 
@@ -19,37 +20,11 @@ SizePolicy = Literal["fixed", "multiple", "pad"]
 Normalisation = Literal["none", "imagenet", "half", "raw255"]
 
 
-LAYOUTS: tuple[Layout, ...] = get_args(Layout)
-
-
-SIZE_POLICIES: tuple[SizePolicy, ...] = get_args(SizePolicy)
-
-
 INPUT_NORMALISATIONS: tuple[Normalisation, ...] = get_args(Normalisation)
 
 
 # ImageNet mean colour in 0-255: what padding looks like to a network after normalisation (~0).
 DEFAULT_PAD_VALUE = (124, 116, 104)
-
-
-SPEC_KEYS = (
-    "input",
-    "layout",
-    "size",
-    "normalisation",
-    "output",
-    "output_kind",
-    "focal_output",
-    "focal_px",
-    "extra_inputs",
-    "points",
-)
-
-
-POINTS_KEYS = ("mask", "scale")
-
-
-SIZE_KEYS = ("policy", "size", "short_side", "multiple", "pad_value")
 
 
 _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8)": np.uint8}
@@ -87,10 +62,18 @@ def _choice(value: Any, choices: tuple[_Choice, ...], what: str) -> _Choice:
     return choices[choices.index(value)]
 
 
-def _unknown_keys(data: Mapping[str, Any], allowed: tuple[str, ...], what: str) -> None:
-    unknown = sorted(set(data) - set(allowed))
-    if unknown:
-        raise ModelSpecError(f"{what} has unknown keys {unknown}; allowed: {', '.join(allowed)}")
+_Spec = TypeVar("_Spec")
+
+
+def build_spec(cls: type[_Spec], data: Any, where: str) -> _Spec:
+    """Spec settings dataclass ``cls`` (ModelSpec, InpaintSpec, StereoSpec) from the mapping
+    ``data``: its schema checks keys, types, choices and bounds, its ``__post_init__`` the rules
+    between fields. Raises ModelSpecError naming the key (``depth.spec.size.policy: ...``)."""
+    try:
+        spec: _Spec = build(cls, data, where)
+    except SettingsError as error:
+        raise ModelSpecError(str(error)) from error
+    return spec
 
 
 @dataclass(frozen=True)
@@ -104,40 +87,21 @@ class SizeRule:
       (RGB, 0-255) centred (Metric3D); the padding is cropped away from the output.
     """
 
-    policy: SizePolicy
-    size: tuple[int, int] | None = None
-    short_side: int | None = None
-    multiple: int = 1
-    pad_value: tuple[int, int, int] = DEFAULT_PAD_VALUE
+    policy: SizePolicy = setting(help="fixed (resize to size), multiple (keep the aspect, round to a multiple) or pad")
+    size: tuple[int, int] | None = setting(None, minimum=1, help="policies fixed and pad: the network input [width, height]")
+    short_side: int | None = setting(None, minimum=1, help="policy multiple: the shorter input side (px, before rounding)")
+    multiple: int = setting(1, minimum=1, help="policy multiple: both sides rounded to a multiple of this (14, 32)")
+    pad_value: tuple[float, float, float] = setting(
+        DEFAULT_PAD_VALUE, minimum=0, maximum=255, help="policy pad: the padding's RGB colour, 0-255 (rounded)"
+    )
 
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> SizeRule:
-        if not isinstance(data, Mapping):
-            raise ModelSpecError(f"spec.size must be a mapping with a 'policy', got {data!r}")
-        _unknown_keys(data, SIZE_KEYS, "spec.size")
-        policy = _choice(data.get("policy"), SIZE_POLICIES, "spec.size.policy")
-        size = data.get("size")
-        if size is not None:
-            if not isinstance(size, Sequence) or isinstance(size, str) or len(size) != 2:
-                raise ModelSpecError(f"spec.size.size must be [width, height], got {size!r}")
-            size = (_positive_int(size[0], "spec.size.size width"), _positive_int(size[1], "spec.size.size height"))
-        short_side = data.get("short_side")
-        if short_side is not None:
-            short_side = _positive_int(short_side, "spec.size.short_side")
-        multiple = _positive_int(data.get("multiple", 1), "spec.size.multiple")
-        pad_value = data.get("pad_value", DEFAULT_PAD_VALUE)
-        if (
-            not isinstance(pad_value, Sequence)
-            or len(pad_value) != 3
-            or not all(isinstance(v, (int, float)) and 0 <= v <= 255 for v in pad_value)
-        ):
-            raise ModelSpecError(f"spec.size.pad_value must be three numbers in 0-255 (RGB), got {pad_value!r}")
-        if policy in ("fixed", "pad") and size is None:
-            raise ModelSpecError(f"spec.size.policy {policy!r} needs size: [width, height]")
-        if policy == "multiple" and short_side is None:
-            raise ModelSpecError("spec.size.policy 'multiple' needs short_side (and usually multiple: 14 or 32)")
-        red, green, blue = (int(round(v)) for v in pad_value)
-        return cls(policy, size, short_side, multiple, (red, green, blue))
+    def __post_init__(self) -> None:
+        if self.policy in ("fixed", "pad") and self.size is None:
+            raise ModelSpecError(f"policy: {self.policy!r} needs size: [width, height]")
+        if self.policy == "multiple" and self.short_side is None:
+            raise ModelSpecError("policy: 'multiple' needs short_side (and usually multiple: 14 or 32)")
+        red, green, blue = (int(round(v)) for v in self.pad_value)
+        object.__setattr__(self, "pad_value", (red, green, blue))
 
     @property
     def canvas(self) -> tuple[int, int]:
@@ -154,6 +118,7 @@ class SizeRule:
         return self.short_side
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields the policy uses (the depth cache key hashes this)."""
         out: dict[str, Any] = {"policy": self.policy}
         if self.policy in ("fixed", "pad"):
             out["size"] = list(self.canvas)
@@ -175,30 +140,11 @@ class PointMap:
     (None: relative depth).
     """
 
-    mask: str | None = None
-    scale: str | None = None
-
-    @classmethod
-    def from_dict(cls, data: Any) -> PointMap:
-        if not isinstance(data, Mapping):
-            raise ModelSpecError(f"spec.points must be a mapping with optional 'mask' and 'scale', got {data!r}")
-        _unknown_keys(data, POINTS_KEYS, "spec.points")
-        for key in POINTS_KEYS:
-            if data.get(key) is not None and not isinstance(data[key], str):
-                raise ModelSpecError(f"spec.points.{key} must be a tensor name, got {data[key]!r}")
-        return cls(data.get("mask"), data.get("scale"))
+    mask: str | None = setting(None, help="the output with each pixel's validity in [0, 1] (none: every pixel is valid)")
+    scale: str | None = setting(None, help="the output with one metric scale per image (none: relative depth)")
 
     def to_dict(self) -> dict[str, str]:
-        return {key: getattr(self, key) for key in POINTS_KEYS if getattr(self, key) is not None}
-
-
-def _extra_inputs(data: Any) -> dict[str, int | float]:
-    if not isinstance(data, Mapping) or not all(isinstance(name, str) for name in data):
-        raise ModelSpecError(f"spec.extra_inputs must map input names to numbers, got {data!r}")
-    for name, value in data.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
-            raise ModelSpecError(f"spec.extra_inputs.{name} must be a finite number, got {value!r}")
-    return dict(data)
+        return {key: value for key, value in to_dict(self).items() if value is not None}
 
 
 @dataclass(frozen=True)
@@ -217,68 +163,46 @@ class ModelSpec:
     length comes from the point map.
     """
 
-    normalisation: Normalisation
-    output_kind: DepthKind
-    size: SizeRule | None = None
-    layout: Layout | None = None
-    input: str | None = None
-    output: str | None = None
-    focal_output: str | None = None
-    focal_px: float | None = None
-    extra_inputs: Mapping[str, int | float] = field(default_factory=dict, hash=False)
-    points: PointMap | None = None
+    normalisation: Normalisation = setting(help="how RGB becomes the input: none (RGB/255), imagenet, half ([-1, 1]), raw255")
+    output_kind: DepthKind = setting(help="the output: inverse_depth, depth, metric_depth (metres) or disparity (pixels)")
+    size: SizeRule | None = setting(None, help="how an image becomes the input size (none: the graph's fixed size)")
+    layout: Layout | None = setting(None, help="nchw or nhwc (none: read from the graph)")
+    input: str | None = setting(None, help="the image input's name (none: the graph's only image input)")
+    output: str | None = setting(None, help="the depth output's name (none: the first output)")
+    focal_output: str | None = setting(None, help="metric_depth: the output giving the focal length (px), one per image")
+    focal_px: float | None = setting(None, exclusiveMinimum=0, help="metric_depth: the fixed focal length (px) the depth is for")
+    extra_inputs: Mapping[str, int | float] = setting({}, hash=False, help="other graph inputs, each fed a constant number")
+    points: PointMap | None = setting(None, help="the output is an affine point map (MoGe-2): its mask and scale outputs")
 
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> ModelSpec:
-        if not isinstance(data, Mapping):
-            raise ModelSpecError(f"a model spec must be a mapping, got {type(data).__name__}")
-        _unknown_keys(data, SPEC_KEYS, "spec")
-        for key in ("normalisation", "output_kind"):
-            if key not in data:
-                raise ModelSpecError(f"spec needs {key!r}")
-        for key in ("input", "output", "focal_output"):
-            if data.get(key) is not None and not isinstance(data[key], str):
-                raise ModelSpecError(f"spec.{key} must be a tensor name, got {data[key]!r}")
-        focal_px = data.get("focal_px")
-        if focal_px is not None and (
-            isinstance(focal_px, bool) or not isinstance(focal_px, (int, float)) or not 0 < focal_px < float("inf")
-        ):
-            raise ModelSpecError(f"spec.focal_px must be a positive number of pixels, got {focal_px!r}")
-        if (focal_px is not None or data.get("focal_output") is not None) and data["output_kind"] != "metric_depth":
-            raise ModelSpecError(
-                f"spec.focal_output / spec.focal_px describe metric depth; output_kind is {data['output_kind']!r}"
-            )
-        if focal_px is not None and data.get("focal_output") is not None:
-            raise ModelSpecError("spec has both focal_output and focal_px; give one")
-        points = None if data.get("points") is None else PointMap.from_dict(data["points"])
-        if points is not None:
-            if focal_px is not None or data.get("focal_output") is not None:
-                raise ModelSpecError("spec.points gives the focal length itself: drop focal_output / focal_px")
-            wanted = "metric_depth" if points.scale is not None else "depth"
-            if data["output_kind"] != wanted:
+    def __post_init__(self) -> None:
+        if self.focal_px is not None or self.focal_output is not None:
+            key = "focal_px" if self.focal_px is not None else "focal_output"
+            if self.output_kind != "metric_depth":
+                raise ModelSpecError(f"{key}: focal_output / focal_px describe metric depth; output_kind is {self.output_kind!r}")
+            if self.focal_px is not None and self.focal_output is not None:
+                raise ModelSpecError("focal_px: the spec has both focal_output and focal_px; give one")
+            if self.points is not None:
+                raise ModelSpecError(f"{key}: points gives the focal length itself: drop focal_output / focal_px")
+        if self.points is not None:
+            wanted = "metric_depth" if self.points.scale is not None else "depth"
+            if self.output_kind != wanted:
                 raise ModelSpecError(
-                    f"spec.points {'with' if points.scale else 'without'} a scale output is {wanted}; "
-                    f"output_kind is {data['output_kind']!r}"
+                    f"points: {'with' if self.points.scale else 'without'} a scale output is {wanted}; "
+                    f"output_kind is {self.output_kind!r}"
                 )
-            if isinstance(data.get("size"), Mapping) and data["size"].get("policy") == "pad":
+            if self.size is not None and self.size.policy == "pad":
                 raise ModelSpecError(
-                    "spec.points: a point map's camera is centred on the whole input, so padding would move it; "
+                    "points: a point map's camera is centred on the whole input, so padding would move it; "
                     "use size policy fixed or multiple"
                 )
-        return cls(
-            normalisation=_choice(data["normalisation"], INPUT_NORMALISATIONS, "spec.normalisation"),
-            output_kind=_choice(data["output_kind"], DEPTH_KINDS, "spec.output_kind"),
-            size=None if data.get("size") is None else SizeRule.from_dict(data["size"]),
-            layout=None if data.get("layout") is None else _choice(data["layout"], LAYOUTS, "spec.layout"),
-            input=data.get("input"),
-            output=data.get("output"),
-            focal_output=data.get("focal_output"),
-            focal_px=None if focal_px is None else float(focal_px),
-            extra_inputs=_extra_inputs(data.get("extra_inputs") or {}),
-            points=points,
-        )
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str = "spec") -> ModelSpec:
+        """A full spec (a zoo entry's with the manifest's overrides merged on); see :func:`build_spec`."""
+        return build_spec(cls, data, where)
 
     def to_dict(self) -> dict[str, Any]:
+        """The fields that are set (the depth cache key and the provenance record this)."""
         out: dict[str, Any] = {"normalisation": self.normalisation, "output_kind": self.output_kind}
         if self.size is not None:
             out["size"] = self.size.to_dict()

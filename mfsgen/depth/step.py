@@ -21,6 +21,7 @@ from mfsgen.depth.builtin import BUILTIN, BuiltinModelWarning
 from mfsgen.depth.kinds import DepthKind
 from mfsgen.depth.onnx_model import DEFAULT_BATCH_SIZE, DepthModel, DepthPrediction, load_depth_model
 from mfsgen.depth.precomputed import load_precomputed, match_image_size
+from mfsgen.depth.spec import ModelSpec
 
 PRECOMPUTED = "precomputed"
 
@@ -41,7 +42,9 @@ class DepthSettings:
     """Where depth comes from (docs/depth.md)."""
 
     model: str = setting(BUILTIN, minLength=1, help="builtin | a zoo name | path/to/model.onnx (+ spec) | precomputed")
-    spec: dict | None = setting(None, help="how to feed the model and read its output; overrides a zoo entry's spec")
+    spec: dict | None = setting(
+        None, overrides=ModelSpec, help="how to feed the model and read its output (docs/depth.md); overrides a zoo entry's spec"
+    )
     providers: str | list[str] = setting("auto", help="ONNX Runtime execution providers: auto, or a list in priority order")
     batch_size: int = setting(DEFAULT_BATCH_SIZE, minimum=1, help="images per inference call (images of equal inference size)")
     cache: bool = setting(False, help="keep each raw depth map (EXR) for reruns and online training")

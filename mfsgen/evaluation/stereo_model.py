@@ -12,7 +12,6 @@ output width, is resized back to the image with its values scaled by the width r
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,18 +20,12 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
+from mfsgen.common.settings import setting
 from mfsgen.depth.onnx_model import create_session, resolve_providers, signature
 from mfsgen.depth.preprocess import normalisation_coefficients, split_maps
-from mfsgen.depth.spec import (
-    INPUT_NORMALISATIONS,
-    LAYOUTS,
-    ModelSpecError,
-    TensorSignature,
-    _static,
-)
+from mfsgen.depth.spec import Layout, ModelSpecError, Normalisation, TensorSignature, _static, build_spec
 from mfsgen.evaluation.metrics import resize_disparity
 
-SPEC_KEYS = ("normalisation", "layout", "left", "right", "output", "size")
 _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
 
 
@@ -40,39 +33,19 @@ _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
 class StereoSpec:
     """How to feed a stereo network; None fields are read from the graph (see the module doc)."""
 
-    normalisation: str = "imagenet"
-    layout: str | None = None
-    left: str | None = None
-    right: str | None = None
-    output: str | None = None
-    size: tuple[int, int] | None = None
+    normalisation: Normalisation = setting(
+        "imagenet", help="how RGB becomes the inputs: imagenet (PSMNet's), none (RGB/255), half ([-1, 1]), raw255"
+    )
+    layout: Layout | None = setting(None, help="nchw or nhwc (none: read from the graph)")
+    left: str | None = setting(None, help="the left image input's name (none: the first input)")
+    right: str | None = setting(None, help="the right image input's name (none: the other input)")
+    output: str | None = setting(None, help="the disparity output's name (none: the first output)")
+    size: tuple[int, int] | None = setting(None, minimum=1, help="the inference size [width, height] (none: see the module doc)")
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> StereoSpec:
-        if not isinstance(data, Mapping):
-            raise ModelSpecError(f"a stereo model spec must be a mapping, got {type(data).__name__}")
-        unknown = sorted(set(data) - set(SPEC_KEYS))
-        if unknown:
-            raise ModelSpecError(f"stereo spec has unknown keys {unknown}; allowed: {', '.join(SPEC_KEYS)}")
-        normalisation = data.get("normalisation", "imagenet")
-        if normalisation not in INPUT_NORMALISATIONS:
-            raise ModelSpecError(f"spec.normalisation must be one of {', '.join(INPUT_NORMALISATIONS)}; got {normalisation!r}")
-        layout = data.get("layout")
-        if layout is not None and layout not in LAYOUTS:
-            raise ModelSpecError(f"spec.layout must be one of {', '.join(LAYOUTS)}; got {layout!r}")
-        for key in ("left", "right", "output"):
-            if data.get(key) is not None and not isinstance(data[key], str):
-                raise ModelSpecError(f"spec.{key} must be a tensor name, got {data[key]!r}")
-        size = data.get("size")
-        if size is not None:
-            if (
-                not isinstance(size, (list, tuple))
-                or len(size) != 2
-                or not all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)
-            ):
-                raise ModelSpecError(f"spec.size must be [width, height] in positive pixels, got {size!r}")
-            size = (int(size[0]), int(size[1]))
-        return cls(normalisation, layout, data.get("left"), data.get("right"), data.get("output"), size)
+    def from_dict(cls, data: Any, where: str = "spec") -> StereoSpec:
+        """The spec of a mapping (``mfsgen eval --spec`` file, ``mfsgen curate --spec``); see :func:`build_spec`."""
+        return build_spec(cls, data, where)
 
 
 def _layout(tensor: TensorSignature, requested: str | None) -> str:
@@ -159,7 +132,7 @@ class StereoModel:
 
     def _tensor(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         resized = cv2.resize(image, size, interpolation=cv2.INTER_AREA if size[0] < image.shape[1] else cv2.INTER_LINEAR)
-        scale, offset = normalisation_coefficients(self.spec.normalisation)  # type: ignore[arg-type]
+        scale, offset = normalisation_coefficients(self.spec.normalisation)
         batch = (resized.astype(np.float32) * scale + offset)[None]
         if self.layout == "nchw":
             batch = batch.transpose(0, 3, 1, 2)

@@ -52,7 +52,9 @@ class InpaintModelSettings:
     with no null in them."""
 
     model: str = setting("", help="a zoo inpainting model (lama, migan; `mfsgen models list`) or path/to/model.onnx")
-    spec: dict = setting({}, help="how to feed it (docs/inpaint.md); overrides a zoo entry's spec, required for a file")
+    spec: dict = setting(
+        {}, overrides=InpaintSpec, help="how to feed it (docs/inpaint.md); overrides a zoo entry's spec, required for a file"
+    )
     providers: str | list[str] = setting("auto", help="ONNX Runtime execution providers: auto, or a list in priority order")
     batch_size: int = setting(DEFAULT_BATCH_SIZE, minimum=1, help="right views per inference call")
     cache: bool = setting(False, help="keep each filled right view (PNG, named by its content) in OUT/inpaint_cache")
@@ -299,7 +301,7 @@ def _resolve(model: str, override: Mapping[str, Any]) -> tuple[Path, str, Inpain
         raise ModelSpecError(f"inpaint_model.spec must be a mapping, got {override!r}")
     if model in zoo.INPAINT_ZOO:
         path, digest = zoo.verified_model_path(zoo.INPAINT_ZOO[model])
-        return path, digest, InpaintSpec.from_dict({**zoo.INPAINT_ZOO[model].spec, **override})
+        return path, digest, InpaintSpec.from_dict({**zoo.INPAINT_ZOO[model].spec, **override}, "synthesis.inpaint_model.spec")
     if model in zoo.ZOO:
         raise ModelSpecError(f"zoo model {model!r} is a depth network; inpainting models: {', '.join(zoo.INPAINT_ZOO)}")
     path = Path(model).expanduser()
@@ -309,7 +311,7 @@ def _resolve(model: str, override: Mapping[str, Any]) -> tuple[Path, str, Inpain
         )
     if not override:
         raise ModelSpecError(f"inpaint_model.spec is required for the model file {model!r} (normalisation, mask_marks, ...)")
-    return path, zoo.sha256_file(path), InpaintSpec.from_dict(override)
+    return path, zoo.sha256_file(path), InpaintSpec.from_dict(override, "synthesis.inpaint_model.spec")
 
 
 def load_inpaint_model(

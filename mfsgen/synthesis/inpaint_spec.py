@@ -11,36 +11,27 @@ mismatch.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Any, Literal, get_args
+from typing import Any, Literal
 
 import numpy as np
 
+from mfsgen.common.settings import setting
 from mfsgen.depth.spec import (
-    INPUT_NORMALISATIONS,
-    LAYOUTS,
     Layout,
     ModelSpecError,
     Normalisation,
     TensorSignature,
-    _choice,
     _describe,
-    _positive_int,
     _static,
-    _unknown_keys,
+    build_spec,
     layout_of,
 )
 
 MaskMarks = Literal["hole", "known"]
 OutputRange = Literal["0-1", "0-255", "-1-1"]
 InpaintPolicy = Literal["fixed", "multiple"]
-
-MASK_MARKS: tuple[MaskMarks, ...] = get_args(MaskMarks)
-OUTPUT_RANGES: tuple[OutputRange, ...] = get_args(OutputRange)
-INPAINT_POLICIES: tuple[InpaintPolicy, ...] = get_args(InpaintPolicy)
-SPEC_KEYS = ("image", "mask", "output", "layout", "normalisation", "mask_marks", "output_range", "size", "max_batch")
-SIZE_KEYS = ("policy", "size", "multiple")
 
 _FLOATS = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
 _TENSOR_DTYPES = {**_FLOATS, "tensor(uint8)": np.uint8}
@@ -56,24 +47,15 @@ class InpaintSize:
       ``multiple`` of pixels (1: any size, MI-GAN's pipeline); the padding is cropped away.
     """
 
-    policy: InpaintPolicy
-    size: tuple[int, int] | None = None
-    multiple: int = 1
+    policy: InpaintPolicy = setting(help="fixed (resize to size) or multiple (keep the size, pad to a multiple)")
+    size: tuple[int, int] | None = setting(None, minimum=1, help="policy fixed: the network input [width, height]")
+    multiple: int = setting(1, minimum=1, help="policy multiple: the image padded to a multiple of this (px)")
 
-    @classmethod
-    def from_dict(cls, data: Any) -> InpaintSize:
-        if not isinstance(data, Mapping):
-            raise ModelSpecError(f"spec.size must be a mapping with a 'policy', got {data!r}")
-        _unknown_keys(data, SIZE_KEYS, "spec.size")
-        policy = _choice(data.get("policy"), INPAINT_POLICIES, "spec.size.policy")
-        size = data.get("size")
-        if policy == "fixed":
-            if not isinstance(size, Sequence) or isinstance(size, str) or len(size) != 2:
-                raise ModelSpecError(f"spec.size.policy 'fixed' needs size: [width, height], got {size!r}")
-            size = (_positive_int(size[0], "spec.size.size width"), _positive_int(size[1], "spec.size.size height"))
-        elif size is not None:
-            raise ModelSpecError("spec.size.size is only for policy 'fixed'; 'multiple' keeps the image's size")
-        return cls(policy, size, _positive_int(data.get("multiple", 1), "spec.size.multiple"))
+    def __post_init__(self) -> None:
+        if self.policy == "fixed" and self.size is None:
+            raise ModelSpecError("policy: 'fixed' needs size: [width, height]")
+        if self.policy != "fixed" and self.size is not None:
+            raise ModelSpecError(f"size: only for policy 'fixed'; {self.policy!r} keeps the image's size")
 
     @property
     def canvas(self) -> tuple[int, int]:
@@ -96,39 +78,20 @@ class InpaintSpec:
     (a floating-point one must say). ``max_batch``: the most images one call may take (MI-GAN's
     pipeline crops around one image's holes: 1); None: as the graph allows."""
 
-    normalisation: Normalisation
-    mask_marks: MaskMarks = "hole"
-    output_range: OutputRange | None = None
-    size: InpaintSize | None = None
-    layout: Layout | None = None
-    image: str | None = None
-    mask: str | None = None
-    output: str | None = None
-    max_batch: int | None = None
+    normalisation: Normalisation = setting(help="how RGB becomes the input: none (RGB/255), imagenet, half ([-1, 1]), raw255")
+    mask_marks: MaskMarks = setting("hole", help="what the mask's ones mark: hole (LaMa) or known (MI-GAN)")
+    output_range: OutputRange | None = setting(None, help="the output's range: 0-1, 0-255 or -1-1 (none: 0-255 for uint8)")
+    size: InpaintSize | None = setting(None, help="how an image becomes the input (none: the graph's fixed size)")
+    layout: Layout | None = setting(None, help="nchw or nhwc (none: read from the graph)")
+    image: str | None = setting(None, help="the image input's name (none: the input with 3 channels)")
+    mask: str | None = setting(None, help="the mask input's name (none: the input with 1 channel)")
+    output: str | None = setting(None, help="the output's name (none: the first output)")
+    max_batch: int | None = setting(None, minimum=1, help="the most images one call may take (none: as the graph allows)")
 
     @classmethod
-    def from_dict(cls, data: Any) -> InpaintSpec:
-        if not isinstance(data, Mapping):
-            raise ModelSpecError(f"an inpainting model spec must be a mapping, got {type(data).__name__}")
-        _unknown_keys(data, SPEC_KEYS, "spec")
-        if "normalisation" not in data:
-            raise ModelSpecError("spec needs 'normalisation' (none = RGB/255, imagenet, half, raw255)")
-        for key in ("image", "mask", "output"):
-            if data.get(key) is not None and not isinstance(data[key], str):
-                raise ModelSpecError(f"spec.{key} must be a tensor name, got {data[key]!r}")
-        output_range = data.get("output_range")
-        max_batch = data.get("max_batch")
-        return cls(
-            normalisation=_choice(data["normalisation"], INPUT_NORMALISATIONS, "spec.normalisation"),
-            mask_marks=_choice(data.get("mask_marks", "hole"), MASK_MARKS, "spec.mask_marks"),
-            output_range=None if output_range is None else _choice(output_range, OUTPUT_RANGES, "spec.output_range"),
-            size=None if data.get("size") is None else InpaintSize.from_dict(data["size"]),
-            layout=None if data.get("layout") is None else _choice(data["layout"], LAYOUTS, "spec.layout"),
-            image=data.get("image"),
-            mask=data.get("mask"),
-            output=data.get("output"),
-            max_batch=None if max_batch is None else _positive_int(max_batch, "spec.max_batch"),
-        )
+    def from_dict(cls, data: Any, where: str = "spec") -> InpaintSpec:
+        """A full spec (a zoo entry's with the manifest's overrides merged on); see :func:`build_spec`."""
+        return build_spec(cls, data, where)
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"normalisation": self.normalisation, "mask_marks": self.mask_marks}
