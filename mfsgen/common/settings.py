@@ -58,6 +58,9 @@ def setting(
     return dataclasses.field(default=default, metadata=metadata, hash=hash)
 
 
+_SCALARS = {bool: "boolean", int: "integer", float: "number", str: "string"}
+
+
 def _type_schema(hint: Any, bounds: Mapping[str, Any], required: bool = True, overrides: type | None = None) -> dict[str, Any]:
     """The schema of a field of type ``hint``; required: whether nested dataclasses' fields
     without a default are required; overrides: see :func:`setting`."""
@@ -71,14 +74,8 @@ def _type_schema(hint: Any, bounds: Mapping[str, Any], required: bool = True, ov
         return {"anyOf": [inner, {"type": "null"}]} if type(None) in args else inner
     if origin is Literal:
         return {"enum": list(args)}
-    if hint is bool:
-        return {"type": "boolean"}
-    if hint is int:
-        return {"type": "integer", **bounds}
-    if hint is float:
-        return {"type": "number", **bounds}
-    if hint is str:
-        return {"type": "string", **bounds}
+    if hint in _SCALARS:
+        return {"type": _SCALARS[hint], **({} if hint is bool else bounds)}
     if origin is tuple:
         items = [_type_schema(a, {k: v for k, v in bounds.items() if k != "minItems"}) for a in args if a is not Ellipsis]
         if Ellipsis in args:

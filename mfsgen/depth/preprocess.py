@@ -72,7 +72,7 @@ def normalisation_coefficients(normalisation: Normalisation) -> tuple[np.ndarray
     raise ModelSpecError(f"unknown normalisation {normalisation!r}; expected one of {INPUT_NORMALISATIONS}")
 
 
-def fit_image(image: np.ndarray, placement: Placement, pad_value: tuple[int, int, int]) -> np.ndarray:
+def fit_image(image: np.ndarray, placement: Placement, pad_value: tuple[float, float, float]) -> np.ndarray:
     """image: (H, W, 3) uint8 -> (canvas H, canvas W, 3) uint8, resized into the content box."""
     x0, y0, w, h = placement.box
     height, width = image.shape[:2]

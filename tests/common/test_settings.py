@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
@@ -55,3 +56,30 @@ def test_build_types_values_and_names_the_key():
 def test_the_step_settings_round_trip_through_their_schema():
     for cls in (SynthesisSettings, DepthSettings):
         assert build(cls, to_dict(cls()), "s") == cls()
+
+
+@dataclass(frozen=True)
+class Overridden:
+    inner: Inner = setting(help="a nested dataclass")
+    weights: Mapping[str, int | float] = setting({}, hash=False)
+    partial: dict | None = setting(None, overrides=Inner)
+
+
+def test_partial_schemas_mappings_and_overrides():
+    # required=False reaches nested dataclasses (a partial override of a whole spec)
+    assert "required" not in json_schema(Overridden, required=False)["properties"]["inner"]
+    assert json_schema(Overridden)["properties"]["inner"]["required"] == ["path"]
+    built = build(Overridden, {"inner": {"path": "p"}, "weights": {"a": 2, "b": 0.5}, "partial": {"scale": 3}}, "o")
+    assert built.weights == {"a": 2, "b": 0.5} and isinstance(built.weights["a"], int)
+    assert built.partial == {"scale": 3}  # kept as written: an override, typed only once merged
+    hash(built.inner)
+    for values, message in [
+        ({"inner": {"path": "p"}, "weights": {"a": "x"}}, "o.weights.a: 'x' is not of type 'number'"),
+        ({"inner": {"path": "p"}, "weights": {"a": float("nan")}}, "o.weights.a: must be a finite number"),
+        ({"inner": {"path": "p"}, "partial": {"scale": 0}}, "o.partial.scale: 0 is less than or equal to the minimum of 0"),
+        ({"inner": {"path": "p"}, "partial": {"sclae": 1}}, "o.partial: unknown key 'sclae' (allowed: path, scale)"),
+        ({"inner": {"path": "p", "scale": "big"}}, "o.inner.scale: 'big' is not of type 'number'"),
+    ]:
+        with pytest.raises(SettingsError) as error:
+            build(Overridden, values, "o")
+        assert str(error.value).startswith(message), str(error.value)

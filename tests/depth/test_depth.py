@@ -108,18 +108,26 @@ class SpySession:
 def test_spec_round_trip_and_errors() -> None:
     spec = ModelSpec.from_dict(DA_SPEC | {"input": "image", "layout": "nchw"})
     assert ModelSpec.from_dict(spec.to_dict()) == spec
-    with pytest.raises(ModelSpecError, match="unknown keys \\['colour'\\]"):
-        ModelSpec.from_dict(MIDAS_SPEC | {"colour": "rgb"})
-    with pytest.raises(ModelSpecError, match="spec needs 'normalisation'"):
-        ModelSpec.from_dict({"output_kind": "depth"})
-    with pytest.raises(ModelSpecError, match="spec.normalisation must be one of"):
-        ModelSpec.from_dict({"normalisation": "zscore", "output_kind": "depth"})
-    with pytest.raises(ModelSpecError, match="needs size"):
-        SizeRule.from_dict({"policy": "fixed"})
-    with pytest.raises(ModelSpecError, match="needs short_side"):
-        SizeRule.from_dict({"policy": "multiple", "multiple": 14})
-    with pytest.raises(ModelSpecError, match="\\[width, height\\]"):
-        SizeRule.from_dict({"policy": "pad", "size": [616]})
+    for data, message in [
+        (MIDAS_SPEC | {"colour": "rgb"}, "spec: unknown key 'colour' (allowed: extra_inputs, "),
+        ({"output_kind": "depth"}, "spec: 'normalisation' is a required property"),
+        ({"normalisation": "zscore", "output_kind": "depth"}, "spec.normalisation: 'zscore' is not one of"),
+        (MIDAS_SPEC | {"size": {"policy": "fixed"}}, "spec.size.policy: 'fixed' needs size: [width, height]"),
+        (MIDAS_SPEC | {"size": {"policy": "multiple", "multiple": 14}}, "spec.size.policy: 'multiple' needs short_side"),
+        (MIDAS_SPEC | {"size": {"policy": "pad", "size": [616]}}, "spec.size.size: [616] is too short"),
+        (MIDAS_SPEC | {"size": {"policy": "pad", "size": [8, 8], "pad_value": [0, 0, 256]}}, "spec.size.pad_value[2]: 256 is"),
+        (MIDAS_SPEC | {"size": {"policy": "multiple", "short_side": 8, "multiple": 0}}, "spec.size.multiple: 0 is less than"),
+        (MIDAS_SPEC | {"extra_inputs": {"n": "a"}}, "spec.extra_inputs.n: 'a' is not of type 'number'"),
+        (MIDAS_SPEC | {"extra_inputs": {"n": float("inf")}}, "spec.extra_inputs.n: must be a finite number"),
+        (MIDAS_SPEC | {"input": 3}, "spec.input: 3 is not of type 'string'"),
+        ([MIDAS_SPEC], "spec: must be a mapping"),
+    ]:
+        with pytest.raises(ModelSpecError) as error:
+            ModelSpec.from_dict(data)
+        assert str(error.value).startswith(message), str(error.value)
+    # the padding colour is rounded to whole RGB values, as the padding is drawn
+    pad = ModelSpec.from_dict(MIDAS_SPEC | {"size": {"policy": "pad", "size": [8, 8], "pad_value": [0.4, 127.6, 255]}})
+    assert pad.size == SizeRule("pad", (8, 8), pad_value=(0, 128, 255))
 
 
 def test_placement_per_policy() -> None:
@@ -285,7 +293,7 @@ def test_nhwc_layout_is_inferred_and_checked(models) -> None:
         ("midas_small", MIDAS_SPEC | {"size": {"policy": "fixed", "size": [384, 384]}}, "fixed at 256x256 \\(WxH\\)"),
         ("midas_small", DA_SPEC, "fixed at 256x256"),
         ("da_dynamic", MIDAS_SPEC, "free height/width; spec.size must say how to resize"),
-        ("metric_fp16", METRIC_SPEC | {"normalisation": "bogus"}, "spec.normalisation must be one of"),
+        ("metric_fp16", METRIC_SPEC | {"normalisation": "bogus"}, "depth.spec.normalisation: .bogus. is not one of"),
     ],
 )
 def test_mismatches_fail_at_start_up(models, name: str, spec: dict, message: str) -> None:

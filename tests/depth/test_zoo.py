@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import re
 import threading
 from collections.abc import Iterator
@@ -373,13 +374,36 @@ def test_a_moge2_spec_that_does_not_fit_its_graph(change, message, tmp_path: Pat
         ({"points": {"mask": "mask"}}, "without a scale output is depth"),
         ({"focal_px": 500}, "gives the focal length itself"),
         ({"size": {"policy": "pad", "size": [518, 518]}}, "padding would move it"),
-        ({"points": {"depth": "points"}}, "spec.points has unknown keys"),
-        ({"extra_inputs": {"num_tokens": True}}, "must be a finite number"),
+        ({"points": {"depth": "points"}}, "spec.points: unknown key 'depth'"),
+        ({"extra_inputs": {"num_tokens": True}}, "spec.extra_inputs.num_tokens: True is not of type 'number'"),
     ],
 )
 def test_malformed_point_map_specs(change, message) -> None:
     with pytest.raises(ModelSpecError, match=message):
         ModelSpec.from_dict({**zoo.ZOO["moge2_vits"].spec, **change})
+
+
+@pytest.mark.parametrize("name", sorted(zoo.ZOO))
+def test_zoo_specs_round_trip_unchanged(name: str) -> None:
+    """A spec's to_dict feeds the depth cache key: every zoo entry's comes back as written."""
+    spec = ModelSpec.from_dict(zoo.ZOO[name].spec)
+    assert spec.to_dict() == zoo.ZOO[name].spec
+    assert ModelSpec.from_dict(spec.to_dict()) == spec
+
+
+def test_spec_dicts_keep_their_bytes() -> None:
+    """The exact JSON of two rich specs (cache keys hash it): a change here invalidates caches."""
+    metric = ModelSpec.from_dict(zoo.ZOO["metric3d_v2_small"].spec).to_dict()
+    assert json.dumps(metric) == (
+        '{"normalisation": "raw255", "output_kind": "metric_depth", "size": {"policy": "pad", "size": [1064, 616], '
+        '"pad_value": [124, 116, 104]}, "input": "pixel_values", "output": "predicted_depth", "focal_px": 1000.0}'
+    )
+    moge = ModelSpec.from_dict(zoo.ZOO["moge2_vits"].spec | {"layout": "nchw"}).to_dict()
+    assert json.dumps(moge) == (
+        '{"normalisation": "none", "output_kind": "metric_depth", "size": {"policy": "multiple", "short_side": 518, '
+        '"multiple": 14}, "layout": "nchw", "input": "image", "output": "points", "extra_inputs": {"num_tokens": 1800}, '
+        '"points": {"mask": "mask", "scale": "metric_scale"}}'
+    )
 
 
 def test_depth_anything_batch_comes_from_the_graph(tmp_path: Path) -> None:

@@ -185,8 +185,11 @@ def test_stereo_model_signature_errors(tmp_path):
         StereoModel(fixed, StereoSpec(size=(64, 32)))
     with pytest.raises(ModelSpecError, match="spec.left 'l' is not an input"):
         StereoModel(fixed, StereoSpec(left="l"))
-    with pytest.raises(ModelSpecError, match="unknown keys"):
+    with pytest.raises(ModelSpecError, match="spec: unknown key 'normalization' \\(allowed: layout, left"):
         StereoSpec.from_dict({"normalization": "none"})
+    with pytest.raises(ModelSpecError, match="spec.size\\[1\\]: 0 is less than the minimum of 1"):
+        StereoSpec.from_dict({"size": [64, 0]})
+    assert StereoSpec.from_dict({"size": [64, 32], "layout": "nhwc"}) == StereoSpec(layout="nhwc", size=(64, 32))
     rigid = StereoModel(stereo_onnx(tmp_path / "c.onnx", reshape=[1, 16, 32]))
     left, right = constant_pair()
     assert rigid.predict(left, right, (32, 16)).shape == (20, 40)

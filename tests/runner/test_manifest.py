@@ -56,6 +56,50 @@ def test_errors_name_the_key(raw, key):
     assert str(error.value).startswith(key), str(error.value)
 
 
+@pytest.mark.parametrize(
+    ("section", "key"),
+    [
+        ({"depth": {"model": "m.onnx", "spec": {"size": {"policy": "bogus"}}}}, "depth.spec.size.policy: 'bogus' is not one of"),
+        ({"depth": {"spec": {"nromalisation": "none"}}}, "depth.spec: unknown key 'nromalisation' (allowed: extra_inputs,"),
+        ({"depth": {"spec": {"size": {"polcy": "fixed"}}}}, "depth.spec.size: unknown key 'polcy'"),
+        ({"depth": {"spec": {"size": {"pad_value": [0, 0, 300]}}}}, "depth.spec.size.pad_value[2]: 300 is greater than"),
+        ({"depth": {"spec": {"focal_px": 0}}}, "depth.spec.focal_px: 0 is less than or equal to the minimum of 0"),
+        ({"depth": {"spec": {"extra_inputs": {"num_tokens": "many"}}}}, "depth.spec.extra_inputs.num_tokens: 'many' is not"),
+        ({"depth": {"spec": {"points": {"depth": "points"}}}}, "depth.spec.points: unknown key 'depth'"),
+        ({"depth": {"spec": ["normalisation"]}}, "depth.spec: ['normalisation'] is not of type 'object'"),
+        (
+            {"synthesis": {"fill": "inpaint_model", "inpaint_model": {"model": "lama", "spec": {"size": {"policy": "pad"}}}}},
+            "synthesis.inpaint_model.spec.size.policy: 'pad' is not one of ['fixed', 'multiple']",
+        ),
+        (
+            {"synthesis": {"fill": "inpaint_model", "inpaint_model": {"model": "lama", "spec": {"mask_mark": "hole"}}}},
+            "synthesis.inpaint_model.spec: unknown key 'mask_mark' (allowed: image, layout, mask, mask_marks,",
+        ),
+        (
+            {"synthesis": {"inpaint_model": {"model": "lama", "spec": {"max_batch": 0}}}},
+            "synthesis.inpaint_model.spec.max_batch: 0",
+        ),
+    ],
+)
+def test_spec_sections_are_checked_by_the_spec_schemas(section, key):
+    """A typo in a model spec is refused by `mfsgen validate`, naming its full key, before any
+    model is loaded (the models named here are not even there)."""
+    with pytest.raises(m.ManifestError) as error:
+        m.validate(minimal(**section))
+    assert str(error.value).startswith(key), str(error.value)
+
+
+def test_spec_sections_are_recorded_as_written():
+    """A spec section is an override merged onto the zoo entry's spec when the model loads: the
+    resolved manifest (and so the run fingerprint) keeps what the manifest says, nothing filled in."""
+    depth = {"model": "depth_anything_v2_small", "spec": {"size": {"policy": "multiple", "short_side": 392}, "focal_px": None}}
+    fill = {"model": "lama", "spec": {"max_batch": 2}}
+    resolved = m.validate(minimal(depth=depth, synthesis={"fill": "inpaint_model", "inpaint_model": fill})).as_dict()
+    assert resolved["depth"]["spec"] == depth["spec"]
+    assert resolved["synthesis"]["inpaint_model"]["spec"] == {"max_batch": 2}
+    assert m.validate(minimal()).as_dict()["depth"]["spec"] is None
+
+
 def test_environment_variables_expand(monkeypatch):
     monkeypatch.setenv("DATA_ROOT", "/data/coco")
     resolved = m.validate(minimal(inputs=[{"path": "${DATA_ROOT}/train", "recipe": "coco2017"}]))

@@ -65,7 +65,8 @@ def test_zoo_entries_are_pinned_inpainting_models() -> None:
     for entry in zoo.INPAINT_ZOO.values():
         assert entry.task == "inpaint" and entry.url.startswith("https://huggingface.co/") and "/resolve/main/" not in entry.url
         assert entry.sha256 is not None and len(entry.sha256) == 64 and not entry.non_commercial
-        InpaintSpec.from_dict(entry.spec)
+        spec = InpaintSpec.from_dict(entry.spec)  # to_dict feeds the inpaint cache key: it comes back as written
+        assert spec.to_dict() == entry.spec and InpaintSpec.from_dict(spec.to_dict()) == spec
         assert zoo.get_entry(entry.name) is entry and entry in zoo.list_models()
     assert "lama" not in zoo.ZOO  # never offered as a depth model
 
@@ -125,11 +126,12 @@ def test_graphs_that_are_not_image_and_mask_to_image_are_refused(graph, change, 
 @pytest.mark.parametrize(
     ("spec", "message"),
     [
-        ({"mask_marks": "known"}, "spec needs 'normalisation'"),
-        ({**LAMA_SPEC, "mask_marks": "white"}, "spec.mask_marks must be one of hole, known"),
-        ({**LAMA_SPEC, "size": {"policy": "multiple", "size": [8, 8]}}, "only for policy 'fixed'"),
-        ({**LAMA_SPEC, "colour": "rgb"}, r"unknown keys \['colour'\]"),
-        ({**LAMA_SPEC, "max_batch": 0}, "spec.max_batch must be a positive integer"),
+        ({"mask_marks": "known"}, "spec: 'normalisation' is a required property"),
+        ({**LAMA_SPEC, "mask_marks": "white"}, r"spec.mask_marks: 'white' is not one of \['hole', 'known'\]"),
+        ({**LAMA_SPEC, "size": {"policy": "multiple", "size": [8, 8]}}, "spec.size.size: only for policy 'fixed'"),
+        ({**LAMA_SPEC, "size": {"policy": "fixed"}}, r"spec.size.policy: 'fixed' needs size: \[width, height\]"),
+        ({**LAMA_SPEC, "colour": "rgb"}, r"spec: unknown key 'colour' \(allowed: image, layout"),
+        ({**LAMA_SPEC, "max_batch": 0}, "spec.max_batch: 0 is less than the minimum of 1"),
     ],
 )
 def test_malformed_specs(spec, message) -> None:
