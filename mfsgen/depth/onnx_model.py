@@ -32,6 +32,7 @@ except ImportError as error:  # neither extra was chosen at install time
     ) from error
 
 from mfsgen.common.arrays import as_rgb
+from mfsgen.common.settings import SettingsError, build
 from mfsgen.depth import builtin, zoo
 from mfsgen.depth.cache import (
     cache_key,
@@ -52,12 +53,12 @@ from mfsgen.depth.preprocess import (
     place,
     split_maps,
 )
+from mfsgen.depth.settings import DEFAULT_BATCH_SIZE, PRECOMPUTED, DepthSettings
 from mfsgen.depth.spec import (
     BoundSpec,
     ModelSpec,
     ModelSpecError,
     TensorSignature,
-    _positive_int,
     bind_spec,
 )
 
@@ -74,9 +75,6 @@ AUTO_PROVIDERS = (
 # Providers that run the network on a device other than the CPU: with one of them first,
 # `executor.depth: auto` runs depth in one pass per device (docs/depth.md, "Depth at scale").
 ACCELERATOR_PROVIDERS = frozenset(AUTO_PROVIDERS) - {"CPUExecutionProvider"}
-# Images per inference call: small enough for CPU memory at 518 px, large enough to batch.
-DEFAULT_BATCH_SIZE = 4
-CONFIG_KEYS = ("model", "spec", "providers", "batch_size", "cache", "cache_dir", "precomputed", "flip_consistency")
 # The cached confidence of a map sits beside it: ``<key>.exr`` and ``<key>.conf.exr``.
 CONFIDENCE_SUFFIX = ".conf.exr"
 # Distributions that all install the `onnxruntime` module: two of them overwrite each other's files,
@@ -471,22 +469,23 @@ def _focal_values(output: np.ndarray, batch: int) -> list[float]:
     return [float(v) for v in values]
 
 
-def _config(spec_or_name: str | Mapping[str, Any]) -> dict[str, Any]:
-    config = {"model": spec_or_name} if isinstance(spec_or_name, str) else dict(spec_or_name)
-    unknown = sorted(set(config) - set(CONFIG_KEYS))
-    if unknown:
-        raise ModelSpecError(f"depth config has unknown keys {unknown}; allowed: {', '.join(CONFIG_KEYS)}")
-    if not isinstance(config.get("model", builtin.BUILTIN), str):
-        raise ModelSpecError(f"depth.model must be a string, got {config['model']!r}")
-    return config
+def _config(section: str | Mapping[str, Any] | DepthSettings) -> DepthSettings:
+    """A ``depth:`` section (or a model name) as settings, checked by the manifest's schema."""
+    if isinstance(section, DepthSettings):
+        return section
+    values = {"model": section} if isinstance(section, str) else section
+    if isinstance(values, Mapping) and values.get("model") == PRECOMPUTED:
+        raise ModelSpecError(
+            "depth.model 'precomputed' has no network: read the maps with load_precomputed() and match_image_size()"
+        )
+    try:
+        return build(DepthSettings, values, "depth")
+    except SettingsError as error:
+        raise ModelSpecError(str(error)) from error
 
 
 def _resolve_model(model: str, override: Mapping[str, Any] | None) -> tuple[Path, str, ModelSpec]:
     """(model file, recorded/actual SHA-256, spec) for a model name or path."""
-    if model == "precomputed":
-        raise ModelSpecError(
-            "depth.model 'precomputed' has no network: read the maps with load_precomputed() and match_image_size()"
-        )
     if model == builtin.BUILTIN:
         base: Mapping[str, Any] | None = builtin.SPEC
         path = builtin.MODEL_PATH
@@ -517,7 +516,7 @@ def _resolve_model(model: str, override: Mapping[str, Any] | None) -> tuple[Path
 
 
 def load_depth_model(
-    spec_or_name: str | Mapping[str, Any],
+    section: str | Mapping[str, Any] | DepthSettings,
     *,
     providers: str | Sequence[str] | None = None,
     threads: int | None = None,
@@ -533,28 +532,27 @@ def load_depth_model(
 
     The spec is checked against the graph here, so a mismatch fails before any image is seen.
     """
-    config = _config(spec_or_name)
-    path, digest, spec = _resolve_model(config.get("model", builtin.BUILTIN), config.get("spec"))
-    batch_size = _positive_int(config.get("batch_size", DEFAULT_BATCH_SIZE), "depth.batch_size")
-    directory = config.get("cache_dir") or cache_dir
-    if config.get("cache", False) and directory is None:
+    config = _config(section)
+    path, digest, spec = _resolve_model(config.model, config.spec)
+    directory = config.cache_dir or cache_dir
+    if config.cache and directory is None:
         raise ModelSpecError("depth.cache is true but no cache_dir was given")
     fixed_size = spec.size is None or spec.size.policy != "multiple"
-    requested = providers if providers is not None else config.get("providers", "auto")
+    requested = providers if providers is not None else config.providers
     _warn_about_runtimes()
     order = resolve_providers(requested, ort.get_available_providers(), fixed_size)
     session = create_session(path, order, threads)
     bound = bind_spec(spec, signature(session.get_inputs()), signature(session.get_outputs()))
     return DepthModel(
-        name=config.get("model", builtin.BUILTIN),
+        name=config.model,
         path=path,
         sha256=digest,
         bound=bound,
         provider_order=order,
         threads=threads,
-        batch_size=batch_size,
-        cache_dir=str(directory) if config.get("cache", False) else None,
-        flip_consistency=bool(config.get("flip_consistency", False)),
+        batch_size=config.batch_size,
+        cache_dir=str(directory) if config.cache else None,
+        flip_consistency=config.flip_consistency,
         _session=session,
     )
 

@@ -12,57 +12,14 @@ from __future__ import annotations
 import json
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Protocol
 
-from mfsgen.common.settings import setting, to_dict
+from mfsgen.common.settings import to_dict
 from mfsgen.common.steps import DepthInfo, InputRecord, Sample, Step, StepResources, prepared_images
-from mfsgen.depth.builtin import BUILTIN, BuiltinModelWarning
-from mfsgen.depth.kinds import DepthKind
-from mfsgen.depth.onnx_model import DEFAULT_BATCH_SIZE, DepthModel, DepthPrediction, load_depth_model
+from mfsgen.depth.builtin import BuiltinModelWarning
+from mfsgen.depth.onnx_model import DepthModel, DepthPrediction, load_depth_model
 from mfsgen.depth.precomputed import load_precomputed, match_image_size
-from mfsgen.depth.spec import ModelSpec
-
-PRECOMPUTED = "precomputed"
-
-
-@dataclass(frozen=True)
-class PrecomputedSettings:
-    """Depth maps from files, one per image (docs/depth.md, "Precomputed depth")."""
-
-    pattern: str = setting(minLength=1, help="the map of each image: {stem}, {name}, {relpath}; relative to its input root")
-    kind: DepthKind = setting(
-        help="what the files hold: inverse_depth, depth, metric_depth (metres), or disparity in pixels (used as is)"
-    )
-    scale: float = setting(1.0, exclusiveMinimum=0, help="multiplies every value (e.g. 1/256 for KITTI's 16-bit PNGs)")
-
-
-@dataclass(frozen=True)
-class DepthSettings:
-    """Where depth comes from (docs/depth.md)."""
-
-    model: str = setting(BUILTIN, minLength=1, help="builtin | a zoo name | path/to/model.onnx (+ spec) | precomputed")
-    spec: dict | None = setting(
-        None, overrides=ModelSpec, help="how to feed the model and read its output (docs/depth.md); overrides a zoo entry's spec"
-    )
-    providers: str | list[str] = setting("auto", help="ONNX Runtime execution providers: auto, or a list in priority order")
-    batch_size: int = setting(DEFAULT_BATCH_SIZE, minimum=1, help="images per inference call (images of equal inference size)")
-    cache: bool = setting(False, help="keep each raw depth map (EXR) for reruns and online training")
-    cache_dir: str | None = setting(None, help="where the depth cache lives (default OUT/depth_cache)")
-    precomputed: PrecomputedSettings | None = setting(None, help="the files, when model is 'precomputed'")
-    flip_consistency: bool = setting(
-        False,
-        help="also predict each mirrored image (one more network input per image) and store the per-pixel "
-        "confidence 1 - |D - unflip(D(flipped))| on normalised inverse depth as conf.png (docs/depth.md)",
-    )
-
-    def __post_init__(self) -> None:
-        if self.flip_consistency and self.model == PRECOMPUTED:
-            raise ValueError("flip_consistency: needs a depth network; precomputed maps have no mirrored prediction")
-        if self.model == PRECOMPUTED and self.precomputed is None:
-            raise ValueError("precomputed: required when depth.model is 'precomputed'")
-        if self.precomputed is not None and self.model != PRECOMPUTED:
-            raise ValueError("precomputed: only allowed when depth.model is 'precomputed'")
+from mfsgen.depth.settings import PRECOMPUTED, DepthSettings, PrecomputedSettings
 
 
 class DepthSource(Protocol):
@@ -151,16 +108,14 @@ class FileSource:
 def network(settings: DepthSettings, resources: StepResources) -> DepthModel:
     """The depth network of ``settings``, loaded once per process (binding the spec to the graph
     and verifying a zoo model's SHA-256). Raises ModelSpecError / FileNotFoundError."""
-    config = to_dict(settings)
-    config.pop("precomputed")
 
     def load() -> DepthModel:
         with warnings.catch_warnings():
             # the runner has warned about the built-in model once for the whole run
             warnings.simplefilter("ignore", BuiltinModelWarning)
-            return load_depth_model(config, threads=resources.threads, cache_dir=resources.cache_dirs["depth"])
+            return load_depth_model(settings, threads=resources.threads, cache_dir=resources.cache_dirs["depth"])
 
-    key = ("depth", json.dumps(config, sort_keys=True), resources.threads, resources.cache_dirs["depth"])
+    key = ("depth", json.dumps(to_dict(settings), sort_keys=True), resources.threads, resources.cache_dirs["depth"])
     return resources.shared(key, load)
 
 

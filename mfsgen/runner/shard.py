@@ -23,7 +23,7 @@ import numpy as np
 from mfsgen.common import storage
 from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import InputRecord, Sample, Step, StepResources, Timers, run_step
-from mfsgen.depth.onnx_model import DEFAULT_BATCH_SIZE
+from mfsgen.depth.settings import DEFAULT_BATCH_SIZE
 from mfsgen.runner.executors import ShardTask
 from mfsgen.runner.pipeline import ResolvedStep
 from mfsgen.shards import index as index_stage

@@ -308,7 +308,7 @@ def test_config_errors(models, tmp_path: Path) -> None:
         load_depth_model("nope.onnx")
     with pytest.raises(ModelSpecError, match="has no network"):
         load_depth_model("precomputed")
-    with pytest.raises(ModelSpecError, match="unknown keys \\['batch'\\]"):
+    with pytest.raises(ModelSpecError, match="depth: unknown key 'batch'"):
         load_depth_model({"model": "builtin", "batch": 4})
     with pytest.raises(ModelSpecError, match="not offered by this onnxruntime"):
         load(models["midas_small"], MIDAS_SPEC, providers=["NoSuchExecutionProvider"])
