@@ -24,6 +24,7 @@ from typing import Any, ClassVar, Protocol, TypeVar
 import numpy as np
 
 from mfsgen.common.failures import Failure, SampleError
+from mfsgen.common.storage import Storage
 
 log = logging.getLogger("mfsgen")
 T = TypeVar("T")
@@ -138,7 +139,8 @@ class StepResources:
     run_name, seed: the manifest's; threads: per worker (ONNX Runtime, OpenCV); inputs: the run's
     whole input list (other images of the collection); settings: every step's typed settings by
     name (provenance records them); cache_dirs: the run's caches by purpose (``depth``,
-    ``inpaint``); provided: objects the runner hands
+    ``inpaint``); storage: the run's storage options (`mfsgen.common.storage.Storage`) for every
+    file a step reads or writes (input images, caches); provided: objects the runner hands
     a step instead of what it would make from its settings (a depth pass's cache source). One
     object lives per process: :meth:`shared` keeps what is costly to make (model sessions,
     decoders) for the process's later shards.
@@ -153,10 +155,12 @@ class StepResources:
         inputs: Sequence[InputRecord],
         settings: Mapping[str, Any],
         cache_dirs: Mapping[str, str],
+        storage: Storage,
         provided: Mapping[str, Any] | None = None,
     ) -> None:
         self.run_name, self.seed, self.threads = run_name, seed, threads
         self.inputs, self.settings, self.cache_dirs = inputs, settings, dict(cache_dirs)
+        self.storage = storage
         self.provided = dict(provided or {})
         self._shared: dict[Hashable, Any] = {}
 

@@ -6,13 +6,25 @@ same speed); remote ones are fsspec filesystems, found with `fsspec.core.url_to_
 
 Credentials and endpoints come from fsspec's usual configuration (``FSSPEC_S3_ENDPOINT_URL``,
 ``~/.config/fsspec/*.json``, the backend's own: ``AWS_ENDPOINT_URL``, ``AWS_ACCESS_KEY_ID``...), and
-from `configure(prefix, options)`: storage options for every URL under a prefix (the longest
-configured prefix wins), which is how a manifest's ``storage_options`` reach every worker.
+from a `Storage`: a frozen value holding fsspec storage options by URL prefix (the longest matching
+prefix wins) whose methods are the file operations (``store.read_bytes(url)``, ``store.put_bytes``,
+``store.glob``...). There is no process-wide registry: whoever knows the options makes a `Storage`
+and hands it on. A run makes one from its manifest's ``storage_options`` (`RunPlan.storage`); it
+travels in the `RunContext` to every worker, in `OutputLayout.storage` to everything that reads or
+writes the output folder, and in `StepResources.storage` to the steps (input images, the depth and
+inpainting caches); `open_dataset(storage_options=...)` makes one per dataset, so two datasets of
+one process keep their own. Methods of one value, rather than functions taking options, keep call
+sites as short as before (``layout.storage.put_bytes(path, data)``) and make the options one
+picklable object to pass down, which cannot be forgotten for one call and not another. `DEFAULT`
+(no options: local paths, and URLs with fsspec's own configuration) serves callers that are local
+by nature. Path arithmetic needs no options and stays module functions (`join`, `is_local`,
+`local_path`, `absolute`, `relative_to`). A `Storage`'s repr names prefixes and option keys, never
+their values (credentials).
 
-`put_bytes` is atomic: locally a temporary name, fsync and rename (`atomic_write_bytes`); on an
-object store a single PUT of the complete bytes (an object is never visible half-written). Object
-stores have no rename, so there is no atomic *replace of a set* of objects: completion is signalled
-by writing a marker object last (see docs/ARCHITECTURE.md, "Object storage and clusters").
+`Storage.put_bytes` is atomic: locally a temporary name, fsync and rename (`atomic_write_bytes`);
+on an object store a single PUT of the complete bytes (an object is never visible half-written).
+Object stores have no rename, so there is no atomic *replace of a set* of objects: completion is
+signalled by writing a marker object last (see docs/ARCHITECTURE.md, "Object storage and clusters").
 
 A remote backend's own errors (botocore's ``EndpointConnectionError`` when the store is down,
 credential errors...) become `StorageError` naming the URL, so that callers handle one type
@@ -26,7 +38,8 @@ import functools
 import os
 import posixpath
 import shutil
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, TypeVar, cast
 
@@ -36,8 +49,6 @@ from fsspec.core import split_protocol, url_to_fs
 from mfsgen.common.atomic import atomic_write_bytes
 
 _LOCAL_PROTOCOLS = (None, "file", "local")
-# URL prefix -> fsspec storage options (see `configure`).
-_OPTIONS: dict[str, dict[str, Any]] = {}
 
 
 class StorageError(OSError):
@@ -61,29 +72,15 @@ def _naming(url: str | os.PathLike[str]) -> Iterator[None]:
 _F = TypeVar("_F", bound=Callable[..., Any])
 
 
-def _names_url(function: _F) -> _F:
-    """`_naming` around a function whose first argument is the location."""
+def _names_url(method: _F) -> _F:
+    """`_naming` around a method whose first argument after ``self`` is the location."""
 
-    @functools.wraps(function)
-    def wrapper(url: Any, *args: Any, **kwargs: Any) -> Any:
+    @functools.wraps(method)
+    def wrapper(self: Any, url: Any, *args: Any, **kwargs: Any) -> Any:
         with _naming(url):
-            return function(url, *args, **kwargs)
+            return method(self, url, *args, **kwargs)
 
     return wrapper  # type: ignore[return-value]
-
-
-def configure(prefix: str, options: Mapping[str, Any] | None) -> None:
-    """Use fsspec storage ``options`` (``endpoint_url``, ``key``, ``secret``, ``anon``...) for every
-    URL starting with ``prefix`` in this process. Empty options remove nothing and add nothing."""
-    if options and not is_local(prefix):
-        _OPTIONS[str(prefix).rstrip("/")] = dict(options)
-
-
-def storage_options(url: str) -> dict[str, Any]:
-    """The options `configure` set for ``url`` (longest matching prefix), else ``{}``."""
-    url = str(url)
-    matches = [p for p in _OPTIONS if url == p or url.startswith(p + "/")]
-    return dict(_OPTIONS[max(matches, key=len)]) if matches else {}
 
 
 def is_local(url: str | os.PathLike[str]) -> bool:
@@ -98,26 +95,6 @@ def local_path(url: str | os.PathLike[str]) -> Path:
     if protocol not in _LOCAL_PROTOCOLS:
         raise ValueError(f"{url} is not a local path")
     return Path(path if protocol else url)
-
-
-def filesystem(url: str, fresh: bool = False) -> tuple[fsspec.AbstractFileSystem, str]:
-    """The fsspec filesystem and the path within it for a remote ``url``.
-
-    fresh: forget cached listings of ``url`` first (another process may have written it since).
-    """
-    try:
-        fs, path = url_to_fs(str(url), **storage_options(url))
-    except (ImportError, ValueError) as error:
-        protocol = split_protocol(str(url))[0]
-        hint = (
-            " (for s3:// install the s3 extra: pip install -e '.[s3]' in the mfsgen checkout)"
-            if protocol in ("s3", "s3a")
-            else ""
-        )
-        raise StorageError(f"{url}: cannot open this location: {error}{hint}") from error
-    if fresh:
-        fs.invalidate_cache(path)
-    return fs, path
 
 
 def join(url: str | os.PathLike[str], *parts: str) -> str:
@@ -144,138 +121,186 @@ def relative_to(url: str | os.PathLike[str], root: str | os.PathLike[str]) -> st
     return url[len(root) + 1 :] if url.startswith(root + "/") else None
 
 
-@_names_url
-def open_file(url: str | os.PathLike[str], mode: str = "rb", **remote: Any) -> IO[Any]:
-    """An open file (a context manager). Remote writes become visible when the file is closed.
-
-    remote: options of the remote file only (``cache_type="none"``: each read is one ranged GET).
-    """
-    if is_local(url):
-        return open(local_path(url), mode)
-    fs, path = filesystem(str(url))
-    return cast(IO[Any], fs.open(path, mode, **remote))
-
-
-@_names_url
-def read_bytes(url: str | os.PathLike[str]) -> bytes:
-    if is_local(url):
-        return local_path(url).read_bytes()
-    fs, path = filesystem(str(url))
-    return bytes(fs.cat_file(path))
-
-
-def read_text(url: str | os.PathLike[str]) -> str:
-    return read_bytes(url).decode()
-
-
-@_names_url
-def put_bytes(url: str | os.PathLike[str], data: bytes) -> None:
-    """Write ``data`` to ``url`` atomically: never visible incomplete under its final name.
-
-    Local: `atomic_write_bytes` (temporary name, fsync, rename). Remote: one PUT of the whole object.
-    """
-    if is_local(url):
-        atomic_write_bytes(local_path(url), data)
-        return
-    fs, path = filesystem(str(url))
-    fs.pipe_file(path, data)
-
-
-def put_file(local: str | os.PathLike[str], url: str | os.PathLike[str]) -> None:
-    """Upload the complete local file ``local`` to the remote ``url``. S3 makes the object visible
-    only when the upload (single or multipart) completes, so readers never see part of it."""
-    with _naming(url):
-        fs, path = filesystem(str(url))
-        fs.put_file(str(local), path)
-
-
-@_names_url
-def exists(url: str | os.PathLike[str]) -> bool:
-    if is_local(url):
-        return local_path(url).exists()
-    fs, path = filesystem(str(url), fresh=True)
-    return bool(fs.exists(path))
-
-
-@_names_url
-def is_file(url: str | os.PathLike[str]) -> bool:
-    if is_local(url):
-        return local_path(url).is_file()
-    fs, path = filesystem(str(url), fresh=True)
-    return bool(fs.isfile(path))
-
-
-@_names_url
-def is_dir(url: str | os.PathLike[str]) -> bool:
-    if is_local(url):
-        return local_path(url).is_dir()
-    fs, path = filesystem(str(url), fresh=True)
-    return bool(fs.isdir(path))
-
-
-@_names_url
-def size(url: str | os.PathLike[str]) -> int:
-    """Size in bytes; raises FileNotFoundError when absent."""
-    if is_local(url):
-        return local_path(url).stat().st_size
-    fs, path = filesystem(str(url), fresh=True)
-    return int(fs.size(path))
-
-
 def _to_url(template: str, fs: fsspec.AbstractFileSystem, path: str) -> str:
     # fsspec lists paths without their protocol; give them back the one the caller used.
     protocol = split_protocol(template)[0]
     return f"{protocol}://{path}" if protocol else fs.unstrip_protocol(path)
 
 
-@_names_url
-def glob(url: str | os.PathLike[str], pattern: str) -> list[str]:
-    """Sorted locations under ``url`` matching the relative glob ``pattern`` (``**`` recurses)."""
-    if is_local(url):
-        return sorted(str(p) for p in local_path(url).glob(pattern))
-    fs, path = filesystem(str(url), fresh=True)
-    return sorted(_to_url(str(url), fs, p) for p in fs.glob(posixpath.join(path.rstrip("/"), pattern)))
+@dataclass(frozen=True, repr=False)
+class Storage:
+    """fsspec storage options by URL prefix, and the file operations that use them.
+
+    prefixes: (URL prefix without a trailing '/', options) pairs; build it with :meth:`of`, which
+    drops local prefixes and empty options and keeps the last options given for a prefix. A URL
+    under none of the prefixes gets no options (fsspec's configuration and environment apply).
+    """
+
+    prefixes: tuple[tuple[str, Mapping[str, Any]], ...] = ()
+
+    @classmethod
+    def of(cls, pairs: Iterable[tuple[str | os.PathLike[str], Mapping[str, Any] | None]]) -> Storage:
+        """The storage with fsspec ``options`` (``endpoint_url``, ``key``, ``secret``, ``anon``...)
+        for every URL under each ``prefix`` of ``pairs``; empty options and local prefixes add nothing."""
+        table: dict[str, dict[str, Any]] = {}
+        for prefix, options in pairs:
+            if options and not is_local(prefix):
+                table[str(prefix).rstrip("/")] = dict(options)
+        return cls(tuple(table.items()))
+
+    def with_options(self, prefix: str | os.PathLike[str], options: Mapping[str, Any] | None) -> Storage:
+        """This storage with ``options`` for URLs under ``prefix`` too (replacing that prefix's)."""
+        return Storage.of([*self.prefixes, (prefix, options)])
+
+    def __hash__(self) -> int:  # options are dicts: equal storages have equal prefixes
+        return hash(tuple(prefix for prefix, _ in self.prefixes))
+
+    def __repr__(self) -> str:  # option keys only: the values may be credentials
+        shown = ", ".join(f"{prefix}: [{', '.join(sorted(options))}]" for prefix, options in self.prefixes)
+        return f"Storage({shown})"
+
+    def options(self, url: str | os.PathLike[str]) -> dict[str, Any]:
+        """The options for ``url`` (those of the longest matching prefix), else ``{}``."""
+        url = str(url)
+        matches = [(prefix, options) for prefix, options in self.prefixes if url == prefix or url.startswith(prefix + "/")]
+        return dict(max(matches, key=lambda match: len(match[0]))[1]) if matches else {}
+
+    def filesystem(self, url: str | os.PathLike[str], fresh: bool = False) -> tuple[fsspec.AbstractFileSystem, str]:
+        """The fsspec filesystem and the path within it for a remote ``url``.
+
+        fresh: forget cached listings of ``url`` first (another process may have written it since).
+        """
+        try:
+            fs, path = url_to_fs(str(url), **self.options(url))
+        except (ImportError, ValueError) as error:
+            protocol = split_protocol(str(url))[0]
+            hint = (
+                " (for s3:// install the s3 extra: pip install -e '.[s3]' in the mfsgen checkout)"
+                if protocol in ("s3", "s3a")
+                else ""
+            )
+            raise StorageError(f"{url}: cannot open this location: {error}{hint}") from error
+        if fresh:
+            fs.invalidate_cache(path)
+        return fs, path
+
+    @_names_url
+    def open_file(self, url: str | os.PathLike[str], mode: str = "rb", **remote: Any) -> IO[Any]:
+        """An open file (a context manager). Remote writes become visible when the file is closed.
+
+        remote: options of the remote file only (``cache_type="none"``: each read is one ranged GET).
+        """
+        if is_local(url):
+            return open(local_path(url), mode)
+        fs, path = self.filesystem(url)
+        return cast(IO[Any], fs.open(path, mode, **remote))
+
+    @_names_url
+    def read_bytes(self, url: str | os.PathLike[str]) -> bytes:
+        if is_local(url):
+            return local_path(url).read_bytes()
+        fs, path = self.filesystem(url)
+        return bytes(fs.cat_file(path))
+
+    def read_text(self, url: str | os.PathLike[str]) -> str:
+        return self.read_bytes(url).decode()
+
+    @_names_url
+    def put_bytes(self, url: str | os.PathLike[str], data: bytes) -> None:
+        """Write ``data`` to ``url`` atomically: never visible incomplete under its final name.
+
+        Local: `atomic_write_bytes` (temporary name, fsync, rename). Remote: one PUT of the whole object.
+        """
+        if is_local(url):
+            atomic_write_bytes(local_path(url), data)
+            return
+        fs, path = self.filesystem(url)
+        fs.pipe_file(path, data)
+
+    def put_file(self, local: str | os.PathLike[str], url: str | os.PathLike[str]) -> None:
+        """Upload the complete local file ``local`` to the remote ``url``. S3 makes the object visible
+        only when the upload (single or multipart) completes, so readers never see part of it."""
+        with _naming(url):
+            fs, path = self.filesystem(url)
+            fs.put_file(str(local), path)
+
+    @_names_url
+    def exists(self, url: str | os.PathLike[str]) -> bool:
+        if is_local(url):
+            return local_path(url).exists()
+        fs, path = self.filesystem(url, fresh=True)
+        return bool(fs.exists(path))
+
+    @_names_url
+    def is_file(self, url: str | os.PathLike[str]) -> bool:
+        if is_local(url):
+            return local_path(url).is_file()
+        fs, path = self.filesystem(url, fresh=True)
+        return bool(fs.isfile(path))
+
+    @_names_url
+    def is_dir(self, url: str | os.PathLike[str]) -> bool:
+        if is_local(url):
+            return local_path(url).is_dir()
+        fs, path = self.filesystem(url, fresh=True)
+        return bool(fs.isdir(path))
+
+    @_names_url
+    def size(self, url: str | os.PathLike[str]) -> int:
+        """Size in bytes; raises FileNotFoundError when absent."""
+        if is_local(url):
+            return local_path(url).stat().st_size
+        fs, path = self.filesystem(url, fresh=True)
+        return int(fs.size(path))
+
+    @_names_url
+    def glob(self, url: str | os.PathLike[str], pattern: str) -> list[str]:
+        """Sorted locations under ``url`` matching the relative glob ``pattern`` (``**`` recurses)."""
+        if is_local(url):
+            return sorted(str(p) for p in local_path(url).glob(pattern))
+        fs, path = self.filesystem(url, fresh=True)
+        return sorted(_to_url(str(url), fs, p) for p in fs.glob(posixpath.join(path.rstrip("/"), pattern)))
+
+    @_names_url
+    def list_files(self, url: str | os.PathLike[str]) -> list[str]:
+        """Every file under the folder ``url``, recursively, sorted."""
+        if is_local(url):
+            return sorted(str(p) for p in local_path(url).rglob("*") if p.is_file())
+        fs, path = self.filesystem(url, fresh=True)
+        return sorted(_to_url(str(url), fs, p) for p in fs.find(path))
+
+    @_names_url
+    def list_dir(self, url: str | os.PathLike[str]) -> list[str]:
+        """The entries directly under the folder ``url`` (files and folders), sorted; [] when absent."""
+        if is_local(url):
+            folder = local_path(url)
+            return sorted(str(p) for p in folder.iterdir()) if folder.is_dir() else []
+        fs, path = self.filesystem(url)
+        try:
+            entries = fs.ls(path, detail=False, refresh=True)
+        except FileNotFoundError:
+            return []
+        return sorted(_to_url(str(url), fs, p) for p in entries if p.rstrip("/") != path.rstrip("/"))
+
+    def makedirs(self, url: str | os.PathLike[str]) -> None:
+        """Create a local folder and its parents; nothing to do on object stores (no folders)."""
+        if is_local(url):
+            local_path(url).mkdir(parents=True, exist_ok=True)
+
+    @_names_url
+    def remove(self, url: str | os.PathLike[str]) -> None:
+        """Delete a file, or a folder and everything under it; nothing when absent."""
+        if is_local(url):
+            local = local_path(url)
+            if local.is_dir() and not local.is_symlink():
+                shutil.rmtree(local)
+            else:
+                local.unlink(missing_ok=True)
+            return
+        fs, path = self.filesystem(url)
+        with contextlib.suppress(FileNotFoundError):
+            fs.rm(path, recursive=True)
 
 
-@_names_url
-def list_files(url: str | os.PathLike[str]) -> list[str]:
-    """Every file under the folder ``url``, recursively, sorted."""
-    if is_local(url):
-        return sorted(str(p) for p in local_path(url).rglob("*") if p.is_file())
-    fs, path = filesystem(str(url), fresh=True)
-    return sorted(_to_url(str(url), fs, p) for p in fs.find(path))
-
-
-@_names_url
-def list_dir(url: str | os.PathLike[str]) -> list[str]:
-    """The entries directly under the folder ``url`` (files and folders), sorted; [] when absent."""
-    if is_local(url):
-        folder = local_path(url)
-        return sorted(str(p) for p in folder.iterdir()) if folder.is_dir() else []
-    fs, path = filesystem(str(url))
-    try:
-        entries = fs.ls(path, detail=False, refresh=True)
-    except FileNotFoundError:
-        return []
-    return sorted(_to_url(str(url), fs, p) for p in entries if p.rstrip("/") != path.rstrip("/"))
-
-
-def makedirs(url: str | os.PathLike[str]) -> None:
-    """Create a local folder and its parents; nothing to do on object stores (no folders)."""
-    if is_local(url):
-        local_path(url).mkdir(parents=True, exist_ok=True)
-
-
-@_names_url
-def remove(url: str | os.PathLike[str]) -> None:
-    """Delete a file, or a folder and everything under it; nothing when absent."""
-    if is_local(url):
-        local = local_path(url)
-        if local.is_dir() and not local.is_symlink():
-            shutil.rmtree(local)
-        else:
-            local.unlink(missing_ok=True)
-        return
-    fs, path = filesystem(str(url))
-    with contextlib.suppress(FileNotFoundError):
-        fs.rm(path, recursive=True)
+# No options: local paths, and URLs with fsspec's own configuration (immutable, shared).
+DEFAULT = Storage()

@@ -4,8 +4,9 @@ Maps are stored uncompressed: ZIP shrinks a float32 depth map by ~5 % (its low m
 noise) and costs ~100 ms per 1280x960 map against ~3 ms, which would make one depth process
 writing for a whole device CPU-bound (docs/depth.md, "Depth at scale"). Any compression reads.
 
-The cache folder is a local path or a URL (``s3://bucket/depth``, see `mfsgen.common.storage`),
-so workers on several machines share it; entries are written atomically (one PUT on object stores).
+The cache folder is a local path or a URL (``s3://bucket/depth``, read and written with the run's
+`mfsgen.common.storage.Storage`), so workers on several machines share it; entries are written
+atomically (one PUT on object stores).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 
 from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr_with_header, encode_exr
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth.spec import ModelSpec
 
 CACHE_VERSION = "mfsgen-depth-cache-1"
@@ -46,26 +48,28 @@ def cache_path(cache_dir: str | os.PathLike[str], key: str, suffix: str = ".exr"
     return storage.join(cache_dir, key[:2], f"{key}{suffix}")
 
 
-def load_cached(path: str | os.PathLike[str]) -> np.ndarray | None:
+def load_cached(path: str | os.PathLike[str], store: Storage = DEFAULT) -> np.ndarray | None:
     """The cached (H, W) float32 map, or None when absent or unreadable (then it is recomputed)."""
-    cached = load_cached_with_focal(path)
+    cached = load_cached_with_focal(path, store)
     return None if cached is None else cached[0]
 
 
-def load_cached_with_focal(path: str | os.PathLike[str]) -> tuple[np.ndarray, float | None] | None:
+def load_cached_with_focal(path: str | os.PathLike[str], store: Storage = DEFAULT) -> tuple[np.ndarray, float | None] | None:
     """(map, focal length in image pixels or None) from the cache; None when absent or unreadable."""
     try:
-        depth, header = decode_exr_with_header(storage.read_bytes(path))
+        depth, header = decode_exr_with_header(store.read_bytes(path))
     except (OSError, ValueError):
         return None
     focal = header.get(FOCAL_ATTRIBUTE)
     return depth, None if focal is None else float(focal)
 
 
-def store_cached(path: str | os.PathLike[str], depth: np.ndarray, focal_px: float | None = None) -> None:
+def store_cached(
+    path: str | os.PathLike[str], depth: np.ndarray, focal_px: float | None = None, store: Storage = DEFAULT
+) -> None:
     """Write ``depth`` (H, W) as float32 EXR atomically (temporary name, then rename).
 
     focal_px: the focal length the model gave for this image (image pixels), kept in the header.
     """
     attributes = None if focal_px is None else {FOCAL_ATTRIBUTE: repr(float(focal_px))}
-    storage.put_bytes(path, encode_exr(depth, CACHE_COMPRESSION, attributes))
+    store.put_bytes(path, encode_exr(depth, CACHE_COMPRESSION, attributes))

@@ -32,6 +32,7 @@ except ImportError as error:  # neither extra was chosen at install time
     ) from error
 
 from mfsgen.common.arrays import as_rgb
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import builtin, zoo
 from mfsgen.depth.cache import (
     cache_key,
@@ -247,8 +248,9 @@ class DepthModel:
     provider_order: list[str]
     threads: int | None = None
     batch_size: int = DEFAULT_BATCH_SIZE
-    cache_dir: str | None = None  # local path or URL (mfsgen.common.storage)
+    cache_dir: str | None = None  # local path or URL, read and written with `storage`
     flip_consistency: bool = False  # also predict each mirrored image: predictions carry a confidence
+    storage: Storage = DEFAULT  # the run's storage options (the cache may be on object storage)
     _session: ort.InferenceSession | None = field(default=None, repr=False, compare=False)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -312,12 +314,12 @@ class DepthModel:
         results: list[DepthPrediction | None] = []
         paths = list(paths) if paths is not None else [self.cache_file(image, cache_dir) for image in images]
         for image, path in zip(images, paths, strict=True):
-            cached = load_cached_with_focal(path)
+            cached = load_cached_with_focal(path, self.storage)
             if cached is None or cached[0].shape != image.shape[:2]:
                 results.append(None)
                 continue
             depth, focal = cached
-            confidence = load_cached(confidence_path(path)) if self.flip_consistency else None
+            confidence = load_cached(confidence_path(path), self.storage) if self.flip_consistency else None
             if self.flip_consistency and (confidence is None or confidence.shape != depth.shape):
                 results.append(None)
                 continue
@@ -424,8 +426,8 @@ class DepthModel:
         spec's ``focal_px`` is recomputed)."""
         outputs_focal = self.spec.focal_output is not None or self.spec.points is not None
         if prediction.confidence is not None:  # first: a map without its confidence is a miss anyway
-            store_cached(confidence_path(path), prediction.confidence)
-        store_cached(path, prediction.depth, prediction.focal_px if outputs_focal else None)
+            store_cached(confidence_path(path), prediction.confidence, store=self.storage)
+        store_cached(path, prediction.depth, prediction.focal_px if outputs_focal else None, store=self.storage)
         return replace(prediction, cache_path=str(path))
 
     def _run(self, names: list[str], batch: np.ndarray) -> list[np.ndarray]:
@@ -522,6 +524,7 @@ def load_depth_model(
     providers: str | Sequence[str] | None = None,
     threads: int | None = None,
     cache_dir: str | os.PathLike[str] | None = None,
+    store: Storage = DEFAULT,
 ) -> DepthModel:
     """Build a DepthModel from a manifest's ``depth:`` section (or just a model name).
 
@@ -529,7 +532,8 @@ def load_depth_model(
     SHA-256 is checked now) or a path to an ``.onnx`` file, in which case ``spec`` is required.
     ``spec`` keys override the zoo/builtin spec. ``providers`` (argument over section) is ``auto``
     or a list; ``threads`` sets ONNX Runtime's intra-op threads; with ``cache: true`` maps are
-    kept under the section's ``cache_dir`` or else the ``cache_dir`` argument.
+    kept under the section's ``cache_dir`` or else the ``cache_dir`` argument, read and written
+    with ``store`` (the run's storage options).
 
     The spec is checked against the graph here, so a mismatch fails before any image is seen.
     """
@@ -555,6 +559,7 @@ def load_depth_model(
         batch_size=batch_size,
         cache_dir=str(directory) if config.get("cache", False) else None,
         flip_consistency=bool(config.get("flip_consistency", False)),
+        storage=store,
         _session=session,
     )
 

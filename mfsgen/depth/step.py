@@ -155,7 +155,9 @@ def network(settings: DepthSettings, resources: StepResources) -> DepthModel:
         with warnings.catch_warnings():
             # the runner has warned about the built-in model once for the whole run
             warnings.simplefilter("ignore", BuiltinModelWarning)
-            return load_depth_model(config, threads=resources.threads, cache_dir=resources.cache_dirs["depth"])
+            return load_depth_model(
+                config, threads=resources.threads, cache_dir=resources.cache_dirs["depth"], store=resources.storage
+            )
 
     key = ("depth", json.dumps(config, sort_keys=True), resources.threads, resources.cache_dirs["depth"])
     return resources.shared(key, load)

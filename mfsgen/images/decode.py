@@ -24,8 +24,8 @@ import cv2
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
-from mfsgen.common import storage
 from mfsgen.common.failures import SampleError
+from mfsgen.common.storage import Storage
 
 # 64 Mpx (e.g. 8000 x 8000): a decoded RGB image of 192 MB plus its resize buffers per worker.
 # OpenCV's own limit (2^30 px) lets one 2.6 MB PNG take 5.6 GB; no training image needs this many.
@@ -162,11 +162,11 @@ def reduction_for(data: bytes, at_least: tuple[int, int]) -> int:
     return 1
 
 
-def read_image_bytes(path: str | Path) -> bytes:
-    """The bytes of an image file (a local path or a URL, `mfsgen.common.storage`); raises
+def read_image_bytes(path: str | Path, store: Storage) -> bytes:
+    """The bytes of an image file (a local path or a URL, read with ``store``'s options); raises
     SampleError ``read.missing`` or ``read.error``."""
     try:
-        return storage.read_bytes(path)
+        return store.read_bytes(path)
     except FileNotFoundError as error:
         raise SampleError("read.missing", "file not found") from error
     except OSError as error:

@@ -14,6 +14,7 @@ from mfsgen.common.constants import MAX_PIXELS_LIMIT
 from mfsgen.common.failures import SampleError
 from mfsgen.common.settings import setting
 from mfsgen.common.steps import InputRecord, Sample, SampleStep, StepResources
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.images.decode import (
     DEFAULT_MAX_PIXELS,
     decode_with_focal,
@@ -63,10 +64,12 @@ class PreparedImage(NamedTuple):
 
 
 class ImageLoader:
-    """Reads and prepares one input image: (H, W, 3) uint8 RGB at its training size."""
+    """Reads and prepares one input image: (H, W, 3) uint8 RGB at its training size, reading it
+    with ``storage`` (the run's storage options: inputs may be URLs)."""
 
-    def __init__(self, settings: ImageSettings) -> None:
+    def __init__(self, settings: ImageSettings, storage: Storage = DEFAULT) -> None:
         self.settings = settings
+        self.storage = storage
 
     def load(self, item: InputRecord, reduced: bool = False) -> PreparedImage:
         """The prepared image, the decoded source size and the EXIF focal length. Raises SampleError.
@@ -76,7 +79,7 @@ class ImageLoader:
         """
         if item.error:
             raise SampleError(item.error_code or "list.missing", item.error)
-        image, (width, height), diagonals = self._decode(read_image_bytes(item.path), reduced)
+        image, (width, height), diagonals = self._decode(read_image_bytes(item.path, self.storage), reduced)
         size = target_size(width, height, self.settings.min_size, self.settings.max_long_side)
         focal = None if diagonals is None else diagonals * math.hypot(*size)
         return PreparedImage(resize_image(image, size), (width, height), focal)
@@ -105,13 +108,13 @@ class ImagesStep(SampleStep):
     Settings = ImageSettings
     gives = ("image", "orig_size", "exif_focal_px")
 
-    def __init__(self, settings: ImageSettings, inputs: Sequence[InputRecord]) -> None:
-        self.loader = ImageLoader(settings)
+    def __init__(self, settings: ImageSettings, inputs: Sequence[InputRecord], storage: Storage = DEFAULT) -> None:
+        self.loader = ImageLoader(settings, storage)
         self.inputs = inputs
 
     @classmethod
     def build(cls, settings: ImageSettings, resources: StepResources) -> ImagesStep:
-        return cls(settings, resources.inputs)
+        return cls(settings, resources.inputs, resources.storage)
 
     def process(self, sample: Sample) -> None:
         reduced = self.loader.settings.left_decode == "reduced"

@@ -28,6 +28,7 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr, decode_mask
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
 from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_tar_name
 from mfsgen.shards.members import (
@@ -158,17 +159,18 @@ def open_dataset(
     on_error: ``"skip"`` makes iteration pass over samples that cannot be read (counted in
     `StereoDataset.skipped`, each logged as a warning); random access (``ds[i]``) always raises.
     storage_options: fsspec options for a URL (``endpoint_url``, ``key``, ``secret``...), for this
-    process; without them fsspec's configuration and environment apply.
+    dataset only (and the datasets made from it: `StereoDataset.storage`); without them fsspec's
+    configuration and environment apply.
     """
     root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
-    storage.configure(root, storage_options)
-    path = OutputLayout(root).index
-    if not storage.is_file(path):
+    store = Storage.of([(root, storage_options)])
+    path = OutputLayout(root, store).index
+    if not store.is_file(path):
         raise FileNotFoundError(
             f"{path} does not exist: {root} is not an mfsgen output folder, or its run has not "
             "finished (index.parquet is written when every shard is done)"
         )
-    table = read_table(path)
+    table = read_table(path, store=store)
     if verify:
         _check_index(path, table)
     if dataset is not None:
@@ -191,7 +193,7 @@ def open_dataset(
             raise ValueError(
                 f"filter {expression} does not apply to {path}: {error}; index columns are {table.column_names}"
             ) from error
-    return StereoDataset(root, table, verify=verify, on_error=on_error)
+    return StereoDataset(root, table, verify=verify, on_error=on_error, storage=store)
 
 
 class StereoDataset:
@@ -202,14 +204,23 @@ class StereoDataset:
     ``covered`` (H, W) bool, right-view pixels reached by the warp; ``provenance`` (the sample's
     json: synthesis ``settings``, ``seed``, ``source``, model); ``key`` str; ``index`` int.
     `skipped` counts the samples iteration passed over with ``on_error="skip"`` (in this process).
+    `storage` reads the folder (`mfsgen.common.storage.Storage`: its fsspec options travel with the
+    dataset, to DataLoader workers too).
     """
 
     def __init__(
-        self, root: str | Path, index: pa.Table, *, verify: bool = True, on_error: Literal["raise", "skip"] = "raise"
+        self,
+        root: str | Path,
+        index: pa.Table,
+        *,
+        verify: bool = True,
+        on_error: Literal["raise", "skip"] = "raise",
+        storage: Storage = DEFAULT,
     ) -> None:
         if on_error not in ON_ERROR:
             raise ValueError(f"on_error must be one of {ON_ERROR}, got {on_error!r}")
         self.root = str(root)  # a local path or a URL
+        self.storage = storage
         self.index = index
         self.verify = verify
         self.on_error = on_error
@@ -270,7 +281,7 @@ class StereoDataset:
     def subset(self, positions: Sequence[int] | np.ndarray) -> StereoDataset:
         """A dataset of the given positions of this one, in that order."""
         rows = self.index.take(np.asarray(positions, dtype=np.int64))
-        return StereoDataset(self.root, rows, verify=self.verify, on_error=self.on_error)
+        return StereoDataset(self.root, rows, verify=self.verify, on_error=self.on_error, storage=self.storage)
 
     def iter_shards(self) -> Iterator[StereoDataset]:
         """One sub-dataset per shard, in index order; iterating each reads its tar sequentially."""
@@ -332,9 +343,9 @@ class StereoDataset:
             )
         # an absolute cache path or a URL stays as it is
         path = relative if "://" in relative else storage.join(self.root, *relative.split("/"))
-        if not storage.is_file(path):
+        if not self.storage.is_file(path):
             raise FileNotFoundError(f"depth cache of sample {self._keys[i]} is missing: {path}")
-        depth = decode_exr(storage.read_bytes(path))
+        depth = decode_exr(self.storage.read_bytes(path))
         if depth.shape != tuple(self._shapes[i]):
             raise ValueError(
                 f"depth cache {path} has shape {depth.shape}, but sample {self._keys[i]} is {tuple(self._shapes[i])} (H, W)"
@@ -363,7 +374,7 @@ class StereoDataset:
         # A remote tar: one ranged GET per member read, or read-ahead when iterating a shard.
         remote = {} if sequential else {"cache_type": "none"}
         try:
-            return storage.open_file(path, "rb", **remote)
+            return self.storage.open_file(path, "rb", **remote)
         except OSError as error:
             raise SampleReadError(self._keys[i], None, path, None, f"cannot be opened: {error.strerror or error}") from error
 

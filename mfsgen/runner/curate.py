@@ -32,7 +32,7 @@ import logging
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -134,7 +134,7 @@ class Curation:
     _regenerator: Regenerator | None = None
 
     def shards(self) -> list[int]:
-        table = index_stage.read_parquet(self.layout.index, columns=["shard"])
+        table = index_stage.read_parquet(self.layout.index, columns=["shard"], store=self.layout.storage)
         return sorted(set(table.column("shard").to_pylist()))
 
     def run(self) -> dict[str, Any]:
@@ -151,7 +151,7 @@ class Curation:
         return self.apply(shards)
 
     def ok_indices(self) -> list[int]:
-        table = index_stage.read_parquet(self.layout.index, columns=["index", "status"])
+        table = index_stage.read_parquet(self.layout.index, columns=["index", "status"], store=self.layout.storage)
         return [row["index"] for row in table.to_pylist() if row["status"] == index_stage.STATUS_OK]
 
     def above(self) -> list[int]:
@@ -159,7 +159,7 @@ class Curation:
         return sorted(i for i, (_, scores) in self.latest.items() if scores[metric] > limit)
 
     def by_shard(self, indices: Sequence[int]) -> dict[int, list[int]]:
-        table = index_stage.read_parquet(self.layout.index, columns=["index", "shard"])
+        table = index_stage.read_parquet(self.layout.index, columns=["index", "shard"], store=self.layout.storage)
         shard_of = dict(zip(table.column("index").to_pylist(), table.column("shard").to_pylist(), strict=True))
         grouped: dict[int, list[int]] = {}
         for index in indices:
@@ -169,10 +169,11 @@ class Curation:
     def score_shard(self, round_: int, shard: int, indices: Sequence[int]) -> None:
         """Score ``indices`` of ``shard`` (read from the shard as it is now) once per round."""
         path = self.layout.curate_file(round_, shard, ".scores.parquet")
-        if not storage.is_file(path):
-            table = index_stage.read_table(self.layout.shard_index(shard))
+        store = self.layout.storage
+        if not store.is_file(path):
+            table = index_stage.read_table(self.layout.shard_index(shard), store=store)
             table = table.filter(pc.field("index").isin(list(indices)))
-            dataset = StereoDataset(self.layout.root, table)
+            dataset = StereoDataset(self.layout.root, table, storage=store)
             rows = []
             for i in range(len(dataset)):
                 sample = dataset.read(i, SCORED_FIELDS)
@@ -180,8 +181,8 @@ class Curation:
                 rows.append({"index": dataset.input_index(i), **{f"{CURATE_PREFIX}{m}": v for m, v in scores.items()}})
             columns = ["index", *(f"{CURATE_PREFIX}{m}" for m in CURATE_METRICS)]
             schema = pa.schema([("index", pa.int64()), *[(c, pa.float64()) for c in columns[1:]]])
-            index_stage.write_table(pa.Table.from_pylist(rows, schema=schema), path)
-        for row in index_stage.read_parquet(path).to_pylist():
+            index_stage.write_table(pa.Table.from_pylist(rows, schema=schema), path, store=store)
+        for row in index_stage.read_parquet(path, store=store).to_pylist():
             self.latest[row["index"]] = (round_, {m: row[f"{CURATE_PREFIX}{m}"] for m in CURATE_METRICS})
 
     def regenerate(self, round_: int, by_shard: Mapping[int, Sequence[int]]) -> set[int]:
@@ -195,14 +196,15 @@ class Curation:
 
     def apply(self, shards: Sequence[int]) -> dict[str, Any]:
         """Write the latest scores into the shard indexes and index.parquet, then done.json."""
+        store = self.layout.storage
         for shard in shards:
-            table = index_stage.read_table(self.layout.shard_index(shard))
+            table = index_stage.read_table(self.layout.shard_index(shard), store=store)
             rows = [self._scored(row) for row in table.to_pylist()]
             index_stage.write_table(
-                index_stage.rows_to_table(rows), self.layout.shard_index(shard), index_stage.SHARD_INDEX_COMPRESSION
+                index_stage.rows_to_table(rows), self.layout.shard_index(shard), index_stage.SHARD_INDEX_COMPRESSION, store=store
             )
-        merged = index_stage.merge([self.layout.shard_index(shard) for shard in shards], self.layout.index)
-        write_wids_index(self.layout.root, _run_name(self.layout))
+        merged = index_stage.merge([self.layout.shard_index(shard) for shard in shards], self.layout.index, store=store)
+        write_wids_index(self.layout.root, _run_name(self.layout), store=store)
         metric = merged.column(f"{CURATE_PREFIX}{self.settings.metric}").to_numpy(zero_copy_only=False)
         scored = np.isfinite(metric.astype(np.float64))
         summary = {
@@ -211,7 +213,7 @@ class Curation:
             "scored": int(scored.sum()),
             "kept": int((metric[scored] <= self.settings.max).sum()),
         }
-        storage.put_bytes(storage.join(self.layout.curation, "done.json"), json.dumps(summary, indent=1).encode())
+        store.put_bytes(storage.join(self.layout.curation, "done.json"), json.dumps(summary, indent=1).encode())
         return summary
 
     def _scored(self, row: dict[str, Any]) -> dict[str, Any]:
@@ -236,23 +238,27 @@ class Regenerator:
         manifest = manifest_module.load(storage.local_path(layout.resolved_manifest))
         # one process makes the few samples again: no workers, no cluster (the fingerprint ignores the executor)
         run_plan = plan(manifest.with_executor(backend="sequential", n_jobs=1, threads=threads), layout.root)
-        recorded = json.loads(storage.read_text(layout.run_marker)).get("fingerprint")
+        recorded = json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint")
         if recorded != run_plan.fingerprint:
             raise CurateError(f"{layout.resolved_manifest} is not the manifest of the run in {layout.root}")
-        context = run_plan.context([InputImage(**row) for row in index_stage.read_parquet(layout.inputs).to_pylist()])
+        rows = index_stage.read_parquet(layout.inputs, store=layout.storage).to_pylist()
+        # the resolved manifest records no storage options (redacted): fsspec's own configuration
+        # applies, as in any process given none
+        context = replace(run_plan.context([InputImage(**row) for row in rows]), storage=storage.DEFAULT)
         return cls(context)
 
     def shard(self, round_: int, shard: int, indices: Sequence[int]) -> set[int]:
         """Stage, then commit, ``shard`` with ``indices`` made again; returns those replaced."""
         layout = self.context.layout
+        store = layout.storage
         staged = layout.curate_file(round_, shard, "_staged.json")
-        if not storage.is_file(staged):
+        if not store.is_file(staged):
             replaced = self.stage(round_, shard, indices)
-            storage.put_bytes(staged, json.dumps({"regenerated": sorted(replaced)}).encode())
-        replaced = set(json.loads(storage.read_text(staged))["regenerated"])
+            store.put_bytes(staged, json.dumps({"regenerated": sorted(replaced)}).encode())
+        replaced = set(json.loads(store.read_text(staged))["regenerated"])
         done = layout.curate_file(round_, shard, "_regenerated.json")
         staging = {suffix: layout.curate_file(round_, shard, suffix) for suffix in (".tar", ".parquet", "_stats.json")}
-        if not storage.is_file(done):
+        if not store.is_file(done):
             # copies, not renames: a commit killed half-way is simply done again
             targets = {
                 ".tar": layout.shard_tar(shard),
@@ -260,23 +266,24 @@ class Regenerator:
                 "_stats.json": layout.shard_stats(shard),
             }
             for suffix, target in targets.items():
-                storage.put_bytes(target, storage.read_bytes(staging[suffix]))
-            storage.put_bytes(done, b"{}")
+                store.put_bytes(target, store.read_bytes(staging[suffix]))
+            store.put_bytes(done, b"{}")
         for path in staging.values():  # committed: the staged copies are never read again
-            storage.remove(path)
+            store.remove(path)
         return replaced
 
     def stage(self, round_: int, shard: int, indices: Sequence[int]) -> set[int]:
         """Write the shard with ``indices`` regenerated to ``curate/round<R>/``; the others are
         copied byte for byte. A sample whose regeneration fails keeps its old members."""
         layout = self.context.layout
-        rows = index_stage.read_table(layout.shard_index(shard)).to_pylist()
+        store = layout.storage
+        rows = index_stage.read_table(layout.shard_index(shard), store=store).to_pylist()
         by_index = {row["index"]: row for row in rows}
         fresh = self.make(round_, [by_index[i] for i in indices])
         out_rows = []
         with (
-            storage.open_file(layout.shard_tar(shard), "rb") as source,
-            ShardWriter(layout.curate_file(round_, shard, ".tar")) as writer,
+            store.open_file(layout.shard_tar(shard), "rb") as source,
+            ShardWriter(layout.curate_file(round_, shard, ".tar"), store) as writer,
         ):
             for row in rows:
                 sample = fresh.get(row["index"])
@@ -290,10 +297,11 @@ class Regenerator:
             index_stage.rows_to_table(out_rows),
             layout.curate_file(round_, shard, ".parquet"),
             index_stage.SHARD_INDEX_COMPRESSION,
+            store=store,
         )
-        stats = ShardStats.from_json(storage.read_text(layout.shard_stats(shard)))
-        tar_bytes = storage.size(layout.curate_file(round_, shard, ".tar"))
-        storage.put_bytes(
+        stats = ShardStats.from_json(store.read_text(layout.shard_stats(shard)))
+        tar_bytes = store.size(layout.curate_file(round_, shard, ".tar"))
+        store.put_bytes(
             layout.curate_file(round_, shard, "_stats.json"), ShardStats(**{**asdict(stats), "tar_bytes": tar_bytes}).to_json()
         )
         return set(fresh)
@@ -338,7 +346,7 @@ def _members(handle: Any, row: Mapping[str, Any]) -> dict[str, bytes]:
 
 
 def _run_name(layout: OutputLayout) -> str:
-    table = index_stage.read_parquet(layout.index, columns=["name"])
+    table = index_stage.read_parquet(layout.index, columns=["name"], store=layout.storage)
     names = [name for name in table.column("name").to_pylist() if name]
     return names[0] if names else ""
 
@@ -355,20 +363,20 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None
     ModelSpecError for a model that is not a stereo graph.
     """
     layout = OutputLayout(str(Path(out_dir).resolve()))
-    if not storage.is_file(layout.index):
+    if not layout.storage.is_file(layout.index):
         raise CurateError(f"{layout.index} does not exist: curate a finished run's output folder")
     model = StereoModel(settings.model, StereoSpec.from_dict(dict(settings.spec)), threads=threads)
     record = _settings_record(settings, sha256_file(Path(settings.model)))
     path = storage.join(layout.curation, "settings.json")
     with locked_output(layout):
         safety.remove_temporaries(layout)  # those of a killed curation (or run)
-        if storage.is_file(path):
-            earlier = json.loads(storage.read_text(path))
+        if layout.storage.is_file(path):
+            earlier = json.loads(layout.storage.read_text(path))
             if earlier != record:
                 raise CurateError(
                     f"{layout.curation} holds a curation with other settings ({earlier}); remove that folder to start another"
                 )
         else:
-            storage.put_bytes(path, json.dumps(record, indent=1, sort_keys=True).encode())
+            layout.storage.put_bytes(path, json.dumps(record, indent=1, sort_keys=True).encode())
         curation = Curation(layout, settings, Scorer(model), threads or (os.cpu_count() or 1))
         return curation.run()

@@ -29,7 +29,6 @@ from typing import Any
 
 import cv2
 
-from mfsgen.common import storage
 from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import Sample, Step, StepResources, Timers, guarded, prepared_images, run_step
 from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS, DepthModel
@@ -82,7 +81,7 @@ class DepthPassInfo:
         """The depth source of a shard whose depth marker the pass has written."""
         path = layout.shard_depth(shard)
         try:
-            marker = DepthMarker.from_json(storage.read_text(path))
+            marker = DepthMarker.from_json(layout.storage.read_text(path))
         except (OSError, ValueError) as error:
             raise DepthPassError(f"shard {shard} was started before its depth marker {path} was readable: {error}") from error
         return CacheSource(self.model, self.cache_dir(layout, shard), marker.failures, record_path=self.kept_cache is not None)
@@ -91,7 +90,7 @@ class DepthPassInfo:
 def marker_is_complete(context: RunContext, info: DepthPassInfo, shard: int) -> bool:
     """Whether the shard's depth marker is this run's: its identity, model and cache."""
     try:
-        marker = DepthMarker.from_json(storage.read_text(context.layout.shard_depth(shard)))
+        marker = DepthMarker.from_json(context.storage.read_text(context.layout.shard_depth(shard)))
     except (OSError, ValueError):
         return False
     cache_dir = context.layout.relative(info.cache_dir(context.layout, shard))
@@ -273,7 +272,7 @@ class DepthPass:
             failures=failures,
             seconds=round(seconds, 6),
         )
-        storage.put_bytes(self.context.layout.shard_depth(shard), marker.to_json())
+        self.context.storage.put_bytes(self.context.layout.shard_depth(shard), marker.to_json())
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -317,14 +316,14 @@ def execute(
         for stats in executor.run(call, ready(), on_progress):
             depth_pass.shard_done()
             if info.kept_cache is None:  # the maps were only in transit
-                storage.remove(layout.shard_depth(stats.shard))
-                storage.remove(layout.shard_depth_maps(stats.shard))
+                layout.storage.remove(layout.shard_depth(stats.shard))
+                layout.storage.remove(layout.shard_depth_maps(stats.shard))
             yield stats
     finally:
         depth_pass.stop()
         thread.join()
     if info.kept_cache is None:  # every shard is complete: nothing is in transit (a kill may have left some)
-        storage.remove(layout.depth_pass)
-        for marker in storage.glob(layout.shards, "*_depth.json"):
-            storage.remove(marker)
+        layout.storage.remove(layout.depth_pass)
+        for marker in layout.storage.glob(layout.shards, "*_depth.json"):
+            layout.storage.remove(marker)
     report.update(depth_pass.summary())

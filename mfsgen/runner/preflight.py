@@ -23,9 +23,9 @@ def problems(manifest: ResolvedManifest) -> list[str]:
     machine, one message per problem naming its key; empty when nothing does.
 
     Checks that every ``inputs[i].path`` exists (a local one relative to the current folder, as
-    a run takes it; a URL through its fsspec backend, with the environment's credentials), that
-    ``depth.model`` is the built-in model, precomputed maps, a pulled zoo model (in
-    ``$MFSGEN_CACHE``) or an existing file, and that a model fill's ``synthesis.inpaint_model`` is
+    a run takes it; a URL through its fsspec backend, with the input's ``storage_options`` and
+    the environment's credentials), that ``depth.model`` is the built-in model, precomputed
+    maps, a pulled zoo model (in ``$MFSGEN_CACHE``) or an existing file, and that a model fill's ``synthesis.inpaint_model`` is
     a pulled zoo inpainting model or an existing file. An ``output.dir`` that a run would refuse
     (`mfsgen.runner.safety.output_problems`: it overlaps an input, or is ``/``, home or the
     current folder) is reported too.
@@ -41,7 +41,7 @@ def problems(manifest: ResolvedManifest) -> list[str]:
                 found.append(f"inputs[{i}].path: {path} does not exist (relative paths start at {Path.cwd()})")
             continue
         try:
-            reachable = storage.exists(location)
+            reachable = storage.Storage.of([(location, source.get("storage_options"))]).exists(location)
         except Exception as error:  # fsspec backends raise their own types (credentials, network)
             found.append(f"inputs[{i}].path: cannot check {location}: {error}")
             continue

@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from mfsgen.common import storage
 from mfsgen.common.steps import StepResources
+from mfsgen.common.storage import Storage
 from mfsgen.depth import builtin
 from mfsgen.depth.onnx_model import DepthModel
 from mfsgen.depth.spec import ModelSpecError
@@ -70,6 +71,11 @@ class RunPlan:
         return self.layout.root
 
     @property
+    def storage(self) -> Storage:
+        """The run's storage options (`run_storage`), carried by its layout."""
+        return self.layout.storage
+
+    @property
     def depth(self) -> DepthSettings | None:
         """The depth step's settings; None: the pipeline makes geometry without depth."""
         return self.manifest.settings("depth") if self.manifest.has_step("depth") else None
@@ -98,21 +104,24 @@ class RunPlan:
             threads=self.threads,
             steps=manifest.steps,
             cache_dirs=self.cache_dirs,
-            storage=self.storage_prefixes(),
+            storage=self.storage,
             depth_pass=depth_pass_info,
         )
 
-    def storage_prefixes(self) -> tuple[tuple[str, dict[str, Any] | None], ...]:
-        """The fsspec options of the output (and the depth cache) and of each input, by prefix."""
-        options = self.manifest.output.storage_options
-        prefixes: list[tuple[str, dict[str, Any] | None]] = [(self.out, options)]
-        if self.depth is not None and self.depth.cache_dir:
-            prefixes.append((self.depth.cache_dir, options))
-        for source in self.manifest.inputs:
-            for key in ("path", "root"):
-                if key in source:
-                    prefixes.append((source[key], source.get("storage_options")))
-        return tuple(prefixes)
+
+def run_storage(manifest: ResolvedManifest, out: str) -> Storage:
+    """The run's storage: the fsspec options of the output ``out`` (and the depth cache) and of
+    each input, by prefix (docs/ARCHITECTURE.md, "Object storage and clusters")."""
+    options = manifest.output.storage_options
+    prefixes: list[tuple[str, dict[str, Any] | None]] = [(out, options)]
+    depth = manifest.settings("depth") if manifest.has_step("depth") else None
+    if depth is not None and depth.cache_dir:
+        prefixes.append((depth.cache_dir, options))
+    for source in manifest.inputs:
+        for key in ("path", "root"):
+            if key in source:
+                prefixes.append((source[key], source.get("storage_options")))
+    return Storage.of(prefixes)
 
 
 @dataclass
@@ -139,7 +148,9 @@ def plan(manifest: ResolvedManifest, out_dir: str | Path | None = None, n_jobs: 
         manifest = manifest.with_executor(n_jobs=n_jobs)
     jobs = effective_jobs(manifest.executor)
     threads = manifest.executor.threads or max(1, (os.cpu_count() or 1) // jobs)
-    layout = OutputLayout(storage.absolute(out))
+    root = storage.absolute(out)
+    # one Storage per run: the context hands it to every worker, the layout to every output file
+    layout = OutputLayout(root, run_storage(manifest, root))
     executor = make_executor(manifest.executor, threads, WorkerSetup(os.getpid()))
     return RunPlan(manifest, layout, threads, manifest_module.fingerprint(manifest), executor)
 
@@ -160,8 +171,6 @@ def run(
     """
     started = time.perf_counter()
     run_plan = plan(manifest, out_dir, n_jobs)
-    for prefix, options in run_plan.storage_prefixes():
-        storage.configure(prefix, options)
     safety.check_output(run_plan.manifest.inputs, run_plan.layout)
     with locked_output(run_plan.layout):
         if overwrite:
@@ -192,7 +201,7 @@ def locked_output(layout: OutputLayout) -> Iterator[None]:
     if not layout.is_local:
         yield
         return
-    storage.makedirs(layout.root)
+    layout.storage.makedirs(layout.root)
     with open(layout.lock, "w") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -222,13 +231,13 @@ def _load_models(run_plan: RunPlan, resources: StepResources) -> DepthModel | No
 
 
 def _list_inputs(run_plan: RunPlan, limit: int | None) -> list[InputImage]:
-    inputs = list_inputs(list(run_plan.manifest.inputs))
+    inputs = list_inputs(list(run_plan.manifest.inputs), store=run_plan.storage)
     if limit is not None:
         inputs = inputs[:limit]
     if not inputs:
         raise RunError("the manifest's inputs list no images")
-    if limit is not None and storage.exists(run_plan.layout.index):
-        finished = index_stage.read_table(run_plan.layout.index).num_rows
+    if limit is not None and run_plan.storage.exists(run_plan.layout.index):
+        finished = index_stage.read_table(run_plan.layout.index, store=run_plan.storage).num_rows
         if finished != len(inputs):
             # its shards would be remade for the shorter input list, then its index replaced
             raise RunError(
@@ -242,12 +251,12 @@ def _list_inputs(run_plan: RunPlan, limit: int | None) -> list[InputImage]:
 def _write_run_files(run_plan: RunPlan, inputs: list[InputImage]) -> None:
     """run.json (the fingerprint), the resolved manifest and the input list; stale temporaries go."""
     layout = run_plan.layout
-    storage.put_bytes(layout.run_marker, json.dumps({"fingerprint": run_plan.fingerprint}).encode())
-    storage.put_bytes(layout.resolved_manifest, manifest_module.dump(run_plan.manifest).encode())
+    layout.storage.put_bytes(layout.run_marker, json.dumps({"fingerprint": run_plan.fingerprint}).encode())
+    layout.storage.put_bytes(layout.resolved_manifest, manifest_module.dump(run_plan.manifest).encode())
     columns = ("index", "root", "source", "dataset", "error", "error_code")
     rows = [{column: getattr(item, column) for column in columns} for item in inputs]
-    index_stage.write_table(pa.Table.from_pylist(rows), layout.inputs)
-    storage.makedirs(layout.shards)
+    index_stage.write_table(pa.Table.from_pylist(rows), layout.inputs, store=layout.storage)
+    layout.storage.makedirs(layout.shards)
     safety.remove_temporaries(layout)  # left by a killed run or a full disk; never visible to readers
 
 
@@ -256,8 +265,8 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     shards into those to do and those complete."""
     layout, manifest = run_plan.layout, run_plan.manifest
     if (
-        storage.exists(layout.run_marker)
-        and json.loads(storage.read_text(layout.run_marker)).get("fingerprint") != run_plan.fingerprint
+        layout.storage.exists(layout.run_marker)
+        and json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint") != run_plan.fingerprint
     ):
         raise RunError(
             f"{run_plan.out} holds a run of a different manifest; rerun with --overwrite to replace it, or choose another --out"
@@ -270,6 +279,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         inputs=(),
         settings=settings,
         cache_dirs=run_plan.cache_dirs,
+        storage=run_plan.storage,
     )
     model = _load_models(run_plan, resources)
     try:
@@ -342,14 +352,15 @@ def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], s
     layout, manifest = run_plan.layout, run_plan.manifest
     shards = len(prepared.tasks) + len(prepared.done)
     safety.remove_temporaries(layout)  # those of workers killed mid-shard (their retries finished)
-    table = index_stage.merge([layout.shard_index(shard) for shard in range(shards)], layout.index)
+    table = index_stage.merge([layout.shard_index(shard) for shard in range(shards)], layout.index, store=layout.storage)
     summary = _summary(results, table, prepared.tasks, seconds, run_plan.out)
     summary["datasets"] = prepared.datasets
     summary["depth"] = {"mode": prepared.depth_mode, **prepared.pass_report}
     kept = _kept_summary(layout, summary, prepared.tasks)
-    storage.put_bytes(layout.summary, json.dumps(kept, indent=1).encode())
+    layout.storage.put_bytes(layout.summary, json.dumps(kept, indent=1).encode())
     model = run_plan.depth.model if run_plan.depth is not None else None
-    write_dataset_card(run_plan.out, kept, manifest_module.redacted(manifest), ZOO.get(model) if model else None)
+    entry = ZOO.get(model) if model else None
+    write_dataset_card(run_plan.out, kept, manifest_module.redacted(manifest), entry, store=layout.storage)
     return summary
 
 
@@ -359,7 +370,7 @@ def _kept_summary(layout: OutputLayout, summary: dict[str, Any], tasks: list[Sha
     if tasks:
         return summary
     try:
-        earlier = json.loads(storage.read_text(layout.summary))
+        earlier = json.loads(layout.storage.read_text(layout.summary))
     except (OSError, ValueError):
         return summary
     rerun = {"seconds": summary["seconds"], "shards": summary["shards"], "shards_processed": 0}

@@ -101,10 +101,11 @@ def check_output(inputs: Sequence[Mapping[str, Any]], layout: OutputLayout) -> N
         raise UnsafeOutputError("; ".join(found))
 
 
-def _files(root: str) -> list[str]:
-    """Every file under ``root`` ('/'-separated, relative); symbolic links are not followed."""
+def _files(layout: OutputLayout) -> list[str]:
+    """Every file under the layout's root ('/'-separated, relative); symbolic links are not followed."""
+    root = layout.root
     if not storage.is_local(root):
-        return [name for url in storage.list_files(root) if (name := storage.relative_to(url, root)) is not None]
+        return [name for url in layout.storage.list_files(root) if (name := storage.relative_to(url, root)) is not None]
     base = storage.local_path(root)
     found = []
     for folder, folders, files in os.walk(base, followlinks=False):
@@ -121,17 +122,17 @@ def clear_output(layout: OutputLayout) -> list[str]:
 
     Raises UnsafeOutputError for a non-empty folder that holds no run (no ``run.json``).
     """
-    entries = [entry for entry in storage.list_dir(layout.root) if entry != layout.lock]
+    entries = [entry for entry in layout.storage.list_dir(layout.root) if entry != layout.lock]
     if not entries:
         return []
-    if not storage.exists(layout.run_marker):
+    if not layout.storage.exists(layout.run_marker):
         raise UnsafeOutputError(f"--overwrite refuses to empty {layout.root}: it does not hold an mfsgen run")
     kept = []
-    for name in _files(layout.root):
+    for name in _files(layout):
         if name == LOCK:
             continue
         if is_written(name):
-            storage.remove(storage.join(layout.root, *name.split("/")))
+            layout.storage.remove(storage.join(layout.root, *name.split("/")))
         else:
             kept.append(name)
     if layout.is_local:
@@ -161,9 +162,9 @@ def remove_temporaries(layout: OutputLayout) -> list[str]:
     stale = [
         path
         for folder in (layout.root, layout.shards)
-        for path in storage.glob(folder, ".*.tmp-*")
+        for path in layout.storage.glob(folder, ".*.tmp-*")
         if is_written(storage.relative_to(path, layout.root) or "")
     ]
     for path in stale:
-        storage.remove(path)
+        layout.storage.remove(path)
     return stale

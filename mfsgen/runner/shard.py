@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from mfsgen.common import storage
 from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import InputRecord, Sample, Step, StepResources, Timers, run_step
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth.onnx_model import DEFAULT_BATCH_SIZE
 from mfsgen.runner.executors import ShardTask
 from mfsgen.runner.pipeline import ResolvedStep
@@ -45,8 +45,8 @@ if TYPE_CHECKING:
 class RunContext:
     """What every shard task needs, typed; small and picklable (the input list is read from disk).
 
-    cache_dirs: the run's caches by purpose (``depth``, ``inpaint``). storage: (path prefix, fsspec
-    options) for the output, the depth cache and every input.
+    cache_dirs: the run's caches by purpose (``depth``, ``inpaint``). storage: the storage options
+    of the output, the depth cache and every input (`RunPlan.storage`).
     depth_pass: set when a depth pass fills the cache ahead of the workers.
     """
 
@@ -60,12 +60,12 @@ class RunContext:
     threads: int
     steps: tuple[ResolvedStep, ...]
     cache_dirs: Mapping[str, str]
-    storage: tuple[tuple[str, dict[str, Any] | None], ...] = ()
+    storage: Storage = DEFAULT
     depth_pass: DepthPassInfo | None = None
 
     @property
     def layout(self) -> OutputLayout:
-        return OutputLayout(self.out_dir)
+        return OutputLayout(self.out_dir, self.storage)
 
     @property
     def batch_size(self) -> int:
@@ -99,12 +99,10 @@ def sample_seed(seed: int, index: int) -> int:
 
 
 def prepare_process(context: RunContext) -> None:
-    """Set up a process for the run's shards (idempotent): threads, storage, kept memory."""
+    """Set up a process for the run's shards (idempotent): threads, kept memory."""
     # n_jobs workers × `threads` threads each = the machine's cores (ONNX Runtime gets the same)
     cv2.setNumThreads(context.threads)
     keep_freed_memory()  # every sample allocates the same large arrays again
-    for prefix, options in context.storage:
-        storage.configure(prefix, options)
 
 
 # This process's resources for the run it works for (a worker serves one run; the run's own
@@ -127,7 +125,7 @@ def process_resources(context: RunContext) -> StepResources:
     key = _run_key(context)
     if key not in _process_resources:
         _process_resources.clear()  # another run's sessions and input list
-        rows = index_stage.read_parquet(context.layout.inputs).to_pylist()
+        rows = index_stage.read_parquet(context.layout.inputs, store=context.storage).to_pylist()
         _process_resources[key] = StepResources(
             run_name=context.run_name,
             seed=context.seed,
@@ -135,6 +133,7 @@ def process_resources(context: RunContext) -> StepResources:
             inputs=tuple(InputImage(**row) for row in rows),
             settings=context.settings(),
             cache_dirs=context.cache_dirs,
+            storage=context.storage,
         )
     return _process_resources[key]
 
@@ -153,11 +152,12 @@ class EarlierShard:
     """
 
     def __init__(self, layout: OutputLayout, shard: int) -> None:
-        table = index_stage.read_table(layout.shard_index(shard)).to_pylist()
+        table = index_stage.read_table(layout.shard_index(shard), store=layout.storage).to_pylist()
         good = [r for r in table if r["status"] == index_stage.STATUS_OK]
         self.rows: dict[int, dict[str, Any]] = {}
         self._tar = layout.shard_tar(shard)
-        self._handle = storage.open_file(self._tar, "rb") if good and storage.is_file(self._tar) else None
+        store = layout.storage
+        self._handle = store.open_file(self._tar, "rb") if good and store.is_file(self._tar) else None
         for row in good:
             if self._handle is not None and self._read(row) is not None:
                 self.rows[row["index"]] = row
@@ -244,7 +244,7 @@ def _write_batches(
     layout, inputs = context.layout, process_resources(context).inputs
     start, stop = context.identity(shard).range
     rows: list[dict[str, Any]] = []
-    with ShardWriter(layout.shard_tar(shard)) as writer:
+    with ShardWriter(layout.shard_tar(shard), layout.storage) as writer:
         for batch_start in range(start, stop, context.batch_size):
             items = inputs[batch_start : min(batch_start + context.batch_size, stop)]
             copied = {} if earlier is None else {i.index: earlier.rows[i.index] for i in items if i.index in earlier.rows}
@@ -274,7 +274,7 @@ def _shard_stats(context: RunContext, shard: int, rows: list[dict[str, Any]], ti
         **row_counts(rows),  # ok, failed, failures, failure_codes: what resume and verify check against the parquet
         seconds={name: round(timers.seconds[name], 6) for name in (*(s.name for s in context.steps), "write")},
         wall_seconds=round(wall, 6),
-        tar_bytes=storage.size(context.layout.shard_tar(shard)),
+        tar_bytes=context.storage.size(context.layout.shard_tar(shard)),
     )
 
 
@@ -295,7 +295,7 @@ def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[i
     earlier = EarlierShard(layout, shard) if task.retry_failed else None
     # An earlier marker goes first, so that a marker only ever describes the tar and the parquet
     # written before it (object stores cannot replace the three together).
-    storage.remove(layout.shard_stats(shard))
+    layout.storage.remove(layout.shard_stats(shard))
     timers = Timers()
     try:
         rows = _write_batches(context, shard, steps, earlier, timers, on_progress)
@@ -303,8 +303,10 @@ def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[i
         if earlier is not None:
             earlier.close()
     rows.sort(key=lambda r: r["index"])
-    index_stage.write_table(index_stage.rows_to_table(rows), layout.shard_index(shard), index_stage.SHARD_INDEX_COMPRESSION)
+    index_stage.write_table(
+        index_stage.rows_to_table(rows), layout.shard_index(shard), index_stage.SHARD_INDEX_COMPRESSION, store=layout.storage
+    )
     stats = _shard_stats(context, shard, rows, timers, time.perf_counter() - started)
     # Written last (one atomic put): its presence says the tar and the parquet are complete.
-    storage.put_bytes(layout.shard_stats(shard), stats.to_json())
+    layout.storage.put_bytes(layout.shard_stats(shard), stats.to_json())
     return stats

@@ -21,6 +21,7 @@ import yaml
 
 from mfsgen import __version__
 from mfsgen.common import storage
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth.builtin import BUILTIN
 from mfsgen.shards.index import STATUS_OK, read_table
 from mfsgen.shards.layout import OutputLayout
@@ -42,16 +43,16 @@ def _size_category(n: int) -> str:
     return "1M<n<10M"
 
 
-def shard_counts(out_dir: str | Path) -> dict[str, int]:
+def shard_counts(out_dir: str | Path, *, store: Storage = DEFAULT) -> dict[str, int]:
     """Successful samples per tar (paths relative to `out_dir`), for every tar of the folder."""
-    layout = OutputLayout(str(out_dir))
-    table = read_table(layout.index)
+    layout = OutputLayout(str(out_dir), store)
+    table = read_table(layout.index, store=store)
     ok = Counter(row["tar"] for row in table.select(["status", "tar"]).to_pylist() if row["status"] == STATUS_OK)
-    tars = [layout.relative(path) for path in storage.glob(layout.shards, "*.tar")]
+    tars = [layout.relative(path) for path in store.glob(layout.shards, "*.tar")]
     return {tar: ok.get(tar, 0) for tar in tars}
 
 
-def write_wids_index(out_dir: str | Path, name: str) -> str:
+def write_wids_index(out_dir: str | Path, name: str, *, store: Storage = DEFAULT) -> str:
     """Write ``OUT/shards/wids.json``: the non-empty tars, their sample counts and sizes.
 
     ``wids.ShardListDataset(str(OUT / "shards/wids.json"))`` resolves the tar names relative to
@@ -59,13 +60,13 @@ def write_wids_index(out_dir: str | Path, name: str) -> str:
     """
     out = str(out_dir)
     shardlist = [
-        {"url": PurePosixPath(tar).name, "nsamples": count, "filesize": storage.size(storage.join(out, *tar.split("/")))}
-        for tar, count in shard_counts(out).items()
+        {"url": PurePosixPath(tar).name, "nsamples": count, "filesize": store.size(storage.join(out, *tar.split("/")))}
+        for tar, count in shard_counts(out, store=store).items()
         if count
     ]
     index = {"__kind__": "wids-shard-index-v1", "wids_version": 1, "name": name, "shardlist": shardlist}
     path = OutputLayout(out).shard_list
-    storage.put_bytes(path, json.dumps(index, indent=1).encode())
+    store.put_bytes(path, json.dumps(index, indent=1).encode())
     return path
 
 
@@ -169,8 +170,8 @@ class _Folder:
     models: list[tuple[str, str]]
 
 
-def _read_folder(out: str, manifest: Mapping[str, Any]) -> _Folder:
-    rows = read_table(OutputLayout(out).index).select(["status", "dataset", "model", "model_sha256"]).to_pylist()
+def _read_folder(out: str, manifest: Mapping[str, Any], store: Storage) -> _Folder:
+    rows = read_table(OutputLayout(out).index, store=store).select(["status", "dataset", "model", "model_sha256"]).to_pylist()
     ok_rows = [r for r in rows if r["status"] == STATUS_OK]
     per_dataset = Counter(r["dataset"] for r in ok_rows)
     # A recipe input's dataset is named after the recipe unless the manifest renames it.
@@ -232,6 +233,8 @@ def write_dataset_card(
     summary: Mapping[str, Any],
     manifest: Mapping[str, Any],
     zoo_entry: Any = None,
+    *,
+    store: Storage = DEFAULT,
 ) -> str:
     """Write ``OUT/README.md`` (and ``OUT/shards/wids.json``) for a finished run; returns the card.
 
@@ -240,9 +243,10 @@ def write_dataset_card(
     zoo_entry: the depth model's `mfsgen.depth.zoo.ZooEntry` (or its fields as a dict) when the
     model is a zoo model, else None; its licence is stated, prominently when non-commercial.
     Counts, models and datasets are read from ``index.parquet``, so they are those of the folder.
+    store: the folder's storage options (`mfsgen.common.storage.Storage`).
     """
     out = str(out_dir)
-    folder = _read_folder(out, manifest)
+    folder = _read_folder(out, manifest, store)
     # HF infers the schema from the first tar's samples: an empty first tar would break it, so the
     # glob is used only when every tar has samples.
     data_files: str | list[str] = "shards/*.tar" if all(folder.counts.values()) else [t for t, n in folder.counts.items() if n]
@@ -274,7 +278,7 @@ def write_dataset_card(
         + ". mfsgen itself is MIT.",
         "",
     ]
-    write_wids_index(out, folder.name)
+    write_wids_index(out, folder.name, store=store)
     path = OutputLayout(out).card
-    storage.put_bytes(path, (_front_matter(folder.name, folder.ok, data_files, bool(reasons)) + "\n".join(lines)).encode())
+    store.put_bytes(path, (_front_matter(folder.name, folder.ok, data_files, bool(reasons)) + "\n".join(lines)).encode())
     return path

@@ -22,6 +22,7 @@ import pyarrow.dataset
 import pyarrow.parquet as pq
 
 from mfsgen.common import storage
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.members import ALL_FIELDS, field_column
 from mfsgen.shards.writer import MemberLocation
 from mfsgen.synthesis.result import FILL_TEXT_KEYS, METRIC_STAT_KEYS, METRIC_TEXT_KEYS, STATS_COLUMNS
@@ -190,24 +191,27 @@ def digest_problem(table: pa.Table) -> str | None:
     return None
 
 
-def write_table(table: pa.Table, path: str, compression: str = INDEX_COMPRESSION) -> None:
-    """Write a parquet file atomically (`mfsgen.common.storage.put_bytes`: local path or URL),
-    with the digest of its rows (`rows_digest`) in its metadata."""
+def write_table(table: pa.Table, path: str, compression: str = INDEX_COMPRESSION, *, store: Storage = DEFAULT) -> None:
+    """Write a parquet file atomically (`mfsgen.common.storage.Storage.put_bytes`: local path or
+    URL, with ``store``'s options), with the digest of its rows (`rows_digest`) in its metadata."""
     buffer = io.BytesIO()
     stamped = table.replace_schema_metadata({**(table.schema.metadata or {}), ROWS_DIGEST_KEY: rows_digest(table).encode()})
     pq.write_table(stamped, buffer, compression=compression)
-    storage.put_bytes(path, buffer.getvalue())
+    store.put_bytes(path, buffer.getvalue())
 
 
-def read_table(path: str | os.PathLike[str]) -> pa.Table:
+def read_table(path: str | os.PathLike[str], *, store: Storage = DEFAULT) -> pa.Table:
     """A parquet file in `SCHEMA` (local path or URL), with its recorded digest (`digest_problem`)."""
-    return read_parquet(path, schema=SCHEMA)
+    return read_parquet(path, schema=SCHEMA, store=store)
 
 
-def read_parquet(path: str | os.PathLike[str], schema: pa.Schema | None = None, columns: list[str] | None = None) -> pa.Table:
-    """Any parquet file by local path or URL (a remote one is fetched whole: indexes are small).
-    The whole table (no `columns`) keeps the file's recorded rows digest, for `digest_problem`."""
-    source = storage.local_path(path) if storage.is_local(path) else pa.BufferReader(storage.read_bytes(path))
+def read_parquet(
+    path: str | os.PathLike[str], schema: pa.Schema | None = None, columns: list[str] | None = None, *, store: Storage = DEFAULT
+) -> pa.Table:
+    """Any parquet file by local path or URL (a remote one is fetched whole, with ``store``'s
+    options: indexes are small). The whole table (no `columns`) keeps the file's recorded rows
+    digest, for `digest_problem`."""
+    source = storage.local_path(path) if storage.is_local(path) else pa.BufferReader(store.read_bytes(path))
     table = pq.read_table(source, schema=schema, columns=columns)
     if columns is None:
         recorded = (pq.read_metadata(source).metadata or {}).get(ROWS_DIGEST_KEY)
@@ -215,7 +219,7 @@ def read_parquet(path: str | os.PathLike[str], schema: pa.Schema | None = None, 
     return table
 
 
-def merge(shard_tables: Iterable[str], path: str) -> pa.Table:
+def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -> pa.Table:
     """Concatenate shard indexes into `path`, sorted by input position (each one checked by
     `mfsgen.shards.records.complete_shard` first, or written by this run)."""
     paths = list(shard_tables)
@@ -224,10 +228,10 @@ def merge(shard_tables: Iterable[str], path: str) -> pa.Table:
         files = [str(storage.local_path(p)) for p in paths]
         table = pyarrow.dataset.dataset(files, schema=SCHEMA, format="parquet").to_table()
     else:
-        tables = [read_table(p) for p in paths]
+        tables = [read_table(p, store=store) for p in paths]
         table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
     table = table.sort_by("index").replace_schema_metadata(None)
-    write_table(table, path)
+    write_table(table, path, store=store)
     return table
 
 

@@ -6,6 +6,7 @@ import re
 from dataclasses import dataclass
 
 from mfsgen.common import storage
+from mfsgen.common.storage import DEFAULT, Storage
 
 KEY_DIGITS = 9
 SHARD_DIGITS = 6
@@ -96,10 +97,12 @@ class OutputLayout:
     last by the pass) and, without depth.cache, depth_pass/NNNNNN/ (the shard's maps in transit,
     removed once it is complete). README.md (the dataset card) and shards/wids.json (the shard
     list) come last. ``mfsgen curate`` adds curate/ (its scores and staged shards, docs/curation.md).
-    `is_written` tells these files (and their temporaries) from anything else.
+    `is_written` tells these files (and their temporaries) from anything else. storage: the
+    storage options every read and write of the folder uses (`mfsgen.common.storage.Storage`).
     """
 
     root: str
+    storage: Storage = DEFAULT
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", str(self.root))

@@ -16,7 +16,6 @@ from typing import Any
 
 import pyarrow as pa
 
-from mfsgen.common import storage
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, sample_key
 
@@ -90,7 +89,7 @@ def shard_problems(
 def read_stats(layout: OutputLayout, shard: int) -> dict[str, Any] | None:
     """The shard's stats JSON, or None when it is missing or not a JSON object."""
     try:
-        stats = json.loads(storage.read_text(layout.shard_stats(shard)))
+        stats = json.loads(layout.storage.read_text(layout.shard_stats(shard)))
     except (OSError, ValueError):
         return None
     return stats if isinstance(stats, dict) else None
@@ -109,11 +108,11 @@ def complete_shard(layout: OutputLayout, shard: int, identity: Mapping[str, Any]
     if stats is None or any(stats.get(key) != value for key, value in identity.items()):
         return None
     try:
-        tar_bytes = storage.size(layout.shard_tar(shard))
+        tar_bytes = layout.storage.size(layout.shard_tar(shard))
     except OSError:
         tar_bytes = None
     try:
-        table = index_stage.read_table(layout.shard_index(shard))
+        table = index_stage.read_table(layout.shard_index(shard), store=layout.storage)
     except (OSError, pa.ArrowException) as error:
         log.warning("shard %d is made again: its parquet does not read (%s)", shard, error)
         return None

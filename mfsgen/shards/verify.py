@@ -31,7 +31,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from mfsgen.common import storage
 from mfsgen.shards.index import (
     SCHEMA,
     STATUS_OK,
@@ -285,7 +284,7 @@ def _check_inputs(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> li
     keys = {row["index"]: row["key"] for row in rows}
     problems = [Problem("duplicate_sample", f"input {p} has {n} index rows", keys[p]) for p, n in sorted(counts.items()) if n > 1]
     try:
-        inputs = read_parquet(layout.inputs)
+        inputs = read_parquet(layout.inputs, store=layout.storage)
     except FileNotFoundError:
         return [*problems, Problem("missing_file", "inputs.parquet is missing: whether every input has an index row is unknown")]
     except (OSError, pa.ArrowException) as error:
@@ -318,7 +317,7 @@ def _check_shards(layout: OutputLayout, table: pa.Table, shards: Sequence[int]) 
     exactly the index's rows of the shard."""
     problems: list[Problem] = []
     try:
-        fingerprint = json.loads(storage.read_text(layout.run_marker)).get("fingerprint")
+        fingerprint = json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint")
     except (OSError, ValueError, AttributeError) as error:
         fingerprint = None
         problems.append(Problem("missing_file", f"run.json is missing or unreadable ({error})"))
@@ -330,7 +329,7 @@ def _check_shards(layout: OutputLayout, table: pa.Table, shards: Sequence[int]) 
         if stats is None:
             problems.append(Problem("bad_shard_record", f"{layout.relative(layout.shard_stats(shard))} is missing or unreadable"))
         try:
-            records = read_table(layout.shard_index(shard))
+            records = read_table(layout.shard_index(shard), store=layout.storage)
         except (OSError, pa.ArrowException) as error:
             problems.append(Problem("bad_shard_record", f"{name} is missing or unreadable ({error})"))
             continue
@@ -343,7 +342,7 @@ def _check_shards(layout: OutputLayout, table: pa.Table, shards: Sequence[int]) 
             continue
         runs.add((stats.get("fingerprint"), stats.get("inputs_sha256")))
         try:
-            tar_bytes = storage.size(layout.shard_tar(shard))
+            tar_bytes = layout.storage.size(layout.shard_tar(shard))
         except OSError:
             tar_bytes = None
         tar = layout.shard_name(shard)
@@ -368,7 +367,7 @@ def _check_summary(layout: OutputLayout, rows: Sequence[Mapping[str, Any]], shar
     """summary.json records the index's counts (`mfsgen.shards.records.summary_counts`), its
     number of shards and each dataset's images."""
     try:
-        summary = json.loads(storage.read_text(layout.summary))
+        summary = json.loads(layout.storage.read_text(layout.summary))
     except FileNotFoundError:
         return [Problem("missing_file", "summary.json is missing")]
     except (OSError, ValueError) as error:

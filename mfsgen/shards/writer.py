@@ -26,6 +26,7 @@ from typing import cast
 
 from mfsgen.common import storage
 from mfsgen.common.atomic import temporary_path
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import check_key
 
 # tarfile copies a member in chunks of 16 KiB by default: one write per member instead saves a
@@ -88,11 +89,13 @@ class ShardWriter:
 
     Use as a context manager: members go to a temporary file that is renamed to `path` (a local
     path or a URL) when the block ends without an exception, and deleted otherwise. For a remote
-    `path` the temporary file is local (the system's temporary folder) and is uploaded on close.
+    `path` the temporary file is local (the system's temporary folder) and is uploaded on close,
+    with ``store``'s options (the run's `mfsgen.common.storage.Storage`).
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], store: Storage = DEFAULT) -> None:
         self.path = str(path)
+        self.store = store
         if storage.is_local(self.path):
             local = storage.local_path(self.path)
             local.parent.mkdir(parents=True, exist_ok=True)
@@ -147,7 +150,7 @@ class ShardWriter:
             self._tar.close()
             if not storage.is_local(self.path):
                 try:
-                    storage.put_file(self._tmp, self.path)
+                    self.store.put_file(self._tmp, self.path)
                 finally:
                     self._tmp.unlink(missing_ok=True)
                 return

@@ -10,9 +10,10 @@ every record of a run are UTF-8) and an empty entry of a CSV or parquet list (``
 Folders are walked for the image extensions; a link there that leads nowhere (loop, missing
 target) is listed too, as in a list file.
 
-Folders and list files may be URLs (``s3://bucket/photos/``, see `mfsgen.common.storage`). A
-remote folder is listed once; entries of a remote list are not checked one by one (that would be
-one request per image): a missing one fails when it is read, with ``read.missing``.
+Folders and list files may be URLs (``s3://bucket/photos/``, read with the run's
+`mfsgen.common.storage.Storage`). A remote folder is listed once; entries of a remote list are not
+checked one by one (that would be one request per image): a missing one fails when it is read,
+with ``read.missing``.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mfsgen.common import storage
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.sources.recipes import RECIPES, RecipeError
 
 # GIF: OpenCV and Pillow read it; an animation gives its first frame (mfsgen.images.decode).
@@ -134,13 +136,13 @@ def _parquet_entries(table: pa.Table, path: Any, column: str) -> list[str]:
     return ["" if v is None else str(v) for v in table.column(column).to_pylist()]
 
 
-def _list_remote(source: Mapping[str, Any]) -> tuple[str, list[str]]:
+def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[str]]:
     """`_list_entries` for a URL: the root URL and the entries (URLs or relative paths)."""
     url = storage.absolute(source["path"])
     if "recipe" in source:
         raise IngestError(f"input {url}: recipes read local folders; list the images in a .txt/.csv/.parquet or use a folder")
-    if storage.is_dir(url):
-        files = storage.list_files(url)
+    if store.is_dir(url):
+        files = store.list_files(url)
         pattern = source.get("glob")
         if pattern is None:
             files = [f for f in files if PurePosixPath(f).suffix.lower() in IMAGE_EXTENSIONS]
@@ -149,13 +151,13 @@ def _list_remote(source: Mapping[str, Any]) -> tuple[str, list[str]]:
             inside = [(f, storage.relative_to(f, url)) for f in files]  # every listed file is inside url
             files = [f for f, relative in inside if relative is not None and PurePosixPath(relative).match(pattern)]
         return url, files
-    if not storage.is_file(url):
+    if not store.is_file(url):
         raise IngestError(f"input {url}: no such folder or list file")
     root = storage.absolute(source.get("root", posixpath.dirname(url)))
     suffix = PurePosixPath(url).suffix.lower()
     if suffix not in (".txt", ".csv", ".parquet"):
         raise IngestError(f"input {url}: a list must be .txt, .csv or .parquet, or a folder")
-    data = storage.read_bytes(url)
+    data = store.read_bytes(url)
     column = source.get("column", "path")
     if suffix == ".txt":
         return root, _text_entries(data.decode("utf-8-sig", errors="surrogateescape"))
@@ -164,9 +166,9 @@ def _list_remote(source: Mapping[str, Any]) -> tuple[str, list[str]]:
     return root, _parquet_entries(pq.read_table(pa.BufferReader(data)), url, column)
 
 
-def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str]) -> list[InputImage]:
+def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store: Storage) -> list[InputImage]:
     """The images of a remote source, numbered from ``first``; ``seen`` holds URLs listed so far."""
-    root, entries = _list_remote(source)
+    root, entries = _list_remote(source, store)
     dataset = dataset_name(source)
     protocol = root.split("://", 1)[0]
     images: list[InputImage] = []
@@ -214,8 +216,9 @@ def dataset_name(source: Mapping[str, Any]) -> str:
     return source.get("name") or source.get("recipe") or Path(source["path"]).stem
 
 
-def list_inputs(sources: Sequence[Mapping[str, Any]]) -> list[InputImage]:
-    """All input images of a manifest's ``inputs``, in stable order, duplicates removed.
+def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAULT) -> list[InputImage]:
+    """All input images of a manifest's ``inputs``, in stable order, duplicates removed; remote
+    sources are read with ``store`` (the run's storage options).
 
     Raises IngestError when a source cannot be listed at all.
     """
@@ -224,7 +227,7 @@ def list_inputs(sources: Sequence[Mapping[str, Any]]) -> list[InputImage]:
     seen_urls: set[str] = set()
     for source in sources:
         if not storage.is_local(source["path"]):
-            images += _remote_inputs(source, len(images), seen_urls)
+            images += _remote_inputs(source, len(images), seen_urls, store)
             continue
         root, entries = _list_entries(source)
         real_root = Path(os.path.realpath(root))

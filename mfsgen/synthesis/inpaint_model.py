@@ -26,11 +26,11 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from mfsgen.common import storage
 from mfsgen.common.arrays import as_rgb
 from mfsgen.common.codecs import decode_rgb, encode_png
 from mfsgen.common.settings import setting, to_dict
 from mfsgen.common.steps import StepResources
+from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import zoo
 from mfsgen.depth.cache import cache_path
 from mfsgen.depth.onnx_model import create_session, resolve_providers, run_session, signature
@@ -205,7 +205,8 @@ class InpaintModel:
     provider_order: list[str]
     threads: int | None = None
     batch_size: int = DEFAULT_BATCH_SIZE
-    cache_dir: str | None = None  # local path or URL (mfsgen.common.storage); None: no cache
+    cache_dir: str | None = None  # local path or URL, read and written with `storage`; None: no cache
+    storage: Storage = DEFAULT  # the run's storage options (the cache may be on object storage)
     _session: ort.InferenceSession | None = field(default=None, repr=False, compare=False)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -242,7 +243,7 @@ class InpaintModel:
             results[i] = filled
             path = paths[i]
             if path is not None:
-                storage.put_bytes(path, encode_png(filled))
+                self.storage.put_bytes(path, encode_png(filled))
         return results  # type: ignore[return-value]
 
     def _lookup(
@@ -257,7 +258,7 @@ class InpaintModel:
                 continue
             path = paths[i] = cache_path(self.cache_dir, inpaint_cache_key(self.sha256, self.bound.spec, image, hole), ".png")
             try:
-                cached = decode_rgb(storage.read_bytes(path))
+                cached = decode_rgb(self.storage.read_bytes(path))
             except (OSError, ValueError):
                 continue  # absent or unreadable: inferred again and rewritten
             results[i] = cached if cached.shape == image.shape else None
@@ -313,12 +314,17 @@ def _resolve(model: str, override: Mapping[str, Any]) -> tuple[Path, str, Inpain
 
 
 def load_inpaint_model(
-    settings: InpaintModelSettings, *, threads: int | None = None, cache_dir: str | os.PathLike[str] | None = None
+    settings: InpaintModelSettings,
+    *,
+    threads: int | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    store: Storage = DEFAULT,
 ) -> InpaintModel:
     """The bound network of ``settings``: a pulled zoo model (its recorded SHA-256 checked now;
     ModelNotPulledError naming ``mfsgen models pull NAME`` when it was never pulled) or a file
     with a spec. The spec is bound to the graph here, so a mismatch fails before any image.
-    threads: ONNX Runtime's intra-op threads; cache_dir: where ``cache: true`` keeps filled views.
+    threads: ONNX Runtime's intra-op threads; cache_dir: where ``cache: true`` keeps filled views
+    (read and written with ``store``, the run's storage options).
     """
     path, digest, spec = _resolve(settings.model, settings.spec)
     if settings.cache and cache_dir is None:
@@ -335,6 +341,7 @@ def load_inpaint_model(
         threads=threads,
         batch_size=settings.batch_size,
         cache_dir=str(cache_dir) if settings.cache else None,
+        storage=store,
         _session=session,
     )
 
@@ -344,7 +351,9 @@ def inpaint_network(settings: InpaintModelSettings, resources: StepResources) ->
     ``resources.cache_dirs["inpaint"]`` holds its cache when it is on."""
     cache_dir = resources.cache_dirs.get("inpaint")
     key = ("inpaint", json.dumps(to_dict(settings), sort_keys=True), resources.threads, cache_dir)
-    return resources.shared(key, lambda: load_inpaint_model(settings, threads=resources.threads, cache_dir=cache_dir))
+    return resources.shared(
+        key, lambda: load_inpaint_model(settings, threads=resources.threads, cache_dir=cache_dir, store=resources.storage)
+    )
 
 
 def check_inpaint_model(synthesis: Any, resources: StepResources) -> None:

@@ -67,7 +67,7 @@ class SynthesisStep(SampleStep):
         images = resources.settings.get("images", ImageSettings())
         model = model_fill(settings)
         inpainter = None if model is None else inpaint_network(model, resources)
-        return cls(settings, CollectionImages(resources.inputs, ImageLoader(images)), inpainter)
+        return cls(settings, CollectionImages(resources.inputs, ImageLoader(images, resources.storage)), inpainter)
 
     def process(self, sample: Sample) -> None:
         try:

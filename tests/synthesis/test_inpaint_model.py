@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mfsgen.common import storage
 from mfsgen.common.settings import SettingsError
 from mfsgen.depth import zoo
 from mfsgen.depth.onnx_model import create_session, signature
@@ -372,7 +373,7 @@ def test_an_output_of_another_size_fails_the_samples_not_the_run(tmp_path) -> No
         def for_sample(self, index):
             return None
 
-    resources = StepResources(run_name="t", seed=0, threads=1, inputs=(), settings={}, cache_dirs={})
+    resources = StepResources(run_name="t", seed=0, threads=1, inputs=(), settings={}, cache_dirs={}, storage=storage.DEFAULT)
     step = SynthesisStep(settings, NoOtherImages(), im.inpaint_network(settings.inpaint_model, resources))
     image, depth = _scene()
     samples = [Sample(index=i, key=f"{i}", seed=i, root="", source="x", dataset="d", image=image, depth=depth) for i in range(2)]
