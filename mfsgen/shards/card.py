@@ -181,7 +181,7 @@ def _read_folder(out: str, manifest: Mapping[str, Any], store: Storage) -> _Fold
         name=str(manifest.get("name", PurePosixPath(out.rstrip("/")).name)),
         inputs=len(rows),
         ok=len(ok_rows),
-        counts=shard_counts(out),
+        counts=shard_counts(out, store=store),
         per_dataset=per_dataset,
         terms=terms,
         models=sorted({(r["model"] or "", r["model_sha256"] or "") for r in ok_rows}),

@@ -29,7 +29,7 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
 from mfsgen.shards.verify import verify_output
 from tests.helpers.photos import write_photos
-from tests.helpers.s3 import s3_bucket
+from tests.helpers.s3 import bucket_storage, s3_bucket
 
 pytest.importorskip("distributed")
 
@@ -105,7 +105,7 @@ def _manifest(out: str, options: dict, executor: dict) -> dict:
 
 def _objects(prefix: str, options: dict) -> dict[str, bytes]:
     """Every object under `prefix` that a run's bytes are compared by: shards, indexes, depth maps."""
-    fs, _ = storage.filesystem(prefix)
+    fs, _ = bucket_storage(BUCKET, options).filesystem(prefix)
     fs.invalidate_cache()  # listings cached while the run was writing
     found = {}
     for path in fs.find(prefix.removeprefix("s3://")):
@@ -116,13 +116,13 @@ def _objects(prefix: str, options: dict) -> dict[str, bytes]:
     return found
 
 
-def _kill_a_busy_worker(address: str, workers: list[subprocess.Popen], out: str) -> None:
+def _kill_a_busy_worker(address: str, workers: list[subprocess.Popen], out: str, store: storage.Storage) -> None:
     """Once a first shard is complete, SIGKILL a worker that is processing a shard."""
     from distributed import Client
 
     with Client(address, timeout=DEADLINE) as client:
         deadline = time.monotonic() + DEADLINE
-        while not storage.glob(storage.join(out, "shards"), "*_stats.json"):
+        while not store.glob(storage.join(out, "shards"), "*_stats.json"):
             assert time.monotonic() < deadline, "no shard finished"
             time.sleep(0.1)
         pids = client.run(os.getpid)
@@ -137,13 +137,15 @@ def _kill_a_busy_worker(address: str, workers: list[subprocess.Popen], out: str)
         victim.wait(timeout=DEADLINE)
 
 
-def _run_killing_a_worker(manifest: Path, out: str, address: str, workers: list[subprocess.Popen], folder: Path):
+def _run_killing_a_worker(
+    manifest: Path, out: str, address: str, workers: list[subprocess.Popen], folder: Path, store: storage.Storage
+):
     """`mfsgen run manifest --out out` as a user starts it, with a busy worker killed mid-run."""
     command = [sys.executable, "-m", "mfsgen.cli", "run", str(manifest), "--out", out, "--no-progress"]
     env = _environment(folder)
     cli = subprocess.Popen(command, cwd=folder, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        _kill_a_busy_worker(address, workers, out)
+        _kill_a_busy_worker(address, workers, out, store)
         cli.communicate(timeout=DEADLINE)  # a run that hangs fails here
     finally:
         if cli.poll() is None:
@@ -162,8 +164,9 @@ def test_a_cluster_of_processes_on_s3_loses_nothing_when_a_worker_dies(tmp_path)
     from distributed import Client
 
     with s3_bucket(BUCKET) as options:
+        store = bucket_storage(BUCKET, options)
         for path in write_photos(tmp_path / "photos", IMAGES):
-            storage.put_bytes(f"s3://{BUCKET}/photos/{path.name}", path.read_bytes())
+            store.put_bytes(f"s3://{BUCKET}/photos/{path.name}", path.read_bytes())
         with _cluster(tmp_path / "cluster") as (address, workers):
             reference = f"s3://{BUCKET}/loky"  # while the cluster starts
             run(manifest_module.validate(_manifest(reference, options, {"backend": "loky", "n_jobs": 2})), progress=False)
@@ -172,7 +175,7 @@ def test_a_cluster_of_processes_on_s3_loses_nothing_when_a_worker_dies(tmp_path)
             out = f"s3://{BUCKET}/dask"
             manifest = tmp_path / "dask.yaml"
             manifest.write_text(json.dumps(_manifest(out, options, {"backend": "dask", "address": address, "n_jobs": 2})))
-            code, stdout, stderr = _run_killing_a_worker(manifest, out, address, workers, tmp_path / "cli")
+            code, stdout, stderr = _run_killing_a_worker(manifest, out, address, workers, tmp_path / "cli", store)
             assert code == 0, stderr
             assert f"{IMAGES} samples, 0 failed" in stdout, stdout
             assert [w.poll() is None for w in workers].count(True) == 1  # one was killed
@@ -182,7 +185,7 @@ def test_a_cluster_of_processes_on_s3_loses_nothing_when_a_worker_dies(tmp_path)
             with Client(address, timeout=DEADLINE) as client:
                 client.run_on_scheduler(_give_up_at_the_first_death)
             given_up = f"s3://{BUCKET}/given_up"
-            code, _, stderr = _run_killing_a_worker(manifest, given_up, address, workers, tmp_path / "cli2")
+            code, _, stderr = _run_killing_a_worker(manifest, given_up, address, workers, tmp_path / "cli2", store)
             assert code == 1 and "Traceback" not in stderr, stderr
             assert "every Dask worker that ran it died" in stderr and "rerun the same command to resume" in stderr
 
@@ -191,7 +194,7 @@ def test_a_cluster_of_processes_on_s3_loses_nothing_when_a_worker_dies(tmp_path)
         assert [n for n in produced if produced[n] != expected[n]] == []
 
         local = tmp_path / "copy"  # verify reads local folders: the whole output, copied
-        fs, _ = storage.filesystem(out)
+        fs, _ = store.filesystem(out)
         fs.get(out.removeprefix("s3://") + "/", str(local), recursive=True)
         report = verify_output(local)
         assert report.ok and report.samples == IMAGES, [str(p) for p in report.problems]

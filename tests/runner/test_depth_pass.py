@@ -206,8 +206,7 @@ def test_pass_feeds_dask_workers(tmp_path):
 
 
 def test_pass_through_object_storage(tmp_path):
-    from mfsgen.common import storage
-    from tests.helpers.s3 import s3_bucket
+    from tests.helpers.s3 import bucket_storage, s3_bucket
 
     folder = tmp_path / "photos"
     write_photos(folder, 3)
@@ -223,6 +222,7 @@ def test_pass_through_object_storage(tmp_path):
         assert run(manifest_module.validate(raw), progress=False)["ok"] == 3
         local = {**raw, "output": {"dir": str(tmp_path / "local"), "samples_per_shard": 2}, "executor": {"backend": "sequential"}}
         run(manifest_module.validate(local), progress=False)
-        remote = {Path(u).name: storage.read_bytes(u) for u in storage.glob(f"{out}/shards", "*.tar")}
+        store = bucket_storage("mfsgen-pass", options)
+        remote = {Path(u).name: store.read_bytes(u) for u in store.glob(f"{out}/shards", "*.tar")}
         assert remote == tar_bytes(tmp_path / "local")
-        assert not storage.glob(f"{out}/shards", "*_depth.json") and not storage.glob(out, "depth_pass/**")
+        assert not store.glob(f"{out}/shards", "*_depth.json") and not store.glob(out, "depth_pass/**")
