@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from mfsgen.common import storage
 from mfsgen.common.failures import SampleError
 from mfsgen.images.decode import DEFAULT_MAX_PIXELS, composite_over_white, decode_image, read_image_bytes
 from mfsgen.images.resize import target_size
@@ -126,8 +127,8 @@ def test_images_stage_errors_have_stable_codes(tmp_path):
             target_size(*size, (608, 320), 1280)
         assert caught.value.code == code
     with pytest.raises(SampleError) as caught:
-        read_image_bytes(tmp_path / "gone.jpg")
+        read_image_bytes(tmp_path / "gone.jpg", storage.DEFAULT)
     assert caught.value.code == "read.missing"
     with pytest.raises(SampleError) as caught:
-        read_image_bytes(tmp_path)
+        read_image_bytes(tmp_path, storage.DEFAULT)
     assert caught.value.code == "read.error"
