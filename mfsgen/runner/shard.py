@@ -22,7 +22,7 @@ import numpy as np
 
 from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import InputRecord, Sample, Step, StepResources, Timers, run_step
-from mfsgen.common.storage import DEFAULT, Storage
+from mfsgen.common.storage import Storage
 from mfsgen.depth.onnx_model import DEFAULT_BATCH_SIZE
 from mfsgen.runner.executors import ShardTask
 from mfsgen.runner.pipeline import ResolvedStep
@@ -60,7 +60,7 @@ class RunContext:
     threads: int
     steps: tuple[ResolvedStep, ...]
     cache_dirs: Mapping[str, str]
-    storage: Storage = DEFAULT
+    storage: Storage
     depth_pass: DepthPassInfo | None = None
 
     @property

@@ -69,7 +69,7 @@ class ShardTask:
 @dataclass(frozen=True)
 class WorkerSetup:
     """How a worker process starts: it watches ``parent_pid`` (the run's process) from its first
-    moment, then calls ``prepare(*args)`` (threads, storage, memory)."""
+    moment, then calls ``prepare(*args)`` (threads, memory)."""
 
     parent_pid: int
     prepare: Callable[..., None] | None = None
