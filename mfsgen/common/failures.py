@@ -15,6 +15,12 @@ from dataclasses import dataclass
 _CODE = re.compile(r"^[a-z][a-z0-9_]*(\.[a-z][a-z0-9_]*)+$")
 
 
+class RunLevelError(RuntimeError):
+    """Not one sample's problem: something the run's process serves to the steps is gone (the
+    inpaint pass's server). :func:`mfsgen.common.steps.guarded` lets it through, so the shard
+    task fails and the run stops with its message instead of failing every later sample."""
+
+
 class SampleError(ValueError):
     """One sample cannot be made. code: ``stage.reason`` (lower case, dotted); detail: free text."""
 

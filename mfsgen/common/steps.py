@@ -23,7 +23,7 @@ from typing import Any, ClassVar, Protocol, TypeVar
 
 import numpy as np
 
-from mfsgen.common.failures import Failure, SampleError
+from mfsgen.common.failures import Failure, RunLevelError, SampleError
 
 log = logging.getLogger("mfsgen")
 T = TypeVar("T")
@@ -241,10 +241,12 @@ def guarded(stage: str, samples: Sequence[Sample], call: Any, *args: Any) -> Non
     """Run ``call(*args)``; a SampleError or any other exception fails ``samples``, not the run.
 
     Steps never write output (the shard writer does, outside the steps), so nothing a step raises
-    is a run-level problem.
+    is a run-level problem, except a RunLevelError (a service of the run's process is gone).
     """
     try:
         call(*args)
+    except RunLevelError:
+        raise
     except SampleError as error:
         for sample in samples:
             sample.fail(stage, error.code, error.detail)

@@ -36,7 +36,7 @@ from mfsgen.depth.onnx_model import DepthModel
 from mfsgen.depth.spec import ModelSpecError
 from mfsgen.depth.step import DepthSettings, network
 from mfsgen.depth.zoo import ZOO
-from mfsgen.runner import depth_pass, safety
+from mfsgen.runner import depth_pass, inpaint_pass, safety
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, ShardTask, WorkerSetup, effective_jobs, make_executor
@@ -126,6 +126,7 @@ class Prepared:
     tasks: list[ShardTask] = field(default_factory=list)
     done: list[ShardStats] = field(default_factory=list)
     pass_report: dict[str, Any] = field(default_factory=dict)
+    model_fill: inpaint_pass.ModelFill | None = None
 
 
 def plan(manifest: ResolvedManifest, out_dir: str | Path | None = None, n_jobs: int | None = None) -> RunPlan:
@@ -274,7 +275,8 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     model = _load_models(run_plan, resources)
     try:
         depth_mode = depth_pass.resolve_mode(manifest.executor.depth, model)
-    except depth_pass.DepthPassError as error:
+        model_fill = inpaint_pass.start_up(manifest, resources)
+    except (depth_pass.DepthPassError, inpaint_pass.InpaintPassError) as error:
         raise RunError(str(error)) from error
     if depth_mode == "inline" and run_plan.executor.name != "sequential":
         resources.release()  # workers load their own; free this copy (GPU memory)
@@ -287,7 +289,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     info = None if depth_mode == "inline" or model is None else depth_pass.DepthPassInfo(model, kept_cache)
     context = run_plan.context(inputs, info)
     adopt_process_resources(context, resources)
-    prepared = Prepared(context, resources, depth_mode, datasets)
+    prepared = Prepared(context, resources, depth_mode, datasets, model_fill=model_fill)
     for shard in range(math.ceil(len(inputs) / context.samples_per_shard)):
         stats = shard_is_complete(context, shard)
         if stats is None or (retry_failed and stats.failed):
@@ -318,22 +320,23 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     """
     if not prepared.tasks:
         return
-    executor, context = run_plan.executor, prepared.context
-    executor.setup = WorkerSetup(os.getpid(), prepare_process, (context,))
-    call = functools.partial(process_shard, context)
+    executor = run_plan.executor
     try:
-        with executor:
-            if context.depth_pass is None:
-                stream = executor.run(call, prepared.tasks, bar.update)
-            else:
-                stream = depth_pass.execute(
-                    prepared.tasks, context, prepared.resources, executor, call, bar.update, prepared.pass_report
-                )
-            for stats in stream:
-                if not executor.reports_batches:
-                    bar.update(stats.size)
-                yield stats
-    except (ExecutorError, depth_pass.DepthPassError) as error:
+        with inpaint_pass.serving(prepared.model_fill, prepared.context) as context:  # the client, with the pass
+            executor.setup = WorkerSetup(os.getpid(), prepare_process, (context,))
+            call = functools.partial(process_shard, context)
+            with executor:
+                if context.depth_pass is None:
+                    stream = executor.run(call, prepared.tasks, bar.update)
+                else:
+                    stream = depth_pass.execute(
+                        prepared.tasks, context, prepared.resources, executor, call, bar.update, prepared.pass_report
+                    )
+                for stats in stream:
+                    if not executor.reports_batches:
+                        bar.update(stats.size)
+                    yield stats
+    except (ExecutorError, depth_pass.DepthPassError, inpaint_pass.InpaintPassError) as error:
         raise RunError(str(error)) from error
 
 
@@ -346,6 +349,8 @@ def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], s
     summary = _summary(results, table, prepared.tasks, seconds, run_plan.out)
     summary["datasets"] = prepared.datasets
     summary["depth"] = {"mode": prepared.depth_mode, **prepared.pass_report}
+    if prepared.model_fill is not None:
+        summary["inpaint"] = prepared.model_fill.summary()
     kept = _kept_summary(layout, summary, prepared.tasks)
     storage.put_bytes(layout.summary, json.dumps(kept, indent=1).encode())
     model = run_plan.depth.model if run_plan.depth is not None else None

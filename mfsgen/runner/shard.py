@@ -34,11 +34,13 @@ from mfsgen.shards.stats import ShardIdentity, ShardStats
 from mfsgen.shards.step import left_view, sample_stats
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
+from mfsgen.synthesis.inpaint_model import PROVIDED_KEY
 
 log = logging.getLogger("mfsgen")
 
 if TYPE_CHECKING:
     from mfsgen.runner.depth_pass import DepthPassInfo
+    from mfsgen.runner.inpaint_pass import InpaintClient
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,8 @@ class RunContext:
 
     cache_dirs: the run's caches by purpose (``depth``, ``inpaint``). storage: (path prefix, fsspec
     options) for the output, the depth cache and every input.
-    depth_pass: set when a depth pass fills the cache ahead of the workers.
+    depth_pass: set when a depth pass fills the cache ahead of the workers. inpaint_pass: the
+    client of the inpaint pass that serves the model fill from the run's process, when it does.
     """
 
     out_dir: str
@@ -62,6 +65,7 @@ class RunContext:
     cache_dirs: Mapping[str, str]
     storage: tuple[tuple[str, dict[str, Any] | None], ...] = ()
     depth_pass: DepthPassInfo | None = None
+    inpaint_pass: InpaintClient | None = None
 
     @property
     def layout(self) -> OutputLayout:
@@ -289,8 +293,11 @@ def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[i
     prepare_process(context)
     layout, shard = context.layout, task.shard
     resources = process_resources(context)
+    provided: dict[str, Any] = {} if context.inpaint_pass is None else {PROVIDED_KEY: context.inpaint_pass}
     if context.depth_pass is not None:
-        resources = resources.with_provided({"depth": context.depth_pass.source(layout, shard)})
+        provided["depth"] = context.depth_pass.source(layout, shard)
+    if provided:
+        resources = resources.with_provided(provided)
     steps = build_pipeline(context.steps, resources)
     earlier = EarlierShard(layout, shard) if task.retry_failed else None
     # An earlier marker goes first, so that a marker only ever describes the tar and the parquet

@@ -22,6 +22,7 @@ import yaml
 from mfsgen import __version__
 from mfsgen.common import storage
 from mfsgen.depth.builtin import BUILTIN
+from mfsgen.depth.zoo import INPAINT_ZOO
 from mfsgen.shards.index import STATUS_OK, read_table
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import FIELDS
@@ -114,6 +115,28 @@ def _model_section(models: list[tuple[str, str]], entry: dict[str, Any] | None) 
                 "check it before sharing this data."
             )
     return lines + [""], non_commercial
+
+
+def _inpaint_section(summary: Mapping[str, Any]) -> list[str]:
+    """Lines about the network of a model fill (the summary's ``inpaint``), for a run that had one."""
+    fill = summary.get("inpaint")
+    if not fill:
+        return []
+    digest, entry = f" (SHA-256 `{fill['model_sha256']}`)", INPAINT_ZOO.get(fill["model"])
+    if entry is not None:
+        line = f"- `{entry.name}`{digest}: {entry.description}. Licence of the weights: **{entry.licence}**; {entry.homepage}"
+    else:
+        line = f"- `{fill['model']}`{digest}: a user-supplied model; its licence is not known to mfsgen: check it before "
+        line += "sharing this data."
+    return [
+        "## Inpainting model",
+        "",
+        "The right views' occlusion holes were filled by this network (`synthesis.fill: inpaint_model`); "
+        "each sample's `json` records its digest as `inpaint_model_sha256`.",
+        "",
+        line,
+        "",
+    ]
 
 
 def _loading_section() -> list[str]:
@@ -237,6 +260,7 @@ def write_dataset_card(
 
     summary: the run summary (``summary.json``: images, ok, failed, failures_by_stage, datasets).
     manifest: the resolved manifest (``manifest.resolved.yaml``), shown as the run's settings.
+    A model fill's network is named from ``summary["inpaint"]`` (its name and SHA-256).
     zoo_entry: the depth model's `mfsgen.depth.zoo.ZooEntry` (or its fields as a dict) when the
     model is a zoo model, else None; its licence is stated, prominently when non-commercial.
     Counts, models and datasets are read from ``index.parquet``, so they are those of the folder.
@@ -264,6 +288,7 @@ def write_dataset_card(
         *([f"Pipeline: `{manifest['pipeline']}` (its steps and settings below).", ""] if manifest.get("pipeline") else []),
         *_counts_section(folder, summary),
         *model_lines,
+        *_inpaint_section(summary),
         *_settings_section(manifest),
         *_loading_section(),
         "## Licence",

@@ -330,6 +330,7 @@ def provenance(
     version: str,
     flip_consistency: bool = False,
     curate_round: int = 0,
+    inpaint_model_sha256: str | None = None,
 ) -> dict[str, Any]:
     """A sample's ``json`` member with one schema for every run: no key is ever null.
 
@@ -346,7 +347,9 @@ def provenance(
     step's settings (png_encoder, png_level, disparity_precision, optional_members), so a
     reader knows the precision of ``disp.exr``. version: mfsgen's. flip_consistency: the depth
     step's setting (conf.png). curate_round: 0 for a sample of the run, N for one ``mfsgen curate``
-    regenerated in its round N (docs/curation.md).
+    regenerated in its round N (docs/curation.md). inpaint_model_sha256: the SHA-256 of the
+    inpainting network that filled the holes (``synthesis.fill: inpaint_model``), recorded as
+    ``inpaint_model_sha256`` only then: a run without a model fill writes the keys it always did.
     """
     return {
         "name": str(name),
@@ -368,4 +371,5 @@ def provenance(
         "mfsgen_version": str(version),
         "flip_consistency": bool(flip_consistency),
         "curate_round": int(curate_round),
+        **({} if inpaint_model_sha256 is None else {"inpaint_model_sha256": str(inpaint_model_sha256)}),
     }

@@ -18,6 +18,7 @@ from mfsgen.common.codecs import (
 from mfsgen.common.settings import setting, to_dict
 from mfsgen.common.steps import Sample, SampleResult, SampleStep, StepResources
 from mfsgen.shards.members import OPTIONAL_FIELDS, OptionalField, SampleViews, encode_sample, produce_optional, provenance
+from mfsgen.synthesis.inpaint_model import model_fill, run_inpainter
 from mfsgen.synthesis.methods import recorded_settings
 
 
@@ -93,15 +94,23 @@ class EncodeStep(SampleStep):
     gives = ("members",)
 
     def __init__(
-        self, settings: EncodeSettings, run_name: str, manifest_seed: int, synthesis: Any, flip_consistency: bool = False
+        self,
+        settings: EncodeSettings,
+        run_name: str,
+        manifest_seed: int,
+        synthesis: Any,
+        flip_consistency: bool = False,
+        inpaint_model_sha256: str | None = None,
     ) -> None:
-        """synthesis: the synthesis step's settings, recorded in every sample's provenance.
+        """synthesis: the synthesis step's settings, recorded in every sample's provenance;
+        inpaint_model_sha256: the digest of the model fill's network (None: no model fill).
         flip_consistency: the depth step's setting; on, every sample gets conf.png too."""
         self.settings = settings
         self.run_name = run_name
         self.manifest_seed = manifest_seed
         self.synthesis = recorded_settings(synthesis)
         self.flip_consistency = flip_consistency
+        self.inpaint_model_sha256 = inpaint_model_sha256
         confidence = ("conf.png",) if flip_consistency and "conf.png" not in settings.optional_members else ()
         self.optional_fields: tuple[str, ...] = (*settings.optional_members, *confidence)
 
@@ -114,7 +123,10 @@ class EncodeStep(SampleStep):
     def build(cls, settings: EncodeSettings, resources: StepResources) -> EncodeStep:
         depth = resources.settings.get("depth")
         flip = bool(getattr(depth, "flip_consistency", False))
-        return cls(settings, resources.run_name, resources.seed, resources.settings["synthesis"], flip)
+        synthesis = resources.settings["synthesis"]
+        fill = model_fill(synthesis)  # the step before has the same network: no second session
+        digest = None if fill is None else run_inpainter(fill, resources).sha256
+        return cls(settings, resources.run_name, resources.seed, synthesis, flip, digest)
 
     def provenance(self, sample: Sample) -> dict[str, Any]:
         height, width = left_view(sample).shape[:2]
@@ -139,6 +151,7 @@ class EncodeStep(SampleStep):
             encode={**to_dict(self.settings), "optional_members": list(self.optional_fields)},
             version=__version__,
             flip_consistency=self.flip_consistency,
+            inpaint_model_sha256=self.inpaint_model_sha256,
         )
 
     def optional(self, sample: Sample) -> dict[str, np.ndarray]:

@@ -66,6 +66,15 @@ class Inpainter(Protocol):
         Returns new (H, W, 3) uint8 images that differ from ``images`` only where ``holes``."""
 
 
+class ModelInpainter(Inpainter, Protocol):
+    """The run's model fill as a step gets it: an :class:`InpaintModel`, or the inpaint pass's
+    client (``mfsgen.runner.inpaint_pass.InpaintClient``). sha256: the model file's digest, which
+    each sample's provenance records."""
+
+    @property
+    def sha256(self) -> str: ...
+
+
 class FillLater:
     """An :class:`Inpainter` that leaves the holes as they are: the synthesis step fills all of a
     batch's holes afterwards, in batched calls of the run's :class:`InpaintModel`."""
@@ -217,6 +226,11 @@ class InpaintModel:
             self._session = create_session(self.path, self.provider_order, self.threads)
         return self._session
 
+    @property
+    def providers(self) -> list[str]:
+        """The providers the session actually runs on."""
+        return list(self.session.get_providers())
+
     def fill(self, images: Sequence[np.ndarray], holes: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Each image with its holes filled by the network (see :class:`Inpainter`).
 
@@ -345,6 +359,18 @@ def inpaint_network(settings: InpaintModelSettings, resources: StepResources) ->
     cache_dir = resources.cache_dirs.get("inpaint")
     key = ("inpaint", json.dumps(to_dict(settings), sort_keys=True), resources.threads, cache_dir)
     return resources.shared(key, lambda: load_inpaint_model(settings, threads=resources.threads, cache_dir=cache_dir))
+
+
+# The key of ``StepResources.provided`` under which the runner hands steps the inpaint pass's client.
+PROVIDED_KEY = "inpaint"
+
+
+def run_inpainter(settings: InpaintModelSettings, resources: StepResources) -> ModelInpainter:
+    """The model fill a step of this process uses: the inpaint pass's client when the runner
+    provides one (the network then runs only in the run's process; docs/inpaint.md, "The inpaint
+    pass"), else this process's own network (:func:`inpaint_network`)."""
+    provided: ModelInpainter | None = resources.provided.get(PROVIDED_KEY)
+    return provided if provided is not None else inpaint_network(settings, resources)
 
 
 def check_inpaint_model(synthesis: Any, resources: StepResources) -> None:

@@ -9,7 +9,7 @@ from mfsgen.common.failures import SampleError
 from mfsgen.common.steps import Sample, SampleStep, StepResources, guarded
 from mfsgen.depth.spec import ModelSpecError
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
-from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, inpaint_network, model_fill
+from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, model_fill, run_inpainter
 from mfsgen.synthesis.methods import METHODS, get_method
 
 
@@ -27,7 +27,8 @@ class SynthesisStep(SampleStep):
     gives = ("result",)
 
     def __init__(self, settings: Any, others: CollectionImages, inpainter: Inpainter | None = None) -> None:
-        """inpainter: the network of a model fill (``fill: inpaint_model``), else None."""
+        """inpainter: the network of a model fill (``fill: inpaint_model``), or the inpaint pass's
+        client that serves it from the run's process; else None."""
         self.settings = settings
         self.method = get_method(settings.method)
         self.others = others
@@ -66,7 +67,7 @@ class SynthesisStep(SampleStep):
     def build(cls, settings: Any, resources: StepResources) -> SynthesisStep:
         images = resources.settings.get("images", ImageSettings())
         model = model_fill(settings)
-        inpainter = None if model is None else inpaint_network(model, resources)
+        inpainter = None if model is None else run_inpainter(model, resources)
         return cls(settings, CollectionImages(resources.inputs, ImageLoader(images)), inpainter)
 
     def process(self, sample: Sample) -> None:

@@ -52,6 +52,12 @@ class ExecutorSettings:
         help="where the depth network runs: inline (in every worker), pass (one session in this process, "
         "ahead of the workers, through the depth cache), auto (pass when the provider is an accelerator)",
     )
+    inpaint: Literal["auto", "inline", "pass"] = setting(
+        "auto",
+        help="where the model fill's network (synthesis.fill: inpaint_model) runs: inline (in every worker), pass (one "
+        "session in this process, serving the workers' batches over 127.0.0.1; not with a Dask address), auto (pass "
+        "when the provider is an accelerator)",
+    )
 
     def __post_init__(self) -> None:
         if self.n_jobs == 0:
