@@ -27,6 +27,7 @@ from mfsgen.runner import run as run_module
 from mfsgen.runner.executors import ExecutorSettings
 from mfsgen.runner.inpaint_pass import InpaintClient, InpaintPassError, InpaintServer, resolve_mode
 from mfsgen.runner.run import RunError, run
+from mfsgen.shards.verify import verify_output
 from mfsgen.synthesis import inpaint_model as im
 from tests.helpers import onnx_models as om
 from tests.helpers.photos import write_photos
@@ -116,6 +117,7 @@ def test_pass_writes_the_bytes_of_an_inline_run(executor, conv, photos, inline_r
         p.name for p in (reference / "inpaint_cache").rglob("*.png")
     )
     assert {r["inpaint_model_sha256"] for r in provenance(out).values()} == {digest}
+    assert verify_output(out).problems == []  # the summary's new section and the new key included
     card = (out / "README.md").read_text()
     assert "## Inpainting model" in card and f"SHA-256 `{digest}`" in card and "user-supplied" in card
     no_pass_left(servers)

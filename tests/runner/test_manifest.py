@@ -18,7 +18,14 @@ def test_defaults_are_filled():
     assert resolved["depth"]["model"] == "builtin"
     assert resolved["synthesis"]["fill"] == "background"
     assert resolved["output"]["samples_per_shard"] == 1000
-    assert resolved["executor"] == {"backend": "loky", "n_jobs": -1, "threads": None, "address": None, "depth": "auto"}
+    assert resolved["executor"] == {
+        "backend": "loky",
+        "n_jobs": -1,
+        "threads": None,
+        "address": None,
+        "depth": "auto",
+        "inpaint": "auto",
+    }
     assert resolved["images"] == {
         "min_size": [608, 320],
         "max_long_side": 1280,
