@@ -309,5 +309,6 @@ def serving(fill: ModelFill | None, context: RunContext) -> Iterator[RunContext]
     try:
         yield replace(context, inpaint_pass=server.client())
     finally:
+        _forget()  # this thread's connection, when the shards ran here (the sequential executor)
         server.stop()
         fill.report.update(server.summary())

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import socket
 import tarfile
 import threading
@@ -69,8 +68,10 @@ def provenance(out):
 
 
 def no_pass_left(servers):
-    """No server thread is alive and no server's port accepts a connection."""
+    """No server thread is alive, no server's port accepts a connection, and this thread (the
+    sequential executor's client) holds no connection."""
     assert not [t.name for t in threading.enumerate() if t.name.startswith("mfsgen-inpaint")]
+    assert getattr(inpaint_pass._thread, "connection", None) is None
     for server in servers:
         with pytest.raises(ConnectionRefusedError):
             socket.create_connection(server.address, timeout=2).close()
@@ -97,16 +98,41 @@ def inline_run(conv, photos, tmp_path_factory):
     return out, summary
 
 
+@pytest.fixture
+def moved_after_start_up(monkeypatch):
+    """Moves the model file away once start-up has loaded it (back after the test): a shard task
+    that loads the network fails."""
+    moved = []
+    original = run_module.check_inpaint_model
+
+    def load_then_move(synthesis, resources):
+        original(synthesis, resources)
+        path = Path(synthesis.inpaint_model.model)
+        moved.append((path.rename(path.with_suffix(".gone")), path))
+
+    monkeypatch.setattr(run_module, "check_inpaint_model", load_then_move)
+    yield
+    for gone, path in moved:
+        gone.rename(path)
+
+
 @pytest.mark.parametrize(
     "executor",
-    [{"backend": "sequential"}, {"backend": "loky", "n_jobs": 1}, {"backend": "loky", "n_jobs": 2}],
-    ids=["sequential", "loky_n_jobs_1", "loky_n_jobs_2"],  # n_jobs 1 runs in this process
+    [
+        {"backend": "sequential"},
+        {"backend": "sequential", "depth": "pass"},
+        {"backend": "loky", "n_jobs": 1},
+        {"backend": "loky", "n_jobs": 2},
+    ],
+    ids=["sequential", "sequential_depth_pass", "loky_n_jobs_1", "loky_n_jobs_2"],  # n_jobs 1 runs in this process
 )
-def test_pass_writes_the_bytes_of_an_inline_run(executor, conv, photos, inline_run, tmp_path, servers):
+def test_pass_writes_the_bytes_of_an_inline_run(executor, conv, photos, inline_run, tmp_path, servers, moved_after_start_up):
+    """Without the model file once start-up has loaded it: no shard task loads the network."""
     reference, inline = inline_run
+    digest = hashlib.sha256(conv.read_bytes()).hexdigest()
     out = tmp_path / "pass"
     summary = run(model_fill_manifest(photos, out, conv, {**executor, "inpaint": "pass"}, cache=True), progress=False)
-    digest = hashlib.sha256(conv.read_bytes()).hexdigest()
+    assert not conv.exists()  # moved away during the run
     assert inline["inpaint"] == {"mode": "inline", "model": str(conv), "model_sha256": digest}
     assert summary["inpaint"]["mode"] == "pass" and summary["inpaint"]["model_sha256"] == digest
     # the workers' synthesis batches (3 and 2 inputs per shard), one request each
@@ -123,26 +149,11 @@ def test_pass_writes_the_bytes_of_an_inline_run(executor, conv, photos, inline_r
     no_pass_left(servers)
 
 
-def test_workers_never_load_the_network(conv, photos, tmp_path, monkeypatch):
-    """The model file is moved away once start-up has loaded it: pass workers never open it,
-    inline workers (the control) cannot."""
-    model = tmp_path / "model" / "conv.onnx"  # the path is in the samples' settings: the same in each run
-    model.parent.mkdir()
-    shutil.copy(conv, model)
-    run(model_fill_manifest(photos, tmp_path / "reference", model, {"backend": "sequential"}), progress=False)
-    original = run_module.check_inpaint_model
-
-    def load_then_move(synthesis, resources):
-        original(synthesis, resources)
-        model.rename(model.with_suffix(".gone"))
-
-    monkeypatch.setattr(run_module, "check_inpaint_model", load_then_move)
-    executor = {"backend": "loky", "n_jobs": 2}
-    summary = run(model_fill_manifest(photos, tmp_path / "pass", model, {**executor, "inpaint": "pass"}), progress=False)
-    assert summary["ok"] == 5 and tar_bytes(tmp_path / "pass") == tar_bytes(tmp_path / "reference")
-    model.with_suffix(".gone").rename(model)
+def test_inline_workers_load_the_network(conv, photos, tmp_path, moved_after_start_up):
+    """The control of the test above: inline, the workers open the model file, which is gone."""
+    executor = {"backend": "loky", "n_jobs": 2, "inpaint": "inline"}
     with pytest.raises(im.ModelSpecError, match="not an existing .onnx file"):
-        run(model_fill_manifest(photos, tmp_path / "inline", model, {**executor, "inpaint": "inline"}), progress=False)
+        run(model_fill_manifest(photos, tmp_path / "inline", conv, executor), progress=False)
 
 
 def test_a_request_that_raises_fails_its_samples_as_inline(conv, photos, tmp_path, monkeypatch, servers):

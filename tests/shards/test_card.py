@@ -93,6 +93,16 @@ def test_a_non_commercial_model_is_stated_prominently(finished_run):
     assert "Non-commercial" not in commercial and "non-commercial" not in front_matter(commercial)["tags"]
 
 
+def test_a_model_fill_s_network_is_named_with_its_digest_and_licence(finished_run):
+    out, summary, manifest = finished_run
+    assert "Inpainting model" not in Path(write_dataset_card(out, summary, manifest, None)).read_text()
+    fill = {"mode": "pass", "model": "lama", "model_sha256": "ab" * 32}
+    text = Path(write_dataset_card(out, {**summary, "inpaint": fill}, manifest, None)).read_text()
+    section = text.split("## Inpainting model\n", 1)[1].split("\n## ", 1)[0]
+    assert f"- `lama` (SHA-256 `{'ab' * 32}`): Big LaMa" in section and "Licence of the weights: **Apache-2.0**" in section
+    assert "`inpaint_model_sha256`" in section
+
+
 def test_a_non_commercial_source_dataset_is_stated_prominently(finished_run):
     out, summary, manifest = finished_run
     kitti = {**manifest, "inputs": [{**manifest["inputs"][0], "recipe": "kitti_raw_left"}]}  # dataset "photos"
