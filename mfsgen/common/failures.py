@@ -31,6 +31,10 @@ class SampleError(ValueError):
         self.code = code
         self.detail = detail
 
+    def __reduce__(self) -> tuple[type[SampleError], tuple[str, str]]:
+        # pickled with both arguments (the default passes only ``args``): it crosses processes
+        return type(self), (self.code, self.detail)
+
 
 @dataclass(frozen=True)
 class Failure:

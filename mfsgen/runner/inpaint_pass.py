@@ -184,8 +184,8 @@ def _connect(client: InpaintClient) -> Connection:
     except _CLOSED as error:
         connection.close()
         raise InpaintPassError(
-            f"the inpaint pass at {client.where} did not complete its handshake within {CONNECT_SECONDS:g} s "
-            f"({type(error).__name__}: {error})"
+            f"the inpaint pass at {client.where} did not complete its key handshake (no answer within "
+            f"{CONNECT_SECONDS:g} s, or not this run's key: {type(error).__name__}: {error})"
         ) from error
     return connection
 

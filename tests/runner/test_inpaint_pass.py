@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from mfsgen.common.failures import SampleError
 from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS
 from mfsgen.runner import inpaint_pass
 from mfsgen.runner import run as run_module
@@ -231,7 +232,7 @@ def test_a_client_fails_fast_on_a_server_that_is_gone_stuck_or_not_the_run_s(con
     holes[:, :6] = True
     server = InpaintServer(model)
     client = server.client()
-    with pytest.raises(InpaintPassError, match="did not complete its handshake"):
+    with pytest.raises(InpaintPassError, match="did not complete its key handshake .*not this run's key: AuthenticationError"):
         InpaintClient(server.address, b"not the run's key", client.name, client.sha256).fill([image], [holes])
     np.testing.assert_array_equal(client.fill([image], [holes])[0], model.fill([image], [holes])[0])
     server.stop()
@@ -242,9 +243,21 @@ def test_a_client_fails_fast_on_a_server_that_is_gone_stuck_or_not_the_run_s(con
     with socket.create_server(("127.0.0.1", 0)) as silent:  # accepts, then never speaks
         monkeypatch.setattr(inpaint_pass, "CONNECT_SECONDS", 0.3)
         started = time.monotonic()
-        with pytest.raises(InpaintPassError, match="did not complete its handshake within 0.3 s"):
+        with pytest.raises(InpaintPassError, match=r"did not complete its key handshake \(no answer within 0.3 s"):
             InpaintClient(silent.getsockname(), b"key", "m", "0").fill([image], [holes])
         assert time.monotonic() - started < 5
+
+
+def test_what_a_fill_raised_reaches_the_worker_as_itself():
+    class Unpicklable(Exception):
+        def __init__(self, a, b):
+            super().__init__(f"{a} {b}")
+
+    error = inpaint_pass.portable(SampleError("synthesis.inpaint_output", "bad size"))
+    assert type(error) is SampleError and (error.code, error.detail) == ("synthesis.inpaint_output", "bad size")
+    assert type(inpaint_pass.portable(im.ModelSpecError("x"))) is im.ModelSpecError
+    fallback = inpaint_pass.portable(Unpicklable(1, 2))
+    assert type(fallback) is RuntimeError and str(fallback) == "Unpicklable: 1 2"
 
 
 def test_modes_auto_and_the_refusals(conv, photos, tmp_path):
