@@ -341,16 +341,12 @@ def provenance(
     (statistics float, ``all_flying`` bool, ``focal_source`` text, seeds and sizes int).
 
     size, orig_size: (W, H) of the sample and of the decoded source image. settings: the synthesis
-    method's settings with their defaults resolved (plain JSON values, as
-    ``mfsgen.synthesis.methods.recorded_settings`` gives them: ``max_disparity`` the rule's
-    ``[low, high]`` range when the manifest leaves it out). stats: the per-sample statistics. encode: the encode
-    step's settings (png_encoder, png_level, disparity_precision, optional_members), so a
-    reader knows the precision of ``disp.exr``. version: mfsgen's. flip_consistency: the depth
-    step's setting (conf.png). curate_round: 0 for a sample of the run, N for one ``mfsgen curate``
-    regenerated in its round N (docs/curation.md). inpaint_model_sha256: the SHA-256 of the
-    inpainting network that filled the holes (``synthesis.fill: inpaint_model``), recorded as
-    ``inpaint_model_sha256`` only then: a run without a model fill writes the keys it always did.
-    """
+    method's settings with their defaults resolved (``recorded_settings``: ``max_disparity`` the
+    rule's ``[low, high]`` when the manifest leaves it out). stats: the per-sample statistics. encode: the encode
+    step's settings (a reader learns the precision of ``disp.exr``). version: mfsgen's. flip_consistency: the depth
+    step's setting (conf.png). curate_round: N for a sample ``mfsgen curate`` regenerated in its
+    round N, else 0. inpaint_model_sha256: the inpainting network's (``fill: inpaint_model``),
+    recorded only then: a run without a model fill writes the keys it always did."""
     return {
         "name": str(name),
         "key": str(key),
