@@ -20,7 +20,7 @@ import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 
@@ -231,39 +231,32 @@ def run_session(
     return binding.copy_outputs_to_cpu()
 
 
-@dataclass
-class DepthModel:
-    """A bound depth network. Build it with :func:`load_depth_model`.
+BoundT = TypeVar("BoundT")
 
-    The ONNX Runtime session is dropped when pickled and recreated on first use, so a DepthModel
-    can be sent to worker processes.
+
+@dataclass
+class OnnxNetwork(Generic[BoundT]):
+    """A network bound to its spec (``bound``), with the ONNX Runtime session it runs on: the
+    depth model and the inpainting model. The session is dropped when pickled and recreated on
+    first use, so a network can be sent to worker processes.
+
+    cache_dir: where results are kept by content key (local path or URL, read and written with
+    ``storage``, the run's storage options); None: no cache.
     """
 
     name: str
     path: Path
     sha256: str
-    bound: BoundSpec
+    bound: BoundT
     provider_order: list[str]
     threads: int | None = None
     batch_size: int = DEFAULT_BATCH_SIZE
-    cache_dir: str | None = None  # local path or URL, read and written with `storage`
-    flip_consistency: bool = False  # also predict each mirrored image: predictions carry a confidence
-    storage: Storage = DEFAULT  # the run's storage options (the cache may be on object storage)
+    cache_dir: str | None = None
+    storage: Storage = DEFAULT
     _session: ort.InferenceSession | None = field(default=None, repr=False, compare=False)
 
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_session": None}
-
-    @property
-    def spec(self) -> ModelSpec:
-        return self.bound.spec
-
-    @property
-    def kind(self) -> DepthKind:
-        """What :meth:`predict` returns: ``disparity`` (pixels) and ``metric_depth`` (metres) as the
-        model gives them, everything else as ``inverse_depth``."""
-        kind = self.spec.output_kind
-        return kind if kind in ("disparity", "metric_depth") else "inverse_depth"
 
     @property
     def session(self) -> ort.InferenceSession:
@@ -275,6 +268,27 @@ class DepthModel:
     def providers(self) -> list[str]:
         """The providers the session actually runs on."""
         return list(self.session.get_providers())
+
+
+@dataclass
+class DepthModel(OnnxNetwork[BoundSpec]):
+    """A bound depth network. Build it with :func:`load_depth_model`.
+
+    flip_consistency: also predict each mirrored image (predictions carry a confidence).
+    """
+
+    flip_consistency: bool = False
+
+    @property
+    def spec(self) -> ModelSpec:
+        return self.bound.spec
+
+    @property
+    def kind(self) -> DepthKind:
+        """What :meth:`predict` returns: ``disparity`` (pixels) and ``metric_depth`` (metres) as the
+        model gives them, everything else as ``inverse_depth``."""
+        kind = self.spec.output_kind
+        return kind if kind in ("disparity", "metric_depth") else "inverse_depth"
 
     def inference_size(self, width: int, height: int) -> tuple[int, int]:
         """The network canvas (W, H) for an image of ``width`` x ``height``."""

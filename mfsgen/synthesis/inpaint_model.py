@@ -18,7 +18,7 @@ import hashlib
 import json
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -33,7 +33,7 @@ from mfsgen.common.steps import StepResources
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import zoo
 from mfsgen.depth.cache import cache_path
-from mfsgen.depth.onnx_model import create_session, resolve_providers, run_session, signature
+from mfsgen.depth.onnx_model import OnnxNetwork, create_session, resolve_providers, run_session, signature
 from mfsgen.depth.preprocess import _interpolation, normalisation_coefficients
 from mfsgen.depth.spec import ModelSpecError
 from mfsgen.synthesis.inpaint_spec import BoundInpaintSpec, InpaintSize, InpaintSpec, bind_inpaint_spec
@@ -203,36 +203,10 @@ def inpaint_cache_key(model_sha256: str, spec: InpaintSpec, image: np.ndarray, h
 
 
 @dataclass
-class InpaintModel:
-    """A bound inpainting network (an :class:`Inpainter`). Build it with :func:`load_inpaint_model`.
+class InpaintModel(OnnxNetwork[BoundInpaintSpec]):
+    """A bound inpainting network (an :class:`Inpainter`). Build it with :func:`load_inpaint_model`."""
 
-    The session is dropped when pickled and reopened on first use, as for depth models.
-    """
-
-    name: str
-    path: Path
-    sha256: str
-    bound: BoundInpaintSpec
-    provider_order: list[str]
-    threads: int | None = None
     batch_size: int = DEFAULT_BATCH_SIZE
-    cache_dir: str | None = None  # local path or URL, read and written with `storage`; None: no cache
-    storage: Storage = DEFAULT  # the run's storage options (the cache may be on object storage)
-    _session: ort.InferenceSession | None = field(default=None, repr=False, compare=False)
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_session": None}
-
-    @property
-    def session(self) -> ort.InferenceSession:
-        if self._session is None:
-            self._session = create_session(self.path, self.provider_order, self.threads)
-        return self._session
-
-    @property
-    def providers(self) -> list[str]:
-        """The providers the session actually runs on."""
-        return list(self.session.get_providers())
 
     def fill(self, images: Sequence[np.ndarray], holes: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Each image with its holes filled by the network (see :class:`Inpainter`).
