@@ -464,6 +464,14 @@ def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: 
 # ---------------------------------------------------------------------------------------------
 
 
+# `eval` and `curate` both run a stereo network from its spec file.
+_STEREO_SPEC = click.option(
+    "--spec",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size.",
+)
+
+
 @main.command("eval")
 @click.option(
     "--benchmark",
@@ -487,11 +495,7 @@ def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: 
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="An ONNX stereo network (inputs left, right; output disparity) to run instead.",
 )
-@click.option(
-    "--spec",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size.",
-)
+@_STEREO_SPEC
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
 @click.option(
@@ -600,11 +604,7 @@ def _eval_predictor(bench: Any, pred: Path | None, model: Path | None, spec: Pat
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="An ONNX stereo network (inputs left, right; output disparity), run as `mfsgen eval --model` runs it.",
 )
-@click.option(
-    "--spec",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size.",
-)
+@_STEREO_SPEC
 @click.option("--metric", type=click.Choice(["bad1", "bad2", "bad4", "epe"]), default="bad2", show_default=True)
 @click.option("--max", "limit", type=float, default=60.0, show_default=True, help="Samples above this score are made again.")
 @click.option("--rounds", type=click.IntRange(min=0), default=0, show_default=True, help="Regeneration rounds (0: score only).")
