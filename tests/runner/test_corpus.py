@@ -1,8 +1,7 @@
 """Every file of a real, messy image collection ends as a sample or as an explained failure row.
 
-Runs on ../shared/data/photos (88 real images of every kind: RGBA, grayscale, 100×130 to
-3595×3723) when it is beside the checkout, and on the generated messy folder otherwise, so the
-test always runs.
+Runs on the generated messy folder always, and also on ../shared/data/photos (88 real images of
+every kind: RGBA, grayscale, 100×130 to 3595×3723) when it is beside the checkout.
 """
 
 from __future__ import annotations
@@ -10,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pyarrow.parquet as pq
+import pytest
 
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
@@ -19,8 +19,11 @@ from tests.helpers.photos import write_messy_folder
 SHARED_PHOTOS = Path(__file__).resolve().parents[3] / "shared" / "data" / "photos"
 
 
-def test_every_file_is_a_sample_or_an_explained_failure(tmp_path):
-    real = SHARED_PHOTOS.is_dir()
+@pytest.mark.parametrize("corpus", ["generated", "shared"])
+def test_every_file_is_a_sample_or_an_explained_failure(tmp_path, corpus):
+    real = corpus == "shared"
+    if real and not SHARED_PHOTOS.is_dir():
+        pytest.skip("../shared/data/photos is not beside this checkout (the generated corpus runs instead)")
     folder = SHARED_PHOTOS if real else write_messy_folder(tmp_path / "photos")
     files = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS)
     manifest = manifest_module.validate(
