@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e ".[torch,dask,dev]"
+	$(BIN)/python -m pip install --quiet -e ".[torch,dask,ray,dev]"
 	if [ "$(RUNTIME)" = gpu ]; then $(BIN)/python -m pip uninstall --quiet -y onnxruntime && $(BIN)/python -m pip install --quiet onnxruntime-gpu; fi
 	touch $(STAMP)
 

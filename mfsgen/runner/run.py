@@ -336,6 +336,7 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
             executor.setup = WorkerSetup(os.getpid(), prepare_process, (context,))
             call = functools.partial(process_shard, context)
             with executor:
+                executor.check_output(run_plan.layout.root, run_plan.layout.is_local)
                 if context.depth_pass is None:
                     stream = executor.run(call, prepared.tasks, bar.update)
                 else:

@@ -20,10 +20,11 @@ from mfsgen.runner.executors.base import (
 )
 from mfsgen.runner.executors.dask import DaskExecutor
 from mfsgen.runner.executors.loky import LokyExecutor
+from mfsgen.runner.executors.ray import RayExecutor
 from mfsgen.runner.executors.sequential import SequentialExecutor
 
 EXECUTORS: dict[str, type[Executor[Any]]] = {
-    executor.name: executor for executor in (SequentialExecutor, LokyExecutor, DaskExecutor)
+    executor.name: executor for executor in (SequentialExecutor, LokyExecutor, DaskExecutor, RayExecutor)
 }
 assert set(EXECUTORS) == set(get_args(Backend)), "executor.backend's choices are the executors"
 
@@ -48,5 +49,5 @@ def effective_jobs(settings: ExecutorSettings) -> int:
 def make_executor(settings: ExecutorSettings, threads: int, setup: WorkerSetup) -> Executor[Any]:
     """The executor of ``settings``; one local worker runs in this process."""
     jobs = effective_jobs(settings)
-    backend = "sequential" if jobs == 1 and settings.backend != "dask" else settings.backend
-    return EXECUTORS[backend](jobs, threads, setup, settings.address)
+    backend = "sequential" if jobs == 1 and settings.backend not in ("dask", "ray") else settings.backend
+    return EXECUTORS[backend](jobs, threads, setup, settings.address, settings.allowed_failures)

@@ -30,7 +30,7 @@ log = logging.getLogger("mfsgen")
 MAX_SHARD_ATTEMPTS = 3
 R = TypeVar("R")
 Progress = Callable[[int], None]
-Backend = Literal["loky", "sequential", "dask"]
+Backend = Literal["loky", "sequential", "dask", "ray"]
 
 
 class ExecutorError(RuntimeError):
@@ -39,14 +39,24 @@ class ExecutorError(RuntimeError):
 
 @dataclass(frozen=True)
 class ExecutorSettings:
-    backend: Backend = setting("loky", help="loky (processes), sequential, or dask")
+    backend: Backend = setting("loky", help="loky (processes), sequential, dask or ray")
     n_jobs: int = setting(-1, minimum=-1, help="workers; -1: all cores (0 is not allowed)")
     threads: int | None = setting(
         None,
         minimum=1,
         help="threads per worker for ONNX Runtime and OpenCV; null: the cores divided among the workers",
     )
-    address: str | None = setting(None, help="dask: scheduler address (tcp://host:8786); null starts a local cluster")
+    address: str | None = setting(
+        None,
+        help="dask: scheduler address (tcp://host:8786); ray: auto (a running cluster, RAY_ADDRESS included), local, "
+        "host:port or ray://host:port; null starts a local cluster (ray: joins RAY_ADDRESS's when it is set)",
+    )
+    allowed_failures: int = setting(
+        MAX_SHARD_ATTEMPTS - 1,
+        minimum=0,
+        help="times a shard may be running on a worker that dies before the run stops (dask: its scheduler's "
+        "distributed.scheduler.allowed-failures instead)",
+    )
     depth: Literal["auto", "inline", "pass"] = setting(
         "auto",
         help="where the depth network runs: inline (in every worker), pass (one session in this process, "
@@ -94,8 +104,16 @@ class Executor(ABC, Generic[R]):
     name: ClassVar[str]
     reports_batches: ClassVar[bool] = True  # workers' per-batch progress reaches this process
 
-    def __init__(self, jobs: int, threads: int, setup: WorkerSetup, address: str | None = None) -> None:
+    def __init__(
+        self,
+        jobs: int,
+        threads: int,
+        setup: WorkerSetup,
+        address: str | None = None,
+        allowed_failures: int = MAX_SHARD_ATTEMPTS - 1,
+    ) -> None:
         self.jobs, self.threads, self.setup, self.address = jobs, threads, setup, address
+        self.allowed_failures = allowed_failures
 
     def __enter__(self) -> Executor[R]:
         self.start()
@@ -124,6 +142,10 @@ class Executor(ABC, Generic[R]):
         """The run-level error a future's ``error`` means, when the backend has given up on the
         task itself (Dask after its own retries); None: the task's own error, raised as it is."""
         return None
+
+    def check_output(self, out: str, local: bool) -> None:
+        """Refuse, before any shard starts, an output folder the workers cannot reach (backends
+        whose workers may be on other machines check it)."""
 
     def progress(self, on_progress: Progress) -> AbstractContextManager[Callable[[ShardTask], Progress | None]]:
         """Per task, the callback its call reports batches to (``on_progress`` in this process)."""
@@ -196,11 +218,12 @@ class _Scheduler(Generic[R]):
         tasks = [task for _, task in sorted(self.in_flight.values(), key=lambda entry: entry[1].shard)]
         cause = str(error).splitlines()[0] if str(error) else type(error).__name__
         self.attempts.update(task.shard for task in tasks)
-        exhausted = [task.shard for task in tasks if self.attempts[task.shard] >= MAX_SHARD_ATTEMPTS]
+        attempts = self.executor.allowed_failures + 1
+        exhausted = [task.shard for task in tasks if self.attempts[task.shard] >= attempts]
         if exhausted:
             raise ExecutorError(
                 f"a worker process died while shards {', '.join(map(str, exhausted))} were in progress, "
-                f"{MAX_SHARD_ATTEMPTS} times ({cause}); every finished shard is kept: rerun the same "
+                f"{attempts} times ({cause}); every finished shard is kept: rerun the same "
                 "command to resume (with a smaller --n-jobs if memory ran out)"
             ) from error
         log.warning(
@@ -208,7 +231,7 @@ class _Scheduler(Generic[R]):
             cause,
             ", ".join(str(task.shard) for task in tasks),
             max(self.attempts[task.shard] for task in tasks) + 1,
-            MAX_SHARD_ATTEMPTS,
+            attempts,
         )
         self.in_flight.clear()
         self.generation += 1
