@@ -207,3 +207,15 @@ def test_a_sigkilled_cli_leaves_no_process_of_its_run(tmp_path, delay):
     for process in alive:
         process.kill()
     assert not alive, [process.cmdline() for process in alive]
+
+
+def test_the_ray_address_is_the_manifest_s_else_ray_address_s_cluster_else_a_local_one(monkeypatch):
+    from mfsgen.runner.executors.ray import RayExecutor
+
+    def address(given):
+        return RayExecutor(2, 1, WorkerSetup(os.getpid()), given).address_to_join()
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert (address(None), address("auto"), address("10.0.0.1:6379")) == ("local", "auto", "10.0.0.1:6379")
+    monkeypatch.setenv("RAY_ADDRESS", "ray://head:10001")
+    assert (address(None), address("local")) == ("auto", "local")

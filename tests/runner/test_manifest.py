@@ -23,6 +23,7 @@ def test_defaults_are_filled():
         "n_jobs": -1,
         "threads": None,
         "address": None,
+        "allowed_failures": 2,
         "depth": "auto",
         "inpaint": "auto",
     }
