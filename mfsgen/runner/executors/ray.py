@@ -45,6 +45,74 @@ def _run_task(call: Callable[..., Any], *args: Any) -> _Outcome:
         return _Outcome(error=error)
 
 
+class NetworkActor:
+    """A Ray actor holding one network's session (made as a remote class by :class:`RayNetworks`):
+    the session opens when the actor starts, so the model file may go once the actors are up."""
+
+    def __init__(self, network: Any) -> None:
+        self.network = network
+        network.session  # noqa: B018 - opened now, on this actor's device
+
+    def run(self, feeds: Any, outputs: Any) -> list[Any]:
+        return self.network.run(feeds, outputs)
+
+
+@dataclass(frozen=True)
+class ServedNetwork:
+    """A worker's stand-in for a network whose session lives in Ray actors: ``run`` sends one
+    inference call (its arrays through Ray's object store) to one of them and returns the outputs.
+    Every actor runs the same graph on the same provider, so which one answers never changes a
+    byte; workers spread their calls over them."""
+
+    actors: tuple[Any, ...]
+
+    def run(self, feeds: Any, outputs: Any) -> list[Any]:
+        import ray
+
+        actor = self.actors[(os.getpid() + _next_call()) % len(self.actors)]
+        return ray.get(actor.run.remote(feeds, outputs))
+
+
+_calls = iter(range(1 << 62))
+
+
+def _next_call() -> int:
+    return next(_calls)
+
+
+class RayNetworks:
+    """The run's networks as Ray actors, one per GPU of the cluster (``gpus`` each), or one on a
+    CPU when the cluster has no GPU (``executor.actor_gpus``); ended with the run."""
+
+    def __init__(self, executor: RayExecutor) -> None:
+        self.executor = executor
+        self.started: list[Any] = []
+
+    def serve(self, network: Any) -> ServedNetwork:
+        ray = self.executor.connect()
+        gpus = float(ray.cluster_resources().get("GPU", 0))
+        per_actor = self.executor.actor_gpus if gpus else 0.0
+        count = max(1, int(gpus // per_actor)) if per_actor else 1
+        # num_cpus 0: a shard task waits while its call runs, so the actor works on that task's CPU
+        remote = ray.remote(NetworkActor).options(num_cpus=0, num_gpus=per_actor)
+        actors = tuple(remote.remote(network) for _ in range(count))
+        self.started += actors
+        try:
+            ray.get([actor.__ray_ready__.remote() for actor in actors])
+        except ray.exceptions.RayActorError as error:
+            raise ExecutorError(f"{network.name}: its Ray actor could not start: {error}") from error
+        log.info("%s: %d Ray actor(s), %g GPU each", network.name, count, per_actor)
+        return ServedNetwork(actors)
+
+    def stop(self) -> None:
+        import ray
+
+        if ray.is_initialized():
+            for actor in self.started:
+                ray.kill(actor)
+        self.started.clear()
+
+
 def _sees(path: str, token: str) -> bool:
     """On a node: whether the probe file the run's process wrote is there."""
     probe = os.path.join(path, token)
@@ -65,7 +133,26 @@ class RayExecutor(Executor[R]):
             return self.address
         return AUTO if os.environ.get("RAY_ADDRESS") else LOCAL
 
-    def start(self) -> None:
+    actor_gpus = 1.0
+    _networks: RayNetworks | None = None
+
+    @property
+    def remote(self) -> bool:
+        """A cluster's workers may be on other machines; one started here has them on this one."""
+        return self.address_to_join() != LOCAL
+
+    @property
+    def network_host(self) -> RayNetworks:
+        """Where the run's services place their networks: Ray actors (ended with the executor)."""
+        if self._networks is None:
+            self._networks = RayNetworks(self)
+        return self._networks
+
+    def connect(self) -> Any:
+        """The ``ray`` module, connected to the run's cluster (once; services may need it before
+        the shard tasks start)."""
+        if self._ray is not None:
+            return self._ray
         try:
             import ray
         except ImportError as error:
@@ -83,15 +170,21 @@ class RayExecutor(Executor[R]):
         except (ConnectionError, RuntimeError, ValueError) as error:
             raise ExecutorError(f"executor.address {address!r}: cannot join a Ray cluster: {error}") from error
         self._ray, self._pending = ray, {}
+        log.info("ray cluster: %s, %d CPUs", address, int(ray.cluster_resources().get("CPU", 0)))
+        return ray
+
+    def start(self) -> None:
+        ray = self.connect()
         # Ray runs a task again when its worker dies (not when it raises), allowed_failures times
         self._task = ray.remote(_run_task).options(num_cpus=1, max_retries=self.allowed_failures, retry_exceptions=False)
-        log.info("ray cluster: %s, %d CPUs", address, int(ray.cluster_resources().get("CPU", 0)))
 
     def stop(self) -> None:
         if self._ray is None:
             return
         for ref in list(self._pending):
             self._ray.cancel(ref, force=True)
+        if self._networks is not None:
+            self._networks.stop()
         if self._joined:
             self._ray.shutdown()  # leaves a cluster this run joined running; ends one it started
         self._ray = self._task = None
