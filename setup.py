@@ -7,5 +7,5 @@ from setuptools import find_packages, setup
 setup(
     packages=[*find_packages(include=["mfsgen*"]), "mfsgen.pipelines"],
     package_dir={"mfsgen.pipelines": "pipelines"},
-    package_data={"mfsgen.pipelines": ["*.yaml"], "mfsgen.depth": ["data/*.onnx"]},
+    package_data={"mfsgen.pipelines": ["*.yaml"], "mfsgen.depth": ["data/*.onnx", "data/*.yaml"]},
 )

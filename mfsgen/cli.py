@@ -314,7 +314,7 @@ def _inspect_inpainting(path: Path, text: str) -> None:
     import yaml
 
     from mfsgen.common.yamlio import YamlError, load_yaml
-    from mfsgen.depth.spec import ModelSpecError
+    from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.synthesis.inpaint_model import InpaintModelSettings, load_inpaint_model
 
     try:
@@ -542,11 +542,11 @@ def eval_command(
     the ground truth, disparities scaled by the width ratio). --model runs at the paper's inference
     sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
     """
-    from mfsgen.depth.spec import ModelSpecError
     from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
     from mfsgen.evaluation.evaluate import evaluate, write_report
     from mfsgen.evaluation.predictions import PredictionError
     from mfsgen.evaluation.report import format_table
+    from mfsgen.onnx.tensors import ModelSpecError
 
     if (pred is None) == (model is None):
         _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
@@ -579,9 +579,9 @@ def _eval_predictor(bench: Any, pred: Path | None, model: Path | None, spec: Pat
     and how the report names it."""
     import yaml
 
-    from mfsgen.depth.spec import ModelSpecError
     from mfsgen.evaluation.evaluate import folder_predictor, model_predictor
     from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
+    from mfsgen.onnx.tensors import ModelSpecError
 
     if model is None:
         if spec is not None:
@@ -619,7 +619,7 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     """
     import yaml
 
-    from mfsgen.depth.spec import ModelSpecError
+    from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.runner.curate import CurateSettings, curate
     from mfsgen.runner.errors import RunError
 

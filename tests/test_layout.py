@@ -8,7 +8,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "mfsgen"
 # data-flow order (evaluation consumes the data, after the loaders); runner and cli compose
 # everything, so they may import any stage
-ORDER = ("common", "sources", "images", "depth", "synthesis", "shards", "loaders", "evaluation")
+ORDER = ("common", "onnx", "sources", "images", "depth", "synthesis", "shards", "loaders", "evaluation")
 
 
 def imported_stages(path: Path) -> set[str]:

@@ -11,8 +11,9 @@ import numpy as np
 import onnx
 
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
-from mfsgen.depth import zoo
-from mfsgen.depth.spec import TensorSignature, image_like, stereo_message
+from mfsgen.depth.spec import image_like, stereo_message
+from mfsgen.onnx.download import sha256_file
+from mfsgen.onnx.tensors import TensorSignature
 
 
 class NotADepthModelError(ValueError):
@@ -117,7 +118,7 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     spec, notes = _suggest_spec(graph, signatures, output_signatures, suggestion)
     return {
         "path": str(path),
-        "sha256": zoo.sha256_file(path),
+        "sha256": sha256_file(path),
         "size_bytes": path.stat().st_size,
         "ir_version": model.ir_version,
         "opsets": {imp.domain or "ai.onnx": imp.version for imp in model.opset_import},

@@ -13,23 +13,14 @@ Everything here is pure array work except the ONNX Runtime session, the small ca
 
 from __future__ import annotations
 
-import functools
-import importlib.metadata
 import os
 import warnings
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Generic, TypeVar
+from typing import Any
 
 import numpy as np
-
-try:
-    import onnxruntime as ort
-except ImportError as error:  # neither extra was chosen at install time
-    raise ImportError(
-        "ONNX Runtime is not installed: pip install onnxruntime (or, on a CUDA machine, onnxruntime-gpu)"
-    ) from error
 
 from mfsgen.common.arrays import as_rgb
 from mfsgen.common.settings import SettingsError, build
@@ -55,53 +46,14 @@ from mfsgen.depth.preprocess import (
     split_maps,
 )
 from mfsgen.depth.settings import DEFAULT_BATCH_SIZE, PRECOMPUTED, DepthSettings
-from mfsgen.depth.spec import (
-    BoundSpec,
-    ModelSpec,
-    ModelSpecError,
-    TensorSignature,
-    bind_spec,
-)
+from mfsgen.depth.spec import BoundSpec, ModelSpec, bind_spec
+from mfsgen.onnx.download import sha256_file
+from mfsgen.onnx.network import OnnxNetwork
+from mfsgen.onnx.runtime import create_session, provider_order
+from mfsgen.onnx.tensors import ModelSpecError, signature
 
-# Preference order for `providers: auto`. TensorRT builds an engine per input shape, which is
-# minutes of start-up for every new size, so it is only chosen for fixed-size inputs.
-AUTO_PROVIDERS = (
-    "TensorrtExecutionProvider",
-    "CUDAExecutionProvider",
-    "ROCMExecutionProvider",
-    "CoreMLExecutionProvider",
-    "DmlExecutionProvider",
-    "CPUExecutionProvider",
-)
-# Providers that run the network on a device other than the CPU: with one of them first,
-# `executor.depth: auto` runs depth in one pass per device (docs/depth.md, "Depth at scale").
-ACCELERATOR_PROVIDERS = frozenset(AUTO_PROVIDERS) - {"CPUExecutionProvider"}
 # The cached confidence of a map sits beside it: ``<key>.exr`` and ``<key>.conf.exr``.
 CONFIDENCE_SUFFIX = ".conf.exr"
-# Distributions that all install the `onnxruntime` module: two of them overwrite each other's files,
-# and the one installed last decides which providers exist (CUDA disappears when the CPU package
-# lands over the GPU one).
-RUNTIME_DISTRIBUTIONS = ("onnxruntime", "onnxruntime-gpu", "onnxruntime-directml", "onnxruntime-openvino")
-
-
-# ---------------------------------------------------------------------------------------------
-# Model spec
-# ---------------------------------------------------------------------------------------------
-
-
-# ---------------------------------------------------------------------------------------------
-# Pre- and post-processing (pure)
-# ---------------------------------------------------------------------------------------------
-
-
-# ---------------------------------------------------------------------------------------------
-# Depth cache (raw model output per image, float32 EXR)
-# ---------------------------------------------------------------------------------------------
-
-
-# ---------------------------------------------------------------------------------------------
-# Runner
-# ---------------------------------------------------------------------------------------------
 
 
 @dataclass
@@ -126,150 +78,6 @@ class DepthPrediction:
     confidence: np.ndarray | None = None
 
 
-def installed_runtimes(version: Callable[[str], str] = importlib.metadata.version) -> list[str]:
-    """The ONNX Runtime distributions of :data:`RUNTIME_DISTRIBUTIONS` that are installed.
-
-    version: the metadata lookup (``importlib.metadata.version``; raises PackageNotFoundError).
-    """
-    found = []
-    for name in RUNTIME_DISTRIBUTIONS:
-        try:
-            version(name)
-        except importlib.metadata.PackageNotFoundError:
-            continue
-        found.append(name)
-    return found
-
-
-def runtime_conflict(installed: Sequence[str]) -> str | None:
-    """A warning for more than one installed ONNX Runtime distribution, else None."""
-    if len(installed) < 2:
-        return None
-    keep = next(name for name in installed if name != "onnxruntime")
-    return (
-        f"{' and '.join(installed)} are installed side by side; they share the onnxruntime module, so "
-        f"one overwrote the other and its execution providers may be missing (available now: "
-        f"{', '.join(ort.get_available_providers())}). Keep one: "
-        f"pip uninstall -y {' '.join(installed)} && pip install {keep}"
-    )
-
-
-@functools.cache
-def _warn_about_runtimes() -> None:
-    """Warn once per process when several ONNX Runtime distributions are installed."""
-    message = runtime_conflict(installed_runtimes())
-    if message is not None:
-        warnings.warn(message, RuntimeWarning, stacklevel=3)
-
-
-def resolve_providers(requested: str | Sequence[str] | None, available: Sequence[str], fixed_size: bool) -> list[str]:
-    """ONNX Runtime execution providers to use, in priority order.
-
-    requested: ``auto``/None keeps those of :data:`AUTO_PROVIDERS` that are available (TensorRT
-    only for fixed-size inputs; CPU is always last); a list is used as given, and each must be
-    available.
-    """
-    if requested is None or requested == "auto":
-        return [p for p in AUTO_PROVIDERS if p in available and (fixed_size or p != "TensorrtExecutionProvider")]
-    if isinstance(requested, str) or not isinstance(requested, Sequence) or not requested:
-        raise ModelSpecError(f"providers must be 'auto' or a non-empty list of provider names, got {requested!r}")
-    missing = [p for p in requested if p not in available]
-    if missing:
-        raise ModelSpecError(
-            f"execution providers {missing} are not offered by this onnxruntime; available: {list(available)} "
-            "(onnxruntime-gpu instead of onnxruntime brings CUDA and TensorRT: see the README, 'Installing')"
-        )
-    return list(requested)
-
-
-_sessions_created = 0
-
-
-def sessions_created() -> int:
-    """How many ONNX Runtime sessions this process has opened (each one loads a model copy)."""
-    return _sessions_created
-
-
-def create_session(path: Path, providers: Sequence[str], threads: int | None) -> ort.InferenceSession:
-    """An ONNX Runtime session: ``threads`` intra-op threads (None: all cores), one inter-op."""
-    global _sessions_created
-    _sessions_created += 1
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = threads or 0
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.log_severity_level = 3  # errors only: provider fallbacks are not the user's problem
-    # TensorRT engines take minutes to build: keep them beside the downloaded models.
-    trt = {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(zoo.cache_dir() / "tensorrt")}
-    chosen = [(p, trt) if p == "TensorrtExecutionProvider" else p for p in providers]
-    try:
-        return ort.InferenceSession(str(path), options, providers=chosen)
-    except Exception as error:  # onnxruntime raises its own Fail/InvalidGraph/RuntimeException types
-        raise ModelSpecError(f"onnxruntime cannot load {path}: {error}") from error
-
-
-def signature(values: Sequence[Any]) -> list[TensorSignature]:
-    """ONNX Runtime NodeArgs (``session.get_inputs()``) -> TensorSignatures."""
-    return [TensorSignature(v.name, v.type, tuple(v.shape)) for v in values]
-
-
-def run_session(
-    session: ort.InferenceSession, names: Sequence[str], feeds: Mapping[str, np.ndarray], provider_order: Sequence[str]
-) -> list[np.ndarray]:
-    """The outputs ``names`` of one inference call of a session opened with ``provider_order``.
-    On CUDA through I/O binding: ONNX Runtime allocates the outputs on the device and copies them
-    back once, after the run (not verified on a GPU here)."""
-    cuda = "CUDAExecutionProvider"
-    if cuda not in provider_order or session.get_providers()[0] != cuda:
-        return session.run(list(names), dict(feeds))
-    binding = session.io_binding()
-    for name, value in feeds.items():
-        binding.bind_cpu_input(name, value)
-    for name in names:
-        binding.bind_output(name, "cuda")
-    session.run_with_iobinding(binding)
-    return binding.copy_outputs_to_cpu()
-
-
-BoundT = TypeVar("BoundT")
-
-
-@dataclass
-class OnnxNetwork(Generic[BoundT]):
-    """A network bound to its spec (``bound``), with the ONNX Runtime session it runs on: the
-    depth model and the inpainting model. The session is dropped when pickled and recreated on
-    first use, so a network can be sent to worker processes.
-
-    cache_dir: where results are kept by content key (local path or URL, read and written with
-    ``storage``, the run's storage options); None: no cache.
-    """
-
-    name: str
-    path: Path
-    sha256: str
-    bound: BoundT
-    provider_order: list[str]
-    threads: int | None = None
-    batch_size: int = DEFAULT_BATCH_SIZE
-    cache_dir: str | None = None
-    storage: Storage = DEFAULT
-    _session: ort.InferenceSession | None = field(default=None, repr=False, compare=False)
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_session": None}
-
-    @property
-    def session(self) -> ort.InferenceSession:
-        if self._session is None:
-            self._session = create_session(self.path, self.provider_order, self.threads)
-        return self._session
-
-    @property
-    def providers(self) -> list[str]:
-        """The providers the session actually runs on."""
-        return list(self.session.get_providers())
-
-
 @dataclass
 class DepthModel(OnnxNetwork[BoundSpec]):
     """A bound depth network. Build it with :func:`load_depth_model`.
@@ -277,6 +85,7 @@ class DepthModel(OnnxNetwork[BoundSpec]):
     flip_consistency: also predict each mirrored image (predictions carry a confidence).
     """
 
+    batch_size: int = DEFAULT_BATCH_SIZE
     flip_consistency: bool = False
 
     @property
@@ -374,7 +183,7 @@ class DepthModel(OnnxNetwork[BoundSpec]):
         found: list[DepthPrediction] = []
         for start in range(0, len(inputs), per_call):
             window = slice(start, start + per_call)
-            outputs = self._run(self._output_names(), make_batch(inputs[window], places[window], self.bound))
+            outputs = self.run({"image": make_batch(inputs[window], places[window], self.bound)}, self._output_roles())
             found += self._decode(outputs, places[window], inputs[window])
         if not self.flip_consistency:
             return found
@@ -383,16 +192,14 @@ class DepthModel(OnnxNetwork[BoundSpec]):
             for direct, mirrored in zip(found[: len(images)], found[len(images) :], strict=True)
         ]
 
-    def _output_names(self) -> list[str]:
-        """The graph outputs one call reads: the map, then focal length or point-map mask and scale."""
-        points = self.spec.points
-        extras = (points.mask, points.scale) if points is not None else (self.spec.focal_output,)
-        return [name for name in (self.spec.output, *extras) if name is not None]
+    def _output_roles(self) -> list[str]:
+        """The outputs one call reads: the map, then focal length or point-map mask and scale."""
+        return [role for role in ("depth", "mask", "scale", "focal") if role in self.bound.roles.outputs]
 
     def _decode(
         self, outputs: list[np.ndarray], placements: Sequence[Placement], images: Sequence[np.ndarray]
     ) -> list[DepthPrediction]:
-        """The predictions of one call's outputs (see :meth:`_output_names`)."""
+        """The predictions of one call's outputs (see :meth:`_output_roles`)."""
         if self.spec.points is not None:
             return self._from_points(outputs, placements, images)
         batch = len(images)
@@ -441,11 +248,6 @@ class DepthModel(OnnxNetwork[BoundSpec]):
             store_cached(confidence_path(path), prediction.confidence, store=self.storage)
         store_cached(path, prediction.depth, prediction.focal_px if outputs_focal else None, store=self.storage)
         return replace(prediction, cache_path=str(path))
-
-    def _run(self, names: list[str], batch: np.ndarray) -> list[np.ndarray]:
-        """One inference call (:func:`run_session`)."""
-        assert self.spec.input is not None, "bind_spec names the image input"
-        return run_session(self.session, names, {self.spec.input: batch, **self.bound.extra_feeds}, self.provider_order)
 
     def _finish(self, raw: np.ndarray, placement: Placement, image: np.ndarray, focal: float | None) -> DepthPrediction:
         try:
@@ -507,7 +309,7 @@ def _resolve_model(model: str, override: Mapping[str, Any] | None) -> tuple[Path
         path = builtin.MODEL_PATH
         if not path.is_file():
             raise ModelSpecError(f"the built-in model {path} is missing; run scripts/build_builtin_model.py")
-        digest = zoo.sha256_file(path)
+        digest = sha256_file(path)
         warnings.warn(builtin.WARNING, builtin.BuiltinModelWarning, stacklevel=3)
     elif model in zoo.ZOO:
         base = zoo.ZOO[model].spec
@@ -517,14 +319,11 @@ def _resolve_model(model: str, override: Mapping[str, Any] | None) -> tuple[Path
     else:
         path = Path(model).expanduser()
         if not path.is_file():
-            raise ModelSpecError(
-                f"unknown depth model {model!r}: not 'builtin', not a zoo model ({', '.join(zoo.ZOO)}) "
-                "and not an existing .onnx file"
-            )
+            raise ModelSpecError(f"depth.model: {zoo.unknown_model(model, 'depth')}")
         if override is None:
             raise ModelSpecError(f"depth.spec is required for the model file {model!r} (normalisation, output_kind, ...)")
         base = None
-        digest = zoo.sha256_file(path)
+        digest = sha256_file(path)
     if override is not None and not isinstance(override, Mapping):
         raise ModelSpecError(f"depth.spec must be a mapping, got {override!r}")
     merged = {**(base or {}), **(override or {})}
@@ -556,9 +355,7 @@ def load_depth_model(
     if config.cache and directory is None:
         raise ModelSpecError("depth.cache is true but no cache_dir was given")
     fixed_size = spec.size is None or spec.size.policy != "multiple"
-    requested = providers if providers is not None else config.providers
-    _warn_about_runtimes()
-    order = resolve_providers(requested, ort.get_available_providers(), fixed_size)
+    order = provider_order(providers if providers is not None else config.providers, fixed_size)
     session = create_session(path, order, threads)
     bound = bind_spec(spec, signature(session.get_inputs()), signature(session.get_outputs()))
     return DepthModel(
@@ -574,13 +371,3 @@ def load_depth_model(
         storage=store,
         _session=session,
     )
-
-
-# ---------------------------------------------------------------------------------------------
-# Inspection
-# ---------------------------------------------------------------------------------------------
-
-
-# ---------------------------------------------------------------------------------------------
-# Precomputed depth maps
-# ---------------------------------------------------------------------------------------------

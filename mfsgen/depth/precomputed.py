@@ -11,8 +11,8 @@ import numpy as np
 
 from mfsgen.common.codecs import decode_exr, decode_pfm
 from mfsgen.depth.kinds import DEPTH_KINDS, DepthKind
-from mfsgen.depth.preprocess import _interpolation
 from mfsgen.depth.spec import _choice
+from mfsgen.onnx.tensors import interpolation
 
 PATTERN_FIELDS = ("stem", "name", "relpath")
 
@@ -131,7 +131,7 @@ def match_image_size(depth: np.ndarray, shape: tuple[int, int], kind: DepthKind)
     if (w, h) == (width, height):
         resized = depth
     else:
-        method = cv2.INTER_NEAREST if invalid.any() else _interpolation((w, h), (width, height))
+        method = cv2.INTER_NEAREST if invalid.any() else interpolation((w, h), (width, height))
         resized = cv2.resize(depth, (width, height), interpolation=method)
     if kind == "disparity":
         resized = resized * np.float32(width / w)

@@ -8,15 +8,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth.kinds import DepthKind, to_inverse_depth
-from mfsgen.depth.spec import (
-    INPUT_NORMALISATIONS,
-    BoundSpec,
-    ModelSpecError,
-    Normalisation,
-    SizeRule,
-)
+from mfsgen.depth.spec import BoundSpec, SizeRule
+from mfsgen.onnx.tensors import ModelSpecError, image_batch, interpolation
 
 
 class DepthError(ValueError):
@@ -53,25 +47,6 @@ def place(rule: SizeRule, width: int, height: int) -> Placement:
     return Placement((canvas_w, canvas_h), ((canvas_w - w) // 2, (canvas_h - h) // 2, w, h))
 
 
-def _interpolation(src: tuple[int, int], dst: tuple[int, int]) -> int:
-    # Area averaging when shrinking avoids aliasing; linear when enlarging never overshoots.
-    return cv2.INTER_AREA if dst[0] <= src[0] and dst[1] <= src[1] else cv2.INTER_LINEAR
-
-
-def normalisation_coefficients(normalisation: Normalisation) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel (scale, offset) so that ``x * scale + offset`` normalises 0-255 RGB values."""
-    if normalisation == "none":
-        return np.full(3, 1 / 255, np.float32), np.zeros(3, np.float32)
-    if normalisation == "imagenet":
-        std = np.array(IMAGENET_STD, np.float32)
-        return 1 / (255 * std), -np.array(IMAGENET_MEAN, np.float32) / std
-    if normalisation == "half":
-        return np.full(3, 1 / 127.5, np.float32), np.full(3, -1.0, np.float32)
-    if normalisation == "raw255":
-        return np.ones(3, np.float32), np.zeros(3, np.float32)
-    raise ModelSpecError(f"unknown normalisation {normalisation!r}; expected one of {INPUT_NORMALISATIONS}")
-
-
 def fit_image(image: np.ndarray, placement: Placement, pad_value: tuple[float, float, float]) -> np.ndarray:
     """image: (H, W, 3) uint8 -> (canvas H, canvas W, 3) uint8, resized into the content box."""
     x0, y0, w, h = placement.box
@@ -79,7 +54,7 @@ def fit_image(image: np.ndarray, placement: Placement, pad_value: tuple[float, f
     if (w, h) == (width, height):
         resized = image
     else:
-        resized = cv2.resize(image, (w, h), interpolation=_interpolation((width, height), (w, h)))
+        resized = cv2.resize(image, (w, h), interpolation=interpolation((width, height), (w, h)))
     canvas_w, canvas_h = placement.canvas
     if (w, h) == (canvas_w, canvas_h):
         return resized
@@ -98,16 +73,7 @@ def make_batch(
     Returns (N, 3, H, W) for nchw or (N, H, W, 3) for nhwc.
     """
     fitted = np.stack([fit_image(im, p, bound.size.pad_value) for im, p in zip(images, placements, strict=True)])
-    if bound.input_dtype is np.uint8:
-        batch = fitted
-    else:
-        scale, offset = normalisation_coefficients(bound.spec.normalisation)
-        batch = fitted.astype(np.float32)
-        batch *= scale
-        batch += offset
-    if bound.spec.layout == "nchw":
-        batch = batch.transpose(0, 3, 1, 2)
-    return np.ascontiguousarray(batch, dtype=bound.input_dtype)
+    return image_batch(fitted, bound.spec.normalisation, bound.spec.layout, bound.input_dtype)
 
 
 def split_maps(output: np.ndarray, batch: int) -> np.ndarray:
@@ -169,7 +135,7 @@ def output_to_image(
     # Checked at the network's (smaller) resolution: resampling cannot add NaN or flatten a map.
     width, height = image_size
     crop_h, crop_w = content.shape
-    resized: np.ndarray = cv2.resize(content, (width, height), interpolation=_interpolation((crop_w, crop_h), (width, height)))
+    resized: np.ndarray = cv2.resize(content, (width, height), interpolation=interpolation((crop_w, crop_h), (width, height)))
     if kind == "disparity":
         resized *= np.float32(width / crop_w)  # pixels of the output map -> image pixels
     elif kind == "metric_depth":

@@ -4,46 +4,37 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, TypeVar, get_args
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 
-from mfsgen.common.settings import SettingsError, build, setting, to_dict
+from mfsgen.common.settings import setting, to_dict
 from mfsgen.depth.kinds import DepthKind
-
-Layout = Literal["nchw", "nhwc"]
-
+from mfsgen.onnx.network import TensorRoles
+from mfsgen.onnx.tensors import (
+    DTYPES,
+    FLOAT_TYPES,
+    IMAGE_TYPES,
+    NUMBER_TYPES,
+    Layout,
+    ModelSpecError,
+    Normalisation,
+    TensorSignature,
+    build_spec,
+    check_fixed_size,
+    describe,
+    dtype_of,
+    image_layout,
+    spatial,
+    static,
+    static_dims,
+)
 
 SizePolicy = Literal["fixed", "multiple", "pad"]
 
 
-Normalisation = Literal["none", "imagenet", "half", "raw255"]
-
-
-INPUT_NORMALISATIONS: tuple[Normalisation, ...] = get_args(Normalisation)
-
-
 # ImageNet mean colour in 0-255: what padding looks like to a network after normalisation (~0).
 DEFAULT_PAD_VALUE = (124, 116, 104)
-
-
-_INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8)": np.uint8}
-
-
-_OUTPUT_DTYPES = ("tensor(float)", "tensor(float16)", "tensor(double)")
-
-
-# Types a constant extra input may have (MoGe-2's `num_tokens` is an int64 scalar).
-_EXTRA_DTYPES = {
-    "tensor(int64)": np.int64,
-    "tensor(int32)": np.int32,
-    "tensor(float)": np.float32,
-    "tensor(double)": np.float64,
-}
-
-
-class ModelSpecError(ValueError):
-    """A model spec is malformed or does not match the ONNX graph (raised at start-up)."""
 
 
 def _positive_int(value: Any, what: str) -> int:
@@ -60,20 +51,6 @@ def _choice(value: Any, choices: tuple[_Choice, ...], what: str) -> _Choice:
     if value not in choices:
         raise ModelSpecError(f"{what} must be one of {', '.join(choices)}; got {value!r}")
     return choices[choices.index(value)]
-
-
-_Spec = TypeVar("_Spec")
-
-
-def build_spec(cls: type[_Spec], data: Any, where: str) -> _Spec:
-    """Spec settings dataclass ``cls`` (ModelSpec, InpaintSpec, StereoSpec) from the mapping
-    ``data``: its schema checks keys, types, choices and bounds, its ``__post_init__`` the rules
-    between fields. Raises ModelSpecError naming the key (``depth.spec.size.policy: ...``)."""
-    try:
-        spec: _Spec = build(cls, data, where)
-    except SettingsError as error:
-        raise ModelSpecError(str(error)) from error
-    return spec
 
 
 @dataclass(frozen=True)
@@ -217,15 +194,6 @@ class ModelSpec:
 
 
 @dataclass(frozen=True)
-class TensorSignature:
-    """One graph input or output: name, ONNX type string (``tensor(float)``), shape (int or symbol)."""
-
-    name: str
-    type: str
-    shape: tuple[int | str | None, ...]
-
-
-@dataclass(frozen=True)
 class BoundSpec:
     """A spec resolved against a graph: every field known, plus what the graph allows."""
 
@@ -239,21 +207,22 @@ class BoundSpec:
         assert self.spec.size is not None
         return self.spec.size
 
-
-def _static(dim: int | str | None) -> int | None:
-    return dim if isinstance(dim, int) and dim > 0 else None
-
-
-def _describe(tensor: TensorSignature) -> str:
-    return f"{tensor.name!r} {list(tensor.shape)}"
+    @property
+    def roles(self) -> TensorRoles:
+        """``image`` in; ``depth`` out, with ``focal`` (focal_output) or a point map's ``mask`` and ``scale``."""
+        spec, points = self.spec, self.spec.points
+        assert spec.input is not None and spec.output is not None, "bind_spec names the image input and the output"
+        extras = {"mask": points.mask, "scale": points.scale} if points is not None else {"focal": spec.focal_output}
+        outputs = {"depth": spec.output, **{role: name for role, name in extras.items() if name is not None}}
+        return TensorRoles({"image": spec.input}, outputs, self.extra_feeds)
 
 
 def image_like(tensor: TensorSignature) -> bool:
     """A 4-D input with 3 (or a free number of) channels first or last: an image batch. One
     channel first ([B, 1, H, W], an inpainting network's mask) is not, even with a free width."""
-    if len(tensor.shape) != 4 or _static(tensor.shape[1]) == 1:
+    if len(tensor.shape) != 4 or static(tensor.shape[1]) == 1:
         return False
-    return any(_static(tensor.shape[axis]) in (None, 3) for axis in (1, 3))
+    return any(static(tensor.shape[axis]) in (None, 3) for axis in (1, 3))
 
 
 def stereo_message(inputs: Sequence[TensorSignature]) -> str | None:
@@ -261,7 +230,7 @@ def stereo_message(inputs: Sequence[TensorSignature]) -> str | None:
     images = [t for t in inputs if image_like(t)]
     if len(images) < 2:
         return None
-    names = ", ".join(_describe(t) for t in images)
+    names = ", ".join(describe(t) for t in images)
     return (
         f"the graph takes {len(images)} image inputs ({names}): it looks like a stereo matching model "
         "(left and right views), not a monocular depth model; mfsgen's depth stage needs a network "
@@ -281,88 +250,48 @@ def bind_spec(spec: ModelSpec, inputs: Sequence[TensorSignature], outputs: Seque
         raise ModelSpecError(stereo)
     extra_feeds = _bind_extra_inputs(spec, inputs)
     tensor = _image_input(spec, [t for t in inputs if t.name not in extra_feeds])
-    dims = [_static(d) for d in tensor.shape]
-    layout = _bind_layout(spec.layout, tensor, dims)
-    size = _bind_size(spec.size, tensor, dims, layout)
-    batch = dims[0]
+    layout = image_layout(spec.layout, tensor)
+    size = _bind_size(spec.size, tensor, layout)
+    batch = static(tensor.shape[0])
     if batch not in (None, 1):
-        raise ModelSpecError(f"input {_describe(tensor)} has a fixed batch of {batch}; only 1 or a free batch is supported")
+        raise ModelSpecError(f"input {describe(tensor)} has a fixed batch of {batch}; only 1 or a free batch is supported")
     out = _bind_output(spec, outputs, batch)
     bound = replace(spec, size=size, layout=layout, input=tensor.name, output=out.name)
-    return BoundSpec(bound, _INPUT_DTYPES[tensor.type], 1 if batch == 1 else None, extra_feeds)
+    return BoundSpec(bound, DTYPES[tensor.type], 1 if batch == 1 else None, extra_feeds)
 
 
 def _image_input(spec: ModelSpec, images: Sequence[TensorSignature]) -> TensorSignature:
     """The one image input among ``images`` (the graph's inputs but the extra ones), checked to
     be a 4-D batch of a type the spec's normalisation can feed."""
     if len(images) != 1:
-        names = ", ".join(_describe(t) for t in images) or "none"
+        names = ", ".join(describe(t) for t in images) or "none"
         raise ModelSpecError(
             f"a depth model must take exactly one image input; this graph has {len(images)}: {names} "
             "(feed other inputs a constant with spec.extra_inputs)"
         )
     tensor = images[0]
     if spec.input is not None and spec.input != tensor.name:
-        raise ModelSpecError(f"spec.input is {spec.input!r} but the graph's input is {_describe(tensor)}")
+        raise ModelSpecError(f"spec.input is {spec.input!r} but the graph's input is {describe(tensor)}")
     if len(tensor.shape) != 4:
         raise ModelSpecError(
-            f"input {_describe(tensor)} has rank {len(tensor.shape)}; a depth model takes a 4-D image batch "
+            f"input {describe(tensor)} has rank {len(tensor.shape)}; a depth model takes a 4-D image batch "
             "(N, 3, H, W) or (N, H, W, 3)"
         )
-    if tensor.type not in _INPUT_DTYPES:
-        raise ModelSpecError(f"input {_describe(tensor)} has type {tensor.type}; supported: {', '.join(_INPUT_DTYPES)}")
+    dtype_of(tensor, IMAGE_TYPES, "input")
     if tensor.type == "tensor(uint8)" and spec.normalisation != "raw255":
-        raise ModelSpecError(f"input {_describe(tensor)} is uint8, which only fits normalisation 'raw255'")
+        raise ModelSpecError(f"input {describe(tensor)} is uint8, which only fits normalisation 'raw255'")
     return tensor
 
 
-def layout_of(dims: Sequence[int | None]) -> Layout | None:
-    """The layout of a 4-D image batch with static dimensions ``dims`` (None where free): the one
-    with 3 channels on its channel axis and not on the other's; None when that does not tell."""
-    if dims[1] == 3 and dims[3] != 3:
-        return "nchw"
-    if dims[3] == 3 and dims[1] != 3:
-        return "nhwc"
-    return None
-
-
-def _axes(layout: Layout) -> tuple[int, int, int]:
-    """The (channel, height, width) axes of an input batch in ``layout``."""
-    return (1, 2, 3) if layout == "nchw" else (3, 1, 2)
-
-
-def _bind_layout(layout: Layout | None, tensor: TensorSignature, dims: Sequence[int | None]) -> Layout:
-    """The spec's layout, or the one the input's 3 channels show; checked against the input.
-    dims: the input's static dimensions (None where free)."""
-    layout = layout or layout_of(dims)
-    if layout is None:
-        raise ModelSpecError(f"cannot tell the layout of input {_describe(tensor)}; set spec.layout to nchw or nhwc")
-    channel_axis = _axes(layout)[0]
-    other_axis = 4 - channel_axis  # where the other layout keeps its channels
-    if dims[other_axis] == 3 and dims[channel_axis] != 3:
-        raise ModelSpecError(
-            f"spec.layout {layout!r} puts channels on axis {channel_axis}, but input {_describe(tensor)} has its "
-            f"3 channels on axis {other_axis}"
-        )
-    if dims[channel_axis] not in (None, 3):
-        raise ModelSpecError(f"input {_describe(tensor)} has {dims[channel_axis]} channels; an RGB model needs 3")
-    return layout
-
-
-def _bind_size(size: SizeRule | None, tensor: TensorSignature, dims: Sequence[int | None], layout: Layout) -> SizeRule:
+def _bind_size(size: SizeRule | None, tensor: TensorSignature, layout: Layout) -> SizeRule:
     """The spec's size rule, or ``fixed`` at the input's fixed size; checked against that size."""
-    _, height_axis, width_axis = _axes(layout)
-    width, height = dims[width_axis], dims[height_axis]
+    width, height = spatial(tensor, layout)
     if size is None:
         if width is None or height is None:
-            raise ModelSpecError(f"input {_describe(tensor)} has a free height/width; spec.size must say how to resize")
+            raise ModelSpecError(f"input {describe(tensor)} has a free height/width; spec.size must say how to resize")
         return SizeRule("fixed", (width, height))
-    fixed = (width, height)
-    if fixed != (None, None):
-        canvas = size.size if size.policy in ("fixed", "pad") else None
-        if canvas is None or any(f is not None and f != c for f, c in zip(fixed, canvas, strict=False)):
-            wanted = "x".join("?" if f is None else str(f) for f in fixed)
-            raise ModelSpecError(f"input {_describe(tensor)} is fixed at {wanted} (WxH) but spec.size is {size.to_dict()}")
+    canvas = size.size if size.policy in ("fixed", "pad") else None
+    check_fixed_size((width, height), canvas, size.to_dict(), f"input {describe(tensor)}")
     return size
 
 
@@ -375,19 +304,19 @@ def _bind_output(spec: ModelSpec, outputs: Sequence[TensorSignature], batch: int
     if not outputs:
         raise ModelSpecError("the graph has no outputs")
     out = outputs[names.index(spec.output)] if spec.output is not None else outputs[0]
-    if out.type not in _OUTPUT_DTYPES:
-        raise ModelSpecError(f"output {_describe(out)} has type {out.type}; a depth map must be floating point")
-    out_dims = [_static(d) for d in out.shape]
+    if out.type not in FLOAT_TYPES:
+        raise ModelSpecError(f"output {describe(out)} has type {out.type}; a depth map must be floating point")
+    out_dims = static_dims(out)
     rank = len(out_dims)
     if rank not in (2, 3, 4):
-        raise ModelSpecError(f"output {_describe(out)} has rank {rank}; expected (N, H, W), (N, 1, H, W) or (H, W)")
+        raise ModelSpecError(f"output {describe(out)} has rank {rank}; expected (N, H, W), (N, 1, H, W) or (H, W)")
     if rank == 2 and batch != 1:
-        raise ModelSpecError(f"output {_describe(out)} has no batch axis, which needs an input with a fixed batch of 1")
+        raise ModelSpecError(f"output {describe(out)} has no batch axis, which needs an input with a fixed batch of 1")
     if spec.points is not None:
         _bind_points(spec.points, out, outputs)
     elif rank == 4 and (out_dims[3] == 3 or (out_dims[1] not in (None, 1) and out_dims[3] not in (None, 1))):
         raise ModelSpecError(
-            f"output {_describe(out)} has several channels; a depth model outputs one map per image "
+            f"output {describe(out)} has several channels; a depth model outputs one map per image "
             "(an (N, H, W, 3) point map needs spec.points)"
         )
     if spec.focal_output is not None:
@@ -404,20 +333,20 @@ def _output(name: str, outputs: Sequence[TensorSignature], key: str) -> TensorSi
 
 def _per_image_value(name: str, outputs: Sequence[TensorSignature], key: str, what: str) -> None:
     tensor = _output(name, outputs, key)
-    dims = [_static(d) for d in tensor.shape]
-    if tensor.type not in _OUTPUT_DTYPES or len(dims) > 2 or any(d not in (None, 1) for d in dims[1:]):
-        raise ModelSpecError(f"{what} {_describe(tensor)} ({tensor.type}) is not one floating-point value per image")
+    dims = static_dims(tensor)
+    if tensor.type not in FLOAT_TYPES or len(dims) > 2 or any(d not in (None, 1) for d in dims[1:]):
+        raise ModelSpecError(f"{what} {describe(tensor)} ({tensor.type}) is not one floating-point value per image")
 
 
 def _bind_points(points: PointMap, out: TensorSignature, outputs: Sequence[TensorSignature]) -> None:
     """Check that ``out`` is an (N, H, W, 3) point map and the mask and scale outputs fit it."""
-    dims = [_static(d) for d in out.shape]
+    dims = static_dims(out)
     if len(dims) != 4 or dims[3] not in (None, 3):
-        raise ModelSpecError(f"output {_describe(out)} is not a point map (N, H, W, 3), as spec.points says")
+        raise ModelSpecError(f"output {describe(out)} is not a point map (N, H, W, 3), as spec.points says")
     if points.mask is not None:
         mask = _output(points.mask, outputs, "spec.points.mask")
-        if mask.type not in _OUTPUT_DTYPES or len(mask.shape) != 3:
-            raise ModelSpecError(f"mask output {_describe(mask)} ({mask.type}) is not one floating-point map per image")
+        if mask.type not in FLOAT_TYPES or len(mask.shape) != 3:
+            raise ModelSpecError(f"mask output {describe(mask)} ({mask.type}) is not one floating-point map per image")
     if points.scale is not None:
         _per_image_value(points.scale, outputs, "spec.points.scale", "scale output")
 
@@ -425,18 +354,18 @@ def _bind_points(points: PointMap, out: TensorSignature, outputs: Sequence[Tenso
 def _bind_extra_inputs(spec: ModelSpec, inputs: Sequence[TensorSignature]) -> dict[str, np.ndarray]:
     """spec.extra_inputs as arrays of each input's type and (all-ones) shape."""
     by_name = {t.name: t for t in inputs}
-    feeds = {}
+    feeds: dict[str, np.ndarray] = {}
     for name, value in spec.extra_inputs.items():
         if name not in by_name:
             raise ModelSpecError(f"spec.extra_inputs names {name!r}, which is not an input of the graph; inputs: {list(by_name)}")
         tensor = by_name[name]
-        dims = [_static(d) for d in tensor.shape]
-        if tensor.type not in _EXTRA_DTYPES or any(d not in (None, 1) for d in dims):
+        dims = static_dims(tensor)
+        if tensor.type not in NUMBER_TYPES or any(d not in (None, 1) for d in dims):
             raise ModelSpecError(
-                f"input {_describe(tensor)} ({tensor.type}) is not a single number that spec.extra_inputs can feed"
+                f"input {describe(tensor)} ({tensor.type}) is not a single number that spec.extra_inputs can feed"
             )
-        dtype = _EXTRA_DTYPES[tensor.type]
+        dtype = DTYPES[tensor.type]
         if np.issubdtype(dtype, np.integer) and value != int(value):
-            raise ModelSpecError(f"spec.extra_inputs.{name} is {value!r}, but input {_describe(tensor)} takes an integer")
+            raise ModelSpecError(f"spec.extra_inputs.{name} is {value!r}, but input {describe(tensor)} takes an integer")
         feeds[name] = np.full([1] * len(dims), value, dtype)
     return feeds

@@ -1,43 +1,30 @@
 """Model zoo: known ONNX networks (depth, and inpainting for synthesis' model fill), their
-download, verification and cache.
+download, verification and cache. The registry is data, ``data/zoo.yaml``.
 
-``pull`` downloads with resume (HTTP Range) and retries, checks the SHA-256 against the published
-one where there is one, and records the verified digest beside the file
-(``<name>.onnx.sha256``, ``sha256sum -c`` format). Every later use goes through
-:func:`verified_model_path`, which hashes the file again and refuses it when it no longer matches.
-A file that fails its checksum is deleted, never moved into place.
+``pull`` downloads through pooch (:func:`mfsgen.onnx.download.download`: retries, a mirror from
+``MFSGEN_MODEL_MIRROR``), checks the SHA-256 against the published one where there is one, and
+records the verified digest beside the file (``<name>.onnx.sha256``, ``sha256sum -c`` format).
+Every later use goes through :func:`verified_model_path`, which hashes the file again and refuses
+it when it no longer matches. A file that fails its checksum is deleted, never moved into place.
 
 The cache is ``$MFSGEN_CACHE`` or ``~/.cache/mfsgen``; models live in its ``models/`` folder.
 """
 
 from __future__ import annotations
 
-import hashlib
-import http.client
+import difflib
 import os
-import time
-import urllib.error
-import urllib.request
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
-from tqdm import tqdm
-
-from mfsgen import __version__
 from mfsgen.common.atomic import atomic_write_bytes
-
-CHUNK = 1 << 20
-RETRYABLE_HTTP = (429, 500, 502, 503, 504)
-
-
-class DownloadError(OSError):
-    """A download failed (HTTP error, connection lost after every retry)."""
-
-
-class ModelDigestError(DownloadError):
-    """A file's SHA-256 is not the expected one; the file is not used."""
+from mfsgen.common.settings import setting
+from mfsgen.common.yamlio import load_yaml
+from mfsgen.depth.spec import ModelSpec
+from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download, sha256_file
+from mfsgen.onnx.tensors import ModelSpecError, build_spec
 
 
 class UnknownModelError(KeyError, ValueError):
@@ -53,10 +40,13 @@ class ModelNotPulledError(FileNotFoundError):
 
 Task = Literal["depth", "inpaint"]
 
+# The registry's data: one entry per model, shipped with the package (setup.py's package_data).
+ZOO_FILE = Path(__file__).with_name("data") / "zoo.yaml"
+
 
 @dataclass(frozen=True)
 class ZooEntry:
-    """A downloadable model.
+    """A downloadable model (one entry of :data:`ZOO_FILE`).
 
     sha256: the expected digest, None where none could be verified (then the first download's
     digest is recorded and enforced from then on). non_commercial: the weights' licence forbids
@@ -66,327 +56,42 @@ class ZooEntry:
     ``models list``), else None.
     """
 
-    name: str
-    description: str
-    url: str
-    sha256: str | None
-    licence: str
-    non_commercial: bool
-    homepage: str
-    spec: dict[str, Any]
-    size_bytes: int | None = None
-    task: Task = "depth"
+    name: str = setting(pattern=r"^[a-z0-9_]+$", help="the model's name: its file is <cache>/models/<name>.onnx")
+    description: str = setting(help="one line for `mfsgen models list`")
+    url: str = setting(pattern=r"^https://", help="where the file is downloaded from (a pinned revision where there is one)")
+    sha256: str | None = setting(pattern=r"^[0-9a-f]{64}$", help="the published digest (none: recorded at the first pull)")
+    licence: str = setting(minLength=1, help="the weights' licence")
+    non_commercial: bool = setting(help="the licence forbids commercial use")
+    homepage: str = setting(help="the exporter's or the authors' page")
+    spec: dict[str, Any] = setting(help="the stage's model spec (depth: ModelSpec; inpaint: InpaintSpec)")
+    size_bytes: int | None = setting(None, minimum=1, help="the file's size, where it is known")
+    task: Task = setting("depth", help="the section the entry is in: depth or inpaint")
 
 
-_RELATIVE = {"output_kind": "inverse_depth"}
-_METRIC = {"output_kind": "metric_depth"}
-_IMAGENET_518 = {**_RELATIVE, "normalisation": "imagenet", "input": "image", "output": "depth"}
-_DYNAMIC_518 = {"policy": "multiple", "short_side": 518, "multiple": 14}
-_HF_DA = {**_RELATIVE, "normalisation": "imagenet", "input": "pixel_values", "output": "predicted_depth", "size": _DYNAMIC_518}
-_DA_RELEASE = "https://github.com/fabio-sim/Depth-Anything-ONNX/releases/download/v2.0.0/"
-_DA1_RELEASE = "https://github.com/fabio-sim/Depth-Anything-ONNX/releases/download/v1.0.0/"
-_MIDAS_RELEASE = "https://github.com/isl-org/MiDaS/releases/download/v2_1/"
-_MIDAS31_RELEASE = "https://github.com/julienkay/com.doji.midas/releases/download/v1.0.0/"
-# The revision of onnx-community/metric3d-vit-small recorded with its digest (its onnx/ folder changed).
-_METRIC3D_SMALL_REVISION = "ee63b95d92d2f629b3e019e88f57eea7c1e97d4b"
-# Ruicheng/moge-2-vits-normal-onnx at the revision projects pin with this file's digest.
-_MOGE2_VITS_REVISION = "e50ffda41565591092adea54c6ac83d6212e1e23"
-# MoGe-2's ONNX graph (microsoft/MoGe docs/onnx.md, commit 0744441): `image` 0-1 RGB (ImageNet
-# normalisation is inside), a constant `num_tokens` (the ViT grid; its example exports with 1800,
-# `infer` defaults to 3600), and `points`, an affine point map whose depth and focal length come
-# from a shift-and-focal fit that `infer` does outside the graph (mfsgen.depth.points), times
-# `metric_scale`; `mask` marks pixels with no point (sky).
-_MOGE2 = {
-    "output_kind": "metric_depth",
-    "normalisation": "none",
-    "input": "image",
-    "output": "points",
-    "size": _DYNAMIC_518,
-    "extra_inputs": {"num_tokens": 1800},
-    "points": {"mask": "mask", "scale": "metric_scale"},
-}
-_METRIC3D_LICENCE = "code BSD-2-Clause; the Hugging Face repository declares cc0-1.0; upstream states no licence for the weights"
-# julienkay's exports put the normalisation inside the graph (x - 0.5) / 0.5 on RGB/255: feed RGB/255.
-_MIDAS31 = {**_RELATIVE, "normalisation": "none", "input": "input_image", "output": "output_depth"}
-# Metric3D's outputs are metric for a camera with this focal length at the network input's scale.
-_METRIC3D_CANONICAL_FOCAL = 1000.0
-_METRIC3D = {
-    **_METRIC,
-    "normalisation": "raw255",  # normalised inside the graph: raw 0-255 RGB in
-    "input": "pixel_values",
-    "output": "predicted_depth",
-    "focal_px": _METRIC3D_CANONICAL_FOCAL,
-    "size": {"policy": "pad", "size": [1064, 616], "pad_value": [124, 116, 104]},
-}
-
-# Every digest was recorded for the same file (same URL, and for Hugging Face the same revision
-# where one is pinned) by a project that verifies it on download, or is the Hugging Face LFS object
-# id; docs/depth.md says which, per entry. None means no verified digest was found.
-ZOO: dict[str, ZooEntry] = {
-    e.name: e
-    for e in (
-        ZooEntry(
-            name="midas_v21_small",
-            description="MiDaS v2.1 small (EfficientNet-Lite3): fast, coarse",
-            url=_MIDAS_RELEASE + "model-small.onnx",
-            sha256="2d8c6cb8f415229daf1eb041024208e2608c9f98e17c81cc7c6ecb449c56fd58",
-            licence="MIT",
-            non_commercial=False,
-            homepage="https://github.com/isl-org/MiDaS",
-            # The official runner feeds RGB/255 only; `mfsgen models inspect` shows what the graph does.
-            spec={**_RELATIVE, "normalisation": "none", "size": {"policy": "fixed", "size": [256, 256]}},
-            size_bytes=66_764_249,
-        ),
-        ZooEntry(
-            name="midas_v21_large",
-            description="MiDaS v2.1 large (ResNeXt-101): the paper's default network",
-            url=_MIDAS_RELEASE + "model-f6b98070.onnx",
-            sha256=None,
-            licence="MIT",
-            non_commercial=False,
-            homepage="https://github.com/isl-org/MiDaS",
-            # ImageNet normalisation is baked into this export: feed RGB/255.
-            spec={**_RELATIVE, "normalisation": "none", "size": {"policy": "fixed", "size": [384, 384]}},
-        ),
-        ZooEntry(
-            name="midas_v31_swin2_large",
-            description="MiDaS v3.1 DPT Swin2-L 384 (julienkay export)",
-            url=_MIDAS31_RELEASE + "dpt_swin2_large_384.onnx",
-            sha256=None,
-            licence="MIT",
-            non_commercial=False,
-            homepage="https://github.com/julienkay/com.doji.midas",
-            spec={**_MIDAS31, "size": {"policy": "fixed", "size": [384, 384]}},
-        ),
-        ZooEntry(
-            name="midas_v31_swin2_tiny",
-            description="MiDaS v3.1 DPT Swin2-T 256 (julienkay export): small and fast",
-            url=_MIDAS31_RELEASE + "dpt_swin2_tiny_256.onnx",
-            sha256=None,
-            licence="MIT",
-            non_commercial=False,
-            homepage="https://github.com/julienkay/com.doji.midas",
-            spec={**_MIDAS31, "size": {"policy": "fixed", "size": [256, 256]}},
-        ),
-        ZooEntry(
-            name="dpt_large",
-            description="MiDaS v3.0 DPT large (ViT-L/16 384, julienkay export)",
-            url=_MIDAS31_RELEASE + "dpt_large_384.onnx",
-            sha256=None,
-            licence="MIT",
-            non_commercial=False,
-            homepage="https://github.com/julienkay/com.doji.midas",
-            spec={**_MIDAS31, "size": {"policy": "fixed", "size": [384, 384]}},
-        ),
-        ZooEntry(
-            name="dpt_hybrid",
-            description="MiDaS v3 DPT hybrid, community export",
-            url="https://github.com/parkchamchi/MiDaS/releases/download/22.12.07/dpt_hybrid_384.onnx",
-            sha256=None,
-            licence="MIT",
-            non_commercial=False,
-            homepage="https://github.com/parkchamchi/MiDaS",
-            spec={**_RELATIVE, "normalisation": "half", "size": {"policy": "fixed", "size": [384, 384]}},
-        ),
-        ZooEntry(
-            name="depth_anything_v1_small",
-            description="Depth Anything V1 small (ViT-S), any size, one image per call",
-            url=_DA1_RELEASE + "depth_anything_vits14.onnx",
-            sha256=None,
-            licence="Apache-2.0",
-            non_commercial=False,
-            homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
-            spec={**_IMAGENET_518, "size": _DYNAMIC_518},
-        ),
-        ZooEntry(
-            name="depth_anything_v2_small",
-            description="Depth Anything V2 small (ViT-S), dynamic shape",
-            url=_DA_RELEASE + "depth_anything_v2_vits_dynamic.onnx",
-            sha256="46c4e8eeda3a27f34701831b6a2ec7753d7b38779b215acb5633424703deed8f",
-            licence="Apache-2.0",
-            non_commercial=False,
-            homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
-            # Whether its batch is free is not established (projects using it document [1, 3, H, W]):
-            # bind_spec reads it from the graph.
-            spec={**_IMAGENET_518, "size": _DYNAMIC_518},
-            size_bytes=99_092_268,
-        ),
-        ZooEntry(
-            name="depth_anything_v2_small_static",
-            description="Depth Anything V2 small (ViT-S), TorchDynamo export fixed at 518x518",
-            url=_DA_RELEASE + "depth_anything_v2_vits.onnx",
-            sha256="d2b11a11c1d4a12b47608fa65a17ee9a4c605b55ee1730c8e3b526304f2562be",
-            licence="Apache-2.0",
-            non_commercial=False,
-            homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
-            # Input `l_x_`; the output is not named `depth`: take the first one.
-            spec={
-                **_RELATIVE,
-                "normalisation": "imagenet",
-                "input": "l_x_",
-                "size": {"policy": "fixed", "size": [518, 518]},
-            },
-            size_bytes=99_373_606,
-        ),
-        ZooEntry(
-            name="depth_anything_v2_base",
-            description="Depth Anything V2 base (ViT-B), dynamic shape",
-            url=_DA_RELEASE + "depth_anything_v2_vitb_dynamic.onnx",
-            sha256=None,
-            licence="CC-BY-NC-4.0",
-            non_commercial=True,
-            homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
-            spec={**_IMAGENET_518, "size": _DYNAMIC_518},
-        ),
-        ZooEntry(
-            name="depth_anything_v2_large",
-            description="Depth Anything V2 large (ViT-L), dynamic shape",
-            url=_DA_RELEASE + "depth_anything_v2_vitl_dynamic.onnx",
-            sha256=None,
-            licence="CC-BY-NC-4.0",
-            non_commercial=True,
-            homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
-            spec={**_IMAGENET_518, "size": _DYNAMIC_518},
-        ),
-        # The metric files: added after the v2.0.0 tag (3128cb9) to the v2.0.0 release with the
-        # relative head's final ReLU (zeros, issue #16); PR #27 (cb548af, merged as 9abf814 on
-        # 2024-10-03) put the sigmoid back and asked for a re-release. No tag or release follows
-        # v2.0.0 and the maintainer pointed to v2.0.0 for the metric files afterwards (issue #29,
-        # 2024-10-23), so the corrected files are v2.0.0's assets; the exporter publishes no digests
-        # (the indoor one is the digest projects using its metric output pin). docs/depth.md, Zoo.
-        ZooEntry(
-            name="depth_anything_v2_small_indoor",
-            description="Depth Anything V2 small, metric (Hypersim, up to 20 m)",
-            url=_DA_RELEASE + "depth_anything_v2_vits_indoor_dynamic.onnx",
-            sha256="2e25a3f332b34d885a1b3059cab471f7916a36099325810821b2d6e0471f74ad",
-            licence="Apache-2.0",
-            non_commercial=False,
-            homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
-            spec={**_IMAGENET_518, **_METRIC, "size": _DYNAMIC_518},
-        ),
-        ZooEntry(
-            name="depth_anything_v2_small_outdoor",
-            description="Depth Anything V2 small, metric (Virtual KITTI 2, up to 80 m)",
-            url=_DA_RELEASE + "depth_anything_v2_vits_outdoor_dynamic.onnx",
-            sha256=None,
-            licence="Apache-2.0",
-            non_commercial=False,
-            homepage="https://github.com/fabio-sim/Depth-Anything-ONNX",
-            spec={**_IMAGENET_518, **_METRIC, "size": _DYNAMIC_518},
-        ),
-        ZooEntry(
-            name="depth_anything_v2_small_hf",
-            description="Depth Anything V2 small (ViT-S), onnx-community export",
-            url="https://huggingface.co/onnx-community/depth-anything-v2-small/resolve/main/onnx/model.onnx",
-            sha256="afb6a5c28f3b6bf1618c6e43f02073ef9dfdc70e937502d51603e57b0a1df10c",
-            licence="Apache-2.0",
-            non_commercial=False,
-            homepage="https://huggingface.co/onnx-community/depth-anything-v2-small",
-            spec=_HF_DA,
-            size_bytes=99_060_839,
-        ),
-        ZooEntry(
-            name="depth_anything_v2_base_hf",
-            description="Depth Anything V2 base (ViT-B), onnx-community fp16 export",
-            url="https://huggingface.co/onnx-community/depth-anything-v2-base/resolve/main/onnx/model_fp16.onnx",
-            sha256=None,
-            licence="CC-BY-NC-4.0",
-            non_commercial=True,
-            homepage="https://huggingface.co/onnx-community/depth-anything-v2-base",
-            spec=_HF_DA,
-        ),
-        ZooEntry(
-            name="metric3d_v2_small",
-            description="Metric3D v2 small (ViT-S), metric depth at focal 1000 px, fp16 export",
-            url=f"https://huggingface.co/onnx-community/metric3d-vit-small/resolve/{_METRIC3D_SMALL_REVISION}/onnx/model_fp16.onnx",
-            sha256="4afcc0893dbb3c0c63e270f8bb24bfa63ccf2dc68ab9c0c3601fdae4f0aafd9b",
-            licence=_METRIC3D_LICENCE,
-            non_commercial=False,
-            homepage="https://github.com/YvanYin/Metric3D",
-            spec=_METRIC3D,
-            size_bytes=75_778_144,
-        ),
-        ZooEntry(
-            name="metric3d_v2_large",
-            description="Metric3D v2 large (ViT-L), metric depth at focal 1000 px, fp16 export",
-            url="https://huggingface.co/onnx-community/metric3d-vit-large/resolve/main/onnx/model_fp16.onnx",
-            sha256="bede661725a7e1808f2cd69d07f3d2a6e5b011a1bde4128e5df9d21232224d8e",
-            licence=_METRIC3D_LICENCE,
-            non_commercial=False,
-            homepage="https://github.com/YvanYin/Metric3D",
-            spec=_METRIC3D,
-            size_bytes=825_204_259,
-        ),
-        ZooEntry(
-            name="moge2_vits",
-            description="MoGe-2 ViT-S (normal), metric point map -> depth and focal length",
-            url=f"https://huggingface.co/Ruicheng/moge-2-vits-normal-onnx/resolve/{_MOGE2_VITS_REVISION}/model.onnx",
-            sha256="24eacb5dc7a2c54c7bc98f7de085ffbed79ad006ea5b664c2c2cdc02ff3a52f0",
-            licence="MIT (MoGe; the ONNX repository declares no licence)",
-            non_commercial=False,
-            homepage="https://github.com/microsoft/MoGe",
-            spec=_MOGE2,
-            size_bytes=140_852_051,
-        ),
-    )
-}
+def _read_zoo(path: Path) -> dict[Task, dict[str, ZooEntry]]:
+    """The entries of each section of the zoo file, checked against :class:`ZooEntry` (and the
+    depth entries' specs against ModelSpec; synthesis checks the inpainting ones)."""
+    data = load_yaml(path.read_text(), str(path))
+    if not isinstance(data, dict) or set(data) != set(get_args(Task)):
+        raise ModelSpecError(f"{path}: must have the sections {', '.join(get_args(Task))}")
+    zoo: dict[Task, dict[str, ZooEntry]] = {}
+    for task in get_args(Task):
+        zoo[task] = {}
+        for i, values in enumerate(data[task]):
+            where = f"{path.name}: {task}[{i}]"
+            entry: ZooEntry = build_spec(ZooEntry, {**values, "task": task}, where)
+            if task == "depth":
+                ModelSpec.from_dict(entry.spec, f"{where}.spec")
+            if any(entry.name in entries for entries in zoo.values()):
+                raise ModelSpecError(f"{where}: {entry.name!r} is named twice (zoo names are file names in one cache folder)")
+            zoo[task][entry.name] = entry
+    return zoo
 
 
-# Inpainting networks for synthesis' `fill: inpaint_model` (docs/inpaint.md, "Zoo"): an RGB image
-# and its hole mask in, the filled image out. Each signature is the exporter's (its export script),
-# each digest the Hugging Face LFS object id of the file at the pinned revision, the one projects
-# downloading it verify.
-_LAMA_REVISION = "c3c0c9e468934d62e79c329e35d82dd09ff8c444"  # Carve/LaMa-ONNX; lama_fp32.onnx from a3ee2fc
-_MIGAN_REVISION = "406830d0fa60666da0071c342ad2fbc8f30c5c64"  # andraniksargsyan/migan
-INPAINT_ZOO: dict[str, ZooEntry] = {
-    e.name: e
-    for e in (
-        ZooEntry(
-            name="lama",
-            description="Big LaMa (FFC ResNet, Places2), Carve's fp32 export fixed at 512x512",
-            url=f"https://huggingface.co/Carve/LaMa-ONNX/resolve/{_LAMA_REVISION}/lama_fp32.onnx",
-            sha256="1faef5301d78db7dda502fe59966957ec4b79dd64e16f03ed96913c7a4eb68d6",
-            licence="Apache-2.0",
-            non_commercial=False,
-            homepage="https://huggingface.co/Carve/LaMa-ONNX",
-            # ExportLama.forward(image, mask): image 0-1, mask 1 = hole, returns clamp(inpainted * 255).
-            spec={
-                "image": "image",
-                "mask": "mask",
-                "output": "output",
-                "normalisation": "none",
-                "mask_marks": "hole",
-                "output_range": "0-255",
-                "size": {"policy": "fixed", "size": [512, 512]},
-            },
-            size_bytes=208_044_816,
-            task="inpaint",
-        ),
-        ZooEntry(
-            name="migan",
-            description="MI-GAN 512 Places2 ONNX pipeline v2 (crops around the holes, resizes to 512 inside)",
-            url=f"https://huggingface.co/andraniksargsyan/migan/resolve/{_MIGAN_REVISION}/migan_pipeline_v2.onnx",
-            sha256="6f1f3530a1a2324b19752018ce756088b07973cda8d7d890034ace5c8a48c40b",
-            licence="MIT",
-            non_commercial=False,
-            homepage="https://github.com/Picsart-AI-Research/MI-GAN",
-            # scripts/create_onnx_pipeline.py: uint8 `image` and `mask` (255 = known) of any size ->
-            # uint8 `result`; it finds one bounding box of the holes per call, so one image per call.
-            spec={
-                "image": "image",
-                "mask": "mask",
-                "output": "result",
-                "normalisation": "raw255",
-                "mask_marks": "known",
-                "size": {"policy": "multiple", "multiple": 1},
-                "max_batch": 1,
-            },
-            size_bytes=28_079_181,
-            task="inpaint",
-        ),
-    )
-}
-assert not set(ZOO) & set(INPAINT_ZOO), "zoo names are file names in one cache folder"
+_ZOO = _read_zoo(ZOO_FILE)
+ZOO: dict[str, ZooEntry] = _ZOO["depth"]
+# Inpainting networks for synthesis' `fill: inpaint_model` (docs/inpaint.md, "Zoo").
+INPAINT_ZOO: dict[str, ZooEntry] = _ZOO["inpaint"]
 
 
 def list_models() -> list[ZooEntry]:
@@ -456,13 +161,6 @@ def describe(entry: ZooEntry, cache_dir: str | os.PathLike[str] | None = None) -
     return " ".join(f"{v:<{width}}" for v, (_, width) in zip(values, DESCRIBE_COLUMNS, strict=True)).rstrip()
 
 
-def cache_dir(override: str | os.PathLike[str] | None = None) -> Path:
-    """The mfsgen cache: ``override``, else ``$MFSGEN_CACHE``, else ``~/.cache/mfsgen``."""
-    if override is not None:
-        return Path(override).expanduser()
-    return Path(os.environ.get("MFSGEN_CACHE") or Path.home() / ".cache" / "mfsgen").expanduser()
-
-
 def model_file(name: str, directory: str | os.PathLike[str] | None = None) -> Path:
     """Where the zoo model ``name`` is kept: ``<cache>/models/<name>.onnx``."""
     return cache_dir(directory) / "models" / f"{name}.onnx"
@@ -470,82 +168,6 @@ def model_file(name: str, directory: str | os.PathLike[str] | None = None) -> Pa
 
 def _record_file(path: Path) -> Path:
     return path.with_name(path.name + ".sha256")
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    with open(path, "rb") as handle:
-        return hashlib.file_digest(handle, "sha256").hexdigest()
-
-
-def _fetch(url: str, part: Path, progress: bool, timeout: float, label: str) -> None:
-    """Download ``url`` into ``part``, continuing from its current size when the server allows."""
-    offset = part.stat().st_size if part.exists() else 0
-    headers = {"User-Agent": f"mfsgen/{__version__}"}
-    if offset:
-        headers["Range"] = f"bytes={offset}-"
-    try:
-        response = urllib.request.urlopen(urllib.request.Request(url, headers=headers), timeout=timeout)
-    except urllib.error.HTTPError as error:
-        if error.code == 416 and offset:
-            return  # nothing left to send: the partial file is complete; the checksum will tell
-        raise
-    with response:
-        if offset and response.status != 206:
-            offset = 0  # the server ignored the range: start again
-        length = response.headers.get("Content-Length")
-        total = offset + int(length) if length is not None else None
-        with (
-            open(part, "ab" if offset else "wb") as handle,
-            tqdm(
-                total=total, initial=offset, unit="B", unit_scale=True, unit_divisor=1024, desc=label, disable=not progress
-            ) as bar,
-        ):
-            while chunk := response.read(CHUNK):
-                handle.write(chunk)
-                bar.update(len(chunk))
-            received = handle.tell()
-    if total is not None and received < total:
-        raise ConnectionError(f"connection closed after {received} of {total} bytes")
-
-
-def download(
-    url: str,
-    destination: str | os.PathLike[str],
-    *,
-    sha256: str | None = None,
-    progress: bool = True,
-    retries: int = 3,
-    timeout: float = 60.0,
-    backoff: float = 0.5,
-) -> str:
-    """Download ``url`` to ``destination`` and return the file's SHA-256.
-
-    Bytes go to ``<destination>.part``; a cut connection is retried ``retries`` times, each time
-    resuming from what arrived (HTTP Range). With ``sha256`` the finished file must match it, else
-    it is deleted and ModelDigestError raised. Only a complete (and matching) file is renamed into
-    place. HTTP errors raise DownloadError naming the status; 5xx and 429 are retried.
-    """
-    destination = Path(destination)
-    destination.parent.mkdir(parents=True, exist_ok=True)
-    part = destination.with_name(destination.name + ".part")
-    for attempt in range(retries + 1):
-        try:
-            _fetch(url, part, progress, timeout, destination.name)
-            break
-        except urllib.error.HTTPError as error:
-            if error.code not in RETRYABLE_HTTP or attempt == retries:
-                raise DownloadError(f"HTTP {error.code} {error.reason} for {url}") from error
-        except (urllib.error.URLError, ConnectionError, TimeoutError, http.client.HTTPException) as error:
-            if attempt == retries:
-                raise DownloadError(f"download of {url} failed after {retries + 1} attempts: {error}") from error
-        time.sleep(backoff * 2**attempt)
-    digest = sha256_file(part)
-    if sha256 is not None and digest != sha256.lower():
-        part.unlink()
-        raise ModelDigestError(f"checksum mismatch for {url}: expected sha256 {sha256.lower()}, got {digest}; file deleted")
-    os.replace(part, destination)
-    return digest
 
 
 def _write_record(path: Path, digest: str) -> None:
@@ -566,6 +188,45 @@ def _check(entry: ZooEntry, path: Path) -> str:
             f"run `mfsgen models pull {entry.name}` to download it again"
         )
     return digest
+
+
+# What a pipeline can use instead of a zoo network it does not have: nothing to download.
+WEIGHT_FREE: dict[Task, str] = {
+    "depth": "the built-in depth model needs no file (`--set depth.model=builtin`: a heuristic for demos and tests)",
+    "inpaint": (
+        "the fills without a network need no file (`--set synthesis.fill=inpaint`, the depth-aware fill, "
+        "or `--set synthesis.fill=background`, the paper's)"
+    ),
+}
+
+
+def by_hand(entry: ZooEntry, path: Path) -> str:
+    """How to install ``entry`` without a download, on a machine with no internet access."""
+    return (
+        f"without internet access, download {entry.url} on another machine and copy it to {path} "
+        f"(`mfsgen models pull {entry.name}` then checks its SHA-256 and downloads nothing), or set "
+        f"MFSGEN_MODEL_MIRROR to a folder (https:// or file://) that holds {entry.name}.onnx"
+    )
+
+
+def not_available(entry: ZooEntry, path: Path) -> str:
+    """Why a run cannot use the zoo model ``entry`` that is not at ``path``, and what to do."""
+    return (
+        f"zoo model {entry.name!r} is not downloaded ({path}); run `mfsgen models pull {entry.name}`, or "
+        f"{by_hand(entry, path)}; {WEIGHT_FREE[entry.task]}"
+    )
+
+
+def unknown_model(model: str, task: Task) -> str:
+    """Why ``model``, neither a zoo name nor an existing file, is no ``task`` model: a path (it has a
+    folder or a ``.onnx`` suffix) is a file not found; a bare name gets the nearest zoo names."""
+    path = Path(model).expanduser()
+    if path.suffix == ".onnx" or len(path.parts) > 1:
+        return f"file not found: {path}"
+    names = list(ZOO if task == "depth" else INPAINT_ZOO) + (["builtin"] if task == "depth" else [])
+    near = difflib.get_close_matches(model, names, n=3)
+    hint = f"did you mean {' or '.join(repr(n) for n in near)}? " if near else ""
+    return f"unknown {task} model {model!r}: {hint}`mfsgen models list` shows the zoo; a file is path/to/model.onnx"
 
 
 HUGGING_FACE = "https://huggingface.co"
@@ -590,30 +251,55 @@ def source_url(entry: ZooEntry) -> str:
     return entry.url
 
 
+def _kept(entry: ZooEntry, path: Path) -> bool:
+    """Whether the file at ``path`` is ``entry``'s model, checked against its record, or, for a
+    file placed by hand (no record), against the published digest, then recorded. A file that
+    fails is removed (and downloaded again)."""
+    if not path.exists():
+        return False
+    try:
+        if _record_file(path).is_file():
+            _check(entry, path)
+            return True
+        digest = sha256_file(path)
+        if entry.sha256 is not None and digest != entry.sha256:
+            raise ModelDigestError(f"{path} has sha256 {digest}, not the published {entry.sha256}")
+        if entry.sha256 is None:
+            warnings.warn(
+                f"{entry.name} has no published checksum; recorded sha256 {digest} of {path}", UserWarning, stacklevel=3
+            )
+        _write_record(path, digest)
+        return True
+    except ModelDigestError as error:
+        warnings.warn(f"{error}; downloading again", UserWarning, stacklevel=3)
+        path.unlink()
+        return False
+
+
 def pull(name: str | ZooEntry, cache_dir: str | os.PathLike[str] | None = None, progress: bool = True) -> Path:
     """Make the zoo model available locally and return its path.
 
-    An already pulled file is re-verified and kept; one that fails verification is removed and
-    downloaded again. Models without a published digest get their first download's digest
-    recorded (with a warning). Non-commercial licences are warned about.
+    An already pulled file is re-verified and kept (one copied there by hand is checked against
+    the published digest); one that fails verification is removed and downloaded again. Models
+    without a published digest get their first download's digest recorded (with a warning).
+    Non-commercial licences are warned about.
     """
     entry = get_entry(name) if isinstance(name, str) else name
     path = model_file(entry.name, cache_dir)
     if entry.non_commercial:
         warnings.warn(f"{entry.name} is licensed {entry.licence}: non-commercial use only", UserWarning, stacklevel=2)
-    if path.exists():
-        try:
-            _check(entry, path)
-            return path
-        except ModelDigestError as error:
-            warnings.warn(f"{error}; downloading again", UserWarning, stacklevel=2)
-            path.unlink()
+    if _kept(entry, path):
+        return path
     if offline():
         raise DownloadError(
-            f"{entry.name} is not in the cache ({path}) and downloads are off (MFSGEN_OFFLINE / HF_HUB_OFFLINE): "
-            f"copy the file there from a machine that has it, or set MFSGEN_MODEL_MIRROR"
+            f"{entry.name} is not in the cache and downloads are off (MFSGEN_OFFLINE / HF_HUB_OFFLINE); {by_hand(entry, path)}"
         )
-    digest = download(source_url(entry), path, sha256=entry.sha256, progress=progress)
+    try:
+        digest = download(source_url(entry), path, sha256=entry.sha256, progress=progress)
+    except ModelDigestError:
+        raise
+    except DownloadError as error:
+        raise DownloadError(f"{error}; {by_hand(entry, path)}") from error
     if entry.sha256 is None:
         warnings.warn(
             f"{entry.name} has no published checksum; recorded sha256 {digest} of this download and will enforce it",
@@ -632,5 +318,5 @@ def verified_model_path(name: str | ZooEntry, cache_dir: str | os.PathLike[str] 
     entry = get_entry(name) if isinstance(name, str) else name
     path = model_file(entry.name, cache_dir)
     if not path.is_file():
-        raise ModelNotPulledError(f"zoo model {entry.name!r} is not downloaded; run `mfsgen models pull {entry.name}`")
+        raise ModelNotPulledError(not_available(entry, path))
     return path, _check(entry, path)

@@ -12,21 +12,35 @@ output width, is resized back to the image with its values scaled by the width r
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-import onnxruntime as ort
 
 from mfsgen.common.settings import setting
-from mfsgen.depth.onnx_model import create_session, resolve_providers, signature
-from mfsgen.depth.preprocess import normalisation_coefficients, split_maps
-from mfsgen.depth.spec import Layout, ModelSpecError, Normalisation, TensorSignature, _static, build_spec
+from mfsgen.depth.preprocess import split_maps
 from mfsgen.evaluation.metrics import resize_disparity
-
-_INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
+from mfsgen.onnx.download import sha256_file
+from mfsgen.onnx.network import OnnxNetwork, TensorRoles
+from mfsgen.onnx.runtime import create_session, provider_order
+from mfsgen.onnx.tensors import (
+    FLOAT_IMAGE_TYPES,
+    Layout,
+    ModelSpecError,
+    Normalisation,
+    TensorSignature,
+    build_spec,
+    check_fixed_size,
+    describe,
+    dtype_of,
+    image_batch,
+    image_layout,
+    signature,
+    spatial,
+)
 
 
 @dataclass(frozen=True)
@@ -48,23 +62,67 @@ class StereoSpec:
         return build_spec(cls, data, where)
 
 
-def _layout(tensor: TensorSignature, requested: str | None) -> str:
-    dims = [d if isinstance(d, int) and d > 0 else None for d in tensor.shape]
-    if len(dims) != 4:
-        raise ModelSpecError(f"input {tensor.name!r} {list(tensor.shape)} is not a 4-D image batch")
-    if requested is not None:
-        channels = dims[1] if requested == "nchw" else dims[3]
-        if channels not in (None, 3):
-            raise ModelSpecError(f"input {tensor.name!r} {list(tensor.shape)} has no 3 channels in layout {requested}")
-        return requested
-    if dims[1] == 3 and dims[3] != 3:
-        return "nchw"
-    if dims[3] == 3 and dims[1] != 3:
-        return "nhwc"
-    raise ModelSpecError(f"cannot tell the layout of input {tensor.name!r} {list(tensor.shape)}; set spec.layout")
+@dataclass(frozen=True)
+class BoundStereoSpec:
+    """A stereo spec resolved against a graph: every name and the layout known, the inputs'
+    dtype, and the graph's fixed input size (W, H; None when it is free)."""
+
+    spec: StereoSpec
+    dtype: type
+    fixed_size: tuple[int, int] | None
+
+    @property
+    def roles(self) -> TensorRoles:
+        """``left`` and ``right`` in, ``disparity`` out."""
+        spec = self.spec
+        assert spec.left is not None and spec.right is not None and spec.output is not None, "bind_stereo_spec names them"
+        return TensorRoles({"left": spec.left, "right": spec.right}, {"disparity": spec.output})
 
 
-class StereoModel:
+def _pair(spec: StereoSpec, inputs: Sequence[TensorSignature]) -> tuple[TensorSignature, TensorSignature]:
+    """The left and right inputs: by the spec's names, else the graph's first input is the left
+    image (unless spec.right names it)."""
+    if len(inputs) != 2:
+        listed = ", ".join(f"{t.name!r}" for t in inputs) or "none"
+        raise ModelSpecError(f"a stereo model takes two image inputs (left, right); it has {listed}")
+    by_name = {t.name: t for t in inputs}
+    for key in ("left", "right"):
+        name = getattr(spec, key)
+        if name is not None and name not in by_name:
+            raise ModelSpecError(f"spec.{key} {name!r} is not an input; inputs: {list(by_name)}")
+    left_name = spec.left or next(t.name for t in inputs if t.name != spec.right)
+    right_name = spec.right or next(t.name for t in inputs if t.name != left_name)
+    if left_name == right_name:
+        raise ModelSpecError(f"spec.left and spec.right both name {left_name!r}")
+    return by_name[left_name], by_name[right_name]
+
+
+def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], outputs: Sequence[TensorSignature]) -> BoundStereoSpec:
+    """Check ``spec`` against a graph's signature (two 4-D float image inputs of one layout and
+    type, the output) and fill what the graph determines; ModelSpecError naming the mismatch."""
+    left, right = _pair(spec, inputs)
+    for tensor in (left, right):
+        if len(tensor.shape) != 4:
+            raise ModelSpecError(f"input {describe(tensor)} is not a 4-D image batch")
+    layouts = {image_layout(spec.layout, t) for t in (left, right)}
+    if len(layouts) != 1:
+        raise ModelSpecError("the two inputs have different layouts")
+    layout = layouts.pop()
+    dtype = dtype_of(left, FLOAT_IMAGE_TYPES, "left input")
+    if right.type != left.type:
+        raise ModelSpecError(f"the inputs must have one type, got {left.type} and {right.type}")
+    names = [t.name for t in outputs]
+    if spec.output is not None and spec.output not in names:
+        raise ModelSpecError(f"spec.output {spec.output!r} is not an output; outputs: {names}")
+    width, height = spatial(left, layout)
+    if spec.size is not None:
+        check_fixed_size((width, height), spec.size, "x".join(map(str, spec.size)), "the graph's input")
+    fixed = None if width is None or height is None else (width, height)
+    bound = replace(spec, layout=layout, left=left.name, right=right.name, output=spec.output or names[0])
+    return BoundStereoSpec(bound, dtype, fixed)
+
+
+class StereoModel(OnnxNetwork[BoundStereoSpec]):
     """A stereo ONNX network bound to its spec; call :meth:`predict` with an RGB pair."""
 
     def __init__(
@@ -75,68 +133,29 @@ class StereoModel:
         providers: str | list[str] | None = "auto",
         threads: int | None = None,
     ) -> None:
-        self.path = Path(path)
-        if not self.path.is_file():
-            raise ModelSpecError(f"no such model file {self.path}")
-        self.spec = spec or StereoSpec()
-        # Bind to the graph before choosing providers, so a wrong signature fails fast on CPU.
-        probe = create_session(self.path, ["CPUExecutionProvider"], 1)
-        inputs, outputs = signature(probe.get_inputs()), signature(probe.get_outputs())
-        if len(inputs) != 2:
-            listed = ", ".join(f"{t.name!r}" for t in inputs) or "none"
-            raise ModelSpecError(f"{self.path}: a stereo model takes two image inputs (left, right); it has {listed}")
-        by_name = {t.name: t for t in inputs}
-        for key in ("left", "right"):
-            name = getattr(self.spec, key)
-            if name is not None and name not in by_name:
-                raise ModelSpecError(f"{self.path}: spec.{key} {name!r} is not an input; inputs: {list(by_name)}")
-        # By default the graph's first input is the left image, unless spec.right names it.
-        left_name = self.spec.left or next(t.name for t in inputs if t.name != self.spec.right)
-        right_name = self.spec.right or next(t.name for t in inputs if t.name != left_name)
-        left, right = by_name[left_name], by_name[right_name]
-        if left.name == right.name:
-            raise ModelSpecError(f"{self.path}: spec.left and spec.right both name {left.name!r}")
-        layouts = {_layout(t, self.spec.layout) for t in (left, right)}
-        if len(layouts) != 1:
-            raise ModelSpecError(f"{self.path}: the two inputs have different layouts")
-        self.layout = layouts.pop()
-        if left.type not in _INPUT_DTYPES or right.type != left.type:
-            raise ModelSpecError(f"{self.path}: inputs must both be float or float16, got {left.type} and {right.type}")
-        self.dtype = _INPUT_DTYPES[left.type]
-        self.left_name, self.right_name = left.name, right.name
-        names = [t.name for t in outputs]
-        if self.spec.output is not None and self.spec.output not in names:
-            raise ModelSpecError(f"{self.path}: spec.output {self.spec.output!r} is not an output; outputs: {names}")
-        self.output_name = self.spec.output or names[0]
-        h_axis, w_axis = (2, 3) if self.layout == "nchw" else (1, 2)
-        width, height = _static(left.shape[w_axis]), _static(left.shape[h_axis])
-        self.fixed_size = None if width is None or height is None else (width, height)
-        if self.fixed_size and self.spec.size and self.spec.size != self.fixed_size:
-            raise ModelSpecError(
-                f"{self.path}: the graph's input is fixed at {width}x{height} but spec.size is "
-                f"{self.spec.size[0]}x{self.spec.size[1]}"
-            )
-        self.providers = resolve_providers(providers, ort.get_available_providers(), self.fixed_size is not None)
-        self.threads = threads
-        self._session: ort.InferenceSession | None = None
+        path = Path(path)
+        if not path.is_file():
+            raise ModelSpecError(f"file not found: {path}")
+        # Bound on a CPU session first, so a wrong signature fails fast; the run's session opens on first use.
+        probe = create_session(path, ["CPUExecutionProvider"], 1)
+        try:
+            bound = bind_stereo_spec(spec or StereoSpec(), signature(probe.get_inputs()), signature(probe.get_outputs()))
+        except ModelSpecError as error:
+            raise ModelSpecError(f"{path}: {error}") from error
+        order = provider_order(providers, bound.fixed_size is not None)
+        super().__init__(name=str(path), path=path, sha256=sha256_file(path), bound=bound, provider_order=order, threads=threads)
 
     @property
-    def session(self) -> ort.InferenceSession:
-        if self._session is None:
-            self._session = create_session(self.path, self.providers, self.threads)
-        return self._session
+    def spec(self) -> StereoSpec:
+        return self.bound.spec
 
     def inference_size(self, default: tuple[int, int]) -> tuple[int, int]:
         """(W, H) the network runs at: the graph's fixed size, else spec.size, else ``default``."""
-        return self.fixed_size or self.spec.size or default
+        return self.bound.fixed_size or self.spec.size or default
 
     def _tensor(self, image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         resized = cv2.resize(image, size, interpolation=cv2.INTER_AREA if size[0] < image.shape[1] else cv2.INTER_LINEAR)
-        scale, offset = normalisation_coefficients(self.spec.normalisation)
-        batch = (resized.astype(np.float32) * scale + offset)[None]
-        if self.layout == "nchw":
-            batch = batch.transpose(0, 3, 1, 2)
-        return np.ascontiguousarray(batch, dtype=self.dtype)
+        return image_batch(resized[None], self.spec.normalisation, self.spec.layout, self.bound.dtype)
 
     def predict(self, left: np.ndarray, right: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Disparity of the left view, (H, W) float32 pixels at the images' resolution.
@@ -147,9 +166,8 @@ class StereoModel:
         if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3 or left.dtype != np.uint8:
             raise ValueError(f"left and right must be (H, W, 3) uint8 of one size, got {left.shape} and {right.shape}")
         canvas = self.inference_size(size)
-        feed = {self.left_name: self._tensor(left, canvas), self.right_name: self._tensor(right, canvas)}
         try:
-            output = self.session.run([self.output_name], feed)[0]
+            output = self.run({"left": self._tensor(left, canvas), "right": self._tensor(right, canvas)}, ["disparity"])[0]
         except Exception as error:  # onnxruntime raises its own Fail/InvalidArgument types
             raise ValueError(f"{self.path} failed on a {canvas[0]}x{canvas[1]} input: {error}") from error
         disparity = split_maps(output, 1)[0].astype(np.float32)

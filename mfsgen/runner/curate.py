@@ -42,13 +42,13 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.steps import Sample, Timers, run_step
-from mfsgen.depth.zoo import sha256_file
 from mfsgen.evaluation.benchmarks import GroundTruth, get_benchmark
 from mfsgen.evaluation.evaluate import score_prediction
 from mfsgen.evaluation.protocol import Protocol, rules_for
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
 from mfsgen.loaders.export import middlebury_ndisp
 from mfsgen.loaders.reader import StereoDataset
+from mfsgen.onnx.download import sha256_file
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError

@@ -31,8 +31,9 @@ import cv2
 
 from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import Sample, Step, StepResources, Timers, guarded, prepared_images, run_step
-from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS, DepthModel
+from mfsgen.depth.onnx_model import DepthModel
 from mfsgen.depth.step import CacheSource, DepthStep, NetworkSource
+from mfsgen.onnx import network
 from mfsgen.runner.executors import Executor, ShardTask
 from mfsgen.runner.executors.base import Progress, TaskCall
 from mfsgen.runner.shard import EarlierShard, RunContext, build_pipeline
@@ -58,9 +59,7 @@ def resolve_mode(setting: str, model: DepthModel | None) -> str:
         if setting == "pass":
             raise DepthPassError("executor.depth: 'pass' needs a depth network; this run's depth is precomputed or none")
         return "inline"
-    if setting == "auto":
-        return "pass" if model.providers[0] in ACCELERATOR_PROVIDERS else "inline"
-    return setting
+    return network.resolve_mode(setting, model.providers)
 
 
 @dataclass(frozen=True)

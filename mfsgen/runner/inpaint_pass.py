@@ -35,7 +35,7 @@ import numpy as np
 
 from mfsgen.common.failures import RunLevelError
 from mfsgen.common.steps import StepResources
-from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS
+from mfsgen.onnx import network
 from mfsgen.runner.executors import ExecutorSettings
 from mfsgen.runner.manifest import ResolvedManifest
 from mfsgen.runner.shard import RunContext
@@ -70,9 +70,7 @@ def resolve_mode(executor: ExecutorSettings, model: Any) -> str:
             f"cluster at {executor.address} cannot reach; use executor.inpaint: inline (each worker opens its own "
             "session, on its own GPU where it has one)"
         )
-    if setting == "auto":
-        return "pass" if not remote and model.providers[0] in ACCELERATOR_PROVIDERS else "inline"
-    return setting
+    return "inline" if setting == "auto" and remote else network.resolve_mode(setting, model.providers)
 
 
 @dataclass

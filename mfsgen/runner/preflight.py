@@ -51,12 +51,9 @@ def problems(manifest: ResolvedManifest) -> list[str]:
     model = manifest.settings("depth").model if manifest.has_step("depth") else BUILTIN
     if model in zoo.ZOO:
         if not zoo.model_file(model).is_file():
-            found.append(
-                f"depth.model: zoo model {model!r} is not pulled into {zoo.model_file(model).parent}; "
-                f"run `mfsgen models pull {model}`"
-            )
+            found.append(f"depth.model: {zoo.not_available(zoo.ZOO[model], zoo.model_file(model))}")
     elif model not in (BUILTIN, PRECOMPUTED) and not Path(model).expanduser().is_file():
-        found.append(f"depth.model: {model} is neither a zoo model (see `mfsgen models list`) nor an existing file")
+        found.append(f"depth.model: {zoo.unknown_model(model, 'depth')}")
     if manifest.has_step("synthesis"):
         found.extend(_inpaint_model_problems(manifest.as_dict()["synthesis"]))
     return found
@@ -72,7 +69,7 @@ def _inpaint_model_problems(synthesis: dict[str, Any]) -> list[str]:
     if model in zoo.INPAINT_ZOO:
         path = zoo.model_file(model)
         if not path.is_file():
-            return [f"{where}: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
+            return [f"{where}: {zoo.not_available(zoo.INPAINT_ZOO[model], path)}"]
     elif not Path(model).expanduser().is_file():
-        return [f"{where}: {model} is neither a zoo inpainting model (see `mfsgen models list`) nor an existing file"]
+        return [f"{where}: {zoo.unknown_model(model, 'inpaint')}"]
     return []

@@ -34,9 +34,9 @@ from mfsgen.common.steps import StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.depth import builtin
 from mfsgen.depth.onnx_model import DepthModel
-from mfsgen.depth.spec import ModelSpecError
 from mfsgen.depth.step import DepthSettings, network
 from mfsgen.depth.zoo import ZOO
+from mfsgen.onnx.tensors import ModelSpecError
 from mfsgen.runner import depth_pass, inpaint_pass, safety
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.errors import RunError

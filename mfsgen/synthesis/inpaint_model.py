@@ -24,7 +24,6 @@ from typing import Any, Protocol
 
 import cv2
 import numpy as np
-import onnxruntime as ort
 
 from mfsgen.common.arrays import as_rgb
 from mfsgen.common.codecs import decode_rgb, encode_png
@@ -33,11 +32,21 @@ from mfsgen.common.steps import StepResources
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import zoo
 from mfsgen.depth.cache import cache_path
-from mfsgen.depth.onnx_model import OnnxNetwork, create_session, resolve_providers, run_session, signature
-from mfsgen.depth.preprocess import _interpolation, normalisation_coefficients
-from mfsgen.depth.spec import ModelSpecError
+from mfsgen.onnx.download import sha256_file
+from mfsgen.onnx.network import OnnxNetwork
+from mfsgen.onnx.runtime import create_session, provider_order
+from mfsgen.onnx.tensors import ModelSpecError, image_batch, interpolation, signature, to_layout
 from mfsgen.synthesis.inpaint_spec import BoundInpaintSpec, InpaintSize, InpaintSpec, bind_inpaint_spec
 
+
+def _check_zoo() -> None:
+    """Check the zoo's inpainting entries against InpaintSpec at import (zoo.py, below this
+    stage, checks the depth ones against ModelSpec)."""
+    for entry in zoo.INPAINT_ZOO.values():
+        InpaintSpec.from_dict(entry.spec, f"{zoo.ZOO_FILE.name}: inpaint {entry.name}.spec")
+
+
+_check_zoo()
 # Images per inference call: a 512x512 LaMa batch of 4 is ~1 GB of activations on a CPU.
 DEFAULT_BATCH_SIZE = 4
 CACHE_VERSION = "mfsgen-inpaint-cache-1"
@@ -106,8 +115,8 @@ def touched(holes: np.ndarray, canvas: tuple[int, int]) -> np.ndarray:
     """
     height, width = holes.shape
     mask = holes.astype(np.float32)
-    across = cv2.resize(mask, (canvas[0], height), interpolation=_interpolation((width, height), (canvas[0], height)))
-    return cv2.resize(across, canvas, interpolation=_interpolation((canvas[0], height), canvas)) > 0
+    across = cv2.resize(mask, (canvas[0], height), interpolation=interpolation((width, height), (canvas[0], height)))
+    return cv2.resize(across, canvas, interpolation=interpolation((canvas[0], height), canvas)) > 0
 
 
 def fit(image: np.ndarray, holes: np.ndarray, canvas: tuple[int, int], rule: InpaintSize) -> tuple[np.ndarray, np.ndarray]:
@@ -120,7 +129,7 @@ def fit(image: np.ndarray, holes: np.ndarray, canvas: tuple[int, int], rule: Inp
     """
     height, width = holes.shape
     if rule.policy == "fixed":
-        return cv2.resize(image, canvas, interpolation=_interpolation((width, height), canvas)), touched(holes, canvas)
+        return cv2.resize(image, canvas, interpolation=interpolation((width, height), canvas)), touched(holes, canvas)
     right, bottom = canvas[0] - width, canvas[1] - height
     if right == bottom == 0:
         return image, holes
@@ -136,17 +145,10 @@ def make_inputs(
     batches in the graph's layout and dtypes: the image normalised as the spec says, the mask 1
     (255 for a uint8 mask) where the spec's ``mask_marks`` is, 0 elsewhere."""
     spec = bound.spec
-    pixels = np.stack(images)
-    if bound.image_dtype is not np.uint8:
-        scale, offset = normalisation_coefficients(spec.normalisation)
-        pixels = pixels.astype(np.float32) * scale + offset
+    pixels = image_batch(np.stack(images), spec.normalisation, spec.layout, bound.image_dtype)
     marked = np.stack(holes) if spec.mask_marks == "hole" else ~np.stack(holes)
     mask: np.ndarray = marked.astype(bound.mask_dtype) * (255 if bound.mask_dtype is np.uint8 else 1)
-    if spec.layout == "nchw":
-        pixels, mask = pixels.transpose(0, 3, 1, 2), mask[:, None]
-    else:
-        mask = mask[..., None]
-    return np.ascontiguousarray(pixels, dtype=bound.image_dtype), np.ascontiguousarray(mask)
+    return pixels, to_layout(mask[..., None], spec.layout, bound.mask_dtype)
 
 
 def output_images(output: np.ndarray, bound: BoundInpaintSpec, batch: int) -> np.ndarray:
@@ -173,7 +175,7 @@ def paste_holes(image: np.ndarray, holes: np.ndarray, filled: np.ndarray, rule: 
     height, width = holes.shape
     if rule.policy == "fixed":
         canvas = (filled.shape[1], filled.shape[0])
-        filled = cv2.resize(filled, (width, height), interpolation=_interpolation(canvas, (width, height)))
+        filled = cv2.resize(filled, (width, height), interpolation=interpolation(canvas, (width, height)))
     else:
         canvas = canvas_size(rule, width, height)
         if filled.shape[:2] != (canvas[1], canvas[0]):
@@ -257,7 +259,7 @@ class InpaintModel(OnnxNetwork[BoundInpaintSpec]):
     def infer(self, images: Sequence[np.ndarray], holes: Sequence[np.ndarray]) -> list[np.ndarray]:
         """Run the network (no cache): views of one canvas size go together, ``batch_size`` (or the
         graph's limit) per call."""
-        rule, (image_name, mask_name, output_name) = self.bound.size, self.bound.names
+        rule = self.bound.size
         groups: dict[tuple[int, int], list[int]] = {}
         for i, hole in enumerate(holes):
             groups.setdefault(canvas_size(rule, hole.shape[1], hole.shape[0]), []).append(i)
@@ -267,10 +269,8 @@ class InpaintModel(OnnxNetwork[BoundInpaintSpec]):
             for start in range(0, len(members), step):
                 chunk = members[start : start + step]
                 fitted = [fit(images[i], holes[i], canvas, rule) for i in chunk]
-                image_batch, mask_batch = make_inputs([f[0] for f in fitted], [f[1] for f in fitted], self.bound)
-                (raw,) = run_session(
-                    self.session, [output_name], {image_name: image_batch, mask_name: mask_batch}, self.provider_order
-                )
+                pixels, mask = make_inputs([f[0] for f in fitted], [f[1] for f in fitted], self.bound)
+                (raw,) = self.run({"image": pixels, "mask": mask}, ["fill"])
                 for i, filled in zip(chunk, output_images(raw, self.bound, len(chunk)), strict=True):
                     results[i] = paste_holes(images[i], holes[i], filled, rule)
         return results  # type: ignore[return-value]
@@ -295,12 +295,10 @@ def _resolve(model: str, override: Mapping[str, Any]) -> tuple[Path, str, Inpain
         raise ModelSpecError(f"zoo model {model!r} is a depth network; inpainting models: {', '.join(zoo.INPAINT_ZOO)}")
     path = Path(model).expanduser()
     if not path.is_file():
-        raise ModelSpecError(
-            f"unknown inpainting model {model!r}: not a zoo model ({', '.join(zoo.INPAINT_ZOO)}) and not an existing .onnx file"
-        )
+        raise ModelSpecError(f"synthesis.inpaint_model: {zoo.unknown_model(model, 'inpaint')}")
     if not override:
         raise ModelSpecError(f"inpaint_model.spec is required for the model file {model!r} (normalisation, mask_marks, ...)")
-    return path, zoo.sha256_file(path), InpaintSpec.from_dict(override, "synthesis.inpaint_model.spec")
+    return path, sha256_file(path), InpaintSpec.from_dict(override, "synthesis.inpaint_model.spec")
 
 
 def load_inpaint_model(
@@ -319,7 +317,7 @@ def load_inpaint_model(
     path, digest, spec = _resolve(settings.model, settings.spec)
     if settings.cache and cache_dir is None:
         raise ModelSpecError("inpaint_model.cache is true but no cache folder was given")
-    order = resolve_providers(settings.providers, ort.get_available_providers(), spec.size is None or spec.size.policy == "fixed")
+    order = provider_order(settings.providers, spec.size is None or spec.size.policy == "fixed")
     session = create_session(path, order, threads)
     bound = bind_inpaint_spec(spec, signature(session.get_inputs()), signature(session.get_outputs()))
     return InpaintModel(

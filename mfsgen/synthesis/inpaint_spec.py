@@ -15,26 +15,30 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
-import numpy as np
-
 from mfsgen.common.settings import setting
-from mfsgen.depth.spec import (
+from mfsgen.onnx.network import TensorRoles
+from mfsgen.onnx.tensors import (
+    DTYPES,
+    IMAGE_TYPES,
     Layout,
     ModelSpecError,
     Normalisation,
     TensorSignature,
-    _describe,
-    _static,
+    axes,
     build_spec,
+    channels,
+    check_fixed_size,
+    describe,
+    dtype_of,
     layout_of,
+    spatial,
+    static,
+    static_dims,
 )
 
 MaskMarks = Literal["hole", "known"]
 OutputRange = Literal["0-1", "0-255", "-1-1"]
 InpaintPolicy = Literal["fixed", "multiple"]
-
-_FLOATS = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
-_TENSOR_DTYPES = {**_FLOATS, "tensor(uint8)": np.uint8}
 
 
 @dataclass(frozen=True)
@@ -130,26 +134,18 @@ class BoundInpaintSpec:
         assert self.spec.output_range is not None  # bind_inpaint_spec resolves it
         return self.spec.output_range
 
-
-def _channel_axis(layout: Layout) -> int:
-    return 1 if layout == "nchw" else 3
-
-
-def _spatial(tensor: TensorSignature, layout: Layout) -> tuple[int | None, int | None]:
-    """(W, H) of a 4-D tensor, None where free."""
-    dims = [_static(d) for d in tensor.shape]
-    return (dims[3], dims[2]) if layout == "nchw" else (dims[2], dims[1])
-
-
-def _channels(tensor: TensorSignature, layout: Layout) -> int | None:
-    return _static(tensor.shape[_channel_axis(layout)])
+    @property
+    def roles(self) -> TensorRoles:
+        """``image`` and ``mask`` in, ``fill`` out."""
+        image, mask, output = self.names
+        return TensorRoles({"image": image, "mask": mask}, {"fill": output})
 
 
 def _layout(spec: InpaintSpec, image: TensorSignature) -> Layout:
-    layout = spec.layout or layout_of([_static(d) for d in image.shape])
+    layout = spec.layout or layout_of(static_dims(image))
     if layout is not None:
         return layout
-    raise ModelSpecError(f"cannot tell the layout of image input {_describe(image)}; set spec.layout to nchw or nhwc")
+    raise ModelSpecError(f"cannot tell the layout of image input {describe(image)}; set spec.layout to nchw or nhwc")
 
 
 def _pick(name: str | None, tensors: Sequence[TensorSignature], key: str, what: str) -> TensorSignature | None:
@@ -161,16 +157,16 @@ def _pick(name: str | None, tensors: Sequence[TensorSignature], key: str, what: 
     raise ModelSpecError(f"spec.{key} {name!r} is not {what} of the graph; it has {[t.name for t in tensors]}")
 
 
-def _by_channels(inputs: Sequence[TensorSignature], channels: int, axis_options: tuple[int, ...]) -> TensorSignature | None:
-    found = [t for t in inputs if len(t.shape) == 4 and any(_static(t.shape[a]) == channels for a in axis_options)]
+def _by_channels(inputs: Sequence[TensorSignature], count: int, axis_options: tuple[int, ...]) -> TensorSignature | None:
+    found = [t for t in inputs if len(t.shape) == 4 and any(static(t.shape[a]) == count for a in axis_options)]
     return found[0] if len(found) == 1 else None
 
 
 def _image_and_mask(spec: InpaintSpec, inputs: Sequence[TensorSignature]) -> tuple[TensorSignature, TensorSignature]:
     """The image and mask inputs, by the spec's names or else by their channel counts."""
-    names = ", ".join(_describe(t) for t in inputs) or "none"
+    names = ", ".join(describe(t) for t in inputs) or "none"
     if len(inputs) != 2:
-        concatenated = len(inputs) == 1 and len(inputs[0].shape) == 4 and 4 in [_static(d) for d in inputs[0].shape[1::2]]
+        concatenated = len(inputs) == 1 and len(inputs[0].shape) == 4 and 4 in [static(d) for d in inputs[0].shape[1::2]]
         detail = (
             "; one 4-channel input (image and mask concatenated) is not supported: use an export with separate inputs"
             if concatenated
@@ -189,16 +185,15 @@ def _image_and_mask(spec: InpaintSpec, inputs: Sequence[TensorSignature]) -> tup
     return image, mask
 
 
-def _check_tensor(tensor: TensorSignature, role: str, layout: Layout, channels: int) -> None:
+def _check_tensor(tensor: TensorSignature, role: str, layout: Layout, count: int) -> None:
     if len(tensor.shape) != 4:
-        raise ModelSpecError(f"{role} {_describe(tensor)} has rank {len(tensor.shape)}; an inpainting model takes 4-D batches")
-    if tensor.type not in _TENSOR_DTYPES:
-        raise ModelSpecError(f"{role} {_describe(tensor)} has type {tensor.type}; supported: {', '.join(_TENSOR_DTYPES)}")
-    found = _channels(tensor, layout)
-    if found not in (None, channels):
-        what = "a one-channel map (depth, a mask), not an image" if found == 1 and channels == 3 else f"{found} channels"
+        raise ModelSpecError(f"{role} {describe(tensor)} has rank {len(tensor.shape)}; an inpainting model takes 4-D batches")
+    dtype_of(tensor, IMAGE_TYPES, role)
+    found = channels(tensor, layout)
+    if found not in (None, count):
+        what = "a one-channel map (depth, a mask), not an image" if found == 1 and count == 3 else f"{found} channels"
         raise ModelSpecError(
-            f"{role} {_describe(tensor)} is {what}; the layout {layout} needs {channels} channels on axis {_channel_axis(layout)}"
+            f"{role} {describe(tensor)} is {what}; the layout {layout} needs {count} channels on axis {axes(layout)[0]}"
         )
 
 
@@ -209,31 +204,27 @@ def _bound_size(spec: InpaintSpec, tensors: Sequence[TensorSignature], layout: L
     its dynamic axes do not name (MI-GAN's pipeline names ``output`` for its output ``result``),
     while the graph computes the input's; a policy ``multiple`` output is checked when it runs.
     """
-    widths, heights = ({dims[axis] for dims in (_spatial(t, layout) for t in tensors)} - {None} for axis in (0, 1))
+    widths, heights = ({dims[axis] for dims in (spatial(t, layout) for t in tensors)} - {None} for axis in (0, 1))
     if len(widths) > 1 or len(heights) > 1:
-        names = ", ".join(_describe(t) for t in tensors)
+        names = ", ".join(describe(t) for t in tensors)
         raise ModelSpecError(f"the image and mask inputs disagree on their size: {names}")
     width, height = next(iter(widths), None), next(iter(heights), None)
     size = spec.size
     if size is None:
         if width is None or height is None:
-            raise ModelSpecError(f"the image input {_describe(tensors[0])} has a free size; spec.size must say how to fit images")
+            raise ModelSpecError(f"the image input {describe(tensors[0])} has a free size; spec.size must say how to fit images")
         return InpaintSize("fixed", (width, height))
-    fixed = (width, height)
-    canvas = size.size if size.policy == "fixed" else None
-    if fixed != (None, None) and (canvas is None or any(f not in (None, c) for f, c in zip(fixed, canvas, strict=True))):
-        wanted = "x".join("?" if f is None else str(f) for f in fixed)
-        raise ModelSpecError(f"the graph is fixed at {wanted} (WxH) but spec.size is {size.to_dict()}")
+    check_fixed_size((width, height), size.size if size.policy == "fixed" else None, size.to_dict(), "the graph")
     return size
 
 
 def _output_range(spec: InpaintSpec, output: TensorSignature) -> OutputRange:
     if output.type == "tensor(uint8)":
         if spec.output_range not in (None, "0-255"):
-            raise ModelSpecError(f"output {_describe(output)} is uint8, which is 0-255, not {spec.output_range}")
+            raise ModelSpecError(f"output {describe(output)} is uint8, which is 0-255, not {spec.output_range}")
         return "0-255"
     if spec.output_range is None:
-        raise ModelSpecError(f"output {_describe(output)} is floating point: spec.output_range must say 0-1, 0-255 or -1-1")
+        raise ModelSpecError(f"output {describe(output)} is floating point: spec.output_range must say 0-1, 0-255 or -1-1")
     return spec.output_range
 
 
@@ -249,18 +240,18 @@ def bind_inpaint_spec(
     """
     image, mask = _image_and_mask(spec, inputs)
     if len(image.shape) != 4:
-        raise ModelSpecError(f"image input {_describe(image)} has rank {len(image.shape)}; an inpainting model takes 4-D batches")
+        raise ModelSpecError(f"image input {describe(image)} has rank {len(image.shape)}; an inpainting model takes 4-D batches")
     layout = _layout(spec, image)
     _check_tensor(image, "image input", layout, 3)
     _check_tensor(mask, "mask input", layout, 1)
     if image.type == "tensor(uint8)" and spec.normalisation != "raw255":
-        raise ModelSpecError(f"image input {_describe(image)} is uint8, which only fits normalisation 'raw255'")
+        raise ModelSpecError(f"image input {describe(image)} is uint8, which only fits normalisation 'raw255'")
     if not outputs:
         raise ModelSpecError("the graph has no outputs")
     output = _pick(spec.output, outputs, "output", "an output") or outputs[0]
     _check_tensor(output, "output", layout, 3)
     size = _bound_size(spec, (image, mask), layout)
-    batches = {batch for batch in (_static(t.shape[0]) for t in (image, mask)) if batch is not None}
+    batches = {batch for batch in (static(t.shape[0]) for t in (image, mask)) if batch is not None}
     if batches - {1}:
         raise ModelSpecError(f"the inputs have a fixed batch of {sorted(batches)}; only 1 or a free batch is supported")
     limits = [b for b in (spec.max_batch, 1 if batches else None) if b is not None]
@@ -273,6 +264,4 @@ def bind_inpaint_spec(
         output=output.name,
         output_range=_output_range(spec, output),
     )
-    return BoundInpaintSpec(
-        bound, _TENSOR_DTYPES[image.type], _TENSOR_DTYPES[mask.type], _TENSOR_DTYPES[output.type], min(limits) if limits else None
-    )
+    return BoundInpaintSpec(bound, DTYPES[image.type], DTYPES[mask.type], DTYPES[output.type], min(limits) if limits else None)

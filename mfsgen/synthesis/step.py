@@ -7,8 +7,8 @@ from typing import Any
 
 from mfsgen.common.failures import SampleError
 from mfsgen.common.steps import Sample, SampleStep, StepResources, guarded
-from mfsgen.depth.spec import ModelSpecError
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
+from mfsgen.onnx.tensors import ModelSpecError
 from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, model_fill, run_inpainter
 from mfsgen.synthesis.methods import METHODS, get_method
 

@@ -13,11 +13,10 @@ import pytest
 
 from mfsgen.common.codecs import decode_pfm, encode_exr
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
-from mfsgen.depth import onnx_model as onnx_model_module
 from mfsgen.depth import zoo
 from mfsgen.depth.cache import cache_path, load_cached, store_cached
 from mfsgen.depth.inspect import inspect_model, spec_yaml
-from mfsgen.depth.onnx_model import DepthModel, load_depth_model, resolve_providers
+from mfsgen.depth.onnx_model import DepthModel, load_depth_model
 from mfsgen.depth.precomputed import (
     load_precomputed,
     match_image_size,
@@ -26,12 +25,13 @@ from mfsgen.depth.precomputed import (
 )
 from mfsgen.depth.preprocess import (
     DepthError,
-    normalisation_coefficients,
     output_to_image,
     place,
     validate_depth,
 )
-from mfsgen.depth.spec import INPUT_NORMALISATIONS, ModelSpec, ModelSpecError, SizeRule
+from mfsgen.depth.spec import ModelSpec, ModelSpecError, SizeRule
+from mfsgen.onnx.runtime import resolve_providers
+from mfsgen.onnx.tensors import INPUT_NORMALISATIONS, normalisation_coefficients
 from tests.helpers import onnx_models as om
 
 WEIGHTS = np.array(om.CHANNEL_WEIGHTS, np.float32)
@@ -304,7 +304,7 @@ def test_mismatches_fail_at_start_up(models, name: str, spec: dict, message: str
 def test_config_errors(models, tmp_path: Path) -> None:
     with pytest.raises(ModelSpecError, match="depth.spec is required"):
         load_depth_model(str(models["midas_small"]))
-    with pytest.raises(ModelSpecError, match="unknown depth model 'nope.onnx'"):
+    with pytest.raises(ModelSpecError, match="^depth.model: file not found: nope.onnx$"):
         load_depth_model("nope.onnx")
     with pytest.raises(ModelSpecError, match="has no network"):
         load_depth_model("precomputed")
@@ -328,49 +328,6 @@ def test_provider_resolution() -> None:
     assert resolve_providers(["CPUExecutionProvider"], available, True) == ["CPUExecutionProvider"]
     with pytest.raises(ModelSpecError, match="'auto' or a non-empty list"):
         resolve_providers("cuda", available, True)
-
-
-def test_two_onnx_runtimes_side_by_side_are_warned_about(models, monkeypatch) -> None:
-    import importlib.metadata
-
-    from mfsgen.depth import onnx_model
-
-    def lookup(installed):
-        def version(name: str) -> str:
-            if name not in installed:
-                raise importlib.metadata.PackageNotFoundError(name)
-            return "1.20.0"
-
-        return version
-
-    assert onnx_model.installed_runtimes(lookup({"onnxruntime"})) == ["onnxruntime"]
-    assert onnx_model.runtime_conflict(["onnxruntime"]) is None
-    both = onnx_model.installed_runtimes(lookup({"onnxruntime", "onnxruntime-gpu", "numpy"}))
-    assert both == ["onnxruntime", "onnxruntime-gpu"]
-    message = onnx_model.runtime_conflict(both)
-    assert "pip uninstall -y onnxruntime onnxruntime-gpu && pip install onnxruntime-gpu" in message
-    assert "CPUExecutionProvider" in message  # what is left
-    monkeypatch.setattr(onnx_model, "installed_runtimes", lambda: both)
-    onnx_model._warn_about_runtimes.cache_clear()
-    with pytest.warns(RuntimeWarning, match="installed side by side"):
-        load_depth_model({"model": str(models["midas_small"]), "spec": MIDAS_SPEC})
-    onnx_model._warn_about_runtimes.cache_clear()
-
-
-def test_packaging_installs_exactly_one_onnx_runtime() -> None:
-    import re
-    import tomllib
-
-    project = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())["project"]
-
-    def runtimes(requirements: list[str]) -> list[str]:
-        names = [re.split(r"[<>=!~\[; ]", r, maxsplit=1)[0].lower() for r in requirements]
-        return [n for n in names if n in onnx_model_module.RUNTIME_DISTRIBUTIONS]
-
-    # `pip install .` works as it is (CPU); no extra brings a second runtime beside it
-    assert runtimes(project["dependencies"]) == ["onnxruntime"]
-    extras = project["optional-dependencies"]
-    assert all(runtimes(extras[name]) == [] for name in extras)
 
 
 # --- per-image failures ---------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """The model zoo: registry entries, and the downloader against a local HTTP server on 127.0.0.1
-(a good file, a wrong checksum, a connection cut halfway then resumed, a 404)."""
+(a good file, a wrong checksum, a connection cut halfway then retried, a 404; pooch does the HTTP)."""
 
 from __future__ import annotations
 
@@ -16,8 +16,10 @@ import numpy as np
 import pytest
 
 from mfsgen.depth import zoo
-from mfsgen.depth.onnx_model import create_session, load_depth_model, signature
+from mfsgen.depth.onnx_model import load_depth_model
 from mfsgen.depth.spec import ModelSpec, ModelSpecError, bind_spec
+from mfsgen.onnx.runtime import create_session
+from mfsgen.onnx.tensors import signature
 from tests.helpers import onnx_models as om
 
 PAYLOAD = np.random.default_rng(0).bytes(300_000)
@@ -25,7 +27,7 @@ DIGEST = hashlib.sha256(PAYLOAD).hexdigest()
 
 
 class Server(ThreadingHTTPServer):
-    """Serves /good (Range-aware), /cut (first answer stops halfway), /model.onnx; 404 otherwise."""
+    """Serves /good, /cut (its first answer stops halfway), /model.onnx; 404 otherwise."""
 
     def __init__(self, files: dict[str, bytes]) -> None:
         super().__init__(("127.0.0.1", 0), Handler)
@@ -45,20 +47,12 @@ class Handler(BaseHTTPRequestHandler):
         pass
 
     def do_GET(self) -> None:
-        range_header = self.headers.get("Range")
-        self.server.requests.append((self.path, range_header))
-        data = self.server.files.get(self.path)
-        if data is None:
+        self.server.requests.append((self.path, self.headers.get("Range")))
+        body = self.server.files.get(self.path)
+        if body is None:
             self.send_error(404, "Not Found")
             return
-        start = int(re.fullmatch(r"bytes=(\d+)-", range_header).group(1)) if range_header else 0
-        if start >= len(data):
-            self.send_error(416, "Range Not Satisfiable")
-            return
-        body = data[start:]
-        self.send_response(206 if start else 200)
-        if start:
-            self.send_header("Content-Range", f"bytes {start}-{len(data) - 1}/{len(data)}")
+        self.send_response(200)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
         if self.path == "/cut" and self.server.cuts_left:
@@ -89,7 +83,7 @@ def test_good_file(server: Server, tmp_path: Path) -> None:
     dest = tmp_path / "models" / "good.onnx"
     assert fetch(server, "/good", dest, sha256=DIGEST.upper()) == DIGEST
     assert dest.read_bytes() == PAYLOAD
-    assert not (tmp_path / "models" / "good.onnx.part").exists()
+    assert list((tmp_path / "models").iterdir()) == [dest]  # pooch's temporary file is gone
 
 
 def test_wrong_checksum_is_deleted_never_used(server: Server, tmp_path: Path) -> None:
@@ -99,23 +93,11 @@ def test_wrong_checksum_is_deleted_never_used(server: Server, tmp_path: Path) ->
     assert list(tmp_path.iterdir()) == []
 
 
-def test_connection_cut_halfway_is_resumed(server: Server, tmp_path: Path) -> None:
+def test_connection_cut_halfway_is_retried(server: Server, tmp_path: Path) -> None:
     dest = tmp_path / "cut.onnx"
     assert fetch(server, "/cut", dest, sha256=DIGEST) == DIGEST
-    assert dest.read_bytes() == PAYLOAD
-    assert server.requests == [("/cut", None), ("/cut", f"bytes={len(PAYLOAD) // 2}-")]
-
-
-def test_existing_partial_file_is_continued(server: Server, tmp_path: Path) -> None:
-    dest = tmp_path / "good.onnx"
-    (tmp_path / "good.onnx.part").write_bytes(PAYLOAD[:1000])
-    assert fetch(server, "/good", dest, sha256=DIGEST) == DIGEST
-    assert server.requests == [("/good", "bytes=1000-")]
-
-
-def test_complete_partial_file_gets_416_and_is_verified(server: Server, tmp_path: Path) -> None:
-    (tmp_path / "good.onnx.part").write_bytes(PAYLOAD)
-    assert fetch(server, "/good", tmp_path / "good.onnx", sha256=DIGEST) == DIGEST
+    assert dest.read_bytes() == PAYLOAD and list(tmp_path.iterdir()) == [dest]
+    assert server.requests == [("/cut", None), ("/cut", None)]  # pooch starts again: it does not resume
 
 
 def test_404_is_not_retried(server: Server, tmp_path: Path) -> None:

@@ -15,9 +15,9 @@ from skimage.data import stereo_motorcycle
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_pfm
-from mfsgen.depth.spec import ModelSpecError
 from mfsgen.evaluation.scenes import motorcycle, write_middlebury_scene
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
+from mfsgen.onnx.tensors import ModelSpecError
 from tests.evaluation.benchmark_folders import write_kitti
 
 

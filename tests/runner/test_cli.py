@@ -62,7 +62,7 @@ def test_validate_fails_for_missing_inputs_and_unpulled_models(cli, tmp_path, mo
     assert "model: depth_anything_v2_small" in result.stdout  # the resolved manifest is still printed
     assert f"inputs[1].path: {tmp_path / 'nowhere'} does not exist" in result.stderr
     assert "inputs[0]" not in result.stderr
-    assert "zoo model 'depth_anything_v2_small' is not pulled" in result.stderr
+    assert "zoo model 'depth_anything_v2_small' is not downloaded" in result.stderr
     assert "mfsgen models pull depth_anything_v2_small" in result.stderr
     pulled = zoo.model_file("depth_anything_v2_small")
     pulled.parent.mkdir(parents=True)
@@ -174,8 +174,9 @@ def test_models_list_has_a_header_sizes_and_licences(cli, tmp_path):
 
 
 def test_models_inspect_refuses_a_stereo_graph(cli, tmp_path):
-    from mfsgen.depth.onnx_model import create_session, signature
     from mfsgen.depth.spec import ModelSpec, ModelSpecError, bind_spec
+    from mfsgen.onnx.runtime import create_session
+    from mfsgen.onnx.tensors import signature
     from tests.helpers.onnx_models import make_stereo_like
 
     stereo = make_stereo_like(tmp_path / "raft.onnx")
@@ -191,8 +192,9 @@ def test_models_inspect_refuses_a_stereo_graph(cli, tmp_path):
 def test_models_inspect_prints_a_spec_block_that_binds(cli, tmp_path):
     import yaml
 
-    from mfsgen.depth.onnx_model import create_session, signature
     from mfsgen.depth.spec import ModelSpec, bind_spec
+    from mfsgen.onnx.runtime import create_session
+    from mfsgen.onnx.tensors import signature
     from tests.helpers.onnx_models import (
         make_depth_anything_like,
         make_midas_large_like,

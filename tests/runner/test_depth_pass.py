@@ -22,6 +22,7 @@ import pytest
 from mfsgen.depth import onnx_model
 from mfsgen.depth import step as depth_step
 from mfsgen.depth.cache import load_cached_with_focal, store_cached
+from mfsgen.onnx import runtime
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.depth_pass import resolve_mode
 from mfsgen.runner.run import RunError, run
@@ -101,12 +102,12 @@ def test_pass_with_the_depth_cache_loads_the_network_once_and_keeps_the_maps(tmp
         raise AssertionError("a shard task loaded the depth network")
 
     monkeypatch.setattr(depth_step, "network", no_network)  # what DepthStep would call in a worker
-    before = onnx_model.sessions_created()
+    before = runtime.sessions_created()
     summary = run(
         make_manifest(inputs, tmp_path / "pass", depth=depth, executor={"backend": "sequential", "depth": "pass"}),
         progress=False,
     )
-    assert onnx_model.sessions_created() - before == 1
+    assert runtime.sessions_created() - before == 1
     assert summary["ok"] == 4
     assert_same_output(tmp_path / "inline", tmp_path / "pass")
     rows = index_rows(tmp_path / "pass").to_pylist()
@@ -176,7 +177,7 @@ def test_killed_pass_run_resumes_to_the_same_result(tmp_path):
 def test_auto_chooses_the_pass_on_an_accelerator_only(tmp_path):
     on = lambda provider: SimpleNamespace(providers=[provider, "CPUExecutionProvider"])  # noqa: E731
     assert resolve_mode("auto", on("CPUExecutionProvider")) == "inline"
-    assert all(resolve_mode("auto", on(p)) == "pass" for p in onnx_model.ACCELERATOR_PROVIDERS)
+    assert all(resolve_mode("auto", on(p)) == "pass" for p in runtime.ACCELERATOR_PROVIDERS)
     assert resolve_mode("pass", on("CPUExecutionProvider")) == "pass"
     assert resolve_mode("auto", None) == "inline"
     folder = tmp_path / "photos"

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from mfsgen.common.failures import SampleError
-from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS
+from mfsgen.onnx.runtime import ACCELERATOR_PROVIDERS
 from mfsgen.runner import inpaint_pass
 from mfsgen.runner import run as run_module
 from mfsgen.runner.executors import ExecutorSettings

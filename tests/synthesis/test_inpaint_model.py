@@ -12,8 +12,10 @@ import pytest
 from mfsgen.common import storage
 from mfsgen.common.settings import SettingsError
 from mfsgen.depth import zoo
-from mfsgen.depth.onnx_model import create_session, signature
 from mfsgen.depth.spec import ModelSpecError
+from mfsgen.onnx import network
+from mfsgen.onnx.runtime import create_session
+from mfsgen.onnx.tensors import signature
 from mfsgen.synthesis import inpaint_model as im
 from mfsgen.synthesis.inpaint_spec import InpaintSpec, bind_inpaint_spec
 from mfsgen.synthesis.mfs import SynthesisSettings, synthesize
@@ -187,13 +189,13 @@ def test_a_dynamic_graph_is_padded_to_its_multiple_and_cropped_back(graphs) -> N
 
 def test_batched_over_the_samples_and_limited_by_the_graph(graphs, monkeypatch) -> None:
     calls = []
-    real = im.run_session
+    real = network.run_session
 
     def counting(session, names, feeds, provider_order):
         calls.append(len(next(iter(feeds.values()))))
         return real(session, names, feeds, provider_order)
 
-    monkeypatch.setattr(im, "run_session", counting)
+    monkeypatch.setattr(network, "run_session", counting)  # every network runs through the layer
     views = [_scene(seed)[0] for seed in range(5)]
     holes = [np.zeros(v.shape[:2], bool) for v in views]
     for h in holes:
@@ -263,7 +265,7 @@ def test_a_missing_or_unpulled_model_is_a_start_up_error(tmp_path, monkeypatch, 
         im.load_inpaint_model(im.InpaintModelSettings(model="lama"))
     with pytest.raises(ModelSpecError, match="'midas_v21_small' is a depth network; inpainting models: lama, migan"):
         im.load_inpaint_model(im.InpaintModelSettings(model="midas_v21_small"))
-    with pytest.raises(ModelSpecError, match="not a zoo model .* and not an existing .onnx file"):
+    with pytest.raises(ModelSpecError, match="synthesis.inpaint_model: file not found: .*nothing.onnx$"):
         im.load_inpaint_model(im.InpaintModelSettings(model=str(tmp_path / "nothing.onnx")))
     with pytest.raises(ModelSpecError, match="inpaint_model.spec is required for the model file"):
         im.load_inpaint_model(im.InpaintModelSettings(model=str(graphs["migan"])))
@@ -353,7 +355,7 @@ def test_validate_names_an_unpulled_inpainting_model(tmp_path, monkeypatch) -> N
     }
     (tmp_path / "m.yaml").write_text(json.dumps(raw))
     result = CliRunner().invoke(main, ["validate", str(tmp_path / "m.yaml")])
-    assert result.exit_code == 1 and "synthesis.inpaint_model: zoo model 'migan' is not pulled" in result.stderr
+    assert result.exit_code == 1 and "synthesis.inpaint_model: zoo model 'migan' is not downloaded" in result.stderr
     assert "run `mfsgen models pull migan`" in result.stderr
 
 

@@ -1,0 +1,101 @@
+"""Model files: the mfsgen cache folder, SHA-256 digests and verified downloads (through pooch)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import re
+import shutil
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import pooch
+import requests
+
+from mfsgen import __version__
+
+# Server answers worth another try: rate limited, or a server-side failure that may pass.
+RETRYABLE_HTTP = (429, 500, 502, 503, 504)
+
+
+class DownloadError(OSError):
+    """A download failed (HTTP error, connection lost after every retry)."""
+
+
+class ModelDigestError(DownloadError):
+    """A file's SHA-256 is not the expected one; the file is not used."""
+
+
+def cache_dir(override: str | os.PathLike[str] | None = None) -> Path:
+    """The mfsgen cache: ``override``, else ``$MFSGEN_CACHE``, else ``~/.cache/mfsgen``."""
+    if override is not None:
+        return Path(override).expanduser()
+    return Path(os.environ.get("MFSGEN_CACHE") or Path.home() / ".cache" / "mfsgen").expanduser()
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    with open(path, "rb") as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def _copy_local(url: str, output_file: str, _pooch: Any) -> None:
+    """pooch downloader for file:// URLs (a mirror on a mounted disk), which pooch has none for."""
+    shutil.copyfile(urllib.request.url2pathname(urllib.parse.urlparse(url).path), output_file)
+
+
+def _retryable(error: Exception) -> bool:
+    if isinstance(error, requests.HTTPError):
+        return error.response is not None and error.response.status_code in RETRYABLE_HTTP
+    return isinstance(error, requests.ConnectionError | requests.Timeout | requests.exceptions.ChunkedEncodingError)
+
+
+def _failure(url: str, error: Exception, attempts: int) -> DownloadError:
+    if isinstance(error, requests.HTTPError) and error.response is not None:
+        return DownloadError(f"HTTP {error.response.status_code} {error.response.reason} for {url}")
+    return DownloadError(f"download of {url} failed after {attempts} attempts: {error}")
+
+
+def download(
+    url: str,
+    destination: str | os.PathLike[str],
+    *,
+    sha256: str | None = None,
+    progress: bool = True,
+    retries: int = 3,
+    timeout: float = 60.0,
+    backoff: float = 0.5,
+) -> str:
+    """Download ``url`` (http(s), or file:// for a local mirror) to ``destination`` and return
+    the file's SHA-256.
+
+    pooch streams it to a temporary file beside ``destination`` and moves it into place only when
+    complete and, with ``sha256``, matching (else the file is deleted and ModelDigestError raised).
+    A lost connection, a timeout, 5xx and 429 are retried ``retries`` times, waiting ``backoff``
+    seconds, doubled each time; other HTTP errors raise DownloadError naming the status at once.
+    """
+    destination = Path(destination)
+    if file_url := url.startswith("file://"):
+        downloader: Any = _copy_local
+    else:
+        headers = {"User-Agent": f"mfsgen/{__version__}"}
+        downloader = pooch.HTTPDownloader(progressbar=progress, timeout=timeout, headers=headers)
+    known = None if sha256 is None else f"sha256:{sha256.lower()}"
+    for attempt in range(retries + 1):
+        try:
+            pooch.retrieve(url, known, fname=destination.name, path=destination.parent, downloader=downloader)
+            break
+        except ValueError as error:  # pooch's checksum mismatch; it deleted the download
+            got = re.search(r"but got ([0-9a-f]{64})", str(error))
+            raise ModelDigestError(
+                f"checksum mismatch for {url}: expected sha256 {sha256 and sha256.lower()}, "
+                f"got {got.group(1) if got else 'another'}; file deleted"
+            ) from error
+        except (requests.RequestException, OSError) as error:
+            if file_url or not _retryable(error) or attempt == retries:
+                raise _failure(url, error, attempt + 1) from error
+        time.sleep(backoff * 2**attempt)
+    return sha256_file(destination)

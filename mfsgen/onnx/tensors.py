@@ -1,0 +1,186 @@
+"""A graph's tensors as the model specs see them: signatures, the one dtype table, layouts, the
+input normalisations and the image batch (pure array work; no session here)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Literal, TypeVar, get_args
+
+import cv2
+import numpy as np
+
+from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
+from mfsgen.common.settings import SettingsError, build
+
+Layout = Literal["nchw", "nhwc"]
+
+
+Normalisation = Literal["none", "imagenet", "half", "raw255"]
+
+
+INPUT_NORMALISATIONS: tuple[Normalisation, ...] = get_args(Normalisation)
+
+
+# The ONNX tensor types mfsgen feeds or reads, as numpy dtypes; each role accepts a subset of them.
+DTYPES: dict[str, type] = {
+    "tensor(float)": np.float32,
+    "tensor(float16)": np.float16,
+    "tensor(double)": np.float64,
+    "tensor(uint8)": np.uint8,
+    "tensor(int64)": np.int64,
+    "tensor(int32)": np.int32,
+}
+# An image input: floating point fed normalised pixels, uint8 fed raw 0-255 ones.
+IMAGE_TYPES = ("tensor(float)", "tensor(float16)", "tensor(uint8)")
+FLOAT_IMAGE_TYPES = ("tensor(float)", "tensor(float16)")
+# A map or value read back (depth, focal length, point map).
+FLOAT_TYPES = ("tensor(float)", "tensor(float16)", "tensor(double)")
+# A constant input fed one number (MoGe-2's `num_tokens` is an int64 scalar).
+NUMBER_TYPES = ("tensor(int64)", "tensor(int32)", "tensor(float)", "tensor(double)")
+
+
+class ModelSpecError(ValueError):
+    """A model spec is malformed or does not match the ONNX graph (raised at start-up)."""
+
+
+_Spec = TypeVar("_Spec")
+
+
+def build_spec(cls: type[_Spec], data: Any, where: str) -> _Spec:
+    """Spec settings dataclass ``cls`` (depth, inpainting and stereo specs) from the mapping
+    ``data``: its schema checks keys, types, choices and bounds, its ``__post_init__`` the rules
+    between fields. Raises ModelSpecError naming the key (``depth.spec.size.policy: ...``)."""
+    try:
+        spec: _Spec = build(cls, data, where)
+    except SettingsError as error:
+        raise ModelSpecError(str(error)) from error
+    return spec
+
+
+@dataclass(frozen=True)
+class TensorSignature:
+    """One graph input or output: name, ONNX type string (``tensor(float)``), shape (int or symbol)."""
+
+    name: str
+    type: str
+    shape: tuple[int | str | None, ...]
+
+
+def signature(values: Sequence[Any]) -> list[TensorSignature]:
+    """ONNX Runtime NodeArgs (``session.get_inputs()``) -> TensorSignatures."""
+    return [TensorSignature(v.name, v.type, tuple(v.shape)) for v in values]
+
+
+def static(dim: int | str | None) -> int | None:
+    """A dimension's fixed size, None where the graph leaves it free (a symbol, 0 or -1)."""
+    return dim if isinstance(dim, int) and dim > 0 else None
+
+
+def static_dims(tensor: TensorSignature) -> list[int | None]:
+    return [static(d) for d in tensor.shape]
+
+
+def describe(tensor: TensorSignature) -> str:
+    return f"{tensor.name!r} {list(tensor.shape)}"
+
+
+def dtype_of(tensor: TensorSignature, accepted: Sequence[str], role: str) -> type:
+    """The numpy dtype of ``tensor``, which must be one of the ONNX types ``accepted``."""
+    if tensor.type not in accepted:
+        raise ModelSpecError(f"{role} {describe(tensor)} has type {tensor.type}; supported: {', '.join(accepted)}")
+    return DTYPES[tensor.type]
+
+
+def layout_of(dims: Sequence[int | None]) -> Layout | None:
+    """The layout of a 4-D image batch with static dimensions ``dims`` (None where free): the one
+    with 3 channels on its channel axis and not on the other's; None when that does not tell."""
+    if dims[1] == 3 and dims[3] != 3:
+        return "nchw"
+    if dims[3] == 3 and dims[1] != 3:
+        return "nhwc"
+    return None
+
+
+def axes(layout: Layout) -> tuple[int, int, int]:
+    """The (channel, height, width) axes of a 4-D batch in ``layout``."""
+    return (1, 2, 3) if layout == "nchw" else (3, 1, 2)
+
+
+def spatial(tensor: TensorSignature, layout: Layout) -> tuple[int | None, int | None]:
+    """(W, H) of a 4-D tensor in ``layout``, None where free."""
+    dims = static_dims(tensor)
+    _, height_axis, width_axis = axes(layout)
+    return dims[width_axis], dims[height_axis]
+
+
+def channels(tensor: TensorSignature, layout: Layout) -> int | None:
+    return static(tensor.shape[axes(layout)[0]])
+
+
+def image_layout(requested: Layout | None, tensor: TensorSignature, role: str = "input") -> Layout:
+    """The spec's layout, or the one the 4-D image input's 3 channels show; checked against the
+    input (its channels on the other axis, or a count other than 3, are refused)."""
+    dims = static_dims(tensor)
+    layout = requested or layout_of(dims)
+    if layout is None:
+        raise ModelSpecError(f"cannot tell the layout of {role} {describe(tensor)}; set spec.layout to nchw or nhwc")
+    channel_axis = axes(layout)[0]
+    other_axis = 4 - channel_axis  # where the other layout keeps its channels
+    if dims[other_axis] == 3 and dims[channel_axis] != 3:
+        raise ModelSpecError(
+            f"spec.layout {layout!r} puts channels on axis {channel_axis}, but {role} {describe(tensor)} has its "
+            f"3 channels on axis {other_axis}"
+        )
+    if dims[channel_axis] not in (None, 3):
+        raise ModelSpecError(f"{role} {describe(tensor)} has {dims[channel_axis]} channels; an RGB model needs 3")
+    return layout
+
+
+def check_fixed_size(fixed: tuple[int | None, int | None], canvas: tuple[int, int] | None, rule: object, what: str) -> None:
+    """Refuse a size rule whose canvas (W, H; None: it follows the image) contradicts the graph's
+    ``fixed`` width and height (None where free). rule: the rule as the message shows it."""
+    if fixed == (None, None):
+        return
+    if canvas is None or any(f is not None and f != c for f, c in zip(fixed, canvas, strict=True)):
+        wanted = "x".join("?" if f is None else str(f) for f in fixed)
+        raise ModelSpecError(f"{what} is fixed at {wanted} (WxH) but spec.size is {rule}")
+
+
+def interpolation(src: tuple[int, int], dst: tuple[int, int]) -> int:
+    """The OpenCV interpolation that resizes (W, H) ``src`` to ``dst``: area averaging when
+    shrinking avoids aliasing; linear when enlarging never overshoots."""
+    return cv2.INTER_AREA if dst[0] <= src[0] and dst[1] <= src[1] else cv2.INTER_LINEAR
+
+
+def normalisation_coefficients(normalisation: Normalisation) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel (scale, offset) so that ``x * scale + offset`` normalises 0-255 RGB values."""
+    if normalisation == "none":
+        return np.full(3, 1 / 255, np.float32), np.zeros(3, np.float32)
+    if normalisation == "imagenet":
+        std = np.array(IMAGENET_STD, np.float32)
+        return 1 / (255 * std), -np.array(IMAGENET_MEAN, np.float32) / std
+    if normalisation == "half":
+        return np.full(3, 1 / 127.5, np.float32), np.full(3, -1.0, np.float32)
+    if normalisation == "raw255":
+        return np.ones(3, np.float32), np.zeros(3, np.float32)
+    raise ModelSpecError(f"unknown normalisation {normalisation!r}; expected one of {INPUT_NORMALISATIONS}")
+
+
+def image_batch(pixels: np.ndarray, normalisation: Normalisation, layout: Layout | None, dtype: type) -> np.ndarray:
+    """(N, H, W, 3) uint8 RGB -> a network's image input: normalised (a uint8 input takes the
+    pixels as they are), in ``layout`` ((N, 3, H, W) for nchw) and ``dtype``, contiguous."""
+    batch = pixels
+    if dtype is not np.uint8:
+        scale, offset = normalisation_coefficients(normalisation)
+        batch = pixels.astype(np.float32)
+        batch *= scale
+        batch += offset
+    return to_layout(batch, layout, dtype)
+
+
+def to_layout(batch: np.ndarray, layout: Layout | None, dtype: type) -> np.ndarray:
+    """(N, H, W, C) -> the graph's layout and ``dtype``, contiguous."""
+    if layout == "nchw":
+        batch = batch.transpose(0, 3, 1, 2)
+    return np.ascontiguousarray(batch, dtype=dtype)
