@@ -71,7 +71,7 @@ def test_validate_fails_for_missing_inputs_and_unpulled_models(cli, tmp_path, mo
     assert cli.invoke(main, ["validate", str(write_manifest(tmp_path / "m.yaml", raw))]).exit_code == 0
     raw["depth"] = {"model": str(tmp_path / "mine.onnx"), "spec": {"normalisation": "none", "output_kind": "depth"}}
     missing_file = cli.invoke(main, ["validate", str(write_manifest(tmp_path / "m.yaml", raw))])
-    assert missing_file.exit_code == 1 and "nor an existing file" in missing_file.stderr
+    assert missing_file.exit_code == 1 and f"depth.model: file not found: {tmp_path / 'mine.onnx'}" in missing_file.stderr
     no_depth = {"name": "t", "pipeline": "affine", "inputs": [{"path": str(tmp_path)}]}  # no depth step
     assert cli.invoke(main, ["validate", str(write_manifest(tmp_path / "m.yaml", no_depth))]).exit_code == 0
 
