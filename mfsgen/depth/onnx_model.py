@@ -36,20 +36,13 @@ from mfsgen.depth.cache import (
 from mfsgen.depth.confidence import as_inverse_depth, flip_confidence
 from mfsgen.depth.kinds import DepthKind
 from mfsgen.depth.points import PointMapError, points_to_inverse_depth
-from mfsgen.depth.preprocess import (
-    DepthError,
-    Placement,
-    focal_to_image,
-    make_batch,
-    output_to_image,
-    place,
-    split_maps,
-)
+from mfsgen.depth.preprocess import DepthError, focal_to_image, make_batch, output_to_image, split_maps
 from mfsgen.depth.settings import DEFAULT_BATCH_SIZE, PRECOMPUTED, DepthSettings
 from mfsgen.depth.spec import BoundSpec, ModelSpec, bind_spec
 from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork
 from mfsgen.onnx.runtime import create_session, provider_order
+from mfsgen.onnx.sizes import Placement, place
 from mfsgen.onnx.tensors import ModelSpecError, signature
 
 # The cached confidence of a map sits beside it: ``<key>.exr`` and ``<key>.conf.exr``.

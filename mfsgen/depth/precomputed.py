@@ -12,7 +12,7 @@ import numpy as np
 from mfsgen.common.codecs import decode_exr, decode_pfm
 from mfsgen.depth.kinds import DEPTH_KINDS, DepthKind
 from mfsgen.depth.spec import _choice
-from mfsgen.onnx.tensors import interpolation
+from mfsgen.onnx.sizes import interpolation
 
 PATTERN_FIELDS = ("stem", "name", "relpath")
 

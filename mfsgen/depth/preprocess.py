@@ -3,64 +3,18 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from mfsgen.depth.kinds import DepthKind, to_inverse_depth
-from mfsgen.depth.spec import BoundSpec, SizeRule
-from mfsgen.onnx.tensors import ModelSpecError, image_batch, interpolation
+from mfsgen.depth.spec import BoundSpec
+from mfsgen.onnx.sizes import Placement, fit_image, interpolation
+from mfsgen.onnx.tensors import ModelSpecError, image_batch
 
 
 class DepthError(ValueError):
     """One image's depth is unusable (non-finite or constant); the pipeline makes it a failure row."""
-
-
-@dataclass(frozen=True)
-class Placement:
-    """Where an image goes in the network input: canvas (W, H) and the content box inside it."""
-
-    canvas: tuple[int, int]
-    box: tuple[int, int, int, int]  # x0, y0, width, height of the resized image on the canvas
-
-
-def _round_to(value: float, multiple: int) -> int:
-    return max(multiple, int(round(value / multiple)) * multiple)
-
-
-def place(rule: SizeRule, width: int, height: int) -> Placement:
-    """The inference canvas and content box for an image of ``width`` x ``height`` pixels."""
-    if width < 1 or height < 1:
-        raise ValueError(f"image size must be positive, got {width}x{height}")
-    if rule.policy == "fixed":
-        w, h = rule.canvas
-        return Placement((w, h), (0, 0, w, h))
-    if rule.policy == "multiple":
-        scale = rule.short / min(width, height)
-        w, h = _round_to(width * scale, rule.multiple), _round_to(height * scale, rule.multiple)
-        return Placement((w, h), (0, 0, w, h))
-    canvas_w, canvas_h = rule.canvas
-    scale = min(canvas_w / width, canvas_h / height)
-    w = min(canvas_w, max(1, int(round(width * scale))))
-    h = min(canvas_h, max(1, int(round(height * scale))))
-    return Placement((canvas_w, canvas_h), ((canvas_w - w) // 2, (canvas_h - h) // 2, w, h))
-
-
-def fit_image(image: np.ndarray, placement: Placement, pad_value: tuple[float, float, float]) -> np.ndarray:
-    """image: (H, W, 3) uint8 -> (canvas H, canvas W, 3) uint8, resized into the content box."""
-    x0, y0, w, h = placement.box
-    height, width = image.shape[:2]
-    if (w, h) == (width, height):
-        resized = image
-    else:
-        resized = cv2.resize(image, (w, h), interpolation=interpolation((width, height), (w, h)))
-    canvas_w, canvas_h = placement.canvas
-    if (w, h) == (canvas_w, canvas_h):
-        return resized
-    return cv2.copyMakeBorder(
-        resized, y0, canvas_h - h - y0, x0, canvas_w - w - x0, cv2.BORDER_CONSTANT, value=tuple(map(int, pad_value))
-    )
 
 
 def make_batch(

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
 from mfsgen.common.settings import setting, to_dict
 from mfsgen.depth.kinds import DepthKind
 from mfsgen.onnx.network import TensorRoles
+from mfsgen.onnx.sizes import SizeRule
 from mfsgen.onnx.tensors import (
     DTYPES,
     FLOAT_TYPES,
@@ -30,19 +31,6 @@ from mfsgen.onnx.tensors import (
     static_dims,
 )
 
-SizePolicy = Literal["fixed", "multiple", "pad"]
-
-
-# ImageNet mean colour in 0-255: what padding looks like to a network after normalisation (~0).
-DEFAULT_PAD_VALUE = (124, 116, 104)
-
-
-def _positive_int(value: Any, what: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ModelSpecError(f"{what} must be a positive integer, got {value!r}")
-    return value
-
-
 _Choice = TypeVar("_Choice", bound=str)
 
 
@@ -51,60 +39,6 @@ def _choice(value: Any, choices: tuple[_Choice, ...], what: str) -> _Choice:
     if value not in choices:
         raise ModelSpecError(f"{what} must be one of {', '.join(choices)}; got {value!r}")
     return choices[choices.index(value)]
-
-
-@dataclass(frozen=True)
-class SizeRule:
-    """How an image of any size becomes the network's input size.
-
-    * ``fixed``: resize to ``size`` (W, H), ignoring the aspect ratio (MiDaS, DPT).
-    * ``multiple``: keep the aspect ratio, shorter side ``short_side``, both sides rounded to a
-      ``multiple`` (14 for DINOv2 patches, 32 for CNN strides).
-    * ``pad``: keep the aspect ratio, fit inside ``size`` (W, H), pad the rest with ``pad_value``
-      (RGB, 0-255) centred (Metric3D); the padding is cropped away from the output.
-    """
-
-    policy: SizePolicy = setting(help="fixed (resize to size), multiple (keep the aspect, round to a multiple) or pad")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="policies fixed and pad: the network input [width, height]")
-    short_side: int | None = setting(None, minimum=1, help="policy multiple: the shorter input side (px, before rounding)")
-    multiple: int = setting(1, minimum=1, help="policy multiple: both sides rounded to a multiple of this (14, 32)")
-    pad_value: tuple[float, float, float] = setting(
-        DEFAULT_PAD_VALUE, minimum=0, maximum=255, help="policy pad: the padding's RGB colour, 0-255 (rounded)"
-    )
-
-    def __post_init__(self) -> None:
-        if self.policy in ("fixed", "pad") and self.size is None:
-            raise ModelSpecError(f"policy: {self.policy!r} needs size: [width, height]")
-        if self.policy == "multiple" and self.short_side is None:
-            raise ModelSpecError("policy: 'multiple' needs short_side (and usually multiple: 14 or 32)")
-        red, green, blue = (int(round(v)) for v in self.pad_value)
-        object.__setattr__(self, "pad_value", (red, green, blue))
-
-    @property
-    def canvas(self) -> tuple[int, int]:
-        """The network input (W, H) of policies ``fixed`` and ``pad``."""
-        if self.size is None:
-            raise ModelSpecError(f"spec.size.policy {self.policy!r} has no size")
-        return self.size
-
-    @property
-    def short(self) -> int:
-        """The shorter input side (pixels, before rounding) of policy ``multiple``."""
-        if self.short_side is None:
-            raise ModelSpecError(f"spec.size.policy {self.policy!r} has no short_side")
-        return self.short_side
-
-    def to_dict(self) -> dict[str, Any]:
-        """The fields the policy uses (the depth cache key hashes this)."""
-        out: dict[str, Any] = {"policy": self.policy}
-        if self.policy in ("fixed", "pad"):
-            out["size"] = list(self.canvas)
-        if self.policy == "multiple":
-            out["short_side"] = self.short_side
-            out["multiple"] = self.multiple
-        if self.policy == "pad":
-            out["pad_value"] = list(self.pad_value)
-        return out
 
 
 @dataclass(frozen=True)

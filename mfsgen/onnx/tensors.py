@@ -7,7 +7,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar, get_args
 
-import cv2
 import numpy as np
 
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
@@ -145,12 +144,6 @@ def check_fixed_size(fixed: tuple[int | None, int | None], canvas: tuple[int, in
     if canvas is None or any(f is not None and f != c for f, c in zip(fixed, canvas, strict=True)):
         wanted = "x".join("?" if f is None else str(f) for f in fixed)
         raise ModelSpecError(f"{what} is fixed at {wanted} (WxH) but spec.size is {rule}")
-
-
-def interpolation(src: tuple[int, int], dst: tuple[int, int]) -> int:
-    """The OpenCV interpolation that resizes (W, H) ``src`` to ``dst``: area averaging when
-    shrinking avoids aliasing; linear when enlarging never overshoots."""
-    return cv2.INTER_AREA if dst[0] <= src[0] and dst[1] <= src[1] else cv2.INTER_LINEAR
 
 
 def normalisation_coefficients(normalisation: Normalisation) -> tuple[np.ndarray, np.ndarray]:

@@ -35,8 +35,9 @@ from mfsgen.depth.cache import cache_path
 from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork
 from mfsgen.onnx.runtime import create_session, provider_order
-from mfsgen.onnx.tensors import ModelSpecError, image_batch, interpolation, signature, to_layout
-from mfsgen.synthesis.inpaint_spec import BoundInpaintSpec, InpaintSize, InpaintSpec, bind_inpaint_spec
+from mfsgen.onnx.sizes import InpaintSize, canvas_size, interpolation
+from mfsgen.onnx.tensors import ModelSpecError, image_batch, signature, to_layout
+from mfsgen.synthesis.inpaint_spec import BoundInpaintSpec, InpaintSpec, bind_inpaint_spec
 
 
 def _check_zoo() -> None:
@@ -97,13 +98,6 @@ class FillLater:
 # ---------------------------------------------------------------------------------------------
 # Pre- and post-processing (pure)
 # ---------------------------------------------------------------------------------------------
-
-
-def canvas_size(rule: InpaintSize, width: int, height: int) -> tuple[int, int]:
-    """The network input (W, H) for an image of ``width`` x ``height``."""
-    if rule.policy == "fixed":
-        return rule.canvas
-    return -(-width // rule.multiple) * rule.multiple, -(-height // rule.multiple) * rule.multiple
 
 
 def touched(holes: np.ndarray, canvas: tuple[int, int]) -> np.ndarray:

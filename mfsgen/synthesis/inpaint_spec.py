@@ -17,6 +17,7 @@ from typing import Any, Literal
 
 from mfsgen.common.settings import setting
 from mfsgen.onnx.network import TensorRoles
+from mfsgen.onnx.sizes import InpaintSize
 from mfsgen.onnx.tensors import (
     DTYPES,
     IMAGE_TYPES,
@@ -38,40 +39,6 @@ from mfsgen.onnx.tensors import (
 
 MaskMarks = Literal["hole", "known"]
 OutputRange = Literal["0-1", "0-255", "-1-1"]
-InpaintPolicy = Literal["fixed", "multiple"]
-
-
-@dataclass(frozen=True)
-class InpaintSize:
-    """How an image becomes the network's input.
-
-    * ``fixed``: resized to ``size`` (W, H), aspect ignored (LaMa's 512x512 export); the output is
-      resized back.
-    * ``multiple``: kept at its resolution, padded (reflected) on the right and bottom to a
-      ``multiple`` of pixels (1: any size, MI-GAN's pipeline); the padding is cropped away.
-    """
-
-    policy: InpaintPolicy = setting(help="fixed (resize to size) or multiple (keep the size, pad to a multiple)")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="policy fixed: the network input [width, height]")
-    multiple: int = setting(1, minimum=1, help="policy multiple: the image padded to a multiple of this (px)")
-
-    def __post_init__(self) -> None:
-        if self.policy == "fixed" and self.size is None:
-            raise ModelSpecError("policy: 'fixed' needs size: [width, height]")
-        if self.policy != "fixed" and self.size is not None:
-            raise ModelSpecError(f"size: only for policy 'fixed'; {self.policy!r} keeps the image's size")
-
-    @property
-    def canvas(self) -> tuple[int, int]:
-        """The network input (W, H) of policy ``fixed``."""
-        if self.size is None:
-            raise ModelSpecError(f"spec.size.policy {self.policy!r} has no size")
-        return self.size
-
-    def to_dict(self) -> dict[str, Any]:
-        if self.policy == "fixed":
-            return {"policy": "fixed", "size": list(self.canvas)}
-        return {"policy": "multiple", "multiple": self.multiple}
 
 
 @dataclass(frozen=True)

@@ -23,14 +23,10 @@ from mfsgen.depth.precomputed import (
     read_depth_file,
     resolve_pattern,
 )
-from mfsgen.depth.preprocess import (
-    DepthError,
-    output_to_image,
-    place,
-    validate_depth,
-)
+from mfsgen.depth.preprocess import DepthError, output_to_image, validate_depth
 from mfsgen.depth.spec import ModelSpec, ModelSpecError, SizeRule
 from mfsgen.onnx.runtime import resolve_providers
+from mfsgen.onnx.sizes import place
 from mfsgen.onnx.tensors import INPUT_NORMALISATIONS, normalisation_coefficients
 from tests.helpers import onnx_models as om
 
