@@ -304,21 +304,10 @@ def _resolve_model(model: str, override: Mapping[str, Any] | None) -> tuple[Path
             raise ModelSpecError(f"the built-in model {path} is missing; run scripts/build_builtin_model.py")
         digest = sha256_file(path)
         warnings.warn(builtin.WARNING, builtin.BuiltinModelWarning, stacklevel=3)
-    elif model in zoo.ZOO:
-        base = zoo.ZOO[model].spec
-        path, digest = zoo.verified_model_path(model)
-    elif model in zoo.INPAINT_ZOO:
-        raise ModelSpecError(f"zoo model {model!r} is an inpainting network (synthesis.inpaint_model), not a depth model")
     else:
-        path = Path(model).expanduser()
-        if not path.is_file():
-            raise ModelSpecError(f"depth.model: {zoo.unknown_model(model, 'depth')}")
-        if override is None:
+        path, digest, base = zoo.resolve(model, "depth", override, "depth")
+        if base is None and override is None:
             raise ModelSpecError(f"depth.spec is required for the model file {model!r} (normalisation, output_kind, ...)")
-        base = None
-        digest = sha256_file(path)
-    if override is not None and not isinstance(override, Mapping):
-        raise ModelSpecError(f"depth.spec must be a mapping, got {override!r}")
     merged = {**(base or {}), **(override or {})}
     return path, digest, ModelSpec.from_dict(merged, "depth.spec")
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import difflib
 import os
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
@@ -308,6 +309,29 @@ def pull(name: str | ZooEntry, cache_dir: str | os.PathLike[str] | None = None, 
         )
     _write_record(path, digest)
     return path
+
+
+# How messages name each task's networks: with an article, and alone.
+_KINDS: dict[Task, tuple[str, str]] = {"depth": ("a depth", "depth"), "inpaint": ("an inpainting", "inpainting")}
+
+
+def resolve(model: str, task: Task, override: Any, where: str) -> tuple[Path, str, dict[str, Any] | None]:
+    """(file, SHA-256, the zoo entry's spec, None for a file) of ``model``, a ``task`` zoo name
+    (pulled, its digest checked now) or a model file. override: the manifest's spec section, which
+    must be a mapping (or None); where: the setting, ``depth`` or ``synthesis.inpaint_model``."""
+    if override is not None and not isinstance(override, Mapping):
+        raise ModelSpecError(f"{where}.spec must be a mapping, got {override!r}")
+    ours, others = (ZOO, INPAINT_ZOO) if task == "depth" else (INPAINT_ZOO, ZOO)
+    if model in ours:
+        return (*verified_model_path(ours[model]), ours[model].spec)
+    if model in others:
+        other: Task = "inpaint" if task == "depth" else "depth"
+        (ours_a, word), (others_a, _) = _KINDS[task], _KINDS[other]
+        raise ModelSpecError(f"zoo model {model!r} is {others_a} network, not {ours_a} model; {word} models: {', '.join(ours)}")
+    path = Path(model).expanduser()
+    if not path.is_file():
+        raise ModelSpecError(f"{where}.model: {unknown_model(model, task)}")
+    return path, sha256_file(path), None
 
 
 def verified_model_path(name: str | ZooEntry, cache_dir: str | os.PathLike[str] | None = None) -> tuple[Path, str]:

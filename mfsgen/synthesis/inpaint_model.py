@@ -32,7 +32,6 @@ from mfsgen.common.steps import StepResources
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import zoo
 from mfsgen.depth.cache import cache_path
-from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork
 from mfsgen.onnx.runtime import create_session, provider_order
 from mfsgen.onnx.sizes import InpaintSize, canvas_size, interpolation
@@ -280,19 +279,10 @@ def model_fill(synthesis: Any) -> InpaintModelSettings | None:
 
 def _resolve(model: str, override: Mapping[str, Any]) -> tuple[Path, str, InpaintSpec]:
     """(model file, its SHA-256, spec) for a zoo name or a path; override: spec keys ({}: none)."""
-    if not isinstance(override, Mapping):
-        raise ModelSpecError(f"inpaint_model.spec must be a mapping, got {override!r}")
-    if model in zoo.INPAINT_ZOO:
-        path, digest = zoo.verified_model_path(zoo.INPAINT_ZOO[model])
-        return path, digest, InpaintSpec.from_dict({**zoo.INPAINT_ZOO[model].spec, **override}, "synthesis.inpaint_model.spec")
-    if model in zoo.ZOO:
-        raise ModelSpecError(f"zoo model {model!r} is a depth network; inpainting models: {', '.join(zoo.INPAINT_ZOO)}")
-    path = Path(model).expanduser()
-    if not path.is_file():
-        raise ModelSpecError(f"synthesis.inpaint_model: {zoo.unknown_model(model, 'inpaint')}")
-    if not override:
+    path, digest, base = zoo.resolve(model, "inpaint", override, "synthesis.inpaint_model")
+    if base is None and not override:
         raise ModelSpecError(f"inpaint_model.spec is required for the model file {model!r} (normalisation, mask_marks, ...)")
-    return path, sha256_file(path), InpaintSpec.from_dict(override, "synthesis.inpaint_model.spec")
+    return path, digest, InpaintSpec.from_dict({**(base or {}), **override}, "synthesis.inpaint_model.spec")
 
 
 def load_inpaint_model(

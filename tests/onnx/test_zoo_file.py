@@ -58,7 +58,7 @@ def test_a_missing_model_file_is_file_not_found(tmp_path: Path) -> None:
         load_depth_model({"model": str(missing), "spec": {"normalisation": "none", "output_kind": "depth"}})
     with pytest.raises(ModelSpecError, match="unknown depth model 'midas_v21_smal': did you mean 'midas_v21_small'"):
         load_depth_model("midas_v21_smal")
-    with pytest.raises(ModelSpecError, match=f"^synthesis.inpaint_model: file not found: {missing}$"):
+    with pytest.raises(ModelSpecError, match=f"^synthesis.inpaint_model.model: file not found: {missing}$"):
         load_inpaint_model(InpaintModelSettings(model=str(missing), spec={"normalisation": "none"}))
 
 

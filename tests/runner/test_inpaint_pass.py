@@ -153,7 +153,7 @@ def test_pass_writes_the_bytes_of_an_inline_run(executor, conv, photos, inline_r
 def test_inline_workers_load_the_network(conv, photos, tmp_path, moved_after_start_up):
     """The control of the test above: inline, the workers open the model file, which is gone."""
     executor = {"backend": "loky", "n_jobs": 2, "inpaint": "inline"}
-    with pytest.raises(im.ModelSpecError, match="synthesis.inpaint_model: file not found: "):
+    with pytest.raises(im.ModelSpecError, match="synthesis.inpaint_model.model: file not found: "):
         run(model_fill_manifest(photos, tmp_path / "inline", conv, executor), progress=False)
 
 

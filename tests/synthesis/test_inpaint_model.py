@@ -263,9 +263,11 @@ def test_a_missing_or_unpulled_model_is_a_start_up_error(tmp_path, monkeypatch, 
     monkeypatch.setenv("MFSGEN_CACHE", str(tmp_path / "empty-cache"))
     with pytest.raises(zoo.ModelNotPulledError, match="run `mfsgen models pull lama`"):
         im.load_inpaint_model(im.InpaintModelSettings(model="lama"))
-    with pytest.raises(ModelSpecError, match="'midas_v21_small' is a depth network; inpainting models: lama, migan"):
+    with pytest.raises(
+        ModelSpecError, match="'midas_v21_small' is a depth network, not an inpainting model; inpainting models: lama, mi"
+    ):
         im.load_inpaint_model(im.InpaintModelSettings(model="midas_v21_small"))
-    with pytest.raises(ModelSpecError, match="synthesis.inpaint_model: file not found: .*nothing.onnx$"):
+    with pytest.raises(ModelSpecError, match="synthesis.inpaint_model.model: file not found: .*nothing.onnx$"):
         im.load_inpaint_model(im.InpaintModelSettings(model=str(tmp_path / "nothing.onnx")))
     with pytest.raises(ModelSpecError, match="inpaint_model.spec is required for the model file"):
         im.load_inpaint_model(im.InpaintModelSettings(model=str(graphs["migan"])))
