@@ -52,6 +52,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.helpers.onnx_models, the small graph
 
 from mfsgen.depth import zoo  # noqa: E402
+from mfsgen.onnx import network  # noqa: E402
 from mfsgen.runner.inpaint_pass import InpaintServer  # noqa: E402
 from mfsgen.synthesis import inpaint_model  # noqa: E402
 from mfsgen.synthesis.fill import fill_holes  # noqa: E402
@@ -366,7 +367,7 @@ def main() -> None:
             model = inpaint_model.load_inpaint_model(settings, threads=args.threads)
             model.fill([right], [holes])  # warm-up: the first run plans the graph
             inside: list[float] = []
-            real_run = inpaint_model.run_session
+            real_run = network.run_session
 
             def timed_run(*run_args, _inside=inside, _real=real_run):
                 start = time.perf_counter()
@@ -374,11 +375,11 @@ def main() -> None:
                 _inside.append(time.perf_counter() - start)
                 return result
 
-            inpaint_model.run_session = timed_run
+            network.run_session = timed_run  # every network's call goes through the ONNX layer
             try:
                 ms = median_ms(lambda model=model: model.fill([right], [holes]), args.repeats)
             finally:
-                inpaint_model.run_session = real_run
+                network.run_session = real_run
             outside = ms - float(np.median(inside)) * 1e3
             label = f"inpaint_model {name} (512x512, random)"
             print(f"{label:<34} {params / 1e6:>7.1f}M {ms:>10.0f} {ms / baseline:>13.0f} {outside:>15.1f} ms")
