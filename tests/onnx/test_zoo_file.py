@@ -92,3 +92,20 @@ def test_a_file_placed_by_hand_is_checked_and_kept_without_a_download(tmp_path: 
     with pytest.warns(UserWarning, match="not the published 0000"), pytest.raises(zoo.DownloadError, match="downloads are off"):
         zoo.pull(other, tmp_path, progress=False)
     assert not zoo.model_file("other", tmp_path).exists()  # removed, never used
+
+
+def test_adding_a_model_is_one_entry_in_the_data_file(tmp_path: Path) -> None:
+    path = tmp_path / "zoo.yaml"
+    path.write_text(
+        zoo.ZOO_FILE.read_text().replace(
+            "\ninpaint:\n",
+            "\n  - name: my_midas\n    description: a model of my own\n    url: https://example.org/my_midas.onnx\n"
+            "    sha256: null\n    licence: MIT\n    non_commercial: false\n    homepage: https://example.org\n"
+            "    spec: {output_kind: inverse_depth, normalisation: none, size: {policy: fixed, size: [64, 64]}}\n"
+            "\ninpaint:\n",
+        )
+    )
+    read = zoo._read_zoo(path)
+    assert list(read["depth"]) == [*zoo.ZOO, "my_midas"] and read["inpaint"] == zoo.INPAINT_ZOO
+    entry = read["depth"]["my_midas"]
+    assert entry.task == "depth" and entry.size_bytes is None and "fixed 64x64" in zoo.describe(entry, tmp_path)
