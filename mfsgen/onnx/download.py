@@ -56,7 +56,7 @@ def _retryable(error: Exception) -> bool:
 def _failure(url: str, error: Exception, attempts: int) -> DownloadError:
     if isinstance(error, requests.HTTPError) and error.response is not None:
         return DownloadError(f"HTTP {error.response.status_code} {error.response.reason} for {url}")
-    return DownloadError(f"download of {url} failed after {attempts} attempts: {error}")
+    return DownloadError(f"download of {url} failed after {attempts} attempt{'s' if attempts > 1 else ''}: {error}")
 
 
 def download(
@@ -88,14 +88,14 @@ def download(
         try:
             pooch.retrieve(url, known, fname=destination.name, path=destination.parent, downloader=downloader)
             break
+        except (requests.RequestException, OSError) as error:  # first: requests' InvalidURL is a ValueError too
+            if file_url or not _retryable(error) or attempt == retries:
+                raise _failure(url, error, attempt + 1) from error
         except ValueError as error:  # pooch's checksum mismatch; it deleted the download
             got = re.search(r"but got ([0-9a-f]{64})", str(error))
             raise ModelDigestError(
-                f"checksum mismatch for {url}: expected sha256 {sha256 and sha256.lower()}, "
+                f"checksum mismatch for {url}: expected sha256 {known.removeprefix('sha256:') if known else None}, "
                 f"got {got.group(1) if got else 'another'}; file deleted"
             ) from error
-        except (requests.RequestException, OSError) as error:
-            if file_url or not _retryable(error) or attempt == retries:
-                raise _failure(url, error, attempt + 1) from error
         time.sleep(backoff * 2**attempt)
     return sha256_file(destination)

@@ -72,7 +72,7 @@ def warn_about_runtimes() -> None:
     """Warn once per process when several ONNX Runtime distributions are installed."""
     message = runtime_conflict(installed_runtimes())
     if message is not None:
-        warnings.warn(message, RuntimeWarning, stacklevel=3)
+        warnings.warn(message, RuntimeWarning, stacklevel=4)  # the caller of the model loader
 
 
 def resolve_providers(requested: str | Sequence[str] | None, available: Sequence[str], fixed_size: bool) -> list[str]:
