@@ -27,7 +27,7 @@ DIGEST = hashlib.sha256(PAYLOAD).hexdigest()
 
 
 class Server(ThreadingHTTPServer):
-    """Serves /good, /cut (its first answer stops halfway), /model.onnx; 404 otherwise."""
+    """Serves /good, /cut (its first answer stops halfway), /busy (first a 503), /model.onnx; 404 otherwise."""
 
     def __init__(self, files: dict[str, bytes]) -> None:
         super().__init__(("127.0.0.1", 0), Handler)
@@ -52,6 +52,10 @@ class Handler(BaseHTTPRequestHandler):
         if body is None:
             self.send_error(404, "Not Found")
             return
+        if self.path == "/busy" and self.server.cuts_left:
+            self.server.cuts_left -= 1
+            self.send_error(503, "Service Unavailable")
+            return
         self.send_response(200)
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
@@ -64,7 +68,7 @@ class Handler(BaseHTTPRequestHandler):
 @pytest.fixture
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     model = om.make_midas_small_like(tmp_path_factory.mktemp("served") / "model.onnx").read_bytes()
-    httpd = Server({"/good": PAYLOAD, "/cut": PAYLOAD, "/model.onnx": model})
+    httpd = Server({"/good": PAYLOAD, "/cut": PAYLOAD, "/busy": PAYLOAD, "/model.onnx": model})
     thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.02}, daemon=True)
     thread.start()
     yield httpd
@@ -98,6 +102,21 @@ def test_connection_cut_halfway_is_retried(server: Server, tmp_path: Path) -> No
     assert fetch(server, "/cut", dest, sha256=DIGEST) == DIGEST
     assert dest.read_bytes() == PAYLOAD and list(tmp_path.iterdir()) == [dest]
     assert server.requests == [("/cut", None), ("/cut", None)]  # pooch starts again: it does not resume
+
+
+def test_a_busy_server_is_asked_again(server: Server, tmp_path: Path) -> None:
+    assert fetch(server, "/busy", tmp_path / "busy.onnx", sha256=DIGEST) == DIGEST
+    assert server.requests == [("/busy", None), ("/busy", None)]
+
+
+def test_a_file_url_is_copied_and_checked(tmp_path: Path) -> None:
+    (tmp_path / "mirror").mkdir()
+    (tmp_path / "mirror" / "m.onnx").write_bytes(PAYLOAD)
+    url = (tmp_path / "mirror" / "m.onnx").as_uri()
+    assert zoo.download(url, tmp_path / "cache" / "m.onnx", sha256=DIGEST, progress=False) == DIGEST
+    with pytest.raises(zoo.DownloadError, match="failed after 1 attempt: .*No such file"):
+        zoo.download(url + ".missing", tmp_path / "cache" / "n.onnx", progress=False)
+    assert sorted(p.name for p in (tmp_path / "cache").iterdir()) == ["m.onnx"]
 
 
 def test_404_is_not_retried(server: Server, tmp_path: Path) -> None:
