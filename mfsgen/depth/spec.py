@@ -15,7 +15,6 @@ from mfsgen.onnx.sizes import SizeRule
 from mfsgen.onnx.tensors import (
     DTYPES,
     FLOAT_TYPES,
-    IMAGE_TYPES,
     NUMBER_TYPES,
     Layout,
     ModelSpecError,
@@ -24,7 +23,7 @@ from mfsgen.onnx.tensors import (
     build_spec,
     check_fixed_size,
     describe,
-    dtype_of,
+    image_dtype,
     image_layout,
     spatial,
     static,
@@ -211,9 +210,7 @@ def _image_input(spec: ModelSpec, images: Sequence[TensorSignature]) -> TensorSi
             f"input {describe(tensor)} has rank {len(tensor.shape)}; a depth model takes a 4-D image batch "
             "(N, 3, H, W) or (N, H, W, 3)"
         )
-    dtype_of(tensor, IMAGE_TYPES, "input")
-    if tensor.type == "tensor(uint8)" and spec.normalisation != "raw255":
-        raise ModelSpecError(f"input {describe(tensor)} is uint8, which only fits normalisation 'raw255'")
+    image_dtype(tensor, spec.normalisation)
     return tensor
 
 

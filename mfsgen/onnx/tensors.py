@@ -91,6 +91,15 @@ def dtype_of(tensor: TensorSignature, accepted: Sequence[str], role: str) -> typ
     return DTYPES[tensor.type]
 
 
+def image_dtype(tensor: TensorSignature, normalisation: Normalisation, role: str = "input") -> type:
+    """The dtype of an image input: floating point (fed normalised pixels) or uint8, which takes
+    the raw 0-255 pixels and so only fits normalisation ``raw255``."""
+    dtype = dtype_of(tensor, IMAGE_TYPES, role)
+    if dtype is np.uint8 and normalisation != "raw255":
+        raise ModelSpecError(f"{role} {describe(tensor)} is uint8, which only fits normalisation 'raw255'")
+    return dtype
+
+
 def layout_of(dims: Sequence[int | None]) -> Layout | None:
     """The layout of a 4-D image batch with static dimensions ``dims`` (None where free): the one
     with 3 channels on its channel axis and not on the other's; None when that does not tell."""

@@ -31,6 +31,7 @@ from mfsgen.onnx.tensors import (
     check_fixed_size,
     describe,
     dtype_of,
+    image_dtype,
     layout_of,
     spatial,
     static,
@@ -211,8 +212,7 @@ def bind_inpaint_spec(
     layout = _layout(spec, image)
     _check_tensor(image, "image input", layout, 3)
     _check_tensor(mask, "mask input", layout, 1)
-    if image.type == "tensor(uint8)" and spec.normalisation != "raw255":
-        raise ModelSpecError(f"image input {describe(image)} is uint8, which only fits normalisation 'raw255'")
+    image_dtype(image, spec.normalisation, "image input")
     if not outputs:
         raise ModelSpecError("the graph has no outputs")
     output = _pick(spec.output, outputs, "output", "an output") or outputs[0]
