@@ -78,9 +78,11 @@ def _read_zoo(path: Path) -> dict[Task, dict[str, ZooEntry]]:
     zoo: dict[Task, dict[str, ZooEntry]] = {}
     for task in get_args(Task):
         zoo[task] = {}
+        if not isinstance(data[task], list):
+            raise ModelSpecError(f"{path}: {task} must be a list of entries")
         for i, values in enumerate(data[task]):
             where = f"{path.name}: {task}[{i}]"
-            entry: ZooEntry = build_spec(ZooEntry, {**values, "task": task}, where)
+            entry: ZooEntry = build_spec(ZooEntry, {**values, "task": task} if isinstance(values, dict) else values, where)
             if task == "depth":
                 ModelSpec.from_dict(entry.spec, f"{where}.spec")
             if any(entry.name in entries for entries in zoo.values()):

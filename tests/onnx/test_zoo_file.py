@@ -27,6 +27,8 @@ def test_the_registry_is_the_data_file_shipped_with_the_package() -> None:
     ("text", "message"),
     [
         ("depth: []\n", "must have the sections depth, inpaint"),
+        ("depth: {}\ninpaint: []\n", "depth must be a list of entries"),
+        ("depth: [midas]\ninpaint: []\n", r"depth\[0\]: must be a mapping"),
         ("depth: [{name: m}]\ninpaint: []\n", r"zoo.yaml: depth\[0\]: 'description' is a required property"),
         (
             "depth: []\ninpaint: [{name: m, description: d, url: 'http://x', sha256: null, licence: MIT,"
