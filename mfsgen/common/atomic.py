@@ -1,9 +1,29 @@
-"""Atomic file writes: a temporary name in the same folder, fsync, then rename."""
+"""Creating files without following links: atomic writes, and the files kept in place.
+
+Every file mfsgen creates goes through this module. A new file is opened with ``O_CREAT |
+O_EXCL | O_NOFOLLOW`` under a temporary name (`temporary_path`), written, fsynced and renamed
+over its final name: a symbolic or hard link already at either name is replaced as a directory
+entry, never written through, so a link planted in a folder mfsgen writes (``OUT/index.parquet ->
+~/.bashrc``) cannot make it change the file the link leads to. The few files opened in place (the
+output's lock, a partial download) are opened with ``O_NOFOLLOW`` and without ``O_TRUNC``, and
+refused when they are not a regular file of their own (`open_in_place`).
+"""
 
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
+from typing import BinaryIO
+
+# New files get the mode open(path, "w") gives them (0o666 less the umask).
+_MODE = 0o666
+_NEW = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+
+
+class LinkedFileError(OSError):
+    """A file mfsgen would open in place that is a symbolic link, has other hard links, or is not
+    a regular file; the message names it and says why."""
 
 
 def temporary_path(path: Path) -> Path:
@@ -11,15 +31,51 @@ def temporary_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
+def create_new(path: Path) -> BinaryIO:
+    """A new, empty file at `path` opened for writing (binary), never an existing file and never
+    through a link (``O_EXCL | O_NOFOLLOW``). Whatever has the name already (a temporary of a
+    killed process that had this pid, a planted link) is unlinked first: unlinking removes the
+    name, never what a link leads to."""
+    try:
+        descriptor = os.open(path, _NEW, _MODE)
+    except FileExistsError:
+        path.unlink()
+        descriptor = os.open(path, _NEW, _MODE)
+    return os.fdopen(descriptor, "wb")
+
+
+def open_in_place(path: Path, flags: int, what: str) -> int:
+    """A descriptor of the file `path` opened with `flags` (plus ``O_CREAT``, never ``O_TRUNC``)
+    without following a link; LinkedFileError when it is a symbolic link, has other hard links
+    (writing it would change another name's file) or is not a regular file. what: what the file
+    is, for the message (``"the output's lock"``)."""
+    if flags & os.O_TRUNC:
+        raise ValueError("open_in_place never truncates")
+    try:
+        descriptor = os.open(path, flags | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK, _MODE)
+    except OSError as error:
+        why = "is a symbolic link" if os.path.islink(path) else (error.strerror or str(error)).lower()
+        raise LinkedFileError(f"{what} {path} {why}: mfsgen opens it only as a regular file of its own") from error
+    info = os.fstat(descriptor)
+    if not stat.S_ISREG(info.st_mode):
+        why = "is not a regular file"
+    elif info.st_nlink > 1:
+        why = f"has {info.st_nlink} hard links"
+    else:
+        return descriptor
+    os.close(descriptor)
+    raise LinkedFileError(f"{what} {path} {why}: mfsgen writes it in place, so it must be a file of its own; remove it")
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` via a temporary name and an atomic rename.
+    """Write `data` to `path` via a new temporary file (`create_new`) and an atomic rename.
 
     On failure (a full disk) the temporary is removed and the OSError names `path`.
     """
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(path)
     try:
-        with open(tmp, "wb") as handle:
+        with create_new(tmp) as handle:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())

@@ -21,12 +21,12 @@ import urllib.request
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, BinaryIO, Literal
 
 from tqdm import tqdm
 
 from mfsgen import __version__
-from mfsgen.common.atomic import atomic_write_bytes
+from mfsgen.common.atomic import atomic_write_bytes, create_new, open_in_place
 
 CHUNK = 1 << 20
 RETRYABLE_HTTP = (429, 500, 502, 503, 504)
@@ -478,9 +478,28 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
+def _partial_size(part: Path) -> int:
+    """The size of the partial download ``part`` (0: none); LinkedFileError when it is a link or
+    has other hard links (it is continued in place)."""
+    if not os.path.lexists(part):
+        return 0
+    descriptor = open_in_place(part, os.O_RDONLY, "the partial download")
+    try:
+        return os.fstat(descriptor).st_size
+    finally:
+        os.close(descriptor)
+
+
+def _open_part(part: Path, offset: int) -> BinaryIO:
+    """The partial download opened to continue at ``offset`` (0: a new file), never through a link."""
+    if offset:
+        return os.fdopen(open_in_place(part, os.O_WRONLY | os.O_APPEND, "the partial download"), "ab")
+    return create_new(part)
+
+
 def _fetch(url: str, part: Path, progress: bool, timeout: float, label: str) -> None:
     """Download ``url`` into ``part``, continuing from its current size when the server allows."""
-    offset = part.stat().st_size if part.exists() else 0
+    offset = _partial_size(part)
     headers = {"User-Agent": f"mfsgen/{__version__}"}
     if offset:
         headers["Range"] = f"bytes={offset}-"
@@ -496,7 +515,7 @@ def _fetch(url: str, part: Path, progress: bool, timeout: float, label: str) -> 
         length = response.headers.get("Content-Length")
         total = offset + int(length) if length is not None else None
         with (
-            open(part, "ab" if offset else "wb") as handle,
+            _open_part(part, offset) as handle,
             tqdm(
                 total=total, initial=offset, unit="B", unit_scale=True, unit_divisor=1024, desc=label, disable=not progress
             ) as bar,

@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.codecs import encode_pfm
+from mfsgen.common.confined import describe_links, links_below
 from mfsgen.loaders.augment import scale_disparity, scaled_size
 from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.shards.layout import OutputLayout, check_key
@@ -351,6 +352,9 @@ def _chunks(positions: Sequence[int], size: int) -> Iterator[list[int]]:
 
 
 def _check_record(dest: Path, fmt: str, index_sha256: str) -> None:
+    links = links_below(dest, sorted(entry.name for entry in dest.iterdir())) if dest.is_dir() else []
+    if links:  # a write through one would leave DEST; a file link would count as a finished sample
+        raise ExportError(f"{describe_links(links, dest)}; an export writes only inside DEST: remove them or choose another DEST")
     path = dest / RECORD
     if path.is_file():
         record = json.loads(path.read_text())

@@ -30,6 +30,7 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from mfsgen.common import storage
+from mfsgen.common.atomic import LinkedFileError, open_in_place
 from mfsgen.common.steps import StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.depth import builtin
@@ -203,11 +204,16 @@ def locked_output(layout: OutputLayout) -> Iterator[None]:
         yield
         return
     layout.storage.makedirs(layout.root)
-    with open(layout.lock, "w") as handle:
+    try:  # never truncated, never through a link: a planted `.lock -> ~/.bashrc` is refused
+        descriptor = open_in_place(Path(layout.lock), os.O_RDWR, "the output's lock")
+    except LinkedFileError as error:
+        raise safety.UnsafeOutputError(str(error)) from error
+    with open(descriptor, "rb") as handle:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as error:
             raise RunError(f"another mfsgen run is writing {layout.root}") from error
+        safety.check_links(layout)  # under the lock: no other run is making folders there
         yield
 
 

@@ -6,6 +6,10 @@
 - `clear_output` (``--overwrite``) deletes only the files a run writes there (those
   `mfsgen.shards.layout.is_written` names), never anything else, and only in a folder that holds
   a run.
+- `check_links`: a file or folder a run writes (``shards/``, ``depth_cache/``, ``curate/``,
+  ``depth_pass/``, ``inpaint_cache/``, the top-level files, anything below those folders) that is a
+  symbolic link is refused before anything is written (`mfsgen.common.confined`): a write through
+  it would land outside the output folder, a read would carry foreign bytes into the run.
 - `remove_temporaries`: the temporaries (``.NAME.tmp-PID``) that killed processes left in the
   output folder, at the start of a run and again at its end (a worker killed mid-shard leaves
   one that its retry does not reuse).
@@ -21,8 +25,9 @@ from pathlib import Path
 from typing import Any
 
 from mfsgen.common import storage
+from mfsgen.common.confined import describe_links, links_below
 from mfsgen.runner.errors import RunError
-from mfsgen.shards.layout import LOCK, RUN_FOLDERS, OutputLayout, is_written
+from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, OutputLayout, is_written
 
 log = logging.getLogger("mfsgen")
 
@@ -99,6 +104,17 @@ def check_output(inputs: Sequence[Mapping[str, Any]], layout: OutputLayout) -> N
     found = output_problems(inputs, layout.root)
     if found:
         raise UnsafeOutputError("; ".join(found))
+
+
+def check_links(layout: OutputLayout) -> None:
+    """Raise UnsafeOutputError when something a run writes in ``layout``'s (local) folder is, or
+    holds, a symbolic link (`mfsgen.common.confined.links_below`). Object stores have no links."""
+    if not layout.is_local:
+        return
+    root = storage.local_path(layout.root)
+    found = links_below(root, sorted(layout.top_level() | {CARD}))
+    if found:
+        raise UnsafeOutputError(f"{describe_links(found, root)}; a run writes only inside its output folder: remove them")
 
 
 def _files(layout: OutputLayout) -> list[str]:

@@ -22,10 +22,9 @@ import types
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 from mfsgen.common import storage
-from mfsgen.common.atomic import temporary_path
+from mfsgen.common.atomic import create_new, temporary_path
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import check_key
 
@@ -100,15 +99,15 @@ class ShardWriter:
             local = storage.local_path(self.path)
             local.parent.mkdir(parents=True, exist_ok=True)
             self._tmp = temporary_path(local)
+            self._file = create_new(self._tmp)  # never through a link planted at the temporary's name
         else:
             if os.getpid() not in _swept:
                 _swept.add(os.getpid())
                 remove_stale_remote_temporaries()
-            handle, name = tempfile.mkstemp(prefix=f"{_REMOTE_TMP_PREFIX}{_host()}-{os.getpid()}-", suffix=".tar")
-            os.close(handle)
-            self._tmp = Path(name)
+            descriptor, name = tempfile.mkstemp(prefix=f"{_REMOTE_TMP_PREFIX}{_host()}-{os.getpid()}-", suffix=".tar")
+            self._tmp, self._file = Path(name), os.fdopen(descriptor, "wb")
         # open for the writer's lifetime: closed by close() or abort()
-        self._tar = tarfile.TarFile(self._tmp, mode="w", format=tarfile.USTAR_FORMAT, copybufsize=_COPY_BUFFER)
+        self._tar = tarfile.TarFile(fileobj=self._file, mode="w", format=tarfile.USTAR_FORMAT, copybufsize=_COPY_BUFFER)
         self.count = 0
         self._unwritten = 0  # bytes added since writeback last started
 
@@ -140,30 +139,35 @@ class ShardWriter:
         cache with output it does not read."""
         self._unwritten = 0
         if _ADVISE is not None:
-            handle = cast(io.BufferedWriter, self._tar.fileobj)  # the file tarfile opened by its name
-            handle.flush()  # a full disk raises here, as any write would
+            self._file.flush()  # a full disk raises here, as any write would
             with contextlib.suppress(OSError):  # a file system without it: only the fsync at close writes
-                _ADVISE(handle.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+                _ADVISE(self._file.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
 
     def close(self) -> None:
         try:
-            self._tar.close()
+            self._tar.close()  # the end-of-archive blocks; the file stays open (tarfile did not open it)
+            with self._file:
+                self._file.flush()
+                if storage.is_local(self.path):
+                    os.fsync(self._file.fileno())
             if not storage.is_local(self.path):
                 try:
                     self.store.put_file(self._tmp, self.path)
                 finally:
                     self._tmp.unlink(missing_ok=True)
                 return
-            with open(self._tmp, "rb+") as handle:
-                os.fsync(handle.fileno())
             os.replace(self._tmp, storage.local_path(self.path))
         except OSError as error:
+            with contextlib.suppress(OSError):
+                self._file.close()
             self._tmp.unlink(missing_ok=True)
             raise self._naming_path(error) from error
 
     def abort(self) -> None:
         with contextlib.suppress(OSError):  # a full disk: the temporary goes anyway
             self._tar.close()
+        with contextlib.suppress(OSError):
+            self._file.close()
         self._tmp.unlink(missing_ok=True)
 
     def _naming_path(self, error: OSError) -> OSError:

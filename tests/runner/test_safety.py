@@ -125,6 +125,7 @@ def test_overwrite_removes_only_what_a_run_wrote(tmp_path):
     assert (out / "shards" / "linked").is_symlink()
     assert (outside / "precious.jpg").read_bytes() == b"precious"
     assert not (out / "depth_cache").exists()
+    (out / "shards" / "linked").unlink()  # a run refuses links where it writes (tests/hostile/test_links.py)
     assert run(manifest, progress=False)["ok"] == 3
     summary = run(manifest, overwrite=True, progress=False)  # the CLI's --overwrite: the same
     assert summary["ok"] == 3 and summary["shards_processed"] == 2
