@@ -1,7 +1,8 @@
 """What keeps a run away from the user's files: where it may write, what it may delete.
 
 - `output_problems`: an output folder that overlaps an input (either contains the other, after
-  resolving symbolic links), or that is (or contains) ``/``, the home folder or the current folder,
+  resolving symbolic links and comparing folders by device and inode, so that a bind mount or
+  another alias of an input folder is that folder), or that is (or contains) ``/``, the home folder or the current folder,
   is refused before anything is written or deleted (`mfsgen run`) and reported by `mfsgen validate`.
 - `clear_output` (``--overwrite``) deletes only the files a run writes there (those
   `mfsgen.shards.layout.is_written` names), never anything else, and only in a folder that holds
@@ -45,10 +46,31 @@ def _remote(location: str) -> str:
     return storage.absolute(location).rstrip("/") + "/"
 
 
+def _identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of an existing local path, else None."""
+    try:
+        info = os.stat(path)
+    except (OSError, ValueError):
+        return None
+    return info.st_dev, info.st_ino
+
+
+def _same(one: Path | str, other: Path | str) -> bool:
+    """Whether two locations are one: the same folder or file (device and inode) locally, else equal."""
+    if isinstance(one, Path) and isinstance(other, Path):
+        return one == other or (_identity(one) or (-1, -1)) == _identity(other)
+    return one == other
+
+
 def _inside(inner: Path | str, outer: Path | str) -> bool:
-    """Whether ``inner`` is ``outer`` or below it (real local paths, or remote URLs ending in '/')."""
+    """Whether ``inner`` is ``outer`` or below it: locally, whether ``inner`` or one of its folders
+    is ``outer`` by device and inode (a bind mount, a case-insensitive or other alias of a folder
+    is the folder; path strings would miss it); remote URLs (ending in '/') by prefix."""
     if isinstance(inner, Path) and isinstance(outer, Path):
-        return inner.is_relative_to(outer)
+        if inner.is_relative_to(outer):
+            return True
+        folder = _identity(outer)
+        return folder is not None and any(_identity(path) == folder for path in (inner, *inner.parents))
     return isinstance(inner, str) and isinstance(outer, str) and inner.startswith(outer)
 
 
@@ -82,12 +104,12 @@ def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
             ("the current folder", Path.cwd()),
         ):
             if _inside(Path(os.path.realpath(folder)), target):
-                what = "is" if Path(os.path.realpath(folder)) == target else "contains"
+                what = "is" if _same(Path(os.path.realpath(folder)), target) else "contains"
                 found.append(f"output folder {target} {what} {name}: a run writes there and --overwrite deletes there")
     for i, source in enumerate(inputs):
         for key, location, images_below in _input_locations(source):
             if _inside(location, target):
-                relation = "is" if location == target else "contains"
+                relation = "is" if _same(location, target) else "contains"
             elif images_below and _inside(target, location):
                 relation = "is inside"
             else:
