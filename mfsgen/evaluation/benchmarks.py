@@ -22,6 +22,7 @@ found in the folder. A missing file is a :class:`BenchmarkError` naming it.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,7 +92,14 @@ class BenchmarkImage:
         return read_rgb(self.right)
 
     def ground_truth(self) -> GroundTruth:
-        return self.reader(self.files)
+        """The image's ground truth; BenchmarkError when no pixel has one (a file of holes would
+        score every prediction as perfect, or as nothing)."""
+        truth = self.reader(self.files)
+        if not truth.valid.any():
+            raise BenchmarkError(
+                f"{self.files[0]}: no pixel has ground truth (every value is a hole: NaN, inf, or 0 in a KITTI PNG)"
+            )
+        return truth
 
 
 @dataclass(frozen=True)
@@ -249,6 +257,9 @@ def _middlebury_truth(files: tuple[Path, ...]) -> GroundTruth:
         ndisp = float(calib["ndisp"]) if "ndisp" in calib else None
     except ValueError:
         raise BenchmarkError(f"{files[2]}: ndisp={calib['ndisp']!r} is not a number") from None
+    if ndisp is not None and not (math.isfinite(ndisp) and ndisp > 0):
+        # the disparity range predictions are clipped to: NaN would make every pixel a hole
+        raise BenchmarkError(f"{files[2]}: ndisp={calib['ndisp']!r} is not a positive finite number of pixels")
     return GroundTruth(truth.disparity, truth.valid, truth.nonoccluded, ndisp)
 
 

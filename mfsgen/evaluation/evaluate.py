@@ -62,13 +62,31 @@ def score_prediction(
     return figures, counts, prepared, valid
 
 
+def _check_scored(prediction: np.ndarray, valid: np.ndarray, missing: np.ndarray) -> None:
+    """ValueError when nothing would be scored: no ground-truth pixel the rules count, or a
+    prediction without a value at any of them (NaN, inf, out of range everywhere: a broken
+    network or file, whose bad-τ would read 0 and its EPE NaN)."""
+    if not valid.any():
+        raise ValueError("no pixel has ground truth the protocol scores (the paper's protocol counts only d_gt > 0)")
+    if not (valid & ~missing).any():
+        finite = int(np.count_nonzero(np.isfinite(prediction)))
+        raise ValueError(
+            f"the prediction has no value at any of the {int(valid.sum())} pixels with ground truth "
+            f"({finite} of its {prediction.size} values are finite; NaN, inf and out-of-range values are holes): "
+            "nothing to score"
+        )
+
+
 def _score(
     bench: Benchmark, rules: Rules, image: BenchmarkImage, prediction: np.ndarray, padding: Padding, error_maps: Path | None
 ) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
     """Figures and counts of one image (and its error map); ValueError names the image."""
     truth = image.ground_truth()
     try:
+        if np.asarray(prediction).dtype.kind not in "iuf":  # complex would lose its imaginary part unseen
+            raise ValueError(f"a prediction is real-valued disparity, got {np.asarray(prediction).dtype}")
         figures, counts, prepared, valid = score_prediction(bench, rules, truth, prediction, padding)
+        _check_scored(prediction, valid, prepared.missing)
     except ValueError as error:
         raise ValueError(f"{image.name}: {error}") from None
     if error_maps is not None:

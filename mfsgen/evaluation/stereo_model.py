@@ -27,6 +27,10 @@ from mfsgen.depth.spec import Layout, ModelSpecError, Normalisation, TensorSigna
 from mfsgen.evaluation.metrics import resize_disparity
 
 _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
+# The longest inference side: 8192 x 8192 RGB is 0.8 GB of float32 per view, well above every
+# benchmark's full resolution (Middlebury F: about 3000 x 2000); a larger size is a typo that
+# would end in an allocation failure.
+MAX_INFERENCE_SIDE = 8192
 
 
 @dataclass(frozen=True)
@@ -40,7 +44,9 @@ class StereoSpec:
     left: str | None = setting(None, help="the left image input's name (none: the first input)")
     right: str | None = setting(None, help="the right image input's name (none: the other input)")
     output: str | None = setting(None, help="the disparity output's name (none: the first output)")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="the inference size [width, height] (none: see the module doc)")
+    size: tuple[int, int] | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="the inference size [width, height] (none: see the module doc)"
+    )
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "spec") -> StereoSpec:
@@ -111,6 +117,10 @@ class StereoModel:
         h_axis, w_axis = (2, 3) if self.layout == "nchw" else (1, 2)
         width, height = _static(left.shape[w_axis]), _static(left.shape[h_axis])
         self.fixed_size = None if width is None or height is None else (width, height)
+        if self.fixed_size and max(self.fixed_size) > MAX_INFERENCE_SIDE:
+            raise ModelSpecError(
+                f"{self.path}: the graph's input is fixed at {width}x{height}, above {MAX_INFERENCE_SIDE} px a side"
+            )
         if self.fixed_size and self.spec.size and self.spec.size != self.fixed_size:
             raise ModelSpecError(
                 f"{self.path}: the graph's input is fixed at {width}x{height} but spec.size is "
