@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 from pathlib import Path
 
+import cv2
 import numpy as np
 import onnx
 import pytest
@@ -18,8 +19,10 @@ from onnx import TensorProto, helper, numpy_helper
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_pfm
+from mfsgen.depth.spec import ModelSpecError
 from mfsgen.evaluation.evaluate import evaluate
 from mfsgen.evaluation.scenes import write_middlebury_scene
+from mfsgen.evaluation.stereo_model import StereoSpec
 from tests.evaluation.benchmark_folders import write_eth3d, write_kitti
 
 WIDTH, HEIGHT = 40, 20
@@ -180,8 +183,6 @@ def test_ground_truth_without_a_single_pixel_is_refused(scene, tmp_path, fill):
 
 
 def test_kitti_ground_truth_of_zeros_only_is_refused(tmp_path):
-    import cv2
-
     write_kitti(tmp_path / "kitti", 2015, [0])
     for folder in ("disp_occ_0", "disp_noc_0"):
         assert cv2.imwrite(str(tmp_path / "kitti/training" / folder / "000000_10.png"), np.zeros((6, 12), np.uint16))
@@ -189,3 +190,10 @@ def test_kitti_ground_truth_of_zeros_only_is_refused(tmp_path):
     np.save(tmp_path / "pred" / "000000_10.npy", np.full((6, 12), 5.0, np.float32))
     result = _eval(tmp_path / "kitti", "--pred", str(tmp_path / "pred"), benchmark="kitti2015")
     assert result.exit_code == 1 and "disp_occ_0/000000_10.png: no pixel has ground truth" in result.output, result.output
+
+
+def test_curate_reads_the_same_bounded_spec(tmp_path):
+    # `mfsgen curate --spec` builds its network's spec with StereoSpec.from_dict too
+    with pytest.raises(ModelSpecError, match=r"spec.size\[\d\]: 100000 is greater than the maximum of 8192"):
+        StereoSpec.from_dict({"size": [100000, 100000]})
+    assert StereoSpec.from_dict({"size": [8192, 8192]}).size == (8192, 8192)
