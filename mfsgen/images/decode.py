@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import math
 import re
+import threading
 import warnings
 from pathlib import Path
 from typing import TypeGuard
@@ -173,6 +174,9 @@ def read_image_bytes(path: str | Path, store: Storage) -> bytes:
         raise SampleError("read.error", str(error.strerror or error)) from error
 
 
+_BOMB_PIXELS = re.compile(r"\((\d+) pixels\)")
+
+
 def _header(data: bytes, max_pixels: int) -> Image.Image | None:
     """Pillow's lazily opened image (header parsed, pixels not decoded); None if Pillow cannot."""
     try:
@@ -181,8 +185,14 @@ def _header(data: bytes, max_pixels: int) -> Image.Image | None:
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             return Image.open(io.BytesIO(data))
     except Image.DecompressionBombError as error:
-        # Pillow refuses above 2 x its 89 Mpx limit; its one-line message states the size.
-        raise SampleError("decode.too_many_pixels", f"{error} (max_pixels {max_pixels})") from error
+        # Pillow refuses above 2 x its 89 Mpx limit, a format whose size mfsgen does not parse
+        # itself (those it parses are checked first); said in max_pixels' terms, not Pillow's.
+        found = _BOMB_PIXELS.search(str(error))
+        stated = f"{int(found[1]) / 1e6:.1f} Mpx as its header states" if found else "its header states more pixels"
+        if found and int(found[1]) > max_pixels:
+            raise SampleError("decode.too_many_pixels", f"{stated}, above max_pixels {max_pixels}") from error
+        limit = 2 * (Image.MAX_IMAGE_PIXELS or 0) / 1e6
+        raise SampleError("decode.too_many_pixels", f"{stated}: above the {limit:.0f} Mpx its decoder (Pillow) opens") from error
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
         return None  # e.g. float TIFF: OpenCV may still read it
 
@@ -284,6 +294,9 @@ def decode_with_focal(
     """
     if not data:
         raise SampleError("decode.empty", "empty file")
+    native = _native_size(data, _format_of(data))
+    if native is not None:  # max_pixels before Pillow's own limit: a 16k x 16k PNG gets this rule's message
+        _check_pixels(*native, max_pixels)
     header = _header(data, max_pixels)
     size = pixel_size(data, header)
     if size is None or 0 in size:
@@ -308,20 +321,60 @@ def _corrupt(data: bytes, why: str = "") -> SampleError:
     return SampleError("decode.truncated", f"corrupt or truncated {kind} file" + (f": {why}" if why else ""))
 
 
+class _QuietOpenCV:
+    """OpenCV's log silenced while it decodes: for a file it cannot read it prints ``[ERROR]`` and
+    ``[ WARN]`` lines on stderr that the SampleError says better. Counted, because decodes run on
+    several threads at once: the first in silences, the last out restores the level."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._users = 0
+        self._level = 0
+
+    def __enter__(self) -> None:
+        with self._lock:
+            if self._users == 0:
+                self._level = cv2.utils.logging.getLogLevel()
+                cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+            self._users += 1
+
+    def __exit__(self, *exc: object) -> None:
+        with self._lock:
+            self._users -= 1
+            if self._users == 0:
+                cv2.utils.logging.setLogLevel(self._level)
+
+
+_QUIET_OPENCV = _QuietOpenCV()
+
+
 def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
     buffer = np.frombuffer(data, dtype=np.uint8)
     reduction = 1 if at_least is None else reduction_for(data, at_least)
-    if at_least is not None and reduction > 1:
-        image = cv2.imdecode(buffer, dict(_REDUCED)[reduction])
-        # EXIF orientation may have swapped the sides; sorted, they still cover at_least's.
-        if image is not None and min(image.shape[:2]) >= min(at_least) and max(image.shape[:2]) >= max(at_least):
-            return image
-    # OpenCV: colour reads apply EXIF orientation and give 3 channels (gray too); ANYDEPTH keeps
-    # 16-bit precision to round.
-    image = cv2.imdecode(buffer, _RGB | cv2.IMREAD_ANYDEPTH)
-    if image is None:
-        raise _corrupt(data)
-    return _to_uint8(image)
+    with _QUIET_OPENCV:
+        if at_least is not None and reduction > 1:
+            image = cv2.imdecode(buffer, dict(_REDUCED)[reduction])
+            # EXIF orientation may have swapped the sides; sorted, they still cover at_least's.
+            if image is not None and min(image.shape[:2]) >= min(at_least) and max(image.shape[:2]) >= max(at_least):
+                return image
+        # OpenCV: colour reads apply EXIF orientation and give 3 channels (gray too); ANYDEPTH keeps
+        # 16-bit precision to round.
+        image = cv2.imdecode(buffer, _RGB | cv2.IMREAD_ANYDEPTH)
+        if image is None:
+            # a valid file whose pixels OpenCV reads only as stored (a single-channel float or a
+            # 32-bit integer TIFF), else a corrupt one
+            stored = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
+            raise _corrupt(data) if stored is None else _unsupported(data, stored)
+    return _to_uint8(image, data)
+
+
+def _unsupported(data: bytes, pixels: np.ndarray) -> SampleError:
+    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    return SampleError(
+        "decode.unsupported",
+        f"{_format_of(data) or 'image'} with {channels} channel{'s' if channels > 1 else ''} of {pixels.dtype} pixels: "
+        "a pixel format mfsgen does not convert to RGB (it reads 8- and 16-bit images and 3-channel float ones)",
+    )
 
 
 def _decode_transparent(header: Image.Image, data: bytes) -> np.ndarray:
@@ -349,11 +402,11 @@ def composite_over_white(rgba: np.ndarray) -> np.ndarray:
     return cv2.bitwise_not(rgb, dst=rgb)
 
 
-def _to_uint8(image: np.ndarray) -> np.ndarray:
+def _to_uint8(image: np.ndarray, data: bytes) -> np.ndarray:
     if image.dtype == np.uint8:
         return image
     if image.dtype == np.uint16:
         return ((image.astype(np.uint32) + 128) // 257).astype(np.uint8)
     if image.dtype in (np.float32, np.float64):
         return (np.clip(np.nan_to_num(image), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    raise SampleError("decode.unsupported", f"unsupported pixel type {image.dtype}")
+    raise _unsupported(data, image)

@@ -93,7 +93,7 @@ def _png_header_only(width: int, height: int) -> bytes:
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 1000))
 
 
-@pytest.mark.parametrize(("side", "says"), [(10000, "10000x10000"), (30000, "900000000"), (40000, "1600000000")])
+@pytest.mark.parametrize(("side", "says"), [(10000, "10000x10000"), (30000, "30000x30000 is 900.0 Mpx"), (40000, "40000x40000")])
 def test_pixel_limit_is_checked_from_the_header_before_decoding(side, says):
     # The pixel data is a few bytes: decoding would fail as truncated, so the header decided.
     with pytest.raises(SampleError) as caught:

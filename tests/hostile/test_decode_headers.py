@@ -1,0 +1,130 @@
+"""Valid images of pixel formats mfsgen does not convert, and headers that declare too many pixels
+(issue 31, item 12): `decode.unsupported` naming the format, with nothing of OpenCV's on stderr;
+`decode.too_many_pixels` in the `max_pixels` rule's words, never Pillow's decompression-bomb text."""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from mfsgen.common.failures import SampleError
+from mfsgen.images.decode import decode_image
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.run import run
+from tests.helpers.photos import write_photos
+
+
+def _tiff(shape: tuple[int, ...], dtype) -> bytes:
+    ok, buffer = cv2.imencode(".tiff", (np.random.default_rng(0).random(shape) * 100).astype(dtype))
+    assert ok
+    return buffer.tobytes()
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+def _png_header(width: int, height: int) -> bytes:
+    """A PNG whose IHDR declares width x height RGB, with one empty IDAT."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(b"")) + _chunk(b"IEND", b"")
+
+
+UNSUPPORTED = {
+    "float32_gray.tiff": (_tiff((8, 8), np.float32), "TIFF with 1 channel of float32 pixels"),
+    "float64_gray.tiff": (_tiff((8, 8), np.float64), "TIFF with 1 channel of float64 pixels"),
+    "int32_gray.tiff": (_tiff((8, 8), np.int32), "TIFF with 1 channel of int32 pixels"),
+    "int32_rgb.tiff": (_tiff((8, 8, 3), np.int32), "TIFF with 3 channels of int32 pixels"),
+    "float32_rgba.tiff": (_tiff((8, 8, 4), np.float32), "TIFF with 4 channels of float32 pixels"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(UNSUPPORTED))
+def test_valid_images_of_unconverted_pixel_formats_are_unsupported_and_opencv_stays_quiet(capfd, name):
+    data, message = UNSUPPORTED[name]
+    capfd.readouterr()
+    with pytest.raises(SampleError) as raised:
+        decode_image(data)
+    assert raised.value.code == "decode.unsupported" and message in str(raised.value)
+    _, err = capfd.readouterr()
+    assert "[ERROR" not in err and "[ WARN" not in err, err
+
+
+def test_a_three_channel_float_tiff_still_decodes(capfd):
+    assert decode_image(_tiff((8, 8, 3), np.float32)).shape == (8, 8, 3)
+    assert "[ERROR" not in capfd.readouterr().err
+
+
+def test_opencv_logging_is_restored_after_a_decode():
+    before = cv2.utils.logging.getLogLevel()
+    with pytest.raises(SampleError):
+        decode_image(UNSUPPORTED["float32_gray.tiff"][0])
+    assert cv2.utils.logging.getLogLevel() == before
+
+
+def _gif(width: int, height: int) -> bytes:
+    return b"GIF89a" + struct.pack("<HH", width, height) + b"\x00\x00\x00" + b"\x2c" + b"\0" * 9 + b"\x02\x02\x44\x01\x00\x3b"
+
+
+def _bmp(width: int, height: int) -> bytes:
+    info = struct.pack("<IiiHHIIiiII", 40, width, height, 1, 24, 0, 0, 2835, 2835, 0, 0)
+    return b"BM" + struct.pack("<IHHI", 54 + len(info), 0, 0, 54) + info
+
+
+def _jpeg(width: int, height: int) -> bytes:
+    sof = b"\xff\xc0" + struct.pack(">HBHHB", 17, 8, height, width, 3) + b"\x01\x11\x00\x02\x11\x01\x03\x11\x01"
+    return b"\xff\xd8" + sof + b"\xff\xd9"
+
+
+def _qoi(width: int, height: int) -> bytes:  # a format whose size mfsgen does not parse itself: Pillow's does
+    return b"qoif" + struct.pack(">II", width, height) + bytes([3, 0]) + b"\0" * 7 + b"\1"
+
+
+@pytest.mark.parametrize(
+    ("data", "stated"),
+    [
+        (_png_header(16384, 16384), "16384x16384 is 268.4 Mpx"),
+        (_png_header(2**31 - 1, 2**31 - 1), "2147483647x2147483647"),
+        (_png_header(10000, 10000), "10000x10000 is 100.0 Mpx"),
+        (_gif(65535, 65535), "65535x65535"),
+        (_bmp(20000, -20000), "20000x20000"),
+        (_jpeg(60000, 60000), "60000x60000"),
+        (_qoi(20000, 20000), "400.0 Mpx as its header states"),
+        (_qoi(10000, 10000), "10000x10000 is 100.0 Mpx"),
+    ],
+    ids=["png-16k", "png-2^31", "png-10k", "gif-64k", "bmp-top-down-20k", "jpeg-60k", "qoi-20k", "qoi-10k"],
+)
+def test_headers_declaring_too_many_pixels_get_the_max_pixels_rule(data, stated):
+    with pytest.raises(SampleError) as raised:
+        decode_image(data, max_pixels=64_000_000)
+    message = str(raised.value)
+    assert raised.value.code == "decode.too_many_pixels", message
+    assert stated in message and "above max_pixels 64000000" in message, message
+    assert "decompression bomb" not in message and "178956970" not in message
+
+
+def test_in_a_run_they_become_failure_rows_with_their_codes(tmp_path):
+    images = tmp_path / "images"
+    write_photos(images, 1)
+    (images / "float.tiff").write_bytes(UNSUPPORTED["float32_gray.tiff"][0])
+    (images / "huge.png").write_bytes(_png_header(16384, 16384))
+    raw = {
+        "name": "t",
+        "inputs": [{"path": str(images)}],
+        "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 4},
+        "executor": {"backend": "sequential", "n_jobs": 1},
+        "images": {"min_size": [64, 48], "max_long_side": 96},
+        "depth": {"model": "builtin"},
+    }
+    run(manifest_module.validate(raw), progress=False)
+    rows = {Path(row["source"]).name: row for row in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
+    assert rows["float.tiff"]["error_code"] == "decode.unsupported"
+    assert "TIFF with 1 channel of float32 pixels" in rows["float.tiff"]["error"]
+    assert rows["huge.png"]["error_code"] == "decode.too_many_pixels"
+    assert "16384x16384 is 268.4 Mpx, above max_pixels" in rows["huge.png"]["error"]
