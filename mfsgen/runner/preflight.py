@@ -15,7 +15,8 @@ from mfsgen.depth import zoo
 from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.step import PRECOMPUTED
 from mfsgen.runner.manifest import ResolvedManifest
-from mfsgen.runner.safety import output_problems
+from mfsgen.runner.safety import link_problems, output_problems
+from mfsgen.shards.layout import OutputLayout
 
 
 def problems(manifest: ResolvedManifest) -> list[str]:
@@ -28,11 +29,13 @@ def problems(manifest: ResolvedManifest) -> list[str]:
     maps, a pulled zoo model (in ``$MFSGEN_CACHE``) or an existing file, and that a model fill's ``synthesis.inpaint_model`` is
     a pulled zoo inpainting model or an existing file. An ``output.dir`` that a run would refuse
     (`mfsgen.runner.safety.output_problems`: it overlaps an input, or is ``/``, home or the
-    current folder) is reported too.
+    current folder; `link_problems`: a file or folder a run writes there is a symbolic link) is
+    reported too.
     """
     found = []
     if manifest.output.dir is not None:
         found += [f"output.dir: {problem}" for problem in output_problems(manifest.inputs, manifest.output.dir)]
+        found += [f"output.dir: {problem}" for problem in link_problems(OutputLayout(manifest.output.dir))]
     for i, source in enumerate(manifest.inputs):
         location = source["path"]
         if storage.is_local(location):

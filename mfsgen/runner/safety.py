@@ -128,15 +128,22 @@ def check_output(inputs: Sequence[Mapping[str, Any]], layout: OutputLayout) -> N
         raise UnsafeOutputError("; ".join(found))
 
 
-def check_links(layout: OutputLayout) -> None:
-    """Raise UnsafeOutputError when something a run writes in ``layout``'s (local) folder is, or
-    holds, a symbolic link (`mfsgen.common.confined.links_below`). Object stores have no links."""
+def link_problems(layout: OutputLayout) -> list[str]:
+    """Why a run must not write ``layout``'s (local) folder because something it writes there is,
+    or holds, a symbolic link (`mfsgen.common.confined.links_below`); empty when nothing does.
+    Object stores have no links."""
     if not layout.is_local:
-        return
+        return []
     root = storage.local_path(layout.root)
     found = links_below(root, sorted(layout.top_level() | {CARD}))
+    return [f"{describe_links(found, root)}; a run writes only inside its output folder: remove them"] if found else []
+
+
+def check_links(layout: OutputLayout) -> None:
+    """Raise UnsafeOutputError when `link_problems` finds any."""
+    found = link_problems(layout)
     if found:
-        raise UnsafeOutputError(f"{describe_links(found, root)}; a run writes only inside its output folder: remove them")
+        raise UnsafeOutputError(found[0])
 
 
 def _files(layout: OutputLayout) -> list[str]:

@@ -179,6 +179,17 @@ def test_a_run_refuses_a_link_where_it_writes(tmp_path, user_folder, planted):
     assert not (out / "run.json").exists()
 
 
+def test_validate_reports_a_link_where_a_run_writes(tmp_path, user_folder):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "shards").symlink_to(user_folder)
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(json.dumps(_raw(tmp_path, out)))
+    result = CliRunner().invoke(main, ["validate", str(manifest)])
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert f"output.dir: {out} holds symbolic links where mfsgen writes: shards -> {user_folder}" in result.output
+
+
 def test_a_dangling_link_in_a_run_folder_is_refused_and_nothing_is_created_through_it(tmp_path):
     out = tmp_path / "out"
     (out / "shards").mkdir(parents=True)
@@ -196,6 +207,19 @@ def test_a_link_anywhere_below_a_run_folder_is_found(tmp_path, user_folder):
     (deep / "x.exr").symlink_to(user_folder / "ab")
     with pytest.raises(RunError, match="depth_cache/ab/cd/ef/x.exr"):
         run(_manifest(tmp_path, out), progress=False)
+
+
+def test_hard_links_at_the_names_a_run_writes_are_replaced_never_written_through(tmp_path, user_file):
+    out = tmp_path / "out"
+    (out / "shards").mkdir(parents=True)
+    for name in ("index.parquet", "summary.json", "shards/000000.tar", "shards/000000_stats.json"):
+        os.link(user_file, out / name)
+    assert run(_manifest(tmp_path, out), progress=False)["ok"] == 2
+    assert user_file.read_bytes() == USERS and user_file.stat().st_nlink == 1
+    os.link(out / "shards" / "000000.tar", tmp_path / "home" / "my_copy.tar")  # the user keeps a shard
+    kept = (tmp_path / "home" / "my_copy.tar").read_bytes()
+    run(_manifest(tmp_path, out), overwrite=True, progress=False)
+    assert (tmp_path / "home" / "my_copy.tar").read_bytes() == kept
 
 
 def test_links_elsewhere_in_out_and_out_itself_through_a_link_are_the_users_business(tmp_path, user_file):
