@@ -19,6 +19,7 @@ import numpy as np
 import OpenEXR
 from isal import isal_zlib
 
+from mfsgen.common.constants import MAX_PIXELS_LIMIT
 from mfsgen.common.pxr24 import encode_pxr24, pxr24_planes
 
 CHANNEL = "Y"
@@ -59,8 +60,16 @@ def decode_exr(data: bytes, channel: str | None = None) -> np.ndarray:
 
 
 def decode_exr_with_header(data: bytes, channel: str | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-    """Like :func:`decode_exr`, and also the file's header attributes (name -> value)."""
+    """Like :func:`decode_exr`, and also the file's header attributes (name -> value).
+
+    The header is read first: a data window above `MAX_PIXELS_LIMIT` pixels is refused before
+    OpenEXR allocates it (a few hundred bytes can declare 90000 x 90000, 30 GiB)."""
     try:
+        for part in OpenEXR.File(io.BytesIO(data), header_only=True).parts:
+            low, high = part.header["dataWindow"]
+            width, height = (int(high[axis]) - int(low[axis]) + 1 for axis in (0, 1))  # int32 corners: no overflow
+            if width > 0 and height > 0 and width * height > MAX_PIXELS_LIMIT:
+                raise ValueError(f"its header declares {width}x{height} pixels, above the {MAX_PIXELS_LIMIT} a map may have")
         exr = OpenEXR.File(io.BytesIO(data), separate_channels=True)
         channels, header = exr.channels(), exr.header()
     except Exception as error:  # OpenEXR raises bare RuntimeErrors/TypeErrors for bad bytes

@@ -7,6 +7,7 @@ silent score."""
 from __future__ import annotations
 
 import io
+import struct
 from pathlib import Path
 
 import cv2
@@ -18,7 +19,7 @@ from numpy.lib import format as npy_format
 from onnx import TensorProto, helper, numpy_helper
 
 from mfsgen.cli import main
-from mfsgen.common.codecs import encode_pfm
+from mfsgen.common.codecs import encode_exr, encode_pfm
 from mfsgen.depth.spec import ModelSpecError
 from mfsgen.evaluation.evaluate import evaluate
 from mfsgen.evaluation.scenes import write_middlebury_scene
@@ -78,6 +79,16 @@ def test_npy_headers_are_checked_before_anything_is_allocated(scene, tmp_path, c
     (tmp_path / "pred" / "Scene.npy").write_bytes(content)
     result = _eval(scene, "--pred", str(tmp_path / "pred"))
     assert result.exit_code == 1 and "Scene.npy: " in result.output and message in result.output, result.output
+
+
+def test_an_exr_header_declaring_too_many_pixels_is_refused_before_decoding(scene, tmp_path):
+    data = bytearray(encode_exr(np.full((HEIGHT, WIDTH), 5.0, np.float32)))
+    window = data.index(b"dataWindow\0box2i\0") + len(b"dataWindow\0box2i\0") + 4
+    data[window : window + 16] = struct.pack("<iiii", 0, 0, 89999, 89999)
+    (tmp_path / "pred").mkdir()
+    (tmp_path / "pred" / "Scene.exr").write_bytes(bytes(data))
+    result = _eval(scene, "--pred", str(tmp_path / "pred"))
+    assert result.exit_code == 1 and "its header declares 90000x90000 pixels, above the 268435456" in result.output
 
 
 def test_a_valid_npy_prediction_still_scores(scene, tmp_path):
