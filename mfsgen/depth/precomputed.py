@@ -10,6 +10,8 @@ import cv2
 import numpy as np
 
 from mfsgen.common.codecs import decode_exr, decode_pfm
+from mfsgen.common.npy import read_npy_map, read_npz_map
+from mfsgen.common.opencv_log import quiet_opencv
 from mfsgen.depth.kinds import DEPTH_KINDS, DepthKind
 from mfsgen.depth.preprocess import _interpolation
 from mfsgen.depth.spec import _choice
@@ -54,19 +56,17 @@ def read_depth_file(path: str | os.PathLike[str]) -> np.ndarray:
     """
     path = Path(path)
     suffix = path.suffix.lower()
+    # .npy and .npz headers are checked before anything is allocated (mfsgen.common.npy)
     if suffix == ".npy":
-        array = np.load(path, allow_pickle=False)
+        array = read_npy_map(path)
     elif suffix == ".npz":
-        with np.load(path, allow_pickle=False) as archive:
-            keys = list(archive.keys())
-            names = [k for k in ("depth", "disparity", "inverse_depth", "disp") if k in keys]
-            if len(keys) != 1 and not names:
-                raise ValueError(f"{path.name} holds arrays {keys}; name one 'depth', 'disparity' or 'inverse_depth'")
-            array = archive[keys[0] if len(keys) == 1 else names[0]]
+        array = read_npz_map(path, ("depth", "disparity", "inverse_depth", "disp"))
     elif suffix == ".png":
-        array = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if array is None:
+        with quiet_opencv:  # the error below says what is wrong, not OpenCV's log lines
+            png = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if png is None:
             raise ValueError(f"{path.name} is not a readable PNG")
+        array = png
         if array.dtype != np.uint16 or array.ndim != 2:
             raise ValueError(f"{path.name} is {array.dtype} with shape {array.shape}; depth PNGs must be 16-bit single-channel")
     elif suffix == ".exr":

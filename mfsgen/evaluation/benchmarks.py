@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from mfsgen.common.codecs import decode_pfm
+from mfsgen.common.opencv_log import quiet_opencv
 
 Split = Literal["val", "all"]
 SPLITS = ("val", "all")
@@ -137,9 +138,14 @@ class Benchmark:
 # ---------------------------------------------------------------------------------------------
 
 
+def _imread(path: Path, flags: int) -> np.ndarray | None:
+    with quiet_opencv:  # a broken file gets an error naming it below, not OpenCV's log lines
+        return cv2.imread(str(path), flags)
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """An 8-bit PNG (colour or grayscale) -> (H, W, 3) uint8 RGB."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR_RGB)
+    image = _imread(path, cv2.IMREAD_COLOR_RGB)
     if image is None:
         raise BenchmarkError(f"cannot read image {path}")
     return image
@@ -147,7 +153,7 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def read_kitti_disparity(path: Path) -> np.ndarray:
     """KITTI disparity PNG -> (H, W) float32 pixels, NaN where the stored value is 0."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    raw = _imread(path, cv2.IMREAD_UNCHANGED)
     if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
         what = "unreadable" if raw is None else f"{raw.dtype} with shape {raw.shape}"
         raise BenchmarkError(f"{path}: a KITTI disparity map is a single-channel uint16 PNG, got {what}")
@@ -167,7 +173,7 @@ def read_pfm_disparity(path: Path) -> np.ndarray:
 
 def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
     """An 8-bit ``mask0nocc.png`` -> (H, W) uint8, checked against the disparity's shape."""
-    mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    mask = _imread(path, cv2.IMREAD_UNCHANGED)
     if mask is None or mask.dtype != np.uint8 or mask.ndim != 2:
         what = "unreadable" if mask is None else f"{mask.dtype} with shape {mask.shape}"
         raise BenchmarkError(f"{path}: an occlusion mask is a single-channel 8-bit PNG, got {what}")

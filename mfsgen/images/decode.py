@@ -16,7 +16,6 @@ from __future__ import annotations
 import io
 import math
 import re
-import threading
 import warnings
 from pathlib import Path
 from typing import TypeGuard
@@ -26,6 +25,7 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from mfsgen.common.failures import SampleError
+from mfsgen.common.opencv_log import quiet_opencv
 from mfsgen.common.storage import Storage
 
 # 64 Mpx (e.g. 8000 x 8000): a decoded RGB image of 192 MB plus its resize buffers per worker.
@@ -321,37 +321,10 @@ def _corrupt(data: bytes, why: str = "") -> SampleError:
     return SampleError("decode.truncated", f"corrupt or truncated {kind} file" + (f": {why}" if why else ""))
 
 
-class _QuietOpenCV:
-    """OpenCV's log silenced while it decodes: for a file it cannot read it prints ``[ERROR]`` and
-    ``[ WARN]`` lines on stderr that the SampleError says better. Counted, because decodes run on
-    several threads at once: the first in silences, the last out restores the level."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._users = 0
-        self._level = 0
-
-    def __enter__(self) -> None:
-        with self._lock:
-            if self._users == 0:
-                self._level = cv2.utils.logging.getLogLevel()
-                cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-            self._users += 1
-
-    def __exit__(self, *exc: object) -> None:
-        with self._lock:
-            self._users -= 1
-            if self._users == 0:
-                cv2.utils.logging.setLogLevel(self._level)
-
-
-_QUIET_OPENCV = _QuietOpenCV()
-
-
 def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
     buffer = np.frombuffer(data, dtype=np.uint8)
     reduction = 1 if at_least is None else reduction_for(data, at_least)
-    with _QUIET_OPENCV:
+    with quiet_opencv:
         if at_least is not None and reduction > 1:
             image = cv2.imdecode(buffer, dict(_REDUCED)[reduction])
             # EXIF orientation may have swapped the sides; sorted, they still cover at_least's.

@@ -179,7 +179,7 @@ def test_complex_predictions_are_refused(scene, tmp_path):
     (tmp_path / "pred").mkdir()
     np.save(tmp_path / "pred" / "Scene.npy", np.full((HEIGHT, WIDTH), 5 + 1j, np.complex64))
     result = _eval(scene, "--pred", str(tmp_path / "pred"))
-    assert result.exit_code == 1 and "a prediction is real-valued disparity, got complex complex64" in result.output
+    assert result.exit_code == 1 and "Scene.npy: a map is real-valued, got complex complex64" in result.output
     with pytest.raises(ValueError, match="Scene: a prediction is real-valued disparity, got complex128"):
         evaluate("middlebury", scene, lambda image: np.full((HEIGHT, WIDTH), 5 + 0j), split="all")
 

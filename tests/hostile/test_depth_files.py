@@ -1,0 +1,86 @@
+"""Precomputed depth maps with hostile ``.npy``/``.npz`` headers (issue 31, item 9's attack on the
+other reader of ``.npy`` files): a failure row saying what is wrong, nothing allocated that the
+file cannot back, and the run goes on."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from numpy.lib import format as npy_format
+
+from mfsgen.depth.precomputed import read_depth_file
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.run import run
+from tests.helpers.photos import write_photos
+
+
+def _header(shape: tuple[int, ...], descr: str = "<f4") -> bytes:
+    buffer = io.BytesIO()
+    npy_format.write_array_header_1_0(buffer, {"descr": descr, "fortran_order": False, "shape": shape})
+    return buffer.getvalue()
+
+
+def _npz(path: Path, members: dict[str, bytes]) -> Path:
+    with zipfile.ZipFile(path, "w") as archive:
+        for name, data in members.items():
+            archive.writestr(f"{name}.npy", data)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("name", "content", "message"),
+    [
+        ("huge.npy", _header((90000, 90000)) + b"\0" * 64, "declares 90000x90000 pixels, above the 268435456"),
+        ("short.npy", _header((400, 640)) + b"\0" * 64, "truncated: the header declares (400, 640) float32 (1024000 bytes)"),
+        ("complex.npy", _header((4, 4), "<c8") + b"\0" * 128, "a map is real-valued, got complex complex64"),
+        ("strings.npy", _header((4, 4), "<U2") + b"\0" * 128, "expected a 2-D real-valued array, got <U2"),
+    ],
+)
+def test_npy_depth_headers_are_checked_before_anything_is_allocated(tmp_path, name, content, message):
+    (tmp_path / name).write_bytes(content)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        read_depth_file(tmp_path / name)
+
+
+def test_npz_members_are_checked_too(tmp_path):
+    huge = _npz(tmp_path / "huge.npz", {"depth": _header((1, 90000, 90000)) + b"\0" * 64})
+    with pytest.raises(ValueError, match="declares 90000x90000 pixels"):
+        read_depth_file(huge)
+    several = _npz(tmp_path / "several.npz", {"x": _header((2, 2)) + b"\0" * 16, "y": _header((2, 2)) + b"\0" * 16})
+    with pytest.raises(ValueError, match=r"holds arrays \['x', 'y'\]"):
+        read_depth_file(several)
+    (tmp_path / "broken.npz").write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(ValueError, match="broken.npz is not an .npz archive"):
+        read_depth_file(tmp_path / "broken.npz")
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, disparity=np.full((3, 5), 7, np.float64), other=np.zeros(2))
+    (tmp_path / "good.npz").write_bytes(buffer.getvalue())
+    np.testing.assert_array_equal(read_depth_file(tmp_path / "good.npz"), np.full((3, 5), 7, np.float32))
+
+
+def test_in_a_run_each_becomes_a_failure_row_and_the_run_goes_on(tmp_path):
+    photos = tmp_path / "photos"
+    write_photos(photos, 3)
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    np.save(maps / "photo_00.npy", np.full((400, 640), 30.0, np.float32))
+    (maps / "photo_01.npy").write_bytes(_header((90000, 90000)) + b"\0" * 64)
+    (maps / "photo_02.npy").write_bytes(_header((400, 640), "<c16") + b"\0" * 64)
+    raw = {
+        "name": "t",
+        "inputs": [{"path": str(photos)}],
+        "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 4},
+        "executor": {"backend": "sequential", "n_jobs": 1},
+        "images": {"min_size": [64, 48], "max_long_side": 96},
+        "depth": {"model": "precomputed", "precomputed": {"pattern": str(maps / "{stem}.npy"), "kind": "disparity"}},
+    }
+    assert run(manifest_module.validate(raw), progress=False)["ok"] == 1
+    rows = {Path(r["source"]).stem: r for r in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
+    assert rows["photo_00"]["status"] == "ok"
+    assert rows["photo_01"]["error_code"] == "depth.unreadable" and "declares 90000x90000 pixels" in rows["photo_01"]["error"]
+    assert rows["photo_02"]["error_code"] == "depth.unreadable" and "complex complex128" in rows["photo_02"]["error"]
