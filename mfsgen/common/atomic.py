@@ -54,8 +54,11 @@ def open_in_place(path: Path, flags: int, what: str) -> int:
     try:
         descriptor = os.open(path, flags | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK, _MODE)
     except OSError as error:
-        why = "is a symbolic link" if os.path.islink(path) else (error.strerror or str(error)).lower()
-        raise LinkedFileError(f"{what} {path} {why}: mfsgen opens it only as a regular file of its own") from error
+        if os.path.islink(path):
+            raise LinkedFileError(f"{what} {path} is a symbolic link: mfsgen never writes through one; remove it") from error
+        if os.path.isdir(path):
+            raise LinkedFileError(f"{what} {path} is a folder: mfsgen writes it as a file of its own; remove it") from error
+        raise  # permissions, a full disk: the OSError names the file
     info = os.fstat(descriptor)
     if not stat.S_ISREG(info.st_mode):
         why = "is not a regular file"

@@ -71,7 +71,7 @@ def _manifest(tmp_path: Path, out: Path) -> manifest_module.ResolvedManifest:
 # --- item 1: the lock and the temporaries ---------------------------------------------------------
 
 
-@pytest.mark.parametrize("kind", ["symlink", "hard link", "dangling symlink", "folder"])
+@pytest.mark.parametrize("kind", ["symlink", "hard link", "dangling symlink", "folder", "fifo"])
 def test_a_lock_that_is_not_a_file_of_its_own_is_refused_and_never_truncated(tmp_path, user_file, kind):
     out = tmp_path / "out"
     out.mkdir()
@@ -82,9 +82,11 @@ def test_a_lock_that_is_not_a_file_of_its_own_is_refused_and_never_truncated(tmp
         os.link(user_file, lock)
     elif kind == "dangling symlink":
         lock.symlink_to(tmp_path / "home" / "created_by_mfsgen")
-    else:
+    elif kind == "folder":
         lock.mkdir()
-    refused = r"the output's lock .*\.lock (is a symbolic link|has 2 hard links|is a directory)"
+    else:
+        os.mkfifo(lock)  # opening it for writing must neither block nor succeed
+    refused = r"the output's lock .*\.lock (is a symbolic link|has 2 hard links|is a folder|is not a regular file)"
     with pytest.raises(RunError, match=refused), locked_output(OutputLayout(str(out))):
         pass
     assert user_file.read_bytes() == USERS
