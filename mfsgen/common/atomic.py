@@ -45,12 +45,10 @@ def create_new(path: Path) -> BinaryIO:
 
 
 def open_in_place(path: Path, flags: int, what: str) -> int:
-    """A descriptor of the file `path` opened with `flags` (plus ``O_CREAT``, never ``O_TRUNC``)
+    """A descriptor of the file `path` opened with `flags` (plus ``O_CREAT``; pass no ``O_TRUNC``)
     without following a link; LinkedFileError when it is a symbolic link, has other hard links
     (writing it would change another name's file) or is not a regular file. what: what the file
     is, for the message (``"the output's lock"``)."""
-    if flags & os.O_TRUNC:
-        raise ValueError("open_in_place never truncates")
     try:
         descriptor = os.open(path, flags | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK, _MODE)
     except OSError as error:
@@ -67,7 +65,7 @@ def open_in_place(path: Path, flags: int, what: str) -> int:
     else:
         return descriptor
     os.close(descriptor)
-    raise LinkedFileError(f"{what} {path} {why}: mfsgen writes it in place, so it must be a file of its own; remove it")
+    raise LinkedFileError(f"{what} {path} {why}: mfsgen opens it for writing, so it must be a file of its own; remove it")
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:

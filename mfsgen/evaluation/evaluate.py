@@ -83,8 +83,9 @@ def _score(
     """Figures and counts of one image (and its error map); ValueError names the image."""
     truth = image.ground_truth()
     try:
-        if np.asarray(prediction).dtype.kind not in "iuf":  # complex would lose its imaginary part unseen
-            raise ValueError(f"a prediction is real-valued disparity, got {np.asarray(prediction).dtype}")
+        dtype = np.asarray(prediction).dtype
+        if dtype.kind not in "iuf":  # complex would lose its imaginary part unseen
+            raise ValueError(f"a prediction is real-valued disparity, got {dtype}")
         figures, counts, prepared, valid = score_prediction(bench, rules, truth, prediction, padding)
         _check_scored(prediction, valid, prepared.missing)
     except ValueError as error:
