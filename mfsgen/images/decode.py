@@ -59,19 +59,57 @@ def _u(data: bytes, start: int, length: int, order: str = "little") -> int:
     return int.from_bytes(data[start : start + length], order)  # type: ignore[arg-type]
 
 
-def _tiff_size(data: bytes) -> tuple[int, int] | None:
-    """ImageWidth (256) and ImageLength (257) of a classic TIFF's first IFD (the page decoded)."""
+# ImageWidth, ImageLength, BitsPerSample, SamplesPerPixel, SampleFormat (1 unsigned, 2 signed
+# integers, 3 IEEE float, 5 and 6 complex)
+_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT = 256, 257, 258, 277, 339
+_SAMPLE_FORMATS = {1: "unsigned integer", 2: "signed integer", 3: "float", 5: "complex integer", 6: "complex float"}
+_UNSUPPORTED = "a pixel format mfsgen does not convert to RGB (it reads 8- and 16-bit images and 3-channel float ones)"
+
+
+def _channels(count: int) -> str:
+    return f"{count} channel{'s' if count > 1 else ''}"
+
+
+def _tiff_tags(data: bytes) -> dict[int, int]:
+    """The first value of each of the tags above in a classic TIFF's first IFD (the page
+    decoded); {} when the IFD is cut short."""
     order = "little" if data[:2] == b"II" else "big"
     ifd = _u(data, 4, 4, order)
     count = _u(data, ifd, 2, order)
     if ifd == 0 or ifd + 2 + 12 * count > len(data):
-        return None
+        return {}
     tags = {}
     for entry in range(ifd + 2, ifd + 2 + 12 * count, 12):
-        tag, kind = _u(data, entry, 2, order), _u(data, entry + 2, 2, order)
-        if tag in (256, 257) and kind in (3, 4):  # SHORT or LONG
-            tags[tag] = _u(data, entry + 8, 2 if kind == 3 else 4, order)
-    return (tags[256], tags[257]) if {256, 257} <= tags.keys() else None
+        tag, kind, values = _u(data, entry, 2, order), _u(data, entry + 2, 2, order), _u(data, entry + 4, 4, order)
+        if tag in (_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT) and kind in (3, 4):  # SHORT or LONG
+            size = 2 if kind == 3 else 4
+            # values that do not fit the entry's 4 bytes lie at the offset it holds
+            where = entry + 8 if values * size <= 4 else _u(data, entry + 8, 4, order)
+            tags[tag] = _u(data, where, size, order)
+    return tags
+
+
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    """ImageWidth and ImageLength of a classic TIFF's first IFD (the page decoded)."""
+    tags = _tiff_tags(data)
+    return (tags[_WIDTH], tags[_LENGTH]) if {_WIDTH, _LENGTH} <= tags.keys() else None
+
+
+def _tiff_unsupported(data: bytes) -> SampleError | None:
+    """``decode.unsupported`` for a TIFF that OpenCV cannot read at all and whose header names
+    pixels other than 1- to 16-bit unsigned integers of 1 to 4 channels (16-bit float, complex,
+    5 channels...); None for any other file (then it is corrupt)."""
+    if _format_of(data) != "TIFF":
+        return None
+    tags = _tiff_tags(data)
+    channels, bits, kind = tags.get(_SAMPLES, 1), tags.get(_BITS, 1), tags.get(_SAMPLE_FORMAT, 1)
+    if not tags or (kind == 1 and bits <= 16 and channels <= 4):
+        return None
+    what = _SAMPLE_FORMATS.get(kind, f"sample format {kind}")
+    return SampleError(
+        "decode.unsupported",
+        f"TIFF with {_channels(channels)} of {bits}-bit {what} pixels: {_UNSUPPORTED}",
+    )
 
 
 def _webp_size(data: bytes) -> tuple[int, int] | None:
@@ -181,8 +219,10 @@ def _header(data: bytes, max_pixels: int) -> Image.Image | None:
     """Pillow's lazily opened image (header parsed, pixels not decoded); None if Pillow cannot."""
     try:
         with warnings.catch_warnings():
-            # Our own limit applies below; Pillow's warning above 89 Mpx is noise.
+            # Our own limit applies below; Pillow's warning above 89 Mpx is noise, and so are its
+            # warnings on a damaged header ("Truncated File Read"): the SampleError says it.
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            warnings.simplefilter("ignore", UserWarning)
             return Image.open(io.BytesIO(data))
     except Image.DecompressionBombError as error:
         # Pillow refuses above 2 x its 89 Mpx limit, a format whose size mfsgen does not parse
@@ -337,7 +377,7 @@ def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
             # a valid file whose pixels OpenCV reads only as stored (a single-channel float or a
             # 32-bit integer TIFF), else a corrupt one
             stored = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
-            raise _corrupt(data) if stored is None else _unsupported(data, stored)
+            raise (_tiff_unsupported(data) or _corrupt(data)) if stored is None else _unsupported(data, stored)
     return _to_uint8(image, data)
 
 
@@ -345,8 +385,7 @@ def _unsupported(data: bytes, pixels: np.ndarray) -> SampleError:
     channels = 1 if pixels.ndim == 2 else pixels.shape[2]
     return SampleError(
         "decode.unsupported",
-        f"{_format_of(data) or 'image'} with {channels} channel{'s' if channels > 1 else ''} of {pixels.dtype} pixels: "
-        "a pixel format mfsgen does not convert to RGB (it reads 8- and 16-bit images and 3-channel float ones)",
+        f"{_format_of(data) or 'image'} with {_channels(channels)} of {pixels.dtype} pixels: {_UNSUPPORTED}",
     )
 
 

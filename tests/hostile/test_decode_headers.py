@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 from pathlib import Path
@@ -54,6 +55,35 @@ def test_valid_images_of_unconverted_pixel_formats_are_unsupported_and_opencv_st
     assert raised.value.code == "decode.unsupported" and message in str(raised.value)
     _, err = capfd.readouterr()
     assert "[ERROR" not in err and "[ WARN" not in err, err
+
+
+@pytest.mark.parametrize(
+    ("dtype", "shape", "message"),
+    [
+        (np.float16, (8, 8), "TIFF with 1 channel of 16-bit float pixels"),
+        (np.float16, (8, 8, 3), "TIFF with 3 channels of 16-bit float pixels"),
+        (np.complex64, (8, 8), "TIFF with 1 channel of 64-bit complex float pixels"),
+        (np.float64, (8, 8, 5), "TIFF with 5 channels of 64-bit float pixels"),
+        (np.uint8, (8, 8, 6), "TIFF with 6 channels of 8-bit unsigned integer pixels"),
+    ],
+)
+def test_tiffs_opencv_cannot_read_at_all_are_told_from_their_header(capfd, dtype, shape, message):
+    tifffile = pytest.importorskip("tifffile")  # scikit-image's dependency: writes what OpenCV cannot
+    buffer = io.BytesIO()
+    pixels = (np.random.default_rng(0).random(shape) * 100).astype(dtype)
+    tifffile.imwrite(buffer, pixels, photometric="rgb" if shape[-1:] == (3,) else "minisblack", planarconfig="contig")
+    capfd.readouterr()
+    with pytest.raises(SampleError) as raised:
+        decode_image(buffer.getvalue())
+    assert raised.value.code == "decode.unsupported" and message in str(raised.value), str(raised.value)
+    assert "[ERROR" not in capfd.readouterr().err
+
+
+def test_a_truncated_tiff_is_still_truncated():
+    data = _tiff((8, 8, 3), np.uint8)
+    with pytest.raises(SampleError) as raised:
+        decode_image(data[: len(data) // 2])
+    assert raised.value.code == "decode.truncated"
 
 
 def test_a_three_channel_float_tiff_still_decodes(capfd):
