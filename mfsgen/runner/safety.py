@@ -136,7 +136,12 @@ def link_problems(layout: OutputLayout) -> list[str]:
         return []
     root = storage.local_path(layout.root)
     found = links_below(root, sorted(layout.top_level() | {CARD}))
-    return [f"{describe_links(found, root)}; a run writes only inside its output folder: remove them"] if found else []
+    if not found:
+        return []
+    shared = (
+        " (a depth cache shared by runs is set as depth.cache_dir)" if any(n.startswith("depth_cache") for n in found) else ""
+    )
+    return [f"{describe_links(found, root)}; a run writes only inside its output folder: remove them{shared}"]
 
 
 def check_links(layout: OutputLayout) -> None:
