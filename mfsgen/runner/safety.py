@@ -2,8 +2,9 @@
 
 - `output_problems`: an output folder that overlaps an input (either contains the other, after
   resolving symbolic links and comparing folders by device and inode, so that a bind mount or
-  another alias of an input folder is that folder), or that is (or contains) ``/``, the home folder or the current folder,
-  is refused before anything is written or deleted (`mfsgen run`) and reported by `mfsgen validate`.
+  another alias of an input folder is that folder), or that is (or contains) ``/``, the home
+  folder or the current folder, is refused before anything is written or deleted (`mfsgen run`)
+  and reported by `mfsgen validate`.
 - `clear_output` (``--overwrite``) deletes only the files a run writes there (those
   `mfsgen.shards.layout.is_written` names), never anything else, and only in a folder that holds
   a run.
