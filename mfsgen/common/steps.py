@@ -80,17 +80,28 @@ class DepthInfo:
     focal_px: float | None = None
 
 
+class EncodedRecord(Protocol):
+    """What the encode step records of a sample (``mfsgen.shards.record.SampleRecord``), as the
+    shard writer reads it: its index row."""
+
+    def index_row(self, shard: int, tar: str, relative: Callable[[str], str]) -> dict[str, Any]: ...
+
+
 @dataclass
 class Sample:
     """One input image on its way through a pipeline. Steps fill the fields in data-flow order.
 
     index, key, seed: input position, tar key, per-sample seed. root, source, dataset: where the
-    image comes from. image: (H, W, 3) uint8 RGB left view; orig_size: (W, H) decoded size;
+    image comes from. curate_round: the ``mfsgen curate`` round that makes it again (0: the run's
+    own). image: (H, W, 3) uint8 RGB left view; orig_size: (W, H) decoded size;
     exif_focal_px: the focal length the file's EXIF gives, pixels of ``image`` (None: none).
     depth: (H, W) float32 map of kind ``depth_kind`` (``inverse_depth`` or ``disparity``, pixels);
     depth_info: where it came from. depth_confidence: (H, W) float32 in [0, 1], the depth's
-    flip consistency (``depth.flip_consistency``), else None. result: the synthesis output. members: encoded tar members by
-    field. failure: set once a step fails the sample.
+    flip consistency (``depth.flip_consistency``), else None. result: the synthesis output.
+    members: encoded tar members by field; record: what the encode step recorded (the index row
+    and the json member). extra: the fields that steps of the user's own declare in their
+    ``needs`` and ``gives`` beyond these (`value` reads either kind). failure: set once a step
+    fails the sample.
     """
 
     index: int
@@ -100,6 +111,7 @@ class Sample:
     source: str
     dataset: str
     listing_error: str | None = None
+    curate_round: int = 0
     image: np.ndarray | None = None
     orig_size: tuple[int, int] | None = None
     exif_focal_px: float | None = None
@@ -109,6 +121,8 @@ class Sample:
     depth_confidence: np.ndarray | None = None
     result: SampleResult | None = None
     members: dict[str, bytes] | None = None
+    record: EncodedRecord | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
     failure: Failure | None = None
 
     @property
@@ -117,7 +131,12 @@ class Sample:
 
     def fail(self, stage: str, code: str, detail: str) -> None:
         self.failure = Failure(stage, code, detail)
-        self.image = self.depth = self.depth_confidence = self.result = self.members = None  # free memory early
+        self.image = self.depth = self.depth_confidence = self.result = self.members = self.record = None  # free memory early
+        self.extra = {}
+
+    def value(self, name: str) -> Any:
+        """The sample field ``name``, one of `SAMPLE_FIELDS` or an extension field (None: not given)."""
+        return getattr(self, name) if name in SAMPLE_FIELDS else self.extra.get(name)
 
 
 def prepared_images(samples: Sequence[Sample]) -> list[np.ndarray]:
@@ -129,8 +148,11 @@ def prepared_images(samples: Sequence[Sample]) -> list[np.ndarray]:
     return [image for image in images if image is not None]
 
 
-# The sample fields a step may declare in ``needs`` and ``gives`` (one vocabulary for every step).
-SAMPLE_FIELDS = frozenset(f.name for f in fields(Sample)) - {"index", "key", "seed", "root", "source", "dataset", "failure"}
+# The sample fields a step may declare in ``needs`` and ``gives`` (one vocabulary for every step);
+# any other identifier a step declares is an extension field, kept in ``Sample.extra``.
+SAMPLE_FIELDS = frozenset(f.name for f in fields(Sample)) - {
+    *("index", "key", "seed", "root", "source", "dataset", "curate_round", "extra", "failure")
+}
 
 
 class StepResources:

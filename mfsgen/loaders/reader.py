@@ -16,11 +16,10 @@ and without it most bit flips in a JSON member decode silently to different prov
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import IO, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -30,38 +29,14 @@ from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr, decode_mask
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
-from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_tar_name
-from mfsgen.shards.members import (
-    ALL_FIELDS,
-    BY_FIELD,
-    FIELDS,
-    OPTIONAL_FIELDS,
-    decode_member,
-    field_column,
-)
+from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import FIELDS, all_fields, all_members, decode_member, field_column, member
+from mfsgen.shards.read import MemberChecksumError as MemberChecksumError  # re-exported: readers catch it here
+from mfsgen.shards.read import MemberReader, SampleReadError
 
 ON_ERROR = ("raise", "skip")
 
 log = logging.getLogger("mfsgen")
-
-
-class SampleReadError(ValueError):
-    """A sample that cannot be read. key, field (member; None for the whole sample), tar (path),
-    offset (of the member's data in the tar; None when unknown) say where; problem says what."""
-
-    def __init__(self, key: str, field: str | None, tar: str | Path | None, offset: int | None, problem: str) -> None:
-        if field is not None:
-            at = f" at offset {offset}" if offset is not None else ""
-            super().__init__(f"sample {key}: member {key}.{field} in {tar}{at}: {problem}")
-        elif tar is not None:
-            super().__init__(f"sample {key}: tar {tar}: {problem}")
-        else:
-            super().__init__(f"sample {key} {problem}")
-        self.key, self.field, self.tar, self.offset, self.problem = key, field, tar, offset, problem
-
-
-class MemberChecksumError(SampleReadError):
-    """A member's bytes do not match the SHA-256 its index row records."""
 
 
 class IndexChecksumError(ValueError):
@@ -89,7 +64,7 @@ def webdataset_decoder(key: str, data: bytes) -> np.ndarray | None:
     (covered), and None for everything else so that the next handler gets it.
     """
     field = key.lstrip(".").lower()
-    known = BY_FIELD.get(field)
+    known = next((m for m in all_members() if m.field == field), None)
     if known is not None and known.decode in (decode_exr, decode_mask):
         return known.decode(data)
     if field.endswith(".exr") or field == "exr":
@@ -238,11 +213,12 @@ class StereoDataset:
                 ],
                 axis=1,
             )
-            for field in ALL_FIELDS
+            for field in all_fields()
+            if f"{field_column(field)}_offset" in index.column_names  # a member registered after the output was made
         }
         # the standard members, and the optional ones this output's pipeline wrote
         self.fields: tuple[str, ...] = FIELDS + tuple(
-            f for f in OPTIONAL_FIELDS if len(self) and (self._locations[f][:, 0] >= 0).any()
+            f for f in self._locations if f not in FIELDS and len(self) and (self._locations[f][:, 0] >= 0).any()
         )
 
     def __len__(self) -> int:
@@ -291,16 +267,14 @@ class StereoDataset:
     def read(self, i: int, fields: Sequence[str] | None = None) -> dict[str, Any]:
         """Decode sample i's members `fields` (default: all of `self.fields`) into a sample dict."""
         i = self._position(i)
-        fields = self.fields if fields is None else fields
-        with self._open(i) as handle:
-            return self._decode(i, self._read_members(handle, i, fields))
+        with MemberReader(self.root, self.storage, verify=self.verify) as reader:
+            return self._decode(i, *self._read(reader, i, self.fields if fields is None else fields))
 
     def read_members(self, i: int, fields: Sequence[str] | None = None) -> dict[str, bytes]:
         """Sample i's raw member bytes by field: one seek and one read each (verified if asked)."""
         i = self._position(i)
-        fields = self.fields if fields is None else fields
-        with self._open(i) as handle:
-            return self._read_members(handle, i, fields)
+        with MemberReader(self.root, self.storage, verify=self.verify) as reader:
+            return self._read(reader, i, self.fields if fields is None else fields)[0]
 
     def iter_samples(self, positions: Iterable[int], fields: Sequence[str] | None = None) -> Iterator[dict[str, Any]]:
         """Decode the samples at `positions` in that order, reusing the open tar between them.
@@ -308,19 +282,11 @@ class StereoDataset:
         With ``on_error="skip"`` a sample that cannot be read is left out and counted in `skipped`.
         """
         fields = self.fields if fields is None else fields
-        handle: IO[bytes] | None = None
-        handle_tar: str | None = None
-        try:
+        with MemberReader(self.root, self.storage, verify=self.verify, sequential=True) as reader:
             for i in positions:
                 i = self._position(int(i))
                 try:
-                    tar = self._tars[i]
-                    if handle is None or tar != handle_tar:
-                        if handle is not None:
-                            handle.close()
-                        handle, handle_tar = None, None
-                        handle, handle_tar = self._open(i, sequential=True), tar
-                    sample = self._decode(i, self._read_members(handle, i, fields))
+                    sample = self._decode(i, *self._read(reader, i, fields))
                 except SampleReadError as error:
                     if self.on_error == "raise":
                         raise
@@ -328,9 +294,6 @@ class StereoDataset:
                     log.warning("skipped: %s", error)
                     continue
                 yield sample
-        finally:
-            if handle is not None:
-                handle.close()
 
     def depth(self, i: int) -> np.ndarray:
         """Sample i's cached raw relative inverse depth, (H, W) float32, from ``depth_cache``."""
@@ -358,51 +321,20 @@ class StereoDataset:
             raise IndexError(f"sample {i} out of range for a dataset of {n} samples")
         return i % n
 
-    def _tar_path(self, i: int) -> str:
+    def _read(self, reader: MemberReader, i: int, fields: Sequence[str]) -> tuple[dict[str, bytes], str]:
+        """(members ``fields`` of sample i, its tar's path), read by ``reader``."""
+        unknown = [field for field in fields if field not in self._locations]
+        if unknown:
+            raise ValueError(f"unknown member field {unknown[0]!r}; {self.root} has {list(self._locations)}")
         tar = self._tars[i]
-        if tar is None:
-            error = self.index["error"][i].as_py()
-            raise SampleReadError(self._keys[i], None, None, None, f"failed ({error}); it has no members to read")
-        try:
-            check_tar_name(tar)  # a tar name from the index becomes a path: never one outside the root
-        except UnsafePathError as error:
-            raise SampleReadError(self._keys[i], None, None, None, str(error)) from error
-        return storage.join(self.root, *tar.split("/"))
-
-    def _open(self, i: int, sequential: bool = False) -> IO[bytes]:
-        path = self._tar_path(i)
-        # A remote tar: one ranged GET per member read, or read-ahead when iterating a shard.
-        remote = {} if sequential else {"cache_type": "none"}
-        try:
-            return self.storage.open_file(path, "rb", **remote)
-        except OSError as error:
-            raise SampleReadError(self._keys[i], None, path, None, f"cannot be opened: {error.strerror or error}") from error
-
-    def _read_members(self, handle: IO[bytes], i: int, fields: Sequence[str]) -> dict[str, bytes]:
-        members = {}
+        row: dict[str, Any] = {"key": self._keys[i], "tar": tar, "error": None if tar else self.index["error"][i].as_py()}
         for field in fields:
-            if field not in self._locations:
-                raise ValueError(f"unknown member field {field!r}; mfsgen samples have {list(ALL_FIELDS)}")
-            offset, size = (int(v) for v in self._locations[field][i])
-            key, tar = self._keys[i], self._tar_path(i)
-            if offset < 0:
-                raise SampleReadError(key, field, tar, None, "no location in its index row")
-            try:
-                handle.seek(offset)
-                data = handle.read(size)
-            except OSError as error:
-                raise SampleReadError(key, field, tar, offset, f"cannot be read: {error}") from error
-            if len(data) != size:
-                raise SampleReadError(key, field, tar, offset, f"truncated: needs {size} bytes, got {len(data)}")
-            if self.verify:
-                expected = self.index[f"{field_column(field)}_sha256"][i].as_py()
-                actual = hashlib.sha256(data).hexdigest()
-                if actual != expected:
-                    raise MemberChecksumError(key, field, tar, offset, f"SHA-256 {actual}, but the index records {expected}")
-            members[field] = data
-        return members
+            prefix, (offset, size) = field_column(field), (int(v) for v in self._locations[field][i])
+            row[f"{prefix}_offset"], row[f"{prefix}_size"] = (None, None) if offset < 0 else (offset, size)
+            row[f"{prefix}_sha256"] = self.index[f"{prefix}_sha256"][i].as_py() if self.verify else None
+        return reader.read_members(row, fields), reader.tar_path(row)
 
-    def _decode(self, i: int, members: dict[str, bytes]) -> dict[str, Any]:
+    def _decode(self, i: int, members: dict[str, bytes], tar: str) -> dict[str, Any]:
         key = self._keys[i]
         sample: dict[str, Any] = {"key": key, "index": int(self._positions[i])}
         for field, data in members.items():
@@ -410,13 +342,13 @@ class StereoDataset:
             try:
                 value = decode_member(field, data)
             except (ValueError, OSError) as error:  # json.JSONDecodeError and UnicodeDecodeError too
-                raise SampleReadError(key, field, self._tar_path(i), offset, f"cannot be decoded: {error}") from error
+                raise SampleReadError(key, field, tar, offset, f"cannot be decoded: {error}") from error
             if isinstance(value, np.ndarray) and value.shape[:2] != tuple(self._shapes[i]):
                 problem = f"shape {value.shape}, but the index records {tuple(self._shapes[i])} (H, W)"
-                raise SampleReadError(key, field, self._tar_path(i), offset, problem)
+                raise SampleReadError(key, field, tar, offset, problem)
             if field == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
                 # even unverified, provenance must belong to its sample
                 problem = f"provenance of sample {value.get('key') if isinstance(value, dict) else value!r}"
-                raise SampleReadError(key, field, self._tar_path(i), offset, problem)
-            sample[BY_FIELD[field].key] = value
+                raise SampleReadError(key, field, tar, offset, problem)
+            sample[member(field).key] = value
         return sample

@@ -23,16 +23,20 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 import torch
 import torch.distributed
 import torch.utils.data
 
+from mfsgen.common.settings import build
 from mfsgen.loaders.augment import AugmentSettings, Extra, augment_pair
 from mfsgen.loaders.reader import StereoDataset, open_dataset
-from mfsgen.shards.members import OPTIONAL_MEMBERS, Member, member
+from mfsgen.shards.members import Member, member, optional_members
+
+if TYPE_CHECKING:
+    from mfsgen.synthesis.methods import Method
 
 OFFLINE_FIELDS = ("left.png", "right.png", "disp.exr")
 ONLINE_FIELDS = ("left.png", "json")
@@ -68,7 +72,11 @@ class _SampleMaker:
     ) -> None:
         if item not in ITEM_MODES:
             raise ValueError(f"item must be 'dict' or 'tuple', got {item!r}")
-        if online and len(reader) and reader.index["depth_cache"].null_count == len(reader):
+        methods = (
+            {str(synthesis.get("method"))} if synthesis and "method" in synthesis else set(reader.index["method"].to_pylist())
+        )
+        uses_depth = any(online_method(name or "mfs").uses_depth for name in methods) if online else False
+        if uses_depth and len(reader) and reader.index["depth_cache"].null_count == len(reader):
             raise ValueError(
                 f"online mode needs the depth cache, but {reader.root} was made without "
                 "depth.cache: true (its index has no depth_cache paths)"
@@ -85,7 +93,7 @@ class _SampleMaker:
         # the optional members the output holds, each augmented with its view (online: those of the
         # input image and its depth, conf.png; the others belong to the stored synthesis)
         self.carried: tuple[Member, ...] = _asked_members(reader, members, online) + tuple(
-            m for m in OPTIONAL_MEMBERS if m.field in reader.fields and (m.of_input or not online)
+            m for m in optional_members() if m.field in reader.fields and (m.of_input or not online)
         )
         self.fields = (ONLINE_FIELDS if online else OFFLINE_FIELDS) + tuple(m.field for m in self.carried)
 
@@ -127,22 +135,45 @@ class _SampleMaker:
     def _synthesise(
         self, position: int, sample: dict[str, Any], rng: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """(left, right, disparity, whether the input was mirrored) of a fresh synthesis."""
-        from mfsgen.synthesis.mfs import (
-            synthesize,  # the synthesis core is only needed online
-        )
-
-        n = len(self.reader)
-        # another sample's left image, never the sample's own when there is another
-        other = (position + int(rng.integers(1, n))) % n if n > 1 else position
-        background = self.reader.read(other, ("left.png",))["left"]
-        image, depth = sample["left"], self.reader.depth(position)
+        """(left, right, disparity, whether the input was mirrored) of a fresh synthesis by the
+        sample's method (or the one ``synthesis`` names), from the methods registry."""
+        settings = {**sample["provenance"].get("settings", {}), **self.synthesis}
+        depth_kind = settings.pop("depth_kind", "inverse_depth")
+        method = online_method(settings.get("method", "mfs"))
+        image = sample["left"]
+        depth = self.reader.depth(position) if method.uses_depth else None
         mirrored = bool(rng.random() < self.flip_probability)
         if mirrored:
-            image, depth = np.ascontiguousarray(image[:, ::-1]), np.ascontiguousarray(depth[:, ::-1])
-        settings = {**sample["provenance"].get("settings", {}), **self.synthesis}
-        result = synthesize(image, depth, background, rng=rng, **settings)
-        return image, result.right, result.disparity, mirrored
+            image = np.ascontiguousarray(image[:, ::-1])
+            depth = None if depth is None else np.ascontiguousarray(depth[:, ::-1])
+        seed = int(rng.integers(np.iinfo(np.int64).max))
+        typed = build(method.settings, settings, "synthesis")
+        result = method.run(image, depth, depth_kind, _OtherSamples(self.reader, position), seed, typed)
+        return result.left if result.left is not None else image, result.right, result.disparity, mirrored
+
+
+class _OtherSamples:
+    """The other images of an online sample: left views of the dataset's other samples."""
+
+    def __init__(self, reader: StereoDataset, position: int) -> None:
+        self.reader, self.position = reader, position
+
+    def draw(self, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+        """Another sample's left image and its key, never the sample's own when there is another."""
+        n = len(self.reader)
+        other = (self.position + int(rng.integers(1, n))) % n if n > 1 else self.position
+        return self.reader.read(other, ("left.png",))["left"], self.reader.key(other)
+
+
+def online_method(name: str) -> Method:
+    """The synthesis method ``name`` for online samples (`mfsgen.synthesis.methods.get_method`: a
+    method of the user's own must be imported already); ValueError otherwise."""
+    from mfsgen.synthesis.methods import get_method  # the synthesis core is only needed online
+
+    try:
+        return get_method(name, load=False)
+    except ValueError as error:
+        raise ValueError(f"online synthesis: {error}") from None
 
 
 def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -> tuple[Member, ...]:

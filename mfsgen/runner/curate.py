@@ -26,7 +26,6 @@ shard are copied byte for byte (their member SHA-256 unchanged). See docs/curati
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
@@ -53,12 +52,12 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.run import locked_output, plan
-from mfsgen.runner.shard import RunContext, build_pipeline, process_resources, sample_row
+from mfsgen.runner.shard import RunContext, build_pipeline, encoded_row, process_resources
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_wids_index
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import ALL_FIELDS, EncodeOptions, field_column, member
+from mfsgen.shards.read import MemberReader, SampleReadError
 from mfsgen.shards.stats import ShardStats
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
@@ -282,13 +281,13 @@ class Regenerator:
         fresh = self.make(round_, [by_index[i] for i in indices])
         out_rows = []
         with (
-            store.open_file(layout.shard_tar(shard), "rb") as source,
+            MemberReader(layout.root, store, sequential=True) as source,
             ShardWriter(layout.curate_file(round_, shard, ".tar"), store) as writer,
         ):
             for row in rows:
                 sample = fresh.get(row["index"])
                 if sample is not None and sample.members is not None:
-                    row = sample_row(sample, shard, self.context) | {"curate_round": round_}
+                    row = encoded_row(sample, shard, self.context) | {"curate_round": round_}
                     row |= index_stage.member_columns(writer.add(sample.key, sample.members))
                 elif row["status"] == index_stage.STATUS_OK:
                     row = row | index_stage.member_columns(writer.add(row["key"], _members(source, row)))
@@ -311,9 +310,8 @@ class Regenerator:
         samples = []
         for row in rows:
             item = self.inputs[row["index"]]
-            samples.append(
-                Sample(item.index, row["key"], curation_seed(row["seed"], round_), item.root, item.source, item.dataset)
-            )
+            seed = curation_seed(row["seed"], round_)
+            samples.append(Sample(item.index, row["key"], seed, item.root, item.source, item.dataset, curate_round=round_))
         timers = Timers()
         for start in range(0, len(samples), self.context.batch_size):
             batch = samples[start : start + self.context.batch_size]
@@ -324,25 +322,16 @@ class Regenerator:
             if not sample.ok or sample.members is None:
                 log.warning("curate: sample %s could not be made again (%s); it stays as it was", sample.key, sample.failure)
                 continue
-            provenance = json.loads(sample.members["json"]) | {"curate_round": round_}
-            sample.members["json"] = member("json").encode(provenance, EncodeOptions())
             made[sample.index] = sample
         return made
 
 
-def _members(handle: Any, row: Mapping[str, Any]) -> dict[str, bytes]:
-    """The members of an index row, read at their offsets and checked against their SHA-256."""
-    members = {}
-    for name in ALL_FIELDS:
-        prefix = field_column(name)
-        if row[f"{prefix}_offset"] is None:
-            continue
-        handle.seek(row[f"{prefix}_offset"])
-        data = handle.read(row[f"{prefix}_size"])
-        if hashlib.sha256(data).hexdigest() != row[f"{prefix}_sha256"]:
-            raise CurateError(f"sample {row['key']}'s {name} does not match its SHA-256 (run `mfsgen verify`)")
-        members[name] = data
-    return members
+def _members(source: MemberReader, row: Mapping[str, Any]) -> dict[str, bytes]:
+    """The members of an index row, checked against their SHA-256."""
+    try:
+        return source.read_members(row)
+    except SampleReadError as error:
+        raise CurateError(f"{error} (run `mfsgen verify`)") from error
 
 
 def _run_name(layout: OutputLayout) -> str:

@@ -41,7 +41,7 @@ from mfsgen.runner.registry import UnknownStep, step_class
 
 DEFAULT_PIPELINE = "mfs"
 # What the shard writer takes from each sample: the pipeline's last word.
-WRITER_NEEDS = ("members",)
+WRITER_NEEDS = ("members", "record")
 log = logging.getLogger("mfsgen")
 
 
@@ -212,9 +212,10 @@ def check_order(steps: Sequence[ResolvedStep], pipeline: str) -> None:
     given: set[str] = set()
     requirements = [step.step.requirements(step.settings) for step in steps]
     for step, (needs, gives) in zip(steps, requirements, strict=True):
-        unknown = sorted((set(needs) | set(gives)) - SAMPLE_FIELDS)
-        if unknown:
-            raise SettingsError(f"{step.name}: declares {', '.join(unknown)}, which are not sample fields")
+        # a name beyond SAMPLE_FIELDS is an extension field of the user's own (Sample.extra)
+        wrong = sorted(str(f) for f in (*needs, *gives) if f not in SAMPLE_FIELDS and not str(f).isidentifier())
+        if wrong:
+            raise SettingsError(f"{step.name}: declares {', '.join(wrong)}, which are neither sample fields nor identifiers")
         missing = [field for field in needs if field not in given]
         if missing:
             raise SettingsError(

@@ -28,10 +28,10 @@ from mfsgen.runner.executors import ShardTask
 from mfsgen.runner.pipeline import ResolvedStep
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, sample_key
-from mfsgen.shards.members import ALL_FIELDS, field_column
+from mfsgen.shards.read import MemberReader, SampleReadError
+from mfsgen.shards.record import failure_row
 from mfsgen.shards.records import row_counts
 from mfsgen.shards.stats import ShardIdentity, ShardStats
-from mfsgen.shards.step import left_view, sample_stats
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
 from mfsgen.synthesis.inpaint_model import PROVIDED_KEY
@@ -157,77 +157,34 @@ class EarlierShard:
 
     def __init__(self, layout: OutputLayout, shard: int) -> None:
         table = index_stage.read_table(layout.shard_index(shard), store=layout.storage).to_pylist()
-        good = [r for r in table if r["status"] == index_stage.STATUS_OK]
         self.rows: dict[int, dict[str, Any]] = {}
-        self._tar = layout.shard_tar(shard)
-        store = layout.storage
-        self._handle = store.open_file(self._tar, "rb") if good and store.is_file(self._tar) else None
-        for row in good:
-            if self._handle is not None and self._read(row) is not None:
-                self.rows[row["index"]] = row
-            else:
-                log.warning("sample %s in %s is missing or corrupt: made again", row["key"], self._tar)
-
-    def _read(self, row: Mapping[str, Any]) -> dict[str, bytes] | None:
-        assert self._handle is not None  # called with the tar open
-        members = {}
-        for field in ALL_FIELDS:
-            prefix = field_column(field)
-            if row[f"{prefix}_offset"] is None:
-                continue  # an optional member the pipeline does not write
-            self._handle.seek(row[f"{prefix}_offset"])
-            data = self._handle.read(row[f"{prefix}_size"])
-            if len(data) != row[f"{prefix}_size"] or hashlib.sha256(data).hexdigest() != row[f"{prefix}_sha256"]:
-                return None
-            members[field] = data
-        return members
+        self.reader = MemberReader(layout.root, layout.storage, sequential=True)
+        for row in (r for r in table if r["status"] == index_stage.STATUS_OK):
+            try:
+                self.reader.read_members(row)
+            except SampleReadError as error:
+                log.warning("sample %s is missing or corrupt, made again: %s", row["key"], error)
+                continue
+            self.rows[row["index"]] = row
 
     def members(self, row: Mapping[str, Any]) -> dict[str, bytes]:
-        members = self._read(row)
-        if members is None:  # checked intact moments ago, under the output lock
-            raise OSError(f"{self._tar} changed while its shard was being retried (sample {row['key']})")
-        return members
+        try:
+            return self.reader.read_members(row)
+        except SampleReadError as error:  # checked intact moments ago, under the output lock
+            raise OSError(f"{row['tar']} changed while its shard was being retried: {error}") from error
 
     def close(self) -> None:
-        if self._handle is not None:
-            self._handle.close()
+        self.reader.close()
 
 
-def sample_row(sample: Sample, shard: int, context: RunContext) -> dict[str, Any]:
-    """The index row of a sample (before its member locations, for a failure the whole row)."""
-    synthesis = context.settings().get("synthesis")
-    row: dict[str, Any] = {
-        "index": sample.index,
-        "key": sample.key,
-        "shard": shard,
-        "source": sample.source,
-        "root": sample.root,
-        "dataset": sample.dataset,
-        "name": context.run_name,
-        "method": None if synthesis is None else synthesis.method,
-    }
-    if sample.orig_size is not None:
-        row["orig_width"], row["orig_height"] = sample.orig_size
+def encoded_row(sample: Sample, shard: int, context: RunContext) -> dict[str, Any]:
+    """The index row of a sample but its member locations: its record's, or its failure's."""
     if sample.failure is not None:
-        failure = sample.failure
-        return row | {"status": index_stage.STATUS_FAILED, "error": failure.reason, "error_code": failure.code}
-    assert sample.result is not None  # encode, which needs it, succeeded
-    height, width = left_view(sample).shape[:2]
-    info = sample.depth_info
-    return row | {
-        "width": width,
-        "height": height,
-        "status": index_stage.STATUS_OK,
-        "tar": context.layout.shard_name(shard),
-        "seed": sample.seed,
-        **sample_stats(sample.result),
-        "background": sample.result.background,
-        "model": info.model,
-        "model_sha256": info.model_sha256,
-        "inference_size": info.inference_size,
-        "depth_cache": None if info.depth_cache is None else context.layout.relative(info.depth_cache),
-        **index_stage.confidence_columns(sample.depth_confidence),
-    }
+        synthesis = context.settings().get("synthesis")
+        return failure_row(sample, shard, context.run_name, None if synthesis is None else synthesis.method)
+    assert sample.record is not None  # encode, which gives it, succeeded
+    layout = context.layout
+    return sample.record.index_row(shard, layout.shard_name(shard), layout.relative)
 
 
 def _sample(item: InputRecord, manifest_seed: int) -> Sample:
@@ -262,7 +219,7 @@ def _write_batches(
                         rows.append({**row, **index_stage.member_columns(writer.add(row["key"], earlier.members(row)))})  # type: ignore[union-attr]
                         continue
                     sample = samples[item.index]
-                    row = sample_row(sample, shard, context)
+                    row = encoded_row(sample, shard, context)
                     if sample.ok:
                         assert sample.members is not None  # encode gave them
                         row |= index_stage.member_columns(writer.add(sample.key, sample.members))

@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
-from mfsgen.shards.members import ALL_FIELDS, field_column
+from mfsgen.shards.members import MEMBERS, Member, field_column, registered_members
 from mfsgen.shards.writer import MemberLocation
 from mfsgen.synthesis.result import FILL_TEXT_KEYS, METRIC_STAT_KEYS, METRIC_TEXT_KEYS, STATS_COLUMNS
 
@@ -36,6 +36,14 @@ CONFIDENCE_COLUMNS = ("conf_mean", "conf_p10")
 CURATE_PREFIX = "curate_"
 CURATE_METRICS = ("bad1", "bad2", "bad4", "epe")
 
+
+def _location_columns(members: Iterable[Member]) -> list[tuple[str, pa.DataType]]:
+    """``{column}_offset``, ``_size`` and ``_sha256`` of each member."""
+    parts = (("offset", pa.int64()), ("size", pa.int64()), ("sha256", pa.string()))
+    return [(f"{m.column}_{part}", kind) for m in members for part, kind in parts]
+
+
+# The index of mfsgen's own members; `schema` adds the columns of members registered by the user's modules.
 SCHEMA = pa.schema(
     [
         ("index", pa.int64()),
@@ -52,11 +60,7 @@ SCHEMA = pa.schema(
         ("height", pa.int32()),
         ("orig_width", pa.int32()),
         ("orig_height", pa.int32()),
-        *[
-            (f"{field_column(f)}_{part}", kind)
-            for f in ALL_FIELDS
-            for part, kind in (("offset", pa.int64()), ("size", pa.int64()), ("sha256", pa.string()))
-        ],
+        *_location_columns(MEMBERS),
         ("seed", pa.int64()),
         *[(name, pa.float32()) for name in STATS_COLUMNS],
         ("all_flying", pa.bool_()),
@@ -75,6 +79,14 @@ SCHEMA = pa.schema(
         ("curate_round", pa.int32()),
     ]
 )
+
+
+def schema() -> pa.Schema:
+    """The index schema of this process: `SCHEMA`, then the location columns of every member
+    `mfsgen.shards.members.register_member` added (an output of mfsgen's own members has none)."""
+    added = registered_members()
+    return pa.schema([*SCHEMA, *_location_columns(added)]) if added else SCHEMA
+
 
 STATUS_OK = "ok"
 STATUS_FAILED = "failed"
@@ -100,15 +112,15 @@ def confidence_columns(confidence: np.ndarray | None) -> dict[str, float | None]
 
 
 def rows_to_table(rows: Iterable[Mapping[str, Any]]) -> pa.Table:
-    """Build a table in `SCHEMA` from row dicts; missing columns are null, unknown ones an error."""
-    rows = list(rows)
-    names = set(SCHEMA.names)
+    """Build a table in `schema()` from row dicts; missing columns are null, unknown ones an error."""
+    rows, target = list(rows), schema()
+    names = set(target.names)
     for row in rows:
         unknown = set(row) - names
         if unknown:
             raise ValueError(f"index row has unknown columns: {sorted(unknown)}")
-    columns = {name: [row.get(name) for row in rows] for name in SCHEMA.names}
-    return pa.table(columns, schema=SCHEMA)
+    columns = {name: [row.get(name) for row in rows] for name in target.names}
+    return pa.table(columns, schema=target)
 
 
 # The merged index and the input list: zstd, the smallest. A shard's own index (tens of rows,
@@ -201,8 +213,21 @@ def write_table(table: pa.Table, path: str, compression: str = INDEX_COMPRESSION
 
 
 def read_table(path: str | os.PathLike[str], *, store: Storage = DEFAULT) -> pa.Table:
-    """A parquet file in `SCHEMA` (local path or URL), with its recorded digest (`digest_problem`)."""
-    return read_parquet(path, schema=SCHEMA, store=store)
+    """A parquet file in `SCHEMA` (local path or URL), with the location columns of the registered
+    members it has and its recorded digest (`digest_problem`). ValueError for location columns of
+    a member this process does not know (the module that registers it is not imported)."""
+    table = read_parquet(path, store=store)
+    added = {m.column: m for m in registered_members()}
+    extra = [name for name in table.column_names if name not in SCHEMA.names]
+    unknown = sorted({name.rsplit("_", 1)[0] for name in extra} - set(added))
+    if unknown:
+        raise ValueError(
+            f"{path} has the columns of members {', '.join(unknown)}, which no module of this process registered: "
+            "import the module that defines them (mfsgen.shards.members.register_member) before reading it"
+        )
+    present = [m for m in added.values() if f"{m.column}_offset" in extra]
+    target = pa.schema([*SCHEMA, *_location_columns(present)])
+    return table if table.schema.remove_metadata() == target else read_parquet(path, schema=target, store=store)
 
 
 def read_parquet(
@@ -226,59 +251,10 @@ def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -
     if paths and all(storage.is_local(p) for p in paths):
         # One dataset reads the files on Arrow's threads: twice as fast as a loop of read_table
         files = [str(storage.local_path(p)) for p in paths]
-        table = pyarrow.dataset.dataset(files, schema=SCHEMA, format="parquet").to_table()
+        table = pyarrow.dataset.dataset(files, schema=schema(), format="parquet").to_table()
     else:
         tables = [read_table(p, store=store) for p in paths]
-        table = pa.concat_tables(tables) if tables else SCHEMA.empty_table()
+        table = pa.concat_tables(tables) if tables else schema().empty_table()
     table = table.sort_by("index").replace_schema_metadata(None)
     write_table(table, path, store=store)
     return table
-
-
-def provenance_values(provenance: Mapping[str, Any]) -> dict[str, Any]:
-    """The index columns a sample's provenance JSON (`mfsgen.shards.members.provenance`) records
-    too, by column: what `mfsgen verify` cross-checks. Only what the JSON holds (an older one may
-    hold less); a null text is ``""`` there."""
-    values = {name: provenance[name] for name in _PROVENANCE_COLUMNS if name in provenance}
-    for prefix, key in (("", "size"), ("orig_", "orig_size")):
-        if key in provenance:
-            values[f"{prefix}width"], values[f"{prefix}height"] = provenance[key]
-    if "method" in provenance.get("settings", {}):
-        values["method"] = provenance["settings"]["method"]
-    return values | {name: value for name, value in provenance.get("stats", {}).items() if name in SCHEMA.names}
-
-
-_PROVENANCE_COLUMNS = (
-    "key",
-    "source",
-    "root",
-    "dataset",
-    "name",
-    "seed",
-    "background",
-    "model",
-    "model_sha256",
-    "inference_size",
-)
-
-
-def provenance_mismatches(row: Mapping[str, Any], provenance: Mapping[str, Any]) -> list[str]:
-    """How an index row disagrees with its sample's provenance JSON (`provenance_values`): one
-    text per column; floats compare as the index's float32."""
-    try:
-        recorded = provenance_values(provenance)
-    except (TypeError, ValueError, AttributeError) as error:
-        return [f"its provenance is not in mfsgen's form ({error})"]
-    found = []
-    for name, expected in recorded.items():
-        value, kind = row[name], SCHEMA.field(name).type
-        if pa.types.is_floating(kind):
-            same = value is not None and isinstance(expected, int | float) and np.float32(value) == np.float32(expected)
-            same = same or (value is not None and isinstance(expected, float) and np.isnan(value) and np.isnan(expected))
-        elif pa.types.is_string(kind):
-            same = ("" if value is None else value) == expected
-        else:
-            same = value == expected and type(value) is type(expected)
-        if not same:
-            found.append(f"{name} is {value!r}, its provenance records {expected!r}")
-    return found

@@ -75,9 +75,9 @@ class SampleViews:
     left: (H, W, 3) uint8, the stored left view. disparity: (H, W) float32, pixels, left view.
     covered: (H, W) bool, right-view pixels the warp reached. right_disparity: (H, W) float32 px,
     the disparity seen from the right view: the method's own when it kept it, else the target
-    disparity warped once, on first use (so producers that share it pay one warp).
-    depth_confidence: (H, W) float32 in [0, 1], the depth's flip consistency on the left view
-    (``depth.flip_consistency``), else None.
+    disparity warped once, on first use (so producers that share it pay one warp). fields: the
+    sample fields the members' producers declare in ``Member.needs`` (``depth_confidence``, a
+    user step's own field), by name.
     """
 
     def __init__(
@@ -86,11 +86,11 @@ class SampleViews:
         disparity: np.ndarray,
         covered: np.ndarray,
         right_disparity: np.ndarray | None,
-        depth_confidence: np.ndarray | None = None,
+        fields: Mapping[str, Any] | None = None,
     ) -> None:
         self.left, self.disparity, self.covered = left, disparity, covered
         self._right_disparity = right_disparity
-        self.depth_confidence = depth_confidence
+        self.fields = dict(fields or {})
 
     @cached_property
     def right_disparity(self) -> np.ndarray:
@@ -103,7 +103,7 @@ def left_confidence(views: SampleViews) -> np.ndarray:
     """conf.png's value: the depth's flip consistency on the left view's grid, 0 where the
     disparity target is not finite (no depth to trust). Right-view pixels the synthesis fills
     have no left pixel, so no place here: mask.png marks them (docs/depth.md, "Flip consistency")."""
-    confidence = views.depth_confidence
+    confidence = views.fields.get("depth_confidence")
     if confidence is None:
         raise ValueError("conf.png needs depth.flip_consistency: true (the depth step's confidence map)")
     if confidence.shape != views.disparity.shape:
@@ -122,10 +122,15 @@ class Member:
 
     view, resample: how loaders transform it with the sample (None: not an array).
     produce: optional members only (a pipeline asks for them with ``encode.optional_members``):
-    the value from the sample's `SampleViews`. of_input: the value belongs to the input image
-    and its depth, not to one synthesis (conf.png), so a loader that synthesises anew (online
-    mode) still carries it, mirrored when it mirrors the image. Adding an optional member is one row here: encode,
-    the index, the reader, the torch items, their augmentation and the export loop over this table.
+    the value from the sample's `SampleViews`. needs: the sample fields its value is made of
+    (the encode step needs them when the member is written; a producer finds those beyond the
+    views in ``SampleViews.fields``). unasked: written, without being asked, for every sample
+    that has its ``needs`` (conf.png comes with the depth step's confidence). of_input: the value
+    belongs to the input image and its depth, not to one synthesis (conf.png), so a loader that
+    synthesises anew (online mode) still carries it, mirrored when it mirrors the image.
+    Adding an optional member is one row here, or `register_member` from a module of one's own:
+    encode, the index, the reader, verify, the torch items, their augmentation and the export
+    loop over this table.
     """
 
     field: str
@@ -137,11 +142,15 @@ class Member:
     view: View | None = None
     resample: Resample | None = None
     produce: Callable[[SampleViews], np.ndarray] | None = None
+    needs: tuple[str, ...] = ("result",)
+    unasked: bool = False
     of_input: bool = False
 
     def __post_init__(self) -> None:
         if self.produce is not None and (self.view is None or self.resample is None):
             raise ValueError(f"optional member {self.field}: loaders need its view and resample to move it with the sample")
+        if self.unasked and self.produce is None:
+            raise ValueError(f"member {self.field}: only an optional member is written unasked")
 
     @property
     def optional(self) -> bool:
@@ -156,7 +165,17 @@ class Member:
 
 
 MEMBERS: tuple[Member, ...] = (
-    Member("left.png", "left", "left", _encode_rgb, decode_rgb, "(H, W, 3) uint8 RGB, the input image", "left", "linear"),
+    Member(
+        "left.png",
+        "left",
+        "left",
+        _encode_rgb,
+        decode_rgb,
+        "(H, W, 3) uint8 RGB, the input image",
+        "left",
+        "linear",
+        needs=("image", "result"),
+    ),  # fmt: skip
     Member(
         "right.png", "right", "right", _encode_rgb, decode_rgb, "(H, W, 3) uint8 RGB, the synthetic right view", "right", "linear"
     ),
@@ -214,26 +233,71 @@ MEMBERS: tuple[Member, ...] = (
         "left",
         "linear",
         produce=left_confidence,
+        needs=("result", "depth_confidence"),
+        unasked=True,
         of_input=True,
     ),
-    Member("json", "json", "provenance", _encode_json, json.loads, "provenance: source, seed, model, settings, stats"),
+    Member(
+        "json",
+        "json",
+        "provenance",
+        _encode_json,
+        json.loads,
+        "provenance: source, seed, model, settings, stats",
+        needs=("image", "result"),
+    ),
 )
-BY_FIELD: dict[str, Member] = {m.field: m for m in MEMBERS}
-# Every sample has FIELDS; a pipeline may add OPTIONAL_FIELDS (encode: {optional_members: [...]}).
+# Every sample has FIELDS; a pipeline may add the optional ones (encode: {optional_members: [...]}).
 FIELDS: tuple[str, ...] = tuple(m.field for m in MEMBERS if not m.optional)
-OPTIONAL_FIELDS: tuple[str, ...] = tuple(m.field for m in MEMBERS if m.optional)
-ALL_FIELDS: tuple[str, ...] = tuple(BY_FIELD)
-OPTIONAL_MEMBERS: tuple[Member, ...] = tuple(m for m in MEMBERS if m.optional)
-# The encode step's setting type, from the table (a runtime Literal: mypy cannot check its values).
-OptionalField = Literal[OPTIONAL_FIELDS]  # type: ignore[valid-type]
+# Optional members that modules of the user's own added (`register_member`), after MEMBERS.
+_REGISTERED: list[Member] = []
+
+
+def register_member(new: Member) -> Member:
+    """Add an optional member to the sample contract of this process (from the module of the step
+    that gives its field, so that importing the step registers it in every worker); returns it.
+    Registering the same row again is a no-op; ValueError for a member that is not optional or
+    takes a field, column or key another member has."""
+    if new in _REGISTERED:
+        return new
+    if not new.optional:
+        raise ValueError(f"member {new.field}: an added member must be optional (a producer of its value)")
+    for known in all_members():
+        clash = [name for name in ("field", "column", "key") if getattr(known, name) == getattr(new, name)]
+        if clash:
+            raise ValueError(f"member {new.field}: its {clash[0]} {getattr(new, clash[0])!r} is member {known.field}'s")
+    _REGISTERED.append(new)
+    return new
+
+
+def all_members() -> tuple[Member, ...]:
+    """Every member of this process's sample contract: `MEMBERS`, then those registered."""
+    return MEMBERS + tuple(_REGISTERED)
+
+
+def registered_members() -> tuple[Member, ...]:
+    """The members `register_member` added in this process, in order."""
+    return tuple(_REGISTERED)
+
+
+def all_fields() -> tuple[str, ...]:
+    return tuple(m.field for m in all_members())
+
+
+def optional_members() -> tuple[Member, ...]:
+    return tuple(m for m in all_members() if m.optional)
+
+
+def optional_fields() -> tuple[str, ...]:
+    return tuple(m.field for m in optional_members())
 
 
 def member(field: str) -> Member:
     """The member of ``field``; ValueError naming the known fields otherwise."""
-    try:
-        return BY_FIELD[field]
-    except KeyError:
-        raise ValueError(f"unknown member field {field!r}; mfsgen samples have {list(ALL_FIELDS)}") from None
+    for known in all_members():
+        if known.field == field:
+            return known
+    raise ValueError(f"unknown member field {field!r}; mfsgen samples have {list(all_fields())}")
 
 
 def field_column(field: str) -> str:
@@ -263,8 +327,8 @@ def encode_sample(
     """
     options = EncodeOptions(png_level, png_encoder, disparity_precision)
     values = {"left": left, "right": right, "disparity": disparity, "covered": covered, "provenance": provenance}
-    values |= {BY_FIELD[field].key: value for field, value in (optional or {}).items()}
-    return {m.field: m.encode(values[m.key], options) for m in MEMBERS if m.key in values}
+    values |= {member(field).key: value for field, value in (optional or {}).items()}
+    return {m.field: m.encode(values[m.key], options) for m in all_members() if m.key in values}
 
 
 def produce_optional(fields: Sequence[str], views: SampleViews) -> dict[str, np.ndarray]:
@@ -273,7 +337,7 @@ def produce_optional(fields: Sequence[str], views: SampleViews) -> dict[str, np.
     for field in fields:
         produce = member(field).produce
         if produce is None:
-            raise ValueError(f"{field} is not an optional member; optional members are {list(OPTIONAL_FIELDS)}")
+            raise ValueError(f"{field} is not an optional member; optional members are {list(optional_fields())}")
         values[field] = produce(views)
     return values
 
@@ -281,91 +345,3 @@ def produce_optional(fields: Sequence[str], views: SampleViews) -> dict[str, np.
 def decode_member(field: str, data: bytes) -> Any:
     """Decode one member by its field name (``left.png``, ``disp.exr``, ``mask.png``, ``json``)."""
     return member(field).decode(data)
-
-
-def _text(value: str | None) -> str:
-    return "" if value is None else str(value)
-
-
-def _concrete(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """The settings as they are, checked to hold no null value (ValueError naming the key), so
-    that every run's ``settings`` has one type (the synthesis side resolves its defaults:
-    ``mfsgen.synthesis.methods.recorded_settings``)."""
-    for name, value in settings.items():
-        if value is None:
-            raise ValueError(
-                f"settings.{name} is null: provenance needs a concrete value for every setting, so "
-                "that the samples of runs with other settings load together (resolve the default)"
-            )
-    return dict(settings)
-
-
-def _encode_record(encode: Mapping[str, Any]) -> dict[str, Any]:
-    return {
-        "png_encoder": str(encode["png_encoder"]),
-        "png_level": int(encode["png_level"]),
-        "disparity_precision": str(encode["disparity_precision"]),
-        "optional_members": [str(field) for field in encode.get("optional_members", ())],
-    }
-
-
-def provenance(
-    *,
-    name: str,
-    key: str,
-    source: str,
-    root: str,
-    dataset: str,
-    seed: int,
-    manifest_seed: int,
-    background: str | None,
-    model: str | None,
-    model_sha256: str | None,
-    inference_size: str | None,
-    size: tuple[int, int],
-    orig_size: tuple[int, int],
-    settings: Mapping[str, Any],
-    stats: Mapping[str, float | bool | str],
-    encode: Mapping[str, Any],
-    version: str,
-    flip_consistency: bool = False,
-    curate_round: int = 0,
-    inpaint_model_sha256: str | None = None,
-) -> dict[str, Any]:
-    """A sample's ``json`` member with one schema for every run: no key is ever null.
-
-    Readers that infer a schema from the first samples (Hugging Face ``datasets`` reads five)
-    cannot cast a later ``[50.0, 192.0]`` into a column they typed from ``null``. So an absent text
-    (``background`` under ``fill: black``, ``model_sha256`` and ``inference_size`` of precomputed
-    depth) is ``""``, a setting is never null (ValueError naming it), and values keep one type
-    (statistics float, ``all_flying`` bool, ``focal_source`` text, seeds and sizes int).
-
-    size, orig_size: (W, H) of the sample and of the decoded source image. settings: the synthesis
-    method's settings with their defaults resolved (``recorded_settings``: ``max_disparity`` the
-    rule's ``[low, high]`` when the manifest leaves it out). stats: the per-sample statistics. encode: the encode
-    step's settings (a reader learns the precision of ``disp.exr``). version: mfsgen's. flip_consistency: the depth
-    step's setting (conf.png). curate_round: N for a sample ``mfsgen curate`` regenerated in its
-    round N, else 0. inpaint_model_sha256: the inpainting network's (``fill: inpaint_model``),
-    recorded only then: a run without a model fill writes the keys it always did."""
-    return {
-        "name": str(name),
-        "key": str(key),
-        "source": str(source),
-        "root": str(root),
-        "dataset": str(dataset),
-        "seed": int(seed),
-        "manifest_seed": int(manifest_seed),
-        "background": _text(background),
-        "model": _text(model),
-        "model_sha256": _text(model_sha256),
-        "inference_size": _text(inference_size),
-        "size": [int(v) for v in size],
-        "orig_size": [int(v) for v in orig_size],
-        "settings": _concrete(settings),
-        "stats": {k: (bool(v) if k == "all_flying" else v if isinstance(v, str) else float(v)) for k, v in stats.items()},
-        "encode": _encode_record(encode),
-        "mfsgen_version": str(version),
-        "flip_consistency": bool(flip_consistency),
-        "curate_round": int(curate_round),
-        **({} if inpaint_model_sha256 is None else {"inpaint_model_sha256": str(inpaint_model_sha256)}),
-    }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -17,7 +18,18 @@ from mfsgen.common.codecs import (
 )
 from mfsgen.common.settings import setting, to_dict
 from mfsgen.common.steps import Sample, SampleResult, SampleStep, StepResources
-from mfsgen.shards.members import OPTIONAL_FIELDS, OptionalField, SampleViews, encode_sample, produce_optional, provenance
+from mfsgen.shards.index import confidence_columns
+from mfsgen.shards.members import (
+    MEMBERS,
+    Member,
+    SampleViews,
+    encode_sample,
+    member,
+    optional_fields,
+    optional_members,
+    produce_optional,
+)
+from mfsgen.shards.record import SampleRecord
 from mfsgen.synthesis.inpaint_model import model_fill, run_inpainter
 from mfsgen.synthesis.methods import recorded_settings
 
@@ -44,16 +56,19 @@ class EncodeSettings:
         "rounded to the nearest multiple of 1/N px (error <= 1/(2N) px), stored with PXR24",
     )
 
-    optional_members: tuple[OptionalField, ...] = setting(
+    optional_members: tuple[str, ...] = setting(
         (),
-        help=f"members beyond the standard five, any of {', '.join(OPTIONAL_FIELDS)} (mfsgen.shards.members.MEMBERS): "
-        "occ.png (left pixels the right view does not see) and disp_right.exr (right-view disparity), for "
-        "occlusion-aware losses; conf.png (depth confidence) comes with depth.flip_consistency",
+        help=f"members beyond the standard five, any of {', '.join(optional_fields())} (mfsgen.shards.members.MEMBERS) "
+        "or one a module of your own registers: occ.png (left pixels the right view does not see) and disp_right.exr "
+        "(right-view disparity), for occlusion-aware losses; conf.png (depth confidence) comes with depth.flip_consistency",
     )
 
     def __post_init__(self) -> None:
         if len(set(self.optional_members)) != len(self.optional_members):
             raise ValueError(f"optional_members: lists a member twice: {list(self.optional_members)}")
+        unknown = [field for field in self.optional_members if field not in optional_fields()]
+        if unknown:
+            raise ValueError(f"optional_members: {', '.join(unknown)} is not an optional member ({', '.join(optional_fields())})")
         if self.png_encoder not in PNG_ENCODERS:
             raise ValueError(f"png_encoder: must be one of {sorted(PNG_ENCODERS)}, got {self.png_encoder!r}")
         levels = PNG_ENCODERS[self.png_encoder]
@@ -62,11 +77,6 @@ class EncodeSettings:
                 f"png_level: png_encoder {self.png_encoder!r} takes {levels.start}-{levels.stop - 1}, got {self.png_level}"
             )
         disparity_step(self.disparity_precision)  # ValueError("disparity_precision: ...")
-
-
-def sample_stats(result: SampleResult) -> dict[str, float | bool | str]:
-    """A synthesis result's statistics as JSON values (all_flying bool, texts str, the rest float)."""
-    return {k: (bool(v) if k == "all_flying" else v if isinstance(v, str) else float(v)) for k, v in result.stats.items()}
 
 
 def synthesised(sample: Sample) -> SampleResult:
@@ -85,93 +95,98 @@ def left_view(sample: Sample) -> np.ndarray:
     return sample.image
 
 
+def _needs(members: Iterable[Member]) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(name for m in members for name in m.needs))
+
+
 class EncodeStep(SampleStep):
-    """Fills ``sample.members``; the provenance records everything that made the sample."""
+    """Fills ``sample.members`` and ``sample.record`` (what made the sample: its index row and
+    its json member)."""
 
     name = "encode"
     Settings = EncodeSettings
-    needs = ("image", "result")
-    gives = ("members",)
+    needs = _needs(m for m in MEMBERS if not m.optional)
+    gives = ("members", "record")
 
     def __init__(
         self,
         settings: EncodeSettings,
         run_name: str,
         manifest_seed: int,
-        synthesis: Any,
-        flip_consistency: bool = False,
+        steps: Mapping[str, Any],
         inpaint_model_sha256: str | None = None,
     ) -> None:
-        """synthesis: the synthesis step's settings, recorded in every sample's provenance;
-        inpaint_model_sha256: the digest of the model fill's network (None: no model fill).
-        flip_consistency: the depth step's setting; on, every sample gets conf.png too."""
+        """steps: every step's settings by name (synthesis's among them), recorded in every
+        sample's provenance; inpaint_model_sha256: the digest of the model fill's network (None:
+        no model fill)."""
         self.settings = settings
         self.run_name = run_name
         self.manifest_seed = manifest_seed
-        self.synthesis = recorded_settings(synthesis)
-        self.flip_consistency = flip_consistency
+        self.synthesis = recorded_settings(steps["synthesis"])
+        self.steps = {name: to_dict(values) for name, values in steps.items() if name not in ("synthesis", self.name)}
         self.inpaint_model_sha256 = inpaint_model_sha256
-        confidence = ("conf.png",) if flip_consistency and "conf.png" not in settings.optional_members else ()
-        self.optional_fields: tuple[str, ...] = (*settings.optional_members, *confidence)
+        self.unasked = tuple(m for m in optional_members() if m.unasked and m.field not in settings.optional_members)
 
     @classmethod
     def requirements(cls, settings: EncodeSettings) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        confidence = ("depth_confidence",) if "conf.png" in settings.optional_members else ()
-        return cls.needs + confidence, cls.gives
+        return tuple(dict.fromkeys(cls.needs + _needs(member(f) for f in settings.optional_members))), cls.gives
 
     @classmethod
     def build(cls, settings: EncodeSettings, resources: StepResources) -> EncodeStep:
-        depth = resources.settings.get("depth")
-        flip = bool(getattr(depth, "flip_consistency", False))
         synthesis = resources.settings["synthesis"]
         fill = model_fill(synthesis)  # the step before has the same network: no second session
         digest = None if fill is None else run_inpainter(fill, resources).sha256
-        return cls(settings, resources.run_name, resources.seed, synthesis, flip, digest)
+        return cls(settings, resources.run_name, resources.seed, resources.settings, digest)
 
-    def provenance(self, sample: Sample) -> dict[str, Any]:
+    def written(self, sample: Sample) -> tuple[str, ...]:
+        """The optional members of this sample: those asked for, and those written unasked whose
+        fields the sample has (conf.png with the depth's confidence)."""
+        unasked = (m.field for m in self.unasked if all(sample.value(name) is not None for name in m.needs))
+        return (*self.settings.optional_members, *unasked)
+
+    def record(self, sample: Sample, optional: Sequence[str]) -> SampleRecord:
         height, width = left_view(sample).shape[:2]
         info, result = sample.depth_info, synthesised(sample)
         assert sample.orig_size is not None, f"sample {sample.key} reached encode without its decoded size"
-        return provenance(
+        return SampleRecord(
+            **{name: getattr(sample, name) for name in ("index", "key", "source", "root", "dataset", "seed", "curate_round")},
             name=self.run_name,
-            key=sample.key,
-            source=sample.source,
-            root=sample.root,
-            dataset=sample.dataset,
-            seed=sample.seed,
             manifest_seed=self.manifest_seed,
-            background=result.background,
-            model=info.model,
-            model_sha256=info.model_sha256,
-            inference_size=info.inference_size,
             size=(width, height),
             orig_size=sample.orig_size,
+            background=result.background,
+            **{name: getattr(info, name) for name in ("model", "model_sha256", "inference_size", "depth_cache")},
             settings={**self.synthesis, "depth_kind": sample.depth_kind},
-            stats=sample_stats(result),
-            encode={**to_dict(self.settings), "optional_members": list(self.optional_fields)},
+            stats=result.stats,
+            encode={**to_dict(self.settings), "optional_members": list(optional)},
             version=__version__,
-            flip_consistency=self.flip_consistency,
+            steps=self.steps,
+            flip_consistency=sample.depth_confidence is not None,
             inpaint_model_sha256=self.inpaint_model_sha256,
+            confidence=confidence_columns(sample.depth_confidence),
         )
 
-    def optional(self, sample: Sample) -> dict[str, np.ndarray]:
-        """The optional members the pipeline asks for, each made by its producer in `MEMBERS`."""
-        if not self.optional_fields:
+    def optional(self, sample: Sample, fields: Sequence[str]) -> dict[str, np.ndarray]:
+        """The optional members ``fields`` of the sample, each made by its producer in `MEMBERS`."""
+        if not fields:
             return {}
         result = synthesised(sample)
-        views = SampleViews(left_view(sample), result.disparity, result.covered, result.right_disparity, sample.depth_confidence)
-        return produce_optional(self.optional_fields, views)
+        needed = {name: sample.value(name) for field in fields for name in member(field).needs}
+        views = SampleViews(left_view(sample), result.disparity, result.covered, result.right_disparity, needed)
+        return produce_optional(fields, views)
 
     def process(self, sample: Sample) -> None:
         result = synthesised(sample)
+        fields = self.written(sample)
+        sample.record = record = self.record(sample, fields)
         sample.members = encode_sample(
             left_view(sample),
             result.right,
             result.disparity,
             result.covered,
-            self.provenance(sample),
+            record.provenance(),
             png_level=self.settings.png_level,
             png_encoder=self.settings.png_encoder,
             disparity_precision=self.settings.disparity_precision,
-            optional=self.optional(sample),
+            optional=self.optional(sample, fields),
         )

@@ -16,7 +16,6 @@ that the folder and ``shards/`` hold nothing else.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import tarfile
 import time
@@ -31,17 +30,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from mfsgen.shards.index import (
-    SCHEMA,
-    STATUS_OK,
-    digest_problem,
-    provenance_mismatches,
-    read_parquet,
-    read_table,
-    rows_digest,
-)
+from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, read_parquet, read_table, rows_digest
 from mfsgen.shards.layout import CARD, WIDS_INDEX, OutputLayout
-from mfsgen.shards.members import ALL_FIELDS, FIELDS, decode_member, field_column
+from mfsgen.shards.members import FIELDS, decode_member, field_column
+from mfsgen.shards.read import MemberReader, SampleReadError, row_fields
+from mfsgen.shards.record import row_mismatches
 from mfsgen.shards.records import read_stats, shard_problems, summary_counts
 
 BLOCK = tarfile.BLOCKSIZE
@@ -173,47 +166,41 @@ def _check_end(handle: Any, position: int, size: int, tar: str) -> list[Problem]
     return []
 
 
-def _check_member(handle: Any, row: Mapping[str, Any], field_name: str, tar: str, size: int) -> tuple[Problem | None, int]:
+def _check_member(reader: MemberReader, handle: Any, row: Mapping[str, Any], name: str, size: int) -> tuple[Problem | None, int]:
     """(problem or None, bytes read) for one member of an index row."""
-    key = row["key"]
-    prefix = field_column(field_name)
+    key, tar = row["key"], row["tar"]
+    prefix = field_column(name)
     offset, length, digest = row[f"{prefix}_offset"], row[f"{prefix}_size"], row[f"{prefix}_sha256"]
     if offset is None or length is None or digest is None:
-        return Problem("missing_member", f"{key}.{field_name} has no location in the index", key, tar), 0
+        return Problem("missing_member", f"{key}.{name} has no location in the index", key, tar), 0
     if offset < BLOCK or offset + length > size:
         return Problem(
-            "missing_member", f"{key}.{field_name} ({length} bytes) lies past the tar's end ({size} bytes)", key, tar, offset
+            "missing_member", f"{key}.{name} ({length} bytes) lies past the tar's end ({size} bytes)", key, tar, offset
         ), 0
     handle.seek(offset - BLOCK)
     header = handle.read(BLOCK)
     try:
         info = tarfile.TarInfo.frombuf(header, "utf-8", "surrogateescape")
     except tarfile.HeaderError as error:
-        return Problem("missing_member", f"no tar header for {key}.{field_name} before its data ({error})", key, tar, offset), 0
-    if info.name != f"{key}.{field_name}":
-        return Problem(
-            "missing_member", f"the header before the data names {info.name!r}, not {key}.{field_name}", key, tar, offset
-        ), 0
+        return Problem("missing_member", f"no tar header for {key}.{name} before its data ({error})", key, tar, offset), 0
+    if info.name != f"{key}.{name}":
+        return Problem("missing_member", f"the header before the data names {info.name!r}, not {key}.{name}", key, tar, offset), 0
     if info.size != length:
         return Problem(
-            "corrupt_member", f"{key}.{field_name}: the tar header says {info.size} bytes, the index {length}", key, tar, offset
+            "corrupt_member", f"{key}.{name}: the tar header says {info.size} bytes, the index {length}", key, tar, offset
         ), 0
-    data = handle.read(length)
-    actual = hashlib.sha256(data).hexdigest()
-    if actual != digest:
-        return Problem(
-            "corrupt_member", f"{key}.{field_name}: SHA-256 {actual}, the index records {digest}", key, tar, offset
-        ), length
     try:
-        value = decode_member(field_name, data)
+        value = decode_member(name, reader.read_member(row, name))
+    except SampleReadError as error:
+        return Problem("corrupt_member", f"{key}.{name}: {error.problem}", key, tar, offset), length
     except (ValueError, OSError) as error:
-        return Problem("corrupt_member", f"{key}.{field_name} does not decode: {error}", key, tar, offset), length
+        return Problem("corrupt_member", f"{key}.{name} does not decode: {error}", key, tar, offset), length
     if isinstance(value, np.ndarray) and value.shape[:2] != (row["height"], row["width"]):
         shape = f"{value.shape[:2]}, the index records {(row['height'], row['width'])} (H, W)"
-        return Problem("corrupt_member", f"{key}.{field_name} has shape {shape}", key, tar, offset), length
-    if field_name == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
+        return Problem("corrupt_member", f"{key}.{name} has shape {shape}", key, tar, offset), length
+    if name == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
         return Problem("corrupt_member", f"{key}.json is not this sample's provenance", key, tar, offset), length
-    mismatches = provenance_mismatches(row, value) if field_name == "json" else []
+    mismatches = row_mismatches(row, value) if name == "json" else []
     if mismatches:
         return Problem("bad_row", f"the index row disagrees with {key}.json: {'; '.join(mismatches)}", key, tar, offset), length
     return None, length
@@ -232,15 +219,13 @@ def _verify_tar(
     problems: list[Problem] = []
     checked = read = 0
     size = path.stat().st_size
-    with open(path, "rb") as handle:
+    with open(path, "rb") as handle, MemberReader(str(root), sequential=True) as reader:
         walked, structure = _walk(handle, size, tar)
         problems += structure
         claimed: set[int] = set()
         for row in rows:
-            for name in ALL_FIELDS:
-                if name not in FIELDS and row[f"{field_column(name)}_offset"] is None:
-                    continue  # an optional member this output's pipeline does not write
-                problem, length = _check_member(handle, row, name, tar, size)
+            for name in dict.fromkeys((*FIELDS, *row_fields(row))):  # the optional members its run wrote
+                problem, length = _check_member(reader, handle, row, name, size)
                 checked += 1
                 read += length
                 offset = row[f"{field_column(name)}_offset"]

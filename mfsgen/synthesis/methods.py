@@ -17,6 +17,8 @@ fills its holes.
 
 from __future__ import annotations
 
+import importlib
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -38,7 +40,8 @@ from mfsgen.synthesis.svsm import SvsmSettings, run_svsm
 
 @dataclass(frozen=True)
 class Method:
-    """name: as in pipelines (``synthesis: {method: NAME}``); settings: its frozen dataclass;
+    """name: as in pipelines (``synthesis: {method: NAME}``, ``module:ATTRIBUTE`` for a method of
+    the user's own, `get_method`); settings: its frozen dataclass (its ``method`` field the name);
     run: the call above; requires: modules it imports lazily, from the pip extra ``extra``
     (a pipeline using it fails at start-up, naming the extra, when one is missing)."""
 
@@ -95,11 +98,32 @@ METHODS: dict[str, Method] = {
 }
 
 
-def get_method(name: str) -> Method:
-    try:
+def get_method(name: str, *, load: bool = True) -> Method:
+    """The method ``name``: one of `METHODS`, or ``module:ATTRIBUTE`` naming a `Method` of the
+    user's own (whose ``name`` is that text, so that its samples record where it lives).
+
+    load: import the module (a pipeline the user runs names it); without, only a module already
+    imported is used (online loading: an output folder that names a module never imports it).
+    SampleError ``synthesis.unknown_method`` otherwise."""
+    if name in METHODS:
         return METHODS[name]
-    except KeyError:
-        raise SampleError("synthesis.unknown_method", f"unknown synthesis method {name!r}; known: {sorted(METHODS)}") from None
+    module_name, colon, attribute = str(name).partition(":")
+    if not colon:
+        raise SampleError(
+            "synthesis.unknown_method", f"unknown synthesis method {name!r}; known: {sorted(METHODS)}, or module:METHOD"
+        )
+    if not load and module_name not in sys.modules:
+        raise SampleError(
+            "synthesis.unknown_method",
+            f"synthesis method {name!r}: import {module_name} first (mfsgen imports no code an output names)",
+        )
+    try:
+        found = getattr(importlib.import_module(module_name), attribute)
+    except (ImportError, AttributeError) as error:
+        raise SampleError("synthesis.unknown_method", f"synthesis method {name!r} cannot be imported: {error}") from error
+    if not isinstance(found, Method) or found.name != name:
+        raise SampleError("synthesis.unknown_method", f"{name!r} is not a mfsgen.synthesis.methods.Method named {name!r}")
+    return found
 
 
 def recorded_settings(settings: Any) -> dict[str, Any]:

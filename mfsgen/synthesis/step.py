@@ -53,14 +53,14 @@ class SynthesisStep(SampleStep):
     @classmethod
     def settings_type(cls, values: Mapping[str, Any]) -> type:
         """The settings dataclass of the chosen method (``mfs``, ``affine``, ...)."""
-        method = values.get("method", "mfs")
-        if method not in METHODS:
-            raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}")
-        return METHODS[method].settings
+        try:
+            return get_method(values.get("method", "mfs")).settings
+        except SampleError as error:
+            raise ValueError(f"method: {error.detail}") from None
 
     @classmethod
     def requirements(cls, settings: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        needs = cls.needs if METHODS[settings.method].uses_depth else ("image",)
+        needs = cls.needs if get_method(settings.method).uses_depth else ("image",)
         return needs, cls.gives
 
     @classmethod

@@ -11,7 +11,7 @@ import pytest
 from mfsgen.common.codecs import CONFIDENCE_SCALE, decode_confidence, encode_confidence
 from mfsgen.depth.onnx_model import DepthModel, confidence_path, load_depth_model
 from mfsgen.depth.step import DepthSettings, DepthStep
-from mfsgen.shards.members import BY_FIELD, SampleViews, decode_member, encode_sample, produce_optional
+from mfsgen.shards.members import SampleViews, decode_member, encode_sample, member, produce_optional
 from tests.helpers import onnx_models as om
 
 WEIGHTS = np.array(om.CHANNEL_WEIGHTS, np.float64)
@@ -151,9 +151,9 @@ def test_the_member_is_the_left_view_confidence_with_zero_where_the_target_is_no
     confidence = rng.random((10, 16), dtype=np.float32)
     with pytest.raises(ValueError, match="conf.png needs depth.flip_consistency"):
         produce_optional(["conf.png"], SampleViews(left, disparity, covered, None))
-    values = produce_optional(["conf.png"], SampleViews(left, disparity, covered, None, confidence))
+    values = produce_optional(["conf.png"], SampleViews(left, disparity, covered, None, {"depth_confidence": confidence}))
     members = encode_sample(left, left, np.nan_to_num(disparity), covered, {}, optional=values)
-    assert list(members)[-2:] == ["conf.png", "json"] and BY_FIELD["conf.png"].key == "confidence"
+    assert list(members)[-2:] == ["conf.png", "json"] and member("conf.png").key == "confidence"
     stored = decode_member("conf.png", members["conf.png"])
     expected = confidence.copy()
     expected[2, 5] = 0.0

@@ -28,7 +28,7 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.curate import CurateError, CurateSettings, curate, curation_seed
 from mfsgen.runner.run import run
 from mfsgen.shards.layout import is_written
-from mfsgen.shards.members import ALL_FIELDS, field_column
+from mfsgen.shards.members import all_fields, field_column
 from mfsgen.shards.verify import verify_output
 from tests.helpers.examples import load_script
 from tests.helpers.photos import write_photos
@@ -61,7 +61,7 @@ def copy(made, name: str) -> Path:
 
 def member_digests(out: Path) -> dict[str, dict[str, str]]:
     rows = pq.read_table(out / "index.parquet").to_pylist()
-    return {r["key"]: {f: r[f"{field_column(f)}_sha256"] for f in ALL_FIELDS if r[f"{field_column(f)}_sha256"]} for r in rows}
+    return {r["key"]: {f: r[f"{field_column(f)}_sha256"] for f in all_fields() if r[f"{field_column(f)}_sha256"]} for r in rows}
 
 
 def tree(out: Path) -> dict[str, str]:

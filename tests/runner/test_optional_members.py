@@ -70,14 +70,16 @@ def test_optional_members_come_from_their_producers_in_the_members_table(monkeyp
     calls = []
     monkeypatch.setattr(members, "warp_with_zbuffer", lambda *a: calls.append(1) or warp_with_zbuffer(*a))
     confidence = rng.random((12, 20), dtype=np.float32)
-    views = members.SampleViews(left, disparity, warp.covered, None, confidence)  # the method kept no right-view disparity
-    values = members.produce_optional(members.OPTIONAL_FIELDS, views)
+    views = members.SampleViews(
+        left, disparity, warp.covered, None, {"depth_confidence": confidence}
+    )  # the method kept no right-view disparity
+    values = members.produce_optional(members.optional_fields(), views)
     assert len(calls) == 1  # one warp, shared by both producers
     np.testing.assert_array_equal(values["disp_right.exr"], warp.right_disparity)
     np.testing.assert_array_equal(values["occ.png"], left_occlusion(disparity, warp.right_disparity, warp.covered))
     np.testing.assert_array_equal(values["conf.png"], confidence)
     # every optional member tells loaders how to move it, and the encode setting lists exactly these
-    assert all(m.view in ("left", "right") and m.resample for m in members.OPTIONAL_MEMBERS)
-    assert EncodeSettings(optional_members=members.OPTIONAL_FIELDS).optional_members == members.OPTIONAL_FIELDS
+    assert all(m.view in ("left", "right") and m.resample for m in members.optional_members())
+    assert EncodeSettings(optional_members=members.optional_fields()).optional_members == members.optional_fields()
     with pytest.raises(ValueError, match="disp.exr is not an optional member"):
         members.produce_optional(["disp.exr"], views)

@@ -1,4 +1,4 @@
-"""`provenance()`: one schema for every run, so that shards of runs with other settings load together."""
+"""`SampleRecord.provenance()`: one schema for every run, so that shards of runs with other settings load together."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import pytest
 from mfsgen import __version__
 from mfsgen.common.settings import to_dict
 from mfsgen.common.steps import DepthInfo, Sample
-from mfsgen.shards.members import encode_sample, provenance
+from mfsgen.shards.members import encode_sample
+from mfsgen.shards.record import SampleRecord
 from mfsgen.shards.step import EncodeSettings, EncodeStep
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.synthesis.methods import METHODS, recorded_settings
@@ -35,9 +36,15 @@ def mfs_settings(**changes):
     return {**recorded_settings(SynthesisSettings(**changes)), "depth_kind": "inverse_depth"}
 
 
+def provenance(**values):
+    return SampleRecord(**values).provenance()
+
+
 def values(**changes):
-    """Keyword arguments of `provenance` for a default-pipeline sample, with `changes`."""
+    """The fields of a default-pipeline sample's `SampleRecord`, with `changes`."""
     base = {
+        "index": 3,
+        "depth_cache": None,
         "name": "t1_mfs",
         "key": "000000003",
         "source": "a/b.jpg",
@@ -72,9 +79,9 @@ def encode_step_dict(v):
         depth_info=DepthInfo(**{k: v[k] for k in ("model", "model_sha256", "inference_size")}), result=result,
     )  # fmt: skip
     synthesis = SynthesisSettings.from_dict({k: x for k, x in v["settings"].items() if k != "depth_kind"})
-    step = EncodeStep(EncodeSettings(), v["name"], v["manifest_seed"], synthesis)
+    step = EncodeStep(EncodeSettings(), v["name"], v["manifest_seed"], {"synthesis": synthesis})
     assert v["version"] == __version__
-    return step.provenance(sample)
+    return step.record(sample, step.written(sample)).provenance()
 
 
 def json_member(record):

@@ -1,0 +1,237 @@
+"""What made one sample, recorded once: the `SampleRecord` the encode step makes.
+
+A sample's index row (`SampleRecord.index_row`) and its ``json`` member
+(`SampleRecord.provenance`) are both views of it, and ``mfsgen verify`` checks that an index row
+agrees with its json by reading the record back from the json (`SampleRecord.from_provenance`)
+and comparing the rows (`row_mismatches`). A failed sample has no record: `failure_row` is its row.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from mfsgen.common.steps import Sample
+from mfsgen.shards.index import SCHEMA, STATUS_FAILED, STATUS_OK
+
+# The json's keys besides the steps' settings: a step may not be named like one of them.
+# Synthesis's settings are recorded as ``settings`` (with the depth kind), encode's as ``encode``.
+RECORD_KEYS = (
+    "name",
+    "key",
+    "source",
+    "root",
+    "dataset",
+    "seed",
+    "manifest_seed",
+    "background",
+    "model",
+    "model_sha256",
+    "inference_size",
+    "size",
+    "orig_size",
+    "settings",
+    "stats",
+    "encode",
+    "mfsgen_version",
+    "flip_consistency",
+    "curate_round",
+    "inpaint_model_sha256",
+)
+# Index columns a json does not hold: `from_provenance` takes them from the row it is checked against.
+_ROW_ONLY = ("index", "depth_cache", "conf_mean", "conf_p10")
+# Texts recorded as "" when absent (a json value is never null, an index column is).
+_TEXTS = ("background", "model", "model_sha256", "inference_size")
+
+
+def _text(value: str | None) -> str:
+    return "" if value is None else str(value)
+
+
+def _stats(stats: Mapping[str, Any]) -> dict[str, float | bool | str]:
+    """Statistics with one type each: all_flying bool, texts str, the rest float."""
+    return {k: (bool(v) if k == "all_flying" else v if isinstance(v, str) else float(v)) for k, v in stats.items()}
+
+
+def _concrete(settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The synthesis settings as they are, checked to hold no null value (ValueError naming the
+    key), so that every run's ``settings`` has one type (the synthesis side resolves its defaults:
+    ``mfsgen.synthesis.methods.recorded_settings``)."""
+    for name, value in settings.items():
+        if value is None:
+            raise ValueError(
+                f"settings.{name} is null: provenance needs a concrete value for every setting, so "
+                "that the samples of runs with other settings load together (resolve the default)"
+            )
+    return dict(settings)
+
+
+def step_record(values: Any) -> Any:
+    """A step's settings (`mfsgen.common.settings.to_dict`'s values) as the json records them:
+    a setting left unset (None) is left out, so that no json value is ever null."""
+    if isinstance(values, Mapping):
+        return {str(k): step_record(v) for k, v in values.items() if v is not None}
+    if isinstance(values, list | tuple):
+        return [step_record(v) for v in values]
+    return values
+
+
+@dataclass(frozen=True)
+class SampleRecord:
+    """One successful sample: where it comes from, what made it, what came out.
+
+    index, key, seed: input position, tar key, per-sample seed; name, manifest_seed: the run's.
+    source, root, dataset: the input. size, orig_size: (W, H) of the sample and of the decoded
+    source. background: the other image its holes were filled from (None: none). model,
+    model_sha256, inference_size, depth_cache: where its depth came from (`DepthInfo`).
+    settings: the synthesis method's settings with their defaults resolved and the depth kind;
+    stats: its statistics; encode: the encode step's settings (``optional_members`` the members
+    written); steps: every other step's settings by step name (`step_record`). version: mfsgen's.
+    flip_consistency: the sample has the depth's confidence (conf.png). curate_round: the
+    ``mfsgen curate`` round that made it (0: the run's own). inpaint_model_sha256: the network of
+    a model fill (None: none, and the json has no such key). confidence: conf_mean and conf_p10
+    (`mfsgen.shards.index.confidence_columns`).
+    """
+
+    index: int
+    key: str
+    name: str
+    source: str
+    root: str
+    dataset: str
+    seed: int
+    manifest_seed: int
+    size: tuple[int, int]
+    orig_size: tuple[int, int]
+    background: str | None
+    model: str | None
+    model_sha256: str | None
+    inference_size: str | None
+    depth_cache: str | None
+    settings: Mapping[str, Any]
+    stats: Mapping[str, float | bool | str]
+    encode: Mapping[str, Any]
+    version: str
+    steps: Mapping[str, Any] = field(default_factory=dict)
+    flip_consistency: bool = False
+    curate_round: int = 0
+    inpaint_model_sha256: str | None = None
+    confidence: Mapping[str, float | None] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        taken = sorted(set(self.steps) & set(RECORD_KEYS))
+        if taken:
+            raise ValueError(f"step {taken[0]!r}: a step may not be named like a provenance key ({', '.join(RECORD_KEYS)})")
+
+    def provenance(self) -> dict[str, Any]:
+        """The ``json`` member: one schema for every run, no value ever null.
+
+        Readers that infer a schema from the first samples (Hugging Face ``datasets`` reads five)
+        cannot cast a later ``[50.0, 192.0]`` into a column they typed from ``null``. So an absent
+        text is ``""``, a synthesis setting is never null (ValueError naming it), another step's
+        unset setting is left out, and values keep one type (statistics float, ``all_flying``
+        bool, ``focal_source`` text, seeds and sizes int)."""
+        encode = self.encode
+        return {
+            "name": str(self.name),
+            "key": str(self.key),
+            "source": str(self.source),
+            "root": str(self.root),
+            "dataset": str(self.dataset),
+            "seed": int(self.seed),
+            "manifest_seed": int(self.manifest_seed),
+            **{name: _text(getattr(self, name)) for name in _TEXTS},
+            "size": [int(v) for v in self.size],
+            "orig_size": [int(v) for v in self.orig_size],
+            "settings": _concrete(self.settings),
+            "stats": _stats(self.stats),
+            "encode": {
+                "png_encoder": str(encode["png_encoder"]),
+                "png_level": int(encode["png_level"]),
+                "disparity_precision": str(encode["disparity_precision"]),
+                "optional_members": [str(f) for f in encode.get("optional_members", ())],
+            },
+            "mfsgen_version": str(self.version),
+            "flip_consistency": bool(self.flip_consistency),
+            "curate_round": int(self.curate_round),
+            **({} if self.inpaint_model_sha256 is None else {"inpaint_model_sha256": str(self.inpaint_model_sha256)}),
+            **{name: step_record(values) for name, values in self.steps.items()},
+        }
+
+    def index_row(self, shard: int, tar: str, relative: Callable[[str], str]) -> dict[str, Any]:
+        """The sample's index row but its member locations: shard, tar (relative to the output
+        folder), and relative(path) of its depth cache file."""
+        (width, height), (orig_width, orig_height) = self.size, self.orig_size
+        return {
+            **{name: getattr(self, name) for name in ("index", "key", "source", "root", "dataset", "name", "seed", *_TEXTS)},
+            "shard": shard,
+            "tar": tar,
+            "status": STATUS_OK,
+            "method": self.settings.get("method"),
+            **{"width": width, "height": height, "orig_width": orig_width, "orig_height": orig_height},
+            **{name: value for name, value in _stats(self.stats).items() if name in SCHEMA.names},
+            "depth_cache": None if self.depth_cache is None else relative(self.depth_cache),
+            **self.confidence,
+        }
+
+    @classmethod
+    def from_provenance(cls, provenance: Mapping[str, Any], row: Mapping[str, Any]) -> SampleRecord:
+        """The record a ``json`` member holds; what a json does not hold (the input position, the
+        depth cache, the confidence summary) is taken from ``row``. KeyError, TypeError or
+        ValueError for a json that is not mfsgen's."""
+        values = {name: provenance[name] for name in RECORD_KEYS if name in provenance}
+        values |= {name: values[name] or None for name in _TEXTS}  # "" is how a json says None
+        steps = {name: value for name, value in provenance.items() if name not in RECORD_KEYS}
+        names = {f.name for f in dataclasses.fields(cls)} - {"version", "steps", "confidence", *_ROW_ONLY}
+        return cls(
+            **{name: values[name] for name in names if name in values},
+            version=provenance["mfsgen_version"],
+            steps=steps,
+            index=row["index"],
+            depth_cache=row["depth_cache"],
+            confidence={name: row[name] for name in _ROW_ONLY[2:]},
+        )
+
+
+def failure_row(sample: Sample, shard: int, run_name: str, method: str | None) -> dict[str, Any]:
+    """The index row of a failed sample: its input, its failure, and what it was to be."""
+    assert sample.failure is not None, f"sample {sample.key} has not failed"
+    row: dict[str, Any] = {
+        **{name: getattr(sample, name) for name in ("index", "key", "source", "root", "dataset")},
+        **{"shard": shard, "name": run_name, "method": method, "status": STATUS_FAILED},
+        **{"error": sample.failure.reason, "error_code": sample.failure.code},
+    }
+    if sample.orig_size is not None:
+        row["orig_width"], row["orig_height"] = sample.orig_size
+    return row
+
+
+def _same(kind: pa.DataType, value: Any, expected: Any) -> bool:
+    """Whether an index value is the one expected; floats compare as the index's float32."""
+    if pa.types.is_floating(kind):
+        if value is None or not isinstance(expected, int | float):
+            return value is None and expected is None
+        return bool(np.float32(value) == np.float32(expected) or (np.isnan(value) and np.isnan(expected)))
+    if pa.types.is_string(kind):
+        return ("" if value is None else value) == ("" if expected is None else expected)
+    return bool(value == expected and type(value) is type(expected))
+
+
+def row_mismatches(row: Mapping[str, Any], provenance: Mapping[str, Any]) -> list[str]:
+    """How an index row disagrees with its sample's ``json`` member (the row the record read from
+    the json gives): one text per column."""
+    try:
+        record = SampleRecord.from_provenance(provenance, row)
+        expected = record.index_row(row["shard"], row["tar"], lambda path: path)
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
+        return [f"its provenance is not in mfsgen's form ({type(error).__name__}: {error})"]
+    return [
+        f"{name} is {row[name]!r}, its provenance records {value!r}"
+        for name, value in expected.items()
+        if not _same(SCHEMA.field(name).type, row[name], value)
+    ]

@@ -1,0 +1,89 @@
+"""docs/ARCHITECTURE.md, "What a change touches": an optional member with its own sample field and
+a synthesis method, added from a module outside mfsgen/ (my_extensions.py), run and read back."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from mfsgen.loaders.reader import open_dataset
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.run import run
+from mfsgen.shards.verify import verify_output
+from mfsgen.synthesis.methods import get_method
+from tests.extensions import my_extensions
+from tests.helpers.photos import write_photos
+
+REPO = Path(__file__).resolve().parents[2]
+SHIFT = "tests.extensions.my_extensions:SHIFT"
+
+
+def _manifest(tmp_path: Path, steps: list) -> Path:
+    write_photos(tmp_path / "photos", 3)
+    pipeline = tmp_path / "pipeline.yaml"
+    pipeline.write_text(yaml.safe_dump({"description": "a user's own", "steps": steps}))
+    manifest = tmp_path / "m.yaml"
+    raw = {
+        "name": "ext",
+        "pipeline": str(pipeline),
+        "inputs": [{"path": str(tmp_path / "photos")}],
+        "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 2},
+        "images": {"min_size": [96, 64], "max_long_side": 128},
+    }
+    manifest.write_text(yaml.safe_dump(raw))
+    return manifest
+
+
+def test_a_users_member_with_its_own_sample_field_is_written_verified_and_read(tmp_path):
+    steps = [
+        "images",
+        {"tests.extensions.my_extensions:EdgeStep": {"threshold": 6.0}},
+        "depth",
+        {"synthesis": {"max_disparity": [2.0, 8.0]}},
+        {"encode": {"optional_members": ["edges.png"]}},
+    ]
+    command = [sys.executable, "-m", "mfsgen.cli", "run", str(_manifest(tmp_path, steps)), "--no-progress", "--n-jobs", "2"]
+    done = subprocess.run(command, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    dataset = open_dataset(tmp_path / "out")  # this process imported my_extensions: it knows edges.png
+    assert len(dataset) == 3 and dataset.fields[-1] == "edges.png"
+    for sample in dataset:
+        rows, columns = np.gradient(sample["left"].mean(axis=2))
+        np.testing.assert_array_equal(sample["edges"], np.hypot(rows, columns) > 6.0)
+        assert sample["edges"].any() and sample["provenance"]["edges"] == {"threshold": 6.0}
+    report = verify_output(tmp_path / "out")
+    assert report.ok and report.members == 3 * 6, [str(p) for p in report.problems]
+
+
+def test_a_users_synthesis_method_runs_in_a_run_and_online(tmp_path):
+    torch_loader = pytest.importorskip("mfsgen.loaders.torch")
+    from mfsgen.loaders.augment import AugmentSettings
+
+    manifest = _manifest(tmp_path, ["images", {"synthesis": {"method": SHIFT, "shift": [3.0, 5.0]}}, "encode"])
+    assert run(manifest_module.load(manifest), progress=False)["ok"] == 3
+    stored = open_dataset(tmp_path / "out")
+    assert set(stored.index["method"].to_pylist()) == {SHIFT}
+    online = torch_loader.MfsDataset(stored, online=True, augment=AugmentSettings(crop=None, normalise=False), flip_probability=0)
+    for i, sample in enumerate(stored):
+        shifts = set()
+        for epoch in range(3):
+            online.set_epoch(epoch)
+            disparity = online[i]["disparity"].numpy()
+            assert disparity.shape == sample["disparity"].shape and np.ptp(disparity) == 0 and 3.0 <= disparity[0, 0] <= 5.0
+            shifts.add(float(disparity[0, 0]))
+        assert len(shifts) == 3  # a fresh draw each epoch, by the method's own rule
+        assert sample["provenance"]["settings"] == {"method": SHIFT, "shift": [3.0, 5.0], "depth_kind": "inverse_depth"}
+    assert json.dumps(sample["provenance"]["images"]) and "depth" not in sample["provenance"]
+
+
+def test_online_loading_never_imports_a_method_an_output_names():
+    with pytest.raises(ValueError, match="import no_such_module first"):
+        get_method("no_such_module:METHOD", load=False)
+    assert get_method(SHIFT, load=False) is my_extensions.SHIFT  # imported by this module
