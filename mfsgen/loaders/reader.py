@@ -30,7 +30,7 @@ from mfsgen.common.codecs import decode_exr, decode_mask
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import FIELDS, all_fields, all_members, decode_member, field_column, member
+from mfsgen.shards.members import FIELDS, all_fields, all_members, field_column, member
 from mfsgen.shards.read import MemberChecksumError as MemberChecksumError  # re-exported: readers catch it here
 from mfsgen.shards.read import MemberReader, SampleReadError
 
@@ -268,13 +268,14 @@ class StereoDataset:
         """Decode sample i's members `fields` (default: all of `self.fields`) into a sample dict."""
         i = self._position(i)
         with MemberReader(self.root, self.storage, verify=self.verify) as reader:
-            return self._decode(i, *self._read(reader, i, self.fields if fields is None else fields))
+            return self._decode(reader, i, self.fields if fields is None else fields)
 
     def read_members(self, i: int, fields: Sequence[str] | None = None) -> dict[str, bytes]:
         """Sample i's raw member bytes by field: one seek and one read each (verified if asked)."""
         i = self._position(i)
         with MemberReader(self.root, self.storage, verify=self.verify) as reader:
-            return self._read(reader, i, self.fields if fields is None else fields)[0]
+            fields = self.fields if fields is None else fields
+            return reader.read_members(self._row(i, fields), fields)
 
     def iter_samples(self, positions: Iterable[int], fields: Sequence[str] | None = None) -> Iterator[dict[str, Any]]:
         """Decode the samples at `positions` in that order, reusing the open tar between them.
@@ -286,7 +287,7 @@ class StereoDataset:
             for i in positions:
                 i = self._position(int(i))
                 try:
-                    sample = self._decode(i, *self._read(reader, i, fields))
+                    sample = self._decode(reader, i, fields)
                 except SampleReadError as error:
                     if self.on_error == "raise":
                         raise
@@ -321,34 +322,21 @@ class StereoDataset:
             raise IndexError(f"sample {i} out of range for a dataset of {n} samples")
         return i % n
 
-    def _read(self, reader: MemberReader, i: int, fields: Sequence[str]) -> tuple[dict[str, bytes], str]:
-        """(members ``fields`` of sample i, its tar's path), read by ``reader``."""
+    def _row(self, i: int, fields: Sequence[str]) -> dict[str, Any]:
+        """What the member reader needs of sample i's index row to read its members ``fields``."""
         unknown = [field for field in fields if field not in self._locations]
         if unknown:
             raise ValueError(f"unknown member field {unknown[0]!r}; {self.root} has {list(self._locations)}")
-        tar = self._tars[i]
-        row: dict[str, Any] = {"key": self._keys[i], "tar": tar, "error": None if tar else self.index["error"][i].as_py()}
+        tar, (height, width) = self._tars[i], (int(v) for v in self._shapes[i])
+        row: dict[str, Any] = {"key": self._keys[i], "tar": tar, "height": height, "width": width}
+        row["error"] = None if tar else self.index["error"][i].as_py()
         for field in fields:
             prefix, (offset, size) = field_column(field), (int(v) for v in self._locations[field][i])
             row[f"{prefix}_offset"], row[f"{prefix}_size"] = (None, None) if offset < 0 else (offset, size)
             row[f"{prefix}_sha256"] = self.index[f"{prefix}_sha256"][i].as_py() if self.verify else None
-        return reader.read_members(row, fields), reader.tar_path(row)
+        return row
 
-    def _decode(self, i: int, members: dict[str, bytes], tar: str) -> dict[str, Any]:
-        key = self._keys[i]
-        sample: dict[str, Any] = {"key": key, "index": int(self._positions[i])}
-        for field, data in members.items():
-            offset = int(self._locations[field][i][0])
-            try:
-                value = decode_member(field, data)
-            except (ValueError, OSError) as error:  # json.JSONDecodeError and UnicodeDecodeError too
-                raise SampleReadError(key, field, tar, offset, f"cannot be decoded: {error}") from error
-            if isinstance(value, np.ndarray) and value.shape[:2] != tuple(self._shapes[i]):
-                problem = f"shape {value.shape}, but the index records {tuple(self._shapes[i])} (H, W)"
-                raise SampleReadError(key, field, tar, offset, problem)
-            if field == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
-                # even unverified, provenance must belong to its sample
-                problem = f"provenance of sample {value.get('key') if isinstance(value, dict) else value!r}"
-                raise SampleReadError(key, field, tar, offset, problem)
-            sample[member(field).key] = value
-        return sample
+    def _decode(self, reader: MemberReader, i: int, fields: Sequence[str]) -> dict[str, Any]:
+        row = self._row(i, fields)
+        values = {member(field).key: reader.read_value(row, field) for field in fields}
+        return {"key": self._keys[i], "index": int(self._positions[i]), **values}

@@ -34,7 +34,7 @@ from mfsgen.runner import pipeline as pipelines
 from mfsgen.runner.executors import ExecutorSettings
 from mfsgen.runner.registry import STEPS
 from mfsgen.sources.recipes import RECIPES
-from mfsgen.synthesis.methods import METHODS
+from mfsgen.synthesis.methods import get_method
 
 if TYPE_CHECKING:
     RecipeName = str  # statically any name; the schema checks it against RECIPES
@@ -124,7 +124,7 @@ def _expand(value: Any, where: str) -> Any:
 
 def _check_extras(method: str) -> None:
     """A method whose optional dependencies are missing fails now, naming the extra."""
-    entry = METHODS[method]
+    entry = get_method(method)
     missing = [module for module in entry.requires if importlib.util.find_spec(module) is None]
     if missing:
         raise ManifestError(

@@ -14,10 +14,12 @@ import types
 from collections.abc import Mapping, Sequence
 from typing import IO, Any
 
+import numpy as np
+
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import UnsafePathError, check_tar_name
-from mfsgen.shards.members import all_fields, field_column
+from mfsgen.shards.members import all_fields, decode_member, field_column
 
 
 class SampleReadError(ValueError):
@@ -102,6 +104,22 @@ class MemberReader:
             if actual != expected:
                 raise MemberChecksumError(key, field, path, offset, f"SHA-256 {actual}, but the index records {expected}")
         return data
+
+    def read_value(self, row: Mapping[str, Any], field: str) -> Any:
+        """Member ``field`` decoded (`Member.decode`), checked to lie on the row's (H, W) grid and,
+        for the json, to be this sample's (even unverified); SampleReadError otherwise."""
+        data, key = self.read_member(row, field), row["key"]
+        where = (field, self.tar_path(row), row[f"{field_column(field)}_offset"])
+        try:
+            value = decode_member(field, data)
+        except (ValueError, OSError) as error:  # json.JSONDecodeError and UnicodeDecodeError too
+            raise SampleReadError(key, *where, f"cannot be decoded: {error}") from error
+        grid = (row["height"], row["width"])
+        if isinstance(value, np.ndarray) and value.shape[:2] != grid:
+            raise SampleReadError(key, *where, f"shape {value.shape}, but the index records {grid} (H, W)")
+        if field == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
+            raise SampleReadError(key, *where, f"provenance of sample {value.get('key') if isinstance(value, dict) else value!r}")
+        return value
 
     def read_members(self, row: Mapping[str, Any], fields: Sequence[str] | None = None) -> dict[str, bytes]:
         """Members ``fields`` of the row's sample by field (default: every one it locates)."""

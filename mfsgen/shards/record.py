@@ -17,34 +17,10 @@ import numpy as np
 import pyarrow as pa
 
 from mfsgen.common.steps import Sample
-from mfsgen.shards.index import SCHEMA, STATUS_FAILED, STATUS_OK
+from mfsgen.shards.index import CONFIDENCE_COLUMNS, SCHEMA, STATUS_FAILED, STATUS_OK
 
-# The json's keys besides the steps' settings: a step may not be named like one of them.
-# Synthesis's settings are recorded as ``settings`` (with the depth kind), encode's as ``encode``.
-RECORD_KEYS = (
-    "name",
-    "key",
-    "source",
-    "root",
-    "dataset",
-    "seed",
-    "manifest_seed",
-    "background",
-    "model",
-    "model_sha256",
-    "inference_size",
-    "size",
-    "orig_size",
-    "settings",
-    "stats",
-    "encode",
-    "mfsgen_version",
-    "flip_consistency",
-    "curate_round",
-    "inpaint_model_sha256",
-)
 # Index columns a json does not hold: `from_provenance` takes them from the row it is checked against.
-_ROW_ONLY = ("index", "depth_cache", "conf_mean", "conf_p10")
+_ROW_ONLY = ("index", "depth_cache", "confidence")
 # Texts recorded as "" when absent (a json value is never null, an index column is).
 _TEXTS = ("background", "model", "model_sha256", "inference_size")
 
@@ -59,9 +35,7 @@ def _stats(stats: Mapping[str, Any]) -> dict[str, float | bool | str]:
 
 
 def _concrete(settings: Mapping[str, Any]) -> dict[str, Any]:
-    """The synthesis settings as they are, checked to hold no null value (ValueError naming the
-    key), so that every run's ``settings`` has one type (the synthesis side resolves its defaults:
-    ``mfsgen.synthesis.methods.recorded_settings``)."""
+    """The synthesis settings, checked to hold no null (``recorded_settings`` resolves defaults)."""
     for name, value in settings.items():
         if value is None:
             raise ValueError(
@@ -72,12 +46,10 @@ def _concrete(settings: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def step_record(values: Any) -> Any:
-    """A step's settings (`mfsgen.common.settings.to_dict`'s values) as the json records them:
-    a setting left unset (None) is left out, so that no json value is ever null."""
+    """A step's settings (`mfsgen.common.settings.to_dict`) as the json records them: a setting
+    left unset (None) is left out, so that no json value is ever null."""
     if isinstance(values, Mapping):
         return {str(k): step_record(v) for k, v in values.items() if v is not None}
-    if isinstance(values, list | tuple):
-        return [step_record(v) for v in values]
     return values
 
 
@@ -85,17 +57,13 @@ def step_record(values: Any) -> Any:
 class SampleRecord:
     """One successful sample: where it comes from, what made it, what came out.
 
-    index, key, seed: input position, tar key, per-sample seed; name, manifest_seed: the run's.
-    source, root, dataset: the input. size, orig_size: (W, H) of the sample and of the decoded
-    source. background: the other image its holes were filled from (None: none). model,
-    model_sha256, inference_size, depth_cache: where its depth came from (`DepthInfo`).
-    settings: the synthesis method's settings with their defaults resolved and the depth kind;
-    stats: its statistics; encode: the encode step's settings (``optional_members`` the members
-    written); steps: every other step's settings by step name (`step_record`). version: mfsgen's.
-    flip_consistency: the sample has the depth's confidence (conf.png). curate_round: the
-    ``mfsgen curate`` round that made it (0: the run's own). inpaint_model_sha256: the network of
-    a model fill (None: none, and the json has no such key). confidence: conf_mean and conf_p10
-    (`mfsgen.shards.index.confidence_columns`).
+    size, orig_size: (W, H) of the sample and of the decoded source. background: the image its
+    holes were filled from; model ... depth_cache: `DepthInfo`'s (None: none). settings: the
+    synthesis method's, defaults resolved, with the depth kind; encode: the encode step's
+    (``optional_members``: those written); steps: every other step's settings by step name.
+    flip_consistency: the sample has the depth's confidence. curate_round: the ``mfsgen curate``
+    round that made it (0: the run's own). inpaint_model_sha256: a model fill's network (None:
+    the json has no such key). confidence: conf_mean and conf_p10 (`confidence_columns`).
     """
 
     index: int
@@ -116,7 +84,7 @@ class SampleRecord:
     settings: Mapping[str, Any]
     stats: Mapping[str, float | bool | str]
     encode: Mapping[str, Any]
-    version: str
+    mfsgen_version: str
     steps: Mapping[str, Any] = field(default_factory=dict)
     flip_consistency: bool = False
     curate_round: int = 0
@@ -129,34 +97,22 @@ class SampleRecord:
             raise ValueError(f"step {taken[0]!r}: a step may not be named like a provenance key ({', '.join(RECORD_KEYS)})")
 
     def provenance(self) -> dict[str, Any]:
-        """The ``json`` member: one schema for every run, no value ever null.
-
-        Readers that infer a schema from the first samples (Hugging Face ``datasets`` reads five)
-        cannot cast a later ``[50.0, 192.0]`` into a column they typed from ``null``. So an absent
-        text is ``""``, a synthesis setting is never null (ValueError naming it), another step's
-        unset setting is left out, and values keep one type (statistics float, ``all_flying``
-        bool, ``focal_source`` text, seeds and sizes int)."""
+        """The ``json`` member: one schema for every run, no value ever null, so that readers that
+        type columns from the first samples (Hugging Face ``datasets``) load several runs together:
+        an absent text is ``""``, values keep one type (statistics float, ``all_flying`` bool)."""
         encode = self.encode
         return {
-            "name": str(self.name),
-            "key": str(self.key),
-            "source": str(self.source),
-            "root": str(self.root),
-            "dataset": str(self.dataset),
-            "seed": int(self.seed),
-            "manifest_seed": int(self.manifest_seed),
+            **{name: str(getattr(self, name)) for name in ("name", "key", "source", "root", "dataset", "mfsgen_version")},
+            **{name: int(getattr(self, name)) for name in ("seed", "manifest_seed")},
             **{name: _text(getattr(self, name)) for name in _TEXTS},
-            "size": [int(v) for v in self.size],
-            "orig_size": [int(v) for v in self.orig_size],
+            **{name: [int(v) for v in getattr(self, name)] for name in ("size", "orig_size")},
             "settings": _concrete(self.settings),
             "stats": _stats(self.stats),
             "encode": {
-                "png_encoder": str(encode["png_encoder"]),
+                **{name: str(encode[name]) for name in ("png_encoder", "disparity_precision")},
                 "png_level": int(encode["png_level"]),
-                "disparity_precision": str(encode["disparity_precision"]),
                 "optional_members": [str(f) for f in encode.get("optional_members", ())],
             },
-            "mfsgen_version": str(self.version),
             "flip_consistency": bool(self.flip_consistency),
             "curate_round": int(self.curate_round),
             **({} if self.inpaint_model_sha256 is None else {"inpaint_model_sha256": str(self.inpaint_model_sha256)}),
@@ -185,17 +141,15 @@ class SampleRecord:
         depth cache, the confidence summary) is taken from ``row``. KeyError, TypeError or
         ValueError for a json that is not mfsgen's."""
         values = {name: provenance[name] for name in RECORD_KEYS if name in provenance}
-        values |= {name: values[name] or None for name in _TEXTS}  # "" is how a json says None
+        values |= {name: values.get(name) or None for name in _TEXTS}  # "" is how a json says None
         steps = {name: value for name, value in provenance.items() if name not in RECORD_KEYS}
-        names = {f.name for f in dataclasses.fields(cls)} - {"version", "steps", "confidence", *_ROW_ONLY}
-        return cls(
-            **{name: values[name] for name in names if name in values},
-            version=provenance["mfsgen_version"],
-            steps=steps,
-            index=row["index"],
-            depth_cache=row["depth_cache"],
-            confidence={name: row[name] for name in _ROW_ONLY[2:]},
-        )
+        confidence = {name: row[name] for name in CONFIDENCE_COLUMNS}
+        return cls(**values, steps=steps, index=row["index"], depth_cache=row["depth_cache"], confidence=confidence)
+
+
+# The json's keys besides the steps' settings (a step may not be named like one of them):
+# synthesis's settings are recorded as ``settings`` (with the depth kind), encode's as ``encode``.
+RECORD_KEYS = tuple(f.name for f in dataclasses.fields(SampleRecord) if f.name not in (*_ROW_ONLY, "steps"))
 
 
 def failure_row(sample: Sample, shard: int, run_name: str, method: str | None) -> dict[str, Any]:

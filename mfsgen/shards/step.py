@@ -159,7 +159,7 @@ class EncodeStep(SampleStep):
             settings={**self.synthesis, "depth_kind": sample.depth_kind},
             stats=result.stats,
             encode={**to_dict(self.settings), "optional_members": list(optional)},
-            version=__version__,
+            mfsgen_version=__version__,
             steps=self.steps,
             flip_consistency=sample.depth_confidence is not None,
             inpaint_model_sha256=self.inpaint_model_sha256,

@@ -32,7 +32,7 @@ import pyarrow.compute as pc
 
 from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, read_parquet, read_table, rows_digest
 from mfsgen.shards.layout import CARD, WIDS_INDEX, OutputLayout
-from mfsgen.shards.members import FIELDS, decode_member, field_column
+from mfsgen.shards.members import FIELDS, field_column
 from mfsgen.shards.read import MemberReader, SampleReadError, row_fields
 from mfsgen.shards.record import row_mismatches
 from mfsgen.shards.records import read_stats, shard_problems, summary_counts
@@ -190,16 +190,9 @@ def _check_member(reader: MemberReader, handle: Any, row: Mapping[str, Any], nam
             "corrupt_member", f"{key}.{name}: the tar header says {info.size} bytes, the index {length}", key, tar, offset
         ), 0
     try:
-        value = decode_member(name, reader.read_member(row, name))
+        value = reader.read_value(row, name)
     except SampleReadError as error:
         return Problem("corrupt_member", f"{key}.{name}: {error.problem}", key, tar, offset), length
-    except (ValueError, OSError) as error:
-        return Problem("corrupt_member", f"{key}.{name} does not decode: {error}", key, tar, offset), length
-    if isinstance(value, np.ndarray) and value.shape[:2] != (row["height"], row["width"]):
-        shape = f"{value.shape[:2]}, the index records {(row['height'], row['width'])} (H, W)"
-        return Problem("corrupt_member", f"{key}.{name} has shape {shape}", key, tar, offset), length
-    if name == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
-        return Problem("corrupt_member", f"{key}.json is not this sample's provenance", key, tar, offset), length
     mismatches = row_mismatches(row, value) if name == "json" else []
     if mismatches:
         return Problem("bad_row", f"the index row disagrees with {key}.json: {'; '.join(mismatches)}", key, tar, offset), length

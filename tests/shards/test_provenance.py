@@ -61,7 +61,7 @@ def values(**changes):
         "settings": mfs_settings(),
         "stats": STATS,
         "encode": to_dict(EncodeSettings()),
-        "version": __version__,
+        "mfsgen_version": __version__,
     }
     return {**base, **changes}
 
@@ -80,7 +80,7 @@ def encode_step_dict(v):
     )  # fmt: skip
     synthesis = SynthesisSettings.from_dict({k: x for k, x in v["settings"].items() if k != "depth_kind"})
     step = EncodeStep(EncodeSettings(), v["name"], v["manifest_seed"], {"synthesis": synthesis})
-    assert v["version"] == __version__
+    assert v["mfsgen_version"] == __version__
     return step.record(sample, step.written(sample)).provenance()
 
 
