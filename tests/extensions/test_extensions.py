@@ -60,6 +60,10 @@ def test_a_users_member_with_its_own_sample_field_is_written_verified_and_read(t
         assert sample["edges"].any() and sample["provenance"]["edges"] == {"threshold": 6.0}
     report = verify_output(tmp_path / "out")
     assert report.ok and report.members == 3 * 6, [str(p) for p in report.problems]
+    # a process that did not import the module is told so: an output never imports code
+    read = [sys.executable, "-c", f"from mfsgen.loaders.reader import open_dataset; open_dataset({str(tmp_path / 'out')!r})"]
+    refused = subprocess.run(read, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert refused.returncode != 0 and "members edges, which no module of this process registered" in refused.stderr
 
 
 def test_a_users_synthesis_method_runs_in_a_run_and_online(tmp_path):
@@ -87,3 +91,12 @@ def test_online_loading_never_imports_a_method_an_output_names():
     with pytest.raises(ValueError, match="import no_such_module first"):
         get_method("no_such_module:METHOD", load=False)
     assert get_method(SHIFT, load=False) is my_extensions.SHIFT  # imported by this module
+
+
+def test_the_needs_and_gives_check_covers_extension_fields(tmp_path):
+    asked = _manifest(tmp_path, ["images", "depth", "synthesis", {"encode": {"optional_members": ["edges.png"]}}])
+    with pytest.raises(ValueError, match="encode: needs edge_map, which no step before it gives"):
+        manifest_module.load(asked)
+    unused = _manifest(tmp_path, ["images", "tests.extensions.my_extensions:EdgeStep", "depth", "synthesis", "encode"])
+    with pytest.raises(ValueError, match="edges: gives edge_map, which no later step uses"):
+        manifest_module.load(unused)
