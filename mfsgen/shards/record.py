@@ -9,7 +9,7 @@ and comparing the rows (`row_mismatches`). A failed sample has no record: `failu
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -91,11 +91,6 @@ class SampleRecord:
     inpaint_model_sha256: str | None = None
     confidence: Mapping[str, float | None] = field(default_factory=dict)
 
-    def __post_init__(self) -> None:
-        taken = sorted(set(self.steps) & set(RECORD_KEYS))
-        if taken:
-            raise ValueError(f"step {taken[0]!r}: a step may not be named like a provenance key ({', '.join(RECORD_KEYS)})")
-
     def provenance(self) -> dict[str, Any]:
         """The ``json`` member: one schema for every run, no value ever null, so that readers that
         type columns from the first samples (Hugging Face ``datasets``) load several runs together:
@@ -150,6 +145,13 @@ class SampleRecord:
 # The json's keys besides the steps' settings (a step may not be named like one of them):
 # synthesis's settings are recorded as ``settings`` (with the depth kind), encode's as ``encode``.
 RECORD_KEYS = tuple(f.name for f in dataclasses.fields(SampleRecord) if f.name not in (*_ROW_ONLY, "steps"))
+
+
+def check_step_names(names: Iterable[str]) -> None:
+    """ValueError for a step named like a provenance key: its settings are recorded under its name."""
+    taken = sorted(set(names) & set(RECORD_KEYS))
+    if taken:
+        raise ValueError(f"step {taken[0]!r}: a step may not be named like a provenance key ({', '.join(RECORD_KEYS)})")
 
 
 def failure_row(sample: Sample, shard: int, run_name: str, method: str | None) -> dict[str, Any]:

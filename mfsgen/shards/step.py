@@ -29,7 +29,7 @@ from mfsgen.shards.members import (
     optional_members,
     produce_optional,
 )
-from mfsgen.shards.record import SampleRecord
+from mfsgen.shards.record import SampleRecord, check_step_names
 from mfsgen.synthesis.inpaint_model import model_fill, run_inpainter
 from mfsgen.synthesis.methods import recorded_settings
 
@@ -124,6 +124,7 @@ class EncodeStep(SampleStep):
         self.manifest_seed = manifest_seed
         self.synthesis = recorded_settings(steps["synthesis"])
         self.steps = {name: to_dict(values) for name, values in steps.items() if name not in ("synthesis", self.name)}
+        check_step_names(self.steps)
         self.inpaint_model_sha256 = inpaint_model_sha256
         self.unasked = tuple(m for m in optional_members() if m.unasked and m.field not in settings.optional_members)
 

@@ -58,5 +58,6 @@ def test_curation_and_the_depth_confidence_reach_the_record():
 
 
 def test_a_step_named_like_a_provenance_key_is_refused():
+    steps = {"synthesis": SynthesisSettings(), "seed": ImageSettings()}
     with pytest.raises(ValueError, match="step 'seed': a step may not be named like a provenance key"):
-        SampleRecord(**{**vars(encoded()), "steps": {"seed": {}}})
+        EncodeStep(EncodeSettings(), "run", 5, steps)
