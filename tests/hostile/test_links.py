@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -20,6 +21,7 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import RunError, locked_output, run
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.writer import ShardWriter
+from tests.helpers.onnx_models import make_stereo_like
 from tests.helpers.photos import write_photos
 from tests.helpers.shards import build_output
 
@@ -232,6 +234,31 @@ def test_links_elsewhere_in_out_and_out_itself_through_a_link_are_the_users_busi
     with locked_output(OutputLayout(str(tmp_path / "out"))):
         pass
     assert user_file.read_bytes() == USERS
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A finished two-photo run, copied by each test that plants links in it."""
+    folder = tmp_path_factory.mktemp("finished")
+    assert run(_manifest(folder, folder / "out"), progress=False)["ok"] == 2
+    return folder / "out"
+
+
+@pytest.mark.parametrize("planted", [".lock", "curate", "curate/round1", "shards/000000.parquet"])
+def test_curate_refuses_links_where_it_writes(tmp_path, finished, user_folder, planted):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    target = user_folder / "000000.parquet" if planted.endswith(".parquet") else user_folder
+    if planted == ".lock":
+        target = user_folder / "000000_stats.json"
+    (out / planted).parent.mkdir(parents=True, exist_ok=True)
+    (out / planted).unlink(missing_ok=True)
+    (out / planted).symlink_to(target)
+    before = _tree(tmp_path / "home")
+    model = make_stereo_like(tmp_path / "stereo.onnx")
+    result = CliRunner().invoke(main, ["curate", str(out), "--model", str(model), "--rounds", "1", "--max", "0"])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert f"{planted} -> {target}" in result.output or f"{planted} is a symbolic link" in result.output, result.output
+    assert _tree(tmp_path / "home") == before
 
 
 # --- item 2: links inside an export's DEST ---------------------------------------------------------
