@@ -1,11 +1,17 @@
 """What keeps a run away from the user's files: where it may write, what it may delete.
 
 - `output_problems`: an output folder that overlaps an input (either contains the other, after
-  resolving symbolic links), or that is (or contains) ``/``, the home folder or the current folder,
-  is refused before anything is written or deleted (`mfsgen run`) and reported by `mfsgen validate`.
+  resolving symbolic links and comparing folders by device and inode, so that a bind mount or
+  another alias of an input folder is that folder), or that is (or contains) ``/``, the home
+  folder or the current folder, is refused before anything is written or deleted (`mfsgen run`)
+  and reported by `mfsgen validate`.
 - `clear_output` (``--overwrite``) deletes only the files a run writes there (those
   `mfsgen.shards.layout.is_written` names), never anything else, and only in a folder that holds
   a run.
+- `check_links`: a file or folder a run writes (``shards/``, ``depth_cache/``, ``curate/``,
+  ``depth_pass/``, ``inpaint_cache/``, the top-level files, anything below those folders) that is a
+  symbolic link is refused before anything is written (`mfsgen.common.confined`): a write through
+  it would land outside the output folder, a read would carry foreign bytes into the run.
 - `remove_temporaries`: the temporaries (``.NAME.tmp-PID``) that killed processes left in the
   output folder, at the start of a run and again at its end (a worker killed mid-shard leaves
   one that its retry does not reuse).
@@ -21,8 +27,9 @@ from pathlib import Path
 from typing import Any
 
 from mfsgen.common import storage
+from mfsgen.common.confined import describe_links, links_below
 from mfsgen.runner.errors import RunError
-from mfsgen.shards.layout import LOCK, RUN_FOLDERS, OutputLayout, is_written
+from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, OutputLayout, is_written
 
 log = logging.getLogger("mfsgen")
 
@@ -40,10 +47,31 @@ def _remote(location: str) -> str:
     return storage.absolute(location).rstrip("/") + "/"
 
 
+def _identity(path: Path) -> tuple[int, int] | None:
+    """(device, inode) of an existing local path, else None."""
+    try:
+        info = os.stat(path)
+    except (OSError, ValueError):
+        return None
+    return info.st_dev, info.st_ino
+
+
+def _same(one: Path | str, other: Path | str) -> bool:
+    """Whether two locations are one: the same folder or file (device and inode) locally, else equal."""
+    if isinstance(one, Path) and isinstance(other, Path):
+        return one == other or (_identity(one) or (-1, -1)) == _identity(other)
+    return one == other
+
+
 def _inside(inner: Path | str, outer: Path | str) -> bool:
-    """Whether ``inner`` is ``outer`` or below it (real local paths, or remote URLs ending in '/')."""
+    """Whether ``inner`` is ``outer`` or below it: locally, whether ``inner`` or one of its folders
+    is ``outer`` by device and inode (a bind mount, a case-insensitive or other alias of a folder
+    is the folder; path strings would miss it); remote URLs (ending in '/') by prefix."""
     if isinstance(inner, Path) and isinstance(outer, Path):
-        return inner.is_relative_to(outer)
+        if inner.is_relative_to(outer):
+            return True
+        folder = _identity(outer)
+        return folder is not None and any(_identity(path) == folder for path in (inner, *inner.parents))
     return isinstance(inner, str) and isinstance(outer, str) and inner.startswith(outer)
 
 
@@ -77,12 +105,12 @@ def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
             ("the current folder", Path.cwd()),
         ):
             if _inside(Path(os.path.realpath(folder)), target):
-                what = "is" if Path(os.path.realpath(folder)) == target else "contains"
+                what = "is" if _same(Path(os.path.realpath(folder)), target) else "contains"
                 found.append(f"output folder {target} {what} {name}: a run writes there and --overwrite deletes there")
     for i, source in enumerate(inputs):
         for key, location, images_below in _input_locations(source):
             if _inside(location, target):
-                relation = "is" if location == target else "contains"
+                relation = "is" if _same(location, target) else "contains"
             elif images_below and _inside(target, location):
                 relation = "is inside"
             else:
@@ -99,6 +127,29 @@ def check_output(inputs: Sequence[Mapping[str, Any]], layout: OutputLayout) -> N
     found = output_problems(inputs, layout.root)
     if found:
         raise UnsafeOutputError("; ".join(found))
+
+
+def link_problems(layout: OutputLayout) -> list[str]:
+    """Why a run must not write ``layout``'s (local) folder because something it writes there is,
+    or holds, a symbolic link (`mfsgen.common.confined.links_below`); empty when nothing does.
+    Object stores have no links."""
+    if not layout.is_local:
+        return []
+    root = storage.local_path(layout.root)
+    found = links_below(root, sorted(layout.top_level() | {CARD}))
+    if not found:
+        return []
+    shared = (
+        " (a depth cache shared by runs is set as depth.cache_dir)" if any(n.startswith("depth_cache") for n in found) else ""
+    )
+    return [f"{describe_links(found, root)}; a run writes only inside its output folder: remove them{shared}"]
+
+
+def check_links(layout: OutputLayout) -> None:
+    """Raise UnsafeOutputError when `link_problems` finds any."""
+    found = link_problems(layout)
+    if found:
+        raise UnsafeOutputError(found[0])
 
 
 def _files(layout: OutputLayout) -> list[str]:
