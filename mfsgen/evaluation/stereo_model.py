@@ -42,6 +42,11 @@ from mfsgen.onnx.tensors import (
     spatial,
 )
 
+# The longest inference side: 8192 x 8192 RGB is 0.8 GB of float32 per view, well above every
+# benchmark's full resolution (Middlebury F: about 3000 x 2000); a larger size is a typo that
+# would end in an allocation failure.
+MAX_INFERENCE_SIDE = 8192
+
 
 @dataclass(frozen=True)
 class StereoSpec:
@@ -54,7 +59,9 @@ class StereoSpec:
     left: str | None = setting(None, help="the left image input's name (none: the first input)")
     right: str | None = setting(None, help="the right image input's name (none: the other input)")
     output: str | None = setting(None, help="the disparity output's name (none: the first output)")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="the inference size [width, height] (none: see the module doc)")
+    size: tuple[int, int] | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="the inference size [width, height] (none: see the module doc)"
+    )
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "spec") -> StereoSpec:
@@ -118,6 +125,8 @@ def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], output
     if spec.size is not None:
         check_fixed_size((width, height), spec.size, "x".join(map(str, spec.size)), "the graph's input")
     fixed = None if width is None or height is None else (width, height)
+    if fixed and max(fixed) > MAX_INFERENCE_SIDE:
+        raise ModelSpecError(f"the graph's input is fixed at {width}x{height}, above {MAX_INFERENCE_SIDE} px a side")
     bound = replace(spec, layout=layout, left=left.name, right=right.name, output=spec.output or names[0])
     return BoundStereoSpec(bound, dtype, fixed)
 

@@ -78,6 +78,8 @@ def download(
     seconds, doubled each time; other HTTP errors raise DownloadError naming the status at once.
     """
     destination = Path(destination)
+    if os.path.lexists(destination):  # replaced, as a rename replaces it: never read or written through
+        destination.unlink()
     if file_url := url.startswith("file://"):
         downloader: Any = _copy_local
     else:
