@@ -25,6 +25,7 @@ import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
 from mfsgen.common.failures import SampleError
+from mfsgen.common.opencv_log import quiet_opencv
 from mfsgen.common.storage import Storage
 
 # 64 Mpx (e.g. 8000 x 8000): a decoded RGB image of 192 MB plus its resize buffers per worker.
@@ -58,19 +59,57 @@ def _u(data: bytes, start: int, length: int, order: str = "little") -> int:
     return int.from_bytes(data[start : start + length], order)  # type: ignore[arg-type]
 
 
-def _tiff_size(data: bytes) -> tuple[int, int] | None:
-    """ImageWidth (256) and ImageLength (257) of a classic TIFF's first IFD (the page decoded)."""
+# ImageWidth, ImageLength, BitsPerSample, SamplesPerPixel, SampleFormat (1 unsigned, 2 signed
+# integers, 3 IEEE float, 5 and 6 complex)
+_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT = 256, 257, 258, 277, 339
+_SAMPLE_FORMATS = {1: "unsigned integer", 2: "signed integer", 3: "float", 5: "complex integer", 6: "complex float"}
+_UNSUPPORTED = "a pixel format mfsgen does not convert to RGB (it reads 8- and 16-bit images and 3-channel float ones)"
+
+
+def _channels(count: int) -> str:
+    return f"{count} channel{'s' if count > 1 else ''}"
+
+
+def _tiff_tags(data: bytes) -> dict[int, int]:
+    """The first value of each of the tags above in a classic TIFF's first IFD (the page
+    decoded); {} when the IFD is cut short."""
     order = "little" if data[:2] == b"II" else "big"
     ifd = _u(data, 4, 4, order)
     count = _u(data, ifd, 2, order)
     if ifd == 0 or ifd + 2 + 12 * count > len(data):
-        return None
+        return {}
     tags = {}
     for entry in range(ifd + 2, ifd + 2 + 12 * count, 12):
-        tag, kind = _u(data, entry, 2, order), _u(data, entry + 2, 2, order)
-        if tag in (256, 257) and kind in (3, 4):  # SHORT or LONG
-            tags[tag] = _u(data, entry + 8, 2 if kind == 3 else 4, order)
-    return (tags[256], tags[257]) if {256, 257} <= tags.keys() else None
+        tag, kind, values = _u(data, entry, 2, order), _u(data, entry + 2, 2, order), _u(data, entry + 4, 4, order)
+        if tag in (_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT) and kind in (3, 4):  # SHORT or LONG
+            size = 2 if kind == 3 else 4
+            # values that do not fit the entry's 4 bytes lie at the offset it holds
+            where = entry + 8 if values * size <= 4 else _u(data, entry + 8, 4, order)
+            tags[tag] = _u(data, where, size, order)
+    return tags
+
+
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    """ImageWidth and ImageLength of a classic TIFF's first IFD (the page decoded)."""
+    tags = _tiff_tags(data)
+    return (tags[_WIDTH], tags[_LENGTH]) if {_WIDTH, _LENGTH} <= tags.keys() else None
+
+
+def _tiff_unsupported(data: bytes) -> SampleError | None:
+    """``decode.unsupported`` for a TIFF that OpenCV cannot read at all and whose header names
+    pixels other than 1- to 16-bit unsigned integers of 1 to 4 channels (16-bit float, complex,
+    5 channels...); None for any other file (then it is corrupt)."""
+    if _format_of(data) != "TIFF":
+        return None
+    tags = _tiff_tags(data)
+    channels, bits, kind = tags.get(_SAMPLES, 1), tags.get(_BITS, 1), tags.get(_SAMPLE_FORMAT, 1)
+    if not tags or (kind == 1 and bits <= 16 and channels <= 4):
+        return None
+    what = _SAMPLE_FORMATS.get(kind, f"sample format {kind}")
+    return SampleError(
+        "decode.unsupported",
+        f"TIFF with {_channels(channels)} of {bits}-bit {what} pixels: {_UNSUPPORTED}",
+    )
 
 
 def _webp_size(data: bytes) -> tuple[int, int] | None:
@@ -173,16 +212,27 @@ def read_image_bytes(path: str | Path, store: Storage) -> bytes:
         raise SampleError("read.error", str(error.strerror or error)) from error
 
 
+_BOMB_PIXELS = re.compile(r"\((\d+) pixels\)")
+
+
 def _header(data: bytes, max_pixels: int) -> Image.Image | None:
     """Pillow's lazily opened image (header parsed, pixels not decoded); None if Pillow cannot."""
     try:
         with warnings.catch_warnings():
-            # Our own limit applies below; Pillow's warning above 89 Mpx is noise.
+            # Our own limit applies below; Pillow's warning above 89 Mpx is noise, and so are its
+            # warnings on a damaged header ("Truncated File Read"): the SampleError says it.
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            warnings.simplefilter("ignore", UserWarning)
             return Image.open(io.BytesIO(data))
     except Image.DecompressionBombError as error:
-        # Pillow refuses above 2 x its 89 Mpx limit; its one-line message states the size.
-        raise SampleError("decode.too_many_pixels", f"{error} (max_pixels {max_pixels})") from error
+        # Pillow refuses above 2 x its 89 Mpx limit, a format whose size mfsgen does not parse
+        # itself (those it parses are checked first); said in max_pixels' terms, not Pillow's.
+        found = _BOMB_PIXELS.search(str(error))
+        stated = f"{int(found[1]) / 1e6:.1f} Mpx as its header states" if found else "its header states more pixels"
+        if found and int(found[1]) > max_pixels:
+            raise SampleError("decode.too_many_pixels", f"{stated}, above max_pixels {max_pixels}") from error
+        limit = 2 * (Image.MAX_IMAGE_PIXELS or 0) / 1e6
+        raise SampleError("decode.too_many_pixels", f"{stated}: above the {limit:.0f} Mpx its decoder (Pillow) opens") from error
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
         return None  # e.g. float TIFF: OpenCV may still read it
 
@@ -284,6 +334,9 @@ def decode_with_focal(
     """
     if not data:
         raise SampleError("decode.empty", "empty file")
+    native = _native_size(data, _format_of(data))
+    if native is not None:  # max_pixels before Pillow's own limit: a 16k x 16k PNG gets this rule's message
+        _check_pixels(*native, max_pixels)
     header = _header(data, max_pixels)
     size = pixel_size(data, header)
     if size is None or 0 in size:
@@ -311,17 +364,29 @@ def _corrupt(data: bytes, why: str = "") -> SampleError:
 def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
     buffer = np.frombuffer(data, dtype=np.uint8)
     reduction = 1 if at_least is None else reduction_for(data, at_least)
-    if at_least is not None and reduction > 1:
-        image = cv2.imdecode(buffer, dict(_REDUCED)[reduction])
-        # EXIF orientation may have swapped the sides; sorted, they still cover at_least's.
-        if image is not None and min(image.shape[:2]) >= min(at_least) and max(image.shape[:2]) >= max(at_least):
-            return image
-    # OpenCV: colour reads apply EXIF orientation and give 3 channels (gray too); ANYDEPTH keeps
-    # 16-bit precision to round.
-    image = cv2.imdecode(buffer, _RGB | cv2.IMREAD_ANYDEPTH)
-    if image is None:
-        raise _corrupt(data)
-    return _to_uint8(image)
+    with quiet_opencv:
+        if at_least is not None and reduction > 1:
+            image = cv2.imdecode(buffer, dict(_REDUCED)[reduction])
+            # EXIF orientation may have swapped the sides; sorted, they still cover at_least's.
+            if image is not None and min(image.shape[:2]) >= min(at_least) and max(image.shape[:2]) >= max(at_least):
+                return image
+        # OpenCV: colour reads apply EXIF orientation and give 3 channels (gray too); ANYDEPTH keeps
+        # 16-bit precision to round.
+        image = cv2.imdecode(buffer, _RGB | cv2.IMREAD_ANYDEPTH)
+        if image is None:
+            # a valid file whose pixels OpenCV reads only as stored (a single-channel float or a
+            # 32-bit integer TIFF), else a corrupt one
+            stored = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
+            raise (_tiff_unsupported(data) or _corrupt(data)) if stored is None else _unsupported(data, stored)
+    return _to_uint8(image, data)
+
+
+def _unsupported(data: bytes, pixels: np.ndarray) -> SampleError:
+    channels = 1 if pixels.ndim == 2 else pixels.shape[2]
+    return SampleError(
+        "decode.unsupported",
+        f"{_format_of(data) or 'image'} with {_channels(channels)} of {pixels.dtype} pixels: {_UNSUPPORTED}",
+    )
 
 
 def _decode_transparent(header: Image.Image, data: bytes) -> np.ndarray:
@@ -349,11 +414,11 @@ def composite_over_white(rgba: np.ndarray) -> np.ndarray:
     return cv2.bitwise_not(rgb, dst=rgb)
 
 
-def _to_uint8(image: np.ndarray) -> np.ndarray:
+def _to_uint8(image: np.ndarray, data: bytes) -> np.ndarray:
     if image.dtype == np.uint8:
         return image
     if image.dtype == np.uint16:
         return ((image.astype(np.uint32) + 128) // 257).astype(np.uint8)
     if image.dtype in (np.float32, np.float64):
         return (np.clip(np.nan_to_num(image), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    raise SampleError("decode.unsupported", f"unsupported pixel type {image.dtype}")
+    raise _unsupported(data, image)

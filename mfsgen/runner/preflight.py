@@ -15,7 +15,8 @@ from mfsgen.depth import zoo
 from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.step import PRECOMPUTED
 from mfsgen.runner.manifest import ResolvedManifest
-from mfsgen.runner.safety import output_problems
+from mfsgen.runner.safety import link_problems, output_problems
+from mfsgen.shards.layout import OutputLayout
 
 
 def problems(manifest: ResolvedManifest) -> list[str]:
@@ -28,11 +29,13 @@ def problems(manifest: ResolvedManifest) -> list[str]:
     maps, a pulled zoo model (in ``$MFSGEN_CACHE``) or an existing file, and that a model fill's ``synthesis.inpaint_model`` is
     a pulled zoo inpainting model or an existing file. An ``output.dir`` that a run would refuse
     (`mfsgen.runner.safety.output_problems`: it overlaps an input, or is ``/``, home or the
-    current folder) is reported too.
+    current folder; `link_problems`: a file or folder a run writes there is a symbolic link) is
+    reported too.
     """
     found = []
     if manifest.output.dir is not None:
         found += [f"output.dir: {problem}" for problem in output_problems(manifest.inputs, manifest.output.dir)]
+        found += [f"output.dir: {problem}" for problem in link_problems(OutputLayout(manifest.output.dir))]
     for i, source in enumerate(manifest.inputs):
         location = source["path"]
         if storage.is_local(location):
@@ -51,12 +54,9 @@ def problems(manifest: ResolvedManifest) -> list[str]:
     model = manifest.settings("depth").model if manifest.has_step("depth") else BUILTIN
     if model in zoo.ZOO:
         if not zoo.model_file(model).is_file():
-            found.append(
-                f"depth.model: zoo model {model!r} is not pulled into {zoo.model_file(model).parent}; "
-                f"run `mfsgen models pull {model}`"
-            )
+            found.append(f"depth.model: {zoo.not_available(zoo.ZOO[model], zoo.model_file(model))}")
     elif model not in (BUILTIN, PRECOMPUTED) and not Path(model).expanduser().is_file():
-        found.append(f"depth.model: {model} is neither a zoo model (see `mfsgen models list`) nor an existing file")
+        found.append(f"depth.model: {zoo.unknown_model(model, 'depth')}")
     if manifest.has_step("synthesis"):
         found.extend(_inpaint_model_problems(manifest.as_dict()["synthesis"]))
     return found
@@ -72,7 +72,7 @@ def _inpaint_model_problems(synthesis: dict[str, Any]) -> list[str]:
     if model in zoo.INPAINT_ZOO:
         path = zoo.model_file(model)
         if not path.is_file():
-            return [f"{where}: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
+            return [f"{where}: {zoo.not_available(zoo.INPAINT_ZOO[model], path)}"]
     elif not Path(model).expanduser().is_file():
-        return [f"{where}: {model} is neither a zoo inpainting model (see `mfsgen models list`) nor an existing file"]
+        return [f"{where}: {zoo.unknown_model(model, 'inpaint')}"]
     return []
