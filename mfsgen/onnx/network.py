@@ -40,6 +40,16 @@ class Bound(Protocol):
 BoundT = TypeVar("BoundT", bound=Bound)
 
 
+class Served(Protocol):
+    """A network's session elsewhere (``mfsgen.runner.executors.ray.ServedNetwork``): one inference
+    call by role, as :meth:`OnnxNetwork.run` makes it, on ``providers``."""
+
+    @property
+    def providers(self) -> Sequence[str]: ...
+
+    def run(self, feeds: Mapping[str, np.ndarray], outputs: Sequence[str]) -> list[np.ndarray]: ...
+
+
 @dataclass
 class OnnxNetwork(Generic[BoundT]):
     """A network bound to its spec (``bound``), with the ONNX Runtime session it runs on: the
@@ -59,6 +69,9 @@ class OnnxNetwork(Generic[BoundT]):
     batch_size: int = 1
     cache_dir: str | None = None
     storage: Storage = DEFAULT
+    # Where the session lives when not here (Ray actors: ``served.run(feeds, outputs)`` is this
+    # network's run); None: in this process.
+    served: Served | None = field(default=None, repr=False, compare=False)
     _session: ort.InferenceSession | None = field(default=None, repr=False, compare=False)
 
     def __getstate__(self) -> dict[str, Any]:
@@ -73,11 +86,13 @@ class OnnxNetwork(Generic[BoundT]):
     @property
     def providers(self) -> list[str]:
         """The providers the session actually runs on."""
-        return list(self.session.get_providers())
+        return list(self.session.get_providers() if self.served is None else self.served.providers)
 
     def run(self, feeds: Mapping[str, np.ndarray], outputs: Sequence[str]) -> list[np.ndarray]:
         """One inference call: ``feeds`` by input role (the constants are added), the ``outputs``
         roles read back, in that order (I/O binding on CUDA: :func:`mfsgen.onnx.runtime.run_session`)."""
+        if self.served is not None:
+            return self.served.run(feeds, outputs)
         roles = self.bound.roles
         named = {roles.inputs[role]: value for role, value in feeds.items()}
         names = [roles.outputs[role] for role in outputs]

@@ -14,6 +14,7 @@ a driver that is gone. The user's cluster itself stays up.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import secrets
@@ -27,6 +28,9 @@ from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 log = logging.getLogger("mfsgen")
 # Ray's own address words: find a running cluster (RAY_ADDRESS included), or start one here.
 AUTO, LOCAL = "auto", "local"
+# Seconds the cluster has to place the network actors and open their sessions (a model loading
+# onto a GPU takes a while; an actor that cannot be placed waits for ever otherwise).
+ACTOR_START_SECONDS = 600
 
 
 @dataclass(frozen=True)
@@ -46,71 +50,84 @@ def _run_task(call: Callable[..., Any], *args: Any) -> _Outcome:
 
 
 class NetworkActor:
-    """A Ray actor holding one network's session (made as a remote class by :class:`RayNetworks`):
-    the session opens when the actor starts, so the model file may go once the actors are up."""
+    """A Ray actor holding the sessions of the run's networks on one device (made a remote class
+    by :class:`RayNetworks`): a session opens when its network is added, so the model file may
+    go once the actors have it. Ray runs an actor's calls one at a time: one device, one call."""
 
-    def __init__(self, network: Any) -> None:
-        self.network = network
+    def __init__(self) -> None:
+        self.networks: dict[str, Any] = {}
+
+    def add(self, name: str, network: Any) -> list[str]:
         network.session  # noqa: B018 - opened now, on this actor's device
+        self.networks[name] = network
+        return list(network.providers)
 
-    def run(self, feeds: Any, outputs: Any) -> list[Any]:
-        return self.network.run(feeds, outputs)
+    def run(self, name: str, feeds: Any, outputs: Any) -> list[Any]:
+        return self.networks[name].run(feeds, outputs)
 
 
 @dataclass(frozen=True)
 class ServedNetwork:
-    """A worker's stand-in for a network whose session lives in Ray actors: ``run`` sends one
-    inference call (its arrays through Ray's object store) to one of them and returns the outputs.
-    Every actor runs the same graph on the same provider, so which one answers never changes a
-    byte; workers spread their calls over them."""
+    """A worker's stand-in for a network whose session lives in the run's Ray actors: ``run``
+    sends one inference call (its arrays through Ray's object store) to one of them and returns
+    the outputs. Every actor runs the same graph on the same provider, so which one answers
+    never changes a byte; each worker process spreads its calls over them."""
 
     actors: tuple[Any, ...]
+    name: str
+    providers: tuple[str, ...]
 
     def run(self, feeds: Any, outputs: Any) -> list[Any]:
         import ray
 
-        actor = self.actors[(os.getpid() + _next_call()) % len(self.actors)]
-        return ray.get(actor.run.remote(feeds, outputs))
+        actor = self.actors[(os.getpid() + next(_calls)) % len(self.actors)]
+        return ray.get(actor.run.remote(self.name, feeds, outputs))
 
 
-_calls = iter(range(1 << 62))
-
-
-def _next_call() -> int:
-    return next(_calls)
+_calls = itertools.count()
 
 
 class RayNetworks:
-    """The run's networks as Ray actors, one per GPU of the cluster (``gpus`` each), or one on a
-    CPU when the cluster has no GPU (``executor.actor_gpus``); ended with the run."""
+    """The run's networks in Ray actors: one actor per ``executor.actor_gpus`` GPUs of the cluster
+    (one per GPU by default), each holding every network of the run, or one actor on a CPU when
+    the cluster has no GPU; ended with the executor."""
 
     def __init__(self, executor: RayExecutor) -> None:
         self.executor = executor
-        self.started: list[Any] = []
+        self.actors: tuple[Any, ...] = ()
 
-    def serve(self, network: Any) -> ServedNetwork:
-        ray = self.executor.connect()
+    def _start(self, ray: Any) -> tuple[Any, ...]:
         gpus = float(ray.cluster_resources().get("GPU", 0))
         per_actor = self.executor.actor_gpus if gpus else 0.0
         count = max(1, int(gpus // per_actor)) if per_actor else 1
         # num_cpus 0: a shard task waits while its call runs, so the actor works on that task's CPU
         remote = ray.remote(NetworkActor).options(num_cpus=0, num_gpus=per_actor)
-        actors = tuple(remote.remote(network) for _ in range(count))
-        self.started += actors
+        log.info("%d Ray actor(s) for the networks, %g GPU each", count, per_actor)
+        return tuple(remote.remote() for _ in range(count))
+
+    def serve(self, name: str, network: Any) -> ServedNetwork:
+        """Every actor opens ``network``'s session; the workers' stand-in for it."""
+        ray = self.executor.connect()
+        if not self.actors:
+            self.actors = self._start(ray)
         try:
-            ray.get([actor.__ray_ready__.remote() for actor in actors])
-        except ray.exceptions.RayActorError as error:
-            raise ExecutorError(f"{network.name}: its Ray actor could not start: {error}") from error
-        log.info("%s: %d Ray actor(s), %g GPU each", network.name, count, per_actor)
-        return ServedNetwork(actors)
+            providers = ray.get([actor.add.remote(name, network) for actor in self.actors], timeout=ACTOR_START_SECONDS)[0]
+        except ray.exceptions.GetTimeoutError as error:
+            raise ExecutorError(
+                f"{name}: the Ray cluster could not place its {len(self.actors)} network actor(s) of "
+                f"{self.executor.actor_gpus:g} GPU each in {ACTOR_START_SECONDS} s: lower executor.actor_gpus"
+            ) from error
+        except ray.exceptions.RayError as error:
+            raise ExecutorError(f"{name}: a Ray actor could not open the network: {error}") from error
+        return ServedNetwork(self.actors, name, tuple(providers))
 
     def stop(self) -> None:
         import ray
 
         if ray.is_initialized():
-            for actor in self.started:
+            for actor in self.actors:
                 ray.kill(actor)
-        self.started.clear()
+        self.actors = ()
 
 
 def _sees(path: str, token: str) -> bool:
