@@ -52,7 +52,7 @@ from torch import nn
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.helpers.onnx_models, the small graph
 
 from mfsgen.depth import zoo  # noqa: E402
-from mfsgen.runner.inpaint_pass import InpaintServer  # noqa: E402
+from mfsgen.synthesis.inpaint_pass import InpaintServer  # noqa: E402
 from mfsgen.synthesis import inpaint_model  # noqa: E402
 from mfsgen.synthesis.fill import fill_holes  # noqa: E402
 from mfsgen.synthesis.warp import warp_with_zbuffer  # noqa: E402

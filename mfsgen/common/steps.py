@@ -13,13 +13,14 @@ nowhere else. docs/ARCHITECTURE.md, "Adding a step", has a complete example.
 from __future__ import annotations
 
 import copy
+import json
 import logging
 import time
 from collections import defaultdict
-from collections.abc import Callable, Hashable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
-from typing import Any, ClassVar, Protocol, TypeVar
+from typing import Any, ClassVar, Literal, Protocol, TypeVar
 
 import numpy as np
 
@@ -28,6 +29,11 @@ from mfsgen.common.storage import Storage
 
 log = logging.getLogger("mfsgen")
 T = TypeVar("T")
+
+
+class StartUpError(ValueError):
+    """A step cannot run with these settings here (a model not pulled, a spec that does not fit);
+    the message names the setting. The run stops at start-up, before any image."""
 
 
 class InputRecord(Protocol):
@@ -181,9 +187,152 @@ class StepResources:
         self._shared.clear()
 
 
+@dataclass(frozen=True)
+class ShardTask:
+    """One shard to write, or to write again: "these samples again, with this seed rule".
+
+    redo: which of the shard's inputs are made (``all``; ``failed``: those without an intact ok
+    sample; or the input indices); the others are copied from the shard as it is, byte for byte.
+    round: the seed rule: 0, the run's per-sample seeds, writing the shard's own files; R >= 1,
+    curation round R (a seed drawn from the sample's recorded seed and R, recorded as its
+    ``curate_round``), written to the round's staging folder, and a sample that fails again keeps
+    what it had (docs/curation.md).
+    """
+
+    shard: int
+    redo: Literal["all", "failed"] | tuple[int, ...] = "all"
+    round: int = 0
+
+    @property
+    def copies(self) -> bool:
+        """Whether the task reads the shard as it is (to copy the samples it does not make)."""
+        return self.redo != "all"
+
+
+@dataclass(frozen=True)
+class ShardIdentity:
+    """Which run a shard's marker belongs to: the manifest's fingerprint, the shard's input range
+    [start, stop) and the SHA-256 of the whole input list (backgrounds are drawn from all of it)."""
+
+    shard: int
+    range: tuple[int, int]
+    fingerprint: str
+    inputs_sha256: str
+
+    @property
+    def size(self) -> int:
+        return self.range[1] - self.range[0]
+
+    @staticmethod
+    def marker_bytes(values: Mapping[str, Any]) -> bytes:
+        """A marker's JSON from its fields (``asdict`` of a subclass)."""
+        return json.dumps({**values, "range": list(values["range"])}, indent=1).encode()
+
+    @staticmethod
+    def marker_fields(values: Mapping[str, Any]) -> dict[str, Any]:
+        """The fields of a marker's parsed JSON, its identity typed (KeyError, ValueError...)."""
+        start, stop = values["range"]
+        return {**values, "shard": int(values["shard"]), "range": (int(start), int(stop))}
+
+
+class PipelineEntry(Protocol):
+    """One step of a resolved pipeline (``mfsgen.runner.pipeline.ResolvedStep``)."""
+
+    @property
+    def name(self) -> str: ...
+    @property
+    def step(self) -> type[Step]: ...
+    @property
+    def settings(self) -> Any: ...
+
+
+class ServiceRun(Protocol):
+    """What a service sees of the run it serves (``mfsgen.runner.shard.RunContext``; picklable,
+    so a worker's handle gets it too): the pipeline, the storage, each shard's identity, the
+    inputs a task makes in its worker's batches and their samples as the task starts them, and
+    the files a service may keep (``marker``: ``shards/NNNNNN_<service>.json``; ``scratch``: a
+    run-private folder, ``<service>_pass/``, or its part for one shard)."""
+
+    @property
+    def steps(self) -> Sequence[PipelineEntry]: ...
+    @property
+    def storage(self) -> Storage: ...
+    def identity(self, shard: int) -> ShardIdentity: ...
+    def batches(self, task: ShardTask) -> list[list[InputRecord]]: ...
+    def sample(self, item: InputRecord) -> Sample: ...
+    def marker(self, service: str, shard: int) -> str: ...
+    def markers(self, service: str) -> list[str]: ...
+    def scratch(self, service: str, shard: int | None = None) -> str: ...
+    def relative(self, path: str) -> str: ...
+
+
+@dataclass(frozen=True)
+class ServiceSetup:
+    """What the runner tells a step's service at start-up. jobs: shard tasks in flight at most;
+    remote: whether workers may be on other machines (then they cannot reach 127.0.0.1 of the
+    run's process: ``mfsgen.runner.executors.Executor.remote`` says so, in one place); workers:
+    where they are, for messages (``the Dask cluster at tcp://...``); modes: the
+    ``executor.<service>`` settings (``auto``, ``inline``, ``pass``) by service name."""
+
+    jobs: int
+    remote: bool
+    workers: str = "the executor"
+    modes: Mapping[str, str] = field(default_factory=dict)
+
+    def mode(self, service: str) -> str:
+        return self.modes.get(service, "auto")
+
+
+class ServiceError(RunLevelError):
+    """A service cannot start or serve (the run stops with this message; finished shards are kept)."""
+
+
+class Service:
+    """An object a step's :meth:`Step.service` makes in the run's process at start-up (before any
+    image), started once around the shard tasks and handed to every worker: the depth pass and the
+    inpaint pass are two. name: its key in ``StepResources.provided`` (the worker's step finds
+    what it is handed there), in ``summary.json`` and in ``executor`` (``executor.depth: pass``);
+    mode: ``inline`` (the workers do the work themselves; nothing starts) or ``pass``.
+
+    The runner calls :meth:`start` with the run (its return value, a picklable handle with
+    ``for_shard(run, shard)``, travels to the workers in ``RunContext.services``), passes the shard
+    tasks through :meth:`tasks` (a service may hand them on as it is ready for them), reports each
+    finished shard to :meth:`shard_done`, and calls :meth:`stop` however the tasks end.
+    """
+
+    def __init__(self, name: str, mode: str = "inline") -> None:
+        self.name, self.mode = name, mode
+
+    def start(self, run: ServiceRun) -> ServiceHandle | None:
+        return None
+
+    def tasks(self, tasks: Iterable[ShardTask]) -> Iterable[ShardTask]:
+        return tasks
+
+    def shard_done(self, shard: int) -> None:
+        pass
+
+    def stop(self, completed: bool) -> None:
+        """completed: every task finished (a service may then remove what it kept in transit)."""
+
+    def summary(self) -> dict[str, Any]:
+        return {"mode": self.mode}
+
+
+class ServiceHandle(Protocol):
+    """What a worker gets of a started service: the object its step is handed for one shard."""
+
+    def for_shard(self, run: ServiceRun, shard: int) -> Any: ...
+
+
 class Step:
     """A pipeline step: a name, a settings dataclass, what it needs and gives, and a call over a
-    batch of live samples. Subclasses set the class attributes; :meth:`build` makes one."""
+    batch of live samples. Subclasses set the class attributes; :meth:`build` makes one.
+
+    What the runner needs besides is declared here too: :meth:`problems` (what ``mfsgen
+    validate`` checks on this machine), :meth:`start_up` (what the run's process loads before any
+    image, failing the run there), :meth:`caches` (its cache folders) and :meth:`service` (an
+    object the run's process starts once and hands to every worker)."""
 
     name: ClassVar[str]
     Settings: ClassVar[type]
@@ -210,6 +359,30 @@ class Step:
     def build(cls, settings: Any, resources: StepResources) -> Step:
         """The step for a run; most steps need only their settings."""
         return cls(settings)  # type: ignore[call-arg]
+
+    @classmethod
+    def problems(cls, settings: Any) -> list[str]:
+        """What stops these settings from running on this machine (a model not pulled, a missing
+        file), one message per problem naming its key (``depth.model: ...``); read-only."""
+        return []
+
+    @classmethod
+    def caches(cls, settings: Any) -> dict[str, str | None]:
+        """The run's cache folders the step uses, by purpose (``StepResources.cache_dirs``); None:
+        the output folder's ``<purpose>_cache``."""
+        return {}
+
+    @classmethod
+    def start_up(cls, settings: Any, resources: StepResources) -> None:
+        """Load in the run's process what the step's workers will need (kept with
+        ``resources.shared``), so that a model not pulled or a spec that does not fit its graph
+        fails the run before any image: raise :class:`StartUpError`."""
+
+    @classmethod
+    def service(cls, settings: Any, resources: StepResources, setup: ServiceSetup) -> Service | None:
+        """The step's service for a run (after :meth:`start_up`, with its resources), or None; a
+        mode it cannot have raises ServiceError."""
+        return None
 
     def __call__(self, samples: Sequence[Sample]) -> None:
         raise NotImplementedError

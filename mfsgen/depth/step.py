@@ -10,99 +10,21 @@ disparity`` is never rescaled by a random scale.
 from __future__ import annotations
 
 import json
+import logging
 import warnings
-from collections.abc import Mapping, Sequence
-from typing import Protocol
+from collections.abc import Sequence
+from pathlib import Path
 
 from mfsgen.common.settings import to_dict
-from mfsgen.common.steps import DepthInfo, InputRecord, Sample, Step, StepResources, prepared_images
-from mfsgen.depth.builtin import BuiltinModelWarning
-from mfsgen.depth.onnx_model import DepthModel, DepthPrediction, load_depth_model
-from mfsgen.depth.precomputed import load_precomputed, match_image_size
-from mfsgen.depth.settings import PRECOMPUTED, DepthSettings, PrecomputedSettings
+from mfsgen.common.steps import Sample, Service, ServiceSetup, StartUpError, Step, StepResources
+from mfsgen.depth import builtin, zoo
+from mfsgen.depth.depth_pass import depth_service
+from mfsgen.depth.onnx_model import DepthModel, load_depth_model
+from mfsgen.depth.settings import PRECOMPUTED, DepthSettings
+from mfsgen.depth.sources import DepthSource, FileSource, NetworkSource
+from mfsgen.depth.spec import ModelSpecError
 
-
-class DepthSource(Protocol):
-    """Fills ``depth``, ``depth_kind`` and ``depth_info`` of live samples whose ``image`` is set;
-    a sample whose depth is unusable is failed (``sample.fail``), the others go on."""
-
-    def predict(self, samples: Sequence[Sample]) -> None: ...
-
-
-def _fill(sample: Sample, model: DepthModel, prediction: DepthPrediction, depth_cache: str | None) -> None:
-    sample.depth, sample.depth_kind = prediction.depth, prediction.kind
-    sample.depth_confidence = prediction.confidence
-    sample.depth_info = DepthInfo(
-        model=model.name,
-        model_sha256=model.sha256,
-        inference_size="x".join(map(str, prediction.inference_size)),
-        depth_cache=depth_cache,
-        focal_px=prediction.focal_px,
-    )
-
-
-class NetworkSource:
-    """An ONNX depth network (a zoo model, the built-in model or a file), batched."""
-
-    def __init__(self, model: DepthModel) -> None:
-        self.model = model
-
-    def predict(self, samples: Sequence[Sample]) -> None:
-        for sample, prediction in zip(samples, self.model.predict(prepared_images(samples)), strict=True):
-            if prediction.error:
-                sample.fail("depth", "depth.invalid", prediction.error)
-                continue
-            _fill(sample, self.model, prediction, prediction.cache_path)
-
-
-class CacheSource:
-    """Maps a depth pass has put in the cache (docs/depth.md, "Depth at scale"); never runs the
-    network. ``model`` is the bound network, without a session: it names the cache files.
-
-    cache_dir: where the pass stored the maps. failures: input index -> (code, detail) of the
-    samples the pass failed in its depth step, failed here alike. record_path: whether rows name
-    the cached file (the user's depth cache) or not (a run-private transport cache).
-    """
-
-    def __init__(self, model: DepthModel, cache_dir: str, failures: Mapping[int, tuple[str, str]], record_path: bool) -> None:
-        self.model = model
-        self.cache_dir = cache_dir
-        self.failures = failures
-        self.record_path = record_path
-
-    def predict(self, samples: Sequence[Sample]) -> None:
-        found, paths = self.model.lookup(prepared_images(samples), self.cache_dir)
-        for sample, prediction, path in zip(samples, found, paths, strict=True):
-            if sample.index in self.failures:
-                sample.fail("depth", *self.failures[sample.index])
-            elif prediction is None:
-                sample.fail("depth", "depth.cache_missing", f"the depth pass left no map of {sample.source} at {path}")
-            else:
-                _fill(sample, self.model, prediction, prediction.cache_path if self.record_path else None)
-
-
-class FileSource:
-    """Precomputed maps, resized to each image (pixel disparity rescaled with the width)."""
-
-    def __init__(self, settings: PrecomputedSettings, inputs: Sequence[InputRecord]) -> None:
-        self.settings = settings
-        self.inputs = inputs
-
-    def predict(self, samples: Sequence[Sample]) -> None:
-        files = self.settings
-        for sample in samples:
-            item = self.inputs[sample.index]
-            try:
-                raw = load_precomputed(files.pattern, files.kind, item.path, item.root, files.scale)
-                sample.depth = match_image_size(raw, prepared_images([sample])[0].shape[:2], files.kind)
-            except FileNotFoundError as error:
-                sample.fail("depth", "depth.missing", str(error))
-                continue
-            except (OSError, ValueError) as error:
-                sample.fail("depth", "depth.unreadable", str(error))
-                continue
-            sample.depth_kind = files.kind
-            sample.depth_info = DepthInfo(model=PRECOMPUTED)
+log = logging.getLogger("mfsgen")
 
 
 def network(settings: DepthSettings, resources: StepResources) -> DepthModel:
@@ -112,7 +34,7 @@ def network(settings: DepthSettings, resources: StepResources) -> DepthModel:
     def load() -> DepthModel:
         with warnings.catch_warnings():
             # the runner has warned about the built-in model once for the whole run
-            warnings.simplefilter("ignore", BuiltinModelWarning)
+            warnings.simplefilter("ignore", builtin.BuiltinModelWarning)
             return load_depth_model(
                 settings, threads=resources.threads, cache_dir=resources.cache_dirs["depth"], store=resources.storage
             )
@@ -140,6 +62,42 @@ class DepthStep(Step):
     @classmethod
     def batch_size(cls, settings: DepthSettings) -> int:
         return settings.batch_size
+
+    @classmethod
+    def problems(cls, settings: DepthSettings) -> list[str]:
+        """``depth.model`` is the built-in model, precomputed maps, a pulled zoo model (in
+        ``$MFSGEN_CACHE``) or an existing file."""
+        model = settings.model
+        if model in zoo.ZOO:
+            path = zoo.model_file(model)
+            if not path.is_file():
+                return [f"depth.model: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
+        if model not in (builtin.BUILTIN, PRECOMPUTED) and not Path(model).expanduser().is_file():
+            return [f"depth.model: {model} is neither a zoo model (see `mfsgen models list`) nor an existing file"]
+        return []
+
+    @classmethod
+    def caches(cls, settings: DepthSettings) -> dict[str, str | None]:
+        return {"depth": settings.cache_dir}
+
+    @classmethod
+    def start_up(cls, settings: DepthSettings, resources: StepResources) -> None:
+        """The network, loaded in the run's process: binding the spec to its graph and verifying a
+        zoo model's SHA-256 fail here, not once per worker."""
+        if settings.precomputed is not None:
+            return
+        if settings.model == builtin.BUILTIN:
+            log.warning(builtin.WARNING)
+        try:
+            network(settings, resources)
+        except (ModelSpecError, FileNotFoundError) as error:
+            raise StartUpError(f"depth: {error}") from error
+
+    @classmethod
+    def service(cls, settings: DepthSettings, resources: StepResources, setup: ServiceSetup) -> Service:
+        """The depth pass (``executor.depth``; docs/depth.md, "Depth at scale"), or inline."""
+        model = None if settings.precomputed is not None else network(settings, resources)
+        return depth_service(model, resources.cache_dirs[cls.name] if settings.cache else None, resources, setup)
 
     @classmethod
     def build(cls, settings: DepthSettings, resources: StepResources) -> DepthStep:

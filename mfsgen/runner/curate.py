@@ -26,13 +26,12 @@ shard are copied byte for byte (their member SHA-256 unchanged). See docs/curati
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import math
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +40,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
-from mfsgen.common.steps import Sample, Timers, run_step
+from mfsgen.common.steps import ShardTask
 from mfsgen.depth.zoo import sha256_file
 from mfsgen.evaluation.benchmarks import GroundTruth, get_benchmark
 from mfsgen.evaluation.evaluate import score_prediction
@@ -53,14 +52,12 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.run import locked_output, plan
-from mfsgen.runner.shard import RunContext, build_pipeline, process_resources, sample_row
+from mfsgen.runner.shard import RunContext, process_shard
+from mfsgen.runner.shard import curation_seed as curation_seed  # the seed rule of a round, documented here
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_wids_index
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import ALL_FIELDS, EncodeOptions, field_column, member
-from mfsgen.shards.stats import ShardStats
-from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
 
 log = logging.getLogger("mfsgen")
@@ -68,8 +65,6 @@ log = logging.getLogger("mfsgen")
 # Samples are scored as `mfsgen eval` scores this benchmark's scenes (docs/curation.md).
 BENCHMARK = "middlebury"
 PROTOCOL: Protocol = "devkit"
-# Separates the curation seeds from every other stream drawn from a sample's seed.
-_CURATE_STREAM = 3
 SCORED_FIELDS = ("left.png", "right.png", "disp.exr")
 
 
@@ -96,12 +91,6 @@ class CurateSettings:
             raise ValueError(f"--max must be a finite number >= 0, got {self.max}")
         if self.rounds < 0:
             raise ValueError(f"--rounds must be >= 0, got {self.rounds}")
-
-
-def curation_seed(seed: int, round_: int) -> int:
-    """The seed of a sample regenerated in round ``round_`` (>= 1) from a sample of seed ``seed``."""
-    state = np.random.SeedSequence([seed, round_, _CURATE_STREAM]).generate_state(1, np.uint64)[0]
-    return int(state >> np.uint64(1))
 
 
 class Scorer:
@@ -224,13 +213,12 @@ class Curation:
 
 
 class Regenerator:
-    """Makes samples again with the run's own steps and seeds from :func:`curation_seed`."""
+    """Makes samples again with the run's own steps and seeds from :func:`curation_seed`: a round
+    of a shard is the runner's own shard task (`mfsgen.runner.shard.process_shard`) with those
+    samples, that round's seed rule and its staging folder."""
 
     def __init__(self, context: RunContext) -> None:
         self.context = context
-        self.resources = process_resources(context)
-        self.steps = build_pipeline(context.steps, self.resources)
-        self.inputs: Sequence[InputImage] = self.resources.inputs  # type: ignore[assignment]
 
     @classmethod
     def for_output(cls, layout: OutputLayout, threads: int) -> Regenerator:
@@ -274,75 +262,15 @@ class Regenerator:
 
     def stage(self, round_: int, shard: int, indices: Sequence[int]) -> set[int]:
         """Write the shard with ``indices`` regenerated to ``curate/round<R>/``; the others are
-        copied byte for byte. A sample whose regeneration fails keeps its old members."""
-        layout = self.context.layout
-        store = layout.storage
-        rows = index_stage.read_table(layout.shard_index(shard), store=store).to_pylist()
-        by_index = {row["index"]: row for row in rows}
-        fresh = self.make(round_, [by_index[i] for i in indices])
-        out_rows = []
-        with (
-            store.open_file(layout.shard_tar(shard), "rb") as source,
-            ShardWriter(layout.curate_file(round_, shard, ".tar"), store) as writer,
-        ):
-            for row in rows:
-                sample = fresh.get(row["index"])
-                if sample is not None and sample.members is not None:
-                    row = sample_row(sample, shard, self.context) | {"curate_round": round_}
-                    row |= index_stage.member_columns(writer.add(sample.key, sample.members))
-                elif row["status"] == index_stage.STATUS_OK:
-                    row = row | index_stage.member_columns(writer.add(row["key"], _members(source, row)))
-                out_rows.append(row)
-        index_stage.write_table(
-            index_stage.rows_to_table(out_rows),
-            layout.curate_file(round_, shard, ".parquet"),
-            index_stage.SHARD_INDEX_COMPRESSION,
-            store=store,
+        copied byte for byte. A sample whose regeneration fails keeps its old members. Returns
+        the samples made again."""
+        process_shard(self.context, ShardTask(shard, tuple(indices), round_))
+        staged = index_stage.read_parquet(
+            self.context.layout.curate_file(round_, shard, ".parquet"),
+            columns=["index", "curate_round"],
+            store=self.context.storage,
         )
-        stats = ShardStats.from_json(store.read_text(layout.shard_stats(shard)))
-        tar_bytes = store.size(layout.curate_file(round_, shard, ".tar"))
-        store.put_bytes(
-            layout.curate_file(round_, shard, "_stats.json"), ShardStats(**{**asdict(stats), "tar_bytes": tar_bytes}).to_json()
-        )
-        return set(fresh)
-
-    def make(self, round_: int, rows: Sequence[Mapping[str, Any]]) -> dict[int, Sample]:
-        """The samples of ``rows`` made again with their round's seeds (the failed ones left out)."""
-        samples = []
-        for row in rows:
-            item = self.inputs[row["index"]]
-            samples.append(
-                Sample(item.index, row["key"], curation_seed(row["seed"], round_), item.root, item.source, item.dataset)
-            )
-        timers = Timers()
-        for start in range(0, len(samples), self.context.batch_size):
-            batch = samples[start : start + self.context.batch_size]
-            for step in self.steps:
-                run_step(step, batch, timers)
-        made = {}
-        for sample in samples:
-            if not sample.ok or sample.members is None:
-                log.warning("curate: sample %s could not be made again (%s); it stays as it was", sample.key, sample.failure)
-                continue
-            provenance = json.loads(sample.members["json"]) | {"curate_round": round_}
-            sample.members["json"] = member("json").encode(provenance, EncodeOptions())
-            made[sample.index] = sample
-        return made
-
-
-def _members(handle: Any, row: Mapping[str, Any]) -> dict[str, bytes]:
-    """The members of an index row, read at their offsets and checked against their SHA-256."""
-    members = {}
-    for name in ALL_FIELDS:
-        prefix = field_column(name)
-        if row[f"{prefix}_offset"] is None:
-            continue
-        handle.seek(row[f"{prefix}_offset"])
-        data = handle.read(row[f"{prefix}_size"])
-        if hashlib.sha256(data).hexdigest() != row[f"{prefix}_sha256"]:
-            raise CurateError(f"sample {row['key']}'s {name} does not match its SHA-256 (run `mfsgen verify`)")
-        members[name] = data
-    return members
+        return {row["index"] for row in staged.to_pylist() if row["curate_round"] == round_}
 
 
 def _run_name(layout: OutputLayout) -> str:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import importlib.util
 import json
 import os
 import re
@@ -34,7 +33,6 @@ from mfsgen.runner import pipeline as pipelines
 from mfsgen.runner.executors import ExecutorSettings
 from mfsgen.runner.registry import STEPS
 from mfsgen.sources.recipes import RECIPES
-from mfsgen.synthesis.methods import METHODS
 
 if TYPE_CHECKING:
     RecipeName = str  # statically any name; the schema checks it against RECIPES
@@ -120,17 +118,6 @@ def _expand(value: Any, where: str) -> Any:
 
         return _VARIABLE.sub(substitute, value)
     return value
-
-
-def _check_extras(method: str) -> None:
-    """A method whose optional dependencies are missing fails now, naming the extra."""
-    entry = METHODS[method]
-    missing = [module for module in entry.requires if importlib.util.find_spec(module) is None]
-    if missing:
-        raise ManifestError(
-            f"synthesis.method: {method!r} needs {', '.join(missing)}, from the {entry.extra!r} extra: "
-            f"pip install -e '.[{entry.extra}]' in the mfsgen checkout"
-        )
 
 
 @dataclass(frozen=True)
@@ -224,8 +211,6 @@ def validate(raw: Any, *, assignments: Sequence[str] = (), pipeline: str | None 
         output=output,
         executor=executor,
     )
-    if resolved.has_step("synthesis"):
-        _check_extras(resolved.settings("synthesis").method)
     return resolved
 
 

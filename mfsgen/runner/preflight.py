@@ -1,5 +1,6 @@
 """Checks of what a valid manifest needs from the machine: its input paths, an output folder that
-overlaps none of them, its depth model and the network of a model fill.
+overlaps none of them, and what each step checks (`Step.problems`: its depth model, the network
+of a model fill).
 
 `mfsgen validate` runs them after the schema check; a manifest can be well-formed and still
 unrunnable here (a folder on another machine, a zoo model not pulled yet).
@@ -8,12 +9,8 @@ unrunnable here (a folder on another machine, a zoo model not pulled yet).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
 from mfsgen.common import storage
-from mfsgen.depth import zoo
-from mfsgen.depth.builtin import BUILTIN
-from mfsgen.depth.step import PRECOMPUTED
 from mfsgen.runner.manifest import ResolvedManifest
 from mfsgen.runner.safety import output_problems
 
@@ -24,9 +21,9 @@ def problems(manifest: ResolvedManifest) -> list[str]:
 
     Checks that every ``inputs[i].path`` exists (a local one relative to the current folder, as
     a run takes it; a URL through its fsspec backend, with the input's ``storage_options`` and
-    the environment's credentials), that ``depth.model`` is the built-in model, precomputed
-    maps, a pulled zoo model (in ``$MFSGEN_CACHE``) or an existing file, and that a model fill's ``synthesis.inpaint_model`` is
-    a pulled zoo inpainting model or an existing file. An ``output.dir`` that a run would refuse
+    the environment's credentials), and what each step checks of its settings (`Step.problems`:
+    ``depth.model`` pulled or an existing file, a model fill's ``synthesis.inpaint_model``
+    likewise). An ``output.dir`` that a run would refuse
     (`mfsgen.runner.safety.output_problems`: it overlaps an input, or is ``/``, home or the
     current folder) is reported too.
     """
@@ -47,32 +44,6 @@ def problems(manifest: ResolvedManifest) -> list[str]:
             continue
         if not reachable:
             found.append(f"inputs[{i}].path: {location} does not exist")
-    # pipelines of methods that need no depth have no depth step
-    model = manifest.settings("depth").model if manifest.has_step("depth") else BUILTIN
-    if model in zoo.ZOO:
-        if not zoo.model_file(model).is_file():
-            found.append(
-                f"depth.model: zoo model {model!r} is not pulled into {zoo.model_file(model).parent}; "
-                f"run `mfsgen models pull {model}`"
-            )
-    elif model not in (BUILTIN, PRECOMPUTED) and not Path(model).expanduser().is_file():
-        found.append(f"depth.model: {model} is neither a zoo model (see `mfsgen models list`) nor an existing file")
-    if manifest.has_step("synthesis"):
-        found.extend(_inpaint_model_problems(manifest.as_dict()["synthesis"]))
+    for step in manifest.steps:
+        found += step.step.problems(step.settings)
     return found
-
-
-def _inpaint_model_problems(synthesis: dict[str, Any]) -> list[str]:
-    """The model fill's network (``synthesis.inpaint_model``, short or long form) not pulled or missing."""
-    section = synthesis.get("inpaint_model")
-    model = section.get("model") if isinstance(section, dict) else section
-    if synthesis.get("fill") != "inpaint_model" or not model:
-        return []
-    where = "synthesis.inpaint_model"
-    if model in zoo.INPAINT_ZOO:
-        path = zoo.model_file(model)
-        if not path.is_file():
-            return [f"{where}: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
-    elif not Path(model).expanduser().is_file():
-        return [f"{where}: {model} is neither a zoo inpainting model (see `mfsgen models list`) nor an existing file"]
-    return []

@@ -1,8 +1,10 @@
 """The runner: plan shards, skip the complete ones, run the rest through an executor, merge the index.
 
-``run`` is four parts: plan (what the run is, before anything is read or written), prepare (the
-model, the input list, the run's files, which shards to do), execute (the executor, with the depth
-pass ahead of it when it has one) and finalise (the merged index, the summary, the dataset card).
+``run`` is four parts: plan (what the run is, before anything is read or written), prepare (what
+the steps load at start-up and their services, the input list, the run's files, which shards to
+do), execute (the executor, with the steps' services started around it) and finalise (the merged
+index, the summary, the dataset card). The runner names no step: what it needs from one, the
+step declares (`mfsgen.common.steps.Step`).
 A shard is complete when its stats (written last) record this manifest's fingerprint, the same
 input range and the same input list. Everything else is redone from scratch, under temporary
 names, so a run killed at any point and started again ends with the same index and member bytes as
@@ -20,9 +22,9 @@ import os
 import sys
 import time
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -30,17 +32,13 @@ import pyarrow as pa
 from tqdm import tqdm
 
 from mfsgen.common import storage
-from mfsgen.common.steps import StepResources
+from mfsgen.common.failures import RunLevelError
+from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
-from mfsgen.depth import builtin
-from mfsgen.depth.onnx_model import DepthModel
-from mfsgen.depth.spec import ModelSpecError
-from mfsgen.depth.step import DepthSettings, network
-from mfsgen.depth.zoo import ZOO
-from mfsgen.runner import depth_pass, inpaint_pass, safety
 from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
-from mfsgen.runner.executors import Executor, ExecutorError, ShardTask, WorkerSetup, effective_jobs, make_executor
+from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor
 from mfsgen.runner.manifest import ResolvedManifest
 from mfsgen.runner.progress import Bar, PeriodicLog
 from mfsgen.runner.shard import RunContext, adopt_process_resources, inputs_digest, prepare_process, process_shard
@@ -51,7 +49,6 @@ from mfsgen.shards.records import complete_shard
 from mfsgen.shards.stats import ShardStats
 from mfsgen.sources.listing import InputImage, dataset_name, list_inputs
 from mfsgen.sources.recipes import RECIPES
-from mfsgen.synthesis.inpaint_model import check_inpaint_model
 
 log = logging.getLogger("mfsgen")
 
@@ -76,21 +73,16 @@ class RunPlan:
         return self.layout.storage
 
     @property
-    def depth(self) -> DepthSettings | None:
-        """The depth step's settings; None: the pipeline makes geometry without depth."""
-        return self.manifest.settings("depth") if self.manifest.has_step("depth") else None
-
-    @property
-    def depth_cache_dir(self) -> str:
-        """Where depth maps are cached: ``depth.cache_dir``, else OUT/depth_cache."""
-        return (self.depth.cache_dir if self.depth else None) or self.layout.depth_cache
-
-    @property
     def cache_dirs(self) -> dict[str, str]:
-        """The run's caches by purpose: depth maps, views a model fill made."""
-        return {"depth": self.depth_cache_dir, "inpaint": self.layout.inpaint_cache}
+        """The run's caches by purpose, as its steps declare them (`Step.caches`: ``depth``
+        maps in ``depth.cache_dir``, else OUT/depth_cache; views a model fill made)."""
+        return {
+            purpose: folder or self.layout.cache(purpose)
+            for step in self.manifest.steps
+            for purpose, folder in step.step.caches(step.settings).items()
+        }
 
-    def context(self, inputs: Sequence[InputImage], depth_pass_info: depth_pass.DepthPassInfo | None = None) -> RunContext:
+    def context(self, inputs: Sequence[InputImage]) -> RunContext:
         """What every shard task of this run needs, for its input list."""
         manifest = self.manifest
         return RunContext(
@@ -105,7 +97,6 @@ class RunPlan:
             steps=manifest.steps,
             cache_dirs=self.cache_dirs,
             storage=self.storage,
-            depth_pass=depth_pass_info,
         )
 
 
@@ -114,9 +105,8 @@ def run_storage(manifest: ResolvedManifest, out: str) -> Storage:
     each input, by prefix (docs/ARCHITECTURE.md, "Object storage and clusters")."""
     options = manifest.output.storage_options
     prefixes: list[tuple[str, dict[str, Any] | None]] = [(out, options)]
-    depth = manifest.settings("depth") if manifest.has_step("depth") else None
-    if depth is not None and depth.cache_dir:
-        prefixes.append((depth.cache_dir, options))
+    for step in manifest.steps:  # caches outside OUT (depth.cache_dir) take the output's options
+        prefixes += [(folder, options) for folder in step.step.caches(step.settings).values() if folder]
     for source in manifest.inputs:
         for key in ("path", "root"):
             if key in source:
@@ -130,12 +120,10 @@ class Prepared:
 
     context: RunContext
     resources: StepResources
-    depth_mode: str
+    services: list[Service]
     datasets: dict[str, dict[str, Any]]
     tasks: list[ShardTask] = field(default_factory=list)
     done: list[ShardStats] = field(default_factory=list)
-    pass_report: dict[str, Any] = field(default_factory=dict)
-    model_fill: inpaint_pass.ModelFill | None = None
 
 
 def plan(manifest: ResolvedManifest, out_dir: str | Path | None = None, n_jobs: int | None = None) -> RunPlan:
@@ -152,7 +140,10 @@ def plan(manifest: ResolvedManifest, out_dir: str | Path | None = None, n_jobs: 
     root = storage.absolute(out)
     # one Storage per run: the context hands it to every worker, the layout to every output file
     layout = OutputLayout(root, run_storage(manifest, root))
-    executor = make_executor(manifest.executor, threads, WorkerSetup(os.getpid()))
+    try:
+        executor = make_executor(manifest.executor, threads, WorkerSetup(os.getpid()))
+    except ExecutorError as error:
+        raise RunError(str(error)) from error
     return RunPlan(manifest, layout, threads, manifest_module.fingerprint(manifest), executor)
 
 
@@ -211,24 +202,27 @@ def locked_output(layout: OutputLayout) -> Iterator[None]:
         yield
 
 
-def _load_models(run_plan: RunPlan, resources: StepResources) -> DepthModel | None:
-    """The networks, loaded in this process: binding a spec to its graph and verifying a zoo
-    model's SHA-256 fail here, before any image is read, not once per worker. Returns the depth
-    network (None: precomputed maps, or no depth step)."""
-    if run_plan.manifest.has_step("synthesis"):
-        try:
-            check_inpaint_model(run_plan.manifest.settings("synthesis"), resources)
-        except (ModelSpecError, FileNotFoundError) as error:
-            raise RunError(f"synthesis.inpaint_model: {error}") from error
-    depth = run_plan.depth
-    if depth is None or depth.precomputed is not None:
-        return None
-    if depth.model == builtin.BUILTIN:
-        log.warning(builtin.WARNING)
+def start_up(run_plan: RunPlan, resources: StepResources) -> list[Service]:
+    """What each step loads in this process (`Step.start_up`: binding a spec to its graph and
+    verifying a zoo model's SHA-256 fail here, before any image is read, not once per worker), then
+    each step's service (`Step.service`), in pipeline order. Raises RunError."""
+    manifest, executor = run_plan.manifest, run_plan.executor
+    setup = ServiceSetup(executor.jobs, executor.remote, executor.workers, manifest.executor.service_modes())
+    services: list[Service] = []
     try:
-        return network(depth, resources)
-    except (ModelSpecError, FileNotFoundError) as error:
-        raise RunError(f"depth: {error}") from error
+        for step in manifest.steps:
+            step.step.start_up(step.settings, resources)
+        for step in manifest.steps:
+            service = step.step.service(step.settings, resources, setup)
+            if service is not None:
+                if service.name in {other.name for other in services}:
+                    raise ServiceError(f"{step.name}: a second service named {service.name!r}")
+                services.append(service)
+    except (StartUpError, ServiceError) as error:
+        raise RunError(str(error)) from error
+    if not executor.in_process:
+        resources.release()  # workers load their own; free this copy (GPU memory): services keep what they use
+    return services
 
 
 def _list_inputs(run_plan: RunPlan, limit: int | None) -> list[InputImage]:
@@ -282,28 +276,18 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         cache_dirs=run_plan.cache_dirs,
         storage=run_plan.storage,
     )
-    model = _load_models(run_plan, resources)
-    try:
-        depth_mode = depth_pass.resolve_mode(manifest.executor.depth, model)
-        model_fill = inpaint_pass.start_up(manifest, resources)
-    except (depth_pass.DepthPassError, inpaint_pass.InpaintPassError) as error:
-        raise RunError(str(error)) from error
-    if depth_mode == "inline" and run_plan.executor.name != "sequential":
-        resources.release()  # workers load their own; free this copy (GPU memory)
+    services = start_up(run_plan, resources)
     inputs = _list_inputs(run_plan, limit)
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)
     _write_run_files(run_plan, inputs)
     resources.inputs = tuple(inputs)
-    kept_cache = run_plan.depth_cache_dir if run_plan.depth is not None and run_plan.depth.cache else None
-    # resolve_mode gives "pass" only with a network
-    info = None if depth_mode == "inline" or model is None else depth_pass.DepthPassInfo(model, kept_cache)
-    context = run_plan.context(inputs, info)
+    context = run_plan.context(inputs)
     adopt_process_resources(context, resources)
-    prepared = Prepared(context, resources, depth_mode, datasets, model_fill=model_fill)
+    prepared = Prepared(context, resources, services, datasets)
     for shard in range(math.ceil(len(inputs) / context.samples_per_shard)):
         stats = shard_is_complete(context, shard)
         if stats is None or (retry_failed and stats.failed):
-            prepared.tasks.append(ShardTask(shard, retry_failed=stats is not None))
+            prepared.tasks.append(ShardTask(shard, redo="all" if stats is None else "failed"))
         else:
             prepared.done.append(stats)
     log.info(
@@ -323,7 +307,8 @@ def shard_is_complete(context: RunContext, shard: int) -> ShardStats | None:
 
 
 def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardStats]:
-    """Run the shard tasks through the plan's executor; yields each shard's stats as it completes.
+    """Run the shard tasks through the plan's executor, the steps' services started around it;
+    yields each shard's stats as it completes.
 
     The bar moves per batch where the executor carries workers' progress (this process, local
     pools), per shard elsewhere (Dask, whose workers may be on other machines).
@@ -331,23 +316,32 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     if not prepared.tasks:
         return
     executor = run_plan.executor
+    started: list[Service] = []
+    completed = False
     try:
-        with inpaint_pass.serving(prepared.model_fill, prepared.context) as context:  # the client, with the pass
-            executor.setup = WorkerSetup(os.getpid(), prepare_process, (context,))
-            call = functools.partial(process_shard, context)
-            with executor:
-                if context.depth_pass is None:
-                    stream = executor.run(call, prepared.tasks, bar.update)
-                else:
-                    stream = depth_pass.execute(
-                        prepared.tasks, context, prepared.resources, executor, call, bar.update, prepared.pass_report
-                    )
-                for stats in stream:
-                    if not executor.reports_batches:
-                        bar.update(stats.size)
-                    yield stats
-    except (ExecutorError, depth_pass.DepthPassError, inpaint_pass.InpaintPassError) as error:
+        handles = {}
+        tasks: Iterable[ShardTask] = prepared.tasks
+        for service in prepared.services:
+            handle = service.start(prepared.context)
+            started.append(service)
+            if handle is not None:
+                handles[service.name] = handle
+            tasks = service.tasks(tasks)  # a service may hand a task on once it is ready for it
+        context = replace(prepared.context, services=handles)
+        executor.setup = WorkerSetup(os.getpid(), prepare_process, (context,))
+        with executor:
+            for stats in executor.run(functools.partial(process_shard, context), tasks, bar.update):
+                for service in prepared.services:
+                    service.shard_done(stats.shard)
+                if not executor.reports_batches:
+                    bar.update(stats.size)
+                yield stats
+        completed = True
+    except (ExecutorError, RunLevelError) as error:
         raise RunError(str(error)) from error
+    finally:
+        for service in reversed(started):  # however the tasks ended
+            service.stop(completed)
 
 
 def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], seconds: float) -> dict[str, Any]:
@@ -358,14 +352,10 @@ def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], s
     table = index_stage.merge([layout.shard_index(shard) for shard in range(shards)], layout.index, store=layout.storage)
     summary = _summary(results, table, prepared.tasks, seconds, run_plan.out)
     summary["datasets"] = prepared.datasets
-    summary["depth"] = {"mode": prepared.depth_mode, **prepared.pass_report}
-    if prepared.model_fill is not None:
-        summary["inpaint"] = prepared.model_fill.summary()
+    summary |= {service.name: service.summary() for service in prepared.services}
     kept = _kept_summary(layout, summary, prepared.tasks)
     layout.storage.put_bytes(layout.summary, json.dumps(kept, indent=1).encode())
-    model = run_plan.depth.model if run_plan.depth is not None else None
-    entry = ZOO.get(model) if model else None
-    write_dataset_card(run_plan.out, kept, manifest_module.redacted(manifest), entry, store=layout.storage)
+    write_dataset_card(run_plan.out, kept, manifest_module.redacted(manifest), store=layout.storage)
     return summary
 
 

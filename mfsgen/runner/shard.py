@@ -11,46 +11,54 @@ whatever the number of workers.
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import cv2
 import numpy as np
 
 from mfsgen.common.memory import keep_freed_memory
-from mfsgen.common.steps import InputRecord, Sample, Step, StepResources, Timers, run_step
+from mfsgen.common.steps import (
+    InputRecord,
+    Sample,
+    ServiceHandle,
+    ShardIdentity,
+    ShardTask,
+    Step,
+    StepResources,
+    Timers,
+    run_step,
+)
 from mfsgen.common.storage import Storage
 from mfsgen.depth.settings import DEFAULT_BATCH_SIZE
-from mfsgen.runner.executors import ShardTask
 from mfsgen.runner.pipeline import ResolvedStep
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, sample_key
-from mfsgen.shards.members import ALL_FIELDS, field_column
+from mfsgen.shards.members import ALL_FIELDS, EncodeOptions, field_column, member
 from mfsgen.shards.records import row_counts
-from mfsgen.shards.stats import ShardIdentity, ShardStats
+from mfsgen.shards.stats import ShardStats
 from mfsgen.shards.step import left_view, sample_stats
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
-from mfsgen.synthesis.inpaint_model import PROVIDED_KEY
 
 log = logging.getLogger("mfsgen")
-
-if TYPE_CHECKING:
-    from mfsgen.runner.depth_pass import DepthPassInfo
-    from mfsgen.runner.inpaint_pass import InpaintClient
+# Separates the curation seeds from every other stream drawn from a sample's seed.
+_CURATE_STREAM = 3
 
 
 @dataclass(frozen=True)
 class RunContext:
     """What every shard task needs, typed; small and picklable (the input list is read from disk).
+    It is also what a step's service sees of the run (`mfsgen.common.steps.ServiceRun`).
 
     cache_dirs: the run's caches by purpose (``depth``, ``inpaint``). storage: the storage options
-    of the output, the depth cache and every input (`RunPlan.storage`).
-    depth_pass: set when a depth pass fills the cache ahead of the workers. inpaint_pass: the
-    client of the inpaint pass that serves the model fill from the run's process, when it does.
+    of the output, the depth cache and every input (`RunPlan.storage`). services: the handles of
+    the services the run's process started, by name; each gives a shard's steps what they are
+    handed (``StepResources.provided``).
     """
 
     out_dir: str
@@ -64,8 +72,7 @@ class RunContext:
     steps: tuple[ResolvedStep, ...]
     cache_dirs: Mapping[str, str]
     storage: Storage
-    depth_pass: DepthPassInfo | None = None
-    inpaint_pass: InpaintClient | None = None
+    services: Mapping[str, ServiceHandle] = field(default_factory=dict)
 
     @property
     def layout(self) -> OutputLayout:
@@ -86,6 +93,33 @@ class RunContext:
             shard, (start, min(start + self.samples_per_shard, self.n_inputs)), self.fingerprint, self.inputs_sha256
         )
 
+    def batches(self, task: ShardTask) -> list[list[InputRecord]]:
+        """The inputs ``task`` makes, in the batches its worker runs (those with any)."""
+        earlier = EarlierShard(self.layout, task.shard) if task.copies else None
+        try:
+            return [made for _, made in _windows(self, task, earlier) if made]
+        finally:
+            if earlier is not None:
+                earlier.close()
+
+    def sample(self, item: InputRecord) -> Sample:
+        """The sample of ``item`` as a shard task starts it (the run's seed)."""
+        return Sample(
+            item.index, sample_key(item.index), sample_seed(self.seed, item.index), item.root, item.source, item.dataset
+        )
+
+    def marker(self, service: str, shard: int) -> str:
+        return self.layout.shard_marker(shard, service)
+
+    def markers(self, service: str) -> list[str]:
+        return self.storage.glob(self.layout.shards, f"*_{service}.json")
+
+    def scratch(self, service: str, shard: int | None = None) -> str:
+        return self.layout.service_folder(service, shard)
+
+    def relative(self, path: str) -> str:
+        return self.layout.relative(path)
+
 
 def inputs_digest(items: Sequence[InputImage]) -> str:
     """SHA-256 of the run's input list. A resumed shard must come from the same collection, not
@@ -100,6 +134,12 @@ def inputs_digest(items: Sequence[InputImage]) -> str:
 def sample_seed(seed: int, index: int) -> int:
     """The per-sample seed recorded in the index: ``synthesize(..., rng=seed)`` reproduces it."""
     return int(np.random.SeedSequence([seed, index]).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def curation_seed(seed: int, round_: int) -> int:
+    """The seed of a sample regenerated in curation round ``round_`` (>= 1) from a sample of seed ``seed``."""
+    state = np.random.SeedSequence([seed, round_, _CURATE_STREAM]).generate_state(1, np.uint64)[0]
+    return int(state >> np.uint64(1))
 
 
 def prepare_process(context: RunContext) -> None:
@@ -148,44 +188,47 @@ def build_pipeline(steps: Sequence[ResolvedStep], resources: StepResources) -> l
 
 
 class EarlierShard:
-    """The samples that succeeded in an earlier pass over a shard and are still intact.
+    """The shard as an earlier pass wrote it: its rows by input index, and which of its ok samples
+    are still intact (``intact``).
 
-    A sample is copied only if every member still has the size and SHA-256 its row records; one
-    that does not (or whose tar is gone) is made again, so corruption is never re-recorded as
+    A sample is intact only if every member still has the size and SHA-256 its row records; one
+    that is not (or whose tar is gone) is never copied, so corruption is never re-recorded as
     verified. Members are read twice (checked here, copied later) rather than held in memory.
     """
 
     def __init__(self, layout: OutputLayout, shard: int) -> None:
         table = index_stage.read_table(layout.shard_index(shard), store=layout.storage).to_pylist()
+        self.rows: dict[int, dict[str, Any]] = {row["index"]: row for row in table}
         good = [r for r in table if r["status"] == index_stage.STATUS_OK]
-        self.rows: dict[int, dict[str, Any]] = {}
+        self.intact: set[int] = set()
         self._tar = layout.shard_tar(shard)
         store = layout.storage
         self._handle = store.open_file(self._tar, "rb") if good and store.is_file(self._tar) else None
         for row in good:
             if self._handle is not None and self._read(row) is not None:
-                self.rows[row["index"]] = row
+                self.intact.add(row["index"])
             else:
-                log.warning("sample %s in %s is missing or corrupt: made again", row["key"], self._tar)
+                log.warning("sample %s in %s is missing or corrupt", row["key"], self._tar)
 
     def _read(self, row: Mapping[str, Any]) -> dict[str, bytes] | None:
         assert self._handle is not None  # called with the tar open
         members = {}
-        for field in ALL_FIELDS:
-            prefix = field_column(field)
+        for name in ALL_FIELDS:
+            prefix = field_column(name)
             if row[f"{prefix}_offset"] is None:
                 continue  # an optional member the pipeline does not write
             self._handle.seek(row[f"{prefix}_offset"])
             data = self._handle.read(row[f"{prefix}_size"])
             if len(data) != row[f"{prefix}_size"] or hashlib.sha256(data).hexdigest() != row[f"{prefix}_sha256"]:
                 return None
-            members[field] = data
+            members[name] = data
         return members
 
     def members(self, row: Mapping[str, Any]) -> dict[str, bytes]:
-        members = self._read(row)
-        if members is None:  # checked intact moments ago, under the output lock
-            raise OSError(f"{self._tar} changed while its shard was being retried (sample {row['key']})")
+        """The members of an ok row, checked against their SHA-256 (OSError when they do not match)."""
+        members = None if self._handle is None else self._read(row)
+        if members is None:
+            raise OSError(f"sample {row['key']} in {self._tar} does not match its index row (run `mfsgen verify`)")
         return members
 
     def close(self) -> None:
@@ -230,90 +273,145 @@ def sample_row(sample: Sample, shard: int, context: RunContext) -> dict[str, Any
     }
 
 
-def _sample(item: InputRecord, manifest_seed: int) -> Sample:
-    return Sample(
-        item.index, sample_key(item.index), sample_seed(manifest_seed, item.index), item.root, item.source, item.dataset
-    )
+def _makes(task: ShardTask, earlier: EarlierShard | None, index: int) -> bool:
+    """Whether ``task`` makes input ``index`` (else it copies the earlier shard's row)."""
+    if task.redo == "all":
+        return True
+    if task.redo == "failed":
+        assert earlier is not None  # a task that copies reads the shard
+        return index not in earlier.intact
+    return index in task.redo
+
+
+def _windows(
+    context: RunContext, task: ShardTask, earlier: EarlierShard | None
+) -> Iterator[tuple[Sequence[InputRecord], list[InputRecord]]]:
+    """The shard's inputs in batches of ``context.batch_size`` consecutive inputs, each with those
+    the task makes: the same batches for the worker and for a service working ahead of it."""
+    inputs = process_resources(context).inputs
+    start, stop = context.identity(task.shard).range
+    for batch_start in range(start, stop, context.batch_size):
+        items = inputs[batch_start : min(batch_start + context.batch_size, stop)]
+        yield items, [item for item in items if _makes(task, earlier, item.index)]
+
+
+def _start(context: RunContext, task: ShardTask, earlier: EarlierShard | None, item: InputRecord) -> Sample:
+    """The sample of ``item`` with the task's seed rule (see `ShardTask.round`)."""
+    sample = context.sample(item)
+    if task.round:
+        assert earlier is not None  # a curation round copies what it does not make
+        sample.seed = curation_seed(earlier.rows[item.index]["seed"], task.round)
+    return sample
+
+
+def _with_round(members: Mapping[str, bytes], round_: int) -> dict[str, bytes]:
+    """A curation round's members: the provenance records the round that made the sample."""
+    provenance = json.loads(members["json"]) | {"curate_round": round_}
+    return {**members, "json": member("json").encode(provenance, EncodeOptions())}
+
+
+def _write(
+    context: RunContext,
+    task: ShardTask,
+    earlier: EarlierShard | None,
+    writer: ShardWriter,
+    item: InputRecord,
+    sample: Sample | None,
+) -> dict[str, Any]:
+    """Write one input's members (made, or copied from the earlier shard); returns its row."""
+    if sample is None or (not sample.ok and task.round):  # a curation sample that fails again keeps what it had
+        if sample is not None:
+            log.warning("curate: sample %s could not be made again (%s); it stays as it was", sample.key, sample.failure)
+        assert earlier is not None  # only a task that copies leaves an input unmade
+        row = earlier.rows[item.index]
+        if row["status"] != index_stage.STATUS_OK:
+            return row
+        return {**row, **index_stage.member_columns(writer.add(row["key"], earlier.members(row)))}
+    row = sample_row(sample, task.shard, context)
+    if not sample.ok:
+        return row
+    assert sample.members is not None  # encode gave them
+    members = sample.members
+    if task.round:
+        row, members = row | {"curate_round": task.round}, _with_round(members, task.round)
+    return row | index_stage.member_columns(writer.add(sample.key, members))
 
 
 def _write_batches(
     context: RunContext,
-    shard: int,
+    task: ShardTask,
     steps: Sequence[Step],
     earlier: EarlierShard | None,
     timers: Timers,
     on_progress: Callable[[int], None] | None,
+    tar: str,
 ) -> list[dict[str, Any]]:
-    """Run the steps over the shard's inputs batch by batch and write the tar; returns the rows."""
-    layout, inputs = context.layout, process_resources(context).inputs
-    start, stop = context.identity(shard).range
+    """Run the steps over the inputs the task makes, batch by batch, and write the tar; returns the rows."""
     rows: list[dict[str, Any]] = []
-    with ShardWriter(layout.shard_tar(shard), layout.storage) as writer:
-        for batch_start in range(start, stop, context.batch_size):
-            items = inputs[batch_start : min(batch_start + context.batch_size, stop)]
-            copied = {} if earlier is None else {i.index: earlier.rows[i.index] for i in items if i.index in earlier.rows}
-            samples = {item.index: _sample(item, context.seed) for item in items if item.index not in copied}
+    with ShardWriter(tar, context.storage) as writer:
+        for items, made in _windows(context, task, earlier):
+            samples = [_start(context, task, earlier, item) for item in made]
             for step in steps:
-                run_step(step, list(samples.values()), timers)
+                run_step(step, samples, timers)
+            by_index = {sample.index: sample for sample in samples}
             with timers("write"):
                 for item in items:  # in input order: a retried shard is byte-identical to a fresh one
-                    if item.index in copied:
-                        row = copied[item.index]
-                        rows.append({**row, **index_stage.member_columns(writer.add(row["key"], earlier.members(row)))})  # type: ignore[union-attr]
-                        continue
-                    sample = samples[item.index]
-                    row = sample_row(sample, shard, context)
-                    if sample.ok:
-                        assert sample.members is not None  # encode gave them
-                        row |= index_stage.member_columns(writer.add(sample.key, sample.members))
-                    rows.append(row)
+                    rows.append(_write(context, task, earlier, writer, item, by_index.get(item.index)))
             if on_progress is not None:
                 on_progress(len(items))
     return rows
 
 
-def _shard_stats(context: RunContext, shard: int, rows: list[dict[str, Any]], timers: Timers, wall: float) -> ShardStats:
+def _shard_stats(
+    context: RunContext, shard: int, rows: list[dict[str, Any]], timers: Timers, wall: float, tar: str
+) -> ShardStats:
     return ShardStats(
         **vars(context.identity(shard)),
         **row_counts(rows),  # ok, failed, failures, failure_codes: what resume and verify check against the parquet
         seconds={name: round(timers.seconds[name], 6) for name in (*(s.name for s in context.steps), "write")},
         wall_seconds=round(wall, 6),
-        tar_bytes=context.storage.size(context.layout.shard_tar(shard)),
+        tar_bytes=context.storage.size(tar),
     )
 
 
-def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[int], None] | None = None) -> ShardStats:
-    """Build one shard; returns its stats (also written as the shard's resume marker).
+def _targets(layout: OutputLayout, task: ShardTask) -> tuple[str, str, str]:
+    """Where the task writes its tar, parquet and stats: the shard's own files, or a curation
+    round's staging folder (``curate/round<R>/``)."""
+    if task.round:
+        return tuple(layout.curate_file(task.round, task.shard, suffix) for suffix in (".tar", ".parquet", "_stats.json"))  # type: ignore[return-value]
+    return layout.shard_tar(task.shard), layout.shard_index(task.shard), layout.shard_stats(task.shard)
 
-    With ``task.retry_failed``, samples that succeeded in the earlier pass are copied byte for byte
-    and only the failed inputs are processed again. ``on_progress(n)`` is called after each batch
-    with its count (in a worker process, a picklable callback such as `progress.QueueProgress`).
+
+def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[int], None] | None = None) -> ShardStats:
+    """Write one shard task; returns the shard's stats (also written as its resume marker).
+
+    The inputs the task does not make (`ShardTask.redo`) are copied from the earlier shard byte
+    for byte. ``on_progress(n)`` is called after each batch with its count (in a worker process, a
+    picklable callback such as `progress.QueueProgress`).
     """
     started = time.perf_counter()
     prepare_process(context)
     layout, shard = context.layout, task.shard
     resources = process_resources(context)
-    provided: dict[str, Any] = {} if context.inpaint_pass is None else {PROVIDED_KEY: context.inpaint_pass}
-    if context.depth_pass is not None:
-        provided["depth"] = context.depth_pass.source(layout, shard)
-    if provided:
-        resources = resources.with_provided(provided)
+    if context.services:
+        resources = resources.with_provided({name: handle.for_shard(context, shard) for name, handle in context.services.items()})
     steps = build_pipeline(context.steps, resources)
-    earlier = EarlierShard(layout, shard) if task.retry_failed else None
+    earlier = EarlierShard(layout, shard) if task.copies else None
+    tar, parquet, marker = _targets(layout, task)
     # An earlier marker goes first, so that a marker only ever describes the tar and the parquet
     # written before it (object stores cannot replace the three together).
-    layout.storage.remove(layout.shard_stats(shard))
+    layout.storage.remove(marker)
     timers = Timers()
     try:
-        rows = _write_batches(context, shard, steps, earlier, timers, on_progress)
+        rows = _write_batches(context, task, steps, earlier, timers, on_progress, tar)
     finally:
         if earlier is not None:
             earlier.close()
     rows.sort(key=lambda r: r["index"])
-    index_stage.write_table(
-        index_stage.rows_to_table(rows), layout.shard_index(shard), index_stage.SHARD_INDEX_COMPRESSION, store=layout.storage
-    )
-    stats = _shard_stats(context, shard, rows, timers, time.perf_counter() - started)
+    index_stage.write_table(index_stage.rows_to_table(rows), parquet, index_stage.SHARD_INDEX_COMPRESSION, store=layout.storage)
+    stats = _shard_stats(context, shard, rows, timers, time.perf_counter() - started, tar)
+    if task.round:  # a curation round keeps the run's figures of the shard (its counts, its seconds): only the tar changed
+        stats = replace(ShardStats.from_json(layout.storage.read_text(layout.shard_stats(shard))), tar_bytes=stats.tar_bytes)
     # Written last (one atomic put): its presence says the tar and the parquet are complete.
-    layout.storage.put_bytes(layout.shard_stats(shard), stats.to_json())
+    layout.storage.put_bytes(marker, stats.to_json())
     return stats

@@ -23,7 +23,7 @@ from mfsgen import __version__
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth.builtin import BUILTIN
-from mfsgen.depth.zoo import INPAINT_ZOO
+from mfsgen.depth.zoo import INPAINT_ZOO, ZOO
 from mfsgen.shards.index import STATUS_OK, read_table
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import FIELDS
@@ -264,8 +264,9 @@ def write_dataset_card(
     summary: the run summary (``summary.json``: images, ok, failed, failures_by_stage, datasets).
     manifest: the resolved manifest (``manifest.resolved.yaml``), shown as the run's settings.
     A model fill's network is named from ``summary["inpaint"]`` (its name and SHA-256).
-    zoo_entry: the depth model's `mfsgen.depth.zoo.ZooEntry` (or its fields as a dict) when the
-    model is a zoo model, else None; its licence is stated, prominently when non-commercial.
+    zoo_entry: the depth model's `mfsgen.depth.zoo.ZooEntry` (or its fields as a dict); None: the
+    zoo entry of the manifest's ``depth.model`` when it is a zoo model. Its licence is stated,
+    prominently when non-commercial.
     Counts, models and datasets are read from ``index.parquet``, so they are those of the folder.
     store: the folder's storage options (`mfsgen.common.storage.Storage`).
     """
@@ -274,7 +275,8 @@ def write_dataset_card(
     # HF infers the schema from the first tar's samples: an empty first tar would break it, so the
     # glob is used only when every tar has samples.
     data_files: str | list[str] = "shards/*.tar" if all(folder.counts.values()) else [t for t, n in folder.counts.items() if n]
-    entry = _entry(zoo_entry)
+    depth = manifest.get("depth")
+    entry = _entry(zoo_entry if zoo_entry is not None or not isinstance(depth, Mapping) else ZOO.get(str(depth.get("model"))))
     model_lines, model_non_commercial = _model_section(folder.models, entry)
     restricting = entry if model_non_commercial else None  # the zoo model whose licence is non-commercial
     reasons = [] if restricting is None else [f"the depth model `{restricting['name']}` is licensed **{restricting['licence']}**"]

@@ -150,13 +150,17 @@ class OutputLayout:
     def shards(self) -> str:
         return self._at("shards")
 
+    def cache(self, purpose: str) -> str:
+        """A run cache's default folder (``depth_cache``, ``inpaint_cache``: a step's `caches`)."""
+        return self._at(f"{purpose}_cache")
+
     @property
     def depth_cache(self) -> str:
-        return self._at("depth_cache")
+        return self.cache("depth")
 
     @property
     def inpaint_cache(self) -> str:
-        return self._at("inpaint_cache")
+        return self.cache("inpaint")
 
     def shard_name(self, shard: int) -> str:
         """The tar of shard ``shard`` relative to the root, as the index's ``tar`` column says."""
@@ -171,15 +175,13 @@ class OutputLayout:
     def shard_stats(self, shard: int) -> str:
         return self._at("shards", f"{shard:06d}_stats.json")
 
-    def shard_depth(self, shard: int) -> str:
-        return self._at("shards", f"{shard:06d}_depth.json")
+    def shard_marker(self, shard: int, service: str) -> str:
+        """A step's service's marker of shard ``shard`` (the depth pass's ``shards/NNNNNN_depth.json``)."""
+        return self._at("shards", f"{shard:06d}_{service}.json")
 
-    @property
-    def depth_pass(self) -> str:
-        return self._at("depth_pass")
-
-    def shard_depth_maps(self, shard: int) -> str:
-        return self._at("depth_pass", f"{shard:06d}")
+    def service_folder(self, service: str, shard: int | None = None) -> str:
+        """A service's run-private folder (``depth_pass/``), or its folder of one shard (``depth_pass/NNNNNN``)."""
+        return self._at(f"{service}_pass", *(() if shard is None else (f"{shard:06d}",)))
 
     def top_level(self) -> frozenset[str]:
         """The names this layout gives entries at the folder's top (the dataset card, README.md,
@@ -187,7 +189,7 @@ class OutputLayout:
         paths = (self.index, self.inputs, self.summary, self.resolved_manifest, self.run_marker, self.lock)
         return frozenset(
             self.relative(path)
-            for path in (*paths, self.shards, self.depth_cache, self.depth_pass, self.inpaint_cache, self.curation)
+            for path in (*paths, self.shards, self.depth_cache, self.service_folder("depth"), self.inpaint_cache, self.curation)
         )
 
     @staticmethod

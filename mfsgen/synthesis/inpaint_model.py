@@ -70,7 +70,7 @@ class Inpainter(Protocol):
 
 class ModelInpainter(Inpainter, Protocol):
     """The run's model fill as a step gets it: an :class:`InpaintModel`, or the inpaint pass's
-    client (``mfsgen.runner.inpaint_pass.InpaintClient``). sha256: the model file's digest, which
+    client (``mfsgen.synthesis.inpaint_pass.InpaintClient``). sha256: the model file's digest, which
     each sample's provenance records."""
 
     @property

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 from mfsgen.common.failures import SampleError
-from mfsgen.common.steps import Sample, SampleStep, StepResources, guarded
+from mfsgen.common.steps import Sample, SampleStep, Service, ServiceSetup, StartUpError, StepResources, guarded
+from mfsgen.depth import zoo
 from mfsgen.depth.spec import ModelSpecError
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
-from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, model_fill, run_inpainter
+from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, check_inpaint_model, model_fill, run_inpainter
+from mfsgen.synthesis.inpaint_pass import inpaint_service
 from mfsgen.synthesis.methods import METHODS, get_method
 
 
@@ -56,12 +60,50 @@ class SynthesisStep(SampleStep):
         method = values.get("method", "mfs")
         if method not in METHODS:
             raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}")
-        return METHODS[method].settings
+        entry = METHODS[method]
+        missing = [module for module in entry.requires if importlib.util.find_spec(module) is None]
+        if missing:  # fails when the manifest is read, naming the extra
+            raise ValueError(
+                f"method: {method!r} needs {', '.join(missing)}, from the {entry.extra!r} extra: "
+                f"pip install -e '.[{entry.extra}]' in the mfsgen checkout"
+            )
+        return entry.settings
 
     @classmethod
     def requirements(cls, settings: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
         needs = cls.needs if METHODS[settings.method].uses_depth else ("image",)
         return needs, cls.gives
+
+    @classmethod
+    def problems(cls, settings: Any) -> list[str]:
+        """A model fill's ``synthesis.inpaint_model`` is a pulled zoo inpainting model or an existing file."""
+        fill = model_fill(settings)
+        if fill is None:
+            return []
+        model, where = fill.model, "synthesis.inpaint_model"
+        if model in zoo.INPAINT_ZOO:
+            path = zoo.model_file(model)
+            if not path.is_file():
+                return [f"{where}: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
+        elif not Path(model).expanduser().is_file():
+            return [f"{where}: {model} is neither a zoo inpainting model (see `mfsgen models list`) nor an existing file"]
+        return []
+
+    @classmethod
+    def caches(cls, settings: Any) -> dict[str, str | None]:
+        return {"inpaint": None}  # views a model fill made, with inpaint_model.cache
+
+    @classmethod
+    def start_up(cls, settings: Any, resources: StepResources) -> None:
+        try:
+            check_inpaint_model(settings, resources)
+        except (ModelSpecError, FileNotFoundError) as error:
+            raise StartUpError(f"synthesis.inpaint_model: {error}") from error
+
+    @classmethod
+    def service(cls, settings: Any, resources: StepResources, setup: ServiceSetup) -> Service | None:
+        """The inpaint pass (``executor.inpaint``; docs/inpaint.md), inline, or None without a model fill."""
+        return inpaint_service(model_fill(settings), resources, setup)
 
     @classmethod
     def build(cls, settings: Any, resources: StepResources) -> SynthesisStep:

@@ -23,7 +23,7 @@ from mfsgen.depth import onnx_model
 from mfsgen.depth import step as depth_step
 from mfsgen.depth.cache import load_cached_with_focal, store_cached
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.runner.depth_pass import resolve_mode
+from mfsgen.depth.depth_pass import resolve_mode
 from mfsgen.runner.run import RunError, run
 from tests.helpers.onnx_models import (
     FOCAL_OUTPUT_SPEC,
@@ -100,7 +100,7 @@ def test_pass_with_the_depth_cache_loads_the_network_once_and_keeps_the_maps(tmp
     def no_network(*args, **kwargs):
         raise AssertionError("a shard task loaded the depth network")
 
-    monkeypatch.setattr(depth_step, "network", no_network)  # what DepthStep would call in a worker
+    monkeypatch.setattr(depth_step, "NetworkSource", no_network)  # what DepthStep would make in a worker
     before = onnx_model.sessions_created()
     summary = run(
         make_manifest(inputs, tmp_path / "pass", depth=depth, executor={"backend": "sequential", "depth": "pass"}),

@@ -22,13 +22,13 @@ import pytest
 
 from mfsgen.common.failures import SampleError
 from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS
-from mfsgen.runner import inpaint_pass
-from mfsgen.runner import run as run_module
-from mfsgen.runner.executors import ExecutorSettings
-from mfsgen.runner.inpaint_pass import InpaintClient, InpaintPassError, InpaintServer, resolve_mode
+from mfsgen.common.steps import ServiceSetup
 from mfsgen.runner.run import RunError, run
 from mfsgen.shards.verify import verify_output
 from mfsgen.synthesis import inpaint_model as im
+from mfsgen.synthesis import inpaint_pass
+from mfsgen.synthesis import step as synthesis_step
+from mfsgen.synthesis.inpaint_pass import InpaintClient, InpaintPassError, InpaintServer, resolve_mode
 from tests.helpers import onnx_models as om
 from tests.helpers.photos import write_photos
 from tests.runner.test_runner import make_manifest, tar_bytes
@@ -104,14 +104,14 @@ def moved_after_start_up(monkeypatch):
     """Moves the model file away once start-up has loaded it (back after the test): a shard task
     that loads the network fails."""
     moved = []
-    original = run_module.check_inpaint_model
+    original = synthesis_step.check_inpaint_model
 
     def load_then_move(synthesis, resources):
         original(synthesis, resources)
         path = Path(synthesis.inpaint_model.model)
         moved.append((path.rename(path.with_suffix(".gone")), path))
 
-    monkeypatch.setattr(run_module, "check_inpaint_model", load_then_move)
+    monkeypatch.setattr(synthesis_step, "check_inpaint_model", load_then_move)
     yield
     for gone, path in moved:
         gone.rename(path)
@@ -262,11 +262,11 @@ def test_what_a_fill_raised_reaches_the_worker_as_itself():
 
 def test_modes_auto_and_the_refusals(conv, photos, tmp_path):
     on = lambda provider: SimpleNamespace(providers=[provider, "CPUExecutionProvider"])  # noqa: E731
-    local, remote = ExecutorSettings(), ExecutorSettings(backend="dask", address="tcp://10.0.0.2:8786")
+    local, remote = ServiceSetup(2, remote=False), ServiceSetup(2, remote=True)
     assert resolve_mode(local, on("CPUExecutionProvider")) == "inline"
     assert all(resolve_mode(local, on(p)) == "pass" for p in ACCELERATOR_PROVIDERS)
     assert resolve_mode(remote, on("CUDAExecutionProvider")) == "inline"  # its workers cannot reach this process
-    assert resolve_mode(ExecutorSettings(inpaint="pass"), on("CPUExecutionProvider")) == "pass"
+    assert resolve_mode(ServiceSetup(2, False, modes={"inpaint": "pass"}), on("CPUExecutionProvider")) == "pass"
     assert resolve_mode(local, None) == "inline"
     with pytest.raises(RunError, match="executor.inpaint: 'pass' needs a model fill"):
         run(make_manifest([{"path": str(photos)}], tmp_path / "plain", executor={"inpaint": "pass"}), progress=False)

@@ -1,23 +1,21 @@
 """Where shard tasks run: one small interface (:class:`Executor`), one class per backend.
 
-``executor.backend`` names the class; ``n_jobs: 1`` without Dask runs in this process. Adding a
-backend is one module here and one line in :data:`EXECUTORS` (docs/ARCHITECTURE.md).
+``executor.backend`` names the class: a registered name (:data:`EXECUTORS`) or, for an executor
+of the user's own, ``module:Class`` (imported when the run starts, never when a manifest is only
+read); ``n_jobs: 1`` runs in this process where the backend allows it (``Executor.one_job_here``).
+A backend that ships with mfsgen is one module here and one line in :data:`EXECUTORS`
+(docs/ARCHITECTURE.md).
 """
 
 from __future__ import annotations
 
+import importlib
 import os
-from typing import Any, get_args
+from dataclasses import dataclass, fields
+from typing import Any, Literal
 
-from mfsgen.runner.executors.base import (
-    MAX_SHARD_ATTEMPTS,
-    Backend,
-    Executor,
-    ExecutorError,
-    ExecutorSettings,
-    ShardTask,
-    WorkerSetup,
-)
+from mfsgen.common.settings import setting
+from mfsgen.runner.executors.base import MAX_SHARD_ATTEMPTS, Executor, ExecutorError, ShardTask, WorkerSetup
 from mfsgen.runner.executors.dask import DaskExecutor
 from mfsgen.runner.executors.loky import LokyExecutor
 from mfsgen.runner.executors.sequential import SequentialExecutor
@@ -25,7 +23,8 @@ from mfsgen.runner.executors.sequential import SequentialExecutor
 EXECUTORS: dict[str, type[Executor[Any]]] = {
     executor.name: executor for executor in (SequentialExecutor, LokyExecutor, DaskExecutor)
 }
-assert set(EXECUTORS) == set(get_args(Backend)), "executor.backend's choices are the executors"
+# Where a step's service does its work (``executor.<service>``: see `mfsgen.common.steps.Service`).
+ServiceMode = Literal["auto", "inline", "pass"]
 
 __all__ = [
     "EXECUTORS",
@@ -36,8 +35,60 @@ __all__ = [
     "ShardTask",
     "WorkerSetup",
     "effective_jobs",
+    "executor_class",
     "make_executor",
 ]
+
+
+@dataclass(frozen=True)
+class ExecutorSettings:
+    backend: str = setting(
+        "loky",
+        pattern=r"^([A-Za-z_]\w*|[A-Za-z_][\w.]*:[A-Za-z_]\w*)$",
+        help=f"{', '.join(EXECUTORS)}, or module:Class for an executor of your own (an Executor subclass)",
+    )
+    n_jobs: int = setting(-1, minimum=-1, help="workers; -1: all cores (0 is not allowed)")
+    threads: int | None = setting(
+        None,
+        minimum=1,
+        help="threads per worker for ONNX Runtime and OpenCV; null: the cores divided among the workers",
+    )
+    address: str | None = setting(None, help="dask: scheduler address (tcp://host:8786); null starts a local cluster")
+    depth: ServiceMode = setting(
+        "auto",
+        help="where the depth network runs: inline (in every worker), pass (one session in this process, "
+        "ahead of the workers, through the depth cache), auto (pass when the provider is an accelerator)",
+    )
+    inpaint: ServiceMode = setting(
+        "auto",
+        help="where the model fill's network (synthesis.fill: inpaint_model) runs: inline (in every worker), pass (one "
+        "session in this process, serving the workers' batches over 127.0.0.1; not with remote workers), auto (pass "
+        "when the provider is an accelerator)",
+    )
+
+    def __post_init__(self) -> None:
+        if self.n_jobs == 0:
+            raise ValueError("n_jobs: 0 is not allowed; -1 means all cores")
+        if ":" not in self.backend and self.backend not in EXECUTORS:
+            raise ValueError(f"backend: {self.backend!r} is not one of {', '.join(EXECUTORS)} (or module:Class)")
+
+    def service_modes(self) -> dict[str, str]:
+        """The ``executor.<service>`` settings by service name (``{"depth": "auto", ...}``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.type == "ServiceMode"}
+
+
+def executor_class(backend: str) -> type[Executor[Any]]:
+    """The executor class ``backend`` names: a registered name, or ``module:Class`` (imported now)."""
+    if backend in EXECUTORS:
+        return EXECUTORS[backend]
+    module_name, _, class_name = backend.partition(":")
+    try:
+        found = getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError) as error:
+        raise ExecutorError(f"executor.backend {backend!r} cannot be imported: {error}") from error
+    if not (isinstance(found, type) and issubclass(found, Executor)):
+        raise ExecutorError(f"executor.backend {backend!r} is not a subclass of mfsgen.runner.executors.Executor")
+    return found
 
 
 def effective_jobs(settings: ExecutorSettings) -> int:
@@ -46,7 +97,8 @@ def effective_jobs(settings: ExecutorSettings) -> int:
 
 
 def make_executor(settings: ExecutorSettings, threads: int, setup: WorkerSetup) -> Executor[Any]:
-    """The executor of ``settings``; one local worker runs in this process."""
-    jobs = effective_jobs(settings)
-    backend = "sequential" if jobs == 1 and settings.backend != "dask" else settings.backend
-    return EXECUTORS[backend](jobs, threads, setup, settings.address)
+    """The executor of ``settings``; one job runs in this process where the backend allows it."""
+    jobs, chosen = effective_jobs(settings), executor_class(settings.backend)
+    if jobs == 1 and chosen.one_job_here:
+        chosen = SequentialExecutor
+    return chosen(jobs, threads, setup, settings.address)

@@ -21,55 +21,19 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Any, ClassVar, Generic, Literal, TypeVar
+from typing import Any, ClassVar, Generic, TypeVar
 
-from mfsgen.common.settings import setting
+from mfsgen.common.steps import ShardTask
 
 log = logging.getLogger("mfsgen")
 # Times a shard may be in flight in a pool that broke (its worker dying) before the run gives up.
 MAX_SHARD_ATTEMPTS = 3
 R = TypeVar("R")
 Progress = Callable[[int], None]
-Backend = Literal["loky", "sequential", "dask"]
 
 
 class ExecutorError(RuntimeError):
     """The executor cannot go on (the run stops with this message; finished shards are kept)."""
-
-
-@dataclass(frozen=True)
-class ExecutorSettings:
-    backend: Backend = setting("loky", help="loky (processes), sequential, or dask")
-    n_jobs: int = setting(-1, minimum=-1, help="workers; -1: all cores (0 is not allowed)")
-    threads: int | None = setting(
-        None,
-        minimum=1,
-        help="threads per worker for ONNX Runtime and OpenCV; null: the cores divided among the workers",
-    )
-    address: str | None = setting(None, help="dask: scheduler address (tcp://host:8786); null starts a local cluster")
-    depth: Literal["auto", "inline", "pass"] = setting(
-        "auto",
-        help="where the depth network runs: inline (in every worker), pass (one session in this process, "
-        "ahead of the workers, through the depth cache), auto (pass when the provider is an accelerator)",
-    )
-    inpaint: Literal["auto", "inline", "pass"] = setting(
-        "auto",
-        help="where the model fill's network (synthesis.fill: inpaint_model) runs: inline (in every worker), pass (one "
-        "session in this process, serving the workers' batches over 127.0.0.1; not with a Dask address), auto (pass "
-        "when the provider is an accelerator)",
-    )
-
-    def __post_init__(self) -> None:
-        if self.n_jobs == 0:
-            raise ValueError("n_jobs: 0 is not allowed; -1 means all cores")
-
-
-@dataclass(frozen=True)
-class ShardTask:
-    """One shard to make; retry_failed: copy its good samples and redo only its failures."""
-
-    shard: int
-    retry_failed: bool = False
 
 
 @dataclass(frozen=True)
@@ -93,9 +57,22 @@ class Executor(ABC, Generic[R]):
 
     name: ClassVar[str]
     reports_batches: ClassVar[bool] = True  # workers' per-batch progress reaches this process
+    in_process: ClassVar[bool] = False  # tasks run in the run's process (its sessions serve them)
+    one_job_here: ClassVar[bool] = True  # with n_jobs 1 the run's process does the work (no pool to start)
 
     def __init__(self, jobs: int, threads: int, setup: WorkerSetup, address: str | None = None) -> None:
         self.jobs, self.threads, self.setup, self.address = jobs, threads, setup, address
+
+    @property
+    def remote(self) -> bool:
+        """Whether workers may be on other machines, where 127.0.0.1 is not the run's process (the
+        one place every "can workers reach the run's process" decision is made)."""
+        return False
+
+    @property
+    def workers(self) -> str:
+        """Where the workers are, for messages."""
+        return f"the {self.name} executor"
 
     def __enter__(self) -> Executor[R]:
         self.start()

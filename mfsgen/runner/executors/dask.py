@@ -21,8 +21,17 @@ log = logging.getLogger("mfsgen")
 class DaskExecutor(Executor[R]):
     name = "dask"
     reports_batches = False
+    one_job_here = False  # a cluster (given by address) is used even for one worker
     _client: Any = None
     _cluster: Any = None
+
+    @property
+    def remote(self) -> bool:
+        return self.address is not None  # a cluster given by address; a local one runs on this machine
+
+    @property
+    def workers(self) -> str:
+        return f"the Dask cluster at {self.address}" if self.address else "a local Dask cluster"
 
     def start(self) -> None:
         try:

@@ -11,6 +11,7 @@ from mfsgen.runner.executors.base import Executor, Progress, R, ShardTask, TaskC
 
 class SequentialExecutor(Executor[R]):
     name = "sequential"
+    in_process = True
 
     def start(self) -> None:
         if self.setup.prepare is not None:

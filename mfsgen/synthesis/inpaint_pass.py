@@ -1,23 +1,36 @@
 """The inpaint pass: the model fill's network in one session, in the run's process, serving the workers.
 
 With ``executor.inpaint: pass`` (or ``auto`` on an accelerator) the inpainting network of
-``synthesis.fill: inpaint_model`` runs only where the runner opened it at start-up. A server here
-listens on 127.0.0.1, on a port the system picks, behind a random key made for the run (nothing
-is written anywhere); each shard task's synthesis step is given an :class:`InpaintClient`
-(``StepResources.provided``), which sends one synthesis batch's right views and holes and returns
-the filled views, so workers never load the network. Each request gets the call an inline worker
-makes (``InpaintModel.fill`` on that batch, cache included), one request at a time on the one
-session: batches from several workers are not merged, so every inference call sees the views an
-inline run's would, and the bytes do not depend on the number of workers or on timing.
+``synthesis.fill: inpaint_model`` runs only where the runner opened it at start-up: the synthesis
+step's service (:class:`InpaintService`). A server here listens on 127.0.0.1, on a port the
+system picks, behind a random key made for the run (nothing is written anywhere); each shard
+task's synthesis step is given an :class:`InpaintClient` (``StepResources.provided``), which sends
+one synthesis batch's right views and holes and returns the filled views, so workers never load
+the network. Each request gets the call an inline worker makes (``InpaintModel.fill`` on that
+batch, cache included), one request at a time on the one session: batches from several workers
+are not merged, so every inference call sees the views an inline run's would, and the bytes do
+not depend on the number of workers or on timing.
 
 An exception inside ``fill`` goes back to the worker and is raised there, as inline (its samples
 fail with the same reason code). A server that cannot be reached, or that closes the connection,
-is a run-level error (:class:`InpaintPassError`). See docs/inpaint.md, "The inpaint pass".
+is a run-level error (:class:`InpaintPassError`). Any local user can connect to the port: the
+accept loop outlives a full file table (it backs off and retries), an unauthenticated peer has
+``HANDSHAKE_SECONDS`` to prove the key and at most ``MAX_HANDSHAKES`` are heard at once, and a
+request that is not (views, holes) gets a refusal, never a traceback. See docs/inpaint.md, "The
+inpaint pass".
+
+Why not ``multiprocessing.managers``: its server does the key handshake inside
+``Listener.accept()``, in its one accepting thread and with no time limit (one silent peer stops
+every later worker), retries a failing ``accept()`` (EMFILE) in a tight loop without backing off,
+and starts a thread for every connection without bound. The pieces it is built from are used here
+(``multiprocessing.connection``: framing, the HMAC challenge) with those three kept in check.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import logging
 import pickle
 import secrets
 import socket
@@ -26,37 +39,44 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from multiprocessing import AuthenticationError
 from multiprocessing.connection import Connection, Listener, answer_challenge, deliver_challenge
 from typing import Any
 
 import numpy as np
 
-from mfsgen.common.failures import RunLevelError
-from mfsgen.common.steps import StepResources
+from mfsgen.common.steps import Service, ServiceError, ServiceRun, ServiceSetup, StepResources
 from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS
-from mfsgen.runner.executors import ExecutorSettings
-from mfsgen.runner.manifest import ResolvedManifest
-from mfsgen.runner.shard import RunContext
-from mfsgen.synthesis.inpaint_model import InpaintModel, inpaint_network, model_fill
+from mfsgen.synthesis.inpaint_model import PROVIDED_KEY, InpaintModel, InpaintModelSettings, inpaint_network
 
+log = logging.getLogger("mfsgen")
 HOST = "127.0.0.1"
+# The pass's name: its key in StepResources.provided, summary.json and executor (executor.inpaint).
+NAME = PROVIDED_KEY
 # Seconds to connect and to exchange the key; an answer itself has no limit (a batch may wait
 # behind other workers' batches, each a full inference on a CPU).
 CONNECT_SECONDS = 10.0
+# Seconds an unauthenticated peer has to complete the key exchange, and how many are heard at
+# once (the others wait in the listen backlog): a local user cannot tie up the server's threads.
+HANDSHAKE_SECONDS = 10.0
+MAX_HANDSHAKES = 16
+# accept() errors that say "not now" (no free descriptor, a peer gone before it was accepted):
+# retried after a pause that doubles from the first to the second value (seconds).
+TRANSIENT_ACCEPT_ERRORS = frozenset({errno.EMFILE, errno.ENFILE, errno.ECONNABORTED, errno.ENOBUFS, errno.ENOMEM, errno.EINTR})
+ACCEPT_BACKOFF = (0.01, 1.0)
 _CLOSED = (EOFError, OSError, AuthenticationError)
 
 
-class InpaintPassError(RunLevelError):
+class InpaintPassError(ServiceError):
     """The inpaint pass cannot serve the workers (the run stops with this message)."""
 
 
-def resolve_mode(executor: ExecutorSettings, model: Any) -> str:
+def resolve_mode(setup: ServiceSetup, model: Any) -> str:
     """``inline`` or ``pass`` for ``executor.inpaint``; model: the run's inpainting network (None:
     the pipeline has no model fill). ``auto`` is ``pass`` when the session's first provider is an
-    accelerator, except on a Dask cluster given by address, whose workers cannot reach this process."""
-    setting, remote = executor.inpaint, executor.backend == "dask" and executor.address is not None
+    accelerator, unless the executor's workers are remote (they cannot reach this process)."""
+    setting = setup.mode(NAME)
     if model is None:
         if setting == "pass":
             raise InpaintPassError(
@@ -64,43 +84,59 @@ def resolve_mode(executor: ExecutorSettings, model: Any) -> str:
                 "this pipeline has none"
             )
         return "inline"
-    if setting == "pass" and remote:
+    if setting == "pass" and setup.remote:
         raise InpaintPassError(
-            f"executor.inpaint: 'pass' serves the network from this process on {HOST}, which the workers of the Dask "
-            f"cluster at {executor.address} cannot reach; use executor.inpaint: inline (each worker opens its own "
-            "session, on its own GPU where it has one)"
+            f"executor.inpaint: 'pass' serves the network from this process on {HOST}, which the workers of "
+            f"{setup.workers} cannot reach; use executor.inpaint: inline (each worker opens its own session, on its "
+            "own GPU where it has one)"
         )
     if setting == "auto":
-        return "pass" if not remote and model.providers[0] in ACCELERATOR_PROVIDERS else "inline"
+        return "pass" if not setup.remote and model.providers[0] in ACCELERATOR_PROVIDERS else "inline"
     return setting
 
 
-@dataclass
-class ModelFill:
-    """The run's model fill: its network's name and SHA-256 and where it runs. model: the
-    start-up network the pass serves with (None inline: the workers load their own, and this
-    process keeps no reference to its session). report: the pass's requests, views and seconds."""
+class InpaintService(Service):
+    """The model fill as the synthesis step's service: its network's name and SHA-256 (the dataset
+    card names them from the summary) and where it runs. model: the start-up network the pass
+    serves with (None inline: the workers load their own, and this process keeps no reference to
+    its session)."""
 
-    name: str
-    sha256: str
-    mode: str
-    model: InpaintModel | None = None
-    report: dict[str, Any] = field(default_factory=dict)
+    def __init__(self, name: str, sha256: str, mode: str, model: InpaintModel | None = None) -> None:
+        super().__init__(NAME, mode)
+        self.model_name, self.sha256, self.model = name, sha256, model
+        self._server: InpaintServer | None = None
+        self._report: dict[str, Any] = {}
+
+    def start(self, run: ServiceRun) -> InpaintClient | None:
+        if self.model is None:
+            return None
+        try:
+            self._server = InpaintServer(self.model)
+        except OSError as error:
+            raise InpaintPassError(f"the inpaint pass cannot listen on {HOST}: {error}") from error
+        return self._server.client()
+
+    def stop(self, completed: bool) -> None:
+        """The server stops (threads joined, port closed) however the tasks ended."""
+        if self._server is not None:
+            _forget()  # this thread's connection, when the shards ran here (the sequential executor)
+            self._server.stop()
+            self._report = self._server.summary()
+            self._server = None
 
     def summary(self) -> dict[str, Any]:
-        """``summary.json``'s ``inpaint`` (the dataset card names the model from it)."""
-        return {"mode": self.mode, "model": self.name, "model_sha256": self.sha256, **self.report}
+        """``summary.json``'s ``inpaint``."""
+        return {"mode": self.mode, "model": self.model_name, "model_sha256": self.sha256, **self._report}
 
 
-def start_up(manifest: ResolvedManifest, resources: StepResources) -> ModelFill | None:
-    """The run's model fill (None: none) with its mode; InpaintPassError for a mode it cannot have.
-    The network is the one start-up loaded (``check_inpaint_model``), from ``resources``."""
-    settings = model_fill(manifest.settings("synthesis")) if manifest.has_step("synthesis") else None
+def inpaint_service(settings: InpaintModelSettings | None, resources: StepResources, setup: ServiceSetup) -> Service | None:
+    """The service of a model fill's network ``settings`` (None: the pipeline has none) with its
+    mode; InpaintPassError for a mode it cannot have. The network is the one start-up loaded."""
     model = None if settings is None else inpaint_network(settings, resources)
-    mode = resolve_mode(manifest.executor, model)
+    mode = resolve_mode(setup, model)
     if model is None:
         return None
-    return ModelFill(model.name, model.sha256, mode, model if mode == "pass" else None)
+    return InpaintService(model.name, model.sha256, mode, model if mode == "pass" else None)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -136,7 +172,12 @@ class InpaintClient:
             ) from error
         if kind == "raised":
             raise value  # what the network's fill raised: the samples fail as in an inline run
+        if kind == "refused":
+            raise InpaintPassError(f"the inpaint pass at {self.where} refused a request: {value}")
         return value
+
+    def for_shard(self, run: ServiceRun, shard: int) -> InpaintClient:
+        return self
 
 
 _thread = threading.local()  # this thread's (client, connection)
@@ -204,6 +245,28 @@ def portable(error: Exception) -> Exception:
     return error if type(copy) is type(error) else RuntimeError(f"{type(error).__name__}: {error}")
 
 
+@contextmanager
+def _receive_timeout(connection: Connection, seconds: float) -> Iterator[None]:
+    """Reads of ``connection`` fail (OSError) after ``seconds`` without data, inside the block."""
+    with socket.fromfd(connection.fileno(), socket.AF_INET, socket.SOCK_STREAM) as view:
+        view.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _timeval(seconds))
+        try:
+            yield
+        finally:
+            with contextlib.suppress(OSError):  # closed by the block
+                view.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _timeval(0))
+
+
+def malformed(request: Any) -> str | None:
+    """What is wrong with a request that is not (views, holes): two lists of as many arrays."""
+    if not (isinstance(request, tuple) and len(request) == 2 and all(isinstance(part, list) for part in request)):
+        return f"expected (views, holes), two lists of arrays; got {type(request).__name__}"
+    views, holes = request
+    if len(views) != len(holes) or not all(isinstance(a, np.ndarray) for a in (*views, *holes)):
+        return "expected as many views as holes, each a numpy array"
+    return None
+
+
 class InpaintServer:
     """Serves ``model.fill`` to the run's workers: a thread accepts connections on 127.0.0.1 and
     one thread per connection answers its requests, one request at a time on the session."""
@@ -215,8 +278,9 @@ class InpaintServer:
         self.address: tuple[str, int] = self._listener.address
         self._session = threading.Lock()  # one request at a time: one session per device
         self._lock = threading.Lock()  # the connections, their threads and the stop flag
+        self._handshakes = threading.BoundedSemaphore(MAX_HANDSHAKES)
+        self._stopping = threading.Event()  # ends an accept back-off early
         self._connections: dict[threading.Thread, Connection] = {}
-        self._stopped = False
         self.requests = self.views = 0
         self.seconds = 0.0
         self._acceptor = threading.Thread(target=self._accept, name="mfsgen-inpaint-accept", daemon=True)
@@ -226,28 +290,56 @@ class InpaintServer:
         return InpaintClient(self.address, self.authkey, self.model.name, self.model.sha256)
 
     def _accept(self) -> None:
-        while True:
+        pause = ACCEPT_BACKOFF[0]
+        while not self._stopping.is_set():
+            self._handshakes.acquire()  # released once the connection has proved the key, or failed to
             try:
                 connection = self._listener.accept()
-            except OSError:
-                return  # the listener is closed
+            except OSError as error:
+                self._handshakes.release()
+                if self._stopping.is_set():
+                    return  # the listener is closed
+                if error.errno not in TRANSIENT_ACCEPT_ERRORS:
+                    log.error("the inpaint pass stops accepting workers: accept() failed: %s", error)
+                    return
+                log.warning("the inpaint pass could not accept a worker (%s); trying again in %.2f s", error, pause)
+                self._stopping.wait(pause)
+                pause = min(2 * pause, ACCEPT_BACKOFF[1])
+                continue
+            pause = ACCEPT_BACKOFF[0]
             with self._lock:
-                if self._stopped:
+                if self._stopping.is_set():
                     connection.close()
+                    self._handshakes.release()
                     return
                 thread = threading.Thread(target=self._serve, args=(connection,), name="mfsgen-inpaint-serve", daemon=True)
                 self._connections[thread] = connection
                 thread.start()
 
+    def _handshake(self, connection: Connection) -> bool:
+        """Whether the peer proved the run's key within HANDSHAKE_SECONDS (frees its slot)."""
+        try:
+            with _receive_timeout(connection, HANDSHAKE_SECONDS):
+                deliver_challenge(connection, self.authkey)
+                answer_challenge(connection, self.authkey)
+            return True
+        except _CLOSED:
+            return False  # not the run's key, silent, or gone
+        finally:
+            self._handshakes.release()
+
     def _serve(self, connection: Connection) -> None:
         try:
-            deliver_challenge(connection, self.authkey)
-            answer_challenge(connection, self.authkey)
+            if not self._handshake(connection):
+                return
             while True:
-                images, holes = connection.recv()
-                connection.send(self._answer(images, holes))
+                request = connection.recv()
+                problem = malformed(request)
+                connection.send(("refused", problem) if problem else self._answer(*request))
         except _CLOSED:
-            pass  # the worker is done, the server stops, or the caller did not have the run's key
+            pass  # the worker is done, or the server stops
+        except Exception as error:  # noqa: BLE001 - bytes that do not unpickle: drop that peer, serve the others
+            log.warning("the inpaint pass closed a connection that sent an unreadable request: %s", error)
         finally:
             with self._lock:
                 self._connections.pop(threading.current_thread(), None)
@@ -269,7 +361,9 @@ class InpaintServer:
         """Stop accepting, end every connection (a thread blocked reading one returns) and join
         the threads; the port is closed when this returns."""
         with self._lock:
-            self._stopped = True
+            self._stopping.set()
+            for connection in self._connections.values():
+                _shut(connection)  # handshakes end too, freeing the slot the acceptor may wait for
         with contextlib.suppress(OSError):  # the acceptor has returned already
             socket.create_connection(self.address, timeout=CONNECT_SECONDS).close()  # wakes accept()
         self._acceptor.join()
@@ -292,23 +386,3 @@ def _shut(connection: Connection) -> None:
             view.shutdown(socket.SHUT_RDWR)
     except OSError:
         pass  # already closed by its side
-
-
-@contextmanager
-def serving(fill: ModelFill | None, context: RunContext) -> Iterator[RunContext]:
-    """The context shard tasks get while the block runs: with the pass, ``context`` with its
-    client, and the server stops (threads joined, port closed) however the block ends; else
-    ``context`` as it is."""
-    if fill is None or fill.model is None:
-        yield context
-        return
-    try:
-        server = InpaintServer(fill.model)
-    except OSError as error:
-        raise InpaintPassError(f"the inpaint pass cannot listen on {HOST}: {error}") from error
-    try:
-        yield replace(context, inpaint_pass=server.client())
-    finally:
-        _forget()  # this thread's connection, when the shards ran here (the sequential executor)
-        server.stop()
-        fill.report.update(server.summary())

@@ -17,27 +17,36 @@ shards ahead of the workers, so that folder stays small. See docs/depth.md, "Dep
 
 from __future__ import annotations
 
+import json
 import os
 import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import cv2
 
 from mfsgen.common.memory import keep_freed_memory
-from mfsgen.common.steps import Sample, Step, StepResources, Timers, guarded, prepared_images, run_step
+from mfsgen.common.steps import (
+    Sample,
+    Service,
+    ServiceError,
+    ServiceRun,
+    ServiceSetup,
+    ShardIdentity,
+    ShardTask,
+    Step,
+    StepResources,
+    Timers,
+    guarded,
+    prepared_images,
+)
 from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS, DepthModel
-from mfsgen.depth.step import CacheSource, DepthStep, NetworkSource
-from mfsgen.runner.executors import Executor, ShardTask
-from mfsgen.runner.executors.base import Progress, TaskCall
-from mfsgen.runner.shard import EarlierShard, RunContext, build_pipeline
-from mfsgen.shards.layout import OutputLayout, sample_key
-from mfsgen.shards.stats import DepthMarker, ShardStats
+from mfsgen.depth.sources import CacheSource
 from mfsgen.sources.listing import InputImage
 
 # Batches decoded ahead of the one in inference (the design's queue depth of 2-3).
@@ -46,7 +55,11 @@ PREFETCH_BATCHES = 2
 PREFETCH_THREADS = min(8, os.cpu_count() or 1)
 
 
-class DepthPassError(RuntimeError):
+# The pass's name: the depth step's, its key in provided, summary.json and executor (executor.depth).
+NAME = "depth"
+
+
+class DepthPassError(ServiceError):
     """The pass cannot go on (a run-level problem: the runner stops with its message)."""
 
 
@@ -64,8 +77,39 @@ def resolve_mode(setting: str, model: DepthModel | None) -> str:
 
 
 @dataclass(frozen=True)
+class DepthMarker(ShardIdentity):
+    """The pass has put every map of the shard in ``cache_dir`` (relative to the output) with the
+    model of ``model_sha256``; failures: input index -> (code, detail) of the samples whose depth
+    failed. Written last, as ``shards/NNNNNN_depth.json``."""
+
+    model_sha256: str = ""
+    cache_dir: str = ""
+    failures: dict[int, tuple[str, str]] = field(default_factory=dict)
+    seconds: float = 0.0
+
+    def to_json(self) -> bytes:
+        failures = {str(index): list(failure) for index, failure in sorted(self.failures.items())}
+        return ShardIdentity.marker_bytes(asdict(self) | {"failures": failures})
+
+    @classmethod
+    def from_json(cls, data: str | bytes) -> DepthMarker:
+        try:
+            values = ShardIdentity.marker_fields(json.loads(data))
+            values["failures"] = {int(index): (str(code), str(detail)) for index, (code, detail) in values["failures"].items()}
+            return cls(**values)
+        except (TypeError, KeyError, AttributeError, ValueError) as error:
+            raise ValueError(f"not a depth marker: {error}") from error
+
+    def same_run(self, identity: ShardIdentity, model_sha256: str, cache_dir: str) -> bool:
+        return ShardIdentity(self.shard, self.range, self.fingerprint, self.inputs_sha256) == identity and (
+            self.model_sha256,
+            self.cache_dir,
+        ) == (model_sha256, cache_dir)
+
+
+@dataclass(frozen=True)
 class DepthPassInfo:
-    """What a shard task needs from the pass; picklable (the model travels without its session).
+    """The pass's handle, what a shard task gets; picklable (the model travels without its session).
 
     kept_cache: the run's depth cache when ``depth.cache`` is on (rows name its files), else None:
     each shard's maps are in the run-private ``depth_pass/NNNNNN/``.
@@ -74,37 +118,36 @@ class DepthPassInfo:
     model: DepthModel
     kept_cache: str | None
 
-    def cache_dir(self, layout: OutputLayout, shard: int) -> str:
-        return self.kept_cache or layout.shard_depth_maps(shard)
+    def cache_dir(self, run: ServiceRun, shard: int) -> str:
+        return self.kept_cache or run.scratch(NAME, shard)
 
-    def source(self, layout: OutputLayout, shard: int) -> CacheSource:
+    def for_shard(self, run: ServiceRun, shard: int) -> CacheSource:
         """The depth source of a shard whose depth marker the pass has written."""
-        path = layout.shard_depth(shard)
+        path = run.marker(NAME, shard)
         try:
-            marker = DepthMarker.from_json(layout.storage.read_text(path))
+            marker = DepthMarker.from_json(run.storage.read_text(path))
         except (OSError, ValueError) as error:
             raise DepthPassError(f"shard {shard} was started before its depth marker {path} was readable: {error}") from error
-        return CacheSource(self.model, self.cache_dir(layout, shard), marker.failures, record_path=self.kept_cache is not None)
+        return CacheSource(self.model, self.cache_dir(run, shard), marker.failures, record_path=self.kept_cache is not None)
 
 
-def marker_is_complete(context: RunContext, info: DepthPassInfo, shard: int) -> bool:
+def marker_is_complete(run: ServiceRun, info: DepthPassInfo, shard: int) -> bool:
     """Whether the shard's depth marker is this run's: its identity, model and cache."""
     try:
-        marker = DepthMarker.from_json(context.storage.read_text(context.layout.shard_depth(shard)))
+        marker = DepthMarker.from_json(run.storage.read_text(run.marker(NAME, shard)))
     except (OSError, ValueError):
         return False
-    cache_dir = context.layout.relative(info.cache_dir(context.layout, shard))
-    return marker.same_run(context.identity(shard), info.model.sha256, cache_dir)
+    return marker.same_run(run.identity(shard), info.model.sha256, run.relative(info.cache_dir(run, shard)))
 
 
-class StoringSource(NetworkSource):
+class StoringSource:
     """The pass's depth source: cached maps are kept, the others inferred and written to
     ``cache_dir`` by ``pool`` threads while the next batch infers (file writes and fsync release
     the GIL; ~20 ms per 1280x960 map, several times the network's share on a GPU). Fills nothing
     but failures: the pass's samples only carry them to the depth marker."""
 
     def __init__(self, model: DepthModel, cache_dir: str, pool: ThreadPoolExecutor) -> None:
-        super().__init__(model)
+        self.model = model
         self.cache_dir = cache_dir
         self.pool = pool
         self.writes: deque[list[Future]] = deque()
@@ -131,24 +174,21 @@ class StoringSource(NetworkSource):
 
 
 class DepthPass:
-    """The pass over the shards ``tasks`` ((shard, retry_failed) in order); :meth:`run` is the body
-    of its thread. ``ahead``: shards handed to the workers and not yet complete, at most."""
+    """The pass over the shards ``tasks`` in order; :meth:`run` is the body of its thread.
+    ``ahead``: shards handed to the workers and not yet complete, at most."""
 
     def __init__(
         self,
-        context: RunContext,
+        run: ServiceRun,
         info: DepthPassInfo,
         resources: StepResources,
         tasks: Sequence[ShardTask],
         ahead: int,
     ) -> None:
-        self.context, self.info, self.model, self.tasks = context, info, info.model, tasks
-        self.resources = resources
-        self.inputs: Sequence[InputImage] = resources.inputs  # type: ignore[assignment]
-        names = [step.name for step in context.steps]
-        self.depth_settings = context.steps[names.index(DepthStep.name)].settings
+        self.context, self.info, self.model, self.tasks = run, info, info.model, tasks
+        names = [entry.name for entry in run.steps]
         # the steps before depth (images, and any filter between): their output is what depth sees
-        self.before_depth: list[Step] = build_pipeline(context.steps[: names.index(DepthStep.name)], resources)
+        self.before_depth: list[Step] = [entry.step.build(entry.settings, resources) for entry in run.steps[: names.index(NAME)]]
         self.ahead = ahead
         self.timers = Timers()
         self.images_done = 0
@@ -177,32 +217,21 @@ class DepthPass:
 
     def _jobs(self) -> Iterator[tuple[int, list[InputImage], bool, bool]]:
         """(shard, batch, last batch of the shard?, maps already in place?) in order; a shard with
-        nothing to infer gives one empty batch. Batches are the workers' own (``depth.batch_size``
-        consecutive inputs, less the rows a retry copies), so every inference call sees the images
-        an inline run's would, and the maps are the same bits."""
-        layout, batch_size = self.context.layout, self.depth_settings.batch_size
-        for shard, retry in ((task.shard, task.retry_failed) for task in self.tasks):
-            if not retry and marker_is_complete(self.context, self.info, shard):
-                yield shard, [], True, True
+        nothing to infer gives one empty batch. Batches are the workers' own (``run.batches``: the
+        inputs a task makes, batch by batch, less the rows a retry copies), so every inference
+        call sees the images an inline run's would, and the maps are the same bits."""
+        for task in self.tasks:
+            if not task.copies and marker_is_complete(self.context, self.info, task.shard):
+                yield task.shard, [], True, True
                 continue
-            copied: set[int] = set()
-            if retry:  # the rows the worker will copy: those still intact
-                earlier = EarlierShard(layout, shard)
-                copied = set(earlier.rows)
-                earlier.close()
-            start, stop = self.context.identity(shard).range
-            batches = [
-                [item for item in self.inputs[b : min(b + batch_size, stop)] if item.index not in copied]
-                for b in range(start, stop, batch_size)
-            ]
-            batches = [batch for batch in batches if batch] or [[]]
+            batches: list[list[InputImage]] = self.context.batches(task) or [[]]  # type: ignore[assignment]
             for i, batch in enumerate(batches):
-                yield shard, batch, i == len(batches) - 1, False
+                yield task.shard, batch, i == len(batches) - 1, False
 
     def _prepare(self, item: InputImage, cache_dir: str) -> tuple[Sample, str | None]:
-        """The sample of ``item`` after the steps before depth (its seed is not needed for depth)
-        and the cache file of its map: hashing the pixels here keeps it off the inference thread."""
-        sample = Sample(item.index, sample_key(item.index), 0, item.root, item.source, item.dataset)
+        """The sample of ``item`` after the steps before depth and the cache file of its map:
+        hashing the pixels here keeps it off the inference thread."""
+        sample = self.context.sample(item)
         for step in self.before_depth:  # untimed: prefetch threads run this at once
             if sample.ok:
                 guarded(step.name, [sample], step, [sample])
@@ -225,12 +254,12 @@ class DepthPass:
                 job = next(jobs, None)
                 if job is not None:
                     shard, batch, last, skip = job
-                    cache_dir = self.info.cache_dir(self.context.layout, shard)
+                    cache_dir = self.info.cache_dir(self.context, shard)
                     window.append((shard, last, skip, [pool.submit(self._prepare, item, cache_dir) for item in batch]))
 
             for _ in range(PREFETCH_BATCHES + 1):
                 submit()
-            current, step = None, None
+            current, source = None, None
             failures: dict[int, tuple[str, str]] = {}
             while window and not self._stopped:
                 shard, last, skip, futures = window.popleft()
@@ -239,17 +268,17 @@ class DepthPass:
                     if not self._room():
                         return
                     current, failures, shard_started = shard, {}, time.perf_counter()
-                    cache_dir = self.info.cache_dir(self.context.layout, shard)
-                    source = StoringSource(self.model, cache_dir, pool)
-                    step = DepthStep(source)
+                    source = StoringSource(self.model, self.info.cache_dir(self.context, shard), pool)
                 with self.timers("decode_wait"):
                     prepared = [future.result() for future in futures]
                 samples = [sample for sample, _ in prepared]
+                assert source is not None  # made with the shard's first batch
                 source.files.update((sample.index, path) for sample, path in prepared if path is not None)
-                assert step is not None  # made with the shard's first batch
-                run_step(step, samples, self.timers)
+                live = [sample for sample in samples if sample.ok]
+                with self.timers(NAME):  # the depth step's own call (run_step), over its source
+                    guarded(NAME, live, source.predict, live)
                 failures |= {
-                    s.index: (s.failure.code, s.failure.detail) for s in samples if s.failure and s.failure.stage == "depth"
+                    s.index: (s.failure.code, s.failure.detail) for s in samples if s.failure and s.failure.stage == NAME
                 }
                 self.images_done += len(samples)
                 if last:
@@ -268,11 +297,11 @@ class DepthPass:
         marker = DepthMarker(
             **vars(self.context.identity(shard)),
             model_sha256=self.model.sha256,
-            cache_dir=self.context.layout.relative(self.info.cache_dir(self.context.layout, shard)),
+            cache_dir=self.context.relative(self.info.cache_dir(self.context, shard)),
             failures=failures,
             seconds=round(seconds, 6),
         )
-        self.context.storage.put_bytes(self.context.layout.shard_depth(shard), marker.to_json())
+        self.context.storage.put_bytes(self.context.marker(NAME, shard), marker.to_json())
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -283,47 +312,61 @@ class DepthPass:
         }
 
 
-def execute(
-    tasks: Sequence[ShardTask],
-    context: RunContext,
-    resources: StepResources,
-    executor: Executor[ShardStats],
-    call: TaskCall[ShardStats],
-    on_progress: Progress,
-    report: dict[str, Any],
-) -> Iterator[ShardStats]:
-    """Run ``tasks`` with the depth pass ahead of the executor's workers; yields each shard's
-    stats as it completes. call: the shard task (``process_shard`` for the run's context);
-    report: receives the pass's images, seconds and images/s once all is done."""
-    info = context.depth_pass
-    assert info is not None, "a depth pass needs context.depth_pass"
-    layout = context.layout
-    depth_pass = DepthPass(context, info, resources, tasks, max(2, 2 * executor.jobs))
-    events: queue.Queue[tuple[str, Any]] = queue.Queue()
-    thread = threading.Thread(target=depth_pass.run, args=(events,), name="mfsgen-depth-pass", daemon=True)
-    by_shard = {task.shard: task for task in tasks}
+class DepthPassService(Service):
+    """The depth pass as the depth step's service: started with the run, it hands each shard task
+    on once its maps are in place (:meth:`tasks`), and each worker's depth step gets the shard's
+    :class:`CacheSource` from its handle."""
 
-    def ready() -> Iterator[ShardTask]:
+    def __init__(self, info: DepthPassInfo, resources: StepResources, jobs: int) -> None:
+        super().__init__(NAME, "pass")
+        self.info, self.resources, self.jobs = info, resources, jobs
+        self.run: ServiceRun | None = None
+        self._pass: DepthPass | None = None
+        self._thread: threading.Thread | None = None
+
+    def start(self, run: ServiceRun) -> DepthPassInfo:
+        self.run = run
+        return self.info
+
+    def tasks(self, tasks: Iterable[ShardTask]) -> Iterator[ShardTask]:
         """The tasks, each once the pass has put its maps in place."""
+        assert self.run is not None, "tasks() before start()"
+        tasks = list(tasks)  # the pass walks ahead of the workers
+        self._pass = DepthPass(self.run, self.info, self.resources, tasks, max(2, 2 * self.jobs))
+        events: queue.Queue[tuple[str, Any]] = queue.Queue()
+        self._thread = threading.Thread(target=self._pass.run, args=(events,), name="mfsgen-depth-pass", daemon=True)
+        self._thread.start()
+        by_shard = {task.shard: task for task in tasks}
         for _ in tasks:
             kind, value = events.get()
             if kind == "error":
                 raise DepthPassError(f"the depth pass stopped: {type(value).__name__}: {value}") from value
             yield by_shard[value]
 
-    thread.start()
-    try:
-        for stats in executor.run(call, ready(), on_progress):
-            depth_pass.shard_done()
-            if info.kept_cache is None:  # the maps were only in transit
-                layout.storage.remove(layout.shard_depth(stats.shard))
-                layout.storage.remove(layout.shard_depth_maps(stats.shard))
-            yield stats
-    finally:
-        depth_pass.stop()
-        thread.join()
-    if info.kept_cache is None:  # every shard is complete: nothing is in transit (a kill may have left some)
-        layout.storage.remove(layout.depth_pass)
-        for marker in layout.storage.glob(layout.shards, "*_depth.json"):
-            layout.storage.remove(marker)
-    report.update(depth_pass.summary())
+    def shard_done(self, shard: int) -> None:
+        assert self.run is not None and self._pass is not None
+        self._pass.shard_done()
+        if self.info.kept_cache is None:  # the maps were only in transit
+            self.run.storage.remove(self.run.marker(NAME, shard))
+            self.run.storage.remove(self.run.scratch(NAME, shard))
+
+    def stop(self, completed: bool) -> None:
+        if self._pass is not None and self._thread is not None:
+            self._pass.stop()
+            self._thread.join()
+        if completed and self.run is not None and self.info.kept_cache is None:
+            # every shard is complete: nothing is in transit (a kill may have left some)
+            self.run.storage.remove(self.run.scratch(NAME))
+            for marker in self.run.markers(NAME):
+                self.run.storage.remove(marker)
+
+    def summary(self) -> dict[str, Any]:
+        return {"mode": self.mode, **(self._pass.summary() if self._pass is not None else {})}
+
+
+def depth_service(model: DepthModel | None, kept_cache: str | None, resources: StepResources, setup: ServiceSetup) -> Service:
+    """The depth step's service: the pass (``executor.depth``, see :func:`resolve_mode`) or inline.
+    kept_cache: the depth cache when ``depth.cache`` is on."""
+    if resolve_mode(setup.mode(NAME), model) == "inline" or model is None:  # resolve_mode gives "pass" only with a model
+        return Service(NAME)
+    return DepthPassService(DepthPassInfo(model, kept_cache), resources, setup.jobs)
