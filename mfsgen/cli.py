@@ -11,10 +11,18 @@ from typing import Any, NoReturn
 
 import click
 
+from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
+from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
 from mfsgen.runner import manifest as manifest_module
+from mfsgen.shards.index import CURATE_METRICS
 from mfsgen.shards.layout import OutputLayout
 
-MANIFEST = click.Path(exists=True, dir_okay=False, path_type=Path)
+FILE = click.Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
+FOLDER = click.Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
+NO_PROGRESS = click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+CACHE_DIR = click.option(
+    "--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen."
+)
 
 
 def _fail(message: str, code: int) -> NoReturn:
@@ -84,7 +92,7 @@ PIPELINE = click.option(
 
 
 @main.command()
-@click.argument("manifest", type=MANIFEST)
+@click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
 @click.option("--out", help="Output folder or fsspec URL, e.g. s3://bucket/out (overrides output.dir).")
@@ -103,7 +111,7 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
     resumes where it stopped. Images that fail become rows with status 'failed' and a reason.
     """
-    from mfsgen.runner.run import RunError
+    from mfsgen.runner.run import RunError, summary_lines
     from mfsgen.runner.run import run as run_manifest
 
     if n_jobs == 0:
@@ -125,20 +133,12 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
         _fail(str(error), 1)
     except KeyboardInterrupt:
         _fail("interrupted; every finished shard is kept: rerun the same command to resume", 130)
-    click.echo(
-        f"{summary['ok']} samples, {summary['failed']} failed, in {summary['seconds']:.1f} s "
-        f"({summary['shards_processed']} of {summary['shards']} shards processed)"
-    )
-    for code, count in list(summary["failures_by_code"].items())[:10]:
-        click.echo(f"  {count:6d} × {code}")
-    if summary["failed"]:
-        click.echo("  (each failure row's `error` column says what exactly; `mfsgen stats OUT` summarises)")
-    click.echo(f"output: {summary['output']}")
-    click.echo(f"index:  {summary['index']}")
+    for line in summary_lines(summary):
+        click.echo(line)
 
 
 @main.command()
-@click.argument("manifest", type=MANIFEST)
+@click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
 def validate(manifest: Path, assignments, pipeline) -> None:
@@ -181,7 +181,7 @@ PREVIEW_MAX_COUNT = 64
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=FOLDER)
 @click.option(
     "--count",
     type=click.IntRange(min=1, max=PREVIEW_MAX_COUNT),
@@ -197,29 +197,14 @@ def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
     Each row: left | right | disparity (bright = near, one scale for the sheet, colour bar in
     px below) | coverage (black = filled from the background image); columns are titled.
     """
-    import numpy as np
-
-    from mfsgen.common.atomic import atomic_write_bytes
-    from mfsgen.common.codecs import encode_png
-    from mfsgen.loaders.preview import contact_sheet
-    from mfsgen.loaders.reader import open_dataset
+    from mfsgen.loaders.preview import write_preview
 
     try:
-        dataset = open_dataset(out_dir)
+        shown = write_preview(out_dir, output, count, seed)
     except (OSError, ValueError) as error:
         _fail(str(error), 1)
-    if len(dataset) == 0:
-        _fail(f"{out_dir} has no successful samples to show", 1)
-    if count > len(dataset):
-        if click.get_current_context().get_parameter_source("count") is not click.core.ParameterSource.DEFAULT:
-            click.echo(f"mfsgen: {out_dir} has {len(dataset)} successful samples; showing all {len(dataset)}", err=True)
-        count = len(dataset)
-    chosen = np.random.default_rng(seed).choice(len(dataset), size=count, replace=False)
-    try:
-        samples = [dataset[int(i)] for i in sorted(chosen)]
-    except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
-        _fail(f"{error} (`mfsgen verify {out_dir}` checks every sample)", 1)
-    atomic_write_bytes(output, encode_png(contact_sheet(samples), 6, "opencv"))
+    if shown < count and click.get_current_context().get_parameter_source("count") is not click.core.ParameterSource.DEFAULT:
+        click.echo(f"mfsgen: {out_dir} has {shown} successful samples; showing all {shown}", err=True)
     click.echo(str(output))
 
 
@@ -230,7 +215,7 @@ def models() -> None:
 
 
 @models.command("list")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen.")
+@CACHE_DIR
 def models_list(cache_dir) -> None:
     """List zoo models under a header: inference size policy, output kind (`inpainting` for the
     inpainting networks), file size (known, else the pulled file's), whether the SHA-256 is
@@ -244,7 +229,7 @@ def models_list(cache_dir) -> None:
 
 @models.command("pull")
 @click.argument("name")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen.")
+@CACHE_DIR
 def models_pull(name: str, cache_dir) -> None:
     """Download zoo model NAME (resumable), verify its SHA-256, and cache it."""
     from mfsgen.depth import zoo
@@ -259,7 +244,7 @@ def models_pull(name: str, cache_dir) -> None:
 
 
 @models.command("inspect")
-@click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("path", type=FILE)
 @click.option("--json", "as_json", is_flag=True, help="Print the full description as JSON instead.")
 @click.option(
     "--inpaint",
@@ -276,103 +261,58 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
     --inpaint, checks an inpainting graph instead: it refuses one that is not image + mask -> image,
     naming the mismatch.
     """
-    from mfsgen.depth.inspect import inspect_model, spec_yaml
+    from mfsgen.depth.inspect import describe, inspect_model, spec_yaml, unusable
+    from mfsgen.depth.spec import ModelSpecError
+    from mfsgen.synthesis.inspect import inspect_inpainting
 
     if inpaint_spec is not None:
-        _inspect_inpainting(path, inpaint_spec)
+        try:
+            click.echo(inspect_inpainting(path, inpaint_spec), nl=False)
+        except ModelSpecError as error:
+            _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
         return
     try:
         description = inspect_model(path)
     except ValueError as error:
         _fail(str(error), 1)
-    if as_json:
-        click.echo(json.dumps(description, indent=2))
-    else:
-        click.echo(f"{description['path']}: {description['size_bytes']:,} bytes, sha256 {description['sha256']}")
-        click.echo(f"opsets {description['opsets']}, {description['nodes']} nodes, producer {description['producer'] or '?'}")
-        for kind in ("inputs", "outputs"):
-            for tensor in description[kind]:
-                click.echo(f"{kind[:-1]:<7} {tensor['name']!r} {tensor['type']} {tensor['shape']}")
-        baked = description["baked_normalisation"]
-        click.echo(
-            f"normalisation baked in: {baked} (inputs {description['baked_input_range']})"
-            if baked
-            else "normalisation baked in: none found"
-        )
-        for note in description["notes"]:
-            click.echo(f"note: {note}")
-    if description["suggested_spec"] is None:
-        hint = "; an image + mask inpainting graph is checked with --inpaint SPEC" if len(description["inputs"]) == 2 else ""
-        _fail(f"{path} cannot be used as a depth model: {description['notes'][-1]}{hint}", 1)
+    click.echo(json.dumps(description, indent=2) if as_json else describe(description), nl=as_json)
+    problem = unusable(description)
+    if problem is not None:
+        _fail(problem, 1)
     if not as_json:
         click.echo("\n# paste into the manifest (check the notes above):")
         click.echo(spec_yaml(description), nl=False)
 
 
-def _inspect_inpainting(path: Path, text: str) -> None:
-    """`models inspect --inpaint SPEC`: bind the graph with the spec and print the manifest block."""
-    import yaml
-
-    from mfsgen.common.yamlio import YamlError, load_yaml
-    from mfsgen.depth.spec import ModelSpecError
-    from mfsgen.synthesis.inpaint_model import InpaintModelSettings, load_inpaint_model
-
-    try:
-        spec = load_yaml(text, "--inpaint")
-        if not isinstance(spec, dict):
-            raise ModelSpecError(f"--inpaint must be a mapping of spec keys, got {spec!r}")
-        model = load_inpaint_model(InpaintModelSettings(model=str(path), spec=spec), threads=1)
-    except (YamlError, ModelSpecError) as error:
-        _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
-    for kind, values in (("input", model.session.get_inputs()), ("output", model.session.get_outputs())):
-        for tensor in values:
-            click.echo(f"{kind:<7} {tensor.name!r} {tensor.type} {tensor.shape}")
-    block = {"synthesis": {"fill": "inpaint_model", "inpaint_model": {"model": str(path), "spec": model.bound.spec.to_dict()}}}
-    click.echo("\n# paste into the manifest:")
-    click.echo(yaml.safe_dump(block, sort_keys=False), nl=False)
-
-
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=FOLDER)
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Tars checked at once (threads).")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
     """Check every member of finished run OUT_DIR against its index: tar headers, sizes, SHA-256,
     decoding; report missing, corrupt and orphaned members and samples, and extra files in
     shards/. Exit 1 if anything is wrong. Reads only.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
-    from mfsgen.shards.verify import VerifyError, verify_output
+    from mfsgen.shards.index import ok_count
+    from mfsgen.shards.verify import VerifyError, report_lines, verify_output
 
-    index = OutputLayout(str(out_dir)).index
-    try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):  # verify_output says what is wrong with the index, without a bar
-        total = None
+    total = ok_count(OutputLayout(str(out_dir)).index)  # None: verify_output says what is wrong, without a bar
     with tqdm(total=total, unit="sample", disable=no_progress or total is None, file=sys.stderr) as bar:
         try:
             report = verify_output(out_dir, jobs=jobs, on_progress=bar.update)
         except VerifyError as error:
             _fail(str(error), 1)
-    checked = (
-        f"{report.samples} samples, {report.members} members ({report.bytes / 1e6:.1f} MB) in "
-        f"{report.tars} tars, {report.seconds:.1f} s"
-    )
-    if report.ok:
-        click.echo(f"verified {checked}: no problems")
-        return
-    for problem in report.problems[:100]:
-        click.echo(str(problem))
-    if len(report.problems) > 100:
-        click.echo(f"... and {len(report.problems) - 100} more")
-    counts = ", ".join(f"{n} {kind}" for kind, n in report.counts().items())
-    _fail(f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}", 1)
+    lines, failure = report_lines(report, out_dir)
+    for line in lines:
+        click.echo(line)
+    if failure is not None:
+        _fail(failure, 1)
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=FOLDER)
 @click.option(
     "-o",
     "--output",
@@ -395,24 +335,20 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
     metavar="RULE",
     help="How many samples a filter keeps, e.g. --keep 'curate_bad2<=60' (repeatable; docs/curation.md).",
 )
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, keep: tuple[str, ...], no_progress: bool) -> None:
     """Summarise finished run OUT_DIR: counts per dataset and status, failures by reason, quantiles
     and histograms of scale, disparity, hole and flying fractions (and of confidence and curation
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
     from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
+    from mfsgen.shards.index import ok_count
 
-    index = OutputLayout(str(out_dir)).index
-    try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):  # compute_stats says what is wrong with the index, without a bar
-        total = None
+    total = ok_count(OutputLayout(str(out_dir)).index)  # None: compute_stats says what is wrong, without a bar
     with tqdm(total=total, unit="sample", disable=no_progress or no_pixels or total is None, file=sys.stderr) as bar:
         try:
             result = compute_stats(out_dir, max_disparity=max_disparity, pixels=not no_pixels, on_progress=bar.update, keep=keep)
@@ -427,7 +363,7 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
 
 
 @main.command("export")
-@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", metavar="OUT", type=FOLDER)
 @click.option(
     "--format",
     "fmt",
@@ -439,7 +375,7 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
 )
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: bool) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
@@ -467,59 +403,41 @@ def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: 
 # `eval` and `curate` both run a stereo network from its spec file.
 _STEREO_SPEC = click.option(
     "--spec",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    type=FILE,
     help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size.",
 )
 
 
 @main.command("eval")
-@click.option(
-    "--benchmark",
-    required=True,
-    type=click.Choice(["kitti2012", "kitti2015", "middlebury", "eth3d"]),
-    help="Which benchmark ROOT holds.",
-)
-@click.option(
-    "--root",
-    required=True,
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="The benchmark's folder as unpacked (see docs/evaluation.md).",
-)
-@click.option(
-    "--pred",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="Folder of predicted disparities, <image name>.pfm/.png/.npy/.exr.",
-)
-@click.option(
-    "--model",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="An ONNX stereo network (inputs left, right; output disparity) to run instead.",
-)
+@click.option("--benchmark", required=True, type=click.Choice(list(BENCHMARKS)), help="Which benchmark ROOT holds.")
+@click.option("--root", required=True, type=FOLDER, help="The benchmark's folder as unpacked (see docs/evaluation.md).")
+@click.option("--pred", type=FOLDER, help="Folder of predicted disparities, <image name>.pfm/.png/.npy/.exr.")
+@click.option("--model", type=FILE, help="An ONNX stereo network (inputs left, right; output disparity) to run instead.")
 @_STEREO_SPEC
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
 @click.option(
     "--split",
-    type=click.Choice(["val", "all"]),
+    type=click.Choice(SPLITS),
     default="val",
     show_default=True,
     help="val: the paper's images (all required); all: every pair found.",
 )
 @click.option(
     "--protocol",
-    type=click.Choice(["devkit", "paper"]),
+    type=click.Choice(PROTOCOLS),
     default="devkit",
     show_default=True,
     help="devkit: each benchmark's official evaluation; paper: the paper's released evaluation (docs/evaluation.md).",
 )
 @click.option(
     "--pred-padding",
-    type=click.Choice(["none", "top-right", "bottom-right", "centre"]),
+    type=click.Choice(PADDINGS),
     default="none",
     show_default=True,
     help="Crop predictions made on a padded input back to the ground truth: where the padding is (PSMNet: top-right).",
 )
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 def eval_command(
     benchmark: str,
     root: Path,
@@ -544,7 +462,7 @@ def eval_command(
     """
     from mfsgen.depth.spec import ModelSpecError
     from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
-    from mfsgen.evaluation.evaluate import evaluate, write_report
+    from mfsgen.evaluation.evaluate import evaluate, predictor_for, write_report
     from mfsgen.evaluation.predictions import PredictionError
     from mfsgen.evaluation.report import format_table
 
@@ -552,9 +470,11 @@ def eval_command(
         _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
     if error_maps and out is None:
         _fail("--error-maps writes into --out; give one", 2)
+    if model is None and spec is not None:
+        _fail("--spec describes a --model; it needs one", 2)
     bench = get_benchmark(benchmark)
     try:
-        predictor, source = _eval_predictor(bench, pred, model, spec)
+        predictor, source = predictor_for(bench, pred, model, _spec_file(spec))
         result = evaluate(
             bench,
             root,
@@ -574,38 +494,31 @@ def eval_command(
             click.echo(f"wrote {path}")
 
 
-def _eval_predictor(bench: Any, pred: Path | None, model: Path | None, spec: Path | None) -> tuple[Any, str]:
-    """The predictor of `mfsgen eval` (a folder of predictions, or the ONNX network and its spec)
-    and how the report names it."""
+def _spec_file(spec: Path | None) -> dict[str, Any]:
+    """A stereo network's --spec file (YAML or JSON) as written; exit 2 when it is not a StereoSpec."""
     import yaml
 
     from mfsgen.depth.spec import ModelSpecError
-    from mfsgen.evaluation.evaluate import folder_predictor, model_predictor
-    from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
+    from mfsgen.evaluation.stereo_model import StereoSpec
 
-    if model is None:
-        if spec is not None:
-            _fail("--spec describes a --model; it needs one", 2)
-        assert pred is not None
-        return folder_predictor(pred), str(pred)
     try:
-        stereo_spec = StereoSpec.from_dict(yaml.safe_load(spec.read_text()) or {}) if spec else StereoSpec()
+        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
+        StereoSpec.from_dict(loaded)
     except (ModelSpecError, yaml.YAMLError) as error:
         _fail(f"{spec}: {error}", 2)
-    network = StereoModel(model, stereo_spec)
-    return model_predictor(network, bench), f"{model} on {network.session.get_providers()[0]}"
+    return loaded
 
 
 @main.command("curate")
-@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", metavar="OUT", type=FOLDER)
 @click.option(
     "--model",
     required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    type=FILE,
     help="An ONNX stereo network (inputs left, right; output disparity), run as `mfsgen eval --model` runs it.",
 )
 @_STEREO_SPEC
-@click.option("--metric", type=click.Choice(["bad1", "bad2", "bad4", "epe"]), default="bad2", show_default=True)
+@click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2", show_default=True)
 @click.option("--max", "limit", type=float, default=60.0, show_default=True, help="Samples above this score are made again.")
 @click.option("--rounds", type=click.IntRange(min=0), default=0, show_default=True, help="Regeneration rounds (0: score only).")
 @click.option("--threads", type=click.IntRange(min=1), help="ONNX Runtime threads (default: all cores).")
@@ -617,18 +530,12 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     open_dataset(OUT, where=pc.field("curate_bad2") <= 60). Resumable: rerun the same command
     after an interruption (docs/curation.md).
     """
-    import yaml
-
     from mfsgen.depth.spec import ModelSpecError
     from mfsgen.runner.curate import CurateSettings, curate
     from mfsgen.runner.errors import RunError
 
     try:
-        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
-        settings = CurateSettings(str(model), metric, limit, rounds, loaded)
-        summary = curate(out_dir, settings, threads=threads)
-    except yaml.YAMLError as error:
-        _fail(f"{spec}: {error}", 2)
+        summary = curate(out_dir, CurateSettings(str(model), metric, limit, rounds, _spec_file(spec)), threads=threads)
     except (RunError, ModelSpecError, ValueError, OSError) as error:
         _fail(str(error), 1)
     for entry in summary["rounds"]:

@@ -208,6 +208,30 @@ def _suggest_spec(
     return spec, notes
 
 
+def describe(description: dict[str, Any]) -> str:
+    """`mfsgen models inspect`'s report of an `inspect_model` result: file, graph, tensors,
+    normalisation found, notes."""
+    lines = [
+        f"{description['path']}: {description['size_bytes']:,} bytes, sha256 {description['sha256']}",
+        f"opsets {description['opsets']}, {description['nodes']} nodes, producer {description['producer'] or '?'}",
+    ]
+    for kind in ("inputs", "outputs"):
+        lines += [f"{kind[:-1]:<7} {tensor['name']!r} {tensor['type']} {tensor['shape']}" for tensor in description[kind]]
+    baked = description["baked_normalisation"]
+    found = f"{baked} (inputs {description['baked_input_range']})" if baked else "none found"
+    lines.append(f"normalisation baked in: {found}")
+    lines += [f"note: {note}" for note in description["notes"]]
+    return "\n".join(lines) + "\n"
+
+
+def unusable(description: dict[str, Any]) -> str | None:
+    """Why an `inspect_model` result cannot be a depth model (None: it can)."""
+    if description["suggested_spec"] is not None:
+        return None
+    hint = "; an image + mask inpainting graph is checked with --inpaint SPEC" if len(description["inputs"]) == 2 else ""
+    return f"{description['path']} cannot be used as a depth model: {description['notes'][-1]}{hint}"
+
+
 def spec_yaml(description: dict[str, Any]) -> str:
     """A ready-to-paste ``depth:`` block (model path and spec) from an `inspect_model` result
     whose ``suggested_spec`` is not None."""

@@ -10,7 +10,7 @@ JSON-ready dict). Predictors: :func:`folder_predictor` (files on disk), :func:`m
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +23,7 @@ from mfsgen.evaluation import metrics, report
 from mfsgen.evaluation.benchmarks import Benchmark, BenchmarkImage, GroundTruth, Split, get_benchmark
 from mfsgen.evaluation.predictions import find_prediction, read_prediction
 from mfsgen.evaluation.protocol import Padding, PreparedPrediction, Protocol, Rules, prepare, rules_for
-from mfsgen.evaluation.stereo_model import StereoModel
+from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
 
 Predictor = Callable[[BenchmarkImage], np.ndarray]
 
@@ -45,6 +45,18 @@ def model_predictor(model: StereoModel, benchmark: Benchmark) -> Predictor:
         return model.predict(image.read_left(), image.read_right(), benchmark.inference_size)
 
     return predict
+
+
+def predictor_for(
+    benchmark: Benchmark, pred: str | Path | None, model: str | Path | None, spec: Mapping[str, Any] | None = None
+) -> tuple[Predictor, str]:
+    """``mfsgen eval``'s predictor: the folder ``pred``, or the ONNX network ``model`` with its
+    StereoSpec mapping ``spec`` (ModelSpecError when it does not fit); and how the report names it."""
+    if model is None:
+        assert pred is not None, "a folder of predictions or a model"
+        return folder_predictor(pred), str(pred)
+    network = StereoModel(model, StereoSpec.from_dict(dict(spec or {})))
+    return model_predictor(network, benchmark), f"{model} on {network.session.get_providers()[0]}"
 
 
 def score_prediction(

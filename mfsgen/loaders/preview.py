@@ -7,9 +7,14 @@ disparity column), so previews need no plotting library.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+from mfsgen.common.atomic import atomic_write_bytes
+from mfsgen.common.codecs import encode_png
+from mfsgen.loaders.reader import open_dataset
 
 COLUMNS = ("left", "right", "disparity", "coverage (black = filled)")
 HEADER_HEIGHT = 28
@@ -81,3 +86,20 @@ def contact_sheet(
     start, end = round(2 * column), round(3 * column)
     footer[:, start:end] = colour_bar(end - start, top)
     return np.vstack([header, *rows, footer])
+
+
+def write_preview(out_dir: str | Path, output: Path, count: int, seed: int = 0) -> int:
+    """Draw ``count`` random successful samples (``seed`` picks them; every sample when the run has
+    fewer) of the finished run ``out_dir`` into the PNG ``output``; returns how many it drew.
+    Raises ValueError / OSError naming the problem (no successful sample, one that does not read)."""
+    dataset = open_dataset(out_dir)
+    if len(dataset) == 0:
+        raise ValueError(f"{out_dir} has no successful samples to show")
+    count = min(count, len(dataset))
+    chosen = np.random.default_rng(seed).choice(len(dataset), size=count, replace=False)
+    try:
+        samples = [dataset[int(i)] for i in sorted(chosen)]
+    except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
+        raise ValueError(f"{error} (`mfsgen verify {out_dir}` checks every sample)") from error
+    atomic_write_bytes(output, encode_png(contact_sheet(samples), 6, "opencv"))
+    return count

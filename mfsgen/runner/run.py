@@ -422,3 +422,15 @@ def _summary(results: list[ShardStats], table: pa.Table, tasks: list[ShardTask],
         "images_per_second": round(processed_images / seconds, 3) if processed_images else None,
         "stage_seconds": {k: round(v, 3) for k, v in stage_seconds.items()},
     }
+
+
+def summary_lines(summary: dict[str, Any]) -> list[str]:
+    """What ``mfsgen run`` prints of a run's summary: counts, the commonest failure codes, where it is."""
+    lines = [
+        f"{summary['ok']} samples, {summary['failed']} failed, in {summary['seconds']:.1f} s "
+        f"({summary['shards_processed']} of {summary['shards']} shards processed)"
+    ]
+    lines += [f"  {count:6d} × {code}" for code, count in list(summary["failures_by_code"].items())[:10]]
+    if summary["failed"]:
+        lines.append("  (each failure row's `error` column says what exactly; `mfsgen stats OUT` summarises)")
+    return [*lines, f"output: {summary['output']}", f"index:  {summary['index']}"]

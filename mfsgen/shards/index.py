@@ -282,3 +282,12 @@ def provenance_mismatches(row: Mapping[str, Any], provenance: Mapping[str, Any])
         if not same:
             found.append(f"{name} is {value!r}, its provenance records {expected!r}")
     return found
+
+
+def ok_count(path: str | os.PathLike[str]) -> int | None:
+    """The ok rows of the index at ``path`` (a progress bar's total), or None when it cannot be
+    read (the command that reads it then says what is wrong)."""
+    try:
+        return int(pq.read_table(path, columns=["status"]).column("status").to_pylist().count(STATUS_OK))
+    except (OSError, ValueError):
+        return None

@@ -485,3 +485,19 @@ def verify_output(out_dir: str | Path, *, jobs: int = 1, on_progress: Callable[[
     report.problems.sort(key=lambda p: (KINDS.index(p.kind), p.tar or "", p.offset or 0, p.key or ""))
     report.seconds = time.perf_counter() - started
     return report
+
+
+def report_lines(report: VerifyReport, out_dir: str | Path, shown: int = 100) -> tuple[list[str], str | None]:
+    """What ``mfsgen verify`` prints of ``report``: its lines (the first ``shown`` problems, or the
+    all-clear) and, when there are problems, the closing error message."""
+    checked = (
+        f"{report.samples} samples, {report.members} members ({report.bytes / 1e6:.1f} MB) in "
+        f"{report.tars} tars, {report.seconds:.1f} s"
+    )
+    if report.ok:
+        return [f"verified {checked}: no problems"], None
+    lines = [str(problem) for problem in report.problems[:shown]]
+    if len(report.problems) > shown:
+        lines.append(f"... and {len(report.problems) - shown} more")
+    counts = ", ".join(f"{n} {kind}" for kind, n in report.counts().items())
+    return lines, f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}"
