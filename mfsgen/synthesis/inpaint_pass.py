@@ -215,13 +215,11 @@ def _connect(client: InpaintClient) -> Connection:
             f"cannot reach the inpaint pass at {client.where} ({error}): the run's process is gone or stopped serving model fills"
         ) from error
     sock.settimeout(None)  # Connection reads a blocking descriptor; the kernel's timeout bounds the handshake
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _timeval(CONNECT_SECONDS))
     connection = Connection(sock.detach())
     try:
-        answer_challenge(connection, client.authkey)
-        deliver_challenge(connection, client.authkey)
-        with socket.fromfd(connection.fileno(), socket.AF_INET, socket.SOCK_STREAM) as view:
-            view.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _timeval(0))
+        with _receive_timeout(connection, CONNECT_SECONDS):
+            answer_challenge(connection, client.authkey)
+            deliver_challenge(connection, client.authkey)
     except _CLOSED as error:
         connection.close()
         raise InpaintPassError(
