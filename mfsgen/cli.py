@@ -439,17 +439,7 @@ _STEREO_SPEC = click.option(
 )
 @NO_PROGRESS
 def eval_command(
-    benchmark: str,
-    root: Path,
-    pred,
-    model,
-    spec,
-    out,
-    error_maps: bool,
-    split: str,
-    protocol: str,
-    pred_padding: str,
-    no_progress: bool,
+    benchmark: str, root: Path, pred, model, spec, out, error_maps: bool, split, protocol, pred_padding, no_progress: bool
 ) -> None:
     """Evaluate predictions or an ONNX stereo network on a benchmark.
 
@@ -475,15 +465,16 @@ def eval_command(
     bench = get_benchmark(benchmark)
     try:
         predictor, source = predictor_for(bench, pred, model, _spec_file(spec))
+        maps = out / "error_maps" if error_maps else None
         result = evaluate(
             bench,
             root,
             predictor,
-            split=split,  # type: ignore[arg-type]  # click.Choice holds the Literal's values
+            split=split,
             source=source,
-            protocol=protocol,  # type: ignore[arg-type]
-            padding=pred_padding,  # type: ignore[arg-type]
-            error_maps=out / "error_maps" if error_maps else None,
+            protocol=protocol,
+            padding=pred_padding,
+            error_maps=maps,
             progress=not no_progress,
         )
     except (BenchmarkError, PredictionError, ModelSpecError, ValueError, OSError) as error:

@@ -72,7 +72,7 @@ class DepthStep(Step):
             path = zoo.model_file(model)
             if not path.is_file():
                 return [f"depth.model: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
-        if model not in (builtin.BUILTIN, PRECOMPUTED) and not Path(model).expanduser().is_file():
+        elif model not in (builtin.BUILTIN, PRECOMPUTED) and not Path(model).expanduser().is_file():
             return [f"depth.model: {model} is neither a zoo model (see `mfsgen models list`) nor an existing file"]
         return []
 
