@@ -23,9 +23,11 @@ import pytest
 
 from mfsgen.common.failures import SampleError
 from mfsgen.common.settings import setting
-from mfsgen.common.steps import Sample, SampleStep, Service, ServiceRun, ServiceSetup, ShardTask, StepResources
+from mfsgen.common.steps import Sample, SampleStep, Service, ServiceRun, ServiceSetup, ShardTask, StartUpError, StepResources
+from mfsgen.depth import zoo
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.executors import Executor
+from mfsgen.runner.preflight import problems
 from mfsgen.runner.run import RunError, run
 from tests.helpers.photos import write_photos
 from tests.runner.test_runner import tar_bytes
@@ -220,3 +222,41 @@ def test_a_backend_that_is_not_an_executor_is_refused_before_any_work(backend, m
 def test_an_unknown_backend_name_is_a_manifest_error(photos, pipeline, tmp_path):
     with pytest.raises(manifest_module.ManifestError, match="executor.backend: 'lokky' is not one of sequential, loky, dask"):
         manifest(photos, tmp_path / "out", pipeline, backend="lokky")
+
+
+class NeedsALicenceStep(RelativeBrightnessStep):
+    """A step whose start-up load fails (as a model not pulled does)."""
+
+    name = "needs_a_licence"
+
+    @classmethod
+    def start_up(cls, settings: RelativeBrightnessSettings, resources: StepResources) -> None:
+        raise StartUpError(f"{cls.name}: no licence file for this run")
+
+    @classmethod
+    def problems(cls, settings: RelativeBrightnessSettings) -> list[str]:
+        return [f"{cls.name}.fraction: {settings.fraction} needs a licence file"]
+
+
+def test_what_a_step_declares_for_validate_and_start_up(photos, tmp_path):
+    path = tmp_path / "licensed.yaml"
+    path.write_text(PIPELINE.replace("RelativeBrightnessStep: {fraction: 0.5}", "NeedsALicenceStep: {fraction: 0.25}"))
+    resolved = manifest(photos, tmp_path / "out", path, backend="sequential")
+    assert problems(resolved) == ["needs_a_licence.fraction: 0.25 needs a licence file"]
+    with pytest.raises(RunError, match="needs_a_licence: no licence file for this run"):
+        run(resolved, progress=False)
+    assert not (tmp_path / "out" / "shards").exists()  # before any image
+
+
+def test_validate_names_a_model_fill_that_cannot_load(photos, tmp_path, monkeypatch):
+    monkeypatch.setenv("MFSGEN_CACHE", str(tmp_path / "cache"))
+    zoo_model = next(iter(zoo.INPAINT_ZOO))
+    cases = {zoo_model: f"zoo model {zoo_model!r} is not pulled", str(tmp_path / "gone.onnx"): "neither a zoo inpainting model"}
+    for model, expected in cases.items():
+        raw = {
+            "name": "fill",
+            "inputs": [{"path": str(photos)}],
+            "synthesis": {"fill": "inpaint_model", "inpaint_model": {"model": model}},
+        }
+        found = problems(manifest_module.validate(raw))
+        assert [p for p in found if p.startswith("synthesis.inpaint_model: ") and expected in p], found
