@@ -13,7 +13,6 @@ import json
 import logging
 import warnings
 from collections.abc import Sequence
-from pathlib import Path
 
 from mfsgen.common.settings import to_dict
 from mfsgen.common.steps import Sample, Service, ServiceSetup, StartUpError, Step, StepResources
@@ -67,14 +66,9 @@ class DepthStep(Step):
     def problems(cls, settings: DepthSettings) -> list[str]:
         """``depth.model`` is the built-in model, precomputed maps, a pulled zoo model (in
         ``$MFSGEN_CACHE``) or an existing file."""
-        model = settings.model
-        if model in zoo.ZOO:
-            path = zoo.model_file(model)
-            if not path.is_file():
-                return [f"depth.model: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
-        elif model not in (builtin.BUILTIN, PRECOMPUTED) and not Path(model).expanduser().is_file():
-            return [f"depth.model: {model} is neither a zoo model (see `mfsgen models list`) nor an existing file"]
-        return []
+        if settings.model in (builtin.BUILTIN, PRECOMPUTED):
+            return []
+        return zoo.model_problems(settings.model, zoo.ZOO, "depth.model", "zoo model")
 
     @classmethod
     def caches(cls, settings: DepthSettings) -> dict[str, str | None]:

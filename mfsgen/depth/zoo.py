@@ -634,3 +634,19 @@ def verified_model_path(name: str | ZooEntry, cache_dir: str | os.PathLike[str] 
     if not path.is_file():
         raise ModelNotPulledError(f"zoo model {entry.name!r} is not downloaded; run `mfsgen models pull {entry.name}`")
     return path, _check(entry, path)
+
+
+def model_problems(model: str, registry: dict[str, ZooEntry], where: str, kind: str) -> list[str]:
+    """What ``mfsgen validate`` says of a setting ``where`` naming ``model``: a zoo model of
+    ``registry`` not pulled, or neither a zoo model nor an existing file (kind: ``zoo model``,
+    ``zoo inpainting model``); empty when it can load."""
+    if model in registry:
+        path = model_file(model)
+        return (
+            []
+            if path.is_file()
+            else [f"{where}: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
+        )
+    if not Path(model).expanduser().is_file():
+        return [f"{where}: {model} is neither a {kind} (see `mfsgen models list`) nor an existing file"]
+    return []

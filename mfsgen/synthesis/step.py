@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 from mfsgen.common.failures import SampleError
@@ -80,14 +79,7 @@ class SynthesisStep(SampleStep):
         fill = model_fill(settings)
         if fill is None:
             return []
-        model, where = fill.model, "synthesis.inpaint_model"
-        if model in zoo.INPAINT_ZOO:
-            path = zoo.model_file(model)
-            if not path.is_file():
-                return [f"{where}: zoo model {model!r} is not pulled into {path.parent}; run `mfsgen models pull {model}`"]
-        elif not Path(model).expanduser().is_file():
-            return [f"{where}: {model} is neither a zoo inpainting model (see `mfsgen models list`) nor an existing file"]
-        return []
+        return zoo.model_problems(fill.model, zoo.INPAINT_ZOO, "synthesis.inpaint_model", "zoo inpainting model")
 
     @classmethod
     def caches(cls, settings: Any) -> dict[str, str | None]:
