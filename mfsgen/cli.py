@@ -402,9 +402,7 @@ def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: 
 
 # `eval` and `curate` both run a stereo network from its spec file.
 _STEREO_SPEC = click.option(
-    "--spec",
-    type=FILE,
-    help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size.",
+    "--spec", type=FILE, help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size."
 )
 
 
