@@ -1,11 +1,12 @@
-"""One shard: copy what is already good, run the pipeline's steps over each batch, write.
+"""One shard task: copy what it does not make, run the pipeline's steps over each batch, write.
 
-`process_shard` is what a worker runs. It streams the shard's inputs in batches (the pipeline's
-batch size: batched inference), hands each batch to the steps in order
-(`mfsgen.common.steps.run_step` records failures and times), and writes the tar, the shard's
-parquet and finally its stats (the resume marker), each atomically. Everything a sample contains
-is a function of the manifest, the seed and the input position, so shards are byte-identical
-whatever the number of workers.
+`process_shard` is what a worker runs, for every way a shard is written: a fresh shard,
+``--retry-failed`` and a curation round are one `ShardTask` each ("these samples again, with this
+seed rule"). It streams the shard's inputs in batches (the pipeline's batch size: batched
+inference), hands what the task makes to the steps in order (`mfsgen.common.steps.run_step`
+records failures and times), and writes the tar, the shard's parquet and finally its stats (the
+resume marker), each atomically. Everything a sample contains is a function of the manifest, the
+seed rule and the input position, so shards are byte-identical whatever the number of workers.
 """
 
 from __future__ import annotations
