@@ -262,7 +262,7 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
     naming the mismatch.
     """
     from mfsgen.depth.inspect import describe, inspect_model, spec_yaml, unusable
-    from mfsgen.depth.spec import ModelSpecError
+    from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.synthesis.inspect import inspect_inpainting
 
     if inpaint_spec is not None:
@@ -448,11 +448,11 @@ def eval_command(
     the ground truth, disparities scaled by the width ratio). --model runs at the paper's inference
     sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
     """
-    from mfsgen.depth.spec import ModelSpecError
     from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
     from mfsgen.evaluation.evaluate import evaluate, predictor_for, write_report
     from mfsgen.evaluation.predictions import PredictionError
     from mfsgen.evaluation.report import format_table
+    from mfsgen.onnx.tensors import ModelSpecError
 
     if (pred is None) == (model is None):
         _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
@@ -487,8 +487,8 @@ def _spec_file(spec: Path | None) -> dict[str, Any]:
     """A stereo network's --spec file (YAML or JSON) as written; exit 2 when it is not a StereoSpec."""
     import yaml
 
-    from mfsgen.depth.spec import ModelSpecError
     from mfsgen.evaluation.stereo_model import StereoSpec
+    from mfsgen.onnx.tensors import ModelSpecError
 
     try:
         loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
@@ -519,7 +519,7 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     open_dataset(OUT, where=pc.field("curate_bad2") <= 60). Resumable: rerun the same command
     after an interruption (docs/curation.md).
     """
-    from mfsgen.depth.spec import ModelSpecError
+    from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.runner.curate import CurateSettings, curate
     from mfsgen.runner.errors import RunError
 

@@ -45,8 +45,9 @@ from mfsgen.common.steps import (
     guarded,
     prepared_images,
 )
-from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS, DepthModel
+from mfsgen.depth.onnx_model import DepthModel
 from mfsgen.depth.sources import CacheSource
+from mfsgen.onnx import network
 from mfsgen.sources.listing import InputImage
 
 # Batches decoded ahead of the one in inference (the design's queue depth of 2-3).
@@ -71,9 +72,7 @@ def resolve_mode(setting: str, model: DepthModel | None) -> str:
         if setting == "pass":
             raise DepthPassError("executor.depth: 'pass' needs a depth network; this run's depth is precomputed or none")
         return "inline"
-    if setting == "auto":
-        return "pass" if model.providers[0] in ACCELERATOR_PROVIDERS else "inline"
-    return setting
+    return network.resolve_mode(setting, model.providers)
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from mfsgen.depth.depth_pass import depth_service
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model
 from mfsgen.depth.settings import PRECOMPUTED, DepthSettings
 from mfsgen.depth.sources import DepthSource, FileSource, NetworkSource
-from mfsgen.depth.spec import ModelSpecError
+from mfsgen.onnx.tensors import ModelSpecError
 
 log = logging.getLogger("mfsgen")
 
@@ -68,7 +68,7 @@ class DepthStep(Step):
         ``$MFSGEN_CACHE``) or an existing file."""
         if settings.model in (builtin.BUILTIN, PRECOMPUTED):
             return []
-        return zoo.model_problems(settings.model, zoo.ZOO, "depth.model", "zoo model")
+        return zoo.model_problems(settings.model, "depth", "depth.model")
 
     @classmethod
     def caches(cls, settings: DepthSettings) -> dict[str, str | None]:

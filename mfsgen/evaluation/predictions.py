@@ -17,6 +17,8 @@ import cv2
 import numpy as np
 
 from mfsgen.common.codecs import decode_exr, decode_pfm
+from mfsgen.common.npy import read_npy_map
+from mfsgen.common.opencv_log import quiet_opencv
 
 EXTENSIONS = (".pfm", ".png", ".npy", ".exr")
 
@@ -33,15 +35,11 @@ def read_prediction(path: Path) -> np.ndarray:
             return decode_pfm(path.read_bytes())
         if suffix == ".exr":
             return decode_exr(path.read_bytes())
-        if suffix == ".npy":
-            array = np.load(path, allow_pickle=False)
-            if array.ndim == 3 and 1 in (array.shape[0], array.shape[-1]):
-                array = array.reshape(array.shape[1:] if array.shape[0] == 1 else array.shape[:-1])
-            if array.ndim != 2 or not np.issubdtype(array.dtype, np.number):
-                raise ValueError(f"expected a 2-D numeric array, got {array.dtype} with shape {array.shape}")
-            return array.astype(np.float32)
+        if suffix == ".npy":  # the header checked before anything is allocated (mfsgen.common.npy)
+            return read_npy_map(path).astype(np.float32)
         if suffix == ".png":
-            raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            with quiet_opencv:  # the error below says what is wrong, not OpenCV's log lines
+                raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
             if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
                 what = "unreadable" if raw is None else f"{raw.dtype} with shape {raw.shape}"
                 raise ValueError(f"a PNG prediction is single-channel uint16 (disparity x 256), got {what}")

@@ -12,7 +12,6 @@ seed rule and the input position, so shards are byte-identical whatever the numb
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -39,10 +38,10 @@ from mfsgen.depth.settings import DEFAULT_BATCH_SIZE
 from mfsgen.runner.pipeline import ResolvedStep
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, sample_key
-from mfsgen.shards.members import ALL_FIELDS, EncodeOptions, field_column, member
+from mfsgen.shards.read import MemberReader, SampleReadError
+from mfsgen.shards.record import failure_row
 from mfsgen.shards.records import row_counts
 from mfsgen.shards.stats import ShardStats
-from mfsgen.shards.step import left_view, sample_stats
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
 
@@ -200,78 +199,35 @@ class EarlierShard:
     def __init__(self, layout: OutputLayout, shard: int) -> None:
         table = index_stage.read_table(layout.shard_index(shard), store=layout.storage).to_pylist()
         self.rows: dict[int, dict[str, Any]] = {row["index"]: row for row in table}
-        good = [r for r in table if r["status"] == index_stage.STATUS_OK]
         self.intact: set[int] = set()
-        self._tar = layout.shard_tar(shard)
-        store = layout.storage
-        self._handle = store.open_file(self._tar, "rb") if good and store.is_file(self._tar) else None
-        for row in good:
-            if self._handle is not None and self._read(row) is not None:
-                self.intact.add(row["index"])
-            else:
-                log.warning("sample %s in %s is missing or corrupt", row["key"], self._tar)
-
-    def _read(self, row: Mapping[str, Any]) -> dict[str, bytes] | None:
-        assert self._handle is not None  # called with the tar open
-        members = {}
-        for name in ALL_FIELDS:
-            prefix = field_column(name)
-            if row[f"{prefix}_offset"] is None:
-                continue  # an optional member the pipeline does not write
-            self._handle.seek(row[f"{prefix}_offset"])
-            data = self._handle.read(row[f"{prefix}_size"])
-            if len(data) != row[f"{prefix}_size"] or hashlib.sha256(data).hexdigest() != row[f"{prefix}_sha256"]:
-                return None
-            members[name] = data
-        return members
+        self.reader = MemberReader(layout.root, layout.storage, sequential=True)
+        for row in (r for r in table if r["status"] == index_stage.STATUS_OK):
+            try:
+                self.reader.read_members(row)
+            except SampleReadError as error:
+                log.warning("sample %s is missing or corrupt: %s", row["key"], error)
+                continue
+            self.intact.add(row["index"])
 
     def members(self, row: Mapping[str, Any]) -> dict[str, bytes]:
         """The members of an ok row, checked against their SHA-256 (OSError when they do not match)."""
-        members = None if self._handle is None else self._read(row)
-        if members is None:
-            raise OSError(f"sample {row['key']} in {self._tar} does not match its index row (run `mfsgen verify`)")
-        return members
+        try:
+            return self.reader.read_members(row)
+        except SampleReadError as error:
+            raise OSError(f"{error} (run `mfsgen verify`)") from error
 
     def close(self) -> None:
-        if self._handle is not None:
-            self._handle.close()
+        self.reader.close()
 
 
-def sample_row(sample: Sample, shard: int, context: RunContext) -> dict[str, Any]:
-    """The index row of a sample (before its member locations, for a failure the whole row)."""
-    synthesis = context.settings().get("synthesis")
-    row: dict[str, Any] = {
-        "index": sample.index,
-        "key": sample.key,
-        "shard": shard,
-        "source": sample.source,
-        "root": sample.root,
-        "dataset": sample.dataset,
-        "name": context.run_name,
-        "method": None if synthesis is None else synthesis.method,
-    }
-    if sample.orig_size is not None:
-        row["orig_width"], row["orig_height"] = sample.orig_size
+def encoded_row(sample: Sample, shard: int, context: RunContext) -> dict[str, Any]:
+    """The index row of a sample but its member locations: its record's, or its failure's."""
     if sample.failure is not None:
-        failure = sample.failure
-        return row | {"status": index_stage.STATUS_FAILED, "error": failure.reason, "error_code": failure.code}
-    assert sample.result is not None  # encode, which needs it, succeeded
-    height, width = left_view(sample).shape[:2]
-    info = sample.depth_info
-    return row | {
-        "width": width,
-        "height": height,
-        "status": index_stage.STATUS_OK,
-        "tar": context.layout.shard_name(shard),
-        "seed": sample.seed,
-        **sample_stats(sample.result),
-        "background": sample.result.background,
-        "model": info.model,
-        "model_sha256": info.model_sha256,
-        "inference_size": info.inference_size,
-        "depth_cache": None if info.depth_cache is None else context.layout.relative(info.depth_cache),
-        **index_stage.confidence_columns(sample.depth_confidence),
-    }
+        synthesis = context.settings().get("synthesis")
+        return failure_row(sample, shard, context.run_name, None if synthesis is None else synthesis.method)
+    assert sample.record is not None  # encode, which gives it, succeeded
+    layout = context.layout
+    return sample.record.index_row(shard, layout.shard_name(shard), layout.relative)
 
 
 def _makes(task: ShardTask, earlier: EarlierShard | None, index: int) -> bool:
@@ -301,14 +257,8 @@ def _start(context: RunContext, task: ShardTask, earlier: EarlierShard | None, i
     sample = context.sample(item)
     if task.round:
         assert earlier is not None  # a curation round copies what it does not make
-        sample.seed = curation_seed(earlier.rows[item.index]["seed"], task.round)
+        sample.seed, sample.curate_round = curation_seed(earlier.rows[item.index]["seed"], task.round), task.round
     return sample
-
-
-def _with_round(members: Mapping[str, bytes], round_: int) -> dict[str, bytes]:
-    """A curation round's members: the provenance records the round that made the sample."""
-    provenance = json.loads(members["json"]) | {"curate_round": round_}
-    return {**members, "json": member("json").encode(provenance, EncodeOptions())}
 
 
 def _write(
@@ -328,14 +278,13 @@ def _write(
         if row["status"] != index_stage.STATUS_OK:
             return row
         return {**row, **index_stage.member_columns(writer.add(row["key"], earlier.members(row)))}
-    row = sample_row(sample, task.shard, context)
+    row = encoded_row(sample, task.shard, context)
     if not sample.ok:
         return row
     assert sample.members is not None  # encode gave them
-    members = sample.members
-    if task.round:
-        row, members = row | {"curate_round": task.round}, _with_round(members, task.round)
-    return row | index_stage.member_columns(writer.add(sample.key, members))
+    if task.round:  # the sample's record has its round (`Sample.curate_round`) in the json too
+        row |= {"curate_round": task.round}
+    return row | index_stage.member_columns(writer.add(sample.key, sample.members))
 
 
 def _write_batches(

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from mfsgen.common.steps import Service, ServiceError, ServiceRun, ServiceSetup, StepResources
-from mfsgen.depth.onnx_model import ACCELERATOR_PROVIDERS
+from mfsgen.onnx import network
 from mfsgen.synthesis.inpaint_model import PROVIDED_KEY, InpaintModel, InpaintModelSettings, inpaint_network
 
 log = logging.getLogger("mfsgen")
@@ -90,9 +90,7 @@ def resolve_mode(setup: ServiceSetup, model: Any) -> str:
             f"{setup.workers} cannot reach; use executor.inpaint: inline (each worker opens its own session, on its "
             "own GPU where it has one)"
         )
-    if setting == "auto":
-        return "pass" if not setup.remote and model.providers[0] in ACCELERATOR_PROVIDERS else "inline"
-    return setting
+    return "inline" if setting == "auto" and setup.remote else network.resolve_mode(setting, model.providers)
 
 
 class InpaintService(Service):

@@ -8,7 +8,7 @@ from pathlib import Path
 import yaml
 
 from mfsgen.common.yamlio import YamlError, load_yaml
-from mfsgen.depth.spec import ModelSpecError
+from mfsgen.onnx.tensors import ModelSpecError
 from mfsgen.synthesis.inpaint_model import InpaintModelSettings, load_inpaint_model
 
 

@@ -9,8 +9,8 @@ from typing import Any
 from mfsgen.common.failures import SampleError
 from mfsgen.common.steps import Sample, SampleStep, Service, ServiceSetup, StartUpError, StepResources, guarded
 from mfsgen.depth import zoo
-from mfsgen.depth.spec import ModelSpecError
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
+from mfsgen.onnx.tensors import ModelSpecError
 from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, check_inpaint_model, model_fill, run_inpainter
 from mfsgen.synthesis.inpaint_pass import inpaint_service
 from mfsgen.synthesis.methods import METHODS, get_method
@@ -57,9 +57,10 @@ class SynthesisStep(SampleStep):
     def settings_type(cls, values: Mapping[str, Any]) -> type:
         """The settings dataclass of the chosen method (``mfs``, ``affine``, ...)."""
         method = values.get("method", "mfs")
-        if method not in METHODS:
-            raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}")
-        entry = METHODS[method]
+        try:
+            entry = get_method(method)
+        except SampleError as error:
+            raise ValueError(f"method: {error.detail}") from None
         missing = [module for module in entry.requires if importlib.util.find_spec(module) is None]
         if missing:  # fails when the manifest is read, naming the extra
             raise ValueError(
@@ -70,7 +71,7 @@ class SynthesisStep(SampleStep):
 
     @classmethod
     def requirements(cls, settings: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        needs = cls.needs if METHODS[settings.method].uses_depth else ("image",)
+        needs = cls.needs if get_method(settings.method).uses_depth else ("image",)
         return needs, cls.gives
 
     @classmethod
@@ -79,7 +80,7 @@ class SynthesisStep(SampleStep):
         fill = model_fill(settings)
         if fill is None:
             return []
-        return zoo.model_problems(fill.model, zoo.INPAINT_ZOO, "synthesis.inpaint_model", "zoo inpainting model")
+        return zoo.model_problems(fill.model, "inpaint", "synthesis.inpaint_model")
 
     @classmethod
     def caches(cls, settings: Any) -> dict[str, str | None]:
