@@ -251,7 +251,7 @@ def test_what_a_step_declares_for_validate_and_start_up(photos, tmp_path):
 def test_validate_names_a_model_fill_that_cannot_load(photos, tmp_path, monkeypatch):
     monkeypatch.setenv("MFSGEN_CACHE", str(tmp_path / "cache"))
     zoo_model = next(iter(zoo.INPAINT_ZOO))
-    cases = {zoo_model: f"zoo model {zoo_model!r} is not pulled", str(tmp_path / "gone.onnx"): "neither a zoo inpainting model"}
+    cases = {zoo_model: f"zoo model {zoo_model!r} is not downloaded", str(tmp_path / "gone.onnx"): "file not found"}
     for model, expected in cases.items():
         raw = {
             "name": "fill",
