@@ -613,14 +613,15 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     """Score every sample of OUT with a stereo network; with --rounds, make the failing ones again.
 
     Scores (curate_bad1, curate_bad2, curate_bad4, curate_epe: `mfsgen eval --benchmark
-    middlebury`'s figures against each sample's own disparity) become index columns; select with
-    open_dataset(OUT, where=pc.field("curate_bad2") <= 60). Resumable: rerun the same command
-    after an interruption (docs/curation.md).
+    middlebury`'s figures against each sample's own disparity) become index columns, and
+    curate_keep those within --metric/--max: open_dataset(OUT, where=pc.field("curate_keep")).
+    Resumable: rerun the same command after an interruption; the scores are kept for another
+    --max or --rounds (docs/curation.md).
     """
     import yaml
 
     from mfsgen.depth.spec import ModelSpecError
-    from mfsgen.runner.curate import CurateSettings, curate
+    from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
     from mfsgen.runner.errors import RunError
 
     try:
@@ -629,13 +630,18 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
         summary = curate(out_dir, settings, threads=threads)
     except yaml.YAMLError as error:
         _fail(f"{spec}: {error}", 2)
+    except UnfinishedOutputError as error:
+        _fail(str(error), 2)
     except (RunError, ModelSpecError, ValueError, OSError) as error:
         _fail(str(error), 1)
     for entry in summary["rounds"]:
-        made = f", {entry['regenerated']} made again" if entry["round"] else ""
-        click.echo(f"round {entry['round']}{made}: {entry['above']} above {metric} {limit:g}")
+        made = "made again" if entry["round"] else "from the run"
+        click.echo(f"round {entry['round']}: {entry['samples']} samples {made}, {entry['above']} not kept")
+    if summary["invalid"]:
+        click.echo(f"{summary['invalid']} samples have no valid score (the network gave NaN or ±inf on their pixels): not kept")
     click.echo(
-        f"{summary['kept']} of {summary['scored']} samples have {metric} <= {limit:g}; scores in {out_dir / 'index.parquet'}"
+        f"{summary['kept']} of {summary['scored']} samples have {metric} <= {limit:g} (curate_keep); "
+        f"scores in {out_dir / 'index.parquet'}"
     )
 
 

@@ -8,15 +8,20 @@ devkit's rules, ``ndisp`` as ``mfsgen export ... middlebury`` writes it): the sa
 pixels are those with a finite, positive disparity.
 
 It lives with the runner: it consumes a trained network (``mfsgen.evaluation``) and rewrites
-shards with the run's own steps. Everything goes through ``OUT/curate/`` and every file is
-written atomically, marker last, so that a killed curation rerun gives the same bytes:
+shards with the run's own steps. It starts only from a finished run whose records verify
+(`check_finished`). Everything goes through ``OUT/curate/``, every file written atomically, marker
+last, and every record tied to the content it is about (`mfsgen.shards.curation`), so that a
+killed curation rerun gives the same bytes and a shard made again since is scored again:
 
-* ``settings.json``: what the curation is (model SHA-256, metric, threshold, rounds);
-* ``round<R>/NNNNNN.scores.parquet``: the scores of a shard's samples scored in round R (round
-  0: every ok sample; round R >= 1: the samples regenerated in round R);
+* ``settings.json``: what the scores depend on (model SHA-256, spec, benchmark, protocol);
+  another model or spec starts a new curation;
+* ``round<R>/NNNNNN.scores.parquet``: the scores of shard NNNNNN's samples made in round R (0:
+  the run's own), each with its content's digest;
+* ``round<R>/bound.json``: the metric and maximum round R made samples again against;
 * ``round<R>/NNNNNN.tar`` + ``.parquet`` + ``_stats.json``: a shard with its regenerated samples,
-  staged, then ``_staged.json`` (the marker: staged files complete, the regenerated indices);
-  they are copied over the shard's files and ``_regenerated.json`` is written last;
+  staged, then ``_staged.json`` (the marker: the content it was staged from and the staged
+  content); they are copied over the shard's files and ``_regenerated.json`` (the content
+  committed) is written last;
 * ``done.json``, last of all, after the scores went into the shard indexes and ``index.parquet``.
 
 A regenerated sample keeps its key and input; its seed is :func:`curation_seed` of its seed and
@@ -31,6 +36,7 @@ import json
 import logging
 import math
 import os
+import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -53,12 +59,14 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.run import locked_output, plan
-from mfsgen.runner.shard import RunContext, build_pipeline, process_resources, sample_row
+from mfsgen.runner.shard import RunContext, build_pipeline, inputs_digest, process_resources, sample_row
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_wids_index
+from mfsgen.shards.curation import CURATE_COLUMNS, SCORES_SCHEMA, Score, content_digest, read_scores, sample_digest
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
-from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.layout import OutputLayout, is_written
 from mfsgen.shards.members import ALL_FIELDS, EncodeOptions, field_column, member
+from mfsgen.shards.records import read_stats, shard_problems
 from mfsgen.shards.stats import ShardStats
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
@@ -74,14 +82,20 @@ SCORED_FIELDS = ("left.png", "right.png", "disp.exr")
 
 
 class CurateError(RunError):
-    """A curation that cannot start or go on (no finished run, other settings in OUT/curate)."""
+    """A curation that cannot start or go on."""
+
+
+class UnfinishedOutputError(CurateError):
+    """An output folder curate must not start from (exit code 2): no finished run, records that
+    `mfsgen verify` would refuse, a run killed part-way, inputs that are gone."""
 
 
 @dataclass(frozen=True)
 class CurateSettings:
     """model: a stereo ONNX file; spec: its StereoSpec as a mapping (``mfsgen eval --spec``);
     metric: one of CURATE_METRICS (``bad2``: % of valid pixels off by more than 2 px); max: the
-    metric's threshold; rounds: regeneration rounds (0: score only)."""
+    metric's threshold; rounds: regeneration rounds (0: score only). The scores depend only on
+    the model and its spec (`identity`); metric and max are the bound samples are kept by."""
 
     model: str
     metric: str = "bad2"
@@ -97,11 +111,26 @@ class CurateSettings:
         if self.rounds < 0:
             raise ValueError(f"--rounds must be >= 0, got {self.rounds}")
 
+    @property
+    def bound(self) -> dict[str, Any]:
+        return {"metric": self.metric, "max": self.max}
+
+    def identity(self, model_sha256: str) -> dict[str, Any]:
+        """What a curation's scores depend on (``curate/settings.json``)."""
+        return {"model_sha256": model_sha256, "spec": dict(self.spec), "benchmark": BENCHMARK, "protocol": PROTOCOL}
+
 
 def curation_seed(seed: int, round_: int) -> int:
     """The seed of a sample regenerated in round ``round_`` (>= 1) from a sample of seed ``seed``."""
     state = np.random.SeedSequence([seed, round_, _CURATE_STREAM]).generate_state(1, np.uint64)[0]
     return int(state >> np.uint64(1))
+
+
+def invalid_share(prediction: np.ndarray, valid: np.ndarray) -> float:
+    """% of the ``valid`` pixels (H, W) bool where ``prediction`` (H, W) float, px, is not finite
+    (NaN, ±inf); NaN without valid pixels."""
+    pixels = int(np.count_nonzero(valid))
+    return 100.0 * int(np.count_nonzero(valid & ~np.isfinite(prediction))) / pixels if pixels else math.nan
 
 
 class Scorer:
@@ -113,89 +142,168 @@ class Scorer:
         self.rules = rules_for(BENCHMARK, PROTOCOL)
 
     def score(self, left: np.ndarray, right: np.ndarray, disparity: np.ndarray) -> dict[str, float]:
-        """The CURATE_METRICS of one sample (left, right (H, W, 3) uint8; disparity (H, W) px)."""
+        """The SCORE_FIGURES of one sample (left, right (H, W, 3) uint8; disparity (H, W) px):
+        `mfsgen eval`'s figures and the share of valid pixels the network left without a value."""
         valid = np.isfinite(disparity) & (np.nan_to_num(disparity) > 0)
         truth = GroundTruth(np.where(valid, disparity, np.float32(np.nan)), valid, valid, middlebury_ndisp(disparity))
         prediction = self.model.predict(left, right, self.bench.inference_size)
         figures = score_prediction(self.bench, self.rules, truth, prediction)[0]
-        return {metric: float(figures[f"{metric}_all"]) for metric in CURATE_METRICS}
+        return {metric: float(figures[f"{metric}_all"]) for metric in CURATE_METRICS} | {
+            "invalid": invalid_share(prediction, valid)
+        }
 
 
 @dataclass
 class Curation:
-    """One curation of an output folder; :meth:`run` does (or resumes) it."""
+    """One curation of an output folder; :meth:`run` does (or resumes) it.
+
+    Every decision follows from the shards as they are and the scores of their content, so a
+    rerun after a kill, after ``mfsgen run`` remade a shard or after ``--retry-failed`` scores
+    what is new and makes again what fails, and never applies a record to other content."""
 
     layout: OutputLayout
     settings: CurateSettings
     scorer: Scorer
     threads: int
-    latest: dict[int, tuple[int, dict[str, float]]] = field(default_factory=dict)  # index -> (round, scores)
-    rounds: list[dict[str, int]] = field(default_factory=list)
+    scores: dict[tuple[int, str], Score] = field(default_factory=dict)  # (index, sample digest) -> score
     _regenerator: Regenerator | None = None
 
     def shards(self) -> list[int]:
         table = index_stage.read_parquet(self.layout.index, columns=["shard"], store=self.layout.storage)
-        return sorted(set(table.column("shard").to_pylist()))
+        return sorted(set(table.column("shard").to_pylist()) - {None})
 
     def run(self) -> dict[str, Any]:
+        self.scores = read_scores(self.layout)
         shards = self.shards()
         for round_ in range(self.settings.rounds + 1):
-            targets = self.ok_indices() if round_ == 0 else self.above()
-            if not targets:
-                break
-            by_shard = self.by_shard(targets)
-            regenerated = set(targets) if round_ == 0 else self.regenerate(round_, by_shard)
-            for shard, indices in by_shard.items():
-                self.score_shard(round_, shard, sorted(set(indices) & regenerated))
-            self.rounds.append({"round": round_, "regenerated": len(regenerated) if round_ else 0, "above": len(self.above())})
+            if round_:
+                bound = self.bound(round_)
+                for shard in shards:
+                    self.regenerate(round_, shard, bound)
+            for shard in shards:
+                self.score_shard(shard)
         return self.apply(shards)
 
-    def ok_indices(self) -> list[int]:
-        table = index_stage.read_parquet(self.layout.index, columns=["index", "status"], store=self.layout.storage)
-        return [row["index"] for row in table.to_pylist() if row["status"] == index_stage.STATUS_OK]
-
-    def above(self) -> list[int]:
-        metric, limit = self.settings.metric, self.settings.max
-        return sorted(i for i, (_, scores) in self.latest.items() if scores[metric] > limit)
-
-    def by_shard(self, indices: Sequence[int]) -> dict[int, list[int]]:
-        table = index_stage.read_parquet(self.layout.index, columns=["index", "shard"], store=self.layout.storage)
-        shard_of = dict(zip(table.column("index").to_pylist(), table.column("shard").to_pylist(), strict=True))
-        grouped: dict[int, list[int]] = {}
-        for index in indices:
-            grouped.setdefault(shard_of[index], []).append(index)
-        return dict(sorted(grouped.items()))
-
-    def score_shard(self, round_: int, shard: int, indices: Sequence[int]) -> None:
-        """Score ``indices`` of ``shard`` (read from the shard as it is now) once per round."""
-        path = self.layout.curate_file(round_, shard, ".scores.parquet")
-        store = self.layout.storage
+    def bound(self, round_: int) -> dict[str, Any]:
+        """The bound round ``round_`` makes samples again against: recorded when the round first
+        ran (a rerun resumes it as it began), the settings' for a new round."""
+        path, store = self.layout.curate_bound(round_), self.layout.storage
         if not store.is_file(path):
-            table = index_stage.read_table(self.layout.shard_index(shard), store=store)
-            table = table.filter(pc.field("index").isin(list(indices)))
-            dataset = StereoDataset(self.layout.root, table, storage=store)
-            rows = []
-            for i in range(len(dataset)):
-                sample = dataset.read(i, SCORED_FIELDS)
-                scores = self.scorer.score(sample["left"], sample["right"], sample["disparity"])
-                rows.append({"index": dataset.input_index(i), **{f"{CURATE_PREFIX}{m}": v for m, v in scores.items()}})
-            columns = ["index", *(f"{CURATE_PREFIX}{m}" for m in CURATE_METRICS)]
-            schema = pa.schema([("index", pa.int64()), *[(c, pa.float64()) for c in columns[1:]]])
-            index_stage.write_table(pa.Table.from_pylist(rows, schema=schema), path, store=store)
-        for row in index_stage.read_parquet(path, store=store).to_pylist():
-            self.latest[row["index"]] = (round_, {m: row[f"{CURATE_PREFIX}{m}"] for m in CURATE_METRICS})
+            store.put_bytes(path, json.dumps(self.settings.bound, sort_keys=True).encode())
+        recorded = json.loads(store.read_text(path))
+        if recorded != self.settings.bound:
+            log.warning(
+                "curate: round %d made its samples again above %s %g; --metric %s --max %g apply to the rounds after it "
+                "and to curate_keep",
+                round_, recorded["metric"], recorded["max"], self.settings.metric, self.settings.max,
+            )  # fmt: skip
+        return recorded
 
-    def regenerate(self, round_: int, by_shard: Mapping[int, Sequence[int]]) -> set[int]:
-        """Regenerate the samples ``by_shard`` in round ``round_``; returns those replaced."""
+    def score_of(self, row: Mapping[str, Any]) -> Score | None:
+        return self.scores.get((row["index"], sample_digest(row)))
+
+    def score_shard(self, shard: int) -> None:
+        """Score the ok samples of ``shard`` whose content has no score yet; each score is filed
+        under the round that made the content (its provenance's ``curate_round``)."""
+        store = self.layout.storage
+        table = index_stage.read_table(self.layout.shard_index(shard), store=store)
+        new = [r["index"] for r in table.to_pylist() if r["status"] == index_stage.STATUS_OK and self.score_of(r) is None]
+        if not new:
+            return
+        dataset = StereoDataset(self.layout.root, table.filter(pc.field("index").isin(new)), storage=store)
+        by_round: dict[int, list[dict[str, Any]]] = {}
+        for i in range(len(dataset)):
+            sample = dataset.read(i, (*SCORED_FIELDS, "json"))
+            figures = self.scorer.score(sample["left"], sample["right"], sample["disparity"])
+            row = dataset.index.slice(i, 1).to_pylist()[0]
+            round_ = int(sample["provenance"].get("curate_round", 0))
+            by_round.setdefault(round_, []).append(
+                {"index": row["index"], "sample_sha256": sample_digest(row), "round": round_}
+                | {f"{CURATE_PREFIX}{figure}": value for figure, value in figures.items()}
+            )
+            self.scores[(row["index"], sample_digest(row))] = Score(round_, figures)
+        for round_, rows in by_round.items():
+            path = self.layout.curate_file(round_, shard, ".scores.parquet")
+            if store.is_file(path):  # scores of content since made again stay: that content may come back
+                rows = index_stage.read_parquet(path, schema=SCORES_SCHEMA, store=store).to_pylist() + rows
+            rows.sort(key=lambda entry: (entry["index"], entry["sample_sha256"]))
+            index_stage.write_table(pa.Table.from_pylist(rows, schema=SCORES_SCHEMA), path, store=store)
+
+    def regenerate(self, round_: int, shard: int, bound: Mapping[str, Any]) -> None:
+        """Round ``round_`` of ``shard``: nothing when the shard holds what this round (or a later
+        one) committed; finish a commit of what was staged from the shard as it is; else stage
+        and commit the samples that fail ``bound`` and were made before this round."""
+        store = self.layout.storage
+        table = index_stage.read_table(self.layout.shard_index(shard), store=store)
+        current = content_digest(table)
+        if current in self.committed(shard, range(round_, self.last_round() + 1)):
+            return
+        staged = _read_json(store, self.layout.curate_file(round_, shard, "_staged.json"))
+        if staged is not None and current in (staged["source"], staged["result"]) and self.staged_intact(round_, shard, staged):
+            self.commit(round_, shard, staged["result"])
+            return
+        for suffix in (*_STAGED, "_staged.json", "_regenerated.json"):  # records of other content
+            store.remove(self.layout.curate_file(round_, shard, suffix))
+        targets = []
+        for row in table.to_pylist():
+            score = self.score_of(row) if row["status"] == index_stage.STATUS_OK else None
+            if score is not None and score.round < round_ and not score.passes(bound["metric"], bound["max"]):
+                targets.append(row["index"])
+        if not targets:
+            return
+        regenerator = self.regenerator()
+        regenerator.check_inputs(targets)
+        replaced = regenerator.stage(round_, shard, targets)
+        result = content_digest(index_stage.read_table(self.layout.curate_file(round_, shard, ".parquet"), store=store))
+        marker = {"source": current, "result": result, "regenerated": sorted(replaced)}
+        store.put_bytes(self.layout.curate_file(round_, shard, "_staged.json"), json.dumps(marker).encode())
+        self.commit(round_, shard, result)
+
+    def committed(self, shard: int, rounds: range) -> set[str]:
+        """The shard contents that rounds ``rounds`` committed."""
+        markers = (_read_json(self.layout.storage, self.layout.curate_file(r, shard, "_regenerated.json")) for r in rounds)
+        return {marker["sha256"] for marker in markers if marker is not None and "sha256" in marker}
+
+    def last_round(self) -> int:
+        """The highest round ``curate/`` holds records of (or the settings' rounds)."""
+        return max([self.settings.rounds, *_rounds_on_disk(self.layout)])
+
+    def staged_intact(self, round_: int, shard: int, staged: Mapping[str, Any]) -> bool:
+        """Whether the staged files of ``shard`` are there and are what its marker records."""
+        store = self.layout.storage
+        paths = {suffix: self.layout.curate_file(round_, shard, suffix) for suffix in _STAGED}
+        if not all(store.is_file(path) for path in paths.values()):
+            return False
+        table = index_stage.read_table(paths[".parquet"], store=store)
+        stats = _read_json(store, paths["_stats.json"]) or {}
+        return (
+            index_stage.digest_problem(table) is None
+            and content_digest(table) == staged["result"]
+            and stats.get("tar_bytes") == store.size(paths[".tar"])
+        )
+
+    def commit(self, round_: int, shard: int, result: str) -> None:
+        """Copy the staged files of ``shard`` over its own, then its marker; the staged copies go."""
+        layout, store = self.layout, self.layout.storage
+        targets = {
+            ".tar": layout.shard_tar(shard),
+            ".parquet": layout.shard_index(shard),
+            "_stats.json": layout.shard_stats(shard),
+        }
+        for suffix, target in targets.items():  # copies, not renames: a commit killed half-way is simply done again
+            store.put_bytes(target, store.read_bytes(layout.curate_file(round_, shard, suffix)))
+        store.put_bytes(layout.curate_file(round_, shard, "_regenerated.json"), json.dumps({"sha256": result}).encode())
+        for suffix in _STAGED:
+            store.remove(layout.curate_file(round_, shard, suffix))
+
+    def regenerator(self) -> Regenerator:
         if self._regenerator is None:
             self._regenerator = Regenerator.for_output(self.layout, self.threads)
-        replaced: set[int] = set()
-        for shard, indices in by_shard.items():
-            replaced |= self._regenerator.shard(round_, shard, indices)
-        return replaced
+        return self._regenerator
 
     def apply(self, shards: Sequence[int]) -> dict[str, Any]:
-        """Write the latest scores into the shard indexes and index.parquet, then done.json."""
+        """Write the scores of every sample's content into the shard indexes and index.parquet
+        (``curate_keep`` under the settings' bound), then done.json."""
         store = self.layout.storage
         for shard in shards:
             table = index_stage.read_table(self.layout.shard_index(shard), store=store)
@@ -205,22 +313,49 @@ class Curation:
             )
         merged = index_stage.merge([self.layout.shard_index(shard) for shard in shards], self.layout.index, store=store)
         write_wids_index(self.layout.root, _run_name(self.layout), store=store)
-        metric = merged.column(f"{CURATE_PREFIX}{self.settings.metric}").to_numpy(zero_copy_only=False)
-        scored = np.isfinite(metric.astype(np.float64))
-        summary = {
-            "settings": _settings_record(self.settings),
-            "rounds": self.rounds,
-            "scored": int(scored.sum()),
-            "kept": int((metric[scored] <= self.settings.max).sum()),
-        }
+        summary = self.summary(merged)
         store.put_bytes(storage.join(self.layout.curation, "done.json"), json.dumps(summary, indent=1).encode())
         return summary
 
     def _scored(self, row: dict[str, Any]) -> dict[str, Any]:
-        round_, scores = self.latest.get(row["index"], (None, None))
-        if scores is None:
-            return row | {f"{CURATE_PREFIX}{m}": None for m in CURATE_METRICS} | {"curate_round": None}
-        return row | {f"{CURATE_PREFIX}{m}": scores[m] for m in CURATE_METRICS} | {"curate_round": round_}
+        score = self.score_of(row) if row["status"] == index_stage.STATUS_OK else None
+        if score is None:
+            return row | dict.fromkeys(CURATE_COLUMNS)
+        return row | score.columns(self.settings.metric, self.settings.max)
+
+    def summary(self, merged: pa.Table) -> dict[str, Any]:
+        """done.json: the settings, per round the samples it made (as they are now) and how many of
+        them the bound does not keep, and the totals (``invalid``: samples without a valid score)."""
+        rows = [row for row in merged.to_pylist() if row["curate_round"] is not None]
+        metric = f"{CURATE_PREFIX}{self.settings.metric}"
+        rounds = [
+            {
+                "round": round_,
+                "samples": sum(row["curate_round"] == round_ for row in rows),
+                "above": sum(row["curate_round"] == round_ and not row["curate_keep"] for row in rows),
+            }
+            for round_ in range(max([self.settings.rounds, *(row["curate_round"] for row in rows)]) + 1)
+        ]
+        return {
+            "settings": self.settings.identity(sha256_file(Path(self.settings.model))) | self.settings.bound,
+            "rounds": rounds,
+            "scored": len(rows),
+            "kept": sum(bool(row["curate_keep"]) for row in rows),
+            "invalid": sum(not (math.isfinite(row[metric]) and row["curate_invalid"] == 0) for row in rows),
+        }
+
+
+# The staged copies of a shard in curate/round<R>/.
+_STAGED = (".tar", ".parquet", "_stats.json")
+
+
+def _read_json(store: storage.Storage, path: str) -> dict[str, Any] | None:
+    """A JSON object mfsgen wrote, or None when it is missing (or not an object)."""
+    try:
+        value = json.loads(store.read_text(path))
+    except FileNotFoundError:
+        return None
+    return value if isinstance(value, dict) else None
 
 
 class Regenerator:
@@ -247,30 +382,16 @@ class Regenerator:
         context = replace(run_plan.context([InputImage(**row) for row in rows]), storage=storage.DEFAULT)
         return cls(context)
 
-    def shard(self, round_: int, shard: int, indices: Sequence[int]) -> set[int]:
-        """Stage, then commit, ``shard`` with ``indices`` made again; returns those replaced."""
-        layout = self.context.layout
-        store = layout.storage
-        staged = layout.curate_file(round_, shard, "_staged.json")
-        if not store.is_file(staged):
-            replaced = self.stage(round_, shard, indices)
-            store.put_bytes(staged, json.dumps({"regenerated": sorted(replaced)}).encode())
-        replaced = set(json.loads(store.read_text(staged))["regenerated"])
-        done = layout.curate_file(round_, shard, "_regenerated.json")
-        staging = {suffix: layout.curate_file(round_, shard, suffix) for suffix in (".tar", ".parquet", "_stats.json")}
-        if not store.is_file(done):
-            # copies, not renames: a commit killed half-way is simply done again
-            targets = {
-                ".tar": layout.shard_tar(shard),
-                ".parquet": layout.shard_index(shard),
-                "_stats.json": layout.shard_stats(shard),
-            }
-            for suffix, target in targets.items():
-                store.put_bytes(target, store.read_bytes(staging[suffix]))
-            store.put_bytes(done, b"{}")
-        for path in staging.values():  # committed: the staged copies are never read again
-            store.remove(path)
-        return replaced
+    def check_inputs(self, indices: Sequence[int]) -> None:
+        """Raise UnfinishedOutputError when an input of ``indices`` is gone: making a sample again
+        reads its input image."""
+        store = self.context.storage
+        gone = [self.inputs[i] for i in indices if not store.is_file(storage.join(self.inputs[i].root, self.inputs[i].source))]
+        if gone:
+            raise UnfinishedOutputError(
+                f"{len(gone)} inputs of samples to make again are gone ({storage.join(gone[0].root, gone[0].source)}, ...): "
+                "regenerating reads the run's inputs; put them back, or curate without --rounds"
+            )
 
     def stage(self, round_: int, shard: int, indices: Sequence[int]) -> set[int]:
         """Write the shard with ``indices`` regenerated to ``curate/round<R>/``; the others are
@@ -351,32 +472,134 @@ def _run_name(layout: OutputLayout) -> str:
     return names[0] if names else ""
 
 
-def _settings_record(settings: CurateSettings, model_sha256: str | None = None) -> dict[str, Any]:
-    record = {"metric": settings.metric, "max": settings.max, "rounds": settings.rounds, "spec": dict(settings.spec)}
-    return record if model_sha256 is None else {"model_sha256": model_sha256, **record}
+def check_finished(layout: OutputLayout) -> None:
+    """Raise UnfinishedOutputError unless ``layout`` holds a finished run, as `mfsgen verify`
+    checks its records: index.parquet and inputs.parquet match their digests, the index holds one
+    row per input, every shard is complete for run.json's manifest and input list (its stats,
+    parquet and tar agree) and index.parquet holds its rows (or those a commit of this curation
+    replaced). A curation never re-signs records that do not match their digest."""
+    problems = _finished_problems(layout)
+    if problems:
+        more = f" and {len(problems) - 3} more" if len(problems) > 3 else ""
+        raise UnfinishedOutputError(
+            f"{layout.root} is not a finished run to curate: {'; '.join(problems[:3])}{more}. "
+            f"Finish the run (`mfsgen run` with its manifest again) and check it (`mfsgen verify {layout.root}`) first"
+        )
+
+
+def _finished_problems(layout: OutputLayout) -> list[str]:
+    store = layout.storage
+    try:
+        index = index_stage.read_table(layout.index, store=store)
+        inputs = index_stage.read_parquet(layout.inputs, store=store)
+        fingerprint = json.loads(store.read_text(layout.run_marker))["fingerprint"]
+    except (OSError, ValueError, KeyError, TypeError, pa.ArrowException) as error:
+        return [f"its records do not read ({error})"]
+    problems = [
+        f"{name}: {problem}"
+        for name, table in (("index.parquet", index), ("inputs.parquet", inputs))
+        if (problem := index_stage.digest_problem(table)) is not None
+    ]
+    if problems:
+        return problems
+    if sorted(index.column("index").to_pylist()) != list(range(inputs.num_rows)):
+        problems.append(f"index.parquet does not hold one row per input of inputs.parquet ({inputs.num_rows} inputs)")
+    identity = {"fingerprint": fingerprint, "inputs_sha256": inputs_digest([InputImage(**row) for row in inputs.to_pylist()])}
+    for shard in sorted(set(index.column("shard").to_pylist()) - {None}):
+        problems += _shard_problems(layout, shard, identity, index.filter(pc.field("shard") == shard))
+    return problems
+
+
+def _shard_problems(layout: OutputLayout, shard: int, identity: Mapping[str, Any], indexed: pa.Table) -> list[str]:
+    """Why shard ``shard`` is not complete, or not the one ``indexed`` (its index rows) lists."""
+    store, name = layout.storage, layout.relative(layout.shard_index(shard))
+    stats = read_stats(layout, shard)
+    if stats is None:
+        return [f"{layout.relative(layout.shard_stats(shard))} is missing: shard {shard} is not finished"]
+    if any(stats.get(key) != value for key, value in identity.items()):
+        return [f"shard {shard} was made for another manifest or input list than run.json's (a run stopped part-way)"]
+    try:
+        table = index_stage.read_table(layout.shard_index(shard), store=store)
+    except (OSError, pa.ArrowException) as error:
+        return [f"{name} does not read ({error})"]
+    digest = index_stage.digest_problem(table)
+    if digest is not None:
+        return [f"{name}: {digest}"]
+    try:
+        tar_bytes: int | None = store.size(layout.shard_tar(shard))
+    except OSError:
+        tar_bytes = None
+    found = [f"shard {shard}: {text}" for text in shard_problems(layout, shard, stats, table, tar_bytes)]
+    if not found and not _committed_since(layout, shard, content_digest(indexed), content_digest(table)):
+        found.append(f"index.parquet does not hold the rows of {name}")
+    return found
+
+
+def _committed_since(layout: OutputLayout, shard: int, indexed: str, current: str) -> bool:
+    """Whether the shard content ``indexed`` became ``current`` through this curation's commits
+    (a curation killed before it merged index.parquet), or is it."""
+    store = layout.storage
+    for round_ in _rounds_on_disk(layout):
+        if indexed == current:
+            break
+        staged = _read_json(store, layout.curate_file(round_, shard, "_staged.json")) or {}
+        committed = _read_json(store, layout.curate_file(round_, shard, "_regenerated.json")) or {}
+        if staged.get("source") == indexed and "result" in staged and committed.get("sha256") == staged["result"]:
+            indexed = staged["result"]
+    return indexed == current
+
+
+def _rounds_on_disk(layout: OutputLayout) -> list[int]:
+    """The rounds ``curate/`` holds a folder of, in order."""
+    if not layout.storage.is_dir(layout.curation):
+        return []
+    names = [Path(path).name for path in layout.storage.glob(layout.curation, "round*")]
+    return sorted(int(name[5:]) for name in names if name[5:].isdigit())
+
+
+def _start(layout: OutputLayout, identity: Mapping[str, Any]) -> None:
+    """Record the curation ``identity`` in ``curate/settings.json``. One of another model or spec
+    starts a new curation: the files of the earlier one go (the samples it made stay)."""
+    store, path = layout.storage, storage.join(layout.curation, "settings.json")
+    earlier = _read_json(store, path) if store.is_file(path) else None
+    if earlier == identity:
+        return
+    if earlier is not None:
+        log.warning("curate: %s held the scores of another model or spec (%s); starting a new curation", layout.curation, earlier)
+        for name in _curation_files(layout):
+            store.remove(storage.join(layout.root, *name.split("/")))
+    store.put_bytes(path, json.dumps(identity, indent=1, sort_keys=True).encode())
+
+
+def _curation_files(layout: OutputLayout) -> list[str]:
+    """The regular files a curation wrote under ``curate/`` (relative, '/'-separated); links and
+    anything else are left alone."""
+    base = storage.local_path(layout.root)
+    found = []
+    for folder, folders, files in os.walk(storage.local_path(layout.curation), followlinks=False):
+        folders[:] = [name for name in folders if not (Path(folder) / name).is_symlink()]
+        for name in files:
+            path = Path(folder) / name
+            relative = path.relative_to(base).as_posix()
+            if stat.S_ISREG(path.lstat().st_mode) and is_written(relative):
+                found.append(relative)
+    return sorted(found)
 
 
 def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None = None) -> dict[str, Any]:
     """Curate the finished run in ``out_dir`` (a local folder); returns done.json's summary.
 
-    Raises CurateError when the folder holds no finished run or a curation with other settings,
-    ModelSpecError for a model that is not a stereo graph.
+    Raises UnfinishedOutputError when the folder holds no finished, verified run (or inputs to
+    regenerate from are gone), ModelSpecError for a model that is not a stereo graph.
     """
     layout = OutputLayout(str(Path(out_dir).resolve()))
     if not layout.storage.is_file(layout.index):
-        raise CurateError(f"{layout.index} does not exist: curate a finished run's output folder")
+        raise UnfinishedOutputError(f"{layout.index} does not exist: curate a finished run's output folder")
     model = StereoModel(settings.model, StereoSpec.from_dict(dict(settings.spec)), threads=threads)
-    record = _settings_record(settings, sha256_file(Path(settings.model)))
-    path = storage.join(layout.curation, "settings.json")
+    identity = settings.identity(sha256_file(Path(settings.model)))
     with locked_output(layout):
         safety.remove_temporaries(layout)  # those of a killed curation (or run)
-        if layout.storage.is_file(path):
-            earlier = json.loads(layout.storage.read_text(path))
-            if earlier != record:
-                raise CurateError(
-                    f"{layout.curation} holds a curation with other settings ({earlier}); remove that folder to start another"
-                )
-        else:
-            layout.storage.put_bytes(path, json.dumps(record, indent=1, sort_keys=True).encode())
+        check_finished(layout)
+        _start(layout, identity)
         curation = Curation(layout, settings, Scorer(model), threads or (os.cpu_count() or 1))
         return curation.run()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import stat
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -154,17 +155,27 @@ def _remove_empty_folders(root: Path) -> None:
 
 
 def remove_temporaries(layout: OutputLayout) -> list[str]:
-    """Remove the temporaries (``.NAME.tmp-PID`` of a file a run writes) in the output folder and
-    its ``shards/``; returns them. Only while holding the output's lock: then no other process
-    writes there. Object stores get none (a remote shard is written locally and uploaded whole)."""
+    """Remove the temporaries (``.NAME.tmp-PID`` of a file a run or a curation writes) in the
+    output folder, its ``shards/`` and ``curate/round<R>/``; returns them. Only regular files (a
+    link is never followed nor removed), and only while holding the output's lock: then no other
+    process writes there. Object stores get none (a remote shard is written locally and uploaded whole)."""
     if not layout.is_local:
         return []
+    patterns = ((layout.root, ".*.tmp-*"), (layout.shards, ".*.tmp-*"), (layout.curation, "round*/.*.tmp-*"))
     stale = [
         path
-        for folder in (layout.root, layout.shards)
-        for path in layout.storage.glob(folder, ".*.tmp-*")
-        if is_written(storage.relative_to(path, layout.root) or "")
+        for folder, pattern in patterns
+        for path in layout.storage.glob(folder, pattern)
+        if is_written(storage.relative_to(path, layout.root) or "") and _regular_file(path, layout.root)
     ]
     for path in stale:
         layout.storage.remove(path)
     return stale
+
+
+def _regular_file(path: str, root: str) -> bool:
+    """Whether ``path`` is a regular file itself (not a link, whatever it points at), in folders
+    below ``root`` that are no links either (a linked ``curate/`` leads outside the output)."""
+    local, base = storage.local_path(path), storage.local_path(root)
+    folders = [parent for parent in local.parents if parent.is_relative_to(base) and parent != base]
+    return stat.S_ISREG(local.lstat().st_mode) and not any(folder.is_symlink() for folder in folders)

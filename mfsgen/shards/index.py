@@ -31,8 +31,10 @@ from mfsgen.synthesis.result import FILL_TEXT_KEYS, METRIC_STAT_KEYS, METRIC_TEX
 # CONFIDENCE_QUANTILE quantile, a sample's worst tenth.
 CONFIDENCE_QUANTILE = 0.1
 CONFIDENCE_COLUMNS = ("conf_mean", "conf_p10")
-# `mfsgen curate`'s scores (null until it ran): curate_<metric>, and curate_round, the round that
-# last regenerated the sample (0: the run's own). Metrics as `mfsgen eval` computes them.
+# `mfsgen curate`'s scores (null until it ran): curate_<metric>, curate_invalid (% of the sample's
+# valid pixels without a finite prediction), curate_round, the round that last made the sample (0:
+# the run's own), and curate_keep (a valid score within the curation's bound). Metrics as
+# `mfsgen eval` computes them (mfsgen.shards.curation).
 CURATE_PREFIX = "curate_"
 CURATE_METRICS = ("bad1", "bad2", "bad4", "epe")
 
@@ -73,6 +75,8 @@ SCHEMA = pa.schema(
         *[(name, pa.float32()) for name in CONFIDENCE_COLUMNS],
         *[(f"{CURATE_PREFIX}{metric}", pa.float64()) for metric in CURATE_METRICS],  # as `mfsgen eval` reports them
         ("curate_round", pa.int32()),
+        ("curate_invalid", pa.float64()),
+        ("curate_keep", pa.bool_()),
     ]
 )
 

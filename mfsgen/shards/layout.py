@@ -35,6 +35,7 @@ _WRITTEN = (
     rf"depth_cache/{_HEX}{{2}}/{_HEX}{{64}}\.conf\.exr",
     rf"depth_pass/{_SHARD}/{_HEX}{{2}}/{_HEX}{{64}}\.conf\.exr",
     r"curate/(settings|done)\.json",
+    r"curate/round[0-9]+/bound\.json",
     rf"curate/round[0-9]+/{_SHARD}(\.scores\.parquet|\.tar|\.parquet|_stats\.json|_staged\.json|_regenerated\.json)",
 )
 _WRITTEN_RE = re.compile("|".join(f"(?:{pattern})" for pattern in _WRITTEN))
@@ -201,6 +202,10 @@ class OutputLayout:
     def curation(self) -> str:
         """``mfsgen curate``'s folder (docs/curation.md)."""
         return self._at("curate")
+
+    def curate_bound(self, round_: int) -> str:
+        """``curate/round<R>/bound.json``: the bound a regeneration round made its samples against."""
+        return self._at("curate", f"round{round_}", "bound.json")
 
     def curate_file(self, round_: int, shard: int, suffix: str) -> str:
         """``curate/round<R>/NNNNNN<suffix>``: a round's file of one shard."""

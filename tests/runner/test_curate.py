@@ -25,7 +25,7 @@ from mfsgen.evaluation.stereo_model import StereoModel
 from mfsgen.loaders.export import export
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.runner.curate import CurateError, CurateSettings, curate, curation_seed
+from mfsgen.runner.curate import CurateSettings, curate, curation_seed
 from mfsgen.runner.run import run
 from mfsgen.shards.layout import is_written
 from mfsgen.shards.members import ALL_FIELDS, field_column
@@ -114,7 +114,7 @@ def test_one_round_replaces_exactly_the_samples_above_the_threshold(made, scored
     limit = median_limit(scored)
     before = {r["key"]: r for r in pq.read_table(scored / "index.parquet").to_pylist()}
     above = {key for key, r in before.items() if r["curate_bad2"] > limit}
-    assert len(above) == 2 and summary["rounds"][1]["regenerated"] == 2
+    assert len(above) == 2 and summary["rounds"][1]["samples"] == 2
     old, new = member_digests(scored), member_digests(out)
     after = {r["key"]: r for r in pq.read_table(out / "index.parquet").to_pylist()}
     dataset = open_dataset(out)
@@ -135,9 +135,6 @@ def test_one_round_replaces_exactly_the_samples_above_the_threshold(made, scored
     manifest = manifest_module.load(out / "manifest.resolved.yaml")
     run(manifest.with_output(str(again)), progress=False)
     assert tree(again / "shards") == tree(out / "shards")
-    # another curation in the same folder is refused rather than mixed in
-    with pytest.raises(CurateError, match="other settings"):
-        curate(out, CurateSettings(str(made[1]), max=limit + 1, rounds=1))
 
 
 @pytest.mark.slow  # three curation processes (~25 s on 2 cores)

@@ -1,0 +1,96 @@
+"""What `mfsgen curate`'s records belong to: the content it scored (docs/curation.md).
+
+A sample's score is the stereo network's figures for the sample's *content*, so every score is
+filed with the content's digest (`sample_digest`: the SHA-256 of its members' SHA-256s) in
+``curate/round<R>/NNNNNN.scores.parquet`` (R: the round that made that content, as its provenance
+records it). A sample that ``mfsgen run`` made again, or that ``--retry-failed`` made for the first
+time, has another digest: no earlier score applies to it. A shard's content is its parquet's rows
+without the ``curate_*`` columns (`content_digest`), which the curation rewrites.
+
+The curation (`mfsgen.runner.curate`) and `mfsgen verify` both read them here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import pyarrow as pa
+
+from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX, SCHEMA, read_parquet, rows_digest
+from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import ALL_FIELDS, field_column
+
+# The figures a score holds: CURATE_METRICS and `invalid`, the % of the sample's valid pixels
+# where the network gave no finite disparity.
+SCORE_FIGURES = (*CURATE_METRICS, "invalid")
+CURATE_COLUMNS = tuple(name for name in SCHEMA.names if name.startswith(CURATE_PREFIX))
+SCORES_SCHEMA = pa.schema(
+    [
+        ("index", pa.int64()),
+        ("sample_sha256", pa.string()),
+        ("round", pa.int32()),
+        *[(f"{CURATE_PREFIX}{figure}", pa.float64()) for figure in SCORE_FIGURES],
+    ]
+)
+_SCORES_FILE = re.compile(r"round(?P<round>[0-9]+)/(?P<shard>[0-9]{6,})\.scores\.parquet")
+
+
+@dataclass(frozen=True)
+class Score:
+    """The network's figures (`SCORE_FIGURES`, by name) for one sample's content, made in ``round``."""
+
+    round: int
+    figures: Mapping[str, float]
+
+    def passes(self, metric: str, limit: float) -> bool:
+        """Whether the score keeps the sample under ``metric <= limit``: only a valid score can (a
+        finite figure over every valid pixel; a network that gives NaN or ±inf anywhere fails)."""
+        value, invalid = self.figures[metric], self.figures["invalid"]
+        return math.isfinite(value) and invalid == 0 and value <= limit
+
+    def columns(self, metric: str, limit: float) -> dict[str, Any]:
+        """The index columns of this score, ``curate_keep`` under ``metric <= limit``."""
+        values = {f"{CURATE_PREFIX}{figure}": self.figures[figure] for figure in SCORE_FIGURES}
+        return values | {"curate_round": self.round, "curate_keep": self.passes(metric, limit)}
+
+
+def sample_digest(row: Mapping[str, Any]) -> str:
+    """SHA-256 of an ok index row's members: each field's name and recorded SHA-256."""
+    digest = hashlib.sha256()
+    for name in ALL_FIELDS:
+        value = row[f"{field_column(name)}_sha256"]
+        if value is not None:
+            digest.update(f"{name}:{value}\n".encode())
+    return digest.hexdigest()
+
+
+def content_digest(table: pa.Table) -> str:
+    """SHA-256 of a shard parquet's rows in input order, without the curate columns."""
+    return rows_digest(table.drop_columns(list(CURATE_COLUMNS)).sort_by("index").replace_schema_metadata(None))
+
+
+def read_scores(layout: OutputLayout) -> dict[tuple[int, str], Score]:
+    """Every score the curation folder holds, by (input index, `sample_digest`)."""
+    found: dict[tuple[int, str], Score] = {}
+    for path in scores_files(layout):
+        for row in read_parquet(path, schema=SCORES_SCHEMA, store=layout.storage).to_pylist():
+            figures = {figure: row[f"{CURATE_PREFIX}{figure}"] for figure in SCORE_FIGURES}
+            found[(row["index"], row["sample_sha256"])] = Score(row["round"], figures)
+    return found
+
+
+def scores_files(layout: OutputLayout) -> list[str]:
+    """The score files under ``curate/``, by round then shard."""
+    paths = layout.storage.glob(layout.curation, "round*/*.scores.parquet") if layout.storage.is_dir(layout.curation) else []
+    named = [(layout.relative(path).removeprefix("curate/"), path) for path in paths]
+    return [path for name, path in sorted(named, key=lambda item: _order(item[0])) if _SCORES_FILE.fullmatch(name)]
+
+
+def _order(name: str) -> tuple[int, int]:
+    match = _SCORES_FILE.fullmatch(name)
+    return (int(match["round"]), int(match["shard"])) if match else (-1, -1)
