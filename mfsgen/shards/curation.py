@@ -53,10 +53,13 @@ class Score:
         value, invalid = self.figures[metric], self.figures["invalid"]
         return math.isfinite(value) and invalid == 0 and value <= limit
 
+    def values(self) -> dict[str, Any]:
+        """The index columns of this score but ``curate_keep``."""
+        return {f"{CURATE_PREFIX}{figure}": self.figures[figure] for figure in SCORE_FIGURES} | {"curate_round": self.round}
+
     def columns(self, metric: str, limit: float) -> dict[str, Any]:
         """The index columns of this score, ``curate_keep`` under ``metric <= limit``."""
-        values = {f"{CURATE_PREFIX}{figure}": self.figures[figure] for figure in SCORE_FIGURES}
-        return values | {"curate_round": self.round, "curate_keep": self.passes(metric, limit)}
+        return self.values() | {"curate_keep": self.passes(metric, limit)}
 
 
 def sample_digest(row: Mapping[str, Any]) -> str:

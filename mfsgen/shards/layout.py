@@ -40,6 +40,8 @@ _WRITTEN = (
 )
 _WRITTEN_RE = re.compile("|".join(f"(?:{pattern})" for pattern in _WRITTEN))
 _TEMPORARY = re.compile(r"\.(?P<name>[^/]+)\.tmp-[0-9]+")
+# A depth cache entry below its cache folder: ab/ab<62 more hex digits>.exr (mfsgen.depth.cache).
+_CACHE_ENTRY = re.compile(rf"(?P<prefix>{_HEX}{{2}})/(?P=prefix){_HEX}{{62}}\.exr")
 # The folders a run makes, deepest first (removed by ``--overwrite`` only once empty).
 RUN_FOLDERS = ("depth_pass", "depth_cache", "shards", "curate")
 
@@ -77,11 +79,25 @@ def check_tar_name(name: object) -> str:
 def is_written(relative: str) -> bool:
     """Whether ``relative`` (a '/'-separated path inside an output folder) is a file a run writes:
     one `OutputLayout` names, its lock, or the temporary of one (``shards/.000000.tar.tmp-41``)."""
-    if relative == LOCK or _WRITTEN_RE.fullmatch(relative):
-        return True
+    return relative == LOCK or _WRITTEN_RE.fullmatch(relative) is not None or is_temporary(relative)
+
+
+def is_temporary(relative: str) -> bool:
+    """Whether ``relative`` is the temporary of a file a run writes (``shards/.000000.tar.tmp-41``)."""
     folder, _, name = relative.rpartition("/")
     temporary = _TEMPORARY.fullmatch(name)
     return temporary is not None and _WRITTEN_RE.fullmatch(f"{folder}/{temporary['name']}".lstrip("/")) is not None
+
+
+def check_depth_cache(value: object, cache_dir: str) -> str:
+    """``value`` when it is an index row's ``depth_cache`` as a run with its depth cache in
+    ``cache_dir`` writes it (``cache_dir`` relative to the output folder when inside it, else as
+    the manifest gives it), else UnsafePathError: an entry's name below that folder, nothing else
+    (no ``..``, no other absolute path)."""
+    folder = f"{cache_dir.rstrip('/')}/"
+    if isinstance(value, str) and value.startswith(folder) and _CACHE_ENTRY.fullmatch(value[len(folder) :]):
+        return value
+    raise UnsafePathError(f"depth_cache {value!r} is not an entry of the run's depth cache {cache_dir}")
 
 
 @dataclass(frozen=True)

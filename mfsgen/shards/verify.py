@@ -10,14 +10,19 @@ end-of-archive blocks. It also checks that every parquet's rows match the digest
 (`mfsgen.shards.index.rows_digest`), that every input of ``inputs.parquet`` has exactly one index
 row, that each shard's parquet holds the index's rows of that shard and agrees with its stats
 (`mfsgen.shards.records.shard_problems`), that ``summary.json`` records the index's counts, that
-``shards/wids.json`` (when present) lists every non-empty tar with its sample count and size, and
-that the folder and ``shards/`` hold nothing else.
+``shards/wids.json`` (when present) lists every non-empty tar with its sample count and size, that
+each row's ``depth_cache`` names an entry of the run's depth cache, that a curated row's
+``curate_*`` columns are the score ``curate/`` holds of the row's content and its ``curate_round``
+the round its provenance records (`mfsgen.shards.curation`), and that the folder, ``shards/`` and
+``curate/`` hold nothing else (no temporary a killed process left).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
+import os
 import tarfile
 import time
 from collections import Counter, defaultdict
@@ -31,6 +36,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from mfsgen.common import storage
+from mfsgen.common.yamlio import YamlError, load_yaml
+from mfsgen.shards.curation import CURATE_COLUMNS, SCORES_SCHEMA, read_scores, sample_digest, scores_files
 from mfsgen.shards.index import (
     SCHEMA,
     STATUS_OK,
@@ -40,7 +48,16 @@ from mfsgen.shards.index import (
     read_table,
     rows_digest,
 )
-from mfsgen.shards.layout import CARD, WIDS_INDEX, OutputLayout
+from mfsgen.shards.layout import (
+    CARD,
+    RESOLVED_MANIFEST,
+    WIDS_INDEX,
+    OutputLayout,
+    UnsafePathError,
+    check_depth_cache,
+    is_temporary,
+    is_written,
+)
 from mfsgen.shards.members import ALL_FIELDS, FIELDS, decode_member, field_column
 from mfsgen.shards.records import read_stats, shard_problems, summary_counts
 
@@ -213,10 +230,19 @@ def _check_member(handle: Any, row: Mapping[str, Any], field_name: str, tar: str
         return Problem("corrupt_member", f"{key}.{field_name} has shape {shape}", key, tar, offset), length
     if field_name == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
         return Problem("corrupt_member", f"{key}.json is not this sample's provenance", key, tar, offset), length
-    mismatches = provenance_mismatches(row, value) if field_name == "json" else []
+    mismatches = [*provenance_mismatches(row, value), *_round_mismatch(row, value)] if field_name == "json" else []
     if mismatches:
         return Problem("bad_row", f"the index row disagrees with {key}.json: {'; '.join(mismatches)}", key, tar, offset), length
     return None, length
+
+
+def _round_mismatch(row: Mapping[str, Any], provenance: Mapping[str, Any]) -> list[str]:
+    """The row's ``curate_round`` against the round its provenance records made the sample (null
+    before any curation, which only the run's own samples, round 0, may be)."""
+    recorded, made = row["curate_round"], provenance.get("curate_round", 0)
+    if recorded == made or (recorded is None and made == 0):
+        return []
+    return [f"curate_round is {recorded!r}, its provenance records {made!r}"]
 
 
 def _verify_tar(
@@ -275,7 +301,80 @@ def _check_records(layout: OutputLayout, table: pa.Table, shards: Sequence[int])
     problems += _check_shards(layout, table, shards)
     problems += _check_summary(layout, rows, shards)
     problems += _check_wids(Path(layout.root), table)
+    problems += _check_depth_cache(layout, rows)
+    problems += _check_curation(layout, rows)
     return problems + _extra_files(layout, shards)
+
+
+def _check_depth_cache(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
+    """Each row's ``depth_cache`` names an entry of the run's depth cache (``depth.cache_dir`` of
+    manifest.resolved.yaml, else OUT/depth_cache), as `key` and `tar` name only what a run writes."""
+    named = [row for row in rows if row["depth_cache"] is not None]
+    if not named:
+        return []
+    try:
+        depth = (load_yaml(layout.storage.read_text(layout.resolved_manifest), RESOLVED_MANIFEST) or {}).get("depth") or {}
+    except (OSError, YamlError, AttributeError) as error:
+        return [Problem("missing_file", f"manifest.resolved.yaml cannot be read ({error}): depth_cache paths are not checked")]
+    cache_dir = str(depth.get("cache_dir") or layout.depth_cache)
+    cache_dir = storage.relative_to(cache_dir, layout.root) or cache_dir
+    problems = []
+    for row in named:
+        try:
+            check_depth_cache(row["depth_cache"], cache_dir)
+        except UnsafePathError as error:
+            problems.append(Problem("bad_row", str(error), row["key"]))
+    return problems
+
+
+def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
+    """Each row's ``curate_*`` columns are the score ``curate/`` holds of the row's content (its
+    members' SHA-256s: `mfsgen.shards.curation`), made in the round it records, kept as
+    done.json's bound says; a failed row has none."""
+    curated = [row for row in rows if any(row[name] is not None for name in CURATE_COLUMNS)]
+    if not curated:
+        return []
+    problems = []
+    for path in scores_files(layout):
+        try:
+            digest = digest_problem(read_parquet(path, schema=SCORES_SCHEMA, store=layout.storage))
+        except (OSError, pa.ArrowException) as error:
+            digest = f"it does not read ({error})"
+        if digest is not None:
+            problems.append(Problem("bad_digest", f"{layout.relative(path)}: {digest}"))
+    if problems:
+        return problems
+    scores = read_scores(layout)
+    try:
+        settings = json.loads(layout.storage.read_text(storage.join(layout.curation, "done.json")))["settings"]
+        bound = (settings["metric"], settings["max"])
+    except (OSError, ValueError, KeyError, TypeError):
+        bound = None  # a curation under way: what it keeps is not decided yet
+    for row in curated:
+        score = scores.get((row["index"], sample_digest(row))) if row["status"] == STATUS_OK else None
+        if score is None:
+            detail = "a failed row has curate scores" if row["status"] != STATUS_OK else "curate/ holds no score of its members"
+            problems.append(Problem("bad_row", f"{detail}: its curate columns are of other content", row["key"], row["tar"]))
+            continue
+        expected = score.columns(*bound) if bound else score.values()
+        wrong = [name for name, value in expected.items() if not _same_value(row[name], value)]
+        if wrong:
+            found = ", ".join(f"{name} {row[name]!r} (its score: {expected[name]!r})" for name in wrong)
+            problems.append(
+                Problem(
+                    "bad_row",
+                    f"the index row disagrees with the curation's score of its content: {found}",
+                    row["key"],
+                    row["tar"],
+                )
+            )
+    return problems
+
+
+def _same_value(value: Any, expected: Any) -> bool:
+    if isinstance(value, float) and isinstance(expected, float) and math.isnan(value) and math.isnan(expected):
+        return True
+    return value == expected and (value is None) == (expected is None)
 
 
 def _check_inputs(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
@@ -406,6 +505,26 @@ def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
                 continue
             if layout.shard_of(entry.name) not in known or not entry.is_file():
                 problems.append(Problem("extra_file", f"shards/{entry.name} belongs to no shard of the index"))
+    return problems + _curation_extras(root)
+
+
+def _curation_extras(root: Path) -> list[Problem]:
+    """In curate/: temporaries a killed curation left (the next one removes them), links, and
+    files no curation writes."""
+    problems = []
+    for folder, folders, files in os.walk(root / "curate", followlinks=False):
+        for name in sorted([*files, *folders]):
+            path = Path(folder) / name
+            relative = path.relative_to(root).as_posix()
+            if path.is_symlink():
+                problems.append(Problem("extra_file", f"{relative} is a link: mfsgen writes none in curate/"))
+            elif is_temporary(relative):
+                problems.append(
+                    Problem("extra_file", f"{relative} is a temporary a killed process left (`mfsgen curate` removes it)")
+                )
+            elif name in files and not is_written(relative):
+                problems.append(Problem("extra_file", f"{relative} is not a file mfsgen curate writes"))
+        folders[:] = [name for name in folders if not (Path(folder) / name).is_symlink()]
     return problems
 
 
