@@ -574,9 +574,11 @@ def _start(layout: OutputLayout, identity: Mapping[str, Any]) -> None:
 def _curation_files(layout: OutputLayout) -> list[str]:
     """The regular files a curation wrote under ``curate/`` (relative, '/'-separated); links and
     anything else are left alone."""
-    base = storage.local_path(layout.root)
+    base, top = storage.local_path(layout.root), storage.local_path(layout.curation)
+    if top.is_symlink():  # it leads outside the output: nothing there is the curation's
+        return []
     found = []
-    for folder, folders, files in os.walk(storage.local_path(layout.curation), followlinks=False):
+    for folder, folders, files in os.walk(top, followlinks=False):
         folders[:] = [name for name in folders if not (Path(folder) / name).is_symlink()]
         for name in files:
             path = Path(folder) / name

@@ -349,7 +349,10 @@ def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> 
         settings = json.loads(layout.storage.read_text(storage.join(layout.curation, "done.json")))["settings"]
         bound = (settings["metric"], settings["max"])
     except (OSError, ValueError, KeyError, TypeError):
-        bound = None  # a curation under way: what it keeps is not decided yet
+        bound = None
+        problems.append(
+            Problem("missing_file", "curate/done.json is missing or unreadable: a curation stopped part-way (rerun it)")
+        )
     for row in curated:
         score = scores.get((row["index"], sample_digest(row))) if row["status"] == STATUS_OK else None
         if score is None:
@@ -511,6 +514,8 @@ def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
 def _curation_extras(root: Path) -> list[Problem]:
     """In curate/: temporaries a killed curation left (the next one removes them), links, and
     files no curation writes."""
+    if (root / "curate").is_symlink():
+        return [Problem("extra_file", "curate is a link: mfsgen writes a folder there")]
     problems = []
     for folder, folders, files in os.walk(root / "curate", followlinks=False):
         for name in sorted([*files, *folders]):

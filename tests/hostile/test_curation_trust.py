@@ -196,12 +196,12 @@ def test_curate_refuses_a_run_stopped_part_way(made, tmp_path):
     for name in ("000000.tar", "000000.parquet", "000000_stats.json"):
         shutil.copy(other / "shards" / name, out / "shards" / name)
     shutil.copy(other / "run.json", out / "run.json")
-    finished = curate_cli(out, made[1])
-    assert finished.returncode == 2, finished.stderr
-    assert "another manifest or input list" in finished.stderr
+    with pytest.raises(UnfinishedOutputError, match="another manifest or input list"):
+        curate(out, CurateSettings(str(made[1])), threads=1)
     (out / "shards" / "000001_stats.json").unlink()  # a shard whose marker a rerun deleted
-    finished = curate_cli(out, made[1])
-    assert finished.returncode == 2 and "000001_stats.json is missing" in finished.stderr
+    with pytest.raises(UnfinishedOutputError, match="000001_stats.json is missing"):
+        curate(out, CurateSettings(str(made[1])), threads=1)
+    assert not (out / "curate").exists()
 
 
 def test_curate_refuses_to_regenerate_from_inputs_that_are_gone(made, scored, tmp_path):
@@ -220,8 +220,8 @@ def test_curate_refuses_to_regenerate_from_inputs_that_are_gone(made, scored, tm
     with pytest.raises(UnfinishedOutputError, match="are gone"):
         curate(out, CurateSettings(str(made[1]), max=median_limit(scored), rounds=1), threads=1)
     (out / "inputs.parquet").unlink()
-    finished = curate_cli(out, made[1])
-    assert finished.returncode == 2 and "inputs.parquet" in finished.stderr
+    with pytest.raises(UnfinishedOutputError, match="inputs.parquet"):
+        curate(out, CurateSettings(str(made[1])), threads=1)
 
 
 def test_verify_checks_depth_cache_paths(made):
@@ -256,7 +256,10 @@ def test_a_killed_curations_temporaries_are_reported_and_removed(made, scored, t
     assert verify_output(out).ok
 
 
-def test_done_json_records_the_bound(regenerated, scored):
+def test_done_json_records_the_bound(made, regenerated, scored):
     out, summary = regenerated
     done = json.loads((out / "curate" / "done.json").read_text())
     assert done == summary and done["settings"]["max"] == median_limit(scored)
+    stopped = Path(shutil.copytree(out, made[0] / "no_done"))
+    (stopped / "curate" / "done.json").unlink()  # what keeps the samples is then unknown
+    assert any("done.json" in text for text in problems(stopped, "missing_file"))
