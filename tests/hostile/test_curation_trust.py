@@ -204,6 +204,14 @@ def test_curate_refuses_a_run_stopped_part_way(made, tmp_path):
     assert not (out / "curate").exists()
 
 
+def test_curate_refuses_an_index_that_does_not_list_the_shards(made):
+    out = copy(made, "stale_index")
+    # a shard rewritten after index.parquet was merged (a --retry-failed rerun stopped before its merge)
+    resign(out / "index.parquet", lambda row: row | {"scale": row["scale"] / 2 if row["index"] == 3 else row["scale"]})
+    with pytest.raises(UnfinishedOutputError, match="does not hold the rows of shards/000001.parquet"):
+        curate(out, CurateSettings(str(made[1])), threads=1)
+
+
 def test_curate_refuses_to_regenerate_from_inputs_that_are_gone(made, scored, tmp_path):
     photos = tmp_path / "photos"
     shutil.copytree(made[0] / "photos", photos)
