@@ -69,13 +69,13 @@ KINDS = (
     "duplicate_sample",  # an input with more than one index row
     "missing_member",  # the index points at bytes that are not the member's (wrong header, past the end)
     "corrupt_member",  # right place, but wrong size, SHA-256 or contents that do not decode
-    "bad_row",  # an index row disagrees with its sample's provenance JSON
+    "bad_row",  # an index row disagrees with its sample's provenance JSON or the curation's scores, or names a path no run writes
     "orphan_sample",  # a key in a tar that no successful index row claims
     "orphan_member",  # a member of a claimed key that the index does not refer to
     "bad_tar",  # truncated, unreadable header, non-zero padding, damaged end-of-archive blocks
     "bad_digest",  # a parquet whose rows do not match the digest it records (or that records none)
     "bad_shard_record",  # a shard's parquet or stats JSON missing or disagreeing with the index or each other
-    "missing_file",  # a file every finished run has (inputs.parquet, summary.json, run.json) is missing or unreadable
+    "missing_file",  # a file every finished run (or curation) has is missing or unreadable
     "bad_summary",  # summary.json disagrees with the index
     "extra_file",  # a file in the folder or shards/ that mfsgen did not write there (or of no shard of the index)
 )
