@@ -251,6 +251,8 @@ def test_a_killed_curations_temporaries_are_reported_and_removed(made, scored, t
     curate(out, CurateSettings(str(made[1]), max=limit, rounds=1), threads=1)
     leftover = out / "curate" / "round1" / f".000000.tar.tmp-{2**22 + 1}"
     leftover.write_bytes(b"half a tar")
+    summary_left = out / "curate" / ".done.json.tmp-77"
+    summary_left.write_bytes(b"{")
     victim = tmp_path / "users_file"
     victim.write_text("keep me")
     link = out / "curate" / "round1" / ".000001.tar.tmp-12"
@@ -258,8 +260,10 @@ def test_a_killed_curations_temporaries_are_reported_and_removed(made, scored, t
     found = problems(out, "extra_file")
     assert any("round1/.000000.tar.tmp-" in text and "temporary" in text for text in found), found
     assert any("round1/.000001.tar.tmp-12 is a link" in text for text in found), found
+    assert any("curate/.done.json.tmp-77 is a temporary" in text for text in found), found
     curate(out, CurateSettings(str(made[1]), max=limit, rounds=1), threads=1)
-    assert not leftover.exists() and link.is_symlink() and victim.read_text() == "keep me"
+    assert not leftover.exists() and not summary_left.exists()
+    assert link.is_symlink() and victim.read_text() == "keep me"
     link.unlink()
     assert verify_output(out).ok
 
