@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import os
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -124,6 +125,9 @@ SHARD_INDEX_COMPRESSION = "snappy"
 
 # The key-value metadata entry holding `rows_digest` of a parquet file's rows.
 ROWS_DIGEST_KEY = b"mfsgen.rows_sha256"
+# Set by `read_parquet` (never written): the columns of the schema asked for that the file lacks,
+# read as nulls. A file written before a column joined `SCHEMA` keeps the digest of its own rows.
+_ABSENT_KEY = b"mfsgen.absent_columns"
 
 
 # Variable-length types: the width of their offsets. Every other column must be fixed-width.
@@ -186,10 +190,12 @@ def rows_digest(table: pa.Table) -> str:
 def digest_problem(table: pa.Table) -> str | None:
     """Why a table read by `read_parquet` cannot be trusted (no digest, or rows that do not match
     it), or None."""
-    recorded = (table.schema.metadata or {}).get(ROWS_DIGEST_KEY)
+    metadata = table.schema.metadata or {}
+    recorded = metadata.get(ROWS_DIGEST_KEY)
     if recorded is None:
         return "it records no digest of its rows"
-    actual = rows_digest(table)
+    absent = json.loads(metadata.get(_ABSENT_KEY, b"[]"))
+    actual = rows_digest(table.drop_columns(absent) if absent else table)
     if recorded.decode() != actual:
         return f"its rows have SHA-256 {actual[:16]}..., it records {recorded.decode()[:16]}... (changed after it was written)"
     return None
@@ -199,7 +205,8 @@ def write_table(table: pa.Table, path: str, compression: str = INDEX_COMPRESSION
     """Write a parquet file atomically (`mfsgen.common.storage.Storage.put_bytes`: local path or
     URL, with ``store``'s options), with the digest of its rows (`rows_digest`) in its metadata."""
     buffer = io.BytesIO()
-    stamped = table.replace_schema_metadata({**(table.schema.metadata or {}), ROWS_DIGEST_KEY: rows_digest(table).encode()})
+    kept = {key: value for key, value in (table.schema.metadata or {}).items() if key != _ABSENT_KEY}
+    stamped = table.replace_schema_metadata({**kept, ROWS_DIGEST_KEY: rows_digest(table).encode()})
     pq.write_table(stamped, buffer, compression=compression)
     store.put_bytes(path, buffer.getvalue())
 
@@ -214,12 +221,19 @@ def read_parquet(
 ) -> pa.Table:
     """Any parquet file by local path or URL (a remote one is fetched whole, with ``store``'s
     options: indexes are small). The whole table (no `columns`) keeps the file's recorded rows
-    digest, for `digest_problem`."""
+    digest, for `digest_problem` (over the file's own columns: those of ``schema`` it lacks, as
+    in a file written before they joined `SCHEMA`, read as nulls)."""
     source = storage.local_path(path) if storage.is_local(path) else pa.BufferReader(store.read_bytes(path))
     table = pq.read_table(source, schema=schema, columns=columns)
     if columns is None:
-        recorded = (pq.read_metadata(source).metadata or {}).get(ROWS_DIGEST_KEY)
-        table = table.replace_schema_metadata(None if recorded is None else {ROWS_DIGEST_KEY: recorded})
+        metadata = pq.read_metadata(source)
+        recorded = (metadata.metadata or {}).get(ROWS_DIGEST_KEY)
+        kept = {} if recorded is None else {ROWS_DIGEST_KEY: recorded}
+        present = set(metadata.schema.to_arrow_schema().names)
+        absent = [name for name in table.column_names if name not in present]
+        if absent:
+            kept[_ABSENT_KEY] = json.dumps(absent).encode()
+        table = table.replace_schema_metadata(kept or None)
     return table
 
 

@@ -17,6 +17,7 @@ from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.stats import compute_stats
 from mfsgen.runner import curate as curate_module
 from mfsgen.runner.curate import CurateSettings, curate
+from mfsgen.shards import index as index_stage
 from mfsgen.shards.verify import verify_output
 from tests.runner import test_curate as base
 from tests.runner.test_curate import ROOT, copy, median_limit
@@ -81,3 +82,15 @@ def test_a_finished_round_keeps_its_bound(made, scored, monkeypatch, caplog):
     assert "round 1 made its samples again above bad2" in caplog.text
     assert not calls and pq.read_table(out / "index.parquet").column("seed").to_pylist() == before
     assert summary["kept"] == sum(r["curate_bad2"] <= 0 for r in pq.read_table(out / "index.parquet").to_pylist())
+
+
+def test_an_output_written_before_the_new_curate_columns_verifies_and_curates(made):
+    out = copy(made, "older")
+    added = ["curate_invalid", "curate_keep"]
+    for path in [out / "index.parquet", *sorted((out / "shards").glob("*.parquet"))]:
+        older = pq.read_table(path).drop_columns(added).replace_schema_metadata(None)
+        signed = older.replace_schema_metadata({index_stage.ROWS_DIGEST_KEY: index_stage.rows_digest(older).encode()})
+        pq.write_table(signed, path)  # as the version before wrote it: its own columns, their digest
+    assert verify_output(out).ok
+    assert curate(out, CurateSettings(str(made[1])), threads=1)["scored"] == 4
+    assert verify_output(out).ok and "curate_keep" in pq.read_schema(out / "index.parquet").names
