@@ -62,7 +62,15 @@ from mfsgen.runner.run import locked_output, plan
 from mfsgen.runner.shard import RunContext, build_pipeline, inputs_digest, process_resources, sample_row
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_wids_index
-from mfsgen.shards.curation import CURATE_COLUMNS, SCORES_SCHEMA, Score, content_digest, read_scores, sample_digest
+from mfsgen.shards.curation import (
+    CURATE_COLUMNS,
+    SCORES_SCHEMA,
+    Score,
+    content_digest,
+    read_scores,
+    sample_digest,
+    score_file_problems,
+)
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
 from mfsgen.shards.layout import OutputLayout, is_written
 from mfsgen.shards.members import ALL_FIELDS, EncodeOptions, field_column, member
@@ -190,7 +198,9 @@ class Curation:
         path, store = self.layout.curate_bound(round_), self.layout.storage
         if not store.is_file(path):
             store.put_bytes(path, json.dumps(self.settings.bound, sort_keys=True).encode())
-        recorded = json.loads(store.read_text(path))
+        recorded = _read_json(store, path) or {}
+        if recorded.get("metric") not in CURATE_METRICS or not isinstance(recorded.get("max"), int | float):
+            raise CurateError(f"{path} is not a bound mfsgen curate wrote ({recorded}): remove it to run round {round_} anew")
         if recorded != self.settings.bound:
             log.warning(
                 "curate: round %d made its samples again above %s %g; --metric %s --max %g apply to the rounds after it "
@@ -216,7 +226,7 @@ class Curation:
             sample = dataset.read(i, (*SCORED_FIELDS, "json"))
             figures = self.scorer.score(sample["left"], sample["right"], sample["disparity"])
             row = dataset.index.slice(i, 1).to_pylist()[0]
-            round_ = int(sample["provenance"].get("curate_round", 0))
+            round_ = _made_in(row["key"], sample["provenance"])
             by_round.setdefault(round_, []).append(
                 {"index": row["index"], "sample_sha256": sample_digest(row), "round": round_}
                 | {f"{CURATE_PREFIX}{figure}": value for figure, value in figures.items()}
@@ -239,7 +249,11 @@ class Curation:
         if current in self.committed(shard, range(round_, self.last_round() + 1)):
             return
         staged = _read_json(store, self.layout.curate_file(round_, shard, "_staged.json"))
-        if staged is not None and current in (staged["source"], staged["result"]) and self.staged_intact(round_, shard, staged):
+        if (
+            staged is not None
+            and current in (staged.get("source"), staged.get("result"))
+            and self.staged_intact(round_, shard, staged)
+        ):
             self.commit(round_, shard, staged["result"])
             return
         for suffix in (*_STAGED, "_staged.json", "_regenerated.json"):  # records of other content
@@ -278,7 +292,7 @@ class Curation:
         stats = _read_json(store, paths["_stats.json"]) or {}
         return (
             index_stage.digest_problem(table) is None
-            and content_digest(table) == staged["result"]
+            and content_digest(table) == staged.get("result")
             and stats.get("tar_bytes") == store.size(paths[".tar"])
         )
 
@@ -343,6 +357,14 @@ class Curation:
             "kept": sum(bool(row["curate_keep"]) for row in rows),
             "invalid": sum(not (math.isfinite(row[metric]) and row["curate_invalid"] == 0) for row in rows),
         }
+
+
+def _made_in(key: str, provenance: Any) -> int:
+    """The round that made a sample, as its provenance records it (0: the run's own)."""
+    made_in = provenance.get("curate_round", 0) if isinstance(provenance, dict) else None
+    if not isinstance(made_in, int) or isinstance(made_in, bool) or made_in < 0:
+        raise CurateError(f"sample {key}'s provenance is not mfsgen's (curate_round {made_in!r}): run `mfsgen verify`")
+    return made_in
 
 
 # The staged copies of a shard in curate/round<R>/.
@@ -603,5 +625,10 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None
         safety.remove_temporaries(layout)  # those of a killed curation (or run)
         check_finished(layout)
         _start(layout, identity)
+        damaged = score_file_problems(layout)  # of this curation: another's are gone
+        if damaged:
+            raise UnfinishedOutputError(
+                f"curate/ holds scores it cannot trust: {'; '.join(damaged)}; remove those files to score again"
+            )
         curation = Curation(layout, settings, Scorer(model), threads or (os.cpu_count() or 1))
         return curation.run()

@@ -21,7 +21,7 @@ from typing import Any
 
 import pyarrow as pa
 
-from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX, SCHEMA, read_parquet, rows_digest
+from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX, SCHEMA, digest_problem, read_parquet, rows_digest
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import ALL_FIELDS, field_column
 
@@ -84,6 +84,20 @@ def read_scores(layout: OutputLayout) -> dict[tuple[int, str], Score]:
         for row in read_parquet(path, schema=SCORES_SCHEMA, store=layout.storage).to_pylist():
             figures = {figure: row[f"{CURATE_PREFIX}{figure}"] for figure in SCORE_FIGURES}
             found[(row["index"], row["sample_sha256"])] = Score(row["round"], figures)
+    return found
+
+
+def score_file_problems(layout: OutputLayout) -> list[str]:
+    """Why score files cannot be trusted: not readable as scores, or rows that do not match the
+    digest they record (one text each, naming the file)."""
+    found = []
+    for path in scores_files(layout):
+        try:
+            problem = digest_problem(read_parquet(path, schema=SCORES_SCHEMA, store=layout.storage))
+        except (OSError, pa.ArrowException) as error:
+            problem = f"it does not read as scores ({error})"
+        if problem is not None:
+            found.append(f"{layout.relative(path)}: {problem}")
     return found
 
 

@@ -38,7 +38,7 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.yamlio import YamlError, load_yaml
-from mfsgen.shards.curation import CURATE_COLUMNS, SCORES_SCHEMA, read_scores, sample_digest, scores_files
+from mfsgen.shards.curation import CURATE_COLUMNS, read_scores, sample_digest, score_file_problems
 from mfsgen.shards.index import (
     SCHEMA,
     STATUS_OK,
@@ -334,14 +334,7 @@ def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> 
     curated = [row for row in rows if any(row[name] is not None for name in CURATE_COLUMNS)]
     if not curated:
         return []
-    problems = []
-    for path in scores_files(layout):
-        try:
-            digest = digest_problem(read_parquet(path, schema=SCORES_SCHEMA, store=layout.storage))
-        except (OSError, pa.ArrowException) as error:
-            digest = f"it does not read ({error})"
-        if digest is not None:
-            problems.append(Problem("bad_digest", f"{layout.relative(path)}: {digest}"))
+    problems = [Problem("bad_digest", text) for text in score_file_problems(layout)]
     if problems:
         return problems
     scores = read_scores(layout)

@@ -275,3 +275,14 @@ def test_done_json_records_the_bound(made, regenerated, scored):
     stopped = Path(shutil.copytree(out, made[0] / "no_done"))
     (stopped / "curate" / "done.json").unlink()  # what keeps the samples is then unknown
     assert any("done.json" in text for text in problems(stopped, "missing_file"))
+
+
+def test_scores_that_do_not_match_their_digest_are_refused(made, scored):
+    out = Path(shutil.copytree(scored, made[0] / "bad_scores"))
+    path = out / "curate" / "round0" / "000000.scores.parquet"
+    table = pq.read_table(path)
+    good = table.column("curate_bad2").to_pylist()
+    pq.write_table(table.set_column(table.schema.get_field_index("curate_bad2"), "curate_bad2", [[0.0, *good[1:]]]), path)
+    assert any("000000.scores.parquet" in text for text in problems(out, "bad_digest"))
+    with pytest.raises(UnfinishedOutputError, match="scores it cannot trust"):
+        curate(out, CurateSettings(str(made[1])), threads=1)
