@@ -252,7 +252,7 @@ class Curation:
         if (
             staged is not None
             and current in (staged.get("source"), staged.get("result"))
-            and self.staged_intact(round_, shard, staged)
+            and _staged_intact(self.layout, round_, shard, staged)
         ):
             self.commit(round_, shard, staged["result"])
             return
@@ -281,20 +281,6 @@ class Curation:
     def last_round(self) -> int:
         """The highest round ``curate/`` holds records of (or the settings' rounds)."""
         return max([self.settings.rounds, *_rounds_on_disk(self.layout)])
-
-    def staged_intact(self, round_: int, shard: int, staged: Mapping[str, Any]) -> bool:
-        """Whether the staged files of ``shard`` are there and are what its marker records."""
-        store = self.layout.storage
-        paths = {suffix: self.layout.curate_file(round_, shard, suffix) for suffix in _STAGED}
-        if not all(store.is_file(path) for path in paths.values()):
-            return False
-        table = index_stage.read_table(paths[".parquet"], store=store)
-        stats = _read_json(store, paths["_stats.json"]) or {}
-        return (
-            index_stage.digest_problem(table) is None
-            and content_digest(table) == staged.get("result")
-            and stats.get("tar_bytes") == store.size(paths[".tar"])
-        )
 
     def commit(self, round_: int, shard: int, result: str) -> None:
         """Copy the staged files of ``shard`` over its own, then its marker; the staged copies go."""
@@ -365,6 +351,22 @@ def _made_in(key: str, provenance: Any) -> int:
     if not isinstance(made_in, int) or isinstance(made_in, bool) or made_in < 0:
         raise CurateError(f"sample {key}'s provenance is not mfsgen's (curate_round {made_in!r}): run `mfsgen verify`")
     return made_in
+
+
+def _staged_intact(layout: OutputLayout, round_: int, shard: int, staged: Mapping[str, Any]) -> bool:
+    """Whether the staged files of ``shard`` in round ``round_`` are there and are what its
+    marker ``staged`` records."""
+    store = layout.storage
+    paths = {suffix: layout.curate_file(round_, shard, suffix) for suffix in _STAGED}
+    if not all(store.is_file(path) for path in paths.values()):
+        return False
+    table = index_stage.read_table(paths[".parquet"], store=store)
+    stats = _read_json(store, paths["_stats.json"]) or {}
+    return (
+        index_stage.digest_problem(table) is None
+        and content_digest(table) == staged.get("result")
+        and stats.get("tar_bytes") == store.size(paths[".tar"])
+    )
 
 
 # The staged copies of a shard in curate/round<R>/.
@@ -551,10 +553,23 @@ def _shard_problems(layout: OutputLayout, shard: int, identity: Mapping[str, Any
         tar_bytes: int | None = store.size(layout.shard_tar(shard))
     except OSError:
         tar_bytes = None
-    found = [f"shard {shard}: {text}" for text in shard_problems(layout, shard, stats, table, tar_bytes)]
-    if not found and not _committed_since(layout, shard, content_digest(indexed), content_digest(table)):
+    current = content_digest(table)
+    under_way = _commit_under_way(layout, shard, current)  # its copies are done again: their records may disagree
+    found = [] if under_way else [f"shard {shard}: {text}" for text in shard_problems(layout, shard, stats, table, tar_bytes)]
+    if not found and not _committed_since(layout, shard, content_digest(indexed), under_way or current):
         found.append(f"index.parquet does not hold the rows of {name}")
     return found
+
+
+def _commit_under_way(layout: OutputLayout, shard: int, current: str) -> str | None:
+    """The content a commit of this curation was staged from, when one of ``shard`` stopped
+    half-way (its staged files intact, the shard holding what it was staged from or some of
+    what was staged), else None."""
+    for round_ in _rounds_on_disk(layout):
+        staged = _read_json(layout.storage, layout.curate_file(round_, shard, "_staged.json")) or {}
+        if current in (staged.get("source"), staged.get("result")) and _staged_intact(layout, round_, shard, staged):
+            return staged.get("source")
+    return None
 
 
 def _committed_since(layout: OutputLayout, shard: int, indexed: str, current: str) -> bool:

@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
+from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
 from mfsgen.runner.run import run
@@ -286,3 +287,26 @@ def test_scores_that_do_not_match_their_digest_are_refused(made, scored):
     assert any("000000.scores.parquet" in text for text in problems(out, "bad_digest"))
     with pytest.raises(UnfinishedOutputError, match="scores it cannot trust"):
         curate(out, CurateSettings(str(made[1])), threads=1)
+
+
+class Stopped(Exception):
+    """Stands for a kill at a chosen write."""
+
+
+def test_a_commit_stopped_half_way_is_done_again(made, scored, regenerated, monkeypatch):
+    out = copy(made, "half_commit")
+    put = Storage.put_bytes
+
+    def stop_after_a_shard_parquet(self, url, data):
+        put(self, url, data)
+        if Path(url).parent.name == "shards" and Path(url).suffix == ".parquet" and (out / "curate" / "round1").is_dir():
+            raise Stopped(url)  # the tar and the parquet copied over, the stats not yet, index.parquet not merged
+
+    monkeypatch.setattr(Storage, "put_bytes", stop_after_a_shard_parquet)
+    settings = CurateSettings(str(made[1]), max=median_limit(scored), rounds=1)
+    with pytest.raises(Stopped):
+        curate(out, settings, threads=1)
+    monkeypatch.undo()
+    assert not verify_output(out).ok  # the shard and index.parquet disagree until the commit is done again
+    curate(out, settings, threads=1)
+    assert tree(out) == tree(regenerated[0])
