@@ -247,6 +247,8 @@ class Curation:
         table = index_stage.read_table(self.layout.shard_index(shard), store=store)
         current = content_digest(table)
         if current in self.committed(shard, range(round_, self.last_round() + 1)):
+            for suffix in _STAGED:  # copies a curation killed after its commit's marker left
+                store.remove(self.layout.curate_file(round_, shard, suffix))
             return
         staged = _read_json(store, self.layout.curate_file(round_, shard, "_staged.json"))
         if (
