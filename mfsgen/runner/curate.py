@@ -70,6 +70,7 @@ from mfsgen.shards.curation import (
     read_scores,
     sample_digest,
     score_file_problems,
+    scores_files,
 )
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
 from mfsgen.shards.layout import OutputLayout, is_written
@@ -376,10 +377,10 @@ _STAGED = (".tar", ".parquet", "_stats.json")
 
 
 def _read_json(store: storage.Storage, path: str) -> dict[str, Any] | None:
-    """A JSON object mfsgen wrote, or None when it is missing (or not an object)."""
+    """A JSON object mfsgen wrote, or None when it is missing, damaged or not an object."""
     try:
         value = json.loads(store.read_text(path))
-    except FileNotFoundError:
+    except (FileNotFoundError, ValueError):  # a damaged marker is no marker: what it was about is redone
         return None
     return value if isinstance(value, dict) else None
 
@@ -600,10 +601,10 @@ def _start(layout: OutputLayout, identity: Mapping[str, Any]) -> None:
     """Record the curation ``identity`` in ``curate/settings.json``. One of another model or spec
     starts a new curation: the files of the earlier one go (the samples it made stay)."""
     store, path = layout.storage, storage.join(layout.curation, "settings.json")
-    earlier = _read_json(store, path) if store.is_file(path) else None
+    earlier = _read_json(store, path)
     if earlier == identity:
         return
-    if earlier is not None:
+    if store.is_file(path) or scores_files(layout):  # scores of another network (or of an unknown one)
         log.warning("curate: %s held the scores of another model or spec (%s); starting a new curation", layout.curation, earlier)
         for name in _curation_files(layout):
             store.remove(storage.join(layout.root, *name.split("/")))
