@@ -213,21 +213,15 @@ def test_curate_refuses_an_index_that_does_not_list_the_shards(made):
         curate(out, CurateSettings(str(made[1])), threads=1)
 
 
-def test_curate_refuses_to_regenerate_from_inputs_that_are_gone(made, scored, tmp_path):
-    photos = tmp_path / "photos"
-    shutil.copytree(made[0] / "photos", photos)
-    raw = {
-        "name": "cur",
-        "inputs": [{"path": str(photos)}],
-        "output": {"dir": str(tmp_path / "run"), "samples_per_shard": 2},
-        "executor": {"backend": "sequential"},
-    }
-    out = tmp_path / "run"
-    run(manifest_module.validate(raw, assignments=["images.max_long_side=320"]), progress=False)
-    for photo in photos.iterdir():
-        photo.unlink()
-    with pytest.raises(UnfinishedOutputError, match="are gone"):
-        curate(out, CurateSettings(str(made[1]), max=median_limit(scored), rounds=1), threads=1)
+def test_curate_refuses_to_regenerate_from_inputs_that_are_gone(made, scored):
+    out = copy(made, "inputs_gone")
+    photos = made[0] / "photos"
+    photos.rename(made[0] / "photos_away")  # the run's inputs, gone for this test only
+    try:
+        with pytest.raises(UnfinishedOutputError, match="are gone"):
+            curate(out, CurateSettings(str(made[1]), max=median_limit(scored), rounds=1), threads=1)
+    finally:
+        (made[0] / "photos_away").rename(photos)
     (out / "inputs.parquet").unlink()
     with pytest.raises(UnfinishedOutputError, match="inputs.parquet"):
         curate(out, CurateSettings(str(made[1])), threads=1)
