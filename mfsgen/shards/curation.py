@@ -23,7 +23,7 @@ import pyarrow as pa
 
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX, SCHEMA, digest_problem, read_parquet, rows_digest
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import ALL_FIELDS, field_column
+from mfsgen.shards.members import all_fields, field_column
 
 # The figures a score holds: CURATE_METRICS and `invalid`, the % of the sample's valid pixels
 # where the network gave no finite disparity.
@@ -65,8 +65,8 @@ class Score:
 def sample_digest(row: Mapping[str, Any]) -> str:
     """SHA-256 of an ok index row's members: each field's name and recorded SHA-256."""
     digest = hashlib.sha256()
-    for name in ALL_FIELDS:
-        value = row[f"{field_column(name)}_sha256"]
+    for name in all_fields():
+        value = row.get(f"{field_column(name)}_sha256")
         if value is not None:
             digest.update(f"{name}:{value}\n".encode())
     return digest.hexdigest()

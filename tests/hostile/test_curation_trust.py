@@ -26,6 +26,7 @@ from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
 from mfsgen.runner.run import run
+from mfsgen.runner.safety import UnsafeOutputError
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.verify import verify_output
 from tests.runner import test_curate as base
@@ -248,19 +249,21 @@ def test_a_killed_curations_temporaries_are_reported_and_removed(made, scored, t
     leftover.write_bytes(b"half a tar")
     summary_left = out / "curate" / ".done.json.tmp-77"
     summary_left.write_bytes(b"{")
+    found = problems(out, "extra_file")
+    assert any("round1/.000000.tar.tmp-" in text and "temporary" in text for text in found), found
+    assert any("curate/.done.json.tmp-77 is a temporary" in text for text in found), found
+    curate(out, CurateSettings(str(made[1]), max=limit, rounds=1), threads=1)
+    assert not leftover.exists() and not summary_left.exists()
+    assert verify_output(out).ok
+    # a link named like a temporary: reported, the curation refused, the file it leads to untouched
     victim = tmp_path / "users_file"
     victim.write_text("keep me")
     link = out / "curate" / "round1" / ".000001.tar.tmp-12"
     link.symlink_to(victim)
-    found = problems(out, "extra_file")
-    assert any("round1/.000000.tar.tmp-" in text and "temporary" in text for text in found), found
-    assert any("round1/.000001.tar.tmp-12 is a link" in text for text in found), found
-    assert any("curate/.done.json.tmp-77 is a temporary" in text for text in found), found
-    curate(out, CurateSettings(str(made[1]), max=limit, rounds=1), threads=1)
-    assert not leftover.exists() and not summary_left.exists()
+    assert any("round1/.000001.tar.tmp-12 is a link" in text for text in problems(out, "extra_file"))
+    with pytest.raises(UnsafeOutputError, match="symbolic links"):
+        curate(out, CurateSettings(str(made[1]), max=limit, rounds=1), threads=1)
     assert link.is_symlink() and victim.read_text() == "keep me"
-    link.unlink()
-    assert verify_output(out).ok
 
 
 def test_done_json_records_the_bound(made, regenerated, scored):
