@@ -29,7 +29,7 @@ from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr, decode_mask
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
-from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.layout import OutputLayout, check_depth_cache_entry
 from mfsgen.shards.members import FIELDS, all_fields, all_members, field_column, member
 from mfsgen.shards.read import MemberChecksumError as MemberChecksumError  # re-exported: readers catch it here
 from mfsgen.shards.read import MemberReader, SampleReadError
@@ -305,6 +305,7 @@ class StereoDataset:
                 f"sample {self._keys[i]} has no depth_cache entry: the run was made without "
                 "depth.cache: true, so online synthesis is not possible"
             )
+        check_depth_cache_entry(relative)  # a path from the index opens only a cache entry, never through ..
         # an absolute cache path or a URL stays as it is
         path = relative if "://" in relative else storage.join(self.root, *relative.split("/"))
         if not self.storage.is_file(path):

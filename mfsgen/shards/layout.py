@@ -89,6 +89,16 @@ def is_temporary(relative: str) -> bool:
     return temporary is not None and _WRITTEN_RE.fullmatch(f"{folder}/{temporary['name']}".lstrip("/")) is not None
 
 
+def check_depth_cache_entry(value: object) -> str:
+    """``value`` when it names a depth cache entry (``.../ab/ab<62 hex digits>.exr``) with no
+    ``..`` on its way, else UnsafePathError: what a reader of an index row's ``depth_cache`` may
+    open (where the run kept its cache, `check_depth_cache` checks against its manifest)."""
+    parts = value.split("/") if isinstance(value, str) else []
+    if len(parts) < 2 or ".." in parts or not _CACHE_ENTRY.fullmatch("/".join(parts[-2:])):
+        raise UnsafePathError(f"depth_cache {value!r} is not a depth cache entry (.../ab/ab<sha256>.exr)")
+    return str(value)
+
+
 def check_depth_cache(value: object, cache_dir: str) -> str:
     """``value`` when it is an index row's ``depth_cache`` as a run with its depth cache in
     ``cache_dir`` writes it (``cache_dir`` relative to the output folder when inside it, else as

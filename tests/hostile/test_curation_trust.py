@@ -23,11 +23,13 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from mfsgen.common.storage import Storage
+from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
 from mfsgen.runner.run import run
 from mfsgen.runner.safety import UnsafeOutputError
 from mfsgen.shards import index as index_stage
+from mfsgen.shards.layout import UnsafePathError
 from mfsgen.shards.verify import verify_output
 from tests.runner import test_curate as base
 from tests.runner.test_curate import ROOT, copy, median_limit, tree
@@ -235,6 +237,9 @@ def test_verify_checks_depth_cache_paths(made):
         for parquet in (out / "index.parquet", out / "shards" / "000000.parquet"):
             resign(parquet, lambda row, path=path: row | {"depth_cache": path if row["index"] == 0 else None})
         assert any("depth_cache" in text for text in problems(out, "bad_row")), path
+        if ".." in path:  # the reader opens no path that climbs out
+            with pytest.raises(UnsafePathError):
+                open_dataset(out).depth(0)
     entry = "depth_cache/ab/ab" + "0" * 62 + ".exr"  # what a run with depth.cache writes
     for parquet in (out / "index.parquet", out / "shards" / "000000.parquet"):
         resign(parquet, lambda row: row | {"depth_cache": entry if row["index"] == 0 else None})
