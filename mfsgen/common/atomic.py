@@ -1,12 +1,13 @@
 """Creating files without following links: atomic writes, and the files kept in place.
 
-Every file mfsgen creates goes through this module. A new file is opened with ``O_CREAT |
-O_EXCL | O_NOFOLLOW`` under a temporary name (`temporary_path`), written, fsynced and renamed
-over its final name: a symbolic or hard link already at either name is replaced as a directory
-entry, never written through, so a link planted in a folder mfsgen writes (``OUT/index.parquet ->
-~/.bashrc``) cannot make it change the file the link leads to. The few files opened in place (the
-output's lock, a partial download) are opened with ``O_NOFOLLOW`` and without ``O_TRUNC``, and
-refused when they are not a regular file of their own (`open_in_place`).
+Every file mfsgen creates goes through this module (a model download goes through pooch, whose
+temporary file Python's `tempfile` opens the same way before its rename). A new file is opened
+with ``O_CREAT | O_EXCL | O_NOFOLLOW`` under a temporary name (`temporary_path`), written, fsynced
+and renamed over its final name: a symbolic or hard link already at either name is replaced as a
+directory entry, never written through, so a link planted in a folder mfsgen writes
+(``OUT/index.parquet -> ~/.bashrc``) cannot make it change the file the link leads to. The one
+file opened in place (the output's lock) is opened with ``O_NOFOLLOW`` and without ``O_TRUNC``,
+and refused when it is not a regular file of its own (`open_in_place`).
 """
 
 from __future__ import annotations
