@@ -23,11 +23,12 @@ import skimage.data
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.helpers.shards, the fixture builder
 
-from mfsgen.loaders.export import FORMATS, REQUIRED, export  # noqa: E402
+from mfsgen.loaders.export import export  # noqa: E402
+from mfsgen.loaders.exports.registry import FORMATS  # noqa: E402
 from tests.helpers.shards import build_output  # noqa: E402
 
 # The fixture builder writes no optional members: formats that need one are left out.
-TIMED = tuple(fmt for fmt in FORMATS if not REQUIRED.get(fmt))
+TIMED = tuple(name for name, fmt in FORMATS.items() if not fmt.required)
 
 SIZE = (640, 480)  # (W, H)
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket")

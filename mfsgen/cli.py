@@ -11,6 +11,7 @@ from typing import Any, NoReturn
 
 import click
 
+from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.shards.layout import OutputLayout
 
@@ -426,25 +427,41 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
 # --- export: an output folder in the layouts stereo training code reads -------------------------
 
 
+class _ExportFormatType(click.ParamType):
+    """``--format``: a registered export format, or ``module:Class`` for one of one's own."""
+
+    name = "format"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        from mfsgen.loaders.exports.registry import export_format
+
+        try:
+            return export_format(value)
+        except ValueError as error:
+            self.fail(str(error), param, ctx)
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str:
+        return f"[{'|'.join(EXPORT_FORMATS)}|module:Class]"
+
+
 @main.command("export")
 @click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["sceneflow", "kitti", "middlebury", "middlebury2014"]),
+    type=_ExportFormatType(),
     required=True,
-    help="sceneflow: FlyingThings3D folders (clean and final pass), PFM disparity; kitti: KITTI 2015 folders, "
-    "16-bit PNG disparity x256; middlebury: MiddEval3 trainingF/H/Q scenes; middlebury2014: Middlebury 2014 "
-    "<Scene>-perfect folders, needs disp_right.exr (docs/loader.md).",
+    help="; ".join(f"{name}: {fmt.description}" for name, fmt in EXPORT_FORMATS.items())
+    + "; module:Class: an ExportFormat of your own (docs/loader.md).",
 )
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
 @click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: bool) -> None:
+def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
-    Left and right views stay the shards' PNGs; disparities become PFM or 16-bit PNG, and the
-    coverage mask and the optional members the format has a place for come along. Rerunning into
+    Left and right views stay the shards' PNGs (JPEG for crestereo); disparities become PFM or
+    16-bit PNG, and the coverage mask and the optional members the format has a place for come along. Rerunning into
     the same DEST skips the samples already complete.
     """
     from mfsgen.loaders.export import ExportError, export

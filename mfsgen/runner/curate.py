@@ -47,7 +47,7 @@ from mfsgen.evaluation.benchmarks import GroundTruth, get_benchmark
 from mfsgen.evaluation.evaluate import score_prediction
 from mfsgen.evaluation.protocol import Protocol, rules_for
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
-from mfsgen.loaders.export import middlebury_ndisp
+from mfsgen.loaders.exports.middlebury import middlebury_ndisp
 from mfsgen.loaders.reader import StereoDataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety

@@ -12,7 +12,9 @@ from click.testing import CliRunner
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_exr, encode_png
-from mfsgen.loaders.export import FORMATS, ExportError, export, kitti_disparity_png, sample_files
+from mfsgen.loaders.export import ExportError, export
+from mfsgen.loaders.exports.kitti import kitti_disparity_png
+from mfsgen.loaders.exports.registry import FORMATS, export_format
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
 from tests.loaders.formats import read_pfm
@@ -74,6 +76,7 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
     ds = open_dataset(built.root)
     assert json.loads((dest / "mfsgen_export.json").read_text())["format"] == fmt
     files = {p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()} - {"mfsgen_export.json"}
+    files -= {p.name for p in dest.glob("openstereo_train*.txt")}  # the split lists: test_export_openstereo.py
     if fmt == "middlebury":
         assert (dest / "official_train.txt").read_text().split() == [ds.key(i) for i in range(len(ds))]
         files.remove("official_train.txt")
@@ -127,13 +130,13 @@ def test_occlusion_member_is_exported_in_each_format_s_convention():
         "occ.png": encode_png(occluded.astype(np.uint8) * 255),
     }
     decode = lambda data: cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)  # noqa: E731
-    sceneflow, _ = sample_files("sceneflow", "000000001", 0, members)
+    sceneflow = export_format("sceneflow").sample_files("000000001", 0, members).files
     np.testing.assert_array_equal(decode(sceneflow["occlusion/TRAIN/mfsgen/000000/left/000000001.png"]) == 255, occluded)
-    kitti, _ = sample_files("kitti", "000000001", 0, members)
+    kitti = export_format("kitti").sample_files("000000001", 0, members).files
     noc = decode(kitti["training/disp_noc_0/000000001_10.png"])
     occ = decode(kitti["training/disp_occ_0/000000001_10.png"])
     assert (noc[occluded] == 0).all() and (noc[~occluded] == occ[~occluded]).all() and (occ > 0).all()
-    middlebury, _ = sample_files("middlebury", "000000001", 0, members)
+    middlebury = export_format("middlebury").sample_files("000000001", 0, members).files
     nocc = decode(middlebury["trainingF/000000001/mask0nocc.png"])
     assert (nocc[occluded] == 128).all() and (nocc[~occluded] == 255).all()
     half = decode(middlebury["trainingH/000000001/mask0nocc.png"])  # nearest: (4, 5), a column of three is two
@@ -169,7 +172,7 @@ def test_parallel_export_writes_the_same_files(built, tmp_path):
     export(built.root, tmp_path / "two", "middlebury", jobs=2, progress=False)
     one = {p.relative_to(tmp_path / "one"): p.read_bytes() for p in (tmp_path / "one").rglob("*") if p.is_file()}
     two = {p.relative_to(tmp_path / "two"): p.read_bytes() for p in (tmp_path / "two").rglob("*") if p.is_file()}
-    assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 2  # 3 levels, + the record and the scene list
+    assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 5  # 3 levels, + the record, the scene list, 3 split lists
     assert all(one[p] == two[p] for p in one if p.name != "mfsgen_export.json")
 
 
@@ -181,5 +184,5 @@ def test_cli_export(built, tmp_path):
     assert "note: torchvision's SceneFlowStereo" in result.output and "encode.optional_members: [disp_right.exr]" in result.output
     bad = CliRunner().invoke(main, ["export", str(built.root), "--format", "kitti", str(tmp_path / "sf")])
     assert bad.exit_code == 1 and "sceneflow export" in bad.output
-    choices = next(p for p in main.commands["export"].params if p.name == "fmt").type.choices
-    assert tuple(choices) == FORMATS
+    usage = CliRunner().invoke(main, ["export", "--help"]).output
+    assert all(f"{name}: " in usage for name in FORMATS)  # the choices are the registry's

@@ -1,0 +1,1 @@
+"""Export formats: the interface (base.py), one module per layout, the registry."""

@@ -1,0 +1,39 @@
+"""``sceneflow``: FlyingThings3D's folders, both passes, disparity as PFM (docs/loader.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mfsgen.loaders.exports.base import RIGHT_DISPARITY_FIELD, ExportFormat, pfm
+
+# FlyingThings3D's TRAIN/<letter>/<sequence>/<view>/<frame>: loaders glob
+# frames_{clean,final}pass/TRAIN/*/*/left/*.png and derive the other paths by replacing words.
+_GROUP = "TRAIN/mfsgen/{shard}"
+
+
+class SceneFlow(ExportFormat):
+    name = "sceneflow"
+    description = "FlyingThings3D folders (clean and final pass), PFM disparity"
+    slots = {
+        "left.png": f"frames_finalpass/{_GROUP}/left/{{key}}.png",
+        "right.png": f"frames_finalpass/{_GROUP}/right/{{key}}.png",
+        "disp.exr": f"disparity/{_GROUP}/left/{{key}}.pfm",
+        "disp_right.exr": f"disparity/{_GROUP}/right/{{key}}.pfm",
+        "mask.png": f"coverage/{_GROUP}/right/{{key}}.png",
+        "occ.png": f"occlusion/{_GROUP}/left/{{key}}.png",
+        "conf.png": f"confidence/{_GROUP}/left/{{key}}.png",
+    }
+    # The clean pass: the same PNGs as the final pass (there is one rendering), hard-linked.
+    linked = {
+        "clean:left.png": (f"frames_cleanpass/{_GROUP}/left/{{key}}.png", "left.png"),
+        "clean:right.png": (f"frames_cleanpass/{_GROUP}/right/{{key}}.png", "right.png"),
+    }
+    wanted = {RIGHT_DISPARITY_FIELD: "torchvision's SceneFlowStereo (disparity/*/*/*/right/*.pfm)"}
+    openstereo = {
+        "openstereo_train_cleanpass.txt": ("clean:left.png", "clean:right.png", "disp.exr"),
+        "openstereo_train_finalpass.txt": ("left.png", "right.png", "disp.exr"),
+    }
+
+    def encode_disparity(self, disparity: np.ndarray) -> tuple[bytes, int]:
+        """Scene Flow's PFM; its disparities are dense, with no "none": 0 there, as the member stores it."""
+        return pfm(disparity, 0.0), 0
