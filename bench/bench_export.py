@@ -1,11 +1,11 @@
-"""`mfsgen export` throughput per format, one process, on 640×480 samples.
+"""`mfsgen export` throughput per format, on 640×480 samples, with one process and with `--jobs`.
 
 Builds a small output folder (scikit-image's sample photos resized to 640×480, the paper's scale
 rule) in a temporary directory and exports it in each format into fresh folders, `--repeats` times
 interleaved; figures are medians. A resumed export of a complete DEST (only existence checks) is
-timed too.
+timed too. `--jobs 1 2` times each format with one worker process, then two.
 
-    python bench/bench_export.py [--samples 16] [--repeats 3]
+    python bench/bench_export.py [--samples 16] [--repeats 3] [--jobs 1 2] [--formats middlebury kitti]
 """
 
 from __future__ import annotations
@@ -42,30 +42,32 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=16)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--jobs", type=int, nargs="+", default=[1])
+    parser.add_argument("--formats", nargs="+", default=list(TIMED), choices=TIMED)
     args = parser.parse_args()
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out"
         build_output(out, n=args.samples, samples_per_shard=8, size=SIZE, images=photos(), settings={"max_disparity": None})
-        times: dict[str, list[float]] = {fmt: [] for fmt in TIMED}
-        resumed: dict[str, list[float]] = {fmt: [] for fmt in TIMED}
+        runs = [(fmt, jobs) for fmt in args.formats for jobs in args.jobs]
+        times: dict[tuple[str, int], list[float]] = {run: [] for run in runs}
+        resumed: dict[tuple[str, int], list[float]] = {run: [] for run in runs}
         for repeat in range(args.repeats):
-            for fmt in TIMED:
-                dest = Path(tmp) / f"{fmt}_{repeat}"
+            for fmt, jobs in runs:
+                dest = Path(tmp) / f"{fmt}_{jobs}_{repeat}"
                 start = time.perf_counter()
-                export(out, dest, fmt, progress=False)
-                times[fmt].append(time.perf_counter() - start)
+                export(out, dest, fmt, jobs=jobs, progress=False)
+                times[fmt, jobs].append(time.perf_counter() - start)
                 start = time.perf_counter()
-                export(out, dest, fmt, progress=False)
-                resumed[fmt].append(time.perf_counter() - start)
-    print(f"{args.samples} samples {SIZE[0]}x{SIZE[1]}, 1 process, median of {args.repeats}")
-    print(f"{'format':<12}{'samples/s':>10}{'ms/sample':>11}{'resume ms/sample':>18}")
-    for fmt in TIMED:
-        seconds = statistics.median(times[fmt])
-        again = statistics.median(resumed[fmt])
-        print(
-            f"{fmt:<12}{args.samples / seconds:>10.1f}{1000 * seconds / args.samples:>11.1f}{1000 * again / args.samples:>18.2f}"
-        )
+                export(out, dest, fmt, jobs=jobs, progress=False)
+                resumed[fmt, jobs].append(time.perf_counter() - start)
+    print(f"{args.samples} samples {SIZE[0]}x{SIZE[1]}, median of {args.repeats}")
+    print(f"{'format':<16}{'jobs':>5}{'samples/s':>10}{'ms/sample':>11}{'resume ms/sample':>18}")
+    for fmt, jobs in runs:
+        seconds = statistics.median(times[fmt, jobs])
+        again = statistics.median(resumed[fmt, jobs])
+        rate = f"{args.samples / seconds:>10.1f}{1000 * seconds / args.samples:>11.1f}"
+        print(f"{fmt:<16}{jobs:>5}{rate}{1000 * again / args.samples:>18.2f}")
 
 
 if __name__ == "__main__":

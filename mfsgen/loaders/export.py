@@ -18,6 +18,7 @@ import json
 import os
 import sys
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -33,12 +34,20 @@ from mfsgen.shards.layout import OutputLayout
 RECORD = "mfsgen_export.json"
 # Samples per parallel task: small enough for a live progress bar, large enough to amortise.
 CHUNK = 32
+# Threads writing a sample's files: each file is fsynced before it counts as complete, and the
+# fsyncs (which release the GIL) dominate a sample's time unless they overlap.
+WRITER_THREADS = 8
 
 
-def write_files(dest: Path, written: SampleFiles) -> None:
-    """Write a sample's (or the folder's) files into `dest`: each file atomically, then the hard links."""
-    for path, data in written.files.items():
-        atomic_write_bytes(dest / path, data)
+def write_files(dest: Path, written: SampleFiles, writers: ThreadPoolExecutor | None = None) -> None:
+    """Write a sample's (or the folder's) files into `dest`: each file atomically (on `writers`'
+    threads when given), then the hard links."""
+    items = list(written.files.items())
+    if writers is None:
+        for path, data in items:
+            atomic_write_bytes(dest / path, data)
+    else:
+        list(writers.map(lambda item: atomic_write_bytes(dest / item[0], item[1]), items))
     for path, source in written.links.items():
         link_or_copy(dest / source, dest / path)
 
@@ -68,11 +77,12 @@ def _export_samples(dataset: StereoDataset, dest: str, fmt: ExportFormat) -> tup
     """Write every sample of `dataset`; returns (samples written, pixels marked invalid)."""
     shards = dataset.index["shard"].to_pylist()
     invalid = 0
-    for i in range(len(dataset)):
-        # every member: a format's derived files may use one it has no slot for (occ.png)
-        written = fmt.sample_files(dataset.key(i), int(shards[i]), dataset.read_members(i, _fields(dataset)))
-        write_files(Path(dest), written)
-        invalid += written.invalid
+    with ThreadPoolExecutor(WRITER_THREADS) as writers:
+        for i in range(len(dataset)):
+            # every member: a format's derived files may use one it has no slot for (occ.png)
+            written = fmt.sample_files(dataset.key(i), int(shards[i]), dataset.read_members(i, _fields(dataset)))
+            write_files(Path(dest), written, writers)
+            invalid += written.invalid
     return len(dataset), invalid
 
 
@@ -115,8 +125,10 @@ def _check_members(dataset: StereoDataset, fmt: ExportFormat) -> list[str]:
 def _write_samples(
     dataset: StereoDataset, dest: Path, fmt: ExportFormat, todo: list[int], jobs: int, bar: tqdm
 ) -> tuple[int, int]:
-    """Write the samples at positions `todo`, in tasks of `CHUNK`; returns (written, invalid pixels)."""
-    tasks = (dataset.subset(chunk) for chunk in _chunks(todo, CHUNK))
+    """Write the samples at positions `todo`, in tasks of at most `CHUNK` (fewer so that every
+    worker gets one); returns (written, invalid pixels)."""
+    size = max(1, min(CHUNK, -(-len(todo) // jobs)))
+    tasks = (dataset.subset(chunk) for chunk in _chunks(todo, size))
     if jobs == 1:
         results: Iterator[tuple[int, int]] = (_export_samples(task, str(dest), fmt) for task in tasks)
     else:
