@@ -16,6 +16,7 @@ and without it most bit flips in a JSON member decode silently to different prov
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import logging
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -30,7 +31,7 @@ from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr, decode_mask
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
-from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_tar_name
+from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_tar_name, sample_key
 from mfsgen.shards.members import (
     ALL_FIELDS,
     BY_FIELD,
@@ -41,6 +42,10 @@ from mfsgen.shards.members import (
 )
 
 ON_ERROR = ("raise", "skip")
+# The columns a dataset of several output folders adds to their index rows: the row's folder and
+# its key there (its `key` and `index` are renumbered across the folders, see `join_folders`).
+FOLDER, FOLDER_KEY = "folder", "folder_key"
+Folders = str | Path | Sequence[str | Path]
 
 log = logging.getLogger("mfsgen")
 
@@ -138,8 +143,68 @@ def filter_expression(
     return expression
 
 
+def output_folders(out_dir: Folders, store: Storage = DEFAULT) -> list[str]:
+    """The output folders `out_dir` names: a folder (a local path or a URL), a glob of folders
+    (``runs/part-*``, sorted), or a list of either; local folders absolute. ValueError for a glob
+    that matches nothing, an empty list or a folder named twice."""
+    entries = [out_dir] if isinstance(out_dir, (str, Path)) else list(out_dir)
+    if not entries:
+        raise ValueError("open_dataset needs at least one output folder")
+    folders = []
+    for entry in map(str, entries):
+        matched = [entry]
+        if glob.has_magic(entry):
+            matched = sorted(glob.glob(entry)) if storage.is_local(entry) else _remote_glob(entry, store)
+            if not matched:
+                raise ValueError(f"{entry} matches no output folder")
+        folders += [path if storage.is_local(path) else storage.absolute(path) for path in matched]
+    absolute = [storage.absolute(folder) for folder in folders]
+    named_twice = sorted({folder for folder in absolute if absolute.count(folder) > 1})
+    if named_twice:
+        raise ValueError(f"{', '.join(named_twice)} named more than once: its samples would be read twice")
+    return folders
+
+
+def _remote_glob(pattern: str, store: Storage) -> list[str]:
+    fs, path = store.filesystem(pattern, fresh=True)
+    protocol = pattern.split("://", 1)[0]
+    return sorted(f"{protocol}://{match}" for match in fs.glob(path) if fs.isdir(match))
+
+
+def _index_table(root: str, store: Storage, verify: bool) -> pa.Table:
+    """The whole index of output folder `root` (checked against its digest with `verify`)."""
+    path = OutputLayout(root, store).index
+    if not store.is_file(path):
+        raise FileNotFoundError(
+            f"{path} does not exist: {root} is not an mfsgen output folder, or its run has not "
+            "finished (index.parquet is written when every shard is done)"
+        )
+    table = read_table(path, store=store)
+    if verify:
+        _check_index(path, table)
+    return table
+
+
+def join_folders(folders: Sequence[str], tables: Sequence[pa.Table]) -> pa.Table:
+    """The index rows of several output folders as one table, the folders' inputs numbered one
+    after the other in the order given: a row's ``index`` is its folder's offset (the inputs of
+    the folders before it) plus its own, its ``key`` that index's key, so keys are unique; the
+    ``folder`` and ``folder_key`` columns say where the sample is. `mfsgen merge` numbers them so."""
+    offset, parts = 0, []
+    for folder, table in zip(folders, tables, strict=True):
+        positions = table["index"].to_numpy() + offset
+        renumbered = table.replace_schema_metadata(None)
+        renumbered = renumbered.set_column(renumbered.schema.get_field_index("index"), "index", pa.array(positions, pa.int64()))
+        keys = pa.array([sample_key(int(p)) for p in positions], pa.string())
+        renumbered = renumbered.set_column(renumbered.schema.get_field_index("key"), "key", keys)
+        renumbered = renumbered.append_column(FOLDER, pa.array([folder] * len(table), pa.string()))
+        parts.append(renumbered.append_column(FOLDER_KEY, table["key"]))
+        offset = int(positions.max()) + 1 if len(table) else offset
+    return pa.concat_tables(parts, promote_options="default")
+
+
 def open_dataset(
-    out_dir: str | Path,
+    out_dir: Folders,
     *,
     status: str | None = STATUS_OK,
     max_hole_fraction: float | None = None,
@@ -152,33 +217,31 @@ def open_dataset(
 ) -> StereoDataset:
     """Open an output folder through its ``index.parquet``, keeping the rows the filters select.
 
-    out_dir: a local folder or a URL (``s3://bucket/out``).
+    out_dir: a local folder or a URL (``s3://bucket/out``); or several, read as one: a list, or
+    a glob (``runs/part-*``), each folder with its own shards and index. Their samples are
+    numbered one after the other in the order given (`join_folders`: keys stay unique; the
+    rows' ``folder`` and ``folder_key`` say where each sample is), as `mfsgen merge` numbers them.
     Filters are those of `filter_expression` (default: successful samples only).
     verify: check the index's rows against the digest it records (raises `IndexChecksumError`)
     and each member read against its SHA-256 in the index (raises `MemberChecksumError`).
     on_error: ``"skip"`` makes iteration pass over samples that cannot be read (counted in
     `StereoDataset.skipped`, each logged as a warning); random access (``ds[i]``) always raises.
-    storage_options: fsspec options for a URL (``endpoint_url``, ``key``, ``secret``...), for this
+    storage_options: fsspec options for URLs (``endpoint_url``, ``key``, ``secret``...), for this
     dataset only (and the datasets made from it: `StereoDataset.storage`); without them fsspec's
     configuration and environment apply.
     """
-    root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
-    store = Storage.of([(root, storage_options)])
-    path = OutputLayout(root, store).index
-    if not store.is_file(path):
-        raise FileNotFoundError(
-            f"{path} does not exist: {root} is not an mfsgen output folder, or its run has not "
-            "finished (index.parquet is written when every shard is done)"
-        )
-    table = read_table(path, store=store)
-    if verify:
-        _check_index(path, table)
+    pending = Storage.of([(str(out_dir), storage_options)] if isinstance(out_dir, (str, Path)) else [])
+    folders = output_folders(out_dir, pending)
+    store = Storage.of([(folder, storage_options) for folder in folders])
+    tables = [_index_table(folder, store, verify) for folder in folders]
+    table = tables[0] if len(tables) == 1 else join_folders(folders, tables)
+    where_from = folders[0] if len(folders) == 1 else " + ".join(folders)
     if dataset is not None:
         # A misspelt name would silently select nothing.
         known = set(table.column("dataset").to_pylist())
         unknown = sorted(set([dataset] if isinstance(dataset, str) else dataset) - known)
         if unknown:
-            raise ValueError(f"{path} has no dataset {', '.join(map(repr, unknown))}; it has {sorted(map(str, known))}")
+            raise ValueError(f"{where_from} has no dataset {', '.join(map(repr, unknown))}; it has {sorted(map(str, known))}")
     expression = filter_expression(
         status=status,
         max_hole_fraction=max_hole_fraction,
@@ -191,9 +254,16 @@ def open_dataset(
             table = table.filter(expression)
         except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as error:
             raise ValueError(
-                f"filter {expression} does not apply to {path}: {error}; index columns are {table.column_names}"
+                f"filter {expression} does not apply to {where_from}: {error}; index columns are {table.column_names}"
             ) from error
-    return StereoDataset(root, table, verify=verify, on_error=on_error, storage=store)
+    return StereoDataset(where_from, table, verify=verify, on_error=on_error, storage=store)
+
+
+def _tar_ids(folders: list[str] | None, tars: list[str | None]) -> list[str | None]:
+    """Each row's tar identity: its name, or with several folders its folder joined to it."""
+    if folders is None:
+        return tars
+    return [None if tar is None else storage.join(folder, *tar.split("/")) for folder, tar in zip(folders, tars, strict=True)]
 
 
 class StereoDataset:
@@ -205,7 +275,8 @@ class StereoDataset:
     json: synthesis ``settings``, ``seed``, ``source``, model); ``key`` str; ``index`` int.
     `skipped` counts the samples iteration passed over with ``on_error="skip"`` (in this process).
     `storage` reads the folder (`mfsgen.common.storage.Storage`: its fsspec options travel with the
-    dataset, to DataLoader workers too).
+    dataset, to DataLoader workers too). Opened from several folders (`open_dataset`), `root`
+    names them all (joined by `` + ``) and the index has the `FOLDER` and `FOLDER_KEY` columns.
     """
 
     def __init__(
@@ -229,6 +300,11 @@ class StereoDataset:
         self._keys: list[str] = index["key"].to_pylist()
         self._positions = index["index"].to_numpy()
         self._tars: list[str | None] = index["tar"].to_pylist()
+        several = FOLDER in index.column_names
+        self._folders: list[str] | None = index[FOLDER].to_pylist() if several else None
+        self._own_keys: list[str] = index[FOLDER_KEY].to_pylist() if several else self._keys
+        # a tar's identity: its name, or its folder and name when the folders are several
+        self._shard_ids = _tar_ids(self._folders, self._tars)
         self._shapes = np.stack([index["height"].fill_null(0).to_numpy(), index["width"].fill_null(0).to_numpy()], axis=1)
         self._locations = {
             field: np.stack(
@@ -269,13 +345,14 @@ class StereoDataset:
         return self.index.slice(self._position(i), 1).to_pylist()[0]
 
     def shards(self) -> list[str]:
-        """Tar paths (relative to the root) holding the selected samples, in index order."""
-        return list(dict.fromkeys(tar for tar in self._tars if tar is not None))
+        """Tar paths (relative to the root; with several folders, the tars' own paths) holding the
+        selected samples, in index order."""
+        return list(dict.fromkeys(tar for tar in self._shard_ids if tar is not None))
 
     def shard_positions(self) -> list[np.ndarray]:
         """For each of `shards()`, the positions of its samples in this dataset."""
         order = {tar: n for n, tar in enumerate(self.shards())}
-        shard_of = np.array([-1 if tar is None else order.get(tar, -1) for tar in self._tars], dtype=np.int64)
+        shard_of = np.array([-1 if tar is None else order.get(tar, -1) for tar in self._shard_ids], dtype=np.int64)
         return [np.flatnonzero(shard_of == n) for n in range(len(order))]
 
     def subset(self, positions: Sequence[int] | np.ndarray) -> StereoDataset:
@@ -314,7 +391,7 @@ class StereoDataset:
             for i in positions:
                 i = self._position(int(i))
                 try:
-                    tar = self._tars[i]
+                    tar = self._shard_ids[i]
                     if handle is None or tar != handle_tar:
                         if handle is not None:
                             handle.close()
@@ -342,7 +419,7 @@ class StereoDataset:
                 "depth.cache: true, so online synthesis is not possible"
             )
         # an absolute cache path or a URL stays as it is
-        path = relative if "://" in relative else storage.join(self.root, *relative.split("/"))
+        path = relative if "://" in relative else storage.join(self._folder(i), *relative.split("/"))
         if not self.storage.is_file(path):
             raise FileNotFoundError(f"depth cache of sample {self._keys[i]} is missing: {path}")
         depth = decode_exr(self.storage.read_bytes(path))
@@ -358,6 +435,10 @@ class StereoDataset:
             raise IndexError(f"sample {i} out of range for a dataset of {n} samples")
         return i % n
 
+    def _folder(self, i: int) -> str:
+        """The output folder of the row at position i."""
+        return self.root if self._folders is None else self._folders[i]
+
     def _tar_path(self, i: int) -> str:
         tar = self._tars[i]
         if tar is None:
@@ -367,7 +448,7 @@ class StereoDataset:
             check_tar_name(tar)  # a tar name from the index becomes a path: never one outside the root
         except UnsafePathError as error:
             raise SampleReadError(self._keys[i], None, None, None, str(error)) from error
-        return storage.join(self.root, *tar.split("/"))
+        return storage.join(self._folder(i), *tar.split("/"))
 
     def _open(self, i: int, sequential: bool = False) -> IO[bytes]:
         path = self._tar_path(i)
@@ -414,7 +495,8 @@ class StereoDataset:
             if isinstance(value, np.ndarray) and value.shape[:2] != tuple(self._shapes[i]):
                 problem = f"shape {value.shape}, but the index records {tuple(self._shapes[i])} (H, W)"
                 raise SampleReadError(key, field, self._tar_path(i), offset, problem)
-            if field == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
+            own = self._own_keys[i]  # the key in its folder, which its provenance records
+            if field == "json" and (not isinstance(value, dict) or value.get("key", own) != own):
                 # even unverified, provenance must belong to its sample
                 problem = f"provenance of sample {value.get('key') if isinstance(value, dict) else value!r}"
                 raise SampleReadError(key, field, self._tar_path(i), offset, problem)

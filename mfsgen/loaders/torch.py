@@ -22,7 +22,6 @@ fresh scale per epoch (the paper's own way of training): it needs a run made wit
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping, Sequence
-from pathlib import Path
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -31,7 +30,7 @@ import torch.distributed
 import torch.utils.data
 
 from mfsgen.loaders.augment import AugmentSettings, Extra, augment_pair
-from mfsgen.loaders.reader import StereoDataset, open_dataset
+from mfsgen.loaders.reader import Folders, StereoDataset, open_dataset
 from mfsgen.shards.members import OPTIONAL_MEMBERS, Member, member
 
 OFFLINE_FIELDS = ("left.png", "right.png", "disp.exr")
@@ -159,7 +158,7 @@ def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -
     return asked
 
 
-def _reader(data: str | Path | StereoDataset, filters: Mapping[str, Any]) -> StereoDataset:
+def _reader(data: Folders | StereoDataset, filters: Mapping[str, Any]) -> StereoDataset:
     if isinstance(data, StereoDataset):
         if filters:
             raise TypeError(f"filters {sorted(filters)} apply when opening a folder, not to a StereoDataset")
@@ -183,8 +182,9 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
 class MfsDataset(torch.utils.data.Dataset):
     """Map-style dataset of training samples.
 
-    data: an output folder (opened with `filters`, see `mfsgen.reader.open_dataset`) or a
-    `StereoDataset`. augment: the training transform (default: the paper's, 320×608 crops).
+    data: an output folder, several read as one (a list or a glob; opened with `filters`, see
+    `mfsgen.loaders.reader.open_dataset`), or a `StereoDataset`. augment: the training transform
+    (default: the paper's, 320×608 crops).
     seed: base of every per-sample rng. online: synthesise from the depth cache each epoch.
     synthesis: online only, settings overriding each sample's stored synthesis ``settings``.
     flip_probability: online only, chance of flipping the left image and depth together.
@@ -201,7 +201,7 @@ class MfsDataset(torch.utils.data.Dataset):
 
     def __init__(
         self,
-        data: str | Path | StereoDataset,
+        data: Folders | StereoDataset,
         *,
         augment: AugmentSettings | None = None,
         seed: int = 0,
@@ -244,7 +244,7 @@ class MfsIterableDataset(torch.utils.data.IterableDataset):
 
     def __init__(
         self,
-        data: str | Path | StereoDataset,
+        data: Folders | StereoDataset,
         *,
         augment: AugmentSettings | None = None,
         seed: int = 0,
