@@ -476,6 +476,26 @@ def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: 
         click.echo(f"note: {note}", err=True)
 
 
+@main.command("merge")
+@click.argument("outputs", metavar="OUT...", nargs=-1, required=True)
+@click.option("--out", "merged", required=True, help="The merged output folder (new or empty), or an fsspec URL.")
+@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool) -> None:
+    """Join output folders OUT... made in parts (folders, URLs or globs, in that order) into one
+    folder: inputs numbered one after the other, keys unique, members copied and checked. The
+    parts are only read; `mfsgen verify MERGED` passes (docs/loader.md)."""
+    from tqdm import tqdm
+
+    from mfsgen.runner.merge import merge
+
+    with tqdm(unit="sample", disable=no_progress, file=sys.stderr) as bar:
+        try:
+            summary = merge(outputs, merged, on_progress=bar.update)
+        except (OSError, ValueError) as error:
+            _fail(str(error), 1)
+    click.echo(f"merged {summary['parts']} outputs, {summary['samples']} samples in {summary['shards']} shards, into {merged}")
+
+
 # ---------------------------------------------------------------------------------------------
 # mfsgen eval: stereo networks on KITTI, Middlebury and ETH3D with the paper's protocol
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,207 @@
+"""``mfsgen merge``: join output folders made in parts into one output folder (docs/loader.md,
+"Several output folders").
+
+The parts' inputs are numbered one after the other in the order given (`join_folders`, the
+numbering `open_dataset` gives several folders): a sample's index is its part's offset plus its
+own, its key that index's key, so keys are unique. Their shards follow one another too (part 2's
+shard 0 comes after part 1's last). Every shard is written anew, since its members are named by
+key: the members are copied byte for byte (each checked against its SHA-256 as it is read), only
+the ``json`` member changes, to record the new key. The depth-cache maps the rows name are copied
+along. The merged folder records the parts' fingerprints and passes `mfsgen verify`.
+
+The parts are only read; everything is written inside MERGED, which must be new or empty, in the
+order a run writes (each shard's tar, parquet, then its stats; the index last), so a merge cut
+short leaves a folder no reader takes for a finished output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+
+from mfsgen.common import storage
+from mfsgen.common.storage import Storage
+from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
+from mfsgen.shards import index as index_stage
+from mfsgen.shards.layout import OutputLayout, sample_key
+from mfsgen.shards.members import EncodeOptions, member
+from mfsgen.shards.records import read_stats, summary_counts
+from mfsgen.shards.stats import ShardStats
+from mfsgen.shards.writer import ShardWriter
+
+
+class MergeError(ValueError):
+    """A merge that cannot start: fewer than two parts, a part that is not a finished output, a
+    MERGED folder that is not empty or lies inside a part."""
+
+
+@dataclass(frozen=True)
+class Part:
+    """One output folder of a merge: its layout, its rows (all, failures too), where its inputs
+    and shards start in the merged folder, and its fingerprint and input-list digest."""
+
+    layout: OutputLayout
+    dataset: StereoDataset
+    offset: int
+    shard_offset: int
+    fingerprint: str
+    inputs_sha256: str
+
+
+def _digest(values: Sequence[str]) -> str:
+    return hashlib.sha256("\n".join(values).encode()).hexdigest()
+
+
+def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
+    """The parts, each checked to be a finished output with one run's shards."""
+    parts: list[Part] = []
+    offset = shard_offset = 0
+    for folder in folders:
+        layout = OutputLayout(folder, store)
+        dataset = open_dataset(folder, status=None, storage_options=store.options(folder))
+        stats = [read_stats(layout, int(shard)) for shard in sorted(set(dataset.index["shard"].to_pylist()))]
+        if any(entry is None for entry in stats):
+            raise MergeError(f"{folder} has a shard without its stats: run `mfsgen verify {folder}`, or rerun it to finish it")
+        runs = {(entry["fingerprint"], entry["inputs_sha256"]) for entry in stats if entry is not None}
+        if len(runs) > 1:
+            raise MergeError(f"{folder} holds the shards of several runs: run `mfsgen verify {folder}`")
+        fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
+        parts.append(Part(layout, dataset, offset, shard_offset, fingerprint, inputs_sha256))
+        positions, shards = dataset.index["index"].to_numpy(), dataset.index["shard"].to_numpy()
+        offset += int(positions.max()) + 1 if len(positions) else 0
+        shard_offset += int(shards.max()) + 1 if len(shards) else 0
+    return parts
+
+
+def _check_destination(merged: str, folders: Sequence[str], store: Storage) -> None:
+    for folder in folders:
+        if storage.relative_to(storage.absolute(merged), storage.absolute(folder)) is not None or storage.absolute(
+            merged
+        ) == storage.absolute(folder):
+            raise MergeError(f"{merged} lies inside {folder}: a merge writes only into a new folder beside its parts")
+    if store.list_dir(merged):
+        raise MergeError(f"{merged} is not empty: a merge writes into a new or empty folder")
+
+
+def _copy_depth_cache(part: Part, rows: Sequence[Mapping[str, Any]], merged: OutputLayout) -> None:
+    """The depth-cache maps the rows name inside their folder, copied to the same place in MERGED
+    (content-keyed names: a map two parts share is the same file)."""
+    for relative in sorted({row["depth_cache"] for row in rows if row["depth_cache"] and "://" not in row["depth_cache"]}):
+        if Path(relative).is_absolute():
+            continue  # a cache outside the folder stays where it is
+        target = storage.join(merged.root, *relative.split("/"))
+        if not merged.storage.exists(target):
+            merged.storage.put_bytes(target, part.layout.storage.read_bytes(storage.join(part.layout.root, *relative.split("/"))))
+
+
+def _merged_row(row: Mapping[str, Any], part: Part, merged: OutputLayout) -> dict[str, Any]:
+    """A part's index row with its merged index, key, shard and tar."""
+    index, shard = part.offset + int(row["index"]), part.shard_offset + int(row["shard"])
+    tar = merged.shard_name(shard) if row["tar"] is not None else None
+    return {**row, "index": index, "key": sample_key(index), "shard": shard, "tar": tar}
+
+
+def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: OutputLayout, identity: Mapping[str, str]) -> None:
+    """Write one of the part's shards into MERGED: its tar (members copied, the json re-keyed),
+    its parquet, then its stats."""
+    dataset, new_shard = part.dataset, part.shard_offset + shard
+    rows = [_merged_row(row, part, merged) for row in dataset.index.take(list(positions)).to_pylist()]
+    json_member = member("json")
+    with ShardWriter(merged.shard_tar(new_shard), merged.storage) as writer:
+        for i, row in zip(positions, rows, strict=True):
+            if row["tar"] is None:
+                continue
+            members = dataset.read_members(i)  # every member, each checked against its SHA-256
+            provenance = json.loads(members["json"]) | {"key": row["key"]}
+            members = {**members, "json": json_member.encode(provenance, EncodeOptions())}
+            row |= index_stage.member_columns(writer.add(row["key"], members))
+    index_stage.write_table(index_stage.rows_to_table(rows), merged.shard_index(new_shard), store=merged.storage)
+    _copy_depth_cache(part, rows, merged)
+    old = ShardStats.from_mapping(read_stats(part.layout, shard) or {})
+    start, stop = old.range
+    stats = dataclasses.replace(
+        old,
+        shard=new_shard,
+        range=(start + part.offset, stop + part.offset),
+        tar_bytes=merged.storage.size(merged.shard_tar(new_shard)),
+        fingerprint=identity["fingerprint"],
+        inputs_sha256=identity["inputs_sha256"],
+    )
+    merged.storage.put_bytes(merged.shard_stats(new_shard), stats.to_json())
+
+
+def _inputs(parts: Sequence[Part]) -> pa.Table:
+    """The parts' inputs.parquet rows, numbered one after the other."""
+    tables = []
+    for part in parts:
+        table = index_stage.read_parquet(part.layout.inputs, store=part.layout.storage).replace_schema_metadata(None)
+        shifted = pa.array(table["index"].to_numpy() + part.offset, pa.int64())
+        tables.append(table.set_column(table.schema.get_field_index("index"), "index", shifted))
+    return pa.concat_tables(tables, promote_options="default")
+
+
+def _summary(table: pa.Table, parts: Sequence[Part], shards: int) -> dict[str, Any]:
+    rows = table.to_pylist()
+    datasets = Counter(row["dataset"] for row in rows)
+    return summary_counts(rows) | {
+        "shards": shards,
+        "datasets": {name: {"images": n} for name, n in sorted(datasets.items())},
+        "merged_from": [{"folder": part.layout.root, "fingerprint": part.fingerprint, "offset": part.offset} for part in parts],
+    }
+
+
+def merge(
+    outputs: Sequence[str | Path],
+    merged: str | Path,
+    *,
+    storage_options: Mapping[str, Any] | None = None,
+    on_progress: Callable[[int], None] | None = None,
+) -> dict[str, Any]:
+    """Merge the output folders `outputs` (in that order; globs allowed, `output_folders`) into
+    the new folder `merged`; returns its summary. on_progress(n): n more samples written.
+    storage_options: fsspec options for URLs. Raises MergeError (see the class), and the
+    reader's errors for a part whose index or members do not check out."""
+    store = Storage.of([(str(folder), storage_options) for folder in [*outputs, merged]])
+    folders = output_folders(outputs, store)
+    if len(folders) < 2:
+        raise MergeError(f"a merge needs at least two output folders, got {len(folders)}")
+    target = str(merged) if storage.is_local(merged) else storage.absolute(merged)
+    _check_destination(target, folders, store)
+    parts = _parts(folders, store)
+    layout = OutputLayout(target, store)
+    identity = {
+        "fingerprint": _digest([f"{part.fingerprint}@{part.offset}" for part in parts]),
+        "inputs_sha256": _digest([part.inputs_sha256 for part in parts]),
+    }
+    store.makedirs(layout.shards)
+    store.put_bytes(layout.run_marker, json.dumps({"fingerprint": identity["fingerprint"]}).encode())
+    shards: list[int] = []
+    for part in parts:
+        for positions in _shard_groups(part.dataset):
+            shard = int(part.dataset.index["shard"][int(positions[0])].as_py())
+            _merge_shard(part, shard, positions, layout, identity)
+            shards.append(part.shard_offset + shard)
+            if on_progress is not None:
+                on_progress(len(positions))
+    index_stage.write_table(_inputs(parts), layout.inputs, store=store)
+    table = join_folders(folders, [part.dataset.index for part in parts])
+    store.put_bytes(layout.summary, json.dumps(_summary(table, parts, len(shards)), indent=1).encode())
+    merged_index = index_stage.merge([layout.shard_index(shard) for shard in shards], layout.index, store=store)
+    return {"merged": target, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
+
+
+def _shard_groups(dataset: StereoDataset) -> list[list[int]]:
+    """The positions of each shard's rows (failures too), by shard, in input order."""
+    shards = dataset.index["shard"].to_pylist()
+    groups: dict[int, list[int]] = {}
+    for position in sorted(range(len(dataset)), key=lambda i: dataset.input_index(i)):
+        groups.setdefault(int(shards[position]), []).append(position)
+    return [groups[shard] for shard in sorted(groups)]

@@ -1,0 +1,124 @@
+"""Several output folders read as one (open_dataset, MfsDataset, MfsIterableDataset with a list
+or a glob) and `mfsgen merge`: keys unique, the same samples either way, the merged folder passes
+`mfsgen verify`, the parts are never modified and nothing is written outside MERGED."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mfsgen.cli import main
+from mfsgen.loaders.reader import FOLDER, FOLDER_KEY, open_dataset
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.merge import MergeError, merge
+from mfsgen.runner.run import run
+from mfsgen.shards.verify import verify_output
+from tests.helpers.photos import write_photos
+
+
+def part(folder: Path, count: int, start_seed: int, broken: bool = False) -> Path:
+    """A real run of `count` small photos (and a file that is no image, failing, with `broken`)."""
+    photos = folder / "photos"
+    write_photos(photos, count, start_seed=start_seed)
+    if broken:
+        (photos / "zz_broken.jpg").write_bytes(b"not an image")
+    raw = {
+        "name": folder.name,
+        "inputs": [{"path": str(photos)}],
+        "output": {"dir": str(folder / "out"), "samples_per_shard": 2},
+        "executor": {"backend": "sequential"},
+    }
+    run(manifest_module.validate(raw, assignments=["images.min_size=[64, 48]"]), progress=False)
+    return folder / "out"
+
+
+def snapshot(folder: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def parts(tmp_path_factory):
+    root = tmp_path_factory.mktemp("parts")
+    return [part(root / "a", 3, 0), part(root / "b", 2, 10, broken=True)]
+
+
+def test_a_list_or_a_glob_reads_the_folders_as_one_with_unique_keys(parts):
+    first, second = (open_dataset(folder) for folder in parts)
+    joined = open_dataset(parts)
+    assert len(joined) == len(first) + len(second) == 5
+    keys = [joined.key(i) for i in range(len(joined))]
+    assert len(set(keys)) == len(keys)
+    # the second folder's inputs come after the first's three (its failed input counts too)
+    assert [joined.input_index(i) for i in range(len(joined))] == [0, 1, 2, 3, 4]
+    assert joined.index[FOLDER].to_pylist() == [str(parts[0])] * 3 + [str(parts[1])] * 2
+    assert joined.index[FOLDER_KEY].to_pylist() == [first.key(i) for i in range(3)] + [second.key(i) for i in range(2)]
+    for i, (own, j) in enumerate([(first, 0), (first, 1), (first, 2), (second, 0), (second, 1)]):
+        sample, original = joined[i], own[j]
+        assert sample["key"] == keys[i] and sample["provenance"]["key"] == original["key"]
+        np.testing.assert_array_equal(sample["disparity"], original["disparity"])
+        np.testing.assert_array_equal(sample["right"], original["right"])
+    assert len(joined.shards()) == len(first.shards()) + len(second.shards())  # same tar names, two folders
+    iterated = list(joined)  # sequential reading switches tars between the folders
+    assert [s["key"] for s in iterated] == keys
+    globbed = open_dataset(str(parts[0].parent.parent / "*" / "out"))
+    assert [globbed.key(i) for i in range(len(globbed))] == keys
+    assert len(open_dataset(parts, status=None)) == 6  # the failed input too
+
+
+def test_torch_datasets_read_several_folders(parts):
+    torch_module = pytest.importorskip("mfsgen.loaders.torch")
+    from mfsgen.loaders.augment import AugmentSettings
+
+    augment = AugmentSettings(crop=(32, 48))
+    mapped = torch_module.MfsDataset(parts, augment=augment)
+    assert len(mapped) == 5 and len({mapped[i]["key"] for i in range(5)}) == 5
+    iterable = torch_module.MfsIterableDataset(parts, augment=augment, rank=0, world_size=1)
+    assert sorted(item["key"] for item in iterable) == sorted(mapped[i]["key"] for i in range(5))
+
+
+def test_bad_lists_of_folders_are_refused(parts, tmp_path):
+    with pytest.raises(ValueError, match="named more than once"):
+        open_dataset([parts[0], parts[0]])
+    with pytest.raises(ValueError, match="matches no output folder"):
+        open_dataset(str(tmp_path / "nothing-*"))
+    with pytest.raises(FileNotFoundError, match="not an mfsgen output folder"):
+        open_dataset([parts[0], tmp_path])
+
+
+def test_merge_joins_the_parts_as_open_dataset_reads_them_and_passes_verify(parts, tmp_path):
+    before = [snapshot(folder.parent) for folder in parts]
+    merged = tmp_path / "merged"
+    summary = merge(parts, merged)
+    assert summary["samples"] == 6 and summary["parts"] == 2
+    assert [snapshot(folder.parent) for folder in parts] == before  # the parts are only read
+    report = verify_output(merged)
+    assert report.ok, [str(problem) for problem in report.problems]
+    joined, result = open_dataset(parts), open_dataset(merged)
+    assert [result.key(i) for i in range(len(result))] == [joined.key(i) for i in range(len(joined))]
+    for i in range(len(result)):
+        mine, theirs = result[i], joined[i]
+        assert mine["provenance"]["key"] == mine["key"]  # the json records its new key
+        for name in ("left", "right", "disparity", "covered"):
+            np.testing.assert_array_equal(mine[name], theirs[name])
+    failed = open_dataset(merged, status="failed")
+    assert len(failed) == 1 and failed.row(0)["error_code"] == "decode.not_an_image"
+
+
+def test_merge_cli_refuses_a_used_folder_and_one_inside_a_part(parts, tmp_path):
+    merged = tmp_path / "m"
+    done = CliRunner().invoke(main, ["merge", *map(str, parts), "--out", str(merged), "--no-progress"])
+    assert done.exit_code == 0, done.output
+    assert "merged 2 outputs, 6 samples" in done.output
+    assert CliRunner().invoke(main, ["verify", str(merged), "--no-progress"]).exit_code == 0
+    again = CliRunner().invoke(main, ["merge", *map(str, parts), "--out", str(merged)])
+    assert again.exit_code == 1 and "is not empty" in again.output
+    with pytest.raises(MergeError, match="lies inside"):
+        merge(parts, parts[0] / "merged")
+    with pytest.raises(MergeError, match="at least two"):
+        merge([parts[0]], tmp_path / "one")
