@@ -18,6 +18,59 @@ from mfsgen.shards.layout import OutputLayout
 MANIFEST = click.Path(exists=True, dir_okay=False, path_type=Path)
 
 
+class _OutputFolder(click.ParamType):
+    """An output folder to read: an existing local folder, or a URL (``s3://bucket/out``)."""
+
+    name = "folder"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        text = str(value)
+        if "://" in text and not text.startswith("file://"):
+            return text
+        if not Path(text).is_dir():
+            self.fail(f"Directory {text!r} does not exist.", param, ctx)
+        return Path(text)
+
+
+OUTPUT_FOLDER = _OutputFolder()
+
+
+def _storage_options(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, Any]:
+    import yaml
+
+    options = {}
+    for value in values:
+        key, equals, text = value.partition("=")
+        if not equals or not key:
+            raise click.BadParameter(f"{value!r} is not KEY=VALUE (e.g. endpoint_url=http://localhost:9000)")
+        options[key] = yaml.safe_load(text)  # anon=true is a bool, a number a number
+    return options
+
+
+STORAGE_OPTIONS = click.option(
+    "--storage-option",
+    "storage_options",
+    multiple=True,
+    metavar="KEY=VALUE",
+    callback=_storage_options,
+    help="An fsspec option for a URL OUT (endpoint_url=..., anon=true), repeatable; as a manifest's "
+    "storage_options. Prefer the environment for credentials (docs/ARCHITECTURE.md).",
+)
+
+
+def _ok_count(out_dir: Path | str, options: dict[str, Any]) -> int | None:
+    """The successful samples of OUT's index (a progress bar's total); None when it does not read
+    (the command then says what is wrong)."""
+    from mfsgen.common.storage import Storage
+    from mfsgen.shards.index import read_parquet
+
+    layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), options)]))
+    try:
+        return read_parquet(layout.index, columns=["status"], store=layout.storage).column("status").to_pylist().count("ok")
+    except (OSError, ValueError):
+        return None
+
+
 def _fail(message: str, code: int) -> NoReturn:
     click.echo(f"mfsgen: error: {message}", err=True)
     sys.exit(code)
@@ -182,7 +235,7 @@ PREVIEW_MAX_COUNT = 64
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option(
     "--count",
     type=click.IntRange(min=1, max=PREVIEW_MAX_COUNT),
@@ -192,7 +245,8 @@ PREVIEW_MAX_COUNT = 64
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Which random samples.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"), show_default=True)
-def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
+@STORAGE_OPTIONS
+def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options: dict[str, Any]) -> None:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet.
 
     Each row: left | right | disparity (bright = near, one scale for the sheet, colour bar in
@@ -206,7 +260,7 @@ def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
     from mfsgen.loaders.reader import open_dataset
 
     try:
-        dataset = open_dataset(out_dir)
+        dataset = open_dataset(out_dir, storage_options=storage_options)
     except (OSError, ValueError) as error:
         _fail(str(error), 1)
     if len(dataset) == 0:
@@ -334,27 +388,23 @@ def _inspect_inpainting(path: Path, text: str) -> None:
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Tars checked at once (threads).")
 @click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
+@STORAGE_OPTIONS
+def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
     """Check every member of finished run OUT_DIR against its index: tar headers, sizes, SHA-256,
     decoding; report missing, corrupt and orphaned members and samples, and extra files in
     shards/. Exit 1 if anything is wrong. Reads only.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
     from mfsgen.shards.verify import VerifyError, verify_output
 
-    index = OutputLayout(str(out_dir)).index
-    try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):  # verify_output says what is wrong with the index, without a bar
-        total = None
+    total = _ok_count(out_dir, storage_options)
     with tqdm(total=total, unit="sample", disable=no_progress or total is None, file=sys.stderr) as bar:
         try:
-            report = verify_output(out_dir, jobs=jobs, on_progress=bar.update)
+            report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
         except VerifyError as error:
             _fail(str(error), 1)
     checked = (
@@ -373,7 +423,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option(
     "-o",
     "--output",
@@ -397,26 +447,37 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
     help="How many samples a filter keeps, e.g. --keep 'curate_bad2<=60' (repeatable; docs/curation.md).",
 )
 @click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, keep: tuple[str, ...], no_progress: bool) -> None:
+@STORAGE_OPTIONS
+def stats(
+    out_dir: Path,
+    output: Path,
+    max_disparity: float,
+    no_pixels: bool,
+    keep: tuple[str, ...],
+    no_progress: bool,
+    storage_options: dict[str, Any],
+) -> None:
     """Summarise finished run OUT_DIR: counts per dataset and status, failures by reason, quantiles
     and histograms of scale, disparity, hole and flying fractions (and of confidence and curation
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
     from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
 
-    index = OutputLayout(str(out_dir)).index
-    try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):  # compute_stats says what is wrong with the index, without a bar
-        total = None
+    total = _ok_count(out_dir, storage_options)
     with tqdm(total=total, unit="sample", disable=no_progress or no_pixels or total is None, file=sys.stderr) as bar:
         try:
-            result = compute_stats(out_dir, max_disparity=max_disparity, pixels=not no_pixels, on_progress=bar.update, keep=keep)
+            result = compute_stats(
+                out_dir,
+                max_disparity=max_disparity,
+                pixels=not no_pixels,
+                on_progress=bar.update,
+                keep=keep,
+                storage_options=storage_options,
+            )
         except (OSError, ValueError) as error:
             _fail(str(error), 1)
     click.echo(format_stats(result), nl=False)
@@ -445,7 +506,7 @@ class _ExportFormatType(click.ParamType):
 
 
 @main.command("export")
-@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", metavar="OUT", type=OUTPUT_FOLDER)
 @click.option(
     "--format",
     "fmt",
@@ -457,7 +518,8 @@ class _ExportFormatType(click.ParamType):
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
 @click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool) -> None:
+@STORAGE_OPTIONS
+def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
     Left and right views stay the shards' PNGs (JPEG for crestereo); disparities become PFM or
@@ -467,7 +529,7 @@ def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: 
     from mfsgen.loaders.export import ExportError, export
 
     try:
-        summary = export(out_dir, dest, fmt, jobs=jobs, progress=not no_progress)
+        summary = export(out_dir, dest, fmt, jobs=jobs, progress=not no_progress, storage_options=storage_options)
     except (ExportError, FileNotFoundError, ValueError, OSError) as error:
         _fail(str(error), 1)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
@@ -634,7 +696,7 @@ def _eval_predictor(bench: Any, pred: Path | None, model: Path | None, spec: Pat
 
 
 @main.command("curate")
-@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", metavar="OUT", type=OUTPUT_FOLDER)
 @click.option(
     "--model",
     required=True,

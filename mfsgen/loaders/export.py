@@ -17,7 +17,7 @@ import hashlib
 import json
 import os
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -25,6 +25,7 @@ from typing import Any
 import joblib
 from tqdm import tqdm
 
+from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
@@ -142,10 +143,17 @@ def _write_samples(
 
 
 def export(
-    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, jobs: int = 1, progress: bool = True
+    out_dir: str | Path,
+    dest: str | Path,
+    fmt: str | ExportFormat,
+    *,
+    jobs: int = 1,
+    progress: bool = True,
+    storage_options: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Export the successful samples of output folder `out_dir` to `dest` in format `fmt` (a
-    registered name, ``module:Class``, or an `ExportFormat`).
+    """Export the successful samples of output folder `out_dir` (a local path or a URL, read with
+    fsspec `storage_options`) to the local folder `dest` in format `fmt` (a registered name,
+    ``module:Class``, or an `ExportFormat`).
 
     jobs: parallel worker processes (1: this process); the files are the same whatever their
     number. Returns a summary: samples, written, skipped (complete from an earlier export),
@@ -157,12 +165,14 @@ def export(
     layout = export_format(fmt)
     if jobs < 1:
         raise ExportError(f"jobs must be at least 1, got {jobs}")
-    out, dest = Path(out_dir), Path(dest)
-    dataset = open_dataset(out)
+    if not storage.is_local(dest):
+        raise ExportError(f"DEST {dest} is a URL: an export is a local folder, for training code that reads files")
+    dest = storage.local_path(dest)
+    dataset = open_dataset(out_dir, storage_options=storage_options)
     notes = _check_members(dataset, layout)
-    index_sha256 = hashlib.sha256(Path(OutputLayout(str(out)).index).read_bytes()).hexdigest()
+    index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
     _check_record(dest, layout.name, index_sha256)
-    record = {"format": layout.name, "source": str(out.absolute()), "index_sha256": index_sha256, "samples": len(dataset)}
+    record = {"format": layout.name, "source": storage.absolute(out_dir), "index_sha256": index_sha256, "samples": len(dataset)}
     atomic_write_bytes(dest / RECORD, json.dumps({**record, "complete": False}, indent=1).encode())
 
     fields = _fields(dataset)

@@ -17,9 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow.parquet as pq
 
-from mfsgen.loaders.reader import open_dataset
+from mfsgen.common import storage
+from mfsgen.common.storage import Storage
+from mfsgen.loaders.reader import StereoDataset, open_dataset
+from mfsgen.shards.index import read_parquet
 from mfsgen.shards.layout import OutputLayout
 
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
@@ -56,21 +58,25 @@ def compute_stats(
     pixels: bool = True,
     on_progress: Callable[[int], None] | None = None,
     keep: Sequence[str] = (),
+    storage_options: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Statistics of an output folder as a JSON-able dict (see `format_stats` for its parts).
+    """Statistics of an output folder, a local path or a URL, as a JSON-able dict (see
+    `format_stats` for its parts).
 
     max_disparity: a network's largest disparity (px). pixels: read every ``disp.exr`` for the
     exact share of pixels above it and a per-pixel disparity histogram. on_progress(n): called as
     n more samples are read. keep: rules ``COLUMN OP VALUE`` (``curate_bad2<=60``): how many ok
     samples each keeps, as ``open_dataset(OUT, where=pc.field(COLUMN) OP VALUE)`` would.
+    storage_options: fsspec options for a URL (as `open_dataset`'s).
     """
-    root = Path(out_dir)
-    path = Path(OutputLayout(str(root)).index)
-    if not path.is_file():
+    root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
+    store = Storage.of([(root, storage_options)])
+    path = OutputLayout(root, store).index
+    if not store.is_file(path):
         raise FileNotFoundError(f"{path} does not exist: not an mfsgen output folder, or its run has not finished")
     # Read as written (no fixed schema): older outputs lack newer columns such as error_code,
     # whose rows then count by their error text.
-    index = pq.read_table(path)
+    index = read_parquet(path, store=store)
     rows = index.to_pylist()
     ok = [r for r in rows if r["status"] == "ok"]
     datasets: dict[str, Counter[str]] = {}
@@ -102,7 +108,7 @@ def compute_stats(
         "kept": {rule: kept_by(rule, ok) for rule in keep},
     }
     if pixels and ok:
-        stats["pixels"] = _pixel_stats(root, ok, max_disparity, on_progress)
+        stats["pixels"] = _pixel_stats(open_dataset(root, storage_options=storage_options), ok, max_disparity, on_progress)
     return stats
 
 
@@ -122,13 +128,12 @@ def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:
 
 
 def _pixel_stats(
-    root: Path, ok: list[dict[str, Any]], max_disparity: float, on_progress: Callable[[int], None] | None
+    dataset: StereoDataset, ok: list[dict[str, Any]], max_disparity: float, on_progress: Callable[[int], None] | None
 ) -> dict[str, Any]:
     top = max(max_disparity, max((r["disp_max"] or 0.0) for r in ok)) * 1.05
     edges = np.arange(0.0, top + PIXEL_BIN_PX, PIXEL_BIN_PX)
     counts = np.zeros(len(edges) - 1, dtype=np.int64)
     total = above = invalid = 0
-    dataset = open_dataset(root)
     for sample in dataset.iter_samples(range(len(dataset)), ("disp.exr",)):
         disparity = sample["disparity"]
         finite = disparity[np.isfinite(disparity)]

@@ -362,6 +362,12 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None
     Raises CurateError when the folder holds no finished run or a curation with other settings,
     ModelSpecError for a model that is not a stereo graph.
     """
+    if not storage.is_local(out_dir):
+        # it regenerates shards in place from the run's resolved manifest, read as a local file
+        raise CurateError(
+            f"curate works on local output folders only, not {out_dir}: copy it (aws s3 sync, gsutil rsync), "
+            "curate the copy and sync it back (docs/curation.md)"
+        )
     layout = OutputLayout(str(Path(out_dir).resolve()))
     if not layout.storage.is_file(layout.index):
         raise CurateError(f"{layout.index} does not exist: curate a finished run's output folder")

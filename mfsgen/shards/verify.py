@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import posixpath
 import tarfile
 import time
 from collections import Counter, defaultdict
@@ -31,6 +32,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from mfsgen.common import storage
+from mfsgen.common.storage import Storage
 from mfsgen.shards.index import (
     SCHEMA,
     STATUS_OK,
@@ -99,7 +102,7 @@ class Problem:
 class VerifyReport:
     """What was checked and what was found; `ok` when nothing was."""
 
-    root: Path
+    root: str  # a local path or a URL
     samples: int = 0
     members: int = 0
     bytes: int = 0
@@ -220,19 +223,19 @@ def _check_member(handle: Any, row: Mapping[str, Any], field_name: str, tar: str
 
 
 def _verify_tar(
-    root: Path, tar: str, rows: Sequence[Mapping[str, Any]], done: Callable[[int], None]
+    layout: OutputLayout, tar: str, rows: Sequence[Mapping[str, Any]], done: Callable[[int], None]
 ) -> tuple[list[Problem], int, int]:
     """(problems, members checked, bytes read) for one tar and its successful index rows."""
-    path = root / tar
-    if not path.is_file():
+    path = storage.join(layout.root, *tar.split("/"))
+    if not layout.storage.is_file(path):
         done(len(rows))
         if not rows:
             return [Problem("bad_shard_record", f"{tar} is missing", tar=tar)], 0, 0
         return [Problem("missing_sample", f"its tar {tar} does not exist", row["key"], tar) for row in rows], 0, 0
     problems: list[Problem] = []
     checked = read = 0
-    size = path.stat().st_size
-    with open(path, "rb") as handle:
+    size = layout.storage.size(path)
+    with layout.storage.open_file(path, "rb") as handle:
         walked, structure = _walk(handle, size, tar)
         problems += structure
         claimed: set[int] = set()
@@ -274,7 +277,7 @@ def _check_records(layout: OutputLayout, table: pa.Table, shards: Sequence[int])
     problems += _check_inputs(layout, rows)
     problems += _check_shards(layout, table, shards)
     problems += _check_summary(layout, rows, shards)
-    problems += _check_wids(Path(layout.root), table)
+    problems += _check_wids(layout, table)
     return problems + _extra_files(layout, shards)
 
 
@@ -392,31 +395,30 @@ def _check_summary(layout: OutputLayout, rows: Sequence[Mapping[str, Any]], shar
 def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
     """Entries mfsgen did not write: at the top of the folder, names its layout does not give; in
     shards/, files of no shard of the index (leftover temporaries, stray files)."""
-    root, known = Path(layout.root), set(shards)
+    store, known = layout.storage, set(shards)
     allowed = layout.top_level() | {CARD}
     problems = [
-        Problem("extra_file", f"{entry.name} is not a file mfsgen writes in an output folder")
-        for entry in sorted(root.iterdir())
-        if entry.name not in allowed
+        Problem("extra_file", f"{name} is not a file mfsgen writes in an output folder")
+        for name in (posixpath.basename(entry.rstrip("/")) for entry in store.list_dir(layout.root))
+        if name not in allowed
     ]
-    folder = root / "shards"
-    if folder.is_dir():
-        for entry in sorted(folder.iterdir()):
-            if entry == root / WIDS_INDEX:
-                continue
-            if layout.shard_of(entry.name) not in known or not entry.is_file():
-                problems.append(Problem("extra_file", f"shards/{entry.name} belongs to no shard of the index"))
+    for entry in store.list_dir(layout.shards):
+        name = posixpath.basename(entry.rstrip("/"))
+        if f"shards/{name}" == WIDS_INDEX:
+            continue
+        if layout.shard_of(name) not in known or not store.is_file(entry):
+            problems.append(Problem("extra_file", f"shards/{name} belongs to no shard of the index"))
     return problems
 
 
-def _check_wids(root: Path, table: Any) -> list[Problem]:
+def _check_wids(layout: OutputLayout, table: Any) -> list[Problem]:
     """The wids shard index (``shards/wids.json``, when there is one) lists every non-empty tar
     with its sample count and size."""
-    path = root / WIDS_INDEX
-    if not path.is_file():
+    store, path = layout.storage, storage.join(layout.root, *WIDS_INDEX.split("/"))
+    if not store.is_file(path):
         return []
     try:
-        listed = {entry["url"]: entry for entry in json.loads(path.read_text())["shardlist"]}
+        listed = {entry["url"]: entry for entry in json.loads(store.read_text(path))["shardlist"]}
     except (OSError, ValueError, KeyError, TypeError) as error:
         return [Problem("bad_shard_record", f"{WIDS_INDEX} cannot be read: {error}")]
     counts: dict[str, int] = defaultdict(int)
@@ -425,7 +427,7 @@ def _check_wids(root: Path, table: Any) -> list[Problem]:
             counts[Path(tar).name] += 1
     problems = []
     for name in sorted(set(counts) | set(listed)):
-        entry, tar = listed.get(name), root / "shards" / name
+        entry, tar = listed.get(name), storage.join(layout.shards, name)
         if entry is None:
             problems.append(Problem("bad_shard_record", f"{WIDS_INDEX} does not list shards/{name}"))
         elif entry.get("nsamples") != counts.get(name, 0):
@@ -435,30 +437,38 @@ def _check_wids(root: Path, table: Any) -> list[Problem]:
                     f"{WIDS_INDEX} says shards/{name} has {entry.get('nsamples')} samples, the index {counts.get(name, 0)}",
                 )
             )
-        elif tar.is_file() and entry.get("filesize") != tar.stat().st_size:
+        elif store.is_file(tar) and entry.get("filesize") != store.size(tar):
             problems.append(
                 Problem(
                     "bad_shard_record",
-                    f"{WIDS_INDEX} says shards/{name} has {entry.get('filesize')} bytes, it has {tar.stat().st_size}",
+                    f"{WIDS_INDEX} says shards/{name} has {entry.get('filesize')} bytes, it has {store.size(tar)}",
                 )
             )
     return problems
 
 
-def verify_output(out_dir: str | Path, *, jobs: int = 1, on_progress: Callable[[int], None] | None = None) -> VerifyReport:
-    """Verify an output folder (see the module docstring); never modifies it.
+def verify_output(
+    out_dir: str | Path,
+    *,
+    jobs: int = 1,
+    on_progress: Callable[[int], None] | None = None,
+    storage_options: Mapping[str, Any] | None = None,
+) -> VerifyReport:
+    """Verify an output folder, a local path or a URL (see the module docstring); never modifies it.
 
     jobs: tars checked at once (threads: hashing and PNG decoding release the GIL).
     on_progress(n): called as n more successful samples are checked (from worker threads).
+    storage_options: fsspec options for a URL (as `open_dataset`'s).
     Raises VerifyError when the folder has no readable ``index.parquet``.
     """
     started = time.perf_counter()
-    root = Path(out_dir)
-    index = root / "index.parquet"
-    if not index.is_file():
+    root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
+    layout = OutputLayout(root, Storage.of([(root, storage_options)]))
+    index = layout.index
+    if not layout.storage.is_file(index):
         raise VerifyError(f"{index} does not exist: not an mfsgen output folder, or its run has not finished")
     try:
-        table = read_table(index)
+        table = read_table(index, store=layout.storage)
     except (OSError, ValueError) as error:
         raise VerifyError(f"{index} cannot be read: {error}") from error
     report = VerifyReport(root)
@@ -470,12 +480,12 @@ def verify_output(out_dir: str | Path, *, jobs: int = 1, on_progress: Callable[[
         else:
             by_tar[row["tar"]].append(row)
     shards = sorted(set(table.column("shard").to_pylist()) - {None})
-    report.problems += _check_records(OutputLayout(str(root)), table, shards)
+    report.problems += _check_records(layout, table, shards)
     done = on_progress or (lambda n: None)
     # every shard's tar is walked, also one whose samples all failed (it may hold orphans)
     tars = sorted(set(by_tar) | {f"shards/{shard:06d}.tar" for shard in shards})
     with ThreadPoolExecutor(max(1, jobs)) as pool:
-        results = list(pool.map(lambda tar: _verify_tar(root, tar, by_tar.get(tar, []), done), tars))
+        results = list(pool.map(lambda tar: _verify_tar(layout, tar, by_tar.get(tar, []), done), tars))
     for problems, checked, read in results:
         report.problems += problems
         report.members += checked
