@@ -17,7 +17,6 @@ from mfsgen.loaders.exports.base import (
 
 # KITTI stores round(256 d) in 16 bits with 0 = no ground truth: 255.996 px is the largest value.
 KITTI_SCALE = 256.0
-KITTI_MAX = 65535 / KITTI_SCALE
 
 
 def kitti_disparity_png(disparity: np.ndarray) -> tuple[bytes, int]:
