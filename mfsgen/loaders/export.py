@@ -4,7 +4,7 @@ The layouts are `mfsgen.loaders.exports` formats (`ExportFormat`, registered in
 `mfsgen.loaders.exports.registry.FORMATS`: sceneflow, kitti, middlebury, middlebury2014,
 crestereo; or ``module:Class``). Each says what it writes for a sample (`ExportFormat.sample_files`)
 and for the folder (`ExportFormat.folder_files`); this module streams the samples through
-`open_dataset`, writes those files (`write_files`, the one place that writes into DEST) and resumes.
+`open_dataset`, writes those files (`write_files`: every sample and folder file goes through it) and resumes.
 
 Resuming: every file is written atomically, so a file that exists is complete, and a sample whose
 files all exist is skipped. ``DEST/mfsgen_export.json`` records the format and the SHA-256 of the
