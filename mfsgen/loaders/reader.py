@@ -143,13 +143,14 @@ def filter_expression(
     return expression
 
 
-def output_folders(out_dir: Folders, store: Storage = DEFAULT) -> list[str]:
+def output_folders(out_dir: Folders, storage_options: Mapping[str, Any] | None = None) -> list[str]:
     """The output folders `out_dir` names: a folder (a local path or a URL), a glob of folders
-    (``runs/part-*``, sorted), or a list of either; local folders absolute. ValueError for a glob
-    that matches nothing, an empty list or a folder named twice."""
+    (``runs/part-*``, sorted; a URL's listed with `storage_options`), or a list of either.
+    ValueError for a glob that matches nothing, an empty list or a folder named twice."""
     entries = [out_dir] if isinstance(out_dir, (str, Path)) else list(out_dir)
     if not entries:
         raise ValueError("open_dataset needs at least one output folder")
+    store = Storage.of([(str(entry), storage_options) for entry in entries])
     folders = []
     for entry in map(str, entries):
         matched = [entry]
@@ -230,8 +231,7 @@ def open_dataset(
     dataset only (and the datasets made from it: `StereoDataset.storage`); without them fsspec's
     configuration and environment apply.
     """
-    pending = Storage.of([(str(out_dir), storage_options)] if isinstance(out_dir, (str, Path)) else [])
-    folders = output_folders(out_dir, pending)
+    folders = output_folders(out_dir, storage_options)
     store = Storage.of([(folder, storage_options) for folder in folders])
     tables = [_index_table(folder, store, verify) for folder in folders]
     table = tables[0] if len(tables) == 1 else join_folders(folders, tables)

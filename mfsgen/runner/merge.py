@@ -169,8 +169,8 @@ def merge(
     the new folder `merged`; returns its summary. on_progress(n): n more samples written.
     storage_options: fsspec options for URLs. Raises MergeError (see the class), and the
     reader's errors for a part whose index or members do not check out."""
-    store = Storage.of([(str(folder), storage_options) for folder in [*outputs, merged]])
-    folders = output_folders(outputs, store)
+    folders = output_folders(outputs, storage_options)
+    store = Storage.of([(folder, storage_options) for folder in [*folders, str(merged)]])
     if len(folders) < 2:
         raise MergeError(f"a merge needs at least two output folders, got {len(folders)}")
     target = str(merged) if storage.is_local(merged) else storage.absolute(merged)
