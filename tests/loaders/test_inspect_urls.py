@@ -67,6 +67,8 @@ def test_merge_and_several_folders_read_urls(remote, tmp_path):
     local, url, options = remote
     joined = open_dataset([url, local], storage_options=options)
     assert len(joined) == 2 * len(open_dataset(local))
+    globbed = open_dataset(f"s3://{BUCKET}/o*", storage_options=options)  # listed with the options
+    assert globbed.root == url and len(globbed) == len(open_dataset(local))
     merged = f"s3://{BUCKET}/merged"
     summary = merge([url, local], merged, storage_options=options)
     assert summary["samples"] == 2 * len(open_dataset(local, status=None))
