@@ -67,7 +67,8 @@ def link_or_copy(source: Path, path: Path) -> None:
 
 
 def _fields(dataset: StereoDataset) -> tuple[str, ...]:
-    return tuple(f for f in dataset.fields if f != "json")
+    """The members read for a format: all, the provenance too (a format may need its settings)."""
+    return dataset.fields
 
 
 def _is_complete(dest: Path, fmt: ExportFormat, key: str, shard: int, fields: Sequence[str]) -> bool:
@@ -115,12 +116,7 @@ def _check_members(dataset: StereoDataset, fmt: ExportFormat) -> list[str]:
             f"format {fmt.name} needs the member(s) {missing}, which {dataset.root} lacks: rerun its pipeline with "
             f"encode.optional_members: [{', '.join(missing)}] (e.g. --set 'encode.optional_members=[{', '.join(missing)}]')"
         )
-    wanted = [
-        f"{loader} needs {field}, which {dataset.root} lacks: rerun its pipeline with encode.optional_members: [{field}]"
-        for field, loader in fmt.wanted.items()
-        if field not in dataset.fields
-    ]
-    return wanted + [note for field, note in fmt.unplaced.items() if field in dataset.fields]
+    return fmt.notes(dataset.fields, dataset.root)
 
 
 def _write_samples(

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 
 from mfsgen.cli import main
 from mfsgen.loaders.export import export
+from mfsgen.loaders.exports.crestereo import right_disparity
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
 from tests.loaders.formats import (
@@ -169,15 +170,28 @@ def test_no_export_leaves_a_file_where_a_loader_lists_samples(output, tmp_path):
                 assert key_of(str(entry / "im0.png" if entry.is_dir() else entry)) in samples or entry.suffix == ".zip", entry
 
 
-def test_crestereo_without_right_disparity_notes_the_loader_that_needs_it(tmp_path):
+def test_the_computed_right_disparity_is_the_synthesis_warp_s(output):
+    """right_disparity() from the left view and disparity equals the stored disp_right.exr (exact precision)."""
+    _, samples = output
+    for sample in samples.values():
+        discontinuity = sample["provenance"]["settings"]["discontinuity"]
+        computed = right_disparity(sample["left"], sample["disparity"], discontinuity)
+        stored = sample["disparity_right"]
+        np.testing.assert_array_equal(np.nan_to_num(computed, nan=0.0), stored)
+
+
+def test_crestereo_without_right_disparity_computes_it_for_crestereo_s_loader(tmp_path):
     built = build_output(tmp_path / "plain", n=3)
     summary = export(built.root, tmp_path / "cre", "crestereo", progress=False)
     assert summary["written"] == 3
-    assert len(summary["notes"]) == 1 and "CREStereo's own CREStereoDataset" in summary["notes"][0]
-    assert not list((tmp_path / "cre").rglob("*_right.disp.png"))  # nothing faked
+    assert len(summary["notes"]) == 1 and "computed from the left disparity" in summary["notes"][0]
     samples = {sample["key"]: sample for sample in open_dataset(built.root)}
-    for key, found in check_found(unimatch_crestereo(str(tmp_path / "cre")), samples).items():
-        check_crestereo_disparity(found["disp"], samples[key]["disparity"])
+    for key, found in check_found(crestereo_dataset(str(tmp_path / "cre")), samples).items():
+        sample = samples[key]
+        check_crestereo_disparity(found["disp"], sample["disparity"])
+        expected = right_disparity(sample["left"], sample["disparity"], sample["provenance"]["settings"]["discontinuity"])
+        check_crestereo_disparity(found["disp_right"], np.nan_to_num(expected, nan=0.0))
+        assert (found["disp_right"] > 0).mean() > 0.5
 
 
 def test_an_export_format_from_a_module_outside_mfsgen(output, tmp_path):

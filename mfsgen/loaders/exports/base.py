@@ -140,6 +140,16 @@ class ExportFormat:
         slot for. The one place that chooses them."""
         return tuple(field for field in fields if field in self.slots)
 
+    def notes(self, fields: Sequence[str], root: str) -> list[str]:
+        """What the export says at its end about output `root` holding members `fields`: the
+        loaders of `wanted` that will miss a member, the members of `unplaced` not exported."""
+        wanted = [
+            f"{loader} needs {field}, which {root} lacks: rerun its pipeline with encode.optional_members: [{field}]"
+            for field, loader in self.wanted.items()
+            if field not in fields
+        ]
+        return wanted + [note for field, note in self.unplaced.items() if field in fields]
+
     def paths(self, key: str, shard: int, fields: Sequence[str]) -> dict[str, str]:
         """Every file of a sample, by role: the member field of each slot, the `derived_roles`, and
         the `linked` files whose source the sample has; roles of a lower level prefixed (``H:``).
