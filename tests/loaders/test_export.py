@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_exr, encode_png
 from mfsgen.loaders.export import ExportError, export
+from mfsgen.loaders.exports.base import right_disparity
 from mfsgen.loaders.exports.kitti import kitti_disparity_png
 from mfsgen.loaders.exports.registry import FORMATS, export_format
 from mfsgen.loaders.reader import open_dataset
@@ -43,6 +44,7 @@ def layout(fmt: str, key: str, shard: int) -> dict[str, str]:
             "clean_left": f"frames_cleanpass/{g}/left/{key}.png",
             "clean_right": f"frames_cleanpass/{g}/right/{key}.png",
             "disparity": f"disparity/{g}/left/{key}.pfm",
+            "disparity_right": f"disparity/{g}/right/{key}.pfm",  # computed: the output has no disp_right.exr
             "coverage": f"coverage/{g}/right/{key}.png",
         }
     if fmt == "kitti":
@@ -50,6 +52,7 @@ def layout(fmt: str, key: str, shard: int) -> dict[str, str]:
             "left": f"training/image_2/{key}_10.png",
             "right": f"training/image_3/{key}_10.png",
             "disparity": f"training/disp_occ_0/{key}_10.png",
+            "disparity_right": f"training/disp_occ_1/{key}_10.png",  # computed
             "coverage": f"training/coverage_3/{key}_10.png",
         }
     levels = {}
@@ -98,6 +101,13 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
             np.testing.assert_allclose(stored / 256.0, truth, atol=0.5 / 256 + 1e-6)
         else:
             np.testing.assert_array_equal(read_pfm(dest / paths["disparity"]), truth)  # float32: exact
+        if "disparity_right" in paths:  # the right view's disparity the warp gives, 0 where none
+            discontinuity = sample["provenance"]["settings"]["discontinuity"]
+            computed = np.nan_to_num(right_disparity(sample["left"], truth, discontinuity), nan=0.0)
+            if fmt == "kitti":
+                np.testing.assert_allclose(read_png(dest / paths["disparity_right"]) / 256.0, computed, atol=0.5 / 256 + 1e-6)
+            else:
+                np.testing.assert_array_equal(read_pfm(dest / paths["disparity_right"]), computed)
         if fmt == "middlebury":
             assert (read_png(dest / paths["nocc"]) == 255).all()
             calib = dict(line.split("=", 1) for line in (dest / paths["calib"]).read_text().splitlines())
@@ -180,8 +190,8 @@ def test_cli_export(built, tmp_path):
     result = CliRunner().invoke(main, ["export", str(built.root), "--format", "sceneflow", str(tmp_path / "sf"), "--no-progress"])
     assert result.exit_code == 0, result.output
     assert "4 samples written" in result.output
-    assert len(list((tmp_path / "sf").rglob("*.pfm"))) == 4
-    assert "note: torchvision's SceneFlowStereo" in result.output and "encode.optional_members: [disp_right.exr]" in result.output
+    assert len(list((tmp_path / "sf").rglob("*.pfm"))) == 8  # left and (computed) right disparities
+    assert "note: the right-view disparity is computed" in result.output and "[disp_right.exr]" in result.output
     bad = CliRunner().invoke(main, ["export", str(built.root), "--format", "kitti", str(tmp_path / "sf")])
     assert bad.exit_code == 1 and "sceneflow export" in bad.output
     usage = CliRunner().invoke(main, ["export", "--help"]).output

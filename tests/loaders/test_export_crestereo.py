@@ -14,7 +14,7 @@ from click.testing import CliRunner
 
 from mfsgen.cli import main
 from mfsgen.loaders.export import export
-from mfsgen.loaders.exports.crestereo import right_disparity
+from mfsgen.loaders.exports.base import right_disparity
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
 from tests.loaders.formats import (
@@ -184,7 +184,7 @@ def test_crestereo_without_right_disparity_computes_it_for_crestereo_s_loader(tm
     built = build_output(tmp_path / "plain", n=3)
     summary = export(built.root, tmp_path / "cre", "crestereo", progress=False)
     assert summary["written"] == 3
-    assert len(summary["notes"]) == 1 and "computed from the left disparity" in summary["notes"][0]
+    assert len(summary["notes"]) == 1 and "computed from the left one" in summary["notes"][0]
     samples = {sample["key"]: sample for sample in open_dataset(built.root)}
     for key, found in check_found(crestereo_dataset(str(tmp_path / "cre")), samples).items():
         sample = samples[key]

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from mfsgen.loaders.export import ExportError, export
+from mfsgen.loaders.exports.base import right_disparity
 from mfsgen.loaders.reader import open_dataset
 from tests.loaders.formats import read_pfm, read_png, run_with_optional_members
 
@@ -269,14 +270,29 @@ def test_middlebury_is_found_by_raft_and_igev_at_every_level(output, tmp_path):
             assert np.abs(image.mean() - sample["left"].mean()) < 1.0
 
 
-def test_a_format_that_needs_right_disparity_names_the_setting(tmp_path):
+def test_without_the_right_disparity_member_it_is_computed_and_the_loaders_find_every_sample(tmp_path):
     from tests.helpers.shards import build_output
 
     built = build_output(tmp_path / "plain", n=2)  # written without optional members
-    with pytest.raises(ExportError, match=r"encode\.optional_members: \[disp_right\.exr\]"):
-        export(built.root, tmp_path / "m2014", "middlebury2014", progress=False)
-    summary = export(built.root, tmp_path / "sf", "sceneflow", progress=False)
-    assert summary["written"] == 2
-    assert len(summary["notes"]) == 1 and "SceneFlowStereo" in summary["notes"][0]
-    assert "encode.optional_members: [disp_right.exr]" in summary["notes"][0]
-    assert not glob(str(tmp_path / "sf/disparity/*/*/*/right/*.pfm"))  # nothing faked
+    samples = {sample["key"]: sample for sample in open_dataset(built.root)}
+    summary = export(built.root, tmp_path / "Middlebury2014", "middlebury2014", progress=False)
+    assert summary["written"] == 2 and len(summary["notes"]) == 1
+    assert "computed" in summary["notes"][0] and "encode.optional_members: [disp_right.exr]" in summary["notes"][0]
+    assert len(torchvision_middlebury2014(tmp_path)) == 2
+    export(built.root, tmp_path / "SceneFlow" / "FlyingThings3D", "sceneflow", progress=False)
+    for left, right, disparity, disparity_right in torchvision_sceneflow(tmp_path):
+        sample = check_pair(samples, left, right)
+        np.testing.assert_array_equal(read_pfm(Path(disparity)), sample["disparity"])
+        discontinuity = sample["provenance"]["settings"]["discontinuity"]
+        computed = right_disparity(sample["left"], sample["disparity"], discontinuity)
+        np.testing.assert_array_equal(read_pfm(Path(disparity_right)), np.nan_to_num(computed, nan=0.0))
+    export(built.root, tmp_path / "Kitti2015", "kitti", progress=False)
+    assert len(torchvision_kitti2015(tmp_path)) == 2
+
+
+def test_an_unknown_format_is_refused(tmp_path):
+    from tests.helpers.shards import build_output
+
+    built = build_output(tmp_path / "plain", n=1)
+    with pytest.raises(ExportError, match="unknown export format 'pfm'; formats: sceneflow, kitti"):
+        export(built.root, tmp_path / "x", "pfm", progress=False)

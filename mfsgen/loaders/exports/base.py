@@ -1,8 +1,8 @@
 """The export format interface: what one layout writes for a sample and for the whole folder.
 
 A format is an `ExportFormat` subclass: a `name`, a table of `slots` (where each member it has a
-place for goes, by member field), the members its loaders need (`required`: refused without them;
-`wanted`: a note), and hooks for what it adds or encodes its own way (a disparity codec, derived
+place for goes, by member field), the members its loaders need (`required`: refused without them),
+and hooks for what it adds or encodes its own way (a disparity codec, derived
 files such as MiddEval3's ``mask0nocc.png``, hard links, folder-level lists). `mfsgen.loaders.export`
 streams the samples through `ExportFormat.sample_files` and writes what it returns; formats
 never touch DEST themselves. The registry is `mfsgen.loaders.exports.registry.FORMATS`; a format
@@ -22,8 +22,11 @@ from mfsgen.common.codecs import encode_pfm
 from mfsgen.loaders.augment import scale_disparity, scaled_size
 from mfsgen.shards.layout import SHARD_DIGITS, check_key
 from mfsgen.shards.members import MEMBERS, EncodeOptions, Member, member
+from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, warp_with_zbuffer
 
 OCCLUSION_FIELD, RIGHT_DISPARITY_FIELD, CONFIDENCE_FIELD, DISPARITY_FIELD = "occ.png", "disp_right.exr", "conf.png", "disp.exr"
+# The role of a right-view disparity computed for an output without the member (`right_disparity`).
+COMPUTED_RIGHT = f"computed:{RIGHT_DISPARITY_FIELD}"
 
 
 class ExportError(ValueError):
@@ -65,6 +68,27 @@ def pfm(disparity: np.ndarray, none: float) -> bytes:
 def level_prefix(level: str) -> str:
     """The role prefix of a resolution level's files: none at full resolution."""
     return f"{level}:" if level not in ("", "F") else ""
+
+
+def right_disparity(left: np.ndarray, disparity: np.ndarray, discontinuity: float) -> np.ndarray:
+    """The right view's disparity implied by the left view's: the left pixels forward-warped to
+    x - d by the synthesis warp (`warp_with_zbuffer`: one surface across steps up to
+    `discontinuity` px, the nearest surface wins), NaN where no left pixel lands.
+
+    left: (H, W, 3) uint8; disparity: (H, W) float32, pixels, NaN = none. For the warping methods
+    (mfs, affine, superpixels) this is the warp's own right-view disparity, the ``disp_right.exr``
+    member, up to the stored disparity's rounding. Returns (H, W) float32, pixels.
+    """
+    warped = warp_with_zbuffer(left, disparity, discontinuity=discontinuity)
+    return np.where(warped.covered, warped.right_disparity, np.nan).astype(np.float32)
+
+
+def _computed_right(decoded: Decoded, factor: float) -> np.ndarray:
+    """A sample's computed right-view disparity (NaN = none), with its recorded warp setting, at a level."""
+    settings = decoded["json"].get("settings", {}) if "json" in decoded.members else {}  # the warp's default without it
+    discontinuity = float(settings.get("discontinuity", DEFAULT_DISCONTINUITY))
+    right = right_disparity(decoded["left.png"], decoded[DISPARITY_FIELD], discontinuity)
+    return resampled(member(RIGHT_DISPARITY_FIELD), right, factor)
 
 
 class Decoded(dict):
@@ -117,7 +141,8 @@ class ExportFormat:
     resolution level's name, `levels`). Members without a slot are not exported.
     levels: resolution levels and their scale factors (only MiddEval3 has several; roles of a
     level other than full resolution are prefixed ``H:``). required: members whose absence refuses
-    the export; wanted: member -> the loader that misses it (a note at the end); unplaced: member ->
+    the export. A format with a ``disp_right.exr`` slot gets that file also from an output without
+    the member: computed (`right_disparity`), with a note at the end. unplaced: member ->
     a note when the output has it but the layout has no place. linked: role -> (path template,
     the role of the file it is a hard link of: one rendering serves a layout's several passes or
     exposures). openstereo: split-list file ->
@@ -130,7 +155,6 @@ class ExportFormat:
     slots: ClassVar[Mapping[str, str]]
     levels: ClassVar[Mapping[str, float]] = {"": 1.0}
     required: ClassVar[tuple[str, ...]] = ()
-    wanted: ClassVar[Mapping[str, str]] = {}
     unplaced: ClassVar[Mapping[str, str]] = {}
     linked: ClassVar[Mapping[str, tuple[str, str]]] = {}
     openstereo: ClassVar[Mapping[str, tuple[str, str, str]]] = {}
@@ -141,14 +165,21 @@ class ExportFormat:
         return tuple(field for field in fields if field in self.slots)
 
     def notes(self, fields: Sequence[str], root: str) -> list[str]:
-        """What the export says at its end about output `root` holding members `fields`: the
-        loaders of `wanted` that will miss a member, the members of `unplaced` not exported."""
-        wanted = [
-            f"{loader} needs {field}, which {root} lacks: rerun its pipeline with encode.optional_members: [{field}]"
-            for field, loader in self.wanted.items()
-            if field not in fields
-        ]
-        return wanted + [note for field, note in self.unplaced.items() if field in fields]
+        """What the export says at its end about output `root` holding members `fields`: a
+        right-view disparity it computed, the members of `unplaced` not exported."""
+        computed = (
+            [
+                f"the right-view disparity is computed from the left one by the synthesis warp, as {root} has no "
+                f"{RIGHT_DISPARITY_FIELD}: rerun its pipeline with encode.optional_members: [{RIGHT_DISPARITY_FIELD}] "
+                "to export the stored one"
+            ]
+            if self._computes_right(fields)
+            else []
+        )
+        return computed + [note for field, note in self.unplaced.items() if field in fields]
+
+    def _computes_right(self, fields: Sequence[str]) -> bool:
+        return RIGHT_DISPARITY_FIELD in self.slots and RIGHT_DISPARITY_FIELD not in fields
 
     def paths(self, key: str, shard: int, fields: Sequence[str]) -> dict[str, str]:
         """Every file of a sample, by role: the member field of each slot, the `derived_roles`, and
@@ -160,6 +191,8 @@ class ExportFormat:
             prefix = level_prefix(level)
             values = {"key": key, "shard": f"{shard:0{SHARD_DIGITS}d}", "level": level}
             roles = {field: self.slots[field] for field in self.members(fields)} | self.derived_roles(fields)
+            if self._computes_right(fields):
+                roles[COMPUTED_RIGHT] = self.slots[RIGHT_DISPARITY_FIELD]
             roles |= {role: template for role, (template, source) in self.linked.items() if source in roles}
             paths |= {prefix + role: template.format(**values) for role, template in roles.items()}
         return paths
@@ -211,6 +244,9 @@ class ExportFormat:
                     files[path] = _resampled_bytes(entry, resampled(entry, decoded[entry.field], factor))
                 else:
                     files[path] = self.encode_view(entry, decoded.members[entry.field], decoded)
+            if prefix + COMPUTED_RIGHT in paths:
+                files[paths[prefix + COMPUTED_RIGHT]], count = self.encode_disparity(_computed_right(decoded, factor))
+                invalid += count
             if disparity is not None:
                 files |= self.derived_files(prefix, paths, decoded, disparity)
         return SampleFiles(files, links, invalid)

@@ -9,7 +9,6 @@ import numpy as np
 from mfsgen.loaders.exports.base import (
     CONFIDENCE_FIELD,
     OCCLUSION_FIELD,
-    RIGHT_DISPARITY_FIELD,
     Decoded,
     ExportFormat,
     disparity_png,
@@ -35,7 +34,6 @@ class Kitti(ExportFormat):
         "disp_right.exr": "training/disp_occ_1/{key}_10.png",
         "mask.png": "training/coverage_3/{key}_10.png",
     }
-    wanted = {RIGHT_DISPARITY_FIELD: "torchvision's Kitti2015Stereo (training/disp_occ_1/*.png)"}
     # KITTI names its files by camera and frame: no place for a confidence map.
     unplaced = {CONFIDENCE_FIELD: "KITTI 2015's layout has no place for a confidence map: conf.png is not exported"}
     openstereo = {"openstereo_train.txt": ("left.png", "right.png", "disp.exr")}

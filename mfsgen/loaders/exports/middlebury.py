@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
-from mfsgen.loaders.exports.base import OCCLUSION_FIELD, RIGHT_DISPARITY_FIELD, Decoded, ExportFormat, pfm, png
+from mfsgen.loaders.exports.base import OCCLUSION_FIELD, Decoded, ExportFormat, pfm, png
 
 # MiddEval3's resolutions (full, half, quarter: IGEV-Stereo lists its scenes from trainingH), the
 # values of mask0nocc.png, and its list of training scenes.
@@ -114,7 +114,7 @@ class MiddEval3(_Middlebury):
 
 class Middlebury2014(_Middlebury):
     name = "middlebury2014"
-    description = "Middlebury 2014 <Scene>-perfect folders, needs disp_right.exr"
+    description = "Middlebury 2014 <Scene>-perfect folders (torchvision, unimatch)"
     slots = {
         "left.png": "train/{key}-perfect/im0.png",
         "right.png": "train/{key}-perfect/im1.png",
@@ -129,8 +129,6 @@ class Middlebury2014(_Middlebury):
         "im1E": ("train/{key}-perfect/im1E.png", "right.png"),
         "im1L": ("train/{key}-perfect/im1L.png", "right.png"),
     }
-    # Optional members a format's loaders cannot do without (torchvision's Middlebury2014Stereo globs disp1.pfm).
-    required = (RIGHT_DISPARITY_FIELD,)
 
     def derived_roles(self, fields: Sequence[str]) -> dict[str, str]:
         return {"calib": "train/{key}-perfect/calib.txt"}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mfsgen.loaders.exports.base import RIGHT_DISPARITY_FIELD, ExportFormat, pfm
+from mfsgen.loaders.exports.base import ExportFormat, pfm
 
 # FlyingThings3D's TRAIN/<letter>/<sequence>/<view>/<frame>: loaders glob
 # frames_{clean,final}pass/TRAIN/*/*/left/*.png and derive the other paths by replacing words.
@@ -28,7 +28,6 @@ class SceneFlow(ExportFormat):
         "clean:left.png": (f"frames_cleanpass/{_GROUP}/left/{{key}}.png", "left.png"),
         "clean:right.png": (f"frames_cleanpass/{_GROUP}/right/{{key}}.png", "right.png"),
     }
-    wanted = {RIGHT_DISPARITY_FIELD: "torchvision's SceneFlowStereo (disparity/*/*/*/right/*.pfm)"}
     openstereo = {
         "openstereo_train_cleanpass.txt": ("clean:left.png", "clean:right.png", "disp.exr"),
         "openstereo_train_finalpass.txt": ("left.png", "right.png", "disp.exr"),
