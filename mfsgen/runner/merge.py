@@ -31,7 +31,7 @@ from mfsgen.common import storage
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
 from mfsgen.shards import index as index_stage
-from mfsgen.shards.layout import OutputLayout, sample_key
+from mfsgen.shards.layout import OutputLayout, is_written, sample_key
 from mfsgen.shards.members import EncodeOptions, member
 from mfsgen.shards.records import read_stats, summary_counts
 from mfsgen.shards.stats import ShardStats
@@ -74,11 +74,20 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
         if len(runs) > 1:
             raise MergeError(f"{folder} holds the shards of several runs: run `mfsgen verify {folder}`")
         fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
+        _check_depth_cache(folder, dataset.index["depth_cache"].to_pylist())
         parts.append(Part(layout, dataset, offset, shard_offset, fingerprint, inputs_sha256))
         positions, shards = dataset.index["index"].to_numpy(), dataset.index["shard"].to_numpy()
         offset += int(positions.max()) + 1 if len(positions) else 0
         shard_offset += int(shards.max()) + 1 if len(shards) else 0
     return parts
+
+
+def _check_depth_cache(folder: str, paths: Sequence[str | None]) -> None:
+    """MergeError, before anything is written, for a row's depth-cache path inside the folder that
+    is not one mfsgen writes: an index row's path is data, never one that leads out of a folder."""
+    for relative in {path for path in paths if path and "://" not in path and not Path(path).is_absolute()}:
+        if not (relative.startswith("depth_cache/") and is_written(relative)):
+            raise MergeError(f"{folder}: a row's depth_cache {relative!r} is not a depth-cache path mfsgen writes")
 
 
 def _check_destination(merged: str, folders: Sequence[str], store: Storage) -> None:

@@ -5,6 +5,7 @@ or a glob) and `mfsgen merge`: keys unique, the same samples either way, the mer
 from __future__ import annotations
 
 import hashlib
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -122,3 +123,22 @@ def test_merge_cli_refuses_a_used_folder_and_one_inside_a_part(parts, tmp_path):
         merge(parts, parts[0] / "merged")
     with pytest.raises(MergeError, match="at least two"):
         merge([parts[0]], tmp_path / "one")
+
+
+def test_merge_never_writes_where_an_index_row_points(parts, tmp_path):
+    """A part whose index names a depth-cache path outside the folder is refused, nothing written there."""
+    import pyarrow as pa
+
+    from mfsgen.shards.index import read_table, write_table
+
+    forged = tmp_path / "forged"
+    shutil.copytree(parts[0].parent, forged)
+    index = read_table(forged / "out" / "index.parquet")
+    column = pa.array(["../../escaped.exr"] * len(index), pa.string())
+    write_table(
+        index.set_column(index.schema.get_field_index("depth_cache"), "depth_cache", column),
+        str(forged / "out" / "index.parquet"),
+    )
+    with pytest.raises(MergeError, match="not a depth-cache path"):
+        merge([forged / "out", parts[1]], tmp_path / "deep" / "er" / "merged")
+    assert not (tmp_path / "escaped.exr").exists() and not (tmp_path / "deep").exists()  # refused before writing
