@@ -137,17 +137,16 @@ class ExportFormat:
 
     name: the ``--format`` value. description: one line for ``mfsgen export --help``.
     slots: where each member goes, by member field: a path template relative to DEST with
-    ``{key}`` (the sample key), ``{shard}`` (its shard, six digits) and ``{level}`` (a
-    resolution level's name, `levels`). Members without a slot are not exported.
+    ``{key}`` (the sample key), ``{shard}`` (its shard, six digits) and ``{level}`` (a resolution
+    level's name, `levels`). Members without a slot are not exported. A ``disp_right.exr`` slot
+    is filled also from an output without that member: computed (`right_disparity`), with a note.
     levels: resolution levels and their scale factors (only MiddEval3 has several; roles of a
-    level other than full resolution are prefixed ``H:``). required: members whose absence refuses
-    the export. A format with a ``disp_right.exr`` slot gets that file also from an output without
-    the member: computed (`right_disparity`), with a note at the end. unplaced: member ->
-    a note when the output has it but the layout has no place. linked: role -> (path template,
-    the role of the file it is a hard link of: one rendering serves a layout's several passes or
-    exposures). openstereo: split-list file ->
-    the roles (left, right, disparity) of each of its lines (OpenStereo's data configs read
-    these: paths relative to DEST, space-separated).
+    level other than full resolution are prefixed ``H:``). required: members whose absence
+    refuses the export. unplaced: member -> a note when the output has it but the layout has no
+    place. linked: role -> (path template, the role of the file it is a hard link of: one
+    rendering serves a layout's several passes or exposures). openstereo: split-list file -> the
+    roles (left, right, disparity) of each of its lines (OpenStereo's data configs read these:
+    paths relative to DEST, space-separated).
     """
 
     name: ClassVar[str]
