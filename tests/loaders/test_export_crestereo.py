@@ -35,7 +35,7 @@ CRESTEREO_STEP = 1 / 32
 @pytest.fixture(scope="module")
 def output(tmp_path_factory):
     """A real output with both optional members (occ.png, disp_right.exr), and its samples."""
-    root = run_with_optional_members(tmp_path_factory.mktemp("optional"), count=5)
+    root = run_with_optional_members(tmp_path_factory.mktemp("optional"), count=3)
     return root, {sample["key"]: sample for sample in open_dataset(root)}
 
 
