@@ -21,7 +21,7 @@ import numpy as np
 from mfsgen.common.codecs import encode_pfm
 from mfsgen.loaders.augment import scale_disparity, scaled_size
 from mfsgen.shards.layout import SHARD_DIGITS, check_key
-from mfsgen.shards.members import MEMBERS, EncodeOptions, Member, member
+from mfsgen.shards.members import EncodeOptions, Member, all_members, member
 from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, warp_with_zbuffer
 
 OCCLUSION_FIELD, RIGHT_DISPARITY_FIELD, CONFIDENCE_FIELD, DISPARITY_FIELD = "occ.png", "disp_right.exr", "conf.png", "disp.exr"
@@ -230,7 +230,7 @@ class ExportFormat:
         invalid = 0
         for level, factor in self.levels.items():
             prefix, disparity = level_prefix(level), None
-            for entry in MEMBERS:
+            for entry in all_members():
                 path = paths.get(prefix + entry.field)
                 if path is None:
                     continue
