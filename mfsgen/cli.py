@@ -542,7 +542,8 @@ def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: 
 @click.argument("outputs", metavar="OUT...", nargs=-1, required=True)
 @click.option("--out", "merged", required=True, help="The merged output folder (new or empty), or an fsspec URL.")
 @click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool) -> None:
+@STORAGE_OPTIONS
+def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool, storage_options: dict[str, Any]) -> None:
     """Join output folders OUT... made in parts (folders, URLs or globs, in that order) into one
     folder: inputs numbered one after the other, keys unique, members copied and checked. The
     parts are only read; `mfsgen verify MERGED` passes (docs/loader.md)."""
@@ -552,7 +553,7 @@ def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool) -> N
 
     with tqdm(unit="sample", disable=no_progress, file=sys.stderr) as bar:
         try:
-            summary = merge(outputs, merged, on_progress=bar.update)
+            summary = merge(outputs, merged, storage_options=storage_options, on_progress=bar.update)
         except (OSError, ValueError) as error:
             _fail(str(error), 1)
     click.echo(f"merged {summary['parts']} outputs, {summary['samples']} samples in {summary['shards']} shards, into {merged}")

@@ -74,6 +74,9 @@ def test_merge_and_several_folders_read_urls(remote, tmp_path):
     assert summary["samples"] == 2 * len(open_dataset(local, status=None))
     report = verify_output(merged, storage_options=options)
     assert report.ok, [str(p) for p in report.problems]
+    again = CliRunner().invoke(main, ["merge", url, str(local), "--out", f"s3://{BUCKET}/merged2", *cli_options(options)])
+    assert again.exit_code == 0, again.output
+    assert verify_output(f"s3://{BUCKET}/merged2", storage_options=options).ok
 
 
 def test_curate_says_it_reads_local_folders_only(remote, tmp_path):
