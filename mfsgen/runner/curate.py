@@ -51,7 +51,7 @@ from mfsgen.evaluation.benchmarks import GroundTruth, get_benchmark
 from mfsgen.evaluation.evaluate import score_prediction
 from mfsgen.evaluation.protocol import Protocol, rules_for
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
-from mfsgen.loaders.export import middlebury_ndisp
+from mfsgen.loaders.exports.middlebury import middlebury_ndisp
 from mfsgen.loaders.reader import StereoDataset
 from mfsgen.onnx.download import sha256_file
 from mfsgen.runner import manifest as manifest_module
@@ -623,6 +623,12 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None
     Raises UnfinishedOutputError when the folder holds no finished, verified run (or inputs to
     regenerate from are gone), ModelSpecError for a model that is not a stereo graph.
     """
+    if not storage.is_local(out_dir):
+        # it regenerates shards in place from the run's resolved manifest, read as a local file
+        raise CurateError(
+            f"curate works on local output folders only, not {out_dir}: copy it (aws s3 sync, gsutil rsync), "
+            "curate the copy and sync it back (docs/curation.md)"
+        )
     layout = OutputLayout(str(Path(out_dir).resolve()))
     if not layout.storage.is_file(layout.index):
         raise UnfinishedOutputError(f"{layout.index} does not exist: curate a finished run's output folder")

@@ -12,7 +12,10 @@ from click.testing import CliRunner
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_exr, encode_png
-from mfsgen.loaders.export import FORMATS, ExportError, export, kitti_disparity_png, sample_files
+from mfsgen.loaders.export import ExportError, export
+from mfsgen.loaders.exports.base import right_disparity
+from mfsgen.loaders.exports.kitti import kitti_disparity_png
+from mfsgen.loaders.exports.registry import FORMATS, export_format
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
 from tests.loaders.formats import read_pfm
@@ -41,6 +44,7 @@ def layout(fmt: str, key: str, shard: int) -> dict[str, str]:
             "clean_left": f"frames_cleanpass/{g}/left/{key}.png",
             "clean_right": f"frames_cleanpass/{g}/right/{key}.png",
             "disparity": f"disparity/{g}/left/{key}.pfm",
+            "disparity_right": f"disparity/{g}/right/{key}.pfm",  # computed: the output has no disp_right.exr
             "coverage": f"coverage/{g}/right/{key}.png",
         }
     if fmt == "kitti":
@@ -48,6 +52,7 @@ def layout(fmt: str, key: str, shard: int) -> dict[str, str]:
             "left": f"training/image_2/{key}_10.png",
             "right": f"training/image_3/{key}_10.png",
             "disparity": f"training/disp_occ_0/{key}_10.png",
+            "disparity_right": f"training/disp_occ_1/{key}_10.png",  # computed
             "coverage": f"training/coverage_3/{key}_10.png",
         }
     levels = {}
@@ -74,6 +79,7 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
     ds = open_dataset(built.root)
     assert json.loads((dest / "mfsgen_export.json").read_text())["format"] == fmt
     files = {p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()} - {"mfsgen_export.json"}
+    files -= {p.name for p in dest.glob("openstereo_train*.txt")}  # the split lists: test_export_openstereo.py
     if fmt == "middlebury":
         assert (dest / "official_train.txt").read_text().split() == [ds.key(i) for i in range(len(ds))]
         files.remove("official_train.txt")
@@ -95,6 +101,13 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
             np.testing.assert_allclose(stored / 256.0, truth, atol=0.5 / 256 + 1e-6)
         else:
             np.testing.assert_array_equal(read_pfm(dest / paths["disparity"]), truth)  # float32: exact
+        if "disparity_right" in paths:  # the right view's disparity the warp gives, 0 where none
+            discontinuity = sample["provenance"]["settings"]["discontinuity"]
+            computed = np.nan_to_num(right_disparity(sample["left"], truth, discontinuity), nan=0.0)
+            if fmt == "kitti":
+                np.testing.assert_allclose(read_png(dest / paths["disparity_right"]) / 256.0, computed, atol=0.5 / 256 + 1e-6)
+            else:
+                np.testing.assert_array_equal(read_pfm(dest / paths["disparity_right"]), computed)
         if fmt == "middlebury":
             assert (read_png(dest / paths["nocc"]) == 255).all()
             calib = dict(line.split("=", 1) for line in (dest / paths["calib"]).read_text().splitlines())
@@ -127,13 +140,13 @@ def test_occlusion_member_is_exported_in_each_format_s_convention():
         "occ.png": encode_png(occluded.astype(np.uint8) * 255),
     }
     decode = lambda data: cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)  # noqa: E731
-    sceneflow, _ = sample_files("sceneflow", "000000001", 0, members)
+    sceneflow = export_format("sceneflow").sample_files("000000001", 0, members).files
     np.testing.assert_array_equal(decode(sceneflow["occlusion/TRAIN/mfsgen/000000/left/000000001.png"]) == 255, occluded)
-    kitti, _ = sample_files("kitti", "000000001", 0, members)
+    kitti = export_format("kitti").sample_files("000000001", 0, members).files
     noc = decode(kitti["training/disp_noc_0/000000001_10.png"])
     occ = decode(kitti["training/disp_occ_0/000000001_10.png"])
     assert (noc[occluded] == 0).all() and (noc[~occluded] == occ[~occluded]).all() and (occ > 0).all()
-    middlebury, _ = sample_files("middlebury", "000000001", 0, members)
+    middlebury = export_format("middlebury").sample_files("000000001", 0, members).files
     nocc = decode(middlebury["trainingF/000000001/mask0nocc.png"])
     assert (nocc[occluded] == 128).all() and (nocc[~occluded] == 255).all()
     half = decode(middlebury["trainingH/000000001/mask0nocc.png"])  # nearest: (4, 5), a column of three is two
@@ -169,7 +182,7 @@ def test_parallel_export_writes_the_same_files(built, tmp_path):
     export(built.root, tmp_path / "two", "middlebury", jobs=2, progress=False)
     one = {p.relative_to(tmp_path / "one"): p.read_bytes() for p in (tmp_path / "one").rglob("*") if p.is_file()}
     two = {p.relative_to(tmp_path / "two"): p.read_bytes() for p in (tmp_path / "two").rglob("*") if p.is_file()}
-    assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 2  # 3 levels, + the record and the scene list
+    assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 5  # 3 levels, + the record, the scene list, 3 split lists
     assert all(one[p] == two[p] for p in one if p.name != "mfsgen_export.json")
 
 
@@ -177,9 +190,9 @@ def test_cli_export(built, tmp_path):
     result = CliRunner().invoke(main, ["export", str(built.root), "--format", "sceneflow", str(tmp_path / "sf"), "--no-progress"])
     assert result.exit_code == 0, result.output
     assert "4 samples written" in result.output
-    assert len(list((tmp_path / "sf").rglob("*.pfm"))) == 4
-    assert "note: torchvision's SceneFlowStereo" in result.output and "encode.optional_members: [disp_right.exr]" in result.output
+    assert len(list((tmp_path / "sf").rglob("*.pfm"))) == 8  # left and (computed) right disparities
+    assert "note: the right-view disparity is computed" in result.output and "[disp_right.exr]" in result.output
     bad = CliRunner().invoke(main, ["export", str(built.root), "--format", "kitti", str(tmp_path / "sf")])
     assert bad.exit_code == 1 and "sceneflow export" in bad.output
-    choices = next(p for p in main.commands["export"].params if p.name == "fmt").type.choices
-    assert tuple(choices) == FORMATS
+    usage = CliRunner().invoke(main, ["export", "--help"]).output
+    assert all(f"{name}: " in usage for name in FORMATS)  # the choices are the registry's
