@@ -298,10 +298,9 @@ def _check_depth_cache(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) 
         return []
     try:
         text = layout.storage.read_text(layout.resolved_manifest)
+        depth = (load_yaml(text, RESOLVED_MANIFEST) or {}).get("depth") or {}
     except FileNotFoundError:
-        text = None  # a merged folder's
-    try:
-        depth = ((load_yaml(text, RESOLVED_MANIFEST) or {}).get("depth") or {}) if text is not None else None
+        depth = None  # a merged folder's: no manifest
     except (OSError, YamlError, AttributeError) as error:
         return [Problem("missing_file", f"manifest.resolved.yaml cannot be read ({error}): depth_cache paths are not checked")]
     own = layout.relative(layout.depth_cache)
