@@ -244,6 +244,12 @@ def test_verify_checks_depth_cache_paths(made):
     for parquet in (out / "index.parquet", out / "shards" / "000000.parquet"):
         resign(parquet, lambda row: row | {"depth_cache": entry if row["index"] == 0 else None})
     assert not problems(out, "bad_row")
+    # a folder `mfsgen merge` made has no manifest: its parts' caches outside it are entries too
+    (out / "manifest.resolved.yaml").unlink()
+    for path, found in (("/data/cache/ab/ab" + "0" * 62 + ".exr", False), ("/data/../etc/ab/ab" + "0" * 62 + ".exr", True)):
+        for parquet in (out / "index.parquet", out / "shards" / "000000.parquet"):
+            resign(parquet, lambda row, path=path: row | {"depth_cache": path if row["index"] == 0 else None})
+        assert bool(problems(out, "bad_row")) == found, path
 
 
 def test_a_killed_curations_temporaries_are_reported_and_removed(made, scored, tmp_path):
