@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -88,11 +89,14 @@ def contact_sheet(
     return np.vstack([header, *rows, footer])
 
 
-def write_preview(out_dir: str | Path, output: Path, count: int, seed: int = 0) -> int:
+def write_preview(
+    out_dir: str | Path, output: Path, count: int, seed: int = 0, storage_options: Mapping[str, Any] | None = None
+) -> int:
     """Draw ``count`` random successful samples (``seed`` picks them; every sample when the run has
-    fewer) of the finished run ``out_dir`` into the PNG ``output``; returns how many it drew.
-    Raises ValueError / OSError naming the problem (no successful sample, one that does not read)."""
-    dataset = open_dataset(out_dir)
+    fewer) of the finished run ``out_dir`` (a folder or a URL, read with ``storage_options``) into
+    the PNG ``output``; returns how many it drew. Raises ValueError / OSError naming the problem
+    (no successful sample, one that does not read)."""
+    dataset = open_dataset(out_dir, storage_options=storage_options)
     if len(dataset) == 0:
         raise ValueError(f"{out_dir} has no successful samples to show")
     count = min(count, len(dataset))
