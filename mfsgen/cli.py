@@ -16,7 +16,6 @@ from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
 from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.shards.index import CURATE_METRICS
-from mfsgen.shards.layout import OutputLayout
 
 FILE = click.Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
 FOLDER = click.Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
@@ -64,19 +63,6 @@ STORAGE_OPTIONS = click.option(
     help="An fsspec option for a URL OUT (endpoint_url=..., anon=true), repeatable; as a manifest's "
     "storage_options. Prefer the environment for credentials (docs/ARCHITECTURE.md).",
 )
-
-
-def _ok_count(out_dir: Path | str, options: dict[str, Any]) -> int | None:
-    """The successful samples of OUT's index (a progress bar's total); None when it does not read
-    (the command then says what is wrong)."""
-    from mfsgen.common.storage import Storage
-    from mfsgen.shards.index import read_parquet
-
-    layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), options)]))
-    try:
-        return read_parquet(layout.index, columns=["status"], store=layout.storage).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):
-        return None
 
 
 def _fail(message: str, code: int) -> NoReturn:
@@ -351,9 +337,10 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     """
     from tqdm import tqdm
 
+    from mfsgen.shards.index import ok_count
     from mfsgen.shards.verify import VerifyError, report_lines, verify_output
 
-    total = _ok_count(out_dir, storage_options)
+    total = ok_count(str(out_dir), storage_options)
     with tqdm(total=total, unit="sample", disable=no_progress or total is None, file=sys.stderr) as bar:
         try:
             report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
@@ -410,8 +397,9 @@ def stats(
 
     from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
+    from mfsgen.shards.index import ok_count
 
-    total = _ok_count(out_dir, storage_options)
+    total = ok_count(str(out_dir), storage_options)
     with tqdm(total=total, unit="sample", disable=no_progress or no_pixels or total is None, file=sys.stderr) as bar:
         try:
             result = compute_stats(

@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
+from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import MEMBERS, Member, field_column, registered_members
 from mfsgen.shards.writer import MemberLocation
 from mfsgen.synthesis.result import FILL_TEXT_KEYS, METRIC_STAT_KEYS, METRIC_TEXT_KEYS, STATS_COLUMNS
@@ -276,3 +277,15 @@ def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -
     table = table.sort_by("index").replace_schema_metadata(None)
     write_table(table, path, store=store)
     return table
+
+
+def ok_count(root: str, storage_options: Mapping[str, Any] | None = None) -> int | None:
+    """The successful samples in the index of the output folder ``root`` (a progress bar's
+    total); None when it does not read (the command that reads it then says what is wrong)."""
+    layout = OutputLayout(root, Storage.of([(root, dict(storage_options or {}))]))
+    try:
+        return int(
+            read_parquet(layout.index, columns=["status"], store=layout.storage).column("status").to_pylist().count(STATUS_OK)
+        )
+    except (OSError, ValueError):
+        return None
