@@ -54,7 +54,8 @@ class SampleResult(Protocol):
     """What a synthesis method makes (``mfsgen.synthesis.result.SynthesisResult``), as the steps
     after synthesis read it: right (H, W, 3) uint8; disparity (H, W) float32 px; covered (H, W)
     bool; stats; background; left (the stored left view when the method changed it);
-    right_disparity (H, W) float32 px or None."""
+    right_disparity (H, W) float32 px or None; views, the extra views (``synthesis.views``:
+    ``mfsgen.synthesis.views.ExtraView``), empty for one view."""
 
     right: np.ndarray
     disparity: np.ndarray
@@ -63,6 +64,7 @@ class SampleResult(Protocol):
     background: str | None
     left: np.ndarray | None
     right_disparity: np.ndarray | None
+    views: tuple[Any, ...]
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ import pyarrow.parquet as pq
 
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
-from mfsgen.shards.members import ALL_FIELDS, field_column
+from mfsgen.shards.members import ALL_FIELDS, VIEW_STAT_COLUMNS, field_column
 from mfsgen.shards.writer import MemberLocation
 from mfsgen.synthesis.result import FILL_TEXT_KEYS, METRIC_STAT_KEYS, METRIC_TEXT_KEYS, STATS_COLUMNS
 
@@ -70,6 +70,7 @@ SCHEMA = pa.schema(
         ("depth_cache", pa.string()),
         ("name", pa.string()),
         ("method", pa.string()),
+        *[(name, pa.float32()) for name in VIEW_STAT_COLUMNS],  # null for the slots a sample has no view in
         *[(name, pa.float32()) for name in CONFIDENCE_COLUMNS],
         *[(f"{CURATE_PREFIX}{metric}", pa.float64()) for metric in CURATE_METRICS],  # as `mfsgen eval` reports them
         ("curate_round", pa.int32()),

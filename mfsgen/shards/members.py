@@ -28,6 +28,7 @@ from mfsgen.common.codecs import (
     encode_mask,
     encode_png,
 )
+from mfsgen.synthesis.views import MAX_EXTRA_VIEWS, RIGHT_BASELINE, ExtraView
 from mfsgen.synthesis.warp import left_occlusion, warp_with_zbuffer
 
 
@@ -114,6 +115,12 @@ def left_confidence(views: SampleViews) -> np.ndarray:
     return np.where(np.isfinite(views.disparity), confidence, np.float32(0.0)).astype(np.float32)
 
 
+# The per-view index columns of each extra view, after its image member's column prefix
+# (``view1_baseline``): the baseline (a multiple of the drawn scale), and the view's hole and
+# filled fractions (as the sample's ``hole_fraction`` and ``filled_fraction`` for the right view).
+VIEW_STATS = ("baseline", "hole_fraction", "filled_fraction")
+
+
 @dataclass(frozen=True)
 class Member:
     """field: tar member suffix; column: prefix of its index columns (``{column}_offset``,
@@ -126,6 +133,8 @@ class Member:
     and its depth, not to one synthesis (conf.png), so a loader that synthesises anew (online
     mode) still carries it, mirrored when it mirrors the image. Adding an optional member is one row here: encode,
     the index, the reader, the torch items, their augmentation and the export loop over this table.
+    slot: the members of an extra view (``synthesis.views``) say which, 1-based (`view_members`);
+    they live on their own view's grid, so ``view`` is None.
     """
 
     field: str
@@ -138,6 +147,7 @@ class Member:
     resample: Resample | None = None
     produce: Callable[[SampleViews], np.ndarray] | None = None
     of_input: bool = False
+    slot: int | None = None
 
     def __post_init__(self) -> None:
         if self.produce is not None and (self.view is None or self.resample is None):
@@ -153,6 +163,36 @@ class Member:
         if self.view is None or self.resample is None:
             raise ValueError(f"{self.field} is not an array that loaders move with the sample")
         return self.view, self.resample
+
+
+def view_members(slot: int) -> tuple[Member, Member, Member]:
+    """The members of extra view ``slot`` (1-based; slot k holds the k-th smallest baseline other
+    than 1.0, the index's ``view{k}_baseline``): its image, coverage and own disparity."""
+    name = f"view{slot}"
+    return (
+        Member(f"{name}.png", name, name, _encode_rgb, decode_rgb, f"(H, W, 3) uint8, view {slot}", None, "linear", slot=slot),
+        Member(
+            f"{name}_mask.png",
+            f"{name}_mask",
+            f"{name}_covered",
+            _encode_mask,
+            decode_mask,
+            f"(H, W) bool, 255 where the warp reached extra view {slot}",
+            resample="nearest",
+            slot=slot,
+        ),
+        Member(
+            f"{name}_disp.exr",
+            f"{name}_disp",
+            f"{name}_disparity",
+            _encode_disparity,
+            decode_exr,
+            f"(H, W) float32, pixels at the unit baseline, the disparity seen from extra view {slot} (0 where no "
+            "source pixel lands): with view i on the left of view j, their pair's disparity is (b_j - b_i) times view i's",
+            resample="disparity",
+            slot=slot,
+        ),
+    )
 
 
 MEMBERS: tuple[Member, ...] = (
@@ -216,16 +256,70 @@ MEMBERS: tuple[Member, ...] = (
         produce=left_confidence,
         of_input=True,
     ),
+    *(entry for slot in range(1, MAX_EXTRA_VIEWS + 1) for entry in view_members(slot)),
     Member("json", "json", "provenance", _encode_json, json.loads, "provenance: source, seed, model, settings, stats"),
 )
 BY_FIELD: dict[str, Member] = {m.field: m for m in MEMBERS}
 # Every sample has FIELDS; a pipeline may add OPTIONAL_FIELDS (encode: {optional_members: [...]}).
-FIELDS: tuple[str, ...] = tuple(m.field for m in MEMBERS if not m.optional)
+FIELDS: tuple[str, ...] = tuple(m.field for m in MEMBERS if not m.optional and m.slot is None)
+# The members of the extra views (synthesis.views), slot by slot.
+VIEW_FIELDS: tuple[str, ...] = tuple(m.field for m in MEMBERS if m.slot is not None)
 OPTIONAL_FIELDS: tuple[str, ...] = tuple(m.field for m in MEMBERS if m.optional)
 ALL_FIELDS: tuple[str, ...] = tuple(BY_FIELD)
 OPTIONAL_MEMBERS: tuple[Member, ...] = tuple(m for m in MEMBERS if m.optional)
 # The encode step's setting type, from the table (a runtime Literal: mypy cannot check its values).
 OptionalField = Literal[OPTIONAL_FIELDS]  # type: ignore[valid-type]
+
+
+VIEW_MEMBERS: dict[int, tuple[Member, ...]] = {
+    slot: tuple(m for m in MEMBERS if m.slot == slot) for slot in range(1, MAX_EXTRA_VIEWS + 1)
+}
+SOURCE_BASELINE = 0.0
+
+
+def view_stat_column(slot: int, stat: str) -> str:
+    """The index column of extra view ``slot``'s statistic ``stat`` (one of `VIEW_STATS`)."""
+    return f"{VIEW_MEMBERS[slot][0].column}_{stat}"
+
+
+VIEW_STAT_COLUMNS: tuple[str, ...] = tuple(view_stat_column(slot, stat) for slot in VIEW_MEMBERS for stat in VIEW_STATS)
+
+
+def view_columns(views: Sequence[ExtraView]) -> dict[str, float]:
+    """The per-view index columns of a sample's extra views (`VIEW_STATS`), slot by slot."""
+    columns: dict[str, float] = {}
+    for slot, view in enumerate(views, 1):
+        values = {"baseline": view.baseline, "hole_fraction": view.hole_fraction, "filled_fraction": view.filled_fraction}
+        columns |= {view_stat_column(slot, stat): float(values[stat]) for stat in VIEW_STATS}
+    return columns
+
+
+@dataclass(frozen=True)
+class ViewFields:
+    """Where one view of a sample is stored: baseline (multiple of the drawn scale: 0 the source,
+    1 the right view); the fields of its image, its coverage (None for the source: every pixel is
+    its own) and its disparity at the unit baseline (None where the output lacks it: the right
+    view's is ``disp_right.exr``, an optional member of one-view runs)."""
+
+    baseline: float
+    image: str
+    covered: str | None
+    disparity: str | None
+
+
+def sample_view_fields(extra: Mapping[int, float], fields: Sequence[str]) -> tuple[ViewFields, ...]:
+    """Every view of a sample in ascending baseline order: the source, the right view and the
+    extra views ``extra`` (baseline by slot, the index's ``view{k}_baseline``). fields: the members
+    the output holds."""
+    right_disparity = "disp_right.exr" if "disp_right.exr" in fields else None
+    views = [
+        ViewFields(SOURCE_BASELINE, "left.png", None, "disp.exr"),
+        ViewFields(RIGHT_BASELINE, "right.png", "mask.png", right_disparity),
+    ]
+    for slot, baseline in extra.items():
+        image, covered, disparity = (m.field for m in VIEW_MEMBERS[slot])
+        views.append(ViewFields(baseline, image, covered, disparity))
+    return tuple(sorted(views, key=lambda view: view.baseline))
 
 
 def member(field: str) -> Member:
@@ -251,6 +345,7 @@ def encode_sample(
     png_encoder: str = DEFAULT_PNG_ENCODER,
     disparity_precision: str = DEFAULT_DISPARITY_PRECISION,
     optional: Mapping[str, np.ndarray] | None = None,
+    views: Sequence[ExtraView] = (),
 ) -> dict[str, bytes]:
     """Encode one sample's members, keyed by field, in `MEMBERS` order.
 
@@ -260,10 +355,14 @@ def encode_sample(
     ``mfsgen.common.codecs.encode_png``. disparity_precision: ``exact`` or ``1/N``, see
     ``mfsgen.common.codecs.encode_disparity``. optional: values of optional members by field
     (``occ.png``: (H, W) bool, ``disp_right.exr``: (H, W) float32 px); those not given are left out.
+    views: the extra views (``synthesis.views``), slot k the k-th (`view_members`).
     """
     options = EncodeOptions(png_level, png_encoder, disparity_precision)
     values = {"left": left, "right": right, "disparity": disparity, "covered": covered, "provenance": provenance}
     values |= {BY_FIELD[field].key: value for field, value in (optional or {}).items()}
+    for slot, view in enumerate(views, 1):
+        image, mask, own = VIEW_MEMBERS[slot]
+        values |= {image.key: view.image, mask.key: view.covered, own.key: view.disparity}
     return {m.field: m.encode(values[m.key], options) for m in MEMBERS if m.key in values}
 
 

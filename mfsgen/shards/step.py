@@ -17,7 +17,15 @@ from mfsgen.common.codecs import (
 )
 from mfsgen.common.settings import setting, to_dict
 from mfsgen.common.steps import Sample, SampleResult, SampleStep, StepResources
-from mfsgen.shards.members import OPTIONAL_FIELDS, OptionalField, SampleViews, encode_sample, produce_optional, provenance
+from mfsgen.shards.members import (
+    OPTIONAL_FIELDS,
+    OptionalField,
+    SampleViews,
+    encode_sample,
+    produce_optional,
+    provenance,
+    view_columns,
+)
 from mfsgen.synthesis.inpaint_model import model_fill, run_inpainter
 from mfsgen.synthesis.methods import recorded_settings
 
@@ -65,8 +73,10 @@ class EncodeSettings:
 
 
 def sample_stats(result: SampleResult) -> dict[str, float | bool | str]:
-    """A synthesis result's statistics as JSON values (all_flying bool, texts str, the rest float)."""
-    return {k: (bool(v) if k == "all_flying" else v if isinstance(v, str) else float(v)) for k, v in result.stats.items()}
+    """A synthesis result's statistics as JSON values (all_flying bool, texts str, the rest float),
+    then its extra views' (`view_columns`: none for a one-view sample)."""
+    stats = {k: (bool(v) if k == "all_flying" else v if isinstance(v, str) else float(v)) for k, v in result.stats.items()}
+    return stats | view_columns(result.views)
 
 
 def synthesised(sample: Sample) -> SampleResult:
@@ -112,7 +122,10 @@ class EncodeStep(SampleStep):
         self.flip_consistency = flip_consistency
         self.inpaint_model_sha256 = inpaint_model_sha256
         confidence = ("conf.png",) if flip_consistency and "conf.png" not in settings.optional_members else ()
-        self.optional_fields: tuple[str, ...] = (*settings.optional_members, *confidence)
+        # many views: the right view's own disparity too, so that it pairs with every other view
+        views = getattr(synthesis, "views", (1.0,))
+        right = ("disp_right.exr",) if len(views) > 1 and "disp_right.exr" not in settings.optional_members else ()
+        self.optional_fields: tuple[str, ...] = (*settings.optional_members, *right, *confidence)
 
     @classmethod
     def requirements(cls, settings: EncodeSettings) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -174,4 +187,5 @@ class EncodeStep(SampleStep):
             png_encoder=self.settings.png_encoder,
             disparity_precision=self.settings.disparity_precision,
             optional=self.optional(sample),
+            views=result.views,
         )

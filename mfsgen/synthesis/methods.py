@@ -34,6 +34,7 @@ from mfsgen.synthesis.result import SynthesisResult
 from mfsgen.synthesis.shared import OtherImages, background_rng
 from mfsgen.synthesis.superpixels import SuperpixelSettings, run_superpixels
 from mfsgen.synthesis.svsm import SvsmSettings, run_svsm
+from mfsgen.synthesis.views import DEFAULT_VIEWS
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,9 @@ class Method:
     extra: str | None = None
     takes_focal: bool = False  # run also takes ``focal_px=`` and ``exif_focal_px=`` (each a focal length or None)
     uses_depth: bool = True  # False: the method ignores depth, and its pipelines have no depth step
+    # Why the method cannot make many views (synthesis.views), or None: it can, since its right
+    # view is a forward warp of the unchanged source by a disparity of it (mfsgen.synthesis.views).
+    one_view: str | None = None
 
 
 def run_mfs(
@@ -83,14 +87,21 @@ def run_mfs(
     return result
 
 
+_AFFINE_ONE_VIEW = "its right view is an affine transform of a crop, and its left view that crop: no disparity of the source view"
+_PASTED_ONE_VIEW = "its views show pasted regions over hidden layers that exist only in its own two views"
+_SVSM_ONE_VIEW = (
+    "its right view is the selection module's average of shifted planes, with no z-test, so no view of it has a "
+    "disparity of its own to pair with the others"
+)
+
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("mfs", SynthesisSettings, run_mfs, takes_focal=True),
-        Method("affine", AffineSettings, run_affine, uses_depth=False),
-        Method("pasted_shapes", PastedShapesSettings, run_pasted_shapes, uses_depth=False),
+        Method("affine", AffineSettings, run_affine, uses_depth=False, one_view=_AFFINE_ONE_VIEW),
+        Method("pasted_shapes", PastedShapesSettings, run_pasted_shapes, uses_depth=False, one_view=_PASTED_ONE_VIEW),
         Method("superpixels", SuperpixelSettings, run_superpixels, requires=("skimage",), extra="baselines", uses_depth=False),
-        Method("svsm", SvsmSettings, run_svsm),
+        Method("svsm", SvsmSettings, run_svsm, one_view=_SVSM_ONE_VIEW),
     )
 }
 
@@ -105,8 +116,12 @@ def get_method(name: str) -> Method:
 def recorded_settings(settings: Any) -> dict[str, Any]:
     """A method's settings as a sample's provenance records them: plain JSON values with every
     default resolved, so that no value is null and every run's ``settings`` has one type.
-    ``max_disparity: None`` (the rule's default range) becomes that range; the range is floats."""
+    ``max_disparity: None`` (the rule's default range) becomes that range; the range is floats.
+    ``views`` is recorded only when there are several: a one-view sample's provenance is what it
+    was before views existed."""
     values = to_dict(settings)
+    if tuple(values.get("views", ())) == DEFAULT_VIEWS:
+        del values["views"]
     if "max_disparity" in values:
         bounds = values["max_disparity"]
         values["max_disparity"] = [float(v) for v in (DEFAULT_RANGES[values["rule"]] if bounds is None else bounds)]

@@ -35,6 +35,7 @@ from mfsgen.synthesis.inpaint_model import Inpainter, InpaintModelSettings
 from mfsgen.synthesis.result import Stat, SynthesisResult
 from mfsgen.synthesis.shared import sample_stats
 from mfsgen.synthesis.sharpen import sharpen as sharpen_disparity
+from mfsgen.synthesis.views import DEFAULT_VIEWS, ExtraView, ViewFill, check_views, extra_baselines, make_views
 from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, WarpResult, warp_with_zbuffer
 
 
@@ -89,8 +90,16 @@ class SynthesisSettings:
         help="rule metric: the focal length: auto = the depth model's, else the image's EXIF, else fov; "
         "exif = EXIF, else fov (ignores the model's); fov = always fov",
     )
+    views: tuple[float, ...] = setting(
+        DEFAULT_VIEWS,
+        minItems=1,
+        help="baselines of the views to make, multiples of the drawn scale: 1.0 is the right view (always made), "
+        "negative values views left of the source, fractions views in between, e.g. [-1.0, 0.5, 1.0, 2.0] "
+        "(docs/synthesis.md, 'Many views')",
+    )
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "views", check_views(self.views))
         model = self.inpaint_model
         if isinstance(model, str):  # the short form names just the model
             model = InpaintModelSettings(model=model)
@@ -167,7 +176,8 @@ def synthesize(
     ``inpaint`` (the holes from the farther surface beside them, ``mfsgen.synthesis.inpaint``) and
     ``inpaint_model`` (the network ``inpainter``). rng: Generator or int seed; the result is a
     deterministic function of it (None: fresh entropy). timings: if given, seconds spent per stage
-    (``disparity``, ``sharpen``, ``warp``, ``fill``) are added to it, for benchmarks and the run summary.
+    (``disparity``, ``sharpen``, ``warp``, ``fill``, and ``views``, the extra views' warps and fills)
+    are added to it, for benchmarks and the run summary.
     focal_px: the focal length in pixels at the image's resolution, when the depth source gives one
     (Depth Pro, Metric3D). exif_focal_px: the image's EXIF's, same pixels. Rule ``metric`` picks one
     of them or the ``fov`` setting as ``focal`` says (``choose_focal``) and reports which in the
@@ -188,6 +198,9 @@ def synthesize(
     clock.lap("warp")
     right = _fill(image, warp, background, config, inpainter)
     clock.lap("fill")
+    views = _views(image, disparity, config, lambda view: _fill(image, view, background, config, inpainter))
+    if views:
+        clock.lap("views")
     collisions = warp.collisions / disparity.size
     stats = sample_stats(
         disparity,
@@ -200,7 +213,7 @@ def synthesize(
     )
     stats |= metric_stats  # after the index's columns, in its order
     return SynthesisResult(
-        right=right, disparity=disparity, covered=warp.covered, stats=stats, right_disparity=warp.right_disparity
+        right=right, disparity=disparity, covered=warp.covered, stats=stats, right_disparity=warp.right_disparity, views=views
     )
 
 
@@ -269,6 +282,11 @@ def _disparity(
         return disparity, float(disparity.max()), {"baseline": baseline, "focal_px": focal, "focal_source": source}
     scale = sample_scale(generator, width, config.rule, config.max_disparity)
     return disparity_from_inverse_depth(to_inverse_depth(depth, kind), scale, config.normalise), scale, {}
+
+
+def _views(image: np.ndarray, disparity: np.ndarray, config: SynthesisSettings, fill: ViewFill) -> tuple[ExtraView, ...]:
+    """The sample's views beyond the right one (``config.views``), each filled by ``fill``."""
+    return make_views(image, disparity, extra_baselines(config.views), config.discontinuity, fill, config.fill)
 
 
 def _fill(

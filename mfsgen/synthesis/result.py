@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from mfsgen.synthesis.views import ExtraView
 
 # A per-sample statistic: a float, the boolean ``all_flying`` or a text (``fill``, ``focal_source``).
 Stat = float | bool | str
@@ -50,3 +54,4 @@ class SynthesisResult:
     background: str | None = None
     left: np.ndarray | None = None
     right_disparity: np.ndarray | None = None
+    views: tuple[ExtraView, ...] = ()

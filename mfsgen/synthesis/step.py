@@ -42,13 +42,18 @@ class SynthesisStep(SampleStep):
 
     def _fill_holes(self, samples: Sequence[Sample]) -> None:
         results = [s.result for s in samples if s.result is not None]
+        views = [view for result in results for view in result.views]  # every view's holes in the same calls
         assert self.inpainter is not None
         try:
-            filled = self.inpainter.fill([r.right for r in results], [~r.covered for r in results])
+            filled = self.inpainter.fill(
+                [r.right for r in results] + [v.image for v in views], [~r.covered for r in results] + [~v.covered for v in views]
+            )
         except ModelSpecError as error:  # an output that is not the images the spec promised
             raise SampleError("synthesis.inpaint_output", str(error)) from error
-        for result, right in zip(results, filled, strict=True):
+        for result, right in zip(results, filled[: len(results)], strict=True):
             result.right = right
+        for view, image in zip(views, filled[len(results) :], strict=True):
+            view.image = image
 
     @classmethod
     def settings_type(cls, values: Mapping[str, Any]) -> type:
@@ -56,7 +61,10 @@ class SynthesisStep(SampleStep):
         method = values.get("method", "mfs")
         if method not in METHODS:
             raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}")
-        return METHODS[method].settings
+        chosen = METHODS[method]
+        if "views" in values and chosen.one_view is not None:
+            raise ValueError(f"views: method {method!r} makes one view only: {chosen.one_view}")
+        return chosen.settings
 
     @classmethod
     def requirements(cls, settings: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:

@@ -24,7 +24,8 @@ from mfsgen.synthesis.shared import (
     check_ranges,
     sample_stats,
 )
-from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, warp_with_zbuffer
+from mfsgen.synthesis.views import DEFAULT_VIEWS, check_views, extra_baselines, make_views
+from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, WarpResult, warp_with_zbuffer
 
 
 @dataclass(frozen=True)
@@ -54,8 +55,12 @@ class SuperpixelSettings:
     discontinuity: float = setting(
         DEFAULT_DISCONTINUITY, minimum=0, help="warp: disparity step, px, between adjacent pixels that separates surfaces"
     )
+    views: tuple[float, ...] = setting(
+        DEFAULT_VIEWS, minItems=1, help="baselines of the views to make, multiples of the disparity map (as mfs's views)"
+    )
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "views", check_views(self.views))
         check_ranges(self, "scale", "sigma", "min_size", "plane_a", "plane_b", "plane_c", "foreground_offset")
 
 
@@ -126,11 +131,15 @@ def run_superpixels(
     image = as_rgb(image)
     drawn = superpixel_disparity(image, np.random.default_rng(seed), settings)
     warp = warp_with_zbuffer(image, drawn.disparity, discontinuity=settings.discontinuity)
-    right, source = warp.right, None
-    if settings.fill == "background":
-        background, source = others.draw(background_rng(seed))
-        right = fill_holes(right, warp.covered, background, reference=image)
+    background, source = others.draw(background_rng(seed)) if settings.fill == "background" else (None, None)
+
+    def fill(view: WarpResult) -> np.ndarray:
+        return view.right if background is None else fill_holes(view.right, view.covered, background, reference=image)
+
     stats = sample_stats(
         drawn.disparity, warp.covered, scale=0.0, collision_fraction=warp.collisions / drawn.disparity.size, fill=settings.fill
     )
-    return SynthesisResult(right=right, disparity=drawn.disparity, covered=warp.covered, stats=stats, background=source)
+    views = make_views(image, drawn.disparity, extra_baselines(settings.views), settings.discontinuity, fill, settings.fill)
+    return SynthesisResult(
+        right=fill(warp), disparity=drawn.disparity, covered=warp.covered, stats=stats, background=source, views=views
+    )
