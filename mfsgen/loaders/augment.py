@@ -25,7 +25,7 @@ returned so that runs are reproducible and testable.
 from __future__ import annotations
 
 import statistics
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from typing import Literal
@@ -461,6 +461,23 @@ def erase_patches(
     return image, tuple(boxes)
 
 
+@dataclass(frozen=True)
+class AugmentedViews:
+    """Several views of one sample after `augment_views`: images (3, h, w) float32 each, as
+    `AugmentedPair`'s; disparities (h, w) float32 px, 0 where not finite, and their valid masks,
+    one per disparity given (None where none was); right_params: the draws of each view after the
+    first; the rest as `AugmentedPair`."""
+
+    images: list[np.ndarray]
+    disparities: list[np.ndarray | None]
+    valid: list[np.ndarray | None]
+    crop: tuple[int, int]
+    right_params: list[RightParams]
+    shared_params: JitterParams | None
+    spatial: SpatialParams
+    extras: dict[str, np.ndarray]
+
+
 def augment_pair(
     left: np.ndarray,
     right: np.ndarray,
@@ -479,28 +496,62 @@ def augment_pair(
     view, a right-view disparity that follows the right one), returned in `AugmentedPair.extras`.
     The crop takes the same window from all of them, which keeps the disparity aligned (both
     views shift by the same columns); a sample smaller than the crop is zero-padded and the
-    padding is invalid.
+    padding is invalid. `augment_views` with the two views.
     """
-    if left.shape != right.shape or left.shape[:2] != disparity.shape:
-        raise ValueError(f"left {left.shape}, right {right.shape} and disparity {disparity.shape} must share (H, W)")
+    views = augment_views([left, right], [disparity, None], rng, settings, extras=extras)
+    target, valid = views.disparities[0], views.valid[0]
+    assert target is not None and valid is not None
+    left_chw, right_chw = views.images
+    return AugmentedPair(
+        left_chw, right_chw, target, valid, views.crop, views.right_params[0], views.shared_params, views.spatial, views.extras
+    )
+
+
+def augment_views(
+    images: Sequence[np.ndarray],
+    disparities: Sequence[np.ndarray | None],
+    rng: np.random.Generator,
+    settings: AugmentSettings,
+    *,
+    extras: Mapping[str, Extra] | None = None,
+) -> AugmentedViews:
+    """`augment_pair` over any number of views of one sample, each moved the same way.
+
+    images: (H, W, 3) uint8 RGB, at least two; the first is the reference view (the pair's left),
+    every other one takes the right view's part: its crop window shifted by the one y-jitter, the
+    right-image augmentation and eraser patches, each view its own draws, in order. disparities:
+    (H, W) float32 px, one per image, of that view (None: none). The one spatial scale, crop window
+    and shared jitter apply to every view; each disparity goes through the max-disparity rule.
+    With two views the draws are `augment_pair`'s.
+    """
+    if len(images) < 2 or len(disparities) != len(images):
+        raise ValueError(
+            f"augment_views needs two or more views and one disparity (or None) each, got {len(images)} and {len(disparities)}"
+        )
+    shape = images[0].shape
+    for array in [*images, *(d for d in disparities if d is not None)]:
+        if array.shape[:2] != shape[:2] or (array.ndim == 3 and array.shape != shape):
+            raise ValueError(f"every view and disparity must share (H, W): {shape} and {array.shape}")
     extras = dict(extras or {})
     for name, extra in extras.items():
-        if extra.array.shape != disparity.shape:
-            raise ValueError(f"{name} {extra.array.shape} and disparity {disparity.shape} must share (H, W)")
+        if extra.array.shape != shape[:2]:
+            raise ValueError(f"{name} {extra.array.shape} and the views {shape[:2]} must share (H, W)")
+    views, maps = list(images), list(disparities)
     scale_x = scale_y = 1.0
     if settings.spatial:
-        scale_x, scale_y = draw_scale(rng, settings, disparity.shape)
-        size = scaled_size(disparity.shape, scale_x, scale_y)
+        scale_x, scale_y = draw_scale(rng, settings, shape[:2])
+        size = scaled_size(shape[:2], scale_x, scale_y)
+        scale_x, scale_y = size[0] / shape[1], size[1] / shape[0]
         extras = {name: _scale_extra(extra, size) for name, extra in extras.items()}
-        left, right, disparity, scale_x, scale_y = scale_sample(left, right, disparity, scale_x, scale_y)
-    left, right, disparity, arrays, (top, offset, y_shift) = _crop_sample(left, right, disparity, extras, rng, settings)
-    left_f, right_f, shared, right_params, erased = _photometric(left, right, rng, settings)
-    target, valid = limit_disparity(disparity, settings.max_disparity, settings.disparity_limit)
-    return AugmentedPair(
-        to_chw(left_f, settings.normalise),
-        to_chw(right_f, settings.normalise),
-        target,
-        valid,
+        views = [cv2.resize(view, size, interpolation=cv2.INTER_LINEAR) for view in views]
+        maps = [None if d is None else scale_disparity(d, size) for d in maps]
+    views, maps, arrays, (top, offset, y_shift) = _crop_views(views, maps, extras, rng, settings)
+    floats, shared, right_params, erased = _photometric(views, rng, settings)
+    limited = [None if d is None else limit_disparity(d, settings.max_disparity, settings.disparity_limit) for d in maps]
+    return AugmentedViews(
+        [to_chw(view, settings.normalise) for view in floats],
+        [None if pair is None else pair[0] for pair in limited],
+        [None if pair is None else pair[1] for pair in limited],
         (top, offset),
         right_params,
         shared,
@@ -509,43 +560,51 @@ def augment_pair(
     )
 
 
-def _crop_sample(
-    left: np.ndarray,
-    right: np.ndarray,
-    disparity: np.ndarray,
+def _crop_views(
+    views: list[np.ndarray],
+    disparities: list[np.ndarray | None],
     extras: Mapping[str, Extra],
     rng: np.random.Generator,
     settings: AugmentSettings,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray], tuple[int, int, int]]:
-    """`augment_pair`'s crop: the views, disparity and extra arrays in one window (the right view
-    shifted by its y-jitter), and (top, left, y_shift); all as they are without ``settings.crop``."""
+) -> tuple[list[np.ndarray], list[np.ndarray | None], dict[str, np.ndarray], tuple[int, int, int]]:
+    """`augment_views`'s crop: the views, disparities and extra arrays in one window (every view
+    after the first shifted by the y-jitter), and (top, left, y_shift); all as they are without
+    ``settings.crop``."""
     if settings.crop is None:
-        return left, right, disparity, {name: extra.array for name, extra in extras.items()}, (0, 0, 0)
+        return views, disparities, {name: extra.array for name, extra in extras.items()}, (0, 0, 0)
+    shape = views[0].shape[:2]
     if settings.y_jitter:
-        top, offset, y_shift = jittered_window(rng, disparity.shape, settings.crop, settings.y_jitter)
+        top, offset, y_shift = jittered_window(rng, shape, settings.crop, settings.y_jitter)
     else:
-        (top, offset), y_shift = crop_window(rng, disparity.shape, settings.crop), 0
+        (top, offset), y_shift = crop_window(rng, shape, settings.crop), 0
     # zero padding leaves disparity 0 there, which `limit_disparity` marks invalid
-    right = crop_array(right, top + y_shift, offset, settings.crop)
-    left, disparity = (crop_array(a, top, offset, settings.crop) for a in (left, disparity))
+    tops = [top] + [top + y_shift] * (len(views) - 1)
+    views = [crop_array(view, row, offset, settings.crop) for view, row in zip(views, tops, strict=True)]
+    disparities = [
+        None if d is None else crop_array(d, row, offset, settings.crop) for d, row in zip(disparities, tops, strict=True)
+    ]
     arrays = {name: _crop_extra(extra, top, offset, y_shift, settings.crop) for name, extra in extras.items()}
-    return left, right, disparity, arrays, (top, offset, y_shift)
+    return views, disparities, arrays, (top, offset, y_shift)
 
 
 def _photometric(
-    left: np.ndarray, right: np.ndarray, rng: np.random.Generator, settings: AugmentSettings
-) -> tuple[np.ndarray, np.ndarray, JitterParams | None, RightParams, tuple[tuple[int, int, int, int], ...]]:
-    """`augment_pair`'s colour transforms of the (h, w, 3) uint8 views: both to float32 [0, 1],
-    the shared jitter, the right view's own augmentation and eraser patches. Returns the views and
-    the draws (shared jitter or None, the right view's, the erased boxes)."""
-    left_f = left.astype(np.float32) * np.float32(1 / 255)
-    right_f = right.astype(np.float32) * np.float32(1 / 255)
+    views: Sequence[np.ndarray], rng: np.random.Generator, settings: AugmentSettings
+) -> tuple[list[np.ndarray], JitterParams | None, list[RightParams], tuple[tuple[int, int, int, int], ...]]:
+    """`augment_views`'s colour transforms of the (h, w, 3) uint8 views: all to float32 [0, 1],
+    the shared jitter, then each view after the first its own right-view augmentation and eraser
+    patches. Returns the views and the draws (shared jitter or None, each right view's, the
+    erased boxes of them all)."""
+    floats = [view.astype(np.float32) * np.float32(1 / 255) for view in views]
     shared = None
     if settings.shared_jitter is not None and rng.random() < settings.shared_probability:
         shared = draw_jitter(rng, settings.shared_jitter)
-        left_f, right_f = apply_jitter(left_f, shared), apply_jitter(right_f, shared)
-    right_f, right_params = augment_right(right_f, rng, settings)
-    erased: tuple[tuple[int, int, int, int], ...] = ()
-    if settings.eraser_probability > 0 and rng.random() < settings.eraser_probability:
-        right_f, erased = erase_patches(right_f, rng, settings.eraser_count, settings.eraser_size)
-    return left_f, right_f, shared, right_params, erased
+        floats = [apply_jitter(view, shared) for view in floats]
+    right_params: list[RightParams] = []
+    erased: list[tuple[int, int, int, int]] = []
+    for k in range(1, len(floats)):
+        floats[k], params = augment_right(floats[k], rng, settings)
+        right_params.append(params)
+        if settings.eraser_probability > 0 and rng.random() < settings.eraser_probability:
+            floats[k], boxes = erase_patches(floats[k], rng, settings.eraser_count, settings.eraser_size)
+            erased += boxes
+    return floats, shared, right_params, tuple(erased)

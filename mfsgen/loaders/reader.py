@@ -36,8 +36,13 @@ from mfsgen.shards.members import (
     BY_FIELD,
     FIELDS,
     OPTIONAL_FIELDS,
+    VIEW_FIELDS,
+    VIEW_MEMBERS,
+    ViewFields,
     decode_member,
     field_column,
+    sample_view_fields,
+    view_stat_column,
 )
 
 ON_ERROR = ("raise", "skip")
@@ -240,9 +245,17 @@ class StereoDataset:
             )
             for field in ALL_FIELDS
         }
-        # the standard members, and the optional ones this output's pipeline wrote
+        # the standard members, and the optional ones and extra views' this output's pipeline wrote
         self.fields: tuple[str, ...] = FIELDS + tuple(
-            f for f in OPTIONAL_FIELDS if len(self) and (self._locations[f][:, 0] >= 0).any()
+            f for f in OPTIONAL_FIELDS + VIEW_FIELDS if len(self) and (self._locations[f][:, 0] >= 0).any()
+        )
+        # the baseline of each extra view slot (synthesis.views), NaN where a sample has none
+        self._view_baselines = (
+            np.stack(
+                [index[view_stat_column(slot, "baseline")].to_numpy(zero_copy_only=False) for slot in VIEW_MEMBERS], axis=1
+            ).astype(np.float64)
+            if len(self)
+            else np.zeros((0, len(VIEW_MEMBERS)))
         )
 
     def __len__(self) -> int:
@@ -331,6 +344,13 @@ class StereoDataset:
         finally:
             if handle is not None:
                 handle.close()
+
+    def views(self, i: int) -> tuple[ViewFields, ...]:
+        """Where each view of sample i is stored, in ascending baseline order: the source (0), the
+        right view (1) and the extra views of ``synthesis.views`` (`ViewFields`)."""
+        baselines = self._view_baselines[self._position(i)]
+        extra = {slot: float(b) for slot, b in zip(VIEW_MEMBERS, baselines, strict=True) if np.isfinite(b)}
+        return sample_view_fields(extra, self.fields)
 
     def depth(self, i: int) -> np.ndarray:
         """Sample i's cached raw relative inverse depth, (H, W) float32, from ``depth_cache``."""

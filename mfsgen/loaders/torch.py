@@ -30,14 +30,18 @@ import torch
 import torch.distributed
 import torch.utils.data
 
-from mfsgen.loaders.augment import AugmentSettings, Extra, augment_pair
+from mfsgen.loaders.augment import AugmentSettings, Extra, augment_pair, augment_views
 from mfsgen.loaders.reader import StereoDataset, open_dataset
-from mfsgen.shards.members import OPTIONAL_MEMBERS, Member, member
+from mfsgen.loaders.views import ViewChoice, ViewSelection, arrange_views
+from mfsgen.shards.members import OPTIONAL_MEMBERS, VIEW_FIELDS, Member, member
 
 OFFLINE_FIELDS = ("left.png", "right.png", "disp.exr")
 ONLINE_FIELDS = ("left.png", "json")
 # The keys of every dict item; offline items add the optional members their output holds.
 ITEM_KEYS = ("left", "right", "disparity", "valid", "key", "index")
+# With views=...: a pair's items add its baselines; all views' items are these.
+PAIR_ITEM_KEYS = (*ITEM_KEYS, "baselines")
+ALL_VIEWS_ITEM_KEYS = ("views", "disparities", "valid", "baselines", "key", "index")
 ITEM_MODES = ("dict", "tuple")
 ItemMode = Literal["dict", "tuple"]
 
@@ -65,6 +69,8 @@ class _SampleMaker:
         flip_probability: float,
         item: ItemMode = "dict",
         members: Sequence[str] = (),
+        views: ViewChoice | None = None,
+        view_flip_probability: float = 0.0,
     ) -> None:
         if item not in ITEM_MODES:
             raise ValueError(f"item must be 'dict' or 'tuple', got {item!r}")
@@ -88,18 +94,43 @@ class _SampleMaker:
             m for m in OPTIONAL_MEMBERS if m.field in reader.fields and (m.of_input or not online)
         )
         self.fields = (ONLINE_FIELDS if online else OFFLINE_FIELDS) + tuple(m.field for m in self.carried)
+        self.selection = None if views is None else self._selection(views, members, online)
+        if not 0.0 <= view_flip_probability <= 1.0:
+            raise ValueError(f"view_flip_probability must lie in [0, 1], got {view_flip_probability}")
+        if view_flip_probability and self.selection is None:
+            raise ValueError("view_flip_probability flips the views an item shows: choose them with views=(0.0, 1.0) or others")
+        self.view_flip_probability = view_flip_probability
+
+    def _selection(self, views: ViewChoice, members: Sequence[str], online: bool) -> ViewSelection:
+        """The parsed views=; the items then carry the views alone (read: every stored view)."""
+        selection = ViewSelection.parse(views)
+        if members:
+            raise ValueError(
+                f"members: {list(members)} live on the source and right views; with views= items carry the views alone"
+            )
+        if selection.all and self.item == "tuple":
+            raise ValueError("views='all' gives dict items (views, disparities, valid, baselines); item='tuple' is a pair's")
+        self.carried = ()
+        stored = ("right.png", "disp.exr", "disp_right.exr", *VIEW_FIELDS)
+        self.fields = ONLINE_FIELDS if online else ("left.png", *(f for f in stored if f in self.reader.fields), "json")
+        return selection
 
     @property
     def item_keys(self) -> tuple[str, ...]:
         """The keys of every dict item (None-free: each item has all of them)."""
+        if self.selection is not None:
+            return ALL_VIEWS_ITEM_KEYS if self.selection.all else PAIR_ITEM_KEYS
         return ITEM_KEYS + tuple(m.key for m in self.carried)
 
     def __call__(self, position: int, sample: dict[str, Any], epoch: int) -> dict[str, Any] | tuple:
         """position: the sample's position in `reader`; sample: its members `fields`, decoded."""
         rng = sample_rng(self.seed, epoch, sample["index"])
+        if self.selection is not None:
+            return self._views_item(position, sample, rng, self.selection)
         values = {m.key: sample[m.key] for m in self.carried}
         if self.online:
-            left, right, disparity, mirrored = self._synthesise(position, sample, rng)
+            image, result, mirrored = self._synthesise(position, sample, rng)
+            left, right, disparity = image, result.right, result.disparity
             if mirrored:  # the input's own members turn with the image
                 values = {key: np.ascontiguousarray(value[:, ::-1]) for key, value in values.items()}
         else:
@@ -124,10 +155,62 @@ class _SampleMaker:
         item |= {key: torch.from_numpy(array) for key, array in pair.extras.items()}
         return item
 
-    def _synthesise(
+    def _views_item(
+        self, position: int, sample: dict[str, Any], rng: np.random.Generator, selection: ViewSelection
+    ) -> dict[str, Any] | tuple:
+        """An item of the views ``selection`` chooses (`mfsgen.loaders.views`), augmented alike."""
+        images, disparities = self._online_views(position, sample, rng) if self.online else self._stored_views(position, sample)
+        random_pair = not selection.all and (selection.pairs is None or len(selection.pairs) > 1)
+        chosen = selection.choose(list(images), rng if random_pair else None)
+        flip = bool(self.view_flip_probability) and bool(rng.random() < self.view_flip_probability)
+        needed = chosen if selection.all else chosen[-1:] if flip else chosen[:1]
+        lacking = [b for b in needed if b not in disparities]
+        if lacking:
+            raise ValueError(
+                f"views: {self.reader.root} stores no disparity of the view at baseline {lacking[0]} (the right view's is "
+                "disp_right.exr: write it with encode.optional_members, as every many-view run does)"
+            )
+        arranged = arrange_views(chosen, images, disparities, pair=not selection.all, flip=flip)
+        maps = arranged.disparities + [None] * (len(arranged.images) - len(arranged.disparities))
+        out = augment_views(arranged.images, maps, rng, self.augment)
+        baselines = torch.tensor(arranged.baselines, dtype=torch.float32)
+        if selection.all:
+            return {
+                "views": torch.from_numpy(np.stack(out.images)),
+                "disparities": torch.from_numpy(np.stack([d for d in out.disparities if d is not None])),
+                "valid": torch.from_numpy(np.stack([v for v in out.valid if v is not None])),
+                "baselines": baselines,
+                "key": sample["key"],
+                "index": sample["index"],
+            }
+        left, right = (torch.from_numpy(image) for image in out.images)
+        disparity, valid = torch.from_numpy(maps_first(out.disparities)), torch.from_numpy(maps_first(out.valid))
+        if self.item == "tuple":
+            return left, right, disparity[None], valid
+        item = {"left": left, "right": right, "disparity": disparity, "valid": valid, "key": sample["key"]}
+        return item | {"index": sample["index"], "baselines": baselines}
+
+    def _stored_views(self, position: int, sample: dict[str, Any]) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
+        """Each stored view's image and (where stored) unit-baseline disparity, by baseline."""
+        images, disparities = {}, {}
+        for view in self.reader.views(position):
+            images[view.baseline] = sample[member(view.image).key]
+            if view.disparity is not None:
+                disparities[view.baseline] = sample[member(view.disparity).key]
+        return images, disparities
+
+    def _online_views(
         self, position: int, sample: dict[str, Any], rng: np.random.Generator
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-        """(left, right, disparity, whether the input was mirrored) of a fresh synthesis."""
+    ) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
+        """The views of a fresh synthesis (the sample's own ``views`` setting), as `_stored_views`."""
+        image, result, _ = self._synthesise(position, sample, rng)
+        assert result.right_disparity is not None  # mfs keeps it
+        images = {0.0: image, 1.0: result.right} | {v.baseline: v.image for v in result.views}
+        disparities = {0.0: result.disparity, 1.0: result.right_disparity} | {v.baseline: v.disparity for v in result.views}
+        return images, disparities
+
+    def _synthesise(self, position: int, sample: dict[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, Any, bool]:
+        """(left, the `SynthesisResult`, whether the input was mirrored) of a fresh synthesis."""
         from mfsgen.synthesis.mfs import (
             synthesize,  # the synthesis core is only needed online
         )
@@ -142,7 +225,14 @@ class _SampleMaker:
             image, depth = np.ascontiguousarray(image[:, ::-1]), np.ascontiguousarray(depth[:, ::-1])
         settings = {**sample["provenance"].get("settings", {}), **self.synthesis}
         result = synthesize(image, depth, background, rng=rng, **settings)
-        return image, result.right, result.disparity, mirrored
+        return image, result, mirrored
+
+
+def maps_first(arrays: Sequence[np.ndarray | None]) -> np.ndarray:
+    """The first of a pair's per-view arrays: its left view's (a pair has that one only)."""
+    first = arrays[0]
+    assert first is not None
+    return first
 
 
 def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -> tuple[Member, ...]:
@@ -197,6 +287,16 @@ class MfsDataset(torch.utils.data.Dataset):
     mirrored with the image). members: standard members to add as items, offline (``mask.png``
     gives ``covered`` (h, w) bool, right view). With ``item="tuple"``, torchvision's stereo
     convention: ``(left, right, disparity (1, h, w), valid)``.
+
+    views: which of a sample's views (``synthesis.views``: baselines, 0 the source, 1 the right
+    view) an item shows (`mfsgen.loaders.views`): a pair ``(I, J)`` with I < J, a list of pairs
+    or ``"pair"`` (any pair of the sample's views) to draw one from with the item's rng, or
+    ``"all"``. A pair's item is the one above with ``disparity`` its left view's in pixels,
+    (b_J - b_I)·d_I, and ``baselines`` (2,) float32; ``"all"`` gives ``views`` (V, 3, h, w),
+    ``disparities`` (V, h, w) (each view's at the unit baseline), ``valid`` (V, h, w),
+    ``baselines`` (V,), ``key``, ``index``. The one crop, scale and shared jitter move every view;
+    each view after the first takes the right view's augmentation. view_flip_probability: the
+    chance of a stereo flip (the views mirrored and their order reversed, `mfsgen.loaders.views`).
     """
 
     def __init__(
@@ -210,11 +310,22 @@ class MfsDataset(torch.utils.data.Dataset):
         flip_probability: float = 0.5,
         item: ItemMode = "dict",
         members: Sequence[str] = (),
+        views: ViewChoice | None = None,
+        view_flip_probability: float = 0.0,
         **filters: Any,
     ) -> None:
         self.reader = _reader(data, filters)
         self.maker = _SampleMaker(
-            self.reader, augment or AugmentSettings(), seed, online, synthesis, flip_probability, item, members
+            self.reader,
+            augment or AugmentSettings(),
+            seed,
+            online,
+            synthesis,
+            flip_probability,
+            item,
+            members,
+            views,
+            view_flip_probability,
         )
         self.epoch = 0
 
@@ -256,11 +367,22 @@ class MfsIterableDataset(torch.utils.data.IterableDataset):
         rank: int | None = None,
         world_size: int | None = None,
         members: Sequence[str] = (),
+        views: ViewChoice | None = None,
+        view_flip_probability: float = 0.0,
         **filters: Any,
     ) -> None:
         self.reader = _reader(data, filters)
         self.maker = _SampleMaker(
-            self.reader, augment or AugmentSettings(), seed, online, synthesis, flip_probability, item, members
+            self.reader,
+            augment or AugmentSettings(),
+            seed,
+            online,
+            synthesis,
+            flip_probability,
+            item,
+            members,
+            views,
+            view_flip_probability,
         )
         self.seed = seed
         self.shuffle = shuffle

@@ -1,0 +1,151 @@
+"""Many-view outputs in the loaders: raw members, pairs and all views, flips, augmentation alike."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from mfsgen.loaders.augment import AugmentSettings, augment_views
+from mfsgen.loaders.reader import open_dataset
+from mfsgen.loaders.torch import MfsDataset
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.run import run
+from tests.helpers.photos import write_photos
+from tests.helpers.shards import build_output
+
+VIEWS = [-1.0, 0.5, 1.0, 2.0]
+BASELINES = [-1.0, 0.0, 0.5, 1.0, 2.0]
+# no photometric or spatial change: an item is its members exactly
+PLAIN = AugmentSettings(crop=None, right_jitter=None, noise_std=0.0, blur_probability=0.0, max_disparity=None, normalise=False)
+
+
+@pytest.fixture(scope="module")
+def out(tmp_path_factory):
+    root = tmp_path_factory.mktemp("views")
+    write_photos(root / "photos", 3)
+    raw = {
+        "name": "v",
+        "inputs": [{"path": str(root / "photos")}],
+        "output": {"dir": str(root / "out"), "samples_per_shard": 2},
+        "executor": {"backend": "sequential"},
+        "images": {"max_long_side": 160},
+        "depth": {"cache": True},
+        "synthesis": {"views": VIEWS, "max_disparity": [8.0, 14.0]},
+        "encode": {"disparity_precision": "exact"},
+    }
+    assert run(manifest_module.validate(raw), progress=False)["ok"] == 3
+    return root / "out"
+
+
+def stored(out, i: int = 0) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
+    """Each view's image and unit-baseline disparity by baseline, from the raw members."""
+    dataset = open_dataset(out)
+    sample = dataset[i]
+    images = {0.0: sample["left"], 1.0: sample["right"]}
+    disparities = {0.0: sample["disparity"], 1.0: sample["disparity_right"]}
+    for slot, baseline in enumerate(sorted(b for b in VIEWS if b != 1.0), 1):
+        images[baseline], disparities[baseline] = sample[f"view{slot}"], sample[f"view{slot}_disparity"]
+    return images, disparities
+
+
+def as_uint8(chw) -> np.ndarray:
+    return np.rint(chw.numpy().transpose(1, 2, 0) * 255).astype(np.uint8)
+
+
+def test_open_dataset_gives_every_view_raw(out):
+    dataset = open_dataset(out)
+    assert [v.baseline for v in dataset.views(0)] == BASELINES
+    assert {"disp_right.exr", "view1.png", "view3_mask.png", "view3_disp.exr"} <= set(dataset.fields)
+    assert "view4.png" not in dataset.fields
+    sample = dataset[0]
+    assert sample["view1"].shape == sample["left"].shape and sample["view1_covered"].dtype == bool
+    row = dataset.row(0)
+    assert (row["view1_baseline"], row["view2_baseline"], row["view3_baseline"], row["view4_baseline"]) == (-1.0, 0.5, 2.0, None)
+    assert row["view1_hole_fraction"] == pytest.approx(1 - sample["view1_covered"].mean(), abs=1e-6)
+    assert (sample["view3_disparity"][~sample["view3_covered"]] == 0).all()
+
+
+@pytest.mark.parametrize("flip", [False, True])
+@pytest.mark.parametrize("pair", list(itertools.combinations(BASELINES, 2)))
+def test_a_pair_is_its_members_exactly(out, pair, flip):
+    """The rule: (I, J) is (view_I, view_J, (b_J - b_I) d_I); flipped, (mirror view_J, mirror view_I,
+    (b_J - b_I) mirror d_J), baselines (-b_J, -b_I)."""
+    images, disparities = stored(out)
+    item = MfsDataset(out, views=pair, view_flip_probability=float(flip), augment=PLAIN)[0]
+    left, right = (images[b][:, ::-1] for b in pair[::-1]) if flip else (images[b] for b in pair)
+    reference = disparities[pair[1]][:, ::-1] if flip else disparities[pair[0]]
+    assert (as_uint8(item["left"]) == left).all() and (as_uint8(item["right"]) == right).all()
+    assert (item["disparity"].numpy() - reference * np.float32(pair[1] - pair[0]) == 0).all()  # Δ = 0
+    assert item["valid"].numpy().tolist() == (reference > 0).tolist()
+    assert item["baselines"].tolist() == ([-pair[1], -pair[0]] if flip else list(pair))
+
+
+@pytest.mark.parametrize("flip", [False, True])
+def test_all_views_are_the_members_in_order(out, flip):
+    images, disparities = stored(out)
+    item = MfsDataset(out, views="all", view_flip_probability=float(flip), augment=PLAIN)[0]
+    order = BASELINES[::-1] if flip else BASELINES
+    assert item["baselines"].tolist() == [-b if flip else b for b in order]
+    for k, baseline in enumerate(order):
+        image, own = images[baseline], disparities[baseline]
+        assert (as_uint8(item["views"][k]) == (image[:, ::-1] if flip else image)).all()
+        assert (item["disparities"][k].numpy() == (own[:, ::-1] if flip else own)).all()
+
+
+def test_a_drawn_pair_comes_from_the_items_seed(out):
+    drawn = MfsDataset(out, views="pair", augment=PLAIN, seed=4)
+    pairs = {tuple(drawn[i]["baselines"].tolist()) for i in range(3) for _ in range(2)}
+    again = MfsDataset(out, views="pair", augment=PLAIN, seed=4)
+    assert [again[i]["baselines"].tolist() for i in range(3)] == [drawn[i]["baselines"].tolist() for i in range(3)]
+    assert pairs <= set(itertools.combinations(BASELINES, 2))
+    chosen = [(-1.0, 1.0), (0.0, 2.0)]
+    assert {tuple(MfsDataset(out, views=chosen, augment=PLAIN, seed=s)[0]["baselines"].tolist()) for s in range(8)} == set(chosen)
+
+
+def test_every_view_takes_the_one_crop_scale_and_jitter():
+    rng = np.random.default_rng(0)
+    views = [rng.integers(0, 256, (40, 60, 3), dtype=np.uint8) for _ in range(3)]
+    maps = [rng.uniform(1, 5, (40, 60)).astype(np.float32) for _ in range(3)]
+    settings = AugmentSettings(crop=(24, 32), y_jitter=2, right_jitter=None, noise_std=0.0, blur_probability=0.0, normalise=False)
+    out = augment_views(views, maps, np.random.default_rng(1), settings)
+    (top, left), shift = out.crop, out.spatial.y_shift
+    for k, (view, disparity) in enumerate(zip(views, maps, strict=True)):
+        row = top + (shift if k else 0)  # the views after the first take the y-jitter
+        assert (np.rint(out.images[k].transpose(1, 2, 0) * 255) == view[row : row + 24, left : left + 32]).all()
+        assert (out.disparities[k] == disparity[row : row + 24, left : left + 32]).all()
+    scaled = augment_views(views, maps, np.random.default_rng(1), AugmentSettings(scale=(0.5, 0.5), crop=(24, 32)))
+    assert {image.shape for image in scaled.images} == {(3, 24, 32)} and scaled.spatial.scale_x == pytest.approx(2**0.5, 0.02)
+    assert len(scaled.right_params) == 2  # each view after the first its own right-view draws
+
+
+def test_online_synthesis_makes_the_same_views(out):
+    item = MfsDataset(out, views="all", online=True, flip_probability=0.0, augment=PLAIN)[0]
+    assert item["baselines"].tolist() == BASELINES
+    assert item["views"].shape[0] == 5 and (item["disparities"][1] > 0).all()  # the source sees everything
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "problem"),
+    [
+        ({"views": (2.0, 1.0)}, "smaller baseline"),
+        ({"views": (0.0, 3.0)}, r"no view at baseline\(s\) \[3.0\]"),
+        ({"views": "every"}, "'pair' or 'all'"),
+        ({"views": "all", "item": "tuple"}, "dict items"),
+        ({"views": (0.0, 1.0), "members": ["mask.png"]}, "views alone"),
+        ({"view_flip_probability": 0.5}, "choose them with views"),
+    ],
+)
+def test_bad_view_choices_are_refused(out, kwargs, problem):
+    with pytest.raises(ValueError, match=problem):
+        MfsDataset(out, augment=PLAIN, **kwargs)[0]
+
+
+def test_a_one_view_output_gives_its_pair_and_refuses_a_flip_without_disp_right(tmp_path):
+    build_output(tmp_path / "one", n=1)
+    plain = MfsDataset(tmp_path / "one", augment=PLAIN)[0]
+    pair = MfsDataset(tmp_path / "one", views=(0.0, 1.0), augment=PLAIN)[0]
+    assert all((plain[k] == pair[k]).all() for k in ("left", "right", "disparity", "valid"))
+    with pytest.raises(ValueError, match="no disparity of the view at baseline 1.0"):
+        MfsDataset(tmp_path / "one", views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN)[0]
