@@ -38,6 +38,7 @@ lint: venv
 bench: venv
 	$(BIN)/python bench/bench_synthesis.py
 	$(BIN)/python bench/bench_fill.py
+	$(BIN)/python bench/bench_views.py
 	$(BIN)/python bench/bench_inpaint_model.py --repeats 1
 	$(BIN)/python bench/bench_depth.py
 	$(BIN)/python bench/bench_confidence.py

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import cached_property
+
 import cv2
 import numpy as np
 from numba import njit
@@ -91,24 +93,54 @@ def fill_holes(right: np.ndarray, covered: np.ndarray, background: np.ndarray, r
     background is colour transferred to it first, exactly ``reinhard_transfer(background,
     reference)``, but only the hole pixels are mapped (the statistics still describe the whole
     images).
-    Returns a new (H, W, 3) uint8 image.
+    Returns a new (H, W, 3) uint8 image. ``BackgroundFill`` does the same for several views of
+    one sample, resizing the background and computing the statistics once.
     """
     right = as_rgb(right, "right")
-    covered = np.asarray(covered)
-    if covered.shape != right.shape[:2] or covered.dtype != np.bool_:
-        raise ValueError(f"covered must be (H, W) = {right.shape[:2]} bool, got shape {covered.shape} dtype {covered.dtype}")
-    background = resize_to_canvas(background, *right.shape[:2])
-    filled = right.copy()
-    if reference is None:
-        cv2.copyTo(background, (~covered).view(np.uint8), filled)  # ~20x faster than np.copyto(where=)
+    height, width = right.shape[:2]
+    return BackgroundFill(background, height, width, reference)(right, covered)
+
+
+class BackgroundFill:
+    """``fill_holes`` with one background and reference for every view of a sample: the canvas
+    (height x width) and the colour statistics are made once, on first use, and each canvas pixel
+    is colour transferred once, by the first view whose hole it fills (the transfer is pointwise,
+    so a pixel's value is the same whichever view maps it)."""
+
+    def __init__(self, background: np.ndarray, height: int, width: int, reference: np.ndarray | None = None) -> None:
+        self.canvas = resize_to_canvas(background, height, width)
+        self.reference = None if reference is None else as_rgb(reference, "reference")
+        self._transferred = np.empty_like(self.canvas)
+        self._done = np.zeros(height * width, np.bool_)  # canvas pixels already in _transferred
+
+    @cached_property
+    def statistics(self) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+        """(the canvas's, the reference's) ``lab_statistics``."""
+        assert self.reference is not None
+        return lab_statistics(self.canvas), lab_statistics(self.reference)
+
+    def __call__(self, right: np.ndarray, covered: np.ndarray) -> np.ndarray:
+        """``right`` (H, W, 3) uint8 with its pixels not ``covered`` ((H, W) bool) filled: a new image."""
+        right = as_rgb(right, "right")
+        covered = np.asarray(covered)
+        if covered.shape != right.shape[:2] or covered.dtype != np.bool_:
+            raise ValueError(f"covered must be (H, W) = {right.shape[:2]} bool, got shape {covered.shape} dtype {covered.dtype}")
+        if right.shape != self.canvas.shape:
+            raise ValueError(f"right must be {self.canvas.shape} like the fill's canvas, got {right.shape}")
+        filled = right.copy()
+        if self.reference is None:
+            cv2.copyTo(self.canvas, (~covered).view(np.uint8), filled)  # ~20x faster than np.copyto(where=)
+            return filled
+        holes = np.flatnonzero(~covered)
+        if holes.size == 0:
+            return filled
+        new = holes[~self._done[holes]]
+        if new.size:
+            mapped = _transfer_pixels(_gather_pixels(self.canvas.reshape(-1), new), *self.statistics)
+            _scatter_pixels(mapped, new, self._transferred.reshape(-1))
+            self._done[new] = True
+        _scatter_pixels(_gather_pixels(self._transferred.reshape(-1), holes), holes, filled.reshape(-1))
         return filled
-    holes = np.flatnonzero(~covered)
-    if holes.size == 0:
-        return filled
-    hole_pixels = _gather_pixels(background.reshape(-1), holes)
-    mapped = _transfer_pixels(hole_pixels, lab_statistics(background), lab_statistics(as_rgb(reference, "reference")))
-    _scatter_pixels(mapped, holes, filled.reshape(-1))
-    return filled
 
 
 # numpy's fancy indexing of 3-byte pixels goes item by item: these loops take a third less time.

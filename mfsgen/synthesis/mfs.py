@@ -29,7 +29,7 @@ from mfsgen.synthesis.disparity import (
     disparity_from_metric_depth,
     sample_scale,
 )
-from mfsgen.synthesis.fill import fill_holes
+from mfsgen.synthesis.fill import BackgroundFill
 from mfsgen.synthesis.inpaint import inpaint_holes
 from mfsgen.synthesis.inpaint_model import Inpainter, InpaintModelSettings
 from mfsgen.synthesis.result import Stat, SynthesisResult
@@ -196,9 +196,15 @@ def synthesize(
     clock.lap("sharpen")
     warp = warp_with_zbuffer(image, disparity, discontinuity=config.discontinuity)
     clock.lap("warp")
-    right = _fill(image, warp, background, config, inpainter)
+    # one background canvas and colour statistics for every view
+    filler = (
+        None
+        if background is None or config.fill != "background"
+        else BackgroundFill(background, image.shape[0], image.shape[1], image)
+    )
+    right = _fill(warp, filler, config, inpainter)
     clock.lap("fill")
-    views = _views(image, disparity, config, lambda view: _fill(image, view, background, config, inpainter))
+    views = _views(image, disparity, config, lambda view, scale: _fill(view, filler, config, inpainter, scale))
     if views:
         clock.lap("views")
     collisions = warp.collisions / disparity.size
@@ -290,14 +296,16 @@ def _views(image: np.ndarray, disparity: np.ndarray, config: SynthesisSettings, 
 
 
 def _fill(
-    image: np.ndarray, warp: WarpResult, background: np.ndarray | None, config: SynthesisSettings, inpainter: Inpainter | None
+    warp: WarpResult, filler: BackgroundFill | None, config: SynthesisSettings, inpainter: Inpainter | None, scale: float = 1.0
 ) -> np.ndarray:
-    """The right view with its holes filled as ``config.fill`` says: (H, W, 3) uint8 RGB."""
+    """The right view (or the view at a baseline of length ``scale``, whose warp's disparities and
+    discontinuity are ``scale`` times the unit's) with its holes filled as ``config.fill`` says:
+    (H, W, 3) uint8 RGB."""
     if config.fill == "background":
-        assert background is not None  # synthesize checked it
-        return fill_holes(warp.right, warp.covered, background, reference=image)
+        assert filler is not None  # synthesize checked the background
+        return filler(warp.right, warp.covered)
     if config.fill == "inpaint":
-        return inpaint_holes(warp.right, warp.covered, warp.right_disparity, discontinuity=config.discontinuity)
+        return inpaint_holes(warp.right, warp.covered, warp.right_disparity, discontinuity=config.discontinuity * scale)
     if config.fill == "inpaint_model":
         assert inpainter is not None  # synthesize checked it
         (right,) = inpainter.fill([warp.right], [~warp.covered])

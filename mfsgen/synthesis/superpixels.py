@@ -16,7 +16,7 @@ import numpy as np
 
 from mfsgen.common.arrays import as_rgb
 from mfsgen.common.settings import setting
-from mfsgen.synthesis.fill import fill_holes
+from mfsgen.synthesis.fill import BackgroundFill
 from mfsgen.synthesis.result import SynthesisResult
 from mfsgen.synthesis.shared import (
     OtherImages,
@@ -132,9 +132,12 @@ def run_superpixels(
     drawn = superpixel_disparity(image, np.random.default_rng(seed), settings)
     warp = warp_with_zbuffer(image, drawn.disparity, discontinuity=settings.discontinuity)
     background, source = others.draw(background_rng(seed)) if settings.fill == "background" else (None, None)
+    filler = (
+        None if background is None else BackgroundFill(background, image.shape[0], image.shape[1], image)
+    )  # one for every view
 
-    def fill(view: WarpResult) -> np.ndarray:
-        return view.right if background is None else fill_holes(view.right, view.covered, background, reference=image)
+    def fill(view: WarpResult, scale: float = 1.0) -> np.ndarray:
+        return view.right if filler is None else filler(view.right, view.covered)
 
     stats = sample_stats(
         drawn.disparity, warp.covered, scale=0.0, collision_fraction=warp.collisions / drawn.disparity.size, fill=settings.fill

@@ -35,9 +35,9 @@ DEFAULT_VIEWS = (RIGHT_BASELINE,)
 # Views beyond the right one a sample may have (each its own members and index columns).
 MAX_EXTRA_VIEWS = 6
 
-# What fills a view's holes: the view's warp (its right_disparity at the view's scale) -> the
-# filled image (H, W, 3) uint8. Made once per sample from the sample's one fill source.
-ViewFill = Callable[[WarpResult], np.ndarray]
+# What fills a view's holes: (the view's warp, its right_disparity at the view's scale; that scale,
+# |baseline|) -> the filled image (H, W, 3) uint8. Made once per sample from its one fill source.
+ViewFill = Callable[[WarpResult, float], np.ndarray]
 
 
 @dataclass
@@ -93,16 +93,7 @@ def warp_view(image: np.ndarray, disparity: np.ndarray, baseline: float, discont
     """
     scale = abs(baseline)
     scaled = disparity * np.float32(scale)
-    if baseline > 0:
-        return warp_with_zbuffer(image, scaled, discontinuity=discontinuity * scale)
-    # a view to the left: the mirror image's view to the right, mirrored back
-    warp = warp_with_zbuffer(image[:, ::-1], scaled[:, ::-1], discontinuity=discontinuity * scale)
-    return WarpResult(
-        np.ascontiguousarray(warp.right[:, ::-1]),
-        np.ascontiguousarray(warp.covered[:, ::-1]),
-        np.ascontiguousarray(warp.right_disparity[:, ::-1]),
-        warp.collisions,
-    )
+    return warp_with_zbuffer(image, scaled, discontinuity=discontinuity * scale, leftward=baseline < 0)
 
 
 def make_views(
@@ -118,7 +109,7 @@ def make_views(
     for baseline in baselines:
         warp = warp_view(image, disparity, baseline, discontinuity)
         own = warp.right_disparity / np.float32(abs(baseline))
-        stats = fill_stats(fill_name, warp.covered)
+        filled = float(fill_stats(fill_name, warp.covered)["filled_fraction"])
         hole_fraction = 1.0 - np.count_nonzero(warp.covered) / warp.covered.size
-        views.append(ExtraView(baseline, fill(warp), warp.covered, own, float(hole_fraction), float(stats["filled_fraction"])))
+        views.append(ExtraView(baseline, fill(warp, abs(baseline)), warp.covered, own, float(hole_fraction), filled))
     return tuple(views)

@@ -203,13 +203,17 @@ def _check_inputs(image: np.ndarray, disparity: np.ndarray, discontinuity: float
     return image, disparity
 
 
-def warp_with_zbuffer(image: np.ndarray, disparity: np.ndarray, *, discontinuity: float = DEFAULT_DISCONTINUITY) -> WarpResult:
+def warp_with_zbuffer(
+    image: np.ndarray, disparity: np.ndarray, *, discontinuity: float = DEFAULT_DISCONTINUITY, leftward: bool = False
+) -> WarpResult:
     """Forward-warp ``image`` by ``disparity`` with z-buffered collisions.
 
     image: (H, W, 3) uint8, the left view. disparity: (H, W) real, pixels, left view (any sign;
     larger is nearer); NaN or ±inf marks a pixel without disparity (invalid ground truth, as in
     Middlebury or KITTI maps), which is not warped. discontinuity: largest disparity difference, pixels, between
-    horizontally adjacent left pixels that still counts as one surface.
+    horizontally adjacent left pixels that still counts as one surface. leftward: warp towards a
+    view on the left instead, x' = x + d (the mirror image's warp, mirrored back: the nearer
+    surface still wins), through mirrored views of the arrays rather than copies.
     Returns a ``WarpResult`` (right image, coverage, right-view disparity, collision count).
     """
     image, disparity = _check_inputs(image, disparity, discontinuity)
@@ -217,7 +221,11 @@ def warp_with_zbuffer(image: np.ndarray, disparity: np.ndarray, *, discontinuity
     right = np.empty((height, width, 3), dtype=np.uint8)
     covered = np.empty((height, width), dtype=np.bool_)
     right_disparity = np.empty((height, width), dtype=np.float32)
-    collisions = _warp_rows(image, disparity, float(discontinuity), right, covered, right_disparity)
+    arrays: list[np.ndarray] = [image, disparity, right, covered, right_disparity]
+    if leftward:
+        arrays = [array[:, ::-1] for array in arrays]
+    source, source_disparity, *outputs = arrays
+    collisions = _warp_rows(source, source_disparity, float(discontinuity), *outputs)
     return WarpResult(right, covered, right_disparity, int(collisions))
 
 

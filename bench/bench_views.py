@@ -1,0 +1,101 @@
+"""What each extra view (``synthesis.views``) costs per 640x480 sample, against the one-view sample.
+
+``synthesize`` and the encode step's ``encode_sample`` (the shards' default PNG and EXR settings)
+at 640x480 on skimage's Middlebury Motorcycle (left image, true disparity with its holes filled from
+the nearest valid value and blurred with sigma 2 px like a mono network's output, as
+bench_synthesis.py), the paper's scale rule over seeds 0, 1, ..., background skimage's coffee,
+single-threaded, in CPU seconds of the process (the development machine is shared: its other work
+stretches wall-clock time, not this). Per seed, interleaved, the fastest of a few calls of: one view (``[1.0]``), and
+the trinocular and multi-baseline views. An extra view's cost is (many views - one view) / extras
+(it includes the right view's own disparity, ``disp_right.exr``, that every many-view sample adds);
+the first view's cost is the one-view sample less the stages every view shares (disparity and
+sharpening; the depth and the image decode are outside both); each extra view is also given as a
+fraction of the whole one-view sample. Medians over the seeds.
+
+Run: python bench/bench_views.py [--repeats N] [--calls N] [--fill background]
+"""
+
+from __future__ import annotations
+
+import os
+
+if __name__ == "__main__":  # single-threaded timings
+    for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ[_name] = "1"
+
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import skimage.data  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_fill import motorcycle  # noqa: E402
+
+from mfsgen.shards.members import encode_sample  # noqa: E402
+from mfsgen.synthesis.mfs import synthesize  # noqa: E402
+
+VIEWS = {"one view": (1.0,), "trinocular": (-1.0, 1.0), "multi-baseline": (-1.0, 0.5, 1.0, 2.0)}
+SHARED = ("disparity", "sharpen")  # stages every view of a sample shares
+
+
+def sample_cost(image: np.ndarray, depth: np.ndarray, background: np.ndarray, seed: int, views, fill: str) -> tuple[float, float]:
+    """(CPU seconds of synthesis + encode, those of its shared stages) of one sample."""
+    stages: dict[str, float] = {}
+    start, cpu = time.perf_counter(), time.process_time()
+    result = synthesize(image, depth, background, rng=seed, fill=fill, views=views, timings=stages)
+    optional = {} if len(views) == 1 else {"disp_right.exr": result.right_disparity}
+    encode_sample(image, result.right, result.disparity, result.covered, {"key": "0"}, optional=optional, views=result.views)
+    # the stages' wall-clock share of the sample, applied to its CPU time
+    wall, used = time.perf_counter() - start, time.process_time() - cpu
+    return used, used * sum(stages[name] for name in SHARED) / wall
+
+
+def bench(repeats: int, calls: int, fill: str) -> dict[str, dict[str, float]]:
+    """Per view set: ms per sample (``sample``) and of its shared stages (``shared``), medians."""
+    left, _, disparity = motorcycle()
+    image = cv2.resize(left, (640, 480), interpolation=cv2.INTER_AREA)
+    blurred = cv2.GaussianBlur(disparity, (0, 0), 2.0)
+    depth = cv2.resize(blurred / blurred.max(), (640, 480), interpolation=cv2.INTER_LINEAR)
+    background = skimage.data.coffee()
+    for views in VIEWS.values():  # compile and warm up
+        sample_cost(image, depth, background, 0, views, fill)
+    times: dict[str, dict[str, list[float]]] = {name: {"sample": [], "shared": []} for name in VIEWS}
+    for seed in range(repeats):
+        for name, views in VIEWS.items():  # interleaved: the machine's load drifts
+            best = min(sample_cost(image, depth, background, seed, views, fill) for _ in range(calls))
+            times[name]["sample"].append(best[0])
+            times[name]["shared"].append(best[1])
+    return {name: {key: statistics.median(values) * 1e3 for key, values in parts.items()} for name, parts in times.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=15, help="seeds timed")
+    parser.add_argument("--calls", type=int, default=3, help="calls per seed and view set; the fastest counts")
+    parser.add_argument("--fill", default="background", choices=("background", "black", "inpaint"))
+    args = parser.parse_args()
+    cost = bench(args.repeats, args.calls, args.fill)
+    one = cost["one view"]
+    first = one["sample"] - one["shared"]
+    print(
+        f"640x480, fill {args.fill}, synthesis + encode, fastest of {args.calls} calls, median over {args.repeats} seeds, "
+        "single-threaded"
+    )
+    print(f"one view: {one['sample']:.1f} ms, of which shared (disparity, sharpen) {one['shared']:.1f} ms")
+    print(f"first view (the one-view sample less the shared stages): {first:.1f} ms")
+    print(f"{'views':<16}{'ms per sample':>15}{'extra views':>13}{'ms per extra view':>19}{'x first view':>14}{'x one-view':>12}")
+    for name, views in VIEWS.items():
+        extras = len(views) - 1
+        if not extras:
+            continue
+        each = (cost[name]["sample"] - one["sample"]) / extras
+        print(f"{name:<16}{cost[name]['sample']:>15.1f}{extras:>13}{each:>19.1f}{each / first:>14.2f}{each / one['sample']:>12.2f}")
+
+
+if __name__ == "__main__":
+    main()
