@@ -93,8 +93,9 @@ def main() -> None:
         extras = len(views) - 1
         if not extras:
             continue
-        each = (cost[name]["sample"] - one["sample"]) / extras
-        print(f"{name:<16}{cost[name]['sample']:>15.1f}{extras:>13}{each:>19.1f}{each / first:>14.2f}{each / one['sample']:>12.2f}")
+        total = cost[name]["sample"]
+        each = (total - one["sample"]) / extras
+        print(f"{name:<16}{total:>15.1f}{extras:>13}{each:>19.1f}{each / first:>14.2f}{each / one['sample']:>12.2f}")
 
 
 if __name__ == "__main__":
