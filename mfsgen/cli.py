@@ -431,16 +431,25 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["sceneflow", "kitti", "middlebury", "middlebury2014"]),
+    type=click.Choice(["sceneflow", "kitti", "middlebury", "middlebury2014", "triplet"]),
     required=True,
     help="sceneflow: FlyingThings3D folders (clean and final pass), PFM disparity; kitti: KITTI 2015 folders, "
     "16-bit PNG disparity x256; middlebury: MiddEval3 trainingF/H/Q scenes; middlebury2014: Middlebury 2014 "
-    "<Scene>-perfect folders, needs disp_right.exr (docs/loader.md).",
+    "<Scene>-perfect folders, needs disp_right.exr; triplet: (left, centre, right) views of a many-view output "
+    "(docs/loader.md).",
 )
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
 @click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: bool) -> None:
+@click.option(
+    "--pair",
+    default="0,1",
+    show_default=True,
+    help="I,J: the baselines of the two views written as left and right (synthesis.views: 0 the source, 1 the "
+    "right view), I < J.",
+)
+@click.option("--triplet", default="-1,0,1", show_default=True, help="--format triplet: the baselines L,C,R of its views.")
+def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: bool, pair: str, triplet: str) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
     Left and right views stay the shards' PNGs; disparities become PFM or 16-bit PNG, and the
@@ -448,9 +457,14 @@ def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: 
     the same DEST skips the samples already complete.
     """
     from mfsgen.loaders.export import ExportError, export
+    from mfsgen.loaders.triplet import export_triplet, parse_triplet
+    from mfsgen.loaders.views import parse_pair
 
     try:
-        summary = export(out_dir, dest, fmt, jobs=jobs, progress=not no_progress)
+        if fmt == "triplet":
+            summary = export_triplet(out_dir, dest, parse_triplet(triplet), progress=not no_progress)
+        else:
+            summary = export(out_dir, dest, fmt, jobs=jobs, progress=not no_progress, pair=parse_pair(pair))
     except (ExportError, FileNotFoundError, ValueError, OSError) as error:
         _fail(str(error), 1)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""

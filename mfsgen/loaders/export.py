@@ -34,8 +34,9 @@ from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.codecs import encode_pfm
 from mfsgen.loaders.augment import scale_disparity, scaled_size
 from mfsgen.loaders.reader import StereoDataset, open_dataset
+from mfsgen.loaders.views import DEFAULT_PAIR, pair_fields, pair_members
 from mfsgen.shards.layout import OutputLayout, check_key
-from mfsgen.shards.members import MEMBERS, EncodeOptions, Member, member
+from mfsgen.shards.members import MEMBERS, VIEW_FIELDS, EncodeOptions, Member, member
 
 RECORD = "mfsgen_export.json"
 OCCLUSION_FIELD, RIGHT_DISPARITY_FIELD, CONFIDENCE_FIELD = "occ.png", "disp_right.exr", "conf.png"
@@ -322,24 +323,29 @@ def link_or_copy(source: Path, path: Path) -> None:
         atomic_write_bytes(path, source.read_bytes())
 
 
-def _fields(dataset: StereoDataset) -> tuple[str, ...]:
-    return tuple(f for f in dataset.fields if f != "json")
+def _fields(dataset: StereoDataset, pair: tuple[float, float] = DEFAULT_PAIR) -> tuple[str, ...]:
+    """The member fields each exported sample has: the output's, or those `pair_members` makes."""
+    if pair == DEFAULT_PAIR:
+        return tuple(f for f in dataset.fields if f not in ("json", *VIEW_FIELDS))
+    return ("left.png", "right.png", "disp.exr", "mask.png", "disp_right.exr")
 
 
 def _is_complete(dest: Path, fmt: str, key: str, shard: int, fields: Sequence[str]) -> bool:
     return all((dest / path).is_file() for path in sample_paths(fmt, key, shard, fields).values())
 
 
-def _export_samples(dataset: StereoDataset, dest: str, fmt: str) -> tuple[int, int]:
-    """Write every sample of `dataset`; returns (samples written, pixels marked invalid)."""
+def _export_samples(dataset: StereoDataset, dest: str, fmt: str, pair: tuple[float, float] = DEFAULT_PAIR) -> tuple[int, int]:
+    """Write every sample of `dataset` (the views ``pair``); returns (samples written, pixels marked invalid)."""
     shards = dataset.index["shard"].to_pylist()
     invalid = 0
     for i in range(len(dataset)):
         key, shard = dataset.key(i), int(shards[i])
-        files, count = sample_files(fmt, key, shard, dataset.read_members(i, _fields(dataset)))
+        views = dataset.views(i)
+        members = dataset.read_members(i, pair_fields(views, pair) or _fields(dataset))
+        files, count = sample_files(fmt, key, shard, pair_members(members, views, pair))
         for path, data in files.items():
             atomic_write_bytes(Path(dest) / path, data)
-        for path, source in clean_pass_links(fmt, key, shard, _fields(dataset)).items():
+        for path, source in clean_pass_links(fmt, key, shard, _fields(dataset, pair)).items():
             link_or_copy(Path(dest) / source, Path(dest) / path)
         invalid += count
     return len(dataset), invalid
@@ -350,11 +356,12 @@ def _chunks(positions: Sequence[int], size: int) -> Iterator[list[int]]:
         yield list(positions[start : start + size])
 
 
-def _check_record(dest: Path, fmt: str, index_sha256: str) -> None:
+def _check_record(dest: Path, fmt: str, index_sha256: str, pair: tuple[float, float] = DEFAULT_PAIR) -> None:
     path = dest / RECORD
     if path.is_file():
         record = json.loads(path.read_text())
-        if record.get("format") != fmt or record.get("index_sha256") != index_sha256:
+        same_pair = record.get("pair", list(DEFAULT_PAIR)) == list(pair)
+        if record.get("format") != fmt or record.get("index_sha256") != index_sha256 or not same_pair:
             raise ExportError(
                 f"{dest} holds a {record.get('format')} export of {record.get('source')} "
                 f"(index SHA-256 {str(record.get('index_sha256'))[:12]}...); resuming needs the same "
@@ -396,8 +403,19 @@ def _finish(dest: Path, fmt: str, dataset: StereoDataset) -> None:
         atomic_write_bytes(dest / MIDDLEBURY2014_NOTE, note.encode())
 
 
-def export(out_dir: str | Path, dest: str | Path, fmt: str, *, jobs: int = 1, progress: bool = True) -> dict[str, Any]:
+def export(
+    out_dir: str | Path,
+    dest: str | Path,
+    fmt: str,
+    *,
+    jobs: int = 1,
+    progress: bool = True,
+    pair: tuple[float, float] = DEFAULT_PAIR,
+) -> dict[str, Any]:
     """Export the successful samples of output folder `out_dir` to `dest` in format `fmt`.
+
+    pair: the baselines (I, J) of the two views to write as the format's left and right views
+    (``synthesis.views``; `mfsgen.loaders.views.pair_members`), default the source and the right view.
 
     jobs: parallel worker processes (1: this process). Returns a summary: samples, written,
     skipped (complete from an earlier export), invalid_pixels (finite disparities the format
@@ -413,21 +431,26 @@ def export(out_dir: str | Path, dest: str | Path, fmt: str, *, jobs: int = 1, pr
     dataset = open_dataset(out)
     notes = _check_members(dataset, fmt)
     index_sha256 = hashlib.sha256(Path(OutputLayout(str(out)).index).read_bytes()).hexdigest()
-    _check_record(dest, fmt, index_sha256)
+    if len(dataset):
+        pair_fields(dataset.views(0), pair)  # ValueError: a pair the output does not have
+    _check_record(dest, fmt, index_sha256, pair)
     record = {"format": fmt, "source": str(out.absolute()), "index_sha256": index_sha256, "samples": len(dataset)}
+    record |= {} if pair == DEFAULT_PAIR else {"pair": list(pair)}
     atomic_write_bytes(dest / RECORD, json.dumps({**record, "complete": False}, indent=1).encode())
 
     shards = dataset.index["shard"].to_pylist()
-    fields = _fields(dataset)
+    fields = _fields(dataset, pair)
     todo = [i for i in range(len(dataset)) if not _is_complete(dest, fmt, dataset.key(i), int(shards[i]), fields)]
     skipped = len(dataset) - len(todo)
     written = invalid = 0
     bar = tqdm(total=len(dataset), initial=skipped, unit="sample", disable=not progress, file=sys.stderr)
     with bar:
         if jobs == 1:
-            results = (_export_samples(dataset.subset(chunk), str(dest), fmt) for chunk in _chunks(todo, CHUNK))
+            results = (_export_samples(dataset.subset(chunk), str(dest), fmt, pair) for chunk in _chunks(todo, CHUNK))
         else:
-            calls = (joblib.delayed(_export_samples)(dataset.subset(chunk), str(dest), fmt) for chunk in _chunks(todo, CHUNK))
+            calls = (
+                joblib.delayed(_export_samples)(dataset.subset(chunk), str(dest), fmt, pair) for chunk in _chunks(todo, CHUNK)
+            )
             results = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
         for count, bad in results:
             written, invalid = written + count, invalid + bad

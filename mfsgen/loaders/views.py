@@ -23,6 +23,10 @@ from typing import Any, Literal
 
 import numpy as np
 
+from mfsgen.common.codecs import decode_exr, encode_disparity, encode_mask
+from mfsgen.shards.members import SOURCE_BASELINE, ViewFields
+from mfsgen.synthesis.views import RIGHT_BASELINE
+
 # `MfsDataset(views=...)`: one pair (I, J), pairs to draw one from, any pair ("pair") or all views.
 ViewChoice = tuple[float, float] | Sequence[tuple[float, float]] | Literal["pair", "all"]
 
@@ -110,3 +114,65 @@ def arrange_views(
         return StereoViews(views, [target.astype(np.float32, copy=False)], baselines)
     own = [_mirrored(disparities[b]) if flip else disparities[b] for b in order]
     return StereoViews(views, own, baselines)
+
+
+# `mfsgen export --pair`'s default: the source and the right view, the members as they are.
+DEFAULT_PAIR = (SOURCE_BASELINE, RIGHT_BASELINE)
+
+
+def parse_pair(text: str) -> tuple[float, float]:
+    """``"I,J"`` (baselines, I < J) as a pair; ValueError saying what is wrong."""
+    parts = text.split(",")
+    try:
+        pair = tuple(float(part) for part in parts)
+    except ValueError:
+        pair = ()
+    if len(pair) != 2:
+        raise ValueError(f"--pair must be two baselines I,J (e.g. -1,1), got {text!r}")
+    ViewSelection.parse(pair)  # I < J
+    return pair[0], pair[1]
+
+
+def pair_fields(views: Sequence[ViewFields], pair: tuple[float, float]) -> tuple[str, ...]:
+    """The stored members `pair_members` reads for ``pair`` among a sample's ``views``."""
+    if pair == DEFAULT_PAIR:
+        return ()
+    found = {view.baseline: view for view in views}
+    missing = [b for b in pair if b not in found]
+    if missing:
+        raise ValueError(f"pair {list(pair)}: the output has no view at baseline {missing[0]}; it has {sorted(found)}")
+    left, right = found[pair[0]], found[pair[1]]
+    if left.disparity is None:
+        raise ValueError(f"pair {list(pair)}: the output stores no disparity of the view at {pair[0]} (disp_right.exr)")
+    fields = [left.image, right.image, left.disparity, *(f for f in (right.covered, right.disparity) if f is not None)]
+    return tuple(fields)
+
+
+def pair_members(members: Mapping[str, bytes], views: Sequence[ViewFields], pair: tuple[float, float]) -> dict[str, bytes]:
+    """A sample's members as the standard pair's fields for ``pair`` (I, J) of its ``views``:
+    ``left.png`` and ``right.png`` the two views' own bytes, ``mask.png`` view J's coverage (all
+    255 for the source), ``disp.exr`` the target (b_J - b_I)·d_I and, where view J's disparity is
+    stored, ``disp_right.exr`` (b_J - b_I)·d_J; disparities exact, NaN where the view has none
+    (uncovered). The default pair gives the members as they are; other pairs leave out the members
+    of the source and right views' own relation (occ.png, conf.png)."""
+    if pair == DEFAULT_PAIR:
+        return dict(members)
+    found = {view.baseline: view for view in views}
+    left, right = found[pair[0]], found[pair[1]]
+    span = pair[1] - pair[0]
+    assert left.disparity is not None  # pair_fields checked it
+    target = _scaled(members[left.disparity], span, left.covered is not None)
+    out = {"left.png": members[left.image], "right.png": members[right.image], "disp.exr": target}
+    full = np.ones(decode_exr(target).shape, bool)
+    out["mask.png"] = members[right.covered] if right.covered is not None else encode_mask(full)
+    if right.disparity is not None:
+        out["disp_right.exr"] = _scaled(members[right.disparity], span, right.covered is not None)
+    return out
+
+
+def _scaled(data: bytes, span: float, holes: bool) -> bytes:
+    """A stored unit-baseline disparity times ``span``, exact; NaN where a synthesised view has none."""
+    disparity = decode_exr(data) * np.float32(span)
+    if holes:
+        disparity[disparity <= 0] = np.nan
+    return encode_disparity(disparity, "exact")

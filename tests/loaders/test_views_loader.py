@@ -1,15 +1,21 @@
-"""Many-view outputs in the loaders: raw members, pairs and all views, flips, augmentation alike."""
+"""Many-view outputs in the loaders and exports: raw members, pairs and all views, flips,
+augmentation alike, a chosen pair in an export format, triplets."""
 
 from __future__ import annotations
 
 import itertools
+import json
 
+import cv2
 import numpy as np
 import pytest
 
+from mfsgen.common.codecs import decode_pfm
 from mfsgen.loaders.augment import AugmentSettings, augment_views
+from mfsgen.loaders.export import ExportError, export
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.torch import MfsDataset
+from mfsgen.loaders.triplet import export_triplet
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
 from tests.helpers.photos import write_photos
@@ -149,3 +155,45 @@ def test_a_one_view_output_gives_its_pair_and_refuses_a_flip_without_disp_right(
     assert all((plain[k] == pair[k]).all() for k in ("left", "right", "disparity", "valid"))
     with pytest.raises(ValueError, match="no disparity of the view at baseline 1.0"):
         MfsDataset(tmp_path / "one", views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN)[0]
+
+
+def test_export_writes_the_chosen_pair_in_the_formats_layout(out, tmp_path):
+    dataset = open_dataset(out)
+    members = dataset.read_members(0)
+    key = dataset.key(0)
+    summary = export(out, tmp_path / "kitti", "kitti", pair=(-1.0, 1.0), progress=False)
+    assert summary["written"] == 3 and summary["pair"] == [-1.0, 1.0]
+    folder = tmp_path / "kitti" / "training"
+    assert (folder / "image_2" / f"{key}_10.png").read_bytes() == members["view1.png"]
+    assert (folder / "image_3" / f"{key}_10.png").read_bytes() == members["right.png"]
+    stored = cv2.imread(str(folder / "disp_occ_0" / f"{key}_10.png"), cv2.IMREAD_UNCHANGED) / 256.0
+    target = 2.0 * dataset[0]["view1_disparity"]
+    covered = dataset[0]["view1_covered"]
+    assert np.abs(stored - target)[covered].max() <= 1 / 512 + 1e-6 and (stored[~covered] == 0).all()
+    with pytest.raises(ExportError, match="resuming needs the same"):
+        export(out, tmp_path / "kitti", "kitti", progress=False)  # the default pair into the same DEST
+    with pytest.raises(ValueError, match="no view at baseline 3.0"):
+        export(out, tmp_path / "other", "kitti", pair=(0.0, 3.0), progress=False)
+
+
+def test_the_default_pair_exports_the_source_and_the_right_view(out, tmp_path):
+    export(out, tmp_path / "sf", "sceneflow", progress=False)
+    dataset = open_dataset(out)
+    left = next((tmp_path / "sf" / "frames_finalpass").rglob(f"left/{dataset.key(0)}.png"))
+    assert left.read_bytes() == dataset.read_members(0)["left.png"]
+
+
+def test_triplets_are_the_views_and_the_centres_disparity(out, tmp_path):
+    export_triplet(out, tmp_path / "tri", progress=False)
+    dataset = open_dataset(out)
+    members, sample = dataset.read_members(0), dataset[0]
+    folder = tmp_path / "tri" / "triplets" / dataset.key(0)
+    assert [(folder / f"im{n}.png").read_bytes() for n in range(3)] == [
+        members[f] for f in ("view1.png", "left.png", "right.png")
+    ]
+    assert (decode_pfm((folder / "disp1.pfm").read_bytes()) == sample["disparity"]).all()
+    assert (folder / "mask0.png").read_bytes() == members["view1_mask.png"] and not (folder / "mask1.png").exists()
+    assert json.loads((folder / "calib.json").read_text()) == {"baselines": [-1.0, 0.0, 1.0], "disp1_to_im0": 1.0}
+    assert export_triplet(out, tmp_path / "tri", progress=False)["skipped"] == 3
+    with pytest.raises(ExportError, match="no view at baseline 0.25"):
+        export_triplet(out, tmp_path / "tri2", (-1.0, 0.25, 1.0), progress=False)
