@@ -431,7 +431,7 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["sceneflow", "kitti", "middlebury", "middlebury2014", "triplet"]),
+    type=click.Choice(["sceneflow", "kitti", "middlebury", "middlebury2014", "triplet"]),  # triplet: loaders/triplet.py
     required=True,
     help="sceneflow: FlyingThings3D folders (clean and final pass), PFM disparity; kitti: KITTI 2015 folders, "
     "16-bit PNG disparity x256; middlebury: MiddEval3 trainingF/H/Q scenes; middlebury2014: Middlebury 2014 "

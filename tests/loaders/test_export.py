@@ -14,6 +14,7 @@ from mfsgen.cli import main
 from mfsgen.common.codecs import encode_exr, encode_png
 from mfsgen.loaders.export import FORMATS, ExportError, export, kitti_disparity_png, sample_files
 from mfsgen.loaders.reader import open_dataset
+from mfsgen.loaders.triplet import FORMAT as TRIPLET_FORMAT
 from tests.helpers.shards import build_output
 from tests.loaders.formats import read_pfm
 
@@ -182,4 +183,4 @@ def test_cli_export(built, tmp_path):
     bad = CliRunner().invoke(main, ["export", str(built.root), "--format", "kitti", str(tmp_path / "sf")])
     assert bad.exit_code == 1 and "sceneflow export" in bad.output
     choices = next(p for p in main.commands["export"].params if p.name == "fmt").type.choices
-    assert tuple(choices) == FORMATS
+    assert tuple(choices) == (*FORMATS, TRIPLET_FORMAT)  # triplets: mfsgen.loaders.triplet
