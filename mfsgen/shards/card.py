@@ -26,7 +26,8 @@ from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.zoo import INPAINT_ZOO
 from mfsgen.shards.index import STATUS_OK, read_table
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import FIELDS
+from mfsgen.shards.members import FIELDS, SOURCE_BASELINE, VIEW_MEMBERS, VIEW_STATS, view_stat_column
+from mfsgen.synthesis.views import RIGHT_BASELINE, extra_baselines
 
 # Terms of the source collections the recipes list (mfsgen/sources/recipes.py), and whether they
 # forbid commercial use; a sample derives from its source image, so those terms apply to it.
@@ -136,6 +137,41 @@ def _inpaint_section(summary: Mapping[str, Any]) -> list[str]:
         "each sample's `json` records its digest as `inpaint_model_sha256`.",
         "",
         line,
+        "",
+    ]
+
+
+def _views_section(manifest: Mapping[str, Any]) -> list[str]:
+    """Which member holds which view, for a run with several (``synthesis.views``); else nothing."""
+    baselines = (manifest.get("synthesis") or {}).get("views") or [RIGHT_BASELINE]
+    if len(baselines) < 2:
+        return []
+    rows = [(SOURCE_BASELINE, "the source image", "`left.png`, `disp.exr`", "")]
+    rows.append(
+        (RIGHT_BASELINE, "the right view", "`right.png`, `mask.png`, `disp_right.exr`", "`hole_fraction`, `filled_fraction`")
+    )
+    for slot, baseline in enumerate(extra_baselines(baselines), 1):
+        image, mask, own = (f"`{m.field}`" for m in VIEW_MEMBERS[slot])
+        side = (
+            "left of the source"
+            if baseline < 0
+            else "between the source and the right view"
+            if baseline < 1
+            else "beyond the right view"
+        )
+        columns = ", ".join(f"`{view_stat_column(slot, stat)}`" for stat in VIEW_STATS)
+        rows.append((baseline, side, f"{image}, {mask}, {own}", columns))
+    return [
+        "## Views",
+        "",
+        "Every sample holds these views of one scene, all from its one disparity (mfsgen's docs/synthesis.md, "
+        "'Many views'). A baseline is a multiple of the sample's drawn scale: the view at b sees the source pixel x "
+        "at x - b·d(x). Each view's disparity member is its own at the unit baseline; two views i, j (b_i < b_j) "
+        "form a stereo pair whose target is (b_j - b_i) times view i's.",
+        "",
+        "| baseline | view | members | index columns |",
+        "|---|---|---|---|",
+        *(f"| {baseline} | {what} | {members} | {columns} |" for baseline, what, members, columns in sorted(rows)),
         "",
     ]
 
@@ -293,6 +329,7 @@ def write_dataset_card(
         *_counts_section(folder, summary),
         *model_lines,
         *_inpaint_section(summary),
+        *_views_section(manifest),
         *_settings_section(manifest),
         *_loading_section(),
         "## Licence",

@@ -197,3 +197,9 @@ def test_triplets_are_the_views_and_the_centres_disparity(out, tmp_path):
     assert export_triplet(out, tmp_path / "tri", progress=False)["skipped"] == 3
     with pytest.raises(ExportError, match="no view at baseline 0.25"):
         export_triplet(out, tmp_path / "tri2", (-1.0, 0.25, 1.0), progress=False)
+
+
+def test_the_dataset_card_says_which_view_is_which(out):
+    card = (out / "README.md").read_text()
+    assert "| -1.0 | left of the source | `view1.png`, `view1_mask.png`, `view1_disp.exr` | `view1_baseline`" in card
+    assert "| 2.0 | beyond the right view | `view3.png`" in card and "| 1.0 | the right view |" in card
