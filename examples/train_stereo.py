@@ -2,6 +2,7 @@
 
     python examples/train_stereo.py out/demo --tiny                 # well under a minute on a CPU
     python examples/train_stereo.py out/mfs --seconds 600 --out out/train_stereo
+    python examples/train_stereo.py out/demo_views --tiny --views pair  # multi-baseline: a pair of views per item
     mfsgen eval --benchmark middlebury --root out/train_stereo/motorcycle --split all \\
         --model out/train_stereo/stereo.onnx                        # the same figures again
 
@@ -40,6 +41,7 @@ from mfsgen.evaluation.scenes import motorcycle
 from mfsgen.evaluation.stereo_model import StereoModel
 from mfsgen.loaders.augment import AugmentSettings
 from mfsgen.loaders.torch import MfsIterableDataset
+from mfsgen.loaders.views import parse_pair
 
 STRIDE = 8  # the features' downsampling: disparities are searched at 1/8 resolution
 # ZeroStereo's loss (Wang et al., ICCV 2025; github.com/Windsrain/ZeroStereo, util/loss.py): the
@@ -186,6 +188,12 @@ def parse_arguments() -> tuple[argparse.ArgumentParser, argparse.Namespace]:
         help="plain: PSMNet's smooth L1 on valid pixels; confidence: ZeroStereo's confidence-weighted L1 + "
         "0.1 (1 - conf) photometric loss (needs an output made with depth.flip_consistency: true)",
     )
+    parser.add_argument(
+        "--views",
+        default=None,
+        help="train on pairs of a many-view output's views (synthesis.views): 'pair' draws a pair of them per item "
+        "(multi-baseline training), I,J trains on that pair; each flipped half the time (docs/loader.md, 'Many views')",
+    )
     return parser, parser.parse_args()
 
 
@@ -273,7 +281,13 @@ def main() -> None:
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr)
     augment = AugmentSettings(crop=crop, max_disparity=float(args.max_disparity))
     members = ("mask.png",) if args.loss == "confidence" else ()
-    dataset = MfsIterableDataset(args.data, augment=augment, seed=args.seed, members=members)
+    if args.views is not None and members:
+        parser.error("--views trains on the views alone: use it with --loss plain")
+    views = None if args.views is None else "pair" if args.views == "pair" else parse_pair(args.views)
+    flip = 0.0 if views is None else 0.5
+    dataset = MfsIterableDataset(
+        args.data, augment=augment, seed=args.seed, members=members, views=views, view_flip_probability=flip
+    )
     if len(dataset) == 0 and steps > 0:
         parser.error(f"{args.data} has no successful samples to train on")
     if args.loss == "confidence" and "conf.png" not in dataset.reader.fields:
@@ -286,7 +300,7 @@ def main() -> None:
         run.checkpoint()
     print(format_table(json.loads((args.out / f"{args.benchmark}_metrics.json").read_text())))
     summary = {"data": str(args.data), "steps": run.step, "train_seconds": run.trained, "batch_size": batch_size,
-               "crop": list(crop), "loss": run.history, "checkpoints": run.checkpoints,
+               "crop": list(crop), "views": args.views, "loss": run.history, "checkpoints": run.checkpoints,
                "onnx": str(args.out / "stereo.onnx")}  # fmt: skip
     atomic_write_bytes(args.out / "summary.json", json.dumps(summary, indent=2).encode())
     print(f"wrote {args.out / 'stereo.onnx'}, {args.out}/{args.benchmark}_metrics.csv/.json, {args.out / 'summary.json'}")

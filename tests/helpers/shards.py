@@ -31,7 +31,7 @@ from mfsgen.shards.index import (
     rows_to_table,
     write_table,
 )
-from mfsgen.shards.members import encode_sample
+from mfsgen.shards.members import encode_sample, view_columns
 from mfsgen.shards.step import EncodeSettings
 from mfsgen.shards.writer import ShardWriter
 from mfsgen.synthesis.mfs import SynthesisSettings, synthesize
@@ -146,11 +146,13 @@ def build_output(
                 background = images[(i + 1) % n]
                 result = synthesize(images[i], depth, background, rng=row["seed"], **settings)
                 provenance = {"settings": settings, "seed": row["seed"], "source": row["source"], "encode": to_dict(encode)}
-                optional = {"conf.png": (depth - depth.min()) / (depth.max() - depth.min())} if confidence else None
+                optional = {"conf.png": (depth - depth.min()) / (depth.max() - depth.min())} if confidence else {}
+                if result.views:  # synthesis.views: the right view's own disparity too, as the encode step adds
+                    optional["disp_right.exr"] = result.right_disparity
                 members = encode_sample(
                     images[i], result.right, result.disparity, result.covered, provenance,
                     png_level=encode.png_level, png_encoder=encode.png_encoder, disparity_precision=encode.disparity_precision,
-                    optional=optional,
+                    optional=optional or None, views=result.views,
                 )  # fmt: skip
                 locations = writer.add(key, members)
                 if depth_cache:
@@ -164,6 +166,7 @@ def build_output(
                         **row,
                         **member_columns(locations),
                         **result.stats,
+                        **view_columns(result.views),
                         "status": STATUS_OK,
                         "tar": tar,
                         "width": size[0],
@@ -178,7 +181,7 @@ def build_output(
                     "disparity": result.disparity,
                     "covered": result.covered,
                     "depth": depth,
-                    **({"confidence": optional["conf.png"]} if optional else {}),
+                    **({"confidence": optional["conf.png"]} if confidence else {}),
                 }
         path = root / f"shards/{shard:06d}.parquet"
         write_table(rows_to_table(rows), path)
