@@ -206,9 +206,10 @@ def test_a_full_disk_while_writing_a_shard_names_the_tar(tmp_path, monkeypatch):
     assert list((tmp_path / "shards").iterdir()) == []
 
 
-def _parallel_run(tmp_path: Path, name: str = "out", count: int = 4):
+def _parallel_run(tmp_path: Path, name: str = "out", count: int = 4, **sections):
     """A CLI run into tmp_path/name in a subprocess with two loky workers, one sample per shard
-    (the photos, in tmp_path/photos, are shared by the runs of one test)."""
+    (the photos, in tmp_path/photos, are shared by the runs of one test); sections: manifest
+    sections to add (``synthesis={...}``)."""
     import subprocess
     import sys
 
@@ -217,7 +218,7 @@ def _parallel_run(tmp_path: Path, name: str = "out", count: int = 4):
         folder.mkdir()
         for i in range(count):
             cv2.imwrite(str(folder / f"p{i}.jpg"), _photo(i))
-    raw = json.loads(write_manifest(tmp_path, folder).read_text())
+    raw = json.loads(write_manifest(tmp_path, folder, **sections).read_text())
     raw["output"] = {"dir": str(tmp_path / name), "samples_per_shard": 1}
     raw["executor"] = {"backend": "loky", "n_jobs": 2}
     manifest = tmp_path / f"{name}.yaml"

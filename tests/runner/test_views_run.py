@@ -1,0 +1,32 @@
+"""Many-view runs (synthesis.views) keep the runner's guarantees: the same bytes whatever the
+workers and backend, and a run killed with SIGKILL resumes to the bytes of an uninterrupted one."""
+
+from __future__ import annotations
+
+import os
+import signal
+
+import psutil
+
+from mfsgen.loaders.reader import open_dataset
+from tests.runner.test_integrity import _parallel_run, _reference, _workers_once_a_shard_is_done, index_rows, mfsgen, tars
+
+VIEWS = {"synthesis": {"views": [-1.0, 0.5, 1.0, 2.0]}, "images": {"max_long_side": 320}}
+
+
+def test_a_killed_many_view_run_resumes_to_the_bytes_of_one_sequential_run(tmp_path):
+    manifest, _, process = _parallel_run(tmp_path, "killed", **VIEWS)  # two loky workers
+    children, _ = _workers_once_a_shard_is_done(process, tmp_path / "killed")
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    _, alive = psutil.wait_procs(children, timeout=10)
+    for child in alive:
+        child.kill()
+    resumed = mfsgen("run", str(manifest), "--no-progress")  # loky again, from the kept shards
+    assert resumed.exit_code == 0, resumed.output
+    reference = _reference(tmp_path, manifest)  # in this process, one worker
+    assert tars(tmp_path / "killed") == tars(reference)
+    assert index_rows(tmp_path / "killed") == index_rows(reference)
+    dataset = open_dataset(reference)
+    assert len(dataset) == 4 and [v.baseline for v in dataset.views(3)] == [-1.0, 0.0, 0.5, 1.0, 2.0]
+    assert mfsgen("verify", str(tmp_path / "killed"), "--no-progress").exit_code == 0
