@@ -30,3 +30,25 @@ def test_a_killed_many_view_run_resumes_to_the_bytes_of_one_sequential_run(tmp_p
     dataset = open_dataset(reference)
     assert len(dataset) == 4 and [v.baseline for v in dataset.views(3)] == [-1.0, 0.0, 0.5, 1.0, 2.0]
     assert mfsgen("verify", str(tmp_path / "killed"), "--no-progress").exit_code == 0
+
+
+def test_the_zerostereo_pipeline_makes_views_with_its_confidence(tmp_path):
+    from mfsgen.runner import manifest as manifest_module
+    from mfsgen.runner.run import run
+    from tests.helpers.photos import write_photos
+
+    write_photos(tmp_path / "photos", 1)
+    raw = {
+        "name": "z",
+        "pipeline": "zerostereo",
+        "inputs": [{"path": str(tmp_path / "photos")}],
+        "output": {"dir": str(tmp_path / "out")},
+        "executor": {"backend": "sequential"},
+        "images": {"max_long_side": 160},
+    }
+    resolved = manifest_module.validate(raw, assignments=["synthesis.fill=inpaint", "synthesis.views=[-1.0, 1.0]"])
+    assert run(resolved, progress=False)["ok"] == 1
+    dataset = open_dataset(tmp_path / "out")
+    sample = dataset[0]
+    assert [v.baseline for v in dataset.views(0)] == [-1.0, 0.0, 1.0] and "confidence" in sample
+    assert sample["provenance"]["settings"]["views"] == [-1.0, 1.0] and dataset.row(0)["view1_filled_fraction"] > 0

@@ -142,3 +142,32 @@ def test_bad_views_are_refused(views, problem):
 def test_methods_without_a_disparity_of_the_source_refuse_views(method):
     with pytest.raises(ValueError, match=f"views: method '{method}' makes one view only"):
         SynthesisStep.settings_type({"method": method, "views": [1.0, 2.0]})
+
+
+def test_the_model_fill_fills_every_views_holes_in_the_batchs_calls():
+    from mfsgen.common.steps import Sample
+
+    calls = []
+
+    class Painter:  # stands in for the network: paints every hole pixel 77
+        def fill(self, images, holes):
+            calls.append(len(images))
+            return [np.where(h[..., None], np.uint8(77), image) for image, h in zip(images, holes, strict=True)]
+
+    class NoOtherImages:  # the model fill draws no other image
+        def for_sample(self, index):
+            return None
+
+    settings = SynthesisSettings.from_dict(
+        {"fill": "inpaint_model", "inpaint_model": "net.onnx", "views": [-1.0, 1.0, 2.0], "max_disparity": [10.0, 14.0]}
+    )
+    step = SynthesisStep(settings, NoOtherImages(), Painter())
+    rng = np.random.default_rng(0)
+    image, depth = texture(rng, SIZE), inverse_depth(rng, SIZE)
+    samples = [Sample(index=i, key=f"{i}", seed=i, root="", source="x", dataset="d", image=image, depth=depth) for i in range(2)]
+    step(samples)
+    assert calls == [6]  # one call: two samples' right views and their four extra views
+    for sample in samples:
+        assert sample.failure is None and sample.result is not None
+        views = [(sample.result.right, sample.result.covered)] + [(v.image, v.covered) for v in sample.result.views]
+        assert all((view[~covered] == 77).all() and (~covered).any() for view, covered in views)
