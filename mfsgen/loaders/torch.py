@@ -111,9 +111,20 @@ class _SampleMaker:
         if selection.all and self.item == "tuple":
             raise ValueError("views='all' gives dict items (views, disparities, valid, baselines); item='tuple' is a pair's")
         self.carried = ()
-        stored = ("right.png", "disp.exr", "disp_right.exr", *VIEW_FIELDS)
-        self.fields = ONLINE_FIELDS if online else ("left.png", *(f for f in stored if f in self.reader.fields), "json")
+        self.fields = ONLINE_FIELDS if online else self._view_fields(selection)
         return selection
+
+    def _view_fields(self, selection: ViewSelection) -> tuple[str, ...]:
+        """The members an offline item reads: one fixed pair's two views (and the disparity a flip
+        needs; a folder is one run, so its first sample says where they are), else every view."""
+        if selection.pairs is not None and len(selection.pairs) == 1 and len(self.reader):
+            views = {view.baseline: view for view in self.reader.views(0)}
+            chosen = [views[b] for b in selection.pairs[0] if b in views]
+            if len(chosen) == 2:
+                wanted = [chosen[0].image, chosen[1].image, chosen[0].disparity, chosen[1].disparity]
+                return (*dict.fromkeys(f for f in wanted if f is not None), "json")
+        stored = ("right.png", "disp.exr", "disp_right.exr", *VIEW_FIELDS)
+        return ("left.png", *(f for f in stored if f in self.reader.fields), "json")
 
     @property
     def item_keys(self) -> tuple[str, ...]:
@@ -191,11 +202,12 @@ class _SampleMaker:
         return item | {"index": sample["index"], "baselines": baselines}
 
     def _stored_views(self, position: int, sample: dict[str, Any]) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
-        """Each stored view's image and (where stored) unit-baseline disparity, by baseline."""
+        """Each read view's image and (where read) unit-baseline disparity, by baseline."""
         images, disparities = {}, {}
         for view in self.reader.views(position):
-            images[view.baseline] = sample[member(view.image).key]
-            if view.disparity is not None:
+            if member(view.image).key in sample:
+                images[view.baseline] = sample[member(view.image).key]
+            if view.disparity is not None and member(view.disparity).key in sample:
                 disparities[view.baseline] = sample[member(view.disparity).key]
         return images, disparities
 
