@@ -204,7 +204,7 @@ def synthesize(
     )
     right = _fill(warp, filler, config, inpainter)
     clock.lap("fill")
-    views = _views(image, disparity, config, lambda view, scale: _fill(view, filler, config, inpainter, scale))
+    views = _views(image, disparity, config, lambda view: _fill(view, filler, config, inpainter))
     if views:
         clock.lap("views")
     collisions = warp.collisions / disparity.size
@@ -295,17 +295,14 @@ def _views(image: np.ndarray, disparity: np.ndarray, config: SynthesisSettings, 
     return make_views(image, disparity, extra_baselines(config.views), config.discontinuity, fill, config.fill)
 
 
-def _fill(
-    warp: WarpResult, filler: BackgroundFill | None, config: SynthesisSettings, inpainter: Inpainter | None, scale: float = 1.0
-) -> np.ndarray:
-    """The right view (or the view at a baseline of length ``scale``, whose warp's disparities and
-    discontinuity are ``scale`` times the unit's) with its holes filled as ``config.fill`` says:
-    (H, W, 3) uint8 RGB."""
+def _fill(warp: WarpResult, filler: BackgroundFill | None, config: SynthesisSettings, inpainter: Inpainter | None) -> np.ndarray:
+    """The right view (or another view: its warp's disparities are at the unit baseline too) with
+    its holes filled as ``config.fill`` says: (H, W, 3) uint8 RGB."""
     if config.fill == "background":
         assert filler is not None  # synthesize checked the background
         return filler(warp.right, warp.covered)
     if config.fill == "inpaint":
-        return inpaint_holes(warp.right, warp.covered, warp.right_disparity, discontinuity=config.discontinuity * scale)
+        return inpaint_holes(warp.right, warp.covered, warp.right_disparity, discontinuity=config.discontinuity)
     if config.fill == "inpaint_model":
         assert inpainter is not None  # synthesize checked it
         (right,) = inpainter.fill([warp.right], [~warp.covered])

@@ -136,7 +136,7 @@ def run_superpixels(
         None if background is None else BackgroundFill(background, image.shape[0], image.shape[1], image)
     )  # one for every view
 
-    def fill(view: WarpResult, scale: float = 1.0) -> np.ndarray:
+    def fill(view: WarpResult) -> np.ndarray:
         return view.right if filler is None else filler(view.right, view.covered)
 
     stats = sample_stats(

@@ -14,8 +14,9 @@ of the pair with ``i`` on the left is ``(b_j - b_i)·d_i``.
 
 The warp's z-buffer keeps the largest disparity (the nearest surface) of a rightward view. A view
 to the left is the mirror image's rightward view, mirrored back: there too the nearer pixel wins.
-The warp's ``discontinuity`` (px of warped disparity) is scaled by ``|b|``, so that every view
-splits the same neighbours into separate surfaces.
+The warp moves pixels by ``b·d`` but keeps disparities and its ``discontinuity`` at the unit
+baseline, so that every view splits the same neighbours into separate surfaces (and a fill that
+reads disparities, the depth-aware inpainting, decides alike in every view).
 """
 
 from __future__ import annotations
@@ -35,9 +36,9 @@ DEFAULT_VIEWS = (RIGHT_BASELINE,)
 # Views beyond the right one a sample may have (each its own members and index columns).
 MAX_EXTRA_VIEWS = 6
 
-# What fills a view's holes: (the view's warp, its right_disparity at the view's scale; that scale,
-# |baseline|) -> the filled image (H, W, 3) uint8. Made once per sample from its one fill source.
-ViewFill = Callable[[WarpResult, float], np.ndarray]
+# What fills a view's holes: the view's warp (its right_disparity the view's own at the unit
+# baseline) -> the filled image (H, W, 3) uint8. Made once per sample from its one fill source.
+ViewFill = Callable[[WarpResult], np.ndarray]
 
 
 @dataclass
@@ -84,18 +85,6 @@ def extra_baselines(views: Sequence[float]) -> tuple[float, ...]:
     return tuple(sorted(v for v in views if v != RIGHT_BASELINE))
 
 
-def warp_view(image: np.ndarray, disparity: np.ndarray, baseline: float, discontinuity: float) -> WarpResult:
-    """The source warped to the view at ``baseline`` (non-zero): x' = x - baseline·d(x), nearer wins.
-
-    image: (H, W, 3) uint8, the source. disparity: (H, W) float32, pixels, the source's at the unit
-    baseline. discontinuity: px at the unit baseline. Returns the warp at the view's scale: its
-    ``right_disparity`` is |baseline|·d seen from the view (what a fill of this view reads).
-    """
-    scale = abs(baseline)
-    scaled = disparity * np.float32(scale)
-    return warp_with_zbuffer(image, scaled, discontinuity=discontinuity * scale, leftward=baseline < 0)
-
-
 def make_views(
     image: np.ndarray, disparity: np.ndarray, baselines: Sequence[float], discontinuity: float, fill: ViewFill, fill_name: str
 ) -> tuple[ExtraView, ...]:
@@ -107,9 +96,8 @@ def make_views(
     """
     views = []
     for baseline in baselines:
-        warp = warp_view(image, disparity, baseline, discontinuity)
-        own = warp.right_disparity / np.float32(abs(baseline))
+        warp = warp_with_zbuffer(image, disparity, discontinuity=discontinuity, baseline=baseline)
         filled = float(fill_stats(fill_name, warp.covered)["filled_fraction"])
         hole_fraction = 1.0 - np.count_nonzero(warp.covered) / warp.covered.size
-        views.append(ExtraView(baseline, fill(warp, abs(baseline)), warp.covered, own, float(hole_fraction), filled))
+        views.append(ExtraView(baseline, fill(warp), warp.covered, warp.right_disparity, float(hole_fraction), filled))
     return tuple(views)

@@ -53,7 +53,7 @@ _HALF = _ONE >> 1
 
 
 @njit(cache=True, nogil=True)
-def _warp_rows(image, disparity, discontinuity, right, covered, right_disparity):
+def _warp_rows(image, disparity, discontinuity, scale, right, covered, right_disparity):
     """The warp of every row (``warp_with_zbuffer``'s arrays filled in place); returns the
     number of collisions. One z-buffer, reused by each row: the stages below fill it in turn."""
     height, width = disparity.shape
@@ -65,15 +65,15 @@ def _warp_rows(image, disparity, discontinuity, right, covered, right_disparity)
     for y in range(height):
         row = disparity[y]
         depth[:] = -np.inf
-        n_ends = _splat_row(row, discontinuity, depth, source, weight, ends)
-        _cover_surface_ends(row, ends, n_ends, depth, source, weight)
+        n_ends = _splat_row(row, discontinuity, scale, depth, source, weight, ends)
+        _cover_surface_ends(row, scale, ends, n_ends, depth, source, weight)
         _shade_row(image[y], depth, source, weight, right[y], covered[y], right_disparity[y])
-        collisions += _row_collisions(row, depth, discontinuity)
+        collisions += _row_collisions(row, scale, depth, discontinuity)
     return collisions
 
 
 @njit(cache=True, nogil=True)
-def _splat_row(row, discontinuity, depth, source, weight, ends):
+def _splat_row(row, discontinuity, scale, depth, source, weight, ends):
     """Every sample of one row into the z-buffer (depth, source, weight), as the module says:
     joined segments interpolated, isolated samples on their nearest pixel. Writes the row's
     surface ends into ``ends`` (+x: a visible surface starts at x, -x - 1: it stops) and returns
@@ -85,7 +85,7 @@ def _splat_row(row, discontinuity, depth, source, weight, ends):
     d1 = np.float64(row[0])
     for x in range(width):
         d0 = d1
-        p0 = x - d0
+        p0 = x - scale * d0
         joined_right = False
         if x + 1 < width:
             d1 = np.float64(row[x + 1])
@@ -97,7 +97,7 @@ def _splat_row(row, discontinuity, depth, source, weight, ends):
             # Right-view pixels on the closed segment [p0, p1] between this sample and the next;
             # none when p1 < p0 (the surface folds back, facing away from the right camera).
             # Inline, not a helper: one call per pixel made the warp 1.5-1.9x slower (per row: as fast).
-            p1 = x + 1 - d1
+            p1 = x + 1 - scale * d1
             span = p1 - p0
             first = max(math.ceil(p0), 0)
             last = min(math.floor(p1), width - 1)
@@ -124,7 +124,7 @@ def _splat_row(row, discontinuity, depth, source, weight, ends):
                 source[t] = x
                 weight[t] = 0
         joined_left = joined_right
-        forward_right = joined_right and d1 - d0 < 1
+        forward_right = joined_right and scale * (d1 - d0) < 1
         if forward_left != forward_right and 0 < x < width - 1:
             ends[n_ends] = x if forward_right else -x - 1
             n_ends += 1
@@ -133,7 +133,7 @@ def _splat_row(row, discontinuity, depth, source, weight, ends):
 
 
 @njit(cache=True, nogil=True)
-def _cover_surface_ends(row, ends, n_ends, depth, source, weight):
+def _cover_surface_ends(row, scale, ends, n_ends, depth, source, weight):
     """A pixel's footprint reaches half a pixel either side of its centre. Where a visible surface
     (a run of segments facing the right camera) ends over a farther surface, at a discontinuity
     or a fold, its end pixel hides the farther one up to half a pixel beyond its centre; segments
@@ -145,7 +145,7 @@ def _cover_surface_ends(row, ends, n_ends, depth, source, weight):
         starts = ends[i] >= 0
         x = ends[i] if starts else -ends[i] - 1
         d = np.float64(row[x])
-        p = x - d
+        p = x - scale * d
         t = math.ceil(p - 0.5) if starts else math.floor(p + 0.5)  # the open side
         if 0 <= t < width and (t < p if starts else t > p) and depth[t] != -np.inf and d > depth[t]:
             depth[t] = d
@@ -177,7 +177,7 @@ def _shade_row(pixels, depth, source, weight, out, covered, right_disparity):
 
 
 @njit(cache=True, nogil=True)
-def _row_collisions(row, depth, discontinuity):
+def _row_collisions(row, scale, depth, discontinuity):
     """Left pixels of one row that land inside the view where the winner is more than
     ``discontinuity`` px nearer."""
     width = depth.shape[0]
@@ -186,7 +186,7 @@ def _row_collisions(row, depth, discontinuity):
         d = np.float64(row[x])
         if not math.isfinite(d):
             continue
-        t = math.floor(x - d + 0.5)
+        t = math.floor(x - scale * d + 0.5)
         if 0 <= t < width and depth[t] > d + discontinuity:
             collisions += 1
     return collisions
@@ -204,28 +204,33 @@ def _check_inputs(image: np.ndarray, disparity: np.ndarray, discontinuity: float
 
 
 def warp_with_zbuffer(
-    image: np.ndarray, disparity: np.ndarray, *, discontinuity: float = DEFAULT_DISCONTINUITY, leftward: bool = False
+    image: np.ndarray, disparity: np.ndarray, *, discontinuity: float = DEFAULT_DISCONTINUITY, baseline: float = 1.0
 ) -> WarpResult:
     """Forward-warp ``image`` by ``disparity`` with z-buffered collisions.
 
     image: (H, W, 3) uint8, the left view. disparity: (H, W) real, pixels, left view (any sign;
     larger is nearer); NaN or ±inf marks a pixel without disparity (invalid ground truth, as in
     Middlebury or KITTI maps), which is not warped. discontinuity: largest disparity difference, pixels, between
-    horizontally adjacent left pixels that still counts as one surface. leftward: warp towards a
-    view on the left instead, x' = x + d (the mirror image's warp, mirrored back: the nearer
-    surface still wins), through mirrored views of the arrays rather than copies.
+    horizontally adjacent left pixels that still counts as one surface. baseline: the view to make,
+    x' = x - baseline·d (non-zero; 1: the right view). Disparities and the discontinuity stay in
+    the units of ``disparity``: the returned right-view disparity is ``disparity`` carried to the
+    view, and neighbours are one surface in every view alike. A negative baseline, a view on the
+    left, is the mirror image's warp mirrored back (the nearer surface still wins), through
+    mirrored views of the arrays rather than copies.
     Returns a ``WarpResult`` (right image, coverage, right-view disparity, collision count).
     """
+    if not (math.isfinite(baseline) and baseline != 0):
+        raise ValueError(f"baseline must be finite and non-zero, got {baseline}")
     image, disparity = _check_inputs(image, disparity, discontinuity)
     height, width = disparity.shape
     right = np.empty((height, width, 3), dtype=np.uint8)
     covered = np.empty((height, width), dtype=np.bool_)
     right_disparity = np.empty((height, width), dtype=np.float32)
     arrays: list[np.ndarray] = [image, disparity, right, covered, right_disparity]
-    if leftward:
+    if baseline < 0:
         arrays = [array[:, ::-1] for array in arrays]
     source, source_disparity, *outputs = arrays
-    collisions = _warp_rows(source, source_disparity, float(discontinuity), *outputs)
+    collisions = _warp_rows(source, source_disparity, float(discontinuity), float(abs(baseline)), *outputs)
     return WarpResult(right, covered, right_disparity, int(collisions))
 
 

@@ -11,7 +11,7 @@ from mfsgen.synthesis.methods import METHODS
 from mfsgen.synthesis.mfs import SynthesisSettings, synthesize
 from mfsgen.synthesis.result import SynthesisResult
 from mfsgen.synthesis.step import SynthesisStep
-from mfsgen.synthesis.views import check_views, warp_view
+from mfsgen.synthesis.views import check_views
 from mfsgen.synthesis.warp import warp_with_zbuffer
 from tests.helpers.shards import inverse_depth, texture
 
@@ -89,11 +89,13 @@ def test_a_left_view_keeps_the_nearer_surface():
     image[:, 15:20] = 200
     disparity = np.full((8, 40), 2.0, np.float32)
     disparity[:, 15:20] = 8.0
-    warp = warp_view(image, disparity, -1.0, 2.0)
+    warp = warp_with_zbuffer(image, disparity, baseline=-1.0)
     assert (warp.right[:, 23:28] == 200).all()  # the square moved right by 8 px, over the plane
     assert (warp.right_disparity[:, 23:28] == 8.0).all()
-    mirrored = warp_view(image[:, ::-1], disparity[:, ::-1], 1.0, 2.0)
+    mirrored = warp_with_zbuffer(image[:, ::-1], disparity[:, ::-1])
     assert (mirrored.right[:, ::-1] == warp.right).all()
+    with pytest.raises(ValueError, match="non-zero"):
+        warp_with_zbuffer(image, disparity, baseline=0.0)
 
 
 def test_the_right_view_is_the_one_view_sample(sample):
@@ -105,8 +107,9 @@ def test_the_right_view_is_the_one_view_sample(sample):
     assert one.views == ()
     assert (one.right == result.right).all() and (one.disparity == result.disparity).all()
     assert [v.baseline for v in result.views] == [-1.0, 0.5, 2.0]
-    direct = warp_with_zbuffer(image, result.disparity * np.float32(0.5), discontinuity=1.0)
+    direct = warp_with_zbuffer(image, result.disparity * np.float32(0.5), discontinuity=1.0)  # the scaled map's warp
     assert (direct.covered == result.views[1].covered).all()
+    assert (direct.right == warp_with_zbuffer(image, result.disparity, baseline=0.5).right).all()
 
 
 @pytest.mark.parametrize("fill", ["black", "inpaint", "background"])
