@@ -195,7 +195,7 @@ class _SampleMaker:
                 "index": sample["index"],
             }
         left, right = (torch.from_numpy(image) for image in out.images)
-        disparity, valid = torch.from_numpy(maps_first(out.disparities)), torch.from_numpy(maps_first(out.valid))
+        disparity, valid = torch.from_numpy(_left_of_pair(out.disparities)), torch.from_numpy(_left_of_pair(out.valid))
         if self.item == "tuple":
             return left, right, disparity[None], valid
         item = {"left": left, "right": right, "disparity": disparity, "valid": valid, "key": sample["key"]}
@@ -240,7 +240,7 @@ class _SampleMaker:
         return image, result, mirrored
 
 
-def maps_first(arrays: Sequence[np.ndarray | None]) -> np.ndarray:
+def _left_of_pair(arrays: Sequence[np.ndarray | None]) -> np.ndarray:
     """The first of a pair's per-view arrays: its left view's (a pair has that one only)."""
     first = arrays[0]
     assert first is not None
