@@ -59,16 +59,17 @@ class SynthesisStep(SampleStep):
     def settings_type(cls, values: Mapping[str, Any]) -> type:
         """The settings dataclass of the chosen method (``mfs``, ``affine``, ...)."""
         method = values.get("method", "mfs")
-        if method not in METHODS:
-            raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}")
-        chosen = METHODS[method]
+        try:
+            chosen = get_method(method)
+        except SampleError as error:
+            raise ValueError(f"method: {error.detail}") from None
         if "views" in values and chosen.one_view is not None:
             raise ValueError(f"views: method {method!r} makes one view only: {chosen.one_view}")
         return chosen.settings
 
     @classmethod
     def requirements(cls, settings: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        needs = cls.needs if METHODS[settings.method].uses_depth else ("image",)
+        needs = cls.needs if get_method(settings.method).uses_depth else ("image",)
         return needs, cls.gives
 
     @classmethod
