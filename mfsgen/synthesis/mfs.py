@@ -196,27 +196,15 @@ def synthesize(
     clock.lap("sharpen")
     warp = warp_with_zbuffer(image, disparity, discontinuity=config.discontinuity)
     clock.lap("warp")
-    # one background canvas and colour statistics for every view
-    filler = (
-        None
-        if background is None or config.fill != "background"
-        else BackgroundFill(background, image.shape[0], image.shape[1], image)
-    )
+    filler = _background_fill(image, background, config)
     right = _fill(warp, filler, config, inpainter)
     clock.lap("fill")
     views = _views(image, disparity, config, lambda view: _fill(view, filler, config, inpainter))
     if views:
         clock.lap("views")
     collisions = warp.collisions / disparity.size
-    stats = sample_stats(
-        disparity,
-        warp.covered,
-        scale=scale,
-        fill=config.fill,
-        collision_fraction=collisions,
-        flying_fraction=flying_fraction,
-        all_flying=all_flying,
-    )
+    stats = sample_stats(disparity, warp.covered, scale=scale, fill=config.fill, collision_fraction=collisions,
+                         flying_fraction=flying_fraction, all_flying=all_flying)  # fmt: skip
     stats |= metric_stats  # after the index's columns, in its order
     return SynthesisResult(
         right=right, disparity=disparity, covered=warp.covered, stats=stats, right_disparity=warp.right_disparity, views=views
@@ -288,6 +276,14 @@ def _disparity(
         return disparity, float(disparity.max()), {"baseline": baseline, "focal_px": focal, "focal_source": source}
     scale = sample_scale(generator, width, config.rule, config.max_disparity)
     return disparity_from_inverse_depth(to_inverse_depth(depth, kind), scale, config.normalise), scale, {}
+
+
+def _background_fill(image: np.ndarray, background: np.ndarray | None, config: SynthesisSettings) -> BackgroundFill | None:
+    """The background fill of every view of the sample (one canvas, one set of colour statistics),
+    or None for the other fills."""
+    if background is None or config.fill != "background":
+        return None
+    return BackgroundFill(background, image.shape[0], image.shape[1], image)
 
 
 def _views(image: np.ndarray, disparity: np.ndarray, config: SynthesisSettings, fill: ViewFill) -> tuple[ExtraView, ...]:
