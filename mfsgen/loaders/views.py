@@ -118,6 +118,8 @@ def arrange_views(
 
 # `mfsgen export --pair`'s default: the source and the right view, the members as they are.
 DEFAULT_PAIR = (SOURCE_BASELINE, RIGHT_BASELINE)
+# The members `pair_members` gives for another pair.
+PAIR_FIELDS = ("left.png", "right.png", "disp.exr", "mask.png", "disp_right.exr", "json")
 
 
 def parse_pair(text: str) -> tuple[float, float]:
@@ -144,7 +146,7 @@ def pair_fields(views: Sequence[ViewFields], pair: tuple[float, float]) -> tuple
     left, right = found[pair[0]], found[pair[1]]
     if left.disparity is None:
         raise ValueError(f"pair {list(pair)}: the output stores no disparity of the view at {pair[0]} (disp_right.exr)")
-    fields = [left.image, right.image, left.disparity, *(f for f in (right.covered, right.disparity) if f is not None)]
+    fields = [left.image, right.image, left.disparity, *(f for f in (right.covered, right.disparity) if f is not None), "json"]
     return tuple(fields)
 
 
@@ -167,7 +169,7 @@ def pair_members(members: Mapping[str, bytes], views: Sequence[ViewFields], pair
     out["mask.png"] = members[right.covered] if right.covered is not None else encode_mask(full)
     if right.disparity is not None:
         out["disp_right.exr"] = _scaled(members[right.disparity], span, right.covered is not None)
-    return out
+    return out | {"json": members["json"]}  # a format may read the sample's settings
 
 
 def _scaled(data: bytes, span: float, holes: bool) -> bytes:

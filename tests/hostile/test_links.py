@@ -1,10 +1,11 @@
 """Links planted where mfsgen writes (issue 31, items 1 and 2): a lock, a temporary, a run folder or
-a file in OUT, a folder or a sample file in an export's DEST, a partial download. None of them is
+a file in OUT, a folder or a sample file in an export's DEST, a model download. None of them is
 written through, truncated or counted as mfsgen's own: the user's file keeps its bytes, and a run
 or an export refuses, naming the link, before writing anything."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -14,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 
 from mfsgen.cli import main
-from mfsgen.common.atomic import LinkedFileError, atomic_write_bytes, temporary_path
+from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.depth.zoo import download
 from mfsgen.loaders.export import ExportError, export
 from mfsgen.runner import manifest as manifest_module
@@ -139,15 +140,16 @@ def test_the_shard_writer_never_writes_through_a_planted_temporary(tmp_path, use
 
 
 @pytest.mark.parametrize("kind", ["symlink", "hard link"])
-def test_a_linked_partial_download_is_refused_before_any_request(tmp_path, user_file, kind):
+def test_a_link_planted_where_a_download_goes_is_replaced_never_written_through(tmp_path, user_file, kind):
     destination = tmp_path / "models" / "model.onnx"
     destination.parent.mkdir()
-    part = destination.with_name("model.onnx.part")
-    part.symlink_to(user_file) if kind == "symlink" else os.link(user_file, part)
-    # port 9 (discard): a request would fail differently; the refusal comes first
-    with pytest.raises(LinkedFileError, match="the partial download"):
-        download("http://127.0.0.1:9/model.onnx", destination, progress=False, retries=0)
-    assert user_file.read_bytes() == USERS
+    destination.symlink_to(user_file) if kind == "symlink" else os.link(user_file, destination)
+    mirror = tmp_path / "mirror" / "model.onnx"
+    mirror.parent.mkdir()
+    mirror.write_bytes(b"onnx bytes")
+    # pooch writes a new temporary file beside it and renames it into place
+    download(mirror.as_uri(), destination, sha256=hashlib.sha256(b"onnx bytes").hexdigest(), progress=False)
+    assert user_file.read_bytes() == USERS and not destination.is_symlink() and destination.read_bytes() == b"onnx bytes"
 
 
 # --- item 2: links inside OUT ---------------------------------------------------------------------

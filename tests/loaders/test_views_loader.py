@@ -13,9 +13,9 @@ import pytest
 from mfsgen.common.codecs import decode_pfm
 from mfsgen.loaders.augment import AugmentSettings, augment_views
 from mfsgen.loaders.export import ExportError, export
+from mfsgen.loaders.exports.triplet import Triplet
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.torch import MfsDataset
-from mfsgen.loaders.triplet import export_triplet
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
 from tests.helpers.photos import write_photos
@@ -184,7 +184,7 @@ def test_the_default_pair_exports_the_source_and_the_right_view(out, tmp_path):
 
 
 def test_triplets_are_the_views_and_the_centres_disparity(out, tmp_path):
-    export_triplet(out, tmp_path / "tri", progress=False)
+    export(out, tmp_path / "tri", "triplet", progress=False)
     dataset = open_dataset(out)
     members, sample = dataset.read_members(0), dataset[0]
     folder = tmp_path / "tri" / "triplets" / dataset.key(0)
@@ -194,9 +194,11 @@ def test_triplets_are_the_views_and_the_centres_disparity(out, tmp_path):
     assert (decode_pfm((folder / "disp1.pfm").read_bytes()) == sample["disparity"]).all()
     assert (folder / "mask0.png").read_bytes() == members["view1_mask.png"] and not (folder / "mask1.png").exists()
     assert json.loads((folder / "calib.json").read_text()) == {"baselines": [-1.0, 0.0, 1.0], "disp1_to_im0": 1.0}
-    assert export_triplet(out, tmp_path / "tri", progress=False)["skipped"] == 3
+    assert export(out, tmp_path / "tri", "triplet", progress=False)["skipped"] == 3
+    with pytest.raises(ExportError, match="resuming needs the same"):
+        export(out, tmp_path / "tri", Triplet((-1.0, 0.0, 2.0)), progress=False)
     with pytest.raises(ExportError, match="no view at baseline 0.25"):
-        export_triplet(out, tmp_path / "tri2", (-1.0, 0.25, 1.0), progress=False)
+        export(out, tmp_path / "tri2", Triplet((-1.0, 0.25, 1.0)), progress=False)
 
 
 def test_the_dataset_card_says_which_view_is_which(out):
