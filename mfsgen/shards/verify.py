@@ -10,13 +10,18 @@ end-of-archive blocks. It also checks that every parquet's rows match the digest
 (`mfsgen.shards.index.rows_digest`), that every input of ``inputs.parquet`` has exactly one index
 row, that each shard's parquet holds the index's rows of that shard and agrees with its stats
 (`mfsgen.shards.records.shard_problems`), that ``summary.json`` records the index's counts, that
-``shards/wids.json`` (when present) lists every non-empty tar with its sample count and size, and
-that the folder and ``shards/`` hold nothing else.
+``shards/wids.json`` (when present) lists every non-empty tar with its sample count and size, that
+each row's ``depth_cache`` names an entry of the run's depth cache, that a curated row's
+``curate_*`` columns are the score ``curate/`` holds of the row's content and its ``curate_round``
+the round its provenance records (`mfsgen.shards.curation`), and that the folder, ``shards/`` and
+``curate/`` hold nothing else (no temporary a killed process left).
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
 import posixpath
 import tarfile
 import time
@@ -33,8 +38,20 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.storage import Storage
+from mfsgen.common.yamlio import YamlError, load_yaml
+from mfsgen.shards.curation import CURATE_COLUMNS, read_scores, sample_digest, score_file_problems
 from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, read_parquet, read_table, rows_digest
-from mfsgen.shards.layout import CARD, WIDS_INDEX, OutputLayout
+from mfsgen.shards.layout import (
+    CARD,
+    RESOLVED_MANIFEST,
+    WIDS_INDEX,
+    OutputLayout,
+    UnsafePathError,
+    check_depth_cache,
+    check_depth_cache_entry,
+    is_temporary,
+    is_written,
+)
 from mfsgen.shards.members import FIELDS, field_column
 from mfsgen.shards.read import MemberReader, SampleReadError, row_fields
 from mfsgen.shards.record import row_mismatches
@@ -48,13 +65,13 @@ KINDS = (
     "duplicate_sample",  # an input with more than one index row
     "missing_member",  # the index points at bytes that are not the member's (wrong header, past the end)
     "corrupt_member",  # right place, but wrong size, SHA-256 or contents that do not decode
-    "bad_row",  # an index row disagrees with its sample's provenance JSON
+    "bad_row",  # an index row disagrees with its sample's provenance JSON or the curation's scores, or names a path no run writes
     "orphan_sample",  # a key in a tar that no successful index row claims
     "orphan_member",  # a member of a claimed key that the index does not refer to
     "bad_tar",  # truncated, unreadable header, non-zero padding, damaged end-of-archive blocks
     "bad_digest",  # a parquet whose rows do not match the digest it records (or that records none)
     "bad_shard_record",  # a shard's parquet or stats JSON missing or disagreeing with the index or each other
-    "missing_file",  # a file every finished run has (inputs.parquet, summary.json, run.json) is missing or unreadable
+    "missing_file",  # a file every finished run (or curation) has is missing or unreadable
     "bad_summary",  # summary.json disagrees with the index
     "extra_file",  # a file in the folder or shards/ that mfsgen did not write there (or of no shard of the index)
 )
@@ -196,10 +213,21 @@ def _check_member(reader: MemberReader, handle: Any, row: Mapping[str, Any], nam
         value = reader.read_value(row, name)
     except SampleReadError as error:
         return Problem("corrupt_member", f"{key}.{name}: {error.problem}", key, tar, offset), length
-    mismatches = row_mismatches(row, value) if name == "json" else []
+    mismatches = [*row_mismatches(row, value), *_round_mismatch(row, value)] if name == "json" else []
     if mismatches:
         return Problem("bad_row", f"the index row disagrees with {key}.json: {'; '.join(mismatches)}", key, tar, offset), length
     return None, length
+
+
+def _round_mismatch(row: Mapping[str, Any], provenance: Mapping[str, Any]) -> list[str]:
+    """The row's ``curate_round`` against the round its provenance records made the sample (null
+    before any curation, which only the run's own samples, round 0, may be)."""
+    if not isinstance(provenance, Mapping):
+        return []  # row_mismatches says the json is not mfsgen's
+    recorded, made = row["curate_round"], provenance.get("curate_round", 0)
+    if recorded == made or (recorded is None and made == 0):
+        return []
+    return [f"curate_round is {recorded!r}, its provenance records {made!r}"]
 
 
 def _verify_tar(
@@ -256,7 +284,95 @@ def _check_records(layout: OutputLayout, table: pa.Table, shards: Sequence[int])
     problems += _check_shards(layout, table, shards)
     problems += _check_summary(layout, rows, shards)
     problems += _check_wids(layout, table)
+    problems += _check_depth_cache(layout, rows)
+    problems += _check_curation(layout, rows)
     return problems + _extra_files(layout, shards)
+
+
+def _check_depth_cache(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
+    """Each row's ``depth_cache`` names an entry of the output's depth cache: OUT/depth_cache, or
+    the run's ``depth.cache_dir`` (manifest.resolved.yaml; a folder `mfsgen merge` made has none:
+    any cache entry outside it), as `key` and `tar` name only what a run writes."""
+    named = [row for row in rows if row["depth_cache"] is not None]
+    if not named:
+        return []
+    try:
+        text = layout.storage.read_text(layout.resolved_manifest)
+        depth = (load_yaml(text, RESOLVED_MANIFEST) or {}).get("depth") or {}
+    except FileNotFoundError:
+        depth = None  # a merged folder's: no manifest
+    except (OSError, YamlError, AttributeError) as error:
+        return [Problem("missing_file", f"manifest.resolved.yaml cannot be read ({error}): depth_cache paths are not checked")]
+    own = layout.relative(layout.depth_cache)
+    cache_dir = str(depth.get("cache_dir") or own) if depth is not None else None
+    folders = {own} | ({storage.relative_to(cache_dir, layout.root) or cache_dir} if cache_dir else set())
+    problems = []
+    for row in named:
+        value = row["depth_cache"]
+        # a merged folder's rows keep their parts' caches outside it (None: any such entry)
+        if any(_names_entry(value, folder) for folder in [*folders, *([None] if cache_dir is None else [])]):
+            continue
+        problems.append(Problem("bad_row", f"depth_cache {value!r} is not an entry of the output's depth cache", row["key"]))
+    return problems
+
+
+def _names_entry(value: str, folder: str | None) -> bool:
+    """Whether ``value`` names a depth cache entry below ``folder`` (None: below any folder but
+    the output's own, outside it: an absolute path or a URL)."""
+    try:
+        if folder is None:
+            check_depth_cache_entry(value)
+            return "://" in value or value.startswith("/")
+        check_depth_cache(value, folder)
+    except UnsafePathError:
+        return False
+    return True
+
+
+def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
+    """Each row's ``curate_*`` columns are the score ``curate/`` holds of the row's content (its
+    members' SHA-256s: `mfsgen.shards.curation`), made in the round it records, kept as
+    done.json's bound says; a failed row has none."""
+    curated = [row for row in rows if any(row[name] is not None for name in CURATE_COLUMNS)]
+    if not curated:
+        return []
+    problems = [Problem("bad_digest", text) for text in score_file_problems(layout)]
+    if problems:
+        return problems
+    scores = read_scores(layout)
+    try:
+        settings = json.loads(layout.storage.read_text(storage.join(layout.curation, "done.json")))["settings"]
+        bound = (settings["metric"], settings["max"])
+    except (OSError, ValueError, KeyError, TypeError):
+        bound = None
+        problems.append(
+            Problem("missing_file", "curate/done.json is missing or unreadable: a curation stopped part-way (rerun it)")
+        )
+    for row in curated:
+        score = scores.get((row["index"], sample_digest(row))) if row["status"] == STATUS_OK else None
+        if score is None:
+            detail = "a failed row has curate scores" if row["status"] != STATUS_OK else "curate/ holds no score of its members"
+            problems.append(Problem("bad_row", f"{detail}: its curate columns are of other content", row["key"], row["tar"]))
+            continue
+        expected = score.columns(*bound) if bound else score.values()
+        wrong = [name for name, value in expected.items() if not _same_value(row[name], value)]
+        if wrong:
+            found = ", ".join(f"{name} {row[name]!r} (its score: {expected[name]!r})" for name in wrong)
+            problems.append(
+                Problem(
+                    "bad_row",
+                    f"the index row disagrees with the curation's score of its content: {found}",
+                    row["key"],
+                    row["tar"],
+                )
+            )
+    return problems
+
+
+def _same_value(value: Any, expected: Any) -> bool:
+    if isinstance(value, float) and isinstance(expected, float) and math.isnan(value) and math.isnan(expected):
+        return True
+    return value == expected and (value is None) == (expected is None)
 
 
 def _check_inputs(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
@@ -386,6 +502,31 @@ def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
             continue
         if layout.shard_of(name) not in known or not store.is_file(entry):
             problems.append(Problem("extra_file", f"shards/{name} belongs to no shard of the index"))
+    return problems + _curation_extras(layout)
+
+
+def _curation_extras(layout: OutputLayout) -> list[Problem]:
+    """In curate/: temporaries a killed curation left (the next one removes them), links, and
+    files no curation writes (an object store has neither links nor temporaries)."""
+    if not layout.is_local:
+        return []
+    root = storage.local_path(layout.root)
+    if (root / "curate").is_symlink():
+        return [Problem("extra_file", "curate is a link: mfsgen writes a folder there")]
+    problems = []
+    for folder, folders, files in os.walk(root / "curate", followlinks=False):
+        for name in sorted([*files, *folders]):
+            path = Path(folder) / name
+            relative = path.relative_to(root).as_posix()
+            if path.is_symlink():
+                problems.append(Problem("extra_file", f"{relative} is a link: mfsgen writes none in curate/"))
+            elif is_temporary(relative):
+                problems.append(
+                    Problem("extra_file", f"{relative} is a temporary a killed process left (`mfsgen curate` removes it)")
+                )
+            elif name in files and not is_written(relative):
+                problems.append(Problem("extra_file", f"{relative} is not a file mfsgen curate writes"))
+        folders[:] = [name for name in folders if not (Path(folder) / name).is_symlink()]
     return problems
 
 
