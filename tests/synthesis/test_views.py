@@ -174,3 +174,21 @@ def test_the_model_fill_fills_every_views_holes_in_the_batchs_calls():
         assert sample.failure is None and sample.result is not None
         views = [(sample.result.right, sample.result.covered)] + [(v.image, v.covered) for v in sample.result.views]
         assert all((view[~covered] == 77).all() and (~covered).any() for view, covered in views)
+
+
+def test_superpixels_make_views_of_their_own_disparity():
+    """A baseline whose right view is a forward warp of the source by its own map makes views too."""
+    from mfsgen.synthesis.superpixels import SuperpixelSettings
+
+    class Others:
+        def draw(self, rng):
+            return texture(np.random.default_rng(9), SIZE), "other.png"
+
+    image = texture(np.random.default_rng(2), SIZE)
+    settings = SuperpixelSettings(views=(-1.0, 1.0, 2.0))
+    result = METHODS["superpixels"].run(image, None, "inverse_depth", Others(), 4, settings)
+    assert [v.baseline for v in result.views] == [-1.0, 2.0]
+    for view in result.views:
+        expected = warp_with_zbuffer(image, result.disparity, discontinuity=settings.discontinuity, baseline=view.baseline)
+        assert (view.covered == expected.covered).all() and (view.disparity == expected.right_disparity).all()
+        assert (view.image[view.covered] == expected.right[view.covered]).all() and view.filled_fraction == view.hole_fraction
