@@ -450,8 +450,18 @@ class _ExportFormatType(click.ParamType):
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
 @NO_PROGRESS
+@click.option(
+    "--pair",
+    default="0,1",
+    show_default=True,
+    help="I,J: the baselines of the two views written as left and right (synthesis.views: 0 the source, 1 the "
+    "right view), I < J.",
+)
+@click.option("--triplet", default="-1,0,1", show_default=True, help="--format triplet: the baselines L,C,R of its views.")
 @STORAGE_OPTIONS
-def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
+def export_command(
+    out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool, pair: str, triplet: str, storage_options: dict[str, Any]
+) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
     Left and right views stay the shards' PNGs (JPEG for crestereo); disparities become PFM or
@@ -459,9 +469,15 @@ def export_command(out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: 
     the same DEST skips the samples already complete.
     """
     from mfsgen.loaders.export import ExportError, export
+    from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
+    from mfsgen.loaders.views import parse_pair
 
     try:
-        summary = export(out_dir, dest, fmt, jobs=jobs, progress=not no_progress, storage_options=storage_options)
+        if isinstance(fmt, Triplet):
+            fmt = Triplet(parse_triplet(triplet))
+        summary = export(
+            out_dir, dest, fmt, jobs=jobs, progress=not no_progress, storage_options=storage_options, pair=parse_pair(pair)
+        )
     except (ExportError, FileNotFoundError, ValueError, OSError) as error:
         _fail(str(error), 1)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""

@@ -31,9 +31,14 @@ from mfsgen.common.confined import describe_links, links_below
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
 from mfsgen.loaders.reader import StereoDataset, open_dataset
+from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members
 from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import VIEW_FIELDS
 
 RECORD = "mfsgen_export.json"
+# What a record says of the views an export wrote, when not the source and the right view: the
+# pair (--pair) or the format's own choice (the triplet's baselines).
+CHOICES = ("pair", "triplet")
 # Samples per parallel task: small enough for a live progress bar, large enough to amortise.
 CHUNK = 32
 # Threads writing a sample's files: each file is fsynced before it counts as complete, and the
@@ -67,23 +72,31 @@ def link_or_copy(source: Path, path: Path) -> None:
         atomic_write_bytes(path, source.read_bytes())
 
 
-def _fields(dataset: StereoDataset) -> tuple[str, ...]:
-    """The members read for a format: all, the provenance too (a format may need its settings)."""
-    return dataset.fields
+def _fields(dataset: StereoDataset, pair: tuple[float, float] = DEFAULT_PAIR) -> tuple[str, ...]:
+    """The members a format gets: all but the extra views', the provenance too (a format may need
+    its settings); for another pair, those `pair_members` makes."""
+    if pair == DEFAULT_PAIR:
+        return tuple(field for field in dataset.fields if field not in VIEW_FIELDS)
+    return PAIR_FIELDS
 
 
 def _is_complete(dest: Path, fmt: ExportFormat, key: str, shard: int, fields: Sequence[str]) -> bool:
     return all((dest / path).is_file() for path in fmt.paths(key, shard, fields).values())
 
 
-def _export_samples(dataset: StereoDataset, dest: str, fmt: ExportFormat) -> tuple[int, int]:
-    """Write every sample of `dataset`; returns (samples written, pixels marked invalid)."""
+def _export_samples(
+    dataset: StereoDataset, dest: str, fmt: ExportFormat, pair: tuple[float, float] = DEFAULT_PAIR
+) -> tuple[int, int]:
+    """Write every sample of `dataset` (its views ``pair`` as left and right); returns (samples
+    written, pixels marked invalid)."""
     shards = dataset.index["shard"].to_pylist()
     invalid = 0
     with ThreadPoolExecutor(WRITER_THREADS) as writers:
         for i in range(len(dataset)):
             # every member: a format's derived files may use one it has no slot for (occ.png)
-            written = fmt.sample_files(dataset.key(i), int(shards[i]), dataset.read_members(i, _fields(dataset)))
+            views = dataset.views(i)
+            members = dataset.read_members(i, fmt.reads(dataset.fields) or pair_fields(views, pair) or _fields(dataset))
+            written = fmt.sample_files(dataset.key(i), int(shards[i]), pair_members(members, views, pair))
             write_files(Path(dest), written, writers)
             invalid += written.invalid
     return len(dataset), invalid
@@ -94,14 +107,17 @@ def _chunks(positions: Sequence[int], size: int) -> Iterator[list[int]]:
         yield list(positions[start : start + size])
 
 
-def _check_record(dest: Path, fmt: str, index_sha256: str) -> None:
+def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str, Any]) -> None:
+    """ExportError unless DEST is empty or holds this export (format, source index, and the
+    choices of views: `CHOICES` as ``choices`` says them) to resume."""
     links = links_below(dest, sorted(entry.name for entry in dest.iterdir())) if dest.is_dir() else []
     if links:  # a write through one would leave DEST; a file link would count as a finished sample
         raise ExportError(f"{describe_links(links, dest)}; an export writes only inside DEST: remove them or choose another DEST")
     path = dest / RECORD
     if path.is_file():
         record = json.loads(path.read_text())
-        if record.get("format") != fmt or record.get("index_sha256") != index_sha256:
+        same_choices = all(record.get(name) == choices.get(name) for name in CHOICES)
+        if record.get("format") != fmt or record.get("index_sha256") != index_sha256 or not same_choices:
             raise ExportError(
                 f"{dest} holds a {record.get('format')} export of {record.get('source')} "
                 f"(index SHA-256 {str(record.get('index_sha256'))[:12]}...); resuming needs the same "
@@ -124,16 +140,16 @@ def _check_members(dataset: StereoDataset, fmt: ExportFormat) -> list[str]:
 
 
 def _write_samples(
-    dataset: StereoDataset, dest: Path, fmt: ExportFormat, todo: list[int], jobs: int, bar: tqdm
+    dataset: StereoDataset, dest: Path, fmt: ExportFormat, todo: list[int], jobs: int, bar: tqdm, pair: tuple[float, float]
 ) -> tuple[int, int]:
     """Write the samples at positions `todo`, in tasks of at most `CHUNK` (fewer so that every
     worker gets one); returns (written, invalid pixels)."""
     size = max(1, min(CHUNK, -(-len(todo) // jobs)))
     tasks = (dataset.subset(chunk) for chunk in _chunks(todo, size))
     if jobs == 1:
-        results: Iterator[tuple[int, int]] = (_export_samples(task, str(dest), fmt) for task in tasks)
+        results: Iterator[tuple[int, int]] = (_export_samples(task, str(dest), fmt, pair) for task in tasks)
     else:
-        calls = (joblib.delayed(_export_samples)(task, str(dest), fmt) for task in tasks)
+        calls = (joblib.delayed(_export_samples)(task, str(dest), fmt, pair) for task in tasks)
         results = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
     written = invalid = 0
     for count, bad in results:
@@ -150,6 +166,7 @@ def export(
     jobs: int = 1,
     progress: bool = True,
     storage_options: Mapping[str, Any] | None = None,
+    pair: tuple[float, float] = DEFAULT_PAIR,
 ) -> dict[str, Any]:
     """Export the successful samples of output folder `out_dir` (a local path or a URL, read with
     fsspec `storage_options`) to the local folder `dest` in format `fmt` (a registered name,
@@ -160,7 +177,9 @@ def export(
     invalid_pixels (finite disparities the format cannot store, marked invalid: KITTI above
     255.996 px), notes (loaders that need a member the output lacks). Raises ExportError for an
     unknown format, a DEST holding another export or a member the format needs,
-    FileNotFoundError for a folder that is not an output.
+    FileNotFoundError for a folder that is not an output. pair: the baselines (I, J) of the two
+    views written as the format's left and right (``synthesis.views``;
+    `mfsgen.loaders.views.pair_members`), default the source and the right view.
     """
     layout = export_format(fmt)
     if jobs < 1:
@@ -170,16 +189,23 @@ def export(
     dest = storage.local_path(dest)
     dataset = open_dataset(out_dir, storage_options=storage_options)
     notes = _check_members(dataset, layout)
+    if layout.reads(dataset.fields) and pair != DEFAULT_PAIR:
+        raise ExportError(f"--pair does not apply to format {layout.name}, which chooses its own views")
+    if len(dataset):
+        pair_fields(dataset.views(0), pair)  # ValueError: a pair the output does not have
+        layout.check(dataset.views(0))
+    choices = ({} if pair == DEFAULT_PAIR else {"pair": list(pair)}) | layout.choices()
     index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
-    _check_record(dest, layout.name, index_sha256)
+    _check_record(dest, layout.name, index_sha256, choices)
     record = {"format": layout.name, "source": storage.absolute(out_dir), "index_sha256": index_sha256, "samples": len(dataset)}
+    record |= choices
     atomic_write_bytes(dest / RECORD, json.dumps({**record, "complete": False}, indent=1).encode())
 
-    fields = _fields(dataset)
+    fields = _fields(dataset, pair)
     samples = [(dataset.key(i), int(shard)) for i, shard in enumerate(dataset.index["shard"].to_pylist())]
     todo = [i for i, (key, shard) in enumerate(samples) if not _is_complete(dest, layout, key, shard, fields)]
     with tqdm(total=len(dataset), initial=len(dataset) - len(todo), unit="sample", disable=not progress, file=sys.stderr) as bar:
-        written, invalid = _write_samples(dataset, dest, layout, todo, jobs, bar)
+        written, invalid = _write_samples(dataset, dest, layout, todo, jobs, bar, pair)
     write_files(dest, SampleFiles(layout.folder_files(samples, fields), {}))
     summary = {**record, "complete": True, "written": written, "skipped": len(dataset) - len(todo)}
     summary |= {"invalid_pixels": invalid, "notes": notes}

@@ -29,12 +29,13 @@ from mfsgen.synthesis.disparity import (
     disparity_from_metric_depth,
     sample_scale,
 )
-from mfsgen.synthesis.fill import fill_holes
+from mfsgen.synthesis.fill import BackgroundFill
 from mfsgen.synthesis.inpaint import inpaint_holes
 from mfsgen.synthesis.inpaint_model import Inpainter, InpaintModelSettings
 from mfsgen.synthesis.result import Stat, SynthesisResult
 from mfsgen.synthesis.shared import sample_stats
 from mfsgen.synthesis.sharpen import sharpen as sharpen_disparity
+from mfsgen.synthesis.views import DEFAULT_VIEWS, ExtraView, ViewFill, check_views, extra_baselines, make_views
 from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, WarpResult, warp_with_zbuffer
 
 
@@ -89,8 +90,16 @@ class SynthesisSettings:
         help="rule metric: the focal length: auto = the depth model's, else the image's EXIF, else fov; "
         "exif = EXIF, else fov (ignores the model's); fov = always fov",
     )
+    views: tuple[float, ...] = setting(
+        DEFAULT_VIEWS,
+        minItems=1,
+        help="baselines of the views to make, multiples of the drawn scale: 1.0 is the right view (always made), "
+        "negative values views left of the source, fractions views in between, e.g. [-1.0, 0.5, 1.0, 2.0] "
+        "(docs/synthesis.md, 'Many views')",
+    )
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "views", check_views(self.views))
         model = self.inpaint_model
         if isinstance(model, str):  # the short form names just the model
             model = InpaintModelSettings(model=model)
@@ -167,7 +176,8 @@ def synthesize(
     ``inpaint`` (the holes from the farther surface beside them, ``mfsgen.synthesis.inpaint``) and
     ``inpaint_model`` (the network ``inpainter``). rng: Generator or int seed; the result is a
     deterministic function of it (None: fresh entropy). timings: if given, seconds spent per stage
-    (``disparity``, ``sharpen``, ``warp``, ``fill``) are added to it, for benchmarks and the run summary.
+    (``disparity``, ``sharpen``, ``warp``, ``fill``, and ``views``, the extra views' warps and fills)
+    are added to it, for benchmarks and the run summary.
     focal_px: the focal length in pixels at the image's resolution, when the depth source gives one
     (Depth Pro, Metric3D). exif_focal_px: the image's EXIF's, same pixels. Rule ``metric`` picks one
     of them or the ``fov`` setting as ``focal`` says (``choose_focal``) and reports which in the
@@ -186,21 +196,18 @@ def synthesize(
     clock.lap("sharpen")
     warp = warp_with_zbuffer(image, disparity, discontinuity=config.discontinuity)
     clock.lap("warp")
-    right = _fill(image, warp, background, config, inpainter)
+    filler = _background_fill(image, background, config)
+    right = _fill(warp, filler, config, inpainter)
     clock.lap("fill")
+    views = _views(image, disparity, config, lambda view: _fill(view, filler, config, inpainter))
+    if views:
+        clock.lap("views")
     collisions = warp.collisions / disparity.size
-    stats = sample_stats(
-        disparity,
-        warp.covered,
-        scale=scale,
-        fill=config.fill,
-        collision_fraction=collisions,
-        flying_fraction=flying_fraction,
-        all_flying=all_flying,
-    )
+    stats = sample_stats(disparity, warp.covered, scale=scale, fill=config.fill, collision_fraction=collisions,
+                         flying_fraction=flying_fraction, all_flying=all_flying)  # fmt: skip
     stats |= metric_stats  # after the index's columns, in its order
     return SynthesisResult(
-        right=right, disparity=disparity, covered=warp.covered, stats=stats, right_disparity=warp.right_disparity
+        right=right, disparity=disparity, covered=warp.covered, stats=stats, right_disparity=warp.right_disparity, views=views
     )
 
 
@@ -271,13 +278,25 @@ def _disparity(
     return disparity_from_inverse_depth(to_inverse_depth(depth, kind), scale, config.normalise), scale, {}
 
 
-def _fill(
-    image: np.ndarray, warp: WarpResult, background: np.ndarray | None, config: SynthesisSettings, inpainter: Inpainter | None
-) -> np.ndarray:
-    """The right view with its holes filled as ``config.fill`` says: (H, W, 3) uint8 RGB."""
+def _background_fill(image: np.ndarray, background: np.ndarray | None, config: SynthesisSettings) -> BackgroundFill | None:
+    """The background fill of every view of the sample (one canvas, one set of colour statistics),
+    or None for the other fills."""
+    if background is None or config.fill != "background":
+        return None
+    return BackgroundFill(background, image.shape[0], image.shape[1], image)
+
+
+def _views(image: np.ndarray, disparity: np.ndarray, config: SynthesisSettings, fill: ViewFill) -> tuple[ExtraView, ...]:
+    """The sample's views beyond the right one (``config.views``), each filled by ``fill``."""
+    return make_views(image, disparity, extra_baselines(config.views), config.discontinuity, fill, config.fill)
+
+
+def _fill(warp: WarpResult, filler: BackgroundFill | None, config: SynthesisSettings, inpainter: Inpainter | None) -> np.ndarray:
+    """The right view (or another view: its warp's disparities are at the unit baseline too) with
+    its holes filled as ``config.fill`` says: (H, W, 3) uint8 RGB."""
     if config.fill == "background":
-        assert background is not None  # synthesize checked it
-        return fill_holes(warp.right, warp.covered, background, reference=image)
+        assert filler is not None  # synthesize checked the background
+        return filler(warp.right, warp.covered)
     if config.fill == "inpaint":
         return inpaint_holes(warp.right, warp.covered, warp.right_disparity, discontinuity=config.discontinuity)
     if config.fill == "inpaint_model":

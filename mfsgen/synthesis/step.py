@@ -45,13 +45,18 @@ class SynthesisStep(SampleStep):
 
     def _fill_holes(self, samples: Sequence[Sample]) -> None:
         results = [s.result for s in samples if s.result is not None]
+        views = [view for result in results for view in result.views]  # every view's holes in the same calls
         assert self.inpainter is not None
         try:
-            filled = self.inpainter.fill([r.right for r in results], [~r.covered for r in results])
+            filled = self.inpainter.fill(
+                [r.right for r in results] + [v.image for v in views], [~r.covered for r in results] + [~v.covered for v in views]
+            )
         except ModelSpecError as error:  # an output that is not the images the spec promised
             raise SampleError("synthesis.inpaint_output", str(error)) from error
-        for result, right in zip(results, filled, strict=True):
+        for result, right in zip(results, filled[: len(results)], strict=True):
             result.right = right
+        for view, image in zip(views, filled[len(results) :], strict=True):
+            view.image = image
 
     @classmethod
     def settings_type(cls, values: Mapping[str, Any]) -> type:
@@ -61,6 +66,8 @@ class SynthesisStep(SampleStep):
             entry = get_method(method)
         except SampleError as error:
             raise ValueError(f"method: {error.detail}") from None
+        if "views" in values and entry.one_view is not None:
+            raise ValueError(f"views: method {method!r} makes one view only: {entry.one_view}")
         missing = [module for module in entry.requires if importlib.util.find_spec(module) is None]
         if missing:  # fails when the manifest is read, naming the extra
             raise ValueError(

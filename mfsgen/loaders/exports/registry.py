@@ -11,6 +11,7 @@ from mfsgen.loaders.exports.crestereo import CREStereo
 from mfsgen.loaders.exports.kitti import Kitti
 from mfsgen.loaders.exports.middlebury import MiddEval3, Middlebury2014
 from mfsgen.loaders.exports.sceneflow import SceneFlow
+from mfsgen.loaders.exports.triplet import Triplet
 
 FORMATS: dict[str, type[ExportFormat]] = {
     fmt.name: fmt
@@ -20,6 +21,7 @@ FORMATS: dict[str, type[ExportFormat]] = {
         MiddEval3,
         Middlebury2014,
         CREStereo,
+        Triplet,
     )
 }
 
