@@ -3,12 +3,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from mfsgen.synthesis.views import ExtraView
 
 # A per-sample statistic: a float, the boolean ``all_flying`` or a text (``fill``, ``focal_source``).
 Stat = float | bool | str
@@ -33,6 +29,24 @@ STAT_KEYS = (*STATS_COLUMNS, "all_flying", *FILL_TEXT_KEYS)
 METRIC_STAT_KEYS = ("baseline", "focal_px")
 # and where the focal length came from (``model``, ``exif`` or ``fov``: a text column).
 METRIC_TEXT_KEYS = ("focal_source",)
+
+
+@dataclass
+class ExtraView:
+    """One extra view of a sample.
+
+    baseline: multiple of the drawn scale (0 is the source, 1 the right view). image: (H, W, 3)
+    uint8, filled. covered: (H, W) bool, pixels a warped source pixel reached. disparity: (H, W)
+    float32, pixels at the unit baseline, seen from this view (0 where not covered).
+    hole_fraction, filled_fraction: as the sample's (``fill_stats``), for this view.
+    """
+
+    baseline: float
+    image: np.ndarray
+    covered: np.ndarray
+    disparity: np.ndarray
+    hole_fraction: float
+    filled_fraction: float
 
 
 @dataclass

@@ -23,10 +23,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
+from mfsgen.synthesis.result import ExtraView as ExtraView  # the contract's, re-exported for the methods
 from mfsgen.synthesis.shared import fill_stats
 from mfsgen.synthesis.warp import WarpResult, warp_with_zbuffer
 
@@ -39,24 +39,6 @@ MAX_EXTRA_VIEWS = 6
 # What fills a view's holes: the view's warp (its right_disparity the view's own at the unit
 # baseline) -> the filled image (H, W, 3) uint8. Made once per sample from its one fill source.
 ViewFill = Callable[[WarpResult], np.ndarray]
-
-
-@dataclass
-class ExtraView:
-    """One extra view of a sample.
-
-    baseline: multiple of the drawn scale (0 is the source, 1 the right view). image: (H, W, 3)
-    uint8, filled. covered: (H, W) bool, pixels a warped source pixel reached. disparity: (H, W)
-    float32, pixels at the unit baseline, seen from this view (0 where not covered).
-    hole_fraction, filled_fraction: as the sample's (``fill_stats``), for this view.
-    """
-
-    baseline: float
-    image: np.ndarray
-    covered: np.ndarray
-    disparity: np.ndarray
-    hole_fraction: float
-    filled_fraction: float
 
 
 def check_views(views: Sequence[float]) -> tuple[float, ...]:
