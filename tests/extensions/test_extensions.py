@@ -16,13 +16,27 @@ import yaml
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
+from mfsgen.shards import members
 from mfsgen.shards.verify import verify_output
 from mfsgen.synthesis.methods import get_method
-from tests.extensions import my_extensions
 from tests.helpers.photos import write_photos
 
 REPO = Path(__file__).resolve().parents[2]
 SHIFT = "tests.extensions.my_extensions:SHIFT"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def my_extensions():
+    """The user's module, imported for this module's tests only: its member is registered in this
+    process while they run, and the rest of the suite's runs never see it."""
+    import importlib
+
+    module_name = "tests.extensions.my_extensions"
+    saved = list(members._REGISTERED)
+    sys.modules.pop(module_name, None)
+    yield importlib.import_module(module_name)
+    sys.modules.pop(module_name, None)
+    members._REGISTERED[:] = saved
 
 
 def _manifest(tmp_path: Path, steps: list) -> Path:
@@ -87,7 +101,7 @@ def test_a_users_synthesis_method_runs_in_a_run_and_online(tmp_path):
     assert json.dumps(sample["provenance"]["images"]) and "depth" not in sample["provenance"]
 
 
-def test_online_loading_never_imports_a_method_an_output_names():
+def test_online_loading_never_imports_a_method_an_output_names(my_extensions):
     with pytest.raises(ValueError, match="import no_such_module first"):
         get_method("no_such_module:METHOD", load=False)
     assert get_method(SHIFT, load=False) is my_extensions.SHIFT  # imported by this module
