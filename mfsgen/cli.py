@@ -11,10 +11,58 @@ from typing import Any, NoReturn
 
 import click
 
+from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
+from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
+from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.index import CURATE_METRICS
 
-MANIFEST = click.Path(exists=True, dir_okay=False, path_type=Path)
+FILE = click.Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
+FOLDER = click.Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
+NO_PROGRESS = click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+CACHE_DIR = click.option(
+    "--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen."
+)
+
+
+class _OutputFolder(click.ParamType):
+    """An output folder to read: an existing local folder, or a URL (``s3://bucket/out``)."""
+
+    name = "folder"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        text = str(value)
+        if "://" in text and not text.startswith("file://"):
+            return text
+        if not Path(text).is_dir():
+            self.fail(f"Directory {text!r} does not exist.", param, ctx)
+        return Path(text)
+
+
+OUTPUT_FOLDER = _OutputFolder()
+
+
+def _storage_options(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, Any]:
+    import yaml
+
+    options = {}
+    for value in values:
+        key, equals, text = value.partition("=")
+        if not equals or not key:
+            raise click.BadParameter(f"{value!r} is not KEY=VALUE (e.g. endpoint_url=http://localhost:9000)")
+        options[key] = yaml.safe_load(text)  # anon=true is a bool, a number a number
+    return options
+
+
+STORAGE_OPTIONS = click.option(
+    "--storage-option",
+    "storage_options",
+    multiple=True,
+    metavar="KEY=VALUE",
+    callback=_storage_options,
+    help="An fsspec option for a URL OUT (endpoint_url=..., anon=true), repeatable; as a manifest's "
+    "storage_options. Prefer the environment for credentials (docs/ARCHITECTURE.md).",
+)
 
 
 def _fail(message: str, code: int) -> NoReturn:
@@ -84,7 +132,7 @@ PIPELINE = click.option(
 
 
 @main.command()
-@click.argument("manifest", type=MANIFEST)
+@click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
 @click.option("--out", help="Output folder or fsspec URL, e.g. s3://bucket/out (overrides output.dir).")
@@ -103,7 +151,7 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
     resumes where it stopped. Images that fail become rows with status 'failed' and a reason.
     """
-    from mfsgen.runner.run import RunError
+    from mfsgen.runner.run import RunError, summary_lines
     from mfsgen.runner.run import run as run_manifest
 
     if n_jobs == 0:
@@ -125,20 +173,12 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
         _fail(str(error), 1)
     except KeyboardInterrupt:
         _fail("interrupted; every finished shard is kept: rerun the same command to resume", 130)
-    click.echo(
-        f"{summary['ok']} samples, {summary['failed']} failed, in {summary['seconds']:.1f} s "
-        f"({summary['shards_processed']} of {summary['shards']} shards processed)"
-    )
-    for code, count in list(summary["failures_by_code"].items())[:10]:
-        click.echo(f"  {count:6d} × {code}")
-    if summary["failed"]:
-        click.echo("  (each failure row's `error` column says what exactly; `mfsgen stats OUT` summarises)")
-    click.echo(f"output: {summary['output']}")
-    click.echo(f"index:  {summary['index']}")
+    for line in summary_lines(summary):
+        click.echo(line)
 
 
 @main.command()
-@click.argument("manifest", type=MANIFEST)
+@click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
 def validate(manifest: Path, assignments, pipeline) -> None:
@@ -181,7 +221,7 @@ PREVIEW_MAX_COUNT = 64
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option(
     "--count",
     type=click.IntRange(min=1, max=PREVIEW_MAX_COUNT),
@@ -191,35 +231,21 @@ PREVIEW_MAX_COUNT = 64
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Which random samples.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"), show_default=True)
-def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
+@STORAGE_OPTIONS
+def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options: dict[str, Any]) -> None:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet.
 
     Each row: left | right | disparity (bright = near, one scale for the sheet, colour bar in
     px below) | coverage (black = filled from the background image); columns are titled.
     """
-    import numpy as np
-
-    from mfsgen.common.atomic import atomic_write_bytes
-    from mfsgen.common.codecs import encode_png
-    from mfsgen.loaders.preview import contact_sheet
-    from mfsgen.loaders.reader import open_dataset
+    from mfsgen.loaders.preview import write_preview
 
     try:
-        dataset = open_dataset(out_dir)
+        shown = write_preview(out_dir, output, count, seed, storage_options)
     except (OSError, ValueError) as error:
         _fail(str(error), 1)
-    if len(dataset) == 0:
-        _fail(f"{out_dir} has no successful samples to show", 1)
-    if count > len(dataset):
-        if click.get_current_context().get_parameter_source("count") is not click.core.ParameterSource.DEFAULT:
-            click.echo(f"mfsgen: {out_dir} has {len(dataset)} successful samples; showing all {len(dataset)}", err=True)
-        count = len(dataset)
-    chosen = np.random.default_rng(seed).choice(len(dataset), size=count, replace=False)
-    try:
-        samples = [dataset[int(i)] for i in sorted(chosen)]
-    except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
-        _fail(f"{error} (`mfsgen verify {out_dir}` checks every sample)", 1)
-    atomic_write_bytes(output, encode_png(contact_sheet(samples), 6, "opencv"))
+    if shown < count and click.get_current_context().get_parameter_source("count") is not click.core.ParameterSource.DEFAULT:
+        click.echo(f"mfsgen: {out_dir} has {shown} successful samples; showing all {shown}", err=True)
     click.echo(str(output))
 
 
@@ -230,7 +256,7 @@ def models() -> None:
 
 
 @models.command("list")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen.")
+@CACHE_DIR
 def models_list(cache_dir) -> None:
     """List zoo models under a header: inference size policy, output kind (`inpainting` for the
     inpainting networks), file size (known, else the pulled file's), whether the SHA-256 is
@@ -244,7 +270,7 @@ def models_list(cache_dir) -> None:
 
 @models.command("pull")
 @click.argument("name")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen.")
+@CACHE_DIR
 def models_pull(name: str, cache_dir) -> None:
     """Download zoo model NAME (resumable), verify its SHA-256, and cache it."""
     from mfsgen.depth import zoo
@@ -259,7 +285,7 @@ def models_pull(name: str, cache_dir) -> None:
 
 
 @models.command("inspect")
-@click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("path", type=FILE)
 @click.option("--json", "as_json", is_flag=True, help="Print the full description as JSON instead.")
 @click.option(
     "--inpaint",
@@ -276,103 +302,59 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
     --inpaint, checks an inpainting graph instead: it refuses one that is not image + mask -> image,
     naming the mismatch.
     """
-    from mfsgen.depth.inspect import inspect_model, spec_yaml
+    from mfsgen.depth.inspect import describe, inspect_model, spec_yaml, unusable
+    from mfsgen.onnx.tensors import ModelSpecError
+    from mfsgen.synthesis.inspect import inspect_inpainting
 
     if inpaint_spec is not None:
-        _inspect_inpainting(path, inpaint_spec)
+        try:
+            click.echo(inspect_inpainting(path, inpaint_spec), nl=False)
+        except ModelSpecError as error:
+            _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
         return
     try:
         description = inspect_model(path)
     except ValueError as error:
         _fail(str(error), 1)
-    if as_json:
-        click.echo(json.dumps(description, indent=2))
-    else:
-        click.echo(f"{description['path']}: {description['size_bytes']:,} bytes, sha256 {description['sha256']}")
-        click.echo(f"opsets {description['opsets']}, {description['nodes']} nodes, producer {description['producer'] or '?'}")
-        for kind in ("inputs", "outputs"):
-            for tensor in description[kind]:
-                click.echo(f"{kind[:-1]:<7} {tensor['name']!r} {tensor['type']} {tensor['shape']}")
-        baked = description["baked_normalisation"]
-        click.echo(
-            f"normalisation baked in: {baked} (inputs {description['baked_input_range']})"
-            if baked
-            else "normalisation baked in: none found"
-        )
-        for note in description["notes"]:
-            click.echo(f"note: {note}")
-    if description["suggested_spec"] is None:
-        hint = "; an image + mask inpainting graph is checked with --inpaint SPEC" if len(description["inputs"]) == 2 else ""
-        _fail(f"{path} cannot be used as a depth model: {description['notes'][-1]}{hint}", 1)
+    click.echo(json.dumps(description, indent=2) if as_json else describe(description), nl=as_json)
+    problem = unusable(description)
+    if problem is not None:
+        _fail(problem, 1)
     if not as_json:
         click.echo("\n# paste into the manifest (check the notes above):")
         click.echo(spec_yaml(description), nl=False)
 
 
-def _inspect_inpainting(path: Path, text: str) -> None:
-    """`models inspect --inpaint SPEC`: bind the graph with the spec and print the manifest block."""
-    import yaml
-
-    from mfsgen.common.yamlio import YamlError, load_yaml
-    from mfsgen.onnx.tensors import ModelSpecError
-    from mfsgen.synthesis.inpaint_model import InpaintModelSettings, load_inpaint_model
-
-    try:
-        spec = load_yaml(text, "--inpaint")
-        if not isinstance(spec, dict):
-            raise ModelSpecError(f"--inpaint must be a mapping of spec keys, got {spec!r}")
-        model = load_inpaint_model(InpaintModelSettings(model=str(path), spec=spec), threads=1)
-    except (YamlError, ModelSpecError) as error:
-        _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
-    for kind, values in (("input", model.session.get_inputs()), ("output", model.session.get_outputs())):
-        for tensor in values:
-            click.echo(f"{kind:<7} {tensor.name!r} {tensor.type} {tensor.shape}")
-    block = {"synthesis": {"fill": "inpaint_model", "inpaint_model": {"model": str(path), "spec": model.bound.spec.to_dict()}}}
-    click.echo("\n# paste into the manifest:")
-    click.echo(yaml.safe_dump(block, sort_keys=False), nl=False)
-
-
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Tars checked at once (threads).")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
+@NO_PROGRESS
+@STORAGE_OPTIONS
+def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
     """Check every member of finished run OUT_DIR against its index: tar headers, sizes, SHA-256,
     decoding; report missing, corrupt and orphaned members and samples, and extra files in
     shards/. Exit 1 if anything is wrong. Reads only.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
-    from mfsgen.shards.verify import VerifyError, verify_output
+    from mfsgen.shards.index import ok_count
+    from mfsgen.shards.verify import VerifyError, report_lines, verify_output
 
-    index = OutputLayout(str(out_dir)).index
-    try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):  # verify_output says what is wrong with the index, without a bar
-        total = None
+    total = ok_count(str(out_dir), storage_options)
     with tqdm(total=total, unit="sample", disable=no_progress or total is None, file=sys.stderr) as bar:
         try:
-            report = verify_output(out_dir, jobs=jobs, on_progress=bar.update)
+            report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
         except VerifyError as error:
             _fail(str(error), 1)
-    checked = (
-        f"{report.samples} samples, {report.members} members ({report.bytes / 1e6:.1f} MB) in "
-        f"{report.tars} tars, {report.seconds:.1f} s"
-    )
-    if report.ok:
-        click.echo(f"verified {checked}: no problems")
-        return
-    for problem in report.problems[:100]:
-        click.echo(str(problem))
-    if len(report.problems) > 100:
-        click.echo(f"... and {len(report.problems) - 100} more")
-    counts = ", ".join(f"{n} {kind}" for kind, n in report.counts().items())
-    _fail(f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}", 1)
+    lines, failure = report_lines(report, out_dir)
+    for line in lines:
+        click.echo(line)
+    if failure is not None:
+        _fail(failure, 1)
 
 
 @main.command()
-@click.argument("out_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option(
     "-o",
     "--output",
@@ -395,27 +377,39 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
     metavar="RULE",
     help="How many samples a filter keeps, e.g. --keep 'curate_bad2<=60' (repeatable; docs/curation.md).",
 )
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, keep: tuple[str, ...], no_progress: bool) -> None:
+@NO_PROGRESS
+@STORAGE_OPTIONS
+def stats(
+    out_dir: Path,
+    output: Path,
+    max_disparity: float,
+    no_pixels: bool,
+    keep: tuple[str, ...],
+    no_progress: bool,
+    storage_options: dict[str, Any],
+) -> None:
     """Summarise finished run OUT_DIR: counts per dataset and status, failures by reason, quantiles
     and histograms of scale, disparity, hole and flying fractions (and of confidence and curation
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
     from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
+    from mfsgen.shards.index import ok_count
 
-    index = OutputLayout(str(out_dir)).index
-    try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):  # compute_stats says what is wrong with the index, without a bar
-        total = None
+    total = ok_count(str(out_dir), storage_options)
     with tqdm(total=total, unit="sample", disable=no_progress or no_pixels or total is None, file=sys.stderr) as bar:
         try:
-            result = compute_stats(out_dir, max_disparity=max_disparity, pixels=not no_pixels, on_progress=bar.update, keep=keep)
+            result = compute_stats(
+                out_dir,
+                max_disparity=max_disparity,
+                pixels=not no_pixels,
+                on_progress=bar.update,
+                keep=keep,
+                storage_options=storage_options,
+            )
         except (OSError, ValueError) as error:
             _fail(str(error), 1)
     click.echo(format_stats(result), nl=False)
@@ -426,37 +420,91 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
 # --- export: an output folder in the layouts stereo training code reads -------------------------
 
 
+class _ExportFormatType(click.ParamType):
+    """``--format``: a registered export format, or ``module:Class`` for one of one's own."""
+
+    name = "format"
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        from mfsgen.loaders.exports.registry import export_format
+
+        try:
+            return export_format(value)
+        except ValueError as error:
+            self.fail(str(error), param, ctx)
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str:
+        return f"[{'|'.join(EXPORT_FORMATS)}|module:Class]"
+
+
 @main.command("export")
-@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", metavar="OUT", type=OUTPUT_FOLDER)
 @click.option(
     "--format",
     "fmt",
-    type=click.Choice(["sceneflow", "kitti", "middlebury", "middlebury2014"]),
+    type=_ExportFormatType(),
     required=True,
-    help="sceneflow: FlyingThings3D folders (clean and final pass), PFM disparity; kitti: KITTI 2015 folders, "
-    "16-bit PNG disparity x256; middlebury: MiddEval3 trainingF/H/Q scenes; middlebury2014: Middlebury 2014 "
-    "<Scene>-perfect folders, needs disp_right.exr (docs/loader.md).",
+    help="; ".join(f"{name}: {fmt.description}" for name, fmt in EXPORT_FORMATS.items())
+    + "; module:Class: an ExportFormat of your own (docs/loader.md).",
 )
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
-def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: bool) -> None:
+@NO_PROGRESS
+@click.option(
+    "--pair",
+    default="0,1",
+    show_default=True,
+    help="I,J: the baselines of the two views written as left and right (synthesis.views: 0 the source, 1 the "
+    "right view), I < J.",
+)
+@click.option("--triplet", default="-1,0,1", show_default=True, help="--format triplet: the baselines L,C,R of its views.")
+@STORAGE_OPTIONS
+def export_command(
+    out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool, pair: str, triplet: str, storage_options: dict[str, Any]
+) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
-    Left and right views stay the shards' PNGs; disparities become PFM or 16-bit PNG, and the
-    coverage mask and the optional members the format has a place for come along. Rerunning into
+    Left and right views stay the shards' PNGs (JPEG for crestereo); disparities become PFM or
+    16-bit PNG, and the coverage mask and the optional members the format has a place for come along. Rerunning into
     the same DEST skips the samples already complete.
     """
     from mfsgen.loaders.export import ExportError, export
+    from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
+    from mfsgen.loaders.views import parse_pair
 
     try:
-        summary = export(out_dir, dest, fmt, jobs=jobs, progress=not no_progress)
+        if isinstance(fmt, Triplet):
+            fmt = Triplet(parse_triplet(triplet))
+        summary = export(
+            out_dir, dest, fmt, jobs=jobs, progress=not no_progress, storage_options=storage_options, pair=parse_pair(pair)
+        )
     except (ExportError, FileNotFoundError, ValueError, OSError) as error:
         _fail(str(error), 1)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
     click.echo(f"{summary['written']} samples written, {summary['skipped']} already complete, to {dest}{invalid}")
     for note in summary["notes"]:
         click.echo(f"note: {note}", err=True)
+
+
+@main.command("merge")
+@click.argument("outputs", metavar="OUT...", nargs=-1, required=True)
+@click.option("--out", "merged", required=True, help="The merged output folder (new or empty), or an fsspec URL.")
+@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@STORAGE_OPTIONS
+def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool, storage_options: dict[str, Any]) -> None:
+    """Join output folders OUT... made in parts (folders, URLs or globs, in that order) into one
+    folder: inputs numbered one after the other, keys unique, members copied and checked. The
+    parts are only read; `mfsgen verify MERGED` passes (docs/loader.md)."""
+    from tqdm import tqdm
+
+    from mfsgen.runner.merge import merge
+
+    with tqdm(unit="sample", disable=no_progress, file=sys.stderr) as bar:
+        try:
+            summary = merge(outputs, merged, storage_options=storage_options, on_progress=bar.update)
+        except (OSError, ValueError) as error:
+            _fail(str(error), 1)
+    click.echo(f"merged {summary['parts']} outputs, {summary['samples']} samples in {summary['shards']} shards, into {merged}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -466,72 +514,42 @@ def export_command(out_dir: Path, fmt: str, dest: Path, jobs: int, no_progress: 
 
 # `eval` and `curate` both run a stereo network from its spec file.
 _STEREO_SPEC = click.option(
-    "--spec",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size.",
+    "--spec", type=FILE, help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size."
 )
 
 
 @main.command("eval")
-@click.option(
-    "--benchmark",
-    required=True,
-    type=click.Choice(["kitti2012", "kitti2015", "middlebury", "eth3d"]),
-    help="Which benchmark ROOT holds.",
-)
-@click.option(
-    "--root",
-    required=True,
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="The benchmark's folder as unpacked (see docs/evaluation.md).",
-)
-@click.option(
-    "--pred",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="Folder of predicted disparities, <image name>.pfm/.png/.npy/.exr.",
-)
-@click.option(
-    "--model",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="An ONNX stereo network (inputs left, right; output disparity) to run instead.",
-)
+@click.option("--benchmark", required=True, type=click.Choice(list(BENCHMARKS)), help="Which benchmark ROOT holds.")
+@click.option("--root", required=True, type=FOLDER, help="The benchmark's folder as unpacked (see docs/evaluation.md).")
+@click.option("--pred", type=FOLDER, help="Folder of predicted disparities, <image name>.pfm/.png/.npy/.exr.")
+@click.option("--model", type=FILE, help="An ONNX stereo network (inputs left, right; output disparity) to run instead.")
 @_STEREO_SPEC
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
 @click.option(
     "--split",
-    type=click.Choice(["val", "all"]),
+    type=click.Choice(SPLITS),
     default="val",
     show_default=True,
     help="val: the paper's images (all required); all: every pair found.",
 )
 @click.option(
     "--protocol",
-    type=click.Choice(["devkit", "paper"]),
+    type=click.Choice(PROTOCOLS),
     default="devkit",
     show_default=True,
     help="devkit: each benchmark's official evaluation; paper: the paper's released evaluation (docs/evaluation.md).",
 )
 @click.option(
     "--pred-padding",
-    type=click.Choice(["none", "top-right", "bottom-right", "centre"]),
+    type=click.Choice(PADDINGS),
     default="none",
     show_default=True,
     help="Crop predictions made on a padded input back to the ground truth: where the padding is (PSMNet: top-right).",
 )
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 def eval_command(
-    benchmark: str,
-    root: Path,
-    pred,
-    model,
-    spec,
-    out,
-    error_maps: bool,
-    split: str,
-    protocol: str,
-    pred_padding: str,
-    no_progress: bool,
+    benchmark: str, root: Path, pred, model, spec, out, error_maps: bool, split, protocol, pred_padding, no_progress: bool
 ) -> None:
     """Evaluate predictions or an ONNX stereo network on a benchmark.
 
@@ -543,7 +561,7 @@ def eval_command(
     sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
     """
     from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
-    from mfsgen.evaluation.evaluate import evaluate, write_report
+    from mfsgen.evaluation.evaluate import evaluate, predictor_for, write_report
     from mfsgen.evaluation.predictions import PredictionError
     from mfsgen.evaluation.report import format_table
     from mfsgen.onnx.tensors import ModelSpecError
@@ -552,18 +570,21 @@ def eval_command(
         _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
     if error_maps and out is None:
         _fail("--error-maps writes into --out; give one", 2)
+    if model is None and spec is not None:
+        _fail("--spec describes a --model; it needs one", 2)
     bench = get_benchmark(benchmark)
     try:
-        predictor, source = _eval_predictor(bench, pred, model, spec)
+        predictor, source = predictor_for(bench, pred, model, _spec_file(spec))
+        maps = out / "error_maps" if error_maps else None
         result = evaluate(
             bench,
             root,
             predictor,
-            split=split,  # type: ignore[arg-type]  # click.Choice holds the Literal's values
+            split=split,
             source=source,
-            protocol=protocol,  # type: ignore[arg-type]
-            padding=pred_padding,  # type: ignore[arg-type]
-            error_maps=out / "error_maps" if error_maps else None,
+            protocol=protocol,
+            padding=pred_padding,
+            error_maps=maps,
             progress=not no_progress,
         )
     except (BenchmarkError, PredictionError, ModelSpecError, ValueError, OSError) as error:
@@ -574,38 +595,31 @@ def eval_command(
             click.echo(f"wrote {path}")
 
 
-def _eval_predictor(bench: Any, pred: Path | None, model: Path | None, spec: Path | None) -> tuple[Any, str]:
-    """The predictor of `mfsgen eval` (a folder of predictions, or the ONNX network and its spec)
-    and how the report names it."""
+def _spec_file(spec: Path | None) -> dict[str, Any]:
+    """A stereo network's --spec file (YAML or JSON) as written; exit 2 when it is not a StereoSpec."""
     import yaml
 
-    from mfsgen.evaluation.evaluate import folder_predictor, model_predictor
-    from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
+    from mfsgen.evaluation.stereo_model import StereoSpec
     from mfsgen.onnx.tensors import ModelSpecError
 
-    if model is None:
-        if spec is not None:
-            _fail("--spec describes a --model; it needs one", 2)
-        assert pred is not None
-        return folder_predictor(pred), str(pred)
     try:
-        stereo_spec = StereoSpec.from_dict(yaml.safe_load(spec.read_text()) or {}) if spec else StereoSpec()
+        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
+        StereoSpec.from_dict(loaded)
     except (ModelSpecError, yaml.YAMLError) as error:
         _fail(f"{spec}: {error}", 2)
-    network = StereoModel(model, stereo_spec)
-    return model_predictor(network, bench), f"{model} on {network.session.get_providers()[0]}"
+    return loaded
 
 
 @main.command("curate")
-@click.argument("out_dir", metavar="OUT", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.argument("out_dir", metavar="OUT", type=OUTPUT_FOLDER)
 @click.option(
     "--model",
     required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    type=FILE,
     help="An ONNX stereo network (inputs left, right; output disparity), run as `mfsgen eval --model` runs it.",
 )
 @_STEREO_SPEC
-@click.option("--metric", type=click.Choice(["bad1", "bad2", "bad4", "epe"]), default="bad2", show_default=True)
+@click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2", show_default=True)
 @click.option("--max", "limit", type=float, default=60.0, show_default=True, help="Samples above this score are made again.")
 @click.option("--rounds", type=click.IntRange(min=0), default=0, show_default=True, help="Regeneration rounds (0: score only).")
 @click.option("--threads", type=click.IntRange(min=1), help="ONNX Runtime threads (default: all cores).")
@@ -613,29 +627,29 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     """Score every sample of OUT with a stereo network; with --rounds, make the failing ones again.
 
     Scores (curate_bad1, curate_bad2, curate_bad4, curate_epe: `mfsgen eval --benchmark
-    middlebury`'s figures against each sample's own disparity) become index columns; select with
-    open_dataset(OUT, where=pc.field("curate_bad2") <= 60). Resumable: rerun the same command
-    after an interruption (docs/curation.md).
+    middlebury`'s figures against each sample's own disparity) become index columns, and
+    curate_keep those within --metric/--max: open_dataset(OUT, where=pc.field("curate_keep")).
+    Resumable: rerun the same command after an interruption; the scores are kept for another
+    --max or --rounds (docs/curation.md).
     """
-    import yaml
-
     from mfsgen.onnx.tensors import ModelSpecError
-    from mfsgen.runner.curate import CurateSettings, curate
+    from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
     from mfsgen.runner.errors import RunError
 
     try:
-        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
-        settings = CurateSettings(str(model), metric, limit, rounds, loaded)
-        summary = curate(out_dir, settings, threads=threads)
-    except yaml.YAMLError as error:
-        _fail(f"{spec}: {error}", 2)
+        summary = curate(out_dir, CurateSettings(str(model), metric, limit, rounds, _spec_file(spec)), threads=threads)
+    except UnfinishedOutputError as error:
+        _fail(str(error), 2)
     except (RunError, ModelSpecError, ValueError, OSError) as error:
         _fail(str(error), 1)
     for entry in summary["rounds"]:
-        made = f", {entry['regenerated']} made again" if entry["round"] else ""
-        click.echo(f"round {entry['round']}{made}: {entry['above']} above {metric} {limit:g}")
+        made = "made again" if entry["round"] else "from the run"
+        click.echo(f"round {entry['round']}: {entry['samples']} samples {made}, {entry['above']} not kept")
+    if summary["invalid"]:
+        click.echo(f"{summary['invalid']} samples have no valid score (the network gave NaN or ±inf on their pixels): not kept")
     click.echo(
-        f"{summary['kept']} of {summary['scored']} samples have {metric} <= {limit:g}; scores in {out_dir / 'index.parquet'}"
+        f"{summary['kept']} of {summary['scored']} samples have {metric} <= {limit:g} (curate_keep); "
+        f"scores in {out_dir / 'index.parquet'}"
     )
 
 

@@ -23,10 +23,11 @@ from mfsgen import __version__
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth.builtin import BUILTIN
-from mfsgen.depth.zoo import INPAINT_ZOO
+from mfsgen.depth.zoo import INPAINT_ZOO, ZOO
 from mfsgen.shards.index import STATUS_OK, read_table
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import FIELDS
+from mfsgen.shards.members import FIELDS, SOURCE_BASELINE, VIEW_MEMBERS, VIEW_STATS, view_stat_column
+from mfsgen.synthesis.views import RIGHT_BASELINE, extra_baselines
 
 # Terms of the source collections the recipes list (mfsgen/sources/recipes.py), and whether they
 # forbid commercial use; a sample derives from its source image, so those terms apply to it.
@@ -136,6 +137,41 @@ def _inpaint_section(summary: Mapping[str, Any]) -> list[str]:
         "each sample's `json` records its digest as `inpaint_model_sha256`.",
         "",
         line,
+        "",
+    ]
+
+
+def _views_section(manifest: Mapping[str, Any]) -> list[str]:
+    """Which member holds which view, for a run with several (``synthesis.views``); else nothing."""
+    baselines = (manifest.get("synthesis") or {}).get("views") or [RIGHT_BASELINE]
+    if len(baselines) < 2:
+        return []
+    rows = [(SOURCE_BASELINE, "the source image", "`left.png`, `disp.exr`", "")]
+    rows.append(
+        (RIGHT_BASELINE, "the right view", "`right.png`, `mask.png`, `disp_right.exr`", "`hole_fraction`, `filled_fraction`")
+    )
+    for slot, baseline in enumerate(extra_baselines(baselines), 1):
+        image, mask, own = (f"`{m.field}`" for m in VIEW_MEMBERS[slot])
+        side = (
+            "left of the source"
+            if baseline < 0
+            else "between the source and the right view"
+            if baseline < 1
+            else "beyond the right view"
+        )
+        columns = ", ".join(f"`{view_stat_column(slot, stat)}`" for stat in VIEW_STATS)
+        rows.append((baseline, side, f"{image}, {mask}, {own}", columns))
+    return [
+        "## Views",
+        "",
+        "Every sample holds these views of one scene, all from its one disparity (mfsgen's docs/synthesis.md, "
+        "'Many views'). A baseline is a multiple of the sample's drawn scale: the view at b sees the source pixel x "
+        "at x - b·d(x). Each view's disparity member is its own at the unit baseline; two views i, j (b_i < b_j) "
+        "form a stereo pair whose target is (b_j - b_i) times view i's.",
+        "",
+        "| baseline | view | members | index columns |",
+        "|---|---|---|---|",
+        *(f"| {baseline} | {what} | {members} | {columns} |" for baseline, what, members, columns in sorted(rows)),
         "",
     ]
 
@@ -264,8 +300,9 @@ def write_dataset_card(
     summary: the run summary (``summary.json``: images, ok, failed, failures_by_stage, datasets).
     manifest: the resolved manifest (``manifest.resolved.yaml``), shown as the run's settings.
     A model fill's network is named from ``summary["inpaint"]`` (its name and SHA-256).
-    zoo_entry: the depth model's `mfsgen.depth.zoo.ZooEntry` (or its fields as a dict) when the
-    model is a zoo model, else None; its licence is stated, prominently when non-commercial.
+    zoo_entry: the depth model's `mfsgen.depth.zoo.ZooEntry` (or its fields as a dict); None: the
+    zoo entry of the manifest's ``depth.model`` when it is a zoo model. Its licence is stated,
+    prominently when non-commercial.
     Counts, models and datasets are read from ``index.parquet``, so they are those of the folder.
     store: the folder's storage options (`mfsgen.common.storage.Storage`).
     """
@@ -274,7 +311,8 @@ def write_dataset_card(
     # HF infers the schema from the first tar's samples: an empty first tar would break it, so the
     # glob is used only when every tar has samples.
     data_files: str | list[str] = "shards/*.tar" if all(folder.counts.values()) else [t for t, n in folder.counts.items() if n]
-    entry = _entry(zoo_entry)
+    depth = manifest.get("depth")
+    entry = _entry(zoo_entry if zoo_entry is not None or not isinstance(depth, Mapping) else ZOO.get(str(depth.get("model"))))
     model_lines, model_non_commercial = _model_section(folder.models, entry)
     restricting = entry if model_non_commercial else None  # the zoo model whose licence is non-commercial
     reasons = [] if restricting is None else [f"the depth model `{restricting['name']}` is licensed **{restricting['licence']}**"]
@@ -293,6 +331,7 @@ def write_dataset_card(
         *_counts_section(folder, summary),
         *model_lines,
         *_inpaint_section(summary),
+        *_views_section(manifest),
         *_settings_section(manifest),
         *_loading_section(),
         "## Licence",

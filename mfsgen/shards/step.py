@@ -28,6 +28,7 @@ from mfsgen.shards.members import (
     optional_fields,
     optional_members,
     produce_optional,
+    view_columns,
 )
 from mfsgen.shards.record import SampleRecord, check_step_names
 from mfsgen.synthesis.inpaint_model import model_fill, run_inpainter
@@ -127,6 +128,9 @@ class EncodeStep(SampleStep):
         check_step_names(self.steps)
         self.inpaint_model_sha256 = inpaint_model_sha256
         self.unasked = tuple(m for m in optional_members() if m.unasked and m.field not in settings.optional_members)
+        # many views: the right view's own disparity too, so that it pairs with every other view
+        many = len(getattr(steps["synthesis"], "views", ())) > 1
+        self.view_members = ("disp_right.exr",) if many and "disp_right.exr" not in settings.optional_members else ()
 
     @classmethod
     def requirements(cls, settings: EncodeSettings) -> tuple[tuple[str, ...], tuple[str, ...]]:
@@ -143,7 +147,7 @@ class EncodeStep(SampleStep):
         """The optional members of this sample: those asked for, and those written unasked whose
         fields the sample has (conf.png with the depth's confidence)."""
         unasked = (m.field for m in self.unasked if all(sample.value(name) is not None for name in m.needs))
-        return (*self.settings.optional_members, *unasked)
+        return (*self.settings.optional_members, *self.view_members, *unasked)
 
     def record(self, sample: Sample, optional: Sequence[str]) -> SampleRecord:
         height, width = left_view(sample).shape[:2]
@@ -158,7 +162,7 @@ class EncodeStep(SampleStep):
             background=result.background,
             **{name: getattr(info, name) for name in ("model", "model_sha256", "inference_size", "depth_cache")},
             settings={**self.synthesis, "depth_kind": sample.depth_kind},
-            stats=result.stats,
+            stats={**result.stats, **view_columns(result.views)},  # the extra views' columns: none for one view
             encode={**to_dict(self.settings), "optional_members": list(optional)},
             mfsgen_version=__version__,
             steps=self.steps,
@@ -190,4 +194,5 @@ class EncodeStep(SampleStep):
             png_encoder=self.settings.png_encoder,
             disparity_precision=self.settings.disparity_precision,
             optional=self.optional(sample, fields),
+            views=result.views,
         )

@@ -30,7 +30,7 @@ from tests.helpers import onnx_models as om
 from tests.helpers.photos import write_photos
 from tests.helpers.ray_cluster import DEADLINE, connected, environment, ray_cluster, task_processes
 from tests.helpers.s3 import bucket_storage, s3_bucket
-from tests.runner.test_runner import tar_bytes
+from tests.runner.test_runner import make_manifest, tar_bytes
 
 ray = pytest.importorskip("ray")
 
@@ -233,3 +233,43 @@ def _run_every_pipeline(address: str, photos: Path, tmp_path: Path) -> None:
             raw.update(sections, depth={**raw["depth"], **sections.get("depth", {})})
             run(manifest_module.validate(raw), progress=False)
         assert tar_bytes(outs["ray"]) == tar_bytes(outs["seq"]), pipeline.name
+
+
+@pytest.mark.slow
+def test_the_networks_as_ray_actors_write_the_inline_bytes_without_the_model_files(cluster, tmp_path, monkeypatch):
+    """executor.depth and executor.inpaint: pass on Ray: one actor (a CPU-only cluster) holds both
+    sessions; the model files are moved away once the actors have opened them, and the workers,
+    which never open them, still make the inline run's bytes."""
+    from mfsgen.runner.executors.ray import RayNetworks
+
+    photos = tmp_path / "photos"
+    write_photos(photos, 4)
+    depth_model = om.make_nan_on_black_model(tmp_path / "depth.onnx")
+    fill_model = om.make_conv_inpaint_like(tmp_path / "conv.onnx", width=4)
+    spec = {"normalisation": "none", "output_range": "0-1", "size": {"policy": "multiple", "multiple": 8}}
+    sections = {
+        "depth": {"model": str(depth_model), "spec": om.NAN_ON_BLACK_SPEC, "batch_size": 2},
+        "synthesis": {"fill": "inpaint_model", "inpaint_model": {"model": str(fill_model), "spec": spec}},
+        "images": SMALL,
+    }
+    inline = make_manifest([{"path": str(photos)}], tmp_path / "inline", executor={"backend": "sequential"}, **sections)
+    run(inline, progress=False)
+
+    moved = []
+    serve = RayNetworks.serve
+
+    def serve_then_move_the_file(self, name, network):
+        stand_in = serve(self, name, network)
+        network.path.rename(network.path.with_name(f"moved-{network.path.name}"))
+        moved.append(name)
+        return stand_in
+
+    monkeypatch.setattr(RayNetworks, "serve", serve_then_move_the_file)
+    executor = {"backend": "ray", "address": cluster.address, "n_jobs": 2, "depth": "pass", "inpaint": "pass"}
+    served = make_manifest([{"path": str(photos)}], tmp_path / "served", executor=executor, **sections)
+    with connected(cluster.address):
+        summary = run(served, progress=False)
+    assert sorted(moved) == ["depth", "inpaint"] and not depth_model.exists() and not fill_model.exists()
+    assert summary["depth"]["mode"] == summary["inpaint"]["mode"] == "pass"
+    assert summary["inpaint"]["served_by"] == "RayNetworks" and summary["ok"] == 4
+    assert tar_bytes(tmp_path / "served") == tar_bytes(tmp_path / "inline")

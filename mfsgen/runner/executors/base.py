@@ -21,65 +21,19 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
-from typing import Any, ClassVar, Generic, Literal, TypeVar
+from typing import Any, ClassVar, Generic, TypeVar
 
-from mfsgen.common.settings import setting
+from mfsgen.common.steps import NetworkHost, ShardTask
 
 log = logging.getLogger("mfsgen")
 # Times a shard may be in flight in a pool that broke (its worker dying) before the run gives up.
 MAX_SHARD_ATTEMPTS = 3
 R = TypeVar("R")
 Progress = Callable[[int], None]
-Backend = Literal["loky", "sequential", "dask", "ray"]
 
 
 class ExecutorError(RuntimeError):
     """The executor cannot go on (the run stops with this message; finished shards are kept)."""
-
-
-@dataclass(frozen=True)
-class ExecutorSettings:
-    backend: Backend = setting("loky", help="loky (processes), sequential, dask or ray")
-    n_jobs: int = setting(-1, minimum=-1, help="workers; -1: all cores (0 is not allowed)")
-    threads: int | None = setting(
-        None,
-        minimum=1,
-        help="threads per worker for ONNX Runtime and OpenCV; null: the cores divided among the workers",
-    )
-    address: str | None = setting(
-        None,
-        help="dask: scheduler address (tcp://host:8786); ray: auto (a running cluster, RAY_ADDRESS included), local, "
-        "host:port or ray://host:port; null starts a local cluster (ray: joins RAY_ADDRESS's when it is set)",
-    )
-    allowed_failures: int = setting(
-        MAX_SHARD_ATTEMPTS - 1,
-        minimum=0,
-        help="times a shard may be running on a worker that dies before the run stops (dask: its scheduler's "
-        "distributed.scheduler.allowed-failures instead)",
-    )
-    depth: Literal["auto", "inline", "pass"] = setting(
-        "auto",
-        help="where the depth network runs: inline (in every worker), pass (one session in this process, "
-        "ahead of the workers, through the depth cache), auto (pass when the provider is an accelerator)",
-    )
-    inpaint: Literal["auto", "inline", "pass"] = setting(
-        "auto",
-        help="where the model fill's network (synthesis.fill: inpaint_model) runs: inline (in every worker), pass (one "
-        "session in this process, serving the workers' batches over 127.0.0.1; not with a Dask address), auto (pass "
-        "when the provider is an accelerator)",
-    )
-
-    def __post_init__(self) -> None:
-        if self.n_jobs == 0:
-            raise ValueError("n_jobs: 0 is not allowed; -1 means all cores")
-
-
-@dataclass(frozen=True)
-class ShardTask:
-    """One shard to make; retry_failed: copy its good samples and redo only its failures."""
-
-    shard: int
-    retry_failed: bool = False
 
 
 @dataclass(frozen=True)
@@ -103,6 +57,8 @@ class Executor(ABC, Generic[R]):
 
     name: ClassVar[str]
     reports_batches: ClassVar[bool] = True  # workers' per-batch progress reaches this process
+    in_process: ClassVar[bool] = False  # tasks run in the run's process (its sessions serve them)
+    one_job_here: ClassVar[bool] = True  # with n_jobs 1 the run's process does the work (no pool to start)
 
     def __init__(
         self,
@@ -114,6 +70,17 @@ class Executor(ABC, Generic[R]):
     ) -> None:
         self.jobs, self.threads, self.setup, self.address = jobs, threads, setup, address
         self.allowed_failures = allowed_failures
+
+    @property
+    def remote(self) -> bool:
+        """Whether workers may be on other machines, where 127.0.0.1 is not the run's process (the
+        one place every "can workers reach the run's process" decision is made)."""
+        return False
+
+    @property
+    def workers(self) -> str:
+        """Where the workers are, for messages."""
+        return f"the {self.name} executor"
 
     def __enter__(self) -> Executor[R]:
         self.start()
@@ -143,9 +110,18 @@ class Executor(ABC, Generic[R]):
         task itself (Dask after its own retries); None: the task's own error, raised as it is."""
         return None
 
+    def configure(self, settings: Any) -> None:
+        """Read the backend's own ``executor`` settings (an ``ExecutorSettings``)."""
+
     def check_output(self, out: str, local: bool) -> None:
         """Refuse, before any shard starts, an output folder the workers cannot reach (backends
         whose workers may be on other machines check it)."""
+
+    @property
+    def network_host(self) -> NetworkHost | None:
+        """Where services may place the run's networks instead of this process (Ray actors);
+        None: the backend has no such place."""
+        return None
 
     def progress(self, on_progress: Progress) -> AbstractContextManager[Callable[[ShardTask], Progress | None]]:
         """Per task, the callback its call reports batches to (``on_progress`` in this process)."""

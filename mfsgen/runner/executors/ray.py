@@ -139,6 +139,7 @@ def _sees(path: str, token: str) -> bool:
 class RayExecutor(Executor[R]):
     name = "ray"
     reports_batches = False
+    one_job_here = False  # a cluster is used even for one worker
     _ray: Any = None
     _task: Any = None
     _joined = False  # this executor connected to the cluster (else the process was already connected)
@@ -152,6 +153,13 @@ class RayExecutor(Executor[R]):
 
     actor_gpus = 1.0
     _networks: RayNetworks | None = None
+
+    def configure(self, settings: Any) -> None:
+        self.actor_gpus = settings.actor_gpus
+
+    @property
+    def workers(self) -> str:
+        return f"the Ray cluster at {self.address_to_join()}"
 
     @property
     def remote(self) -> bool:
@@ -245,6 +253,7 @@ class RayExecutor(Executor[R]):
             return  # object storage: every node reaches it through the run's Storage
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+        self.connect()
         token = f".ray-probe-{secrets.token_hex(8)}"
         probe = os.path.join(out, token)
         descriptor = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
