@@ -22,9 +22,11 @@ def _fail(message: str, code: int) -> NoReturn:
     sys.exit(code)
 
 
-def _load(path: Path, assignments: tuple[str, ...] = (), pipeline: str | None = None) -> manifest_module.ResolvedManifest:
+def _load(
+    path: Path, assignments: tuple[str, ...] = (), pipeline: str | None = None, allow_import: tuple[str, ...] = ()
+) -> manifest_module.ResolvedManifest:
     try:
-        return manifest_module.load(path, assignments=assignments, pipeline=pipeline)
+        return manifest_module.load(path, assignments=assignments, pipeline=pipeline, allow_import=allow_import)
     except manifest_module.ManifestError as error:
         _fail(f"{path}: {error}", 2)
 
@@ -81,12 +83,20 @@ SET = click.option(
 PIPELINE = click.option(
     "--pipeline", metavar="NAME|PATH", help="Use this pipeline instead of the manifest's (see `mfsgen pipelines list`)."
 )
+ALLOW_IMPORT = click.option(
+    "--allow-import",
+    multiple=True,
+    metavar="MODULE",
+    help="Allow the pipeline's module:Class steps of MODULE (and its submodules) to be imported: it runs their code "
+    "(repeatable; also the manifest's allow_import, or $MFSGEN_ALLOW_IMPORT).",
+)
 
 
 @main.command()
 @click.argument("manifest", type=MANIFEST)
 @SET
 @PIPELINE
+@ALLOW_IMPORT
 @click.option("--out", help="Output folder or fsspec URL, e.g. s3://bucket/out (overrides output.dir).")
 @click.option("--n-jobs", type=int, help="Parallel workers (overrides executor.n_jobs; -1 = all cores).")
 @click.option(
@@ -97,7 +107,7 @@ PIPELINE = click.option(
 @click.option("--overwrite", is_flag=True, help="Delete the output folder's earlier run first.")
 @click.option("--retry-failed", is_flag=True, help="Redo only the failed rows of complete shards.")
 @click.option("--no-progress", is_flag=True, help="No progress bar; a line every 30 s instead (done, rate, ETA), for logs.")
-def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, retry_failed, no_progress) -> None:
+def run(manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, no_progress) -> None:
     """Run MANIFEST: ingest, depth, synthesis, shards and index.
 
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
@@ -108,7 +118,7 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
 
     if n_jobs == 0:
         raise click.BadParameter("must be -1 (all cores) or a positive number", param_hint="--n-jobs")
-    loaded = _load(manifest, assignments, pipeline)
+    loaded = _load(manifest, assignments, pipeline, allow_import)
     if out is None and loaded.output.dir is None:
         _fail(f"{manifest}: output.dir: required unless --out gives the output folder", 2)
     try:
@@ -141,7 +151,8 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
 @click.argument("manifest", type=MANIFEST)
 @SET
 @PIPELINE
-def validate(manifest: Path, assignments, pipeline) -> None:
+@ALLOW_IMPORT
+def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
     """Check MANIFEST without running it; prints the resolved manifest: the pipeline's settings
     with the manifest's overrides and defaults filled in.
 
@@ -150,7 +161,7 @@ def validate(manifest: Path, assignments, pipeline) -> None:
     """
     from mfsgen.runner.preflight import problems
 
-    loaded = _load(manifest, assignments, pipeline)
+    loaded = _load(manifest, assignments, pipeline, allow_import)
     click.echo(f"# pipeline {loaded.pipeline}: {' -> '.join(step.name for step in loaded.steps)}")
     click.echo(manifest_module.dump(loaded), nl=False)
     found = problems(loaded)

@@ -235,7 +235,7 @@ class Regenerator:
     @classmethod
     def for_output(cls, layout: OutputLayout, threads: int) -> Regenerator:
         """The run of ``layout`` (its resolved manifest, which must still be the one it ran)."""
-        manifest = manifest_module.load(storage.local_path(layout.resolved_manifest))
+        manifest = manifest_module.load(storage.local_path(layout.resolved_manifest), own=False)  # allows no import
         # one process makes the few samples again: no workers, no cluster (the fingerprint ignores the executor)
         run_plan = plan(manifest.with_executor(backend="sequential", n_jobs=1, threads=threads), layout.root)
         recorded = json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint")

@@ -32,7 +32,7 @@ from mfsgen.common.settings import (
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.runner import pipeline as pipelines
 from mfsgen.runner.executors import ExecutorSettings
-from mfsgen.runner.registry import STEPS
+from mfsgen.runner.registry import MODULE_PATTERN, STEPS, ImportPermission, UnknownStep
 from mfsgen.sources.recipes import RECIPES
 from mfsgen.synthesis.methods import METHODS
 
@@ -91,6 +91,11 @@ TOP_SCHEMA: dict[str, Any] = {
         "inputs": {"type": "array", "minItems": 1, "items": _INPUT_SCHEMA},
         "output": {"type": "object"},
         "executor": {"type": "object"},
+        "allow_import": {
+            "type": "array",
+            "items": {"type": "string", "pattern": f"^{MODULE_PATTERN}$"},
+            "description": "modules whose module:Class steps a pipeline may import (docs/ARCHITECTURE.md, 'Adding a step')",
+        },
     },
     # every other key is a step's section (overrides of its settings), checked with the pipeline
 }
@@ -180,23 +185,34 @@ class ResolvedManifest:
 
 
 def _resolve_steps(
-    manifest: dict[str, Any], assignments: Sequence[str]
+    manifest: dict[str, Any], assignments: Sequence[str], permission: ImportPermission
 ) -> tuple[pipelines.PipelineFile, tuple[pipelines.ResolvedStep, ...]]:
-    chosen = pipelines.read_pipeline(pipelines.find(manifest.get("pipeline", pipelines.DEFAULT_PIPELINE)))
+    chosen = pipelines.read_pipeline(pipelines.find(manifest.get("pipeline", pipelines.DEFAULT_PIPELINE)), permission)
     sections = {key: value for key, value in manifest.items() if key not in TOP_SCHEMA["properties"]}
-    known = set(STEPS) | {pipelines.section_of(entry) for entry, _ in chosen.steps}
+    known = set(STEPS) | {pipelines.section_of(entry, permission) for entry, _ in chosen.steps}
     for key in sections:
         if key not in known:
             raise ManifestError(f"(top level): unknown key {key!r} (a manifest's sections are steps: {', '.join(sorted(known))})")
         if not isinstance(sections[key], dict):
             raise ManifestError(f"{key}: {sections[key]!r} is not a mapping of settings")
-    return chosen, pipelines.resolve(chosen, sections, assignments)
+    return chosen, pipelines.resolve(chosen, sections, assignments, permission)
 
 
-def validate(raw: Any, *, assignments: Sequence[str] = (), pipeline: str | None = None) -> ResolvedManifest:
+def validate(
+    raw: Any,
+    *,
+    assignments: Sequence[str] = (),
+    pipeline: str | None = None,
+    allow_import: Sequence[str] = (),
+    own: bool = True,
+) -> ResolvedManifest:
     """Validate a parsed manifest; returns it resolved: variables expanded, the pipeline's step
     settings merged with the manifest's sections and ``assignments`` (``synthesis.fill=black``),
     every default filled. ``pipeline`` replaces the manifest's ``pipeline:``.
+
+    ``module:Class`` steps are imported only from the modules of ``allow_import`` (the command
+    line's), of `mfsgen.runner.registry.ALLOW_IMPORT_ENV` and, when the manifest is the user's
+    own (``own``; not an output folder's record), of its ``allow_import`` key.
 
     Raises ManifestError naming the first offending key.
     """
@@ -210,10 +226,11 @@ def validate(raw: Any, *, assignments: Sequence[str] = (), pipeline: str | None 
         for i, source in enumerate(manifest["inputs"]):
             if "recipe" in source and "glob" in source:
                 raise ManifestError(f"inputs[{i}].glob: a recipe defines its own file pattern")
-        chosen, steps = _resolve_steps(manifest, assignments)
+        permission = ImportPermission.of([*allow_import, *(manifest.get("allow_import", []) if own else [])])
+        chosen, steps = _resolve_steps(manifest, assignments, permission)
         output = build(OutputSettings, manifest.get("output", {}), "output")
         executor = build(ExecutorSettings, manifest.get("executor", {}), "executor")
-    except (SettingsError, pipelines.PipelineError) as error:
+    except (SettingsError, pipelines.PipelineError, UnknownStep) as error:
         raise ManifestError(str(error)) from error
     resolved = ResolvedManifest(
         name=manifest["name"],
@@ -229,8 +246,17 @@ def validate(raw: Any, *, assignments: Sequence[str] = (), pipeline: str | None 
     return resolved
 
 
-def load(path: str | Path, *, assignments: Sequence[str] = (), pipeline: str | None = None) -> ResolvedManifest:
-    """Read, expand and validate a manifest file; relative input and output paths stay as written."""
+def load(
+    path: str | Path,
+    *,
+    assignments: Sequence[str] = (),
+    pipeline: str | None = None,
+    allow_import: Sequence[str] = (),
+    own: bool = True,
+) -> ResolvedManifest:
+    """Read, expand and validate a manifest file; relative input and output paths stay as written.
+    ``allow_import`` and ``own``: see `validate` (``own=False`` for an output folder's
+    ``manifest.resolved.yaml``, whose ``allow_import`` allows nothing)."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -240,7 +266,7 @@ def load(path: str | Path, *, assignments: Sequence[str] = (), pipeline: str | N
         raw = load_yaml(text, str(path))
     except YamlError as error:
         raise ManifestError(error.problem) from error  # the CLI names the file
-    return validate(raw, assignments=assignments, pipeline=pipeline)
+    return validate(raw, assignments=assignments, pipeline=pipeline, allow_import=allow_import, own=own)
 
 
 def fingerprint(manifest: ResolvedManifest) -> str:

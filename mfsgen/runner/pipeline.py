@@ -37,7 +37,7 @@ import yaml
 from mfsgen.common.settings import SettingsError, build
 from mfsgen.common.steps import SAMPLE_FIELDS, Step
 from mfsgen.common.yamlio import YamlError, load_yaml
-from mfsgen.runner.registry import UnknownStep, step_class
+from mfsgen.runner.registry import NO_IMPORTS, ImportNotAllowed, ImportPermission, UnknownStep, step_class
 
 DEFAULT_PIPELINE = "mfs"
 # What the shard writer takes from each sample: the pipeline's last word.
@@ -112,8 +112,9 @@ def _step_entries(path: Path, entries: Any) -> list[tuple[str, dict[str, Any]]]:
     return steps
 
 
-def read_pipeline(path: Path, _seen: tuple[Path, ...] = ()) -> PipelineFile:
-    """Parse one pipeline file and the files it extends (settings are checked by :func:`resolve`)."""
+def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: tuple[Path, ...] = ()) -> PipelineFile:
+    """Parse one pipeline file and the files it extends (settings are checked by :func:`resolve`);
+    ``permission``: the modules whose ``module:Class`` steps may be imported to find their sections."""
     try:
         raw = load_yaml(path.read_text(), f"pipeline {path}")
     except OSError as error:
@@ -131,19 +132,25 @@ def read_pipeline(path: Path, _seen: tuple[Path, ...] = ()) -> PipelineFile:
             raise PipelineError(f"pipeline {path}: 'extends' makes a cycle through {parent}")
         if not parent.is_file():
             raise PipelineError(f"pipeline {path}: extends {raw['extends']!r}, which is not a pipeline beside it")
-        base = read_pipeline(parent, (*_seen, path.resolve())).steps
+        base = read_pipeline(parent, permission, (*_seen, path.resolve())).steps
     steps = _step_entries(path, raw["steps"]) if "steps" in raw else [(n, dict(v)) for n, v in base]
     changes = raw.get("settings") or {}
     if not isinstance(changes, dict):
         raise PipelineError(f"pipeline {path}: 'settings' must map step names to settings")
-    steps = _apply_sections(steps, changes, f"pipeline {path}", warn=False)
+    try:
+        steps = _apply_sections(steps, changes, f"pipeline {path}", warn=False, permission=permission)
+    except UnknownStep as error:
+        raise PipelineError(f"pipeline {path}: {error}") from error
     return PipelineFile(path.stem, path, str(raw.get("description", "")).strip(), tuple(steps))
 
 
-def section_of(entry: str) -> str:
-    """The settings section of a step entry: its step's ``name`` (``module:Class`` entries too)."""
+def section_of(entry: str, permission: ImportPermission = NO_IMPORTS) -> str:
+    """The settings section of a step entry: its step's ``name`` (``module:Class`` entries too,
+    imported when ``permission`` allows; ImportNotAllowed otherwise)."""
     try:
-        return step_class(entry).name
+        return step_class(entry, permission).name
+    except ImportNotAllowed:
+        raise
     except UnknownStep:
         return entry  # reported by resolve, with the pipeline's name
 
@@ -157,11 +164,17 @@ def _merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, An
 
 
 def _apply_sections(
-    steps: list[tuple[str, dict[str, Any]]], sections: Mapping[str, Any], where: str, warn: bool
+    steps: list[tuple[str, dict[str, Any]]],
+    sections: Mapping[str, Any],
+    where: str,
+    warn: bool,
+    permission: ImportPermission = NO_IMPORTS,
 ) -> list[tuple[str, dict[str, Any]]]:
     """Merge ``{section: settings}`` into the steps of those sections; a section naming no step of
     the pipeline is an error, or (``warn``: a manifest's) a warning."""
-    names = [section_of(entry) for entry, _ in steps]
+    if not sections:
+        return steps  # listing a pipeline names no section: nothing to import
+    names = [section_of(entry, permission) for entry, _ in steps]
     for section, values in sections.items():
         if section not in names:
             if not warn:
@@ -187,11 +200,13 @@ def parse_assignment(text: str) -> tuple[str, str, Any]:
         raise SettingsError(f"--set {text!r}: the value is not valid YAML: {error}") from error
 
 
-def _typed_steps(pipeline: PipelineFile, merged: list[tuple[str, dict[str, Any]]]) -> tuple[ResolvedStep, ...]:
+def _typed_steps(
+    pipeline: PipelineFile, merged: list[tuple[str, dict[str, Any]]], permission: ImportPermission
+) -> tuple[ResolvedStep, ...]:
     resolved = []
     for entry, values in merged:
         try:
-            cls = step_class(entry)
+            cls = step_class(entry, permission)
         except UnknownStep as error:
             raise SettingsError(f"pipeline {pipeline.name}: {error}") from error
         try:
@@ -232,25 +247,30 @@ def check_order(steps: Sequence[ResolvedStep], pipeline: str) -> None:
 
 
 def resolve(
-    pipeline: PipelineFile, overrides: Mapping[str, Mapping[str, Any]], assignments: Sequence[str] = ()
+    pipeline: PipelineFile,
+    overrides: Mapping[str, Mapping[str, Any]],
+    assignments: Sequence[str] = (),
+    permission: ImportPermission = NO_IMPORTS,
 ) -> tuple[ResolvedStep, ...]:
     """Typed settings per step: the pipeline's, then the manifest's sections, then ``--set``.
 
     Raises SettingsError naming ``step.key`` for an unknown key, a wrong type or value, and the
     step whose needs nothing before it gives. Overrides of a step the pipeline does not have (a
     dataset manifest's ``depth:`` under ``--pipeline affine``) are left out, with a warning.
+    ``module:Class`` steps are imported only when ``permission`` allows their module.
     """
     try:
-        merged = _apply_sections([(n, dict(v)) for n, v in pipeline.steps], overrides, f"pipeline {pipeline.name}", warn=True)
-    except PipelineError as error:
+        where = f"pipeline {pipeline.name}"
+        merged = _apply_sections([(n, dict(v)) for n, v in pipeline.steps], overrides, where, warn=True, permission=permission)
+        sections = [section_of(entry, permission) for entry, _ in merged]
+    except (PipelineError, UnknownStep) as error:
         raise SettingsError(str(error)) from error
-    sections = [section_of(entry) for entry, _ in merged]
     for text in assignments:
         section, name, value = parse_assignment(text)
         if section not in sections:
             raise SettingsError(f"--set {text!r}: {section!r} is not a step of pipeline {pipeline.name} ({', '.join(sections)})")
         i = sections.index(section)
         merged[i] = (merged[i][0], {**merged[i][1], name: value})
-    steps = _typed_steps(pipeline, merged)
+    steps = _typed_steps(pipeline, merged, permission)
     check_order(steps, pipeline.name)
     return steps

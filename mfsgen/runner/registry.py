@@ -1,12 +1,19 @@
 """The steps a pipeline file can name: one line per step class (its ``name`` is the key).
 
 A pipeline may also name a step by import path (``my_package.filters:BrightnessStep``), so a
-step of the user's own needs no change here (docs/ARCHITECTURE.md, "Adding a step").
+step of the user's own needs no change here (docs/ARCHITECTURE.md, "Adding a step"). Importing a
+module runs its code, so such a step is imported only when the user opts in to its module
+(`ImportPermission`): a pipeline file, or an output folder's ``manifest.resolved.yaml``, names
+code but never allows it.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+import re
+from collections.abc import Iterable
+from dataclasses import dataclass
 
 from mfsgen.common.steps import Step
 from mfsgen.depth.step import DepthStep
@@ -24,21 +31,76 @@ STEPS: dict[str, type[Step]] = {
     )
 }
 
+# The environment's opt-in: module names, comma-separated (MFSGEN_ALLOW_IMPORT=my_filters,lab.steps).
+ALLOW_IMPORT_ENV = "MFSGEN_ALLOW_IMPORT"
+# A module's dotted name (no relative imports); ``module:Class`` names a step of the user's own.
+MODULE_PATTERN = r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*"
+_IMPORT_PATH = re.compile(rf"(?P<module>{MODULE_PATTERN}):(?P<name>[A-Za-z_]\w*)")
+
 
 class UnknownStep(ValueError):
     """A step name that is neither registered nor an importable ``module:Class``."""
 
 
-def step_class(name: str) -> type[Step]:
-    """The step class a pipeline entry names: a registered name, or ``module:Class``."""
+class ImportNotAllowed(UnknownStep):
+    """A ``module:Class`` step whose module the user has not allowed to be imported."""
+
+
+@dataclass(frozen=True)
+class ImportPermission:
+    """The modules whose ``module:Class`` steps may be imported; a package allows its submodules.
+
+    Only the user grants it: their manifest's ``allow_import``, ``--allow-import MODULE``, or
+    `ALLOW_IMPORT_ENV`.
+    """
+
+    modules: frozenset[str] = frozenset()
+
+    @classmethod
+    def of(cls, modules: Iterable[str], *, environment: bool = True) -> ImportPermission:
+        """The modules given, and (``environment``) those of `ALLOW_IMPORT_ENV`."""
+        named = set(modules)
+        if environment:
+            named |= {m.strip() for m in os.environ.get(ALLOW_IMPORT_ENV, "").split(",") if m.strip()}
+        return cls(frozenset(named))
+
+    def allows(self, module: str) -> bool:
+        parts = module.split(".")
+        return any(".".join(parts[:n]) in self.modules for n in range(1, len(parts) + 1))
+
+
+NO_IMPORTS = ImportPermission()
+
+
+def import_path(name: str) -> tuple[str, str]:
+    """(module, class) of a ``module:Class`` entry; UnknownStep for a name that is neither a
+    registered step nor a well-formed import path."""
+    match = _IMPORT_PATH.fullmatch(name)
+    if match is None:
+        if ":" in name:
+            raise UnknownStep(
+                f"step {name!r} is not a well-formed import path: write package.module:Class "
+                "(dotted names, no leading dots, a class name after the colon)"
+            )
+        raise UnknownStep(f"{name!r} is not a step ({', '.join(STEPS)}, or module:Class for a step of your own)")
+    return match["module"], match["name"]
+
+
+def step_class(name: str, permission: ImportPermission = NO_IMPORTS) -> type[Step]:
+    """The step class a pipeline entry names: a registered name, or ``module:Class`` when
+    ``permission`` allows its module (else ImportNotAllowed, and nothing is imported)."""
     if name in STEPS:
         return STEPS[name]
-    module_name, colon, class_name = name.partition(":")
-    if not colon:
-        raise UnknownStep(f"{name!r} is not a step ({', '.join(STEPS)}, or module:Class for a step of your own)")
+    module_name, class_name = import_path(name)
+    if not permission.allows(module_name):
+        raise ImportNotAllowed(
+            f"step {name!r} is code from module {module_name!r}, which mfsgen imports only when you allow it: "
+            f"add `allow_import: [{module_name}]` to your manifest, pass --allow-import {module_name}, "
+            f"or set {ALLOW_IMPORT_ENV}={module_name}"
+        )
     try:
         found = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as error:
+    except Exception as error:  # the user's module may fail to import in any way (SyntaxError...)
         raise UnknownStep(f"step {name!r} cannot be imported: {error}") from error
     if not (isinstance(found, type) and issubclass(found, Step)):
         raise UnknownStep(f"step {name!r} is not a subclass of mfsgen.common.steps.Step")

@@ -47,7 +47,7 @@ def test_the_documented_step_runs_from_its_own_module_and_a_pipeline_file(tmp_pa
     )
     command = [
         *(sys.executable, "-m", "mfsgen.cli", "run", str(manifest), "--no-progress", "--n-jobs", "1"),
-        *("--pipeline", str(tmp_path / "mfs_bright.yaml"), "--set", "brightness.min_mean=40"),
+        *("--pipeline", str(tmp_path / "mfs_bright.yaml"), "--set", "brightness.min_mean=40", "--allow-import", "my_filters"),
     ]
     env = {"PYTHONPATH": f"{tmp_path}:{REPO}"}
     done = subprocess.run(command, capture_output=True, text=True, env={**__import__("os").environ, **env}, cwd=tmp_path)
