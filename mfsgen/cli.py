@@ -153,18 +153,23 @@ def run(manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit,
 @PIPELINE
 @ALLOW_IMPORT
 def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
-    """Check MANIFEST without running it; prints the resolved manifest: the pipeline's settings
+    """Check MANIFEST without running it; prints what each input lists (images, and entries
+    ruled out by reason code; no image is read) and the resolved manifest: the pipeline's settings
     with the manifest's overrides and defaults filled in.
 
     Exits 2 for a malformed manifest, 1 when it is well-formed but cannot run here (a missing
-    input path, a zoo model not pulled, a missing model file), naming each problem.
+    input path, an input that lists no image or only failing entries, a zoo model not pulled, a
+    missing model file), naming each problem.
     """
-    from mfsgen.runner.preflight import problems
+    from mfsgen.runner.preflight import count_inputs, problems
 
     loaded = _load(manifest, assignments, pipeline, allow_import)
     click.echo(f"# pipeline {loaded.pipeline}: {' -> '.join(step.name for step in loaded.steps)}")
+    counts = count_inputs(loaded)
+    for count in counts:
+        click.echo(f"# {count.line()}")
     click.echo(manifest_module.dump(loaded), nl=False)
-    found = problems(loaded)
+    found = problems(loaded, counts)
     for problem in found[:-1]:
         click.echo(f"mfsgen: error: {manifest}: {problem}", err=True)
     if found:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -14,8 +16,8 @@ MAX_ASPECT_RATIO = 8.0
 MIN_SIDE = 16
 
 
-def target_size(width: int, height: int, min_size: tuple[int, int], max_long_side: int) -> tuple[int, int]:
-    """Size after the isotropic resize (W, H).
+def fitted_size(width: int, height: int, min_size: tuple[int, int], max_long_side: int) -> tuple[tuple[int, int], float]:
+    """Size after the isotropic resize (W, H) and its scale, before the bounds `target_size` adds.
 
     Large images shrink so their long side is `max_long_side`; then any image that no longer holds
     the training crop `min_size` (W, H) grows until it does. The crop wins when both apply.
@@ -28,9 +30,32 @@ def target_size(width: int, height: int, min_size: tuple[int, int], max_long_sid
     if width * scale < min_size[0] or height * scale < min_size[1]:
         scale = max(min_size[0] / width, min_size[1] / height)
     if scale == 1.0:
-        return width, height
+        return (width, height), scale
     # max() absorbs rounding below the crop when the crop set the scale
-    return max(min_size[0], round(width * scale)), max(min_size[1], round(height * scale))
+    return (max(min_size[0], round(width * scale)), max(min_size[1], round(height * scale))), scale
+
+
+def target_size(
+    width: int, height: int, min_size: tuple[int, int], max_long_side: int, max_upscale: float = math.inf
+) -> tuple[int, int]:
+    """`fitted_size`, refused (SampleError) when holding the crop puts its long side past
+    `max_long_side` (``resize.aspect_ratio``: a 1024x134 banner would need 2445x320), or when it
+    grows the image more than `max_upscale` times per side (``resize.too_small``: a tiny image
+    blown up to the crop is mostly interpolation)."""
+    size, scale = fitted_size(width, height, min_size, max_long_side)
+    crop = f"the {min_size[0]}x{min_size[1]} training crop (images.min_size)"
+    if max(size) > max_long_side:
+        raise SampleError(
+            "resize.aspect_ratio",
+            f"{width}x{height} is too elongated: holding {crop} makes it {size[0]}x{size[1]}, "
+            f"past images.max_long_side {max_long_side}",
+        )
+    if scale > max_upscale:
+        raise SampleError(
+            "resize.too_small",
+            f"image too small: {width}x{height} would grow {scale:.2f}x to hold {crop}; images.max_upscale is {max_upscale:g}",
+        )
+    return size
 
 
 # Below this shrink factor (per side) area averaging is needed against aliasing; above it, a box

@@ -21,7 +21,7 @@ from mfsgen.images.decode import (
     jpeg_size,
     read_image_bytes,
 )
-from mfsgen.images.resize import resize_image, target_size
+from mfsgen.images.resize import fitted_size, resize_image, target_size
 
 # Tries to find a decodable other image before a sample fails (paper §3.2: "a random other image").
 BACKGROUND_ATTEMPTS = 5
@@ -34,7 +34,18 @@ class ImageSettings:
     """How inputs become left views (paper §3.4: isotropic resize so the training crop fits)."""
 
     min_size: tuple[int, int] = setting((608, 320), minimum=1, help="[W, H] training crop: smaller images grow until it fits")
-    max_long_side: int = setting(1280, minimum=1, help="larger images shrink to this long side (px); the crop wins")
+    max_long_side: int = setting(
+        1280,
+        minimum=1,
+        help="larger images shrink to this long side (px); an image that would pass it to hold the crop fails as "
+        "resize.aspect_ratio",
+    )
+    max_upscale: float = setting(
+        2.0,
+        minimum=1,
+        help="at most this many times per side may an image grow to hold the crop; smaller images fail as "
+        "resize.too_small (at the default crop and 2: below 304x160)",
+    )
     max_pixels: int = setting(
         DEFAULT_MAX_PIXELS,
         minimum=1,
@@ -51,6 +62,10 @@ class ImageSettings:
         help="the inputs themselves (left views): full decode, or DCT-scaled as background_decode (large photos "
         "decode 2x faster; within ~1 grey level of full, not bit-identical)",
     )
+
+    def __post_init__(self) -> None:
+        if max(self.min_size) > self.max_long_side:
+            raise ValueError(f"min_size: {list(self.min_size)} does not fit in max_long_side {self.max_long_side}")
 
 
 class PreparedImage(NamedTuple):
@@ -71,16 +86,23 @@ class ImageLoader:
         self.settings = settings
         self.storage = storage
 
-    def load(self, item: InputRecord, reduced: bool = False) -> PreparedImage:
+    def load(self, item: InputRecord, reduced: bool = False, bounded: bool = True) -> PreparedImage:
         """The prepared image, the decoded source size and the EXIF focal length. Raises SampleError.
 
         reduced: a JPEG may be decoded at 1/2, 1/4 or 1/8 of its size when that still covers the
-        prepared size (same shape as without; not bit-identical).
+        prepared size (same shape as without; not bit-identical). bounded: refuse an image that
+        would grow past ``max_upscale`` or ``max_long_side`` (`target_size`), as a sample must be;
+        an other image (a fill's background) is only resized (`fitted_size`).
         """
         if item.error:
             raise SampleError(item.error_code or "list.missing", item.error)
         image, (width, height), diagonals = self._decode(read_image_bytes(item.path, self.storage), reduced)
-        size = target_size(width, height, self.settings.min_size, self.settings.max_long_side)
+        settings = self.settings
+        size = (
+            target_size(width, height, settings.min_size, settings.max_long_side, settings.max_upscale)
+            if bounded
+            else fitted_size(width, height, settings.min_size, settings.max_long_side)[0]
+        )
         focal = None if diagonals is None else diagonals * math.hypot(*size)
         return PreparedImage(resize_image(image, size), (width, height), focal)
 
@@ -93,7 +115,8 @@ class ImageLoader:
         width, height = stored
         # EXIF orientation may swap the sides: ask for a long and a short side that cover the
         # prepared size either way, in the stored orientation.
-        sizes = [target_size(w, h, self.settings.min_size, self.settings.max_long_side) for w, h in (stored, stored[::-1])]
+        # fitted_size, not target_size: the orientation it is not in may be refused
+        sizes = [fitted_size(w, h, self.settings.min_size, self.settings.max_long_side)[0] for w, h in (stored, stored[::-1])]
         long_side, short_side = max(max(s) for s in sizes), max(min(s) for s in sizes)
         at_least = (long_side, short_side) if width >= height else (short_side, long_side)
         image, diagonals = decode_with_focal(data, self.settings.max_pixels, at_least)
@@ -143,7 +166,7 @@ class CollectionImages:
     def _image(self, index: int) -> np.ndarray:
         if index not in self._cache:
             reduced = self.loader.settings.background_decode == "reduced"
-            self._cache[index] = self.loader.load(self.inputs[index], reduced=reduced).image
+            self._cache[index] = self.loader.load(self.inputs[index], reduced=reduced, bounded=False).image
             if len(self._cache) > OTHER_IMAGE_CACHE:
                 self._cache.popitem(last=False)
         return self._cache[index]

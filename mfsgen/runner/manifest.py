@@ -76,6 +76,13 @@ class OutputSettings:
         help="fsspec options for a URL dir and the depth cache (endpoint_url, key, secret...); "
         "never written to the output (prefer the environment: AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID...)",
     )
+    max_failed_fraction: float = setting(
+        1.0,
+        minimum=0,
+        maximum=1,
+        help="the run ends with an error (exit status 1; its outputs are kept, a rerun resumes) when a larger share "
+        "of its inputs failed; a run that makes no sample at all always does",
+    )
 
 
 # Inputs keep only the keys written (listing reads what is there); their schema has no defaults.
@@ -101,10 +108,10 @@ TOP_SCHEMA: dict[str, Any] = {
 }
 
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
-# Keys that change how fast a run goes or where it reads and writes, but not what it writes; left
-# out of the fingerprint so that resuming with another n_jobs, output folder or credentials reuses
-# complete shards.
-_NON_CONTENT_KEYS = ("executor", "output.dir", "output.storage_options")
+# Keys that change how fast a run goes, where it reads and writes or when it reports an error, but
+# not what it writes; left out of the fingerprint so that resuming with another n_jobs, output
+# folder, credentials or failure bound reuses complete shards.
+_NON_CONTENT_KEYS = ("executor", "output.dir", "output.storage_options", "output.max_failed_fraction")
 REDACTED = "<not recorded>"
 
 

@@ -1,5 +1,5 @@
-"""Checks of what a valid manifest needs from the machine: its input paths, an output folder that
-overlaps none of them, its depth model and the network of a model fill.
+"""Checks of what a valid manifest needs from the machine: its input paths and what they list, an
+output folder that overlaps none of them, its depth model and the network of a model fill.
 
 `mfsgen validate` runs them after the schema check; a manifest can be well-formed and still
 unrunnable here (a folder on another machine, a zoo model not pulled yet).
@@ -7,6 +7,9 @@ unrunnable here (a folder on another machine, a zoo model not pulled yet).
 
 from __future__ import annotations
 
+from collections import Counter
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,9 +19,72 @@ from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.step import PRECOMPUTED
 from mfsgen.runner.manifest import ResolvedManifest
 from mfsgen.runner.safety import output_problems
+from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, IngestError, list_inputs
 
 
-def problems(manifest: ResolvedManifest) -> list[str]:
+@dataclass(frozen=True)
+class InputCount:
+    """What one manifest input lists, before any image is read: its entries and, by reason code,
+    those the listing already rules out (``list.missing``, ``list.escapes_root``...)."""
+
+    where: str  # ``inputs[0]``
+    source: Mapping[str, Any]
+    entries: int = 0
+    failures: Counter[str] = field(default_factory=Counter)
+    error: str | None = None  # the source cannot be listed at all
+
+    def line(self) -> str:
+        """``inputs[0] photos/: 12 images, 2 ruled out by listing (list.missing 2)``"""
+        if self.error is not None:
+            return f"{self.where} {self.source['path']}: cannot be listed: {self.error}"
+        failed = sum(self.failures.values())
+        codes = ", ".join(f"{code} {n}" for code, n in self.failures.most_common())
+        ruled_out = f", {failed} ruled out by listing ({codes})" if failed else ""
+        return f"{self.where} {self.source['path']}: {self.entries - failed} images{ruled_out}"
+
+    def problem(self) -> str | None:
+        """Why this input gives a run nothing to do, else None."""
+        if self.error is not None:
+            return f"{self.where}.path: {self.error}"
+        if self.entries == 0:
+            if "glob" in self.source:
+                return f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}"
+            is_list = str(self.source["path"]).lower().endswith(LIST_SUFFIXES)
+            what = "the list has no entries" if is_list else f"no file ends in {' '.join(IMAGE_EXTENSIONS)}"
+            return f"{self.where}.path: {self.source['path']} lists no images ({what})"
+        if sum(self.failures.values()) == self.entries:
+            codes = ", ".join(f"{code} {n}" for code, n in self.failures.most_common())
+            hint = ""
+            if "list.escapes_root" in self.failures:
+                hint = "; relative entries are taken from `root` (default: the list's folder), absolute ones need none"
+            return f"{self.where}: every one of its {self.entries} entries fails before any image is read ({codes}){hint}"
+        return None
+
+
+def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
+    """Each input's entries and listing failures (`InputCount`), read as a run lists them
+    (``mfsgen.sources.listing``) but without reading any image; inputs whose path does not exist
+    are left out (`problems` names them)."""
+    counts = []
+    for i, source in enumerate(manifest.inputs):
+        where, path = f"inputs[{i}]", source["path"]
+        if storage.is_local(path) and not storage.local_path(path).expanduser().exists():
+            continue
+        prefixes = [(source[key], source.get("storage_options")) for key in ("path", "root") if key in source]
+        try:
+            images = list_inputs([source], store=storage.Storage.of(prefixes))
+        except IngestError as error:
+            counts.append(InputCount(where, source, error=str(error)))
+            continue
+        except Exception as error:  # fsspec backends raise their own types (credentials, network)
+            counts.append(InputCount(where, source, error=f"cannot list {path}: {error}"))
+            continue
+        failures = Counter(image.error_code for image in images if image.error_code)
+        counts.append(InputCount(where, source, len(images), failures))
+    return counts
+
+
+def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None) -> list[str]:
     """What stops a resolved manifest (`mfsgen.runner.manifest.validate`) from running on this
     machine, one message per problem naming its key; empty when nothing does.
 
@@ -28,7 +94,8 @@ def problems(manifest: ResolvedManifest) -> list[str]:
     maps, a pulled zoo model (in ``$MFSGEN_CACHE``) or an existing file, and that a model fill's ``synthesis.inpaint_model`` is
     a pulled zoo inpainting model or an existing file. An ``output.dir`` that a run would refuse
     (`mfsgen.runner.safety.output_problems`: it overlaps an input, or is ``/``, home or the
-    current folder) is reported too.
+    current folder) is reported too, and so is an input that lists no image, or only entries the
+    listing rules out (`InputCount.problem`; ``counts``: `count_inputs`' result, if already made).
     """
     found = []
     if manifest.output.dir is not None:
@@ -47,6 +114,10 @@ def problems(manifest: ResolvedManifest) -> list[str]:
             continue
         if not reachable:
             found.append(f"inputs[{i}].path: {location} does not exist")
+    for count in count_inputs(manifest) if counts is None else counts:
+        problem = count.problem()
+        if problem is not None:
+            found.append(problem)
     # pipelines of methods that need no depth have no depth step
     model = manifest.settings("depth").model if manifest.has_step("depth") else BUILTIN
     if model in zoo.ZOO:

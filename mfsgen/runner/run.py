@@ -183,7 +183,33 @@ def run(
             for stats in execute(run_plan, prepared, bar):
                 results.append(stats)
                 bar.set_postfix(failed=sum(r.failed for r in results))
-        return finalise(run_plan, prepared, results, time.perf_counter() - started)
+        summary = finalise(run_plan, prepared, results, time.perf_counter() - started)
+    check_failures(summary, run_plan.manifest.output.max_failed_fraction)
+    return summary
+
+
+class TooManyFailures(RunError):
+    """A finished run whose share of failed inputs is above the manifest's bound; ``summary``
+    is its summary (the outputs are written: a rerun, or ``--retry-failed``, resumes)."""
+
+    def __init__(self, message: str, summary: dict[str, Any]) -> None:
+        super().__init__(message)
+        self.summary = summary
+
+
+def check_failures(summary: dict[str, Any], max_failed_fraction: float) -> None:
+    """Raise TooManyFailures when no input made a sample, or more than ``max_failed_fraction``
+    of them failed (``output.max_failed_fraction``)."""
+    images, failed = summary["images"], summary["failed"]
+    if images == 0 or (failed < images and failed <= max_failed_fraction * images):
+        return
+    codes = ", ".join(f"{code} ({count})" for code, count in list(summary["failures_by_code"].items())[:3])
+    bound = "every input failed" if failed == images else f"more than output.max_failed_fraction {max_failed_fraction:g} failed"
+    raise TooManyFailures(
+        f"{failed} of {images} inputs failed ({100 * failed / images:.0f} %): {bound}; most common: {codes}; "
+        f"each row's error is in {summary['index']} (`mfsgen stats {summary['output']}`)",
+        summary,
+    )
 
 
 def _bar(progress: bool, total: int, initial: int) -> Any:

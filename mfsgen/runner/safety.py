@@ -1,7 +1,8 @@
 """What keeps a run away from the user's files: where it may write, what it may delete.
 
 - `output_problems`: an output folder that overlaps an input (either contains the other, after
-  resolving symbolic links), or that is (or contains) ``/``, the home folder or the current folder,
+  resolving symbolic links: a folder input, the folders a list's entries are in, a list file), or
+  that is (or contains) ``/``, the home folder or the current folder,
   is refused before anything is written or deleted (`mfsgen run`) and reported by `mfsgen validate`.
 - `clear_output` (``--overwrite``) deletes only the files a run writes there (those
   `mfsgen.shards.layout.is_written` names), never anything else, and only in a folder that holds
@@ -23,6 +24,7 @@ from typing import Any
 from mfsgen.common import storage
 from mfsgen.runner.errors import RunError
 from mfsgen.shards.layout import LOCK, RUN_FOLDERS, OutputLayout, is_written
+from mfsgen.sources.listing import LIST_SUFFIXES, IngestError, list_folders
 
 log = logging.getLogger("mfsgen")
 
@@ -47,21 +49,30 @@ def _inside(inner: Path | str, outer: Path | str) -> bool:
     return isinstance(inner, str) and isinstance(outer, str) and inner.startswith(outer)
 
 
-def _input_locations(source: Mapping[str, Any]) -> Iterator[tuple[str, Path | str, bool]]:
-    """(what, location, a folder of images) of one manifest input: a folder (or a recipe's) holds
-    images anywhere below it; a list file's images lie below its root."""
+def _input_locations(i: int, source: Mapping[str, Any]) -> Iterator[tuple[str, Path | str, bool]]:
+    """(what, location, a folder of images) of manifest input ``i``: a folder (or a recipe's)
+    holds images anywhere below it; a local list file's images are below the ``root`` it is given
+    and in the folders its entries name (not the list's own folder: absolute entries are their
+    own roots), a remote one's below its root."""
     path = source["path"]
     if not storage.is_local(path):
-        yield "path", _remote(path), not path.rsplit("/", 1)[-1].lower().endswith((".txt", ".csv", ".parquet"))
+        yield f"inputs[{i}].path", _remote(path), not path.rsplit("/", 1)[-1].lower().endswith(LIST_SUFFIXES)
         if "root" in source:
-            yield "root", _remote(source["root"]), True
+            yield f"inputs[{i}].root", _remote(source["root"]), True
         return
     real = _real(path)
-    if real.is_file():
-        yield "path", real, False
-        yield "root", _real(source.get("root") or str(real.parent)), True
-    else:
-        yield "path", real, True
+    if not real.is_file():
+        yield f"inputs[{i}].path", real, True
+        return
+    yield f"inputs[{i}].path", real, False
+    if source.get("root"):  # given: the relative entries' images lie below it
+        yield f"inputs[{i}].root", _real(source["root"]), True
+    try:
+        folders = list_folders(source)
+    except (IngestError, OSError):  # an unreadable list: the run says so when it lists its inputs
+        return
+    for folder in folders:
+        yield f"the folder of inputs[{i}]'s images", folder, True
 
 
 def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
@@ -80,7 +91,7 @@ def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
                 what = "is" if Path(os.path.realpath(folder)) == target else "contains"
                 found.append(f"output folder {target} {what} {name}: a run writes there and --overwrite deletes there")
     for i, source in enumerate(inputs):
-        for key, location, images_below in _input_locations(source):
+        for what, location, images_below in _input_locations(i, source):
             if _inside(location, target):
                 relation = "is" if location == target else "contains"
             elif images_below and _inside(target, location):
@@ -88,9 +99,10 @@ def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
             else:
                 continue
             found.append(
-                f"output folder {target} {relation} inputs[{i}].{key} {location}: "
+                f"output folder {target} {relation} {what} {location}: "
                 "outputs and inputs must not overlap (--overwrite would delete input files); choose another output folder"
             )
+            break  # one message per input (a list's images may lie in thousands of folders)
     return found
 
 

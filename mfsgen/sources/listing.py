@@ -1,7 +1,9 @@
 """Ingest: list the input images of a manifest, decode them to 8-bit RGB and resize them.
 
 Listing is stable (manifest order, then sorted paths), removes duplicates, and keeps every path
-relative to its root. A path that escapes its root, does not exist, is a folder or a symbolic link
+relative to its root. An absolute entry of a list (what ``find /data -name '*.jpg'`` writes) is
+its own root when it lies outside the list's: its root is its folder and its source its file name.
+A relative path that escapes its root, does not exist, is a folder or a symbolic link
 loop is not dropped: it becomes an input with an error code (``list.escapes_root``,
 ``list.missing``, ``list.is_folder``, ``list.symlink_loop``, ``list.not_a_file``) and detail, so
 that the run records a failure row for it. So does a name that is not valid UTF-8 (a file name's
@@ -38,6 +40,7 @@ from mfsgen.sources.recipes import RECIPES, RecipeError
 
 # GIF: OpenCV and Pillow read it; an animation gives its first frame (mfsgen.images.decode).
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm", ".pgm", ".pnm")
+LIST_SUFFIXES = (".txt", ".csv", ".parquet")
 
 
 class IngestError(ValueError):
@@ -155,7 +158,7 @@ def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[s
         raise IngestError(f"input {url}: no such folder or list file")
     root = storage.absolute(source.get("root", posixpath.dirname(url)))
     suffix = PurePosixPath(url).suffix.lower()
-    if suffix not in (".txt", ".csv", ".parquet"):
+    if suffix not in LIST_SUFFIXES:
         raise IngestError(f"input {url}: a list must be .txt, .csv or .parquet, or a folder")
     data = store.read_bytes(url)
     column = source.get("column", "path")
@@ -177,6 +180,7 @@ def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store:
         if bad is not None:
             images.append(InputImage(first + len(images), root, bad[0], dataset, bad[2], bad[1]))
             continue
+        absolute = "://" in entry or entry.startswith("/")
         if "://" in entry:
             url = entry
         elif entry.startswith("/"):
@@ -189,11 +193,13 @@ def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store:
             continue
         seen.add(url)
         relative = storage.relative_to(url, root)
-        if relative is None:
+        if relative is not None:
+            images.append(InputImage(first + len(images), root, relative, dataset))
+        elif not absolute:
             detail = f"path {entry!r} escapes its root {root}"
             images.append(InputImage(first + len(images), root, entry, dataset, detail, "list.escapes_root"))
-        else:
-            images.append(InputImage(first + len(images), root, relative, dataset))
+        else:  # an absolute entry is its own root
+            images.append(InputImage(first + len(images), posixpath.dirname(url), posixpath.basename(url), dataset))
     return images
 
 
@@ -216,6 +222,24 @@ def dataset_name(source: Mapping[str, Any]) -> str:
     return source.get("name") or source.get("recipe") or Path(source["path"]).stem
 
 
+def _local_image(
+    entry: str, resolved: Path, root: Path, real_root: Path, from_list: bool
+) -> tuple[Path, str, str | None, str | None]:
+    """(root, source, code, detail) of one listed local path ``entry`` (absolute, or relative to
+    ``root``; ``resolved``: its real path); an absolute entry of a list (``from_list``) outside the
+    root is its own root."""
+    path = Path(entry) if Path(entry).is_absolute() else root / entry
+    if resolved.is_relative_to(real_root):
+        problem = _problem(path)
+        # a broken link is named by itself, not by the target it lacks
+        named = Path(os.path.relpath(path, root)) if problem else resolved.relative_to(real_root)
+        return root, named.as_posix(), *(problem or (None, None))
+    if from_list and Path(entry).is_absolute():
+        own = Path(os.path.normpath(entry))
+        return own.parent, own.name, *(_problem(path) or (None, None))
+    return root, entry, "list.escapes_root", f"path {entry!r} escapes its root {root}"
+
+
 def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAULT) -> list[InputImage]:
     """All input images of a manifest's ``inputs``, in stable order, duplicates removed; remote
     sources are read with ``store`` (the run's storage options).
@@ -230,6 +254,7 @@ def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAUL
             images += _remote_inputs(source, len(images), seen_urls, store)
             continue
         root, entries = _list_entries(source)
+        from_list = "recipe" not in source and not storage.local_path(source["path"]).is_dir()
         real_root = Path(os.path.realpath(root))
         dataset = dataset_name(source)
         for entry in entries:
@@ -237,20 +262,21 @@ def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAUL
             if bad is not None:
                 images.append(InputImage(len(images), str(root), bad[0], dataset, bad[2], bad[1]))
                 continue
-            path = Path(entry) if Path(entry).is_absolute() else root / entry
             # realpath, unlike Path.resolve, stops at a symbolic link loop instead of raising
-            resolved = Path(os.path.realpath(path))
+            resolved = Path(os.path.realpath(root / entry))  # an absolute entry replaces the root
             if resolved in seen:
                 continue
             seen.add(resolved)
-            if resolved.is_relative_to(real_root):
-                problem = _problem(path)
-                # a broken link is named by itself, not by the target it lacks
-                named = Path(os.path.relpath(path, root)) if problem else resolved.relative_to(real_root)
-                relative = named.as_posix()
-            else:
-                relative = entry
-                problem = "list.escapes_root", f"path {entry!r} escapes its root {root}"
-            code, detail = problem or (None, None)
-            images.append(InputImage(len(images), str(root), relative, dataset, detail, code))
+            image_root, relative, code, detail = _local_image(entry, resolved, root, real_root, from_list)
+            images.append(InputImage(len(images), str(image_root), relative, dataset, detail, code))
     return images
+
+
+def list_folders(source: Mapping[str, Any]) -> list[Path]:
+    """The real folders that hold the entries of a local list file (distinct, sorted): where the
+    images it would read are (not those of relative entries that climb out of the root). Reads
+    only the list."""
+    root, entries = _list_entries(source)
+    kept = [e for e in entries if e.strip() and (os.path.isabs(e) or not os.path.normpath(e).startswith(".."))]
+    folders = {os.path.dirname(os.path.join(root, entry)) for entry in kept}  # an absolute entry replaces the root
+    return sorted({Path(os.path.realpath(folder)) for folder in folders})

@@ -36,7 +36,7 @@ def write_messy_folder(folder: Path) -> Path:
     """Six good photos plus the messy cases a real collection has: 11 files, 2 unusable."""
     write_photos(folder, 6)
     cv2.imwrite(str(folder / "gray.png"), cv2.cvtColor(photo(10), cv2.COLOR_BGR2GRAY))
-    rgba = cv2.cvtColor(photo(11, 300, 200), cv2.COLOR_BGR2BGRA)
+    rgba = cv2.cvtColor(photo(11, 320, 200), cv2.COLOR_BGR2BGRA)  # 1.9x to the crop: within images.max_upscale
     rgba[:, :100, 3] = 0
     cv2.imwrite(str(folder / "rgba.png"), rgba)
     cv2.imwrite(str(folder / "deep.png"), photo(12, 500, 400).astype(np.uint16) * 257)

@@ -8,7 +8,7 @@ import pytest
 
 from mfsgen.common.failures import SampleError
 from mfsgen.images.decode import decode_image
-from mfsgen.images.resize import resize_image, target_size
+from mfsgen.images.resize import fitted_size, resize_image
 from mfsgen.sources.listing import IngestError, list_inputs
 
 
@@ -103,21 +103,21 @@ def test_bad_bytes_raise_image_error(data):
         decode_image(data)
 
 
-def test_target_size_rules():
+def test_fitted_size_rules():
     crop, limit = (608, 320), 1280
-    assert target_size(640, 480, crop, limit) == (640, 480)
-    assert target_size(100, 130, crop, limit) == (608, 790)  # small: grows to hold the crop
-    assert target_size(3595, 3723, crop, limit) == (1236, 1280)  # large: long side to the limit
-    assert target_size(2000, 400, crop, limit) == (1600, 320)  # the crop wins over the limit
+    assert fitted_size(640, 480, crop, limit) == ((640, 480), 1.0)
+    assert fitted_size(100, 130, crop, limit)[0] == (608, 790)  # small: grows to hold the crop
+    assert fitted_size(3595, 3723, crop, limit)[0] == (1236, 1280)  # large: long side to the limit
+    assert fitted_size(2000, 400, crop, limit)[0] == (1600, 320)  # the crop wins over the limit (target_size refuses it)
     with pytest.raises(SampleError, match="too small"):
-        target_size(10, 400, crop, limit)
+        fitted_size(10, 400, crop, limit)
     with pytest.raises(SampleError, match="aspect ratio"):
-        target_size(4000, 100, crop, limit)
+        fitted_size(4000, 100, crop, limit)
 
 
 def test_resize_is_isotropic():
     image = np.random.default_rng(0).integers(0, 255, (130, 100, 3), dtype=np.uint8)
-    out = resize_image(image, target_size(100, 130, (608, 320), 1280))
+    out = resize_image(image, fitted_size(100, 130, (608, 320), 1280)[0])
     assert out.shape == (790, 608, 3)
     assert out.dtype == np.uint8
 

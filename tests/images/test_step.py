@@ -34,8 +34,8 @@ def test_reduced_background_decode_has_the_full_decodes_shape_and_colours(tmp_pa
     write_jpeg(tmp_path / "a.jpg", size, orientation)
     item = InputImage(0, str(tmp_path), "a.jpg", "test")
     loader = ImageLoader(ImageSettings(background_decode="reduced"))
-    full, full_size, _ = loader.load(item)
-    reduced, reduced_size, _ = loader.load(item, reduced=True)
+    full, full_size, _ = loader.load(item, bounded=False)  # as a background: 1400x3600 is too elongated for a sample
+    reduced, reduced_size, _ = loader.load(item, reduced=True, bounded=False)
     assert reduced.shape == full.shape and reduced_size == full_size
     if orientation == 6:
         assert full_size == (size[1], size[0])

@@ -41,6 +41,7 @@ def test_usage_errors_exit_2(cli, tmp_path):
 
 
 def test_validate_prints_the_resolved_manifest(cli, tmp_path):
+    write_photos(tmp_path, 1)  # an input that lists no image is a problem
     path = write_manifest(tmp_path / "m.yaml", {"name": "t", "inputs": [{"path": str(tmp_path)}], "output": {"dir": "o"}})
     result = cli.invoke(main, ["validate", str(path)])
     assert result.exit_code == 0, result.stderr
@@ -51,6 +52,7 @@ def test_validate_fails_for_missing_inputs_and_unpulled_models(cli, tmp_path, mo
     from mfsgen.depth import zoo
 
     monkeypatch.setenv("MFSGEN_CACHE", str(tmp_path / "cache"))
+    write_photos(tmp_path, 1)
     raw = {
         "name": "t",
         "inputs": [{"path": str(tmp_path)}, {"path": str(tmp_path / "nowhere")}],

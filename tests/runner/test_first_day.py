@@ -1,0 +1,199 @@
+"""A new user's first day (issue 32): find-style lists of absolute paths, a run whose inputs all
+fail, `validate` counting the inputs before the run, and tiny images kept out rather than blown up."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from mfsgen.cli import main
+from mfsgen.common.failures import SampleError
+from mfsgen.common.settings import SettingsError, build
+from mfsgen.images.step import ImageLoader, ImageSettings
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.safety import output_problems
+from mfsgen.sources.listing import InputImage, list_inputs
+from tests.helpers.photos import photo, write_photos
+
+# Small images and a small crop keep the runs to a second or two.
+SMALL = {"min_size": [64, 48], "max_long_side": 96}
+
+
+def write_manifest(path: Path, inputs: list, out: Path, **extra) -> Path:
+    raw = {"name": "t", "inputs": inputs, "output": {"dir": str(out), "samples_per_shard": 2, **extra.pop("output", {})}}
+    raw |= {"executor": {"backend": "sequential", "n_jobs": 1}, "images": SMALL, **extra}
+    path.write_text(json.dumps(raw))  # JSON is YAML
+    return path
+
+
+def invoke(*args: str):
+    result = CliRunner().invoke(main, list(args))
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    return result
+
+
+def error_lines(result) -> list[str]:
+    return [line for line in result.stderr.splitlines() if line.startswith("mfsgen: error:")]
+
+
+@pytest.fixture
+def find_list(tmp_path):
+    """Photos in two folders, and the list `find /data -name '*.jpg' > work/list.txt` writes (plus
+    a duplicate and a vanished file), with the output folder beside the list."""
+    data = tmp_path / "data"
+    files = [*write_photos(data / "a", 2), *write_photos(data / "b", 1, start_seed=5)]
+    (tmp_path / "work").mkdir()
+    listing = tmp_path / "work" / "list.txt"
+    listing.write_text("".join(f"{p}\n" for p in [*files, files[0], data / "b" / "gone.jpg"]))
+    return listing, files, tmp_path / "work" / "out"
+
+
+def test_a_list_of_absolute_paths_runs_with_the_output_beside_it(find_list):
+    listing, files, out = find_list
+    assert output_problems([{"path": str(listing)}], str(out)) == []
+    listed = list_inputs([{"path": str(listing)}])
+    expected = [(str(p.parent), p.name, None) for p in files] + [(str(files[-1].parent), "gone.jpg", "list.missing")]
+    assert [(i.root, i.source, i.error_code) for i in listed] == expected  # each entry its own root
+    assert [i.path for i in listed[:3]] == [str(p) for p in files]
+    result = invoke("run", str(write_manifest(listing.with_name("m.yaml"), [{"path": str(listing)}], out)), "--no-progress")
+    assert result.exit_code == 0, result.output
+    rows = pq.read_table(out / "index.parquet").to_pylist()
+    assert [(r["root"], r["source"], r["status"]) for r in rows] == [(*e[:2], "failed" if e[2] else "ok") for e in expected]
+
+
+def test_relative_entries_keep_their_root_and_may_not_escape_it(tmp_path):
+    write_photos(tmp_path / "photos" / "sub", 1)
+    (tmp_path / "outside.jpg").write_bytes(b"x")
+    listing = tmp_path / "photos" / "list.txt"
+    absolute_inside = tmp_path / "photos" / "sub" / "photo_00.jpg"
+    listing.write_text(f"sub/photo_00.jpg\n../outside.jpg\n{absolute_inside}\n")
+    kept, escaping = list_inputs([{"path": str(listing)}])  # the absolute entry is the same file: listed once
+    assert (kept.root, kept.source, kept.error_code) == (str(tmp_path / "photos"), "sub/photo_00.jpg", None)
+    assert (escaping.source, escaping.error_code) == ("../outside.jpg", "list.escapes_root")
+
+
+def test_an_output_inside_a_folder_of_listed_images_is_still_refused(find_list, tmp_path):
+    listing, files, _ = find_list
+    [problem] = output_problems([{"path": str(listing)}], str(files[0].parent / "out"))
+    assert f"is inside the folder of inputs[0]'s images {files[0].parent}" in problem
+    [problem] = output_problems([{"path": str(listing)}], str(tmp_path / "data"))
+    assert "contains the folder of inputs[0]'s images" in problem
+    [problem] = output_problems([{"path": str(listing)}], str(listing.parent))
+    assert f"contains inputs[0].path {listing}" in problem
+
+
+def test_a_run_whose_every_input_fails_exits_1_with_one_line_and_keeps_its_outputs(tmp_path):
+    (tmp_path / "photos").mkdir()
+    for name in ("a.jpg", "b.jpg", "c.jpg"):
+        (tmp_path / "photos" / name).write_bytes(b"not a jpeg")
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], tmp_path / "out")
+    for _ in range(2):  # the rerun resumes (nothing to redo) and says so again
+        result = invoke("run", str(manifest), "--no-progress")
+        assert result.exit_code == 1
+        [line] = error_lines(result)
+        assert "3 of 3 inputs failed (100 %): every input failed" in line and "decode.not_an_image (3)" in line
+    assert pq.read_table(tmp_path / "out" / "index.parquet").column("status").to_pylist() == ["failed"] * 3
+
+
+@pytest.mark.parametrize(("bound", "code"), [(0.2, 1), (0.5, 0), (None, 0)])
+def test_a_run_above_the_users_failure_bound_exits_1(tmp_path, bound, code):
+    write_photos(tmp_path / "photos", 2)
+    (tmp_path / "photos" / "broken.jpg").write_bytes(b"not a jpeg")
+    output = {} if bound is None else {"max_failed_fraction": bound}
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], tmp_path / "out", output=output)
+    result = invoke("run", str(manifest), "--no-progress")
+    assert result.exit_code == code, result.output
+    if code:
+        [line] = error_lines(result)
+        assert "1 of 3 inputs failed (33 %): more than output.max_failed_fraction 0.2 failed" in line
+    assert (tmp_path / "out" / "index.parquet").is_file()
+
+
+def test_the_failure_bound_is_not_part_of_the_fingerprint():
+    raw = {"name": "t", "inputs": [{"path": "x"}]}
+    loose = manifest_module.validate({**raw, "output": {"max_failed_fraction": 0.9}})
+    assert manifest_module.fingerprint(loose) == manifest_module.fingerprint(manifest_module.validate(raw))
+    with pytest.raises(manifest_module.ManifestError, match="output.max_failed_fraction"):
+        manifest_module.validate({**raw, "output": {"max_failed_fraction": 1.5}})
+
+
+def test_validate_counts_the_inputs_without_reading_an_image(tmp_path):
+    write_photos(tmp_path / "photos", 2)
+    (tmp_path / "photos" / "broken.jpg").write_bytes(b"not a jpeg")  # counted: validate decodes nothing
+    listing = tmp_path / "photos" / "list.txt"
+    listing.write_text("photo_00.jpg\nmissing.jpg\n../x.jpg\n")
+    inputs = [{"path": str(tmp_path / "photos")}, {"path": str(listing)}]
+    result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", inputs, tmp_path / "out")))
+    assert result.exit_code == 0, result.output
+    assert f"# inputs[0] {tmp_path / 'photos'}: 3 images\n" in result.stdout
+    assert f"# inputs[1] {listing}: 1 images, 2 ruled out by listing (list.missing 1, list.escapes_root 1)" in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("source", "message"),
+    [
+        ({"glob": "*.png"}, "inputs[0].glob: '*.png' matched nothing in"),
+        ({}, "lists no images (no file ends in .jpg"),
+        (
+            {"list": "../a.jpg\n../b.jpg\n"},
+            "inputs[0]: every one of its 2 entries fails before any image is read (list.escapes_root 2)",
+        ),
+        ({"list": "# nothing yet\n"}, "lists no images (the list has no entries)"),
+    ],
+)
+def test_validate_names_an_input_that_gives_the_run_nothing(tmp_path, source, message):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    cv2.imwrite(str(tmp_path / "elsewhere.jpg"), photo(0))  # not below the folder: not listed
+    path = folder
+    if "list" in source:
+        path = folder / "list.txt"
+        path.write_text(source.pop("list"))
+    result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [{"path": str(path), **source}], tmp_path / "out")))
+    assert result.exit_code == 1
+    assert message in result.stderr
+
+
+def item(tmp_path: Path, width: int, height: int) -> InputImage:
+    pixels = np.random.default_rng(width * height).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / f"{width}x{height}.png"), pixels)
+    return InputImage(0, str(tmp_path), f"{width}x{height}.png", "test")
+
+
+@pytest.mark.parametrize(
+    ("size", "code"), [((100, 130), "resize.too_small"), ((300, 300), "resize.too_small"), ((1024, 134), "resize.aspect_ratio")]
+)
+def test_tiny_and_banner_images_are_refused_not_blown_up(tmp_path, size, code):
+    loader = ImageLoader(ImageSettings())
+    with pytest.raises(SampleError) as refused:
+        loader.load(item(tmp_path, *size))
+    assert refused.value.code == code
+    assert ("images.max_upscale is 2" if code == "resize.too_small" else "past images.max_long_side 1280") in str(refused.value)
+
+
+def test_the_upscale_bound_is_a_setting_and_max_long_side_always_holds(tmp_path):
+    assert ImageLoader(ImageSettings()).load(item(tmp_path, 320, 240)).image.shape == (456, 608, 3)  # 1.9x: within 2
+    generous = ImageLoader(ImageSettings(max_upscale=8))
+    assert generous.load(item(tmp_path, 100, 130)).image.shape == (790, 608, 3)
+    with pytest.raises(SampleError, match="too elongated"):
+        generous.load(item(tmp_path, 1024, 134))
+    # a fill's background is only resized: it is not a sample
+    assert ImageLoader(ImageSettings()).load(item(tmp_path, 100, 130), bounded=False).image.shape == (790, 608, 3)
+    with pytest.raises(SettingsError, match="does not fit in max_long_side"):
+        build(ImageSettings, {"min_size": [1400, 320]}, "images")
+    with pytest.raises(SettingsError, match="max_upscale"):
+        build(ImageSettings, {"max_upscale": 0.5}, "images")
+
+
+def test_every_pixel_of_an_image_within_the_bound_is_unchanged(tmp_path):
+    """The bound only refuses: an image it accepts is resized exactly as before (bicubic growth)."""
+    source = item(tmp_path, 400, 300)
+    image = ImageLoader(ImageSettings()).load(source).image
+    decoded = cv2.cvtColor(cv2.imread(source.path), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(image, cv2.resize(decoded, (608, 456), interpolation=cv2.INTER_CUBIC))
