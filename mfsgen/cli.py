@@ -106,7 +106,11 @@ ALLOW_IMPORT = click.option(
 )
 @click.option("--overwrite", is_flag=True, help="Delete the output folder's earlier run first.")
 @click.option("--retry-failed", is_flag=True, help="Redo only the failed rows of complete shards.")
-@click.option("--no-progress", is_flag=True, help="No progress bar; a line every 30 s instead (done, rate, ETA), for logs.")
+@click.option(
+    "--no-progress",
+    is_flag=True,
+    help="No progress bar; a line every 30 s instead (done, rate, ETA), as when stderr is not a terminal.",
+)
 def run(manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, no_progress) -> None:
     """Run MANIFEST: ingest, depth, synthesis, shards and index.
 
@@ -211,13 +215,14 @@ def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet.
 
     Each row: left | right | disparity (bright = near, one scale for the sheet, colour bar in
-    px below) | coverage (black = filled from the background image); columns are titled.
+    px below) | coverage (black = filled from the background image), under a line naming the
+    sample (key, source, drawn scale, fill); columns are titled.
     """
     import numpy as np
 
     from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.common.codecs import encode_png
-    from mfsgen.loaders.preview import contact_sheet
+    from mfsgen.loaders.preview import contact_sheet, row_label
     from mfsgen.loaders.reader import open_dataset
 
     try:
@@ -235,7 +240,8 @@ def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
         samples = [dataset[int(i)] for i in sorted(chosen)]
     except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
         _fail(f"{error} (`mfsgen verify {out_dir}` checks every sample)", 1)
-    atomic_write_bytes(output, encode_png(contact_sheet(samples), 6, "opencv"))
+    labels = [row_label(dataset.row(int(i))) for i in sorted(chosen)]
+    atomic_write_bytes(output, encode_png(contact_sheet(samples, labels=labels), 6, "opencv"))
     click.echo(str(output))
 
 
@@ -358,8 +364,8 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
     shards/. Exit 1 if anything is wrong. Reads only.
     """
     import pyarrow.parquet as pq
-    from tqdm import tqdm
 
+    from mfsgen.runner.progress import progress_bar
     from mfsgen.shards.verify import VerifyError, verify_output
 
     index = OutputLayout(str(out_dir)).index
@@ -367,7 +373,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
         total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
     except (OSError, ValueError):  # verify_output says what is wrong with the index, without a bar
         total = None
-    with tqdm(total=total, unit="sample", disable=no_progress or total is None, file=sys.stderr) as bar:
+    with progress_bar(total or 0, enabled=not no_progress, unit="samples") as bar:
         try:
             report = verify_output(out_dir, jobs=jobs, on_progress=bar.update)
         except VerifyError as error:
@@ -393,9 +399,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
     "-o",
     "--output",
     type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("stats.png"),
-    show_default=True,
-    help="The figure.",
+    help="The figure (default: OUT_DIR/stats.png).",
 )
 @click.option(
     "--max-disparity",
@@ -419,22 +423,23 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
     --keep filter keeps; as text and as one PNG figure.
     """
     import pyarrow.parquet as pq
-    from tqdm import tqdm
 
     from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
+    from mfsgen.runner.progress import progress_bar
 
     index = OutputLayout(str(out_dir)).index
     try:
         total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
     except (OSError, ValueError):  # compute_stats says what is wrong with the index, without a bar
         total = None
-    with tqdm(total=total, unit="sample", disable=no_progress or no_pixels or total is None, file=sys.stderr) as bar:
+    with progress_bar(total or 0, enabled=not (no_progress or no_pixels), unit="samples") as bar:
         try:
             result = compute_stats(out_dir, max_disparity=max_disparity, pixels=not no_pixels, on_progress=bar.update, keep=keep)
         except (OSError, ValueError) as error:
             _fail(str(error), 1)
     click.echo(format_stats(result), nl=False)
+    output = output or Path(OutputLayout(str(out_dir)).stats_figure)
     atomic_write_bytes(output, plot_stats(result))
     click.echo(f"figure: {output}")
 

@@ -12,6 +12,7 @@ name the key (``synthesis.max_disparity``). Bounds and help text live in each fi
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import types
 import typing
@@ -133,6 +134,21 @@ def json_schema(cls: type, *, required: bool = True) -> dict[str, Any]:
     return out
 
 
+def did_you_mean(word: Any, choices: Any) -> str:
+    """``; did you mean `seed`?`` when one of ``choices`` is close to the misspelt ``word``, else
+    "" (the end of a message that lists every choice)."""
+    if not isinstance(word, str):
+        return ""
+    names = [str(choice) for choice in choices]
+    close = difflib.get_close_matches(word, names, n=1, cutoff=0.6) or difflib.get_close_matches(
+        word.lower(), [name.lower() for name in names], n=1, cutoff=0.6
+    )
+    if not close:
+        return ""
+    match = next(name for name in names if name.lower() == close[0].lower())
+    return f"; did you mean `{match}`?"
+
+
 def key_path(prefix: str, error: jsonschema.ValidationError) -> str:
     """``prefix.a.b[2]`` for a validation error's location."""
     path = prefix
@@ -144,11 +160,12 @@ def key_path(prefix: str, error: jsonschema.ValidationError) -> str:
 def describe(error: jsonschema.ValidationError) -> str:
     """A short, specific message for one validation error."""
     if error.validator == "additionalProperties":
-        extra = sorted(set(error.instance) - set(error.schema.get("properties", {})))
-        allowed = ", ".join(sorted(error.schema.get("properties", {})))
-        return f"unknown key {', '.join(map(repr, extra))} (allowed: {allowed})"
+        known = error.schema.get("properties", {})
+        extra = sorted(set(error.instance) - set(known))
+        allowed = ", ".join(sorted(known))
+        return f"unknown key {', '.join(map(repr, extra))} (allowed: {allowed}){did_you_mean(extra[0], known)}"
     if error.validator == "enum":
-        return f"{error.instance!r} is not one of {error.validator_value}"
+        return f"{error.instance!r} is not one of {error.validator_value}{did_you_mean(error.instance, error.validator_value)}"
     if error.validator == "type" and error.validator_value == "integer" and isinstance(error.instance, float):
         return f"{error.instance!r} is not an integer: write it without a decimal point"
     return str(error.message)

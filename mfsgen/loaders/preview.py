@@ -7,6 +7,7 @@ disparity column), so previews need no plotting library.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -14,6 +15,7 @@ import numpy as np
 COLUMNS = ("left", "right", "disparity", "coverage (black = filled)")
 HEADER_HEIGHT = 28
 FOOTER_HEIGHT = 46
+LABEL_HEIGHT = 20  # the strip above each row that names its sample
 _BAR_HEIGHT = 14
 _BACKGROUND = (32, 32, 32)
 _TEXT = (235, 235, 235)
@@ -52,8 +54,23 @@ def colour_bar(width: int, max_disparity: float) -> np.ndarray:
     return footer
 
 
+def row_label(row: Mapping[str, Any]) -> str:
+    """What names a sample on a contact sheet, from its index row: key, source, drawn scale, fill."""
+    scale = "" if row.get("scale") is None else f"  scale {row['scale']:.1f} px"
+    return f"{row['key']}  {row['source']}{scale}  fill {row.get('fill') or '-'}"
+
+
+def _labelled(row: np.ndarray, label: str) -> np.ndarray:
+    strip = np.full((LABEL_HEIGHT, row.shape[1], 3), _BACKGROUND, np.uint8)
+    cv2.putText(strip, label, (4, LABEL_HEIGHT - 6), _FONT, 0.45, _TEXT, 1, cv2.LINE_AA)
+    return np.vstack([strip, row])
+
+
 def contact_sheet(
-    samples: Sequence[Mapping[str, np.ndarray]], width: int = 1200, max_disparity: float | None = None
+    samples: Sequence[Mapping[str, np.ndarray]],
+    width: int = 1200,
+    max_disparity: float | None = None,
+    labels: Sequence[str] | None = None,
 ) -> np.ndarray:
     """One row per sample: left | right | disparity | coverage (white = warped, black = filled),
     under a title row and over a colour bar for the disparity column.
@@ -61,8 +78,11 @@ def contact_sheet(
     samples: dicts with ``left``, ``right`` (H, W, 3) uint8, ``disparity`` (H, W) float32 pixels and
     ``covered`` (H, W) bool, as `mfsgen.open_dataset` returns them. width: of the sheet, pixels.
     max_disparity: the brightest colour, px (default: the largest disparity of all samples), the
-    same for every row so that rows compare. Returns (28 + N·h + 46, width, 3) uint8 RGB.
+    same for every row so that rows compare. labels: one per sample (`row_label`), written in a
+    strip of LABEL_HEIGHT px above its row. Returns (28 + N·(h [+ 20]) + 46, width, 3) uint8 RGB.
     """
+    if labels is not None and len(labels) != len(samples):
+        raise ValueError(f"{len(labels)} labels for {len(samples)} samples")
     if not samples:
         raise ValueError("a contact sheet needs at least one sample")
     top = max_disparity or max(max(float(np.nanmax(s["disparity"])) for s in samples), 1e-6)
@@ -73,6 +93,8 @@ def contact_sheet(
         row = np.hstack([sample["left"], sample["right"], disparity, covered])
         height = max(1, round(row.shape[0] * width / row.shape[1]))
         rows.append(cv2.resize(row, (width, height), interpolation=cv2.INTER_AREA))
+        if labels is not None:
+            rows[-1] = _labelled(rows[-1], labels[len(rows) - 1])
     column = width / len(COLUMNS)
     header = np.full((HEADER_HEIGHT, width, 3), _BACKGROUND, np.uint8)
     for n, title in enumerate(COLUMNS):

@@ -25,6 +25,7 @@ from mfsgen.common.settings import (
     SettingsError,
     build,
     check,
+    did_you_mean,
     json_schema,
     setting,
     to_dict,
@@ -199,7 +200,11 @@ def _resolve_steps(
     known = set(STEPS) | {pipelines.section_of(entry, permission) for entry, _ in chosen.steps}
     for key in sections:
         if key not in known:
-            raise ManifestError(f"(top level): unknown key {key!r} (a manifest's sections are steps: {', '.join(sorted(known))})")
+            top = list(TOP_SCHEMA["properties"])
+            raise ManifestError(
+                f"(top level): unknown key {key!r} (top-level keys: {', '.join(top)}; a manifest's other sections "
+                f"are steps: {', '.join(sorted(known))}){did_you_mean(key, [*top, *sorted(known)])}"
+            )
         if not isinstance(sections[key], dict):
             raise ManifestError(f"{key}: {sections[key]!r} is not a mapping of settings")
     return chosen, pipelines.resolve(chosen, sections, assignments, permission)

@@ -34,7 +34,7 @@ from typing import Any
 
 import yaml
 
-from mfsgen.common.settings import SettingsError, build
+from mfsgen.common.settings import SettingsError, build, did_you_mean
 from mfsgen.common.steps import SAMPLE_FIELDS, Step
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.runner.registry import NO_IMPORTS, ImportNotAllowed, ImportPermission, UnknownStep, step_class
@@ -91,8 +91,11 @@ def find(name_or_path: str) -> Path:
         return path
     candidate = pipelines_dir() / f"{name_or_path}.yaml"
     if not candidate.is_file():
-        known = ", ".join(p.stem for p in sorted(pipelines_dir().glob("*.yaml")))
-        raise PipelineError(f"unknown pipeline {name_or_path!r}; known: {known} (or give a path to a .yaml file)")
+        names = [p.stem for p in sorted(pipelines_dir().glob("*.yaml"))]
+        raise PipelineError(
+            f"unknown pipeline {name_or_path!r}; known: {', '.join(names)} "
+            f"(or give a path to a .yaml file){did_you_mean(name_or_path, names)}"
+        )
     return candidate
 
 
@@ -178,7 +181,10 @@ def _apply_sections(
     for section, values in sections.items():
         if section not in names:
             if not warn:
-                raise PipelineError(f"{where}: settings for {section!r}, which is not one of its steps ({', '.join(names)})")
+                raise PipelineError(
+                    f"{where}: settings for {section!r}, which is not one of its steps "
+                    f"({', '.join(names)}){did_you_mean(section, names)}"
+                )
             log.warning("%s settings ignored: %s has no %s step", section, where, section)
             continue
         if not isinstance(values, Mapping):
@@ -268,7 +274,10 @@ def resolve(
     for text in assignments:
         section, name, value = parse_assignment(text)
         if section not in sections:
-            raise SettingsError(f"--set {text!r}: {section!r} is not a step of pipeline {pipeline.name} ({', '.join(sections)})")
+            raise SettingsError(
+                f"--set {text!r}: {section!r} is not a step of pipeline {pipeline.name} "
+                f"({', '.join(sections)}){did_you_mean(section, sections)}"
+            )
         i = sections.index(section)
         merged[i] = (merged[i][0], {**merged[i][1], name: value})
     steps = _typed_steps(pipeline, merged, permission)

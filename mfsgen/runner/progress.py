@@ -1,4 +1,6 @@
-"""Run progress: per-batch counts from worker processes, and periodic log lines for --no-progress.
+"""Run progress: per-batch counts from worker processes, and periodic log lines for --no-progress
+or when stderr is not a terminal (a log file, a batch job: a bar there is a stream of carriage
+returns).
 
 Workers run shards in other processes; `worker_progress` gives them a picklable callback that puts
 each batch's count on a `multiprocessing.Manager` queue, and a thread of the parent forwards the
@@ -112,7 +114,8 @@ class PeriodicLog:
     ``mfsgen: 1200/5000 images (24 %), 3 failed, 21.4 images/s, ETA 2m58s``.
 
     total: images of the run; initial: those already done (complete shards of an earlier run),
-    left out of the rate. interval: default `LOG_INTERVAL`. clock: seconds, monotonic.
+    left out of the rate. interval: default `LOG_INTERVAL`. clock: seconds, monotonic. unit: what
+    is counted (``images``, ``samples``).
     """
 
     def __init__(
@@ -123,7 +126,9 @@ class PeriodicLog:
         interval: float | None = None,
         stream: TextIO | None = None,
         clock: Callable[[], float] = time.monotonic,
+        unit: str = "images",
     ) -> None:
+        self.unit = unit
         self.total = total
         self.initial = self.n = initial
         self.interval = LOG_INTERVAL if interval is None else interval
@@ -150,10 +155,10 @@ class PeriodicLog:
         done = self.n - self.initial
         elapsed = max(now - self.started, 1e-9)
         rate = done / elapsed
-        parts = [f"mfsgen: {self.n}/{self.total} images ({100 * self.n / max(self.total, 1):.0f} %)"]
+        parts = [f"mfsgen: {self.n}/{self.total} {self.unit} ({100 * self.n / max(self.total, 1):.0f} %)"]
         if self.failed:
             parts.append(f"{self.failed} failed")
-        parts.append(f"{rate:.1f} images/s")
+        parts.append(f"{rate:.1f} {self.unit}/s")
         if rate > 0:
             parts.append(f"ETA {_duration((self.total - self.n) / rate)}")
         return ", ".join(parts)
@@ -163,3 +168,14 @@ class PeriodicLog:
 
     def __exit__(self, *_: object) -> None:
         return None
+
+
+def progress_bar(total: int, initial: int = 0, *, enabled: bool = True, unit: str = "images") -> Any:
+    """The display of a long loop: a tqdm bar on stderr when ``enabled`` and stderr is a terminal,
+    else a `PeriodicLog` (a line every `LOG_INTERVAL` seconds). Both are context managers with
+    ``update(n)`` and ``set_postfix(failed=...)``."""
+    if enabled and sys.stderr.isatty():
+        from tqdm import tqdm  # only where a bar is drawn
+
+        return tqdm(total=total, initial=initial, unit=unit, file=sys.stderr)
+    return PeriodicLog(total, initial=initial, unit=unit)

@@ -15,6 +15,7 @@ import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from mfsgen.common.settings import did_you_mean
 from mfsgen.common.steps import Step
 from mfsgen.depth.step import DepthStep
 from mfsgen.images.step import ImagesStep
@@ -82,7 +83,8 @@ def import_path(name: str) -> tuple[str, str]:
                 f"step {name!r} is not a well-formed import path: write package.module:Class "
                 "(dotted names, no leading dots, a class name after the colon)"
             )
-        raise UnknownStep(f"{name!r} is not a step ({', '.join(STEPS)}, or module:Class for a step of your own)")
+        known = ", ".join(STEPS)
+        raise UnknownStep(f"{name!r} is not a step ({known}, or module:Class for a step of your own){did_you_mean(name, STEPS)}")
     return match["module"], match["name"]
 
 

@@ -17,7 +17,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -27,7 +26,6 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-from tqdm import tqdm
 
 from mfsgen.common import storage
 from mfsgen.common.steps import StepResources
@@ -42,7 +40,7 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, ShardTask, WorkerSetup, effective_jobs, make_executor
 from mfsgen.runner.manifest import ResolvedManifest
-from mfsgen.runner.progress import Bar, PeriodicLog
+from mfsgen.runner.progress import Bar, progress_bar
 from mfsgen.runner.shard import RunContext, adopt_process_resources, inputs_digest, prepare_process, process_shard
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_dataset_card
@@ -178,7 +176,7 @@ def run(
             safety.clear_output(run_plan.layout)
         prepared = prepare(run_plan, limit, retry_failed)
         results = list(prepared.done)
-        bar = _bar(progress, prepared.context.n_inputs, sum(s.size for s in prepared.done))
+        bar = progress_bar(prepared.context.n_inputs, sum(s.size for s in prepared.done), enabled=progress)
         with bar:
             for stats in execute(run_plan, prepared, bar):
                 results.append(stats)
@@ -210,12 +208,6 @@ def check_failures(summary: dict[str, Any], max_failed_fraction: float) -> None:
         f"each row's error is in {summary['index']} (`mfsgen stats {summary['output']}`)",
         summary,
     )
-
-
-def _bar(progress: bool, total: int, initial: int) -> Any:
-    if progress:
-        return tqdm(total=total, initial=initial, unit="img", file=sys.stderr)
-    return PeriodicLog(total, initial=initial)  # logs get a line every progress.LOG_INTERVAL seconds instead
 
 
 @contextmanager

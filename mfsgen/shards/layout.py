@@ -27,8 +27,9 @@ INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, LOCK = (
     ".lock",
 )
 CARD, WIDS_INDEX = "README.md", "shards/wids.json"
+STATS_FIGURE = "stats.png"  # `mfsgen stats`' figure, by default
 _WRITTEN = (
-    *(re.escape(name) for name in (INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, CARD, WIDS_INDEX)),
+    *(re.escape(name) for name in (INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, CARD, WIDS_INDEX, STATS_FIGURE)),
     rf"shards/{_SHARD}(\.tar|\.parquet|_stats\.json|_depth\.json)",
     rf"depth_cache/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
     rf"depth_pass/{_SHARD}/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
@@ -96,7 +97,8 @@ class OutputLayout:
     (``executor.depth: pass``) adds shards/NNNNNN_depth.json (the shard's maps are cached: written
     last by the pass) and, without depth.cache, depth_pass/NNNNNN/ (the shard's maps in transit,
     removed once it is complete). README.md (the dataset card) and shards/wids.json (the shard
-    list) come last. ``mfsgen curate`` adds curate/ (its scores and staged shards, docs/curation.md).
+    list) come last. ``mfsgen stats`` writes stats.png (its figure). ``mfsgen curate`` adds curate/
+    (its scores and staged shards, docs/curation.md).
     `is_written` tells these files (and their temporaries) from anything else. storage: the
     storage options every read and write of the folder uses (`mfsgen.common.storage.Storage`).
     """
@@ -133,6 +135,10 @@ class OutputLayout:
     @property
     def run_marker(self) -> str:
         return self._at(RUN_MARKER)
+
+    @property
+    def stats_figure(self) -> str:
+        return self._at(STATS_FIGURE)
 
     @property
     def lock(self) -> str:
@@ -184,7 +190,7 @@ class OutputLayout:
     def top_level(self) -> frozenset[str]:
         """The names this layout gives entries at the folder's top (the dataset card, README.md,
         is `mfsgen.shards.card`'s)."""
-        paths = (self.index, self.inputs, self.summary, self.resolved_manifest, self.run_marker, self.lock)
+        paths = (self.index, self.inputs, self.summary, self.resolved_manifest, self.run_marker, self.lock, self.stats_figure)
         return frozenset(
             self.relative(path)
             for path in (*paths, self.shards, self.depth_cache, self.depth_pass, self.inpaint_cache, self.curation)

@@ -6,6 +6,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from mfsgen.common.failures import SampleError
+from mfsgen.common.settings import did_you_mean
 from mfsgen.common.steps import Sample, SampleStep, StepResources, guarded
 from mfsgen.depth.spec import ModelSpecError
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
@@ -55,7 +56,7 @@ class SynthesisStep(SampleStep):
         """The settings dataclass of the chosen method (``mfs``, ``affine``, ...)."""
         method = values.get("method", "mfs")
         if method not in METHODS:
-            raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}")
+            raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}{did_you_mean(method, METHODS)}")
         return METHODS[method].settings
 
     @classmethod

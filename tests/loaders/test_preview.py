@@ -6,6 +6,7 @@ from mfsgen.cli import main
 from mfsgen.loaders.preview import (
     FOOTER_HEIGHT,
     HEADER_HEIGHT,
+    LABEL_HEIGHT,
     colourise_disparity,
     contact_sheet,
 )
@@ -71,6 +72,7 @@ def test_preview_count_is_clamped_to_the_run_and_capped(tmp_path):
     assert result.exit_code == 0 and "has 3 successful samples; showing all 3" in result.stderr
     import cv2
 
-    assert cv2.imread(str(output)).shape[0] == HEADER_HEIGHT + 3 * 200 + FOOTER_HEIGHT  # 3 rows, 96x64 each at 300 px wide
+    # 3 rows, 96x64 each at 300 px wide, each under its label
+    assert cv2.imread(str(output)).shape[0] == HEADER_HEIGHT + 3 * (200 + LABEL_HEIGHT) + FOOTER_HEIGHT
     too_many = CliRunner().invoke(main, ["preview", str(built.root), "--count", "500", "-o", str(tmp_path / "q.png")])
     assert too_many.exit_code == 2 and "1<=x<=64" in too_many.stderr and not (tmp_path / "q.png").exists()

@@ -29,6 +29,7 @@ def test_defaults_are_filled():
     assert resolved["images"] == {
         "min_size": [608, 320],
         "max_long_side": 1280,
+        "max_upscale": 2.0,
         "max_pixels": 64_000_000,
         "background_decode": "reduced",  # the mfs pipeline sets it
         "left_decode": "full",

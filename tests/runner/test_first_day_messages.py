@@ -1,0 +1,106 @@
+"""A new user's messages and output (issue 32): typos get the nearest key or choice, previews name
+their rows, `mfsgen stats` writes its figure into the output folder, and a log gets lines, not bars."""
+
+from __future__ import annotations
+
+import io
+import sys
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mfsgen.cli import main
+from mfsgen.loaders.preview import LABEL_HEIGHT, contact_sheet, row_label
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.progress import PeriodicLog, progress_bar
+from mfsgen.shards.verify import verify_output
+from tests.helpers.shards import build_output
+
+BASE = {"name": "t", "inputs": [{"path": "photos"}]}
+
+
+@pytest.mark.parametrize(
+    ("changes", "assignments", "message"),
+    [
+        ({"sed": 3}, (), "unknown key 'sed' (top-level keys: name, seed, pipeline, inputs, output, executor,"),
+        ({"sed": 3}, (), "; did you mean `seed`?"),
+        ({"outptu": {}}, (), "did you mean `output`?"),
+        ({"synthesis": {"fil": "black"}}, (), "synthesis: unknown key 'fil' (allowed: baseline,"),
+        ({"synthesis": {"fil": "black"}}, (), "; did you mean `fill`?"),
+        (
+            {"synthesis": {"fill": "blak"}},
+            (),
+            "synthesis.fill: 'blak' is not one of ['background', 'black', 'inpaint', 'inpaint_model']; did you mean `black`?",
+        ),
+        ({"synthesis": {"method": "mfz"}}, (), "did you mean `mfs`?"),
+        ({"executor": {"backend": "Loky"}}, (), "did you mean `loky`?"),
+        ({"inputs": [{"path": "x", "rot": "/data"}]}, (), "inputs[0]: unknown key 'rot' (allowed: column,"),
+        ({"pipeline": "mfs_no_sharpn"}, (), "did you mean `mfs_no_sharpen`?"),
+        ({"depth": {"spec": {"nromalisation": "none"}}}, (), "did you mean `normalisation`?"),
+        ({}, ("synthesiss.fill=black",), "did you mean `synthesis`?"),
+        ({}, ("synthesis.fil=black",), "did you mean `fill`?"),
+    ],
+)
+def test_a_typo_gets_the_nearest_key_or_choice(changes, assignments, message):
+    with pytest.raises(manifest_module.ManifestError) as refused:
+        manifest_module.validate({**BASE, **changes}, assignments=assignments)
+    assert message in str(refused.value)
+
+
+def test_nothing_close_suggests_nothing():
+    with pytest.raises(manifest_module.ManifestError) as refused:
+        manifest_module.validate({**BASE, "zzzzzz": 1})
+    assert "did you mean" not in str(refused.value)
+
+
+def test_a_pipeline_step_typo_suggests_the_step(tmp_path):
+    (tmp_path / "p.yaml").write_text("steps: [images, dpeth, synthesis, encode]\n")
+    with pytest.raises(manifest_module.ManifestError, match="'dpeth' is not a step .*did you mean `depth`"):
+        manifest_module.validate({**BASE, "pipeline": str(tmp_path / "p.yaml")})
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return build_output(tmp_path_factory.mktemp("first_day") / "out", 3)
+
+
+def test_preview_names_each_row(built, tmp_path):
+    rng = np.random.default_rng(0)
+    fake = {"left": rng.integers(0, 255, (20, 30, 3), dtype=np.uint8), "right": np.zeros((20, 30, 3), np.uint8)}
+    fake |= {"disparity": np.ones((20, 30), np.float32), "covered": np.ones((20, 30), bool)}
+    plain = contact_sheet([fake, fake], width=240)
+    labelled = contact_sheet([fake, fake], width=240, labels=["000000001  a.jpg", "000000002  b.jpg"])
+    assert labelled.shape[0] == plain.shape[0] + 2 * LABEL_HEIGHT
+    assert labelled[28 : 28 + LABEL_HEIGHT].max() > 200  # the label's text
+    with pytest.raises(ValueError, match="1 labels for 2 samples"):
+        contact_sheet([fake, fake], labels=["x"])
+    row = {"key": "000000007", "source": "sub/x.jpg", "scale": 123.456, "fill": "background"}
+    assert row_label(row) == "000000007  sub/x.jpg  scale 123.5 px  fill background"
+    result = CliRunner().invoke(main, ["preview", str(built.root), "--count", "2", "-o", str(tmp_path / "p.png")])
+    assert result.exit_code == 0, result.stderr
+
+
+def test_stats_writes_its_figure_into_the_output_folder(built):
+    result = CliRunner().invoke(main, ["stats", str(built.root), "--no-pixels"])
+    assert result.exit_code == 0, result.stderr
+    figure = built.root / "stats.png"
+    assert result.stdout.splitlines()[-1] == f"figure: {figure}"
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the folder's own file, not a stray one (this built folder lacks a run's other files)
+    assert not [problem for problem in verify_output(built.root).problems if "stats.png" in problem.detail]
+
+
+def test_a_log_gets_periodic_lines_and_a_terminal_a_bar(monkeypatch):
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    assert isinstance(progress_bar(10), PeriodicLog)
+    monkeypatch.setattr(sys, "stderr", Terminal())
+    with progress_bar(10, unit="samples") as bar:
+        assert not isinstance(bar, PeriodicLog)
+    assert isinstance(progress_bar(10, enabled=False), PeriodicLog)
+    log = PeriodicLog(10, interval=0.0, stream=io.StringIO(), unit="samples", clock=iter([0.0, 2.0]).__next__)
+    assert log.line(2.0) == "mfsgen: 0/10 samples (0 %), 0.0 samples/s"
