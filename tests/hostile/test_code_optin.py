@@ -14,6 +14,7 @@ from mfsgen.cli import main
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.pipeline import read_pipeline
 from mfsgen.runner.registry import ALLOW_IMPORT_ENV
+from tests.helpers.photos import write_photos
 
 # A step module that leaves a mark when imported (its code ran), and a pipeline that names it.
 MODULE = """
@@ -59,7 +60,7 @@ def code(tmp_path, monkeypatch):
 
 
 def write_manifest(tmp_path, **extra):
-    (tmp_path / "photos").mkdir(exist_ok=True)
+    write_photos(tmp_path / "photos", 1)
     raw = {"name": "t", "inputs": [{"path": str(tmp_path / "photos")}], "output": {"dir": str(tmp_path / "out")}}
     raw["pipeline"] = str(tmp_path / "p.yaml")
     path = tmp_path / "m.yaml"
