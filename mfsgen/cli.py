@@ -107,11 +107,16 @@ ALLOW_IMPORT = click.option(
 @click.option("--overwrite", is_flag=True, help="Delete the output folder's earlier run first.")
 @click.option("--retry-failed", is_flag=True, help="Redo only the failed rows of complete shards.")
 @click.option(
+    "--dry-run", is_flag=True, help="Only check, as `mfsgen validate` does (the inputs counted, no image read); write nothing."
+)
+@click.option(
     "--no-progress",
     is_flag=True,
     help="No progress bar; a line every 30 s instead (done, rate, ETA), as when stderr is not a terminal.",
 )
-def run(manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, no_progress) -> None:
+def run(
+    manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, dry_run, no_progress
+) -> None:
     """Run MANIFEST: ingest, depth, synthesis, shards and index.
 
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
@@ -125,6 +130,9 @@ def run(manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit,
     loaded = _load(manifest, assignments, pipeline, allow_import)
     if out is None and loaded.output.dir is None:
         _fail(f"{manifest}: output.dir: required unless --out gives the output folder", 2)
+    if dry_run:
+        _check(manifest, loaded if out is None else loaded.with_output(out))
+        return
     try:
         summary = run_manifest(
             loaded,
@@ -165,9 +173,13 @@ def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
     input path, an input that lists no image or only failing entries, a zoo model not pulled, a
     missing model file), naming each problem.
     """
+    _check(manifest, _load(manifest, assignments, pipeline, allow_import))
+
+
+def _check(manifest: Path, loaded: manifest_module.ResolvedManifest) -> None:
+    """`validate` and `run --dry-run`: the inputs counted, the resolved manifest, its problems."""
     from mfsgen.runner.preflight import count_inputs, problems
 
-    loaded = _load(manifest, assignments, pipeline, allow_import)
     click.echo(f"# pipeline {loaded.pipeline}: {' -> '.join(step.name for step in loaded.steps)}")
     counts = count_inputs(loaded)
     for count in counts:

@@ -197,3 +197,16 @@ def test_every_pixel_of_an_image_within_the_bound_is_unchanged(tmp_path):
     image = ImageLoader(ImageSettings()).load(source).image
     decoded = cv2.cvtColor(cv2.imread(source.path), cv2.COLOR_BGR2RGB)
     np.testing.assert_array_equal(image, cv2.resize(decoded, (608, 456), interpolation=cv2.INTER_CUBIC))
+
+
+def test_run_dry_run_checks_as_validate_does_and_writes_nothing(tmp_path):
+    write_photos(tmp_path / "photos", 2)
+    out = tmp_path / "out"
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out)
+    result = invoke("run", str(manifest), "--dry-run")
+    assert result.exit_code == 0, result.output
+    assert f"# inputs[0] {tmp_path / 'photos'}: 2 images" in result.stdout and not out.exists()
+    empty = write_manifest(tmp_path / "e.yaml", [{"path": str(tmp_path / "photos"), "glob": "*.png"}], out)
+    refused = invoke("run", str(empty), "--dry-run", "--out", str(tmp_path / "elsewhere"))
+    assert refused.exit_code == 1 and "matched nothing" in refused.stderr
+    assert not out.exists() and not (tmp_path / "elsewhere").exists()
