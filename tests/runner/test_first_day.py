@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.common.failures import SampleError
 from mfsgen.common.settings import SettingsError, build
+from mfsgen.common.storage import Storage
 from mfsgen.images.step import ImageLoader, ImageSettings
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.safety import output_problems
@@ -65,6 +66,19 @@ def test_a_list_of_absolute_paths_runs_with_the_output_beside_it(find_list):
     assert result.exit_code == 0, result.output
     rows = pq.read_table(out / "index.parquet").to_pylist()
     assert [(r["root"], r["source"], r["status"]) for r in rows] == [(*e[:2], "failed" if e[2] else "ok") for e in expected]
+
+
+def test_absolute_entries_of_a_remote_list_are_their_own_roots_too():
+    store = Storage.of([("memory://first-day", None)])
+    entries = b"memory://first-day/photos/x.jpg\n/first-day/other/y.jpg\nphotos/z.jpg\n../../w.jpg\n"
+    store.put_bytes("memory://first-day/lists/a.txt", entries)
+    listed = list_inputs([{"path": "memory://first-day/lists/a.txt", "root": "memory://first-day/lists"}], store=store)
+    assert [(i.root, i.source, i.error_code) for i in listed] == [
+        ("memory://first-day/photos", "x.jpg", None),
+        ("memory://first-day/other", "y.jpg", None),
+        ("memory://first-day/lists", "photos/z.jpg", None),
+        ("memory://first-day/lists", "../../w.jpg", "list.escapes_root"),
+    ]
 
 
 def test_relative_entries_keep_their_root_and_may_not_escape_it(tmp_path):
