@@ -452,7 +452,10 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
             _fail(str(error), 1)
     click.echo(format_stats(result), nl=False)
     output = output or Path(OutputLayout(str(out_dir)).stats_figure)
-    atomic_write_bytes(output, plot_stats(result))
+    try:
+        atomic_write_bytes(output, plot_stats(result))
+    except OSError as error:  # a read-only output folder, say
+        _fail(f"cannot write the figure {output}: {error.strerror or error}; choose another with -o", 1)
     click.echo(f"figure: {output}")
 
 

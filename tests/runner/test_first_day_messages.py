@@ -89,6 +89,10 @@ def test_stats_writes_its_figure_into_the_output_folder(built):
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the folder's own file, not a stray one (this built folder lacks a run's other files)
     assert not [problem for problem in verify_output(built.root).problems if "stats.png" in problem.detail]
+    unwritable = CliRunner().invoke(
+        main, ["stats", str(built.root), "--no-pixels", "-o", str(built.root / "index.parquet" / "f.png")]
+    )
+    assert unwritable.exit_code == 1 and "cannot write the figure" in unwritable.stderr
 
 
 def test_a_log_gets_periodic_lines_and_a_terminal_a_bar(monkeypatch):
