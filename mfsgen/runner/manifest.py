@@ -77,12 +77,12 @@ class OutputSettings:
         help="fsspec options for a URL dir and the depth cache (endpoint_url, key, secret...); "
         "never written to the output (prefer the environment: AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID...)",
     )
-    max_failed_fraction: float = setting(
-        1.0,
+    max_failed_fraction: float | None = setting(
+        None,
         minimum=0,
         maximum=1,
         help="the run ends with an error (exit status 1; its outputs are kept, a rerun resumes) when a larger share "
-        "of its inputs failed; a run that makes no sample at all always does",
+        "of its inputs failed; null: when every input failed (1: never)",
     )
 
 

@@ -195,11 +195,12 @@ class TooManyFailures(RunError):
         self.summary = summary
 
 
-def check_failures(summary: dict[str, Any], max_failed_fraction: float) -> None:
-    """Raise TooManyFailures when no input made a sample, or more than ``max_failed_fraction``
-    of them failed (``output.max_failed_fraction``)."""
+def check_failures(summary: dict[str, Any], max_failed_fraction: float | None) -> None:
+    """Raise TooManyFailures when more than ``max_failed_fraction`` of the inputs failed
+    (``output.max_failed_fraction``; None: when every input failed)."""
     images, failed = summary["images"], summary["failed"]
-    if images == 0 or (failed < images and failed <= max_failed_fraction * images):
+    too_many = (failed == images > 0) if max_failed_fraction is None else failed > max_failed_fraction * images
+    if not too_many:
         return
     codes = ", ".join(f"{code} ({count})" for code, count in list(summary["failures_by_code"].items())[:3])
     bound = "every input failed" if failed == images else f"more than output.max_failed_fraction {max_failed_fraction:g} failed"

@@ -18,6 +18,7 @@ from mfsgen.common.settings import SettingsError, build
 from mfsgen.common.storage import Storage
 from mfsgen.images.step import ImageLoader, ImageSettings
 from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.run import TooManyFailures, run
 from mfsgen.runner.safety import output_problems
 from mfsgen.sources.listing import InputImage, list_inputs
 from tests.helpers.photos import photo, write_photos
@@ -113,9 +114,16 @@ def test_a_run_whose_every_input_fails_exits_1_with_one_line_and_keeps_its_outpu
         [line] = error_lines(result)
         assert "3 of 3 inputs failed (100 %): every input failed" in line and "decode.not_an_image (3)" in line
     assert pq.read_table(tmp_path / "out" / "index.parquet").column("status").to_pylist() == ["failed"] * 3
+    with pytest.raises(TooManyFailures) as raised:  # from Python: the summary comes with the error
+        run(manifest_module.load(manifest), progress=False)
+    assert raised.value.summary["failed"] == 3
+    tolerant = write_manifest(
+        tmp_path / "t.yaml", [{"path": str(tmp_path / "photos")}], tmp_path / "out", output={"max_failed_fraction": 1}
+    )
+    assert invoke("run", str(tolerant), "--no-progress").exit_code == 0  # a bound of 1 accepts every failure
 
 
-@pytest.mark.parametrize(("bound", "code"), [(0.2, 1), (0.5, 0), (None, 0)])
+@pytest.mark.parametrize(("bound", "code"), [(0.2, 1), (0.5, 0), (None, 0), (0.0, 1)])
 def test_a_run_above_the_users_failure_bound_exits_1(tmp_path, bound, code):
     write_photos(tmp_path / "photos", 2)
     (tmp_path / "photos" / "broken.jpg").write_bytes(b"not a jpeg")
@@ -125,7 +133,7 @@ def test_a_run_above_the_users_failure_bound_exits_1(tmp_path, bound, code):
     assert result.exit_code == code, result.output
     if code:
         [line] = error_lines(result)
-        assert "1 of 3 inputs failed (33 %): more than output.max_failed_fraction 0.2 failed" in line
+        assert f"1 of 3 inputs failed (33 %): more than output.max_failed_fraction {bound:g} failed" in line
     assert (tmp_path / "out" / "index.parquet").is_file()
 
 

@@ -26,7 +26,7 @@ from mfsgen.runner import inpaint_pass
 from mfsgen.runner import run as run_module
 from mfsgen.runner.executors import ExecutorSettings
 from mfsgen.runner.inpaint_pass import InpaintClient, InpaintPassError, InpaintServer, resolve_mode
-from mfsgen.runner.run import RunError, run
+from mfsgen.runner.run import RunError, TooManyFailures, run
 from mfsgen.shards.verify import verify_output
 from mfsgen.synthesis import inpaint_model as im
 from tests.helpers import onnx_models as om
@@ -190,10 +190,9 @@ def test_an_output_of_another_size_fails_with_the_inline_code(photos, tmp_path):
         [],
     )
     for mode in ("inline", "pass"):
-        summary = run(
-            model_fill_manifest(photos, tmp_path / mode, half, {"backend": "sequential", "inpaint": mode}), progress=False
-        )
-        assert summary["failures_by_code"] == {"synthesis.inpaint_output": 5}
+        with pytest.raises(TooManyFailures) as every_input_failed:
+            run(model_fill_manifest(photos, tmp_path / mode, half, {"backend": "sequential", "inpaint": mode}), progress=False)
+        assert every_input_failed.value.summary["failures_by_code"] == {"synthesis.inpaint_output": 5}
     assert index_rows(tmp_path / "pass").equals(index_rows(tmp_path / "inline"))
 
 
