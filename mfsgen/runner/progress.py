@@ -171,10 +171,11 @@ class PeriodicLog:
 
 
 def progress_bar(total: int, initial: int = 0, *, enabled: bool = True, unit: str = "images") -> Any:
-    """The display of a long loop: a tqdm bar on stderr when ``enabled`` and stderr is a terminal,
-    else a `PeriodicLog` (a line every `LOG_INTERVAL` seconds). Both are context managers with
-    ``update(n)`` and ``set_postfix(failed=...)``."""
-    if enabled and sys.stderr.isatty():
+    """The display of a long loop: a tqdm bar on stderr when ``enabled`` and stderr is a terminal
+    (or a Jupyter kernel's, which draws bars too), else a `PeriodicLog` (a line every
+    `LOG_INTERVAL` seconds). Both are context managers with ``update(n)`` and
+    ``set_postfix(failed=...)``."""
+    if enabled and (sys.stderr.isatty() or "ipykernel" in sys.modules):
         from tqdm import tqdm  # only where a bar is drawn
 
         return tqdm(total=total, initial=initial, unit=unit, file=sys.stderr)
