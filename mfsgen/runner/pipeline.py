@@ -37,11 +37,18 @@ import yaml
 from mfsgen.common.settings import SettingsError, build, did_you_mean
 from mfsgen.common.steps import SAMPLE_FIELDS, Step
 from mfsgen.common.yamlio import YamlError, load_yaml
-from mfsgen.runner.registry import NO_IMPORTS, ImportNotAllowed, ImportPermission, UnknownStep, step_class
+from mfsgen.runner.registry import (
+    NO_IMPORTS,
+    ImportNotAllowed,
+    ImportPermission,
+    UnknownStep,
+    check_code_settings,
+    step_class,
+)
 
 DEFAULT_PIPELINE = "mfs"
 # What the shard writer takes from each sample: the pipeline's last word.
-WRITER_NEEDS = ("members",)
+WRITER_NEEDS = ("members", "record")
 log = logging.getLogger("mfsgen")
 
 
@@ -216,6 +223,10 @@ def _typed_steps(
         except UnknownStep as error:
             raise SettingsError(f"pipeline {pipeline.name}: {error}") from error
         try:
+            check_code_settings(cls, values, permission)
+        except UnknownStep as error:
+            raise SettingsError(f"pipeline {pipeline.name}: {error}") from error
+        try:
             settings_type = cls.settings_type(values)
         except ValueError as error:
             raise SettingsError(f"{cls.name}.{error}") from error
@@ -233,9 +244,10 @@ def check_order(steps: Sequence[ResolvedStep], pipeline: str) -> None:
     given: set[str] = set()
     requirements = [step.step.requirements(step.settings) for step in steps]
     for step, (needs, gives) in zip(steps, requirements, strict=True):
-        unknown = sorted((set(needs) | set(gives)) - SAMPLE_FIELDS)
-        if unknown:
-            raise SettingsError(f"{step.name}: declares {', '.join(unknown)}, which are not sample fields")
+        # a name beyond SAMPLE_FIELDS is an extension field of the user's own (Sample.extra)
+        wrong = sorted(str(f) for f in (*needs, *gives) if f not in SAMPLE_FIELDS and not str(f).isidentifier())
+        if wrong:
+            raise SettingsError(f"{step.name}: declares {', '.join(wrong)}, which are neither sample fields nor identifiers")
         missing = [field for field in needs if field not in given]
         if missing:
             raise SettingsError(

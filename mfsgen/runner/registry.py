@@ -12,8 +12,9 @@ from __future__ import annotations
 import importlib
 import os
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from mfsgen.common.settings import did_you_mean
 from mfsgen.common.steps import Step
@@ -74,18 +75,40 @@ NO_IMPORTS = ImportPermission()
 
 
 def import_path(name: str) -> tuple[str, str]:
-    """(module, class) of a ``module:Class`` entry; UnknownStep for a name that is neither a
+    """(module, attribute) of a ``module:Class`` entry; UnknownStep for a name that is neither a
     registered step nor a well-formed import path."""
     match = _IMPORT_PATH.fullmatch(name)
     if match is None:
         if ":" in name:
             raise UnknownStep(
-                f"step {name!r} is not a well-formed import path: write package.module:Class "
-                "(dotted names, no leading dots, a class name after the colon)"
+                f"{name!r} is not a well-formed import path: write package.module:NAME "
+                "(dotted names, no leading dots, a name after the colon)"
             )
         known = ", ".join(STEPS)
         raise UnknownStep(f"{name!r} is not a step ({known}, or module:Class for a step of your own){did_you_mean(name, STEPS)}")
     return match["module"], match["name"]
+
+
+def check_allowed(name: str, permission: ImportPermission, what: str) -> tuple[str, str]:
+    """(module, attribute) of import path ``name`` when ``permission`` allows its module, else
+    ImportNotAllowed naming ``what`` (``step 'my_filters:Brightness'``) and the three ways to allow it."""
+    module_name, attribute = import_path(name)
+    if not permission.allows(module_name):
+        raise ImportNotAllowed(
+            f"{what} is code from module {module_name!r}, which mfsgen imports only when you allow it: "
+            f"add `allow_import: [{module_name}]` to your manifest, pass --allow-import {module_name}, "
+            f"or set {ALLOW_IMPORT_ENV}={module_name}"
+        )
+    return module_name, attribute
+
+
+def check_code_settings(step: type[Step], values: Mapping[str, Any], permission: ImportPermission) -> None:
+    """ImportNotAllowed (or UnknownStep for a malformed path) when a setting of ``step`` that may
+    name code (`Step.code_settings`) names a module ``permission`` does not allow."""
+    for key in step.code_settings:
+        value = values.get(key)
+        if isinstance(value, str) and ":" in value:
+            check_allowed(value, permission, f"{step.name}.{key} {value!r}")
 
 
 def step_class(name: str, permission: ImportPermission = NO_IMPORTS) -> type[Step]:
@@ -93,13 +116,7 @@ def step_class(name: str, permission: ImportPermission = NO_IMPORTS) -> type[Ste
     ``permission`` allows its module (else ImportNotAllowed, and nothing is imported)."""
     if name in STEPS:
         return STEPS[name]
-    module_name, class_name = import_path(name)
-    if not permission.allows(module_name):
-        raise ImportNotAllowed(
-            f"step {name!r} is code from module {module_name!r}, which mfsgen imports only when you allow it: "
-            f"add `allow_import: [{module_name}]` to your manifest, pass --allow-import {module_name}, "
-            f"or set {ALLOW_IMPORT_ENV}={module_name}"
-        )
+    module_name, class_name = check_allowed(name, permission, f"step {name!r}")
     try:
         found = getattr(importlib.import_module(module_name), class_name)
     except Exception as error:  # the user's module may fail to import in any way (SyntaxError...)

@@ -6,7 +6,6 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 from mfsgen.common.failures import SampleError
-from mfsgen.common.settings import did_you_mean
 from mfsgen.common.steps import Sample, SampleStep, StepResources, guarded
 from mfsgen.depth.spec import ModelSpecError
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
@@ -26,6 +25,7 @@ class SynthesisStep(SampleStep):
     Settings = METHODS["mfs"].settings
     needs = ("image", "depth", "depth_kind")
     gives = ("result",)
+    code_settings = ("method",)  # module:METHOD, a method of the user's own
 
     def __init__(self, settings: Any, others: CollectionImages, inpainter: Inpainter | None = None) -> None:
         """inpainter: the network of a model fill (``fill: inpaint_model``), or the inpaint pass's
@@ -54,14 +54,14 @@ class SynthesisStep(SampleStep):
     @classmethod
     def settings_type(cls, values: Mapping[str, Any]) -> type:
         """The settings dataclass of the chosen method (``mfs``, ``affine``, ...)."""
-        method = values.get("method", "mfs")
-        if method not in METHODS:
-            raise ValueError(f"method: {method!r} is not one of {sorted(METHODS)}{did_you_mean(method, METHODS)}")
-        return METHODS[method].settings
+        try:
+            return get_method(values.get("method", "mfs")).settings
+        except SampleError as error:
+            raise ValueError(f"method: {error.detail}") from None
 
     @classmethod
     def requirements(cls, settings: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        needs = cls.needs if METHODS[settings.method].uses_depth else ("image",)
+        needs = cls.needs if get_method(settings.method).uses_depth else ("image",)
         return needs, cls.gives
 
     @classmethod

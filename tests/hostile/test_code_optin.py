@@ -140,3 +140,16 @@ def test_a_malformed_import_path_is_a_clear_usage_error(tmp_path, code, entry):
         assert result.exit_code == 2, (entry, result.output)
         assert result.exception is None or isinstance(result.exception, SystemExit)
         assert "not a well-formed import path" in result.stderr and repr(entry) in result.stderr
+
+
+@pytest.mark.parametrize("how", ["pipeline", "set"])
+def test_a_synthesis_method_by_import_path_is_code_too(tmp_path, code, how):
+    method = f"{code}:METHOD"
+    steps = ["images", "depth", {"synthesis": {"method": method}} if how == "pipeline" else "synthesis", "encode"]
+    (tmp_path / "p.yaml").write_text(json.dumps({**PIPELINE, "steps": steps}))
+    arguments = ["--set", f"synthesis.method={method}"] if how == "set" else []
+    for command in ("validate", "run"):
+        result = CliRunner().invoke(main, [command, str(write_manifest(tmp_path)), *arguments])
+        assert result.exit_code == 2, result.output
+        assert f"synthesis.method {method!r} is code from module {code!r}" in result.stderr
+    assert not imported(tmp_path)
