@@ -10,13 +10,19 @@ end-of-archive blocks. It also checks that every parquet's rows match the digest
 (`mfsgen.shards.index.rows_digest`), that every input of ``inputs.parquet`` has exactly one index
 row, that each shard's parquet holds the index's rows of that shard and agrees with its stats
 (`mfsgen.shards.records.shard_problems`), that ``summary.json`` records the index's counts, that
-``shards/wids.json`` (when present) lists every non-empty tar with its sample count and size, and
-that the folder and ``shards/`` hold nothing else.
+``shards/wids.json`` (when present) lists every non-empty tar with its sample count and size, that
+each row's ``depth_cache`` names an entry of the run's depth cache, that a curated row's
+``curate_*`` columns are the score ``curate/`` holds of the row's content and its ``curate_round``
+the round its provenance records (`mfsgen.shards.curation`), and that the folder, ``shards/`` and
+``curate/`` hold nothing else (no temporary a killed process left).
 """
 
 from __future__ import annotations
 
 import json
+import math
+import os
+import posixpath
 import tarfile
 import time
 from collections import Counter, defaultdict
@@ -30,8 +36,22 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from mfsgen.common import storage
+from mfsgen.common.storage import Storage
+from mfsgen.common.yamlio import YamlError, load_yaml
+from mfsgen.shards.curation import CURATE_COLUMNS, read_scores, sample_digest, score_file_problems
 from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, read_parquet, read_table, rows_digest
-from mfsgen.shards.layout import CARD, WIDS_INDEX, OutputLayout
+from mfsgen.shards.layout import (
+    CARD,
+    RESOLVED_MANIFEST,
+    WIDS_INDEX,
+    OutputLayout,
+    UnsafePathError,
+    check_depth_cache,
+    check_depth_cache_entry,
+    is_temporary,
+    is_written,
+)
 from mfsgen.shards.members import FIELDS, field_column
 from mfsgen.shards.read import MemberReader, SampleReadError, row_fields
 from mfsgen.shards.record import row_mismatches
@@ -45,13 +65,13 @@ KINDS = (
     "duplicate_sample",  # an input with more than one index row
     "missing_member",  # the index points at bytes that are not the member's (wrong header, past the end)
     "corrupt_member",  # right place, but wrong size, SHA-256 or contents that do not decode
-    "bad_row",  # an index row disagrees with its sample's provenance JSON
+    "bad_row",  # an index row disagrees with its sample's provenance JSON or the curation's scores, or names a path no run writes
     "orphan_sample",  # a key in a tar that no successful index row claims
     "orphan_member",  # a member of a claimed key that the index does not refer to
     "bad_tar",  # truncated, unreadable header, non-zero padding, damaged end-of-archive blocks
     "bad_digest",  # a parquet whose rows do not match the digest it records (or that records none)
     "bad_shard_record",  # a shard's parquet or stats JSON missing or disagreeing with the index or each other
-    "missing_file",  # a file every finished run has (inputs.parquet, summary.json, run.json) is missing or unreadable
+    "missing_file",  # a file every finished run (or curation) has is missing or unreadable
     "bad_summary",  # summary.json disagrees with the index
     "extra_file",  # a file in the folder or shards/ that mfsgen did not write there (or of no shard of the index)
 )
@@ -92,7 +112,7 @@ class Problem:
 class VerifyReport:
     """What was checked and what was found; `ok` when nothing was."""
 
-    root: Path
+    root: str  # a local path or a URL
     samples: int = 0
     members: int = 0
     bytes: int = 0
@@ -193,26 +213,37 @@ def _check_member(reader: MemberReader, handle: Any, row: Mapping[str, Any], nam
         value = reader.read_value(row, name)
     except SampleReadError as error:
         return Problem("corrupt_member", f"{key}.{name}: {error.problem}", key, tar, offset), length
-    mismatches = row_mismatches(row, value) if name == "json" else []
+    mismatches = [*row_mismatches(row, value), *_round_mismatch(row, value)] if name == "json" else []
     if mismatches:
         return Problem("bad_row", f"the index row disagrees with {key}.json: {'; '.join(mismatches)}", key, tar, offset), length
     return None, length
 
 
+def _round_mismatch(row: Mapping[str, Any], provenance: Mapping[str, Any]) -> list[str]:
+    """The row's ``curate_round`` against the round its provenance records made the sample (null
+    before any curation, which only the run's own samples, round 0, may be)."""
+    if not isinstance(provenance, Mapping):
+        return []  # row_mismatches says the json is not mfsgen's
+    recorded, made = row["curate_round"], provenance.get("curate_round", 0)
+    if recorded == made or (recorded is None and made == 0):
+        return []
+    return [f"curate_round is {recorded!r}, its provenance records {made!r}"]
+
+
 def _verify_tar(
-    root: Path, tar: str, rows: Sequence[Mapping[str, Any]], done: Callable[[int], None]
+    layout: OutputLayout, tar: str, rows: Sequence[Mapping[str, Any]], done: Callable[[int], None]
 ) -> tuple[list[Problem], int, int]:
     """(problems, members checked, bytes read) for one tar and its successful index rows."""
-    path = root / tar
-    if not path.is_file():
+    path = storage.join(layout.root, *tar.split("/"))
+    if not layout.storage.is_file(path):
         done(len(rows))
         if not rows:
             return [Problem("bad_shard_record", f"{tar} is missing", tar=tar)], 0, 0
         return [Problem("missing_sample", f"its tar {tar} does not exist", row["key"], tar) for row in rows], 0, 0
     problems: list[Problem] = []
     checked = read = 0
-    size = path.stat().st_size
-    with open(path, "rb") as handle, MemberReader(str(root), sequential=True) as reader:
+    size = layout.storage.size(path)
+    with layout.storage.open_file(path, "rb") as handle, MemberReader(layout.root, layout.storage, sequential=True) as reader:
         walked, structure = _walk(handle, size, tar)
         problems += structure
         claimed: set[int] = set()
@@ -252,8 +283,96 @@ def _check_records(layout: OutputLayout, table: pa.Table, shards: Sequence[int])
     problems += _check_inputs(layout, rows)
     problems += _check_shards(layout, table, shards)
     problems += _check_summary(layout, rows, shards)
-    problems += _check_wids(Path(layout.root), table)
+    problems += _check_wids(layout, table)
+    problems += _check_depth_cache(layout, rows)
+    problems += _check_curation(layout, rows)
     return problems + _extra_files(layout, shards)
+
+
+def _check_depth_cache(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
+    """Each row's ``depth_cache`` names an entry of the output's depth cache: OUT/depth_cache, or
+    the run's ``depth.cache_dir`` (manifest.resolved.yaml; a folder `mfsgen merge` made has none:
+    any cache entry outside it), as `key` and `tar` name only what a run writes."""
+    named = [row for row in rows if row["depth_cache"] is not None]
+    if not named:
+        return []
+    try:
+        text = layout.storage.read_text(layout.resolved_manifest)
+        depth = (load_yaml(text, RESOLVED_MANIFEST) or {}).get("depth") or {}
+    except FileNotFoundError:
+        depth = None  # a merged folder's: no manifest
+    except (OSError, YamlError, AttributeError) as error:
+        return [Problem("missing_file", f"manifest.resolved.yaml cannot be read ({error}): depth_cache paths are not checked")]
+    own = layout.relative(layout.depth_cache)
+    cache_dir = str(depth.get("cache_dir") or own) if depth is not None else None
+    folders = {own} | ({storage.relative_to(cache_dir, layout.root) or cache_dir} if cache_dir else set())
+    problems = []
+    for row in named:
+        value = row["depth_cache"]
+        # a merged folder's rows keep their parts' caches outside it (None: any such entry)
+        if any(_names_entry(value, folder) for folder in [*folders, *([None] if cache_dir is None else [])]):
+            continue
+        problems.append(Problem("bad_row", f"depth_cache {value!r} is not an entry of the output's depth cache", row["key"]))
+    return problems
+
+
+def _names_entry(value: str, folder: str | None) -> bool:
+    """Whether ``value`` names a depth cache entry below ``folder`` (None: below any folder but
+    the output's own, outside it: an absolute path or a URL)."""
+    try:
+        if folder is None:
+            check_depth_cache_entry(value)
+            return "://" in value or value.startswith("/")
+        check_depth_cache(value, folder)
+    except UnsafePathError:
+        return False
+    return True
+
+
+def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
+    """Each row's ``curate_*`` columns are the score ``curate/`` holds of the row's content (its
+    members' SHA-256s: `mfsgen.shards.curation`), made in the round it records, kept as
+    done.json's bound says; a failed row has none."""
+    curated = [row for row in rows if any(row[name] is not None for name in CURATE_COLUMNS)]
+    if not curated:
+        return []
+    problems = [Problem("bad_digest", text) for text in score_file_problems(layout)]
+    if problems:
+        return problems
+    scores = read_scores(layout)
+    try:
+        settings = json.loads(layout.storage.read_text(storage.join(layout.curation, "done.json")))["settings"]
+        bound = (settings["metric"], settings["max"])
+    except (OSError, ValueError, KeyError, TypeError):
+        bound = None
+        problems.append(
+            Problem("missing_file", "curate/done.json is missing or unreadable: a curation stopped part-way (rerun it)")
+        )
+    for row in curated:
+        score = scores.get((row["index"], sample_digest(row))) if row["status"] == STATUS_OK else None
+        if score is None:
+            detail = "a failed row has curate scores" if row["status"] != STATUS_OK else "curate/ holds no score of its members"
+            problems.append(Problem("bad_row", f"{detail}: its curate columns are of other content", row["key"], row["tar"]))
+            continue
+        expected = score.columns(*bound) if bound else score.values()
+        wrong = [name for name, value in expected.items() if not _same_value(row[name], value)]
+        if wrong:
+            found = ", ".join(f"{name} {row[name]!r} (its score: {expected[name]!r})" for name in wrong)
+            problems.append(
+                Problem(
+                    "bad_row",
+                    f"the index row disagrees with the curation's score of its content: {found}",
+                    row["key"],
+                    row["tar"],
+                )
+            )
+    return problems
+
+
+def _same_value(value: Any, expected: Any) -> bool:
+    if isinstance(value, float) and isinstance(expected, float) and math.isnan(value) and math.isnan(expected):
+        return True
+    return value == expected and (value is None) == (expected is None)
 
 
 def _check_inputs(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:
@@ -370,31 +489,55 @@ def _check_summary(layout: OutputLayout, rows: Sequence[Mapping[str, Any]], shar
 def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
     """Entries mfsgen did not write: at the top of the folder, names its layout does not give; in
     shards/, files of no shard of the index (leftover temporaries, stray files)."""
-    root, known = Path(layout.root), set(shards)
+    store, known = layout.storage, set(shards)
     allowed = layout.top_level() | {CARD}
     problems = [
-        Problem("extra_file", f"{entry.name} is not a file mfsgen writes in an output folder")
-        for entry in sorted(root.iterdir())
-        if entry.name not in allowed
+        Problem("extra_file", f"{name} is not a file mfsgen writes in an output folder")
+        for name in (posixpath.basename(entry.rstrip("/")) for entry in store.list_dir(layout.root))
+        if name not in allowed
     ]
-    folder = root / "shards"
-    if folder.is_dir():
-        for entry in sorted(folder.iterdir()):
-            if entry == root / WIDS_INDEX:
-                continue
-            if layout.shard_of(entry.name) not in known or not entry.is_file():
-                problems.append(Problem("extra_file", f"shards/{entry.name} belongs to no shard of the index"))
+    for entry in store.list_dir(layout.shards):
+        name = posixpath.basename(entry.rstrip("/"))
+        if f"shards/{name}" == WIDS_INDEX:
+            continue
+        if layout.shard_of(name) not in known or not store.is_file(entry):
+            problems.append(Problem("extra_file", f"shards/{name} belongs to no shard of the index"))
+    return problems + _curation_extras(layout)
+
+
+def _curation_extras(layout: OutputLayout) -> list[Problem]:
+    """In curate/: temporaries a killed curation left (the next one removes them), links, and
+    files no curation writes (an object store has neither links nor temporaries)."""
+    if not layout.is_local:
+        return []
+    root = storage.local_path(layout.root)
+    if (root / "curate").is_symlink():
+        return [Problem("extra_file", "curate is a link: mfsgen writes a folder there")]
+    problems = []
+    for folder, folders, files in os.walk(root / "curate", followlinks=False):
+        for name in sorted([*files, *folders]):
+            path = Path(folder) / name
+            relative = path.relative_to(root).as_posix()
+            if path.is_symlink():
+                problems.append(Problem("extra_file", f"{relative} is a link: mfsgen writes none in curate/"))
+            elif is_temporary(relative):
+                problems.append(
+                    Problem("extra_file", f"{relative} is a temporary a killed process left (`mfsgen curate` removes it)")
+                )
+            elif name in files and not is_written(relative):
+                problems.append(Problem("extra_file", f"{relative} is not a file mfsgen curate writes"))
+        folders[:] = [name for name in folders if not (Path(folder) / name).is_symlink()]
     return problems
 
 
-def _check_wids(root: Path, table: Any) -> list[Problem]:
+def _check_wids(layout: OutputLayout, table: Any) -> list[Problem]:
     """The wids shard index (``shards/wids.json``, when there is one) lists every non-empty tar
     with its sample count and size."""
-    path = root / WIDS_INDEX
-    if not path.is_file():
+    store, path = layout.storage, storage.join(layout.root, *WIDS_INDEX.split("/"))
+    if not store.is_file(path):
         return []
     try:
-        listed = {entry["url"]: entry for entry in json.loads(path.read_text())["shardlist"]}
+        listed = {entry["url"]: entry for entry in json.loads(store.read_text(path))["shardlist"]}
     except (OSError, ValueError, KeyError, TypeError) as error:
         return [Problem("bad_shard_record", f"{WIDS_INDEX} cannot be read: {error}")]
     counts: dict[str, int] = defaultdict(int)
@@ -403,7 +546,7 @@ def _check_wids(root: Path, table: Any) -> list[Problem]:
             counts[Path(tar).name] += 1
     problems = []
     for name in sorted(set(counts) | set(listed)):
-        entry, tar = listed.get(name), root / "shards" / name
+        entry, tar = listed.get(name), storage.join(layout.shards, name)
         if entry is None:
             problems.append(Problem("bad_shard_record", f"{WIDS_INDEX} does not list shards/{name}"))
         elif entry.get("nsamples") != counts.get(name, 0):
@@ -413,30 +556,38 @@ def _check_wids(root: Path, table: Any) -> list[Problem]:
                     f"{WIDS_INDEX} says shards/{name} has {entry.get('nsamples')} samples, the index {counts.get(name, 0)}",
                 )
             )
-        elif tar.is_file() and entry.get("filesize") != tar.stat().st_size:
+        elif store.is_file(tar) and entry.get("filesize") != store.size(tar):
             problems.append(
                 Problem(
                     "bad_shard_record",
-                    f"{WIDS_INDEX} says shards/{name} has {entry.get('filesize')} bytes, it has {tar.stat().st_size}",
+                    f"{WIDS_INDEX} says shards/{name} has {entry.get('filesize')} bytes, it has {store.size(tar)}",
                 )
             )
     return problems
 
 
-def verify_output(out_dir: str | Path, *, jobs: int = 1, on_progress: Callable[[int], None] | None = None) -> VerifyReport:
-    """Verify an output folder (see the module docstring); never modifies it.
+def verify_output(
+    out_dir: str | Path,
+    *,
+    jobs: int = 1,
+    on_progress: Callable[[int], None] | None = None,
+    storage_options: Mapping[str, Any] | None = None,
+) -> VerifyReport:
+    """Verify an output folder, a local path or a URL (see the module docstring); never modifies it.
 
     jobs: tars checked at once (threads: hashing and PNG decoding release the GIL).
     on_progress(n): called as n more successful samples are checked (from worker threads).
+    storage_options: fsspec options for a URL (as `open_dataset`'s).
     Raises VerifyError when the folder has no readable ``index.parquet``.
     """
     started = time.perf_counter()
-    root = Path(out_dir)
-    index = root / "index.parquet"
-    if not index.is_file():
+    root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
+    layout = OutputLayout(root, Storage.of([(root, storage_options)]))
+    index = layout.index
+    if not layout.storage.is_file(index):
         raise VerifyError(f"{index} does not exist: not an mfsgen output folder, or its run has not finished")
     try:
-        table = read_table(index)
+        table = read_table(index, store=layout.storage)
     except (OSError, ValueError) as error:
         raise VerifyError(f"{index} cannot be read: {error}") from error
     report = VerifyReport(root)
@@ -448,12 +599,12 @@ def verify_output(out_dir: str | Path, *, jobs: int = 1, on_progress: Callable[[
         else:
             by_tar[row["tar"]].append(row)
     shards = sorted(set(table.column("shard").to_pylist()) - {None})
-    report.problems += _check_records(OutputLayout(str(root)), table, shards)
+    report.problems += _check_records(layout, table, shards)
     done = on_progress or (lambda n: None)
     # every shard's tar is walked, also one whose samples all failed (it may hold orphans)
     tars = sorted(set(by_tar) | {f"shards/{shard:06d}.tar" for shard in shards})
     with ThreadPoolExecutor(max(1, jobs)) as pool:
-        results = list(pool.map(lambda tar: _verify_tar(root, tar, by_tar.get(tar, []), done), tars))
+        results = list(pool.map(lambda tar: _verify_tar(layout, tar, by_tar.get(tar, []), done), tars))
     for problems, checked, read in results:
         report.problems += problems
         report.members += checked
