@@ -39,16 +39,17 @@ def target_size(
     width: int, height: int, min_size: tuple[int, int], max_long_side: int, max_upscale: float = math.inf
 ) -> tuple[int, int]:
     """`fitted_size`, refused (SampleError) when holding the crop puts its long side past
-    `max_long_side` (``resize.aspect_ratio``: a 1024x134 banner would need 2445x320), or when it
-    grows the image more than `max_upscale` times per side (``resize.too_small``: a tiny image
-    blown up to the crop is mostly interpolation)."""
+    `max_long_side` (``resize.aspect_ratio``: a 1024x134 banner would need 2445x320; a limit below
+    the crop's longer side counts as that side: the crop wins), or when it grows the image more
+    than `max_upscale` times per side (``resize.too_small``: a tiny image blown up to the crop is
+    mostly interpolation)."""
     size, scale = fitted_size(width, height, min_size, max_long_side)
     crop = f"the {min_size[0]}x{min_size[1]} training crop (images.min_size)"
-    if max(size) > max_long_side:
+    limit = max(max_long_side, *min_size)
+    if max(size) > limit:
         raise SampleError(
             "resize.aspect_ratio",
-            f"{width}x{height} is too elongated: holding {crop} makes it {size[0]}x{size[1]}, "
-            f"past images.max_long_side {max_long_side}",
+            f"{width}x{height} is too elongated: holding {crop} makes it {size[0]}x{size[1]}, past images.max_long_side {limit}",
         )
     if scale > max_upscale:
         raise SampleError(

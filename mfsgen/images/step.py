@@ -38,7 +38,7 @@ class ImageSettings:
         1280,
         minimum=1,
         help="larger images shrink to this long side (px); an image that would pass it to hold the crop fails as "
-        "resize.aspect_ratio",
+        "resize.aspect_ratio (a limit below the crop's longer side counts as that side)",
     )
     max_upscale: float = setting(
         2.0,
@@ -62,10 +62,6 @@ class ImageSettings:
         help="the inputs themselves (left views): full decode, or DCT-scaled as background_decode (large photos "
         "decode 2x faster; within ~1 grey level of full, not bit-identical)",
     )
-
-    def __post_init__(self) -> None:
-        if max(self.min_size) > self.max_long_side:
-            raise ValueError(f"min_size: {list(self.min_size)} does not fit in max_long_side {self.max_long_side}")
 
 
 class PreparedImage(NamedTuple):

@@ -47,8 +47,7 @@ def made(tmp_path_factory):
         "output": {"dir": str(folder / "run"), "samples_per_shard": 2},
         "executor": {"backend": "sequential"},
     }
-    # 640x400 photos shrink to 608x380, the crop's width (a max_long_side below it is refused)
-    assert run(manifest_module.validate(raw, assignments=["images.max_long_side=608"]), progress=False)["ok"] == 4
+    assert run(manifest_module.validate(raw, assignments=["images.max_long_side=320"]), progress=False)["ok"] == 4
     example = load_script("examples/train_stereo.py")
     torch.manual_seed(0)
     network = example.export_onnx(example.TinyStereoNet(64), folder / "stereo.onnx")

@@ -207,8 +207,8 @@ def test_the_upscale_bound_is_a_setting_and_max_long_side_always_holds(tmp_path)
         generous.load(item(tmp_path, 1024, 134))
     # a fill's background is only resized: it is not a sample
     assert ImageLoader(ImageSettings()).load(item(tmp_path, 100, 130), bounded=False).image.shape == (790, 608, 3)
-    with pytest.raises(SettingsError, match="does not fit in max_long_side"):
-        build(ImageSettings, {"min_size": [1400, 320]}, "images")
+    crop_wins = ImageLoader(ImageSettings(max_long_side=320))  # a limit below the crop: the crop's side
+    assert crop_wins.load(item(tmp_path, 640, 400)).image.shape == (380, 608, 3)
     with pytest.raises(SettingsError, match="max_upscale"):
         build(ImageSettings, {"max_upscale": 0.5}, "images")
 
