@@ -11,11 +11,18 @@ from typing import Any, NoReturn
 
 import click
 
+from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
+from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
 from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.index import CURATE_METRICS
 
-MANIFEST = click.Path(exists=True, dir_okay=False, path_type=Path)
+FILE = click.Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
+FOLDER = click.Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
+NO_PROGRESS = click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+CACHE_DIR = click.option(
+    "--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen."
+)
 
 
 class _OutputFolder(click.ParamType):
@@ -56,19 +63,6 @@ STORAGE_OPTIONS = click.option(
     help="An fsspec option for a URL OUT (endpoint_url=..., anon=true), repeatable; as a manifest's "
     "storage_options. Prefer the environment for credentials (docs/ARCHITECTURE.md).",
 )
-
-
-def _ok_count(out_dir: Path | str, options: dict[str, Any]) -> int | None:
-    """The successful samples of OUT's index (a progress bar's total); None when it does not read
-    (the command then says what is wrong)."""
-    from mfsgen.common.storage import Storage
-    from mfsgen.shards.index import read_parquet
-
-    layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), options)]))
-    try:
-        return read_parquet(layout.index, columns=["status"], store=layout.storage).column("status").to_pylist().count("ok")
-    except (OSError, ValueError):
-        return None
 
 
 def _fail(message: str, code: int) -> NoReturn:
@@ -147,7 +141,7 @@ ALLOW_IMPORT = click.option(
 
 
 @main.command()
-@click.argument("manifest", type=MANIFEST)
+@click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
 @ALLOW_IMPORT
@@ -176,7 +170,7 @@ def run(
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
     resumes where it stopped. Images that fail become rows with status 'failed' and a reason.
     """
-    from mfsgen.runner.run import RunError
+    from mfsgen.runner.run import RunError, summary_lines
     from mfsgen.runner.run import run as run_manifest
 
     if n_jobs == 0:
@@ -201,20 +195,12 @@ def run(
         _fail(str(error), 1)
     except KeyboardInterrupt:
         _fail("interrupted; every finished shard is kept: rerun the same command to resume", 130)
-    click.echo(
-        f"{summary['ok']} samples, {summary['failed']} failed, in {summary['seconds']:.1f} s "
-        f"({summary['shards_processed']} of {summary['shards']} shards processed)"
-    )
-    for code, count in list(summary["failures_by_code"].items())[:10]:
-        click.echo(f"  {count:6d} × {code}")
-    if summary["failed"]:
-        click.echo("  (each failure row's `error` column says what exactly; `mfsgen stats OUT` summarises)")
-    click.echo(f"output: {summary['output']}")
-    click.echo(f"index:  {summary['index']}")
+    for line in summary_lines(summary):
+        click.echo(line)
 
 
 @main.command()
-@click.argument("manifest", type=MANIFEST)
+@click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
 @ALLOW_IMPORT
@@ -285,30 +271,14 @@ def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options:
     px below) | coverage (black = filled from the background image), under a line naming the
     sample (key, source, drawn scale, fill); columns are titled.
     """
-    import numpy as np
-
-    from mfsgen.common.atomic import atomic_write_bytes
-    from mfsgen.common.codecs import encode_png
-    from mfsgen.loaders.preview import contact_sheet, row_label
-    from mfsgen.loaders.reader import open_dataset
+    from mfsgen.loaders.preview import write_preview
 
     try:
-        dataset = open_dataset(out_dir, storage_options=storage_options)
+        shown = write_preview(out_dir, output, count, seed, storage_options)
     except (OSError, ValueError) as error:
         _fail(str(error), 1)
-    if len(dataset) == 0:
-        _fail(f"{out_dir} has no successful samples to show", 1)
-    if count > len(dataset):
-        if click.get_current_context().get_parameter_source("count") is not click.core.ParameterSource.DEFAULT:
-            click.echo(f"mfsgen: {out_dir} has {len(dataset)} successful samples; showing all {len(dataset)}", err=True)
-        count = len(dataset)
-    chosen = np.random.default_rng(seed).choice(len(dataset), size=count, replace=False)
-    try:
-        samples = [dataset[int(i)] for i in sorted(chosen)]
-    except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
-        _fail(f"{error} (`mfsgen verify {out_dir}` checks every sample)", 1)
-    labels = [row_label(dataset.row(int(i))) for i in sorted(chosen)]
-    atomic_write_bytes(output, encode_png(contact_sheet(samples, labels=labels), 6, "opencv"))
+    if shown < count and click.get_current_context().get_parameter_source("count") is not click.core.ParameterSource.DEFAULT:
+        click.echo(f"mfsgen: {out_dir} has {shown} successful samples; showing all {shown}", err=True)
     click.echo(str(output))
 
 
@@ -319,7 +289,7 @@ def models() -> None:
 
 
 @models.command("list")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen.")
+@CACHE_DIR
 def models_list(cache_dir) -> None:
     """List zoo models under a header: inference size policy, output kind (`inpainting` for the
     inpainting networks), file size (known, else the pulled file's), whether the SHA-256 is
@@ -333,7 +303,7 @@ def models_list(cache_dir) -> None:
 
 @models.command("pull")
 @click.argument("name")
-@click.option("--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen.")
+@CACHE_DIR
 def models_pull(name: str, cache_dir) -> None:
     """Download zoo model NAME (resumable), verify its SHA-256, and cache it."""
     from mfsgen.depth import zoo
@@ -348,7 +318,7 @@ def models_pull(name: str, cache_dir) -> None:
 
 
 @models.command("inspect")
-@click.argument("path", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("path", type=FILE)
 @click.option("--json", "as_json", is_flag=True, help="Print the full description as JSON instead.")
 @click.option(
     "--inpaint",
@@ -365,66 +335,33 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
     --inpaint, checks an inpainting graph instead: it refuses one that is not image + mask -> image,
     naming the mismatch.
     """
-    from mfsgen.depth.inspect import inspect_model, spec_yaml
+    from mfsgen.depth.inspect import describe, inspect_model, spec_yaml, unusable
+    from mfsgen.onnx.tensors import ModelSpecError
+    from mfsgen.synthesis.inspect import inspect_inpainting
 
     if inpaint_spec is not None:
-        _inspect_inpainting(path, inpaint_spec)
+        try:
+            click.echo(inspect_inpainting(path, inpaint_spec), nl=False)
+        except ModelSpecError as error:
+            _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
         return
     try:
         description = inspect_model(path)
     except ValueError as error:
         _fail(str(error), 1)
-    if as_json:
-        click.echo(json.dumps(description, indent=2))
-    else:
-        click.echo(f"{description['path']}: {description['size_bytes']:,} bytes, sha256 {description['sha256']}")
-        click.echo(f"opsets {description['opsets']}, {description['nodes']} nodes, producer {description['producer'] or '?'}")
-        for kind in ("inputs", "outputs"):
-            for tensor in description[kind]:
-                click.echo(f"{kind[:-1]:<7} {tensor['name']!r} {tensor['type']} {tensor['shape']}")
-        baked = description["baked_normalisation"]
-        click.echo(
-            f"normalisation baked in: {baked} (inputs {description['baked_input_range']})"
-            if baked
-            else "normalisation baked in: none found"
-        )
-        for note in description["notes"]:
-            click.echo(f"note: {note}")
-    if description["suggested_spec"] is None:
-        hint = "; an image + mask inpainting graph is checked with --inpaint SPEC" if len(description["inputs"]) == 2 else ""
-        _fail(f"{path} cannot be used as a depth model: {description['notes'][-1]}{hint}", 1)
+    click.echo(json.dumps(description, indent=2) if as_json else describe(description), nl=as_json)
+    problem = unusable(description)
+    if problem is not None:
+        _fail(problem, 1)
     if not as_json:
         click.echo("\n# paste into the manifest (check the notes above):")
         click.echo(spec_yaml(description), nl=False)
 
 
-def _inspect_inpainting(path: Path, text: str) -> None:
-    """`models inspect --inpaint SPEC`: bind the graph with the spec and print the manifest block."""
-    import yaml
-
-    from mfsgen.common.yamlio import YamlError, load_yaml
-    from mfsgen.onnx.tensors import ModelSpecError
-    from mfsgen.synthesis.inpaint_model import InpaintModelSettings, load_inpaint_model
-
-    try:
-        spec = load_yaml(text, "--inpaint")
-        if not isinstance(spec, dict):
-            raise ModelSpecError(f"--inpaint must be a mapping of spec keys, got {spec!r}")
-        model = load_inpaint_model(InpaintModelSettings(model=str(path), spec=spec), threads=1)
-    except (YamlError, ModelSpecError) as error:
-        _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
-    for kind, values in (("input", model.session.get_inputs()), ("output", model.session.get_outputs())):
-        for tensor in values:
-            click.echo(f"{kind:<7} {tensor.name!r} {tensor.type} {tensor.shape}")
-    block = {"synthesis": {"fill": "inpaint_model", "inpaint_model": {"model": str(path), "spec": model.bound.spec.to_dict()}}}
-    click.echo("\n# paste into the manifest:")
-    click.echo(yaml.safe_dump(block, sort_keys=False), nl=False)
-
-
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Tars checked at once (threads).")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 @STORAGE_OPTIONS
 def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
     """Check every member of finished run OUT_DIR against its index: tar headers, sizes, SHA-256,
@@ -433,27 +370,20 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     """
 
     from mfsgen.runner.progress import progress_bar
-    from mfsgen.shards.verify import VerifyError, verify_output
+    from mfsgen.shards.index import ok_count
+    from mfsgen.shards.verify import VerifyError, report_lines, verify_output
 
-    total = _ok_count(out_dir, storage_options)
+    total = ok_count(str(out_dir), storage_options)
     with progress_bar(total or 0, enabled=not no_progress, unit="samples") as bar:
         try:
             report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
         except VerifyError as error:
             _fail(str(error), 1)
-    checked = (
-        f"{report.samples} samples, {report.members} members ({report.bytes / 1e6:.1f} MB) in "
-        f"{report.tars} tars, {report.seconds:.1f} s"
-    )
-    if report.ok:
-        click.echo(f"verified {checked}: no problems")
-        return
-    for problem in report.problems[:100]:
-        click.echo(str(problem))
-    if len(report.problems) > 100:
-        click.echo(f"... and {len(report.problems) - 100} more")
-    counts = ", ".join(f"{n} {kind}" for kind, n in report.counts().items())
-    _fail(f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}", 1)
+    lines, failure = report_lines(report, out_dir)
+    for line in lines:
+        click.echo(line)
+    if failure is not None:
+        _fail(failure, 1)
 
 
 @main.command()
@@ -478,7 +408,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     metavar="RULE",
     help="How many samples a filter keeps, e.g. --keep 'curate_bad2<=60' (repeatable; docs/curation.md).",
 )
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 @STORAGE_OPTIONS
 def stats(
     out_dir: Path,
@@ -497,8 +427,9 @@ def stats(
     from mfsgen.common.storage import Storage
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
     from mfsgen.runner.progress import progress_bar
+    from mfsgen.shards.index import ok_count
 
-    total = _ok_count(out_dir, storage_options)
+    total = ok_count(str(out_dir), storage_options)
     with progress_bar(total or 0, enabled=not (no_progress or no_pixels), unit="samples") as bar:
         try:
             result = compute_stats(
@@ -554,7 +485,7 @@ class _ExportFormatType(click.ParamType):
 )
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 @click.option(
     "--pair",
     default="0,1",
@@ -619,72 +550,42 @@ def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool, stor
 
 # `eval` and `curate` both run a stereo network from its spec file.
 _STEREO_SPEC = click.option(
-    "--spec",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size.",
+    "--spec", type=FILE, help="YAML/JSON spec of --model: normalisation, layout, left, right, output, size."
 )
 
 
 @main.command("eval")
-@click.option(
-    "--benchmark",
-    required=True,
-    type=click.Choice(["kitti2012", "kitti2015", "middlebury", "eth3d"]),
-    help="Which benchmark ROOT holds.",
-)
-@click.option(
-    "--root",
-    required=True,
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="The benchmark's folder as unpacked (see docs/evaluation.md).",
-)
-@click.option(
-    "--pred",
-    type=click.Path(exists=True, file_okay=False, path_type=Path),
-    help="Folder of predicted disparities, <image name>.pfm/.png/.npy/.exr.",
-)
-@click.option(
-    "--model",
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
-    help="An ONNX stereo network (inputs left, right; output disparity) to run instead.",
-)
+@click.option("--benchmark", required=True, type=click.Choice(list(BENCHMARKS)), help="Which benchmark ROOT holds.")
+@click.option("--root", required=True, type=FOLDER, help="The benchmark's folder as unpacked (see docs/evaluation.md).")
+@click.option("--pred", type=FOLDER, help="Folder of predicted disparities, <image name>.pfm/.png/.npy/.exr.")
+@click.option("--model", type=FILE, help="An ONNX stereo network (inputs left, right; output disparity) to run instead.")
 @_STEREO_SPEC
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
 @click.option(
     "--split",
-    type=click.Choice(["val", "all"]),
+    type=click.Choice(SPLITS),
     default="val",
     show_default=True,
     help="val: the paper's images (all required); all: every pair found.",
 )
 @click.option(
     "--protocol",
-    type=click.Choice(["devkit", "paper"]),
+    type=click.Choice(PROTOCOLS),
     default="devkit",
     show_default=True,
     help="devkit: each benchmark's official evaluation; paper: the paper's released evaluation (docs/evaluation.md).",
 )
 @click.option(
     "--pred-padding",
-    type=click.Choice(["none", "top-right", "bottom-right", "centre"]),
+    type=click.Choice(PADDINGS),
     default="none",
     show_default=True,
     help="Crop predictions made on a padded input back to the ground truth: where the padding is (PSMNet: top-right).",
 )
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 def eval_command(
-    benchmark: str,
-    root: Path,
-    pred,
-    model,
-    spec,
-    out,
-    error_maps: bool,
-    split: str,
-    protocol: str,
-    pred_padding: str,
-    no_progress: bool,
+    benchmark: str, root: Path, pred, model, spec, out, error_maps: bool, split, protocol, pred_padding, no_progress: bool
 ) -> None:
     """Evaluate predictions or an ONNX stereo network on a benchmark.
 
@@ -696,7 +597,7 @@ def eval_command(
     sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
     """
     from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
-    from mfsgen.evaluation.evaluate import evaluate, write_report
+    from mfsgen.evaluation.evaluate import evaluate, predictor_for, write_report
     from mfsgen.evaluation.predictions import PredictionError
     from mfsgen.evaluation.report import format_table
     from mfsgen.onnx.tensors import ModelSpecError
@@ -705,18 +606,21 @@ def eval_command(
         _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
     if error_maps and out is None:
         _fail("--error-maps writes into --out; give one", 2)
+    if model is None and spec is not None:
+        _fail("--spec describes a --model; it needs one", 2)
     bench = get_benchmark(benchmark)
     try:
-        predictor, source = _eval_predictor(bench, pred, model, spec)
+        predictor, source = predictor_for(bench, pred, model, _spec_file(spec))
+        maps = out / "error_maps" if error_maps else None
         result = evaluate(
             bench,
             root,
             predictor,
-            split=split,  # type: ignore[arg-type]  # click.Choice holds the Literal's values
+            split=split,
             source=source,
-            protocol=protocol,  # type: ignore[arg-type]
-            padding=pred_padding,  # type: ignore[arg-type]
-            error_maps=out / "error_maps" if error_maps else None,
+            protocol=protocol,
+            padding=pred_padding,
+            error_maps=maps,
             progress=not no_progress,
         )
     except (BenchmarkError, PredictionError, ModelSpecError, ValueError, OSError) as error:
@@ -727,26 +631,19 @@ def eval_command(
             click.echo(f"wrote {path}")
 
 
-def _eval_predictor(bench: Any, pred: Path | None, model: Path | None, spec: Path | None) -> tuple[Any, str]:
-    """The predictor of `mfsgen eval` (a folder of predictions, or the ONNX network and its spec)
-    and how the report names it."""
+def _spec_file(spec: Path | None) -> dict[str, Any]:
+    """A stereo network's --spec file (YAML or JSON) as written; exit 2 when it is not a StereoSpec."""
     import yaml
 
-    from mfsgen.evaluation.evaluate import folder_predictor, model_predictor
-    from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
+    from mfsgen.evaluation.stereo_model import StereoSpec
     from mfsgen.onnx.tensors import ModelSpecError
 
-    if model is None:
-        if spec is not None:
-            _fail("--spec describes a --model; it needs one", 2)
-        assert pred is not None
-        return folder_predictor(pred), str(pred)
     try:
-        stereo_spec = StereoSpec.from_dict(yaml.safe_load(spec.read_text()) or {}) if spec else StereoSpec()
+        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
+        StereoSpec.from_dict(loaded)
     except (ModelSpecError, yaml.YAMLError) as error:
         _fail(f"{spec}: {error}", 2)
-    network = StereoModel(model, stereo_spec)
-    return model_predictor(network, bench), f"{model} on {network.session.get_providers()[0]}"
+    return loaded
 
 
 @main.command("curate")
@@ -754,11 +651,11 @@ def _eval_predictor(bench: Any, pred: Path | None, model: Path | None, spec: Pat
 @click.option(
     "--model",
     required=True,
-    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    type=FILE,
     help="An ONNX stereo network (inputs left, right; output disparity), run as `mfsgen eval --model` runs it.",
 )
 @_STEREO_SPEC
-@click.option("--metric", type=click.Choice(["bad1", "bad2", "bad4", "epe"]), default="bad2", show_default=True)
+@click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2", show_default=True)
 @click.option("--max", "limit", type=float, default=60.0, show_default=True, help="Samples above this score are made again.")
 @click.option("--rounds", type=click.IntRange(min=0), default=0, show_default=True, help="Regeneration rounds (0: score only).")
 @click.option("--threads", type=click.IntRange(min=1), help="ONNX Runtime threads (default: all cores).")
@@ -771,18 +668,12 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     Resumable: rerun the same command after an interruption; the scores are kept for another
     --max or --rounds (docs/curation.md).
     """
-    import yaml
-
     from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
     from mfsgen.runner.errors import RunError
 
     try:
-        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
-        settings = CurateSettings(str(model), metric, limit, rounds, loaded)
-        summary = curate(out_dir, settings, threads=threads)
-    except yaml.YAMLError as error:
-        _fail(f"{spec}: {error}", 2)
+        summary = curate(out_dir, CurateSettings(str(model), metric, limit, rounds, _spec_file(spec)), threads=threads)
     except UnfinishedOutputError as error:
         _fail(str(error), 2)
     except (RunError, ModelSpecError, ValueError, OSError) as error:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import importlib.util
 import json
 import os
 import re
@@ -33,9 +32,8 @@ from mfsgen.common.settings import (
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.runner import pipeline as pipelines
 from mfsgen.runner.executors import ExecutorSettings
-from mfsgen.runner.registry import MODULE_PATTERN, STEPS, ImportPermission, UnknownStep
+from mfsgen.runner.registry import MODULE_PATTERN, STEPS, ImportPermission, UnknownStep, check_allowed
 from mfsgen.sources.recipes import RECIPES
-from mfsgen.synthesis.methods import get_method
 
 if TYPE_CHECKING:
     RecipeName = str  # statically any name; the schema checks it against RECIPES
@@ -135,17 +133,6 @@ def _expand(value: Any, where: str) -> Any:
     return value
 
 
-def _check_extras(method: str) -> None:
-    """A method whose optional dependencies are missing fails now, naming the extra."""
-    entry = get_method(method)
-    missing = [module for module in entry.requires if importlib.util.find_spec(module) is None]
-    if missing:
-        raise ManifestError(
-            f"synthesis.method: {method!r} needs {', '.join(missing)}, from the {entry.extra!r} extra: "
-            f"pip install -e '.[{entry.extra}]' in the mfsgen checkout"
-        )
-
-
 @dataclass(frozen=True)
 class ResolvedManifest:
     """A validated manifest: every default filled, the pipeline's steps with typed settings.
@@ -242,6 +229,8 @@ def validate(
         chosen, steps = _resolve_steps(manifest, assignments, permission)
         output = build(OutputSettings, manifest.get("output", {}), "output")
         executor = build(ExecutorSettings, manifest.get("executor", {}), "executor")
+        if ":" in executor.backend:  # an executor of the user's own is code too
+            check_allowed(executor.backend, permission, f"executor.backend {executor.backend!r}")
     except (SettingsError, pipelines.PipelineError, UnknownStep) as error:
         raise ManifestError(str(error)) from error
     resolved = ResolvedManifest(
@@ -253,8 +242,6 @@ def validate(
         output=output,
         executor=executor,
     )
-    if resolved.has_step("synthesis"):
-        _check_extras(resolved.settings("synthesis").method)
     return resolved
 
 
