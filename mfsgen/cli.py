@@ -428,6 +428,7 @@ def stats(
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
     from mfsgen.runner.progress import progress_bar
     from mfsgen.shards.index import ok_count
+    from mfsgen.shards.layout import OutputLayout
 
     total = ok_count(str(out_dir), storage_options)
     with progress_bar(total or 0, enabled=not (no_progress or no_pixels), unit="samples") as bar:
