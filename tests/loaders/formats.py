@@ -34,8 +34,8 @@ def read_png(path: Path) -> np.ndarray:
         return np.asarray(image.convert("RGB") if image.mode in ("RGB", "RGBA", "P") else image)
 
 
-def run_with_optional_members(folder: Path, count: int = 3, size: tuple[int, int] = (256, 160)) -> Path:
-    """A real pipeline output of `count` photo-like images of `size` (W, H) with both optional
+def run_with_optional_members(folder: Path, count: int = 3, size: tuple[int, int] = (320, 200)) -> Path:
+    """A real pipeline output of `count` photo-like images of `size` (W, H; 1.9x to the crop, within images.max_upscale) with both optional
     members (occ.png, disp_right.exr) and exact disparities; returns its folder."""
     photos = folder / "photos"
     photos.mkdir(parents=True)
