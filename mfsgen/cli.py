@@ -70,9 +70,11 @@ def _fail(message: str, code: int) -> NoReturn:
     sys.exit(code)
 
 
-def _load(path: Path, assignments: tuple[str, ...] = (), pipeline: str | None = None) -> manifest_module.ResolvedManifest:
+def _load(
+    path: Path, assignments: tuple[str, ...] = (), pipeline: str | None = None, allow_import: tuple[str, ...] = ()
+) -> manifest_module.ResolvedManifest:
     try:
-        return manifest_module.load(path, assignments=assignments, pipeline=pipeline)
+        return manifest_module.load(path, assignments=assignments, pipeline=pipeline, allow_import=allow_import)
     except manifest_module.ManifestError as error:
         _fail(f"{path}: {error}", 2)
 
@@ -129,12 +131,20 @@ SET = click.option(
 PIPELINE = click.option(
     "--pipeline", metavar="NAME|PATH", help="Use this pipeline instead of the manifest's (see `mfsgen pipelines list`)."
 )
+ALLOW_IMPORT = click.option(
+    "--allow-import",
+    multiple=True,
+    metavar="MODULE",
+    help="Allow the pipeline's module:Class steps of MODULE (and its submodules) to be imported: it runs their code "
+    "(repeatable; also the manifest's allow_import, or $MFSGEN_ALLOW_IMPORT).",
+)
 
 
 @main.command()
 @click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
+@ALLOW_IMPORT
 @click.option("--out", help="Output folder or fsspec URL, e.g. s3://bucket/out (overrides output.dir).")
 @click.option("--n-jobs", type=int, help="Parallel workers (overrides executor.n_jobs; -1 = all cores).")
 @click.option(
@@ -144,8 +154,17 @@ PIPELINE = click.option(
 )
 @click.option("--overwrite", is_flag=True, help="Delete the output folder's earlier run first.")
 @click.option("--retry-failed", is_flag=True, help="Redo only the failed rows of complete shards.")
-@click.option("--no-progress", is_flag=True, help="No progress bar; a line every 30 s instead (done, rate, ETA), for logs.")
-def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, retry_failed, no_progress) -> None:
+@click.option(
+    "--dry-run", is_flag=True, help="Only check, as `mfsgen validate` does (the inputs counted, no image read); write nothing."
+)
+@click.option(
+    "--no-progress",
+    is_flag=True,
+    help="No progress bar; a line every 30 s instead (done, rate, ETA), as when stderr is not a terminal.",
+)
+def run(
+    manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, dry_run, no_progress
+) -> None:
     """Run MANIFEST: ingest, depth, synthesis, shards and index.
 
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
@@ -156,9 +175,12 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
 
     if n_jobs == 0:
         raise click.BadParameter("must be -1 (all cores) or a positive number", param_hint="--n-jobs")
-    loaded = _load(manifest, assignments, pipeline)
+    loaded = _load(manifest, assignments, pipeline, allow_import)
     if out is None and loaded.output.dir is None:
         _fail(f"{manifest}: output.dir: required unless --out gives the output folder", 2)
+    if dry_run:
+        _check(manifest, loaded if out is None else loaded.with_output(out))
+        return
     try:
         summary = run_manifest(
             loaded,
@@ -181,19 +203,29 @@ def run(manifest: Path, assignments, pipeline, out, n_jobs, limit, overwrite, re
 @click.argument("manifest", type=FILE)
 @SET
 @PIPELINE
-def validate(manifest: Path, assignments, pipeline) -> None:
-    """Check MANIFEST without running it; prints the resolved manifest: the pipeline's settings
+@ALLOW_IMPORT
+def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
+    """Check MANIFEST without running it; prints what each input lists (images, and entries
+    ruled out by reason code; no image is read) and the resolved manifest: the pipeline's settings
     with the manifest's overrides and defaults filled in.
 
     Exits 2 for a malformed manifest, 1 when it is well-formed but cannot run here (a missing
-    input path, a zoo model not pulled, a missing model file), naming each problem.
+    input path, an input that lists no image or only failing entries, a zoo model not pulled, a
+    missing model file), naming each problem.
     """
-    from mfsgen.runner.preflight import problems
+    _check(manifest, _load(manifest, assignments, pipeline, allow_import))
 
-    loaded = _load(manifest, assignments, pipeline)
+
+def _check(manifest: Path, loaded: manifest_module.ResolvedManifest) -> None:
+    """`validate` and `run --dry-run`: the inputs counted, the resolved manifest, its problems."""
+    from mfsgen.runner.preflight import count_inputs, problems
+
     click.echo(f"# pipeline {loaded.pipeline}: {' -> '.join(step.name for step in loaded.steps)}")
+    counts = count_inputs(loaded)
+    for count in counts:
+        click.echo(f"# {count.line()}")
     click.echo(manifest_module.dump(loaded), nl=False)
-    found = problems(loaded)
+    found = problems(loaded, counts)
     for problem in found[:-1]:
         click.echo(f"mfsgen: error: {manifest}: {problem}", err=True)
     if found:
@@ -236,7 +268,8 @@ def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet.
 
     Each row: left | right | disparity (bright = near, one scale for the sheet, colour bar in
-    px below) | coverage (black = filled from the background image); columns are titled.
+    px below) | coverage (black = filled from the background image), under a line naming the
+    sample (key, source, drawn scale, fill); columns are titled.
     """
     from mfsgen.loaders.preview import write_preview
 
@@ -335,13 +368,13 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     decoding; report missing, corrupt and orphaned members and samples, and extra files in
     shards/. Exit 1 if anything is wrong. Reads only.
     """
-    from tqdm import tqdm
 
+    from mfsgen.runner.progress import progress_bar
     from mfsgen.shards.index import ok_count
     from mfsgen.shards.verify import VerifyError, report_lines, verify_output
 
     total = ok_count(str(out_dir), storage_options)
-    with tqdm(total=total, unit="sample", disable=no_progress or total is None, file=sys.stderr) as bar:
+    with progress_bar(total or 0, enabled=not no_progress, unit="samples") as bar:
         try:
             report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
         except VerifyError as error:
@@ -359,9 +392,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     "-o",
     "--output",
     type=click.Path(dir_okay=False, path_type=Path),
-    default=Path("stats.png"),
-    show_default=True,
-    help="The figure.",
+    help="The figure (default: OUT_DIR/stats.png).",
 )
 @click.option(
     "--max-disparity",
@@ -393,14 +424,14 @@ def stats(
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
-    from tqdm import tqdm
-
-    from mfsgen.common.atomic import atomic_write_bytes
+    from mfsgen.common.storage import Storage
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
+    from mfsgen.runner.progress import progress_bar
     from mfsgen.shards.index import ok_count
+    from mfsgen.shards.layout import OutputLayout
 
     total = ok_count(str(out_dir), storage_options)
-    with tqdm(total=total, unit="sample", disable=no_progress or no_pixels or total is None, file=sys.stderr) as bar:
+    with progress_bar(total or 0, enabled=not (no_progress or no_pixels), unit="samples") as bar:
         try:
             result = compute_stats(
                 out_dir,
@@ -413,8 +444,14 @@ def stats(
         except (OSError, ValueError) as error:
             _fail(str(error), 1)
     click.echo(format_stats(result), nl=False)
-    atomic_write_bytes(output, plot_stats(result))
-    click.echo(f"figure: {output}")
+    # by default into OUT itself (a URL too, with its storage options)
+    layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), storage_options)]))
+    figure = str(output) if output is not None else layout.stats_figure
+    try:
+        layout.storage.put_bytes(figure, plot_stats(result))
+    except OSError as error:  # a read-only output folder, say
+        _fail(f"cannot write the figure {figure}: {error.strerror or error}; choose another with -o", 1)
+    click.echo(f"figure: {figure}")
 
 
 # --- export: an output folder in the layouts stereo training code reads -------------------------

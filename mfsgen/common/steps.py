@@ -362,6 +362,9 @@ class Step:
     Settings: ClassVar[type]
     needs: ClassVar[tuple[str, ...]] = ()
     gives: ClassVar[tuple[str, ...]] = ()
+    # Settings whose value may name code by import path (synthesis's ``method: my_module:METHOD``):
+    # the runner allows that import only where the user allowed the module, as for steps.
+    code_settings: ClassVar[tuple[str, ...]] = ()
 
     @classmethod
     def settings_type(cls, values: Mapping[str, Any]) -> type:

@@ -19,7 +19,6 @@ import json
 import logging
 import math
 import os
-import sys
 import time
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
@@ -29,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-from tqdm import tqdm
 
 from mfsgen.common import storage
 from mfsgen.common.atomic import LinkedFileError, open_in_place
@@ -41,7 +39,7 @@ from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor
 from mfsgen.runner.manifest import ResolvedManifest
-from mfsgen.runner.progress import Bar, PeriodicLog
+from mfsgen.runner.progress import Bar, progress_bar
 from mfsgen.runner.shard import RunContext, adopt_process_resources, inputs_digest, prepare_process, process_shard
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_dataset_card
@@ -170,18 +168,39 @@ def run(
             safety.clear_output(run_plan.layout)
         prepared = prepare(run_plan, limit, retry_failed)
         results = list(prepared.done)
-        bar = _bar(progress, prepared.context.n_inputs, sum(s.size for s in prepared.done))
+        bar = progress_bar(prepared.context.n_inputs, sum(s.size for s in prepared.done), enabled=progress)
         with bar:
             for stats in execute(run_plan, prepared, bar):
                 results.append(stats)
                 bar.set_postfix(failed=sum(r.failed for r in results))
-        return finalise(run_plan, prepared, results, time.perf_counter() - started)
+        summary = finalise(run_plan, prepared, results, time.perf_counter() - started)
+    check_failures(summary, run_plan.manifest.output.max_failed_fraction)
+    return summary
 
 
-def _bar(progress: bool, total: int, initial: int) -> Any:
-    if progress:
-        return tqdm(total=total, initial=initial, unit="img", file=sys.stderr)
-    return PeriodicLog(total, initial=initial)  # logs get a line every progress.LOG_INTERVAL seconds instead
+class TooManyFailures(RunError):
+    """A finished run whose share of failed inputs is above the manifest's bound; ``summary``
+    is its summary (the outputs are written: a rerun, or ``--retry-failed``, resumes)."""
+
+    def __init__(self, message: str, summary: dict[str, Any]) -> None:
+        super().__init__(message)
+        self.summary = summary
+
+
+def check_failures(summary: dict[str, Any], max_failed_fraction: float | None) -> None:
+    """Raise TooManyFailures when more than ``max_failed_fraction`` of the inputs failed
+    (``output.max_failed_fraction``; None: when every input failed)."""
+    images, failed = summary["images"], summary["failed"]
+    too_many = (failed == images > 0) if max_failed_fraction is None else failed > max_failed_fraction * images
+    if not too_many:
+        return
+    codes = ", ".join(f"{code} ({count})" for code, count in list(summary["failures_by_code"].items())[:3])
+    bound = "every input failed" if failed == images else f"more than output.max_failed_fraction {max_failed_fraction:g} failed"
+    raise TooManyFailures(
+        f"{failed} of {images} inputs failed ({100 * failed / images:.0f} %): {bound}; most common: {codes}; "
+        f"each row's error is in {summary['index']} (`mfsgen stats {summary['output']}`)",
+        summary,
+    )
 
 
 @contextmanager

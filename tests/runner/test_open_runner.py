@@ -150,7 +150,7 @@ def manifest(photos, out, pipeline, **executor):
         "output": {"dir": str(out), "samples_per_shard": 2},
         "executor": executor,
     }
-    return manifest_module.validate(raw, pipeline=str(pipeline))
+    return manifest_module.validate(raw, pipeline=str(pipeline), allow_import=[HERE])
 
 
 @pytest.fixture(scope="module")
@@ -201,7 +201,7 @@ def test_the_default_pipeline_through_the_outside_backend(photos, tmp_path):
     ):
         outs[name] = tmp_path / name
         raw = {"name": "plain", "inputs": [{"path": str(photos)}], "output": {"dir": str(outs[name]), "samples_per_shard": 2}}
-        run(manifest_module.validate({**raw, "executor": executor}), progress=False)
+        run(manifest_module.validate({**raw, "executor": executor}, allow_import=[HERE]), progress=False)
     digest = {name: hashlib.sha256(b"".join(tar_bytes(out).values())).hexdigest() for name, out in outs.items()}
     assert digest["threads"] == digest["sequential"]
 
@@ -217,6 +217,13 @@ def test_a_backend_that_is_not_an_executor_is_refused_before_any_work(backend, m
     with pytest.raises(RunError, match=message):
         run(manifest(photos, tmp_path / "out", pipeline, backend=backend, n_jobs=2), progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_an_outside_backend_needs_the_users_opt_in(photos, pipeline, tmp_path):
+    raw = {"name": "x", "inputs": [{"path": str(photos)}], "executor": {"backend": f"{HERE}:ThreadExecutor"}}
+    with pytest.raises(manifest_module.ManifestError, match=f"executor.backend '{HERE}:ThreadExecutor' is code from module"):
+        manifest_module.validate(raw)
+    assert manifest_module.validate(raw, allow_import=[HERE]).executor.backend == f"{HERE}:ThreadExecutor"
 
 
 def test_an_unknown_backend_name_is_a_manifest_error(photos, pipeline, tmp_path):
