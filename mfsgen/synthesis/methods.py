@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from mfsgen.common.failures import SampleError
-from mfsgen.common.settings import to_dict
+from mfsgen.common.settings import did_you_mean, to_dict
 from mfsgen.synthesis.affine import AffineSettings, run_affine
 from mfsgen.synthesis.disparity import DEFAULT_RANGES
 from mfsgen.synthesis.inpaint_model import Inpainter
@@ -121,7 +121,8 @@ def get_method(name: str, *, load: bool = True) -> Method:
     module_name, colon, attribute = str(name).partition(":")
     if not colon:
         raise SampleError(
-            "synthesis.unknown_method", f"unknown synthesis method {name!r}; known: {sorted(METHODS)}, or module:METHOD"
+            "synthesis.unknown_method",
+            f"unknown synthesis method {name!r}; known: {sorted(METHODS)}, or module:METHOD{did_you_mean(name, METHODS)}",
         )
     if not load and module_name not in sys.modules:
         raise SampleError(

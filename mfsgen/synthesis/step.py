@@ -28,6 +28,7 @@ class SynthesisStep(SampleStep):
     Settings = METHODS["mfs"].settings
     needs = ("image", "depth", "depth_kind")
     gives = ("result",)
+    code_settings = ("method",)  # module:METHOD, a method of the user's own
 
     def __init__(self, settings: Any, others: CollectionImages, inpainter: Inpainter | None = None) -> None:
         """inpainter: the network of a model fill (``fill: inpaint_model``), or the inpaint pass's

@@ -50,6 +50,7 @@ def _manifest(tmp_path: Path, steps: list) -> Path:
         "inputs": [{"path": str(tmp_path / "photos")}],
         "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 2},
         "images": {"min_size": [96, 64], "max_long_side": 128},
+        "allow_import": ["tests.extensions"],  # its steps and methods are code: the user allows them
     }
     manifest.write_text(yaml.safe_dump(raw))
     return manifest

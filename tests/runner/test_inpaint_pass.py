@@ -23,7 +23,7 @@ import pytest
 from mfsgen.common.failures import SampleError
 from mfsgen.common.steps import ServiceSetup
 from mfsgen.onnx.runtime import ACCELERATOR_PROVIDERS
-from mfsgen.runner.run import RunError, run
+from mfsgen.runner.run import RunError, TooManyFailures, run
 from mfsgen.shards.verify import verify_output
 from mfsgen.synthesis import inpaint_model as im
 from mfsgen.synthesis import inpaint_pass
@@ -190,10 +190,9 @@ def test_an_output_of_another_size_fails_with_the_inline_code(photos, tmp_path):
         [],
     )
     for mode in ("inline", "pass"):
-        summary = run(
-            model_fill_manifest(photos, tmp_path / mode, half, {"backend": "sequential", "inpaint": mode}), progress=False
-        )
-        assert summary["failures_by_code"] == {"synthesis.inpaint_output": 5}
+        with pytest.raises(TooManyFailures) as every_input_failed:
+            run(model_fill_manifest(photos, tmp_path / mode, half, {"backend": "sequential", "inpaint": mode}), progress=False)
+        assert every_input_failed.value.summary["failures_by_code"] == {"synthesis.inpaint_output": 5}
     assert index_rows(tmp_path / "pass").equals(index_rows(tmp_path / "inline"))
 
 
