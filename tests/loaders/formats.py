@@ -35,8 +35,9 @@ def read_png(path: Path) -> np.ndarray:
 
 
 def run_with_optional_members(folder: Path, count: int = 3, size: tuple[int, int] = (320, 200)) -> Path:
-    """A real pipeline output of `count` photo-like images of `size` (W, H; 1.9x to the crop, within images.max_upscale) with both optional
-    members (occ.png, disp_right.exr) and exact disparities; returns its folder."""
+    """A real pipeline output of `count` photo-like images of `size` (W, H; 1.9x to the crop:
+    within images.max_upscale) with both optional members (occ.png, disp_right.exr) and exact
+    disparities; returns its folder."""
     photos = folder / "photos"
     photos.mkdir(parents=True)
     for i in range(count):

@@ -24,6 +24,7 @@ def test_defaults_are_filled():
         "threads": None,
         "address": None,
         "allowed_failures": 2,
+        "actor_gpus": 1.0,
         "depth": "auto",
         "inpaint": "auto",
     }
