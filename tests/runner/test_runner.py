@@ -210,8 +210,14 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     os.kill(process.pid, signal.SIGKILL)
     process.wait()
     assert not (tmp_path / "killed" / "index.parquet").exists()
-    leftovers = list((tmp_path / "killed" / "shards").glob("0*"))
-    assert all(p.suffix != ".tar" or p.with_suffix(".parquet").exists() for p in leftovers)
+    # what the kill left is whole (written under temporary names, renamed once complete); a shard
+    # without its marker (NNNNNN_stats.json, written last) is redone on resume
+    for leftover in (tmp_path / "killed" / "shards").glob("0*"):
+        if leftover.suffix == ".tar":
+            with tarfile.open(leftover) as tar:
+                assert tar.getnames()
+        elif leftover.suffix == ".parquet":
+            assert pq.read_table(leftover).num_rows == 1
 
     resumed = subprocess.run(command, capture_output=True, text=True, check=True)
     assert "output:" in resumed.stdout

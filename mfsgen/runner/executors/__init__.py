@@ -14,7 +14,7 @@ import os
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
-from mfsgen.common.settings import setting
+from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.runner.executors.base import MAX_SHARD_ATTEMPTS, Executor, ExecutorError, ShardTask, WorkerSetup
 from mfsgen.runner.executors.dask import DaskExecutor
 from mfsgen.runner.executors.loky import LokyExecutor
@@ -70,7 +70,10 @@ class ExecutorSettings:
         if self.n_jobs == 0:
             raise ValueError("n_jobs: 0 is not allowed; -1 means all cores")
         if ":" not in self.backend and self.backend not in EXECUTORS:
-            raise ValueError(f"backend: {self.backend!r} is not one of {', '.join(EXECUTORS)} (or module:Class)")
+            raise ValueError(
+                f"backend: {self.backend!r} is not one of {', '.join(EXECUTORS)} (or module:Class)"
+                f"{did_you_mean(self.backend, EXECUTORS)}"
+            )
 
     def service_modes(self) -> dict[str, str]:
         """The ``executor.<service>`` settings by service name (``{"depth": "auto", ...}``)."""
