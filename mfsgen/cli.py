@@ -29,6 +29,27 @@ def _load(path: Path, assignments: tuple[str, ...] = (), pipeline: str | None = 
         _fail(f"{path}: {error}", 2)
 
 
+def _check_writes(folder: Path, names: list[str], what: str) -> None:
+    """Exit 1 before any work when a name the command writes below ``folder`` is, or lies
+    through, a symbolic link, or is held by a folder or a FIFO (`confined.check_inside`)."""
+    from mfsgen.common.confined import check_inside
+
+    try:
+        check_inside(folder, names, what)
+    except (OSError, ValueError) as error:
+        _fail(str(error), 1)
+
+
+def _write(path: Path, data: bytes) -> None:
+    """Write a file the user named, atomically; a full disk or a vanished folder is exit 1."""
+    from mfsgen.common.atomic import atomic_write_bytes
+
+    try:
+        atomic_write_bytes(path, data)
+    except OSError as error:
+        _fail(str(error), 1)
+
+
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
 
 
@@ -199,11 +220,11 @@ def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
     """
     import numpy as np
 
-    from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.common.codecs import encode_png
     from mfsgen.loaders.preview import contact_sheet
     from mfsgen.loaders.reader import open_dataset
 
+    _check_writes(output.parent, [output.name], "mfsgen preview --output")
     try:
         dataset = open_dataset(out_dir)
     except (OSError, ValueError) as error:
@@ -219,7 +240,7 @@ def preview(out_dir: Path, count: int, seed: int, output: Path) -> None:
         samples = [dataset[int(i)] for i in sorted(chosen)]
     except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
         _fail(f"{error} (`mfsgen verify {out_dir}` checks every sample)", 1)
-    atomic_write_bytes(output, encode_png(contact_sheet(samples), 6, "opencv"))
+    _write(output, encode_png(contact_sheet(samples), 6, "opencv"))
     click.echo(str(output))
 
 
@@ -341,14 +362,14 @@ def verify(out_dir: Path, jobs: int, no_progress: bool) -> None:
     decoding; report missing, corrupt and orphaned members and samples, and extra files in
     shards/. Exit 1 if anything is wrong. Reads only.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
+    from mfsgen.shards.index import read_parquet
     from mfsgen.shards.verify import VerifyError, verify_output
 
     index = OutputLayout(str(out_dir)).index
     try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
+        total = read_parquet(index, columns=["status"]).column("status").to_pylist().count("ok")
     except (OSError, ValueError):  # verify_output says what is wrong with the index, without a bar
         total = None
     with tqdm(total=total, unit="sample", disable=no_progress or total is None, file=sys.stderr) as bar:
@@ -402,15 +423,15 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
-    import pyarrow.parquet as pq
     from tqdm import tqdm
 
-    from mfsgen.common.atomic import atomic_write_bytes
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
+    from mfsgen.shards.index import read_parquet
 
+    _check_writes(output.parent, [output.name], "mfsgen stats --output")
     index = OutputLayout(str(out_dir)).index
     try:
-        total = pq.read_table(index, columns=["status"]).column("status").to_pylist().count("ok")
+        total = read_parquet(index, columns=["status"]).column("status").to_pylist().count("ok")
     except (OSError, ValueError):  # compute_stats says what is wrong with the index, without a bar
         total = None
     with tqdm(total=total, unit="sample", disable=no_progress or no_pixels or total is None, file=sys.stderr) as bar:
@@ -419,7 +440,7 @@ def stats(out_dir: Path, output: Path, max_disparity: float, no_pixels: bool, ke
         except (OSError, ValueError) as error:
             _fail(str(error), 1)
     click.echo(format_stats(result), nl=False)
-    atomic_write_bytes(output, plot_stats(result))
+    _write(output, plot_stats(result))
     click.echo(f"figure: {output}")
 
 
@@ -544,7 +565,7 @@ def eval_command(
     """
     from mfsgen.depth.spec import ModelSpecError
     from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
-    from mfsgen.evaluation.evaluate import evaluate, write_report
+    from mfsgen.evaluation.evaluate import evaluate, report_names, write_report
     from mfsgen.evaluation.predictions import PredictionError
     from mfsgen.evaluation.report import format_table
 
@@ -553,6 +574,8 @@ def eval_command(
     if error_maps and out is None:
         _fail("--error-maps writes into --out; give one", 2)
     bench = get_benchmark(benchmark)
+    if out is not None:
+        _check_writes(out, [*report_names(benchmark).values(), *(["error_maps/"] if error_maps else [])], "mfsgen eval --out")
     try:
         predictor, source = _eval_predictor(bench, pred, model, spec)
         result = evaluate(
@@ -570,7 +593,11 @@ def eval_command(
         _fail(str(error), 1)
     click.echo(format_table(result))
     if out is not None:
-        for path in write_report(result, out).values():
+        try:
+            paths = write_report(result, out)
+        except (OSError, ValueError) as error:
+            _fail(str(error), 1)
+        for path in paths.values():
             click.echo(f"wrote {path}")
 
 

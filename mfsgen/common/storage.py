@@ -47,6 +47,7 @@ import fsspec
 from fsspec.core import split_protocol, url_to_fs
 
 from mfsgen.common.atomic import atomic_write_bytes
+from mfsgen.common.confined import open_regular
 
 _LOCAL_PROTOCOLS = (None, "file", "local")
 
@@ -191,14 +192,16 @@ class Storage:
         remote: options of the remote file only (``cache_type="none"``: each read is one ranged GET).
         """
         if is_local(url):
-            return open(local_path(url), mode)
+            # a FIFO or device where mfsgen reads a file would block or stream without end
+            return open_regular(local_path(url)) if mode == "rb" else open(local_path(url), mode)
         fs, path = self.filesystem(url)
         return cast(IO[Any], fs.open(path, mode, **remote))
 
     @_names_url
     def read_bytes(self, url: str | os.PathLike[str]) -> bytes:
         if is_local(url):
-            return local_path(url).read_bytes()
+            with open_regular(local_path(url)) as handle:
+                return handle.read()
         fs, path = self.filesystem(url)
         return bytes(fs.cat_file(path))
 

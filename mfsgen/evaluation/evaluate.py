@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.codecs import encode_png
+from mfsgen.common.confined import write_inside
 from mfsgen.evaluation import metrics, report
 from mfsgen.evaluation.benchmarks import Benchmark, BenchmarkImage, GroundTruth, Split, get_benchmark
 from mfsgen.evaluation.predictions import find_prediction, read_prediction
@@ -92,7 +92,7 @@ def _score(
         raise ValueError(f"{image.name}: {error}") from None
     if error_maps is not None:
         picture = report.error_map(prepared.disparity, truth.disparity, valid, truth.nonoccluded, bench.main_threshold)
-        atomic_write_bytes(error_maps / f"{image.name}.png", encode_png(picture))
+        write_inside(error_maps, f"{image.name}.png", encode_png(picture), "mfsgen eval --error-maps")
     return figures, counts
 
 
@@ -153,13 +153,17 @@ def evaluate(
     }
 
 
+def report_names(benchmark: str) -> dict[str, str]:
+    """The files `write_report` writes, by kind: ``<benchmark>_metrics.csv`` and ``.json``."""
+    return {kind: f"{benchmark}_metrics.{kind}" for kind in ("csv", "json")}
+
+
 def write_report(result: dict[str, Any], out_dir: str | Path) -> dict[str, Path]:
-    """Write ``<benchmark>_metrics.csv`` and ``.json`` into ``out_dir``; returns their paths."""
+    """Write `report_names` into ``out_dir``, never through a link there (`confined.check_inside`);
+    returns their paths."""
     out_dir = Path(out_dir)
-    paths = {
-        "csv": out_dir / f"{result['benchmark']}_metrics.csv",
-        "json": out_dir / f"{result['benchmark']}_metrics.json",
-    }
-    atomic_write_bytes(paths["csv"], report.to_csv(result).encode())
-    atomic_write_bytes(paths["json"], report.to_json(result).encode())
-    return paths
+    names = report_names(result["benchmark"])
+    texts = {"csv": report.to_csv(result), "json": report.to_json(result)}
+    for kind, name in names.items():
+        write_inside(out_dir, name, texts[kind].encode(), "mfsgen eval --out")
+    return {kind: out_dir / name for kind, name in names.items()}

@@ -9,9 +9,11 @@ output holds, a format's derived files (non-occluded masks, calibration, downsam
 after. Samples stream one at a time through `open_dataset`; images and masks are the shards' own
 PNG bytes, copied; only disparities are decoded and re-encoded.
 
-Resuming: every file is written atomically, so a file that exists is complete, and a sample whose
-files all exist is skipped. ``DEST/mfsgen_export.json`` records the format and the SHA-256 of the
-source's ``index.parquet``: a DEST holding an export of other data, or another format, is refused.
+Resuming: every file is written atomically, and recorded (size, SHA-256) once its chunk is written
+(`mfsgen.loaders.export_record`): a sample whose files are all recorded and unchanged is skipped,
+anything else (a file planted or linked there, an edited one) is written again.
+``DEST/mfsgen_export.json`` records the format and the SHA-256 of the source's ``index.parquet``:
+a DEST holding an export of other data, or another format, is refused.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.codecs import encode_pfm
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.loaders.augment import scale_disparity, scaled_size
+from mfsgen.loaders.export_record import Recorded, is_recorded, read_written, record_written
 from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.shards.layout import OutputLayout, check_key
 from mfsgen.shards.members import MEMBERS, EncodeOptions, Member, member
@@ -327,14 +330,16 @@ def _fields(dataset: StereoDataset) -> tuple[str, ...]:
     return tuple(f for f in dataset.fields if f != "json")
 
 
-def _is_complete(dest: Path, fmt: str, key: str, shard: int, fields: Sequence[str]) -> bool:
-    return all((dest / path).is_file() for path in sample_paths(fmt, key, shard, fields).values())
+def _is_complete(dest: Path, fmt: str, key: str, shard: int, fields: Sequence[str], recorded: Recorded) -> bool:
+    """Whether each of the sample's files is one this export wrote, unchanged (`export_record`)."""
+    return all(is_recorded(dest, path, recorded) for path in sample_paths(fmt, key, shard, fields).values())
 
 
 def _export_samples(dataset: StereoDataset, dest: str, fmt: str) -> tuple[int, int]:
     """Write every sample of `dataset`; returns (samples written, pixels marked invalid)."""
     shards = dataset.index["shard"].to_pylist()
     invalid = 0
+    written: dict[str, bytes] = {}
     for i in range(len(dataset)):
         key, shard = dataset.key(i), int(shards[i])
         files, count = sample_files(fmt, key, shard, dataset.read_members(i, _fields(dataset)))
@@ -342,7 +347,10 @@ def _export_samples(dataset: StereoDataset, dest: str, fmt: str) -> tuple[int, i
             atomic_write_bytes(Path(dest) / path, data)
         for path, source in clean_pass_links(fmt, key, shard, _fields(dataset)).items():
             link_or_copy(Path(dest) / source, Path(dest) / path)
+            files[path] = files[source]
+        written |= files
         invalid += count
+    record_written(Path(dest), written)  # last: a chunk cut short is redone
     return len(dataset), invalid
 
 
@@ -423,7 +431,8 @@ def export(out_dir: str | Path, dest: str | Path, fmt: str, *, jobs: int = 1, pr
 
     shards = dataset.index["shard"].to_pylist()
     fields = _fields(dataset)
-    todo = [i for i in range(len(dataset)) if not _is_complete(dest, fmt, dataset.key(i), int(shards[i]), fields)]
+    recorded = read_written(dest)
+    todo = [i for i in range(len(dataset)) if not _is_complete(dest, fmt, dataset.key(i), int(shards[i]), fields, recorded)]
     skipped = len(dataset) - len(todo)
     written = invalid = 0
     bar = tqdm(total=len(dataset), initial=skipped, unit="sample", disable=not progress, file=sys.stderr)

@@ -140,7 +140,7 @@ def open_dataset(
     root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
     store = Storage.of([(root, storage_options)])
     path = OutputLayout(root, store).index
-    if not store.is_file(path):
+    if not store.exists(path):  # a FIFO or a folder there is refused by read_table, by name
         raise FileNotFoundError(
             f"{path} does not exist: {root} is not an mfsgen output folder, or its run has not "
             "finished (index.parquet is written when every shard is done)"

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
+from mfsgen.common.confined import open_regular
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.shards.layout import OutputLayout
 
@@ -66,11 +67,12 @@ def compute_stats(
     """
     root = Path(out_dir)
     path = Path(OutputLayout(str(root)).index)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: not an mfsgen output folder, or its run has not finished")
     # Read as written (no fixed schema): older outputs lack newer columns such as error_code,
     # whose rows then count by their error text.
-    index = pq.read_table(path)
+    with open_regular(path) as handle:  # a FIFO is refused, not waited on
+        index = pq.read_table(handle)
     rows = index.to_pylist()
     ok = [r for r in rows if r["status"] == "ok"]
     datasets: dict[str, Counter[str]] = {}

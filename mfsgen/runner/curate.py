@@ -352,7 +352,7 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None
     ModelSpecError for a model that is not a stereo graph.
     """
     layout = OutputLayout(str(Path(out_dir).resolve()))
-    if not layout.storage.is_file(layout.index):
+    if not layout.storage.exists(layout.index):  # a FIFO or a folder there is refused by name when read
         raise CurateError(f"{layout.index} does not exist: curate a finished run's output folder")
     model = StereoModel(settings.model, StereoSpec.from_dict(dict(settings.spec)), threads=threads)
     record = _settings_record(settings, sha256_file(Path(settings.model)))

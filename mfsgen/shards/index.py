@@ -233,10 +233,10 @@ def read_table(path: str | os.PathLike[str], *, store: Storage = DEFAULT) -> pa.
 def read_parquet(
     path: str | os.PathLike[str], schema: pa.Schema | None = None, columns: list[str] | None = None, *, store: Storage = DEFAULT
 ) -> pa.Table:
-    """Any parquet file by local path or URL (a remote one is fetched whole, with ``store``'s
-    options: indexes are small). The whole table (no `columns`) keeps the file's recorded rows
-    digest, for `digest_problem`."""
-    source = storage.local_path(path) if storage.is_local(path) else pa.BufferReader(store.read_bytes(path))
+    """Any parquet file by local path or URL, read whole (remotely with ``store``'s options:
+    indexes are small), and only a regular file (`mfsgen.common.confined.open_regular`). The whole
+    table (no `columns`) keeps the file's recorded rows digest, for `digest_problem`."""
+    source = pa.BufferReader(store.read_bytes(path))  # locally too: a FIFO is refused, not waited on
     table = pq.read_table(source, schema=schema, columns=columns)
     if columns is None:
         recorded = (pq.read_metadata(source).metadata or {}).get(ROWS_DIGEST_KEY)

@@ -17,6 +17,7 @@ that the folder and ``shards/`` hold nothing else.
 from __future__ import annotations
 
 import json
+import stat
 import tarfile
 import time
 from collections import Counter, defaultdict
@@ -30,6 +31,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from mfsgen.common.confined import kind
 from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, read_parquet, read_table, rows_digest
 from mfsgen.shards.layout import CARD, WIDS_INDEX, OutputLayout
 from mfsgen.shards.members import FIELDS, field_column
@@ -367,23 +369,41 @@ def _check_summary(layout: OutputLayout, rows: Sequence[Mapping[str, Any]], shar
     ]
 
 
+def _not_as_written(path: Path, folder: bool) -> str | None:
+    """Why the entry ``path``, at a name mfsgen writes (a folder when ``folder``), is not what it
+    writes there: a symbolic link, a FIFO, a socket, a device, a folder for a file; else None."""
+    mode = path.lstat().st_mode
+    if stat.S_ISLNK(mode) or not (stat.S_ISDIR(mode) if folder else stat.S_ISREG(mode)):
+        return f"is {kind(mode)}, not the {'folder' if folder else 'file'} mfsgen writes there"
+    return None
+
+
 def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
-    """Entries mfsgen did not write: at the top of the folder, names its layout does not give; in
-    shards/, files of no shard of the index (leftover temporaries, stray files)."""
+    """Entries mfsgen did not write: at the top of the folder, names its layout does not give, and
+    names it gives held by something else (a link, a FIFO: `_not_as_written`); in shards/, files
+    of no shard of the index (leftover temporaries, stray files) and shard names held by anything
+    but a regular file."""
     root, known = Path(layout.root), set(shards)
     allowed = layout.top_level() | {CARD}
-    problems = [
-        Problem("extra_file", f"{entry.name} is not a file mfsgen writes in an output folder")
-        for entry in sorted(root.iterdir())
-        if entry.name not in allowed
-    ]
+    folders = {
+        Path(path).name for path in (layout.shards, layout.depth_cache, layout.depth_pass, layout.inpaint_cache, layout.curation)
+    }
+    problems = []
+    for entry in sorted(root.iterdir()):
+        why = (
+            _not_as_written(entry, entry.name in folders)
+            if entry.name in allowed
+            else "is not a file mfsgen writes in an output folder"
+        )
+        if why:
+            problems.append(Problem("extra_file", f"{entry.name} {why}"))
     folder = root / "shards"
-    if folder.is_dir():
+    if folder.is_dir() and not folder.is_symlink():
         for entry in sorted(folder.iterdir()):
-            if entry == root / WIDS_INDEX:
-                continue
-            if layout.shard_of(entry.name) not in known or not entry.is_file():
+            if entry != root / WIDS_INDEX and layout.shard_of(entry.name) not in known:
                 problems.append(Problem("extra_file", f"shards/{entry.name} belongs to no shard of the index"))
+            elif why := _not_as_written(entry, folder=False):
+                problems.append(Problem("extra_file", f"shards/{entry.name} {why}"))
     return problems
 
 
@@ -433,7 +453,7 @@ def verify_output(out_dir: str | Path, *, jobs: int = 1, on_progress: Callable[[
     started = time.perf_counter()
     root = Path(out_dir)
     index = root / "index.parquet"
-    if not index.is_file():
+    if not index.exists():
         raise VerifyError(f"{index} does not exist: not an mfsgen output folder, or its run has not finished")
     try:
         table = read_table(index)

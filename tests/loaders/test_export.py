@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_exr, encode_png
 from mfsgen.loaders.export import FORMATS, ExportError, export, kitti_disparity_png, sample_files
+from mfsgen.loaders.export_record import WRITTEN
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
 from tests.loaders.formats import read_pfm
@@ -73,7 +74,9 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
     assert summary["written"] == 4 and summary["skipped"] == 0 and summary["invalid_pixels"] == 0
     ds = open_dataset(built.root)
     assert json.loads((dest / "mfsgen_export.json").read_text())["format"] == fmt
-    files = {p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file()} - {"mfsgen_export.json"}
+    files = {p.relative_to(dest).as_posix() for p in dest.rglob("*") if p.is_file() and WRITTEN not in p.parts} - {
+        "mfsgen_export.json"
+    }
     if fmt == "middlebury":
         assert (dest / "official_train.txt").read_text().split() == [ds.key(i) for i in range(len(ds))]
         files.remove("official_train.txt")
@@ -146,11 +149,11 @@ def test_resume_rewrites_only_incomplete_samples(built, tmp_path):
     first = {p: p.read_bytes() for p in dest.rglob("*.png")}
     lost = dest / "training/disp_occ_0/000000003_10.png"
     lost.unlink()  # as if killed between this sample's files
-    (dest / "training/image_2/000000004_10.png").write_bytes(b"kept: a complete sample is not rewritten")
+    kept = (dest / "training/image_2/000000004_10.png").stat().st_ino  # a complete sample is not rewritten
     again = export(built.root, dest, "kitti", progress=False)
     assert again["written"] == 1 and again["skipped"] == 3
     assert lost.read_bytes() == first[lost]
-    assert (dest / "training/image_2/000000004_10.png").read_bytes().startswith(b"kept")
+    assert (dest / "training/image_2/000000004_10.png").stat().st_ino == kept
     assert json.loads((dest / "mfsgen_export.json").read_text())["complete"] is True
 
 
@@ -169,7 +172,7 @@ def test_parallel_export_writes_the_same_files(built, tmp_path):
     export(built.root, tmp_path / "two", "middlebury", jobs=2, progress=False)
     one = {p.relative_to(tmp_path / "one"): p.read_bytes() for p in (tmp_path / "one").rglob("*") if p.is_file()}
     two = {p.relative_to(tmp_path / "two"): p.read_bytes() for p in (tmp_path / "two").rglob("*") if p.is_file()}
-    assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 2  # 3 levels, + the record and the scene list
+    assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 3  # 3 levels, + the records and the scene list
     assert all(one[p] == two[p] for p in one if p.name != "mfsgen_export.json")
 
 
