@@ -25,6 +25,11 @@ INPUT_NORMALISATIONS: tuple[Normalisation, ...] = get_args(Normalisation)
 
 # ImageNet mean colour in 0-255: what padding looks like to a network after normalisation (~0).
 DEFAULT_PAD_VALUE = (124, 116, 104)
+# The longest inference side of any network mfsgen runs (depth, inpainting, stereo): 8192 x 8192
+# RGB is 0.8 GB of float32 per image, far above what training images (long side 1280) or a
+# benchmark's full resolution (Middlebury F: about 3000 x 2000) need; a larger size is a typo or a
+# hostile graph that would end in an allocation failure.
+MAX_INFERENCE_SIDE = 8192
 
 
 _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16, "tensor(uint8)": np.uint8}
@@ -88,9 +93,15 @@ class SizeRule:
     """
 
     policy: SizePolicy = setting(help="fixed (resize to size), multiple (keep the aspect, round to a multiple) or pad")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="policies fixed and pad: the network input [width, height]")
-    short_side: int | None = setting(None, minimum=1, help="policy multiple: the shorter input side (px, before rounding)")
-    multiple: int = setting(1, minimum=1, help="policy multiple: both sides rounded to a multiple of this (14, 32)")
+    size: tuple[int, int] | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policies fixed and pad: the network input [width, height]"
+    )
+    short_side: int | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy multiple: the shorter input side (px, before rounding)"
+    )
+    multiple: int = setting(
+        1, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy multiple: both sides rounded to a multiple of this (14, 32)"
+    )
     pad_value: tuple[float, float, float] = setting(
         DEFAULT_PAD_VALUE, minimum=0, maximum=255, help="policy pad: the padding's RGB colour, 0-255 (rounded)"
     )
@@ -349,6 +360,16 @@ def _bind_layout(layout: Layout | None, tensor: TensorSignature, dims: Sequence[
     return layout
 
 
+def check_fixed_size(size: tuple[int, int], what: str) -> None:
+    """ModelSpecError when a graph's fixed input size (W, H) has a side above `MAX_INFERENCE_SIDE`.
+    what: the input, for the message."""
+    if max(size) > MAX_INFERENCE_SIDE:
+        raise ModelSpecError(
+            f"{what} is fixed at {size[0]}x{size[1]} (WxH), above {MAX_INFERENCE_SIDE} px a side: "
+            "mfsgen refuses a network input that large (one image would take gigabytes)"
+        )
+
+
 def _bind_size(size: SizeRule | None, tensor: TensorSignature, dims: Sequence[int | None], layout: Layout) -> SizeRule:
     """The spec's size rule, or ``fixed`` at the input's fixed size; checked against that size."""
     _, height_axis, width_axis = _axes(layout)
@@ -356,6 +377,7 @@ def _bind_size(size: SizeRule | None, tensor: TensorSignature, dims: Sequence[in
     if size is None:
         if width is None or height is None:
             raise ModelSpecError(f"input {_describe(tensor)} has a free height/width; spec.size must say how to resize")
+        check_fixed_size((width, height), f"input {_describe(tensor)}")
         return SizeRule("fixed", (width, height))
     fixed = (width, height)
     if fixed != (None, None):

@@ -23,14 +23,10 @@ import onnxruntime as ort
 from mfsgen.common.settings import setting
 from mfsgen.depth.onnx_model import create_session, resolve_providers, signature
 from mfsgen.depth.preprocess import normalisation_coefficients, split_maps
-from mfsgen.depth.spec import Layout, ModelSpecError, Normalisation, TensorSignature, _static, build_spec
+from mfsgen.depth.spec import MAX_INFERENCE_SIDE, Layout, ModelSpecError, Normalisation, TensorSignature, _static, build_spec
 from mfsgen.evaluation.metrics import resize_disparity
 
 _INPUT_DTYPES = {"tensor(float)": np.float32, "tensor(float16)": np.float16}
-# The longest inference side: 8192 x 8192 RGB is 0.8 GB of float32 per view, well above every
-# benchmark's full resolution (Middlebury F: about 3000 x 2000); a larger size is a typo that
-# would end in an allocation failure.
-MAX_INFERENCE_SIDE = 8192
 
 
 @dataclass(frozen=True)

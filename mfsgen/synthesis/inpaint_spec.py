@@ -19,6 +19,7 @@ import numpy as np
 
 from mfsgen.common.settings import setting
 from mfsgen.depth.spec import (
+    MAX_INFERENCE_SIDE,
     Layout,
     ModelSpecError,
     Normalisation,
@@ -26,6 +27,7 @@ from mfsgen.depth.spec import (
     _describe,
     _static,
     build_spec,
+    check_fixed_size,
     layout_of,
 )
 
@@ -48,8 +50,12 @@ class InpaintSize:
     """
 
     policy: InpaintPolicy = setting(help="fixed (resize to size) or multiple (keep the size, pad to a multiple)")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="policy fixed: the network input [width, height]")
-    multiple: int = setting(1, minimum=1, help="policy multiple: the image padded to a multiple of this (px)")
+    size: tuple[int, int] | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy fixed: the network input [width, height]"
+    )
+    multiple: int = setting(
+        1, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy multiple: the image padded to a multiple of this (px)"
+    )
 
     def __post_init__(self) -> None:
         if self.policy == "fixed" and self.size is None:
@@ -218,6 +224,7 @@ def _bound_size(spec: InpaintSpec, tensors: Sequence[TensorSignature], layout: L
     if size is None:
         if width is None or height is None:
             raise ModelSpecError(f"the image input {_describe(tensors[0])} has a free size; spec.size must say how to fit images")
+        check_fixed_size((width, height), f"the image input {_describe(tensors[0])}")
         return InpaintSize("fixed", (width, height))
     fixed = (width, height)
     canvas = size.size if size.policy == "fixed" else None
