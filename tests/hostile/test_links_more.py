@@ -1,0 +1,189 @@
+"""Links and non-files where the other commands write (issue 31, items 1, 2 and 9, round two):
+`mfsgen eval --out` and its error maps, the `stats` and `preview` figures, a hard link planted
+in an export's DEST, and a FIFO where mfsgen reads a file. Nothing is written through a link,
+nothing foreign counts as mfsgen's, and nothing blocks: each gets one clear error line."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mfsgen.cli import main
+from mfsgen.common.codecs import encode_pfm
+from mfsgen.loaders.export import export
+from mfsgen.runner.run import run
+from tests.evaluation.benchmark_folders import write_kitti
+from tests.helpers.shards import build_output
+from tests.hostile.test_links import USERS, _manifest, _tree
+
+# a reader that blocked on a FIFO would never return: the CLI runs in a child with this limit
+SECONDS = 120
+
+
+@pytest.fixture
+def user_folder(tmp_path: Path) -> Path:
+    """A folder of the user's holding files with the names mfsgen writes there."""
+    folder = tmp_path / "home" / "work"
+    folder.mkdir(parents=True)
+    for name in ("000001_10.png", "kitti2015_metrics.csv", "stats.png"):
+        (folder / name).write_bytes(USERS)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def kitti(tmp_path_factory) -> tuple[Path, Path]:
+    """A two-image KITTI 2015 folder and a folder of predictions for it."""
+    base = tmp_path_factory.mktemp("kitti")
+    truths = write_kitti(base / "kitti", 2015, [1, 3])
+    (base / "pred").mkdir()
+    for name, (truth, _) in truths.items():
+        (base / "pred" / f"{name}.pfm").write_bytes(encode_pfm(np.nan_to_num(truth).astype(np.float32) + 1))
+    return base / "kitti", base / "pred"
+
+
+def _eval(kitti: tuple[Path, Path], out: Path, *extra: str):
+    root, pred = kitti
+    args = ["eval", "--benchmark", "kitti2015", "--root", str(root), "--pred", str(pred), "--split", "all", "--no-progress"]
+    return CliRunner().invoke(main, [*args, "--out", str(out), *extra])
+
+
+@pytest.mark.parametrize("planted", ["error_maps", "kitti2015_metrics.csv", "error_maps/000001_10.png"])
+def test_eval_refuses_links_where_it_writes(tmp_path, kitti, user_folder, planted):
+    out = tmp_path / "out"
+    (out / "error_maps").mkdir(parents=True)
+    target = user_folder if planted == "error_maps" else user_folder / Path(planted).name
+    if planted == "error_maps":
+        (out / "error_maps").rmdir()
+    (out / planted).symlink_to(target)
+    before = _tree(user_folder)
+    result = _eval(kitti, out, "--error-maps")
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert f"{out / planted} is a symbolic link (-> {target})" in result.output
+    assert _tree(user_folder) == before
+    assert not (out / "kitti2015_metrics.json").exists()  # refused before anything is written
+
+
+def test_eval_refuses_a_folder_or_fifo_at_a_report_name(tmp_path, kitti):
+    out = tmp_path / "out"
+    (out / "kitti2015_metrics.csv").mkdir(parents=True)
+    os.mkfifo(out / "kitti2015_metrics.json")
+    result = _eval(kitti, out)
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    assert "kitti2015_metrics.csv is a folder: mfsgen eval --out writes it as a file of its own" in result.output
+    (out / "kitti2015_metrics.csv").rmdir()
+    result = _eval(kitti, out)
+    assert result.exit_code == 1 and "kitti2015_metrics.json is a FIFO (named pipe)" in result.output
+
+
+def test_eval_writes_through_a_linked_out_folder_the_user_named(tmp_path, kitti):
+    """The folder the user names may be reached through a link (a scratch disk): only what lies
+    below it must not be one."""
+    (tmp_path / "disk").mkdir()
+    (tmp_path / "out").symlink_to(tmp_path / "disk")
+    assert _eval(kitti, tmp_path / "out", "--error-maps").exit_code == 0
+    names = ["error_maps", "kitti2015_metrics.csv", "kitti2015_metrics.json"]
+    assert sorted(p.name for p in (tmp_path / "disk").iterdir()) == names
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("finished")
+    assert run(_manifest(folder, folder / "out"), progress=False)["ok"] == 2
+    return folder / "out"
+
+
+@pytest.mark.parametrize("command", ["stats", "preview"])
+@pytest.mark.parametrize("planted", ["symlink", "fifo"])
+def test_stats_and_preview_refuse_a_linked_or_fifo_figure_before_reading(tmp_path, finished, user_folder, command, planted):
+    figure = tmp_path / "figure.png"
+    if planted == "symlink":
+        figure.symlink_to(user_folder / "stats.png")
+    else:
+        os.mkfifo(figure)  # a folder there is click's refusal (exit 2)
+    extra = ["--no-progress"] if command == "stats" else []
+    result = CliRunner().invoke(main, [command, str(finished), "-o", str(figure), *extra])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert f"mfsgen {command} --output" in result.output
+    assert "is a symbolic link" in result.output if planted == "symlink" else "is a FIFO (named pipe)" in result.output
+    assert (user_folder / "stats.png").read_bytes() == USERS
+
+
+# --- an export's DEST: a hard link is not a finished sample ----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    return build_output(tmp_path_factory.mktemp("built") / "out", n=3)
+
+
+@pytest.mark.parametrize("fmt", ["kitti", "sceneflow"])
+def test_export_resume_never_counts_a_planted_hard_link_as_a_finished_sample(built, tmp_path, fmt):
+    dest = tmp_path / "dest"
+    export(built.root, dest, fmt, progress=False)
+    made = {p: p.read_bytes() for p in dest.rglob("*.png") if "000000001" in p.name and "right" not in p.as_posix()}
+    secret = tmp_path / "secret.png"
+    secret.write_bytes(b"the user's own file, not a sample")
+    planted = sorted(made)[0]
+    planted.unlink()
+    os.link(secret, planted)  # same file system: a hard link, which no symlink check sees
+    again = export(built.root, dest, fmt, progress=False)
+    assert again["written"] == 1 and again["skipped"] == 2
+    assert planted.read_bytes() == made[planted] and not planted.samefile(secret)
+    assert secret.read_bytes() == b"the user's own file, not a sample"
+
+
+def test_export_resume_rewrites_a_fifo_at_a_sample_file(built, tmp_path):
+    dest = tmp_path / "dest"
+    export(built.root, dest, "kitti", progress=False)
+    sample = dest / "training/image_2/000000001_10.png"
+    made = sample.read_bytes()
+    sample.unlink()
+    os.mkfifo(sample)  # resuming must neither hash it (blocking) nor count it
+    assert export(built.root, dest, "kitti", progress=False)["written"] == 1
+    assert sample.read_bytes() == made
+
+
+# --- a FIFO where mfsgen reads a file --------------------------------------------------------------
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    environment = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    return subprocess.run(
+        [sys.executable, "-m", "mfsgen.cli", *args], capture_output=True, text=True, timeout=SECONDS, env=environment
+    )
+
+
+@pytest.mark.parametrize(
+    ("planted", "command"),
+    [("index.parquet", "verify"), ("index.parquet", "stats"), ("shards/000000.tar", "preview"), ("shards/000000.tar", "export")],
+)
+def test_a_fifo_where_mfsgen_reads_a_file_is_named_not_waited_on(tmp_path, finished, planted, command):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    (out / planted).unlink()
+    os.mkfifo(out / planted)
+    args = {
+        "verify": ["verify", str(out), "--no-progress"],
+        "stats": ["stats", str(out), "-o", str(tmp_path / "s.png"), "--no-progress"],
+        "preview": ["preview", str(out), "-o", str(tmp_path / "p.png")],
+        "export": ["export", str(out), str(tmp_path / "dest"), "--format", "kitti", "--no-progress"],
+    }[command]
+    result = _cli(*args)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert f"{out / planted} is a FIFO (named pipe), not a file" in result.stderr
+
+
+@pytest.mark.parametrize("planted", ["manifest.resolved.yaml", "shards/wids.json", "summary.json"])
+def test_verify_reports_a_fifo_at_a_name_mfsgen_writes(tmp_path, finished, planted):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    (out / planted).unlink()
+    os.mkfifo(out / planted)
+    result = _cli("verify", str(out), "--no-progress")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert f"{planted} is a FIFO (named pipe), not the file mfsgen writes there" in result.stdout
