@@ -17,11 +17,11 @@ device would stream without end.
 
 from __future__ import annotations
 
+import io
 import os
 import stat
 from collections.abc import Iterable
 from pathlib import Path
-from typing import BinaryIO
 
 from mfsgen.common.atomic import atomic_write_bytes
 
@@ -50,7 +50,7 @@ def kind(mode: int) -> str:
     return _KINDS.get(stat.S_IFMT(mode), "not a regular file")
 
 
-def open_regular(path: str | os.PathLike[str]) -> BinaryIO:
+def open_regular(path: str | os.PathLike[str]) -> io.BufferedReader:
     """``path`` opened for reading (binary), NotAFileError unless it is a regular file (a link to
     one is followed, as readers do). Opened without blocking (``O_NONBLOCK``), so a FIFO is refused
     instead of waiting for a writer that never comes."""
@@ -92,6 +92,19 @@ def describe_links(found: list[str], root: Path) -> str:
     shown = ", ".join(f"{name} -> {os.readlink(root / name)}" for name in found[:5])
     more = f" and {len(found) - 5} more" if len(found) > 5 else ""
     return f"{root} holds symbolic links where mfsgen writes: {shown}{more}"
+
+
+def linked_part(root: Path, name: str) -> Path | None:
+    """The first part of ``root/name`` below ``root`` ('/'-separated ``name``) that is a symbolic
+    link, else None (parts that do not exist end the search)."""
+    path = root
+    for part in name.split("/"):
+        path = path / part
+        if path.is_symlink():
+            return path
+        if not path.exists():
+            return None
+    return None
 
 
 def check_inside(root: Path, names: Iterable[str], what: str) -> None:

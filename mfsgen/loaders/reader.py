@@ -27,9 +27,10 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr, decode_mask
+from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
-from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_depth_cache_name
 from mfsgen.shards.members import FIELDS, all_fields, all_members, field_column, member
 from mfsgen.shards.read import MemberChecksumError as MemberChecksumError  # re-exported: readers catch it here
 from mfsgen.shards.read import MemberReader, SampleReadError
@@ -305,8 +306,7 @@ class StereoDataset:
                 f"sample {self._keys[i]} has no depth_cache entry: the run was made without "
                 "depth.cache: true, so online synthesis is not possible"
             )
-        # an absolute cache path or a URL stays as it is
-        path = relative if "://" in relative else storage.join(self.root, *relative.split("/"))
+        path = self._depth_path(i, relative)
         if not self.storage.is_file(path):
             raise FileNotFoundError(f"depth cache of sample {self._keys[i]} is missing: {path}")
         depth = decode_exr(self.storage.read_bytes(path))
@@ -315,6 +315,17 @@ class StereoDataset:
                 f"depth cache {path} has shape {depth.shape}, but sample {self._keys[i]} is {tuple(self._shapes[i])} (H, W)"
             )
         return depth
+
+    def _depth_path(self, i: int, name: str) -> str:
+        """Where sample i's ``depth_cache`` entry ``name`` is read: a relative one below the root,
+        never through a link there; an absolute path or a URL (a shared cache) as it is.
+        UnsafePathError for a name mfsgen does not write (an index row never decides where it reads)."""
+        check_depth_cache_name(name)
+        if "://" in name or name.startswith("/"):
+            return name
+        if storage.is_local(self.root) and (link := linked_part(storage.local_path(self.root), name)) is not None:
+            raise UnsafePathError(f"depth cache of sample {self._keys[i]} lies through the symbolic link {link}: remove it")
+        return storage.join(self.root, *name.split("/"))
 
     def _position(self, i: int) -> int:
         n = len(self._keys)

@@ -18,6 +18,8 @@ _TAR_NAME = re.compile(rf"shards/[0-9]{{{SHARD_DIGITS},}}\.tar")
 # Temporaries are ``.<name>.tmp-<pid>`` beside their file (mfsgen.common.atomic).
 _SHARD = rf"[0-9]{{{SHARD_DIGITS},}}"
 _HEX = "[0-9a-f]"
+_CACHE_FILE = rf"{_HEX}{{2}}/{_HEX}{{64}}\.exr"
+_CACHE_ENTRY = re.compile(rf"(.+/)?{_CACHE_FILE}")
 INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, LOCK = (
     "index.parquet",
     "inputs.parquet",
@@ -70,6 +72,18 @@ def check_tar_name(name: object) -> str:
     root), else UnsafePathError: every path built from an index's ``tar`` column goes through this."""
     if not isinstance(name, str) or not _TAR_NAME.fullmatch(name):
         raise UnsafePathError(f"tar {name!r} is not a shard name mfsgen writes (shards/NNNNNN.tar)")
+    return name
+
+
+def check_depth_cache_name(name: object) -> str:
+    """``name`` when it is a depth cache entry mfsgen writes in an index's ``depth_cache`` column
+    (``depth_cache/xx/<sha256>.exr`` relative to the root, or an absolute path or URL ending in
+    ``xx/<sha256>.exr``: a cache shared by runs, depth.cache_dir) with no ``.``, ``..`` or empty
+    part, else UnsafePathError: every path built from that column goes through this check (a
+    relative one then stays below the root)."""
+    parts = name.split("://", 1)[-1].removeprefix("/").split("/") if isinstance(name, str) else []
+    if not isinstance(name, str) or {"", ".", ".."} & set(parts) or not _CACHE_ENTRY.fullmatch(name):
+        raise UnsafePathError(f"depth_cache {name!r} is not a depth cache entry mfsgen writes (depth_cache/xx/<sha256>.exr)")
     return name
 
 

@@ -10,6 +10,7 @@ records.
 from __future__ import annotations
 
 import hashlib
+import os
 import types
 from collections.abc import Mapping, Sequence
 from typing import IO, Any
@@ -17,6 +18,7 @@ from typing import IO, Any
 import numpy as np
 
 from mfsgen.common import storage
+from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import UnsafePathError, check_tar_name
 from mfsgen.shards.members import all_fields, decode_member, field_column
@@ -61,8 +63,9 @@ class MemberReader:
         self._tar: str | None = None
 
     def tar_path(self, row: Mapping[str, Any]) -> str:
-        """The path of the row's tar; SampleReadError for a failed row or a tar name that would
-        leave the folder (an index row never decides where mfsgen reads)."""
+        """The path of the row's tar; SampleReadError for a failed row, a tar name that would
+        leave the folder (an index row never decides where mfsgen reads) or a tar that is, or lies
+        through, a symbolic link (its bytes would be another folder's)."""
         tar = row.get("tar")
         if tar is None:
             raise SampleReadError(row["key"], None, None, None, f"failed ({row.get('error')}); it has no members to read")
@@ -70,7 +73,11 @@ class MemberReader:
             check_tar_name(tar)
         except UnsafePathError as error:
             raise SampleReadError(row["key"], None, None, None, str(error)) from error
-        return storage.join(self.root, *tar.split("/"))
+        path = storage.join(self.root, *tar.split("/"))
+        if storage.is_local(self.root) and (link := linked_part(storage.local_path(self.root), tar)) is not None:
+            why = f"is read through the symbolic link {link} (-> {os.readlink(link)}): mfsgen reads only the output's own files"
+            raise SampleReadError(row["key"], None, path, None, why)
+        return path
 
     def _file(self, row: Mapping[str, Any]) -> tuple[IO[bytes], str]:
         path = self.tar_path(row)
