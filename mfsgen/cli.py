@@ -274,7 +274,7 @@ def models_pull(name: str, cache_dir) -> None:
         path = zoo.pull(name, cache_dir=cache_dir, progress=True)
     except KeyError:
         _fail(f"unknown model {name!r}; see `mfsgen models list`", 2)
-    except (zoo.DownloadError, OSError) as error:
+    except (zoo.DownloadError, OSError, ValueError) as error:  # ValueError: a link in the cache (confined)
         _fail(str(error), 1)
     click.echo(str(path))
 

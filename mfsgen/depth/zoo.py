@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from mfsgen import __version__
 from mfsgen.common.atomic import atomic_write_bytes, create_new, open_in_place
+from mfsgen.common.confined import check_inside, open_regular
 
 CHUNK = 1 << 20
 RETRYABLE_HTTP = (429, 500, 502, 503, 504)
@@ -473,8 +474,8 @@ def _record_file(path: Path) -> Path:
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    with open(path, "rb") as handle:
+    """Hex SHA-256 of a file's bytes; NotAFileError for a FIFO or a device (reading would block)."""
+    with open_regular(path) as handle:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
@@ -574,9 +575,10 @@ def _write_record(path: Path, digest: str) -> None:
 def _check(entry: ZooEntry, path: Path) -> str:
     """The digest of a cached model after checking it against its record and the published one."""
     record = _record_file(path)
-    if not record.is_file():
+    if not record.is_file():  # a FIFO too: never read
         raise ModelDigestError(f"{path} has no recorded checksum ({record.name}); run `mfsgen models pull {entry.name}` again")
-    recorded = record.read_text().split()[0].lower()
+    with open_regular(record) as handle:
+        recorded = (handle.read().decode(errors="replace").split() or [""])[0].lower()  # empty: a mismatch
     digest = sha256_file(path)
     expected = (entry.sha256 or recorded).lower()
     if digest != recorded or digest != expected:
@@ -618,6 +620,9 @@ def pull(name: str | ZooEntry, cache_dir: str | os.PathLike[str] | None = None, 
     """
     entry = get_entry(name) if isinstance(name, str) else name
     path = model_file(entry.name, cache_dir)
+    # the cache may be reached through a link (MFSGEN_CACHE on a big disk); nothing pull writes below it
+    written = (path, path.with_name(path.name + ".part"), _record_file(path))
+    check_inside(path.parent.parent, [f"models/{p.name}" for p in written], "mfsgen models pull")
     if entry.non_commercial:
         warnings.warn(f"{entry.name} is licensed {entry.licence}: non-commercial use only", UserWarning, stacklevel=2)
     if path.exists():

@@ -288,6 +288,8 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         cache_dirs=run_plan.cache_dirs,
         storage=run_plan.storage,
     )
+    if run_plan.depth is not None and run_plan.depth.cache and run_plan.depth.cache_dir:
+        safety.check_shared_cache(run_plan.depth.cache_dir)
     model = _load_models(run_plan, resources)
     try:
         depth_mode = depth_pass.resolve_mode(manifest.executor.depth, model)

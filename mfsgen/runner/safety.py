@@ -12,6 +12,7 @@
   ``depth_pass/``, ``inpaint_cache/``, the top-level files, anything below those folders) that is a
   symbolic link is refused before anything is written (`mfsgen.common.confined`): a write through
   it would land outside the output folder, a read would carry foreign bytes into the run.
+  `check_shared_cache` does the same for a depth cache shared by runs (``depth.cache_dir``).
 - `remove_temporaries`: the temporaries (``.NAME.tmp-PID``) that killed processes left in the
   output folder, at the start of a run and again at its end (a worker killed mid-shard leaves
   one that its retry does not reuse).
@@ -150,6 +151,18 @@ def check_links(layout: OutputLayout) -> None:
     found = link_problems(layout)
     if found:
         raise UnsafeOutputError(found[0])
+
+
+def check_shared_cache(cache_dir: str) -> None:
+    """Raise UnsafeOutputError when a depth cache shared by runs (``depth.cache_dir``, local) holds
+    a symbolic link where a run writes (its ``xx/`` folders and maps): the folder itself may be
+    reached through a link, nothing below it."""
+    if not storage.is_local(cache_dir):
+        return
+    root = storage.local_path(cache_dir).expanduser()
+    found = links_below(root, sorted(entry.name for entry in root.iterdir())) if root.is_dir() else []
+    if found:
+        raise UnsafeOutputError(f"depth.cache_dir: {describe_links(found, root)}; a run writes only inside it: remove them")
 
 
 def _files(layout: OutputLayout) -> list[str]:

@@ -1,7 +1,8 @@
 """Links and non-files where the other commands write (issue 31, items 1, 2 and 9, round two):
 `mfsgen eval --out` and its error maps, the `stats` and `preview` figures, a hard link planted
-in an export's DEST, and a FIFO where mfsgen reads a file. Nothing is written through a link,
-nothing foreign counts as mfsgen's, and nothing blocks: each gets one clear error line."""
+in an export's DEST, the model cache, a shared depth cache, and a FIFO where mfsgen reads a
+file. Nothing is written through a link, nothing foreign counts as mfsgen's, and nothing blocks:
+each gets one clear error line."""
 
 from __future__ import annotations
 
@@ -17,11 +18,13 @@ from click.testing import CliRunner
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_pfm
+from mfsgen.depth.zoo import list_models
 from mfsgen.loaders.export import export
-from mfsgen.runner.run import run
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.run import RunError, run
 from tests.evaluation.benchmark_folders import write_kitti
 from tests.helpers.shards import build_output
-from tests.hostile.test_links import USERS, _manifest, _tree
+from tests.hostile.test_links import USERS, _manifest, _raw, _tree
 
 # a reader that blocked on a FIFO would never return: the CLI runs in a child with this limit
 SECONDS = 120
@@ -187,3 +190,37 @@ def test_verify_reports_a_fifo_at_a_name_mfsgen_writes(tmp_path, finished, plant
     result = _cli("verify", str(out), "--no-progress")
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert f"{planted} is a FIFO (named pipe), not the file mfsgen writes there" in result.stdout
+
+
+# --- the model cache and a depth cache shared by runs ----------------------------------------------
+
+
+@pytest.mark.parametrize("planted", ["models", "models/{name}.onnx.sha256", "models/{name}.onnx.part", "fifo"])
+def test_models_pull_refuses_links_and_fifos_in_the_cache_before_downloading(tmp_path, user_folder, planted):
+    name = list_models()[0].name
+    cache = tmp_path / "cache"
+    (cache / "models").mkdir(parents=True)
+    if planted == "fifo":
+        os.mkfifo(cache / "models" / f"{name}.onnx")  # hashing it would block
+    else:
+        link = cache / planted.format(name=name)
+        if planted == "models":
+            (cache / "models").rmdir()
+        link.symlink_to(user_folder if planted == "models" else user_folder / "stats.png")
+    before = _tree(user_folder)
+    result = CliRunner().invoke(main, ["models", "pull", name, "--cache-dir", str(cache)])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert "is a FIFO (named pipe)" in result.output if planted == "fifo" else "is a symbolic link" in result.output
+    assert _tree(user_folder) == before
+
+
+def test_a_run_refuses_a_link_inside_a_shared_depth_cache(tmp_path, user_folder):
+    cache = tmp_path / "shared_cache"
+    cache.mkdir()
+    (cache / "ab").symlink_to(user_folder)
+    raw = _raw(tmp_path, tmp_path / "out")
+    raw["depth"] |= {"cache": True, "cache_dir": str(cache)}
+    before = _tree(user_folder)
+    with pytest.raises(RunError, match=r"depth.cache_dir: .* holds symbolic links where mfsgen writes: ab -> "):
+        run(manifest_module.validate(raw), progress=False)
+    assert _tree(user_folder) == before
