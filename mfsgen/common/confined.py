@@ -54,7 +54,13 @@ def open_regular(path: str | os.PathLike[str]) -> io.BufferedReader:
     """``path`` opened for reading (binary), NotAFileError unless it is a regular file (a link to
     one is followed, as readers do). Opened without blocking (``O_NONBLOCK``), so a FIFO is refused
     instead of waiting for a writer that never comes."""
-    descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    try:
+        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | os.O_CLOEXEC)
+    except OSError as error:  # a socket cannot be opened at all (ENXIO)
+        mode = os.stat(path).st_mode if os.path.exists(path) else stat.S_IFREG
+        if stat.S_ISREG(mode):
+            raise
+        raise NotAFileError(f"{path} is {kind(mode)}, not a file: mfsgen reads only regular files there; remove it") from error
     mode = os.fstat(descriptor).st_mode
     if not stat.S_ISREG(mode):
         os.close(descriptor)

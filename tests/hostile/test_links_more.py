@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -18,8 +19,10 @@ from click.testing import CliRunner
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_pfm
+from mfsgen.common.confined import NotAFileError
 from mfsgen.depth.zoo import list_models
 from mfsgen.loaders.export import export
+from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import RunError, run
 from tests.evaluation.benchmark_folders import write_kitti
@@ -224,3 +227,17 @@ def test_a_run_refuses_a_link_inside_a_shared_depth_cache(tmp_path, user_folder)
     with pytest.raises(RunError, match=r"depth.cache_dir: .* holds symbolic links where mfsgen writes: ab -> "):
         run(manifest_module.validate(raw), progress=False)
     assert _tree(user_folder) == before
+
+
+@pytest.mark.parametrize("kind", ["socket", "device"])
+def test_a_socket_or_device_where_mfsgen_reads_the_index_is_named(tmp_path, finished, kind):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    (out / "index.parquet").unlink()
+    if kind == "socket":
+        listener = socket.socket(socket.AF_UNIX)
+        listener.bind(str(out / "index.parquet"))
+        listener.close()
+    else:
+        (out / "index.parquet").symlink_to("/dev/zero")  # read to the end, it never ends
+    with pytest.raises(NotAFileError, match="index.parquet is a (socket|character device), not a file"):
+        open_dataset(out)
