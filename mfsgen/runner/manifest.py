@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 
+from mfsgen.common.confined import NotAFileError, open_regular
 from mfsgen.common.settings import (
     SettingsError,
     build,
@@ -233,7 +234,10 @@ def load(path: str | Path, *, assignments: Sequence[str] = (), pipeline: str | N
     """Read, expand and validate a manifest file; relative input and output paths stay as written."""
     path = Path(path)
     try:
-        text = path.read_text()
+        with open_regular(path) as handle:  # a FIFO is refused, not waited on
+            text = handle.read().decode()
+    except NotAFileError as error:
+        raise ManifestError(f"cannot read manifest {error}") from error
     except OSError as error:
         raise ManifestError(f"cannot read manifest {path}: {error.strerror}") from error
     try:

@@ -26,6 +26,7 @@ from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import RunError, run
 from tests.evaluation.benchmark_folders import write_kitti
+from tests.helpers.onnx_models import make_stereo_like
 from tests.helpers.shards import build_output
 from tests.hostile.test_links import USERS, _manifest, _raw, _tree
 
@@ -241,3 +242,13 @@ def test_a_socket_or_device_where_mfsgen_reads_the_index_is_named(tmp_path, fini
         (out / "index.parquet").symlink_to("/dev/zero")  # read to the end, it never ends
     with pytest.raises(NotAFileError, match="index.parquet is a (socket|character device), not a file"):
         open_dataset(out)
+
+
+def test_curate_names_a_fifo_at_the_resolved_manifest(tmp_path, finished):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    (out / "manifest.resolved.yaml").unlink()
+    os.mkfifo(out / "manifest.resolved.yaml")
+    model = make_stereo_like(tmp_path / "stereo.onnx")
+    result = _cli("curate", str(out), "--model", str(model), "--rounds", "1", "--max", "0")
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "manifest.resolved.yaml is a FIFO (named pipe), not a file" in result.stderr
