@@ -17,6 +17,7 @@ that the folder and ``shards/`` hold nothing else.
 from __future__ import annotations
 
 import json
+import os
 import stat
 import tarfile
 import time
@@ -206,11 +207,12 @@ def _verify_tar(
 ) -> tuple[list[Problem], int, int]:
     """(problems, members checked, bytes read) for one tar and its successful index rows."""
     path = root / tar
-    if not path.is_file():
+    if path.is_symlink() or not path.is_file():  # a link's bytes are another folder's, a FIFO's never end
         done(len(rows))
+        what = f"is {kind(path.lstat().st_mode)}" if os.path.lexists(path) else "does not exist"
         if not rows:
-            return [Problem("bad_shard_record", f"{tar} is missing", tar=tar)], 0, 0
-        return [Problem("missing_sample", f"its tar {tar} does not exist", row["key"], tar) for row in rows], 0, 0
+            return [Problem("bad_shard_record", f"{tar} {what}", tar=tar)], 0, 0
+        return [Problem("missing_sample", f"its tar {tar} {what}", row["key"], tar) for row in rows], 0, 0
     problems: list[Problem] = []
     checked = read = 0
     size = path.stat().st_size

@@ -252,3 +252,19 @@ def test_curate_names_a_fifo_at_the_resolved_manifest(tmp_path, finished):
     result = _cli("curate", str(out), "--model", str(model), "--rounds", "1", "--max", "0")
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     assert "manifest.resolved.yaml is a FIFO (named pipe), not a file" in result.stderr
+
+
+@pytest.mark.parametrize("kind", ["symlink", "fifo"])
+def test_verify_does_not_read_a_linked_or_fifo_tar_as_the_shard(tmp_path, finished, kind):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    tar = out / "shards" / "000000.tar"
+    if kind == "symlink":
+        shutil.move(tar, tmp_path / "elsewhere.tar")  # the very bytes: only the link is wrong
+        tar.symlink_to(tmp_path / "elsewhere.tar")
+    else:
+        tar.unlink()
+        os.mkfifo(tar)
+    result = _cli("verify", str(out), "--no-progress")
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    what = "a symbolic link" if kind == "symlink" else "a FIFO (named pipe)"
+    assert f"its tar shards/000000.tar is {what}" in result.stdout, result.stdout
