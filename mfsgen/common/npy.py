@@ -18,6 +18,7 @@ from typing import IO
 import numpy as np
 from numpy.lib import format as npy_format
 
+from mfsgen.common.confined import open_regular
 from mfsgen.common.constants import MAX_PIXELS_LIMIT
 
 _HEADER_READERS = {(1, 0): npy_format.read_array_header_1_0, (2, 0): npy_format.read_array_header_2_0}
@@ -53,7 +54,7 @@ def read_map(handle: IO[bytes], size: int) -> np.ndarray:
 
 def read_npy_map(path: Path) -> np.ndarray:
     """`read_map` of an ``.npy`` file."""
-    with open(path, "rb") as handle:
+    with open_regular(path) as handle:  # a FIFO is refused, not waited on
         return read_map(handle, os.fstat(handle.fileno()).st_size)
 
 

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from mfsgen.common.codecs import decode_exr, decode_pfm
+from mfsgen.common.confined import open_regular
 from mfsgen.common.npy import read_npy_map
 from mfsgen.common.opencv_log import quiet_opencv
 
@@ -27,19 +28,25 @@ class PredictionError(ValueError):
     """A prediction that is missing, ambiguous or unreadable; names the file."""
 
 
+def _read(path: Path) -> bytes:
+    with open_regular(path) as handle:  # a FIFO is refused (NotAFileError), not waited on
+        return handle.read()
+
+
 def read_prediction(path: Path) -> np.ndarray:
     """A disparity file -> (H, W) float32 pixels (PNG 0 -> NaN). The format follows the extension."""
     suffix = path.suffix.lower()
     try:
         if suffix == ".pfm":
-            return decode_pfm(path.read_bytes())
+            return decode_pfm(_read(path))
         if suffix == ".exr":
-            return decode_exr(path.read_bytes())
+            return decode_exr(_read(path))
         if suffix == ".npy":  # the header checked before anything is allocated (mfsgen.common.npy)
             return read_npy_map(path).astype(np.float32)
         if suffix == ".png":
+            data = _read(path)
             with quiet_opencv:  # the error below says what is wrong, not OpenCV's log lines
-                raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+                raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
             if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
                 what = "unreadable" if raw is None else f"{raw.dtype} with shape {raw.shape}"
                 raise ValueError(f"a PNG prediction is single-channel uint16 (disparity x 256), got {what}")

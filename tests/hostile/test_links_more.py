@@ -268,3 +268,14 @@ def test_verify_does_not_read_a_linked_or_fifo_tar_as_the_shard(tmp_path, finish
     assert result.returncode == 1 and "Traceback" not in result.stderr
     what = "a symbolic link" if kind == "symlink" else "a FIFO (named pipe)"
     assert f"its tar shards/000000.tar is {what}" in result.stdout, result.stdout
+
+
+def test_eval_names_a_fifo_among_the_predictions(tmp_path, kitti):
+    base = Path(shutil.copytree(kitti[0].parent, tmp_path / "base"))
+    (base / "pred" / "000001_10.pfm").unlink()
+    (base / "pred" / "000001_10").mkdir()  # the Middlebury layout: <name>/disp0*.pfm
+    os.mkfifo(base / "pred" / "000001_10" / "disp0.pfm")
+    args = ["--root", str(base / "kitti"), "--pred", str(base / "pred"), "--split", "all", "--no-progress"]
+    result = _cli("eval", "--benchmark", "kitti2015", *args)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "000001_10/disp0.pfm is a FIFO (named pipe), not a file" in result.stderr
