@@ -199,7 +199,7 @@ def test_verify_reports_a_fifo_at_a_name_mfsgen_writes(tmp_path, finished, plant
 # --- the model cache and a depth cache shared by runs ----------------------------------------------
 
 
-@pytest.mark.parametrize("planted", ["models", "models/{name}.onnx.sha256", "models/{name}.onnx.part", "fifo"])
+@pytest.mark.parametrize("planted", ["models", "models/{name}.onnx", "models/{name}.onnx.sha256", "fifo"])
 def test_models_pull_refuses_links_and_fifos_in_the_cache_before_downloading(tmp_path, user_folder, planted):
     name = list_models()[0].name
     cache = tmp_path / "cache"

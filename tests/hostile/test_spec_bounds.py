@@ -7,7 +7,8 @@ from __future__ import annotations
 import pytest
 
 from mfsgen.depth.onnx_model import load_depth_model
-from mfsgen.depth.spec import MAX_INFERENCE_SIDE, ModelSpec, ModelSpecError, TensorSignature, bind_spec
+from mfsgen.depth.spec import ModelSpec, ModelSpecError, TensorSignature, bind_spec
+from mfsgen.onnx.sizes import MAX_INFERENCE_SIDE
 from mfsgen.synthesis.inpaint_spec import InpaintSpec, bind_inpaint_spec
 from tests.helpers.onnx_models import make_midas_v31_like
 
