@@ -30,7 +30,7 @@ from tqdm import tqdm
 from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.confined import describe_links, links_below
-from mfsgen.loaders.export_record import Recorded, is_recorded, read_written, record_written
+from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
 from mfsgen.loaders.reader import StereoDataset, open_dataset
@@ -80,20 +80,21 @@ def _is_complete(dest: Path, fmt: ExportFormat, key: str, shard: int, fields: Se
     return all(is_recorded(dest, path, recorded) for path in fmt.paths(key, shard, fields).values())
 
 
-def _export_samples(dataset: StereoDataset, dest: str, fmt: ExportFormat) -> tuple[int, int]:
-    """Write every sample of `dataset`; returns (samples written, pixels marked invalid)."""
+def _export_samples(dataset: StereoDataset, dest: str, fmt: ExportFormat) -> tuple[int, int, Digests]:
+    """Write every sample of `dataset`; returns (samples written, pixels marked invalid, what
+    was written: `export_record.digests`)."""
     shards = dataset.index["shard"].to_pylist()
     invalid = 0
-    recorded: dict[str, bytes] = {}
+    recorded: Digests = {}
     with ThreadPoolExecutor(WRITER_THREADS) as writers:
         for i in range(len(dataset)):
             # every member: a format's derived files may use one it has no slot for (occ.png)
             written = fmt.sample_files(dataset.key(i), int(shards[i]), dataset.read_members(i, _fields(dataset)))
             write_files(Path(dest), written, writers)
-            recorded |= written.files | {path: written.files[source] for path, source in written.links.items()}
+            files = digests(written.files)
+            recorded |= files | {path: files[source] for path, source in written.links.items()}
             invalid += written.invalid
-    record_written(Path(dest), recorded)  # last: a task cut short is redone
-    return len(dataset), invalid
+    return len(dataset), invalid, recorded
 
 
 def _chunks(positions: Sequence[int], size: int) -> Iterator[list[int]]:
@@ -138,12 +139,13 @@ def _write_samples(
     size = max(1, min(CHUNK, -(-len(todo) // jobs)))
     tasks = (dataset.subset(chunk) for chunk in _chunks(todo, size))
     if jobs == 1:
-        results: Iterator[tuple[int, int]] = (_export_samples(task, str(dest), fmt) for task in tasks)
+        results: Iterator[tuple[int, int, Digests]] = (_export_samples(task, str(dest), fmt) for task in tasks)
     else:
         calls = (joblib.delayed(_export_samples)(task, str(dest), fmt) for task in tasks)
         results = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
     written = invalid = 0
-    for count, bad in results:
+    for count, bad, files in results:
+        append_written(dest, files)  # once the task's files are all written: a task cut short is redone
         written, invalid = written + count, invalid + bad
         bar.update(count)
     return written, invalid
@@ -189,6 +191,7 @@ def export(
     with tqdm(total=len(dataset), initial=len(dataset) - len(todo), unit="sample", disable=not progress, file=sys.stderr) as bar:
         written, invalid = _write_samples(dataset, dest, layout, todo, jobs, bar)
     write_files(dest, SampleFiles(layout.folder_files(samples, fields), {}))
+    finish_written(dest)
     summary = {**record, "complete": True, "written": written, "skipped": len(dataset) - len(todo)}
     summary |= {"invalid_pixels": invalid, "notes": notes}
     atomic_write_bytes(dest / RECORD, json.dumps(summary, indent=1).encode())

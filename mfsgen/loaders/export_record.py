@@ -2,11 +2,14 @@
 
 A file at a sample's path is no proof that the export made it: a hard link planted there (to a
 file of the user's, or of anyone's) would be counted as a finished sample and carried into the
-dataset. So after each chunk of samples is written, the size and SHA-256 of every file it wrote
-go into ``DEST/.mfsgen_export/<digest>.json`` (`record_written`; the same bytes whatever the
-workers). On resume a file is complete when, looked at without following links, it is a regular
-file of the recorded size and SHA-256 (`is_recorded`): anything else is written again (by rename,
-never through the file). Resuming reads DEST's files once, far less work than making them.
+dataset. So as each task of samples finishes, the exporting process appends the size and SHA-256
+of every file the task wrote to ``DEST/mfsgen_export.files.jsonl`` (`append_written`: one JSON
+line per task, opened without following links), and when the export is complete it rewrites the
+file sorted by path (`finish_written`: the same bytes whatever the workers). On resume a file is
+complete when, looked at without following links, it is a regular file of a recorded size and
+SHA-256 (`is_recorded`); anything else is written again (by rename, never through the file).
+Resuming reads DEST's files once, far less work than making them. The record is a file at DEST's
+top, beside ``mfsgen_export.json``, where no loader lists samples.
 """
 
 from __future__ import annotations
@@ -19,38 +22,66 @@ from collections import defaultdict
 from collections.abc import Mapping
 from pathlib import Path
 
-from mfsgen.common.atomic import atomic_write_bytes
+from mfsgen.common.atomic import atomic_write_bytes, open_in_place
 from mfsgen.common.confined import NotAFileError, open_regular
 
-WRITTEN = ".mfsgen_export"
+WRITTEN = "mfsgen_export.files.jsonl"
 
-Recorded = Mapping[str, set[tuple[int, str]]]  # (size, SHA-256) by path relative to DEST ('/'-separated)
+Digests = dict[str, tuple[int, str]]  # (size, SHA-256) by path relative to DEST ('/'-separated)
+Recorded = Mapping[str, set[tuple[int, str]]]
 
 
-def record_written(dest: Path, files: Mapping[str, bytes]) -> None:
-    """Record the files (relative path -> bytes) just written into ``dest``: one JSON file,
-    named by the digest of its text, written atomically."""
-    entries = {path: [len(data), hashlib.sha256(data).hexdigest()] for path, data in sorted(files.items())}
-    text = json.dumps(entries, indent=0).encode()
-    atomic_write_bytes(dest / WRITTEN / f"{hashlib.sha256(text).hexdigest()[:32]}.json", text)
+def digests(files: Mapping[str, bytes]) -> Digests:
+    """The size and SHA-256 of each file's bytes, by path."""
+    return {path: (len(data), hashlib.sha256(data).hexdigest()) for path, data in files.items()}
+
+
+def _line(written: Digests) -> bytes:
+    return json.dumps(dict(sorted(written.items())), separators=(",", ":")).encode() + b"\n"
+
+
+def append_written(dest: Path, written: Digests) -> None:
+    """Append one task's files to the record, fsynced (a line cut by a kill is ignored when read)."""
+    descriptor = open_in_place(dest / WRITTEN, os.O_WRONLY | os.O_APPEND, "the export's record")
+    with os.fdopen(descriptor, "ab") as handle:
+        handle.write(_line(written))
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def _lines(dest: Path) -> list[Digests]:
+    """The record's lines in the order written. Lines that do not read (cut by a kill or a full
+    disk, edited) count as absent: their samples are written again."""
+    path = dest / WRITTEN
+    if not os.path.lexists(path) or path.is_symlink():  # a link: the export refused it already
+        return []
+    with open_regular(path) as handle:
+        text = handle.read()
+    found = []
+    for line in text.splitlines():
+        try:
+            found.append({str(name): (int(size), str(digest)) for name, (size, digest) in json.loads(line).items()})
+        except (ValueError, TypeError, AttributeError):
+            continue
+    return found
 
 
 def read_written(dest: Path) -> Recorded:
-    """Every record in ``dest``, merged: each path's (size, SHA-256) entries. A record that does
-    not read (cut by a full disk, edited) counts as absent: its samples are written again."""
+    """Every recorded (size, SHA-256) of each path."""
     found: defaultdict[str, set[tuple[int, str]]] = defaultdict(set)
-    folder = dest / WRITTEN
-    if not folder.is_dir() or folder.is_symlink():
-        return found
-    for path in sorted(folder.glob("*.json")):
-        try:
-            with open_regular(path) as handle:
-                entries = json.loads(handle.read())
-            for name, (size, digest) in entries.items():
-                found[name].add((int(size), str(digest)))
-        except (OSError, ValueError, TypeError, AttributeError):
-            continue
+    for line in _lines(dest):
+        for name, entry in line.items():
+            found[name].add(entry)
     return found
+
+
+def finish_written(dest: Path) -> None:
+    """Rewrite the record as one line sorted by path, each path's last entry (what it holds now),
+    atomically, once every sample is written."""
+    merged: Digests = {}
+    for line in _lines(dest):
+        merged |= line
+    atomic_write_bytes(dest / WRITTEN, _line(merged))
 
 
 def _sha256(path: Path) -> str | None:
@@ -62,10 +93,10 @@ def _sha256(path: Path) -> str | None:
 
 
 def is_recorded(dest: Path, path: str, recorded: Recorded) -> bool:
-    """Whether ``dest/path`` is a file this export wrote (`record_written`), unchanged."""
+    """Whether ``dest/path`` is a file this export wrote (`append_written`), unchanged."""
     try:
         info = os.lstat(dest / path)
     except FileNotFoundError:
         return False
-    digests = {digest for size, digest in recorded.get(path, ()) if size == info.st_size}
-    return stat.S_ISREG(info.st_mode) and bool(digests) and _sha256(dest / path) in digests
+    known = {digest for size, digest in recorded.get(path, ()) if size == info.st_size}
+    return stat.S_ISREG(info.st_mode) and bool(known) and _sha256(dest / path) in known
