@@ -28,6 +28,7 @@ from typing import Any
 import pyarrow as pa
 
 from mfsgen.common import storage
+from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
 from mfsgen.shards import index as index_stage
@@ -106,6 +107,9 @@ def _copy_depth_cache(part: Part, rows: Sequence[Mapping[str, Any]], merged: Out
     for relative in sorted({row["depth_cache"] for row in rows if row["depth_cache"] and "://" not in row["depth_cache"]}):
         if Path(relative).is_absolute():
             continue  # a cache outside the folder stays where it is
+        if part.layout.is_local and (link := linked_part(storage.local_path(part.layout.root), relative)) is not None:
+            why = f"lies through the symbolic link {link}: a merge copies only a part's own files"
+            raise MergeError(f"{relative} of {part.layout.root} {why}")
         target = storage.join(merged.root, *relative.split("/"))
         if not merged.storage.exists(target):
             merged.storage.put_bytes(target, part.layout.storage.read_bytes(storage.join(part.layout.root, *relative.split("/"))))

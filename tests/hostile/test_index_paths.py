@@ -1,7 +1,8 @@
 """Index rows never decide where mfsgen reads (issue 31, items 2 and 5, round two): a
 ``depth_cache`` entry that lies through a symbolic link in the output folder, and a ``tar`` whose
-``shards/`` folder or file is a link, are refused by name instead of read (the entries' names
-themselves are checked by `mfsgen.shards.layout.check_depth_cache_entry` and `check_tar_name`)."""
+``shards/`` folder or file is a link, are refused by name instead of read, by the reader and by
+`mfsgen merge` (the entries' names themselves are checked by
+`mfsgen.shards.layout.check_depth_cache_entry` and `check_tar_name`)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,13 @@ from pathlib import Path
 import pytest
 
 from mfsgen.loaders.reader import open_dataset
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.merge import MergeError, merge
+from mfsgen.runner.run import run
 from mfsgen.shards.layout import UnsafePathError
 from mfsgen.shards.read import SampleReadError
 from tests.helpers.shards import build_output
+from tests.hostile.test_links import _raw
 
 
 @pytest.fixture(scope="module")
@@ -40,3 +45,18 @@ def test_a_tar_read_through_a_link_is_refused(out, tmp_path, linked):
     (out / linked).symlink_to(tmp_path / "moved")
     with pytest.raises(SampleReadError, match=f"is read through the symbolic link {out / linked}"):
         open_dataset(out)[0]
+
+
+def test_merge_never_copies_a_depth_cache_entry_through_a_link(tmp_path):
+    parts = []
+    for name in ("a", "b"):
+        raw = _raw(tmp_path / name, tmp_path / name / "out")
+        raw["depth"] |= {"cache": True}
+        run(manifest_module.validate(raw), progress=False)
+        parts.append(tmp_path / name / "out")
+    cache = parts[0] / "depth_cache"
+    shutil.move(cache, tmp_path / "elsewhere")
+    cache.symlink_to(tmp_path / "elsewhere")
+    with pytest.raises(MergeError, match=f"lies through the symbolic link {cache}"):
+        merge(parts, tmp_path / "merged")
+    assert not list((tmp_path / "merged").rglob("*.exr"))
