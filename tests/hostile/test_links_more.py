@@ -279,3 +279,13 @@ def test_eval_names_a_fifo_among_the_predictions(tmp_path, kitti):
     result = _cli("eval", "--benchmark", "kitti2015", *args)
     assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
     assert "000001_10/disp0.pfm is a FIFO (named pipe), not a file" in result.stderr
+
+
+@pytest.mark.parametrize("planted", ["kitti2015_metrics.json", "error_maps"])
+def test_eval_refuses_a_dangling_relative_link_and_creates_nothing_where_it_leads(tmp_path, kitti, planted):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / planted).symlink_to("../created_by_mfsgen")  # relative, leading nowhere yet
+    result = _eval(kitti, out, "--error-maps")
+    assert result.exit_code == 1 and f"{out / planted} is a symbolic link (-> ../created_by_mfsgen)" in result.output
+    assert not (tmp_path / "created_by_mfsgen").exists()
