@@ -53,9 +53,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.helper
 
 from mfsgen.depth import zoo  # noqa: E402
 from mfsgen.onnx import network  # noqa: E402
-from mfsgen.runner.inpaint_pass import InpaintServer  # noqa: E402
 from mfsgen.synthesis import inpaint_model  # noqa: E402
 from mfsgen.synthesis.fill import fill_holes  # noqa: E402
+from mfsgen.synthesis.inpaint_pass import InpaintServer  # noqa: E402
 from mfsgen.synthesis.warp import warp_with_zbuffer  # noqa: E402
 from tests.helpers.onnx_models import make_conv_inpaint_like  # noqa: E402
 

@@ -350,3 +350,15 @@ def verified_model_path(name: str | ZooEntry, cache_dir: str | os.PathLike[str] 
     if not path.is_file():
         raise ModelNotPulledError(not_available(entry, path))
     return path, _check(entry, path)
+
+
+def model_problems(model: str, task: Task, where: str) -> list[str]:
+    """What ``mfsgen validate`` says of the setting ``where`` naming the ``task`` model ``model``:
+    a zoo model not downloaded, or neither a zoo model nor an existing file; empty when it can load."""
+    registry = ZOO if task == "depth" else INPAINT_ZOO
+    if model in registry:
+        path = model_file(model)
+        return [] if path.is_file() else [f"{where}: {not_available(registry[model], path)}"]
+    if not Path(model).expanduser().is_file():
+        return [f"{where}: {unknown_model(model, task)}"]
+    return []

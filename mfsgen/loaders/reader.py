@@ -33,7 +33,17 @@ from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
 from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_depth_cache_entry, sample_key
-from mfsgen.shards.members import FIELDS, all_fields, all_members, field_column, member
+from mfsgen.shards.members import (
+    FIELDS,
+    VIEW_MEMBERS,
+    ViewFields,
+    all_fields,
+    all_members,
+    field_column,
+    member,
+    sample_view_fields,
+    view_stat_column,
+)
 from mfsgen.shards.read import MemberChecksumError as MemberChecksumError  # re-exported: readers catch it here
 from mfsgen.shards.read import MemberReader, SampleReadError
 
@@ -294,10 +304,16 @@ class StereoDataset:
             for field in all_fields()
             if f"{field_column(field)}_offset" in index.column_names  # a member registered after the output was made
         }
-        # the standard members, and the optional ones this output's pipeline wrote
+        # the standard members, and the optional ones and extra views' this output's pipeline wrote
         self.fields: tuple[str, ...] = FIELDS + tuple(
             f for f in self._locations if f not in FIELDS and len(self) and (self._locations[f][:, 0] >= 0).any()
         )
+        # the baseline of each extra view slot (synthesis.views), NaN where a sample has none
+        self._view_baselines = np.full((len(self), len(VIEW_MEMBERS)), np.nan)
+        for n, slot in enumerate(VIEW_MEMBERS):
+            column = view_stat_column(slot, "baseline")
+            if column in index.column_names and len(self):
+                self._view_baselines[:, n] = index[column].to_numpy(zero_copy_only=False)
 
     def __len__(self) -> int:
         return len(self._keys)
@@ -374,6 +390,13 @@ class StereoDataset:
                     log.warning("skipped: %s", error)
                     continue
                 yield sample
+
+    def views(self, i: int) -> tuple[ViewFields, ...]:
+        """Where each view of sample i is stored, in ascending baseline order: the source (0), the
+        right view (1) and the extra views of ``synthesis.views`` (`ViewFields`)."""
+        baselines = self._view_baselines[self._position(i)]
+        extra = {slot: float(b) for slot, b in zip(VIEW_MEMBERS, baselines, strict=True) if np.isfinite(b)}
+        return sample_view_fields(extra, self.fields)
 
     def depth(self, i: int) -> np.ndarray:
         """Sample i's cached raw relative inverse depth, (H, W) float32, from ``depth_cache``."""

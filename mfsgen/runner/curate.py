@@ -37,7 +37,7 @@ import math
 import os
 import stat
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +46,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
-from mfsgen.common.steps import Sample, Timers, run_step
+from mfsgen.common.steps import ShardTask
 from mfsgen.evaluation.benchmarks import GroundTruth, get_benchmark
 from mfsgen.evaluation.evaluate import score_prediction
 from mfsgen.evaluation.protocol import Protocol, rules_for
@@ -58,7 +58,8 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.run import locked_output, plan
-from mfsgen.runner.shard import RunContext, build_pipeline, encoded_row, inputs_digest, process_resources
+from mfsgen.runner.shard import RunContext, inputs_digest, process_resources, process_shard
+from mfsgen.runner.shard import curation_seed as curation_seed  # the seed rule of a round, documented here
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_wids_index
 from mfsgen.shards.curation import (
@@ -73,10 +74,7 @@ from mfsgen.shards.curation import (
 )
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
 from mfsgen.shards.layout import OutputLayout, is_written
-from mfsgen.shards.read import MemberReader, SampleReadError
 from mfsgen.shards.records import read_stats, shard_problems
-from mfsgen.shards.stats import ShardStats
-from mfsgen.shards.writer import ShardWriter
 from mfsgen.sources.listing import InputImage
 
 log = logging.getLogger("mfsgen")
@@ -84,8 +82,6 @@ log = logging.getLogger("mfsgen")
 # Samples are scored as `mfsgen eval` scores this benchmark's scenes (docs/curation.md).
 BENCHMARK = "middlebury"
 PROTOCOL: Protocol = "devkit"
-# Separates the curation seeds from every other stream drawn from a sample's seed.
-_CURATE_STREAM = 3
 SCORED_FIELDS = ("left.png", "right.png", "disp.exr")
 
 
@@ -126,12 +122,6 @@ class CurateSettings:
     def identity(self, model_sha256: str) -> dict[str, Any]:
         """What a curation's scores depend on (``curate/settings.json``)."""
         return {"model_sha256": model_sha256, "spec": dict(self.spec), "benchmark": BENCHMARK, "protocol": PROTOCOL}
-
-
-def curation_seed(seed: int, round_: int) -> int:
-    """The seed of a sample regenerated in round ``round_`` (>= 1) from a sample of seed ``seed``."""
-    state = np.random.SeedSequence([seed, round_, _CURATE_STREAM]).generate_state(1, np.uint64)[0]
-    return int(state >> np.uint64(1))
 
 
 def invalid_share(prediction: np.ndarray, valid: np.ndarray) -> float:
@@ -385,18 +375,18 @@ def _read_json(store: storage.Storage, path: str) -> dict[str, Any] | None:
 
 
 class Regenerator:
-    """Makes samples again with the run's own steps and seeds from :func:`curation_seed`."""
+    """Makes samples again with the run's own steps and seeds from :func:`curation_seed`: a round
+    of a shard is the runner's own shard task (`mfsgen.runner.shard.process_shard`) with those
+    samples, that round's seed rule and its staging folder."""
 
     def __init__(self, context: RunContext) -> None:
         self.context = context
-        self.resources = process_resources(context)
-        self.steps = build_pipeline(context.steps, self.resources)
-        self.inputs: Sequence[InputImage] = self.resources.inputs  # type: ignore[assignment]
+        self.inputs: Sequence[InputImage] = process_resources(context).inputs  # type: ignore[assignment]
 
     @classmethod
     def for_output(cls, layout: OutputLayout, threads: int) -> Regenerator:
         """The run of ``layout`` (its resolved manifest, which must still be the one it ran)."""
-        manifest = manifest_module.load(storage.local_path(layout.resolved_manifest))
+        manifest = manifest_module.load(storage.local_path(layout.resolved_manifest), own=False)  # allows no import
         # one process makes the few samples again: no workers, no cluster (the fingerprint ignores the executor)
         run_plan = plan(manifest.with_executor(backend="sequential", n_jobs=1, threads=threads), layout.root)
         recorded = json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint")
@@ -421,65 +411,15 @@ class Regenerator:
 
     def stage(self, round_: int, shard: int, indices: Sequence[int]) -> set[int]:
         """Write the shard with ``indices`` regenerated to ``curate/round<R>/``; the others are
-        copied byte for byte. A sample whose regeneration fails keeps its old members."""
-        layout = self.context.layout
-        store = layout.storage
-        rows = index_stage.read_table(layout.shard_index(shard), store=store).to_pylist()
-        by_index = {row["index"]: row for row in rows}
-        fresh = self.make(round_, [by_index[i] for i in indices])
-        out_rows = []
-        with (
-            MemberReader(layout.root, store, sequential=True) as source,
-            ShardWriter(layout.curate_file(round_, shard, ".tar"), store) as writer,
-        ):
-            for row in rows:
-                sample = fresh.get(row["index"])
-                if sample is not None and sample.members is not None:
-                    row = encoded_row(sample, shard, self.context) | {"curate_round": round_}
-                    row |= index_stage.member_columns(writer.add(sample.key, sample.members))
-                elif row["status"] == index_stage.STATUS_OK:
-                    row = row | index_stage.member_columns(writer.add(row["key"], _members(source, row)))
-                out_rows.append(row)
-        index_stage.write_table(
-            index_stage.rows_to_table(out_rows),
-            layout.curate_file(round_, shard, ".parquet"),
-            index_stage.SHARD_INDEX_COMPRESSION,
-            store=store,
+        copied byte for byte. A sample whose regeneration fails keeps its old members. Returns
+        the samples made again."""
+        process_shard(self.context, ShardTask(shard, tuple(indices), round_))
+        staged = index_stage.read_parquet(
+            self.context.layout.curate_file(round_, shard, ".parquet"),
+            columns=["index", "curate_round"],
+            store=self.context.storage,
         )
-        stats = ShardStats.from_json(store.read_text(layout.shard_stats(shard)))
-        tar_bytes = store.size(layout.curate_file(round_, shard, ".tar"))
-        store.put_bytes(
-            layout.curate_file(round_, shard, "_stats.json"), ShardStats(**{**asdict(stats), "tar_bytes": tar_bytes}).to_json()
-        )
-        return set(fresh)
-
-    def make(self, round_: int, rows: Sequence[Mapping[str, Any]]) -> dict[int, Sample]:
-        """The samples of ``rows`` made again with their round's seeds (the failed ones left out)."""
-        samples = []
-        for row in rows:
-            item = self.inputs[row["index"]]
-            seed = curation_seed(row["seed"], round_)
-            samples.append(Sample(item.index, row["key"], seed, item.root, item.source, item.dataset, curate_round=round_))
-        timers = Timers()
-        for start in range(0, len(samples), self.context.batch_size):
-            batch = samples[start : start + self.context.batch_size]
-            for step in self.steps:
-                run_step(step, batch, timers)
-        made = {}
-        for sample in samples:
-            if not sample.ok or sample.members is None:
-                log.warning("curate: sample %s could not be made again (%s); it stays as it was", sample.key, sample.failure)
-                continue
-            made[sample.index] = sample
-        return made
-
-
-def _members(source: MemberReader, row: Mapping[str, Any]) -> dict[str, bytes]:
-    """The members of an index row, checked against their SHA-256."""
-    try:
-        return source.read_members(row)
-    except SampleReadError as error:
-        raise CurateError(f"{error} (run `mfsgen verify`)") from error
+        return {row["index"] for row in staged.to_pylist() if row["curate_round"] == round_}
 
 
 def _run_name(layout: OutputLayout) -> str:

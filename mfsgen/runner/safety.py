@@ -2,9 +2,9 @@
 
 - `output_problems`: an output folder that overlaps an input (either contains the other, after
   resolving symbolic links and comparing folders by device and inode, so that a bind mount or
-  another alias of an input folder is that folder), or that is (or contains) ``/``, the home
-  folder or the current folder, is refused before anything is written or deleted (`mfsgen run`)
-  and reported by `mfsgen validate`.
+  another alias of an input folder is that folder: a folder input, the folders a list's entries
+  are in, a list file), or that is (or contains) ``/``, the home folder or the current folder, is
+  refused before anything is written or deleted (`mfsgen run`) and reported by `mfsgen validate`.
 - `clear_output` (``--overwrite``) deletes only the files a run writes there (those
   `mfsgen.shards.layout.is_written` names), never anything else, and only in a folder that holds
   a run.
@@ -12,7 +12,7 @@
   ``depth_pass/``, ``inpaint_cache/``, the top-level files, anything below those folders) that is a
   symbolic link is refused before anything is written (`mfsgen.common.confined`): a write through
   it would land outside the output folder, a read would carry foreign bytes into the run.
-  `check_shared_cache` does the same for a depth cache shared by runs (``depth.cache_dir``).
+  `check_shared_cache` does the same for a cache shared by runs (``depth.cache_dir``).
 - `remove_temporaries`: the temporaries (``.NAME.tmp-PID``) that killed processes left in the
   output folder, at the start of a run and again at its end (a worker killed mid-shard leaves
   one that its retry does not reuse).
@@ -32,6 +32,7 @@ from mfsgen.common import storage
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.runner.errors import RunError
 from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, OutputLayout, is_written
+from mfsgen.sources.listing import LIST_SUFFIXES, IngestError, list_folders
 
 log = logging.getLogger("mfsgen")
 
@@ -77,21 +78,30 @@ def _inside(inner: Path | str, outer: Path | str) -> bool:
     return isinstance(inner, str) and isinstance(outer, str) and inner.startswith(outer)
 
 
-def _input_locations(source: Mapping[str, Any]) -> Iterator[tuple[str, Path | str, bool]]:
-    """(what, location, a folder of images) of one manifest input: a folder (or a recipe's) holds
-    images anywhere below it; a list file's images lie below its root."""
+def _input_locations(i: int, source: Mapping[str, Any]) -> Iterator[tuple[str, Path | str, bool]]:
+    """(what, location, a folder of images) of manifest input ``i``: a folder (or a recipe's)
+    holds images anywhere below it; a local list file's images are below the ``root`` it is given
+    and in the folders its entries name (not the list's own folder: absolute entries are their
+    own roots), a remote one's below its root."""
     path = source["path"]
     if not storage.is_local(path):
-        yield "path", _remote(path), not path.rsplit("/", 1)[-1].lower().endswith((".txt", ".csv", ".parquet"))
+        yield f"inputs[{i}].path", _remote(path), not path.rsplit("/", 1)[-1].lower().endswith(LIST_SUFFIXES)
         if "root" in source:
-            yield "root", _remote(source["root"]), True
+            yield f"inputs[{i}].root", _remote(source["root"]), True
         return
     real = _real(path)
-    if real.is_file():
-        yield "path", real, False
-        yield "root", _real(source.get("root") or str(real.parent)), True
-    else:
-        yield "path", real, True
+    if not real.is_file():
+        yield f"inputs[{i}].path", real, True
+        return
+    yield f"inputs[{i}].path", real, False
+    if source.get("root"):  # given: the relative entries' images lie below it
+        yield f"inputs[{i}].root", _real(source["root"]), True
+    try:
+        folders = list_folders(source)
+    except (IngestError, OSError):  # an unreadable list: the run says so when it lists its inputs
+        return
+    for folder in folders:
+        yield f"the folder of inputs[{i}]'s images", folder, True
 
 
 def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
@@ -110,7 +120,7 @@ def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
                 what = "is" if _same(Path(os.path.realpath(folder)), target) else "contains"
                 found.append(f"output folder {target} {what} {name}: a run writes there and --overwrite deletes there")
     for i, source in enumerate(inputs):
-        for key, location, images_below in _input_locations(source):
+        for what, location, images_below in _input_locations(i, source):
             if _inside(location, target):
                 relation = "is" if _same(location, target) else "contains"
             elif images_below and _inside(target, location):
@@ -118,9 +128,10 @@ def output_problems(inputs: Sequence[Mapping[str, Any]], out: str) -> list[str]:
             else:
                 continue
             found.append(
-                f"output folder {target} {relation} inputs[{i}].{key} {location}: "
+                f"output folder {target} {relation} {what} {location}: "
                 "outputs and inputs must not overlap (--overwrite would delete input files); choose another output folder"
             )
+            break  # one message per input (a list's images may lie in thousands of folders)
     return found
 
 
@@ -154,16 +165,16 @@ def check_links(layout: OutputLayout) -> None:
         raise UnsafeOutputError(found[0])
 
 
-def check_shared_cache(cache_dir: str) -> None:
-    """Raise UnsafeOutputError when a depth cache shared by runs (``depth.cache_dir``, local) holds
-    a symbolic link where a run writes (its ``xx/`` folders and maps): the folder itself may be
-    reached through a link, nothing below it."""
+def check_shared_cache(cache_dir: str, purpose: str) -> None:
+    """Raise UnsafeOutputError when a cache shared by runs (local; ``depth.cache_dir`` for the
+    ``depth`` purpose) holds a symbolic link where a run writes (its ``xx/`` folders and maps):
+    the folder itself may be reached through a link, nothing below it."""
     if not storage.is_local(cache_dir):
         return
     root = storage.local_path(cache_dir).expanduser()
     found = links_below(root, sorted(entry.name for entry in root.iterdir())) if root.is_dir() else []
     if found:
-        raise UnsafeOutputError(f"depth.cache_dir: {describe_links(found, root)}; a run writes only inside it: remove them")
+        raise UnsafeOutputError(f"the {purpose} cache: {describe_links(found, root)}; a run writes only inside it: remove them")
 
 
 def _files(layout: OutputLayout) -> list[str]:

@@ -24,7 +24,8 @@ import pyarrow.parquet as pq
 
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
-from mfsgen.shards.members import MEMBERS, Member, field_column, registered_members
+from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import MEMBERS, VIEW_STAT_COLUMNS, Member, field_column, registered_members
 from mfsgen.shards.writer import MemberLocation
 from mfsgen.synthesis.result import FILL_TEXT_KEYS, METRIC_STAT_KEYS, METRIC_TEXT_KEYS, STATS_COLUMNS
 
@@ -77,6 +78,7 @@ SCHEMA = pa.schema(
         ("depth_cache", pa.string()),
         ("name", pa.string()),
         ("method", pa.string()),
+        *[(name, pa.float32()) for name in VIEW_STAT_COLUMNS],  # null for the slots a sample has no view in
         *[(name, pa.float32()) for name in CONFIDENCE_COLUMNS],
         *[(f"{CURATE_PREFIX}{metric}", pa.float64()) for metric in CURATE_METRICS],  # as `mfsgen eval` reports them
         ("curate_round", pa.int32()),
@@ -277,3 +279,15 @@ def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -
     table = table.sort_by("index").replace_schema_metadata(None)
     write_table(table, path, store=store)
     return table
+
+
+def ok_count(root: str, storage_options: Mapping[str, Any] | None = None) -> int | None:
+    """The successful samples in the index of the output folder ``root`` (a progress bar's
+    total); None when it does not read (the command that reads it then says what is wrong)."""
+    layout = OutputLayout(root, Storage.of([(root, dict(storage_options or {}))]))
+    try:
+        return int(
+            read_parquet(layout.index, columns=["status"], store=layout.storage).column("status").to_pylist().count(STATUS_OK)
+        )
+    except (OSError, ValueError):
+        return None

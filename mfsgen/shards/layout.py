@@ -27,8 +27,9 @@ INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, LOCK = (
     ".lock",
 )
 CARD, WIDS_INDEX = "README.md", "shards/wids.json"
+STATS_FIGURE = "stats.png"  # `mfsgen stats`' figure, by default
 _WRITTEN = (
-    *(re.escape(name) for name in (INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, CARD, WIDS_INDEX)),
+    *(re.escape(name) for name in (INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, CARD, WIDS_INDEX, STATS_FIGURE)),
     rf"shards/{_SHARD}(\.tar|\.parquet|_stats\.json|_depth\.json)",
     rf"depth_cache/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
     rf"depth_pass/{_SHARD}/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
@@ -123,7 +124,8 @@ class OutputLayout:
     (``executor.depth: pass``) adds shards/NNNNNN_depth.json (the shard's maps are cached: written
     last by the pass) and, without depth.cache, depth_pass/NNNNNN/ (the shard's maps in transit,
     removed once it is complete). README.md (the dataset card) and shards/wids.json (the shard
-    list) come last. ``mfsgen curate`` adds curate/ (its scores and staged shards, docs/curation.md).
+    list) come last. ``mfsgen stats`` writes stats.png (its figure). ``mfsgen curate`` adds curate/
+    (its scores and staged shards, docs/curation.md).
     `is_written` tells these files (and their temporaries) from anything else. storage: the
     storage options every read and write of the folder uses (`mfsgen.common.storage.Storage`).
     """
@@ -162,6 +164,10 @@ class OutputLayout:
         return self._at(RUN_MARKER)
 
     @property
+    def stats_figure(self) -> str:
+        return self._at(STATS_FIGURE)
+
+    @property
     def lock(self) -> str:
         return self._at(LOCK)
 
@@ -177,13 +183,17 @@ class OutputLayout:
     def shards(self) -> str:
         return self._at("shards")
 
+    def cache(self, purpose: str) -> str:
+        """A run cache's default folder (``depth_cache``, ``inpaint_cache``: a step's `caches`)."""
+        return self._at(f"{purpose}_cache")
+
     @property
     def depth_cache(self) -> str:
-        return self._at("depth_cache")
+        return self.cache("depth")
 
     @property
     def inpaint_cache(self) -> str:
-        return self._at("inpaint_cache")
+        return self.cache("inpaint")
 
     def shard_name(self, shard: int) -> str:
         """The tar of shard ``shard`` relative to the root, as the index's ``tar`` column says."""
@@ -198,23 +208,21 @@ class OutputLayout:
     def shard_stats(self, shard: int) -> str:
         return self._at("shards", f"{shard:06d}_stats.json")
 
-    def shard_depth(self, shard: int) -> str:
-        return self._at("shards", f"{shard:06d}_depth.json")
+    def shard_marker(self, shard: int, service: str) -> str:
+        """A step's service's marker of shard ``shard`` (the depth pass's ``shards/NNNNNN_depth.json``)."""
+        return self._at("shards", f"{shard:06d}_{service}.json")
 
-    @property
-    def depth_pass(self) -> str:
-        return self._at("depth_pass")
-
-    def shard_depth_maps(self, shard: int) -> str:
-        return self._at("depth_pass", f"{shard:06d}")
+    def service_folder(self, service: str, shard: int | None = None) -> str:
+        """A service's run-private folder (``depth_pass/``), or its folder of one shard (``depth_pass/NNNNNN``)."""
+        return self._at(f"{service}_pass", *(() if shard is None else (f"{shard:06d}",)))
 
     def top_level(self) -> frozenset[str]:
         """The names this layout gives entries at the folder's top (the dataset card, README.md,
         is `mfsgen.shards.card`'s)."""
-        paths = (self.index, self.inputs, self.summary, self.resolved_manifest, self.run_marker, self.lock)
+        paths = (self.index, self.inputs, self.summary, self.resolved_manifest, self.run_marker, self.lock, self.stats_figure)
         return frozenset(
             self.relative(path)
-            for path in (*paths, self.shards, self.depth_cache, self.depth_pass, self.inpaint_cache, self.curation)
+            for path in (*paths, self.shards, self.depth_cache, self.service_folder("depth"), self.inpaint_cache, self.curation)
         )
 
     @staticmethod

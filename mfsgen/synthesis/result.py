@@ -32,6 +32,24 @@ METRIC_TEXT_KEYS = ("focal_source",)
 
 
 @dataclass
+class ExtraView:
+    """One extra view of a sample.
+
+    baseline: multiple of the drawn scale (0 is the source, 1 the right view). image: (H, W, 3)
+    uint8, filled. covered: (H, W) bool, pixels a warped source pixel reached. disparity: (H, W)
+    float32, pixels at the unit baseline, seen from this view (0 where not covered).
+    hole_fraction, filled_fraction: as the sample's (``fill_stats``), for this view.
+    """
+
+    baseline: float
+    image: np.ndarray
+    covered: np.ndarray
+    disparity: np.ndarray
+    hole_fraction: float
+    filled_fraction: float
+
+
+@dataclass
 class SynthesisResult:
     """right: (H, W, 3) uint8, the synthetic right view. disparity: (H, W) float32, pixels, the
     training target (left view, sharpened). covered: (H, W) bool, right-view pixels reached by warped
@@ -50,3 +68,4 @@ class SynthesisResult:
     background: str | None = None
     left: np.ndarray | None = None
     right_disparity: np.ndarray | None = None
+    views: tuple[ExtraView, ...] = ()

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 from mfsgen.common.failures import SampleError
-from mfsgen.common.steps import Sample, SampleStep, StepResources, guarded
+from mfsgen.common.steps import Sample, SampleStep, Service, ServiceSetup, StartUpError, StepResources, guarded
+from mfsgen.depth import zoo
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
 from mfsgen.onnx.tensors import ModelSpecError
-from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, model_fill, run_inpainter
+from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, check_inpaint_model, model_fill, run_inpainter
+from mfsgen.synthesis.inpaint_pass import inpaint_service
 from mfsgen.synthesis.methods import METHODS, get_method
 
 
@@ -25,6 +28,7 @@ class SynthesisStep(SampleStep):
     Settings = METHODS["mfs"].settings
     needs = ("image", "depth", "depth_kind")
     gives = ("result",)
+    code_settings = ("method",)  # module:METHOD, a method of the user's own
 
     def __init__(self, settings: Any, others: CollectionImages, inpainter: Inpainter | None = None) -> None:
         """inpainter: the network of a model fill (``fill: inpaint_model``), or the inpaint pass's
@@ -42,26 +46,65 @@ class SynthesisStep(SampleStep):
 
     def _fill_holes(self, samples: Sequence[Sample]) -> None:
         results = [s.result for s in samples if s.result is not None]
+        views = [view for result in results for view in result.views]  # every view's holes in the same calls
         assert self.inpainter is not None
         try:
-            filled = self.inpainter.fill([r.right for r in results], [~r.covered for r in results])
+            filled = self.inpainter.fill(
+                [r.right for r in results] + [v.image for v in views], [~r.covered for r in results] + [~v.covered for v in views]
+            )
         except ModelSpecError as error:  # an output that is not the images the spec promised
             raise SampleError("synthesis.inpaint_output", str(error)) from error
-        for result, right in zip(results, filled, strict=True):
+        for result, right in zip(results, filled[: len(results)], strict=True):
             result.right = right
+        for view, image in zip(views, filled[len(results) :], strict=True):
+            view.image = image
 
     @classmethod
     def settings_type(cls, values: Mapping[str, Any]) -> type:
         """The settings dataclass of the chosen method (``mfs``, ``affine``, ...)."""
+        method = values.get("method", "mfs")
         try:
-            return get_method(values.get("method", "mfs")).settings
+            entry = get_method(method)
         except SampleError as error:
             raise ValueError(f"method: {error.detail}") from None
+        if "views" in values and entry.one_view is not None:
+            raise ValueError(f"views: method {method!r} makes one view only: {entry.one_view}")
+        missing = [module for module in entry.requires if importlib.util.find_spec(module) is None]
+        if missing:  # fails when the manifest is read, naming the extra
+            raise ValueError(
+                f"method: {method!r} needs {', '.join(missing)}, from the {entry.extra!r} extra: "
+                f"pip install -e '.[{entry.extra}]' in the mfsgen checkout"
+            )
+        return entry.settings
 
     @classmethod
     def requirements(cls, settings: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
         needs = cls.needs if get_method(settings.method).uses_depth else ("image",)
         return needs, cls.gives
+
+    @classmethod
+    def problems(cls, settings: Any) -> list[str]:
+        """A model fill's ``synthesis.inpaint_model`` is a pulled zoo inpainting model or an existing file."""
+        fill = model_fill(settings)
+        if fill is None:
+            return []
+        return zoo.model_problems(fill.model, "inpaint", "synthesis.inpaint_model")
+
+    @classmethod
+    def caches(cls, settings: Any) -> dict[str, str | None]:
+        return {"inpaint": None}  # views a model fill made, with inpaint_model.cache
+
+    @classmethod
+    def start_up(cls, settings: Any, resources: StepResources) -> None:
+        try:
+            check_inpaint_model(settings, resources)
+        except (ModelSpecError, FileNotFoundError) as error:
+            raise StartUpError(f"synthesis.inpaint_model: {error}") from error
+
+    @classmethod
+    def service(cls, settings: Any, resources: StepResources, setup: ServiceSetup) -> Service | None:
+        """The inpaint pass (``executor.inpaint``; docs/inpaint.md), inline, or None without a model fill."""
+        return inpaint_service(model_fill(settings), resources, setup)
 
     @classmethod
     def build(cls, settings: Any, resources: StepResources) -> SynthesisStep:

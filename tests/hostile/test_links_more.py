@@ -225,7 +225,7 @@ def test_a_run_refuses_a_link_inside_a_shared_depth_cache(tmp_path, user_folder)
     raw = _raw(tmp_path, tmp_path / "out")
     raw["depth"] |= {"cache": True, "cache_dir": str(cache)}
     before = _tree(user_folder)
-    with pytest.raises(RunError, match=r"depth.cache_dir: .* holds symbolic links where mfsgen writes: ab -> "):
+    with pytest.raises(RunError, match=r"the depth cache: .* holds symbolic links where mfsgen writes: ab -> "):
         run(manifest_module.validate(raw), progress=False)
     assert _tree(user_folder) == before
 

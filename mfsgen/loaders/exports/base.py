@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import cv2
 import numpy as np
@@ -21,7 +21,7 @@ import numpy as np
 from mfsgen.common.codecs import encode_pfm
 from mfsgen.loaders.augment import scale_disparity, scaled_size
 from mfsgen.shards.layout import SHARD_DIGITS, check_key
-from mfsgen.shards.members import EncodeOptions, Member, all_members, member
+from mfsgen.shards.members import EncodeOptions, Member, ViewFields, all_members, member
 from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, warp_with_zbuffer
 
 OCCLUSION_FIELD, RIGHT_DISPARITY_FIELD, CONFIDENCE_FIELD, DISPARITY_FIELD = "occ.png", "disp_right.exr", "conf.png", "disp.exr"
@@ -157,6 +157,21 @@ class ExportFormat:
     unplaced: ClassVar[Mapping[str, str]] = {}
     linked: ClassVar[Mapping[str, tuple[str, str]]] = {}
     openstereo: ClassVar[Mapping[str, tuple[str, str, str]]] = {}
+
+    def reads(self, fields: Sequence[str]) -> tuple[str, ...]:
+        """The members (of an output holding `fields`) a sample's files are made of when they are
+        not the left and right views' (`mfsgen.loaders.views.pair_members`): none here; the
+        triplet format reads its three views."""
+        return ()
+
+    def check(self, views: Sequence[ViewFields]) -> None:
+        """ExportError when an output whose samples have `views` (``StereoDataset.views``) lacks
+        what the format writes; the export checks its first sample."""
+
+    def choices(self) -> dict[str, Any]:
+        """The format's own choices besides its name, recorded in DEST (a resume with others is
+        refused): none here; the triplet's baselines."""
+        return {}
 
     def members(self, fields: Sequence[str]) -> tuple[str, ...]:
         """The members this format writes of those an output holds (`fields`): the ones it has a
