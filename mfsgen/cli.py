@@ -79,6 +79,27 @@ def _load(
         _fail(f"{path}: {error}", 2)
 
 
+def _check_writes(folder: Path, names: list[str], what: str) -> None:
+    """Exit 1 before any work when a name the command writes below ``folder`` is, or lies
+    through, a symbolic link, or is held by a folder or a FIFO (`confined.check_inside`)."""
+    from mfsgen.common.confined import check_inside
+
+    try:
+        check_inside(folder, names, what)
+    except (OSError, ValueError) as error:
+        _fail(str(error), 1)
+
+
+def _write(path: Path, data: bytes) -> None:
+    """Write a file the user named, atomically; a full disk or a vanished folder is exit 1."""
+    from mfsgen.common.atomic import atomic_write_bytes
+
+    try:
+        atomic_write_bytes(path, data)
+    except OSError as error:
+        _fail(str(error), 1)
+
+
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
 
 
@@ -273,6 +294,7 @@ def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options:
     """
     from mfsgen.loaders.preview import write_preview
 
+    _check_writes(output.parent, [output.name], "mfsgen preview --output")
     try:
         shown = write_preview(out_dir, output, count, seed, storage_options)
     except (OSError, ValueError) as error:
@@ -312,7 +334,7 @@ def models_pull(name: str, cache_dir) -> None:
         path = zoo.pull(name, cache_dir=cache_dir, progress=True)
     except KeyError:
         _fail(f"unknown model {name!r}; see `mfsgen models list`", 2)
-    except (zoo.DownloadError, OSError) as error:
+    except (zoo.DownloadError, OSError, ValueError) as error:  # ValueError: a link in the cache (confined)
         _fail(str(error), 1)
     click.echo(str(path))
 
@@ -430,6 +452,8 @@ def stats(
     from mfsgen.shards.index import ok_count
     from mfsgen.shards.layout import OutputLayout
 
+    if output is not None:
+        _check_writes(output.parent, [output.name], "mfsgen stats --output")
     total = ok_count(str(out_dir), storage_options)
     with progress_bar(total or 0, enabled=not (no_progress or no_pixels), unit="samples") as bar:
         try:
@@ -598,7 +622,7 @@ def eval_command(
     sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
     """
     from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
-    from mfsgen.evaluation.evaluate import evaluate, predictor_for, write_report
+    from mfsgen.evaluation.evaluate import evaluate, predictor_for, report_names, write_report
     from mfsgen.evaluation.predictions import PredictionError
     from mfsgen.evaluation.report import format_table
     from mfsgen.onnx.tensors import ModelSpecError
@@ -610,6 +634,8 @@ def eval_command(
     if model is None and spec is not None:
         _fail("--spec describes a --model; it needs one", 2)
     bench = get_benchmark(benchmark)
+    if out is not None:
+        _check_writes(out, [*report_names(benchmark).values(), *(["error_maps/"] if error_maps else [])], "mfsgen eval --out")
     try:
         predictor, source = predictor_for(bench, pred, model, _spec_file(spec))
         maps = out / "error_maps" if error_maps else None
@@ -628,7 +654,11 @@ def eval_command(
         _fail(str(error), 1)
     click.echo(format_table(result))
     if out is not None:
-        for path in write_report(result, out).values():
+        try:
+            paths = write_report(result, out)
+        except (OSError, ValueError) as error:
+            _fail(str(error), 1)
+        for path in paths.values():
             click.echo(f"wrote {path}")
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 from mfsgen.common.atomic import atomic_write_bytes
+from mfsgen.common.confined import check_inside, open_regular
 from mfsgen.common.settings import setting
 from mfsgen.common.yamlio import load_yaml
 from mfsgen.depth.spec import ModelSpec
@@ -180,9 +181,10 @@ def _write_record(path: Path, digest: str) -> None:
 def _check(entry: ZooEntry, path: Path) -> str:
     """The digest of a cached model after checking it against its record and the published one."""
     record = _record_file(path)
-    if not record.is_file():
+    if not record.is_file():  # a FIFO too: never read
         raise ModelDigestError(f"{path} has no recorded checksum ({record.name}); run `mfsgen models pull {entry.name}` again")
-    recorded = record.read_text().split()[0].lower()
+    with open_regular(record) as handle:
+        recorded = (handle.read().decode(errors="replace").split() or [""])[0].lower()  # empty: a mismatch
     digest = sha256_file(path)
     expected = (entry.sha256 or recorded).lower()
     if digest != recorded or digest != expected:
@@ -289,6 +291,8 @@ def pull(name: str | ZooEntry, cache_dir: str | os.PathLike[str] | None = None, 
     """
     entry = get_entry(name) if isinstance(name, str) else name
     path = model_file(entry.name, cache_dir)
+    # the cache may be reached through a link (MFSGEN_CACHE on a big disk); nothing pull writes below it
+    check_inside(path.parent.parent, [f"models/{p.name}" for p in (path, _record_file(path))], "mfsgen models pull")
     if entry.non_commercial:
         warnings.warn(f"{entry.name} is licensed {entry.licence}: non-commercial use only", UserWarning, stacklevel=2)
     if _kept(entry, path):

@@ -26,6 +26,7 @@ from mfsgen.evaluation.metrics import resize_disparity
 from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork, TensorRoles
 from mfsgen.onnx.runtime import create_session, provider_order
+from mfsgen.onnx.sizes import MAX_INFERENCE_SIDE
 from mfsgen.onnx.tensors import (
     FLOAT_IMAGE_TYPES,
     Layout,
@@ -41,11 +42,6 @@ from mfsgen.onnx.tensors import (
     signature,
     spatial,
 )
-
-# The longest inference side: 8192 x 8192 RGB is 0.8 GB of float32 per view, well above every
-# benchmark's full resolution (Middlebury F: about 3000 x 2000); a larger size is a typo that
-# would end in an allocation failure.
-MAX_INFERENCE_SIDE = 8192
 
 
 @dataclass(frozen=True)

@@ -6,8 +6,10 @@ crestereo; or ``module:Class``). Each says what it writes for a sample (`ExportF
 and for the folder (`ExportFormat.folder_files`); this module streams the samples through
 `open_dataset`, writes those files (`write_files`: every sample and folder file goes through it) and resumes.
 
-Resuming: every file is written atomically, so a file that exists is complete, and a sample whose
-files all exist is skipped. ``DEST/mfsgen_export.json`` records the format and the SHA-256 of the
+Resuming: every file is written atomically, and recorded (size, SHA-256) once its task of samples
+is written (`mfsgen.loaders.export_record`): a sample whose files are all recorded and unchanged is
+skipped, anything else (a file planted or linked there, an edited one) is written again.
+``DEST/mfsgen_export.json`` records the format and the SHA-256 of the
 source's ``index.parquet``: a DEST holding an export of other data, or another format, is refused.
 """
 
@@ -28,6 +30,7 @@ from tqdm import tqdm
 from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.confined import describe_links, links_below
+from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
 from mfsgen.loaders.reader import StereoDataset, open_dataset
@@ -80,17 +83,19 @@ def _fields(dataset: StereoDataset, pair: tuple[float, float] = DEFAULT_PAIR) ->
     return PAIR_FIELDS
 
 
-def _is_complete(dest: Path, fmt: ExportFormat, key: str, shard: int, fields: Sequence[str]) -> bool:
-    return all((dest / path).is_file() for path in fmt.paths(key, shard, fields).values())
+def _is_complete(dest: Path, fmt: ExportFormat, key: str, shard: int, fields: Sequence[str], recorded: Recorded) -> bool:
+    """Whether each of the sample's files is one this export wrote, unchanged (`export_record`)."""
+    return all(is_recorded(dest, path, recorded) for path in fmt.paths(key, shard, fields).values())
 
 
 def _export_samples(
     dataset: StereoDataset, dest: str, fmt: ExportFormat, pair: tuple[float, float] = DEFAULT_PAIR
-) -> tuple[int, int]:
+) -> tuple[int, int, Digests]:
     """Write every sample of `dataset` (its views ``pair`` as left and right); returns (samples
-    written, pixels marked invalid)."""
+    written, pixels marked invalid, what was written: `export_record.digests`)."""
     shards = dataset.index["shard"].to_pylist()
     invalid = 0
+    recorded: Digests = {}
     with ThreadPoolExecutor(WRITER_THREADS) as writers:
         for i in range(len(dataset)):
             # every member: a format's derived files may use one it has no slot for (occ.png)
@@ -98,8 +103,10 @@ def _export_samples(
             members = dataset.read_members(i, fmt.reads(dataset.fields) or pair_fields(views, pair) or _fields(dataset))
             written = fmt.sample_files(dataset.key(i), int(shards[i]), pair_members(members, views, pair))
             write_files(Path(dest), written, writers)
+            files = digests(written.files)
+            recorded |= files | {path: files[source] for path, source in written.links.items()}
             invalid += written.invalid
-    return len(dataset), invalid
+    return len(dataset), invalid, recorded
 
 
 def _chunks(positions: Sequence[int], size: int) -> Iterator[list[int]]:
@@ -147,12 +154,13 @@ def _write_samples(
     size = max(1, min(CHUNK, -(-len(todo) // jobs)))
     tasks = (dataset.subset(chunk) for chunk in _chunks(todo, size))
     if jobs == 1:
-        results: Iterator[tuple[int, int]] = (_export_samples(task, str(dest), fmt, pair) for task in tasks)
+        results: Iterator[tuple[int, int, Digests]] = (_export_samples(task, str(dest), fmt, pair) for task in tasks)
     else:
         calls = (joblib.delayed(_export_samples)(task, str(dest), fmt, pair) for task in tasks)
         results = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
     written = invalid = 0
-    for count, bad in results:
+    for count, bad, files in results:
+        append_written(dest, files)  # once the task's files are all written: a task cut short is redone
         written, invalid = written + count, invalid + bad
         bar.update(count)
     return written, invalid
@@ -203,10 +211,12 @@ def export(
 
     fields = _fields(dataset, pair)
     samples = [(dataset.key(i), int(shard)) for i, shard in enumerate(dataset.index["shard"].to_pylist())]
-    todo = [i for i, (key, shard) in enumerate(samples) if not _is_complete(dest, layout, key, shard, fields)]
+    recorded = read_written(dest)
+    todo = [i for i, (key, shard) in enumerate(samples) if not _is_complete(dest, layout, key, shard, fields, recorded)]
     with tqdm(total=len(dataset), initial=len(dataset) - len(todo), unit="sample", disable=not progress, file=sys.stderr) as bar:
         written, invalid = _write_samples(dataset, dest, layout, todo, jobs, bar, pair)
     write_files(dest, SampleFiles(layout.folder_files(samples, fields), {}))
+    finish_written(dest)
     summary = {**record, "complete": True, "written": written, "skipped": len(dataset) - len(todo)}
     summary |= {"invalid_pixels": invalid, "notes": notes}
     atomic_write_bytes(dest / RECORD, json.dumps(summary, indent=1).encode())

@@ -81,6 +81,16 @@ class RunPlan:
             for purpose, folder in step.step.caches(step.settings).items()
         }
 
+    @property
+    def shared_caches(self) -> dict[str, str]:
+        """The caches a step keeps outside OUT, shared by runs (``depth.cache_dir``), by purpose."""
+        return {
+            purpose: folder
+            for step in self.manifest.steps
+            for purpose, folder in step.step.caches(step.settings).items()
+            if folder is not None
+        }
+
     def context(self, inputs: Sequence[InputImage]) -> RunContext:
         """What every shard task of this run needs, for its input list."""
         manifest = self.manifest
@@ -301,6 +311,8 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         cache_dirs=run_plan.cache_dirs,
         storage=run_plan.storage,
     )
+    for purpose, folder in run_plan.shared_caches.items():
+        safety.check_shared_cache(folder, purpose)
     services = start_up(run_plan, resources)
     inputs = _list_inputs(run_plan, limit)
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)

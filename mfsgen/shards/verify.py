@@ -23,6 +23,7 @@ import json
 import math
 import os
 import posixpath
+import stat
 import tarfile
 import time
 from collections import Counter, defaultdict
@@ -37,6 +38,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
+from mfsgen.common.confined import kind
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.shards.curation import CURATE_COLUMNS, read_scores, sample_digest, score_file_problems
@@ -235,11 +237,14 @@ def _verify_tar(
 ) -> tuple[list[Problem], int, int]:
     """(problems, members checked, bytes read) for one tar and its successful index rows."""
     path = storage.join(layout.root, *tar.split("/"))
-    if not layout.storage.is_file(path):
+    local = storage.local_path(path) if layout.is_local else None
+    # a link's bytes are another folder's, a FIFO's never end: neither is read as the shard
+    if not layout.storage.is_file(path) or (local is not None and local.is_symlink()):
         done(len(rows))
+        what = f"is {kind(local.lstat().st_mode)}" if local is not None and os.path.lexists(local) else "does not exist"
         if not rows:
-            return [Problem("bad_shard_record", f"{tar} is missing", tar=tar)], 0, 0
-        return [Problem("missing_sample", f"its tar {tar} does not exist", row["key"], tar) for row in rows], 0, 0
+            return [Problem("bad_shard_record", f"{tar} {what}", tar=tar)], 0, 0
+        return [Problem("missing_sample", f"its tar {tar} {what}", row["key"], tar) for row in rows], 0, 0
     problems: list[Problem] = []
     checked = read = 0
     size = layout.storage.size(path)
@@ -500,9 +505,40 @@ def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
         name = posixpath.basename(entry.rstrip("/"))
         if f"shards/{name}" == WIDS_INDEX:
             continue
-        if layout.shard_of(name) not in known or not store.is_file(entry):
+        if layout.shard_of(name) not in known:
             problems.append(Problem("extra_file", f"shards/{name} belongs to no shard of the index"))
-    return problems + _curation_extras(layout)
+    return problems + _not_as_written(layout, shards) + _curation_extras(layout)
+
+
+def _not_as_written(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
+    """Names mfsgen writes (at the folder's top, and the index's shard files in shards/) held by
+    something else than it writes there: a symbolic link, a FIFO, a socket, a device, a folder
+    for a file or a file for a folder (an object store has none of these)."""
+    if not layout.is_local:
+        return []
+    root = storage.local_path(layout.root)
+    folders = {
+        posixpath.basename(p) for p in (layout.shards, layout.depth_cache, layout.service_folder("depth"), layout.inpaint_cache)
+    }
+    shard_files = [layout.relative(p) for s in shards for p in _shard_files(layout, s)]
+    top = layout.top_level() - {posixpath.basename(layout.curation)}  # curate/: `_curation_extras`
+    names = [*(top | {CARD}), WIDS_INDEX, *shard_files]
+    problems = []
+    for name in sorted(names):
+        try:
+            mode = (root / name).lstat().st_mode
+        except FileNotFoundError:
+            continue
+        folder = name in folders
+        if stat.S_ISLNK(mode) or not (stat.S_ISDIR(mode) if folder else stat.S_ISREG(mode)):
+            problems.append(
+                Problem("extra_file", f"{name} is {kind(mode)}, not the {'folder' if folder else 'file'} mfsgen writes there")
+            )
+    return problems
+
+
+def _shard_files(layout: OutputLayout, shard: int) -> tuple[str, ...]:
+    return (layout.shard_tar(shard), layout.shard_index(shard), layout.shard_stats(shard))
 
 
 def _curation_extras(layout: OutputLayout) -> list[Problem]:
@@ -584,7 +620,7 @@ def verify_output(
     root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
     layout = OutputLayout(root, Storage.of([(root, storage_options)]))
     index = layout.index
-    if not layout.storage.is_file(index):
+    if not layout.storage.exists(index):  # a FIFO or a folder there is refused by read_table, by name
         raise VerifyError(f"{index} does not exist: not an mfsgen output folder, or its run has not finished")
     try:
         table = read_table(index, store=layout.storage)

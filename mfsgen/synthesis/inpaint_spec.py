@@ -17,7 +17,7 @@ from typing import Any, Literal
 
 from mfsgen.common.settings import setting
 from mfsgen.onnx.network import TensorRoles
-from mfsgen.onnx.sizes import InpaintSize
+from mfsgen.onnx.sizes import InpaintSize, check_side_limit
 from mfsgen.onnx.tensors import (
     DTYPES,
     IMAGE_TYPES,
@@ -181,6 +181,7 @@ def _bound_size(spec: InpaintSpec, tensors: Sequence[TensorSignature], layout: L
     if size is None:
         if width is None or height is None:
             raise ModelSpecError(f"the image input {describe(tensors[0])} has a free size; spec.size must say how to fit images")
+        check_side_limit((width, height), f"the image input {describe(tensors[0])}")
         return InpaintSize("fixed", (width, height))
     check_fixed_size((width, height), size.size if size.policy == "fixed" else None, size.to_dict(), "the graph")
     return size
