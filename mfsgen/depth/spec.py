@@ -11,7 +11,7 @@ import numpy as np
 from mfsgen.common.settings import setting, to_dict
 from mfsgen.depth.kinds import DepthKind
 from mfsgen.onnx.network import TensorRoles
-from mfsgen.onnx.sizes import SizeRule
+from mfsgen.onnx.sizes import SizeRule, check_side_limit
 from mfsgen.onnx.tensors import (
     DTYPES,
     FLOAT_TYPES,
@@ -220,6 +220,7 @@ def _bind_size(size: SizeRule | None, tensor: TensorSignature, layout: Layout) -
     if size is None:
         if width is None or height is None:
             raise ModelSpecError(f"input {describe(tensor)} has a free height/width; spec.size must say how to resize")
+        check_side_limit((width, height), f"input {describe(tensor)}")
         return SizeRule("fixed", (width, height))
     canvas = size.size if size.policy in ("fixed", "pad") else None
     check_fixed_size((width, height), canvas, size.to_dict(), f"input {describe(tensor)}")

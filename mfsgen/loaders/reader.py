@@ -29,9 +29,10 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr, decode_mask
+from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
-from mfsgen.shards.layout import OutputLayout, check_depth_cache_entry, sample_key
+from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_depth_cache_entry, sample_key
 from mfsgen.shards.members import (
     FIELDS,
     VIEW_MEMBERS,
@@ -161,7 +162,7 @@ def _remote_glob(pattern: str, store: Storage) -> list[str]:
 def _index_table(root: str, store: Storage, verify: bool) -> pa.Table:
     """The whole index of output folder `root` (checked against its digest with `verify`)."""
     path = OutputLayout(root, store).index
-    if not store.is_file(path):
+    if not store.exists(path):  # a FIFO or a folder there is refused by read_table, by name
         raise FileNotFoundError(
             f"{path} does not exist: {root} is not an mfsgen output folder, or its run has not "
             "finished (index.parquet is written when every shard is done)"
@@ -409,6 +410,9 @@ class StereoDataset:
         check_depth_cache_entry(relative)  # a path from the index opens only a cache entry, never through ..
         # an absolute cache path or a URL stays as it is
         path = relative if "://" in relative else storage.join(self._folder(i), *relative.split("/"))
+        folder = self._folder(i)
+        if "://" not in relative and storage.is_local(folder) and (link := linked_part(storage.local_path(folder), relative)):
+            raise UnsafePathError(f"depth cache of sample {self._keys[i]} lies through the symbolic link {link}: remove it")
         if not self.storage.is_file(path):
             raise FileNotFoundError(f"depth cache of sample {self._keys[i]} is missing: {path}")
         depth = decode_exr(self.storage.read_bytes(path))

@@ -72,7 +72,7 @@ def compute_stats(
     root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
     store = Storage.of([(root, storage_options)])
     path = OutputLayout(root, store).index
-    if not store.is_file(path):
+    if not store.exists(path):  # a FIFO or a folder there is refused by read_parquet, by name
         raise FileNotFoundError(f"{path} does not exist: not an mfsgen output folder, or its run has not finished")
     # Read as written (no fixed schema): older outputs lack newer columns such as error_code,
     # whose rows then count by their error text.

@@ -16,6 +16,7 @@ import pooch
 import requests
 
 from mfsgen import __version__
+from mfsgen.common.confined import open_regular
 
 # Server answers worth another try: rate limited, or a server-side failure that may pass.
 RETRYABLE_HTTP = (429, 500, 502, 503, 504)
@@ -37,8 +38,8 @@ def cache_dir(override: str | os.PathLike[str] | None = None) -> Path:
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    with open(path, "rb") as handle:
+    """Hex SHA-256 of a file's bytes; NotAFileError for a FIFO or a device (reading would block)."""
+    with open_regular(path) as handle:
         return hashlib.file_digest(handle, "sha256").hexdigest()
 
 

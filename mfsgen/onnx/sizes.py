@@ -20,6 +20,23 @@ SizePolicy = Literal["fixed", "multiple", "pad"]
 InpaintPolicy = Literal["fixed", "multiple"]
 
 
+# The longest inference side of any network mfsgen runs (depth, inpainting, stereo): 8192 x 8192
+# RGB is 0.8 GB of float32 per image, far above what training images (long side 1280) or a
+# benchmark's full resolution (Middlebury F: about 3000 x 2000) need; a larger size is a typo or a
+# hostile graph that would end in an allocation failure.
+MAX_INFERENCE_SIDE = 8192
+
+
+def check_side_limit(size: tuple[int, int], what: str) -> None:
+    """ModelSpecError when a graph's fixed input size (W, H) has a side above `MAX_INFERENCE_SIDE`.
+    what: the input, for the message."""
+    if max(size) > MAX_INFERENCE_SIDE:
+        raise ModelSpecError(
+            f"{what} is fixed at {size[0]}x{size[1]} (WxH), above {MAX_INFERENCE_SIDE} px a side: "
+            "mfsgen refuses a network input that large (one image would take gigabytes)"
+        )
+
+
 # ImageNet mean colour in 0-255: what padding looks like to a network after normalisation (~0).
 DEFAULT_PAD_VALUE = (124, 116, 104)
 
@@ -42,9 +59,15 @@ class SizeRule:
     """
 
     policy: SizePolicy = setting(help="fixed (resize to size), multiple (keep the aspect, round to a multiple) or pad")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="policies fixed and pad: the network input [width, height]")
-    short_side: int | None = setting(None, minimum=1, help="policy multiple: the shorter input side (px, before rounding)")
-    multiple: int = setting(1, minimum=1, help="policy multiple: both sides rounded to a multiple of this (14, 32)")
+    size: tuple[int, int] | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policies fixed and pad: the network input [width, height]"
+    )
+    short_side: int | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy multiple: the shorter input side (px, before rounding)"
+    )
+    multiple: int = setting(
+        1, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy multiple: both sides rounded to a multiple of this (14, 32)"
+    )
     pad_value: tuple[float, float, float] = setting(
         DEFAULT_PAD_VALUE, minimum=0, maximum=255, help="policy pad: the padding's RGB colour, 0-255 (rounded)"
     )
@@ -141,8 +164,12 @@ class InpaintSize:
     """
 
     policy: InpaintPolicy = setting(help="fixed (resize to size) or multiple (keep the size, pad to a multiple)")
-    size: tuple[int, int] | None = setting(None, minimum=1, help="policy fixed: the network input [width, height]")
-    multiple: int = setting(1, minimum=1, help="policy multiple: the image padded to a multiple of this (px)")
+    size: tuple[int, int] | None = setting(
+        None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy fixed: the network input [width, height]"
+    )
+    multiple: int = setting(
+        1, minimum=1, maximum=MAX_INFERENCE_SIDE, help="policy multiple: the image padded to a multiple of this (px)"
+    )
 
     def __post_init__(self) -> None:
         if self.policy == "fixed" and self.size is None:
