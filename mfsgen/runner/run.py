@@ -382,6 +382,7 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     finally:
         for service in reversed(started):  # however the tasks ended
             service.stop(completed)
+        executor.stop()  # what check_output or a service connected before the executor's block (Ray)
 
 
 def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], seconds: float) -> dict[str, Any]:

@@ -150,10 +150,12 @@ def test_a_shard_ray_gives_up_on_stops_the_run_with_one_error_line(cluster, on_s
 @pytest.mark.slow
 def test_a_killed_cli_leaves_no_task_on_the_cluster_which_stays_up(cluster, tmp_path):
     photos = tmp_path / "photos"
-    write_photos(photos, IMAGES)
+    write_photos(photos, 2 * IMAGES)
     out = tmp_path / "out"
     manifest = tmp_path / "ray.yaml"
-    manifest.write_text(json.dumps(_manifest(str(photos), str(out), None, {"backend": "ray", "address": cluster.address})))
+    # full-size images: shards that take long enough to be caught running once the first is done
+    executor = {"backend": "ray", "address": cluster.address}
+    manifest.write_text(json.dumps(_manifest(str(photos), str(out), None, executor, images={})))
     cli = _cli(manifest, tmp_path / "cli")
     try:
         _busy_task(str(out / "shards"), storage.Storage())
@@ -193,6 +195,7 @@ def test_a_local_output_a_node_does_not_see_is_refused(cluster, tmp_path):
         with pytest.raises(RunError, match="is a local folder that the Ray nodes at .* do not see.*object storage"):
             run(resolved, progress=False)
         assert not list((out / "shards").glob("*.tar")) and not list(out.glob(".ray-probe-*"))
+        assert not ray.is_initialized()  # the refused run let go of the cluster it joined
     finally:
         cluster.stop_node(node)
 
