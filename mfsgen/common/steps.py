@@ -296,15 +296,25 @@ class ServiceSetup:
     remote: whether workers may be on other machines (then they cannot reach 127.0.0.1 of the
     run's process: ``mfsgen.runner.executors.Executor.remote`` says so, in one place); workers:
     where they are, for messages (``the Dask cluster at tcp://...``); modes: the
-    ``executor.<service>`` settings (``auto``, ``inline``, ``pass``) by service name."""
+    ``executor.<service>`` settings (``auto``, ``inline``, ``pass``) by service name; networks:
+    the executor's own place for the run's networks (Ray actors), else None."""
 
     jobs: int
     remote: bool
     workers: str = "the executor"
     modes: Mapping[str, str] = field(default_factory=dict)
+    networks: NetworkHost | None = None
 
     def mode(self, service: str) -> str:
         return self.modes.get(service, "auto")
+
+
+class NetworkHost(Protocol):
+    """Places a network's session on the executor's own servers (Ray actors, one per GPU):
+    ``serve`` opens it there and returns the workers' stand-in, an ``mfsgen.onnx.network.Served``
+    (picklable; its ``run`` is the network's)."""
+
+    def serve(self, name: str, network: Any) -> Any: ...
 
 
 class ServiceError(RunLevelError):

@@ -46,8 +46,9 @@ from mfsgen.common.steps import (
     prepared_images,
 )
 from mfsgen.depth.onnx_model import DepthModel
-from mfsgen.depth.sources import CacheSource
+from mfsgen.depth.sources import CacheSource, NetworkSource
 from mfsgen.onnx import network
+from mfsgen.onnx.serving import NetworkService
 from mfsgen.sources.listing import InputImage
 
 # Batches decoded ahead of the one in inference (the design's queue depth of 2-3).
@@ -368,4 +369,6 @@ def depth_service(model: DepthModel | None, kept_cache: str | None, resources: S
     kept_cache: the depth cache when ``depth.cache`` is on."""
     if resolve_mode(setup.mode(NAME), model) == "inline" or model is None:  # resolve_mode gives "pass" only with a model
         return Service(NAME)
+    if setup.networks is not None:  # the executor's own servers (Ray actors) hold the session
+        return NetworkService(NAME, model, setup.networks, NetworkSource)
     return DepthPassService(DepthPassInfo(model, kept_cache), resources, setup.jobs)

@@ -242,7 +242,9 @@ def start_up(run_plan: RunPlan, resources: StepResources) -> list[Service]:
     verifying a zoo model's SHA-256 fail here, before any image is read, not once per worker), then
     each step's service (`Step.service`), in pipeline order. Raises RunError."""
     manifest, executor = run_plan.manifest, run_plan.executor
-    setup = ServiceSetup(executor.jobs, executor.remote, executor.workers, manifest.executor.service_modes())
+    setup = ServiceSetup(
+        executor.jobs, executor.remote, executor.workers, manifest.executor.service_modes(), executor.network_host
+    )
     services: list[Service] = []
     try:
         for step in manifest.steps:
@@ -356,6 +358,7 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     started: list[Service] = []
     completed = False
     try:
+        executor.check_output(run_plan.layout.root, run_plan.layout.is_local)
         handles = {}
         tasks: Iterable[ShardTask] = prepared.tasks
         for service in prepared.services:
@@ -379,6 +382,7 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     finally:
         for service in reversed(started):  # however the tasks ended
             service.stop(completed)
+        executor.stop()  # what check_output or a service connected before the executor's block (Ray)
 
 
 def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], seconds: float) -> dict[str, Any]:

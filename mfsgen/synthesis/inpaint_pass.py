@@ -48,6 +48,7 @@ import numpy as np
 
 from mfsgen.common.steps import Service, ServiceError, ServiceRun, ServiceSetup, StepResources
 from mfsgen.onnx import network
+from mfsgen.onnx.serving import NetworkService
 from mfsgen.synthesis.inpaint_model import PROVIDED_KEY, InpaintModel, InpaintModelSettings, inpaint_network
 
 log = logging.getLogger("mfsgen")
@@ -131,6 +132,8 @@ def inpaint_service(settings: InpaintModelSettings | None, resources: StepResour
     """The service of a model fill's network ``settings`` (None: the pipeline has none) with its
     mode; InpaintPassError for a mode it cannot have. The network is the one start-up loaded."""
     model = None if settings is None else inpaint_network(settings, resources)
+    if model is not None and setup.networks is not None and network.resolve_mode(setup.mode(NAME), model.providers) == "pass":
+        return NetworkService(NAME, model, setup.networks, lambda served: served)  # Ray actors hold the session
     mode = resolve_mode(setup, model)
     if model is None:
         return None

@@ -23,6 +23,8 @@ def test_defaults_are_filled():
         "n_jobs": -1,
         "threads": None,
         "address": None,
+        "allowed_failures": 2,
+        "actor_gpus": 1.0,
         "depth": "auto",
         "inpaint": "auto",
     }

@@ -18,10 +18,11 @@ from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.runner.executors.base import MAX_SHARD_ATTEMPTS, Executor, ExecutorError, ShardTask, WorkerSetup
 from mfsgen.runner.executors.dask import DaskExecutor
 from mfsgen.runner.executors.loky import LokyExecutor
+from mfsgen.runner.executors.ray import RayExecutor
 from mfsgen.runner.executors.sequential import SequentialExecutor
 
 EXECUTORS: dict[str, type[Executor[Any]]] = {
-    executor.name: executor for executor in (SequentialExecutor, LokyExecutor, DaskExecutor)
+    executor.name: executor for executor in (SequentialExecutor, LokyExecutor, DaskExecutor, RayExecutor)
 }
 # Where a step's service does its work (``executor.<service>``: see `mfsgen.common.steps.Service`).
 ServiceMode = Literal["auto", "inline", "pass"]
@@ -53,7 +54,23 @@ class ExecutorSettings:
         minimum=1,
         help="threads per worker for ONNX Runtime and OpenCV; null: the cores divided among the workers",
     )
-    address: str | None = setting(None, help="dask: scheduler address (tcp://host:8786); null starts a local cluster")
+    address: str | None = setting(
+        None,
+        help="dask: scheduler address (tcp://host:8786); ray: auto (a running cluster, RAY_ADDRESS included), local, "
+        "host:port or ray://host:port; null starts a local cluster (ray: joins RAY_ADDRESS's when it is set)",
+    )
+    allowed_failures: int = setting(
+        MAX_SHARD_ATTEMPTS - 1,
+        minimum=0,
+        help="times a shard may be running on a worker that dies before the run stops (loky, ray; dask: its "
+        "scheduler's distributed.scheduler.allowed-failures instead)",
+    )
+    actor_gpus: float = setting(
+        1.0,
+        minimum=0,
+        help="ray, with executor.depth or executor.inpaint pass: GPUs each network actor holds (one actor per that "
+        "many GPUs of the cluster, each with every network of the run; one actor on a CPU when the cluster has none)",
+    )
     depth: ServiceMode = setting(
         "auto",
         help="where the depth network runs: inline (in every worker), pass (one session in this process, "
@@ -104,4 +121,6 @@ def make_executor(settings: ExecutorSettings, threads: int, setup: WorkerSetup) 
     jobs, chosen = effective_jobs(settings), executor_class(settings.backend)
     if jobs == 1 and chosen.one_job_here:
         chosen = SequentialExecutor
-    return chosen(jobs, threads, setup, settings.address)
+    executor = chosen(jobs, threads, setup, settings.address, settings.allowed_failures)
+    executor.configure(settings)
+    return executor

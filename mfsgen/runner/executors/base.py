@@ -23,7 +23,7 @@ from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any, ClassVar, Generic, TypeVar
 
-from mfsgen.common.steps import ShardTask
+from mfsgen.common.steps import NetworkHost, ShardTask
 
 log = logging.getLogger("mfsgen")
 # Times a shard may be in flight in a pool that broke (its worker dying) before the run gives up.
@@ -60,8 +60,16 @@ class Executor(ABC, Generic[R]):
     in_process: ClassVar[bool] = False  # tasks run in the run's process (its sessions serve them)
     one_job_here: ClassVar[bool] = True  # with n_jobs 1 the run's process does the work (no pool to start)
 
-    def __init__(self, jobs: int, threads: int, setup: WorkerSetup, address: str | None = None) -> None:
+    def __init__(
+        self,
+        jobs: int,
+        threads: int,
+        setup: WorkerSetup,
+        address: str | None = None,
+        allowed_failures: int = MAX_SHARD_ATTEMPTS - 1,
+    ) -> None:
         self.jobs, self.threads, self.setup, self.address = jobs, threads, setup, address
+        self.allowed_failures = allowed_failures
 
     @property
     def remote(self) -> bool:
@@ -100,6 +108,19 @@ class Executor(ABC, Generic[R]):
     def gave_up(self, error: BaseException, task: ShardTask) -> ExecutorError | None:
         """The run-level error a future's ``error`` means, when the backend has given up on the
         task itself (Dask after its own retries); None: the task's own error, raised as it is."""
+        return None
+
+    def configure(self, settings: Any) -> None:
+        """Read the backend's own ``executor`` settings (an ``ExecutorSettings``)."""
+
+    def check_output(self, out: str, local: bool) -> None:
+        """Refuse, before any shard starts, an output folder the workers cannot reach (backends
+        whose workers may be on other machines check it)."""
+
+    @property
+    def network_host(self) -> NetworkHost | None:
+        """Where services may place the run's networks instead of this process (Ray actors);
+        None: the backend has no such place."""
         return None
 
     def progress(self, on_progress: Progress) -> AbstractContextManager[Callable[[ShardTask], Progress | None]]:
@@ -173,11 +194,12 @@ class _Scheduler(Generic[R]):
         tasks = [task for _, task in sorted(self.in_flight.values(), key=lambda entry: entry[1].shard)]
         cause = str(error).splitlines()[0] if str(error) else type(error).__name__
         self.attempts.update(task.shard for task in tasks)
-        exhausted = [task.shard for task in tasks if self.attempts[task.shard] >= MAX_SHARD_ATTEMPTS]
+        attempts = self.executor.allowed_failures + 1
+        exhausted = [task.shard for task in tasks if self.attempts[task.shard] >= attempts]
         if exhausted:
             raise ExecutorError(
                 f"a worker process died while shards {', '.join(map(str, exhausted))} were in progress, "
-                f"{MAX_SHARD_ATTEMPTS} times ({cause}); every finished shard is kept: rerun the same "
+                f"{attempts} times ({cause}); every finished shard is kept: rerun the same "
                 "command to resume (with a smaller --n-jobs if memory ran out)"
             ) from error
         log.warning(
@@ -185,7 +207,7 @@ class _Scheduler(Generic[R]):
             cause,
             ", ".join(str(task.shard) for task in tasks),
             max(self.attempts[task.shard] for task in tasks) + 1,
-            MAX_SHARD_ATTEMPTS,
+            attempts,
         )
         self.in_flight.clear()
         self.generation += 1

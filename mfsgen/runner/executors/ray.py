@@ -1,0 +1,277 @@
+"""Shards on a Ray cluster: an existing one (``executor.address``: ``auto``, ``host:port``,
+``ray://host:port``) or one started in this process (``local``, the default without
+``RAY_ADDRESS``).
+
+Each shard is a Ray task of one CPU. Ray manages its workers: it runs again the task of a worker
+(or node) that died, at most ``executor.allowed_failures`` times, then the run stops with an
+error naming the shard (finished shards are kept), as with Dask. Workers may be on other
+machines: progress comes per shard, each task prepares its process itself, and a local output
+folder must be one that every node of the cluster sees (a shared file system), which
+:meth:`RayExecutor.check_output` checks before any shard starts. Stopping the executor (the run's
+end, Ctrl-C) cancels the run's tasks; a killed CLI takes them with it, as Ray ends the tasks of
+a driver that is gone. The user's cluster itself stays up.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import os
+import secrets
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Any
+
+from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
+
+log = logging.getLogger("mfsgen")
+# Ray's own address words: find a running cluster (RAY_ADDRESS included), or start one here.
+AUTO, LOCAL = "auto", "local"
+# Seconds the cluster has to place the network actors and open their sessions (a model loading
+# onto a GPU takes a while; an actor that cannot be placed waits for ever otherwise).
+ACTOR_START_SECONDS = 600
+
+
+@dataclass(frozen=True)
+class _Outcome:
+    """A task's result or its own exception, returned as a value: Ray would wrap the exception
+    in a RayTaskError whose message carries the worker's traceback."""
+
+    value: Any = None
+    error: BaseException | None = None
+
+
+def _run_task(call: Callable[..., Any], *args: Any) -> _Outcome:
+    try:
+        return _Outcome(value=call(*args))
+    except Exception as error:  # noqa: BLE001 - handed back to the run's process as itself
+        return _Outcome(error=error)
+
+
+class NetworkActor:
+    """A Ray actor holding the sessions of the run's networks on one device (made a remote class
+    by :class:`RayNetworks`): a session opens when its network is added, so the model file may
+    go once the actors have it. Ray runs an actor's calls one at a time: one device, one call."""
+
+    def __init__(self) -> None:
+        self.networks: dict[str, Any] = {}
+
+    def add(self, name: str, network: Any) -> list[str]:
+        network.session  # noqa: B018 - opened now, on this actor's device
+        self.networks[name] = network
+        return list(network.providers)
+
+    def run(self, name: str, feeds: Any, outputs: Any) -> list[Any]:
+        return self.networks[name].run(feeds, outputs)
+
+
+@dataclass(frozen=True)
+class ServedNetwork:
+    """A worker's stand-in for a network whose session lives in the run's Ray actors: ``run``
+    sends one inference call (its arrays through Ray's object store) to one of them and returns
+    the outputs. Every actor runs the same graph on the same provider, so which one answers
+    never changes a byte; each worker process spreads its calls over them."""
+
+    actors: tuple[Any, ...]
+    name: str
+    providers: tuple[str, ...]
+
+    def run(self, feeds: Any, outputs: Any) -> list[Any]:
+        import ray
+
+        actor = self.actors[(os.getpid() + next(_calls)) % len(self.actors)]
+        return ray.get(actor.run.remote(self.name, feeds, outputs))
+
+
+_calls = itertools.count()
+
+
+class RayNetworks:
+    """The run's networks in Ray actors: one actor per ``executor.actor_gpus`` GPUs of the cluster
+    (one per GPU by default), each holding every network of the run, or one actor on a CPU when
+    the cluster has no GPU; ended with the executor."""
+
+    def __init__(self, executor: RayExecutor) -> None:
+        self.executor = executor
+        self.actors: tuple[Any, ...] = ()
+
+    def _start(self, ray: Any) -> tuple[Any, ...]:
+        gpus = float(ray.cluster_resources().get("GPU", 0))
+        per_actor = self.executor.actor_gpus if gpus else 0.0
+        count = max(1, int(gpus // per_actor)) if per_actor else 1
+        # num_cpus 0: a shard task waits while its call runs, so the actor works on that task's CPU
+        remote = ray.remote(NetworkActor).options(num_cpus=0, num_gpus=per_actor)
+        log.info("%d Ray actor(s) for the networks, %g GPU each", count, per_actor)
+        return tuple(remote.remote() for _ in range(count))
+
+    def serve(self, name: str, network: Any) -> ServedNetwork:
+        """Every actor opens ``network``'s session; the workers' stand-in for it."""
+        ray = self.executor.connect()
+        if not self.actors:
+            self.actors = self._start(ray)
+        try:
+            providers = ray.get([actor.add.remote(name, network) for actor in self.actors], timeout=ACTOR_START_SECONDS)[0]
+        except ray.exceptions.GetTimeoutError as error:
+            raise ExecutorError(
+                f"{name}: the Ray cluster could not place its {len(self.actors)} network actor(s) of "
+                f"{self.executor.actor_gpus:g} GPU each in {ACTOR_START_SECONDS} s: lower executor.actor_gpus"
+            ) from error
+        except ray.exceptions.RayError as error:
+            raise ExecutorError(f"{name}: a Ray actor could not open the network: {error}") from error
+        return ServedNetwork(self.actors, name, tuple(providers))
+
+    def stop(self) -> None:
+        import ray
+
+        if ray.is_initialized():
+            for actor in self.actors:
+                ray.kill(actor)
+        self.actors = ()
+
+
+def _sees(path: str, token: str) -> bool:
+    """On a node: whether the probe file the run's process wrote is there."""
+    probe = os.path.join(path, token)
+    return os.path.isfile(probe)
+
+
+class RayExecutor(Executor[R]):
+    name = "ray"
+    reports_batches = False
+    one_job_here = False  # a cluster is used even for one worker
+    _ray: Any = None
+    _task: Any = None
+    _joined = False  # this executor connected to the cluster (else the process was already connected)
+    _pending: dict[Any, Future[Any]]
+
+    def address_to_join(self) -> str:
+        """The address handed to ``ray.init``: the manifest's, else ``RAY_ADDRESS``'s cluster, else local."""
+        if self.address is not None:
+            return self.address
+        return AUTO if os.environ.get("RAY_ADDRESS") else LOCAL
+
+    actor_gpus = 1.0
+    _networks: RayNetworks | None = None
+
+    def configure(self, settings: Any) -> None:
+        self.actor_gpus = settings.actor_gpus
+
+    @property
+    def workers(self) -> str:
+        return f"the Ray cluster at {self.address_to_join()}"
+
+    @property
+    def remote(self) -> bool:
+        """A cluster's workers may be on other machines; one started here has them on this one."""
+        return self.address_to_join() != LOCAL
+
+    @property
+    def network_host(self) -> RayNetworks:
+        """Where the run's services place their networks: Ray actors (ended with the executor)."""
+        if self._networks is None:
+            self._networks = RayNetworks(self)
+        return self._networks
+
+    def connect(self) -> Any:
+        """The ``ray`` module, connected to the run's cluster (once; services may need it before
+        the shard tasks start)."""
+        if self._ray is not None:
+            return self._ray
+        try:
+            import ray
+        except ImportError as error:
+            raise ExecutorError("executor.backend 'ray' needs the ray extra: pip install 'mfsgen[ray]'") from error
+        address = self.address_to_join()
+        # a driver that is connected already (a notebook, a Ray job's entrypoint) runs on its cluster
+        self._joined = not ray.is_initialized()
+        # a cluster started here gets the run's workers as its CPUs; an existing one has its own
+        cpus = self.jobs if address == LOCAL else None
+        try:
+            if self._joined:
+                ray.init(
+                    address=address, num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False
+                )
+        except (ConnectionError, RuntimeError, ValueError) as error:
+            raise ExecutorError(f"executor.address {address!r}: cannot join a Ray cluster: {error}") from error
+        self._ray, self._pending = ray, {}
+        log.info("ray cluster: %s, %d CPUs", address, int(ray.cluster_resources().get("CPU", 0)))
+        return ray
+
+    def start(self) -> None:
+        ray = self.connect()
+        # Ray runs a task again when its worker dies (not when it raises), allowed_failures times
+        self._task = ray.remote(_run_task).options(num_cpus=1, max_retries=self.allowed_failures, retry_exceptions=False)
+
+    def stop(self) -> None:
+        if self._ray is None:
+            return
+        for ref in list(self._pending):
+            self._ray.cancel(ref, force=True)
+        if self._networks is not None:
+            self._networks.stop()
+        if self._joined:
+            self._ray.shutdown()  # leaves a cluster this run joined running; ends one it started
+        self._ray = self._task = None
+
+    def submit(self, call: Callable[..., R], *args: Any) -> Future[R]:
+        assert self._task is not None, "submit() outside the executor's block"
+        ref = self._task.remote(call, *args)
+        future: Future[R] = Future()
+        self._pending[ref] = future
+        ref.future().add_done_callback(lambda done: self._settle(ref, done))
+        return future
+
+    def _settle(self, ref: Any, done: Future[_Outcome]) -> None:
+        future = self._pending.pop(ref, None)
+        if future is None or future.done():
+            return
+        error = done.exception()
+        if error is not None:
+            future.set_exception(error)
+        elif done.result().error is not None:
+            future.set_exception(done.result().error)
+        else:
+            future.set_result(done.result().value)
+
+    def gave_up(self, error: BaseException, task: ShardTask) -> ExecutorError | None:
+        from ray import exceptions
+
+        if not isinstance(error, exceptions.RayError) or isinstance(error, exceptions.RayTaskError):
+            return None
+        cause = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        return ExecutorError(
+            f"shard {task.shard}: every Ray worker that ran it died ({type(error).__name__}: {cause}); "
+            "every finished shard is kept: rerun the same command to resume"
+        )
+
+    def check_output(self, out: str, local: bool) -> None:
+        """Refuse a local output folder that a node of the cluster does not see: each alive node
+        looks for a probe file written here (a shared file system passes, a node elsewhere with
+        a folder of the same name does not)."""
+        if not local:
+            return  # object storage: every node reaches it through the run's Storage
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        self.connect()
+        token = f".ray-probe-{secrets.token_hex(8)}"
+        probe = os.path.join(out, token)
+        descriptor = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+        os.close(descriptor)
+        try:
+            nodes = [node for node in self._ray.nodes() if node.get("Alive")]
+            looks = [
+                self._ray.remote(_sees)
+                .options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(node["NodeID"], soft=False))
+                .remote(out, token)
+                for node in nodes
+            ]
+            seen = self._ray.get(looks)
+        finally:
+            os.remove(probe)
+        blind = [node["NodeManagerAddress"] for node, sees in zip(nodes, seen, strict=True) if not sees]
+        if blind:
+            raise ExecutorError(
+                f"output.dir {out} is a local folder that the Ray nodes at {', '.join(sorted(set(blind)))} do not see: "
+                "put the output on a file system every node mounts at the same path, or on object storage (s3://...)"
+            )
