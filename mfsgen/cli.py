@@ -125,7 +125,7 @@ class _Group(click.Group):
         super().add_command(cmd, name)
 
 
-@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
 @click.version_option(package_name="mfsgen")
 @click.option("-v", "--verbose", is_flag=True, help=VERBOSE_HELP)
 def main(verbose: bool) -> None:
@@ -279,11 +279,10 @@ PREVIEW_MAX_COUNT = 64
     "--count",
     type=click.IntRange(min=1, max=PREVIEW_MAX_COUNT),
     default=4,
-    show_default=True,
     help=f"Samples to show (at most {PREVIEW_MAX_COUNT}; fewer when the run has fewer).",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Which random samples.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"), show_default=True)
+@click.option("--seed", type=int, default=0, help="Which random samples.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"))
 @STORAGE_OPTIONS
 def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options: dict[str, Any]) -> None:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet.
@@ -382,7 +381,7 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
 
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Tars checked at once (threads).")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Tars checked at once (threads).")
 @NO_PROGRESS
 @STORAGE_OPTIONS
 def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
@@ -410,17 +409,11 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
 
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="The figure (default: OUT_DIR/stats.png).",
-)
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="The figure (default: OUT_DIR/stats.png).")
 @click.option(
     "--max-disparity",
     type=click.FloatRange(min=0, min_open=True),
     default=192.0,
-    show_default=True,
     help="A stereo network's largest disparity (px).",
 )
 @click.option("--no-pixels", is_flag=True, help="Only the index: skip reading every disparity member (no per-pixel share).")
@@ -509,16 +502,15 @@ class _ExportFormatType(click.ParamType):
     + "; module:Class: an ExportFormat of your own (docs/loader.md).",
 )
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
 @NO_PROGRESS
 @click.option(
     "--pair",
     default="0,1",
-    show_default=True,
     help="I,J: the baselines of the two views written as left and right (synthesis.views: 0 the source, 1 the "
     "right view), I < J.",
 )
-@click.option("--triplet", default="-1,0,1", show_default=True, help="--format triplet: the baselines L,C,R of its views.")
+@click.option("--triplet", default="-1,0,1", help="--format triplet: the baselines L,C,R of its views.")
 @STORAGE_OPTIONS
 def export_command(
     out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool, pair: str, triplet: str, storage_options: dict[str, Any]
@@ -588,24 +580,18 @@ _STEREO_SPEC = click.option(
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
 @click.option(
-    "--split",
-    type=click.Choice(SPLITS),
-    default="val",
-    show_default=True,
-    help="val: the paper's images (all required); all: every pair found.",
+    "--split", type=click.Choice(SPLITS), default="val", help="val: the paper's images (all required); all: every pair found."
 )
 @click.option(
     "--protocol",
     type=click.Choice(PROTOCOLS),
     default="devkit",
-    show_default=True,
     help="devkit: each benchmark's official evaluation; paper: the paper's released evaluation (docs/evaluation.md).",
 )
 @click.option(
     "--pred-padding",
     type=click.Choice(PADDINGS),
     default="none",
-    show_default=True,
     help="Crop predictions made on a padded input back to the ground truth: where the padding is (PSMNet: top-right).",
 )
 @NO_PROGRESS
@@ -686,9 +672,9 @@ def _spec_file(spec: Path | None) -> dict[str, Any]:
     help="An ONNX stereo network (inputs left, right; output disparity), run as `mfsgen eval --model` runs it.",
 )
 @_STEREO_SPEC
-@click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2", show_default=True)
-@click.option("--max", "limit", type=float, default=60.0, show_default=True, help="Samples above this score are made again.")
-@click.option("--rounds", type=click.IntRange(min=0), default=0, show_default=True, help="Regeneration rounds (0: score only).")
+@click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2")
+@click.option("--max", "limit", type=float, default=60.0, help="Samples above this score are made again.")
+@click.option("--rounds", type=click.IntRange(min=0), default=0, help="Regeneration rounds (0: score only).")
 @click.option("--threads", type=click.IntRange(min=1), help="ONNX Runtime threads (default: all cores).")
 def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, rounds: int, threads) -> None:
     """Score every sample of OUT with a stereo network; with --rounds, make the failing ones again.
