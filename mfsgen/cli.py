@@ -390,7 +390,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     shards/. Exit 1 if anything is wrong. Reads only.
     """
 
-    from mfsgen.runner.progress import progress_bar
+    from mfsgen.common.progress import progress_bar
     from mfsgen.shards.index import ok_count
     from mfsgen.shards.verify import VerifyError, report_lines, verify_output
 
@@ -439,9 +439,9 @@ def stats(
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
+    from mfsgen.common.progress import progress_bar
     from mfsgen.common.storage import Storage
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
-    from mfsgen.runner.progress import progress_bar
     from mfsgen.shards.index import ok_count
     from mfsgen.shards.layout import OutputLayout
 

@@ -32,6 +32,7 @@ import pyarrow as pa
 from mfsgen.common import storage
 from mfsgen.common.atomic import LinkedFileError, open_in_place
 from mfsgen.common.failures import RunLevelError
+from mfsgen.common.progress import Bar, progress_bar
 from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
@@ -39,7 +40,6 @@ from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor
 from mfsgen.runner.manifest import ResolvedManifest
-from mfsgen.runner.progress import Bar, progress_bar
 from mfsgen.runner.shard import RunContext, adopt_process_resources, inputs_digest, prepare_process, process_shard
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_dataset_card

@@ -252,7 +252,7 @@ def test_a_limit_trial_does_not_replace_a_finished_run(cli, tmp_path):
 
 
 def test_progress_under_loky_moves_per_batch_and_no_progress_logs_lines(cli, tmp_path, monkeypatch):
-    from mfsgen.runner import progress
+    from mfsgen.common import progress
 
     monkeypatch.setattr(progress, "LOG_INTERVAL", 0.0)  # a line for every update
     write_photos(tmp_path / "photos", 6)

@@ -11,9 +11,9 @@ import pytest
 from click.testing import CliRunner
 
 from mfsgen.cli import main
+from mfsgen.common.progress import PeriodicLog, progress_bar
 from mfsgen.loaders.preview import LABEL_HEIGHT, contact_sheet, row_label
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.runner.progress import PeriodicLog, progress_bar
 from mfsgen.shards.verify import verify_output
 from tests.helpers.shards import build_output
 

@@ -7,7 +7,8 @@ import time
 
 import joblib
 
-from mfsgen.runner.progress import PeriodicLog, worker_progress
+from mfsgen.common.progress import PeriodicLog
+from mfsgen.runner.progress import worker_progress
 
 
 class Clock:
