@@ -3,9 +3,9 @@ included), 1 run-level error, 2 usage or manifest error. Errors go to stderr."""
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -79,25 +79,13 @@ def _load(
         _fail(f"{path}: {error}", 2)
 
 
-def _check_writes(folder: Path, names: list[str], what: str) -> None:
-    """Exit 1 before any work when a name the command writes below ``folder`` is, or lies
-    through, a symbolic link, or is held by a folder or a FIFO (`confined.check_inside`)."""
-    from mfsgen.common.confined import check_inside
-
+def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1, prefix: str = "") -> None:
+    """Print the library's ``lines`` as they come; one of ``errors`` ends the command (`_fail`)."""
     try:
-        check_inside(folder, names, what)
-    except (OSError, ValueError) as error:
-        _fail(str(error), 1)
-
-
-def _write(path: Path, data: bytes) -> None:
-    """Write a file the user named, atomically; a full disk or a vanished folder is exit 1."""
-    from mfsgen.common.atomic import atomic_write_bytes
-
-    try:
-        atomic_write_bytes(path, data)
-    except OSError as error:
-        _fail(str(error), 1)
+        for line in lines:
+            click.echo(line)
+    except errors as error:
+        _fail(f"{prefix}{error}", code)
 
 
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
@@ -239,14 +227,10 @@ def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
 
 def _check(manifest: Path, loaded: manifest_module.ResolvedManifest) -> None:
     """`validate` and `run --dry-run`: the inputs counted, the resolved manifest, its problems."""
-    from mfsgen.runner.preflight import count_inputs, problems
+    from mfsgen.runner.preflight import check
 
-    click.echo(f"# pipeline {loaded.pipeline}: {' -> '.join(step.name for step in loaded.steps)}")
-    counts = count_inputs(loaded)
-    for count in counts:
-        click.echo(f"# {count.line()}")
-    click.echo(manifest_module.dump(loaded), nl=False)
-    found = problems(loaded, counts)
+    text, found = check(loaded)
+    click.echo(text, nl=False)
     for problem in found[:-1]:
         click.echo(f"mfsgen: error: {manifest}: {problem}", err=True)
     if found:
@@ -261,13 +245,9 @@ def pipelines() -> None:
 @pipelines.command("list")
 def pipelines_list() -> None:
     """List the pipelines a manifest can name with `pipeline: NAME`."""
-    from mfsgen.runner.pipeline import list_pipelines, pipelines_dir
+    from mfsgen.runner.pipeline import pipeline_lines
 
-    found = list_pipelines()
-    width = max(len(p.name) for p in found)
-    for entry in found:
-        click.echo(f"{entry.name:<{width}}  {entry.description}")
-    click.echo(f"({len(found)} pipelines in {pipelines_dir()})")
+    click.echo("\n".join(pipeline_lines()))
 
 
 PREVIEW_MAX_COUNT = 64
@@ -293,7 +273,6 @@ def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options:
     """
     from mfsgen.loaders.preview import write_preview
 
-    _check_writes(output.parent, [output.name], "mfsgen preview --output")
     try:
         shown = write_preview(out_dir, output, count, seed, storage_options)
     except (OSError, ValueError) as error:
@@ -356,27 +335,17 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
     --inpaint, checks an inpainting graph instead: it refuses one that is not image + mask -> image,
     naming the mismatch.
     """
-    from mfsgen.depth.inspect import describe, inspect_model, spec_yaml, unusable
+    from mfsgen.depth.inspect import inspect_lines
     from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.synthesis.inspect import inspect_inpainting
 
-    if inpaint_spec is not None:
-        try:
-            click.echo(inspect_inpainting(path, inpaint_spec), nl=False)
-        except ModelSpecError as error:
-            _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
+    if inpaint_spec is None:
+        _echo(inspect_lines(path, as_json), ValueError)
         return
     try:
-        description = inspect_model(path)
-    except ValueError as error:
-        _fail(str(error), 1)
-    click.echo(json.dumps(description, indent=2) if as_json else describe(description), nl=as_json)
-    problem = unusable(description)
-    if problem is not None:
-        _fail(problem, 1)
-    if not as_json:
-        click.echo("\n# paste into the manifest (check the notes above):")
-        click.echo(spec_yaml(description), nl=False)
+        click.echo(inspect_inpainting(path, inpaint_spec), nl=False)
+    except ModelSpecError as error:
+        _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
 
 
 @main.command()
@@ -389,22 +358,9 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     decoding; report missing, corrupt and orphaned members and samples, and extra files in
     shards/. Exit 1 if anything is wrong. Reads only.
     """
+    from mfsgen.shards.verify import VerifyError, verify_lines
 
-    from mfsgen.common.progress import progress_bar
-    from mfsgen.shards.index import ok_count
-    from mfsgen.shards.verify import VerifyError, report_lines, verify_output
-
-    total = ok_count(str(out_dir), storage_options)
-    with progress_bar(total or 0, enabled=not no_progress, unit="samples") as bar:
-        try:
-            report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
-        except VerifyError as error:
-            _fail(str(error), 1)
-    lines, failure = report_lines(report, out_dir)
-    for line in lines:
-        click.echo(line)
-    if failure is not None:
-        _fail(failure, 1)
+    _echo(verify_lines(out_dir, jobs=jobs, progress=not no_progress, storage_options=storage_options), VerifyError)
 
 
 @main.command()
@@ -439,36 +395,10 @@ def stats(
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
-    from mfsgen.common.progress import progress_bar
-    from mfsgen.common.storage import Storage
-    from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
-    from mfsgen.shards.index import ok_count
-    from mfsgen.shards.layout import OutputLayout
+    from mfsgen.loaders.stats import stats_lines
 
-    if output is not None:
-        _check_writes(output.parent, [output.name], "mfsgen stats --output")
-    total = ok_count(str(out_dir), storage_options)
-    with progress_bar(total or 0, enabled=not (no_progress or no_pixels), unit="samples") as bar:
-        try:
-            result = compute_stats(
-                out_dir,
-                max_disparity=max_disparity,
-                pixels=not no_pixels,
-                on_progress=bar.update,
-                keep=keep,
-                storage_options=storage_options,
-            )
-        except (OSError, ValueError) as error:
-            _fail(str(error), 1)
-    click.echo(format_stats(result), nl=False)
-    # by default into OUT itself (a URL too, with its storage options)
-    layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), storage_options)]))
-    figure = str(output) if output is not None else layout.stats_figure
-    try:
-        layout.storage.put_bytes(figure, plot_stats(result))
-    except OSError as error:  # a read-only output folder, say
-        _fail(f"cannot write the figure {figure}: {error.strerror or error}; choose another with -o", 1)
-    click.echo(f"figure: {figure}")
+    options = {"max_disparity": max_disparity, "pixels": not no_pixels, "keep": keep}
+    _echo(stats_lines(out_dir, output, progress=not no_progress, storage_options=storage_options, **options), OSError, ValueError)
 
 
 # --- export: an output folder in the layouts stereo training code reads -------------------------
@@ -607,11 +537,7 @@ def eval_command(
     the ground truth, disparities scaled by the width ratio). --model runs at the paper's inference
     sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
     """
-    from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
-    from mfsgen.evaluation.evaluate import evaluate, predictor_for, report_names, write_report
-    from mfsgen.evaluation.predictions import PredictionError
-    from mfsgen.evaluation.report import format_table
-    from mfsgen.onnx.tensors import ModelSpecError
+    from mfsgen.evaluation.evaluate import eval_lines
 
     if (pred is None) == (model is None):
         _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
@@ -619,48 +545,19 @@ def eval_command(
         _fail("--error-maps writes into --out; give one", 2)
     if model is None and spec is not None:
         _fail("--spec describes a --model; it needs one", 2)
-    bench = get_benchmark(benchmark)
-    if out is not None:
-        _check_writes(out, [*report_names(benchmark).values(), *(["error_maps/"] if error_maps else [])], "mfsgen eval --out")
-    try:
-        predictor, source = predictor_for(bench, pred, model, _spec_file(spec))
-        maps = out / "error_maps" if error_maps else None
-        result = evaluate(
-            bench,
-            root,
-            predictor,
-            split=split,
-            source=source,
-            protocol=protocol,
-            padding=pred_padding,
-            error_maps=maps,
-            progress=not no_progress,
-        )
-    except (BenchmarkError, PredictionError, ModelSpecError, ValueError, OSError) as error:
-        _fail(str(error), 1)
-    click.echo(format_table(result))
-    if out is not None:
-        try:
-            paths = write_report(result, out)
-        except (OSError, ValueError) as error:
-            _fail(str(error), 1)
-        for path in paths.values():
-            click.echo(f"wrote {path}")
+    options = {"split": split, "protocol": protocol, "padding": pred_padding, "progress": not no_progress}
+    lines = eval_lines(benchmark, root, pred, model, _spec_file(spec), out, error_maps=error_maps, **options)
+    _echo(lines, ValueError, OSError)  # BenchmarkError, PredictionError, ModelSpecError: ValueErrors
 
 
 def _spec_file(spec: Path | None) -> dict[str, Any]:
-    """A stereo network's --spec file (YAML or JSON) as written; exit 2 when it is not a StereoSpec."""
-    import yaml
-
-    from mfsgen.evaluation.stereo_model import StereoSpec
-    from mfsgen.onnx.tensors import ModelSpecError
+    """A stereo network's --spec file as written; exit 2 when it is not a StereoSpec."""
+    from mfsgen.evaluation.stereo_model import ModelSpecError, StereoSpec
 
     try:
-        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
-        StereoSpec.from_dict(loaded)
-    except (ModelSpecError, yaml.YAMLError) as error:
-        _fail(f"{spec}: {error}", 2)
-    return loaded
+        return StereoSpec.read(spec)
+    except ModelSpecError as error:
+        _fail(str(error), 2)
 
 
 @main.command("curate")
@@ -685,25 +582,14 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     Resumable: rerun the same command after an interruption; the scores are kept for another
     --max or --rounds (docs/curation.md).
     """
-    from mfsgen.onnx.tensors import ModelSpecError
-    from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
+    from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate_lines
     from mfsgen.runner.errors import RunError
 
+    settings = CurateSettings(str(model), metric, limit, rounds, _spec_file(spec))
     try:
-        summary = curate(out_dir, CurateSettings(str(model), metric, limit, rounds, _spec_file(spec)), threads=threads)
-    except UnfinishedOutputError as error:
-        _fail(str(error), 2)
-    except (RunError, ModelSpecError, ValueError, OSError) as error:
+        _echo(curate_lines(out_dir, settings, threads=threads), UnfinishedOutputError, code=2)
+    except (RunError, ValueError, OSError) as error:  # ModelSpecError is a ValueError
         _fail(str(error), 1)
-    for entry in summary["rounds"]:
-        made = "made again" if entry["round"] else "from the run"
-        click.echo(f"round {entry['round']}: {entry['samples']} samples {made}, {entry['above']} not kept")
-    if summary["invalid"]:
-        click.echo(f"{summary['invalid']} samples have no valid score (the network gave NaN or ±inf on their pixels): not kept")
-    click.echo(
-        f"{summary['kept']} of {summary['scored']} samples have {metric} <= {limit:g} (curate_keep); "
-        f"scores in {out_dir / 'index.parquet'}"
-    )
 
 
 if __name__ == "__main__":

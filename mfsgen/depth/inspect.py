@@ -3,7 +3,9 @@ spec that would fit it (`spec_yaml` writes it as a block to paste into a manifes
 
 from __future__ import annotations
 
+import json
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -209,6 +211,20 @@ def _suggest_spec(
     return spec, notes
 
 
+def inspect_lines(path: Path, as_json: bool = False) -> Iterator[str]:
+    """``mfsgen models inspect``: `describe` (or the JSON of) `inspect_model`'s result, then a
+    ready-to-paste `spec_yaml` block (not with ``as_json``). Raises ValueError, after the
+    description, when the graph cannot be a depth model."""
+    description = inspect_model(path)
+    yield json.dumps(description, indent=2) if as_json else describe(description)
+    if description["suggested_spec"] is None:
+        hint = "; an image + mask inpainting graph is checked with --inpaint SPEC" if len(description["inputs"]) == 2 else ""
+        raise ValueError(f"{description['path']} cannot be used as a depth model: {description['notes'][-1]}{hint}")
+    if not as_json:
+        yield "\n# paste into the manifest (check the notes above):"
+        yield spec_yaml(description)
+
+
 def describe(description: dict[str, Any]) -> str:
     """`mfsgen models inspect`'s report of an `inspect_model` result: file, graph, tensors,
     normalisation found, notes."""
@@ -222,15 +238,7 @@ def describe(description: dict[str, Any]) -> str:
     found = f"{baked} (inputs {description['baked_input_range']})" if baked else "none found"
     lines.append(f"normalisation baked in: {found}")
     lines += [f"note: {note}" for note in description["notes"]]
-    return "\n".join(lines) + "\n"
-
-
-def unusable(description: dict[str, Any]) -> str | None:
-    """Why an `inspect_model` result cannot be a depth model (None: it can)."""
-    if description["suggested_spec"] is not None:
-        return None
-    hint = "; an image + mask inpainting graph is checked with --inpaint SPEC" if len(description["inputs"]) == 2 else ""
-    return f"{description['path']} cannot be used as a depth model: {description['notes'][-1]}{hint}"
+    return "\n".join(lines)
 
 
 def spec_yaml(description: dict[str, Any]) -> str:
@@ -247,7 +255,7 @@ def spec_yaml(description: dict[str, Any]) -> str:
     for tensor in description["inputs"]:
         if tensor["name"] != spec["input"]:
             lines.append(f"    # extra_inputs: {{{tensor['name']}: VALUE}}   # required: see the notes")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def _scalar(value: Any) -> str:

@@ -10,7 +10,7 @@ JSON-ready dict). Predictors: :func:`folder_predictor` (files on disk), :func:`m
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +18,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mfsgen.common.codecs import encode_png
-from mfsgen.common.confined import write_inside
+from mfsgen.common.confined import check_inside, write_inside
 from mfsgen.evaluation import metrics, report
 from mfsgen.evaluation.benchmarks import Benchmark, BenchmarkImage, GroundTruth, Split, get_benchmark
 from mfsgen.evaluation.predictions import find_prediction, read_prediction
@@ -163,6 +163,33 @@ def evaluate(
         "pooled": pooled,
         "seconds": time.perf_counter() - start,
     }
+
+
+def eval_lines(
+    benchmark: str,
+    root: Path,
+    pred: Path | None,
+    model: Path | None,
+    spec: Mapping[str, Any],
+    out: Path | None,
+    *,
+    error_maps: bool = False,
+    **options: Any,
+) -> Iterator[str]:
+    """``mfsgen eval``: `evaluate` the folder ``pred`` or the network ``model`` (`predictor_for`)
+    on ``benchmark`` in ``root`` (``options``: evaluate's split, protocol, padding, progress), then
+    the lines it prints: the `report.format_table`, and the files `write_report` wrote into ``out``
+    (error maps too, with ``error_maps``). What it writes there is checked before any work
+    (`confined.check_inside`)."""
+    bench = get_benchmark(benchmark)
+    if out is not None:
+        check_inside(out, [*report_names(benchmark).values(), *(["error_maps/"] if error_maps else [])], "mfsgen eval --out")
+    predictor, source = predictor_for(bench, pred, model, spec)
+    maps = out / "error_maps" if error_maps and out is not None else None
+    result = evaluate(bench, root, predictor, source=source, error_maps=maps, **options)
+    yield report.format_table(result)
+    if out is not None:
+        yield from (f"wrote {path}" for path in write_report(result, out).values())
 
 
 def report_names(benchmark: str) -> dict[str, str]:

@@ -64,6 +64,19 @@ class StereoSpec:
         """The spec of a mapping (``mfsgen eval --spec`` file, ``mfsgen curate --spec``); see :func:`build_spec`."""
         return build_spec(cls, data, where)
 
+    @classmethod
+    def read(cls, path: Path | None) -> dict[str, Any]:
+        """A ``--spec`` file (YAML or JSON) as written, checked to be a spec; {} for no file.
+        Raises ModelSpecError naming the file."""
+        import yaml
+
+        try:
+            loaded = (yaml.safe_load(path.read_text()) or {}) if path else {}
+            cls.from_dict(loaded)
+        except (ModelSpecError, yaml.YAMLError) as error:
+            raise ModelSpecError(f"{path}: {error}") from error
+        return loaded
+
 
 @dataclass(frozen=True)
 class BoundStereoSpec:

@@ -15,6 +15,7 @@ import numpy as np
 
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.codecs import encode_png
+from mfsgen.common.confined import check_inside
 from mfsgen.loaders.reader import open_dataset
 
 COLUMNS = ("left", "right", "disparity", "coverage (black = filled)")
@@ -116,7 +117,9 @@ def write_preview(
     """Draw ``count`` random successful samples (``seed`` picks them; every sample when the run has
     fewer) of the finished run ``out_dir`` (a folder or a URL, read with ``storage_options``) into
     the PNG ``output``; returns how many it drew. Raises ValueError / OSError naming the problem
-    (no successful sample, one that does not read)."""
+    (no successful sample, one that does not read; ``output`` a link or a FIFO, refused before any
+    work by `confined.check_inside`)."""
+    check_inside(output.parent, [output.name], "mfsgen preview --output")
     dataset = open_dataset(out_dir, storage_options=storage_options)
     if len(dataset) == 0:
         raise ValueError(f"{out_dir} has no successful samples to show")

@@ -12,16 +12,18 @@ from __future__ import annotations
 import io
 import re
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mfsgen.common import storage
+from mfsgen.common.confined import check_inside
+from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, open_dataset
-from mfsgen.shards.index import read_parquet
+from mfsgen.shards.index import ok_count, read_parquet
 from mfsgen.shards.layout import OutputLayout
 
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
@@ -152,8 +154,42 @@ def _pixel_stats(
     }
 
 
+def stats_lines(
+    out_dir: str | Path,
+    output: Path | None = None,
+    *,
+    progress: bool = True,
+    storage_options: Mapping[str, Any] | None = None,
+    **options: Any,
+) -> Iterator[str]:
+    """``mfsgen stats``: `compute_stats` of ``out_dir`` (``options``: its keywords; a progress bar
+    over the pixels read when ``progress``) as `format_stats`' text, then the `plot_stats` figure
+    written to ``output`` (default ``OUT_DIR/stats.png``, into a URL too) and a line naming it.
+    ``output`` is checked before any work (`confined.check_inside`). Raises OSError / ValueError."""
+    layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), storage_options)]))
+    figure = str(output) if output is not None else layout.stats_figure
+    try:
+        if output is not None:
+            check_inside(output.parent, [output.name], "mfsgen stats --output")
+    except (OSError, ValueError) as error:
+        raise _unwritable(figure, error) from error
+    total = ok_count(str(out_dir), storage_options) or 0
+    with progress_bar(total, enabled=progress and options.get("pixels", True), unit="samples") as bar:
+        result = compute_stats(out_dir, on_progress=bar.update, storage_options=storage_options, **options)
+    yield format_stats(result)
+    try:
+        layout.storage.put_bytes(figure, plot_stats(result))
+    except OSError as error:  # a read-only output folder, say
+        raise _unwritable(figure, error) from error
+    yield f"figure: {figure}"
+
+
+def _unwritable(figure: str, error: OSError | ValueError) -> OSError:
+    return OSError(f"cannot write the figure {figure}: {getattr(error, 'strerror', None) or error}; choose another with -o")
+
+
 def format_stats(stats: dict[str, Any]) -> str:
-    """The statistics as text for a terminal."""
+    """The statistics as text for a terminal (lines, without a last newline)."""
     lines = [f"{stats['output']}: {stats['rows']} rows, {stats['ok']} ok, {stats['failed']} failed"]
     lines.append("samples per dataset:")
     width = max([len(name) for name in stats["datasets"]] + [7])
@@ -179,7 +215,7 @@ def format_stats(stats: dict[str, Any]) -> str:
             f"({100 * pixel['fraction_above']:.3f} %)"
             + (f"; {pixel['invalid']:,} pixels without a disparity" if pixel["invalid"] else "")
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def _short(value: float) -> str:

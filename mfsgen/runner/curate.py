@@ -36,7 +36,7 @@ import logging
 import math
 import os
 import stat
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -555,6 +555,21 @@ def _curation_files(layout: OutputLayout) -> list[str]:
             if stat.S_ISREG(path.lstat().st_mode) and is_written(relative):
                 found.append(relative)
     return sorted(found)
+
+
+def curate_lines(out_dir: Path, settings: CurateSettings, *, threads: int | None = None) -> Iterator[str]:
+    """``mfsgen curate``: `curate`, then what it prints of the summary (per round, the samples
+    scored and those not kept; the samples kept)."""
+    summary = curate(out_dir, settings, threads=threads)
+    for entry in summary["rounds"]:
+        made = "made again" if entry["round"] else "from the run"
+        yield f"round {entry['round']}: {entry['samples']} samples {made}, {entry['above']} not kept"
+    if summary["invalid"]:
+        yield f"{summary['invalid']} samples have no valid score (the network gave NaN or ±inf on their pixels): not kept"
+    yield (
+        f"{summary['kept']} of {summary['scored']} samples have {settings.metric} <= {settings.max:g} (curate_keep); "
+        f"scores in {out_dir / 'index.parquet'}"
+    )
 
 
 def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None = None) -> dict[str, Any]:

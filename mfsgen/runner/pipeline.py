@@ -89,6 +89,13 @@ def list_pipelines() -> list[PipelineFile]:
     return [read_pipeline(path) for path in sorted(pipelines_dir().glob("*.yaml"))]
 
 
+def pipeline_lines() -> list[str]:
+    """``mfsgen pipelines list``: a line per pipeline (name, description), then where they are."""
+    found = list_pipelines()
+    width = max(len(p.name) for p in found)
+    return [*(f"{p.name:<{width}}  {p.description}" for p in found), f"({len(found)} pipelines in {pipelines_dir()})"]
+
+
 def find(name_or_path: str) -> Path:
     """The file of a pipeline name (``mfs``) or path (``my/pipeline.yaml``)."""
     path = Path(name_or_path)

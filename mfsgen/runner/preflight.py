@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from mfsgen.common import storage
-from mfsgen.runner.manifest import ResolvedManifest
+from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.safety import link_problems, output_problems
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, IngestError, list_inputs
@@ -81,6 +81,15 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
         failures = Counter(image.error_code for image in images if image.error_code)
         counts.append(InputCount(where, source, len(images), failures))
     return counts
+
+
+def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:
+    """``mfsgen validate`` (and ``run --dry-run``): the text it prints (the pipeline's steps, what
+    each input lists, the resolved manifest as `dump` writes it) and the manifest's `problems`."""
+    counts = count_inputs(manifest)
+    lines = [f"# pipeline {manifest.pipeline}: {' -> '.join(step.name for step in manifest.steps)}"]
+    lines += [f"# {count.line()}" for count in counts]
+    return "\n".join(lines) + "\n" + dump(manifest), problems(manifest, counts)
 
 
 def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None) -> list[str]:

@@ -27,7 +27,7 @@ import stat
 import tarfile
 import time
 from collections import Counter, defaultdict
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,10 +39,11 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.confined import kind
+from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.shards.curation import CURATE_COLUMNS, read_scores, sample_digest, score_file_problems
-from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, read_parquet, read_table, rows_digest
+from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, ok_count, read_parquet, read_table, rows_digest
 from mfsgen.shards.layout import (
     CARD,
     RESOLVED_MANIFEST,
@@ -652,17 +653,24 @@ def verify_output(
     return report
 
 
-def report_lines(report: VerifyReport, out_dir: str | Path, shown: int = 100) -> tuple[list[str], str | None]:
-    """What ``mfsgen verify`` prints of ``report``: its lines (the first ``shown`` problems, or the
-    all-clear) and, when there are problems, the closing error message."""
+def verify_lines(
+    out_dir: str | Path, *, jobs: int = 1, progress: bool = True, storage_options: Mapping[str, Any] | None = None
+) -> Iterator[str]:
+    """``mfsgen verify``: `verify_output` under a progress bar (``progress``), then the lines it
+    prints (the first 100 problems, or the all-clear); raises VerifyError with the closing
+    message when there are problems."""
+    with progress_bar(ok_count(str(out_dir), storage_options) or 0, enabled=progress, unit="samples") as bar:
+        report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
     checked = (
         f"{report.samples} samples, {report.members} members ({report.bytes / 1e6:.1f} MB) in "
         f"{report.tars} tars, {report.seconds:.1f} s"
     )
     if report.ok:
-        return [f"verified {checked}: no problems"], None
-    lines = [str(problem) for problem in report.problems[:shown]]
+        yield f"verified {checked}: no problems"
+        return
+    shown = 100
+    yield from (str(problem) for problem in report.problems[:shown])
     if len(report.problems) > shown:
-        lines.append(f"... and {len(report.problems) - shown} more")
+        yield f"... and {len(report.problems) - shown} more"
     counts = ", ".join(f"{n} {kind}" for kind, n in report.counts().items())
-    return lines, f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}"
+    raise VerifyError(f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}")
