@@ -79,13 +79,13 @@ def _load(
         _fail(f"{path}: {error}", 2)
 
 
-def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1, prefix: str = "") -> None:
+def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1) -> None:
     """Print the library's ``lines`` as they come; one of ``errors`` ends the command (`_fail`)."""
     try:
         for line in lines:
             click.echo(line)
     except errors as error:
-        _fail(f"{prefix}{error}", code)
+        _fail(str(error), code)
 
 
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
@@ -171,9 +171,7 @@ ALLOW_IMPORT = click.option(
     is_flag=True,
     help="No progress bar; a line every 30 s instead (done, rate, ETA), as when stderr is not a terminal.",
 )
-def run(
-    manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, dry_run, no_progress
-) -> None:
+def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, dry_run, no_progress) -> None:
     """Run MANIFEST: ingest, depth, synthesis, shards and index.
 
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
@@ -190,22 +188,13 @@ def run(
     if dry_run:
         _check(manifest, loaded if out is None else loaded.with_output(out))
         return
+    options: dict[str, Any] = {"n_jobs": n_jobs, "limit": limit, "overwrite": overwrite, "retry_failed": retry_failed}
     try:
-        summary = run_manifest(
-            loaded,
-            out_dir=out,
-            n_jobs=n_jobs,
-            limit=limit,
-            overwrite=overwrite,
-            retry_failed=retry_failed,
-            progress=not no_progress,
-        )
-    except (RunError, manifest_module.ManifestError, ValueError, OSError) as error:
+        click.echo("\n".join(summary_lines(run_manifest(loaded, out_dir=out, progress=not no_progress, **options))))
+    except (RunError, ValueError, OSError) as error:  # a ManifestError is a ValueError
         _fail(str(error), 1)
     except KeyboardInterrupt:
         _fail("interrupted; every finished shard is kept: rerun the same command to resume", 130)
-    for line in summary_lines(summary):
-        click.echo(line)
 
 
 @main.command()
@@ -296,9 +285,7 @@ def models_list(cache_dir) -> None:
     pinned, pulled or not, licence (NON-COMMERCIAL flagged)."""
     from mfsgen.depth import zoo
 
-    click.echo(zoo.describe_header())
-    for entry in zoo.list_models():
-        click.echo(zoo.describe(entry, cache_dir))
+    click.echo("\n".join([zoo.describe_header(), *(zoo.describe(entry, cache_dir) for entry in zoo.list_models())]))
 
 
 @models.command("pull")
@@ -312,7 +299,7 @@ def models_pull(name: str, cache_dir) -> None:
         path = zoo.pull(name, cache_dir=cache_dir, progress=True)
     except KeyError:
         _fail(f"unknown model {name!r}; see `mfsgen models list`", 2)
-    except (zoo.DownloadError, OSError, ValueError) as error:  # ValueError: a link in the cache (confined)
+    except (OSError, ValueError) as error:  # a DownloadError is an OSError; ValueError: a link in the cache
         _fail(str(error), 1)
     click.echo(str(path))
 
@@ -381,15 +368,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
 )
 @NO_PROGRESS
 @STORAGE_OPTIONS
-def stats(
-    out_dir: Path,
-    output: Path,
-    max_disparity: float,
-    no_pixels: bool,
-    keep: tuple[str, ...],
-    no_progress: bool,
-    storage_options: dict[str, Any],
-) -> None:
+def stats(out_dir: Path, output, max_disparity, no_pixels, keep, no_progress, storage_options) -> None:
     """Summarise finished run OUT_DIR: counts per dataset and status, failures by reason, quantiles
     and histograms of scale, disparity, hole and flying fractions (and of confidence and curation
     scores when the index has them), the share of pixels above --max-disparity and what each
@@ -442,16 +421,14 @@ class _ExportFormatType(click.ParamType):
 )
 @click.option("--triplet", default="-1,0,1", help="--format triplet: the baselines L,C,R of its views.")
 @STORAGE_OPTIONS
-def export_command(
-    out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool, pair: str, triplet: str, storage_options: dict[str, Any]
-) -> None:
+def export_command(out_dir: Path, fmt, dest: Path, jobs, no_progress, pair, triplet, storage_options) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
     Left and right views stay the shards' PNGs (JPEG for crestereo); disparities become PFM or
     16-bit PNG, and the coverage mask and the optional members the format has a place for come along. Rerunning into
     the same DEST skips the samples already complete.
     """
-    from mfsgen.loaders.export import ExportError, export
+    from mfsgen.loaders.export import export
     from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
     from mfsgen.loaders.views import parse_pair
 
@@ -461,7 +438,7 @@ def export_command(
         summary = export(
             out_dir, dest, fmt, jobs=jobs, progress=not no_progress, storage_options=storage_options, pair=parse_pair(pair)
         )
-    except (ExportError, FileNotFoundError, ValueError, OSError) as error:
+    except (ValueError, OSError) as error:  # an ExportError is a ValueError
         _fail(str(error), 1)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
     click.echo(f"{summary['written']} samples written, {summary['skipped']} already complete, to {dest}{invalid}")
@@ -472,22 +449,15 @@ def export_command(
 @main.command("merge")
 @click.argument("outputs", metavar="OUT...", nargs=-1, required=True)
 @click.option("--out", "merged", required=True, help="The merged output folder (new or empty), or an fsspec URL.")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 @STORAGE_OPTIONS
 def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool, storage_options: dict[str, Any]) -> None:
     """Join output folders OUT... made in parts (folders, URLs or globs, in that order) into one
     folder: inputs numbered one after the other, keys unique, members copied and checked. The
     parts are only read; `mfsgen verify MERGED` passes (docs/loader.md)."""
-    from tqdm import tqdm
+    from mfsgen.runner.merge import merge_lines
 
-    from mfsgen.runner.merge import merge
-
-    with tqdm(unit="sample", disable=no_progress, file=sys.stderr) as bar:
-        try:
-            summary = merge(outputs, merged, storage_options=storage_options, on_progress=bar.update)
-        except (OSError, ValueError) as error:
-            _fail(str(error), 1)
-    click.echo(f"merged {summary['parts']} outputs, {summary['samples']} samples in {summary['shards']} shards, into {merged}")
+    _echo(merge_lines(outputs, merged, progress=not no_progress, storage_options=storage_options), OSError, ValueError)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -525,9 +495,7 @@ _STEREO_SPEC = click.option(
     help="Crop predictions made on a padded input back to the ground truth: where the padding is (PSMNet: top-right).",
 )
 @NO_PROGRESS
-def eval_command(
-    benchmark: str, root: Path, pred, model, spec, out, error_maps: bool, split, protocol, pred_padding, no_progress: bool
-) -> None:
+def eval_command(benchmark: str, root, pred, model, spec, out, error_maps, split, protocol, pred_padding, no_progress) -> None:
     """Evaluate predictions or an ONNX stereo network on a benchmark.
 
     Reports EPE and bad-pixel percentages on all pixels with ground truth and on non-occluded

@@ -19,8 +19,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import sys
 from collections import Counter
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -209,6 +210,17 @@ def merge(
     store.put_bytes(layout.summary, json.dumps(_summary(table, parts, len(shards)), indent=1).encode())
     merged_index = index_stage.merge([layout.shard_index(shard) for shard in shards], layout.index, store=store)
     return {"merged": target, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
+
+
+def merge_lines(
+    outputs: Sequence[str], merged: str, *, progress: bool = True, storage_options: Mapping[str, Any] | None = None
+) -> Iterator[str]:
+    """``mfsgen merge``: `merge` under a progress bar (``progress``), then the line it prints."""
+    from tqdm import tqdm
+
+    with tqdm(unit="sample", disable=not progress, file=sys.stderr) as bar:
+        summary = merge(outputs, merged, storage_options=storage_options, on_progress=bar.update)
+    yield f"merged {summary['parts']} outputs, {summary['samples']} samples in {summary['shards']} shards, into {merged}"
 
 
 def _shard_groups(dataset: StereoDataset) -> list[list[int]]:
