@@ -3,9 +3,9 @@ included), 1 run-level error, 2 usage or manifest error. Errors go to stderr."""
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -79,25 +79,13 @@ def _load(
         _fail(f"{path}: {error}", 2)
 
 
-def _check_writes(folder: Path, names: list[str], what: str) -> None:
-    """Exit 1 before any work when a name the command writes below ``folder`` is, or lies
-    through, a symbolic link, or is held by a folder or a FIFO (`confined.check_inside`)."""
-    from mfsgen.common.confined import check_inside
-
+def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1) -> None:
+    """Print the library's ``lines`` as they come; one of ``errors`` ends the command (`_fail`)."""
     try:
-        check_inside(folder, names, what)
-    except (OSError, ValueError) as error:
-        _fail(str(error), 1)
-
-
-def _write(path: Path, data: bytes) -> None:
-    """Write a file the user named, atomically; a full disk or a vanished folder is exit 1."""
-    from mfsgen.common.atomic import atomic_write_bytes
-
-    try:
-        atomic_write_bytes(path, data)
-    except OSError as error:
-        _fail(str(error), 1)
+        for line in lines:
+            click.echo(line)
+    except errors as error:
+        _fail(str(error), code)
 
 
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
@@ -125,7 +113,7 @@ class _Group(click.Group):
         super().add_command(cmd, name)
 
 
-@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
 @click.version_option(package_name="mfsgen")
 @click.option("-v", "--verbose", is_flag=True, help=VERBOSE_HELP)
 def main(verbose: bool) -> None:
@@ -183,9 +171,7 @@ ALLOW_IMPORT = click.option(
     is_flag=True,
     help="No progress bar; a line every 30 s instead (done, rate, ETA), as when stderr is not a terminal.",
 )
-def run(
-    manifest: Path, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, dry_run, no_progress
-) -> None:
+def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, dry_run, no_progress) -> None:
     """Run MANIFEST: ingest, depth, synthesis, shards and index.
 
     Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
@@ -202,22 +188,13 @@ def run(
     if dry_run:
         _check(manifest, loaded if out is None else loaded.with_output(out))
         return
+    options: dict[str, Any] = {"n_jobs": n_jobs, "limit": limit, "overwrite": overwrite, "retry_failed": retry_failed}
     try:
-        summary = run_manifest(
-            loaded,
-            out_dir=out,
-            n_jobs=n_jobs,
-            limit=limit,
-            overwrite=overwrite,
-            retry_failed=retry_failed,
-            progress=not no_progress,
-        )
-    except (RunError, manifest_module.ManifestError, ValueError, OSError) as error:
+        click.echo("\n".join(summary_lines(run_manifest(loaded, out_dir=out, progress=not no_progress, **options))))
+    except (RunError, ValueError, OSError) as error:  # a ManifestError is a ValueError
         _fail(str(error), 1)
     except KeyboardInterrupt:
         _fail("interrupted; every finished shard is kept: rerun the same command to resume", 130)
-    for line in summary_lines(summary):
-        click.echo(line)
 
 
 @main.command()
@@ -239,14 +216,10 @@ def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
 
 def _check(manifest: Path, loaded: manifest_module.ResolvedManifest) -> None:
     """`validate` and `run --dry-run`: the inputs counted, the resolved manifest, its problems."""
-    from mfsgen.runner.preflight import count_inputs, problems
+    from mfsgen.runner.preflight import check
 
-    click.echo(f"# pipeline {loaded.pipeline}: {' -> '.join(step.name for step in loaded.steps)}")
-    counts = count_inputs(loaded)
-    for count in counts:
-        click.echo(f"# {count.line()}")
-    click.echo(manifest_module.dump(loaded), nl=False)
-    found = problems(loaded, counts)
+    text, found = check(loaded)
+    click.echo(text, nl=False)
     for problem in found[:-1]:
         click.echo(f"mfsgen: error: {manifest}: {problem}", err=True)
     if found:
@@ -261,13 +234,9 @@ def pipelines() -> None:
 @pipelines.command("list")
 def pipelines_list() -> None:
     """List the pipelines a manifest can name with `pipeline: NAME`."""
-    from mfsgen.runner.pipeline import list_pipelines, pipelines_dir
+    from mfsgen.runner.pipeline import pipeline_lines
 
-    found = list_pipelines()
-    width = max(len(p.name) for p in found)
-    for entry in found:
-        click.echo(f"{entry.name:<{width}}  {entry.description}")
-    click.echo(f"({len(found)} pipelines in {pipelines_dir()})")
+    click.echo("\n".join(pipeline_lines()))
 
 
 PREVIEW_MAX_COUNT = 64
@@ -279,11 +248,10 @@ PREVIEW_MAX_COUNT = 64
     "--count",
     type=click.IntRange(min=1, max=PREVIEW_MAX_COUNT),
     default=4,
-    show_default=True,
     help=f"Samples to show (at most {PREVIEW_MAX_COUNT}; fewer when the run has fewer).",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Which random samples.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"), show_default=True)
+@click.option("--seed", type=int, default=0, help="Which random samples.")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"))
 @STORAGE_OPTIONS
 def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options: dict[str, Any]) -> None:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet.
@@ -294,7 +262,6 @@ def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options:
     """
     from mfsgen.loaders.preview import write_preview
 
-    _check_writes(output.parent, [output.name], "mfsgen preview --output")
     try:
         shown = write_preview(out_dir, output, count, seed, storage_options)
     except (OSError, ValueError) as error:
@@ -318,9 +285,7 @@ def models_list(cache_dir) -> None:
     pinned, pulled or not, licence (NON-COMMERCIAL flagged)."""
     from mfsgen.depth import zoo
 
-    click.echo(zoo.describe_header())
-    for entry in zoo.list_models():
-        click.echo(zoo.describe(entry, cache_dir))
+    click.echo("\n".join([zoo.describe_header(), *(zoo.describe(entry, cache_dir) for entry in zoo.list_models())]))
 
 
 @models.command("pull")
@@ -334,7 +299,7 @@ def models_pull(name: str, cache_dir) -> None:
         path = zoo.pull(name, cache_dir=cache_dir, progress=True)
     except KeyError:
         _fail(f"unknown model {name!r}; see `mfsgen models list`", 2)
-    except (zoo.DownloadError, OSError, ValueError) as error:  # ValueError: a link in the cache (confined)
+    except (OSError, ValueError) as error:  # a DownloadError is an OSError; ValueError: a link in the cache
         _fail(str(error), 1)
     click.echo(str(path))
 
@@ -357,32 +322,22 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
     --inpaint, checks an inpainting graph instead: it refuses one that is not image + mask -> image,
     naming the mismatch.
     """
-    from mfsgen.depth.inspect import describe, inspect_model, spec_yaml, unusable
+    from mfsgen.depth.inspect import inspect_lines
     from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.synthesis.inspect import inspect_inpainting
 
-    if inpaint_spec is not None:
-        try:
-            click.echo(inspect_inpainting(path, inpaint_spec), nl=False)
-        except ModelSpecError as error:
-            _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
+    if inpaint_spec is None:
+        _echo(inspect_lines(path, as_json), ValueError)
         return
     try:
-        description = inspect_model(path)
-    except ValueError as error:
-        _fail(str(error), 1)
-    click.echo(json.dumps(description, indent=2) if as_json else describe(description), nl=as_json)
-    problem = unusable(description)
-    if problem is not None:
-        _fail(problem, 1)
-    if not as_json:
-        click.echo("\n# paste into the manifest (check the notes above):")
-        click.echo(spec_yaml(description), nl=False)
+        click.echo(inspect_inpainting(path, inpaint_spec), nl=False)
+    except ModelSpecError as error:
+        _fail(f"{path} cannot be used as an inpainting model: {error}", 1)
 
 
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Tars checked at once (threads).")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Tars checked at once (threads).")
 @NO_PROGRESS
 @STORAGE_OPTIONS
 def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
@@ -390,37 +345,18 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
     decoding; report missing, corrupt and orphaned members and samples, and extra files in
     shards/. Exit 1 if anything is wrong. Reads only.
     """
+    from mfsgen.shards.verify import VerifyError, verify_lines
 
-    from mfsgen.runner.progress import progress_bar
-    from mfsgen.shards.index import ok_count
-    from mfsgen.shards.verify import VerifyError, report_lines, verify_output
-
-    total = ok_count(str(out_dir), storage_options)
-    with progress_bar(total or 0, enabled=not no_progress, unit="samples") as bar:
-        try:
-            report = verify_output(out_dir, jobs=jobs, on_progress=bar.update, storage_options=storage_options)
-        except VerifyError as error:
-            _fail(str(error), 1)
-    lines, failure = report_lines(report, out_dir)
-    for line in lines:
-        click.echo(line)
-    if failure is not None:
-        _fail(failure, 1)
+    _echo(verify_lines(out_dir, jobs=jobs, progress=not no_progress, storage_options=storage_options), VerifyError)
 
 
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
-@click.option(
-    "-o",
-    "--output",
-    type=click.Path(dir_okay=False, path_type=Path),
-    help="The figure (default: OUT_DIR/stats.png).",
-)
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="The figure (default: OUT_DIR/stats.png).")
 @click.option(
     "--max-disparity",
     type=click.FloatRange(min=0, min_open=True),
     default=192.0,
-    show_default=True,
     help="A stereo network's largest disparity (px).",
 )
 @click.option("--no-pixels", is_flag=True, help="Only the index: skip reading every disparity member (no per-pixel share).")
@@ -432,50 +368,16 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
 )
 @NO_PROGRESS
 @STORAGE_OPTIONS
-def stats(
-    out_dir: Path,
-    output: Path,
-    max_disparity: float,
-    no_pixels: bool,
-    keep: tuple[str, ...],
-    no_progress: bool,
-    storage_options: dict[str, Any],
-) -> None:
+def stats(out_dir: Path, output, max_disparity, no_pixels, keep, no_progress, storage_options) -> None:
     """Summarise finished run OUT_DIR: counts per dataset and status, failures by reason, quantiles
     and histograms of scale, disparity, hole and flying fractions (and of confidence and curation
     scores when the index has them), the share of pixels above --max-disparity and what each
     --keep filter keeps; as text and as one PNG figure.
     """
-    from mfsgen.common.storage import Storage
-    from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
-    from mfsgen.runner.progress import progress_bar
-    from mfsgen.shards.index import ok_count
-    from mfsgen.shards.layout import OutputLayout
+    from mfsgen.loaders.stats import stats_lines
 
-    if output is not None:
-        _check_writes(output.parent, [output.name], "mfsgen stats --output")
-    total = ok_count(str(out_dir), storage_options)
-    with progress_bar(total or 0, enabled=not (no_progress or no_pixels), unit="samples") as bar:
-        try:
-            result = compute_stats(
-                out_dir,
-                max_disparity=max_disparity,
-                pixels=not no_pixels,
-                on_progress=bar.update,
-                keep=keep,
-                storage_options=storage_options,
-            )
-        except (OSError, ValueError) as error:
-            _fail(str(error), 1)
-    click.echo(format_stats(result), nl=False)
-    # by default into OUT itself (a URL too, with its storage options)
-    layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), storage_options)]))
-    figure = str(output) if output is not None else layout.stats_figure
-    try:
-        layout.storage.put_bytes(figure, plot_stats(result))
-    except OSError as error:  # a read-only output folder, say
-        _fail(f"cannot write the figure {figure}: {error.strerror or error}; choose another with -o", 1)
-    click.echo(f"figure: {figure}")
+    options = {"max_disparity": max_disparity, "pixels": not no_pixels, "keep": keep}
+    _echo(stats_lines(out_dir, output, progress=not no_progress, storage_options=storage_options, **options), OSError, ValueError)
 
 
 # --- export: an output folder in the layouts stereo training code reads -------------------------
@@ -509,27 +411,24 @@ class _ExportFormatType(click.ParamType):
     + "; module:Class: an ExportFormat of your own (docs/loader.md).",
 )
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True, help="Parallel worker processes.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
 @NO_PROGRESS
 @click.option(
     "--pair",
     default="0,1",
-    show_default=True,
     help="I,J: the baselines of the two views written as left and right (synthesis.views: 0 the source, 1 the "
     "right view), I < J.",
 )
-@click.option("--triplet", default="-1,0,1", show_default=True, help="--format triplet: the baselines L,C,R of its views.")
+@click.option("--triplet", default="-1,0,1", help="--format triplet: the baselines L,C,R of its views.")
 @STORAGE_OPTIONS
-def export_command(
-    out_dir: Path, fmt: Any, dest: Path, jobs: int, no_progress: bool, pair: str, triplet: str, storage_options: dict[str, Any]
-) -> None:
+def export_command(out_dir: Path, fmt, dest: Path, jobs, no_progress, pair, triplet, storage_options) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout.
 
     Left and right views stay the shards' PNGs (JPEG for crestereo); disparities become PFM or
     16-bit PNG, and the coverage mask and the optional members the format has a place for come along. Rerunning into
     the same DEST skips the samples already complete.
     """
-    from mfsgen.loaders.export import ExportError, export
+    from mfsgen.loaders.export import export
     from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
     from mfsgen.loaders.views import parse_pair
 
@@ -539,7 +438,7 @@ def export_command(
         summary = export(
             out_dir, dest, fmt, jobs=jobs, progress=not no_progress, storage_options=storage_options, pair=parse_pair(pair)
         )
-    except (ExportError, FileNotFoundError, ValueError, OSError) as error:
+    except (ValueError, OSError) as error:  # an ExportError is a ValueError
         _fail(str(error), 1)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
     click.echo(f"{summary['written']} samples written, {summary['skipped']} already complete, to {dest}{invalid}")
@@ -550,22 +449,15 @@ def export_command(
 @main.command("merge")
 @click.argument("outputs", metavar="OUT...", nargs=-1, required=True)
 @click.option("--out", "merged", required=True, help="The merged output folder (new or empty), or an fsspec URL.")
-@click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
+@NO_PROGRESS
 @STORAGE_OPTIONS
 def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool, storage_options: dict[str, Any]) -> None:
     """Join output folders OUT... made in parts (folders, URLs or globs, in that order) into one
     folder: inputs numbered one after the other, keys unique, members copied and checked. The
     parts are only read; `mfsgen verify MERGED` passes (docs/loader.md)."""
-    from tqdm import tqdm
+    from mfsgen.runner.merge import merge_lines
 
-    from mfsgen.runner.merge import merge
-
-    with tqdm(unit="sample", disable=no_progress, file=sys.stderr) as bar:
-        try:
-            summary = merge(outputs, merged, storage_options=storage_options, on_progress=bar.update)
-        except (OSError, ValueError) as error:
-            _fail(str(error), 1)
-    click.echo(f"merged {summary['parts']} outputs, {summary['samples']} samples in {summary['shards']} shards, into {merged}")
+    _echo(merge_lines(outputs, merged, progress=not no_progress, storage_options=storage_options), OSError, ValueError)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -588,30 +480,22 @@ _STEREO_SPEC = click.option(
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
 @click.option(
-    "--split",
-    type=click.Choice(SPLITS),
-    default="val",
-    show_default=True,
-    help="val: the paper's images (all required); all: every pair found.",
+    "--split", type=click.Choice(SPLITS), default="val", help="val: the paper's images (all required); all: every pair found."
 )
 @click.option(
     "--protocol",
     type=click.Choice(PROTOCOLS),
     default="devkit",
-    show_default=True,
     help="devkit: each benchmark's official evaluation; paper: the paper's released evaluation (docs/evaluation.md).",
 )
 @click.option(
     "--pred-padding",
     type=click.Choice(PADDINGS),
     default="none",
-    show_default=True,
     help="Crop predictions made on a padded input back to the ground truth: where the padding is (PSMNet: top-right).",
 )
 @NO_PROGRESS
-def eval_command(
-    benchmark: str, root: Path, pred, model, spec, out, error_maps: bool, split, protocol, pred_padding, no_progress: bool
-) -> None:
+def eval_command(benchmark: str, root, pred, model, spec, out, error_maps, split, protocol, pred_padding, no_progress) -> None:
     """Evaluate predictions or an ONNX stereo network on a benchmark.
 
     Reports EPE and bad-pixel percentages on all pixels with ground truth and on non-occluded
@@ -621,11 +505,7 @@ def eval_command(
     the ground truth, disparities scaled by the width ratio). --model runs at the paper's inference
     sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
     """
-    from mfsgen.evaluation.benchmarks import BenchmarkError, get_benchmark
-    from mfsgen.evaluation.evaluate import evaluate, predictor_for, report_names, write_report
-    from mfsgen.evaluation.predictions import PredictionError
-    from mfsgen.evaluation.report import format_table
-    from mfsgen.onnx.tensors import ModelSpecError
+    from mfsgen.evaluation.evaluate import eval_lines
 
     if (pred is None) == (model is None):
         _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
@@ -633,48 +513,19 @@ def eval_command(
         _fail("--error-maps writes into --out; give one", 2)
     if model is None and spec is not None:
         _fail("--spec describes a --model; it needs one", 2)
-    bench = get_benchmark(benchmark)
-    if out is not None:
-        _check_writes(out, [*report_names(benchmark).values(), *(["error_maps/"] if error_maps else [])], "mfsgen eval --out")
-    try:
-        predictor, source = predictor_for(bench, pred, model, _spec_file(spec))
-        maps = out / "error_maps" if error_maps else None
-        result = evaluate(
-            bench,
-            root,
-            predictor,
-            split=split,
-            source=source,
-            protocol=protocol,
-            padding=pred_padding,
-            error_maps=maps,
-            progress=not no_progress,
-        )
-    except (BenchmarkError, PredictionError, ModelSpecError, ValueError, OSError) as error:
-        _fail(str(error), 1)
-    click.echo(format_table(result))
-    if out is not None:
-        try:
-            paths = write_report(result, out)
-        except (OSError, ValueError) as error:
-            _fail(str(error), 1)
-        for path in paths.values():
-            click.echo(f"wrote {path}")
+    options = {"split": split, "protocol": protocol, "padding": pred_padding, "progress": not no_progress}
+    lines = eval_lines(benchmark, root, pred, model, _spec_file(spec), out, error_maps=error_maps, **options)
+    _echo(lines, ValueError, OSError)  # BenchmarkError, PredictionError, ModelSpecError: ValueErrors
 
 
 def _spec_file(spec: Path | None) -> dict[str, Any]:
-    """A stereo network's --spec file (YAML or JSON) as written; exit 2 when it is not a StereoSpec."""
-    import yaml
-
-    from mfsgen.evaluation.stereo_model import StereoSpec
-    from mfsgen.onnx.tensors import ModelSpecError
+    """A stereo network's --spec file as written; exit 2 when it is not a StereoSpec."""
+    from mfsgen.evaluation.stereo_model import ModelSpecError, StereoSpec
 
     try:
-        loaded = (yaml.safe_load(spec.read_text()) or {}) if spec else {}
-        StereoSpec.from_dict(loaded)
-    except (ModelSpecError, yaml.YAMLError) as error:
-        _fail(f"{spec}: {error}", 2)
-    return loaded
+        return StereoSpec.read(spec)
+    except ModelSpecError as error:
+        _fail(str(error), 2)
 
 
 @main.command("curate")
@@ -686,9 +537,9 @@ def _spec_file(spec: Path | None) -> dict[str, Any]:
     help="An ONNX stereo network (inputs left, right; output disparity), run as `mfsgen eval --model` runs it.",
 )
 @_STEREO_SPEC
-@click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2", show_default=True)
-@click.option("--max", "limit", type=float, default=60.0, show_default=True, help="Samples above this score are made again.")
-@click.option("--rounds", type=click.IntRange(min=0), default=0, show_default=True, help="Regeneration rounds (0: score only).")
+@click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2")
+@click.option("--max", "limit", type=float, default=60.0, help="Samples above this score are made again.")
+@click.option("--rounds", type=click.IntRange(min=0), default=0, help="Regeneration rounds (0: score only).")
 @click.option("--threads", type=click.IntRange(min=1), help="ONNX Runtime threads (default: all cores).")
 def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, rounds: int, threads) -> None:
     """Score every sample of OUT with a stereo network; with --rounds, make the failing ones again.
@@ -699,25 +550,14 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     Resumable: rerun the same command after an interruption; the scores are kept for another
     --max or --rounds (docs/curation.md).
     """
-    from mfsgen.onnx.tensors import ModelSpecError
-    from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
+    from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate_lines
     from mfsgen.runner.errors import RunError
 
+    settings = CurateSettings(str(model), metric, limit, rounds, _spec_file(spec))
     try:
-        summary = curate(out_dir, CurateSettings(str(model), metric, limit, rounds, _spec_file(spec)), threads=threads)
-    except UnfinishedOutputError as error:
-        _fail(str(error), 2)
-    except (RunError, ModelSpecError, ValueError, OSError) as error:
+        _echo(curate_lines(out_dir, settings, threads=threads), UnfinishedOutputError, code=2)
+    except (RunError, ValueError, OSError) as error:  # ModelSpecError is a ValueError
         _fail(str(error), 1)
-    for entry in summary["rounds"]:
-        made = "made again" if entry["round"] else "from the run"
-        click.echo(f"round {entry['round']}: {entry['samples']} samples {made}, {entry['above']} not kept")
-    if summary["invalid"]:
-        click.echo(f"{summary['invalid']} samples have no valid score (the network gave NaN or ±inf on their pixels): not kept")
-    click.echo(
-        f"{summary['kept']} of {summary['scored']} samples have {metric} <= {limit:g} (curate_keep); "
-        f"scores in {out_dir / 'index.parquet'}"
-    )
 
 
 if __name__ == "__main__":
