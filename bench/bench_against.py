@@ -1,7 +1,12 @@
 """This tree against another commit, in the same run: per-sample time of `mfsgen run` (the mfs
 pipeline, builtin depth, one worker, one thread), each tree in turn, the runs interleaved.
 
-    python bench/bench_against.py [--ref aec16a8] [--photos ../shared/data/photos] [--count 48] [--repeats 5]
+    python bench/bench_against.py [--ref aec16a8] [--photos ../shared/data/photos] [--count 48] [--repeats 5] [--size 640x480]
+
+``--size WxH`` converts `count` JPEGs of exactly that size made from the photos (as
+bench_pipeline.py does) instead of the photos themselves: every image then passes both trees'
+rules (a newer tree may refuse some photos, e.g. by `images.max_upscale`, and a per-sample figure
+over other samples compares nothing).
 
 The reference commit is checked out into a temporary git worktree (removed afterwards); each run
 is a fresh `python -m mfsgen.cli run` of the same manifest with that tree first on PYTHONPATH.
@@ -22,6 +27,7 @@ import tempfile
 from pathlib import Path
 
 import yaml
+from bench_pipeline import sized_collection  # (bench/ is on sys.path when run as a script)
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -53,8 +59,14 @@ def main() -> None:
     parser.add_argument("--photos", type=Path, default=REPO.parent / "shared" / "data" / "photos")
     parser.add_argument("--count", type=int, default=48, help="photos per run")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--size", help="WxH: convert JPEGs of this size made from the photos (see above)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
+        photos = args.photos
+        if args.size:
+            width, height = (int(side) for side in args.size.lower().split("x"))
+            photos = Path(tmp) / "photos"
+            sized_collection(sorted(args.photos.rglob("*.jpg")), photos, width, height, args.count)
         ref = Path(tmp) / "ref"
         subprocess.run(
             ["git", "-C", str(REPO), "worktree", "add", "--detach", str(ref), args.ref], check=True, capture_output=True
@@ -62,8 +74,9 @@ def main() -> None:
         try:
             times: dict[str, list[dict[str, float]]] = {"this tree": [], args.ref: []}
             for repeat in range(args.repeats + 1):  # the first round warms caches (numba, the page cache)
-                for name, tree in (("this tree", REPO), (args.ref, ref)):
-                    result = convert(tree, args.photos, Path(tmp) / f"out_{repeat}_{tree.name}", args.count)
+                trees = [("this tree", REPO), (args.ref, ref)]
+                for name, tree in trees if repeat % 2 else trees[::-1]:  # each tree first in half the rounds
+                    result = convert(tree, photos, Path(tmp) / f"out_{repeat}_{tree.name}", args.count)
                     if repeat:
                         times[name].append(result)
         finally:

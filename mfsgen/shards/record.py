@@ -19,6 +19,9 @@ import pyarrow as pa
 from mfsgen.common.steps import Sample
 from mfsgen.shards.index import CONFIDENCE_COLUMNS, SCHEMA, STATUS_FAILED, STATUS_OK
 
+# a set: a sample's row is built per sample, and the schema has over a hundred columns
+_INDEX_COLUMNS = frozenset(SCHEMA.names)
+
 # Index columns a json does not hold: `from_provenance` takes them from the row it is checked against.
 _ROW_ONLY = ("index", "depth_cache", "confidence")
 # Texts recorded as "" when absent (a json value is never null, an index column is).
@@ -125,7 +128,7 @@ class SampleRecord:
             "status": STATUS_OK,
             "method": self.settings.get("method"),
             **{"width": width, "height": height, "orig_width": orig_width, "orig_height": orig_height},
-            **{name: value for name, value in _stats(self.stats).items() if name in SCHEMA.names},
+            **{name: value for name, value in _stats(self.stats).items() if name in _INDEX_COLUMNS},
             "depth_cache": None if self.depth_cache is None else relative(self.depth_cache),
             **self.confidence,
         }
