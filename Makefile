@@ -48,8 +48,9 @@ bench: venv
 	$(BIN)/python bench/bench_loader.py
 	$(BIN)/python bench/bench_jitter.py
 	$(BIN)/python bench/bench_export.py
+	$(BIN)/python bench/bench_ray.py
 	$(BIN)/python bench/bench_index_digest.py
-	$(BIN)/python bench/bench_against.py
+	$(BIN)/python bench/bench_against.py --size 640x480
 
 # A smoke-scale Table 1 on a CPU (minutes): every pipeline's data, the same training budget each,
 # evaluated on the real Middlebury Motorcycle pair; writes out/table1-tiny/ (docs/evaluation.md).

@@ -1,7 +1,7 @@
 """This tree against another commit, in the same run: per-sample time of `mfsgen run` (the mfs
 pipeline, builtin depth, one worker, one thread), each tree in turn, the runs interleaved.
 
-    python bench/bench_against.py [--ref aec16a8] [--photos ../shared/data/photos] [--count 48] [--repeats 5] [--size 640x480]
+    python bench/bench_against.py [--ref d954cf7] [--photos ../shared/data/photos] [--count 48] [--repeats 5] [--size 640x480]
 
 ``--size WxH`` converts `count` JPEGs of exactly that size made from the photos (as
 bench_pipeline.py does) instead of the photos themselves: every image then passes both trees'
@@ -55,7 +55,7 @@ def convert(tree: Path, photos: Path, out: Path, count: int) -> dict[str, float]
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--ref", default="aec16a8", help="the commit to compare against (default: this round's start)")
+    parser.add_argument("--ref", default="d954cf7", help="the commit to compare against (default: this round's start)")
     parser.add_argument("--photos", type=Path, default=REPO.parent / "shared" / "data" / "photos")
     parser.add_argument("--count", type=int, default=48, help="photos per run")
     parser.add_argument("--repeats", type=int, default=5)
