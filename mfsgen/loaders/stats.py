@@ -165,12 +165,15 @@ def stats_lines(
     """``mfsgen stats``: `compute_stats` of ``out_dir`` (``options``: its keywords; a progress bar
     over the pixels read when ``progress``) as `format_stats`' text, then the `plot_stats` figure
     written to ``output`` (default ``OUT_DIR/stats.png``, into a URL too) and a line naming it.
-    ``output`` is checked before any work (`confined.check_inside`). Raises OSError / ValueError."""
+    The figure's place (a local one) is checked before any work (`confined.check_inside`). Raises
+    OSError / ValueError."""
     layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), storage_options)]))
     figure = str(output) if output is not None else layout.stats_figure
+    # the default figure lies in OUT: a link planted at its name is refused as one at --output is
+    local = output if output is not None else storage.local_path(figure) if layout.is_local else None
     try:
-        if output is not None:
-            check_inside(output.parent, [output.name], "mfsgen stats --output")
+        if local is not None:
+            check_inside(local.parent, [local.name], "mfsgen stats" + (" --output" if output is not None else ""))
     except (OSError, ValueError) as error:
         raise _unwritable(figure, error) from error
     total = ok_count(str(out_dir), storage_options) or 0

@@ -122,6 +122,16 @@ def test_stats_and_preview_refuse_a_linked_or_fifo_figure_before_reading(tmp_pat
     assert (user_folder / "stats.png").read_bytes() == USERS
 
 
+def test_stats_refuses_a_link_at_its_default_figure_in_the_output(tmp_path, finished, user_folder):
+    out = tmp_path / "out"
+    shutil.copytree(finished, out, symlinks=True)
+    (out / "stats.png").symlink_to(user_folder / "stats.png")
+    result = CliRunner().invoke(main, ["stats", str(out), "--no-progress"])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert "is a symbolic link" in result.output and "mfsgen stats writes stats.png" in result.output
+    assert (out / "stats.png").is_symlink() and (user_folder / "stats.png").read_bytes() == USERS
+
+
 # --- an export's DEST: a hard link is not a finished sample ----------------------------------------
 
 
