@@ -9,13 +9,13 @@ code but never allows it.
 
 from __future__ import annotations
 
-import importlib
 import os
 import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from mfsgen.common.imports import ImportPathError, import_named, subclass_of
 from mfsgen.common.settings import did_you_mean
 from mfsgen.common.steps import Step
 from mfsgen.depth.step import DepthStep
@@ -116,11 +116,9 @@ def step_class(name: str, permission: ImportPermission = NO_IMPORTS) -> type[Ste
     ``permission`` allows its module (else ImportNotAllowed, and nothing is imported)."""
     if name in STEPS:
         return STEPS[name]
-    module_name, class_name = check_allowed(name, permission, f"step {name!r}")
+    check_allowed(name, permission, f"step {name!r}")
     try:
-        found = getattr(importlib.import_module(module_name), class_name)
-    except Exception as error:  # the user's module may fail to import in any way (SyntaxError...)
-        raise UnknownStep(f"step {name!r} cannot be imported: {error}") from error
-    if not (isinstance(found, type) and issubclass(found, Step)):
-        raise UnknownStep(f"step {name!r} is not a subclass of mfsgen.common.steps.Step")
+        found: type[Step] = import_named(name, "step", subclass_of(Step), "a subclass of mfsgen.common.steps.Step")
+    except ImportPathError as error:
+        raise UnknownStep(str(error)) from error
     return found

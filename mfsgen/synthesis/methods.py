@@ -17,7 +17,6 @@ fills its holes.
 
 from __future__ import annotations
 
-import importlib
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from mfsgen.common.failures import SampleError
+from mfsgen.common.imports import ImportPathError, import_named
 from mfsgen.common.settings import did_you_mean, to_dict
 from mfsgen.synthesis.affine import AffineSettings, run_affine
 from mfsgen.synthesis.disparity import DEFAULT_RANGES
@@ -118,7 +118,7 @@ def get_method(name: str, *, load: bool = True) -> Method:
     SampleError ``synthesis.unknown_method`` otherwise."""
     if name in METHODS:
         return METHODS[name]
-    module_name, colon, attribute = str(name).partition(":")
+    module_name, colon, _ = str(name).partition(":")
     if not colon:
         raise SampleError(
             "synthesis.unknown_method",
@@ -130,11 +130,12 @@ def get_method(name: str, *, load: bool = True) -> Method:
             f"synthesis method {name!r}: import {module_name} first (mfsgen imports no code an output names)",
         )
     try:
-        found = getattr(importlib.import_module(module_name), attribute)
-    except (ImportError, AttributeError) as error:
-        raise SampleError("synthesis.unknown_method", f"synthesis method {name!r} cannot be imported: {error}") from error
-    if not isinstance(found, Method) or found.name != name:
-        raise SampleError("synthesis.unknown_method", f"{name!r} is not a mfsgen.synthesis.methods.Method named {name!r}")
+        expected = f"a mfsgen.synthesis.methods.Method named {name!r}"
+        found: Method = import_named(
+            name, "synthesis method", lambda found: isinstance(found, Method) and found.name == name, expected
+        )
+    except ImportPathError as error:
+        raise SampleError("synthesis.unknown_method", str(error)) from error
     return found
 
 

@@ -4,8 +4,7 @@ so it needs no change here (docs/ARCHITECTURE.md, "What a change touches")."""
 
 from __future__ import annotations
 
-import importlib
-
+from mfsgen.common.imports import ImportPathError, import_named, subclass_of
 from mfsgen.loaders.exports.base import ExportError, ExportFormat
 from mfsgen.loaders.exports.crestereo import CREStereo
 from mfsgen.loaders.exports.kitti import Kitti
@@ -33,13 +32,10 @@ def export_format(name: str | ExportFormat) -> ExportFormat:
         return name
     if name in FORMATS:
         return FORMATS[name]()
-    module_name, colon, class_name = name.partition(":")
-    if not colon:
+    if ":" not in name:
         raise ExportError(f"unknown export format {name!r}; formats: {', '.join(FORMATS)}, or module:Class for one of your own")
     try:
-        found = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as error:
-        raise ExportError(f"export format {name!r} cannot be imported: {error}") from error
-    if not (isinstance(found, type) and issubclass(found, ExportFormat)):
-        raise ExportError(f"export format {name!r} is not a subclass of mfsgen.loaders.exports.base.ExportFormat")
-    return found()
+        expected = "a subclass of mfsgen.loaders.exports.base.ExportFormat"
+        return import_named(name, "export format", subclass_of(ExportFormat), expected)()
+    except ImportPathError as error:
+        raise ExportError(str(error)) from error

@@ -9,11 +9,11 @@ A backend that ships with mfsgen is one module here and one line in :data:`EXECU
 
 from __future__ import annotations
 
-import importlib
 import os
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
+from mfsgen.common.imports import ImportPathError, import_named, subclass_of
 from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.runner.executors.base import MAX_SHARD_ATTEMPTS, Executor, ExecutorError, ShardTask, WorkerSetup
 from mfsgen.runner.executors.dask import DaskExecutor
@@ -101,13 +101,11 @@ def executor_class(backend: str) -> type[Executor[Any]]:
     """The executor class ``backend`` names: a registered name, or ``module:Class`` (imported now)."""
     if backend in EXECUTORS:
         return EXECUTORS[backend]
-    module_name, _, class_name = backend.partition(":")
     try:
-        found = getattr(importlib.import_module(module_name), class_name)
-    except (ImportError, AttributeError) as error:
-        raise ExecutorError(f"executor.backend {backend!r} cannot be imported: {error}") from error
-    if not (isinstance(found, type) and issubclass(found, Executor)):
-        raise ExecutorError(f"executor.backend {backend!r} is not a subclass of mfsgen.runner.executors.Executor")
+        expected = "a subclass of mfsgen.runner.executors.Executor"
+        found: type[Executor[Any]] = import_named(backend, "executor.backend", subclass_of(Executor), expected)
+    except ImportPathError as error:
+        raise ExecutorError(str(error)) from error
     return found
 
 

@@ -1,0 +1,34 @@
+"""Code named by an import path, ``package.module:NAME``: a step, a synthesis method, an executor
+backend or an export format of the user's own. Importing runs the module's code, so the callers
+import only what the user opted in to (`mfsgen.runner.registry.ImportPermission`) or named on
+their own command line; this module only imports and checks what it found.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+
+class ImportPathError(ValueError):
+    """An import path whose module or attribute cannot be imported, or names the wrong kind of thing."""
+
+
+def import_named(path: str, what: str, accepts: Callable[[Any], bool], expected: str) -> Any:
+    """The attribute ``path`` (``module:NAME``) names, imported now. ImportPathError
+    "``what`` 'path' cannot be imported: ..." or "``what`` 'path' is not ``expected``" when
+    ``accepts(found)`` is false. what: what the path is for the message (``"executor.backend"``)."""
+    module_name, _, attribute = path.partition(":")
+    try:
+        found = getattr(importlib.import_module(module_name), attribute)
+    except Exception as error:  # the user's module may fail to import in any way (SyntaxError...)
+        raise ImportPathError(f"{what} {path!r} cannot be imported: {error}") from error
+    if not accepts(found):
+        raise ImportPathError(f"{what} {path!r} is not {expected}")
+    return found
+
+
+def subclass_of(base: type) -> Callable[[Any], bool]:
+    """An ``accepts`` for `import_named`: a class derived from ``base``."""
+    return lambda found: isinstance(found, type) and issubclass(found, base)
