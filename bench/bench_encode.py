@@ -74,9 +74,8 @@ def png_candidates(image: np.ndarray) -> dict[str, object]:
             cv2.IMWRITE_PNG_COMPRESSION, 1, *up, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY
         ),
         "opencv level 0 (stored)": opencv(cv2.IMWRITE_PNG_COMPRESSION, 0),
-        "isal level 0, up": lambda: encode_png(image, 0, "isal"),
-        "isal level 1, up (new)": lambda: encode_png(image, 1, "isal"),
-        "isal level 3, up": lambda: encode_png(image, 3, "isal"),
+        "libdeflate level 1, up (default)": lambda: encode_png(image, 1, "libdeflate"),
+        "libdeflate level 3, up": lambda: encode_png(image, 3, "libdeflate"),
     }
     imagecodecs = optional("imagecodecs")
     if imagecodecs is not None:
@@ -95,7 +94,7 @@ def deflate_candidates(filtered: bytes) -> dict[str, object]:
 
     candidates = {"zlib level 1": lambda: zlib.compress(filtered, 1)}
     isal = optional("isal.isal_zlib")
-    if isal is not None:
+    if isal is not None:  # faster, but not the same bytes in every process (docs/usage.md, "Encoding")
         candidates["ISA-L level 1 (isal)"] = lambda: isal.compress(filtered, 1)
     zlib_ng = optional("zlib_ng.zlib_ng")
     if zlib_ng is not None:
@@ -157,7 +156,9 @@ def mask_table(covered: np.ndarray, repeats: int) -> None:
         "opencv 1-bit (IMWRITE_PNG_BILEVEL)": lambda: cv2.imencode(
             ".png", covered.astype(np.uint8) * 255, [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_BILEVEL, 1]
         )[1].tobytes(),
-        "isal 8-bit, level 1, up (new; 8-bit so that Pillow reads 0/255)": lambda: encode_mask(covered, 1, "isal"),
+        "libdeflate 8-bit, level 1, up (default; 8-bit so that Pillow reads 0/255)": lambda: encode_mask(
+            covered, 1, "libdeflate"
+        ),
     }
     for name, encode in masks.items():
         data = encode()
@@ -208,7 +209,7 @@ def exr_table(disparity: np.ndarray, repeats: int) -> None:
 
     rounded = quantise_disparity(disparity, 1 / 256)
     for name, encode in (
-        ("exact float32, PXR24 by mfsgen (numba + ISA-L)", lambda: encode_pxr24(disparity)),
+        ("exact float32, PXR24 by mfsgen (numba + libdeflate)", lambda: encode_pxr24(disparity)),
         ("1/256 grid, PXR24 by OpenEXR (before this round)", lambda: openexr_pxr24(rounded)),
     ):
         data = encode()
@@ -248,10 +249,10 @@ def sample_table(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, cov
         "mask.png": lambda: encode_mask(covered, 1, "opencv"),
     }
     new = {
-        "left.png": lambda: encode_png(left, 1, "isal"),
-        "right.png": lambda: encode_png(right, 1, "isal"),
+        "left.png": lambda: encode_png(left, 1, "libdeflate"),
+        "right.png": lambda: encode_png(right, 1, "libdeflate"),
         "disp.exr": lambda: encode_disparity(disparity, "1/256"),
-        "mask.png": lambda: encode_mask(covered, 1, "isal"),
+        "mask.png": lambda: encode_mask(covered, 1, "libdeflate"),
     }
     rows, totals = [], {"today": [0.0, 0], "new": [0.0, 0]}
     for field in today:
@@ -273,7 +274,7 @@ def sample_table(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, cov
         )
     )
     table(
-        "one sample, today's encoder (OpenCV level 1, exact) against the new one (isal level 1, 1/256)",
+        "one sample, today's encoder (OpenCV level 1, exact) against the default (libdeflate level 1, 1/256)",
         rows,
         "| member | today ms | today KiB | new ms | new KiB |",
     )

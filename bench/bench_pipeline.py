@@ -176,7 +176,7 @@ def bench_scaling(photos: Path, repeats: int, count: int = 384, per_shard: int =
 # Today's encoder settings against the new ones (bench/bench_encode.py has the whole study).
 ENCODERS = {
     "today (OpenCV level 1, exact)": {"png_level": 1, "png_encoder": "opencv", "disparity_precision": "exact"},
-    "new (isal level 1, 1/256)": {"png_level": 1, "png_encoder": "isal", "disparity_precision": "1/256"},
+    "new (libdeflate level 1, 1/256)": {"png_level": 1, "png_encoder": "libdeflate", "disparity_precision": "1/256"},
 }
 
 

@@ -10,14 +10,15 @@ from __future__ import annotations
 import io
 import re
 import struct
+import zlib
 from collections.abc import Mapping
 from fractions import Fraction
 from typing import Any
 
 import cv2
+import deflate
 import numpy as np
 import OpenEXR
-from isal import isal_zlib
 
 from mfsgen.common.constants import MAX_PIXELS_LIMIT
 from mfsgen.common.pxr24 import encode_pxr24, pxr24_planes
@@ -153,10 +154,12 @@ def encode_disparity(disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_P
 # 3 with adaptive filtering) halves the encode time and speeds up decoding in the loader by a
 # quarter, for files ~12 % larger; bench/bench_pipeline.py measures the trade-off.
 DEFAULT_PNG_LEVEL = 1
-# "opencv": libpng + zlib through OpenCV. "isal": the same "up"-filtered rows compressed with ISA-L's
-# deflate, 4x faster than zlib at a slightly smaller size (bench/bench_encode.py); a standard PNG.
-PNG_ENCODERS = {"opencv": range(10), "isal": range(4)}
-DEFAULT_PNG_ENCODER = "isal"
+# "opencv": libpng + zlib through OpenCV. "libdeflate": the same "up"-filtered rows compressed by
+# libdeflate, ~2x faster than zlib at a smaller size (bench/bench_encode.py); a standard PNG.
+# libdeflate, not ISA-L (faster still): ISA-L's deflate of the same rows came out a few bytes
+# different in about one worker process in 25, which broke the same bytes whatever the workers.
+PNG_ENCODERS = {"opencv": range(10), "libdeflate": range(13)}
+DEFAULT_PNG_ENCODER = "libdeflate"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _FILTER_UP = 2
 
@@ -171,11 +174,11 @@ def _check_png_encoder(encoder: str, level: int) -> None:
 
 def _png_chunk(kind: bytes, data: bytes) -> tuple[bytes, ...]:
     """A PNG chunk's parts (length, type, data, CRC), for one join of the whole file."""
-    crc = isal_zlib.crc32(data, isal_zlib.crc32(kind))
+    crc = zlib.crc32(data, zlib.crc32(kind))
     return struct.pack(">I", len(data)), kind, data, struct.pack(">I", crc)
 
 
-def _isal_png(rows: np.ndarray, width: int, colour_type: int, level: int) -> bytes:
+def _deflated_png(rows: np.ndarray, width: int, colour_type: int, level: int) -> bytes:
     """An 8-bit PNG (one IDAT) of scanlines rows (H, W * channels) uint8, every row "up"-filtered."""
     height = rows.shape[0]
     filtered = np.empty((height, rows.shape[1] + 1), np.uint8)
@@ -183,7 +186,7 @@ def _isal_png(rows: np.ndarray, width: int, colour_type: int, level: int) -> byt
     filtered[0, 1:] = rows[0]  # each byte minus the byte above it, mod 256; the first row as is
     np.subtract(rows[1:], rows[:-1], out=filtered[1:, 1:])
     header = struct.pack(">IIBBBBB", width, height, 8, colour_type, 0, 0, 0)
-    idat = isal_zlib.compress(filtered, level)
+    idat = bytes(deflate.zlib_compress(filtered, level))
     return b"".join((_PNG_SIGNATURE, *_png_chunk(b"IHDR", header), *_png_chunk(b"IDAT", idat), *_png_chunk(b"IEND", b"")))
 
 
@@ -191,16 +194,16 @@ def encode_png(image: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: str =
     """Encode an image as PNG bytes.
 
     image: (H, W, 3) uint8 RGB, or (H, W) uint8 gray. level: compression level, zlib's 0-9 for
-    ``opencv``, ISA-L's 0-3 for ``isal``. encoder: a key of ``PNG_ENCODERS``; both write 8-bit
+    ``opencv``, libdeflate's 0-12 for ``libdeflate``. encoder: a key of ``PNG_ENCODERS``; both write 8-bit
     PNGs with every row "up"-filtered.
     """
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
         raise ValueError(f"PNG encoder takes (H, W[, 3]) uint8, got {image.dtype} {image.shape}")
     _check_png_encoder(encoder, level)
-    if encoder == "isal":
+    if encoder == "libdeflate":
         height, width = image.shape[:2]
         rows = np.ascontiguousarray(image).reshape(height, -1)
-        return _isal_png(rows, width, 2 if image.ndim == 3 else 0, int(level))
+        return _deflated_png(rows, width, 2 if image.ndim == 3 else 0, int(level))
     pixels = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(level), cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
     ok, buffer = cv2.imencode(".png", pixels, params)

@@ -1,4 +1,4 @@
-"""A single-channel float32 OpenEXR file with PXR24 compression, deflated by ISA-L.
+"""A single-channel float32 OpenEXR file with PXR24 compression, deflated by libdeflate.
 
 Why by hand: OpenEXR's Python binding offers no choice of deflate level or implementation, and its
 PXR24 spends 3-6 ms of a 640x480 sample in zlib (about a quarter of the CPU budget per sample once
@@ -6,8 +6,8 @@ depth runs on a GPU). The format is small (OpenEXR's "OpenEXR File Layout": a he
 attributes, a table of chunk offsets, chunks of 16 scanlines) and the PXR24 transform is exact
 integer arithmetic, so the bytes below are a standard scanline EXR that OpenEXR, OpenCV and every
 other reader opens; tests/common/test_pxr24.py decodes them with OpenEXR and compares every value
-with OpenEXR's own PXR24 writer. Deflate is ISA-L's level 1: 2.5x faster than OpenEXR's, files
-~8 % larger.
+with OpenEXR's own PXR24 writer. Deflate is libdeflate's level 1, whose output is a function of
+its input (ISA-L's, faster still, differed by a few bytes in about one worker process in 25).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
 
+import deflate
 import numpy as np
-from isal import isal_zlib
 from numba import njit
 
 _MAGIC = 20000630
@@ -126,7 +126,7 @@ class Pxr24Planes:
         offsets: list[int] = []
         parts: list[bytes] = []
         for y in starts:
-            data = isal_zlib.compress(self.planes[y : y + _LINES_PER_CHUNK], _DEFLATE_LEVEL)
+            data = bytes(deflate.zlib_compress(self.planes[y : y + _LINES_PER_CHUNK], _DEFLATE_LEVEL))
             uncompressed = self.values[y : y + _LINES_PER_CHUNK]
             if len(data) >= uncompressed.nbytes:
                 data = uncompressed.tobytes()  # readers take a chunk of the raw size as stored as is

@@ -39,16 +39,16 @@ from mfsgen.synthesis.methods import recorded_settings
 class EncodeSettings:
     """How members are stored (docs/ARCHITECTURE.md, "Output layout")."""
 
-    png_encoder: Literal["isal", "opencv"] = setting(
+    png_encoder: Literal["libdeflate", "opencv"] = setting(
         DEFAULT_PNG_ENCODER,
-        help="PNG encoder: isal (rows up-filtered, ISA-L deflate; ~4x faster than opencv, slightly smaller) or opencv "
-        "(libpng + zlib, up filter; byte-identical to earlier datasets)",
+        help="PNG encoder: libdeflate (rows up-filtered, libdeflate's deflate; ~2x faster than opencv, smaller) or "
+        "opencv (libpng + zlib, up filter; byte-identical to earlier datasets)",
     )
     png_level: int = setting(
         DEFAULT_PNG_LEVEL,
         minimum=0,
-        maximum=9,
-        help="PNG compression level: ISA-L's 0-3 with png_encoder isal, zlib's 0-9 with opencv "
+        maximum=12,
+        help="PNG compression level: libdeflate's 0-12 with png_encoder libdeflate, zlib's 0-9 with opencv "
         "(1 with the up filter: fast, ~6 % larger than zlib's level 3)",
     )
     disparity_precision: str = setting(

@@ -37,7 +37,12 @@ def test_defaults_are_filled():
         "left_decode": "full",
     }
     assert resolved["pipeline"] == "mfs"
-    assert resolved["encode"] == {"png_encoder": "isal", "png_level": 1, "disparity_precision": "1/256", "optional_members": []}
+    assert resolved["encode"] == {
+        "png_encoder": "libdeflate",
+        "png_level": 1,
+        "disparity_precision": "1/256",
+        "optional_members": [],
+    }
 
 
 @pytest.mark.parametrize(
@@ -56,7 +61,7 @@ def test_defaults_are_filled():
         (minimal(depth={"model": "precomputed"}), "depth.precomputed"),
         (minimal(inputs=[]), "inputs"),
         (minimal(encode={"png_encoder": "fpng"}), "encode.png_encoder: 'fpng' is not one of"),
-        (minimal(encode={"png_level": 5}), "encode.png_level: png_encoder 'isal' takes 0-3, got 5"),
+        (minimal(encode={"png_encoder": "opencv", "png_level": 10}), "encode.png_level: png_encoder 'opencv' takes 0-9, got 10"),
         (minimal(encode={"disparity_precision": "1/3"}), "encode.disparity_precision: must be 'exact' or '1/N'"),
     ],
 )

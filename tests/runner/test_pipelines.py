@@ -85,7 +85,7 @@ def test_overrides_apply_in_order_pipeline_then_section_then_set():
         ("images.max_long_side=0", "images.max_long_side: 0 is less than the minimum of 1"),
         ("synthesis.max_disparity=[225, 50]", "synthesis.max_disparity: [225.0, 50.0] has its lower bound"),
         ("encode.disparity_precision=1/3", "encode.disparity_precision: must be 'exact' or '1/N'"),
-        ("encode.png_level=4", "encode.png_level: png_encoder 'isal' takes 0-3, got 4"),
+        ("encode.png_level=13", "encode.png_level: 13 is greater than the maximum of 12"),
     ],
 )
 def test_set_is_validated_like_the_manifest(assignment, message):
