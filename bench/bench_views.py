@@ -37,17 +37,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_fill import motorcycle  # noqa: E402
 
 from mfsgen.shards.members import encode_sample  # noqa: E402
-from mfsgen.synthesis.mfs import synthesize  # noqa: E402
+from mfsgen.synthesis.mfs import SynthesisSettings, synthesize  # noqa: E402
 
 VIEWS = {"one view": (1.0,), "trinocular": (-1.0, 1.0), "multi-baseline": (-1.0, 0.5, 1.0, 2.0)}
 SHARED = ("disparity", "sharpen")  # stages every view of a sample shares
 
 
-def sample_cost(image: np.ndarray, depth: np.ndarray, background: np.ndarray, seed: int, views, fill: str) -> tuple[float, float]:
-    """(CPU seconds of synthesis + encode, those of its shared stages) of one sample."""
+def sample_cost(
+    image: np.ndarray, depth: np.ndarray, background: np.ndarray, seed: int, config: SynthesisSettings
+) -> tuple[float, float]:
+    """(CPU seconds of synthesis + encode, those of its shared stages) of one sample; config built
+    once, as the synthesis step does (building it per call would add ~1 ms to every sample)."""
+    views = config.views
     stages: dict[str, float] = {}
     start, cpu = time.perf_counter(), time.process_time()
-    result = synthesize(image, depth, background, rng=seed, fill=fill, views=views, timings=stages)
+    result = synthesize(image, depth, background, rng=seed, config=config, timings=stages)
     optional = {} if len(views) == 1 else {"disp_right.exr": result.right_disparity}
     encode_sample(image, result.right, result.disparity, result.covered, {"key": "0"}, optional=optional, views=result.views)
     # the stages' wall-clock share of the sample, applied to its CPU time
@@ -62,12 +66,13 @@ def bench(repeats: int, calls: int, fill: str) -> dict[str, dict[str, float]]:
     blurred = cv2.GaussianBlur(disparity, (0, 0), 2.0)
     depth = cv2.resize(blurred / blurred.max(), (640, 480), interpolation=cv2.INTER_LINEAR)
     background = skimage.data.coffee()
-    for views in VIEWS.values():  # compile and warm up
-        sample_cost(image, depth, background, 0, views, fill)
+    configs = {name: SynthesisSettings.from_dict({"fill": fill, "views": list(views)}) for name, views in VIEWS.items()}
+    for config in configs.values():  # compile and warm up
+        sample_cost(image, depth, background, 0, config)
     times: dict[str, dict[str, list[float]]] = {name: {"sample": [], "shared": []} for name in VIEWS}
     for seed in range(repeats):
-        for name, views in VIEWS.items():  # interleaved: the machine's load drifts
-            best = min(sample_cost(image, depth, background, seed, views, fill) for _ in range(calls))
+        for name, config in configs.items():  # interleaved: the machine's load drifts
+            best = min(sample_cost(image, depth, background, seed, config) for _ in range(calls))
             times[name]["sample"].append(best[0])
             times[name]["shared"].append(best[1])
     return {name: {key: statistics.median(values) * 1e3 for key, values in parts.items()} for name, parts in times.items()}

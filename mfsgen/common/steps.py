@@ -118,7 +118,6 @@ class Sample:
     root: str
     source: str
     dataset: str
-    listing_error: str | None = None
     curate_round: int = 0
     image: np.ndarray | None = None
     orig_size: tuple[int, int] | None = None
