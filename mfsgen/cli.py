@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import logging
 import sys
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -43,15 +43,12 @@ OUTPUT_FOLDER = _OutputFolder()
 
 
 def _storage_options(ctx: click.Context, param: click.Parameter, values: tuple[str, ...]) -> dict[str, Any]:
-    import yaml
+    from mfsgen.common.storage import parse_options
 
-    options = {}
-    for value in values:
-        key, equals, text = value.partition("=")
-        if not equals or not key:
-            raise click.BadParameter(f"{value!r} is not KEY=VALUE (e.g. endpoint_url=http://localhost:9000)")
-        options[key] = yaml.safe_load(text)  # anon=true is a bool, a number a number
-    return options
+    try:
+        return parse_options(values)
+    except ValueError as error:
+        raise click.BadParameter(str(error)) from error
 
 
 STORAGE_OPTIONS = click.option(
@@ -71,12 +68,22 @@ def _fail(message: str, code: int) -> NoReturn:
 
 
 def _load(
-    path: Path, assignments: tuple[str, ...] = (), pipeline: str | None = None, allow_import: tuple[str, ...] = ()
+    path: Path, assignments, pipeline, allow_import, out: str | None = None, *, run: bool = False
 ) -> manifest_module.ResolvedManifest:
+    """MANIFEST ``path`` resolved (``run``: into --out ``out``, else its output.dir); exit 2 for a ManifestError."""
     try:
-        return manifest_module.load(path, assignments=assignments, pipeline=pipeline, allow_import=allow_import)
+        loaded = manifest_module.load(path, assignments=assignments, pipeline=pipeline, allow_import=allow_import)
+        return loaded.for_output(out) if run else loaded
     except manifest_module.ManifestError as error:
         _fail(f"{path}: {error}", 2)
+
+
+def _usage(error_type: type[Exception], call: Callable[..., Any], *args: Any) -> Any:
+    """``call(*args)``; exit 2 for the ``error_type`` it raises (a usage error)."""
+    try:
+        return call(*args)
+    except error_type as error:
+        _fail(str(error), 2)
 
 
 def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1) -> None:
@@ -117,12 +124,7 @@ class _Group(click.Group):
 @click.version_option(package_name="mfsgen")
 @click.option("-v", "--verbose", is_flag=True, help=VERBOSE_HELP)
 def main(verbose: bool) -> None:
-    """Turn collections of single images into stereo training data.
-
-    Each image gets a monocular depth map, a sampled disparity, sharpened depth edges and a
-    forward-warped right view; samples land in WebDataset tar shards indexed by parquet.
-    -v/--verbose works before or after the subcommand.
-    """
+    """Turn collections of single images into stereo training data; -v works before or after a subcommand."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("mfsgen: %(levelname)s: %(message)s"))
     logger = logging.getLogger("mfsgen")
@@ -137,9 +139,7 @@ SET = click.option(
     metavar="STEP.KEY=VALUE",
     help="Override a pipeline setting, e.g. --set synthesis.fill=black (repeatable; the value is YAML).",
 )
-PIPELINE = click.option(
-    "--pipeline", metavar="NAME|PATH", help="Use this pipeline instead of the manifest's (see `mfsgen pipelines list`)."
-)
+PIPELINE = click.option("--pipeline", metavar="NAME|PATH", help="Instead of the manifest's pipeline (`mfsgen pipelines list`).")
 ALLOW_IMPORT = click.option(
     "--allow-import",
     multiple=True,
@@ -156,41 +156,25 @@ ALLOW_IMPORT = click.option(
 @ALLOW_IMPORT
 @click.option("--out", help="Output folder or fsspec URL, e.g. s3://bucket/out (overrides output.dir).")
 @click.option("--n-jobs", type=int, help="Parallel workers (overrides executor.n_jobs; -1 = all cores).")
-@click.option(
-    "--limit",
-    type=click.IntRange(min=1),
-    help="Only the first N input images (for trials; refused into a finished run's folder without --overwrite).",
-)
+@click.option("--limit", type=click.IntRange(min=1), help="Only the first N input images (a trial; see docs/usage.md).")
 @click.option("--overwrite", is_flag=True, help="Delete the output folder's earlier run first.")
 @click.option("--retry-failed", is_flag=True, help="Redo only the failed rows of complete shards.")
-@click.option(
-    "--dry-run", is_flag=True, help="Only check, as `mfsgen validate` does (the inputs counted, no image read); write nothing."
-)
-@click.option(
-    "--no-progress",
-    is_flag=True,
-    help="No progress bar; a line every 30 s instead (done, rate, ETA), as when stderr is not a terminal.",
-)
+@click.option("--dry-run", is_flag=True, help="Only check, as `mfsgen validate` does; write nothing.")
+@click.option("--no-progress", is_flag=True, help="No progress bar; a line every 30 s instead (done, rate, ETA).")
 def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overwrite, retry_failed, dry_run, no_progress) -> None:
-    """Run MANIFEST: ingest, depth, synthesis, shards and index.
-
-    Rerunning the same manifest skips complete shards and redoes incomplete ones, so a killed run
-    resumes where it stopped. Images that fail become rows with status 'failed' and a reason.
-    """
+    """Run MANIFEST: ingest, depth, synthesis, shards and index; a rerun resumes (docs/usage.md)."""
     from mfsgen.runner.run import RunError, summary_lines
     from mfsgen.runner.run import run as run_manifest
 
     if n_jobs == 0:
         raise click.BadParameter("must be -1 (all cores) or a positive number", param_hint="--n-jobs")
-    loaded = _load(manifest, assignments, pipeline, allow_import)
-    if out is None and loaded.output.dir is None:
-        _fail(f"{manifest}: output.dir: required unless --out gives the output folder", 2)
+    loaded = _load(manifest, assignments, pipeline, allow_import, out, run=True)
     if dry_run:
-        _check(manifest, loaded if out is None else loaded.with_output(out))
+        _check(manifest, loaded)
         return
     options: dict[str, Any] = {"n_jobs": n_jobs, "limit": limit, "overwrite": overwrite, "retry_failed": retry_failed}
     try:
-        click.echo("\n".join(summary_lines(run_manifest(loaded, out_dir=out, progress=not no_progress, **options))))
+        click.echo("\n".join(summary_lines(run_manifest(loaded, progress=not no_progress, **options))))
     except (RunError, ValueError, OSError) as error:  # a ManifestError is a ValueError
         _fail(str(error), 1)
     except KeyboardInterrupt:
@@ -203,13 +187,9 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
 @PIPELINE
 @ALLOW_IMPORT
 def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
-    """Check MANIFEST without running it; prints what each input lists (images, and entries
-    ruled out by reason code; no image is read) and the resolved manifest: the pipeline's settings
-    with the manifest's overrides and defaults filled in.
+    """Check MANIFEST without running it: the inputs counted, the resolved settings.
 
-    Exits 2 for a malformed manifest, 1 when it is well-formed but cannot run here (a missing
-    input path, an input that lists no image or only failing entries, a zoo model not pulled, a
-    missing model file), naming each problem.
+    Exits 2 for a malformed manifest, 1 for one that cannot run here, naming each problem.
     """
     _check(manifest, _load(manifest, assignments, pipeline, allow_import))
 
@@ -239,27 +219,14 @@ def pipelines_list() -> None:
     click.echo("\n".join(pipeline_lines()))
 
 
-PREVIEW_MAX_COUNT = 64
-
-
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
-@click.option(
-    "--count",
-    type=click.IntRange(min=1, max=PREVIEW_MAX_COUNT),
-    default=4,
-    help=f"Samples to show (at most {PREVIEW_MAX_COUNT}; fewer when the run has fewer).",
-)
+@click.option("--count", type=click.IntRange(1, 64), default=4, help="Samples to show (at most 64; fewer if the run has fewer).")
 @click.option("--seed", type=int, default=0, help="Which random samples.")
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"))
 @STORAGE_OPTIONS
 def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options: dict[str, Any]) -> None:
-    """Draw random samples of a finished run OUT_DIR into a PNG contact sheet.
-
-    Each row: left | right | disparity (bright = near, one scale for the sheet, colour bar in
-    px below) | coverage (black = filled from the background image), under a line naming the
-    sample (key, source, drawn scale, fill); columns are titled.
-    """
+    """Draw random samples of a finished run OUT_DIR into a PNG contact sheet (docs/usage.md)."""
     from mfsgen.loaders.preview import write_preview
 
     try:
@@ -273,16 +240,13 @@ def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options:
 
 @main.group()
 def models() -> None:
-    """The model zoo (depth networks, and inpainting networks for `fill: inpaint_model`): list,
-    pull (download and verify), inspect."""
+    """The model zoo (depth and inpainting networks): list, pull (download and verify), inspect."""
 
 
 @models.command("list")
 @CACHE_DIR
 def models_list(cache_dir) -> None:
-    """List zoo models under a header: inference size policy, output kind (`inpainting` for the
-    inpainting networks), file size (known, else the pulled file's), whether the SHA-256 is
-    pinned, pulled or not, licence (NON-COMMERCIAL flagged)."""
+    """List zoo models: size policy, output kind, file size, SHA-256 pinned, pulled or not, licence."""
     from mfsgen.depth import zoo
 
     click.echo("\n".join([zoo.describe_header(), *(zoo.describe(entry, cache_dir) for entry in zoo.list_models())]))
@@ -308,20 +272,10 @@ def models_pull(name: str, cache_dir) -> None:
 @click.argument("path", type=FILE)
 @click.option("--json", "as_json", is_flag=True, help="Print the full description as JSON instead.")
 @click.option(
-    "--inpaint",
-    "inpaint_spec",
-    metavar="SPEC",
-    help="Bind PATH as an inpainting network (fill: inpaint_model) with this spec, YAML or JSON "
-    "('{normalisation: none, output_range: 0-1}'), and print the `synthesis:` block it binds to.",
+    "--inpaint", "inpaint_spec", metavar="SPEC", help="Check PATH as an inpainting network with this YAML/JSON spec instead."
 )
 def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
-    """Print an ONNX model's inputs, outputs and shapes, whether normalisation is baked in, and a
-    ready-to-paste `depth:` block with the spec that fits it.
-
-    Refuses a graph with two image inputs (a stereo network) or without one image input. With
-    --inpaint, checks an inpainting graph instead: it refuses one that is not image + mask -> image,
-    naming the mismatch.
-    """
+    """Print an ONNX depth model's inputs, outputs and shapes and its `depth:` block; --inpaint: an inpainting one's."""
     from mfsgen.depth.inspect import inspect_lines
     from mfsgen.onnx.tensors import ModelSpecError
     from mfsgen.synthesis.inspect import inspect_inpainting
@@ -341,10 +295,7 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
 @NO_PROGRESS
 @STORAGE_OPTIONS
 def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
-    """Check every member of finished run OUT_DIR against its index: tar headers, sizes, SHA-256,
-    decoding; report missing, corrupt and orphaned members and samples, and extra files in
-    shards/. Exit 1 if anything is wrong. Reads only.
-    """
+    """Check every member of finished run OUT_DIR against its index (reads only); exit 1 if anything is wrong."""
     from mfsgen.shards.verify import VerifyError, verify_lines
 
     _echo(verify_lines(out_dir, jobs=jobs, progress=not no_progress, storage_options=storage_options), VerifyError)
@@ -354,33 +305,18 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
 @click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="The figure (default: OUT_DIR/stats.png).")
 @click.option(
-    "--max-disparity",
-    type=click.FloatRange(min=0, min_open=True),
-    default=192.0,
-    help="A stereo network's largest disparity (px).",
+    "--max-disparity", type=click.FloatRange(0, min_open=True), default=192.0, help="A network's maximum disparity (px)."
 )
 @click.option("--no-pixels", is_flag=True, help="Only the index: skip reading every disparity member (no per-pixel share).")
-@click.option(
-    "--keep",
-    multiple=True,
-    metavar="RULE",
-    help="How many samples a filter keeps, e.g. --keep 'curate_bad2<=60' (repeatable; docs/curation.md).",
-)
+@click.option("--keep", multiple=True, metavar="RULE", help="Count what a filter keeps, e.g. 'curate_bad2<=60' (repeatable).")
 @NO_PROGRESS
 @STORAGE_OPTIONS
 def stats(out_dir: Path, output, max_disparity, no_pixels, keep, no_progress, storage_options) -> None:
-    """Summarise finished run OUT_DIR: counts per dataset and status, failures by reason, quantiles
-    and histograms of scale, disparity, hole and flying fractions (and of confidence and curation
-    scores when the index has them), the share of pixels above --max-disparity and what each
-    --keep filter keeps; as text and as one PNG figure.
-    """
+    """Summarise finished run OUT_DIR (counts, failures, statistics, --keep filters) as text and a PNG figure."""
     from mfsgen.loaders.stats import stats_lines
 
     options = {"max_disparity": max_disparity, "pixels": not no_pixels, "keep": keep}
     _echo(stats_lines(out_dir, output, progress=not no_progress, storage_options=storage_options, **options), OSError, ValueError)
-
-
-# --- export: an output folder in the layouts stereo training code reads -------------------------
 
 
 class _ExportFormatType(click.ParamType):
@@ -413,37 +349,21 @@ class _ExportFormatType(click.ParamType):
 @click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
 @NO_PROGRESS
-@click.option(
-    "--pair",
-    default="0,1",
-    help="I,J: the baselines of the two views written as left and right (synthesis.views: 0 the source, 1 the "
-    "right view), I < J.",
-)
+@click.option("--pair", default="0,1", help="I,J (I < J): the baselines of the views written as left and right (0: the source).")
 @click.option("--triplet", default="-1,0,1", help="--format triplet: the baselines L,C,R of its views.")
 @STORAGE_OPTIONS
 def export_command(out_dir: Path, fmt, dest: Path, jobs, no_progress, pair, triplet, storage_options) -> None:
-    """Write the successful samples of output folder OUT to DEST in another dataset layout.
+    """Write the successful samples of output folder OUT to DEST in another dataset layout; a rerun resumes."""
+    from mfsgen.loaders.export import export_lines
 
-    Left and right views stay the shards' PNGs (JPEG for crestereo); disparities become PFM or
-    16-bit PNG, and the coverage mask and the optional members the format has a place for come along. Rerunning into
-    the same DEST skips the samples already complete.
-    """
-    from mfsgen.loaders.export import export
-    from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
-    from mfsgen.loaders.views import parse_pair
-
+    options = {"jobs": jobs, "progress": not no_progress, "storage_options": storage_options}
     try:
-        if isinstance(fmt, Triplet):
-            fmt = Triplet(parse_triplet(triplet))
-        summary = export(
-            out_dir, dest, fmt, jobs=jobs, progress=not no_progress, storage_options=storage_options, pair=parse_pair(pair)
-        )
+        line, notes = export_lines(out_dir, dest, fmt, pair=pair, triplet=triplet, **options)
     except (ValueError, OSError) as error:  # an ExportError is a ValueError
         _fail(str(error), 1)
-    invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
-    click.echo(f"{summary['written']} samples written, {summary['skipped']} already complete, to {dest}{invalid}")
-    for note in summary["notes"]:
-        click.echo(f"note: {note}", err=True)
+    click.echo(line)
+    for note in notes:
+        click.echo(note, err=True)
 
 
 @main.command("merge")
@@ -452,17 +372,10 @@ def export_command(out_dir: Path, fmt, dest: Path, jobs, no_progress, pair, trip
 @NO_PROGRESS
 @STORAGE_OPTIONS
 def merge_command(outputs: tuple[str, ...], merged: str, no_progress: bool, storage_options: dict[str, Any]) -> None:
-    """Join output folders OUT... made in parts (folders, URLs or globs, in that order) into one
-    folder: inputs numbered one after the other, keys unique, members copied and checked. The
-    parts are only read; `mfsgen verify MERGED` passes (docs/loader.md)."""
+    """Join output folders OUT... made in parts (folders, URLs or globs, in order) into one; the parts are only read."""
     from mfsgen.runner.merge import merge_lines
 
     _echo(merge_lines(outputs, merged, progress=not no_progress, storage_options=storage_options), OSError, ValueError)
-
-
-# ---------------------------------------------------------------------------------------------
-# mfsgen eval: stereo networks on KITTI, Middlebury and ETH3D with the paper's protocol
-# ---------------------------------------------------------------------------------------------
 
 
 # `eval` and `curate` both run a stereo network from its spec file.
@@ -479,63 +392,33 @@ _STEREO_SPEC = click.option(
 @_STEREO_SPEC
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
+@click.option("--split", type=click.Choice(SPLITS), default="val", help="val: the paper's images (all needed); all: every pair.")
 @click.option(
-    "--split", type=click.Choice(SPLITS), default="val", help="val: the paper's images (all required); all: every pair found."
+    "--protocol", type=click.Choice(PROTOCOLS), default="devkit", help="devkit: the official evaluation; paper: the paper's."
 )
 @click.option(
-    "--protocol",
-    type=click.Choice(PROTOCOLS),
-    default="devkit",
-    help="devkit: each benchmark's official evaluation; paper: the paper's released evaluation (docs/evaluation.md).",
-)
-@click.option(
-    "--pred-padding",
-    type=click.Choice(PADDINGS),
-    default="none",
-    help="Crop predictions made on a padded input back to the ground truth: where the padding is (PSMNet: top-right).",
+    "--pred-padding", type=click.Choice(PADDINGS), default="none", help="Padding to crop from predictions (PSMNet: top-right)."
 )
 @NO_PROGRESS
 def eval_command(benchmark: str, root, pred, model, spec, out, error_maps, split, protocol, pred_padding, no_progress) -> None:
-    """Evaluate predictions or an ONNX stereo network on a benchmark.
+    """Evaluate predictions or an ONNX stereo network on a benchmark: EPE and bad-pixel percentages.
 
-    Reports EPE and bad-pixel percentages on all pixels with ground truth and on non-occluded
-    ones (KITTI 2015 also D1), by default as the benchmark's official evaluation program does
-    (--protocol devkit: ground-truth-sized predictions, missing pixels handled as it handles
-    them), or as the paper's released evaluation does (--protocol paper: predictions resized to
-    the ground truth, disparities scaled by the width ratio). --model runs at the paper's inference
-    sizes (KITTI 1280x384, Middlebury 1280x768, ETH3D 768x448) unless the graph or --spec fixes one.
+    Scored as the benchmark's official devkit does, or as the paper's evaluation (docs/evaluation.md).
     """
-    from mfsgen.evaluation.evaluate import eval_lines
-
-    if (pred is None) == (model is None):
-        _fail("give exactly one of --pred DIR and --model stereo.onnx", 2)
-    if error_maps and out is None:
-        _fail("--error-maps writes into --out; give one", 2)
-    if model is None and spec is not None:
-        _fail("--spec describes a --model; it needs one", 2)
-    options = {"split": split, "protocol": protocol, "padding": pred_padding, "progress": not no_progress}
-    lines = eval_lines(benchmark, root, pred, model, _spec_file(spec), out, error_maps=error_maps, **options)
-    _echo(lines, ValueError, OSError)  # BenchmarkError, PredictionError, ModelSpecError: ValueErrors
-
-
-def _spec_file(spec: Path | None) -> dict[str, Any]:
-    """A stereo network's --spec file as written; exit 2 when it is not a StereoSpec."""
+    from mfsgen.evaluation.evaluate import check_arguments, eval_lines
     from mfsgen.evaluation.stereo_model import ModelSpecError, StereoSpec
 
-    try:
-        return StereoSpec.read(spec)
-    except ModelSpecError as error:
-        _fail(str(error), 2)
+    _usage(ValueError, check_arguments, pred, model, spec, out, error_maps)
+    options = {"split": split, "protocol": protocol, "padding": pred_padding, "progress": not no_progress}
+    lines = eval_lines(
+        benchmark, root, pred, model, _usage(ModelSpecError, StereoSpec.read, spec), out, error_maps=error_maps, **options
+    )
+    _echo(lines, ValueError, OSError)  # BenchmarkError, PredictionError, ModelSpecError: ValueErrors
 
 
 @main.command("curate")
 @click.argument("out_dir", metavar="OUT", type=OUTPUT_FOLDER)
-@click.option(
-    "--model",
-    required=True,
-    type=FILE,
-    help="An ONNX stereo network (inputs left, right; output disparity), run as `mfsgen eval --model` runs it.",
-)
+@click.option("--model", required=True, type=FILE, help="An ONNX stereo network, run as `mfsgen eval --model` runs it.")
 @_STEREO_SPEC
 @click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2")
 @click.option("--max", "limit", type=float, default=60.0, help="Samples above this score are made again.")
@@ -544,16 +427,13 @@ def _spec_file(spec: Path | None) -> dict[str, Any]:
 def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, rounds: int, threads) -> None:
     """Score every sample of OUT with a stereo network; with --rounds, make the failing ones again.
 
-    Scores (curate_bad1, curate_bad2, curate_bad4, curate_epe: `mfsgen eval --benchmark
-    middlebury`'s figures against each sample's own disparity) become index columns, and
-    curate_keep those within --metric/--max: open_dataset(OUT, where=pc.field("curate_keep")).
-    Resumable: rerun the same command after an interruption; the scores are kept for another
-    --max or --rounds (docs/curation.md).
+    Scores and curate_keep become index columns; rerun to resume (docs/curation.md).
     """
+    from mfsgen.evaluation.stereo_model import ModelSpecError, StereoSpec
     from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate_lines
     from mfsgen.runner.errors import RunError
 
-    settings = CurateSettings(str(model), metric, limit, rounds, _spec_file(spec))
+    settings = CurateSettings(str(model), metric, limit, rounds, _usage(ModelSpecError, StereoSpec.read, spec))
     try:
         _echo(curate_lines(out_dir, settings, threads=threads), UnfinishedOutputError, code=2)
     except (RunError, ValueError, OSError) as error:  # ModelSpecError is a ValueError

@@ -122,6 +122,20 @@ def relative_to(url: str | os.PathLike[str], root: str | os.PathLike[str]) -> st
     return url[len(root) + 1 :] if url.startswith(root + "/") else None
 
 
+def parse_options(values: Iterable[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` texts (``--storage-option``) as fsspec storage options, each value read as
+    YAML (``anon=true`` a bool, a number a number); ValueError for a text that is not KEY=VALUE."""
+    import yaml
+
+    options = {}
+    for value in values:
+        key, equals, text = value.partition("=")
+        if not equals or not key:
+            raise ValueError(f"{value!r} is not KEY=VALUE (e.g. endpoint_url=http://localhost:9000)")
+        options[key] = yaml.safe_load(text)
+    return options
+
+
 def _to_url(template: str, fs: fsspec.AbstractFileSystem, path: str) -> str:
     # fsspec lists paths without their protocol; give them back the one the caller used.
     protocol = split_protocol(template)[0]

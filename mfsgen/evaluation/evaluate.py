@@ -165,6 +165,17 @@ def evaluate(
     }
 
 
+def check_arguments(pred: Path | None, model: Path | None, spec: Path | None, out: Path | None, error_maps: bool) -> None:
+    """ValueError naming the `mfsgen eval` options when ``pred`` (a folder of predictions),
+    ``model`` (an ONNX network), its ``spec`` file, ``out`` and ``error_maps`` do not go together."""
+    if (pred is None) == (model is None):
+        raise ValueError("give exactly one of --pred DIR and --model stereo.onnx")
+    if error_maps and out is None:
+        raise ValueError("--error-maps writes into --out; give one")
+    if model is None and spec is not None:
+        raise ValueError("--spec describes a --model; it needs one")
+
+
 def eval_lines(
     benchmark: str,
     root: Path,

@@ -33,8 +33,9 @@ from mfsgen.common.confined import describe_links, links_below
 from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
+from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
 from mfsgen.loaders.reader import StereoDataset, open_dataset
-from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members
+from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members, parse_pair
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import VIEW_FIELDS
 
@@ -221,3 +222,19 @@ def export(
     summary |= {"invalid_pixels": invalid, "notes": notes}
     atomic_write_bytes(dest / RECORD, json.dumps(summary, indent=1).encode())
     return {**summary, "dest": str(dest)}
+
+
+def export_lines(
+    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, pair: str = "0,1", triplet: str = "-1,0,1", **options: Any
+) -> tuple[str, list[str]]:
+    """``mfsgen export``: `export` (``options``: its jobs, progress, storage_options) with the
+    views ``pair`` as typed (``"I,J"``) and, for format triplet, its baselines ``triplet``
+    (``"L,C,R"``); returns the line it prints and its notes (``"note: ..."``, for stderr).
+    Raises what `export`, `parse_pair` and `parse_triplet` raise (ValueError, OSError)."""
+    layout = export_format(fmt)
+    if isinstance(layout, Triplet):
+        layout = Triplet(parse_triplet(triplet))
+    summary = export(out_dir, dest, layout, pair=parse_pair(pair), **options)
+    invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
+    line = f"{summary['written']} samples written, {summary['skipped']} already complete, to {dest}{invalid}"
+    return line, [f"note: {note}" for note in summary["notes"]]

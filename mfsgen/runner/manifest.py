@@ -164,6 +164,13 @@ class ResolvedManifest:
     def with_output(self, directory: str) -> ResolvedManifest:
         return replace(self, output=replace(self.output, dir=directory))
 
+    def for_output(self, out: str | None) -> ResolvedManifest:
+        """This manifest writing into ``out`` (``--out``) when given, else into its output.dir;
+        ManifestError when neither names a folder."""
+        if out is None and self.output.dir is None:
+            raise ManifestError("output.dir: required unless --out gives the output folder")
+        return self if out is None else self.with_output(out)
+
     def with_executor(self, **changes: Any) -> ResolvedManifest:
         """Another executor for the same samples (``backend="dask", address=...``; checked as in a manifest)."""
         return replace(self, executor=build(ExecutorSettings, to_dict(self.executor) | changes, "executor"))
