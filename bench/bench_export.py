@@ -1,7 +1,8 @@
 """`mfsgen export` throughput per format, on 640×480 samples, with one process and with `--jobs`.
 
 Builds a small output folder (scikit-image's sample photos resized to 640×480, the paper's scale
-rule) in a temporary directory and exports it in each format into fresh folders, `--repeats` times
+rule) in a temporary directory, and a trinocular one (views -1 and 1) for the formats that take
+several views (triplet), and exports them in each format into fresh folders, `--repeats` times
 interleaved; figures are medians. A resumed export of a complete DEST (only existence checks) is
 timed too. `--jobs 1 2` times each format with one worker process, then two.
 
@@ -24,7 +25,9 @@ import skimage.data
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # for tests.helpers.shards, the fixture builder
 
 from mfsgen.loaders.export import export  # noqa: E402
-from mfsgen.loaders.exports.registry import FORMATS  # noqa: E402
+from mfsgen.loaders.exports.base import ExportError  # noqa: E402
+from mfsgen.loaders.exports.registry import FORMATS, export_format  # noqa: E402
+from mfsgen.loaders.reader import open_dataset  # noqa: E402
 from tests.helpers.shards import build_output  # noqa: E402
 
 # The fixture builder writes no optional members: formats that need one are left out.
@@ -32,10 +35,23 @@ TIMED = tuple(name for name, fmt in FORMATS.items() if not fmt.required)
 
 SIZE = (640, 480)  # (W, H)
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket")
+OUTPUTS = {"one view": {"max_disparity": None}, "trinocular": {"max_disparity": None, "views": [-1.0, 1.0]}}
 
 
 def photos() -> list[np.ndarray]:
     return [cv2.resize(getattr(skimage.data, name)(), SIZE, interpolation=cv2.INTER_AREA) for name in PHOTOS]
+
+
+def exported_output(fmt: str, outputs: dict[str, Path]) -> Path:
+    """The first of ``outputs`` that format ``fmt`` can export (a triplet needs three views)."""
+    layout = export_format(fmt)
+    for out in outputs.values():
+        try:
+            layout.check(open_dataset(out).views(0))
+        except ExportError:
+            continue
+        return out
+    raise ExportError(f"no benchmark output has the views format {fmt} needs")
 
 
 def main() -> None:
@@ -47,8 +63,10 @@ def main() -> None:
     args = parser.parse_args()
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "out"
-        build_output(out, n=args.samples, samples_per_shard=8, size=SIZE, images=photos(), settings={"max_disparity": None})
+        outputs = {name: Path(tmp) / name.replace(" ", "_") for name in OUTPUTS}
+        for name, settings in OUTPUTS.items():
+            build_output(outputs[name], n=args.samples, samples_per_shard=8, size=SIZE, images=photos(), settings=settings)
+        sources = {fmt: exported_output(fmt, outputs) for fmt in args.formats}
         runs = [(fmt, jobs) for fmt in args.formats for jobs in args.jobs]
         times: dict[tuple[str, int], list[float]] = {run: [] for run in runs}
         resumed: dict[tuple[str, int], list[float]] = {run: [] for run in runs}
@@ -56,18 +74,18 @@ def main() -> None:
             for fmt, jobs in runs:
                 dest = Path(tmp) / f"{fmt}_{jobs}_{repeat}"
                 start = time.perf_counter()
-                export(out, dest, fmt, jobs=jobs, progress=False)
+                export(sources[fmt], dest, fmt, jobs=jobs, progress=False)
                 times[fmt, jobs].append(time.perf_counter() - start)
                 start = time.perf_counter()
-                export(out, dest, fmt, jobs=jobs, progress=False)
+                export(sources[fmt], dest, fmt, jobs=jobs, progress=False)
                 resumed[fmt, jobs].append(time.perf_counter() - start)
     print(f"{args.samples} samples {SIZE[0]}x{SIZE[1]}, median of {args.repeats}")
-    print(f"{'format':<16}{'jobs':>5}{'samples/s':>10}{'ms/sample':>11}{'resume ms/sample':>18}")
+    print(f"{'format':<16}{'jobs':>5}{'samples/s':>10}{'ms/sample':>11}{'resume ms/sample':>18}  output")
     for fmt, jobs in runs:
         seconds = statistics.median(times[fmt, jobs])
         again = statistics.median(resumed[fmt, jobs])
         rate = f"{args.samples / seconds:>10.1f}{1000 * seconds / args.samples:>11.1f}"
-        print(f"{fmt:<16}{jobs:>5}{rate}{1000 * again / args.samples:>18.2f}")
+        print(f"{fmt:<16}{jobs:>5}{rate}{1000 * again / args.samples:>18.2f}  {sources[fmt].name}")
 
 
 if __name__ == "__main__":
