@@ -5,11 +5,13 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 import pytest
 
 from mfsgen.common.storage import Storage
+from mfsgen.shards.verify import verify_output
 
 
 @contextmanager
@@ -35,3 +37,28 @@ def s3_bucket(bucket: str) -> Iterator[dict[str, Any]]:
 def bucket_storage(bucket: str, options: dict[str, Any]) -> Storage:
     """The storage reaching ``s3://bucket`` with the server's ``options`` (from `s3_bucket`)."""
     return Storage.of([(f"s3://{bucket}", options)])
+
+
+def run_objects(prefix: str, store: Storage) -> dict[str, bytes]:
+    """Every object under ``prefix`` that a run's bytes are compared by: shards, indexes, depth maps."""
+    fs, _ = store.filesystem(prefix)
+    fs.invalidate_cache()  # listings cached while the run was writing
+    found = {}
+    for path in fs.find(prefix.removeprefix("s3://")):
+        name = path.removeprefix(prefix.removeprefix("s3://")).lstrip("/")
+        # stats JSONs record timings; everything else is the same bytes
+        if name.startswith(("shards/", "depth_cache/")) and not name.endswith("_stats.json") or name.endswith(".parquet"):
+            found[name] = fs.cat_file(path)
+    return found
+
+
+def assert_same_run(out: str, reference: str, store: Storage, samples: int, local: Path) -> None:
+    """The run at ``out`` wrote the bytes of the one at ``reference``, one tar a sample, and its
+    copy in the local folder ``local`` verifies (verify reads local folders)."""
+    produced, expected = run_objects(out, store), run_objects(reference, store)
+    assert sorted(produced) == sorted(expected) and len([n for n in produced if n.endswith(".tar")]) == samples
+    assert [n for n in produced if produced[n] != expected[n]] == []
+    fs, _ = store.filesystem(out)
+    fs.get(out.removeprefix("s3://") + "/", str(local), recursive=True)
+    report = verify_output(local)
+    assert report.ok and report.samples == samples, [str(p) for p in report.problems]

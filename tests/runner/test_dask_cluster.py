@@ -27,9 +27,8 @@ import pytest
 from mfsgen.common import storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
-from mfsgen.shards.verify import verify_output
 from tests.helpers.photos import write_photos
-from tests.helpers.s3 import bucket_storage, s3_bucket
+from tests.helpers.s3 import assert_same_run, bucket_storage, s3_bucket
 
 pytest.importorskip("distributed")
 
@@ -101,19 +100,6 @@ def _manifest(out: str, options: dict, executor: dict) -> dict:
         "images": {"min_size": [128, 80], "max_long_side": 160},
         "depth": {"model": "builtin", "cache": True},
     }
-
-
-def _objects(prefix: str, options: dict) -> dict[str, bytes]:
-    """Every object under `prefix` that a run's bytes are compared by: shards, indexes, depth maps."""
-    fs, _ = bucket_storage(BUCKET, options).filesystem(prefix)
-    fs.invalidate_cache()  # listings cached while the run was writing
-    found = {}
-    for path in fs.find(prefix.removeprefix("s3://")):
-        name = path.removeprefix(prefix.removeprefix("s3://")).lstrip("/")
-        # stats JSONs record timings; everything else is the same bytes
-        if name.startswith(("shards/", "depth_cache/")) and not name.endswith("_stats.json") or name.endswith(".parquet"):
-            found[name] = fs.cat_file(path)
-    return found
 
 
 def _kill_a_busy_worker(address: str, workers: list[subprocess.Popen], out: str, store: storage.Storage) -> None:
@@ -189,15 +175,7 @@ def test_a_cluster_of_processes_on_s3_loses_nothing_when_a_worker_dies(tmp_path)
             assert code == 1 and "Traceback" not in stderr, stderr
             assert "every Dask worker that ran it died" in stderr and "rerun the same command to resume" in stderr
 
-        produced, expected = _objects(out, options), _objects(reference, options)
-        assert sorted(produced) == sorted(expected) and len([n for n in produced if n.endswith(".tar")]) == IMAGES
-        assert [n for n in produced if produced[n] != expected[n]] == []
-
-        local = tmp_path / "copy"  # verify reads local folders: the whole output, copied
-        fs, _ = store.filesystem(out)
-        fs.get(out.removeprefix("s3://") + "/", str(local), recursive=True)
-        report = verify_output(local)
-        assert report.ok and report.samples == IMAGES, [str(p) for p in report.problems]
+        assert_same_run(out, reference, store, IMAGES, tmp_path / "copy")
 
 
 def _die(task, progress):

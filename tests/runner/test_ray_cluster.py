@@ -25,11 +25,10 @@ from mfsgen.common import storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.pipeline import list_pipelines
 from mfsgen.runner.run import RunError, run
-from mfsgen.shards.verify import verify_output
 from tests.helpers import onnx_models as om
 from tests.helpers.photos import write_photos
 from tests.helpers.ray_cluster import DEADLINE, connected, environment, ray_cluster, task_processes
-from tests.helpers.s3 import bucket_storage, s3_bucket
+from tests.helpers.s3 import assert_same_run, bucket_storage, s3_bucket
 from tests.runner.test_runner import make_manifest, tar_bytes
 
 ray = pytest.importorskip("ray")
@@ -57,18 +56,6 @@ def _manifest(inputs: str, out: str, options: dict | None, executor: dict, **sec
         "depth": {"model": "builtin", "cache": True},
         **sections,
     }
-
-
-def _objects(prefix: str, store: storage.Storage) -> dict[str, bytes]:
-    """Every object under ``prefix`` a run's bytes are compared by: shards, indexes, depth maps."""
-    fs, _ = store.filesystem(prefix)
-    fs.invalidate_cache()
-    found = {}
-    for path in fs.find(prefix.removeprefix("s3://")):
-        name = path.removeprefix(prefix.removeprefix("s3://")).lstrip("/")
-        if name.startswith(("shards/", "depth_cache/")) and not name.endswith("_stats.json") or name.endswith(".parquet"):
-            found[name] = fs.cat_file(path)
-    return found
 
 
 def _cli(manifest: Path, folder: Path) -> subprocess.Popen:
@@ -124,14 +111,7 @@ def test_a_cluster_of_processes_on_s3_loses_nothing_when_a_worker_dies(cluster, 
     assert code == 0, stderr
     assert f"{IMAGES} samples, 0 failed" in stdout, stdout
 
-    produced, expected = _objects(out, store), _objects(reference, store)
-    assert sorted(produced) == sorted(expected) and len([n for n in produced if n.endswith(".tar")]) == IMAGES
-    assert [n for n in produced if produced[n] != expected[n]] == []
-    local = tmp_path / "copy"  # verify reads local folders: the whole output, copied
-    fs, _ = store.filesystem(out)
-    fs.get(out.removeprefix("s3://") + "/", str(local), recursive=True)
-    report = verify_output(local)
-    assert report.ok and report.samples == IMAGES, [str(p) for p in report.problems]
+    assert_same_run(out, reference, store, IMAGES, tmp_path / "copy")
 
 
 @pytest.mark.slow
