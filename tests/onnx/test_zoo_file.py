@@ -17,7 +17,8 @@ from tests.helpers import onnx_models as om
 
 def test_the_registry_is_the_data_file_shipped_with_the_package() -> None:
     setup = (Path(__file__).parents[2] / "setup.py").read_text()
-    assert '"data/*.yaml"' in setup and zoo.ZOO_FILE.parent.name == "data" and zoo.ZOO_FILE.suffix == ".yaml"
+    assert '"mfsgen.depth.data": ["*.onnx", "*.yaml"]' in setup  # the wheel ships it (test_pipelines' install runs it)
+    assert zoo.ZOO_FILE.parent.name == "data" and zoo.ZOO_FILE.parent.parent.name == "depth" and zoo.ZOO_FILE.suffix == ".yaml"
     text = zoo.ZOO_FILE.read_text()
     assert all(f"- name: {name}\n" in text for name in [*zoo.ZOO, *zoo.INPAINT_ZOO])
     assert {e.task for e in zoo.ZOO.values()} == {"depth"} and {e.task for e in zoo.INPAINT_ZOO.values()} == {"inpaint"}
