@@ -225,7 +225,7 @@ def export(
 
 
 def export_lines(
-    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, pair: str = "0,1", triplet: str = "-1,0,1", **options: Any
+    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, pair: str, triplet: str, **options: Any
 ) -> tuple[str, list[str]]:
     """``mfsgen export``: `export` (``options``: its jobs, progress, storage_options) with the
     views ``pair`` as typed (``"I,J"``) and, for format triplet, its baselines ``triplet``
