@@ -8,7 +8,22 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar, Protocol, TypeVar
+
+
+class _Named(Protocol):
+    name: ClassVar[str]
+
+
+N = TypeVar("N", bound=_Named)
+
+
+def by_name(*members: type[N]) -> dict[str, type[N]]:
+    """A registry of built-in classes: each under its ``name``, in the order given."""
+    registry = {member.name: member for member in members}
+    if len(registry) != len(members):
+        raise ValueError(f"two registered classes share a name: {[member.name for member in members]}")
+    return registry
 
 
 class ImportPathError(ValueError):

@@ -358,6 +358,16 @@ class ServiceHandle(Protocol):
     def for_shard(self, run: ServiceRun, shard: int) -> Any: ...
 
 
+@dataclass(frozen=True)
+class SameForEveryShard:
+    """A service handle that hands every shard's step the same picklable value."""
+
+    value: Any
+
+    def for_shard(self, run: ServiceRun, shard: int) -> Any:
+        return self.value
+
+
 class Step:
     """A pipeline step: a name, a settings dataclass, what it needs and gives, and a call over a
     batch of live samples. Subclasses set the class attributes; :meth:`build` makes one.

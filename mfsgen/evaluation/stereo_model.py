@@ -23,6 +23,7 @@ import numpy as np
 from mfsgen.common.settings import setting
 from mfsgen.depth.preprocess import split_maps
 from mfsgen.evaluation.metrics import resize_disparity
+from mfsgen.onnx import tensors
 from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork, TensorRoles
 from mfsgen.onnx.runtime import create_session, provider_order
@@ -33,9 +34,6 @@ from mfsgen.onnx.tensors import (
     ModelSpecError,
     Normalisation,
     TensorSignature,
-    build_spec,
-    check_fixed_size,
-    describe,
     dtype_of,
     image_batch,
     image_layout,
@@ -61,8 +59,8 @@ class StereoSpec:
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "spec") -> StereoSpec:
-        """The spec of a mapping (``mfsgen eval --spec`` file, ``mfsgen curate --spec``); see :func:`build_spec`."""
-        return build_spec(cls, data, where)
+        """The spec of a mapping (``mfsgen eval --spec`` file, ``mfsgen curate --spec``); see `tensors.build_spec`."""
+        return tensors.build_spec(cls, data, where)
 
     @classmethod
     def read(cls, path: Path | None) -> dict[str, Any]:
@@ -119,7 +117,7 @@ def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], output
     left, right = _pair(spec, inputs)
     for tensor in (left, right):
         if len(tensor.shape) != 4:
-            raise ModelSpecError(f"input {describe(tensor)} is not a 4-D image batch")
+            raise ModelSpecError(f"input {tensors.describe(tensor)} is not a 4-D image batch")
     layouts = {image_layout(spec.layout, t) for t in (left, right)}
     if len(layouts) != 1:
         raise ModelSpecError("the two inputs have different layouts")
@@ -132,7 +130,7 @@ def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], output
         raise ModelSpecError(f"spec.output {spec.output!r} is not an output; outputs: {names}")
     width, height = spatial(left, layout)
     if spec.size is not None:
-        check_fixed_size((width, height), spec.size, "x".join(map(str, spec.size)), "the graph's input")
+        tensors.check_fixed_size((width, height), spec.size, "x".join(map(str, spec.size)), "the graph's input")
     fixed = None if width is None or height is None else (width, height)
     if fixed and max(fixed) > MAX_INFERENCE_SIDE:
         raise ModelSpecError(f"the graph's input is fixed at {width}x{height}, above {MAX_INFERENCE_SIDE} px a side")

@@ -401,33 +401,14 @@ class MfsIterableDataset(torch.utils.data.IterableDataset):
         self,
         data: Folders | StereoDataset,
         *,
-        augment: AugmentSettings | None = None,
         seed: int = 0,
         shuffle: bool = True,
-        online: bool = False,
-        synthesis: Mapping[str, Any] | None = None,
-        flip_probability: float = 0.5,
-        item: ItemMode = "dict",
         rank: int | None = None,
         world_size: int | None = None,
-        members: Sequence[str] = (),
-        views: ViewChoice | None = None,
-        view_flip_probability: float = 0.0,
-        **filters: Any,
+        **options: Any,
     ) -> None:
-        self.reader = _reader(data, filters)
-        self.maker = _SampleMaker(
-            self.reader,
-            augment or AugmentSettings(),
-            seed,
-            online,
-            synthesis,
-            flip_probability,
-            item,
-            members,
-            views,
-            view_flip_probability,
-        )
+        items = MfsDataset(data, seed=seed, **options)  # the same items, read in another order
+        self.reader, self.maker = items.reader, items.maker
         self.seed = seed
         self.shuffle = shuffle
         self.rank = rank

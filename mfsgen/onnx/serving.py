@@ -9,21 +9,11 @@ on the same batch, on the same provider: the bytes are the inline run's.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
-from mfsgen.common.steps import NetworkHost, Service, ServiceRun
+from mfsgen.common.steps import NetworkHost, SameForEveryShard, Service, ServiceRun
 from mfsgen.onnx.network import OnnxNetwork
-
-
-@dataclass(frozen=True)
-class HandedNetwork:
-    """What every shard's step is handed (``StepResources.provided``): the same object for each."""
-
-    value: Any
-
-    def for_shard(self, run: ServiceRun, shard: int) -> Any:
-        return self.value
 
 
 class NetworkService(Service):
@@ -34,9 +24,9 @@ class NetworkService(Service):
         super().__init__(name, "pass")
         self.network, self.host, self.hand = network, host, hand
 
-    def start(self, run: ServiceRun) -> HandedNetwork:
+    def start(self, run: ServiceRun) -> SameForEveryShard:
         served = self.host.serve(self.name, self.network)
-        return HandedNetwork(self.hand(replace(self.network, served=served, _session=None)))
+        return SameForEveryShard(self.hand(replace(self.network, served=served, _session=None)))
 
     def summary(self) -> dict[str, Any]:
         return {

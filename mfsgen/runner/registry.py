@@ -15,7 +15,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from mfsgen.common.imports import ImportPathError, import_named, subclass_of
+from mfsgen.common.imports import ImportPathError, by_name, import_named, subclass_of
 from mfsgen.common.settings import did_you_mean
 from mfsgen.common.steps import Step
 from mfsgen.depth.step import DepthStep
@@ -23,15 +23,7 @@ from mfsgen.images.step import ImagesStep
 from mfsgen.shards.step import EncodeStep
 from mfsgen.synthesis.step import SynthesisStep
 
-STEPS: dict[str, type[Step]] = {
-    step.name: step
-    for step in (
-        ImagesStep,
-        DepthStep,
-        SynthesisStep,
-        EncodeStep,
-    )
-}
+STEPS: dict[str, type[Step]] = by_name(ImagesStep, DepthStep, SynthesisStep, EncodeStep)
 
 # The environment's opt-in: module names, comma-separated (MFSGEN_ALLOW_IMPORT=my_filters,lab.steps).
 ALLOW_IMPORT_ENV = "MFSGEN_ALLOW_IMPORT"

@@ -18,6 +18,7 @@ from mfsgen.common.failures import SampleError
 from mfsgen.images.decode import decode_image
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
+from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
 
 
@@ -144,14 +145,7 @@ def test_in_a_run_they_become_failure_rows_with_their_codes(tmp_path):
     write_photos(images, 1)
     (images / "float.tiff").write_bytes(UNSUPPORTED["float32_gray.tiff"][0])
     (images / "huge.png").write_bytes(_png_header(16384, 16384))
-    raw = {
-        "name": "t",
-        "inputs": [{"path": str(images)}],
-        "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 4},
-        "executor": {"backend": "sequential", "n_jobs": 1},
-        "images": {"min_size": [64, 48], "max_long_side": 96},
-        "depth": {"model": "builtin"},
-    }
+    raw = folder_run(images, tmp_path / "out", 4, images={"min_size": [64, 48], "max_long_side": 96}, depth={"model": "builtin"})
     run(manifest_module.validate(raw), progress=False)
     rows = {Path(row["source"]).name: row for row in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
     assert rows["float.tiff"]["error_code"] == "decode.unsupported"

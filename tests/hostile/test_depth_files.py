@@ -16,6 +16,7 @@ from numpy.lib import format as npy_format
 from mfsgen.depth.precomputed import read_depth_file
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
+from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
 
 
@@ -71,14 +72,14 @@ def test_in_a_run_each_becomes_a_failure_row_and_the_run_goes_on(tmp_path):
     np.save(maps / "photo_00.npy", np.full((400, 640), 30.0, np.float32))
     (maps / "photo_01.npy").write_bytes(_header((90000, 90000)) + b"\0" * 64)
     (maps / "photo_02.npy").write_bytes(_header((400, 640), "<c16") + b"\0" * 64)
-    raw = {
-        "name": "t",
-        "inputs": [{"path": str(photos)}],
-        "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 4},
-        "executor": {"backend": "sequential", "n_jobs": 1},
-        "images": {"min_size": [64, 48], "max_long_side": 96},
-        "depth": {"model": "precomputed", "precomputed": {"pattern": str(maps / "{stem}.npy"), "kind": "disparity"}},
-    }
+    precomputed = {"pattern": str(maps / "{stem}.npy"), "kind": "disparity"}
+    raw = folder_run(
+        photos,
+        tmp_path / "out",
+        4,
+        images={"min_size": [64, 48], "max_long_side": 96},
+        depth={"model": "precomputed", "precomputed": precomputed},
+    )
     assert run(manifest_module.validate(raw), progress=False)["ok"] == 1
     rows = {Path(r["source"]).stem: r for r in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
     assert rows["photo_00"]["status"] == "ok"

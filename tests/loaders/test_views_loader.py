@@ -18,6 +18,7 @@ from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.torch import MfsDataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
+from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
 from tests.helpers.shards import build_output
 
@@ -31,16 +32,15 @@ PLAIN = AugmentSettings(crop=None, right_jitter=None, noise_std=0.0, blur_probab
 def out(tmp_path_factory):
     root = tmp_path_factory.mktemp("views")
     write_photos(root / "photos", 3)
-    raw = {
-        "name": "v",
-        "inputs": [{"path": str(root / "photos")}],
-        "output": {"dir": str(root / "out"), "samples_per_shard": 2},
-        "executor": {"backend": "sequential"},
-        "images": {"max_long_side": 160},
-        "depth": {"cache": True},
-        "synthesis": {"views": VIEWS, "max_disparity": [8.0, 14.0]},
-        "encode": {"disparity_precision": "exact"},
-    }
+    raw = folder_run(
+        root / "photos",
+        root / "out",
+        2,
+        images={"max_long_side": 160},
+        depth={"cache": True},
+        synthesis={"views": VIEWS, "max_disparity": [8.0, 14.0]},
+        encode={"disparity_precision": "exact"},
+    )
     assert run(manifest_module.validate(raw), progress=False)["ok"] == 3
     return root / "out"
 

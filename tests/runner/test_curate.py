@@ -31,6 +31,7 @@ from mfsgen.shards.layout import is_written
 from mfsgen.shards.members import all_fields, field_column
 from mfsgen.shards.verify import verify_output
 from tests.helpers.examples import load_script
+from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -41,12 +42,7 @@ def made(tmp_path_factory):
     """A finished 4-sample run (2 shards) and the --tiny network of examples/train_stereo.py."""
     folder = tmp_path_factory.mktemp("curate")
     write_photos(folder / "photos", 4)
-    raw = {
-        "name": "cur",
-        "inputs": [{"path": str(folder / "photos")}],
-        "output": {"dir": str(folder / "run"), "samples_per_shard": 2},
-        "executor": {"backend": "sequential"},
-    }
+    raw = folder_run(folder / "photos", folder / "run", 2)
     assert run(manifest_module.validate(raw, assignments=["images.max_long_side=320"]), progress=False)["ok"] == 4
     example = load_script("examples/train_stereo.py")
     torch.manual_seed(0)

@@ -23,7 +23,17 @@ import pytest
 
 from mfsgen.common.failures import SampleError
 from mfsgen.common.settings import setting
-from mfsgen.common.steps import Sample, SampleStep, Service, ServiceRun, ServiceSetup, ShardTask, StartUpError, StepResources
+from mfsgen.common.steps import (
+    SameForEveryShard,
+    Sample,
+    SampleStep,
+    Service,
+    ServiceRun,
+    ServiceSetup,
+    ShardTask,
+    StartUpError,
+    StepResources,
+)
 from mfsgen.depth import zoo
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.executors import Executor
@@ -40,16 +50,6 @@ class RelativeBrightnessSettings:
     fraction: float = setting(0.5, minimum=0, help="images darker than this share of the collection's median grey level fail")
 
 
-@dataclass(frozen=True)
-class Median:
-    """The service's handle: what every worker gets (picklable)."""
-
-    grey: float
-
-    def for_shard(self, run: ServiceRun, shard: int) -> float:
-        return self.grey
-
-
 class MedianService(Service):
     """Reads every input once, in the run's process, before the first shard task."""
 
@@ -60,10 +60,10 @@ class MedianService(Service):
         self.done: list[int] = []
         self.handed: list[int] = []
 
-    def start(self, run: ServiceRun) -> Median:
+    def start(self, run: ServiceRun) -> SameForEveryShard:
         greys = [float(cv2.imread(item.path, cv2.IMREAD_GRAYSCALE).mean()) for item in self.resources.inputs]
         self.grey = float(np.median(greys))
-        return Median(self.grey)
+        return SameForEveryShard(self.grey)  # every worker gets the median
 
     def tasks(self, tasks: Iterable[ShardTask]) -> Iterator[ShardTask]:
         for task in tasks:  # a service sees each task before a worker does

@@ -4,7 +4,7 @@ so it needs no change here (docs/ARCHITECTURE.md, "What a change touches")."""
 
 from __future__ import annotations
 
-from mfsgen.common.imports import ImportPathError, import_named, subclass_of
+from mfsgen.common.imports import ImportPathError, by_name, import_named, subclass_of
 from mfsgen.loaders.exports.base import ExportError, ExportFormat
 from mfsgen.loaders.exports.crestereo import CREStereo
 from mfsgen.loaders.exports.kitti import Kitti
@@ -12,17 +12,7 @@ from mfsgen.loaders.exports.middlebury import MiddEval3, Middlebury2014
 from mfsgen.loaders.exports.sceneflow import SceneFlow
 from mfsgen.loaders.exports.triplet import Triplet
 
-FORMATS: dict[str, type[ExportFormat]] = {
-    fmt.name: fmt
-    for fmt in (
-        SceneFlow,
-        Kitti,
-        MiddEval3,
-        Middlebury2014,
-        CREStereo,
-        Triplet,
-    )
-}
+FORMATS: dict[str, type[ExportFormat]] = by_name(SceneFlow, Kitti, MiddEval3, Middlebury2014, CREStereo, Triplet)
 
 
 def export_format(name: str | ExportFormat) -> ExportFormat:

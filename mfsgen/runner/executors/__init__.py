@@ -13,7 +13,7 @@ import os
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
-from mfsgen.common.imports import ImportPathError, import_named, subclass_of
+from mfsgen.common.imports import ImportPathError, by_name, import_named, subclass_of
 from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.runner.executors.base import MAX_SHARD_ATTEMPTS, Executor, ExecutorError, ShardTask, WorkerSetup
 from mfsgen.runner.executors.dask import DaskExecutor
@@ -21,9 +21,7 @@ from mfsgen.runner.executors.loky import LokyExecutor
 from mfsgen.runner.executors.ray import RayExecutor
 from mfsgen.runner.executors.sequential import SequentialExecutor
 
-EXECUTORS: dict[str, type[Executor[Any]]] = {
-    executor.name: executor for executor in (SequentialExecutor, LokyExecutor, DaskExecutor, RayExecutor)
-}
+EXECUTORS: dict[str, type[Executor[Any]]] = by_name(SequentialExecutor, LokyExecutor, DaskExecutor, RayExecutor)
 # Where a step's service does its work (``executor.<service>``: see `mfsgen.common.steps.Service`).
 ServiceMode = Literal["auto", "inline", "pass"]
 
