@@ -304,16 +304,23 @@ class StereoDataset:
             for field in all_fields()
             if f"{field_column(field)}_offset" in index.column_names  # a member registered after the output was made
         }
-        # the standard members, and the optional ones and extra views' this output's pipeline wrote
-        self.fields: tuple[str, ...] = FIELDS + tuple(
-            f for f in self._locations if f not in FIELDS and len(self) and (self._locations[f][:, 0] >= 0).any()
-        )
+        # the standard members, and the optional ones and extra views' that every written sample has
+        # (folders of runs with other pipelines, read as one, share what they all hold)
+        written = np.array([tar is not None for tar in self._tars], dtype=bool)
+        stored = {f: self._locations[f][written, 0] >= 0 for f in self._locations if f not in FIELDS and written.any()}
+        self.fields: tuple[str, ...] = FIELDS + tuple(f for f, has in stored.items() if has.all())
+        # ... and those that some sample has (`read(..., stored_only=True)` reads each sample's own)
+        self.stored_fields: tuple[str, ...] = FIELDS + tuple(f for f, has in stored.items() if has.any())
         # the baseline of each extra view slot (synthesis.views), NaN where a sample has none
         self._view_baselines = np.full((len(self), len(VIEW_MEMBERS)), np.nan)
         for n, slot in enumerate(VIEW_MEMBERS):
             column = view_stat_column(slot, "baseline")
             if column in index.column_names and len(self):
                 self._view_baselines[:, n] = index[column].to_numpy(zero_copy_only=False)
+        # every sample's extra views in the same slots (one run's do; several folders' may not)
+        layouts = self._view_baselines[written]
+        first = layouts[:1]
+        self.same_view_slots = bool(((layouts == first) | (np.isnan(layouts) & np.isnan(first))).all())
 
     def __len__(self) -> int:
         return len(self._keys)
@@ -359,11 +366,12 @@ class StereoDataset:
         for positions in self.shard_positions():
             yield self.subset(positions)
 
-    def read(self, i: int, fields: Sequence[str] | None = None) -> dict[str, Any]:
-        """Decode sample i's members `fields` (default: all of `self.fields`) into a sample dict."""
+    def read(self, i: int, fields: Sequence[str] | None = None, stored_only: bool = False) -> dict[str, Any]:
+        """Decode sample i's members `fields` (default: all of `self.fields`) into a sample dict;
+        stored_only: leave out those of `fields` that the sample does not store (else an error)."""
         i = self._position(i)
         with self._readers() as reader_of:
-            return self._decode(reader_of(i), i, self.fields if fields is None else fields)
+            return self._decode(reader_of(i), i, self.fields if fields is None else fields, stored_only)
 
     def read_members(self, i: int, fields: Sequence[str] | None = None) -> dict[str, bytes]:
         """Sample i's raw member bytes by field: one seek and one read each (verified if asked)."""
@@ -372,8 +380,11 @@ class StereoDataset:
             fields = self.fields if fields is None else fields
             return reader_of(i).read_members(self._row(i, fields), fields)
 
-    def iter_samples(self, positions: Iterable[int], fields: Sequence[str] | None = None) -> Iterator[dict[str, Any]]:
-        """Decode the samples at `positions` in that order, reusing the open tar between them.
+    def iter_samples(
+        self, positions: Iterable[int], fields: Sequence[str] | None = None, stored_only: bool = False
+    ) -> Iterator[dict[str, Any]]:
+        """Decode the samples at `positions` in that order, reusing the open tar between them
+        (fields, stored_only: as `read`).
 
         With ``on_error="skip"`` a sample that cannot be read is left out and counted in `skipped`.
         """
@@ -382,7 +393,7 @@ class StereoDataset:
             for i in positions:
                 i = self._position(int(i))
                 try:
-                    sample = self._decode(reader_of(i), i, fields)
+                    sample = self._decode(reader_of(i), i, fields, stored_only)
                 except SampleReadError as error:
                     if self.on_error == "raise":
                         raise
@@ -463,7 +474,9 @@ class StereoDataset:
             row[f"{prefix}_sha256"] = self.index[f"{prefix}_sha256"][i].as_py() if self.verify else None
         return row
 
-    def _decode(self, reader: MemberReader, i: int, fields: Sequence[str]) -> dict[str, Any]:
+    def _decode(self, reader: MemberReader, i: int, fields: Sequence[str], stored_only: bool = False) -> dict[str, Any]:
+        if stored_only:
+            fields = [f for f in fields if f not in self._locations or self._locations[f][i, 0] >= 0]
         row = self._row(i, fields)
         values = {member(field).key: reader.read_value(row, field) for field in fields}
         return {"key": self._keys[i], "index": int(self._positions[i]), **values}

@@ -101,6 +101,7 @@ class _SampleMaker:
             m for m in optional_members() if m.field in reader.fields and (m.of_input or not online)
         )
         self.fields = (ONLINE_FIELDS if online else OFFLINE_FIELDS) + tuple(m.field for m in self.carried)
+        self.stored_only = False  # with views=: each item reads the views its sample stores
 
         self.selection = None if views is None else self._selection(views, members, online)
         if not 0.0 <= view_flip_probability <= 1.0:
@@ -120,19 +121,21 @@ class _SampleMaker:
             raise ValueError("views='all' gives dict items (views, disparities, valid, baselines); item='tuple' is a pair's")
         self.carried = ()
         self.fields = ONLINE_FIELDS if online else self._view_fields(selection)
+        self.stored_only = not online
         return selection
 
     def _view_fields(self, selection: ViewSelection) -> tuple[str, ...]:
         """The members an offline item reads: one fixed pair's two views (and the disparity a flip
-        needs; a folder is one run, so its first sample says where they are), else every view."""
-        if selection.pairs is not None and len(selection.pairs) == 1 and len(self.reader):
+        needs; where every sample's views sit in the same slots, the first sample says where), else
+        every view some sample stores (each item reads its own: `stored_only`)."""
+        if selection.pairs is not None and len(selection.pairs) == 1 and len(self.reader) and self.reader.same_view_slots:
             views = {view.baseline: view for view in self.reader.views(0)}
             chosen = [views[b] for b in selection.pairs[0] if b in views]
             if len(chosen) == 2:
                 wanted = [chosen[0].image, chosen[1].image, chosen[0].disparity, chosen[1].disparity]
                 return (*dict.fromkeys(f for f in wanted if f is not None), "json")
         stored = ("right.png", "disp.exr", "disp_right.exr", *VIEW_FIELDS)
-        return ("left.png", *(f for f in stored if f in self.reader.fields), "json")
+        return ("left.png", *(f for f in stored if f in self.reader.stored_fields), "json")
 
     @property
     def item_keys(self) -> tuple[str, ...]:
@@ -380,7 +383,7 @@ class MfsDataset(torch.utils.data.Dataset):
         return len(self.reader)
 
     def __getitem__(self, i: int) -> dict[str, Any] | tuple:
-        return self.maker(i, self.reader.read(i, self.maker.fields), self.epoch)
+        return self.maker(i, self.reader.read(i, self.maker.fields, self.maker.stored_only), self.epoch)
 
 
 class MfsIterableDataset(torch.utils.data.IterableDataset):
@@ -445,7 +448,7 @@ class MfsIterableDataset(torch.utils.data.IterableDataset):
         if worker is not None:
             positions = np.array_split(positions, worker.num_workers)[worker.id]
         epoch = self.epoch
-        samples = self.reader.iter_samples(positions, self.maker.fields)
+        samples = self.reader.iter_samples(positions, self.maker.fields, self.maker.stored_only)
         for position, sample in zip(positions, samples, strict=False):
             yield self.maker(int(position), sample, epoch)
 

@@ -205,3 +205,27 @@ def test_the_dataset_card_says_which_view_is_which(out):
     card = (out / "README.md").read_text()
     assert "| -1.0 | left of the source | `view1.png`, `view1_mask.png`, `view1_disp.exr` | `view1_baseline`" in card
     assert "| 2.0 | beyond the right view | `view3.png`" in card and "| 1.0 | the right view |" in card
+
+
+def test_folders_of_other_view_sets_read_as_one_share_the_members_they_all_hold(out, tmp_path):
+    """Read as one, folders give the members every sample has; a view is found by its baseline
+    whichever slot each folder stores it in; a sample without the view asked for says so."""
+    build_output(tmp_path / "one", n=1)
+    with_one_view = open_dataset([out, tmp_path / "one"])
+    assert with_one_view.fields == open_dataset(tmp_path / "one").fields
+    assert len([with_one_view.read(i) for i in range(len(with_one_view))]) == 4
+    write_photos(tmp_path / "photos", 2, start_seed=5)
+    raw = folder_run(tmp_path / "photos", tmp_path / "half", 2, images={"max_long_side": 160}, synthesis={"views": [0.5, 1.0]})
+    assert run(manifest_module.validate(raw), progress=False)["ok"] == 2  # 0.5 in slot 1; out has it in slot 2
+    together = MfsDataset([out, tmp_path / "half"], views=(0.5, 1.0), view_flip_probability=1.0, augment=PLAIN)
+    for folder, first in ((out, 0), (tmp_path / "half", 3)):
+        alone = MfsDataset(folder, views=(0.5, 1.0), view_flip_probability=1.0, augment=PLAIN)
+        for i in range(len(alone)):
+            item, expected = together[first + i], alone[i]
+            assert all(torch_equal(item[k], expected[k]) for k in ("left", "right", "disparity", "valid", "baselines"))
+    with pytest.raises(ValueError, match=r"the sample has no view at baseline\(s\) \[-1.0\]; it has \[0.0, 0.5, 1.0\]"):
+        MfsDataset([out, tmp_path / "half"], views=(-1.0, 1.0), augment=PLAIN)[3]  # the second folder's first
+
+
+def torch_equal(a, b) -> bool:
+    return bool((a == b).all())
