@@ -236,7 +236,7 @@ class Curation:
         store = self.layout.storage
         table = index_stage.read_table(self.layout.shard_index(shard), store=store)
         current = content_digest(table)
-        if current in self.committed(shard, range(round_, self.last_round() + 1)):
+        if current in self.committed(shard, since=round_):
             for suffix in _STAGED:  # copies a curation killed after its commit's marker left
                 store.remove(self.layout.curate_file(round_, shard, suffix))
             return
@@ -265,14 +265,13 @@ class Curation:
         store.put_bytes(self.layout.curate_file(round_, shard, "_staged.json"), json.dumps(marker).encode())
         self.commit(round_, shard, result)
 
-    def committed(self, shard: int, rounds: range) -> set[str]:
-        """The shard contents that rounds ``rounds`` committed."""
+    def committed(self, shard: int, since: int) -> set[str]:
+        """The shard contents that round ``since`` and the later ones committed: only the rounds
+        ``curate/`` holds a folder of are read (a folder named ``round99999999999`` is one more
+        read, not a loop over every round below it)."""
+        rounds = [r for r in _rounds_on_disk(self.layout) if r >= since]
         markers = (_read_json(self.layout.storage, self.layout.curate_file(r, shard, "_regenerated.json")) for r in rounds)
         return {marker["sha256"] for marker in markers if marker is not None and "sha256" in marker}
-
-    def last_round(self) -> int:
-        """The highest round ``curate/`` holds records of (or the settings' rounds)."""
-        return max([self.settings.rounds, *_rounds_on_disk(self.layout)])
 
     def commit(self, round_: int, shard: int, result: str) -> None:
         """Copy the staged files of ``shard`` over its own, then its marker; the staged copies go."""

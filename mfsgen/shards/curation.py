@@ -93,7 +93,8 @@ def score_file_problems(layout: OutputLayout) -> list[str]:
     found = []
     for path in scores_files(layout):
         try:
-            problem = digest_problem(read_parquet(path, schema=SCORES_SCHEMA, store=layout.storage))
+            table = read_parquet(path, schema=SCORES_SCHEMA, store=layout.storage)
+            problem = digest_problem(table) or _round_problem(table, layout.relative(path))
         except (OSError, pa.ArrowException) as error:
             problem = f"it does not read as scores ({error})"
         if problem is not None:
@@ -106,6 +107,15 @@ def scores_files(layout: OutputLayout) -> list[str]:
     paths = layout.storage.glob(layout.curation, "round*/*.scores.parquet") if layout.storage.is_dir(layout.curation) else []
     named = [(layout.relative(path).removeprefix("curate/"), path) for path in paths]
     return [path for name, path in sorted(named, key=lambda item: _order(item[0])) if _SCORES_FILE.fullmatch(name)]
+
+
+def _round_problem(table: pa.Table, name: str) -> str | None:
+    """Why the rows of scores file ``name`` (``curate/round<R>/...``) are not all round R's: each
+    score is filed under the round that made its content, and a round read from a row bounds
+    loops over the rounds."""
+    round_ = _order(name.removeprefix("curate/"))[0]
+    others = set(table.column("round").to_pylist()) - {round_}
+    return f"it holds scores of round {others.pop()}, but it is round {round_}'s file" if others else None
 
 
 def _order(name: str) -> tuple[int, int]:

@@ -61,6 +61,7 @@ class MemberReader:
         self._remote: dict[str, Any] = {} if sequential else {"cache_type": "none"}
         self._handle: IO[bytes] | None = None
         self._tar: str | None = None
+        self._tar_size = 0
 
     def tar_path(self, row: Mapping[str, Any]) -> str:
         """The path of the row's tar; SampleReadError for a failed row, a tar name that would
@@ -87,7 +88,7 @@ class MemberReader:
                 self._handle = self.store.open_file(path, "rb", **self._remote)
             except OSError as error:
                 raise SampleReadError(row["key"], None, path, None, f"cannot be opened: {error.strerror or error}") from error
-            self._tar = path
+            self._tar, self._tar_size = path, self._handle.seek(0, os.SEEK_END)
         return self._handle, path
 
     def read_member(self, row: Mapping[str, Any], field: str) -> bytes:
@@ -99,6 +100,10 @@ class MemberReader:
         key = row["key"]
         if offset is None or size is None:
             raise SampleReadError(key, field, path, None, "no location in its index row")
+        if offset < 0 or size < 0 or offset + size > self._tar_size:
+            # an edited row's size is never allocated: read(size) reserves size bytes up front
+            problem = f"{size} bytes at offset {offset} lie outside the tar ({self._tar_size} bytes)"
+            raise SampleReadError(key, field, path, offset, problem)
         try:
             handle.seek(offset)
             data = handle.read(size)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 from onnx import TensorProto, helper, numpy_helper
@@ -29,6 +30,7 @@ from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
 from mfsgen.runner.run import run
 from mfsgen.runner.safety import UnsafeOutputError
 from mfsgen.shards import index as index_stage
+from mfsgen.shards.curation import SCORES_SCHEMA
 from mfsgen.shards.layout import UnsafePathError
 from mfsgen.shards.verify import verify_output
 from tests.runner import test_curate as base
@@ -295,6 +297,26 @@ def test_scores_that_do_not_match_their_digest_are_refused(made, scored):
     assert any("000000.scores.parquet" in text for text in problems(out, "bad_digest"))
     with pytest.raises(UnfinishedOutputError, match="scores it cannot trust"):
         curate(out, CurateSettings(str(made[1])), threads=1)
+
+
+
+def test_scores_filed_under_another_round_are_refused(made, scored):
+    out = Path(shutil.copytree(scored, made[0] / "other_round"))
+    path = out / "curate" / "round0" / "000000.scores.parquet"
+    table = index_stage.read_parquet(str(path), schema=SCORES_SCHEMA)
+    # re-signed, as anyone can: the summary would list every round up to this one
+    rows = [row | {"round": 2**31 - 1} for row in table.to_pylist()]
+    index_stage.write_table(pa.Table.from_pylist(rows, schema=SCORES_SCHEMA), str(path))
+    assert any("round0/000000.scores.parquet: it holds scores of round 2147483647" in text for text in problems(out, "bad_digest"))
+    with pytest.raises(UnfinishedOutputError, match="scores it cannot trust"):
+        curate(out, CurateSettings(str(made[1])), threads=1)
+
+
+def test_a_planted_round_folder_is_not_a_loop_over_every_round_below_it(made, scored):
+    out = copy(made, "planted_round")
+    (out / "curate" / "round99999999999").mkdir(parents=True)
+    finished = curate_cli(out, made[1], "--rounds", "1", "--max", repr(median_limit(scored)))
+    assert finished.returncode == 0, finished.stderr
 
 
 class Stopped(Exception):

@@ -9,12 +9,15 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.merge import MergeError, merge
 from mfsgen.runner.run import run
+from mfsgen.shards.index import write_table
 from mfsgen.shards.layout import UnsafePathError
 from mfsgen.shards.read import SampleReadError
 from tests.helpers.shards import build_output
@@ -60,3 +63,22 @@ def test_merge_never_copies_a_depth_cache_entry_through_a_link(tmp_path):
     with pytest.raises(MergeError, match=f"lies through the symbolic link {cache}"):
         merge(parts, tmp_path / "merged")
     assert not list((tmp_path / "merged").rglob("*.exr"))
+
+
+def _edit_row(out: Path, column: str, value: int) -> None:
+    """Set ``column`` of the index's first row to ``value``, with a fresh digest of the rows (as
+    anyone can write one)."""
+    index = out / "index.parquet"
+    table = pq.read_table(index)
+    values = table.column(column).to_pylist()
+    values[0] = value
+    write_table(table.set_column(table.column_names.index(column), column, pa.array(values, pa.int64())), str(index))
+
+
+@pytest.mark.parametrize(
+    ("column", "value"), [("left_size", 10**15), ("json_size", 2**62), ("left_size", -1), ("left_offset", 10**18)]
+)
+def test_a_member_location_outside_its_tar_is_refused_before_it_is_read(out, column, value):
+    _edit_row(out, column, value)  # read(size) would reserve size bytes first: a MemoryError
+    with pytest.raises(SampleReadError, match=r"bytes at offset -?\d+ lie outside the tar \(\d+ bytes\)"):
+        open_dataset(out)[0]
