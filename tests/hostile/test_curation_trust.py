@@ -299,7 +299,6 @@ def test_scores_that_do_not_match_their_digest_are_refused(made, scored):
         curate(out, CurateSettings(str(made[1])), threads=1)
 
 
-
 def test_scores_filed_under_another_round_are_refused(made, scored):
     out = Path(shutil.copytree(scored, made[0] / "other_round"))
     path = out / "curate" / "round0" / "000000.scores.parquet"
@@ -307,7 +306,8 @@ def test_scores_filed_under_another_round_are_refused(made, scored):
     # re-signed, as anyone can: the summary would list every round up to this one
     rows = [row | {"round": 2**31 - 1} for row in table.to_pylist()]
     index_stage.write_table(pa.Table.from_pylist(rows, schema=SCORES_SCHEMA), str(path))
-    assert any("round0/000000.scores.parquet: it holds scores of round 2147483647" in text for text in problems(out, "bad_digest"))
+    found = problems(out, "bad_digest")
+    assert any("round0/000000.scores.parquet: it holds scores of round 2147483647" in text for text in found), found
     with pytest.raises(UnfinishedOutputError, match="scores it cannot trust"):
         curate(out, CurateSettings(str(made[1])), threads=1)
 
