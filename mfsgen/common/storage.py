@@ -47,7 +47,7 @@ import fsspec
 from fsspec.core import split_protocol, url_to_fs
 
 from mfsgen.common.atomic import atomic_write_bytes
-from mfsgen.common.confined import open_regular
+from mfsgen.common.confined import NotAFileError, open_regular
 
 _LOCAL_PROTOCOLS = (None, "file", "local")
 
@@ -306,7 +306,23 @@ class Storage:
 
     @_names_url
     def remove(self, url: str | os.PathLike[str]) -> None:
-        """Delete a file, or a folder and everything under it; nothing when absent."""
+        """Delete a file (a link itself, not what it leads to); nothing when absent. A local folder
+        at the name is refused (NotAFileError), never emptied, and an object store's objects below
+        the name stay: what is there is not the file mfsgen wrote (`remove_tree` deletes a folder)."""
+        if is_local(url):
+            local = local_path(url)
+            if local.is_dir() and not local.is_symlink():
+                raise NotAFileError(f"{local} is a folder, not a file: mfsgen deletes only the file it wrote there; remove it")
+            local.unlink(missing_ok=True)
+            return
+        fs, path = self.filesystem(url)
+        with contextlib.suppress(FileNotFoundError):
+            fs.rm(path)
+
+    @_names_url
+    def remove_tree(self, url: str | os.PathLike[str]) -> None:
+        """Delete a folder mfsgen made and everything under it (a link itself, not what it leads
+        to); nothing when absent."""
         if is_local(url):
             local = local_path(url)
             if local.is_dir() and not local.is_symlink():

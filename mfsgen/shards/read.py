@@ -100,13 +100,12 @@ class MemberReader:
         key = row["key"]
         if offset is None or size is None:
             raise SampleReadError(key, field, path, None, "no location in its index row")
-        if offset < 0 or size < 0 or offset + size > self._tar_size:
-            # an edited row's size is never allocated: read(size) reserves size bytes up front
-            problem = f"{size} bytes at offset {offset} lie outside the tar ({self._tar_size} bytes)"
-            raise SampleReadError(key, field, path, offset, problem)
+        if offset < 0 or size < 0:
+            raise SampleReadError(key, field, path, offset, f"offset {offset} and size {size} in its index row are no location")
         try:
             handle.seek(offset)
-            data = handle.read(size)
+            # read(size) reserves size bytes up front: never more than the tar holds past offset
+            data = handle.read(min(size, max(self._tar_size - offset, 0)))
         except OSError as error:
             raise SampleReadError(key, field, path, offset, f"cannot be read: {error}") from error
         if len(data) != size:

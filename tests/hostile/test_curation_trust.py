@@ -319,6 +319,17 @@ def test_a_planted_round_folder_is_not_a_loop_over_every_round_below_it(made, sc
     assert finished.returncode == 0, finished.stderr
 
 
+def test_a_folder_at_a_staged_file_name_is_refused_never_emptied(made, scored, regenerated):
+    out = Path(shutil.copytree(regenerated[0], made[0] / "staged_folder"))
+    folder = out / "curate" / "round1" / "000000.tar"  # a rerun removes the staged copies a commit left
+    folder.mkdir()
+    (folder / "notes.txt").write_text("mine")
+    finished = curate_cli(out, made[1], "--rounds", "1", "--max", repr(median_limit(scored)))
+    assert finished.returncode == 1 and "Traceback" not in finished.stderr, finished.stderr
+    assert f"{folder} is a folder, not a file: mfsgen deletes only the file it wrote there" in finished.stderr
+    assert (folder / "notes.txt").read_text() == "mine"
+
+
 class Stopped(Exception):
     """Stands for a kill at a chosen write."""
 

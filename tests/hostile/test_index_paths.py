@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -76,9 +77,15 @@ def _edit_row(out: Path, column: str, value: int) -> None:
 
 
 @pytest.mark.parametrize(
-    ("column", "value"), [("left_size", 10**15), ("json_size", 2**62), ("left_size", -1), ("left_offset", 10**18)]
+    ("column", "value", "problem"),
+    [
+        ("left_size", 10**15, "truncated: needs 1000000000000000 bytes, got "),
+        ("json_size", 2**62, f"truncated: needs {2**62} bytes, got "),
+        ("left_size", -1, "offset 512 and size -1 in its index row are no location"),
+        ("left_offset", 10**18, "cannot be read"),
+    ],
 )
-def test_a_member_location_outside_its_tar_is_refused_before_it_is_read(out, column, value):
+def test_a_member_location_outside_its_tar_is_refused_without_reserving_its_size(out, column, value, problem):
     _edit_row(out, column, value)  # read(size) would reserve size bytes first: a MemoryError
-    with pytest.raises(SampleReadError, match=r"bytes at offset -?\d+ lie outside the tar \(\d+ bytes\)"):
+    with pytest.raises(SampleReadError, match=re.escape(problem)):
         open_dataset(out)[0]

@@ -306,3 +306,16 @@ def test_export_refuses_a_linked_record(built, tmp_path, user_file):
     assert result.exit_code != 0 and "Traceback" not in result.output
     assert "mfsgen_export.json -> " in result.output
     assert user_file.read_bytes() == USERS
+
+
+def test_a_folder_at_a_file_name_a_run_writes_is_refused_never_emptied(tmp_path):
+    out = tmp_path / "out"
+    folder = out / "shards" / "000000_stats.json"  # a run removes a shard's earlier marker first
+    folder.mkdir(parents=True)
+    (folder / "notes.txt").write_bytes(USERS)
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(json.dumps(_raw(tmp_path, out)))  # JSON is YAML
+    result = CliRunner().invoke(main, ["run", str(manifest), "--no-progress"])
+    assert result.exit_code == 1 and "Traceback" not in result.output, result.output
+    assert f"{folder} is a folder, not a file: mfsgen deletes only the file it wrote there" in result.stderr
+    assert (folder / "notes.txt").read_bytes() == USERS
