@@ -34,7 +34,7 @@ from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, is_written, sample_key
-from mfsgen.shards.members import EncodeOptions, member
+from mfsgen.shards.members import EncodeOptions, decode_member, member
 from mfsgen.shards.records import read_stats, summary_counts
 from mfsgen.shards.stats import ShardStats
 from mfsgen.shards.writer import ShardWriter
@@ -134,7 +134,7 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
             if row["tar"] is None:
                 continue
             members = dataset.read_members(i)  # every member, each checked against its SHA-256
-            provenance = json.loads(members["json"]) | {"key": row["key"]}
+            provenance = decode_member("json", members["json"]) | {"key": row["key"]}
             members = {**members, "json": json_member.encode(provenance, EncodeOptions())}
             row |= index_stage.member_columns(writer.add(row["key"], members))
     index_stage.write_table(index_stage.rows_to_table(rows), merged.shard_index(new_shard), store=merged.storage)

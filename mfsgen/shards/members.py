@@ -62,6 +62,18 @@ def _encode_json(provenance: Mapping[str, Any], options: EncodeOptions) -> bytes
     return json.dumps(provenance, sort_keys=True, separators=(",", ":")).encode()
 
 
+def _decode_json(data: bytes) -> dict[str, Any]:
+    """A provenance member's object; ValueError for anything else, JSON nested too deeply for the
+    parser included (a member's bytes are data: a bad one is a read error, never a traceback)."""
+    try:
+        provenance = json.loads(data)
+    except RecursionError as error:
+        raise ValueError("JSON nested too deeply") from error
+    if not isinstance(provenance, dict):
+        raise ValueError(f"a JSON {type(provenance).__name__}, not an object")
+    return provenance
+
+
 # The view whose pixel grid a member lives on: a loader's crop window (and the right view's
 # y-jitter) moves it with that view.
 View = Literal["left", "right"]
@@ -282,7 +294,7 @@ MEMBERS: tuple[Member, ...] = (
         "json",
         "provenance",
         _encode_json,
-        json.loads,
+        _decode_json,
         "provenance: source, seed, model, settings, stats",
         needs=("image", "result"),
     ),

@@ -128,8 +128,8 @@ class MemberReader:
         grid = (row["height"], row["width"])
         if isinstance(value, np.ndarray) and value.shape[:2] != grid:
             raise SampleReadError(key, *where, f"shape {value.shape}, but the index records {grid} (H, W)")
-        if field == "json" and (not isinstance(value, dict) or value.get("key", key) != key):
-            raise SampleReadError(key, *where, f"provenance of sample {value.get('key') if isinstance(value, dict) else value!r}")
+        if field == "json" and value.get("key", key) != key:
+            raise SampleReadError(key, *where, f"provenance of sample {value.get('key')!r}")
         return value
 
     def read_members(self, row: Mapping[str, Any], fields: Sequence[str] | None = None) -> dict[str, bytes]:

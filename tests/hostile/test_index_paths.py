@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import re
 import shutil
 from pathlib import Path
@@ -13,7 +14,9 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from click.testing import CliRunner
 
+from mfsgen.cli import main
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.merge import MergeError, merge
@@ -89,3 +92,23 @@ def test_a_member_location_outside_its_tar_is_refused_without_reserving_its_size
     _edit_row(out, column, value)  # read(size) would reserve size bytes first: a MemoryError
     with pytest.raises(SampleReadError, match=re.escape(problem)):
         open_dataset(out)[0]
+
+
+@pytest.mark.parametrize(
+    ("forged", "problem"), [(b"[" * 200_000 + b"]" * 200_000, "JSON nested too deeply"), (b"[1]", "a JSON list, not an object")]
+)
+def test_a_provenance_that_is_no_json_object_is_a_read_error(out, tmp_path, forged, problem):
+    tar = out / "shards" / "000000.tar"
+    end = tar.stat().st_size
+    with open(tar, "ab") as handle:
+        handle.write(forged)
+    for column, value in (("json_offset", end), ("json_size", len(forged))):
+        _edit_row(out, column, value)
+    index = out / "index.parquet"  # the SHA-256 as well, as anyone can compute it
+    table = pq.read_table(index)
+    digests = [hashlib.sha256(forged).hexdigest(), *table.column("json_sha256").to_pylist()[1:]]
+    write_table(table.set_column(table.column_names.index("json_sha256"), "json_sha256", pa.array(digests)), str(index))
+    with pytest.raises(SampleReadError, match=f"member 000000000.json .*cannot be decoded: {problem}"):
+        open_dataset(out)[0]
+    result = CliRunner().invoke(main, ["export", str(out), "--format", "kitti", str(tmp_path / "kitti"), "--no-progress"])
+    assert result.exit_code == 1 and problem in result.stderr, result.output[-300:]

@@ -27,7 +27,7 @@ import numpy as np
 from mfsgen.common.codecs import decode_exr, encode_pfm
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.shards.layout import check_key
-from mfsgen.shards.members import VIEW_FIELDS, ViewFields, sample_view_fields
+from mfsgen.shards.members import VIEW_FIELDS, ViewFields, decode_member, sample_view_fields
 from mfsgen.synthesis.views import DEFAULT_VIEWS, extra_baselines
 
 DEFAULT_TRIPLET = (-1.0, 0.0, 1.0)
@@ -85,7 +85,7 @@ class Triplet(ExportFormat):
         return {name: f"triplets/{key}/{name}" for name in [*names, "calib.json"]}
 
     def sample_files(self, key: str, shard: int, members: Mapping[str, bytes]) -> SampleFiles:
-        provenance = json.loads(members["json"])
+        provenance = decode_member("json", members["json"])
         slots = dict(enumerate(extra_baselines(provenance.get("settings", {}).get("views", DEFAULT_VIEWS)), 1))
         left, centre, right = self._chosen(sample_view_fields(slots, tuple(members)))
         paths = self.paths(key, shard, tuple(members))
