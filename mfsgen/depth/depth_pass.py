@@ -17,7 +17,6 @@ shards ahead of the workers, so that folder stays small. See docs/depth.md, "Dep
 
 from __future__ import annotations
 
-import json
 import os
 import queue
 import threading
@@ -30,6 +29,7 @@ from typing import Any
 
 import cv2
 
+from mfsgen.common.jsonio import load_json
 from mfsgen.common.memory import keep_freed_memory
 from mfsgen.common.steps import (
     Sample,
@@ -94,7 +94,7 @@ class DepthMarker(ShardIdentity):
     @classmethod
     def from_json(cls, data: str | bytes) -> DepthMarker:
         try:
-            values = ShardIdentity.marker_fields(json.loads(data))
+            values = ShardIdentity.marker_fields(load_json(data))
             values["failures"] = {int(index): (str(code), str(detail)) for index, (code, detail) in values["failures"].items()}
             return cls(**values)
         except (TypeError, KeyError, AttributeError, ValueError) as error:

@@ -30,6 +30,7 @@ from tqdm import tqdm
 from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.confined import describe_links, links_below
+from mfsgen.common.jsonio import load_json
 from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
@@ -123,7 +124,12 @@ def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str,
         raise ExportError(f"{describe_links(links, dest)}; an export writes only inside DEST: remove them or choose another DEST")
     path = dest / RECORD
     if path.is_file():
-        record = json.loads(path.read_text())
+        try:
+            record = load_json(path.read_text())
+        except ValueError as error:
+            record = error
+        if not isinstance(record, dict):
+            raise ExportError(f"{path} is not an export record mfsgen writes ({record}): remove {dest} or choose another DEST")
         same_choices = all(record.get(name) == choices.get(name) for name in CHOICES)
         if record.get("format") != fmt or record.get("index_sha256") != index_sha256 or not same_choices:
             raise ExportError(

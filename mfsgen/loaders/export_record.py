@@ -24,6 +24,7 @@ from pathlib import Path
 
 from mfsgen.common.atomic import atomic_write_bytes, open_in_place
 from mfsgen.common.confined import NotAFileError, open_regular
+from mfsgen.common.jsonio import load_json
 
 WRITTEN = "mfsgen_export.files.jsonl"
 
@@ -60,7 +61,7 @@ def _lines(dest: Path) -> list[Digests]:
     found = []
     for line in text.splitlines():
         try:
-            found.append({str(name): (int(size), str(digest)) for name, (size, digest) in json.loads(line).items()})
+            found.append({str(name): (int(size), str(digest)) for name, (size, digest) in load_json(line).items()})
         except (ValueError, TypeError, AttributeError):
             continue
     return found

@@ -46,6 +46,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
+from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import ShardTask
 from mfsgen.evaluation.benchmarks import GroundTruth, get_benchmark
 from mfsgen.evaluation.evaluate import score_prediction
@@ -367,7 +368,7 @@ _STAGED = (".tar", ".parquet", "_stats.json")
 def _read_json(store: storage.Storage, path: str) -> dict[str, Any] | None:
     """A JSON object mfsgen wrote, or None when it is missing, damaged or not an object."""
     try:
-        value = json.loads(store.read_text(path))
+        value = load_json(store.read_text(path))
     except (FileNotFoundError, ValueError):  # a damaged marker is no marker: what it was about is redone
         return None
     return value if isinstance(value, dict) else None
@@ -388,7 +389,7 @@ class Regenerator:
         manifest = manifest_module.load(storage.local_path(layout.resolved_manifest), own=False)  # allows no import
         # one process makes the few samples again: no workers, no cluster (the fingerprint ignores the executor)
         run_plan = plan(manifest.with_executor(backend="sequential", n_jobs=1, threads=threads), layout.root)
-        recorded = json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint")
+        recorded = load_json(layout.storage.read_text(layout.run_marker)).get("fingerprint")
         if recorded != run_plan.fingerprint:
             raise CurateError(f"{layout.resolved_manifest} is not the manifest of the run in {layout.root}")
         rows = index_stage.read_parquet(layout.inputs, store=layout.storage).to_pylist()
@@ -447,7 +448,7 @@ def _finished_problems(layout: OutputLayout) -> list[str]:
     try:
         index = index_stage.read_table(layout.index, store=store)
         inputs = index_stage.read_parquet(layout.inputs, store=store)
-        fingerprint = json.loads(store.read_text(layout.run_marker))["fingerprint"]
+        fingerprint = load_json(store.read_text(layout.run_marker))["fingerprint"]
     except (OSError, ValueError, KeyError, TypeError, pa.ArrowException) as error:
         return [f"its records do not read ({error})"]
     problems = [

@@ -32,6 +32,7 @@ import pyarrow as pa
 from mfsgen.common import storage
 from mfsgen.common.atomic import LinkedFileError, open_in_place
 from mfsgen.common.failures import RunLevelError
+from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import Bar, progress_bar
 from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
@@ -292,14 +293,25 @@ def _write_run_files(run_plan: RunPlan, inputs: list[InputImage]) -> None:
     safety.remove_temporaries(layout)  # left by a killed run or a full disk; never visible to readers
 
 
+def _recorded_fingerprint(layout: OutputLayout) -> Any:
+    """The fingerprint run.json records; RunError for a run.json that is no record mfsgen writes."""
+    try:
+        recorded = load_json(layout.storage.read_text(layout.run_marker))
+    except ValueError as error:
+        recorded = error
+    if not isinstance(recorded, dict):
+        raise RunError(
+            f"{layout.run_marker} is not a run record mfsgen writes ({recorded}); "
+            "rerun with --overwrite to replace the run, or choose another --out"
+        )
+    return recorded.get("fingerprint")
+
+
 def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepared:
     """Check the folder, load the model, list the inputs, write the run's files, and sort the
     shards into those to do and those complete."""
     layout, manifest = run_plan.layout, run_plan.manifest
-    if (
-        layout.storage.exists(layout.run_marker)
-        and json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint") != run_plan.fingerprint
-    ):
+    if layout.storage.exists(layout.run_marker) and _recorded_fingerprint(layout) != run_plan.fingerprint:
         raise RunError(
             f"{run_plan.out} holds a run of a different manifest; rerun with --overwrite to replace it, or choose another --out"
         )
@@ -406,9 +418,11 @@ def _kept_summary(layout: OutputLayout, summary: dict[str, Any], tasks: list[Sha
     if tasks:
         return summary
     try:
-        earlier = json.loads(layout.storage.read_text(layout.summary))
+        earlier = load_json(layout.storage.read_text(layout.summary))
     except (OSError, ValueError):
         return summary
+    if not isinstance(earlier, dict) or not isinstance(earlier.get("reruns", []), list):
+        return summary  # no summary mfsgen wrote: this run's own stands
     rerun = {"seconds": summary["seconds"], "shards": summary["shards"], "shards_processed": 0}
     return {**earlier, "reruns": [*earlier.get("reruns", []), rerun]}
 

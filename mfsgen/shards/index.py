@@ -23,6 +23,7 @@ import pyarrow.dataset
 import pyarrow.parquet as pq
 
 from mfsgen.common import storage
+from mfsgen.common.jsonio import load_json
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import MEMBERS, VIEW_STAT_COLUMNS, Member, field_column, registered_members
@@ -208,7 +209,7 @@ def digest_problem(table: pa.Table) -> str | None:
     recorded = metadata.get(ROWS_DIGEST_KEY)
     if recorded is None:
         return "it records no digest of its rows"
-    absent = json.loads(metadata.get(_ABSENT_KEY, b"[]"))
+    absent = load_json(metadata.get(_ABSENT_KEY, b"[]"))
     actual = rows_digest(table.drop_columns(absent) if absent else table)
     if recorded.decode() != actual:
         return f"its rows have SHA-256 {actual[:16]}..., it records {recorded.decode()[:16]}... (changed after it was written)"

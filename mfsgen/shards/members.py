@@ -28,6 +28,7 @@ from mfsgen.common.codecs import (
     encode_mask,
     encode_png,
 )
+from mfsgen.common.jsonio import load_json
 from mfsgen.synthesis.views import MAX_EXTRA_VIEWS, RIGHT_BASELINE, ExtraView
 from mfsgen.synthesis.warp import left_occlusion, warp_with_zbuffer
 
@@ -63,12 +64,9 @@ def _encode_json(provenance: Mapping[str, Any], options: EncodeOptions) -> bytes
 
 
 def _decode_json(data: bytes) -> dict[str, Any]:
-    """A provenance member's object; ValueError for anything else, JSON nested too deeply for the
-    parser included (a member's bytes are data: a bad one is a read error, never a traceback)."""
-    try:
-        provenance = json.loads(data)
-    except RecursionError as error:
-        raise ValueError("JSON nested too deeply") from error
+    """A provenance member's object; ValueError for anything else (a member's bytes are data: a
+    bad one is a read error, never a traceback)."""
+    provenance = load_json(data)
     if not isinstance(provenance, dict):
         raise ValueError(f"a JSON {type(provenance).__name__}, not an object")
     return provenance

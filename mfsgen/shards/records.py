@@ -8,7 +8,6 @@ checked here reads the parquet and the tar's size, never the tar's bytes (that i
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -16,6 +15,7 @@ from typing import Any
 
 import pyarrow as pa
 
+from mfsgen.common.jsonio import load_json
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, sample_key
 
@@ -89,7 +89,7 @@ def shard_problems(
 def read_stats(layout: OutputLayout, shard: int) -> dict[str, Any] | None:
     """The shard's stats JSON, or None when it is missing or not a JSON object."""
     try:
-        stats = json.loads(layout.storage.read_text(layout.shard_stats(shard)))
+        stats = load_json(layout.storage.read_text(layout.shard_stats(shard)))
     except (OSError, ValueError):
         return None
     return stats if isinstance(stats, dict) else None

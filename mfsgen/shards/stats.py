@@ -8,11 +8,11 @@ per-shard markers, such as the depth pass's ``shards/NNNNNN_depth.json``, are it
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import ShardIdentity
 
 
@@ -35,7 +35,7 @@ class ShardStats(ShardIdentity):
     @classmethod
     def from_json(cls, data: str | bytes) -> ShardStats:
         """Raises ValueError for a file that is not a shard's stats (truncated, edited, older)."""
-        return cls.from_mapping(json.loads(data))
+        return cls.from_mapping(load_json(data))
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any]) -> ShardStats:

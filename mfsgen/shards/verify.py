@@ -19,7 +19,6 @@ the round its provenance records (`mfsgen.shards.curation`), and that the folder
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import posixpath
@@ -39,6 +38,7 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.confined import kind
+from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
@@ -347,7 +347,7 @@ def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> 
         return problems
     scores = read_scores(layout)
     try:
-        settings = json.loads(layout.storage.read_text(storage.join(layout.curation, "done.json")))["settings"]
+        settings = load_json(layout.storage.read_text(storage.join(layout.curation, "done.json")))["settings"]
         bound = (settings["metric"], settings["max"])
     except (OSError, ValueError, KeyError, TypeError):
         bound = None
@@ -420,7 +420,7 @@ def _check_shards(layout: OutputLayout, table: pa.Table, shards: Sequence[int]) 
     exactly the index's rows of the shard."""
     problems: list[Problem] = []
     try:
-        fingerprint = json.loads(layout.storage.read_text(layout.run_marker)).get("fingerprint")
+        fingerprint = load_json(layout.storage.read_text(layout.run_marker)).get("fingerprint")
     except (OSError, ValueError, AttributeError) as error:
         fingerprint = None
         problems.append(Problem("missing_file", f"run.json is missing or unreadable ({error})"))
@@ -470,7 +470,7 @@ def _check_summary(layout: OutputLayout, rows: Sequence[Mapping[str, Any]], shar
     """summary.json records the index's counts (`mfsgen.shards.records.summary_counts`), its
     number of shards and each dataset's images."""
     try:
-        summary = json.loads(layout.storage.read_text(layout.summary))
+        summary = load_json(layout.storage.read_text(layout.summary))
     except FileNotFoundError:
         return [Problem("missing_file", "summary.json is missing")]
     except (OSError, ValueError) as error:
@@ -574,7 +574,7 @@ def _check_wids(layout: OutputLayout, table: Any) -> list[Problem]:
     if not store.is_file(path):
         return []
     try:
-        listed = {entry["url"]: entry for entry in json.loads(store.read_text(path))["shardlist"]}
+        listed = {entry["url"]: entry for entry in load_json(store.read_text(path))["shardlist"]}
     except (OSError, ValueError, KeyError, TypeError) as error:
         return [Problem("bad_shard_record", f"{WIDS_INDEX} cannot be read: {error}")]
     counts: dict[str, int] = defaultdict(int)
