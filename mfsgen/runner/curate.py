@@ -326,7 +326,8 @@ class Curation:
                 "samples": sum(row["curate_round"] == round_ for row in rows),
                 "above": sum(row["curate_round"] == round_ and not row["curate_keep"] for row in rows),
             }
-            for round_ in range(max([self.settings.rounds, *(row["curate_round"] for row in rows)]) + 1)
+            # the settings' rounds and those a sample names: a provenance's round is a row, not a loop bound
+            for round_ in sorted({*range(self.settings.rounds + 1), *(row["curate_round"] for row in rows)})
         ]
         return {
             "settings": self.settings.identity(sha256_file(Path(self.settings.model))) | self.settings.bound,

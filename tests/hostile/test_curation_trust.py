@@ -26,7 +26,7 @@ from onnx import TensorProto, helper, numpy_helper
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate
+from mfsgen.runner.curate import CurateSettings, Curation, UnfinishedOutputError, curate
 from mfsgen.runner.run import run
 from mfsgen.runner.safety import UnsafeOutputError
 from mfsgen.shards import index as index_stage
@@ -317,6 +317,17 @@ def test_a_planted_round_folder_is_not_a_loop_over_every_round_below_it(made, sc
     (out / "curate" / "round99999999999").mkdir(parents=True)
     finished = curate_cli(out, made[1], "--rounds", "1", "--max", repr(median_limit(scored)))
     assert finished.returncode == 0, finished.stderr
+
+
+def test_a_provenance_round_is_a_row_of_done_json_not_a_loop_bound(made):
+    """A re-signed provenance may name any round: done.json lists the rounds samples name, so a
+    round of 2**62 is one more entry, not a loop over every round below it."""
+    settings = CurateSettings(str(made[1]), rounds=1)
+    score = {"curate_keep": True, "curate_invalid": 0, f"curate_{settings.metric}": 0.5}
+    merged = pa.Table.from_pylist([score | {"curate_round": made_in} for made_in in (0, 1, 2**62)])
+    summary = Curation(layout=None, settings=settings, scorer=None, threads=1).summary(merged)  # type: ignore[arg-type]
+    assert [entry["round"] for entry in summary["rounds"]] == [0, 1, 2**62]
+    assert [entry["samples"] for entry in summary["rounds"]] == [1, 1, 1]
 
 
 def test_a_folder_at_a_staged_file_name_is_refused_never_emptied(made, scored, regenerated):
