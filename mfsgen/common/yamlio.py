@@ -95,6 +95,16 @@ def _compose(loader: yaml.SafeLoader, text: str) -> yaml.Node | None:
     return node
 
 
+def utf8_text(data: bytes, source: str) -> str:
+    """``data`` (a manifest's or pipeline's bytes, read from ``source``) as text; YamlError naming
+    the first byte that is not UTF-8 (a file saved as Latin-1, or not a text file at all)."""
+    try:
+        return data.decode()
+    except UnicodeDecodeError as error:
+        problem = f"not UTF-8 text (byte {data[error.start]:#04x} at offset {error.start}); save it as UTF-8"
+        raise YamlError(source, problem) from error
+
+
 def load_yaml(text: str, source: str) -> Any:
     """Parse YAML `text` (read from `source`, named in errors) with PyYAML's safe loader.
 

@@ -36,7 +36,7 @@ import yaml
 
 from mfsgen.common.settings import SettingsError, build, did_you_mean
 from mfsgen.common.steps import SAMPLE_FIELDS, Step
-from mfsgen.common.yamlio import YamlError, load_yaml
+from mfsgen.common.yamlio import YamlError, load_yaml, utf8_text
 from mfsgen.runner.registry import (
     NO_IMPORTS,
     ImportNotAllowed,
@@ -132,8 +132,9 @@ def _step_entries(path: Path, entries: Any) -> list[tuple[str, dict[str, Any]]]:
 def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: tuple[Path, ...] = ()) -> PipelineFile:
     """Parse one pipeline file and the files it extends (settings are checked by :func:`resolve`);
     ``permission``: the modules whose ``module:Class`` steps may be imported to find their sections."""
+    source = f"pipeline {path}"
     try:
-        raw = load_yaml(path.read_text(), f"pipeline {path}")
+        raw = load_yaml(utf8_text(path.read_bytes(), source), source)
     except OSError as error:
         raise PipelineError(f"pipeline {path}: cannot be read: {error}") from error
     except YamlError as error:

@@ -143,6 +143,18 @@ def test_load_reports_yaml_errors(tmp_path):
         m.load(path)
 
 
+def test_a_manifest_or_pipeline_that_is_not_utf8_names_the_byte(tmp_path):
+    latin1 = tmp_path / "latin1.yaml"
+    latin1.write_bytes("name: café\ninputs:\n  - path: imgs\noutput:\n  dir: out\n".encode("latin-1"))
+    with pytest.raises(m.ManifestError, match=r"^not UTF-8 text \(byte 0xe9 at offset 9\); save it as UTF-8$"):
+        m.load(latin1)
+    picture = tmp_path / "picture.yaml"
+    picture.write_bytes(b"\xff\xd8\xff\xe0 not a pipeline")
+    (tmp_path / "manifest.yaml").write_text(f"name: t\npipeline: {picture}\ninputs:\n  - path: imgs\noutput:\n  dir: out\n")
+    with pytest.raises(m.ManifestError, match=r"pipeline .*picture.yaml: not UTF-8 text \(byte 0xff at offset 0\)"):
+        m.load(tmp_path / "manifest.yaml")
+
+
 def test_dump_roundtrips(tmp_path):
     resolved = m.validate(minimal())
     path = tmp_path / "r.yaml"
