@@ -45,17 +45,19 @@ class InputCount:
         """Why this input gives a run nothing to do, else None."""
         if self.error is not None:
             return f"{self.where}.path: {self.error}"
+        is_list = str(self.source["path"]).lower().endswith(LIST_SUFFIXES)
         if self.entries == 0:
             if "glob" in self.source:
                 return f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}"
-            is_list = str(self.source["path"]).lower().endswith(LIST_SUFFIXES)
             what = "the list has no entries" if is_list else f"no file ends in {' '.join(IMAGE_EXTENSIONS)}"
             return f"{self.where}.path: {self.source['path']} lists no images ({what})"
         if sum(self.failures.values()) == self.entries:
             codes = ", ".join(f"{code} {n}" for code, n in self.failures.most_common())
             hint = ""
-            if "list.escapes_root" in self.failures:
+            if "list.escapes_root" in self.failures and is_list:
                 hint = "; relative entries are taken from `root` (default: the list's folder), absolute ones need none"
+            elif "list.escapes_root" in self.failures:
+                hint = "; a folder's links must lead inside it: list their absolute paths in a .txt to follow them"
             return f"{self.where}: every one of its {self.entries} entries fails before any image is read ({codes}){hint}"
         return None
 

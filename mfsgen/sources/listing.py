@@ -237,6 +237,15 @@ def _local_image(
     if from_list and Path(entry).is_absolute():
         own = Path(os.path.normpath(entry))
         return own.parent, own.name, *(_problem(path) or (None, None))
+    if path.is_symlink():
+        # the link is named by itself: in a folder, `entry` is its absolute path, seemingly inside
+        link = Path(os.path.relpath(path, root)).as_posix()
+        # a link to nothing is missing (as inside the root), wherever it pointed
+        problem = _problem(path) or (
+            "list.escapes_root",
+            f"link {link!r} leads to {resolved}, outside its root {root} (list absolute paths in a .txt to follow it)",
+        )
+        return root, link, *problem
     return root, entry, "list.escapes_root", f"path {entry!r} escapes its root {root}"
 
 

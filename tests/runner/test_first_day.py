@@ -167,6 +167,10 @@ def test_validate_counts_the_inputs_without_reading_an_image(tmp_path):
             "inputs[0]: every one of its 2 entries fails before any image is read (list.escapes_root 2)",
         ),
         ({"list": "# nothing yet\n"}, "lists no images (the list has no entries)"),
+        (
+            {"link": "elsewhere.jpg"},
+            "(list.escapes_root 1); a folder's links must lead inside it: list their absolute paths in a .txt",
+        ),
     ],
 )
 def test_validate_names_an_input_that_gives_the_run_nothing(tmp_path, source, message):
@@ -177,6 +181,8 @@ def test_validate_names_an_input_that_gives_the_run_nothing(tmp_path, source, me
     if "list" in source:
         path = folder / "list.txt"
         path.write_text(source.pop("list"))
+    if "link" in source:
+        (folder / source.pop("link")).symlink_to(tmp_path / "elsewhere.jpg")
     result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [{"path": str(path), **source}], tmp_path / "out")))
     assert result.exit_code == 1
     assert message in result.stderr

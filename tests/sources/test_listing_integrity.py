@@ -37,6 +37,24 @@ def test_symlink_loop_and_dangling_link_in_a_folder_are_failure_rows(tmp_path):
     assert rows["dangling.jpg"].error_code == "list.missing"
 
 
+def test_a_folder_link_that_leads_outside_is_named_by_itself_and_where_it_leads(tmp_path):
+    (tmp_path / "img").mkdir()
+    cv2.imwrite(str(tmp_path / "outside.jpg"), np.zeros((40, 40, 3), np.uint8))
+    (tmp_path / "img" / "out.jpg").symlink_to(tmp_path / "outside.jpg")
+    (tmp_path / "img" / "gone.jpg").symlink_to(tmp_path / "nowhere.jpg")  # a link to nothing, outside
+    rows = {i.source: i for i in list_inputs([{"path": str(tmp_path / "img")}])}
+    assert sorted(rows) == ["gone.jpg", "out.jpg"]
+    assert (rows["gone.jpg"].error_code, rows["gone.jpg"].error) == ("list.missing", "file not found")
+    assert rows["out.jpg"].error_code == "list.escapes_root"
+    assert rows["out.jpg"].error == (
+        f"link 'out.jpg' leads to {tmp_path / 'outside.jpg'}, outside its root {tmp_path / 'img'}"
+        " (list absolute paths in a .txt to follow it)"
+    )
+    (tmp_path / "list.txt").write_text(f"{tmp_path / 'img' / 'out.jpg'}\n")
+    [followed] = list_inputs([{"path": str(tmp_path / "list.txt")}])
+    assert (followed.source, followed.error_code) == ("outside.jpg", None)
+
+
 def test_list_entries_get_codes(tmp_path):
     (tmp_path / "img" / "sub").mkdir(parents=True)
     (tmp_path / "outside.jpg").write_bytes(b"x")
