@@ -95,6 +95,21 @@ def test_stats_writes_its_figure_into_the_output_folder(built):
     assert unwritable.exit_code == 1 and "cannot write the figure" in unwritable.stderr
 
 
+@pytest.mark.parametrize(
+    ("command", "named"),
+    [
+        (("export", "{out}", "--format", "kitti", "{dest}"), "{dest}"),
+        (("preview", "{out}", "-o", "{dest}/p.png"), "{dest}/p.png"),
+    ],
+)
+def test_a_destination_under_a_file_is_one_line_naming_it(built, tmp_path, command, named):
+    (tmp_path / "file").write_text("not a folder")
+    dest = tmp_path / "file" / "dest"
+    result = CliRunner().invoke(main, [part.format(out=built.root, dest=dest) for part in command])
+    assert result.exit_code == 1
+    assert result.stderr == f"mfsgen: error: {named.format(dest=dest)}: Not a directory\n"  # no "[Errno 20]"
+
+
 def test_a_log_gets_periodic_lines_and_a_terminal_a_bar(monkeypatch):
     class Terminal(io.StringIO):
         def isatty(self) -> bool:
