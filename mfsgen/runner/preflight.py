@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from mfsgen.common import storage
-from mfsgen.runner.manifest import ResolvedManifest, dump
+from mfsgen.common.jsonio import load_json
+from mfsgen.runner.manifest import ResolvedManifest, dump, fingerprint
 from mfsgen.runner.safety import link_problems, output_problems
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, IngestError, list_inputs
@@ -91,7 +92,26 @@ def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:
     counts = count_inputs(manifest)
     lines = [f"# pipeline {manifest.pipeline}: {' -> '.join(step.name for step in manifest.steps)}"]
     lines += [f"# {count.line()}" for count in counts]
+    lines += _output_note(manifest)
     return "\n".join(lines) + "\n" + dump(manifest), problems(manifest, counts)
+
+
+def _output_note(manifest: ResolvedManifest) -> list[str]:
+    """A line when a local ``output.dir`` holds a run of another manifest, which `mfsgen run`
+    refuses unless --overwrite replaces it (not a problem: a run with --overwrite goes ahead)."""
+    layout = OutputLayout(manifest.output.dir or "")
+    if manifest.output.dir is None or not layout.is_local or not layout.storage.exists(layout.run_marker):
+        return []
+    try:
+        recorded = load_json(layout.storage.read_text(layout.run_marker))
+    except (OSError, ValueError):
+        recorded = None
+    if isinstance(recorded, dict) and recorded.get("fingerprint") == fingerprint(manifest):
+        return []
+    return [
+        f"# output.dir {layout.root} holds a run of a different manifest: `mfsgen run` refuses it; "
+        "add --overwrite to replace it, or choose another --out"
+    ]
 
 
 def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None) -> list[str]:

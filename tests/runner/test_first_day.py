@@ -157,6 +157,19 @@ def test_validate_counts_the_inputs_without_reading_an_image(tmp_path):
     assert f"# inputs[1] {listing}: 1 images, 2 ruled out by listing (list.missing 1, list.escapes_root 1)" in result.stdout
 
 
+def test_validate_notes_an_output_folder_holding_another_manifests_run(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    out = tmp_path / "out"
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out)
+    note = f"# output.dir {out} holds a run of a different manifest: `mfsgen run` refuses it; add --overwrite"
+    assert invoke("run", str(manifest), "--no-progress").exit_code == 0
+    assert note not in invoke("validate", str(manifest)).stdout  # its own run
+    (out / "run.json").write_text(json.dumps({"fingerprint": "of another manifest"}))
+    result = invoke("validate", str(manifest))
+    assert result.exit_code == 0 and note in result.stdout  # a run with --overwrite goes ahead
+    assert note not in invoke("run", str(manifest), "--dry-run", "--out", str(tmp_path / "new")).stdout
+
+
 @pytest.mark.parametrize(
     ("source", "message"),
     [
