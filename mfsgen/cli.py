@@ -62,17 +62,13 @@ STORAGE_OPTIONS = click.option(
 )
 
 
-def _fail(message: str, code: int) -> NoReturn:
-    click.echo(f"mfsgen: error: {message}", err=True)
+def _fail(problem: str | Exception, code: int) -> NoReturn:
+    """problem: the message, or the error; a system error for a file (an output folder under /proc,
+    a file where a folder must be) reads ``<file>: <reason>``, without Python's ``[Errno N]``."""
+    if isinstance(problem, OSError) and problem.strerror and problem.filename is not None:
+        problem = f"{problem.filename}: {problem.strerror}"
+    click.echo(f"mfsgen: error: {problem}", err=True)
     sys.exit(code)
-
-
-def _reason(error: Exception) -> str:
-    """An error's message; the system's errors (an OSError with a file name: an output folder under
-    /proc, a file where a folder must be) as ``<file>: <reason>``, without Python's ``[Errno N]``."""
-    if isinstance(error, OSError) and error.strerror and error.filename is not None:
-        return f"{error.filename}: {error.strerror}"
-    return str(error)
 
 
 def _load(
@@ -91,7 +87,7 @@ def _usage(error_type: type[Exception], call: Callable[..., Any], *args: Any) ->
     try:
         return call(*args)
     except error_type as error:
-        _fail(_reason(error), 2)
+        _fail(error, 2)
 
 
 def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1) -> None:
@@ -100,7 +96,7 @@ def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1) -> None
         for line in lines:
             click.echo(line)
     except errors as error:
-        _fail(_reason(error), code)
+        _fail(error, code)
 
 
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
@@ -184,7 +180,7 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
     try:
         click.echo("\n".join(summary_lines(run_manifest(loaded, progress=not no_progress, **options))))
     except (RunError, ValueError, OSError) as error:  # a ManifestError is a ValueError
-        _fail(_reason(error), 1)
+        _fail(error, 1)
     except KeyboardInterrupt:
         _fail("interrupted; every finished shard is kept: rerun the same command to resume", 130)
 
@@ -240,7 +236,7 @@ def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options:
     try:
         shown = write_preview(out_dir, output, count, seed, storage_options)
     except (OSError, ValueError) as error:
-        _fail(_reason(error), 1)
+        _fail(error, 1)
     if shown < count and click.get_current_context().get_parameter_source("count") is not click.core.ParameterSource.DEFAULT:
         click.echo(f"mfsgen: {out_dir} has {shown} successful samples; showing all {shown}", err=True)
     click.echo(str(output))
@@ -272,7 +268,7 @@ def models_pull(name: str, cache_dir) -> None:
     except KeyError:
         _fail(f"unknown model {name!r}; see `mfsgen models list`", 2)
     except (OSError, ValueError) as error:  # a DownloadError is an OSError; ValueError: a link in the cache
-        _fail(_reason(error), 1)
+        _fail(error, 1)
     click.echo(str(path))
 
 
@@ -368,7 +364,7 @@ def export_command(out_dir: Path, fmt, dest: Path, jobs, no_progress, pair, trip
     try:
         line, notes = export_lines(out_dir, dest, fmt, pair=pair, triplet=triplet, **options)
     except (ValueError, OSError) as error:  # an ExportError is a ValueError
-        _fail(_reason(error), 1)
+        _fail(error, 1)
     click.echo(line)
     for note in notes:
         click.echo(note, err=True)
@@ -445,7 +441,7 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
     try:
         _echo(curate_lines(out_dir, settings, threads=threads), UnfinishedOutputError, code=2)
     except (RunError, ValueError, OSError) as error:  # ModelSpecError is a ValueError
-        _fail(_reason(error), 1)
+        _fail(error, 1)
 
 
 if __name__ == "__main__":
