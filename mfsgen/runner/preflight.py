@@ -8,6 +8,7 @@ unrunnable here (a folder on another machine, a zoo model not pulled yet).
 
 from __future__ import annotations
 
+import fnmatch
 from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -32,6 +33,12 @@ class InputCount:
     entries: int = 0
     failures: Counter[str] = field(default_factory=Counter)
     error: str | None = None  # the source cannot be listed at all
+    case_only: int = 0  # files of a local folder its glob leaves out for letter case alone
+
+    def _case_hint(self) -> str:
+        if not self.case_only:
+            return ""
+        return f"; {self.case_only} more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)"
 
     def line(self) -> str:
         """``inputs[0] photos/: 12 images, 2 ruled out by listing (list.missing 2)``"""
@@ -40,7 +47,7 @@ class InputCount:
         failed = sum(self.failures.values())
         codes = ", ".join(f"{code} {n}" for code, n in self.failures.most_common())
         ruled_out = f", {failed} ruled out by listing ({codes})" if failed else ""
-        return f"{self.where} {self.source['path']}: {self.entries - failed} images{ruled_out}"
+        return f"{self.where} {self.source['path']}: {self.entries - failed} images{ruled_out}{self._case_hint()}"
 
     def problem(self) -> str | None:
         """Why this input gives a run nothing to do, else None."""
@@ -49,7 +56,7 @@ class InputCount:
         is_list = str(self.source["path"]).lower().endswith(LIST_SUFFIXES)
         if self.entries == 0:
             if "glob" in self.source:
-                return f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}"
+                return f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}{self._case_hint()}"
             what = "the list has no entries" if is_list else f"no file ends in {' '.join(IMAGE_EXTENSIONS)}"
             return f"{self.where}.path: {self.source['path']} lists no images ({what})"
         if sum(self.failures.values()) == self.entries:
@@ -82,8 +89,18 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
             counts.append(InputCount(where, source, error=f"cannot list {path}: {error}"))
             continue
         failures = Counter(image.error_code for image in images if image.error_code)
-        counts.append(InputCount(where, source, len(images), failures))
+        counts.append(InputCount(where, source, len(images), failures, case_only=_case_only(source)))
     return counts
+
+
+def _case_only(source: Mapping[str, Any]) -> int:
+    """How many files of a local folder input match its glob (a name pattern, as ``*.jpg``) when
+    letter case is ignored but not as written: ``IMG_0001.JPG`` for ``*.jpg`` is no image of the run."""
+    pattern, path = source.get("glob"), source["path"]
+    if pattern is None or "/" in pattern or not storage.is_local(path) or not storage.local_path(path).is_dir():
+        return 0
+    names = [p.name for p in storage.local_path(path).expanduser().rglob("*") if not p.is_dir()]
+    return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
 
 
 def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:

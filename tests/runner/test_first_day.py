@@ -240,6 +240,26 @@ def test_every_pixel_of_an_image_within_the_bound_is_unchanged(tmp_path):
     np.testing.assert_array_equal(image, cv2.resize(decoded, (608, 456), interpolation=cv2.INTER_CUBIC))
 
 
+def test_validate_says_what_a_glob_leaves_out_for_letter_case(tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for name in ("a.jpg", "B.JPG", "c.Jpg"):
+        cv2.imwrite(str(folder / name), photo(0))
+
+    def validate(glob: str):
+        manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder), "glob": glob}], tmp_path / "out")
+        return invoke("validate", str(manifest))
+
+    hint = "2 more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)"
+    some = validate("*.jpg")
+    assert some.exit_code == 0 and f"{folder}: 1 images; {hint}" in some.stdout
+    both = validate("*.[jJ][pP][gG]")
+    assert both.exit_code == 0 and f"{folder}: 3 images\n" in both.stdout
+    (folder / "a.jpg").unlink()
+    none = validate("*.jpg")
+    assert none.exit_code == 1 and f"'*.jpg' matched nothing in {folder}; {hint}" in none.stderr
+
+
 def test_run_dry_run_checks_as_validate_does_and_writes_nothing(tmp_path):
     write_photos(tmp_path / "photos", 2)
     out = tmp_path / "out"
