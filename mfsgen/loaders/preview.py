@@ -117,8 +117,10 @@ def write_preview(
     """Draw ``count`` random successful samples (``seed`` picks them; every sample when the run has
     fewer) of the finished run ``out_dir`` (a folder or a URL, read with ``storage_options``) into
     the PNG ``output``; returns how many it drew. Raises ValueError / OSError naming the problem
-    (no successful sample, one that does not read; ``output`` a link or a FIFO, refused before any
-    work by `confined.check_inside`)."""
+    (no successful sample, one that does not read; ``output`` not named .png, a link or a FIFO,
+    refused before any work by `confined.check_inside`)."""
+    if output.suffix.lower() != ".png":  # an image viewer would take a .jpg holding PNG bytes for damaged
+        raise ValueError(f"mfsgen preview --output {output}: the sheet is a PNG; name it .png")
     check_inside(output.parent, [output.name], "mfsgen preview --output")
     dataset = open_dataset(out_dir, storage_options=storage_options)
     if len(dataset) == 0:
