@@ -114,10 +114,13 @@ def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:
 
 
 def _output_note(manifest: ResolvedManifest) -> list[str]:
-    """A line when a local ``output.dir`` holds a run of another manifest, which `mfsgen run`
-    refuses unless --overwrite replaces it (not a problem: a run with --overwrite goes ahead)."""
-    layout = OutputLayout(manifest.output.dir or "")
-    if manifest.output.dir is None or not layout.is_local or not layout.storage.exists(layout.run_marker):
+    """A line when ``output.dir`` is not set (`mfsgen run` then needs --out) or a local one holds a
+    run of another manifest, which `mfsgen run` refuses unless --overwrite replaces it (neither is a
+    problem: a run with --out or --overwrite goes ahead)."""
+    if manifest.output.dir is None:
+        return ["# output.dir is not set: `mfsgen run` needs --out DIR"]
+    layout = OutputLayout(manifest.output.dir)
+    if not layout.is_local or not layout.storage.exists(layout.run_marker):
         return []
     try:
         recorded = load_json(layout.storage.read_text(layout.run_marker))

@@ -168,6 +168,9 @@ def test_validate_notes_an_output_folder_holding_another_manifests_run(tmp_path)
     result = invoke("validate", str(manifest))
     assert result.exit_code == 0 and note in result.stdout  # a run with --overwrite goes ahead
     assert note not in invoke("run", str(manifest), "--dry-run", "--out", str(tmp_path / "new")).stdout
+    (tmp_path / "no_out.yaml").write_text(json.dumps({"name": "t", "inputs": [{"path": str(tmp_path / "photos")}]}))
+    unset = invoke("validate", str(tmp_path / "no_out.yaml"))
+    assert unset.exit_code == 0 and "# output.dir is not set: `mfsgen run` needs --out DIR" in unset.stdout
 
 
 @pytest.mark.parametrize(
