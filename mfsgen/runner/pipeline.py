@@ -217,8 +217,11 @@ def parse_assignment(text: str) -> tuple[str, str, Any]:
         raise SettingsError(f"--set {text!r}: expected STEP.SETTING=VALUE, e.g. synthesis.fill=black")
     try:
         return section, name, yaml.safe_load(value)
-    except yaml.YAMLError as error:
-        raise SettingsError(f"--set {text!r}: the value is not valid YAML: {error}") from error
+    except yaml.YAMLError as error:  # one line: the parser's problem, not its excerpt of the value
+        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+        raise SettingsError(
+            f"--set {text!r}: the value is not valid YAML ({problem}); quote text with YAML's special characters"
+        ) from error
 
 
 def _typed_steps(

@@ -86,12 +86,16 @@ def test_overrides_apply_in_order_pipeline_then_section_then_set():
         ("synthesis.max_disparity=[225, 50]", "synthesis.max_disparity: [225.0, 50.0] has its lower bound"),
         ("encode.disparity_precision=1/3", "encode.disparity_precision: must be 'exact' or '1/N'"),
         ("encode.png_level=13", "encode.png_level: 13 is greater than the maximum of 12"),
+        (
+            "synthesis.fill=@x",
+            "--set 'synthesis.fill=@x': the value is not valid YAML (found character '@' that cannot start any token); quote",
+        ),
     ],
 )
 def test_set_is_validated_like_the_manifest(assignment, message):
     with pytest.raises(manifest_module.ManifestError) as error:
         manifest_module.validate(manifest(Path("in"), Path("out")), assignments=[assignment])
-    assert message in str(error.value)
+    assert message in str(error.value) and "\n" not in str(error.value)
 
 
 def test_unknown_pipeline_names_the_known_ones():
