@@ -359,18 +359,18 @@ def shard_is_complete(context: RunContext, shard: int) -> ShardStats | None:
 
 def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardStats]:
     """Run the shard tasks through the plan's executor, the steps' services started around it;
-    yields each shard's stats as it completes.
+    yields each shard's stats as it completes. With no task the services still start and stop: a
+    run killed once its last shard was written left their transit files (the depth pass's maps).
 
     The bar moves per batch where the executor carries workers' progress (this process, local
     pools), per shard elsewhere (Dask, whose workers may be on other machines).
     """
-    if not prepared.tasks:
-        return
     executor = run_plan.executor
     started: list[Service] = []
     completed = False
     try:
-        executor.check_output(run_plan.layout.root, run_plan.layout.is_local)
+        if prepared.tasks:
+            executor.check_output(run_plan.layout.root, run_plan.layout.is_local)
         handles = {}
         tasks: Iterable[ShardTask] = prepared.tasks
         for service in prepared.services:
@@ -381,13 +381,14 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
             tasks = service.tasks(tasks)  # a service may hand a task on once it is ready for it
         context = replace(prepared.context, services=handles)
         executor.setup = WorkerSetup(os.getpid(), prepare_process, (context,))
-        with executor:
-            for stats in executor.run(functools.partial(process_shard, context), tasks, bar.update):
-                for service in prepared.services:
-                    service.shard_done(stats.shard)
-                if not executor.reports_batches:
-                    bar.update(stats.size)
-                yield stats
+        if prepared.tasks:
+            with executor:
+                for stats in executor.run(functools.partial(process_shard, context), tasks, bar.update):
+                    for service in prepared.services:
+                        service.shard_done(stats.shard)
+                    if not executor.reports_batches:
+                        bar.update(stats.size)
+                    yield stats
         completed = True
     except (ExecutorError, RunLevelError) as error:
         raise RunError(str(error)) from error

@@ -227,3 +227,23 @@ def test_pass_through_object_storage(tmp_path):
         remote = {Path(u).name: store.read_bytes(u) for u in store.glob(f"{out}/shards", "*.tar")}
         assert remote == tar_bytes(tmp_path / "local")
         assert not store.glob(f"{out}/shards", "*_depth.json") and not store.glob(out, "depth_pass/**")
+
+
+def test_a_rerun_of_a_complete_pass_run_removes_the_maps_a_kill_left_in_transit(tmp_path, monkeypatch):
+    """A run killed once every shard was written, before the pass removed its transit maps: the
+    rerun has no shard to do, and still removes them (and their markers)."""
+    from mfsgen.depth.depth_pass import DepthPassService
+
+    folder = tmp_path / "photos"
+    write_photos(folder, 3)
+    manifest = make_manifest([{"path": str(folder)}], tmp_path / "out", executor={"backend": "sequential", "depth": "pass"})
+    with monkeypatch.context() as killed:  # what the kill skipped: the pass's tidying
+        killed.setattr(DepthPassService, "shard_done", lambda self, shard: None)
+        killed.setattr(DepthPassService, "stop", lambda self, completed: None)
+        run(manifest, progress=False)
+    out = tmp_path / "out"
+    assert list((out / "shards").glob("*_depth.json")) and list((out / "depth_pass").rglob("*.exr"))
+    made = tar_bytes(out)
+    rerun = run(manifest, progress=False)
+    assert rerun["shards_processed"] == 0 and tar_bytes(out) == made
+    assert not list((out / "shards").glob("*_depth.json")) and not (out / "depth_pass").exists()
