@@ -413,6 +413,11 @@ def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], s
     return summary
 
 
+# What summary.json says of the samples (not of a run's speed): a rerun that processed nothing
+# keeps an earlier summary only when these agree with the shards.
+_SHARD_COUNTS = ("images", "ok", "failed", "failures_by_stage", "failures_by_code", "failures_by_reason", "shards", "datasets")
+
+
 def _kept_summary(layout: OutputLayout, summary: dict[str, Any], tasks: list[ShardTask]) -> dict[str, Any]:
     """What summary.json keeps: a rerun that processed nothing keeps the statistics of the run that
     made the shards (its time, speed, stage seconds) and is recorded under ``reruns``."""
@@ -424,6 +429,10 @@ def _kept_summary(layout: OutputLayout, summary: dict[str, Any], tasks: list[Sha
         return summary
     if not isinstance(earlier, dict) or not isinstance(earlier.get("reruns", []), list):
         return summary  # no summary mfsgen wrote: this run's own stands
+    if any(earlier.get(key) != summary[key] for key in _SHARD_COUNTS):
+        # the run that made these shards was stopped before its summary (a --retry-failed
+        # interrupted in its merge): the earlier one counts other samples
+        return summary
     rerun = {"seconds": summary["seconds"], "shards": summary["shards"], "shards_processed": 0}
     return {**earlier, "reruns": [*earlier.get("reruns", []), rerun]}
 

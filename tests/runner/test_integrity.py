@@ -121,6 +121,33 @@ def test_retry_failed_redoes_samples_whose_members_are_corrupt(tmp_path):
     assert after["000000003"] == before["000000003"]
 
 
+def test_a_retry_failed_interrupted_in_its_merge_resumes_to_a_summary_of_its_samples(tmp_path, monkeypatch):
+    """Ctrl-C (or a kill) while --retry-failed merges the index, once every failed row is redone:
+    the rerun has nothing to do, and its summary.json counts the shards' samples, not the failed
+    ones of the summary the first run left."""
+    from mfsgen.runner import run as run_module
+    from mfsgen.shards.verify import verify_output
+
+    folder = _photos_with_a_broken_one(tmp_path)
+    manifest = write_manifest(tmp_path, folder, output={"dir": str(tmp_path / "out"), "samples_per_shard": 3})
+    assert mfsgen("run", str(manifest), "--no-progress").exit_code == 0
+    cv2.imwrite(str(folder / "p1b.jpg"), _photo(9))
+    out = tmp_path / "out"
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as patched:
+        patched.setattr(run_module.index_stage, "merge", interrupted)
+        assert mfsgen("run", str(manifest), "--retry-failed", "--no-progress").exit_code == 130
+    result = mfsgen("run", str(manifest), "--retry-failed", "--no-progress")
+    assert result.exit_code == 0 and "5 samples, 0 failed" in result.stdout, result.output
+    summary = json.loads((out / "summary.json").read_text())
+    assert (summary["ok"], summary["failed"], summary["failures_by_code"]) == (5, 0, {})
+    report = verify_output(out)
+    assert report.ok, [str(p) for p in report.problems]
+
+
 def test_resume_redoes_an_emptied_or_truncated_tar_and_a_damaged_shard_index(tmp_path):
     """#2: a shard is complete only if its tar has the size its stats record and its parquet reads."""
     folder = tmp_path / "photos"
