@@ -231,13 +231,14 @@ def _remove_empty_folders(root: Path) -> None:
 
 def remove_temporaries(layout: OutputLayout) -> list[str]:
     """Remove the temporaries (``.NAME.tmp-PID`` of a file a run or a curation writes) in the
-    output folder, its ``shards/``, ``curate/`` and ``curate/round<R>/``; returns them. Only regular files (a
+    output folder, its ``shards/``, ``curate/``, ``curate/round<R>/`` and its own depth cache's
+    ``depth_cache/ab/`` (a shared cache elsewhere may have writers of its own); returns them. Only regular files (a
     link is never followed nor removed), and only while holding the output's lock: then no other
     process writes there. Object stores get none (a remote shard is written locally and uploaded whole)."""
     if not layout.is_local:
         return []
     patterns = [(folder, ".*.tmp-*") for folder in (layout.root, layout.shards, layout.curation)]
-    patterns.append((layout.curation, "round*/.*.tmp-*"))
+    patterns += [(layout.curation, "round*/.*.tmp-*"), (layout.depth_cache, "*/.*.tmp-*")]
     stale = [
         path
         for folder, pattern in patterns

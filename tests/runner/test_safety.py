@@ -19,7 +19,7 @@ from mfsgen.shards.layout import OutputLayout, is_written
 from tests.helpers.photos import write_photos
 
 
-def _manifest(inputs, out):
+def _manifest(inputs, out, **sections):
     raw = {
         "name": "t",
         "seed": 1,
@@ -29,7 +29,7 @@ def _manifest(inputs, out):
         "images": {"min_size": [64, 48], "max_long_side": 96},
         "depth": {"model": "builtin"},
     }
-    return manifest_module.validate(raw)
+    return manifest_module.validate(raw | sections)
 
 
 def _tree(folder: Path) -> dict[str, bytes]:
@@ -153,3 +153,19 @@ def test_temporaries_of_killed_attempts_are_removed_before_the_run_ends(tmp_path
     assert [p.name for p in (out / "shards").iterdir() if ".tmp-" in p.name] == []
     report = verify_output(out)
     assert report.ok, [str(p) for p in report.problems]
+
+
+def test_a_rerun_removes_the_depth_cache_temporary_of_a_killed_run(tmp_path):
+    """A run killed while writing a map to its own depth cache (OUT/depth_cache/ab/) leaves the
+    map's temporary; the rerun, under the output's lock, removes it and keeps the maps."""
+    photos = tmp_path / "photos"
+    write_photos(photos, 2)
+    out = tmp_path / "out"
+    manifest = _manifest([{"path": str(photos)}], out, depth={"model": "builtin", "cache": True})
+    run(manifest, progress=False)
+    maps = sorted((out / "depth_cache").glob("*/*.exr"))
+    assert maps
+    partial = maps[0].with_name(f".{maps[0].name}.tmp-{os.getpid() + 100000}")  # as a killed writer leaves it
+    partial.write_bytes(maps[0].read_bytes()[:10])
+    run(manifest, progress=False)
+    assert sorted((out / "depth_cache").rglob("*")) == sorted({*maps, *(m.parent for m in maps)})
