@@ -247,3 +247,29 @@ def test_a_rerun_of_a_complete_pass_run_removes_the_maps_a_kill_left_in_transit(
     rerun = run(manifest, progress=False)
     assert rerun["shards_processed"] == 0 and tar_bytes(out) == made
     assert not list((out / "shards").glob("*_depth.json")) and not (out / "depth_pass").exists()
+
+
+@pytest.mark.parametrize("where", ["cache", "pass"])
+def test_a_shard_made_again_with_part_of_a_batch_s_maps_in_place_gives_the_same_bytes(tmp_path, monkeypatch, where):
+    """A run killed while the maps of a batch were being written keeps some of them (in
+    depth.cache, or the pass's transit folder): the shard made again infers the batch whole, as
+    the first run did, so its bytes are an uninterrupted run's (the network's floats depend on
+    the batch an image runs in)."""
+    from mfsgen.depth.depth_pass import DepthPassService
+
+    folder = tmp_path / "photos"
+    write_photos(folder, 3)
+    executor = {"backend": "sequential", "depth": "pass" if where == "pass" else "inline"}
+    manifest = make_manifest([{"path": str(folder)}], tmp_path / "out", executor=executor, depth={"cache": where == "cache"})
+    out = tmp_path / "out"
+    with monkeypatch.context() as killed:  # the pass's transit maps stay, as a kill leaves them
+        killed.setattr(DepthPassService, "shard_done", lambda self, shard: None)
+        killed.setattr(DepthPassService, "stop", lambda self, completed: None)
+        run(manifest, progress=False)
+    made = tar_bytes(out)
+    maps = sorted((out / ("depth_cache" if where == "cache" else "depth_pass")).rglob("*.exr"))
+    assert len(maps) == 3
+    for path in [maps[0], out / "shards/000000_stats.json", out / "shards/000000_depth.json"]:
+        path.unlink(missing_ok=True)  # one map of the batch never written; the shard not complete
+    assert run(manifest, progress=False)["shards_processed"] == 1
+    assert tar_bytes(out) == made
