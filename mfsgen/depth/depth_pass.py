@@ -45,7 +45,7 @@ from mfsgen.common.steps import (
     guarded,
     prepared_images,
 )
-from mfsgen.depth.onnx_model import DepthModel, to_infer
+from mfsgen.depth.onnx_model import DepthModel
 from mfsgen.depth.sources import CacheSource, NetworkSource
 from mfsgen.onnx import network
 from mfsgen.onnx.serving import NetworkService
@@ -156,9 +156,8 @@ class StoringSource:
     def predict(self, samples: Sequence[Sample]) -> None:
         images = prepared_images(samples)
         found, paths = self.model.lookup(images, self.cache_dir, [self.files.pop(s.index) for s in samples])
-        misses = to_infer(found)
         writes = []
-        for i, prediction in zip(misses, self.model.infer([images[i] for i in misses]), strict=True):
+        for i, prediction in self.model.infer_missing(images, found).items():
             if prediction.error:
                 samples[i].fail("depth", "depth.invalid", prediction.error)
             else:

@@ -108,10 +108,18 @@ class DepthModel(OnnxNetwork[BoundSpec]):
         if self.cache_dir is None:
             return self.infer(images)
         results, paths = self.lookup(images, self.cache_dir)
-        misses = to_infer(results)
-        for i, prediction in zip(misses, self.infer([images[i] for i in misses]), strict=True):
+        for i, prediction in self.infer_missing(images, results).items():
             results[i] = prediction if prediction.error else self.store(prediction, paths[i])
         return results  # type: ignore[return-value]
+
+    def infer_missing(self, images: Sequence[np.ndarray], found: Sequence[DepthPrediction | None]) -> dict[int, DepthPrediction]:
+        """The predictions of the images whose cached map ``found`` lacks (None), by position.
+        The network's floats depend on the batch an image runs in (ONNX Runtime's kernels), so the
+        images are inferred together as a run without the cache infers them: a run resumed with
+        part of a batch's maps cached writes the bytes of an uninterrupted one."""
+        if all(hit is not None for hit in found):
+            return {}
+        return {i: prediction for i, prediction in enumerate(self.infer(images)) if found[i] is None}
 
     def cache_file(self, image: np.ndarray, cache_dir: str | os.PathLike[str]) -> str:
         """Where ``image``'s map is cached under ``cache_dir`` (its key hashes the pixels)."""
@@ -251,15 +259,6 @@ class DepthModel(OnnxNetwork[BoundSpec]):
         if focal_px is not None and not (np.isfinite(focal_px) and focal_px > 0):
             return DepthPrediction(depth, self.kind, placement.canvas, f"depth model returned focal length {focal_px}")
         return DepthPrediction(depth, self.kind, placement.canvas, None, None, focal_px)
-
-
-def to_infer(found: Sequence[DepthPrediction | None]) -> list[int]:
-    """Which images of a batch to run the network on, given their cached maps (None: missing):
-    every one when any is missing, else none. The network's floats depend on the batch an image
-    runs in (ONNX Runtime's kernels), so a batch is inferred whole, as a run without the cache
-    infers it: a run resumed with part of a batch's maps cached writes the bytes of an
-    uninterrupted one."""
-    return list(range(len(found))) if any(hit is None for hit in found) else []
 
 
 def confidence_path(path: str | os.PathLike[str]) -> str:
