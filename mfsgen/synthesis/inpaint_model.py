@@ -220,15 +220,21 @@ class InpaintModel(OnnxNetwork[BoundInpaintSpec]):
         results: list[np.ndarray | None] = [
             image.copy() if not hole.any() else None for image, hole in zip(images, holes, strict=True)
         ]
+        with_holes = [i for i, result in enumerate(results) if result is None]
         paths = self._lookup(images, holes, results)
-        todo = [i for i, result in enumerate(results) if result is None]
-        if not todo:
+        if all(results[i] is not None for i in with_holes):
             return results  # type: ignore[return-value]
-        for i, filled in zip(todo, self.infer([images[i] for i in todo], [holes[i] for i in todo]), strict=True):
-            results[i] = filled
+        # the views with holes go to the network together, as without the cache: its floats depend
+        # on the batch a view runs in, so a run resumed with part of a call's views cached writes
+        # the bytes of an uninterrupted one; only the views not cached take the new fills
+        for i, filled in zip(
+            with_holes, self.infer([images[i] for i in with_holes], [holes[i] for i in with_holes]), strict=True
+        ):
             path = paths[i]
-            if path is not None:
-                self.storage.put_bytes(path, encode_png(filled))
+            if results[i] is None:
+                results[i] = filled
+                if path is not None:
+                    self.storage.put_bytes(path, encode_png(filled))
         return results  # type: ignore[return-value]
 
     def _lookup(

@@ -238,6 +238,24 @@ def test_the_cache_skips_the_network(graphs, tmp_path, monkeypatch) -> None:
         im.load_inpaint_model(settings, threads=1)
 
 
+def test_views_with_holes_go_to_the_network_together_when_one_is_not_cached(graphs, tmp_path, monkeypatch) -> None:
+    """The network's floats depend on the batch: a call with part of its views cached infers them
+    all, as without the cache, and only the uncached ones take the new fills."""
+    settings = im.InpaintModelSettings(model=str(graphs["migan"]), spec=MIGAN_SPEC, cache=True)
+    model = im.load_inpaint_model(settings, threads=1, cache_dir=tmp_path / "cache")
+    warps = [warp_with_zbuffer(image, depth * 20) for image, depth in (_scene(seed=3), _scene(seed=4))]
+    whole = im.load_inpaint_model(im.InpaintModelSettings(model=str(graphs["migan"]), spec=MIGAN_SPEC), threads=1)
+    uncached = whole.fill([w.right for w in warps], [~w.covered for w in warps])
+    (cached,) = model.fill([warps[0].right], [~warps[0].covered])
+    batches = []
+    infer = model.infer
+    monkeypatch.setattr(model, "infer", lambda images, holes: batches.append(len(images)) or infer(images, holes))
+    filled = model.fill([w.right for w in warps], [~w.covered for w in warps])
+    assert batches == [2]
+    np.testing.assert_array_equal(filled[0], cached)
+    np.testing.assert_array_equal(filled[1], uncached[1])
+
+
 # --- settings, start-up ---------------------------------------------------------------------------
 
 
