@@ -99,6 +99,7 @@ def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1) -> None
         _fail(error, code)
 
 
+INTERRUPTED = "interrupted; every finished shard is kept: rerun the same command to resume"
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
 
 
@@ -109,10 +110,6 @@ def _verbose(ctx: click.Context, param: click.Parameter, value: bool) -> None:
         logging.getLogger("mfsgen").setLevel(logging.INFO)
 
 
-def _verbose_option() -> click.Option:
-    return click.Option(["-v", "--verbose"], is_flag=True, expose_value=False, callback=_verbose, help=VERBOSE_HELP)
-
-
 class _Group(click.Group):
     """A group whose every command (added later too, nested groups included) accepts -v."""
 
@@ -120,7 +117,8 @@ class _Group(click.Group):
 
     def add_command(self, cmd: click.Command, name: str | None = None) -> None:
         if not any({"-v", "--verbose"} & set(getattr(p, "opts", ())) for p in cmd.params):
-            cmd.params.append(_verbose_option())
+            verbose = click.Option(["-v", "--verbose"], is_flag=True, expose_value=False, callback=_verbose, help=VERBOSE_HELP)
+            cmd.params.append(verbose)
         super().add_command(cmd, name)
 
 
@@ -182,7 +180,7 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
     except (RunError, ValueError, OSError) as error:  # a ManifestError is a ValueError
         _fail(error, 1)
     except KeyboardInterrupt:
-        _fail("interrupted; every finished shard is kept: rerun the same command to resume", 130)
+        _fail(INTERRUPTED, 130)
 
 
 @main.command()
@@ -442,6 +440,8 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
         _echo(curate_lines(out_dir, settings, threads=threads), UnfinishedOutputError, code=2)
     except (RunError, ValueError, OSError) as error:  # ModelSpecError is a ValueError
         _fail(error, 1)
+    except KeyboardInterrupt:
+        _fail(INTERRUPTED, 130)
 
 
 if __name__ == "__main__":

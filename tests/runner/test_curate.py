@@ -152,6 +152,20 @@ def test_a_killed_curation_rerun_gives_the_same_bytes(made, scored, regenerated)
     assert tree(out) == tree(regenerated[0])
 
 
+def test_ctrl_c_in_curate_says_how_to_resume_as_run_does(made, monkeypatch):
+    from click.testing import CliRunner
+
+    from mfsgen.cli import INTERRUPTED, main
+    from mfsgen.runner import curate as curate_module
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(curate_module, "curate_lines", interrupted)
+    result = CliRunner().invoke(main, ["curate", str(made[0] / "run"), "--model", str(made[1]), "--threads", "1"])
+    assert result.exit_code == 130 and INTERRUPTED in result.stderr
+
+
 def test_stats_show_the_scores_and_what_a_filter_keeps(scored):
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
 
