@@ -15,7 +15,7 @@ import onnx
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth.spec import image_like, stereo_message
 from mfsgen.onnx.download import sha256_file
-from mfsgen.onnx.tensors import TensorSignature
+from mfsgen.onnx.tensors import TensorSignature, several_channels
 
 
 class NotADepthModelError(ValueError):
@@ -156,14 +156,39 @@ def _single_value(tensor: TensorSignature) -> bool:
     return all(isinstance(d, int) and d == 1 for d in tensor.shape)
 
 
+def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, str | None]:
+    """The output the spec should read (the first, unless that has several channels, such as
+    normals exported before the depth, and a later output is one map per image) and a note on it."""
+    first = outputs[0]
+    if len(first.shape) == 4 and first.shape[3] == 3:
+        return first.name, (
+            f"output {first.name!r} {list(first.shape)} is a point map: the spec needs points "
+            "(its mask and scale outputs) and output_kind depth or metric_depth (docs/depth.md)"
+        )
+    if several_channels(first):
+        single = next((t for t in outputs[1:] if not several_channels(t)), None)
+        if single is not None:
+            return single.name, (
+                f"the first output {first.name!r} {list(first.shape)} has several channels: the spec reads "
+                f"{single.name!r} {list(single.shape)}, the first output with one map per image"
+            )
+    return first.name, None
+
+
 def _suggest_spec(
     graph: onnx.GraphProto, inputs: list[TensorSignature], outputs: list[TensorSignature], normalisation: str | None
 ) -> tuple[dict[str, Any] | None, list[str]]:
     """The `ModelSpec` dict that fits the graph (None when no spec can), and notes on what had to
     be guessed."""
+    images = [t for t in inputs if image_like(t)]
+    others = [t for t in inputs if t not in images]
+    # a uint8 input takes the pixels as they are, the one normalisation the loader lets it have
+    uint8 = len(images) == 1 and images[0].type == "tensor(uint8)"
     notes: list[str] = []
-    spec: dict[str, Any] = {"normalisation": normalisation or "imagenet", "output_kind": "inverse_depth"}
-    if normalisation is None:
+    spec: dict[str, Any] = {"normalisation": "raw255" if uint8 else normalisation or "imagenet", "output_kind": "inverse_depth"}
+    if uint8:
+        notes.append("the input is uint8: it takes RGB in 0-255 as it is (normalisation raw255)")
+    elif normalisation is None:
         notes.append(
             "no normalisation found in the graph: the spec says imagenet (most networks); use half or "
             "none if the model card says so"
@@ -172,8 +197,6 @@ def _suggest_spec(
         "output_kind cannot be read from a graph: inverse_depth suits MiDaS/DPT/Depth Anything; "
         "use depth for metric models, disparity for pixel disparity"
     )
-    images = [t for t in inputs if image_like(t)]
-    others = [t for t in inputs if t not in images]
     if len(images) != 1 or not all(_single_value(t) for t in others):
         names = ", ".join(f"{t.name!r} {list(t.shape)}" for t in inputs) or "none"
         notes.append(f"the graph's inputs ({names}) are not one 4-D image batch: it is not usable as a depth model")
@@ -186,12 +209,9 @@ def _suggest_spec(
             f"extra_inputs: {{{other.name}: VALUE}}, a constant from the exporter's documentation"
         )
     if outputs:
-        spec["output"] = outputs[0].name
-        if len(outputs[0].shape) == 4 and outputs[0].shape[3] == 3:
-            notes.append(
-                f"output {outputs[0].name!r} {list(outputs[0].shape)} is a point map: the spec needs points "
-                "(its mask and scale outputs) and output_kind depth or metric_depth (docs/depth.md)"
-            )
+        spec["output"], note = _suggest_output(outputs)
+        if note:
+            notes.append(note)
     shape = [d if isinstance(d, int) and d > 0 else None for d in tensor.shape]
     layout = "nhwc" if shape[3] == 3 and shape[1] != 3 else "nchw"
     spec["layout"] = layout

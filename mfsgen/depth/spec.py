@@ -25,6 +25,7 @@ from mfsgen.onnx.tensors import (
     describe,
     image_dtype,
     image_layout,
+    several_channels,
     spatial,
     static,
     static_dims,
@@ -246,10 +247,10 @@ def _bind_output(spec: ModelSpec, outputs: Sequence[TensorSignature], batch: int
         raise ModelSpecError(f"output {describe(out)} has no batch axis, which needs an input with a fixed batch of 1")
     if spec.points is not None:
         _bind_points(spec.points, out, outputs)
-    elif rank == 4 and (out_dims[3] == 3 or (out_dims[1] not in (None, 1) and out_dims[3] not in (None, 1))):
+    elif several_channels(out):
         raise ModelSpecError(
             f"output {describe(out)} has several channels; a depth model outputs one map per image "
-            "(an (N, H, W, 3) point map needs spec.points)"
+            f"(set spec.output to the depth output of {names}; an (N, H, W, 3) point map needs spec.points)"
         )
     if spec.focal_output is not None:
         _per_image_value(spec.focal_output, outputs, "spec.focal_output", "focal output")

@@ -128,6 +128,7 @@ def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], output
     names = [t.name for t in outputs]
     if spec.output is not None and spec.output not in names:
         raise ModelSpecError(f"spec.output {spec.output!r} is not an output; outputs: {names}")
+    _check_output(outputs[names.index(spec.output or names[0])], names)
     width, height = spatial(left, layout)
     if spec.size is not None:
         tensors.check_fixed_size((width, height), spec.size, "x".join(map(str, spec.size)), "the graph's input")
@@ -136,6 +137,17 @@ def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], output
         raise ModelSpecError(f"the graph's input is fixed at {width}x{height}, above {MAX_INFERENCE_SIDE} px a side")
     bound = replace(spec, layout=layout, left=left.name, right=right.name, output=spec.output or names[0])
     return BoundStereoSpec(bound, dtype, fixed)
+
+
+def _check_output(output: TensorSignature, names: list[str]) -> None:
+    """Refuse, before any image is run, an output that is not one floating-point disparity map
+    per image (a 2-channel flow, as some RAFT-Stereo and CREStereo exports give, or an integer map)."""
+    if output.type not in tensors.FLOAT_TYPES or len(output.shape) not in (2, 3, 4) or tensors.several_channels(output):
+        raise ModelSpecError(
+            f"output {tensors.describe(output)} ({output.type}) is not one floating-point disparity map per image; "
+            f"set spec.output to the disparity output of {names} (a flow output needs exporting its horizontal "
+            "channel as disparity)"
+        )
 
 
 class StereoModel(OnnxNetwork[BoundStereoSpec]):

@@ -84,6 +84,15 @@ def describe(tensor: TensorSignature) -> str:
     return f"{tensor.name!r} {list(tensor.shape)}"
 
 
+def several_channels(tensor: TensorSignature) -> bool:
+    """Whether an output holds several maps per image rather than one: a 4-D tensor with 3
+    channels last (an (N, H, W, 3) point map), or with a fixed axis 1 other than 1 and an axis 3
+    not fixed at 1 (a 2-channel flow, 3-channel normals; a free axis 3 there is a width, not one
+    channel, as in [N, 2, H, W])."""
+    dims = static_dims(tensor)
+    return len(dims) == 4 and (dims[3] == 3 or (dims[1] not in (None, 1) and dims[3] != 1))
+
+
 def dtype_of(tensor: TensorSignature, accepted: Sequence[str], role: str) -> type:
     """The numpy dtype of ``tensor``, which must be one of the ONNX types ``accepted``."""
     if tensor.type not in accepted:

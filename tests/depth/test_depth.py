@@ -449,6 +449,33 @@ def test_inspect_names_what_a_point_map_graph_needs(tmp_path: Path) -> None:
         load_depth_model({"model": str(tmp_path / "moge.onnx"), "spec": description["suggested_spec"]}, threads=1)
 
 
+@pytest.mark.parametrize(
+    ("build", "output", "normalisation", "note"),
+    [
+        (om.make_uint8_nhwc_like, "depth", "raw255", "the input is uint8"),
+        (om.make_normals_first_like, "predicted_depth", "imagenet", "'predicted_normal' [1, 3, 'height', 'width'] has several"),
+    ],
+)
+def test_inspect_suggests_a_spec_that_binds_for_uint8_inputs_and_normals_first(
+    tmp_path: Path, build, output: str, normalisation: str, note: str
+) -> None:
+    description = inspect_model(build(tmp_path / "model.onnx"))
+    spec = description["suggested_spec"]
+    assert (spec["output"], spec["normalisation"]) == (output, normalisation)
+    assert note in " ".join(description["notes"])
+    model = load_depth_model({"model": str(tmp_path / "model.onnx"), "spec": spec}, threads=1)
+    prediction = model.predict([smooth_image(40, 30)])[0]
+    assert prediction.error is None and prediction.depth.shape == (30, 40)
+
+
+def test_a_several_channel_output_with_a_free_width_is_refused_at_load(tmp_path: Path) -> None:
+    spec = {"normalisation": "imagenet", "output_kind": "inverse_depth", "size": {"policy": "multiple", "short_side": 64}}
+    with pytest.raises(
+        ModelSpecError, match=r"'predicted_normal' \[1, 3, 'height', 'width'\] has several channels.*set spec.output"
+    ):
+        load_depth_model({"model": str(om.make_normals_first_like(tmp_path / "n.onnx")), "spec": spec}, threads=1)
+
+
 # --- precomputed depth ----------------------------------------------------------------------------
 
 

@@ -19,6 +19,7 @@ from mfsgen.evaluation.scenes import motorcycle, write_middlebury_scene
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
 from mfsgen.onnx.tensors import ModelSpecError
 from tests.evaluation.benchmark_folders import write_kitti
+from tests.helpers.onnx_models import make_flow_stereo_like
 
 
 def sgbm(left: np.ndarray, right: np.ndarray) -> np.ndarray:
@@ -195,6 +196,13 @@ def test_stereo_model_signature_errors(tmp_path):
     assert rigid.predict(left, right, (32, 16)).shape == (20, 40)
     with pytest.raises(ValueError, match="c.onnx failed on a 64x32 input"):
         rigid.predict(left, right, (64, 32))
+
+
+def test_a_stereo_flow_output_is_refused_at_load(tmp_path):
+    with pytest.raises(
+        ModelSpecError, match=r"output 'flow' \[1, 2, 'h', 'w'\] \(tensor\(float\)\) is not one .*set spec.output"
+    ):
+        StereoModel(make_flow_stereo_like(tmp_path / "flow.onnx"))
 
 
 def test_eval_model_command(tmp_path):

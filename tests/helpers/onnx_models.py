@@ -150,6 +150,41 @@ def make_nhwc_like(path: Path) -> Path:
     return _save(path, nodes, inputs, outputs, [_weights(), _CHANNEL_AXIS])
 
 
+def make_uint8_nhwc_like(path: Path) -> Path:
+    """An export with the preprocessing inside: ``image`` uint8 [1, H, W, 3] (raw RGB) -> ``depth``
+    [1, H, W], the weighted sum of the pixels."""
+    nodes = [
+        helper.make_node("Cast", ["image"], ["pixels"], to=TensorProto.FLOAT),
+        helper.make_node("Transpose", ["pixels"], ["nchw"], perm=[0, 3, 1, 2]),
+        *_weighted_sum("nchw", "depth"),
+    ]
+    inputs = [_image("image", [1, "h", "w", 3], TensorProto.UINT8)]
+    return _save(path, nodes, inputs, [_image("depth", [1, "h", "w"])], [_weights(), _CHANNEL_AXIS])
+
+
+def make_normals_first_like(path: Path) -> Path:
+    """Depth with normals exported first: ``pixel_values`` [1, 3, H, W] -> ``predicted_normal``
+    [1, 3, H, W] (the input), then ``predicted_depth`` [1, H, W] (the weighted sum)."""
+    nodes = [
+        helper.make_node("Identity", ["pixel_values"], ["predicted_normal"]),
+        *_weighted_sum("pixel_values", "predicted_depth"),
+    ]
+    outputs = [_image("predicted_normal", [1, 3, "height", "width"]), _image("predicted_depth", [1, "height", "width"])]
+    return _save(path, nodes, [_image("pixel_values", [1, 3, "height", "width"])], outputs, [_weights(), _CHANNEL_AXIS])
+
+
+def make_flow_stereo_like(path: Path) -> Path:
+    """A stereo network that outputs 2-channel flow, as some RAFT-Stereo and CREStereo exports do:
+    ``left``, ``right`` [1, 3, H, W] -> ``flow`` [1, 2, H, W] (the first two channels of left − right)."""
+    nodes = [
+        helper.make_node("Sub", ["left", "right"], ["difference"]),
+        helper.make_node("Slice", ["difference", "start", "end", "channel_axis"], ["flow"]),
+    ]
+    bounds = [numpy_helper.from_array(np.array([v], np.int64), n) for n, v in (("start", 0), ("end", 2))]
+    inputs = [_image("left", [1, 3, "h", "w"]), _image("right", [1, 3, "h", "w"])]
+    return _save(path, nodes, inputs, [_image("flow", [1, 2, "h", "w"])], [*bounds, _CHANNEL_AXIS])
+
+
 def make_nan_on_black_model(path: Path) -> Path:
     """Dynamic ``image`` -> ``depth``: the weighted sum divided by the image's maximum, so an
     all-black image gives 0/0 = NaN and a uniform image a constant map."""
