@@ -156,23 +156,32 @@ def _single_value(tensor: TensorSignature) -> bool:
     return all(isinstance(d, int) and d == 1 for d in tensor.shape)
 
 
-def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, str | None]:
+def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, list[str]]:
     """The output the spec should read (the first, unless that has several channels, such as
-    normals exported before the depth, and a later output is one map per image) and a note on it."""
+    normals exported before the depth, and a later output is one map per image) and notes on it
+    and on the outputs that give one value per image (a focal length, as Depth Pro's)."""
     first = outputs[0]
     if len(first.shape) == 4 and first.shape[3] == 3:
-        return first.name, (
+        return first.name, [
             f"output {first.name!r} {list(first.shape)} is a point map: the spec needs points "
             "(its mask and scale outputs) and output_kind depth or metric_depth (docs/depth.md)"
+        ]
+    chosen, notes = first, []
+    single = next((t for t in outputs[1:] if not several_channels(t)), None)
+    if several_channels(first) and single is not None:
+        chosen = single
+        notes.append(
+            f"the first output {first.name!r} {list(first.shape)} has several channels: the spec reads "
+            f"{single.name!r} {list(single.shape)}, the first output with one map per image"
         )
-    if several_channels(first):
-        single = next((t for t in outputs[1:] if not several_channels(t)), None)
-        if single is not None:
-            return single.name, (
-                f"the first output {first.name!r} {list(first.shape)} has several channels: the spec reads "
-                f"{single.name!r} {list(single.shape)}, the first output with one map per image"
+    for value in outputs:
+        dims = [d if isinstance(d, int) and d > 0 else None for d in value.shape]
+        if value is not chosen and len(dims) <= 2 and all(d in (None, 1) for d in dims[1:]):
+            notes.append(
+                f"output {value.name!r} {list(value.shape)} is one value per image: if it is a focal length in "
+                f"pixels (Depth Pro's focallength_px), set output_kind: metric_depth and focal_output: {value.name}"
             )
-    return first.name, None
+    return chosen.name, notes
 
 
 def _suggest_spec(
@@ -209,9 +218,8 @@ def _suggest_spec(
             f"extra_inputs: {{{other.name}: VALUE}}, a constant from the exporter's documentation"
         )
     if outputs:
-        spec["output"], note = _suggest_output(outputs)
-        if note:
-            notes.append(note)
+        spec["output"], output_notes = _suggest_output(outputs)
+        notes += output_notes
     shape = [d if isinstance(d, int) and d > 0 else None for d in tensor.shape]
     layout = "nhwc" if shape[3] == 3 and shape[1] != 3 else "nchw"
     spec["layout"] = layout

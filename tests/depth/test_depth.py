@@ -468,6 +468,17 @@ def test_inspect_suggests_a_spec_that_binds_for_uint8_inputs_and_normals_first(
     assert prediction.error is None and prediction.depth.shape == (30, 40)
 
 
+def test_inspect_names_the_focal_output_a_depth_pro_like_graph_needs(tmp_path: Path) -> None:
+    description = inspect_model(om.make_focal_output_like(tmp_path / "pro.onnx"))
+    note = "output 'focallength_px' ['batch_size'] is one value per image"
+    assert description["suggested_spec"]["output"] == "predicted_depth" and note in " ".join(description["notes"])
+    spec = {**description["suggested_spec"], "output_kind": "metric_depth", "focal_output": "focallength_px"}
+    prediction = load_depth_model({"model": str(tmp_path / "pro.onnx"), "spec": spec}, threads=1).predict([smooth_image(56, 56)])[
+        0
+    ]
+    assert prediction.focal_px == pytest.approx(50.0)
+
+
 def test_a_several_channel_output_with_a_free_width_is_refused_at_load(tmp_path: Path) -> None:
     spec = {"normalisation": "imagenet", "output_kind": "inverse_depth", "size": {"policy": "multiple", "short_side": 64}}
     with pytest.raises(
