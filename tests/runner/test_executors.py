@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -219,3 +220,27 @@ def test_the_ray_address_is_the_manifest_s_else_ray_address_s_cluster_else_a_loc
     assert (address(None), address("auto"), address("10.0.0.1:6379")) == ("local", "auto", "10.0.0.1:6379")
     monkeypatch.setenv("RAY_ADDRESS", "ray://head:10001")
     assert (address(None), address("local")) == ("auto", "local")
+
+
+def test_a_ray_address_where_no_head_answers_is_one_error_line_not_a_wait(tmp_path):
+    """ray.init retries such an address for about ten minutes; the run refuses it at once."""
+    pytest.importorskip("ray")
+    write_photos(tmp_path / "photos", 1)
+    with socket.socket() as closed:  # bound, never listening: a connection to it is refused
+        closed.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{closed.getsockname()[1]}"
+        manifest = tmp_path / "m.yaml"
+        manifest.write_text(
+            yaml.safe_dump(
+                {
+                    "name": "unreachable",
+                    "inputs": [{"path": str(tmp_path / "photos")}],
+                    "output": {"dir": str(tmp_path / "out")},
+                    "executor": {"backend": "ray", "address": address},
+                }
+            )
+        )
+        command = [sys.executable, "-m", "mfsgen.cli", "run", str(manifest), "--no-progress"]
+        done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
+    assert f"executor.address '{address}': cannot join a Ray cluster: no Ray head answers at" in done.stderr

@@ -18,6 +18,7 @@ import itertools
 import logging
 import os
 import secrets
+import socket
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -31,6 +32,9 @@ AUTO, LOCAL = "auto", "local"
 # Seconds the cluster has to place the network actors and open their sessions (a model loading
 # onto a GPU takes a while; an actor that cannot be placed waits for ever otherwise).
 ACTOR_START_SECONDS = 600
+# Seconds a cluster's head has to accept a connection: ray.init retries an address where none
+# answers for about ten minutes (20 tries of its GCS client, each waiting 30 s), a hang to a user.
+HEAD_CONNECT_SECONDS = 10
 
 
 @dataclass(frozen=True)
@@ -130,6 +134,24 @@ class RayNetworks:
         self.actors = ()
 
 
+def _reach_head(address: str) -> None:
+    """Raise ConnectionError unless the head that ``ray.init(address)`` would join (``auto``
+    resolved as Ray does) accepts a TCP connection within HEAD_CONNECT_SECONDS; Ray Client
+    addresses (``ray://``) and ``local`` have timeouts or nothing to reach."""
+    from ray._private.services import canonicalize_bootstrap_address
+
+    if address.startswith("ray://"):
+        return
+    head = canonicalize_bootstrap_address(address)  # host:port, None for a cluster started here
+    if head is None:
+        return
+    host, _, port = head.rpartition(":")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=HEAD_CONNECT_SECONDS).close()
+    except OSError as error:
+        raise ConnectionError(f"no Ray head answers at {head} ({error})") from error
+
+
 def _sees(path: str, token: str) -> bool:
     """On a node: whether the probe file the run's process wrote is there."""
     probe = os.path.join(path, token)
@@ -189,6 +211,7 @@ class RayExecutor(Executor[R]):
         cpus = self.jobs if address == LOCAL else None
         try:
             if self._joined:
+                _reach_head(address)
                 ray.init(
                     address=address, num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False
                 )
