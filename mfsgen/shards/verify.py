@@ -514,16 +514,16 @@ def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
 def _not_as_written(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
     """Names mfsgen writes (at the folder's top, and the index's shard files in shards/) held by
     something else than it writes there: a symbolic link, a FIFO, a socket, a device, a folder
-    for a file or a file for a folder (an object store has none of these)."""
-    if not layout.is_local:
-        return []
-    root = storage.local_path(layout.root)
+    for a file or a file for a folder (on an object store: objects below a file's name)."""
     folders = {
         posixpath.basename(p) for p in (layout.shards, layout.depth_cache, layout.service_folder("depth"), layout.inpaint_cache)
     }
     shard_files = [layout.relative(p) for s in shards for p in _shard_files(layout, s)]
     top = layout.top_level() - {posixpath.basename(layout.curation)}  # curate/: `_curation_extras`
     names = [*(top | {CARD}), WIDS_INDEX, *shard_files]
+    if not layout.is_local:
+        return _objects_below_files(layout, set(names) - folders)
+    root = storage.local_path(layout.root)
     problems = []
     for name in sorted(names):
         try:
@@ -535,6 +535,24 @@ def _not_as_written(layout: OutputLayout, shards: Sequence[int]) -> list[Problem
             problems.append(
                 Problem("extra_file", f"{name} is {kind(mode)}, not the {'folder' if folder else 'file'} mfsgen writes there")
             )
+    return problems
+
+
+def _objects_below_files(layout: OutputLayout, files: set[str]) -> list[Problem]:
+    """Objects whose key continues the name of a file mfsgen writes (``shards/000000.tar/x``;
+    ``files`` relative): a folder at the file's name to a file system, so a copy of the output to
+    disk fails; a listing of the file's folder shows that name once, as the file."""
+    store = layout.storage
+    below = store.list_files(layout.shards) + [
+        url for name in sorted(files) if "/" not in name for url in store.list_files(storage.join(layout.root, name))
+    ]
+    problems = []
+    for name in sorted({storage.relative_to(url, layout.root) or "" for url in below}):
+        parent = posixpath.dirname(name)
+        while parent and parent not in files:
+            parent = posixpath.dirname(parent)
+        if parent:
+            problems.append(Problem("extra_file", f"{name} is an object below {parent}, a file mfsgen writes there"))
     return problems
 
 

@@ -85,3 +85,19 @@ def test_curate_says_it_reads_local_folders_only(remote, tmp_path):
     model.write_bytes(b"")
     result = CliRunner().invoke(main, ["curate", url, "--model", str(model)])
     assert result.exit_code == 1 and "local output folders only" in result.output, result.output
+
+
+def test_verify_reports_objects_below_the_name_of_a_file_it_writes(remote):
+    """S3 lists ``shards/000000.tar`` once when objects are also below that name; a copy to disk fails."""
+    _, url, options = remote
+    fs, _ = bucket_storage(BUCKET, options).filesystem(url)
+    below = f"{BUCKET}/below"
+    fs.copy(f"{BUCKET}/out/", below, recursive=True)
+    for name in ("shards/000000.tar/x", "index.parquet/y/z", "shards/wids.json/w"):
+        fs.pipe_file(f"{below}/{name}", b"not mfsgen's")
+    extra = sorted(p.detail for p in verify_output(f"s3://{below}", storage_options=options).problems)
+    assert extra == [
+        "index.parquet/y/z is an object below index.parquet, a file mfsgen writes there",
+        "shards/000000.tar/x is an object below shards/000000.tar, a file mfsgen writes there",
+        "shards/wids.json/w is an object below shards/wids.json, a file mfsgen writes there",
+    ]
