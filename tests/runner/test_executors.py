@@ -244,3 +244,13 @@ def test_a_ray_address_where_no_head_answers_is_one_error_line_not_a_wait(tmp_pa
         done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1 and "Traceback" not in done.stderr, done.stderr
     assert f"executor.address '{address}': cannot join a Ray cluster: no Ray head answers at" in done.stderr
+
+
+def test_auto_with_a_ray_client_address_in_ray_address_is_left_to_ray_client(monkeypatch):
+    """RAY_ADDRESS=ray://... with executor.address auto joins through Ray Client (its own timeout),
+    as ray.init reads it: no head is probed (a ray:// URL is no host:port)."""
+    pytest.importorskip("ray")
+    from mfsgen.runner.executors.ray import _reach_head
+
+    monkeypatch.setenv("RAY_ADDRESS", "ray://127.0.0.1:1")
+    assert _reach_head("auto") is None

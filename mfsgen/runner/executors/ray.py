@@ -140,6 +140,8 @@ def _reach_head(address: str) -> None:
     addresses (``ray://``) and ``local`` have timeouts or nothing to reach."""
     from ray._private.services import canonicalize_bootstrap_address
 
+    if address == AUTO:  # as ray.init reads it (a Ray Client address included)
+        address = os.environ.get("RAY_ADDRESS") or AUTO
     if address.startswith("ray://"):
         return
     head = canonicalize_bootstrap_address(address)  # host:port, None for a cluster started here
