@@ -254,3 +254,14 @@ def test_auto_with_a_ray_client_address_in_ray_address_is_left_to_ray_client(mon
 
     monkeypatch.setenv("RAY_ADDRESS", "ray://127.0.0.1:1")
     assert _reach_head("auto") is None
+
+
+def test_a_dask_address_where_no_scheduler_answers_names_the_setting():
+    dask = pytest.importorskip("dask")
+    from mfsgen.runner.executors.dask import DaskExecutor
+
+    with socket.socket() as closed, dask.config.set({"distributed.comm.timeouts.connect": "1s"}):
+        closed.bind(("127.0.0.1", 0))  # bound, never listening: a connection to it is refused
+        address = f"tcp://127.0.0.1:{closed.getsockname()[1]}"
+        with pytest.raises(ExecutorError, match=f"executor.address '{address}': cannot join a Dask scheduler"):
+            DaskExecutor(1, 1, WorkerSetup(os.getpid()), address).start()

@@ -42,7 +42,10 @@ class DaskExecutor(Executor[R]):
             ) from error
         if self.address is None:
             self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True)
-        self._client = Client(self.address or self._cluster)
+        try:
+            self._client = Client(self.address or self._cluster)
+        except OSError as error:  # distributed's connection timeouts and refusals are OSErrors
+            raise ExecutorError(f"executor.address {self.address!r}: cannot join a Dask scheduler: {error}") from error
         log.info("dask dashboard: %s", self._client.dashboard_link)
 
     def stop(self) -> None:

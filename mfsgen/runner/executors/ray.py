@@ -138,8 +138,10 @@ def _reach_head(address: str) -> None:
     """Raise ConnectionError unless the head that ``ray.init(address)`` would join (``auto``
     resolved as Ray does) accepts a TCP connection within HEAD_CONNECT_SECONDS; Ray Client
     addresses (``ray://``) and ``local`` have timeouts or nothing to reach."""
-    from ray._private.services import canonicalize_bootstrap_address
-
+    try:  # private: where Ray resolves "auto" and the head's host as ray.init does
+        from ray._private.services import canonicalize_bootstrap_address
+    except ImportError:  # moved in another Ray release: ray.init's own retries remain
+        return
     if address == AUTO:  # as ray.init reads it (a Ray Client address included)
         address = os.environ.get("RAY_ADDRESS") or AUTO
     if address.startswith("ray://"):
