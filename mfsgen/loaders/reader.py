@@ -388,6 +388,13 @@ class StereoDataset:
 
         With ``on_error="skip"`` a sample that cannot be read is left out and counted in `skipped`.
         """
+        return (sample for _, sample in self.iter_positioned(positions, fields, stored_only))
+
+    def iter_positioned(
+        self, positions: Iterable[int], fields: Sequence[str] | None = None, stored_only: bool = False
+    ) -> Iterator[tuple[int, dict[str, Any]]]:
+        """`iter_samples` yielding (position in this dataset, sample): with ``on_error="skip"``
+        the positions left out cannot be told from the samples' order alone."""
         fields = self.fields if fields is None else fields
         with self._readers(sequential=True) as reader_of:
             for i in positions:
@@ -400,7 +407,7 @@ class StereoDataset:
                     self.skipped += 1
                     log.warning("skipped: %s", error)
                     continue
-                yield sample
+                yield i, sample
 
     def views(self, i: int) -> tuple[ViewFields, ...]:
         """Where each view of sample i is stored, in ascending baseline order: the source (0), the

@@ -448,9 +448,8 @@ class MfsIterableDataset(torch.utils.data.IterableDataset):
         if worker is not None:
             positions = np.array_split(positions, worker.num_workers)[worker.id]
         epoch = self.epoch
-        samples = self.reader.iter_samples(positions, self.maker.fields, self.maker.stored_only)
-        for position, sample in zip(positions, samples, strict=False):
-            yield self.maker(int(position), sample, epoch)
+        for position, sample in self.reader.iter_positioned(positions, self.maker.fields, self.maker.stored_only):
+            yield self.maker(position, sample, epoch)
 
 
 class MfsMixture(torch.utils.data.IterableDataset):

@@ -6,10 +6,13 @@ import re
 
 import pyarrow.parquet as pq
 import pytest
+import torch
 from click.testing import CliRunner
 
 from mfsgen.cli import main
+from mfsgen.loaders.augment import AugmentSettings
 from mfsgen.loaders.reader import IndexChecksumError, MemberChecksumError, SampleReadError, open_dataset
+from mfsgen.loaders.torch import MfsDataset, MfsIterableDataset
 from mfsgen.shards.index import rows_to_table, write_table
 from tests.helpers.shards import build_output
 
@@ -118,3 +121,15 @@ def test_an_index_whose_rows_changed_after_writing_is_refused(tmp_path, caplog):
     assert len(open_dataset(built.root, verify=False)) == 2  # the caller's choice, as for members
     pq.write_table(rows_to_table(rows), path)  # no digest at all
     assert len(open_dataset(built.root)) == 2 and "records no digest" in caplog.text
+
+
+def test_iterable_online_items_after_a_skipped_sample_use_their_own_depth(tmp_path):
+    built = build_output(tmp_path, n=6)
+    offset = int(open_dataset(built.root).index["json_offset"][3].as_py())
+    _rewrite(built.root / "shards/000001.tar", offset + 5, b"\xff\xff")
+    plain = AugmentSettings(crop=None, normalise=False)
+    items = list(MfsIterableDataset(built.root, online=True, augment=plain, shuffle=False, on_error="skip"))
+    assert [item["index"] for item in items] == [0, 1, 2, 4, 5]
+    mapped = MfsDataset(built.root, online=True, augment=plain)
+    for item in items:
+        assert torch.equal(item["disparity"], mapped[item["index"]]["disparity"])
