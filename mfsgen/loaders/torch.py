@@ -7,8 +7,7 @@ and DataLoader workers itself, with no duplicate and no missing sample per epoch
 Every random draw of a sample (crop, augmentation, and in online mode flip, background, scale)
 comes from an rng seeded by (seed, epoch, input index) through `np.random.SeedSequence`, so
 results depend neither on the worker count nor on the order samples are read. Call `set_epoch`
-before each epoch; DataLoader workers see it when they are started per epoch (the default
-``persistent_workers=False``).
+before each epoch; the epoch sits in shared memory, so persistent DataLoader workers see it too.
 
 Items are dicts by default; ``item="tuple"`` gives torchvision's stereo convention instead,
 ``(left, right, disparity (1, h, w), valid (h, w))``. `MfsMixture` draws from several datasets
@@ -316,7 +315,23 @@ def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     return rank, world
 
 
-class MfsDataset(torch.utils.data.Dataset):
+class _Epoch:
+    """`set_epoch` and `epoch` over one int64 in shared memory: a persistent DataLoader worker
+    (``persistent_workers=True``) keeps the copy of the dataset it started with, and sees each new
+    epoch through the shared value."""
+
+    def _start_epochs(self) -> None:
+        self._epoch = torch.zeros((), dtype=torch.int64).share_memory_()
+
+    @property
+    def epoch(self) -> int:
+        return int(self._epoch)
+
+    def set_epoch(self, epoch: int) -> None:
+        self._epoch.fill_(int(epoch))
+
+
+class MfsDataset(_Epoch, torch.utils.data.Dataset):
     """Map-style dataset of training samples.
 
     data: an output folder, several read as one (a list or a glob; opened with `filters`, see
@@ -374,10 +389,7 @@ class MfsDataset(torch.utils.data.Dataset):
             views,
             view_flip_probability,
         )
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+        self._start_epochs()
 
     def __len__(self) -> int:
         return len(self.reader)
@@ -386,7 +398,7 @@ class MfsDataset(torch.utils.data.Dataset):
         return self.maker(i, self.reader.read(i, self.maker.fields, self.maker.stored_only), self.epoch)
 
 
-class MfsIterableDataset(torch.utils.data.IterableDataset):
+class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
     """Iterable dataset reading shard by shard, split over ranks and DataLoader workers.
 
     Each epoch orders the samples shard by shard (with `shuffle`, shards and the samples inside
@@ -416,10 +428,7 @@ class MfsIterableDataset(torch.utils.data.IterableDataset):
         self.shuffle = shuffle
         self.rank = rank
         self.world_size = world_size
-        self.epoch = 0
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+        self._start_epochs()
 
     def _distributed(self) -> tuple[int, int]:
         return _distributed(self.rank, self.world_size)
@@ -452,7 +461,7 @@ class MfsIterableDataset(torch.utils.data.IterableDataset):
             yield self.maker(position, sample, epoch)
 
 
-class MfsMixture(torch.utils.data.IterableDataset):
+class MfsMixture(_Epoch, torch.utils.data.IterableDataset):
     """Several map-style datasets as one stream, each sample's source drawn by weight.
 
         mix = MfsMixture([(MfsDataset("out/mfs"), 0.8), (MfsDataset("out/kitti_raw"), 0.2)], seed=0)
@@ -506,10 +515,10 @@ class MfsMixture(torch.utils.data.IterableDataset):
             raise ValueError(f"length must be >= 0, got {length}")
         self.rank = rank
         self.world_size = world_size
-        self.epoch = 0
+        self._start_epochs()
 
     def set_epoch(self, epoch: int) -> None:
-        self.epoch = int(epoch)
+        super().set_epoch(epoch)
         for dataset in self.datasets:
             if hasattr(dataset, "set_epoch"):
                 dataset.set_epoch(epoch)

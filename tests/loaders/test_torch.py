@@ -71,6 +71,22 @@ def test_two_workers_and_two_ranks_see_every_sample_once(built) -> None:
     assert keys == Counter(open_dataset(built.root).index["key"].to_pylist())
 
 
+@pytest.mark.parametrize("kind", [MfsDataset, MfsIterableDataset])
+def test_persistent_workers_see_each_epoch(built, kind) -> None:
+    def epochs(**options) -> list[list[float]]:
+        ds = kind(built.root, augment=CROP, seed=2)
+        loader = DataLoader(ds, batch_size=4, num_workers=2, **options)
+        sums = []
+        for epoch in range(3):
+            ds.set_epoch(epoch)
+            sums.append(sorted(float(s) for batch in loader for s in batch["right"].sum((1, 2, 3))))
+        return sums
+
+    fresh = epochs()
+    assert fresh[0] != fresh[1] != fresh[2]
+    assert epochs(persistent_workers=True) == fresh
+
+
 def test_iterable_items_do_not_depend_on_workers_or_order(built) -> None:
     mapped = MfsDataset(built.root, augment=CROP, seed=4)
     mapped.set_epoch(2)
