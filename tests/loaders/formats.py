@@ -124,23 +124,28 @@ def openstereo_split(split_file: str) -> list[list[str]]:
         return [line.strip().split(" ") for line in handle.readlines()]
 
 
-def openstereo_dataset(kind: str, root: str, split_file: str, right_disp: bool = True) -> list[dict[str, np.ndarray]]:
+def openstereo_dataset(
+    kind: str, root: str, split_file: str, right_disp: bool = True, use_noc: bool = False
+) -> list[dict[str, np.ndarray]]:
     """OpenStereo's dataset classes' __getitem__, with DATA_PATH `root` and DATA_SPLIT `split_file`
-    (RETURN_RIGHT_DISP `right_disp`, where the class has it): ``os.path.join(root, x)`` for each
-    column, images Pillow RGB float32, then per `kind`:
+    (RETURN_RIGHT_DISP `right_disp`, where the class has it; KittiDataset's USE_NOC `use_noc`):
+    ``os.path.join(root, x)`` for each column, images Pillow RGB float32, then per `kind`:
 
     * ``crestereo`` ({OPENSTEREO}/crestereo_dataset.py#L19-L67): disparity cv2 UNCHANGED / 32, the
       right one at the disparity's path with every 'left' replaced by 'right';
     * ``sceneflow`` ({OPENSTEREO}/sceneflow_dataset.py#L26-L68): readpfm, no NaN allowed; right one
       by the same replace;
-    * ``kitti`` ({OPENSTEREO}/kitti_dataset.py#L19-L40): Pillow / 256; right one by replacing 'c_0'
-      with 'c_1';
+    * ``kitti`` ({OPENSTEREO}/kitti_dataset.py#L19-L40): with USE_NOC the disparity's path has
+      'disp_occ' replaced by 'disp_noc' (#L23-L24); Pillow / 256; right one by replacing 'c_0'
+      with 'c_1' in that path (#L37);
     * ``middlebury`` ({OPENSTEREO}/middlebury_dataset.py#L17-L38): readpfm, inf -> 0, and
       ``occ_mask = mask0nocc.png (beside im0.png, as L) != 255``.
     """
     samples = []
     for item in openstereo_split(split_file):
         left, right, disp_path = (os.path.join(root, x) for x in item[:3])
+        if kind == "kitti" and use_noc:
+            disp_path = disp_path.replace("disp_occ", "disp_noc")
         sample = {"path": left, "left": unimatch_read_img(left), "right": unimatch_read_img(right)}
         other = {"crestereo": "right", "sceneflow": "right", "kitti": "c_1"}.get(kind)
         paths = [disp_path] + ([disp_path.replace({"kitti": "c_0"}.get(kind, "left"), other)] if right_disp and other else [])

@@ -127,6 +127,22 @@ def test_openstereo_reads_the_split_lists_of_other_formats(output, tmp_path, fmt
                 np.testing.assert_array_equal(item["occ_mask"], sample["occluded"])
 
 
+def test_openstereo_s_kitti_dataset_with_use_noc_reads_both_non_occluded_disparities(output, tmp_path):
+    """KittiDataset with USE_NOC and RETURN_RIGHT_DISP reads disp_noc_0 and, by replacing 'c_0'
+    with 'c_1' in that path, disp_noc_1 (OpenStereo's kitti_dataset.py#L23-L38,
+    https://github.com/XiandaGuo/OpenStereo/blob/23d71c92e33ad1f80dfc42bf29f5c6a914d38769/stereo/datasets)."""
+    root, samples = output
+    export(root, tmp_path / "kitti", "kitti", progress=False)
+    found = openstereo_dataset("kitti", str(tmp_path / "kitti"), str(tmp_path / "kitti" / "openstereo_train.txt"), use_noc=True)
+    for key, item in check_found(found, samples).items():
+        sample = samples[key]
+        visible = ~sample["occluded"]
+        assert (item["disp"][sample["occluded"]] == 0).all()
+        np.testing.assert_allclose(item["disp"][visible], sample["disparity"][visible], atol=0.5 / 256 + 1e-6)
+        # the right view's pixels with a disparity are all seen by the left view: disp_noc_1 is disp_occ_1
+        np.testing.assert_allclose(item["disp_right"], sample["disparity_right"], atol=0.5 / 256 + 1e-6)
+
+
 def test_openstereo_middlebury_lists_name_each_level_s_own_files(output, tmp_path):
     root, samples = output
     export(root, tmp_path / "mb", "middlebury", progress=False)

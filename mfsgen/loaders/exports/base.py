@@ -91,6 +91,14 @@ def _computed_right(decoded: Decoded, factor: float) -> np.ndarray:
     return resampled(member(RIGHT_DISPARITY_FIELD), right, factor)
 
 
+def stored_or_computed_right(decoded: Decoded) -> np.ndarray:
+    """The right view's disparity at full resolution, (H, W) float32 px, NaN = none: the
+    ``disp_right.exr`` member, or without it the one the synthesis warp implies (`right_disparity`)."""
+    if RIGHT_DISPARITY_FIELD in decoded.members:
+        return decoded[RIGHT_DISPARITY_FIELD]
+    return _computed_right(decoded, 1.0)
+
+
 class Decoded(dict):
     """A sample's members decoded on first use, once for all of a format's files and levels;
     disparities with NaN where they have none (a right-view disparity stores 0 there)."""

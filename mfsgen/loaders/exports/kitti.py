@@ -12,6 +12,7 @@ from mfsgen.loaders.exports.base import (
     Decoded,
     ExportFormat,
     disparity_png,
+    stored_or_computed_right,
 )
 
 # KITTI stores round(256 d) in 16 bits with 0 = no ground truth: 255.996 px is the largest value.
@@ -39,8 +40,12 @@ class Kitti(ExportFormat):
     openstereo = {"openstereo_train.txt": ("left.png", "right.png", "disp.exr")}
 
     def derived_roles(self, fields: Sequence[str]) -> dict[str, str]:
-        """``disp_noc_0``: the disparity with occluded pixels 0, with ``occ.png``."""
-        return {"disp_noc_0": "training/disp_noc_0/{key}_10.png"} if OCCLUSION_FIELD in fields else {}
+        """With ``occ.png``, KITTI's non-occluded disparities: ``disp_noc_0`` (the left one with
+        occluded pixels 0) and ``disp_noc_1`` (the right one: OpenStereo's ``USE_NOC`` with
+        ``RETURN_RIGHT_DISP`` reads it)."""
+        if OCCLUSION_FIELD not in fields:
+            return {}
+        return {f"disp_noc_{n}": f"training/disp_noc_{n}/{{key}}_10.png" for n in (0, 1)}
 
     def encode_disparity(self, disparity: np.ndarray) -> tuple[bytes, int]:
         return kitti_disparity_png(disparity)
@@ -48,4 +53,9 @@ class Kitti(ExportFormat):
     def derived_files(self, prefix: str, paths: Mapping[str, str], decoded: Decoded, disparity: np.ndarray) -> dict[str, bytes]:
         if "disp_noc_0" not in paths:
             return {}
-        return {paths["disp_noc_0"]: kitti_disparity_png(np.where(decoded[OCCLUSION_FIELD], np.nan, disparity))[0]}
+        # Every right-view pixel with a disparity is the nearest surface the warp carried there from
+        # a left pixel, which the left view sees: the right view's non-occluded disparity is its whole one.
+        return {
+            paths["disp_noc_0"]: kitti_disparity_png(np.where(decoded[OCCLUSION_FIELD], np.nan, disparity))[0],
+            paths["disp_noc_1"]: kitti_disparity_png(stored_or_computed_right(decoded))[0],
+        }
