@@ -272,7 +272,9 @@ def decode_confidence(data: bytes) -> np.ndarray:
     return pixels.astype(np.float32) / np.float32(CONFIDENCE_SCALE)
 
 
-_PFM_HEADER = re.compile(rb"\A(P[Ff])\s+(\d+)\s+(\d+)\s+([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)\s")
+# The scale line's ending: line-based readers (fgets, readline) take spaces before it and a CRLF
+# with it; a lone whitespace byte is the netpbm header's minimum.
+_PFM_HEADER = re.compile(rb"\A(P[Ff])\s+(\d+)\s+(\d+)\s+([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)(?:[ \t]*\r?\n|\s)")
 
 
 def decode_pfm(data: bytes) -> np.ndarray:
@@ -292,11 +294,7 @@ def decode_pfm(data: bytes) -> np.ndarray:
     if scale == 0 or width == 0 or height == 0:
         raise ValueError(f"PFM header is invalid: {width}x{height}, scale {scale}")
     expected = width * height * 4
-    start = match.end()
-    # A CR ending the scale line comes with its LF, as line-based readers (fgets, readline) take it.
-    if data[start - 1 : start + 1] == b"\r\n":
-        start += 1
-    body = data[start : start + expected]
+    body = data[match.end() : match.end() + expected]
     if len(body) < expected:
         raise ValueError(f"PFM is truncated: {len(body)} of {expected} pixel bytes")
     pixels = np.frombuffer(body, "<f4" if scale < 0 else ">f4").reshape(height, width)

@@ -129,11 +129,12 @@ def test_disparity_at_1_256_is_under_35_percent_of_raw_float32():
     assert len(encode_disparity(dense, "exact")) > 0.8 * raw
 
 
-@pytest.mark.parametrize("first_byte", [0x0A, 0x0D, 0x41])
-@pytest.mark.parametrize("newline", [b"\n", b"\r\n"])
+@pytest.mark.parametrize("first_byte", [0x0A, 0x0D, 0x20, 0x41])
+@pytest.mark.parametrize("newline", [b"\n", b"\r\n", b" \n", b" \t\r\n"])
 def test_pfm_headers_with_lf_or_crlf_line_endings(newline, first_byte):
-    """Windows-written PFM headers end their lines in CRLF; the pixel data start after the LF,
-    also when the first pixel byte is itself a LF or CR (a float whose low byte is 0x0A / 0x0D)."""
+    """Windows-written PFM headers end their lines in CRLF, some writers put spaces before the line
+    end; the pixel data start after the LF, also when the first pixel byte is itself a LF, CR or
+    space (a float whose low byte is 0x0A / 0x0D / 0x20)."""
     values = np.random.default_rng(first_byte).uniform(-5, 300, (3, 4)).astype(np.float32)
     bits = values.view(np.uint32)
     bits[-1, 0] = (bits[-1, 0] & 0xFFFFFF00) | first_byte  # the first stored pixel: bottom row, left
