@@ -4,6 +4,7 @@ their rows, `mfsgen stats` writes its figure into the output folder, and a log g
 from __future__ import annotations
 
 import io
+import subprocess
 import sys
 
 import numpy as np
@@ -123,3 +124,30 @@ def test_a_log_gets_periodic_lines_and_a_terminal_a_bar(monkeypatch):
     assert isinstance(progress_bar(10, enabled=False), PeriodicLog)
     log = PeriodicLog(10, interval=0.0, stream=io.StringIO(), unit="samples", clock=iter([0.0, 2.0]).__next__)
     assert log.line(2.0) == "mfsgen: 0/10 samples (0 %), 0.0 samples/s"
+
+
+_INTERRUPT_WHILE_IMPORTING = """
+import sys
+
+class Interrupt:  # as a Ctrl-C arrives while mfsgen.cli's modules import
+    def find_spec(self, name, path=None, target=None):
+        if name == "mfsgen.cli":
+            raise KeyboardInterrupt
+
+sys.meta_path.insert(0, Interrupt())
+sys.argv = ["mfsgen", "--help"]
+from mfsgen.__main__ import main
+main()
+"""
+
+
+def test_a_ctrl_c_while_starting_is_one_line_and_exit_130():
+    done = subprocess.run([sys.executable, "-c", _INTERRUPT_WHILE_IMPORTING], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 130
+    assert done.stderr == "mfsgen: error: interrupted while starting; nothing was written\n"
+
+
+def test_python_m_mfsgen_is_the_command_line():
+    done = subprocess.run([sys.executable, "-m", "mfsgen", "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "Turn collections of single images into stereo training data" in done.stdout
