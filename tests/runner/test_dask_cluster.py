@@ -17,10 +17,12 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -193,3 +195,48 @@ def test_a_shard_dask_gives_up_on_stops_the_run_with_an_error():
     executor = make_executor(ExecutorSettings(backend="dask", n_jobs=1), 1, WorkerSetup(os.getpid()))
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}), gave_up, executor:
         list(executor.run(_die, [ShardTask(0)], lambda n: None))
+
+
+class _Remote:
+    """A Dask future: finished, and ``result()`` waits until ``released`` (a result lost with its
+    worker, to be computed again) or raises ``error``."""
+
+    def __init__(self, error: BaseException | None, released: threading.Event) -> None:
+        self.error, self.released = error, released
+
+    def add_done_callback(self, callback) -> None:  # noqa: ANN001
+        callback(self)
+
+    def result(self) -> str:
+        if self.error is not None:
+            raise self.error
+        self.released.wait()
+        return "recomputed"
+
+
+def test_a_result_lost_with_its_worker_does_not_hold_back_the_error_that_ends_the_run():
+    """Shard 0 finished on the worker that shard 1 killed, its result not yet fetched (Dask waits
+    for a worker to compute it again, and none is left); shard 1's KilledWorker still ends the run."""
+    from distributed import KilledWorker
+
+    from mfsgen.runner.executors import ExecutorError, ExecutorSettings, ShardTask, WorkerSetup, make_executor
+
+    released = threading.Event()
+    executor = make_executor(ExecutorSettings(backend="dask", n_jobs=2), 2, WorkerSetup(os.getpid()))
+    killed = KilledWorker("shard-1", SimpleNamespace(address="tcp://127.0.0.1:1"), 0)
+    remotes = iter([_Remote(None, released), _Remote(killed, released)])
+    executor._client = SimpleNamespace(submit=lambda call, *args, pure: next(remotes))
+    outcome: list[BaseException] = []
+
+    def run_two_shards() -> None:
+        try:
+            list(executor.run(_die, [ShardTask(0), ShardTask(1)], lambda n: None))
+        except ExecutorError as error:
+            outcome.append(error)
+
+    runner = threading.Thread(target=run_two_shards, daemon=True)
+    runner.start()
+    runner.join(timeout=DEADLINE)
+    released.set()
+    assert not runner.is_alive(), "the run waited for the lost result"
+    assert outcome and "shard 1: every Dask worker that ran it died" in str(outcome[0])

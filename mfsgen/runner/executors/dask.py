@@ -9,6 +9,7 @@ shard, and each task prepares its process itself (``WorkerSetup.prepare`` is ide
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
@@ -67,4 +68,21 @@ class DaskExecutor(Executor[R]):
 
     def submit(self, call: Callable[..., R], *args: Any) -> Future[R]:
         # a shard is not a pure function of its arguments to Dask: it writes files, so never dedupe
-        return self._client.submit(call, *args, pure=False)
+        remote = self._client.submit(call, *args, pure=False)
+        here: Future[R] = Future()
+        remote.add_done_callback(lambda done: threading.Thread(target=_fetch, args=(done, here), daemon=True).start())
+        return here
+
+
+def _fetch(remote: Any, here: Future[R]) -> None:
+    """Bring a finished task's result (or error) into ``here``, in a thread of its own.
+
+    A result still on a worker that dies is lost: Dask computes it again, on a worker that may
+    never come (the last one died), and ``result()`` waits until then. Waited for here, not in the
+    run's loop or on Dask's one callback thread, the task that killed that worker still reaches
+    the run as its error (``gave_up``) and ends it.
+    """
+    try:
+        here.set_result(remote.result())
+    except BaseException as error:  # noqa: BLE001 - handed to the run, which raises it
+        here.set_exception(error)
