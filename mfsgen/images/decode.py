@@ -42,9 +42,26 @@ _MAGIC = {
 }
 
 
+# ISO base media files (HEIF: an iPhone's .heic; AVIF) name their kind by brands in the ftyp box
+# that opens them: the major brand, then the compatible ones.
+_AVIF_BRANDS = frozenset({b"avif", b"avis"})
+_HEIF_BRANDS = frozenset({b"heic", b"heix", b"heim", b"heis", b"hevc", b"hevx", b"hevm", b"hevs", b"mif1", b"msf1"})
+
+
+def _iso_image(data: bytes) -> str | None:
+    """``AVIF`` or ``HEIF`` for a file whose ftyp box names one of their brands, else None."""
+    if data[4:8] != b"ftyp":
+        return None
+    box = data[8 : min(_u(data, 0, 4, "big"), 256)]  # major brand, minor version, compatible brands
+    brands = {box[:4]} | {box[i : i + 4] for i in range(8, len(box) - 3, 4)}
+    return "AVIF" if brands & _AVIF_BRANDS else "HEIF" if brands & _HEIF_BRANDS else None
+
+
 def _format_of(data: bytes) -> str | None:
     if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
         return "WebP"
+    if data[4:8] == b"ftyp":
+        return _iso_image(data)
     if _PNM.match(data):
         return "PNM"
     return next((name for magic, name in _MAGIC.items() if data.startswith(magic)), None)
@@ -358,6 +375,12 @@ def _corrupt(data: bytes, why: str = "") -> SampleError:
     kind = _format_of(data)
     if kind is None:
         return SampleError("decode.not_an_image", f"not an image (unknown format, starts with {data[:8].hex()})")
+    Image.init()  # registers Pillow's format plugins, the AVIF one where Pillow was built with libavif
+    if kind in ("AVIF", "HEIF") and kind not in Image.OPEN:
+        return SampleError(
+            "decode.unsupported",
+            f"{kind} image: mfsgen's decoders (OpenCV, Pillow) read no {kind} in this installation; convert it to JPEG or PNG",
+        )
     return SampleError("decode.truncated", f"corrupt or truncated {kind} file" + (f": {why}" if why else ""))
 
 
@@ -389,8 +412,35 @@ def _unsupported(data: bytes, pixels: np.ndarray) -> SampleError:
     )
 
 
+def _png_key16(header: Image.Image, data: bytes) -> tuple[int, ...] | None:
+    """The tRNS colour key of a 16-bit gray or RGB PNG as (R, G, B) 16-bit values, else None."""
+    if _format_of(data) != "PNG" or data[24:26] not in (b"\x10\x00", b"\x10\x02"):  # IHDR bit depth, colour type
+        return None
+    key = header.info.get("transparency")
+    return (key,) * 3 if isinstance(key, int) else None if key is None else tuple(key)
+
+
+def _decode_keyed16(data: bytes, key: tuple[int, ...]) -> np.ndarray:
+    """(H, W, 3) uint8 of a 16-bit PNG with colour key ``key`` ((R, G, B), 16-bit values): decoded
+    at 16 bits by OpenCV (EXIF orientation applied) and scaled to 8 bits as an opaque one is, the
+    pixels equal to the key white. Not Pillow's convert("RGBA"): it clips 16-bit gray to 255 and
+    compares RGB with the key cut to 8 bits, so the pixels near the key's colour turn white too."""
+    with quiet_opencv:
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _RGB | cv2.IMREAD_ANYDEPTH)
+    if image is None:
+        raise _corrupt(data)
+    keyed = np.all(image == np.array(key, dtype=image.dtype), axis=2)
+    rgb = _to_uint8(image, data)
+    rgb[keyed] = 255
+    return rgb
+
+
 def _decode_transparent(header: Image.Image, data: bytes) -> np.ndarray:
-    # Pillow applies every kind of transparency in convert("RGBA") (OpenCV drops a gray colour key).
+    key = _png_key16(header, data)
+    if key is not None:
+        return _decode_keyed16(data, key)
+    # Pillow applies every other kind of transparency in convert("RGBA") (OpenCV drops a gray
+    # colour key).
     try:
         rgba = np.asarray(ImageOps.exif_transpose(header).convert("RGBA"))
     except (OSError, ValueError, SyntaxError) as error:

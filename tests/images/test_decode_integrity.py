@@ -132,3 +132,31 @@ def test_images_stage_errors_have_stable_codes(tmp_path):
     with pytest.raises(SampleError) as caught:
         read_image_bytes(tmp_path, storage.DEFAULT)
     assert caught.value.code == "read.error"
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+@pytest.mark.parametrize("channels", [1, 3], ids=["gray16", "rgb16"])
+@pytest.mark.parametrize("orientation", [1, 6])
+def test_a_16_bit_png_colour_key_is_white_and_the_rest_scaled_not_clipped(channels, orientation):
+    # every 16-bit value once (256 x 256); the key 25700 (8 bits: 100) is one of them
+    values = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    key = 25700
+    _, encoded = cv2.imencode(".png", np.dstack([values] * channels))
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    trns = struct.pack(">H", key) * channels
+    # tRNS (and eXIf) right after the 33 bytes of signature and IHDR, before the pixels
+    data = (
+        encoded.tobytes()[:33]
+        + _png_chunk(b"eXIf", exif.tobytes().removeprefix(b"Exif\x00\x00"))
+        + _png_chunk(b"tRNS", trns)
+        + encoded.tobytes()[33:]
+    )
+    rgb = decode_image(data)
+    shown = values if orientation == 1 else np.rot90(values, -1)  # 6: turned 90° clockwise
+    expected = np.where(shown == key, 255, (shown.astype(np.uint32) + 128) // 257)
+    assert rgb.shape == (256, 256, 3)
+    assert np.array_equal(rgb, np.dstack([expected] * 3))

@@ -1,10 +1,12 @@
 import csv
+import io
 
 import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from PIL import Image, features
 
 from mfsgen.common.failures import SampleError
 from mfsgen.images.decode import decode_image
@@ -159,3 +161,22 @@ def test_reduced_decode_is_the_smallest_dct_scale_covering_the_request():
     assert np.abs(reduced.astype(int) - full).mean() < 2  # close, not identical
     assert decode_image(jpeg, at_least=(700, 500)).shape == (600, 1000, 3)
     assert decode_image(jpeg, at_least=(140, 200)).shape == (300, 500, 3)
+
+
+def test_a_heif_file_is_named_as_such():
+    heic = b"\x00\x00\x00\x18ftypheic\x00\x00\x00\x00mif1heic" + bytes(100)  # an iPhone photo's first box
+    with pytest.raises(SampleError, match="HEIF image: mfsgen's decoders .* read no HEIF") as caught:
+        decode_image(heic)
+    assert caught.value.code == "decode.unsupported"
+    with pytest.raises(SampleError, match="not an image"):  # an MP4 video: no image brand
+        decode_image(b"\x00\x00\x00\x18ftypmp42\x00\x00\x00\x00isommp42" + bytes(50))
+
+
+@pytest.mark.skipif(not features.check("avif"), reason="this Pillow was built without AVIF")
+def test_an_avif_file_decodes_and_a_cut_one_is_truncated():
+    avif = io.BytesIO()
+    Image.new("RGB", (40, 30), (200, 10, 10)).save(avif, "AVIF")
+    assert decode_image(avif.getvalue()).shape == (30, 40, 3)
+    with pytest.raises(SampleError, match="corrupt or truncated AVIF file") as caught:
+        decode_image(avif.getvalue()[:60])
+    assert caught.value.code == "decode.truncated"
