@@ -20,7 +20,7 @@ from mfsgen.common.jsonio import load_json
 from mfsgen.runner.manifest import ResolvedManifest, dump, fingerprint
 from mfsgen.runner.safety import link_problems, output_problems
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, IngestError, list_inputs
+from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, UNLISTED_IMAGE_EXTENSIONS, IngestError, list_inputs
 
 
 @dataclass(frozen=True)
@@ -34,11 +34,22 @@ class InputCount:
     failures: Counter[str] = field(default_factory=Counter)
     error: str | None = None  # the source cannot be listed at all
     case_only: int = 0  # files of a local folder its glob leaves out for letter case alone
+    # files of a local folder without a glob in formats it is not walked for, by extension
+    unlisted: Counter[str] = field(default_factory=Counter)
 
-    def _case_hint(self) -> str:
-        if not self.case_only:
-            return ""
-        return f"; {self.case_only} more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)"
+    def _hints(self) -> str:
+        hints = []
+        if self.case_only:
+            hints.append(
+                f"{self.case_only} more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)"
+            )
+        if self.unlisted:
+            kinds = ", ".join(f"{suffix} {n}" for suffix, n in sorted(self.unlisted.items()))
+            hints.append(
+                f"{sum(self.unlisted.values())} files of formats a folder is not walked for are left out ({kinds}): "
+                "convert them, or list them in a .txt to try them"
+            )
+        return "".join(f"; {hint}" for hint in hints)
 
     def line(self) -> str:
         """``inputs[0] photos/: 12 images, 2 ruled out by listing (list.missing 2)``"""
@@ -47,7 +58,7 @@ class InputCount:
         failed = sum(self.failures.values())
         codes = ", ".join(f"{code} {n}" for code, n in self.failures.most_common())
         ruled_out = f", {failed} ruled out by listing ({codes})" if failed else ""
-        return f"{self.where} {self.source['path']}: {self.entries - failed} images{ruled_out}{self._case_hint()}"
+        return f"{self.where} {self.source['path']}: {self.entries - failed} images{ruled_out}{self._hints()}"
 
     def problem(self) -> str | None:
         """Why this input gives a run nothing to do, else None."""
@@ -56,9 +67,9 @@ class InputCount:
         is_list = str(self.source["path"]).lower().endswith(LIST_SUFFIXES)
         if self.entries == 0:
             if "glob" in self.source:
-                return f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}{self._case_hint()}"
+                return f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}{self._hints()}"
             what = "the list has no entries" if is_list else f"no file ends in {' '.join(IMAGE_EXTENSIONS)}"
-            return f"{self.where}.path: {self.source['path']} lists no images ({what})"
+            return f"{self.where}.path: {self.source['path']} lists no images ({what}){self._hints()}"
         if sum(self.failures.values()) == self.entries:
             codes = ", ".join(f"{code} {n}" for code, n in self.failures.most_common())
             hint = ""
@@ -89,8 +100,18 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
             counts.append(InputCount(where, source, error=f"cannot list {path}: {error}"))
             continue
         failures = Counter(image.error_code for image in images if image.error_code)
-        counts.append(InputCount(where, source, len(images), failures, case_only=_case_only(source)))
+        counts.append(InputCount(where, source, len(images), failures, case_only=_case_only(source), unlisted=_unlisted(source)))
     return counts
+
+
+def _unlisted(source: Mapping[str, Any]) -> Counter[str]:
+    """Files of a local folder input without a glob in `UNLISTED_IMAGE_EXTENSIONS`, by extension
+    (lower case): images of the collection the run will not see."""
+    path = source["path"]
+    if "glob" in source or "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
+        return Counter()
+    suffixes = (p.suffix.lower() for p in storage.local_path(path).expanduser().rglob("*") if not p.is_dir())
+    return Counter(suffix for suffix in suffixes if suffix in UNLISTED_IMAGE_EXTENSIONS)
 
 
 def _case_only(source: Mapping[str, Any]) -> int:

@@ -41,6 +41,10 @@ from mfsgen.sources.recipes import RECIPES, RecipeError
 # GIF: OpenCV and Pillow read it; an animation gives its first frame (mfsgen.images.decode).
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm", ".pgm", ".pnm")
 LIST_SUFFIXES = (".txt", ".csv", ".parquet")
+# Phone, camera and web image formats a folder is not walked for (mfsgen does not promise to
+# decode them): `mfsgen validate` counts them, so that a folder of iPhone photos (.heic) beside
+# JPEGs does not lose them unsaid.
+UNLISTED_IMAGE_EXTENSIONS = (".heic", ".heif", ".avif", ".jxl", ".jp2", ".dng", ".cr2", ".nef", ".arw")
 
 
 class IngestError(ValueError):

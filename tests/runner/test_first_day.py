@@ -274,3 +274,18 @@ def test_run_dry_run_checks_as_validate_does_and_writes_nothing(tmp_path):
     refused = invoke("run", str(empty), "--dry-run", "--out", str(tmp_path / "elsewhere"))
     assert refused.exit_code == 1 and "matched nothing" in refused.stderr
     assert not out.exists() and not (tmp_path / "elsewhere").exists()
+
+
+def test_validate_counts_images_of_formats_a_folder_is_not_walked_for(tmp_path):
+    folder = tmp_path / "phone"
+    (folder / "2024").mkdir(parents=True)
+    cv2.imwrite(str(folder / "a.jpg"), photo(0))
+    for name in ("IMG_1.HEIC", "2024/IMG_2.heic", "b.avif", "notes.txt"):
+        (folder / name).write_bytes(b"\0" * 64)
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder)}], tmp_path / "out")
+    result = invoke("validate", str(manifest))
+    hint = "3 files of formats a folder is not walked for are left out (.avif 1, .heic 2): convert them, or list them in a .txt"
+    assert result.exit_code == 0 and f"{folder}: 1 images; {hint}" in result.stdout
+    (folder / "a.jpg").unlink()
+    none = invoke("validate", str(manifest))
+    assert none.exit_code == 1 and f"{folder} lists no images (no file ends in .jpg" in none.stderr and hint in none.stderr
