@@ -153,6 +153,9 @@ class CollectionImages:
         self.inputs = inputs
         self.loader = loader
         self._cache: OrderedDict[int, np.ndarray] = OrderedDict()
+        # images whose file is broken (a SampleError, not a storage error that may pass): not
+        # read again for each sample that draws them (a 20 MB file, libpng's line on stderr)
+        self._unusable: set[int] = set()
         self.index = 0
 
     def for_sample(self, index: int) -> CollectionImages:
@@ -174,9 +177,13 @@ class CollectionImages:
         for _ in range(BACKGROUND_ATTEMPTS):
             other = int(rng.integers(len(self.inputs) - 1))
             other += other >= self.index  # uniform over every index but this one
+            if other in self._unusable:
+                continue
             try:
                 return self._image(other), self.inputs[other].source
-            except Exception:  # an image that cannot serve is its own row's problem
+            except SampleError:  # an image that cannot serve is its own row's problem
+                self._unusable.add(other)
+            except Exception:  # noqa: BLE001, S112 - as a storage error: drawn again
                 continue
         # Deterministic like the draws (a function of the seed and the input list only).
         mirrored = f"{item.source} (mirrored: no other image decoded in {BACKGROUND_ATTEMPTS} draws)"

@@ -67,3 +67,25 @@ def test_left_views_decode_as_the_setting_says(tmp_path, mode):
     assert sample.orig_size == full.orig_size == (2000, 3000)  # the file's size, as displayed
     difference = np.abs(sample.image.astype(int) - full.image).mean()
     assert difference == 0 if mode == "full" else 0 < difference < 2
+
+
+def test_a_broken_background_is_read_once_and_the_draws_stay_the_same(tmp_path):
+    """A file that cannot serve as a fill background is not read again when drawn again; the
+    draws (a function of the seed) and what they give are those of a fresh collection's."""
+    write_jpeg(tmp_path / "good.jpg", (64, 48), seed=1)
+    (tmp_path / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0" + bytes(64))
+    names = ("self.jpg", "broken.jpg", "good.jpg")
+    write_jpeg(tmp_path / "self.jpg", (64, 48), seed=2)
+    inputs = [InputImage(i, str(tmp_path), name, "test") for i, name in enumerate(names)]
+    reads: list[str] = []
+
+    class CountingLoader(ImageLoader):
+        def load(self, item, **options):  # noqa: ANN001, ANN003, ANN202
+            reads.append(item.source)
+            return super().load(item, **options)
+
+    kept = CollectionImages(inputs, CountingLoader(ImageSettings())).for_sample(0)
+    for seed in range(12):
+        fresh = CollectionImages(inputs, ImageLoader(ImageSettings())).for_sample(0)
+        assert kept.draw(np.random.default_rng(seed))[1] == fresh.draw(np.random.default_rng(seed))[1]
+    assert reads.count("broken.jpg") == 1 and reads.count("good.jpg") == 1
