@@ -183,7 +183,7 @@ class CollectionImages:
                 return self._image(other), self.inputs[other].source
             except SampleError:  # an image that cannot serve is its own row's problem
                 self._unusable.add(other)
-            except Exception:  # noqa: BLE001, S112 - as a storage error: drawn again
+            except Exception:  # a storage error (it may pass): drawn again
                 continue
         # Deterministic like the draws (a function of the seed and the input list only).
         mirrored = f"{item.source} (mirrored: no other image decoded in {BACKGROUND_ATTEMPTS} draws)"
