@@ -158,7 +158,9 @@ DEFAULT_PNG_LEVEL = 1
 # libdeflate, ~2x faster than zlib at a smaller size (bench/bench_encode.py); a standard PNG.
 # libdeflate, not ISA-L (faster still): ISA-L's deflate of the same rows came out a few bytes
 # different in about one process in 25 to 60 (the same in every call of that process; none of 80
-# with address randomisation off), which broke the same bytes whatever the workers.
+# with address randomisation off), which broke the same bytes whatever the workers. It is a match
+# or two among the first few hundred bytes (the Huffman tables alike), whatever fills ISA-L's
+# stream and level buffers and wherever they lie, with the same CPU dispatch (intel/isa-l#140).
 PNG_ENCODERS = {"opencv": range(10), "libdeflate": range(13)}
 DEFAULT_PNG_ENCODER = "libdeflate"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
