@@ -244,6 +244,19 @@ def read_table(path: str | os.PathLike[str], *, store: Storage = DEFAULT) -> pa.
     return table if table.schema.remove_metadata() == target else read_parquet(path, schema=target, store=store)
 
 
+def _extension_name(kind: pa.DataType) -> str | None:
+    """The name of an Arrow extension type ``kind`` is or holds (a list's items, a struct's
+    fields, a dictionary's values), else None. A registered extension type turns values into
+    Python objects its own way (Ray Data's ``arrow_pickled_object`` unpickles them), so a file
+    naming one could run code when read."""
+    if isinstance(kind, pa.BaseExtensionType):
+        return str(kind.extension_name)
+    if isinstance(kind, pa.DictionaryType):
+        return _extension_name(kind.value_type)
+    found = (_extension_name(kind.field(i).type) for i in range(kind.num_fields))
+    return next((name for name in found if name is not None), None)
+
+
 def read_parquet(
     path: str | os.PathLike[str], schema: pa.Schema | None = None, columns: list[str] | None = None, *, store: Storage = DEFAULT
 ) -> pa.Table:
@@ -251,9 +264,16 @@ def read_parquet(
     indexes are small), and only a regular file (`mfsgen.common.confined.open_regular`). The whole
     table (no `columns`) keeps the file's recorded rows digest, for `digest_problem` (over the
     file's own columns: those of ``schema`` it lacks, as in a file written before they joined
-    `SCHEMA`, read as nulls)."""
+    `SCHEMA`, read as nulls). ValueError for a column of an Arrow extension type (`_extension_name`)."""
     source = pa.BufferReader(store.read_bytes(path))  # locally too: a FIFO is refused, not waited on
     table = pq.read_table(source, schema=schema, columns=columns)
+    for field in table.schema:
+        extension = _extension_name(field.type)
+        if extension is not None:
+            raise ValueError(
+                f"{path}: column {field.name!r} has Arrow extension type {extension!r}, which no mfsgen index holds: "
+                "refused (reading its values runs that type's code, which may unpickle them)"
+            )
     if columns is None:
         metadata = pq.read_metadata(source)
         recorded = (metadata.metadata or {}).get(ROWS_DIGEST_KEY)
