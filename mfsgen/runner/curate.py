@@ -47,7 +47,10 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
-from mfsgen.common.steps import ShardTask
+from mfsgen.common.steps import SameForEveryShard, ShardTask
+from mfsgen.depth.sources import CacheSource
+from mfsgen.depth.step import DepthStep
+from mfsgen.depth.step import network as depth_network
 from mfsgen.evaluation.benchmarks import GroundTruth, get_benchmark
 from mfsgen.evaluation.evaluate import score_prediction
 from mfsgen.evaluation.protocol import Protocol, rules_for
@@ -381,7 +384,7 @@ class Regenerator:
     samples, that round's seed rule and its staging folder."""
 
     def __init__(self, context: RunContext) -> None:
-        self.context = context
+        self.context = _reading_outside_caches(context)
         self.inputs: Sequence[InputImage] = process_resources(context).inputs  # type: ignore[assignment]
 
     @classmethod
@@ -421,6 +424,22 @@ class Regenerator:
             store=self.context.storage,
         )
         return {row["index"] for row in staged.to_pylist() if row["curate_round"] == round_}
+
+
+def _reading_outside_caches(context: RunContext) -> RunContext:
+    """``context`` whose depth step only reads a depth cache outside OUT (``depth.cache_dir`` in
+    the resolved manifest, which is the output folder's word, not the user's): a regenerated
+    sample keeps its depth, which the run cached there, and a map missing there fails that
+    sample's regeneration (``depth.cache_missing``: it keeps its members) instead of being
+    written outside OUT. A cache inside OUT, or none, leaves ``context`` as it is."""
+    settings = context.settings().get(DepthStep.name)
+    if settings is None or settings.precomputed is not None:
+        return context
+    model = depth_network(settings, process_resources(context))
+    folder = model.cache_dir
+    if folder is None or storage.relative_to(storage.absolute(folder), storage.absolute(context.out_dir)) is not None:
+        return context
+    return replace(context, services={DepthStep.name: SameForEveryShard(CacheSource(model, folder, {}, record_path=True))})
 
 
 def _run_name(layout: OutputLayout) -> str:
