@@ -113,30 +113,38 @@ def get_method(name: str, *, load: bool = True) -> Method:
     """The method ``name``: one of `METHODS`, or ``module:ATTRIBUTE`` naming a `Method` of the
     user's own (whose ``name`` is that text, so that its samples record where it lives).
 
-    load: import the module (a pipeline the user runs names it); without, only a module already
-    imported is used (online loading: an output folder that names a module never imports it).
+    load: import the module (a pipeline the user runs names it); without, only an attribute a module
+    already imported holds is used (online loading: an output folder that names a module never
+    imports it, nor makes a module's ``__getattr__`` import one).
     SampleError ``synthesis.unknown_method`` otherwise."""
     if name in METHODS:
         return METHODS[name]
-    module_name, colon, _ = str(name).partition(":")
+    module_name, colon, attribute = str(name).partition(":")
     if not colon:
         raise SampleError(
             "synthesis.unknown_method",
             f"unknown synthesis method {name!r}; known: {sorted(METHODS)}, or module:METHOD{did_you_mean(name, METHODS)}",
         )
-    if not load and module_name not in sys.modules:
-        raise SampleError(
-            "synthesis.unknown_method",
-            f"synthesis method {name!r}: import {module_name} first (mfsgen imports no code an output names)",
-        )
+    expected = f"a mfsgen.synthesis.methods.Method named {name!r}"
+    if not load:
+        module = sys.modules.get(module_name)
+        if module is None:
+            raise SampleError(
+                "synthesis.unknown_method",
+                f"synthesis method {name!r}: import {module_name} first (mfsgen imports no code an output names)",
+            )
+        # the module's own namespace, not getattr: a module's __getattr__ may import (scipy's submodules)
+        found = vars(module).get(attribute)
+        if not (isinstance(found, Method) and found.name == name):
+            raise SampleError("synthesis.unknown_method", f"synthesis method {name!r} is not {expected}")
+        return found
     try:
-        expected = f"a mfsgen.synthesis.methods.Method named {name!r}"
-        found: Method = import_named(
+        method: Method = import_named(
             name, "synthesis method", lambda found: isinstance(found, Method) and found.name == name, expected
         )
     except ImportPathError as error:
         raise SampleError("synthesis.unknown_method", str(error)) from error
-    return found
+    return method
 
 
 def recorded_settings(settings: Any) -> dict[str, Any]:

@@ -108,6 +108,16 @@ def test_online_loading_never_imports_a_method_an_output_names(my_extensions):
     assert get_method(SHIFT, load=False) is my_extensions.SHIFT  # imported by this module
 
 
+def test_online_loading_never_calls_an_imported_modules_getattr(monkeypatch):
+    lazy = type(sys)("lazy_methods")  # as scipy's __init__: a name it lacks imports a submodule
+    asked: list[str] = []
+    lazy.__getattr__ = asked.append  # type: ignore[attr-defined]
+    monkeypatch.setitem(sys.modules, "lazy_methods", lazy)
+    with pytest.raises(ValueError, match="synthesis method 'lazy_methods:stats' is not a mfsgen.synthesis.methods.Method"):
+        get_method("lazy_methods:stats", load=False)
+    assert asked == []
+
+
 def test_the_needs_and_gives_check_covers_extension_fields(tmp_path):
     asked = _manifest(tmp_path, ["images", "depth", "synthesis", {"encode": {"optional_members": ["edges.png"]}}])
     with pytest.raises(ValueError, match="encode: needs edge_map, which no step before it gives"):
