@@ -70,9 +70,13 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
         layout = OutputLayout(folder, store)
         dataset = open_dataset(folder, status=None, storage_options=store.options(folder))
         stats = [read_stats(layout, int(shard)) for shard in sorted(set(dataset.index["shard"].to_pylist()))]
-        if any(entry is None for entry in stats):
-            raise MergeError(f"{folder} has a shard without its stats: run `mfsgen verify {folder}`, or rerun it to finish it")
-        runs = {(entry["fingerprint"], entry["inputs_sha256"]) for entry in stats if entry is not None}
+        named = {_run_of(entry) for entry in stats}
+        runs = {run for run in named if run is not None}
+        if None in named:
+            raise MergeError(
+                f"{folder} has a shard without its stats (or stats naming no run): "
+                f"run `mfsgen verify {folder}`, or rerun it to finish it"
+            )
         if len(runs) > 1:
             raise MergeError(f"{folder} holds the shards of several runs: run `mfsgen verify {folder}`")
         fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
@@ -82,6 +86,12 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
         offset += int(positions.max()) + 1 if len(positions) else 0
         shard_offset += int(shards.max()) + 1 if len(shards) else 0
     return parts
+
+
+def _run_of(stats: Mapping[str, Any] | None) -> tuple[str, str] | None:
+    """The run a shard's stats name (fingerprint, inputs_sha256), None for missing or other stats."""
+    fingerprint, inputs_sha256 = (stats or {}).get("fingerprint"), (stats or {}).get("inputs_sha256")
+    return (fingerprint, inputs_sha256) if isinstance(fingerprint, str) and isinstance(inputs_sha256, str) else None
 
 
 def _check_depth_cache(folder: str, paths: Sequence[str | None]) -> None:

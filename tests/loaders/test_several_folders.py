@@ -5,6 +5,7 @@ or a glob) and `mfsgen merge`: keys unique, the same samples either way, the mer
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 from pathlib import Path
 
@@ -142,3 +143,15 @@ def test_merge_never_writes_where_an_index_row_points(parts, tmp_path):
     with pytest.raises(MergeError, match="not a depth-cache path"):
         merge([forged / "out", parts[1]], tmp_path / "deep" / "er" / "merged")
     assert not (tmp_path / "escaped.exr").exists() and not (tmp_path / "deep").exists()  # refused before writing
+
+
+@pytest.mark.parametrize("stats", [{"ok": 3}, {"fingerprint": ["x"], "inputs_sha256": "y"}])
+def test_merge_refuses_shard_stats_that_name_no_run_in_one_line(parts, tmp_path, stats):
+    """Stats without their run's fingerprint (hand-edited, or not mfsgen's): a MergeError naming
+    the folder, before anything is written (was a KeyError traceback)."""
+    edited = tmp_path / "edited"
+    shutil.copytree(parts[0].parent, edited)
+    (edited / "out" / "shards" / "000000_stats.json").write_text(json.dumps(stats))
+    with pytest.raises(MergeError, match="has a shard without its stats .or stats naming no run.: run `mfsgen verify"):
+        merge([edited / "out", parts[1]], tmp_path / "merged")
+    assert not (tmp_path / "merged").exists()
