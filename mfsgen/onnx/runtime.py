@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import importlib.metadata
+import re
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -37,6 +38,11 @@ ACCELERATOR_PROVIDERS = frozenset(AUTO_PROVIDERS) - {"CPUExecutionProvider"}
 # and the one installed last decides which providers exist (CUDA disappears when the CPU package
 # lands over the GPU one).
 RUNTIME_DISTRIBUTIONS = ("onnxruntime", "onnxruntime-gpu", "onnxruntime-directml", "onnxruntime-openvino")
+# Older runtimes read a model's external data (its weights in other files) from wherever the model
+# says: `../../x`, an absolute path, a link leading out (1.24 refuses those for dense tensors, 1.27
+# for sparse ones too). A downloaded model could so read the user's files into its weights. Checked
+# at each session, because a swapped distribution (onnxruntime-gpu) escapes pip's requirement.
+MIN_RUNTIME = (1, 27)
 
 
 def installed_runtimes(version: Callable[[str], str] = importlib.metadata.version) -> list[str]:
@@ -109,9 +115,21 @@ def sessions_created() -> int:
     return _sessions_created
 
 
+def check_runtime_version(version: str) -> None:
+    """ModelSpecError for an ONNX Runtime ``version`` older than `MIN_RUNTIME`."""
+    found = tuple(int(part) for part in re.findall(r"\d+", version)[:2])
+    if found < MIN_RUNTIME:
+        raise ModelSpecError(
+            f"onnxruntime {version} loads a model's external data from outside its folder (a model could read "
+            f"your files); mfsgen needs {'.'.join(map(str, MIN_RUNTIME))} or later: pip install -U onnxruntime "
+            "(or onnxruntime-gpu, whichever is installed)"
+        )
+
+
 def create_session(path: Path, providers: Sequence[str], threads: int | None) -> ort.InferenceSession:
     """An ONNX Runtime session: ``threads`` intra-op threads (None: all cores), one inter-op."""
     global _sessions_created
+    check_runtime_version(ort.__version__)
     _sessions_created += 1
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads or 0
