@@ -34,12 +34,14 @@ from mfsgen.common.atomic import LinkedFileError, open_in_place
 from mfsgen.common.failures import RunLevelError
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import Bar, progress_bar
+from mfsgen.common.software import software
 from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor
+from mfsgen.runner.executors.workers import check_workers
 from mfsgen.runner.manifest import ResolvedManifest
 from mfsgen.runner.shard import RunContext, adopt_process_resources, inputs_digest, prepare_process, process_shard
 from mfsgen.shards import index as index_stage
@@ -107,6 +109,7 @@ class RunPlan:
             steps=manifest.steps,
             cache_dirs=self.cache_dirs,
             storage=self.storage,
+            software=software() if self.executor.remote else None,
         )
 
 
@@ -369,8 +372,8 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     started: list[Service] = []
     completed = False
     try:
-        if prepared.tasks:
-            executor.check_output(run_plan.layout.root, run_plan.layout.is_local)
+        if prepared.tasks:  # before any service works on the shards' images
+            check_workers(executor, prepared.context, prepared.resources.inputs)
         handles = {}
         tasks: Iterable[ShardTask] = prepared.tasks
         for service in prepared.services:
@@ -395,7 +398,7 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     finally:
         for service in reversed(started):  # however the tasks ended
             service.stop(completed)
-        executor.stop()  # what check_output or a service connected before the executor's block (Ray)
+        executor.stop()  # what check_workers or a service connected before the executor's block (Ray)
 
 
 def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], seconds: float) -> dict[str, Any]:

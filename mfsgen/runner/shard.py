@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import socket
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -21,7 +22,9 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mfsgen.common.failures import RunLevelError
 from mfsgen.common.memory import keep_freed_memory
+from mfsgen.common.software import differences, software
 from mfsgen.common.steps import (
     InputRecord,
     Sample,
@@ -58,7 +61,9 @@ class RunContext:
     cache_dirs: the run's caches by purpose (``depth``, ``inpaint``). storage: the storage options
     of the output, the depth cache and every input (`RunPlan.storage`). services: the handles of
     the services the run's process started, by name; each gives a shard's steps what they are
-    handed (``StepResources.provided``).
+    handed (``StepResources.provided``). software: the run's process's software
+    (`mfsgen.common.software.software`) when workers may be on other machines, which each
+    shard task checks its own against (None: nothing to check).
     """
 
     out_dir: str
@@ -73,6 +78,7 @@ class RunContext:
     cache_dirs: Mapping[str, str]
     storage: Storage
     services: Mapping[str, ServiceHandle] = field(default_factory=dict)
+    software: Mapping[str, str] | None = None
 
     @property
     def layout(self) -> OutputLayout:
@@ -340,6 +346,9 @@ def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[i
     picklable callback such as `progress.QueueProgress`).
     """
     started = time.perf_counter()
+    if context.software is not None and (skew := differences(context.software, software())):
+        where, what = socket.gethostname(), "; ".join(skew)
+        raise RunLevelError(f"the worker on {where} has other software than the run ({what}): it would write other bytes")
     prepare_process(context)
     layout, shard = context.layout, task.shard
     resources = process_resources(context)

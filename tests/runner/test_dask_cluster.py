@@ -13,13 +13,14 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from types import SimpleNamespace
@@ -28,7 +29,7 @@ import pytest
 
 from mfsgen.common import storage
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.runner.run import run
+from mfsgen.runner.run import RunError, run
 from tests.helpers.photos import write_photos
 from tests.helpers.s3 import assert_same_run, bucket_storage, s3_bucket
 
@@ -53,16 +54,19 @@ def _environment(folder: Path) -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT), "TMPDIR": str(folder / "tmp")}
 
 
-def _start(command: list[str], folder: Path) -> subprocess.Popen:
-    """A process of the cluster in its own working folder."""
-    env = _environment(folder)
+def _start(command: list[str], folder: Path, changes: Mapping[str, str] | None = None) -> subprocess.Popen:
+    """A process of the cluster in its own working folder (``changes``: to its environment)."""
+    env = _environment(folder) | dict(changes or {})
     with open(folder / "log.txt", "w") as log:  # the process writes its own copy of the descriptor
         return subprocess.Popen(command, cwd=folder, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
 
 
 @contextmanager
-def _cluster(tmp_path: Path) -> Iterator[tuple[str, list[subprocess.Popen]]]:
-    """(scheduler address, the two worker processes); everything is stopped on the way out."""
+def _cluster(
+    tmp_path: Path, wraps: Sequence[Sequence[str]] = ((), ()), changes: Sequence[Mapping[str, str]] = ({}, {})
+) -> Iterator[tuple[str, list[subprocess.Popen]]]:
+    """(scheduler address, the two worker processes), each run under its ``wraps`` command (e.g.
+    another mount namespace) with its environment ``changes``; everything is stopped on the way out."""
     port = _free_port()
     address = f"tcp://127.0.0.1:{port}"
     dask = [sys.executable, "-m", "dask"]
@@ -72,11 +76,12 @@ def _cluster(tmp_path: Path) -> Iterator[tuple[str, list[subprocess.Popen]]]:
     try:
         workers = [
             _start(
-                [*dask, "worker", address, "--nthreads", "1", "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"]
+                [*wrap, *dask, "worker", address, "--nthreads", "1", "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"]
                 + ["--local-directory", str(tmp_path / f"worker{i}" / "dask"), "--death-timeout", "30"],
                 tmp_path / f"worker{i}",
+                change,
             )
-            for i in range(2)
+            for i, (wrap, change) in enumerate(zip(wraps, changes, strict=True))
         ]
         processes += workers
         yield address, workers
@@ -240,3 +245,63 @@ def test_a_result_lost_with_its_worker_does_not_hold_back_the_error_that_ends_th
     released.set()
     assert not runner.is_alive(), "the run waited for the lost result"
     assert outcome and "shard 1: every Dask worker that ran it died" in str(outcome[0])
+
+
+def _other_mfsgen(folder: Path) -> Path:
+    """A copy of this checkout's mfsgen with one file changed, as another commit of the same
+    version: the folder to put on a worker's PYTHONPATH."""
+    shutil.copytree(ROOT / "mfsgen", folder / "mfsgen", ignore=shutil.ignore_patterns("__pycache__"))
+    with open(folder / "mfsgen" / "synthesis" / "mfs.py", "a") as changed:
+        changed.write("\n# another commit\n")
+    return folder
+
+
+@pytest.mark.slow
+def test_a_worker_that_differs_from_the_run_is_refused_by_name_before_any_shard(tmp_path, monkeypatch):
+    """One worker runs another mfsgen, in a mount namespace that hides the local folder of the
+    inputs and the output, without the module of the user's step that the run's process has: the
+    run stops before any shard with one error naming that worker and each difference; the other
+    worker, which has all of it, is not named."""
+    from tests.runner.test_architecture_example import example_blocks
+
+    disk = tmp_path / "disk"
+    photos, out = disk / "photos", disk / "out"
+    write_photos(photos, 2)
+    hide = f'mount -t tmpfs none {disk} && exec "$@"'
+    try:
+        subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", hide, "sh", "true"], check=True)
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("this machine cannot make mount namespaces (unshare)")
+    module, pipeline = example_blocks()
+    (tmp_path / "head").mkdir()
+    (tmp_path / "head" / "my_filters.py").write_text(module)
+    (tmp_path / "head" / "bright.yaml").write_text(pipeline)
+    monkeypatch.syspath_prepend(str(tmp_path / "head"))  # only this process imports the step's module
+    blind = ["unshare", "--mount", "--propagation", "private", "sh", "-c", hide, "sh"]
+    same = {"PYTHONPATH": f"{tmp_path / 'head'}:{ROOT}"}
+    other = {"PYTHONPATH": f"{_other_mfsgen(tmp_path / 'other')}:{ROOT}"}
+    with _cluster(tmp_path / "cluster", wraps=((), blind), changes=(same, other)) as (address, _):
+        from distributed import Client
+
+        with Client(address, timeout=DEADLINE) as client:
+            client.wait_for_workers(2, timeout=DEADLINE)
+            folders = client.run(os.getcwd)  # worker0's, worker1's
+            good, bad = sorted(folders, key=folders.__getitem__)
+        raw = {
+            "name": "skew",
+            "pipeline": str(tmp_path / "head" / "bright.yaml"),
+            "inputs": [{"path": str(photos)}],
+            "output": {"dir": str(out), "samples_per_shard": 1},
+            "executor": {"backend": "dask", "address": address, "n_jobs": 2},
+            "images": {"min_size": [128, 80], "max_long_side": 160},
+            "depth": {"model": "builtin"},
+        }
+        with pytest.raises(RunError) as refused:
+            run(manifest_module.validate(raw, allow_import=["my_filters"]), progress=False)
+    message = str(refused.value)
+    assert "\n" not in message and good not in message and message.startswith(f"the Dask workers at {bad}: "), message
+    assert "other software (mfsgen 0.1.0 (files " in message and "it would write other bytes" in message
+    assert "cannot load the run's steps (ModuleNotFoundError: No module named 'my_filters')" in message
+    assert f"output.dir {out} is a local folder it does not see" in message
+    assert f"does not see the input images {photos / 'photo_00.jpg'}" in message
+    assert not list((out / "shards").glob("*.tar")) and not list(out.glob(".worker-probe-*"))

@@ -265,3 +265,65 @@ def test_a_dask_address_where_no_scheduler_answers_names_the_setting():
         address = f"tcp://127.0.0.1:{closed.getsockname()[1]}"
         with pytest.raises(ExecutorError, match=f"executor.address '{address}': cannot join a Dask scheduler"):
             DaskExecutor(1, 1, WorkerSetup(os.getpid()), address).start()
+
+
+class LateWorkers(Executor):
+    """Workers on other machines, none there when the run checks them (they join later): threads
+    of this process standing in for them."""
+
+    name = "late"
+
+    @property
+    def remote(self) -> bool:
+        return True
+
+    def start(self) -> None:
+        self.pool = ThreadPoolExecutor(self.jobs)
+
+    def stop(self) -> None:
+        if hasattr(self, "pool"):
+            self.pool.shutdown(wait=True)
+
+    def submit(self, call: Callable[..., Any], *args: Any) -> Future[Any]:
+        return self.pool.submit(call, *args)
+
+
+def test_a_worker_with_other_software_that_joins_after_the_check_stops_the_run_before_writing(tmp_path, monkeypatch):
+    """Its first shard task compares its software with the run's (an autoscaled cluster's node
+    that was not there when the run checked its workers): one error line, no shard written."""
+    from mfsgen.common.software import software
+    from mfsgen.runner import manifest as manifest_module
+    from mfsgen.runner import shard
+    from mfsgen.runner.run import RunError, run
+
+    write_photos(tmp_path / "photos", 2)
+    monkeypatch.setattr(shard, "software", lambda: {**software(), "numpy": "1.26.0"})  # the worker's process
+    raw = {
+        "name": "late",
+        "inputs": [{"path": str(tmp_path / "photos")}],
+        "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 1},
+        "executor": {"backend": f"{__name__}:LateWorkers", "n_jobs": 2},
+        "images": {"min_size": [128, 80], "max_long_side": 160},
+        "depth": {"model": "builtin"},
+    }
+    resolved = manifest_module.validate(raw, allow_import=[__name__])
+    expected = f"has other software than the run \\(numpy 1.26.0 here, {software()['numpy']} in the run\\): it would write"
+    with pytest.raises(RunError, match=expected):
+        run(resolved, progress=False)
+    assert not list((tmp_path / "out" / "shards").glob("*.tar"))
+
+
+def test_a_ray_cluster_without_a_cpu_stops_the_run_naming_it_instead_of_waiting_for_ever(monkeypatch):
+    """Each shard task needs a CPU: Ray keeps them pending for ever on a cluster with none (a head
+    started with --num-cpus 0 and no worker node); the run waits CPU_WAIT_SECONDS for an autoscaler."""
+    pytest.importorskip("ray")
+    from types import SimpleNamespace
+
+    from mfsgen.runner.executors import ray as ray_executor
+
+    monkeypatch.setattr(ray_executor, "CPU_WAIT_SECONDS", 0)
+    cluster = SimpleNamespace(cluster_resources=lambda: {"memory": 1e9})
+    executor = ray_executor.RayExecutor(1, 1, WorkerSetup(os.getpid()), "127.0.0.1:6379")
+    with pytest.raises(ExecutorError, match="the Ray cluster at 127.0.0.1:6379 has no CPU for the shard tasks .*ray start"):
+        executor._wait_for_a_cpu(cluster)
+    executor._wait_for_a_cpu(SimpleNamespace(cluster_resources=lambda: {"CPU": 1.0}))  # returns at once

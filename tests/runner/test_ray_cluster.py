@@ -172,9 +172,10 @@ def test_a_local_output_a_node_does_not_see_is_refused(cluster, tmp_path):
         write_photos(photos, 2)
         executor = {"backend": "ray", "address": cluster.address}
         resolved = manifest_module.validate(_manifest(str(photos), str(out), None, executor))
-        with pytest.raises(RunError, match="is a local folder that the Ray nodes at .* do not see.*object storage"):
+        refused = "the Ray nodes at .*: output.dir .* is a local folder it does not see.*object storage"
+        with pytest.raises(RunError, match=refused):
             run(resolved, progress=False)
-        assert not list((out / "shards").glob("*.tar")) and not list(out.glob(".ray-probe-*"))
+        assert not list((out / "shards").glob("*.tar")) and not list(out.glob(".worker-probe-*"))
         assert not ray.is_initialized()  # the refused run let go of the cluster it joined
     finally:
         cluster.stop_node(node)

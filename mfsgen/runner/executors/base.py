@@ -59,6 +59,7 @@ class Executor(ABC, Generic[R]):
     reports_batches: ClassVar[bool] = True  # workers' per-batch progress reaches this process
     in_process: ClassVar[bool] = False  # tasks run in the run's process (its sessions serve them)
     one_job_here: ClassVar[bool] = True  # with n_jobs 1 the run's process does the work (no pool to start)
+    worker_kind: ClassVar[str] = "the workers"  # what `on_every_worker`'s addresses are, for messages
 
     def __init__(
         self,
@@ -113,9 +114,12 @@ class Executor(ABC, Generic[R]):
     def configure(self, settings: Any) -> None:
         """Read the backend's own ``executor`` settings (an ``ExecutorSettings``)."""
 
-    def check_output(self, out: str, local: bool) -> None:
-        """Refuse, before any shard starts, an output folder the workers cannot reach (backends
-        whose workers may be on other machines check it)."""
+    def on_every_worker(self, call: Callable[..., Any], *args: Any) -> dict[str, Any]:
+        """``call(*args)`` once on every worker (every node of a cluster of machines), by the
+        worker's address; a worker where it failed has its exception. Backends whose workers may be
+        on other machines implement it (`mfsgen.runner.executors.workers.check_workers`); the
+        default has no worker to ask."""
+        return {}
 
     @property
     def network_host(self) -> NetworkHost | None:

@@ -21,6 +21,7 @@ log = logging.getLogger("mfsgen")
 
 class DaskExecutor(Executor[R]):
     name = "dask"
+    worker_kind = "the Dask workers"
     reports_batches = False
     one_job_here = False  # a cluster (given by address) is used even for one worker
     _client: Any = None
@@ -34,7 +35,10 @@ class DaskExecutor(Executor[R]):
     def workers(self) -> str:
         return f"the Dask cluster at {self.address}" if self.address else "a local Dask cluster"
 
-    def start(self) -> None:
+    def connect(self) -> Any:
+        """The run's Dask client (once: the worker check needs it before the shard tasks start)."""
+        if self._client is not None:
+            return self._client
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError as error:
@@ -48,6 +52,14 @@ class DaskExecutor(Executor[R]):
         except OSError as error:  # distributed's connection timeouts and refusals are OSErrors
             raise ExecutorError(f"executor.address {self.address!r}: cannot join a Dask scheduler: {error}") from error
         log.info("dask dashboard: %s", self._client.dashboard_link)
+        return self._client
+
+    def start(self) -> None:
+        self.connect()
+
+    def on_every_worker(self, call: Callable[..., Any], *args: Any) -> dict[str, Any]:
+        """``call(*args)`` on every worker the scheduler has now, by worker address."""
+        return dict(self.connect().run(call, *args, on_error="return"))
 
     def stop(self) -> None:
         if self._client is not None:

@@ -5,9 +5,9 @@
 Each shard is a Ray task of one CPU. Ray manages its workers: it runs again the task of a worker
 (or node) that died, at most ``executor.allowed_failures`` times, then the run stops with an
 error naming the shard (finished shards are kept), as with Dask. Workers may be on other
-machines: progress comes per shard, each task prepares its process itself, and a local output
-folder must be one that every node of the cluster sees (a shared file system), which
-:meth:`RayExecutor.check_output` checks before any shard starts. Stopping the executor (the run's
+machines: progress comes per shard, each task prepares its process itself, and every node must
+run the run's software and see its local folders (a shared file system), which
+`mfsgen.runner.executors.workers` checks on each node before any shard starts. Stopping the executor (the run's
 end, Ctrl-C) cancels the run's tasks; a killed CLI takes them with it, as Ray ends the tasks of
 a driver that is gone. The user's cluster itself stays up.
 """
@@ -17,8 +17,8 @@ from __future__ import annotations
 import itertools
 import logging
 import os
-import secrets
 import socket
+import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
@@ -35,6 +35,9 @@ ACTOR_START_SECONDS = 600
 # Seconds a cluster's head has to accept a connection: ray.init retries an address where none
 # answers for about ten minutes (20 tries of its GCS client, each waiting 30 s), a hang to a user.
 HEAD_CONNECT_SECONDS = 10
+# Seconds a cluster without a CPU has to get one (an autoscaler adding a node) before the run
+# stops: each shard task needs one, and Ray would keep them pending for ever.
+CPU_WAIT_SECONDS = 300
 
 
 @dataclass(frozen=True)
@@ -156,14 +159,9 @@ def _reach_head(address: str) -> None:
         raise ConnectionError(f"no Ray head answers at {head} ({error})") from error
 
 
-def _sees(path: str, token: str) -> bool:
-    """On a node: whether the probe file the run's process wrote is there."""
-    probe = os.path.join(path, token)
-    return os.path.isfile(probe)
-
-
 class RayExecutor(Executor[R]):
     name = "ray"
+    worker_kind = "the Ray nodes"
     reports_batches = False
     one_job_here = False  # a cluster is used even for one worker
     _ray: Any = None
@@ -225,8 +223,23 @@ class RayExecutor(Executor[R]):
         log.info("ray cluster: %s, %d CPUs", address, int(ray.cluster_resources().get("CPU", 0)))
         return ray
 
+    def _wait_for_a_cpu(self, ray: Any) -> None:
+        """Return once the cluster has a CPU for the shard tasks; ExecutorError after CPU_WAIT_SECONDS."""
+        deadline = time.monotonic() + CPU_WAIT_SECONDS
+        if ray.cluster_resources().get("CPU", 0) >= 1:
+            return
+        log.warning("%s has no CPU for the shard tasks; waiting up to %d s for a node with one", self.workers, CPU_WAIT_SECONDS)
+        while ray.cluster_resources().get("CPU", 0) < 1:
+            if time.monotonic() > deadline:
+                raise ExecutorError(
+                    f"{self.workers} has no CPU for the shard tasks (each needs one) after {CPU_WAIT_SECONDS} s: "
+                    "start a node with CPUs (ray start --address HEAD:PORT --num-cpus N)"
+                )
+            time.sleep(1)
+
     def start(self) -> None:
         ray = self.connect()
+        self._wait_for_a_cpu(ray)
         # Ray runs a task again when its worker dies (not when it raises), allowed_failures times
         self._task = ray.remote(_run_task).options(num_cpus=1, max_retries=self.allowed_failures, retry_exceptions=False)
 
@@ -272,33 +285,23 @@ class RayExecutor(Executor[R]):
             "every finished shard is kept: rerun the same command to resume"
         )
 
-    def check_output(self, out: str, local: bool) -> None:
-        """Refuse a local output folder that a node of the cluster does not see: each alive node
-        looks for a probe file written here (a shared file system passes, a node elsewhere with
-        a folder of the same name does not)."""
-        if not local:
-            return  # object storage: every node reaches it through the run's Storage
+    def on_every_worker(self, call: Callable[..., Any], *args: Any) -> dict[str, Any]:
+        """``call(*args)`` on every alive node of the cluster, by the node's address."""
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-        self.connect()
-        token = f".ray-probe-{secrets.token_hex(8)}"
-        probe = os.path.join(out, token)
-        descriptor = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
-        os.close(descriptor)
-        try:
-            nodes = [node for node in self._ray.nodes() if node.get("Alive")]
-            looks = [
-                self._ray.remote(_sees)
-                .options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(node["NodeID"], soft=False))
-                .remote(out, token)
-                for node in nodes
-            ]
-            seen = self._ray.get(looks)
-        finally:
-            os.remove(probe)
-        blind = [node["NodeManagerAddress"] for node, sees in zip(nodes, seen, strict=True) if not sees]
-        if blind:
-            raise ExecutorError(
-                f"output.dir {out} is a local folder that the Ray nodes at {', '.join(sorted(set(blind)))} do not see: "
-                "put the output on a file system every node mounts at the same path, or on object storage (s3://...)"
+        ray = self.connect()
+        nodes = [node for node in ray.nodes() if node.get("Alive")]
+        remote = ray.remote(call)
+        refs = [
+            remote.options(num_cpus=0, scheduling_strategy=NodeAffinitySchedulingStrategy(node["NodeID"], soft=False)).remote(
+                *args
             )
+            for node in nodes
+        ]
+        found: dict[str, Any] = {}
+        for node, ref in zip(nodes, refs, strict=True):
+            try:
+                found[node["NodeManagerAddress"]] = ray.get(ref)
+            except ray.exceptions.RayError as error:  # a node that cannot load or run ``call``
+                found[node["NodeManagerAddress"]] = error
+        return found
