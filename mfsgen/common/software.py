@@ -13,19 +13,29 @@ from pathlib import Path
 
 # The modules whose code makes a shard's bytes (decoding, depth, warps, PNG/EXR, parquet).
 BYTE_MAKERS = ("numpy", "cv2", "onnxruntime", "numba", "deflate", "OpenEXR", "pyarrow", "PIL")
+# mfsgen's own files that make bytes: its code and its data (the zoo, the built-in model); not what
+# else a checkout's folder may hold (an editor's backup, a note), which a wheel's install lacks.
+PACKAGE_SUFFIXES = (".py", ".yaml", ".onnx")
+
+
+def package_digest(package: Path) -> str:
+    """A SHA-256 (12 hex digits) of the `PACKAGE_SUFFIXES` files below ``package``, names included."""
+    digest = hashlib.sha256()
+    files = (p for p in package.rglob("*") if p.suffix in PACKAGE_SUFFIXES and p.is_file() and "__pycache__" not in p.parts)
+    for path in sorted(files):
+        digest.update(f"{path.relative_to(package).as_posix()}\0".encode() + path.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 @functools.cache
 def software() -> dict[str, str]:
-    """This process's Python, mfsgen (its version and a SHA-256 of its package's files: two commits
-    share a version) and the versions of :data:`BYTE_MAKERS`, by name."""
+    """This process's Python (major.minor: a patch release changes no bytes mfsgen writes), mfsgen
+    (its version and `package_digest`: two commits share a version) and the versions of
+    :data:`BYTE_MAKERS`, by name."""
     import mfsgen
 
-    package = Path(mfsgen.__file__).parent
-    digest = hashlib.sha256()
-    for path in sorted(p for p in package.rglob("*") if p.is_file() and "__pycache__" not in p.parts):
-        digest.update(f"{path.relative_to(package).as_posix()}\0".encode() + path.read_bytes())
-    found = {"python": platform.python_version(), "mfsgen": f"{mfsgen.__version__} (files {digest.hexdigest()[:12]})"}
+    python = ".".join(platform.python_version_tuple()[:2])
+    found = {"python": python, "mfsgen": f"{mfsgen.__version__} (files {package_digest(Path(mfsgen.__file__).parent)})"}
     for name in BYTE_MAKERS:
         try:
             found[name] = str(getattr(importlib.import_module(name), "__version__", "?"))

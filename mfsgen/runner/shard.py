@@ -348,7 +348,9 @@ def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[i
     started = time.perf_counter()
     if context.software is not None and (skew := differences(context.software, software())):
         where, what = socket.gethostname(), "; ".join(skew)
-        raise RunLevelError(f"the worker on {where} has other software than the run ({what}): it would write other bytes")
+        raise RunLevelError(
+            f"the worker on {where} has other software than the run ({what}): its shards may differ from the run's in bytes"
+        )
     prepare_process(context)
     layout, shard = context.layout, task.shard
     resources = process_resources(context)

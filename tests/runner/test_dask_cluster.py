@@ -300,7 +300,7 @@ def test_a_worker_that_differs_from_the_run_is_refused_by_name_before_any_shard(
             run(manifest_module.validate(raw, allow_import=["my_filters"]), progress=False)
     message = str(refused.value)
     assert "\n" not in message and good not in message and message.startswith(f"the Dask workers at {bad}: "), message
-    assert "other software (mfsgen 0.1.0 (files " in message and "it would write other bytes" in message
+    assert "other software (mfsgen 0.1.0 (files " in message and "its shards may differ from the run's in bytes" in message
     assert "cannot load the run's steps (ModuleNotFoundError: No module named 'my_filters')" in message
     assert f"output.dir {out} is a local folder it does not see" in message
     assert f"does not see the input images {photos / 'photo_00.jpg'}" in message

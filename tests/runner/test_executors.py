@@ -307,7 +307,7 @@ def test_a_worker_with_other_software_that_joins_after_the_check_stops_the_run_b
         "depth": {"model": "builtin"},
     }
     resolved = manifest_module.validate(raw, allow_import=[__name__])
-    expected = f"has other software than the run \\(numpy 1.26.0 here, {software()['numpy']} in the run\\): it would write"
+    expected = f"has other software than the run \\(numpy 1.26.0 here, {software()['numpy']} in the run\\): its shards may differ"
     with pytest.raises(RunError, match=expected):
         run(resolved, progress=False)
     assert not list((tmp_path / "out" / "shards").glob("*.tar"))

@@ -75,7 +75,7 @@ def _problems(report: WorkerReport | BaseException, out: str) -> list[str]:
         return [f"cannot run mfsgen's worker check ({cause}): its mfsgen is not the run's"]
     problems = []
     if report.differences:
-        problems.append(f"other software ({'; '.join(report.differences)}): it would write other bytes")
+        problems.append(f"other software ({'; '.join(report.differences)}): its shards may differ from the run's in bytes")
     if report.load_error is not None:
         problems.append(f"cannot load the run's steps ({report.load_error}): install their module there")
     if not report.sees_output:
