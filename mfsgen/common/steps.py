@@ -165,7 +165,8 @@ SAMPLE_FIELDS = frozenset(f.name for f in fields(Sample)) - {
 class StepResources:
     """What a step may build itself from besides its settings, shared by the steps of a process.
 
-    run_name, seed: the manifest's; threads: per worker (ONNX Runtime, OpenCV); inputs: the run's
+    run_name, seed: the manifest's; threads: ONNX Runtime's intra-op threads, the same in every
+    process of the run (``executor.threads``, else 1: a network's floats depend on it); inputs: the run's
     whole input list (other images of the collection); settings: every step's typed settings by
     name (provenance records them); cache_dirs: the run's caches by purpose (``depth``,
     ``inpaint``); storage: the run's storage options (`mfsgen.common.storage.Storage`) for every

@@ -166,7 +166,6 @@ class Curation:
     layout: OutputLayout
     settings: CurateSettings
     scorer: Scorer
-    threads: int
     scores: dict[tuple[int, str], Score] = field(default_factory=dict)  # (index, sample digest) -> score
     _regenerator: Regenerator | None = None
 
@@ -293,7 +292,7 @@ class Curation:
 
     def regenerator(self) -> Regenerator:
         if self._regenerator is None:
-            self._regenerator = Regenerator.for_output(self.layout, self.threads)
+            self._regenerator = Regenerator.for_output(self.layout)
         return self._regenerator
 
     def apply(self, shards: Sequence[int]) -> dict[str, Any]:
@@ -388,11 +387,12 @@ class Regenerator:
         self.inputs: Sequence[InputImage] = process_resources(context).inputs  # type: ignore[assignment]
 
     @classmethod
-    def for_output(cls, layout: OutputLayout, threads: int) -> Regenerator:
+    def for_output(cls, layout: OutputLayout) -> Regenerator:
         """The run of ``layout`` (its resolved manifest, which must still be the one it ran)."""
         manifest = manifest_module.load(storage.local_path(layout.resolved_manifest), own=False)  # allows no import
-        # one process makes the few samples again: no workers, no cluster (the fingerprint ignores the executor)
-        run_plan = plan(manifest.with_executor(backend="sequential", n_jobs=1, threads=threads), layout.root)
+        # one process makes the few samples again: no workers, no cluster (the fingerprint ignores the
+        # executor); the run's own executor.threads, so that its networks compute what the run's did
+        run_plan = plan(manifest.with_executor(backend="sequential", n_jobs=1), layout.root)
         recorded = load_json(layout.storage.read_text(layout.run_marker)).get("fingerprint")
         if recorded != run_plan.fingerprint:
             raise CurateError(f"{layout.resolved_manifest} is not the manifest of the run in {layout.root}")
@@ -618,5 +618,5 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None
             raise UnfinishedOutputError(
                 f"curate/ holds scores it cannot trust: {'; '.join(damaged)}; remove those files to score again"
             )
-        curation = Curation(layout, settings, Scorer(model), threads or (os.cpu_count() or 1))
+        curation = Curation(layout, settings, Scorer(model))
         return curation.run()

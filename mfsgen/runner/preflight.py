@@ -17,6 +17,7 @@ from typing import Any
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
+from mfsgen.runner.executors import network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump, fingerprint
 from mfsgen.runner.safety import link_problems, output_problems
 from mfsgen.shards.layout import OutputLayout
@@ -131,7 +132,18 @@ def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:
     lines = [f"# pipeline {manifest.pipeline}: {' -> '.join(step.name for step in manifest.steps)}"]
     lines += [f"# {count.line()}" for count in counts]
     lines += _output_note(manifest)
+    lines.append(_threads_note(manifest))
     return "\n".join(lines) + "\n" + dump(manifest), problems(manifest, counts)
+
+
+def _threads_note(manifest: ResolvedManifest) -> str:
+    """The thread count ONNX Runtime gets in every process: a setting, not the cores, because the
+    networks' floats depend on it (`network_threads`)."""
+    threads = network_threads(manifest.executor)
+    return (
+        f"# ONNX Runtime: {threads} thread{'s' * (threads > 1)} in every process (executor.threads; null: 1), "
+        "whatever n_jobs and the cores: the networks' last bits depend on it, so resume a run with the same"
+    )
 
 
 def _output_note(manifest: ResolvedManifest) -> list[str]:

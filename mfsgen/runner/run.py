@@ -39,7 +39,7 @@ from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
-from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor
+from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor, network_threads
 from mfsgen.runner.manifest import ResolvedManifest
 from mfsgen.runner.shard import RunContext, adopt_process_resources, inputs_digest, prepare_process, process_shard
 from mfsgen.shards import index as index_stage
@@ -59,7 +59,8 @@ class RunPlan:
 
     manifest: ResolvedManifest
     layout: OutputLayout
-    threads: int
+    threads: int  # OpenCV's, per worker
+    network_threads: int  # ONNX Runtime's, per process: `network_threads`
     fingerprint: str
     executor: Executor[ShardStats]
 
@@ -104,6 +105,7 @@ class RunPlan:
             n_inputs=len(inputs),
             inputs_sha256=inputs_digest(inputs),
             threads=self.threads,
+            network_threads=self.network_threads,
             steps=manifest.steps,
             cache_dirs=self.cache_dirs,
             storage=self.storage,
@@ -154,7 +156,8 @@ def plan(manifest: ResolvedManifest, out_dir: str | Path | None = None, n_jobs: 
         executor = make_executor(manifest.executor, threads, WorkerSetup(os.getpid()))
     except ExecutorError as error:
         raise RunError(str(error)) from error
-    return RunPlan(manifest, layout, threads, manifest_module.fingerprint(manifest), executor)
+    fingerprint = manifest_module.fingerprint(manifest)
+    return RunPlan(manifest, layout, threads, network_threads(manifest.executor), fingerprint, executor)
 
 
 def run(
@@ -319,7 +322,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     resources = StepResources(
         run_name=manifest.name,
         seed=manifest.seed,
-        threads=run_plan.threads,
+        threads=run_plan.network_threads,
         inputs=(),
         settings=settings,
         cache_dirs=run_plan.cache_dirs,

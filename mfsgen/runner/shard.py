@@ -69,6 +69,7 @@ class RunContext:
     n_inputs: int
     inputs_sha256: str
     threads: int
+    network_threads: int
     steps: tuple[ResolvedStep, ...]
     cache_dirs: Mapping[str, str]
     storage: Storage
@@ -144,7 +145,8 @@ def curation_seed(seed: int, round_: int) -> int:
 
 def prepare_process(context: RunContext) -> None:
     """Set up a process for the run's shards (idempotent): threads, kept memory."""
-    # n_jobs workers × `threads` threads each = the machine's cores (ONNX Runtime gets the same)
+    # n_jobs workers × `threads` threads each = the machine's cores; ONNX Runtime gets
+    # `network_threads` instead, which the manifest fixes (its floats depend on the count)
     cv2.setNumThreads(context.threads)
     keep_freed_memory()  # every sample allocates the same large arrays again
 
@@ -173,7 +175,7 @@ def process_resources(context: RunContext) -> StepResources:
         _process_resources[key] = StepResources(
             run_name=context.run_name,
             seed=context.seed,
-            threads=context.threads,
+            threads=context.network_threads,
             inputs=tuple(InputImage(**row) for row in rows),
             settings=context.settings(),
             cache_dirs=context.cache_dirs,

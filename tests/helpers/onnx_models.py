@@ -563,6 +563,41 @@ def make_conv_inpaint_like(path: Path, width: int = 32, seed: int = 0) -> Path:
     )
 
 
+def make_conv_depth_like(path: Path, width: int = 16, seed: int = 0) -> Path:
+    """A small random-weight convolutional depth network ending as real ones do (Depth Anything's
+    and MiDaS-style heads): ``image`` [B, 3, H, W] -> two 3x3 convolutions with ReLU, a 1x1
+    convolution to one channel, Softplus -> ``depth`` [B, H, W]. ONNX Runtime's Softplus rounds
+    the last elements of each thread's block differently, so its output shows whether a run's
+    thread count changed the floats."""
+    rng = np.random.default_rng(seed)
+    shapes = {"w1": (width, 3, 3, 3), "w2": (width, width, 3, 3), "w3": (1, width, 1, 1)}
+    weights = [numpy_helper.from_array(rng.normal(0, 0.3, s).astype(np.float32), n) for n, s in shapes.items()]
+    nodes = [
+        helper.make_node("Conv", ["image", "w1"], ["c1"], pads=[1] * 4),
+        helper.make_node("Relu", ["c1"], ["x1"]),
+        helper.make_node("Conv", ["x1", "w2"], ["c2"], pads=[1] * 4),
+        helper.make_node("Relu", ["c2"], ["x2"]),
+        helper.make_node("Conv", ["x2", "w3"], ["c3"]),
+        helper.make_node("Softplus", ["c3"], ["positive"]),
+        helper.make_node("Squeeze", ["positive", "channel_axis"], ["depth"]),
+    ]
+    dims = ["batch", "height", "width"]
+    return _save(
+        path,
+        nodes,
+        [_image("image", [dims[0], 3, *dims[1:]])],
+        [_image("depth", dims)],
+        [*weights, _CHANNEL_AXIS],
+    )
+
+
+# The spec `make_conv_depth_like` is run with: the MiDaS-style CNN size rule at a photo's scale.
+CONV_DEPTH_SPEC = {
+    "normalisation": "imagenet",
+    "output_kind": "inverse_depth",
+    "size": {"policy": "multiple", "short_side": 256, "multiple": 32},
+}
+
 SHIFT_WEIGHT = 0.5
 
 

@@ -325,7 +325,7 @@ def test_a_provenance_round_is_a_row_of_done_json_not_a_loop_bound(made):
     settings = CurateSettings(str(made[1]), rounds=1)
     score = {"curate_keep": True, "curate_invalid": 0, f"curate_{settings.metric}": 0.5}
     merged = pa.Table.from_pylist([score | {"curate_round": made_in} for made_in in (0, 1, 2**62)])
-    summary = Curation(layout=None, settings=settings, scorer=None, threads=1).summary(merged)  # type: ignore[arg-type]
+    summary = Curation(layout=None, settings=settings, scorer=None).summary(merged)  # type: ignore[arg-type]
     assert [entry["round"] for entry in summary["rounds"]] == [0, 1, 2**62]
     assert [entry["samples"] for entry in summary["rounds"]] == [1, 1, 1]
 

@@ -173,6 +173,17 @@ def test_validate_notes_an_output_folder_holding_another_manifests_run(tmp_path)
     assert unset.exit_code == 0 and "# output.dir is not set: `mfsgen run` needs --out DIR" in unset.stdout
 
 
+def test_validate_says_how_many_threads_the_networks_get(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    raw = {"name": "t", "inputs": [{"path": str(tmp_path / "photos")}], "executor": {"n_jobs": 2}}
+    (tmp_path / "m.yaml").write_text(json.dumps(raw))
+    default = invoke("validate", str(tmp_path / "m.yaml"))
+    assert default.exit_code == 0 and "# ONNX Runtime: 1 thread in every process (executor.threads; null: 1)" in default.stdout
+    (tmp_path / "four.yaml").write_text(json.dumps(raw | {"executor": {"n_jobs": 2, "threads": 4}}))
+    four = invoke("validate", str(tmp_path / "four.yaml"))
+    assert "# ONNX Runtime: 4 threads in every process" in four.stdout and "resume a run with the same" in four.stdout
+
+
 @pytest.mark.parametrize(
     ("source", "message"),
     [

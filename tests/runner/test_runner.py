@@ -486,6 +486,26 @@ def test_executor_threads_sets_the_threads_of_each_worker(tmp_path, threads):
         cv2.setNumThreads(before)
 
 
+def test_same_bytes_whatever_the_cores(tmp_path, monkeypatch):
+    # ONNX Runtime's floats depend on its thread count (this Softplus head's map of a 640 x 400
+    # photo, 416 x 256 in the network, differs between 1 and 3 threads), so the count must come
+    # from the manifest, not from the cores of the machine.
+    from tests.helpers.onnx_models import CONV_DEPTH_SPEC, make_conv_depth_like
+
+    folder = tmp_path / "photos"
+    write_photos(folder, 2)
+    model = make_conv_depth_like(tmp_path / "conv.onnx")
+    sections = {
+        "executor": {"backend": "sequential", "n_jobs": 1},
+        "depth": {"model": str(model), "spec": CONV_DEPTH_SPEC, "batch_size": 1},
+        "encode": {"disparity_precision": "exact"},
+    }
+    for cores in (1, 3):
+        monkeypatch.setattr(os, "cpu_count", lambda cores=cores: cores)
+        assert run(make_manifest([{"path": str(folder)}], tmp_path / f"cores{cores}", **sections), progress=False)["ok"] == 2
+    assert member_digests(tmp_path / "cores1") == member_digests(tmp_path / "cores3")
+
+
 def test_shard_indexes_are_snappy_and_the_merged_index_zstd(messy_run):
     _, out, _ = messy_run
 

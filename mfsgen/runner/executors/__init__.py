@@ -34,6 +34,7 @@ __all__ = [
     "ShardTask",
     "WorkerSetup",
     "effective_jobs",
+    "network_threads",
     "executor_class",
     "make_executor",
 ]
@@ -50,7 +51,9 @@ class ExecutorSettings:
     threads: int | None = setting(
         None,
         minimum=1,
-        help="threads per worker for ONNX Runtime and OpenCV; null: the cores divided among the workers",
+        help="ONNX Runtime's threads in every process (null: 1; the networks' floats depend on the count, so it is "
+        "part of what the bytes are: resume a run with the same) and OpenCV's per worker (null: the cores divided "
+        "among the workers)",
     )
     address: str | None = setting(
         None,
@@ -110,6 +113,18 @@ def executor_class(backend: str) -> type[Executor[Any]]:
 def effective_jobs(settings: ExecutorSettings) -> int:
     """Workers: ``n_jobs``, or every core for -1."""
     return (os.cpu_count() or 1) if settings.n_jobs < 0 else settings.n_jobs
+
+
+def network_threads(settings: ExecutorSettings) -> int:
+    """ONNX Runtime's intra-op threads in every process of the run: ``threads``, else 1.
+
+    ONNX Runtime cuts an operator's work into blocks by its thread count, and some kernels'
+    results depend on where a block starts and ends (Softplus: the last bit of some floats), so
+    a network's output depends on the thread count.
+    It is therefore a setting, never derived from ``n_jobs`` or the machine's cores: the same
+    manifest gives the same bytes on any backend, worker count and machine.
+    """
+    return settings.threads or 1
 
 
 def make_executor(settings: ExecutorSettings, threads: int, setup: WorkerSetup) -> Executor[Any]:
