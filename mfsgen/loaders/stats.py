@@ -79,7 +79,9 @@ def compute_stats(
     # Read as written (no fixed schema): older outputs lack newer columns such as error_code,
     # whose rows then count by their error text.
     index = read_parquet(path, store=store)
-    rows = index.to_pylist()
+    # only the columns counted: rows of every column took 8 s and 5 GB for 600,000 samples
+    asked = {"status", "dataset", "error_code", "error", "disp_max", *COLUMNS, *_rule_columns(keep)}
+    rows = index.select([name for name in index.column_names if name in asked]).to_pylist()
     ok = [r for r in rows if r["status"] == "ok"]
     datasets: dict[str, Counter[str]] = {}
     for row in rows:
@@ -112,6 +114,11 @@ def compute_stats(
     if pixels and ok:
         stats["pixels"] = _pixel_stats(open_dataset(root, storage_options=storage_options), ok, max_disparity, on_progress)
     return stats
+
+
+def _rule_columns(keep: Sequence[str]) -> set[str]:
+    """The columns the `--keep` rules that parse name (`kept_by` reports those that do not)."""
+    return {match.group(1) for match in map(KEEP_RULE.fullmatch, keep) if match is not None}
 
 
 def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:

@@ -179,11 +179,13 @@ def run(
             safety.clear_output(run_plan.layout)
         prepared = prepare(run_plan, limit, retry_failed)
         results = list(prepared.done)
+        failed = sum(s.failed for s in results)  # kept as it grows: a sum per shard is quadratic in shards
         bar = progress_bar(prepared.context.n_inputs, sum(s.size for s in prepared.done), enabled=progress)
         with bar:
             for stats in execute(run_plan, prepared, bar):
                 results.append(stats)
-                bar.set_postfix(failed=sum(r.failed for r in results))
+                failed += stats.failed
+                bar.set_postfix(failed=failed)
         summary = finalise(run_plan, prepared, results, time.perf_counter() - started)
     check_failures(summary, run_plan.manifest.output.max_failed_fraction)
     return summary
@@ -465,7 +467,8 @@ def _summary(results: list[ShardStats], table: pa.Table, tasks: list[ShardTask],
     for stats in results:
         failures.update(stats.failures)
         codes.update(stats.failure_codes)
-    processed = [s for s in results if s.shard in {t.shard for t in tasks}]
+    done_now = {task.shard for task in tasks}
+    processed = [s for s in results if s.shard in done_now]
     for stats in processed:
         stage_seconds.update(stats.seconds)
     processed_images = sum(s.size for s in processed)

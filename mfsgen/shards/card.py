@@ -24,7 +24,7 @@ from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.zoo import INPAINT_ZOO, ZOO
-from mfsgen.shards.index import STATUS_OK, read_table
+from mfsgen.shards.index import STATUS_OK, read_parquet
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import FIELDS, SOURCE_BASELINE, VIEW_MEMBERS, VIEW_STATS, view_stat_column
 from mfsgen.synthesis.views import RIGHT_BASELINE, extra_baselines
@@ -45,13 +45,27 @@ def _size_category(n: int) -> str:
     return "1M<n<10M"
 
 
-def shard_counts(out_dir: str | Path, *, store: Storage = DEFAULT) -> dict[str, int]:
-    """Successful samples per tar (paths relative to `out_dir`), for every tar of the folder."""
-    layout = OutputLayout(str(out_dir), store)
-    table = read_table(layout.index, store=store)
-    ok = Counter(row["tar"] for row in table.select(["status", "tar"]).to_pylist() if row["status"] == STATUS_OK)
+# What the card and the wids index read of index.parquet: these columns alone, read once (its
+# every column, read three times, took seconds for 600,000 samples at the end of each run).
+_CARD_COLUMNS = ["status", "tar", "dataset", "model", "model_sha256"]
+
+
+def _index_rows(out: str, store: Storage) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = read_parquet(OutputLayout(out, store).index, columns=_CARD_COLUMNS, store=store).to_pylist()
+    return rows
+
+
+def _tar_counts(out: str, rows: list[dict[str, Any]], store: Storage) -> dict[str, int]:
+    """Successful samples per tar of ``rows`` (index rows), for every tar of the folder."""
+    layout = OutputLayout(out, store)
+    ok = Counter(row["tar"] for row in rows if row["status"] == STATUS_OK)
     tars = [layout.relative(path) for path in store.glob(layout.shards, "*.tar")]
     return {tar: ok.get(tar, 0) for tar in tars}
+
+
+def shard_counts(out_dir: str | Path, *, store: Storage = DEFAULT) -> dict[str, int]:
+    """Successful samples per tar (paths relative to `out_dir`), for every tar of the folder."""
+    return _tar_counts(str(out_dir), _index_rows(str(out_dir), store), store)
 
 
 def write_wids_index(out_dir: str | Path, name: str, *, store: Storage = DEFAULT) -> str:
@@ -60,10 +74,14 @@ def write_wids_index(out_dir: str | Path, name: str, *, store: Storage = DEFAULT
     ``wids.ShardListDataset(str(OUT / "shards/wids.json"))`` resolves the tar names relative to
     the JSON's folder. Empty tars (every input of the shard failed) are left out.
     """
-    out = str(out_dir)
+    return _write_wids(str(out_dir), name, shard_counts(out_dir, store=store), store)
+
+
+def _write_wids(out: str, name: str, counts: Mapping[str, int], store: Storage) -> str:
+    """`write_wids_index` for the folder's tar counts (`shard_counts`)."""
     shardlist = [
         {"url": PurePosixPath(tar).name, "nsamples": count, "filesize": store.size(storage.join(out, *tar.split("/")))}
-        for tar, count in shard_counts(out, store=store).items()
+        for tar, count in counts.items()
         if count
     ]
     index = {"__kind__": "wids-shard-index-v1", "wids_version": 1, "name": name, "shardlist": shardlist}
@@ -230,7 +248,7 @@ class _Folder:
 
 
 def _read_folder(out: str, manifest: Mapping[str, Any], store: Storage) -> _Folder:
-    rows = read_table(OutputLayout(out).index, store=store).select(["status", "dataset", "model", "model_sha256"]).to_pylist()
+    rows = _index_rows(out, store)
     ok_rows = [r for r in rows if r["status"] == STATUS_OK]
     per_dataset = Counter(r["dataset"] for r in ok_rows)
     # A recipe input's dataset is named after the recipe unless the manifest renames it.
@@ -240,7 +258,7 @@ def _read_folder(out: str, manifest: Mapping[str, Any], store: Storage) -> _Fold
         name=str(manifest.get("name", PurePosixPath(out.rstrip("/")).name)),
         inputs=len(rows),
         ok=len(ok_rows),
-        counts=shard_counts(out, store=store),
+        counts=_tar_counts(out, rows, store),
         per_dataset=per_dataset,
         terms=terms,
         models=sorted({(r["model"] or "", r["model_sha256"] or "") for r in ok_rows}),
@@ -342,7 +360,7 @@ def write_dataset_card(
         + ". mfsgen itself is MIT.",
         "",
     ]
-    write_wids_index(out, folder.name, store=store)
+    _write_wids(out, folder.name, folder.counts, store)
     path = OutputLayout(out).card
     store.put_bytes(path, (_front_matter(folder.name, folder.ok, data_files, bool(reasons)) + "\n".join(lines)).encode())
     return path

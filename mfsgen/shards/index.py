@@ -89,6 +89,11 @@ SCHEMA = pa.schema(
 )
 
 
+# `SCHEMA`'s column names as a set: `SCHEMA.names` builds a new list at every call, and a test
+# of each of a table's ~140 columns against it cost 1.2 ms per file read (thousands of shards).
+_SCHEMA_NAMES = frozenset(SCHEMA.names)
+
+
 def schema() -> pa.Schema:
     """The index schema of this process: `SCHEMA`, then the location columns of every member
     `mfsgen.shards.members.register_member` added (an output of mfsgen's own members has none)."""
@@ -143,6 +148,12 @@ ROWS_DIGEST_KEY = b"mfsgen.rows_sha256"
 # Set by `read_parquet` (never written): the columns of the schema asked for that the file lacks,
 # read as nulls. A file written before a column joined `SCHEMA` keeps the digest of its own rows.
 _ABSENT_KEY = b"mfsgen.absent_columns"
+
+
+# Rows per batch of pyarrow's dataset scan (`pyarrow.dataset.Scanner`'s documented default
+# batch_size), hence per chunk of a table `pq.read_table` reads: a file of one row group of at most
+# this many rows reads as one chunk, as `pq.ParquetFile.read` reads it.
+SCAN_BATCH_ROWS = 131_072
 
 
 # Variable-length types: the width of their offsets. Every other column must be fixed-width.
@@ -232,7 +243,7 @@ def read_table(path: str | os.PathLike[str], *, store: Storage = DEFAULT) -> pa.
     a member this process does not know (the module that registers it is not imported)."""
     table = read_parquet(path, store=store)
     added = {m.column: m for m in registered_members()}
-    extra = [name for name in table.column_names if name not in SCHEMA.names]
+    extra = [name for name in table.column_names if name not in _SCHEMA_NAMES]
     unknown = sorted({name.rsplit("_", 1)[0] for name in extra} - set(added))
     if unknown:
         raise ValueError(
@@ -253,9 +264,15 @@ def read_parquet(
     file's own columns: those of ``schema`` it lacks, as in a file written before they joined
     `SCHEMA`, read as nulls)."""
     source = pa.BufferReader(store.read_bytes(path))  # locally too: a FIFO is refused, not waited on
-    table = pq.read_table(source, schema=schema, columns=columns)
+    file = pq.ParquetFile(source)
+    metadata = file.metadata
+    if schema is None and columns is None and metadata.num_row_groups == 1 and metadata.num_rows <= SCAN_BATCH_ROWS:
+        # A shard's index (one small row group): read_table's dataset scan costs 4 ms of set-up
+        # a file, most of a resume's check of each finished shard. Same table, same single chunk.
+        table = file.read()
+    else:  # chunked as read_table's scan yields it: the chunks shape the bytes a rewrite writes
+        table = pq.read_table(source, schema=schema, columns=columns)
     if columns is None:
-        metadata = pq.read_metadata(source)
         recorded = (metadata.metadata or {}).get(ROWS_DIGEST_KEY)
         kept = {} if recorded is None else {ROWS_DIGEST_KEY: recorded}
         present = set(metadata.schema.to_arrow_schema().names)

@@ -20,6 +20,8 @@ from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout, sample_key
 
 log = logging.getLogger("mfsgen")
+# The columns of a shard's rows that `shard_problems` checks (`row_counts` counts the last three).
+RECORD_COLUMNS = ["index", "shard", "key", "tar", "status", "error", "error_code"]
 
 
 def row_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -60,7 +62,8 @@ def shard_problems(
     range its stats record; its stats' counts are not its rows'; its tar (`tar_bytes`, None:
     absent) is not of the size its stats record. Empty when they all agree."""
     problems = [] if stats.get("shard") == shard else [f"its stats are those of shard {stats.get('shard')!r}"]
-    rows = table.to_pylist()
+    # only the columns checked: a row of all ~140 made a resume's check cost ~15 µs per sample
+    rows = table.select(RECORD_COLUMNS).to_pylist()
     span = stats.get("range")
     positions = [row["index"] for row in rows]
     if not (isinstance(span, list) and len(span) == 2 and all(isinstance(v, int) for v in span)) or (

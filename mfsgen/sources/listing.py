@@ -271,7 +271,11 @@ def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAUL
         real_root = Path(os.path.realpath(root))
         dataset = dataset_name(source)
         for entry in entries:
-            bad = _bad_entry(os.path.relpath(entry, root) if os.path.isabs(entry) else entry)
+            # a bad absolute entry is shown relative to its root: relpath only then (for every
+            # entry it cost a tenth of listing a list of 600,000 paths)
+            bad = _bad_entry(entry)
+            if bad is not None and os.path.isabs(entry):
+                bad = _bad_entry(os.path.relpath(entry, root))
             if bad is not None:
                 images.append(InputImage(len(images), str(root), bad[0], dataset, bad[2], bad[1]))
                 continue
