@@ -177,6 +177,7 @@ def test_no_export_leaves_a_file_where_a_loader_lists_samples(output, tmp_path):
         "middlebury2014": "train",
         "kitti": "training/*",
         "sceneflow": "frames_*/TRAIN/*/*/*",
+        "foundationstereo": "*/dataset/data/*/*",
     }
     for fmt, pattern in listed.items():
         dest = tmp_path / fmt

@@ -13,6 +13,7 @@ import pytest
 from mfsgen.common.codecs import decode_pfm
 from mfsgen.loaders.augment import AugmentSettings, augment_views
 from mfsgen.loaders.export import ExportError, export
+from mfsgen.loaders.exports.base import jpeg
 from mfsgen.loaders.exports.triplet import Triplet
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.torch import MfsDataset
@@ -174,6 +175,24 @@ def test_export_writes_the_chosen_pair_in_the_formats_layout(out, tmp_path):
         export(out, tmp_path / "kitti", "kitti", progress=False)  # the default pair into the same DEST
     with pytest.raises(ValueError, match="no view at baseline 3.0"):
         export(out, tmp_path / "other", "kitti", pair=(0.0, 3.0), progress=False)
+
+
+def test_foundationstereo_writes_the_chosen_pair_with_the_filled_pixels_none(out, tmp_path):
+    """FSD has no validity mask: the pixels view -1's fill invented read as (254, 254, 254),
+    16581.374 px, which OpenStereo (valid below 512 px) and TAO (below its max_disparity) drop."""
+    dataset = open_dataset(out)
+    sample, key = dataset[0], dataset.key(0)
+    summary = export(out, tmp_path / "fsd", "foundationstereo", pair=(-1.0, 1.0), progress=False)
+    assert summary["written"] == 3 and summary["invalid_pixels"] == 0
+    data = tmp_path / "fsd" / f"{dataset.row(0)['shard']:06d}" / "dataset" / "data"
+    assert (data / "left/rgb" / f"{key}.jpg").read_bytes() == jpeg(sample["view1"])
+    assert (data / "right/rgb" / f"{key}.jpg").read_bytes() == jpeg(sample["right"])
+    digits = cv2.imread(str(data / "left/disparity" / f"{key}.png"))[..., ::-1].astype(np.float64)
+    stored = digits[..., 0] * 255 * 255 + digits[..., 1] * 255 + digits[..., 2]
+    covered = sample["view1_covered"]
+    assert 0 < covered.mean() < 1
+    assert np.abs(stored / 1000 - 2.0 * sample["view1_disparity"])[covered].max() <= 0.5 / 1000 + 1e-6
+    assert (digits[~covered] == 254).all()
 
 
 def test_the_default_pair_exports_the_source_and_the_right_view(out, tmp_path):

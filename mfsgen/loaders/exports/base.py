@@ -27,6 +27,12 @@ from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, warp_with_zbuffer
 OCCLUSION_FIELD, RIGHT_DISPARITY_FIELD, CONFIDENCE_FIELD, DISPARITY_FIELD = "occ.png", "disp_right.exr", "conf.png", "disp.exr"
 # The role of a right-view disparity computed for an output without the member (`right_disparity`).
 COMPUTED_RIGHT = f"computed:{RIGHT_DISPARITY_FIELD}"
+# The views of a layout whose loaders glob *.jpg (`ExportFormat.jpeg_views`) are JPEG: quality 100
+# without chroma subsampling, the closest a JPEG gets to the shards' PNGs (docs/loader.md states
+# the measured difference).
+JPEG_QUALITY = 100
+_JPEG = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+_VIEWS = ("left.png", "right.png")
 
 
 class ExportError(ValueError):
@@ -40,6 +46,14 @@ def png(image: np.ndarray) -> bytes:
     ok, buffer = cv2.imencode(".png", np.ascontiguousarray(pixels), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise ValueError(f"OpenCV could not encode a PNG of shape {image.shape} {image.dtype}")
+    return buffer.tobytes()
+
+
+def jpeg(image: np.ndarray) -> bytes:
+    """(H, W, 3) uint8 RGB -> JPEG bytes (OpenCV, `JPEG_QUALITY`, 4:4:4)."""
+    ok, buffer = cv2.imencode(".jpg", np.ascontiguousarray(image[..., ::-1]), _JPEG)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a JPEG of shape {image.shape} {image.dtype}")
     return buffer.tobytes()
 
 
@@ -154,7 +168,8 @@ class ExportFormat:
     place. linked: role -> (path template, the role of the file it is a hard link of: one
     rendering serves a layout's several passes or exposures). openstereo: split-list file -> the
     roles (left, right, disparity) of each of its lines (OpenStereo's data configs read these:
-    paths relative to DEST, space-separated).
+    paths relative to DEST, space-separated). jpeg_views: the left and right views as JPEG (`jpeg`),
+    for layouts whose loaders glob ``*.jpg``; masks and confidence keep the shards' PNG bytes.
     """
 
     name: ClassVar[str]
@@ -165,6 +180,7 @@ class ExportFormat:
     unplaced: ClassVar[Mapping[str, str]] = {}
     linked: ClassVar[Mapping[str, tuple[str, str]]] = {}
     openstereo: ClassVar[Mapping[str, tuple[str, str, str]]] = {}
+    jpeg_views: ClassVar[bool] = False
 
     def reads(self, fields: Sequence[str]) -> tuple[str, ...]:
         """The members (of an output holding `fields`) a sample's files are made of when they are
@@ -233,8 +249,9 @@ class ExportFormat:
         return {}
 
     def encode_view(self, entry: Member, data: bytes, decoded: Decoded) -> bytes:
-        """An image or mask member at full resolution: the shard's own PNG bytes."""
-        return data
+        """An image or mask member at full resolution: the shard's own PNG bytes (the views as
+        JPEG with `jpeg_views`)."""
+        return jpeg(decoded[entry.field]) if self.jpeg_views and entry.field in _VIEWS else data
 
     def encode_disparity(self, disparity: np.ndarray) -> tuple[bytes, int]:
         """A disparity (NaN = none) in the format's file, and the pixels it marked invalid."""

@@ -9,26 +9,12 @@ three lists sorted) and OpenStereo's (a split list, ``openstereo_train.txt``).
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
-from mfsgen.loaders.exports.base import Decoded, ExportFormat, disparity_png
-from mfsgen.shards.members import Member
+from mfsgen.loaders.exports.base import ExportFormat, disparity_png
 
 # CREStereo's disparity PNGs hold round(32 d): 1/64 px precision, at most 65535 / 32 = 2047.97 px.
 CRESTEREO_SCALE = 32.0
-# The views are JPEG, as the layout's loaders glob them: quality 100 without chroma subsampling,
-# the closest a JPEG gets to the shards' PNGs (docs/loader.md states the measured difference).
-JPEG_QUALITY = 100
-_JPEG = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY, cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
-
-
-def jpeg(image: np.ndarray) -> bytes:
-    """(H, W, 3) uint8 RGB -> JPEG bytes (OpenCV, `JPEG_QUALITY`, 4:4:4)."""
-    ok, buffer = cv2.imencode(".jpg", np.ascontiguousarray(image[..., ::-1]), _JPEG)
-    if not ok:
-        raise ValueError(f"OpenCV could not encode a JPEG of shape {image.shape} {image.dtype}")
-    return buffer.tobytes()
 
 
 class CREStereo(ExportFormat):
@@ -45,10 +31,7 @@ class CREStereo(ExportFormat):
         "conf.png": "{shard}/{key}_left.conf.png",
     }
     openstereo = {"openstereo_train.txt": ("left.png", "right.png", "disp.exr")}
-
-    def encode_view(self, entry: Member, data: bytes, decoded: Decoded) -> bytes:
-        """The views as JPEG; masks and confidence keep the shards' PNG bytes."""
-        return jpeg(decoded[entry.field]) if entry.field in ("left.png", "right.png") else data
+    jpeg_views = True  # its loaders glob *.jpg
 
     def encode_disparity(self, disparity: np.ndarray) -> tuple[bytes, int]:
         return disparity_png(disparity, CRESTEREO_SCALE)

@@ -7,12 +7,15 @@ from __future__ import annotations
 from mfsgen.common.imports import ImportPathError, by_name, import_named, subclass_of
 from mfsgen.loaders.exports.base import ExportError, ExportFormat
 from mfsgen.loaders.exports.crestereo import CREStereo
+from mfsgen.loaders.exports.foundationstereo import FoundationStereo
 from mfsgen.loaders.exports.kitti import Kitti
 from mfsgen.loaders.exports.middlebury import MiddEval3, Middlebury2014
 from mfsgen.loaders.exports.sceneflow import SceneFlow
 from mfsgen.loaders.exports.triplet import Triplet
 
-FORMATS: dict[str, type[ExportFormat]] = by_name(SceneFlow, Kitti, MiddEval3, Middlebury2014, CREStereo, Triplet)
+FORMATS: dict[str, type[ExportFormat]] = by_name(
+    SceneFlow, Kitti, MiddEval3, Middlebury2014, CREStereo, Triplet, FoundationStereo
+)
 
 
 def export_format(name: str | ExportFormat) -> ExportFormat:
