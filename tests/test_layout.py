@@ -41,3 +41,17 @@ def test_no_stage_imports_a_later_stage():
 def test_every_stage_folder_is_in_the_order():
     folders = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
     assert folders - {"runner"} == set(ORDER), folders
+
+
+# Functions short enough to read at once (the project's style); ruff caps statements and branches.
+MAX_FUNCTION_LINES = 60
+
+
+def test_no_function_is_longer_than_the_cap():
+    long = [
+        f"{path.relative_to(PACKAGE)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES
+    ]
+    assert not long, long

@@ -53,6 +53,22 @@ HISTOGRAM_BINS = 40
 PIXEL_BIN_PX = 4.0
 
 
+def _column_summaries(ok: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Per column of `COLUMNS` with a finite value in some ok row: its `QUANTILES` and histogram."""
+    columns: dict[str, Any] = {}
+    for name in COLUMNS:
+        values = np.array([r[name] for r in ok if r.get(name) is not None], dtype=np.float64)
+        values = values[np.isfinite(values)]
+        if values.size == 0:
+            continue
+        counts, edges = np.histogram(values, bins=HISTOGRAM_BINS)
+        columns[name] = {
+            "quantiles": [float(q) for q in np.quantile(values, QUANTILES)],
+            "histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
+        }
+    return columns
+
+
 def compute_stats(
     out_dir: str | Path,
     *,
@@ -87,17 +103,6 @@ def compute_stats(
     for row in rows:
         datasets.setdefault(row["dataset"], Counter())[row["status"]] += 1
     failures = Counter(r.get("error_code") or r["error"] or "(no reason)" for r in rows if r["status"] != "ok")
-    columns: dict[str, Any] = {}
-    for name in COLUMNS:
-        values = np.array([r[name] for r in ok if r.get(name) is not None], dtype=np.float64)
-        values = values[np.isfinite(values)]
-        if values.size == 0:
-            continue
-        counts, edges = np.histogram(values, bins=HISTOGRAM_BINS)
-        columns[name] = {
-            "quantiles": [float(q) for q in np.quantile(values, QUANTILES)],
-            "histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
-        }
     above_samples = sum(1 for r in ok if r.get("disp_max") is not None and r["disp_max"] > max_disparity)
     stats: dict[str, Any] = {
         "output": str(root),
@@ -106,7 +111,7 @@ def compute_stats(
         "failed": len(rows) - len(ok),
         "datasets": {name: dict(sorted(c.items())) for name, c in sorted(datasets.items())},
         "failures_by_code": dict(failures.most_common()),
-        "columns": columns,
+        "columns": _column_summaries(ok),
         "max_disparity": max_disparity,
         "samples_above_max_disparity": above_samples,
         "kept": {rule: kept_by(rule, ok) for rule in keep},
