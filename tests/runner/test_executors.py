@@ -327,3 +327,30 @@ def test_a_ray_cluster_without_a_cpu_stops_the_run_naming_it_instead_of_waiting_
     with pytest.raises(ExecutorError, match="the Ray cluster at 127.0.0.1:6379 has no CPU for the shard tasks .*ray start"):
         executor._wait_for_a_cpu(cluster)
     executor._wait_for_a_cpu(SimpleNamespace(cluster_resources=lambda: {"CPU": 1.0}))  # returns at once
+
+
+def test_ray_asks_every_node_even_those_of_one_machine(monkeypatch):
+    """Nodes of one machine share its address: each node's answer is kept under its address and
+    ID, so one node's problem is not overwritten by another's answer (a flaky check before)."""
+    pytest.importorskip("ray")
+    from types import SimpleNamespace
+
+    from mfsgen.runner.executors import ray as ray_executor
+
+    nodes = [{"Alive": True, "NodeManagerAddress": "10.0.0.7", "NodeID": f"{i:02x}" * 28} for i in (1, 2, 3)]
+    nodes.append({"Alive": False, "NodeManagerAddress": "10.0.0.7", "NodeID": "dead" * 14})
+    answers = iter(["blind", "fine", "fine"])
+
+    class Call:
+        def options(self, **options):  # noqa: ANN003, ANN202
+            return SimpleNamespace(remote=lambda *args: next(answers))
+
+    fake = SimpleNamespace(nodes=lambda: nodes, remote=lambda call: Call(), get=lambda ref: ref)
+    fake.exceptions = SimpleNamespace(RayError=RuntimeError)
+    executor = ray_executor.RayExecutor(1, 1, WorkerSetup(os.getpid()), "127.0.0.1:6379")
+    monkeypatch.setattr(executor, "connect", lambda: fake)
+    assert executor.on_every_worker(print) == {
+        "10.0.0.7 (node 01010101)": "blind",
+        "10.0.0.7 (node 02020202)": "fine",
+        "10.0.0.7 (node 03030303)": "fine",
+    }

@@ -286,7 +286,8 @@ class RayExecutor(Executor[R]):
         )
 
     def on_every_worker(self, call: Callable[..., Any], *args: Any) -> dict[str, Any]:
-        """``call(*args)`` on every alive node of the cluster, by the node's address."""
+        """``call(*args)`` on every alive node of the cluster, by the node's address and ID (nodes
+        of one machine share its address)."""
         from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
         ray = self.connect()
@@ -300,8 +301,9 @@ class RayExecutor(Executor[R]):
         ]
         found: dict[str, Any] = {}
         for node, ref in zip(nodes, refs, strict=True):
+            where = f"{node['NodeManagerAddress']} (node {node['NodeID'][:8]})"
             try:
-                found[node["NodeManagerAddress"]] = ray.get(ref)
+                found[where] = ray.get(ref)
             except ray.exceptions.RayError as error:  # a node that cannot load or run ``call``
-                found[node["NodeManagerAddress"]] = error
+                found[where] = error
         return found
