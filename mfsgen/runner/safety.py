@@ -31,7 +31,7 @@ from typing import Any
 from mfsgen.common import storage
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.runner.errors import RunError
-from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, OutputLayout, is_written
+from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, WORKER_PROBE_PREFIX, OutputLayout, is_written
 from mfsgen.sources.listing import LIST_SUFFIXES, IngestError, list_folders
 
 log = logging.getLogger("mfsgen")
@@ -230,7 +230,8 @@ def _remove_empty_folders(root: Path) -> None:
 
 
 def remove_temporaries(layout: OutputLayout) -> list[str]:
-    """Remove the temporaries (``.NAME.tmp-PID`` of a file a run or a curation writes) in the
+    """Remove the temporaries (``.NAME.tmp-PID`` of a file a run or a curation writes, a cluster
+    run's worker probe) in the
     output folder, its ``shards/``, ``curate/``, ``curate/round<R>/`` and its own depth cache's
     ``depth_cache/ab/`` (a shared cache elsewhere may have writers of its own); returns them. Only regular files (a
     link is never followed nor removed), and only while holding the output's lock: then no other
@@ -238,6 +239,7 @@ def remove_temporaries(layout: OutputLayout) -> list[str]:
     if not layout.is_local:
         return []
     patterns = [(folder, ".*.tmp-*") for folder in (layout.root, layout.shards, layout.curation)]
+    patterns.append((layout.root, f"{WORKER_PROBE_PREFIX}*"))
     patterns += [(layout.curation, "round*/.*.tmp-*"), (layout.depth_cache, "*/.*.tmp-*")]
     stale = [
         path

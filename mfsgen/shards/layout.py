@@ -41,6 +41,10 @@ _WRITTEN = (
 )
 _WRITTEN_RE = re.compile("|".join(f"(?:{pattern})" for pattern in _WRITTEN))
 _TEMPORARY = re.compile(r"\.(?P<name>[^/]+)\.tmp-[0-9]+")
+# The probe a cluster run writes at the top of a local output folder for its workers to look for
+# (mfsgen.runner.executors.workers), removed at once; a run killed meanwhile leaves it.
+WORKER_PROBE_PREFIX = ".worker-probe-"
+_WORKER_PROBE = re.compile(rf"{re.escape(WORKER_PROBE_PREFIX)}{_HEX}{{16}}")
 # A depth cache entry below its cache folder: ab/ab<62 more hex digits>.exr (mfsgen.depth.cache).
 _CACHE_ENTRY = re.compile(rf"(?P<prefix>{_HEX}{{2}})/(?P=prefix){_HEX}{{62}}\.exr")
 # The folders a run makes, deepest first (removed by ``--overwrite`` only once empty).
@@ -84,7 +88,10 @@ def is_written(relative: str) -> bool:
 
 
 def is_temporary(relative: str) -> bool:
-    """Whether ``relative`` is the temporary of a file a run writes (``shards/.000000.tar.tmp-41``)."""
+    """Whether ``relative`` is the temporary of a file a run writes (``shards/.000000.tar.tmp-41``)
+    or a cluster run's worker probe (``.worker-probe-<16 hex digits>``, at the top)."""
+    if _WORKER_PROBE.fullmatch(relative):
+        return True
     folder, _, name = relative.rpartition("/")
     temporary = _TEMPORARY.fullmatch(name)
     return temporary is not None and _WRITTEN_RE.fullmatch(f"{folder}/{temporary['name']}".lstrip("/")) is not None

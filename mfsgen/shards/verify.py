@@ -498,7 +498,12 @@ def _extra_files(layout: OutputLayout, shards: Sequence[int]) -> list[Problem]:
     store, known = layout.storage, set(shards)
     allowed = layout.top_level() | {CARD}
     problems = [
-        Problem("extra_file", f"{name} is not a file mfsgen writes in an output folder")
+        Problem(
+            "extra_file",
+            f"{name} is a temporary a killed run left (the next run removes it)"
+            if is_temporary(name)
+            else f"{name} is not a file mfsgen writes in an output folder",
+        )
         for name in (posixpath.basename(entry.rstrip("/")) for entry in store.list_dir(layout.root))
         if name not in allowed
     ]

@@ -192,6 +192,25 @@ def test_stale_index_temporary_is_removed_and_a_noop_rerun_keeps_the_statistics(
     assert rerun["shards_processed"] == 0 and rerun["seconds"] > 0
 
 
+def test_a_worker_probe_a_killed_cluster_run_left_is_named_by_verify_and_removed_by_the_next_run(tmp_path):
+    """The probe a cluster run writes for its workers to look for (removed at once) stays when the
+    run is killed meanwhile: verify calls it a temporary, the next run removes it; a look-alike of
+    another shape is not mfsgen's."""
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "p0.jpg"), _photo(0))
+    manifest = write_manifest(tmp_path, folder)
+    out = tmp_path / "out"
+    assert mfsgen("run", str(manifest), "--no-progress").exit_code == 0
+    (out / ".worker-probe-0123456789abcdef").touch()
+    (out / ".worker-probe-mine").touch()
+    report = mfsgen("verify", str(out), "--no-progress")
+    assert ".worker-probe-0123456789abcdef is a temporary a killed run left (the next run removes it)" in report.output
+    assert ".worker-probe-mine is not a file mfsgen writes in an output folder" in report.output
+    assert mfsgen("run", str(manifest), "--no-progress").exit_code == 0
+    assert sorted(p.name for p in out.glob(".worker-probe-*")) == [".worker-probe-mine"]
+
+
 def test_a_full_disk_names_the_file_and_leaves_no_partial_file(tmp_path, monkeypatch):
     """#8: an error writing the output says which file; its temporary is removed."""
     import errno

@@ -25,6 +25,7 @@ from mfsgen.common import storage
 from mfsgen.common.software import differences, software
 from mfsgen.common.steps import InputRecord
 from mfsgen.runner.executors.base import Executor, ExecutorError
+from mfsgen.shards.layout import WORKER_PROBE_PREFIX
 
 # Input images a worker looks for: the first of each input root, at most this many.
 INPUT_PROBES = 8
@@ -103,7 +104,7 @@ def check_workers(executor: Executor[Any], context: Any, inputs: Sequence[InputR
     if not executor.remote:
         return
     layout = context.layout
-    probe = storage.join(layout.root, f".worker-probe-{secrets.token_hex(8)}") if layout.is_local else None
+    probe = storage.join(layout.root, f"{WORKER_PROBE_PREFIX}{secrets.token_hex(8)}") if layout.is_local else None
     if probe is not None:
         os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600))
     try:
