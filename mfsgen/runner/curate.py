@@ -577,7 +577,7 @@ def _curation_files(layout: OutputLayout) -> list[str]:
     return sorted(found)
 
 
-def curate_lines(out_dir: Path, settings: CurateSettings, *, threads: int | None = None) -> Iterator[str]:
+def curate_lines(out_dir: Path, settings: CurateSettings, *, threads: int = 1) -> Iterator[str]:
     """``mfsgen curate``: `curate`, then what it prints of the summary (per round, the samples
     scored and those not kept; the samples kept)."""
     summary = curate(out_dir, settings, threads=threads)
@@ -592,9 +592,12 @@ def curate_lines(out_dir: Path, settings: CurateSettings, *, threads: int | None
     )
 
 
-def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int | None = None) -> dict[str, Any]:
+def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int = 1) -> dict[str, Any]:
     """Curate the finished run in ``out_dir`` (a local folder); returns done.json's summary.
 
+    threads: the stereo network's ONNX Runtime threads, 1 unless given, never the machine's cores:
+    its floats depend on the count (`mfsgen.runner.executors.network_threads`), so the scores and
+    the samples kept are the same on every machine.
     Raises UnfinishedOutputError when the folder holds no finished, verified run (or inputs to
     regenerate from are gone), ModelSpecError for a model that is not a stereo graph.
     """

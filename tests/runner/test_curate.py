@@ -166,6 +166,26 @@ def test_ctrl_c_in_curate_says_how_to_resume_as_run_does(made, monkeypatch):
     assert result.exit_code == 130 and INTERRUPTED in result.stderr
 
 
+def test_the_network_runs_on_one_thread_unless_told_not_the_machines_cores(made, monkeypatch):
+    """A network's floats depend on ONNX Runtime's thread count: the default is a number, not the cores."""
+    from click.testing import CliRunner
+
+    from mfsgen.cli import main
+    from mfsgen.runner import curate as curate_module
+
+    counts = []
+
+    def capture(out_dir, settings, *, threads):
+        counts.append(threads)
+        return iter(())
+
+    monkeypatch.setattr(curate_module, "curate_lines", capture)
+    for extra in ([], ["--threads", "3"]):
+        result = CliRunner().invoke(main, ["curate", str(made[0] / "run"), "--model", str(made[1]), *extra])
+        assert result.exit_code == 0, result.output
+    assert counts == [1, 3]
+
+
 def test_stats_show_the_scores_and_what_a_filter_keeps(scored):
     from mfsgen.loaders.stats import compute_stats, format_stats, plot_stats
 
