@@ -34,7 +34,6 @@ from mfsgen.common.atomic import LinkedFileError, open_in_place
 from mfsgen.common.failures import RunLevelError
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import Bar, progress_bar
-from mfsgen.common.software import software
 from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
@@ -43,7 +42,14 @@ from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor, network_threads
 from mfsgen.runner.executors.workers import check_workers
 from mfsgen.runner.manifest import ResolvedManifest
-from mfsgen.runner.shard import RunContext, adopt_process_resources, inputs_digest, prepare_process, process_shard
+from mfsgen.runner.shard import (
+    RemoteShardCall,
+    RunContext,
+    adopt_process_resources,
+    inputs_digest,
+    prepare_process,
+    process_shard,
+)
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_dataset_card
 from mfsgen.shards.layout import OutputLayout
@@ -111,7 +117,6 @@ class RunPlan:
             steps=manifest.steps,
             cache_dirs=self.cache_dirs,
             storage=self.storage,
-            software=software() if self.executor.remote else None,
         )
 
 
@@ -391,7 +396,8 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
         executor.setup = WorkerSetup(os.getpid(), prepare_process, (context,))
         if prepared.tasks:
             with executor:
-                for stats in executor.run(functools.partial(process_shard, context), tasks, bar.update):
+                call = RemoteShardCall.of(context) if executor.remote else functools.partial(process_shard, context)
+                for stats in executor.run(call, tasks, bar.update):
                     for service in prepared.services:
                         service.shard_done(stats.shard)
                     if not executor.reports_batches:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import pickle
 import socket
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -61,9 +62,7 @@ class RunContext:
     cache_dirs: the run's caches by purpose (``depth``, ``inpaint``). storage: the storage options
     of the output, the depth cache and every input (`RunPlan.storage`). services: the handles of
     the services the run's process started, by name; each gives a shard's steps what they are
-    handed (``StepResources.provided``). software: the run's process's software
-    (`mfsgen.common.software.software`) when workers may be on other machines, which each
-    shard task checks its own against (None: nothing to check).
+    handed (``StepResources.provided``).
     """
 
     out_dir: str
@@ -79,7 +78,6 @@ class RunContext:
     cache_dirs: Mapping[str, str]
     storage: Storage
     services: Mapping[str, ServiceHandle] = field(default_factory=dict)
-    software: Mapping[str, str] | None = None
 
     @property
     def layout(self) -> OutputLayout:
@@ -340,6 +338,37 @@ def _targets(layout: OutputLayout, task: ShardTask) -> tuple[str, str, str]:
     return layout.shard_tar(task.shard), layout.shard_index(task.shard), layout.shard_stats(task.shard)
 
 
+@dataclass(frozen=True)
+class RemoteShardCall:
+    """`process_shard` for workers that may be on other machines: the context travels as pickled
+    bytes that the task loads itself, after comparing its software with the run's. A worker that
+    joins after `mfsgen.runner.executors.workers.check_workers` (an autoscaled node) and runs
+    other software, or lacks the module a step comes from, then stops the run with one line
+    naming it, not with the backend's traceback while it unpacks the task."""
+
+    software: Mapping[str, str]
+    context: bytes
+
+    @classmethod
+    def of(cls, context: RunContext) -> RemoteShardCall:
+        return cls(software(), pickle.dumps(context))
+
+    def __call__(self, task: ShardTask, on_progress: Callable[[int], None] | None = None) -> ShardStats:
+        where = socket.gethostname()
+        if skew := differences(self.software, software()):
+            raise RunLevelError(
+                f"the worker on {where} has other software than the run ({'; '.join(skew)}): "
+                "its shards may differ from the run's in bytes"
+            )
+        try:
+            context = pickle.loads(self.context)
+        except Exception as error:  # an import, attribute or pickling error: named, as check_workers names it
+            raise RunLevelError(
+                f"the worker on {where} cannot load the run's steps ({type(error).__name__}: {error}): install their module there"
+            ) from error
+        return process_shard(context, task, on_progress)
+
+
 def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[int], None] | None = None) -> ShardStats:
     """Write one shard task; returns the shard's stats (also written as its resume marker).
 
@@ -348,11 +377,6 @@ def process_shard(context: RunContext, task: ShardTask, on_progress: Callable[[i
     picklable callback such as `progress.QueueProgress`).
     """
     started = time.perf_counter()
-    if context.software is not None and (skew := differences(context.software, software())):
-        where, what = socket.gethostname(), "; ".join(skew)
-        raise RunLevelError(
-            f"the worker on {where} has other software than the run ({what}): its shards may differ from the run's in bytes"
-        )
     prepare_process(context)
     layout, shard = context.layout, task.shard
     resources = process_resources(context)

@@ -3,6 +3,8 @@ process of a run outliving its CLI."""
 
 from __future__ import annotations
 
+import importlib.abc
+import multiprocessing
 import os
 import signal
 import socket
@@ -11,7 +13,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -297,7 +299,13 @@ def test_a_worker_with_other_software_that_joins_after_the_check_stops_the_run_b
     from mfsgen.runner.run import RunError, run
 
     write_photos(tmp_path / "photos", 2)
-    monkeypatch.setattr(shard, "software", lambda: {**software(), "numpy": "1.26.0"})  # the worker's process
+    run_software = software()
+
+    def here() -> dict[str, str]:  # a worker's thread stands in for another machine
+        other = threading.current_thread() is not threading.main_thread()
+        return {**run_software, "numpy": "1.26.0"} if other else run_software
+
+    monkeypatch.setattr(shard, "software", here)
     raw = {
         "name": "late",
         "inputs": [{"path": str(tmp_path / "photos")}],
@@ -311,6 +319,60 @@ def test_a_worker_with_other_software_that_joins_after_the_check_stops_the_run_b
     with pytest.raises(RunError, match=expected):
         run(resolved, progress=False)
     assert not list((tmp_path / "out" / "shards").glob("*.tar"))
+
+
+class _WithoutTheUsersModule(importlib.abc.MetaPathFinder):
+    """A worker's Python where the user's step module is not installed."""
+
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> None:
+        if name == "tests.extensions" or name.startswith("tests.extensions."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+
+
+def _lose_the_users_module() -> None:
+    sys.meta_path.insert(0, _WithoutTheUsersModule())
+
+
+class LateWorkersWithoutTheModule(LateWorkers):
+    """Workers that join after the check, in processes of their own that lack the step's module."""
+
+    name = "late-without"
+    one_job_here = False
+
+    def start(self) -> None:
+        context = multiprocessing.get_context("spawn")
+        self.pool = ProcessPoolExecutor(self.jobs, mp_context=context, initializer=_lose_the_users_module)
+
+
+def test_a_worker_that_joins_after_the_check_without_a_steps_module_stops_the_run_naming_it(tmp_path):
+    """Its shard task carries the run's steps as bytes that it loads itself: a worker that cannot is
+    one error line naming it and the module (not the backend's traceback while it unpacks the task)."""
+    from mfsgen.runner import manifest as manifest_module
+    from mfsgen.runner.run import RunError, run
+
+    write_photos(tmp_path / "photos", 2)
+    raw = {
+        "name": "late",
+        "pipeline": str(_users_pipeline(tmp_path)),
+        "inputs": [{"path": str(tmp_path / "photos")}],
+        "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 1},
+        "executor": {"backend": f"{__name__}:LateWorkersWithoutTheModule", "n_jobs": 1},
+        "images": {"min_size": [128, 80], "max_long_side": 160},
+    }
+    resolved = manifest_module.validate(raw, allow_import=[__name__, "tests.extensions"])
+    where = socket.gethostname()
+    expected = f"the worker on {where} cannot load the run's steps \\(ModuleNotFoundError: No module named 'tests.extensions'\\)"
+    with pytest.raises(RunError, match=expected):
+        run(resolved, progress=False)
+    assert not list((tmp_path / "out" / "shards").glob("*.tar"))
+
+
+def _users_pipeline(tmp_path: Path) -> Path:
+    """A synthesis method of the user's own module (tests/extensions/my_extensions.py)."""
+    pipeline = tmp_path / "pipeline.yaml"
+    steps = ["images", {"synthesis": {"method": "tests.extensions.my_extensions:SHIFT", "shift": [3.0, 5.0]}}, "encode"]
+    pipeline.write_text(yaml.safe_dump({"description": "a user's own", "steps": steps}))
+    return pipeline
 
 
 def test_a_ray_cluster_without_a_cpu_stops_the_run_naming_it_instead_of_waiting_for_ever(monkeypatch):

@@ -7,8 +7,7 @@ user's own), or not see the run's local output folder or input images. Each work
 reports (:func:`report_here`) its software, whether it can load the run's tasks, and which of the
 run's local paths it sees; the run's process compares the reports with its own and refuses the
 run naming each worker and what differs (:func:`check_workers`). A worker that joins later is
-checked by its first shard task (`mfsgen.runner.shard.process_shard`, through
-``RunContext.software``).
+checked by each of its shard tasks alike (`mfsgen.runner.shard.RemoteShardCall`).
 """
 
 from __future__ import annotations
