@@ -146,8 +146,9 @@ ALLOW_IMPORT = click.option(
     "--allow-import",
     multiple=True,
     metavar="MODULE",
-    help="Allow the pipeline's module:Class steps of MODULE (and its submodules) to be imported: it runs their code "
-    "(repeatable; also the manifest's allow_import, or $MFSGEN_ALLOW_IMPORT).",
+    help="Allow the code of MODULE (and its submodules) that the run names by import path (module:Class steps, a "
+    "synthesis method, an executor backend) to be imported: it runs that code (repeatable; also the manifest's "
+    "allow_import, or $MFSGEN_ALLOW_IMPORT).",
 )
 
 
@@ -258,7 +259,7 @@ def models_list(cache_dir) -> None:
 @click.argument("name")
 @CACHE_DIR
 def models_pull(name: str, cache_dir) -> None:
-    """Download zoo model NAME (resumable), verify its SHA-256, and cache it."""
+    """Download zoo model NAME, verify its SHA-256, and cache it (a model already pulled is re-verified and kept)."""
     from mfsgen.depth import zoo
 
     try:

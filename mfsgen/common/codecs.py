@@ -1,8 +1,8 @@
-"""Member codecs in memory: float32 EXR (OpenEXR >= 3.5), PNG (OpenCV or ISA-L deflate), PFM.
+"""Member codecs in memory: float32 EXR (OpenEXR >= 3.5), PNG (OpenCV or libdeflate), PFM.
 
 Disparity is stored as float32 (half loses up to 0.06 px at 128-256 px) in a single channel named
 ``Y`` with ZIP or PXR24 compression, which OpenCV 4.x (``OPENCV_IO_ENABLE_OPENEXR=1``) can also read.
-PXR24 files are written by ``mfsgen.common.pxr24`` (ISA-L deflate), the others by OpenEXR.
+PXR24 files are written by ``mfsgen.common.pxr24`` (libdeflate), the others by OpenEXR.
 """
 
 from __future__ import annotations
@@ -220,7 +220,7 @@ def encode_mask(covered: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: st
 
     covered: (H, W) bool. 8-bit, not 1-bit: a 1-bit PNG would be a few KiB smaller, but Pillow (and
     so Hugging Face ``datasets``) reads it as mode "1", True/False instead of 255/0. Up-filtered runs
-    of 255 compress to a few KiB either way (ISA-L: ~0.2 ms at 640x480).
+    of 255 compress to a few KiB either way (~0.2 ms at 640x480, measured with ISA-L, the encoder before libdeflate).
     """
     covered = np.asarray(covered)
     if covered.dtype != np.bool_ or covered.ndim != 2:
@@ -253,7 +253,7 @@ def encode_confidence(confidence: np.ndarray, level: int = DEFAULT_PNG_LEVEL) ->
     """Encode a confidence map as a 16-bit grey PNG: round(confidence * 65535).
 
     confidence: (H, W) float in [0, 1] (NaN is an error). level: zlib's 0-9. Written by OpenCV
-    (libpng, up filter): the ISA-L writer here is 8-bit only.
+    (libpng, up filter): the libdeflate writer here is 8-bit only.
     """
     values = np.asarray(confidence, dtype=np.float32)
     if values.ndim != 2 or not np.isfinite(values).all() or values.min(initial=0) < 0 or values.max(initial=0) > 1:

@@ -1,14 +1,14 @@
-"""Monocular depth stage: any ONNX depth network (or precomputed maps) -> relative inverse depth.
+"""Monocular depth from any ONNX depth network -> relative inverse depth (precomputed maps: ``mfsgen.depth.precomputed``).
 
 A :class:`ModelSpec` says how to feed a network (input name, layout, size policy, normalisation)
-and what its output means (inverse depth, depth or pixel disparity). :func:`load_depth_model`
+and what its output means (inverse depth, depth, metric depth or pixel disparity, or a point map). :func:`load_depth_model`
 binds a spec to the graph at start-up, so that a model whose signature does not match fails before
 any image is processed; :meth:`DepthModel.predict` then batches images of equal inference size and
 returns, per image, a map aligned with the image. A per-image problem (a NaN or constant output)
 becomes ``DepthPrediction.error``, never an exception.
 
-Everything here is pure array work except the ONNX Runtime session, the small cache functions
-(:func:`load_cached`, :func:`store_cached`) and the precomputed-map readers.
+Everything here is pure array work except the ONNX Runtime session and the depth cache's reads and
+writes (:func:`mfsgen.depth.cache.load_cached`, :func:`mfsgen.depth.cache.store_cached`).
 """
 
 from __future__ import annotations

@@ -52,7 +52,7 @@ class ZooEntry:
 
     sha256: the expected digest, None where none could be verified (then the first download's
     digest is recorded and enforced from then on). non_commercial: the weights' licence forbids
-    commercial use. spec: the fields of the stage's spec, as a dict: :class:`mfsgen.depth.ModelSpec`
+    commercial use. spec: the fields of the stage's spec, as a dict: :class:`mfsgen.depth.spec.ModelSpec`
     for ``task`` depth, ``mfsgen.synthesis.inpaint_spec.InpaintSpec`` for inpaint (an image and its
     hole mask in, the filled image out). size_bytes: the file's size where it is known (shown by
     ``models list``), else None.

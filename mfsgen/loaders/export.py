@@ -2,7 +2,7 @@
 
 The layouts are `mfsgen.loaders.exports` formats (`ExportFormat`, registered in
 `mfsgen.loaders.exports.registry.FORMATS`: sceneflow, kitti, middlebury, middlebury2014,
-crestereo; or ``module:Class``). Each says what it writes for a sample (`ExportFormat.sample_files`)
+crestereo, triplet, foundationstereo; or ``module:Class``). Each says what it writes for a sample (`ExportFormat.sample_files`)
 and for the folder (`ExportFormat.folder_files`); this module streams the samples through
 `open_dataset`, writes those files (`write_files`: every sample and folder file goes through it) and resumes.
 

@@ -101,7 +101,8 @@ TOP_SCHEMA: dict[str, Any] = {
         "allow_import": {
             "type": "array",
             "items": {"type": "string", "pattern": f"^{MODULE_PATTERN}$"},
-            "description": "modules whose module:Class steps a pipeline may import (docs/ARCHITECTURE.md, 'Adding a step')",
+            "description": "modules whose code the run may import by import path: module:Class steps, a synthesis "
+            "method, an executor backend (docs/ARCHITECTURE.md, 'Adding a step')",
         },
     },
     # every other key is a step's section (overrides of its settings), checked with the pipeline

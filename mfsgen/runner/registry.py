@@ -1,4 +1,4 @@
-"""The steps a pipeline file can name: one line per step class (its ``name`` is the key).
+"""The steps a pipeline file can name: one entry per step class (its ``name`` is the key).
 
 A pipeline may also name a step by import path (``my_package.filters:BrightnessStep``), so a
 step of the user's own needs no change here (docs/ARCHITECTURE.md, "Adding a step"). Importing a
@@ -42,7 +42,8 @@ class ImportNotAllowed(UnknownStep):
 
 @dataclass(frozen=True)
 class ImportPermission:
-    """The modules whose ``module:Class`` steps may be imported; a package allows its submodules.
+    """The modules whose code named by import path may be imported (``module:Class`` steps, a
+    synthesis method, an executor backend); a package allows its submodules.
 
     Only the user grants it: their manifest's ``allow_import``, ``--allow-import MODULE``, or
     `ALLOW_IMPORT_ENV`.

@@ -1,4 +1,4 @@
-"""The export formats ``mfsgen export --format`` offers: one line per format class (its ``name``
+"""The export formats ``mfsgen export --format`` offers: one entry per format class (its ``name``
 is the key). A format of one's own is named by import path (``my_package.layouts:MyFormat``),
 so it needs no change here (docs/ARCHITECTURE.md, "What a change touches")."""
 

@@ -3,7 +3,7 @@
 ``executor.backend`` names the class: a registered name (:data:`EXECUTORS`) or, for an executor
 of the user's own, ``module:Class`` (imported when the run starts, never when a manifest is only
 read); ``n_jobs: 1`` runs in this process where the backend allows it (``Executor.one_job_here``).
-A backend that ships with mfsgen is one module here and one line in :data:`EXECUTORS`
+A backend that ships with mfsgen is one module here and its class in :data:`EXECUTORS`
 (docs/ARCHITECTURE.md).
 """
 

@@ -3,8 +3,9 @@
 An executor (as datatrove's ``PipelineExecutor`` subclasses) starts its workers, takes shard tasks
 from an iterable (which may block: the depth pass hands out shards as their maps are ready), keeps
 at most ``jobs`` of them in flight, yields each result as it completes, and runs a task again
-when the worker process running it died, at most ``MAX_SHARD_ATTEMPTS`` times. Only tasks in
-flight when a worker died count an attempt: a pool that breaks takes all of them with it.
+when the worker process running it died, at most ``executor.allowed_failures`` + 1 times in all
+(``MAX_SHARD_ATTEMPTS`` by default). Only tasks in flight when a worker died count an attempt: a
+pool that breaks takes all of them with it.
 Progress: a task's ``call`` gets a callback for the inputs it has done, per batch where the
 backend can carry it (``reports_batches``), else None (the runner counts the shard once done).
 """
@@ -26,7 +27,8 @@ from typing import Any, ClassVar, Generic, TypeVar
 from mfsgen.common.steps import NetworkHost, ShardTask
 
 log = logging.getLogger("mfsgen")
-# Times a shard may be in flight in a pool that broke (its worker dying) before the run gives up.
+# Times a shard may be in flight in a pool that broke (its worker dying) before the run gives up, by
+# default (``executor.allowed_failures`` + 1).
 MAX_SHARD_ATTEMPTS = 3
 R = TypeVar("R")
 Progress = Callable[[int], None]

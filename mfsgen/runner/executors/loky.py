@@ -1,6 +1,6 @@
 """A pool of worker processes on this machine (joblib's loky), started for the run.
 
-Each worker watches the run's process from its first moment (``watch.start_worker`` is the pool's
+Each worker watches the run's process from its first moment (``parent_watch.start_worker`` is the pool's
 initializer), so a SIGKILLed CLI leaves no worker behind, start-up included. Progress travels per
 batch through a Manager queue (``mfsgen.runner.progress``).
 """
