@@ -153,7 +153,7 @@ def _copy_nearest_by_transform(flying: np.ndarray, values: np.ndarray, out: np.n
     """`_copy_nearest_solid` for any flying region, from OpenCV's 5x5 L2 distance transform with
     labels (distances within 2 % of exact: nearly equidistant solid pixels may swap)."""
     # Every flying pixel gets the label of its nearest zero (solid) pixel. OpenCV numbers the zero
-    # pixels 1, 2, ... in raster order (tests/test_sharpen.py checks it), so label k is the k-th solid
+    # pixels 1, 2, ... in raster order (tests/synthesis/test_sharpen.py checks it), so label k is the k-th solid
     # pixel; working on the flying pixels' flat indices keeps the gathers small.
     _, labels = cv2.distanceTransformWithLabels(flying.view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
     flying_index = np.flatnonzero(flying)
