@@ -38,7 +38,7 @@ from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
 from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members, parse_pair
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import VIEW_FIELDS
+from mfsgen.shards.members import VIEW_FIELDS, ViewFields
 
 RECORD = "mfsgen_export.json"
 # What a record says of the views an export wrote, when not the source and the right view: the
@@ -102,7 +102,8 @@ def _export_samples(
         for i in range(len(dataset)):
             # every member: a format's derived files may use one it has no slot for (occ.png)
             views = dataset.views(i)
-            members = dataset.read_members(i, fmt.reads(dataset.fields) or pair_fields(views, pair) or _fields(dataset))
+            # the sample's own view members: merged runs of other synthesis.views store them in other slots
+            members = dataset.read_members(i, fmt.reads(dataset.stored(i)) or pair_fields(views, pair) or _fields(dataset))
             written = fmt.sample_files(dataset.key(i), int(shards[i]), pair_members(members, views, pair))
             write_files(Path(dest), written, writers)
             files = digests(written.files)
@@ -139,6 +140,26 @@ def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str,
             )
     elif dest.exists() and any(dest.iterdir()):
         raise ExportError(f"{dest} is not empty and holds no mfsgen export ({RECORD}): choose an empty or new DEST")
+
+
+def _check_views(dataset: StereoDataset, fmt: ExportFormat, pair: tuple[float, float]) -> None:
+    """ExportError, before anything is written, unless every sample has the views the export
+    writes (``pair``, or the format's own): one run's samples all store the same views, a merge of
+    runs with other ``synthesis.views`` may hold samples without them."""
+    layouts: dict[tuple[ViewFields, ...], list[int]] = {}
+    for i in range(len(dataset)):
+        layouts.setdefault(dataset.views(i), []).append(i)
+    for views, positions in layouts.items():
+        try:
+            pair_fields(views, pair)
+            fmt.check(views)
+        except ValueError as error:
+            if len(layouts) == 1:
+                raise ExportError(str(error)) from None
+            raise ExportError(
+                f"{error} ({len(positions)} of the {len(dataset)} samples, the first {dataset.key(positions[0])}: "
+                "runs of other synthesis.views merged or read as one); export each run's folder, or views every sample has"
+            ) from None
 
 
 def _check_members(dataset: StereoDataset, fmt: ExportFormat) -> list[str]:
@@ -206,9 +227,7 @@ def export(
     notes = _check_members(dataset, layout)
     if layout.reads(dataset.fields) and pair != DEFAULT_PAIR:
         raise ExportError(f"--pair does not apply to format {layout.name}, which chooses its own views")
-    if len(dataset):
-        pair_fields(dataset.views(0), pair)  # ValueError: a pair the output does not have
-        layout.check(dataset.views(0))
+    _check_views(dataset, layout, pair)
     choices = ({} if pair == DEFAULT_PAIR else {"pair": list(pair)}) | layout.choices()
     index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
     _check_record(dest, layout.name, index_sha256, choices)

@@ -414,7 +414,15 @@ class StereoDataset:
         right view (1) and the extra views of ``synthesis.views`` (`ViewFields`)."""
         baselines = self._view_baselines[self._position(i)]
         extra = {slot: float(b) for slot, b in zip(VIEW_MEMBERS, baselines, strict=True) if np.isfinite(b)}
-        return sample_view_fields(extra, self.fields)
+        # the sample's own members: read as one with a one-view folder, a many-view sample keeps
+        # its right view's disparity (disp_right.exr), which `fields` (those every sample has) lacks
+        return sample_view_fields(extra, self.stored(i))
+
+    def stored(self, i: int) -> tuple[str, ...]:
+        """The members sample i stores, in `mfsgen.shards.members.all_members` order: `fields` and
+        those only some samples have (folders of other pipelines read as one); none for a failure."""
+        i = self._position(i)
+        return tuple(field for field, where in self._locations.items() if where[i, 0] >= 0)
 
     def depth(self, i: int) -> np.ndarray:
         """Sample i's cached raw relative inverse depth, (H, W) float32, from ``depth_cache``."""

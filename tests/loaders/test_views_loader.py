@@ -18,6 +18,7 @@ from mfsgen.loaders.exports.triplet import Triplet
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.torch import MfsDataset
 from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.merge import merge
 from mfsgen.runner.run import run
 from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
@@ -44,6 +45,16 @@ def out(tmp_path_factory):
     )
     assert run(manifest_module.validate(raw), progress=False)["ok"] == 3
     return root / "out"
+
+
+@pytest.fixture(scope="module")
+def half(tmp_path_factory):
+    """A run with views [0.5, 1.0]: 0.5 in its slot 1, where `out` has -1.0 (and 0.5 in slot 2)."""
+    root = tmp_path_factory.mktemp("half")
+    write_photos(root / "photos", 2, start_seed=5)
+    raw = folder_run(root / "photos", root / "half", 2, images={"max_long_side": 160}, synthesis={"views": [0.5, 1.0]})
+    assert run(manifest_module.validate(raw), progress=False)["ok"] == 2
+    return root / "half"
 
 
 def stored(out, i: int = 0) -> tuple[dict[float, np.ndarray], dict[float, np.ndarray]]:
@@ -226,24 +237,60 @@ def test_the_dataset_card_says_which_view_is_which(out):
     assert "| 2.0 | beyond the right view | `view3.png`" in card and "| 1.0 | the right view |" in card
 
 
-def test_folders_of_other_view_sets_read_as_one_share_the_members_they_all_hold(out, tmp_path):
+def test_folders_of_other_view_sets_read_as_one_share_the_members_they_all_hold(out, half, tmp_path):
     """Read as one, folders give the members every sample has; a view is found by its baseline
     whichever slot each folder stores it in; a sample without the view asked for says so."""
     build_output(tmp_path / "one", n=1)
     with_one_view = open_dataset([out, tmp_path / "one"])
     assert with_one_view.fields == open_dataset(tmp_path / "one").fields
     assert len([with_one_view.read(i) for i in range(len(with_one_view))]) == 4
-    write_photos(tmp_path / "photos", 2, start_seed=5)
-    raw = folder_run(tmp_path / "photos", tmp_path / "half", 2, images={"max_long_side": 160}, synthesis={"views": [0.5, 1.0]})
-    assert run(manifest_module.validate(raw), progress=False)["ok"] == 2  # 0.5 in slot 1; out has it in slot 2
-    together = MfsDataset([out, tmp_path / "half"], views=(0.5, 1.0), view_flip_probability=1.0, augment=PLAIN)
-    for folder, first in ((out, 0), (tmp_path / "half", 3)):
+    together = MfsDataset([out, half], views=(0.5, 1.0), view_flip_probability=1.0, augment=PLAIN)
+    for folder, first in ((out, 0), (half, 3)):
         alone = MfsDataset(folder, views=(0.5, 1.0), view_flip_probability=1.0, augment=PLAIN)
         for i in range(len(alone)):
             item, expected = together[first + i], alone[i]
             assert all(torch_equal(item[k], expected[k]) for k in ("left", "right", "disparity", "valid", "baselines"))
     with pytest.raises(ValueError, match=r"the sample has no view at baseline\(s\) \[-1.0\]; it has \[0.0, 0.5, 1.0\]"):
-        MfsDataset([out, tmp_path / "half"], views=(-1.0, 1.0), augment=PLAIN)[3]  # the second folder's first
+        MfsDataset([out, half], views=(-1.0, 1.0), augment=PLAIN)[3]  # the second folder's first
+
+
+def test_read_with_a_one_view_folder_a_many_view_sample_flips_with_its_own_right_disparity(out, tmp_path):
+    """disp_right.exr is not a member every sample of the two folders has, but each many-view
+    sample has it: its flipped pair is the one its folder alone gives."""
+    build_output(tmp_path / "one", n=1)
+    together = MfsDataset([out, tmp_path / "one"], views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN)
+    alone = MfsDataset(out, views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN)
+    for i in range(len(alone)):
+        assert all(torch_equal(together[i][k], alone[i][k]) for k in ("left", "right", "disparity", "valid", "baselines"))
+    with pytest.raises(ValueError, match="no disparity of the view at baseline 1.0"):
+        together[3]  # the one-view sample has none
+
+
+def test_an_export_of_merged_runs_with_other_view_sets_takes_each_samples_own_views(out, half, tmp_path):
+    """Merged, each run keeps its slots (0.5 is out's view2 and half's view1): every sample's
+    triplet and pair are its own members."""
+    merge([out, half], tmp_path / "merged")
+    assert export(tmp_path / "merged", tmp_path / "tri", Triplet((0.0, 0.5, 1.0)), progress=False)["written"] == 5
+    assert export(tmp_path / "merged", tmp_path / "kitti", "kitti", pair=(0.5, 1.0), progress=False)["written"] == 5
+    merged = open_dataset(tmp_path / "merged")
+    for i in range(len(merged)):
+        key, members = merged.key(i), merged.read_members(i, merged.stored(i))
+        middle = next(view.image for view in merged.views(i) if view.baseline == 0.5)
+        triplet = [(tmp_path / "tri" / "triplets" / key / f"im{n}.png").read_bytes() for n in range(3)]
+        assert triplet == [members["left.png"], members[middle], members["right.png"]]
+        assert (tmp_path / "kitti" / "training" / "image_2" / f"{key}_10.png").read_bytes() == members[middle]
+
+
+@pytest.mark.parametrize("fmt, pair", [("kitti", (-1.0, 1.0)), (Triplet(), (0.0, 1.0))])
+def test_an_export_of_views_some_samples_lack_is_refused_before_it_writes(out, fmt, pair, tmp_path):
+    write_photos(tmp_path / "photos", 1, start_seed=9)
+    raw = folder_run(tmp_path / "photos", tmp_path / "one", 1, images={"max_long_side": 160})
+    assert run(manifest_module.validate(raw), progress=False)["ok"] == 1  # one view
+    merge([out, tmp_path / "one"], tmp_path / "merged")
+    problem = r"no view at baseline -1.0; it has \[0.0, 1.0\] \(1 of the 4 samples, the first 000000003: "
+    with pytest.raises(ExportError, match=problem):
+        export(tmp_path / "merged", tmp_path / "dest", fmt, pair=pair, progress=False)
+    assert not (tmp_path / "dest").exists()
 
 
 def torch_equal(a, b) -> bool:

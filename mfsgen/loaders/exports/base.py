@@ -190,7 +190,7 @@ class ExportFormat:
 
     def check(self, views: Sequence[ViewFields]) -> None:
         """ExportError when an output whose samples have `views` (``StereoDataset.views``) lacks
-        what the format writes; the export checks its first sample."""
+        what the format writes; the export checks every sample's views before it writes."""
 
     def choices(self) -> dict[str, Any]:
         """The format's own choices besides its name, recorded in DEST (a resume with others is
