@@ -283,6 +283,7 @@ class StereoDataset:
         self.verify = verify
         self.on_error = on_error
         self.skipped = 0
+        self._parent: StereoDataset | None = None  # an `iter_shards` shard counts its skips there too
         # Plain Python/numpy copies of the hot columns: per-row access to arrow columns is slow.
         self._keys: list[str] = index["key"].to_pylist()
         self._positions = index["index"].to_numpy()
@@ -362,9 +363,12 @@ class StereoDataset:
         return StereoDataset(self.root, rows, verify=self.verify, on_error=self.on_error, storage=self.storage)
 
     def iter_shards(self) -> Iterator[StereoDataset]:
-        """One sub-dataset per shard, in index order; iterating each reads its tar sequentially."""
+        """One sub-dataset per shard, in index order; iterating each reads its tar sequentially.
+        A sample a shard skips (``on_error="skip"``) counts in its `skipped` and in this one's."""
         for positions in self.shard_positions():
-            yield self.subset(positions)
+            shard = self.subset(positions)
+            shard._parent = self
+            yield shard
 
     def read(self, i: int, fields: Sequence[str] | None = None, stored_only: bool = False) -> dict[str, Any]:
         """Decode sample i's members `fields` (default: all of `self.fields`) into a sample dict;
@@ -404,7 +408,10 @@ class StereoDataset:
                 except SampleReadError as error:
                     if self.on_error == "raise":
                         raise
-                    self.skipped += 1
+                    counter: StereoDataset | None = self
+                    while counter is not None:
+                        counter.skipped += 1
+                        counter = counter._parent
                     log.warning("skipped: %s", error)
                     continue
                 yield i, sample

@@ -95,6 +95,18 @@ def test_iteration_can_skip_bad_samples_and_count_them(tmp_path):
         open_dataset(built.root, on_error="ignore")
 
 
+def test_samples_skipped_while_iterating_shards_count_in_the_dataset(tmp_path):
+    """docs/loader.md: `iter_shards` iteration with on_error="skip" counts in `ds.skipped`, as
+    `for sample in ds` does (each shard is a sub-dataset, which counts its own skips too)."""
+    built = build_output(tmp_path, n=6)
+    offset = int(open_dataset(built.root).index["left_offset"][3].as_py())
+    _rewrite(built.root / "shards/000001.tar", offset + 50, b"\xff\xff")
+    skipping = open_dataset(built.root, on_error="skip")
+    shards = list(skipping.iter_shards())
+    assert [s["key"] for shard in shards for s in shard] == ["000000000", "000000001", "000000002", "000000004", "000000005"]
+    assert [shard.skipped for shard in shards] == [0, 1, 0] and skipping.skipped == 1
+
+
 def test_preview_of_a_corrupt_member_is_a_clean_error(tmp_path):
     built = build_output(tmp_path / "out", 2)
     ds = open_dataset(built.root)
