@@ -10,6 +10,7 @@ the pipeline (seconds of numba, OpenCV and ONNX Runtime).
 from __future__ import annotations
 
 import os
+import signal
 import threading
 import time
 
@@ -34,9 +35,18 @@ def exit_with_parent(parent_pid: int) -> None:
     threading.Thread(target=watch, name="mfsgen-exit-with-parent", daemon=True).start()
 
 
+def ignore_ctrl_c() -> None:
+    """Ignore SIGINT in this worker process. A Ctrl-C at the terminal goes to the run's whole
+    process group, and only the run's process answers it (it stops the pool and says how to
+    resume; the writes are atomic): a worker would only print its KeyboardInterrupt's traceback."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def start_worker(parent_pid: int, prepare: bytes | None) -> None:
-    """A pool worker's initializer: watch the run's process, then run ``prepare`` (a pickled
-    ``(function, args)``, unpickled only now, since unpickling imports the pipeline)."""
+    """A pool worker's initializer: ignore a Ctrl-C (`ignore_ctrl_c`) and watch the run's
+    process, then run ``prepare`` (a pickled ``(function, args)``, unpickled only now, since
+    unpickling imports the pipeline)."""
+    ignore_ctrl_c()
     exit_with_parent(parent_pid)
     if prepare is not None:
         import pickle

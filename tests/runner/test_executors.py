@@ -258,6 +258,24 @@ def test_auto_with_a_ray_client_address_in_ray_address_is_left_to_ray_client(mon
     assert _reach_head("auto") is None
 
 
+def _sigint_handler() -> Any:
+    return signal.getsignal(signal.SIGINT)
+
+
+def test_a_local_dask_clusters_workers_leave_a_ctrl_c_to_the_run():
+    """A terminal's Ctrl-C reaches the whole process group: only the run's process answers it
+    (one line, exit 130); a worker would print its KeyboardInterrupt's traceback."""
+    pytest.importorskip("dask")
+    from mfsgen.runner.executors.dask import DaskExecutor
+
+    executor = DaskExecutor(1, 1, WorkerSetup(os.getpid()))
+    try:
+        handlers = executor.on_every_worker(_sigint_handler)
+    finally:
+        executor.stop()
+    assert list(handlers.values()) == [signal.SIG_IGN]
+
+
 def test_a_dask_address_where_no_scheduler_answers_names_the_setting():
     dask = pytest.importorskip("dask")
     from mfsgen.runner.executors.dask import DaskExecutor

@@ -270,7 +270,9 @@ def _parallel_run(tmp_path: Path, name: str = "out", count: int = 4, **sections)
     manifest = tmp_path / f"{name}.yaml"
     manifest.write_text(json.dumps(raw))
     command = [sys.executable, "-m", "mfsgen.cli", "run", str(manifest), "--no-progress"]
-    return manifest, command, subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # a session of its own: a Ctrl-C can go to its whole process group, as a terminal sends it
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    return manifest, command, process
 
 
 def _workers_once_a_shard_is_done(process, out: Path):
@@ -316,7 +318,8 @@ def test_sigkill_of_the_cli_leaves_no_worker_running(tmp_path):
 
 def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
     """#4: with a worker killed mid-run the run finishes, every sample exactly once, identical to
-    an uninterrupted run; Ctrl-C stops with a clean message, no worker left, and a rerun resumes."""
+    an uninterrupted run; Ctrl-C (to the group: the workers get it too) stops with one clean line,
+    no worker left, and a rerun resumes."""
     import os
     import signal
 
@@ -331,7 +334,7 @@ def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
 
     interrupted, _, process = _parallel_run(tmp_path, "interrupted")
     children, _ = _workers_once_a_shard_is_done(process, tmp_path / "interrupted")
-    os.kill(process.pid, signal.SIGINT)
+    os.killpg(process.pid, signal.SIGINT)  # a terminal's Ctrl-C: the CLI and every worker get it
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 130, stderr
     assert stderr.strip().splitlines()[-1].startswith("mfsgen: error: interrupted"), stderr

@@ -17,6 +17,8 @@ from typing import Any
 from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 
 log = logging.getLogger("mfsgen")
+# A local cluster's workers are in the run's process group, which a terminal's Ctrl-C reaches.
+_IGNORE_CTRL_C = "from mfsgen.common.parent_watch import ignore_ctrl_c; ignore_ctrl_c()"
 
 
 class DaskExecutor(Executor[R]):
@@ -46,7 +48,8 @@ class DaskExecutor(Executor[R]):
                 "executor.backend 'dask' needs the dask extra: pip install -e '.[dask]' in the mfsgen checkout"
             ) from error
         if self.address is None:
-            self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True)
+            # each worker process runs the preload (a script's text, to Dask) as it starts
+            self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True, preload=[_IGNORE_CTRL_C])
         try:
             self._client = Client(self.address or self._cluster)
         except OSError as error:  # distributed's connection timeouts and refusals are OSErrors
