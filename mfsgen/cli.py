@@ -100,6 +100,9 @@ def _echo(lines: Iterable[str], *errors: type[Exception], code: int = 1) -> None
 
 
 INTERRUPTED = "interrupted; every finished shard is kept: rerun the same command to resume"
+# What a Ctrl-C leaves, by command (exit 130); the others change nothing they have not finished.
+_EXPORT_INTERRUPTED = "interrupted; every sample written is kept: rerun the same command to resume"
+INTERRUPTED_BY_COMMAND = {"run": INTERRUPTED, "curate": INTERRUPTED, "export": _EXPORT_INTERRUPTED}
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
 
 
@@ -120,6 +123,12 @@ class _Group(click.Group):
             verbose = click.Option(["-v", "--verbose"], is_flag=True, expose_value=False, callback=_verbose, help=VERBOSE_HELP)
             cmd.params.append(verbose)
         super().add_command(cmd, name)
+
+    def invoke(self, ctx: click.Context) -> Any:
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt:  # click's own answer would be "Aborted!" and exit 1
+            _fail(INTERRUPTED_BY_COMMAND.get(ctx.invoked_subcommand or "", "interrupted"), 130)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
@@ -180,8 +189,6 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
         click.echo("\n".join(summary_lines(run_manifest(loaded, progress=not no_progress, **options))))
     except (RunError, ValueError, OSError) as error:  # a ManifestError is a ValueError
         _fail(error, 1)
-    except KeyboardInterrupt:
-        _fail(INTERRUPTED, 130)
 
 
 @main.command()
@@ -441,8 +448,6 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
         _echo(curate_lines(out_dir, settings, threads=threads), UnfinishedOutputError, code=2)
     except (RunError, ValueError, OSError) as error:  # ModelSpecError is a ValueError
         _fail(error, 1)
-    except KeyboardInterrupt:
-        _fail(INTERRUPTED, 130)
 
 
 if __name__ == "__main__":

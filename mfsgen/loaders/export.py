@@ -31,6 +31,7 @@ from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.common.jsonio import load_json
+from mfsgen.common.parent_watch import ignore_ctrl_c
 from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
@@ -185,7 +186,9 @@ def _write_samples(
         results: Iterator[tuple[int, int, Digests]] = (_export_samples(task, str(dest), fmt, pair) for task in tasks)
     else:
         calls = (joblib.delayed(_export_samples)(task, str(dest), fmt, pair) for task in tasks)
-        results = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
+        # a terminal's Ctrl-C reaches the workers too: this process answers it (parent_watch.ignore_ctrl_c)
+        with joblib.parallel_config(backend="loky", initializer=ignore_ctrl_c):
+            results = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
     written = invalid = 0
     for count, bad, files in results:
         append_written(dest, files)  # once the task's files are all written: a task cut short is redone

@@ -147,6 +147,36 @@ def test_a_ctrl_c_while_starting_is_one_line_and_exit_130():
     assert done.stderr == "mfsgen: error: interrupted while starting; nothing was written\n"
 
 
+@pytest.mark.parametrize(
+    ("module", "function", "command", "expected"),
+    [
+        (
+            "mfsgen.loaders.export",
+            "export_lines",
+            ["export", "{out}", "{out}/exported", "--format", "kitti"],
+            "every sample written is kept",
+        ),
+        ("mfsgen.shards.verify", "verify_lines", ["verify", "{out}"], "interrupted"),
+    ],
+)
+def test_a_ctrl_c_in_any_command_is_one_line_and_exit_130(tmp_path, monkeypatch, module, function, command, expected):
+    """Not click's "Aborted!" and exit 1; what it leaves said where a rerun resumes."""
+    import importlib
+
+    from click.testing import CliRunner
+
+    from mfsgen.cli import main
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(importlib.import_module(module), function, interrupted)
+    result = CliRunner().invoke(main, [part.format(out=tmp_path) for part in command])
+    assert result.exit_code == 130, result.output
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("mfsgen: error: interrupted") and expected in line
+
+
 def test_python_m_mfsgen_is_the_command_line():
     done = subprocess.run([sys.executable, "-m", "mfsgen", "--help"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
