@@ -19,6 +19,7 @@ from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
 from mfsgen.runner.executors import network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump, fingerprint
+from mfsgen.runner.run import resume_problem
 from mfsgen.runner.safety import link_problems, output_problems
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, UNLISTED_IMAGE_EXTENSIONS, IngestError, list_inputs
@@ -148,8 +149,9 @@ def _threads_note(manifest: ResolvedManifest) -> str:
 
 def _output_note(manifest: ResolvedManifest) -> list[str]:
     """A line when ``output.dir`` is not set (`mfsgen run` then needs --out) or a local one holds a
-    run of another manifest, which `mfsgen run` refuses unless --overwrite replaces it (neither is a
-    problem: a run with --out or --overwrite goes ahead)."""
+    run that this manifest's may not go on with (`mfsgen.runner.run.resume_problem`), which `mfsgen
+    run` refuses unless --overwrite replaces it (neither is a problem: a run with --out or
+    --overwrite goes ahead)."""
     if manifest.output.dir is None:
         return ["# output.dir is not set: `mfsgen run` needs --out DIR"]
     layout = OutputLayout(manifest.output.dir)
@@ -159,11 +161,13 @@ def _output_note(manifest: ResolvedManifest) -> list[str]:
         recorded = load_json(layout.storage.read_text(layout.run_marker))
     except (OSError, ValueError):
         recorded = None
-    if isinstance(recorded, dict) and recorded.get("fingerprint") == fingerprint(manifest):
+    problem: str | None = "holds a run of a different manifest"  # a run.json that is no record mfsgen writes, too
+    if isinstance(recorded, dict):
+        problem = resume_problem(recorded, fingerprint(manifest), network_threads(manifest.executor))
+    if problem is None:
         return []
     return [
-        f"# output.dir {layout.root} holds a run of a different manifest: `mfsgen run` refuses it; "
-        "add --overwrite to replace it, or choose another --out"
+        f"# output.dir {layout.root} {problem}: `mfsgen run` refuses it; add --overwrite to replace it, or choose another --out"
     ]
 
 

@@ -21,7 +21,7 @@ import math
 import os
 import time
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -297,7 +297,8 @@ def _list_inputs(run_plan: RunPlan, limit: int | None) -> list[InputImage]:
 def _write_run_files(run_plan: RunPlan, inputs: list[InputImage]) -> None:
     """run.json (the fingerprint), the resolved manifest and the input list; stale temporaries go."""
     layout = run_plan.layout
-    layout.storage.put_bytes(layout.run_marker, json.dumps({"fingerprint": run_plan.fingerprint}).encode())
+    recorded = {"fingerprint": run_plan.fingerprint, "network_threads": run_plan.network_threads}
+    layout.storage.put_bytes(layout.run_marker, json.dumps(recorded).encode())
     layout.storage.put_bytes(layout.resolved_manifest, manifest_module.dump(run_plan.manifest).encode())
     columns = ("index", "root", "source", "dataset", "error", "error_code")
     rows = [{column: getattr(item, column) for column in columns} for item in inputs]
@@ -306,8 +307,8 @@ def _write_run_files(run_plan: RunPlan, inputs: list[InputImage]) -> None:
     safety.remove_temporaries(layout)  # left by a killed run or a full disk; never visible to readers
 
 
-def _recorded_fingerprint(layout: OutputLayout) -> Any:
-    """The fingerprint run.json records; RunError for a run.json that is no record mfsgen writes."""
+def _recorded_run(layout: OutputLayout) -> dict[str, Any]:
+    """What run.json records; RunError for a run.json that is no record mfsgen writes."""
     try:
         recorded = load_json(layout.storage.read_text(layout.run_marker))
     except ValueError as error:
@@ -317,17 +318,34 @@ def _recorded_fingerprint(layout: OutputLayout) -> Any:
             f"{layout.run_marker} is not a run record mfsgen writes ({recorded}); "
             "rerun with --overwrite to replace the run, or choose another --out"
         )
-    return recorded.get("fingerprint")
+    return recorded
+
+
+def resume_problem(recorded: Mapping[str, Any], fingerprint: str, threads: int) -> str | None:
+    """Why a run of manifest ``fingerprint`` whose networks get ``threads`` ONNX Runtime threads
+    (`network_threads`) may not go on with the run that run.json ``recorded`` describes; None
+    when it may. The thread count is not in the fingerprint (that would change every existing
+    run's records), but a network's floats depend on it, so a resume must keep it; a run.json
+    written before it was recorded there says nothing of it."""
+    if recorded.get("fingerprint") != fingerprint:
+        return "holds a run of a different manifest"
+    started = recorded.get("network_threads", threads)
+    if started != threads:
+        return (
+            f"holds a run whose networks ran on {started} ONNX Runtime thread(s), and this one's would on {threads}: "
+            f"a network's floats depend on the count, so its samples would differ; set executor.threads: {started} to resume it"
+        )
+    return None
 
 
 def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepared:
     """Check the folder, load the model, list the inputs, write the run's files, and sort the
     shards into those to do and those complete."""
     layout, manifest = run_plan.layout, run_plan.manifest
-    if layout.storage.exists(layout.run_marker) and _recorded_fingerprint(layout) != run_plan.fingerprint:
-        raise RunError(
-            f"{run_plan.out} holds a run of a different manifest; rerun with --overwrite to replace it, or choose another --out"
-        )
+    if layout.storage.exists(layout.run_marker):
+        problem = resume_problem(_recorded_run(layout), run_plan.fingerprint, run_plan.network_threads)
+        if problem is not None:
+            raise RunError(f"{run_plan.out} {problem}; rerun with --overwrite to replace it, or choose another --out")
     settings = {step.name: step.settings for step in manifest.steps}
     resources = StepResources(
         run_name=manifest.name,

@@ -145,6 +145,28 @@ def test_the_failure_bound_is_not_part_of_the_fingerprint():
         manifest_module.validate({**raw, "output": {"max_failed_fraction": 1.5}})
 
 
+def test_a_resume_with_another_network_thread_count_is_refused_and_validate_says_so(tmp_path):
+    """ONNX Runtime's floats depend on its thread count (executor.threads, 1 when null): a run
+    resumed with another would mix samples of both; a run.json from before it was recorded resumes."""
+    write_photos(tmp_path / "photos", 3)
+    out, inputs = tmp_path / "out", [{"path": str(tmp_path / "photos")}]
+    started = write_manifest(tmp_path / "m.yaml", inputs, out, output={"samples_per_shard": 1})
+    assert invoke("run", str(started), "--no-progress", "--limit", "1").exit_code == 0  # a run cut short
+    assert json.loads((out / "run.json").read_text())["network_threads"] == 1
+    other = write_manifest(tmp_path / "t.yaml", inputs, out, output={"samples_per_shard": 1})
+    raw = json.loads(other.read_text())
+    other.write_text(json.dumps(raw | {"executor": {**raw["executor"], "threads": 2}}))
+    refused = invoke("run", str(other), "--no-progress")
+    problem = f"{out} holds a run whose networks ran on 1 ONNX Runtime thread(s), and this one's would on 2"
+    assert refused.exit_code == 1 and error_lines(refused) == [
+        f"mfsgen: error: {problem}: a network's floats depend on the count, so its samples would differ; "
+        "set executor.threads: 1 to resume it; rerun with --overwrite to replace it, or choose another --out"
+    ]
+    assert f"# output.dir {problem}" in invoke("validate", str(other)).stdout
+    (out / "run.json").write_text(json.dumps({"fingerprint": json.loads((out / "run.json").read_text())["fingerprint"]}))
+    assert invoke("run", str(started), "--no-progress").exit_code == 0  # written before the count was recorded
+
+
 def test_validate_counts_the_inputs_without_reading_an_image(tmp_path):
     write_photos(tmp_path / "photos", 2)
     (tmp_path / "photos" / "broken.jpg").write_bytes(b"not a jpeg")  # counted: validate decodes nothing
