@@ -61,6 +61,7 @@ from mfsgen.onnx.download import sha256_file
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
+from mfsgen.runner.merge import is_merged
 from mfsgen.runner.run import locked_output, plan
 from mfsgen.runner.shard import RunContext, inputs_digest, process_resources, process_shard
 from mfsgen.runner.shard import curation_seed as curation_seed  # the seed rule of a round, documented here
@@ -71,12 +72,17 @@ from mfsgen.shards.curation import (
     SCORES_SCHEMA,
     Score,
     content_digest,
+    done_summary,
     read_scores,
     sample_digest,
     score_file_problems,
+    score_row,
     scores_files,
+    write_done,
+    write_scores,
+    write_settings,
 )
-from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
+from mfsgen.shards.index import CURATE_METRICS
 from mfsgen.shards.layout import OutputLayout, is_written
 from mfsgen.shards.records import read_stats, shard_problems
 from mfsgen.sources.listing import InputImage
@@ -219,18 +225,14 @@ class Curation:
             sample = dataset.read(i, (*SCORED_FIELDS, "json"))
             figures = self.scorer.score(sample["left"], sample["right"], sample["disparity"])
             row = dataset.index.slice(i, 1).to_pylist()[0]
-            round_ = _made_in(row["key"], sample["provenance"])
-            by_round.setdefault(round_, []).append(
-                {"index": row["index"], "sample_sha256": sample_digest(row), "round": round_}
-                | {f"{CURATE_PREFIX}{figure}": value for figure, value in figures.items()}
-            )
-            self.scores[(row["index"], sample_digest(row))] = Score(round_, figures)
+            score = Score(_made_in(row["key"], sample["provenance"]), figures)
+            by_round.setdefault(score.round, []).append(score_row(row["index"], sample_digest(row), score))
+            self.scores[(row["index"], sample_digest(row))] = score
         for round_, rows in by_round.items():
             path = self.layout.curate_file(round_, shard, ".scores.parquet")
             if store.is_file(path):  # scores of content since made again stay: that content may come back
                 rows = index_stage.read_parquet(path, schema=SCORES_SCHEMA, store=store).to_pylist() + rows
-            rows.sort(key=lambda entry: (entry["index"], entry["sample_sha256"]))
-            index_stage.write_table(pa.Table.from_pylist(rows, schema=SCORES_SCHEMA), path, store=store)
+            write_scores(self.layout, round_, shard, rows)
 
     def regenerate(self, round_: int, shard: int, bound: Mapping[str, Any]) -> None:
         """Round ``round_`` of ``shard``: nothing when the shard holds what this round (or a later
@@ -308,7 +310,7 @@ class Curation:
         merged = index_stage.merge([self.layout.shard_index(shard) for shard in shards], self.layout.index, store=store)
         write_wids_index(self.layout.root, _run_name(self.layout), store=store)
         summary = self.summary(merged)
-        store.put_bytes(storage.join(self.layout.curation, "done.json"), json.dumps(summary, indent=1).encode())
+        write_done(self.layout, summary)
         return summary
 
     def _scored(self, row: dict[str, Any]) -> dict[str, Any]:
@@ -318,26 +320,9 @@ class Curation:
         return row | score.columns(self.settings.metric, self.settings.max)
 
     def summary(self, merged: pa.Table) -> dict[str, Any]:
-        """done.json: the settings, per round the samples it made (as they are now) and how many of
-        them the bound does not keep, and the totals (``invalid``: samples without a valid score)."""
-        rows = [row for row in merged.to_pylist() if row["curate_round"] is not None]
-        metric = f"{CURATE_PREFIX}{self.settings.metric}"
-        rounds = [
-            {
-                "round": round_,
-                "samples": sum(row["curate_round"] == round_ for row in rows),
-                "above": sum(row["curate_round"] == round_ and not row["curate_keep"] for row in rows),
-            }
-            # the settings' rounds and those a sample names: a provenance's round is a row, not a loop bound
-            for round_ in sorted({*range(self.settings.rounds + 1), *(row["curate_round"] for row in rows)})
-        ]
-        return {
-            "settings": self.settings.identity(sha256_file(Path(self.settings.model))) | self.settings.bound,
-            "rounds": rounds,
-            "scored": len(rows),
-            "kept": sum(bool(row["curate_keep"]) for row in rows),
-            "invalid": sum(not (math.isfinite(row[metric]) and row["curate_invalid"] == 0) for row in rows),
-        }
+        """done.json (`done_summary`) of the index ``merged``, under the settings and their bound."""
+        settings = self.settings.identity(sha256_file(Path(self.settings.model))) | self.settings.bound
+        return done_summary(settings, range(self.settings.rounds + 1), merged.to_pylist())
 
 
 def _made_in(key: str, provenance: Any) -> int:
@@ -480,10 +465,21 @@ def _finished_problems(layout: OutputLayout) -> list[str]:
         return problems
     if sorted(index.column("index").to_pylist()) != list(range(inputs.num_rows)):
         problems.append(f"index.parquet does not hold one row per input of inputs.parquet ({inputs.num_rows} inputs)")
-    identity = {"fingerprint": fingerprint, "inputs_sha256": inputs_digest([InputImage(**row) for row in inputs.to_pylist()])}
-    for shard in sorted(set(index.column("shard").to_pylist()) - {None}):
+    shards = sorted(set(index.column("shard").to_pylist()) - {None})
+    identity = {"fingerprint": fingerprint, "inputs_sha256": _inputs_sha256(layout, inputs, shards)}
+    for shard in shards:
         problems += _shard_problems(layout, shard, identity, index.filter(pc.field("shard") == shard))
     return problems
+
+
+def _inputs_sha256(layout: OutputLayout, inputs: pa.Table, shards: Sequence[int]) -> str | None:
+    """The input-list digest every shard's stats must name: that of inputs.parquet's list for a
+    run; a merged folder's (`mfsgen merge`) is a digest of its parts' digests, which it does not
+    hold, so it is the one its first shard names, which every other must name too (as `mfsgen
+    verify` checks). A merged folder is never rerun: no shard of it is of a run stopped part-way."""
+    if shards and is_merged(layout):
+        return (read_stats(layout, shards[0]) or {}).get("inputs_sha256")
+    return inputs_digest([InputImage(**row) for row in inputs.to_pylist()])
 
 
 def _shard_problems(layout: OutputLayout, shard: int, identity: Mapping[str, Any], indexed: pa.Table) -> list[str]:
@@ -557,7 +553,7 @@ def _start(layout: OutputLayout, identity: Mapping[str, Any]) -> None:
         log.warning("curate: %s held the scores of another model or spec (%s); starting a new curation", layout.curation, earlier)
         for name in _curation_files(layout):
             store.remove(storage.join(layout.root, *name.split("/")))
-    store.put_bytes(path, json.dumps(identity, indent=1, sort_keys=True).encode())
+    write_settings(layout, identity)
 
 
 def _curation_files(layout: OutputLayout) -> list[str]:
@@ -610,6 +606,11 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int = 1) -
     layout = OutputLayout(str(Path(out_dir).resolve()))
     if not layout.storage.exists(layout.index):  # a FIFO or a folder there is refused by name when read
         raise UnfinishedOutputError(f"{layout.index} does not exist: curate a finished run's output folder")
+    if settings.rounds and is_merged(layout):
+        raise CurateError(
+            f"{layout.root} is a merged folder (`mfsgen merge`): it has no run manifest to make samples again from, "
+            "so it can only be scored (--rounds 0); curate the parts with --rounds before merging them"
+        )
     model = StereoModel(settings.model, StereoSpec.from_dict(dict(settings.spec)), threads=threads)
     identity = settings.identity(sha256_file(Path(settings.model)))
     with locked_output(layout):

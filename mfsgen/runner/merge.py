@@ -9,6 +9,12 @@ key: the members are copied byte for byte (each checked against its SHA-256 as i
 the ``json`` member changes, to record the new key. The depth-cache maps the rows name are copied
 along. The merged folder records the parts' fingerprints and passes `mfsgen verify`.
 
+Parts curated alike (`mfsgen curate`, the same ``curate/done.json`` settings: model, spec, metric
+and max) keep their curation: each curated row's score is filed in ``MERGED/curate/`` under its
+merged index and content digest (its json member changed), with the parts' ``settings.json`` and
+a ``done.json`` of the merged rows. Parts curated otherwise, or some curated and some not, are
+refused (`_check_curations`): a folder has one curation, which its ``curate_*`` columns are of.
+
 The parts are only read; everything is written inside MERGED, which must be new or empty, in the
 order a run writes (each shard's tar, parquet, then its stats; the index last), so a merge cut
 short leaves a folder no reader takes for a finished output.
@@ -30,9 +36,22 @@ import pyarrow as pa
 
 from mfsgen.common import storage
 from mfsgen.common.confined import linked_part
+from mfsgen.common.jsonio import load_json
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
 from mfsgen.shards import index as index_stage
+from mfsgen.shards.curation import (
+    Score,
+    curated_ok_rows,
+    done_summary,
+    read_done,
+    read_scores,
+    sample_digest,
+    score_row,
+    write_done,
+    write_scores,
+    write_settings,
+)
 from mfsgen.shards.layout import OutputLayout, is_written, sample_key
 from mfsgen.shards.members import EncodeOptions, decode_member, member
 from mfsgen.shards.records import read_stats, summary_counts
@@ -46,9 +65,21 @@ class MergeError(ValueError):
 
 
 @dataclass(frozen=True)
+class PartCuration:
+    """A curated part's curation: done.json's settings (the scores' identity and the bound,
+    ``metric`` and ``max``), the rounds it lists, and the score of each curated ok row's content,
+    by the row's input index in the part."""
+
+    settings: Mapping[str, Any]
+    rounds: frozenset[int]
+    scores: Mapping[int, Score]
+
+
+@dataclass(frozen=True)
 class Part:
     """One output folder of a merge: its layout, its rows (all, failures too), where its inputs
-    and shards start in the merged folder, and its fingerprint and input-list digest."""
+    and shards start in the merged folder, its fingerprint and input-list digest, and its
+    curation (None for a part never curated)."""
 
     layout: OutputLayout
     dataset: StereoDataset
@@ -56,6 +87,17 @@ class Part:
     shard_offset: int
     fingerprint: str
     inputs_sha256: str
+    curation: PartCuration | None
+
+
+def is_merged(layout: OutputLayout) -> bool:
+    """Whether ``layout`` holds a folder `merge` wrote: its summary.json lists the parts
+    (``merged_from``). Such a folder has no manifest of its own to rerun or regenerate from."""
+    try:
+        summary = load_json(layout.storage.read_text(layout.summary))
+    except (OSError, ValueError):
+        return False
+    return isinstance(summary, dict) and "merged_from" in summary
 
 
 def _digest(values: Sequence[str]) -> str:
@@ -81,7 +123,8 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
             raise MergeError(f"{folder} holds the shards of several runs: run `mfsgen verify {folder}`")
         fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
         _check_depth_cache(folder, dataset.index["depth_cache"].to_pylist())
-        parts.append(Part(layout, dataset, offset, shard_offset, fingerprint, inputs_sha256))
+        curation = _curation_of(folder, layout, dataset.index)
+        parts.append(Part(layout, dataset, offset, shard_offset, fingerprint, inputs_sha256, curation))
         positions, shards = dataset.index["index"].to_numpy(), dataset.index["shard"].to_numpy()
         offset += int(positions.max()) + 1 if len(positions) else 0
         shard_offset += int(shards.max()) + 1 if len(shards) else 0
@@ -92,6 +135,57 @@ def _run_of(stats: Mapping[str, Any] | None) -> tuple[str, str] | None:
     """The run a shard's stats name (fingerprint, inputs_sha256), None for missing or other stats."""
     fingerprint, inputs_sha256 = (stats or {}).get("fingerprint"), (stats or {}).get("inputs_sha256")
     return (fingerprint, inputs_sha256) if isinstance(fingerprint, str) and isinstance(inputs_sha256, str) else None
+
+
+def _curation_of(folder: str, layout: OutputLayout, index: pa.Table) -> PartCuration | None:
+    """The part's curation, None when it has none (no done.json, no curated row). MergeError for
+    one a merge cannot carry: a curation stopped part-way, a curated row no score belongs to."""
+    rows = curated_ok_rows(index.to_pylist())
+    try:
+        done = read_done(layout)
+        settings, rounds = done["settings"], frozenset(int(entry["round"]) for entry in done["rounds"])
+    except FileNotFoundError:
+        if not rows:
+            return None
+        raise MergeError(
+            f"{folder} has curated rows but no curate/done.json (a curation stopped part-way): rerun its `mfsgen curate`"
+        ) from None
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise MergeError(f"{folder}: curate/done.json does not read ({error}): run `mfsgen verify {folder}`") from None
+    scores = read_scores(layout)
+    found = {int(row["index"]): scores.get((int(row["index"]), sample_digest(row))) for row in rows}
+    missing = [index for index, score in found.items() if score is None]
+    if missing:
+        raise MergeError(f"{folder}: curate/ holds no score of input {missing[0]}'s members: run `mfsgen verify {folder}`")
+    return PartCuration(settings, rounds, {index: score for index, score in found.items() if score is not None})
+
+
+def _check_curations(parts: Sequence[Part]) -> None:
+    """MergeError unless no part is curated or every one is, with the same done.json settings: a
+    merged folder has one curation, which every row's curate columns are of (the scores of one
+    network, curate_keep under one bound)."""
+    curated = [part for part in parts if part.curation is not None]
+    if curated and len(curated) < len(parts):
+        named = ", ".join(part.layout.root for part in curated)
+        others = ", ".join(part.layout.root for part in parts if part.curation is None)
+        raise MergeError(
+            f"{named} curated (`mfsgen curate`) but {others} not: a merged folder has one curation; "
+            "curate every part with the same model, spec, --metric and --max before merging"
+        )
+    settings = [part.curation.settings for part in curated if part.curation is not None]
+    for part, other in zip(curated[1:], settings[1:], strict=True):
+        first = settings[0]
+        differ = [
+            f"{key} {first.get(key)!r} vs {other.get(key)!r}"
+            for key in sorted({*first, *other})
+            if first.get(key) != other.get(key)
+        ]
+        if differ:
+            raise MergeError(
+                f"{curated[0].layout.root} and {part.layout.root} were curated with other settings ({', '.join(differ)}): "
+                "a merged folder has one curation; curate them with the same model, spec, --metric and --max before "
+                "merging (another --metric or --max scores nothing again)"
+            )
 
 
 def _check_depth_cache(folder: str, paths: Sequence[str | None]) -> None:
@@ -147,6 +241,8 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
             provenance = decode_member("json", members["json"]) | {"key": row["key"]}
             members = {**members, "json": json_member.encode(provenance, EncodeOptions())}
             row |= index_stage.member_columns(writer.add(row["key"], members))
+    if part.curation is not None:
+        _merge_scores(part.curation, rows, part.offset, merged, new_shard)
     index_stage.write_table(index_stage.rows_to_table(rows), merged.shard_index(new_shard), store=merged.storage)
     _copy_depth_cache(part, rows, merged)
     old = ShardStats.from_mapping(read_stats(part.layout, shard) or {})
@@ -160,6 +256,28 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
         inputs_sha256=identity["inputs_sha256"],
     )
     merged.storage.put_bytes(merged.shard_stats(new_shard), stats.to_json())
+
+
+def _merge_scores(
+    curation: PartCuration, rows: Sequence[Mapping[str, Any]], offset: int, merged: OutputLayout, shard: int
+) -> None:
+    """The part's scores of one shard's curated ``rows`` (merged, with their new member columns),
+    filed in MERGED under each row's merged index and content digest (its json member changed)."""
+    by_round: dict[int, list[dict[str, Any]]] = {}
+    for row in curated_ok_rows(rows):
+        score = curation.scores[int(row["index"]) - offset]
+        by_round.setdefault(score.round, []).append(score_row(int(row["index"]), sample_digest(row), score))
+    for round_, entries in sorted(by_round.items()):
+        write_scores(merged, round_, shard, entries)
+
+
+def _write_curation(parts: Sequence[Part], merged: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> None:
+    """MERGED/curate/done.json of the merged ``rows``, under the parts' (one) settings and the
+    rounds any of them lists."""
+    curation = parts[0].curation
+    if curation is not None:
+        rounds = frozenset().union(*(part.curation.rounds for part in parts if part.curation is not None))
+        write_done(merged, done_summary(curation.settings, rounds, rows))
 
 
 def _inputs(parts: Sequence[Part]) -> pa.Table:
@@ -200,6 +318,7 @@ def merge(
     target = str(merged) if storage.is_local(merged) else storage.absolute(merged)
     _check_destination(target, folders, store)
     parts = _parts(folders, store)
+    _check_curations(parts)
     layout = OutputLayout(target, store)
     identity = {
         "fingerprint": _digest([f"{part.fingerprint}@{part.offset}" for part in parts]),
@@ -207,6 +326,8 @@ def merge(
     }
     store.makedirs(layout.shards)
     store.put_bytes(layout.run_marker, json.dumps({"fingerprint": identity["fingerprint"]}).encode())
+    if parts[0].curation is not None:  # done.json's settings are settings.json's and the bound (metric, max)
+        write_settings(layout, {k: v for k, v in parts[0].curation.settings.items() if k not in ("metric", "max")})
     shards: list[int] = []
     for part in parts:
         for positions in _shard_groups(part.dataset):
@@ -218,6 +339,7 @@ def merge(
     index_stage.write_table(_inputs(parts), layout.inputs, store=store)
     table = join_folders(folders, [part.dataset.index for part in parts])
     store.put_bytes(layout.summary, json.dumps(_summary(table, parts, len(shards)), indent=1).encode())
+    _write_curation(parts, layout, table.to_pylist())  # before index.parquet: a merge cut short has none
     merged_index = index_stage.merge([layout.shard_index(shard) for shard in shards], layout.index, store=store)
     return {"merged": target, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
 

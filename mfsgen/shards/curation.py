@@ -7,21 +7,34 @@ records it). A sample that ``mfsgen run`` made again, or that ``--retry-failed``
 time, has another digest: no earlier score applies to it. A shard's content is its parquet's rows
 without the ``curate_*`` columns (`content_digest`), which the curation rewrites.
 
-The curation (`mfsgen.runner.curate`) and `mfsgen verify` both read them here.
+The curation (`mfsgen.runner.curate`), `mfsgen merge` (which files a part's scores anew under the
+merged folder's indexes and digests) and `mfsgen verify` read and write them here.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import pyarrow as pa
 
-from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX, SCHEMA, digest_problem, read_parquet, rows_digest
+from mfsgen.common import storage
+from mfsgen.common.jsonio import load_json
+from mfsgen.shards.index import (
+    CURATE_METRICS,
+    CURATE_PREFIX,
+    SCHEMA,
+    STATUS_OK,
+    digest_problem,
+    read_parquet,
+    rows_digest,
+    write_table,
+)
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import all_fields, field_column
 
@@ -70,6 +83,71 @@ def sample_digest(row: Mapping[str, Any]) -> str:
         if value is not None:
             digest.update(f"{name}:{value}\n".encode())
     return digest.hexdigest()
+
+
+def is_curated(row: Mapping[str, Any]) -> bool:
+    """Whether an index row holds curate columns (a failed row never should: `mfsgen verify`)."""
+    return any(row.get(name) is not None for name in CURATE_COLUMNS)
+
+
+def curated_ok_rows(rows: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """The ok rows with curate columns: those a score of `curate/` belongs to."""
+    return [row for row in rows if row["status"] == STATUS_OK and is_curated(row)]
+
+
+def score_row(index: int, digest: str, score: Score) -> dict[str, Any]:
+    """One row of SCORES_SCHEMA: ``score`` of the content ``digest`` (`sample_digest`) of input ``index``."""
+    return {"index": index, "sample_sha256": digest, "round": score.round} | {
+        f"{CURATE_PREFIX}{figure}": value for figure, value in score.figures.items()
+    }
+
+
+def write_scores(layout: OutputLayout, round_: int, shard: int, rows: Sequence[Mapping[str, Any]]) -> None:
+    """Write ``curate/round<R>/NNNNNN.scores.parquet`` (atomically) with ``rows`` (`score_row`),
+    sorted by (index, sample_sha256)."""
+    ordered = sorted(rows, key=lambda entry: (entry["index"], entry["sample_sha256"]))
+    path = layout.curate_file(round_, shard, ".scores.parquet")
+    write_table(pa.Table.from_pylist(ordered, schema=SCORES_SCHEMA), path, store=layout.storage)
+
+
+def write_settings(layout: OutputLayout, identity: Mapping[str, Any]) -> None:
+    """Write ``curate/settings.json``: what the scores depend on (`CurateSettings.identity`)."""
+    text = json.dumps(dict(identity), indent=1, sort_keys=True)
+    layout.storage.put_bytes(storage.join(layout.curation, "settings.json"), text.encode())
+
+
+def read_done(layout: OutputLayout) -> dict[str, Any]:
+    """``curate/done.json`` (a finished curation's summary, `done_summary`). OSError when it is
+    missing, ValueError when it is no JSON."""
+    return load_json(layout.storage.read_text(storage.join(layout.curation, "done.json")))  # type: ignore[no-any-return]
+
+
+def write_done(layout: OutputLayout, summary: Mapping[str, Any]) -> None:
+    layout.storage.put_bytes(storage.join(layout.curation, "done.json"), json.dumps(summary, indent=1).encode())
+
+
+def done_summary(settings: Mapping[str, Any], rounds: Iterable[int], rows: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
+    """done.json of index ``rows`` curated under ``settings`` (the identity and its bound, metric
+    and max): per round (``rounds`` and those a row names) the samples it made and how many of
+    them the bound does not keep, and the totals (``invalid``: samples without a valid score)."""
+    scored = [row for row in rows if row["curate_round"] is not None]
+    metric = f"{CURATE_PREFIX}{settings['metric']}"
+    entries = [
+        {
+            "round": round_,
+            "samples": sum(row["curate_round"] == round_ for row in scored),
+            "above": sum(row["curate_round"] == round_ and not row["curate_keep"] for row in scored),
+        }
+        # the settings' rounds and those a sample names: a provenance's round is a row, not a loop bound
+        for round_ in sorted({*rounds, *(row["curate_round"] for row in scored)})
+    ]
+    return {
+        "settings": dict(settings),
+        "rounds": entries,
+        "scored": len(scored),
+        "kept": sum(bool(row["curate_keep"]) for row in scored),
+        "invalid": sum(not (math.isfinite(row[metric]) and row["curate_invalid"] == 0) for row in scored),
+    }
 
 
 def content_digest(table: pa.Table) -> str:

@@ -42,7 +42,7 @@ from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
-from mfsgen.shards.curation import CURATE_COLUMNS, read_scores, sample_digest, score_file_problems
+from mfsgen.shards.curation import is_curated, read_done, read_scores, sample_digest, score_file_problems
 from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, ok_count, read_parquet, read_table, rows_digest
 from mfsgen.shards.layout import (
     CARD,
@@ -339,7 +339,7 @@ def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> 
     """Each row's ``curate_*`` columns are the score ``curate/`` holds of the row's content (its
     members' SHA-256s: `mfsgen.shards.curation`), made in the round it records, kept as
     done.json's bound says; a failed row has none."""
-    curated = [row for row in rows if any(row[name] is not None for name in CURATE_COLUMNS)]
+    curated = [row for row in rows if is_curated(row)]
     if not curated:
         return []
     problems = [Problem("bad_digest", text) for text in score_file_problems(layout)]
@@ -347,7 +347,7 @@ def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> 
         return problems
     scores = read_scores(layout)
     try:
-        settings = load_json(layout.storage.read_text(storage.join(layout.curation, "done.json")))["settings"]
+        settings = read_done(layout)["settings"]
         bound = (settings["metric"], settings["max"])
     except (OSError, ValueError, KeyError, TypeError):
         bound = None
