@@ -362,7 +362,19 @@ class LateWorkersWithoutTheModule(LateWorkers):
         self.pool = ProcessPoolExecutor(self.jobs, mp_context=context, initializer=_lose_the_users_module)
 
 
-def test_a_worker_that_joins_after_the_check_without_a_steps_module_stops_the_run_naming_it(tmp_path):
+@pytest.fixture
+def users_module():
+    """tests/extensions/my_extensions.py imported for one test only: the member it registers
+    (edges.png) must not reach the rest of the suite's runs."""
+    from mfsgen.shards import members
+
+    saved = list(members._REGISTERED)
+    yield
+    sys.modules.pop("tests.extensions.my_extensions", None)
+    members._REGISTERED[:] = saved
+
+
+def test_a_worker_that_joins_after_the_check_without_a_steps_module_stops_the_run_naming_it(tmp_path, users_module):
     """Its shard task carries the run's steps as bytes that it loads itself: a worker that cannot is
     one error line naming it and the module (not the backend's traceback while it unpacks the task)."""
     from mfsgen.runner import manifest as manifest_module
