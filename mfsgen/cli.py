@@ -11,11 +11,13 @@ from typing import Any, NoReturn
 
 import click
 
+from mfsgen.common.failures import UsageError
 from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
 from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
 from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.shards.index import CURATE_METRICS
+from mfsgen.shards.layout import OutputLayout
 
 FILE = click.Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
 FOLDER = click.Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
@@ -35,7 +37,7 @@ class _OutputFolder(click.ParamType):
         if "://" in text and not text.startswith("file://"):
             return text
         if not Path(text).is_dir():
-            self.fail(f"Directory {text!r} does not exist.", param, ctx)
+            self.fail(OutputLayout(text).unfinished_reason(), param, ctx)  # a file, nothing, a run's leftovers
         return Path(text)
 
 
@@ -68,7 +70,7 @@ def _fail(problem: str | Exception, code: int) -> NoReturn:
     if isinstance(problem, OSError) and problem.strerror and problem.filename is not None:
         problem = f"{problem.filename}: {problem.strerror}"
     click.echo(f"mfsgen: error: {problem}", err=True)
-    sys.exit(code)
+    sys.exit(2 if isinstance(problem, UsageError) else code)  # an option given wrongly, wherever it is found
 
 
 def _load(
@@ -271,9 +273,7 @@ def models_pull(name: str, cache_dir) -> None:
 
     try:
         path = zoo.pull(name, cache_dir=cache_dir, progress=True)
-    except KeyError:
-        _fail(f"unknown model {name!r}; see `mfsgen models list`", 2)
-    except (OSError, ValueError) as error:  # a DownloadError is an OSError; ValueError: a link in the cache
+    except (OSError, ValueError) as error:  # a DownloadError is an OSError; ValueError: a link in the cache, an unknown name
         _fail(error, 1)
     click.echo(str(path))
 
@@ -360,7 +360,7 @@ class _ExportFormatType(click.ParamType):
 @click.option("--jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
 @NO_PROGRESS
 @click.option("--pair", default="0,1", help="I,J (I < J): the baselines of the views written as left and right (0: the source).")
-@click.option("--triplet", default="-1,0,1", help="--format triplet: the baselines L,C,R of its views.")
+@click.option("--triplet", help="--format triplet: the baselines L,C,R of its views (default -1,0,1).")
 @STORAGE_OPTIONS
 def export_command(out_dir: Path, fmt, dest: Path, jobs, no_progress, pair, triplet, storage_options) -> None:
     """Write the successful samples of output folder OUT to DEST in another dataset layout; a rerun resumes."""
@@ -439,11 +439,11 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
 
     Scores and curate_keep become index columns; rerun to resume (docs/curation.md).
     """
-    from mfsgen.evaluation.stereo_model import ModelSpecError, StereoSpec
+    from mfsgen.evaluation.stereo_model import StereoSpec
     from mfsgen.runner.curate import CurateSettings, UnfinishedOutputError, curate_lines
     from mfsgen.runner.errors import RunError
 
-    settings = CurateSettings(str(model), metric, limit, rounds, _usage(ModelSpecError, StereoSpec.read, spec))
+    settings = _usage(ValueError, lambda: CurateSettings(str(model), metric, limit, rounds, StereoSpec.read(spec)))
     try:
         _echo(curate_lines(out_dir, settings, threads=threads), UnfinishedOutputError, code=2)
     except (RunError, ValueError, OSError) as error:  # ModelSpecError is a ValueError

@@ -21,6 +21,11 @@ class RunLevelError(RuntimeError):
     task fails and the run stops with its message instead of failing every later sample."""
 
 
+class UsageError(ValueError):
+    """A command's option given wrongly (malformed, out of range, contradicting another): the
+    command line exits 2 for it, as for any usage error (docs/usage.md)."""
+
+
 class SampleError(ValueError):
     """One sample cannot be made. code: ``stage.reason`` (lower case, dotted); detail: free text."""
 

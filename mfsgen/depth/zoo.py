@@ -22,15 +22,16 @@ from typing import Any, Literal, get_args
 
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.confined import check_inside, open_regular
-from mfsgen.common.settings import setting
+from mfsgen.common.failures import UsageError
+from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.common.yamlio import load_yaml
 from mfsgen.depth.spec import ModelSpec
 from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download, sha256_file
 from mfsgen.onnx.tensors import ModelSpecError, build_spec
 
 
-class UnknownModelError(KeyError, ValueError):
-    """A name that is not in the zoo (a KeyError for the registry, a ValueError for the user)."""
+class UnknownModelError(KeyError, UsageError):
+    """A name that is not in the zoo (a KeyError for the registry, a usage error for the user)."""
 
     def __str__(self) -> str:
         return str(self.args[0])
@@ -104,10 +105,14 @@ def list_models() -> list[ZooEntry]:
 
 
 def get_entry(name: str) -> ZooEntry:
-    """The entry called ``name`` (depth or inpainting); UnknownModelError naming the known ones otherwise."""
+    """The entry called ``name`` (depth or inpainting); UnknownModelError naming the known ones
+    otherwise (the nearest first, and what ``builtin``, a depth.model that is no file, is)."""
     entry = ZOO.get(name) or INPAINT_ZOO.get(name)
     if entry is None:
-        raise UnknownModelError(f"unknown zoo model {name!r}; known: {', '.join([*ZOO, *INPAINT_ZOO])}")
+        if name == "builtin":
+            raise UnknownModelError(f"'builtin' is no zoo model: {WEIGHT_FREE['depth']}, so there is nothing to pull")
+        names = [*ZOO, *INPAINT_ZOO]
+        raise UnknownModelError(f"unknown zoo model {name!r}; known: {', '.join(names)}{did_you_mean(name, names)}")
     return entry
 
 

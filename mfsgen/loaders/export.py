@@ -18,25 +18,25 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import sys
 from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import joblib
-from tqdm import tqdm
 
 from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.confined import describe_links, links_below
+from mfsgen.common.failures import UsageError
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.parent_watch import ignore_ctrl_c
+from mfsgen.common.progress import progress_bar
 from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
-from mfsgen.loaders.exports.triplet import Triplet, parse_triplet
-from mfsgen.loaders.reader import StereoDataset, open_dataset
+from mfsgen.loaders.exports.triplet import DEFAULT_TRIPLET, Triplet, parse_triplet
+from mfsgen.loaders.reader import StereoDataset, open_dataset, output_folders
 from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members, parse_pair
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import VIEW_FIELDS, ViewFields
@@ -143,6 +143,18 @@ def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str,
         raise ExportError(f"{dest} is not empty and holds no mfsgen export ({RECORD}): choose an empty or new DEST")
 
 
+def _check_destination(dest: Path, folders: Sequence[str]) -> None:
+    """ExportError when DEST is an output folder being read or lies inside one: its files would be
+    files the folder's run did not write (`mfsgen verify` reports them)."""
+    for folder in filter(storage.is_local, folders):
+        target, source = dest.resolve(), storage.local_path(folder).resolve()
+        if target.is_relative_to(source):
+            where = "is" if target == source else "lies inside"
+            raise ExportError(
+                f"DEST {dest} {where} the output folder {folder}: an export writes a folder of its own; choose one outside it"
+            )
+
+
 def _check_views(dataset: StereoDataset, fmt: ExportFormat, pair: tuple[float, float]) -> None:
     """ExportError, before anything is written, unless every sample has the views the export
     writes (``pair``, or the format's own): one run's samples all store the same views, a merge of
@@ -176,7 +188,7 @@ def _check_members(dataset: StereoDataset, fmt: ExportFormat) -> list[str]:
 
 
 def _write_samples(
-    dataset: StereoDataset, dest: Path, fmt: ExportFormat, todo: list[int], jobs: int, bar: tqdm, pair: tuple[float, float]
+    dataset: StereoDataset, dest: Path, fmt: ExportFormat, todo: list[int], jobs: int, bar: Any, pair: tuple[float, float]
 ) -> tuple[int, int]:
     """Write the samples at positions `todo`, in tasks of at most `CHUNK` (fewer so that every
     worker gets one); returns (written, invalid pixels)."""
@@ -227,9 +239,12 @@ def export(
         raise ExportError(f"DEST {dest} is a URL: an export is a local folder, for training code that reads files")
     dest = storage.local_path(dest)
     dataset = open_dataset(out_dir, storage_options=storage_options)
+    _check_destination(dest, output_folders(out_dir, storage_options))
+    if len(dataset) == 0:
+        raise ExportError(f"{out_dir} has no successful samples to export: `mfsgen stats {out_dir}` lists why its inputs failed")
     notes = _check_members(dataset, layout)
     if layout.reads(dataset.fields) and pair != DEFAULT_PAIR:
-        raise ExportError(f"--pair does not apply to format {layout.name}, which chooses its own views")
+        raise UsageError(f"--pair does not apply to format {layout.name}, which chooses its own views")
     _check_views(dataset, layout, pair)
     choices = ({} if pair == DEFAULT_PAIR else {"pair": list(pair)}) | layout.choices()
     index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
@@ -242,7 +257,8 @@ def export(
     samples = [(dataset.key(i), int(shard)) for i, shard in enumerate(dataset.index["shard"].to_pylist())]
     recorded = read_written(dest)
     todo = [i for i, (key, shard) in enumerate(samples) if not _is_complete(dest, layout, key, shard, fields, recorded)]
-    with tqdm(total=len(dataset), initial=len(dataset) - len(todo), unit="sample", disable=not progress, file=sys.stderr) as bar:
+    # a bar at a terminal, a line every 30 s in a log (as every command's)
+    with progress_bar(len(dataset), len(dataset) - len(todo), enabled=progress, unit="samples") as bar:
         written, invalid = _write_samples(dataset, dest, layout, todo, jobs, bar, pair)
     write_files(dest, SampleFiles(layout.folder_files(samples, fields), {}))
     finish_written(dest)
@@ -253,15 +269,18 @@ def export(
 
 
 def export_lines(
-    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, pair: str, triplet: str, **options: Any
+    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, pair: str, triplet: str | None, **options: Any
 ) -> tuple[str, list[str]]:
     """``mfsgen export``: `export` (``options``: its jobs, progress, storage_options) with the
-    views ``pair`` as typed (``"I,J"``) and, for format triplet, its baselines ``triplet``
-    (``"L,C,R"``); returns the line it prints and its notes (``"note: ..."``, for stderr).
-    Raises what `export`, `parse_pair` and `parse_triplet` raise (ValueError, OSError)."""
+    views ``pair`` as typed (``"I,J"``) and, for format triplet only, its baselines ``triplet``
+    (``"L,C,R"``, None: `DEFAULT_TRIPLET`); returns the line it prints and its notes (``"note:
+    ..."``, for stderr). Raises what `export`, `parse_pair` and `parse_triplet` raise (ValueError,
+    OSError)."""
     layout = export_format(fmt)
     if isinstance(layout, Triplet):
-        layout = Triplet(parse_triplet(triplet))
+        layout = Triplet(DEFAULT_TRIPLET if triplet is None else parse_triplet(triplet))
+    elif triplet is not None:  # it would be ignored: the user meant another format or no --triplet
+        raise UsageError(f"--triplet applies to --format triplet only, not {layout.name}: use --pair I,J for its two views")
     summary = export(out_dir, dest, layout, pair=parse_pair(pair), **options)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
     line = f"{summary['written']} samples written, {summary['skipped']} already complete, to {dest}{invalid}"

@@ -17,6 +17,7 @@ from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.codecs import encode_png
 from mfsgen.common.confined import check_inside
 from mfsgen.loaders.reader import open_dataset
+from mfsgen.shards.layout import OutputLayout
 
 COLUMNS = ("left", "right", "disparity", "coverage (black = filled)")
 HEADER_HEIGHT = 28
@@ -117,10 +118,11 @@ def write_preview(
     """Draw ``count`` random successful samples (``seed`` picks them; every sample when the run has
     fewer) of the finished run ``out_dir`` (a folder or a URL, read with ``storage_options``) into
     the PNG ``output``; returns how many it drew. Raises ValueError / OSError naming the problem
-    (no successful sample, one that does not read; ``output`` not named .png, a link or a FIFO,
-    refused before any work by `confined.check_inside`)."""
-    if output.suffix.lower() != ".png":  # an image viewer would take a .jpg holding PNG bytes for damaged
-        raise ValueError(f"mfsgen preview --output {output}: the sheet is a PNG; name it .png")
+    (no successful sample, one that does not read; ``output`` not named .png or inside ``out_dir``
+    (`OutputLayout.figure_problem`), a link or a FIFO (`confined.check_inside`), refused before any work)."""
+    problem = OutputLayout(str(out_dir)).figure_problem(output, "the sheet")
+    if problem is not None:
+        raise ValueError(f"mfsgen preview --output {output}: {problem}; choose another with -o")
     check_inside(output.parent, [output.name], "mfsgen preview --output")
     dataset = open_dataset(out_dir, storage_options=storage_options)
     if len(dataset) == 0:

@@ -31,7 +31,7 @@ from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr, decode_mask
 from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
-from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_OK, digest_problem, read_table
+from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_FAILED, STATUS_OK, digest_problem, read_table
 from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_depth_cache_entry, sample_key
 from mfsgen.shards.members import (
     FIELDS,
@@ -105,6 +105,8 @@ def filter_expression(
     """
     terms = []
     if status is not None:
+        if status not in (STATUS_OK, STATUS_FAILED):  # any other value would select nothing, silently
+            raise ValueError(f"status must be {STATUS_OK!r}, {STATUS_FAILED!r} or None (both), got {status!r}")
         terms.append(pc.field("status") == status)
     if max_hole_fraction is not None:
         if not 0.0 <= max_hole_fraction <= 1.0:
@@ -161,12 +163,10 @@ def _remote_glob(pattern: str, store: Storage) -> list[str]:
 
 def _index_table(root: str, store: Storage, verify: bool) -> pa.Table:
     """The whole index of output folder `root` (checked against its digest with `verify`)."""
-    path = OutputLayout(root, store).index
+    layout = OutputLayout(root, store)
+    path = layout.index
     if not store.exists(path):  # a FIFO or a folder there is refused by read_table, by name
-        raise FileNotFoundError(
-            f"{path} does not exist: {root} is not an mfsgen output folder, or its run has not "
-            "finished (index.parquet is written when every shard is done)"
-        )
+        raise FileNotFoundError(layout.missing_index())
     table = read_table(path, store=store)
     if verify:
         _check_index(path, table)

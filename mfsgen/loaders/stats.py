@@ -20,6 +20,7 @@ import numpy as np
 
 from mfsgen.common import storage
 from mfsgen.common.confined import check_inside
+from mfsgen.common.failures import UsageError
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, open_dataset
@@ -89,9 +90,10 @@ def compute_stats(
     """
     root = str(out_dir) if storage.is_local(out_dir) else storage.absolute(out_dir)
     store = Storage.of([(root, storage_options)])
-    path = OutputLayout(root, store).index
+    layout = OutputLayout(root, store)
+    path = layout.index
     if not store.exists(path):  # a FIFO or a folder there is refused by read_parquet, by name
-        raise FileNotFoundError(f"{path} does not exist: not an mfsgen output folder, or its run has not finished")
+        raise FileNotFoundError(layout.missing_index())
     # Read as written (no fixed schema): older outputs lack newer columns such as error_code,
     # whose rows then count by their error text.
     index = read_parquet(path, store=store)
@@ -115,10 +117,17 @@ def compute_stats(
         "max_disparity": max_disparity,
         "samples_above_max_disparity": above_samples,
         "kept": {rule: kept_by(rule, ok) for rule in keep},
+        # the ok samples a rule's column has no value for: all of them before `mfsgen curate` scored any
+        "unvalued": {rule: sum(r[_rule_column(rule)] is None for r in ok) for rule in keep},
     }
     if pixels and ok:
         stats["pixels"] = _pixel_stats(open_dataset(root, storage_options=storage_options), ok, max_disparity, on_progress)
     return stats
+
+
+def _rule_column(rule: str) -> str:
+    """The column of a `--keep` rule that parses (`kept_by` checked it)."""
+    return KEEP_RULE.fullmatch(rule).group(1)  # type: ignore[union-attr]
 
 
 def _rule_columns(keep: Sequence[str]) -> set[str]:
@@ -128,15 +137,15 @@ def _rule_columns(keep: Sequence[str]) -> set[str]:
 
 def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:
     """How many of the ok rows ``rule`` (``COLUMN OP VALUE``) keeps; a null value is not kept
-    (as in a pyarrow filter). ValueError for a rule that does not parse or names no column."""
+    (as in a pyarrow filter). UsageError for a rule that does not parse or names no column."""
     match = KEEP_RULE.fullmatch(rule)
     if match is None:
-        raise ValueError(
+        raise UsageError(
             f"--keep {rule!r} is not COLUMN OP VALUE with OP one of {', '.join(KEEP_OPERATORS)}, e.g. curate_bad2<=60"
         )
     column, operator, value = match.groups()
     if ok and column not in ok[0]:
-        raise ValueError(f"--keep {rule!r}: the index has no column {column!r}")
+        raise UsageError(f"--keep {rule!r}: the index has no column {column!r}")
     values = np.array([np.nan if r[column] is None else r[column] for r in ok], dtype=np.float64)
     return int(np.count_nonzero(KEEP_OPERATORS[operator](values, float(value))))
 
@@ -177,7 +186,8 @@ def stats_lines(
     """``mfsgen stats``: `compute_stats` of ``out_dir`` (``options``: its keywords; a progress bar
     over the pixels read when ``progress``) as `format_stats`' text, then the `plot_stats` figure
     written to ``output`` (default ``OUT_DIR/stats.png``, into a URL too) and a line naming it.
-    The figure's place (a local one) is checked before any work (`confined.check_inside`). Raises
+    The figure's name and place (a local one) are checked before any work
+    (`OutputLayout.figure_problem`, `confined.check_inside`). Raises
     OSError / ValueError."""
     layout = OutputLayout(str(out_dir), Storage.of([(str(out_dir), storage_options)]))
     figure = str(output) if output is not None else layout.stats_figure
@@ -185,6 +195,8 @@ def stats_lines(
     local = output if output is not None else storage.local_path(figure) if layout.is_local else None
     try:
         if local is not None:
+            if (problem := layout.figure_problem(local)) is not None:
+                raise ValueError(problem)
             check_inside(local.parent, [local.name], "mfsgen stats" + (" --output" if output is not None else ""))
     except (OSError, ValueError) as error:
         raise _unwritable(figure, error) from error
@@ -222,7 +234,10 @@ def format_stats(stats: dict[str, Any]) -> str:
     limit = stats["max_disparity"]
     lines.append(f"samples whose largest disparity exceeds {limit:g} px: {stats['samples_above_max_disparity']} of {stats['ok']}")
     for rule, count in stats.get("kept", {}).items():
-        lines.append(f"filter {rule} keeps {count} of {stats['ok']} ok samples")
+        unvalued, column = stats.get("unvalued", {}).get(rule, 0), _rule_column(rule)
+        scored = "; `mfsgen curate` scores them, docs/curation.md" if column.startswith("curate_") else ""
+        missing = f" ({unvalued} have no {column}, never kept{scored})" if unvalued else ""
+        lines.append(f"filter {rule} keeps {count} of {stats['ok']} ok samples{missing}")
     if "pixels" in stats:
         pixel = stats["pixels"]
         lines.append(

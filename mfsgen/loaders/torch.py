@@ -304,12 +304,14 @@ def _reader(data: Folders | StereoDataset, filters: Mapping[str, Any]) -> Stereo
 
 def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     """(rank, world size): the overrides, else the initialised process group's, else (0, 1)."""
-    if rank is not None or world_size is not None:
-        rank, world = rank or 0, world_size or 1
+    if rank is not None or world_size is not None:  # `or` would take a world_size of 0 for 1
+        rank, world = 0 if rank is None else rank, 1 if world_size is None else world_size
     elif torch.distributed.is_available() and torch.distributed.is_initialized():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
     else:
         rank, world = 0, 1
+    if world < 1:
+        raise ValueError(f"world_size must be at least 1, got {world}")
     if not 0 <= rank < world:
         raise ValueError(f"rank {rank} is outside a world of size {world}")
     return rank, world
@@ -497,6 +499,10 @@ class MfsMixture(_Epoch, torch.utils.data.IterableDataset):
     ) -> None:
         if not sources:
             raise ValueError("a mixture needs at least one (dataset, weight) pair")
+        for n, source in enumerate(sources):
+            if not isinstance(source, tuple | list) or len(source) != 2:
+                pair = "a (dataset, weight) pair, e.g. [(MfsDataset(...), 0.8)]"
+                raise TypeError(f"source {n} is a {type(source).__name__}, not {pair}")
         datasets, weights = zip(*sources, strict=True)
         weights = np.asarray(weights, dtype=np.float64)
         if not np.isfinite(weights).all() or (weights < 0).any() or weights.sum() <= 0:

@@ -24,6 +24,7 @@ from typing import Any, Literal
 import numpy as np
 
 from mfsgen.common.codecs import decode_exr, encode_disparity, encode_mask
+from mfsgen.common.failures import UsageError
 from mfsgen.shards.members import SOURCE_BASELINE, ViewFields
 from mfsgen.synthesis.views import RIGHT_BASELINE
 
@@ -123,15 +124,14 @@ PAIR_FIELDS = ("left.png", "right.png", "disp.exr", "mask.png", "disp_right.exr"
 
 
 def parse_pair(text: str) -> tuple[float, float]:
-    """``"I,J"`` (baselines, I < J) as a pair; ValueError saying what is wrong."""
+    """``"I,J"`` (baselines, I < J) as a pair; UsageError saying what is wrong."""
     parts = text.split(",")
     try:
         pair = tuple(float(part) for part in parts)
     except ValueError:
         pair = ()
-    if len(pair) != 2:
-        raise ValueError(f"--pair must be two baselines I,J (e.g. -1,1), got {text!r}")
-    ViewSelection.parse(pair)  # I < J
+    if len(pair) != 2 or not pair[0] < pair[1]:
+        raise UsageError(f"--pair must be two baselines I,J with I < J (the left view's is the smaller, e.g. -1,1), got {text!r}")
     return pair[0], pair[1]
 
 

@@ -609,7 +609,7 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int = 1) -
         )
     layout = OutputLayout(str(Path(out_dir).resolve()))
     if not layout.storage.exists(layout.index):  # a FIFO or a folder there is refused by name when read
-        raise UnfinishedOutputError(f"{layout.index} does not exist: curate a finished run's output folder")
+        raise UnfinishedOutputError(layout.missing_index())
     model = StereoModel(settings.model, StereoSpec.from_dict(dict(settings.spec)), threads=threads)
     identity = settings.identity(sha256_file(Path(settings.model)))
     with locked_output(layout):

@@ -19,7 +19,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import sys
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ import pyarrow as pa
 
 from mfsgen.common import storage
 from mfsgen.common.confined import linked_part
+from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
 from mfsgen.shards import index as index_stage
@@ -108,6 +108,8 @@ def _check_destination(merged: str, folders: Sequence[str], store: Storage) -> N
             merged
         ) == storage.absolute(folder):
             raise MergeError(f"{merged} lies inside {folder}: a merge writes only into a new folder beside its parts")
+    if store.is_file(merged):
+        raise MergeError(f"{merged} is a file: --out names the new folder a merge writes")
     if store.list_dir(merged):
         raise MergeError(f"{merged} is not empty: a merge writes into a new or empty folder")
 
@@ -182,6 +184,33 @@ def _summary(table: pa.Table, parts: Sequence[Part], shards: int) -> dict[str, A
     }
 
 
+@dataclass(frozen=True)
+class MergePlan:
+    """A merge checked before anything is written (`plan_merge`): its parts in order, and MERGED."""
+
+    folders: list[str]
+    parts: list[Part]
+    layout: OutputLayout
+
+    @property
+    def rows(self) -> int:
+        """The rows the merge writes (failures too)."""
+        return sum(len(part.dataset) for part in self.parts)
+
+
+def plan_merge(outputs: Sequence[str | Path], merged: str | Path, storage_options: Mapping[str, Any] | None = None) -> MergePlan:
+    """The merge of `outputs` (in that order; globs allowed, `output_folders`) into the new folder
+    `merged`, every part checked; raises MergeError (see the class), and the reader's errors for a
+    part whose index does not check out. storage_options: fsspec options for URLs."""
+    folders = output_folders(outputs, storage_options)
+    store = Storage.of([(folder, storage_options) for folder in [*folders, str(merged)]])
+    if len(folders) < 2:
+        raise MergeError(f"a merge needs at least two output folders, got {len(folders)}")
+    target = str(merged) if storage.is_local(merged) else storage.absolute(merged)
+    _check_destination(target, folders, store)
+    return MergePlan(folders, _parts(folders, store), OutputLayout(target, store))
+
+
 def merge(
     outputs: Sequence[str | Path],
     merged: str | Path,
@@ -189,18 +218,14 @@ def merge(
     storage_options: Mapping[str, Any] | None = None,
     on_progress: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
-    """Merge the output folders `outputs` (in that order; globs allowed, `output_folders`) into
-    the new folder `merged`; returns its summary. on_progress(n): n more samples written.
-    storage_options: fsspec options for URLs. Raises MergeError (see the class), and the
-    reader's errors for a part whose index or members do not check out."""
-    folders = output_folders(outputs, storage_options)
-    store = Storage.of([(folder, storage_options) for folder in [*folders, str(merged)]])
-    if len(folders) < 2:
-        raise MergeError(f"a merge needs at least two output folders, got {len(folders)}")
-    target = str(merged) if storage.is_local(merged) else storage.absolute(merged)
-    _check_destination(target, folders, store)
-    parts = _parts(folders, store)
-    layout = OutputLayout(target, store)
+    """Merge the output folders `outputs` into the new folder `merged` (`plan_merge`, then
+    `write_merge`); returns its summary. on_progress(n): n more samples written."""
+    return write_merge(plan_merge(outputs, merged, storage_options), on_progress)
+
+
+def write_merge(plan: MergePlan, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
+    """Write the merge `plan` (`merge`); raises the reader's errors for a member that does not check out."""
+    parts, layout, store = plan.parts, plan.layout, plan.layout.storage
     identity = {
         "fingerprint": _digest([f"{part.fingerprint}@{part.offset}" for part in parts]),
         "inputs_sha256": _digest([part.inputs_sha256 for part in parts]),
@@ -216,20 +241,20 @@ def merge(
             if on_progress is not None:
                 on_progress(len(positions))
     index_stage.write_table(_inputs(parts), layout.inputs, store=store)
-    table = join_folders(folders, [part.dataset.index for part in parts])
+    table = join_folders(plan.folders, [part.dataset.index for part in parts])
     store.put_bytes(layout.summary, json.dumps(_summary(table, parts, len(shards)), indent=1).encode())
     merged_index = index_stage.merge([layout.shard_index(shard) for shard in shards], layout.index, store=store)
-    return {"merged": target, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
+    return {"merged": layout.root, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
 
 
 def merge_lines(
     outputs: Sequence[str], merged: str, *, progress: bool = True, storage_options: Mapping[str, Any] | None = None
 ) -> Iterator[str]:
-    """``mfsgen merge``: `merge` under a progress bar (``progress``), then the line it prints."""
-    from tqdm import tqdm
-
-    with tqdm(unit="sample", disable=not progress, file=sys.stderr) as bar:
-        summary = merge(outputs, merged, storage_options=storage_options, on_progress=bar.update)
+    """``mfsgen merge``: `merge` under a progress bar (``progress``) that opens once the parts
+    checked out (a refused merge prints its error alone), then the line it prints."""
+    plan = plan_merge(outputs, merged, storage_options)
+    with progress_bar(plan.rows, enabled=progress, unit="samples") as bar:
+        summary = write_merge(plan, bar.update)
     yield f"merged {summary['parts']} outputs, {summary['samples']} samples in {summary['shards']} shards, into {merged}"
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from pathlib import Path
 
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
@@ -256,3 +257,34 @@ class OutputLayout:
         """``path`` relative to the root when inside it (portable output), else as it is."""
         inside = storage.relative_to(path, self.root)
         return str(path) if inside is None else inside
+
+    def figure_problem(self, path: Path, noun: str = "the figure") -> str | None:
+        """What is wrong with ``path`` as the local PNG a command draws of this folder (``noun``
+        names it), None when nothing: it must be named .png (a viewer would take PNG bytes under
+        another name for damaged) and lie outside the folder when it holds a run, but for its own
+        stats.png (any other file there is one `mfsgen verify` reports as not written by mfsgen)."""
+        if path.suffix.lower() != ".png":
+            return f"{noun} is a PNG; name it .png"
+        own = path.resolve() == storage.local_path(self.stats_figure).resolve() if self.is_local else True
+        if own or not (self.storage.exists(self.index) or self.storage.exists(self.run_marker)):
+            return None  # another folder's files are not mfsgen's to judge (its reader says what it is)
+        if path.resolve().is_relative_to(storage.local_path(self.root).resolve()):
+            return f"it lies inside the output folder {self.root}, where `mfsgen verify` reports any file mfsgen does not write"
+        return None
+
+    def missing_index(self) -> str:
+        """The message for a folder without index.parquet: `unfinished_reason`, after the index's path."""
+        return f"{self.index} does not exist: {self.unfinished_reason()}"
+
+    def unfinished_reason(self) -> str:
+        """Why ``root``, which holds no index.parquet, is not a finished output folder, and what to do:
+        a run still going or killed part-way (its run.json is there) is finished by rerunning it;
+        anything else (no such folder, a file, another folder) is not an output folder."""
+        if self.storage.exists(self.run_marker):
+            return (
+                f"the run in {self.root} has not finished (index.parquet is written when every shard is done): "
+                "rerun `mfsgen run` with its manifest to finish it (it resumes)"
+            )
+        found = self.storage.is_dir(self.root), self.storage.is_file(self.root)
+        what = "" if found[0] else " (it is a file)" if found[1] else " (no such folder)"
+        return f"{self.root} is not an mfsgen output folder{what}: name the folder `mfsgen run` wrote (its --out or output.dir)"

@@ -645,7 +645,7 @@ def verify_output(
     layout = OutputLayout(root, Storage.of([(root, storage_options)]))
     index = layout.index
     if not layout.storage.exists(index):  # a FIFO or a folder there is refused by read_table, by name
-        raise VerifyError(f"{index} does not exist: not an mfsgen output folder, or its run has not finished")
+        raise VerifyError(layout.missing_index())
     try:
         table = read_table(index, store=layout.storage)
     except (OSError, ValueError) as error:

@@ -14,6 +14,7 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.common.progress import PeriodicLog, progress_bar
 from mfsgen.loaders.preview import LABEL_HEIGHT, contact_sheet, row_label
+from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.shards.verify import verify_output
 from tests.helpers.shards import build_output
@@ -181,3 +182,144 @@ def test_python_m_mfsgen_is_the_command_line():
     done = subprocess.run([sys.executable, "-m", "mfsgen", "--help"], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "Turn collections of single images into stereo training data" in done.stdout
+
+
+# The other commands' first-day mistakes: each is one `mfsgen: error:` line naming the thing and
+# what to do, the documented exit code (1 run-level, 2 usage), and nothing written.
+
+
+def _invoke(*args: object):
+    return CliRunner().invoke(main, [str(arg) for arg in args])
+
+
+def _one_line(result, code: int) -> str:
+    assert result.exit_code == code, result.output
+    (line,) = result.stderr.splitlines()
+    assert line.startswith("mfsgen: error: ") and "Traceback" not in result.output
+    return line
+
+
+@pytest.fixture(scope="module")
+def all_failed(tmp_path_factory):
+    return build_output(tmp_path_factory.mktemp("all_failed") / "out", 2, failed=(0, 1)).root
+
+
+@pytest.mark.parametrize(
+    "command",
+    [("verify", "{out}"), ("stats", "{out}", "--no-pixels"), ("preview", "{out}", "-o", "{tmp}/p.png")]
+    + [("export", "{out}", "--format", "kitti", "{tmp}/dest"), ("merge", "{out}", "{out}2", "--out", "{tmp}/merged")],
+)
+def test_a_run_killed_part_way_is_named_with_what_finishes_it(built, tmp_path, command):
+    """No index.parquet but run.json: the run has not finished, and a rerun finishes it."""
+    import shutil
+
+    unfinished = tmp_path / "unfinished"
+    shutil.copytree(built.root, unfinished)
+    shutil.copytree(built.root, tmp_path / "unfinished2")
+    (unfinished / "index.parquet").unlink()
+    (unfinished / "run.json").write_text("{}")
+    line = _one_line(_invoke(*[part.format(out=unfinished, tmp=tmp_path) for part in command]), 1)
+    assert f"the run in {unfinished} has not finished" in line and "rerun `mfsgen run` with its manifest" in line
+    assert not {"p.png", "dest", "merged"} & {path.name for path in tmp_path.iterdir()}
+
+
+@pytest.mark.parametrize("command", ["verify", "stats", "preview", "export", "curate"])
+def test_a_file_or_another_folder_for_out_says_it_is_not_an_output_folder(tmp_path, command):
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "a.txt").write_text("x")
+    more = {"export": ["--format", "kitti", tmp_path / "dest"], "curate": ["--model", tmp_path / "a.txt"]}.get(command, [])
+    given_a_file = _invoke(command, tmp_path / "a.txt", *more)  # click's usage error: exit 2
+    assert given_a_file.exit_code == 2
+    assert f"{tmp_path / 'a.txt'} is not an mfsgen output folder (it is a file)" in given_a_file.stderr
+    line = _one_line(_invoke(command, tmp_path / "photos", *more), 2 if command == "curate" else 1)
+    assert f"{tmp_path / 'photos'} is not an mfsgen output folder: name the folder `mfsgen run` wrote" in line
+    assert sorted(path.name for path in tmp_path.rglob("*")) == ["a.txt", "photos"]
+
+
+@pytest.mark.parametrize(
+    ("dest", "expected"), [("{out}", "is the output folder"), ("{out}/exported", "lies inside the output folder")]
+)
+def test_an_export_into_its_own_output_folder_is_refused(built, dest, expected):
+    before = sorted(path.name for path in built.root.iterdir())
+    line = _one_line(_invoke("export", built.root, "--format", "kitti", dest.format(out=built.root)), 1)
+    assert expected in line and "choose one outside it" in line
+    assert sorted(path.name for path in built.root.iterdir()) == before
+
+
+def test_an_export_of_a_run_where_every_input_failed_writes_nothing(all_failed, tmp_path):
+    line = _one_line(_invoke("export", all_failed, "--format", "kitti", tmp_path / "dest"), 1)
+    assert "has no successful samples to export" in line and f"`mfsgen stats {all_failed}`" in line
+    assert not (tmp_path / "dest").exists()
+
+
+@pytest.mark.parametrize(
+    ("options", "expected"),
+    [
+        (["--format", "kitti", "--triplet", "-1,0,1"], "--triplet applies to --format triplet only, not kitti"),
+        (["--format", "sceneflow", "--pair", "1,0"], "--pair must be two baselines I,J with I < J"),
+        (["--format", "sceneflow", "--pair", "a"], "--pair must be two baselines I,J with I < J"),
+        (["--format", "triplet", "--triplet", "1,0"], "--triplet must be three baselines L,C,R"),
+    ],
+)
+def test_export_options_given_wrongly_are_usage_errors(built, tmp_path, options, expected):
+    assert expected in _one_line(_invoke("export", built.root, tmp_path / "dest", *options), 2)
+    assert not (tmp_path / "dest").exists()
+
+
+@pytest.mark.parametrize("rule", ["scale>>3", "bogus<=3"])
+def test_a_keep_rule_given_wrongly_is_a_usage_error(built, rule):
+    assert f"--keep {rule!r}" in _one_line(_invoke("stats", built.root, "--no-pixels", "--keep", rule), 2)
+
+
+def test_a_keep_rule_on_scores_curate_has_not_written_says_so(built):
+    result = _invoke("stats", built.root, "--no-pixels", "--keep", "curate_bad2<=60")
+    assert result.exit_code == 0, result.output
+    assert "filter curate_bad2<=60 keeps 0 of 3 ok samples (3 have no curate_bad2, never kept; `mfsgen curate`" in result.stdout
+
+
+@pytest.mark.parametrize(
+    ("command", "expected"),
+    [
+        (("preview", "{out}", "-o", "{out}/p.png"), "it lies inside the output folder"),
+        (("stats", "{out}", "--no-pixels", "-o", "{out}/shards/s.png"), "it lies inside the output folder"),
+        (("stats", "{out}", "--no-pixels", "-o", "{tmp}/s.jpg"), "the figure is a PNG; name it .png"),
+    ],
+)
+def test_a_figure_inside_the_output_folder_or_misnamed_is_refused(built, tmp_path, command, expected):
+    before = sorted(str(path) for path in built.root.rglob("*"))
+    line = _one_line(_invoke(*[part.format(out=built.root, tmp=tmp_path) for part in command]), 1)
+    assert expected in line and line.endswith("; choose another with -o")
+    assert sorted(str(path) for path in built.root.rglob("*")) == before and not list(tmp_path.iterdir())
+
+
+def test_a_refused_merge_prints_its_error_alone(built, all_failed, tmp_path):
+    (tmp_path / "file").write_text("x")
+    assert _one_line(_invoke("merge", built.root, built.root, "--out", tmp_path / "m"), 1).endswith("read twice")
+    line = _one_line(_invoke("merge", built.root, all_failed, "--out", tmp_path / "file"), 1)  # no progress bar before it
+    assert line == f"mfsgen: error: {tmp_path / 'file'} is a file: --out names the new folder a merge writes"
+
+
+def test_a_curate_bound_out_of_range_is_a_usage_error(built, tmp_path):
+    (tmp_path / "stereo.onnx").write_bytes(b"checked after the bound")
+    line = _one_line(_invoke("curate", built.root, "--model", tmp_path / "stereo.onnx", "--max", "-5"), 2)
+    assert line == "mfsgen: error: --max must be a finite number >= 0, got -5.0"
+
+
+@pytest.mark.parametrize(
+    ("name", "expected"),
+    [("midas_v21_larg", "; did you mean `midas_v21_large`?"), ("builtin", "'builtin' is no zoo model: the built-in")],
+)
+def test_models_pull_of_a_name_not_in_the_zoo_says_which_was_meant(tmp_path, name, expected):
+    assert expected in _one_line(_invoke("models", "pull", name, "--cache-dir", tmp_path), 2)
+    assert not list(tmp_path.iterdir())
+
+
+def test_the_python_api_refuses_arguments_that_would_silently_select_nothing(built):
+    from mfsgen.loaders.torch import MfsDataset, MfsIterableDataset, MfsMixture
+
+    with pytest.raises(ValueError, match="status must be 'ok', 'failed' or None"):
+        open_dataset(built.root, status="okay")
+    with pytest.raises(ValueError, match="world_size must be at least 1, got 0"):
+        list(MfsIterableDataset(built.root, rank=0, world_size=0))
+    with pytest.raises(TypeError, match="source 0 is a MfsDataset, not a \\(dataset, weight\\) pair"):
+        MfsMixture([MfsDataset(built.root)])

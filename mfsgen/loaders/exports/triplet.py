@@ -25,6 +25,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from mfsgen.common.codecs import decode_exr, encode_pfm
+from mfsgen.common.failures import UsageError
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.shards.layout import check_key
 from mfsgen.shards.members import VIEW_FIELDS, ViewFields, decode_member, sample_view_fields
@@ -36,13 +37,13 @@ _STANDARD_VIEW_FIELDS = ("left.png", "right.png", "disp.exr", "mask.png", "disp_
 
 
 def parse_triplet(text: str) -> tuple[float, float, float]:
-    """``"L,C,R"`` (baselines, L < C < R) as a triplet; ValueError saying what is wrong."""
+    """``"L,C,R"`` (baselines, L < C < R) as a triplet; UsageError saying what is wrong."""
     try:
         values = tuple(float(part) for part in text.split(","))
     except ValueError:
         values = ()
     if len(values) != 3 or not values[0] < values[1] < values[2]:
-        raise ValueError(f"a triplet is three baselines L,C,R with L < C < R (e.g. -1,0,1), got {text!r}")
+        raise UsageError(f"--triplet must be three baselines L,C,R with L < C < R (e.g. -1,0,1), got {text!r}")
     return values[0], values[1], values[2]
 
 
