@@ -605,7 +605,7 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int = 1) -
         )
     layout = OutputLayout(str(Path(out_dir).resolve()))
     if not layout.storage.exists(layout.index):  # a FIFO or a folder there is refused by name when read
-        raise UnfinishedOutputError(f"{layout.index} does not exist: curate a finished run's output folder")
+        raise UnfinishedOutputError(layout.missing_index())
     if settings.rounds and is_merged(layout):
         raise CurateError(
             f"{layout.root} is a merged folder (`mfsgen merge`): it has no run manifest to make samples again from, "
