@@ -118,7 +118,7 @@ def arrange_views(
 
 # `mfsgen export --pair`'s default: the source and the right view, the members as they are.
 DEFAULT_PAIR = (SOURCE_BASELINE, RIGHT_BASELINE)
-# The members `pair_members` gives for another pair.
+# The standard pair's members (the source's and the right view's): those `pair_members` gives for another pair.
 PAIR_FIELDS = ("left.png", "right.png", "disp.exr", "mask.png", "disp_right.exr", "json")
 
 

@@ -26,13 +26,12 @@ import numpy as np
 
 from mfsgen.common.codecs import decode_exr, encode_pfm
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
+from mfsgen.loaders.views import PAIR_FIELDS
 from mfsgen.shards.layout import check_key
 from mfsgen.shards.members import VIEW_FIELDS, ViewFields, decode_member, sample_view_fields
 from mfsgen.synthesis.views import DEFAULT_VIEWS, extra_baselines
 
 DEFAULT_TRIPLET = (-1.0, 0.0, 1.0)
-# The source's and the right view's members, and the provenance (which slot holds which view).
-_STANDARD_VIEW_FIELDS = ("left.png", "right.png", "disp.exr", "mask.png", "disp_right.exr", "json")
 
 
 def parse_triplet(text: str) -> tuple[float, float, float]:
@@ -56,7 +55,7 @@ class Triplet(ExportFormat):
 
     def reads(self, fields: Sequence[str]) -> tuple[str, ...]:
         """Every view's members (which three, the sample's provenance says) and the provenance."""
-        return tuple(f for f in fields if f in _STANDARD_VIEW_FIELDS or f in VIEW_FIELDS)
+        return tuple(f for f in fields if f in PAIR_FIELDS or f in VIEW_FIELDS)
 
     def check(self, views: Sequence[ViewFields]) -> None:
         self._chosen(views)
