@@ -15,13 +15,14 @@ import hashlib
 import json
 import os
 import re
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
 from mfsgen.common import storage
 from mfsgen.common.codecs import decode_exr_with_header, encode_exr
 from mfsgen.common.storage import DEFAULT, Storage
-from mfsgen.depth.spec import ModelSpec
 
 CACHE_VERSION = "mfsgen-depth-cache-1"
 # Header attribute of a cached map holding the focal length a model gave (image pixels), as the
@@ -30,13 +31,16 @@ FOCAL_ATTRIBUTE = "mfsgen_focal_px"
 CACHE_COMPRESSION = "none"
 
 
-def cache_key(model_sha256: str, spec: ModelSpec, image: np.ndarray) -> str:
-    """SHA-256 naming one image's cached depth: the model file, the bound spec and the pixels."""
-    digest = hashlib.sha256(CACHE_VERSION.encode())
+def cache_key(version: str, model_sha256: str, spec: Mapping[str, Any], image: np.ndarray, extra: bytes = b"") -> str:
+    """SHA-256 naming one image's cached map: the cache's version (`CACHE_VERSION` for depth), the
+    model file, the bound spec (its ``to_dict()``), the pixels and ``extra`` (the inpainting
+    cache's: the view's packed holes)."""
+    digest = hashlib.sha256(version.encode())
     digest.update(model_sha256.encode())
-    digest.update(json.dumps(spec.to_dict(), sort_keys=True).encode())
+    digest.update(json.dumps(spec, sort_keys=True).encode())
     digest.update(repr(image.shape).encode())
     digest.update(np.ascontiguousarray(image).tobytes())
+    digest.update(extra)
     return digest.hexdigest()
 
 

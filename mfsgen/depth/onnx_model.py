@@ -27,6 +27,7 @@ from mfsgen.common.settings import SettingsError, build
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import builtin, zoo
 from mfsgen.depth.cache import (
+    CACHE_VERSION,
     cache_key,
     cache_path,
     load_cached,
@@ -123,7 +124,7 @@ class DepthModel(OnnxNetwork[BoundSpec]):
 
     def cache_file(self, image: np.ndarray, cache_dir: str | os.PathLike[str]) -> str:
         """Where ``image``'s map is cached under ``cache_dir`` (its key hashes the pixels)."""
-        return cache_path(cache_dir, cache_key(self.sha256, self.spec, image))
+        return cache_path(cache_dir, cache_key(CACHE_VERSION, self.sha256, self.spec.to_dict(), image))
 
     def lookup(
         self, images: Sequence[np.ndarray], cache_dir: str | os.PathLike[str], paths: Sequence[str] | None = None

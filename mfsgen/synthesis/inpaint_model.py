@@ -14,7 +14,6 @@ per-process model cache are the only state.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -31,7 +30,7 @@ from mfsgen.common.settings import setting, to_dict
 from mfsgen.common.steps import StepResources
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import zoo
-from mfsgen.depth.cache import cache_path
+from mfsgen.depth.cache import cache_key, cache_path
 from mfsgen.onnx.network import OnnxNetwork
 from mfsgen.onnx.runtime import create_session, provider_order
 from mfsgen.onnx.sizes import InpaintSize, canvas_size, interpolation
@@ -181,17 +180,6 @@ def paste_holes(image: np.ndarray, holes: np.ndarray, filled: np.ndarray, rule: 
     return result
 
 
-def inpaint_cache_key(model_sha256: str, spec: InpaintSpec, image: np.ndarray, holes: np.ndarray) -> str:
-    """SHA-256 naming one filled view: the model file, the bound spec, the view's pixels and holes."""
-    digest = hashlib.sha256(CACHE_VERSION.encode())
-    digest.update(model_sha256.encode())
-    digest.update(json.dumps(spec.to_dict(), sort_keys=True).encode())
-    digest.update(repr(image.shape).encode())
-    digest.update(np.ascontiguousarray(image).tobytes())
-    digest.update(np.packbits(holes).tobytes())
-    return digest.hexdigest()
-
-
 # ---------------------------------------------------------------------------------------------
 # Runner
 # ---------------------------------------------------------------------------------------------
@@ -247,7 +235,8 @@ class InpaintModel(OnnxNetwork[BoundInpaintSpec]):
         for i, (image, hole) in enumerate(zip(images, holes, strict=True)):
             if results[i] is not None:
                 continue
-            path = paths[i] = cache_path(self.cache_dir, inpaint_cache_key(self.sha256, self.bound.spec, image, hole), ".png")
+            key = cache_key(CACHE_VERSION, self.sha256, self.bound.spec.to_dict(), image, np.packbits(hole).tobytes())
+            path = paths[i] = cache_path(self.cache_dir, key, ".png")
             try:
                 cached = decode_rgb(self.storage.read_bytes(path))
             except (OSError, ValueError):
