@@ -17,6 +17,8 @@ _TAR_NAME = re.compile(rf"shards/[0-9]{{{SHARD_DIGITS},}}\.tar")
 # The files a run writes, relative to the root ('/'-separated): what ``--overwrite`` may delete.
 # Temporaries are ``.<name>.tmp-<pid>`` beside their file (mfsgen.common.atomic).
 _SHARD = rf"[0-9]{{{SHARD_DIGITS},}}"
+# The files of a shard in shards/: tar, parquet, stats (resume marker), depth marker.
+_SHARD_SUFFIXES = r"(\.tar|\.parquet|_stats\.json|_depth\.json)"
 _HEX = "[0-9a-f]"
 INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, LOCK = (
     "index.parquet",
@@ -30,7 +32,7 @@ CARD, WIDS_INDEX = "README.md", "shards/wids.json"
 STATS_FIGURE = "stats.png"  # `mfsgen stats`' figure, by default
 _WRITTEN = (
     *(re.escape(name) for name in (INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, CARD, WIDS_INDEX, STATS_FIGURE)),
-    rf"shards/{_SHARD}(\.tar|\.parquet|_stats\.json|_depth\.json)",
+    rf"shards/{_SHARD}{_SHARD_SUFFIXES}",
     rf"depth_cache/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
     rf"depth_pass/{_SHARD}/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
     rf"depth_cache/{_HEX}{{2}}/{_HEX}{{64}}\.conf\.exr",
@@ -56,8 +58,7 @@ class UnsafePathError(ValueError):
     outside the output folder or the export's destination)."""
 
 
-# The files of shard NNNNNN in shards/: tar, parquet, stats (resume marker), depth marker.
-_SHARD_FILE = re.compile(r"^(\d{6})(\.tar|\.parquet|_stats\.json|_depth\.json)$")
+_SHARD_FILE = re.compile(rf"^(\d{{{SHARD_DIGITS}}}){_SHARD_SUFFIXES}$")
 
 
 def sample_key(index: int) -> str:
@@ -210,18 +211,18 @@ class OutputLayout:
         return self._at(*self.shard_name(shard).split("/"))
 
     def shard_index(self, shard: int) -> str:
-        return self._at("shards", f"{shard:06d}.parquet")
+        return self._at("shards", f"{shard:0{SHARD_DIGITS}d}.parquet")
 
     def shard_stats(self, shard: int) -> str:
-        return self._at("shards", f"{shard:06d}_stats.json")
+        return self._at("shards", f"{shard:0{SHARD_DIGITS}d}_stats.json")
 
     def shard_marker(self, shard: int, service: str) -> str:
         """A step's service's marker of shard ``shard`` (the depth pass's ``shards/NNNNNN_depth.json``)."""
-        return self._at("shards", f"{shard:06d}_{service}.json")
+        return self._at("shards", f"{shard:0{SHARD_DIGITS}d}_{service}.json")
 
     def service_folder(self, service: str, shard: int | None = None) -> str:
         """A service's run-private folder (``depth_pass/``), or its folder of one shard (``depth_pass/NNNNNN``)."""
-        return self._at(f"{service}_pass", *(() if shard is None else (f"{shard:06d}",)))
+        return self._at(f"{service}_pass", *(() if shard is None else (f"{shard:0{SHARD_DIGITS}d}",)))
 
     def top_level(self) -> frozenset[str]:
         """The names this layout gives entries at the folder's top (the dataset card, README.md,
@@ -250,7 +251,7 @@ class OutputLayout:
 
     def curate_file(self, round_: int, shard: int, suffix: str) -> str:
         """``curate/round<R>/NNNNNN<suffix>``: a round's file of one shard."""
-        return self._at("curate", f"round{round_}", f"{shard:06d}{suffix}")
+        return self._at("curate", f"round{round_}", f"{shard:0{SHARD_DIGITS}d}{suffix}")
 
     def relative(self, path: str) -> str:
         """``path`` relative to the root when inside it (portable output), else as it is."""

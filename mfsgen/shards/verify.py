@@ -662,7 +662,7 @@ def verify_output(
     report.problems += _check_records(layout, table, shards)
     done = on_progress or (lambda n: None)
     # every shard's tar is walked, also one whose samples all failed (it may hold orphans)
-    tars = sorted(set(by_tar) | {f"shards/{shard:06d}.tar" for shard in shards})
+    tars = sorted(set(by_tar) | {layout.shard_name(shard) for shard in shards})
     with ThreadPoolExecutor(max(1, jobs)) as pool:
         results = list(pool.map(lambda tar: _verify_tar(layout, tar, by_tar.get(tar, []), done), tars))
     for problems, checked, read in results:
