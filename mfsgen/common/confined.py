@@ -17,6 +17,7 @@ device would stream without end.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import os
 import stat
@@ -67,6 +68,12 @@ def open_regular(path: str | os.PathLike[str]) -> io.BufferedReader:
         raise NotAFileError(f"{path} is {kind(mode)}, not a file: mfsgen reads only regular files there; remove it")
     os.set_blocking(descriptor, True)
     return os.fdopen(descriptor, "rb")
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """Hex SHA-256 of a file's bytes; NotAFileError for a FIFO or a device (reading would block)."""
+    with open_regular(path) as handle:
+        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 def links_below(root: Path, names: Iterable[str]) -> list[str]:

@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import onnx
 
+from mfsgen.common.confined import sha256_file
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth.spec import image_like, stereo_message
-from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.tensors import TensorSignature, several_channels
 
 

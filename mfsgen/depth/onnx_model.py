@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from mfsgen.common.arrays import as_rgb
+from mfsgen.common.confined import sha256_file
 from mfsgen.common.settings import SettingsError, build
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import builtin, zoo
@@ -40,7 +41,6 @@ from mfsgen.depth.points import PointMapError, points_to_inverse_depth
 from mfsgen.depth.preprocess import DepthError, focal_to_image, make_batch, output_to_image, split_maps
 from mfsgen.depth.settings import DEFAULT_BATCH_SIZE, PRECOMPUTED, DepthSettings
 from mfsgen.depth.spec import BoundSpec, ModelSpec, bind_spec
-from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork
 from mfsgen.onnx.runtime import create_session, provider_order
 from mfsgen.onnx.sizes import Placement, place

@@ -21,11 +21,11 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 from mfsgen.common.atomic import atomic_write_bytes
-from mfsgen.common.confined import check_inside, open_regular
+from mfsgen.common.confined import check_inside, open_regular, sha256_file
 from mfsgen.common.settings import setting
 from mfsgen.common.yamlio import load_yaml
 from mfsgen.depth.spec import ModelSpec
-from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download, sha256_file
+from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download
 from mfsgen.onnx.tensors import ModelSpecError, build_spec
 
 

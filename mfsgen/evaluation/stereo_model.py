@@ -20,11 +20,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mfsgen.common.confined import sha256_file
 from mfsgen.common.settings import setting
 from mfsgen.depth.preprocess import split_maps
 from mfsgen.evaluation.metrics import resize_disparity
 from mfsgen.onnx import tensors
-from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork, TensorRoles
 from mfsgen.onnx.runtime import create_session, provider_order
 from mfsgen.onnx.sizes import MAX_INFERENCE_SIDE

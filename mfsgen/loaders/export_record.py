@@ -23,7 +23,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from mfsgen.common.atomic import atomic_write_bytes, open_in_place
-from mfsgen.common.confined import NotAFileError, open_regular
+from mfsgen.common.confined import NotAFileError, open_regular, sha256_file
 from mfsgen.common.jsonio import load_json
 
 WRITTEN = "mfsgen_export.files.jsonl"
@@ -87,8 +87,7 @@ def finish_written(dest: Path) -> None:
 
 def _sha256(path: Path) -> str | None:
     try:
-        with open_regular(path) as handle:  # a FIFO swapped in after lstat is refused, not read
-            return hashlib.file_digest(handle, "sha256").hexdigest()
+        return sha256_file(path)  # a FIFO swapped in after lstat is refused, not read
     except NotAFileError:
         return None
 

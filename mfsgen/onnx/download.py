@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
@@ -16,7 +15,7 @@ import pooch
 import requests
 
 from mfsgen import __version__
-from mfsgen.common.confined import open_regular
+from mfsgen.common.confined import sha256_file
 
 # Server answers worth another try: rate limited, or a server-side failure that may pass.
 RETRYABLE_HTTP = (429, 500, 502, 503, 504)
@@ -35,12 +34,6 @@ def cache_dir(override: str | os.PathLike[str] | None = None) -> Path:
     if override is not None:
         return Path(override).expanduser()
     return Path(os.environ.get("MFSGEN_CACHE") or Path.home() / ".cache" / "mfsgen").expanduser()
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    """Hex SHA-256 of a file's bytes; NotAFileError for a FIFO or a device (reading would block)."""
-    with open_regular(path) as handle:
-        return hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 def _copy_local(url: str, output_file: str, _pooch: Any) -> None:

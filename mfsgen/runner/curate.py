@@ -46,6 +46,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
+from mfsgen.common.confined import sha256_file
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import SameForEveryShard, ShardTask
 from mfsgen.depth.sources import CacheSource
@@ -57,7 +58,6 @@ from mfsgen.evaluation.protocol import Protocol, rules_for
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
 from mfsgen.loaders.exports.middlebury import middlebury_ndisp
 from mfsgen.loaders.reader import StereoDataset
-from mfsgen.onnx.download import sha256_file
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
