@@ -77,7 +77,7 @@ from mfsgen.shards.curation import (
     scores_files,
 )
 from mfsgen.shards.index import CURATE_METRICS, CURATE_PREFIX
-from mfsgen.shards.layout import OutputLayout, is_written
+from mfsgen.shards.layout import INDEX, INPUTS, OutputLayout, is_written
 from mfsgen.shards.records import read_stats, shard_problems
 from mfsgen.sources.listing import InputImage
 
@@ -473,13 +473,13 @@ def _finished_problems(layout: OutputLayout) -> list[str]:
         return [f"its records do not read ({error})"]
     problems = [
         f"{name}: {problem}"
-        for name, table in (("index.parquet", index), ("inputs.parquet", inputs))
+        for name, table in ((INDEX, index), (INPUTS, inputs))
         if (problem := index_stage.digest_problem(table)) is not None
     ]
     if problems:
         return problems
     if sorted(index.column("index").to_pylist()) != list(range(inputs.num_rows)):
-        problems.append(f"index.parquet does not hold one row per input of inputs.parquet ({inputs.num_rows} inputs)")
+        problems.append(f"{INDEX} does not hold one row per input of {INPUTS} ({inputs.num_rows} inputs)")
     identity = {"fingerprint": fingerprint, "inputs_sha256": inputs_digest([InputImage(**row) for row in inputs.to_pylist()])}
     for shard in sorted(set(index.column("shard").to_pylist()) - {None}):
         problems += _shard_problems(layout, shard, identity, index.filter(pc.field("shard") == shard))

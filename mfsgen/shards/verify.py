@@ -593,7 +593,7 @@ def _curation_extras(layout: OutputLayout) -> list[Problem]:
 def _check_wids(layout: OutputLayout, table: Any) -> list[Problem]:
     """The wids shard index (``shards/wids.json``, when there is one) lists every non-empty tar
     with its sample count and size."""
-    store, path = layout.storage, storage.join(layout.root, *WIDS_INDEX.split("/"))
+    store, path = layout.storage, layout.shard_list
     if not store.is_file(path):
         return []
     try:
