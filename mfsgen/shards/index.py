@@ -91,7 +91,7 @@ SCHEMA = pa.schema(
 
 # `SCHEMA`'s column names as a set: `SCHEMA.names` builds a new list at every call, and a test
 # of each of a table's ~140 columns against it cost 1.2 ms per file read (thousands of shards).
-_SCHEMA_NAMES = frozenset(SCHEMA.names)
+SCHEMA_NAMES = frozenset(SCHEMA.names)
 
 
 def schema() -> pa.Schema:
@@ -243,7 +243,7 @@ def read_table(path: str | os.PathLike[str], *, store: Storage = DEFAULT) -> pa.
     a member this process does not know (the module that registers it is not imported)."""
     table = read_parquet(path, store=store)
     added = {m.column: m for m in registered_members()}
-    extra = [name for name in table.column_names if name not in _SCHEMA_NAMES]
+    extra = [name for name in table.column_names if name not in SCHEMA_NAMES]
     unknown = sorted({name.rsplit("_", 1)[0] for name in extra} - set(added))
     if unknown:
         raise ValueError(

@@ -17,10 +17,7 @@ import numpy as np
 import pyarrow as pa
 
 from mfsgen.common.steps import Sample
-from mfsgen.shards.index import CONFIDENCE_COLUMNS, SCHEMA, STATUS_FAILED, STATUS_OK
-
-# a set: a sample's row is built per sample, and the schema has over a hundred columns
-_INDEX_COLUMNS = frozenset(SCHEMA.names)
+from mfsgen.shards.index import CONFIDENCE_COLUMNS, SCHEMA, SCHEMA_NAMES, STATUS_FAILED, STATUS_OK
 
 # Index columns a json does not hold: `from_provenance` takes them from the row it is checked against.
 _ROW_ONLY = ("index", "depth_cache", "confidence")
@@ -128,7 +125,7 @@ class SampleRecord:
             "status": STATUS_OK,
             "method": self.settings.get("method"),
             **{"width": width, "height": height, "orig_width": orig_width, "orig_height": orig_height},
-            **{name: value for name, value in _stats(self.stats).items() if name in _INDEX_COLUMNS},
+            **{name: value for name, value in _stats(self.stats).items() if name in SCHEMA_NAMES},
             "depth_cache": None if self.depth_cache is None else relative(self.depth_cache),
             **self.confidence,
         }
