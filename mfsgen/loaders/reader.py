@@ -17,8 +17,10 @@ and without it most bit flips in a JSON member decode silently to different prov
 from __future__ import annotations
 
 import contextlib
+import functools
 import glob
 import logging
+import operator
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -122,12 +124,7 @@ def filter_expression(
         if not isinstance(where, pc.Expression):
             raise TypeError(f"where must be a pyarrow.compute.Expression, got {type(where).__name__}")
         terms.append(where)
-    if not terms:
-        return None
-    expression = terms[0]
-    for term in terms[1:]:
-        expression = expression & term
-    return expression
+    return functools.reduce(operator.and_, terms) if terms else None
 
 
 def output_folders(out_dir: Folders, storage_options: Mapping[str, Any] | None = None) -> list[str]:
