@@ -23,6 +23,7 @@ from mfsgen import __version__
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth.builtin import BUILTIN
+from mfsgen.depth.settings import PRECOMPUTED
 from mfsgen.depth.zoo import INPAINT_ZOO, ZOO
 from mfsgen.shards.index import STATUS_OK, read_parquet
 from mfsgen.shards.layout import OutputLayout
@@ -127,7 +128,7 @@ def _model_section(models: list[tuple[str, str]], entry: dict[str, Any] | None) 
                 f"- `builtin`{digest}: mfsgen's weight-free heuristic (MIT, part of mfsgen). It is no "
                 "depth network: this data suits demos and tests, not training."
             )
-        elif model == "precomputed":
+        elif model == PRECOMPUTED:
             lines.append("- `precomputed`: depth maps supplied with the inputs; their licence is that of whoever made them.")
         else:
             lines.append(
