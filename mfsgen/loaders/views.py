@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mfsgen.common.codecs import decode_exr, encode_disparity, encode_mask
+from mfsgen.common.codecs import EXACT, decode_exr, encode_disparity, encode_mask
 from mfsgen.shards.members import SOURCE_BASELINE, ViewFields
 from mfsgen.synthesis.views import RIGHT_BASELINE
 
@@ -177,4 +177,4 @@ def _scaled(data: bytes, span: float, holes: bool) -> bytes:
     disparity = decode_exr(data) * np.float32(span)
     if holes:
         disparity[disparity <= 0] = np.nan
-    return encode_disparity(disparity, "exact")
+    return encode_disparity(disparity, EXACT)
