@@ -111,11 +111,6 @@ def _export_samples(
     return len(dataset), invalid, recorded
 
 
-def _chunks(positions: Sequence[int], size: int) -> Iterator[list[int]]:
-    for start in range(0, len(positions), size):
-        yield list(positions[start : start + size])
-
-
 def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str, Any]) -> None:
     """ExportError unless DEST is empty or holds this export (format, source index, and the
     choices of views: `CHOICES` as ``choices`` says them) to resume."""
@@ -159,7 +154,7 @@ def _write_samples(
     """Write the samples at positions `todo`, in tasks of at most `CHUNK` (fewer so that every
     worker gets one); returns (written, invalid pixels)."""
     size = max(1, min(CHUNK, -(-len(todo) // jobs)))
-    tasks = (dataset.subset(chunk) for chunk in _chunks(todo, size))
+    tasks = (dataset.subset(todo[start : start + size]) for start in range(0, len(todo), size))
     if jobs == 1:
         results: Iterator[tuple[int, int, Digests]] = (_export_samples(task, str(dest), fmt, pair) for task in tasks)
     else:
