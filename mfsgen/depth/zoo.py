@@ -121,14 +121,6 @@ def _size_text(size: dict[str, Any]) -> str:
     return "padded into {}x{}".format(*size["size"])
 
 
-def _megabytes(size_bytes: int | None) -> str:
-    return "?" if size_bytes is None else f"{size_bytes / 1e6:.0f} MB"
-
-
-def _licence_text(entry: ZooEntry) -> str:
-    return ("NON-COMMERCIAL " if entry.non_commercial else "") + entry.licence
-
-
 # (title, width) of each column of `describe`; the licence comes last because it can be long.
 DESCRIBE_COLUMNS = (
     ("name", 32),
@@ -157,10 +149,10 @@ def describe(entry: ZooEntry, cache_dir: str | os.PathLike[str] | None = None) -
         entry.name,
         _size_text(entry.spec["size"]),
         entry.spec["output_kind"] if entry.task == "depth" else "inpainting",
-        _megabytes(size),
+        "?" if size is None else f"{size / 1e6:.0f} MB",
         "pinned" if entry.sha256 else "first pull",
         "pulled" if pulled else "not pulled",
-        _licence_text(entry),
+        ("NON-COMMERCIAL " if entry.non_commercial else "") + entry.licence,
     )
     return " ".join(f"{v:<{width}}" for v, (_, width) in zip(values, DESCRIBE_COLUMNS, strict=True)).rstrip()
 
