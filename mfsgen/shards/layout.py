@@ -19,6 +19,7 @@ _TAR_NAME = re.compile(rf"shards/[0-9]{{{SHARD_DIGITS},}}\.tar")
 _SHARD = rf"[0-9]{{{SHARD_DIGITS},}}"
 # The files of a shard in shards/: tar, parquet, stats (resume marker), depth marker.
 _SHARD_SUFFIXES = r"(\.tar|\.parquet|_stats\.json|_depth\.json)"
+_SHARD_FILE = re.compile(rf"^(\d{{{SHARD_DIGITS}}}){_SHARD_SUFFIXES}$")
 _HEX = "[0-9a-f]"
 INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, LOCK = (
     "index.parquet",
@@ -56,9 +57,6 @@ RUN_FOLDERS = ("depth_pass", "depth_cache", "shards", "curate")
 class UnsafePathError(ValueError):
     """A sample key or tar name from an index that is not one mfsgen writes (it could name a path
     outside the output folder or the export's destination)."""
-
-
-_SHARD_FILE = re.compile(rf"^(\d{{{SHARD_DIGITS}}}){_SHARD_SUFFIXES}$")
 
 
 def sample_key(index: int) -> str:
