@@ -23,10 +23,12 @@ from typing import Any
 import numpy as np
 
 from mfsgen.common.arrays import as_rgb
+from mfsgen.common.confined import sha256_file
 from mfsgen.common.settings import SettingsError, build
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import builtin, zoo
 from mfsgen.depth.cache import (
+    CACHE_VERSION,
     cache_key,
     cache_path,
     load_cached,
@@ -39,7 +41,6 @@ from mfsgen.depth.points import PointMapError, points_to_inverse_depth
 from mfsgen.depth.preprocess import DepthError, focal_to_image, make_batch, output_to_image, split_maps
 from mfsgen.depth.settings import DEFAULT_BATCH_SIZE, PRECOMPUTED, DepthSettings
 from mfsgen.depth.spec import BoundSpec, ModelSpec, bind_spec
-from mfsgen.onnx.download import sha256_file
 from mfsgen.onnx.network import OnnxNetwork
 from mfsgen.onnx.runtime import create_session, provider_order
 from mfsgen.onnx.sizes import Placement, place
@@ -123,7 +124,7 @@ class DepthModel(OnnxNetwork[BoundSpec]):
 
     def cache_file(self, image: np.ndarray, cache_dir: str | os.PathLike[str]) -> str:
         """Where ``image``'s map is cached under ``cache_dir`` (its key hashes the pixels)."""
-        return cache_path(cache_dir, cache_key(self.sha256, self.spec, image))
+        return cache_path(cache_dir, cache_key(CACHE_VERSION, self.sha256, self.spec.to_dict(), image))
 
     def lookup(
         self, images: Sequence[np.ndarray], cache_dir: str | os.PathLike[str], paths: Sequence[str] | None = None

@@ -23,7 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from mfsgen.common.codecs import decode_exr, encode_disparity, encode_mask
+from mfsgen.common.codecs import EXACT, decode_exr, encode_disparity, encode_mask
 from mfsgen.common.failures import UsageError
 from mfsgen.shards.members import SOURCE_BASELINE, ViewFields
 from mfsgen.synthesis.views import RIGHT_BASELINE
@@ -119,7 +119,7 @@ def arrange_views(
 
 # `mfsgen export --pair`'s default: the source and the right view, the members as they are.
 DEFAULT_PAIR = (SOURCE_BASELINE, RIGHT_BASELINE)
-# The members `pair_members` gives for another pair.
+# The standard pair's members (the source's and the right view's): those `pair_members` gives for another pair.
 PAIR_FIELDS = ("left.png", "right.png", "disp.exr", "mask.png", "disp_right.exr", "json")
 
 
@@ -177,4 +177,4 @@ def _scaled(data: bytes, span: float, holes: bool) -> bytes:
     disparity = decode_exr(data) * np.float32(span)
     if holes:
         disparity[disparity <= 0] = np.nan
-    return encode_disparity(disparity, "exact")
+    return encode_disparity(disparity, EXACT)

@@ -46,6 +46,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
+from mfsgen.common.confined import sha256_file
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import SameForEveryShard, ShardTask
 from mfsgen.depth.sources import CacheSource
@@ -57,7 +58,6 @@ from mfsgen.evaluation.protocol import Protocol, rules_for
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
 from mfsgen.loaders.exports.middlebury import middlebury_ndisp
 from mfsgen.loaders.reader import StereoDataset
-from mfsgen.onnx.download import sha256_file
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
@@ -83,7 +83,7 @@ from mfsgen.shards.curation import (
     write_settings,
 )
 from mfsgen.shards.index import CURATE_METRICS
-from mfsgen.shards.layout import OutputLayout, is_written
+from mfsgen.shards.layout import INDEX, INPUTS, OutputLayout, is_written
 from mfsgen.shards.records import read_stats, shard_problems
 from mfsgen.sources.listing import InputImage
 
@@ -458,13 +458,13 @@ def _finished_problems(layout: OutputLayout) -> list[str]:
         return [f"its records do not read ({error})"]
     problems = [
         f"{name}: {problem}"
-        for name, table in (("index.parquet", index), ("inputs.parquet", inputs))
+        for name, table in ((INDEX, index), (INPUTS, inputs))
         if (problem := index_stage.digest_problem(table)) is not None
     ]
     if problems:
         return problems
     if sorted(index.column("index").to_pylist()) != list(range(inputs.num_rows)):
-        problems.append(f"index.parquet does not hold one row per input of inputs.parquet ({inputs.num_rows} inputs)")
+        problems.append(f"{INDEX} does not hold one row per input of {INPUTS} ({inputs.num_rows} inputs)")
     shards = sorted(set(index.column("shard").to_pylist()) - {None})
     identity = {"fingerprint": fingerprint, "inputs_sha256": _inputs_sha256(layout, inputs, shards)}
     for shard in shards:
