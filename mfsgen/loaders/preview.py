@@ -120,7 +120,8 @@ def write_preview(
     the PNG ``output``; returns how many it drew. Raises ValueError / OSError naming the problem
     (no successful sample, one that does not read; ``output`` not named .png or inside ``out_dir``
     (`OutputLayout.figure_problem`), a link or a FIFO (`confined.check_inside`), refused before any work)."""
-    problem = OutputLayout(str(out_dir)).figure_problem(output, "the sheet")
+    layout = OutputLayout(str(out_dir))
+    problem = layout.figure_problem(output, layout.preview_figure, "the sheet")
     if problem is not None:
         raise ValueError(f"mfsgen preview --output {output}: {problem}; choose another with -o")
     check_inside(output.parent, [output.name], "mfsgen preview --output")

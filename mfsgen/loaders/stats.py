@@ -195,7 +195,7 @@ def stats_lines(
     local = output if output is not None else storage.local_path(figure) if layout.is_local else None
     try:
         if local is not None:
-            if (problem := layout.figure_problem(local)) is not None:
+            if (problem := layout.figure_problem(local, layout.stats_figure)) is not None:
                 raise ValueError(problem)
             check_inside(local.parent, [local.name], "mfsgen stats" + (" --output" if output is not None else ""))
     except (OSError, ValueError) as error:

@@ -32,8 +32,12 @@ INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, LOCK = (
 )
 CARD, WIDS_INDEX = "README.md", "shards/wids.json"
 STATS_FIGURE = "stats.png"  # `mfsgen stats`' figure, by default
+PREVIEW_FIGURE = "preview.png"  # `mfsgen preview`'s sheet when drawn into the folder (as `make demo` does)
 _WRITTEN = (
-    *(re.escape(name) for name in (INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, CARD, WIDS_INDEX, STATS_FIGURE)),
+    *(
+        re.escape(name)
+        for name in (INDEX, INPUTS, SUMMARY, RESOLVED_MANIFEST, RUN_MARKER, CARD, WIDS_INDEX, STATS_FIGURE, PREVIEW_FIGURE)
+    ),
     rf"shards/{_SHARD}{_SHARD_SUFFIXES}",
     rf"depth_cache/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
     rf"depth_pass/{_SHARD}/{_HEX}{{2}}/{_HEX}{{64}}\.exr",
@@ -131,7 +135,8 @@ class OutputLayout:
     (``executor.depth: pass``) adds shards/NNNNNN_depth.json (the shard's maps are cached: written
     last by the pass) and, without depth.cache, depth_pass/NNNNNN/ (the shard's maps in transit,
     removed once it is complete). README.md (the dataset card) and shards/wids.json (the shard
-    list) come last. ``mfsgen stats`` writes stats.png (its figure). ``mfsgen curate`` adds curate/
+    list) come last. ``mfsgen stats`` writes stats.png (its figure), ``mfsgen preview`` preview.png
+    when asked to draw there. ``mfsgen curate`` adds curate/
     (its scores and staged shards, docs/curation.md).
     `is_written` tells these files (and their temporaries) from anything else. storage: the
     storage options every read and write of the folder uses (`mfsgen.common.storage.Storage`).
@@ -173,6 +178,10 @@ class OutputLayout:
     @property
     def stats_figure(self) -> str:
         return self._at(STATS_FIGURE)
+
+    @property
+    def preview_figure(self) -> str:
+        return self._at(PREVIEW_FIGURE)
 
     @property
     def lock(self) -> str:
@@ -226,7 +235,8 @@ class OutputLayout:
     def top_level(self) -> frozenset[str]:
         """The names this layout gives entries at the folder's top (the dataset card, README.md,
         is `mfsgen.shards.card`'s)."""
-        paths = (self.index, self.inputs, self.summary, self.resolved_manifest, self.run_marker, self.lock, self.stats_figure)
+        records = (self.index, self.inputs, self.summary, self.resolved_manifest, self.run_marker, self.lock)
+        paths = (*records, self.stats_figure, self.preview_figure)
         return frozenset(
             self.relative(path)
             for path in (*paths, self.shards, self.depth_cache, self.service_folder("depth"), self.inpaint_cache, self.curation)
@@ -257,15 +267,16 @@ class OutputLayout:
         inside = storage.relative_to(path, self.root)
         return str(path) if inside is None else inside
 
-    def figure_problem(self, path: Path, noun: str = "the figure") -> str | None:
+    def figure_problem(self, path: Path, own: str, noun: str = "the figure") -> str | None:
         """What is wrong with ``path`` as the local PNG a command draws of this folder (``noun``
         names it), None when nothing: it must be named .png (a viewer would take PNG bytes under
-        another name for damaged) and lie outside the folder when it holds a run, but for its own
-        stats.png (any other file there is one `mfsgen verify` reports as not written by mfsgen)."""
+        another name for damaged) and lie outside the folder when it holds a run, but for the
+        command's own figure there, ``own`` (`stats_figure`, `preview_figure`: any other file
+        there is one `mfsgen verify` reports as not written by mfsgen)."""
         if path.suffix.lower() != ".png":
             return f"{noun} is a PNG; name it .png"
-        own = path.resolve() == storage.local_path(self.stats_figure).resolve() if self.is_local else True
-        if own or not (self.storage.exists(self.index) or self.storage.exists(self.run_marker)):
+        own_path = path.resolve() == storage.local_path(own).resolve() if self.is_local else True
+        if own_path or not (self.storage.exists(self.index) or self.storage.exists(self.run_marker)):
             return None  # another folder's files are not mfsgen's to judge (its reader says what it is)
         if path.resolve().is_relative_to(storage.local_path(self.root).resolve()):
             return f"it lies inside the output folder {self.root}, where `mfsgen verify` reports any file mfsgen does not write"

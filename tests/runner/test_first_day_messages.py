@@ -292,6 +292,20 @@ def test_a_figure_inside_the_output_folder_or_misnamed_is_refused(built, tmp_pat
     assert sorted(str(path) for path in built.root.rglob("*")) == before and not list(tmp_path.iterdir())
 
 
+def test_a_preview_drawn_into_the_output_folder_as_make_demo_does_is_a_file_verify_knows(tmp_path):
+    """OUT/preview.png is preview's own figure there, as stats.png is stats' (README, make demo)."""
+    from mfsgen.runner.run import run
+    from tests.helpers.manifests import folder_run
+    from tests.helpers.photos import write_photos
+
+    write_photos(tmp_path / "photos", 2)
+    raw = folder_run(tmp_path / "photos", tmp_path / "out", 2, images={"min_size": [96, 64], "max_long_side": 128})
+    run(manifest_module.validate(raw), progress=False)
+    assert _invoke("preview", tmp_path / "out", "-o", tmp_path / "out" / "preview.png").exit_code == 0
+    verified = _invoke("verify", tmp_path / "out", "--no-progress")
+    assert verified.exit_code == 0, verified.output
+
+
 def test_a_refused_merge_prints_its_error_alone(built, all_failed, tmp_path):
     (tmp_path / "file").write_text("x")
     assert _one_line(_invoke("merge", built.root, built.root, "--out", tmp_path / "m"), 1).endswith("read twice")
