@@ -142,6 +142,8 @@ def create_session(path: Path, providers: Sequence[str], threads: int | None) ->
     try:
         return ort.InferenceSession(str(path), options, providers=chosen)
     except Exception as error:  # onnxruntime raises its own Fail/InvalidGraph/RuntimeException types
+        if isinstance(error, ort.capi.onnxruntime_pybind11_state.InvalidProtobuf):  # not a model: as `models inspect` says
+            raise ModelSpecError(f"{path} is not a readable ONNX model (onnxruntime cannot parse it)") from error
         raise ModelSpecError(f"onnxruntime cannot load {path}: {error}") from error
 
 

@@ -312,8 +312,8 @@ def test_config_errors(models, tmp_path: Path) -> None:
         load(models["midas_small"], MIDAS_SPEC, cache=True)
     garbage = tmp_path / "garbage.onnx"
     garbage.write_bytes(b"not a protobuf")
-    with pytest.raises(ModelSpecError, match="onnxruntime cannot load"):
-        load(garbage, MIDAS_SPEC)
+    with pytest.raises(ModelSpecError, match=f"^{garbage} is not a readable ONNX model \\(onnxruntime cannot parse it\\)$"):
+        load(garbage, MIDAS_SPEC)  # not ONNX Runtime's "[ONNXRuntimeError] : 7 : INVALID_PROTOBUF : ..."
 
 
 def test_provider_resolution() -> None:
