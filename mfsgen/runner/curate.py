@@ -442,9 +442,15 @@ def check_finished(layout: OutputLayout) -> None:
     problems = _finished_problems(layout)
     if problems:
         more = f" and {len(problems) - 3} more" if len(problems) > 3 else ""
+        # a merged folder has no manifest to finish it with: it is made again from its parts
+        remake = (
+            "Merge its parts again (`mfsgen merge`)"
+            if is_merged(layout)
+            else "Finish the run (`mfsgen run` with its manifest again)"
+        )
         raise UnfinishedOutputError(
             f"{layout.root} is not a finished run to curate: {'; '.join(problems[:3])}{more}. "
-            f"Finish the run (`mfsgen run` with its manifest again) and check it (`mfsgen verify {layout.root}`) first"
+            f"{remake} and check it (`mfsgen verify {layout.root}`) first"
         )
 
 

@@ -108,3 +108,15 @@ def test_curate_scores_a_merged_folder_and_refuses_to_regenerate_it(made, scored
     assert problems(merged) == []
     # the same network on the same pairs: each part's samples get the scores the run's got
     assert [row["curate_bad2"] for row in rows(merged)] == [row["curate_bad2"] for row in rows(scored)] * 2
+
+
+def test_a_damaged_merged_folder_is_refused_saying_to_merge_again_not_to_rerun(made, tmp_path):
+    """A merged folder has no manifest to finish it with `mfsgen run`: it is made again from its parts."""
+    from mfsgen.runner.curate import UnfinishedOutputError
+
+    merged = tmp_path / "merged"
+    merge([made[0] / "run", copy(made, "damaged")], merged)
+    (merged / "shards" / "000000_stats.json").unlink()
+    with pytest.raises(UnfinishedOutputError, match="first") as refused:
+        curate(merged, CurateSettings(str(made[1])), threads=1)
+    assert "Merge its parts again (`mfsgen merge`) and check it" in str(refused.value)
