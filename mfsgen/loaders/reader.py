@@ -438,10 +438,12 @@ class StereoDataset:
                 "depth.cache: true, so online synthesis is not possible"
             )
         check_depth_cache_entry(relative)  # a path from the index opens only a cache entry, never through ..
-        # an absolute cache path or a URL stays as it is
-        path = relative if "://" in relative else storage.join(self._folder(i), *relative.split("/"))
+        # an absolute cache path (a shared depth.cache_dir, which a merge leaves in place) or a URL
+        # stays as it is; only a path inside the folder is joined to it and checked for links there
+        outside = "://" in relative or Path(relative).is_absolute()
         folder = self._folder(i)
-        if "://" not in relative and storage.is_local(folder) and (link := linked_part(storage.local_path(folder), relative)):
+        path = relative if outside else storage.join(folder, *relative.split("/"))
+        if not outside and storage.is_local(folder) and (link := linked_part(storage.local_path(folder), relative)):
             raise UnsafePathError(f"depth cache of sample {self._keys[i]} lies through the symbolic link {link}: remove it")
         if not self.storage.is_file(path):
             raise FileNotFoundError(f"depth cache of sample {self._keys[i]} is missing: {path}")

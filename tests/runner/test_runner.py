@@ -267,6 +267,24 @@ def test_depth_cache_is_reused_by_a_run_with_other_settings(tmp_path):
     np.testing.assert_allclose(disparity, known / 2.0 * row["scale"], rtol=1e-5, atol=disparity_tolerance(provenance))
 
 
+def test_online_reads_a_shared_depth_cache_of_a_run_and_of_its_merge(tmp_path):
+    """A row's depth_cache below an absolute depth.cache_dir is read where it is, by the run's
+    folder and by a merge of it (which leaves such a cache in place), not below the folder."""
+    from mfsgen.loaders.reader import open_dataset
+    from mfsgen.runner.merge import merge
+
+    depth = {"model": "builtin", "cache": True, "cache_dir": str(tmp_path / "cache")}
+    for part, seed in (("a", 0), ("b", 2)):
+        write_photos(tmp_path / f"photos_{part}", 2, start_seed=seed)
+        run(make_manifest([{"path": str(tmp_path / f"photos_{part}")}], tmp_path / part, depth=depth), progress=False)
+    merge([tmp_path / "a", tmp_path / "b"], tmp_path / "merged")
+    for out in (tmp_path / "a", tmp_path / "merged"):
+        ds = open_dataset(out)
+        for i in range(len(ds)):
+            cached = Path(ds.index["depth_cache"][i].as_py())
+            np.testing.assert_array_equal(ds.depth(i), decode_exr(cached.read_bytes()))
+
+
 def test_a_model_that_does_not_match_its_spec_fails_before_any_image(tmp_path):
     from tests.helpers.onnx_models import make_midas_small_like
 
