@@ -16,8 +16,10 @@ import numpy as np
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.codecs import encode_png
 from mfsgen.common.confined import check_inside
-from mfsgen.loaders.reader import open_dataset
+from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import SOURCE_BASELINE, member
+from mfsgen.synthesis.views import RIGHT_BASELINE
 
 COLUMNS = ("left", "right", "disparity", "coverage (black = filled)")
 HEADER_HEIGHT = 28
@@ -73,11 +75,17 @@ def _labelled(row: np.ndarray, label: str) -> np.ndarray:
     return np.vstack([strip, row])
 
 
+def _title(baseline: float) -> str:
+    """A view column's title: the left and right views by name, the others by baseline."""
+    return {SOURCE_BASELINE: "left", RIGHT_BASELINE: "right"}.get(baseline, f"view {baseline:g}")
+
+
 def contact_sheet(
     samples: Sequence[Mapping[str, np.ndarray]],
     width: int = 1200,
     max_disparity: float | None = None,
     labels: Sequence[str] | None = None,
+    views: Sequence[Mapping[float, np.ndarray]] | None = None,
 ) -> np.ndarray:
     """One row per sample: left | right | disparity | coverage (white = warped, black = filled),
     under a title row and over a colour bar for the disparity column.
@@ -86,30 +94,46 @@ def contact_sheet(
     ``covered`` (H, W) bool, as `mfsgen.open_dataset` returns them. width: of the sheet, pixels.
     max_disparity: the brightest colour, px (default: the largest disparity of all samples), the
     same for every row so that rows compare. labels: one per sample (`row_label`), written in a
-    strip of LABEL_HEIGHT px above its row. Returns (28 + N·(h [+ 20]) + 46, width, 3) uint8 RGB.
+    strip of LABEL_HEIGHT px above its row. views: one per sample, its extra views' images
+    ((H, W, 3) uint8) by baseline (``synthesis.views``): every baseline of the sheet is a column
+    beside left and right, in ascending order (a sample without that view leaves its cell empty).
+    Returns (28 + N·(h [+ 20]) + 46, width, 3) uint8 RGB.
     """
     if labels is not None and len(labels) != len(samples):
         raise ValueError(f"{len(labels)} labels for {len(samples)} samples")
+    if views is not None and len(views) != len(samples):
+        raise ValueError(f"{len(views)} sets of extra views for {len(samples)} samples")
     if not samples:
         raise ValueError("a contact sheet needs at least one sample")
+    extras = views or [{}] * len(samples)
+    images = [{SOURCE_BASELINE: s["left"], RIGHT_BASELINE: s["right"], **extra} for s, extra in zip(samples, extras, strict=True)]
+    baselines = sorted({b for sample_images in images for b in sample_images})
     top = max_disparity or max(max(float(np.nanmax(s["disparity"])) for s in samples), 1e-6)
     rows = []
-    for sample in samples:
+    for sample, sample_images in zip(samples, images, strict=True):
+        empty = np.full_like(sample["left"], _BACKGROUND)
         covered = np.repeat(sample["covered"].astype(np.uint8)[..., None] * 255, 3, axis=2)
         disparity = colourise_disparity(sample["disparity"], top)
-        row = np.hstack([sample["left"], sample["right"], disparity, covered])
+        row = np.hstack([*(sample_images.get(b, empty) for b in baselines), disparity, covered])
         height = max(1, round(row.shape[0] * width / row.shape[1]))
         rows.append(cv2.resize(row, (width, height), interpolation=cv2.INTER_AREA))
         if labels is not None:
             rows[-1] = _labelled(rows[-1], labels[len(rows) - 1])
-    column = width / len(COLUMNS)
+    titles = [*map(_title, baselines), *COLUMNS[2:]]
+    column = width / len(titles)
     header = np.full((HEADER_HEIGHT, width, 3), _BACKGROUND, np.uint8)
-    for n, title in enumerate(COLUMNS):
+    for n, title in enumerate(titles):
         _text(header, title, int((n + 0.5) * column), HEADER_HEIGHT - 9)
     footer = np.full((FOOTER_HEIGHT, width, 3), _BACKGROUND, np.uint8)
-    start, end = round(2 * column), round(3 * column)
+    start, end = round(len(baselines) * column), round((len(baselines) + 1) * column)
     footer[:, start:end] = colour_bar(end - start, top)
     return np.vstack([header, *rows, footer])
+
+
+def extra_views(dataset: StereoDataset, i: int, sample: Mapping[str, Any]) -> dict[float, np.ndarray]:
+    """Sample i's extra views (``synthesis.views``) in ``sample`` (``dataset[i]``), by baseline."""
+    standard = {"left.png", "right.png"}
+    return {view.baseline: sample[member(view.image).key] for view in dataset.views(i) if view.image not in standard}
 
 
 def write_preview(
@@ -135,5 +159,6 @@ def write_preview(
     except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
         raise ValueError(f"{error} (`mfsgen verify {out_dir}` checks every sample)") from error
     labels = [row_label(dataset.row(int(i))) for i in sorted(chosen)]
-    atomic_write_bytes(output, encode_png(contact_sheet(samples, labels=labels), 6, "opencv"))
+    views = [extra_views(dataset, int(i), sample) for i, sample in zip(sorted(chosen), samples, strict=True)]
+    atomic_write_bytes(output, encode_png(contact_sheet(samples, labels=labels, views=views), 6, "opencv"))
     return count

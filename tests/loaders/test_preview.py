@@ -78,3 +78,24 @@ def test_preview_count_is_clamped_to_the_run_and_capped(tmp_path):
     assert cv2.imread(str(output)).shape[0] == HEADER_HEIGHT + 3 * (200 + LABEL_HEIGHT) + FOOTER_HEIGHT
     too_many = CliRunner().invoke(main, ["preview", str(built.root), "--count", "500", "-o", str(tmp_path / "q.png")])
     assert too_many.exit_code == 2 and "1<=x<=64" in too_many.stderr and not (tmp_path / "q.png").exists()
+
+
+def test_every_view_is_a_column_in_baseline_order_and_a_missing_one_is_empty():
+    """Extra views (synthesis.views) sit beside left and right by baseline; a sample of a sheet
+    without one of them leaves its cell the background."""
+    h, w, width = 20, 30, 600  # six columns of 100 px, rows 67 px high
+
+    def flat(value):
+        return np.full((h, w, 3), value, np.uint8)
+
+    samples = [
+        {"left": flat(10), "right": flat(40), "disparity": np.ones((h, w), np.float32), "covered": np.ones((h, w), bool)}
+    ] * 2
+    sheet = contact_sheet(samples, width=width, views=[{-1.0: flat(200), 2.0: flat(120)}, {2.0: flat(120)}])
+    rows = [HEADER_HEIGHT + 33, HEADER_HEIGHT + 67 + 33]
+    cells = [[int(sheet[y, 100 * n + 50, 0]) for n in range(4)] for y in rows]
+    assert cells == [[200, 10, 40, 120], [32, 10, 40, 120]]  # 32: the sheet's background
+    header = sheet[:HEADER_HEIGHT]
+    assert all((header[:, n * 100 : (n + 1) * 100].max(axis=2) > 150).sum() > 20 for n in range(6))
+    with pytest.raises(ValueError, match="1 sets of extra views for 2 samples"):
+        contact_sheet(samples, views=[{}])

@@ -15,6 +15,7 @@ from mfsgen.loaders.augment import AugmentSettings, augment_views
 from mfsgen.loaders.export import ExportError, export
 from mfsgen.loaders.exports.base import jpeg
 from mfsgen.loaders.exports.triplet import Triplet
+from mfsgen.loaders.preview import contact_sheet, row_label, write_preview
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.torch import MfsDataset
 from mfsgen.runner import manifest as manifest_module
@@ -295,3 +296,16 @@ def test_an_export_of_views_some_samples_lack_is_refused_before_it_writes(out, f
 
 def torch_equal(a, b) -> bool:
     return bool((a == b).all())
+
+
+def test_a_preview_shows_every_view_of_a_sample(out, tmp_path):
+    """mfsgen preview of a many-view run: each row is the sample's views by baseline, its
+    disparity and coverage (the views found through the index's baselines, here compared with
+    the members read slot by slot)."""
+    assert write_preview(out, tmp_path / "sheet.png", 3) == 3
+    dataset = open_dataset(out)
+    samples = [dataset[i] for i in range(3)]
+    extra = [{b: image for b, image in stored(out, i)[0].items() if b not in (0.0, 1.0)} for i in range(3)]
+    expected = contact_sheet(samples, labels=[row_label(dataset.row(i)) for i in range(3)], views=extra)
+    np.testing.assert_array_equal(cv2.cvtColor(cv2.imread(str(tmp_path / "sheet.png")), cv2.COLOR_BGR2RGB), expected)
+    assert sorted(extra[0]) == [-1.0, 0.5, 2.0]
