@@ -26,6 +26,7 @@ from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.shards.index import ok_count, read_parquet
 from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import VIEW_MEMBERS, VIEW_STAT_COLUMNS, view_stat_column
 
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
 # index column -> label (unit)
@@ -50,14 +51,34 @@ KEEP_OPERATORS: dict[str, Callable[[np.ndarray, float], np.ndarray]] = {
     ">": np.greater,
     "==": np.equal,
 }
+# a many-view sample's hole fraction of each extra view (synthesis.views), keyed by its baseline:
+# merged runs may hold one baseline in other slots (view{k}_hole_fraction)
+VIEW_HOLES = "hole_fraction_view"
 HISTOGRAM_BINS = 40
 PIXEL_BIN_PX = 4.0
 
 
+def column_label(name: str) -> str:
+    """The label (unit) of a summarised column: `COLUMNS`', or an extra view's hole fraction."""
+    return f"hole fraction, view {name[len(VIEW_HOLES) :]}" if name.startswith(VIEW_HOLES) else COLUMNS[name]
+
+
+def _view_holes(row: Mapping[str, Any]) -> dict[str, float]:
+    """An index row's extra views' hole fractions under `VIEW_HOLES` + baseline (none for one view)."""
+    holes = {}
+    for slot in VIEW_MEMBERS:
+        baseline = row.get(view_stat_column(slot, "baseline"))
+        if baseline is not None and np.isfinite(baseline):
+            holes[f"{VIEW_HOLES}{baseline:g}"] = row[view_stat_column(slot, "hole_fraction")]
+    return holes
+
+
 def _column_summaries(ok: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Per column of `COLUMNS` with a finite value in some ok row: its `QUANTILES` and histogram."""
+    """Per column of `COLUMNS`, then per extra view's hole fraction by baseline, with a finite
+    value in some ok row: its `QUANTILES` and histogram."""
     columns: dict[str, Any] = {}
-    for name in COLUMNS:
+    views = sorted({name for r in ok for name in r if name.startswith(VIEW_HOLES)}, key=lambda n: float(n[len(VIEW_HOLES) :]))
+    for name in [*COLUMNS, *views]:
         values = np.array([r[name] for r in ok if r.get(name) is not None], dtype=np.float64)
         values = values[np.isfinite(values)]
         if values.size == 0:
@@ -98,9 +119,9 @@ def compute_stats(
     # whose rows then count by their error text.
     index = read_parquet(path, store=store)
     # only the columns counted: rows of every column took 8 s and 5 GB for 600,000 samples
-    asked = {"status", "dataset", "error_code", "error", "disp_max", *COLUMNS, *_rule_columns(keep)}
+    asked = {"status", "dataset", "error_code", "error", "disp_max", *COLUMNS, *VIEW_STAT_COLUMNS, *_rule_columns(keep)}
     rows = index.select([name for name in index.column_names if name in asked]).to_pylist()
-    ok = [r for r in rows if r["status"] == "ok"]
+    ok = [{**r, **_view_holes(r)} for r in rows if r["status"] == "ok"]
     datasets: dict[str, Counter[str]] = {}
     for row in rows:
         datasets.setdefault(row["dataset"], Counter())[row["status"]] += 1
@@ -230,7 +251,7 @@ def format_stats(stats: dict[str, Any]) -> str:
         lines.append(f"{'per sample (' + str(stats['ok']) + ' ok):':<32}{header}")
         for name, column in stats["columns"].items():
             values = "".join(f"{_short(v):>9}" for v in column["quantiles"])
-            lines.append(f"  {COLUMNS[name]:<30}{values}")
+            lines.append(f"  {column_label(name):<30}{values}")
     limit = stats["max_disparity"]
     lines.append(f"samples whose largest disparity exceeds {limit:g} px: {stats['samples_above_max_disparity']} of {stats['ok']}")
     for rule, count in stats.get("kept", {}).items():
@@ -296,8 +317,8 @@ def _column_panel(ax: Any, stats: dict[str, Any], panel: str) -> None:
     ax.axvline(median, color="black", linestyle=":", label=f"median {_short(median)}")
     if panel == "disp_max":
         ax.axvline(stats["max_disparity"], color="tab:red", linestyle="--", label=f"{stats['max_disparity']:g} px")
-    ax.set_title(f"per sample: {COLUMNS[panel]}")
-    ax.set_xlabel(COLUMNS[panel])
+    ax.set_title(f"per sample: {column_label(panel)}")
+    ax.set_xlabel(column_label(panel))
     ax.set_ylabel("samples")
     ax.legend()
 

@@ -17,6 +17,7 @@ from mfsgen.loaders.exports.base import jpeg
 from mfsgen.loaders.exports.triplet import Triplet
 from mfsgen.loaders.preview import contact_sheet, row_label, write_preview
 from mfsgen.loaders.reader import open_dataset
+from mfsgen.loaders.stats import compute_stats, format_stats
 from mfsgen.loaders.torch import MfsDataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.merge import merge
@@ -309,3 +310,16 @@ def test_a_preview_shows_every_view_of_a_sample(out, tmp_path):
     expected = contact_sheet(samples, labels=[row_label(dataset.row(i)) for i in range(3)], views=extra)
     np.testing.assert_array_equal(cv2.cvtColor(cv2.imread(str(tmp_path / "sheet.png")), cv2.COLOR_BGR2RGB), expected)
     assert sorted(extra[0]) == [-1.0, 0.5, 2.0]
+
+
+def test_stats_summarise_each_extra_views_holes_by_baseline_in_any_slot(out, half, tmp_path):
+    """mfsgen stats of merged runs whose slots differ (0.5 is out's view2 and half's view1): one
+    line per extra view's baseline, over every sample that has it."""
+    merge([out, half], tmp_path / "merged")
+    stats = compute_stats(tmp_path / "merged", pixels=False)
+    counts = {name: sum(column["histogram"]["counts"]) for name, column in stats["columns"].items() if "view" in name}
+    assert counts == {"hole_fraction_view-1": 3, "hole_fraction_view0.5": 5, "hole_fraction_view2": 3}
+    merged = open_dataset(tmp_path / "merged")
+    holes = [merged.row(i)["view2_hole_fraction" if i < 3 else "view1_hole_fraction"] for i in range(5)]
+    assert stats["columns"]["hole_fraction_view0.5"]["quantiles"][-1] == max(holes)
+    assert "  hole fraction, view 0.5 " in format_stats(stats)
