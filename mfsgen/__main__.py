@@ -4,14 +4,25 @@ while its modules import (about a second) ends as an interrupted command does, n
 from __future__ import annotations
 
 import sys
+from typing import NoReturn
+
+
+def _interrupted() -> NoReturn:
+    sys.stderr.write("mfsgen: error: interrupted while starting; nothing was written\n")
+    raise SystemExit(130) from None
 
 
 def main() -> None:
     try:
-        from mfsgen.cli import main as command_line
+        from mfsgen.common.failures import caused_by_ctrl_c  # the standard library's re and dataclasses only
     except KeyboardInterrupt:
-        sys.stderr.write("mfsgen: error: interrupted while starting; nothing was written\n")
-        raise SystemExit(130) from None
+        _interrupted()
+    try:
+        from mfsgen.cli import main as command_line
+    except BaseException as error:
+        if caused_by_ctrl_c(error):
+            _interrupted()
+        raise
     command_line()
 
 

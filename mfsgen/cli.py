@@ -11,7 +11,7 @@ from typing import Any, NoReturn
 
 import click
 
-from mfsgen.common.failures import UsageError
+from mfsgen.common.failures import UsageError, caused_by_ctrl_c
 from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
 from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
 from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
@@ -129,7 +129,9 @@ class _Group(click.Group):
     def invoke(self, ctx: click.Context) -> Any:
         try:
             return super().invoke(ctx)
-        except KeyboardInterrupt:  # click's own answer would be "Aborted!" and exit 1
+        except BaseException as error:  # for a Ctrl-C, click's own answer would be "Aborted!" and exit 1
+            if not caused_by_ctrl_c(error):
+                raise
             _fail(INTERRUPTED_BY_COMMAND.get(ctx.invoked_subcommand or "", "interrupted"), 130)
 
 

@@ -26,6 +26,16 @@ class UsageError(ValueError):
     command line exits 2 for it, as for any usage error (docs/usage.md)."""
 
 
+def caused_by_ctrl_c(error: BaseException | None) -> bool:
+    """Whether ``error`` is a Ctrl-C or an error it caused: a C extension's module (ONNX Runtime's,
+    while it loads) turns a KeyboardInterrupt into an ImportError caused by it."""
+    while error is not None:
+        if isinstance(error, KeyboardInterrupt):
+            return True
+        error = error.__cause__
+    return False
+
+
 class SampleError(ValueError):
     """One sample cannot be made. code: ``stage.reason`` (lower case, dotted); detail: free text."""
 

@@ -130,21 +130,25 @@ def test_a_log_gets_periodic_lines_and_a_terminal_a_bar(monkeypatch):
 _INTERRUPT_WHILE_IMPORTING = """
 import sys
 
-class Interrupt:  # as a Ctrl-C arrives while mfsgen.cli's modules import
+class Interrupt:  # as a Ctrl-C arrives while {module} imports
     def find_spec(self, name, path=None, target=None):
-        if name == "mfsgen.cli":
-            raise KeyboardInterrupt
+        if name == {module!r}:
+            raise {error}
 
 sys.meta_path.insert(0, Interrupt())
 sys.argv = ["mfsgen", "--help"]
 from mfsgen.__main__ import main
 main()
 """
+# A C extension's module (ONNX Runtime's) answers a Ctrl-C while it loads with an ImportError caused by it.
+_BROKEN_IMPORT = 'ImportError("initialization failed") from KeyboardInterrupt()'
 
 
-def test_a_ctrl_c_while_starting_is_one_line_and_exit_130():
-    done = subprocess.run([sys.executable, "-c", _INTERRUPT_WHILE_IMPORTING], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 130
+@pytest.mark.parametrize(("module", "error"), [("mfsgen.cli", "KeyboardInterrupt"), ("onnxruntime", _BROKEN_IMPORT)])
+def test_a_ctrl_c_while_starting_is_one_line_and_exit_130(module, error):
+    script = _INTERRUPT_WHILE_IMPORTING.format(module=module, error=error)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 130, done.stderr
     assert done.stderr == "mfsgen: error: interrupted while starting; nothing was written\n"
 
 
@@ -169,6 +173,8 @@ def test_a_ctrl_c_in_any_command_is_one_line_and_exit_130(tmp_path, monkeypatch,
     from mfsgen.cli import main
 
     def interrupted(*args, **kwargs):
+        if command[0] == "verify":  # as ONNX Runtime's module answers a Ctrl-C while it loads
+            raise ImportError("initialization failed") from KeyboardInterrupt()
         raise KeyboardInterrupt
 
     monkeypatch.setattr(importlib.import_module(module), function, interrupted)
