@@ -384,8 +384,46 @@ def _corrupt(data: bytes, why: str = "") -> SampleError:
     return SampleError("decode.truncated", f"corrupt or truncated {kind} file" + (f": {why}" if why else ""))
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# PNG chunks that describe pixels without changing them: colour space and gamma (OpenCV applies
+# neither), text, time, physical size, the background and the histogram. libpng parses each and
+# prints a line on stderr for every malformed one ("libpng warning: iCCP: known incorrect sRGB
+# profile"), once per file, between the progress bar's lines. Not here, so passed on: IHDR, PLTE,
+# tRNS, IDAT, IEND, eXIf (orientation), APNG's acTL, fcTL and fdAT, and any chunk unknown.
+_PNG_METADATA = frozenset(
+    b"iCCP sRGB gAMA cHRM cICP mDCV cLLI sBIT bKGD hIST sPLT pHYs oFFs pCAL sCAL tIME tEXt zTXt iTXt".split()
+)
+
+
+def png_without_metadata(data: bytes) -> bytes:
+    """PNG ``data`` without its `_PNG_METADATA` chunks, which OpenCV decodes to the same pixels
+    (tests/images/test_decode_quiet.py checks every colour type and bit depth). ``data`` itself,
+    not a copy, when it is not a PNG, has none of them, or has a chunk that runs past its end (then
+    OpenCV reads the file as it is, to fail on it as before)."""
+    if not data.startswith(_PNG_SIGNATURE):
+        return data
+    view, kept, start, position = memoryview(data), [], 0, 8
+    while position + 12 <= len(data):
+        kind, end = view[position + 4 : position + 8], position + 12 + int.from_bytes(view[position : position + 4])
+        if end > len(data):
+            return data
+        if kind in _PNG_METADATA:
+            kept.append(view[start:position])
+            start = end
+        position = end
+        if kind == b"IEND":  # what follows is not PNG (libpng reads no further)
+            break
+    return b"".join([*kept, view[start:]]) if kept else data
+
+
+def _opencv_buffer(data: bytes) -> np.ndarray:
+    """The bytes OpenCV decodes ``data`` from, as a uint8 array (a view, not a copy, where no
+    chunk is dropped)."""
+    return np.frombuffer(png_without_metadata(data), dtype=np.uint8)
+
+
 def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
-    buffer = np.frombuffer(data, dtype=np.uint8)
+    buffer = _opencv_buffer(data)
     reduction = 1 if at_least is None else reduction_for(data, at_least)
     with quiet_opencv:
         if at_least is not None and reduction > 1:
@@ -398,8 +436,9 @@ def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
         image = cv2.imdecode(buffer, _RGB | cv2.IMREAD_ANYDEPTH)
         if image is None:
             # a valid file whose pixels OpenCV reads only as stored (a single-channel float or a
-            # 32-bit integer TIFF), else a corrupt one
-            stored = cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
+            # 32-bit integer TIFF), else a corrupt one. OpenCV reads every PNG pixel format in
+            # colour, so a PNG is not read again (it would print libpng's error a second time).
+            stored = None if _format_of(data) == "PNG" else cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
             raise (_tiff_unsupported(data) or _corrupt(data)) if stored is None else _unsupported(data, stored)
     return _to_uint8(image, data)
 
@@ -426,7 +465,7 @@ def _decode_keyed16(data: bytes, key: tuple[int, ...]) -> np.ndarray:
     pixels equal to the key white. Not Pillow's convert("RGBA"): it clips 16-bit gray to 255 and
     compares RGB with the key cut to 8 bits, so the pixels near the key's colour turn white too."""
     with quiet_opencv:
-        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), _RGB | cv2.IMREAD_ANYDEPTH)
+        image = cv2.imdecode(_opencv_buffer(data), _RGB | cv2.IMREAD_ANYDEPTH)
     if image is None:
         raise _corrupt(data)
     keyed = np.all(image == np.array(key, dtype=image.dtype), axis=2)
