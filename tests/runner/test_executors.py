@@ -258,22 +258,67 @@ def test_auto_with_a_ray_client_address_in_ray_address_is_left_to_ray_client(mon
     assert _reach_head("auto") is None
 
 
-def _sigint_handler() -> Any:
-    return signal.getsignal(signal.SIGINT)
+def _threads_blocking_ctrl_c() -> tuple[int, int]:
+    """(threads of this process, those whose signal mask blocks SIGINT), from /proc."""
+    tasks = Path(f"/proc/{os.getpid()}/task")
+    masks = [
+        int(next(line for line in (task / "status").read_text().splitlines() if line.startswith("SigBlk")).split()[1], 16)
+        for task in tasks.iterdir()
+    ]
+    return len(masks), sum(bool(mask & (1 << (signal.SIGINT - 1))) for mask in masks)
 
 
-def test_a_local_dask_clusters_workers_leave_a_ctrl_c_to_the_run():
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads signal masks from Linux's /proc")
+def test_a_local_dask_clusters_workers_never_receive_a_ctrl_c():
     """A terminal's Ctrl-C reaches the whole process group: only the run's process answers it
-    (one line, exit 130); a worker would print its KeyboardInterrupt's traceback."""
+    (one line, exit 130). A worker it met while Python started there died, and the cluster's close
+    waited for it for ever; later, a worker printed its KeyboardInterrupt's traceback. Every thread
+    of every worker has SIGINT blocked, from its start."""
     pytest.importorskip("dask")
     from mfsgen.runner.executors.dask import DaskExecutor
 
-    executor = DaskExecutor(1, 1, WorkerSetup(os.getpid()))
+    executor = DaskExecutor(2, 1, WorkerSetup(os.getpid()))
     try:
-        handlers = executor.on_every_worker(_sigint_handler)
+        threads = executor.on_every_worker(_threads_blocking_ctrl_c)
     finally:
         executor.stop()
-    assert list(handlers.values()) == [signal.SIG_IGN]
+    assert len(threads) == 2 and all(total == blocked for total, blocked in threads.values()), threads
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the run's own thread answers it
+
+
+class _ClosingCluster:
+    """A cluster whose close meets a Ctrl-C half-way."""
+
+    closed = False
+
+    def close(self) -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        sum(range(100_000))  # bytecode, where Python raises a KeyboardInterrupt it has
+        self.closed = True
+
+
+def test_a_ctrl_c_while_a_local_dask_cluster_starts_or_closes_comes_once_it_is_kept_or_closed(monkeypatch):
+    """Interrupted half-way, a local cluster's close left it closing for ever (the run hung after
+    its last line); interrupted while it starts, the cluster was lost to the run's stop()."""
+    dask = pytest.importorskip("dask.distributed")
+    from mfsgen.runner.executors.dask import DaskExecutor
+
+    executor = DaskExecutor(1, 1, WorkerSetup(os.getpid()))
+    executor._cluster = cluster = _ClosingCluster()
+    with pytest.raises(KeyboardInterrupt):
+        executor.stop()
+    assert cluster.closed and executor._cluster is None
+
+    def starting(**_: Any) -> _ClosingCluster:
+        os.kill(os.getpid(), signal.SIGINT)
+        sum(range(100_000))
+        return started
+
+    started = _ClosingCluster()
+    monkeypatch.setattr(dask, "LocalCluster", starting)
+    with pytest.raises(KeyboardInterrupt):
+        executor.connect()
+    assert executor._cluster is started
 
 
 def test_a_dask_address_where_no_scheduler_answers_names_the_setting():

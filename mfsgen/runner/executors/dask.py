@@ -8,17 +8,40 @@ shard, and each task prepares its process itself (``WorkerSetup.prepare`` is ide
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future
+from multiprocessing import resource_tracker
 from typing import Any
 
 from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 
 log = logging.getLogger("mfsgen")
-# A local cluster's workers are in the run's process group, which a terminal's Ctrl-C reaches.
-_IGNORE_CTRL_C = "from mfsgen.common.parent_watch import ignore_ctrl_c; ignore_ctrl_c()"
+
+
+@contextlib.contextmanager
+def _ctrl_c_deferred() -> Iterator[None]:
+    """A Ctrl-C inside the block comes once it ends (SIGINT raised again, to the handler there was),
+    and never reaches the threads started inside, nor the processes they spawn: SIGINT is blocked
+    in this thread's signal mask, which they inherit (the handler is replaced from the main thread
+    only, as Python allows)."""
+    pressed: list[int] = []
+    previous = signal.getsignal(signal.SIGINT)
+    defer = threading.current_thread() is threading.main_thread() and previous is not None
+    if defer:
+        signal.signal(signal.SIGINT, lambda number, _: pressed.append(number))
+    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        if defer:
+            signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_SETMASK, held)  # one still pending comes to `previous` now
+        if pressed:
+            signal.raise_signal(signal.SIGINT)
 
 
 class DaskExecutor(Executor[R]):
@@ -48,8 +71,16 @@ class DaskExecutor(Executor[R]):
                 "executor.backend 'dask' needs the dask extra: pip install -e '.[dask]' in the mfsgen checkout"
             ) from error
         if self.address is None:
-            # each worker process runs the preload (a script's text, to Dask) as it starts
-            self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True, preload=[_IGNORE_CTRL_C])
+            # A local cluster's workers are in the run's process group, which a terminal's Ctrl-C
+            # reaches: one it met while Python started there died, and the cluster's close then
+            # waited for it for ever. Started in `_ctrl_c_deferred`, the cluster's threads and every
+            # worker process they spawn (a restart too) keep SIGINT blocked for good, and only the
+            # run answers it, once the cluster is kept for stop(). Multiprocessing's resource
+            # tracker is started first, as the thread that starts it is left with SIGINT unblocked
+            # whatever it was (CPython's resource_tracker.ensure_running).
+            resource_tracker.ensure_running()
+            with _ctrl_c_deferred():
+                self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True)
         try:
             self._client = Client(self.address or self._cluster)
         except OSError as error:  # distributed's connection timeouts and refusals are OSErrors
@@ -65,11 +96,16 @@ class DaskExecutor(Executor[R]):
         return dict(self.connect().run(call, *args, on_error="return"))
 
     def stop(self) -> None:
-        if self._client is not None:
-            self._client.close()
-        if self._cluster is not None:
-            self._cluster.close()
-        self._client = self._cluster = None
+        # a Ctrl-C inside a local cluster's close left it closing for ever (the run never ended):
+        # it comes once the cluster is closed
+        with _ctrl_c_deferred():
+            if self._client is not None:
+                if self._cluster is not None:  # a local cluster's workers print in the run's terminal
+                    self._client.run(_quiet_distributed, on_error="ignore")
+                self._client.close()
+            if self._cluster is not None:
+                self._cluster.close()
+            self._client = self._cluster = None
 
     def gave_up(self, error: BaseException, task: ShardTask) -> ExecutorError | None:
         from dask.distributed import KilledWorker
@@ -87,6 +123,15 @@ class DaskExecutor(Executor[R]):
         here: Future[R] = Future()
         remote.add_done_callback(lambda done: threading.Thread(target=_fetch, args=(done, here), daemon=True).start())
         return here
+
+
+def _quiet_distributed() -> None:
+    """Silence distributed's log in this worker: stopped in the middle of a shard (a Ctrl-C, a
+    failed run), a worker logs its cancelled task and its lost scheduler, with tracebacks, after
+    the run's own last line said what happened."""
+    for name in ["distributed", *logging.root.manager.loggerDict]:
+        if name.startswith("distributed"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
 def _fetch(remote: Any, here: Future[R]) -> None:
