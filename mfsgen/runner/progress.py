@@ -17,7 +17,7 @@ import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from mfsgen.common.parent_watch import exit_with_parent
+from mfsgen.common.parent_watch import ctrl_c_deferred, exit_with_parent
 
 
 class QueueProgress:
@@ -69,7 +69,8 @@ def worker_progress(on_progress: Callable[[int], Any]) -> Iterator[WorkerProgres
     """Progress for workers (``progress.for_shard(shard)`` is each shard's picklable callback);
     until the block ends, a thread forwards their counts to ``on_progress(n)``."""
     manager = multiprocessing.managers.SyncManager()
-    manager.start(initializer=exit_with_parent, initargs=(os.getpid(),))  # the server ends with the run
+    with ctrl_c_deferred():  # a Ctrl-C while its server starts would be the server's traceback
+        manager.start(initializer=exit_with_parent, initargs=(os.getpid(),))  # the server ends with the run
     with manager:
         queue = manager.Queue()
         progress = WorkerProgress(on_progress, queue)

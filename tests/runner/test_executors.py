@@ -269,21 +269,22 @@ def _threads_blocking_ctrl_c() -> tuple[int, int]:
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads signal masks from Linux's /proc")
-def test_a_local_dask_clusters_workers_never_receive_a_ctrl_c():
+@pytest.mark.parametrize("backend", ["loky", "dask"])
+def test_local_workers_never_receive_a_ctrl_c(backend):
     """A terminal's Ctrl-C reaches the whole process group: only the run's process answers it
-    (one line, exit 130). A worker it met while Python started there died, and the cluster's close
-    waited for it for ever; later, a worker printed its KeyboardInterrupt's traceback. Every thread
-    of every worker has SIGINT blocked, from its start."""
-    pytest.importorskip("dask")
-    from mfsgen.runner.executors.dask import DaskExecutor
-
-    executor = DaskExecutor(2, 1, WorkerSetup(os.getpid()))
-    try:
-        threads = executor.on_every_worker(_threads_blocking_ctrl_c)
-    finally:
-        executor.stop()
-    assert len(threads) == 2 and all(total == blocked for total, blocked in threads.values()), threads
+    (one line, exit 130). A worker it met while Python started there printed its traceback (a
+    local Dask cluster's died, and the cluster's close waited for it for ever). Every thread of
+    every worker has SIGINT blocked, from its start."""
+    if backend == "dask":
+        pytest.importorskip("dask")
+    with EXECUTORS[backend](2, 1, WorkerSetup(os.getpid())) as executor:
+        threads = dict(executor.submit(_pid_and_threads).result() for _ in range(8))
+    assert threads and all(total == blocked for total, blocked in threads.values()), threads
     assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the run's own thread answers it
+
+
+def _pid_and_threads() -> tuple[int, tuple[int, int]]:
+    return os.getpid(), _threads_blocking_ctrl_c()
 
 
 class _ClosingCluster:

@@ -8,40 +8,16 @@ shard, and each task prepares its process itself (``WorkerSetup.prepare`` is ide
 
 from __future__ import annotations
 
-import contextlib
 import logging
-import signal
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import Future
-from multiprocessing import resource_tracker
 from typing import Any
 
+from mfsgen.common.parent_watch import ctrl_c_deferred
 from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 
 log = logging.getLogger("mfsgen")
-
-
-@contextlib.contextmanager
-def _ctrl_c_deferred() -> Iterator[None]:
-    """A Ctrl-C inside the block comes once it ends (SIGINT raised again, to the handler there was),
-    and never reaches the threads started inside, nor the processes they spawn: SIGINT is blocked
-    in this thread's signal mask, which they inherit (the handler is replaced from the main thread
-    only, as Python allows)."""
-    pressed: list[int] = []
-    previous = signal.getsignal(signal.SIGINT)
-    defer = threading.current_thread() is threading.main_thread() and previous is not None
-    if defer:
-        signal.signal(signal.SIGINT, lambda number, _: pressed.append(number))
-    held = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        if defer:
-            signal.signal(signal.SIGINT, previous)
-        signal.pthread_sigmask(signal.SIG_SETMASK, held)  # one still pending comes to `previous` now
-        if pressed:
-            signal.raise_signal(signal.SIGINT)
 
 
 class DaskExecutor(Executor[R]):
@@ -71,15 +47,11 @@ class DaskExecutor(Executor[R]):
                 "executor.backend 'dask' needs the dask extra: pip install -e '.[dask]' in the mfsgen checkout"
             ) from error
         if self.address is None:
-            # A local cluster's workers are in the run's process group, which a terminal's Ctrl-C
-            # reaches: one it met while Python started there died, and the cluster's close then
-            # waited for it for ever. Started in `_ctrl_c_deferred`, the cluster's threads and every
+            # A worker a Ctrl-C met while Python started there died, and the cluster's close then
+            # waited for it for ever. Started in `ctrl_c_deferred`, the cluster's threads and every
             # worker process they spawn (a restart too) keep SIGINT blocked for good, and only the
-            # run answers it, once the cluster is kept for stop(). Multiprocessing's resource
-            # tracker is started first, as the thread that starts it is left with SIGINT unblocked
-            # whatever it was (CPython's resource_tracker.ensure_running).
-            resource_tracker.ensure_running()
-            with _ctrl_c_deferred():
+            # run answers it, once the cluster is kept for stop().
+            with ctrl_c_deferred():
                 self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True)
         try:
             self._client = Client(self.address or self._cluster)
@@ -98,7 +70,7 @@ class DaskExecutor(Executor[R]):
     def stop(self) -> None:
         # a Ctrl-C inside a local cluster's close left it closing for ever (the run never ended):
         # it comes once the cluster is closed
-        with _ctrl_c_deferred():
+        with ctrl_c_deferred():
             if self._client is not None:
                 if self._cluster is not None:  # a local cluster's workers print in the run's terminal
                     self._client.run(_quiet_distributed, on_error="ignore")

@@ -16,7 +16,7 @@ from typing import Any
 from joblib.externals.loky import ProcessPoolExecutor
 from joblib.externals.loky.process_executor import BrokenProcessPool
 
-from mfsgen.common.parent_watch import start_worker
+from mfsgen.common.parent_watch import ctrl_c_deferred, start_worker
 from mfsgen.runner.executors.base import Executor, Progress, R, ShardTask
 from mfsgen.runner.progress import worker_progress
 
@@ -30,17 +30,21 @@ class LokyExecutor(Executor[R]):
 
     def start(self) -> None:
         env = {name: os.environ.get(name, str(self.threads)) for name in THREAD_VARIABLES}
-        self._pool = ProcessPoolExecutor(
-            max_workers=self.jobs,
-            env=env,
-            initializer=start_worker,
-            initargs=(self.setup.parent_pid, self.setup.pickled()),
-        )
+        with ctrl_c_deferred():  # the workers never get a Ctrl-C: one met while Python starts is a traceback
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.jobs,
+                env=env,
+                initializer=start_worker,
+                initargs=(self.setup.parent_pid, self.setup.pickled()),
+            )
+            # loky starts its workers, and the thread that restarts them, at the first task
+            self._pool.submit(os.getpid)
 
     def stop(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, kill_workers=True)
-            self._pool = None
+        with ctrl_c_deferred():
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, kill_workers=True)
+                self._pool = None
 
     def submit(self, call: Callable[..., R], *args: Any) -> Future[R]:
         assert self._pool is not None, "submit() outside the executor's block"
