@@ -3,6 +3,7 @@ process of a run outliving its CLI."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib.abc
 import multiprocessing
 import os
@@ -492,3 +493,21 @@ def test_ray_asks_every_node_even_those_of_one_machine(monkeypatch):
         "10.0.0.7 (node 02020202)": "fine",
         "10.0.0.7 (node 03030303)": "fine",
     }
+
+
+def test_a_local_dask_cluster_takes_another_dashboard_port_without_a_warning(recwarn):
+    """Another run's cluster holds the dashboard's port (8787): distributed warned in four lines."""
+    pytest.importorskip("dask")
+    from mfsgen.runner.executors.dask import DaskExecutor
+
+    with socket.socket() as holder:
+        with contextlib.suppress(OSError):  # held by something else already: as good
+            holder.bind(("", 8787))
+            holder.listen()
+        executor = DaskExecutor(1, 1, WorkerSetup(os.getpid()))
+        try:
+            link = executor.connect().dashboard_link
+        finally:
+            executor.stop()
+    assert ":8787/" not in link
+    assert not [w for w in recwarn if "already in use" in str(w.message)], [str(w.message) for w in recwarn]

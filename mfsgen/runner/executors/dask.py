@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import warnings
 from collections.abc import Callable
 from concurrent.futures import Future
 from typing import Any
@@ -51,7 +52,10 @@ class DaskExecutor(Executor[R]):
             # waited for it for ever. Started in `ctrl_c_deferred`, the cluster's threads and every
             # worker process they spawn (a restart too) keep SIGINT blocked for good, and only the
             # run answers it, once the cluster is kept for stop().
-            with ctrl_c_deferred():
+            with ctrl_c_deferred(), warnings.catch_warnings():
+                # another run's cluster holds the dashboard's port: this one takes another, which
+                # `mfsgen run -v` logs below, without distributed's four lines of warning
+                warnings.filterwarnings("ignore", message=r"Port \d+ is already in use", category=UserWarning)
                 self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True)
         try:
             self._client = Client(self.address or self._cluster)
