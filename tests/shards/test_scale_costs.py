@@ -17,6 +17,7 @@ from mfsgen.shards import card as card_module
 from mfsgen.shards import index as index_module
 from mfsgen.shards import records
 from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import VIEW_STAT_COLUMNS
 from mfsgen.shards.stats import ShardStats
 from mfsgen.sources import listing
 from mfsgen.sources.listing import list_inputs
@@ -87,7 +88,7 @@ def test_stats_converts_only_the_columns_it_counts(tmp_path, monkeypatch):
     result = stats_module.compute_stats(built.root, pixels=False, keep=["seed>=0"])
     assert result["kept"] == {"seed>=0": 3}
     (_, ok), _ = kept[0]
-    asked = {"status", "dataset", "error_code", "error", "disp_max", "seed", *stats_module.COLUMNS}
+    asked = {"status", "dataset", "error_code", "error", "disp_max", "seed", *stats_module.COLUMNS, *VIEW_STAT_COLUMNS}
     assert set(ok[0]) <= asked  # rows of every column took 5 GB for 600,000 samples
 
 
