@@ -66,13 +66,6 @@ def ctrl_c_deferred() -> Iterator[None]:
             signal.raise_signal(signal.SIGINT)
 
 
-def ignore_ctrl_c() -> None:
-    """Ignore SIGINT in this worker process. A Ctrl-C at the terminal goes to the run's whole
-    process group, and only the run's process answers it (it stops the pool and says how to
-    resume; the writes are atomic): a worker would only print its KeyboardInterrupt's traceback."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def start_worker(parent_pid: int, prepare: bytes | None) -> None:
     """A pool worker's initializer: watch the run's process, then run ``prepare`` (a pickled
     ``(function, args)``, unpickled only now, since unpickling imports the pipeline). The pool is

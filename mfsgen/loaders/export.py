@@ -18,20 +18,22 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-from collections.abc import Iterator, Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, as_completed, wait
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import joblib
+from joblib.externals.loky import ProcessPoolExecutor, cpu_count
 
 from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes, temporary_path
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.common.failures import UsageError
 from mfsgen.common.jsonio import load_json
-from mfsgen.common.parent_watch import ignore_ctrl_c
+from mfsgen.common.parent_watch import start_worker
 from mfsgen.common.progress import progress_bar
+from mfsgen.common.worker_pool import start_pool, stop_pool
 from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.exports.registry import export_format
@@ -189,19 +191,41 @@ def _write_samples(
     worker gets one); returns (written, invalid pixels)."""
     size = max(1, min(CHUNK, -(-len(todo) // jobs)))
     tasks = (dataset.subset(todo[start : start + size]) for start in range(0, len(todo), size))
-    if jobs == 1:
-        results: Iterator[tuple[int, int, Digests]] = (_export_samples(task, str(dest), fmt, pair) for task in tasks)
-    else:
-        calls = (joblib.delayed(_export_samples)(task, str(dest), fmt, pair) for task in tasks)
-        # a terminal's Ctrl-C reaches the workers too: this process answers it (parent_watch.ignore_ctrl_c)
-        with joblib.parallel_config(backend="loky", initializer=ignore_ctrl_c):
-            results = joblib.Parallel(n_jobs=jobs, return_as="generator_unordered")(calls)
+    calls = ((task, str(dest), fmt, pair) for task in tasks)
     written = invalid = 0
-    for count, bad, files in results:
-        append_written(dest, files)  # once the task's files are all written: a task cut short is redone
-        written, invalid = written + count, invalid + bad
-        bar.update(count)
+    with _results(calls, jobs) as results:
+        for count, bad, files in results:
+            append_written(dest, files)  # once the task's files are all written: a task cut short is redone
+            written, invalid = written + count, invalid + bad
+            bar.update(count)
     return written, invalid
+
+
+@contextmanager
+def _results(calls: Iterable[tuple[Any, ...]], jobs: int) -> Iterator[Iterator[tuple[int, int, Digests]]]:
+    """`_export_samples(*call)` of every call, in completion order: in this process (jobs 1),
+    else on `jobs` worker processes that end with the block (`worker_pool`: none of them gets the
+    terminal's Ctrl-C, which this process answers, nor outlives this one)."""
+    if jobs == 1:
+        yield (_export_samples(*call) for call in calls)
+        return
+    pool = start_pool(jobs, max(1, cpu_count() // jobs), start_worker, (os.getpid(), None))
+    try:
+        yield _completed(pool, calls, 2 * jobs)
+    finally:
+        stop_pool(pool)
+
+
+def _completed(pool: ProcessPoolExecutor, calls: Iterable[tuple[Any, ...]], ahead: int) -> Iterator[tuple[int, int, Digests]]:
+    """The results of `_export_samples(*call)` on `pool`, as they complete, with at most `ahead`
+    calls submitted and not yet done (a task being pickled while another runs)."""
+    pending: set[Future[tuple[int, int, Digests]]] = set()
+    for call in calls:
+        if len(pending) == ahead:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            yield from (future.result() for future in done)
+        pending.add(pool.submit(_export_samples, *call))
+    yield from (future.result() for future in as_completed(pending))
 
 
 def export(

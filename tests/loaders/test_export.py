@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 from pathlib import Path
 
 import cv2
@@ -15,10 +17,11 @@ from mfsgen.common.codecs import encode_exr, encode_png
 from mfsgen.loaders.export import ExportError, export
 from mfsgen.loaders.export_record import WRITTEN
 from mfsgen.loaders.exports.base import right_disparity
-from mfsgen.loaders.exports.kitti import kitti_disparity_png
+from mfsgen.loaders.exports.kitti import Kitti, kitti_disparity_png
 from mfsgen.loaders.exports.registry import FORMATS, export_format
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
+from tests.helpers.signals import needs_proc, threads_blocking_ctrl_c
 from tests.loaders.formats import read_pfm
 
 
@@ -186,6 +189,28 @@ def test_parallel_export_writes_the_same_files(built, tmp_path):
     # 3 levels, + the record, the scene list, 3 split lists and the record of what was written
     assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 6
     assert all(one[p] == two[p] for p in one if p.name != "mfsgen_export.json")
+
+
+class _KittiInWorkersWithoutCtrlC(Kitti):
+    """KITTI, written only by a worker process none of whose threads would get a Ctrl-C."""
+
+    def __init__(self, exporter: int) -> None:
+        self.exporter = exporter
+
+    def sample_files(self, key, shard, members):
+        total, blocked = threads_blocking_ctrl_c()
+        assert os.getpid() != self.exporter and total == blocked, f"{total - blocked} of {total} threads would get a Ctrl-C"
+        return super().sample_files(key, shard, members)
+
+
+@needs_proc
+def test_parallel_export_workers_never_receive_a_ctrl_c(built, tmp_path):
+    """A terminal's Ctrl-C reaches the whole process group: only the export's process answers it
+    (one line, exit 130). A worker it met while Python started there, before its initializer
+    ignored it, printed its traceback: every thread of every worker has SIGINT blocked from its start."""
+    summary = export(built.root, tmp_path / "kitti", _KittiInWorkersWithoutCtrlC(os.getpid()), jobs=2, progress=False)
+    assert summary["written"] == 4
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, [])  # the export's own thread answers it
 
 
 def test_cli_export(built, tmp_path):

@@ -33,6 +33,7 @@ from mfsgen.runner.executors import (
     make_executor,
 )
 from tests.helpers.photos import write_photos
+from tests.helpers.signals import needs_proc, threads_blocking_ctrl_c
 
 
 class Died(Exception):
@@ -259,17 +260,7 @@ def test_auto_with_a_ray_client_address_in_ray_address_is_left_to_ray_client(mon
     assert _reach_head("auto") is None
 
 
-def _threads_blocking_ctrl_c() -> tuple[int, int]:
-    """(threads of this process, those whose signal mask blocks SIGINT), from /proc."""
-    tasks = Path(f"/proc/{os.getpid()}/task")
-    masks = [
-        int(next(line for line in (task / "status").read_text().splitlines() if line.startswith("SigBlk")).split()[1], 16)
-        for task in tasks.iterdir()
-    ]
-    return len(masks), sum(bool(mask & (1 << (signal.SIGINT - 1))) for mask in masks)
-
-
-@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads signal masks from Linux's /proc")
+@needs_proc
 @pytest.mark.parametrize("backend", ["loky", "dask"])
 def test_local_workers_never_receive_a_ctrl_c(backend):
     """A terminal's Ctrl-C reaches the whole process group: only the run's process answers it
@@ -285,7 +276,7 @@ def test_local_workers_never_receive_a_ctrl_c(backend):
 
 
 def _pid_and_threads() -> tuple[int, tuple[int, int]]:
-    return os.getpid(), _threads_blocking_ctrl_c()
+    return os.getpid(), threads_blocking_ctrl_c()
 
 
 class _ClosingCluster:
