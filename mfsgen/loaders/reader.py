@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
-from mfsgen.common.codecs import decode_exr, decode_mask
+from mfsgen.common.codecs import decode_confidence, decode_exr, decode_mask
 from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_FAILED, STATUS_OK, digest_problem, read_table
@@ -75,16 +75,18 @@ def _check_index(path: str, table: pa.Table) -> None:
 
 
 def webdataset_decoder(key: str, data: bytes) -> np.ndarray | None:
-    """A `webdataset` decoding handler for the members no stock handler reads.
+    """A `webdataset` decoding handler for the members no stock handler reads right.
 
     Use it before the image handler: ``wds.WebDataset(urls).decode(webdataset_decoder, "rgb8")``.
     key: the field with a leading dot as webdataset passes it (``.disp.exr``); data: member bytes.
-    Returns (H, W) float32 for ``*.exr`` (disparity, pixels), (H, W) bool for ``mask.png``
-    (covered), and None for everything else so that the next handler gets it.
+    Returns (H, W) float32 for ``*.exr`` (disparity, pixels), (H, W) bool for the masks
+    (``mask.png``, ``occ.png``, ``view1_mask.png``...), (H, W) float32 in [0, 1] for ``conf.png``
+    (16-bit: webdataset's image handlers convert it to 8-bit RGB, 255 on every pixel above
+    255/65535), and None for everything else so that the next handler gets it.
     """
     field = key.lstrip(".").lower()
     known = next((m for m in all_members() if m.field == field), None)
-    if known is not None and known.decode in (decode_exr, decode_mask):
+    if known is not None and known.decode in (decode_exr, decode_mask, decode_confidence):
         return known.decode(data)
     if field.endswith(".exr") or field == "exr":
         return decode_exr(data)

@@ -19,6 +19,7 @@ from mfsgen.loaders.export_record import WRITTEN
 from mfsgen.loaders.exports.base import right_disparity
 from mfsgen.loaders.exports.kitti import Kitti, kitti_disparity_png
 from mfsgen.loaders.exports.registry import FORMATS, export_format
+from mfsgen.loaders.exports.sceneflow import NO_DISPARITY
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
 from tests.helpers.signals import needs_proc, threads_blocking_ctrl_c
@@ -105,13 +106,15 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
             np.testing.assert_allclose(stored / 256.0, truth, atol=0.5 / 256 + 1e-6)
         else:
             np.testing.assert_array_equal(read_pfm(dest / paths["disparity"]), truth)  # float32: exact
-        if "disparity_right" in paths:  # the right view's disparity the warp gives, 0 where none
+        if "disparity_right" in paths:  # the right view's disparity the warp gives; none: KITTI 0, Scene Flow 1e9
             discontinuity = sample["provenance"]["settings"]["discontinuity"]
-            computed = np.nan_to_num(right_disparity(sample["left"], truth, discontinuity), nan=0.0)
+            computed = right_disparity(sample["left"], truth, discontinuity)
             if fmt == "kitti":
-                np.testing.assert_allclose(read_png(dest / paths["disparity_right"]) / 256.0, computed, atol=0.5 / 256 + 1e-6)
+                stored = read_png(dest / paths["disparity_right"]) / 256.0
+                np.testing.assert_allclose(stored, np.nan_to_num(computed, nan=0.0), atol=0.5 / 256 + 1e-6)
             else:
-                np.testing.assert_array_equal(read_pfm(dest / paths["disparity_right"]), computed)
+                stored = read_pfm(dest / paths["disparity_right"])
+                np.testing.assert_array_equal(stored, np.nan_to_num(computed, nan=NO_DISPARITY))
         if fmt == "middlebury":
             assert (read_png(dest / paths["nocc"]) == 255).all()
             calib = dict(line.split("=", 1) for line in (dest / paths["calib"]).read_text().splitlines())

@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.loaders.export import export
 from mfsgen.loaders.exports.base import right_disparity
+from mfsgen.loaders.exports.sceneflow import NO_DISPARITY
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
 from tests.loaders.formats import (
@@ -121,8 +122,9 @@ def test_openstereo_reads_the_split_lists_of_other_formats(output, tmp_path, fmt
                 np.testing.assert_allclose(item["disp_right"], sample["disparity_right"], atol=0.5 / 256 + 1e-6)
             else:
                 np.testing.assert_array_equal(item["disp"], sample["disparity"])
-            if kind == "sceneflow":
-                np.testing.assert_array_equal(item["disp_right"], sample["disparity_right"])
+            if kind == "sceneflow":  # 1e9 where the right view has none (0 in the member)
+                right = sample["disparity_right"]
+                np.testing.assert_array_equal(item["disp_right"], np.where(right > 0, right, NO_DISPARITY))
             if kind == "middlebury":
                 np.testing.assert_array_equal(item["occ_mask"], sample["occluded"])
 

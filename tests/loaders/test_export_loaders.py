@@ -19,6 +19,7 @@ import pytest
 
 from mfsgen.loaders.export import ExportError, export
 from mfsgen.loaders.exports.base import right_disparity
+from mfsgen.loaders.exports.sceneflow import NO_DISPARITY
 from mfsgen.loaders.reader import open_dataset
 from tests.loaders.formats import read_pfm, read_png, run_with_optional_members
 
@@ -191,7 +192,8 @@ def test_sceneflow_is_found_by_torchvision_raft_and_igev(output, tmp_path):
             sample = check_pair(samples, left, right)
             assert key_of(disparity) == key_of(disparity_right) == sample["key"]
             np.testing.assert_array_equal(np.abs(read_pfm(Path(disparity))), sample["disparity"])
-            np.testing.assert_array_equal(np.abs(read_pfm(Path(disparity_right))), sample["disparity_right"])
+            right = sample["disparity_right"]  # 1e9 where the right view has none (0 in the member)
+            np.testing.assert_array_equal(np.abs(read_pfm(Path(disparity_right))), np.where(right > 0, right, NO_DISPARITY))
     # RAFT-Stereo: root/FlyingThings3D, default dstype frames_cleanpass; IGEV-Stereo: root itself, frames_finalpass
     for things_root, dstype in ((things, "frames_cleanpass"), (things, "frames_finalpass")):
         found = raft_style_sceneflow(things_root, dstype)
@@ -285,7 +287,7 @@ def test_without_the_right_disparity_member_it_is_computed_and_the_loaders_find_
         np.testing.assert_array_equal(read_pfm(Path(disparity)), sample["disparity"])
         discontinuity = sample["provenance"]["settings"]["discontinuity"]
         computed = right_disparity(sample["left"], sample["disparity"], discontinuity)
-        np.testing.assert_array_equal(read_pfm(Path(disparity_right)), np.nan_to_num(computed, nan=0.0))
+        np.testing.assert_array_equal(read_pfm(Path(disparity_right)), np.nan_to_num(computed, nan=NO_DISPARITY))
     export(built.root, tmp_path / "Kitti2015", "kitti", progress=False)
     assert len(torchvision_kitti2015(tmp_path)) == 2
 

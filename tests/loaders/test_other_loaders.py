@@ -6,7 +6,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from mfsgen.common.codecs import decode_exr
+from mfsgen.common.codecs import decode_exr, encode_confidence
 from mfsgen.loaders.reader import open_dataset, webdataset_decoder
 from tests.helpers.shards import build_output, disparity_tolerance
 
@@ -32,6 +32,19 @@ def test_webdataset_recipe(built) -> None:
         np.testing.assert_allclose(sample["disp.exr"], expected["disparity"], rtol=0, atol=disparity_tolerance(sample["json"]))
         np.testing.assert_array_equal(sample["mask.png"], expected["covered"])
         assert sample["json"]["seed"] == int(sample["__key__"])
+
+
+def test_the_webdataset_recipe_reads_the_16_bit_confidence() -> None:
+    """webdataset's image handlers turn a 16-bit grey PNG into 8-bit RGB, clipped: every
+    confidence above 255/65535 reads 255 (1.0 with "rgb"). The recipe's decoder comes first."""
+    wds = pytest.importorskip("webdataset")
+    confidence = np.array([[0.0, 0.25], [0.5, 1.0]], np.float32)
+    data = encode_confidence(confidence)
+    stock = wds.autodecode.ImageHandler("rgb8")("conf.png", data)
+    assert stock.dtype == np.uint8 and (stock[0, 1:] == 255).all() and (stock[1] == 255).all()
+    decoder = wds.autodecode.Decoder([webdataset_decoder, wds.autodecode.ImageHandler("rgb8")])
+    decoded = decoder({"__key__": "0", "conf.png": data})
+    np.testing.assert_allclose(decoded["conf.png"], confidence, rtol=0, atol=0.5 / 65535)
 
 
 def test_hugging_face_datasets_recipe(built, tmp_path) -> None:

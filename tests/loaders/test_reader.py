@@ -13,6 +13,7 @@ import mfsgen
 from mfsgen.common.codecs import (
     DEFAULT_DISPARITY_PRECISION,
     disparity_step,
+    encode_confidence,
     encode_exr,
     encode_png,
 )
@@ -160,11 +161,13 @@ def test_dataset_pickles_for_worker_processes(built) -> None:
     np.testing.assert_array_equal(clone[2]["right"], ds[2]["right"])
 
 
-def test_webdataset_decoder_handles_only_exr_and_mask() -> None:
+def test_webdataset_decoder_handles_only_exr_masks_and_confidence() -> None:
     disparity = np.linspace(0, 200, 12, dtype=np.float32).reshape(3, 4)
     np.testing.assert_array_equal(webdataset_decoder(".disp.exr", encode_exr(disparity)), disparity)
     mask = webdataset_decoder(".mask.png", encode_png(np.array([[0, 255]], np.uint8)))
     np.testing.assert_array_equal(mask, [[False, True]])
+    confidence = np.array([[0.0, 0.5, 1.0]], np.float32)
+    np.testing.assert_allclose(webdataset_decoder(".conf.png", encode_confidence(confidence)), confidence, atol=0.5 / 65535)
     assert webdataset_decoder(".left.png", encode_png(np.zeros((2, 2, 3), np.uint8))) is None
     assert webdataset_decoder(".json", b"{}") is None
 

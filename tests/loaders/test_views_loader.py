@@ -190,6 +190,27 @@ def test_export_writes_the_chosen_pair_in_the_formats_layout(out, tmp_path):
         export(out, tmp_path / "other", "kitti", pair=(0.0, 3.0), progress=False)
 
 
+def test_sceneflow_marks_the_pixels_without_ground_truth_as_its_loaders_drop_them(out, tmp_path):
+    """Scene Flow loaders keep a pixel for training where its disparity is below 512 px
+    (RAFT-Stereo's and IGEV-Stereo's ``valid = disp < 512``, OpenStereo's
+    ``sample['valid'] = sample['disp'] < 512``) and read no mask, so the pixels view -1's fill
+    invented, and the right view's unreached ones, must read 512 px or more (a 0 there was a
+    target of 0 px); no NaN either (OpenStereo asserts there is none)."""
+    dataset = open_dataset(out)
+    sample, key = dataset[0], dataset.key(0)
+    export(out, tmp_path / "sf", "sceneflow", pair=(-1.0, 1.0), progress=False)
+    folder = tmp_path / "sf" / "disparity" / "TRAIN" / "mfsgen" / f"{dataset.row(0)['shard']:06d}"
+    left, right = (decode_pfm((folder / view / f"{key}.pfm").read_bytes()) for view in ("left", "right"))
+    covered = sample["view1_covered"]
+    assert 0 < covered.mean() < 1 and np.isfinite(left).all() and np.isfinite(right).all()
+    np.testing.assert_array_equal(left < 512, covered)
+    np.testing.assert_array_equal(left[covered], 2.0 * sample["view1_disparity"][covered])
+    reached = sample["disparity_right"] > 0
+    assert 0 < reached.mean() < 1
+    np.testing.assert_array_equal(right < 512, reached)
+    np.testing.assert_array_equal(right[reached], 2.0 * sample["disparity_right"][reached])
+
+
 def test_foundationstereo_writes_the_chosen_pair_with_the_filled_pixels_none(out, tmp_path):
     """FSD has no validity mask: the pixels view -1's fill invented read as (254, 254, 254),
     16581.374 px, which OpenStereo (valid below 512 px) and TAO (below its max_disparity) drop."""

@@ -75,7 +75,7 @@ def disparity_png(disparity: np.ndarray, scale: float) -> tuple[bytes, int]:
 
 
 def pfm(disparity: np.ndarray, none: float) -> bytes:
-    """A disparity map (NaN = none) as PFM, with `none` (inf for Middlebury, 0 for Scene Flow) there."""
+    """A disparity map (NaN = none) as PFM, with `none` (inf for Middlebury, Scene Flow's `NO_DISPARITY`) there."""
     return encode_pfm(np.where(np.isfinite(disparity), disparity, none))
 
 

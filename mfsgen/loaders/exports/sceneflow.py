@@ -9,6 +9,14 @@ from mfsgen.loaders.exports.base import ExportFormat, pfm
 # FlyingThings3D's TRAIN/<letter>/<sequence>/<view>/<frame>: loaders glob
 # frames_{clean,final}pass/TRAIN/*/*/left/*.png and derive the other paths by replacing words.
 _GROUP = "TRAIN/mfsgen/{shard}"
+# Scene Flow's disparities are dense: its loaders have no "none" value, only a validity rule,
+# d < 512 px (RAFT-Stereo, IGEV-Stereo, OpenStereo) or d below their largest disparity (unimatch,
+# PSMNet), under which a 0 is a valid target of 0 px and a NaN fails OpenStereo's check or turns
+# a masked loss into NaN. A pixel without ground truth (the fill of a synthesised left view with
+# --pair, the right view's pixels no left pixel reaches) holds this: every such rule drops it, and
+# so does each pixel a loader's bilinear scale augmentation mixes it into with a weight above
+# 5.2e-7, which stays above 512 px.
+NO_DISPARITY = 1e9
 
 
 class SceneFlow(ExportFormat):
@@ -34,5 +42,5 @@ class SceneFlow(ExportFormat):
     }
 
     def encode_disparity(self, disparity: np.ndarray) -> tuple[bytes, int]:
-        """Scene Flow's PFM; its disparities are dense, with no "none": 0 there, as the member stores it."""
-        return pfm(disparity, 0.0), 0
+        """Scene Flow's PFM, `NO_DISPARITY` where there is none."""
+        return pfm(disparity, NO_DISPARITY), 0
