@@ -81,8 +81,8 @@ def webdataset_decoder(key: str, data: bytes) -> np.ndarray | None:
     key: the field with a leading dot as webdataset passes it (``.disp.exr``); data: member bytes.
     Returns (H, W) float32 for ``*.exr`` (disparity, pixels), (H, W) bool for the masks
     (``mask.png``, ``occ.png``, ``view1_mask.png``...), (H, W) float32 in [0, 1] for ``conf.png``
-    (16-bit: webdataset's image handlers convert it to 8-bit RGB, 255 on every pixel above
-    255/65535), and None for everything else so that the next handler gets it.
+    (16-bit: webdataset's image handlers convert it to 8-bit RGB, 255 on every pixel from
+    255/65535 up), and None for everything else so that the next handler gets it.
     """
     field = key.lstrip(".").lower()
     known = next((m for m in all_members() if m.field == field), None)

@@ -36,7 +36,7 @@ def test_webdataset_recipe(built) -> None:
 
 def test_the_webdataset_recipe_reads_the_16_bit_confidence() -> None:
     """webdataset's image handlers turn a 16-bit grey PNG into 8-bit RGB, clipped: every
-    confidence above 255/65535 reads 255 (1.0 with "rgb"). The recipe's decoder comes first."""
+    confidence from 255/65535 up reads 255 (1.0 with "rgb"). The recipe's decoder comes first."""
     wds = pytest.importorskip("webdataset")
     confidence = np.array([[0.0, 0.25], [0.5, 1.0]], np.float32)
     data = encode_confidence(confidence)
