@@ -129,12 +129,13 @@ def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str,
             record = error
         if not isinstance(record, dict):
             raise ExportError(f"{path} is not an export record mfsgen writes ({record}): remove {dest} or choose another DEST")
-        same_choices = all(record.get(name) == choices.get(name) for name in CHOICES)
-        if record.get("format") != fmt or record.get("index_sha256") != index_sha256 or not same_choices:
+        # the format's own choices too: an export made by an mfsgen that wrote another "none" lacks them
+        other = [name for name in dict.fromkeys((*CHOICES, *choices)) if record.get(name) != choices.get(name)]
+        if record.get("format") != fmt or record.get("index_sha256") != index_sha256 or other:
             raise ExportError(
                 f"{dest} holds a {record.get('format')} export of {record.get('source')} "
-                f"(index SHA-256 {str(record.get('index_sha256'))[:12]}...); resuming needs the same "
-                f"format and output folder: remove {dest} or choose another DEST"
+                f"(index SHA-256 {str(record.get('index_sha256'))[:12]}...{', other ' + ', '.join(other) if other else ''}); "
+                f"resuming needs the same format, output folder and choices: remove {dest} or choose another DEST"
             )
     elif dest.exists() and any(dest.iterdir()):
         raise ExportError(f"{dest} is not empty and holds no mfsgen export ({RECORD}): choose an empty or new DEST")

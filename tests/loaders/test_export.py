@@ -184,6 +184,19 @@ def test_resume_refuses_another_format_or_a_foreign_folder(built, tmp_path):
         export(built.root, tmp_path / "foreign", "kitti", progress=False)
 
 
+def test_resume_refuses_an_export_that_wrote_another_none_value(built, tmp_path):
+    # A Scene Flow export by an mfsgen that wrote 0 where a pixel has no ground truth: its record
+    # lacks the format's "none" choice, and a resume would mix its samples with 1e9 ones.
+    dest = tmp_path / "d"
+    export(built.root, dest, "sceneflow", progress=False)
+    record = json.loads((dest / "mfsgen_export.json").read_text())
+    assert record["no_disparity"] == 1e9
+    del record["no_disparity"]
+    (dest / "mfsgen_export.json").write_text(json.dumps(record))
+    with pytest.raises(ExportError, match="other no_disparity"):
+        export(built.root, dest, "sceneflow", progress=False)
+
+
 def test_parallel_export_writes_the_same_files(built, tmp_path):
     export(built.root, tmp_path / "one", "middlebury", progress=False)
     export(built.root, tmp_path / "two", "middlebury", jobs=2, progress=False)

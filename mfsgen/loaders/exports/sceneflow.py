@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from mfsgen.loaders.exports.base import ExportFormat, pfm
@@ -44,3 +46,7 @@ class SceneFlow(ExportFormat):
     def encode_disparity(self, disparity: np.ndarray) -> tuple[bytes, int]:
         """Scene Flow's PFM, `NO_DISPARITY` where there is none."""
         return pfm(disparity, NO_DISPARITY), 0
+
+    def choices(self) -> dict[str, Any]:
+        """The "none" value: an export that wrote 0 there (mfsgen before it) does not resume into this one."""
+        return {"no_disparity": NO_DISPARITY}
