@@ -38,6 +38,8 @@ _MAGIC = {
     b"BM": "BMP",
     b"II*\x00": "TIFF",
     b"MM\x00*": "TIFF",
+    b"II+\x00": "TIFF",  # BigTIFF
+    b"MM\x00+": "TIFF",
     b"GIF8": "GIF",
 }
 
@@ -77,8 +79,14 @@ def _u(data: bytes, start: int, length: int, order: str = "little") -> int:
 
 
 # ImageWidth, ImageLength, BitsPerSample, SamplesPerPixel, SampleFormat (1 unsigned, 2 signed
-# integers, 3 IEEE float, 5 and 6 complex)
-_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT = 256, 257, 258, 277, 339
+# integers, 3 IEEE float, 5 and 6 complex), TileWidth, TileLength
+_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH = 256, 257, 258, 277, 339, 322, 323
+_TIFF_TAGS = frozenset({_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH})
+# The integer types libtiff reads these tags from, by size: BYTE, SHORT, LONG, IFD, LONG8, IFD8,
+# and the signed SBYTE, SSHORT, SLONG, SLONG8 (not only SHORT and LONG: a width stored as an
+# SLONG is a width to the decoder)
+_TIFF_INTEGERS = {1: 1, 3: 2, 4: 4, 13: 4, 16: 8, 18: 8, 6: 1, 8: 2, 9: 4, 17: 8}
+_TIFF_SIGNED = frozenset({6, 8, 9, 17})
 _SAMPLE_FORMATS = {1: "unsigned integer", 2: "signed integer", 3: "float", 5: "complex integer", 6: "complex float"}
 _UNSUPPORTED = "a pixel format mfsgen does not convert to RGB (it reads 8- and 16-bit images and 3-channel float ones)"
 
@@ -88,26 +96,31 @@ def _channels(count: int) -> str:
 
 
 def _tiff_tags(data: bytes) -> dict[int, int]:
-    """The first value of each of the tags above in a classic TIFF's first IFD (the page
-    decoded); {} when the IFD is cut short."""
+    """The first value of each of the tags above in a TIFF's (classic or BigTIFF) first IFD (the
+    page decoded), as libtiff reads them: of any integer type, and the first entry of a tag given
+    twice (libtiff ignores later duplicates, so a second, small ImageWidth must not hide the
+    first); {} when the IFD is cut short."""
     order = "little" if data[:2] == b"II" else "big"
-    ifd = _u(data, 4, 4, order)
-    count = _u(data, ifd, 2, order)
-    if ifd == 0 or ifd + 2 + 12 * count > len(data):
+    big = _u(data, 2, 2, order) == 43  # BigTIFF: 8-byte offsets and counts, 20-byte entries
+    ifd, counted, size, inline = (_u(data, 8, 8, order), 8, 20, 8) if big else (_u(data, 4, 4, order), 2, 12, 4)
+    count = _u(data, ifd, counted, order)
+    if ifd == 0 or ifd + counted + size * count > len(data):
         return {}
-    tags = {}
-    for entry in range(ifd + 2, ifd + 2 + 12 * count, 12):
-        tag, kind, values = _u(data, entry, 2, order), _u(data, entry + 2, 2, order), _u(data, entry + 4, 4, order)
-        if tag in (_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT) and kind in (3, 4):  # SHORT or LONG
-            size = 2 if kind == 3 else 4
-            # values that do not fit the entry's 4 bytes lie at the offset it holds
-            where = entry + 8 if values * size <= 4 else _u(data, entry + 8, 4, order)
-            tags[tag] = _u(data, where, size, order)
+    tags: dict[int, int] = {}
+    for entry in range(ifd + counted, ifd + counted + size * count, size):
+        tag, kind = _u(data, entry, 2, order), _u(data, entry + 2, 2, order)
+        if tag not in _TIFF_TAGS or tag in tags or kind not in _TIFF_INTEGERS:
+            continue
+        # the count, then the value, each 4 bytes (8 in a BigTIFF); values that do not fit
+        # there lie at the offset it holds
+        length, values, value_at = _TIFF_INTEGERS[kind], _u(data, entry + 4, inline, order), entry + 4 + inline
+        where = value_at if values * length <= inline else _u(data, value_at, inline, order)
+        tags[tag] = int.from_bytes(data[where : where + length], order, signed=kind in _TIFF_SIGNED)  # type: ignore[arg-type]
     return tags
 
 
 def _tiff_size(data: bytes) -> tuple[int, int] | None:
-    """ImageWidth and ImageLength of a classic TIFF's first IFD (the page decoded)."""
+    """ImageWidth and ImageLength of a TIFF's first IFD (the page decoded)."""
     tags = _tiff_tags(data)
     return (tags[_WIDTH], tags[_LENGTH]) if {_WIDTH, _LENGTH} <= tags.keys() else None
 
@@ -127,6 +140,19 @@ def _tiff_unsupported(data: bytes) -> SampleError | None:
         "decode.unsupported",
         f"TIFF with {_channels(channels)} of {bits}-bit {what} pixels: {_UNSUPPORTED}",
     )
+
+
+def _check_tiles(data: bytes, max_pixels: int) -> None:
+    """``decode.too_many_pixels`` for a tiled TIFF whose tiles (TileWidth x TileLength) hold more
+    than ``max_pixels``: its decoders allocate a whole tile whatever the image's size (a 780 KB,
+    512x512 TIFF of one 16384x16368 tile took 1 GB to decode)."""
+    tags = _tiff_tags(data) if _format_of(data) == "TIFF" else {}
+    width, height = tags.get(_TILE_WIDTH, 0), tags.get(_TILE_LENGTH, 0)
+    if width * height > max_pixels:
+        raise SampleError(
+            "decode.too_many_pixels",
+            f"its tiles are {width}x{height}, {width * height / 1e6:.1f} Mpx each (decoded whole), above max_pixels {max_pixels}",
+        )
 
 
 def _webp_size(data: bytes) -> tuple[int, int] | None:
@@ -178,6 +204,10 @@ def pixel_size(data: bytes, header: Image.Image | None) -> tuple[int, int] | Non
 
 # JPEG start-of-frame markers (baseline, progressive, lossless...; not DHT 0xC4, JPG 0xC8, DAC 0xCC).
 _SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+# Markers without a length (TEM, RST0..RST7), which libjpeg passes over anywhere: a parser that
+# read a length after one landed on whatever the next bytes said, a small start of frame planted
+# in a comment, while libjpeg decoded the real one of 12000 x 12000.
+_STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD8)})
 # Colour images are decoded straight to RGB (libjpeg-turbo writes RGB itself: no BGR pass after).
 _RGB = cv2.IMREAD_COLOR_RGB
 _REDUCED = tuple(
@@ -198,6 +228,9 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
         marker = data[position + 1]
         if marker == 0xFF:  # fill byte
             position += 1
+            continue
+        if marker in _STANDALONE_MARKERS:  # no length follows: reading one would skip past the frame header
+            position += 2
             continue
         if marker in _SOF_MARKERS:
             height, width = int.from_bytes(data[position + 5 : position + 7]), int.from_bytes(data[position + 7 : position + 9])
@@ -354,6 +387,7 @@ def decode_with_focal(
     native = _native_size(data, _format_of(data))
     if native is not None:  # max_pixels before Pillow's own limit: a 16k x 16k PNG gets this rule's message
         _check_pixels(*native, max_pixels)
+    _check_tiles(data, max_pixels)
     header = _header(data, max_pixels)
     size = pixel_size(data, header)
     if size is None or 0 in size:
