@@ -39,6 +39,7 @@ from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
+from mfsgen.runner.safety import lies_inside
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.curation import (
     Score,
@@ -198,9 +199,7 @@ def _check_depth_cache(folder: str, paths: Sequence[str | None]) -> None:
 
 def _check_destination(merged: str, folders: Sequence[str], store: Storage) -> None:
     for folder in folders:
-        if storage.relative_to(storage.absolute(merged), storage.absolute(folder)) is not None or storage.absolute(
-            merged
-        ) == storage.absolute(folder):
+        if lies_inside(merged, folder):  # resolved: through a link to a part, or with .. in it, too
             raise MergeError(f"{merged} lies inside {folder}: a merge writes only into a new folder beside its parts")
     if store.is_file(merged):
         raise MergeError(f"{merged} is a file: --out names the new folder a merge writes")

@@ -78,6 +78,17 @@ def _inside(inner: Path | str, outer: Path | str) -> bool:
     return isinstance(inner, str) and isinstance(outer, str) and inner.startswith(outer)
 
 
+def lies_inside(inner: str, outer: str) -> bool:
+    """Whether location ``inner`` is ``outer`` or lies below it, compared as a run compares its
+    output with its inputs (`_inside`): local paths resolved (links, ``..``) and by device and
+    inode, URLs by prefix; a local path is never inside a URL, nor a URL inside a local path."""
+    if storage.is_local(inner) != storage.is_local(outer):
+        return False
+    if storage.is_local(inner):
+        return _inside(_real(inner), _real(outer))
+    return _inside(_remote(inner), _remote(outer))
+
+
 def _input_locations(i: int, source: Mapping[str, Any]) -> Iterator[tuple[str, Path | str, bool]]:
     """(what, location, a folder of images) of manifest input ``i``: a folder (or a recipe's)
     holds images anywhere below it; a local list file's images are below the ``root`` it is given
