@@ -56,6 +56,10 @@ KEEP_OPERATORS: dict[str, Callable[[np.ndarray, float], np.ndarray]] = {
 VIEW_HOLES = "hole_fraction_view"
 HISTOGRAM_BINS = 40
 PIXEL_BIN_PX = 4.0
+# Where the per-pixel histogram ends at most (4096 bins): a display range, not a disparity bound
+# (more lands in the top bin, as anything above the range does). Its top comes from the index's
+# disp_max, which is data: an edited 3e8 made 75 million bins (9 GB) and as many bars to draw.
+PIXEL_HISTOGRAM_MAX_PX = 16384.0
 
 
 def column_label(name: str) -> str:
@@ -73,7 +77,7 @@ def _view_holes(row: Mapping[str, Any]) -> dict[str, float]:
     return holes
 
 
-def _column_summaries(ok: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def _column_summaries(ok: Sequence[Mapping[str, Any]], root: str) -> dict[str, Any]:
     """Per column of `COLUMNS`, then per extra view's hole fraction by baseline, with a finite
     value in some ok row: its `QUANTILES` and histogram."""
     columns: dict[str, Any] = {}
@@ -83,7 +87,13 @@ def _column_summaries(ok: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         values = values[np.isfinite(values)]
         if values.size == 0:
             continue
-        counts, edges = np.histogram(values, bins=HISTOGRAM_BINS)
+        try:
+            counts, edges = np.histogram(values, bins=HISTOGRAM_BINS)
+        except ValueError:  # a value so large that bins around it have no width (an edited 1e30 alone)
+            raise ValueError(
+                f"index column {name} holds {values.max():g}, which no sample of mfsgen's has: "
+                f"`mfsgen verify {root}` names the rows"
+            ) from None
         columns[name] = {
             "quantiles": [float(q) for q in np.quantile(values, QUANTILES)],
             "histogram": {"counts": counts.tolist(), "edges": edges.tolist()},
@@ -134,7 +144,7 @@ def compute_stats(
         "failed": len(rows) - len(ok),
         "datasets": {name: dict(sorted(c.items())) for name, c in sorted(datasets.items())},
         "failures_by_code": dict(failures.most_common()),
-        "columns": _column_summaries(ok),
+        "columns": _column_summaries(ok, root),
         "max_disparity": max_disparity,
         "samples_above_max_disparity": above_samples,
         "kept": {rule: kept_by(rule, ok) for rule in keep},
@@ -174,7 +184,7 @@ def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:
 def _pixel_stats(
     dataset: StereoDataset, ok: list[dict[str, Any]], max_disparity: float, on_progress: Callable[[int], None] | None
 ) -> dict[str, Any]:
-    top = max(max_disparity, max((r["disp_max"] or 0.0) for r in ok)) * 1.05
+    top = min(max(max_disparity, max((r["disp_max"] or 0.0) for r in ok)) * 1.05, PIXEL_HISTOGRAM_MAX_PX)
     edges = np.arange(0.0, top + PIXEL_BIN_PX, PIXEL_BIN_PX)
     counts = np.zeros(len(edges) - 1, dtype=np.int64)
     total = above = invalid = 0
