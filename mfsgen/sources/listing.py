@@ -138,9 +138,18 @@ def _csv_entries(handle: Any, path: Any, column: str) -> list[str]:
 
 
 def _parquet_entries(table: pa.Table, path: Any, column: str) -> list[str]:
+    """A parquet list's entries: a text column's values, or a binary one's bytes (undecodable ones
+    kept, as a text list's, to become list.bad_name rows); IngestError for a column of other
+    values (a number or a list per row, whose text would be failure rows of files not found)."""
     if column not in table.column_names:
         raise IngestError(f"input {path}: no column {column!r} (columns: {table.column_names})")
-    return ["" if v is None else str(v) for v in table.column(column).to_pylist()]
+    values = table.column(column)
+    kind = values.type.value_type if pa.types.is_dictionary(values.type) else values.type
+    if pa.types.is_binary(kind) or pa.types.is_large_binary(kind) or pa.types.is_binary_view(kind):
+        return ["" if v is None else v.decode("utf-8", "surrogateescape") for v in values.to_pylist()]
+    if not (pa.types.is_string(kind) or pa.types.is_large_string(kind) or pa.types.is_string_view(kind)):
+        raise IngestError(f"input {path}: column {column!r} holds {values.type} values, not paths (text, one path per row)")
+    return ["" if v is None else v for v in values.to_pylist()]
 
 
 def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[str]]:
