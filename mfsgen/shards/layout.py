@@ -103,11 +103,17 @@ def is_temporary(relative: str) -> bool:
 
 def check_depth_cache_entry(value: object) -> str:
     """``value`` when it names a depth cache entry (``.../ab/ab<62 hex digits>.exr``) with no
-    ``..`` on its way, else UnsafePathError: what a reader of an index row's ``depth_cache`` may
-    open (where the run kept its cache, `check_depth_cache` checks against its manifest)."""
+    ``..`` on its way and no chained fsspec URL (``simplecache::...``), else UnsafePathError: what
+    a reader of an index row's ``depth_cache`` may open (where the run kept its cache,
+    `check_depth_cache` checks against its manifest)."""
     parts = value.split("/") if isinstance(value, str) else []
     if len(parts) < 2 or ".." in parts or not _CACHE_ENTRY.fullmatch("/".join(parts[-2:])):
         raise UnsafePathError(f"depth_cache {value!r} is not a depth cache entry (.../ab/ab<sha256>.exr)")
+    if "::" in value:  # fsspec's chained URLs: simplecache::http://... downloads into the system's temporary folder
+        raise UnsafePathError(
+            f"depth_cache {value!r} is a chained fsspec URL: mfsgen reads an index row's entry through none "
+            "(its cache layer writes files outside the output folder)"
+        )
     return str(value)
 
 

@@ -112,3 +112,26 @@ def test_a_provenance_that_is_no_json_object_is_a_read_error(out, tmp_path, forg
         open_dataset(out)[0]
     result = CliRunner().invoke(main, ["export", str(out), "--format", "kitti", str(tmp_path / "kitti"), "--no-progress"])
     assert result.exit_code == 1 and problem in result.stderr, result.output[-300:]
+
+
+def test_a_depth_cache_entry_named_by_a_chained_url_is_refused_before_anything_is_fetched(out, tmp_path, monkeypatch):
+    """``simplecache::URL`` made the reader download the map into the system's temporary folder:
+    a write outside the output folder that an index row asked for."""
+    import tempfile
+
+    import fsspec
+
+    index = out / "index.parquet"
+    table = pq.read_table(index)
+    entry = table["depth_cache"][0].as_py()
+    name = "/".join(entry.split("/")[-2:])
+    with fsspec.open(f"memory://elsewhere/{name}", "wb") as handle:
+        handle.write((out / entry).read_bytes())
+    chained = f"simplecache::memory://elsewhere/{name}"
+    position = table.column_names.index("depth_cache")
+    write_table(table.set_column(position, "depth_cache", pa.array([chained, *table["depth_cache"].to_pylist()[1:]])), str(index))
+    (tmp_path / "system_tmp").mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "system_tmp"))
+    with pytest.raises(UnsafePathError, match=re.escape(f"depth_cache {chained!r} is a chained fsspec URL")):
+        open_dataset(out).depth(0)
+    assert not list((tmp_path / "system_tmp").iterdir())
