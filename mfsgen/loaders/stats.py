@@ -283,12 +283,19 @@ def _short(value: float) -> str:
     return f"{value:.3g}" if abs(value) < 1000 else f"{value:.0f}"
 
 
+def _literal(text: str) -> str:
+    """``text`` as matplotlib draws it verbatim: a pair of ``$`` in a dataset's or the output
+    folder's name (``cost_$5_$``) is mathtext to it, which failed to parse and took the figure."""
+    return text.replace("$", r"\$")
+
+
 def _counts_panel(ax: Any, stats: dict[str, Any]) -> None:
     names = list(stats["datasets"])
     ok = [stats["datasets"][n].get("ok", 0) for n in names]
     failed = [sum(v for k, v in stats["datasets"][n].items() if k != "ok") for n in names]
-    ax.barh(names, ok, color="tab:green", label="ok")
-    ax.barh(names, failed, left=ok, color="tab:red", label="failed")
+    labels = [_literal(name) for name in names]
+    ax.barh(labels, ok, color="tab:green", label="ok")
+    ax.barh(labels, failed, left=ok, color="tab:red", label="failed")
     ax.set_title(f"samples per dataset ({stats['ok']} ok, {stats['failed']} failed)")
     ax.set_xlabel("samples")
     ax.legend(loc="lower right")
@@ -297,7 +304,7 @@ def _counts_panel(ax: Any, stats: dict[str, Any]) -> None:
 def _failures_panel(ax: Any, stats: dict[str, Any]) -> None:
     reasons = list(stats["failures_by_code"])[:12][::-1]
     if reasons:
-        ax.barh(reasons, [stats["failures_by_code"][r] for r in reasons], color="tab:red")
+        ax.barh([_literal(r) for r in reasons], [stats["failures_by_code"][r] for r in reasons], color="tab:red")
         ax.tick_params(axis="y", labelsize=8)
     else:
         ax.text(0.5, 0.5, "no failures", ha="center", va="center", transform=ax.transAxes)
@@ -352,7 +359,7 @@ def plot_stats(stats: dict[str, Any]) -> bytes:
             drawers[panel](ax, stats)
         else:
             _column_panel(ax, stats, panel)
-    figure.suptitle(f"mfsgen stats: {stats['output']}")
+    figure.suptitle(f"mfsgen stats: {_literal(stats['output'])}")
     figure.tight_layout()
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=90)
