@@ -109,7 +109,7 @@ def check_depth_cache_entry(value: object) -> str:
     parts = value.split("/") if isinstance(value, str) else []
     if len(parts) < 2 or ".." in parts or not _CACHE_ENTRY.fullmatch("/".join(parts[-2:])):
         raise UnsafePathError(f"depth_cache {value!r} is not a depth cache entry (.../ab/ab<sha256>.exr)")
-    if "::" in value:  # fsspec's chained URLs: simplecache::http://... downloads into the system's temporary folder
+    if "::" in str(value):  # fsspec's chained URLs: simplecache::http://... downloads into the system's temporary folder
         raise UnsafePathError(
             f"depth_cache {value!r} is a chained fsspec URL: mfsgen reads an index row's entry through none "
             "(its cache layer writes files outside the output folder)"
