@@ -1,8 +1,9 @@
 """Read image files and decode their bytes to 8-bit RGB; read the camera's focal length from EXIF.
 
 The pixel count is read from the format's own header (PNG IHDR, JPEG SOF, GIF, BMP, WebP, TIFF,
-PNM; Pillow's header parse for other formats) and an image above ``max_pixels``, or one whose
-size cannot be read, is refused before any pixel is decoded. OpenCV's own limit
+PNM, ICO; Pillow's header parse for other formats, and its own checks while it decodes) and an
+image above ``max_pixels``, or one whose size cannot be read, is refused before any pixel is
+decoded. OpenCV's own limit
 (``OPENCV_IO_MAX_IMAGE_PIXELS``, read when OpenCV loads) is set to `MAX_PIXELS_LIMIT` by
 ``import mfsgen`` unless the environment sets it (mfsgen/__init__.py).
 
@@ -13,10 +14,13 @@ Problems become :class:`SampleError` with a stable code (``read.missing``, ``rea
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
 import re
+import threading
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TypeGuard
 
@@ -41,6 +45,7 @@ _MAGIC = {
     b"II+\x00": "TIFF",  # BigTIFF
     b"MM\x00+": "TIFF",
     b"GIF8": "GIF",
+    b"\x00\x00\x01\x00": "ICO",
 }
 
 
@@ -191,7 +196,24 @@ def _native_size(data: bytes, kind: str | None) -> tuple[int, int] | None:
     if kind == "PNM":
         match = _PNM.match(data)
         return (int(match[1]), int(match[2])) if match else None
+    if kind == "ICO":
+        return _ico_size(data)
     return None
+
+
+def _ico_size(data: bytes) -> tuple[int, int] | None:
+    """The largest image an ICO holds, from each one's own header (a PNG's IHDR, a bitmap's DIB
+    header, whose height counts the mask too): Pillow opens an icon by decoding it, whatever its
+    directory entry says (16 x 16 held a 9000 x 9000 PNG, 370 MB to decode); None when cut short."""
+    sizes = []
+    for entry in range(6, 6 + 16 * _u(data, 4, 2), 16):
+        start = _u(data, entry + 12, 4)
+        image = data[start : start + 24]
+        if len(image) < 24:
+            return None
+        png = image.startswith(_PNG_SIGNATURE)
+        sizes.append((_u(image, 16, 4, "big"), _u(image, 20, 4, "big")) if png else (_u(image, 4, 4), _u(image, 8, 4) // 2))
+    return max(sizes, key=lambda size: size[0] * size[1], default=None)
 
 
 def pixel_size(data: bytes, header: Image.Image | None) -> tuple[int, int] | None:
@@ -395,7 +417,7 @@ def decode_with_focal(
     _check_pixels(*size, max_pixels)
     try:
         if _has_transparency(header):
-            image = _decode_transparent(header, data)
+            image = _decode_transparent(header, data, max_pixels)
         else:
             image = _decode_opaque(data, at_least)
     except cv2.error as error:
@@ -508,14 +530,38 @@ def _decode_keyed16(data: bytes, key: tuple[int, ...]) -> np.ndarray:
     return rgb
 
 
-def _decode_transparent(header: Image.Image, data: bytes) -> np.ndarray:
+# Held while Pillow decodes with its limit lowered to max_pixels (`_pillow_limited`): the limit is
+# Pillow's module-wide setting, which two threads must not set and restore across each other.
+_PILLOW_LIMIT = threading.Lock()
+
+
+@contextlib.contextmanager
+def _pillow_limited(max_pixels: int) -> Iterator[None]:
+    """Pillow's own size checks refuse above ``max_pixels`` while it decodes: they are what
+    checks the images an icon holds (ICO, ICNS: a PNG inside, whose size no header before the
+    decode states; a 300 KB ICNS of one 1024 x 1024 icon held a 9000 x 9000 PNG, 370 MB to decode)."""
+    with _PILLOW_LIMIT, warnings.catch_warnings():
+        warnings.simplefilter("error", Image.DecompressionBombWarning)
+        previous, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, max_pixels
+        try:
+            yield
+        finally:
+            Image.MAX_IMAGE_PIXELS = previous
+
+
+def _decode_transparent(header: Image.Image, data: bytes, max_pixels: int) -> np.ndarray:
     key = _png_key16(header, data)
     if key is not None:
         return _decode_keyed16(data, key)
     # Pillow applies every other kind of transparency in convert("RGBA") (OpenCV drops a gray
     # colour key).
     try:
-        rgba = np.asarray(ImageOps.exif_transpose(header).convert("RGBA"))
+        with _pillow_limited(max_pixels):
+            rgba = np.asarray(ImageOps.exif_transpose(header).convert("RGBA"))
+    except (Image.DecompressionBombWarning, Image.DecompressionBombError) as error:
+        found = _BOMB_PIXELS.search(str(error))
+        stated = f"{int(found[1]) / 1e6:.1f} Mpx" if found else "more pixels"
+        raise SampleError("decode.too_many_pixels", f"an image it holds is {stated}, above max_pixels {max_pixels}") from error
     except (OSError, ValueError, SyntaxError) as error:
         raise _corrupt(data) from error
     return composite_over_white(rgba)

@@ -84,6 +84,31 @@ def _tiled(bigtiff: bool) -> bytes:
     return _tiff(entries, data, bigtiff=bigtiff)
 
 
+def _png(side: int) -> bytes:
+    ok, encoded = cv2.imencode(".png", np.zeros((side, side, 4), np.uint8))
+    assert ok
+    return encoded.tobytes()
+
+
+def _ico(inside: bytes) -> bytes:
+    """An ICO whose one directory entry says 16 x 16, holding the PNG ``inside``."""
+    return b"\x00\x00\x01\x00\x01\x00" + struct.pack("<BBBBHHII", 16, 16, 0, 0, 1, 32, len(inside), 22) + inside
+
+
+def _icns(inside: bytes) -> bytes:
+    """An ICNS of one 128 x 128 icon ('ic07'), holding the PNG ``inside``."""
+    element = b"ic07" + struct.pack(">I", 8 + len(inside)) + inside
+    return b"icns" + struct.pack(">I", 8 + len(element)) + element
+
+
+ICONS = {
+    # Pillow opens an ICO by decoding its image, whatever the directory says
+    "ico": (_ico(_png(BIG)), "1200x1200 is 1.4 Mpx"),
+    # and decodes an ICNS's PNG before it compares its size with the icon's
+    "icns": (_icns(_png(BIG)), "an image it holds is 1.4 Mpx"),
+}
+
+
 @pytest.fixture
 def no_decode(monkeypatch):
     """OpenCV's decoder replaced by one that fails the test: the refusal must come first."""
@@ -116,3 +141,24 @@ def test_the_same_files_decode_as_before_when_they_are_within_the_bound():
     for name, (data, _) in CASES.items():
         assert decode_image(data, max_pixels=BIG * BIG).shape == (BIG, BIG, 3), name
     assert decode_image(_tiled(bigtiff=True), max_pixels=1024 * 1024).shape == (64, 64, 3)
+
+
+@pytest.mark.parametrize("name", sorted(ICONS))
+def test_an_icon_holding_a_larger_image_is_refused_before_pillow_decodes_it(name, no_decode, monkeypatch):
+    from PIL import PngImagePlugin
+
+    def load(self):
+        raise AssertionError("Pillow decoded the PNG the icon holds")
+
+    monkeypatch.setattr(PngImagePlugin.PngImageFile, "load", load)
+    data, stated = ICONS[name]
+    with pytest.raises(SampleError) as raised:
+        decode_image(data, max_pixels=MAX_PIXELS)
+    assert raised.value.code == "decode.too_many_pixels", str(raised.value)
+    assert f"{stated}, above max_pixels {MAX_PIXELS}" in str(raised.value)
+
+
+@pytest.mark.parametrize("name", sorted(ICONS))
+def test_icons_within_the_bound_still_decode(name):
+    small = {"ico": _ico(_png(48)), "icns": _icns(_png(128))}[name]
+    assert decode_image(small, max_pixels=MAX_PIXELS).shape[2] == 3
