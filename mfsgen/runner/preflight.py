@@ -17,7 +17,8 @@ from typing import Any
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
-from mfsgen.runner.executors import network_threads
+from mfsgen.runner.early import shard_size_warning
+from mfsgen.runner.executors import effective_jobs, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump, fingerprint
 from mfsgen.runner.run import resume_problem
 from mfsgen.runner.safety import link_problems, output_problems
@@ -132,6 +133,10 @@ def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:
     counts = count_inputs(manifest)
     lines = [f"# pipeline {manifest.pipeline}: {' -> '.join(step.name for step in manifest.steps)}"]
     lines += [f"# {count.line()}" for count in counts]
+    shards = shard_size_warning(
+        sum(count.entries for count in counts), manifest.output.samples_per_shard, effective_jobs(manifest.executor)
+    )
+    lines += [] if shards is None else [f"# {shards}"]
     lines += _output_note(manifest)
     lines.append(_threads_note(manifest))
     return "\n".join(lines) + "\n" + dump(manifest), problems(manifest, counts)

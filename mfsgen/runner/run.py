@@ -38,6 +38,7 @@ from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, 
 from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
+from mfsgen.runner.early import first_shard_warnings, shard_size_warning
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor, network_threads
 from mfsgen.runner.executors.workers import check_workers
@@ -194,6 +195,9 @@ def run(
         bar = progress_bar(prepared.context.n_inputs, sum(s.size for s in prepared.done), enabled=progress)
         with bar:
             for stats in execute(run_plan, prepared, bar):
+                if len(results) == len(prepared.done):  # the first this run made
+                    for warning in first_shard_warnings(run_plan.layout, stats, len(prepared.tasks) > 1):
+                        log.warning(warning)
                 results.append(stats)
                 failed += stats.failed
                 bar.set_postfix(failed=failed)
@@ -360,6 +364,9 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         safety.check_shared_cache(folder, purpose)
     services = start_up(run_plan, resources)
     inputs = _list_inputs(run_plan, limit)
+    shards = shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs)
+    if shards is not None:
+        log.warning(shards)
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)
     _write_run_files(run_plan, inputs)
     resources.inputs = tuple(inputs)

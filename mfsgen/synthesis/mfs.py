@@ -116,6 +116,13 @@ class SynthesisSettings:
                 raise ValueError(
                     f"max_disparity: for rule {self.rule!r} it is in fractions of the width (<= 1), got {list(bounds)}"
                 )
+            if self.rule not in WIDTH_RULES and bounds[1] < 1:
+                # a range meant for a width rule (zerostereo's [0.05, 0.3]) kept after changing the
+                # rule: every sample's right view would be its left one, shifted by under a pixel
+                raise ValueError(
+                    f"max_disparity: for rule {self.rule!r} it is in pixels, and {list(bounds)} gives no disparity "
+                    f"of even 1 px (no parallax); fractions of the width are for rules {', '.join(WIDTH_RULES)}"
+                )
         if not self.baseline[0] <= self.baseline[1]:
             raise ValueError(f"baseline: {list(self.baseline)} has its lower bound above its upper bound")
 

@@ -256,6 +256,8 @@ def test_unknown_setting_is_named():
         ({"max_disparity": [200, 100]}, "max_disparity"),
         ({"max_disparity": [1, 2, 3]}, "max_disparity"),
         ({"rule": "width", "max_disparity": [50, 100]}, "fractions"),
+        ({"max_disparity": [0.05, 0.3]}, "no parallax"),
+        ({"rule": "metric", "max_disparity": [0.1, 0.5]}, "no parallax"),
         ({"dilate": True, "sharpen": False}, "dilate"),
         ({"baseline": [0.5, 0.1]}, "baseline"),
         ({"baseline": [0, 0.1]}, "baseline"),

@@ -1,0 +1,107 @@
+"""What a run can tell early of mistakes that would waste all of it: a shard size that suits no
+run of its size (`shard_size_warning`, before any image), and what the first shard it finishes
+says of the rest.
+
+Some mistakes pass every start-up check and show only in the samples: inputs that nearly all
+fail (a folder of thumbnails, a list of the wrong files), or a disparity range that makes every
+right view a copy of its background image (``synthesis.max_disparity`` far above the images'
+width) or of its left image (far below a pixel), or depth maps that are flat (a model fed the
+wrong normalisation: each right view is its left one shifted as a whole). Each such sample is a valid row, so a run of
+600,000 would end after hours with a complete, useless dataset; `first_shard_warnings` reads the
+first finished shard's rows and names the mistake then, in one line each.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+
+import pyarrow.compute as pc
+
+from mfsgen.shards import index as index_stage
+from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.stats import ShardStats
+
+# Above this share of failed inputs a shard's failures are the run's problem, not a few bad files.
+MOST_FAILED = 0.9
+# The paper's settings leave 3-13 % of a right view to fill (88 photos, 640 px wide: median 6 %);
+# above half, the view is mostly the background image.
+MOSTLY_HOLES = 0.5
+# A largest disparity under a pixel: the right view is the left one, shifted by a fraction of a pixel.
+NO_PARALLAX_PX = 1.0
+# (max - min) / max of a sample's disparity: 0.95-0.97 on photos with the built-in model, 0.52-0.59 for
+# the affine baseline's; under this the depth maps are flat (a network fed the wrong normalisation)
+# and every right view is its left one shifted as a whole.
+FLAT_DEPTH = 0.05
+
+
+# More shards than this are more files than a folder should hold (three per shard in OUT/shards), and a
+# resume reads every shard's parquet before starting.
+MANY_SHARDS = 100_000
+# output.samples_per_shard's default: larger shards are a choice, and fewer of them than workers idles some.
+DEFAULT_SHARD = 1000
+
+
+def shard_size_warning(inputs: int, samples_per_shard: int, workers: int) -> str | None:
+    """A line when ``output.samples_per_shard`` cuts ``inputs`` images into so many shards that
+    their files swamp the output folder, or, above the default size, into fewer shards than the
+    run has ``workers`` where the default would not (a shard is one worker's task, and what a
+    killed run redoes); else None."""
+    shards, default = math.ceil(inputs / samples_per_shard), math.ceil(inputs / DEFAULT_SHARD)
+    if shards > MANY_SHARDS:
+        problem = f"{3 * shards} files in OUT/shards, each of which a resume reads or checks"
+    elif samples_per_shard > DEFAULT_SHARD and shards < min(workers, default):
+        problem = (
+            f"only {shards} of the {workers} workers {'has' if shards == 1 else 'have'} work (a shard is one worker's task), "
+            f"and a run killed at its end redoes whole shards of {samples_per_shard}"
+        )
+    else:
+        return None
+    return (
+        f"output.samples_per_shard {samples_per_shard} cuts the {inputs} inputs into {shards} shard{'s' * (shards > 1)}: "
+        f"{problem}; the default {DEFAULT_SHARD} makes {default}"
+    )
+
+
+def first_shard_warnings(layout: OutputLayout, stats: ShardStats, more_to_do: bool) -> list[str]:
+    """One line per problem that the first shard finished (``stats``, its rows in
+    ``layout.shard_index``) shows for the run: most inputs failed (when shards are ``more_to_do``:
+    the end of a run where all failed says so itself), or its samples' median hole fraction,
+    median largest disparity (px) or median disparity range is out of all use."""
+    where = f"shard {stats.shard} (the first finished, {stats.size} inputs)"
+    warnings = []
+    if more_to_do and stats.failed >= MOST_FAILED * stats.size > 0:
+        codes = ", ".join(f"{code} {n}" for code, n in sorted(stats.failure_codes.items(), key=lambda item: -item[1])[:3])
+        warnings.append(
+            f"{where}: {stats.failed} of its inputs failed ({codes}); if the rest fail alike the run makes "
+            f"almost no sample: stop it (Ctrl-C; a rerun resumes) and read the rows' error in {layout.shard_index(stats.shard)}"
+        )
+    if stats.ok:
+        warnings += _sample_warnings(layout, stats.shard, where)
+    return warnings
+
+
+def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
+    """A line when the shard's samples are mostly holes, have no parallax or flat disparity."""
+    rows = index_stage.read_table(layout.shard_index(shard), store=layout.storage)
+    ok = rows.filter(pc.equal(rows["status"], "ok"))
+    holes, largest, width = (statistics.median(ok[column].to_pylist()) for column in ("hole_fraction", "disp_max", "width"))
+    pairs = zip(ok["disp_min"].to_pylist(), ok["disp_max"].to_pylist(), strict=True)
+    spread = statistics.median((high - low) / high if high > 0 else 0.0 for low, high in pairs)
+    if holes > MOSTLY_HOLES:
+        return [
+            f"{where}: its right views are mostly holes (median hole fraction {holes:.2f}; the paper's settings "
+            f"leave about 0.06), each mostly its background image: the median largest disparity is {largest:.0f} px "
+            f"in images of median width {width:.0f} px; check synthesis.max_disparity and synthesis.rule"
+        ]
+    if largest < NO_PARALLAX_PX:
+        return [
+            f"{where}: its samples have no parallax (median largest disparity {largest:.2f} px, in images of "
+            f"median width {width:.0f} px): each right view is its left one; check synthesis.max_disparity and synthesis.rule"
+        ]
+    if spread < FLAT_DEPTH:
+        return [
+            f"{where}: its depth maps are flat (median disparity range {100 * spread:.1f} % of the largest): each right view "
+            "is its left one shifted as a whole; check depth.spec (normalisation, output_kind) or depth.precomputed"
+        ]
+    return []

@@ -1,0 +1,107 @@
+"""Mistakes that pass every start-up check and show only in the samples are named once the first
+shard is done (mfsgen.runner.early), not left to be found in a finished, useless dataset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from mfsgen.cli import main
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.early import shard_size_warning
+from mfsgen.runner.run import run
+from tests.helpers.photos import write_photos
+
+# Images of 96 px at most, a crop that fits them: a run of a few images takes a second or two.
+SMALL = {"min_size": [64, 48], "max_long_side": 96}
+
+
+def small_run(folder, out, synthesis=None, samples_per_shard=4, depth=None):
+    raw = {"name": "t", "inputs": [{"path": str(folder)}], "output": {"dir": str(out), "samples_per_shard": samples_per_shard}}
+    raw |= {"executor": {"backend": "sequential", "n_jobs": 1}, "images": SMALL, "synthesis": synthesis or {}}
+    raw |= {"depth": depth or {}}
+    return run(manifest_module.validate(raw), progress=False)
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("photos")
+    write_photos(folder, 4)
+    return folder
+
+
+def first_shard_lines(caplog) -> list[str]:
+    return [record.getMessage() for record in caplog.records if "(the first finished" in record.getMessage()]
+
+
+def test_a_disparity_range_above_the_images_width_is_named_after_the_first_shard(photos, tmp_path, caplog):
+    small_run(photos, tmp_path / "out", {"max_disparity": [400.0, 500.0]})  # images 96 px wide
+    [line] = first_shard_lines(caplog)
+    assert "right views are mostly holes" in line and "median width 96 px" in line and "synthesis.max_disparity" in line
+
+
+def test_a_range_of_fractions_of_a_pixel_is_named_as_no_parallax(photos, tmp_path, caplog):
+    small_run(photos, tmp_path / "out", {"rule": "width", "max_disparity": [0.001, 0.002]})  # 0.1-0.2 px
+    [line] = first_shard_lines(caplog)
+    assert "no parallax" in line and "synthesis.rule" in line
+
+
+def test_flat_depth_maps_are_named_after_the_first_shard(photos, tmp_path, caplog):
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    rng = np.random.default_rng(0)
+    for path in photos.glob("*.jpg"):  # inverse depth varying by 0.1 %: what a mis-normalised network gives
+        np.save(maps / f"{path.stem}.npy", (1 + 1e-3 * rng.random((400, 640))).astype(np.float32))
+    depth = {"model": "precomputed", "precomputed": {"pattern": f"{maps}/{{stem}}.npy", "kind": "inverse_depth"}}
+    small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, depth=depth)
+    [line] = first_shard_lines(caplog)
+    assert "depth maps are flat" in line and "depth.spec" in line
+
+
+def test_a_run_whose_first_shard_nearly_all_fails_says_so_while_shards_remain(tmp_path, caplog):
+    folder = tmp_path / "mixed"
+    for i in range(4):
+        (folder / f"a{i}.jpg").parent.mkdir(exist_ok=True)
+        (folder / f"a{i}.jpg").write_text("not an image")  # sorted first: the whole first shard
+    write_photos(folder, 4)
+    summary = small_run(folder, tmp_path / "out")
+    assert summary["ok"] == 4  # a warning, not a stop: the rest of the run may be fine
+    [line] = first_shard_lines(caplog)
+    assert "4 of its inputs failed (decode.not_an_image 4)" in line and "000000.parquet" in line
+
+
+def test_the_papers_settings_warn_of_nothing(photos, tmp_path, caplog):
+    small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=2)
+    assert first_shard_lines(caplog) == []
+
+
+@pytest.mark.parametrize(
+    ("inputs", "per_shard", "workers", "expected"),
+    [
+        (600_000, 1, 16, "into 600000 shards: 1800000 files in OUT/shards"),
+        (600_000, 600_000, 16, "into 1 shard: only 1 of the 16 workers has work"),
+        (20_000, 5000, 16, "into 4 shards: only 4 of the 16 workers have work"),
+        (600_000, 1000, 16, None),
+        (88, 5000, 16, None),  # the default's one shard would leave the same workers idle
+        (50_000, 1, 16, None),
+    ],
+)
+def test_a_shard_size_that_suits_no_run_of_its_size_is_named(inputs, per_shard, workers, expected):
+    warning = shard_size_warning(inputs, per_shard, workers)
+    assert warning is None if expected is None else expected in warning and warning.endswith(f"makes {-(-inputs // 1000)}")
+
+
+def test_validate_names_a_shard_size_that_idles_the_workers(tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    for i in range(8000):  # validate reads no image: empty files count as inputs
+        (folder / f"{i:04d}.jpg").touch()
+    manifest = tmp_path / "m.yaml"
+    raw = {"name": "t", "inputs": [{"path": str(folder)}], "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 4000}}
+    manifest.write_text(json.dumps(raw | {"executor": {"n_jobs": 4}}))
+    result = CliRunner().invoke(main, ["validate", str(manifest)])
+    assert result.exit_code == 0, result.output
+    assert "# output.samples_per_shard 4000 cuts the 8000 inputs into 2 shards: only 2 of the 4 workers" in result.stdout
