@@ -1,6 +1,7 @@
-"""What a run can tell early of mistakes that would waste all of it: a shard size that suits no
-run of its size (`shard_size_warning`, before any image), and what the first shard it finishes
-says of the rest.
+"""What a run can tell early of mistakes that would waste all of it: before any image, a shard
+size that suits no run of its size (`shard_size_warning`) and finished shards that a changed
+input list makes again (`changed_inputs_warning`); then what the first shard it finishes says of
+the rest.
 
 Some mistakes pass every start-up check and show only in the samples: inputs that nearly all
 fail (a folder of thumbnails, a list of the wrong files), or a disparity range that makes every
@@ -15,12 +16,14 @@ from __future__ import annotations
 
 import math
 import statistics
+from collections.abc import Sequence
 
 import pyarrow.compute as pc
 
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.stats import ShardStats
+from mfsgen.sources.listing import InputImage
 
 # Above this share of failed inputs a shard's failures are the run's problem, not a few bad files.
 MOST_FAILED = 0.9
@@ -60,6 +63,33 @@ def shard_size_warning(inputs: int, samples_per_shard: int, workers: int) -> str
     return (
         f"output.samples_per_shard {samples_per_shard} cuts the {inputs} inputs into {shards} shard{'s' * (shards > 1)}: "
         f"{problem}; the default {DEFAULT_SHARD} makes {default}"
+    )
+
+
+def changed_inputs_warning(layout: OutputLayout, inputs: Sequence[InputImage], samples_per_shard: int) -> str | None:
+    """A line when ``layout`` holds finished shards of an input list other than ``inputs`` (its
+    ``inputs.parquet``, written by the run that made them): each is made again, since its
+    backgrounds were drawn from the whole list, so an image added to a folder of 600,000 half
+    converted redoes the half; None when the list is the same or no shard of it is finished."""
+    if not layout.storage.exists(layout.inputs):
+        return None
+    rows = index_stage.read_parquet(layout.inputs, columns=["root", "source", "error"], store=layout.storage).to_pylist()
+    earlier = [(row["root"], row["source"], row["error"]) for row in rows]
+    now = [(item.root, item.source, item.error) for item in inputs]
+    if earlier == now:
+        return None
+    finished = sum(
+        layout.storage.exists(layout.shard_stats(shard)) for shard in range(math.ceil(len(earlier) / samples_per_shard))
+    )
+    if not finished:
+        return None
+    added, gone = len(set(now) - set(earlier)), len(set(earlier) - set(now))
+    trial = " (after a --limit trial, as meant)" if now[: len(earlier)] == earlier else ""
+    return (
+        f"{layout.root} holds {finished} finished shard{'s' * (finished > 1)} of another input list ({len(earlier)} images; "
+        f"now {len(now)}: {added} added, {gone} gone{', the order changed' * (not added and not gone)}): "
+        f"each is made again{trial}, as its backgrounds were drawn from the whole list; to keep them stop now (Ctrl-C) "
+        "and restore the list, and convert new images into another --out (`mfsgen merge` joins the two)"
     )
 
 

@@ -9,8 +9,9 @@ unrunnable here (a folder on another machine, a zoo model not pulled yet).
 from __future__ import annotations
 
 import fnmatch
+import re
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,14 @@ from mfsgen.runner.manifest import ResolvedManifest, dump, fingerprint
 from mfsgen.runner.run import resume_problem
 from mfsgen.runner.safety import link_problems, output_problems
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, UNLISTED_IMAGE_EXTENSIONS, IngestError, list_inputs
+from mfsgen.sources.listing import (
+    IMAGE_EXTENSIONS,
+    LIST_SUFFIXES,
+    UNLISTED_IMAGE_EXTENSIONS,
+    IngestError,
+    InputImage,
+    list_inputs,
+)
 
 
 @dataclass(frozen=True)
@@ -39,6 +47,8 @@ class InputCount:
     case_only: int = 0  # files of a local folder its glob leaves out for letter case alone
     # files of a local folder without a glob in formats it is not walked for, by extension
     unlisted: Counter[str] = field(default_factory=Counter)
+    # a folder's images by the split its sub-folders name (``train2017/``, ``val/``): `split_folders`
+    splits: Counter[str] = field(default_factory=Counter)
 
     def _hints(self) -> str:
         hints = []
@@ -51,6 +61,12 @@ class InputCount:
             hints.append(
                 f"{sum(self.unlisted.values())} files of formats a folder is not walked for are left out ({kinds}): "
                 "convert them, or list them in a .txt to try them"
+            )
+        if len(self.splits) > 1:
+            folders = ", ".join(f"{name}/ {n}" for name, n in sorted(self.splits.items()))
+            hints.append(
+                f"it holds the images of several splits ({folders}), walked all together: a held-out split "
+                "converted as training data leaks into evaluation; point path at the training split's folder"
             )
         return "".join(f"; {hint}" for hint in hints)
 
@@ -103,8 +119,28 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
             counts.append(InputCount(where, source, error=f"cannot list {path}: {error}"))
             continue
         failures = Counter(image.error_code for image in images if image.error_code)
-        counts.append(InputCount(where, source, len(images), failures, case_only=_case_only(source), unlisted=_unlisted(source)))
+        case_only, unlisted, splits = _case_only(source), _unlisted(source), split_folders(source, images)
+        counts.append(InputCount(where, source, len(images), failures, case_only=case_only, unlisted=unlisted, splits=splits))
     return counts
+
+
+# A folder named for a dataset split: train2017, val, validation, test_images, eval...
+_SPLIT_FOLDER = re.compile(r"(train|training|val|valid|validation|test|testing|eval)([\d_-].*)?", re.IGNORECASE)
+
+
+def split_folders(source: Mapping[str, Any], images: Sequence[InputImage]) -> Counter[str]:
+    """A folder input's images by the first folder of their path inside it named for a dataset
+    split (``train2017``, ``val``, ``test``), for a path given one level too high (COCO's root,
+    with train2017/ and val2017/ beside each other); empty for lists and recipes, which choose
+    their files."""
+    if "recipe" in source or str(source["path"]).lower().endswith(LIST_SUFFIXES):
+        return Counter()
+    found: Counter[str] = Counter()
+    for image in images:
+        split = next((part for part in image.source.split("/")[:-1] if _SPLIT_FOLDER.fullmatch(part)), None)
+        if split is not None:
+            found[split] += 1
+    return found
 
 
 def _unlisted(source: Mapping[str, Any]) -> Counter[str]:

@@ -38,7 +38,7 @@ from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, 
 from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
-from mfsgen.runner.early import first_shard_warnings, shard_size_warning
+from mfsgen.runner.early import changed_inputs_warning, first_shard_warnings, shard_size_warning
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor, network_threads
 from mfsgen.runner.executors.workers import check_workers
@@ -364,9 +364,12 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         safety.check_shared_cache(folder, purpose)
     services = start_up(run_plan, resources)
     inputs = _list_inputs(run_plan, limit)
-    shards = shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs)
-    if shards is not None:
-        log.warning(shards)
+    for warning in (
+        shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
+        changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard),
+    ):
+        if warning is not None:
+            log.warning(warning)
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)
     _write_run_files(run_plan, inputs)
     resources.inputs = tuple(inputs)

@@ -105,3 +105,31 @@ def test_validate_names_a_shard_size_that_idles_the_workers(tmp_path):
     result = CliRunner().invoke(main, ["validate", str(manifest)])
     assert result.exit_code == 0, result.output
     assert "# output.samples_per_shard 4000 cuts the 8000 inputs into 2 shards: only 2 of the 4 workers" in result.stdout
+
+
+def changed_list_lines(caplog) -> list[str]:
+    return [record.getMessage() for record in caplog.records if "of another input list" in record.getMessage()]
+
+
+def test_finished_shards_of_another_input_list_are_named_before_they_are_made_again(tmp_path, caplog):
+    folder = tmp_path / "photos"
+    write_photos(folder, 4)
+    small_run(folder, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=2)
+    (folder / "photo_01.jpg").rename(folder / "photo_99.jpg")  # a renamed file: the same count, another list
+    caplog.clear()
+    summary = small_run(folder, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=2)
+    assert summary["shards_processed"] == 2  # still made again, as before: a warning, not a refusal
+    [line] = changed_list_lines(caplog)
+    assert "holds 2 finished shards of another input list (4 images; now 4: 1 added, 1 gone): each is made again," in line
+    caplog.clear()
+    small_run(folder, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=2)
+    assert changed_list_lines(caplog) == []  # resumed: the list is the one the shards were made from
+
+
+def test_a_limit_trials_shards_made_again_are_named_as_meant(photos, tmp_path, caplog):
+    raw = {"name": "t", "inputs": [{"path": str(photos)}], "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 2}}
+    raw |= {"executor": {"backend": "sequential", "n_jobs": 1}, "images": SMALL, "synthesis": {"max_disparity": [4.0, 12.0]}}
+    run(manifest_module.validate(raw), limit=2, progress=False)
+    run(manifest_module.validate(raw), progress=False)
+    [line] = changed_list_lines(caplog)
+    assert "(2 images; now 4: 2 added, 0 gone): each is made again (after a --limit trial, as meant)" in line

@@ -322,3 +322,18 @@ def test_validate_counts_images_of_formats_a_folder_is_not_walked_for(tmp_path):
     (folder / "a.jpg").unlink()
     none = invoke("validate", str(manifest))
     assert none.exit_code == 1 and f"{folder} lists no images (no file ends in .jpg" in none.stderr and hint in none.stderr
+
+
+def test_validate_names_a_folder_one_level_too_high_that_walks_several_splits(tmp_path):
+    coco = tmp_path / "coco"
+    write_photos(coco / "train2017", 2)
+    write_photos(coco / "val2017", 1)
+    (coco / "annotations").mkdir()
+    cv2.imwrite(str(coco / "annotations" / "x.png"), photo(3))  # not a split: left out of the count
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(coco)}], tmp_path / "out")
+    result = invoke("validate", str(manifest))
+    hint = "it holds the images of several splits (train2017/ 2, val2017/ 1), walked all together"
+    assert result.exit_code == 0 and f"{coco}: 4 images; {hint}" in result.stdout
+    for fine in ({"path": str(coco / "train2017")}, {"path": str(coco), "recipe": "coco2017"}):
+        result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [fine], tmp_path / "out")))
+        assert result.exit_code == 0 and "several splits" not in result.stdout
