@@ -15,6 +15,7 @@ first finished shard's rows and names the mistake then, in one line each.
 from __future__ import annotations
 
 import math
+import shutil
 import statistics
 from collections.abc import Sequence
 
@@ -93,14 +94,15 @@ def changed_inputs_warning(layout: OutputLayout, inputs: Sequence[InputImage], s
     )
 
 
-def first_shard_warnings(layout: OutputLayout, stats: ShardStats, more_to_do: bool) -> list[str]:
+def first_shard_warnings(layout: OutputLayout, stats: ShardStats, remaining: int) -> list[str]:
     """One line per problem that the first shard finished (``stats``, its rows in
-    ``layout.shard_index``) shows for the run: most inputs failed (when shards are ``more_to_do``:
-    the end of a run where all failed says so itself), or its samples' median hole fraction,
-    median largest disparity (px) or median disparity range is out of all use."""
+    ``layout.shard_index``) shows for the run, with ``remaining`` inputs in no finished shard:
+    most inputs failed (while some remain: the end of a run where all failed says so itself),
+    a disk too small for the rest at this shard's bytes per input, or its samples' median hole
+    fraction, median largest disparity (px) or median disparity range is out of all use."""
     where = f"shard {stats.shard} (the first finished, {stats.size} inputs)"
-    warnings = []
-    if more_to_do and stats.failed >= MOST_FAILED * stats.size > 0:
+    warnings = [] if remaining <= 0 else _disk_warnings(layout, stats, remaining)
+    if remaining > 0 and stats.failed >= MOST_FAILED * stats.size > 0:
         codes = ", ".join(f"{code} {n}" for code, n in sorted(stats.failure_codes.items(), key=lambda item: -item[1])[:3])
         warnings.append(
             f"{where}: {stats.failed} of its inputs failed ({codes}); if the rest fail alike the run makes "
@@ -109,6 +111,22 @@ def first_shard_warnings(layout: OutputLayout, stats: ShardStats, more_to_do: bo
     if stats.ok:
         warnings += _sample_warnings(layout, stats.shard, where)
     return warnings
+
+
+def _disk_warnings(layout: OutputLayout, stats: ShardStats, remaining: int) -> list[str]:
+    """A line when the local output's free space is below what ``remaining`` inputs need at the
+    shard's tar bytes per input (a full disk stops the run hours in, on a file being written)."""
+    if not layout.is_local or not stats.tar_bytes:
+        return []
+    per_input = stats.tar_bytes / stats.size
+    need, free = per_input * remaining, shutil.disk_usage(layout.root).free
+    if need <= free:
+        return []
+    return [
+        f"{layout.root}: at shard {stats.shard}'s {per_input / 1e6:.2f} MB per input, the {remaining} inputs to do need "
+        f"about {need / 1e9:.1f} GB and its disk has {free / 1e9:.1f} GB free: the run stops once it is full (a rerun resumes); "
+        "free space now, or stop (Ctrl-C) and choose another --out"
+    ]
 
 
 def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:

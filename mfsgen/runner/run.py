@@ -196,14 +196,21 @@ def run(
         with bar:
             for stats in execute(run_plan, prepared, bar):
                 if len(results) == len(prepared.done):  # the first this run made
-                    for warning in first_shard_warnings(run_plan.layout, stats, len(prepared.tasks) > 1):
-                        log.warning(warning)
+                    _warn_of_first_shard(run_plan, prepared, stats)
                 results.append(stats)
                 failed += stats.failed
                 bar.set_postfix(failed=failed)
         summary = finalise(run_plan, prepared, results, time.perf_counter() - started)
     check_failures(summary, run_plan.manifest.output.max_failed_fraction)
     return summary
+
+
+def _warn_of_first_shard(run_plan: RunPlan, prepared: Prepared, stats: ShardStats) -> None:
+    """Log what the first shard this run made shows of the whole run (`first_shard_warnings`),
+    while the inputs in no finished shard are still to do."""
+    remaining = prepared.context.n_inputs - sum(done.size for done in prepared.done) - stats.size
+    for warning in first_shard_warnings(run_plan.layout, stats, remaining):
+        log.warning(warning)
 
 
 class TooManyFailures(RunError):

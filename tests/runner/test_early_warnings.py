@@ -1,15 +1,19 @@
 """Mistakes that pass every start-up check and show only in the samples are named once the first
-shard is done (mfsgen.runner.early), not left to be found in a finished, useless dataset."""
+shard is done (mfsgen.runner.early), not left to be found in a finished, useless dataset; so are
+a shard size, a changed input list and a disk that cannot hold the run, before any image or at the
+first shard."""
 
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 
 from mfsgen.cli import main
+from mfsgen.runner import early
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.early import shard_size_warning
 from mfsgen.runner.run import run
@@ -133,3 +137,18 @@ def test_a_limit_trials_shards_made_again_are_named_as_meant(photos, tmp_path, c
     run(manifest_module.validate(raw), progress=False)
     [line] = changed_list_lines(caplog)
     assert "(2 images; now 4: 2 added, 0 gone): each is made again (after a --limit trial, as meant)" in line
+
+
+def test_a_disk_too_small_for_the_rest_is_named_after_the_first_shard(photos, tmp_path, caplog, monkeypatch):
+    real = shutil.disk_usage
+
+    def nearly_full(path):
+        return real(path)._replace(free=10_000)  # bytes: less than one shard's tar
+
+    monkeypatch.setattr(early.shutil, "disk_usage", nearly_full)
+    small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=2)
+    [line] = [record.getMessage() for record in caplog.records if "free:" in record.getMessage()]
+    assert "per input, the 2 inputs to do need about" in line and "GB and its disk has 0.0 GB free" in line
+    caplog.clear()
+    small_run(photos, tmp_path / "one", {"max_disparity": [4.0, 12.0]})  # one shard: nothing left to do
+    assert not [record for record in caplog.records if "free:" in record.getMessage()]
