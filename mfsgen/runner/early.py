@@ -132,7 +132,11 @@ def _disk_warnings(layout: OutputLayout, stats: ShardStats, remaining: int) -> l
 def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
     """A line when the shard's samples are mostly holes, have no parallax or flat disparity."""
     rows = index_stage.read_table(layout.shard_index(shard), store=layout.storage)
-    ok = rows.filter(pc.equal(rows["status"], "ok"))
+    columns = ("hole_fraction", "disp_min", "disp_max", "width")
+    # a step of one's own may leave a statistic out (null): only samples with all of them count
+    ok = rows.filter(pc.equal(rows["status"], "ok")).select(columns).drop_null()
+    if not ok.num_rows:
+        return []
     holes, largest, width = (statistics.median(ok[column].to_pylist()) for column in ("hole_fraction", "disp_max", "width"))
     pairs = zip(ok["disp_min"].to_pylist(), ok["disp_max"].to_pylist(), strict=True)
     spread = statistics.median((high - low) / high if high > 0 else 0.0 for low, high in pairs)

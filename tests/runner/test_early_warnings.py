@@ -9,6 +9,7 @@ import json
 import shutil
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from click.testing import CliRunner
 
@@ -17,6 +18,9 @@ from mfsgen.runner import early
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.early import shard_size_warning
 from mfsgen.runner.run import run
+from mfsgen.shards import index as index_stage
+from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.stats import ShardStats
 from tests.helpers.photos import write_photos
 
 # Images of 96 px at most, a crop that fits them: a run of a few images takes a second or two.
@@ -152,3 +156,11 @@ def test_a_disk_too_small_for_the_rest_is_named_after_the_first_shard(photos, tm
     caplog.clear()
     small_run(photos, tmp_path / "one", {"max_disparity": [4.0, 12.0]})  # one shard: nothing left to do
     assert not [record for record in caplog.records if "free:" in record.getMessage()]
+
+
+def test_samples_without_statistics_warn_of_nothing(tmp_path):
+    layout = OutputLayout(str(tmp_path / "out"))
+    rows = [{"status": "ok", "hole_fraction": None, "disp_min": None, "disp_max": None, "width": 96}]
+    index_stage.write_table(pa.Table.from_pylist(rows, schema=index_stage.SCHEMA), layout.shard_index(0))
+    stats = ShardStats(shard=0, range=(0, 1), fingerprint="f", inputs_sha256="i", ok=1)
+    assert early.first_shard_warnings(layout, stats, remaining=0) == []  # a step of one's own may leave them null
