@@ -85,10 +85,14 @@ def changed_inputs_warning(layout: OutputLayout, inputs: Sequence[InputImage], s
     if not finished:
         return None
     added, gone = len(set(now) - set(earlier)), len(set(earlier) - set(now))
+    if [source for _, source, _ in now] == [source for _, source, _ in earlier]:
+        change = f"the same files under another root, {earlier[0][0]} before: moved?"  # roots are in the digest
+    else:
+        change = f"{added} added, {gone} gone{', the order changed' * (not added and not gone)}"
     trial = " (after a --limit trial, as meant)" if now[: len(earlier)] == earlier else ""
     return (
         f"{layout.root} holds {finished} finished shard{'s' * (finished > 1)} of another input list ({len(earlier)} images; "
-        f"now {len(now)}: {added} added, {gone} gone{', the order changed' * (not added and not gone)}): "
+        f"now {len(now)}: {change}): "
         f"each is made again{trial}, as its backgrounds were drawn from the whole list; to keep them stop now (Ctrl-C) "
         "and restore the list, and convert new images into another --out (`mfsgen merge` joins the two)"
     )

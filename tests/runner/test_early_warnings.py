@@ -134,6 +134,18 @@ def test_finished_shards_of_another_input_list_are_named_before_they_are_made_ag
     assert changed_list_lines(caplog) == []  # resumed: the list is the one the shards were made from
 
 
+def test_a_list_whose_files_moved_is_named_as_moved(tmp_path, caplog):
+    listing = tmp_path / "lists" / "list.txt"  # a manifest naming a folder that moved is another manifest: refused
+    listing.parent.mkdir()
+    listing.write_text("".join(f"{path}\n" for path in write_photos(tmp_path / "a", 2)))
+    small_run(listing, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=1)
+    (tmp_path / "a").rename(tmp_path / "b")
+    listing.write_text(listing.read_text().replace(f"{tmp_path / 'a'}", f"{tmp_path / 'b'}"))
+    small_run(listing, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=1)
+    [line] = changed_list_lines(caplog)
+    assert f"(2 images; now 2: the same files under another root, {tmp_path / 'a'} before: moved?)" in line
+
+
 def test_a_limit_trials_shards_made_again_are_named_as_meant(photos, tmp_path, caplog):
     raw = {"name": "t", "inputs": [{"path": str(photos)}], "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 2}}
     raw |= {"executor": {"backend": "sequential", "n_jobs": 1}, "images": SMALL, "synthesis": {"max_disparity": [4.0, 12.0]}}
