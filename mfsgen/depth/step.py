@@ -18,6 +18,7 @@ from mfsgen.common.settings import to_dict
 from mfsgen.common.steps import Sample, Service, ServiceSetup, StartUpError, Step, StepResources
 from mfsgen.depth import builtin, zoo
 from mfsgen.depth.depth_pass import depth_service
+from mfsgen.depth.kinds import DepthKind
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model
 from mfsgen.depth.settings import PRECOMPUTED, DepthSettings
 from mfsgen.depth.sources import DepthSource, FileSource, NetworkSource
@@ -40,6 +41,16 @@ def network(settings: DepthSettings, resources: StepResources) -> DepthModel:
 
     key = ("depth", json.dumps(to_dict(settings), sort_keys=True), resources.threads, resources.cache_dirs["depth"])
     return resources.shared(key, load)
+
+
+def depth_kind(settings: DepthSettings, resources: StepResources) -> DepthKind:
+    """What the depth of ``settings`` is for every sample, known before any image: the kind of
+    its precomputed files, else of its network's output (loaded once per process, `network`):
+    ``metric_depth``, ``disparity`` or relative ``inverse_depth``. Raises ModelSpecError /
+    FileNotFoundError as `network`."""
+    if settings.precomputed is not None:
+        return settings.precomputed.kind
+    return network(settings, resources).kind
 
 
 class DepthStep(Step):

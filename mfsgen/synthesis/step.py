@@ -9,11 +9,33 @@ from typing import Any
 from mfsgen.common.failures import SampleError
 from mfsgen.common.steps import Sample, SampleStep, Service, ServiceSetup, StartUpError, StepResources, guarded
 from mfsgen.depth import zoo
+from mfsgen.depth.settings import DepthSettings
+from mfsgen.depth.step import depth_kind
 from mfsgen.images.step import CollectionImages, ImageLoader, ImageSettings
 from mfsgen.onnx.tensors import ModelSpecError
 from mfsgen.synthesis.inpaint_model import FillLater, Inpainter, check_inpaint_model, model_fill, run_inpainter
 from mfsgen.synthesis.inpaint_pass import inpaint_service
 from mfsgen.synthesis.methods import METHODS, get_method
+
+
+def _check_metric_depth(settings: Any, resources: StepResources) -> None:
+    """``rule: metric`` (d = f B / Z) needs depth in metres (or pixel disparity, used as is): with
+    the run's depth step relative, every sample would fail as ``synthesis.invalid`` after its
+    depth was computed, so the run stops before any image. Raises StartUpError. A depth step of
+    one's own says its kind only per sample, and is left to that."""
+    depth = resources.settings.get("depth")
+    if getattr(settings, "rule", None) != "metric" or not isinstance(depth, DepthSettings):
+        return
+    kind = depth_kind(depth, resources)
+    if kind not in ("metric_depth", "disparity"):
+        given = (
+            f"depth.precomputed.kind {kind}" if depth.precomputed is not None else f"depth.model {depth.model} (relative depth)"
+        )
+        raise StartUpError(
+            f"synthesis.rule: 'metric' (d = f B / Z) needs depth in metres, and {given} gives none: every sample "
+            "would fail as synthesis.invalid; use a metric model (spec output_kind: metric_depth) or files of kind "
+            "metric_depth, or another rule"
+        )
 
 
 class SynthesisStep(SampleStep):
@@ -100,6 +122,7 @@ class SynthesisStep(SampleStep):
             check_inpaint_model(settings, resources)
         except (ModelSpecError, FileNotFoundError) as error:
             raise StartUpError(f"synthesis.inpaint_model: {error}") from error
+        _check_metric_depth(settings, resources)
 
     @classmethod
     def service(cls, settings: Any, resources: StepResources, setup: ServiceSetup) -> Service | None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -400,6 +401,25 @@ def test_summary_counts_images_per_dataset_and_warns_about_incomplete_recipes(tm
     summary = run(make_manifest([{"path": str(coco), "recipe": "coco2017"}], tmp_path / "out"), progress=False)
     assert summary["datasets"] == {"coco2017": {"images": 2, "paper_count": 118_287}}
     assert "recipe coco2017 listed 2 images" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("depth", "given"),
+    [
+        ({}, "depth.model builtin (relative depth)"),
+        (
+            {"model": "precomputed", "precomputed": {"pattern": "/nowhere/{stem}.npy", "kind": "depth"}},
+            "depth.precomputed.kind depth",
+        ),
+    ],
+)
+def test_metric_rule_with_relative_depth_stops_before_any_image(tmp_path, depth, given):
+    folder = tmp_path / "photos"
+    write_photos(folder, 2)
+    manifest = make_manifest([{"path": str(folder)}], tmp_path / "out", depth=depth, synthesis={"rule": "metric"})
+    with pytest.raises(RunError, match=f"synthesis.rule: 'metric' .* needs depth in metres, and {re.escape(given)} gives none"):
+        run(manifest, progress=False)
+    assert not (tmp_path / "out" / "shards").exists()  # before any image: every one would fail as synthesis.invalid
 
 
 def test_metric_rule_takes_the_focal_length_from_exif_else_the_fov(tmp_path):
