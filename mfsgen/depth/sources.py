@@ -4,11 +4,12 @@ cache a depth pass filled), one class each behind :class:`DepthSource`."""
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Protocol
 
 from mfsgen.common.steps import DepthInfo, InputRecord, Sample, prepared_images
 from mfsgen.depth.onnx_model import DepthModel, DepthPrediction
-from mfsgen.depth.precomputed import load_precomputed, match_image_size
+from mfsgen.depth.precomputed import load_precomputed, match_image_size, resolve_pattern
 from mfsgen.depth.settings import PRECOMPUTED, PrecomputedSettings
 
 
@@ -77,11 +78,38 @@ class FileSource:
     def __init__(self, settings: PrecomputedSettings, inputs: Sequence[InputRecord]) -> None:
         self.settings = settings
         self.inputs = inputs
+        self._sharing: dict[int, list[int]] | None = None
+
+    def _sharers(self, index: int) -> list[int]:
+        """The inputs (input ``index`` among them) whose images the pattern gives one file, when
+        it gives it to more than one (a ``{stem}`` pattern over folders that reuse names: each of
+        KITTI's drives has a 0000000000.png); empty otherwise. Found over the whole list once."""
+        if self._sharing is None:
+            users: dict[Path, list[int]] = {}
+            for item in self.inputs:
+                if item.error is None:  # an entry the listing ruled out reads no file
+                    try:
+                        users.setdefault(resolve_pattern(self.settings.pattern, item.path, item.root), []).append(item.index)
+                    except ValueError:
+                        continue  # that input's own failure, reported when it is made
+            self._sharing = {i: group for group in users.values() if len(group) > 1 for i in group}
+        return self._sharing.get(index, [])
 
     def predict(self, samples: Sequence[Sample]) -> None:
         files = self.settings
         for sample in samples:
             item = self.inputs[sample.index]
+            sharers = self._sharers(sample.index)
+            if sharers:
+                other = self.inputs[next(i for i in sharers if i != sample.index)]
+                more = f" and {len(sharers) - 2} more" if len(sharers) > 2 else ""
+                sample.fail(
+                    "depth",
+                    "depth.ambiguous",
+                    f"depth.precomputed.pattern {files.pattern!r} gives this image the same file as {other.source} "
+                    f"(input {other.index}){more}: name the files by {{relpath}}",
+                )
+                continue
             try:
                 raw = load_precomputed(files.pattern, files.kind, item.path, item.root, files.scale)
                 sample.depth = match_image_size(raw, prepared_images([sample])[0].shape[:2], files.kind)

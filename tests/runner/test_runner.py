@@ -329,6 +329,26 @@ def test_precomputed_pixel_disparity_is_used_as_is(tmp_path):
     assert row["scale"] == pytest.approx(60, abs=0.05)  # no random scale was drawn
 
 
+def test_precomputed_files_a_pattern_gives_several_images_are_failure_rows(tmp_path):
+    folder = tmp_path / "drives"  # KITTI-like: every drive's frames are 0000.jpg, 0001.jpg...
+    write_photos(folder / "drive_a", 2)
+    write_photos(folder / "drive_b", 1, start_seed=5)
+    maps = tmp_path / "gt"
+    maps.mkdir()
+    for i in range(2):
+        np.save(maps / f"photo_{i:02d}.npy", np.repeat(np.linspace(20, 60, 400, dtype=np.float32)[:, None], 640, 1))
+    depth = {"model": "precomputed", "precomputed": {"pattern": str(maps / "{stem}.npy"), "kind": "disparity"}}
+    run(make_manifest([{"path": str(folder)}], tmp_path / "out", depth=depth), progress=False)
+    rows = {r["source"]: r for r in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
+    assert rows["drive_a/photo_01.jpg"]["status"] == "ok"  # its file is its own
+    for source, other in (
+        ("drive_a/photo_00.jpg", "drive_b/photo_00.jpg (input 2)"),
+        ("drive_b/photo_00.jpg", "drive_a/photo_00.jpg (input 0)"),
+    ):
+        assert rows[source]["error_code"] == "depth.ambiguous"
+        assert f"gives this image the same file as {other}: name the files by {{relpath}}" in rows[source]["error"]
+
+
 def test_an_unexpected_error_on_one_image_becomes_a_failure_row(tmp_path, monkeypatch):
     from mfsgen.images.step import ImageLoader
 
