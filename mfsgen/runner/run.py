@@ -490,18 +490,22 @@ def _dataset_counts(sources: list[dict[str, Any]], inputs: list[InputImage], lim
     """Images per dataset, beside the paper's count for recipes; warns when a recipe's root looks
     incomplete (a partial download lists far fewer images than the paper converted)."""
     counts = Counter(item.dataset for item in inputs)
+    # what the listing already rules out is no image (DIW's CSV names files a partial download lacks)
+    found = Counter(item.dataset for item in inputs if item.error_code is None)
     datasets = {}
     for source in sources:
         name = dataset_name(source)
         recipe = RECIPES.get(source.get("recipe", ""))
         paper = recipe.paper_count if recipe else None
         datasets[name] = {"images": counts.get(name, 0), "paper_count": paper}
-        if recipe is not None and paper and not limited and counts.get(name, 0) < 0.99 * paper:
+        if recipe is not None and paper and not limited and found.get(name, 0) < 0.99 * paper:
+            ruled_out = counts.get(name, 0) - found.get(name, 0)
             log.warning(
-                "recipe %s listed %d images under %s; the paper's collection has %d: is the dataset complete?",
+                "recipe %s listed %d images under %s%s; the paper's collection has %d: is the dataset complete?",
                 recipe.name,
-                counts.get(name, 0),
+                found.get(name, 0),
                 source["path"],
+                f" (and {ruled_out} entries the listing rules out, list.missing...)" if ruled_out else "",
                 paper,
             )
     return datasets

@@ -423,6 +423,17 @@ def test_summary_counts_images_per_dataset_and_warns_about_incomplete_recipes(tm
     assert "recipe coco2017 listed 2 images" in caplog.text
 
 
+def test_a_recipe_whose_list_names_files_that_are_not_there_is_warned_of(caplog):
+    from mfsgen.runner.run import _dataset_counts
+    from mfsgen.sources.listing import InputImage
+
+    # DIW's CSV lists 415,772 images; a partial download holds 2 of them: the rest are list.missing rows
+    inputs = [InputImage(i, "/data/diw", f"{i}.jpg", "diw", *(("gone", "list.missing") if i > 1 else ())) for i in range(415_000)]
+    datasets = _dataset_counts([{"path": "/data/diw", "recipe": "diw"}], inputs, limited=False)
+    assert datasets == {"diw": {"images": 415_000, "paper_count": 415_772}}  # the summary's count is unchanged
+    assert "recipe diw listed 2 images under /data/diw (and 414998 entries the listing rules out" in caplog.text
+
+
 @pytest.mark.parametrize(
     ("depth", "given"),
     [
