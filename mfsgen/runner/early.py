@@ -135,8 +135,9 @@ def _disk_warnings(layout: OutputLayout, stats: ShardStats, remaining: int) -> l
 
 def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
     """A line when the shard's samples are mostly holes, have no parallax or flat disparity."""
-    rows = index_stage.read_table(layout.shard_index(shard), store=layout.storage)
     columns = ("hole_fraction", "disp_min", "disp_max", "width")
+    # only these columns: the whole table would need every member a step of one's own registers
+    rows = index_stage.read_parquet(layout.shard_index(shard), columns=["status", *columns], store=layout.storage)
     # a step of one's own may leave a statistic out (null): only samples with all of them count
     ok = rows.filter(pc.equal(rows["status"], "ok")).select(columns).drop_null()
     if not ok.num_rows:
