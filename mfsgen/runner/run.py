@@ -38,6 +38,7 @@ from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, 
 from mfsgen.common.storage import Storage
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
+from mfsgen.runner.early import changed_inputs_warning, first_shard_warnings, shard_size_warning
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor, network_threads
 from mfsgen.runner.executors.workers import check_workers
@@ -194,12 +195,22 @@ def run(
         bar = progress_bar(prepared.context.n_inputs, sum(s.size for s in prepared.done), enabled=progress)
         with bar:
             for stats in execute(run_plan, prepared, bar):
+                if len(results) == len(prepared.done):  # the first this run made
+                    _warn_of_first_shard(run_plan, prepared, stats)
                 results.append(stats)
                 failed += stats.failed
                 bar.set_postfix(failed=failed)
         summary = finalise(run_plan, prepared, results, time.perf_counter() - started)
     check_failures(summary, run_plan.manifest.output.max_failed_fraction)
     return summary
+
+
+def _warn_of_first_shard(run_plan: RunPlan, prepared: Prepared, stats: ShardStats) -> None:
+    """Log what the first shard this run made shows of the whole run (`first_shard_warnings`),
+    while the inputs in no finished shard are still to do."""
+    remaining = prepared.context.n_inputs - sum(done.size for done in prepared.done) - stats.size
+    for warning in first_shard_warnings(run_plan.layout, stats, remaining):
+        log.warning(warning)
 
 
 class TooManyFailures(RunError):
@@ -360,6 +371,12 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         safety.check_shared_cache(folder, purpose)
     services = start_up(run_plan, resources)
     inputs = _list_inputs(run_plan, limit)
+    for warning in (
+        shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
+        changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard),
+    ):
+        if warning is not None:
+            log.warning(warning)
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)
     _write_run_files(run_plan, inputs)
     resources.inputs = tuple(inputs)
@@ -473,18 +490,22 @@ def _dataset_counts(sources: list[dict[str, Any]], inputs: list[InputImage], lim
     """Images per dataset, beside the paper's count for recipes; warns when a recipe's root looks
     incomplete (a partial download lists far fewer images than the paper converted)."""
     counts = Counter(item.dataset for item in inputs)
+    # what the listing already rules out is no image (DIW's CSV names files a partial download lacks)
+    found = Counter(item.dataset for item in inputs if item.error_code is None)
     datasets = {}
     for source in sources:
         name = dataset_name(source)
         recipe = RECIPES.get(source.get("recipe", ""))
         paper = recipe.paper_count if recipe else None
         datasets[name] = {"images": counts.get(name, 0), "paper_count": paper}
-        if recipe is not None and paper and not limited and counts.get(name, 0) < 0.99 * paper:
+        if recipe is not None and paper and not limited and found.get(name, 0) < 0.99 * paper:
+            ruled_out = counts.get(name, 0) - found.get(name, 0)
             log.warning(
-                "recipe %s listed %d images under %s; the paper's collection has %d: is the dataset complete?",
+                "recipe %s listed %d images under %s%s; the paper's collection has %d: is the dataset complete?",
                 recipe.name,
-                counts.get(name, 0),
+                found.get(name, 0),
                 source["path"],
+                f" (and {ruled_out} entries the listing rules out, list.missing...)" if ruled_out else "",
                 paper,
             )
     return datasets

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -328,6 +329,26 @@ def test_precomputed_pixel_disparity_is_used_as_is(tmp_path):
     assert row["scale"] == pytest.approx(60, abs=0.05)  # no random scale was drawn
 
 
+def test_precomputed_files_a_pattern_gives_several_images_are_failure_rows(tmp_path):
+    folder = tmp_path / "drives"  # KITTI-like: every drive's frames are 0000.jpg, 0001.jpg...
+    write_photos(folder / "drive_a", 2)
+    write_photos(folder / "drive_b", 1, start_seed=5)
+    maps = tmp_path / "gt"
+    maps.mkdir()
+    for i in range(2):
+        np.save(maps / f"photo_{i:02d}.npy", np.repeat(np.linspace(20, 60, 400, dtype=np.float32)[:, None], 640, 1))
+    depth = {"model": "precomputed", "precomputed": {"pattern": str(maps / "{stem}.npy"), "kind": "disparity"}}
+    run(make_manifest([{"path": str(folder)}], tmp_path / "out", depth=depth), progress=False)
+    rows = {r["source"]: r for r in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
+    assert rows["drive_a/photo_01.jpg"]["status"] == "ok"  # its file is its own
+    for source, other in (
+        ("drive_a/photo_00.jpg", "drive_b/photo_00.jpg (input 2)"),
+        ("drive_b/photo_00.jpg", "drive_a/photo_00.jpg (input 0)"),
+    ):
+        assert rows[source]["error_code"] == "depth.ambiguous"
+        assert f"gives this image the same file as {other}: name the files by {{relpath}}" in rows[source]["error"]
+
+
 def test_an_unexpected_error_on_one_image_becomes_a_failure_row(tmp_path, monkeypatch):
     from mfsgen.images.step import ImageLoader
 
@@ -400,6 +421,36 @@ def test_summary_counts_images_per_dataset_and_warns_about_incomplete_recipes(tm
     summary = run(make_manifest([{"path": str(coco), "recipe": "coco2017"}], tmp_path / "out"), progress=False)
     assert summary["datasets"] == {"coco2017": {"images": 2, "paper_count": 118_287}}
     assert "recipe coco2017 listed 2 images" in caplog.text
+
+
+def test_a_recipe_whose_list_names_files_that_are_not_there_is_warned_of(caplog):
+    from mfsgen.runner.run import _dataset_counts
+    from mfsgen.sources.listing import InputImage
+
+    # DIW's CSV lists 415,772 images; a partial download holds 2 of them: the rest are list.missing rows
+    inputs = [InputImage(i, "/data/diw", f"{i}.jpg", "diw", *(("gone", "list.missing") if i > 1 else ())) for i in range(415_000)]
+    datasets = _dataset_counts([{"path": "/data/diw", "recipe": "diw"}], inputs, limited=False)
+    assert datasets == {"diw": {"images": 415_000, "paper_count": 415_772}}  # the summary's count is unchanged
+    assert "recipe diw listed 2 images under /data/diw (and 414998 entries the listing rules out" in caplog.text
+
+
+@pytest.mark.parametrize(
+    ("depth", "given"),
+    [
+        ({}, "depth.model builtin (relative depth)"),
+        (
+            {"model": "precomputed", "precomputed": {"pattern": "/nowhere/{stem}.npy", "kind": "depth"}},
+            "depth.precomputed.kind depth",
+        ),
+    ],
+)
+def test_metric_rule_with_relative_depth_stops_before_any_image(tmp_path, depth, given):
+    folder = tmp_path / "photos"
+    write_photos(folder, 2)
+    manifest = make_manifest([{"path": str(folder)}], tmp_path / "out", depth=depth, synthesis={"rule": "metric"})
+    with pytest.raises(RunError, match=f"synthesis.rule: 'metric' .* needs depth in metres, and {re.escape(given)} gives none"):
+        run(manifest, progress=False)
+    assert not (tmp_path / "out" / "shards").exists()  # before any image: every one would fail as synthesis.invalid
 
 
 def test_metric_rule_takes_the_focal_length_from_exif_else_the_fov(tmp_path):
