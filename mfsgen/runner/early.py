@@ -67,17 +67,20 @@ def shard_size_warning(inputs: int, samples_per_shard: int, workers: int) -> str
     )
 
 
-def changed_inputs_warning(layout: OutputLayout, inputs: Sequence[InputImage], samples_per_shard: int) -> str | None:
+def changed_inputs_warning(
+    layout: OutputLayout, inputs: Sequence[InputImage], samples_per_shard: int, after_trial: bool = False
+) -> str | None:
     """A line when ``layout`` holds finished shards of an input list other than ``inputs`` (its
     ``inputs.parquet``, written by the run that made them): each is made again, since its
     backgrounds were drawn from the whole list, so an image added to a folder of 600,000 half
-    converted redoes the half; None when the list is the same or no shard of it is finished."""
+    converted redoes the half; None when the list is the same, when no shard of it is finished,
+    or when the shards are a --limit trial's (``after_trial``) of the start of ``inputs``."""
     if not layout.storage.exists(layout.inputs):
         return None
     rows = index_stage.read_parquet(layout.inputs, columns=["root", "source", "error"], store=layout.storage).to_pylist()
     earlier = [(row["root"], row["source"], row["error"]) for row in rows]
     now = [(item.root, item.source, item.error) for item in inputs]
-    if earlier == now:
+    if earlier == now or (after_trial and now[: len(earlier)] == earlier):
         return None
     finished = sum(
         layout.storage.exists(layout.shard_stats(shard)) for shard in range(math.ceil(len(earlier) / samples_per_shard))
@@ -89,11 +92,10 @@ def changed_inputs_warning(layout: OutputLayout, inputs: Sequence[InputImage], s
         change = f"the same files under another root, {earlier[0][0]} before: moved?"  # roots are in the digest
     else:
         change = f"{added} added, {gone} gone{', the order changed' * (not added and not gone)}"
-    trial = " (after a --limit trial, as meant)" if now[: len(earlier)] == earlier else ""
     return (
         f"{layout.root} holds {finished} finished shard{'s' * (finished > 1)} of another input list ({len(earlier)} images; "
         f"now {len(now)}: {change}): "
-        f"each is made again{trial}, as its backgrounds were drawn from the whole list; to keep them stop now (Ctrl-C) "
+        f"each is made again, as its backgrounds were drawn from the whole list; to keep them stop now (Ctrl-C) "
         "and restore the list, and convert new images into another --out (`mfsgen merge` joins the two)"
     )
 

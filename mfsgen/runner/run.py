@@ -305,10 +305,13 @@ def _list_inputs(run_plan: RunPlan, limit: int | None) -> list[InputImage]:
     return inputs
 
 
-def _write_run_files(run_plan: RunPlan, inputs: list[InputImage]) -> None:
-    """run.json (the fingerprint), the resolved manifest and the input list; stale temporaries go."""
+def _write_run_files(run_plan: RunPlan, inputs: list[InputImage], limit: int | None) -> None:
+    """run.json (the fingerprint, and a --limit trial's limit, after which the run of all the
+    inputs makes the trial's shards again without a warning), the resolved manifest and the
+    input list; stale temporaries go."""
     layout = run_plan.layout
     recorded = {"fingerprint": run_plan.fingerprint, "network_threads": run_plan.network_threads}
+    recorded |= {} if limit is None else {"limit": limit}
     layout.storage.put_bytes(layout.run_marker, json.dumps(recorded).encode())
     layout.storage.put_bytes(layout.resolved_manifest, manifest_module.dump(run_plan.manifest).encode())
     columns = ("index", "root", "source", "dataset", "error", "error_code")
@@ -353,8 +356,9 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     """Check the folder, load the model, list the inputs, write the run's files, and sort the
     shards into those to do and those complete."""
     layout, manifest = run_plan.layout, run_plan.manifest
-    if layout.storage.exists(layout.run_marker):
-        problem = resume_problem(_recorded_run(layout), run_plan.fingerprint, run_plan.network_threads)
+    recorded = _recorded_run(layout) if layout.storage.exists(layout.run_marker) else {}
+    if recorded:
+        problem = resume_problem(recorded, run_plan.fingerprint, run_plan.network_threads)
         if problem is not None:
             raise RunError(f"{run_plan.out} {problem}; rerun with --overwrite to replace it, or choose another --out")
     settings = {step.name: step.settings for step in manifest.steps}
@@ -373,12 +377,12 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     inputs = _list_inputs(run_plan, limit)
     for warning in (
         shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
-        changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard),
+        changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard, after_trial="limit" in recorded),
     ):
         if warning is not None:
             log.warning(warning)
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)
-    _write_run_files(run_plan, inputs)
+    _write_run_files(run_plan, inputs, limit)
     resources.inputs = tuple(inputs)
     context = run_plan.context(inputs)
     adopt_process_resources(context, resources)

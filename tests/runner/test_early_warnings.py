@@ -146,13 +146,22 @@ def test_a_list_whose_files_moved_is_named_as_moved(tmp_path, caplog):
     assert f"(2 images; now 2: the same files under another root, {tmp_path / 'a'} before: moved?)" in line
 
 
-def test_a_limit_trials_shards_made_again_are_named_as_meant(photos, tmp_path, caplog):
+def test_a_limit_trials_shards_are_made_again_without_a_warning(tmp_path, caplog):
+    photos = tmp_path / "photos"
+    write_photos(photos, 4)
     raw = {"name": "t", "inputs": [{"path": str(photos)}], "output": {"dir": str(tmp_path / "out"), "samples_per_shard": 2}}
     raw |= {"executor": {"backend": "sequential", "n_jobs": 1}, "images": SMALL, "synthesis": {"max_disparity": [4.0, 12.0]}}
     run(manifest_module.validate(raw), limit=2, progress=False)
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["limit"] == 2
+    summary = run(manifest_module.validate(raw), progress=False)
+    assert summary["shards_processed"] == 2 and changed_list_lines(caplog) == []  # the README's trial, then the run
+    assert "limit" not in json.loads((tmp_path / "out" / "run.json").read_text())
+    # the same start of the list without a trial before: images added (whose names sort last) are named
+    shutil.copy(write_photos(tmp_path / "more", 1, start_seed=9)[0], photos / "photo_99.jpg")
+    caplog.clear()
     run(manifest_module.validate(raw), progress=False)
     [line] = changed_list_lines(caplog)
-    assert "(2 images; now 4: 2 added, 0 gone): each is made again (after a --limit trial, as meant)" in line
+    assert "(4 images; now 5: 1 added, 0 gone): each is made again," in line
 
 
 def test_a_disk_too_small_for_the_rest_is_named_after_the_first_shard(photos, tmp_path, caplog, monkeypatch):
