@@ -314,6 +314,34 @@ def test_a_ctrl_c_while_a_local_dask_cluster_starts_or_closes_comes_once_it_is_k
     assert executor._cluster is started
 
 
+def test_a_ctrl_c_while_ray_connects_or_disconnects_comes_once_the_connection_is_kept_or_closed(monkeypatch):
+    """Interrupted inside ray.init, the connection was lost to the run's stop(), which never shut
+    it down: the process crashed at its exit (SIGSEGV in Ray's exit handler, after the run's
+    line) and a cluster started here left its agents running. Its shutdown is not cut short either."""
+    ray = pytest.importorskip("ray")
+    from mfsgen.runner.executors.ray import RayExecutor
+
+    calls = []
+
+    def interrupted(name: str) -> Callable[..., None]:
+        def call(**_: Any) -> None:
+            os.kill(os.getpid(), signal.SIGINT)
+            sum(range(100_000))  # bytecode, where Python raises a KeyboardInterrupt it has
+            calls.append(name)
+
+        return call
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", interrupted("init"))
+    monkeypatch.setattr(ray, "shutdown", interrupted("shutdown"))
+    executor = RayExecutor(1, 1, WorkerSetup(os.getpid()), "local")
+    with pytest.raises(KeyboardInterrupt):
+        executor.connect()
+    with pytest.raises(KeyboardInterrupt):
+        executor.stop()
+    assert calls == ["init", "shutdown"] and executor._ray is None
+
+
 def test_a_dask_address_where_no_scheduler_answers_names_the_setting():
     dask = pytest.importorskip("dask")
     from mfsgen.runner.executors.dask import DaskExecutor

@@ -21,14 +21,17 @@ import socket
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
 
+from mfsgen.common.parent_watch import ctrl_c_deferred
 from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 
 log = logging.getLogger("mfsgen")
 # Ray's own address words: find a running cluster (RAY_ADDRESS included), or start one here.
 AUTO, LOCAL = "auto", "local"
+CLIENT = "ray://"  # how a Ray Client server's address starts
 # Seconds the cluster has to place the network actors and open their sessions (a model loading
 # onto a GPU takes a while; an actor that cannot be placed waits for ever otherwise).
 ACTOR_START_SECONDS = 600
@@ -137,6 +140,12 @@ class RayNetworks:
         self.actors = ()
 
 
+def _ray_client(address: str) -> bool:
+    """Whether ``ray.init(address)`` joins through Ray Client (``ray://``, ``auto`` read as
+    ray.init reads it: RAY_ADDRESS's when set), which starts no Ray core worker in this process."""
+    return ((os.environ.get("RAY_ADDRESS") or AUTO) if address == AUTO else address).startswith(CLIENT)
+
+
 def _reach_head(address: str) -> None:
     """Raise ConnectionError unless the head that ``ray.init(address)`` would join (``auto``
     resolved as Ray does) accepts a TCP connection within HEAD_CONNECT_SECONDS; Ray Client
@@ -145,9 +154,7 @@ def _reach_head(address: str) -> None:
         from ray._private.services import canonicalize_bootstrap_address
     except ImportError:  # moved in another Ray release: ray.init's own retries remain
         return
-    if address == AUTO:  # as ray.init reads it (a Ray Client address included)
-        address = os.environ.get("RAY_ADDRESS") or AUTO
-    if address.startswith("ray://"):
+    if _ray_client(address):
         return
     head = canonicalize_bootstrap_address(address)  # host:port, None for a cluster started here
     if head is None:
@@ -214,12 +221,23 @@ class RayExecutor(Executor[R]):
         try:
             if self._joined:
                 _reach_head(address)
-                ray.init(
-                    address=address, num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False
-                )
+            # A Ctrl-C inside ray.init left its core worker half made, which stop() never shut down:
+            # the process crashed at its exit (Ray's exit handler racing its threads: SIGSEGV after
+            # the run's last line), and a cluster started here left its agents running. It comes
+            # once the connection is kept for stop(). Ray Client starts no core worker, and its
+            # connection may wait 30 s for a server that is not there: a Ctrl-C stops that at once.
+            with nullcontext() if _ray_client(address) else ctrl_c_deferred():
+                if self._joined:
+                    ray.init(
+                        address=address,
+                        num_cpus=cpus,
+                        include_dashboard=False,
+                        logging_level=logging.WARNING,
+                        log_to_driver=False,
+                    )
+                self._ray, self._pending = ray, {}
         except (ConnectionError, RuntimeError, ValueError) as error:
             raise ExecutorError(f"executor.address {address!r}: cannot join a Ray cluster: {error}") from error
-        self._ray, self._pending = ray, {}
         log.info("ray cluster: %s, %d CPUs", address, int(ray.cluster_resources().get("CPU", 0)))
         return ray
 
@@ -246,13 +264,15 @@ class RayExecutor(Executor[R]):
     def stop(self) -> None:
         if self._ray is None:
             return
-        for ref in list(self._pending):
-            self._ray.cancel(ref, force=True)
-        if self._networks is not None:
-            self._networks.stop()
-        if self._joined:
-            self._ray.shutdown()  # leaves a cluster this run joined running; ends one it started
-        self._ray = self._task = None
+        # a Ctrl-C half-way left the core worker to the crash at exit above: it comes once stopped
+        with ctrl_c_deferred():
+            for ref in list(self._pending):
+                self._ray.cancel(ref, force=True)
+            if self._networks is not None:
+                self._networks.stop()
+            if self._joined:
+                self._ray.shutdown()  # leaves a cluster this run joined running; ends one it started
+            self._ray = self._task = None
 
     def submit(self, call: Callable[..., R], *args: Any) -> Future[R]:
         assert self._task is not None, "submit() outside the executor's block"
