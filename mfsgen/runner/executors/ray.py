@@ -146,6 +146,23 @@ def _ray_client(address: str) -> bool:
     return ((os.environ.get("RAY_ADDRESS") or AUTO) if address == AUTO else address).startswith(CLIENT)
 
 
+def _without_token_note(record: logging.LogRecord) -> bool:
+    """False for Ray's note that the cluster it starts (or finds on this machine) checks a token,
+    and how to opt out: a line on every run's terminal that its user has nothing to do about."""
+    return not record.getMessage().startswith("Token authentication is enabled for this Ray cluster")
+
+
+def _init(ray: Any, address: str, cpus: int | None) -> None:
+    """``ray.init`` for the run: no dashboard, Ray's warnings and errors only, its workers' output
+    left in the cluster's log files (a run's terminal has mfsgen's lines), without the token note."""
+    notes = logging.getLogger("ray._private.authentication.authentication_token_setup")
+    notes.addFilter(_without_token_note)
+    try:
+        ray.init(address=address, num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+    finally:
+        notes.removeFilter(_without_token_note)
+
+
 def _reach_head(address: str) -> None:
     """Raise ConnectionError unless the head that ``ray.init(address)`` would join (``auto``
     resolved as Ray does) accepts a TCP connection within HEAD_CONNECT_SECONDS; Ray Client
@@ -228,13 +245,7 @@ class RayExecutor(Executor[R]):
             # connection may wait 30 s for a server that is not there: a Ctrl-C stops that at once.
             with nullcontext() if _ray_client(address) else ctrl_c_deferred():
                 if self._joined:
-                    ray.init(
-                        address=address,
-                        num_cpus=cpus,
-                        include_dashboard=False,
-                        logging_level=logging.WARNING,
-                        log_to_driver=False,
-                    )
+                    _init(ray, address, cpus)
                 self._ray, self._pending = ray, {}
         except (ConnectionError, RuntimeError, ValueError) as error:
             raise ExecutorError(f"executor.address {address!r}: cannot join a Ray cluster: {error}") from error
