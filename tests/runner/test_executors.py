@@ -536,6 +536,24 @@ def test_ray_asks_every_node_even_those_of_one_machine(monkeypatch):
     }
 
 
+def test_network_actors_of_more_gpus_than_any_ray_node_has_are_refused_at_once(monkeypatch):
+    """Two nodes of one GPU each: an actor of actor_gpus 2 fits on neither, and Ray kept it pending
+    for ACTOR_START_SECONDS (600 s) without a word before the run stopped."""
+    pytest.importorskip("ray")
+    from types import SimpleNamespace
+
+    from mfsgen.runner.executors import ray as ray_executor
+
+    nodes = [{"Alive": True, "NodeID": f"{i:02x}" * 28, "Resources": {"CPU": 4.0, "GPU": 1.0}} for i in (1, 2)]
+    fake = SimpleNamespace(cluster_resources=lambda: {"CPU": 8.0, "GPU": 2.0}, nodes=lambda: nodes)
+    executor = ray_executor.RayExecutor(1, 1, WorkerSetup(os.getpid()), "127.0.0.1:6379")
+    executor.actor_gpus = 2.0
+    monkeypatch.setattr(executor, "connect", lambda: fake)
+    refused = r"executor.actor_gpus 2: no node of the Ray cluster at 127.0.0.1:6379 has 2 GPUs \(the most on one: 1\)"
+    with pytest.raises(ExecutorError, match=refused):
+        executor.network_host.serve("depth", object())
+
+
 def test_a_local_dask_cluster_takes_another_dashboard_port_without_a_warning(recwarn):
     """Another run's cluster holds the dashboard's port (8787): distributed warned in four lines."""
     pytest.importorskip("dask")

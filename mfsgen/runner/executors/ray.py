@@ -109,6 +109,13 @@ class RayNetworks:
     def _start(self, ray: Any) -> tuple[Any, ...]:
         gpus = float(ray.cluster_resources().get("GPU", 0))
         per_actor = self.executor.actor_gpus if gpus else 0.0
+        # an actor is placed on one node: one that none has room for waited ACTOR_START_SECONDS, silent
+        most = max((float(node["Resources"].get("GPU", 0)) for node in ray.nodes() if node.get("Alive")), default=0.0)
+        if per_actor > most:
+            raise ExecutorError(
+                f"executor.actor_gpus {per_actor:g}: no node of {self.executor.workers} has {per_actor:g} GPUs "
+                f"(the most on one: {most:g}), and each network actor runs on one node: lower executor.actor_gpus"
+            )
         count = max(1, int(gpus // per_actor)) if per_actor else 1
         # num_cpus 0: a shard task waits while its call runs, so the actor works on that task's CPU
         remote = ray.remote(NetworkActor).options(num_cpus=0, num_gpus=per_actor)
