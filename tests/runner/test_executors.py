@@ -250,14 +250,21 @@ def test_a_ray_address_where_no_head_answers_is_one_error_line_not_a_wait(tmp_pa
     assert f"executor.address '{address}': cannot join a Ray cluster: no Ray head answers at" in done.stderr
 
 
-def test_auto_with_a_ray_client_address_in_ray_address_is_left_to_ray_client(monkeypatch):
-    """RAY_ADDRESS=ray://... with executor.address auto joins through Ray Client (its own timeout),
-    as ray.init reads it: no head is probed (a ray:// URL is no host:port)."""
+def test_a_ray_client_address_where_no_server_answers_is_refused_at_once(monkeypatch):
+    """A ray:// address (given, or RAY_ADDRESS's for auto, as ray.init reads it) joins through Ray
+    Client, which waited 30 s for a server that is not there and printed its own warning: its
+    host and port (10001 by default) are probed as a head's are."""
     pytest.importorskip("ray")
     from mfsgen.runner.executors.ray import _reach_head
 
-    monkeypatch.setenv("RAY_ADDRESS", "ray://127.0.0.1:1")
-    assert _reach_head("auto") is None
+    with socket.socket() as closed, socket.socket() as server:
+        closed.bind(("127.0.0.1", 0))  # bound, never listening: a connection to it is refused
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        monkeypatch.setenv("RAY_ADDRESS", f"ray://127.0.0.1:{closed.getsockname()[1]}")
+        with pytest.raises(ConnectionError, match=f"no Ray head answers at 127.0.0.1:{closed.getsockname()[1]}"):
+            _reach_head("auto")
+        assert _reach_head(f"ray://127.0.0.1:{server.getsockname()[1]}") is None
 
 
 @needs_proc

@@ -24,6 +24,7 @@ from concurrent.futures import Future
 from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import urlsplit
 
 from mfsgen.common.parent_watch import ctrl_c_deferred
 from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
@@ -31,7 +32,7 @@ from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 log = logging.getLogger("mfsgen")
 # Ray's own address words: find a running cluster (RAY_ADDRESS included), or start one here.
 AUTO, LOCAL = "auto", "local"
-CLIENT = "ray://"  # how a Ray Client server's address starts
+CLIENT, CLIENT_PORT = "ray://", 10001  # how a Ray Client server's address starts; its default port
 # Seconds the cluster has to place the network actors and open their sessions (a model loading
 # onto a GPU takes a while; an actor that cannot be placed waits for ever otherwise).
 ACTOR_START_SECONDS = 600
@@ -147,10 +148,16 @@ class RayNetworks:
         self.actors = ()
 
 
+def _as_ray_reads(address: str) -> str:
+    """``address`` as ``ray.init`` reads it: ``auto`` is RAY_ADDRESS's when that is set (a Ray
+    Client address included)."""
+    return (os.environ.get("RAY_ADDRESS") or AUTO) if address == AUTO else address
+
+
 def _ray_client(address: str) -> bool:
-    """Whether ``ray.init(address)`` joins through Ray Client (``ray://``, ``auto`` read as
-    ray.init reads it: RAY_ADDRESS's when set), which starts no Ray core worker in this process."""
-    return ((os.environ.get("RAY_ADDRESS") or AUTO) if address == AUTO else address).startswith(CLIENT)
+    """Whether ``ray.init(address)`` joins through Ray Client (``ray://``), which starts no Ray
+    core worker in this process."""
+    return _as_ray_reads(address).startswith(CLIENT)
 
 
 def _without_token_note(record: logging.LogRecord) -> bool:
@@ -172,15 +179,18 @@ def _init(ray: Any, address: str, cpus: int | None) -> None:
 
 def _reach_head(address: str) -> None:
     """Raise ConnectionError unless the head that ``ray.init(address)`` would join (``auto``
-    resolved as Ray does) accepts a TCP connection within HEAD_CONNECT_SECONDS; Ray Client
-    addresses (``ray://``) and ``local`` have timeouts or nothing to reach."""
-    try:  # private: where Ray resolves "auto" and the head's host as ray.init does
-        from ray._private.services import canonicalize_bootstrap_address
-    except ImportError:  # moved in another Ray release: ray.init's own retries remain
-        return
-    if _ray_client(address):
-        return
-    head = canonicalize_bootstrap_address(address)  # host:port, None for a cluster started here
+    resolved as Ray does), or its Ray Client server (``ray://host[:port]``), accepts a TCP
+    connection within HEAD_CONNECT_SECONDS; ``local`` has nothing to reach."""
+    address = _as_ray_reads(address)
+    if address.startswith(CLIENT):  # Ray Client waited 30 s for a server that is not there, and warned
+        url = urlsplit(address)
+        head: str | None = f"{url.hostname}:{url.port or CLIENT_PORT}"
+    else:
+        try:  # private: where Ray resolves "auto" and the head's host as ray.init does
+            from ray._private.services import canonicalize_bootstrap_address
+        except ImportError:  # moved in another Ray release: ray.init's own retries remain
+            return
+        head = canonicalize_bootstrap_address(address)  # host:port, None for a cluster started here
     if head is None:
         return
     host, _, port = head.rpartition(":")
