@@ -250,14 +250,21 @@ def test_a_ray_address_where_no_head_answers_is_one_error_line_not_a_wait(tmp_pa
     assert f"executor.address '{address}': cannot join a Ray cluster: no Ray head answers at" in done.stderr
 
 
-def test_auto_with_a_ray_client_address_in_ray_address_is_left_to_ray_client(monkeypatch):
-    """RAY_ADDRESS=ray://... with executor.address auto joins through Ray Client (its own timeout),
-    as ray.init reads it: no head is probed (a ray:// URL is no host:port)."""
+def test_a_ray_client_address_where_no_server_answers_is_refused_at_once(monkeypatch):
+    """A ray:// address (given, or RAY_ADDRESS's for auto, as ray.init reads it) joins through Ray
+    Client, which waited 30 s for a server that is not there and printed its own warning: its
+    host and port (10001 by default) are probed as a head's are."""
     pytest.importorskip("ray")
     from mfsgen.runner.executors.ray import _reach_head
 
-    monkeypatch.setenv("RAY_ADDRESS", "ray://127.0.0.1:1")
-    assert _reach_head("auto") is None
+    with socket.socket() as closed, socket.socket() as server:
+        closed.bind(("127.0.0.1", 0))  # bound, never listening: a connection to it is refused
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        monkeypatch.setenv("RAY_ADDRESS", f"ray://127.0.0.1:{closed.getsockname()[1]}")
+        with pytest.raises(ConnectionError, match=f"no Ray head answers at 127.0.0.1:{closed.getsockname()[1]}"):
+            _reach_head("auto")
+        assert _reach_head(f"ray://127.0.0.1:{server.getsockname()[1]}") is None
 
 
 @needs_proc
@@ -312,6 +319,56 @@ def test_a_ctrl_c_while_a_local_dask_cluster_starts_or_closes_comes_once_it_is_k
     with pytest.raises(KeyboardInterrupt):
         executor.connect()
     assert executor._cluster is started
+
+
+def test_a_ctrl_c_while_ray_connects_or_disconnects_comes_once_the_connection_is_kept_or_closed(monkeypatch):
+    """Interrupted inside ray.init, the connection was lost to the run's stop(), which never shut
+    it down: the process crashed at its exit (SIGSEGV in Ray's exit handler, after the run's
+    line) and a cluster started here left its agents running. Its shutdown is not cut short either."""
+    ray = pytest.importorskip("ray")
+    from mfsgen.runner.executors.ray import RayExecutor
+
+    calls = []
+
+    def interrupted(name: str) -> Callable[..., None]:
+        def call(**_: Any) -> None:
+            os.kill(os.getpid(), signal.SIGINT)
+            sum(range(100_000))  # bytecode, where Python raises a KeyboardInterrupt it has
+            calls.append(name)
+
+        return call
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", interrupted("init"))
+    monkeypatch.setattr(ray, "shutdown", interrupted("shutdown"))
+    executor = RayExecutor(1, 1, WorkerSetup(os.getpid()), "local")
+    with pytest.raises(KeyboardInterrupt):
+        executor.connect()
+    with pytest.raises(KeyboardInterrupt):
+        executor.stop()
+    assert calls == ["init", "shutdown"] and executor._ray is None
+
+
+def test_ray_s_note_on_token_authentication_stays_off_the_run_s_terminal(monkeypatch):
+    """ray.init printed that its cluster checks a token, and how to opt out, on every run's terminal."""
+    ray = pytest.importorskip("ray")
+    import logging
+
+    from ray._private.authentication import authentication_token_setup as token_setup
+
+    from mfsgen.runner.executors.ray import RayExecutor
+
+    printed: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda record: printed.append(record.getMessage())  # type: ignore[method-assign]
+    monkeypatch.setattr(logging.getLogger("ray"), "handlers", [handler])
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **_: token_setup._warn_token_auth_enabled())
+    monkeypatch.setattr(ray, "cluster_resources", lambda: {"CPU": 1.0})
+    RayExecutor(1, 1, WorkerSetup(os.getpid()), "local").connect()
+    assert printed == []
+    token_setup._warn_token_auth_enabled()  # outside the run's ray.init it is Ray's to say
+    assert printed and printed[0].startswith("Token authentication is enabled")
 
 
 def test_a_dask_address_where_no_scheduler_answers_names_the_setting():
@@ -484,6 +541,24 @@ def test_ray_asks_every_node_even_those_of_one_machine(monkeypatch):
         "10.0.0.7 (node 02020202)": "fine",
         "10.0.0.7 (node 03030303)": "fine",
     }
+
+
+def test_network_actors_of_more_gpus_than_any_ray_node_has_are_refused_at_once(monkeypatch):
+    """Two nodes of one GPU each: an actor of actor_gpus 2 fits on neither, and Ray kept it pending
+    for ACTOR_START_SECONDS (600 s) without a word before the run stopped."""
+    pytest.importorskip("ray")
+    from types import SimpleNamespace
+
+    from mfsgen.runner.executors import ray as ray_executor
+
+    nodes = [{"Alive": True, "NodeID": f"{i:02x}" * 28, "Resources": {"CPU": 4.0, "GPU": 1.0}} for i in (1, 2)]
+    fake = SimpleNamespace(cluster_resources=lambda: {"CPU": 8.0, "GPU": 2.0}, nodes=lambda: nodes)
+    executor = ray_executor.RayExecutor(1, 1, WorkerSetup(os.getpid()), "127.0.0.1:6379")
+    executor.actor_gpus = 2.0
+    monkeypatch.setattr(executor, "connect", lambda: fake)
+    refused = r"executor.actor_gpus 2: no node of the Ray cluster at 127.0.0.1:6379 has 2 GPUs \(the most on one: 1\)"
+    with pytest.raises(ExecutorError, match=refused):
+        executor.network_host.serve("depth", object())
 
 
 def test_a_local_dask_cluster_takes_another_dashboard_port_without_a_warning(recwarn):

@@ -21,14 +21,18 @@ import socket
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any
+from urllib.parse import urlsplit
 
+from mfsgen.common.parent_watch import ctrl_c_deferred
 from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 
 log = logging.getLogger("mfsgen")
 # Ray's own address words: find a running cluster (RAY_ADDRESS included), or start one here.
 AUTO, LOCAL = "auto", "local"
+CLIENT, CLIENT_PORT = "ray://", 10001  # how a Ray Client server's address starts; its default port
 # Seconds the cluster has to place the network actors and open their sessions (a model loading
 # onto a GPU takes a while; an actor that cannot be placed waits for ever otherwise).
 ACTOR_START_SECONDS = 600
@@ -106,6 +110,13 @@ class RayNetworks:
     def _start(self, ray: Any) -> tuple[Any, ...]:
         gpus = float(ray.cluster_resources().get("GPU", 0))
         per_actor = self.executor.actor_gpus if gpus else 0.0
+        # an actor is placed on one node: one that none has room for waited ACTOR_START_SECONDS, silent
+        most = max((float(node["Resources"].get("GPU", 0)) for node in ray.nodes() if node.get("Alive")), default=0.0)
+        if per_actor > most:
+            raise ExecutorError(
+                f"executor.actor_gpus {per_actor:g}: no node of {self.executor.workers} has {per_actor:g} GPUs "
+                f"(the most on one: {most:g}), and each network actor runs on one node: lower executor.actor_gpus"
+            )
         count = max(1, int(gpus // per_actor)) if per_actor else 1
         # num_cpus 0: a shard task waits while its call runs, so the actor works on that task's CPU
         remote = ray.remote(NetworkActor).options(num_cpus=0, num_gpus=per_actor)
@@ -137,19 +148,49 @@ class RayNetworks:
         self.actors = ()
 
 
+def _as_ray_reads(address: str) -> str:
+    """``address`` as ``ray.init`` reads it: ``auto`` is RAY_ADDRESS's when that is set (a Ray
+    Client address included)."""
+    return (os.environ.get("RAY_ADDRESS") or AUTO) if address == AUTO else address
+
+
+def _ray_client(address: str) -> bool:
+    """Whether ``ray.init(address)`` joins through Ray Client (``ray://``), which starts no Ray
+    core worker in this process."""
+    return _as_ray_reads(address).startswith(CLIENT)
+
+
+def _without_token_note(record: logging.LogRecord) -> bool:
+    """False for Ray's note that the cluster it starts (or finds on this machine) checks a token,
+    and how to opt out: a line on every run's terminal that its user has nothing to do about."""
+    return not record.getMessage().startswith("Token authentication is enabled for this Ray cluster")
+
+
+def _init(ray: Any, address: str, cpus: int | None) -> None:
+    """``ray.init`` for the run: no dashboard, Ray's warnings and errors only, its workers' output
+    left in the cluster's log files (a run's terminal has mfsgen's lines), without the token note."""
+    notes = logging.getLogger("ray._private.authentication.authentication_token_setup")
+    notes.addFilter(_without_token_note)
+    try:
+        ray.init(address=address, num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
+    finally:
+        notes.removeFilter(_without_token_note)
+
+
 def _reach_head(address: str) -> None:
     """Raise ConnectionError unless the head that ``ray.init(address)`` would join (``auto``
-    resolved as Ray does) accepts a TCP connection within HEAD_CONNECT_SECONDS; Ray Client
-    addresses (``ray://``) and ``local`` have timeouts or nothing to reach."""
-    try:  # private: where Ray resolves "auto" and the head's host as ray.init does
-        from ray._private.services import canonicalize_bootstrap_address
-    except ImportError:  # moved in another Ray release: ray.init's own retries remain
-        return
-    if address == AUTO:  # as ray.init reads it (a Ray Client address included)
-        address = os.environ.get("RAY_ADDRESS") or AUTO
-    if address.startswith("ray://"):
-        return
-    head = canonicalize_bootstrap_address(address)  # host:port, None for a cluster started here
+    resolved as Ray does), or its Ray Client server (``ray://host[:port]``), accepts a TCP
+    connection within HEAD_CONNECT_SECONDS; ``local`` has nothing to reach."""
+    address = _as_ray_reads(address)
+    if address.startswith(CLIENT):  # Ray Client waited 30 s for a server that is not there, and warned
+        url = urlsplit(address)
+        head: str | None = f"{url.hostname}:{url.port or CLIENT_PORT}"
+    else:
+        try:  # private: where Ray resolves "auto" and the head's host as ray.init does
+            from ray._private.services import canonicalize_bootstrap_address
+        except ImportError:  # moved in another Ray release: ray.init's own retries remain
+            return
+        head = canonicalize_bootstrap_address(address)  # host:port, None for a cluster started here
     if head is None:
         return
     host, _, port = head.rpartition(":")
@@ -214,12 +255,17 @@ class RayExecutor(Executor[R]):
         try:
             if self._joined:
                 _reach_head(address)
-                ray.init(
-                    address=address, num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False
-                )
+            # A Ctrl-C inside ray.init left its core worker half made, which stop() never shut down:
+            # the process crashed at its exit (Ray's exit handler racing its threads: SIGSEGV after
+            # the run's last line), and a cluster started here left its agents running. It comes
+            # once the connection is kept for stop(). Ray Client starts no core worker, and its
+            # connection may wait 30 s for a server that is not there: a Ctrl-C stops that at once.
+            with nullcontext() if _ray_client(address) else ctrl_c_deferred():
+                if self._joined:
+                    _init(ray, address, cpus)
+                self._ray, self._pending = ray, {}
         except (ConnectionError, RuntimeError, ValueError) as error:
             raise ExecutorError(f"executor.address {address!r}: cannot join a Ray cluster: {error}") from error
-        self._ray, self._pending = ray, {}
         log.info("ray cluster: %s, %d CPUs", address, int(ray.cluster_resources().get("CPU", 0)))
         return ray
 
@@ -246,13 +292,15 @@ class RayExecutor(Executor[R]):
     def stop(self) -> None:
         if self._ray is None:
             return
-        for ref in list(self._pending):
-            self._ray.cancel(ref, force=True)
-        if self._networks is not None:
-            self._networks.stop()
-        if self._joined:
-            self._ray.shutdown()  # leaves a cluster this run joined running; ends one it started
-        self._ray = self._task = None
+        # a Ctrl-C half-way left the core worker to the crash at exit above: it comes once stopped
+        with ctrl_c_deferred():
+            for ref in list(self._pending):
+                self._ray.cancel(ref, force=True)
+            if self._networks is not None:
+                self._networks.stop()
+            if self._joined:
+                self._ray.shutdown()  # leaves a cluster this run joined running; ends one it started
+            self._ray = self._task = None
 
     def submit(self, call: Callable[..., R], *args: Any) -> Future[R]:
         assert self._task is not None, "submit() outside the executor's block"
