@@ -24,18 +24,7 @@ from mfsgen.runner.run import run
 from mfsgen.shards.index import write_table
 from mfsgen.shards.layout import UnsafePathError
 from mfsgen.shards.read import SampleReadError
-from tests.helpers.shards import build_output
 from tests.hostile.test_links import _raw
-
-
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    return build_output(tmp_path_factory.mktemp("paths") / "out", n=2, samples_per_shard=2)
-
-
-@pytest.fixture
-def out(built, tmp_path) -> Path:
-    return Path(shutil.copytree(built.root, tmp_path / "out", symlinks=True))
 
 
 def test_a_depth_cache_entry_through_a_linked_folder_is_refused(out, tmp_path):

@@ -14,7 +14,6 @@ import pytest
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.stats import stats_lines
 from mfsgen.shards.index import ok_count, read_parquet
-from tests.helpers.shards import build_output
 
 EXTENSION = "mfsgen_tests.builds_objects"
 BUILT: list[bytes] = []  # the values the extension type turned into objects
@@ -39,11 +38,6 @@ class _ObjectType(pa.ExtensionType):
 
     def __arrow_ext_scalar_class__(self):
         return _ObjectScalar
-
-
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    return build_output(tmp_path_factory.mktemp("types") / "out", n=2, samples_per_shard=2)
 
 
 @pytest.fixture

@@ -5,7 +5,6 @@ for data range' instead of a line naming the column."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pyarrow as pa
@@ -16,17 +15,6 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.loaders.stats import PIXEL_BIN_PX, PIXEL_HISTOGRAM_MAX_PX, compute_stats
 from mfsgen.shards.index import write_table
-from tests.helpers.shards import build_output
-
-
-@pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    return build_output(tmp_path_factory.mktemp("stats_values") / "out", n=2, samples_per_shard=2)
-
-
-@pytest.fixture
-def out(built, tmp_path) -> Path:
-    return Path(shutil.copytree(built.root, tmp_path / "out", symlinks=True))
 
 
 def _edit(out: Path, column: str, values: list[float]) -> None:
