@@ -72,34 +72,35 @@ class CacheSource:
                 _fill(sample, self.model, prediction, prediction.cache_path if self.record_path else None)
 
 
+def shared_files(pattern: str, inputs: Sequence[InputRecord]) -> dict[int, list[int]]:
+    """Input index -> the inputs (it among them) whose images ``pattern`` gives one file, for those
+    it gives to more than one (a ``{stem}`` pattern over folders that reuse names: each of
+    KITTI's drives has a 0000000000.png)."""
+    users: dict[Path, list[int]] = {}
+    for item in inputs:
+        if item.error is None:  # an entry the listing ruled out reads no file
+            try:
+                users.setdefault(resolve_pattern(pattern, item.path, item.root), []).append(item.index)
+            except ValueError:
+                continue  # that input's own failure, reported when it is made
+    return {i: group for group in users.values() if len(group) > 1 for i in group}
+
+
 class FileSource:
     """Precomputed maps, resized to each image (pixel disparity rescaled with the width)."""
 
-    def __init__(self, settings: PrecomputedSettings, inputs: Sequence[InputRecord]) -> None:
+    def __init__(self, settings: PrecomputedSettings, inputs: Sequence[InputRecord], sharing: Mapping[int, list[int]]) -> None:
+        """sharing: `shared_files` of the pattern over ``inputs`` (made once per process: a shard's
+        steps are built for each shard, and the map reads the whole list)."""
         self.settings = settings
         self.inputs = inputs
-        self._sharing: dict[int, list[int]] | None = None
-
-    def _sharers(self, index: int) -> list[int]:
-        """The inputs (input ``index`` among them) whose images the pattern gives one file, when
-        it gives it to more than one (a ``{stem}`` pattern over folders that reuse names: each of
-        KITTI's drives has a 0000000000.png); empty otherwise. Found over the whole list once."""
-        if self._sharing is None:
-            users: dict[Path, list[int]] = {}
-            for item in self.inputs:
-                if item.error is None:  # an entry the listing ruled out reads no file
-                    try:
-                        users.setdefault(resolve_pattern(self.settings.pattern, item.path, item.root), []).append(item.index)
-                    except ValueError:
-                        continue  # that input's own failure, reported when it is made
-            self._sharing = {i: group for group in users.values() if len(group) > 1 for i in group}
-        return self._sharing.get(index, [])
+        self.sharing = sharing
 
     def predict(self, samples: Sequence[Sample]) -> None:
         files = self.settings
         for sample in samples:
             item = self.inputs[sample.index]
-            sharers = self._sharers(sample.index)
+            sharers = self.sharing.get(sample.index, [])
             if sharers:
                 other = self.inputs[next(i for i in sharers if i != sample.index)]
                 more = f" and {len(sharers) - 2} more" if len(sharers) > 2 else ""

@@ -21,7 +21,7 @@ from mfsgen.depth.depth_pass import depth_service
 from mfsgen.depth.kinds import DepthKind
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model
 from mfsgen.depth.settings import PRECOMPUTED, DepthSettings
-from mfsgen.depth.sources import DepthSource, FileSource, NetworkSource
+from mfsgen.depth.sources import DepthSource, FileSource, NetworkSource, shared_files
 from mfsgen.onnx.tensors import ModelSpecError
 
 log = logging.getLogger("mfsgen")
@@ -109,7 +109,9 @@ class DepthStep(Step):
         if cls.name in resources.provided:
             return cls(resources.provided[cls.name])
         if settings.precomputed is not None:
-            return cls(FileSource(settings.precomputed, resources.inputs))
+            files = settings.precomputed
+            sharing = resources.shared(("depth.sharing", files.pattern), lambda: shared_files(files.pattern, resources.inputs))
+            return cls(FileSource(files, resources.inputs, sharing))
         return cls(NetworkSource(network(settings, resources)))
 
     def __call__(self, samples: Sequence[Sample]) -> None:

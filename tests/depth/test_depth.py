@@ -552,6 +552,36 @@ def test_load_precomputed(tmp_path: Path) -> None:
         load_precomputed("depth/{stem}.npy", "metres", "img.jpg", tmp_path)
 
 
+def test_the_files_a_pattern_shares_are_found_once_per_process(tmp_path: Path, monkeypatch) -> None:
+    # a shard's steps are built for each shard: the map over the whole input list must not be
+    # made again each time (600,000 inputs took 15 s a shard)
+    from mfsgen.common.steps import Sample, StepResources
+    from mfsgen.common.storage import DEFAULT
+    from mfsgen.depth import sources, step
+    from mfsgen.depth.settings import DepthSettings, PrecomputedSettings
+    from mfsgen.depth.step import DepthStep
+    from mfsgen.sources.listing import InputImage
+
+    (tmp_path / "depth").mkdir()
+    np.save(tmp_path / "depth" / "img.npy", np.ones((4, 5), np.float32))
+    inputs = (InputImage(0, str(tmp_path / "a"), "img.jpg", "d"), InputImage(1, str(tmp_path / "b"), "img.jpg", "d"))
+    resources = StepResources(
+        run_name="t", seed=0, threads=1, inputs=inputs, settings={}, cache_dirs={"depth": str(tmp_path)}, storage=DEFAULT
+    )
+    made = []
+    monkeypatch.setattr(step, "shared_files", lambda *args: made.append(args) or sources.shared_files(*args))
+    settings = DepthSettings(
+        model="precomputed", precomputed=PrecomputedSettings(str(tmp_path / "depth/{stem}.npy"), "disparity")
+    )
+    for _ in range(3):  # three shards of one process
+        samples = [Sample(i.index, f"{i.index:09d}", 0, i.root, i.source, i.dataset) for i in inputs]
+        for sample in samples:
+            sample.image = np.zeros((4, 5, 3), np.uint8)
+        DepthStep.build(settings, resources)(samples)
+        assert [s.failure.code for s in samples] == ["depth.ambiguous"] * 2
+    assert len(made) == 1
+
+
 def test_match_image_size() -> None:
     disparity = np.full((100, 200), 10.0, np.float32)
     disparity[:, 100:] = 30.0
