@@ -538,8 +538,9 @@ _PILLOW_LIMIT = threading.Lock()
 @contextlib.contextmanager
 def _pillow_limited(max_pixels: int) -> Iterator[None]:
     """Pillow's own size checks refuse above ``max_pixels`` while it decodes: they are what
-    checks the images an icon holds (ICO, ICNS: a PNG inside, whose size no header before the
-    decode states; a 300 KB ICNS of one 1024 x 1024 icon held a 9000 x 9000 PNG, 370 MB to decode)."""
+    checks the images held by a format whose header mfsgen does not read (ICNS: a PNG inside,
+    whose size no header before the decode states; a 300 KB ICNS of one 1024 x 1024 icon held a
+    9000 x 9000 PNG, 370 MB to decode)."""
     with _PILLOW_LIMIT, warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)
         previous, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, max_pixels
@@ -555,8 +556,12 @@ def _decode_transparent(header: Image.Image, data: bytes, max_pixels: int) -> np
         return _decode_keyed16(data, key)
     # Pillow applies every other kind of transparency in convert("RGBA") (OpenCV drops a gray
     # colour key).
+    # Only a format whose header mfsgen does not read may decode more pixels than were checked
+    # (`_native_size` reads an ICO's images): the others skip the lock, which serialised the
+    # depth pass's prefetch threads on every transparent PNG.
+    limited = _pillow_limited(max_pixels) if _format_of(data) is None else contextlib.nullcontext()
     try:
-        with _pillow_limited(max_pixels):
+        with limited:
             rgba = np.asarray(ImageOps.exif_transpose(header).convert("RGBA"))
     except (Image.DecompressionBombWarning, Image.DecompressionBombError) as error:
         found = _BOMB_PIXELS.search(str(error))

@@ -4,14 +4,17 @@ decode came after the memory was spent: 1 GB for a 280 KB TIFF, 890 MB for a 1.7
 
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 
 from mfsgen.common.failures import SampleError
+from mfsgen.images import decode
 from mfsgen.images.decode import decode_image
 
 MAX_PIXELS = 1_000_000
@@ -162,3 +165,22 @@ def test_an_icon_holding_a_larger_image_is_refused_before_pillow_decodes_it(name
 def test_icons_within_the_bound_still_decode(name):
     small = {"ico": _ico(_png(48)), "icns": _icns(_png(128))}[name]
     assert decode_image(small, max_pixels=MAX_PIXELS).shape[2] == 3
+
+
+@pytest.mark.parametrize("kind", ["PNG", "GIF", "WEBP", "TIFF", "ICO"])
+def test_transparent_images_of_formats_whose_header_is_read_decode_without_the_pillow_limit(kind, monkeypatch):
+    """The limit's lock is for formats whose header mfsgen does not read: the depth pass's prefetch
+    threads decode transparent images side by side."""
+
+    class Refused:
+        def __enter__(self):
+            raise AssertionError("the Pillow limit's lock was taken")
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(decode, "_PILLOW_LIMIT", Refused())
+    rgba = Image.new("RGBA", (48, 48), (10, 200, 30, 128))
+    buffer = io.BytesIO()
+    rgba.save(buffer, format=kind)
+    assert decode_image(buffer.getvalue(), max_pixels=MAX_PIXELS).shape == (48, 48, 3)
