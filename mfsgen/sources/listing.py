@@ -144,12 +144,12 @@ def _parquet_entries(table: pa.Table, path: Any, column: str) -> list[str]:
     if column not in table.column_names:
         raise IngestError(f"input {path}: no column {column!r} (columns: {table.column_names})")
     values = table.column(column)
-    kind = values.type.value_type if pa.types.is_dictionary(values.type) else values.type
-    if pa.types.is_binary(kind) or pa.types.is_large_binary(kind) or pa.types.is_binary_view(kind):
-        return ["" if v is None else v.decode("utf-8", "surrogateescape") for v in values.to_pylist()]
-    if not (pa.types.is_string(kind) or pa.types.is_large_string(kind) or pa.types.is_string_view(kind)):
+    # told apart by their Python values, not their Arrow types: text, large text, views and
+    # dictionaries of each (pyarrow before 16, which pyproject allows, has no is_string_view)
+    entries = values.to_pylist()
+    if any(not isinstance(v, (str, bytes)) for v in entries if v is not None):
         raise IngestError(f"input {path}: column {column!r} holds {values.type} values, not paths (text, one path per row)")
-    return ["" if v is None else v for v in values.to_pylist()]
+    return ["" if v is None else v.decode("utf-8", "surrogateescape") if isinstance(v, bytes) else v for v in entries]
 
 
 def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[str]]:

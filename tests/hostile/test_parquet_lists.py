@@ -39,3 +39,15 @@ def test_a_binary_column_lists_its_files_and_names_undecodable_bytes(tmp_path):
         ("caf\\xe9.jpg", "list.bad_name"),
         ("", "list.empty_path"),
     ]
+
+
+@pytest.mark.parametrize("kind", [pa.string(), pa.large_string(), pa.binary(), pa.large_binary()])
+def test_a_text_or_binary_column_lists_without_pyarrow_16s_view_types(tmp_path, monkeypatch, kind):
+    # pyproject allows pyarrow 14, which has neither is_string_view nor is_binary_view
+    for name in ("is_string_view", "is_binary_view"):
+        monkeypatch.delattr(pa.types, name, raising=False)
+    write_photos(tmp_path / "photos", 1)
+    photo = next((tmp_path / "photos").iterdir())
+    pq.write_table(pa.table({"path": pa.array([f"photos/{photo.name}"], pa.string()).cast(kind)}), tmp_path / "list.parquet")
+    found = list_inputs([{"path": str(tmp_path / "list.parquet")}])
+    assert [(image.source, image.error_code) for image in found] == [(f"photos/{photo.name}", None)]
