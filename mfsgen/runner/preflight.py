@@ -124,23 +124,29 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
     return counts
 
 
-# A folder named for a dataset split: train2017, val, validation, test_images, eval...
-_SPLIT_FOLDER = re.compile(r"(train|training|val|valid|validation|test|testing|eval)([\d_-].*)?", re.IGNORECASE)
+# A folder named for a dataset split (train2017, val, validation, test_images, eval...), by the
+# split its word names
+_SPLITS = {"train": "train", "training": "train", "val": "val", "valid": "val", "validation": "val", "eval": "val"}
+_SPLITS |= {"test": "test", "testing": "test"}
+_SPLIT_FOLDER = re.compile(rf"({'|'.join(_SPLITS)})([\d_-].*)?", re.IGNORECASE)
 
 
 def split_folders(source: Mapping[str, Any], images: Sequence[InputImage]) -> Counter[str]:
     """A folder input's images by the first folder of their path inside it named for a dataset
     split (``train2017``, ``val``, ``test``), for a path given one level too high (COCO's root,
-    with train2017/ and val2017/ beside each other); empty for lists and recipes, which choose
-    their files."""
+    with train2017/ and val2017/ beside each other); empty when they name one split only (train,
+    val or test), and for lists and recipes, which choose their files."""
     if "recipe" in source or str(source["path"]).lower().endswith(LIST_SUFFIXES):
         return Counter()
     found: Counter[str] = Counter()
+    kinds: set[str] = set()
     for image in images:
-        split = next((part for part in image.source.split("/")[:-1] if _SPLIT_FOLDER.fullmatch(part)), None)
-        if split is not None:
-            found[split] += 1
-    return found
+        match = next((m for m in map(_SPLIT_FOLDER.fullmatch, image.source.split("/")[:-1]) if m), None)
+        if match is not None:
+            found[match[0]] += 1
+            kinds.add(_SPLITS[match[1].lower()])
+    # folders of one split only are no mix: Places365's categories train_railway/, train_station/...
+    return found if len(kinds) > 1 else Counter()
 
 
 def _unlisted(source: Mapping[str, Any]) -> Counter[str]:

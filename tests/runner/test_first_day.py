@@ -337,3 +337,11 @@ def test_validate_names_a_folder_one_level_too_high_that_walks_several_splits(tm
     for fine in ({"path": str(coco / "train2017")}, {"path": str(coco), "recipe": "coco2017"}):
         result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [fine], tmp_path / "out")))
         assert result.exit_code == 0 and "several splits" not in result.stdout
+
+
+def test_validate_gives_no_split_hint_for_folders_of_one_split(tmp_path):
+    places = tmp_path / "places365"  # its categories train_railway/, train_station/platform/...
+    write_photos(places / "t" / "train_railway", 1)
+    write_photos(places / "t" / "train_station" / "platform", 1)
+    result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [{"path": str(places)}], tmp_path / "out")))
+    assert result.exit_code == 0 and f"{places}: 2 images" in result.stdout and "several splits" not in result.stdout
