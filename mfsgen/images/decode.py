@@ -204,13 +204,14 @@ def _native_size(data: bytes, kind: str | None) -> tuple[int, int] | None:
 def _ico_size(data: bytes) -> tuple[int, int] | None:
     """The largest image an ICO holds, from each one's own header (a PNG's IHDR, a bitmap's DIB
     header, whose height counts the mask too): Pillow opens an icon by decoding it, whatever its
-    directory entry says (16 x 16 held a 9000 x 9000 PNG, 370 MB to decode); None when cut short."""
+    directory entry says (16 x 16 held a 9000 x 9000 PNG, 370 MB to decode), and does so in
+    ``Image.open``, before any check of mfsgen's; None when no entry can be read."""
     sizes = []
     for entry in range(6, 6 + 16 * _u(data, 4, 2), 16):
         start = _u(data, entry + 12, 4)
         image = data[start : start + 24]
-        if len(image) < 24:
-            return None
+        if len(image) < 24:  # past the end (Pillow cannot read it either): it must not hide the others
+            continue
         png = image.startswith(_PNG_SIGNATURE)
         sizes.append((_u(image, 16, 4, "big"), _u(image, 20, 4, "big")) if png else (_u(image, 4, 4), _u(image, 8, 4) // 2))
     return max(sizes, key=lambda size: size[0] * size[1], default=None)

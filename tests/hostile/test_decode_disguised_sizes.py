@@ -184,3 +184,21 @@ def test_transparent_images_of_formats_whose_header_is_read_decode_without_the_p
     buffer = io.BytesIO()
     rgba.save(buffer, format=kind)
     assert decode_image(buffer.getvalue(), max_pixels=MAX_PIXELS).shape == (48, 48, 3)
+
+
+def test_an_ico_entry_cut_short_hides_no_other_entry_from_the_check(no_decode, monkeypatch):
+    """An entry that points past the file (which Pillow cannot read either) is passed over: it left
+    the icon without a size of mfsgen's own parse, and Pillow's open decoded the other, larger one."""
+    from PIL import PngImagePlugin
+
+    def load(self):
+        raise AssertionError("Pillow decoded the PNG the icon holds")
+
+    monkeypatch.setattr(PngImagePlugin.PngImageFile, "load", load)
+    inside = _png(BIG)
+    directory = struct.pack("<BBBBHHII", 0, 0, 0, 0, 1, 32, len(inside), 38)  # 0: 256 x 256
+    directory += struct.pack("<BBBBHHII", 16, 16, 0, 0, 1, 32, 100, 1 << 30)  # past the end
+    with pytest.raises(SampleError) as raised:
+        decode_image(b"\x00\x00\x01\x00\x02\x00" + directory + inside, max_pixels=MAX_PIXELS)
+    assert raised.value.code == "decode.too_many_pixels", str(raised.value)
+    assert f"1200x1200 is 1.4 Mpx, above max_pixels {MAX_PIXELS}" in str(raised.value)
