@@ -151,7 +151,7 @@ def _check_tiles(data: bytes, max_pixels: int) -> None:
     """``decode.too_many_pixels`` for a tiled TIFF whose tiles (TileWidth x TileLength) hold more
     than ``max_pixels``: its decoders allocate a whole tile whatever the image's size (a 780 KB,
     512x512 TIFF of one 16384x16368 tile took 1 GB to decode)."""
-    tags = _tiff_tags(data) if _format_of(data) == "TIFF" else {}
+    tags = _tiff_tags(data)
     width, height = tags.get(_TILE_WIDTH, 0), tags.get(_TILE_LENGTH, 0)
     if width * height > max_pixels:
         raise SampleError(
@@ -407,10 +407,12 @@ def decode_with_focal(
     """
     if not data:
         raise SampleError("decode.empty", "empty file")
-    native = _native_size(data, _format_of(data))
+    kind = _format_of(data)
+    native = _native_size(data, kind)
     if native is not None:  # max_pixels before Pillow's own limit: a 16k x 16k PNG gets this rule's message
         _check_pixels(*native, max_pixels)
-    _check_tiles(data, max_pixels)
+    if kind == "TIFF":
+        _check_tiles(data, max_pixels)
     header = _header(data, max_pixels)
     size = pixel_size(data, header)
     if size is None or 0 in size:
