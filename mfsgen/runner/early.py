@@ -74,10 +74,14 @@ def changed_inputs_warning(
     ``inputs.parquet``, written by the run that made them): each is made again, since its
     backgrounds were drawn from the whole list, so an image added to a folder of 600,000 half
     converted redoes the half; None when the list is the same, when no shard of it is finished,
-    or when the shards are a --limit trial's (``after_trial``) of the start of ``inputs``."""
+    when the shards are a --limit trial's (``after_trial``) of the start of ``inputs``, or when
+    ``inputs.parquet`` cannot be read (each shard's stats still tell which list made it)."""
     if not layout.storage.exists(layout.inputs):
         return None
-    rows = index_stage.read_parquet(layout.inputs, columns=["root", "source", "error"], store=layout.storage).to_pylist()
+    try:
+        rows = index_stage.read_parquet(layout.inputs, columns=["root", "source", "error"], store=layout.storage).to_pylist()
+    except (OSError, ValueError):  # damaged or edited: the run writes it again, as it did before it was read here
+        return None
     earlier = [(row["root"], row["source"], row["error"]) for row in rows]
     now = [(item.root, item.source, item.error) for item in inputs]
     if earlier == now or (after_trial and now[: len(earlier)] == earlier):

@@ -134,6 +134,19 @@ def test_finished_shards_of_another_input_list_are_named_before_they_are_made_ag
     assert changed_list_lines(caplog) == []  # resumed: the list is the one the shards were made from
 
 
+def test_a_damaged_input_list_file_is_written_again_not_an_error(tmp_path, caplog):
+    # the run rewrites OUT/inputs.parquet; reading it for the warning must not stop the run
+    folder = tmp_path / "photos"
+    write_photos(folder, 2)
+    small_run(folder, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=1)
+    inputs = tmp_path / "out" / "inputs.parquet"
+    inputs.write_bytes(inputs.read_bytes()[:100])
+    caplog.clear()
+    summary = small_run(folder, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=1)
+    assert summary["shards_processed"] == 0 and changed_list_lines(caplog) == []
+    assert index_stage.read_parquet(inputs).num_rows == 2
+
+
 def test_a_list_whose_files_moved_is_named_as_moved(tmp_path, caplog):
     listing = tmp_path / "lists" / "list.txt"  # a manifest naming a folder that moved is another manifest: refused
     listing.parent.mkdir()
