@@ -21,6 +21,7 @@ from collections.abc import Sequence
 
 import pyarrow.compute as pc
 
+from mfsgen.runner.manifest import OutputSettings
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.stats import ShardStats
@@ -43,7 +44,7 @@ FLAT_DEPTH = 0.05
 # resume reads every shard's parquet before starting.
 MANY_SHARDS = 100_000
 # output.samples_per_shard's default: larger shards are a choice, and fewer of them than workers idles some.
-DEFAULT_SHARD = 1000
+DEFAULT_SHARD: int = OutputSettings.samples_per_shard
 
 
 def shard_size_warning(inputs: int, samples_per_shard: int, workers: int) -> str | None:
