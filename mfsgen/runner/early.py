@@ -29,6 +29,9 @@ from mfsgen.sources.listing import InputImage
 
 # Above this share of failed inputs a shard's failures are the run's problem, not a few bad files.
 MOST_FAILED = 0.9
+# ... and at least this many: the two failed images of a small shard (a resumed run's first may be
+# any shard: the photos' notes.png and opencv-logo-white.png share one of 2) are a few bad files.
+FEWEST_FAILED = 4
 # The paper's settings leave 3-13 % of a right view to fill (88 photos, 640 px wide: median 6 %);
 # above half, the view is mostly the background image.
 MOSTLY_HOLES = 0.5
@@ -108,12 +111,13 @@ def changed_inputs_warning(
 def first_shard_warnings(layout: OutputLayout, stats: ShardStats, remaining: int) -> list[str]:
     """One line per problem that the first shard finished (``stats``, its rows in
     ``layout.shard_index``) shows for the run, with ``remaining`` inputs in no finished shard:
-    most inputs failed (while some remain: the end of a run where all failed says so itself),
-    a disk too small for the rest at this shard's bytes per input, or its samples' median hole
-    fraction, median largest disparity (px) or median disparity range is out of all use."""
+    most inputs failed (`MOST_FAILED`, `FEWEST_FAILED`; while some remain: the end of a run
+    where all failed says so itself), a disk too small for the rest at this shard's bytes per
+    input, or its samples' median hole fraction, median largest disparity (px) or median
+    disparity range is out of all use."""
     where = f"shard {stats.shard} (the first finished, {stats.size} inputs)"
     warnings = [] if remaining <= 0 else _disk_warnings(layout, stats, remaining)
-    if remaining > 0 and stats.failed >= MOST_FAILED * stats.size > 0:
+    if remaining > 0 and stats.failed >= max(MOST_FAILED * stats.size, FEWEST_FAILED):
         codes = ", ".join(f"{code} {n}" for code, n in sorted(stats.failure_codes.items(), key=lambda item: -item[1])[:3])
         warnings.append(
             f"{where}: {stats.failed} of its inputs failed ({codes}); if the rest fail alike the run makes "

@@ -81,6 +81,17 @@ def test_a_run_whose_first_shard_nearly_all_fails_says_so_while_shards_remain(tm
     assert "4 of its inputs failed (decode.not_an_image 4)" in line and "000000.parquet" in line
 
 
+def test_two_failed_images_of_a_small_first_shard_are_no_warning(tmp_path, caplog):
+    # a resumed run's first shard may be any: two bad files that share one are no run's problem
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for i in range(2):
+        (folder / f"a{i}.jpg").write_text("not an image")  # sorted first: the whole first shard
+    write_photos(folder, 4)
+    summary = small_run(folder, tmp_path / "out", samples_per_shard=2)
+    assert summary["failed"] == 2 and first_shard_lines(caplog) == []
+
+
 def test_the_papers_settings_warn_of_nothing(photos, tmp_path, caplog):
     small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, samples_per_shard=2)
     assert first_shard_lines(caplog) == []
