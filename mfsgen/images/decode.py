@@ -151,7 +151,7 @@ def _check_tiles(data: bytes, max_pixels: int) -> None:
     """``decode.too_many_pixels`` for a tiled TIFF whose tiles (TileWidth x TileLength) hold more
     than ``max_pixels``: its decoders allocate a whole tile whatever the image's size (a 780 KB,
     512x512 TIFF of one 16384x16368 tile took 1 GB to decode)."""
-    tags = _tiff_tags(data) if _format_of(data) == "TIFF" else {}
+    tags = _tiff_tags(data)
     width, height = tags.get(_TILE_WIDTH, 0), tags.get(_TILE_LENGTH, 0)
     if width * height > max_pixels:
         raise SampleError(
@@ -204,13 +204,14 @@ def _native_size(data: bytes, kind: str | None) -> tuple[int, int] | None:
 def _ico_size(data: bytes) -> tuple[int, int] | None:
     """The largest image an ICO holds, from each one's own header (a PNG's IHDR, a bitmap's DIB
     header, whose height counts the mask too): Pillow opens an icon by decoding it, whatever its
-    directory entry says (16 x 16 held a 9000 x 9000 PNG, 370 MB to decode); None when cut short."""
+    directory entry says (16 x 16 held a 9000 x 9000 PNG, 370 MB to decode), and does so in
+    ``Image.open``, before any check of mfsgen's; None when no entry can be read."""
     sizes = []
     for entry in range(6, 6 + 16 * _u(data, 4, 2), 16):
         start = _u(data, entry + 12, 4)
         image = data[start : start + 24]
-        if len(image) < 24:
-            return None
+        if len(image) < 24:  # past the end (Pillow cannot read it either): it must not hide the others
+            continue
         png = image.startswith(_PNG_SIGNATURE)
         sizes.append((_u(image, 16, 4, "big"), _u(image, 20, 4, "big")) if png else (_u(image, 4, 4), _u(image, 8, 4) // 2))
     return max(sizes, key=lambda size: size[0] * size[1], default=None)
@@ -406,10 +407,12 @@ def decode_with_focal(
     """
     if not data:
         raise SampleError("decode.empty", "empty file")
-    native = _native_size(data, _format_of(data))
+    kind = _format_of(data)
+    native = _native_size(data, kind)
     if native is not None:  # max_pixels before Pillow's own limit: a 16k x 16k PNG gets this rule's message
         _check_pixels(*native, max_pixels)
-    _check_tiles(data, max_pixels)
+    if kind == "TIFF":
+        _check_tiles(data, max_pixels)
     header = _header(data, max_pixels)
     size = pixel_size(data, header)
     if size is None or 0 in size:
@@ -538,8 +541,9 @@ _PILLOW_LIMIT = threading.Lock()
 @contextlib.contextmanager
 def _pillow_limited(max_pixels: int) -> Iterator[None]:
     """Pillow's own size checks refuse above ``max_pixels`` while it decodes: they are what
-    checks the images an icon holds (ICO, ICNS: a PNG inside, whose size no header before the
-    decode states; a 300 KB ICNS of one 1024 x 1024 icon held a 9000 x 9000 PNG, 370 MB to decode)."""
+    checks the images held by a format whose header mfsgen does not read (ICNS: a PNG inside,
+    whose size no header before the decode states; a 300 KB ICNS of one 1024 x 1024 icon held a
+    9000 x 9000 PNG, 370 MB to decode)."""
     with _PILLOW_LIMIT, warnings.catch_warnings():
         warnings.simplefilter("error", Image.DecompressionBombWarning)
         previous, Image.MAX_IMAGE_PIXELS = Image.MAX_IMAGE_PIXELS, max_pixels
@@ -555,8 +559,12 @@ def _decode_transparent(header: Image.Image, data: bytes, max_pixels: int) -> np
         return _decode_keyed16(data, key)
     # Pillow applies every other kind of transparency in convert("RGBA") (OpenCV drops a gray
     # colour key).
+    # Only a format whose header mfsgen does not read may decode more pixels than were checked
+    # (`_native_size` reads an ICO's images): the others skip the lock, which serialised the
+    # depth pass's prefetch threads on every transparent PNG.
+    limited = _pillow_limited(max_pixels) if _format_of(data) is None else contextlib.nullcontext()
     try:
-        with _pillow_limited(max_pixels):
+        with limited:
             rgba = np.asarray(ImageOps.exif_transpose(header).convert("RGBA"))
     except (Image.DecompressionBombWarning, Image.DecompressionBombError) as error:
         found = _BOMB_PIXELS.search(str(error))

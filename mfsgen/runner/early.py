@@ -21,6 +21,7 @@ from collections.abc import Sequence
 
 import pyarrow.compute as pc
 
+from mfsgen.runner.manifest import OutputSettings
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.stats import ShardStats
@@ -28,6 +29,9 @@ from mfsgen.sources.listing import InputImage
 
 # Above this share of failed inputs a shard's failures are the run's problem, not a few bad files.
 MOST_FAILED = 0.9
+# ... and at least this many: the two failed images of a small shard (a resumed run's first may be
+# any shard: the photos' notes.png and opencv-logo-white.png share one of 2) are a few bad files.
+FEWEST_FAILED = 4
 # The paper's settings leave 3-13 % of a right view to fill (88 photos, 640 px wide: median 6 %);
 # above half, the view is mostly the background image.
 MOSTLY_HOLES = 0.5
@@ -43,7 +47,7 @@ FLAT_DEPTH = 0.05
 # resume reads every shard's parquet before starting.
 MANY_SHARDS = 100_000
 # output.samples_per_shard's default: larger shards are a choice, and fewer of them than workers idles some.
-DEFAULT_SHARD = 1000
+DEFAULT_SHARD: int = OutputSettings.samples_per_shard
 
 
 def shard_size_warning(inputs: int, samples_per_shard: int, workers: int) -> str | None:
@@ -74,10 +78,14 @@ def changed_inputs_warning(
     ``inputs.parquet``, written by the run that made them): each is made again, since its
     backgrounds were drawn from the whole list, so an image added to a folder of 600,000 half
     converted redoes the half; None when the list is the same, when no shard of it is finished,
-    or when the shards are a --limit trial's (``after_trial``) of the start of ``inputs``."""
+    when the shards are a --limit trial's (``after_trial``) of the start of ``inputs``, or when
+    ``inputs.parquet`` cannot be read (each shard's stats still tell which list made it)."""
     if not layout.storage.exists(layout.inputs):
         return None
-    rows = index_stage.read_parquet(layout.inputs, columns=["root", "source", "error"], store=layout.storage).to_pylist()
+    try:
+        rows = index_stage.read_parquet(layout.inputs, columns=["root", "source", "error"], store=layout.storage).to_pylist()
+    except (OSError, ValueError):  # damaged or edited: the run writes it again, as it did before it was read here
+        return None
     earlier = [(row["root"], row["source"], row["error"]) for row in rows]
     now = [(item.root, item.source, item.error) for item in inputs]
     if earlier == now or (after_trial and now[: len(earlier)] == earlier):
@@ -103,12 +111,13 @@ def changed_inputs_warning(
 def first_shard_warnings(layout: OutputLayout, stats: ShardStats, remaining: int) -> list[str]:
     """One line per problem that the first shard finished (``stats``, its rows in
     ``layout.shard_index``) shows for the run, with ``remaining`` inputs in no finished shard:
-    most inputs failed (while some remain: the end of a run where all failed says so itself),
-    a disk too small for the rest at this shard's bytes per input, or its samples' median hole
-    fraction, median largest disparity (px) or median disparity range is out of all use."""
+    most inputs failed (`MOST_FAILED`, `FEWEST_FAILED`; while some remain: the end of a run
+    where all failed says so itself), a disk too small for the rest at this shard's bytes per
+    input, or its samples' median hole fraction, median largest disparity (px) or median
+    disparity range is out of all use."""
     where = f"shard {stats.shard} (the first finished, {stats.size} inputs)"
     warnings = [] if remaining <= 0 else _disk_warnings(layout, stats, remaining)
-    if remaining > 0 and stats.failed >= MOST_FAILED * stats.size > 0:
+    if remaining > 0 and stats.failed >= max(MOST_FAILED * stats.size, FEWEST_FAILED):
         codes = ", ".join(f"{code} {n}" for code, n in sorted(stats.failure_codes.items(), key=lambda item: -item[1])[:3])
         warnings.append(
             f"{where}: {stats.failed} of its inputs failed ({codes}); if the rest fail alike the run makes "
