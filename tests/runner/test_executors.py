@@ -350,25 +350,27 @@ def test_a_ctrl_c_while_ray_connects_or_disconnects_comes_once_the_connection_is
 
 
 def test_ray_s_note_on_token_authentication_stays_off_the_run_s_terminal(monkeypatch):
-    """ray.init printed that its cluster checks a token, and how to opt out, on every run's terminal."""
+    """ray.init printed that its cluster checks a token, and how to opt out, on every run's terminal
+    (Ray 2.60 logs it; 2.61 does not, so its logger and text are given here, not Ray's private call)."""
     ray = pytest.importorskip("ray")
     import logging
 
-    from ray._private.authentication import authentication_token_setup as token_setup
-
     from mfsgen.runner.executors.ray import RayExecutor
+
+    notes = logging.getLogger("ray._private.authentication.authentication_token_setup")
+    note = "Token authentication is enabled for this Ray cluster. Set RAY_AUTH_MODE=disabled to turn it off."
 
     printed: list[str] = []
     handler = logging.Handler()
     handler.emit = lambda record: printed.append(record.getMessage())  # type: ignore[method-assign]
     monkeypatch.setattr(logging.getLogger("ray"), "handlers", [handler])
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
-    monkeypatch.setattr(ray, "init", lambda **_: token_setup._warn_token_auth_enabled())
+    monkeypatch.setattr(ray, "init", lambda **_: notes.warning(note))
     monkeypatch.setattr(ray, "cluster_resources", lambda: {"CPU": 1.0})
     RayExecutor(1, 1, WorkerSetup(os.getpid()), "local").connect()
     assert printed == []
-    token_setup._warn_token_auth_enabled()  # outside the run's ray.init it is Ray's to say
-    assert printed and printed[0].startswith("Token authentication is enabled")
+    notes.warning(note)  # outside the run's ray.init it is Ray's to say
+    assert printed == [note]
 
 
 def test_a_dask_address_where_no_scheduler_answers_names_the_setting():

@@ -162,7 +162,8 @@ def _ray_client(address: str) -> bool:
 
 def _without_token_note(record: logging.LogRecord) -> bool:
     """False for Ray's note that the cluster it starts (or finds on this machine) checks a token,
-    and how to opt out: a line on every run's terminal that its user has nothing to do about."""
+    and how to opt out: a line on every run's terminal that its user has nothing to do about (Ray
+    2.60 logs it; 2.61 does not, and warns only when the check is turned off, which is kept)."""
     return not record.getMessage().startswith("Token authentication is enabled for this Ray cluster")
 
 
