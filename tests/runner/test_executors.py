@@ -262,7 +262,7 @@ def test_a_ray_client_address_where_no_server_answers_is_refused_at_once(monkeyp
         server.bind(("127.0.0.1", 0))
         server.listen()
         monkeypatch.setenv("RAY_ADDRESS", f"ray://127.0.0.1:{closed.getsockname()[1]}")
-        with pytest.raises(ConnectionError, match=f"no Ray head answers at 127.0.0.1:{closed.getsockname()[1]}"):
+        with pytest.raises(ConnectionError, match=f"no Ray Client server answers at 127.0.0.1:{closed.getsockname()[1]}"):
             _reach_head("auto")
         assert _reach_head(f"ray://127.0.0.1:{server.getsockname()[1]}") is None
 

@@ -183,9 +183,11 @@ def _reach_head(address: str) -> None:
     resolved as Ray does), or its Ray Client server (``ray://host[:port]``), accepts a TCP
     connection within HEAD_CONNECT_SECONDS; ``local`` has nothing to reach."""
     address = _as_ray_reads(address)
+    what = "Ray head"
     if address.startswith(CLIENT):  # Ray Client waited 30 s for a server that is not there, and warned
         url = urlsplit(address)
         head: str | None = f"{url.hostname}:{url.port or CLIENT_PORT}"
+        what = "Ray Client server"
     else:
         try:  # private: where Ray resolves "auto" and the head's host as ray.init does
             from ray._private.services import canonicalize_bootstrap_address
@@ -198,7 +200,7 @@ def _reach_head(address: str) -> None:
     try:
         socket.create_connection((host.strip("[]"), int(port)), timeout=HEAD_CONNECT_SECONDS).close()
     except OSError as error:
-        raise ConnectionError(f"no Ray head answers at {head} ({error})") from error
+        raise ConnectionError(f"no {what} answers at {head} ({error})") from error
 
 
 class RayExecutor(Executor[R]):
