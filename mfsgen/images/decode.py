@@ -46,6 +46,8 @@ _MAGIC = {
     b"MM\x00+": "TIFF",
     b"GIF8": "GIF",
     b"\x00\x00\x01\x00": "ICO",
+    b"\xff\x0a": "JPEG XL",  # a bare codestream
+    b"\x00\x00\x00\x0cJXL \r\n\x87\n": "JPEG XL",  # the ISO box container
 }
 
 
@@ -77,6 +79,21 @@ def _format_of(data: bytes) -> str | None:
 # Netpbm: magic P1..P6, then width and height as decimal text, with whitespace and # comments between.
 _PNM_GAP = rb"(?:\s|#[^\r\n]*[\r\n])+"
 _PNM = re.compile(rb"P[1-6]" + _PNM_GAP + rb"([0-9]{1,10})" + _PNM_GAP + rb"([0-9]{1,10})")
+# then, but for the bitmaps P1 and P4, the largest sample value (the white of each channel): up to 65535
+_PNM_MAXVAL = re.compile(_PNM.pattern + _PNM_GAP + rb"([0-9]{1,10})")
+
+
+def _pnm_scaled(image: np.ndarray, data: bytes) -> np.ndarray:
+    """A PNM's samples as fractions of its maxval, on 0..255: OpenCV returns the stored values, so
+    a PGM of maxval 4095 (a 12-bit camera's) came out nearly black and one of maxval 100 dark
+    (Netpbm: a sample is value / maxval; values above it are clipped). ``image`` itself for any
+    other file and for maxval 255 and 65535, which OpenCV's 8- and 16-bit results already span."""
+    match = _PNM_MAXVAL.match(data) if data[1:2] in b"2356" else None
+    maxval = int(match[3]) if match else 0
+    if maxval in (0, 255, 65535):
+        return image
+    samples = np.minimum(image, maxval).astype(np.uint32)
+    return ((samples * 510 + maxval) // (2 * maxval)).astype(np.uint8)  # round(v * 255 / maxval)
 
 
 def _u(data: bytes, start: int, length: int, order: str = "little") -> int:
@@ -84,9 +101,11 @@ def _u(data: bytes, start: int, length: int, order: str = "little") -> int:
 
 
 # ImageWidth, ImageLength, BitsPerSample, SamplesPerPixel, SampleFormat (1 unsigned, 2 signed
-# integers, 3 IEEE float, 5 and 6 complex), TileWidth, TileLength
+# integers, 3 IEEE float, 5 and 6 complex), TileWidth, TileLength, PlanarConfiguration (1: the
+# samples of a pixel together, 2: one plane per channel)
 _WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH = 256, 257, 258, 277, 339, 322, 323
-_TIFF_TAGS = frozenset({_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH})
+_PLANAR = 284
+_TIFF_TAGS = frozenset({_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH, _PLANAR})
 # The integer types libtiff reads these tags from, by size: BYTE, SHORT, LONG, IFD, LONG8, IFD8,
 # and the signed SBYTE, SSHORT, SLONG, SLONG8 (not only SHORT and LONG: a width stored as an
 # SLONG is a width to the decoder)
@@ -147,16 +166,27 @@ def _tiff_unsupported(data: bytes) -> SampleError | None:
     )
 
 
-def _check_tiles(data: bytes, max_pixels: int) -> None:
+def _check_tiff(data: bytes, max_pixels: int) -> None:
     """``decode.too_many_pixels`` for a tiled TIFF whose tiles (TileWidth x TileLength) hold more
     than ``max_pixels``: its decoders allocate a whole tile whatever the image's size (a 780 KB,
-    512x512 TIFF of one 16384x16368 tile took 1 GB to decode)."""
+    512x512 TIFF of one 16384x16368 tile took 1 GB to decode). ``decode.unsupported`` for channels
+    stored as separate planes (PlanarConfiguration 2) other than 8-bit RGB, RGBA or CMYK: OpenCV
+    and Pillow decode 16-bit and float planes, and gray with alpha, to wrong pixels (a 16-bit RGB
+    photo came out as coloured noise)."""
     tags = _tiff_tags(data)
     width, height = tags.get(_TILE_WIDTH, 0), tags.get(_TILE_LENGTH, 0)
     if width * height > max_pixels:
         raise SampleError(
             "decode.too_many_pixels",
             f"its tiles are {width}x{height}, {width * height / 1e6:.1f} Mpx each (decoded whole), above max_pixels {max_pixels}",
+        )
+    channels, bits = tags.get(_SAMPLES, 1), tags.get(_BITS, 1)
+    if tags.get(_PLANAR, 1) == 2 and channels > 1 and not (bits == 8 and channels in (3, 4)):
+        raise SampleError(
+            "decode.unsupported",
+            f"TIFF with {_channels(channels)} of {bits}-bit samples stored as separate planes (PlanarConfiguration 2): "
+            "mfsgen reads separate planes only of 8-bit RGB, RGBA or CMYK; save it with the samples of each pixel "
+            "together (PlanarConfiguration 1, the default of most writers)",
         )
 
 
@@ -242,6 +272,13 @@ _REDUCED = tuple(
 def jpeg_size(data: bytes) -> tuple[int, int] | None:
     """(width, height) from a JPEG's start-of-frame header, as stored (before EXIF orientation);
     None when ``data`` is not a JPEG or has no readable frame header."""
+    frame = _jpeg_frame(data)
+    return None if frame is None else frame[1:]
+
+
+def _jpeg_frame(data: bytes) -> tuple[int, int, int] | None:
+    """(sample precision in bits, width, height) from a JPEG's start-of-frame header; None as
+    `jpeg_size`."""
     if not data.startswith(b"\xff\xd8"):
         return None
     position = 2
@@ -257,7 +294,7 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
             continue
         if marker in _SOF_MARKERS:
             height, width = int.from_bytes(data[position + 5 : position + 7]), int.from_bytes(data[position + 7 : position + 9])
-            return (width, height) if width and height else None
+            return (data[position + 4], width, height) if width and height else None
         position += 2 + int.from_bytes(data[position + 2 : position + 4])
     return None
 
@@ -376,9 +413,36 @@ def _check_pixels(width: int, height: int, max_pixels: int) -> None:
         )
 
 
+def _check_jpeg(data: bytes) -> None:
+    """``decode.unsupported`` for a JPEG of other than 8-bit samples (12-bit, or 16-bit lossless):
+    neither OpenCV nor Pillow decodes one, and it is a valid file, not a truncated one."""
+    frame = _jpeg_frame(data)
+    if frame is not None and frame[0] != 8:
+        raise SampleError(
+            "decode.unsupported",
+            f"JPEG with {frame[0]}-bit samples (its frame header's precision): mfsgen's decoders (OpenCV, Pillow) "
+            "read only 8-bit JPEGs; convert it to a 16-bit PNG or TIFF",
+        )
+
+
+# Formats that OpenCV decodes wrong or not at all, read by Pillow where a plugin of its reads them
+# (mfsgen's name: Pillow's). OpenCV ignores an AVIF's orientation (its irot and imir boxes: a
+# photo turned by 90 degrees came out sideways) and returns 10- and 12-bit samples unscaled, as
+# if of 16 bits (nearly black).
+_PILLOW_FORMATS = {"AVIF": "AVIF", "HEIF": "HEIF", "JPEG XL": "JXL"}
+
+
 def _has_transparency(header: Image.Image | None) -> TypeGuard[Image.Image]:
     # An alpha channel (RGBA, LA, PA...) or a transparent colour key (PNG tRNS, GIF transparency).
     return header is not None and ("A" in header.mode or "a" in header.mode or "transparency" in header.info)
+
+
+def _pillow_decodes(header: Image.Image | None, data: bytes, kind: str | None) -> TypeGuard[Image.Image]:
+    """Whether Pillow decodes the image rather than OpenCV: transparency of any kind, a format of
+    `_PILLOW_FORMATS`, and a 16-bit BMP, whose 5- and 6-bit channels OpenCV widens by a shift
+    alone (white came out as 248, every colour up to 7 levels dark; Pillow scales them to 255)."""
+    bmp16 = kind == "BMP" and _u(data, 14, 4) >= 40 and _u(data, 28, 2) == 16  # a BITMAPINFOHEADER's (or later) bit count
+    return _has_transparency(header) or (header is not None and (kind in _PILLOW_FORMATS or bmp16))
 
 
 def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS, at_least: tuple[int, int] | None = None) -> np.ndarray:
@@ -392,9 +456,11 @@ def decode_with_focal(
     """Decode image bytes to (H, W, 3) uint8 RGB, with the EXIF focal length in image diagonals
     (:func:`exif_focal`, from the header already parsed for the size check; None: none).
 
-    EXIF orientation is applied; grayscale becomes RGB; transparency of any kind (alpha channel,
-    palette or colour key) is composited over white, as viewers show it; 16-bit and float images
-    are scaled to 8 bits; an animation gives its first frame. Images above `max_pixels` pixels are
+    EXIF orientation is applied (an AVIF's irot and imir too); grayscale becomes RGB; transparency
+    of any kind (alpha channel, palette or colour key) is composited over white, as viewers show
+    it; 16-bit and float images are scaled to 8 bits, PNM samples by their maxval; an animation
+    gives its first frame; colour profiles are not applied (docs/checks.md, "What each input
+    decodes to", has every format's rules). Images above `max_pixels` pixels are
     refused from their header, before decoding (`pixel_size`); so are images whose size cannot be
     read from their header (as corrupt or unknown). Raises SampleError.
     at_least: (W, H), as stored (before EXIF orientation). When given, a JPEG is decoded with
@@ -412,15 +478,17 @@ def decode_with_focal(
     if native is not None:  # max_pixels before Pillow's own limit: a 16k x 16k PNG gets this rule's message
         _check_pixels(*native, max_pixels)
     if kind == "TIFF":
-        _check_tiles(data, max_pixels)
+        _check_tiff(data, max_pixels)
+    if kind == "JPEG":
+        _check_jpeg(data)
     header = _header(data, max_pixels)
     size = pixel_size(data, header)
     if size is None or 0 in size:
         raise _corrupt(data, "its size cannot be read from its header")
     _check_pixels(*size, max_pixels)
     try:
-        if _has_transparency(header):
-            image = _decode_transparent(header, data, max_pixels)
+        if _pillow_decodes(header, data, kind):
+            image = _decode_with_pillow(header, data, max_pixels)
         else:
             image = _decode_opaque(data, at_least)
     except cv2.error as error:
@@ -435,7 +503,7 @@ def _corrupt(data: bytes, why: str = "") -> SampleError:
     if kind is None:
         return SampleError("decode.not_an_image", f"not an image (unknown format, starts with {data[:8].hex()})")
     Image.init()  # registers Pillow's format plugins, the AVIF one where Pillow was built with libavif
-    if kind in ("AVIF", "HEIF") and kind not in Image.OPEN:
+    if kind in _PILLOW_FORMATS and _PILLOW_FORMATS[kind] not in Image.OPEN:
         return SampleError(
             "decode.unsupported",
             f"{kind} image: mfsgen's decoders (OpenCV, Pillow) read no {kind} in this installation; convert it to JPEG or PNG",
@@ -499,7 +567,7 @@ def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
             # colour, so a PNG is not read again (it would print libpng's error a second time).
             stored = None if _format_of(data) == "PNG" else cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
             raise (_tiff_unsupported(data) or _corrupt(data)) if stored is None else _unsupported(data, stored)
-    return _to_uint8(image, data)
+    return _to_uint8(_pnm_scaled(image, data), data)
 
 
 def _unsupported(data: bytes, pixels: np.ndarray) -> SampleError:
@@ -553,7 +621,8 @@ def _pillow_limited(max_pixels: int) -> Iterator[None]:
             Image.MAX_IMAGE_PIXELS = previous
 
 
-def _decode_transparent(header: Image.Image, data: bytes, max_pixels: int) -> np.ndarray:
+def _decode_with_pillow(header: Image.Image, data: bytes, max_pixels: int) -> np.ndarray:
+    """(H, W, 3) uint8 of an image `_pillow_decodes`: EXIF orientation applied, transparency over white."""
     key = _png_key16(header, data)
     if key is not None:
         return _decode_keyed16(data, key)
@@ -562,16 +631,26 @@ def _decode_transparent(header: Image.Image, data: bytes, max_pixels: int) -> np
     # Only a format whose header mfsgen does not read may decode more pixels than were checked
     # (`_native_size` reads an ICO's images): the others skip the lock, which serialised the
     # depth pass's prefetch threads on every transparent PNG.
-    limited = _pillow_limited(max_pixels) if _format_of(data) is None else contextlib.nullcontext()
+    kind = _format_of(data)
+    limited = _pillow_limited(max_pixels) if kind is None else contextlib.nullcontext()
     try:
         with limited:
+            if getattr(header, "default_image", False):
+                # an APNG whose IDAT image is no frame of its animation (a still for viewers
+                # without APNG): the first frame, which browsers show and OpenCV reads from an
+                # opaque APNG
+                header.seek(1)
             rgba = np.asarray(ImageOps.exif_transpose(header).convert("RGBA"))
     except (Image.DecompressionBombWarning, Image.DecompressionBombError) as error:
         found = _BOMB_PIXELS.search(str(error))
         stated = f"{int(found[1]) / 1e6:.1f} Mpx" if found else "more pixels"
         raise SampleError("decode.too_many_pixels", f"an image it holds is {stated}, above max_pixels {max_pixels}") from error
-    except (OSError, ValueError, SyntaxError) as error:
+    except (OSError, ValueError, SyntaxError, EOFError) as error:
         raise _corrupt(data) from error
+    if kind == "BMP" and not rgba[..., 3].any():
+        # a 32-bit BMP whose header declares an alpha mask over bytes that are all 0 (writers that
+        # leave the fourth byte unset): Windows and browsers show it opaque, not blank
+        return np.ascontiguousarray(rgba[..., :3])
     return composite_over_white(rgba)
 
 

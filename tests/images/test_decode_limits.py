@@ -42,7 +42,7 @@ def no_pixel_decoding(monkeypatch):
         raise AssertionError("pixels were decoded")
 
     monkeypatch.setattr(decode_module.cv2, "imdecode", refuse)
-    monkeypatch.setattr(decode_module, "_decode_transparent", refuse)
+    monkeypatch.setattr(decode_module, "_decode_with_pillow", refuse)
 
 
 def test_a_ztxt_bomb_is_refused_from_its_ihdr_without_decoding(no_pixel_decoding):

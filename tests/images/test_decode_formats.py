@@ -1,0 +1,191 @@
+"""Real-world variants of the formats the images step reads: each decodes to what a viewer shows
+(upright, 8-bit RGB, colours on their full range) or is refused as a valid file mfsgen does not
+read (``decode.unsupported``, naming what), never to wrong pixels or a "truncated" row."""
+
+from __future__ import annotations
+
+import io
+import struct
+
+import cv2
+import numpy as np
+import pytest
+from PIL import Image, features
+
+from mfsgen.common.failures import SampleError
+from mfsgen.images.decode import decode_image
+
+RNG = np.random.default_rng(7)
+# 40x24 RGB noise with a red block top-left: a rotation or a flip moves it
+PIXELS = RNG.integers(0, 256, (24, 40, 3), dtype=np.uint8)
+PIXELS[:6, :10] = (255, 0, 0)
+
+
+def _saved(image: Image.Image, fmt: str, **options) -> bytes:
+    buffer = io.BytesIO()
+    image.save(buffer, fmt, **options)
+    return buffer.getvalue()
+
+
+def _refused(data: bytes) -> SampleError:
+    with pytest.raises(SampleError) as caught:
+        decode_image(data)
+    return caught.value
+
+
+@pytest.mark.parametrize(
+    ("header", "maxval"),
+    [(b"P5\n40 24\n4095\n", 4095), (b"P5 40 24 100 ", 100), (b"P5\n# a comment\n40 24\n# another\n1023\n", 1023)],
+    ids=["12-bit", "maxval-100", "comments"],
+)
+def test_a_pnm_is_scaled_by_its_maxval(header, maxval):
+    """Netpbm: a sample is value / maxval. OpenCV returns the stored values: a 12-bit camera's PGM
+    came out nearly black."""
+    gray = RNG.integers(0, maxval + 1, (24, 40))
+    gray[0, 0] = maxval
+    data = header + gray.astype(">u2" if maxval > 255 else np.uint8).tobytes()
+    rgb = decode_image(data)
+    expected = np.floor(gray * 255 / maxval + 0.5).astype(np.uint8)  # rounded half up
+    assert rgb.shape == (24, 40, 3) and tuple(rgb[0, 0]) == (255, 255, 255)
+    assert np.array_equal(rgb, np.dstack([expected] * 3))
+
+
+def test_an_ascii_ppm_is_scaled_by_its_maxval():
+    values = RNG.integers(0, 1024, (24, 40, 3))
+    data = b"P3\n40 24\n1023\n" + " ".join(map(str, values.ravel())).encode() + b"\n"
+    assert np.array_equal(decode_image(data), np.floor(values * 255 / 1023 + 0.5).astype(np.uint8))
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_pnms_of_full_range_maxval_are_read_as_before(bits):
+    maxval = (1 << bits) - 1
+    gray = RNG.integers(0, maxval + 1, (24, 40))
+    data = f"P5\n40 24\n{maxval}\n".encode() + gray.astype(">u2" if bits == 16 else np.uint8).tobytes()
+    expected = gray if bits == 8 else (gray + 128) // 257
+    assert np.array_equal(decode_image(data), np.dstack([expected.astype(np.uint8)] * 3))
+
+
+def _planar_tiff(planes: np.ndarray, photometric: str) -> bytes:
+    tifffile = pytest.importorskip("tifffile")  # scikit-image's dependency: writes separate planes
+    buffer = io.BytesIO()
+    extrasamples = [2] if planes.shape[0] in (2, 4) else None
+    tifffile.imwrite(buffer, planes, photometric=photometric, planarconfig="separate", extrasamples=extrasamples)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(
+    ("planes", "photometric", "what"),
+    [
+        (np.moveaxis(PIXELS, -1, 0).astype(np.uint16) * 257, "rgb", "3 channels of 16-bit samples"),
+        (np.moveaxis(PIXELS, -1, 0).astype(np.float32) / 255, "rgb", "3 channels of 32-bit samples"),
+        (np.stack([PIXELS[..., 0], np.full((24, 40), 255, np.uint8)]), "minisblack", "2 channels of 8-bit samples"),
+    ],
+    ids=["rgb16", "float32", "gray-alpha8"],
+)
+def test_a_tiff_of_separate_planes_that_decodes_wrong_is_refused(planes, photometric, what):
+    """OpenCV decoded a 16-bit RGB TIFF of separate planes to coloured noise, silently."""
+    error = _refused(_planar_tiff(planes, photometric))
+    assert error.code == "decode.unsupported" and what in error.detail and "PlanarConfiguration 2" in error.detail
+
+
+def test_an_8_bit_rgb_tiff_of_separate_planes_still_decodes():
+    assert np.array_equal(decode_image(_planar_tiff(np.moveaxis(PIXELS, -1, 0).copy(), "rgb")), PIXELS)
+
+
+def _jpeg_of_precision(bits: int) -> bytes:
+    """A JPEG whose frame header states ``bits``-bit samples (SOF1, extended sequential), as a
+    12-bit camera writes; the scan is an 8-bit one (the decode is refused before it)."""
+    data = bytearray(_saved(Image.fromarray(PIXELS), "JPEG"))
+    sof = data.index(b"\xff\xc0")
+    data[sof + 1], data[sof + 4] = 0xC1, bits
+    return bytes(data)
+
+
+def test_a_12_bit_jpeg_is_unsupported_not_truncated():
+    error = _refused(_jpeg_of_precision(12))
+    assert error.code == "decode.unsupported" and "12-bit samples" in error.detail
+
+
+@pytest.mark.parametrize(
+    "data",
+    [b"\xff\x0a\xfa\x7f\x01\x90\x08" + bytes(64), b"\x00\x00\x00\x0cJXL \r\n\x87\n" + bytes(64)],
+    ids=["codestream", "container"],
+)
+def test_a_jpeg_xl_file_is_named_unsupported_not_unknown(data):
+    if "JXL" in Image.OPEN:
+        pytest.skip("a Pillow plugin reads JPEG XL here")
+    error = _refused(data)
+    assert error.code == "decode.unsupported" and error.detail.startswith("JPEG XL image")
+
+
+@pytest.mark.skipif(not features.check("avif"), reason="Pillow reads no AVIF here")
+def test_an_avif_keeps_its_orientation():
+    """Pillow writes EXIF orientation 6 as the AVIF irot box, which OpenCV ignored (sideways)."""
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    rgb = decode_image(_saved(Image.fromarray(PIXELS), "AVIF", quality=100, exif=exif.tobytes())).astype(int)
+    assert rgb.shape == (40, 24, 3)
+    red = rgb[1:9, -5:].mean(axis=(0, 1))  # the red block, turned to the top right (lossy: its inside)
+    assert red[0] > 200 and red[1] < 60 and red[2] < 60
+
+
+@pytest.mark.skipif(not features.check("avif"), reason="Pillow reads no AVIF here")
+@pytest.mark.parametrize("bits", [10, 12])
+def test_a_deep_avif_is_scaled_to_8_bits(bits):
+    """OpenCV returned 10- and 12-bit samples unscaled, as if 16-bit: nearly black."""
+    options = [cv2.IMWRITE_AVIF_DEPTH, bits, cv2.IMWRITE_AVIF_QUALITY, 100]
+    deep = (PIXELS[..., ::-1].astype(np.uint32) * ((1 << bits) - 1) // 255).astype(np.uint16)  # OpenCV writes them as given
+    ok, encoded = cv2.imencode(".avif", deep, options)
+    if not ok:
+        pytest.skip("OpenCV writes no AVIF here")
+    # the file's own samples, as OpenCV reads them (BGR, 0 to 2^bits - 1), on 0..255
+    stored = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED)[..., ::-1] / ((1 << bits) - 1) * 255
+    assert stored.max() > 200
+    assert np.abs(decode_image(encoded.tobytes()) - stored).max() < 1
+
+
+def _bmp(bits: int, masks: tuple[int, ...], rows: list[bytes], header: int = 40) -> bytes:
+    """A BI_BITFIELDS BMP, rows given top first; ``header`` 40 (masks after it) or 124 (V5)."""
+    width, height = 40, len(rows)
+    pixels = b"".join(reversed(rows))
+    dib = struct.pack("<IiiHHIIiiII", header, width, height, 1, bits, 3, len(pixels), 2835, 2835, 0, 0)
+    dib += struct.pack(f"<{len(masks)}I", *masks)
+    dib += bytes(header - len(dib)) if header > 40 else b""
+    offset = 14 + len(dib)
+    return b"BM" + struct.pack("<IHHI", offset + len(pixels), 0, 0, offset) + dib + pixels
+
+
+def test_a_32_bit_bmp_whose_alpha_is_all_zero_is_opaque():
+    """A V5 header declares an alpha mask, the writer left every alpha byte 0: Windows and browsers
+    show the picture; composited, it was a blank white image."""
+    bgra = np.dstack([PIXELS[..., ::-1], np.zeros((24, 40), np.uint8)])
+    masks = (0xFF0000, 0xFF00, 0xFF, 0xFF000000)
+    assert np.array_equal(decode_image(_bmp(32, masks, [row.tobytes() for row in bgra], header=124)), PIXELS)
+    bgra[:, 20:, 3] = 255  # some alpha: the left half transparent, over white
+    expected = PIXELS.copy()
+    expected[:, :20] = 255
+    assert np.array_equal(decode_image(_bmp(32, masks, [row.tobytes() for row in bgra], header=124)), expected)
+
+
+@pytest.mark.parametrize(
+    ("masks", "green_bits"), [((0x7C00, 0x03E0, 0x001F), 5), ((0xF800, 0x07E0, 0x001F), 6)], ids=["555", "565"]
+)
+def test_a_16_bit_bmp_spans_the_full_range(masks, green_bits):
+    """OpenCV widened 5-bit channels by a shift: white was (248, 248, 248)."""
+    levels = np.arange(40) % 32
+    green = np.arange(40) % (1 << green_bits)
+    value = (levels << (10 if green_bits == 5 else 11)) | (green << 5) | levels
+    data = _bmp(16, masks, [value.astype("<u2").tobytes()] * 2)
+    rgb = decode_image(data).astype(int)
+    expected = np.stack([levels * 255 / 31, green * 255 / ((1 << green_bits) - 1), levels * 255 / 31], axis=-1)
+    assert np.abs(rgb - expected).max() < 1  # Pillow's v * 255 // 31: within one level
+    assert rgb[0, 31, 0] == rgb[0, 31, 2] == 255
+
+
+@pytest.mark.parametrize("mode", ["RGB", "RGBA"])
+def test_an_apng_whose_still_is_not_a_frame_gives_its_first_frame(mode):
+    """The IDAT image of this APNG is a still for viewers without APNG; browsers, and OpenCV for an
+    opaque one, show the animation's first frame. With an alpha channel Pillow decoded the still."""
+    still, first, second = (Image.fromarray(pixels).convert(mode) for pixels in (255 - PIXELS, PIXELS, PIXELS[::-1].copy()))
+    data = _saved(still, "PNG", save_all=True, append_images=[first, second], default_image=True)
+    assert np.array_equal(decode_image(data), PIXELS)
