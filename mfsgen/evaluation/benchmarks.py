@@ -23,6 +23,7 @@ found in the folder. A missing file is a :class:`BenchmarkError` naming it.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,6 +209,9 @@ def _kitti_truth(files: tuple[Path, ...]) -> GroundTruth:
     return GroundTruth(occ, valid, valid & np.isfinite(noc))
 
 
+_KITTI_NAME = re.compile(r"\d{6}_10")
+
+
 def _kitti(
     images: tuple[tuple[str, str], ...], truth: tuple[str, str], val: tuple[int, ...]
 ) -> Callable[[Path, Split], list[BenchmarkImage]]:
@@ -224,8 +228,8 @@ def _kitti(
         left_dir, right_dir = (present or images)[0]
         if split == "val":
             names = [f"{i:06d}_10" for i in val]
-        else:
-            names = sorted(p.stem for p in (training / left_dir).glob("*_10.png"))
+        else:  # by KITTI's names: not macOS's ._000000_10.png AppleDouble files a copied archive leaves
+            names = sorted(p.stem for p in (training / left_dir).glob("*_10.png") if _KITTI_NAME.fullmatch(p.stem))
         return [
             BenchmarkImage(
                 name,
@@ -270,13 +274,25 @@ def _middlebury_truth(files: tuple[Path, ...]) -> GroundTruth:
 
 
 def _scene_folder(root: Path) -> Path:
-    """The folder holding the scenes: ``root`` itself, or its one ``trainingF|H|Q``."""
+    """The folder holding the scenes: ``root`` itself, or its one ``trainingF|H|Q``, also under
+    the ``MiddEval3`` folder the archives unpack to."""
     if (root / "im0.png").is_file():
         raise BenchmarkError(f"{root} is one scene; give the folder that holds the scene folders")
+    if (root / "MiddEval3").is_dir() and not any((root / f"training{r}").is_dir() for r in "FHQ"):
+        root = root / "MiddEval3"
     resolutions = [root / f"training{r}" for r in "FHQ" if (root / f"training{r}").is_dir()]
     if len(resolutions) > 1:
         raise BenchmarkError(f"{root} holds {', '.join(p.name for p in resolutions)}; give one of them as the root")
-    return resolutions[0] if resolutions else root
+    scenes = resolutions[0] if resolutions else root
+    full_2014 = next(iter(sorted(scenes.glob("*/disp0.pfm"))), None)
+    if full_2014 is not None and not any(scenes.glob("*/disp0GT.pfm")):
+        # the 2014 dataset (Adirondack-perfect/...) has neither MiddEval3's scene list nor its occlusion masks
+        raise BenchmarkError(
+            f"{scenes} holds Middlebury 2014 dataset scenes ({full_2014.parent.name}/disp0.pfm), not MiddEval3; "
+            "--benchmark middlebury reads MiddEval3's trainingF|H|Q (MiddEval3-data-F.zip with MiddEval3-GT0-F.zip, "
+            "whose scenes hold disp0GT.pfm and mask0nocc.png)"
+        )
+    return scenes
 
 
 def _middlebury(root: Path, split: Split) -> list[BenchmarkImage]:
@@ -297,11 +313,29 @@ def _middlebury(root: Path, split: Split) -> list[BenchmarkImage]:
     ]
 
 
+def _eth3d_folders(root: Path) -> tuple[Path, Path]:
+    """(the scene folders of the images, those of the ground truth). The two 7z archives hold
+    scene folders without a top folder: unpacked into ``two_view_training/`` and
+    ``two_view_training_gt/``, or both into one folder (``--root`` that folder or its parent), whose
+    scenes then hold ``disp0GT.pfm`` and ``mask0nocc.png`` beside the images."""
+    images = root / "two_view_training"
+    if not images.is_dir() and any(root.glob("*/im0.png")):
+        images = root
+    if not images.is_dir():
+        raise BenchmarkError(f"eth3d: missing {images} (incomplete download?)")
+    truth = images.parent / "two_view_training_gt"
+    if truth.is_dir():
+        return images, truth
+    if any(images.glob("*/disp0GT.pfm")):
+        return images, images
+    raise BenchmarkError(
+        f"eth3d: missing {truth} (incomplete download? two_view_training_gt.7z unpacks to the scenes' disp0GT.pfm "
+        "and mask0nocc.png, into that folder or into the image scenes' own)"
+    )
+
+
 def _eth3d(root: Path, split: Split) -> list[BenchmarkImage]:
-    images, truth = root / "two_view_training", root / "two_view_training_gt"
-    for folder in (images, truth):
-        if not folder.is_dir():
-            raise BenchmarkError(f"eth3d: missing {folder} (incomplete download?)")
+    images, truth = _eth3d_folders(root)
     names = list(ETH3D_TRAINING) if split == "val" else sorted(p.parent.name for p in images.glob("*/im0.png"))
     return [
         BenchmarkImage(

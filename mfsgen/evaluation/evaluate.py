@@ -23,7 +23,7 @@ from mfsgen.evaluation import metrics, report
 from mfsgen.evaluation.benchmarks import Benchmark, BenchmarkImage, GroundTruth, Split, get_benchmark
 from mfsgen.evaluation.predictions import find_prediction, read_prediction
 from mfsgen.evaluation.protocol import Padding, PreparedPrediction, Protocol, Rules, prepare, rules_for
-from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
+from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec, check_sign
 
 Predictor = Callable[[BenchmarkImage], np.ndarray]
 
@@ -39,10 +39,13 @@ def folder_predictor(folder: str | Path) -> Predictor:
 
 
 def model_predictor(model: StereoModel, benchmark: Benchmark) -> Predictor:
-    """An ONNX stereo network run at the benchmark's inference size (unless its spec fixes one)."""
+    """An ONNX stereo network run at the benchmark's inference size (unless its spec fixes one);
+    ValueError for an output of the wrong sign (`check_sign`)."""
 
     def predict(image: BenchmarkImage) -> np.ndarray:
-        return model.predict(image.read_left(), image.read_right(), benchmark.inference_size)
+        disparity = model.predict(image.read_left(), image.read_right(), benchmark.inference_size)
+        check_sign(disparity, model.spec.sign, f"{image.name}: {model.path}")
+        return disparity
 
     return predict
 

@@ -3,11 +3,14 @@
 The spec says how to feed it, as for depth models (docs/depth.md): ``normalisation`` (``imagenet``
 by default, the PSMNet convention the paper trains with; ``none`` = RGB/255, ``half``,
 ``raw255``), ``layout`` (read from the graph when it can be), ``left``/``right``/``output``
-tensor names (default: the graph's inputs in order and its first output) and ``size``, the
-inference size (W, H). Without ``size`` a graph with a fixed input size runs at that size, any
-other at the benchmark's size from the paper (KITTI 1280×384, Middlebury 1280×768, ETH3D
-768×448). Both images are resized (stretched) to it; the output, in pixels of the network's
-output width, is resized back to the image with its values scaled by the width ratio.
+tensor names (default: the inputs whose names say left and right, else the graph's inputs in
+order, and its only output: a graph with several, a coarse-to-fine list or a confidence beside
+the disparity, needs ``output``), ``sign`` (``negative`` for a flow-style output, −disparity, as
+RAFT-Stereo's ``flow_up``) and ``size``, the inference size (W, H). Without ``size`` a graph
+with a fixed input size runs at that size, any other at the benchmark's size from the paper
+(KITTI 1280×384, Middlebury 1280×768, ETH3D 768×448). Both images are resized (stretched) to
+it; the output, in pixels of the network's output width, is resized back to the image with its
+values scaled by the width ratio.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -34,6 +37,7 @@ from mfsgen.onnx.tensors import (
     ModelSpecError,
     Normalisation,
     TensorSignature,
+    channels,
     dtype_of,
     image_batch,
     image_layout,
@@ -52,7 +56,10 @@ class StereoSpec:
     layout: Layout | None = setting(None, help="nchw or nhwc (none: read from the graph)")
     left: str | None = setting(None, help="the left image input's name (none: the first input)")
     right: str | None = setting(None, help="the right image input's name (none: the other input)")
-    output: str | None = setting(None, help="the disparity output's name (none: the first output)")
+    output: str | None = setting(None, help="the disparity output's name (none: the only output)")
+    sign: Literal["positive", "negative"] = setting(
+        "positive", help="positive (disparity) or negative (the left view's horizontal flow, -disparity: RAFT-Stereo's flow_up)"
+    )
     size: tuple[int, int] | None = setting(
         None, minimum=1, maximum=MAX_INFERENCE_SIDE, help="the inference size [width, height] (none: see the module doc)"
     )
@@ -93,17 +100,35 @@ class BoundStereoSpec:
         return TensorRoles({"left": spec.left, "right": spec.right}, {"disparity": spec.output})
 
 
+def _by_side(inputs: Sequence[TensorSignature]) -> dict[str, str] | None:
+    """{"left": name, "right": name} when one input's name says left and the other's right
+    (``left``, ``left_image``, ``img_right``), else None."""
+    sides = {}
+    for side, other in (("left", "right"), ("right", "left")):
+        named = [t.name for t in inputs if side in t.name.lower() and other not in t.name.lower()]
+        if len(named) != 1:
+            return None
+        sides[side] = named[0]
+    return sides
+
+
 def _pair(spec: StereoSpec, inputs: Sequence[TensorSignature]) -> tuple[TensorSignature, TensorSignature]:
-    """The left and right inputs: by the spec's names, else the graph's first input is the left
-    image (unless spec.right names it)."""
+    """The left and right inputs: by the spec's names, else by inputs named left and right (in
+    either order), else the graph's first input is the left image (unless spec.right names it)."""
     if len(inputs) != 2:
-        listed = ", ".join(f"{t.name!r}" for t in inputs) or "none"
-        raise ModelSpecError(f"a stereo model takes two image inputs (left, right); it has {listed}")
+        listed = ", ".join(tensors.describe(t) for t in inputs) or "none"
+        first = inputs[0] if len(inputs) == 1 and len(inputs[0].shape) == 4 else None
+        stacked = first is not None and 6 in (channels(first, "nchw"), channels(first, "nhwc"))
+        hint = "; one 6-channel input (left and right stacked) is not supported: export a wrapper taking the two"
+        raise ModelSpecError(f"a stereo model takes two image inputs (left, right); it has {listed}{hint if stacked else ''}")
     by_name = {t.name: t for t in inputs}
     for key in ("left", "right"):
         name = getattr(spec, key)
         if name is not None and name not in by_name:
             raise ModelSpecError(f"spec.{key} {name!r} is not an input; inputs: {list(by_name)}")
+    sides = _by_side(inputs) if spec.left is None and spec.right is None else None
+    if sides is not None:  # an export may list "right" first: the names are what the network was trained with
+        return by_name[sides["left"]], by_name[sides["right"]]
     left_name = spec.left or next(t.name for t in inputs if t.name != spec.right)
     right_name = spec.right or next(t.name for t in inputs if t.name != left_name)
     if left_name == right_name:
@@ -128,6 +153,9 @@ def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], output
     names = [t.name for t in outputs]
     if spec.output is not None and spec.output not in names:
         raise ModelSpecError(f"spec.output {spec.output!r} is not an output; outputs: {names}")
+    if spec.output is None and len(names) > 1:
+        # the first is no safe default: coarse-to-fine lists (PSMNet, RAFT-Stereo) end with the finest map
+        raise ModelSpecError(f"the graph has several outputs, {names}; set spec.output to the disparity (the finest map)")
     _check_output(outputs[names.index(spec.output or names[0])], names)
     width, height = spatial(left, layout)
     if spec.size is not None:
@@ -146,7 +174,7 @@ def _check_output(output: TensorSignature, names: list[str]) -> None:
         raise ModelSpecError(
             f"output {tensors.describe(output)} ({output.type}) is not one floating-point disparity map per image; "
             f"set spec.output to the disparity output of {names} (a flow output needs exporting its horizontal "
-            "channel as disparity)"
+            "channel alone, read with spec.sign negative)"
         )
 
 
@@ -199,4 +227,20 @@ class StereoModel(OnnxNetwork[BoundStereoSpec]):
         except Exception as error:  # onnxruntime raises its own Fail/InvalidArgument types
             raise ValueError(f"{self.path} failed on a {canvas[0]}x{canvas[1]} input: {error}") from error
         disparity = split_maps(output, 1)[0].astype(np.float32)
+        if self.spec.sign == "negative":
+            disparity = -disparity
         return resize_disparity(disparity, (left.shape[1], left.shape[0]))
+
+
+def check_sign(disparity: np.ndarray, sign: str, where: str) -> None:
+    """ValueError for a disparity map (px) whose finite values are mostly negative: a flow-style
+    output read with the wrong ``spec.sign``, which the devkits would clip to 0 or call holes.
+    (`mfsgen eval`'s check on real pairs; curation's stand-in networks may give either sign.)"""
+    finite = disparity[np.isfinite(disparity)]
+    if finite.size and float(np.median(finite)) < 0:
+        other = "positive" if sign == "negative" else "negative"
+        raise ValueError(
+            f"{where}: the disparity read from the network (spec.sign {sign!r}) is mostly negative (median "
+            f"{float(np.median(finite)):.3g} px), but a left view's disparity is positive: set spec.sign {other!r} "
+            "(negative: the output is -disparity, a horizontal flow as RAFT-Stereo's flow_up)"
+        )

@@ -57,6 +57,20 @@ def test_kitti_validation_split_reads_uint16_disparities(tmp_path, year):
     assert images[0].read_left().shape == (SIZE[1], SIZE[0], 3)
 
 
+def test_kitti_all_pairs_skip_files_not_named_as_kitti_names_them(tmp_path):
+    # data_scene_flow.zip's other folders, and what macOS and unpacking leave behind
+    write_kitti(tmp_path, 2015, [0, 4])
+    for folder in ("disp_occ_1", "disp_noc_1", "obj_map", "viz_flow_occ"):
+        (tmp_path / "training" / folder).mkdir()
+        cv2.imwrite(str(tmp_path / "training" / folder / "000000_10.png"), np.zeros((SIZE[1], SIZE[0]), np.uint8))
+    (tmp_path / "training/image_2/._000000_10.png").write_bytes(b"\0\5\x16\7Mac OS X")  # AppleDouble
+    (tmp_path / "training/image_2/.DS_Store").write_bytes(b"\0\0\0\1Bud1")
+    (tmp_path / "training/image_2/000000_10 (copy)_10.png").write_bytes(b"")
+    (tmp_path / "README.txt").write_text("KITTI")
+    images = get_benchmark("kitti2015").images(tmp_path, "all")
+    assert [im.name for im in images] == ["000000_10", "000004_10"]
+
+
 def test_kitti_missing_file_is_named(tmp_path):
     write_kitti(tmp_path, 2015, KITTI2015_VAL)
     (tmp_path / "training/disp_noc_0/000049_10.png").unlink()
@@ -96,6 +110,30 @@ def test_middlebury_incomplete_download_and_ambiguous_root(tmp_path):
         get_benchmark("middlebury").images(tmp_path, "all")
 
 
+def test_middlebury_root_may_be_where_the_archives_unpack(tmp_path):
+    # MiddEval3-data-F.zip and MiddEval3-GT0-F.zip unpack to MiddEval3/trainingF (and testF)
+    write_middlebury(tmp_path / "MiddEval3", ["Teddy", "Piano"], resolution="F")
+    (tmp_path / "MiddEval3/testF/Australia").mkdir(parents=True)
+    (tmp_path / "MiddEval3/trainingF/.DS_Store").write_bytes(b"\0\0\0\1Bud1")
+    (tmp_path / "MiddEval3/official_train.txt").write_text("Teddy\nPiano\n")
+    for root in (tmp_path, tmp_path / "MiddEval3", tmp_path / "MiddEval3/trainingF"):
+        assert [im.name for im in get_benchmark("middlebury").images(root, "all")] == ["Piano", "Teddy"]
+
+
+@pytest.mark.parametrize("split", ["val", "all"])
+def test_middlebury_2014_dataset_scenes_are_named_as_such(tmp_path, split):
+    # vision.middlebury.edu/stereo/data/scenes2014: Adirondack-perfect/ with disp0.pfm, no mask
+    for scene in ("Adirondack-perfect", "Adirondack-imperfect"):
+        (tmp_path / scene).mkdir()
+        for name in ("im0.png", "im1.png", "im1E.png", "im1L.png"):
+            cv2.imwrite(str(tmp_path / scene / name), np.zeros((6, 12, 3), np.uint8))
+        (tmp_path / scene / "disp0.pfm").write_bytes(encode_pfm(np.ones((6, 12), np.float32)))
+        (tmp_path / scene / "calib.txt").write_text("width=12\nheight=6\nndisp=40\n")
+    named = r"holds Middlebury 2014 dataset scenes \(Adirondack-imperfect/disp0.pfm\), not MiddEval3"
+    with pytest.raises(BenchmarkError, match=named):
+        get_benchmark("middlebury").images(tmp_path, split)
+
+
 def test_middlebury_calib_size_must_match(tmp_path):
     write_middlebury(tmp_path, ["Teddy"])
     calib = tmp_path / "trainingQ/Teddy/calib.txt"
@@ -120,6 +158,31 @@ def test_eth3d_training_scenes(tmp_path):
     (tmp_path / "two_view_training_gt").rmdir()
     with pytest.raises(BenchmarkError, match="missing .*two_view_training_gt "):
         get_benchmark("eth3d").images(tmp_path)
+
+
+@pytest.mark.parametrize("root", ["ETH3D", "ETH3D/two_view_training"])
+def test_eth3d_archives_unpacked_into_one_folder(tmp_path, root):
+    # the 7z archives hold bare scene folders: both unpacked into two_view_training/ put the
+    # ground truth beside the images
+    truths = write_eth3d(tmp_path / "ETH3D", ["delivery_area_1l", "electro_1l"])
+    for scene in truths:
+        for path in (tmp_path / "ETH3D/two_view_training_gt" / scene).iterdir():
+            path.rename(tmp_path / "ETH3D/two_view_training" / scene / path.name)
+        (tmp_path / "ETH3D/two_view_training_gt" / scene).rmdir()
+    (tmp_path / "ETH3D/two_view_training_gt").rmdir()
+    images = get_benchmark("eth3d").images(tmp_path / root, "all")
+    assert [im.name for im in images] == ["delivery_area_1l", "electro_1l"]
+    assert_truth(images[1], *truths["electro_1l"])
+    for scene in truths:
+        (tmp_path / "ETH3D/two_view_training" / scene / "disp0GT.pfm").unlink()
+    with pytest.raises(BenchmarkError, match="missing .*two_view_training_gt .*two_view_training_gt.7z"):
+        get_benchmark("eth3d").images(tmp_path / root, "all")
+
+
+def test_eth3d_root_may_be_the_image_folder_beside_the_truth(tmp_path):
+    truths = write_eth3d(tmp_path, ["forest_1s"])
+    images = get_benchmark("eth3d").images(tmp_path / "two_view_training", "all")
+    assert_truth(images[0], *truths["forest_1s"])
 
 
 def test_prediction_formats(tmp_path):

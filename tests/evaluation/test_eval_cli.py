@@ -132,9 +132,13 @@ def test_usage_and_input_errors(tmp_path, motorcycle_run):
 # ---------------------------------------------------------------------------------------------
 
 
-def stereo_onnx(path, *, names=("left", "right"), shape=("n", 3, "h", "w"), extra_input=False, reshape=None):
+def stereo_onnx(
+    path, *, names=("left", "right"), shape=("n", 3, "h", "w"), extra_input=False, reshape=None, flow=False, pyramid=False
+):
     """disparity = left[:, 0] + 2 * right[:, 0] of the normalised inputs, at the input size
-    (reshaped to ``reshape``, which only fits inputs of that size, when given)."""
+    (reshaped to ``reshape``, which only fits inputs of that size, when given). flow: the output is
+    ``flow_up`` = −disparity, as RAFT-Stereo's. pyramid: a coarse-to-fine list, ``coarse`` (half the
+    disparity) before the ``disparity``."""
     pick = numpy_helper.from_array(np.array([1, 0, 0], np.float32).reshape(1, 3, 1, 1), "pick")
     two = numpy_helper.from_array(np.array(2.0, np.float32), "two")
     axis = numpy_helper.from_array(np.array([1], np.int64), "axis")
@@ -150,9 +154,15 @@ def stereo_onnx(path, *, names=("left", "right"), shape=("n", 3, "h", "w"), extr
     inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, list(shape)) for n in names]
     if extra_input:
         inputs.append(helper.make_tensor_value_info("extra", TensorProto.FLOAT, [1]))
-    output = helper.make_tensor_value_info("disparity", TensorProto.FLOAT, None)
+    outputs = [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, None)]
+    if flow:
+        nodes.append(helper.make_node("Neg", ["disparity"], ["flow_up"]))
+        outputs = [helper.make_tensor_value_info("flow_up", TensorProto.FLOAT, None)]
+    if pyramid:
+        nodes.append(helper.make_node("Div", ["disparity", "two"], ["coarse"]))
+        outputs.insert(0, helper.make_tensor_value_info("coarse", TensorProto.FLOAT, None))
     shape_tensor = numpy_helper.from_array(np.array(reshape or [0], np.int64), "shape")
-    graph = helper.make_graph(nodes, "stereo", inputs, [output], [pick, two, axis, shape_tensor])
+    graph = helper.make_graph(nodes, "stereo", inputs, outputs, [pick, two, axis, shape_tensor])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     onnx.save(model, path)
@@ -196,6 +206,61 @@ def test_stereo_model_signature_errors(tmp_path):
     assert rigid.predict(left, right, (32, 16)).shape == (20, 40)
     with pytest.raises(ValueError, match="c.onnx failed on a 64x32 input"):
         rigid.predict(left, right, (64, 32))
+
+
+def test_a_flow_style_output_is_read_with_spec_sign_negative(tmp_path):
+    left, right = constant_pair()
+    flow = stereo_onnx(tmp_path / "flow.onnx", flow=True)
+    negative = StereoModel(flow, StereoSpec(normalisation="none", sign="negative"))
+    np.testing.assert_allclose(negative.predict(left, right, (40, 20)), 1.0, rtol=1e-5)
+    assert StereoSpec.from_dict({"sign": "negative"}).sign == "negative"
+    with pytest.raises(ModelSpecError, match="spec.sign"):
+        StereoSpec.from_dict({"sign": "-1"})
+    # read as disparity it is all negative, which the devkits would clip to 0 or call holes
+    write_middlebury_scene(tmp_path / "mb/Scene", left, right, np.full((20, 40), 1.0, np.float32))
+    plain = stereo_onnx(tmp_path / "s.onnx")
+    for model, sign, fix in ((flow, "positive", "negative"), (plain, "negative", "positive")):
+        (tmp_path / "spec.yaml").write_text(f"normalisation: none\nsign: {sign}\n")
+        result = CliRunner().invoke(
+            main,
+            ["eval", "--benchmark", "middlebury", "--root", str(tmp_path / "mb"), "--model", str(model),
+             "--spec", str(tmp_path / "spec.yaml"), "--split", "all", "--no-progress"],
+        )  # fmt: skip
+        assert result.exit_code == 1, result.output
+        assert f"Scene: {model}: the disparity read from the network (spec.sign '{sign}') is mostly negative" in result.stderr
+        assert f"set spec.sign '{fix}'" in result.stderr
+
+
+@pytest.mark.parametrize("names", [("right", "left"), ("img_right", "img_left"), ("image1", "image2")])
+def test_inputs_named_left_and_right_are_fed_by_name_in_any_order(tmp_path, names):
+    # disparity = first input's value + 2 x the second's: 0.2 + 2 * 0.4 when the left image is fed first
+    model = StereoModel(stereo_onnx(tmp_path / "s.onnx", names=names), StereoSpec(normalisation="none"))
+    by_name = names[0] != "image1"
+    assert (model.spec.left, model.spec.right) == ((names[1], names[0]) if by_name else names)
+    expected = 0.4 + 2 * 0.2 if by_name else 0.2 + 2 * 0.4
+    np.testing.assert_allclose(model.predict(*constant_pair(), (40, 20)), expected, rtol=1e-5)
+
+
+def test_several_outputs_need_spec_output(tmp_path):
+    pyramid = stereo_onnx(tmp_path / "p.onnx", pyramid=True)
+    # the first output is the coarse one: no default, the spec names the finest
+    with pytest.raises(ModelSpecError, match=r"several outputs, \['coarse', 'disparity'\]; set spec.output"):
+        StereoModel(pyramid, StereoSpec(normalisation="none"))
+    model = StereoModel(pyramid, StereoSpec(normalisation="none", output="disparity"))
+    np.testing.assert_allclose(model.predict(*constant_pair(), (40, 20)), 1.0, rtol=1e-5)
+
+
+def test_one_six_channel_input_is_refused_by_name(tmp_path):
+    stacked = helper.make_graph(
+        [helper.make_node("ReduceMean", ["stereo"], ["disparity"], keepdims=1)], "stacked",
+        [helper.make_tensor_value_info("stereo", TensorProto.FLOAT, [1, 6, "h", "w"])],
+        [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, None)],
+    )  # fmt: skip
+    model = helper.make_model(stacked, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.save(model, tmp_path / "six.onnx")
+    with pytest.raises(ModelSpecError, match=r"it has 'stereo' \[1, 6, 'h', 'w'\]; one 6-channel input .* is not supported"):
+        StereoModel(tmp_path / "six.onnx")
 
 
 def test_a_stereo_flow_output_is_refused_at_load(tmp_path):
