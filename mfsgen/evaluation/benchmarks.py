@@ -24,8 +24,8 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
@@ -116,6 +116,7 @@ class Benchmark:
     d1: bool
     inference_size: tuple[int, int]
     lister: Callable[[Path, Split], list[BenchmarkImage]]
+    archives: Mapping[str, str] = field(default_factory=dict)  # file name -> the download that holds it
 
     def images(self, root: str | Path, split: Split = "val") -> list[BenchmarkImage]:
         """The pairs of ``split`` under ``root``, sorted by name; raises BenchmarkError."""
@@ -130,7 +131,9 @@ class Benchmark:
         for image in images:
             for path in (image.left, image.right, *image.files):
                 if not path.is_file():
-                    raise BenchmarkError(f"{self.name}: missing {path} (incomplete download?)")
+                    archive = self.archives.get(path.name)
+                    where = f": it comes with {archive}" if archive else ""
+                    raise BenchmarkError(f"{self.name}: missing {path} (incomplete download?{where})")
         return images
 
 
@@ -349,6 +352,9 @@ def _eth3d(root: Path, split: Split) -> list[BenchmarkImage]:
     ]
 
 
+# Middlebury's and ETH3D's ground truth, which come in an archive of their own
+_TRUTH_FILES = ("disp0GT.pfm", "mask0nocc.png")
+
 BENCHMARKS: dict[str, Benchmark] = {
     # KITTI 2015's devkit reports D1 only; bad-τ and EPE are the paper's figures
     "kitti2015": Benchmark(
@@ -361,8 +367,13 @@ BENCHMARKS: dict[str, Benchmark] = {
         _kitti((("colored_0", "colored_1"), ("image_0", "image_1")), ("disp_occ", "disp_noc"), KITTI2012_VAL),
     ),
     # the thresholds of Middlebury's and ETH3D's result tables (bad 0.5, 1, 2, 4)
-    "middlebury": Benchmark("middlebury", (0.5, 1, 2, 4), 2, False, (1280, 768), _middlebury),
-    "eth3d": Benchmark("eth3d", (0.5, 1, 2, 4), 1, False, (768, 448), _eth3d),
+    "middlebury": Benchmark(
+        "middlebury", (0.5, 1, 2, 4), 2, False, (1280, 768), _middlebury,
+        dict.fromkeys(_TRUTH_FILES, "the ground-truth archive of its resolution, MiddEval3-GT0-F.zip, -H or -Q"),
+    ),
+    "eth3d": Benchmark(
+        "eth3d", (0.5, 1, 2, 4), 1, False, (768, 448), _eth3d, dict.fromkeys(_TRUTH_FILES, "two_view_training_gt.7z")
+    ),
 }  # fmt: skip
 
 

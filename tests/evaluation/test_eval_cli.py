@@ -241,6 +241,25 @@ def test_inputs_named_left_and_right_are_fed_by_name_in_any_order(tmp_path, name
     np.testing.assert_allclose(model.predict(*constant_pair(), (40, 20)), expected, rtol=1e-5)
 
 
+def test_a_float16_network_is_fed_and_read_in_float16(tmp_path):
+    # disparity = mean over channels of left + right, every tensor float16 (a `model.half()` export)
+    axes = numpy_helper.from_array(np.array([1], np.int64), "axes")
+    graph = helper.make_graph(
+        [helper.make_node("Add", ["left", "right"], ["both"]),
+         helper.make_node("ReduceMean", ["both", "axes"], ["disparity"], keepdims=0)], "half",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT16, [1, 3, "h", "w"]) for n in ("left", "right")],
+        [helper.make_tensor_value_info("disparity", TensorProto.FLOAT16, [1, "h", "w"])], [axes],
+    )  # fmt: skip
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    model.ir_version = 8
+    onnx.save(model, tmp_path / "half.onnx")
+    network = StereoModel(tmp_path / "half.onnx", StereoSpec(normalisation="none"))
+    assert network.bound.dtype is np.float16
+    disparity = network.predict(*constant_pair(), (40, 20))
+    assert disparity.dtype == np.float32
+    np.testing.assert_allclose(disparity, 0.2 + 0.4, rtol=1e-3)
+
+
 def test_several_outputs_need_spec_output(tmp_path):
     pyramid = stereo_onnx(tmp_path / "p.onnx", pyramid=True)
     # the first output is the coarse one: no default, the spec names the finest
