@@ -169,3 +169,43 @@ def _openstereo_disparity(kind: str, path: str) -> np.ndarray:
     if kind == "middlebury":
         disp[disp == np.inf] = 0
     return disp
+
+
+STTR = "https://github.com/mli0603/stereo-transformer/blob/44703b01d59c8accff1d396ec842c3d1b9a8fb9a/dataset"
+
+
+def sttr_flyingthings(datadir: str) -> list[dict[str, np.ndarray]]:
+    """STTR's SceneFlowFlyingThingsDataset(datadir, 'train') ({STTR}/scene_flow.py#L69-L150): the
+    folders of ``frame_finalpass/TRAIN/`` and theirs, every entry of their ``left/``, sorted
+    (natsorted there: the same order for mfsgen's zero-padded names), paired by position with the
+    sorted entries of ``occlusion/TRAIN/left/``; the right view, the right occlusion and the PFMs by
+    replacing ``left`` by ``right`` and ``frame_finalpass`` by ``disparity``, ``.png`` by ``.pfm`` in
+    the whole path; masks ``astype(bool)``. Then its ``augment`` ({STTR}/preprocess.py#L73-L107),
+    without a transformation: ``disp`` above the width or below 0 set to 0, ``occ_mask`` widened by
+    the left pixels with x - d < 0 and ``disp`` 0 there (the training target, 0 = none)."""
+    directory = os.path.join(datadir, "frame_finalpass", "TRAIN")
+    folders = [os.path.join(directory, s, q) for s in os.listdir(directory) for q in os.listdir(os.path.join(directory, s))]
+    lefts = sorted(os.path.join(f, "left", name) for f in folders for name in os.listdir(os.path.join(f, "left")))
+    occlusion = os.path.join(datadir, "occlusion", "TRAIN", "left")
+    masks = sorted(os.path.join(occlusion, name) for name in os.listdir(occlusion))
+    samples = []
+    for left, occ_left in zip(lefts, masks, strict=True):
+        right = left.replace("left", "right")
+        arrays = {}
+        for name, path in (
+            ("left", left),
+            ("right", right),
+            ("occ_mask", occ_left),
+            ("occ_mask_right", occ_left.replace("left", "right")),
+        ):
+            with Image.open(path) as image:
+                arrays[name] = np.array(image)
+        sample = {"path": left, "left": arrays["left"][..., :3], "right": arrays["right"][..., :3]}
+        sample |= {"occ_mask": arrays["occ_mask"].astype(bool), "occ_mask_right": arrays["occ_mask_right"].astype(bool)}
+        disp = read_pfm(Path(left.replace("frame_finalpass", "disparity").replace(".png", ".pfm"))).copy()
+        width = disp.shape[-1]
+        disp[(disp > width) | (disp < 0)] = 0
+        occ = sample["occ_mask"] | (np.arange(width)[None] - disp < 0)
+        disp[occ] = 0
+        samples.append(sample | {"disp": disp, "trained_occ": occ})
+    return samples

@@ -174,17 +174,18 @@ def test_no_export_leaves_a_file_where_a_loader_lists_samples(output, tmp_path):
     """Every folder a loader lists (scene folders, shard groups) holds only samples' files or folders."""
     root, samples = output
     listed = {
-        "crestereo": "*",
-        "middlebury": "training*",
-        "middlebury2014": "train",
-        "kitti": "training/*",
-        "sceneflow": "frames_*/TRAIN/*/*/*",
-        "foundationstereo": "*/dataset/data/*/*",
+        "crestereo": ("*",),
+        "middlebury": ("training*",),
+        "middlebury2014": ("train",),
+        "kitti": ("training/*",),
+        "sceneflow": ("frames_*/TRAIN/*/*/*",),
+        "foundationstereo": ("*/dataset/data/*/*",),
+        "sttr": ("frame_finalpass/TRAIN/*/*/*", "occlusion/TRAIN/*"),  # STTR pairs the two listings by position
     }
-    for fmt, pattern in listed.items():
+    for fmt, patterns in listed.items():
         dest = tmp_path / fmt
         export(root, dest, fmt, progress=False)
-        for folder in (path for path in dest.glob(pattern) if path.is_dir()):
+        for folder in (path for pattern in patterns for path in dest.glob(pattern) if path.is_dir()):
             for entry in folder.iterdir():
                 assert key_of(str(entry / "im0.png" if entry.is_dir() else entry)) in samples or entry.suffix == ".zip", entry
 

@@ -11,10 +11,11 @@ from mfsgen.loaders.exports.foundationstereo import FoundationStereo
 from mfsgen.loaders.exports.kitti import Kitti
 from mfsgen.loaders.exports.middlebury import MiddEval3, Middlebury2014
 from mfsgen.loaders.exports.sceneflow import SceneFlow
+from mfsgen.loaders.exports.sttr import STTR
 from mfsgen.loaders.exports.triplet import Triplet
 
 FORMATS: dict[str, type[ExportFormat]] = by_name(
-    SceneFlow, Kitti, MiddEval3, Middlebury2014, CREStereo, Triplet, FoundationStereo
+    SceneFlow, Kitti, MiddEval3, Middlebury2014, CREStereo, Triplet, FoundationStereo, STTR
 )
 
 
