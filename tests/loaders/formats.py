@@ -209,3 +209,28 @@ def sttr_flyingthings(datadir: str) -> list[dict[str, np.ndarray]]:
         disp[occ] = 0
         samples.append(sample | {"disp": disp, "trained_occ": occ})
     return samples
+
+
+def sttr_middlebury(datadir: str) -> list[dict[str, np.ndarray]]:
+    """STTR's Middlebury2014Dataset(datadir, 'train') ({STTR}/middlebury.py#L17-L116): every entry
+    of datadir is a scene (natsorted) holding im0.png, im1.png, disp0GT.pfm, disp1GT.pfm,
+    mask0nocc.png and mask1nocc.png, all opened; the occlusion masks are ``== 128``."""
+    samples = []
+    for scene in sorted(os.listdir(datadir)):
+        folder = Path(datadir, scene)
+        arrays = {}
+        for name in ("im0.png", "im1.png", "mask0nocc.png", "mask1nocc.png"):
+            with Image.open(folder / name) as image:
+                arrays[name] = np.array(image)
+        samples.append(
+            {
+                "path": str(folder / "im0.png"),
+                "left": arrays["im0.png"][..., :3],
+                "right": arrays["im1.png"][..., :3],
+                "occ_mask": arrays["mask0nocc.png"] == 128,
+                "occ_mask_right": arrays["mask1nocc.png"] == 128,
+                "disp": read_pfm(folder / "disp0GT.pfm"),
+                "disp_right": read_pfm(folder / "disp1GT.pfm"),
+            }
+        )
+    return samples

@@ -63,12 +63,23 @@ def layout(fmt: str, key: str, shard: int) -> dict[str, str]:
     levels = {}
     for level in "FHQ":
         scene = f"training{level}/{key}"
-        names = ("im0.png", "im1.png", "disp0GT.pfm", "mask1covered.png", "mask0nocc.png", "calib.txt")
+        names = (
+            "im0.png",
+            "im1.png",
+            "disp0GT.pfm",
+            "disp1GT.pfm",
+            "mask1covered.png",
+            "mask0nocc.png",
+            "mask1nocc.png",
+            "calib.txt",
+        )
         levels |= {f"{level}:{name}": f"{scene}/{name}" for name in names}
     return {
         "left": levels.pop("F:im0.png"),
         "right": levels.pop("F:im1.png"),
         "disparity": levels.pop("F:disp0GT.pfm"),
+        "disparity_right": levels.pop("F:disp1GT.pfm"),  # computed; MiddEval3's right-view ground truth (GT1)
+        "nocc_right": levels.pop("F:mask1nocc.png"),
         "coverage": levels.pop("F:mask1covered.png"),
         "nocc": levels.pop("F:mask0nocc.png"),
         "calib": levels.pop("F:calib.txt"),
@@ -112,11 +123,15 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
             if fmt == "kitti":
                 stored = read_png(dest / paths["disparity_right"]) / 256.0
                 np.testing.assert_allclose(stored, np.nan_to_num(computed, nan=0.0), atol=0.5 / 256 + 1e-6)
-            else:
+            else:  # Middlebury marks none with inf, Scene Flow with 1e9
                 stored = read_pfm(dest / paths["disparity_right"])
-                np.testing.assert_array_equal(stored, np.nan_to_num(computed, nan=NO_DISPARITY))
+                np.testing.assert_array_equal(
+                    stored, np.nan_to_num(computed, nan=np.inf if fmt == "middlebury" else NO_DISPARITY)
+                )
         if fmt == "middlebury":
             assert (read_png(dest / paths["nocc"]) == 255).all()
+            # STTR reads 128 in mask1nocc.png as occluded: no right pixel with a disparity is
+            np.testing.assert_array_equal(read_png(dest / paths["nocc_right"]), np.where(np.isfinite(computed), 255, 0))
             calib = dict(line.split("=", 1) for line in (dest / paths["calib"]).read_text().splitlines())
             assert (int(calib["width"]), int(calib["height"])) == truth.shape[::-1]
             assert float(calib["vmax"]) == pytest.approx(truth.max(), abs=1e-5) and truth.max() < int(calib["ndisp"])
@@ -202,8 +217,8 @@ def test_parallel_export_writes_the_same_files(built, tmp_path):
     export(built.root, tmp_path / "two", "middlebury", jobs=2, progress=False)
     one = {p.relative_to(tmp_path / "one"): p.read_bytes() for p in (tmp_path / "one").rglob("*") if p.is_file()}
     two = {p.relative_to(tmp_path / "two"): p.read_bytes() for p in (tmp_path / "two").rglob("*") if p.is_file()}
-    # 3 levels, + the record, the scene list, 3 split lists and the record of what was written
-    assert one.keys() == two.keys() and len(one) == 4 * 6 * 3 + 6
+    # 4 samples x 8 files x 3 levels, + the record, the scene list, 3 split lists and the record of what was written
+    assert one.keys() == two.keys() and len(one) == 4 * 8 * 3 + 6
     assert all(one[p] == two[p] for p in one if p.name != "mfsgen_export.json")
 
 

@@ -13,7 +13,8 @@ def test_confidence_is_exported_where_the_format_has_a_place(tmp_path):
     built = build_output(tmp_path / "out", 2, size=(64, 48), confidence=True)
     tolerance = 0.5 / CONFIDENCE_SCALE + 1e-6
     summary = export(built.root, tmp_path / "mb", "middlebury", progress=False)
-    assert not any("confidence" in note for note in summary["notes"])
+    # the note kitti gives (below); a note's text may name the output's path, which holds this test's name
+    assert not any("no place for a confidence map" in note for note in summary["notes"])
     for i, sample in built.samples.items():
         full = decode_confidence((tmp_path / f"mb/trainingF/{i:09d}/conf0.png").read_bytes())
         np.testing.assert_allclose(full, sample["confidence"], atol=tolerance)

@@ -1,8 +1,11 @@
-"""The sttr layout (FlyingThings3D as STTR reads it, with both views' occlusion masks), read by a
-port of STTR's own file finding and decoding (tests/loaders/formats.py: sttr_flyingthings) and
-compared with open_dataset's values for every sample."""
+"""The sttr layout (FlyingThings3D as STTR reads it, with both views' occlusion masks) and the
+middlebury layout's right-view ground truth, read by ports of STTR's own file finding and
+decoding (tests/loaders/formats.py: sttr_flyingthings, sttr_middlebury) and compared with
+open_dataset's values for every sample."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,7 +15,7 @@ from mfsgen.loaders.exports.base import right_disparity
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, left_occlusion
 from tests.helpers.shards import build_output
-from tests.loaders.formats import read_pfm, run_with_optional_members, sttr_flyingthings
+from tests.loaders.formats import read_pfm, run_with_optional_members, sttr_flyingthings, sttr_middlebury
 
 
 @pytest.fixture(scope="module")
@@ -62,3 +65,23 @@ def test_the_occlusion_of_an_output_without_occ_png_follows_occ_png_s_rule(real,
         assert np.array_equal(item["occ_mask_right"], ~np.isfinite(right))
         stored = read_pfm(next((tmp_path / "sttr/disparity/TRAIN/mfsgen").glob(f"*/right/{sample['key']}.pfm")))
         assert (stored[~np.isfinite(right)] == 1e9).all()  # Scene Flow's none, which STTR's x + d > width marks occluded
+
+
+def test_sttr_s_middlebury_reader_finds_the_right_view_s_ground_truth_at_every_level(real, tmp_path):
+    root, samples, _, _ = real
+    summary = export(root, tmp_path / "MiddEval3", "middlebury", progress=False)
+    assert not summary["notes"]  # the output's own disp_right.exr
+    for level in "FHQ":
+        found = sttr_middlebury(str(tmp_path / "MiddEval3" / f"training{level}"))
+        assert sorted(Path(item["path"]).parent.name for item in found) == sorted(samples)
+        for item in found:
+            sample = samples[Path(item["path"]).parent.name]
+            stored = item["disp_right"]
+            assert stored.shape == item["disp"].shape and np.isfinite(stored).mean() > 0.5
+            assert not item["occ_mask_right"].any()  # a right pixel with a disparity is seen from the left
+            if level == "F":
+                assert np.array_equal(item["left"], sample["left"]) and np.array_equal(item["right"], sample["right"])
+                assert np.array_equal(
+                    np.nan_to_num(stored, posinf=0.0), sample["disparity_right"]
+                )  # inf = none (0 in the member)
+                assert np.array_equal(item["occ_mask"], sample["occluded"] & np.isfinite(item["disp"]))

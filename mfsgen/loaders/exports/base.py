@@ -98,19 +98,21 @@ def right_disparity(left: np.ndarray, disparity: np.ndarray, discontinuity: floa
 
 
 def _computed_right(decoded: Decoded, factor: float) -> np.ndarray:
-    """A sample's computed right-view disparity (NaN = none), with its recorded warp setting, at a level."""
-    settings = decoded["json"].get("settings", {}) if "json" in decoded.members else {}  # the warp's default without it
-    discontinuity = float(settings.get("discontinuity", DEFAULT_DISCONTINUITY))
-    right = right_disparity(decoded["left.png"], decoded[DISPARITY_FIELD], discontinuity)
-    return resampled(member(RIGHT_DISPARITY_FIELD), right, factor)
+    """A sample's computed right-view disparity (NaN = none), with its recorded warp setting, at a
+    level; warped once per sample (kept in `decoded`) for all of its files and levels."""
+    if COMPUTED_RIGHT not in decoded:
+        settings = decoded["json"].get("settings", {}) if "json" in decoded.members else {}  # the warp's default without it
+        discontinuity = float(settings.get("discontinuity", DEFAULT_DISCONTINUITY))
+        decoded[COMPUTED_RIGHT] = right_disparity(decoded["left.png"], decoded[DISPARITY_FIELD], discontinuity)
+    return resampled(member(RIGHT_DISPARITY_FIELD), decoded[COMPUTED_RIGHT], factor)
 
 
-def stored_or_computed_right(decoded: Decoded) -> np.ndarray:
-    """The right view's disparity at full resolution, (H, W) float32 px, NaN = none: the
-    ``disp_right.exr`` member, or without it the one the synthesis warp implies (`right_disparity`)."""
+def stored_or_computed_right(decoded: Decoded, factor: float = 1.0) -> np.ndarray:
+    """The right view's disparity at `factor` of full resolution, (H, W) float32 px, NaN = none:
+    the ``disp_right.exr`` member, or without it the one the synthesis warp implies (`right_disparity`)."""
     if RIGHT_DISPARITY_FIELD in decoded.members:
-        return decoded[RIGHT_DISPARITY_FIELD]
-    return _computed_right(decoded, 1.0)
+        return resampled(member(RIGHT_DISPARITY_FIELD), decoded[RIGHT_DISPARITY_FIELD], factor)
+    return _computed_right(decoded, factor)
 
 
 class Decoded(dict):

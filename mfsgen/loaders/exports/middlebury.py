@@ -11,7 +11,7 @@ from collections.abc import Mapping, Sequence
 import cv2
 import numpy as np
 
-from mfsgen.loaders.exports.base import OCCLUSION_FIELD, Decoded, ExportFormat, pfm, png
+from mfsgen.loaders.exports.base import OCCLUSION_FIELD, Decoded, ExportFormat, pfm, png, stored_or_computed_right
 
 # MiddEval3's resolutions (full, half, quarter: IGEV-Stereo lists its scenes from trainingH), the
 # values of mask0nocc.png, and its list of training scenes.
@@ -91,10 +91,14 @@ class MiddEval3(_Middlebury):
     name = "middlebury"
     description = "MiddEval3 trainingF/H/Q scenes, PFM disparity"
     levels = MIDDLEBURY_LEVELS
+    # disp1GT.pfm and mask1nocc.png are MiddEval3's right-view ground truth (its GT1 archives):
+    # STTR's Middlebury2014Dataset (dataset/middlebury.py) and StereoAnywhere's MiddleburyDataset
+    # open both for every training scene.
     slots = {
         "left.png": "training{level}/{key}/im0.png",
         "right.png": "training{level}/{key}/im1.png",
         "disp.exr": "training{level}/{key}/disp0GT.pfm",
+        "disp_right.exr": "training{level}/{key}/disp1GT.pfm",
         "mask.png": "training{level}/{key}/mask1covered.png",
         "conf.png": "training{level}/{key}/conf0.png",
     }
@@ -104,7 +108,19 @@ class MiddEval3(_Middlebury):
     }
 
     def derived_roles(self, fields: Sequence[str]) -> dict[str, str]:
-        return {"nocc": "training{level}/{key}/mask0nocc.png", "calib": "training{level}/{key}/calib.txt"}
+        return {
+            "nocc": "training{level}/{key}/mask0nocc.png",
+            "nocc_right": "training{level}/{key}/mask1nocc.png",
+            "calib": "training{level}/{key}/calib.txt",
+        }
+
+    def derived_files(self, prefix: str, paths: Mapping[str, str], decoded: Decoded, disparity: np.ndarray) -> dict[str, bytes]:
+        """The left view's files (`_Middlebury`) and ``mask1nocc.png``: 255 where the right view has
+        a disparity, 0 where it has none. A right pixel with a disparity is the nearest surface
+        the warp carried there from a left pixel, one the left view sees: none is occluded (128)."""
+        right = stored_or_computed_right(decoded, self.levels[prefix.removesuffix(":") or "F"])
+        nocc_right = np.where(np.isfinite(right), MIDDLEBURY_NONOCCLUDED, 0).astype(np.uint8)
+        return super().derived_files(prefix, paths, decoded, disparity) | {paths[prefix + "nocc_right"]: png(nocc_right)}
 
     def folder_files(self, samples: Sequence[tuple[str, int]], fields: Sequence[str]) -> dict[str, bytes]:
         # MiddEval3 lists its training scenes; RAFT-Stereo's loader keeps only the scenes listed.
