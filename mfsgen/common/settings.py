@@ -168,7 +168,32 @@ def describe(error: jsonschema.ValidationError) -> str:
         return f"{error.instance!r} is not one of {error.validator_value}{did_you_mean(error.instance, error.validator_value)}"
     if error.validator == "type" and error.validator_value == "integer" and isinstance(error.instance, float):
         return f"{error.instance!r} is not an integer: write it without a decimal point"
+    if error.validator == "type" and isinstance(error.instance, str) and (hint := _text_for_mapping(error)):
+        return hint
+    if error.validator == "required" and isinstance(error.instance, Mapping):
+        missing = next(iter(set(error.validator_value) - set(error.instance)), None)
+        close = difflib.get_close_matches(missing, [str(key) for key in error.instance], n=1) if missing else []
+        if close:
+            return f"{error.message}; {close[0]!r} is there: write `{missing}`"
     return str(error.message)
+
+
+# A mapping's schema may name the key that a text given in its place was meant for (`TEXT_KEY`:
+# ``output: out/x`` for ``output: {dir: out/x}``); the error then says how to write it.
+TEXT_KEY = "x-text-key"
+
+
+def _text_for_mapping(error: jsonschema.ValidationError) -> str | None:
+    """For a text where a mapping (``output: out/x``) or a list of mappings (``inputs: photos``,
+    ``inputs: [photos]``) whose schema names its `TEXT_KEY` is expected, how to write it; else None."""
+    schema, item = error.schema, ""
+    if error.validator_value == "array":
+        schema, item = schema.get("items", {}), "- "
+    key = schema.get(TEXT_KEY) if error.validator_value in ("array", "object") else None
+    if key is None:
+        return None
+    what = "a list" if item else "a mapping of keys"
+    return f"{error.instance!r} is not {what}: write `{item}{key}: {error.instance}` under it"
 
 
 def _innermost(error: jsonschema.ValidationError) -> jsonschema.ValidationError:

@@ -22,6 +22,7 @@ import yaml
 
 from mfsgen.common.confined import NotAFileError, open_regular
 from mfsgen.common.settings import (
+    TEXT_KEY,
     SettingsError,
     build,
     check,
@@ -86,7 +87,7 @@ class OutputSettings:
 
 
 # Inputs keep only the keys written (listing reads what is there); their schema has no defaults.
-_INPUT_SCHEMA = {k: v for k, v in json_schema(InputSource).items()} | {"required": ["path"]}
+_INPUT_SCHEMA = {k: v for k, v in json_schema(InputSource).items()} | {"required": ["path"], TEXT_KEY: "path"}
 _INPUT_SCHEMA["properties"] = {k: {p: q for p, q in v.items() if p != "default"} for k, v in _INPUT_SCHEMA["properties"].items()}
 TOP_SCHEMA: dict[str, Any] = {
     "type": "object",
@@ -96,7 +97,7 @@ TOP_SCHEMA: dict[str, Any] = {
         "seed": {"type": "integer", "minimum": 0, "default": 0},
         "pipeline": {"type": "string", "minLength": 1, "default": pipelines.DEFAULT_PIPELINE},
         "inputs": {"type": "array", "minItems": 1, "items": _INPUT_SCHEMA},
-        "output": {"type": "object"},
+        "output": {"type": "object", TEXT_KEY: "dir"},  # its keys are OutputSettings
         "executor": {"type": "object"},
         "allow_import": {
             "type": "array",
@@ -226,6 +227,11 @@ def validate(
     """
     if not isinstance(raw, dict):
         raise ManifestError("(top level): a manifest must be a mapping of keys to values")
+    if "inputs" not in raw and ("steps" in raw or "extends" in raw):
+        raise ManifestError(
+            "(top level): this is a pipeline file (it has 'steps' or 'extends'), not a manifest: a manifest "
+            "names it with `pipeline: PATH` beside its name, inputs and output (docs/usage.md, Pipelines and manifests)"
+        )
     manifest = _expand(copy.deepcopy(raw), "")
     if pipeline is not None:
         manifest["pipeline"] = pipeline
@@ -280,9 +286,9 @@ def load(
     return validate(raw, assignments=assignments, pipeline=pipeline, allow_import=allow_import, own=own)
 
 
-def fingerprint(manifest: ResolvedManifest) -> str:
-    """SHA-256 of everything in the manifest that changes the samples written."""
-    content = manifest.as_dict()
+def _content(content: dict[str, Any]) -> dict[str, Any]:
+    """``content`` (`ResolvedManifest.as_dict`'s form), changed in place to what changes the
+    samples written: without the executor, the output folder and the storage options."""
     for source in content.get("inputs", []):
         source.pop("storage_options", None)
     for dotted in _NON_CONTENT_KEYS:
@@ -291,7 +297,40 @@ def fingerprint(manifest: ResolvedManifest) -> str:
         for parent in parents:
             node = node.get(parent, {})
         node.pop(leaf, None)
-    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+    return content
+
+
+def fingerprint(manifest: ResolvedManifest) -> str:
+    """SHA-256 of everything in the manifest that changes the samples written."""
+    return hashlib.sha256(json.dumps(_content(manifest.as_dict()), sort_keys=True).encode()).hexdigest()
+
+
+def _flat(value: Any, where: str = "") -> dict[str, Any]:
+    """A mapping's leaves by dotted key (``synthesis.fill``, ``inputs[0].path``)."""
+    if isinstance(value, dict):
+        return {k: v for key, item in value.items() for k, v in _flat(item, f"{where}.{key}" if where else str(key)).items()}
+    if isinstance(value, list) and any(isinstance(item, dict) for item in value):
+        return {k: v for i, item in enumerate(value) for k, v in _flat(item, f"{where}[{i}]").items()}
+    return {where: value}
+
+
+def changes(recorded: Any, manifest: ResolvedManifest, shown: int = 3) -> str:
+    """The keys that change the samples on which ``manifest`` differs from ``recorded`` (an output
+    folder's manifest.resolved.yaml, parsed), at most ``shown`` of them with both values:
+    ``name 'a' there, 'b' here; seed 0 there, 1 here``; "" when ``recorded`` is no manifest record."""
+    if not isinstance(recorded, dict):
+        return ""
+    # through JSON, as the fingerprint sees them: tuples are lists
+    there = _flat(_content(json.loads(json.dumps(recorded))))
+    here = _flat(_content(json.loads(json.dumps(manifest.as_dict()))))
+    unset = object()
+    keys = [key for key in {**there, **here} if there.get(key, unset) != here.get(key, unset)]
+
+    def shown_value(values: dict[str, Any], key: str) -> str:
+        return repr(values[key]) if key in values else "(not set)"
+
+    parts = [f"{key} {shown_value(there, key)} there, {shown_value(here, key)} here" for key in keys[:shown]]
+    return "; ".join(parts) + (f"; {len(keys) - shown} more" if len(keys) > shown else "")
 
 
 def redacted(manifest: ResolvedManifest) -> dict[str, Any]:

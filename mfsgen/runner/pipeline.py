@@ -101,7 +101,10 @@ def find(name_or_path: str) -> Path:
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml") or "/" in name_or_path:
         if not path.is_file():
-            raise PipelineError(f"pipeline file {path} does not exist")
+            shipped = pipelines_dir() / path.name
+            # `pipeline: mfs.yaml` for the shipped mfs: relative paths start at the current folder
+            hint = f"; the shipped pipeline of that name is `pipeline: {path.stem}`" if shipped.is_file() else ""
+            raise PipelineError(f"pipeline file {path} does not exist{hint}")
         return path
     candidate = pipelines_dir() / f"{name_or_path}.yaml"
     if not candidate.is_file():
@@ -139,6 +142,11 @@ def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: 
         raise PipelineError(f"pipeline {path}: cannot be read: {error}") from error
     except YamlError as error:
         raise PipelineError(str(error)) from error
+    if isinstance(raw, dict) and "inputs" in raw:
+        raise PipelineError(
+            f"pipeline {path}: is a manifest (it has 'inputs'), not a pipeline: run it as `mfsgen run {path}`; "
+            "`pipeline:` and --pipeline name a pipeline (`mfsgen pipelines list`) or a file of 'steps'"
+        )
     if not isinstance(raw, dict) or set(raw) - {"description", "extends", "steps", "settings"}:
         raise PipelineError(f"pipeline {path}: must be a mapping of 'description', 'extends', 'steps' and 'settings'")
     if "steps" not in raw and "extends" not in raw:

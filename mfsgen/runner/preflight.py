@@ -20,7 +20,7 @@ from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
 from mfsgen.runner.early import shard_size_warning
 from mfsgen.runner.executors import effective_jobs, network_threads
-from mfsgen.runner.manifest import ResolvedManifest, dump, fingerprint
+from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.run import resume_problem
 from mfsgen.runner.safety import link_problems, output_problems
 from mfsgen.shards.layout import OutputLayout
@@ -30,6 +30,8 @@ from mfsgen.sources.listing import (
     UNLISTED_IMAGE_EXTENSIONS,
     IngestError,
     InputImage,
+    hidden_files,
+    is_hidden,
     list_inputs,
 )
 
@@ -47,6 +49,8 @@ class InputCount:
     case_only: int = 0  # files of a local folder its glob leaves out for letter case alone
     # files of a local folder without a glob in formats it is not walked for, by extension
     unlisted: Counter[str] = field(default_factory=Counter)
+    first_failure: str | None = None  # the first entry ruled out and why: ``'a.jpg', file not found``
+    hidden: int = 0  # files a local folder's walk passes over as hidden (``._IMG_1.jpg``, ``.thumbnails/``)
     # a folder's images by the split its sub-folders name (``train2017/``, ``val/``): `split_folders`
     splits: Counter[str] = field(default_factory=Counter)
 
@@ -62,6 +66,8 @@ class InputCount:
                 f"{sum(self.unlisted.values())} files of formats a folder is not walked for are left out ({kinds}): "
                 "convert them, or list them in a .txt to try them"
             )
+        if self.hidden:
+            hints.append(f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, and __MACOSX/)")
         if len(self.splits) > 1:
             folders = ", ".join(f"{name}/ {n}" for name, n in sorted(self.splits.items()))
             hints.append(
@@ -71,13 +77,14 @@ class InputCount:
         return "".join(f"; {hint}" for hint in hints)
 
     def line(self) -> str:
-        """``inputs[0] photos/: 12 images, 2 ruled out by listing (list.missing 2)``"""
+        """``inputs[0] photos/: 12 images, 2 ruled out by listing (list.missing 2); first ruled out: 'a.jpg', file not found``"""
         if self.error is not None:
             return f"{self.where} {self.source['path']}: cannot be listed: {self.error}"
         failed = sum(self.failures.values())
         codes = ", ".join(f"{code} {n}" for code, n in self.failures.most_common())
         ruled_out = f", {failed} ruled out by listing ({codes})" if failed else ""
-        return f"{self.where} {self.source['path']}: {self.entries - failed} images{ruled_out}{self._hints()}"
+        first = f"; first ruled out: {self.first_failure}" if failed else ""
+        return f"{self.where} {self.source['path']}: {self.entries - failed} images{ruled_out}{self._hints()}{first}"
 
     def problem(self) -> str | None:
         """Why this input gives a run nothing to do, else None."""
@@ -86,7 +93,11 @@ class InputCount:
         is_list = str(self.source["path"]).lower().endswith(LIST_SUFFIXES)
         if self.entries == 0:
             if "glob" in self.source:
-                return f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}{self._hints()}"
+                # shells expand '{jpg,png}'; pathlib's glob matches the braces themselves
+                braces = "; a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg" if "{" in self.source["glob"] else ""
+                return (
+                    f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}{braces}{self._hints()}"
+                )
             what = "the list has no entries" if is_list else f"no file ends in {' '.join(IMAGE_EXTENSIONS)}"
             return f"{self.where}.path: {self.source['path']} lists no images ({what}){self._hints()}"
         if sum(self.failures.values()) == self.entries:
@@ -96,7 +107,10 @@ class InputCount:
                 hint = "; relative entries are taken from `root` (default: the list's folder), absolute ones need none"
             elif "list.escapes_root" in self.failures:
                 hint = "; a folder's links must lead inside it: list their absolute paths in a .txt to follow them"
-            return f"{self.where}: every one of its {self.entries} entries fails before any image is read ({codes}){hint}"
+            return (
+                f"{self.where}: every one of its {self.entries} entries fails before any image is read "
+                f"({codes}){hint}; first ruled out: {self.first_failure}"
+            )
         return None
 
 
@@ -118,10 +132,23 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
         except Exception as error:  # fsspec backends raise their own types (credentials, network)
             counts.append(InputCount(where, source, error=f"cannot list {path}: {error}"))
             continue
-        failures = Counter(image.error_code for image in images if image.error_code)
-        case_only, unlisted, splits = _case_only(source), _unlisted(source), split_folders(source, images)
-        counts.append(InputCount(where, source, len(images), failures, case_only=case_only, unlisted=unlisted, splits=splits))
+        counts.append(_count(where, source, images))
     return counts
+
+
+def _count(where: str, source: Mapping[str, Any], images: Sequence[InputImage]) -> InputCount:
+    """The `InputCount` of input ``where`` that lists ``images``."""
+    return InputCount(
+        where,
+        source,
+        len(images),
+        Counter(image.error_code for image in images if image.error_code),
+        first_failure=next((f"{image.source!r}, {image.error}" for image in images if image.error_code), None),
+        case_only=_case_only(source),
+        unlisted=_unlisted(source),
+        hidden=hidden_files(source),
+        splits=split_folders(source, images),
+    )
 
 
 # A folder named for a dataset split (train2017, val, validation, test_images, eval...), by the
@@ -155,17 +182,23 @@ def _unlisted(source: Mapping[str, Any]) -> Counter[str]:
     path = source["path"]
     if "glob" in source or "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
         return Counter()
-    suffixes = (p.suffix.lower() for p in storage.local_path(path).expanduser().rglob("*") if not p.is_dir())
+    folder = storage.local_path(path).expanduser()
+    suffixes = (p.suffix.lower() for p in folder.rglob("*") if not p.is_dir() and not is_hidden(p.relative_to(folder)))
     return Counter(suffix for suffix in suffixes if suffix in UNLISTED_IMAGE_EXTENSIONS)
 
 
 def _case_only(source: Mapping[str, Any]) -> int:
-    """How many files of a local folder input match its glob (a name pattern, as ``*.jpg``) when
-    letter case is ignored but not as written: ``IMG_0001.JPG`` for ``*.jpg`` is no image of the run."""
+    """How many files of a local folder input match its glob (a name pattern, as ``*.jpg`` or
+    ``**/*.jpg``) when letter case is ignored but not as written: ``IMG_0001.JPG`` for ``*.jpg`` is
+    no image of the run."""
     pattern, path = source.get("glob"), source["path"]
-    if pattern is None or "/" in pattern or not storage.is_local(path) or not storage.local_path(path).is_dir():
+    if pattern is None or not storage.is_local(path) or not storage.local_path(path).is_dir():
         return 0
-    names = [p.name for p in storage.local_path(path).expanduser().rglob("*") if not p.is_dir()]
+    *folders, pattern = pattern.split("/")
+    if any(folder != "**" for folder in folders):  # '**/*.jpg' walks as '*.jpg' does; other folders are not compared
+        return 0
+    folder = storage.local_path(path).expanduser()
+    names = [p.name for p in folder.rglob("*") if not p.is_dir() and not is_hidden(p.relative_to(folder))]
     return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
 
 
@@ -190,7 +223,7 @@ def _threads_note(manifest: ResolvedManifest) -> str:
     threads = network_threads(manifest.executor)
     return (
         f"# ONNX Runtime: {threads} thread{'s' * (threads > 1)} in every process (executor.threads; null: 1), "
-        "whatever n_jobs and the cores: the networks' last bits depend on it, so resume a run with the same"
+        "whatever n_jobs and the cores: the networks' last bits depend on it, so resume a run with the same count"
     )
 
 
@@ -210,7 +243,7 @@ def _output_note(manifest: ResolvedManifest) -> list[str]:
         recorded = None
     problem: str | None = "holds a run of a different manifest"  # a run.json that is no record mfsgen writes, too
     if isinstance(recorded, dict):
-        problem = resume_problem(recorded, fingerprint(manifest), network_threads(manifest.executor))
+        problem = resume_problem(recorded, manifest, network_threads(manifest.executor), layout)
     if problem is None:
         return []
     return [

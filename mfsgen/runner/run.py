@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
+import yaml
 
 from mfsgen.common import storage
 from mfsgen.common.atomic import LinkedFileError, open_in_place
@@ -335,14 +336,20 @@ def _recorded_run(layout: OutputLayout) -> dict[str, Any]:
     return recorded
 
 
-def resume_problem(recorded: Mapping[str, Any], fingerprint: str, threads: int) -> str | None:
-    """Why a run of manifest ``fingerprint`` whose networks get ``threads`` ONNX Runtime threads
-    (`network_threads`) may not go on with the run that run.json ``recorded`` describes; None
-    when it may. The thread count is not in the fingerprint (that would change every existing
-    run's records), but a network's floats depend on it, so a resume must keep it; a run.json
-    written before it was recorded there says nothing of it."""
-    if recorded.get("fingerprint") != fingerprint:
-        return "holds a run of a different manifest"
+def resume_problem(recorded: Mapping[str, Any], manifest: ResolvedManifest, threads: int, layout: OutputLayout) -> str | None:
+    """Why a run of ``manifest`` whose networks get ``threads`` ONNX Runtime threads
+    (`network_threads`) may not go on with the run in ``layout`` that run.json ``recorded``
+    describes; None when it may. The thread count is not in the fingerprint (that would change
+    every existing run's records), but a network's floats depend on it, so a resume must keep it;
+    a run.json written before it was recorded there says nothing of it. Another manifest is
+    named by the keys it changes (against the folder's manifest.resolved.yaml), so that an edit
+    made since the first run can be undone to resume it."""
+    if recorded.get("fingerprint") != manifest_module.fingerprint(manifest):
+        try:
+            changed = manifest_module.changes(yaml.safe_load(layout.storage.read_text(layout.resolved_manifest)), manifest)
+        except (OSError, ValueError, yaml.YAMLError):  # no record, or a damaged one: the refusal alone
+            changed = ""
+        return f"holds a run of a different manifest ({changed})" if changed else "holds a run of a different manifest"
     started = recorded.get("network_threads", threads)
     if started != threads:
         return (
@@ -358,7 +365,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     layout, manifest = run_plan.layout, run_plan.manifest
     recorded = _recorded_run(layout) if layout.storage.exists(layout.run_marker) else {}
     if recorded:
-        problem = resume_problem(recorded, run_plan.fingerprint, run_plan.network_threads)
+        problem = resume_problem(recorded, manifest, run_plan.network_threads, layout)
         if problem is not None:
             raise RunError(f"{run_plan.out} {problem}; rerun with --overwrite to replace it, or choose another --out")
     settings = {step.name: step.settings for step in manifest.steps}

@@ -10,7 +10,9 @@ that the run records a failure row for it. So does a name that is not valid UTF-
 raw bytes, or a list's; ``list.bad_name``, the name shown with its bytes escaped: the index and
 every record of a run are UTF-8) and an empty entry of a CSV or parquet list (``list.empty_path``).
 Folders are walked for the image extensions; a link there that leads nowhere (loop, missing
-target) is listed too, as in a list file.
+target) is listed too, as in a list file. A walk passes over hidden names (`is_hidden`: macOS's
+``._IMG_1.jpg`` AppleDouble files, which hold no image, ``__MACOSX/``, ``.thumbnails/``): a folder
+copied from a Mac would otherwise give a failure row for every photo.
 
 Folders and list files may be URLs (``s3://bucket/photos/``, read with the run's
 `mfsgen.common.storage.Storage`). A remote folder is listed once; entries of a remote list are not
@@ -25,10 +27,11 @@ import errno
 import io
 import os
 import posixpath
+import re
 import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path, PurePosixPath
+from pathlib import Path, PurePath, PurePosixPath
 from typing import Any
 
 import pyarrow as pa
@@ -45,6 +48,12 @@ LIST_SUFFIXES = (".txt", ".csv", ".parquet")
 # decode them): `mfsgen validate` counts them, so that a folder of iPhone photos (.heic) beside
 # JPEGs does not lose them unsaid.
 UNLISTED_IMAGE_EXTENSIONS = (".heic", ".heif", ".avif", ".jxl", ".jp2", ".dng", ".cr2", ".nef", ".arw")
+
+
+def is_hidden(relative: PurePath) -> bool:
+    """Whether a file at ``relative`` (its path inside a walked folder) is passed over: a part of it
+    starts with '.' (``._IMG_1.jpg``, ``.thumbnails/``) or is ``__MACOSX`` (a Mac zip's metadata)."""
+    return any(part.startswith(".") or part == "__MACOSX" for part in relative.parts)
 
 
 class IngestError(ValueError):
@@ -100,14 +109,10 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
             raise IngestError(str(error)) from error
         return path, [str(f) for f in files]
     if path.is_dir():
-        pattern = source.get("glob")
-        if pattern is None:
-            files = [p for p in path.rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS and not p.is_dir()]
-        else:
-            files = [p for p in path.rglob(pattern) if not p.is_dir()]
-        return path, sorted(str(f) for f in files)
+        return path, sorted(str(f) for f in _walk(path, source.get("glob")) if not is_hidden(f.relative_to(path)))
     if not path.is_file():
-        raise IngestError(f"input {path}: no such folder or list file")
+        relative = "" if Path(source["path"]).is_absolute() else f" (relative paths start at the current folder, {Path.cwd()})"
+        raise IngestError(f"input {path}: no such folder or list file{relative}")
     root = Path(source.get("root", path.parent)).absolute()
     suffix = path.suffix.lower()
     column = source.get("column", "path")
@@ -125,6 +130,23 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
     return root, entries
 
 
+def _walk(folder: Path, pattern: str | None) -> list[Path]:
+    """The files below ``folder`` that ``pattern`` matches (None: the image extensions), hidden ones too."""
+    if pattern is None:
+        return [p for p in folder.rglob("*") if p.suffix.lower() in IMAGE_EXTENSIONS and not p.is_dir()]
+    return [p for p in folder.rglob(pattern) if not p.is_dir()]
+
+
+def hidden_files(source: Mapping[str, Any]) -> int:
+    """How many files a local folder input's walk passes over as hidden (`is_hidden`) that it would
+    list otherwise; 0 for lists, recipes and URLs."""
+    path = source["path"]
+    if "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
+        return 0
+    folder = storage.local_path(path).absolute()
+    return sum(is_hidden(f.relative_to(folder)) for f in _walk(folder, source.get("glob")))
+
+
 def _text_entries(text: str) -> list[str]:
     lines = text.splitlines()
     return [line.strip() for line in lines if line.strip() and not line.lstrip().startswith("#")]
@@ -133,8 +155,15 @@ def _text_entries(text: str) -> list[str]:
 def _csv_entries(handle: Any, path: Any, column: str) -> list[str]:
     reader = csv.DictReader(handle)
     if column not in (reader.fieldnames or []):
-        raise IngestError(f"input {path}: no column {column!r} (columns: {reader.fieldnames})")
+        raise IngestError(f"input {path}: no column {column!r} (columns: {reader.fieldnames}){_column_hint(reader.fieldnames)}")
     return [row[column] or "" for row in reader]  # a short row has None: an empty entry
+
+
+def _column_hint(names: Sequence[str] | None) -> str:
+    """What to do about a CSV list without the column asked for, given its header's ``names``."""
+    if names is not None and len(names) == 1 and (separator := next((c for c in ";\t|" if c in names[0]), None)):
+        return f": its header is one column, split by {separator!r}: a .csv list is read comma-separated"
+    return ": set the input's `column` to the one that holds the paths" if names else ""
 
 
 def _parquet_entries(table: pa.Table, path: Any, column: str) -> list[str]:
@@ -142,7 +171,7 @@ def _parquet_entries(table: pa.Table, path: Any, column: str) -> list[str]:
     kept, as a text list's, to become list.bad_name rows); IngestError for a column of other
     values (a number or a list per row, whose text would be failure rows of files not found)."""
     if column not in table.column_names:
-        raise IngestError(f"input {path}: no column {column!r} (columns: {table.column_names})")
+        raise IngestError(f"input {path}: no column {column!r} (columns: {table.column_names}){_column_hint(table.column_names)}")
     values = table.column(column)
     # told apart by their Python values, not their Arrow types: text, large text, views and
     # dictionaries of each (pyarrow before 16, which pyproject allows, has no is_string_view)
@@ -158,7 +187,7 @@ def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[s
     if "recipe" in source:
         raise IngestError(f"input {url}: recipes read local folders; list the images in a .txt/.csv/.parquet or use a folder")
     if store.is_dir(url):
-        files = store.list_files(url)
+        files = [f for f in store.list_files(url) if not is_hidden(PurePosixPath(storage.relative_to(f, url) or f))]
         pattern = source.get("glob")
         if pattern is None:
             files = [f for f in files if PurePosixPath(f).suffix.lower() in IMAGE_EXTENSIONS]
@@ -262,6 +291,23 @@ def _local_image(
     return root, entry, "list.escapes_root", f"path {entry!r} escapes its root {root}"
 
 
+_URL = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def _missing_hint(entry: str) -> str:
+    """Why a local list's entry names no file, when it is written as another system or tool writes
+    paths ("; ..."), else "": a URL, a ``~``, quotes, Windows' backslashes."""
+    if _URL.match(entry):
+        return "; it is a URL: a local list's entries are paths on this machine (download the images, list their files)"
+    if entry.startswith("~"):
+        return "; '~' is not expanded in a list: write the path from / (or relative to the list's root)"
+    if len(entry) > 1 and entry[0] == entry[-1] and entry[0] in "\"'":
+        return "; the entry is in quotes, which are part of a list's names: write it without them"
+    if "\\" in entry:
+        return "; '\\' is no folder separator here (a Windows path?): write folders with '/'"
+    return ""
+
+
 def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAULT) -> list[InputImage]:
     """All input images of a manifest's ``inputs``, in stable order, duplicates removed; remote
     sources are read with ``store`` (the run's storage options).
@@ -294,6 +340,9 @@ def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAUL
                 continue
             seen.add(resolved)
             image_root, relative, code, detail = _local_image(entry, resolved, root, real_root, from_list)
+            if code == "list.missing" and from_list:
+                detail = f"{detail}{_missing_hint(entry)}"
+                relative = entry if _URL.match(entry) else relative  # as written, not with its '//' made '/'
             images.append(InputImage(len(images), str(image_root), relative, dataset, detail, code))
     return images
 

@@ -176,7 +176,10 @@ def test_validate_counts_the_inputs_without_reading_an_image(tmp_path):
     result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", inputs, tmp_path / "out")))
     assert result.exit_code == 0, result.output
     assert f"# inputs[0] {tmp_path / 'photos'}: 3 images\n" in result.stdout
-    assert f"# inputs[1] {listing}: 1 images, 2 ruled out by listing (list.missing 1, list.escapes_root 1)" in result.stdout
+    assert (
+        f"# inputs[1] {listing}: 1 images, 2 ruled out by listing (list.missing 1, list.escapes_root 1); "
+        "first ruled out: 'missing.jpg', file not found\n"
+    ) in result.stdout
 
 
 def test_validate_notes_an_output_folder_holding_another_manifests_run(tmp_path):
@@ -203,7 +206,7 @@ def test_validate_says_how_many_threads_the_networks_get(tmp_path):
     assert default.exit_code == 0 and "# ONNX Runtime: 1 thread in every process (executor.threads; null: 1)" in default.stdout
     (tmp_path / "four.yaml").write_text(json.dumps(raw | {"executor": {"n_jobs": 2, "threads": 4}}))
     four = invoke("validate", str(tmp_path / "four.yaml"))
-    assert "# ONNX Runtime: 4 threads in every process" in four.stdout and "resume a run with the same" in four.stdout
+    assert "# ONNX Runtime: 4 threads in every process" in four.stdout and "resume a run with the same count\n" in four.stdout
 
 
 @pytest.mark.parametrize(
@@ -289,6 +292,8 @@ def test_validate_says_what_a_glob_leaves_out_for_letter_case(tmp_path):
     hint = "2 more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)"
     some = validate("*.jpg")
     assert some.exit_code == 0 and f"{folder}: 1 images; {hint}" in some.stdout
+    deep = validate("**/*.jpg")  # walks as '*.jpg' does
+    assert deep.exit_code == 0 and f"{folder}: 1 images; {hint}" in deep.stdout
     both = validate("*.[jJ][pP][gG]")
     assert both.exit_code == 0 and f"{folder}: 3 images\n" in both.stdout
     (folder / "a.jpg").unlink()
@@ -345,3 +350,136 @@ def test_validate_gives_no_split_hint_for_folders_of_one_split(tmp_path):
     write_photos(places / "t" / "train_station" / "platform", 1)
     result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [{"path": str(places)}], tmp_path / "out")))
     assert result.exit_code == 0 and f"{places}: 2 images" in result.stdout and "several splits" not in result.stdout
+
+
+def test_a_folder_walk_passes_over_hidden_and_appledouble_files_and_validate_counts_them(tmp_path):
+    """A folder copied from a Mac holds a ``._`` AppleDouble file (no image) beside each photo."""
+    folder = tmp_path / "photos"
+    write_photos(folder, 2)
+    for name in ("._photo_00.jpg", "__MACOSX/._photo_01.jpg", ".thumbnails/photo_00.jpg", ".DS_Store"):
+        (folder / name).parent.mkdir(exist_ok=True)
+        (folder / name).write_bytes(b"\0\5\26\7\0\2\0\0Mac OS X        ")
+    for glob in (None, "**/*.jpg"):
+        source = {"path": str(folder)} | ({} if glob is None else {"glob": glob})
+        assert [i.source for i in list_inputs([source])] == ["photo_00.jpg", "photo_01.jpg"]
+        result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [source], tmp_path / "out")))
+        hint = "3 hidden files passed over (names starting with '.', as macOS's ._*, and __MACOSX/)"
+        assert result.exit_code == 0 and f"{folder}: 2 images; {hint}" in result.stdout
+    store = Storage.of([("memory://hidden", None)])
+    for name in ("photos/a.jpg", "photos/._a.jpg", "photos/.cache/b.jpg", "photos/__MACOSX/._a.jpg"):
+        store.put_bytes(f"memory://hidden/{name}", b"x")
+    assert [i.source for i in list_inputs([{"path": "memory://hidden/photos"}], store=store)] == ["a.jpg"]
+
+
+@pytest.mark.parametrize(
+    ("entry", "hint"),
+    [
+        ('"photos/photo_00.jpg"', "the entry is in quotes, which are part of a list's names: write it without them"),
+        ("photos\\photo_00.jpg", "'\\' is no folder separator here (a Windows path?): write folders with '/'"),
+        (
+            "https://example.com/photo.jpg",
+            "it is a URL: a local list's entries are paths on this machine (download the images, list their files)",
+        ),
+        ("~/photos/photo_00.jpg", "'~' is not expanded in a list: write the path from / (or relative to the list's root)"),
+    ],
+)
+def test_a_list_entry_written_as_windows_or_a_browser_writes_it_says_why_it_is_missing(tmp_path, entry, hint):
+    write_photos(tmp_path / "lists" / "photos", 1)
+    listing = tmp_path / "lists" / "list.txt"
+    listing.write_bytes(f"\ufeff# exported on Windows\r\n{entry}  \r\n\r\nmissing.jpg\r\n".encode())
+    named, plain = list_inputs([{"path": str(listing)}])
+    assert (named.source, named.error_code, named.error) == (entry, "list.missing", f"file not found; {hint}")
+    assert (plain.error_code, plain.error) == ("list.missing", "file not found")
+    result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [{"path": str(listing)}], tmp_path / "out")))
+    assert result.exit_code == 1 and error_lines(result) == [
+        f"mfsgen: error: {tmp_path / 'm.yaml'}: inputs[0]: every one of its 2 entries fails before any image is "
+        f"read (list.missing 2); first ruled out: {entry!r}, file not found; {hint}"
+    ]
+
+
+def test_a_refused_resume_names_the_keys_the_manifest_changed(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    out = tmp_path / "out"
+    first = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out)
+    assert invoke("run", str(first), "--no-progress").exit_code == 0
+    edited = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out, name="u", seed=1)
+    refused = invoke("run", str(edited), "--no-progress", "--n-jobs", "2")  # executor changes are no change
+    changed = f"{out} holds a run of a different manifest (name 't' there, 'u' here; seed 0 there, 1 here)"
+    assert refused.exit_code == 1 and error_lines(refused) == [
+        f"mfsgen: error: {changed}; rerun with --overwrite to replace it, or choose another --out"
+    ]
+    assert f"# output.dir {changed}: `mfsgen run` refuses it" in invoke("validate", str(edited)).stdout
+    (out / "manifest.resolved.yaml").unlink()  # no record to compare: the refusal alone
+    bare = invoke("run", str(edited), "--no-progress")
+    assert bare.exit_code == 1 and f"{out} holds a run of a different manifest; rerun" in bare.stderr
+
+
+def test_a_pipeline_given_for_a_manifest_and_a_manifest_for_a_pipeline_are_named(tmp_path):
+    pipeline = Path(__file__).parents[2] / "pipelines" / "mfs.yaml"
+    as_manifest = invoke("validate", str(pipeline))
+    assert as_manifest.exit_code == 2 and error_lines(as_manifest) == [
+        f"mfsgen: error: {pipeline}: (top level): this is a pipeline file (it has 'steps' or 'extends'), not a "
+        "manifest: a manifest names it with `pipeline: PATH` beside its name, inputs and output (docs/usage.md, "
+        "Pipelines and manifests)"
+    ]
+    write_photos(tmp_path / "photos", 1)
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], tmp_path / "out")
+    as_pipeline = invoke("validate", str(manifest), "--pipeline", str(manifest))
+    assert as_pipeline.exit_code == 2 and f"pipeline {manifest}: is a manifest (it has 'inputs'), not a pipeline" in (
+        as_pipeline.stderr
+    )
+    file_name = invoke("validate", str(manifest), "--pipeline", "mfs.yaml")
+    assert file_name.exit_code == 2 and error_lines(file_name) == [
+        f"mfsgen: error: {manifest}: pipeline file mfs.yaml does not exist; the shipped pipeline of that name is `pipeline: mfs`"
+    ]
+
+
+@pytest.mark.parametrize(
+    ("header", "hint"),
+    [
+        ("filename,label", "(columns: ['filename', 'label']): set the input's `column` to the one that holds the paths"),
+        ("path;label", "(columns: ['path;label']): its header is one column, split by ';': a .csv list is read comma-separated"),
+    ],
+)
+def test_a_csv_list_without_the_column_says_what_to_set(tmp_path, header, hint):
+    (tmp_path / "list.csv").write_text(f"{header}\na.jpg,1\n")
+    with pytest.raises(ValueError, match="no column 'path' ") as raised:
+        list_inputs([{"path": str(tmp_path / "list.csv")}])
+    assert str(raised.value).endswith(hint)
+
+
+def test_a_run_names_the_current_folder_of_a_relative_input_it_cannot_find(tmp_path, monkeypatch):
+    (tmp_path / "project").mkdir()
+    write_photos(tmp_path / "project" / "photos", 1)
+    manifest = write_manifest(tmp_path / "project" / "m.yaml", [{"path": "photos"}], tmp_path / "out")
+    monkeypatch.chdir(tmp_path)  # not the manifest's folder
+    result = invoke("run", str(manifest), "--no-progress")
+    assert result.exit_code == 1 and error_lines(result) == [
+        f"mfsgen: error: input {tmp_path / 'photos'}: no such folder or list file (relative paths start at the "
+        f"current folder, {tmp_path})"
+    ]
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("inputs: photos\n", "inputs: 'photos' is not a list: write `- path: photos` under it"),
+        ("inputs:\n  - photos\n", "inputs[0]: 'photos' is not a mapping of keys: write `path: photos` under it"),
+        ("inputs: [{path: photos}]\noutput: out/x\n", "output: 'out/x' is not a mapping of keys: write `dir: out/x` under it"),
+        ("input: [{path: photos}]\n", "(top level): 'inputs' is a required property; 'input' is there: write `inputs`"),
+    ],
+)
+def test_a_manifest_written_by_habit_says_how_to_write_it(tmp_path, text, message):
+    (tmp_path / "m.yaml").write_text(f"name: t\n{text}")
+    result = invoke("validate", str(tmp_path / "m.yaml"))
+    assert result.exit_code == 2 and error_lines(result) == [f"mfsgen: error: {tmp_path / 'm.yaml'}: {message}"]
+
+
+def test_a_glob_with_shell_braces_that_matches_nothing_says_so(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    source = {"path": str(tmp_path / "photos"), "glob": "*.{jpg,jpeg}"}
+    result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [source], tmp_path / "out")))
+    assert result.exit_code == 1 and error_lines(result) == [
+        f"mfsgen: error: {tmp_path / 'm.yaml'}: inputs[0].glob: '*.{{jpg,jpeg}}' matched nothing in {tmp_path / 'photos'}; "
+        "a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg"
+    ]
