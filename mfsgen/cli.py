@@ -20,6 +20,7 @@ from mfsgen.shards.index import CURATE_METRICS
 from mfsgen.shards.layout import OutputLayout
 
 FILE = click.Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
+MANIFEST = click.Path(exists=True, path_type=Path)  # a folder given for it is named by the manifest loader
 FOLDER = click.Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
 NO_PROGRESS = click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
 CACHE_DIR = click.option(
@@ -166,7 +167,7 @@ ALLOW_IMPORT = click.option(
 
 
 @main.command()
-@click.argument("manifest", type=FILE)
+@click.argument("manifest", type=MANIFEST)
 @SET
 @PIPELINE
 @ALLOW_IMPORT
@@ -196,7 +197,7 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
 
 
 @main.command()
-@click.argument("manifest", type=FILE)
+@click.argument("manifest", type=MANIFEST)
 @SET
 @PIPELINE
 @ALLOW_IMPORT

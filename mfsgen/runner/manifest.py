@@ -35,6 +35,7 @@ from mfsgen.common.yamlio import YamlError, load_yaml, utf8_text
 from mfsgen.runner import pipeline as pipelines
 from mfsgen.runner.executors import ExecutorSettings
 from mfsgen.runner.registry import MODULE_PATTERN, STEPS, ImportPermission, UnknownStep, check_allowed
+from mfsgen.sources.listing import IMAGE_EXTENSIONS, LIST_SUFFIXES, UNLISTED_IMAGE_EXTENSIONS
 from mfsgen.sources.recipes import RECIPES
 
 if TYPE_CHECKING:
@@ -260,6 +261,22 @@ def validate(
     return resolved
 
 
+def _not_a_manifest(path: Path) -> str | None:
+    """What to write when ``path``, given for a manifest, is a folder of images, an image or an
+    input list (``mfsgen run ~/photos``): they go under a manifest's ``inputs``; else None."""
+    suffix = path.suffix.lower()
+    if path.is_dir() or suffix in LIST_SUFFIXES:
+        what, named = ("a folder" if path.is_dir() else "an input list"), path
+    elif suffix in IMAGE_EXTENSIONS + UNLISTED_IMAGE_EXTENSIONS:
+        what, named = "an image", path.parent  # an input is a folder or a list, not one image
+    else:
+        return None
+    return (
+        f"is {what}, not a manifest: write a manifest (YAML: name, inputs, output) with "
+        f"`inputs: [{{path: {named}}}]` (README.md, One example)"
+    )
+
+
 def load(
     path: str | Path,
     *,
@@ -272,6 +289,9 @@ def load(
     ``allow_import`` and ``own``: see `validate` (``own=False`` for an output folder's
     ``manifest.resolved.yaml``, whose ``allow_import`` allows nothing)."""
     path = Path(path)
+    problem = _not_a_manifest(path)
+    if problem is not None:
+        raise ManifestError(problem)
     try:
         with open_regular(path) as handle:  # a FIFO is refused, not waited on
             data = handle.read()

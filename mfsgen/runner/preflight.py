@@ -31,8 +31,8 @@ from mfsgen.sources.listing import (
     IngestError,
     InputImage,
     hidden_files,
-    is_hidden,
     list_inputs,
+    visible,
 )
 
 
@@ -182,8 +182,8 @@ def _unlisted(source: Mapping[str, Any]) -> Counter[str]:
     path = source["path"]
     if "glob" in source or "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
         return Counter()
-    folder = storage.local_path(path).expanduser()
-    suffixes = (p.suffix.lower() for p in folder.rglob("*") if not p.is_dir() and not is_hidden(p.relative_to(folder)))
+    folder = storage.local_path(path).expanduser().absolute()  # `visible` cuts its text off each path
+    suffixes = (p.suffix.lower() for p in visible(folder, folder.rglob("*")) if not p.is_dir())
     return Counter(suffix for suffix in suffixes if suffix in UNLISTED_IMAGE_EXTENSIONS)
 
 
@@ -197,8 +197,8 @@ def _case_only(source: Mapping[str, Any]) -> int:
     *folders, pattern = pattern.split("/")
     if any(folder != "**" for folder in folders):  # '**/*.jpg' walks as '*.jpg' does; other folders are not compared
         return 0
-    folder = storage.local_path(path).expanduser()
-    names = [p.name for p in folder.rglob("*") if not p.is_dir() and not is_hidden(p.relative_to(folder))]
+    folder = storage.local_path(path).expanduser().absolute()  # `visible` cuts its text off each path
+    names = [p.name for p in visible(folder, folder.rglob("*")) if not p.is_dir()]
     return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
 
 

@@ -29,9 +29,9 @@ import os
 import posixpath
 import re
 import stat
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from pathlib import Path, PurePath, PurePosixPath
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import pyarrow as pa
@@ -50,10 +50,18 @@ LIST_SUFFIXES = (".txt", ".csv", ".parquet")
 UNLISTED_IMAGE_EXTENSIONS = (".heic", ".heif", ".avif", ".jxl", ".jp2", ".dng", ".cr2", ".nef", ".arw")
 
 
-def is_hidden(relative: PurePath) -> bool:
-    """Whether a file at ``relative`` (its path inside a walked folder) is passed over: a part of it
-    starts with '.' (``._IMG_1.jpg``, ``.thumbnails/``) or is ``__MACOSX`` (a Mac zip's metadata)."""
-    return any(part.startswith(".") or part == "__MACOSX" for part in relative.parts)
+def is_hidden(relative: str) -> bool:
+    """Whether a file at ``relative`` (its '/'-separated path inside a walked folder) is passed
+    over: a part of it starts with '.' (``._IMG_1.jpg``, ``.thumbnails/``) or is ``__MACOSX`` (a
+    Mac zip's metadata). Text, not a PurePath: a walk tests every file (600,000 relative_to
+    calls: 4 s)."""
+    return relative.startswith(".") or "/." in relative or ("__MACOSX" in relative and "__MACOSX" in relative.split("/"))
+
+
+def visible(folder: Path, files: Iterable[Path]) -> list[Path]:
+    """The ``files`` below ``folder`` that are not hidden (`is_hidden`) inside it."""
+    start = len(str(folder).rstrip("/")) + 1
+    return [f for f in files if not is_hidden(str(f)[start:])]
 
 
 class IngestError(ValueError):
@@ -109,7 +117,7 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
             raise IngestError(str(error)) from error
         return path, [str(f) for f in files]
     if path.is_dir():
-        return path, sorted(str(f) for f in _walk(path, source.get("glob")) if not is_hidden(f.relative_to(path)))
+        return path, sorted(str(f) for f in visible(path, _walk(path, source.get("glob"))))
     if not path.is_file():
         relative = "" if Path(source["path"]).is_absolute() else f" (relative paths start at the current folder, {Path.cwd()})"
         raise IngestError(f"input {path}: no such folder or list file{relative}")
@@ -144,7 +152,8 @@ def hidden_files(source: Mapping[str, Any]) -> int:
     if "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
         return 0
     folder = storage.local_path(path).absolute()
-    return sum(is_hidden(f.relative_to(folder)) for f in _walk(folder, source.get("glob")))
+    files = _walk(folder, source.get("glob"))
+    return len(files) - len(visible(folder, files))
 
 
 def _text_entries(text: str) -> list[str]:
@@ -187,7 +196,7 @@ def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[s
     if "recipe" in source:
         raise IngestError(f"input {url}: recipes read local folders; list the images in a .txt/.csv/.parquet or use a folder")
     if store.is_dir(url):
-        files = [f for f in store.list_files(url) if not is_hidden(PurePosixPath(storage.relative_to(f, url) or f))]
+        files = [f for f in store.list_files(url) if not is_hidden(storage.relative_to(f, url) or f)]
         pattern = source.get("glob")
         if pattern is None:
             files = [f for f in files if PurePosixPath(f).suffix.lower() in IMAGE_EXTENSIONS]

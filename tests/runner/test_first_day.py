@@ -483,3 +483,19 @@ def test_a_glob_with_shell_braces_that_matches_nothing_says_so(tmp_path):
         f"mfsgen: error: {tmp_path / 'm.yaml'}: inputs[0].glob: '*.{{jpg,jpeg}}' matched nothing in {tmp_path / 'photos'}; "
         "a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg"
     ]
+
+
+def test_a_folder_list_or_image_given_for_the_manifest_says_to_name_it_in_one(tmp_path):
+    [image] = write_photos(tmp_path / "photos", 1)
+    (tmp_path / "list.txt").write_text(f"{image}\n")
+    for given, what, named in [
+        (tmp_path / "photos", "a folder", tmp_path / "photos"),
+        (tmp_path / "list.txt", "an input list", tmp_path / "list.txt"),
+        (image, "an image", tmp_path / "photos"),
+    ]:
+        for command in ("run", "validate"):
+            result = invoke(command, str(given))
+            assert result.exit_code == 2 and error_lines(result) == [
+                f"mfsgen: error: {given}: is {what}, not a manifest: write a manifest (YAML: name, inputs, output) "
+                f"with `inputs: [{{path: {named}}}]` (README.md, One example)"
+            ]
