@@ -32,6 +32,7 @@ from mfsgen.sources.listing import (
     InputImage,
     hidden_files,
     list_inputs,
+    pattern_hint,
     visible,
 )
 
@@ -274,7 +275,9 @@ def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None)
         if storage.is_local(location):
             path = storage.local_path(location).expanduser()
             if not path.exists():
-                found.append(f"inputs[{i}].path: {path} does not exist (relative paths start at {Path.cwd()})")
+                found.append(
+                    f"inputs[{i}].path: {path} does not exist (relative paths start at {Path.cwd()}){pattern_hint(location)}"
+                )
             continue
         try:
             reachable = storage.Storage.of([(location, source.get("storage_options"))]).exists(location)

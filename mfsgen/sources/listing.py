@@ -120,7 +120,7 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
         return path, sorted(str(f) for f in visible(path, _walk(path, source.get("glob"))))
     if not path.is_file():
         relative = "" if Path(source["path"]).is_absolute() else f" (relative paths start at the current folder, {Path.cwd()})"
-        raise IngestError(f"input {path}: no such folder or list file{relative}")
+        raise IngestError(f"input {path}: no such folder or list file{relative}{pattern_hint(str(source['path']))}")
     root = Path(source.get("root", path.parent)).absolute()
     suffix = path.suffix.lower()
     column = source.get("column", "path")
@@ -136,6 +136,17 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
     else:
         raise IngestError(f"input {path}: a list must be .txt, .csv or .parquet, or a folder")
     return root, entries
+
+
+def pattern_hint(path: str) -> str:
+    """For an input ``path`` that names nothing: how to write the glob pattern it holds
+    (``photos/*.jpg``: ``path: photos``, ``glob: '*.jpg'``) as "; ...", else ""."""
+    parts = PurePosixPath(path).parts
+    at = next((i for i, part in enumerate(parts) if any(c in part for c in "*?[")), None)
+    if at is None:
+        return ""
+    folder = PurePosixPath(*parts[:at]) if at else PurePosixPath(".")
+    return f"; a path names a folder or a list, not a pattern: write `path: {folder}` and `glob: '{'/'.join(parts[at:])}'`"
 
 
 def _walk(folder: Path, pattern: str | None) -> list[Path]:

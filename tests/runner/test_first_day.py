@@ -499,3 +499,16 @@ def test_a_folder_list_or_image_given_for_the_manifest_says_to_name_it_in_one(tm
                 f"mfsgen: error: {given}: is {what}, not a manifest: write a manifest (YAML: name, inputs, output) "
                 f"with `inputs: [{{path: {named}}}]` (README.md, One example)"
             ]
+
+
+def test_a_glob_pattern_written_into_the_path_says_how_to_split_it(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    pattern = tmp_path / "photos" / "**" / "*.jpg"
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(pattern)}], tmp_path / "out")
+    hint = f"a path names a folder or a list, not a pattern: write `path: {tmp_path / 'photos'}` and `glob: '**/*.jpg'`"
+    checked = invoke("validate", str(manifest))
+    assert checked.exit_code == 1 and error_lines(checked) == [
+        f"mfsgen: error: {manifest}: inputs[0].path: {pattern} does not exist (relative paths start at {Path.cwd()}); {hint}"
+    ]
+    ran = invoke("run", str(manifest), "--no-progress")
+    assert ran.exit_code == 1 and error_lines(ran) == [f"mfsgen: error: input {pattern}: no such folder or list file; {hint}"]
