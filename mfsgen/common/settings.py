@@ -181,8 +181,26 @@ def _innermost(error: jsonschema.ValidationError) -> jsonschema.ValidationError:
     return error
 
 
+def _with_nul(value: Any, where: str) -> str | None:
+    """The key path (as `key_path` writes it) of the first text below ``value`` holding a NUL
+    character, else None."""
+    if isinstance(value, str):
+        return where if "\0" in value else None
+    if isinstance(value, Mapping):
+        children = [(f"{where}.{key}" if where else str(key), child) for key, child in value.items()]
+    elif isinstance(value, (list, tuple)):
+        children = [(f"{where}[{i}]", child) for i, child in enumerate(value)]
+    else:
+        return None
+    return next((found for key, child in children if (found := _with_nul(child, key)) is not None), None)
+
+
 def check(instance: Any, schema: Mapping[str, Any], where: str) -> None:
-    """Raise SettingsError naming the first key of ``instance`` that ``schema`` rejects."""
+    """Raise SettingsError naming the first key of ``instance`` that ``schema`` rejects, or whose
+    text holds a NUL character (no path, name or URL can: the system calls end a path there)."""
+    nul = _with_nul(instance, where)
+    if nul is not None:
+        raise SettingsError(f"{nul or '(top level)'}: holds a NUL character (\\x00), which no path, name or URL can")
     errors = sorted(_VALIDATOR(schema).iter_errors(instance), key=lambda e: list(e.absolute_path))
     if errors:
         error = _innermost(errors[0])

@@ -111,8 +111,9 @@ def load_yaml(text: str, source: str) -> Any:
     Raises YamlError for invalid YAML and for a duplicate key in any mapping, e.g.
     ``manifest.yaml: duplicate key 'seed' (first given at line 2) at line 5, column 1``.
     """
-    loader = _UniqueKeyLoader(text)  # a SafeLoader subclass: no arbitrary objects
+    loader = None
     try:
+        loader = _UniqueKeyLoader(text)  # a SafeLoader subclass: no arbitrary objects; checks the characters
         node = _compose(loader, text)
         return None if node is None else loader.construct_document(node)
     except ValueError as error:
@@ -126,7 +127,13 @@ def load_yaml(text: str, source: str) -> Any:
         if not isinstance(error, _DuplicateKey):
             what = f"not valid YAML: {what}"
         raise YamlError(source, f"{what}{where}") from error
+    except yaml.reader.ReaderError as error:  # a control character: PyYAML's message quotes the stream's position only
+        line = text.count("\n", 0, error.position) + 1
+        column = error.position - (text.rfind("\n", 0, error.position) + 1) + 1
+        problem = f"not valid YAML: character {error.character:#06x} ({error.reason}) at line {line}, column {column}"
+        raise YamlError(source, problem) from error
     except yaml.YAMLError as error:
         raise YamlError(source, f"not valid YAML: {error}") from error
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()

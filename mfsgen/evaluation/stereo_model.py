@@ -22,6 +22,7 @@ import numpy as np
 
 from mfsgen.common.confined import sha256_file
 from mfsgen.common.settings import setting
+from mfsgen.common.yamlio import YamlError, load_yaml, utf8_text
 from mfsgen.depth.preprocess import split_maps
 from mfsgen.evaluation.metrics import resize_disparity
 from mfsgen.onnx import tensors
@@ -66,12 +67,17 @@ class StereoSpec:
     def read(cls, path: Path | None) -> dict[str, Any]:
         """A ``--spec`` file (YAML or JSON) as written, checked to be a spec; {} for no file.
         Raises ModelSpecError naming the file."""
-        import yaml
-
+        if path is None:
+            return {}
+        try:  # a manifest's checks: duplicate keys, alias bombs, nesting, bytes that are not UTF-8
+            loaded = load_yaml(utf8_text(path.read_bytes(), str(path)), str(path)) or {}
+        except YamlError as error:
+            raise ModelSpecError(str(error)) from error
+        except OSError as error:
+            raise ModelSpecError(f"cannot read spec {path}: {error.strerror or error}") from error
         try:
-            loaded = (yaml.safe_load(path.read_text()) or {}) if path else {}
             cls.from_dict(loaded)
-        except (ModelSpecError, yaml.YAMLError) as error:
+        except ModelSpecError as error:
             raise ModelSpecError(f"{path}: {error}") from error
         return loaded
 

@@ -350,7 +350,11 @@ def exif_focal(header: Image.Image) -> float | None:
     if "exif" not in header.info and not hasattr(header, "tag_v2"):  # tag_v2: a TIFF's own IFD
         return None
     try:
-        tags = header.getexif().get_ifd(_EXIF_IFD)
+        with warnings.catch_warnings():
+            # Pillow warns once per tag whose data runs past the block ("Tag data larger than
+            # file"): an EXIF of 4,000 such tags printed 8,000 lines; it skips them, as mfsgen does
+            warnings.simplefilter("ignore", UserWarning)
+            tags = header.getexif().get_ifd(_EXIF_IFD)
     except (OSError, ValueError, SyntaxError, KeyError, TypeError):  # malformed EXIF: as if none
         return None
     focal_35mm = _positive(tags.get(_FOCAL_LENGTH_35MM))

@@ -8,7 +8,7 @@ loop is not dropped: it becomes an input with an error code (``list.escapes_root
 ``list.missing``, ``list.is_folder``, ``list.symlink_loop``, ``list.not_a_file``) and detail, so
 that the run records a failure row for it. So does a name that is not valid UTF-8 (a file name's
 raw bytes, or a list's; ``list.bad_name``, the name shown with its bytes escaped: the index and
-every record of a run are UTF-8) and an empty entry of a CSV or parquet list (``list.empty_path``).
+every record of a run are UTF-8) or holds a NUL (a list's; ``list.bad_name`` too) and an empty entry of a CSV or parquet list (``list.empty_path``).
 Folders are walked for the image extensions; a link there that leads nowhere (loop, missing
 target) is listed too, as in a list file.
 
@@ -217,8 +217,9 @@ def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store:
 
 
 def _bad_entry(entry: str) -> tuple[str, str, str] | None:
-    """(shown name, code, detail) for an entry no image can have: empty, or not valid UTF-8 (its
-    undecodable bytes arrive as surrogate escapes, shown as ``\\xNN``); else None."""
+    """(shown name, code, detail) for an entry no image can have: empty, not valid UTF-8 (its
+    undecodable bytes arrive as surrogate escapes, shown as ``\\xNN``), or holding a NUL
+    character (no file name can: the system calls end a path there); else None."""
     if not entry.strip():
         return "", "list.empty_path", "empty path in the input list"
     try:
@@ -226,6 +227,9 @@ def _bad_entry(entry: str) -> tuple[str, str, str] | None:
     except UnicodeEncodeError:
         shown = entry.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
         return shown, "list.bad_name", f"name {shown!r} is not valid UTF-8 (undecodable bytes shown escaped)"
+    if "\0" in entry:
+        shown = entry.replace("\0", "\\x00")
+        return shown, "list.bad_name", f"name {shown!r} holds a NUL character, which no file name can"
     return None
 
 
@@ -303,6 +307,6 @@ def list_folders(source: Mapping[str, Any]) -> list[Path]:
     images it would read are (not those of relative entries that climb out of the root). Reads
     only the list."""
     root, entries = _list_entries(source)
-    kept = [e for e in entries if e.strip() and (os.path.isabs(e) or not os.path.normpath(e).startswith(".."))]
+    kept = [e for e in entries if _bad_entry(e) is None and (os.path.isabs(e) or not os.path.normpath(e).startswith(".."))]
     folders = {os.path.dirname(os.path.join(root, entry)) for entry in kept}  # an absolute entry replaces the root
     return sorted({Path(os.path.realpath(folder)) for folder in folders})
