@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
+from mfsgen.common.parquet_size import check_decoded_size
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import MEMBERS, VIEW_STAT_COLUMNS, Member, field_column, registered_members
@@ -275,9 +276,11 @@ def read_parquet(
     indexes are small), and only a regular file (`mfsgen.common.confined.open_regular`). The whole
     table (no `columns`) keeps the file's recorded rows digest, for `digest_problem` (over the
     file's own columns: those of ``schema`` it lacks, as in a file written before they joined
-    `SCHEMA`, read as nulls). ValueError for a column of an Arrow extension type (`_extension_name`)."""
+    `SCHEMA`, read as nulls). ValueError for a column of an Arrow extension type (`_extension_name`),
+    and for a file that would decode to far more than its size (`check_decoded_size`)."""
     source = pa.BufferReader(store.read_bytes(path))  # locally too: a FIFO is refused, not waited on
     file = pq.ParquetFile(source)
+    check_decoded_size(source, file, str(path), schema)
     metadata = file.metadata
     if schema is None and columns is None and metadata.num_row_groups == 1 and metadata.num_rows <= SCAN_BATCH_ROWS:
         # A shard's index (one small row group): read_table's dataset scan costs 4 ms of set-up

@@ -158,6 +158,16 @@ def _walk(handle: Any, size: int, tar: str) -> tuple[dict[int, tuple[str, int]],
                 Problem("bad_tar", f"unreadable tar header ({error}); members after it are not checked", tar=tar, offset=position)
             )
             return members, problems
+        if info.size < 0:  # GNU base-256 numbers can be negative: the walk would step back, forever
+            problems.append(
+                Problem(
+                    "bad_tar",
+                    f"member {info.name} states a negative size ({info.size}); members after it are not checked",
+                    tar=tar,
+                    offset=position,
+                )
+            )
+            return members, problems
         members[position + BLOCK] = (info.name, info.size)
         end = position + BLOCK + info.size
         position = end + -info.size % BLOCK

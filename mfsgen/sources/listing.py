@@ -8,7 +8,8 @@ loop is not dropped: it becomes an input with an error code (``list.escapes_root
 ``list.missing``, ``list.is_folder``, ``list.symlink_loop``, ``list.not_a_file``) and detail, so
 that the run records a failure row for it. So does a name that is not valid UTF-8 (a file name's
 raw bytes, or a list's; ``list.bad_name``, the name shown with its bytes escaped: the index and
-every record of a run are UTF-8) or holds a NUL (a list's; ``list.bad_name`` too) and an empty entry of a CSV or parquet list (``list.empty_path``).
+every record of a run are UTF-8) or that holds a NUL (a list's; ``list.bad_name`` too), and an
+empty entry of a CSV or parquet list (``list.empty_path``).
 Folders are walked for the image extensions; a link there that leads nowhere (loop, missing
 target) is listed too, as in a list file.
 
@@ -35,6 +36,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mfsgen.common import storage
+from mfsgen.common.parquet_size import check_decoded_size
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.sources.recipes import RECIPES, RecipeError
 
@@ -119,7 +121,8 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
         with open(path, newline="", encoding="utf-8-sig", errors="surrogateescape") as handle:
             entries = _csv_entries(handle, path, column)
     elif suffix == ".parquet":
-        entries = _parquet_entries(pq.read_table(path), path, column)
+        with pa.OSFile(str(path)) as source:
+            entries = _parquet_entries(_bounded_table(source, path), path, column)
     else:
         raise IngestError(f"input {path}: a list must be .txt, .csv or .parquet, or a folder")
     return root, entries
@@ -135,6 +138,15 @@ def _csv_entries(handle: Any, path: Any, column: str) -> list[str]:
     if column not in (reader.fieldnames or []):
         raise IngestError(f"input {path}: no column {column!r} (columns: {reader.fieldnames})")
     return [row[column] or "" for row in reader]  # a short row has None: an empty entry
+
+
+def _bounded_table(source: pa.NativeFile, path: Any) -> pa.Table:
+    """A parquet list's table; IngestError for one that would decode to far more than its size."""
+    try:
+        check_decoded_size(source, pq.ParquetFile(source), f"input {path}")
+    except ValueError as error:
+        raise IngestError(str(error)) from error
+    return pq.read_table(source)
 
 
 def _parquet_entries(table: pa.Table, path: Any, column: str) -> list[str]:
@@ -179,7 +191,7 @@ def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[s
         return root, _text_entries(data.decode("utf-8-sig", errors="surrogateescape"))
     if suffix == ".csv":
         return root, _csv_entries(io.StringIO(data.decode("utf-8-sig", errors="surrogateescape"), newline=""), url, column)
-    return root, _parquet_entries(pq.read_table(pa.BufferReader(data)), url, column)
+    return root, _parquet_entries(_bounded_table(pa.BufferReader(data), url), url, column)
 
 
 def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store: Storage) -> list[InputImage]:

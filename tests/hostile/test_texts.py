@@ -69,15 +69,19 @@ def test_a_control_character_in_a_manifest_is_named_with_its_line(tmp_path):
     assert "not valid YAML: character 0x0007 (special characters are not allowed) at line 4, column 1" in result.stderr
 
 
+# nine levels of ten aliases each: 10^9 values once expanded
+_LAUGHS = b"a: &a [x, x, x, x, x, x, x, x, x, x]\n" + b"".join(
+    b"%c: &%c [%s]\n" % (98 + i, 98 + i, b", ".join([b"*%c" % (97 + i)] * 10)) for i in range(8)
+)
+
+
 @pytest.mark.parametrize(
     ("data", "problem"),
     [
         (b"normalisation: none\nnormalisation: imagenet\n", "duplicate key 'normalisation' (first given at line 1)"),
         ("left: caf\xe9\n".encode("latin-1"), "not UTF-8 text (byte 0xe9 at offset 9)"),
         (b"[" * 5000 + b"]" * 5000, "refused: collections nested too deeply"),
-        (b"a: &a [x, x, x, x, x, x, x, x, x, x]\n" + b"".join(
-            b"%c: &%c [%s]\n" % (98 + i, 98 + i, b", ".join([b"*%c" % (97 + i)] * 10)) for i in range(8)
-        ), "its aliases expand to more than 1,000,000 values"),  # fmt: skip
+        (_LAUGHS, "its aliases expand to more than 1,000,000 values"),
     ],
 )
 @pytest.mark.parametrize("command", ["eval", "curate"])
