@@ -64,13 +64,21 @@ def decode_exr_with_header(data: bytes, channel: str | None = None) -> tuple[np.
     """Like :func:`decode_exr`, and also the file's header attributes (name -> value).
 
     The header is read first: a data window above `MAX_PIXELS_LIMIT` pixels is refused before
-    OpenEXR allocates it (a few hundred bytes can declare 90000 x 90000, 30 GiB)."""
+    OpenEXR allocates it (a few hundred bytes can declare 90000 x 90000, 30 GiB), and so are more
+    values than that over all channels and parts (OpenEXR decodes every one: a 1.1 MB file of 257
+    channels of 1024 x 1024 zeros took 1.1 GB, and nothing bounded the channels' number)."""
     try:
+        values = 0
         for part in OpenEXR.File(io.BytesIO(data), header_only=True).parts:
             low, high = part.header["dataWindow"]
             width, height = (int(high[axis]) - int(low[axis]) + 1 for axis in (0, 1))  # int32 corners: no overflow
             if width > 0 and height > 0 and width * height > MAX_PIXELS_LIMIT:
                 raise ValueError(f"its header declares {width}x{height} pixels, above the {MAX_PIXELS_LIMIT} a map may have")
+            values += max(width, 0) * max(height, 0) * len(part.header.get("channels") or ())
+        if values > MAX_PIXELS_LIMIT:
+            raise ValueError(
+                f"its header declares {values} values over its channels, above the {MAX_PIXELS_LIMIT} a map may have"
+            )
         exr = OpenEXR.File(io.BytesIO(data), separate_channels=True)
         channels, header = exr.channels(), exr.header()
     except Exception as error:  # OpenEXR raises bare RuntimeErrors/TypeErrors for bad bytes

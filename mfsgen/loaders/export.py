@@ -15,6 +15,7 @@ source's ``index.parquet``: a DEST holding an export of other data, or another f
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import json
 import os
@@ -229,6 +230,18 @@ def _completed(pool: ProcessPoolExecutor, calls: Iterable[tuple[Any, ...]], ahea
     yield from (future.result() for future in as_completed(pending))
 
 
+def _check_unique_keys(out_dir: str | Path, keys: list[str]) -> None:
+    """ExportError when two successful rows share a sample key (an edited index: mfsgen numbers
+    every input once), whose files would overwrite each other in DEST, one sample lost unsaid."""
+    counts = collections.Counter(keys)
+    twice = next((key for key, count in counts.items() if count > 1), None)
+    if twice is not None:
+        raise ExportError(
+            f"{out_dir}: {counts[twice]} rows of its index are sample {twice}, whose files would overwrite each other in "
+            f"DEST; mfsgen writes every key once: `mfsgen verify {out_dir}`"
+        )
+
+
 def export(
     out_dir: str | Path,
     dest: str | Path,
@@ -266,6 +279,8 @@ def export(
     if layout.reads(dataset.fields) and pair != DEFAULT_PAIR:
         raise UsageError(f"--pair does not apply to format {layout.name}, which chooses its own views")
     _check_views(dataset, layout, pair)
+    samples = [(dataset.key(i), int(shard)) for i, shard in enumerate(dataset.index["shard"].to_pylist())]
+    _check_unique_keys(out_dir, [key for key, _ in samples])
     choices = ({} if pair == DEFAULT_PAIR else {"pair": list(pair)}) | layout.choices()
     index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
     _check_record(dest, layout.name, index_sha256, choices)
@@ -274,7 +289,6 @@ def export(
     atomic_write_bytes(dest / RECORD, json.dumps({**record, "complete": False}, indent=1).encode())
 
     fields = _fields(dataset, pair)
-    samples = [(dataset.key(i), int(shard)) for i, shard in enumerate(dataset.index["shard"].to_pylist())]
     recorded = read_written(dest)
     todo = [i for i, (key, shard) in enumerate(samples) if not _is_complete(dest, layout, key, shard, fields, recorded)]
     # a bar at a terminal, a line every 30 s in a log (as every command's)
