@@ -96,8 +96,9 @@ def _compose(loader: yaml.SafeLoader, text: str) -> yaml.Node | None:
 
 
 def utf8_text(data: bytes, source: str) -> str:
-    """``data`` (a manifest's or pipeline's bytes, read from ``source``) as text; YamlError naming
-    the first byte that is not UTF-8 (a file saved as Latin-1, or not a text file at all)."""
+    """``data`` (a manifest's, pipeline's or other text file's bytes, read from ``source``) as
+    text; YamlError naming the first byte that is not UTF-8 (a file saved as Latin-1, or not a
+    text file at all)."""
     try:
         return data.decode()
     except UnicodeDecodeError as error:

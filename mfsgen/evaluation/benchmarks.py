@@ -33,6 +33,7 @@ import numpy as np
 
 from mfsgen.common.codecs import decode_pfm
 from mfsgen.common.opencv_log import quiet_opencv
+from mfsgen.common.yamlio import YamlError, utf8_text
 
 Split = Literal["val", "all"]
 SPLITS = ("val", "all")
@@ -184,8 +185,12 @@ def read_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
 
 def read_calib(path: Path) -> dict[str, str]:
     """Middlebury ``calib.txt`` (``key=value`` lines) -> dict of strings."""
+    try:
+        text = utf8_text(path.read_bytes(), str(path))
+    except YamlError as error:  # the shared check of a text file's bytes, named by its file
+        raise BenchmarkError(str(error)) from error
     entries = {}
-    for number, line in enumerate(path.read_text().splitlines(), 1):
+    for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         key, sep, value = line.partition("=")

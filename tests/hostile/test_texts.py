@@ -4,10 +4,11 @@ A NUL character in a list entry stopped the whole run (``embedded null byte``, a
 `mfsgen validate`); in a manifest's path it was a traceback. A control character anywhere in a
 manifest was PyYAML's traceback. A ``--spec`` file of `mfsgen eval` and `mfsgen curate` was read
 with plain ``yaml.safe_load``: a duplicate key kept its last value unsaid, Latin-1 bytes and deep
-nesting were tracebacks."""
+nesting were tracebacks; a Latin-1 ``calib.txt`` was Python's decode error, naming no file."""
 
 from __future__ import annotations
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -16,6 +17,7 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.sources.listing import list_inputs
 from tests.helpers.photos import write_photos
+from tests.hostile.test_eval_inputs import HEIGHT, WIDTH, _eval, scene  # noqa: F401  (scene: a fixture)
 
 
 def _lists(folder, entries: list[str]) -> list:
@@ -95,3 +97,13 @@ def test_a_spec_file_gets_a_manifests_yaml_checks(tmp_path, data, problem, comma
     result = CliRunner().invoke(main, [*args, "--spec", str(tmp_path / "spec.yaml")])
     assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
     assert f"{tmp_path / 'spec.yaml'}: " in result.stderr and problem in result.stderr, result.stderr
+
+
+def test_a_calib_txt_that_is_not_utf8_is_named(scene, tmp_path):  # noqa: F811
+    calib = scene / "Scene" / "calib.txt"
+    calib.write_bytes(calib.read_bytes() + "note=caf\xe9\n".encode("latin-1"))
+    (tmp_path / "pred").mkdir()
+    np.save(tmp_path / "pred" / "Scene.npy", np.full((HEIGHT, WIDTH), 5.0, np.float32))
+    result = _eval(scene, "--pred", str(tmp_path / "pred"))
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
+    assert f"{calib}: not UTF-8 text (byte 0xe9 at offset" in result.output
