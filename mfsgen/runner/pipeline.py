@@ -215,10 +215,13 @@ def parse_assignment(text: str) -> tuple[str, str, Any]:
     section, dot, name = key.strip().partition(".")
     if not sep or not dot or not name or "." in name:
         raise SettingsError(f"--set {text!r}: expected STEP.SETTING=VALUE, e.g. synthesis.fill=black")
-    try:
-        return section, name, yaml.safe_load(value)
-    except yaml.YAMLError as error:  # one line: the parser's problem, not its excerpt of the value
-        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+    try:  # a manifest's checks: a value of nested aliases would take hours to check as a setting
+        return section, name, load_yaml(value, "--set")
+    except YamlError as error:
+        cause = error.__cause__
+        if not isinstance(cause, yaml.YAMLError):
+            raise SettingsError(f"--set {text!r}: {error.problem}") from error
+        problem = getattr(cause, "problem", None) or str(cause).splitlines()[0]  # one line, not the parser's excerpt
         raise SettingsError(
             f"--set {text!r}: the value is not valid YAML ({problem}); quote text with YAML's special characters"
         ) from error

@@ -4,7 +4,8 @@ A NUL character in a list entry stopped the whole run (``embedded null byte``, a
 `mfsgen validate`); in a manifest's path it was a traceback. A control character anywhere in a
 manifest was PyYAML's traceback. A ``--spec`` file of `mfsgen eval` and `mfsgen curate` was read
 with plain ``yaml.safe_load``: a duplicate key kept its last value unsaid, Latin-1 bytes and deep
-nesting were tracebacks; a Latin-1 ``calib.txt`` was Python's decode error, naming no file."""
+nesting were tracebacks; a Latin-1 ``calib.txt`` was Python's decode error, naming no file; a
+``--set`` value of nested aliases was checked as a setting, value by value (10^8 in 11 s)."""
 
 from __future__ import annotations
 
@@ -107,3 +108,14 @@ def test_a_calib_txt_that_is_not_utf8_is_named(scene, tmp_path):  # noqa: F811
     result = _eval(scene, "--pred", str(tmp_path / "pred"))
     assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
     assert f"{calib}: not UTF-8 text (byte 0xe9 at offset" in result.output
+
+
+def test_a_set_value_of_nested_aliases_is_refused_before_it_is_checked(tmp_path):
+    # checked as a setting, its 10^8 values took 11 s, ten times that for each further level
+    levels = ["&a [" + ", ".join(["1"] * 10) + "]"]
+    levels += [f"&{chr(98 + i)} [" + ", ".join([f"*{chr(97 + i)}"] * 10) + "]" for i in range(7)]
+    write_photos(tmp_path / "photos", 1)
+    (tmp_path / "m.yaml").write_text(f"name: t\ninputs:\n  - path: {tmp_path / 'photos'}\noutput:\n  dir: {tmp_path / 'out'}\n")
+    result = CliRunner().invoke(main, ["validate", str(tmp_path / "m.yaml"), "--set", f"synthesis.views=[{', '.join(levels)}]"])
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
+    assert "refused: its aliases expand to more than 1,000,000 values" in result.stderr, result.stderr
