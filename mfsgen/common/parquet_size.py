@@ -45,7 +45,8 @@ def _is_text(kind: pa.DataType) -> bool:
 @dataclass
 class _Sizes:
     """Decoded bytes as the footer bounds them: ``floor`` certain (values of fixed width, a row's
-    offset of the others), ``texts`` each text column's most, ``others`` the other columns' most."""
+    offset of the others; at least the pages' uncompressed bytes), ``texts`` the most of each text
+    column stored as a dictionary, ``others`` the most of the other columns."""
 
     floor: int = 0
     others: int = 0
@@ -54,23 +55,24 @@ class _Sizes:
 
 def _footer_sizes(metadata: pq.FileMetaData, schema: pa.Schema) -> _Sizes:
     """A column chunk of fixed width decodes to its width a row; another to at most its
-    uncompressed pages, or, dictionary-encoded, its pages once a row (no value is longer)."""
+    uncompressed pages, or, a dictionary's, to its pages once a row (no value is longer)."""
     kinds = {item.name: item.type for item in schema}  # Schema.names and .field(name) cost a list each call
     fixed = sum(_fixed_width(kind) or 0 for kind in kinds.values())
     leaves = [metadata.schema.column(i).path.split(".", 1)[0] for i in range(metadata.num_columns)]
     variable = [(i, name, kinds.get(name, pa.null())) for i, name in enumerate(leaves)]
     variable = [(i, name, kind) for i, name, kind in variable if _fixed_width(kind) is None]
     sizes = _Sizes(floor=(fixed + _ROW_BYTES * len(variable)) * metadata.num_rows)
+    pages = 0  # every chunk's pages, uncompressed: what reading decompresses, whatever it decodes to
     for group in range(metadata.num_row_groups):
         row_group = metadata.row_group(group)
+        pages += sum(max(row_group.column(i).total_uncompressed_size, 0) for i in range(row_group.num_columns))
         for i, name, kind in variable:
             chunk = row_group.column(i)
-            pages = max(chunk.total_uncompressed_size, 0)
-            most = pages * row_group.num_rows if chunk.has_dictionary_page else pages
-            if _is_text(kind):
-                sizes.texts[name] = sizes.texts.get(name, 0) + most
-            else:
-                sizes.others += most
+            if _is_text(kind) and chunk.has_dictionary_page:
+                sizes.texts[name] = sizes.texts.get(name, 0) + max(chunk.total_uncompressed_size, 0) * row_group.num_rows
+            else:  # its values are its pages
+                sizes.others += max(chunk.total_uncompressed_size, 0)
+    sizes.floor = max(sizes.floor, pages)
     return sizes
 
 
