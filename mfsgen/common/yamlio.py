@@ -13,7 +13,7 @@ aliases expanded, would have more than `MAX_NODES` nodes, or a recursive alias.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, BinaryIO
 
 import yaml
 
@@ -104,6 +104,16 @@ def utf8_text(data: bytes, source: str) -> str:
     except UnicodeDecodeError as error:
         problem = f"not UTF-8 text (byte {data[error.start]:#04x} at offset {error.start}); save it as UTF-8"
         raise YamlError(source, problem) from error
+
+
+def read_text(handle: BinaryIO, source: str) -> str:
+    """A manifest's, pipeline's or spec's text from the open file ``handle`` (read from
+    ``source``), at most `MAX_BYTES` read: YamlError for more (a device such as /dev/zero never
+    ends; a pipe may be a shell's ``<(...)``) and for bytes that are not UTF-8 (`utf8_text`)."""
+    data = handle.read(MAX_BYTES + 1)
+    if len(data) > MAX_BYTES:
+        raise YamlError(source, f"refused: more than the {MAX_BYTES:,} bytes a manifest or pipeline may have")
+    return utf8_text(data, source)
 
 
 def load_yaml(text: str, source: str) -> Any:

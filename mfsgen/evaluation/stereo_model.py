@@ -22,7 +22,7 @@ import numpy as np
 
 from mfsgen.common.confined import sha256_file
 from mfsgen.common.settings import setting
-from mfsgen.common.yamlio import YamlError, load_yaml, utf8_text
+from mfsgen.common.yamlio import YamlError, load_yaml, read_text
 from mfsgen.depth.preprocess import split_maps
 from mfsgen.evaluation.metrics import resize_disparity
 from mfsgen.onnx import tensors
@@ -69,8 +69,9 @@ class StereoSpec:
         Raises ModelSpecError naming the file."""
         if path is None:
             return {}
-        try:  # a manifest's checks: duplicate keys, alias bombs, nesting, bytes that are not UTF-8
-            loaded = load_yaml(utf8_text(path.read_bytes(), str(path)), str(path)) or {}
+        try:  # a manifest's checks: its size, duplicate keys, alias bombs, nesting, bytes that are not UTF-8
+            with open(path, "rb") as handle:
+                loaded = load_yaml(read_text(handle, str(path)), str(path)) or {}
         except YamlError as error:
             raise ModelSpecError(str(error)) from error
         except OSError as error:

@@ -30,7 +30,7 @@ from mfsgen.common.settings import (
     setting,
     to_dict,
 )
-from mfsgen.common.yamlio import YamlError, load_yaml, utf8_text
+from mfsgen.common.yamlio import YamlError, load_yaml, read_text
 from mfsgen.runner import pipeline as pipelines
 from mfsgen.runner.executors import ExecutorSettings
 from mfsgen.runner.registry import MODULE_PATTERN, STEPS, ImportPermission, UnknownStep, check_allowed
@@ -268,13 +268,11 @@ def load(
     path = Path(path)
     try:
         with open_regular(path) as handle:  # a FIFO is refused, not waited on
-            data = handle.read()
+            raw = load_yaml(read_text(handle, str(path)), str(path))
     except NotAFileError as error:
         raise ManifestError(f"cannot read manifest {error}") from error
     except OSError as error:
         raise ManifestError(f"cannot read manifest {path}: {error.strerror}") from error
-    try:
-        raw = load_yaml(utf8_text(data, str(path)), str(path))
     except YamlError as error:
         raise ManifestError(error.problem) from error  # the CLI names the file
     return validate(raw, assignments=assignments, pipeline=pipeline, allow_import=allow_import, own=own)

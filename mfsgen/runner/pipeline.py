@@ -36,7 +36,7 @@ import yaml
 
 from mfsgen.common.settings import SettingsError, build, did_you_mean
 from mfsgen.common.steps import SAMPLE_FIELDS, Step
-from mfsgen.common.yamlio import YamlError, load_yaml, utf8_text
+from mfsgen.common.yamlio import YamlError, load_yaml, read_text
 from mfsgen.runner.registry import (
     NO_IMPORTS,
     ImportNotAllowed,
@@ -134,7 +134,8 @@ def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: 
     ``permission``: the modules whose ``module:Class`` steps may be imported to find their sections."""
     source = f"pipeline {path}"
     try:
-        raw = load_yaml(utf8_text(path.read_bytes(), source), source)
+        with open(path, "rb") as handle:
+            raw = load_yaml(read_text(handle, source), source)
     except OSError as error:
         raise PipelineError(f"pipeline {path}: cannot be read: {error}") from error
     except YamlError as error:

@@ -5,9 +5,16 @@ A NUL character in a list entry stopped the whole run (``embedded null byte``, a
 manifest was PyYAML's traceback. A ``--spec`` file of `mfsgen eval` and `mfsgen curate` was read
 with plain ``yaml.safe_load``: a duplicate key kept its last value unsaid, Latin-1 bytes and deep
 nesting were tracebacks; a Latin-1 ``calib.txt`` was Python's decode error, naming no file; a
-``--set`` value of nested aliases was checked as a setting, value by value (10^8 in 11 s)."""
+``--set`` value of nested aliases was checked as a setting, value by value (10^8 in 11 s); a
+``--spec /dev/zero`` was read until memory ran out."""
 
 from __future__ import annotations
+
+import os
+import resource
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -119,3 +126,21 @@ def test_a_set_value_of_nested_aliases_is_refused_before_it_is_checked(tmp_path)
     result = CliRunner().invoke(main, ["validate", str(tmp_path / "m.yaml"), "--set", f"synthesis.views=[{', '.join(levels)}]"])
     assert result.exit_code == 2 and isinstance(result.exception, SystemExit), result.output
     assert "refused: its aliases expand to more than 1,000,000 values" in result.stderr, result.stderr
+
+
+def test_a_spec_that_never_ends_is_refused_after_its_bound(tmp_path):
+    # /dev/zero: read whole, it took all the memory there was (a MemoryError under this 2 GiB limit)
+    (tmp_path / "s.onnx").write_bytes(b"")
+    model = ["--model", str(tmp_path / "s.onnx"), "--spec", "/dev/zero"]
+    args = ["eval", "--benchmark", "middlebury", "--root", str(tmp_path), *model]
+    limit = 2 << 30
+    result = subprocess.run(
+        [sys.executable, "-m", "mfsgen.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
+        preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_AS, (limit, limit)),
+    )
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert "/dev/zero: refused: more than the 4,194,304 bytes a manifest or pipeline may have" in result.stderr
