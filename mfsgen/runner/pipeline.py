@@ -129,6 +129,10 @@ def _step_entries(path: Path, entries: Any) -> list[tuple[str, dict[str, Any]]]:
     return steps
 
 
+# Pipelines an ``extends`` chain may hold: the shipped ones chain two.
+MAX_EXTENDS = 64
+
+
 def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: tuple[Path, ...] = ()) -> PipelineFile:
     """Parse one pipeline file and the files it extends (settings are checked by :func:`resolve`);
     ``permission``: the modules whose ``module:Class`` steps may be imported to find their sections."""
@@ -149,6 +153,8 @@ def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: 
         parent = find(str(raw["extends"])) if "/" in str(raw["extends"]) else path.parent / f"{raw['extends']}.yaml"
         if parent.resolve() in _seen or parent.resolve() == path.resolve():
             raise PipelineError(f"pipeline {path}: 'extends' makes a cycle through {parent}")
+        if len(_seen) >= MAX_EXTENDS:  # read recursively: a longer chain ran out of Python's stack
+            raise PipelineError(f"pipeline {path}: 'extends' chains more than {MAX_EXTENDS} pipelines")
         if not parent.is_file():
             raise PipelineError(f"pipeline {path}: extends {raw['extends']!r}, which is not a pipeline beside it")
         base = read_pipeline(parent, permission, (*_seen, path.resolve())).steps
