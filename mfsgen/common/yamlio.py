@@ -13,7 +13,7 @@ aliases expanded, would have more than `MAX_NODES` nodes, or a recursive alias.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, BinaryIO
 
 import yaml
 
@@ -96,13 +96,24 @@ def _compose(loader: yaml.SafeLoader, text: str) -> yaml.Node | None:
 
 
 def utf8_text(data: bytes, source: str) -> str:
-    """``data`` (a manifest's or pipeline's bytes, read from ``source``) as text; YamlError naming
-    the first byte that is not UTF-8 (a file saved as Latin-1, or not a text file at all)."""
+    """``data`` (a manifest's, pipeline's or other text file's bytes, read from ``source``) as
+    text; YamlError naming the first byte that is not UTF-8 (a file saved as Latin-1, or not a
+    text file at all)."""
     try:
         return data.decode()
     except UnicodeDecodeError as error:
         problem = f"not UTF-8 text (byte {data[error.start]:#04x} at offset {error.start}); save it as UTF-8"
         raise YamlError(source, problem) from error
+
+
+def read_text(handle: BinaryIO, source: str) -> str:
+    """A manifest's, pipeline's or spec's text from the open file ``handle`` (read from
+    ``source``), at most `MAX_BYTES` read: YamlError for more (a device such as /dev/zero never
+    ends; a pipe may be a shell's ``<(...)``) and for bytes that are not UTF-8 (`utf8_text`)."""
+    data = handle.read(MAX_BYTES + 1)
+    if len(data) > MAX_BYTES:
+        raise YamlError(source, f"refused: more than the {MAX_BYTES:,} bytes a manifest or pipeline may have")
+    return utf8_text(data, source)
 
 
 def load_yaml(text: str, source: str) -> Any:
@@ -111,8 +122,9 @@ def load_yaml(text: str, source: str) -> Any:
     Raises YamlError for invalid YAML and for a duplicate key in any mapping, e.g.
     ``manifest.yaml: duplicate key 'seed' (first given at line 2) at line 5, column 1``.
     """
-    loader = _UniqueKeyLoader(text)  # a SafeLoader subclass: no arbitrary objects
+    loader = None
     try:
+        loader = _UniqueKeyLoader(text)  # a SafeLoader subclass: no arbitrary objects; checks the characters
         node = _compose(loader, text)
         return None if node is None else loader.construct_document(node)
     except ValueError as error:
@@ -126,7 +138,13 @@ def load_yaml(text: str, source: str) -> Any:
         if not isinstance(error, _DuplicateKey):
             what = f"not valid YAML: {what}"
         raise YamlError(source, f"{what}{where}") from error
+    except yaml.reader.ReaderError as error:  # a control character: PyYAML's message quotes the stream's position only
+        line = text.count("\n", 0, error.position) + 1
+        column = error.position - (text.rfind("\n", 0, error.position) + 1) + 1
+        problem = f"not valid YAML: character {error.character:#06x} ({error.reason}) at line {line}, column {column}"
+        raise YamlError(source, problem) from error
     except yaml.YAMLError as error:
         raise YamlError(source, f"not valid YAML: {error}") from error
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()

@@ -36,7 +36,7 @@ import yaml
 
 from mfsgen.common.settings import SettingsError, build, did_you_mean
 from mfsgen.common.steps import SAMPLE_FIELDS, Step
-from mfsgen.common.yamlio import YamlError, load_yaml, utf8_text
+from mfsgen.common.yamlio import YamlError, load_yaml, read_text
 from mfsgen.runner.registry import (
     NO_IMPORTS,
     ImportNotAllowed,
@@ -132,12 +132,17 @@ def _step_entries(path: Path, entries: Any) -> list[tuple[str, dict[str, Any]]]:
     return steps
 
 
+# Pipelines an ``extends`` chain may hold: the shipped ones chain two.
+MAX_EXTENDS = 64
+
+
 def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: tuple[Path, ...] = ()) -> PipelineFile:
     """Parse one pipeline file and the files it extends (settings are checked by :func:`resolve`);
     ``permission``: the modules whose ``module:Class`` steps may be imported to find their sections."""
     source = f"pipeline {path}"
     try:
-        raw = load_yaml(utf8_text(path.read_bytes(), source), source)
+        with open(path, "rb") as handle:
+            raw = load_yaml(read_text(handle, source), source)
     except OSError as error:
         raise PipelineError(f"pipeline {path}: cannot be read: {error}") from error
     except YamlError as error:
@@ -156,6 +161,8 @@ def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: 
         parent = find(str(raw["extends"])) if "/" in str(raw["extends"]) else path.parent / f"{raw['extends']}.yaml"
         if parent.resolve() in _seen or parent.resolve() == path.resolve():
             raise PipelineError(f"pipeline {path}: 'extends' makes a cycle through {parent}")
+        if len(_seen) >= MAX_EXTENDS:  # read recursively: a longer chain ran out of Python's stack
+            raise PipelineError(f"pipeline {path}: 'extends' chains more than {MAX_EXTENDS} pipelines")
         if not parent.is_file():
             raise PipelineError(f"pipeline {path}: extends {raw['extends']!r}, which is not a pipeline beside it")
         base = read_pipeline(parent, permission, (*_seen, path.resolve())).steps
@@ -223,10 +230,13 @@ def parse_assignment(text: str) -> tuple[str, str, Any]:
     section, dot, name = key.strip().partition(".")
     if not sep or not dot or not name or "." in name:
         raise SettingsError(f"--set {text!r}: expected STEP.SETTING=VALUE, e.g. synthesis.fill=black")
-    try:
-        return section, name, yaml.safe_load(value)
-    except yaml.YAMLError as error:  # one line: the parser's problem, not its excerpt of the value
-        problem = getattr(error, "problem", None) or str(error).splitlines()[0]
+    try:  # a manifest's checks: a value of nested aliases would take hours to check as a setting
+        return section, name, load_yaml(value, "--set")
+    except YamlError as error:
+        cause = error.__cause__
+        if not isinstance(cause, yaml.YAMLError):
+            raise SettingsError(f"--set {text!r}: {error.problem}") from error
+        problem = getattr(cause, "problem", None) or str(cause).splitlines()[0]  # one line, not the parser's excerpt
         raise SettingsError(
             f"--set {text!r}: the value is not valid YAML ({problem}); quote text with YAML's special characters"
         ) from error

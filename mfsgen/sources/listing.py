@@ -8,7 +8,8 @@ loop is not dropped: it becomes an input with an error code (``list.escapes_root
 ``list.missing``, ``list.is_folder``, ``list.symlink_loop``, ``list.not_a_file``) and detail, so
 that the run records a failure row for it. So does a name that is not valid UTF-8 (a file name's
 raw bytes, or a list's; ``list.bad_name``, the name shown with its bytes escaped: the index and
-every record of a run are UTF-8) and an empty entry of a CSV or parquet list (``list.empty_path``).
+every record of a run are UTF-8) or that holds a NUL (a list's; ``list.bad_name`` too), and an
+empty entry of a CSV or parquet list (``list.empty_path``).
 Folders are walked for the image extensions; a link there that leads nowhere (loop, missing
 target) is listed too, as in a list file. A walk passes over hidden names (`is_hidden`: macOS's
 ``._IMG_1.jpg`` AppleDouble files, which hold no image, ``__MACOSX/``, ``.thumbnails/``): a folder
@@ -38,6 +39,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mfsgen.common import storage
+from mfsgen.common.parquet_size import check_decoded_size
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.sources.recipes import RECIPES, RecipeError
 
@@ -132,7 +134,8 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
         with open(path, newline="", encoding="utf-8-sig", errors="surrogateescape") as handle:
             entries = _csv_entries(handle, path, column)
     elif suffix == ".parquet":
-        entries = _parquet_entries(pq.read_table(path), path, column)
+        with pa.OSFile(str(path)) as source:
+            entries = _parquet_entries(_bounded_table(source, path), path, column)
     else:
         raise IngestError(f"input {path}: a list must be .txt, .csv or .parquet, or a folder")
     return root, entries
@@ -186,6 +189,15 @@ def _column_hint(names: Sequence[str] | None) -> str:
     return ": set the input's `column` to the one that holds the paths" if names else ""
 
 
+def _bounded_table(source: pa.NativeFile, path: Any) -> pa.Table:
+    """A parquet list's table; IngestError for one that would decode to far more than its size."""
+    try:
+        check_decoded_size(source, pq.ParquetFile(source), f"input {path}")
+    except ValueError as error:
+        raise IngestError(str(error)) from error
+    return pq.read_table(source)
+
+
 def _parquet_entries(table: pa.Table, path: Any, column: str) -> list[str]:
     """A parquet list's entries: a text column's values, or a binary one's bytes (undecodable ones
     kept, as a text list's, to become list.bad_name rows); IngestError for a column of other
@@ -228,7 +240,7 @@ def _list_remote(source: Mapping[str, Any], store: Storage) -> tuple[str, list[s
         return root, _text_entries(data.decode("utf-8-sig", errors="surrogateescape"))
     if suffix == ".csv":
         return root, _csv_entries(io.StringIO(data.decode("utf-8-sig", errors="surrogateescape"), newline=""), url, column)
-    return root, _parquet_entries(pq.read_table(pa.BufferReader(data)), url, column)
+    return root, _parquet_entries(_bounded_table(pa.BufferReader(data), url), url, column)
 
 
 def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store: Storage) -> list[InputImage]:
@@ -266,8 +278,9 @@ def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store:
 
 
 def _bad_entry(entry: str) -> tuple[str, str, str] | None:
-    """(shown name, code, detail) for an entry no image can have: empty, or not valid UTF-8 (its
-    undecodable bytes arrive as surrogate escapes, shown as ``\\xNN``); else None."""
+    """(shown name, code, detail) for an entry no image can have: empty, not valid UTF-8 (its
+    undecodable bytes arrive as surrogate escapes, shown as ``\\xNN``), or holding a NUL
+    character (no file name can: the system calls end a path there); else None."""
     if not entry.strip():
         return "", "list.empty_path", "empty path in the input list"
     try:
@@ -275,6 +288,9 @@ def _bad_entry(entry: str) -> tuple[str, str, str] | None:
     except UnicodeEncodeError:
         shown = entry.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
         return shown, "list.bad_name", f"name {shown!r} is not valid UTF-8 (undecodable bytes shown escaped)"
+    if "\0" in entry:
+        shown = entry.replace("\0", "\\x00")
+        return shown, "list.bad_name", f"name {shown!r} holds a NUL character, which no file name can"
     return None
 
 
@@ -372,6 +388,6 @@ def list_folders(source: Mapping[str, Any]) -> list[Path]:
     images it would read are (not those of relative entries that climb out of the root). Reads
     only the list."""
     root, entries = _list_entries(source)
-    kept = [e for e in entries if e.strip() and (os.path.isabs(e) or not os.path.normpath(e).startswith(".."))]
+    kept = [e for e in entries if _bad_entry(e) is None and (os.path.isabs(e) or not os.path.normpath(e).startswith(".."))]
     folders = {os.path.dirname(os.path.join(root, entry)) for entry in kept}  # an absolute entry replaces the root
     return sorted({Path(os.path.realpath(folder)) for folder in folders})
