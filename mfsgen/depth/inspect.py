@@ -3,6 +3,7 @@ spec that would fit it (`spec_yaml` writes it as a block to paste into a manifes
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 from collections.abc import Iterator
@@ -14,6 +15,7 @@ import onnx
 
 from mfsgen.common.confined import sha256_file
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
+from mfsgen.depth import zoo
 from mfsgen.depth.spec import image_like, stereo_message
 from mfsgen.onnx.tensors import TensorSignature, several_channels
 
@@ -117,10 +119,17 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     if baked is not None:
         suggestion = "raw255" if input_range == "0-255" else "none"
     output_signatures = [TensorSignature(v.name, _value_type(v), _value_shape(v)) for v in graph.output]
+    digest = sha256_file(path)
+    entry = next((e for e in zoo.ZOO.values() if e.sha256 == digest), None)
     spec, notes = _suggest_spec(graph, signatures, output_signatures, suggestion)
+    if entry is not None and spec is not None:
+        spec, notes = _zoo_spec(entry, spec, output_signatures[0].name)
+    external = _external_data(graph, path.parent)
+    notes += _external_notes(external)
     return {
         "path": str(path),
-        "sha256": sha256_file(path),
+        "sha256": digest,
+        "zoo_entry": None if entry is None else entry.name,
         "size_bytes": path.stat().st_size,
         "ir_version": model.ir_version,
         "opsets": {imp.domain or "ai.onnx": imp.version for imp in model.opset_import},
@@ -128,6 +137,7 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
         "inputs": [describe(v) for v in inputs],
         "outputs": [describe(v) for v in graph.output],
         "nodes": len(graph.node),
+        "external_data": external,
         "normalisation_baked": baked is not None,
         "baked_normalisation": baked,
         "baked_input_range": input_range,
@@ -137,6 +147,48 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
         "suggested_spec": spec,
         "notes": notes,
     }
+
+
+def _external_data(graph: onnx.GraphProto, folder: Path) -> list[dict[str, Any]]:
+    """The files beside the model that hold its weights (external data: Depth Pro's
+    ``model.onnx_data``), each with its size in bytes (None: the file is not there)."""
+    locations: dict[str, None] = {}
+    for tensor in graph.initializer:
+        if tensor.data_location == onnx.TensorProto.EXTERNAL:
+            entries = {item.key: item.value for item in tensor.external_data}
+            locations.setdefault(entries.get("location", ""), None)
+    found = []
+    for location in locations:
+        file = folder / location
+        found.append({"file": location, "bytes": file.stat().st_size if file.is_file() else None})
+    return found
+
+
+def _external_notes(external: list[dict[str, Any]]) -> list[str]:
+    """What the external data files mean for a run: they must stay beside the model, and the
+    model's SHA-256 (the one a run records) is the .onnx file's alone."""
+    if not external:
+        return []
+    sizes = ["missing" if e["bytes"] is None else f"{e['bytes']:,} bytes" for e in external]
+    files = ", ".join(f"{e['file']!r} ({size})" for e, size in zip(external, sizes, strict=True))
+    return [
+        f"the weights are in external data beside the model: {files}; keep them in its folder under these names "
+        "(ONNX Runtime reads them from there); the SHA-256 above, which runs record, is the .onnx file's alone"
+    ]
+
+
+def _zoo_spec(entry: zoo.ZooEntry, suggested: dict[str, Any], first_output: str) -> tuple[dict[str, Any], list[str]]:
+    """The spec of the zoo entry whose published SHA-256 the file has, and a note saying so:
+    what the graph cannot tell (output kind, normalisation outside it, Metric3D's padding and
+    focal length) is the entry's, checked against its exporter. The tensor names and layout the
+    entry leaves to the graph are the graph's (``suggested``: the spec read from it; an entry
+    without ``output`` reads the first)."""
+    names = {"input": suggested["input"], "output": first_output, "layout": suggested["layout"]}
+    return {**names, **copy.deepcopy(dict(entry.spec))}, [
+        f"this file is the zoo's {entry.name} ({entry.description}): its SHA-256 is the one published for it, "
+        f"so the spec is the zoo entry's; to use it by name, copy it to {zoo.model_file(entry.name)} and run "
+        f"mfsgen models pull {entry.name}"
+    ]
 
 
 def _patch_size(graph: onnx.GraphProto) -> int | None:
@@ -156,17 +208,22 @@ def _single_value(tensor: TensorSignature) -> bool:
     return all(isinstance(d, int) and d == 1 for d in tensor.shape)
 
 
-def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, list[str]]:
+def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, str | None, list[str]]:
     """The output the spec should read (the first, unless that has several channels, such as
-    normals exported before the depth, and a later output is one map per image) and notes on it
-    and on the outputs that give one value per image (a focal length, as Depth Pro's)."""
+    normals exported before the depth, and a later output is one map per image), the output
+    with one value per image named as a focal length (Depth Pro's ``focallength_px``; None:
+    none), and notes on them and on the other outputs that give one value per image."""
     first = outputs[0]
     if len(first.shape) == 4 and first.shape[3] == 3:
-        return first.name, [
-            f"output {first.name!r} {list(first.shape)} is a point map: the spec needs points "
-            "(its mask and scale outputs) and output_kind depth or metric_depth (docs/depth.md)"
-        ]
-    chosen, notes = first, []
+        return (
+            first.name,
+            None,
+            [
+                f"output {first.name!r} {list(first.shape)} is a point map: the spec needs points "
+                "(its mask and scale outputs) and output_kind depth or metric_depth (docs/depth.md)"
+            ],
+        )
+    chosen, focal, notes = first, None, []
     single = next((t for t in outputs[1:] if not several_channels(t)), None)
     if several_channels(first) and single is not None:
         chosen = single
@@ -176,12 +233,21 @@ def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, list[str]]:
         )
     for value in outputs:
         dims = [d if isinstance(d, int) and d > 0 else None for d in value.shape]
-        if value is not chosen and len(dims) <= 2 and all(d in (None, 1) for d in dims[1:]):
+        if value is chosen or len(dims) > 2 or any(d not in (None, 1) for d in dims[1:]):
+            continue
+        if focal is None and "focal" in value.name.lower():
+            focal = value.name
+            notes.append(
+                f"output {value.name!r} {list(value.shape)} is one value per image named as a focal length: the spec "
+                f"reads it as focal_output, so output_kind is metric_depth (Depth Pro's focallength_px: pixels at "
+                f"the input's scale, with {chosen.name!r} in metres); check the model card"
+            )
+        else:
             notes.append(
                 f"output {value.name!r} {list(value.shape)} is one value per image: if it is a focal length in "
                 f"pixels (Depth Pro's focallength_px), set output_kind: metric_depth and focal_output: {value.name}"
             )
-    return chosen.name, notes
+    return chosen.name, focal, notes
 
 
 def _suggest_spec(
@@ -203,8 +269,9 @@ def _suggest_spec(
             "none if the model card says so"
         )
     notes.append(
-        "output_kind cannot be read from a graph: inverse_depth suits MiDaS/DPT/Depth Anything; "
-        "use depth for metric models, disparity for pixel disparity"
+        "output_kind cannot be read from a graph: inverse_depth suits MiDaS/DPT/Depth Anything; use metric_depth "
+        "for metric models (metres: Depth Anything V2 metric, Metric3D, Depth Pro), depth for relative depth, "
+        "disparity for pixel disparity"
     )
     if len(images) != 1 or not all(_single_value(t) for t in others):
         names = ", ".join(f"{t.name!r} {list(t.shape)}" for t in inputs) or "none"
@@ -218,7 +285,9 @@ def _suggest_spec(
             f"extra_inputs: {{{other.name}: VALUE}}, a constant from the exporter's documentation"
         )
     if outputs:
-        spec["output"], output_notes = _suggest_output(outputs)
+        spec["output"], focal, output_notes = _suggest_output(outputs)
+        if focal is not None:
+            spec.update(output_kind="metric_depth", focal_output=focal)
         notes += output_notes
     shape = [d if isinstance(d, int) and d > 0 else None for d in tensor.shape]
     layout = "nhwc" if shape[3] == 3 and shape[1] != 3 else "nchw"
@@ -271,25 +340,24 @@ def describe(description: dict[str, Any]) -> str:
 
 def spec_yaml(description: dict[str, Any]) -> str:
     """A ready-to-paste ``depth:`` block (model path and spec) from an `inspect_model` result
-    whose ``suggested_spec`` is not None."""
+    whose ``suggested_spec`` is not None: every key of the spec, the names first."""
     spec = description["suggested_spec"]
     lines = ["depth:", f"  model: {_scalar(description['path'])}", "  spec:"]
-    for key in ("input", "output", "layout", "normalisation", "output_kind"):
-        if key in spec:
-            lines.append(f"    {key}: {_scalar(spec[key])}")
-    if "size" in spec:
-        size = ", ".join(f"{k}: {_scalar(v)}" for k, v in spec["size"].items())
-        lines.append(f"    size: {{{size}}}")
+    first = [key for key in ("input", "output", "layout", "normalisation", "output_kind") if key in spec]
+    lines += [f"    {key}: {_scalar(spec[key])}" for key in first + [key for key in spec if key not in first]]
     for tensor in description["inputs"]:
-        if tensor["name"] != spec["input"]:
+        if tensor["name"] != spec["input"] and tensor["name"] not in spec.get("extra_inputs", {}):
             lines.append(f"    # extra_inputs: {{{tensor['name']}: VALUE}}   # required: see the notes")
     return "\n".join(lines)
 
 
 def _scalar(value: Any) -> str:
-    """A YAML scalar or flow list; tensor names are quoted (``0`` must stay a string)."""
-    if isinstance(value, list):
+    """A YAML scalar, flow list or flow mapping; tensor names are quoted (``0`` must stay a
+    string), as are mapping keys that are not identifiers."""
+    if isinstance(value, list | tuple):
         return "[" + ", ".join(_scalar(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k if k.isidentifier() else _scalar(k)}: {_scalar(v)}" for k, v in value.items()) + "}"
     if isinstance(value, str):
         return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
     return str(value)

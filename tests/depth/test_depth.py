@@ -3,6 +3,7 @@ the depth cache, inspection and precomputed maps. Models come from tests/onnx_mo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pickle
 from pathlib import Path
@@ -10,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 from mfsgen.common.codecs import decode_pfm, encode_exr
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
@@ -477,6 +479,62 @@ def test_inspect_names_the_focal_output_a_depth_pro_like_graph_needs(tmp_path: P
         0
     ]
     assert prediction.focal_px == pytest.approx(50.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "build"),
+    [
+        ("midas_v21_small", om.make_midas_small_like),
+        ("metric3d_v2_small", lambda p: om.make_metric_like(p, fp16=True)),
+        ("moge2_vits", om.make_moge2_like),
+    ],
+)
+def test_inspect_gives_the_zoo_spec_of_a_file_with_its_published_digest(
+    name: str, build, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What a graph cannot say (Metric3D: metric depth at focal 1000 px, letterboxed into
+    1064x616; MoGe-2: its num_tokens and point-map outputs) comes from the zoo entry the file's
+    SHA-256 names; the pasted block binds and reads the output as the entry does."""
+    path = build(tmp_path / "model.onnx")
+    entry = zoo.ZOO[name]
+    monkeypatch.setitem(zoo.ZOO, name, dataclasses.replace(entry, sha256=zoo.sha256_file(path)))
+    description = inspect_model(path)
+    assert description["zoo_entry"] == name and f"models pull {name}" in description["notes"][0]
+    pasted = yaml.safe_load(spec_yaml(description))["depth"]
+    assert pasted == {"model": str(path), "spec": description["suggested_spec"]}
+    assert {k: v for k, v in pasted["spec"].items() if k in entry.spec} == entry.spec
+    model = load_depth_model(pasted, threads=1)
+    assert model.spec == load_depth_model({"model": str(path), "spec": entry.spec}, threads=1).spec
+    image = smooth_image(160, 120)
+    (prediction,) = model.predict([image])
+    assert prediction.error is None and prediction.kind == model.kind
+    if name == "metric3d_v2_small":  # metres, for the canonical camera of 1000 px at the input's scale
+        grey = image.astype(np.float32).mean(-1)
+        # the graph's output has half the canvas's resolution: its pixel on each side of the
+        # image, half padding, is left out
+        np.testing.assert_allclose(prediction.depth[:, 1:-1], 1 / (1 + grey[:, 1:-1] / 255), rtol=0.02)
+        assert prediction.focal_px == pytest.approx(1000 * 160 / 821)  # the image is 821 px wide on the canvas
+
+
+def test_inspect_reads_a_depth_pro_like_export_with_external_data(tmp_path: Path) -> None:
+    """onnx-community's Depth Pro: weights in model.onnx_data beside the graph, a focal length
+    output. The suggestion reads metric depth and the focal length; with the model card's
+    normalisation (half, docs/depth.md) the run gives the graph's metres and focal length."""
+    path = om.make_focal_output_like(tmp_path / "model.onnx", external_data="model.onnx_data")
+    description = inspect_model(path)
+    data = tmp_path / "model.onnx_data"
+    assert description["external_data"] == [{"file": "model.onnx_data", "bytes": data.stat().st_size}]
+    assert description["sha256"] == zoo.sha256_file(path)
+    notes = " ".join(description["notes"])
+    assert "'model.onnx_data'" in notes and "is the .onnx file's alone" in notes
+    spec = description["suggested_spec"]
+    assert (spec["output"], spec["output_kind"], spec["focal_output"]) == ("predicted_depth", "metric_depth", "focallength_px")
+    model = load_depth_model({"model": str(path), "spec": {**spec, "normalisation": "half"}}, threads=1)
+    image = smooth_image(112, 84)
+    (prediction,) = model.predict([image])
+    expected = 1 + np.abs(weighted(image, *normalisation_coefficients("half")))
+    np.testing.assert_allclose(prediction.depth, expected, rtol=0.02)
+    assert prediction.kind == "metric_depth" and prediction.focal_px == pytest.approx(50.0 * 112 / 56)
 
 
 def test_a_several_channel_output_with_a_free_width_is_refused_at_load(tmp_path: Path) -> None:

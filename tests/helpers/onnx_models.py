@@ -23,12 +23,17 @@ IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
 
 
-def _save(path: Path, nodes, inputs, outputs, initializers, opset: int = 17) -> Path:
+def _save(path: Path, nodes, inputs, outputs, initializers, opset: int = 17, external_data: str | None = None) -> Path:
+    """external_data: the file beside ``path`` that gets every initializer (as Depth Pro's
+    ``model.onnx_data``), else None (one file)."""
     graph = helper.make_graph(nodes, Path(path).stem, inputs, outputs, initializers)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)], producer_name="mfsgen-tests")
     model.ir_version = 8
     onnx.checker.check_model(model, full_check=True)
-    onnx.save(model, path)
+    if external_data is None:
+        onnx.save(model, path)
+    else:
+        onnx.save(model, path, save_as_external_data=True, location=external_data, size_threshold=0)
     return Path(path)
 
 
@@ -299,12 +304,16 @@ def make_torch_default_names_like(path: Path, size: int = 384) -> Path:
     )
 
 
-def make_focal_output_like(path: Path, size: int = 56, focal: float = 50.0) -> Path:
+def make_focal_output_like(path: Path, size: int = 56, focal: float = 50.0, external_data: str | None = None) -> Path:
     """Depth Pro's (onnx-community) signature at a small size: ``pixel_values`` [B, 3, S, S] ->
-    ``predicted_depth`` [B, S, S] (metric depth ``1 + grey``-like, > 0) and ``focallength_px``
-    [B], here the constant ``focal`` (pixels at the input's scale)."""
+    ``predicted_depth`` [B, S, S] (metric depth ``1 + |weighted sum|``, > 0) and ``focallength_px``
+    [B], here the constant ``focal`` (pixels at the input's scale). external_data: the file
+    beside ``path`` holding its weights (``model.onnx_data``), as that export's; None: one file."""
     nodes = [
-        *_weighted_sum("pixel_values", "weighted_map"),
+        helper.make_node("Conv", ["pixel_values", "weights"], ["summed"]),
+        # its one channel dropped by an axes attribute: an int64 axes input would sit in the
+        # external file too, where ONNX Runtime's shape inference cannot read it
+        helper.make_node("ReduceMean", ["summed"], ["weighted_map"], axes=[1], keepdims=0),
         helper.make_node("Abs", ["weighted_map"], ["magnitude"]),
         helper.make_node("Add", ["magnitude", "one"], ["predicted_depth"]),
         helper.make_node("ReduceMean", ["pixel_values"], ["mean"], axes=[1, 2, 3], keepdims=0),
@@ -321,7 +330,8 @@ def make_focal_output_like(path: Path, size: int = 56, focal: float = 50.0) -> P
         nodes,
         [_image("pixel_values", ["batch_size", 3, size, size])],
         [_image("predicted_depth", ["batch_size", size, size]), _image("focallength_px", ["batch_size"])],
-        [_weights(), _CHANNEL_AXIS, *constants],
+        [_weights(), *constants],
+        external_data=external_data,
     )
 
 
