@@ -55,14 +55,21 @@ def _match_constant(values: np.ndarray) -> tuple[str, float] | None:
     return None
 
 
+# Nodes that pass a constant's values on unchanged but for their shape or precision: an export
+# without constant folding reshapes a [3] mean with Unsqueeze, a float16 conversion may Cast it.
+_SAME_VALUES = ("Cast", "Unsqueeze", "Reshape", "Squeeze", "Identity", "Flatten")
+
+
 def _baked_normalisation(graph: onnx.GraphProto, input_name: str, hops: int = 8) -> list[dict[str, Any]]:
     """Sub/Div/Mul/Add nodes near the input whose constant operand looks like a normalisation."""
     constants: dict[str, np.ndarray] = {t.name: onnx.numpy_helper.to_array(t) for t in graph.initializer if _small(t)}
-    for node in graph.node:
+    for node in graph.node:  # in topological order, so a constant is known before the nodes it feeds
         if node.op_type == "Constant":
             for attribute in node.attribute:
                 if attribute.name == "value" and _small(attribute.t):
                     constants[node.output[0]] = onnx.numpy_helper.to_array(attribute.t)
+        elif node.op_type in _SAME_VALUES and node.input and node.input[0] in constants:
+            constants[node.output[0]] = constants[node.input[0]]
     frontier, seen, found = {input_name}, set(), []
     for _ in range(hops):
         following = set()

@@ -441,6 +441,23 @@ def test_inspect_reports_signature_and_baked_normalisation(models) -> None:
     assert small["sha256"] == zoo.sha256_file(models["midas_small"])
 
 
+def test_inspect_finds_a_normalisation_whose_constants_are_reshaped_or_cast(tmp_path: Path) -> None:
+    """An export without constant folding (or a float16 conversion) feeds Sub/Div through
+    Unsqueeze, Cast and Reshape: still ImageNet inside, so the spec feeds RGB/255 (none), not a
+    second ImageNet normalisation."""
+    description = inspect_model(om.make_unfolded_normalisation_like(tmp_path / "model.onnx"))
+    assert [(e["op"], e["matches"]) for e in description["normalisation_evidence"]] == [
+        ("Sub", "imagenet mean"),
+        ("Div", "imagenet std"),
+    ]
+    assert description["baked_input_range"] == "0-1" and description["suggested_spec"]["normalisation"] == "none"
+    model = load_depth_model({"model": str(tmp_path / "model.onnx"), "spec": description["suggested_spec"]}, threads=1)
+    image = smooth_image(384, 384)
+    (prediction,) = model.predict([image])
+    imagenet = normalisation_coefficients("imagenet")
+    np.testing.assert_allclose(prediction.depth, weighted(image, *imagenet), rtol=1e-3, atol=1e-3)
+
+
 def test_inspect_names_what_a_point_map_graph_needs(tmp_path: Path) -> None:
     description = inspect_model(om.make_moge2_like(tmp_path / "moge.onnx"))
     assert description["suggested_spec"]["input"] == "image" and description["suggested_spec"]["output"] == "points"

@@ -87,6 +87,35 @@ def make_midas_large_like(path: Path) -> Path:
     )
 
 
+def make_unfolded_normalisation_like(path: Path) -> Path:
+    """MiDaS v2.1 large's signature (``0`` 1x3x384x384, RGB/255, ImageNet normalisation inside)
+    as an export without constant folding writes it: the mean a [3] Constant node unsqueezed to
+    [1, 3, 1, 1], the std a float16 [3] initializer cast to float and reshaped; output ``depth``
+    [1, 384, 384], the weighted sum of the normalised input."""
+    mean = helper.make_tensor("mean_values", TensorProto.FLOAT, [3], IMAGENET_MEAN.tolist())
+    nodes = [
+        helper.make_node("Constant", [], ["mean_vector"], value=mean),
+        helper.make_node("Unsqueeze", ["mean_vector", "spread_axes"], ["mean"]),
+        helper.make_node("Cast", ["std_half"], ["std_vector"], to=TensorProto.FLOAT),
+        helper.make_node("Reshape", ["std_vector", "per_channel"], ["std"]),
+        helper.make_node("Sub", ["0", "mean"], ["centred"]),
+        helper.make_node("Div", ["centred", "std"], ["normalised"]),
+        *_weighted_sum("normalised", "depth"),
+    ]
+    constants = [
+        numpy_helper.from_array(np.array([0, 2, 3], np.int64), "spread_axes"),
+        numpy_helper.from_array(IMAGENET_STD.astype(np.float16), "std_half"),
+        numpy_helper.from_array(np.array([1, 3, 1, 1], np.int64), "per_channel"),
+    ]
+    return _save(
+        path,
+        nodes,
+        [_image("0", [1, 3, 384, 384])],
+        [_image("depth", [1, 384, 384])],
+        [_weights(), _CHANNEL_AXIS, *constants],
+    )
+
+
 def make_depth_anything_like(path: Path, dynamic: bool = True) -> Path:
     """Depth Anything V2's signature: ``image`` [B, 3, H, W] -> ``depth`` [B, H, W].
 
