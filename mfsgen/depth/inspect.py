@@ -159,13 +159,8 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
 def _external_data(graph: onnx.GraphProto, folder: Path) -> list[dict[str, Any]]:
     """The files beside the model that hold its weights (external data: Depth Pro's
     ``model.onnx_data``), each with its size in bytes (None: the file is not there)."""
-    locations: dict[str, None] = {}
-    for tensor in graph.initializer:
-        if tensor.data_location == onnx.TensorProto.EXTERNAL:
-            entries = {item.key: item.value for item in tensor.external_data}
-            locations.setdefault(entries.get("location", ""), None)
     found = []
-    for location in locations:
+    for location in zoo.external_data_files(graph):
         file = folder / location
         found.append({"file": location, "bytes": file.stat().st_size if file.is_file() else None})
     return found
@@ -173,14 +168,15 @@ def _external_data(graph: onnx.GraphProto, folder: Path) -> list[dict[str, Any]]
 
 def _external_notes(external: list[dict[str, Any]]) -> list[str]:
     """What the external data files mean for a run: they must stay beside the model, and the
-    model's SHA-256 (the one a run records) is the .onnx file's alone."""
+    model's SHA-256 a run records covers them (:func:`mfsgen.depth.zoo.model_digest`)."""
     if not external:
         return []
     sizes = ["missing" if e["bytes"] is None else f"{e['bytes']:,} bytes" for e in external]
     files = ", ".join(f"{e['file']!r} ({size})" for e, size in zip(external, sizes, strict=True))
     return [
         f"the weights are in external data beside the model: {files}; keep them in its folder under these names "
-        "(ONNX Runtime reads them from there); the SHA-256 above, which runs record, is the .onnx file's alone"
+        "(ONNX Runtime reads them from there); the SHA-256 above is the .onnx file's alone, runs record one of "
+        "the model and these files together"
     ]
 
 

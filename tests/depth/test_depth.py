@@ -4,8 +4,10 @@ the depth cache, inspection and precomputed maps. Models come from tests/onnx_mo
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import pickle
+import shutil
 from pathlib import Path
 
 import cv2
@@ -552,6 +554,32 @@ def test_inspect_reads_a_depth_pro_like_export_with_external_data(tmp_path: Path
     expected = 1 + np.abs(weighted(image, *normalisation_coefficients("half")))
     np.testing.assert_allclose(prediction.depth, expected, rtol=0.02)
     assert prediction.kind == "metric_depth" and prediction.focal_px == pytest.approx(50.0 * 112 / 56)
+
+
+def test_a_model_with_external_data_is_recorded_with_its_weights(tmp_path: Path) -> None:
+    """Depth Pro's export keeps its weights in model.onnx_data: the SHA-256 a run records (and
+    the depth cache's key) covers that file, so other weights beside the same graph are another
+    model, not the cached maps of the first."""
+    (tmp_path / "pro").mkdir(), (tmp_path / "other").mkdir()
+    path = om.make_focal_output_like(tmp_path / "pro" / "model.onnx", focal=50.0, external_data="model.onnx_data")
+    other = om.make_focal_output_like(tmp_path / "other" / "model.onnx", focal=60.0, external_data="model.onnx_data")
+    assert path.read_bytes() == other.read_bytes()  # the same graph: only the weights differ
+    section = {"model": str(path), "spec": om.FOCAL_OUTPUT_SPEC}
+    model = load_depth_model(section, threads=1)
+    lines = f"{zoo.sha256_file(path)}  model.onnx\n{zoo.sha256_file(path.with_name('model.onnx_data'))}  model.onnx_data\n"
+    assert model.sha256 == hashlib.sha256(lines.encode()).hexdigest() != zoo.sha256_file(path)
+    image = smooth_image(56, 56)
+    key = model.cache_file(image, tmp_path / "cache")
+    shutil.copyfile(other.with_name("model.onnx_data"), path.with_name("model.onnx_data"))
+    replaced = load_depth_model(section, threads=1)
+    assert replaced.sha256 != model.sha256 and replaced.cache_file(image, tmp_path / "cache") != key
+    assert replaced.predict([image])[0].focal_px == pytest.approx(60.0)
+    path.with_name("model.onnx_data").unlink()
+    with pytest.raises(ModelSpecError, match="its external data file 'model.onnx_data' is missing"):
+        load_depth_model(section, threads=1)
+    path.with_name("model.onnx_data").symlink_to(other.with_name("model.onnx_data"))  # leads out of its folder
+    with pytest.raises(ModelSpecError, match="'model.onnx_data' is outside the model's folder"):
+        load_depth_model(section, threads=1)
 
 
 def test_a_several_channel_output_with_a_free_width_is_refused_at_load(tmp_path: Path) -> None:
