@@ -3,13 +3,17 @@ the depth cache, inspection and precomputed maps. Models come from tests/onnx_mo
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 import pickle
+import shutil
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import yaml
 
 from mfsgen.common.codecs import decode_pfm, encode_exr
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
@@ -439,6 +443,23 @@ def test_inspect_reports_signature_and_baked_normalisation(models) -> None:
     assert small["sha256"] == zoo.sha256_file(models["midas_small"])
 
 
+def test_inspect_finds_a_normalisation_whose_constants_are_reshaped_or_cast(tmp_path: Path) -> None:
+    """An export without constant folding (or a float16 conversion) feeds Sub/Div through
+    Unsqueeze, Cast and Reshape: still ImageNet inside, so the spec feeds RGB/255 (none), not a
+    second ImageNet normalisation."""
+    description = inspect_model(om.make_unfolded_normalisation_like(tmp_path / "model.onnx"))
+    assert [(e["op"], e["matches"]) for e in description["normalisation_evidence"]] == [
+        ("Sub", "imagenet mean"),
+        ("Div", "imagenet std"),
+    ]
+    assert description["baked_input_range"] == "0-1" and description["suggested_spec"]["normalisation"] == "none"
+    model = load_depth_model({"model": str(tmp_path / "model.onnx"), "spec": description["suggested_spec"]}, threads=1)
+    image = smooth_image(384, 384)
+    (prediction,) = model.predict([image])
+    imagenet = normalisation_coefficients("imagenet")
+    np.testing.assert_allclose(prediction.depth, weighted(image, *imagenet), rtol=1e-3, atol=1e-3)
+
+
 def test_inspect_names_what_a_point_map_graph_needs(tmp_path: Path) -> None:
     description = inspect_model(om.make_moge2_like(tmp_path / "moge.onnx"))
     assert description["suggested_spec"]["input"] == "image" and description["suggested_spec"]["output"] == "points"
@@ -477,6 +498,88 @@ def test_inspect_names_the_focal_output_a_depth_pro_like_graph_needs(tmp_path: P
         0
     ]
     assert prediction.focal_px == pytest.approx(50.0)
+
+
+@pytest.mark.parametrize(
+    ("name", "build"),
+    [
+        ("midas_v21_small", om.make_midas_small_like),
+        ("metric3d_v2_small", lambda p: om.make_metric_like(p, fp16=True)),
+        ("moge2_vits", om.make_moge2_like),
+    ],
+)
+def test_inspect_gives_the_zoo_spec_of_a_file_with_its_published_digest(
+    name: str, build, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """What a graph cannot say (Metric3D: metric depth at focal 1000 px, letterboxed into
+    1064x616; MoGe-2: its num_tokens and point-map outputs) comes from the zoo entry the file's
+    SHA-256 names; the pasted block binds and reads the output as the entry does."""
+    path = build(tmp_path / "model.onnx")
+    entry = zoo.ZOO[name]
+    monkeypatch.setitem(zoo.ZOO, name, dataclasses.replace(entry, sha256=zoo.sha256_file(path)))
+    description = inspect_model(path)
+    assert description["zoo_entry"] == name and f"models pull {name}" in description["notes"][0]
+    pasted = yaml.safe_load(spec_yaml(description))["depth"]
+    assert pasted == {"model": str(path), "spec": description["suggested_spec"]}
+    assert {k: v for k, v in pasted["spec"].items() if k in entry.spec} == entry.spec
+    model = load_depth_model(pasted, threads=1)
+    assert model.spec == load_depth_model({"model": str(path), "spec": entry.spec}, threads=1).spec
+    image = smooth_image(160, 120)
+    (prediction,) = model.predict([image])
+    assert prediction.error is None and prediction.kind == model.kind
+    if name == "metric3d_v2_small":  # metres, for the canonical camera of 1000 px at the input's scale
+        grey = image.astype(np.float32).mean(-1)
+        # the graph's output has half the canvas's resolution: its pixel on each side of the
+        # image, half padding, is left out
+        np.testing.assert_allclose(prediction.depth[:, 1:-1], 1 / (1 + grey[:, 1:-1] / 255), rtol=0.02)
+        assert prediction.focal_px == pytest.approx(1000 * 160 / 821)  # the image is 821 px wide on the canvas
+
+
+def test_inspect_reads_a_depth_pro_like_export_with_external_data(tmp_path: Path) -> None:
+    """onnx-community's Depth Pro: weights in model.onnx_data beside the graph, a focal length
+    output. The suggestion reads metric depth and the focal length; with the model card's
+    normalisation (half, docs/depth.md) the run gives the graph's metres and focal length."""
+    path = om.make_focal_output_like(tmp_path / "model.onnx", external_data="model.onnx_data")
+    description = inspect_model(path)
+    data = tmp_path / "model.onnx_data"
+    assert description["external_data"] == [{"file": "model.onnx_data", "bytes": data.stat().st_size}]
+    assert description["sha256"] == zoo.sha256_file(path)
+    notes = " ".join(description["notes"])
+    assert "'model.onnx_data'" in notes and "is the .onnx file's alone" in notes
+    spec = description["suggested_spec"]
+    assert (spec["output"], spec["output_kind"], spec["focal_output"]) == ("predicted_depth", "metric_depth", "focallength_px")
+    model = load_depth_model({"model": str(path), "spec": {**spec, "normalisation": "half"}}, threads=1)
+    image = smooth_image(112, 84)
+    (prediction,) = model.predict([image])
+    expected = 1 + np.abs(weighted(image, *normalisation_coefficients("half")))
+    np.testing.assert_allclose(prediction.depth, expected, rtol=0.02)
+    assert prediction.kind == "metric_depth" and prediction.focal_px == pytest.approx(50.0 * 112 / 56)
+
+
+def test_a_model_with_external_data_is_recorded_with_its_weights(tmp_path: Path) -> None:
+    """Depth Pro's export keeps its weights in model.onnx_data: the SHA-256 a run records (and
+    the depth cache's key) covers that file, so other weights beside the same graph are another
+    model, not the cached maps of the first."""
+    (tmp_path / "pro").mkdir(), (tmp_path / "other").mkdir()
+    path = om.make_focal_output_like(tmp_path / "pro" / "model.onnx", focal=50.0, external_data="model.onnx_data")
+    other = om.make_focal_output_like(tmp_path / "other" / "model.onnx", focal=60.0, external_data="model.onnx_data")
+    assert path.read_bytes() == other.read_bytes()  # the same graph: only the weights differ
+    section = {"model": str(path), "spec": om.FOCAL_OUTPUT_SPEC}
+    model = load_depth_model(section, threads=1)
+    lines = f"{zoo.sha256_file(path)}  model.onnx\n{zoo.sha256_file(path.with_name('model.onnx_data'))}  model.onnx_data\n"
+    assert model.sha256 == hashlib.sha256(lines.encode()).hexdigest() != zoo.sha256_file(path)
+    image = smooth_image(56, 56)
+    key = model.cache_file(image, tmp_path / "cache")
+    shutil.copyfile(other.with_name("model.onnx_data"), path.with_name("model.onnx_data"))
+    replaced = load_depth_model(section, threads=1)
+    assert replaced.sha256 != model.sha256 and replaced.cache_file(image, tmp_path / "cache") != key
+    assert replaced.predict([image])[0].focal_px == pytest.approx(60.0)
+    path.with_name("model.onnx_data").unlink()
+    with pytest.raises(ModelSpecError, match="its external data file 'model.onnx_data' is missing"):
+        load_depth_model(section, threads=1)
+    path.with_name("model.onnx_data").symlink_to(other.with_name("model.onnx_data"))  # leads out of its folder
+    with pytest.raises(ModelSpecError, match="'model.onnx_data' is outside the model's folder"):
+        load_depth_model(section, threads=1)
 
 
 def test_a_several_channel_output_with_a_free_width_is_refused_at_load(tmp_path: Path) -> None:
