@@ -171,7 +171,8 @@ def describe(error: jsonschema.ValidationError) -> str:
     if error.validator == "type" and isinstance(error.instance, str) and (hint := _text_for_mapping(error)):
         return hint
     if error.validator == "required" and isinstance(error.instance, Mapping):
-        missing = next(iter(set(error.validator_value) - set(error.instance)), None)
+        # the key this error is for (one error a missing key, its message names it), not another one missing
+        missing = next((key for key in error.validator_value if error.message.startswith(f"{key!r} ")), None)
         close = difflib.get_close_matches(missing, [str(key) for key in error.instance], n=1) if missing else []
         if close:
             return f"{error.message}; {close[0]!r} is there: write `{missing}`"

@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
-import yaml
 
 from mfsgen.common import storage
 from mfsgen.common.atomic import LinkedFileError, open_in_place
@@ -37,6 +36,7 @@ from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import Bar, progress_bar
 from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
+from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.early import changed_inputs_warning, first_shard_warnings, shard_size_warning
@@ -54,7 +54,7 @@ from mfsgen.runner.shard import (
 )
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.card import write_dataset_card
-from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.layout import RESOLVED_MANIFEST, OutputLayout
 from mfsgen.shards.records import complete_shard
 from mfsgen.shards.stats import ShardStats
 from mfsgen.sources.listing import InputImage, dataset_name, list_inputs
@@ -345,9 +345,10 @@ def resume_problem(recorded: Mapping[str, Any], manifest: ResolvedManifest, thre
     named by the keys it changes (against the folder's manifest.resolved.yaml), so that an edit
     made since the first run can be undone to resume it."""
     if recorded.get("fingerprint") != manifest_module.fingerprint(manifest):
-        try:
-            changed = manifest_module.changes(yaml.safe_load(layout.storage.read_text(layout.resolved_manifest)), manifest)
-        except (OSError, ValueError, yaml.YAMLError):  # no record, or a damaged one: the refusal alone
+        try:  # a manifest's checks: the folder may be someone else's, its record nested aliases
+            recorded_manifest = load_yaml(layout.storage.read_text(layout.resolved_manifest), RESOLVED_MANIFEST)
+            changed = manifest_module.changes(recorded_manifest, manifest)
+        except (OSError, ValueError, YamlError):  # no record, or a damaged one: the refusal alone
             changed = ""
         return f"holds a run of a different manifest ({changed})" if changed else "holds a run of a different manifest"
     started = recorded.get("network_threads", threads)

@@ -6,9 +6,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Literal
 
+import jsonschema
 import pytest
 
-from mfsgen.common.settings import SettingsError, build, json_schema, setting, to_dict
+from mfsgen.common.settings import SettingsError, build, describe, json_schema, setting, to_dict
 from mfsgen.depth.step import DepthSettings
 from mfsgen.synthesis.mfs import SynthesisSettings
 
@@ -83,3 +84,13 @@ def test_partial_schemas_mappings_and_overrides():
         with pytest.raises(SettingsError) as error:
             build(Overridden, values, "o")
         assert str(error.value).startswith(message), str(error.value)
+
+
+def test_a_missing_key_is_told_the_close_key_of_its_own_name_not_of_another_missing_one():
+    # two required keys missing, one written close: each error names its own key's close match, or none
+    schema = {"type": "object", "required": ["name", "inputs"]}
+    errors = jsonschema.Draft202012Validator(schema).iter_errors({"input": []})
+    assert sorted(describe(error) for error in errors) == [
+        "'inputs' is a required property; 'input' is there: write `inputs`",
+        "'name' is a required property",
+    ]

@@ -414,6 +414,23 @@ def test_a_refused_resume_names_the_keys_the_manifest_changed(tmp_path):
     assert bare.exit_code == 1 and f"{out} holds a run of a different manifest; rerun" in bare.stderr
 
 
+def test_a_refused_resume_reads_the_folders_manifest_record_with_a_manifests_checks(tmp_path):
+    # someone else's folder: a record of nested aliases (over a million values) is no record to compare, not a
+    # message of a million values (nor, nested deeper, hours of expanding them)
+    write_photos(tmp_path / "photos", 1)
+    out = tmp_path / "out"
+    first = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out)
+    assert invoke("run", str(first), "--no-progress").exit_code == 0
+    levels = ["a0: &a0 [lol, lol, lol, lol, lol, lol, lol, lol, lol, lol]"]
+    levels += [f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 10)}]" for i in range(1, 6)]
+    (out / "manifest.resolved.yaml").write_text("\n".join(levels) + "\nname: *a5\n")
+    edited = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out, name="u")
+    refused = invoke("run", str(edited), "--no-progress")
+    assert refused.exit_code == 1 and error_lines(refused) == [
+        f"mfsgen: error: {out} holds a run of a different manifest; rerun with --overwrite to replace it, or choose another --out"
+    ]
+
+
 def test_a_pipeline_given_for_a_manifest_and_a_manifest_for_a_pipeline_are_named(tmp_path):
     pipeline = Path(__file__).parents[2] / "pipelines" / "mfs.yaml"
     as_manifest = invoke("validate", str(pipeline))
