@@ -8,9 +8,10 @@ would decode to more than `MAX_EXPANSION` times its size, or `MIN_ALLOWED_BYTES`
 mfsgen's own indexes decode to about 120 times their size at most (every row failed: 7 bytes a row
 in the file, 900 in memory).
 
-The footer gives the bound first (row counts, fixed-width types, each column chunk's uncompressed
-size); only when that estimate exceeds it are the text columns read as dictionaries (a repeated
-value once, not once a row) to count the bytes they decode to.
+The footer gives the bound first, by leaf column chunk, so that values in lists and structs count
+too (its number of values, a list's items and nulls included, at their width, and its
+uncompressed size); only when that estimate exceeds it are the text leaf columns read as
+dictionaries (a repeated value once, not once a row) to count the bytes they decode to.
 """
 
 from __future__ import annotations
@@ -27,63 +28,93 @@ MIN_ALLOWED_BYTES = 256 << 20
 _ROW_BYTES = 4
 
 
+# The bytes a value stored as each parquet physical type takes once read (at least: an INT32
+# may be read as an int8); a BYTE_ARRAY's are its offset, its text bounded apart.
+_PHYSICAL_BYTES = {"BOOLEAN": 1, "INT32": 4, "INT64": 8, "INT96": 12, "FLOAT": 4, "DOUBLE": 8, "BYTE_ARRAY": _ROW_BYTES}
+_DECIMAL_BYTES = 32  # a decimal stored as a BYTE_ARRAY is read as a decimal128 or decimal256
+
+
 def _fixed_width(kind: pa.DataType) -> int | None:
     """The bytes a value of type ``kind`` takes when all take the same (a bool: 1), else None."""
     if pa.types.is_null(kind):
         return 0
+    if pa.types.is_fixed_size_binary(kind) or pa.types.is_decimal(kind):
+        return int(kind.byte_width)
     return max(kind.bit_width // 8, 1) if pa.types.is_primitive(kind) else None
 
 
-def _is_text(kind: pa.DataType) -> bool:
-    if pa.types.is_dictionary(kind):
-        kind = kind.value_type
-    return bool(
-        pa.types.is_string(kind) or pa.types.is_large_string(kind) or pa.types.is_binary(kind) or pa.types.is_large_binary(kind)
-    )
+def _is_text(leaf: pq.ColumnSchema) -> bool:
+    """Whether a leaf column holds values of any length (text or binary, in lists and structs too)."""
+    return bool(leaf.physical_type == "BYTE_ARRAY" and leaf.logical_type.type != "DECIMAL")
+
+
+def _value_bytes(leaf: pq.ColumnSchema) -> int:
+    """The bytes a value of a leaf column takes once read, but for a text's own bytes."""
+    if leaf.physical_type == "FIXED_LEN_BYTE_ARRAY":
+        return int(leaf.length)
+    return _ROW_BYTES if _is_text(leaf) else _PHYSICAL_BYTES.get(leaf.physical_type, _DECIMAL_BYTES)
 
 
 @dataclass
 class _Sizes:
-    """Decoded bytes as the footer bounds them: ``floor`` certain (values of fixed width, a row's
-    offset of the others; at least the pages' uncompressed bytes), ``texts`` the most of each text
-    column stored as a dictionary, ``others`` the most of the other columns."""
+    """Decoded bytes as the footer bounds them: ``floor`` certain (every leaf value's width or
+    offset; at least the pages' uncompressed bytes), ``texts`` the most of each text leaf column
+    stored as a dictionary, by its path, ``others`` the most of the other leaf columns' texts."""
 
     floor: int = 0
     others: int = 0
     texts: dict[str, int] = field(default_factory=dict)
 
 
-def _footer_sizes(metadata: pq.FileMetaData, schema: pa.Schema) -> _Sizes:
-    """A column chunk of fixed width decodes to its width a row; another to at most its
-    uncompressed pages, or, a dictionary's, to its pages once a row (no value is longer)."""
-    kinds = {item.name: item.type for item in schema}  # Schema.names and .field(name) cost a list each call
-    fixed = sum(_fixed_width(kind) or 0 for kind in kinds.values())
-    leaves = [metadata.schema.column(i).path.split(".", 1)[0] for i in range(metadata.num_columns)]
-    variable = [(i, name, kinds.get(name, pa.null())) for i, name in enumerate(leaves)]
-    variable = [(i, name, kind) for i, name, kind in variable if _fixed_width(kind) is None]
-    sizes = _Sizes(floor=(fixed + _ROW_BYTES * len(variable)) * metadata.num_rows)
+def _footer_sizes(metadata: pq.FileMetaData) -> _Sizes:
+    """By leaf column chunk (a list's or struct's values too): its values (``num_values``: a
+    list's items, nulls included) at their width; a text's bytes at most its uncompressed pages,
+    or, a dictionary's, its pages once a value (no value is longer)."""
+    leaves = [metadata.schema.column(i) for i in range(metadata.num_columns)]
+    widths = [_value_bytes(leaf) for leaf in leaves]
+    texts = [i for i, leaf in enumerate(leaves) if _is_text(leaf)]
+    sizes = _Sizes()
     pages = 0  # every chunk's pages, uncompressed: what reading decompresses, whatever it decodes to
     for group in range(metadata.num_row_groups):
         row_group = metadata.row_group(group)
-        pages += sum(max(row_group.column(i).total_uncompressed_size, 0) for i in range(row_group.num_columns))
-        for i, name, kind in variable:
-            chunk = row_group.column(i)
-            if _is_text(kind) and chunk.has_dictionary_page:
-                sizes.texts[name] = sizes.texts.get(name, 0) + max(chunk.total_uncompressed_size, 0) * row_group.num_rows
+        chunks = [row_group.column(i) for i in range(row_group.num_columns)]
+        pages += sum(max(chunk.total_uncompressed_size, 0) for chunk in chunks)
+        sizes.floor += sum(max(chunk.num_values, 0) * width for chunk, width in zip(chunks, widths, strict=True))
+        for i in texts:
+            chunk, path = chunks[i], leaves[i].path
+            if chunk.has_dictionary_page:
+                sizes.texts[path] = sizes.texts.get(path, 0) + max(chunk.total_uncompressed_size, 0) * max(chunk.num_values, 0)
             else:  # its values are its pages
                 sizes.others += max(chunk.total_uncompressed_size, 0)
     sizes.floor = max(sizes.floor, pages)
     return sizes
 
 
-def _text_bytes(source: pa.NativeFile, columns: list[str]) -> int:
-    """The bytes the text columns ``columns`` decode to, read as dictionaries: each distinct
-    value held once, its length counted for every row that names it."""
+def _dictionary_bytes(array: pa.Array) -> int:
+    """The bytes the dictionary-read texts in ``array`` (in its lists and structs too) decode to."""
+    if isinstance(array, pa.DictionaryArray):
+        lengths = pc.binary_length(array.dictionary)
+        return int(pc.sum(pc.take(lengths, array.indices)).as_py() or 0)
+    if pa.types.is_struct(array.type):
+        return sum(_dictionary_bytes(child) for child in array.flatten())  # flatten: the children as the rows see them
+    if pa.types.is_list(array.type) or pa.types.is_large_list(array.type) or pa.types.is_fixed_size_list(array.type):
+        return _dictionary_bytes(array.flatten())  # a map is a list of structs
+    return 0
+
+
+def _text_bytes(source: pa.NativeFile, paths: list[str]) -> int | None:
+    """The bytes the text leaf columns ``paths`` decode to, read as dictionaries a row group at a
+    time: each distinct value held once, its length counted for every value that names it. None
+    where Arrow cannot read them so (a list's texts whose dictionary spans chunks: "Nested data
+    conversions not implemented"), which leaves their bound as it is."""
+    file = pq.ParquetFile(source, read_dictionary=paths)
     total = 0
-    for column in pq.ParquetFile(source, read_dictionary=columns).read(columns=columns).columns:
-        for chunk in column.chunks:
-            lengths = pc.binary_length(chunk.dictionary)
-            total += int(pc.sum(pc.take(lengths, chunk.indices)).as_py() or 0)
+    for group in range(file.num_row_groups):
+        try:
+            table = file.read_row_group(group, columns=paths)
+        except pa.ArrowNotImplementedError:
+            return None
+        total += sum(_dictionary_bytes(chunk) for column in table.columns for chunk in column.chunks)
     return total
 
 
@@ -100,7 +131,7 @@ def check_decoded_size(source: pa.NativeFile, file: pq.ParquetFile, where: str, 
     with, whose columns the file lacks are read as nulls, a value a row each."""
     size = source.size()
     allowed = max(MIN_ALLOWED_BYTES, MAX_EXPANSION * size)
-    sizes = _footer_sizes(file.metadata, file.schema_arrow)
+    sizes = _footer_sizes(file.metadata)
     if read_as is not None:
         sizes.floor += _absent_bytes(file.metadata.num_rows, file.schema_arrow, read_as)
     decoded, counted = sizes.floor + sizes.others + sum(sizes.texts.values()), []
@@ -110,8 +141,8 @@ def check_decoded_size(source: pa.NativeFile, file: pq.ParquetFile, where: str, 
             break
         decoded -= most
         counted.append(name)
-    if counted:
-        decoded += _text_bytes(source, counted)
+    exact = _text_bytes(source, counted) if counted else None
+    decoded += sum(sizes.texts[name] for name in counted) if exact is None else exact
     if decoded > allowed:
         raise ValueError(
             f"{where}: its {file.metadata.num_rows:,} rows would take {decoded / 1e6:,.0f} MB once read (as its footer "

@@ -21,6 +21,7 @@ from mfsgen.cli import main
 from mfsgen.common.parquet_size import MIN_ALLOWED_BYTES
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.shards.index import read_parquet, read_table
+from mfsgen.sources.listing import IngestError, list_inputs
 from tests.hostile.test_links import finished  # noqa: F401  (a fixture)
 
 REFUSED = "a parquet bomb repeats them): refused"
@@ -80,3 +81,36 @@ def test_a_parquet_input_list_of_repeated_values_is_refused(tmp_path):
 def test_a_real_index_is_read_as_before(out):
     table = read_table(out / "index.parquet")
     assert table.num_rows == 2 and table.column("status").to_pylist() == ["ok", "ok"]
+
+
+_TEXT = pa.DictionaryArray.from_arrays(pa.array([0] * 600, pa.int32()), pa.array(["x" * 50_000]))
+
+
+@pytest.mark.parametrize(
+    "values",  # each about 30 MB once read, written ten times
+    [
+        pa.ListArray.from_arrays(pa.array(range(0, 610, 10), pa.int32()), _TEXT),  # 60 rows of 10 texts
+        pa.StructArray.from_arrays([_TEXT], names=["text"]),
+        pa.DictionaryArray.from_arrays(pa.array([0] * 600, pa.int32()), pa.array([b"x" * 50_000], pa.binary(50_000))),
+        pa.ListArray.from_arrays(pa.array([0, 4_000_000], pa.int32()), pa.nulls(4_000_000, pa.int64())),  # nulls in a list
+    ],
+    ids=["texts-in-lists", "texts-in-structs", "fixed-size-binary", "nulls-in-lists"],
+)
+def test_a_parquet_input_list_whose_other_column_nests_or_fixes_its_repeated_values_is_refused(tmp_path, values):
+    # every column of a list is read: a few KB of lists, structs or fixed-size values decoded to 300 MB
+    table = pa.table({"path": pa.array(["a.jpg"] * len(values)), "other": values})
+    with pq.ParquetWriter(tmp_path / "list.parquet", table.schema, compression="zstd") as writer:
+        for _ in range(10):
+            writer.write_table(table)
+    assert (tmp_path / "list.parquet").stat().st_size < 100_000
+    with pytest.raises(IngestError, match=re.escape(REFUSED)):
+        list_inputs([{"path": str(tmp_path / "list.parquet")}])
+
+
+def test_a_parquet_input_list_with_lists_of_texts_is_read(tmp_path):
+    # its footer bounds the tags at 1 GB (their pages once a value): counted, they take a few hundred KB
+    rows = 20_000
+    tags = pa.array([[f"tag{i % 7}", f"tag{i % 5}", f"tag{i % 3}"] for i in range(rows)], pa.list_(pa.string()))
+    pq.write_table(pa.table({"path": [f"{i}.jpg" for i in range(rows)], "tags": tags}), tmp_path / "list.parquet")
+    images = list_inputs([{"path": str(tmp_path / "list.parquet")}])
+    assert len(images) == rows and images[0].error_code == "list.missing"
