@@ -133,7 +133,7 @@ class Benchmark:
             for path in (image.left, image.right, *image.files):
                 if not path.is_file():
                     archive = self.archives.get(path.name)
-                    where = f": it comes with {archive}" if archive else ""
+                    where = f" It comes with {archive}" if archive else ""
                     raise BenchmarkError(f"{self.name}: missing {path} (incomplete download?{where})")
         return images
 

@@ -119,7 +119,7 @@ def test_middlebury_root_may_be_where_the_archives_unpack(tmp_path):
     for root in (tmp_path, tmp_path / "MiddEval3", tmp_path / "MiddEval3/trainingF"):
         assert [im.name for im in get_benchmark("middlebury").images(root, "all")] == ["Piano", "Teddy"]
     (tmp_path / "MiddEval3/trainingF/Teddy/disp0GT.pfm").unlink()  # the GT0 archive not unpacked
-    with pytest.raises(BenchmarkError, match=r"missing .*Teddy/disp0GT.pfm \(incomplete download\?: it comes with .*GT0-F.zip"):
+    with pytest.raises(BenchmarkError, match=r"missing .*Teddy/disp0GT.pfm \(incomplete download\? It comes with .*GT0-F.zip"):
         get_benchmark("middlebury").images(tmp_path, "all")
 
 
@@ -177,7 +177,7 @@ def test_eth3d_archives_unpacked_into_one_folder(tmp_path, root):
     assert [im.name for im in images] == ["delivery_area_1l", "electro_1l"]
     assert_truth(images[1], *truths["electro_1l"])
     (tmp_path / "ETH3D/two_view_training/electro_1l/mask0nocc.png").unlink()
-    with pytest.raises(BenchmarkError, match="missing .*electro_1l/mask0nocc.png .*it comes with two_view_training_gt.7z"):
+    with pytest.raises(BenchmarkError, match="missing .*electro_1l/mask0nocc.png .*It comes with two_view_training_gt.7z"):
         get_benchmark("eth3d").images(tmp_path / root, "all")
     for scene in truths:
         (tmp_path / "ETH3D/two_view_training" / scene / "disp0GT.pfm").unlink()
