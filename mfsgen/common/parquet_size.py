@@ -102,12 +102,14 @@ def _dictionary_bytes(array: pa.Array) -> int:
     return 0
 
 
-def _text_bytes(source: pa.NativeFile, paths: list[str]) -> int | None:
-    """The bytes the text leaf columns ``paths`` decode to, read as dictionaries a row group at a
-    time: each distinct value held once, its length counted for every value that names it. None
-    where Arrow cannot read them so (a list's texts whose dictionary spans chunks: "Nested data
-    conversions not implemented"), which leaves their bound as it is."""
-    file = pq.ParquetFile(source, read_dictionary=paths)
+def _text_bytes(source: pa.NativeFile, metadata: pq.FileMetaData, paths: list[str]) -> int | None:
+    """The bytes the text leaf columns ``paths`` of the file (footer ``metadata``) decode to, read
+    as dictionaries a row group at a time: each distinct value held once, its length counted for
+    every value that names it. None where Arrow cannot read them so (a list's texts whose
+    dictionary spans chunks: "Nested data conversions not implemented"), which leaves their bound
+    as it is."""
+    # the footer given, not parsed again: 0.4 ms of an index's 140 columns, on every shard's read
+    file = pq.ParquetFile(source, metadata=metadata, read_dictionary=paths)
     total = 0
     for group in range(file.num_row_groups):
         try:
@@ -141,7 +143,7 @@ def check_decoded_size(source: pa.NativeFile, file: pq.ParquetFile, where: str, 
             break
         decoded -= most
         counted.append(name)
-    exact = _text_bytes(source, counted) if counted else None
+    exact = _text_bytes(source, file.metadata, counted) if counted else None
     decoded += sum(sizes.texts[name] for name in counted) if exact is None else exact
     if decoded > allowed:
         raise ValueError(
