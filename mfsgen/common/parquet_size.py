@@ -97,8 +97,10 @@ def _dictionary_bytes(array: pa.Array) -> int:
         return int(pc.sum(pc.take(lengths, array.indices)).as_py() or 0)
     if pa.types.is_struct(array.type):
         return sum(_dictionary_bytes(child) for child in array.flatten())  # flatten: the children as the rows see them
+    if pa.types.is_map(array.type):  # Arrow flattens no map: its keys and items, as its rows hold them
+        return _dictionary_bytes(array.keys) + _dictionary_bytes(array.items)
     if pa.types.is_list(array.type) or pa.types.is_large_list(array.type) or pa.types.is_fixed_size_list(array.type):
-        return _dictionary_bytes(array.flatten())  # a map is a list of structs
+        return _dictionary_bytes(array.flatten())
     return 0
 
 

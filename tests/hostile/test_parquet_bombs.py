@@ -91,13 +91,14 @@ _TEXT = pa.DictionaryArray.from_arrays(pa.array([0] * 600, pa.int32()), pa.array
     [
         pa.ListArray.from_arrays(pa.array(range(0, 610, 10), pa.int32()), _TEXT),  # 60 rows of 10 texts
         pa.StructArray.from_arrays([_TEXT], names=["text"]),
+        pa.MapArray.from_arrays(pa.array(range(0, 610, 10), pa.int32()), _TEXT, _TEXT),  # keys and values
         pa.DictionaryArray.from_arrays(pa.array([0] * 600, pa.int32()), pa.array([b"x" * 50_000], pa.binary(50_000))),
         pa.ListArray.from_arrays(pa.array([0, 4_000_000], pa.int32()), pa.nulls(4_000_000, pa.int64())),  # nulls in a list
     ],
-    ids=["texts-in-lists", "texts-in-structs", "fixed-size-binary", "nulls-in-lists"],
+    ids=["texts-in-lists", "texts-in-structs", "texts-in-maps", "fixed-size-binary", "nulls-in-lists"],
 )
 def test_a_parquet_input_list_whose_other_column_nests_or_fixes_its_repeated_values_is_refused(tmp_path, values):
-    # every column of a list is read: a few KB of lists, structs or fixed-size values decoded to 300 MB
+    # every column of a list is read: a few KB of lists, structs, maps or fixed-size values decoded to 300 MB
     table = pa.table({"path": pa.array(["a.jpg"] * len(values)), "other": values})
     with pq.ParquetWriter(tmp_path / "list.parquet", table.schema, compression="zstd") as writer:
         for _ in range(10):
