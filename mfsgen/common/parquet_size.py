@@ -90,8 +90,11 @@ def _footer_sizes(metadata: pq.FileMetaData) -> _Sizes:
     return sizes
 
 
+_PLAIN_TEXTS = (pa.types.is_string, pa.types.is_large_string, pa.types.is_binary, pa.types.is_large_binary)
+
+
 def _dictionary_bytes(array: pa.Array) -> int:
-    """The bytes the dictionary-read texts in ``array`` (in its lists and structs too) decode to."""
+    """The bytes the dictionary-read texts in ``array`` (in its lists, structs and maps too) decode to."""
     if isinstance(array, pa.DictionaryArray):
         lengths = pc.binary_length(array.dictionary)
         return int(pc.sum(pc.take(lengths, array.indices)).as_py() or 0)
@@ -101,6 +104,8 @@ def _dictionary_bytes(array: pa.Array) -> int:
         return _dictionary_bytes(array.keys) + _dictionary_bytes(array.items)
     if pa.types.is_list(array.type) or pa.types.is_large_list(array.type) or pa.types.is_fixed_size_list(array.type):
         return _dictionary_bytes(array.flatten())
+    if any(test(array.type) for test in _PLAIN_TEXTS):  # a text Arrow read whole after all: its bytes
+        return int(pc.sum(pc.binary_length(array)).as_py() or 0)
     return 0
 
 
