@@ -177,14 +177,20 @@ def split_folders(source: Mapping[str, Any], images: Sequence[InputImage]) -> Co
     return found if len(kinds) > 1 else Counter()
 
 
+def _visible_files(path: str) -> list[Path]:
+    """Every file below the local folder ``path``, of any extension, but the hidden ones a walk
+    passes over (`visible`)."""
+    folder = storage.local_path(path).expanduser().absolute()  # absolute: `visible` cuts its text off each path
+    return [p for p in visible(folder, folder.rglob("*")) if not p.is_dir()]
+
+
 def _unlisted(source: Mapping[str, Any]) -> Counter[str]:
     """Files of a local folder input without a glob in `UNLISTED_IMAGE_EXTENSIONS`, by extension
     (lower case): images of the collection the run will not see."""
     path = source["path"]
     if "glob" in source or "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
         return Counter()
-    folder = storage.local_path(path).expanduser().absolute()  # `visible` cuts its text off each path
-    suffixes = (p.suffix.lower() for p in visible(folder, folder.rglob("*")) if not p.is_dir())
+    suffixes = (p.suffix.lower() for p in _visible_files(path))
     return Counter(suffix for suffix in suffixes if suffix in UNLISTED_IMAGE_EXTENSIONS)
 
 
@@ -198,8 +204,7 @@ def _case_only(source: Mapping[str, Any]) -> int:
     *folders, pattern = pattern.split("/")
     if any(folder != "**" for folder in folders):  # '**/*.jpg' walks as '*.jpg' does; other folders are not compared
         return 0
-    folder = storage.local_path(path).expanduser().absolute()  # `visible` cuts its text off each path
-    names = [p.name for p in visible(folder, folder.rglob("*")) if not p.is_dir()]
+    names = [p.name for p in _visible_files(path)]
     return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
 
 
