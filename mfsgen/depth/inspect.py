@@ -17,6 +17,7 @@ from mfsgen.common.confined import sha256_file
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth import zoo
 from mfsgen.depth.spec import image_like, stereo_message
+from mfsgen.onnx.download import external_data_files
 from mfsgen.onnx.tensors import TensorSignature, several_channels
 
 
@@ -160,7 +161,7 @@ def _external_data(graph: onnx.GraphProto, folder: Path) -> list[dict[str, Any]]
     """The files beside the model that hold its weights (external data: Depth Pro's
     ``model.onnx_data``), each with its size in bytes (None: the file is not there)."""
     found = []
-    for location in zoo.external_data_files(graph):
+    for location in external_data_files(graph):
         file = folder / location
         found.append({"file": location, "bytes": file.stat().st_size if file.is_file() else None})
     return found
@@ -168,7 +169,7 @@ def _external_data(graph: onnx.GraphProto, folder: Path) -> list[dict[str, Any]]
 
 def _external_notes(external: list[dict[str, Any]]) -> list[str]:
     """What the external data files mean for a run: they must stay beside the model, and the
-    model's SHA-256 a run records covers them (:func:`mfsgen.depth.zoo.model_digest`)."""
+    model's SHA-256 a run records covers them (:func:`mfsgen.onnx.download.model_digest`)."""
     if not external:
         return []
     sizes = ["missing" if e["bytes"] is None else f"{e['bytes']:,} bytes" for e in external]

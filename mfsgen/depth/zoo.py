@@ -13,7 +13,6 @@ The cache is ``$MFSGEN_CACHE`` or ``~/.cache/mfsgen``; models live in its ``mode
 from __future__ import annotations
 
 import difflib
-import hashlib
 import os
 import warnings
 from collections.abc import Mapping
@@ -21,15 +20,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, get_args
 
-import onnx
-
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.confined import check_inside, open_regular, sha256_file
 from mfsgen.common.failures import UsageError
 from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.common.yamlio import load_yaml
 from mfsgen.depth.spec import ModelSpec
-from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download
+from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download, model_digest
 from mfsgen.onnx.tensors import ModelSpecError, build_spec
 
 
@@ -338,43 +335,6 @@ def resolve(model: str, task: Task, override: Any, where: str) -> tuple[Path, st
     if not path.is_file():
         raise ModelSpecError(f"{where}.model: {unknown_model(model, task)}")
     return path, model_digest(path), None
-
-
-def external_data_files(graph: onnx.GraphProto) -> list[str]:
-    """The files, as the graph names them (relative to its folder), that hold the tensors it
-    keeps outside itself (external data: Depth Pro's ``model.onnx_data``), in first-use order."""
-    tensors = [*graph.initializer, *(sparse.values for sparse in graph.sparse_initializer)]
-    locations: dict[str, None] = {}
-    for tensor in tensors:
-        if tensor.data_location == onnx.TensorProto.EXTERNAL:
-            entries = {item.key: item.value for item in tensor.external_data}
-            locations.setdefault(entries.get("location", ""), None)
-    return list(locations)
-
-
-def model_digest(path: Path) -> str:
-    """The SHA-256 a run records for the model file ``path`` (provenance, cache keys): the file's
-    own, or for a graph with external data the SHA-256 of the ``sha256sum`` lines of the file and
-    of each data file (so that other weights beside the same graph are another model).
-    ModelSpecError for a data file that is missing or not inside the model's folder (ONNX Runtime
-    refuses those too; none is read)."""
-    digest = sha256_file(path)
-    try:
-        graph = onnx.load(str(path), load_external_data=False).graph
-    except Exception:  # not an ONNX model: creating its session says so in one line
-        return digest
-    locations = external_data_files(graph)
-    if not locations:
-        return digest
-    folder = path.parent.resolve()
-    lines = [f"{digest}  {path.name}"]
-    for location in locations:
-        file = path.parent / location
-        if not file.resolve().is_relative_to(folder) or not file.is_file():
-            problem = "missing" if file.resolve().is_relative_to(folder) else "outside the model's folder"
-            raise ModelSpecError(f"{path}: its external data file {location!r} is {problem}; keep it beside the model")
-        lines.append(f"{sha256_file(file)}  {location}")
-    return hashlib.sha256("".join(line + "\n" for line in lines).encode()).hexdigest()
 
 
 def verified_model_path(name: str | ZooEntry, cache_dir: str | os.PathLike[str] | None = None) -> tuple[Path, str]:

@@ -23,12 +23,12 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from mfsgen.common.confined import sha256_file
 from mfsgen.common.settings import setting
 from mfsgen.common.yamlio import YamlError, load_yaml, read_text
 from mfsgen.depth.preprocess import split_maps
 from mfsgen.evaluation.metrics import resize_disparity
 from mfsgen.onnx import tensors
+from mfsgen.onnx.download import model_digest
 from mfsgen.onnx.network import OnnxNetwork, TensorRoles
 from mfsgen.onnx.runtime import create_session, provider_order
 from mfsgen.onnx.sizes import MAX_INFERENCE_SIDE
@@ -206,7 +206,7 @@ class StereoModel(OnnxNetwork[BoundStereoSpec]):
         except ModelSpecError as error:
             raise ModelSpecError(f"{path}: {error}") from error
         order = provider_order(providers, bound.fixed_size is not None)
-        super().__init__(name=str(path), path=path, sha256=sha256_file(path), bound=bound, provider_order=order, threads=threads)
+        super().__init__(name=str(path), path=path, sha256=model_digest(path), bound=bound, provider_order=order, threads=threads)
 
     @property
     def spec(self) -> StereoSpec:

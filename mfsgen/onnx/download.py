@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import shutil
@@ -11,11 +12,13 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+import onnx
 import pooch
 import requests
 
 from mfsgen import __version__
 from mfsgen.common.confined import sha256_file
+from mfsgen.onnx.tensors import ModelSpecError
 
 # Server answers worth another try: rate limited, or a server-side failure that may pass.
 RETRYABLE_HTTP = (429, 500, 502, 503, 504)
@@ -95,3 +98,40 @@ def download(
             ) from error
         time.sleep(backoff * 2**attempt)
     return sha256_file(destination)
+
+
+def external_data_files(graph: onnx.GraphProto) -> list[str]:
+    """The files, as the graph names them (relative to its folder), that hold the tensors it
+    keeps outside itself (external data: Depth Pro's ``model.onnx_data``), in first-use order."""
+    tensors = [*graph.initializer, *(sparse.values for sparse in graph.sparse_initializer)]
+    locations: dict[str, None] = {}
+    for tensor in tensors:
+        if tensor.data_location == onnx.TensorProto.EXTERNAL:
+            entries = {item.key: item.value for item in tensor.external_data}
+            locations.setdefault(entries.get("location", ""), None)
+    return list(locations)
+
+
+def model_digest(path: Path) -> str:
+    """The SHA-256 a run records for the model file ``path`` (provenance, cache keys): the file's
+    own, or for a graph with external data the SHA-256 of the ``sha256sum`` lines of the file and
+    of each data file (so that other weights beside the same graph are another model).
+    ModelSpecError for a data file that is missing or not inside the model's folder (ONNX Runtime
+    refuses those too; none is read)."""
+    digest = sha256_file(path)
+    try:
+        graph = onnx.load(str(path), load_external_data=False).graph
+    except Exception:  # not an ONNX model: creating its session says so in one line
+        return digest
+    locations = external_data_files(graph)
+    if not locations:
+        return digest
+    folder = path.parent.resolve()
+    lines = [f"{digest}  {path.name}"]
+    for location in locations:
+        file = path.parent / location
+        if not file.resolve().is_relative_to(folder) or not file.is_file():
+            problem = "missing" if file.resolve().is_relative_to(folder) else "outside the model's folder"
+            raise ModelSpecError(f"{path}: its external data file {location!r} is {problem}; keep it beside the model")
+        lines.append(f"{sha256_file(file)}  {location}")
+    return hashlib.sha256("".join(line + "\n" for line in lines).encode()).hexdigest()

@@ -46,7 +46,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
-from mfsgen.common.confined import sha256_file
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import SameForEveryShard, ShardTask
 from mfsgen.depth.sources import CacheSource
@@ -58,6 +57,7 @@ from mfsgen.evaluation.protocol import Protocol, rules_for
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
 from mfsgen.loaders.exports.middlebury import middlebury_ndisp
 from mfsgen.loaders.reader import StereoDataset
+from mfsgen.onnx.download import model_digest
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
@@ -321,7 +321,7 @@ class Curation:
 
     def summary(self, merged: pa.Table) -> dict[str, Any]:
         """done.json (`done_summary`) of the index ``merged``, under the settings and their bound."""
-        settings = self.settings.identity(sha256_file(Path(self.settings.model))) | self.settings.bound
+        settings = self.settings.identity(model_digest(Path(self.settings.model))) | self.settings.bound
         return done_summary(settings, range(self.settings.rounds + 1), merged.to_pylist())
 
 
@@ -618,7 +618,7 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int = 1) -
             "so it can only be scored (--rounds 0); curate the parts with --rounds before merging them"
         )
     model = StereoModel(settings.model, StereoSpec.from_dict(dict(settings.spec)), threads=threads)
-    identity = settings.identity(sha256_file(Path(settings.model)))
+    identity = settings.identity(model_digest(Path(settings.model)))
     with locked_output(layout):
         safety.remove_temporaries(layout)  # those of a killed curation (or run)
         check_finished(layout)

@@ -15,6 +15,7 @@ from skimage.data import stereo_motorcycle
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_pfm
+from mfsgen.common.confined import sha256_file
 from mfsgen.evaluation.scenes import motorcycle, write_middlebury_scene
 from mfsgen.evaluation.stereo_model import StereoModel, StereoSpec
 from mfsgen.onnx.tensors import ModelSpecError
@@ -344,3 +345,16 @@ def test_kitti_predictions_as_16_bit_png_report_d1(tmp_path):
         d1 = 100 * (truth[np.isfinite(truth)] < 80).mean()
         assert 20 < d1 < 80 and image["d1_all"] == pytest.approx(d1)
     assert "d1_noc" in (tmp_path / "out/kitti2015_metrics.csv").read_text().splitlines()[0]
+
+
+def test_a_stereo_model_with_external_data_is_recorded_with_its_weights(tmp_path):
+    """The SHA-256 eval reports and curation keys its scores by covers the weights kept beside
+    the graph (external data), as for depth models: other weights are another model."""
+    graph = onnx.load(stereo_onnx(tmp_path / "s.onnx"))
+    onnx.save(graph, tmp_path / "s.onnx", save_as_external_data=True, location="s.onnx_data", size_threshold=10)
+    # (only the 12-byte "pick" weights go outside: shape inference reads the small int tensors)
+    data = tmp_path / "s.onnx_data"
+    first = StereoModel(tmp_path / "s.onnx", StereoSpec(normalisation="none"))
+    assert first.sha256 != sha256_file(tmp_path / "s.onnx")
+    data.write_bytes(data.read_bytes()[::-1])  # other weights, the same graph file
+    assert StereoModel(tmp_path / "s.onnx", StereoSpec(normalisation="none")).sha256 != first.sha256
