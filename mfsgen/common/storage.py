@@ -124,15 +124,17 @@ def relative_to(url: str | os.PathLike[str], root: str | os.PathLike[str]) -> st
 
 def parse_options(values: Iterable[str]) -> dict[str, Any]:
     """``KEY=VALUE`` texts (``--storage-option``) as fsspec storage options, each value read as
-    YAML (``anon=true`` a bool, a number a number); ValueError for a text that is not KEY=VALUE."""
-    import yaml
+    YAML (``anon=true`` a bool, a number a number) with the manifests' checks (aliases, nesting,
+    duplicate keys: `mfsgen.common.yamlio.load_yaml`); ValueError for a text that is not
+    KEY=VALUE or not such YAML."""
+    from mfsgen.common.yamlio import load_yaml
 
     options = {}
     for value in values:
         key, equals, text = value.partition("=")
         if not equals or not key:
             raise ValueError(f"{value!r} is not KEY=VALUE (e.g. endpoint_url=http://localhost:9000)")
-        options[key] = yaml.safe_load(text)
+        options[key] = load_yaml(text, f"--storage-option {key}")
     return options
 
 

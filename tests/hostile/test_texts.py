@@ -144,3 +144,13 @@ def test_a_spec_that_never_ends_is_refused_after_its_bound(tmp_path):
     )
     assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
     assert "/dev/zero: refused: more than the 4,194,304 bytes a manifest or pipeline may have" in result.stderr
+
+
+def test_a_storage_option_of_nested_aliases_is_refused():
+    """``--storage-option`` values are YAML too: read with the manifests' checks, not plain
+    ``yaml.safe_load`` (which expanded this one to 10^7 values before fsspec saw it)."""
+    levels = ["a: &a [x, x, x, x, x, x, x, x, x, x]"]
+    levels += [f"{chr(98 + n)}: &{chr(98 + n)} [{', '.join([f'*{chr(97 + n)}'] * 10)}]" for n in range(6)]
+    result = CliRunner().invoke(main, ["verify", ".", "--storage-option", "key={" + ", ".join(levels) + "}"])
+    assert result.exit_code == 2
+    assert "--storage-option key: refused: its aliases expand to more than 1,000,000 values" in result.output
