@@ -13,6 +13,7 @@ and refused when it is not a regular file of its own (`open_in_place`).
 from __future__ import annotations
 
 import os
+import re
 import stat
 from pathlib import Path
 from typing import BinaryIO
@@ -30,6 +31,14 @@ class LinkedFileError(OSError):
 def temporary_path(path: Path) -> Path:
     """A same-folder temporary name for `path`, unique per process, hidden from globbing loaders."""
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
+
+
+_TEMPORARY = re.compile(r"\..+\.tmp-[0-9]+")
+
+
+def is_temporary(name: str) -> bool:
+    """Whether the file name ``name`` is one `temporary_path` gives (``.NAME.tmp-PID``)."""
+    return _TEMPORARY.fullmatch(name) is not None
 
 
 def create_new(path: Path) -> BinaryIO:

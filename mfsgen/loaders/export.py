@@ -16,9 +16,11 @@ source's ``index.parquet``: a DEST holding an export of other data, or another f
 from __future__ import annotations
 
 import collections
+import fcntl
 import hashlib
 import json
 import os
+import stat
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, as_completed, wait
 from contextlib import contextmanager
@@ -28,7 +30,7 @@ from typing import Any
 from joblib.externals.loky import ProcessPoolExecutor, cpu_count
 
 from mfsgen.common import storage
-from mfsgen.common.atomic import atomic_write_bytes, temporary_path
+from mfsgen.common.atomic import atomic_write_bytes, is_temporary, temporary_path
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.common.failures import UsageError
 from mfsgen.common.jsonio import load_json
@@ -283,11 +285,33 @@ def export(
     _check_unique_keys(out_dir, [key for key, _ in samples])
     choices = ({} if pair == DEFAULT_PAIR else {"pair": list(pair)}) | layout.choices()
     index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
-    _check_record(dest, layout.name, index_sha256, choices)
-    record = {"format": layout.name, "source": storage.absolute(out_dir), "index_sha256": index_sha256, "samples": len(dataset)}
-    record |= choices
-    atomic_write_bytes(dest / RECORD, json.dumps({**record, "complete": False}, indent=1).encode())
+    with _exclusive(dest):
+        _check_record(dest, layout.name, index_sha256, choices)
+        _remove_temporaries(dest)
+        record = {
+            "format": layout.name,
+            "source": storage.absolute(out_dir),
+            "index_sha256": index_sha256,
+            "samples": len(dataset),
+        }
+        record |= choices
+        atomic_write_bytes(dest / RECORD, json.dumps({**record, "complete": False}, indent=1).encode())
+        summary = record | _write_export(dataset, dest, layout, samples, jobs, progress, pair)
+        atomic_write_bytes(dest / RECORD, json.dumps(summary | {"notes": notes}, indent=1).encode())
+    return {**summary, "notes": notes, "dest": str(dest)}
 
+
+def _write_export(
+    dataset: StereoDataset,
+    dest: Path,
+    layout: ExportFormat,
+    samples: list[tuple[str, int]],
+    jobs: int,
+    progress: bool,
+    pair: tuple[float, float],
+) -> dict[str, Any]:
+    """Write the samples an earlier export did not finish, then the folder's files; the record's
+    counts (complete, written, skipped, invalid_pixels)."""
     fields = _fields(dataset, pair)
     recorded = read_written(dest)
     todo = [i for i, (key, shard) in enumerate(samples) if not _is_complete(dest, layout, key, shard, fields, recorded)]
@@ -296,10 +320,35 @@ def export(
         written, invalid = _write_samples(dataset, dest, layout, todo, jobs, bar, pair)
     write_files(dest, SampleFiles(layout.folder_files(samples, fields), {}))
     finish_written(dest)
-    summary = {**record, "complete": True, "written": written, "skipped": len(dataset) - len(todo)}
-    summary |= {"invalid_pixels": invalid, "notes": notes}
-    atomic_write_bytes(dest / RECORD, json.dumps(summary, indent=1).encode())
-    return {**summary, "dest": str(dest)}
+    return {"complete": True, "written": written, "skipped": len(dataset) - len(todo), "invalid_pixels": invalid}
+
+
+@contextmanager
+def _exclusive(dest: Path) -> Iterator[None]:
+    """Refuse two exports writing DEST at once (ExportError). The lock is on the folder itself,
+    which is made here: no lock file that a loader listing DEST could take for a sample."""
+    dest.mkdir(parents=True, exist_ok=True)
+    descriptor = os.open(dest, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    try:
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as error:
+            raise ExportError(f"another mfsgen export is writing {dest}") from error
+        yield
+    finally:
+        os.close(descriptor)
+
+
+def _remove_temporaries(dest: Path) -> None:
+    """Remove the files a killed export was writing (``.NAME.tmp-PID``, `is_temporary`): hidden
+    from globs, but a loader that lists a folder (STTR's occlusion masks) would take them for
+    samples. Regular files only, in folders walked without following links (`_check_record`
+    refused DEST holding any), under the lock: no other export is writing them."""
+    for folder, _, names in os.walk(dest):
+        for name in filter(is_temporary, names):
+            path = Path(folder, name)
+            if stat.S_ISREG(path.lstat().st_mode):
+                path.unlink()
 
 
 def export_lines(

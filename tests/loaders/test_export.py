@@ -189,6 +189,40 @@ def test_resume_rewrites_only_incomplete_samples(built, tmp_path):
     assert json.loads((dest / "mfsgen_export.json").read_text())["complete"] is True
 
 
+def test_resume_removes_what_a_killed_export_was_writing(built, tmp_path):
+    # A kill -9 between a file's write and its rename left ``.NAME.tmp-PID`` files that the
+    # resume kept: hidden from globs, but STTR lists its occlusion folders whole.
+    dest = tmp_path / "sttr"
+    export(built.root, dest, "sttr", progress=False)
+    folder = dest / "occlusion/TRAIN/left"
+    temporary = folder / ".000000003.png.tmp-4242"
+    temporary.write_bytes(b"half a mask")
+    linked = folder / ".000000004.png.tmp-4243"
+    linked.symlink_to(built.root / "index.parquet")  # not what an export writes: the resume refuses it
+    with pytest.raises(ExportError, match="link"):
+        export(built.root, dest, "sttr", progress=False)
+    linked.unlink()
+    mine = folder / ".notes.txt"  # a hidden file of another name is not a temporary
+    mine.write_text("kept")
+    export(built.root, dest, "sttr", progress=False)
+    assert not temporary.exists() and mine.read_text() == "kept"
+
+
+def test_a_second_export_into_the_same_dest_at_once_is_refused(built, tmp_path):
+    import fcntl
+
+    dest = tmp_path / "d"
+    dest.mkdir()
+    descriptor = os.open(dest, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running export holds it
+        with pytest.raises(ExportError, match="another mfsgen export is writing"):
+            export(built.root, dest, "kitti", progress=False)
+    finally:
+        os.close(descriptor)
+    assert export(built.root, dest, "kitti", progress=False)["written"] == 4
+
+
 def test_resume_refuses_another_format_or_a_foreign_folder(built, tmp_path):
     export(built.root, tmp_path / "d", "sceneflow", progress=False)
     with pytest.raises(ExportError, match="sceneflow export"):
