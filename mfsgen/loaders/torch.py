@@ -197,7 +197,9 @@ class _SampleMaker:
         baselines = torch.tensor(arranged.baselines, dtype=torch.float32)
         if selection.all:
             return {
-                "views": torch.from_numpy(np.stack(out.images)),
+                # torch.stack, not np.stack: the latter keeps the views' (h, w, 3) layout, and so would batches
+                # collated without workers (not contiguous: .view(B * V, 3, h, w) fails)
+                "views": torch.stack([torch.from_numpy(image) for image in out.images]),
                 "disparities": torch.from_numpy(np.stack([d for d in out.disparities if d is not None])),
                 "valid": torch.from_numpy(np.stack([v for v in out.valid if v is not None])),
                 "baselines": baselines,
@@ -333,6 +335,28 @@ class _Epoch:
         self._epoch.fill_(int(epoch))
 
 
+class _Sharded(_Epoch):
+    """An epoch cut into one part per distributed rank: `rank` and `world_size` override the
+    process group's (`_distributed`)."""
+
+    rank: int | None
+    world_size: int | None
+
+    def _distributed(self) -> tuple[int, int]:
+        return _distributed(self.rank, self.world_size)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A DataLoader worker started by spawn or forkserver (the start method of the processes
+        # torch.multiprocessing.spawn launches, so of their workers too) is a fresh process outside
+        # the process group: it would read the whole epoch as rank 0 of 1, on every rank. The copy
+        # sent there keeps the rank and world size of the process that pickles it.
+        state = self.__dict__.copy()
+        grouped = torch.distributed.is_available() and torch.distributed.is_initialized()
+        if grouped and self.rank is None and self.world_size is None:
+            state["rank"], state["world_size"] = self._distributed()
+        return state
+
+
 class MfsDataset(_Epoch, torch.utils.data.Dataset):
     """Map-style dataset of training samples.
 
@@ -400,7 +424,7 @@ class MfsDataset(_Epoch, torch.utils.data.Dataset):
         return self.maker(i, self.reader.read(i, self.maker.fields, self.maker.stored_only), self.epoch)
 
 
-class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
+class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
     """Iterable dataset reading shard by shard, split over ranks and DataLoader workers.
 
     Each epoch orders the samples shard by shard (with `shuffle`, shards and the samples inside
@@ -432,9 +456,6 @@ class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
         self.world_size = world_size
         self._start_epochs()
 
-    def _distributed(self) -> tuple[int, int]:
-        return _distributed(self.rank, self.world_size)
-
     def epoch_order(self) -> np.ndarray:
         """All positions of the epoch in reading order: shard by shard, shuffled if asked."""
         shards = self.reader.shard_positions()
@@ -463,7 +484,7 @@ class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
             yield self.maker(position, sample, epoch)
 
 
-class MfsMixture(_Epoch, torch.utils.data.IterableDataset):
+class MfsMixture(_Sharded, torch.utils.data.IterableDataset):
     """Several map-style datasets as one stream, each sample's source drawn by weight.
 
         mix = MfsMixture([(MfsDataset("out/mfs"), 0.8), (MfsDataset("out/kitti_raw"), 0.2)], seed=0)
@@ -548,11 +569,11 @@ class MfsMixture(_Epoch, torch.utils.data.IterableDataset):
         return np.stack([chosen.astype(np.int64), positions], axis=1)
 
     def __len__(self) -> int:
-        rank, world = _distributed(self.rank, self.world_size)
+        rank, world = self._distributed()
         return self.length // world + (rank < self.length % world)
 
     def __iter__(self) -> Iterator[dict[str, Any] | tuple]:
-        rank, world = _distributed(self.rank, self.world_size)
+        rank, world = self._distributed()
         draws = np.array_split(self.draws(), world)[rank]
         worker = torch.utils.data.get_worker_info()
         if worker is not None:

@@ -38,6 +38,11 @@ class SampleReadError(ValueError):
             super().__init__(f"sample {key} {problem}")
         self.key, self.field, self.tar, self.offset, self.problem = key, field, tar, offset, problem
 
+    def __reduce__(self) -> tuple[type[SampleReadError], tuple[str, str | None, str | None, int | None, str]]:
+        # BaseException pickles `args` (the one message), which this __init__ cannot take back: a
+        # worker pool (loky, multiprocessing, Ray) would fail to unpickle the error it sends.
+        return type(self), (self.key, self.field, self.tar, self.offset, self.problem)
+
 
 class MemberChecksumError(SampleReadError):
     """A member's bytes do not match the SHA-256 its index row records."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 import re
 
 import pyarrow.parquet as pq
@@ -62,6 +63,15 @@ def test_every_read_error_names_sample_member_tar_and_offset(tmp_path):
     (built.root / "shards/000001.tar").unlink()
     with pytest.raises(SampleReadError, match=r"^sample 000000002: tar .*000001\.tar: cannot be opened: No such file"):
         ds[2]
+
+
+def test_a_read_error_pickles_with_where_it_happened() -> None:
+    """Worker pools (loky, multiprocessing, Ray) send a worker's error back pickled."""
+    error = pickle.loads(pickle.dumps(MemberChecksumError("000000001", "json", "shards/000000.tar", 512, "SHA-256 differs")))
+    assert type(error) is MemberChecksumError
+    where = ("000000001", "json", "shards/000000.tar", 512, "SHA-256 differs")
+    assert (error.key, error.field, error.tar, error.offset, error.problem) == where
+    assert str(error) == "sample 000000001: member 000000001.json in shards/000000.tar at offset 512: SHA-256 differs"
 
 
 def test_unverified_json_must_belong_to_its_sample(tmp_path):

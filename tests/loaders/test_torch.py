@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from collections import Counter
 
 import numpy as np
@@ -13,7 +14,7 @@ from torch.utils.data import DataLoader
 
 from mfsgen.loaders.augment import AugmentSettings
 from mfsgen.loaders.reader import open_dataset
-from mfsgen.loaders.torch import MfsDataset, MfsIterableDataset
+from mfsgen.loaders.torch import MfsDataset, MfsIterableDataset, MfsMixture
 from tests.helpers.shards import build_output
 
 CROP = AugmentSettings(crop=(32, 64))
@@ -69,6 +70,22 @@ def test_two_workers_and_two_ranks_see_every_sample_once(built) -> None:
         assert len(rank_keys) == len(ds) == 5
         keys.update(rank_keys)
     assert keys == Counter(open_dataset(built.root).index["key"].to_pylist())
+
+
+def test_spawned_workers_keep_the_rank_of_the_process_group(built, monkeypatch) -> None:
+    """Rank 1 of 2 of a process group, faked: spawned DataLoader workers (those of every process
+    torch.multiprocessing.spawn launches) are outside the group, and read this rank's share only."""
+    monkeypatch.setattr(torch.distributed, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.distributed, "get_rank", lambda: 1)
+    monkeypatch.setattr(torch.distributed, "get_world_size", lambda: 2)
+    ds = MfsIterableDataset(built.root, augment=CROP, seed=3)
+    share = sorted(ds.reader.key(int(p)) for p in ds.rank_positions())
+    assert len(share) == len(ds) == 5
+    loader = DataLoader(ds, batch_size=None, num_workers=1, multiprocessing_context="spawn")
+    assert sorted(item["key"] for item in loader) == share
+    mixture = pickle.loads(pickle.dumps(MfsMixture([(MfsDataset(built.root, augment=CROP), 1.0)])))
+    monkeypatch.undo()  # the copy keeps rank 1 of 2 outside the group too
+    assert mixture._distributed() == (1, 2) and ds._distributed() == (0, 1)
 
 
 @pytest.mark.parametrize("kind", [MfsDataset, MfsIterableDataset])

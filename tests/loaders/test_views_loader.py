@@ -9,6 +9,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from torch.utils.data import DataLoader
 
 from mfsgen.common.codecs import decode_pfm
 from mfsgen.loaders.augment import AugmentSettings, augment_views
@@ -112,6 +113,14 @@ def test_all_views_are_the_members_in_order(out, flip):
         image, own = images[baseline], disparities[baseline]
         assert (as_uint8(item["views"][k]) == (image[:, ::-1] if flip else image)).all()
         assert (item["disparities"][k].numpy() == (own[:, ::-1] if flip else own)).all()
+
+
+def test_all_views_batches_are_contiguous_with_and_without_workers(out):
+    triplets = MfsDataset(out, views="all", augment=AugmentSettings(crop=(64, 96)))
+    for workers in (0, 1):
+        batch = next(iter(DataLoader(triplets, batch_size=2, num_workers=workers)))
+        assert batch["views"].is_contiguous()
+        assert batch["views"].view(-1, 3, 64, 96).shape == (2 * len(BASELINES), 3, 64, 96)  # what a network's input takes
 
 
 def test_a_drawn_pair_comes_from_the_items_seed(out):
