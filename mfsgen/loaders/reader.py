@@ -252,6 +252,10 @@ def _tar_ids(folders: list[str] | None, tars: list[str | None]) -> list[str | No
     return [None if tar is None else storage.join(folder, *tar.split("/")) for folder, tar in zip(folders, tars, strict=True)]
 
 
+# What a pickled `StereoDataset` holds; the rest is derived from its index.
+_STATE = ("root", "storage", "index", "verify", "on_error", "skipped", "_parent")
+
+
 class StereoDataset:
     """The samples of an output folder selected by an index table.
 
@@ -283,6 +287,21 @@ class StereoDataset:
         self.on_error = on_error
         self.skipped = 0
         self._parent: StereoDataset | None = None  # an `iter_shards` shard counts its skips there too
+        self._derive()
+
+    def __getstate__(self) -> dict[str, Any]:
+        # What `_derive` makes from the index is made again where the copy is unpickled (a spawned
+        # DataLoader worker): sent along, its offsets, sizes and keys were 30 % of the pickle
+        # (55 of 181 MB for 100,000 rows of a default run), in every worker.
+        return {name: getattr(self, name) for name in _STATE}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._derive()
+
+    def _derive(self) -> None:
+        """The per-row lookups read from `index`: fields, member locations, keys, views."""
+        index = self.index
         # Plain Python/numpy copies of the hot columns: per-row access to arrow columns is slow.
         self._keys: list[str] = index["key"].to_pylist()
         self._positions = index["index"].to_numpy()

@@ -434,8 +434,12 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
     shards, ranks and workers, and each worker reads its tars sequentially.
 
     rank, world_size: override `torch.distributed` (for tests or custom launchers); by default
-    they come from the initialised process group, else 0 and 1. Other arguments as `MfsDataset`.
-    ``len()`` is the number of samples this rank sees per epoch.
+    they come from the initialised process group, else 0 and 1. drop_last: leave out the epoch's
+    last ``len % world_size`` samples (other ones each shuffled epoch), so that every rank reads
+    the same number and, with the same workers and batch size, makes the same number of batches
+    (DDP steps in step; uneven shares give some ranks a batch more, whatever the DataLoader's
+    drop_last). Other arguments as `MfsDataset`. ``len()`` is the number of samples this rank
+    sees per epoch.
     """
 
     def __init__(
@@ -446,12 +450,14 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
         shuffle: bool = True,
         rank: int | None = None,
         world_size: int | None = None,
+        drop_last: bool = False,
         **options: Any,
     ) -> None:
         items = MfsDataset(data, seed=seed, **options)  # the same items, read in another order
         self.reader, self.maker = items.reader, items.maker
         self.seed = seed
         self.shuffle = shuffle
+        self.drop_last = drop_last
         self.rank = rank
         self.world_size = world_size
         self._start_epochs()
@@ -468,11 +474,14 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
     def rank_positions(self) -> np.ndarray:
         """The positions this rank reads this epoch, in order."""
         rank, world = self._distributed()
-        return np.array_split(self.epoch_order(), world)[rank]
+        order = self.epoch_order()
+        if self.drop_last:
+            order = order[: len(order) - len(order) % world]
+        return np.array_split(order, world)[rank]
 
     def __len__(self) -> int:
         rank, world = self._distributed()
-        return len(self.reader) // world + (rank < len(self.reader) % world)
+        return len(self.reader) // world + (not self.drop_last and rank < len(self.reader) % world)
 
     def __iter__(self) -> Iterator[dict[str, Any] | tuple]:
         positions = self.rank_positions()

@@ -156,9 +156,20 @@ def test_depth_cache_is_read_back(built, tmp_path) -> None:
 
 def test_dataset_pickles_for_worker_processes(built) -> None:
     ds = open_dataset(built.root, dataset="ade20k")
-    clone = pickle.loads(pickle.dumps(ds))
+    ds.skipped = 2
+    sent = pickle.dumps(ds)
+    clone = pickle.loads(sent)
     assert len(clone) == len(ds) == 3
     np.testing.assert_array_equal(clone[2]["right"], ds[2]["right"])
+    assert (clone.fields, clone.stored_fields, clone.shards(), clone.key(1), clone.skipped) == (
+        ds.fields,
+        ds.stored_fields,
+        ds.shards(),
+        ds.key(1),
+        2,
+    )
+    # what it derives from its index (member offsets, keys) is not sent along
+    assert len(sent) < len(pickle.dumps(ds.index)) + 2_000
 
 
 def test_webdataset_decoder_handles_only_exr_masks_and_confidence() -> None:

@@ -72,6 +72,27 @@ def test_two_workers_and_two_ranks_see_every_sample_once(built) -> None:
     assert keys == Counter(open_dataset(built.root).index["key"].to_pylist())
 
 
+def test_drop_last_keeps_ranks_in_step(built) -> None:
+    """10 samples over 3 ranks: shares 4, 3, 3 make 2, 1, 1 batches of 2 even with the DataLoader's
+    drop_last (DDP would wait for ranks 1 and 2); the dataset's drop_last reads 3 on each."""
+
+    def batches(workers: int, **options) -> list[list[str]]:
+        keys = []
+        for rank in range(3):
+            ds = MfsIterableDataset(built.root, augment=CROP, seed=3, rank=rank, world_size=3, **options)
+            ds.set_epoch(1)
+            loader = DataLoader(ds, batch_size=2, num_workers=workers, drop_last=True)
+            keys.append([batch["key"] for batch in loader])
+        return keys
+
+    assert [len(rank) for rank in batches(0)] == [2, 1, 1]
+    for workers in (0, 2):  # with 2 workers, 2 and 1 samples each: one batch per rank too
+        assert [len(rank) for rank in batches(workers, drop_last=True)] == [1, 1, 1]
+    even = [MfsIterableDataset(built.root, seed=3, rank=r, world_size=3, drop_last=True) for r in range(3)]
+    seen = [ds.reader.key(int(p)) for ds in even for p in ds.rank_positions()]
+    assert [len(ds) for ds in even] == [3, 3, 3] and len(set(seen)) == 9
+
+
 def test_spawned_workers_keep_the_rank_of_the_process_group(built, monkeypatch) -> None:
     """Rank 1 of 2 of a process group, faked: spawned DataLoader workers (those of every process
     torch.multiprocessing.spawn launches) are outside the group, and read this rank's share only."""
