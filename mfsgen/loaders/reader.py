@@ -291,8 +291,8 @@ class StereoDataset:
 
     def __getstate__(self) -> dict[str, Any]:
         # What `_derive` makes from the index is made again where the copy is unpickled (a spawned
-        # DataLoader worker): sent along, its offsets, sizes and keys were 30 % of the pickle
-        # (55 of 181 MB for 100,000 rows of a default run), in every worker.
+        # DataLoader worker): sending its offsets, sizes and keys too would make the pickle 40 %
+        # larger (181 MB instead of 130 per 100,000 rows of a default run), in every worker.
         return {name: getattr(self, name) for name in _STATE}
 
     def __setstate__(self, state: dict[str, Any]) -> None:

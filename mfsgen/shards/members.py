@@ -110,6 +110,18 @@ class SampleViews:
         return warp_with_zbuffer(self.left, self.disparity).right_disparity
 
 
+# The producers are named functions, not lambdas: a loader item's members travel with the dataset
+# to DataLoader workers started by spawn or forkserver, and a lambda does not pickle.
+def _occlusion(views: SampleViews) -> np.ndarray:
+    """occ.png's value: (H, W) bool, the left pixels the right view does not see."""
+    return left_occlusion(views.disparity, views.right_disparity, views.covered)
+
+
+def _right_view_disparity(views: SampleViews) -> np.ndarray:
+    """disp_right.exr's value: (H, W) float32 px, the disparity seen from the right view."""
+    return views.right_disparity
+
+
 def left_confidence(views: SampleViews) -> np.ndarray:
     """conf.png's value: the depth's flip consistency on the left view's grid, 0 where the
     disparity target is not finite (no depth to trust). Right-view pixels the synthesis fills
@@ -258,7 +270,7 @@ MEMBERS: tuple[Member, ...] = (
         "(H, W) bool, 255 where the left pixel is not seen in the right view (hidden or out of frame)",
         "left",
         "nearest",
-        produce=lambda views: left_occlusion(views.disparity, views.right_disparity, views.covered),
+        produce=_occlusion,
     ),
     Member(
         "disp_right.exr",
@@ -269,7 +281,7 @@ MEMBERS: tuple[Member, ...] = (
         "(H, W) float32, pixels, the disparity seen from the right view (0 where no left pixel lands)",
         "right",
         "disparity",
-        produce=lambda views: views.right_disparity,
+        produce=_right_view_disparity,
     ),
     Member(
         "conf.png",

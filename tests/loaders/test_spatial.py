@@ -128,6 +128,16 @@ def test_optional_members_follow_their_views(pairs, tmp_path) -> None:
     assert len(MfsDataset(root, item="tuple")[0]) == 4  # torchvision's tuple stays a 4-tuple
 
 
+def test_items_with_optional_members_come_from_spawned_workers(pairs, tmp_path) -> None:
+    """The dataset travels pickled to spawned workers (every worker under torch.multiprocessing.spawn)."""
+    extras = [{"occ.png": np.zeros((64, 96), bool), "disp_right.exr": np.full((64, 96), 2.0, np.float32)} for _ in pairs]
+    ds = MfsDataset(write_pairs(tmp_path / "out", pairs, optional=extras), augment=AugmentSettings(crop=(40, 64)), seed=1)
+    loader = DataLoader(ds, batch_size=len(pairs), num_workers=1, multiprocessing_context="spawn")
+    batch, expected = next(iter(loader)), next(iter(DataLoader(ds, batch_size=len(pairs))))
+    for key in ("right", "occluded", "disparity_right"):
+        assert torch.equal(batch[key], expected[key])
+
+
 def interior(disparity: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Valid pixels whose 5x5 neighbourhood has one disparity: bilinear resampling there mixes
     no depth edge, so the only error left is interpolation's."""
