@@ -197,7 +197,9 @@ class _SampleMaker:
         baselines = torch.tensor(arranged.baselines, dtype=torch.float32)
         if selection.all:
             return {
-                "views": torch.from_numpy(np.stack(out.images)),
+                # torch.stack, not np.stack: the latter keeps the views' (h, w, 3) layout, and so would batches
+                # collated without workers (not contiguous: .view(B * V, 3, h, w) fails)
+                "views": torch.stack([torch.from_numpy(image) for image in out.images]),
                 "disparities": torch.from_numpy(np.stack([d for d in out.disparities if d is not None])),
                 "valid": torch.from_numpy(np.stack([v for v in out.valid if v is not None])),
                 "baselines": baselines,
@@ -333,6 +335,28 @@ class _Epoch:
         self._epoch.fill_(int(epoch))
 
 
+class _Sharded(_Epoch):
+    """An epoch cut into one part per distributed rank: `rank` and `world_size` override the
+    process group's (`_distributed`)."""
+
+    rank: int | None
+    world_size: int | None
+
+    def _distributed(self) -> tuple[int, int]:
+        return _distributed(self.rank, self.world_size)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A DataLoader worker started by spawn or forkserver (the start method of the processes
+        # torch.multiprocessing.spawn launches, so of their workers too) is a fresh process outside
+        # the process group: it would read the whole epoch as rank 0 of 1, on every rank. The copy
+        # sent there keeps the rank and world size of the process that pickles it.
+        state = self.__dict__.copy()
+        grouped = torch.distributed.is_available() and torch.distributed.is_initialized()
+        if grouped and self.rank is None and self.world_size is None:
+            state["rank"], state["world_size"] = self._distributed()
+        return state
+
+
 class MfsDataset(_Epoch, torch.utils.data.Dataset):
     """Map-style dataset of training samples.
 
@@ -400,7 +424,7 @@ class MfsDataset(_Epoch, torch.utils.data.Dataset):
         return self.maker(i, self.reader.read(i, self.maker.fields, self.maker.stored_only), self.epoch)
 
 
-class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
+class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
     """Iterable dataset reading shard by shard, split over ranks and DataLoader workers.
 
     Each epoch orders the samples shard by shard (with `shuffle`, shards and the samples inside
@@ -410,8 +434,12 @@ class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
     shards, ranks and workers, and each worker reads its tars sequentially.
 
     rank, world_size: override `torch.distributed` (for tests or custom launchers); by default
-    they come from the initialised process group, else 0 and 1. Other arguments as `MfsDataset`.
-    ``len()`` is the number of samples this rank sees per epoch.
+    they come from the initialised process group, else 0 and 1. drop_last: leave out the epoch's
+    last ``len % world_size`` samples (other ones each shuffled epoch), so that every rank reads
+    the same number and, with the same workers and batch size, makes the same number of batches
+    (DDP steps in step; uneven shares give some ranks a batch more, whatever the DataLoader's
+    drop_last). Other arguments as `MfsDataset`. ``len()`` is the number of samples this rank
+    sees per epoch.
     """
 
     def __init__(
@@ -422,18 +450,17 @@ class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
         shuffle: bool = True,
         rank: int | None = None,
         world_size: int | None = None,
+        drop_last: bool = False,
         **options: Any,
     ) -> None:
         items = MfsDataset(data, seed=seed, **options)  # the same items, read in another order
         self.reader, self.maker = items.reader, items.maker
         self.seed = seed
         self.shuffle = shuffle
+        self.drop_last = drop_last
         self.rank = rank
         self.world_size = world_size
         self._start_epochs()
-
-    def _distributed(self) -> tuple[int, int]:
-        return _distributed(self.rank, self.world_size)
 
     def epoch_order(self) -> np.ndarray:
         """All positions of the epoch in reading order: shard by shard, shuffled if asked."""
@@ -447,11 +474,14 @@ class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
     def rank_positions(self) -> np.ndarray:
         """The positions this rank reads this epoch, in order."""
         rank, world = self._distributed()
-        return np.array_split(self.epoch_order(), world)[rank]
+        order = self.epoch_order()
+        if self.drop_last:
+            order = order[: len(order) - len(order) % world]
+        return np.array_split(order, world)[rank]
 
     def __len__(self) -> int:
         rank, world = self._distributed()
-        return len(self.reader) // world + (rank < len(self.reader) % world)
+        return len(self.reader) // world + (not self.drop_last and rank < len(self.reader) % world)
 
     def __iter__(self) -> Iterator[dict[str, Any] | tuple]:
         positions = self.rank_positions()
@@ -463,7 +493,7 @@ class MfsIterableDataset(_Epoch, torch.utils.data.IterableDataset):
             yield self.maker(position, sample, epoch)
 
 
-class MfsMixture(_Epoch, torch.utils.data.IterableDataset):
+class MfsMixture(_Sharded, torch.utils.data.IterableDataset):
     """Several map-style datasets as one stream, each sample's source drawn by weight.
 
         mix = MfsMixture([(MfsDataset("out/mfs"), 0.8), (MfsDataset("out/kitti_raw"), 0.2)], seed=0)
@@ -548,11 +578,11 @@ class MfsMixture(_Epoch, torch.utils.data.IterableDataset):
         return np.stack([chosen.astype(np.int64), positions], axis=1)
 
     def __len__(self) -> int:
-        rank, world = _distributed(self.rank, self.world_size)
+        rank, world = self._distributed()
         return self.length // world + (rank < self.length % world)
 
     def __iter__(self) -> Iterator[dict[str, Any] | tuple]:
-        rank, world = _distributed(self.rank, self.world_size)
+        rank, world = self._distributed()
         draws = np.array_split(self.draws(), world)[rank]
         worker = torch.utils.data.get_worker_info()
         if worker is not None:
