@@ -67,6 +67,18 @@ def make_midas_small_like(path: Path) -> Path:
     )
 
 
+def _save_midas_large(path: Path, nodes: list, constants: list) -> Path:
+    """A graph of MiDaS v2.1 large's signature (``0`` 1x3x384x384 -> ``depth`` [1, 384, 384])
+    whose ``nodes`` end in the weighted sum of the normalised input."""
+    return _save(
+        path,
+        nodes,
+        [_image("0", [1, 3, 384, 384])],
+        [_image("depth", [1, 384, 384])],
+        [_weights(), _CHANNEL_AXIS, *constants],
+    )
+
+
 def make_midas_large_like(path: Path) -> Path:
     """MiDaS v2.1 large's signature, 1x3x384x384, with ImageNet normalisation baked in (Sub, Div)."""
     nodes = [
@@ -78,13 +90,7 @@ def make_midas_large_like(path: Path) -> Path:
         numpy_helper.from_array(IMAGENET_MEAN.reshape(1, 3, 1, 1), "mean"),
         numpy_helper.from_array(IMAGENET_STD.reshape(1, 3, 1, 1), "std"),
     ]
-    return _save(
-        path,
-        nodes,
-        [_image("0", [1, 3, 384, 384])],
-        [_image("depth", [1, 384, 384])],
-        [_weights(), _CHANNEL_AXIS, *constants],
-    )
+    return _save_midas_large(path, nodes, constants)
 
 
 def make_unfolded_normalisation_like(path: Path) -> Path:
@@ -107,13 +113,7 @@ def make_unfolded_normalisation_like(path: Path) -> Path:
         numpy_helper.from_array(IMAGENET_STD.astype(np.float16), "std_half"),
         numpy_helper.from_array(np.array([1, 3, 1, 1], np.int64), "per_channel"),
     ]
-    return _save(
-        path,
-        nodes,
-        [_image("0", [1, 3, 384, 384])],
-        [_image("depth", [1, 384, 384])],
-        [_weights(), _CHANNEL_AXIS, *constants],
-    )
+    return _save_midas_large(path, nodes, constants)
 
 
 def make_depth_anything_like(path: Path, dynamic: bool = True) -> Path:

@@ -53,6 +53,18 @@ def run_with_optional_members(folder: Path, count: int = 3, size: tuple[int, int
     return folder / "out"
 
 
+def exported_real_output(tmp_path_factory, fmt: str, dest_name: str) -> tuple[Path, dict[str, dict], Path, dict]:
+    """A real output with occ.png and disp_right.exr (`run_with_optional_members`, 3 samples),
+    its samples by key, its export in format ``fmt`` to a folder ``dest_name``, and the summary."""
+    from mfsgen.loaders.export import export
+    from mfsgen.loaders.reader import open_dataset
+
+    root = run_with_optional_members(tmp_path_factory.mktemp("optional"), count=3)
+    dest = tmp_path_factory.mktemp("export") / dest_name
+    summary = export(root, dest, fmt, progress=False)
+    return root, {sample["key"]: sample for sample in open_dataset(root)}, dest, summary
+
+
 # --- Faithful ports of other loaders' file finding and decoding (they cannot be imported here:
 # megengine, torch-only research repositories). Each keeps the loader's own globbing, path
 # rewriting and decoding calls, and returns what its __getitem__ would read.

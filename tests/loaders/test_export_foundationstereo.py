@@ -19,7 +19,7 @@ from mfsgen.loaders.exports.base import jpeg
 from mfsgen.loaders.exports.foundationstereo import FSD_MAX_DISPARITY, fsd_disparity_png
 from mfsgen.loaders.reader import open_dataset
 from tests.helpers.shards import build_output
-from tests.loaders.formats import run_with_optional_members
+from tests.loaders.formats import exported_real_output
 
 # The stored disparity is round(1000 d) / 1000.
 FSD_TOLERANCE = 0.5 / 1000 + 1e-6
@@ -74,10 +74,7 @@ def check_views(found: dict, left: np.ndarray, right: np.ndarray) -> None:
 @pytest.fixture(scope="module")
 def real(tmp_path_factory):
     """A real output with occ.png and disp_right.exr, its samples, and its foundationstereo export."""
-    root = run_with_optional_members(tmp_path_factory.mktemp("optional"), count=3)
-    dest = tmp_path_factory.mktemp("export") / "foundationstereo"
-    summary = export(root, dest, "foundationstereo", progress=False)
-    return root, {sample["key"]: sample for sample in open_dataset(root)}, dest, summary
+    return exported_real_output(tmp_path_factory, "foundationstereo", "foundationstereo")
 
 
 def test_the_reader_finds_every_sample_with_its_values(real):

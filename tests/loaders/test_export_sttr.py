@@ -15,16 +15,13 @@ from mfsgen.loaders.exports.base import right_disparity
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, left_occlusion
 from tests.helpers.shards import build_output
-from tests.loaders.formats import read_pfm, run_with_optional_members, sttr_flyingthings, sttr_middlebury
+from tests.loaders.formats import exported_real_output, read_pfm, sttr_flyingthings, sttr_middlebury
 
 
 @pytest.fixture(scope="module")
 def real(tmp_path_factory):
     """A real output with occ.png and disp_right.exr, its samples, and its sttr export."""
-    root = run_with_optional_members(tmp_path_factory.mktemp("optional"), count=3)
-    dest = tmp_path_factory.mktemp("export") / "FlyingThings3D"
-    summary = export(root, dest, "sttr", progress=False)
-    return root, {sample["key"]: sample for sample in open_dataset(root)}, dest, summary
+    return exported_real_output(tmp_path_factory, "sttr", "FlyingThings3D")
 
 
 def key_of(path: str) -> str:
