@@ -132,7 +132,7 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     spec, notes = _suggest_spec(graph, signatures, output_signatures, suggestion)
     if entry is not None and spec is not None:
         spec, notes = _zoo_spec(entry, spec, output_signatures[0].name)
-    external = _external_data(graph, path.parent)
+    external = _external_data(model, path.parent)
     notes += _external_notes(external)
     return {
         "path": str(path),
@@ -157,11 +157,11 @@ def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
-def _external_data(graph: onnx.GraphProto, folder: Path) -> list[dict[str, Any]]:
+def _external_data(model: onnx.ModelProto, folder: Path) -> list[dict[str, Any]]:
     """The files beside the model that hold its weights (external data: Depth Pro's
     ``model.onnx_data``), each with its size in bytes (None: the file is not there)."""
     found = []
-    for location in external_data_files(graph):
+    for location in external_data_files(model):
         file = folder / location
         found.append({"file": location, "bytes": file.stat().st_size if file.is_file() else None})
     return found

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 import os
 import re
 import shutil
 import time
 import urllib.parse
 import urllib.request
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +19,7 @@ import pooch
 import requests
 
 from mfsgen import __version__
-from mfsgen.common.confined import sha256_file
+from mfsgen.common.confined import open_regular, sha256_file
 from mfsgen.onnx.tensors import ModelSpecError
 
 # Server answers worth another try: rate limited, or a server-side failure that may pass.
@@ -100,10 +102,35 @@ def download(
     return sha256_file(destination)
 
 
-def external_data_files(graph: onnx.GraphProto) -> list[str]:
-    """The files, as the graph names them (relative to its folder), that hold the tensors it
-    keeps outside itself (external data: Depth Pro's ``model.onnx_data``), in first-use order."""
-    tensors = [*graph.initializer, *(sparse.values for sparse in graph.sparse_initializer)]
+def _tensors(graph: onnx.GraphProto) -> Iterator[onnx.TensorProto]:
+    """Every tensor ``graph`` holds: its initializers (sparse ones' values and indices) and those
+    of its nodes' attributes (Constant values), the If/Loop bodies' included."""
+    yield from graph.initializer
+    for sparse in graph.sparse_initializer:
+        yield from (sparse.values, sparse.indices)
+    for node in graph.node:
+        yield from _attribute_tensors(node)
+
+
+def _attribute_tensors(node: onnx.NodeProto) -> Iterator[onnx.TensorProto]:
+    for attribute in node.attribute:
+        yield from [attribute.t] if attribute.HasField("t") else []
+        yield from attribute.tensors
+        sparse = [attribute.sparse_tensor] if attribute.HasField("sparse_tensor") else []
+        for tensor in [*sparse, *attribute.sparse_tensors]:
+            yield from (tensor.values, tensor.indices)
+        for graph in [attribute.g] if attribute.HasField("g") else []:
+            yield from _tensors(graph)
+        for graph in attribute.graphs:
+            yield from _tensors(graph)
+
+
+def external_data_files(model: onnx.ModelProto) -> list[str]:
+    """The files, as the model names them (relative to its folder), that hold the tensors it
+    keeps outside itself (external data: Depth Pro's ``model.onnx_data``), in first-use order:
+    those of every tensor ONNX Runtime loads, subgraphs' and functions' nodes included (onnx.save
+    moves those of If/Loop bodies outside too)."""
+    tensors = itertools.chain(_tensors(model.graph), *(_attribute_tensors(n) for f in model.functions for n in f.node))
     locations: dict[str, None] = {}
     for tensor in tensors:
         if tensor.data_location == onnx.TensorProto.EXTERNAL:
@@ -112,26 +139,45 @@ def external_data_files(graph: onnx.GraphProto) -> list[str]:
     return list(locations)
 
 
+# External data is named under this key (TensorProto.external_data): a file without these bytes
+# keeps every tensor inside and is only hashed, never parsed (onnx.load of a 1.3 GB file holds
+# 2.5 GB, in every worker process that loads the model; past 2 GB it cannot parse at all).
+_LOCATION = b"location"
+
+
+def _digest_naming(path: Path, word: bytes) -> tuple[str, bool]:
+    """(hex SHA-256 of the file ``path``, whether its bytes hold ``word``), in one read."""
+    digest, found, tail = hashlib.sha256(), False, b""
+    with open_regular(path) as handle:
+        while chunk := handle.read(1 << 24):
+            digest.update(chunk)
+            found = found or word in chunk or word in tail + chunk[: len(word) - 1]
+            tail = chunk[1 - len(word) :]
+    return digest.hexdigest(), found
+
+
 def model_digest(path: Path) -> str:
     """The SHA-256 a run records for the model file ``path`` (provenance, cache keys): the file's
-    own, or for a graph with external data the SHA-256 of the ``sha256sum`` lines of the file and
+    own, or for a model with external data the SHA-256 of the ``sha256sum`` lines of the file and
     of each data file (so that other weights beside the same graph are another model).
     ModelSpecError for a data file that is missing or not inside the model's folder (ONNX Runtime
     refuses those too; none is read)."""
-    digest = sha256_file(path)
+    digest, naming = _digest_naming(path, _LOCATION)
+    if not naming:
+        return digest
     try:
-        graph = onnx.load(str(path), load_external_data=False).graph
+        model = onnx.load(str(path), load_external_data=False)
     except Exception:  # not an ONNX model: creating its session says so in one line
         return digest
-    locations = external_data_files(graph)
-    if not locations:
-        return digest
-    folder = path.parent.resolve()
+    # the folder of the file a link names, as ONNX Runtime's: a Hugging Face cache snapshot links
+    # model.onnx and model.onnx_data to files side by side in its blobs/
+    folder = path.resolve().parent
     lines = [f"{digest}  {path.name}"]
-    for location in locations:
+    for location in external_data_files(model):
         file = path.parent / location
-        if not file.resolve().is_relative_to(folder) or not file.is_file():
-            problem = "missing" if file.resolve().is_relative_to(folder) else "outside the model's folder"
+        inside = file.resolve().is_relative_to(folder)
+        if not inside or not file.is_file():
+            problem = "missing" if inside else "outside the model's folder"
             raise ModelSpecError(f"{path}: its external data file {location!r} is {problem}; keep it beside the model")
         lines.append(f"{sha256_file(file)}  {location}")
-    return hashlib.sha256("".join(line + "\n" for line in lines).encode()).hexdigest()
+    return digest if len(lines) == 1 else hashlib.sha256("".join(line + "\n" for line in lines).encode()).hexdigest()

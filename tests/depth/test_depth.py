@@ -12,6 +12,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import onnx
 import pytest
 import yaml
 
@@ -29,6 +30,7 @@ from mfsgen.depth.precomputed import (
 )
 from mfsgen.depth.preprocess import DepthError, output_to_image, validate_depth
 from mfsgen.depth.spec import ModelSpec, ModelSpecError, SizeRule
+from mfsgen.onnx.download import model_digest
 from mfsgen.onnx.runtime import resolve_providers
 from mfsgen.onnx.sizes import place
 from mfsgen.onnx.tensors import INPUT_NORMALISATIONS, normalisation_coefficients
@@ -699,3 +701,72 @@ def test_match_image_size() -> None:
         match_image_size(disparity, (200, 200), "disparity")
     with pytest.raises(ValueError, match="no valid pixel"):
         match_image_size(np.zeros((10, 20), np.float32), (10, 20), "depth")
+
+
+def test_a_hugging_face_snapshot_of_a_model_with_external_data_is_recorded(tmp_path: Path) -> None:
+    """A Hugging Face cache snapshot keeps every file as a link into ``blobs/`` (model.onnx and
+    model.onnx_data alike), which ONNX Runtime reads: the data file is beside the model by its
+    name, wherever the link leads. Only a location naming a path out of the folder is refused."""
+    blobs, snapshot = tmp_path / "blobs", tmp_path / "snapshots" / "rev"
+    blobs.mkdir(), snapshot.mkdir(parents=True)
+    om.make_focal_output_like(blobs / "model.onnx", external_data="model.onnx_data")
+    for name, blob in (("model.onnx", "graph-blob"), ("model.onnx_data", "data-blob")):
+        (blobs / name).rename(blobs / blob)
+        (snapshot / name).symlink_to(Path("../../blobs") / blob)
+    path = snapshot / "model.onnx"
+    lines = f"{zoo.sha256_file(path)}  model.onnx\n{zoo.sha256_file(blobs / 'data-blob')}  model.onnx_data\n"
+    assert model_digest(path) == hashlib.sha256(lines.encode()).hexdigest()
+    assert load_depth_model({"model": str(path), "spec": om.FOCAL_OUTPUT_SPEC}, threads=1).sha256 == model_digest(path)
+    model = onnx.load(path, load_external_data=False)
+    for tensor in model.graph.initializer:
+        for entry in tensor.external_data:
+            if entry.key == "location":
+                entry.value = "../data-blob"  # a name that leads out of the folder
+    (blobs / "data-blob").rename(snapshot.parent / "data-blob")
+    outside = snapshot / "outside.onnx"
+    onnx.save(model, outside)
+    with pytest.raises(ModelSpecError, match="'../data-blob' is outside the model's folder"):
+        model_digest(outside)
+
+
+def test_external_data_of_a_subgraph_or_a_constant_node_is_recorded(tmp_path: Path) -> None:
+    """onnx.save moves the initializers of If/Loop bodies outside too (and Constant nodes'
+    values with convert_attribute): the digest covers those files as the graph's own."""
+    weights = onnx.numpy_helper.from_array(np.full(256, 2.0, np.float32), "w")
+    branch = onnx.helper.make_graph(
+        [onnx.helper.make_node("Mul", ["x", "w"], ["branch_y"])],
+        "branch",
+        [],
+        [onnx.helper.make_tensor_value_info("branch_y", onnx.TensorProto.FLOAT, [256])],
+        [weights],
+    )
+    value = onnx.numpy_helper.from_array(np.full(256, 3.0, np.float32), "c")
+    nodes = [
+        onnx.helper.make_node("Constant", [], ["three"], value=value),
+        onnx.helper.make_node("If", ["condition"], ["y"], then_branch=branch, else_branch=branch),
+        onnx.helper.make_node("Mul", ["y", "three"], ["z"]),
+    ]
+    inputs = [
+        onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [256]),
+        onnx.helper.make_tensor_value_info("condition", onnx.TensorProto.BOOL, []),
+    ]
+    graph = onnx.helper.make_graph(nodes, "g", inputs, [onnx.helper.make_tensor_value_info("z", onnx.TensorProto.FLOAT, [256])])
+    model = onnx.helper.make_model(graph, opset_imports=[onnx.helper.make_opsetid("", 17)])
+    path = tmp_path / "model.onnx"
+    onnx.save(model, path, save_as_external_data=True, location="w.bin", size_threshold=0, convert_attribute=True)
+    assert model_digest(path) != zoo.sha256_file(path)
+    before = model_digest(path)
+    data = tmp_path / "w.bin"
+    data.write_bytes(data.read_bytes()[::-1])
+    assert model_digest(path) != before
+
+
+def test_a_big_model_in_one_file_is_hashed_not_parsed(tmp_path: Path, monkeypatch) -> None:
+    """A model whose weights are inside its file names no external data: it is hashed only
+    (parsing a 1.3 GB graph held 2.5 GB in memory in every worker that loads it; one past 2 GB
+    cannot be parsed)."""
+    path = om.make_focal_output_like(tmp_path / "model.onnx")
+
+    parsed, load = [], onnx.load
+    monkeypatch.setattr(onnx, "load", lambda *args, **kwargs: parsed.append(args) or load(*args, **kwargs))
+    assert model_digest(path) == zoo.sha256_file(path) and not parsed
