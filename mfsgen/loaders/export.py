@@ -16,11 +16,13 @@ source's ``index.parquet``: a DEST holding an export of other data, or another f
 from __future__ import annotations
 
 import collections
+import errno
 import fcntl
 import hashlib
 import json
 import os
 import stat
+import warnings
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, as_completed, wait
 from contextlib import contextmanager
@@ -323,10 +325,17 @@ def _write_export(
     return {"complete": True, "written": written, "skipped": len(dataset) - len(todo), "invalid_pixels": invalid}
 
 
+# flock errors of file systems that cannot lock a folder: NFS emulates flock with a byte-range
+# lock, which an exclusive lock takes on a file open for writing only (a folder's: EBADF); NFS
+# without its lock daemon, Lustre without -o flock and some FUSE file systems have none at all.
+_NO_FOLDER_LOCKS = {errno.EBADF, errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP}
+
+
 @contextmanager
 def _exclusive(dest: Path) -> Iterator[None]:
     """Refuse two exports writing DEST at once (ExportError). The lock is on the folder itself,
-    which is made here: no lock file that a loader listing DEST could take for a sample."""
+    which is made here: no lock file that a loader listing DEST could take for a sample. Where the
+    file system cannot lock a folder (`_NO_FOLDER_LOCKS`), a warning says so and the export goes on."""
     dest.mkdir(parents=True, exist_ok=True)
     descriptor = os.open(dest, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
     try:
@@ -334,6 +343,15 @@ def _exclusive(dest: Path) -> Iterator[None]:
             fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as error:
             raise ExportError(f"another mfsgen export is writing {dest}") from error
+        except OSError as error:
+            if error.errno not in _NO_FOLDER_LOCKS:
+                raise
+            warnings.warn(
+                f"{dest} cannot be locked on its file system ({error.strerror}): two exports into it at once are "
+                "not refused there; run one at a time",
+                UserWarning,
+                stacklevel=4,
+            )
         yield
     finally:
         os.close(descriptor)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import signal
@@ -288,3 +289,31 @@ def test_cli_export(built, tmp_path):
     assert bad.exit_code == 1 and "sceneflow export" in bad.output
     usage = CliRunner().invoke(main, ["export", "--help"]).output
     assert all(f"{name}: " in usage for name in FORMATS)  # the choices are the registry's
+
+
+def test_dest_reached_through_a_link_is_locked_as_the_folder(built, tmp_path):
+    import fcntl
+
+    (tmp_path / "d").mkdir()
+    (tmp_path / "link").symlink_to(tmp_path / "d")
+    descriptor = os.open(tmp_path / "d", os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ExportError, match="another mfsgen export is writing"):
+            export(built.root, tmp_path / "link", "kitti", progress=False)
+    finally:
+        os.close(descriptor)
+    assert export(built.root, tmp_path / "link", "kitti", progress=False)["written"] == 4
+
+
+@pytest.mark.parametrize("code", [errno.EBADF, errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP], ids=errno.errorcode.get)
+def test_an_export_where_folders_cannot_be_locked_goes_on_with_a_warning(built, tmp_path, monkeypatch, code):
+    """NFS emulates flock with a byte-range lock, which needs a file open for writing: a folder's
+    gives EBADF; NFS without lockd, Lustre and some FUSE file systems have no flock at all."""
+
+    def unlockable(descriptor, operation):
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr("mfsgen.loaders.export.fcntl.flock", unlockable)
+    with pytest.warns(UserWarning, match="cannot be locked .* two exports into it at once"):
+        assert export(built.root, tmp_path / "d", "kitti", progress=False)["written"] == 4
