@@ -252,8 +252,22 @@ def _tar_ids(folders: list[str] | None, tars: list[str | None]) -> list[str | No
     return [None if tar is None else storage.join(folder, *tar.split("/")) for folder, tar in zip(folders, tars, strict=True)]
 
 
-# What a pickled `StereoDataset` holds; the rest is derived from its index.
-_STATE = ("root", "storage", "index", "verify", "on_error", "skipped", "_parent")
+# What `StereoDataset._derive` makes from the index: a pickled dataset holds everything else (a
+# subclass's own attributes too), and a lookup missing here is only sent along.
+_DERIVED = (
+    "_keys",
+    "_positions",
+    "_tars",
+    "_folders",
+    "_own_keys",
+    "_shard_ids",
+    "_shapes",
+    "_locations",
+    "fields",
+    "stored_fields",
+    "_view_baselines",
+    "same_view_slots",
+)
 
 
 class StereoDataset:
@@ -292,8 +306,11 @@ class StereoDataset:
     def __getstate__(self) -> dict[str, Any]:
         # What `_derive` makes from the index is made again where the copy is unpickled (a spawned
         # DataLoader worker): sending its offsets, sizes and keys too would make the pickle 40 %
-        # larger (181 MB instead of 130 per 100,000 rows of a default run), in every worker.
-        return {name: getattr(self, name) for name in _STATE}
+        # larger (181 MB instead of 130 per 100,000 rows of a default run), in every worker. An
+        # `iter_shards` shard leaves its parent behind: its skips could not reach the parent from
+        # another process, and the parent's whole index would travel with every shard.
+        state = {name: value for name, value in self.__dict__.items() if name not in _DERIVED}
+        return state | {"_parent": None}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)

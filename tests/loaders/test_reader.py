@@ -172,6 +172,26 @@ def test_dataset_pickles_for_worker_processes(built) -> None:
     assert len(sent) < len(pickle.dumps(ds.index)) + 2_000
 
 
+class _Tagged(StereoDataset):
+    """A subclass with an attribute of its own, as a training script may make."""
+
+    def __init__(self, *args, tag: str, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.tag = tag
+
+
+def test_a_pickled_dataset_keeps_what_it_does_not_derive(built) -> None:
+    """A subclass's own attributes reach spawned workers; a shard of `iter_shards` sends its own
+    rows, not its parent's whole index (whose skip count a copy elsewhere could not reach)."""
+    ds = open_dataset(built.root)
+    tagged = pickle.loads(pickle.dumps(_Tagged(ds.root, ds.index, tag="mine")))
+    assert tagged.tag == "mine" and len(tagged) == len(ds)
+    shard = next(ds.iter_shards())
+    sent = pickle.dumps(shard)
+    assert len(sent) < len(pickle.dumps(shard.index)) + 2_000
+    assert pickle.loads(sent)._parent is None and shard._parent is ds
+
+
 def test_webdataset_decoder_handles_only_exr_masks_and_confidence() -> None:
     disparity = np.linspace(0, 200, 12, dtype=np.float32).reshape(3, 4)
     np.testing.assert_array_equal(webdataset_decoder(".disp.exr", encode_exr(disparity)), disparity)
