@@ -304,11 +304,16 @@ def _reader(data: Folders | StereoDataset, filters: Mapping[str, Any]) -> Stereo
     return open_dataset(data, **filters)
 
 
+def _grouped() -> bool:
+    """Whether this process is in an initialised `torch.distributed` process group."""
+    return torch.distributed.is_available() and torch.distributed.is_initialized()
+
+
 def _distributed(rank: int | None, world_size: int | None) -> tuple[int, int]:
     """(rank, world size): the overrides, else the initialised process group's, else (0, 1)."""
     if rank is not None or world_size is not None:  # `or` would take a world_size of 0 for 1
         rank, world = 0 if rank is None else rank, 1 if world_size is None else world_size
-    elif torch.distributed.is_available() and torch.distributed.is_initialized():
+    elif _grouped():
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
     else:
         rank, world = 0, 1
@@ -341,19 +346,24 @@ class _Sharded(_Epoch):
 
     rank: int | None
     world_size: int | None
+    # (rank, world size) of the group of the process that pickled this copy; None: none
+    _pickled_group: tuple[int, int] | None = None
 
     def _distributed(self) -> tuple[int, int]:
+        if self.rank is None and self.world_size is None and self._pickled_group is not None and not _grouped():
+            return self._pickled_group
         return _distributed(self.rank, self.world_size)
 
     def __getstate__(self) -> dict[str, Any]:
         # A DataLoader worker started by spawn or forkserver (the start method of the processes
         # torch.multiprocessing.spawn launches, so of their workers too) is a fresh process outside
         # the process group: it would read the whole epoch as rank 0 of 1, on every rank. The copy
-        # sent there keeps the rank and world size of the process that pickles it.
+        # sent there keeps the rank and world size of the process that pickles it, for use outside
+        # any group only: a copy unpickled in a group (a deep copy, a group made again with another
+        # world size) reads that group's share.
         state = self.__dict__.copy()
-        grouped = torch.distributed.is_available() and torch.distributed.is_initialized()
-        if grouped and self.rank is None and self.world_size is None:
-            state["rank"], state["world_size"] = self._distributed()
+        if _grouped() and self.rank is None and self.world_size is None:
+            state["_pickled_group"] = self._distributed()
         return state
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import pickle
 from collections import Counter
 
@@ -107,6 +108,21 @@ def test_spawned_workers_keep_the_rank_of_the_process_group(built, monkeypatch) 
     mixture = pickle.loads(pickle.dumps(MfsMixture([(MfsDataset(built.root, augment=CROP), 1.0)])))
     monkeypatch.undo()  # the copy keeps rank 1 of 2 outside the group too
     assert mixture._distributed() == (1, 2) and ds._distributed() == (0, 1)
+
+
+def test_a_copy_in_another_process_group_follows_that_group(built, monkeypatch) -> None:
+    """The rank a copy keeps is for a process outside any group (a spawned worker): one unpickled
+    where a group is initialised (a checkpointed or deep-copied dataset, a group made again with
+    another world size) reads that group's share, as the dataset it was copied from would."""
+    group = {"rank": 1, "world": 2}
+    monkeypatch.setattr(torch.distributed, "is_initialized", lambda: True)
+    monkeypatch.setattr(torch.distributed, "get_rank", lambda: group["rank"])
+    monkeypatch.setattr(torch.distributed, "get_world_size", lambda: group["world"])
+    ds = MfsIterableDataset(built.root, augment=CROP, seed=3)
+    copies = [copy.deepcopy(ds), pickle.loads(pickle.dumps(MfsMixture([(MfsDataset(built.root, augment=CROP), 1.0)])))]
+    group.update(rank=0, world=4)
+    assert [d._distributed() for d in (ds, *copies)] == [(0, 4)] * 3
+    assert len(copies[0]) == len(ds) == 3
 
 
 @pytest.mark.parametrize("kind", [MfsDataset, MfsIterableDataset])
