@@ -33,12 +33,14 @@ def temporary_path(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-_TEMPORARY = re.compile(r"\..+\.tmp-[0-9]+")
+_TEMPORARY = re.compile(r"\.(?P<name>[^/]+)\.tmp-[0-9]+")
 
 
-def is_temporary(name: str) -> bool:
-    """Whether the file name ``name`` is one `temporary_path` gives (``.NAME.tmp-PID``)."""
-    return _TEMPORARY.fullmatch(name) is not None
+def temporary_of(name: str) -> str | None:
+    """The name of the file whose temporary (`temporary_path`: ``.NAME.tmp-PID``) the file name
+    ``name`` is, or None when it is not one."""
+    temporary = _TEMPORARY.fullmatch(name)
+    return None if temporary is None else temporary["name"]
 
 
 def create_new(path: Path) -> BinaryIO:

@@ -32,7 +32,7 @@ from typing import Any
 from joblib.externals.loky import ProcessPoolExecutor, cpu_count
 
 from mfsgen.common import storage
-from mfsgen.common.atomic import atomic_write_bytes, is_temporary, temporary_path
+from mfsgen.common.atomic import atomic_write_bytes, temporary_of, temporary_path
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.common.failures import UsageError
 from mfsgen.common.jsonio import load_json
@@ -358,12 +358,12 @@ def _exclusive(dest: Path) -> Iterator[None]:
 
 
 def _remove_temporaries(dest: Path) -> None:
-    """Remove the files a killed export was writing (``.NAME.tmp-PID``, `is_temporary`): hidden
+    """Remove the files a killed export was writing (``.NAME.tmp-PID``, `temporary_of`): hidden
     from globs, but a loader that lists a folder (STTR's occlusion masks) would take them for
     samples. Regular files only, in folders walked without following links (`_check_record`
     refused DEST holding any), under the lock: no other export is writing them."""
     for folder, _, names in os.walk(dest):
-        for name in filter(is_temporary, names):
+        for name in filter(temporary_of, names):
             path = Path(folder, name)
             if stat.S_ISREG(path.lstat().st_mode):
                 path.unlink()

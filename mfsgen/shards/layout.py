@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mfsgen.common import storage
+from mfsgen.common.atomic import temporary_of
 from mfsgen.common.storage import DEFAULT, Storage
 
 KEY_DIGITS = 9
@@ -48,7 +49,6 @@ _WRITTEN = (
     rf"curate/round[0-9]+/{_SHARD}(\.scores\.parquet|\.tar|\.parquet|_stats\.json|_staged\.json|_regenerated\.json)",
 )
 _WRITTEN_RE = re.compile("|".join(f"(?:{pattern})" for pattern in _WRITTEN))
-_TEMPORARY = re.compile(r"\.(?P<name>[^/]+)\.tmp-[0-9]+")
 # The probe a cluster run writes at the top of a local output folder for its workers to look for
 # (mfsgen.runner.executors.workers), removed at once; a run killed meanwhile leaves it.
 WORKER_PROBE_PREFIX = ".worker-probe-"
@@ -97,8 +97,8 @@ def is_temporary(relative: str) -> bool:
     if _WORKER_PROBE.fullmatch(relative):
         return True
     folder, _, name = relative.rpartition("/")
-    temporary = _TEMPORARY.fullmatch(name)
-    return temporary is not None and _WRITTEN_RE.fullmatch(f"{folder}/{temporary['name']}".lstrip("/")) is not None
+    target = temporary_of(name)
+    return target is not None and _WRITTEN_RE.fullmatch(f"{folder}/{target}".lstrip("/")) is not None
 
 
 def check_depth_cache_entry(value: object) -> str:
