@@ -142,7 +142,8 @@ def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str,
                 f"(index SHA-256 {str(record.get('index_sha256'))[:12]}...{', other ' + ', '.join(other) if other else ''}); "
                 f"resuming needs the same format, output folder and choices: remove {dest} or choose another DEST"
             )
-    elif dest.exists() and any(dest.iterdir()):
+    elif dest.exists() and any(temporary_of(entry.name) != RECORD for entry in dest.iterdir()):
+        # (the record's own temporary, of an export killed as it began, is removed as it resumes)
         raise ExportError(f"{dest} is not empty and holds no mfsgen export ({RECORD}): choose an empty or new DEST")
 
 

@@ -618,7 +618,7 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int = 1) -
             "so it can only be scored (--rounds 0); curate the parts with --rounds before merging them"
         )
     model = StereoModel(settings.model, StereoSpec.from_dict(dict(settings.spec)), threads=threads)
-    identity = settings.identity(model_digest(Path(settings.model)))
+    identity = settings.identity(model.sha256)  # `model_digest`, computed as the model loaded
     with locked_output(layout):
         safety.remove_temporaries(layout)  # those of a killed curation (or run)
         check_finished(layout)

@@ -317,3 +317,17 @@ def test_an_export_where_folders_cannot_be_locked_goes_on_with_a_warning(built, 
     monkeypatch.setattr("mfsgen.loaders.export.fcntl.flock", unlockable)
     with pytest.warns(UserWarning, match="cannot be locked .* two exports into it at once"):
         assert export(built.root, tmp_path / "d", "kitti", progress=False)["written"] == 4
+
+
+def test_an_export_killed_as_it_began_resumes(built, tmp_path):
+    # killed while writing its first record: DEST holds only that record's temporary
+    dest = tmp_path / "d"
+    dest.mkdir()
+    (dest / ".mfsgen_export.json.tmp-4242").write_text('{"format": "ki')
+    assert export(built.root, dest, "kitti", progress=False)["written"] == 4
+    assert not (dest / ".mfsgen_export.json.tmp-4242").exists()
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / ".notes.txt.tmp-1").write_text("a user's")  # not the record's: DEST is not empty
+    with pytest.raises(ExportError, match="not empty"):
+        export(built.root, other, "kitti", progress=False)
