@@ -17,7 +17,8 @@ refused (`_check_curations`): a folder has one curation, which its ``curate_*`` 
 
 The parts are only read; everything is written inside MERGED, which must be new or empty, in the
 order a run writes (each shard's tar, parquet, then its stats; the index last), so a merge cut
-short leaves a folder no reader takes for a finished output.
+short leaves a folder no reader takes for a finished output; merging the same parts into it again
+removes what the cut-short merge wrote (temporaries too) and writes it anew.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
-from mfsgen.runner.safety import lies_inside
+from mfsgen.runner.safety import clear_output, lies_inside, remove_temporaries
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.curation import (
     Score,
@@ -53,7 +54,7 @@ from mfsgen.shards.curation import (
     write_scores,
     write_settings,
 )
-from mfsgen.shards.layout import OutputLayout, is_written, sample_key
+from mfsgen.shards.layout import OutputLayout, is_temporary, is_written, sample_key
 from mfsgen.shards.members import EncodeOptions, decode_member, member
 from mfsgen.shards.records import read_stats, summary_counts
 from mfsgen.shards.stats import ShardStats
@@ -62,7 +63,7 @@ from mfsgen.shards.writer import ShardWriter
 
 class MergeError(ValueError):
     """A merge that cannot start: fewer than two parts, a part that is not a finished output, a
-    MERGED folder that is not empty or lies inside a part."""
+    MERGED folder that lies inside a part or is not empty (and holds no merge of the same parts)."""
 
 
 @dataclass(frozen=True)
@@ -203,8 +204,30 @@ def _check_destination(merged: str, folders: Sequence[str], store: Storage) -> N
             raise MergeError(f"{merged} lies inside {folder}: a merge writes only into a new folder beside its parts")
     if store.is_file(merged):
         raise MergeError(f"{merged} is a file: --out names the new folder a merge writes")
-    if store.list_dir(merged):
-        raise MergeError(f"{merged} is not empty: a merge writes into a new or empty folder")
+
+
+def _empty_destination(layout: OutputLayout, fingerprint: str) -> None:
+    """Make MERGED empty for the merge whose run.json records `fingerprint`: a folder holding that
+    merge of these same parts cut short (no index.parquet, written last) has its files removed
+    (`clear_output`: those a run writes, temporaries included), so that merging again writes
+    the bytes an uninterrupted merge writes; any other non-empty folder is refused. A kill while
+    run.json (written first) was being written leaves only its temporary: removed, the folder is empty."""
+    entries = [storage.relative_to(entry, layout.root) or "" for entry in layout.storage.list_dir(layout.root)]
+    if all(map(is_temporary, entries)):
+        remove_temporaries(layout)
+        return
+    try:
+        recorded = load_json(layout.storage.read_text(layout.run_marker))
+    except (OSError, ValueError):
+        recorded = None
+    unfinished = isinstance(recorded, dict) and recorded.get("fingerprint") == fingerprint
+    if not unfinished or layout.storage.exists(layout.index):
+        held = " (it holds this merge, finished)" if unfinished else ""
+        raise MergeError(f"{layout.root} is not empty{held}: a merge writes into a new or empty folder")
+    kept = clear_output(layout)
+    if kept:
+        shown = ", ".join(kept[:5])
+        raise MergeError(f"{layout.root} holds files no merge writes ({shown}): a merge writes into a new or empty folder")
 
 
 def _copy_depth_cache(part: Part, rows: Sequence[Mapping[str, Any]], merged: OutputLayout) -> None:
@@ -349,8 +372,9 @@ def write_merge(plan: MergePlan, on_progress: Callable[[int], None] | None = Non
         "fingerprint": _digest([f"{part.fingerprint}@{part.offset}" for part in parts]),
         "inputs_sha256": _digest([part.inputs_sha256 for part in parts]),
     }
-    store.makedirs(layout.shards)
+    _empty_destination(layout, identity["fingerprint"])
     store.put_bytes(layout.run_marker, json.dumps({"fingerprint": identity["fingerprint"]}).encode())
+    store.makedirs(layout.shards)
     if parts[0].curation is not None:  # done.json's settings are settings.json's and the bound (metric, max)
         write_settings(layout, {k: v for k, v in parts[0].curation.settings.items() if k not in ("metric", "max")})
     shards: list[int] = []

@@ -155,3 +155,36 @@ def test_merge_refuses_shard_stats_that_name_no_run_in_one_line(parts, tmp_path,
     with pytest.raises(MergeError, match="has a shard without its stats .or stats naming no run.: run `mfsgen verify"):
         merge([edited / "out", parts[1]], tmp_path / "merged")
     assert not (tmp_path / "merged").exists()
+
+
+def test_merging_again_into_a_merge_cut_short_writes_what_an_uninterrupted_merge_writes(parts, tmp_path):
+    """A kill leaves MERGED with shards, the temporary of the shard it was writing and no index
+    (planted here: the files a kill between two writes leaves); the same merge again removes them
+    and writes the bytes of a merge never cut short. A kill while run.json, written first, was being
+    written leaves only its temporary."""
+    whole = tmp_path / "whole"
+    merge(parts, whole)
+    cut = tmp_path / "cut"
+    shutil.copytree(whole, cut)
+    (cut / "index.parquet").unlink()
+    (cut / "summary.json").unlink()
+    (cut / "shards" / ".000002.tar.tmp-999999").write_bytes(b"half a tar")
+    merge(parts, cut)
+    assert snapshot(cut) == snapshot(whole)
+    first = tmp_path / "first"
+    first.mkdir()
+    (first / ".run.json.tmp-999999").write_bytes(b"{")
+    merge(parts, first)
+    assert snapshot(first) == snapshot(whole)
+
+
+def test_a_merge_cut_short_of_other_parts_or_with_other_files_is_refused(parts, tmp_path):
+    cut = tmp_path / "cut"
+    merge(parts, cut)
+    (cut / "index.parquet").unlink()
+    with pytest.raises(MergeError, match="is not empty"):
+        merge(list(reversed(parts)), cut)  # other parts (their order too): another fingerprint
+    (cut / "notes.txt").write_text("mine")
+    with pytest.raises(MergeError, match=r"holds files no merge writes \(notes.txt\)"):
+        merge(parts, cut)
+    assert (cut / "notes.txt").read_text() == "mine"
