@@ -40,6 +40,7 @@ from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
+from mfsgen.runner.run import locked_output
 from mfsgen.runner.safety import clear_output, lies_inside, remove_temporaries
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.curation import (
@@ -54,7 +55,7 @@ from mfsgen.shards.curation import (
     write_scores,
     write_settings,
 )
-from mfsgen.shards.layout import OutputLayout, is_temporary, is_written, sample_key
+from mfsgen.shards.layout import LOCK, OutputLayout, is_temporary, is_written, sample_key
 from mfsgen.shards.members import EncodeOptions, decode_member, member
 from mfsgen.shards.records import read_stats, summary_counts
 from mfsgen.shards.stats import ShardStats
@@ -213,6 +214,7 @@ def _empty_destination(layout: OutputLayout, fingerprint: str) -> None:
     the bytes an uninterrupted merge writes; any other non-empty folder is refused. A kill while
     run.json (written first) was being written leaves only its temporary: removed, the folder is empty."""
     entries = [storage.relative_to(entry, layout.root) or "" for entry in layout.storage.list_dir(layout.root)]
+    entries = [entry for entry in entries if entry != LOCK]  # this merge's own, taken first
     if all(map(is_temporary, entries)):
         remove_temporaries(layout)
         return
@@ -367,12 +369,19 @@ def merge(
 
 def write_merge(plan: MergePlan, on_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Write the merge `plan` (`merge`); raises the reader's errors for a member that does not check out."""
-    parts, layout, store = plan.parts, plan.layout, plan.layout.storage
+    parts, layout = plan.parts, plan.layout
     identity = {
         "fingerprint": _digest([f"{part.fingerprint}@{part.offset}" for part in parts]),
         "inputs_sha256": _digest([part.inputs_sha256 for part in parts]),
     }
-    _empty_destination(layout, identity["fingerprint"])
+    with locked_output(layout):  # a second merge into MERGED at once would empty this one's folder
+        _empty_destination(layout, identity["fingerprint"])
+        return _write_parts(plan, identity, on_progress)
+
+
+def _write_parts(plan: MergePlan, identity: dict[str, str], on_progress: Callable[[int], None] | None) -> dict[str, Any]:
+    """The merge's files into its empty folder, in a run's order (run.json first, index last)."""
+    parts, layout, store = plan.parts, plan.layout, plan.layout.storage
     store.put_bytes(layout.run_marker, json.dumps({"fingerprint": identity["fingerprint"]}).encode())
     store.makedirs(layout.shards)
     if parts[0].curation is not None:  # done.json's settings are settings.json's and the bound (metric, max)

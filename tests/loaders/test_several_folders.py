@@ -16,6 +16,7 @@ from click.testing import CliRunner
 from mfsgen.cli import main
 from mfsgen.loaders.reader import FOLDER, FOLDER_KEY, open_dataset
 from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.errors import RunError
 from mfsgen.runner.merge import MergeError, merge
 from mfsgen.runner.run import run
 from mfsgen.shards.verify import verify_output
@@ -188,3 +189,22 @@ def test_a_merge_cut_short_of_other_parts_or_with_other_files_is_refused(parts, 
     with pytest.raises(MergeError, match=r"holds files no merge writes \(notes.txt\)"):
         merge(parts, cut)
     assert (cut / "notes.txt").read_text() == "mine"
+
+
+def test_a_second_merge_into_a_folder_being_merged_is_refused(parts, tmp_path):
+    """Merging again empties a merge cut short: a second merge into the folder while the first
+    writes it would empty that one's files, so it takes the output's lock first."""
+    import fcntl
+    import os
+
+    merged = tmp_path / "m"
+    merged.mkdir()
+    descriptor = os.open(merged / ".lock", os.O_RDWR | os.O_CREAT)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running merge holds it
+        with pytest.raises(RunError, match="another mfsgen run is writing"):
+            merge(parts, merged)
+    finally:
+        os.close(descriptor)
+    merge(parts, merged)
+    assert verify_output(merged).ok
