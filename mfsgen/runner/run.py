@@ -258,7 +258,8 @@ def locked_output(layout: OutputLayout) -> Iterator[None]:
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as error:
-            raise RunError(f"another mfsgen run is writing {layout.root}") from error
+            # run, curate and merge take this lock: the message cannot know which one holds it
+            raise RunError(f"another mfsgen run, curate or merge is writing {layout.root}") from error
         safety.check_links(layout)  # under the lock: no other run is making folders there
         yield
 

@@ -202,7 +202,7 @@ def test_a_second_merge_into_a_folder_being_merged_is_refused(parts, tmp_path):
     descriptor = os.open(merged / ".lock", os.O_RDWR | os.O_CREAT)
     try:
         fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running merge holds it
-        with pytest.raises(RunError, match="another mfsgen run is writing"):
+        with pytest.raises(RunError, match="another mfsgen run, curate or merge is writing"):
             merge(parts, merged)
     finally:
         os.close(descriptor)
