@@ -51,7 +51,7 @@ class InputCount:
     # files of a local folder without a glob in formats it is not walked for, by extension
     unlisted: Counter[str] = field(default_factory=Counter)
     first_failure: str | None = None  # the first entry ruled out and why: ``'a.jpg', file not found``
-    hidden: int = 0  # files a local folder's walk passes over as hidden (``._IMG_1.jpg``, ``.thumbnails/``)
+    hidden: int = 0  # files a local folder's walk passes over as hidden (``._IMG_1.jpg``, ``.thumbnails/``, ``@eaDir/``)
     # a folder's images by the split its sub-folders name (``train2017/``, ``val/``): `split_folders`
     splits: Counter[str] = field(default_factory=Counter)
 
@@ -68,7 +68,9 @@ class InputCount:
                 "convert them, or list them in a .txt to try them"
             )
         if self.hidden:
-            hints.append(f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, and __MACOSX/)")
+            hints.append(
+                f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, __MACOSX/ and @eaDir/)"
+            )
         if len(self.splits) > 1:
             folders = ", ".join(f"{name}/ {n}" for name, n in sorted(self.splits.items()))
             hints.append(

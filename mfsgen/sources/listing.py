@@ -12,8 +12,9 @@ every record of a run are UTF-8) or that holds a NUL (a list's; ``list.bad_name`
 empty entry of a CSV or parquet list (``list.empty_path``).
 Folders are walked for the image extensions; a link there that leads nowhere (loop, missing
 target) is listed too, as in a list file. A walk passes over hidden names (`is_hidden`: macOS's
-``._IMG_1.jpg`` AppleDouble files, which hold no image, ``__MACOSX/``, ``.thumbnails/``): a folder
-copied from a Mac would otherwise give a failure row for every photo.
+``._IMG_1.jpg`` AppleDouble files, which hold no image, ``__MACOSX/``, ``.thumbnails/``, a Synology
+NAS's ``@eaDir/``): a folder copied from a Mac would otherwise give a failure row for every photo,
+and one on a NAS a thumbnail sample for every photo.
 
 Folders and list files may be URLs (``s3://bucket/photos/``, read with the run's
 `mfsgen.common.storage.Storage`). A remote folder is listed once; entries of a remote list are not
@@ -52,12 +53,19 @@ LIST_SUFFIXES = (".txt", ".csv", ".parquet")
 UNLISTED_IMAGE_EXTENSIONS = (".heic", ".heif", ".avif", ".jxl", ".jp2", ".dng", ".cr2", ".nef", ".arw")
 
 
+# Folders of other programs' metadata, never the user's images: a Mac zip's (``__MACOSX``) and a
+# Synology NAS's (``@eaDir``, which holds a SYNOFILE_THUMB_*.jpg thumbnail set for every photo).
+METADATA_FOLDERS = ("__MACOSX", "@eaDir")
+
+
 def is_hidden(relative: str) -> bool:
     """Whether a file at ``relative`` (its '/'-separated path inside a walked folder) is passed
-    over: a part of it starts with '.' (``._IMG_1.jpg``, ``.thumbnails/``) or is ``__MACOSX`` (a
-    Mac zip's metadata). Text, not a PurePath: a walk tests every file (600,000 relative_to
+    over: a part of it starts with '.' (``._IMG_1.jpg``, ``.thumbnails/``) or is one of
+    `METADATA_FOLDERS`. Text, not a PurePath: a walk tests every file (600,000 relative_to
     calls: 4 s)."""
-    return relative.startswith(".") or "/." in relative or ("__MACOSX" in relative and "__MACOSX" in relative.split("/"))
+    if relative.startswith(".") or "/." in relative:
+        return True
+    return any(name in relative and name in relative.split("/") for name in METADATA_FOLDERS)
 
 
 def visible(folder: Path, files: Iterable[Path]) -> list[Path]:

@@ -353,20 +353,33 @@ def test_validate_gives_no_split_hint_for_folders_of_one_split(tmp_path):
 
 
 def test_a_folder_walk_passes_over_hidden_and_appledouble_files_and_validate_counts_them(tmp_path):
-    """A folder copied from a Mac holds a ``._`` AppleDouble file (no image) beside each photo."""
+    """A folder copied from a Mac holds a ``._`` AppleDouble file (no image) beside each photo; one on a
+    Synology NAS an ``@eaDir/`` of thumbnails."""
     folder = tmp_path / "photos"
     write_photos(folder, 2)
-    for name in ("._photo_00.jpg", "__MACOSX/._photo_01.jpg", ".thumbnails/photo_00.jpg", ".DS_Store"):
-        (folder / name).parent.mkdir(exist_ok=True)
+    for name in (
+        "._photo_00.jpg",
+        "__MACOSX/._photo_01.jpg",
+        ".thumbnails/photo_00.jpg",
+        ".DS_Store",
+        "@eaDir/photo_00.jpg/SYNOFILE_THUMB_XL.jpg",
+    ):
+        (folder / name).parent.mkdir(parents=True, exist_ok=True)
         (folder / name).write_bytes(b"\0\5\26\7\0\2\0\0Mac OS X        ")
     for glob in (None, "**/*.jpg"):
         source = {"path": str(folder)} | ({} if glob is None else {"glob": glob})
         assert [i.source for i in list_inputs([source])] == ["photo_00.jpg", "photo_01.jpg"]
         result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [source], tmp_path / "out")))
-        hint = "3 hidden files passed over (names starting with '.', as macOS's ._*, and __MACOSX/)"
+        hint = "4 hidden files passed over (names starting with '.', as macOS's ._*, __MACOSX/ and @eaDir/)"
         assert result.exit_code == 0 and f"{folder}: 2 images; {hint}" in result.stdout
     store = Storage.of([("memory://hidden", None)])
-    for name in ("photos/a.jpg", "photos/._a.jpg", "photos/.cache/b.jpg", "photos/__MACOSX/._a.jpg"):
+    for name in (
+        "photos/a.jpg",
+        "photos/._a.jpg",
+        "photos/.cache/b.jpg",
+        "photos/__MACOSX/._a.jpg",
+        "photos/@eaDir/a.jpg/SYNOFILE_THUMB_M.jpg",
+    ):
         store.put_bytes(f"memory://hidden/{name}", b"x")
     assert [i.source for i in list_inputs([{"path": "memory://hidden/photos"}], store=store)] == ["a.jpg"]
 
