@@ -2,7 +2,8 @@
 
 `MfsDataset` is map-style (use it with a sampler: `DistributedSampler` under DDP);
 `MfsIterableDataset` reads shard by shard and splits the epoch's samples over distributed ranks
-and DataLoader workers itself, with no duplicate and no missing sample per epoch.
+and DataLoader workers itself, with no duplicate and no missing sample per epoch; its
+`state_dict` / `load_state_dict` resume an epoch mid-way (torchdata's ``StatefulDataLoader``).
 
 Every random draw of a sample (crop, augmentation, and in online mode flip, background, scale)
 comes from an rng seeded by (seed, epoch, input index) through `np.random.SeedSequence`, so
@@ -471,6 +472,8 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
         self.rank = rank
         self.world_size = world_size
         self._start_epochs()
+        self._read = 0  # positions of this copy's pass read so far, skipped ones too (`state_dict`)
+        self._resume: dict[str, int] | None = None  # a `load_state_dict` state the next pass starts from
 
     def epoch_order(self) -> np.ndarray:
         """All positions of the epoch in reading order: shard by shard, shuffled if asked."""
@@ -493,14 +496,50 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
         rank, world = self._distributed()
         return len(self.reader) // world + (not self.drop_last and rank < len(self.reader) % world)
 
+    def state_dict(self) -> dict[str, int]:
+        """Where this copy's pass stands, to resume mid-epoch: ``{"epoch", "read"}``, read being
+        how many of its positions (this rank's and DataLoader worker's part of the epoch) it has
+        read, skipped samples included. torchdata's ``StatefulDataLoader`` takes it in every
+        worker (docs/loader.md, "Resuming mid-epoch")."""
+        return {"epoch": self.epoch, "read": self._read}
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        """Make the next pass start where `state_dict`'s `state` stood: after its ``read``
+        positions. That pass must be of the same epoch (call `set_epoch` first), with the same
+        ranks, workers and data; a state that cannot be of it is refused when the pass starts."""
+        self._resume = {"epoch": int(state["epoch"]), "read": int(state["read"])}
+
+    def _first_unread(self, epoch: int, count: int) -> int:
+        """Where this pass starts among its `count` positions: 0, or the loaded state's ``read``."""
+        resume, self._resume = self._resume, None
+        if resume is None:
+            return 0
+        if resume["epoch"] != epoch:
+            raise ValueError(
+                f"the state to resume from is of epoch {resume['epoch']}, this pass of epoch {epoch}: "
+                f"call set_epoch({resume['epoch']}) before resuming"
+            )
+        if not 0 <= resume["read"] <= count:
+            raise ValueError(
+                f"the state to resume from had read {resume['read']} samples, this pass has {count}: "
+                "resume with the data, ranks and DataLoader workers it was saved with"
+            )
+        return resume["read"]
+
     def __iter__(self) -> Iterator[dict[str, Any] | tuple]:
         positions = self.rank_positions()
         worker = torch.utils.data.get_worker_info()
         if worker is not None:
             positions = np.array_split(positions, worker.num_workers)[worker.id]
         epoch = self.epoch
-        for position, sample in self.reader.iter_positioned(positions, self.maker.fields, self.maker.stored_only):
+        self._read = self._first_unread(epoch, len(positions))
+        unread = positions[self._read :]
+        for position, sample in self.reader.iter_positioned(unread, self.maker.fields, self.maker.stored_only):
+            while int(positions[self._read]) != position:  # samples yield in order: these were skipped
+                self._read += 1
+            self._read += 1
             yield self.maker(position, sample, epoch)
+        self._read = len(positions)
 
 
 class MfsMixture(_Sharded, torch.utils.data.IterableDataset):

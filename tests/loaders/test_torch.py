@@ -141,6 +141,71 @@ def test_persistent_workers_see_each_epoch(built, kind) -> None:
     assert epochs(persistent_workers=True) == fresh
 
 
+def _rank_one_of_two(data, **options) -> MfsIterableDataset:
+    ds = MfsIterableDataset(data, augment=CROP, seed=3, rank=1, world_size=2, **options)
+    ds.set_epoch(4)
+    return ds
+
+
+def test_a_pass_resumed_from_its_state_reads_the_rest_of_the_epoch(built) -> None:
+    """state_dict after 3 items, loaded into a new dataset: its pass gives what the uninterrupted
+    pass gives after them (the same tensors), then the next pass is a whole epoch again."""
+    whole = list(_rank_one_of_two(built.root))
+    cut = _rank_one_of_two(built.root)
+    items = iter(cut)
+    head = [next(items) for _ in range(3)]
+    resumed = _rank_one_of_two(built.root)
+    resumed.load_state_dict(cut.state_dict())
+    assert cut.state_dict() == {"epoch": 4, "read": 3}
+    rest = list(resumed)
+    assert [item["key"] for item in head + rest] == [item["key"] for item in whole]
+    assert all(torch.equal(a["right"], b["right"]) for a, b in zip(head + rest, whole, strict=True))
+    assert [item["key"] for item in resumed] == [item["key"] for item in whole]
+
+
+def test_a_resume_counts_skipped_samples_and_refuses_another_epoch_or_share(tmp_path) -> None:
+    built = build_output(tmp_path, n=6, samples_per_shard=3)
+    keys = [item["key"] for item in MfsIterableDataset(built.root, augment=CROP, shuffle=False)]
+    offset = int(open_dataset(built.root).index["left_offset"][1].as_py())
+    with open(built.root / "shards/000000.tar", "r+b") as tar:  # sample 1 no longer checks out
+        tar.seek(offset + 50)
+        tar.write(b"\xff\xff")
+    cut = MfsIterableDataset(built.root, augment=CROP, shuffle=False, on_error="skip")
+    items = iter(cut)
+    assert [next(items)["key"] for _ in range(2)] == [keys[0], keys[2]]
+    assert cut.state_dict()["read"] == 3  # the skipped sample is read too: not tried again
+    resumed = MfsIterableDataset(built.root, augment=CROP, shuffle=False, on_error="skip")
+    resumed.load_state_dict(cut.state_dict())
+    assert [item["key"] for item in resumed] == keys[3:] and resumed.reader.skipped == 0
+    for state, refusal in (
+        ({"epoch": 3, "read": 1}, r"epoch 3, this pass of epoch 4: call set_epoch\(3\)"),
+        ({"epoch": 4, "read": 9}, "had read 9 samples, this pass has 3: resume with the data"),
+    ):
+        stale = _rank_one_of_two(built.root)
+        stale.load_state_dict(state)
+        with pytest.raises(ValueError, match=refusal):
+            next(iter(stale))
+
+
+@pytest.mark.filterwarnings("ignore:'set_vital' is deprecated")  # torchdata 0.11 under torch 2.13
+@pytest.mark.parametrize("workers", [0, 2])
+def test_torchdata_stateful_dataloader_resumes_mid_epoch(built, workers) -> None:
+    """torchdata's StatefulDataLoader takes each worker's state: batches after a resume are the
+    uninterrupted epoch's."""
+    from torchdata.stateful_dataloader import StatefulDataLoader
+
+    def loader() -> StatefulDataLoader:
+        return StatefulDataLoader(_rank_one_of_two(built.root), batch_size=2, num_workers=workers)
+
+    whole = [batch["key"] for batch in loader()]
+    cut = loader()
+    batches = iter(cut)
+    head = [next(batches)["key"] for _ in range(2)]
+    resumed = loader()
+    resumed.load_state_dict(cut.state_dict())
+    assert head + [batch["key"] for batch in resumed] == whole and len(whole) == 3
+
+
 def test_iterable_items_do_not_depend_on_workers_or_order(built) -> None:
     mapped = MfsDataset(built.root, augment=CROP, seed=4)
     mapped.set_epoch(2)
