@@ -349,6 +349,8 @@ class _Sharded(_Epoch):
     world_size: int | None
     # (rank, world size) of the group of the process that pickled this copy; None: none
     _pickled_group: tuple[int, int] | None = None
+    _read = 0  # items of this copy's pass read so far, skipped ones too (`state_dict`)
+    _resume: dict[str, int] | None = None  # a `load_state_dict` state the next pass starts from
 
     def _distributed(self) -> tuple[int, int]:
         if self.rank is None and self.world_size is None and self._pickled_group is not None and not _grouped():
@@ -366,6 +368,36 @@ class _Sharded(_Epoch):
         if _grouped() and self.rank is None and self.world_size is None:
             state["_pickled_group"] = self._distributed()
         return state
+
+    def state_dict(self) -> dict[str, int]:
+        """Where this copy's pass stands, to resume mid-epoch: ``{"epoch", "read"}``, read being
+        how many items of its part (this rank's and DataLoader worker's part of the epoch) it has
+        read, skipped samples included. torchdata's ``StatefulDataLoader`` takes it in every
+        worker (docs/loader.md, "Resuming mid-epoch")."""
+        return {"epoch": self.epoch, "read": self._read}
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        """Make the next pass start where `state_dict`'s `state` stood: after its ``read``
+        items. That pass must be of the same epoch (call `set_epoch` first), with the same
+        ranks, workers and data; a state that cannot be of it is refused when the pass starts."""
+        self._resume = {"epoch": int(state["epoch"]), "read": int(state["read"])}
+
+    def _first_unread(self, epoch: int, count: int) -> int:
+        """Where this pass starts among its part's `count` items: 0, or the loaded state's ``read``."""
+        resume, self._resume = self._resume, None
+        if resume is None:
+            return 0
+        if resume["epoch"] != epoch:
+            raise ValueError(
+                f"the state to resume from is of epoch {resume['epoch']}, this pass of epoch {epoch}: "
+                f"call set_epoch({resume['epoch']}) before resuming"
+            )
+        if not 0 <= resume["read"] <= count:
+            raise ValueError(
+                f"the state to resume from had read {resume['read']} samples, this pass has {count}: "
+                "resume with the data, ranks and DataLoader workers it was saved with"
+            )
+        return resume["read"]
 
 
 class MfsDataset(_Epoch, torch.utils.data.Dataset):
@@ -472,8 +504,6 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
         self.rank = rank
         self.world_size = world_size
         self._start_epochs()
-        self._read = 0  # positions of this copy's pass read so far, skipped ones too (`state_dict`)
-        self._resume: dict[str, int] | None = None  # a `load_state_dict` state the next pass starts from
 
     def epoch_order(self) -> np.ndarray:
         """All positions of the epoch in reading order: shard by shard, shuffled if asked."""
@@ -495,36 +525,6 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
     def __len__(self) -> int:
         rank, world = self._distributed()
         return len(self.reader) // world + (not self.drop_last and rank < len(self.reader) % world)
-
-    def state_dict(self) -> dict[str, int]:
-        """Where this copy's pass stands, to resume mid-epoch: ``{"epoch", "read"}``, read being
-        how many of its positions (this rank's and DataLoader worker's part of the epoch) it has
-        read, skipped samples included. torchdata's ``StatefulDataLoader`` takes it in every
-        worker (docs/loader.md, "Resuming mid-epoch")."""
-        return {"epoch": self.epoch, "read": self._read}
-
-    def load_state_dict(self, state: Mapping[str, int]) -> None:
-        """Make the next pass start where `state_dict`'s `state` stood: after its ``read``
-        positions. That pass must be of the same epoch (call `set_epoch` first), with the same
-        ranks, workers and data; a state that cannot be of it is refused when the pass starts."""
-        self._resume = {"epoch": int(state["epoch"]), "read": int(state["read"])}
-
-    def _first_unread(self, epoch: int, count: int) -> int:
-        """Where this pass starts among its `count` positions: 0, or the loaded state's ``read``."""
-        resume, self._resume = self._resume, None
-        if resume is None:
-            return 0
-        if resume["epoch"] != epoch:
-            raise ValueError(
-                f"the state to resume from is of epoch {resume['epoch']}, this pass of epoch {epoch}: "
-                f"call set_epoch({resume['epoch']}) before resuming"
-            )
-        if not 0 <= resume["read"] <= count:
-            raise ValueError(
-                f"the state to resume from had read {resume['read']} samples, this pass has {count}: "
-                "resume with the data, ranks and DataLoader workers it was saved with"
-            )
-        return resume["read"]
 
     def __iter__(self) -> Iterator[dict[str, Any] | tuple]:
         positions = self.rank_positions()
@@ -636,7 +636,9 @@ class MfsMixture(_Sharded, torch.utils.data.IterableDataset):
         worker = torch.utils.data.get_worker_info()
         if worker is not None:
             draws = np.array_split(draws, worker.num_workers)[worker.id]
-        for source, position in draws:
+        self._read = self._first_unread(self.epoch, len(draws))
+        for source, position in draws[self._read :]:
+            self._read += 1
             item = self.datasets[source][int(position)]
             if isinstance(item, dict):
                 kept = item if self.fields is None else {key: item[key] for key in self.fields}

@@ -147,14 +147,21 @@ def _rank_one_of_two(data, **options) -> MfsIterableDataset:
     return ds
 
 
-def test_a_pass_resumed_from_its_state_reads_the_rest_of_the_epoch(built) -> None:
+def _mixture_rank_one_of_two(data) -> MfsMixture:
+    mixture = MfsMixture([(MfsDataset(data, augment=CROP), 0.7), (MfsDataset(data, augment=CROP), 0.3)], rank=1, world_size=2)
+    mixture.set_epoch(4)
+    return mixture
+
+
+@pytest.mark.parametrize("make", [_rank_one_of_two, _mixture_rank_one_of_two])
+def test_a_pass_resumed_from_its_state_reads_the_rest_of_the_epoch(built, make) -> None:
     """state_dict after 3 items, loaded into a new dataset: its pass gives what the uninterrupted
     pass gives after them (the same tensors), then the next pass is a whole epoch again."""
-    whole = list(_rank_one_of_two(built.root))
-    cut = _rank_one_of_two(built.root)
+    whole = list(make(built.root))
+    cut = make(built.root)
     items = iter(cut)
     head = [next(items) for _ in range(3)]
-    resumed = _rank_one_of_two(built.root)
+    resumed = make(built.root)
     resumed.load_state_dict(cut.state_dict())
     assert cut.state_dict() == {"epoch": 4, "read": 3}
     rest = list(resumed)
