@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.atomic import LinkedFileError, open_in_place
@@ -548,6 +549,7 @@ def _summary(results: list[ShardStats], table: pa.Table, tasks: list[ShardTask],
         "failures_by_stage": dict(by_stage.most_common()),
         "failures_by_code": dict(codes.most_common()),
         "failures_by_reason": dict(failures.most_common()),
+        "failure_examples": _failure_examples(table),
         "shards": len(results),
         "shards_processed": len(processed),
         "seconds": round(seconds, 3),
@@ -556,13 +558,32 @@ def _summary(results: list[ShardStats], table: pa.Table, tasks: list[ShardTask],
     }
 
 
+def _failure_examples(table: pa.Table) -> dict[str, str]:
+    """The first failure row of each code, in input order: ``{code: "source: error"}``."""
+    failed = table.filter(pc.equal(table["status"], "failed")).select(["error_code", "source", "error"])
+    examples: dict[str, str] = {}
+    for row in failed.to_pylist():
+        examples.setdefault(row["error_code"], f"{row['source']}: {row['error']}")
+    return examples
+
+
+# A failure's example in the run's last lines, cut at this many characters (the index has it whole).
+_EXAMPLE_CHARACTERS = 160
+
+
 def summary_lines(summary: dict[str, Any]) -> list[str]:
-    """What ``mfsgen run`` prints of a run's summary: counts, the commonest failure codes, where it is."""
+    """What ``mfsgen run`` prints of a run's summary: counts, the commonest failure codes with an
+    example each, where it is."""
     lines = [
         f"{summary['ok']} samples, {summary['failed']} failed, in {summary['seconds']:.1f} s "
         f"({summary['shards_processed']} of {summary['shards']} shards processed)"
     ]
-    lines += [f"  {count:6d} × {code}" for code, count in list(summary["failures_by_code"].items())[:10]]
+    examples = summary.get("failure_examples", {})
+    for code, count in list(summary["failures_by_code"].items())[:10]:
+        example = " ".join(examples.get(code, "").split())  # one line, whatever the error's text holds
+        if len(example) > _EXAMPLE_CHARACTERS:
+            example = example[: _EXAMPLE_CHARACTERS - 1] + "…"
+        lines.append(f"  {count:6d} × {code}" + (f", e.g. {example}" if example else ""))
     if summary["failed"]:
         lines.append("  (each failure row's `error` column says what exactly; `mfsgen stats OUT` summarises)")
     return [*lines, f"output: {summary['output']}", f"index:  {summary['index']}"]

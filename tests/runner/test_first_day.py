@@ -542,3 +542,18 @@ def test_a_glob_pattern_written_into_the_path_says_how_to_split_it(tmp_path):
     ]
     ran = invoke("run", str(manifest), "--no-progress")
     assert ran.exit_code == 1 and error_lines(ran) == [f"mfsgen: error: input {pattern}: no such folder or list file; {hint}"]
+
+
+def test_the_run_prints_an_example_of_each_failure_code(tmp_path):
+    """The run's last lines give each code's count and its first row (a new user otherwise reads
+    `1 × decode.not_an_image` and must open the index to learn which file and why)."""
+    folder = tmp_path / "photos"
+    write_photos(folder, 2)
+    (folder / "b_notes.jpg").write_text("not a JPEG\n" * 40)
+    (folder / "c_notes.jpg").write_text("not one either")
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder)}], tmp_path / "out")
+    result = invoke("run", str(manifest), "--no-progress")
+    line = next(line for line in result.stdout.splitlines() if " × " in line)
+    assert result.exit_code == 0 and line.startswith("       2 × decode.") and ", e.g. b_notes.jpg: decode: " in line
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert list(summary["failure_examples"]) == list(summary["failures_by_code"])
