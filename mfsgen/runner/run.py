@@ -580,7 +580,8 @@ def summary_lines(summary: dict[str, Any]) -> list[str]:
     ]
     examples = summary.get("failure_examples", {})
     for code, count in list(summary["failures_by_code"].items())[:10]:
-        example = " ".join(examples.get(code, "").split())  # one line, whatever the error's text holds
+        # one line, and no control character a file's name could hold reaches the terminal (ESC)
+        example = "".join(c if c.isprintable() else repr(c)[1:-1] for c in " ".join(examples.get(code, "").split()))
         if len(example) > _EXAMPLE_CHARACTERS:
             example = example[: _EXAMPLE_CHARACTERS - 1] + "…"
         lines.append(f"  {count:6d} × {code}" + (f", e.g. {example}" if example else ""))

@@ -551,9 +551,11 @@ def test_the_run_prints_an_example_of_each_failure_code(tmp_path):
     write_photos(folder, 2)
     (folder / "b_notes.jpg").write_text("not a JPEG\n" * 40)
     (folder / "c_notes.jpg").write_text("not one either")
+    (folder / "d_\x1b[2Jnames.png").write_bytes(b"\x89PNG\r\n\x1a\n")  # a name that would clear the screen
     manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder)}], tmp_path / "out")
     result = invoke("run", str(manifest), "--no-progress")
-    line = next(line for line in result.stdout.splitlines() if " × " in line)
-    assert result.exit_code == 0 and line.startswith("       2 × decode.") and ", e.g. b_notes.jpg: decode: " in line
+    lines = [line for line in result.stdout.splitlines() if " × " in line]
+    assert result.exit_code == 0 and lines[0].startswith("       2 × decode.") and ", e.g. b_notes.jpg: decode: " in lines[0]
+    assert ", e.g. d_\\x1b[2Jnames.png: decode: " in lines[1] and "\x1b" not in result.stdout
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert list(summary["failure_examples"]) == list(summary["failures_by_code"])
