@@ -105,7 +105,8 @@ class _CountedList(list):
 def test_the_run_summary_goes_over_the_tasks_once_not_once_per_shard():
     results = [ShardStats(shard, (shard, shard + 1), "f", "s", ok=1) for shard in range(50)]
     tasks = _CountedList(run_module.ShardTask(shard) for shard in range(0, 50, 2))
-    summary = run_module._summary(results, pa.table({"index": range(50)}), tasks, 1.0, "out")
+    rows = {"index": range(50), "status": ["ok"] * 50, "error_code": [None] * 50, "source": ["s"] * 50, "error": [None] * 50}
+    summary = run_module._summary(results, pa.table(rows), tasks, 1.0, "out")
     assert summary["shards_processed"] == 25
     assert _CountedList.iterations == 1  # once per result before: quadratic in shards
 
