@@ -2,11 +2,13 @@
 pipeline, builtin depth, one worker, one thread), each tree in turn, the runs interleaved.
 
     python bench/bench_against.py [--ref d954cf7] [--photos ../shared/data/photos] [--count 48] [--repeats 5] [--size 640x480]
+        [--encoder isal]
 
 ``--size WxH`` converts `count` JPEGs of exactly that size made from the photos (as
 bench_pipeline.py does) instead of the photos themselves: every image then passes both trees'
 rules (a newer tree may refuse some photos, e.g. by `images.max_upscale`, and a per-sample figure
-over other samples compares nothing).
+over other samples compares nothing). ``--encoder NAME`` runs this tree with
+``encode.png_encoder: NAME`` (the reference with its own default).
 
 The reference commit is checked out into a temporary git worktree (removed afterwards); each run
 is a fresh `python -m mfsgen.cli run` of the same manifest with that tree first on PYTHONPATH.
@@ -32,19 +34,16 @@ from bench_pipeline import sized_collection  # (bench/ is on sys.path when run a
 REPO = Path(__file__).resolve().parent.parent
 
 
-def convert(tree: Path, photos: Path, out: Path, count: int) -> dict[str, float]:
+def convert(tree: Path, photos: Path, out: Path, count: int, encoder: str | None = None) -> dict[str, float]:
     """Seconds per sample of one run of ``tree``'s mfsgen: each stage, their sum, the wall time."""
     manifest = out.parent / f"{out.name}.yaml"
-    manifest.write_text(
-        yaml.safe_dump(
-            {
-                "name": "bench",
-                "inputs": [{"path": str(photos)}],
-                "output": {"dir": str(out), "samples_per_shard": 16},
-                "executor": {"backend": "sequential", "n_jobs": 1, "threads": 1},
-            }
-        )
-    )
+    settings = {
+        "name": "bench",
+        "inputs": [{"path": str(photos)}],
+        "output": {"dir": str(out), "samples_per_shard": 16},
+        "executor": {"backend": "sequential", "n_jobs": 1, "threads": 1},
+    }
+    manifest.write_text(yaml.safe_dump({**settings, **({"encode": {"png_encoder": encoder}} if encoder else {})}))
     env = {**os.environ, "PYTHONPATH": str(tree)}
     command = [sys.executable, "-m", "mfsgen.cli", "run", str(manifest), "--no-progress", "--limit", str(count)]
     subprocess.run(command, cwd=tree, env=env, check=True, capture_output=True)
@@ -60,6 +59,7 @@ def main() -> None:
     parser.add_argument("--count", type=int, default=48, help="photos per run")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--size", help="WxH: convert JPEGs of this size made from the photos (see above)")
+    parser.add_argument("--encoder", help="this tree's encode.png_encoder (default: its default)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         photos = args.photos
@@ -76,14 +76,19 @@ def main() -> None:
             for repeat in range(args.repeats + 1):  # the first round warms caches (numba, the page cache)
                 trees = [("this tree", REPO), (args.ref, ref)]
                 for name, tree in trees if repeat % 2 else trees[::-1]:  # each tree first in half the rounds
-                    result = convert(tree, photos, Path(tmp) / f"out_{repeat}_{tree.name}", args.count)
+                    encoder = args.encoder if tree == REPO else None
+                    result = convert(tree, photos, Path(tmp) / f"out_{repeat}_{tree.name}", args.count, encoder)
                     if repeat:
                         times[name].append(result)
         finally:
             subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(ref)], check=False)
     columns = list(times["this tree"][0])
     medians = {name: {c: statistics.median(v[c] for v in values) * 1e3 for c in columns} for name, values in times.items()}
-    print(f"\n## `mfsgen run` per sample, ms: this tree against {args.ref} ({args.count} photos, median of {args.repeats})")
+    encoding = f", this tree with png_encoder {args.encoder}" if args.encoder else ""
+    print(
+        f"\n## `mfsgen run` per sample, ms: this tree against {args.ref} "
+        f"({args.count} photos, median of {args.repeats}{encoding})"
+    )
     print("| tree | " + " | ".join(columns) + " |\n|---|" + "---|" * len(columns))
     for name, row in medians.items():
         print(f"| {name} | " + " | ".join(f"{row[c]:.1f}" for c in columns) + " |")

@@ -27,6 +27,7 @@ import OpenEXR
 import skimage.data
 from timing import median_ms  # (bench/ is on sys.path when run as a script)
 
+from mfsgen.common import isal_deflate
 from mfsgen.common.codecs import decode_exr, encode_disparity, encode_mask, encode_png, quantise_disparity
 from mfsgen.common.pxr24 import encode_pxr24
 from mfsgen.depth.onnx_model import load_depth_model
@@ -75,6 +76,7 @@ def png_candidates(image: np.ndarray) -> dict[str, object]:
         ),
         "opencv level 0 (stored)": opencv(cv2.IMWRITE_PNG_COMPRESSION, 0),
         "libdeflate level 1, up (default)": lambda: encode_png(image, 1, "libdeflate"),
+        "ISA-L level 1, up (png_encoder: isal)": lambda: encode_png(image, 1, "isal"),
         "libdeflate level 3, up": lambda: encode_png(image, 3, "libdeflate"),
     }
     imagecodecs = optional("imagecodecs")
@@ -94,8 +96,9 @@ def deflate_candidates(filtered: bytes) -> dict[str, object]:
 
     candidates = {"zlib level 1": lambda: zlib.compress(filtered, 1)}
     isal = optional("isal.isal_zlib")
-    if isal is not None:  # faster, but not the same bytes in every process (docs/usage.md, "Encoding")
-        candidates["ISA-L level 1 (isal)"] = lambda: isal.compress(filtered, 1)
+    if isal is not None:  # its stream on the C stack: not the same bytes in every process (docs/usage.md, "Encoding")
+        candidates["ISA-L level 1 (isal_zlib.compress)"] = lambda: isal.compress(filtered, 1)
+    candidates["ISA-L level 1, one stream address (mfsgen's)"] = lambda: isal_deflate.zlib_compress(filtered, 1)
     zlib_ng = optional("zlib_ng.zlib_ng")
     if zlib_ng is not None:
         candidates["zlib-ng level 1 (zlib-ng)"] = lambda: zlib_ng.compress(filtered, 1)
@@ -159,6 +162,7 @@ def mask_table(covered: np.ndarray, repeats: int) -> None:
         "libdeflate 8-bit, level 1, up (default; 8-bit so that Pillow reads 0/255)": lambda: encode_mask(
             covered, 1, "libdeflate"
         ),
+        "ISA-L 8-bit, level 1, up": lambda: encode_mask(covered, 1, "isal"),
     }
     for name, encode in masks.items():
         data = encode()

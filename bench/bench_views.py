@@ -12,7 +12,7 @@ the first view's cost is the one-view sample less the stages every view shares (
 sharpening; the depth and the image decode are outside both); each extra view is also given as a
 fraction of the whole one-view sample. Medians over the seeds.
 
-Run: python bench/bench_views.py [--repeats N] [--calls N] [--fill background]
+Run: python bench/bench_views.py [--repeats N] [--calls N] [--fill background] [--encoder libdeflate]
 """
 
 from __future__ import annotations
@@ -36,6 +36,7 @@ import skimage.data  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_fill import motorcycle  # noqa: E402
 
+from mfsgen.common.codecs import DEFAULT_PNG_ENCODER, PNG_ENCODERS  # noqa: E402
 from mfsgen.shards.members import encode_sample  # noqa: E402
 from mfsgen.synthesis.mfs import SynthesisSettings, synthesize  # noqa: E402
 
@@ -44,7 +45,7 @@ SHARED = ("disparity", "sharpen")  # stages every view of a sample shares
 
 
 def sample_cost(
-    image: np.ndarray, depth: np.ndarray, background: np.ndarray, seed: int, config: SynthesisSettings
+    image: np.ndarray, depth: np.ndarray, background: np.ndarray, seed: int, config: SynthesisSettings, encoder: str
 ) -> tuple[float, float]:
     """(CPU seconds of synthesis + encode, those of its shared stages) of one sample; config built
     once, as the synthesis step does (building it per call would add ~1 ms to every sample)."""
@@ -53,13 +54,14 @@ def sample_cost(
     start, cpu = time.perf_counter(), time.process_time()
     result = synthesize(image, depth, background, rng=seed, config=config, timings=stages)
     optional = {} if len(views) == 1 else {"disp_right.exr": result.right_disparity}
-    encode_sample(image, result.right, result.disparity, result.covered, {"key": "0"}, optional=optional, views=result.views)
+    members = (image, result.right, result.disparity, result.covered, {"key": "0"})
+    encode_sample(*members, optional=optional, views=result.views, png_encoder=encoder)
     # the stages' wall-clock share of the sample, applied to its CPU time
     wall, used = time.perf_counter() - start, time.process_time() - cpu
     return used, used * sum(stages[name] for name in SHARED) / wall
 
 
-def bench(repeats: int, calls: int, fill: str) -> dict[str, dict[str, float]]:
+def bench(repeats: int, calls: int, fill: str, encoder: str) -> dict[str, dict[str, float]]:
     """Per view set: ms per sample (``sample``) and of its shared stages (``shared``), medians."""
     left, _, disparity = motorcycle()
     image = cv2.resize(left, (640, 480), interpolation=cv2.INTER_AREA)
@@ -68,11 +70,11 @@ def bench(repeats: int, calls: int, fill: str) -> dict[str, dict[str, float]]:
     background = skimage.data.coffee()
     configs = {name: SynthesisSettings.from_dict({"fill": fill, "views": list(views)}) for name, views in VIEWS.items()}
     for config in configs.values():  # compile and warm up
-        sample_cost(image, depth, background, 0, config)
+        sample_cost(image, depth, background, 0, config, encoder)
     times: dict[str, dict[str, list[float]]] = {name: {"sample": [], "shared": []} for name in VIEWS}
     for seed in range(repeats):
         for name, config in configs.items():  # interleaved: the machine's load drifts
-            best = min(sample_cost(image, depth, background, seed, config) for _ in range(calls))
+            best = min(sample_cost(image, depth, background, seed, config, encoder) for _ in range(calls))
             times[name]["sample"].append(best[0])
             times[name]["shared"].append(best[1])
     return {name: {key: statistics.median(values) * 1e3 for key, values in parts.items()} for name, parts in times.items()}
@@ -83,12 +85,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=15, help="seeds timed")
     parser.add_argument("--calls", type=int, default=3, help="calls per seed and view set; the fastest counts")
     parser.add_argument("--fill", default="background", choices=("background", "black", "inpaint"))
+    parser.add_argument("--encoder", default=DEFAULT_PNG_ENCODER, choices=sorted(PNG_ENCODERS), help="encode.png_encoder")
     args = parser.parse_args()
-    cost = bench(args.repeats, args.calls, args.fill)
+    cost = bench(args.repeats, args.calls, args.fill, args.encoder)
     one = cost["one view"]
     first = one["sample"] - one["shared"]
     print(
-        f"640x480, fill {args.fill}, synthesis + encode, fastest of {args.calls} calls, median over {args.repeats} seeds, "
+        f"640x480, fill {args.fill}, png_encoder {args.encoder}, synthesis + encode, fastest of {args.calls} calls, "
+        f"median over {args.repeats} seeds, "
         "single-threaded"
     )
     print(f"one view: {one['sample']:.1f} ms, of which shared (disparity, sharpen) {one['shared']:.1f} ms")

@@ -1,8 +1,8 @@
-"""Member codecs in memory: float32 EXR (OpenEXR >= 3.5), PNG (OpenCV or libdeflate), PFM.
+"""Member codecs in memory: float32 EXR (OpenEXR >= 3.5), PNG (ISA-L, libdeflate or OpenCV), PFM.
 
 Disparity is stored as float32 (half loses up to 0.06 px at 128-256 px) in a single channel named
 ``Y`` with ZIP or PXR24 compression, which OpenCV 4.x (``OPENCV_IO_ENABLE_OPENEXR=1``) can also read.
-PXR24 files are written by ``mfsgen.common.pxr24`` (libdeflate), the others by OpenEXR.
+PXR24 files are written by ``mfsgen.common.pxr24`` (ISA-L or libdeflate), the others by OpenEXR.
 """
 
 from __future__ import annotations
@@ -16,17 +16,44 @@ from fractions import Fraction
 from typing import Any
 
 import cv2
-import deflate
 import numpy as np
 import OpenEXR
 
+from mfsgen.common import isal_deflate
 from mfsgen.common.constants import MAX_PIXELS_LIMIT
-from mfsgen.common.pxr24 import encode_pxr24, pxr24_planes
+from mfsgen.common.pxr24 import Deflate, encode_pxr24, libdeflate_compress, pxr24_planes
 
 CHANNEL = "Y"
 
 # OpenEXR compressions a map may be written with; OpenCV 4.x's EXR reader knows both.
 EXR_COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "pxr24": OpenEXR.PXR24_COMPRESSION, "none": OpenEXR.NO_COMPRESSION}
+
+
+# Encoding dominates CPU time after depth. Level 1 with the fixed "up" filter (instead of zlib level
+# 3 with adaptive filtering) halves the encode time and speeds up decoding in the loader by a
+# quarter, for files ~12 % larger; bench/bench_pipeline.py measures the trade-off.
+DEFAULT_PNG_LEVEL = 1
+# "libdeflate": "up"-filtered rows compressed by libdeflate, whose bytes are a function of its
+# input (the same in every process, on every CPU). "isal": the same rows by ISA-L's deflate
+# (mfsgen.common.isal_deflate), ~2x faster and the bytes of datasets made before libdeflate, but
+# about one compression in 29,000 comes out other bytes in another process (the decoded pixels
+# are the same): not the default, since the same manifest must give the same bytes whatever the
+# workers. "opencv": libpng + zlib through OpenCV, "up" filter. All three write standard 8-bit PNGs.
+PNG_ENCODERS = {"libdeflate": range(13), "isal": isal_deflate.LEVELS, "opencv": range(10)}
+DEFAULT_PNG_ENCODER = "libdeflate"
+
+
+_DEFLATES: dict[str, Deflate] = {"isal": isal_deflate.zlib_compress, "libdeflate": libdeflate_compress}
+
+
+def exr_deflate(encoder: str) -> Deflate:
+    """The zlib deflate (data, level) -> bytes of PXR24 chunks for a ``png_encoder``: ISA-L's for
+    ``isal``, libdeflate's otherwise."""
+    return _DEFLATES["isal" if encoder == "isal" else "libdeflate"]
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_FILTER_UP = 2
 
 
 def encode_exr(values: np.ndarray, compression: str = "zip", attributes: Mapping[str, float | str] | None = None) -> bytes:
@@ -140,13 +167,16 @@ def quantise_disparity(disparity: np.ndarray, step: float) -> np.ndarray:
     return rounded  # type: ignore[no-any-return]  # numpy's stubs type multiply(..., dtype=) as Any
 
 
-def encode_disparity(disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_PRECISION) -> bytes:
+def encode_disparity(
+    disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_PRECISION, encoder: str = DEFAULT_PNG_ENCODER
+) -> bytes:
     """Encode a disparity map as a float32 EXR (channel ``Y``) at a ``disparity_precision``.
 
     disparity: (H, W) float, pixels. ``exact``: the float32 map, ZIP. ``1/N``: the map rounded to
     multiples of 1/N (``quantise_disparity``; maximum error 1/(2N) px), then PXR24, which is
     lossless on those values while every |value| <= 65536/N px (256 px at 1/256), or ZIP when a
     value is larger. Either way any OpenEXR reader returns float32 values within 1/(2N) px.
+    encoder: the sample's ``png_encoder``, whose deflate PXR24 uses (``exr_deflate``).
     """
     step = disparity_step(precision)
     if step is None:
@@ -154,25 +184,8 @@ def encode_disparity(disparity: np.ndarray, precision: str = DEFAULT_DISPARITY_P
     # Rounding and PXR24's transform in one pass over the map (its values are quantise_disparity's).
     transformed = pxr24_planes(np.asarray(disparity), step)
     if transformed.largest <= step * 2**_PXR24_SIGNIFICANT_BITS:  # NaN and ±inf PXR24 keeps as they are
-        return transformed.encode(CHANNEL)
+        return transformed.encode(CHANNEL, deflate=exr_deflate(encoder))
     return encode_exr(transformed.values)  # ZIP: some value has more significant bits than PXR24 keeps
-
-
-# Encoding dominates CPU time after depth. Level 1 with the fixed "up" filter (instead of zlib level
-# 3 with adaptive filtering) halves the encode time and speeds up decoding in the loader by a
-# quarter, for files ~12 % larger; bench/bench_pipeline.py measures the trade-off.
-DEFAULT_PNG_LEVEL = 1
-# "opencv": libpng + zlib through OpenCV. "libdeflate": the same "up"-filtered rows compressed by
-# libdeflate, ~2x faster than zlib at a smaller size (bench/bench_encode.py); a standard PNG.
-# libdeflate, not ISA-L (faster still): ISA-L's deflate of the same rows came out a few bytes
-# different in about one process in 25 to 60 (the same in every call of that process; none of 80
-# with address randomisation off), which broke the same bytes whatever the workers. It is a match
-# or two among the first few hundred bytes (the Huffman tables alike), whatever fills ISA-L's
-# stream and level buffers and wherever they lie, with the same CPU dispatch (intel/isa-l#140).
-PNG_ENCODERS = {"opencv": range(10), "libdeflate": range(13)}
-DEFAULT_PNG_ENCODER = "libdeflate"
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_FILTER_UP = 2
 
 
 def _check_png_encoder(encoder: str, level: int) -> None:
@@ -189,7 +202,7 @@ def _png_chunk(kind: bytes, data: bytes) -> tuple[bytes, ...]:
     return struct.pack(">I", len(data)), kind, data, struct.pack(">I", crc)
 
 
-def _deflated_png(rows: np.ndarray, width: int, colour_type: int, level: int) -> bytes:
+def _deflated_png(rows: np.ndarray, width: int, colour_type: int, level: int, compress: Deflate) -> bytes:
     """An 8-bit PNG (one IDAT) of scanlines rows (H, W * channels) uint8, every row "up"-filtered."""
     height = rows.shape[0]
     filtered = np.empty((height, rows.shape[1] + 1), np.uint8)
@@ -197,24 +210,24 @@ def _deflated_png(rows: np.ndarray, width: int, colour_type: int, level: int) ->
     filtered[0, 1:] = rows[0]  # each byte minus the byte above it, mod 256; the first row as is
     np.subtract(rows[1:], rows[:-1], out=filtered[1:, 1:])
     header = struct.pack(">IIBBBBB", width, height, 8, colour_type, 0, 0, 0)
-    idat = bytes(deflate.zlib_compress(filtered, level))
+    idat = compress(filtered, level)
     return b"".join((_PNG_SIGNATURE, *_png_chunk(b"IHDR", header), *_png_chunk(b"IDAT", idat), *_png_chunk(b"IEND", b"")))
 
 
 def encode_png(image: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: str = DEFAULT_PNG_ENCODER) -> bytes:
     """Encode an image as PNG bytes.
 
-    image: (H, W, 3) uint8 RGB, or (H, W) uint8 gray. level: compression level, zlib's 0-9 for
-    ``opencv``, libdeflate's 0-12 for ``libdeflate``. encoder: a key of ``PNG_ENCODERS``; both write 8-bit
-    PNGs with every row "up"-filtered.
+    image: (H, W, 3) uint8 RGB, or (H, W) uint8 gray. level: compression level, ISA-L's 0-3 for
+    ``isal``, libdeflate's 0-12 for ``libdeflate``, zlib's 0-9 for ``opencv``. encoder: a key of
+    ``PNG_ENCODERS``; each writes 8-bit PNGs with every row "up"-filtered.
     """
     if image.dtype != np.uint8 or image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
         raise ValueError(f"PNG encoder takes (H, W[, 3]) uint8, got {image.dtype} {image.shape}")
     _check_png_encoder(encoder, level)
-    if encoder == "libdeflate":
+    if encoder in _DEFLATES:
         height, width = image.shape[:2]
         rows = np.ascontiguousarray(image).reshape(height, -1)
-        return _deflated_png(rows, width, 2 if image.ndim == 3 else 0, int(level))
+        return _deflated_png(rows, width, 2 if image.ndim == 3 else 0, int(level), _DEFLATES[encoder])
     pixels = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image
     params = [cv2.IMWRITE_PNG_COMPRESSION, int(level), cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
     ok, buffer = cv2.imencode(".png", pixels, params)
@@ -228,7 +241,7 @@ def encode_mask(covered: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: st
 
     covered: (H, W) bool. 8-bit, not 1-bit: a 1-bit PNG would be a few KiB smaller, but Pillow (and
     so Hugging Face ``datasets``) reads it as mode "1", True/False instead of 255/0. Up-filtered runs
-    of 255 compress to a few KiB either way (~0.2 ms at 640x480, measured with ISA-L, the encoder before libdeflate).
+    of 255 compress to a few KiB either way (~0.2 ms at 640x480 with ISA-L).
     """
     covered = np.asarray(covered)
     if covered.dtype != np.bool_ or covered.ndim != 2:
@@ -261,7 +274,7 @@ def encode_confidence(confidence: np.ndarray, level: int = DEFAULT_PNG_LEVEL) ->
     """Encode a confidence map as a 16-bit grey PNG: round(confidence * 65535).
 
     confidence: (H, W) float in [0, 1] (NaN is an error). level: zlib's 0-9. Written by OpenCV
-    (libpng, up filter): the libdeflate writer here is 8-bit only.
+    (libpng, up filter): the ISA-L and libdeflate writers here are 8-bit only.
     """
     values = np.asarray(confidence, dtype=np.float32)
     if values.ndim != 2 or not np.isfinite(values).all() or values.min(initial=0) < 0 or values.max(initial=0) > 1:

@@ -1,4 +1,4 @@
-"""A single-channel float32 OpenEXR file with PXR24 compression, deflated by libdeflate.
+"""A single-channel float32 OpenEXR file with PXR24 compression, deflated by libdeflate or ISA-L.
 
 Why by hand: OpenEXR's Python binding offers no choice of deflate level or implementation, and its
 PXR24 spends 3-6 ms of a 640x480 sample in zlib (about a quarter of the CPU budget per sample once
@@ -7,18 +7,20 @@ attributes, a table of chunk offsets, chunks of 16 scanlines) and the PXR24 tran
 integer arithmetic, so the bytes below are a standard scanline EXR that OpenEXR, OpenCV and every
 other reader opens; tests/common/test_pxr24.py decodes them with OpenEXR and compares every value
 with OpenEXR's own PXR24 writer. Deflate is libdeflate's level 1, whose output is a function of
-its input (ISA-L's, faster still, differed by a few bytes in about one worker process in 25).
+its input, or ISA-L's (``mfsgen.common.isal_deflate``) with ``png_encoder: isal``.
 """
 
 from __future__ import annotations
 
 import struct
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
-import deflate
+import deflate as libdeflate
 import numpy as np
 from numba import njit
+
+Deflate = Callable[[np.ndarray, int], bytes]  # a zlib stream of an array's bytes at a level
 
 _MAGIC = 20000630
 _VERSION = 2  # single-part scanline file, short attribute names
@@ -26,6 +28,11 @@ _PXR24 = 5  # OpenEXR's Compression enum
 _FLOAT = 2  # OpenEXR's PixelType enum
 _LINES_PER_CHUNK = 16  # fixed for PXR24
 _DEFLATE_LEVEL = 1
+
+
+def libdeflate_compress(data: np.ndarray, level: int) -> bytes:
+    """libdeflate's zlib stream of an array's bytes (a ``Deflate``)."""
+    return bytes(libdeflate.zlib_compress(data, level))
 
 
 def _attribute(name: str, kind: str, value: bytes) -> bytes:
@@ -116,9 +123,16 @@ class Pxr24Planes:
     planes: np.ndarray
     largest: float
 
-    def encode(self, channel: str = "Y", attributes: Mapping[str, float | str] | None = None) -> bytes:
+    def encode(
+        self,
+        channel: str = "Y",
+        attributes: Mapping[str, float | str] | None = None,
+        deflate: Deflate | None = None,
+    ) -> bytes:
         """EXR bytes of the one channel; attributes: extra header attributes (name -> text or
-        number; a number is stored as a 32-bit float)."""
+        number; a number is stored as a 32-bit float); deflate: each chunk's zlib compression
+        (libdeflate's by default)."""
+        deflate = deflate or libdeflate_compress
         height, width = self.values.shape
         header = _header(channel, width, height, attributes or {})
         starts = range(0, height, _LINES_PER_CHUNK)
@@ -126,7 +140,7 @@ class Pxr24Planes:
         offsets: list[int] = []
         parts: list[bytes] = []
         for y in starts:
-            data = bytes(deflate.zlib_compress(self.planes[y : y + _LINES_PER_CHUNK], _DEFLATE_LEVEL))
+            data = deflate(self.planes[y : y + _LINES_PER_CHUNK], _DEFLATE_LEVEL)
             uncompressed = self.values[y : y + _LINES_PER_CHUNK]
             if len(data) >= uncompressed.nbytes:
                 data = uncompressed.tobytes()  # readers take a chunk of the raw size as stored as is

@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 # The modules whose code makes a shard's bytes (decoding, depth, warps, PNG/EXR, parquet).
-BYTE_MAKERS = ("numpy", "cv2", "onnxruntime", "numba", "deflate", "OpenEXR", "pyarrow", "PIL")
+BYTE_MAKERS = ("numpy", "cv2", "onnxruntime", "numba", "isal", "deflate", "OpenEXR", "pyarrow", "PIL")
 # mfsgen's own files that make bytes: its code and its data (the zoo, the built-in model); not what
 # else a checkout's folder may hold (an editor's backup, a note), which a wheel's install lacks.
 PACKAGE_SUFFIXES = (".py", ".yaml", ".onnx")

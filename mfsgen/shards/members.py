@@ -48,7 +48,7 @@ def _encode_rgb(image: np.ndarray, options: EncodeOptions) -> bytes:
 
 
 def _encode_disparity(disparity: np.ndarray, options: EncodeOptions) -> bytes:
-    return encode_disparity(disparity, options.disparity_precision)
+    return encode_disparity(disparity, options.disparity_precision, options.png_encoder)
 
 
 def _encode_mask(covered: np.ndarray, options: EncodeOptions) -> bytes:

@@ -39,17 +39,18 @@ from mfsgen.synthesis.methods import recorded_settings
 class EncodeSettings:
     """How members are stored (docs/ARCHITECTURE.md, "Output layout")."""
 
-    png_encoder: Literal["libdeflate", "opencv"] = setting(
+    png_encoder: Literal["libdeflate", "isal", "opencv"] = setting(
         DEFAULT_PNG_ENCODER,
-        help="PNG encoder: libdeflate (rows up-filtered, libdeflate's deflate; ~2x faster than opencv, smaller) or "
-        "opencv (libpng + zlib, up filter; byte-identical to earlier datasets)",
+        help="PNG encoder: libdeflate (rows up-filtered, libdeflate's deflate; the same bytes in every process), isal "
+        "(the same rows by ISA-L, also the EXRs' deflate: ~2x faster, the bytes of datasets made before libdeflate, but "
+        "about one compression in 29,000 gives other bytes in another process) or opencv (libpng + zlib, up filter)",
     )
     png_level: int = setting(
         DEFAULT_PNG_LEVEL,
         minimum=0,
         maximum=12,
-        help="PNG compression level: libdeflate's 0-12 with png_encoder libdeflate, zlib's 0-9 with opencv "
-        "(1 with the up filter: fast, ~6 % larger than zlib's level 3)",
+        help="PNG compression level: ISA-L's 0-3 with png_encoder isal, libdeflate's 0-12 with libdeflate, zlib's 0-9 "
+        "with opencv (1 with the up filter: fast, ~6 % larger than zlib's level 3)",
     )
     disparity_precision: str = setting(
         DEFAULT_DISPARITY_PRECISION,

@@ -26,21 +26,24 @@ def random_rgb(height, width, seed=0):
     return np.random.default_rng(seed).integers(0, 256, (height, width, 3), dtype=np.uint8)
 
 
-@pytest.mark.parametrize("level", [0, 1, 6, 12])
+@pytest.mark.parametrize(
+    ("encoder", "level"),
+    [("libdeflate", 0), ("libdeflate", 1), ("libdeflate", 6), ("libdeflate", 12), *(("isal", level) for level in range(4))],
+)
 @pytest.mark.parametrize(("height", "width"), [(1, 1), (7, 13), (48, 64)])
-def test_libdeflate_png_round_trips_through_opencv_and_pillow(level, height, width):
+def test_deflated_png_round_trips_through_opencv_and_pillow(encoder, level, height, width):
     image = random_rgb(height, width, seed=level)
     image[:, : width // 2] = (10, 200, 30)  # a flat part, so the deflate stream has matches
-    data = encode_png(image, level, "libdeflate")
+    data = encode_png(image, level, encoder)
     np.testing.assert_array_equal(decode_rgb(data), image)
     np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(data))), image)
     gray = image[..., 1].copy()
     np.testing.assert_array_equal(
-        cv2.imdecode(np.frombuffer(encode_png(gray, level, "libdeflate"), np.uint8), cv2.IMREAD_UNCHANGED), gray
+        cv2.imdecode(np.frombuffer(encode_png(gray, level, encoder), np.uint8), cv2.IMREAD_UNCHANGED), gray
     )
 
 
-@pytest.mark.parametrize("encoder", ["opencv", "libdeflate"])
+@pytest.mark.parametrize("encoder", ["opencv", "libdeflate", "isal"])
 @pytest.mark.parametrize("width", [1, 8, 13, 64])
 def test_mask_round_trips_at_any_width(encoder, width):
     covered = np.random.default_rng(width).random((9, width)) > 0.3
@@ -55,13 +58,18 @@ def test_mask_round_trips_at_any_width(encoder, width):
 def test_masks_are_eight_bit_and_opencv_s_are_today_s_bytes():
     covered = np.zeros((40, 50), bool)
     covered[:, :44] = True
-    assert encode_mask(covered, 1, "libdeflate")[24] == 8  # IHDR bit depth
+    assert encode_mask(covered, 1, "libdeflate")[24] == encode_mask(covered, 1, "isal")[24] == 8  # IHDR bit depth
     assert encode_mask(covered, 1, "opencv") == encode_png(covered.astype(np.uint8) * 255, 1, "opencv")
 
 
 @pytest.mark.parametrize(
     ("encoder", "level", "message"),
-    [("libdeflate", 13, "libdeflate.*0-12"), ("opencv", 10, "opencv.*0-9"), ("fpng", 1, "encoder must be")],
+    [
+        ("libdeflate", 13, "libdeflate.*0-12"),
+        ("isal", 4, "isal.*0-3"),
+        ("opencv", 10, "opencv.*0-9"),
+        ("fpng", 1, "encoder must be"),
+    ],
 )
 def test_bad_encoder_or_level_raises(encoder, level, message):
     with pytest.raises(ValueError, match=message):
@@ -147,3 +155,11 @@ def test_pfm_headers_with_lf_or_crlf_line_endings(newline, first_byte):
     assert encode_pfm(values) == b"Pf\n4 3\n-1\n" + body
     with pytest.raises(ValueError, match="truncated"):
         decode_pfm(data[:-1])
+
+
+def test_pxr24_disparity_decodes_alike_with_either_deflate():
+    disparity = ndi.gaussian_filter(np.random.default_rng(3).random((37, 53)) * 90, 2).astype(np.float32)
+    by_isal, by_libdeflate = (encode_disparity(disparity, "1/256", encoder) for encoder in ("isal", "libdeflate"))
+    assert by_isal != by_libdeflate  # each chunk deflated by the encoder's library
+    np.testing.assert_array_equal(decode_exr(by_isal), decode_exr(by_libdeflate))
+    np.testing.assert_array_equal(decode_exr(by_isal), quantise_disparity(disparity, 1 / 256))

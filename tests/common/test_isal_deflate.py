@@ -1,0 +1,106 @@
+"""ISA-L's deflate at one stream address (mfsgen.common.isal_deflate): isal_zlib.compress's bytes,
+whatever the stream held, wherever the input lies, from threads and forked processes alike.
+(Either may differ for about one compression of a photo in 29,000 between processes: the
+comparisons with isal_zlib are on inputs that small, the rest within one process.)"""
+
+import ctypes
+import hashlib
+import multiprocessing
+import subprocess
+import sys
+import threading
+import zlib
+
+import numpy as np
+import pytest
+import skimage.data
+from isal import isal_zlib
+
+from mfsgen.common import isal_deflate
+
+
+def up_filtered_rows() -> np.ndarray:
+    """A photo's rows as the PNG writer deflates them: (H, 1 + W * 3) uint8, filter byte 2 first."""
+    rows = skimage.data.astronaut()[:200].reshape(200, -1)
+    filtered = np.empty((200, rows.shape[1] + 1), np.uint8)
+    filtered[:, 0] = 2
+    filtered[0, 1:] = rows[0]
+    np.subtract(rows[1:], rows[:-1], out=filtered[1:, 1:])
+    return filtered
+
+
+@pytest.mark.parametrize("level", isal_deflate.LEVELS)
+def test_the_bytes_of_isal_zlib_compress_at_every_level(level):
+    rows = up_filtered_rows()
+    for data in (rows[:4], b"", b"x", np.random.default_rng(level).integers(0, 256, 300_000, dtype=np.uint8)):
+        assert isal_deflate.zlib_compress(data, level) == isal_zlib.compress(data, level)
+    for data in (rows, np.zeros(3_000_000, np.uint8)):  # level 0's static codes: an output larger than the first buffers
+        assert zlib.decompress(isal_deflate.zlib_compress(data, level)) == data.tobytes()
+
+
+def test_the_same_bytes_whatever_the_stream_held_or_where_the_input_lies():
+    rows = up_filtered_rows()
+    expected = isal_deflate.zlib_compress(rows)
+    ctypes.memset(isal_deflate.STREAM_ADDRESS, 0xAB, 1 << 18)  # the stream mapped by the first call
+    shifted = np.empty(rows.nbytes + 3, np.uint8)[3:]  # another address, not 4-byte aligned
+    shifted[:] = rows.reshape(-1)
+    assert isal_deflate.zlib_compress(shifted) == expected
+    isal_deflate.zlib_compress(np.zeros(5_000_000, np.uint8))  # a larger output buffer in between
+    assert isal_deflate.zlib_compress(rows) == expected
+
+
+def test_threads_share_the_one_stream():
+    rows = up_filtered_rows()
+    inputs = [np.roll(rows, shift, axis=1) for shift in range(8)]
+    expected = [isal_deflate.zlib_compress(data) for data in inputs]
+    results: dict[int, bytes] = {}
+
+    def compress(index: int) -> None:
+        results[index] = isal_deflate.zlib_compress(inputs[index])
+
+    threads = [threading.Thread(target=compress, args=(index,)) for index in range(8)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert [results[index] for index in range(8)] == expected
+
+
+def _digest(data: np.ndarray) -> str:
+    return hashlib.sha256(isal_deflate.zlib_compress(data)).hexdigest()
+
+
+def test_a_forked_process_keeps_the_mapping_and_the_bytes():
+    rows = up_filtered_rows()
+    isal_deflate.zlib_compress(rows)  # mapped before the fork
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        assert pool.apply(_digest, (rows,)) == _digest(rows)
+
+
+def test_an_address_in_use_is_a_clear_error():
+    script = f"""
+import ctypes, sys
+libc = ctypes.CDLL(None)
+libc.mmap.restype = ctypes.c_void_p
+libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
+assert libc.mmap({isal_deflate.STREAM_ADDRESS}, 4096, 3, 0x22 | 0x100000, -1, 0) == {isal_deflate.STREAM_ADDRESS}
+from mfsgen.common import isal_deflate
+try:
+    isal_deflate.zlib_compress(b"abc")
+except RuntimeError as error:
+    print(error)
+"""
+    printed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert f"at {isal_deflate.STREAM_ADDRESS:#x}, which this process has in use" in printed
+    assert "png_encoder: libdeflate" in printed
+
+
+def test_another_stream_layout_is_refused_before_any_byte():
+    buffer = ctypes.create_string_buffer(64)
+    with pytest.raises(RuntimeError, match="another isal_zstream layout"):
+        isal_deflate._check_layout(lambda address: None, ctypes.addressof(buffer))  # an init that sets nothing
+
+
+def test_levels_outside_isa_l_s_are_refused():
+    with pytest.raises(ValueError, match="levels are 0-3, got 4"):
+        isal_deflate.zlib_compress(b"abc", 4)
