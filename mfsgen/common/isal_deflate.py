@@ -8,7 +8,7 @@ the same Huffman tables (intel/isa-l#140 asks for deterministic compression). Me
 mfsgen on 30 photos' up-filtered 640x480 rows: which inputs come out different is a fixed function
 of the stream's address in 64 KiB steps (about 40 of the 65,536 steps of one 4 GiB range for the
 most sensitive photo, the same in every process), and not of the input's or the output's address
-(65,536 placements of each) nor of what the stream's memory or the bytes around the input held.
+(32,768 placements of each, one photo) nor of what the stream's memory or the bytes around the input held.
 With the stream mapped at ``STREAM_ADDRESS`` in every process, 2 of 1,919 fresh processes still
 gave other bytes for one photo (python-isal: 3 of 1,600), for a reason not found: about one
 compression in 29,000. So this is not the default encoder (the same manifest must give the same
