@@ -9,6 +9,7 @@ from typing import Any, Literal
 import numpy as np
 
 from mfsgen import __version__
+from mfsgen.common import isal_deflate
 from mfsgen.common.codecs import (
     DEFAULT_DISPARITY_PRECISION,
     DEFAULT_PNG_ENCODER,
@@ -109,6 +110,18 @@ class EncodeStep(SampleStep):
     Settings = EncodeSettings
     needs = _needs(m for m in MEMBERS if not m.optional)
     gives = ("members", "record")
+
+    @classmethod
+    def problems(cls, settings: EncodeSettings) -> list[str]:
+        """``png_encoder: isal`` maps ISA-L's stream at one address (mfsgen.common.isal_deflate):
+        an address this process has in use, or an ISA-L of another layout, is named before any image."""
+        if settings.png_encoder != "isal":
+            return []
+        try:
+            isal_deflate.zlib_compress(b"")
+        except RuntimeError as error:
+            return [f"encode.png_encoder: {error}"]
+        return []
 
     def __init__(
         self,

@@ -584,3 +584,50 @@ def test_shard_indexes_are_snappy_and_the_merged_index_zstd(messy_run):
     shard_indexes = sorted((out / "shards").glob("*.parquet"))
     assert shard_indexes and {compression(p) for p in shard_indexes} == {"SNAPPY"}
     assert compression(out / "index.parquet") == "ZSTD"
+
+
+def test_the_isal_encoder_writes_the_same_pixels_and_records_itself(tmp_path):
+    folder = tmp_path / "photos"
+    write_photos(folder, 3)
+    outs = {}
+    for encoder in ("libdeflate", "isal"):
+        outs[encoder] = tmp_path / encoder
+        manifest = make_manifest([{"path": str(folder)}], outs[encoder], encode={"png_encoder": encoder})
+        assert run(manifest, progress=False)["ok"] == 3
+    decoded = {}
+    for encoder, out in outs.items():
+        members = {}
+        for path in sorted((out / "shards").glob("*.tar")):
+            with tarfile.open(path) as tar:
+                members |= {m.name: tar.extractfile(m).read() for m in tar.getmembers()}
+        decoded[encoder] = members
+    names = sorted(decoded["isal"])
+    assert names == sorted(decoded["libdeflate"]) and len(names) == 3 * len(FIELDS)
+    for name in names:
+        isal, libdeflate = decoded["isal"][name], decoded["libdeflate"][name]
+        if name.endswith(".png"):
+            assert isal != libdeflate  # each deflated by its own library ...
+            flags = cv2.IMREAD_UNCHANGED
+            np.testing.assert_array_equal(
+                cv2.imdecode(np.frombuffer(isal, np.uint8), flags), cv2.imdecode(np.frombuffer(libdeflate, np.uint8), flags)
+            )
+        elif name.endswith(".exr"):
+            np.testing.assert_array_equal(decode_exr(isal), decode_exr(libdeflate))  # ... to the same pixels
+        elif name.endswith(".json"):
+            assert json.loads(isal)["encode"]["png_encoder"] == "isal"
+
+
+def test_an_isal_encoder_that_cannot_map_its_stream_stops_the_run_before_any_image():
+    from mfsgen.common import isal_deflate
+
+    script = f"""
+import ctypes
+libc = ctypes.CDLL(None)
+libc.mmap.restype = ctypes.c_void_p
+libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
+assert libc.mmap({isal_deflate.STREAM_ADDRESS}, 4096, 3, 0x22 | 0x100000, -1, 0) == {isal_deflate.STREAM_ADDRESS}
+from mfsgen.shards.step import EncodeSettings, EncodeStep
+print(EncodeStep.problems(EncodeSettings(png_encoder="isal")), EncodeStep.problems(EncodeSettings()))
+"""
+    printed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert printed.startswith("['encode.png_encoder: the isal encoder needs") and printed.rstrip().endswith("[]")
