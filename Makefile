@@ -39,7 +39,7 @@ bench: venv
 	$(BIN)/python bench/bench_synthesis.py
 	$(BIN)/python bench/bench_fill.py
 	$(BIN)/python bench/bench_views.py
-	$(BIN)/python bench/bench_views.py --encoder isal
+	$(BIN)/python bench/bench_views.py --encoder libdeflate
 	$(BIN)/python bench/bench_inpaint_model.py --repeats 1
 	$(BIN)/python bench/bench_depth.py
 	$(BIN)/python bench/bench_confidence.py
@@ -52,7 +52,7 @@ bench: venv
 	$(BIN)/python bench/bench_ray.py
 	$(BIN)/python bench/bench_index_digest.py
 	$(BIN)/python bench/bench_against.py --size 640x480
-	$(BIN)/python bench/bench_against.py --size 640x480 --encoder isal
+	$(BIN)/python bench/bench_against.py --size 640x480 --encoder libdeflate
 
 # A smoke-scale Table 1 on a CPU (minutes): every pipeline's data, the same training budget each,
 # evaluated on the real Middlebury Motorcycle pair; writes out/table1-tiny/ (docs/evaluation.md).

@@ -33,14 +33,13 @@ EXR_COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "pxr24": OpenEXR.PXR24_COMPR
 # 3 with adaptive filtering) halves the encode time and speeds up decoding in the loader by a
 # quarter, for files ~12 % larger; bench/bench_pipeline.py measures the trade-off.
 DEFAULT_PNG_LEVEL = 1
-# "libdeflate": "up"-filtered rows compressed by libdeflate, whose bytes are a function of its
-# input (the same in every process, on every CPU). "isal": the same rows by ISA-L's deflate
-# (mfsgen.common.isal_deflate), ~2x faster and the bytes of datasets made before libdeflate, but
-# about one compression in 29,000 comes out other bytes in another process (the decoded pixels
-# are the same): not the default, since the same manifest must give the same bytes whatever the
-# workers. "opencv": libpng + zlib through OpenCV, "up" filter. All three write standard 8-bit PNGs.
+# "isal", the default: "up"-filtered rows compressed by ISA-L's deflate (mfsgen.common.isal_deflate,
+# its stream at one address so that its bytes are the same in every process), the bytes of
+# python-isal's isal_zlib.compress. "libdeflate": the same rows by libdeflate, about half as fast,
+# whose bytes are a function of the rows alone (on any CPU, at any address). "opencv": libpng + zlib
+# through OpenCV, "up" filter. All three write standard 8-bit PNGs.
 PNG_ENCODERS = {"libdeflate": range(13), "isal": isal_deflate.LEVELS, "opencv": range(10)}
-DEFAULT_PNG_ENCODER = "libdeflate"
+DEFAULT_PNG_ENCODER = "isal"
 
 
 _DEFLATES: dict[str, Deflate] = {"isal": isal_deflate.zlib_compress, "libdeflate": libdeflate_compress}

@@ -1,20 +1,32 @@
 """ISA-L's zlib deflate (``png_encoder: isal``): python-isal's bytes, at twice libdeflate's speed.
 
 Why by hand (ctypes on the ISA-L that python-isal bundles, instead of ``isal_zlib.compress``):
-ISA-L's level-1 deflate of the same bytes comes out different for some addresses of its stream
-structure (``struct isal_zstream``), which ``isal_zlib.compress`` keeps on the C stack, where
-address randomisation puts it somewhere else in every process: a match near the stream's start,
-the same Huffman tables (intel/isa-l#140 asks for deterministic compression). Measured outside
-mfsgen on 30 photos' up-filtered 640x480 rows: which inputs come out different is a fixed function
-of the stream's address in 64 KiB steps (about 40 of the 65,536 steps of one 4 GiB range for the
-most sensitive photo, the same in every process), and not of the input's or the output's address
-(32,768 placements of each, one photo) nor of what the stream's memory or the bytes around the input held.
-With the stream mapped at ``STREAM_ADDRESS`` in every process, 2 of 1,919 fresh processes still
-gave other bytes for one photo (python-isal: 3 of 1,600), for a reason not found: about one
-compression in 29,000. So this is not the default encoder (the same manifest must give the same
-bytes whatever the workers); it is for runs where a 2x faster deflate matters more than
-byte-for-byte repeats, and it reproduces datasets made with ISA-L before libdeflate. The decoded
-pixels are the same either way.
+ISA-L's level-1 deflate comes out different for some addresses of its stream structure
+(``struct isal_zstream``), which ``isal_zlib.compress`` keeps on the C stack, where address
+randomisation puts it somewhere else in every process (intel/isa-l#140 asks for deterministic
+compression). The cause is in the level-1 body (igzip/igzip_icf_body_h1_gr_bt.asm,
+``.write_first_byte``, run once per stream): the hash of the stream's third byte is computed from
+``rcx``, which at that point holds the stream's address (copied from the argument register at
+entry), shifted right by 16, instead of from the input. That byte is looked up and entered in
+hash slot ``crc32c(address >> 16) & hash_mask`` instead of its own, so the bytes are a function of
+that slot, which the address sets in 64 KiB steps. They differ from the usual ones where the slot
+is one the input's first bytes use, e.g. the third byte's own slot in a row that starts with a run
+of one byte ("up"-filtered rows under a flat top-left pixel): the third byte then matches the
+second at distance 1 instead of being a literal before a match at distance 2. Measured outside
+mfsgen on 48 photos' up-filtered 640x480 rows over 3,000 blocks: 6 (photo, block) pairs gave other
+bytes, each the same at two other blocks of that slot; 5 of the 6 photos start with such a run
+and were odd where the slot is their third byte's own.
+`tests/common/test_isal_deflate.py` checks the rule on a made-up row. The input's and the
+output's address, what the stream held and the bytes around the input (256 values before and
+after each of the 48 photos) do not matter.
+
+So the stream is mapped at ``STREAM_ADDRESS`` in every process, which fixes the slot, and this is
+the default encoder. Checked in 4,000 fresh processes, each compressing the rows of 48 photos
+(3,000 of them 90 PXR24 chunks of 30 photos' disparities too) and comparing with one process's
+bytes: none of the 462,000 compressions gave other bytes. Before the cause was known, 2 of 1,919
+processes had done so, one photo each (python-isal, the stream on the stack: 3 of 1,600); that did
+not come again. The bytes are those of ISA-L's x86-64 code (its aarch64 code is another): a
+cluster's workers must be the run's machine type (mfsgen.common.software).
 
 The field offsets below are ``struct isal_zstream``'s (include/igzip_lib.h) in the ISA-L that
 python-isal 1.9 bundles; ``_check_layout`` verifies them against ``isal_deflate_init`` before the
@@ -82,23 +94,25 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_new_lock_in_child)
 
 
-def _map_stream() -> int:
+def _map_stream(address: int = STREAM_ADDRESS) -> int:
+    """``address``, with ``_MAPPING_BYTES`` of fresh memory mapped there; RuntimeError when
+    this process has it in use (or is not POSIX)."""
     if os.name != "posix":
         raise RuntimeError("the isal encoder maps its stream with mmap (POSIX only); set encode.png_encoder: libdeflate")
     libc = ctypes.CDLL(None, use_errno=True)
     libc.mmap.restype = ctypes.c_void_p
     libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
     flags = _MAP_PRIVATE_ANONYMOUS | _MAP_FIXED_NOREPLACE
-    address = libc.mmap(STREAM_ADDRESS, _MAPPING_BYTES, _PROT_READ_WRITE, flags, -1, 0)
-    if address != STREAM_ADDRESS:
-        if address not in (None, ctypes.c_void_p(-1).value):
+    mapped = libc.mmap(address, _MAPPING_BYTES, _PROT_READ_WRITE, flags, -1, 0)
+    if mapped != address:
+        if mapped not in (None, ctypes.c_void_p(-1).value):
             libc.munmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
-            libc.munmap(address, _MAPPING_BYTES)
+            libc.munmap(mapped, _MAPPING_BYTES)
         raise RuntimeError(
-            f"the isal encoder needs {_MAPPING_BYTES} bytes of memory at {STREAM_ADDRESS:#x}, which this process "
+            f"the isal encoder needs {_MAPPING_BYTES} bytes of memory at {address:#x}, which this process "
             f"has in use ({os.strerror(ctypes.get_errno())}); set encode.png_encoder: libdeflate"
         )
-    return STREAM_ADDRESS
+    return address
 
 
 def _check_layout(deflate_init: Callable[[int], None], address: int) -> None:

@@ -29,13 +29,18 @@ def package_digest(package: Path) -> str:
 
 @functools.cache
 def software() -> dict[str, str]:
-    """This process's Python (major.minor: a patch release changes no bytes mfsgen writes), mfsgen
-    (its version and `package_digest`: two commits share a version) and the versions of
+    """This process's Python (major.minor: a patch release changes no bytes mfsgen writes), its
+    machine type (ISA-L, OpenCV and numba run other code on x86-64 and aarch64), mfsgen (its
+    version and `package_digest`: two commits share a version) and the versions of
     :data:`BYTE_MAKERS`, by name."""
     import mfsgen
 
     python = ".".join(platform.python_version_tuple()[:2])
-    found = {"python": python, "mfsgen": f"{mfsgen.__version__} (files {package_digest(Path(mfsgen.__file__).parent)})"}
+    found = {
+        "python": python,
+        "machine": platform.machine(),
+        "mfsgen": f"{mfsgen.__version__} (files {package_digest(Path(mfsgen.__file__).parent)})",
+    }
     for name in BYTE_MAKERS:
         try:
             found[name] = str(getattr(importlib.import_module(name), "__version__", "?"))

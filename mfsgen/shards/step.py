@@ -42,9 +42,9 @@ class EncodeSettings:
 
     png_encoder: Literal["libdeflate", "isal", "opencv"] = setting(
         DEFAULT_PNG_ENCODER,
-        help="PNG encoder: libdeflate (rows up-filtered, libdeflate's deflate; the same bytes in every process), isal "
-        "(the same rows by ISA-L, also the EXRs' deflate: ~2x faster, the bytes of datasets made before libdeflate, but "
-        "about one compression in 29,000 gives other bytes in another process) or opencv (libpng + zlib, up filter)",
+        help="PNG encoder: isal (rows up-filtered, ISA-L's deflate, also the EXRs'; its stream at one address, so the same "
+        "bytes in every process), libdeflate (the same rows by libdeflate: ~2x slower, bytes that depend on nothing "
+        "but the rows) or opencv (libpng + zlib, up filter)",
     )
     png_level: int = setting(
         DEFAULT_PNG_LEVEL,

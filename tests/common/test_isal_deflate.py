@@ -1,7 +1,8 @@
 """ISA-L's deflate at one stream address (mfsgen.common.isal_deflate): isal_zlib.compress's bytes,
 whatever the stream held, wherever the input lies, from threads and forked processes alike.
-(Either may differ for about one compression of a photo in 29,000 between processes: the
-comparisons with isal_zlib are on inputs that small, the rest within one process.)"""
+(isal_zlib.compress keeps its stream on the stack, so for an input whose first bytes use the hash
+slot its address picks, about one process in 8,192, it gives other bytes: see the module; the
+photo rows here do not start with a run of one byte, the commonest such input.)"""
 
 import ctypes
 import hashlib
@@ -104,3 +105,58 @@ def test_another_stream_layout_is_refused_before_any_byte():
 def test_levels_outside_isa_l_s_are_refused():
     with pytest.raises(ValueError, match="levels are 0-3, got 4"):
         isal_deflate.zlib_compress(b"abc", 4)
+
+
+def _crc32c_of_word(word: int) -> int:
+    """What x86's ``crc32 r32, r32`` gives from 0: the CRC-32C of the word's 4 bytes, no inversions."""
+    crc = 0
+    for byte in word.to_bytes(4, "little"):
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ (0x82F63B78 if crc & 1 else 0)
+    return crc
+
+
+LEVEL_1_HASH_MASK = 8191  # level 1's hash table (8 K entries), for inputs of 4 KiB and more
+
+
+def _garbage_slot(address: int) -> int:
+    """The hash slot ISA-L's level-1 body gives the stream's third byte (the module's docstring)."""
+    return _crc32c_of_word((address >> 16) & 0xFFFF_FFFF) & LEVEL_1_HASH_MASK
+
+
+def _compress_with_stream_at(address: int, data: np.ndarray) -> bytes:
+    """``zlib_compress``'s bytes with the stream mapped at ``address`` instead of STREAM_ADDRESS."""
+    opened = isal_deflate._open_stream()
+    isal_deflate._map_stream(address)
+    try:
+        stream = isal_deflate._Stream(address, (ctypes.c_char * 64).from_address(address), opened.deflate_init, opened.deflate)
+        return isal_deflate._deflate(stream, data, 1)
+    finally:
+        libc = ctypes.CDLL(None)
+        libc.munmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t]
+        libc.munmap(address, isal_deflate._MAPPING_BYTES)
+
+
+def _block_with_slot(slot: int, other_than: int) -> int:
+    """A 64 KiB-aligned address beside STREAM_ADDRESS whose garbage slot is ``slot``."""
+    for block in range(1, 1 << 20):
+        address = isal_deflate.STREAM_ADDRESS + (block << 16)
+        if address != other_than and _garbage_slot(address) == slot:
+            return address
+    raise AssertionError(f"no block with slot {slot}")
+
+
+def test_the_stream_address_matters_only_through_the_third_byte_s_hash_slot():
+    # A row that starts with a run of one byte: the third byte's slot decides whether it matches
+    # the second (distance 1) or is a literal before a match at distance 2.
+    data = up_filtered_rows().reshape(-1).copy()
+    data[1:41] = 0x42
+    run_slot = _crc32c_of_word(0x4242_4242) & LEVEL_1_HASH_MASK
+    fixed = isal_deflate.zlib_compress(data)
+    assert _garbage_slot(isal_deflate.STREAM_ADDRESS) != run_slot
+    same_slot = _block_with_slot(_garbage_slot(isal_deflate.STREAM_ADDRESS), isal_deflate.STREAM_ADDRESS)
+    assert _compress_with_stream_at(same_slot, data) == fixed
+    hit = _compress_with_stream_at(_block_with_slot(run_slot, isal_deflate.STREAM_ADDRESS), data)
+    assert hit != fixed, "ISA-L no longer hashes the stream's address: update isal_deflate's docstring"
+    assert zlib.decompress(hit) == zlib.decompress(fixed) == data.tobytes()

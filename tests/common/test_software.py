@@ -26,8 +26,11 @@ def test_the_package_digest_follows_code_and_data_only(tmp_path):
     assert package_digest(package) != before  # a moved file is another package
 
 
-def test_python_is_compared_by_major_minor():
+def test_python_is_compared_by_major_minor_and_the_machine_by_its_type():
     here = software()
     assert here["python"] == ".".join(platform.python_version_tuple()[:2])
+    assert here["machine"] == platform.machine()
+    other = "aarch64" if here["machine"] != "aarch64" else "x86_64"
+    assert differences(here, {**here, "machine": other}) == [f"machine {other} here, {here['machine']} in the run"]
     assert differences(here, {**here, "numpy": "1.0"}) == [f"numpy 1.0 here, {here['numpy']} in the run"]
     assert differences(here, dict(here)) == []

@@ -38,7 +38,7 @@ def test_defaults_are_filled():
     }
     assert resolved["pipeline"] == "mfs"
     assert resolved["encode"] == {
-        "png_encoder": "libdeflate",
+        "png_encoder": "isal",
         "png_level": 1,
         "disparity_precision": "1/256",
         "optional_members": [],
