@@ -107,7 +107,7 @@ class SampleViews:
     def right_disparity(self) -> np.ndarray:
         if self._right_disparity is not None:
             return self._right_disparity
-        return warp_with_zbuffer(self.left, self.disparity).right_disparity
+        return warp_with_zbuffer(self.left, self.disparity, count_collisions=False).right_disparity
 
 
 # The producers are named functions, not lambdas: a loader item's members travel with the dataset

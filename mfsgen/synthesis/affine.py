@@ -109,7 +109,7 @@ def affine_warp(image: np.ndarray, s_top: float, s_bottom: float, min_size: tupl
     if crop >= width:
         raise SampleError("synthesis.too_narrow", f"an affine shift of {crop} px leaves nothing of a {width} px wide image")
     disparity = np.repeat(row_disparity(height, s_top, s_bottom)[:, None], width, axis=1)
-    warp = warp_with_zbuffer(image, disparity)
+    warp = warp_with_zbuffer(image, disparity, count_collisions=False)
     kept = width - crop
     return AffineWarp(
         left=np.ascontiguousarray(image[:, :kept]),

@@ -227,7 +227,7 @@ def paste(base: AffineWarp, patches: list[Patch]) -> PastedScene:
         left[band][mask] = patch.image[band][mask]
         disparity[band][mask] = patch.disparity
         layer_left[band][mask] = index
-        shifted = warp_with_zbuffer(patch.image[band], np.full(mask.shape, patch.disparity, np.float32))
+        shifted = warp_with_zbuffer(patch.image[band], np.full(mask.shape, patch.disparity, np.float32), count_collisions=False)
         source = np.floor(columns + patch.disparity + 0.5).astype(np.int64)
         mask_right = mask[:, np.minimum(source, width - 1)] & (source < width) & shifted.covered
         right[band][mask_right] = shifted.right[mask_right]

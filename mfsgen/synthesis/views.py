@@ -78,7 +78,7 @@ def make_views(
     """
     views = []
     for baseline in baselines:
-        warp = warp_with_zbuffer(image, disparity, discontinuity=discontinuity, baseline=baseline)
+        warp = warp_with_zbuffer(image, disparity, discontinuity=discontinuity, baseline=baseline, count_collisions=False)
         filled = float(fill_stats(fill_name, warp.covered)["filled_fraction"])
         hole_fraction = 1.0 - np.count_nonzero(warp.covered) / warp.covered.size
         views.append(ExtraView(baseline, fill(warp), warp.covered, warp.right_disparity, float(hole_fraction), filled))

@@ -37,7 +37,8 @@ class WarpResult(NamedTuple):
     """right: (H, W, 3) uint8, 0 where not covered. covered: (H, W) bool, right-view pixels reached
     by warped left pixels. right_disparity: (H, W) float32 pixels, disparity seen from the right view
     (0 where not covered). collisions: number of left pixels hidden in the right view by a nearer
-    surface (landing inside the view where the winner is more than ``discontinuity`` px nearer)."""
+    surface (landing inside the view where the winner is more than ``discontinuity`` px nearer);
+    0 when the warp was asked not to count them."""
 
     right: np.ndarray
     covered: np.ndarray
@@ -53,9 +54,10 @@ _HALF = _ONE >> 1
 
 
 @njit(cache=True, nogil=True)
-def _warp_rows(image, disparity, discontinuity, scale, right, covered, right_disparity):
+def _warp_rows(image, disparity, discontinuity, scale, count_collisions, right, covered, right_disparity):
     """The warp of every row (``warp_with_zbuffer``'s arrays filled in place); returns the
-    number of collisions. One z-buffer, reused by each row: the stages below fill it in turn."""
+    number of collisions (0 unless ``count_collisions``: a pass of its own over every row). One
+    z-buffer, reused by each row: the stages below fill it in turn."""
     height, width = disparity.shape
     depth = np.empty(width, np.float64)  # z-buffer: disparity of the current winner
     source = np.empty(width, np.int32)  # left-image column the winner interpolates from ...
@@ -68,7 +70,8 @@ def _warp_rows(image, disparity, discontinuity, scale, right, covered, right_dis
         n_ends = _splat_row(row, discontinuity, scale, depth, source, weight, ends)
         _cover_surface_ends(row, scale, ends, n_ends, depth, source, weight)
         _shade_row(image[y], depth, source, weight, right[y], covered[y], right_disparity[y])
-        collisions += _row_collisions(row, scale, depth, discontinuity)
+        if count_collisions:
+            collisions += _row_collisions(row, scale, depth, discontinuity)
     return collisions
 
 
@@ -204,7 +207,12 @@ def _check_inputs(image: np.ndarray, disparity: np.ndarray, discontinuity: float
 
 
 def warp_with_zbuffer(
-    image: np.ndarray, disparity: np.ndarray, *, discontinuity: float = DEFAULT_DISCONTINUITY, baseline: float = 1.0
+    image: np.ndarray,
+    disparity: np.ndarray,
+    *,
+    discontinuity: float = DEFAULT_DISCONTINUITY,
+    baseline: float = 1.0,
+    count_collisions: bool = True,
 ) -> WarpResult:
     """Forward-warp ``image`` by ``disparity`` with z-buffered collisions.
 
@@ -216,7 +224,8 @@ def warp_with_zbuffer(
     the units of ``disparity``: the returned right-view disparity is ``disparity`` carried to the
     view, and neighbours are one surface in every view alike. A negative baseline, a view on the
     left, is the mirror image's warp mirrored back (the nearer surface still wins), through
-    mirrored views of the arrays rather than copies.
+    mirrored views of the arrays rather than copies. count_collisions: False skips counting them
+    (a sixth of the warp's time), for callers that do not report them.
     Returns a ``WarpResult`` (right image, coverage, right-view disparity, collision count).
     """
     if not (math.isfinite(baseline) and baseline != 0):
@@ -230,7 +239,8 @@ def warp_with_zbuffer(
     if baseline < 0:
         arrays = [array[:, ::-1] for array in arrays]
     source, source_disparity, *outputs = arrays
-    collisions = _warp_rows(source, source_disparity, float(discontinuity), float(abs(baseline)), *outputs)
+    scale = float(abs(baseline))
+    collisions = _warp_rows(source, source_disparity, float(discontinuity), scale, count_collisions, *outputs)
     return WarpResult(right, covered, right_disparity, int(collisions))
 
 
@@ -244,7 +254,7 @@ def forward_warp(
     Returns (right (H, W, 3) uint8, covered (H, W) bool). Uncovered pixels (holes) are 0 in
     ``right``; use ``covered``, never the colour, to find them. See ``warp_with_zbuffer``.
     """
-    result = warp_with_zbuffer(image, disparity, discontinuity=discontinuity)
+    result = warp_with_zbuffer(image, disparity, discontinuity=discontinuity, count_collisions=False)
     return result.right, result.covered
 
 

@@ -627,7 +627,7 @@ libc.mmap.restype = ctypes.c_void_p
 libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
 assert libc.mmap({isal_deflate.STREAM_ADDRESS}, 4096, 3, 0x22 | 0x100000, -1, 0) == {isal_deflate.STREAM_ADDRESS}
 from mfsgen.shards.step import EncodeSettings, EncodeStep
-print(EncodeStep.problems(EncodeSettings(png_encoder="isal")), EncodeStep.problems(EncodeSettings()))
+print(EncodeStep.problems(EncodeSettings()), EncodeStep.problems(EncodeSettings(png_encoder="libdeflate")))
 """
     printed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
     assert printed.startswith("['encode.png_encoder: the isal encoder needs") and printed.rstrip().endswith("[]")

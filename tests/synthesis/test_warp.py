@@ -337,3 +337,15 @@ def test_left_occlusion_marks_hidden_and_out_of_frame_pixels():
     # the block lands on right columns 5-8 and hides the background pixels that land there
     # (left columns 6-9); column 0 lands outside the right view
     assert occluded[0].nonzero()[0].tolist() == [0, 6, 7, 8, 9]
+
+
+@pytest.mark.parametrize("baseline", [1.0, -1.5])
+def test_a_warp_that_does_not_count_collisions_warps_the_same(baseline):
+    image = textured_image(20, 120)
+    disparity = np.full((20, 120), 10.0, np.float32)
+    disparity[5:15, 50:80] = 30.0  # a nearer plane: the background behind it collides
+    counted = warp_with_zbuffer(image, disparity, baseline=baseline)
+    uncounted = warp_with_zbuffer(image, disparity, baseline=baseline, count_collisions=False)
+    assert counted.collisions > 0 and uncounted.collisions == 0
+    for field in ("right", "covered", "right_disparity"):
+        np.testing.assert_array_equal(getattr(uncounted, field), getattr(counted, field))

@@ -93,7 +93,7 @@ def right_disparity(left: np.ndarray, disparity: np.ndarray, discontinuity: floa
     (mfs, affine, superpixels) this is the warp's own right-view disparity, the ``disp_right.exr``
     member, up to the stored disparity's rounding. Returns (H, W) float32, pixels.
     """
-    warped = warp_with_zbuffer(left, disparity, discontinuity=discontinuity)
+    warped = warp_with_zbuffer(left, disparity, discontinuity=discontinuity, count_collisions=False)
     return np.where(warped.covered, warped.right_disparity, np.nan).astype(np.float32)
 
 
