@@ -68,7 +68,7 @@ def test_optional_members_come_from_their_producers_in_the_members_table(monkeyp
     disparity[4:8, 6:12] = 6.0
     warp = warp_with_zbuffer(left, disparity)
     calls = []
-    monkeypatch.setattr(members, "warp_with_zbuffer", lambda *a: calls.append(1) or warp_with_zbuffer(*a))
+    monkeypatch.setattr(members, "warp_with_zbuffer", lambda *a, **k: calls.append(1) or warp_with_zbuffer(*a, **k))
     confidence = rng.random((12, 20), dtype=np.float32)
     views = members.SampleViews(
         left, disparity, warp.covered, None, {"depth_confidence": confidence}
