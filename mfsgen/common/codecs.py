@@ -34,8 +34,8 @@ EXR_COMPRESSIONS = {"zip": OpenEXR.ZIP_COMPRESSION, "pxr24": OpenEXR.PXR24_COMPR
 # quarter, for files ~12 % larger; bench/bench_pipeline.py measures the trade-off.
 DEFAULT_PNG_LEVEL = 1
 # "isal", the default: "up"-filtered rows compressed by ISA-L's deflate (mfsgen.common.isal_deflate,
-# its stream at one address so that its bytes are the same in every process), the bytes of
-# python-isal's isal_zlib.compress. "libdeflate": the same rows by libdeflate, about half as fast,
+# its stream at one address so that its bytes are the same in every process), the bytes
+# python-isal's isal_zlib.compress gives in most processes. "libdeflate": the same rows by libdeflate, about half as fast,
 # whose bytes are a function of the rows alone (on any CPU, at any address). "opencv": libpng + zlib
 # through OpenCV, "up" filter. All three write standard 8-bit PNGs.
 PNG_ENCODERS = {"libdeflate": range(13), "isal": isal_deflate.LEVELS, "opencv": range(10)}

@@ -138,11 +138,11 @@ def _compress_with_stream_at(address: int, data: np.ndarray) -> bytes:
         libc.munmap(address, isal_deflate._MAPPING_BYTES)
 
 
-def _block_with_slot(slot: int, other_than: int) -> int:
-    """A 64 KiB-aligned address beside STREAM_ADDRESS whose garbage slot is ``slot``."""
-    for block in range(1, 1 << 20):
+def _block_with_slot(slot: int) -> int:
+    """A 64 KiB-aligned address beyond the module's own mapping whose garbage slot is ``slot``."""
+    for block in range(isal_deflate._MAPPING_BYTES // (1 << 16) + 1, 1 << 20):
         address = isal_deflate.STREAM_ADDRESS + (block << 16)
-        if address != other_than and _garbage_slot(address) == slot:
+        if _garbage_slot(address) == slot:
             return address
     raise AssertionError(f"no block with slot {slot}")
 
@@ -155,8 +155,8 @@ def test_the_stream_address_matters_only_through_the_third_byte_s_hash_slot():
     run_slot = _crc32c_of_word(0x4242_4242) & LEVEL_1_HASH_MASK
     fixed = isal_deflate.zlib_compress(data)
     assert _garbage_slot(isal_deflate.STREAM_ADDRESS) != run_slot
-    same_slot = _block_with_slot(_garbage_slot(isal_deflate.STREAM_ADDRESS), isal_deflate.STREAM_ADDRESS)
+    same_slot = _block_with_slot(_garbage_slot(isal_deflate.STREAM_ADDRESS))
     assert _compress_with_stream_at(same_slot, data) == fixed
-    hit = _compress_with_stream_at(_block_with_slot(run_slot, isal_deflate.STREAM_ADDRESS), data)
+    hit = _compress_with_stream_at(_block_with_slot(run_slot), data)
     assert hit != fixed, "ISA-L no longer hashes the stream's address: update isal_deflate's docstring"
     assert zlib.decompress(hit) == zlib.decompress(fixed) == data.tobytes()
