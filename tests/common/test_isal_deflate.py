@@ -7,8 +7,6 @@ photo rows here do not start with a run of one byte, the commonest such input.)"
 import ctypes
 import hashlib
 import multiprocessing
-import subprocess
-import sys
 import threading
 import zlib
 
@@ -18,6 +16,7 @@ import skimage.data
 from isal import isal_zlib
 
 from mfsgen.common import isal_deflate
+from tests.helpers.isal import printed_with_the_stream_address_taken
 
 
 def up_filtered_rows() -> np.ndarray:
@@ -79,19 +78,13 @@ def test_a_forked_process_keeps_the_mapping_and_the_bytes():
 
 
 def test_an_address_in_use_is_a_clear_error():
-    script = f"""
-import ctypes, sys
-libc = ctypes.CDLL(None)
-libc.mmap.restype = ctypes.c_void_p
-libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
-assert libc.mmap({isal_deflate.STREAM_ADDRESS}, 4096, 3, 0x22 | 0x100000, -1, 0) == {isal_deflate.STREAM_ADDRESS}
+    printed = printed_with_the_stream_address_taken("""
 from mfsgen.common import isal_deflate
 try:
     isal_deflate.zlib_compress(b"abc")
 except RuntimeError as error:
     print(error)
-"""
-    printed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+""")
     assert f"at {isal_deflate.STREAM_ADDRESS:#x}, which this process has in use" in printed
     assert "png_encoder: libdeflate" in printed
 

@@ -23,6 +23,7 @@ from mfsgen.common.codecs import decode_exr
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import RunError, run
 from mfsgen.shards.members import FIELDS
+from tests.helpers.isal import printed_with_the_stream_address_taken
 from tests.helpers.onnx_models import FOCAL_OUTPUT_SPEC, METRIC_WITHOUT_FOCAL_SPEC, NAN_ON_BLACK_SPEC
 from tests.helpers.photos import photo, write_messy_folder, write_photos
 from tests.helpers.shards import disparity_tolerance
@@ -618,16 +619,8 @@ def test_the_isal_encoder_writes_the_same_pixels_and_records_itself(tmp_path):
 
 
 def test_an_isal_encoder_that_cannot_map_its_stream_stops_the_run_before_any_image():
-    from mfsgen.common import isal_deflate
-
-    script = f"""
-import ctypes
-libc = ctypes.CDLL(None)
-libc.mmap.restype = ctypes.c_void_p
-libc.mmap.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_long]
-assert libc.mmap({isal_deflate.STREAM_ADDRESS}, 4096, 3, 0x22 | 0x100000, -1, 0) == {isal_deflate.STREAM_ADDRESS}
+    printed = printed_with_the_stream_address_taken("""
 from mfsgen.shards.step import EncodeSettings, EncodeStep
 print(EncodeStep.problems(EncodeSettings()), EncodeStep.problems(EncodeSettings(png_encoder="libdeflate")))
-"""
-    printed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+""")
     assert printed.startswith("['encode.png_encoder: the isal encoder needs") and printed.rstrip().endswith("[]")
