@@ -232,11 +232,29 @@ class StereoModel(OnnxNetwork[BoundStereoSpec]):
         try:
             output = self.run({"left": self._tensor(left, canvas), "right": self._tensor(right, canvas)}, ["disparity"])[0]
         except Exception as error:  # onnxruntime raises its own Fail/InvalidArgument types
-            raise ValueError(f"{self.path} failed on a {canvas[0]}x{canvas[1]} input: {error}") from error
+            raise ValueError(f"{self.path} failed on a {canvas[0]}x{canvas[1]} input: {error}{_stride_hint(canvas)}") from error
         disparity = split_maps(output, 1)[0].astype(np.float32)
         if self.spec.sign == "negative":
             disparity = -disparity
         return resize_disparity(disparity, (left.shape[1], left.shape[0]))
+
+
+# What the sides of most stereo networks' inputs must be multiples of: their features are at 1/4
+# to 1/32 of the image (PSMNet, RAFT-Stereo, IGEV-Stereo), and a side that does not divide fails
+# inside the graph, in one of ONNX Runtime's shape errors.
+FEATURE_STRIDE = 32
+
+
+def _stride_hint(size: tuple[int, int]) -> str:
+    """For an inference size (W, H) whose sides are not multiples of `FEATURE_STRIDE`: a hint to
+    add to the network's error, naming the spec size to try; else ""."""
+    if all(side % FEATURE_STRIDE == 0 for side in size):
+        return ""
+    up = [-(-side // FEATURE_STRIDE) * FEATURE_STRIDE for side in size]
+    return (
+        f"; {size[0]}x{size[1]} is not a multiple of {FEATURE_STRIDE} a side, which most stereo networks need "
+        f"(their features are strided): try the spec's size: [{up[0]}, {up[1]}]"
+    )
 
 
 def check_sign(disparity: np.ndarray, sign: str, where: str) -> None:

@@ -81,6 +81,7 @@ _PNM_GAP = rb"(?:\s|#[^\r\n]*[\r\n])+"
 _PNM = re.compile(rb"P[1-6]" + _PNM_GAP + rb"([0-9]{1,10})" + _PNM_GAP + rb"([0-9]{1,10})")
 # then, but for the bitmaps P1 and P4, the largest sample value (the white of each channel): up to 65535
 _PNM_MAXVAL = re.compile(_PNM.pattern + _PNM_GAP + rb"([0-9]{1,10})")
+_PNM_PLAIN = (b"1", b"2", b"3")  # the magic's digit of the plain (decimal text) forms
 
 
 def _pnm_scaled(image: np.ndarray, data: bytes) -> np.ndarray:
@@ -93,6 +94,11 @@ def _pnm_scaled(image: np.ndarray, data: bytes) -> np.ndarray:
     if maxval in (0, 255, 65535):
         return image
     samples = np.minimum(image, maxval).astype(np.uint32)
+    if maxval < 255 and data[1:2] in _PNM_PLAIN:
+        # OpenCV scales a plain PNM of maxval < 255 itself, truncating v * 255 / maxval (a binary
+        # one it does not): its steps exceed 1, so the ceiling of the inverse is v again, which is
+        # then rounded as a binary file's (the same image decodes alike in either form).
+        samples = (image.astype(np.uint32) * maxval + 254) // 255
     return ((samples * 510 + maxval) // (2 * maxval)).astype(np.uint8)  # round(v * 255 / maxval)
 
 
@@ -550,6 +556,9 @@ def png_without_metadata(data: bytes) -> bytes:
 def _opencv_buffer(data: bytes) -> np.ndarray:
     """The bytes OpenCV decodes ``data`` from, as a uint8 array (a view, not a copy, where no
     chunk is dropped)."""
+    if data[1:2] in _PNM_PLAIN and not data[-1:].isspace() and _format_of(data) == "PNM":
+        # Netpbm lets a plain PNM end right after its last sample; OpenCV then calls it truncated
+        data += b"\n"
     return np.frombuffer(png_without_metadata(data), dtype=np.uint8)
 
 

@@ -45,7 +45,7 @@ from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.sources.recipes import RECIPES, RecipeError
 
 # GIF: OpenCV and Pillow read it; an animation gives its first frame (mfsgen.images.decode).
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm", ".pgm", ".pnm")
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm", ".pgm", ".pbm", ".pnm")
 LIST_SUFFIXES = (".txt", ".csv", ".parquet")
 # Phone, camera and web image formats a folder is not walked for (mfsgen does not promise to
 # decode them): `mfsgen validate` counts them, so that a folder of iPhone photos (.heic) beside
@@ -104,6 +104,12 @@ def _problem(path: Path) -> tuple[str, str] | None:
     except OSError as error:
         if error.errno == errno.ELOOP:
             return "list.symlink_loop", "symbolic link loop (too many levels of symbolic links)"
+        if error.errno == errno.ENAMETOOLONG:
+            longest = max(len(os.fsencode(part)) for part in path.parts)
+            return "list.bad_name", (
+                f"name too long for the file system ({len(os.fsencode(path))} bytes, its longest part {longest}; "
+                "Linux allows 255 bytes a name and 4096 a path): no such file can exist"
+            )
         return "list.missing", f"cannot be read: {error.strerror or error}"
     if stat.S_ISDIR(mode):
         return "list.is_folder", "is a folder, not an image file"

@@ -205,8 +205,12 @@ def test_stereo_model_signature_errors(tmp_path):
     rigid = StereoModel(stereo_onnx(tmp_path / "c.onnx", reshape=[1, 16, 32]))
     left, right = constant_pair()
     assert rigid.predict(left, right, (32, 16)).shape == (20, 40)
-    with pytest.raises(ValueError, match="c.onnx failed on a 64x32 input"):
+    with pytest.raises(ValueError, match="c.onnx failed on a 64x32 input") as caught:
         rigid.predict(left, right, (64, 32))
+    assert "multiple of 32" not in str(caught.value)
+    # a size whose sides do not divide by the usual feature stride: the error says which size to try
+    with pytest.raises(ValueError, match=r"40x20 is not a multiple of 32 a side.*try the spec's size: \[64, 32\]"):
+        rigid.predict(left, right, (40, 20))
 
 
 def test_a_flow_style_output_is_read_with_spec_sign_negative(tmp_path):

@@ -55,6 +55,17 @@ def test_a_list_entry_holding_a_nul_is_a_failure_row_and_the_run_goes_on(tmp_pat
     assert "holds a NUL character" in rows[1]["error"] and rows[1]["error_code"] == "list.bad_name"
 
 
+@pytest.mark.parametrize("entry", ["x" * 300 + ".jpg", "/".join(["folder"] * 700) + "/a.jpg"], ids=["name", "path"])
+def test_a_list_entry_too_long_for_any_file_is_a_bad_name_not_a_missing_file(tmp_path, entry):
+    """ENAMETOOLONG read as "list.missing: cannot be read: File name too long", as if the file
+    might appear: no file can have that name."""
+    photo = write_photos(tmp_path / "data", 1)[0].name
+    for listed in _lists(tmp_path / "data", [photo, entry]):
+        images = list_inputs([{"path": str(listed)}])
+        assert [image.error_code for image in images] == [None, "list.bad_name"]
+        assert "name too long for the file system" in images[1].error
+
+
 @pytest.mark.parametrize(
     ("inputs", "output", "extra", "key"),
     [  # YAML's double quotes read \0 as the NUL character

@@ -56,6 +56,29 @@ def test_an_ascii_ppm_is_scaled_by_its_maxval():
     assert np.array_equal(decode_image(data), np.floor(values * 255 / 1023 + 0.5).astype(np.uint8))
 
 
+@pytest.mark.parametrize("maxval", [1, 15, 100, 200, 254])
+@pytest.mark.parametrize("channels", [1, 3])
+def test_a_plain_pnm_of_a_small_maxval_decodes_as_its_binary_twin(maxval, channels):
+    """OpenCV scales a plain (text) PNM of maxval < 255 itself, truncating, and a binary one not:
+    a text PGM of maxval 15 came out all but white. Both forms now give the same pixels."""
+    values = RNG.integers(0, maxval + 1, (24, 40, channels))
+    values[0, 0] = maxval
+    header = f"{'P2' if channels == 1 else 'P3'}\n40 24\n{maxval}\n".encode()
+    plain = header + " ".join(map(str, values.ravel())).encode() + b"\n"
+    binary = f"{'P5' if channels == 1 else 'P6'}\n40 24\n{maxval}\n".encode() + values.astype(np.uint8).tobytes()
+    expected = np.floor(values * 255 / maxval + 0.5).astype(np.uint8)
+    assert np.array_equal(decode_image(plain), decode_image(binary))
+    assert np.array_equal(decode_image(plain), np.broadcast_to(expected, (24, 40, 3)))
+
+
+@pytest.mark.parametrize("magic", ["P1", "P2", "P3"])
+def test_a_plain_pnm_may_end_right_after_its_last_sample(magic):
+    """Netpbm needs no whitespace after the last sample; OpenCV read such a file as truncated."""
+    samples = {"P1": "0 1 1 0", "P2": "255\n0 50 100 255", "P3": "255\n0 50 100 255 9 8 7 6 5 4 3 2"}[magic]
+    data = f"{magic}\n4 1\n{samples}".encode()
+    assert np.array_equal(decode_image(data), decode_image(data + b"\n"))
+
+
 @pytest.mark.parametrize("bits", [8, 16])
 def test_pnms_of_full_range_maxval_are_read_as_before(bits):
     maxval = (1 << bits) - 1

@@ -30,6 +30,17 @@ def test_folder_listing_is_sorted_recursive_and_relative(tmp_path):
     assert all(i.root == str(tmp_path) and i.error is None for i in images)
 
 
+def test_every_netpbm_extension_is_walked_and_decodes(tmp_path):
+    """.pbm (a bitmap) was the one Netpbm extension a folder walk passed over."""
+    files = {"a.pbm": b"P1\n2 1\n0 1\n", "b.pgm": b"P2\n2 1\n255\n9 8\n", "c.ppm": b"P3\n1 1\n255\n1 2 3\n"}
+    files |= {"d.pnm": b"P4\n8 1\n\x0f"}
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    images = list_inputs([{"path": str(tmp_path)}])
+    assert [image.source for image in images] == sorted(files)
+    assert all(decode_image(files[image.source]).shape[2] == 3 for image in images)
+
+
 def test_relative_roots_resolve_from_the_current_folder(tmp_path, monkeypatch):
     (tmp_path / "data" / "img").mkdir(parents=True)
     (tmp_path / "data" / "img" / "a.jpg").write_bytes(b"x")
