@@ -1,6 +1,6 @@
-"""Write the built-in depth model, mfsgen/depth/data/builtin_depth.onnx, from mfsgen.depth.builtin.build_model.
+"""Write the built-in depth model, mfsgen/depth/data/builtin_depth.onnx, from mfsgen.depth.builtin_graph.build_model.
 
-Run after changing mfsgen/depth/builtin.py: `python scripts/build_builtin_model.py`. The output is
+Run after changing mfsgen/depth/builtin_graph.py: `python scripts/build_builtin_model.py`. The output is
 deterministic (same bytes, same SHA-256, for the same code and onnx version).
 """
 
@@ -12,7 +12,8 @@ from pathlib import Path
 
 import onnx
 
-from mfsgen.depth.builtin import MODEL_PATH, build_model
+from mfsgen.depth.builtin import MODEL_PATH
+from mfsgen.depth.builtin_graph import build_model
 
 
 def main() -> None:

@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -96,3 +98,17 @@ def test_type_only_and_function_level_imports_count(tmp_path, monkeypatch):
     (package / "x" / "b.py").write_text("def f():\n    from mfsgen.x import a\n")
     monkeypatch.setattr(__import__(__name__, fromlist=["PACKAGE"]), "PACKAGE", package)
     assert cycles(import_graph()) == [["mfsgen.x.a", "mfsgen.x.b"]]
+
+
+def test_a_run_and_the_readers_do_not_import_onnx():
+    """``onnx`` (with its ``ml_dtypes``) took about a second of every process's start, CLI and
+    workers alike, for nothing: a run reads the built-in model's file and needs ``onnx`` only to
+    find a model's external data (`mfsgen.onnx.download.model_digest`)."""
+    modules = ["mfsgen.cli", "mfsgen.runner.run", "mfsgen.runner.pipeline", "mfsgen.loaders.reader", "mfsgen.depth.step"]
+    heavy = ("onnx", "ml_dtypes")
+    code = (
+        f"import sys\nfor name in {modules!r}:\n    __import__(name)\n"
+        f"print(sorted(m for m in sys.modules if m.split('.')[0] in {heavy!r}))"
+    )
+    found = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip()
+    assert found == "[]"

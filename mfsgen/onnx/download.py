@@ -12,15 +12,17 @@ import urllib.parse
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import onnx
 import pooch
 import requests
 
 from mfsgen import __version__
 from mfsgen.common.confined import open_regular, sha256_file
 from mfsgen.onnx.tensors import ModelSpecError
+
+if TYPE_CHECKING:
+    import onnx
 
 # Server answers worth another try: rate limited, or a server-side failure that may pass.
 RETRYABLE_HTTP = (429, 500, 502, 503, 504)
@@ -133,7 +135,7 @@ def external_data_files(model: onnx.ModelProto) -> list[str]:
     tensors = itertools.chain(_tensors(model.graph), *(_attribute_tensors(n) for f in model.functions for n in f.node))
     locations: dict[str, None] = {}
     for tensor in tensors:
-        if tensor.data_location == onnx.TensorProto.EXTERNAL:
+        if tensor.data_location == tensor.EXTERNAL:
             entries = {item.key: item.value for item in tensor.external_data}
             locations.setdefault(entries.get("location", ""), None)
     return list(locations)
@@ -165,6 +167,8 @@ def model_digest(path: Path) -> str:
     digest, naming = _digest_naming(path, _LOCATION)
     if not naming:
         return digest
+    import onnx  # here only: onnx and its ml_dtypes take about a second of a process's start
+
     try:
         model = onnx.load(str(path), load_external_data=False)
     except Exception:  # not an ONNX model: creating its session says so in one line

@@ -10,7 +10,7 @@ import pytest
 from scipy.stats import spearmanr
 from skimage.data import stereo_motorcycle
 
-from mfsgen.depth import builtin, zoo
+from mfsgen.depth import builtin, builtin_graph, zoo
 from mfsgen.depth.inspect import inspect_model
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model
 
@@ -24,7 +24,7 @@ def model() -> DepthModel:
 
 def test_shipped_file_is_the_generated_graph() -> None:
     data = builtin.MODEL_PATH.read_bytes()
-    assert data == builtin.build_model().SerializeToString(), "run scripts/build_builtin_model.py"
+    assert data == builtin_graph.build_model().SerializeToString(), "run scripts/build_builtin_model.py"
     assert len(data) < 100_000
     largest = max(int(np.prod(t.dims)) for t in onnx.load(builtin.MODEL_PATH).graph.initializer)
     assert largest <= 15  # only tiny constant kernels (the 5-tap blur for 3 channels), no weights
