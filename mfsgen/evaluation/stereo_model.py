@@ -1,4 +1,5 @@
-"""An ONNX stereo network as a predictor: two image inputs (left, right), one disparity output.
+"""An ONNX stereo network as a predictor: two image inputs (left, right), or one of 6 channels
+(left's 3, then right's: DispNet's), and one disparity output.
 
 The spec says how to feed it, as for depth models (docs/depth.md): ``normalisation`` (``imagenet``
 by default, the PSMNet convention the paper trains with; ``none`` = RGB/255, ``half``,
@@ -98,13 +99,28 @@ class BoundStereoSpec:
     spec: StereoSpec
     dtype: type
     fixed_size: tuple[int, int] | None
+    stacked: bool = False  # one input holds both images (`STACKED_CHANNELS`): spec.left and spec.right name it
 
     @property
     def roles(self) -> TensorRoles:
-        """``left`` and ``right`` in, ``disparity`` out."""
+        """``left`` and ``right`` in (``pair`` for a stacked input), ``disparity`` out."""
         spec = self.spec
         assert spec.left is not None and spec.right is not None and spec.output is not None, "bind_stereo_spec names them"
-        return TensorRoles({"left": spec.left, "right": spec.right}, {"disparity": spec.output})
+        inputs = {"pair": spec.left} if self.stacked else {"left": spec.left, "right": spec.right}
+        return TensorRoles(inputs, {"disparity": spec.output})
+
+
+# One input of 6 channels: the left image's 3, then the right's, as DispNet and its exports take them.
+STACKED_CHANNELS = 6
+
+
+def _stacked_layout(spec: StereoSpec, inputs: Sequence[TensorSignature]) -> Layout | None:
+    """The layout of a graph's one image input of `STACKED_CHANNELS` channels (spec.layout, else
+    the axis that has them), or None when the graph has not one such input."""
+    if len(inputs) != 1 or len(inputs[0].shape) != 4:
+        return None
+    layouts: tuple[Layout, ...] = (spec.layout,) if spec.layout else ("nchw", "nhwc")
+    return next((layout for layout in layouts if channels(inputs[0], layout) == STACKED_CHANNELS), None)
 
 
 def _by_side(inputs: Sequence[TensorSignature]) -> dict[str, str] | None:
@@ -124,10 +140,10 @@ def _pair(spec: StereoSpec, inputs: Sequence[TensorSignature]) -> tuple[TensorSi
     either order), else the graph's first input is the left image (unless spec.right names it)."""
     if len(inputs) != 2:
         listed = ", ".join(tensors.describe(t) for t in inputs) or "none"
-        first = inputs[0] if len(inputs) == 1 and len(inputs[0].shape) == 4 else None
-        stacked = first is not None and 6 in (channels(first, "nchw"), channels(first, "nhwc"))
-        hint = "; one 6-channel input (left and right stacked) is not supported: export a wrapper taking the two"
-        raise ModelSpecError(f"a stereo model takes two image inputs (left, right); it has {listed}{hint if stacked else ''}")
+        raise ModelSpecError(
+            f"a stereo model takes two image inputs (left, right), or one of {STACKED_CHANNELS} channels (left's "
+            f"3, then right's); it has {listed}"
+        )
     by_name = {t.name: t for t in inputs}
     for key in ("left", "right"):
         name = getattr(spec, key)
@@ -146,14 +162,7 @@ def _pair(spec: StereoSpec, inputs: Sequence[TensorSignature]) -> tuple[TensorSi
 def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], outputs: Sequence[TensorSignature]) -> BoundStereoSpec:
     """Check ``spec`` against a graph's signature (two 4-D float image inputs of one layout and
     type, the output) and fill what the graph determines; ModelSpecError naming the mismatch."""
-    left, right = _pair(spec, inputs)
-    for tensor in (left, right):
-        if len(tensor.shape) != 4:
-            raise ModelSpecError(f"input {tensors.describe(tensor)} is not a 4-D image batch")
-    layouts = {image_layout(spec.layout, t) for t in (left, right)}
-    if len(layouts) != 1:
-        raise ModelSpecError("the two inputs have different layouts")
-    layout = layouts.pop()
+    left, right, layout = _image_inputs(spec, inputs)
     dtype = dtype_of(left, FLOAT_IMAGE_TYPES, "left input")
     if right.type != left.type:
         raise ModelSpecError(f"the inputs must have one type, got {left.type} and {right.type}")
@@ -171,7 +180,25 @@ def bind_stereo_spec(spec: StereoSpec, inputs: Sequence[TensorSignature], output
     if fixed and max(fixed) > MAX_INFERENCE_SIDE:
         raise ModelSpecError(f"the graph's input is fixed at {width}x{height}, above {MAX_INFERENCE_SIDE} px a side")
     bound = replace(spec, layout=layout, left=left.name, right=right.name, output=spec.output or names[0])
-    return BoundStereoSpec(bound, dtype, fixed)
+    return BoundStereoSpec(bound, dtype, fixed, stacked=left is right)
+
+
+def _image_inputs(spec: StereoSpec, inputs: Sequence[TensorSignature]) -> tuple[TensorSignature, TensorSignature, Layout]:
+    """(the left input, the right input, their layout): one stacked input is both."""
+    stacked = _stacked_layout(spec, inputs)
+    if stacked is not None:
+        named = {spec.left, spec.right} - {None, inputs[0].name}
+        if named:
+            raise ModelSpecError(f"spec names {sorted(map(str, named))}, but the graph's one input is {inputs[0].name!r}")
+        return inputs[0], inputs[0], stacked
+    left, right = _pair(spec, inputs)
+    for tensor in (left, right):
+        if len(tensor.shape) != 4:
+            raise ModelSpecError(f"input {tensors.describe(tensor)} is not a 4-D image batch")
+    layouts = {image_layout(spec.layout, t) for t in (left, right)}
+    if len(layouts) != 1:
+        raise ModelSpecError("the two inputs have different layouts")
+    return left, right, layouts.pop()
 
 
 def _check_output(output: TensorSignature, names: list[str]) -> None:
@@ -229,8 +256,11 @@ class StereoModel(OnnxNetwork[BoundStereoSpec]):
         if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3 or left.dtype != np.uint8:
             raise ValueError(f"left and right must be (H, W, 3) uint8 of one size, got {left.shape} and {right.shape}")
         canvas = self.inference_size(size)
+        feeds = {"left": self._tensor(left, canvas), "right": self._tensor(right, canvas)}
+        if self.bound.stacked:
+            feeds = {"pair": np.concatenate([feeds["left"], feeds["right"]], axis=1 if self.spec.layout == "nchw" else 3)}
         try:
-            output = self.run({"left": self._tensor(left, canvas), "right": self._tensor(right, canvas)}, ["disparity"])[0]
+            output = self.run(feeds, ["disparity"])[0]
         except Exception as error:  # onnxruntime raises its own Fail/InvalidArgument types
             raise ValueError(f"{self.path} failed on a {canvas[0]}x{canvas[1]} input: {error}{_stride_hint(canvas)}") from error
         disparity = split_maps(output, 1)[0].astype(np.float32)

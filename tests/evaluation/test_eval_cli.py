@@ -274,17 +274,38 @@ def test_several_outputs_need_spec_output(tmp_path):
     np.testing.assert_allclose(model.predict(*constant_pair(), (40, 20)), 1.0, rtol=1e-5)
 
 
-def test_one_six_channel_input_is_refused_by_name(tmp_path):
-    stacked = helper.make_graph(
-        [helper.make_node("ReduceMean", ["stereo"], ["disparity"], keepdims=1)], "stacked",
-        [helper.make_tensor_value_info("stereo", TensorProto.FLOAT, [1, 6, "h", "w"])],
-        [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, None)],
+def stacked_stereo_onnx(path, layout="nchw"):
+    """One input ``stereo`` of 6 channels (left's 3, then right's): disparity = channel 0 + 2 *
+    channel 3, as `stereo_onnx` gives from two inputs."""
+    shape = [1, 6, "h", "w"] if layout == "nchw" else [1, "h", "w", 6]
+    pick = numpy_helper.from_array(np.array([1, 0, 0, 2, 0, 0], np.float32).reshape(1, 6, 1, 1), "pick")
+    axis = numpy_helper.from_array(np.array([1], np.int64), "axis")
+    first = [helper.make_node("Transpose", ["stereo"], ["planar"], perm=[0, 3, 1, 2])] if layout == "nhwc" else []
+    nodes = [
+        *first,
+        helper.make_node("Conv", ["planar" if first else "stereo", "pick"], ["picked"]),
+        helper.make_node("Squeeze", ["picked", "axis"], ["disparity"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "stacked", [helper.make_tensor_value_info("stereo", TensorProto.FLOAT, shape)],
+        [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, None)], [pick, axis],
     )  # fmt: skip
-    model = helper.make_model(stacked, opset_imports=[helper.make_opsetid("", 17)])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
-    onnx.save(model, tmp_path / "six.onnx")
-    with pytest.raises(ModelSpecError, match=r"it has 'stereo' \[1, 6, 'h', 'w'\]; one 6-channel input .* is not supported"):
-        StereoModel(tmp_path / "six.onnx")
+    onnx.save(model, path)
+    return path
+
+
+@pytest.mark.parametrize("layout", ["nchw", "nhwc"])
+def test_one_six_channel_input_takes_the_left_image_then_the_right(tmp_path, layout):
+    """DispNet-style exports stack the two images on the channel axis, left first: it was refused."""
+    model = StereoModel(stacked_stereo_onnx(tmp_path / "six.onnx", layout), StereoSpec(normalisation="none"))
+    assert model.bound.stacked and model.spec.layout == layout
+    left, right = constant_pair()
+    np.testing.assert_allclose(model.predict(left, right, (40, 20)), 0.2 + 2 * 0.4, rtol=1e-5)
+    np.testing.assert_allclose(model.predict(right, left, (40, 20)), 0.4 + 2 * 0.2, rtol=1e-5)  # the order matters
+    with pytest.raises(ModelSpecError, match=r"spec names \['l'\], but the graph's one input is 'stereo'"):
+        StereoModel(tmp_path / "six.onnx", StereoSpec(left="l"))
 
 
 def test_a_stereo_flow_output_is_refused_at_load(tmp_path):
@@ -309,6 +330,14 @@ def test_eval_model_command(tmp_path):
     figures = json.loads((tmp_path / "out/middlebury_metrics.json").read_text())["images"][0]
     assert figures["epe_all"] == pytest.approx((1 - 40 / 1280) / 40, rel=1e-4)
     assert figures["bad1_all"] == 0.0
+    stacked = stacked_stereo_onnx(tmp_path / "six.onnx")  # the same network with its inputs stacked: the same figures
+    result = CliRunner().invoke(
+        main,
+        ["eval", "--benchmark", "middlebury", "--root", str(tmp_path / "mb"), "--model", str(stacked),
+         "--spec", str(tmp_path / "spec.yaml"), "--split", "all", "--out", str(tmp_path / "six"), "--no-progress"],
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert json.loads((tmp_path / "six/middlebury_metrics.json").read_text())["images"][0] == figures
     (tmp_path / "bad.yaml").write_text("normalisation: weird\n")
     result = CliRunner().invoke(
         main,
