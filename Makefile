@@ -38,7 +38,7 @@ lint: venv
 bench: venv
 	$(BIN)/python bench/bench_synthesis.py
 	$(BIN)/python bench/bench_fill.py
-	$(BIN)/python bench/bench_views.py
+	$(BIN)/python bench/bench_views.py --parts
 	$(BIN)/python bench/bench_views.py --encoder libdeflate
 	$(BIN)/python bench/bench_inpaint_model.py --repeats 1
 	$(BIN)/python bench/bench_depth.py
