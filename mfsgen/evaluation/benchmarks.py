@@ -220,6 +220,19 @@ def _kitti_truth(files: tuple[Path, ...]) -> GroundTruth:
 _KITTI_NAME = re.compile(r"\d{6}_10")
 
 
+def _image_folders(training: Path, images: tuple[tuple[str, str], ...]) -> tuple[str, str]:
+    """The first (left, right) folder pair of ``images`` that ``training`` holds both of (KITTI
+    2012's colour pair, else its grayscale one: a download of colored_0 alone falls back to
+    image_0 and image_1); BenchmarkError naming what is there and what is missing otherwise."""
+    complete = [pair for pair in images if all((training / side).is_dir() for side in pair)]
+    if complete:
+        return complete[0]
+    halves = [pair if (training / pair[0]).is_dir() else pair[::-1] for pair in images]
+    found = [f"{there}/ without {missing}/" for there, missing in halves if (training / there).is_dir()]
+    wanted = " or ".join(f"{left}/ and {right}/" for left, right in images)
+    raise BenchmarkError(f"{training} has {'; '.join(found) or 'none of ' + wanted}: it needs {wanted} (incomplete download?)")
+
+
 def _kitti(
     images: tuple[tuple[str, str], ...], truth: tuple[str, str], val: tuple[int, ...]
 ) -> Callable[[Path, Split], list[BenchmarkImage]]:
@@ -229,11 +242,7 @@ def _kitti(
     def lister(root: Path, split: Split) -> list[BenchmarkImage]:
         has_images = any((root / left).is_dir() for left, _ in images)
         training = root if has_images or not (root / "training").is_dir() else root / "training"
-        present = [pair for pair in images if (training / pair[0]).is_dir()]
-        if not present and len(images) > 1:
-            folders = " nor ".join(f"{left}/" for left, _ in images)
-            raise BenchmarkError(f"{training} has neither {folders} (incomplete download?)")
-        left_dir, right_dir = (present or images)[0]
+        left_dir, right_dir = _image_folders(training, images)
         if split == "val":
             names = [f"{i:06d}_10" for i in val]
         else:  # by KITTI's names: not macOS's ._000000_10.png AppleDouble files a copied archive leaves

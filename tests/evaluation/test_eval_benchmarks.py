@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import struct
 
 import cv2
@@ -218,3 +219,23 @@ def test_predictions_are_found_by_image_name(tmp_path):
     (tmp_path / "000001_10.npy").write_bytes(b"")
     with pytest.raises(PredictionError, match="several predictions"):
         find_prediction(tmp_path, "000001_10")
+
+
+def test_kitti_2012_falls_back_to_the_grayscale_pair_when_the_colour_one_is_incomplete(tmp_path):
+    """colored_0/ without colored_1/ (a partial download) was taken, and every right image was
+    missing, though image_0/ and image_1/ were there."""
+    write_kitti(tmp_path, 2012, [0, 1])
+    training = tmp_path / "training"
+    for side in ("0", "1"):
+        (training / f"colored_{side}").rename(training / f"image_{side}")
+    (training / "colored_0").mkdir()
+    images = get_benchmark("kitti2012").images(tmp_path, "all")
+    assert [image.left.parent.name for image in images] == ["image_0", "image_0"]
+    assert [image.right.parent.name for image in images] == ["image_1", "image_1"]
+    (training / "image_1").rename(training / "elsewhere")
+    with pytest.raises(BenchmarkError, match=r"has colored_0/ without colored_1/; image_0/ without image_1/: it needs"):
+        get_benchmark("kitti2012").images(tmp_path, "all")
+    for folder in ("colored_0", "image_0"):
+        shutil.rmtree(training / folder)
+    with pytest.raises(BenchmarkError, match=r"has none of colored_0/ and colored_1/ or image_0/ and image_1/"):
+        get_benchmark("kitti2012").images(tmp_path, "all")
