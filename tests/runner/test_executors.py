@@ -76,6 +76,39 @@ class ThreadExecutor(Executor[int]):
         return isinstance(error, Died)
 
 
+class KilledWhileIdle(ThreadExecutor):
+    """The pool breaks once its first task is done (its worker killed while idle, before the next
+    task): the next submit raises, as loky's does on a broken pool. every_start: every pool is
+    broken from its start (workers that die as they start)."""
+
+    killed = False
+    every_start = False
+
+    def submit(self, call: Callable[..., int], *args: Any) -> Future[int]:
+        if self.broken.is_set() or self.every_start:
+            raise Died("the pool is broken")
+        future = super().submit(call, *args)
+        if not self.killed:
+            self.killed = True
+            future.add_done_callback(lambda done: self.broken.set())  # before the scheduler hears of it
+        return future
+
+
+def test_a_pool_found_broken_at_submit_is_started_again_and_its_tasks_run():
+    """A worker killed between two tasks broke the pool; the next submit raised loky's
+    TerminatedWorkerError out of the run (every future had already succeeded)."""
+    tasks = [ShardTask(s) for s in range(4)]
+    with KilledWhileIdle(1, 1, WorkerSetup(os.getpid())) as executor:
+        assert list(executor.run(lambda task, progress: task.shard, tasks, lambda n: None)) == [0, 1, 2, 3]
+    # the task it could not submit counts an attempt: a pool that breaks at every start ends the run
+    with (
+        KilledWhileIdle(1, 1, WorkerSetup(os.getpid())) as dead,
+        pytest.raises(ExecutorError, match="shards 0 were in progress, 3"),
+    ):
+        dead.every_start = True
+        list(dead.run(lambda task, progress: task.shard, tasks, lambda n: None))
+
+
 def test_only_the_shards_in_flight_count_an_attempt_when_a_worker_dies():
     """Three unrelated deaths (shards 1, 3, 5 each die once) finish the run; counting every
     unfinished shard would have failed it."""

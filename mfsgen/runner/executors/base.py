@@ -105,7 +105,7 @@ class Executor(ABC, Generic[R]):
         """Run ``call(*args)`` on a worker."""
 
     def worker_died(self, error: BaseException) -> bool:
-        """Whether a future's ``error`` says the worker process running it is gone (run it again)."""
+        """Whether ``error`` (a future's, or ``submit``'s) says a worker process is gone (run its tasks again)."""
         return False
 
     def gave_up(self, error: BaseException, task: ShardTask) -> ExecutorError | None:
@@ -157,11 +157,19 @@ class _Scheduler(Generic[R]):
         except BaseException as error:  # noqa: BLE001 - the consumer re-raises it
             self.events.put(("error", error))
 
-    def _submit(self, task: ShardTask) -> None:
+    def _submit(self, task: ShardTask) -> list[ShardTask]:
+        """Submit ``task``; returns the tasks to run again, it among them, when the pool is found
+        broken here (a worker died while idle: no future of a task will say so), else []."""
         generation = self.generation
-        future = self.executor.submit(self.call, task, self.for_task(task))
         self.in_flight[task.shard] = (generation, task)
+        try:
+            future = self.executor.submit(self.call, task, self.for_task(task))
+        except Exception as error:
+            if not self.executor.worker_died(error):
+                raise
+            return self._restart(error)  # an attempt for it too: a pool that breaks at every start ends the run
         future.add_done_callback(lambda done: self.events.put(("done", (generation, task, done))))
+        return []
 
     def results(self, tasks: Iterable[ShardTask]) -> Iterator[R]:
         threading.Thread(target=self._feed, args=(tasks,), name="mfsgen-tasks", daemon=True).start()
@@ -169,7 +177,7 @@ class _Scheduler(Generic[R]):
         ended = False
         while not ended or waiting or self.in_flight:
             while waiting and len(self.in_flight) < self.executor.jobs:
-                self._submit(waiting.popleft())
+                waiting.extendleft(reversed(self._submit(waiting.popleft())))
             kind, value = self.events.get()
             if kind == "task":
                 waiting.append(value)
