@@ -111,7 +111,7 @@ def test_kitti2012_grayscale_folders_and_per_image_means(tmp_path):
     assert figures["bad2_all"] == pytest.approx(100 * port.kitti2012_image(gt, ipol)[0][1], abs=1e-9)
     assert figures["invalid_all"] == pytest.approx(100 * (values[gt >= 0] < 0).mean())
     shutil.rmtree(training / "image_0")
-    with pytest.raises(BenchmarkError, match="neither colored_0/ nor image_0/"):
+    with pytest.raises(BenchmarkError, match="has image_1/ without image_0/: it needs colored_0/ and colored_1/ or image_0/"):
         bench.images(tmp_path / "kitti", "all")
 
 
