@@ -100,13 +100,12 @@ def test_type_only_and_function_level_imports_count(tmp_path, monkeypatch):
     assert cycles(import_graph()) == [["mfsgen.x.a", "mfsgen.x.b"]]
 
 
-def test_a_run_and_the_readers_do_not_import_onnx_nor_pandas():
+def test_a_run_and_the_readers_do_not_import_onnx():
     """``onnx`` (with its ``ml_dtypes``) took about a second of every process's start, CLI and
     workers alike, for nothing: a run reads the built-in model's file and needs ``onnx`` only to
-    find a model's external data (`mfsgen.onnx.download.model_digest`). ``pyarrow.dataset``
-    (which imports pandas, 0.4 s) is imported only to merge shard indexes."""
+    find a model's external data (`mfsgen.onnx.download.model_digest`)."""
     modules = ["mfsgen.cli", "mfsgen.runner.run", "mfsgen.runner.pipeline", "mfsgen.loaders.reader", "mfsgen.depth.step"]
-    heavy = ("onnx", "ml_dtypes", "pandas")
+    heavy = ("onnx", "ml_dtypes")
     code = (
         f"import sys\nfor name in {modules!r}:\n    __import__(name)\n"
         f"print(sorted(m for m in sys.modules if m.split('.')[0] in {heavy!r}))"

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.dataset
 import pyarrow.parquet as pq
 
 from mfsgen.common import storage
@@ -310,10 +311,7 @@ def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -
     `mfsgen.shards.records.complete_shard` first, or written by this run)."""
     paths = list(shard_tables)
     if paths and all(storage.is_local(p) for p in paths):
-        # One dataset reads the files on Arrow's threads: twice as fast as a loop of read_table.
-        # Imported here: pyarrow.dataset imports pandas, 0.4 s of every process's start for one call.
-        import pyarrow.dataset
-
+        # One dataset reads the files on Arrow's threads: twice as fast as a loop of read_table
         files = [str(storage.local_path(p)) for p in paths]
         table = pyarrow.dataset.dataset(files, schema=schema(), format="parquet").to_table()
     else:
