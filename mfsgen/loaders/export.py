@@ -16,8 +16,6 @@ source's ``index.parquet``: a DEST holding an export of other data, or another f
 from __future__ import annotations
 
 import collections
-import errno
-import fcntl
 import hashlib
 import json
 import os
@@ -36,6 +34,7 @@ from mfsgen.common.atomic import atomic_write_bytes, temporary_of, temporary_pat
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.common.failures import UsageError
 from mfsgen.common.jsonio import load_json
+from mfsgen.common.locking import lock_exclusively
 from mfsgen.common.parent_watch import start_worker
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.worker_pool import start_pool, stop_pool
@@ -326,29 +325,21 @@ def _write_export(
     return {"complete": True, "written": written, "skipped": len(dataset) - len(todo), "invalid_pixels": invalid}
 
 
-# flock errors of file systems that cannot lock a folder: NFS emulates flock with a byte-range
-# lock, which an exclusive lock takes on a file open for writing only (a folder's: EBADF); NFS
-# without its lock daemon, Lustre without -o flock and some FUSE file systems have none at all.
-_NO_FOLDER_LOCKS = {errno.EBADF, errno.ENOLCK, errno.ENOSYS, errno.EOPNOTSUPP}
-
-
 @contextmanager
 def _exclusive(dest: Path) -> Iterator[None]:
     """Refuse two exports writing DEST at once (ExportError). The lock is on the folder itself,
     which is made here: no lock file that a loader listing DEST could take for a sample. Where the
-    file system cannot lock a folder (`_NO_FOLDER_LOCKS`), a warning says so and the export goes on."""
+    file system cannot lock a folder (`lock_exclusively`), a warning says so and the export goes on."""
     dest.mkdir(parents=True, exist_ok=True)
     descriptor = os.open(dest, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
     try:
         try:
-            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            unlockable = lock_exclusively(descriptor)
         except BlockingIOError as error:
             raise ExportError(f"another mfsgen export is writing {dest}") from error
-        except OSError as error:
-            if error.errno not in _NO_FOLDER_LOCKS:
-                raise
+        if unlockable is not None:
             warnings.warn(
-                f"{dest} cannot be locked on its file system ({error.strerror}): two exports into it at once are "
+                f"{dest} cannot be locked on its file system ({unlockable}): two exports into it at once are "
                 "not refused there; run one at a time",
                 UserWarning,
                 stacklevel=4,

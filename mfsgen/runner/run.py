@@ -13,7 +13,6 @@ an uninterrupted one.
 
 from __future__ import annotations
 
-import fcntl
 import functools
 import json
 import logging
@@ -34,6 +33,7 @@ from mfsgen.common import storage
 from mfsgen.common.atomic import LinkedFileError, open_in_place
 from mfsgen.common.failures import RunLevelError
 from mfsgen.common.jsonio import load_json
+from mfsgen.common.locking import lock_exclusively
 from mfsgen.common.progress import Bar, progress_bar
 from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
@@ -257,10 +257,17 @@ def locked_output(layout: OutputLayout) -> Iterator[None]:
         raise safety.UnsafeOutputError(str(error)) from error
     with open(descriptor, "rb") as handle:
         try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            unlockable = lock_exclusively(handle.fileno())
         except BlockingIOError as error:
             # run, curate and merge take this lock: the message cannot know which one holds it
             raise RunError(f"another mfsgen run, curate or merge is writing {layout.root}") from error
+        if unlockable is not None:
+            log.warning(
+                "%s cannot be locked on its file system (%s): two runs, curates or merges into it at once are "
+                "not refused there; run one at a time",
+                layout.root,
+                unlockable,
+            )
         safety.check_links(layout)  # under the lock: no other run is making folders there
         yield
 

@@ -314,7 +314,7 @@ def test_an_export_where_folders_cannot_be_locked_goes_on_with_a_warning(built, 
     def unlockable(descriptor, operation):
         raise OSError(code, os.strerror(code))
 
-    monkeypatch.setattr("mfsgen.loaders.export.fcntl.flock", unlockable)
+    monkeypatch.setattr("mfsgen.common.locking.fcntl.flock", unlockable)
     with pytest.warns(UserWarning, match="cannot be locked .* two exports into it at once"):
         assert export(built.root, tmp_path / "d", "kitti", progress=False)["written"] == 4
 

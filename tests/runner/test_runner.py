@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -148,6 +149,20 @@ def test_rerun_skips_complete_shards_and_refuses_another_manifest(tmp_path):
     with pytest.raises(RunError, match="different manifest"):
         run(other, progress=False)
     assert run(other, overwrite=True, progress=False)["shards_processed"] == 2
+
+
+def test_a_run_where_the_output_cannot_be_locked_goes_on_with_a_warning(tmp_path, monkeypatch, caplog):
+    """Lustre without -o flock and some FUSE file systems have no flock: the run says so and
+    goes on (before, it stopped with a bare "[Errno 38] Function not implemented")."""
+
+    def unlockable(descriptor, operation):
+        raise OSError(errno.ENOSYS, os.strerror(errno.ENOSYS))
+
+    write_photos(tmp_path / "photos", 2)
+    manifest = make_manifest([{"path": str(tmp_path / "photos")}], tmp_path / "out", executor={"backend": "sequential"})
+    monkeypatch.setattr("mfsgen.common.locking.fcntl.flock", unlockable)
+    assert run(manifest, progress=False)["ok"] == 2
+    assert "cannot be locked on its file system (Function not implemented): two runs" in caplog.text
 
 
 def test_overwrite_never_empties_a_foreign_folder(tmp_path):
