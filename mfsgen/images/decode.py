@@ -108,10 +108,12 @@ def _u(data: bytes, start: int, length: int, order: str = "little") -> int:
 
 # ImageWidth, ImageLength, BitsPerSample, SamplesPerPixel, SampleFormat (1 unsigned, 2 signed
 # integers, 3 IEEE float, 5 and 6 complex), TileWidth, TileLength, PlanarConfiguration (1: the
-# samples of a pixel together, 2: one plane per channel)
+# samples of a pixel together, 2: one plane per channel), ExtraSamples (the first: 1 associated,
+# premultiplied, alpha; 2 straight alpha)
 _WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH = 256, 257, 258, 277, 339, 322, 323
-_PLANAR = 284
-_TIFF_TAGS = frozenset({_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH, _PLANAR})
+_PLANAR, _EXTRA_SAMPLES = 284, 338
+_TIFF_TAGS = frozenset({_WIDTH, _LENGTH, _BITS, _SAMPLES, _SAMPLE_FORMAT, _TILE_WIDTH, _TILE_LENGTH, _PLANAR, _EXTRA_SAMPLES})
+_PREMULTIPLIED_PLANES = (2, 4, 8, 1)  # PlanarConfiguration, SamplesPerPixel, BitsPerSample, ExtraSamples
 # The integer types libtiff reads these tags from, by size: BYTE, SHORT, LONG, IFD, LONG8, IFD8,
 # and the signed SBYTE, SSHORT, SLONG, SLONG8 (not only SHORT and LONG: a width stored as an
 # SLONG is a width to the decoder)
@@ -659,12 +661,34 @@ def _decode_with_pillow(header: Image.Image, data: bytes, max_pixels: int) -> np
         stated = f"{int(found[1]) / 1e6:.1f} Mpx" if found else "more pixels"
         raise SampleError("decode.too_many_pixels", f"an image it holds is {stated}, above max_pixels {max_pixels}") from error
     except (OSError, ValueError, SyntaxError, EOFError) as error:
-        raise _corrupt(data) from error
+        premultiplied = _premultiplied_planes(data)
+        if premultiplied is None:
+            raise _corrupt(data) from error
+        return premultiplied
     if kind == "BMP" and not rgba[..., 3].any():
         # a 32-bit BMP whose header declares an alpha mask over bytes that are all 0 (writers that
         # leave the fourth byte unset): Windows and browsers show it opaque, not blank
         return np.ascontiguousarray(rgba[..., :3])
     return composite_over_white(rgba)
+
+
+def _premultiplied_planes(data: bytes) -> np.ndarray | None:
+    """(H, W, 3) uint8 of an 8-bit RGBA TIFF of separate planes with premultiplied alpha, which
+    Pillow does not read ("unknown raw mode"): OpenCV's stored samples (the TIFF's Orientation
+    applied, even unchanged) over white, c + 255 - a (a premultiplied colour already holds its
+    alpha); None for any other file."""
+    tags = _tiff_tags(data)
+    if (
+        _format_of(data) != "TIFF"
+        or tuple(tags.get(tag) for tag in (_PLANAR, _SAMPLES, _BITS, _EXTRA_SAMPLES)) != _PREMULTIPLIED_PLANES
+    ):
+        return None
+    with quiet_opencv:
+        bgra = cv2.imdecode(_opencv_buffer(data), cv2.IMREAD_UNCHANGED)
+    if bgra is None or bgra.dtype != np.uint8 or bgra.shape[2:] != (4,):
+        return None
+    transparency = cv2.bitwise_not(bgra[..., 3])
+    return cv2.add(cv2.cvtColor(bgra, cv2.COLOR_BGRA2RGB), cv2.merge([transparency] * 3))  # saturating
 
 
 def composite_over_white(rgba: np.ndarray) -> np.ndarray:

@@ -88,11 +88,12 @@ def test_pnms_of_full_range_maxval_are_read_as_before(bits):
     assert np.array_equal(decode_image(data), np.dstack([expected.astype(np.uint8)] * 3))
 
 
-def _planar_tiff(planes: np.ndarray, photometric: str) -> bytes:
+def _planar_tiff(planes: np.ndarray, photometric: str, alpha: int = 2, **options) -> bytes:
+    """alpha: the ExtraSamples value of a 2nd or 4th plane (2 straight, 1 premultiplied)."""
     tifffile = pytest.importorskip("tifffile")  # scikit-image's dependency: writes separate planes
     buffer = io.BytesIO()
-    extrasamples = [2] if planes.shape[0] in (2, 4) else None
-    tifffile.imwrite(buffer, planes, photometric=photometric, planarconfig="separate", extrasamples=extrasamples)
+    extrasamples = [alpha] if planes.shape[0] in (2, 4) else None
+    tifffile.imwrite(buffer, planes, photometric=photometric, planarconfig="separate", extrasamples=extrasamples, **options)
     return buffer.getvalue()
 
 
@@ -113,6 +114,24 @@ def test_a_tiff_of_separate_planes_that_decodes_wrong_is_refused(planes, photome
 
 def test_an_8_bit_rgb_tiff_of_separate_planes_still_decodes():
     assert np.array_equal(decode_image(_planar_tiff(np.moveaxis(PIXELS, -1, 0).copy(), "rgb")), PIXELS)
+
+
+@pytest.mark.parametrize("orientation", [1, 6])
+def test_an_rgba_tiff_of_separate_planes_with_premultiplied_alpha_decodes_over_white(orientation):
+    """Pillow reads no such file ("unknown raw mode"), so it was ``decode.truncated``: now c + 255 - a
+    of the stored (premultiplied) samples, upright, as the same pixels stored together decode."""
+    alpha = RNG.integers(0, 256, (24, 40), dtype=np.uint8)
+    premultiplied = (PIXELS.astype(np.uint16) * alpha[..., None] // 255).astype(np.uint8)
+    tag = [(274, 3, 1, orientation, True)]  # Orientation: 6 turns the picture a quarter right
+    planes = _planar_tiff(np.concatenate([np.moveaxis(premultiplied, -1, 0), alpha[None]]), "rgb", alpha=1, extratags=tag)
+    expected = np.minimum(premultiplied.astype(np.int32) + 255 - alpha[..., None], 255).astype(np.uint8)
+    assert np.array_equal(decode_image(planes), expected if orientation == 1 else np.rot90(expected, -1))
+    together = io.BytesIO()
+    pytest.importorskip("tifffile").imwrite(
+        together, np.dstack([premultiplied, alpha]), photometric="rgb", extrasamples=[1], extratags=tag
+    )
+    stored_together = decode_image(together.getvalue()).astype(int)  # by Pillow, whose unpremultiplying rounds
+    assert np.abs(stored_together - decode_image(planes)).max() <= 1
 
 
 def _jpeg_of_precision(bits: int) -> bytes:
