@@ -4,6 +4,7 @@ included), 1 run-level error, 2 usage or manifest error. Errors go to stderr."""
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -11,6 +12,7 @@ from typing import Any, NoReturn
 
 import click
 
+from mfsgen.common import storage
 from mfsgen.common.failures import UsageError, caused_by_ctrl_c
 from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
 from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
@@ -19,12 +21,21 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.shards.index import CURATE_METRICS
 from mfsgen.shards.layout import OutputLayout
 
-FILE = click.Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
-MANIFEST = click.Path(exists=True, path_type=Path)  # a folder given for it is named by the manifest loader
-FOLDER = click.Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
+
+class _Path(click.Path):
+    """A path argument with a leading ``~`` expanded, as `mfsgen.common.storage.local_path` does:
+    it reaches mfsgen quoted, or after ``--option=``, where the shell leaves it."""
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        return super().convert(os.path.expanduser(value) if isinstance(value, str) else value, param, ctx)
+
+
+FILE = _Path(exists=True, dir_okay=False, path_type=Path)  # an existing file
+MANIFEST = _Path(exists=True, path_type=Path)  # a folder given for it is named by the manifest loader
+FOLDER = _Path(exists=True, file_okay=False, path_type=Path)  # an existing folder
 NO_PROGRESS = click.option("--no-progress", is_flag=True, help="No progress bar (for logs).")
 CACHE_DIR = click.option(
-    "--cache-dir", type=click.Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen."
+    "--cache-dir", type=_Path(file_okay=False, path_type=Path), help="Default: $MFSGEN_CACHE or ~/.cache/mfsgen."
 )
 
 
@@ -37,9 +48,10 @@ class _OutputFolder(click.ParamType):
         text = str(value)
         if "://" in text and not text.startswith("file://"):
             return text
-        if not Path(text).is_dir():
-            self.fail(OutputLayout(text).unfinished_reason(), param, ctx)  # a file, nothing, a run's leftovers
-        return Path(text)
+        folder = storage.local_path(text)  # ~ expanded: it reaches here quoted
+        if not folder.is_dir():
+            self.fail(OutputLayout(str(folder)).unfinished_reason(), param, ctx)  # a file, nothing, a run's leftovers
+        return folder
 
 
 OUTPUT_FOLDER = _OutputFolder()
@@ -187,7 +199,7 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
         raise click.BadParameter("must be -1 (all cores) or a positive number", param_hint="--n-jobs")
     loaded = _load(manifest, assignments, pipeline, allow_import, out, run=True)
     if dry_run:
-        _check(manifest, loaded)
+        _check(manifest, loaded, overwrite)
         return
     options: dict[str, Any] = {"n_jobs": n_jobs, "limit": limit, "overwrite": overwrite, "retry_failed": retry_failed}
     try:
@@ -209,11 +221,11 @@ def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
     _check(manifest, _load(manifest, assignments, pipeline, allow_import))
 
 
-def _check(manifest: Path, loaded: manifest_module.ResolvedManifest) -> None:
-    """`validate` and `run --dry-run`: the inputs counted, the resolved manifest, its problems."""
+def _check(manifest: Path, loaded: manifest_module.ResolvedManifest, overwrite: bool | None = None) -> None:
+    """`validate` and `run --dry-run` (its ``overwrite``): the inputs counted, the resolved manifest, its problems."""
     from mfsgen.runner.preflight import check
 
-    text, found = check(loaded)
+    text, found = check(loaded, overwrite)
     click.echo(text, nl=False)
     for problem in found[:-1]:
         click.echo(f"mfsgen: error: {manifest}: {problem}", err=True)
@@ -238,7 +250,7 @@ def pipelines_list() -> None:
 @click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option("--count", type=click.IntRange(1, 64), default=4, help="Samples to show (at most 64; fewer if the run has fewer).")
 @click.option("--seed", type=int, default=0, help="Which random samples.")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), default=Path("preview.png"))
+@click.option("-o", "--output", type=_Path(dir_okay=False, path_type=Path), default=Path("preview.png"))
 @STORAGE_OPTIONS
 def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options: dict[str, Any]) -> None:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet (docs/usage.md)."""
@@ -316,7 +328,7 @@ def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[st
 
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), help="The figure (default: OUT_DIR/stats.png).")
+@click.option("-o", "--output", type=_Path(dir_okay=False, path_type=Path), help="The figure (default: OUT_DIR/stats.png).")
 @click.option(
     "--max-disparity", type=click.FloatRange(0, min_open=True), default=192.0, help="A network's maximum disparity (px)."
 )
@@ -359,7 +371,7 @@ class _ExportFormatType(click.ParamType):
     help="; ".join(f"{name}: {fmt.description}" for name, fmt in EXPORT_FORMATS.items())
     + "; module:Class: an ExportFormat of your own (docs/loader.md).",
 )
-@click.argument("dest", type=click.Path(file_okay=False, path_type=Path))
+@click.argument("dest", type=_Path(file_okay=False, path_type=Path))
 @click.option("--jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
 @NO_PROGRESS
 @click.option("--pair", default="0,1", help="I,J (I < J): the baselines of the views written as left and right (0: the source).")
@@ -403,7 +415,7 @@ _STEREO_SPEC = click.option(
 @click.option("--pred", type=FOLDER, help="Folder of predicted disparities, <image name>.pfm/.png/.npy/.exr.")
 @click.option("--model", type=FILE, help="An ONNX stereo network (inputs left, right; output disparity) to run instead.")
 @_STEREO_SPEC
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
+@click.option("--out", type=_Path(file_okay=False, path_type=Path), help="Write <benchmark>_metrics.csv and .json here.")
 @click.option("--error-maps", is_flag=True, help="Also write a colour error map per image into OUT/error_maps/.")
 @click.option("--split", type=click.Choice(SPLITS), default="val", help="val: the paper's images (all needed); all: every pair.")
 @click.option(

@@ -90,12 +90,14 @@ def is_local(url: str | os.PathLike[str]) -> bool:
 
 
 def local_path(url: str | os.PathLike[str]) -> Path:
-    """The local path of a local location (``file:///a/b`` -> ``/a/b``)."""
+    """The local path of a local location (``file:///a/b`` -> ``/a/b``), a leading ``~`` or
+    ``~user`` expanded as a shell would (YAML, ``--out=~/x`` and quoted arguments reach mfsgen
+    with it: a literal ``./~`` folder is never meant)."""
     url = str(url)
     protocol, path = split_protocol(url)
     if protocol not in _LOCAL_PROTOCOLS:
         raise ValueError(f"{url} is not a local path")
-    return Path(path if protocol else url)
+    return Path(os.path.expanduser(path if protocol else url))
 
 
 def join(url: str | os.PathLike[str], *parts: str) -> str:

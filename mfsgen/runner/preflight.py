@@ -22,7 +22,7 @@ from mfsgen.runner.early import shard_size_warning
 from mfsgen.runner.executors import effective_jobs, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.run import resume_problem
-from mfsgen.runner.safety import link_problems, output_problems
+from mfsgen.runner.safety import link_problems, output_problems, unowned_problem
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import (
     IMAGE_EXTENSIONS,
@@ -124,7 +124,7 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
     counts = []
     for i, source in enumerate(manifest.inputs):
         where, path = f"inputs[{i}]", source["path"]
-        if storage.is_local(path) and not storage.local_path(path).expanduser().exists():
+        if storage.is_local(path) and not storage.local_path(path).exists():
             continue
         prefixes = [(source[key], source.get("storage_options")) for key in ("path", "root") if key in source]
         try:
@@ -182,7 +182,7 @@ def split_folders(source: Mapping[str, Any], images: Sequence[InputImage]) -> Co
 def _visible_files(path: str) -> list[Path]:
     """Every file below the local folder ``path``, of any extension, but the hidden ones a walk
     passes over (`visible`)."""
-    folder = storage.local_path(path).expanduser().absolute()  # absolute: `visible` cuts its text off each path
+    folder = storage.local_path(path).absolute()  # absolute: `visible` cuts its text off each path
     return [p for p in visible(folder, folder.rglob("*")) if not p.is_dir()]
 
 
@@ -210,9 +210,11 @@ def _case_only(source: Mapping[str, Any]) -> int:
     return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
 
 
-def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:
+def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[str, list[str]]:
     """``mfsgen validate`` (and ``run --dry-run``): the text it prints (the pipeline's steps, what
-    each input lists, the resolved manifest as `dump` writes it) and the manifest's `problems`."""
+    each input lists, the resolved manifest as `dump` writes it) and the manifest's `problems`.
+    overwrite: ``run --dry-run``'s --overwrite (None for validate, which has none): without it,
+    an output folder the run refuses to resume is one more problem, as the run itself would stop."""
     counts = count_inputs(manifest)
     lines = [f"# pipeline {manifest.pipeline}: {' -> '.join(step.name for step in manifest.steps)}"]
     lines += [f"# {count.line()}" for count in counts]
@@ -222,7 +224,9 @@ def check(manifest: ResolvedManifest) -> tuple[str, list[str]]:
     lines += [] if shards is None else [f"# {shards}"]
     lines += _output_note(manifest)
     lines.append(_threads_note(manifest))
-    return "\n".join(lines) + "\n" + dump(manifest), problems(manifest, counts)
+    refusal = _resume_refusal(manifest) if overwrite is False else None
+    found = problems(manifest, counts) + ([] if refusal is None else [f"output.dir: {refusal}"])
+    return "\n".join(lines) + "\n" + dump(manifest), found
 
 
 def _threads_note(manifest: ResolvedManifest) -> str:
@@ -237,14 +241,23 @@ def _threads_note(manifest: ResolvedManifest) -> str:
 
 def _output_note(manifest: ResolvedManifest) -> list[str]:
     """A line when ``output.dir`` is not set (`mfsgen run` then needs --out) or a local one holds a
-    run that this manifest's may not go on with (`mfsgen.runner.run.resume_problem`), which `mfsgen
-    run` refuses unless --overwrite replaces it (neither is a problem: a run with --out or
+    run that this manifest's may not go on with (`_resume_refusal`), which `mfsgen run` refuses
+    unless --overwrite replaces it (neither is a problem of validate's: a run with --out or
     --overwrite goes ahead)."""
     if manifest.output.dir is None:
         return ["# output.dir is not set: `mfsgen run` needs --out DIR"]
+    refusal = _resume_refusal(manifest)
+    return [] if refusal is None else [f"# output.dir {refusal}"]
+
+
+def _resume_refusal(manifest: ResolvedManifest) -> str | None:
+    """Why `mfsgen run` without --overwrite refuses the local ``output.dir``: it holds a run this
+    manifest's may not go on with (`mfsgen.runner.run.resume_problem`); None when it does not."""
+    if manifest.output.dir is None:
+        return None
     layout = OutputLayout(manifest.output.dir)
     if not layout.is_local or not layout.storage.exists(layout.run_marker):
-        return []
+        return None
     try:
         recorded = load_json(layout.storage.read_text(layout.run_marker))
     except (OSError, ValueError):
@@ -253,10 +266,8 @@ def _output_note(manifest: ResolvedManifest) -> list[str]:
     if isinstance(recorded, dict):
         problem = resume_problem(recorded, manifest, network_threads(manifest.executor), layout)
     if problem is None:
-        return []
-    return [
-        f"# output.dir {layout.root} {problem}: `mfsgen run` refuses it; add --overwrite to replace it, or choose another --out"
-    ]
+        return None
+    return f"{layout.root} {problem}: `mfsgen run` refuses it; add --overwrite to replace it, or choose another --out"
 
 
 def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None) -> list[str]:
@@ -276,11 +287,14 @@ def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None)
     found = []
     if manifest.output.dir is not None:
         found += [f"output.dir: {problem}" for problem in output_problems(manifest.inputs, manifest.output.dir)]
-        found += [f"output.dir: {problem}" for problem in link_problems(OutputLayout(manifest.output.dir))]
+        layout = OutputLayout(manifest.output.dir)
+        found += [f"output.dir: {problem}" for problem in link_problems(layout)]
+        unowned = unowned_problem(layout) if layout.is_local else None
+        found += [] if unowned is None else [f"output.dir: {unowned}"]
     for i, source in enumerate(manifest.inputs):
         location = source["path"]
         if storage.is_local(location):
-            path = storage.local_path(location).expanduser()
+            path = storage.local_path(location)
             if not path.exists():
                 found.append(
                     f"inputs[{i}].path: {path} does not exist (relative paths start at {Path.cwd()}){pattern_hint(location)}"

@@ -188,6 +188,8 @@ def run(
     started = time.perf_counter()
     run_plan = plan(manifest, out_dir, n_jobs)
     safety.check_output(run_plan.manifest.inputs, run_plan.layout)
+    if not overwrite:  # before the lock, so that a folder refused gets no .lock (--overwrite refuses it too)
+        safety.check_owned(run_plan.layout)
     with locked_output(run_plan.layout):
         if overwrite:
             safety.clear_output(run_plan.layout)
@@ -250,6 +252,7 @@ def locked_output(layout: OutputLayout) -> Iterator[None]:
     if not layout.is_local:
         yield
         return
+    created = not os.path.lexists(layout.root)
     layout.storage.makedirs(layout.root)
     try:  # never truncated, never through a link: a planted `.lock -> ~/.bashrc` is refused
         descriptor = open_in_place(Path(layout.lock), os.O_RDWR, "the output's lock")
@@ -269,7 +272,12 @@ def locked_output(layout: OutputLayout) -> Iterator[None]:
                 unlockable,
             )
         safety.check_links(layout)  # under the lock: no other run is making folders there
-        yield
+        try:
+            yield
+        except BaseException:
+            if created:  # refused before it wrote anything (a model that does not load): no folder left behind
+                safety.remove_if_only_lock(layout)
+            raise
 
 
 def start_up(run_plan: RunPlan, resources: StepResources) -> list[Service]:

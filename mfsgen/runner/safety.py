@@ -8,6 +8,8 @@
 - `clear_output` (``--overwrite``) deletes only the files a run writes there (those
   `mfsgen.shards.layout.is_written` names), never anything else, and only in a folder that holds
   a run.
+- `unowned_problem`: a folder that holds no run but files of the names a run writes (a user's
+  README.md) is refused: the run would replace them.
 - `check_links`: a file or folder a run writes (``shards/``, ``depth_cache/``, ``curate/``,
   ``depth_pass/``, ``inpaint_cache/``, the top-level files, anything below those folders) that is a
   symbolic link is refused before anything is written (`mfsgen.common.confined`): a write through
@@ -30,8 +32,9 @@ from typing import Any
 
 from mfsgen.common import storage
 from mfsgen.common.confined import describe_links, links_below
+from mfsgen.common.jsonio import load_json
 from mfsgen.runner.errors import RunError
-from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, WORKER_PROBE_PREFIX, OutputLayout, is_written
+from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, WORKER_PROBE_PREFIX, OutputLayout, is_temporary, is_written
 from mfsgen.sources.listing import LIST_SUFFIXES, IngestError, list_folders
 
 log = logging.getLogger("mfsgen")
@@ -43,7 +46,7 @@ class UnsafeOutputError(RunError):
 
 def _real(location: str) -> Path:
     # realpath, unlike Path.resolve, stops at a symbolic link loop instead of raising
-    return Path(os.path.realpath(storage.local_path(location).expanduser()))
+    return Path(os.path.realpath(storage.local_path(location)))
 
 
 def _remote(location: str) -> str:
@@ -169,6 +172,58 @@ def link_problems(layout: OutputLayout) -> list[str]:
     return [f"{describe_links(found, root)}; a run writes only inside its output folder: remove them{shared}"]
 
 
+def holds_run(layout: OutputLayout) -> bool:
+    """Whether the folder holds a run: a ``run.json`` that is a record mfsgen writes (a JSON
+    object with a fingerprint), not merely a file of that name."""
+    try:
+        recorded = load_json(layout.storage.read_text(layout.run_marker))
+    except (OSError, ValueError):  # none, unreadable, not JSON
+        return False
+    return isinstance(recorded, dict) and isinstance(recorded.get("fingerprint"), str)
+
+
+def unowned_problem(layout: OutputLayout) -> str | None:
+    """Why a run must not start in ``layout``'s folder: it holds no run (no ``run.json``) but
+    files of the names a run writes at its top or in its ``shards/`` (a README.md or a
+    summary.json of the user's, the shards of a run whose run.json is gone), which the run would
+    replace; None when it holds a run (those are the run's files) or none of them."""
+    store = layout.storage
+    if holds_run(layout):
+        return None
+    # links are left to `check_links`, under the lock (its message names where they lead)
+    names = [entry.rstrip("/").rsplit("/", 1)[-1] for entry in store.list_dir(layout.root) if not os.path.islink(entry)]
+    if "shards" in names:
+        shards = [entry for entry in store.list_dir(layout.shards) if not os.path.islink(entry)]
+        names += [f"shards/{entry.rstrip('/').rsplit('/', 1)[-1]}" for entry in shards]
+    clashes = [name for name in names if is_written(name) and name != LOCK and not is_temporary(name)]
+    if len(clashes) > 5:
+        clashes[5:] = [f"{len(clashes) - 5} more"]
+    if not clashes:
+        return None
+    why = f"{layout.run_marker} is not a run record mfsgen writes" if "run.json" in names else "no run.json"
+    return (
+        f"{layout.root} holds no mfsgen run ({why}) but {', '.join(clashes)}, which a run would replace: "
+        "move them or choose another --out (--overwrite refuses it too: they are not a run's files)"
+    )
+
+
+def check_owned(layout: OutputLayout) -> None:
+    """Raise UnsafeOutputError when `unowned_problem` finds a problem."""
+    problem = unowned_problem(layout)
+    if problem is not None:
+        raise UnsafeOutputError(problem)
+
+
+def remove_if_only_lock(layout: OutputLayout) -> None:
+    """Remove the local output folder a run made when it holds nothing but the run's lock (the
+    run stopped before writing anything): a folder holding anything else is kept as it is."""
+    root = storage.local_path(layout.root)
+    if [entry.name for entry in root.iterdir()] == [LOCK] and _regular_file(layout.lock, layout.root):
+        os.unlink(layout.lock)
+        with contextlib.suppress(OSError):  # something appeared meanwhile
+            root.rmdir()
+
+
 def check_links(layout: OutputLayout) -> None:
     """Raise UnsafeOutputError when `link_problems` finds any."""
     found = link_problems(layout)
@@ -182,7 +237,7 @@ def check_shared_cache(cache_dir: str, purpose: str) -> None:
     the folder itself may be reached through a link, nothing below it."""
     if not storage.is_local(cache_dir):
         return
-    root = storage.local_path(cache_dir).expanduser()
+    root = storage.local_path(cache_dir)
     found = links_below(root, sorted(entry.name for entry in root.iterdir())) if root.is_dir() else []
     if found:
         raise UnsafeOutputError(f"the {purpose} cache: {describe_links(found, root)}; a run writes only inside it: remove them")
@@ -207,13 +262,15 @@ def clear_output(layout: OutputLayout) -> list[str]:
     """``--overwrite``: delete an earlier run's files (those `is_written` names) from the output
     folder, and its folders once empty; returns what is kept (anything else, relative paths).
 
-    Raises UnsafeOutputError for a non-empty folder that holds no run (no ``run.json``).
+    Raises UnsafeOutputError for a non-empty folder that holds no run (`holds_run`).
     """
     entries = [entry for entry in layout.storage.list_dir(layout.root) if entry != layout.lock]
     if not entries:
         return []
-    if not layout.storage.exists(layout.run_marker):
-        raise UnsafeOutputError(f"--overwrite refuses to empty {layout.root}: it does not hold an mfsgen run")
+    if not holds_run(layout):
+        raise UnsafeOutputError(
+            f"--overwrite refuses to empty {layout.root}: it does not hold an mfsgen run (no run.json that mfsgen wrote)"
+        )
     kept = []
     for name in _files(layout):
         if name == LOCK:

@@ -218,7 +218,16 @@ def test_a_link_anywhere_below_a_run_folder_is_found(tmp_path, user_folder):
 def test_hard_links_at_the_names_a_run_writes_are_replaced_never_written_through(tmp_path, user_file):
     out = tmp_path / "out"
     (out / "shards").mkdir(parents=True)
-    for name in ("index.parquet", "summary.json", "shards/000000.tar", "shards/000000_stats.json"):
+    names = ("index.parquet", "summary.json", "shards/000000.tar", "shards/000000_stats.json")
+    for name in names:
+        os.link(user_file, out / name)
+    with pytest.raises(RunError, match="holds no mfsgen run .* index.parquet, summary.json, shards/000000.tar"):
+        run(_manifest(tmp_path, out), progress=False)  # in a folder without a run: not replaced either
+    for name in names:
+        (out / name).unlink()
+    assert run(_manifest(tmp_path, out), progress=False)["ok"] == 2
+    for name in names:  # in a folder holding a run, as its files
+        (out / name).unlink()
         os.link(user_file, out / name)
     assert run(_manifest(tmp_path, out), progress=False)["ok"] == 2
     assert user_file.read_bytes() == USERS and user_file.stat().st_nlink == 1
@@ -310,11 +319,13 @@ def test_export_refuses_a_linked_record(built, tmp_path, user_file):
 
 def test_a_folder_at_a_file_name_a_run_writes_is_refused_never_emptied(tmp_path):
     out = tmp_path / "out"
-    folder = out / "shards" / "000000_stats.json"  # a run removes a shard's earlier marker first
-    folder.mkdir(parents=True)
-    (folder / "notes.txt").write_bytes(USERS)
     manifest = tmp_path / "m.yaml"
     manifest.write_text(json.dumps(_raw(tmp_path, out)))  # JSON is YAML
+    assert CliRunner().invoke(main, ["run", str(manifest), "--no-progress"]).exit_code == 0
+    folder = out / "shards" / "000000_stats.json"  # a resume removes a shard's earlier marker first
+    folder.unlink()
+    folder.mkdir()
+    (folder / "notes.txt").write_bytes(USERS)
     result = CliRunner().invoke(main, ["run", str(manifest), "--no-progress"])
     assert result.exit_code == 1 and "Traceback" not in result.output, result.output
     assert f"{folder} is a folder, not a file: mfsgen deletes only the file it wrote there" in result.stderr

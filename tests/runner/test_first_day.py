@@ -559,3 +559,73 @@ def test_the_run_prints_an_example_of_each_failure_code(tmp_path):
     assert ", e.g. d_\\x1b[2Jnames.png: decode: " in lines[1] and "\x1b" not in result.stdout
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert list(summary["failure_examples"]) == list(summary["failures_by_code"])
+
+
+def test_a_run_into_a_folder_of_the_users_files_that_holds_no_run_is_refused(tmp_path):
+    """A plain run replaced a README.md and a summary.json of the user's with its own; --overwrite
+    refused the folder (no run.json), so nothing could bring them back."""
+    write_photos(tmp_path / "photos", 1)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "README.md").write_text("MINE")
+    (mine / "summary.json").write_text("{}")
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], mine)
+    problem = f"{mine} holds no mfsgen run (no run.json) but README.md, summary.json, which a run would replace"
+    refused = invoke("run", str(manifest), "--no-progress")
+    assert refused.exit_code == 1 and problem in refused.stderr
+    assert (mine / "README.md").read_text() == "MINE" and (mine / "summary.json").read_text() == "{}"
+    assert sorted(p.name for p in mine.iterdir()) == ["README.md", "summary.json"]  # refused before its lock
+    validated = invoke("validate", str(manifest))
+    assert validated.exit_code == 1 and problem in validated.stderr
+    (mine / "README.md").unlink()
+    (mine / "summary.json").unlink()
+    (mine / "notes.txt").write_text("kept")  # no name a run writes: nothing to replace
+    assert invoke("run", str(manifest), "--no-progress").exit_code == 0
+    assert (mine / "notes.txt").read_text() == "kept" and (mine / "index.parquet").exists()
+
+
+def test_run_dry_run_fails_where_the_run_would_refuse_the_folder_without_overwrite(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    out = tmp_path / "out"
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out)
+    assert invoke("run", str(manifest), "--no-progress").exit_code == 0
+    (out / "run.json").write_text(json.dumps({"fingerprint": "of another manifest"}))
+    refusal = f"{out} holds a run of a different manifest: `mfsgen run` refuses it; add --overwrite"
+    dry = invoke("run", str(manifest), "--dry-run")
+    assert dry.exit_code == 1 and refusal in dry.stderr  # so `--dry-run && sbatch ...` stops here
+    assert invoke("run", str(manifest), "--dry-run", "--overwrite").exit_code == 0
+    assert invoke("validate", str(manifest)).exit_code == 0  # no --overwrite to know of: a note
+
+
+def test_a_leading_tilde_is_the_home_folder_in_every_path_a_run_and_an_export_take(tmp_path, monkeypatch):
+    """YAML, --out=~/x and quoted arguments reach mfsgen with the ~ unexpanded: a run wrote a
+    literal ./~/out folder beside the user."""
+    home = tmp_path / "home"
+    write_photos(home / "photos", 1)
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.chdir(tmp_path)
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": "~/photos"}], Path("~/out"))
+    ran = invoke("run", str(manifest), "--no-progress", "--set", "depth.cache=true", "--set", "depth.cache_dir=~/cache")
+    assert ran.exit_code == 0, ran.output
+    assert (home / "out" / "index.parquet").is_file() and any((home / "cache").iterdir())
+    assert invoke("run", str(manifest), "--no-progress", "--out=~/other").exit_code == 0
+    assert (home / "other" / "index.parquet").is_file()
+    assert invoke("export", "~/out", "--format", "kitti", "~/kitti").exit_code == 0
+    assert any((home / "kitti").rglob("*.png"))
+    assert not (tmp_path / "~").exists()
+
+
+@pytest.mark.parametrize("record", ["not json", "[1]", '{"acc": 1}'])
+def test_overwrite_takes_only_a_run_json_mfsgen_wrote_for_a_run(tmp_path, record):
+    """Any file named run.json made --overwrite replace the user's README.md and summary.json."""
+    write_photos(tmp_path / "photos", 1)
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    for name, text in (("run.json", record), ("README.md", "MINE"), ("summary.json", "{}")):
+        (mine / name).write_text(text)
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], mine)
+    overwrite = invoke("run", str(manifest), "--no-progress", "--overwrite")
+    assert overwrite.exit_code == 1 and "it does not hold an mfsgen run (no run.json that mfsgen wrote)" in overwrite.stderr
+    plain = invoke("run", str(manifest), "--no-progress")
+    assert plain.exit_code == 1 and f"{mine / 'run.json'} is not a run record mfsgen writes" in plain.stderr
+    assert [(mine / name).read_text() for name in ("run.json", "README.md", "summary.json")] == [record, "MINE", "{}"]

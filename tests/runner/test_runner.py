@@ -317,7 +317,11 @@ def test_a_model_that_does_not_match_its_spec_fails_before_any_image(tmp_path):
     depth = {"model": str(model), "spec": spec}
     with pytest.raises(RunError, match="depth:.*image"):
         run(make_manifest([{"path": str(folder)}], tmp_path / "out", depth=depth), progress=False)
-    assert not (tmp_path / "out" / "shards").exists()
+    assert not (tmp_path / "out").exists()  # the folder it made, with nothing but its lock, is gone
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(RunError, match="depth:.*image"):
+        run(make_manifest([{"path": str(folder)}], tmp_path / "kept", depth=depth), progress=False)
+    assert [p.name for p in (tmp_path / "kept").iterdir()] == [".lock"]  # the user's folder stays, with the lock
 
 
 def test_unpulled_zoo_model_says_how_to_pull_it(tmp_path, monkeypatch):
