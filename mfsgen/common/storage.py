@@ -57,12 +57,16 @@ class StorageError(OSError):
     that cannot be reached); the message starts with the URL."""
 
 
+class FileTooLargeError(ValueError):
+    """A file of more bytes than its reader takes (`Storage.read_bytes`'s limit)."""
+
+
 @contextlib.contextmanager
 def _naming(url: str | os.PathLike[str]) -> Iterator[None]:
     """Turn a remote backend's own exception types into StorageError naming ``url``."""
     try:
         yield
-    except OSError:
+    except (OSError, FileTooLargeError):
         raise
     except Exception as error:  # fsspec backends raise their own types (botocore, aiohttp, google.auth)
         if is_local(url):
@@ -216,12 +220,17 @@ class Storage:
         return cast(IO[Any], fs.open(path, mode, **remote))
 
     @_names_url
-    def read_bytes(self, url: str | os.PathLike[str]) -> bytes:
-        if is_local(url):
-            with open_regular(local_path(url)) as handle:
-                return handle.read()
-        fs, path = self.filesystem(url)
-        return bytes(fs.cat_file(path))
+    def read_bytes(self, url: str | os.PathLike[str], limit: int | None = None) -> bytes:
+        """The file's bytes; with a ``limit``, FileTooLargeError for a file of more bytes (at most
+        limit + 1 are read: a file of gigabytes costs no more memory than that)."""
+        if limit is None and not is_local(url):
+            fs, path = self.filesystem(url)
+            return bytes(fs.cat_file(path))
+        with self.open_file(url) as handle:
+            data = handle.read(-1 if limit is None else limit + 1)
+        if limit is not None and len(data) > limit:
+            raise FileTooLargeError(f"{url} holds more than {limit} bytes")
+        return bytes(data)
 
     def read_text(self, url: str | os.PathLike[str]) -> str:
         return self.read_bytes(url).decode()

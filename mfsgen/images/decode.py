@@ -7,7 +7,7 @@ decoded. OpenCV's own limit
 (``OPENCV_IO_MAX_IMAGE_PIXELS``, read when OpenCV loads) is set to `MAX_PIXELS_LIMIT` by
 ``import mfsgen`` unless the environment sets it (mfsgen/__init__.py).
 
-Problems become :class:`SampleError` with a stable code (``read.missing``, ``read.error``,
+Problems become :class:`SampleError` with a stable code (``read.missing``, ``read.error``, ``read.too_large``,
 ``decode.empty``, ``decode.not_an_image``, ``decode.truncated``, ``decode.too_many_pixels``,
 ``decode.unsupported``, ``decode.error``) and the detail the index shows after ``"<stage>: "``.
 """
@@ -30,7 +30,7 @@ from PIL import Image, ImageOps, UnidentifiedImageError
 
 from mfsgen.common.failures import SampleError
 from mfsgen.common.opencv_log import quiet_opencv
-from mfsgen.common.storage import Storage
+from mfsgen.common.storage import FileTooLargeError, Storage
 
 # 64 Mpx (e.g. 8000 x 8000): a decoded RGB image of 192 MB plus its resize buffers per worker.
 # OpenCV's own limit (2^30 px) lets one 2.6 MB PNG take 5.6 GB; no training image needs this many.
@@ -284,26 +284,43 @@ def jpeg_size(data: bytes) -> tuple[int, int] | None:
     return None if frame is None else frame[1:]
 
 
+_NOT_FILL = re.compile(rb"[^\xff]")
+_SOS, _END = 0xDA, -1
+# Fill bytes (0xFF) before one marker: any number is valid, but Pillow's header parser reads them
+# one at a time (5 MB took 4 s), and no encoder writes more than a few.
+_MAX_FILL = 4096
+
+
+def _jpeg_markers(data: bytes) -> Iterator[tuple[int, int, int]]:
+    """(position, marker, fill bytes before it) of each marker of a JPEG's header, from the first
+    after SOI to the start of scan (SOS) or the end of what is readable; `_END` for the end of
+    data reached in fill bytes."""
+    position = 2
+    while position + 9 <= len(data) and data[position] == 0xFF:
+        following = _NOT_FILL.search(data, position + 1)  # a run of fill bytes skipped at once
+        if following is None:
+            yield len(data), _END, len(data) - position - 1
+            return
+        fill, position = following.start() - position - 1, following.start() - 1
+        if position + 9 > len(data):
+            return
+        marker = data[position + 1]
+        yield position, marker, fill
+        if marker == _SOS:
+            return
+        # no length follows a standalone marker: reading one would skip past the frame header
+        position += 2 if marker in _STANDALONE_MARKERS else 2 + int.from_bytes(data[position + 2 : position + 4])
+
+
 def _jpeg_frame(data: bytes) -> tuple[int, int, int] | None:
     """(sample precision in bits, width, height) from a JPEG's start-of-frame header; None as
     `jpeg_size`."""
     if not data.startswith(b"\xff\xd8"):
         return None
-    position = 2
-    while position + 9 <= len(data):
-        if data[position] != 0xFF:
-            return None
-        marker = data[position + 1]
-        if marker == 0xFF:  # fill byte
-            position += 1
-            continue
-        if marker in _STANDALONE_MARKERS:  # no length follows: reading one would skip past the frame header
-            position += 2
-            continue
+    for position, marker, _ in _jpeg_markers(data):
         if marker in _SOF_MARKERS:
             height, width = int.from_bytes(data[position + 5 : position + 7]), int.from_bytes(data[position + 7 : position + 9])
             return (data[position + 4], width, height) if width and height else None
-        position += 2 + int.from_bytes(data[position + 2 : position + 4])
     return None
 
 
@@ -319,11 +336,26 @@ def reduction_for(data: bytes, at_least: tuple[int, int]) -> int:
     return 1
 
 
-def read_image_bytes(path: str | Path, store: Storage) -> bytes:
+def max_file_bytes(max_pixels: int) -> int:
+    """The most bytes an image file of ``max_pixels`` pixels may hold: 16 a pixel (float RGBA,
+    uncompressed, the largest pixel mfsgen reads) and 64 MiB for its metadata (EXIF previews,
+    colour profiles, XMP)."""
+    return 16 * max_pixels + (64 << 20)
+
+
+def read_image_bytes(path: str | Path, store: Storage, max_pixels: int = DEFAULT_MAX_PIXELS) -> bytes:
     """The bytes of an image file (a local path or a URL, read with ``store``'s options); raises
-    SampleError ``read.missing`` or ``read.error``."""
+    SampleError ``read.missing``, ``read.error``, or ``read.too_large`` for a file larger than any
+    image of ``max_pixels`` pixels (`max_file_bytes`), read no further than that."""
+    limit = max_file_bytes(max_pixels)
     try:
-        return store.read_bytes(path)
+        return store.read_bytes(path, limit)
+    except FileTooLargeError as error:
+        raise SampleError(
+            "read.too_large",
+            f"the file holds more than {limit / 1e6:.0f} MB, more than an image of images.max_pixels {max_pixels} "
+            "pixels can (16 bytes a pixel, and 64 MiB of metadata)",
+        ) from error
     except FileNotFoundError as error:
         raise SampleError("read.missing", "file not found") from error
     except OSError as error:
@@ -426,8 +458,12 @@ def _check_pixels(width: int, height: int, max_pixels: int) -> None:
 
 
 def _check_jpeg(data: bytes) -> None:
-    """``decode.unsupported`` for a JPEG of other than 8-bit samples (12-bit, or 16-bit lossless):
+    """``decode.truncated`` for a JPEG of thousands of fill bytes before a marker (`_MAX_FILL`),
+    ``decode.unsupported`` for a JPEG of other than 8-bit samples (12-bit, or 16-bit lossless):
     neither OpenCV nor Pillow decodes one, and it is a valid file, not a truncated one."""
+    fill = max((fill for _, _, fill in _jpeg_markers(data)), default=0)
+    if fill > _MAX_FILL:
+        raise SampleError("decode.truncated", f"corrupt JPEG file: {fill} fill bytes before one marker (encoders write a few)")
     frame = _jpeg_frame(data)
     if frame is not None and frame[0] != 8:
         raise SampleError(

@@ -92,7 +92,9 @@ class ImageLoader:
         """
         if item.error:
             raise SampleError(item.error_code or "list.missing", item.error)
-        image, (width, height), diagonals = self._decode(read_image_bytes(item.path, self.storage), reduced)
+        image, (width, height), diagonals = self._decode(
+            read_image_bytes(item.path, self.storage, self.settings.max_pixels), reduced
+        )
         settings = self.settings
         size = (
             target_size(width, height, settings.min_size, settings.max_long_side, settings.max_upscale)

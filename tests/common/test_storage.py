@@ -120,3 +120,13 @@ def test_options_are_those_of_the_storage_used_not_of_the_process(s3):
     with pytest.raises(storage.StorageError, match=closed.split("//")[1]):
         other.read_bytes(url)
     assert s3.read_bytes(url) == b"x"  # the other storage's use changed nothing for this one
+
+
+@pytest.mark.parametrize("where", ["local", "memory"])
+def test_read_bytes_refuses_a_file_above_its_limit(tmp_path, where):
+    url = str(tmp_path / "f") if where == "local" else f"memory://{tmp_path.name}/f"
+    store = storage.Storage()
+    store.put_bytes(url, b"x" * 10)
+    assert store.read_bytes(url, 10) == b"x" * 10 and store.read_bytes(url) == b"x" * 10
+    with pytest.raises(storage.FileTooLargeError, match="holds more than 9 bytes"):
+        store.read_bytes(url, 9)

@@ -152,3 +152,36 @@ def test_in_a_run_they_become_failure_rows_with_their_codes(tmp_path):
     assert "TIFF with 1 channel of float32 pixels" in rows["float.tiff"]["error"]
     assert rows["huge.png"]["error_code"] == "decode.too_many_pixels"
     assert "16384x16384 is 268.4 Mpx, above max_pixels" in rows["huge.png"]["error"]
+
+
+def _jpeg_with_fill(count: int) -> bytes:
+    ok, jpeg = cv2.imencode(".jpg", np.full((48, 64, 3), 90, np.uint8))
+    assert ok
+    return jpeg.tobytes()[:2] + b"\xff" * count + jpeg.tobytes()[2:]  # fill bytes before its first marker
+
+
+def test_a_jpeg_of_megabytes_of_fill_bytes_is_refused_from_its_header():
+    """Any number of fill bytes may precede a marker, but Pillow's header parser reads them one at
+    a time: 20 MB of them held a worker for a minute before the file failed anyway."""
+    assert decode_image(_jpeg_with_fill(100)).shape == (48, 64, 3)  # a few, as encoders may write
+    for data in (_jpeg_with_fill(5_000_000), b"\xff\xd8" + b"\xff" * 5_000_000):
+        with pytest.raises(SampleError) as refused:
+            decode_image(data)
+        assert refused.value.code == "decode.truncated" and "fill bytes before one marker" in refused.value.detail
+
+
+def test_a_file_larger_than_any_image_of_max_pixels_is_refused_unread(tmp_path):
+    """A 6 GB file named .jpg was read whole into a worker's memory."""
+    from mfsgen.common.storage import DEFAULT
+    from mfsgen.images.decode import max_file_bytes, read_image_bytes
+
+    huge = tmp_path / "huge.jpg"
+    with huge.open("wb") as handle:
+        handle.write(b"\xff\xd8")
+        handle.truncate(max_file_bytes(1) + 1)  # sparse: nothing on the disk
+    with pytest.raises(SampleError) as refused:
+        read_image_bytes(huge, DEFAULT, max_pixels=1)
+    assert (
+        refused.value.code == "read.too_large" and "more than an image of images.max_pixels 1 pixels can" in refused.value.detail
+    )
+    assert len(read_image_bytes(huge, DEFAULT, max_pixels=2)) == max_file_bytes(1) + 1
