@@ -61,6 +61,7 @@ from mfsgen.shards.record import row_mismatches
 from mfsgen.shards.records import read_stats, shard_problems, summary_counts
 
 BLOCK = tarfile.BLOCKSIZE
+_REGULAR = (tarfile.REGTYPE, tarfile.AREGTYPE)  # what mfsgen writes: files, no links, no pax records
 
 # Problem kinds, in the order reports list them.
 KINDS = (
@@ -168,6 +169,11 @@ def _walk(handle: Any, size: int, tar: str) -> tuple[dict[int, tuple[str, int]],
                 )
             )
             return members, problems
+        if info.type not in _REGULAR or info.linkname:
+            # a member made a link (or a folder, a device) keeps its bytes for a reader by offset,
+            # but tar, webdataset and every other reader of the format no longer see them
+            kind = f"type {info.type!r}" + (f", a link to {info.linkname!r}" if info.linkname else "")
+            problems.append(Problem("bad_tar", f"member {info.name} is no regular file ({kind})", tar=tar, offset=position))
         members[position + BLOCK] = (info.name, info.size)
         end = position + BLOCK + info.size
         position = end + -info.size % BLOCK
