@@ -382,6 +382,12 @@ class Regenerator:
         if recorded != run_plan.fingerprint:
             raise CurateError(f"{layout.resolved_manifest} is not the manifest of the run in {layout.root}")
         rows = index_stage.read_parquet(layout.inputs, store=layout.storage).to_pylist()
+        chained = next((row for row in rows if "::" in f"{row['root']}{row['source']}"), None)
+        if chained is not None:  # as for an index row's depth_cache (`check_depth_cache_entry`)
+            raise CurateError(
+                f"{layout.inputs} names input {chained['index']} at a chained fsspec URL ({chained['root']!r}): regenerating "
+                "reads an output folder's inputs through none (their cache layers write outside the output folder)"
+            )
         # the resolved manifest records no storage options (redacted): fsspec's own configuration
         # applies, as in any process given none
         context = replace(run_plan.context([InputImage(**row) for row in rows]), storage=storage.DEFAULT)

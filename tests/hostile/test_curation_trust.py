@@ -362,3 +362,17 @@ def test_a_commit_stopped_half_way_is_done_again(made, scored, regenerated, monk
     assert not verify_output(out).ok  # the shard and index.parquet disagree until the commit is done again
     curate(out, settings, threads=1)
     assert tree(out) == tree(regenerated[0])
+
+
+def test_regenerating_refuses_input_rows_at_chained_fsspec_urls(made):
+    """An output folder handed over with inputs.parquet rows at ``simplecache::file://...`` made
+    curate --rounds copy the inputs into the system's temporary folder (fsspec's cache layer)."""
+    from mfsgen.runner.curate import CurateError, Regenerator
+    from mfsgen.shards.layout import OutputLayout
+
+    out = copy(made, "chained_roots")
+    rows = pq.read_table(out / "inputs.parquet").to_pylist()
+    rows[1]["root"] = f"simplecache::file://{rows[1]['root']}"
+    index_stage.write_table(pa.Table.from_pylist(rows), str(out / "inputs.parquet"))
+    with pytest.raises(CurateError, match=r"names input 1 at a chained fsspec URL \('simplecache::file://"):
+        Regenerator.for_output(OutputLayout(str(out)))
