@@ -1,7 +1,7 @@
 """What a run can tell early of mistakes that would waste all of it: before any image, a shard
-size that suits no run of its size (`shard_size_warning`) and finished shards that a changed
-input list makes again (`changed_inputs_warning`); then what the first shard it finishes says of
-the rest.
+size that suits no run of its size (`shard_size_warning`), finished shards that a changed
+input list makes again (`changed_inputs_warning`) and images of a folder that its walk leaves out
+(`left_out_warnings`); then what the first shard it finishes says of the rest.
 
 Some mistakes pass every start-up check and show only in the samples: inputs that nearly all
 fail (a folder of thumbnails, a list of the wrong files), or a disparity range that makes every
@@ -17,7 +17,9 @@ from __future__ import annotations
 import math
 import shutil
 import statistics
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import pyarrow.compute as pc
 
@@ -25,7 +27,7 @@ from mfsgen.runner.manifest import OutputSettings
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.stats import ShardStats
-from mfsgen.sources.listing import InputImage
+from mfsgen.sources.listing import InputImage, case_only_files, unlisted_files
 
 # Above this share of failed inputs a shard's failures are the run's problem, not a few bad files.
 MOST_FAILED = 0.9
@@ -173,3 +175,31 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
             "is its left one shifted as a whole; check depth.spec (normalisation, output_kind) or depth.precomputed"
         ]
     return []
+
+
+def left_out_hints(case_only: int, unlisted: Counter[str]) -> list[str]:
+    """What a folder input's walk leaves out that the user may have meant to convert: ``case_only``
+    files its glob misses for letter case alone, ``unlisted`` files of formats no folder is walked
+    for, by extension (`mfsgen.sources.listing.case_only_files`, `unlisted_files`)."""
+    hints = []
+    if case_only:
+        hints.append(f"{case_only} more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)")
+    if unlisted:
+        kinds = ", ".join(f"{suffix} {n}" for suffix, n in sorted(unlisted.items()))
+        hints.append(
+            f"{sum(unlisted.values())} files of formats a folder is not walked for are left out ({kinds}): "
+            "convert them, or list them in a .txt to try them"
+        )
+    return hints
+
+
+def left_out_warnings(sources: Sequence[Mapping[str, Any]]) -> list[str]:
+    """One line for each folder input whose walk leaves out files the user may have meant
+    (`left_out_hints`): the run converts what it lists, and says so before any image, so that
+    half a collection written IMG_0001.JPG is not found missing after the run."""
+    warnings = []
+    for i, source in enumerate(sources):
+        hints = left_out_hints(case_only_files(source), unlisted_files(source))
+        if hints:
+            warnings.append(f"inputs[{i}] {source['path']}: {'; '.join(hints)}")
+    return warnings

@@ -8,7 +8,6 @@ unrunnable here (a folder on another machine, a zoo model not pulled yet).
 
 from __future__ import annotations
 
-import fnmatch
 import re
 from collections import Counter
 from collections.abc import Mapping, Sequence
@@ -18,7 +17,7 @@ from typing import Any
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
-from mfsgen.runner.early import shard_size_warning
+from mfsgen.runner.early import left_out_hints, shard_size_warning
 from mfsgen.runner.executors import effective_jobs, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.run import resume_problem
@@ -27,13 +26,13 @@ from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import (
     IMAGE_EXTENSIONS,
     LIST_SUFFIXES,
-    UNLISTED_IMAGE_EXTENSIONS,
     IngestError,
     InputImage,
+    case_only_files,
     hidden_files,
     list_inputs,
     pattern_hint,
-    visible,
+    unlisted_files,
 )
 
 
@@ -57,16 +56,7 @@ class InputCount:
 
     def _hints(self) -> str:
         hints = []
-        if self.case_only:
-            hints.append(
-                f"{self.case_only} more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)"
-            )
-        if self.unlisted:
-            kinds = ", ".join(f"{suffix} {n}" for suffix, n in sorted(self.unlisted.items()))
-            hints.append(
-                f"{sum(self.unlisted.values())} files of formats a folder is not walked for are left out ({kinds}): "
-                "convert them, or list them in a .txt to try them"
-            )
+        hints += left_out_hints(self.case_only, self.unlisted)
         if self.hidden:
             hints.append(
                 f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, __MACOSX/ and @eaDir/)"
@@ -147,8 +137,8 @@ def _count(where: str, source: Mapping[str, Any], images: Sequence[InputImage]) 
         len(images),
         Counter(image.error_code for image in images if image.error_code),
         first_failure=next((f"{image.source!r}, {image.error}" for image in images if image.error_code), None),
-        case_only=_case_only(source),
-        unlisted=_unlisted(source),
+        case_only=case_only_files(source),
+        unlisted=unlisted_files(source),
         hidden=hidden_files(source),
         splits=split_folders(source, images),
     )
@@ -177,37 +167,6 @@ def split_folders(source: Mapping[str, Any], images: Sequence[InputImage]) -> Co
             kinds.add(_SPLITS[match[1].lower()])
     # folders of one split only are no mix: Places365's categories train_railway/, train_station/...
     return found if len(kinds) > 1 else Counter()
-
-
-def _visible_files(path: str) -> list[Path]:
-    """Every file below the local folder ``path``, of any extension, but the hidden ones a walk
-    passes over (`visible`)."""
-    folder = storage.local_path(path).absolute()  # absolute: `visible` cuts its text off each path
-    return [p for p in visible(folder, folder.rglob("*")) if not p.is_dir()]
-
-
-def _unlisted(source: Mapping[str, Any]) -> Counter[str]:
-    """Files of a local folder input without a glob in `UNLISTED_IMAGE_EXTENSIONS`, by extension
-    (lower case): images of the collection the run will not see."""
-    path = source["path"]
-    if "glob" in source or "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
-        return Counter()
-    suffixes = (p.suffix.lower() for p in _visible_files(path))
-    return Counter(suffix for suffix in suffixes if suffix in UNLISTED_IMAGE_EXTENSIONS)
-
-
-def _case_only(source: Mapping[str, Any]) -> int:
-    """How many files of a local folder input match its glob (a name pattern, as ``*.jpg`` or
-    ``**/*.jpg``) when letter case is ignored but not as written: ``IMG_0001.JPG`` for ``*.jpg`` is
-    no image of the run."""
-    pattern, path = source.get("glob"), source["path"]
-    if pattern is None or not storage.is_local(path) or not storage.local_path(path).is_dir():
-        return 0
-    *folders, pattern = pattern.split("/")
-    if any(folder != "**" for folder in folders):  # '**/*.jpg' walks as '*.jpg' does; other folders are not compared
-        return 0
-    names = [p.name for p in _visible_files(path)]
-    return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
 
 
 def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[str, list[str]]:

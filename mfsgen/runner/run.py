@@ -40,7 +40,7 @@ from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
-from mfsgen.runner.early import changed_inputs_warning, first_shard_warnings, shard_size_warning
+from mfsgen.runner.early import changed_inputs_warning, first_shard_warnings, left_out_warnings, shard_size_warning
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor, network_threads
 from mfsgen.runner.executors.workers import check_workers
@@ -403,6 +403,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     for warning in (
         shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
         changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard, after_trial="limit" in recorded),
+        *left_out_warnings(manifest.inputs),
     ):
         if warning is not None:
             log.warning(warning)

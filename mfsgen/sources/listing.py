@@ -26,11 +26,13 @@ from __future__ import annotations
 
 import csv
 import errno
+import fnmatch
 import io
 import os
 import posixpath
 import re
 import stat
+from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -182,6 +184,37 @@ def hidden_files(source: Mapping[str, Any]) -> int:
     folder = storage.local_path(path).absolute()
     files = _walk(folder, source.get("glob"))
     return len(files) - len(visible(folder, files))
+
+
+def _visible_files(path: str) -> list[Path]:
+    """Every file below the local folder ``path``, of any extension, but the hidden ones a walk
+    passes over (`visible`)."""
+    folder = storage.local_path(path).absolute()  # absolute: `visible` cuts its text off each path
+    return [p for p in visible(folder, folder.rglob("*")) if not p.is_dir()]
+
+
+def unlisted_files(source: Mapping[str, Any]) -> Counter[str]:
+    """Files of a local folder input without a glob in `UNLISTED_IMAGE_EXTENSIONS`, by extension
+    (lower case): images of the collection the run will not see."""
+    path = source["path"]
+    if "glob" in source or "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
+        return Counter()
+    suffixes = (p.suffix.lower() for p in _visible_files(path))
+    return Counter(suffix for suffix in suffixes if suffix in UNLISTED_IMAGE_EXTENSIONS)
+
+
+def case_only_files(source: Mapping[str, Any]) -> int:
+    """How many files of a local folder input match its glob (a name pattern, as ``*.jpg`` or
+    ``**/*.jpg``) when letter case is ignored but not as written: ``IMG_0001.JPG`` for ``*.jpg`` is
+    no image of the run."""
+    pattern, path = source.get("glob"), source["path"]
+    if pattern is None or not storage.is_local(path) or not storage.local_path(path).is_dir():
+        return 0
+    *folders, pattern = pattern.split("/")
+    if any(folder != "**" for folder in folders):  # '**/*.jpg' walks as '*.jpg' does; other folders are not compared
+        return 0
+    names = [p.name for p in _visible_files(path)]
+    return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
 
 
 def _text_entries(text: str) -> list[str]:

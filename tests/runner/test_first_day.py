@@ -296,6 +296,9 @@ def test_validate_says_what_a_glob_leaves_out_for_letter_case(tmp_path):
     assert deep.exit_code == 0 and f"{folder}: 1 images; {hint}" in deep.stdout
     both = validate("*.[jJ][pP][gG]")
     assert both.exit_code == 0 and f"{folder}: 3 images\n" in both.stdout
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder), "glob": "*.jpg"}], tmp_path / "out")
+    ran = invoke("run", str(manifest), "--no-progress")  # the run says it too, before any image
+    assert ran.exit_code == 0 and f"mfsgen: WARNING: inputs[0] {folder}: {hint}\n" in ran.stderr
     (folder / "a.jpg").unlink()
     none = validate("*.jpg")
     assert none.exit_code == 1 and f"'*.jpg' matched nothing in {folder}; {hint}" in none.stderr
@@ -324,6 +327,8 @@ def test_validate_counts_images_of_formats_a_folder_is_not_walked_for(tmp_path):
     result = invoke("validate", str(manifest))
     hint = "3 files of formats a folder is not walked for are left out (.avif 1, .heic 2): convert them, or list them in a .txt"
     assert result.exit_code == 0 and f"{folder}: 1 images; {hint}" in result.stdout
+    ran = invoke("run", str(manifest), "--no-progress")
+    assert ran.exit_code == 0 and f"mfsgen: WARNING: inputs[0] {folder}: {hint}" in ran.stderr
     (folder / "a.jpg").unlink()
     none = invoke("validate", str(manifest))
     assert none.exit_code == 1 and f"{folder} lists no images (no file ends in .jpg" in none.stderr and hint in none.stderr
