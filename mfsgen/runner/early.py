@@ -203,3 +203,15 @@ def left_out_warnings(sources: Sequence[Mapping[str, Any]]) -> list[str]:
         if hints:
             warnings.append(f"inputs[{i}] {source['path']}: {'; '.join(hints)}")
     return warnings
+
+
+def worker_count_warning(workers: int, remote: bool, cores: int) -> str | None:
+    """A line when a run starts more ``workers`` on this machine than it has ``cores`` (those this
+    process may use: its CPU affinity and cgroup quota); None for workers elsewhere (``remote``)."""
+    if remote or workers <= cores:
+        return None
+    return (
+        f"executor.n_jobs {workers} is above the {cores} cores this process may use: the workers share them, so the run "
+        f"goes no faster than with {cores} (on 2 cores 16 workers took 3.3x as long as 2), and each holds its own "
+        "networks in memory; set executor.n_jobs (--n-jobs) to -1 for one per core"
+    )

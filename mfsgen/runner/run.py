@@ -40,9 +40,23 @@ from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
-from mfsgen.runner.early import changed_inputs_warning, first_shard_warnings, left_out_warnings, shard_size_warning
+from mfsgen.runner.early import (
+    changed_inputs_warning,
+    first_shard_warnings,
+    left_out_warnings,
+    shard_size_warning,
+    worker_count_warning,
+)
 from mfsgen.runner.errors import RunError
-from mfsgen.runner.executors import Executor, ExecutorError, WorkerSetup, effective_jobs, make_executor, network_threads
+from mfsgen.runner.executors import (
+    Executor,
+    ExecutorError,
+    WorkerSetup,
+    effective_jobs,
+    make_executor,
+    network_threads,
+    usable_cores,
+)
 from mfsgen.runner.executors.workers import check_workers
 from mfsgen.runner.manifest import ResolvedManifest
 from mfsgen.runner.shard import (
@@ -159,7 +173,7 @@ def plan(manifest: ResolvedManifest, out_dir: str | Path | None = None, n_jobs: 
     if n_jobs is not None:
         manifest = manifest.with_executor(n_jobs=n_jobs)
     jobs = effective_jobs(manifest.executor)
-    threads = manifest.executor.threads or max(1, (os.cpu_count() or 1) // jobs)
+    threads = manifest.executor.threads or max(1, usable_cores() // jobs)
     root = storage.absolute(out)
     # one Storage per run: the context hands it to every worker, the layout to every output file
     layout = OutputLayout(root, run_storage(manifest, root))
@@ -404,6 +418,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
         changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard, after_trial="limit" in recorded),
         *left_out_warnings(manifest.inputs),
+        worker_count_warning(run_plan.executor.jobs, run_plan.executor.remote, usable_cores()),
     ):
         if warning is not None:
             log.warning(warning)

@@ -209,3 +209,11 @@ def test_samples_without_statistics_warn_of_nothing(tmp_path):
     index_stage.write_table(pa.Table.from_pylist(rows, schema=index_stage.SCHEMA), layout.shard_index(0))
     stats = ShardStats(shard=0, range=(0, 1), fingerprint="f", inputs_sha256="i", ok=1)
     assert early.first_shard_warnings(layout, stats, remaining=0) == []  # a step of one's own may leave them null
+
+
+def test_more_workers_than_cores_on_this_machine_is_warned_of():
+    from mfsgen.runner.early import worker_count_warning
+
+    assert worker_count_warning(2, False, 2) is None and worker_count_warning(16, True, 2) is None  # a cluster's elsewhere
+    line = worker_count_warning(16, False, 2)
+    assert line is not None and line.startswith("executor.n_jobs 16 is above the 2 cores this process may use")

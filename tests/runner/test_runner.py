@@ -590,7 +590,7 @@ def test_same_bytes_whatever_the_cores(tmp_path, monkeypatch):
         "encode": {"disparity_precision": "exact"},
     }
     for cores in (1, 3):
-        monkeypatch.setattr(os, "cpu_count", lambda cores=cores: cores)
+        monkeypatch.setattr("mfsgen.runner.run.usable_cores", lambda cores=cores: cores)
         assert run(make_manifest([{"path": str(folder)}], tmp_path / f"cores{cores}", **sections), progress=False)["ok"] == 2
     assert member_digests(tmp_path / "cores1") == member_digests(tmp_path / "cores3")
 
@@ -643,3 +643,11 @@ from mfsgen.shards.step import EncodeSettings, EncodeStep
 print(EncodeStep.problems(EncodeSettings()), EncodeStep.problems(EncodeSettings(png_encoder="libdeflate")))
 """)
     assert printed.startswith("['encode.png_encoder: the isal encoder needs") and printed.rstrip().endswith("[]")
+
+
+def test_a_run_of_more_workers_than_usable_cores_warns_before_any_image(tmp_path, monkeypatch, caplog):
+    write_photos(tmp_path / "photos", 2)
+    monkeypatch.setattr("mfsgen.runner.run.usable_cores", lambda: 1)
+    manifest = make_manifest([{"path": str(tmp_path / "photos")}], tmp_path / "out", executor={"backend": "loky", "n_jobs": 2})
+    assert run(manifest, progress=False)["ok"] == 2
+    assert "executor.n_jobs 2 is above the 1 cores this process may use" in caplog.text

@@ -9,9 +9,10 @@ A backend that ships with mfsgen is one module here and its class in :data:`EXEC
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, fields
 from typing import Any, Literal
+
+from joblib.externals.loky import cpu_count
 
 from mfsgen.common.imports import ImportPathError, by_name, import_named, subclass_of
 from mfsgen.common.settings import did_you_mean, setting
@@ -110,9 +111,15 @@ def executor_class(backend: str) -> type[Executor[Any]]:
     return found
 
 
+def usable_cores() -> int:
+    """The cores this process may use: the machine's, bounded by its CPU affinity and its cgroup
+    quota (a container's share), as loky counts them."""
+    return int(cpu_count())
+
+
 def effective_jobs(settings: ExecutorSettings) -> int:
-    """Workers: ``n_jobs``, or every core for -1."""
-    return (os.cpu_count() or 1) if settings.n_jobs < 0 else settings.n_jobs
+    """Workers: ``n_jobs``, or one per usable core for -1."""
+    return usable_cores() if settings.n_jobs < 0 else settings.n_jobs
 
 
 def network_threads(settings: ExecutorSettings) -> int:
