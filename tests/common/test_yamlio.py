@@ -65,3 +65,10 @@ def test_documents_that_expand_beyond_the_budget_are_refused_before_expansion(te
 def test_aliases_within_the_budget_still_work():
     assert load_yaml(billion_laughs(3, 10), "m.yaml")["l2"][9][9][9] == "lol"
     assert load_yaml("d: &d {a: 1}\ne: {<<: *d, b: 2}\n", "m.yaml")["e"] == {"a": 1, "b": 2}
+
+
+@pytest.mark.parametrize("value", ["*.jpg", "*jpg", "&.jpg", "@x", "%x", "`x"])
+def test_a_plain_value_starting_with_a_reserved_character_says_to_quote_it(value):
+    """``glob: *.jpg`` unquoted gave PyYAML's 'while scanning an alias' alone."""
+    with pytest.raises(YamlError, match="a value that starts with '\\*', '&', '@', '%' or '`' must be quoted"):
+        load_yaml(f"inputs:\n  - path: x\n    glob: {value}\n", "m.yaml")
