@@ -298,3 +298,5 @@ def test_an_unknown_format_is_refused(tmp_path):
     built = build_output(tmp_path / "plain", n=1)
     with pytest.raises(ExportError, match="unknown export format 'pfm'; formats: sceneflow, kitti"):
         export(built.root, tmp_path / "x", "pfm", progress=False)
+    with pytest.raises(ExportError, match="for one of your own; did you mean `kitti`"):
+        export(built.root, tmp_path / "x", "KITTI", progress=False)  # letter case, or kitti2015

@@ -5,6 +5,7 @@ so it needs no change here (docs/ARCHITECTURE.md, "What a change touches")."""
 from __future__ import annotations
 
 from mfsgen.common.imports import ImportPathError, by_name, import_named, subclass_of
+from mfsgen.common.settings import did_you_mean
 from mfsgen.loaders.exports.base import ExportError, ExportFormat
 from mfsgen.loaders.exports.crestereo import CREStereo
 from mfsgen.loaders.exports.foundationstereo import FoundationStereo
@@ -27,7 +28,10 @@ def export_format(name: str | ExportFormat) -> ExportFormat:
     if name in FORMATS:
         return FORMATS[name]()
     if ":" not in name:
-        raise ExportError(f"unknown export format {name!r}; formats: {', '.join(FORMATS)}, or module:Class for one of your own")
+        raise ExportError(
+            f"unknown export format {name!r}; formats: {', '.join(FORMATS)}, or module:Class for one of your own"
+            f"{did_you_mean(name, FORMATS)}"
+        )
     try:
         expected = "a subclass of mfsgen.loaders.exports.base.ExportFormat"
         return import_named(name, "export format", subclass_of(ExportFormat), expected)()
