@@ -17,10 +17,11 @@ from typing import Any
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
+from mfsgen.common.steps import StartUpError, StepResources
 from mfsgen.runner.early import left_out_hints, shard_size_warning
 from mfsgen.runner.executors import effective_jobs, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
-from mfsgen.runner.run import resume_problem
+from mfsgen.runner.run import cache_dirs, resume_problem
 from mfsgen.runner.safety import link_problems, output_problems, unowned_problem
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import (
@@ -185,6 +186,7 @@ def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[st
     lines.append(_threads_note(manifest))
     refusal = _resume_refusal(manifest) if overwrite is False else None
     found = problems(manifest, counts) + ([] if refusal is None else [f"output.dir: {refusal}"])
+    found += [] if found else start_up_problems(manifest)
     return "\n".join(lines) + "\n" + dump(manifest), found
 
 
@@ -272,4 +274,29 @@ def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None)
             found.append(problem)
     for step in manifest.steps:
         found += step.step.problems(step.settings)
+    return found
+
+
+def start_up_problems(manifest: ResolvedManifest) -> list[str]:
+    """What each step's start-up refuses (`Step.start_up`, as a run does before any image: a
+    model file that is no ONNX model, a spec that does not fit its graph), one message per step;
+    the sessions it made are let go."""
+    resources = StepResources(
+        run_name=manifest.name,
+        seed=manifest.seed,
+        threads=network_threads(manifest.executor),
+        inputs=(),
+        settings={step.name: step.settings for step in manifest.steps},
+        cache_dirs=cache_dirs(manifest, OutputLayout(manifest.output.dir or ".")),  # named, not made
+        storage=storage.DEFAULT,
+    )
+    found = []
+    for step in manifest.steps:
+        try:
+            step.step.start_up(step.settings, resources)
+        except StartUpError as error:
+            found.append(str(error))
+        except (ValueError, OSError) as error:  # what a run prints in one line too (a zoo file's checksum)
+            found.append(f"{step.name}: {error}")
+    resources.release()
     return found

@@ -100,13 +100,8 @@ class RunPlan:
 
     @property
     def cache_dirs(self) -> dict[str, str]:
-        """The run's caches by purpose, as its steps declare them (`Step.caches`: ``depth``
-        maps in ``depth.cache_dir``, else OUT/depth_cache; views a model fill made)."""
-        return {
-            purpose: folder or self.layout.cache(purpose)
-            for step in self.manifest.steps
-            for purpose, folder in step.step.caches(step.settings).items()
-        }
+        """The run's caches by purpose (`cache_dirs`)."""
+        return cache_dirs(self.manifest, self.layout)
 
     @property
     def shared_caches(self) -> dict[str, str]:
@@ -161,6 +156,17 @@ class Prepared:
     datasets: dict[str, dict[str, Any]]
     tasks: list[ShardTask] = field(default_factory=list)
     done: list[ShardStats] = field(default_factory=list)
+
+
+def cache_dirs(manifest: ResolvedManifest, layout: OutputLayout) -> dict[str, str]:
+    """The caches of a run of ``manifest`` into ``layout``'s folder by purpose, as its steps
+    declare them (`Step.caches`: ``depth`` maps in ``depth.cache_dir``, else OUT/depth_cache;
+    views a model fill made)."""
+    return {
+        purpose: folder or layout.cache(purpose)
+        for step in manifest.steps
+        for purpose, folder in step.step.caches(step.settings).items()
+    }
 
 
 def plan(manifest: ResolvedManifest, out_dir: str | Path | None = None, n_jobs: int | None = None) -> RunPlan:

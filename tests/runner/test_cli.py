@@ -45,7 +45,8 @@ def test_validate_prints_the_resolved_manifest(cli, tmp_path):
     path = write_manifest(tmp_path / "m.yaml", {"name": "t", "inputs": [{"path": str(tmp_path)}], "output": {"dir": "o"}})
     result = cli.invoke(main, ["validate", str(path)])
     assert result.exit_code == 0, result.stderr
-    assert "samples_per_shard: 1000" in result.stdout and result.stderr == ""
+    assert "samples_per_shard: 1000" in result.stdout
+    assert result.stderr.startswith("mfsgen: WARNING: depth model 'builtin' is a weight-free heuristic")  # as a run says
 
 
 def test_validate_fails_for_missing_inputs_and_unpulled_models(cli, tmp_path, monkeypatch):
@@ -70,7 +71,8 @@ def test_validate_fails_for_missing_inputs_and_unpulled_models(cli, tmp_path, mo
     pulled.parent.mkdir(parents=True)
     pulled.write_bytes(b"onnx")
     raw["inputs"] = raw["inputs"][:1]
-    assert cli.invoke(main, ["validate", str(write_manifest(tmp_path / "m.yaml", raw))]).exit_code == 0
+    unverified = cli.invoke(main, ["validate", str(write_manifest(tmp_path / "m.yaml", raw))])  # loaded as a run does
+    assert unverified.exit_code == 1 and "has no recorded checksum" in unverified.stderr, unverified.output
     raw["depth"] = {"model": str(tmp_path / "mine.onnx"), "spec": {"normalisation": "none", "output_kind": "depth"}}
     missing_file = cli.invoke(main, ["validate", str(write_manifest(tmp_path / "m.yaml", raw))])
     assert missing_file.exit_code == 1 and f"depth.model: file not found: {tmp_path / 'mine.onnx'}" in missing_file.stderr

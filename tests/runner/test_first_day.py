@@ -634,3 +634,18 @@ def test_overwrite_takes_only_a_run_json_mfsgen_wrote_for_a_run(tmp_path, record
     plain = invoke("run", str(manifest), "--no-progress")
     assert plain.exit_code == 1 and f"{mine / 'run.json'} is not a run record mfsgen writes" in plain.stderr
     assert [(mine / name).read_text() for name in ("run.json", "README.md", "summary.json")] == [record, "MINE", "{}"]
+
+
+def test_validate_loads_the_model_as_the_run_does_before_any_image(tmp_path):
+    """validate and run --dry-run said nothing of a model the run refuses at once (a file that is
+    no ONNX model, a spec that does not fit the graph), so `--dry-run && sbatch ...` let it by."""
+    write_photos(tmp_path / "photos", 1)
+    (tmp_path / "bad.onnx").write_text("not onnx")
+    spec = {"input": "image", "normalisation": "none", "output_kind": "inverse_depth"}
+    spec["size"] = {"policy": "fixed", "size": [64, 64]}
+    depth = {"model": str(tmp_path / "bad.onnx"), "spec": spec}
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], tmp_path / "out", depth=depth)
+    for command in (["validate", str(manifest)], ["run", str(manifest), "--dry-run"]):
+        result = invoke(*command)
+        assert result.exit_code == 1 and "depth: " in result.stderr and "is not a readable ONNX model" in result.stderr
+    assert not (tmp_path / "out").exists()
