@@ -195,7 +195,7 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
     from mfsgen.runner.run import RunError, summary_lines
     from mfsgen.runner.run import run as run_manifest
 
-    if n_jobs == 0:
+    if n_jobs is not None and n_jobs < 1 and n_jobs != -1:
         raise click.BadParameter("must be -1 (all cores) or a positive number", param_hint="--n-jobs")
     loaded = _load(manifest, assignments, pipeline, allow_import, out, run=True)
     if dry_run:

@@ -170,6 +170,10 @@ def describe(error: jsonschema.ValidationError) -> str:
         return f"{error.instance!r} is not an integer: write it without a decimal point"
     if error.validator == "type" and isinstance(error.instance, str) and (hint := _text_for_mapping(error)):
         return hint
+    if error.validator == "type" and error.validator_value == "array":
+        return _not_a_list(error)
+    if error.validator == "minItems" and any(isinstance(item, str) and " " in item.strip() for item in error.instance):
+        return f"{error.message}: a list's items are separated by commas, [50, 225], not spaces"
     if error.validator == "required" and isinstance(error.instance, Mapping):
         # the key this error is for (one error a missing key, its message names it), not another one missing
         missing = next((key for key in error.validator_value if error.message.startswith(f"{key!r} ")), None)
@@ -177,6 +181,17 @@ def describe(error: jsonschema.ValidationError) -> str:
         if close:
             return f"{error.message}; {close[0]!r} is there: write `{missing}`"
     return str(error.message)
+
+
+def _not_a_list(error: jsonschema.ValidationError) -> str:
+    """How to write the list a value was given for: a mapping as a list of one (``inputs: {path:
+    x}``), a number as the list of as many as the setting takes (``max_disparity: 200``)."""
+    if isinstance(error.instance, Mapping):
+        return f"{error.instance!r} is a mapping, not a list: write `- ` before its first key (a list of one)"
+    length = error.schema.get("minItems")
+    if length is not None and length == error.schema.get("maxItems"):
+        return f"{error.instance!r} is not a list: write {length} values in brackets, separated by commas ([a, b])"
+    return f"{error.instance!r} is not a list: write it in brackets ([{error.instance}])"
 
 
 # A mapping's schema may name the key that a text given in its place was meant for (`TEXT_KEY`:

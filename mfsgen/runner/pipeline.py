@@ -315,9 +315,13 @@ def resolve(
     for text in assignments:
         section, name, value = parse_assignment(text)
         if section not in sections:
+            manifest_only = (
+                f"; {section} is a manifest section, not a step's: set it in the manifest (--n-jobs and --out for the usual two)"
+                if section in ("executor", "output")
+                else did_you_mean(section, sections)
+            )
             raise SettingsError(
-                f"--set {text!r}: {section!r} is not a step of pipeline {pipeline.name} "
-                f"({', '.join(sections)}){did_you_mean(section, sections)}"
+                f"--set {text!r}: {section!r} is not a step of pipeline {pipeline.name} ({', '.join(sections)}){manifest_only}"
             )
         i = sections.index(section)
         merged[i] = (merged[i][0], {**merged[i][1], name: value})

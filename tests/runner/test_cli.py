@@ -37,6 +37,7 @@ def test_usage_errors_exit_2(cli, tmp_path):
     assert cli.invoke(main, ["run", str(tmp_path / "missing.yaml")]).exit_code == 2
     path = write_manifest(tmp_path / "m.yaml", {"name": "t", "inputs": [{"path": "x"}], "output": {"dir": "o"}})
     assert cli.invoke(main, ["run", str(path), "--n-jobs", "0"]).exit_code == 2
+    assert cli.invoke(main, ["run", str(path), "--n-jobs", "-3"]).exit_code == 2
     assert cli.invoke(main, ["run", str(path), "--limit", "0"]).exit_code == 2
 
 

@@ -502,6 +502,18 @@ def test_a_run_names_the_current_folder_of_a_relative_input_it_cannot_find(tmp_p
         ("inputs:\n  - photos\n", "inputs[0]: 'photos' is not a mapping of keys: write `path: photos` under it"),
         ("inputs: [{path: photos}]\noutput: out/x\n", "output: 'out/x' is not a mapping of keys: write `dir: out/x` under it"),
         ("input: [{path: photos}]\n", "(top level): 'inputs' is a required property; 'input' is there: write `inputs`"),
+        (
+            "inputs: {path: photos}\n",
+            "inputs: {'path': 'photos'} is a mapping, not a list: write `- ` before its first key (a list of one)",
+        ),
+        (
+            "inputs: [{path: photos}]\nsynthesis: {max_disparity: 200}\n",
+            "synthesis.max_disparity: 200 is not a list: write 2 values in brackets, separated by commas ([a, b])",
+        ),
+        (
+            "inputs: [{path: photos}]\nsynthesis: {max_disparity: [50 225]}\n",
+            "synthesis.max_disparity: ['50 225'] is too short: a list's items are separated by commas, [50, 225], not spaces",
+        ),
     ],
 )
 def test_a_manifest_written_by_habit_says_how_to_write_it(tmp_path, text, message):
@@ -649,3 +661,13 @@ def test_validate_loads_the_model_as_the_run_does_before_any_image(tmp_path):
         result = invoke(*command)
         assert result.exit_code == 1 and "depth: " in result.stderr and "is not a readable ONNX model" in result.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_set_of_a_manifest_section_says_where_it_goes(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], tmp_path / "out")
+    result = invoke("validate", str(manifest), "--set", "executor.n_jobs=1")
+    assert (
+        result.exit_code == 2
+        and "executor is a manifest section, not a step's: set it in the manifest (--n-jobs" in result.stderr
+    )
