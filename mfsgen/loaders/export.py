@@ -136,9 +136,11 @@ def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str,
         # the format's own choices too: an export made by an mfsgen that wrote another "none" lacks them
         other = [name for name in dict.fromkeys((*CHOICES, *choices)) if record.get(name) != choices.get(name)]
         if record.get("format") != fmt or record.get("index_sha256") != index_sha256 or other:
+            # a choice by its values: "other no_disparity" said nothing of what differs
+            changed = "".join(f"; {name} {record.get(name)!r} there, {choices.get(name)!r} here" for name in other)
             raise ExportError(
                 f"{dest} holds a {record.get('format')} export of {record.get('source')} "
-                f"(index SHA-256 {str(record.get('index_sha256'))[:12]}...{', other ' + ', '.join(other) if other else ''}); "
+                f"(index SHA-256 {str(record.get('index_sha256'))[:12]}...{changed}); "
                 f"resuming needs the same format, output folder and choices: remove {dest} or choose another DEST"
             )
     elif dest.exists() and any(temporary_of(entry.name) != RECORD for entry in dest.iterdir()):

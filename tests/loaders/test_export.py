@@ -243,7 +243,7 @@ def test_resume_refuses_an_export_that_wrote_another_none_value(built, tmp_path)
     assert record["no_disparity"] == 1e9
     del record["no_disparity"]
     (dest / "mfsgen_export.json").write_text(json.dumps(record))
-    with pytest.raises(ExportError, match="other no_disparity"):
+    with pytest.raises(ExportError, match=r"; no_disparity None there, 1000000000.0 here\)"):
         export(built.root, dest, "sceneflow", progress=False)
 
 
