@@ -213,12 +213,13 @@ def run(manifest, assignments, pipeline, allow_import, out, n_jobs, limit, overw
 @SET
 @PIPELINE
 @ALLOW_IMPORT
-def validate(manifest: Path, assignments, pipeline, allow_import) -> None:
+@click.option("--out", help="The output folder the run will get with --out (overrides output.dir).")
+def validate(manifest: Path, assignments, pipeline, allow_import, out) -> None:
     """Check MANIFEST without running it: the inputs counted, the resolved settings.
 
     Exits 2 for a malformed manifest, 1 for one that cannot run here, naming each problem.
     """
-    _check(manifest, _load(manifest, assignments, pipeline, allow_import))
+    _check(manifest, _load(manifest, assignments, pipeline, allow_import, out, run=out is not None))
 
 
 def _check(manifest: Path, loaded: manifest_module.ResolvedManifest, overwrite: bool | None = None) -> None:

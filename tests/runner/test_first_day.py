@@ -671,3 +671,15 @@ def test_set_of_a_manifest_section_says_where_it_goes(tmp_path):
         result.exit_code == 2
         and "executor is a manifest section, not a step's: set it in the manifest (--n-jobs" in result.stderr
     )
+
+
+def test_validate_checks_the_folder_a_run_gets_with_out(tmp_path):
+    """A manifest without output.dir runs with --out; validate could not check that folder."""
+    write_photos(tmp_path / "photos", 1)
+    (tmp_path / "m.yaml").write_text(json.dumps({"name": "t", "inputs": [{"path": str(tmp_path / "photos")}]}))
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "README.md").write_text("MINE")
+    result = invoke("validate", str(tmp_path / "m.yaml"), "--out", str(mine))
+    assert result.exit_code == 1 and f"output.dir: {mine} holds no mfsgen run" in result.stderr
+    assert invoke("validate", str(tmp_path / "m.yaml"), "--out", str(tmp_path / "new")).exit_code == 0
