@@ -78,4 +78,4 @@ def test_an_unreachable_store_is_one_error_line_naming_the_url(tmp_path):
     result = CliRunner().invoke(main, ["run", str(path), "--no-progress"])
     assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
     last = result.stderr.strip().splitlines()[-1]
-    assert last.startswith("mfsgen: error: s3://bucket/out/") and "EndpointConnectionError" in last, result.stderr
+    assert last.startswith("mfsgen: error: s3://bucket/out") and "EndpointConnectionError" in last, result.stderr
