@@ -184,7 +184,7 @@ ALLOW_IMPORT = click.option(
 @PIPELINE
 @ALLOW_IMPORT
 @click.option("--out", help="Output folder or fsspec URL, e.g. s3://bucket/out (overrides output.dir).")
-@click.option("--n-jobs", type=int, help="Parallel workers (overrides executor.n_jobs; -1 = all cores).")
+@click.option("--n-jobs", "--jobs", type=int, help="Parallel workers (overrides executor.n_jobs; -1 = all cores).")
 @click.option("--limit", type=click.IntRange(min=1), help="Only the first N input images (a trial; see docs/usage.md).")
 @click.option("--overwrite", is_flag=True, help="Delete the output folder's earlier run first.")
 @click.option("--retry-failed", is_flag=True, help="Redo only the failed rows of complete shards.")
@@ -317,7 +317,7 @@ def models_inspect(path: Path, as_json: bool, inpaint_spec: str | None) -> None:
 
 @main.command()
 @click.argument("out_dir", type=OUTPUT_FOLDER)
-@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Tars checked at once (threads).")
+@click.option("--jobs", "--n-jobs", type=click.IntRange(min=1), default=1, help="Tars checked at once (threads).")
 @NO_PROGRESS
 @STORAGE_OPTIONS
 def verify(out_dir: Path, jobs: int, no_progress: bool, storage_options: dict[str, Any]) -> None:
@@ -373,7 +373,7 @@ class _ExportFormatType(click.ParamType):
     + "; module:Class: an ExportFormat of your own (docs/loader.md).",
 )
 @click.argument("dest", type=_Path(file_okay=False, path_type=Path))
-@click.option("--jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
+@click.option("--jobs", "--n-jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
 @NO_PROGRESS
 @click.option("--pair", default="0,1", help="I,J (I < J): the baselines of the views written as left and right (0: the source).")
 @click.option("--triplet", help="--format triplet: the baselines L,C,R of its views (default -1,0,1).")

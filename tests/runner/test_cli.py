@@ -38,6 +38,7 @@ def test_usage_errors_exit_2(cli, tmp_path):
     path = write_manifest(tmp_path / "m.yaml", {"name": "t", "inputs": [{"path": "x"}], "output": {"dir": "o"}})
     assert cli.invoke(main, ["run", str(path), "--n-jobs", "0"]).exit_code == 2
     assert cli.invoke(main, ["run", str(path), "--n-jobs", "-3"]).exit_code == 2
+    assert cli.invoke(main, ["run", str(path), "--jobs", "0"]).exit_code == 2  # export's and verify's name: one more name for it
     assert cli.invoke(main, ["run", str(path), "--limit", "0"]).exit_code == 2
 
 
