@@ -1,7 +1,7 @@
 """What a run can tell early of mistakes that would waste all of it: before any image, a shard
 size that suits no run of its size (`shard_size_warning`), finished shards that a changed
 input list makes again (`changed_inputs_warning`) and images of a folder that its walk leaves out
-(`left_out_warnings`); then what the first shard it finishes says of the rest.
+(`listing_warnings`); then what the first shard it finishes says of the rest.
 
 Some mistakes pass every start-up check and show only in the samples: inputs that nearly all
 fail (a folder of thumbnails, a list of the wrong files), or a disparity range that makes every
@@ -15,6 +15,7 @@ first finished shard's rows and names the mistake then, in one line each.
 from __future__ import annotations
 
 import math
+import re
 import shutil
 import statistics
 from collections import Counter
@@ -23,11 +24,12 @@ from typing import Any
 
 import pyarrow.compute as pc
 
+from mfsgen.common import storage
 from mfsgen.runner.manifest import OutputSettings
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.stats import ShardStats
-from mfsgen.sources.listing import InputImage, case_only_files, unlisted_files
+from mfsgen.sources.listing import LIST_SUFFIXES, InputImage, case_only_files, unlisted_files
 
 # Above this share of failed inputs a shard's failures are the run's problem, not a few bad files.
 MOST_FAILED = 0.9
@@ -193,13 +195,52 @@ def left_out_hints(case_only: int, unlisted: Counter[str]) -> list[str]:
     return hints
 
 
-def left_out_warnings(sources: Sequence[Mapping[str, Any]]) -> list[str]:
+def splits_hints(splits: Counter[str]) -> list[str]:
+    """The hint for a folder input whose images lie in folders of several splits (`split_folders`)."""
+    if len(splits) <= 1:
+        return []
+    folders = ", ".join(f"{name}/ {n}" for name, n in sorted(splits.items()))
+    return [
+        f"it holds the images of several splits ({folders}), walked all together: a held-out split "
+        "converted as training data leaks into evaluation; point path at the training split's folder"
+    ]
+
+
+# A folder named for a dataset split (train2017, val, validation, test_images, eval...), by the
+# split its word names
+_SPLITS = {"train": "train", "training": "train", "val": "val", "valid": "val", "validation": "val", "eval": "val"}
+_SPLITS |= {"test": "test", "testing": "test"}
+_SPLIT_FOLDER = re.compile(rf"({'|'.join(_SPLITS)})([\d_-].*)?", re.IGNORECASE)
+
+
+def split_folders(source: Mapping[str, Any], images: Sequence[InputImage]) -> Counter[str]:
+    """A folder input's images by the first folder of their path inside it named for a dataset
+    split (``train2017``, ``val``, ``test``), for a path given one level too high (COCO's root,
+    with train2017/ and val2017/ beside each other); empty when they name one split only (train,
+    val or test), and for lists and recipes, which choose their files."""
+    if "recipe" in source or str(source["path"]).lower().endswith(LIST_SUFFIXES):
+        return Counter()
+    found: Counter[str] = Counter()
+    kinds: set[str] = set()
+    for image in images:
+        match = next((m for m in map(_SPLIT_FOLDER.fullmatch, image.source.split("/")[:-1]) if m), None)
+        if match is not None:
+            found[match[0]] += 1
+            kinds.add(_SPLITS[match[1].lower()])
+    # folders of one split only are no mix: Places365's categories train_railway/, train_station/...
+    return found if len(kinds) > 1 else Counter()
+
+
+def listing_warnings(sources: Sequence[Mapping[str, Any]], inputs: Sequence[InputImage]) -> list[str]:
     """One line for each folder input whose walk leaves out files the user may have meant
-    (`left_out_hints`): the run converts what it lists, and says so before any image, so that
-    half a collection written IMG_0001.JPG is not found missing after the run."""
+    (`left_out_hints`) or takes several splits together (`splits_hints`): the run converts what
+    it lists, and says so before any image, so that half a collection written IMG_0001.JPG is
+    not found missing after the run, nor a test split in the training data."""
     warnings = []
     for i, source in enumerate(sources):
-        hints = left_out_hints(case_only_files(source), unlisted_files(source))
+        folder = str(storage.local_path(source["path"]).absolute()) if storage.is_local(source["path"]) else None
+        images = [image for image in inputs if image.root == folder]  # a folder's images have it as their root
+        hints = left_out_hints(case_only_files(source), unlisted_files(source)) + splits_hints(split_folders(source, images))
         if hints:
             warnings.append(f"inputs[{i}] {source['path']}: {'; '.join(hints)}")
     return warnings

@@ -8,7 +8,6 @@ unrunnable here (a folder on another machine, a zoo model not pulled yet).
 
 from __future__ import annotations
 
-import re
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -18,7 +17,7 @@ from typing import Any
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import StartUpError, StepResources
-from mfsgen.runner.early import left_out_hints, shard_size_warning
+from mfsgen.runner.early import left_out_hints, shard_size_warning, split_folders, splits_hints
 from mfsgen.runner.executors import effective_jobs, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.run import cache_dirs, resume_problem
@@ -62,12 +61,7 @@ class InputCount:
             hints.append(
                 f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, __MACOSX/ and @eaDir/)"
             )
-        if len(self.splits) > 1:
-            folders = ", ".join(f"{name}/ {n}" for name, n in sorted(self.splits.items()))
-            hints.append(
-                f"it holds the images of several splits ({folders}), walked all together: a held-out split "
-                "converted as training data leaks into evaluation; point path at the training split's folder"
-            )
+        hints += splits_hints(self.splits)
         return "".join(f"; {hint}" for hint in hints)
 
     def line(self) -> str:
@@ -143,31 +137,6 @@ def _count(where: str, source: Mapping[str, Any], images: Sequence[InputImage]) 
         hidden=hidden_files(source),
         splits=split_folders(source, images),
     )
-
-
-# A folder named for a dataset split (train2017, val, validation, test_images, eval...), by the
-# split its word names
-_SPLITS = {"train": "train", "training": "train", "val": "val", "valid": "val", "validation": "val", "eval": "val"}
-_SPLITS |= {"test": "test", "testing": "test"}
-_SPLIT_FOLDER = re.compile(rf"({'|'.join(_SPLITS)})([\d_-].*)?", re.IGNORECASE)
-
-
-def split_folders(source: Mapping[str, Any], images: Sequence[InputImage]) -> Counter[str]:
-    """A folder input's images by the first folder of their path inside it named for a dataset
-    split (``train2017``, ``val``, ``test``), for a path given one level too high (COCO's root,
-    with train2017/ and val2017/ beside each other); empty when they name one split only (train,
-    val or test), and for lists and recipes, which choose their files."""
-    if "recipe" in source or str(source["path"]).lower().endswith(LIST_SUFFIXES):
-        return Counter()
-    found: Counter[str] = Counter()
-    kinds: set[str] = set()
-    for image in images:
-        match = next((m for m in map(_SPLIT_FOLDER.fullmatch, image.source.split("/")[:-1]) if m), None)
-        if match is not None:
-            found[match[0]] += 1
-            kinds.add(_SPLITS[match[1].lower()])
-    # folders of one split only are no mix: Places365's categories train_railway/, train_station/...
-    return found if len(kinds) > 1 else Counter()
 
 
 def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[str, list[str]]:

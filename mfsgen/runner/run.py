@@ -43,7 +43,7 @@ from mfsgen.runner import safety
 from mfsgen.runner.early import (
     changed_inputs_warning,
     first_shard_warnings,
-    left_out_warnings,
+    listing_warnings,
     shard_size_warning,
     worker_count_warning,
 )
@@ -423,7 +423,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     for warning in (
         shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
         changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard, after_trial="limit" in recorded),
-        *left_out_warnings(manifest.inputs),
+        *listing_warnings(manifest.inputs, inputs),
         worker_count_warning(run_plan.executor.jobs, run_plan.executor.remote, usable_cores()),
     ):
         if warning is not None:

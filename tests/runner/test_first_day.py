@@ -344,6 +344,8 @@ def test_validate_names_a_folder_one_level_too_high_that_walks_several_splits(tm
     result = invoke("validate", str(manifest))
     hint = "it holds the images of several splits (train2017/ 2, val2017/ 1), walked all together"
     assert result.exit_code == 0 and f"{coco}: 4 images; {hint}" in result.stdout
+    ran = invoke("run", str(manifest), "--no-progress")  # the run says it too, before any image
+    assert ran.exit_code == 0 and f"mfsgen: WARNING: inputs[0] {coco}: {hint}" in ran.stderr
     for fine in ({"path": str(coco / "train2017")}, {"path": str(coco), "recipe": "coco2017"}):
         result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [fine], tmp_path / "out")))
         assert result.exit_code == 0 and "several splits" not in result.stdout
