@@ -26,7 +26,7 @@ from typing import TypeGuard
 
 import cv2
 import numpy as np
-from PIL import Image, ImageOps, UnidentifiedImageError
+from PIL import ExifTags, Image, ImageOps, UnidentifiedImageError
 
 from mfsgen.common.failures import SampleError
 from mfsgen.common.opencv_log import quiet_opencv
@@ -120,7 +120,7 @@ _PREMULTIPLIED_PLANES = (2, 4, 8, 1)  # PlanarConfiguration, SamplesPerPixel, Bi
 _TIFF_INTEGERS = {1: 1, 3: 2, 4: 4, 13: 4, 16: 8, 18: 8, 6: 1, 8: 2, 9: 4, 17: 8}
 _TIFF_SIGNED = frozenset({6, 8, 9, 17})
 _SAMPLE_FORMATS = {1: "unsigned integer", 2: "signed integer", 3: "float", 5: "complex integer", 6: "complex float"}
-_UNSUPPORTED = "a pixel format mfsgen does not convert to RGB (it reads 8- and 16-bit images and 3-channel float ones)"
+_UNSUPPORTED = "a pixel format mfsgen does not convert to RGB (it reads 1- to 16-bit unsigned integer and 3-channel float images)"
 
 
 def _channels(count: int) -> str:
@@ -487,10 +487,13 @@ def _has_transparency(header: Image.Image | None) -> TypeGuard[Image.Image]:
 
 def _pillow_decodes(header: Image.Image | None, data: bytes, kind: str | None) -> TypeGuard[Image.Image]:
     """Whether Pillow decodes the image rather than OpenCV: transparency of any kind, a format of
-    `_PILLOW_FORMATS`, and a 16-bit BMP, whose 5- and 6-bit channels OpenCV widens by a shift
-    alone (white came out as 248, every colour up to 7 levels dark; Pillow scales them to 255)."""
+    `_PILLOW_FORMATS`, a 16-bit BMP, whose 5- and 6-bit channels OpenCV widens by a shift
+    alone (white came out as 248, every colour up to 7 levels dark; Pillow scales them to 255),
+    and a CMYK or YCCK JPEG, which OpenCV converts a level too bright (black as 1, 1, 1; Pillow
+    rounds (1 - C)(1 - K) to nearest)."""
     bmp16 = kind == "BMP" and _u(data, 14, 4) >= 40 and _u(data, 28, 2) == 16  # a BITMAPINFOHEADER's (or later) bit count
-    return _has_transparency(header) or (header is not None and (kind in _PILLOW_FORMATS or bmp16))
+    cmyk_jpeg = kind == "JPEG" and header is not None and header.mode == "CMYK"
+    return _has_transparency(header) or (header is not None and (kind in _PILLOW_FORMATS or bmp16 or cmyk_jpeg))
 
 
 def decode_image(data: bytes, max_pixels: int = DEFAULT_MAX_PIXELS, at_least: tuple[int, int] | None = None) -> np.ndarray:
@@ -538,7 +541,7 @@ def decode_with_focal(
         if _pillow_decodes(header, data, kind):
             image = _decode_with_pillow(header, data, max_pixels)
         else:
-            image = _decode_opaque(data, at_least)
+            image = _decode_opaque(data, at_least, header, max_pixels)
     except cv2.error as error:
         # OpenCV's assertion texts span lines; the first names the failed check.
         raise SampleError("decode.error", str(error).strip().splitlines()[-1]) from error
@@ -600,7 +603,11 @@ def _opencv_buffer(data: bytes) -> np.ndarray:
     return np.frombuffer(png_without_metadata(data), dtype=np.uint8)
 
 
-def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
+# Pillow modes of 8-bit samples: a TIFF of one that OpenCV cannot read is read by Pillow
+_EIGHT_BIT_MODES = frozenset({"1", "L", "P", "RGB", "CMYK", "YCbCr"})
+
+
+def _decode_opaque(data: bytes, at_least: tuple[int, int] | None, header: Image.Image | None, max_pixels: int) -> np.ndarray:
     buffer = _opencv_buffer(data)
     reduction = 1 if at_least is None else reduction_for(data, at_least)
     with quiet_opencv:
@@ -617,7 +624,11 @@ def _decode_opaque(data: bytes, at_least: tuple[int, int] | None) -> np.ndarray:
             # 32-bit integer TIFF), else a corrupt one. OpenCV reads every PNG pixel format in
             # colour, so a PNG is not read again (it would print libpng's error a second time).
             stored = None if _format_of(data) == "PNG" else cv2.imdecode(buffer, cv2.IMREAD_UNCHANGED)
-            raise (_tiff_unsupported(data) or _corrupt(data)) if stored is None else _unsupported(data, stored)
+            if stored is None and _format_of(data) == "TIFF" and header is not None and header.mode in _EIGHT_BIT_MODES:
+                # OpenCV's tile reader refuses valid uncompressed tiles of some sizes (16, 48, 80 px:
+                # "Invalid tile byte count"), which Pillow reads
+                return _decode_with_pillow(header, data, max_pixels)
+            raise _tiff_unsupported(data) or (_corrupt(data) if stored is None else _unsupported(data, stored))
     return _to_uint8(_pnm_scaled(image, data), data)
 
 
@@ -629,19 +640,41 @@ def _unsupported(data: bytes, pixels: np.ndarray) -> SampleError:
     )
 
 
-def _png_key16(header: Image.Image, data: bytes) -> tuple[int, ...] | None:
-    """The tRNS colour key of a 16-bit gray or RGB PNG as (R, G, B) 16-bit values, else None."""
-    if _format_of(data) != "PNG" or data[24:26] not in (b"\x10\x00", b"\x10\x02"):  # IHDR bit depth, colour type
+def _png_chunk(data: bytes, kind: bytes) -> bytes | None:
+    """The data of a PNG's first ``kind`` chunk before its image data, else None."""
+    position = 8
+    while position + 12 <= len(data):
+        length, found = int.from_bytes(data[position : position + 4]), data[position + 4 : position + 8]
+        if found == kind:
+            return data[position + 8 : position + 8 + length]
+        if found == b"IDAT":
+            return None
+        position += 12 + length
+    return None
+
+
+def _png_key(data: bytes) -> tuple[int, ...] | None:
+    """The tRNS colour key of a 16-bit gray or RGB PNG, or of a 1-, 2- or 4-bit gray one, as (R,
+    G, B) in the units OpenCV decodes it to (16-bit values; a low-bit gray sample scaled to 8 bits
+    as libpng expands it: 2-bit 1 is 85), else None. Read from the file: Pillow keeps a 2- or 4-bit
+    key at the file's depth while it scales the samples to 8 bits, so its convert("RGBA") matched
+    no pixel."""
+    depth, colour = data[24], data[25]  # IHDR bit depth, colour type
+    if _format_of(data) != "PNG" or not ((depth == 16 and colour in (0, 2)) or (depth in (1, 2, 4) and colour == 0)):
         return None
-    key = header.info.get("transparency")
-    return (key,) * 3 if isinstance(key, int) else None if key is None else tuple(key)
+    key = _png_chunk(data, b"tRNS")
+    if key is None or len(key) != (2 if colour == 0 else 6):
+        return None
+    values = tuple(int.from_bytes(key[i : i + 2]) for i in range(0, len(key), 2))
+    scale = 255 // (2**depth - 1) if depth < 8 else 1
+    return tuple(value * scale for value in values) * (3 if colour == 0 else 1)
 
 
-def _decode_keyed16(data: bytes, key: tuple[int, ...]) -> np.ndarray:
-    """(H, W, 3) uint8 of a 16-bit PNG with colour key ``key`` ((R, G, B), 16-bit values): decoded
-    at 16 bits by OpenCV (EXIF orientation applied) and scaled to 8 bits as an opaque one is, the
-    pixels equal to the key white. Not Pillow's convert("RGBA"): it clips 16-bit gray to 255 and
-    compares RGB with the key cut to 8 bits, so the pixels near the key's colour turn white too."""
+def _decode_keyed(data: bytes, key: tuple[int, ...]) -> np.ndarray:
+    """(H, W, 3) uint8 of a PNG with colour key ``key`` (`_png_key`): decoded by OpenCV (EXIF
+    orientation applied, 16 bits kept) and scaled to 8 bits as an opaque one is, the pixels equal
+    to the key white. Not Pillow's convert("RGBA"): it clips 16-bit gray to 255 and compares RGB
+    with the key cut to 8 bits, so the pixels near the key's colour turn white too."""
     with quiet_opencv:
         image = cv2.imdecode(_opencv_buffer(data), _RGB | cv2.IMREAD_ANYDEPTH)
     if image is None:
@@ -650,6 +683,33 @@ def _decode_keyed16(data: bytes, key: tuple[int, ...]) -> np.ndarray:
     rgb = _to_uint8(image, data)
     rgb[keyed] = 255
     return rgb
+
+
+# Pillow's image transpose for each EXIF orientation (2 to 8; 1 is upright), as ImageOps.exif_transpose
+_EXIF_TRANSPOSES = {
+    2: Image.Transpose.FLIP_LEFT_RIGHT,
+    3: Image.Transpose.ROTATE_180,
+    4: Image.Transpose.FLIP_TOP_BOTTOM,
+    5: Image.Transpose.TRANSPOSE,
+    6: Image.Transpose.ROTATE_270,
+    7: Image.Transpose.TRANSVERSE,
+    8: Image.Transpose.ROTATE_90,
+}
+
+
+def _decode_alpha16(header: Image.Image, data: bytes) -> np.ndarray:
+    """(H, W, 3) uint8 of a 16-bit PNG with an alpha channel (gray or RGB): composited over white at
+    16 bits, then rounded to 8 as an opaque one is (round(v / 257)); EXIF orientation applied.
+    Pillow opens it as 8-bit RGBA of each sample's high byte (v // 256, and the alpha cut too)."""
+    with quiet_opencv:
+        stored = cv2.imdecode(_opencv_buffer(data), cv2.IMREAD_UNCHANGED)  # BGRA as stored: no orientation
+    if stored is None or stored.dtype != np.uint16 or stored.shape[2:] != (4,):
+        raise _corrupt(data)
+    colour, alpha = stored[..., 2::-1].astype(np.float64), stored[..., 3:].astype(np.float64) / 65535.0
+    over_white = 65535.0 - (65535.0 - colour) * alpha
+    rgb = Image.fromarray(np.floor(over_white / 257.0 + 0.5).astype(np.uint8))
+    orientation = header.getexif().get(ExifTags.Base.Orientation, 1)
+    return np.asarray(rgb.transpose(_EXIF_TRANSPOSES[orientation]) if orientation in _EXIF_TRANSPOSES else rgb)
 
 
 # Held while Pillow decodes with its limit lowered to max_pixels (`_pillow_limited`): the limit is
@@ -674,9 +734,11 @@ def _pillow_limited(max_pixels: int) -> Iterator[None]:
 
 def _decode_with_pillow(header: Image.Image, data: bytes, max_pixels: int) -> np.ndarray:
     """(H, W, 3) uint8 of an image `_pillow_decodes`: EXIF orientation applied, transparency over white."""
-    key = _png_key16(header, data)
+    key = _png_key(data)
     if key is not None:
-        return _decode_keyed16(data, key)
+        return _decode_keyed(data, key)
+    if _format_of(data) == "PNG" and data[24] == 16 and data[25] in (4, 6):  # IHDR: 16-bit gray or RGB with alpha
+        return _decode_alpha16(header, data)
     # Pillow applies every other kind of transparency in convert("RGBA") (OpenCV drops a gray
     # colour key).
     # Only a format whose header mfsgen does not read may decode more pixels than were checked
@@ -750,4 +812,5 @@ def _to_uint8(image: np.ndarray, data: bytes) -> np.ndarray:
         return ((image.astype(np.uint32) + 128) // 257).astype(np.uint8)
     if image.dtype in (np.float32, np.float64):
         return (np.clip(np.nan_to_num(image), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    raise _unsupported(data, image)
+    # a TIFF described from its header: OpenCV's colour read made a 1-channel int16 one 3 channels
+    raise _tiff_unsupported(data) or _unsupported(data, image)

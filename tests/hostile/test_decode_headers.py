@@ -39,11 +39,14 @@ def _png_header(width: int, height: int) -> bytes:
 
 
 UNSUPPORTED = {
-    "float32_gray.tiff": (_tiff((8, 8), np.float32), "TIFF with 1 channel of float32 pixels"),
-    "float64_gray.tiff": (_tiff((8, 8), np.float64), "TIFF with 1 channel of float64 pixels"),
-    "int32_gray.tiff": (_tiff((8, 8), np.int32), "TIFF with 1 channel of int32 pixels"),
-    "int32_rgb.tiff": (_tiff((8, 8, 3), np.int32), "TIFF with 3 channels of int32 pixels"),
-    "float32_rgba.tiff": (_tiff((8, 8, 4), np.float32), "TIFF with 4 channels of float32 pixels"),
+    "float32_gray.tiff": (_tiff((8, 8), np.float32), "TIFF with 1 channel of 32-bit float pixels"),
+    "float64_gray.tiff": (_tiff((8, 8), np.float64), "TIFF with 1 channel of 64-bit float pixels"),
+    "int32_gray.tiff": (_tiff((8, 8), np.int32), "TIFF with 1 channel of 32-bit signed integer pixels"),
+    "int32_rgb.tiff": (_tiff((8, 8, 3), np.int32), "TIFF with 3 channels of 32-bit signed integer pixels"),
+    "float32_rgba.tiff": (_tiff((8, 8, 4), np.float32), "TIFF with 4 channels of 32-bit float pixels"),
+    # OpenCV reads these in colour, as 3 channels: the detail is the header's
+    "int16_gray.tiff": (_tiff((8, 8), np.int16), "TIFF with 1 channel of 16-bit signed integer pixels"),
+    "int8_gray.tiff": (_tiff((8, 8), np.int8), "TIFF with 1 channel of 8-bit signed integer pixels"),
 }
 
 
@@ -149,7 +152,7 @@ def test_in_a_run_they_become_failure_rows_with_their_codes(tmp_path):
     run(manifest_module.validate(raw), progress=False)
     rows = {Path(row["source"]).name: row for row in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
     assert rows["float.tiff"]["error_code"] == "decode.unsupported"
-    assert "TIFF with 1 channel of float32 pixels" in rows["float.tiff"]["error"]
+    assert "TIFF with 1 channel of 32-bit float pixels" in rows["float.tiff"]["error"]
     assert rows["huge.png"]["error_code"] == "decode.too_many_pixels"
     assert "16384x16384 is 268.4 Mpx, above max_pixels" in rows["huge.png"]["error"]
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -231,3 +232,77 @@ def test_an_apng_whose_still_is_not_a_frame_gives_its_first_frame(mode):
     still, first, second = (Image.fromarray(pixels).convert(mode) for pixels in (255 - PIXELS, PIXELS, PIXELS[::-1].copy()))
     data = _saved(still, "PNG", save_all=True, append_images=[first, second], default_image=True)
     assert np.array_equal(decode_image(data), PIXELS)
+
+
+def _png(rows: np.ndarray, bits: int, colour: int, extra: bytes = b"") -> bytes:
+    """A PNG of ``rows`` ((H, W, samples) integers, or (H, W) packed low-bit gray bytes), colour
+    type ``colour``, with ``extra`` chunks (pre-built) before its IDAT."""
+    height, width = rows.shape[:2]
+    if bits < 8:  # pack the samples of each row
+        width = rows.shape[1]
+        unpacked = np.unpackbits(rows[..., None].astype(np.uint8), axis=-1)[..., 8 - bits :].reshape(height, -1)
+        body = np.packbits(unpacked, axis=-1)
+    else:
+        body = rows.astype(">u2" if bits == 16 else np.uint8).reshape(height, -1).view(np.uint8)
+    raw = b"".join(b"\x00" + row.tobytes() for row in body)
+    ihdr = struct.pack(">IIBBBBB", width, height, bits, colour, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + extra + _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b"")
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+
+@pytest.mark.parametrize("bits", [1, 2, 4])
+@pytest.mark.parametrize("key", [0, 1])
+def test_a_low_bit_gray_png_s_colour_key_is_white(bits, key):
+    # Pillow keeps such a key at the file's depth while it scales the samples: key 1 of 2 bits (shown
+    # as 85) stayed 85
+    samples = (np.arange(8 * 16).reshape(8, 16) % 2**bits).astype(np.uint8)
+    decoded = decode_image(_png(samples, bits, 0, _chunk(b"tRNS", struct.pack(">H", key))))
+    shown = samples.astype(np.int32) * (255 // (2**bits - 1))
+    expected = np.where(samples == key, 255, shown).astype(np.uint8)
+    np.testing.assert_array_equal(decoded, np.repeat(expected[..., None], 3, axis=2))
+
+
+@pytest.mark.parametrize("colour", [4, 6])  # gray with alpha, RGB with alpha
+def test_a_16_bit_png_with_alpha_is_composited_at_16_bits_and_rounded(colour):
+    channels = 2 if colour == 4 else 4
+    samples = RNG.integers(0, 65536, (6, 9, channels), dtype=np.uint16)
+    samples[0, :, -1] = 65535  # an opaque row: round(v / 257), as without alpha
+    value, alpha = samples[..., :-1].astype(np.float64), samples[..., -1:] / 65535
+    expected = np.floor((65535 - (65535 - value) * alpha) / 257 + 0.5).astype(np.uint8)
+    decoded = decode_image(_png(samples, 16, colour))
+    np.testing.assert_array_equal(decoded, np.broadcast_to(expected, (6, 9, 3)))
+    opaque = ((samples[0, :, :-1].astype(np.uint32) + 128) // 257).astype(np.uint8)
+    np.testing.assert_array_equal(decoded[0], np.broadcast_to(opaque, (9, 3)))
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_a_16_bit_png_with_alpha_is_turned_upright_as_one_without(orientation):
+    samples = RNG.integers(0, 65536, (6, 9, 4), dtype=np.uint16)
+    samples[..., 3] = 65535
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    chunk = _chunk(b"eXIf", exif.tobytes().removeprefix(b"Exif\x00\x00"))  # the chunk holds the TIFF header on
+    opaque = decode_image(_png(samples[..., :3], 16, 2, chunk))  # OpenCV turns it
+    np.testing.assert_array_equal(decode_image(_png(samples, 16, 6, chunk)), opaque)
+
+
+def test_a_cmyk_jpeg_is_rounded_as_its_formula():
+    cmyk = np.array([[[255, 255, 255, 0], [100, 50, 200, 30], [128, 128, 128, 128], [0, 0, 0, 0]]], np.uint8)
+    cmyk = np.repeat(np.repeat(cmyk, 8, axis=0), 8, axis=1)
+    data = _saved(Image.fromarray(cmyk, "CMYK"), "JPEG", quality=100, subsampling=0)
+    stored = np.asarray(Image.open(io.BytesIO(data))).astype(np.float64)  # the values the file holds, as CMYK
+    expected = np.floor(255 * (1 - stored[..., :3] / 255) * (1 - stored[..., 3:] / 255) + 0.5)
+    decoded = decode_image(data)
+    assert np.abs(decoded.astype(np.int32) - expected).max() <= 1  # Pillow's integer rounding of the product
+    assert decoded[4, 4].tolist() == [0, 0, 0]  # black, not OpenCV's (1, 1, 1)
+
+
+@pytest.mark.parametrize("tile", [16, 48, 80])
+def test_an_uncompressed_tiled_tiff_that_opencv_refuses_is_read(tile):
+    tifffile = pytest.importorskip("tifffile")
+    buffer = io.BytesIO()
+    tifffile.imwrite(buffer, PIXELS, tile=(tile, tile), photometric="rgb")
+    np.testing.assert_array_equal(decode_image(buffer.getvalue()), PIXELS)
