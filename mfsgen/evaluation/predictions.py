@@ -60,7 +60,9 @@ def find_prediction(folder: Path, name: str) -> Path:
     """The one prediction file for image ``name`` in ``folder``; PredictionError otherwise."""
     candidates = [folder / f"{name}{ext}" for ext in EXTENSIONS if (folder / f"{name}{ext}").is_file()]
     if (folder / name).is_dir():
-        candidates += sorted(p for p in (folder / name).glob("disp0*") if p.suffix.lower() in EXTENSIONS)
+        found = sorted(p for p in (folder / name).glob("disp0*") if p.suffix.lower() in EXTENSIONS)
+        # MiddEval3's SDK: a method's sparse map disp0<Method>_s.pfm beside its dense one, scored apart
+        candidates += [p for p in found if not (p.stem.endswith("_s") and p.with_stem(p.stem[:-2]) in found)]
     if not candidates:
         raise PredictionError(f"no prediction for {name!r} in {folder}: expected {name}.pfm/.png/.npy/.exr or {name}/disp0*.pfm")
     if len(candidates) > 1:

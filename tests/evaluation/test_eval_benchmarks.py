@@ -213,6 +213,12 @@ def test_predictions_are_found_by_image_name(tmp_path):
     (tmp_path / "Teddy/disp0MyMethod.pfm").write_bytes(encode_pfm(np.zeros((1, 1), np.float32)))
     (tmp_path / "000001_10.png").write_bytes(b"")
     assert find_prediction(tmp_path, "Teddy").name == "disp0MyMethod.pfm"
+    # the MiddEval3 SDK's sparse twin is no second prediction; another method's map is
+    (tmp_path / "Teddy/disp0MyMethod_s.pfm").write_bytes(b"")
+    assert find_prediction(tmp_path, "Teddy").name == "disp0MyMethod.pfm"
+    (tmp_path / "Teddy/disp0Other_s.pfm").write_bytes(b"")
+    with pytest.raises(PredictionError, match="several predictions"):
+        find_prediction(tmp_path, "Teddy")
     assert find_prediction(tmp_path, "000001_10").name == "000001_10.png"
     with pytest.raises(PredictionError, match="no prediction for 'Piano'"):
         find_prediction(tmp_path, "Piano")
