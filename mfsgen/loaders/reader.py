@@ -74,10 +74,19 @@ def _check_index(path: str, table: pa.Table) -> None:
         raise IndexChecksumError(f"{path}: {problem}; rerun the run that wrote it, and `mfsgen verify` the folder")
 
 
+def webdataset_fields() -> list[str]:
+    """The fields of mfsgen's members (every member of this process's sample contract), for
+    webdataset's ``decode(..., only=webdataset_fields())``: it decodes those and leaves any other
+    member as bytes, so that a member someone added to a shard (a ``.pyd`` or ``.pickle``, which
+    webdataset's stock handlers unpickle, a ``.pth`` it gives ``torch.load``) runs no code."""
+    return [m.field for m in all_members()]
+
+
 def webdataset_decoder(key: str, data: bytes) -> np.ndarray | None:
     """A `webdataset` decoding handler for the members no stock handler reads right.
 
-    Use it before the image handler: ``wds.WebDataset(urls).decode(webdataset_decoder, "rgb8")``.
+    Use it before the image handler, on mfsgen's members only:
+    ``wds.WebDataset(urls).decode(webdataset_decoder, "rgb8", only=webdataset_fields())``.
     key: the field with a leading dot as webdataset passes it (``.disp.exr``); data: member bytes.
     Returns (H, W) float32 for ``*.exr`` (disparity, pixels), (H, W) bool for the masks
     (``mask.png``, ``occ.png``, ``view1_mask.png``...), (H, W) float32 in [0, 1] for ``conf.png``

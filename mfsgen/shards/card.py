@@ -218,9 +218,10 @@ def _loading_section() -> list[str]:
         "disparity = decode_exr(hf[0]['disp.exr'])       # EXR stays bytes",
         "",
         "import webdataset as wds",
-        "from mfsgen.loaders.reader import webdataset_decoder",
+        "from mfsgen.loaders.reader import webdataset_decoder, webdataset_fields",
         "urls = sorted(str(p) for p in root.glob('shards/*.tar'))",
-        "wd = wds.WebDataset(urls, shardshuffle=False).decode(webdataset_decoder, 'rgb8')",
+        "only = webdataset_fields()                     # mfsgen's members: no other is unpickled",
+        "wd = wds.WebDataset(urls, shardshuffle=False).decode(webdataset_decoder, 'rgb8', only=only)",
         "```",
         "",
         "`shards/wids.json` is the shard index of `wids.ShardListDataset`; `index.parquet` has one "

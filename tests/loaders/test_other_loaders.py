@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
 from mfsgen.common.codecs import decode_exr, encode_confidence
-from mfsgen.loaders.reader import open_dataset, webdataset_decoder
+from mfsgen.loaders.reader import open_dataset, webdataset_decoder, webdataset_fields
 from tests.helpers.shards import build_output, disparity_tolerance
 
 
@@ -22,7 +24,8 @@ def tar_urls(root) -> list[str]:
 
 def test_webdataset_recipe(built) -> None:
     wds = pytest.importorskip("webdataset")
-    dataset = wds.WebDataset(tar_urls(built.root), shardshuffle=False).decode(webdataset_decoder, "rgb8")
+    urls = tar_urls(built.root)
+    dataset = wds.WebDataset(urls, shardshuffle=False).decode(webdataset_decoder, "rgb8", only=webdataset_fields())
     samples = list(dataset)
     assert [s["__key__"] for s in samples] == ["000000000", "000000002", "000000003", "000000004"]
     for sample in samples:
@@ -32,6 +35,37 @@ def test_webdataset_recipe(built) -> None:
         np.testing.assert_allclose(sample["disp.exr"], expected["disparity"], rtol=0, atol=disparity_tolerance(sample["json"]))
         np.testing.assert_array_equal(sample["mask.png"], expected["covered"])
         assert sample["json"]["seed"] == int(sample["__key__"])
+
+
+class _Payload:
+    """Unpickled, it creates the file ``mark``: what a planted member's code would do."""
+
+    def __init__(self, mark: Path) -> None:
+        self.mark = mark
+
+    def __reduce__(self):
+        return (Path.touch, (self.mark,))
+
+
+def test_the_webdataset_recipe_runs_no_code_of_a_member_added_to_a_shard(built, tmp_path) -> None:
+    wds = pytest.importorskip("webdataset")
+    import io
+    import pickle
+    import shutil
+    import tarfile
+
+    tar = tmp_path / "000000.tar"
+    shutil.copyfile(tar_urls(built.root)[0], tar)
+    with tarfile.open(tar, "a") as archive:  # after the last sample's members: no index offset moves
+        for name in ("000000002.pyd", "000000002.pickle"):
+            data = pickle.dumps(_Payload(tmp_path / "ran"))
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            archive.addfile(info, io.BytesIO(data))
+    samples = list(wds.WebDataset([str(tar)], shardshuffle=False).decode(webdataset_decoder, "rgb8", only=webdataset_fields()))
+    assert not (tmp_path / "ran").exists() and isinstance(samples[-1]["pyd"], bytes)
+    list(wds.WebDataset([str(tar)], shardshuffle=False).decode(webdataset_decoder, "rgb8"))  # the stock handlers
+    assert (tmp_path / "ran").exists()  # they unpickle it: the test's payload works
 
 
 def test_the_webdataset_recipe_reads_the_16_bit_confidence() -> None:
