@@ -37,6 +37,7 @@ import contextlib
 import functools
 import os
 import posixpath
+import re
 import shutil
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -50,6 +51,8 @@ from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.confined import NotAFileError, open_regular
 
 _LOCAL_PROTOCOLS = (None, "file", "local")
+# fsspec's chaining: ``proto::...`` or ``proto://path::...`` (not an IPv6 host, ``http://[::1]/``)
+_CHAINED_URL = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*(://[^\s\[\]]*?)?::")
 
 
 class StorageError(OSError):
@@ -86,6 +89,15 @@ def _names_url(method: _F) -> _F:
             return method(self, url, *args, **kwargs)
 
     return wrapper  # type: ignore[return-value]
+
+
+def chained_url_problem(url: object) -> str | None:
+    """Why mfsgen opens nothing at ``url`` when it is an fsspec chained URL (``simplecache::s3://...``,
+    ``filecache::file://...``): their cache layers copy what they read into folders outside the
+    output folder (the system's temporary one by default, left there by a killed run); else None."""
+    if _CHAINED_URL.match(str(url)) is None:
+        return None
+    return f"{url} is a chained fsspec URL, which mfsgen opens through none: its cache layer copies what it reads outside the output folder"
 
 
 def is_local(url: str | os.PathLike[str]) -> bool:
@@ -193,6 +205,9 @@ class Storage:
 
         fresh: forget cached listings of ``url`` first (another process may have written it since).
         """
+        chained = chained_url_problem(url)
+        if chained is not None:
+            raise StorageError(chained)
         try:
             fs, path = url_to_fs(str(url), **self.options(url))
         except (ImportError, ValueError) as error:

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
 
+from mfsgen.common import storage
 from mfsgen.common.confined import NotAFileError, open_regular
 from mfsgen.common.settings import (
     TEXT_KEY,
@@ -133,7 +134,11 @@ def _expand(value: Any, where: str) -> Any:
                 return default
             raise ManifestError(f"{where}: environment variable {name} is not set (used as ${{{name}}})")
 
-        return _VARIABLE.sub(substitute, value)
+        expanded = _VARIABLE.sub(substitute, value)
+        chained = storage.chained_url_problem(expanded)
+        if chained is not None:
+            raise ManifestError(f"{where}: {chained}; give the location itself (a local path, or a URL such as s3://...)")
+        return expanded
     return value
 
 
