@@ -97,7 +97,10 @@ def chained_url_problem(url: object) -> str | None:
     output folder (the system's temporary one by default, left there by a killed run); else None."""
     if _CHAINED_URL.match(str(url)) is None:
         return None
-    return f"{url} is a chained fsspec URL, which mfsgen opens through none: its cache layer copies what it reads outside the output folder"
+    return (
+        f"{url} is a chained fsspec URL, which mfsgen opens through none: its cache layer copies what it reads "
+        "outside the output folder"
+    )
 
 
 def is_local(url: str | os.PathLike[str]) -> bool:
