@@ -248,9 +248,25 @@ def encode_mask(covered: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: st
     return encode_png(covered.astype(np.uint8) * 255, level, encoder)
 
 
+def png_size(data: bytes) -> tuple[int, int] | None:
+    """(H, W) as a PNG's IHDR states it; None for bytes that are no PNG. What a reader checks
+    before decoding: a 1 MB member can state 20000 x 20000 (1.2 GB decoded)."""
+    if not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR" or len(data) < 24:
+        return None
+    return int.from_bytes(data[20:24]), int.from_bytes(data[16:20])
+
+
+def _imdecode(data: bytes, flags: int) -> np.ndarray | None:
+    """cv2.imdecode, its refusals (a size above its limit: cv2.error) as ValueError."""
+    try:
+        return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+    except cv2.error as error:
+        raise ValueError(f"not a decodable image ({len(data)} bytes): {str(error).strip().splitlines()[-1]}") from None
+
+
 def decode_rgb(data: bytes) -> np.ndarray:
     """PNG/JPEG bytes → (H, W, 3) uint8 RGB."""
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+    image = _imdecode(data, cv2.IMREAD_COLOR_RGB)
     if image is None:
         raise ValueError(f"not a decodable image ({len(data)} bytes)")
     return image
@@ -258,7 +274,7 @@ def decode_rgb(data: bytes) -> np.ndarray:
 
 def decode_mask(data: bytes) -> np.ndarray:
     """Coverage-mask PNG bytes (255 covered, 0 filled) → (H, W) bool."""
-    mask = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    mask = _imdecode(data, cv2.IMREAD_GRAYSCALE)
     if mask is None:
         raise ValueError(f"not a decodable mask PNG ({len(data)} bytes)")
     return mask > 127
@@ -288,7 +304,7 @@ def encode_confidence(confidence: np.ndarray, level: int = DEFAULT_PNG_LEVEL) ->
 
 def decode_confidence(data: bytes) -> np.ndarray:
     """conf.png bytes (16-bit grey) -> (H, W) float32 in [0, 1]."""
-    pixels = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    pixels = _imdecode(data, cv2.IMREAD_UNCHANGED)
     if pixels is None or pixels.dtype != np.uint16 or pixels.ndim != 2:
         raise ValueError(f"not a 16-bit grey confidence PNG ({len(data)} bytes)")
     return pixels.astype(np.float32) / np.float32(CONFIDENCE_SCALE)

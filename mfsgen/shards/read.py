@@ -18,6 +18,7 @@ from typing import IO, Any
 import numpy as np
 
 from mfsgen.common import storage
+from mfsgen.common.codecs import png_size
 from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import UnsafePathError, check_tar_name
@@ -119,6 +120,11 @@ class MemberReader:
             expected, actual = row.get(f"{prefix}_sha256"), hashlib.sha256(data).hexdigest()
             if actual != expected:
                 raise MemberChecksumError(key, field, path, offset, f"SHA-256 {actual}, but the index records {expected}")
+        stated, grid = png_size(data), (row.get("height"), row.get("width"))
+        if stated is not None and stated != grid:  # before anything decodes it: a 1 MB PNG may state 20000 x 20000
+            raise SampleReadError(
+                key, field, path, offset, f"a PNG of {stated[1]}x{stated[0]}, but the index records {grid[1]}x{grid[0]}"
+            )
         return data
 
     def read_value(self, row: Mapping[str, Any], field: str) -> Any:
@@ -126,11 +132,11 @@ class MemberReader:
         for the json, to be this sample's (even unverified); SampleReadError otherwise."""
         data, key = self.read_member(row, field), row["key"]
         where = (field, self.tar_path(row), row[f"{field_column(field)}_offset"])
+        grid = (row["height"], row["width"])
         try:
             value = decode_member(field, data)
         except (ValueError, OSError) as error:  # json.JSONDecodeError and UnicodeDecodeError too
             raise SampleReadError(key, *where, f"cannot be decoded: {error}") from error
-        grid = (row["height"], row["width"])
         if isinstance(value, np.ndarray) and value.shape[:2] != grid:
             raise SampleReadError(key, *where, f"shape {value.shape}, but the index records {grid} (H, W)")
         if field == "json" and value.get("key", key) != key:
