@@ -193,11 +193,17 @@ class StepResources:
         self.storage = storage
         self.provided = dict(provided or {})
         self._shared: dict[Hashable, Any] = {}
+        # the SHA-256 of each network `shared` made (an object with a file digest, `sha256`), by
+        # its key's first part (``depth``, ``inpaint``); kept after `release`: what a run records
+        self.model_digests: dict[str, str] = {}
 
     def shared(self, key: Hashable, make: Callable[[], T]) -> T:
         """The object made by ``make()`` the first time ``key`` is asked for in this process."""
         if key not in self._shared:
-            self._shared[key] = make()
+            made = self._shared[key] = make()
+            digest = getattr(made, "sha256", None)
+            if isinstance(key, tuple) and key and isinstance(digest, str):
+                self.model_digests[str(key[0])] = digest
         return self._shared[key]  # type: ignore[no-any-return]
 
     def with_provided(self, provided: Mapping[str, Any]) -> StepResources:

@@ -343,12 +343,13 @@ def _list_inputs(run_plan: RunPlan, limit: int | None) -> list[InputImage]:
     return inputs
 
 
-def _write_run_files(run_plan: RunPlan, inputs: list[InputImage], limit: int | None) -> None:
-    """run.json (the fingerprint, and a --limit trial's limit, after which the run of all the
-    inputs makes the trial's shards again without a warning), the resolved manifest and the
-    input list; stale temporaries go."""
+def _write_run_files(run_plan: RunPlan, inputs: list[InputImage], limit: int | None, models: Mapping[str, str]) -> None:
+    """run.json (the fingerprint, the networks' threads and files' SHA-256 (``models``), and a
+    --limit trial's limit, after which the run of all the inputs makes the trial's shards again
+    without a warning), the resolved manifest and the input list; stale temporaries go."""
     layout = run_plan.layout
     recorded = {"fingerprint": run_plan.fingerprint, "network_threads": run_plan.network_threads}
+    recorded |= {"models": dict(models)} if models else {}
     recorded |= {} if limit is None else {"limit": limit}
     layout.storage.put_bytes(layout.run_marker, json.dumps(recorded).encode())
     layout.storage.put_bytes(layout.resolved_manifest, manifest_module.dump(run_plan.manifest).encode())
@@ -397,6 +398,26 @@ def resume_problem(recorded: Mapping[str, Any], manifest: ResolvedManifest, thre
     return None
 
 
+def models_problem(recorded: Mapping[str, Any], models: Mapping[str, str]) -> str | None:
+    """Why a run whose steps loaded networks of these file digests (``models``: purpose ->
+    SHA-256, `StepResources.model_digests`) may not go on with the run that run.json
+    ``recorded``: a model file replaced at the path the manifest names (a new export, another
+    checkpoint) would mix two networks' samples in one dataset. None when it may (a run.json
+    written before digests were recorded says nothing of them)."""
+    before = recorded.get("models")
+    if not isinstance(before, dict):
+        return None
+    changed = [name for name in sorted(set(before) | set(models)) if before.get(name) != models.get(name)]
+    if not changed:
+        return None
+    name = changed[0]
+    was, now = (str(digest)[:12] if digest else "none" for digest in (before.get(name), models.get(name)))
+    return (
+        f"holds a run whose {name} network was the file of SHA-256 {was}..., and the one loaded now is {now}...: the file "
+        "at the path the manifest names changed, and the samples would mix two networks; put the run's file back"
+    )
+
+
 def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepared:
     """Check the folder, load the model, list the inputs, write the run's files, and sort the
     shards into those to do and those complete."""
@@ -419,6 +440,9 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     for purpose, folder in run_plan.shared_caches.items():
         safety.check_shared_cache(folder, purpose)
     services = start_up(run_plan, resources)
+    problem = models_problem(recorded, resources.model_digests)
+    if problem is not None:
+        raise RunError(f"{run_plan.out} {problem}, rerun with --overwrite to replace the run, or choose another --out")
     inputs = _list_inputs(run_plan, limit)
     for warning in (
         shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
@@ -429,7 +453,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         if warning is not None:
             log.warning(warning)
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)
-    _write_run_files(run_plan, inputs, limit)
+    _write_run_files(run_plan, inputs, limit, resources.model_digests)
     resources.inputs = tuple(inputs)
     context = run_plan.context(inputs)
     adopt_process_resources(context, resources)

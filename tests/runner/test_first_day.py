@@ -685,3 +685,28 @@ def test_validate_checks_the_folder_a_run_gets_with_out(tmp_path):
     result = invoke("validate", str(tmp_path / "m.yaml"), "--out", str(mine))
     assert result.exit_code == 1 and f"output.dir: {mine} holds no mfsgen run" in result.stderr
     assert invoke("validate", str(tmp_path / "m.yaml"), "--out", str(tmp_path / "new")).exit_code == 0
+
+
+def test_a_resume_after_the_model_file_was_replaced_at_its_path_is_refused(tmp_path):
+    """A new export written over the manifest's model file mixed two networks' samples in one
+    folder without a word (verify passed it): run.json records each network's SHA-256, and a
+    resume that loads another is refused; putting the file back resumes."""
+    from tests.helpers.onnx_models import CONV_DEPTH_SPEC, make_conv_depth_like
+
+    write_photos(tmp_path / "photos", 2)
+    model, out = tmp_path / "depth.onnx", tmp_path / "out"
+    make_conv_depth_like(model, width=4, seed=0)
+    started = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], out, output={"samples_per_shard": 1})
+    raw = json.loads(started.read_text())
+    started.write_text(json.dumps(raw | {"depth": {"model": str(model), "spec": CONV_DEPTH_SPEC}}))
+    assert invoke("run", str(started), "--no-progress", "--limit", "1").exit_code == 0
+    recorded = json.loads((out / "run.json").read_text())["models"]
+    assert set(recorded) == {"depth"}
+    original = model.read_bytes()
+    make_conv_depth_like(model, width=4, seed=1)  # another checkpoint, the same path
+    refused = invoke("run", str(started), "--no-progress")
+    assert refused.exit_code == 1
+    assert f"{out} holds a run whose depth network was the file of SHA-256 {recorded['depth'][:12]}..." in refused.output
+    assert "put the run's file back" in refused.output and not (out / "shards" / "000001.tar").exists()
+    model.write_bytes(original)
+    assert invoke("run", str(started), "--no-progress").exit_code == 0
