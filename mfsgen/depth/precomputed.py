@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import string
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -12,6 +13,7 @@ import numpy as np
 from mfsgen.common.codecs import decode_exr, decode_pfm
 from mfsgen.common.npy import read_npy_map, read_npz_map
 from mfsgen.common.opencv_log import quiet_opencv
+from mfsgen.common.steps import InputRecord
 from mfsgen.depth.kinds import DEPTH_KINDS, DepthKind
 from mfsgen.depth.spec import _choice
 from mfsgen.onnx.sizes import interpolation
@@ -45,6 +47,22 @@ def resolve_pattern(pattern: str, source_path: str | os.PathLike[str], root: str
         relative = source
     resolved = Path(pattern.format(stem=source.stem, name=source.name, relpath=relative.with_suffix("").as_posix()))
     return resolved if resolved.is_absolute() else root / resolved
+
+
+def missing_files_problem(pattern: str, inputs: Sequence[InputRecord], probes: int = 5) -> str | None:
+    """What to say when ``pattern`` gives no existing file for the first ``probes`` inputs that
+    were listed (a pattern relative to the wrong folder fails every image as depth.missing, found
+    only after the first shard); None when one of them has its file, or none is listed."""
+    listed = [item for item in inputs if not item.error_code][:probes]
+    paths = [resolve_pattern(pattern, item.path, item.root) for item in listed]
+    if not paths or any(path.is_file() for path in paths):
+        return None
+    first = listed[0]
+    relative = "" if Path(pattern).is_absolute() else f" (a relative pattern starts at the input's root, {first.root})"
+    return (
+        f"{pattern!r} gives none of the first {len(paths)} images a file: {first.source} would read {paths[0]}, "
+        f"which does not exist{relative}"
+    )
 
 
 def read_depth_file(path: str | os.PathLike[str]) -> np.ndarray:
@@ -100,7 +118,13 @@ def load_precomputed(
     if not path.is_file():
         raise FileNotFoundError(f"precomputed depth not found: {path}")
     array = read_depth_file(path)
+    if kind == "disparity" and path.suffix.lower() == ".png":
+        array[array == 0] = np.nan  # a 16-bit disparity PNG's 0 is no value (KITTI's format), not infinitely far
     return array * np.float32(scale) if scale != 1 else array
+
+
+class InvalidDepthError(ValueError):
+    """A precomputed map that holds too few values to be an image's depth (``depth.invalid``)."""
 
 
 def _invalid(depth: np.ndarray, kind: DepthKind) -> np.ndarray:
@@ -113,13 +137,14 @@ def _invalid(depth: np.ndarray, kind: DepthKind) -> np.ndarray:
     return invalid
 
 
-def match_image_size(depth: np.ndarray, shape: tuple[int, int], kind: DepthKind) -> np.ndarray:
+def match_image_size(depth: np.ndarray, shape: tuple[int, int], kind: DepthKind, max_holes: float = 1.0) -> np.ndarray:
     """A precomputed map (h, w) -> (H, W) = ``shape``, the (possibly resized) image's size.
 
     Invalid pixels (non-finite; depth <= 0; disparity < 0) survive as they are: with any present
     the map is resized nearest-neighbour so that they do not bleed into valid ones. Pixel
     disparity is rescaled with the width. Raises ValueError when the aspect ratios differ (the
-    map belongs to another image) or no pixel is valid.
+    map belongs to another image), InvalidDepthError when more than ``max_holes`` of its pixels
+    are invalid (all of them, at 1.0).
     """
     height, width = shape
     h, w = depth.shape
@@ -127,7 +152,13 @@ def match_image_size(depth: np.ndarray, shape: tuple[int, int], kind: DepthKind)
         raise ValueError(f"precomputed depth is {w}x{h}, which does not match the image's aspect ({width}x{height})")
     invalid = _invalid(depth, kind)
     if invalid.all():
-        raise ValueError(f"precomputed depth ({kind}) has no valid pixel")
+        raise InvalidDepthError(f"precomputed depth ({kind}) has no valid pixel")
+    if invalid.mean() > max_holes:
+        raise InvalidDepthError(
+            f"precomputed depth ({kind}) has a value at {100 * (1 - invalid.mean()):.0f} % of its pixels, under the "
+            f"{100 * (1 - max_holes):.0f} % of depth.precomputed.max_holes {max_holes}: a sparse map (LiDAR ground truth "
+            "such as KITTI's) makes a right view of scattered holes; densify it first (docs/depth.md, Precomputed depth)"
+        )
     if (w, h) == (width, height):
         resized = depth
     else:

@@ -25,6 +25,13 @@ class PrecomputedSettings:
         help="what the files hold: inverse_depth, depth, metric_depth (metres), or disparity in pixels (used as is)"
     )
     scale: float = setting(1.0, exclusiveMinimum=0, help="multiplies every value (e.g. 1/256 for KITTI's 16-bit PNGs)")
+    max_holes: float = setting(
+        0.5,
+        minimum=0,
+        maximum=1,
+        help="the largest share of a map's pixels without a value (a disparity PNG's 0, NaN...); a sparser map "
+        "(LiDAR ground truth) fails as depth.invalid",
+    )
 
 
 @dataclass(frozen=True)

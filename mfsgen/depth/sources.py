@@ -9,7 +9,7 @@ from typing import Protocol
 
 from mfsgen.common.steps import DepthInfo, InputRecord, Sample, prepared_images
 from mfsgen.depth.onnx_model import DepthModel, DepthPrediction
-from mfsgen.depth.precomputed import load_precomputed, match_image_size, resolve_pattern
+from mfsgen.depth.precomputed import InvalidDepthError, load_precomputed, match_image_size, resolve_pattern
 from mfsgen.depth.settings import PRECOMPUTED, PrecomputedSettings
 
 
@@ -113,9 +113,12 @@ class FileSource:
                 continue
             try:
                 raw = load_precomputed(files.pattern, files.kind, item.path, item.root, files.scale)
-                sample.depth = match_image_size(raw, prepared_images([sample])[0].shape[:2], files.kind)
+                sample.depth = match_image_size(raw, prepared_images([sample])[0].shape[:2], files.kind, files.max_holes)
             except FileNotFoundError as error:
                 sample.fail("depth", "depth.missing", str(error))
+                continue
+            except InvalidDepthError as error:
+                sample.fail("depth", "depth.invalid", str(error))
                 continue
             except (OSError, ValueError) as error:
                 sample.fail("depth", "depth.unreadable", str(error))

@@ -102,10 +102,10 @@ class InputCount:
         return None
 
 
-def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
+def count_inputs(manifest: ResolvedManifest, listed: list[InputImage] | None = None) -> list[InputCount]:
     """Each input's entries and listing failures (`InputCount`), read as a run lists them
     (``mfsgen.sources.listing``) but without reading any image; inputs whose path does not exist
-    are left out (`problems` names them)."""
+    are left out (`problems` names them). ``listed`` gets the images listed."""
     counts = []
     for i, source in enumerate(manifest.inputs):
         where, path = f"inputs[{i}]", source["path"]
@@ -121,6 +121,8 @@ def count_inputs(manifest: ResolvedManifest) -> list[InputCount]:
             counts.append(InputCount(where, source, error=f"cannot list {path}: {error}"))
             continue
         counts.append(_count(where, source, images))
+        if listed is not None:
+            listed += images
     return counts
 
 
@@ -144,7 +146,8 @@ def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[st
     each input lists, the resolved manifest as `dump` writes it) and the manifest's `problems`.
     overwrite: ``run --dry-run``'s --overwrite (None for validate, which has none): without it,
     an output folder the run refuses to resume is one more problem, as the run itself would stop."""
-    counts = count_inputs(manifest)
+    listed: list[InputImage] = []
+    counts = count_inputs(manifest, listed)
     lines = [f"# pipeline {manifest.pipeline}: {' -> '.join(step.name for step in manifest.steps)}"]
     lines += [f"# {count.line()}" for count in counts]
     shards = shard_size_warning(
@@ -155,7 +158,7 @@ def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[st
     lines.append(_threads_note(manifest))
     refusal = _resume_refusal(manifest) if overwrite is False else None
     found = problems(manifest, counts) + ([] if refusal is None else [f"output.dir: {refusal}"])
-    found += [] if found else start_up_problems(manifest)
+    found += [] if found else start_up_problems(manifest, listed)
     return "\n".join(lines) + "\n" + dump(manifest), found
 
 
@@ -246,15 +249,16 @@ def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None)
     return found
 
 
-def start_up_problems(manifest: ResolvedManifest) -> list[str]:
+def start_up_problems(manifest: ResolvedManifest, inputs: Sequence[InputImage] = ()) -> list[str]:
     """What each step's start-up refuses (`Step.start_up`, as a run does before any image: a
-    model file that is no ONNX model, a spec that does not fit its graph), one message per step;
-    the sessions it made are let go."""
+    model file that is no ONNX model, a spec that does not fit its graph; given the ``inputs``
+    listed, a precomputed pattern that finds none of their files), one message per step; the
+    sessions it made are let go."""
     resources = StepResources(
         run_name=manifest.name,
         seed=manifest.seed,
         threads=network_threads(manifest.executor),
-        inputs=(),
+        inputs=tuple(inputs),
         settings={step.name: step.settings for step in manifest.steps},
         cache_dirs=cache_dirs(manifest, OutputLayout(manifest.output.dir or ".")),  # named, not made
         storage=storage.DEFAULT,

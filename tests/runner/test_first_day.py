@@ -710,3 +710,25 @@ def test_a_resume_after_the_model_file_was_replaced_at_its_path_is_refused(tmp_p
     assert "put the run's file back" in refused.output and not (out / "shards" / "000001.tar").exists()
     model.write_bytes(original)
     assert invoke("run", str(started), "--no-progress").exit_code == 0
+
+
+def test_validate_and_dry_run_refuse_a_precomputed_pattern_that_finds_no_file(tmp_path):
+    """A relative pattern starts at the input's root: ``disp/{stem}.png`` for images in img/ reads
+    img/disp/; validate passed it and the run failed every image as depth.missing."""
+    write_photos(tmp_path / "img", 2)
+    (tmp_path / "disp").mkdir()
+    for i in range(2):
+        np.save(tmp_path / "disp" / f"photo_{i:02d}.npy", np.full((400, 640), 30.0, np.float32))
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "img")}], tmp_path / "out")
+    raw = json.loads(manifest.read_text())
+    for pattern, refused in (("disp/{stem}.npy", True), ("../disp/{stem}.npy", False)):
+        files = {"pattern": pattern, "kind": "disparity"}
+        manifest.write_text(json.dumps(raw | {"depth": {"model": "precomputed", "precomputed": files}}))
+        for command in (["validate", str(manifest)], ["run", str(manifest), "--dry-run"]):
+            result = invoke(*command)
+            assert result.exit_code == (1 if refused else 0), result.output
+        if refused:
+            assert (
+                f"depth.precomputed.pattern: 'disp/{{stem}}.npy' gives none of the first 2 images a file: photo_00.jpg would read "
+                f"{tmp_path / 'img' / 'disp' / 'photo_00.npy'}, which does not exist (a relative pattern starts at the input's root"
+            ) in result.output

@@ -349,6 +349,32 @@ def test_precomputed_pixel_disparity_is_used_as_is(tmp_path):
     assert row["scale"] == pytest.approx(60, abs=0.05)  # no random scale was drawn
 
 
+def test_a_kitti_disparity_png_s_zeros_are_no_value_and_a_sparse_map_is_refused(tmp_path):
+    """KITTI's 16-bit disparity PNGs store 256 x pixels, 0 where there is no measurement: a 0 was read
+    as infinitely far (64 % of a LiDAR map's target a false 0 px, its right view a speckle)."""
+    folder, maps = tmp_path / "photos", tmp_path / "gt"
+    write_photos(folder, 2)
+    maps.mkdir()
+    dense = np.repeat(np.round(256 * np.linspace(20, 60, 400))[:, None], 640, 1).astype(np.uint16)
+    dense[:40] = 0  # the top tenth without a return: filled, not 0 px
+    sparse = dense.copy()
+    sparse[np.random.default_rng(0).random(sparse.shape) < 0.7] = 0
+    for name, values in (("photo_00", dense), ("photo_01", sparse)):
+        cv2.imwrite(str(maps / f"{name}.png"), values)
+    files = {"pattern": str(maps / "{stem}.png"), "kind": "disparity", "scale": 1 / 256}
+    run(
+        make_manifest([{"path": str(folder)}], tmp_path / "out", depth={"model": "precomputed", "precomputed": files}),
+        progress=False,
+    )
+    rows = {r["source"]: r for r in pq.read_table(tmp_path / "out" / "index.parquet").to_pylist()}
+    # the top rows take the farthest value there is, the first row measured: not 0 px
+    assert rows["photo_00.jpg"]["status"] == "ok" and rows["photo_00.jpg"]["disp_min"] == pytest.approx(
+        20 + 40 * 40 / 399, abs=0.2
+    )
+    assert rows["photo_01.jpg"]["error_code"] == "depth.invalid"
+    assert "has a value at 27 % of its pixels, under the 50 % of depth.precomputed.max_holes 0.5" in rows["photo_01.jpg"]["error"]
+
+
 def test_precomputed_files_a_pattern_gives_several_images_are_failure_rows(tmp_path):
     folder = tmp_path / "drives"  # KITTI-like: every drive's frames are 0000.jpg, 0001.jpg...
     write_photos(folder / "drive_a", 2)
