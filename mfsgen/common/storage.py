@@ -34,6 +34,7 @@ credential errors...) become `StorageError` naming the URL, so that callers hand
 from __future__ import annotations
 
 import contextlib
+import errno
 import functools
 import os
 import posixpath
@@ -331,9 +332,18 @@ class Storage:
         return sorted(_to_url(str(url), fs, p) for p in entries if p.rstrip("/") != path.rstrip("/"))
 
     def makedirs(self, url: str | os.PathLike[str]) -> None:
-        """Create a local folder and its parents; nothing to do on object stores (no folders)."""
-        if is_local(url):
-            local_path(url).mkdir(parents=True, exist_ok=True)
+        """Create a local folder and its parents; nothing to do on object stores (no folders).
+        OSError naming what is in the way: a file (or a FIFO) at the name, or a place where no
+        folder can be made (``/proc/x``; the system's bare "File exists" or "No such file" said neither)."""
+        if not is_local(url):
+            return
+        folder = local_path(url)
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:
+            raise NotADirectoryError(errno.ENOTDIR, "a file is there, not a folder", str(folder)) from None
+        except OSError as error:
+            raise OSError(error.errno, f"cannot make this folder ({error.strerror})", str(folder)) from None
 
     @_names_url
     def remove(self, url: str | os.PathLike[str]) -> None:

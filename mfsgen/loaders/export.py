@@ -332,7 +332,7 @@ def _exclusive(dest: Path) -> Iterator[None]:
     """Refuse two exports writing DEST at once (ExportError). The lock is on the folder itself,
     which is made here: no lock file that a loader listing DEST could take for a sample. Where the
     file system cannot lock a folder (`lock_exclusively`), a warning says so and the export goes on."""
-    dest.mkdir(parents=True, exist_ok=True)
+    storage.DEFAULT.makedirs(dest)
     descriptor = os.open(dest, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
     try:
         try:

@@ -22,6 +22,7 @@ from mfsgen.common import storage
 from mfsgen.common.confined import check_inside
 from mfsgen.common.failures import UsageError
 from mfsgen.common.progress import progress_bar
+from mfsgen.common.settings import did_you_mean
 from mfsgen.common.storage import Storage
 from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.shards.index import ok_count, read_parquet
@@ -166,6 +167,14 @@ def _rule_columns(keep: Sequence[str]) -> set[str]:
     return {match.group(1) for match in map(KEEP_RULE.fullmatch, keep) if match is not None}
 
 
+def _near_columns(column: str, columns: Sequence[str]) -> str:
+    """The end of the message for a column the index lacks: the closest name, else the columns
+    holding its stem (``holes``: hole_fraction, ...), else ""."""
+    stem = column.lower().rstrip("s")
+    holding = [name for name in columns if stem and stem in name.lower()]
+    return did_you_mean(column, columns) or (f"; columns with {stem!r}: {', '.join(holding[:4])}" if holding else "")
+
+
 def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:
     """How many of the ok rows ``rule`` (``COLUMN OP VALUE``) keeps; a null value is not kept
     (as in a pyarrow filter). UsageError for a rule that does not parse or names no column."""
@@ -176,7 +185,7 @@ def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:
         )
     column, operator, value = match.groups()
     if ok and column not in ok[0]:
-        raise UsageError(f"--keep {rule!r}: the index has no column {column!r}")
+        raise UsageError(f"--keep {rule!r}: the index has no column {column!r}{_near_columns(column, list(ok[0]))}")
     values = np.array([np.nan if r[column] is None else r[column] for r in ok], dtype=np.float64)
     return int(np.count_nonzero(KEEP_OPERATORS[operator](values, float(value))))
 

@@ -21,6 +21,8 @@ fresh scale per epoch (the paper's own way of training): it needs a run made wit
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 from collections.abc import Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
@@ -29,7 +31,7 @@ import torch
 import torch.distributed
 import torch.utils.data
 
-from mfsgen.common.settings import build
+from mfsgen.common.settings import build, did_you_mean
 from mfsgen.loaders.augment import AugmentSettings, Extra, augment_pair, augment_views
 from mfsgen.loaders.reader import Folders, StereoDataset, open_dataset
 from mfsgen.loaders.views import ViewChoice, ViewSelection, arrange_views
@@ -297,11 +299,25 @@ def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -
     return asked
 
 
+# What users pass to a dataset that DataLoader takes (`_reader` says where it goes)
+_DATALOADER_ARGUMENTS = frozenset({"batch_size", "shuffle", "num_workers", "pin_memory", "drop_last", "sampler", "collate_fn"})
+
+
 def _reader(data: Folders | StereoDataset, filters: Mapping[str, Any]) -> StereoDataset:
     if isinstance(data, StereoDataset):
         if filters:
             raise TypeError(f"filters {sorted(filters)} apply when opening a folder, not to a StereoDataset")
         return data
+    filter_names = [n for n, p in inspect.signature(open_dataset).parameters.items() if p.kind is inspect.Parameter.KEYWORD_ONLY]
+    unknown = next((name for name in filters if name not in filter_names), None)
+    if unknown is not None:
+        if unknown in {f.name for f in dataclasses.fields(AugmentSettings)}:
+            hint = f" (a training transform's: augment=AugmentSettings({unknown}=...))"
+        elif unknown in _DATALOADER_ARGUMENTS:
+            hint = f" (a DataLoader's: torch.utils.data.DataLoader(dataset, {unknown}=...))"
+        else:
+            hint = did_you_mean(unknown, filter_names)
+        raise TypeError(f"unknown argument {unknown!r}{hint}; the filters a folder is opened with: {', '.join(filter_names)}")
     return open_dataset(data, **filters)
 
 

@@ -82,9 +82,9 @@ class InputCount:
         if self.entries == 0:
             if "glob" in self.source:
                 # shells expand '{jpg,png}'; pathlib's glob matches the braces themselves
-                braces = "; a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg" if "{" in self.source["glob"] else ""
                 return (
-                    f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}{braces}{self._hints()}"
+                    f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}"
+                    f"{_glob_hint(self.source['glob'], str(self.source['path']))}{self._hints()}"
                 )
             what = "the list has no entries" if is_list else f"no file ends in {' '.join(IMAGE_EXTENSIONS)}"
             return f"{self.where}.path: {self.source['path']} lists no images ({what}){self._hints()}"
@@ -100,6 +100,17 @@ class InputCount:
                 f"({codes}){hint}; first ruled out: {self.first_failure}"
             )
         return None
+
+
+def _glob_hint(glob: str, path: str) -> str:
+    """Why a glob may match nothing, as written: brace alternatives (a shell's, not pathlib's), or
+    a first folder that repeats the input's own (a glob is relative to ``path``)."""
+    if "{" in glob:  # shells expand '{jpg,png}'; pathlib's glob matches the braces themselves
+        return "; a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg"
+    first, _, rest = glob.partition("/")
+    if rest and first == Path(path.rstrip("/")).name:
+        return f"; a glob is relative to path ({path}): {rest!r} is what it names from there"
+    return ""
 
 
 def count_inputs(manifest: ResolvedManifest, listed: list[InputImage] | None = None) -> list[InputCount]:

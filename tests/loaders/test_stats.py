@@ -45,3 +45,12 @@ def test_stats_command(built, tmp_path):
     assert "samples whose largest disparity exceeds 192 px: 0 of 5" in index_only.stdout
     missing = CliRunner().invoke(main, ["stats", str(tmp_path), "-o", str(figure)])
     assert missing.exit_code == 1 and missing.stderr.startswith("mfsgen: error:") and "index.parquet" in missing.stderr
+
+
+@pytest.mark.parametrize(
+    ("rule", "says"),
+    [("hole_fractoin<0.1", "; did you mean `hole_fraction`?"), ("holes<0.1", "; columns with 'hole': hole_fraction")],
+)
+def test_a_keep_rule_naming_no_column_names_the_near_ones(built, rule, says):
+    result = CliRunner().invoke(main, ["stats", str(built.root), "--no-pixels", "--keep", rule])
+    assert result.exit_code == 2 and f"the index has no column {rule.split('<')[0]!r}{says}" in result.output

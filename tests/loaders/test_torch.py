@@ -289,3 +289,24 @@ def test_training_smoke_loss_goes_down(built) -> None:
         optimiser.step()
         losses.append(loss.item())
     assert np.mean(losses[-4:]) < 0.7 * np.mean(losses[:4])
+
+
+@pytest.mark.parametrize(
+    ("given", "says"),
+    [
+        ({"crop": (32, 64)}, "unknown argument 'crop' (a training transform's: augment=AugmentSettings(crop=...))"),
+        ({"max_hole_frac": 0.3}, "unknown argument 'max_hole_frac'; did you mean `max_hole_fraction`?"),
+        (
+            {"num_workers": 2},
+            "unknown argument 'num_workers' (a DataLoader's: torch.utils.data.DataLoader(dataset, num_workers=...))",
+        ),
+    ],
+)
+def test_an_unknown_argument_says_where_it_belongs(built, given, says) -> None:
+    """It was `open_dataset() got an unexpected keyword argument`, a function the user never called."""
+    for cls in (MfsDataset, MfsIterableDataset):
+        with pytest.raises(TypeError) as raised:
+            cls(built.root, **given)
+        assert str(raised.value).startswith(says) and "the filters a folder is opened with: status, max_hole_fraction" in str(
+            raised.value
+        )

@@ -534,6 +534,29 @@ def test_a_glob_with_shell_braces_that_matches_nothing_says_so(tmp_path):
     ]
 
 
+def test_a_glob_that_repeats_its_input_folder_says_it_is_relative_to_it(tmp_path):
+    write_photos(tmp_path / "data" / "train", 1)
+    source = {"path": str(tmp_path / "data"), "glob": "data/train/*.jpg"}
+    result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [source], tmp_path / "out")))
+    assert result.exit_code == 1 and error_lines(result) == [
+        f"mfsgen: error: {tmp_path / 'm.yaml'}: inputs[0].glob: 'data/train/*.jpg' matched nothing in {tmp_path / 'data'}; "
+        f"a glob is relative to path ({tmp_path / 'data'}): 'train/*.jpg' is what it names from there"
+    ]
+
+
+def test_an_output_folder_that_is_a_file_or_cannot_be_made_is_named_so(tmp_path):
+    write_photos(tmp_path / "photos", 1)
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "photos")}], tmp_path / "out")
+    (tmp_path / "afile").write_text("mine")
+    result = invoke("run", str(manifest), "--out", str(tmp_path / "afile"), "--no-progress")
+    assert result.exit_code == 1 and error_lines(result) == [
+        f"mfsgen: error: {tmp_path / 'afile'}: a file is there, not a folder"
+    ]
+    assert (tmp_path / "afile").read_text() == "mine"
+    result = invoke("run", str(manifest), "--out", str(tmp_path / "afile" / "below"), "--no-progress")
+    assert result.exit_code == 1 and "cannot make this folder (Not a directory)" in result.output
+
+
 def test_a_folder_list_or_image_given_for_the_manifest_says_to_name_it_in_one(tmp_path):
     [image] = write_photos(tmp_path / "photos", 1)
     (tmp_path / "list.txt").write_text(f"{image}\n")
@@ -728,7 +751,8 @@ def test_validate_and_dry_run_refuse_a_precomputed_pattern_that_finds_no_file(tm
             result = invoke(*command)
             assert result.exit_code == (1 if refused else 0), result.output
         if refused:
+            looked = tmp_path / "img" / "disp" / "photo_00.npy"
             assert (
-                f"depth.precomputed.pattern: 'disp/{{stem}}.npy' gives none of the first 2 images a file: photo_00.jpg would read "
-                f"{tmp_path / 'img' / 'disp' / 'photo_00.npy'}, which does not exist (a relative pattern starts at the input's root"
+                "depth.precomputed.pattern: 'disp/{stem}.npy' gives none of the first 2 images a file: photo_00.jpg would "
+                f"read {looked}, which does not exist (a relative pattern starts at the input's root"
             ) in result.output
