@@ -217,7 +217,8 @@ def _kitti_truth(files: tuple[Path, ...]) -> GroundTruth:
     return GroundTruth(occ, valid, valid & np.isfinite(noc))
 
 
-_KITTI_NAME = re.compile(r"\d{6}_10")
+# KITTI's NNNNNN_10 (and the 9-digit keys of `mfsgen export --format kitti`, a held-out synthetic set)
+_KITTI_NAME = re.compile(r"\d+_10")
 
 
 def _image_folders(training: Path, images: tuple[tuple[str, str], ...]) -> tuple[str, str]:

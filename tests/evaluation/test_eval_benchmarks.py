@@ -72,6 +72,16 @@ def test_kitti_all_pairs_skip_files_not_named_as_kitti_names_them(tmp_path):
     assert [im.name for im in images] == ["000000_10", "000004_10"]
 
 
+def test_kitti_pairs_of_any_number_of_digits_are_found(tmp_path):
+    """`mfsgen export --format kitti` names pairs by the 9-digit sample key: a held-out synthetic
+    set evaluates (it was 'found no image pairs')."""
+    write_kitti(tmp_path, 2015, [0, 4])
+    for path in sorted((tmp_path / "training").glob("*/0000*_10.png")):
+        path.rename(path.with_name(f"000{path.name}"))
+    images = get_benchmark("kitti2015").images(tmp_path, "all")
+    assert [im.name for im in images] == ["000000000_10", "000000004_10"]
+
+
 def test_kitti_missing_file_is_named(tmp_path):
     write_kitti(tmp_path, 2015, KITTI2015_VAL)
     (tmp_path / "training/disp_noc_0/000049_10.png").unlink()
