@@ -22,6 +22,7 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
@@ -45,6 +46,14 @@ NO_PARALLAX_PX = 1.0
 # the affine baseline's; under this the depth maps are flat (a network fed the wrong normalisation)
 # and every right view is its left one shifted as a whole.
 FLAT_DEPTH = 0.05
+# Largest disparity / width: the paper's rule gives 0.20 (median; 0.35 at most) on the photos at
+# their sizes; above this a sample's right view is shifted by much of the image (small images
+# under a pixel rule), and a training crop of the default width is mostly padding.
+WIDE_DISPARITY = 0.4
+# Largest stored disparity / the drawn scale: 1.0 on the photos. Below this the nearest pixels were
+# flying ones that sharpening replaced: depth whose nearest values are isolated spikes (an
+# affine-invariant depth, 0 nearest, read as depth), so the samples' parallax is a fraction of the scale.
+SPIKED_DEPTH = 0.5
 
 
 # More shards than this are more files than a folder should hold (three per shard in OUT/shards), and a
@@ -152,7 +161,7 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
     """A line when the shard's samples are mostly holes, have no parallax or flat disparity."""
     columns = ("hole_fraction", "disp_min", "disp_max", "width")
     # only these columns: the whole table would need every member a step of one's own registers
-    rows = index_stage.read_parquet(layout.shard_index(shard), columns=["status", *columns], store=layout.storage)
+    rows = index_stage.read_parquet(layout.shard_index(shard), columns=["status", *columns, "scale"], store=layout.storage)
     # a step of one's own may leave a statistic out (null): only samples with all of them count
     ok = rows.filter(pc.equal(rows["status"], "ok")).select(columns).drop_null()
     if not ok.num_rows:
@@ -175,6 +184,31 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
         return [
             f"{where}: its depth maps are flat (median disparity range {100 * spread:.1f} % of the largest): each right view "
             "is its left one shifted as a whole; check depth.spec (normalisation, output_kind) or depth.precomputed"
+        ]
+    return _scale_warnings(rows, where)
+
+
+def _scale_warnings(rows: pa.Table, where: str) -> list[str]:
+    """A line when the shard's largest disparities are much of the image's width, or far below the
+    scale drawn (`WIDE_DISPARITY`, `SPIKED_DEPTH`); rows: its index's status, width, disp_max, scale."""
+    ok = rows.filter(pc.equal(rows["status"], "ok")).select(["width", "disp_max", "scale"]).drop_null()
+    ok = ok.filter(pc.greater(ok["scale"], 0))
+    if not ok.num_rows:
+        return []
+    largest, width, scale = (statistics.median(ok[column].to_pylist()) for column in ("disp_max", "width", "scale"))
+    if largest > WIDE_DISPARITY * width:
+        return [
+            f"{where}: its largest disparities are {100 * largest / width:.0f} % of the image width (median {largest:.0f} px in "
+            f"images of median width {width:.0f} px; the paper's are 20 %): small images under a pixel rule; use "
+            "synthesis.rule width (a fraction of the width), a smaller synthesis.max_disparity, or larger images.min_size"
+        ]
+    ratios = [high / drawn for high, drawn in zip(ok["disp_max"].to_pylist(), ok["scale"].to_pylist(), strict=True)]
+    if statistics.median(ratios) < SPIKED_DEPTH:
+        return [
+            f"{where}: its targets' largest disparity is {100 * statistics.median(ratios):.0f} % of the scale drawn (median; "
+            f"{largest:.1f} of {scale:.0f} px): the nearest pixels were isolated spikes that sharpening replaced, so the "
+            "samples have a fraction of the parallax meant; an affine-invariant depth (0 = nearest, as Marigold writes it) "
+            "read as depth? check depth.spec.output_kind or depth.precomputed.kind"
         ]
     return []
 

@@ -217,3 +217,23 @@ def test_more_workers_than_cores_on_this_machine_is_warned_of():
     assert worker_count_warning(2, False, 2) is None and worker_count_warning(16, True, 2) is None  # a cluster's elsewhere
     line = worker_count_warning(16, False, 2)
     assert line is not None and line.startswith("executor.n_jobs 16 is above the 2 cores this process may use")
+
+
+@pytest.mark.parametrize(
+    ("largest", "scale", "says"),
+    [
+        (190.0, 190.0, "its largest disparities are 59 % of the image width (median 190 px in images of median width 320 px"),
+        (18.0, 174.0, "its targets' largest disparity is 10 % of the scale drawn (median; 18.0 of 174 px)"),
+        (70.0, 70.0, None),  # the paper's: 22 % of the width, the scale reached
+    ],
+)
+def test_disparities_wide_for_the_images_or_far_below_the_scale_are_named(tmp_path, largest, scale, says):
+    """Small images under the paper's pixel rule (up to 70 % of a 320 px width), and an
+    affine-invariant depth (0 nearest) read as depth, whose spikes sharpening removes (targets of
+    19 px where 193 were drawn): neither was a word, the holes staying under half."""
+    layout = OutputLayout(str(tmp_path / "out"))
+    row = {"status": "ok", "hole_fraction": 0.2, "disp_min": 1.0, "disp_max": largest, "width": 320, "scale": scale}
+    index_stage.write_table(pa.Table.from_pylist([row] * 3, schema=index_stage.SCHEMA), layout.shard_index(0))
+    stats = ShardStats(shard=0, range=(0, 3), fingerprint="f", inputs_sha256="i", ok=3)
+    lines = early.first_shard_warnings(layout, stats, remaining=0)
+    assert lines == [] if says is None else len(lines) == 1 and says in lines[0]
