@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
@@ -160,6 +161,7 @@ class _SampleMaker:
         else:
             left, right, disparity = sample["left"], sample["right"], sample["disparity"]
         extras = {m.key: Extra(values[m.key], *m.transform) for m in self.carried}
+        _note_padding(left.shape[:2], self.augment.crop, self.reader.root)
         pair = augment_pair(left, right, disparity, rng, self.augment, extras=extras)
         if self.item == "tuple":
             return (
@@ -196,6 +198,7 @@ class _SampleMaker:
             )
         arranged = arrange_views(chosen, images, disparities, pair=not selection.all, flip=flip)
         maps = arranged.disparities + [None] * (len(arranged.images) - len(arranged.disparities))
+        _note_padding(arranged.images[0].shape[:2], self.augment.crop, self.reader.root)
         out = augment_views(arranged.images, maps, rng, self.augment)
         baselines = torch.tensor(arranged.baselines, dtype=torch.float32)
         if selection.all:
@@ -297,6 +300,27 @@ def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -
         if m.field not in reader.fields:
             raise ValueError(f"members: {reader.root} has no {m.field}")
     return asked
+
+
+# The folders whose samples `_note_padding` warned of, in this process (each DataLoader worker its own)
+_PADDED: set[str] = set()
+
+
+def _note_padding(shape: tuple[int, ...], crop: tuple[int, int] | None, root: str) -> None:
+    """A warning, once per folder and process, when a sample (H, W) is smaller than the crop (h, w):
+    the rest of each item is zero padding (``valid`` False), which a default crop of small images
+    makes most of every batch."""
+    if crop is None or root in _PADDED or (shape[0] >= crop[0] and shape[1] >= crop[1]):
+        return
+    _PADDED.add(root)
+    padded = 1 - min(shape[0], crop[0]) * min(shape[1], crop[1]) / (crop[0] * crop[1])
+    warnings.warn(
+        f"{root}: a sample of {shape[1]}x{shape[0]} (W x H) is smaller than the crop {crop[1]}x{crop[0]}: "
+        f"{100 * padded:.0f} % of its item is zero padding (valid False); crop smaller (AugmentSettings(crop=(h, w))) "
+        "or run with a larger images.min_size",
+        UserWarning,
+        stacklevel=4,
+    )
 
 
 # What users pass to a dataset that DataLoader takes (`_reader` says where it goes)

@@ -310,3 +310,21 @@ def test_an_unknown_argument_says_where_it_belongs(built, given, says) -> None:
         assert str(raised.value).startswith(says) and "the filters a folder is opened with: status, max_hole_fraction" in str(
             raised.value
         )
+
+
+def test_samples_smaller_than_the_crop_are_warned_of_once(built) -> None:
+    """The padding was documented, but a default crop of 320 px images made 61 % of every batch
+    padding without a word."""
+    from mfsgen.loaders import torch as torch_module
+
+    torch_module._PADDED.discard(str(built.root))
+    height, width = built.samples[0]["left"].shape[:2]
+    ds = MfsDataset(built.root, augment=AugmentSettings(crop=(height + 8, width)))
+    with pytest.warns(UserWarning, match=rf"smaller than the crop {width}x{height + 8}: \d+ % of its item is zero padding"):
+        ds[0]
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ds[1]  # once per folder
+        MfsDataset(built.root, augment=CROP)[0]  # a crop the samples hold
