@@ -7,11 +7,16 @@ and renamed over its final name: a symbolic or hard link already at either name 
 directory entry, never written through, so a link planted in a folder mfsgen writes
 (``OUT/index.parquet -> ~/.bashrc``) cannot make it change the file the link leads to. The one
 file opened in place (the output's lock) is opened with ``O_NOFOLLOW`` and without ``O_TRUNC``,
-and refused when it is not a regular file of its own (`open_in_place`).
+and refused when it is not a regular file of its own (`open_in_place`). Below an output folder
+(`open_folder`'s ``inside``) the folders on a file's way are opened one by one without following a
+link, and the file is created and renamed through the last one's descriptor: a folder swapped for
+a link while a command runs is never written through.
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import os
 import re
 import stat
@@ -80,19 +85,73 @@ def open_in_place(path: Path, flags: int, what: str) -> int:
     raise LinkedFileError(f"{what} {path} {why}: mfsgen opens it for writing, so it must be a file of its own; remove it")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` via a new temporary file (`create_new`) and an atomic rename.
+_FOLDER = os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC
+
+
+def open_folder(folder: Path, inside: Path | None = None) -> int:
+    """A descriptor of ``folder``, made with its parents where missing. With ``inside`` (a folder
+    above it: an output folder), every folder below ``inside`` on the way is opened from the one
+    before without following a link (``O_NOFOLLOW``), so that a folder swapped for a link while a
+    command runs (``OUT/shards -> elsewhere``) is refused (LinkedFileError), never written into:
+    what is then created and renamed through the descriptor stays in the folder it names, whatever
+    is swapped later. ``inside`` itself may be a link (the user's own choice of place)."""
+    if inside is None or not _below(folder, inside):
+        folder.mkdir(parents=True, exist_ok=True)
+        return os.open(folder, _FOLDER)
+    inside.mkdir(parents=True, exist_ok=True)
+    descriptor = os.open(inside, _FOLDER)
+    for part in Path(os.path.abspath(folder)).relative_to(os.path.abspath(inside)).parts:
+        try:
+            try:
+                child = os.open(part, _FOLDER | os.O_NOFOLLOW, dir_fd=descriptor)
+            except FileNotFoundError:
+                with contextlib.suppress(FileExistsError):  # another worker made it meanwhile
+                    os.mkdir(part, dir_fd=descriptor)
+                child = os.open(part, _FOLDER | os.O_NOFOLLOW, dir_fd=descriptor)
+        except OSError as error:
+            if error.errno not in (errno.ELOOP, errno.ENOTDIR):  # permissions, a full disk: as they are
+                raise
+            raise LinkedFileError(
+                f"{folder}: {part} is not a folder of {inside} but a symbolic link or a file: mfsgen never writes through one"
+            ) from error
+        finally:
+            os.close(descriptor)
+        descriptor = child
+    return descriptor
+
+
+def _below(path: Path, root: Path) -> bool:
+    return Path(os.path.abspath(path)).is_relative_to(os.path.abspath(root))
+
+
+def create_new_in(folder: int, name: str) -> BinaryIO:
+    """`create_new` of the file ``name`` in the folder of descriptor ``folder`` (`open_folder`)."""
+    try:
+        descriptor = os.open(name, _NEW, _MODE, dir_fd=folder)
+    except FileExistsError:
+        os.unlink(name, dir_fd=folder)
+        descriptor = os.open(name, _NEW, _MODE, dir_fd=folder)
+    return os.fdopen(descriptor, "wb")
+
+
+def atomic_write_bytes(path: Path, data: bytes, inside: Path | None = None) -> None:
+    """Write `data` to `path` via a new temporary file (`create_new`) and an atomic rename, both in
+    the folder `open_folder` opened (with ``inside``: no link below it followed, even one made
+    while this writes).
 
     On failure (a full disk) the temporary is removed and the OSError names `path`.
     """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_path(path)
+    folder = open_folder(path.parent, inside)
+    tmp = temporary_path(path).name
     try:
-        with create_new(tmp) as handle:
+        with create_new_in(folder, tmp) as handle:
             handle.write(data)
             handle.flush()
             os.fsync(handle.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, path.name, src_dir_fd=folder, dst_dir_fd=folder)
     except OSError as error:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp, dir_fd=folder)
         raise OSError(error.errno, error.strerror or str(error), str(path)) from error
+    finally:
+        os.close(folder)

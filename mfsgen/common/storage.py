@@ -41,7 +41,7 @@ import posixpath
 import re
 import shutil
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any, TypeVar, cast
 
@@ -176,6 +176,9 @@ class Storage:
     """
 
     prefixes: tuple[tuple[str, Mapping[str, Any]], ...] = ()
+    # a local folder (an output folder) below which writes follow no link, even one made while they
+    # run (`mfsgen.common.atomic.open_folder`); `confined` sets it
+    confine: str | None = None
 
     @classmethod
     def of(cls, pairs: Iterable[tuple[str | os.PathLike[str], Mapping[str, Any] | None]]) -> Storage:
@@ -189,7 +192,11 @@ class Storage:
 
     def with_options(self, prefix: str | os.PathLike[str], options: Mapping[str, Any] | None) -> Storage:
         """This storage with ``options`` for URLs under ``prefix`` too (replacing that prefix's)."""
-        return Storage.of([*self.prefixes, (prefix, options)])
+        return replace(Storage.of([*self.prefixes, (prefix, options)]), confine=self.confine)
+
+    def confined(self, root: str | os.PathLike[str]) -> Storage:
+        """This storage writing no file below the local folder ``root`` through a link (a URL: itself)."""
+        return replace(self, confine=str(local_path(root).absolute())) if is_local(root) else self
 
     def __hash__(self) -> int:  # options are dicts: equal storages have equal prefixes
         return hash(tuple(prefix for prefix, _ in self.prefixes))
@@ -261,7 +268,7 @@ class Storage:
         Local: `atomic_write_bytes` (temporary name, fsync, rename). Remote: one PUT of the whole object.
         """
         if is_local(url):
-            atomic_write_bytes(local_path(url), data)
+            atomic_write_bytes(local_path(url), data, None if self.confine is None else Path(self.confine))
             return
         fs, path = self.filesystem(url)
         fs.pipe_file(path, data)

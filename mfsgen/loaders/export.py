@@ -16,6 +16,7 @@ source's ``index.parquet``: a DEST holding an export of other data, or another f
 from __future__ import annotations
 
 import collections
+import contextlib
 import hashlib
 import json
 import os
@@ -30,7 +31,7 @@ from typing import Any
 from joblib.externals.loky import ProcessPoolExecutor, cpu_count
 
 from mfsgen.common import storage
-from mfsgen.common.atomic import atomic_write_bytes, temporary_of, temporary_path
+from mfsgen.common.atomic import atomic_write_bytes, open_folder, temporary_of, temporary_path
 from mfsgen.common.confined import describe_links, links_below
 from mfsgen.common.failures import UsageError
 from mfsgen.common.jsonio import load_json
@@ -60,28 +61,33 @@ WRITER_THREADS = 8
 
 def write_files(dest: Path, written: SampleFiles, writers: ThreadPoolExecutor | None = None) -> None:
     """Write a sample's (or the folder's) files into `dest`: each file atomically (on `writers`'
-    threads when given), then the hard links."""
+    threads when given), then the hard links. No link below `dest` is followed, even one made
+    while the export runs (`open_folder`)."""
     items = list(written.files.items())
     if writers is None:
         for path, data in items:
-            atomic_write_bytes(dest / path, data)
+            atomic_write_bytes(dest / path, data, dest)
     else:
-        list(writers.map(lambda item: atomic_write_bytes(dest / item[0], item[1]), items))
+        list(writers.map(lambda item: atomic_write_bytes(dest / item[0], item[1], dest), items))
     for path, source in written.links.items():
-        link_or_copy(dest / source, dest / path)
+        link_or_copy(dest / source, dest / path, dest)
 
 
-def link_or_copy(source: Path, path: Path) -> None:
-    """Make `path` a hard link of `source`, atomically; a copy where the file system has no hard links."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temporary_path(path)
+def link_or_copy(source: Path, path: Path, inside: Path | None = None) -> None:
+    """Make `path` a hard link of `source`, atomically; a copy where the file system has no hard
+    links. inside: as `atomic_write_bytes`'s (no link below it followed to `path`)."""
+    folder, tmp = open_folder(path.parent, inside), temporary_path(path).name
     try:
-        tmp.unlink(missing_ok=True)
-        os.link(source, tmp)
-        os.replace(tmp, path)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp, dir_fd=folder)
+        os.link(source, tmp, dst_dir_fd=folder, follow_symlinks=False)
+        os.replace(tmp, path.name, src_dir_fd=folder, dst_dir_fd=folder)
     except OSError:
-        tmp.unlink(missing_ok=True)
-        atomic_write_bytes(path, source.read_bytes())
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp, dir_fd=folder)
+        atomic_write_bytes(path, source.read_bytes(), inside)
+    finally:
+        os.close(folder)
 
 
 def _fields(dataset: StereoDataset, pair: tuple[float, float] = DEFAULT_PAIR) -> tuple[str, ...]:

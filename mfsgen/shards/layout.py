@@ -153,6 +153,7 @@ class OutputLayout:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", str(self.root))
+        object.__setattr__(self, "storage", self.storage.confined(self.root))  # a link swapped in is never written through
 
     def _at(self, *parts: str) -> str:
         return storage.join(self.root, *parts)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mfsgen.common import storage
-from mfsgen.common.atomic import create_new, temporary_path
+from mfsgen.common.atomic import create_new_in, open_folder, temporary_path
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import check_key
 
@@ -95,11 +95,12 @@ class ShardWriter:
     def __init__(self, path: str | os.PathLike[str], store: Storage = DEFAULT) -> None:
         self.path = str(path)
         self.store = store
+        self._folder: int | None = None  # a local shard's folder (`open_folder`): created and renamed in it
         if storage.is_local(self.path):
             local = storage.local_path(self.path)
-            local.parent.mkdir(parents=True, exist_ok=True)
+            self._folder = open_folder(local.parent, None if store.confine is None else Path(store.confine))
             self._tmp = temporary_path(local)
-            self._file = create_new(self._tmp)  # never through a link planted at the temporary's name
+            self._file = create_new_in(self._folder, self._tmp.name)  # never through a link at the temporary's name
         else:
             if os.getpid() not in _swept:
                 _swept.add(os.getpid())
@@ -154,13 +155,16 @@ class ShardWriter:
                 try:
                     self.store.put_file(self._tmp, self.path)
                 finally:
-                    self._tmp.unlink(missing_ok=True)
+                    self._remove_temporary()
                 return
-            os.replace(self._tmp, storage.local_path(self.path))
+            assert self._folder is not None
+            final = storage.local_path(self.path).name
+            os.replace(self._tmp.name, final, src_dir_fd=self._folder, dst_dir_fd=self._folder)
+            self._close_folder()
         except OSError as error:
             with contextlib.suppress(OSError):
                 self._file.close()
-            self._tmp.unlink(missing_ok=True)
+            self._remove_temporary()
             raise self._naming_path(error) from error
 
     def abort(self) -> None:
@@ -168,7 +172,20 @@ class ShardWriter:
             self._tar.close()
         with contextlib.suppress(OSError):
             self._file.close()
-        self._tmp.unlink(missing_ok=True)
+        self._remove_temporary()
+
+    def _remove_temporary(self) -> None:
+        if self._folder is None:
+            self._tmp.unlink(missing_ok=True)
+            return
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self._tmp.name, dir_fd=self._folder)
+        self._close_folder()
+
+    def _close_folder(self) -> None:
+        if self._folder is not None:
+            os.close(self._folder)
+            self._folder = None
 
     def _naming_path(self, error: OSError) -> OSError:
         # tarfile's write errors (a full disk) name no file
