@@ -27,7 +27,9 @@ def make_batch(
     Returns (N, 3, H, W) for nchw or (N, H, W, 3) for nhwc.
     """
     fitted = np.stack([fit_image(im, p, bound.size.pad_value) for im, p in zip(images, placements, strict=True)])
-    return image_batch(fitted, bound.spec.normalisation, bound.spec.layout, bound.input_dtype)
+    spec = bound.spec
+    coding = None if spec.mean is None or spec.std is None else (spec.mean, spec.std)
+    return image_batch(fitted, spec.normalisation, spec.layout, bound.input_dtype, spec.channels, coding)
 
 
 def split_maps(output: np.ndarray, batch: int) -> np.ndarray:

@@ -16,6 +16,7 @@ from mfsgen.onnx.tensors import (
     DTYPES,
     FLOAT_TYPES,
     NUMBER_TYPES,
+    ChannelOrder,
     Layout,
     ModelSpecError,
     Normalisation,
@@ -74,8 +75,17 @@ class ModelSpec:
     length comes from the point map.
     """
 
-    normalisation: Normalisation = setting(help="how RGB becomes the input: none (RGB/255), imagenet, half ([-1, 1]), raw255")
+    normalisation: Normalisation = setting(
+        help="how RGB becomes the input: none (RGB/255), imagenet, half ([-1, 1]), raw255, mean_std (the spec's mean and std)"
+    )
     output_kind: DepthKind = setting(help="the output: inverse_depth, depth, metric_depth (metres) or disparity (pixels)")
+    channels: ChannelOrder = setting("rgb", help="the input's channel order: rgb, or bgr (Caffe- and OpenCV-made networks)")
+    mean: tuple[float, float, float] | None = setting(
+        None, help="normalisation mean_std: the mean of value / 255, per input channel"
+    )
+    std: tuple[float, float, float] | None = setting(
+        None, exclusiveMinimum=0, help="normalisation mean_std: the standard deviation of value / 255, per input channel"
+    )
     size: SizeRule | None = setting(None, help="how an image becomes the input size (none: the graph's fixed size)")
     layout: Layout | None = setting(None, help="nchw or nhwc (none: read from the graph)")
     input: str | None = setting(None, help="the image input's name (none: the graph's only image input)")
@@ -86,6 +96,13 @@ class ModelSpec:
     points: PointMap | None = setting(None, help="the output is an affine point map (MoGe-2): its mask and scale outputs")
 
     def __post_init__(self) -> None:
+        given = (self.mean is not None) + (self.std is not None)
+        if (self.normalisation == "mean_std") != (given == 2) or given == 1:
+            raise ModelSpecError(
+                "normalisation: mean_std takes the spec's mean and std (both, 3 values each, of RGB / 255), "
+                f"and only it does; got normalisation {self.normalisation!r} with{'out' if not given else ''} "
+                f"{' and '.join(k for k in ('mean', 'std') if getattr(self, k) is not None) or 'them'}"
+            )
         if self.focal_px is not None or self.focal_output is not None:
             key = "focal_px" if self.focal_px is not None else "focal_output"
             if self.output_kind != "metric_depth":
@@ -120,6 +137,10 @@ class ModelSpec:
         for key in ("layout", "input", "output", "focal_output", "focal_px"):
             if getattr(self, key) is not None:
                 out[key] = getattr(self, key)
+        if self.channels != "rgb":  # a default left out: the cache keys of earlier specs stay
+            out["channels"] = self.channels
+        if self.mean is not None and self.std is not None:
+            out["mean"], out["std"] = list(self.mean), list(self.std)
         if self.extra_inputs:
             out["extra_inputs"] = dict(self.extra_inputs)
         if self.points is not None:

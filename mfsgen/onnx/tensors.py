@@ -15,7 +15,10 @@ from mfsgen.common.settings import SettingsError, build
 Layout = Literal["nchw", "nhwc"]
 
 
-Normalisation = Literal["none", "imagenet", "half", "raw255"]
+# mean_std: (RGB / 255 - mean) / std with a spec's own mean and std, in the network's channel order
+Normalisation = Literal["none", "imagenet", "half", "raw255", "mean_std"]
+# The order of the colour channels a network takes: BGR for networks from Caffe or OpenCV pipelines
+ChannelOrder = Literal["rgb", "bgr"]
 
 
 INPUT_NORMALISATIONS: tuple[Normalisation, ...] = get_args(Normalisation)
@@ -164,13 +167,21 @@ def check_fixed_size(fixed: tuple[int | None, int | None], canvas: tuple[int, in
         raise ModelSpecError(f"{what} is fixed at {wanted} (WxH) but spec.size is {rule}")
 
 
-def normalisation_coefficients(normalisation: Normalisation) -> tuple[np.ndarray, np.ndarray]:
-    """Per-channel (scale, offset) so that ``x * scale + offset`` normalises 0-255 RGB values."""
+def normalisation_coefficients(
+    normalisation: Normalisation, mean: Sequence[float] | None = None, std: Sequence[float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel (scale, offset) so that ``x * scale + offset`` normalises 0-255 RGB values;
+    ``mean_std`` takes ``mean`` and ``std`` (3 values each, in units of the value / 255)."""
+    if normalisation == "mean_std":
+        if mean is None or std is None:
+            raise ModelSpecError("normalisation 'mean_std' needs the spec's mean and std (3 values each, of RGB / 255)")
+        given_mean, given_std = np.array(mean, np.float32), np.array(std, np.float32)
+        return 1 / (255 * given_std), -given_mean / given_std
     if normalisation == "none":
         return np.full(3, 1 / 255, np.float32), np.zeros(3, np.float32)
     if normalisation == "imagenet":
-        std = np.array(IMAGENET_STD, np.float32)
-        return 1 / (255 * std), -np.array(IMAGENET_MEAN, np.float32) / std
+        imagenet_std = np.array(IMAGENET_STD, np.float32)
+        return 1 / (255 * imagenet_std), -np.array(IMAGENET_MEAN, np.float32) / imagenet_std
     if normalisation == "half":
         return np.full(3, 1 / 127.5, np.float32), np.full(3, -1.0, np.float32)
     if normalisation == "raw255":
@@ -178,13 +189,23 @@ def normalisation_coefficients(normalisation: Normalisation) -> tuple[np.ndarray
     raise ModelSpecError(f"unknown normalisation {normalisation!r}; expected one of {INPUT_NORMALISATIONS}")
 
 
-def image_batch(pixels: np.ndarray, normalisation: Normalisation, layout: Layout | None, dtype: type) -> np.ndarray:
-    """(N, H, W, 3) uint8 RGB -> a network's image input: normalised (a uint8 input takes the
-    pixels as they are), in ``layout`` ((N, 3, H, W) for nchw) and ``dtype``, contiguous."""
-    batch = pixels
+def image_batch(
+    pixels: np.ndarray,
+    normalisation: Normalisation,
+    layout: Layout | None,
+    dtype: type,
+    channels: ChannelOrder = "rgb",
+    mean_std: tuple[Sequence[float], Sequence[float]] | None = None,
+) -> np.ndarray:
+    """(N, H, W, 3) uint8 RGB -> a network's image input: in the ``channels`` order, normalised (a
+    uint8 input takes the pixels as they are; ``mean_std``: (mean, std) of ``mean_std``, in that
+    order), in ``layout`` ((N, 3, H, W) for nchw) and ``dtype``, contiguous."""
+    batch = pixels if channels == "rgb" else pixels[..., ::-1]
     if dtype is not np.uint8:
-        scale, offset = normalisation_coefficients(normalisation)
-        batch = pixels.astype(np.float32)
+        scale, offset = normalisation_coefficients(normalisation, *(mean_std or (None, None)))
+        if channels == "bgr" and normalisation != "mean_std":  # the named ones are RGB's (ImageNet's mean)
+            scale, offset = scale[::-1], offset[::-1]
+        batch = batch.astype(np.float32)
         batch *= scale
         batch += offset
     return to_layout(batch, layout, dtype)

@@ -157,14 +157,32 @@ def test_normalisation_coefficients() -> None:
 # --- MiDaS-small-like: fixed 256x256 ------------------------------------------------------------
 
 
+# mean_std's own mean and std (of value / 255, per input channel): a CLIP-style network's
+MEAN_STD = {"mean": [0.481, 0.458, 0.408], "std": [0.269, 0.261, 0.276]}
+
+
+@pytest.mark.parametrize("channels", ["rgb", "bgr"])
 @pytest.mark.parametrize("normalisation", INPUT_NORMALISATIONS)
-def test_normalisation_reaches_the_graph(models, normalisation: str) -> None:
-    model = load(models["midas_small"], MIDAS_SPEC | {"normalisation": normalisation})
+def test_normalisation_and_channel_order_reach_the_graph(models, normalisation: str, channels: str) -> None:
+    coding = MEAN_STD if normalisation == "mean_std" else {}
+    model = load(models["midas_small"], MIDAS_SPEC | {"normalisation": normalisation, "channels": channels} | coding)
     image = smooth_image(256, 256)  # already the inference size: no resampling on either side
     prediction = model.predict([image])[0]
     assert prediction.error is None and prediction.inference_size == (256, 256)
-    scale, offset = normalisation_coefficients(normalisation)
+    scale, offset = normalisation_coefficients(normalisation, coding.get("mean"), coding.get("std"))
+    if channels == "bgr":  # the network sees B first; a named normalisation's coefficients turn with it
+        image = image[..., ::-1]
+        scale, offset = (scale, offset) if coding else (scale[::-1], offset[::-1])
     np.testing.assert_allclose(prediction.depth, weighted(image, scale, offset), rtol=1e-5, atol=1e-5)
+
+
+def test_mean_std_takes_a_mean_and_a_std_and_nothing_else_does() -> None:
+    spec = ModelSpec.from_dict({"normalisation": "mean_std", "output_kind": "depth", **MEAN_STD, "channels": "bgr"})
+    assert spec.to_dict() == {"normalisation": "mean_std", "output_kind": "depth", "channels": "bgr", **MEAN_STD}
+    assert "channels" not in ModelSpec.from_dict({"normalisation": "imagenet", "output_kind": "depth"}).to_dict()
+    for wrong in ({"normalisation": "mean_std"}, {"normalisation": "imagenet", "mean": MEAN_STD["mean"]}):
+        with pytest.raises(ModelSpecError, match="mean_std takes the spec's mean and std"):
+            ModelSpec.from_dict({"output_kind": "depth", **wrong})
 
 
 def test_fixed_size_is_resized_back(models) -> None:
