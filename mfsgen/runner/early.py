@@ -22,6 +22,7 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
@@ -29,6 +30,8 @@ from mfsgen.common import storage
 from mfsgen.runner.manifest import OutputSettings
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout
+from mfsgen.shards.members import field_column
+from mfsgen.shards.read import MemberReader
 from mfsgen.shards.stats import ShardStats
 from mfsgen.sources.listing import LIST_SUFFIXES, InputImage, case_only_files, unlisted_files
 
@@ -46,6 +49,10 @@ NO_PARALLAX_PX = 1.0
 # the affine baseline's; under this the depth maps are flat (a network fed the wrong normalisation)
 # and every right view is its left one shifted as a whole.
 FLAT_DEPTH = 0.05
+# Targets nearer in their top fifth than in their bottom fifth: none of the 80 photos' (the ground is
+# near the bottom of nearly every photograph); this share of a shard's first ones, and at least that
+# many, is near and far swapped.
+INVERTED_SHARE, FEWEST_INVERTED, INVERTED_PROBES = 0.75, 4, 32
 # Largest disparity / width: the paper's rule gives 0.20 (median; 0.35 at most) on the photos at
 # their sizes; above this a sample's right view is shifted by much of the image (small images
 # under a pixel rule), and a training crop of the default width is mostly padding.
@@ -185,7 +192,33 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
             f"{where}: its depth maps are flat (median disparity range {100 * spread:.1f} % of the largest): each right view "
             "is its left one shifted as a whole; check depth.spec (normalisation, output_kind) or depth.precomputed"
         ]
-    return _scale_warnings(rows, where)
+    return _scale_warnings(rows, where) or _inverted_warnings(layout, shard, where)
+
+
+def _inverted_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
+    """A line when most of the shard's targets are nearer at the top than at the bottom
+    (`INVERTED_SHARE` of at least `FEWEST_INVERTED`, of the first `INVERTED_PROBES`): a network
+    that outputs depth read as inverse depth (or the reverse) swaps near and far in every sample."""
+    field = "disp.exr"  # the source view's disparity, the sample contract's (mfsgen.shards.members)
+    prefix = field_column(field)
+    columns = ["status", "key", "tar", "height", "width", *(f"{prefix}_{part}" for part in ("offset", "size", "sha256"))]
+    rows = index_stage.read_parquet(layout.shard_index(shard), columns=columns, store=layout.storage).to_pylist()
+    ok = [row for row in rows if row["status"] == "ok" and row[f"{prefix}_offset"] is not None][:INVERTED_PROBES]
+    if len(ok) < FEWEST_INVERTED:
+        return []
+    inverted = 0
+    with MemberReader(layout.root, layout.storage) as reader:
+        for row in ok:
+            disparity = reader.read_value(row, field)
+            band = max(disparity.shape[0] // 5, 1)
+            inverted += bool(np.nanmean(disparity[:band]) > np.nanmean(disparity[-band:]))
+    if inverted < INVERTED_SHARE * len(ok):
+        return []
+    return [
+        f"{where}: {inverted} of its first {len(ok)} targets are nearer at the top than at the bottom (the photos' are "
+        "nearer at the bottom, the ground): near and far swapped? check depth.spec.output_kind (depth against "
+        "inverse_depth) or depth.precomputed.kind"
+    ]
 
 
 def _scale_warnings(rows: pa.Table, where: str) -> list[str]:

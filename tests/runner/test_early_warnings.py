@@ -237,3 +237,16 @@ def test_disparities_wide_for_the_images_or_far_below_the_scale_are_named(tmp_pa
     stats = ShardStats(shard=0, range=(0, 3), fingerprint="f", inputs_sha256="i", ok=3)
     lines = early.first_shard_warnings(layout, stats, remaining=0)
     assert lines == [] if says is None else len(lines) == 1 and says in lines[0]
+
+
+def test_targets_nearer_at_the_top_are_named_as_near_and_far_swapped(photos, tmp_path, caplog):
+    """A network that outputs depth run as inverse_depth (what `models inspect` suggests when it
+    cannot tell) puts the sky nearest in every sample; nothing said so."""
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    for path in photos.glob("*.jpg"):  # inverse depth falling from the top row to the bottom one
+        np.save(maps / f"{path.stem}.npy", np.repeat(np.linspace(1.0, 0.2, 400, dtype=np.float32)[:, None], 640, 1))
+    depth = {"model": "precomputed", "precomputed": {"pattern": f"{maps}/{{stem}}.npy", "kind": "inverse_depth"}}
+    small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, depth=depth)
+    [line] = first_shard_lines(caplog)
+    assert "4 of its first 4 targets are nearer at the top than at the bottom" in line and "depth.spec.output_kind" in line
