@@ -349,6 +349,8 @@ class Storage:
             folder.mkdir(parents=True, exist_ok=True)
         except FileExistsError:
             raise NotADirectoryError(errno.ENOTDIR, "a file is there, not a folder", str(folder)) from None
+        except NotADirectoryError:  # a file on its way: "Not a directory" says it
+            raise
         except OSError as error:
             raise OSError(error.errno, f"cannot make this folder ({error.strerror})", str(folder)) from None
 
