@@ -556,9 +556,8 @@ def test_an_output_folder_that_is_a_file_or_cannot_be_made_is_named_so(tmp_path)
     result = invoke("run", str(manifest), "--out", str(tmp_path / "afile" / "below"), "--no-progress")
     assert result.exit_code == 1 and error_lines(result) == [f"mfsgen: error: {tmp_path / 'afile' / 'below'}: Not a directory"]
     result = invoke("run", str(manifest), "--out", "/proc/mfsgen-out", "--no-progress")
-    assert result.exit_code == 1 and error_lines(result) == [
-        "mfsgen: error: /proc/mfsgen-out: cannot make this folder (No such file or directory)"
-    ]
+    [line] = error_lines(result)  # then the kernel's reason (no such file there, on Linux)
+    assert result.exit_code == 1 and line.startswith("mfsgen: error: /proc/mfsgen-out: cannot make this folder (")
 
 
 def test_a_folder_list_or_image_given_for_the_manifest_says_to_name_it_in_one(tmp_path):
