@@ -37,7 +37,7 @@ from mfsgen.onnx.tensors import (
     FLOAT_IMAGE_TYPES,
     Layout,
     ModelSpecError,
-    Normalisation,
+    NamedNormalisation,
     TensorSignature,
     channels,
     dtype_of,
@@ -52,7 +52,7 @@ from mfsgen.onnx.tensors import (
 class StereoSpec:
     """How to feed a stereo network; None fields are read from the graph (see the module doc)."""
 
-    normalisation: Normalisation = setting(
+    normalisation: NamedNormalisation = setting(
         "imagenet", help="how RGB becomes the inputs: imagenet (PSMNet's), none (RGB/255), half ([-1, 1]), raw255"
     )
     layout: Layout | None = setting(None, help="nchw or nhwc (none: read from the graph)")

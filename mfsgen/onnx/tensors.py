@@ -16,7 +16,9 @@ Layout = Literal["nchw", "nhwc"]
 
 
 # mean_std: (RGB / 255 - mean) / std with a spec's own mean and std, in the network's channel order
+# (a depth spec's); the named ones are every spec's
 Normalisation = Literal["none", "imagenet", "half", "raw255", "mean_std"]
+NamedNormalisation = Literal["none", "imagenet", "half", "raw255"]
 # The order of the colour channels a network takes: BGR for networks from Caffe or OpenCV pipelines
 ChannelOrder = Literal["rgb", "bgr"]
 

@@ -23,7 +23,7 @@ from mfsgen.onnx.tensors import (
     IMAGE_TYPES,
     Layout,
     ModelSpecError,
-    Normalisation,
+    NamedNormalisation,
     TensorSignature,
     axes,
     build_spec,
@@ -50,7 +50,9 @@ class InpaintSpec:
     (a floating-point one must say). ``max_batch``: the most images one call may take (MI-GAN's
     pipeline crops around one image's holes: 1); None: as the graph allows."""
 
-    normalisation: Normalisation = setting(help="how RGB becomes the input: none (RGB/255), imagenet, half ([-1, 1]), raw255")
+    normalisation: NamedNormalisation = setting(
+        help="how RGB becomes the input: none (RGB/255), imagenet, half ([-1, 1]), raw255"
+    )
     mask_marks: MaskMarks = setting("hole", help="what the mask's ones mark: hole (LaMa) or known (MI-GAN)")
     output_range: OutputRange | None = setting(None, help="the output's range: 0-1, 0-255 or -1-1 (none: 0-255 for uint8)")
     size: InpaintSize | None = setting(None, help="how an image becomes the input (none: the graph's fixed size)")

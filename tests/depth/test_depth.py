@@ -111,7 +111,7 @@ def test_spec_round_trip_and_errors() -> None:
     spec = ModelSpec.from_dict(DA_SPEC | {"input": "image", "layout": "nchw"})
     assert ModelSpec.from_dict(spec.to_dict()) == spec
     for data, message in [
-        (MIDAS_SPEC | {"colour": "rgb"}, "spec: unknown key 'colour' (allowed: extra_inputs, "),
+        (MIDAS_SPEC | {"colour": "rgb"}, "spec: unknown key 'colour' (allowed: channels, extra_inputs, "),
         ({"output_kind": "depth"}, "spec: 'normalisation' is a required property"),
         ({"normalisation": "zscore", "output_kind": "depth"}, "spec.normalisation: 'zscore' is not one of"),
         (MIDAS_SPEC | {"size": {"policy": "fixed"}}, "spec.size.policy: 'fixed' needs size: [width, height]"),
