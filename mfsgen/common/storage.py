@@ -48,7 +48,7 @@ from typing import IO, Any, TypeVar, cast
 import fsspec
 from fsspec.core import split_protocol, url_to_fs
 
-from mfsgen.common.atomic import atomic_write_bytes
+from mfsgen.common.atomic import atomic_write_bytes, open_folder
 from mfsgen.common.confined import NotAFileError, open_regular
 
 _LOCAL_PROTOCOLS = (None, "file", "local")
@@ -363,7 +363,15 @@ class Storage:
             local = local_path(url)
             if local.is_dir() and not local.is_symlink():
                 raise NotAFileError(f"{local} is a folder, not a file: mfsgen deletes only the file it wrote there; remove it")
-            local.unlink(missing_ok=True)
+            if self.confine is None or not local.parent.exists():
+                local.unlink(missing_ok=True)
+                return
+            folder = open_folder(local.parent, Path(self.confine))  # no link below the output followed, as a write
+            try:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(local.name, dir_fd=folder)
+            finally:
+                os.close(folder)
             return
         fs, path = self.filesystem(url)
         with contextlib.suppress(FileNotFoundError):

@@ -70,3 +70,17 @@ def test_writes_outside_the_confined_folder_and_into_its_own_link_go_on(tmp_path
     store.put_bytes(str(out / "shards" / "x.json"), b"{}")
     store.put_bytes(str(tmp_path / "cache" / "ab" / "entry"), b"map")
     assert (real / "shards" / "x.json").read_bytes() == b"{}" and (tmp_path / "cache" / "ab" / "entry").exists()
+
+
+def test_a_removal_through_a_folder_swapped_for_a_link_is_refused(tmp_path):
+    """A shard made again removes its old files first: through a swapped link those would be
+    files of the user's, of the same names, elsewhere."""
+    out, victim = tmp_path / "out", tmp_path / "victim"
+    (out / "shards").mkdir(parents=True)
+    victim.mkdir()
+    (victim / "000003.parquet").write_text("a file of the user's")
+    _swap_for_link(out / "shards", victim, tmp_path / "moved")
+    layout = OutputLayout(str(out))
+    with pytest.raises(LinkedFileError):
+        layout.storage.remove(layout.shard_index(3))
+    assert (victim / "000003.parquet").read_text() == "a file of the user's"
