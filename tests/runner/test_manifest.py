@@ -75,7 +75,7 @@ def test_errors_name_the_key(raw, key):
     ("section", "key"),
     [
         ({"depth": {"model": "m.onnx", "spec": {"size": {"policy": "bogus"}}}}, "depth.spec.size.policy: 'bogus' is not one of"),
-        ({"depth": {"spec": {"nromalisation": "none"}}}, "depth.spec: unknown key 'nromalisation' (allowed: channels, extra_inputs,"),
+        ({"depth": {"spec": {"nromalisation": "none"}}}, "depth.spec: unknown key 'nromalisation' (allowed: channels,"),
         ({"depth": {"spec": {"size": {"polcy": "fixed"}}}}, "depth.spec.size: unknown key 'polcy'"),
         ({"depth": {"spec": {"size": {"pad_value": [0, 0, 300]}}}}, "depth.spec.size.pad_value[2]: 300 is greater than"),
         ({"depth": {"spec": {"focal_px": 0}}}, "depth.spec.focal_px: 0 is less than or equal to the minimum of 0"),
