@@ -24,13 +24,19 @@ def _swap_for_link(folder, victim, moved):
     os.symlink(victim, folder)
 
 
-def test_a_folder_swapped_for_a_link_before_a_write_is_refused(tmp_path):
+def _swapped_shards(tmp_path, users_file: str):
+    """An output whose shards/ was swapped for a link to a folder holding a file of the user's
+    named ``users_file``: (its layout, that folder)."""
     out, victim = tmp_path / "out", tmp_path / "victim"
     (out / "shards").mkdir(parents=True)
     victim.mkdir()
-    (victim / "000003.tar").write_text("a file of the user's")
+    (victim / users_file).write_text("a file of the user's")
     _swap_for_link(out / "shards", victim, tmp_path / "moved")
-    layout = OutputLayout(str(out))
+    return OutputLayout(str(out)), victim
+
+
+def test_a_folder_swapped_for_a_link_before_a_write_is_refused(tmp_path):
+    layout, victim = _swapped_shards(tmp_path, "000003.tar")
     with pytest.raises(LinkedFileError, match="shards is not a folder of .* but a symbolic link"):
         layout.storage.put_bytes(layout.shard_index(3), b"index")
     with pytest.raises(LinkedFileError):
@@ -75,12 +81,7 @@ def test_writes_outside_the_confined_folder_and_into_its_own_link_go_on(tmp_path
 def test_a_removal_through_a_folder_swapped_for_a_link_is_refused(tmp_path):
     """A shard made again removes its old files first: through a swapped link those would be
     files of the user's, of the same names, elsewhere."""
-    out, victim = tmp_path / "out", tmp_path / "victim"
-    (out / "shards").mkdir(parents=True)
-    victim.mkdir()
-    (victim / "000003.parquet").write_text("a file of the user's")
-    _swap_for_link(out / "shards", victim, tmp_path / "moved")
-    layout = OutputLayout(str(out))
+    layout, victim = _swapped_shards(tmp_path, "000003.parquet")
     with pytest.raises(LinkedFileError):
         layout.storage.remove(layout.shard_index(3))
     assert (victim / "000003.parquet").read_text() == "a file of the user's"
