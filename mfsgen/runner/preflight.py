@@ -20,7 +20,7 @@ from mfsgen.common.steps import StartUpError, StepResources
 from mfsgen.runner.early import left_out_hints, shard_size_warning, split_folders, splits_hints
 from mfsgen.runner.executors import effective_jobs, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
-from mfsgen.runner.run import cache_dirs, resume_problem
+from mfsgen.runner.run import cache_dirs, models_problem, resume_problem
 from mfsgen.runner.safety import link_problems, output_problems, unowned_problem
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import (
@@ -169,7 +169,13 @@ def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[st
     lines.append(_threads_note(manifest))
     refusal = _resume_refusal(manifest) if overwrite is False else None
     found = problems(manifest, counts) + ([] if refusal is None else [f"output.dir: {refusal}"])
-    found += [] if found else start_up_problems(manifest, listed)
+    digests: dict[str, str] = {}
+    found += [] if found else start_up_problems(manifest, listed, digests)
+    models = _models_refusal(manifest, digests)
+    if models is not None and overwrite is None:  # as the resume refusal: validate notes it, --dry-run fails
+        lines.append(f"# output.dir {models}")
+    elif models is not None and overwrite is False:
+        found.append(f"output.dir: {models}")
     return "\n".join(lines) + "\n" + dump(manifest), found
 
 
@@ -194,24 +200,43 @@ def _output_note(manifest: ResolvedManifest) -> list[str]:
     return [] if refusal is None else [f"# output.dir {refusal}"]
 
 
-def _resume_refusal(manifest: ResolvedManifest) -> str | None:
-    """Why `mfsgen run` without --overwrite refuses the local ``output.dir``: it holds a run this
-    manifest's may not go on with (`mfsgen.runner.run.resume_problem`); None when it does not."""
+def _recorded_run(manifest: ResolvedManifest) -> tuple[OutputLayout, Any] | None:
+    """The local ``output.dir`` and what its run.json records (None for one that cannot be read),
+    or None where there is no run.json."""
     if manifest.output.dir is None:
         return None
     layout = OutputLayout(manifest.output.dir)
     if not layout.is_local or not layout.storage.exists(layout.run_marker):
         return None
     try:
-        recorded = load_json(layout.storage.read_text(layout.run_marker))
+        return layout, load_json(layout.storage.read_text(layout.run_marker))
     except (OSError, ValueError):
-        recorded = None
+        return layout, None
+
+
+def _resume_refusal(manifest: ResolvedManifest) -> str | None:
+    """Why `mfsgen run` without --overwrite refuses the local ``output.dir``: it holds a run this
+    manifest's may not go on with (`mfsgen.runner.run.resume_problem`); None when it does not."""
+    found = _recorded_run(manifest)
+    if found is None:
+        return None
+    layout, recorded = found
     problem: str | None = "holds a run of a different manifest"  # a run.json that is no record mfsgen writes, too
     if isinstance(recorded, dict):
         problem = resume_problem(recorded, manifest, network_threads(manifest.executor), layout)
     if problem is None:
         return None
     return f"{layout.root} {problem}: `mfsgen run` refuses it; add --overwrite to replace it, or choose another --out"
+
+
+def _models_refusal(manifest: ResolvedManifest, digests: Mapping[str, str]) -> str | None:
+    """Why `mfsgen run` refuses to resume the local ``output.dir`` with the networks of these file
+    digests (`mfsgen.runner.run.models_problem`: a model file replaced at its path); else None."""
+    found = _recorded_run(manifest)
+    if found is None or not digests or not isinstance(found[1], dict):
+        return None
+    problem = models_problem(found[1], digests)
+    return None if problem is None else f"{found[0].root} {problem}: `mfsgen run` refuses it"
 
 
 def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None) -> list[str]:
@@ -260,11 +285,13 @@ def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None)
     return found
 
 
-def start_up_problems(manifest: ResolvedManifest, inputs: Sequence[InputImage] = ()) -> list[str]:
+def start_up_problems(
+    manifest: ResolvedManifest, inputs: Sequence[InputImage] = (), digests: dict[str, str] | None = None
+) -> list[str]:
     """What each step's start-up refuses (`Step.start_up`, as a run does before any image: a
     model file that is no ONNX model, a spec that does not fit its graph; given the ``inputs``
     listed, a precomputed pattern that finds none of their files), one message per step; the
-    sessions it made are let go."""
+    sessions it made are let go. ``digests`` gets the SHA-256 of each network loaded."""
     resources = StepResources(
         run_name=manifest.name,
         seed=manifest.seed,
@@ -283,4 +310,6 @@ def start_up_problems(manifest: ResolvedManifest, inputs: Sequence[InputImage] =
         except (ValueError, OSError) as error:  # what a run prints in one line too (a zoo file's checksum)
             found.append(f"{step.name}: {error}")
     resources.release()
+    if digests is not None:
+        digests.update(resources.model_digests)
     return found

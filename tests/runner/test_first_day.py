@@ -734,6 +734,8 @@ def test_a_resume_after_the_model_file_was_replaced_at_its_path_is_refused(tmp_p
     assert refused.exit_code == 1
     assert f"{out} holds a run whose depth network was the file of SHA-256 {recorded['depth'][:12]}..." in refused.output
     assert "put the run's file back" in refused.output and not (out / "shards" / "000001.tar").exists()
+    assert invoke("run", str(started), "--dry-run").exit_code == 1  # as the run: `--dry-run && sbatch` stops here
+    assert f"# output.dir {out} holds a run whose depth network was" in invoke("validate", str(started)).stdout
     model.write_bytes(original)
     assert invoke("run", str(started), "--no-progress").exit_code == 0
 
