@@ -47,7 +47,7 @@ import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
-from mfsgen.common.steps import SameForEveryShard, ShardTask
+from mfsgen.common.steps import SameForEveryShard, ShardTask, StartUpError
 from mfsgen.depth.sources import CacheSource
 from mfsgen.depth.step import DepthStep
 from mfsgen.depth.step import network as depth_network
@@ -62,7 +62,7 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.merge import is_merged
-from mfsgen.runner.run import locked_output, plan
+from mfsgen.runner.run import locked_output, models_problem, plan
 from mfsgen.runner.shard import RunContext, inputs_digest, process_resources, process_shard
 from mfsgen.runner.shard import curation_seed as curation_seed  # the seed rule of a round, documented here
 from mfsgen.shards import index as index_stage
@@ -378,8 +378,8 @@ class Regenerator:
         # one process makes the few samples again: no workers, no cluster (the fingerprint ignores the
         # executor); the run's own executor.threads, so that its networks compute what the run's did
         run_plan = plan(manifest.with_executor(backend="sequential", n_jobs=1), layout.root)
-        recorded = load_json(layout.storage.read_text(layout.run_marker)).get("fingerprint")
-        if recorded != run_plan.fingerprint:
+        recorded = load_json(layout.storage.read_text(layout.run_marker))
+        if recorded.get("fingerprint") != run_plan.fingerprint:
             raise CurateError(f"{layout.resolved_manifest} is not the manifest of the run in {layout.root}")
         rows = index_stage.read_parquet(layout.inputs, store=layout.storage).to_pylist()
         chained = next((row for row in rows if "::" in f"{row['root']}{row['source']}"), None)
@@ -391,7 +391,23 @@ class Regenerator:
         # the resolved manifest records no storage options (redacted): fsspec's own configuration
         # applies, as in any process given none
         context = replace(run_plan.context([InputImage(**row) for row in rows]), storage=storage.DEFAULT)
-        return cls(context)
+        regenerator = cls(context)
+        regenerator.check_models(recorded)
+        return regenerator
+
+    def check_models(self, recorded: Mapping[str, Any]) -> None:
+        """Load the run's networks, as its start-up did; CurateError when one is another file than
+        the run's (run.json ``recorded``: `models_problem`): the samples made again would be another
+        network's."""
+        resources = process_resources(self.context)
+        try:
+            for step in self.context.steps:
+                step.step.start_up(step.settings, resources)
+        except StartUpError as error:
+            raise CurateError(str(error)) from error
+        problem = models_problem(recorded, resources.model_digests)
+        if problem is not None:
+            raise CurateError(f"{self.context.layout.root} {problem}, or curate without --rounds")
 
     def check_inputs(self, indices: Sequence[int]) -> None:
         """Raise UnfinishedOutputError when an input of ``indices`` is gone: making a sample again

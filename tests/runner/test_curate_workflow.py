@@ -12,6 +12,7 @@ import sys
 
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
+import pytest
 
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.stats import compute_stats
@@ -94,3 +95,19 @@ def test_an_output_written_before_the_new_curate_columns_verifies_and_curates(ma
     assert verify_output(out).ok
     assert curate(out, CurateSettings(str(made[1])), threads=1)["scored"] == 4
     assert verify_output(out).ok and "curate_keep" in pq.read_schema(out / "index.parquet").names
+
+
+def test_rounds_refuse_a_depth_network_other_than_the_run_s(made, scored):
+    """A model file replaced at the manifest's path since the run: the samples made again would be
+    another network's (the run itself refuses such a resume)."""
+    import json
+
+    from mfsgen.runner.curate import CurateError
+
+    out = copy(made, "other_network")
+    record = json.loads((out / "run.json").read_text())
+    assert set(record["models"]) == {"depth"}
+    (out / "run.json").write_text(json.dumps(record | {"models": {"depth": "0" * 64}}))
+    with pytest.raises(CurateError, match=r"holds a run whose depth network was the file of SHA-256 000000000000\.\.\."):
+        curate(out, CurateSettings(str(made[1]), max=median_limit(scored), rounds=1), threads=1)
+    assert not list((out / "curate").glob("round1/*.tar"))
