@@ -134,6 +134,8 @@ class Benchmark:
                 if not path.is_file():
                     archive = self.archives.get(path.name)
                     where = f" It comes with {archive}" if archive else ""
+                    if not path.parent.is_dir():
+                        where += _FOLDER_HINTS.get(path.parent.name, "")
                     raise BenchmarkError(f"{self.name}: missing {path} (incomplete download?{where})")
         return images
 
@@ -218,6 +220,11 @@ def _kitti_truth(files: tuple[Path, ...]) -> GroundTruth:
 
 
 # KITTI's NNNNNN_10 (and the 9-digit keys of `mfsgen export --format kitti`, a held-out synthetic set)
+# Why a whole ground-truth folder may be missing, by its name
+_FOLDER_HINTS = {
+    name: f" No {name}/ at all: `mfsgen export --format kitti` writes it from an output's occ.png member"
+    for name in ("disp_noc_0", "disp_noc")
+}
 _KITTI_NAME = re.compile(r"\d+_10")
 
 

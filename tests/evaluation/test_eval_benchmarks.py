@@ -255,3 +255,12 @@ def test_kitti_2012_falls_back_to_the_grayscale_pair_when_the_colour_one_is_inco
         shutil.rmtree(training / folder)
     with pytest.raises(BenchmarkError, match=r"has none of colored_0/ and colored_1/ or image_0/ and image_1/"):
         get_benchmark("kitti2012").images(tmp_path, "all")
+
+
+def test_a_kitti_folder_without_its_non_occluded_truth_says_where_it_comes_from(tmp_path):
+    write_kitti(tmp_path, 2015, [0])
+    shutil.rmtree(tmp_path / "training" / "disp_noc_0")
+    with pytest.raises(
+        BenchmarkError, match=r"No disp_noc_0/ at all: `mfsgen export --format kitti` writes it from an output's occ.png"
+    ):
+        get_benchmark("kitti2015").images(tmp_path, "all")
