@@ -48,19 +48,6 @@ def temporary_of(name: str) -> str | None:
     return None if temporary is None else temporary["name"]
 
 
-def create_new(path: Path) -> BinaryIO:
-    """A new, empty file at `path` opened for writing (binary), never an existing file and never
-    through a link (``O_EXCL | O_NOFOLLOW``). Whatever has the name already (a temporary of a
-    killed process that had this pid, a planted link) is unlinked first: unlinking removes the
-    name, never what a link leads to."""
-    try:
-        descriptor = os.open(path, _NEW, _MODE)
-    except FileExistsError:
-        path.unlink()
-        descriptor = os.open(path, _NEW, _MODE)
-    return os.fdopen(descriptor, "wb")
-
-
 def open_in_place(path: Path, flags: int, what: str) -> int:
     """A descriptor of the file `path` opened with `flags` (plus ``O_CREAT``; pass no ``O_TRUNC``)
     without following a link; LinkedFileError when it is a symbolic link, has other hard links
@@ -125,7 +112,10 @@ def _below(path: Path, root: Path) -> bool:
 
 
 def create_new_in(folder: int, name: str) -> BinaryIO:
-    """`create_new` of the file ``name`` in the folder of descriptor ``folder`` (`open_folder`)."""
+    """A new, empty file ``name`` in the folder of descriptor ``folder`` (`open_folder`), opened for
+    writing (binary), never an existing file and never through a link (``O_EXCL | O_NOFOLLOW``).
+    Whatever has the name already (a temporary of a killed process that had this pid, a planted
+    link) is unlinked first: unlinking removes the name, never what a link leads to."""
     try:
         descriptor = os.open(name, _NEW, _MODE, dir_fd=folder)
     except FileExistsError:
@@ -135,7 +125,7 @@ def create_new_in(folder: int, name: str) -> BinaryIO:
 
 
 def atomic_write_bytes(path: Path, data: bytes, inside: Path | None = None) -> None:
-    """Write `data` to `path` via a new temporary file (`create_new`) and an atomic rename, both in
+    """Write `data` to `path` via a new temporary file (`create_new_in`) and an atomic rename, both in
     the folder `open_folder` opened (with ``inside``: no link below it followed, even one made
     while this writes).
 
