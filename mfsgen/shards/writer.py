@@ -100,7 +100,11 @@ class ShardWriter:
             local = storage.local_path(self.path)
             self._folder = open_folder(local.parent, None if store.confine is None else Path(store.confine))
             self._tmp = temporary_path(local)
-            self._file = create_new_in(self._folder, self._tmp.name)  # never through a link at the temporary's name
+            try:
+                self._file = create_new_in(self._folder, self._tmp.name)  # never through a link at the temporary's name
+            except OSError:
+                self._close_folder()
+                raise
         else:
             if os.getpid() not in _swept:
                 _swept.add(os.getpid())
