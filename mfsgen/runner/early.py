@@ -209,9 +209,13 @@ def _inverted_warnings(layout: OutputLayout, shard: int, where: str) -> list[str
     inverted = 0
     with MemberReader(layout.root, layout.storage) as reader:
         for row in ok:
-            disparity = reader.read_value(row, field)
+            try:
+                disparity = reader.read_value(row, field)
+            except (OSError, ValueError):  # a member that cannot be read is verify's to report, not a warning's
+                continue
             band = max(disparity.shape[0] // 5, 1)
-            inverted += bool(np.nanmean(disparity[:band]) > np.nanmean(disparity[-band:]))
+            top, bottom = (np.where(np.isfinite(rows), rows, 0.0).mean() for rows in (disparity[:band], disparity[-band:]))
+            inverted += bool(top > bottom)
     if inverted < INVERTED_SHARE * len(ok):
         return []
     return [

@@ -10,6 +10,7 @@ import shutil
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from click.testing import CliRunner
 
@@ -250,3 +251,18 @@ def test_targets_nearer_at_the_top_are_named_as_near_and_far_swapped(photos, tmp
     small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, depth=depth)
     [line] = first_shard_lines(caplog)
     assert "4 of its first 4 targets are nearer at the top than at the bottom" in line and "depth.spec.output_kind" in line
+
+
+def test_a_first_shard_member_that_cannot_be_read_is_no_error_of_the_warnings(photos, tmp_path):
+    """The near/far check reads the shard's disparities: one damaged meanwhile is verify's to
+    report, and the run goes on."""
+    small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]})
+    layout = OutputLayout(str(tmp_path / "out"))
+    rows = pq.read_table(layout.shard_index(0)).to_pylist()
+    tar = tmp_path / "out" / rows[0]["tar"]
+    data = bytearray(tar.read_bytes())
+    for row in rows:
+        data[row["disp_offset"] : row["disp_offset"] + 16] = bytes(16)  # every disparity member damaged
+    tar.write_bytes(bytes(data))
+    stats = ShardStats(shard=0, range=(0, len(rows)), fingerprint="f", inputs_sha256="i", ok=len(rows))
+    assert early.first_shard_warnings(layout, stats, remaining=0) == []
