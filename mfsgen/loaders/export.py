@@ -46,7 +46,8 @@ from mfsgen.loaders.exports.triplet import DEFAULT_TRIPLET, Triplet, parse_tripl
 from mfsgen.loaders.reader import StereoDataset, open_dataset, output_folders
 from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members, parse_pair
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import VIEW_FIELDS, ViewFields
+from mfsgen.shards.members import VIEW_FIELDS
+from mfsgen.synthesis.views import stored_baseline
 
 RECORD = "mfsgen_export.json"
 # What a record says of the views an export wrote, when not the source and the right view: the
@@ -170,9 +171,7 @@ def _check_views(dataset: StereoDataset, fmt: ExportFormat, pair: tuple[float, f
     """ExportError, before anything is written, unless every sample has the views the export
     writes (``pair``, or the format's own): one run's samples all store the same views, a merge of
     runs with other ``synthesis.views`` may hold samples without them."""
-    layouts: dict[tuple[ViewFields, ...], list[int]] = {}
-    for i in range(len(dataset)):
-        layouts.setdefault(dataset.views(i), []).append(i)
+    layouts = dataset.view_layouts()
     for views, positions in layouts.items():
         try:
             pair_fields(views, pair)
@@ -278,6 +277,7 @@ def export(
     `mfsgen.loaders.views.pair_members`), default the source and the right view.
     """
     layout = export_format(fmt)
+    pair = (stored_baseline(pair[0]), stored_baseline(pair[1]))  # as the views are found
     if jobs < 1:
         raise ExportError(f"jobs must be at least 1, got {jobs}")
     if not storage.is_local(dest):

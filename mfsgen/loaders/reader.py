@@ -469,6 +469,21 @@ class StereoDataset:
         # its right view's disparity (disp_right.exr), which `fields` (those every sample has) lacks
         return sample_view_fields(extra, self.stored(i))
 
+    def view_layouts(self) -> dict[tuple[ViewFields, ...], np.ndarray]:
+        """The positions of the samples by where their views are stored (`views`), ascending: one
+        run's samples share one layout, folders of runs with other ``synthesis.views`` read as
+        one have several. Grouped on the index's arrays, so that each layout is built once."""
+        if not len(self):
+            return {}
+        stored = np.stack([where[:, 0] >= 0 for where in self._locations.values()], axis=1)
+        rows = np.concatenate([np.nan_to_num(self._view_baselines, nan=np.inf), stored], axis=1)
+        _, firsts, inverse = np.unique(rows, axis=0, return_index=True, return_inverse=True)
+        layouts: dict[tuple[ViewFields, ...], np.ndarray] = {}
+        for n, first in enumerate(firsts):  # rows differing in members of no view share a layout
+            views, positions = self.views(int(first)), np.flatnonzero(inverse.ravel() == n)
+            layouts[views] = np.union1d(layouts[views], positions) if views in layouts else positions
+        return layouts
+
     def stored(self, i: int) -> tuple[str, ...]:
         """The members sample i stores, in `mfsgen.shards.members.all_members` order: `fields` and
         those only some samples have (folders of other pipelines read as one); none for a failure."""
@@ -510,6 +525,11 @@ class StereoDataset:
     def _folder(self, i: int) -> str:
         """The output folder of the row at position i."""
         return self.root if self._folders is None else self._folders[i]
+
+    def origin(self, i: int) -> str:
+        """Where sample i is: its key in its own output folder, and that folder."""
+        i = self._position(i)
+        return f"{self._own_keys[i]} of {self._folder(i)}"
 
     @contextlib.contextmanager
     def _readers(self, sequential: bool = False) -> Iterator[Callable[[int], MemberReader]]:

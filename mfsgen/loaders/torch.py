@@ -37,6 +37,7 @@ from mfsgen.loaders.augment import AugmentSettings, Extra, augment_pair, augment
 from mfsgen.loaders.reader import Folders, StereoDataset, open_dataset
 from mfsgen.loaders.views import ViewChoice, ViewSelection, arrange_views
 from mfsgen.shards.members import VIEW_FIELDS, Member, member, optional_members
+from mfsgen.synthesis.views import stored_baseline
 
 if TYPE_CHECKING:
     from mfsgen.synthesis.methods import Method
@@ -106,16 +107,18 @@ class _SampleMaker:
         self.fields = (ONLINE_FIELDS if online else OFFLINE_FIELDS) + tuple(m.field for m in self.carried)
         self.stored_only = False  # with views=: each item reads the views its sample stores
 
-        self.selection = None if views is None else self._selection(views, members, online)
         if not 0.0 <= view_flip_probability <= 1.0:
             raise ValueError(f"view_flip_probability must lie in [0, 1], got {view_flip_probability}")
-        if view_flip_probability and self.selection is None:
+        if view_flip_probability and views is None:
             raise ValueError("view_flip_probability flips the views an item shows: choose them with views=(0.0, 1.0) or others")
         self.view_flip_probability = view_flip_probability
+        self.selection = None if views is None else self._selection(views, members, online)
 
     def _selection(self, views: ViewChoice, members: Sequence[str], online: bool) -> ViewSelection:
         """The parsed views=; the items then carry the views alone (read: every stored view)."""
         selection = ViewSelection.parse(views)
+        if not online:
+            self._check_views(selection)
         if members:
             raise ValueError(
                 f"members: {list(members)} live on the source and right views; with views= items carry the views alone"
@@ -126,6 +129,23 @@ class _SampleMaker:
         self.fields = ONLINE_FIELDS if online else self._view_fields(selection)
         self.stored_only = not online
         return selection
+
+    def _check_views(self, selection: ViewSelection) -> None:
+        """ValueError, before any item, unless every sample stores what ``selection`` may draw
+        (folders of runs with other ``synthesis.views`` read as one may not): how many do not,
+        the first of them and where it is."""
+        layouts = self.reader.view_layouts()
+        for views, positions in layouts.items():
+            try:
+                selection.check(views, bool(self.view_flip_probability))
+            except ValueError as error:
+                if len(layouts) == 1:
+                    raise
+                first = self.reader.origin(int(positions[0]))
+                raise ValueError(
+                    f"{error} ({len(positions)} of the {len(self.reader)} samples, the first {first}: "
+                    "runs of other synthesis.views read as one); read each run's folder, or views every sample has"
+                ) from None
 
     def _view_fields(self, selection: ViewSelection) -> tuple[str, ...]:
         """The members an offline item reads: one fixed pair's two views (and the disparity a flip
@@ -189,13 +209,6 @@ class _SampleMaker:
         random_pair = not selection.all and (selection.pairs is None or len(selection.pairs) > 1)
         chosen = selection.choose(list(images), rng if random_pair else None)
         flip = bool(self.view_flip_probability) and bool(rng.random() < self.view_flip_probability)
-        needed = chosen if selection.all else chosen[-1:] if flip else chosen[:1]
-        lacking = [b for b in needed if b not in disparities]
-        if lacking:
-            raise ValueError(
-                f"views: {self.reader.root} stores no disparity of the view at baseline {lacking[0]} (the right view's is "
-                "disp_right.exr: write it with encode.optional_members, as every many-view run does)"
-            )
         arranged = arrange_views(chosen, images, disparities, pair=not selection.all, flip=flip)
         maps = arranged.disparities + [None] * (len(arranged.images) - len(arranged.disparities))
         _note_padding(arranged.images[0].shape[:2], self.augment.crop, self.reader.root)
@@ -235,8 +248,9 @@ class _SampleMaker:
         """The views of a fresh synthesis (the sample's own ``views`` setting), as `_stored_views`."""
         image, result, _ = self._synthesise(position, sample, rng)
         assert result.right_disparity is not None  # mfs keeps it
-        images = {0.0: image, 1.0: result.right} | {v.baseline: v.image for v in result.views}
-        disparities = {0.0: result.disparity, 1.0: result.right_disparity} | {v.baseline: v.disparity for v in result.views}
+        images = {0.0: image, 1.0: result.right} | {stored_baseline(v.baseline): v.image for v in result.views}
+        disparities = {0.0: result.disparity, 1.0: result.right_disparity}
+        disparities |= {stored_baseline(v.baseline): v.disparity for v in result.views}
         return images, disparities
 
     def _synthesise(self, position: int, sample: dict[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, Any, bool]:

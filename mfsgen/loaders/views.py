@@ -26,7 +26,7 @@ import numpy as np
 from mfsgen.common.codecs import EXACT, decode_exr, encode_disparity, encode_mask
 from mfsgen.common.failures import UsageError
 from mfsgen.shards.members import SOURCE_BASELINE, ViewFields
-from mfsgen.synthesis.views import RIGHT_BASELINE
+from mfsgen.synthesis.views import RIGHT_BASELINE, stored_baseline
 
 # `MfsDataset(views=...)`: one pair (I, J), pairs to draw one from, any pair ("pair") or all views.
 ViewChoice = tuple[float, float] | Sequence[tuple[float, float]] | Literal["pair", "all"]
@@ -59,7 +59,7 @@ class ViewSelection:
                 raise ValueError(f"views: {pair!r} is not a pair of baselines (I, J)")
             if not pair[0] < pair[1]:
                 raise ValueError(f"views: in the pair {pair!r} the left view I must have the smaller baseline (I < J)")
-        return cls(tuple((float(a), float(b)) for a, b in pairs))
+        return cls(tuple((stored_baseline(a), stored_baseline(b)) for a, b in pairs))
 
     def choose(self, baselines: Sequence[float], rng: np.random.Generator | None) -> tuple[float, ...]:
         """The baselines an item shows, left to right, among a sample's ``baselines``; a pair is
@@ -73,6 +73,22 @@ class ViewSelection:
         if len(pairs) == 1 or rng is None:
             return pairs[0]
         return pairs[int(rng.integers(len(pairs)))]
+
+    def check(self, views: Sequence[ViewFields], flip: bool) -> None:
+        """ValueError unless a sample of ``views`` gives every item this selection may draw: the
+        views, and the disparity of each that can be an item's reference (a pair's left view,
+        with ``flip`` its right one too; every view for all views)."""
+        baselines = sorted(view.baseline for view in views)
+        self.choose(baselines, None)
+        pairs = self.pairs if self.pairs is not None else tuple(itertools.combinations(baselines, 2))
+        needed = baselines if self.all else {b for pair in pairs for b in (pair if flip else pair[:1])}
+        stored = {view.baseline for view in views if view.disparity is not None}
+        lacking = sorted(set(needed) - stored)
+        if lacking:
+            raise ValueError(
+                f"views: the output stores no disparity of the view at baseline {lacking[0]} (the right view's is "
+                "disp_right.exr: write it with encode.optional_members, as every many-view run does)"
+            )
 
 
 @dataclass(frozen=True)

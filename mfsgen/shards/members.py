@@ -29,7 +29,7 @@ from mfsgen.common.codecs import (
     encode_png,
 )
 from mfsgen.common.jsonio import load_json
-from mfsgen.synthesis.views import MAX_EXTRA_VIEWS, RIGHT_BASELINE, ExtraView
+from mfsgen.synthesis.views import MAX_EXTRA_VIEWS, RIGHT_BASELINE, ExtraView, stored_baseline
 from mfsgen.synthesis.warp import left_occlusion, warp_with_zbuffer
 
 
@@ -384,7 +384,8 @@ class ViewFields:
     """Where one view of a sample is stored: baseline (multiple of the drawn scale: 0 the source,
     1 the right view); the fields of its image, its coverage (None for the source: every pixel is
     its own) and its disparity at the unit baseline (None where the output lacks it: the right
-    view's is ``disp_right.exr``, an optional member of one-view runs)."""
+    view's is ``disp_right.exr``, an optional member of one-view runs). baseline: as the index
+    stores it (`mfsgen.synthesis.views.stored_baseline`)."""
 
     baseline: float
     image: str
@@ -403,7 +404,7 @@ def sample_view_fields(extra: Mapping[int, float], fields: Sequence[str]) -> tup
     ]
     for slot, baseline in extra.items():
         image, covered, disparity = (m.field for m in VIEW_MEMBERS[slot])
-        views.append(ViewFields(baseline, image, covered, disparity))
+        views.append(ViewFields(stored_baseline(baseline), image, covered, disparity))
     return tuple(sorted(views, key=lambda view: view.baseline))
 
 

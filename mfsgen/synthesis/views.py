@@ -41,16 +41,26 @@ MAX_EXTRA_VIEWS = 6
 ViewFill = Callable[[WarpResult], np.ndarray]
 
 
+def stored_baseline(baseline: float) -> float:
+    """A baseline as the index stores it (float32, ``view{k}_baseline``), as the shortest decimal
+    float32 reads back to it: -0.3 stays -0.3, 1/3 is 0.33333334. Views are looked up by these,
+    so a baseline typed as the manifest has it finds its view, whichever record it was read from."""
+    return float(str(np.float32(baseline)))
+
+
 def check_views(views: Sequence[float]) -> tuple[float, ...]:
-    """The baselines as floats; ValueError unless they are finite, distinct, non-zero (the source
-    is the view at 0), include the right view 1.0 and at most ``MAX_EXTRA_VIEWS`` others."""
+    """The baselines as floats; ValueError unless they are finite, distinct as stored (float32),
+    non-zero (the source is the view at 0), include the right view 1.0 and at most
+    ``MAX_EXTRA_VIEWS`` others."""
     values = tuple(float(v) for v in views)
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"views: baselines must be finite, got {list(values)}")
-    if 0.0 in values:
+    stored = [stored_baseline(v) for v in values]
+    if 0.0 in stored:
         raise ValueError("views: 0 is the source image itself (left.png), not a view to make")
-    if len(set(values)) != len(values):
-        raise ValueError(f"views: lists a baseline twice: {list(values)}")
+    if len(set(stored)) != len(stored):
+        twice = "twice" if len(set(values)) != len(values) else "twice as the index stores baselines (float32)"
+        raise ValueError(f"views: lists a baseline {twice}: {list(values)}")
     if RIGHT_BASELINE not in values:
         raise ValueError(
             f"views: {list(values)} lacks 1.0, the sample's right view (right.png, the pair every loader and export reads); "

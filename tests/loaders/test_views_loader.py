@@ -8,7 +8,9 @@ import json
 
 import cv2
 import numpy as np
+import pyarrow.compute as pc
 import pytest
+import torch
 from torch.utils.data import DataLoader
 
 from mfsgen.common.codecs import decode_pfm
@@ -282,20 +284,23 @@ def test_folders_of_other_view_sets_read_as_one_share_the_members_they_all_hold(
         for i in range(len(alone)):
             item, expected = together[first + i], alone[i]
             assert all(torch_equal(item[k], expected[k]) for k in ("left", "right", "disparity", "valid", "baselines"))
-    with pytest.raises(ValueError, match=r"the sample has no view at baseline\(s\) \[-1.0\]; it has \[0.0, 0.5, 1.0\]"):
-        MfsDataset([out, half], views=(-1.0, 1.0), augment=PLAIN)[3]  # the second folder's first
+    problem = r"no view at baseline\(s\) \[-1.0\]; it has \[0.0, 0.5, 1.0\] \(2 of the 5 samples, the first 000000000 of .*half: "
+    with pytest.raises(ValueError, match=problem):  # before any item: not when a shuffle first reaches one
+        MfsDataset([out, half], views=(-1.0, 1.0), augment=PLAIN)
 
 
 def test_read_with_a_one_view_folder_a_many_view_sample_flips_with_its_own_right_disparity(out, tmp_path):
     """disp_right.exr is not a member every sample of the two folders has, but each many-view
     sample has it: its flipped pair is the one its folder alone gives."""
     build_output(tmp_path / "one", n=1)
-    together = MfsDataset([out, tmp_path / "one"], views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN)
+    problem = r"no disparity of the view at baseline 1.0 .*\(1 of the 4 samples, the first 000000000 of .*one: "
+    with pytest.raises(ValueError, match=problem):  # the one-view sample has none
+        MfsDataset([out, tmp_path / "one"], views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN)
+    many_view = pc.field("folder") == str(out)
+    together = MfsDataset([out, tmp_path / "one"], views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN, where=many_view)
     alone = MfsDataset(out, views=(0.0, 1.0), view_flip_probability=1.0, augment=PLAIN)
     for i in range(len(alone)):
         assert all(torch_equal(together[i][k], alone[i][k]) for k in ("left", "right", "disparity", "valid", "baselines"))
-    with pytest.raises(ValueError, match="no disparity of the view at baseline 1.0"):
-        together[3]  # the one-view sample has none
 
 
 def test_an_export_of_merged_runs_with_other_view_sets_takes_each_samples_own_views(out, half, tmp_path):
@@ -353,3 +358,16 @@ def test_stats_summarise_each_extra_views_holes_by_baseline_in_any_slot(out, hal
     holes = [merged.row(i)["view2_hole_fraction" if i < 3 else "view1_hole_fraction"] for i in range(5)]
     assert stats["columns"]["hole_fraction_view0.5"]["quantiles"][-1] == max(holes)
     assert "  hole fraction, view 0.5 " in format_stats(stats)
+
+
+def test_baselines_float32_cannot_hold_are_found_as_the_manifest_writes_them(tmp_path):
+    """The index stores baselines as float32 (-0.3 is -0.30000001192092896 read back); the loader,
+    a pair's and a triplet's export find each view by the value the manifest has."""
+    build_output(tmp_path / "odd", n=2, settings={"views": [-0.3, 0.7, 1.0]})
+    assert [view.baseline for view in open_dataset(tmp_path / "odd").views(0)] == [-0.3, 0.0, 0.7, 1.0]
+    item = MfsDataset(tmp_path / "odd", views=(-0.3, 0.7), augment=PLAIN)[0]
+    assert torch.allclose(item["baselines"], torch.tensor([-0.3, 0.7]))
+    assert export(tmp_path / "odd", tmp_path / "kitti", "kitti", pair=(-0.3, 0.7), progress=False)["written"] == 2
+    assert export(tmp_path / "odd", tmp_path / "tri", Triplet((-0.3, 0.0, 0.7)), progress=False)["written"] == 2
+    online = MfsDataset(tmp_path / "odd", views=(-0.3, 0.7), online=True, augment=PLAIN)[0]
+    assert torch.allclose(online["baselines"], item["baselines"])

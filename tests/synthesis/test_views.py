@@ -130,6 +130,8 @@ def test_every_fill_fills_every_view(fill):
         ([0.5], "lacks 1.0"),
         ([1.0, 0.0], "source image itself"),
         ([1.0, 2.0, 2.0], "twice"),
+        ([0.5, 0.50000001, 1.0], "twice as the index stores baselines"),  # one view in the index, two in the manifest
+        ([1.0, 1e-50], "source image itself"),
         ([1.0, float("nan")], "finite"),
         ([1.0, 2, 3, 4, 5, 6, 7, 8], "at most 6"),
     ],

@@ -30,7 +30,7 @@ from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.views import PAIR_FIELDS
 from mfsgen.shards.layout import check_key
 from mfsgen.shards.members import VIEW_FIELDS, ViewFields, decode_member, sample_view_fields
-from mfsgen.synthesis.views import DEFAULT_VIEWS, extra_baselines
+from mfsgen.synthesis.views import DEFAULT_VIEWS, extra_baselines, stored_baseline
 
 DEFAULT_TRIPLET = (-1.0, 0.0, 1.0)
 
@@ -52,7 +52,7 @@ class Triplet(ExportFormat):
     slots: ClassVar[Mapping[str, str]] = {}  # its files come from the views, not from member slots
 
     def __init__(self, triplet: tuple[float, float, float] = DEFAULT_TRIPLET) -> None:
-        self.triplet = triplet
+        self.triplet = (stored_baseline(triplet[0]), stored_baseline(triplet[1]), stored_baseline(triplet[2]))
 
     def reads(self, fields: Sequence[str]) -> tuple[str, ...]:
         """Every view's members (which three, the sample's provenance says) and the provenance."""
