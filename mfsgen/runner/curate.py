@@ -444,7 +444,7 @@ def _reading_outside_caches(context: RunContext) -> RunContext:
         return context
     model = depth_network(settings, process_resources(context))
     folder = model.cache_dir
-    if folder is None or storage.relative_to(storage.absolute(folder), storage.absolute(context.out_dir)) is not None:
+    if folder is None or safety.lies_inside(str(folder), str(context.out_dir)):  # resolved: OUT/../x is outside
         return context
     return replace(context, services={DepthStep.name: SameForEveryShard(CacheSource(model, folder, {}, record_path=True))})
 

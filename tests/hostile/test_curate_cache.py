@@ -18,12 +18,14 @@ from tests.helpers.onnx_models import make_stereo_like
 from tests.hostile.test_links import _raw, _tree
 
 
-@pytest.fixture
-def shared_run(tmp_path) -> tuple[Path, Path]:
-    """(OUT, its depth cache outside it) of a two-sample run."""
+@pytest.fixture(params=["plain", "through OUT/.."])
+def shared_run(tmp_path, request) -> tuple[Path, Path]:
+    """(OUT, its depth cache outside it) of a two-sample run; the manifest names the cache as it
+    is or as OUT/../shared_cache (a path below OUT as written, outside it resolved)."""
     cache = tmp_path / "shared_cache"
     raw = _raw(tmp_path, tmp_path / "out")
-    raw["depth"] |= {"cache": True, "cache_dir": str(cache)}
+    named = cache if request.param == "plain" else tmp_path / "out" / ".." / "shared_cache"
+    raw["depth"] |= {"cache": True, "cache_dir": str(named)}
     run(manifest_module.validate(raw), progress=False)
     return tmp_path / "out", cache
 
