@@ -39,7 +39,6 @@ import functools
 import os
 import posixpath
 import re
-import shutil
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -358,7 +357,7 @@ class Storage:
     def remove(self, url: str | os.PathLike[str]) -> None:
         """Delete a file (a link itself, not what it leads to); nothing when absent. A local folder
         at the name is refused (NotAFileError), never emptied, and an object store's objects below
-        the name stay: what is there is not the file mfsgen wrote (`remove_tree` deletes a folder)."""
+        the name stay: what is there is not the file mfsgen wrote."""
         if is_local(url):
             local = local_path(url)
             if local.is_dir() and not local.is_symlink():
@@ -376,21 +375,6 @@ class Storage:
         fs, path = self.filesystem(url)
         with contextlib.suppress(FileNotFoundError):
             fs.rm(path)
-
-    @_names_url
-    def remove_tree(self, url: str | os.PathLike[str]) -> None:
-        """Delete a folder mfsgen made and everything under it (a link itself, not what it leads
-        to); nothing when absent."""
-        if is_local(url):
-            local = local_path(url)
-            if local.is_dir() and not local.is_symlink():
-                shutil.rmtree(local)
-            else:
-                local.unlink(missing_ok=True)
-            return
-        fs, path = self.filesystem(url)
-        with contextlib.suppress(FileNotFoundError):
-            fs.rm(path, recursive=True)
 
 
 # No options: local paths, and URLs with fsspec's own configuration (immutable, shared).

@@ -347,7 +347,7 @@ class DepthPassService(Service):
         self._pass.shard_done()
         if self.info.kept_cache is None:  # the maps were only in transit
             self.run.storage.remove(self.run.marker(NAME, shard))
-            self.run.storage.remove_tree(self.run.scratch(NAME, shard))
+            self.run.clear_scratch(NAME, shard)
 
     def stop(self, completed: bool) -> None:
         if self._pass is not None and self._thread is not None:
@@ -355,7 +355,7 @@ class DepthPassService(Service):
             self._thread.join()
         if completed and self.run is not None and self.info.kept_cache is None:
             # every shard is complete: nothing is in transit (a kill may have left some)
-            self.run.storage.remove_tree(self.run.scratch(NAME))
+            self.run.clear_scratch(NAME)
             for marker in self.run.markers(NAME):
                 self.run.storage.remove(marker)
 

@@ -122,6 +122,9 @@ class RunContext:
     def scratch(self, service: str, shard: int | None = None) -> str:
         return self.layout.service_folder(service, shard)
 
+    def clear_scratch(self, service: str, shard: int | None = None) -> None:
+        self.layout.remove_written(self.scratch(service, shard))
+
     def relative(self, path: str) -> str:
         return self.layout.relative(path)
 

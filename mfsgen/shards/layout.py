@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -273,6 +275,17 @@ class OutputLayout:
         """``path`` relative to the root when inside it (portable output), else as it is."""
         inside = storage.relative_to(path, self.root)
         return str(path) if inside is None else inside
+
+    def remove_written(self, folder: str) -> None:
+        """Delete the files below ``folder`` (one of the layout's) that a run writes (`is_written`),
+        then the folders left empty: anything else there is not mfsgen's and stays, with its folders."""
+        for path in self.storage.list_files(folder):  # links to folders are not walked
+            if is_written(self.relative(path)):
+                self.storage.remove(path)  # a link itself, never what it leads to
+        if self.is_local:
+            for below, _, _ in sorted(os.walk(storage.local_path(folder)), key=lambda entry: -len(Path(entry[0]).parts)):
+                with contextlib.suppress(OSError):  # not empty
+                    os.rmdir(below)
 
     def figure_problem(self, path: Path, own: str, noun: str = "the figure") -> str | None:
         """What is wrong with ``path`` as the local PNG a command draws of this folder (``noun``

@@ -36,8 +36,8 @@ def test_local_paths_keep_plain_file_calls(tmp_path):
     assert storage.relative_to(str(target), str(tmp_path)) == "a/b.bin"
     assert storage.relative_to("/elsewhere/x", str(tmp_path)) is None
     assert local.glob(str(tmp_path), "*.bin") == [str(tmp_path / "c.bin")]
-    local.remove_tree(str(tmp_path / "a"))
-    assert not (tmp_path / "a").exists() and local.list_dir(str(tmp_path / "a")) == []
+    local.remove(str(target))
+    assert not target.exists() and local.list_dir(str(tmp_path / "a")) == [] and local.list_dir(str(tmp_path / "b")) == []
 
 
 def test_options_by_longest_prefix_in_an_immutable_value():
@@ -85,9 +85,9 @@ def test_object_store_operations(s3):
     with s3.open_file(f"{root}/x/two.tar", "rb", cache_type="none") as handle:
         handle.seek(1)
         assert handle.read(1) == b"2"
-    s3.remove_tree(f"{root}/x")
+    for name in ("one.json", "two.tar", "two.tar"):  # the second time absent: nothing to do
+        s3.remove(f"{root}/x/{name}")
     assert s3.list_files(root) == [f"{root}/top.tar"]
-    s3.remove_tree(f"{root}/x")  # absent: nothing to do
 
 
 def test_remote_shard_is_uploaded_whole_and_identical_to_a_local_one(s3, tmp_path):

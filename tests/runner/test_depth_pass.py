@@ -231,7 +231,8 @@ def test_pass_through_object_storage(tmp_path):
 
 def test_a_rerun_of_a_complete_pass_run_removes_the_maps_a_kill_left_in_transit(tmp_path, monkeypatch):
     """A run killed once every shard was written, before the pass removed its transit maps: the
-    rerun has no shard to do, and still removes them (and their markers)."""
+    rerun has no shard to do, and still removes them (and their markers), and only them: files
+    of the user's in depth_pass/ stay, and the folders they are in."""
     from mfsgen.depth.depth_pass import DepthPassService
 
     folder = tmp_path / "photos"
@@ -244,9 +245,15 @@ def test_a_rerun_of_a_complete_pass_run_removes_the_maps_a_kill_left_in_transit(
     out = tmp_path / "out"
     assert list((out / "shards").glob("*_depth.json")) and list((out / "depth_pass").rglob("*.exr"))
     made = tar_bytes(out)
+    mine = [out / "depth_pass" / "notes.txt", out / "depth_pass" / "000000" / "mine.txt", out / "depth_pass" / "keep" / "a.exr"]
+    for path in mine:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(b"the user's")
     rerun = run(manifest, progress=False)
     assert rerun["shards_processed"] == 0 and tar_bytes(out) == made
-    assert not list((out / "shards").glob("*_depth.json")) and not (out / "depth_pass").exists()
+    assert not list((out / "shards").glob("*_depth.json"))
+    assert sorted(p for p in (out / "depth_pass").rglob("*") if p.is_file()) == sorted(mine)
+    assert all(path.read_bytes() == b"the user's" for path in mine)
 
 
 @pytest.mark.parametrize("where", ["cache", "pass"])
