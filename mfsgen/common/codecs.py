@@ -86,6 +86,32 @@ def decode_exr(data: bytes, channel: str | None = None) -> np.ndarray:
     return decode_exr_with_header(data, channel)[0]
 
 
+def decode_exr_sized(data: bytes, shape: tuple[int, int]) -> np.ndarray:
+    """`decode_exr` of a map that must be (H, W) ``shape``; ValueError otherwise, before decoding
+    when its header states another size (a 1.1 MB map of zeros may state 16384 x 16384)."""
+    stated = [size for size in stated_sizes(data)[1] if size != shape]
+    if stated:
+        raise ValueError(f"a map of {stated[0]} (H, W), not {shape}")
+    values = decode_exr(data)
+    if values.shape != shape:
+        raise ValueError(f"a map of {values.shape} (H, W), not {shape}")
+    return values
+
+
+_EXR_MAGIC = b"\x76\x2f\x31\x01"
+
+
+def _exr_parts(data: bytes) -> list[Any]:
+    """The parts of EXR bytes, headers only (nothing decoded); OpenEXR's bare errors for bad bytes."""
+    return list(OpenEXR.File(io.BytesIO(data), header_only=True).parts)
+
+
+def _window_size(window: Any) -> tuple[int, int]:
+    """(H, W) of an EXR data window (its two int32 corners: no overflow in Python's ints)."""
+    low, high = window
+    return int(high[1]) - int(low[1]) + 1, int(high[0]) - int(low[0]) + 1
+
+
 def decode_exr_with_header(data: bytes, channel: str | None = None) -> tuple[np.ndarray, dict[str, Any]]:
     """Like :func:`decode_exr`, and also the file's header attributes (name -> value).
 
@@ -95,9 +121,8 @@ def decode_exr_with_header(data: bytes, channel: str | None = None) -> tuple[np.
     channels of 1024 x 1024 zeros took 1.1 GB, and nothing bounded the channels' number)."""
     try:
         values = 0
-        for part in OpenEXR.File(io.BytesIO(data), header_only=True).parts:
-            low, high = part.header["dataWindow"]
-            width, height = (int(high[axis]) - int(low[axis]) + 1 for axis in (0, 1))  # int32 corners: no overflow
+        for part in _exr_parts(data):
+            height, width = _window_size(part.header["dataWindow"])
             if width > 0 and height > 0 and width * height > MAX_PIXELS_LIMIT:
                 raise ValueError(f"its header declares {width}x{height} pixels, above the {MAX_PIXELS_LIMIT} a map may have")
             values += max(width, 0) * max(height, 0) * len(part.header.get("channels") or ())
@@ -248,12 +273,19 @@ def encode_mask(covered: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: st
     return encode_png(covered.astype(np.uint8) * 255, level, encoder)
 
 
-def png_size(data: bytes) -> tuple[int, int] | None:
-    """(H, W) as a PNG's IHDR states it; None for bytes that are no PNG. What a reader checks
-    before decoding: a 1 MB member can state 20000 x 20000 (1.2 GB decoded)."""
-    if not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR" or len(data) < 24:
-        return None
-    return int.from_bytes(data[20:24]), int.from_bytes(data[16:20])
+def stated_sizes(data: bytes) -> tuple[str, tuple[tuple[int, int], ...]]:
+    """(what it is, the (H, W) of each image it states) of a PNG (``a PNG``, its IHDR) or an EXR
+    (``an EXR``, each part's data window), read without decoding; ("", ()) for other bytes or an EXR header that cannot be
+    read (decoding says what is wrong). What a reader checks before decoding: a 1 MB PNG member can
+    state 20000 x 20000 (1.2 GB decoded), a 1.1 MB EXR of zeros 16384 x 16384 (1 GiB of float32)."""
+    if data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR" and len(data) >= 24:
+        return "a PNG", ((int.from_bytes(data[20:24]), int.from_bytes(data[16:20])),)
+    if data.startswith(_EXR_MAGIC):
+        try:
+            return "an EXR", tuple(_window_size(part.header["dataWindow"]) for part in _exr_parts(data))
+        except Exception:  # OpenEXR raises bare RuntimeErrors/TypeErrors for bad bytes
+            return "", ()
+    return "", ()
 
 
 def _imdecode(data: bytes, flags: int) -> np.ndarray | None:

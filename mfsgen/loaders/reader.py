@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from mfsgen.common import storage
-from mfsgen.common.codecs import decode_confidence, decode_exr, decode_mask
+from mfsgen.common.codecs import decode_confidence, decode_exr, decode_exr_sized, decode_mask
 from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_FAILED, STATUS_OK, digest_problem, read_table
@@ -509,12 +509,11 @@ class StereoDataset:
             raise UnsafePathError(f"depth cache of sample {self._keys[i]} lies through the symbolic link {link}: remove it")
         if not self.storage.is_file(path):
             raise FileNotFoundError(f"depth cache of sample {self._keys[i]} is missing: {path}")
-        depth = decode_exr(self.storage.read_bytes(path))
-        if depth.shape != tuple(self._shapes[i]):
-            raise ValueError(
-                f"depth cache {path} has shape {depth.shape}, but sample {self._keys[i]} is {tuple(self._shapes[i])} (H, W)"
-            )
-        return depth
+        shape = (int(self._shapes[i][0]), int(self._shapes[i][1]))
+        try:
+            return decode_exr_sized(self.storage.read_bytes(path), shape)
+        except ValueError as error:
+            raise ValueError(f"depth cache {path} of sample {self._keys[i]}: {error}") from None
 
     def _position(self, i: int) -> int:
         n = len(self._keys)

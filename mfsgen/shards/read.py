@@ -18,7 +18,7 @@ from typing import IO, Any
 import numpy as np
 
 from mfsgen.common import storage
-from mfsgen.common.codecs import png_size
+from mfsgen.common.codecs import stated_sizes
 from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import UnsafePathError, check_tar_name
@@ -120,10 +120,12 @@ class MemberReader:
             expected, actual = row.get(f"{prefix}_sha256"), hashlib.sha256(data).hexdigest()
             if actual != expected:
                 raise MemberChecksumError(key, field, path, offset, f"SHA-256 {actual}, but the index records {expected}")
-        stated, grid = png_size(data), (row.get("height"), row.get("width"))
-        if stated is not None and stated != grid:  # before anything decodes it: a 1 MB PNG may state 20000 x 20000
+        kind, sizes = stated_sizes(data)
+        grid = (row.get("height"), row.get("width"))
+        other = [size for size in sizes if size != grid]
+        if other:  # before anything decodes it: a 1 MB PNG may state 20000 x 20000
             raise SampleReadError(
-                key, field, path, offset, f"a PNG of {stated[1]}x{stated[0]}, but the index records {grid[1]}x{grid[0]}"
+                key, field, path, offset, f"{kind} of {other[0][1]}x{other[0][0]}, but the index records {grid[1]}x{grid[0]}"
             )
         return data
 
