@@ -67,7 +67,8 @@ def shard_problems(
     span = stats.get("range")
     positions = [row["index"] for row in rows]
     if not (isinstance(span, list) and len(span) == 2 and all(isinstance(v, int) for v in span)) or (
-        None in positions or sorted(positions) != list(range(*span))
+        # the lengths first: a range of 10^10 in a stats file must not become a list
+        None in positions or len(range(*span)) != len(positions) or sorted(positions) != list(range(*span))
     ):
         problems.append(f"its parquet does not hold one row per input of the range its stats record ({span!r})")
     name = layout.shard_name(shard)

@@ -70,6 +70,18 @@ def test_a_shard_s_record_check_converts_only_the_columns_it_checks(tmp_path, mo
     assert {tuple(row) for row in rows} == {tuple(records.RECORD_COLUMNS)}  # not all ~140 columns
 
 
+def test_a_shard_s_recorded_range_is_checked_without_a_list_of_its_length(tmp_path):
+    """A stats file edited to "range": [0, 10^12] took a list of 10^12 numbers (4 GB for 10^8)."""
+    built = build_output(tmp_path / "out", n=4, samples_per_shard=4)
+    layout = OutputLayout(str(built.root))
+    table = index_module.read_table(layout.shard_index(0))
+    stats = {"shard": 0, "range": [0, 10**12], **records.row_counts(table.to_pylist())}
+    tar_bytes = os.path.getsize(layout.shard_tar(0))
+    assert records.shard_problems(layout, 0, stats | {"tar_bytes": tar_bytes}, table, tar_bytes) == [
+        "its parquet does not hold one row per input of the range its stats record ([0, 1000000000000])"
+    ]
+
+
 def test_the_dataset_card_and_wids_index_read_the_index_once_and_only_their_columns(tmp_path, monkeypatch):
     built = build_output(tmp_path / "out", n=4, samples_per_shard=2, failed=(1,))
     reads = _counting(monkeypatch, card_module, "read_parquet")
