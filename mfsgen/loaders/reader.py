@@ -21,6 +21,7 @@ import functools
 import glob
 import logging
 import operator
+import os
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -156,10 +157,14 @@ def output_folders(out_dir: Folders, storage_options: Mapping[str, Any] | None =
             if not matched:
                 raise ValueError(f"{entry} matches no output folder")
         folders += [path if storage.is_local(path) else storage.absolute(path) for path in matched]
-    absolute = [storage.absolute(folder) for folder in folders]
-    named_twice = sorted({folder for folder in absolute if absolute.count(folder) > 1})
+    # resolved: a link to a folder, or a path through .., names the folder itself
+    real = [os.path.realpath(folder) if storage.is_local(folder) else storage.absolute(folder) for folder in folders]
+    names: dict[str, list[str]] = {}
+    for folder, resolved in zip(folders, real, strict=True):
+        names.setdefault(resolved, []).append(folder)
+    named_twice = [" and ".join(dict.fromkeys(named)) for named in names.values() if len(named) > 1]
     if named_twice:
-        raise ValueError(f"{', '.join(named_twice)} named more than once: its samples would be read twice")
+        raise ValueError(f"{'; '.join(named_twice)}: one folder named more than once: its samples would be read twice")
     return folders
 
 

@@ -88,6 +88,10 @@ def test_torch_datasets_read_several_folders(parts):
 def test_bad_lists_of_folders_are_refused(parts, tmp_path):
     with pytest.raises(ValueError, match="named more than once"):
         open_dataset([parts[0], parts[0]])
+    (tmp_path / "alias").symlink_to(parts[0])  # mfsgen merge A ALIAS merged every sample twice
+    for alias in (tmp_path / "alias", Path(parts[0]).parent / ".." / Path(parts[0]).parent.name / Path(parts[0]).name):
+        with pytest.raises(ValueError, match=f"{parts[0]} and {alias}: one folder named more than once"):
+            open_dataset([parts[0], alias])
     with pytest.raises(ValueError, match="matches no output folder"):
         open_dataset(str(tmp_path / "nothing-*"))
     with pytest.raises(FileNotFoundError, match="not an mfsgen output folder"):
