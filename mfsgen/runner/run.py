@@ -390,6 +390,8 @@ def resume_problem(recorded: Mapping[str, Any], manifest: ResolvedManifest, thre
             changed = ""
         return f"holds a run of a different manifest ({changed})" if changed else "holds a run of a different manifest"
     started = recorded.get("network_threads", threads)
+    if not isinstance(started, int) or isinstance(started, bool):
+        return f"holds a run.json whose network_threads is {started!r}, not a count: not one mfsgen wrote"
     if started != threads:
         return (
             f"holds a run whose networks ran on {started} ONNX Runtime thread(s), and this one's would on {threads}: "

@@ -163,7 +163,10 @@ def test_a_resume_with_another_network_thread_count_is_refused_and_validate_says
         "set executor.threads: 1 to resume it; rerun with --overwrite to replace it, or choose another --out"
     ]
     assert f"# output.dir {problem}" in invoke("validate", str(other)).stdout
-    (out / "run.json").write_text(json.dumps({"fingerprint": json.loads((out / "run.json").read_text())["fingerprint"]}))
+    fingerprint = json.loads((out / "run.json").read_text())["fingerprint"]
+    (out / "run.json").write_text(json.dumps({"fingerprint": fingerprint, "network_threads": "1"}))
+    assert "network_threads is '1', not a count" in invoke("run", str(started), "--no-progress").output  # not "1 ... would on 1"
+    (out / "run.json").write_text(json.dumps({"fingerprint": fingerprint}))
     assert invoke("run", str(started), "--no-progress").exit_code == 0  # written before the count was recorded
 
 
