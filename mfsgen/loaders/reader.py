@@ -49,6 +49,7 @@ from mfsgen.shards.members import (
 )
 from mfsgen.shards.read import MemberChecksumError as MemberChecksumError  # re-exported: readers catch it here
 from mfsgen.shards.read import MemberReader, SampleReadError
+from mfsgen.shards.records import depth_cache_folders, names_cache_entry
 
 ON_ERROR = ("raise", "skip")
 # The columns a dataset of several output folders adds to their index rows: the row's folder and
@@ -505,10 +506,15 @@ class StereoDataset:
                 "depth.cache: true, so online synthesis is not possible"
             )
         check_depth_cache_entry(relative)  # a path from the index opens only a cache entry, never through ..
+        folder = self._folder(i)
+        if not names_cache_entry(relative, self._depth_cache_folders(folder)):  # nor another host's URL
+            raise UnsafePathError(
+                f"depth_cache {relative!r} of sample {self._keys[i]} is not an entry of {folder}/depth_cache "
+                "nor of the run's depth.cache_dir (manifest.resolved.yaml)"
+            )
         # an absolute cache path (a shared depth.cache_dir, which a merge leaves in place) or a URL
         # stays as it is; only a path inside the folder is joined to it and checked for links there
         outside = "://" in relative or Path(relative).is_absolute()
-        folder = self._folder(i)
         path = relative if outside else storage.join(folder, *relative.split("/"))
         if not outside and storage.is_local(folder) and (link := linked_part(storage.local_path(folder), relative)):
             raise UnsafePathError(f"depth cache of sample {self._keys[i]} lies through the symbolic link {link}: remove it")
@@ -519,6 +525,13 @@ class StereoDataset:
             return decode_exr_sized(self.storage.read_bytes(path), shape)
         except ValueError as error:
             raise ValueError(f"depth cache {path} of sample {self._keys[i]}: {error}") from None
+
+    def _depth_cache_folders(self, folder: str) -> tuple[str | None, ...]:
+        """`depth_cache_folders` of one of the dataset's folders, read once."""
+        known = self.__dict__.setdefault("_cache_folders", {})
+        if folder not in known:
+            known[folder] = depth_cache_folders(OutputLayout(folder, self.storage))
+        return known[folder]
 
     def _position(self, i: int) -> int:
         n = len(self._keys)

@@ -15,9 +15,18 @@ from typing import Any
 
 import pyarrow as pa
 
+from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
+from mfsgen.common.yamlio import load_yaml
 from mfsgen.shards import index as index_stage
-from mfsgen.shards.layout import OutputLayout, sample_key
+from mfsgen.shards.layout import (
+    RESOLVED_MANIFEST,
+    OutputLayout,
+    UnsafePathError,
+    check_depth_cache,
+    check_depth_cache_entry,
+    sample_key,
+)
 
 log = logging.getLogger("mfsgen")
 # The columns of a shard's rows that `shard_problems` checks (`row_counts` counts the last three).
@@ -126,3 +135,36 @@ def complete_shard(layout: OutputLayout, shard: int, identity: Mapping[str, Any]
         log.warning("shard %d is made again: %s", shard, "; ".join(problems))
         return None
     return stats
+
+
+def depth_cache_folders(layout: OutputLayout) -> tuple[str | None, ...]:
+    """The folders whose entries an index row's ``depth_cache`` may name: OUT/depth_cache and the
+    run's ``depth.cache_dir`` (manifest.resolved.yaml; relative to OUT when inside it, else as
+    written), and for a folder without a manifest (`mfsgen merge`'s, whose rows keep their parts'
+    caches outside it) None: any cache entry outside it. OSError or YamlError when the manifest
+    cannot be read."""
+    own = layout.relative(layout.depth_cache)
+    try:
+        manifest = load_yaml(layout.storage.read_text(layout.resolved_manifest), RESOLVED_MANIFEST)
+    except FileNotFoundError:
+        return own, None
+    depth = manifest.get("depth") if isinstance(manifest, Mapping) else None  # another shape names no cache
+    cache_dir = str(depth.get("cache_dir") or own) if isinstance(depth, Mapping) else own
+    return own, storage.relative_to(cache_dir, layout.root) or cache_dir
+
+
+def names_cache_entry(value: str, folders: Sequence[str | None]) -> bool:
+    """Whether ``value`` names a depth cache entry below one of ``folders`` (`depth_cache_folders`;
+    None: below any folder outside the output, an absolute path or a URL)."""
+    for folder in folders:
+        try:
+            if folder is None:
+                check_depth_cache_entry(value)
+                if "://" in value or value.startswith("/"):
+                    return True
+            else:
+                check_depth_cache(value, folder)
+                return True
+        except UnsafePathError:
+            continue
+    return False

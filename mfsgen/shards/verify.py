@@ -41,24 +41,20 @@ from mfsgen.common.confined import kind
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
-from mfsgen.common.yamlio import YamlError, load_yaml
+from mfsgen.common.yamlio import YamlError
 from mfsgen.shards.curation import is_curated, read_done, read_scores, sample_digest, score_file_problems
 from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, ok_count, read_parquet, read_table, rows_digest
 from mfsgen.shards.layout import (
     CARD,
-    RESOLVED_MANIFEST,
     WIDS_INDEX,
     OutputLayout,
-    UnsafePathError,
-    check_depth_cache,
-    check_depth_cache_entry,
     is_temporary,
     is_written,
 )
 from mfsgen.shards.members import FIELDS, field_column
 from mfsgen.shards.read import MemberReader, SampleReadError, row_fields
 from mfsgen.shards.record import row_mismatches
-from mfsgen.shards.records import read_stats, shard_problems, summary_counts
+from mfsgen.shards.records import depth_cache_folders, names_cache_entry, read_stats, shard_problems, summary_counts
 
 BLOCK = tarfile.BLOCKSIZE
 _REGULAR = (tarfile.REGTYPE, tarfile.AREGTYPE)  # what mfsgen writes: files, no links, no pax records
@@ -319,36 +315,14 @@ def _check_depth_cache(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) 
     if not named:
         return []
     try:
-        text = layout.storage.read_text(layout.resolved_manifest)
-        depth = (load_yaml(text, RESOLVED_MANIFEST) or {}).get("depth") or {}
-    except FileNotFoundError:
-        depth = None  # a merged folder's: no manifest
-    except (OSError, YamlError, AttributeError) as error:
+        folders = depth_cache_folders(layout)
+    except (OSError, YamlError) as error:
         return [Problem("missing_file", f"manifest.resolved.yaml cannot be read ({error}): depth_cache paths are not checked")]
-    own = layout.relative(layout.depth_cache)
-    cache_dir = str(depth.get("cache_dir") or own) if depth is not None else None
-    folders = {own} | ({storage.relative_to(cache_dir, layout.root) or cache_dir} if cache_dir else set())
-    problems = []
-    for row in named:
-        value = row["depth_cache"]
-        # a merged folder's rows keep their parts' caches outside it (None: any such entry)
-        if any(_names_entry(value, folder) for folder in [*folders, *([None] if cache_dir is None else [])]):
-            continue
-        problems.append(Problem("bad_row", f"depth_cache {value!r} is not an entry of the output's depth cache", row["key"]))
-    return problems
-
-
-def _names_entry(value: str, folder: str | None) -> bool:
-    """Whether ``value`` names a depth cache entry below ``folder`` (None: below any folder but
-    the output's own, outside it: an absolute path or a URL)."""
-    try:
-        if folder is None:
-            check_depth_cache_entry(value)
-            return "://" in value or value.startswith("/")
-        check_depth_cache(value, folder)
-    except UnsafePathError:
-        return False
-    return True
+    return [
+        Problem("bad_row", f"depth_cache {row['depth_cache']!r} is not an entry of the output's depth cache", row["key"])
+        for row in named
+        if not names_cache_entry(row["depth_cache"], folders)
+    ]
 
 
 def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> list[Problem]:

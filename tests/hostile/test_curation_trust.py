@@ -242,6 +242,12 @@ def test_verify_checks_depth_cache_paths(made):
         if ".." in path:  # the reader opens no path that climbs out
             with pytest.raises(UnsafePathError):
                 open_dataset(out).depth(0)
+    elsewhere = "http://127.0.0.1:9/ab/ab" + "0" * 62 + ".exr"  # a downloaded folder's row naming another host
+    for parquet in (out / "index.parquet", out / "shards" / "000000.parquet"):
+        resign(parquet, lambda row: row | {"depth_cache": elsewhere if row["index"] == 0 else None})
+    assert any("depth_cache" in text for text in problems(out, "bad_row"))
+    with pytest.raises(UnsafePathError, match="is not an entry of .* nor of the run's depth.cache_dir"):
+        open_dataset(out).depth(0)  # refused before any request
     entry = "depth_cache/ab/ab" + "0" * 62 + ".exr"  # what a run with depth.cache writes
     for parquet in (out / "index.parquet", out / "shards" / "000000.parquet"):
         resign(parquet, lambda row: row | {"depth_cache": entry if row["index"] == 0 else None})
