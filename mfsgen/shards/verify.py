@@ -229,9 +229,31 @@ def _check_member(reader: MemberReader, handle: Any, row: Mapping[str, Any], nam
     except SampleReadError as error:
         return Problem("corrupt_member", f"{key}.{name}: {error.problem}", key, tar, offset), length
     mismatches = [*row_mismatches(row, value), *_round_mismatch(row, value)] if name == "json" else []
+    mismatches += _range_mismatch(row, value) if name == "disp.exr" else []
     if mismatches:
         return Problem("bad_row", f"the index row disagrees with {key}.json: {'; '.join(mismatches)}", key, tar, offset), length
     return None, length
+
+
+# The coarsest disparity_precision (1/1) rounds a stored map by up to half a pixel from the one its
+# row's statistics were computed on.
+_RANGE_TOLERANCE = 0.5
+
+
+def _range_mismatch(row: Mapping[str, Any], disparity: np.ndarray) -> list[str]:
+    """The stored target against its row's ``disp_min`` and ``disp_max``: where those are
+    finite, every value is, within `_RANGE_TOLERANCE` of them (an edited map of NaN, inf or
+    negative values would be exported as targets)."""
+    low, high = row.get("disp_min"), row.get("disp_max")
+    if not (isinstance(low, float) and isinstance(high, float) and math.isfinite(low) and math.isfinite(high)):
+        return []  # a method's map with holes (NaN statistics), or a row of another pipeline's step
+    finite = np.isfinite(disparity)
+    if not finite.all():
+        return [f"disp.exr holds {disparity.size - np.count_nonzero(finite)} values that are not finite, its row none"]
+    stored = float(disparity.min()), float(disparity.max())
+    if stored[0] < low - _RANGE_TOLERANCE or stored[1] > high + _RANGE_TOLERANCE:
+        return [f"disp.exr ranges over [{stored[0]:g}, {stored[1]:g}] px, its row over [{low:g}, {high:g}]"]
+    return []
 
 
 def _round_mismatch(row: Mapping[str, Any], provenance: Mapping[str, Any]) -> list[str]:

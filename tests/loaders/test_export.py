@@ -142,12 +142,12 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
 
 
 def test_kitti_marks_unstorable_disparities_invalid():
-    disparity = np.array([[0.0, 0.001, 1.0, 255.99], [256.0, 300.0, np.nan, np.inf]], np.float32)
+    disparity = np.array([[0.0, 0.001, 1.0, 255.99, -0.001], [256.0, 300.0, np.nan, np.inf, -5.0]], np.float32)
     data, invalid = kitti_disparity_png(disparity)
     stored = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     assert stored.dtype == np.uint16
-    assert stored.tolist() == [[1, 1, 256, 65533], [0, 0, 0, 0]]
-    assert invalid == 2  # 256 and 300 px were finite but cannot be stored: marked invalid, not clipped
+    assert stored.tolist() == [[1, 1, 256, 65533, 0], [0, 0, 0, 0, 0]]
+    assert invalid == 4  # 256, 300, -0.001 and -5 px were finite but cannot be stored: marked invalid, not 1/256 px
 
 
 def test_occlusion_member_is_exported_in_each_format_s_convention():

@@ -128,16 +128,16 @@ def test_confidence_is_exported_beside_the_disparity_and_every_sample_only_once(
 
 
 def test_invalid_and_unstorable_disparities_read_as_none_in_both_readers_rules():
-    disparity = np.array([[0.0, 0.0004, 1.2346, 511.9996], [FSD_MAX_DISPARITY, 16581.3736, np.nan, np.inf]])
+    disparity = np.array([[0.0, 0.0004, 1.2346, 511.9996, 2.0], [FSD_MAX_DISPARITY, 16581.3736, np.nan, np.inf, -5.0]])
     data, invalid = fsd_disparity_png(disparity)
     rgb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)[..., ::-1]
-    assert rgb.dtype == np.uint8 and rgb.shape == (2, 4, 3) and rgb.max() <= 254  # one spelling per code
+    assert rgb.dtype == np.uint8 and rgb.shape == (2, 5, 3) and rgb.max() <= 254  # one spelling per code
     read = decode(rgb)
     # a valid disparity below 1/2000 px is 1/1000 px: TAO reads 0 as none
-    np.testing.assert_allclose(read[0], [0.001, 0.001, 1.235, 512.0], atol=1e-9)
+    np.testing.assert_allclose(read[0], [0.001, 0.001, 1.235, 512.0, 2.0], atol=1e-9)
     assert read[1, 0] == pytest.approx(16581.373)
-    assert (read[1, 1:] == NONE_READ).all()  # beyond the largest code, NaN, inf: marked none
-    assert invalid == 1  # 16581.3736 px was finite but cannot be stored: marked, not clipped
+    assert (read[1, 1:] == NONE_READ).all()  # beyond the largest code, NaN, inf, negative: marked none
+    assert invalid == 2  # 16581.3736 and -5 px were finite but cannot be stored: marked, not clipped
     openstereo_valid, tao_valid = read < OPENSTEREO_LIMIT, np.where(read == 0, np.inf, read) < TAO_MAX_DISPARITY
     assert not openstereo_valid[1].any() and not tao_valid[1].any()
     assert tao_valid[0, :3].all() and openstereo_valid[0, :3].all()

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
 import tarfile
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
@@ -16,6 +18,7 @@ from mfsgen.cli import main
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
+from mfsgen.shards import verify as verify_module
 from mfsgen.shards.index import ROWS_DIGEST_KEY, digest_problem, read_table, rows_digest, write_table
 from mfsgen.shards.members import FIELDS, field_column
 from mfsgen.shards.verify import VerifyError, verify_output
@@ -300,3 +303,26 @@ def test_stats_edited_into_nonsense_are_reported_not_a_crash(out, edit):
     path.write_text(json.dumps(json.loads(path.read_text()) | edit))
     kinds = {p.kind for p in verify_output(out).problems}
     assert kinds == {"bad_shard_record"}
+
+
+@pytest.mark.parametrize(
+    ("planted", "problem"),
+    [
+        (np.nan, "1 values that are not finite"),
+        (np.inf, "1 values that are not finite"),
+        (-5.0, r"\[-5, 9\]"),
+        (1e6, r"\[1, 1e\+06\]"),
+    ],
+)
+def test_a_target_outside_its_row_s_range_disagrees_with_it(planted, problem):
+    """A disp.exr edited to NaN, inf, negative or huge values passed verify, and exports took them as targets."""
+    row = {"disp_min": 1.0, "disp_max": 9.0}
+    disparity = np.linspace(1.0, 9.0, 12, dtype=np.float32).reshape(3, 4)
+    assert verify_module._range_mismatch(row, disparity) == []
+    assert verify_module._range_mismatch(row, disparity + 0.5) == []  # '1/1' precision rounds by half a pixel
+    disparity[1, 1] = planted
+    [mismatch] = verify_module._range_mismatch(row, disparity)
+    assert re.search(problem, mismatch), mismatch
+    assert (
+        verify_module._range_mismatch({"disp_min": float("nan"), "disp_max": float("nan")}, disparity) == []
+    )  # a map with holes

@@ -63,15 +63,16 @@ def disparity_png(disparity: np.ndarray, scale: float) -> tuple[bytes, int]:
 
     disparity: (H, W) float, pixels; NaN/inf = no ground truth. Valid disparities below
     1/(2 scale) px are stored as 1/scale px (0 would mark them invalid); those above 65535/scale
-    px cannot be stored and are marked invalid (0), not clipped, so that no training target is
-    silently wrong. Returns (PNG bytes, pixels marked invalid that had a finite disparity).
+    px, and negative ones (which no synthesised map has), cannot be stored and are marked invalid
+    (0), not clipped, so that no training target is silently wrong. Returns (PNG bytes, pixels
+    marked invalid that had a finite disparity).
     """
     values = np.asarray(disparity, dtype=np.float64)
     finite = np.isfinite(values)
     scaled = np.rint(np.where(finite, values, 0.0) * scale)
-    over = finite & (scaled > 65535)
-    stored = np.where(finite & ~over, np.maximum(scaled, 1), 0).astype(np.uint16)
-    return png(stored), int(np.count_nonzero(over))
+    unstorable = finite & ((scaled > 65535) | (values < 0))
+    stored = np.where(finite & ~unstorable, np.maximum(scaled, 1), 0).astype(np.uint16)
+    return png(stored), int(np.count_nonzero(unstorable))
 
 
 def pfm(disparity: np.ndarray, none: float) -> bytes:

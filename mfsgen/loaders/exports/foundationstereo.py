@@ -31,16 +31,17 @@ def fsd_disparity_png(disparity: np.ndarray) -> tuple[bytes, int]:
 
     disparity: (H, W) float, pixels; NaN/inf = no ground truth. Stored as the digits of
     round(1000 d): R = code // 255², G = code // 255 % 255, B = code % 255. A valid disparity below
-    1/2000 px is stored as 1/1000 px (TAO reads 0 as none); one above `FSD_MAX_DISPARITY` is marked
-    none (`FSD_NONE`), not clipped, so that no training target is silently wrong.
+    1/2000 px is stored as 1/1000 px (TAO reads 0 as none); one above `FSD_MAX_DISPARITY`, or a
+    negative one (which no synthesised map has), is marked none (`FSD_NONE`), not clipped, so that
+    no training target is silently wrong.
     """
     values = np.asarray(disparity, dtype=np.float64)
     finite = np.isfinite(values)
     scaled = np.rint(np.where(finite, values, 0.0) * FSD_SCALE)
-    over = finite & (scaled >= FSD_NONE)
-    code = np.where(finite & ~over, np.maximum(scaled, 1), FSD_NONE).astype(np.int64)
+    unstorable = finite & ((scaled >= FSD_NONE) | (values < 0))
+    code = np.where(finite & ~unstorable, np.maximum(scaled, 1), FSD_NONE).astype(np.int64)
     digits = np.stack([code // FSD_BASE**2, code // FSD_BASE % FSD_BASE, code % FSD_BASE], axis=-1)
-    return png(digits.astype(np.uint8)), int(np.count_nonzero(over))
+    return png(digits.astype(np.uint8)), int(np.count_nonzero(unstorable))
 
 
 # One scene folder per shard: the readers glob root/*/dataset/data/, one level down.
