@@ -46,7 +46,7 @@ from mfsgen.loaders.exports.triplet import DEFAULT_TRIPLET, Triplet, parse_tripl
 from mfsgen.loaders.reader import StereoDataset, open_dataset, output_folders
 from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members, parse_pair
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import VIEW_FIELDS
+from mfsgen.shards.members import SOURCE_BASELINE, VIEW_FIELDS
 from mfsgen.synthesis.views import stored_baseline
 
 RECORD = "mfsgen_export.json"
@@ -288,6 +288,8 @@ def export(
     if len(dataset) == 0:
         raise ExportError(f"{out_dir} has no successful samples to export: `mfsgen stats {out_dir}` lists why its inputs failed")
     notes = _check_members(dataset, layout)
+    if pair[0] != SOURCE_BASELINE and layout.synthesised_left_note is not None:
+        notes.append(layout.synthesised_left_note)
     if layout.reads(dataset.fields) and pair != DEFAULT_PAIR:
         raise UsageError(f"--pair does not apply to format {layout.name}, which chooses its own views")
     _check_views(dataset, layout, pair)

@@ -201,6 +201,16 @@ def test_export_writes_the_chosen_pair_in_the_formats_layout(out, tmp_path):
         export(out, tmp_path / "other", "kitti", pair=(0.0, 3.0), progress=False)
 
 
+def test_a_crestereo_export_of_a_synthesised_left_view_says_which_loaders_train_on_its_0(out, tmp_path):
+    """IGEV++'s, BridgeDepth's and OpenStereo's CREStereo datasets take 0 (none) as a 0 px target."""
+    notes = export(out, tmp_path / "cre", "crestereo", pair=(-1.0, 1.0), progress=False)["notes"]
+    assert any("train on as a target of 0 px; give those the sceneflow export" in note for note in notes), notes
+    for pair in ((0.0, 2.0), (0.0, 1.0)):  # the source on the left: its target has no fill
+        notes = export(out, tmp_path / f"cre{pair[1]}", "crestereo", pair=pair, progress=False)["notes"]
+        assert not any("target of 0 px" in note for note in notes), notes
+    assert not any("0 px" in n for n in export(out, tmp_path / "k", "kitti", pair=(-1.0, 1.0), progress=False)["notes"])
+
+
 def test_sceneflow_marks_the_pixels_without_ground_truth_as_its_loaders_drop_them(out, tmp_path):
     """Scene Flow loaders keep a pixel for training where its disparity is below 512 px
     (RAFT-Stereo's and IGEV-Stereo's ``valid = disp < 512``, OpenStereo's

@@ -173,6 +173,8 @@ class ExportFormat:
     roles (left, right, disparity) of each of its lines (OpenStereo's data configs read these:
     paths relative to DEST, space-separated). jpeg_views: the left and right views as JPEG (`jpeg`),
     for layouts whose loaders glob ``*.jpg``; masks and confidence keep the shards' PNG bytes.
+    synthesised_left_note: a note when ``--pair`` puts a synthesised view on the left (whose
+    filled pixels have no ground truth), for a layout some of whose loaders train on its "none".
     """
 
     name: ClassVar[str]
@@ -184,6 +186,7 @@ class ExportFormat:
     linked: ClassVar[Mapping[str, tuple[str, str]]] = {}
     openstereo: ClassVar[Mapping[str, tuple[str, str, str]]] = {}
     jpeg_views: ClassVar[bool] = False
+    synthesised_left_note: ClassVar[str | None] = None
 
     def reads(self, fields: Sequence[str]) -> tuple[str, ...]:
         """The members (of an output holding `fields`) a sample's files are made of when they are

@@ -32,6 +32,11 @@ class CREStereo(ExportFormat):
     }
     openstereo = {"openstereo_train.txt": ("left.png", "right.png", "disp.exr")}
     jpeg_views = True  # its loaders glob *.jpg
+    synthesised_left_note = (
+        "the left view is a synthesised one: its filled pixels have no ground truth, stored as 0, which CREStereo's "
+        "and unimatch's loaders drop but IGEV++'s, BridgeDepth's and OpenStereo's CREStereo datasets train on as a "
+        "target of 0 px; give those the sceneflow export (docs/loader.md, crestereo)"
+    )
 
     def encode_disparity(self, disparity: np.ndarray) -> tuple[bytes, int]:
         return disparity_png(disparity, CRESTEREO_SCALE)
