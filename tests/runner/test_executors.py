@@ -4,6 +4,7 @@ process of a run outliving its CLI."""
 from __future__ import annotations
 
 import contextlib
+import http.server
 import importlib.abc
 import multiprocessing
 import os
@@ -354,6 +355,25 @@ def test_a_ctrl_c_while_a_local_dask_cluster_starts_or_closes_comes_once_it_is_k
     assert executor._cluster is started
 
 
+def test_a_local_dask_cluster_gives_a_dying_shard_the_attempts_of_every_backend(monkeypatch):
+    """Its scheduler read distributed's own allowed-failures (3: 4 attempts, where loky and Ray make 3)."""
+    distributed = pytest.importorskip("dask.distributed")
+    import dask
+
+    from mfsgen.runner.executors.dask import DaskExecutor
+
+    seen = []
+
+    def local_cluster(**_: Any) -> None:
+        seen.append(dask.config.get("distributed.scheduler.allowed-failures"))
+        raise RuntimeError("no cluster started")
+
+    monkeypatch.setattr(distributed, "LocalCluster", local_cluster)
+    with pytest.raises(RuntimeError, match="no cluster started"):
+        DaskExecutor(1, 1, WorkerSetup(os.getpid()), None, 5).connect()
+    assert seen == [5]
+
+
 def test_a_ctrl_c_while_ray_connects_or_disconnects_comes_once_the_connection_is_kept_or_closed(monkeypatch):
     """Interrupted inside ray.init, the connection was lost to the run's stop(), which never shut
     it down: the process crashed at its exit (SIGSEGV in Ray's exit handler, after the run's
@@ -415,6 +435,45 @@ def test_a_dask_address_where_no_scheduler_answers_names_the_setting():
         address = f"tcp://127.0.0.1:{closed.getsockname()[1]}"
         with pytest.raises(ExecutorError, match=f"executor.address '{address}': cannot join a Dask scheduler"):
             DaskExecutor(1, 1, WorkerSetup(os.getpid()), address).start()
+
+
+class _QuietHandler(http.server.BaseHTTPRequestHandler):
+    def log_message(self, format: str, *args: object) -> None:
+        pass
+
+
+def _banner_server(server: socket.socket) -> None:
+    """An SSH-like service: it speaks first, then holds the connection."""
+    connection, _ = server.accept()
+    connection.sendall(b"SSH-2.0-OpenSSH_9.6\r\n")
+    connection.recv(1 << 16)
+    connection.close()
+
+
+@pytest.mark.parametrize("service", ["ssh", "http"])
+def test_a_dask_address_where_another_service_answers_is_one_line_in_bounded_time(service):
+    """An SSH banner was read as a frame length (a traceback of a 2.82 EiB allocation); an HTTP
+    port (the dashboard's 8787 for 8786) was waited on for ever."""
+    dask = pytest.importorskip("dask")
+    from mfsgen.runner.executors.dask import DaskExecutor
+
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(dask.config.set({"distributed.comm.timeouts.connect": "1s"}))
+        if service == "http":
+            server = stack.enter_context(http.server.ThreadingHTTPServer(("127.0.0.1", 0), _QuietHandler))
+            threading.Thread(target=server.serve_forever, daemon=True).start()
+            stack.callback(server.shutdown)
+            port = server.server_address[1]
+        else:
+            listening = stack.enter_context(socket.socket())
+            listening.bind(("127.0.0.1", 0))
+            listening.listen()
+            threading.Thread(target=_banner_server, args=(listening,), daemon=True).start()
+            port = listening.getsockname()[1]
+        address = f"tcp://127.0.0.1:{port}"
+        with pytest.raises(ExecutorError, match=f"executor.address '{address}': cannot join a Dask scheduler: ") as refused:
+            DaskExecutor(1, 1, WorkerSetup(os.getpid()), address).start()
+    assert "\n" not in str(refused.value)  # whichever way distributed fails on it: within twice its connect timeout
 
 
 class LateWorkers(Executor):

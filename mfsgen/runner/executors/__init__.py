@@ -64,8 +64,8 @@ class ExecutorSettings:
     allowed_failures: int = setting(
         MAX_SHARD_ATTEMPTS - 1,
         minimum=0,
-        help="times a shard may be running on a worker that dies before the run stops (loky, ray; dask: its "
-        "scheduler's distributed.scheduler.allowed-failures instead)",
+        help="times a shard may be running on a worker that dies before the run stops (loky, ray, a local dask "
+        "cluster; a dask cluster given by address: its scheduler's distributed.scheduler.allowed-failures)",
     )
     actor_gpus: float = setting(
         1.0,

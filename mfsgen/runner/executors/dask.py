@@ -21,6 +21,34 @@ from mfsgen.runner.executors.base import Executor, ExecutorError, R, ShardTask
 log = logging.getLogger("mfsgen")
 
 
+def _join(client: Callable[[str], Any], address: str) -> Any:
+    """``client(address)``, a Dask client of the scheduler there; ExecutorError, in one line, when
+    none answers within twice distributed's connect timeout. Its own timeout covers the connection
+    only: a service that accepts it and never answers (the dashboard's port, 8787, for 8786) was
+    waited on for ever, and one that speaks first (an SSH banner) was read as a frame length (a
+    traceback of a 2.82 EiB allocation). Joined in a thread of its own, left behind on a timeout
+    (the run stops)."""
+    import dask
+
+    timeout = 2 * dask.utils.parse_timedelta(dask.config.get("distributed.comm.timeouts.connect"))
+    joined: Future[Any] = Future()
+
+    def join() -> None:
+        try:
+            joined.set_result(client(address))
+        except BaseException as error:  # whatever it is, the run reports it in one line
+            joined.set_exception(error)
+
+    threading.Thread(target=join, name="mfsgen-dask-join", daemon=True).start()
+    try:
+        return joined.result(timeout=timeout)
+    except TimeoutError:
+        problem = f"no Dask scheduler answered within {timeout:g} s (the dashboard's port, or another service's?)"
+    except Exception as error:  # distributed's refusals are OSErrors; a service that is none, anything
+        problem = f"{type(error).__name__}: {' '.join(str(error).split())}"
+    raise ExecutorError(f"executor.address {address!r}: cannot join a Dask scheduler: {problem}")
+
+
 class DaskExecutor(Executor[R]):
     name = "dask"
     worker_kind = "the Dask workers"
@@ -42,6 +70,7 @@ class DaskExecutor(Executor[R]):
         if self._client is not None:
             return self._client
         try:
+            import dask
             from dask.distributed import Client, LocalCluster
         except ImportError as error:
             raise ExecutorError(
@@ -52,15 +81,16 @@ class DaskExecutor(Executor[R]):
             # waited for it for ever. Started in `ctrl_c_deferred`, the cluster's threads and every
             # worker process they spawn (a restart too) keep SIGINT blocked for good, and only the
             # run answers it, once the cluster is kept for stop().
-            with ctrl_c_deferred(), warnings.catch_warnings():
+            # the scheduler it starts gives a dying shard the attempts every backend gives (it reads its config once)
+            failures = dask.config.set({"distributed.scheduler.allowed-failures": self.allowed_failures})
+            with ctrl_c_deferred(), warnings.catch_warnings(), failures:
                 # another run's cluster holds the dashboard's port: this one takes another, which
                 # `mfsgen run -v` logs below, without distributed's four lines of warning
                 warnings.filterwarnings("ignore", message=r"Port \d+ is already in use", category=UserWarning)
                 self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1, processes=True)
-        try:
-            self._client = Client(self.address or self._cluster)
-        except OSError as error:  # distributed's connection timeouts and refusals are OSErrors
-            raise ExecutorError(f"executor.address {self.address!r}: cannot join a Dask scheduler: {error}") from error
+            self._client = Client(self._cluster)
+        else:
+            self._client = _join(Client, self.address)
         log.info("dask dashboard: %s", self._client.dashboard_link)
         return self._client
 
