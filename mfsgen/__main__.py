@@ -1,5 +1,6 @@
 """``mfsgen`` and ``python -m mfsgen``: the command line (mfsgen/cli.py), started so that a Ctrl-C
-while its modules import (about a second) ends as an interrupted command does, not in a traceback."""
+while its modules import (about a second) ends as an interrupted command does, not in a traceback,
+and a SIGTERM (a scheduler's preemption) stops a command as a Ctrl-C does (exit 143)."""
 
 from __future__ import annotations
 
@@ -14,9 +15,10 @@ def _interrupted() -> NoReturn:
 
 def main() -> None:
     try:
-        from mfsgen.common.failures import caused_by_ctrl_c  # the standard library's re and dataclasses only
+        from mfsgen.common.failures import caused_by_ctrl_c, stop_on_sigterm  # the standard library's re, dataclasses, signal
     except KeyboardInterrupt:
         _interrupted()
+    stop_on_sigterm()
     try:
         from mfsgen.cli import main as command_line
     except BaseException as error:

@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 import click
 
 from mfsgen.common import storage
-from mfsgen.common.failures import UsageError, caused_by_ctrl_c
+from mfsgen.common.failures import Terminated, UsageError, caused_by_ctrl_c, stop_on_sigterm
 from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
 from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
 from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
@@ -145,7 +145,10 @@ class _Group(click.Group):
         except BaseException as error:  # for a Ctrl-C, click's own answer would be "Aborted!" and exit 1
             if not caused_by_ctrl_c(error):
                 raise
-            _fail(INTERRUPTED_BY_COMMAND.get(ctx.invoked_subcommand or "", "interrupted"), 130)
+            message = INTERRUPTED_BY_COMMAND.get(ctx.invoked_subcommand or "", "interrupted")
+            if caused_by_ctrl_c(error, Terminated):  # 128 + SIGTERM, as a shell reports a command the signal ended
+                _fail(message.replace("interrupted", "terminated (SIGTERM)", 1), 143)
+            _fail(message, 130)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
@@ -467,4 +470,5 @@ def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, 
 
 
 if __name__ == "__main__":
+    stop_on_sigterm()
     main()

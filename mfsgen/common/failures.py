@@ -10,7 +10,9 @@ sub-stage), so failures group by code, not by one bucket per image size.
 from __future__ import annotations
 
 import re
+import signal
 from dataclasses import dataclass
+from types import FrameType
 
 _CODE = re.compile(r"^[a-z][a-z0-9_]*(\.[a-z][a-z0-9_]*)+$")
 
@@ -26,11 +28,26 @@ class UsageError(ValueError):
     command line exits 2 for it, as for any usage error (docs/usage.md)."""
 
 
-def caused_by_ctrl_c(error: BaseException | None) -> bool:
-    """Whether ``error`` is a Ctrl-C or an error it caused: a C extension's module (ONNX Runtime's,
-    while it loads) turns a KeyboardInterrupt into an ImportError caused by it."""
+class Terminated(KeyboardInterrupt):
+    """A SIGTERM (a scheduler's preemption: SLURM's, Kubernetes'), raised where a Ctrl-C is, so
+    that a run stops as it does for one; the command line then exits 143, as for the signal."""
+
+
+def stop_on_sigterm() -> None:
+    """Raise `Terminated` on SIGTERM in this (the main) thread: the command line's entry points."""
+
+    def terminate(number: int, frame: FrameType | None) -> None:
+        raise Terminated(f"signal {number}")
+
+    signal.signal(signal.SIGTERM, terminate)
+
+
+def caused_by_ctrl_c(error: BaseException | None, kind: type[KeyboardInterrupt] = KeyboardInterrupt) -> bool:
+    """Whether ``error`` is a Ctrl-C (or a `Terminated`: ``kind`` asks for those alone) or an
+    error it caused: a C extension's module (ONNX Runtime's, while it loads) turns a
+    KeyboardInterrupt into an ImportError caused by it."""
     while error is not None:
-        if isinstance(error, KeyboardInterrupt):
+        if isinstance(error, kind):
             return True
         error = error.__cause__
     return False

@@ -353,6 +353,28 @@ def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
         assert [r["index"] for r in index_rows(out)] == list(range(4))
 
 
+def test_a_sigterm_stops_a_run_as_ctrl_c_does_with_exit_143(tmp_path):
+    """A scheduler's preemption (SLURM, Kubernetes) sends SIGTERM to the run's process: it printed
+    nothing and exited -15. It stops as a Ctrl-C stops it (its workers too), and a rerun resumes."""
+    import os
+    import signal
+
+    import psutil
+
+    manifest, _, process = _parallel_run(tmp_path, "terminated")
+    children, _ = _workers_once_a_shard_is_done(process, tmp_path / "terminated")
+    os.kill(process.pid, signal.SIGTERM)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 143, stderr
+    assert stderr.strip().splitlines()[-1].startswith("mfsgen: error: terminated (SIGTERM)"), stderr
+    assert "Traceback" not in stderr and "rerun the same command to resume" in stderr
+    _, alive = psutil.wait_procs(children, timeout=10)
+    for child in alive:
+        child.kill()
+    assert not alive
+    assert mfsgen("run", str(manifest), "--n-jobs", "1", "--no-progress").exit_code == 0
+
+
 def test_verify_checks_optional_members_of_a_real_run(tmp_path):
     folder = tmp_path / "photos"
     folder.mkdir()
