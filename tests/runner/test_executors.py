@@ -295,10 +295,38 @@ def test_a_ray_client_address_where_no_server_answers_is_refused_at_once(monkeyp
         closed.bind(("127.0.0.1", 0))  # bound, never listening: a connection to it is refused
         server.bind(("127.0.0.1", 0))
         server.listen()
+        threading.Thread(target=_answer_once, args=(server, _GRPC_SETTINGS), daemon=True).start()
         monkeypatch.setenv("RAY_ADDRESS", f"ray://127.0.0.1:{closed.getsockname()[1]}")
         with pytest.raises(ConnectionError, match=f"no Ray Client server answers at 127.0.0.1:{closed.getsockname()[1]}"):
             _reach_head("auto")
         assert _reach_head(f"ray://127.0.0.1:{server.getsockname()[1]}") is None
+
+
+# What a gRPC server answers HTTP/2's client preface with: a SETTINGS frame's header.
+_GRPC_SETTINGS = b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
+def _answer_once(server: socket.socket, answer: bytes) -> None:
+    connection, _ = server.accept()
+    with connection:
+        connection.recv(1 << 16)
+        connection.sendall(answer)
+
+
+@pytest.mark.parametrize("answer", [b"SSH-2.0-OpenSSH_9.6\r\n", b"HTTP/1.1 400 Bad Request\r\n\r\n", b""])
+def test_a_ray_address_where_another_service_answers_is_refused_at_once(answer):
+    """An address where any service accepted a connection passed, and ray.init retried it for
+    minutes (the dashboard's port 8265, the client's 10001 without ray://)."""
+    pytest.importorskip("ray")
+    from mfsgen.runner.executors.ray import _reach_head
+
+    with socket.socket() as server:
+        server.bind(("", 0))  # Ray resolves 127.0.0.1 to this machine's address
+        server.listen()
+        threading.Thread(target=_answer_once, args=(server, answer), daemon=True).start()
+        head = f"127.0.0.1:{server.getsockname()[1]}"
+        with pytest.raises(ConnectionError, match=f"the service at .*{head}.* is no Ray head \\(it answers no gRPC\\)"):
+            _reach_head(head)
 
 
 @needs_proc

@@ -181,7 +181,8 @@ def _init(ray: Any, address: str, cpus: int | None) -> None:
 def _reach_head(address: str) -> None:
     """Raise ConnectionError unless the head that ``ray.init(address)`` would join (``auto``
     resolved as Ray does), or its Ray Client server (``ray://host[:port]``), accepts a TCP
-    connection within HEAD_CONNECT_SECONDS; ``local`` has nothing to reach."""
+    connection within HEAD_CONNECT_SECONDS and answers as a gRPC server does; ``local`` has
+    nothing to reach."""
     address = _as_ray_reads(address)
     what = "Ray head"
     if address.startswith(CLIENT):  # Ray Client waited 30 s for a server that is not there, and warned
@@ -197,10 +198,36 @@ def _reach_head(address: str) -> None:
     if head is None:
         return
     host, _, port = head.rpartition(":")
+    where = head if head in address else f"{head} ({address}, as Ray resolves it)"
     try:
-        socket.create_connection((host.strip("[]"), int(port)), timeout=HEAD_CONNECT_SECONDS).close()
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=HEAD_CONNECT_SECONDS) as connection:
+            speaks_grpc = os.environ.get("RAY_USE_TLS", "0").lower() in ("1", "true") or _answers_http2(connection)
     except OSError as error:
-        raise ConnectionError(f"no {what} answers at {head} ({error})") from error
+        raise ConnectionError(f"no {what} answers at {where} ({error})") from error
+    if not speaks_grpc:
+        raise ConnectionError(
+            f"the service at {where} is no {what} (it answers no gRPC): another port of the head's, such as the "
+            "dashboard's (8265), or another service's"
+        )
+
+
+# A gRPC server (Ray's GCS, its Ray Client server) answers HTTP/2's client preface with a SETTINGS
+# frame; a service that accepts the connection and is none of them made ray.init retry for minutes.
+_HTTP2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+_SETTINGS_FRAME = 0x04
+
+
+def _answers_http2(connection: socket.socket) -> bool:
+    """Whether the server at ``connection`` answers HTTP/2's client preface with a SETTINGS frame
+    (its first frame header: 9 bytes, the type the fourth) within the connection's timeout."""
+    connection.sendall(_HTTP2_PREFACE)
+    header = b""
+    try:
+        while len(header) < 9 and (chunk := connection.recv(9 - len(header))):
+            header += chunk
+    except TimeoutError:
+        return False
+    return len(header) == 9 and header[3] == _SETTINGS_FRAME
 
 
 class RayExecutor(Executor[R]):
