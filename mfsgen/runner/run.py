@@ -462,14 +462,29 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     prepared = Prepared(context, resources, services, datasets)
     for shard in range(math.ceil(len(inputs) / context.samples_per_shard)):
         stats = shard_is_complete(context, shard)
-        if stats is None or (retry_failed and stats.failed):
-            prepared.tasks.append(ShardTask(shard, redo="all" if stats is None else "failed"))
-        else:
+        if stats is not None and not (retry_failed and stats.failed):
             prepared.done.append(stats)
+        elif stats is not None or (retry_failed and _rewrite_began(context, shard)):
+            prepared.tasks.append(ShardTask(shard, redo="failed"))
+        else:
+            prepared.tasks.append(ShardTask(shard, redo="all"))
     log.info(
         "%d shards: %d complete, %d to do", len(prepared.tasks) + len(prepared.done), len(prepared.done), len(prepared.tasks)
     )
     return prepared
+
+
+def _rewrite_began(context: RunContext, shard: int) -> bool:
+    """Whether the shard, without its marker, still has a parquet of one row per input of its range
+    that matches its digest: a --retry-failed killed while it rewrote the shard (which removes the
+    marker first). Its intact samples are copied then, as the killed task began to, not made
+    anew: made again, a good sample may draw a background that the retry has made readable."""
+    try:
+        table = index_stage.read_table(context.layout.shard_index(shard), store=context.layout.storage)
+    except (OSError, ValueError, pa.ArrowException):
+        return False
+    start, stop = context.identity(shard).range
+    return index_stage.digest_problem(table) is None and sorted(table.column("index").to_pylist()) == list(range(start, stop))
 
 
 def shard_is_complete(context: RunContext, shard: int) -> ShardStats | None:

@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -191,6 +192,32 @@ def test_retry_failed_redoes_only_the_failed_rows(tmp_path):
     after = member_digests(tmp_path / "out")
     assert {k: v for k, v in after.items() if not k.startswith("000000001.")} == before
     assert {f"000000001.{f}" for f in FIELDS} <= set(after)
+
+
+def test_a_retry_failed_killed_while_it_rewrites_a_shard_resumes_to_the_uninterrupted_bytes(tmp_path, monkeypatch):
+    """Killed mid-shard, the retry left the shard without its marker, and the resume made every
+    sample of it anew: good samples that had drawn the unreadable file as a background drew it now."""
+    from mfsgen.runner import shard as shard_module
+
+    folder = tmp_path / "photos"
+    write_photos(folder, 6)
+    good = (folder / "photo_02.jpg").read_bytes()
+    (folder / "photo_02.jpg").write_bytes(b"truncated")
+    manifest = make_manifest([{"path": str(folder)}], tmp_path / "out", executor={"backend": "sequential"})
+    assert run(manifest, progress=False)["failed"] == 1
+    (folder / "photo_02.jpg").write_bytes(good)
+    shutil.copytree(tmp_path / "out", tmp_path / "killed")
+    assert run(manifest, retry_failed=True, progress=False)["failed"] == 0  # uninterrupted
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt  # the marker is gone, the tar not yet rewritten
+
+    with monkeypatch.context() as patched:
+        patched.setattr(shard_module, "_write_batches", killed)
+        with pytest.raises(KeyboardInterrupt):
+            run(manifest, out_dir=tmp_path / "killed", retry_failed=True, progress=False)
+    assert run(manifest, out_dir=tmp_path / "killed", retry_failed=True, progress=False)["failed"] == 0
+    assert tar_bytes(tmp_path / "killed") == tar_bytes(tmp_path / "out")
 
 
 def test_limit_then_full_run(tmp_path):
