@@ -51,8 +51,8 @@ NO_PARALLAX_PX = 1.0
 FLAT_DEPTH = 0.05
 # Targets nearer in their top fifth than in their bottom fifth: none of the 80 photos' (the ground is
 # near the bottom of nearly every photograph); this share of a shard's first ones, and at least that
-# many, is near and far swapped.
-INVERTED_SHARE, FEWEST_INVERTED, INVERTED_PROBES = 0.75, 4, 32
+# many (two: the README's `--limit 2` trial), is near and far swapped.
+INVERTED_SHARE, FEWEST_INVERTED, INVERTED_PROBES = 0.75, 2, 32
 # Largest disparity / width: the paper's rule gives 0.20 (median; 0.35 at most) on the photos at
 # their sizes; above this a sample's right view is shifted by much of the image (small images
 # under a pixel rule), and a training crop of the default width is mostly padding.
@@ -164,6 +164,14 @@ def _disk_warnings(layout: OutputLayout, stats: ShardStats, remaining: int) -> l
     ]
 
 
+# What sets the samples' disparities: the synthesis's scale, or a disparity given as it is (the
+# ground_truth pipeline), which no synthesis setting scales.
+_CHECK_SCALE = (
+    "synthesis.max_disparity and synthesis.rule (for a disparity given as it is, depth.precomputed.scale: "
+    "a 16-bit KITTI-style PNG holds 256 d, scale 0.00390625)"
+)
+
+
 def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
     """A line when the shard's samples are mostly holes, have no parallax or flat disparity."""
     columns = ("hole_fraction", "disp_min", "disp_max", "width")
@@ -180,12 +188,12 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
         return [
             f"{where}: its right views are mostly holes (median hole fraction {holes:.2f}; the paper's settings "
             f"leave about 0.06), each mostly its background image: the median largest disparity is {largest:.0f} px "
-            f"in images of median width {width:.0f} px; check synthesis.max_disparity and synthesis.rule"
+            f"in images of median width {width:.0f} px; check {_CHECK_SCALE}"
         ]
     if largest < NO_PARALLAX_PX:
         return [
             f"{where}: its samples have no parallax (median largest disparity {largest:.2f} px, in images of "
-            f"median width {width:.0f} px): each right view is its left one; check synthesis.max_disparity and synthesis.rule"
+            f"median width {width:.0f} px): each right view is its left one; check {_CHECK_SCALE}"
         ]
     if spread < FLAT_DEPTH:
         return [

@@ -28,11 +28,11 @@ from tests.helpers.photos import write_photos
 SMALL = {"min_size": [64, 48], "max_long_side": 96}
 
 
-def small_run(folder, out, synthesis=None, samples_per_shard=4, depth=None):
+def small_run(folder, out, synthesis=None, samples_per_shard=4, depth=None, limit=None):
     raw = {"name": "t", "inputs": [{"path": str(folder)}], "output": {"dir": str(out), "samples_per_shard": samples_per_shard}}
     raw |= {"executor": {"backend": "sequential", "n_jobs": 1}, "images": SMALL, "synthesis": synthesis or {}}
     raw |= {"depth": depth or {}}
-    return run(manifest_module.validate(raw), progress=False)
+    return run(manifest_module.validate(raw), progress=False, limit=limit)
 
 
 @pytest.fixture(scope="module")
@@ -50,6 +50,7 @@ def test_a_disparity_range_above_the_images_width_is_named_after_the_first_shard
     small_run(photos, tmp_path / "out", {"max_disparity": [400.0, 500.0]})  # images 96 px wide
     [line] = first_shard_lines(caplog)
     assert "right views are mostly holes" in line and "median width 96 px" in line and "synthesis.max_disparity" in line
+    assert "depth.precomputed.scale" in line  # a KITTI-style map read without its 1/256 reads so too
 
 
 def test_a_range_of_fractions_of_a_pixel_is_named_as_no_parallax(photos, tmp_path, caplog):
@@ -251,6 +252,10 @@ def test_targets_nearer_at_the_top_are_named_as_near_and_far_swapped(photos, tmp
     small_run(photos, tmp_path / "out", {"max_disparity": [4.0, 12.0]}, depth=depth)
     [line] = first_shard_lines(caplog)
     assert "4 of its first 4 targets are nearer at the top than at the bottom" in line and "depth.spec.output_kind" in line
+    caplog.clear()
+    small_run(photos, tmp_path / "trial", {"max_disparity": [4.0, 12.0]}, depth=depth, limit=2)  # the README's trial
+    [line] = first_shard_lines(caplog)
+    assert "2 of its first 2 targets are nearer at the top" in line
 
 
 def test_a_first_shard_member_that_cannot_be_read_is_no_error_of_the_warnings(photos, tmp_path):
