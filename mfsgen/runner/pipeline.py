@@ -196,6 +196,16 @@ def _merge(base: Mapping[str, Any], override: Mapping[str, Any]) -> dict[str, An
     return out
 
 
+def _assign(values: Mapping[str, Any], path: Sequence[str], value: Any) -> dict[str, Any]:
+    """``values`` with the key at ``path`` set to ``value`` (it replaces what was there; the
+    mappings on the way keep their other keys, one that is not a mapping yet becomes one)."""
+    out = dict(values)
+    head, *rest = path
+    inner = out.get(head)
+    out[head] = _assign(inner if isinstance(inner, Mapping) else {}, rest, value) if rest else value
+    return out
+
+
 def _apply_sections(
     steps: list[tuple[str, dict[str, Any]]],
     sections: Mapping[str, Any],
@@ -224,14 +234,18 @@ def _apply_sections(
     return steps
 
 
-def parse_assignment(text: str) -> tuple[str, str, Any]:
-    """``synthesis.fill=black`` → ("synthesis", "fill", "black"); the value is read as YAML."""
+def parse_assignment(text: str) -> tuple[str, tuple[str, ...], Any]:
+    """``synthesis.fill=black`` → ("synthesis", ("fill",), "black"), ``depth.precomputed.scale=0.5``
+    → ("depth", ("precomputed", "scale"), 0.5) (a key of a mapping setting); the value is read as YAML."""
     key, sep, value = text.partition("=")
-    section, dot, name = key.strip().partition(".")
-    if not sep or not dot or not name or "." in name:
-        raise SettingsError(f"--set {text!r}: expected STEP.SETTING=VALUE, e.g. synthesis.fill=black")
+    section, *path = key.strip().split(".")
+    if not sep or not path or not all(path):
+        raise SettingsError(
+            f"--set {text!r}: expected STEP.SETTING=VALUE, e.g. synthesis.fill=black (STEP.SETTING.KEY=VALUE "
+            "for one key of a mapping, e.g. depth.precomputed.scale=0.00390625)"
+        )
     try:  # a manifest's checks: a value of nested aliases would take hours to check as a setting
-        return section, name, load_yaml(value, "--set")
+        return section, tuple(path), load_yaml(value, "--set")
     except YamlError as error:
         cause = error.__cause__
         if not isinstance(cause, yaml.YAMLError):
@@ -313,7 +327,7 @@ def resolve(
     except (PipelineError, UnknownStep) as error:
         raise SettingsError(str(error)) from error
     for text in assignments:
-        section, name, value = parse_assignment(text)
+        section, path, value = parse_assignment(text)
         if section not in sections:
             manifest_only = (
                 f"; {section} is a manifest section, not a step's: set it in the manifest (--n-jobs and --out for the usual two)"
@@ -324,7 +338,7 @@ def resolve(
                 f"--set {text!r}: {section!r} is not a step of pipeline {pipeline.name} ({', '.join(sections)}){manifest_only}"
             )
         i = sections.index(section)
-        merged[i] = (merged[i][0], {**merged[i][1], name: value})
+        merged[i] = (merged[i][0], _assign(merged[i][1], path, value))
     steps = _typed_steps(pipeline, merged, permission)
     check_order(steps, pipeline.name)
     return steps

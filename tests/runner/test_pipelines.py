@@ -75,6 +75,18 @@ def test_overrides_apply_in_order_pipeline_then_section_then_set():
     assert synthesis.rule == "width" and synthesis.max_disparity == (0.05, 0.1)
 
 
+def test_set_reaches_one_key_of_a_mapping_setting():
+    """--set depth.precomputed.scale=... said "expected STEP.SETTING=VALUE"; the mapping's other keys stay."""
+    raw = manifest(
+        Path("in"), Path("out"), pipeline="ground_truth", depth={"precomputed": {"pattern": "{stem}.png", "kind": "disparity"}}
+    )
+    depth = manifest_module.validate(raw, assignments=["depth.precomputed.scale=0.00390625"]).as_dict()["depth"]
+    given = {key: depth["precomputed"][key] for key in ("pattern", "kind", "scale")}
+    assert given == {"pattern": "{stem}.png", "kind": "disparity", "scale": 0.00390625}
+    with pytest.raises(manifest_module.ManifestError, match="depth.precomputed.scale=0.00390625\\) "):
+        manifest_module.validate(raw, assignments=["depth.precomputed..scale=1"])
+
+
 @pytest.mark.parametrize(
     ("assignment", "message"),
     [
