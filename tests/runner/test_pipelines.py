@@ -83,7 +83,7 @@ def test_set_reaches_one_key_of_a_mapping_setting():
     depth = manifest_module.validate(raw, assignments=["depth.precomputed.scale=0.00390625"]).as_dict()["depth"]
     given = {key: depth["precomputed"][key] for key in ("pattern", "kind", "scale")}
     assert given == {"pattern": "{stem}.png", "kind": "disparity", "scale": 0.00390625}
-    with pytest.raises(manifest_module.ManifestError, match="depth.precomputed.scale=0.00390625\\) "):
+    with pytest.raises(manifest_module.ManifestError, match=r"e.g. depth.precomputed.scale=0.00390625\)$"):
         manifest_module.validate(raw, assignments=["depth.precomputed..scale=1"])
 
 
