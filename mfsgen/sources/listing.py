@@ -391,6 +391,11 @@ def _missing_hint(entry: str) -> str:
     return ""
 
 
+def _where_looked(entry: str, root: Path) -> str:
+    """Where a local list's relative entry was looked for (" at ..."), else ""."""
+    return "" if os.path.isabs(entry) else f" at {root / entry} (a list's relative entries start at its root)"
+
+
 def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAULT) -> list[InputImage]:
     """All input images of a manifest's ``inputs``, in stable order, duplicates removed; remote
     sources are read with ``store`` (the run's storage options).
@@ -424,7 +429,7 @@ def list_inputs(sources: Sequence[Mapping[str, Any]], *, store: Storage = DEFAUL
             seen.add(resolved)
             image_root, relative, code, detail = _local_image(entry, resolved, root, real_root, from_list)
             if code == "list.missing" and from_list:
-                detail = f"{detail}{_missing_hint(entry)}"
+                detail = f"{detail}{_missing_hint(entry) or _where_looked(entry, root)}"
                 relative = entry if _URL.match(entry) else relative  # as written, not with its '//' made '/'
             images.append(InputImage(len(images), str(image_root), relative, dataset, detail, code))
     return images

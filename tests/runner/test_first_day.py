@@ -181,7 +181,8 @@ def test_validate_counts_the_inputs_without_reading_an_image(tmp_path):
     assert f"# inputs[0] {tmp_path / 'photos'}: 3 images\n" in result.stdout
     assert (
         f"# inputs[1] {listing}: 1 images, 2 ruled out by listing (list.missing 1, list.escapes_root 1); "
-        "first ruled out: 'missing.jpg', file not found\n"
+        f"first ruled out: 'missing.jpg', file not found at {tmp_path / 'photos' / 'missing.jpg'} "
+        "(a list's relative entries start at its root)\n"
     ) in result.stdout
 
 
@@ -412,7 +413,11 @@ def test_a_list_entry_written_as_windows_or_a_browser_writes_it_says_why_it_is_m
     listing.write_bytes(f"\ufeff# exported on Windows\r\n{entry}  \r\n\r\nmissing.jpg\r\n".encode())
     named, plain = list_inputs([{"path": str(listing)}])
     assert (named.source, named.error_code, named.error) == (entry, "list.missing", f"file not found; {hint}")
-    assert (plain.error_code, plain.error) == ("list.missing", "file not found")
+    where = tmp_path / "lists" / "missing.jpg"
+    assert (plain.error_code, plain.error) == (
+        "list.missing",
+        f"file not found at {where} (a list's relative entries start at its root)",
+    )
     result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", [{"path": str(listing)}], tmp_path / "out")))
     assert result.exit_code == 1 and error_lines(result) == [
         f"mfsgen: error: {tmp_path / 'm.yaml'}: inputs[0]: every one of its 2 entries fails before any image is "

@@ -62,7 +62,10 @@ def test_list_entries_get_codes(tmp_path):
     listing.write_text("sub\nmissing.jpg\n../outside.jpg\n")
     folder, missing, outside = list_inputs([{"path": str(listing)}])
     assert (folder.error_code, folder.error) == ("list.is_folder", "is a folder, not an image file")
-    assert (missing.error_code, missing.error) == ("list.missing", "file not found")
+    assert (missing.error_code, missing.error) == (
+        "list.missing",
+        f"file not found at {missing.root}/missing.jpg (a list's relative entries start at its root)",
+    )
     assert outside.error_code == "list.escapes_root" and "escapes its root" in outside.error
 
 
