@@ -51,6 +51,9 @@ from mfsgen.common.atomic import atomic_write_bytes, open_folder
 from mfsgen.common.confined import NotAFileError, open_regular
 
 _LOCAL_PROTOCOLS = (None, "file", "local")
+# The largest record (JSON, YAML) a folder's reader takes: a run's summary of 600,000 inputs is a
+# few MB; a sparse file of gigabytes (no disk) was read whole, twice its size in memory.
+RECORD_LIMIT = 256 * 2**20
 # fsspec's chaining: ``proto::...`` or ``proto://path::...`` (not an IPv6 host, ``http://[::1]/``)
 _CHAINED_URL = re.compile(r"[A-Za-z][A-Za-z0-9+.-]*(://[^\s\[\]]*?)?::")
 
@@ -257,8 +260,9 @@ class Storage:
             raise FileTooLargeError(f"{url} holds more than {limit} bytes")
         return bytes(data)
 
-    def read_text(self, url: str | os.PathLike[str]) -> str:
-        return self.read_bytes(url).decode()
+    def read_text(self, url: str | os.PathLike[str], limit: int = RECORD_LIMIT) -> str:
+        """A record's text (an output folder's JSON and YAML), FileTooLargeError above ``limit`` bytes."""
+        return self.read_bytes(url, limit).decode()
 
     @_names_url
     def put_bytes(self, url: str | os.PathLike[str], data: bytes) -> None:

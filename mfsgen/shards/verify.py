@@ -188,11 +188,20 @@ def _walk(handle: Any, size: int, tar: str) -> tuple[dict[int, tuple[str, int]],
             problems.append(Problem("bad_tar", f"the padding after {info.name} is not zeros", tar=tar, offset=end))
 
 
+# tarfile pads an archive to a multiple of 20 blocks: what follows the end marker is at most that.
+_RECORD = 20 * BLOCK
+
+
 def _check_end(handle: Any, position: int, size: int, tar: str) -> list[Problem]:
     """The end of a tar from its first zero block at `position`: a second zero block, then zeros
-    to the end of the file (tarfile pads the archive to a multiple of 20 blocks)."""
+    to the end of the file, the record's padding (a longer tail is not mfsgen's: a sparse file of
+    gigabytes of zeros, read whole before, took its size in memory)."""
+    if size - position > 2 * BLOCK + _RECORD:
+        return [
+            Problem("bad_tar", f"{size - position} bytes after its last member, more than a tar's end", tar=tar, offset=position)
+        ]
     handle.seek(position)
-    tail = handle.read(size - position)  # two blocks and the record's padding: at most 10 KiB as mfsgen writes
+    tail = handle.read(size - position)
     if len(tail) < 2 * BLOCK:
         return [Problem("bad_tar", "the end-of-archive marker is not two zero blocks", tar=tar, offset=position)]
     if tail.strip(b"\0"):

@@ -326,3 +326,20 @@ def test_a_target_outside_its_row_s_range_disagrees_with_it(planted, problem):
     assert (
         verify_module._range_mismatch({"disp_min": float("nan"), "disp_max": float("nan")}, disparity) == []
     )  # a map with holes
+
+
+def test_a_tar_with_a_long_tail_of_zeros_is_refused_unread(out):
+    """A shard made a sparse file of gigabytes of zeros (no disk) was read whole by verify."""
+    tar = out / "shards" / "000000.tar"
+    with open(tar, "r+b") as handle:
+        handle.truncate(tar.stat().st_size + 64 * 2**20)
+    problems = [p.detail for p in verify_output(out).problems if p.kind == "bad_tar"]
+    assert any("bytes after its last member, more than a tar's end" in detail for detail in problems), problems
+
+
+def test_a_record_of_gigabytes_is_refused_unread(out):
+    """run.json made a sparse file of gigabytes (no disk) was read whole: 8.6 GB for 4 GiB."""
+    with open(out / "run.json", "r+b") as handle:
+        handle.truncate(300 * 2**20)
+    problems = [p.detail for p in verify_output(out).problems]
+    assert any("holds more than 268435456 bytes" in detail for detail in problems), problems
