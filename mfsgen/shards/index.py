@@ -279,7 +279,10 @@ def read_parquet(
     `SCHEMA`, read as nulls). ValueError for a column of an Arrow extension type (`_extension_name`),
     and for a file that would decode to far more than its size (`check_decoded_size`)."""
     source = pa.BufferReader(store.read_bytes(path))  # locally too: a FIFO is refused, not waited on
-    file = pq.ParquetFile(source)
+    try:
+        file = pq.ParquetFile(source)
+    except pa.ArrowInvalid as error:  # its words alone name no file
+        raise pa.ArrowInvalid(f"{path} is no parquet file: {error}") from None
     check_decoded_size(source, file, str(path), schema)
     metadata = file.metadata
     if schema is None and columns is None and metadata.num_row_groups == 1 and metadata.num_rows <= SCAN_BATCH_ROWS:

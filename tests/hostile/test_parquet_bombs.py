@@ -22,6 +22,7 @@ from mfsgen.common.parquet_size import MIN_ALLOWED_BYTES
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.shards.index import read_parquet, read_table
 from mfsgen.sources.listing import IngestError, list_inputs
+from tests.helpers.shards import build_output
 from tests.hostile.test_links import finished  # noqa: F401  (a fixture)
 
 REFUSED = "a parquet bomb repeats them): refused"
@@ -115,3 +116,12 @@ def test_a_parquet_input_list_with_lists_of_texts_is_read(tmp_path):
     pq.write_table(pa.table({"path": [f"{i}.jpg" for i in range(rows)], "tags": tags}), tmp_path / "list.parquet")
     images = list_inputs([{"path": str(tmp_path / "list.parquet")}])
     assert len(images) == rows and images[0].error_code == "list.missing"
+
+
+def test_an_index_that_is_no_parquet_file_is_named(tmp_path):
+    """A sparse index.parquet of zeros ended open_dataset in pyarrow's words alone, naming no file."""
+    built = build_output(tmp_path / "out", n=1)
+    with open(built.root / "index.parquet", "r+b") as handle:
+        handle.truncate(2**20)
+    with pytest.raises(pa.ArrowInvalid, match=f"{built.root / 'index.parquet'} is no parquet file: "):
+        open_dataset(built.root)
