@@ -440,7 +440,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         storage=run_plan.storage,
     )
     for purpose, folder in run_plan.shared_caches.items():
-        safety.check_shared_cache(folder, purpose)
+        safety.check_shared_cache(folder, purpose, run_plan.out)
     services = start_up(run_plan, resources)
     problem = models_problem(recorded, resources.model_digests)
     if problem is not None:

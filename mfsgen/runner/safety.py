@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from mfsgen.common import storage
-from mfsgen.common.confined import describe_links, links_below
+from mfsgen.common.confined import describe_links, linked_part, links_below
 from mfsgen.common.jsonio import load_json
 from mfsgen.runner.errors import RunError
 from mfsgen.shards.layout import CARD, LOCK, RUN_FOLDERS, WORKER_PROBE_PREFIX, OutputLayout, is_temporary, is_written
@@ -231,12 +231,19 @@ def check_links(layout: OutputLayout) -> None:
         raise UnsafeOutputError(found[0])
 
 
-def check_shared_cache(cache_dir: str, purpose: str) -> None:
+def check_shared_cache(cache_dir: str, purpose: str, out: str) -> None:
     """Raise UnsafeOutputError when a cache shared by runs (local; ``depth.cache_dir`` for the
     ``depth`` purpose) holds a symbolic link where a run writes (its ``xx/`` folders and maps):
-    the folder itself may be reached through a link, nothing below it."""
+    the folder itself may be reached through a link, nothing below it, unless it lies inside the
+    output folder ``out``, which a run writes into through no link (every image failed there)."""
     if not storage.is_local(cache_dir):
         return
+    inside = storage.relative_to(storage.absolute(cache_dir), storage.absolute(out)) if storage.is_local(out) else None
+    if inside and (link := linked_part(storage.local_path(out), inside)) is not None:
+        raise UnsafeOutputError(
+            f"the {purpose} cache {cache_dir} lies in the output folder through the symbolic link {link}: a run writes "
+            "into its output folder through none; name the folder it leads to, or remove the link"
+        )
     root = storage.local_path(cache_dir)
     found = links_below(root, sorted(entry.name for entry in root.iterdir())) if root.is_dir() else []
     if found:

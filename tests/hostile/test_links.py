@@ -20,6 +20,7 @@ from mfsgen.depth.zoo import download
 from mfsgen.loaders.export import ExportError, export
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import RunError, locked_output, run
+from mfsgen.runner.safety import UnsafeOutputError
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.writer import ShardWriter
 from tests.helpers.onnx_models import make_stereo_like
@@ -330,3 +331,19 @@ def test_a_folder_at_a_file_name_a_run_writes_is_refused_never_emptied(tmp_path)
     assert result.exit_code == 1 and "Traceback" not in result.output, result.output
     assert f"{folder} is a folder, not a file: mfsgen deletes only the file it wrote there" in result.stderr
     assert (folder / "notes.txt").read_bytes() == USERS
+
+
+def test_a_depth_cache_inside_out_through_a_link_is_refused_before_any_image(tmp_path):
+    """Every image failed as depth.unexpected (a LinkedFileError traceback each): the run writes
+    into its output folder through no link, so it says so once, first."""
+    out, elsewhere = tmp_path / "out", tmp_path / "elsewhere"
+    out.mkdir()
+    elsewhere.mkdir()
+    (out / "cachelink").symlink_to(elsewhere)
+    raw = _raw(tmp_path, out)
+    raw["depth"] |= {"cache": True, "cache_dir": str(out / "cachelink")}
+    with pytest.raises(
+        UnsafeOutputError, match=f"the depth cache {out / 'cachelink'} lies in the output folder through the symbolic link"
+    ):
+        run(manifest_module.validate(raw), progress=False)
+    assert not list(elsewhere.iterdir())
