@@ -57,7 +57,7 @@ from mfsgen.shards.curation import (
 )
 from mfsgen.shards.layout import LOCK, OutputLayout, is_temporary, is_written, sample_key
 from mfsgen.shards.members import EncodeOptions, decode_member, member
-from mfsgen.shards.records import read_stats, summary_counts
+from mfsgen.shards.records import read_stats, record_problems, summary_counts
 from mfsgen.shards.stats import ShardStats
 from mfsgen.shards.writer import ShardWriter
 
@@ -114,7 +114,8 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
     for folder in folders:
         layout = OutputLayout(folder, store)
         dataset = open_dataset(folder, status=None, storage_options=store.options(folder))
-        stats = [read_stats(layout, int(shard)) for shard in sorted(set(dataset.index["shard"].to_pylist()))]
+        numbers = [int(shard) for shard in sorted(set(dataset.index["shard"].to_pylist()))]
+        stats = [read_stats(layout, shard) for shard in numbers]
         named = {_run_of(entry) for entry in stats}
         runs = {run for run in named if run is not None}
         if None in named:
@@ -124,6 +125,10 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
             )
         if len(runs) > 1:
             raise MergeError(f"{folder} holds the shards of several runs: run `mfsgen verify {folder}`")
+        for shard, entry in zip(numbers, stats, strict=True):  # the merged records are the parts', shifted
+            problems = record_problems(layout, shard, entry or {})
+            if problems:
+                raise MergeError(f"{folder}: shard {shard}: {'; '.join(problems)}: run `mfsgen verify {folder}`")
         fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
         _check_depth_cache(folder, dataset.index["depth_cache"].to_pylist())
         curation = _curation_of(folder, layout, dataset.index)

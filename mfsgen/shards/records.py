@@ -120,21 +120,26 @@ def complete_shard(layout: OutputLayout, shard: int, identity: Mapping[str, Any]
     stats = read_stats(layout, shard)
     if stats is None or any(stats.get(key) != value for key, value in identity.items()):
         return None
+    problems = record_problems(layout, shard, stats)
+    if problems:
+        log.warning("shard %d is made again: %s", shard, "; ".join(problems))
+        return None
+    return stats
+
+
+def record_problems(layout: OutputLayout, shard: int, stats: Mapping[str, Any]) -> list[str]:
+    """What is wrong with shard `shard` whose stats are ``stats``: its parquet does not read or
+    match its digest, or `shard_problems`. Empty when its records agree."""
     try:
-        tar_bytes = layout.storage.size(layout.shard_tar(shard))
+        tar_bytes: int | None = layout.storage.size(layout.shard_tar(shard))
     except OSError:
         tar_bytes = None
     try:
         table = index_stage.read_table(layout.shard_index(shard), store=layout.storage)
     except (OSError, pa.ArrowException) as error:
-        log.warning("shard %d is made again: its parquet does not read (%s)", shard, error)
-        return None
+        return [f"its parquet does not read ({error})"]
     digest = index_stage.digest_problem(table)
-    problems = shard_problems(layout, shard, stats, table, tar_bytes) + ([] if digest is None else [f"its parquet: {digest}"])
-    if problems:
-        log.warning("shard %d is made again: %s", shard, "; ".join(problems))
-        return None
-    return stats
+    return shard_problems(layout, shard, stats, table, tar_bytes) + ([] if digest is None else [f"its parquet: {digest}"])
 
 
 def depth_cache_folders(layout: OutputLayout) -> tuple[str | None, ...]:

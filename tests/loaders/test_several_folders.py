@@ -162,6 +162,18 @@ def test_merge_refuses_shard_stats_that_name_no_run_in_one_line(parts, tmp_path,
     assert not (tmp_path / "merged").exists()
 
 
+def test_merge_refuses_a_part_whose_shard_records_disagree(parts, tmp_path):
+    """A part that fails verify (its stats' range of 5 inputs for a shard of 2 rows) was merged,
+    exit 0, and the merged folder failed verify too."""
+    edited = tmp_path / "edited"
+    shutil.copytree(parts[0].parent, edited)
+    path = edited / "out" / "shards" / "000000_stats.json"
+    path.write_text(json.dumps(json.loads(path.read_text()) | {"range": [0, 5]}))
+    with pytest.raises(MergeError, match="shard 0: its parquet does not hold one row per input of the range its stats record"):
+        merge([edited / "out", parts[1]], tmp_path / "merged")
+    assert not (tmp_path / "merged").exists()
+
+
 def test_merging_again_into_a_merge_cut_short_writes_what_an_uninterrupted_merge_writes(parts, tmp_path):
     """A kill leaves MERGED with shards, the temporary of the shard it was writing and no index
     (planted here: the files a kill between two writes leaves); the same merge again removes them
