@@ -63,6 +63,12 @@ WIDE_DISPARITY = 0.4
 SPIKED_DEPTH = 0.5
 
 
+# Width of a sample / its input's: images.min_size grows an input smaller than the crop (up to
+# images.max_upscale; the demo's photos by 1.0-1.35); a shard's median input grown more than this
+# is a whole run of blown-up images.
+UPSCALED = 1.4
+
+
 # More shards than this are more files than a folder should hold (three per shard in OUT/shards), and a
 # resume reads every shard's parquet before starting.
 MANY_SHARDS = 100_000
@@ -200,7 +206,22 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
             f"{where}: its depth maps are flat (median disparity range {100 * spread:.1f} % of the largest): each right view "
             "is its left one shifted as a whole; check depth.spec (normalisation, output_kind) or depth.precomputed"
         ]
-    return _scale_warnings(rows, where) or _inverted_warnings(layout, shard, where)
+    return _scale_warnings(rows, where) or _upscale_warnings(layout, shard, where) or _inverted_warnings(layout, shard, where)
+
+
+def _upscale_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
+    """A line when the shard's median sample is its input upscaled by more than `UPSCALED` (an
+    ``images.min_size`` written height first, [320, 608], blew every landscape photo up 1.52x)."""
+    columns = ["status", "width", "orig_width"]
+    rows = index_stage.read_parquet(layout.shard_index(shard), columns=columns, store=layout.storage)
+    ok = rows.filter(pc.equal(rows["status"], "ok")).drop_null()
+    factors = [w / o for w, o in zip(ok["width"].to_pylist(), ok["orig_width"].to_pylist(), strict=True) if o]
+    if not factors or (factor := statistics.median(factors)) <= UPSCALED:
+        return []
+    return [
+        f"{where}: its median sample is its input upscaled {factor:.2f}x (no detail the input lacks, {factor**2:.1f}x the "
+        "pixels to store): images.min_size is [width, height], the training crop's; check it, or keep the images' size"
+    ]
 
 
 def _inverted_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:

@@ -53,6 +53,22 @@ def test_a_disparity_range_above_the_images_width_is_named_after_the_first_shard
     assert "depth.precomputed.scale" in line  # a KITTI-style map read without its 1/256 reads so too
 
 
+def test_inputs_upscaled_by_a_min_size_written_height_first_are_named(tmp_path, caplog):
+    """images.min_size [320, 608] (the loader's crop order) blew every 640x400 photo up 1.52x, silently."""
+    write_photos(tmp_path / "photos", 2)  # 640 x 400
+    raw = {"name": "t", "inputs": [{"path": str(tmp_path / "photos")}], "output": {"dir": str(tmp_path / "out")}}
+    raw |= {"executor": {"backend": "sequential"}, "images": {"min_size": [320, 608]}}
+    run(manifest_module.validate(raw), progress=False)
+    [line] = first_shard_lines(caplog)
+    assert "its median sample is its input upscaled 1.52x" in line and "images.min_size is [width, height]" in line
+    caplog.clear()
+    run(
+        manifest_module.validate(raw | {"images": {"min_size": [608, 320]}, "output": {"dir": str(tmp_path / "right")}}),
+        progress=False,
+    )
+    assert not first_shard_lines(caplog)
+
+
 def test_a_range_of_fractions_of_a_pixel_is_named_as_no_parallax(photos, tmp_path, caplog):
     small_run(photos, tmp_path / "out", {"rule": "width", "max_disparity": [0.001, 0.002]})  # 0.1-0.2 px
     [line] = first_shard_lines(caplog)
