@@ -61,7 +61,9 @@ def test_lists_deduplicate_and_keep_bad_paths_as_failures(tmp_path):
     assert [i.source for i in images] == ["a.jpg", "../outside.jpg", "missing.jpg"]
     assert images[0].error is None
     assert "escapes its root" in images[1].error
-    assert images[2].error == "file not found"
+    assert (
+        images[2].error == f"file not found at {tmp_path / 'img' / 'missing.jpg'} (a list's relative entries start at its root)"
+    )
 
 
 def test_csv_and_parquet_lists(tmp_path):
