@@ -16,6 +16,7 @@ import numpy as np
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.codecs import encode_png
 from mfsgen.common.confined import check_inside
+from mfsgen.common.failures import UsageError
 from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import SOURCE_BASELINE, member
@@ -147,7 +148,7 @@ def write_preview(
     layout = OutputLayout(str(out_dir))
     problem = layout.figure_problem(output, layout.preview_figure, "the sheet")
     if problem is not None:
-        raise ValueError(f"mfsgen preview --output {output}: {problem}; choose another with -o")
+        raise UsageError(f"mfsgen preview --output {output}: {problem}")
     check_inside(output.parent, [output.name], "mfsgen preview --output")
     dataset = open_dataset(out_dir, storage_options=storage_options)
     if len(dataset) == 0:

@@ -233,10 +233,10 @@ def stats_lines(
     figure = str(output) if output is not None else layout.stats_figure
     # the default figure lies in OUT: a link planted at its name is refused as one at --output is
     local = output if output is not None else storage.local_path(figure) if layout.is_local else None
+    if local is not None and (problem := layout.figure_problem(local, layout.stats_figure)) is not None:
+        raise UsageError(f"mfsgen stats --output {figure}: {problem}")  # a name given wrongly
     try:
         if local is not None:
-            if (problem := layout.figure_problem(local, layout.stats_figure)) is not None:
-                raise ValueError(problem)
             check_inside(local.parent, [local.name], "mfsgen stats" + (" --output" if output is not None else ""))
     except (OSError, ValueError) as error:
         raise _unwritable(figure, error) from error

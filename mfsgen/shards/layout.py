@@ -294,12 +294,15 @@ class OutputLayout:
         command's own figure there, ``own`` (`stats_figure`, `preview_figure`: any other file
         there is one `mfsgen verify` reports as not written by mfsgen)."""
         if path.suffix.lower() != ".png":
-            return f"{noun} is a PNG; name it .png"
+            return f"{noun} is a PNG: name it {path.with_suffix('.png').name}"
         own_path = path.resolve() == storage.local_path(own).resolve() if self.is_local else True
         if own_path or not (self.storage.exists(self.index) or self.storage.exists(self.run_marker)):
             return None  # another folder's files are not mfsgen's to judge (its reader says what it is)
         if path.resolve().is_relative_to(storage.local_path(self.root).resolve()):
-            return f"it lies inside the output folder {self.root}, where `mfsgen verify` reports any file mfsgen does not write"
+            return (
+                f"it lies inside the output folder {self.root}, where `mfsgen verify` reports any file mfsgen does not "
+                "write: choose another with -o"
+            )
         return None
 
     def missing_index(self) -> str:

@@ -43,7 +43,7 @@ def test_preview_command_writes_a_png(tmp_path):
     missing = CliRunner().invoke(main, ["preview", str(tmp_path), "-o", str(tmp_path / "q.png")])
     assert missing.exit_code == 1 and "index.parquet" in missing.stderr
     jpeg = CliRunner().invoke(main, ["preview", str(built.root), "-o", str(tmp_path / "p.jpg")])
-    assert jpeg.exit_code == 1 and "the sheet is a PNG; name it .png" in jpeg.stderr and not (tmp_path / "p.jpg").exists()
+    assert jpeg.exit_code == 2 and "the sheet is a PNG: name it p.png\n" in jpeg.stderr and not (tmp_path / "p.jpg").exists()
 
 
 def test_columns_are_titled_and_the_colour_bar_spans_the_disparity_range():

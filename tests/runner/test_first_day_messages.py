@@ -91,8 +91,9 @@ def test_stats_writes_its_figure_into_the_output_folder(built):
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the folder's own file, not a stray one (this built folder lacks a run's other files)
     assert not [problem for problem in verify_output(built.root).problems if "stats.png" in problem.detail]
+    (built.root.parent / "a_file").write_text("")
     unwritable = CliRunner().invoke(
-        main, ["stats", str(built.root), "--no-pixels", "-o", str(built.root / "index.parquet" / "f.png")]
+        main, ["stats", str(built.root), "--no-pixels", "-o", str(built.root.parent / "a_file" / "f.png")]
     )
     assert unwritable.exit_code == 1 and "cannot write the figure" in unwritable.stderr
 
@@ -288,13 +289,14 @@ def test_a_keep_rule_on_scores_curate_has_not_written_says_so(built):
     [
         (("preview", "{out}", "-o", "{out}/p.png"), "it lies inside the output folder"),
         (("stats", "{out}", "--no-pixels", "-o", "{out}/shards/s.png"), "it lies inside the output folder"),
-        (("stats", "{out}", "--no-pixels", "-o", "{tmp}/s.jpg"), "the figure is a PNG; name it .png"),
+        (("stats", "{out}", "--no-pixels", "-o", "{tmp}/s.jpg"), "the figure is a PNG: name it s.png"),
     ],
 )
 def test_a_figure_inside_the_output_folder_or_misnamed_is_refused(built, tmp_path, command, expected):
+    """A usage error (exit 2), its remedy said once."""
     before = sorted(str(path) for path in built.root.rglob("*"))
-    line = _one_line(_invoke(*[part.format(out=built.root, tmp=tmp_path) for part in command]), 1)
-    assert expected in line and line.endswith("; choose another with -o")
+    line = _one_line(_invoke(*[part.format(out=built.root, tmp=tmp_path) for part in command]), 2)
+    assert expected in line and line.endswith(": choose another with -o" if "inside" in expected else "name it s.png")
     assert sorted(str(path) for path in built.root.rglob("*")) == before and not list(tmp_path.iterdir())
 
 
