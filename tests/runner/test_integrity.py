@@ -323,8 +323,6 @@ def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
     import os
     import signal
 
-    import psutil
-
     manifest, _, process = _parallel_run(tmp_path, "killed")
     _, workers = _workers_once_a_shard_is_done(process, tmp_path / "killed")
     os.kill(workers[0].pid, signal.SIGKILL)
@@ -335,14 +333,7 @@ def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
     interrupted, _, process = _parallel_run(tmp_path, "interrupted")
     children, _ = _workers_once_a_shard_is_done(process, tmp_path / "interrupted")
     os.killpg(process.pid, signal.SIGINT)  # a terminal's Ctrl-C: the CLI and every worker get it
-    _, stderr = process.communicate(timeout=60)
-    assert process.returncode == 130, stderr
-    assert stderr.strip().splitlines()[-1].startswith("mfsgen: error: interrupted"), stderr
-    assert "Traceback" not in stderr and "rerun the same command to resume" in stderr
-    _, alive = psutil.wait_procs(children, timeout=10)
-    for child in alive:
-        child.kill()
-    assert not alive
+    _stopped_cleanly(process, children, 130, "mfsgen: error: interrupted")
     resumed = mfsgen("run", str(interrupted), "--n-jobs", "1", "--no-progress")
     assert resumed.exit_code == 0, resumed.output
 
@@ -353,25 +344,31 @@ def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
         assert [r["index"] for r in index_rows(out)] == list(range(4))
 
 
+def _stopped_cleanly(process, children, code: int, last_line: str) -> None:
+    """The CLI run ``process`` ended with exit ``code``, its last line starting ``last_line``, no
+    traceback, and its worker processes ``children`` with it."""
+    import psutil
+
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == code, stderr
+    assert stderr.strip().splitlines()[-1].startswith(last_line), stderr
+    assert "Traceback" not in stderr and "rerun the same command to resume" in stderr
+    _, alive = psutil.wait_procs(children, timeout=10)
+    for child in alive:
+        child.kill()
+    assert not alive
+
+
 def test_a_sigterm_stops_a_run_as_ctrl_c_does_with_exit_143(tmp_path):
     """A scheduler's preemption (SLURM, Kubernetes) sends SIGTERM to the run's process: it printed
     nothing and exited -15. It stops as a Ctrl-C stops it (its workers too), and a rerun resumes."""
     import os
     import signal
 
-    import psutil
-
     manifest, _, process = _parallel_run(tmp_path, "terminated")
     children, _ = _workers_once_a_shard_is_done(process, tmp_path / "terminated")
     os.kill(process.pid, signal.SIGTERM)
-    _, stderr = process.communicate(timeout=60)
-    assert process.returncode == 143, stderr
-    assert stderr.strip().splitlines()[-1].startswith("mfsgen: error: terminated (SIGTERM)"), stderr
-    assert "Traceback" not in stderr and "rerun the same command to resume" in stderr
-    _, alive = psutil.wait_procs(children, timeout=10)
-    for child in alive:
-        child.kill()
-    assert not alive
+    _stopped_cleanly(process, children, 143, "mfsgen: error: terminated (SIGTERM)")
     assert mfsgen("run", str(manifest), "--n-jobs", "1", "--no-progress").exit_code == 0
 
 
