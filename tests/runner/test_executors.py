@@ -502,6 +502,7 @@ def test_a_dask_address_where_another_service_answers_is_one_line_in_bounded_tim
         with pytest.raises(ExecutorError, match=f"executor.address '{address}': cannot join a Dask scheduler: ") as refused:
             DaskExecutor(1, 1, WorkerSetup(os.getpid()), address).start()
     assert "\n" not in str(refused.value)  # whichever way distributed fails on it: within twice its connect timeout
+    assert service == "http" or "the service there speaks no Dask protocol" in str(refused.value)
 
 
 class LateWorkers(Executor):

@@ -44,8 +44,10 @@ def _join(client: Callable[[str], Any], address: str) -> Any:
         return joined.result(timeout=timeout)
     except TimeoutError:
         problem = f"no Dask scheduler answered within {timeout:g} s (the dashboard's port, or another service's?)"
-    except Exception as error:  # distributed's refusals are OSErrors; a service that is none, anything
-        problem = f"{type(error).__name__}: {' '.join(str(error).split())}"
+    except OSError as error:  # distributed's timeouts and refusals
+        problem = " ".join(str(error).split())
+    except Exception as error:  # a service that is none: its first bytes read as a message (a length of EiB)
+        problem = f"the service there speaks no Dask protocol ({type(error).__name__}: {' '.join(str(error).split())})"
     raise ExecutorError(f"executor.address {address!r}: cannot join a Dask scheduler: {problem}")
 
 
