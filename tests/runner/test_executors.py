@@ -700,3 +700,23 @@ def test_a_local_dask_cluster_takes_another_dashboard_port_without_a_warning(rec
             executor.stop()
     assert ":8787/" not in link
     assert not [w for w in recwarn if "already in use" in str(w.message)], [str(w.message) for w in recwarn]
+
+
+def test_ray_init_leaves_the_process_s_sigterm_handler_in_place():
+    """ray.init installs its core worker's SIGTERM handler (a C++ stack dump, exit 15), where a
+    preempted run of every other backend stops as a Ctrl-C stops it (exit 143)."""
+    from mfsgen.runner.executors.ray import _init
+
+    class FakeRay:
+        def init(self, **_: Any) -> None:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)  # as Ray's core worker does
+
+    def ours(number: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, ours)
+    try:
+        _init(FakeRay(), "local", 1)
+        assert signal.getsignal(signal.SIGTERM) is ours
+    finally:
+        signal.signal(signal.SIGTERM, previous)

@@ -17,7 +17,9 @@ from __future__ import annotations
 import itertools
 import logging
 import os
+import signal
 import socket
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -172,10 +174,16 @@ def _init(ray: Any, address: str, cpus: int | None) -> None:
     left in the cluster's log files (a run's terminal has mfsgen's lines), without the token note."""
     notes = logging.getLogger("ray._private.authentication.authentication_token_setup")
     notes.addFilter(_without_token_note)
+    # ray.init installs its core worker's SIGTERM handler (a C++ stack dump, exit 15): the process's
+    # own comes back, so that a preempted run stops as every other backend's does
+    main_thread = threading.current_thread() is threading.main_thread()
+    on_sigterm = signal.getsignal(signal.SIGTERM) if main_thread else None
     try:
         ray.init(address=address, num_cpus=cpus, include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
     finally:
         notes.removeFilter(_without_token_note)
+        if on_sigterm is not None:
+            signal.signal(signal.SIGTERM, on_sigterm)
 
 
 def _reach_head(address: str) -> None:
