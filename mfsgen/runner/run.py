@@ -537,6 +537,8 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
         for service in reversed(started):  # however the tasks ended
             service.stop(completed)
         executor.stop()  # what check_workers or a service connected before the executor's block (Ray)
+        if not completed and not executor.remote:  # its workers are gone: what they were writing is nobody's
+            safety.remove_temporaries(run_plan.layout)
 
 
 def finalise(run_plan: RunPlan, prepared: Prepared, results: list[ShardStats], seconds: float) -> dict[str, Any]:

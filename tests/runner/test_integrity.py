@@ -333,7 +333,7 @@ def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
     interrupted, _, process = _parallel_run(tmp_path, "interrupted")
     children, _ = _workers_once_a_shard_is_done(process, tmp_path / "interrupted")
     os.killpg(process.pid, signal.SIGINT)  # a terminal's Ctrl-C: the CLI and every worker get it
-    _stopped_cleanly(process, children, 130, "mfsgen: error: interrupted")
+    _stopped_cleanly(process, children, 130, "mfsgen: error: interrupted", tmp_path / "interrupted")
     resumed = mfsgen("run", str(interrupted), "--n-jobs", "1", "--no-progress")
     assert resumed.exit_code == 0, resumed.output
 
@@ -344,9 +344,9 @@ def test_a_killed_worker_costs_only_a_retry_and_ctrl_c_stops_cleanly(tmp_path):
         assert [r["index"] for r in index_rows(out)] == list(range(4))
 
 
-def _stopped_cleanly(process, children, code: int, last_line: str) -> None:
+def _stopped_cleanly(process, children, code: int, last_line: str, out: Path) -> None:
     """The CLI run ``process`` ended with exit ``code``, its last line starting ``last_line``, no
-    traceback, and its worker processes ``children`` with it."""
+    traceback, and its worker processes ``children`` with it, leaving no temporary in ``out``."""
     import psutil
 
     _, stderr = process.communicate(timeout=60)
@@ -357,6 +357,7 @@ def _stopped_cleanly(process, children, code: int, last_line: str) -> None:
     for child in alive:
         child.kill()
     assert not alive
+    assert not list((out / "shards").glob(".*.tmp-*"))  # the shards its workers were writing
 
 
 def test_a_sigterm_stops_a_run_as_ctrl_c_does_with_exit_143(tmp_path):
@@ -368,7 +369,7 @@ def test_a_sigterm_stops_a_run_as_ctrl_c_does_with_exit_143(tmp_path):
     manifest, _, process = _parallel_run(tmp_path, "terminated")
     children, _ = _workers_once_a_shard_is_done(process, tmp_path / "terminated")
     os.kill(process.pid, signal.SIGTERM)
-    _stopped_cleanly(process, children, 143, "mfsgen: error: terminated (SIGTERM)")
+    _stopped_cleanly(process, children, 143, "mfsgen: error: terminated (SIGTERM)", tmp_path / "terminated")
     assert mfsgen("run", str(manifest), "--n-jobs", "1", "--no-progress").exit_code == 0
 
 
