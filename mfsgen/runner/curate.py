@@ -241,7 +241,9 @@ class Curation:
         store = self.layout.storage
         table = index_stage.read_table(self.layout.shard_index(shard), store=store)
         current = content_digest(table)
-        if current in self.committed(shard, since=round_):
+        # what a later round committed, or staged and began to commit (killed before its marker):
+        # this round's records of the shard stay, that round finishes its own commit
+        if current in self.committed(shard, since=round_) | self.staged(shard, after=round_):
             for suffix in _STAGED:  # copies a curation killed after its commit's marker left
                 store.remove(self.layout.curate_file(round_, shard, suffix))
             return
@@ -274,9 +276,16 @@ class Curation:
         """The shard contents that round ``since`` and the later ones committed: only the rounds
         ``curate/`` holds a folder of are read (a folder named ``round99999999999`` is one more
         read, not a loop over every round below it)."""
-        rounds = [r for r in _rounds_on_disk(self.layout) if r >= since]
-        markers = (_read_json(self.layout.storage, self.layout.curate_file(r, shard, "_regenerated.json")) for r in rounds)
-        return {marker["sha256"] for marker in markers if marker is not None and "sha256" in marker}
+        return self._recorded(shard, [r for r in _rounds_on_disk(self.layout) if r >= since], "_regenerated.json", "sha256")
+
+    def staged(self, shard: int, after: int) -> set[str]:
+        """The shard contents that the rounds after ``after`` staged (their ``_staged.json``)."""
+        return self._recorded(shard, [r for r in _rounds_on_disk(self.layout) if r > after], "_staged.json", "result")
+
+    def _recorded(self, shard: int, rounds: Sequence[int], suffix: str, key: str) -> set[str]:
+        """The contents ``key`` names in the ``suffix`` markers of ``shard`` in ``rounds``."""
+        markers = (_read_json(self.layout.storage, self.layout.curate_file(r, shard, suffix)) for r in rounds)
+        return {marker[key] for marker in markers if isinstance(marker, dict) and isinstance(marker.get(key), str)}
 
     def commit(self, round_: int, shard: int, result: str) -> None:
         """Copy the staged files of ``shard`` over its own, then its marker; the staged copies go."""

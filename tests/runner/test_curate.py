@@ -152,6 +152,33 @@ def test_a_killed_curation_rerun_gives_the_same_bytes(made, scored, regenerated)
     assert tree(out) == tree(regenerated[0])
 
 
+def test_a_curation_killed_in_a_later_round_s_commit_keeps_the_earlier_round_s_records(made, scored, monkeypatch):
+    """Killed once round 2 had copied its files over a shard's, before its marker: the rerun's
+    round 1 took the shard for other content and deleted its own staged and regenerated records."""
+    from mfsgen.common.storage import Storage
+
+    settings = CurateSettings(
+        str(made[1]), max=min(r["curate_bad2"] for r in pq.read_table(scored / "index.parquet").to_pylist()) - 1e-6, rounds=2
+    )
+    uninterrupted = copy(made, "two_rounds")
+    curate(uninterrupted, settings, threads=1)
+    assert (uninterrupted / "curate/round2/000000_regenerated.json").exists()  # round 2 made a sample of shard 0 again
+    killed = copy(made, "two_rounds_killed")
+    put_bytes = Storage.put_bytes
+
+    def killed_before_the_marker(self: Storage, url: str, data: bytes) -> None:
+        if str(url).endswith("round2/000000_regenerated.json"):
+            raise KeyboardInterrupt
+        put_bytes(self, url, data)
+
+    with monkeypatch.context() as patched:
+        patched.setattr(Storage, "put_bytes", killed_before_the_marker)
+        with pytest.raises(KeyboardInterrupt):
+            curate(killed, settings, threads=1)
+    curate(killed, settings, threads=1)
+    assert tree(killed) == tree(uninterrupted)
+
+
 def test_ctrl_c_in_curate_says_how_to_resume_as_run_does(made, monkeypatch):
     from click.testing import CliRunner
 
