@@ -124,7 +124,7 @@ def arrange_views(
     if flip:
         order.reverse()
     views = [_mirrored(images[b]) if flip else images[b] for b in order]
-    baselines = tuple(-b for b in order) if flip else tuple(order)
+    baselines = tuple(0.0 - b for b in order) if flip else tuple(order)  # the source stays 0.0, not -0.0
     if pair:
         reference = disparities[order[0]]
         target = (_mirrored(reference) if flip else reference) * np.float32(abs(order[1] - order[0]))

@@ -103,6 +103,7 @@ def test_a_pair_is_its_members_exactly(out, pair, flip):
     assert (item["disparity"].numpy() - reference * np.float32(pair[1] - pair[0]) == 0).all()  # Δ = 0
     assert item["valid"].numpy().tolist() == (reference > 0).tolist()
     assert item["baselines"].tolist() == ([-pair[1], -pair[0]] if flip else list(pair))
+    assert "-0.0" not in repr(item["baselines"].tolist())  # the source flipped is still the view at 0
 
 
 @pytest.mark.parametrize("flip", [False, True])
