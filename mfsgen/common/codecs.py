@@ -275,9 +275,10 @@ def encode_mask(covered: np.ndarray, level: int = DEFAULT_PNG_LEVEL, encoder: st
 
 def stated_sizes(data: bytes) -> tuple[str, tuple[tuple[int, int], ...]]:
     """(what it is, the (H, W) of each image it states) of a PNG (``a PNG``, its IHDR) or an EXR
-    (``an EXR``, each part's data window), read without decoding; ("", ()) for other bytes or an EXR header that cannot be
-    read (decoding says what is wrong). What a reader checks before decoding: a 1 MB PNG member can
-    state 20000 x 20000 (1.2 GB decoded), a 1.1 MB EXR of zeros 16384 x 16384 (1 GiB of float32)."""
+    (``an EXR``, each part's data window), read without decoding; ("", ()) for other bytes or an
+    EXR header that cannot be read (decoding says what is wrong). What a reader checks before
+    decoding: a 1 MB PNG member can state 20000 x 20000 (1.2 GB decoded), a 1.1 MB EXR of zeros
+    16384 x 16384 (1 GiB of float32)."""
     if data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR" and len(data) >= 24:
         return "a PNG", ((int.from_bytes(data[20:24]), int.from_bytes(data[16:20])),)
     if data.startswith(_EXR_MAGIC):

@@ -182,7 +182,8 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
     """A line when the shard's samples are mostly holes, have no parallax or flat disparity."""
     columns = ("hole_fraction", "disp_min", "disp_max", "width")
     # only these columns: the whole table would need every member a step of one's own registers
-    rows = index_stage.read_parquet(layout.shard_index(shard), columns=["status", *columns, "scale"], store=layout.storage)
+    read = ["status", *columns, "scale", "orig_width"]
+    rows = index_stage.read_parquet(layout.shard_index(shard), columns=read, store=layout.storage)
     # a step of one's own may leave a statistic out (null): only samples with all of them count
     ok = rows.filter(pc.equal(rows["status"], "ok")).select(columns).drop_null()
     if not ok.num_rows:
@@ -206,15 +207,14 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
             f"{where}: its depth maps are flat (median disparity range {100 * spread:.1f} % of the largest): each right view "
             "is its left one shifted as a whole; check depth.spec (normalisation, output_kind) or depth.precomputed"
         ]
-    return _scale_warnings(rows, where) or _upscale_warnings(layout, shard, where) or _inverted_warnings(layout, shard, where)
+    return _scale_warnings(rows, where) or _upscale_warnings(rows, where) or _inverted_warnings(layout, shard, where)
 
 
-def _upscale_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
-    """A line when the shard's median sample is its input upscaled by more than `UPSCALED` (an
-    ``images.min_size`` written height first, [320, 608], blew every landscape photo up 1.52x)."""
-    columns = ["status", "width", "orig_width"]
-    rows = index_stage.read_parquet(layout.shard_index(shard), columns=columns, store=layout.storage)
-    ok = rows.filter(pc.equal(rows["status"], "ok")).drop_null()
+def _upscale_warnings(rows: pa.Table, where: str) -> list[str]:
+    """A line when the shard's median sample (of its index ``rows``) is its input upscaled by more
+    than `UPSCALED` (an ``images.min_size`` written height first, [320, 608], blew every landscape
+    photo up 1.52x)."""
+    ok = rows.filter(pc.equal(rows["status"], "ok")).select(["width", "orig_width"]).drop_null()
     factors = [w / o for w, o in zip(ok["width"].to_pylist(), ok["orig_width"].to_pylist(), strict=True) if o]
     if not factors or (factor := statistics.median(factors)) <= UPSCALED:
         return []
