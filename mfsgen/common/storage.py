@@ -123,9 +123,10 @@ def local_path(url: str | os.PathLike[str]) -> Path:
 
 
 def join(url: str | os.PathLike[str], *parts: str) -> str:
-    """``url`` with '/'-separated ``parts`` appended (a local path stays a native path)."""
+    """``url`` with '/'-separated ``parts`` appended (a local location becomes a native path:
+    ``Path`` alone would make ``file:///a`` the relative ``file:/a``)."""
     if is_local(url):
-        return str(Path(url).joinpath(*parts))
+        return str(local_path(url).joinpath(*parts))
     return posixpath.join(str(url).rstrip("/"), *parts)
 
 

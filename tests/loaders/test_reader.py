@@ -208,3 +208,10 @@ def test_an_unknown_dataset_name_is_an_error_not_an_empty_selection(tmp_path):
     with pytest.raises(ValueError, match="no dataset 'cocoo'"):
         mfsgen.open_dataset(built.root, dataset="cocoo")
     assert len(mfsgen.open_dataset(built.root, dataset=["coco"])) == 2
+
+
+def test_a_file_url_opens_the_folder_its_path_names(built) -> None:
+    # Path("file:///a") is the relative "file:/a": the reader said the folder was no output folder
+    by_url = open_dataset(f"file://{built.root}")
+    assert [s["index"] for s in by_url] == [s["index"] for s in open_dataset(built.root)]
+    assert len(open_dataset([f"file://{built.root}"])) == len(by_url)
