@@ -43,6 +43,7 @@ from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, out
 from mfsgen.runner.run import locked_output
 from mfsgen.runner.safety import clear_output, lies_inside, remove_temporaries
 from mfsgen.shards import index as index_stage
+from mfsgen.shards.card import is_non_commercial, write_merged_card
 from mfsgen.shards.curation import (
     Score,
     curated_ok_rows,
@@ -338,6 +339,7 @@ class MergePlan:
     folders: list[str]
     parts: list[Part]
     layout: OutputLayout
+    non_commercial: bool  # a part's dataset card is tagged so: the merged card is too
 
     @property
     def rows(self) -> int:
@@ -357,7 +359,8 @@ def plan_merge(outputs: Sequence[str | Path], merged: str | Path, storage_option
     _check_destination(target, folders, store)
     parts = _parts(folders, store)
     _check_curations(parts)
-    return MergePlan(folders, parts, OutputLayout(target, store))
+    non_commercial = any(is_non_commercial(folder, store=store) for folder in folders)
+    return MergePlan(folders, parts, OutputLayout(target, store), non_commercial)
 
 
 def merge(
@@ -404,6 +407,7 @@ def _write_parts(plan: MergePlan, identity: dict[str, str], on_progress: Callabl
     store.put_bytes(layout.summary, json.dumps(_summary(table, parts, len(shards)), indent=1).encode())
     _write_curation(parts, layout, table.to_pylist())  # before index.parquet: a merge cut short has none
     merged_index = index_stage.merge([layout.shard_index(shard) for shard in shards], layout.index, store=store)
+    write_merged_card(layout.root, merged_index.to_pylist(), plan.folders, plan.non_commercial, store=store)  # as a run's, last
     return {"merged": layout.root, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -22,6 +22,7 @@ import yaml
 from mfsgen import __version__
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
+from mfsgen.common.yamlio import load_yaml
 from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.settings import PRECOMPUTED
 from mfsgen.depth.zoo import INPAINT_ZOO, ZOO
@@ -250,7 +251,11 @@ class _Folder:
 
 
 def _read_folder(out: str, manifest: Mapping[str, Any], store: Storage) -> _Folder:
-    rows = _index_rows(out, store)
+    return _folder(out, _index_rows(out, store), manifest, store)
+
+
+def _folder(out: str, rows: list[dict[str, Any]], manifest: Mapping[str, Any], store: Storage) -> _Folder:
+    """What the card says of the folder whose index rows (``_CARD_COLUMNS``) are ``rows``."""
     ok_rows = [r for r in rows if r["status"] == STATUS_OK]
     per_dataset = Counter(r["dataset"] for r in ok_rows)
     # A recipe input's dataset is named after the recipe unless the manifest renames it.
@@ -307,6 +312,51 @@ def _settings_section(manifest: Mapping[str, Any]) -> list[str]:
     ]
 
 
+def _data_files(counts: Mapping[str, int]) -> str | list[str]:
+    """The card's tars: HF infers the schema from the first tar's samples, so an empty first tar
+    would break it; the glob is used only when every tar has samples."""
+    return "shards/*.tar" if all(counts.values()) else [tar for tar, n in counts.items() if n]
+
+
+def is_non_commercial(out_dir: str, *, store: Storage = DEFAULT) -> bool:
+    """Whether the dataset card of output folder ``out_dir`` (if it has one) is tagged non-commercial."""
+    path = OutputLayout(out_dir).card
+    if not store.exists(path):
+        return False
+    _, front, _ = (store.read_text(path) + "\n---\n").split("---\n", 2)
+    meta = load_yaml(front, path)
+    return isinstance(meta, Mapping) and "non-commercial" in (meta.get("tags") or ())
+
+
+def write_merged_card(
+    out_dir: str, rows: list[dict[str, Any]], parts: Sequence[str], non_commercial: bool, *, store: Storage = DEFAULT
+) -> str:
+    """Write ``OUT/README.md`` and ``OUT/shards/wids.json`` for a folder ``mfsgen merge`` made of
+    ``parts`` (their folders, in order); returns the card. rows: the merged index's rows
+    (``_CARD_COLUMNS`` at least). The card has the configs that make ``load_dataset(OUT)`` read the
+    tars, the counts, and the parts, whose own cards state their models, sources, settings and
+    licences (they may differ part by part). non_commercial: a part's card is tagged so
+    (`is_non_commercial`); the merged card is then too."""
+    folder = _folder(out_dir, rows, {}, store)
+    lines = [f"# {folder.name}: stereo training pairs synthesized from single images, merged", ""]
+    if non_commercial:
+        lines += ["> **Non-commercial.** A part's card says its data may only be used non-commercially.", ""]
+    lines += [
+        f"Made by `mfsgen merge` ({__version__}) of these output folders, in this order; each one's "
+        "`README.md` states its depth model, sources, settings and their licences:",
+        "",
+        *[f"- `{part}`" for part in parts],
+        "",
+        *_counts_section(folder, {}),
+        *_loading_section(),
+    ]
+    _write_wids(out_dir, folder.name, folder.counts, store)
+    path = OutputLayout(out_dir).card
+    front = _front_matter(folder.name, folder.ok, _data_files(folder.counts), non_commercial)
+    store.put_bytes(path, (front + "\n".join(lines)).encode())
+    return path
+
+
 def write_dataset_card(
     out_dir: str | Path,
     summary: Mapping[str, Any],
@@ -328,9 +378,6 @@ def write_dataset_card(
     """
     out = str(out_dir)
     folder = _read_folder(out, manifest, store)
-    # HF infers the schema from the first tar's samples: an empty first tar would break it, so the
-    # glob is used only when every tar has samples.
-    data_files: str | list[str] = "shards/*.tar" if all(folder.counts.values()) else [t for t, n in folder.counts.items() if n]
     depth = manifest.get("depth")
     entry = _entry(zoo_entry if zoo_entry is not None or not isinstance(depth, Mapping) else ZOO.get(str(depth.get("model"))))
     model_lines, model_non_commercial = _model_section(folder.models, entry)
@@ -364,5 +411,6 @@ def write_dataset_card(
     ]
     _write_wids(out, folder.name, folder.counts, store)
     path = OutputLayout(out).card
-    store.put_bytes(path, (_front_matter(folder.name, folder.ok, data_files, bool(reasons)) + "\n".join(lines)).encode())
+    front = _front_matter(folder.name, folder.ok, _data_files(folder.counts), bool(reasons))
+    store.put_bytes(path, (front + "\n".join(lines)).encode())
     return path

@@ -117,6 +117,27 @@ def test_merge_joins_the_parts_as_open_dataset_reads_them_and_passes_verify(part
     assert len(failed) == 1 and failed.row(0)["error_code"] == "decode.not_an_image"
 
 
+def test_a_merged_folder_has_a_card_and_a_wids_index_of_its_own_tars(parts, tmp_path):
+    """The stock readers (wids, `load_dataset(MERGED)`) read a merged folder as a run's; a part's
+    non-commercial card makes the merged card non-commercial."""
+    import yaml
+
+    copies = [shutil.copytree(folder, tmp_path / f"part{i}" / "out") for i, folder in enumerate(parts)]
+    card = copies[1] / "README.md"
+    card.write_text(card.read_text().replace("- mfsgen\n", "- mfsgen\n- non-commercial\n", 1))
+    merged = tmp_path / "merged"
+    merge(copies, merged)
+    ok = [row["tar"] for row in open_dataset(merged).index.select(["tar"]).to_pylist()]
+    counts = {tar: ok.count(tar) for tar in sorted(set(ok))}
+    wids = json.loads((merged / "shards" / "wids.json").read_text())
+    assert {f"shards/{entry['url']}": entry["nsamples"] for entry in wids["shardlist"]} == counts
+    front = yaml.safe_load((merged / "README.md").read_text().split("---\n")[1])
+    assert front["configs"][0]["data_files"][0]["path"] in ("shards/*.tar", sorted(counts))
+    assert "non-commercial" in front["tags"] and "Non-commercial" in (merged / "README.md").read_text()
+    assert all(str(copy) in (merged / "README.md").read_text() for copy in copies)
+    assert verify_output(merged).ok
+
+
 def test_merge_cli_refuses_a_used_folder_and_one_inside_a_part(parts, tmp_path):
     merged = tmp_path / "m"
     done = CliRunner().invoke(main, ["merge", *map(str, parts), "--out", str(merged), "--no-progress"])
@@ -187,12 +208,21 @@ def test_merging_again_into_a_merge_cut_short_writes_what_an_uninterrupted_merge
     (cut / "summary.json").unlink()
     (cut / "shards" / ".000002.tar.tmp-999999").write_bytes(b"half a tar")
     merge(parts, cut)
-    assert snapshot(cut) == snapshot(whole)
+    assert same_merge(cut, whole)
     first = tmp_path / "first"
     first.mkdir()
     (first / ".run.json.tmp-999999").write_bytes(b"{")
     merge(parts, first)
-    assert snapshot(first) == snapshot(whole)
+    assert same_merge(first, whole)
+
+
+def same_merge(merged: Path, other: Path) -> bool:
+    """Whether two merges of the same parts wrote the same bytes, but for the folder's name in its
+    card and wids index."""
+    named = ("README.md", "shards/wids.json")
+    unnamed = [{k: v for k, v in snapshot(folder).items() if k not in named} for folder in (merged, other)]
+    texts = [[(folder / name).read_text() for name in named] for folder in (merged, other)]
+    return unnamed[0] == unnamed[1] and texts[0] == [text.replace(other.name, merged.name) for text in texts[1]]
 
 
 def test_a_merge_cut_short_of_other_parts_or_with_other_files_is_refused(parts, tmp_path):
