@@ -171,6 +171,35 @@ def test_two_runs_with_different_settings_load_together_in_datasets(tmp_path, fi
     assert ranges == [(4.0, 12.0)] * 3 + [(50.0, 225.0)] * 3
 
 
+def test_runs_with_other_members_load_together_typed_by_the_richer_run(tmp_path):
+    """docs/loader.md, "Mixing runs": the builder types its columns from the first samples, where a
+    default run's ``encode.optional_members`` is ``[]`` and ``disp_right.exr`` absent; the features
+    of the run with the members type the default run's samples too, in either order."""
+    datasets = pytest.importorskip("datasets")
+    default = write_run(tmp_path / "a" / "000000.tar", [provenance(**values(key=f"{i:09d}")) for i in range(2)])
+    encode = {**to_dict(EncodeSettings()), "optional_members": ["disp_right.exr"]}
+    records = [provenance(**values(key=f"{i:09d}", encode=encode)) for i in range(2)]
+    with ShardWriter(tmp_path / "b" / "000000.tar") as writer:
+        for record in records:
+            image, ones = np.zeros((4, 6, 3), np.uint8), np.ones((4, 6), np.float32)
+            optional = {"disp_right.exr": ones}
+            writer.add(record["key"], encode_sample(image, image, ones, ones > 0, record, optional=optional))
+    richer = [str(tmp_path / "b" / "000000.tar")]
+    with pytest.raises(datasets.exceptions.DatasetGenerationError):  # the failure the recipe avoids
+        datasets.load_dataset(
+            "webdataset", data_files={"train": default + richer}, split="train", cache_dir=str(tmp_path / "hf0")
+        )
+    features = datasets.load_dataset(
+        "webdataset", data_files={"train": richer}, split="train", cache_dir=str(tmp_path / "hf1")
+    ).features
+    for i, files in enumerate((default + richer, richer + default)):
+        ds = datasets.load_dataset(
+            "webdataset", data_files={"train": files}, split="train", features=features, cache_dir=str(tmp_path / f"hf{i + 2}")
+        )
+        assert sorted(len(row["encode"]["optional_members"]) for row in ds["json"]) == [0, 0, 1, 1]
+        assert sum(member is None for member in ds["disp_right.exr"]) == 2
+
+
 def with_nulls(v):
     """Provenance as mfsgen 0.1 wrote it: null for a default range and for absent texts."""
     record = provenance(**v)
