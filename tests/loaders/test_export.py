@@ -22,6 +22,7 @@ from mfsgen.loaders.exports.kitti import Kitti, kitti_disparity_png
 from mfsgen.loaders.exports.registry import FORMATS, export_format
 from mfsgen.loaders.exports.sceneflow import NO_DISPARITY
 from mfsgen.loaders.reader import open_dataset
+from mfsgen.synthesis.warp import left_occlusion
 from tests.helpers.shards import build_output
 from tests.helpers.signals import needs_proc, threads_blocking_ctrl_c
 from tests.loaders.formats import read_pfm
@@ -130,7 +131,10 @@ def test_export_reads_back_as_the_shards(built, tmp_path, fmt):
                     stored, np.nan_to_num(computed, nan=np.inf if fmt == "middlebury" else NO_DISPARITY)
                 )
         if fmt == "middlebury":
-            assert (read_png(dest / paths["nocc"]) == 255).all()
+            # without occ.png, occ.png's rule on the exported pair (tests/loaders/test_views_loader.py checks it independently)
+            occluded = left_occlusion(truth, computed, np.isfinite(computed))
+            assert 0 < occluded.mean() < 0.5
+            np.testing.assert_array_equal(read_png(dest / paths["nocc"]), np.where(occluded, 128, 255))
             # STTR reads 128 in mask1nocc.png as occluded: no right pixel with a disparity is
             np.testing.assert_array_equal(read_png(dest / paths["nocc_right"]), np.where(np.isfinite(computed), 255, 0))
             calib = dict(line.split("=", 1) for line in (dest / paths["calib"]).read_text().splitlines())

@@ -233,6 +233,31 @@ def test_sceneflow_marks_the_pixels_without_ground_truth_as_its_loaders_drop_the
     np.testing.assert_array_equal(right[reached], 2.0 * sample["disparity_right"][reached])
 
 
+def test_middlebury_marks_the_chosen_pairs_occluded_pixels_128(out, tmp_path):
+    """A synthesised left view has no ``occ.png``: ``mask0nocc.png`` marks occlusion by its rule,
+    on the exported pair, as STTR's export marks it (it was 255 everywhere: Middlebury loaders
+    train on the 255s, and eval counted every pixel non-occluded). Checked here independently: a
+    left pixel is occluded where it lands outside the right view or on a right pixel whose
+    disparity is more than 2 px from its own."""
+    dataset = open_dataset(out)
+    key = dataset.key(0)
+    export(out, tmp_path / "mb", "middlebury", pair=(-1.0, 1.0), progress=False)
+    scene = tmp_path / "mb" / "trainingF" / key
+    left, right = (decode_pfm((scene / f"disp{view}GT.pfm").read_bytes()) for view in (0, 1))
+    nocc = cv2.imread(str(scene / "mask0nocc.png"), cv2.IMREAD_UNCHANGED)
+    rows, columns = np.indices(left.shape)
+    target = np.rint(columns - np.where(np.isfinite(left), left, 0)).astype(int)
+    inside = (target >= 0) & (target < left.shape[1])
+    seen = right[rows, np.clip(target, 0, left.shape[1] - 1)]
+    occluded = ~inside | ~(np.abs(seen - left) <= 2.0)
+    has_truth = np.isfinite(left)
+    assert 0.002 < occluded[has_truth].mean() < 0.5
+    assert ((nocc[has_truth] == 128) == occluded[has_truth]).mean() > 0.99  # the warp's sub-pixel ends aside
+    assert (nocc[~has_truth] == 0).all()
+    half = cv2.imread(str(tmp_path / "mb" / "trainingH" / key / "mask0nocc.png"), cv2.IMREAD_UNCHANGED)
+    assert 0.002 < (half == 128).mean() < 0.5
+
+
 def test_foundationstereo_writes_the_chosen_pair_with_the_filled_pixels_none(out, tmp_path):
     """FSD has no validity mask: the pixels view -1's fill invented read as (254, 254, 254),
     16581.374 px, which OpenStereo (valid below 512 px) and TAO (below its max_disparity) drop."""

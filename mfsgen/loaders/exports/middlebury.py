@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from mfsgen.loaders.exports.base import OCCLUSION_FIELD, Decoded, ExportFormat, pfm, png, stored_or_computed_right
+from mfsgen.synthesis.warp import DEFAULT_DISCONTINUITY, left_occlusion
 
 # MiddEval3's resolutions (full, half, quarter: IGEV-Stereo lists its scenes from trainingH), the
 # values of mask0nocc.png, and its list of training scenes.
@@ -55,13 +56,18 @@ def middlebury_calib(disparity: np.ndarray) -> str:
     )
 
 
-def _nocc(disparity: np.ndarray, decoded: Decoded) -> np.ndarray:
-    """MiddEval3's mask0nocc.png values for a level's disparity (H, W) float32 px, NaN = none:
-    255 non-occluded, 128 occluded (from ``occ.png``, resampled nearest), 0 no ground truth."""
-    nocc = np.full(disparity.shape, MIDDLEBURY_NONOCCLUDED, np.uint8)
+def _nocc(disparity: np.ndarray, right: np.ndarray, factor: float, decoded: Decoded) -> np.ndarray:
+    """MiddEval3's mask0nocc.png values for a level's disparity (H, W) float32 px, NaN = none, at
+    ``factor`` of full resolution, with the right view's ``right`` at that level: 255
+    non-occluded, 128 occluded, 0 no ground truth. Occluded: ``occ.png`` resampled nearest, or
+    without it (a synthesised left view, an output without the member) the rule ``occ.png`` was
+    made by, `left_occlusion`, applied to the exported pair, its discontinuity scaled to the level."""
     if OCCLUSION_FIELD in decoded.members:
         occluded = cv2.resize(decoded[OCCLUSION_FIELD].view(np.uint8), disparity.shape[::-1], interpolation=cv2.INTER_NEAREST)
-        nocc[occluded.astype(bool)] = MIDDLEBURY_OCCLUDED
+        occluded = occluded.astype(bool)
+    else:
+        occluded = left_occlusion(disparity, right, np.isfinite(right), DEFAULT_DISCONTINUITY * factor)
+    nocc = np.where(occluded, MIDDLEBURY_OCCLUDED, MIDDLEBURY_NONOCCLUDED).astype(np.uint8)
     nocc[~np.isfinite(disparity)] = 0
     return nocc
 
@@ -81,10 +87,7 @@ class _Middlebury(ExportFormat):
         return pfm(disparity, np.inf), 0
 
     def derived_files(self, prefix: str, paths: Mapping[str, str], decoded: Decoded, disparity: np.ndarray) -> dict[str, bytes]:
-        files = {paths[prefix + "calib"]: middlebury_calib(disparity).encode()}
-        if prefix + "nocc" in paths:
-            files[paths[prefix + "nocc"]] = png(_nocc(disparity, decoded))
-        return files
+        return {paths[prefix + "calib"]: middlebury_calib(disparity).encode()}
 
 
 class MiddEval3(_Middlebury):
@@ -115,12 +118,17 @@ class MiddEval3(_Middlebury):
         }
 
     def derived_files(self, prefix: str, paths: Mapping[str, str], decoded: Decoded, disparity: np.ndarray) -> dict[str, bytes]:
-        """The left view's files (`_Middlebury`) and ``mask1nocc.png``: 255 where the right view has
-        a disparity, 0 where it has none. A right pixel with a disparity is the nearest surface
-        the warp carried there from a left pixel, one the left view sees: none is occluded (128)."""
-        right = stored_or_computed_right(decoded, self.levels[prefix.removesuffix(":") or "F"])
+        """`_Middlebury`'s files, ``mask0nocc.png`` (`_nocc`) and ``mask1nocc.png``: 255 where the
+        right view has a disparity, 0 where it has none. A right pixel with a disparity is the
+        nearest surface the warp carried there from a left pixel, one the left view sees: none is
+        occluded (128)."""
+        factor = self.levels[prefix.removesuffix(":") or "F"]
+        right = stored_or_computed_right(decoded, factor)
         nocc_right = np.where(np.isfinite(right), MIDDLEBURY_NONOCCLUDED, 0).astype(np.uint8)
-        return super().derived_files(prefix, paths, decoded, disparity) | {paths[prefix + "nocc_right"]: png(nocc_right)}
+        return super().derived_files(prefix, paths, decoded, disparity) | {
+            paths[prefix + "nocc"]: png(_nocc(disparity, right, factor, decoded)),
+            paths[prefix + "nocc_right"]: png(nocc_right),
+        }
 
     def folder_files(self, samples: Sequence[tuple[str, int]], fields: Sequence[str]) -> dict[str, bytes]:
         # MiddEval3 lists its training scenes; RAFT-Stereo's loader keeps only the scenes listed.
