@@ -113,6 +113,8 @@ def width_tails(rule: ScaleRule, low: float, high: float) -> tuple[tuple[float, 
     ``"zerostereo"``: with a = (low + high)/2 and b = (high - low)/2 as in ZeroStereo's
     ``generate_disparity``, (min(a - 2b, 0.01), a - b) and (a + b, a + 2b); the lower bound is
     kept >= 0 (ZeroStereo's own range gives exactly 0; a wider one would give a negative s).
+    These are the tails its code writes; its released data have none (its tail branches assign a
+    misspelt variable: docs/synthesis.md).
     """
     if rule == "width":
         return (WIDTH_TAIL_BELOW * low, low), (high, WIDTH_TAIL_ABOVE * high)
