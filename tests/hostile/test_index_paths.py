@@ -71,8 +71,8 @@ def _edit_row(out: Path, column: str, value: int) -> None:
 @pytest.mark.parametrize(
     ("column", "value", "problem"),
     [
-        ("left_size", 10**15, "truncated: needs 1000000000000000 bytes, got "),
-        ("json_size", 2**62, f"truncated: needs {2**62} bytes, got "),
+        ("left_size", 10**15, "1000000000000000 bytes in its index row, more than a "),
+        ("json_size", 2**62, f"{2**62} bytes in its index row, more than a "),
         ("left_size", -1, "offset 512 and size -1 in its index row are no location"),
         ("left_offset", 10**18, "cannot be read"),
     ],
@@ -80,6 +80,16 @@ def _edit_row(out: Path, column: str, value: int) -> None:
 def test_a_member_location_outside_its_tar_is_refused_without_reserving_its_size(out, column, value, problem):
     _edit_row(out, column, value)  # read(size) would reserve size bytes first: a MemoryError
     with pytest.raises(SampleReadError, match=re.escape(problem)):
+        open_dataset(out)[0]
+
+
+def test_a_member_size_a_sparse_tar_holds_is_refused_by_the_rows_grid_before_the_read(out):
+    """A tar grown sparse (no disk) to 3 GB holds any size a row states: the row's grid bounds a
+    member (`member_bound`), so nothing reads, or reserves, 3 GB (it was a MemoryError)."""
+    with (out / "shards" / "000000.tar").open("r+b") as handle:
+        handle.truncate(3 * 10**9)
+    _edit_row(out, "left_size", 3 * 10**9 - 1024)
+    with pytest.raises(SampleReadError, match=r"2999998976 bytes in its index row, more than a \d+x\d+ sample's member can be"):
         open_dataset(out)[0]
 
 
