@@ -34,6 +34,7 @@ _KINDS = {
     stat.S_IFBLK: "a block device",
     stat.S_IFDIR: "a folder",
     stat.S_IFLNK: "a symbolic link",
+    stat.S_IFREG: "a file",
 }
 
 

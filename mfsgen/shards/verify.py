@@ -554,7 +554,7 @@ def _not_as_written(layout: OutputLayout, shards: Sequence[int]) -> list[Problem
     for name in sorted(names):
         try:
             mode = (root / name).lstat().st_mode
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):  # the latter: shards/ is a file, reported as such
             continue
         folder = name in folders
         if stat.S_ISLNK(mode) or not (stat.S_ISDIR(mode) if folder else stat.S_ISREG(mode)):
@@ -607,6 +607,8 @@ def _curation_extras(layout: OutputLayout) -> list[Problem]:
                 )
             elif name in files and not is_written(relative):
                 problems.append(Problem("extra_file", f"{relative} is not a file mfsgen curate writes"))
+            elif name in files and not stat.S_ISREG(mode := path.lstat().st_mode):
+                problems.append(Problem("extra_file", f"{relative} is {kind(mode)}, not the file mfsgen curate writes there"))
         folders[:] = [name for name in folders if not (Path(folder) / name).is_symlink()]
     return problems
 

@@ -42,6 +42,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from mfsgen.common import storage
+from mfsgen.common.confined import kind
 from mfsgen.common.parquet_size import check_decoded_size
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.sources.recipes import RECIPES, RecipeError
@@ -136,6 +137,8 @@ def _list_entries(source: Mapping[str, Any]) -> tuple[Path, list[str]]:
         return path, [str(f) for f in files]
     if path.is_dir():
         return path, sorted(str(f) for f in visible(path, _walk(path, source.get("glob"))))
+    if path.exists() and not path.is_file():  # a FIFO or a device (a link to one) is there
+        raise IngestError(f"input {path}: is {kind(path.stat().st_mode)}, not a folder or a list file")
     if not path.is_file():
         relative = "" if Path(source["path"]).is_absolute() else f" (relative paths start at the current folder, {Path.cwd()})"
         raise IngestError(f"input {path}: no such folder or list file{relative}{pattern_hint(str(source['path']))}")

@@ -206,6 +206,24 @@ def test_verify_reports_a_fifo_at_a_name_mfsgen_writes(tmp_path, finished, plant
     assert f"{planted} is a FIFO (named pipe), not the file mfsgen writes there" in result.stdout
 
 
+def test_verify_reports_a_file_at_shards_in_one_line(tmp_path, finished):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    shutil.rmtree(out / "shards")
+    (out / "shards").write_text("not a folder")
+    result = _cli("verify", str(out), "--no-progress")
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "shards is a file, not the folder mfsgen writes there" in result.stdout
+
+
+def test_verify_reports_a_fifo_at_a_name_curate_writes(tmp_path, finished):
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    (out / "curate" / "round5").mkdir(parents=True)
+    os.mkfifo(out / "curate" / "round5" / "bound.json")
+    result = _cli("verify", str(out), "--no-progress")
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert "curate/round5/bound.json is a FIFO (named pipe), not the file mfsgen curate writes there" in result.stdout
+
+
 # --- the model cache and a depth cache shared by runs ----------------------------------------------
 
 

@@ -4,6 +4,8 @@ fail, `validate` counting the inputs before the run, and tiny images kept out ra
 from __future__ import annotations
 
 import json
+import os
+import re
 from pathlib import Path
 
 import cv2
@@ -491,6 +493,18 @@ def test_a_csv_list_without_the_column_says_what_to_set(tmp_path, header, hint):
     with pytest.raises(ValueError, match="no column 'path' ") as raised:
         list_inputs([{"path": str(tmp_path / "list.csv")}])
     assert str(raised.value).endswith(hint)
+
+
+@pytest.mark.parametrize("planted", ["fifo", "device"])
+def test_an_input_that_is_a_fifo_or_a_device_is_named_so_not_missing(tmp_path, planted):
+    entry = tmp_path / "list.txt"
+    if planted == "fifo":
+        os.mkfifo(entry)
+    else:
+        entry.symlink_to("/dev/null")
+    what = "a FIFO (named pipe)" if planted == "fifo" else "a character device"
+    with pytest.raises(ValueError, match=re.escape(f"input {entry}: is {what}, not a folder or a list file")):
+        list_inputs([{"path": str(entry)}])
 
 
 def test_a_run_names_the_current_folder_of_a_relative_input_it_cannot_find(tmp_path, monkeypatch):
