@@ -63,6 +63,13 @@ WIDE_DISPARITY = 0.4
 SPIKED_DEPTH = 0.5
 
 
+# Samples of rule metric (a `baseline` in their row) sharing one largest disparity: the rule moved
+# each baseline to reach a bound of synthesis.max_disparity (depth in millimetres read as metres:
+# every sample at exactly 1.0 px). This share of a shard's, and at least this many (relative
+# difference under CLAMPED_TOLERANCE), is the depth's unit, not the scenes.
+CLAMPED_SHARE, FEWEST_CLAMPED, CLAMPED_TOLERANCE = 0.75, 2, 1e-4
+
+
 # Width of a sample / its input's: images.min_size grows an input smaller than the crop (up to
 # images.max_upscale; the demo's photos by 1.0-1.35); a shard's median input grown more than this
 # is a whole run of blown-up images.
@@ -182,7 +189,7 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
     """A line when the shard's samples are mostly holes, have no parallax or flat disparity."""
     columns = ("hole_fraction", "disp_min", "disp_max", "width")
     # only these columns: the whole table would need every member a step of one's own registers
-    read = ["status", *columns, "scale", "orig_width"]
+    read = ["status", *columns, "scale", "orig_width", "baseline"]
     rows = index_stage.read_parquet(layout.shard_index(shard), columns=read, store=layout.storage)
     # a step of one's own may leave a statistic out (null): only samples with all of them count
     ok = rows.filter(pc.equal(rows["status"], "ok")).select(columns).drop_null()
@@ -207,7 +214,32 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
             f"{where}: its depth maps are flat (median disparity range {100 * spread:.1f} % of the largest): each right view "
             "is its left one shifted as a whole; check depth.spec (normalisation, output_kind) or depth.precomputed"
         ]
-    return _scale_warnings(rows, where) or _upscale_warnings(rows, where) or _inverted_warnings(layout, shard, where)
+    return (
+        _scale_warnings(rows, where)
+        or _clamped_warnings(rows, where)
+        or _upscale_warnings(rows, where)
+        or _inverted_warnings(layout, shard, where)
+    )
+
+
+def _clamped_warnings(rows: pa.Table, where: str) -> list[str]:
+    """A line when most of the shard's rule-metric samples (index ``rows`` with a ``baseline``)
+    have one largest disparity (`CLAMPED_SHARE`, `FEWEST_CLAMPED`): the rule moved their
+    baselines to a bound of its range, as depth in millimetres read as metres makes it do."""
+    ok = rows.filter(pc.equal(rows["status"], "ok")).select(["disp_max", "baseline"]).drop_null()
+    largest = ok["disp_max"].to_pylist()
+    if len(largest) < FEWEST_CLAMPED:
+        return []
+    common = statistics.median(largest)
+    same = sum(abs(value - common) <= CLAMPED_TOLERANCE * common for value in largest)
+    if same < CLAMPED_SHARE * len(largest):
+        return []
+    baseline = statistics.median(ok["baseline"].to_pylist())
+    return [
+        f"{where}: {same} of its {len(largest)} samples have the same largest disparity, {common:.2f} px: rule metric "
+        f"moved each baseline (median {baseline:.2f} m) to reach a bound of synthesis.max_disparity, so the depth is not "
+        "metres? depth in millimetres needs depth.precomputed.scale 0.001 (a depth model's output: its unit), centimetres 0.01"
+    ]
 
 
 def _upscale_warnings(rows: pa.Table, where: str) -> list[str]:

@@ -75,6 +75,26 @@ def test_a_range_of_fractions_of_a_pixel_is_named_as_no_parallax(photos, tmp_pat
     assert "no parallax" in line and "synthesis.rule" in line
 
 
+@pytest.mark.parametrize("scale", [1.0, 0.001])
+def test_metric_depth_in_millimetres_read_as_metres_is_named(photos, tmp_path, caplog, scale):
+    """RGB-D depth PNGs hold millimetres: read as metres, rule metric lifted every sample's
+    baseline (to metres) to reach 1 px, and nothing said so; the right scale warns of nothing."""
+    maps = tmp_path / "maps"
+    maps.mkdir()
+    for i, path in enumerate(photos.glob("*.jpg")):  # 5 m at the top to 1-2 m at the bottom, in millimetres
+        rows = np.linspace(5000, 1000 + 250 * i, 400, dtype=np.float32)
+        np.save(maps / f"{path.stem}.npy", np.repeat(rows[:, None], 640, 1))
+    precomputed = {"pattern": f"{maps}/{{stem}}.npy", "kind": "metric_depth", "scale": scale}
+    small_run(photos, tmp_path / "out", {"rule": "metric"}, depth={"model": "precomputed", "precomputed": precomputed})
+    lines = first_shard_lines(caplog)
+    if scale == 0.001:
+        assert lines == []
+    else:
+        [line] = lines
+        assert "4 of its 4 samples have the same largest disparity, 1.00 px" in line
+        assert "depth in millimetres needs depth.precomputed.scale 0.001" in line
+
+
 def test_flat_depth_maps_are_named_after_the_first_shard(photos, tmp_path, caplog):
     maps = tmp_path / "maps"
     maps.mkdir()
