@@ -30,6 +30,7 @@ from mfsgen.sources.listing import (
     InputImage,
     case_only_files,
     hidden_files,
+    linked_folders,
     list_inputs,
     pattern_hint,
     unlisted_files,
@@ -49,6 +50,7 @@ class InputCount:
     case_only: int = 0  # files of a local folder its glob leaves out for letter case alone
     # files of a local folder without a glob in formats it is not walked for, by extension
     unlisted: Counter[str] = field(default_factory=Counter)
+    linked: tuple[str, ...] = ()  # links to folders below a local folder, which its walk does not follow
     first_failure: str | None = None  # the first entry ruled out and why: ``'a.jpg', file not found``
     hidden: int = 0  # files a local folder's walk passes over as hidden (``._IMG_1.jpg``, ``.thumbnails/``, ``@eaDir/``)
     # a folder's images by the split its sub-folders name (``train2017/``, ``val/``): `split_folders`
@@ -56,7 +58,7 @@ class InputCount:
 
     def _hints(self) -> str:
         hints = []
-        hints += left_out_hints(self.case_only, self.unlisted)
+        hints += left_out_hints(self.case_only, self.unlisted, self.linked)
         if self.hidden:
             hints.append(
                 f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, __MACOSX/ and @eaDir/)"
@@ -147,6 +149,7 @@ def _count(where: str, source: Mapping[str, Any], images: Sequence[InputImage]) 
         first_failure=next((f"{image.source!r}, {image.error}" for image in images if image.error_code), None),
         case_only=case_only_files(source),
         unlisted=unlisted_files(source),
+        linked=tuple(linked_folders(source)),
         hidden=hidden_files(source),
         splits=split_folders(source, images),
     )

@@ -48,12 +48,15 @@ from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.sources.recipes import RECIPES, RecipeError
 
 # GIF: OpenCV and Pillow read it; an animation gives its first frame (mfsgen.images.decode).
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".gif", ".ppm", ".pgm", ".pbm", ".pnm")
+# .jfif, .jpe and .jif are JPEG too (what Windows browsers save web JPEGs as)
+IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".jfif", ".jpe", ".jif", ".png", ".bmp", ".tif", ".tiff", ".webp")
+IMAGE_EXTENSIONS += (".gif", ".ppm", ".pgm", ".pbm", ".pnm")
 LIST_SUFFIXES = (".txt", ".csv", ".parquet")
 # Phone, camera and web image formats a folder is not walked for (mfsgen does not promise to
 # decode them): `mfsgen validate` counts them, so that a folder of iPhone photos (.heic) beside
 # JPEGs does not lose them unsaid.
-UNLISTED_IMAGE_EXTENSIONS = (".heic", ".heif", ".avif", ".jxl", ".jp2", ".dng", ".cr2", ".nef", ".arw")
+UNLISTED_IMAGE_EXTENSIONS: tuple[str, ...] = (".heic", ".heif", ".avif", ".jxl", ".jp2", ".j2k", ".tga", ".psd")
+UNLISTED_IMAGE_EXTENSIONS += (".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2")
 
 
 # Folders of other programs' metadata, never the user's images: a Mac zip's (``__MACOSX``) and a
@@ -204,6 +207,17 @@ def unlisted_files(source: Mapping[str, Any]) -> Counter[str]:
         return Counter()
     suffixes = (p.suffix.lower() for p in _visible_files(path))
     return Counter(suffix for suffix in suffixes if suffix in UNLISTED_IMAGE_EXTENSIONS)
+
+
+def linked_folders(source: Mapping[str, Any]) -> list[str]:
+    """The symbolic links to folders below a local folder input, relative to it: its walk does
+    not follow them (what they lead to may lie anywhere), so a folder of links to datasets on
+    another disk lists none of their images; [] for lists, recipes and URLs."""
+    path = source["path"]
+    if "recipe" in source or not storage.is_local(path) or not storage.local_path(path).is_dir():
+        return []
+    folder = storage.local_path(path).absolute()
+    return sorted(p.relative_to(folder).as_posix() for p in visible(folder, folder.rglob("*")) if p.is_symlink() and p.is_dir())
 
 
 def case_only_files(source: Mapping[str, Any]) -> int:

@@ -340,6 +340,25 @@ def test_validate_counts_images_of_formats_a_folder_is_not_walked_for(tmp_path):
     assert none.exit_code == 1 and f"{folder} lists no images (no file ends in .jpg" in none.stderr and hint in none.stderr
 
 
+def test_jfif_jpegs_are_walked_and_linked_folders_are_counted_not_followed(tmp_path):
+    """A folder of links to datasets on another disk listed none of their images, and said
+    nothing; web JPEGs saved as .jfif / .jpe were left out without a word."""
+    write_photos(tmp_path / "nas" / "kitti", 2)
+    folder = tmp_path / "data"
+    (folder / "mine").mkdir(parents=True)
+    cv2.imwrite(str(folder / "mine" / "a.jpg"), photo(0))
+    (folder / "mine" / "a.jpg").rename(folder / "mine" / "cat.JFIF")
+    cv2.imwrite(str(folder / "dog.jpe"), photo(1))
+    (folder / "kitti").symlink_to(tmp_path / "nas" / "kitti")
+    (folder / "mine" / "more").symlink_to(tmp_path / "nas" / "kitti")
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder)}], tmp_path / "out")
+    result = invoke("validate", str(manifest))
+    hint = "2 linked folders are not walked (kitti, mine/more): give each as an input of its own, or list its images in a .txt"
+    assert result.exit_code == 0 and f"{folder}: 2 images; {hint}" in result.stdout
+    ran = invoke("run", str(manifest), "--no-progress")
+    assert ran.exit_code == 0 and f"mfsgen: WARNING: inputs[0] {folder}: {hint}" in ran.stderr
+
+
 def test_validate_names_a_folder_one_level_too_high_that_walks_several_splits(tmp_path):
     coco = tmp_path / "coco"
     write_photos(coco / "train2017", 2)
