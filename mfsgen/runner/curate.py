@@ -174,6 +174,8 @@ class Curation:
     scorer: Scorer
     scores: dict[tuple[int, str], Score] = field(default_factory=dict)  # (index, sample digest) -> score
     _regenerator: Regenerator | None = None
+    _filed: frozenset[tuple[int, str]] = frozenset()  # the scores curate/ held when it began
+    reused: int = 0  # samples whose score curate/ held, not computed by this curation
 
     def shards(self) -> list[int]:
         table = index_stage.read_parquet(self.layout.index, columns=["shard"], store=self.layout.storage)
@@ -181,6 +183,7 @@ class Curation:
 
     def run(self) -> dict[str, Any]:
         self.scores = read_scores(self.layout)
+        self._filed = frozenset(self.scores)
         shards = self.shards()
         for round_ in range(self.settings.rounds + 1):
             if round_:
@@ -326,6 +329,7 @@ class Curation:
         score = self.score_of(row) if row["status"] == index_stage.STATUS_OK else None
         if score is None:
             return row | dict.fromkeys(CURATE_COLUMNS)
+        self.reused += (row["index"], sample_digest(row)) in self._filed
         return row | score.columns(self.settings.metric, self.settings.max)
 
     def summary(self, merged: pa.Table) -> dict[str, Any]:
@@ -660,4 +664,11 @@ def curate(out_dir: str | Path, settings: CurateSettings, *, threads: int = 1) -
                 f"curate/ holds scores it cannot trust: {'; '.join(damaged)}; remove those files to score again"
             )
         curation = Curation(layout, settings, Scorer(model))
-        return curation.run()
+        summary = curation.run()
+    if curation.reused:  # a folder handed over may hold scores its provider filed: say they were not computed
+        log.warning(
+            "curate: %d samples' scores were read from %s, filed by an earlier curate with this model, spec and "
+            "--threads, not computed now; to score every sample anew, remove that folder and run curate again",
+            curation.reused, layout.curation,
+        )  # fmt: skip
+    return summary

@@ -76,6 +76,18 @@ def scored(made):
     return out
 
 
+def test_scores_curate_finds_filed_are_said_to_be_read_not_computed(made, scored, tmp_path, caplog):
+    """A folder handed over with curate/ files (its provider's, or planted: their digest is no
+    secret) had every sample scored by them, and curate said nothing of it."""
+    handed = Path(shutil.copytree(scored, tmp_path / "handed"))
+    curate(handed, CurateSettings(str(made[1]), rounds=0), threads=1)
+    [line] = [r.getMessage() for r in caplog.records if "scores were read from" in r.getMessage()]
+    assert line.startswith(f"curate: 4 samples' scores were read from {handed / 'curate'}, filed by an earlier curate")
+    caplog.clear()
+    curate(copy(made, "fresh"), CurateSettings(str(made[1]), rounds=0), threads=1)
+    assert not [r for r in caplog.records if "scores were read from" in r.getMessage()]
+
+
 def test_scores_are_mfsgen_eval_figures_on_the_exported_pairs(made, scored):
     rows = pq.read_table(scored / "index.parquet").to_pylist()
     assert all(r["curate_round"] == 0 and 0 <= r["curate_bad2"] <= 100 for r in rows)
