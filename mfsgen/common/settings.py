@@ -164,6 +164,8 @@ def describe(error: jsonschema.ValidationError) -> str:
         extra = sorted(set(error.instance) - set(known))
         allowed = ", ".join(sorted(known))
         return f"unknown key {', '.join(map(repr, extra))} (allowed: {allowed}){did_you_mean(extra[0], known)}"
+    if error.validator == "pattern" and "pattern_text" in error.schema:  # a schema's own words for its regex
+        return f"{error.instance!r}: {error.schema['pattern_text']}"
     if error.validator == "enum":
         return f"{error.instance!r} is not one of {error.validator_value}{did_you_mean(error.instance, error.validator_value)}"
     if error.validator == "type" and error.validator_value == "integer" and isinstance(error.instance, float):

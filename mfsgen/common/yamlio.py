@@ -35,6 +35,8 @@ def _quoting_hint(error: yaml.MarkedYAMLError) -> str:
     """What to write when a plain value began with a character YAML reserves: ``glob: *.jpg`` is
     an alias (``*name``) to YAML, ``@``, ``%`` and a backquote start no value at all."""
     said = f"{error.context} {error.problem}"
+    if "'\\t'" in said:  # PyYAML writes the tab it found as '\t'
+        return "; YAML indents with spaces, never tabs"
     if "alias" in said or "anchor" in said or "cannot start any token" in said:
         return "; a value that starts with '*', '&', '@', '%' or '`' must be quoted: glob: \"*.jpg\""
     return ""

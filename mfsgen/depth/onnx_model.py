@@ -316,7 +316,10 @@ def _resolve_model(model: str, override: Mapping[str, Any] | None) -> tuple[Path
     else:
         path, digest, base = zoo.resolve(model, "depth", override, "depth")
         if base is None and override is None:
-            raise ModelSpecError(f"depth.spec is required for the model file {model!r} (normalisation, output_kind, ...)")
+            raise ModelSpecError(
+                f"depth.spec is required for the model file {model!r} (normalisation, output_kind, ...): "
+                f"`mfsgen models inspect {model}` prints one to paste"
+            )
     merged = {**(base or {}), **(override or {})}
     return path, digest, ModelSpec.from_dict(merged, "depth.spec")
 

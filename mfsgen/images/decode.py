@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 from PIL import ExifTags, Image, ImageOps, UnidentifiedImageError
 
+from mfsgen.common.constants import MAX_PIXELS_LIMIT
 from mfsgen.common.failures import SampleError
 from mfsgen.common.opencv_log import quiet_opencv
 from mfsgen.common.storage import FileTooLargeError, Storage
@@ -186,7 +187,7 @@ def _check_tiff(data: bytes, max_pixels: int) -> None:
     if width * height > max_pixels:
         raise SampleError(
             "decode.too_many_pixels",
-            f"its tiles are {width}x{height}, {width * height / 1e6:.1f} Mpx each (decoded whole), above max_pixels {max_pixels}",
+            f"its tiles are {width}x{height}, {width * height / 1e6:.1f} Mpx each (decoded whole), {_above(max_pixels)}",
         )
     channels, bits = tags.get(_SAMPLES, 1), tags.get(_BITS, 1)
     if tags.get(_PLANAR, 1) == 2 and channels > 1 and not (bits == 8 and channels in (3, 4)):
@@ -380,7 +381,7 @@ def _header(data: bytes, max_pixels: int) -> Image.Image | None:
         found = _BOMB_PIXELS.search(str(error))
         stated = f"{int(found[1]) / 1e6:.1f} Mpx as its header states" if found else "its header states more pixels"
         if found and int(found[1]) > max_pixels:
-            raise SampleError("decode.too_many_pixels", f"{stated}, above max_pixels {max_pixels}") from error
+            raise SampleError("decode.too_many_pixels", f"{stated}, {_above(max_pixels)}") from error
         limit = 2 * (Image.MAX_IMAGE_PIXELS or 0) / 1e6
         raise SampleError("decode.too_many_pixels", f"{stated}: above the {limit:.0f} Mpx its decoder (Pillow) opens") from error
     except (UnidentifiedImageError, OSError, ValueError, SyntaxError):
@@ -449,11 +450,16 @@ def exif_focal(header: Image.Image) -> float | None:
     return diagonals if low <= diagonals <= high else None
 
 
+def _above(max_pixels: int) -> str:
+    """How a refusal for size says which setting refused it, and how far it goes."""
+    return f"above images.max_pixels {max_pixels} (the setting goes up to {MAX_PIXELS_LIMIT})"
+
+
 def _check_pixels(width: int, height: int, max_pixels: int) -> None:
     if width * height > max_pixels:
         raise SampleError(
             "decode.too_many_pixels",
-            f"{width}x{height} is {width * height / 1e6:.1f} Mpx, above max_pixels {max_pixels}",
+            f"{width}x{height} is {width * height / 1e6:.1f} Mpx, {_above(max_pixels)}",
         )
 
 
@@ -757,7 +763,7 @@ def _decode_with_pillow(header: Image.Image, data: bytes, max_pixels: int) -> np
     except (Image.DecompressionBombWarning, Image.DecompressionBombError) as error:
         found = _BOMB_PIXELS.search(str(error))
         stated = f"{int(found[1]) / 1e6:.1f} Mpx" if found else "more pixels"
-        raise SampleError("decode.too_many_pixels", f"an image it holds is {stated}, above max_pixels {max_pixels}") from error
+        raise SampleError("decode.too_many_pixels", f"an image it holds is {stated}, {_above(max_pixels)}") from error
     except (OSError, ValueError, SyntaxError, EOFError) as error:
         premultiplied = _premultiplied_planes(data)
         if premultiplied is None:

@@ -95,7 +95,12 @@ TOP_SCHEMA: dict[str, Any] = {
     "type": "object",
     "required": ["name", "inputs"],
     "properties": {
-        "name": {"type": "string", "pattern": r"^[A-Za-z0-9_.-]+$", "description": "recorded in every sample"},
+        "name": {
+            "type": "string",
+            "pattern": r"^[A-Za-z0-9_.-]+$",
+            "pattern_text": "letters, digits, '_', '.' and '-' only (no spaces): my_data",
+            "description": "recorded in every sample",
+        },
         "seed": {"type": "integer", "minimum": 0, "default": 0},
         "pipeline": {"type": "string", "minLength": 1, "default": pipelines.DEFAULT_PIPELINE},
         "inputs": {"type": "array", "minItems": 1, "items": _INPUT_SCHEMA},

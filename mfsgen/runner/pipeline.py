@@ -240,9 +240,11 @@ def parse_assignment(text: str) -> tuple[str, tuple[str, ...], Any]:
     key, sep, value = text.partition("=")
     section, *path = key.strip().split(".")
     if not sep or not path or not all(path):
+        # `--set seed=3`: a manifest key, which names no step
+        top = f"; {section!r} names no step: a manifest key (seed, name) is set in the manifest" if sep and not path else ""
         raise SettingsError(
             f"--set {text!r}: expected STEP.SETTING=VALUE, e.g. synthesis.fill=black (STEP.SETTING.KEY=VALUE "
-            "for one key of a mapping, e.g. depth.precomputed.scale=0.00390625)"
+            f"for one key of a mapping, e.g. depth.precomputed.scale=0.00390625){top}"
         )
     try:  # a manifest's checks: a value of nested aliases would take hours to check as a setting
         return section, tuple(path), load_yaml(value, "--set")

@@ -128,7 +128,7 @@ def test_a_size_the_decoder_reads_otherwise_is_refused_before_decoding(name, no_
     with pytest.raises(SampleError) as raised:
         decode_image(data, max_pixels=MAX_PIXELS)
     assert raised.value.code == "decode.too_many_pixels", str(raised.value)
-    assert f"{stated} is 1.4 Mpx, above max_pixels {MAX_PIXELS}" in str(raised.value)
+    assert f"{stated} is 1.4 Mpx, above images.max_pixels {MAX_PIXELS}" in str(raised.value)
 
 
 @pytest.mark.parametrize("bigtiff", [False, True], ids=["tiff", "bigtiff"])
@@ -136,7 +136,7 @@ def test_tiles_larger_than_max_pixels_are_refused_whatever_the_image_size(bigtif
     with pytest.raises(SampleError) as raised:
         decode_image(_tiled(bigtiff), max_pixels=MAX_PIXELS)
     assert raised.value.code == "decode.too_many_pixels"
-    assert f"its tiles are 1024x1024, 1.0 Mpx each (decoded whole), above max_pixels {MAX_PIXELS}" in str(raised.value)
+    assert f"its tiles are 1024x1024, 1.0 Mpx each (decoded whole), above images.max_pixels {MAX_PIXELS}" in str(raised.value)
 
 
 def test_the_same_files_decode_as_before_when_they_are_within_the_bound():
@@ -158,7 +158,7 @@ def test_an_icon_holding_a_larger_image_is_refused_before_pillow_decodes_it(name
     with pytest.raises(SampleError) as raised:
         decode_image(data, max_pixels=MAX_PIXELS)
     assert raised.value.code == "decode.too_many_pixels", str(raised.value)
-    assert f"{stated}, above max_pixels {MAX_PIXELS}" in str(raised.value)
+    assert f"{stated}, above images.max_pixels {MAX_PIXELS}" in str(raised.value)
 
 
 @pytest.mark.parametrize("name", sorted(ICONS))
@@ -201,4 +201,4 @@ def test_an_ico_entry_cut_short_hides_no_other_entry_from_the_check(no_decode, m
     with pytest.raises(SampleError) as raised:
         decode_image(b"\x00\x00\x01\x00\x02\x00" + directory + inside, max_pixels=MAX_PIXELS)
     assert raised.value.code == "decode.too_many_pixels", str(raised.value)
-    assert f"1200x1200 is 1.4 Mpx, above max_pixels {MAX_PIXELS}" in str(raised.value)
+    assert f"1200x1200 is 1.4 Mpx, above images.max_pixels {MAX_PIXELS}" in str(raised.value)

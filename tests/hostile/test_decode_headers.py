@@ -139,7 +139,7 @@ def test_headers_declaring_too_many_pixels_get_the_max_pixels_rule(data, stated)
         decode_image(data, max_pixels=64_000_000)
     message = str(raised.value)
     assert raised.value.code == "decode.too_many_pixels", message
-    assert stated in message and "above max_pixels 64000000" in message, message
+    assert stated in message and "above images.max_pixels 64000000" in message, message
     assert "decompression bomb" not in message and "178956970" not in message
 
 
@@ -154,7 +154,7 @@ def test_in_a_run_they_become_failure_rows_with_their_codes(tmp_path):
     assert rows["float.tiff"]["error_code"] == "decode.unsupported"
     assert "TIFF with 1 channel of 32-bit float pixels" in rows["float.tiff"]["error"]
     assert rows["huge.png"]["error_code"] == "decode.too_many_pixels"
-    assert "16384x16384 is 268.4 Mpx, above max_pixels" in rows["huge.png"]["error"]
+    assert "16384x16384 is 268.4 Mpx, above images.max_pixels" in rows["huge.png"]["error"]
 
 
 def _jpeg_with_fill(count: int) -> bytes:

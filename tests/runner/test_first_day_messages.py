@@ -17,6 +17,8 @@ from mfsgen.loaders.preview import LABEL_HEIGHT, contact_sheet, row_label
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.shards.verify import verify_output
+from tests.helpers.onnx_models import make_midas_small_like
+from tests.helpers.photos import write_photos
 from tests.helpers.shards import build_output
 
 BASE = {"name": "t", "inputs": [{"path": "photos"}]}
@@ -42,12 +44,31 @@ BASE = {"name": "t", "inputs": [{"path": "photos"}]}
         ({"depth": {"spec": {"nromalisation": "none"}}}, (), "did you mean `normalisation`?"),
         ({}, ("synthesiss.fill=black",), "did you mean `synthesis`?"),
         ({}, ("synthesis.fil=black",), "did you mean `fill`?"),
+        ({}, ("seed=3",), "'seed' names no step: a manifest key (seed, name) is set in the manifest"),
+        ({"name": "my data"}, (), "name: 'my data': letters, digits, '_', '.' and '-' only (no spaces)"),
     ],
 )
 def test_a_typo_gets_the_nearest_key_or_choice(changes, assignments, message):
     with pytest.raises(manifest_module.ManifestError) as refused:
         manifest_module.validate({**BASE, **changes}, assignments=assignments)
     assert message in str(refused.value)
+
+
+def test_a_model_file_without_its_spec_points_to_models_inspect(tmp_path):
+    model = make_midas_small_like(tmp_path / "my_depth.onnx")
+    write_photos(tmp_path / "photos", 1)
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(f"name: x\ninputs: [{{path: {tmp_path / 'photos'}}}]\ndepth: {{model: {model}}}\n")
+    result = CliRunner().invoke(main, ["validate", str(manifest)])
+    assert result.exit_code != 0 and f"`mfsgen models inspect {model}` prints one to paste" in result.output, result.output
+
+
+def test_a_tab_in_yaml_says_yaml_indents_with_spaces(tmp_path):
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text("name: x\ninputs:\n\t- path: a\n")
+    result = CliRunner().invoke(main, ["validate", str(manifest)])
+    assert result.exit_code == 2 and result.output.rstrip().endswith("; YAML indents with spaces, never tabs"), result.output
+    assert "must be quoted" not in result.output
 
 
 def test_nothing_close_suggests_nothing():
