@@ -100,7 +100,12 @@ def _pnm_scaled(image: np.ndarray, data: bytes) -> np.ndarray:
         # one it does not): its steps exceed 1, so the ceiling of the inverse is v again, which is
         # then rounded as a binary file's (the same image decodes alike in either form).
         samples = (image.astype(np.uint32) * maxval + 254) // 255
-    return ((samples * 510 + maxval) // (2 * maxval)).astype(np.uint8)  # round(v * 255 / maxval)
+    return _by_maxval(samples, maxval)
+
+
+def _by_maxval(samples: np.ndarray, maxval: int) -> np.ndarray:
+    """uint8 round(v * 255 / maxval) of samples at most ``maxval``."""
+    return ((samples.astype(np.uint32) * 510 + maxval) // (2 * maxval)).astype(np.uint8)
 
 
 def _u(data: bytes, start: int, length: int, order: str = "little") -> int:
@@ -515,7 +520,7 @@ def decode_with_focal(
 
     EXIF orientation is applied (an AVIF's irot and imir too); grayscale becomes RGB; transparency
     of any kind (alpha channel, palette or colour key) is composited over white, as viewers show
-    it; 16-bit and float images are scaled to 8 bits, PNM samples by their maxval; an animation
+    it; 16-bit and float images are scaled to 8 bits, PNM samples by their maxval, a 16-bit PNG's by its sBIT; an animation
     gives its first frame; colour profiles are not applied (docs/checks.md, "What each input
     decodes to", has every format's rules). Images above `max_pixels` pixels are
     refused from their header, before decoding (`pixel_size`); so are images whose size cannot be
@@ -635,7 +640,7 @@ def _decode_opaque(data: bytes, at_least: tuple[int, int] | None, header: Image.
                 # "Invalid tile byte count"), which Pillow reads
                 return _decode_with_pillow(header, data, max_pixels)
             raise _tiff_unsupported(data) or (_corrupt(data) if stored is None else _unsupported(data, stored))
-    return _to_uint8(_pnm_scaled(image, data), data)
+    return _to_uint8(_png_scaled(image, data) if _format_of(data) == "PNG" else _pnm_scaled(image, data), data)
 
 
 def _unsupported(data: bytes, pixels: np.ndarray) -> SampleError:
@@ -657,6 +662,39 @@ def _png_chunk(data: bytes, kind: bytes) -> bytes | None:
             return None
         position += 12 + length
     return None
+
+
+# sBIT's length for each PNG colour type of 16-bit samples: a byte per channel, the colour ones
+# first, the alpha last
+_SBIT_LENGTHS = {0: 1, 2: 3, 4: 2, 6: 4}
+
+
+def _png_bits(data: bytes) -> tuple[int, int]:
+    """Significant bits of a 16-bit PNG's colour channels (the largest of theirs) and of its alpha,
+    as its sBIT chunk states them; 16 for each where the file is no such PNG or its sBIT is absent
+    or malformed (libpng ignores one then)."""
+    colour = data[25] if _format_of(data) == "PNG" and data[24] == 16 else -1  # IHDR's bit depth, colour type
+    sbit = _png_chunk(data, b"sBIT") if colour in _SBIT_LENGTHS else None
+    if sbit is None or len(sbit) != _SBIT_LENGTHS[colour] or not all(1 <= bits <= 16 for bits in sbit):
+        return 16, 16
+    alpha = colour in (4, 6)
+    return max(sbit[: len(sbit) - alpha]), sbit[-1] if alpha else 16
+
+
+def _png_white(samples: np.ndarray, bits: int) -> int:
+    """The value of white of 16-bit PNG samples whose sBIT states ``bits``: 2^bits - 1 where they
+    all fit in those bits (a 12-bit camera's frame stored as it is, as cv2.imwrite writes one), else
+    65535: the PNG spec has writers scale samples up to 16 bits, sBIT then saying how many of the
+    high bits are the original's, and such a file is read as one without sBIT."""
+    white = 2**bits - 1
+    return white if bits < 16 and int(samples.max()) <= white else 65535
+
+
+def _png_scaled(image: np.ndarray, data: bytes) -> np.ndarray:
+    """A 16-bit PNG's colour samples on 0..255 by their sBIT white (`_png_white`), as a PNM's by
+    its maxval; ``image`` itself where that white is 65535 (then rounded as round(v / 257))."""
+    white = _png_white(image, _png_bits(data)[0])
+    return image if white == 65535 else _by_maxval(image, white)
 
 
 def _png_key(data: bytes) -> tuple[int, ...] | None:
@@ -686,7 +724,7 @@ def _decode_keyed(data: bytes, key: tuple[int, ...]) -> np.ndarray:
     if image is None:
         raise _corrupt(data)
     keyed = np.all(image == np.array(key, dtype=image.dtype), axis=2)
-    rgb = _to_uint8(image, data)
+    rgb = _to_uint8(_png_scaled(image, data), data)
     rgb[keyed] = 255
     return rgb
 
@@ -705,15 +743,18 @@ _EXIF_TRANSPOSES = {
 
 def _decode_alpha16(header: Image.Image, data: bytes) -> np.ndarray:
     """(H, W, 3) uint8 of a 16-bit PNG with an alpha channel (gray or RGB): composited over white at
-    16 bits, then rounded to 8 as an opaque one is (round(v / 257)); EXIF orientation applied.
-    Pillow opens it as 8-bit RGBA of each sample's high byte (v // 256, and the alpha cut too)."""
+    16 bits, then rounded to 8 as an opaque one is (round(v / 257), or by the whites its sBIT
+    states: `_png_white`, the alpha's own); EXIF orientation applied. Pillow opens it as 8-bit
+    RGBA of each sample's high byte (v // 256, and the alpha cut too)."""
     with quiet_opencv:
         stored = cv2.imdecode(_opencv_buffer(data), cv2.IMREAD_UNCHANGED)  # BGRA as stored: no orientation
     if stored is None or stored.dtype != np.uint16 or stored.shape[2:] != (4,):
         raise _corrupt(data)
-    colour, alpha = stored[..., 2::-1].astype(np.float64), stored[..., 3:].astype(np.float64) / 65535.0
-    over_white = 65535.0 - (65535.0 - colour) * alpha
-    rgb = Image.fromarray(np.floor(over_white / 257.0 + 0.5).astype(np.uint8))
+    colour_bits, alpha_bits = _png_bits(data)
+    white, opaque = _png_white(stored[..., :3], colour_bits), _png_white(stored[..., 3], alpha_bits)
+    colour, alpha = stored[..., 2::-1].astype(np.float64), stored[..., 3:].astype(np.float64) / opaque
+    over_white = white - (white - colour) * alpha
+    rgb = Image.fromarray(np.floor(over_white / (white / 255) + 0.5).astype(np.uint8))
     orientation = header.getexif().get(ExifTags.Base.Orientation, 1)
     return np.asarray(rgb.transpose(_EXIF_TRANSPOSES[orientation]) if orientation in _EXIF_TRANSPOSES else rgb)
 

@@ -306,3 +306,84 @@ def test_an_uncompressed_tiled_tiff_that_opencv_refuses_is_read(tile):
     buffer = io.BytesIO()
     tifffile.imwrite(buffer, PIXELS, tile=(tile, tile), photometric="rgb")
     np.testing.assert_array_equal(decode_image(buffer.getvalue()), PIXELS)
+
+
+def _with_sbit(png: bytes, bits: bytes) -> bytes:
+    """``png`` with an sBIT chunk of ``bits`` (a byte per channel) right after its IHDR."""
+    return png[:33] + _chunk(b"sBIT", bits) + png[33:]
+
+
+def _encoded(samples: np.ndarray) -> bytes:
+    """A 16-bit PNG of (H, W, C) RGB or RGBA ``samples`` as cv2.imwrite writes a camera's frame (the
+    values as they are), or gray with alpha, which OpenCV cannot write."""
+    if samples.shape[2] == 2:
+        return _png(samples, 16, 4)
+    channels = samples.shape[2]
+    stored = (
+        samples[..., 0] if channels == 1 else cv2.cvtColor(samples, cv2.COLOR_RGB2BGR if channels == 3 else cv2.COLOR_RGBA2BGRA)
+    )
+    return cv2.imencode(".png", stored)[1].tobytes()
+
+
+TWELVE_BITS = RNG.integers(0, 4096, (6, 9, 4), dtype=np.uint16)
+TWELVE_BITS[0, 0] = 4095
+
+
+def _of_4095(samples: np.ndarray) -> np.ndarray:
+    return np.floor(samples.astype(np.float64) * 255 / 4095 + 0.5).astype(np.uint8)  # rounded half up
+
+
+@pytest.mark.parametrize("channels", [1, 3, 2, 4])  # gray, RGB, gray with alpha, RGBA
+def test_a_16_bit_png_whose_sbit_states_12_bits_spans_the_full_range(channels):
+    """A 12-bit camera's frame (0..4095) with sBIT 12 came out nearly black (v / 257: 0..16)."""
+    samples = TWELVE_BITS[..., :channels].copy()
+    colours = 1 if channels < 3 else 3
+    if channels in (2, 4):
+        samples[..., -1] = 65535  # opaque, of 16 significant bits
+    sbit = bytes([12] * colours + [16] * (channels - colours))
+    expected = _of_4095(samples[..., :colours])
+    np.testing.assert_array_equal(decode_image(_with_sbit(_encoded(samples), sbit)), np.broadcast_to(expected, (6, 9, 3)))
+
+
+def test_the_largest_of_the_channels_sbit_bits_is_the_white():
+    samples = TWELVE_BITS[..., :3]
+    expected = _of_4095(samples)
+    np.testing.assert_array_equal(decode_image(_with_sbit(_encoded(samples), bytes([10, 12, 8]))), expected)
+
+
+@pytest.mark.parametrize("channels", [2, 4])
+def test_a_16_bit_png_s_alpha_is_scaled_by_its_own_sbit(channels):
+    samples = TWELVE_BITS[..., :channels]
+    colours = samples[..., :-1].astype(np.float64)
+    over_white = 4095 - (4095 - colours) * samples[..., -1:] / 4095
+    expected = _of_4095(over_white)
+    decoded = decode_image(_with_sbit(_encoded(samples), bytes([12] * channels)))
+    np.testing.assert_array_equal(decoded, np.broadcast_to(expected, (6, 9, 3)))
+
+
+def test_a_16_bit_png_s_colour_key_is_white_with_sbit():
+    samples = TWELVE_BITS[..., :3].copy()
+    samples[1, 1] = (1, 2, 3)
+    data = _png(samples, 16, 2, _chunk(b"sBIT", bytes([12] * 3)) + _chunk(b"tRNS", struct.pack(">3H", 1, 2, 3)))
+    expected = _of_4095(samples)
+    expected[1, 1] = 255
+    np.testing.assert_array_equal(decode_image(data), expected)
+
+
+@pytest.mark.parametrize(
+    ("scale", "sbit"),
+    [(1, b""), (16, b"\x0c\x0c\x0c"), (1, b"\x00\x0c\x0c")],
+    ids=["no-sbit", "scaled-up-as-the-spec-asks", "malformed-sbit"],
+)
+def test_a_16_bit_png_is_otherwise_read_as_v_over_257(scale, sbit):
+    """Without sBIT 12-bit samples cannot be told from dark 16-bit ones; with it, samples above
+    4095 were scaled up to 16 bits by their writer (the PNG spec asks so), as sBIT's do not fit."""
+    samples = TWELVE_BITS[..., :3] * scale
+    png = _encoded(samples)
+    expected = ((samples.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    np.testing.assert_array_equal(decode_image(_with_sbit(png, sbit) if sbit else png), expected)
+
+
+def test_an_8_bit_png_s_sbit_changes_nothing():
+    samples = (TWELVE_BITS[..., :3] % 16).astype(np.uint8)  # 4 significant bits, stored as they are
+    np.testing.assert_array_equal(decode_image(_with_sbit(_encoded(samples), b"\x04\x04\x04")), samples)
