@@ -4,8 +4,8 @@ against the bytes the file holds before anything is allocated.
 ``np.load`` allocates what the header declares before it reads: a 128-byte file declaring a
 90000 x 90000 float32 array asks for 30 GiB (an ``.npz`` member too). Here the header is read
 with numpy's own parser and refused, with the reason, when it does not describe a real-valued
-map ((H, W), (1, H, W) or (H, W, 1) of integers or floats), declares more than `MAX_PIXELS_LIMIT`
-pixels, or declares more bytes than there are.
+map ((H, W), with any leading 1s as in (1, 1, H, W), or (H, W, 1), of integers or floats),
+declares more than `MAX_PIXELS_LIMIT` pixels, or declares more bytes than there are.
 """
 
 from __future__ import annotations
@@ -25,9 +25,12 @@ _HEADER_READERS = {(1, 0): npy_format.read_array_header_1_0, (2, 0): npy_format.
 
 
 def _map_shape(shape: tuple[int, ...]) -> tuple[int, int] | None:
-    """(H, W) of an array shape that is a map, (H, W), (1, H, W) or (H, W, 1), with a pixel at least; else None."""
-    if len(shape) == 3 and 1 in (shape[0], shape[-1]):
-        shape = shape[1:] if shape[0] == 1 else shape[:-1]
+    """(H, W) of an array shape that is a map, (H, W) after any leading 1s ((1, H, W); a network's
+    NCHW (1, 1, H, W)) or (H, W, 1), with a pixel at least; else None."""
+    if len(shape) == 3 and shape[0] != 1 and shape[-1] == 1:
+        shape = shape[:-1]
+    if all(n == 1 for n in shape[:-2]):
+        shape = shape[-2:]
     return (shape[0], shape[1]) if len(shape) == 2 and min(shape) >= 1 else None
 
 

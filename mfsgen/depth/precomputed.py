@@ -49,13 +49,22 @@ def resolve_pattern(pattern: str, source_path: str | os.PathLike[str], root: str
     return resolved if resolved.is_absolute() else root / resolved
 
 
-def missing_files_problem(pattern: str, inputs: Sequence[InputRecord], probes: int = 5) -> str | None:
+def first_file_problem(pattern: str, inputs: Sequence[InputRecord], probes: int = 5) -> str | None:
     """What to say when ``pattern`` gives no existing file for the first ``probes`` inputs that
     were listed (a pattern relative to the wrong folder fails every image as depth.missing, found
-    only after the first shard); None when one of them has its file, or none is listed."""
+    only after the first shard), or when the first file it gives is not a map `read_depth_file`
+    reads (an 8-bit PNG fails every image as depth.unreadable); None when that file reads, or
+    none is listed."""
     listed = [item for item in inputs if not item.error_code][:probes]
     paths = [resolve_pattern(pattern, item.path, item.root) for item in listed]
-    if not paths or any(path.is_file() for path in paths):
+    found = next(((item, path) for item, path in zip(listed, paths, strict=True) if path.is_file()), None)
+    if found is not None:
+        try:
+            read_depth_file(found[1])
+        except (OSError, ValueError) as error:
+            return f"the map of {found[0].source}, {found[1]}, is unreadable (the run would fail it as depth.unreadable): {error}"
+        return None
+    if not paths:
         return None
     first = listed[0]
     relative = "" if Path(pattern).is_absolute() else f" (a relative pattern starts at the input's root, {first.root})"

@@ -20,7 +20,7 @@ from mfsgen.depth import builtin, zoo
 from mfsgen.depth.depth_pass import depth_service
 from mfsgen.depth.kinds import DepthKind
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model
-from mfsgen.depth.precomputed import missing_files_problem
+from mfsgen.depth.precomputed import first_file_problem
 from mfsgen.depth.settings import PRECOMPUTED, DepthSettings
 from mfsgen.depth.sources import DepthSource, FileSource, NetworkSource, shared_files
 from mfsgen.onnx.tensors import ModelSpecError
@@ -90,11 +90,12 @@ class DepthStep(Step):
     def start_up(cls, settings: DepthSettings, resources: StepResources) -> None:
         """The network, loaded in the run's process: binding the spec to its graph and verifying a
         zoo model's SHA-256 fail here, not once per worker. Precomputed files: a pattern that gives
-        none of the first inputs listed a file (`validate` hands them over) fails here."""
+        none of the first inputs listed a file (`validate` hands them over), or whose first file does
+        not read, fails here."""
         if settings.precomputed is not None:
-            missing = missing_files_problem(settings.precomputed.pattern, resources.inputs)
-            if missing is not None:
-                raise StartUpError(f"depth.precomputed.pattern: {missing}")
+            problem = first_file_problem(settings.precomputed.pattern, resources.inputs)
+            if problem is not None:
+                raise StartUpError(f"depth.precomputed.pattern: {problem}")
             return
         if settings.model == builtin.BUILTIN:
             log.warning(builtin.WARNING)

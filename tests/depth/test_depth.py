@@ -642,6 +642,45 @@ def test_precomputed_readers(tmp_path: Path) -> None:
         read_depth_file(tmp_path / "x.tiff")
 
 
+def test_an_nchw_npy_map_is_read_as_its_last_two_axes(tmp_path: Path) -> None:
+    # a network's (1, 1, H, W) output saved with np.save; a shape with another axis above 1 is no map
+    values = np.arange(12, dtype=np.float32).reshape(3, 4)
+    np.save(tmp_path / "nchw.npy", values[None, None])
+    np.testing.assert_array_equal(read_depth_file(tmp_path / "nchw.npy"), values)
+    for shape in [(2, 1, 3, 4), (1, 3, 4, 1)]:
+        np.save(tmp_path / "other.npy", np.zeros(shape, np.float32))
+        with pytest.raises(ValueError, match=r"expected a 2-D real-valued array, got float32 with shape \(" + str(shape[0])):
+            read_depth_file(tmp_path / "other.npy")
+
+
+def test_start_up_reads_the_first_precomputed_map(tmp_path: Path) -> None:
+    # an 8-bit or colour PNG (Depth Anything's run.py output) passed validate, then failed every
+    # image as depth.unreadable; the first file the pattern gives is read at start-up
+    from mfsgen.common.steps import StartUpError, StepResources
+    from mfsgen.common.storage import DEFAULT
+    from mfsgen.depth.settings import DepthSettings, PrecomputedSettings
+    from mfsgen.depth.step import DepthStep
+    from mfsgen.sources.listing import InputImage
+
+    (tmp_path / "depth").mkdir()
+    inputs = tuple(InputImage(i, str(tmp_path), f"img{i}.jpg", "d") for i in range(3))
+    resources = StepResources(run_name="t", seed=0, threads=1, inputs=inputs, settings={}, cache_dirs={}, storage=DEFAULT)
+    settings = DepthSettings(model="precomputed", precomputed=PrecomputedSettings("depth/{stem}.png", "inverse_depth"))
+    grey = np.full((6, 8), 100, np.uint8)
+    for name, image in [("eight", grey), ("colour", np.dstack([grey] * 3))]:
+        cv2.imwrite(str(tmp_path / "depth" / "img1.png"), image)  # img0 has none: the first found is read
+        with pytest.raises(StartUpError) as refused:
+            DepthStep.start_up(settings, resources)
+        shape = image.shape
+        assert str(refused.value) == (
+            f"depth.precomputed.pattern: the map of img1.jpg, {tmp_path / 'depth' / 'img1.png'}, is unreadable (the run "
+            f"would fail it as depth.unreadable): img1.png is uint8 with shape {shape}; depth PNGs must be 16-bit "
+            "single-channel"
+        ), name
+    cv2.imwrite(str(tmp_path / "depth" / "img1.png"), grey.astype(np.uint16))
+    DepthStep.start_up(settings, resources)
+
+
 def test_pfm_errors() -> None:
     with pytest.raises(ValueError, match="3 channels"):
         decode_pfm(b"PF\n2 2\n-1\n" + bytes(48))
