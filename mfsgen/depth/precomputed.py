@@ -146,19 +146,32 @@ def _invalid(depth: np.ndarray, kind: DepthKind) -> np.ndarray:
     return invalid
 
 
+def _same_aspect(size: tuple[int, int], image: tuple[int, int]) -> bool:
+    """Whether a map of ``size`` (w, h) has the aspect ratio of an ``image`` (w, h), within 2 %."""
+    return abs(size[0] / size[1] - image[0] / image[1]) <= 0.02 * (image[0] / image[1])
+
+
 def match_image_size(depth: np.ndarray, shape: tuple[int, int], kind: DepthKind, max_holes: float = 1.0) -> np.ndarray:
     """A precomputed map (h, w) -> (H, W) = ``shape``, the (possibly resized) image's size.
 
     Invalid pixels (non-finite; depth <= 0; disparity < 0) survive as they are: with any present
     the map is resized nearest-neighbour so that they do not bleed into valid ones. Pixel
     disparity is rescaled with the width. Raises ValueError when the aspect ratios differ (the
-    map belongs to another image), InvalidDepthError when more than ``max_holes`` of its pixels
-    are invalid (all of them, at 1.0).
+    map belongs to another image, or is of a photo's pixels before its EXIF rotation),
+    InvalidDepthError when more than ``max_holes`` of its pixels are invalid (all of them, at 1.0).
     """
     height, width = shape
     h, w = depth.shape
-    if abs(w / h - width / height) > 0.02 * (width / height):
-        raise ValueError(f"precomputed depth is {w}x{h}, which does not match the image's aspect ({width}x{height})")
+    if not _same_aspect((w, h), (width, height)):
+        # the images step has applied the photo's EXIF orientation: a map of its stored pixels is turned
+        turned = (
+            "; it does with width and height swapped: a map of the photo before its EXIF rotation? save maps of the "
+            "upright image (EXIF orientation applied)"
+        )
+        raise ValueError(
+            f"precomputed depth is {w}x{h}, which does not match the image's aspect ({width}x{height})"
+            f"{turned if _same_aspect((h, w), (width, height)) else ''}"
+        )
     invalid = _invalid(depth, kind)
     if invalid.all():
         raise InvalidDepthError(f"precomputed depth ({kind}) has no valid pixel")

@@ -754,8 +754,15 @@ def test_match_image_size() -> None:
     sparse[::10, ::10] = 5.0
     resized = match_image_size(sparse, (50, 100), "depth")
     assert set(np.unique(resized[np.isfinite(resized)])) == {5.0}  # nearest: no NaN bleeding into values
-    with pytest.raises(ValueError, match="does not match the image's aspect"):
+    with pytest.raises(ValueError, match=r"does not match the image's aspect \(200x200\)$"):
         match_image_size(disparity, (200, 200), "disparity")
+    # a map of a portrait photo's stored pixels (EXIF orientation 6), which the images step turned upright
+    with pytest.raises(ValueError) as turned:
+        match_image_size(np.ones((480, 640), np.float32), (811, 608), "depth")
+    assert str(turned.value) == (
+        "precomputed depth is 640x480, which does not match the image's aspect (608x811); it does with width and height "
+        "swapped: a map of the photo before its EXIF rotation? save maps of the upright image (EXIF orientation applied)"
+    )
     with pytest.raises(ValueError, match="no valid pixel"):
         match_image_size(np.zeros((10, 20), np.float32), (10, 20), "depth")
 
