@@ -484,7 +484,10 @@ def guarded(stage: str, samples: Sequence[Sample], call: Any, *args: Any) -> Non
             sample.fail(stage, error.code, error.detail)
     except Exception as error:  # a decoder bug on one odd file must not stop the run
         where = samples[0].source if samples else "?"
-        log.warning("%s failed on %s", stage, where, exc_info=error)
+        batch = f" and the {len(samples) - 1} others of its batch" if len(samples) > 1 else ""
+        # one line a batch (a model failing on every batch printed a 30-line traceback each); -v adds it
+        log.warning("%s failed on %s%s: unexpected %s: %s", stage, where, batch, type(error).__name__, error)
+        log.info("%s: the traceback of that failure", stage, exc_info=error)
         for sample in samples:
             sample.fail(stage, f"{stage}.unexpected", f"unexpected {type(error).__name__}: {error}")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import pytest
@@ -49,7 +50,7 @@ def test_a_failing_sample_fails_alone_and_is_skipped_by_later_steps():
     assert timers.seconds["mark"] > 0
 
 
-def test_a_batch_step_exception_fails_the_whole_batch():
+def test_a_batch_step_exception_fails_the_whole_batch(caplog):
     class Explode(Step):
         name = "explode"
 
@@ -57,8 +58,19 @@ def test_a_batch_step_exception_fails_the_whole_batch():
             raise ValueError("onnxruntime rejected the batch")
 
     batch = samples(3)
-    run_step(Explode(), batch, Timers())
+    with caplog.at_level(logging.WARNING, logger="mfsgen"):
+        run_step(Explode(), batch, Timers())
     assert {s.failure.code for s in batch} == {"explode.unexpected"}
+    # one line, no traceback (a model failing on every batch printed 30 lines a batch); -v adds it
+    [record] = caplog.records
+    assert record.exc_info is None and record.getMessage() == (
+        f"explode failed on {batch[0].source} and the 2 others of its batch: "
+        "unexpected ValueError: onnxruntime rejected the batch"
+    )
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="mfsgen"):
+        run_step(Explode(), samples(1), Timers())
+    assert [r.exc_info is not None for r in caplog.records] == [False, True]
 
 
 def test_failing_a_sample_frees_its_arrays():
