@@ -212,11 +212,59 @@ def _single_value(tensor: TensorSignature) -> bool:
     return all(isinstance(d, int) and d == 1 for d in tensor.shape)
 
 
+# Words in an output's name: a depth map's, and those of a map exported beside the depth
+# (UniDepth's and Metric3D's confidence, an uncertainty's sigma or std, a validity mask).
+_DEPTH_WORDS = ("depth", "disp")
+_AUXILIARY_WORDS = ("conf", "uncert", "sigma", "mask", "std")
+
+
+def _one_value(tensor: TensorSignature) -> bool:
+    """An output with one value per image ([N] or [N, 1]), such as a focal length."""
+    dims = [d if isinstance(d, int) and d > 0 else None for d in tensor.shape]
+    return len(dims) <= 2 and all(d in (None, 1) for d in dims[1:])
+
+
+def _name_rank(tensor: TensorSignature) -> int:
+    """0 for a name that says depth, 2 for one that says confidence/uncertainty/mask, else 1."""
+    name = tensor.name.lower()
+    if any(word in name for word in _AUXILIARY_WORDS):
+        return 2
+    return 0 if any(word in name for word in _DEPTH_WORDS) else 1
+
+
+def _chosen_map(outputs: list[TensorSignature]) -> tuple[TensorSignature, list[str]]:
+    """The output the spec should read: of those with one map per image, the first whose name
+    says depth, else one whose name does not say confidence (the first output when none is one
+    map); with notes when the first output has several channels or several outputs are maps."""
+    first = outputs[0]
+    maps = [t for t in outputs if not several_channels(t) and not _one_value(t)]
+    chosen = min(maps, key=_name_rank) if maps else first  # min keeps the first of equal ranks
+    notes = []
+    if several_channels(first) and chosen is not first:
+        notes.append(
+            f"the first output {first.name!r} {list(first.shape)} has several channels: the spec reads "
+            f"{chosen.name!r} {list(chosen.shape)}, an output with one map per image"
+        )
+    if len(maps) > 1:
+        names = ", ".join(repr(t.name) for t in maps)
+        reason = (
+            "its name says depth"
+            if _name_rank(chosen) == 0
+            else "the first of them"
+            if chosen is maps[0]
+            else "the first whose name says no confidence, uncertainty or mask"
+        )
+        notes.append(
+            f"outputs {names} are each one map per image: the spec reads {chosen.name!r} ({reason}); if another is "
+            "the depth (a confidence or uncertainty map beside it makes wrong disparities), set output: to it"
+        )
+    return chosen, notes
+
+
 def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, str | None, list[str]]:
-    """The output the spec should read (the first, unless that has several channels, such as
-    normals exported before the depth, and a later output is one map per image), the output
-    with one value per image named as a focal length (Depth Pro's ``focallength_px``; None:
-    none), and notes on them and on the other outputs that give one value per image."""
+    """The output the spec should read (`_chosen_map`), the output with one value per image
+    named as a focal length (Depth Pro's ``focallength_px``; None: none), and notes on them and
+    on the other outputs that give one value per image."""
     first = outputs[0]
     if len(first.shape) == 4 and first.shape[3] == 3:
         return (
@@ -227,17 +275,10 @@ def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, str | None, li
                 "(its mask and scale outputs) and output_kind depth or metric_depth (docs/depth.md)"
             ],
         )
-    chosen, focal, notes = first, None, []
-    single = next((t for t in outputs[1:] if not several_channels(t)), None)
-    if several_channels(first) and single is not None:
-        chosen = single
-        notes.append(
-            f"the first output {first.name!r} {list(first.shape)} has several channels: the spec reads "
-            f"{single.name!r} {list(single.shape)}, the first output with one map per image"
-        )
+    chosen, notes = _chosen_map(outputs)
+    focal = None
     for value in outputs:
-        dims = [d if isinstance(d, int) and d > 0 else None for d in value.shape]
-        if value is chosen or len(dims) > 2 or any(d not in (None, 1) for d in dims[1:]):
+        if value is chosen or not _one_value(value):
             continue
         if focal is None and "focal" in value.name.lower():
             focal = value.name

@@ -509,6 +509,25 @@ def test_inspect_suggests_a_spec_that_binds_for_uint8_inputs_and_normals_first(
     assert prediction.error is None and prediction.depth.shape == (30, 40)
 
 
+@pytest.mark.parametrize(
+    ("names", "chosen", "reason"),
+    [
+        (("confidence", "depth"), "depth", "its name says depth"),
+        (("depth_sigma", "out"), "out", "the first whose name says no confidence"),
+        (("a", "b"), "a", "the first of them"),
+    ],
+)
+def test_inspect_names_the_one_map_outputs_and_prefers_the_depth(
+    tmp_path: Path, names: tuple[str, str], chosen: str, reason: str
+) -> None:
+    """A confidence exported before the depth is not read as the depth (its disparities would
+    be wrong), and the note says which of the one-map outputs the spec reads."""
+    description = inspect_model(om.make_two_maps_like(tmp_path / "model.onnx", names))
+    assert description["suggested_spec"]["output"] == chosen
+    note = f"outputs {names[0]!r}, {names[1]!r} are each one map per image: the spec reads {chosen!r} ({reason}"
+    assert note in " ".join(description["notes"])
+
+
 def test_inspect_names_the_focal_output_a_depth_pro_like_graph_needs(tmp_path: Path) -> None:
     description = inspect_model(om.make_focal_output_like(tmp_path / "pro.onnx"))
     note = "output 'focallength_px' ['batch_size'] is one value per image"

@@ -207,6 +207,21 @@ def make_normals_first_like(path: Path) -> Path:
     return _save(path, nodes, [_image("pixel_values", [1, 3, "height", "width"])], outputs, [_weights(), _CHANNEL_AXIS])
 
 
+def make_two_maps_like(path: Path, names: tuple[str, str] = ("confidence", "depth")) -> Path:
+    """Two outputs of one map per image, as UniDepth- and Metric3D-style exports with a confidence
+    beside the depth: ``image`` [B, 3, H, W] -> ``names[0]`` (the input's first channel) then
+    ``names[1]`` [B, H, W] (the weighted sum)."""
+    nodes = [
+        helper.make_node("Slice", ["image", "zero", "one", "channel_axis"], ["first"]),
+        helper.make_node("Squeeze", ["first", "channel_axis"], [names[0]]),
+        *_weighted_sum("image", names[1]),
+    ]
+    shape = ["b", "h", "w"]
+    ends = [numpy_helper.from_array(np.array([value], np.int64), name) for name, value in (("zero", 0), ("one", 1))]
+    outputs = [_image(names[0], shape), _image(names[1], shape)]
+    return _save(path, nodes, [_image("image", ["b", 3, "h", "w"])], outputs, [_weights(), _CHANNEL_AXIS, *ends])
+
+
 def make_flow_stereo_like(path: Path) -> Path:
     """A stereo network that outputs 2-channel flow, as some RAFT-Stereo and CREStereo exports do:
     ``left``, ``right`` [1, 3, H, W] -> ``flow`` [1, 2, H, W] (the first two channels of left − right)."""
