@@ -18,7 +18,7 @@ from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth import zoo
 from mfsgen.depth.spec import image_like, stereo_message
 from mfsgen.onnx.download import external_data_files
-from mfsgen.onnx.tensors import TensorSignature, several_channels
+from mfsgen.onnx.tensors import TensorSignature, layout_of, several_channels
 
 
 class NotADepthModelError(ValueError):
@@ -295,6 +295,16 @@ def _suggest_output(outputs: list[TensorSignature]) -> tuple[str, str | None, li
     return chosen.name, focal, notes
 
 
+def _layout_guess_note(tensor: TensorSignature) -> str:
+    """Why the spec's layout nchw is a guess for an image input whose shape shows no 3 channels."""
+    return (
+        f"the input {tensor.name!r} {list(tensor.shape)} does not show where its 3 channels are, so the spec's "
+        "layout nchw (channels first, [N, 3, H, W]: PyTorch exports) is a guess; set layout: nhwc if the model "
+        "takes channels last ([N, H, W, 3]: TensorFlow exports, or a graph whose first node is a Transpose "
+        "with perm [0, 3, 1, 2])"
+    )
+
+
 def _suggest_spec(
     graph: onnx.GraphProto, inputs: list[TensorSignature], outputs: list[TensorSignature], normalisation: str | None
 ) -> tuple[dict[str, Any] | None, list[str]]:
@@ -335,7 +345,10 @@ def _suggest_spec(
             spec.update(output_kind="metric_depth", focal_output=focal)
         notes += output_notes
     shape = [d if isinstance(d, int) and d > 0 else None for d in tensor.shape]
-    layout = "nhwc" if shape[3] == 3 and shape[1] != 3 else "nchw"
+    layout = layout_of(shape)
+    if layout is None:  # the run refuses such an input without a layout, so the spec states one
+        layout = "nchw"
+        notes.append(_layout_guess_note(tensor))
     spec["layout"] = layout
     height, width = (shape[2], shape[3]) if layout == "nchw" else (shape[1], shape[2])
     if height is not None and width is not None:

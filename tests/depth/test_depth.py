@@ -463,6 +463,17 @@ def test_inspect_reports_signature_and_baked_normalisation(models) -> None:
     assert small["sha256"] == zoo.sha256_file(models["midas_small"])
 
 
+def test_inspect_says_the_layout_of_an_input_with_no_fixed_channels_is_a_guess(models, tmp_path: Path) -> None:
+    """An input whose shape shows no 3 channels gets the default layout nchw with a note that it
+    is a guess; one whose shape shows them gets no such note."""
+    free = inspect_model(om.make_nhwc_like(tmp_path / "free.onnx", channels="c"))
+    assert free["suggested_spec"]["layout"] == "nchw"
+    assert "does not show where its 3 channels are, so the spec's layout nchw" in " ".join(free["notes"])
+    shown = inspect_model(models["nhwc"])
+    assert shown["suggested_spec"]["layout"] == "nhwc"
+    assert "3 channels are" not in " ".join(shown["notes"])
+
+
 def test_inspect_finds_a_normalisation_whose_constants_are_reshaped_or_cast(tmp_path: Path) -> None:
     """An export without constant folding (or a float16 conversion) feeds Sub/Div through
     Unsqueeze, Cast and Reshape: still ImageNet inside, so the spec feeds RGB/255 (none), not a

@@ -174,13 +174,14 @@ def make_metric_like(path: Path, fp16: bool = False) -> Path:
     )
 
 
-def make_nhwc_like(path: Path) -> Path:
-    """A channels-last model: ``input`` [B, H, W, 3] -> ``depth`` [B, H, W] (the weighted sum)."""
+def make_nhwc_like(path: Path, channels: int | str = 3) -> Path:
+    """A channels-last model: ``input`` [B, H, W, 3] -> ``depth`` [B, H, W] (the weighted sum).
+    channels: its last dimension ("c": free, so its shape does not show the layout)."""
     nodes = [
         helper.make_node("Transpose", ["input"], ["nchw"], perm=[0, 3, 1, 2]),
         *_weighted_sum("nchw", "depth"),
     ]
-    inputs, outputs = [_image("input", ["b", "h", "w", 3])], [_image("depth", ["b", "h", "w"])]
+    inputs, outputs = [_image("input", ["b", "h", "w", channels])], [_image("depth", ["b", "h", "w"])]
     return _save(path, nodes, inputs, outputs, [_weights(), _CHANNEL_AXIS])
 
 
