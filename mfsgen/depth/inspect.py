@@ -17,7 +17,7 @@ from mfsgen.common.confined import sha256_file
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth import zoo
 from mfsgen.depth.spec import image_like, stereo_message
-from mfsgen.onnx.download import external_data_files
+from mfsgen.onnx.download import external_data_files, not_a_model_file
 from mfsgen.onnx.tensors import TensorSignature, layout_of, several_channels
 
 
@@ -95,16 +95,24 @@ def _small(tensor: onnx.TensorProto) -> bool:
     return count <= 16 and tensor.data_location != onnx.TensorProto.EXTERNAL
 
 
+def _load(path: Path) -> onnx.ModelProto:
+    """The model at ``path`` without its external data; ValueError for a file that holds none."""
+    problem = not_a_model_file(path)  # onnx reads an empty file as a model without a graph
+    if problem is not None:
+        raise ValueError(problem)
+    try:
+        return onnx.load(str(path), load_external_data=False)
+    except Exception as error:  # onnx raises DecodeError/RuntimeError variants for bad files
+        raise ValueError(f"{path} is not a readable ONNX model: {error}") from error
+
+
 def inspect_model(path: str | os.PathLike[str]) -> dict[str, Any]:
     """A JSON-able description of an ONNX model: inputs, outputs, shapes, size, SHA-256, and a
     guess of whether normalisation is baked into the graph (Sub/Div by ImageNet mean/std or 0.5
     right after the input), with the spec that would fit.
     """
     path = Path(path)
-    try:
-        model = onnx.load(str(path), load_external_data=False)
-    except Exception as error:  # onnx raises DecodeError/RuntimeError variants for bad files
-        raise ValueError(f"{path} is not a readable ONNX model: {error}") from error
+    model = _load(path)
     graph = model.graph
     initialisers = {t.name for t in graph.initializer}
     inputs = [v for v in graph.input if v.name not in initialisers]

@@ -147,6 +147,26 @@ def external_data_files(model: onnx.ModelProto) -> list[str]:
 _LOCATION = b"location"
 
 
+# The first line of a Git LFS pointer: the ~130-byte text a clone without git-lfs (a Hugging Face
+# repository) leaves in place of the model.
+_LFS_POINTER = b"version https://git-lfs.github.com/spec/v1"
+
+
+def not_a_model_file(path: Path) -> str | None:
+    """Why the file ``path`` holds no model at all: it is empty (a download cut short) or a Git LFS
+    pointer; None otherwise, or when it cannot be read (the caller's loader says why)."""
+    try:
+        with open_regular(path) as handle:
+            head = handle.read(len(_LFS_POINTER))
+    except OSError:
+        return None
+    if not head:
+        return f"{path} is empty (0 bytes; a download cut short?): download the model again"
+    if head == _LFS_POINTER:
+        return f"{path} is a Git LFS pointer, not the model: run git lfs pull in its repository"
+    return None
+
+
 def _digest_naming(path: Path, word: bytes) -> tuple[str, bool]:
     """(hex SHA-256 of the file ``path``, whether its bytes hold ``word``), in one read."""
     digest, found, tail = hashlib.sha256(), False, b""

@@ -18,7 +18,7 @@ except ImportError as error:  # neither extra was chosen at install time
         "ONNX Runtime is not installed: pip install onnxruntime (or, on a CUDA machine, onnxruntime-gpu)"
     ) from error
 
-from mfsgen.onnx.download import cache_dir
+from mfsgen.onnx.download import cache_dir, not_a_model_file
 from mfsgen.onnx.tensors import ModelSpecError
 
 # Preference order for `providers: auto`. TensorRT builds an engine per input shape, which is
@@ -142,6 +142,9 @@ def create_session(path: Path, providers: Sequence[str], threads: int | None) ->
     try:
         return ort.InferenceSession(str(path), options, providers=chosen)
     except Exception as error:  # onnxruntime raises its own Fail/InvalidGraph/RuntimeException types
+        problem = not_a_model_file(path)
+        if problem is not None:
+            raise ModelSpecError(problem) from error
         if isinstance(error, ort.capi.onnxruntime_pybind11_state.InvalidProtobuf):  # not a model: as `models inspect` says
             raise ModelSpecError(f"{path} is not a readable ONNX model (onnxruntime cannot parse it)") from error
         raise ModelSpecError(f"onnxruntime cannot load {path}: {error}") from error

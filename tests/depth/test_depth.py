@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 import json
 import pickle
+import re
 import shutil
 from pathlib import Path
 
@@ -35,6 +36,7 @@ from mfsgen.onnx.runtime import resolve_providers
 from mfsgen.onnx.sizes import place
 from mfsgen.onnx.tensors import INPUT_NORMALISATIONS, normalisation_coefficients
 from tests.helpers import onnx_models as om
+from tests.onnx.test_runtime import NOT_A_MODEL
 
 WEIGHTS = np.array(om.CHANNEL_WEIGHTS, np.float32)
 
@@ -472,6 +474,14 @@ def test_inspect_says_the_layout_of_an_input_with_no_fixed_channels_is_a_guess(m
     shown = inspect_model(models["nhwc"])
     assert shown["suggested_spec"]["layout"] == "nhwc"
     assert "3 channels are" not in " ".join(shown["notes"])
+
+
+@pytest.mark.parametrize(("content", "message"), NOT_A_MODEL)
+def test_inspect_says_a_file_is_empty_or_a_git_lfs_pointer(tmp_path: Path, content: bytes, message: str) -> None:
+    path = tmp_path / "model.onnx"
+    path.write_bytes(content)
+    with pytest.raises(ValueError, match=re.escape(f"{path} {message}")):
+        inspect_model(path)
 
 
 def test_inspect_finds_a_normalisation_whose_constants_are_reshaped_or_cast(tmp_path: Path) -> None:

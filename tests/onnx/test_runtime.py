@@ -77,3 +77,21 @@ def test_a_network_is_pickled_without_its_session_and_reopens_it(midas: Path) ->
     assert copy._session is None and runtime.sessions_created() == before  # nothing opened to unpickle
     np.testing.assert_array_equal(copy.predict([image])[0].depth, model.predict([image])[0].depth)
     assert runtime.sessions_created() == before + 1 and copy.providers == ["CPUExecutionProvider"]
+
+
+# What a clone without git-lfs leaves for a model (a Hugging Face repository's model.onnx).
+LFS_POINTER = b"version https://git-lfs.github.com/spec/v1\noid sha256:" + b"4d" * 32 + b"\nsize 99190736\n"
+NOT_A_MODEL = [
+    pytest.param(b"", "is empty (0 bytes; a download cut short?): download the model again", id="empty"),
+    pytest.param(LFS_POINTER, "is a Git LFS pointer, not the model: run git lfs pull in its repository", id="lfs"),
+]
+
+
+@pytest.mark.parametrize(("content", "message"), NOT_A_MODEL)
+def test_a_session_of_an_empty_file_or_a_git_lfs_pointer_says_what_the_file_is(
+    tmp_path: Path, content: bytes, message: str
+) -> None:
+    path = tmp_path / "model.onnx"
+    path.write_bytes(content)
+    with pytest.raises(runtime.ModelSpecError, match=re.escape(f"{path} {message}")):
+        runtime.create_session(path, ["CPUExecutionProvider"], 1)
