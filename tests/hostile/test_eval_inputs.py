@@ -67,7 +67,7 @@ def _npy_header(shape: tuple[int, ...], descr: str = "<f4", data: bytes = b"") -
             "truncated: the header declares (20, 40) float64 (6400 bytes), the file holds 100",
         ),
         (_npy_header((-HEIGHT, WIDTH)), "expected a 2-D real-valued array, got float32 with shape (-20, 40)"),
-        (_npy_header((1, 1, HEIGHT, WIDTH)), "with shape (1, 1, 20, 40)"),
+        (_npy_header((2, 1, HEIGHT, WIDTH)), "with shape (2, 1, 20, 40)"),  # (1, 1, H, W) is a map (H, W)
         (_npy_header((HEIGHT, WIDTH), "|O"), "got object"),
         (_npy_header((HEIGHT, WIDTH), "<U4"), "got <U4"),
         (b"\x93NUMPY\x03\x00\x04\x00\x00\x00{}  ", "unsupported .npy format version 3.0"),
