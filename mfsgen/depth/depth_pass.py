@@ -185,9 +185,8 @@ class DepthPass:
         ahead: int,
     ) -> None:
         self.context, self.info, self.model, self.tasks = run, info, info.model, tasks
-        names = [entry.name for entry in run.steps]
-        # the steps before depth (images, and any filter between): their output is what depth sees
-        self.before_depth: list[Step] = [entry.step.build(entry.settings, resources) for entry in run.steps[: names.index(NAME)]]
+        self.resources, self._depth = resources, [entry.name for entry in run.steps].index(NAME)
+        self._before: tuple[int, list[Step]] | None = None  # (shard, `_before_depth` of it)
         self.ahead = ahead
         self.timers = Timers()
         self.images_done = 0
@@ -227,11 +226,22 @@ class DepthPass:
             for i, batch in enumerate(batches):
                 yield task.shard, batch, i == len(batches) - 1, False
 
-    def _prepare(self, item: InputImage, cache_dir: str) -> tuple[Sample, str | None]:
-        """The sample of ``item`` after the steps before depth and the cache file of its map:
+    def _before_depth(self, shard: int) -> list[Step]:
+        """The steps before depth (images, and any filter between: their output is what depth
+        sees), built for ``shard`` as a worker builds them, handed the services started before
+        the pass (a step of one's own before depth may have one)."""
+        if self._before is None or self._before[0] != shard:
+            handles = self.context.services
+            provided = {name: handle.for_shard(self.context, shard) for name, handle in handles.items()}
+            resources = self.resources.with_provided(provided) if provided else self.resources
+            self._before = shard, [entry.step.build(entry.settings, resources) for entry in self.context.steps[: self._depth]]
+        return self._before[1]
+
+    def _prepare(self, item: InputImage, cache_dir: str, before_depth: list[Step]) -> tuple[Sample, str | None]:
+        """The sample of ``item`` after the steps ``before_depth`` and the cache file of its map:
         hashing the pixels here keeps it off the inference thread."""
         sample = self.context.sample(item)
-        for step in self.before_depth:  # untimed: prefetch threads run this at once
+        for step in before_depth:  # untimed: prefetch threads run this at once
             if sample.ok:
                 guarded(step.name, [sample], step, [sample])
         return sample, None if sample.image is None or not sample.ok else self.model.cache_file(sample.image, cache_dir)
@@ -253,8 +263,8 @@ class DepthPass:
                 job = next(jobs, None)
                 if job is not None:
                     shard, batch, last, skip = job
-                    cache_dir = self.info.cache_dir(self.context, shard)
-                    window.append((shard, last, skip, [pool.submit(self._prepare, item, cache_dir) for item in batch]))
+                    cache_dir, steps = self.info.cache_dir(self.context, shard), self._before_depth(shard)
+                    window.append((shard, last, skip, [pool.submit(self._prepare, item, cache_dir, steps) for item in batch]))
 
             for _ in range(PREFETCH_BATCHES + 1):
                 submit()

@@ -35,7 +35,7 @@ from mfsgen.common.failures import RunLevelError
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.locking import lock_exclusively
 from mfsgen.common.progress import Bar, progress_bar
-from mfsgen.common.steps import Service, ServiceError, ServiceSetup, ShardTask, StartUpError, StepResources
+from mfsgen.common.steps import Service, ServiceError, ServiceHandle, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.runner import manifest as manifest_module
@@ -511,10 +511,10 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     try:
         if prepared.tasks:  # before any service works on the shards' images
             check_workers(executor, prepared.context, prepared.resources.inputs)
-        handles = {}
+        handles: dict[str, ServiceHandle] = {}
         tasks: Iterable[ShardTask] = prepared.tasks
         for service in prepared.services:
-            handle = service.start(prepared.context)
+            handle = service.start(replace(prepared.context, services=dict(handles)))  # those started before it
             started.append(service)
             if handle is not None:
                 handles[service.name] = handle

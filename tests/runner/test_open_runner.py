@@ -182,6 +182,19 @@ def test_a_step_with_a_service_from_outside_mfsgen(sequential, photos):
     assert "relative_brightness" in summary["stage_seconds"]
 
 
+@pytest.mark.parametrize("backend", ["sequential", "loky"])
+def test_a_step_with_a_service_before_depth_runs_with_the_depth_pass(sequential, photos, pipeline, tmp_path, backend):
+    """The pass runs the steps before depth in the run's process: they are handed the services
+    started before it, as a worker's are (a KeyError before any shard; `executor.depth: auto`
+    chooses the pass on a GPU). The same bytes as inline depth."""
+    reference, _ = sequential
+    out = tmp_path / backend
+    summary = run(manifest(photos, out, pipeline, backend=backend, n_jobs=2, depth="pass"), progress=False)
+    assert summary["depth"]["mode"] == "pass" and summary["relative_brightness"]["done"] == [0, 1, 2]
+    assert tar_bytes(out) == tar_bytes(reference)
+    assert index_digests(out) == index_digests(reference)
+
+
 def test_an_executor_backend_from_outside_mfsgen_writes_the_same_bytes(sequential, photos, pipeline, tmp_path):
     reference, _ = sequential
     out = tmp_path / "threads"
