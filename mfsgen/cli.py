@@ -14,6 +14,7 @@ import click
 
 from mfsgen.common import storage
 from mfsgen.common.failures import Terminated, UsageError, caused_by_ctrl_c, stop_on_sigterm
+from mfsgen.common.imports import ImportPathError, import_modules
 from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
 from mfsgen.evaluation.protocol import PADDINGS, PROTOCOLS
 from mfsgen.loaders.exports.registry import FORMATS as EXPORT_FORMATS
@@ -119,6 +120,7 @@ INTERRUPTED = "interrupted; every finished shard is kept: rerun the same command
 _EXPORT_INTERRUPTED = "interrupted; every sample written is kept: rerun the same command to resume"
 INTERRUPTED_BY_COMMAND = {"run": INTERRUPTED, "curate": INTERRUPTED, "export": _EXPORT_INTERRUPTED}
 VERBOSE_HELP = "Log each stage's decisions (shards skipped, models loaded)."
+IMPORT_HELP = "Import a module of yours first (repeatable), e.g. one registering a member: `mfsgen --import m verify OUT`."
 
 
 def _verbose(ctx: click.Context, param: click.Parameter, value: bool) -> None:
@@ -154,13 +156,18 @@ class _Group(click.Group):
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "show_default": True})
 @click.version_option(package_name="mfsgen")
 @click.option("-v", "--verbose", is_flag=True, help=VERBOSE_HELP)
-def main(verbose: bool) -> None:
+@click.option("--import", "modules", multiple=True, metavar="MODULE", help=IMPORT_HELP)
+def main(verbose: bool, modules: tuple[str, ...]) -> None:
     """Turn collections of single images into stereo training data; -v works before or after a subcommand."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("mfsgen: %(levelname)s: %(message)s"))
     logger = logging.getLogger("mfsgen")
     logger.handlers = [handler]  # replaced, not added: main() may run many times in one process
     logger.setLevel(logging.INFO if verbose else logging.WARNING)
+    try:
+        import_modules(modules)  # the user's own command line names them: the opt-in
+    except ImportPathError as error:
+        _fail(error, 2)
 
 
 SET = click.option(

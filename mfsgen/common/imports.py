@@ -47,3 +47,14 @@ def import_named(path: str, what: str, accepts: Callable[[Any], bool], expected:
 def subclass_of(base: type) -> Callable[[Any], bool]:
     """An ``accepts`` for `import_named`: a class derived from ``base``."""
     return lambda found: isinstance(found, type) and issubclass(found, base)
+
+
+def import_modules(modules: tuple[str, ...] | list[str]) -> None:
+    """Import the user's ``modules``, named on their command line (``mfsgen --import``), so that
+    what they register (members, steps, formats) every command of the process knows; ImportPathError
+    "--import 'm' cannot be imported: ..." for one that fails."""
+    for module in modules:
+        try:
+            importlib.import_module(module)
+        except Exception as error:  # the user's module may fail to import in any way (SyntaxError...)
+            raise ImportPathError(f"--import {module!r} cannot be imported: {type(error).__name__}: {error}") from error

@@ -249,7 +249,8 @@ def read_table(path: str | os.PathLike[str], *, store: Storage = DEFAULT) -> pa.
     if unknown:
         raise ValueError(
             f"{path} has the columns of members {', '.join(unknown)}, which no module of this process registered: "
-            "import the module that defines them (mfsgen.shards.members.register_member) before reading it"
+            "import the module that defines them (mfsgen.shards.members.register_member) before reading it "
+            "(a command: `mfsgen --import MODULE verify ...`)"
         )
     present = [m for m in added.values() if f"{m.column}_offset" in extra]
     target = pa.schema([*SCHEMA, *_location_columns(present)])

@@ -79,6 +79,16 @@ def test_a_users_member_with_its_own_sample_field_is_written_verified_and_read(t
     read = [sys.executable, "-c", f"from mfsgen.loaders.reader import open_dataset; open_dataset({str(tmp_path / 'out')!r})"]
     refused = subprocess.run(read, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
     assert refused.returncode != 0 and "members edges, which no module of this process registered" in refused.stderr
+    # from the command line: the user names the module (`mfsgen --import`), as a manifest's allow_import does
+    cli = [sys.executable, "-m", "mfsgen.cli"]
+    environment = {**os.environ, "PYTHONPATH": str(REPO)}
+    unknown = subprocess.run([*cli, "verify", str(tmp_path / "out")], capture_output=True, text=True, env=environment)
+    assert unknown.returncode == 1 and "(a command: `mfsgen --import MODULE verify ...`)" in unknown.stderr
+    imported = [*cli, "--import", "tests.extensions.my_extensions"]
+    verified = subprocess.run([*imported, "verify", str(tmp_path / "out")], capture_output=True, text=True, env=environment)
+    assert verified.returncode == 0 and "18 members" in verified.stdout, verified.stderr
+    wrong = subprocess.run([*cli, "--import", "no_such_module", "verify", "x"], capture_output=True, text=True, env=environment)
+    assert wrong.returncode == 2 and "--import 'no_such_module' cannot be imported: ModuleNotFoundError" in wrong.stderr
 
 
 def test_a_users_synthesis_method_runs_in_a_run_and_online(tmp_path):
