@@ -41,7 +41,7 @@ from mfsgen.common.progress import progress_bar
 from mfsgen.common.worker_pool import start_pool, stop_pool
 from mfsgen.loaders.export_record import Digests, Recorded, append_written, digests, finish_written, is_recorded, read_written
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
-from mfsgen.loaders.exports.registry import export_format
+from mfsgen.loaders.exports.registry import export_format, format_identity
 from mfsgen.loaders.exports.triplet import DEFAULT_TRIPLET, Triplet, parse_triplet
 from mfsgen.loaders.reader import StereoDataset, open_dataset, output_folders
 from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members, parse_pair
@@ -298,10 +298,10 @@ def export(
     choices = ({} if pair == DEFAULT_PAIR else {"pair": list(pair)}) | layout.choices()
     index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
     with _exclusive(dest):
-        _check_record(dest, layout.name, index_sha256, choices)
+        _check_record(dest, format_identity(layout), index_sha256, choices)
         _remove_temporaries(dest)
         record = {
-            "format": layout.name,
+            "format": format_identity(layout),
             "source": storage.absolute(out_dir),
             "index_sha256": index_sha256,
             "samples": len(dataset),

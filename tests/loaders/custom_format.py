@@ -21,3 +21,9 @@ class PerSampleFolders(ExportFormat):
 
     def folder_files(self, samples: Sequence[tuple[str, int]], fields: Sequence[str]) -> dict[str, bytes]:
         return {"samples.txt": "".join(f"{key}\n" for key, _ in samples).encode()}
+
+
+class NamedLikeKitti(PerSampleFolders):
+    """A format of one's own whose ``name`` a built-in has: its export is no KITTI export."""
+
+    name = "kitti"

@@ -4,6 +4,7 @@ with open_dataset's values for every sample; and an export format from a module 
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -229,3 +230,12 @@ def test_an_export_format_from_a_module_outside_mfsgen(output, tmp_path):
     assert again.exit_code == 0 and f"0 samples written, {len(samples)} already complete" in again.output
     bad = CliRunner().invoke(main, ["export", str(root), "--format", "tests.loaders.custom_format:Nothing", str(tmp_path / "x")])
     assert bad.exit_code == 2 and "cannot be imported" in bad.output
+    # a format's record names it by its class, whatever `name` it gives itself: one named "kitti"
+    # resumed a KITTI export's DEST, the two layouts mixed under the record "kitti"
+    kitti = tmp_path / "kitti"
+    assert CliRunner().invoke(main, ["export", str(root), "--format", "kitti", str(kitti), "--no-progress"]).exit_code == 0
+    mixed = ["export", str(root), "--format", "tests.loaders.custom_format:NamedLikeKitti", str(kitti), "--no-progress"]
+    refused = CliRunner().invoke(main, mixed)
+    assert refused.exit_code == 1 and "holds a kitti export of" in refused.output, refused.output
+    assert not any(kitti.glob("*/left.png"))
+    assert json.loads((dest / "mfsgen_export.json").read_text())["format"] == fmt

@@ -37,3 +37,11 @@ def export_format(name: str | ExportFormat) -> ExportFormat:
         return import_named(name, "export format", subclass_of(ExportFormat), expected)()
     except ImportPathError as error:
         raise ExportError(str(error)) from error
+
+
+def format_identity(layout: ExportFormat) -> str:
+    """What an export record names its format by, so that a resume finds the same one: a built-in
+    format's ``name``; a format of one's own's ``module:Class``, since its ``name`` is the class's
+    own choice (one named ``kitti`` resumed a KITTI export's DEST, mixing the two layouts)."""
+    kind = type(layout)
+    return layout.name if FORMATS.get(layout.name) is kind else f"{kind.__module__}:{kind.__qualname__}"
