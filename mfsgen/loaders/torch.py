@@ -256,8 +256,11 @@ class _SampleMaker:
     def _synthesise(self, position: int, sample: dict[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, Any, bool]:
         """(left, the `SynthesisResult`, whether the input was mirrored) of a fresh synthesis by
         the sample's method (or the one ``synthesis`` names), from the methods registry."""
-        settings = {**sample["provenance"].get("settings", {}), **self.synthesis}
-        depth_kind = settings.pop("depth_kind", "inverse_depth")
+        stored = dict(sample["provenance"].get("settings", {}))
+        depth_kind = stored.pop("depth_kind", "inverse_depth")
+        if self.synthesis.get("method", stored.get("method")) != stored.get("method", "mfs"):
+            stored = {}  # another method: its own defaults, not the stored method's settings
+        settings = {**stored, **self.synthesis}
         method = online_method(settings.get("method", "mfs"))
         image = sample["left"]
         depth = self.reader.depth(position) if method.uses_depth else None

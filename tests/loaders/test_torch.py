@@ -253,6 +253,12 @@ def test_online_mode_draws_a_fresh_sample_each_epoch(built, tmp_path) -> None:
         assert 4.0 - 1e-3 <= float(item["disparity"].max()) <= 12.0 + 1e-3  # the run's stored range
     overridden = MfsDataset(built.root, online=True, synthesis={"max_disparity": [20.0, 24.0]})[2]
     assert 20.0 - 1e-3 <= float(overridden["disparity"][overridden["valid"]].max()) <= 24.0 + 1e-3
+    # another method than the stored one starts from its own defaults (the mfs settings were merged
+    # into affine's: a SettingsError on the first item)
+    plain = AugmentSettings(crop=None, normalise=False)
+    other = MfsDataset(built.root, online=True, synthesis={"method": "affine"}, augment=plain)[2]
+    assert other["left"].shape[1:] == other["right"].shape[1:] == other["disparity"].shape
+    assert float(other["disparity"][other["valid"]].min()) > 0
     without = build_output(tmp_path, n=2, depth_cache=False)
     with pytest.raises(ValueError, match="depth cache"):
         MfsDataset(without.root, online=True)
