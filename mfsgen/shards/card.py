@@ -116,6 +116,8 @@ def _model_section(models: list[tuple[str, str]], entry: dict[str, Any] | None) 
     non_commercial = bool(entry and entry.get("non_commercial"))
     if entry is not None and entry["name"] not in {model for model, _ in models}:
         models = [*models, (entry["name"], "")]  # no sample made with it (yet): its licence still applies
+    if not models:
+        lines.append("- none: the synthesis method uses no depth (e.g. `affine`).")
     for model, sha256 in models:
         digest = f" (SHA-256 `{sha256}`)" if sha256 else ""
         if entry is not None and entry.get("name") == model:
@@ -268,7 +270,7 @@ def _folder(out: str, rows: list[dict[str, Any]], manifest: Mapping[str, Any], s
         counts=_tar_counts(out, rows, store),
         per_dataset=per_dataset,
         terms=terms,
-        models=sorted({(r["model"] or "", r["model_sha256"] or "") for r in ok_rows}),
+        models=sorted({(r["model"], r["model_sha256"] or "") for r in ok_rows if r["model"]}),  # none: a method without depth
     )
 
 

@@ -112,6 +112,17 @@ def test_a_non_commercial_source_dataset_is_stated_prominently(finished_run):
     assert "non-commercial" in front_matter(text)["tags"]
 
 
+def test_a_method_without_depth_names_no_depth_model(tmp_path):
+    """The affine baseline's rows have no model: the card named an empty "``: a user-supplied
+    model" whose licence was unknown."""
+    write_photos(tmp_path / "photos", 2)
+    raw = {"name": "affine", "pipeline": "affine", "inputs": [{"path": str(tmp_path / "photos")}]}
+    raw |= {"output": {"dir": str(tmp_path / "out")}, "executor": {"backend": "sequential"}}
+    run(manifest_module.validate(raw), progress=False)
+    section = (tmp_path / "out" / "README.md").read_text().split("## Depth model\n\n", 1)[1].split("\n\n", 1)[0]
+    assert section == "- none: the synthesis method uses no depth (e.g. `affine`)."
+
+
 def test_card_uses_the_glob_when_every_tar_has_samples(tmp_path):
     built = build_output(tmp_path / "out", n=4)
     write_dataset_card(built.root, {}, {"name": "globbed"})
