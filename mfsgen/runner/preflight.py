@@ -18,7 +18,7 @@ from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import StartUpError, StepResources
 from mfsgen.runner.early import left_out_hints, shard_size_warning, split_folders, splits_hints
-from mfsgen.runner.executors import effective_jobs, network_threads
+from mfsgen.runner.executors import ExecutorError, effective_jobs, executor_class, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.run import cache_dirs, models_problem, resume_problem
 from mfsgen.runner.safety import link_problems, output_problems, unowned_problem
@@ -285,6 +285,10 @@ def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None)
             found.append(problem)
     for step in manifest.steps:
         found += step.step.problems(step.settings)
+    try:  # a backend of one's own (allowed by now): imported as a run imports it
+        executor_class(manifest.executor.backend)
+    except ExecutorError as error:
+        found.append(str(error))
     return found
 
 

@@ -230,6 +230,9 @@ def test_a_backend_that_is_not_an_executor_is_refused_before_any_work(backend, m
     with pytest.raises(RunError, match=message):
         run(manifest(photos, tmp_path / "out", pipeline, backend=backend, n_jobs=2), progress=False)
     assert not (tmp_path / "out").exists()
+    # validate says so too (it passed such a backend, which the run then refused)
+    found = problems(manifest(photos, tmp_path / "out", pipeline, backend=backend, n_jobs=2))
+    assert any(f"executor.backend '{backend}' " in problem and message in problem for problem in found), found
 
 
 def test_an_outside_backend_needs_the_users_opt_in(photos, pipeline, tmp_path):
