@@ -71,7 +71,10 @@ class EncodeSettings:
             raise ValueError(f"optional_members: lists a member twice: {list(self.optional_members)}")
         unknown = [field for field in self.optional_members if field not in optional_fields()]
         if unknown:
-            raise ValueError(f"optional_members: {', '.join(unknown)} is not an optional member ({', '.join(optional_fields())})")
+            raise ValueError(
+                f"optional_members: {', '.join(unknown)} is not an optional member ({', '.join(optional_fields())}); "
+                "one of your own is known where a step of its module is in the pipeline (docs/ARCHITECTURE.md)"
+            )
         if self.png_encoder not in PNG_ENCODERS:
             raise ValueError(f"png_encoder: must be one of {sorted(PNG_ENCODERS)}, got {self.png_encoder!r}")
         levels = PNG_ENCODERS[self.png_encoder]
