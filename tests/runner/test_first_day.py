@@ -329,12 +329,8 @@ def test_validate_counts_images_of_formats_a_folder_is_not_walked_for(tmp_path):
     cv2.imwrite(str(folder / "a.jpg"), photo(0))
     for name in ("IMG_1.HEIC", "2024/IMG_2.heic", "b.avif", "notes.txt"):
         (folder / name).write_bytes(b"\0" * 64)
-    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder)}], tmp_path / "out")
-    result = invoke("validate", str(manifest))
     hint = "3 files of formats a folder is not walked for are left out (.avif 1, .heic 2): convert them, or list them in a .txt"
-    assert result.exit_code == 0 and f"{folder}: 1 images; {hint}" in result.stdout
-    ran = invoke("run", str(manifest), "--no-progress")
-    assert ran.exit_code == 0 and f"mfsgen: WARNING: inputs[0] {folder}: {hint}" in ran.stderr
+    manifest = validate_and_run_say(tmp_path, folder, "1 images", hint)
     (folder / "a.jpg").unlink()
     none = invoke("validate", str(manifest))
     assert none.exit_code == 1 and f"{folder} lists no images (no file ends in .jpg" in none.stderr and hint in none.stderr
@@ -351,12 +347,19 @@ def test_jfif_jpegs_are_walked_and_linked_folders_are_counted_not_followed(tmp_p
     cv2.imwrite(str(folder / "dog.jpe"), photo(1))
     (folder / "kitti").symlink_to(tmp_path / "nas" / "kitti")
     (folder / "mine" / "more").symlink_to(tmp_path / "nas" / "kitti")
+    hint = "2 linked folders are not walked (kitti, mine/more): give each as an input of its own, or list its images in a .txt"
+    validate_and_run_say(tmp_path, folder, "2 images", hint)
+
+
+def validate_and_run_say(tmp_path, folder, listed: str, hint: str):
+    """The manifest of input ``folder``, after `validate` printed its line (``listed``, then
+    ``hint``) and a run warned of ``hint`` before any image."""
     manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder)}], tmp_path / "out")
     result = invoke("validate", str(manifest))
-    hint = "2 linked folders are not walked (kitti, mine/more): give each as an input of its own, or list its images in a .txt"
-    assert result.exit_code == 0 and f"{folder}: 2 images; {hint}" in result.stdout
+    assert result.exit_code == 0 and f"{folder}: {listed}; {hint}" in result.stdout
     ran = invoke("run", str(manifest), "--no-progress")
     assert ran.exit_code == 0 and f"mfsgen: WARNING: inputs[0] {folder}: {hint}" in ran.stderr
+    return manifest
 
 
 def test_validate_names_a_folder_one_level_too_high_that_walks_several_splits(tmp_path):
