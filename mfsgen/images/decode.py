@@ -685,9 +685,12 @@ def _png_white(samples: np.ndarray, bits: int) -> int:
     """The value of white of 16-bit PNG samples whose sBIT states ``bits``: 2^bits - 1 where they
     all fit in those bits (a 12-bit camera's frame stored as it is, as cv2.imwrite writes one), else
     65535: the PNG spec has writers scale samples up to 16 bits, sBIT then saying how many of the
-    high bits are the original's, and such a file is read as one without sBIT."""
+    high bits are the original's, and such a file is read as one without sBIT. A dark image scaled
+    up fits in the bits too, but its samples' low 16 - bits bits are all 0 (a shift, or the spec's
+    bit replication of a value below 2^(2 bits - 16)), which a frame stored as it is has not."""
     white = 2**bits - 1
-    return white if bits < 16 and int(samples.max()) <= white else 65535
+    unscaled = bits < 16 and int(samples.max()) <= white and bool(np.any(samples & ((1 << (16 - bits)) - 1)))
+    return white if unscaled else 65535
 
 
 def _png_scaled(image: np.ndarray, data: bytes) -> np.ndarray:

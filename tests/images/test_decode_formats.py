@@ -384,6 +384,16 @@ def test_a_16_bit_png_is_otherwise_read_as_v_over_257(scale, sbit):
     np.testing.assert_array_equal(decode_image(_with_sbit(png, sbit) if sbit else png), expected)
 
 
+@pytest.mark.parametrize("replicated", [False, True], ids=["shifted", "bit-replicated"])
+def test_a_dark_16_bit_png_scaled_up_is_read_as_scaled_up(replicated):
+    """A dark 12-bit image (0..255 of 4095) scaled up to 16 bits with sBIT 12 fits in 12 bits too:
+    it was read as a frame stored as it is, 16 times brighter."""
+    dark = TWELVE_BITS[..., :3] % 256
+    samples = (dark << 4) | (dark >> 8 if replicated else 0)
+    expected = ((samples.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    np.testing.assert_array_equal(decode_image(_with_sbit(_encoded(samples), b"\x0c\x0c\x0c")), expected)
+
+
 def test_an_8_bit_png_s_sbit_changes_nothing():
     samples = (TWELVE_BITS[..., :3] % 16).astype(np.uint8)  # 4 significant bits, stored as they are
     np.testing.assert_array_equal(decode_image(_with_sbit(_encoded(samples), b"\x04\x04\x04")), samples)
