@@ -339,7 +339,7 @@ class MergePlan:
     folders: list[str]
     parts: list[Part]
     layout: OutputLayout
-    non_commercial: bool  # a part's dataset card is tagged so: the merged card is too
+    tagged_non_commercial: bool  # a part's dataset card is tagged so: the merged card is too
 
     @property
     def rows(self) -> int:
@@ -359,8 +359,8 @@ def plan_merge(outputs: Sequence[str | Path], merged: str | Path, storage_option
     _check_destination(target, folders, store)
     parts = _parts(folders, store)
     _check_curations(parts)
-    non_commercial = any(is_non_commercial(folder, store=store) for folder in folders)
-    return MergePlan(folders, parts, OutputLayout(target, store), non_commercial)
+    tagged = any(is_non_commercial(folder, store=store) for folder in folders)
+    return MergePlan(folders, parts, OutputLayout(target, store), tagged)
 
 
 def merge(
@@ -406,8 +406,10 @@ def _write_parts(plan: MergePlan, identity: dict[str, str], on_progress: Callabl
     table = join_folders(plan.folders, [part.dataset.index for part in parts])
     store.put_bytes(layout.summary, json.dumps(_summary(table, parts, len(shards)), indent=1).encode())
     _write_curation(parts, layout, table.to_pylist())  # before index.parquet: a merge cut short has none
-    merged_index = index_stage.merge([layout.shard_index(shard) for shard in shards], layout.index, store=store)
-    write_merged_card(layout.root, merged_index.to_pylist(), plan.folders, plan.non_commercial, store=store)  # as a run's, last
+    merged_index = index_stage.concatenated([layout.shard_index(shard) for shard in shards], store=store)
+    # before index.parquet, which marks a merge finished (`_empty_destination`): one cut short writes them again
+    write_merged_card(layout.root, merged_index.to_pylist(), plan.folders, plan.tagged_non_commercial, store=store)
+    index_stage.write_table(merged_index, layout.index, store=store)
     return {"merged": layout.root, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
 
 

@@ -11,6 +11,7 @@ it. ``OUT/shards/wids.json`` lists the tars with their sample counts, the format
 from __future__ import annotations
 
 import json
+import re
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, is_dataclass
@@ -22,7 +23,7 @@ import yaml
 from mfsgen import __version__
 from mfsgen.common import storage
 from mfsgen.common.storage import DEFAULT, Storage
-from mfsgen.common.yamlio import load_yaml
+from mfsgen.common.yamlio import YamlError, load_yaml
 from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.settings import PRECOMPUTED
 from mfsgen.depth.zoo import INPAINT_ZOO, ZOO
@@ -320,29 +321,49 @@ def _data_files(counts: Mapping[str, int]) -> str | list[str]:
     return "shards/*.tar" if all(counts.values()) else [tar for tar, n in counts.items() if n]
 
 
+# A card's YAML front matter: between a first line "---" and the next such line (CRLF too: a
+# card checked out on Windows)
+_FRONT_MATTER = re.compile(r"\A---\r?\n(.*?)^---\r?$", re.DOTALL | re.MULTILINE)
+
+
 def is_non_commercial(out_dir: str, *, store: Storage = DEFAULT) -> bool:
-    """Whether the dataset card of output folder ``out_dir`` (if it has one) is tagged non-commercial."""
+    """Whether the dataset card of output folder ``out_dir`` (if it has one) is tagged
+    non-commercial; False for a card without front matter that reads as YAML (an edited one: a
+    merge reads its rows' models and datasets too, `write_merged_card`)."""
     path = OutputLayout(out_dir).card
     if not store.exists(path):
         return False
-    _, front, _ = (store.read_text(path) + "\n---\n").split("---\n", 2)
-    meta = load_yaml(front, path)
+    found = _FRONT_MATTER.match(store.read_text(path))
+    try:
+        meta = load_yaml(found.group(1), path) if found else None
+    except YamlError:
+        return False
     return isinstance(meta, Mapping) and "non-commercial" in (meta.get("tags") or ())
 
 
+def _restrictions(folder: _Folder) -> list[str]:
+    """Why the samples of ``folder`` may only be used non-commercially, as its rows say: a zoo
+    depth model whose licence says so, a source collection whose terms do."""
+    models = sorted({model for model, _ in folder.models if model in ZOO and ZOO[model].non_commercial})
+    reasons = [f"the depth model `{model}` is licensed **{ZOO[model].licence}**" for model in models]
+    return reasons + [f"the source images of `{d}` are licensed **{text}**" for d, (text, nc) in folder.terms.items() if nc]
+
+
 def write_merged_card(
-    out_dir: str, rows: list[dict[str, Any]], parts: Sequence[str], non_commercial: bool, *, store: Storage = DEFAULT
+    out_dir: str, rows: list[dict[str, Any]], parts: Sequence[str], tagged: bool, *, store: Storage = DEFAULT
 ) -> str:
     """Write ``OUT/README.md`` and ``OUT/shards/wids.json`` for a folder ``mfsgen merge`` made of
     ``parts`` (their folders, in order); returns the card. rows: the merged index's rows
     (``_CARD_COLUMNS`` at least). The card has the configs that make ``load_dataset(OUT)`` read the
     tars, the counts, and the parts, whose own cards state their models, sources, settings and
-    licences (they may differ part by part). non_commercial: a part's card is tagged so
-    (`is_non_commercial`); the merged card is then too."""
+    licences (they may differ part by part). It is non-commercial where a part's card is tagged so
+    (``tagged``: `is_non_commercial`) or where the rows' models or source collections say so."""
     folder = _folder(out_dir, rows, {}, store)
+    reasons = _restrictions(folder) + (["a part's card says its data may only be used non-commercially"] if tagged else [])
     lines = [f"# {folder.name}: stereo training pairs synthesized from single images, merged", ""]
-    if non_commercial:
-        lines += ["> **Non-commercial.** A part's card says its data may only be used non-commercially.", ""]
+    if reasons:
+        because = "; ".join(reasons)
+        lines += [f"> **Non-commercial.** {because[0].upper()}{because[1:]}: this data may only be used non-commercially.", ""]
     lines += [
         f"Made by `mfsgen merge` ({__version__}) of these output folders, in this order; each one's "
         "`README.md` states its depth model, sources, settings and their licences:",
@@ -354,7 +375,7 @@ def write_merged_card(
     ]
     _write_wids(out_dir, folder.name, folder.counts, store)
     path = OutputLayout(out_dir).card
-    front = _front_matter(folder.name, folder.ok, _data_files(folder.counts), non_commercial)
+    front = _front_matter(folder.name, folder.ok, _data_files(folder.counts), bool(reasons))
     store.put_bytes(path, (front + "\n".join(lines)).encode())
     return path
 

@@ -313,6 +313,13 @@ def read_parquet(
 def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -> pa.Table:
     """Concatenate shard indexes into `path`, sorted by input position (each one checked by
     `mfsgen.shards.records.complete_shard` first, or written by this run)."""
+    table = concatenated(shard_tables, store=store)
+    write_table(table, path, store=store)
+    return table
+
+
+def concatenated(shard_tables: Iterable[str], *, store: Storage = DEFAULT) -> pa.Table:
+    """The shard indexes at ``shard_tables`` as one table, sorted by input position."""
     paths = list(shard_tables)
     if paths and all(storage.is_local(p) for p in paths):
         # One dataset reads the files on Arrow's threads: twice as fast as a loop of read_table
@@ -321,9 +328,7 @@ def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -
     else:
         tables = [read_table(p, store=store) for p in paths]
         table = pa.concat_tables(tables) if tables else schema().empty_table()
-    table = table.sort_by("index").replace_schema_metadata(None)
-    write_table(table, path, store=store)
-    return table
+    return table.sort_by("index").replace_schema_metadata(None)
 
 
 def ok_count(root: str, storage_options: Mapping[str, Any] | None = None) -> int | None:

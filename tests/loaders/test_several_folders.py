@@ -19,6 +19,7 @@ from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.errors import RunError
 from mfsgen.runner.merge import MergeError, merge
 from mfsgen.runner.run import run
+from mfsgen.shards.card import write_merged_card
 from mfsgen.shards.verify import verify_output
 from tests.helpers.photos import write_photos
 
@@ -138,6 +139,38 @@ def test_a_merged_folder_has_a_card_and_a_wids_index_of_its_own_tars(parts, tmp_
     assert verify_output(merged).ok
 
 
+@pytest.mark.parametrize("edit", ["crlf", "no-front-matter", "bad-yaml"])
+def test_a_part_s_edited_card_merges(parts, tmp_path, edit):
+    """A part's card checked out with CRLF line ends, or edited into one without front matter or
+    with broken YAML, stopped the merge: `not enough values to unpack`."""
+    copies = [shutil.copytree(folder, tmp_path / f"part{i}" / "out") for i, folder in enumerate(parts)]
+    card = copies[0] / "README.md"
+    text = card.read_text().replace("- mfsgen\n", "- mfsgen\n- non-commercial\n", 1)
+    edited = {
+        "crlf": text.replace("\n", "\r\n"),
+        "no-front-matter": "# my notes on this run\n",
+        "bad-yaml": "---\ntags: [unclosed\n---\n# notes\n",
+    }[edit]
+    card.write_bytes(edited.encode())
+    merged = tmp_path / "merged"
+    merge(copies, merged)
+    assert ("Non-commercial" in (merged / "README.md").read_text()) == (edit == "crlf")
+    assert verify_output(merged).ok
+
+
+def test_a_merged_card_is_non_commercial_where_its_rows_models_are(tmp_path):
+    """The parts' cards may be edited or lost: the rows' models and source collections say it too."""
+    (tmp_path / "shards").mkdir()
+    (tmp_path / "shards" / "000000.tar").write_bytes(b"")
+    row = {"status": "ok", "tar": "shards/000000.tar", "dataset": "photos", "model_sha256": None}
+    write_merged_card(str(tmp_path), [row | {"model": "depth_anything_v2_large"}], ["a"], False)
+    assert "The depth model `depth_anything_v2_large` is licensed **CC-BY-NC-4.0**" in (tmp_path / "README.md").read_text()
+    write_merged_card(str(tmp_path), [row | {"model": "builtin", "dataset": "kitti_raw_left"}], ["a"], False)
+    assert "The source images of `kitti_raw_left` are licensed **CC BY-NC-SA 3.0**" in (tmp_path / "README.md").read_text()
+    write_merged_card(str(tmp_path), [row | {"model": "builtin"}], ["a"], False)
+    assert "Non-commercial" not in (tmp_path / "README.md").read_text()
+
+
 def test_merge_cli_refuses_a_used_folder_and_one_inside_a_part(parts, tmp_path):
     merged = tmp_path / "m"
     done = CliRunner().invoke(main, ["merge", *map(str, parts), "--out", str(merged), "--no-progress"])
@@ -206,6 +239,8 @@ def test_merging_again_into_a_merge_cut_short_writes_what_an_uninterrupted_merge
     shutil.copytree(whole, cut)
     (cut / "index.parquet").unlink()
     (cut / "summary.json").unlink()
+    (cut / "README.md").unlink()  # a merge cut short before its index has no card either
+    (cut / "shards" / "wids.json").unlink()
     (cut / "shards" / ".000002.tar.tmp-999999").write_bytes(b"half a tar")
     merge(parts, cut)
     assert same_merge(cut, whole)
