@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import zipfile
+import zlib
 from pathlib import Path
 from typing import IO
 
@@ -74,5 +75,8 @@ def read_npz_map(path: Path, names: tuple[str, ...]) -> np.ndarray:
         if len(members) != 1 and not chosen:
             raise ValueError(f"{path.name} holds arrays {sorted(members)}; name one {', '.join(repr(n) for n in names)}")
         info = members[next(iter(members)) if len(members) == 1 else chosen[0]]
-        with archive.open(info) as handle:
-            return read_map(handle, info.file_size)
+        try:
+            with archive.open(info) as handle:
+                return read_map(handle, info.file_size)
+        except (zipfile.BadZipFile, zlib.error, EOFError) as error:  # a damaged archive: a bad CRC, deflate stream or end
+            raise ValueError(f"{path.name} is a damaged .npz archive: {error}") from None

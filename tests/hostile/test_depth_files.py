@@ -64,6 +64,18 @@ def test_npz_members_are_checked_too(tmp_path):
     np.testing.assert_array_equal(read_depth_file(tmp_path / "good.npz"), np.full((3, 5), 7, np.float32))
 
 
+@pytest.mark.parametrize(("save", "damage"), [(np.savez, "Bad CRC-32"), (np.savez_compressed, "decompressing data")])
+def test_a_damaged_npz_is_unreadable_not_an_unexpected_error(tmp_path, save, damage):
+    """A bad CRC or deflate stream raised zipfile.BadZipFile or zlib.error: a traceback in
+    `validate`, an unexpected step error in a run instead of depth.unreadable."""
+    save(tmp_path / "map.npz", depth=np.random.default_rng(0).random((64, 64), np.float32))
+    data = bytearray((tmp_path / "map.npz").read_bytes())
+    data[60 if save is np.savez_compressed else 1000] ^= 0xFF  # inside the member's data
+    (tmp_path / "map.npz").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=f"map.npz is a damaged .npz archive: .*{damage}"):
+        read_depth_file(tmp_path / "map.npz")
+
+
 def test_in_a_run_each_becomes_a_failure_row_and_the_run_goes_on(tmp_path):
     photos = tmp_path / "photos"
     write_photos(photos, 3)
