@@ -143,6 +143,10 @@ def left_confidence(views: SampleViews) -> np.ndarray:
 VIEW_STATS = ("baseline", "hole_fraction", "filled_fraction")
 
 
+# Bytes beyond a member's pixels: its codec's headers, or the whole json member
+_MEMBER_OVERHEAD_BOUND = 1 << 20
+
+
 @dataclass(frozen=True)
 class Member:
     """field: tar member suffix; column: prefix of its index columns (``{column}_offset``,
@@ -161,6 +165,8 @@ class Member:
     encode, the index, the reader, verify, the torch items, their augmentation and the export
     loop over this table. slot: the members of an extra view (``synthesis.views``) say which,
     1-based (`view_members`); they live on their own view's grid, so ``view`` is None.
+    bytes_per_pixel: the most bytes a pixel of it takes, encoded (`bound`); 16 (RGBA float32,
+    uncompressed) is above every built-in member; a larger one of one's own declares its own.
     """
 
     field: str
@@ -176,6 +182,7 @@ class Member:
     unasked: bool = False
     of_input: bool = False
     slot: int | None = None
+    bytes_per_pixel: int = 16
 
     def __post_init__(self) -> None:
         if self.produce is not None and (self.view is None or self.resample is None):
@@ -186,6 +193,12 @@ class Member:
     @property
     def optional(self) -> bool:
         return self.produce is not None
+
+    def bound(self, height: int, width: int) -> int:
+        """The most bytes this member of an H x W sample is: readers refuse an index row stating
+        more before the read (read(size) reserves size bytes up front, and a sparse tar can be as
+        long as a row states), and the encode step refuses to write more."""
+        return self.bytes_per_pixel * height * width + _MEMBER_OVERHEAD_BOUND
 
     @property
     def transform(self) -> tuple[View, Resample]:
@@ -449,7 +462,13 @@ def encode_sample(
     for slot, view in enumerate(views, 1):
         image, mask, own = VIEW_MEMBERS[slot]
         values |= {image.key: view.image, mask.key: view.covered, own.key: view.disparity}
-    return {m.field: m.encode(values[m.key], options) for m in all_members() if m.key in values}
+    encoded = {m.field: m.encode(values[m.key], options) for m in all_members() if m.key in values}
+    height, width = left.shape[:2]
+    for field, data in encoded.items():
+        if len(data) > (bound := member(field).bound(height, width)):
+            why = f"more than the {bound} its bytes_per_pixel allows a {width}x{height} sample (readers would refuse it)"
+            raise ValueError(f"member {field} encodes to {len(data)} bytes, {why}; its Member row declares a larger one")
+    return encoded
 
 
 def produce_optional(fields: Sequence[str], views: SampleViews) -> dict[str, np.ndarray]:

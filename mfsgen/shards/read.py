@@ -22,7 +22,7 @@ from mfsgen.common.codecs import stated_sizes
 from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import UnsafePathError, check_tar_name
-from mfsgen.shards.members import all_fields, decode_member, field_column
+from mfsgen.shards.members import all_fields, decode_member, field_column, member
 
 
 class SampleReadError(ValueError):
@@ -49,20 +49,13 @@ class MemberChecksumError(SampleReadError):
     """A member's bytes do not match the SHA-256 its index row records."""
 
 
-# The most bytes a member of an H x W sample is read as: 16 a pixel (RGBA float32, above any
-# member mfsgen encodes, uncompressed: EXR float32 is 4, RGB PNG 3) plus 1 MiB for headers and the
-# json. A row stating more is refused before the read: read(size) reserves size bytes up front,
-# and a sparse tar can be as long as a row states (3 GB of no disk made every reader allocate 3 GB).
-_BYTES_PER_PIXEL_BOUND = 16
-_MEMBER_OVERHEAD_BOUND = 1 << 20
-
-
-def member_bound(row: Mapping[str, Any]) -> int | None:
-    """The most bytes a member of the row's sample can have (None: the row has no grid)."""
+def member_bound(row: Mapping[str, Any], field: str) -> int | None:
+    """The most bytes member ``field`` of the row's sample can have (`Member.bound`; None: the
+    row has no grid)."""
     height, width = row.get("height"), row.get("width")
     if not (isinstance(height, int) and isinstance(width, int) and height > 0 and width > 0):
         return None
-    return _BYTES_PER_PIXEL_BOUND * height * width + _MEMBER_OVERHEAD_BOUND
+    return member(field).bound(height, width)
 
 
 def row_fields(row: Mapping[str, Any]) -> tuple[str, ...]:
@@ -124,7 +117,7 @@ class MemberReader:
             raise SampleReadError(key, field, path, None, "no location in its index row")
         if offset < 0 or size < 0:
             raise SampleReadError(key, field, path, offset, f"offset {offset} and size {size} in its index row are no location")
-        bound = member_bound(row)
+        bound = member_bound(row, field)
         if bound is not None and size > bound:
             problem = f"{size} bytes in its index row, more than a {row['width']}x{row['height']} sample's member can be"
             raise SampleReadError(key, field, path, offset, problem)

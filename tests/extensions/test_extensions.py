@@ -3,10 +3,13 @@ a synthesis method, added from a module outside mfsgen/ (my_extensions.py), run 
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
 import subprocess
 import sys
+import tarfile
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +20,8 @@ from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
 from mfsgen.shards import members
+from mfsgen.shards.members import decode_member
+from mfsgen.shards.read import MemberReader
 from mfsgen.shards.verify import verify_output
 from mfsgen.synthesis.methods import get_method
 from tests.helpers.photos import write_photos
@@ -135,3 +140,44 @@ def test_the_needs_and_gives_check_covers_extension_fields(tmp_path):
     unused = _manifest(tmp_path, ["images", "tests.extensions.my_extensions:EdgeStep", "depth", "synthesis", "encode"])
     with pytest.raises(ValueError, match="edges: gives edge_map, which no later step uses"):
         manifest_module.load(unused)
+
+
+def _features_member(field: str, **bound: int) -> members.Member:
+    def encode(value: np.ndarray, options: members.EncodeOptions) -> bytes:
+        buffer = io.BytesIO()
+        np.save(buffer, value)
+        return buffer.getvalue()
+
+    return members.Member(
+        field, field.split(".")[0], field.split(".")[0], encode, lambda data: np.load(io.BytesIO(data)),
+        "(H, W, 8) float32 features", "left", "linear", produce=lambda views: views.fields["features"], **bound,
+    )  # fmt: skip
+
+
+def test_a_users_member_above_16_bytes_a_pixel_declares_its_bound_and_is_read(tmp_path):
+    """An (H, W, 8) float32 member of one's own (32 bytes a pixel) was refused by every reader, as
+    a row stating more than 16 bytes a pixel: it declares its own bound now, and one that does not
+    is refused when encoded, not after the run."""
+    declared = members.register_member(_features_member("features.npy", bytes_per_pixel=33))
+    members.register_member(_features_member("features16.npy"))
+    height, width = 256, 320  # 32 bytes a pixel exceed 16 and the 1 MiB for headers
+    features = np.random.default_rng(0).random((height, width, 8), np.float32)
+    image, disparity, covered = (
+        np.zeros((height, width, 3), np.uint8),
+        np.ones((height, width), np.float32),
+        np.ones((height, width), bool),
+    )
+    encoded = members.encode_sample(image, image, disparity, covered, {}, optional={declared.field: features})
+    with pytest.raises(
+        ValueError, match=r"member features16.npy encodes to 2621568 bytes, more than the 2359296 .*declares a larger"
+    ):
+        members.encode_sample(image, image, disparity, covered, {}, optional={"features16.npy": features})
+    (tmp_path / "shards").mkdir()
+    with tarfile.open(tmp_path / "shards" / "000000.tar", "w", format=tarfile.USTAR_FORMAT) as tar:
+        info = tarfile.TarInfo("000000000.features.npy")
+        info.size = len(data := encoded[declared.field])
+        tar.addfile(info, io.BytesIO(data))
+    row = {"key": "000000000", "tar": "shards/000000.tar", "height": height, "width": width}
+    row |= {"features_offset": tarfile.BLOCKSIZE, "features_size": len(data), "features_sha256": hashlib.sha256(data).hexdigest()}
+    with MemberReader(str(tmp_path)) as reader:
+        np.testing.assert_array_equal(decode_member(declared.field, reader.read_member(row, declared.field)), features)
