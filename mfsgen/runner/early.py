@@ -216,30 +216,54 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
         ]
     return (
         _scale_warnings(rows, where)
-        or _clamped_warnings(rows, where)
+        or _clamped_warnings(layout, shard, rows, where)
         or _upscale_warnings(rows, where)
         or _inverted_warnings(layout, shard, where)
     )
 
 
-def _clamped_warnings(rows: pa.Table, where: str) -> list[str]:
+def _clamped_warnings(layout: OutputLayout, shard: int, rows: pa.Table, where: str) -> list[str]:
     """A line when most of the shard's rule-metric samples (index ``rows`` with a ``baseline``)
-    have one largest disparity (`CLAMPED_SHARE`, `FEWEST_CLAMPED`): the rule moved their
-    baselines to a bound of its range, as depth in millimetres read as metres makes it do."""
+    have one largest disparity (`CLAMPED_SHARE`, `FEWEST_CLAMPED`), the lower bound of their
+    synthesis.max_disparity: the rule widened their baselines to reach it, as depth in millimetres
+    read as metres makes it do (at the upper bound, near scenes narrowed them: no unit is wrong)."""
     ok = rows.filter(pc.equal(rows["status"], "ok")).select(["disp_max", "baseline"]).drop_null()
     largest = ok["disp_max"].to_pylist()
     if len(largest) < FEWEST_CLAMPED:
         return []
     common = statistics.median(largest)
     same = sum(abs(value - common) <= CLAMPED_TOLERANCE * common for value in largest)
-    if same < CLAMPED_SHARE * len(largest):
+    if same < CLAMPED_SHARE * len(largest) or not _is_lower_bound(layout, shard, common):
         return []
     baseline = statistics.median(ok["baseline"].to_pylist())
     return [
         f"{where}: {same} of its {len(largest)} samples have the same largest disparity, {common:.2f} px: rule metric "
-        f"moved each baseline (median {baseline:.2f} m) to reach a bound of synthesis.max_disparity, so the depth is not "
-        "metres? depth in millimetres needs depth.precomputed.scale 0.001 (a depth model's output: its unit), centimetres 0.01"
+        f"widened each baseline (median {baseline:.2f} m) to reach the lower bound of synthesis.max_disparity, so the depth "
+        "is not metres? depth in millimetres needs depth.precomputed.scale 0.001 (a depth model's output: its unit), "
+        "centimetres 0.01"
     ]
+
+
+def _is_lower_bound(layout: OutputLayout, shard: int, disparity: float) -> bool:
+    """Whether ``disparity`` (px) is the lower bound of the synthesis.max_disparity that the
+    shard's first readable sample records in its provenance."""
+    with MemberReader(layout.root, layout.storage) as reader:
+        for row in _located_rows(layout, shard, "json", FEWEST_CLAMPED):
+            try:
+                settings = reader.read_value(row, "json")["settings"]
+            except (OSError, ValueError):  # a member that cannot be read is verify's to report, not a warning's
+                continue
+            bounds = settings.get("max_disparity")
+            return isinstance(bounds, list) and bool(bounds) and abs(disparity - bounds[0]) <= CLAMPED_TOLERANCE * disparity
+    return False
+
+
+def _located_rows(layout: OutputLayout, shard: int, field: str, count: int) -> list[dict[str, Any]]:
+    """The first ``count`` ok rows of the shard's index that locate member ``field``."""
+    prefix = field_column(field)
+    columns = ["status", "key", "tar", "height", "width", *(f"{prefix}_{part}" for part in ("offset", "size", "sha256"))]
+    rows = index_stage.read_parquet(layout.shard_index(shard), columns=columns, store=layout.storage).to_pylist()
+    return [row for row in rows if row["status"] == "ok" and row[f"{prefix}_offset"] is not None][:count]
 
 
 def _upscale_warnings(rows: pa.Table, where: str) -> list[str]:
@@ -261,10 +285,7 @@ def _inverted_warnings(layout: OutputLayout, shard: int, where: str) -> list[str
     (`INVERTED_SHARE` of at least `FEWEST_INVERTED`, of the first `INVERTED_PROBES`): a network
     that outputs depth read as inverse depth (or the reverse) swaps near and far in every sample."""
     field = "disp.exr"  # the source view's disparity, the sample contract's (mfsgen.shards.members)
-    prefix = field_column(field)
-    columns = ["status", "key", "tar", "height", "width", *(f"{prefix}_{part}" for part in ("offset", "size", "sha256"))]
-    rows = index_stage.read_parquet(layout.shard_index(shard), columns=columns, store=layout.storage).to_pylist()
-    ok = [row for row in rows if row["status"] == "ok" and row[f"{prefix}_offset"] is not None][:INVERTED_PROBES]
+    ok = _located_rows(layout, shard, field, INVERTED_PROBES)
     if len(ok) < FEWEST_INVERTED:
         return []
     inverted = 0

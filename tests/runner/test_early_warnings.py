@@ -75,17 +75,22 @@ def test_a_range_of_fractions_of_a_pixel_is_named_as_no_parallax(photos, tmp_pat
     assert "no parallax" in line and "synthesis.rule" in line
 
 
-@pytest.mark.parametrize("scale", [1.0, 0.001])
-def test_metric_depth_in_millimetres_read_as_metres_is_named(photos, tmp_path, caplog, scale):
+@pytest.mark.parametrize(("scale", "max_disparity"), [(1.0, None), (0.001, None), (0.001, [1.0, 8.0])])
+def test_metric_depth_in_millimetres_read_as_metres_is_named(photos, tmp_path, caplog, scale, max_disparity):
     """RGB-D depth PNGs hold millimetres: read as metres, rule metric lifted every sample's
-    baseline (to metres) to reach 1 px, and nothing said so; the right scale warns of nothing."""
+    baseline (to metres) to reach 1 px, and nothing said so; the right scale warns of nothing,
+    nor do near scenes whose baselines the rule narrowed to the range's upper bound (it said
+    millimetres there too)."""
     maps = tmp_path / "maps"
     maps.mkdir()
     for i, path in enumerate(photos.glob("*.jpg")):  # 5 m at the top to 1-2 m at the bottom, in millimetres
         rows = np.linspace(5000, 1000 + 250 * i, 400, dtype=np.float32)
         np.save(maps / f"{path.stem}.npy", np.repeat(rows[:, None], 640, 1))
     precomputed = {"pattern": f"{maps}/{{stem}}.npy", "kind": "metric_depth", "scale": scale}
-    small_run(photos, tmp_path / "out", {"rule": "metric"}, depth={"model": "precomputed", "precomputed": precomputed})
+    synthesis = {"rule": "metric"} | ({} if max_disparity is None else {"max_disparity": max_disparity})
+    small_run(photos, tmp_path / "out", synthesis, depth={"model": "precomputed", "precomputed": precomputed})
+    if max_disparity is not None:  # every sample at the upper bound
+        assert np.allclose(pq.read_table(tmp_path / "out" / "index.parquet")["disp_max"].to_pylist(), 8.0)
     lines = first_shard_lines(caplog)
     if scale == 0.001:
         assert lines == []
