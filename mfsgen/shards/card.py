@@ -111,12 +111,15 @@ def _front_matter(name: str, ok: int, data_files: str | list[str], non_commercia
     return "---\n" + yaml.safe_dump(meta, sort_keys=False) + "---\n"
 
 
-def _model_section(models: list[tuple[str, str]], entry: dict[str, Any] | None) -> tuple[list[str], bool]:
-    """Lines about the depth model(s), and whether a licence forbids commercial use."""
+def _model_section(models: list[tuple[str, str]], entry: dict[str, Any] | None, configured: str | None) -> tuple[list[str], bool]:
+    """Lines about the depth model(s), and whether a licence forbids commercial use. models: the
+    rows' (model, SHA-256); configured: the manifest's depth.model (None: the pipeline has no depth)."""
     lines = ["## Depth model", ""]
     non_commercial = bool(entry and entry.get("non_commercial"))
     if entry is not None and entry["name"] not in {model for model, _ in models}:
         models = [*models, (entry["name"], "")]  # no sample made with it (yet): its licence still applies
+    if not models and configured:
+        models = [(configured, "")]  # no sample made (yet): the run's depth is still its model
     if not models:
         lines.append("- none: the synthesis method uses no depth (e.g. `affine`).")
     for model, sha256 in models:
@@ -403,7 +406,8 @@ def write_dataset_card(
     folder = _read_folder(out, manifest, store)
     depth = manifest.get("depth")
     entry = _entry(zoo_entry if zoo_entry is not None or not isinstance(depth, Mapping) else ZOO.get(str(depth.get("model"))))
-    model_lines, model_non_commercial = _model_section(folder.models, entry)
+    configured = str(depth["model"]) if isinstance(depth, Mapping) and depth.get("model") else None
+    model_lines, model_non_commercial = _model_section(folder.models, entry, configured)
     restricting = entry if model_non_commercial else None  # the zoo model whose licence is non-commercial
     reasons = [] if restricting is None else [f"the depth model `{restricting['name']}` is licensed **{restricting['licence']}**"]
     reasons += [f"the source images of `{d}` are licensed **{text}**" for d, (text, nc) in folder.terms.items() if nc]

@@ -13,7 +13,7 @@ import yaml
 from mfsgen.depth.zoo import ZOO
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
-from mfsgen.runner.run import run
+from mfsgen.runner.run import TooManyFailures, run
 from mfsgen.shards.card import write_dataset_card
 from mfsgen.shards.members import decode_member
 from tests.helpers.photos import write_photos
@@ -121,6 +121,18 @@ def test_a_method_without_depth_names_no_depth_model(tmp_path):
     run(manifest_module.validate(raw), progress=False)
     section = (tmp_path / "out" / "README.md").read_text().split("## Depth model\n\n", 1)[1].split("\n\n", 1)[0]
     assert section == "- none: the synthesis method uses no depth (e.g. `affine`)."
+
+
+def test_a_run_whose_every_input_failed_still_names_its_depth_model(tmp_path):
+    """No sample, so no row names a model: the card of a pipeline with depth said "none: the
+    synthesis method uses no depth"."""
+    write_photos(tmp_path / "photos", 2)
+    raw = {"name": "failed", "inputs": [{"path": str(tmp_path / "photos")}], "images": {"min_size": [4000, 3000]}}
+    raw |= {"output": {"dir": str(tmp_path / "out")}, "executor": {"backend": "sequential"}}
+    with pytest.raises(TooManyFailures):
+        run(manifest_module.validate(raw), progress=False)
+    section = (tmp_path / "out" / "README.md").read_text().split("## Depth model\n\n", 1)[1].split("\n\n", 1)[0]
+    assert section.startswith("- `builtin`: mfsgen's weight-free heuristic")
 
 
 def test_card_uses_the_glob_when_every_tar_has_samples(tmp_path):
