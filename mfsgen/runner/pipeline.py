@@ -234,14 +234,18 @@ def _apply_sections(
     return steps
 
 
-def parse_assignment(text: str) -> tuple[str, tuple[str, ...], Any]:
+def parse_assignment(text: str, steps: Sequence[str] = ()) -> tuple[str, tuple[str, ...], Any]:
     """``synthesis.fill=black`` → ("synthesis", ("fill",), "black"), ``depth.precomputed.scale=0.5``
-    → ("depth", ("precomputed", "scale"), 0.5) (a key of a mapping setting); the value is read as YAML."""
+    → ("depth", ("precomputed", "scale"), 0.5) (a key of a mapping setting); the value is read as
+    YAML. steps: the pipeline's step names, for the message of a ``--set STEP=VALUE``."""
     key, sep, value = text.partition("=")
     section, *path = key.strip().split(".")
     if not sep or not path or not all(path):
-        # `--set seed=3`: a manifest key, which names no step
-        top = f"; {section!r} names no step: a manifest key (seed, name) is set in the manifest" if sep and not path else ""
+        top = ""
+        if sep and not path and section in steps:  # `--set depth=...`: the step, not one of its settings
+            top = f"; {section!r} is a step: set one of its settings, e.g. {section}.SETTING=VALUE"
+        elif sep and not path:  # `--set seed=3`: a manifest key, which names no step
+            top = f"; {section!r} names no step: a manifest key (seed, name) is set in the manifest"
         raise SettingsError(
             f"--set {text!r}: expected STEP.SETTING=VALUE, e.g. synthesis.fill=black (STEP.SETTING.KEY=VALUE "
             f"for one key of a mapping, e.g. depth.precomputed.scale=0.00390625){top}"
@@ -329,7 +333,7 @@ def resolve(
     except (PipelineError, UnknownStep) as error:
         raise SettingsError(str(error)) from error
     for text in assignments:
-        section, path, value = parse_assignment(text)
+        section, path, value = parse_assignment(text, sections)
         if section not in sections:
             manifest_only = (
                 f"; {section} is a manifest section, not a step's: set it in the manifest (--n-jobs and --out for the usual two)"

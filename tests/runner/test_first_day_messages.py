@@ -45,6 +45,7 @@ BASE = {"name": "t", "inputs": [{"path": "photos"}]}
         ({}, ("synthesiss.fill=black",), "did you mean `synthesis`?"),
         ({}, ("synthesis.fil=black",), "did you mean `fill`?"),
         ({}, ("seed=3",), "'seed' names no step: a manifest key (seed, name) is set in the manifest"),
+        ({}, ("depth=depth_anything_v2_small",), "'depth' is a step: set one of its settings, e.g. depth.SETTING=VALUE"),
         ({"name": "my data"}, (), "name: 'my data': letters, digits, '_', '.' and '-' only (no spaces)"),
     ],
 )
