@@ -686,11 +686,22 @@ def _png_white(samples: np.ndarray, bits: int) -> int:
     all fit in those bits (a 12-bit camera's frame stored as it is, as cv2.imwrite writes one), else
     65535: the PNG spec has writers scale samples up to 16 bits, sBIT then saying how many of the
     high bits are the original's, and such a file is read as one without sBIT. A dark image scaled
-    up fits in the bits too, but its samples' low 16 - bits bits are all 0 (a shift, or the spec's
-    bit replication of a value below 2^(2 bits - 16)), which a frame stored as it is has not."""
+    up fits in the bits too, but its samples are all values a scaling makes (`_scaled_up`), which
+    a frame stored as it is, noisy, is not."""
     white = 2**bits - 1
-    unscaled = bits < 16 and int(samples.max()) <= white and bool(np.any(samples & ((1 << (16 - bits)) - 1)))
+    unscaled = bits < 16 and int(samples.max()) <= white and not _scaled_up(samples, bits)
     return white if unscaled else 65535
+
+
+def _scaled_up(samples: np.ndarray, bits: int) -> bool:
+    """Whether every 16-bit sample is one that the PNG spec's scalings of ``bits``-bit values make:
+    a left shift (the low 16 - bits bits 0; bit replication of a value below 2^(2 bits - 16) is
+    the same), or its linear one, floor(s × 65535 / (2^bits - 1) + 0.5)."""
+    if not np.any(samples & ((1 << (16 - bits)) - 1)):
+        return True
+    white = 2**bits - 1
+    original = np.floor(samples * (white / 65535) + 0.5)
+    return bool(np.array_equal(np.floor(original * (65535 / white) + 0.5), samples))
 
 
 def _png_scaled(image: np.ndarray, data: bytes) -> np.ndarray:

@@ -384,12 +384,13 @@ def test_a_16_bit_png_is_otherwise_read_as_v_over_257(scale, sbit):
     np.testing.assert_array_equal(decode_image(_with_sbit(png, sbit) if sbit else png), expected)
 
 
-@pytest.mark.parametrize("replicated", [False, True], ids=["shifted", "bit-replicated"])
-def test_a_dark_16_bit_png_scaled_up_is_read_as_scaled_up(replicated):
+@pytest.mark.parametrize("linear", [False, True], ids=["shifted", "linear"])
+def test_a_dark_16_bit_png_scaled_up_is_read_as_scaled_up(linear):
     """A dark 12-bit image (0..255 of 4095) scaled up to 16 bits with sBIT 12 fits in 12 bits too:
-    it was read as a frame stored as it is, 16 times brighter."""
+    it was read as a frame stored as it is, 16 times brighter. The spec's scalings: a left shift
+    (bit replication of values below 256 is the same) and its linear one, which leaves low bits."""
     dark = TWELVE_BITS[..., :3] % 256
-    samples = (dark << 4) | (dark >> 8 if replicated else 0)
+    samples = np.floor(dark * (65535 / 4095) + 0.5).astype(np.uint16) if linear else dark << 4
     expected = ((samples.astype(np.uint32) + 128) // 257).astype(np.uint8)
     np.testing.assert_array_equal(decode_image(_with_sbit(_encoded(samples), b"\x0c\x0c\x0c")), expected)
 
