@@ -43,7 +43,7 @@ from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, out
 from mfsgen.runner.run import locked_output
 from mfsgen.runner.safety import clear_output, lies_inside, remove_temporaries
 from mfsgen.shards import index as index_stage
-from mfsgen.shards.card import is_non_commercial, write_merged_card
+from mfsgen.shards.card import part_restrictions, write_merged_card
 from mfsgen.shards.curation import (
     Score,
     curated_ok_rows,
@@ -339,7 +339,7 @@ class MergePlan:
     folders: list[str]
     parts: list[Part]
     layout: OutputLayout
-    tagged_non_commercial: bool  # a part's dataset card is tagged so: the merged card is too
+    restrictions: list[str]  # why the parts' own records say their data is non-commercial: the merged card says so too
 
     @property
     def rows(self) -> int:
@@ -359,8 +359,8 @@ def plan_merge(outputs: Sequence[str | Path], merged: str | Path, storage_option
     _check_destination(target, folders, store)
     parts = _parts(folders, store)
     _check_curations(parts)
-    tagged = any(is_non_commercial(folder, store=store) for folder in folders)
-    return MergePlan(folders, parts, OutputLayout(target, store), tagged)
+    restrictions = [reason for folder in folders for reason in part_restrictions(folder, store=store)]
+    return MergePlan(folders, parts, OutputLayout(target, store), restrictions)
 
 
 def merge(
@@ -408,7 +408,7 @@ def _write_parts(plan: MergePlan, identity: dict[str, str], on_progress: Callabl
     _write_curation(parts, layout, table.to_pylist())  # before index.parquet: a merge cut short has none
     merged_index = index_stage.concatenated([layout.shard_index(shard) for shard in shards], store=store)
     # before index.parquet, which marks a merge finished (`_empty_destination`): one cut short writes them again
-    write_merged_card(layout.root, merged_index.to_pylist(), plan.folders, plan.tagged_non_commercial, store=store)
+    write_merged_card(layout.root, merged_index.to_pylist(), plan.folders, plan.restrictions, store=store)
     index_stage.write_table(merged_index, layout.index, store=store)
     return {"merged": layout.root, "parts": len(parts), "samples": len(merged_index), "shards": len(shards)}
 

@@ -22,8 +22,8 @@ import yaml
 
 from mfsgen import __version__
 from mfsgen.common import storage
-from mfsgen.common.storage import DEFAULT, Storage
-from mfsgen.common.yamlio import YamlError, load_yaml
+from mfsgen.common.storage import DEFAULT, RECORD_LIMIT, Storage
+from mfsgen.common.yamlio import load_yaml
 from mfsgen.depth.builtin import BUILTIN
 from mfsgen.depth.settings import PRECOMPUTED
 from mfsgen.depth.zoo import INPAINT_ZOO, ZOO
@@ -260,12 +260,18 @@ def _read_folder(out: str, manifest: Mapping[str, Any], store: Storage) -> _Fold
     return _folder(out, _index_rows(out, store), manifest, store)
 
 
+def _recipes(manifest: Mapping[str, Any]) -> dict[str, str]:
+    """The recipe of each recipe input's dataset: named after the recipe unless the manifest renames it."""
+    inputs = manifest.get("inputs")
+    sources = [src for src in inputs if isinstance(src, Mapping) and "recipe" in src] if isinstance(inputs, list) else []
+    return {str(src.get("name") or src["recipe"]): str(src["recipe"]) for src in sources}
+
+
 def _folder(out: str, rows: list[dict[str, Any]], manifest: Mapping[str, Any], store: Storage) -> _Folder:
     """What the card says of the folder whose index rows (``_CARD_COLUMNS``) are ``rows``."""
     ok_rows = [r for r in rows if r["status"] == STATUS_OK]
     per_dataset = Counter(r["dataset"] for r in ok_rows)
-    # A recipe input's dataset is named after the recipe unless the manifest renames it.
-    recipes = {src.get("name") or src["recipe"]: src["recipe"] for src in manifest.get("inputs", []) if "recipe" in src}
+    recipes = _recipes(manifest)
     terms = {d: SOURCE_TERMS[recipes.get(d, d)] for d in sorted(per_dataset) if recipes.get(d, d) in SOURCE_TERMS}
     return _Folder(
         name=str(manifest.get("name", PurePosixPath(out.rstrip("/")).name)),
@@ -325,48 +331,78 @@ def _data_files(counts: Mapping[str, int]) -> str | list[str]:
 
 
 # A card's YAML front matter: between a first line "---" and the next such line (CRLF too: a
-# card checked out on Windows)
-_FRONT_MATTER = re.compile(r"\A---\r?\n(.*?)^---\r?$", re.DOTALL | re.MULTILINE)
+# card checked out on Windows; blank lines before it)
+_FRONT_MATTER = re.compile(r"\A\s*---\r?\n(.*?)^---\r?$", re.DOTALL | re.MULTILINE)
+_TAGGED = "a part's card says its data may only be used non-commercially"
 
 
-def is_non_commercial(out_dir: str, *, store: Storage = DEFAULT) -> bool:
-    """Whether the dataset card of output folder ``out_dir`` (if it has one) is tagged
-    non-commercial; False for a card without front matter that reads as YAML (an edited one: a
-    merge reads its rows' models and datasets too, `write_merged_card`)."""
+def _model_reason(name: str, licence: str) -> str:
+    return f"the depth model `{name}` is licensed **{licence}**"
+
+
+def _source_reasons(terms: Mapping[str, tuple[str, bool]]) -> list[str]:
+    return [f"the source images of `{dataset}` are licensed **{text}**" for dataset, (text, nc) in terms.items() if nc]
+
+
+def _banner(reasons: Sequence[str]) -> list[str]:
+    """The card's opening warning that ``reasons`` restrict the data to non-commercial use."""
+    if not reasons:
+        return []
+    because = "; ".join(dict.fromkeys(reasons))  # each reason once: a part's records and the rows may both give it
+    return [f"> **Non-commercial.** {because[0].upper()}{because[1:]}: this data may only be used non-commercially.", ""]
+
+
+def _is_tagged(out_dir: str, store: Storage) -> bool:
+    """Whether the card of output folder ``out_dir`` (if it has one) is tagged non-commercial; an
+    edited card (a byte-order mark, another encoding, no front matter, broken YAML) is read as far
+    as it goes."""
     path = OutputLayout(out_dir).card
     if not store.exists(path):
         return False
-    found = _FRONT_MATTER.match(store.read_text(path))
     try:
+        found = _FRONT_MATTER.match(store.read_bytes(path, RECORD_LIMIT).decode("utf-8-sig", errors="replace"))
         meta = load_yaml(found.group(1), path) if found else None
-    except YamlError:
+    except ValueError:  # YamlError, FileTooLargeError: no tag to read
         return False
-    return isinstance(meta, Mapping) and "non-commercial" in (meta.get("tags") or ())
+    tags = meta.get("tags") if isinstance(meta, Mapping) else None
+    return isinstance(tags, list) and "non-commercial" in tags
+
+
+def part_restrictions(out_dir: str, *, store: Storage = DEFAULT) -> list[str]:
+    """Why the samples of output folder ``out_dir``, a part of a merge, may only be used
+    non-commercially, as its own records say: its card's tag, and its resolved manifest's inputs
+    from a source collection whose terms say so (by the name its rows give them: a renamed recipe's
+    rows do not name the recipe)."""
+    reasons = [_TAGGED] if _is_tagged(out_dir, store) else []
+    path = OutputLayout(out_dir).resolved_manifest
+    try:
+        manifest = load_yaml(store.read_text(path), path) if store.exists(path) else None
+    except ValueError:  # a part merged before has no manifest; an edited one: the card and rows still speak
+        manifest = None
+    recipes = _recipes(manifest) if isinstance(manifest, Mapping) else {}
+    return reasons + _source_reasons({name: SOURCE_TERMS[r] for name, r in recipes.items() if r in SOURCE_TERMS})
 
 
 def _restrictions(folder: _Folder) -> list[str]:
     """Why the samples of ``folder`` may only be used non-commercially, as its rows say: a zoo
     depth model whose licence says so, a source collection whose terms do."""
     models = sorted({model for model, _ in folder.models if model in ZOO and ZOO[model].non_commercial})
-    reasons = [f"the depth model `{model}` is licensed **{ZOO[model].licence}**" for model in models]
-    return reasons + [f"the source images of `{d}` are licensed **{text}**" for d, (text, nc) in folder.terms.items() if nc]
+    return [_model_reason(model, ZOO[model].licence) for model in models] + _source_reasons(folder.terms)
 
 
 def write_merged_card(
-    out_dir: str, rows: list[dict[str, Any]], parts: Sequence[str], tagged: bool, *, store: Storage = DEFAULT
+    out_dir: str, rows: list[dict[str, Any]], parts: Sequence[str], restrictions: Sequence[str], *, store: Storage = DEFAULT
 ) -> str:
     """Write ``OUT/README.md`` and ``OUT/shards/wids.json`` for a folder ``mfsgen merge`` made of
     ``parts`` (their folders, in order); returns the card. rows: the merged index's rows
     (``_CARD_COLUMNS`` at least). The card has the configs that make ``load_dataset(OUT)`` read the
     tars, the counts, and the parts, whose own cards state their models, sources, settings and
-    licences (they may differ part by part). It is non-commercial where a part's card is tagged so
-    (``tagged``: `is_non_commercial`) or where the rows' models or source collections say so."""
+    licences (they may differ part by part). It is non-commercial where the parts' records say so
+    (``restrictions``: `part_restrictions`) or the rows' models or source collections do."""
     folder = _folder(out_dir, rows, {}, store)
-    reasons = _restrictions(folder) + (["a part's card says its data may only be used non-commercially"] if tagged else [])
+    reasons = _restrictions(folder) + list(restrictions)
     lines = [f"# {folder.name}: stereo training pairs synthesized from single images, merged", ""]
-    if reasons:
-        because = "; ".join(reasons)
-        lines += [f"> **Non-commercial.** {because[0].upper()}{because[1:]}: this data may only be used non-commercially.", ""]
+    lines += _banner(reasons)
     lines += [
         f"Made by `mfsgen merge` ({__version__}) of these output folders, in this order; each one's "
         "`README.md` states its depth model, sources, settings and their licences:",
@@ -409,12 +445,10 @@ def write_dataset_card(
     configured = str(depth["model"]) if isinstance(depth, Mapping) and depth.get("model") else None
     model_lines, model_non_commercial = _model_section(folder.models, entry, configured)
     restricting = entry if model_non_commercial else None  # the zoo model whose licence is non-commercial
-    reasons = [] if restricting is None else [f"the depth model `{restricting['name']}` is licensed **{restricting['licence']}**"]
-    reasons += [f"the source images of `{d}` are licensed **{text}**" for d, (text, nc) in folder.terms.items() if nc]
+    reasons = [] if restricting is None else [_model_reason(restricting["name"], restricting["licence"])]
+    reasons += _source_reasons(folder.terms)
     lines = [f"# {folder.name}: stereo training pairs synthesized from single images", ""]
-    if reasons:
-        because = "; ".join(reasons)
-        lines += [f"> **Non-commercial.** {because[0].upper()}{because[1:]}: this data may only be used non-commercially.", ""]
+    lines += _banner(reasons)
     lines += [
         f"Made by mfsgen {__version__}, following *Learning Stereo from Single "
         "Images* (Watson et al., ECCV 2020): monocular depth → random-scale disparity → depth "

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from click.testing import CliRunner
 
 from mfsgen.cli import main
@@ -139,23 +140,46 @@ def test_a_merged_folder_has_a_card_and_a_wids_index_of_its_own_tars(parts, tmp_
     assert verify_output(merged).ok
 
 
-@pytest.mark.parametrize("edit", ["crlf", "no-front-matter", "bad-yaml"])
-def test_a_part_s_edited_card_merges(parts, tmp_path, edit):
-    """A part's card checked out with CRLF line ends, or edited into one without front matter or
-    with broken YAML, stopped the merge: `not enough values to unpack`."""
+@pytest.mark.parametrize(
+    ("edit", "tagged"),
+    [("crlf", True), ("bom", True), ("blank-line", True), ("cp1252", True), ("no-front-matter", False),
+     ("bad-yaml", False), ("tags-a-number", False), ("tags-a-text", False)],
+)  # fmt: skip
+def test_a_part_s_edited_card_merges(parts, tmp_path, edit, tagged):
+    """A part's card checked out with CRLF line ends, saved with a byte-order mark or in cp1252, or
+    edited into one without front matter, with broken YAML or tags that are no list, stopped the
+    merge (`not enough values to unpack`, UnicodeDecodeError, TypeError) or lost its tag."""
     copies = [shutil.copytree(folder, tmp_path / f"part{i}" / "out") for i, folder in enumerate(parts)]
     card = copies[0] / "README.md"
     text = card.read_text().replace("- mfsgen\n", "- mfsgen\n- non-commercial\n", 1)
     edited = {
-        "crlf": text.replace("\n", "\r\n"),
-        "no-front-matter": "# my notes on this run\n",
-        "bad-yaml": "---\ntags: [unclosed\n---\n# notes\n",
+        "crlf": text.replace("\n", "\r\n").encode(),
+        "bom": b"\xef\xbb\xbf" + text.encode(),
+        "blank-line": b"\n" + text.encode(),
+        "cp1252": (text + "caf\u00e9\n").encode("cp1252", errors="replace"),
+        "no-front-matter": b"# my notes on this run\n",
+        "bad-yaml": b"---\ntags: [unclosed\n---\n# notes\n",
+        "tags-a-number": b"---\ntags: 3\n---\n# notes\n",
+        "tags-a-text": b"---\ntags: not non-commercial\n---\n# notes\n",
     }[edit]
-    card.write_bytes(edited.encode())
+    card.write_bytes(edited)
     merged = tmp_path / "merged"
     merge(copies, merged)
-    assert ("Non-commercial" in (merged / "README.md").read_text()) == (edit == "crlf")
+    assert ("Non-commercial" in (merged / "README.md").read_text()) == tagged
     assert verify_output(merged).ok
+
+
+def test_a_part_s_renamed_non_commercial_recipe_makes_the_merged_card_so(parts, tmp_path):
+    """A recipe input renamed by its manifest (`recipe: kitti_raw_left, name: photos`): the rows
+    name the dataset, not the recipe; the part's resolved manifest says which it is."""
+    copies = [shutil.copytree(folder, tmp_path / f"part{i}" / "out") for i, folder in enumerate(parts)]
+    resolved = copies[1] / "manifest.resolved.yaml"
+    manifest = yaml.safe_load(resolved.read_text())
+    manifest["inputs"][0] |= {"recipe": "kitti_raw_left", "name": "photos"}
+    resolved.write_text(yaml.safe_dump(manifest))
+    (copies[1] / "README.md").write_text("# the card, rewritten by hand\n")
+    merge(copies, tmp_path / "merged")
+    assert "The source images of `photos` are licensed **CC BY-NC-SA 3.0**" in (tmp_path / "merged" / "README.md").read_text()
 
 
 def test_a_merged_card_is_non_commercial_where_its_rows_models_are(tmp_path):
@@ -163,11 +187,11 @@ def test_a_merged_card_is_non_commercial_where_its_rows_models_are(tmp_path):
     (tmp_path / "shards").mkdir()
     (tmp_path / "shards" / "000000.tar").write_bytes(b"")
     row = {"status": "ok", "tar": "shards/000000.tar", "dataset": "photos", "model_sha256": None}
-    write_merged_card(str(tmp_path), [row | {"model": "depth_anything_v2_large"}], ["a"], False)
+    write_merged_card(str(tmp_path), [row | {"model": "depth_anything_v2_large"}], ["a"], [])
     assert "The depth model `depth_anything_v2_large` is licensed **CC-BY-NC-4.0**" in (tmp_path / "README.md").read_text()
-    write_merged_card(str(tmp_path), [row | {"model": "builtin", "dataset": "kitti_raw_left"}], ["a"], False)
+    write_merged_card(str(tmp_path), [row | {"model": "builtin", "dataset": "kitti_raw_left"}], ["a"], [])
     assert "The source images of `kitti_raw_left` are licensed **CC BY-NC-SA 3.0**" in (tmp_path / "README.md").read_text()
-    write_merged_card(str(tmp_path), [row | {"model": "builtin"}], ["a"], False)
+    write_merged_card(str(tmp_path), [row | {"model": "builtin"}], ["a"], [])
     assert "Non-commercial" not in (tmp_path / "README.md").read_text()
 
 
