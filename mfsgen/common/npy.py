@@ -10,6 +10,7 @@ declares more than `MAX_PIXELS_LIMIT` pixels, or declares more bytes than there 
 
 from __future__ import annotations
 
+import lzma
 import os
 import zipfile
 import zlib
@@ -78,5 +79,7 @@ def read_npz_map(path: Path, names: tuple[str, ...]) -> np.ndarray:
         try:
             with archive.open(info) as handle:
                 return read_map(handle, info.file_size)
-        except (zipfile.BadZipFile, zlib.error, EOFError) as error:  # a damaged archive: a bad CRC, deflate stream or end
+        # a damaged archive: a bad CRC, deflate or LZMA stream or end; a flag or method flipped to one
+        # zipfile lacks (encryption: RuntimeError; a method: NotImplementedError, a RuntimeError too)
+        except (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, RuntimeError) as error:
             raise ValueError(f"{path.name} is a damaged .npz archive: {error}") from None

@@ -76,6 +76,30 @@ def test_a_damaged_npz_is_unreadable_not_an_unexpected_error(tmp_path, save, dam
         read_depth_file(tmp_path / "map.npz")
 
 
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [("encrypted", "password required"), ("method", "compression method is not supported"), ("lzma", "")],
+)
+def test_a_npz_flagged_encrypted_or_of_an_unknown_method_is_damaged(tmp_path, damage, message):
+    """A flag or method field flipped in the central directory raised RuntimeError or
+    NotImplementedError (an encrypted member, method 99), a damaged LZMA member lzma.LZMAError."""
+    array = io.BytesIO()
+    np.save(array, np.random.default_rng(0).random((64, 64), np.float32))
+    with zipfile.ZipFile(tmp_path / "map.npz", "w", zipfile.ZIP_LZMA if damage == "lzma" else zipfile.ZIP_STORED) as archive:
+        archive.writestr("depth.npy", array.getvalue())
+    data = bytearray((tmp_path / "map.npz").read_bytes())
+    entry = data.index(b"PK\x01\x02")  # the member's central directory entry
+    if damage == "encrypted":
+        data[entry + 8] |= 1  # general purpose flag bit 0
+    elif damage == "method":
+        data[entry + 10] = 99  # compression method
+    else:
+        data[200] ^= 0xFF  # inside the LZMA stream
+    (tmp_path / "map.npz").write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=f"map.npz is a damaged .npz archive: .*{message}"):
+        read_depth_file(tmp_path / "map.npz")
+
+
 def test_in_a_run_each_becomes_a_failure_row_and_the_run_goes_on(tmp_path):
     photos = tmp_path / "photos"
     write_photos(photos, 3)
