@@ -28,6 +28,7 @@ from mfsgen.common.codecs import (
     encode_mask,
     encode_png,
 )
+from mfsgen.common.failures import SampleError
 from mfsgen.common.jsonio import load_json
 from mfsgen.synthesis.views import MAX_EXTRA_VIEWS, RIGHT_BASELINE, ExtraView, stored_baseline
 from mfsgen.synthesis.warp import left_occlusion, warp_with_zbuffer
@@ -143,8 +144,11 @@ def left_confidence(views: SampleViews) -> np.ndarray:
 VIEW_STATS = ("baseline", "hole_fraction", "filled_fraction")
 
 
-# Bytes beyond a member's pixels: its codec's headers, or the whole json member
+# Bytes beyond a member's pixels that readers allow (its codec's headers; the whole json member),
+# and the fewer the encode step allows: a member above its bytes a pixel is refused at any size (a
+# test run on small images found nothing that failed every sample of a real one)
 _MEMBER_OVERHEAD_BOUND = 1 << 20
+_ENCODE_OVERHEAD_BOUND = 1 << 12
 
 
 @dataclass(frozen=True)
@@ -166,7 +170,8 @@ class Member:
     loop over this table. slot: the members of an extra view (``synthesis.views``) say which,
     1-based (`view_members`); they live on their own view's grid, so ``view`` is None.
     bytes_per_pixel: the most bytes a pixel of it takes, encoded (`bound`); 16 (RGBA float32,
-    uncompressed) is above every built-in member; a larger one of one's own declares its own.
+    uncompressed) is above every built-in member; a larger one of one's own declares its own; 0:
+    its size does not grow with the image's (the json member: 1 MiB at most).
     """
 
     field: str
@@ -194,11 +199,12 @@ class Member:
     def optional(self) -> bool:
         return self.produce is not None
 
-    def bound(self, height: int, width: int) -> int:
+    def bound(self, height: int, width: int, *, encoded: bool = False) -> int:
         """The most bytes this member of an H x W sample is: readers refuse an index row stating
         more before the read (read(size) reserves size bytes up front, and a sparse tar can be as
-        long as a row states), and the encode step refuses to write more."""
-        return self.bytes_per_pixel * height * width + _MEMBER_OVERHEAD_BOUND
+        long as a row states); encoded: the encode step's bound, below the readers' (`encode_sample`)."""
+        overhead = _ENCODE_OVERHEAD_BOUND if encoded and self.bytes_per_pixel else _MEMBER_OVERHEAD_BOUND
+        return self.bytes_per_pixel * height * width + overhead
 
     @property
     def transform(self) -> tuple[View, Resample]:
@@ -320,6 +326,7 @@ MEMBERS: tuple[Member, ...] = (
         _decode_json,
         "provenance: source, seed, model, settings, stats",
         needs=("image", "result"),
+        bytes_per_pixel=0,
     ),
 )
 # Every sample has FIELDS; a pipeline may add the optional ones (encode: {optional_members: [...]}).
@@ -465,10 +472,19 @@ def encode_sample(
     encoded = {m.field: m.encode(values[m.key], options) for m in all_members() if m.key in values}
     height, width = left.shape[:2]
     for field, data in encoded.items():
-        if len(data) > (bound := member(field).bound(height, width)):
-            why = f"more than the {bound} its bytes_per_pixel allows a {width}x{height} sample (readers would refuse it)"
-            raise ValueError(f"member {field} encodes to {len(data)} bytes, {why}; its Member row declares a larger one")
+        known = member(field)
+        if len(data) > (bound := known.bound(height, width, encoded=True)):
+            raise SampleError(
+                "encode.too_large", f"member {field} encodes to {len(data)} bytes, more than {_bound_text(known, bound)}"
+            )
     return encoded
+
+
+def _bound_text(known: Member, bound: int) -> str:
+    if not known.bytes_per_pixel:
+        return f"the {bound} that readers take of it: a step's settings or fields too large for the provenance?"
+    per_pixel = f"{known.bytes_per_pixel} bytes a pixel ({bound} here)"
+    return f"{per_pixel}, which readers take of it: declare a larger one, Member(..., bytes_per_pixel=N)"
 
 
 def produce_optional(fields: Sequence[str], views: SampleViews) -> dict[str, np.ndarray]:

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import yaml
 
+from mfsgen.common.failures import SampleError
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
@@ -157,25 +158,32 @@ def _features_member(field: str, **bound: int) -> members.Member:
 def test_a_users_member_above_16_bytes_a_pixel_declares_its_bound_and_is_read(tmp_path):
     """An (H, W, 8) float32 member of one's own (32 bytes a pixel) was refused by every reader, as
     a row stating more than 16 bytes a pixel: it declares its own bound now, and one that does not
-    is refused when encoded, not after the run."""
+    is refused when encoded, at any size (a small test run found nothing), not after the run."""
     declared = members.register_member(_features_member("features.npy", bytes_per_pixel=33))
     members.register_member(_features_member("features16.npy"))
-    height, width = 256, 320  # 32 bytes a pixel exceed 16 and the 1 MiB for headers
-    features = np.random.default_rng(0).random((height, width, 8), np.float32)
-    image, disparity, covered = (
-        np.zeros((height, width, 3), np.uint8),
-        np.ones((height, width), np.float32),
-        np.ones((height, width), bool),
-    )
-    encoded = members.encode_sample(image, image, disparity, covered, {}, optional={declared.field: features})
+
+    def encoded(height: int, width: int, field: str) -> tuple[np.ndarray, dict[str, bytes]]:
+        features = np.random.default_rng(0).random((height, width, 8), np.float32)
+        image, disparity, covered = (
+            np.zeros((height, width, 3), np.uint8),
+            np.ones((height, width), np.float32),
+            np.ones((height, width), bool),
+        )
+        return features, members.encode_sample(image, image, disparity, covered, {}, optional={field: features})
+
+    with pytest.raises(SampleError, match=r"features16.npy encodes to 98432 bytes, more than 16 bytes a pixel \(53248 here\)"):
+        encoded(48, 64, "features16.npy")
+    image, disparity, covered = np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32), np.ones((48, 64), bool)
     with pytest.raises(
-        ValueError, match=r"member features16.npy encodes to 2621568 bytes, more than the 2359296 .*declares a larger"
+        SampleError, match=r"member json encodes to \d+ bytes, more than the 1048576 .* settings or fields too large"
     ):
-        members.encode_sample(image, image, disparity, covered, {}, optional={"features16.npy": features})
+        members.encode_sample(image, image, disparity, covered, {"note": "x" * (1 << 20)})  # its size is no pixel's
+    height, width = 256, 320  # 32 bytes a pixel exceed 16 and the 1 MiB readers allow for headers
+    features, written = encoded(height, width, declared.field)
     (tmp_path / "shards").mkdir()
     with tarfile.open(tmp_path / "shards" / "000000.tar", "w", format=tarfile.USTAR_FORMAT) as tar:
         info = tarfile.TarInfo("000000000.features.npy")
-        info.size = len(data := encoded[declared.field])
+        info.size = len(data := written[declared.field])
         tar.addfile(info, io.BytesIO(data))
     row = {"key": "000000000", "tar": "shards/000000.tar", "height": height, "width": width}
     row |= {"features_offset": tarfile.BLOCKSIZE, "features_size": len(data), "features_sha256": hashlib.sha256(data).hexdigest()}
