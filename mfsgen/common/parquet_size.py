@@ -120,7 +120,9 @@ def _text_bytes(source: pa.NativeFile, metadata: pq.FileMetaData, paths: list[st
     total = 0
     for group in range(file.num_row_groups):
         try:
-            table = file.read_row_group(group, columns=paths)
+            # on this thread: with Arrow's pool, a process that read a bomb so aborted at exit now
+            # and then (std::terminate of a joinable thread, 4 in 150 runs; apache/arrow#34314)
+            table = file.read_row_group(group, columns=paths, use_threads=False)
         except pa.ArrowNotImplementedError:
             return None
         total += sum(_dictionary_bytes(chunk) for column in table.columns for chunk in column.chunks)
