@@ -719,4 +719,28 @@ def verify_lines(
     if len(report.problems) > shown:
         yield f"... and {len(report.problems) - shown} more"
     counts = ", ".join(f"{n} {kind}" for kind, n in report.counts().items())
-    raise VerifyError(f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}")
+    root = str(out_dir)
+    hint = _remake_hint(OutputLayout(root, Storage.of([(root, storage_options)])), report.problems)
+    raise VerifyError(f"{out_dir}: {len(report.problems)} problems ({counts}) in {checked}{hint}")
+
+
+# Problems of a shard's tar that making the shard again repairs
+_TAR_DAMAGE = ("missing_member", "corrupt_member", "orphan_sample", "orphan_member", "bad_tar")
+
+
+def _remake_hint(layout: OutputLayout, problems: Sequence[Problem]) -> str:
+    """How to have a run make the damaged shards again (a rerun skips a shard its `_stats.json`
+    marks done, damaged or not); "" for a folder with no manifest to rerun (a merged one)."""
+    damaged = sorted(
+        {
+            shard
+            for p in problems
+            if p.kind in _TAR_DAMAGE and p.tar and (shard := layout.shard_of(posixpath.basename(p.tar))) is not None
+        }
+    )
+    if not damaged or not layout.storage.exists(layout.resolved_manifest):
+        return ""
+    markers = ", ".join(layout.relative(layout.shard_stats(shard)) for shard in damaged[:5]) + (
+        ", ..." if len(damaged) > 5 else ""
+    )
+    return f"; to make the damaged shards again, delete their markers ({markers}) and run the run's manifest again"

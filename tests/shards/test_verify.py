@@ -84,6 +84,8 @@ def test_a_flipped_byte_in_each_member_kind(out, field):
     assert result.exit_code == 1
     assert f"corrupt_member: sample 000000001 in shards/000000.tar at offset {offset}" in result.stdout
     assert "mfsgen: error:" in result.stderr and "1 problems (1 corrupt_member)" in result.stderr
+    # a rerun skips a shard its marker says is done, damaged or not: the message says what makes it again
+    assert "delete their markers (shards/000000_stats.json) and run the run's manifest again" in result.stderr
 
 
 def _rewrite_tar(path, keep):
