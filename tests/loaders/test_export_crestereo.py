@@ -206,6 +206,7 @@ def test_crestereo_without_right_disparity_computes_it_for_crestereo_s_loader(tm
     summary = export(built.root, tmp_path / "cre", "crestereo", progress=False)
     assert summary["written"] == 3
     assert len(summary["notes"]) == 1 and "computed from the left one" in summary["notes"][0]
+    assert "run its manifest with --set 'encode.optional_members=[disp_right.exr]' into another --out" in summary["notes"][0]
     samples = {sample["key"]: sample for sample in open_dataset(built.root)}
     for key, found in check_found(crestereo_dataset(str(tmp_path / "cre")), samples).items():
         sample = samples[key]

@@ -214,8 +214,9 @@ class ExportFormat:
         computed = (
             [
                 f"the right-view disparity is computed from the left one by the synthesis warp, as {root} has no "
-                f"{RIGHT_DISPARITY_FIELD}: rerun its pipeline with encode.optional_members: [{RIGHT_DISPARITY_FIELD}] "
-                "to export the stored one"
+                f"{RIGHT_DISPARITY_FIELD}: to export the stored one, run its manifest with --set "
+                f"'encode.optional_members=[{RIGHT_DISPARITY_FIELD}]' into another --out (or with --overwrite: "
+                "another manifest's run, made anew)"
             ]
             if self._computes_right(fields)
             else []
