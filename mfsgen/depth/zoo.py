@@ -13,8 +13,8 @@ The cache is ``$MFSGEN_CACHE`` or ``~/.cache/mfsgen``; models live in its ``mode
 from __future__ import annotations
 
 import difflib
+import logging
 import os
-import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,8 +26,10 @@ from mfsgen.common.failures import UsageError
 from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.common.yamlio import load_yaml
 from mfsgen.depth.spec import ModelSpec
-from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download, model_digest
+from mfsgen.onnx.download import DownloadError, ModelDigestError, cache_dir, download, model_digest, not_an_onnx_model
 from mfsgen.onnx.tensors import ModelSpecError, build_spec
+
+log = logging.getLogger("mfsgen")
 
 
 class UnknownModelError(KeyError, UsageError):
@@ -175,14 +177,25 @@ def _write_record(path: Path, digest: str) -> None:
     atomic_write_bytes(_record_file(path), f"{digest}  {path.name}\n".encode())
 
 
+def _recorded(path: Path) -> str:
+    """The digest the record beside ``path`` holds ("" for an empty one: a mismatch)."""
+    with open_regular(_record_file(path)) as handle:
+        return (handle.read().decode(errors="replace").split() or [""])[0].lower()
+
+
 def _check(entry: ZooEntry, path: Path) -> str:
     """The digest of a cached model after checking it against its record and the published one."""
     record = _record_file(path)
     if not record.is_file():  # a FIFO too: never read
         raise ModelDigestError(f"{path} has no recorded checksum ({record.name}); run `mfsgen models pull {entry.name}` again")
-    with open_regular(record) as handle:
-        recorded = (handle.read().decode(errors="replace").split() or [""])[0].lower()  # empty: a mismatch
-    digest = sha256_file(path)
+    recorded, digest = _recorded(path), sha256_file(path)
+    if entry.sha256 is None and digest != recorded:
+        # the file first pulled is the only reference: the record, not this file, may be the wrong one
+        raise ModelDigestError(
+            f"{path} differs from the file first pulled: sha256 {digest}, the first pull's {recorded} "
+            f"(recorded in {record}); if this file is the right one, remove {record} and run "
+            f"`mfsgen models pull {entry.name}` to record it, else remove {path} and run it to download the model again"
+        )
     expected = (entry.sha256 or recorded).lower()
     if digest != recorded or digest != expected:
         raise ModelDigestError(
@@ -253,63 +266,75 @@ def source_url(entry: ZooEntry) -> str:
     return entry.url
 
 
-def _kept(entry: ZooEntry, path: Path) -> bool:
-    """Whether the file at ``path`` is ``entry``'s model, checked against its record, or, for a
-    file placed by hand (no record), against the published digest, then recorded. A file that
-    fails is removed (and downloaded again)."""
-    if not path.exists():
-        return False
-    try:
-        if _record_file(path).is_file():
-            _check(entry, path)
-            return True
-        digest = sha256_file(path)
-        if entry.sha256 is not None and digest != entry.sha256:
-            raise ModelDigestError(f"{path} has sha256 {digest}, not the published {entry.sha256}")
-        if entry.sha256 is None:
-            warnings.warn(
-                f"{entry.name} has no published checksum; recorded sha256 {digest} of {path}", UserWarning, stacklevel=3
-            )
-        _write_record(path, digest)
-        return True
-    except ModelDigestError as error:
-        warnings.warn(f"{error}; downloading again", UserWarning, stacklevel=3)
-        path.unlink()
-        return False
+def _unusable(entry: ZooEntry, path: Path) -> str | None:
+    """Why the file at ``path`` is not ``entry``'s model, None when it is: checked against the
+    published digest (then its record is written again), else against its first pull's record;
+    a file without either is recorded as the first pull if it is an ONNX model. A mismatch with a
+    first pull's record raises (the user decides which of the two is right)."""
+    if entry.sha256 is None and _record_file(path).is_file():
+        _check(entry, path)
+        return None
+    digest = sha256_file(path)
+    if entry.sha256 is not None and digest != entry.sha256:
+        return f"{path} has sha256 {digest}, not the published {entry.sha256}"
+    if entry.sha256 is None and (problem := not_an_onnx_model(path)):
+        return problem
+    if entry.sha256 is None:
+        log.warning("%s has no published checksum; recorded sha256 %s of %s", entry.name, digest, path)
+    _write_record(path, digest)
+    return None
+
+
+def _remove(path: Path) -> None:
+    """Remove the model file ``path`` and its record (a record of no file would refuse the next one)."""
+    for file in (path, _record_file(path)):
+        file.unlink(missing_ok=True)
+
+
+def _download(entry: ZooEntry, path: Path, progress: bool) -> str:
+    """Download ``entry`` to ``path``; the digest of a file that is an ONNX model."""
+    digest = download(source_url(entry), path, sha256=entry.sha256, progress=progress)
+    if entry.sha256 is None and (problem := not_an_onnx_model(path)):
+        _remove(path)  # a first pull records what it keeps: never a file that is no model
+        raise DownloadError(f"{source_url(entry)}: {problem}; removed it")
+    if entry.sha256 is None:
+        log.warning("%s has no published checksum; recorded sha256 %s of this download and will enforce it", entry.name, digest)
+    return digest
 
 
 def pull(name: str | ZooEntry, cache_dir: str | os.PathLike[str] | None = None, progress: bool = True) -> Path:
     """Make the zoo model available locally and return its path.
 
     An already pulled file is re-verified and kept (one copied there by hand is checked against
-    the published digest); one that fails verification is removed and downloaded again. Models
-    without a published digest get their first download's digest recorded (with a warning).
-    Non-commercial licences are warned about.
+    the published digest); one that fails verification is removed and downloaded again, and the
+    errors say it was removed. Models without a published digest get their first pull's digest
+    recorded (with a warning), of an ONNX model only; a later file that differs is refused, never
+    removed. Non-commercial licences are warned about.
     """
     entry = get_entry(name) if isinstance(name, str) else name
     path = model_file(entry.name, cache_dir)
     # the cache may be reached through a link (MFSGEN_CACHE on a big disk); nothing pull writes below it
     check_inside(path.parent.parent, [f"models/{p.name}" for p in (path, _record_file(path))], "mfsgen models pull")
     if entry.non_commercial:
-        warnings.warn(f"{entry.name} is licensed {entry.licence}: non-commercial use only", UserWarning, stacklevel=2)
-    if _kept(entry, path):
-        return path
+        log.warning("%s is licensed %s: non-commercial use only", entry.name, entry.licence)
+    removed = ""
+    if path.exists():
+        if (problem := _unusable(entry, path)) is None:
+            return path
+        _remove(path)
+        removed = f"{problem}: removed it; "
+        log.warning("%sdownloading again", removed)
     if offline():
         raise DownloadError(
-            f"{entry.name} is not in the cache and downloads are off (MFSGEN_OFFLINE / HF_HUB_OFFLINE); {by_hand(entry, path)}"
+            f"{removed}{entry.name} is not in the cache and downloads are off (MFSGEN_OFFLINE / HF_HUB_OFFLINE); "
+            f"{by_hand(entry, path)}"
         )
     try:
-        digest = download(source_url(entry), path, sha256=entry.sha256, progress=progress)
-    except ModelDigestError:
-        raise
+        digest = _download(entry, path, progress)
+    except ModelDigestError as error:
+        raise ModelDigestError(f"{removed}{error}") from error
     except DownloadError as error:
-        raise DownloadError(f"{error}; {by_hand(entry, path)}") from error
-    if entry.sha256 is None:
-        warnings.warn(
-            f"{entry.name} has no published checksum; recorded sha256 {digest} of this download and will enforce it",
-            UserWarning,
-            stacklevel=2,
-        )
+        raise DownloadError(f"{removed}{error}; {by_hand(entry, path)}") from error
     _write_record(path, digest)
     return path
 

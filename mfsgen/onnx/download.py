@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import io
 import itertools
 import os
 import re
@@ -165,6 +166,64 @@ def not_a_model_file(path: Path) -> str | None:
     if head == _LFS_POINTER:
         return f"{path} is a Git LFS pointer, not the model: run git lfs pull in its repository"
     return None
+
+
+# ModelProto's top-level fields (onnx.proto) and their wire types (0: a varint, 2: a length and
+# its bytes); GRAPH is the one a model cannot lack.
+_MODEL_FIELDS = {1: 0, 2: 2, 3: 2, 4: 2, 5: 0, 6: 2, 7: 2, 8: 2, 14: 2, 20: 2, 25: 2}
+_GRAPH = 7
+_FIXED = {1: 8, 5: 4}  # the other wire types' fixed lengths (fields a newer ONNX may add)
+
+
+def _varint(handle: io.BufferedReader) -> int | None:
+    value = 0
+    for shift in range(0, 64, 7):
+        byte = handle.read(1)
+        if not byte:
+            return None
+        value |= (byte[0] & 0x7F) << shift
+        if byte[0] < 0x80:
+            return value
+    return None
+
+
+def _field_end(handle: io.BufferedReader, wire: int) -> int | None:
+    """Where the field whose tag was just read ends; None for a wire type a model has not."""
+    if wire == 0:
+        return None if _varint(handle) is None else handle.tell()
+    length = _FIXED.get(wire) if wire != 2 else _varint(handle)
+    return None if length is None else handle.tell() + length
+
+
+def _model_fields(path: Path) -> set[int] | None:
+    """The top-level field numbers of the file read as a protobuf ModelProto, None where its wire
+    format breaks. Only each field's tag and length are read (a field's bytes are sought past), so
+    a model of gigabytes costs a few reads, never a parse."""
+    fields: set[int] = set()
+    with open_regular(path) as handle:
+        size = os.fstat(handle.fileno()).st_size
+        while handle.tell() < size:
+            tag = _varint(handle)
+            number, wire = (0, 0) if tag is None else (tag >> 3, tag & 7)
+            end = _field_end(handle, wire) if number and _MODEL_FIELDS.get(number, wire) == wire else None
+            if end is None or end > size:
+                return None
+            handle.seek(end)
+            fields.add(number)
+    return fields
+
+
+def not_an_onnx_model(path: Path) -> str | None:
+    """Why the file ``path`` is no ONNX model: :func:`not_a_model_file`'s reasons, or its bytes are
+    no ModelProto with a graph (random bytes, an HTML error page); None otherwise, or when it
+    cannot be read."""
+    try:
+        fields = _model_fields(path)
+    except OSError:
+        return None
+    if fields is not None and _GRAPH in fields:
+        return None
+    return not_a_model_file(path) or f"{path} is not an ONNX model (its bytes are no ModelProto with a graph)"
 
 
 def _digest_naming(path: Path, word: bytes) -> tuple[str, bool]:

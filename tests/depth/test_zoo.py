@@ -159,9 +159,8 @@ def test_pull_records_and_checks_every_later_use(server: Server, tmp_path: Path)
     path.write_bytes(model_bytes[:-1] + b"\0")  # silently corrupted on disk
     with pytest.raises(zoo.ModelDigestError, match="corrupted or was modified.*mfsgen models pull test_midas"):
         zoo.verified_model_path(item, tmp_path)
-    with pytest.warns(UserWarning, match="downloading again"):
-        zoo.pull(item, cache_dir=tmp_path, progress=False)
-    assert zoo.verified_model_path(item, tmp_path) == (path, digest)
+    zoo.pull(item, cache_dir=tmp_path, progress=False)  # published: the file is wrong, removed and downloaded again
+    assert zoo.verified_model_path(item, tmp_path) == (path, digest) and len(server.requests) == 2
 
 
 def test_pull_with_wrong_published_checksum_leaves_nothing(server: Server, tmp_path: Path) -> None:
@@ -171,15 +170,76 @@ def test_pull_with_wrong_published_checksum_leaves_nothing(server: Server, tmp_p
         zoo.verified_model_path(entry(server, "f" * 64), tmp_path)
 
 
-def test_unpublished_checksum_is_recorded_on_first_download(server: Server, tmp_path: Path) -> None:
+def test_unpublished_checksum_is_recorded_on_first_download(
+    server: Server, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     item = entry(server, None)
-    with pytest.warns(UserWarning, match="no published checksum; recorded sha256"):
-        path = zoo.pull(item, cache_dir=tmp_path, progress=False)
+    path = zoo.pull(item, cache_dir=tmp_path, progress=False)
+    assert "no published checksum; recorded sha256" in caplog.text
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     assert zoo.verified_model_path(item, tmp_path)[1] == digest
     path.write_bytes(b"swapped")
     with pytest.raises(zoo.ModelDigestError):
         zoo.verified_model_path(item, tmp_path)
+
+
+def first_pull_placed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[zoo.ZooEntry, Path, bytes]:
+    """A zoo entry without a published digest, offline, its model file's path and a model's bytes."""
+    monkeypatch.setenv("MFSGEN_OFFLINE", "1")
+    item = zoo.ZooEntry("test_first", "test", "https://127.0.0.1:9/none.onnx", None, "MIT", False, "h", {})
+    path = zoo.model_file(item.name, tmp_path)
+    path.parent.mkdir(parents=True)
+    return item, path, om.make_midas_small_like(tmp_path / "made.onnx").read_bytes()
+
+
+def test_a_first_pull_records_only_an_onnx_model(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    item, path, model = first_pull_placed(tmp_path, monkeypatch)
+    path.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(zoo.DownloadError, match=r"is not an ONNX model.*: removed it; .*downloads are off"):
+        zoo.pull(item, tmp_path, progress=False)
+    assert not path.exists() and not zoo._record_file(path).exists()
+    path.write_bytes(model)
+    assert zoo.pull(item, tmp_path, progress=False) == path
+    assert zoo.verified_model_path(item, tmp_path) == (path, hashlib.sha256(model).hexdigest())
+
+
+def test_a_file_unlike_the_first_pull_is_kept_and_its_record_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    item, path, model = first_pull_placed(tmp_path, monkeypatch)
+    path.write_bytes(om.make_midas_large_like(tmp_path / "other.onnx").read_bytes())
+    zoo.pull(item, tmp_path, progress=False)  # the first pull: another model
+    path.write_bytes(model)
+    record, digest = zoo._record_file(path), hashlib.sha256(model).hexdigest()
+    for _ in range(2):  # never removed: the same answer every time
+        with pytest.raises(zoo.ModelDigestError, match=f"differs from the file first pulled: sha256 {digest}") as error:
+            zoo.pull(item, tmp_path, progress=False)
+        assert f"remove {record}" in str(error.value) and path.read_bytes() == model
+    record.unlink()
+    assert zoo.pull(item, tmp_path, progress=False) == path
+    assert zoo.verified_model_path(item, tmp_path) == (path, digest)
+
+
+def test_a_first_pull_from_a_mirror_that_is_no_model_is_refused(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    item, path, _ = first_pull_placed(tmp_path, monkeypatch)
+    monkeypatch.delenv("MFSGEN_OFFLINE")
+    (tmp_path / "test_first.onnx").write_bytes(b"<html>Not found</html>")
+    monkeypatch.setenv("MFSGEN_MODEL_MIRROR", tmp_path.as_uri())
+    with pytest.raises(zoo.DownloadError, match="is not an ONNX model"):
+        zoo.pull(item, tmp_path, progress=False)
+    assert not path.exists() and not zoo._record_file(path).exists()
+
+
+def test_models_pull_warns_as_log_lines(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from click.testing import CliRunner
+
+    from mfsgen.cli import main
+
+    item, path, model = first_pull_placed(tmp_path, monkeypatch)
+    monkeypatch.setitem(zoo.ZOO, item.name, item)
+    path.write_bytes(model)
+    result = CliRunner().invoke(main, ["models", "pull", item.name, "--cache-dir", str(tmp_path)])
+    assert result.exit_code == 0, result.stderr
+    assert result.stderr.startswith("mfsgen: WARNING: test_first has no published checksum; recorded sha256")
+    assert "UserWarning" not in result.stderr
 
 
 def test_manifest_names_a_pulled_zoo_model(server: Server, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -188,8 +248,7 @@ def test_manifest_names_a_pulled_zoo_model(server: Server, tmp_path: Path, monke
     monkeypatch.setitem(zoo.ZOO, item.name, item)
     with pytest.raises(zoo.ModelNotPulledError):
         load_depth_model({"model": item.name})
-    with pytest.warns(UserWarning):
-        zoo.pull(item.name, progress=False)
+    zoo.pull(item.name, progress=False)
     model = load_depth_model({"model": item.name, "batch_size": 2}, threads=1)
     assert model.name == "test_midas" and model.spec.size.size == (256, 256)
     assert model.sha256 == hashlib.sha256(server.files["/model.onnx"]).hexdigest()

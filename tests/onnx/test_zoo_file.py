@@ -92,7 +92,7 @@ def test_a_file_placed_by_hand_is_checked_and_kept_without_a_download(tmp_path: 
     assert zoo.verified_model_path(published, tmp_path) == (path, digest)
     other = zoo.ZooEntry("other", "test", "https://127.0.0.1:9/none.onnx", "0" * 64, "MIT", False, "h", {})
     zoo.model_file("other", tmp_path).write_bytes(model)  # not the published file
-    with pytest.warns(UserWarning, match="not the published 0000"), pytest.raises(zoo.DownloadError, match="downloads are off"):
+    with pytest.raises(zoo.DownloadError, match="not the published 0000.*: removed it; .*downloads are off"):
         zoo.pull(other, tmp_path, progress=False)
     assert not zoo.model_file("other", tmp_path).exists()  # removed, never used
 
