@@ -72,8 +72,9 @@ CLAMPED_SHARE, FEWEST_CLAMPED, CLAMPED_TOLERANCE = 0.75, 2, 1e-4
 
 # Width of a sample / its input's: images.min_size grows an input smaller than the crop (up to
 # images.max_upscale; the demo's photos by 1.0-1.35); a shard's median input grown more than this
-# is a whole run of blown-up images.
-UPSCALED = 1.4
+# is a whole run of blown-up images. At least this many samples so grown: a shard of 2-4 inputs
+# holding one small logo is a few small files, as FEWEST_FAILED's failures are.
+UPSCALED, FEWEST_UPSCALED = 1.4, 4
 
 
 # More shards than this are more files than a folder should hold (three per shard in OUT/shards), and a
@@ -217,7 +218,7 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
     return (
         _scale_warnings(rows, where)
         or _clamped_warnings(layout, shard, rows, where)
-        or _upscale_warnings(rows, where)
+        or _upscale_warnings(layout, shard, rows, where)
         or _inverted_warnings(layout, shard, where)
     )
 
@@ -247,15 +248,20 @@ def _clamped_warnings(layout: OutputLayout, shard: int, rows: pa.Table, where: s
 def _is_lower_bound(layout: OutputLayout, shard: int, disparity: float) -> bool:
     """Whether ``disparity`` (px) is the lower bound of the synthesis.max_disparity that the
     shard's first readable sample records in its provenance."""
+    bounds = _first_provenance(layout, shard).get("settings", {}).get("max_disparity")
+    return isinstance(bounds, list) and bool(bounds) and abs(disparity - bounds[0]) <= CLAMPED_TOLERANCE * disparity
+
+
+def _first_provenance(layout: OutputLayout, shard: int) -> dict[str, Any]:
+    """The provenance (json member) of the shard's first readable sample, {} when none is."""
     with MemberReader(layout.root, layout.storage) as reader:
         for row in _located_rows(layout, shard, "json", FEWEST_CLAMPED):
             try:
-                settings = reader.read_value(row, "json")["settings"]
+                provenance = reader.read_value(row, "json")
             except (OSError, ValueError):  # a member that cannot be read is verify's to report, not a warning's
                 continue
-            bounds = settings.get("max_disparity")
-            return isinstance(bounds, list) and bool(bounds) and abs(disparity - bounds[0]) <= CLAMPED_TOLERANCE * disparity
-    return False
+            return provenance if isinstance(provenance, dict) else {}
+    return {}
 
 
 def _located_rows(layout: OutputLayout, shard: int, field: str, count: int) -> list[dict[str, Any]]:
@@ -266,18 +272,37 @@ def _located_rows(layout: OutputLayout, shard: int, field: str, count: int) -> l
     return [row for row in rows if row["status"] == "ok" and row[f"{prefix}_offset"] is not None][:count]
 
 
-def _upscale_warnings(rows: pa.Table, where: str) -> list[str]:
+def _upscale_warnings(layout: OutputLayout, shard: int, rows: pa.Table, where: str) -> list[str]:
     """A line when the shard's median sample (of its index ``rows``) is its input upscaled by more
-    than `UPSCALED` (an ``images.min_size`` written height first, [320, 608], blew every landscape
-    photo up 1.52x)."""
+    than `UPSCALED`, in at least `FEWEST_UPSCALED` samples; its advice follows the
+    ``images.min_size`` the first sample records (one written height first, [320, 608], blew
+    every landscape photo up 1.52x)."""
     ok = rows.filter(pc.equal(rows["status"], "ok")).select(["width", "orig_width"]).drop_null()
     factors = [w / o for w, o in zip(ok["width"].to_pylist(), ok["orig_width"].to_pylist(), strict=True) if o]
-    if not factors or (factor := statistics.median(factors)) <= UPSCALED:
+    upscaled = sum(factor > UPSCALED for factor in factors)
+    if upscaled < FEWEST_UPSCALED or (factor := statistics.median(factors)) <= UPSCALED:
         return []
     return [
-        f"{where}: its median sample is its input upscaled {factor:.2f}x (no detail the input lacks, {factor**2:.1f}x the "
-        "pixels to store): images.min_size is [width, height], the training crop's; check it, or keep the images' size"
+        f"{where}: {upscaled} of its {len(factors)} samples are their inputs upscaled, the median {factor:.2f}x (no detail "
+        f"the input lacks, {factor**2:.1f}x the pixels to store): {_upscale_advice(_first_provenance(layout, shard))}"
     ]
+
+
+def _upscale_advice(provenance: Mapping[str, Any]) -> str:
+    """What to change for inputs upscaled to the training crop, by the images settings of ``provenance``."""
+    images = provenance.get("images") or {}
+    size = images.get("min_size")
+    if isinstance(size, list) and len(size) == 2 and size[0] < size[1]:
+        return (
+            f"images.min_size {size} looks written height first: it is [width, height], the training crop's "
+            f"([{size[1]}, {size[0]}] for a landscape crop)"
+        )
+    crop = f"images.min_size {size}" if isinstance(size, list) else "images.min_size"
+    return (
+        f"the inputs are smaller than the training crop, {crop} ([width, height]), and are grown to it: use a smaller "
+        f"images.min_size or larger inputs, or a lower images.max_upscale (now {images.get('max_upscale', '?')}) to "
+        "leave out the inputs that need more"
+    )
 
 
 def _inverted_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:

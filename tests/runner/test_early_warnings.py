@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -53,20 +54,35 @@ def test_a_disparity_range_above_the_images_width_is_named_after_the_first_shard
     assert "depth.precomputed.scale" in line  # a KITTI-style map read without its 1/256 reads so too
 
 
+def upscale_lines(tmp_path, caplog, min_size, photos=4, logo=False) -> list[str]:
+    """The first-shard lines of a run of ``photos`` 640x400 photos (and a 320x240 logo) at ``min_size``."""
+    write_photos(tmp_path / "photos", photos)
+    if logo:
+        cv2.imwrite(str(tmp_path / "photos" / "logo.png"), np.full((240, 320, 3), 200, np.uint8))
+    raw = {"name": "t", "inputs": [{"path": str(tmp_path / "photos")}], "output": {"dir": str(tmp_path / "out")}}
+    raw |= {"executor": {"backend": "sequential"}, "images": {"min_size": min_size}}
+    caplog.clear()
+    run(manifest_module.validate(raw), progress=False)
+    return first_shard_lines(caplog)
+
+
 def test_inputs_upscaled_by_a_min_size_written_height_first_are_named(tmp_path, caplog):
     """images.min_size [320, 608] (the loader's crop order) blew every 640x400 photo up 1.52x, silently."""
-    write_photos(tmp_path / "photos", 2)  # 640 x 400
-    raw = {"name": "t", "inputs": [{"path": str(tmp_path / "photos")}], "output": {"dir": str(tmp_path / "out")}}
-    raw |= {"executor": {"backend": "sequential"}, "images": {"min_size": [320, 608]}}
-    run(manifest_module.validate(raw), progress=False)
-    [line] = first_shard_lines(caplog)
-    assert "its median sample is its input upscaled 1.52x" in line and "images.min_size is [width, height]" in line
-    caplog.clear()
-    run(
-        manifest_module.validate(raw | {"images": {"min_size": [608, 320]}, "output": {"dir": str(tmp_path / "right")}}),
-        progress=False,
-    )
-    assert not first_shard_lines(caplog)
+    [line] = upscale_lines(tmp_path / "wrong", caplog, [320, 608])
+    assert "4 of its 4 samples are their inputs upscaled, the median 1.52x" in line
+    assert "images.min_size [320, 608] looks written height first: it is [width, height]" in line
+    assert not upscale_lines(tmp_path / "right", caplog, [608, 320])
+
+
+def test_inputs_smaller_than_a_landscape_crop_are_named_as_grown_to_it(tmp_path, caplog):
+    [line] = upscale_lines(tmp_path, caplog, [960, 600])
+    assert "the median 1.50x" in line and "height first" not in line
+    assert "smaller than the training crop, images.min_size [960, 600]" in line and "images.max_upscale (now 2.0)" in line
+
+
+def test_one_small_logo_of_a_small_shard_is_no_upscale_warning(tmp_path, caplog):
+    """A shard of a photo and a 320x240 logo (grown 1.9x to the default crop): a median of 1.45x, of one file."""
+    assert not upscale_lines(tmp_path, caplog, [608, 320], photos=1, logo=True)
 
 
 def test_a_range_of_fractions_of_a_pixel_is_named_as_no_parallax(photos, tmp_path, caplog):
