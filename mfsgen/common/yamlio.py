@@ -31,14 +31,18 @@ class YamlError(ValueError):
         self.source, self.problem = source, problem
 
 
-def _quoting_hint(error: yaml.MarkedYAMLError) -> str:
+def _quoting_hint(error: yaml.MarkedYAMLError, text: str) -> str:
     """What to write when a plain value began with a character YAML reserves: ``glob: *.jpg`` is
-    an alias (``*name``) to YAML, ``@``, ``%`` and a backquote start no value at all."""
+    an alias (``*name``) to YAML, ``@``, ``%`` and a backquote start no value at all; and a
+    ``${VAR}`` inside ``[ ]`` or ``{ }``, whose braces YAML reads as a flow mapping's (variables
+    are expanded after parsing)."""
     said = f"{error.context} {error.problem}"
     if "'\\t'" in said:  # PyYAML writes the tab it found as '\t'
         return "; YAML indents with spaces, never tabs"
     if "alias" in said or "anchor" in said or "cannot start any token" in said:
         return "; a value that starts with '*', '&', '@', '%' or '`' must be quoted: glob: \"*.jpg\""
+    if "${" in text:
+        return '; a ${VAR} inside [ ] or { } must be quoted: inputs: [{path: "${PHOTOS}"}]'
     return ""
 
 
@@ -148,7 +152,7 @@ def load_yaml(text: str, source: str) -> Any:
         what = error.problem if error.context is None else f"{error.context}: {error.problem}"
         if not isinstance(error, _DuplicateKey):
             what = f"not valid YAML: {what}"
-        raise YamlError(source, f"{what}{where}{_quoting_hint(error)}") from error
+        raise YamlError(source, f"{what}{where}{_quoting_hint(error, text)}") from error
     except yaml.reader.ReaderError as error:  # a control character: PyYAML's message quotes the stream's position only
         line = text.count("\n", 0, error.position) + 1
         column = error.position - (text.rfind("\n", 0, error.position) + 1) + 1

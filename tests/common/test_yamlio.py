@@ -72,3 +72,19 @@ def test_a_plain_value_starting_with_a_reserved_character_says_to_quote_it(value
     """``glob: *.jpg`` unquoted gave PyYAML's 'while scanning an alias' alone."""
     with pytest.raises(YamlError, match="a value that starts with '\\*', '&', '@', '%' or '`' must be quoted"):
         load_yaml(f"inputs:\n  - path: x\n    glob: {value}\n", "m.yaml")
+
+
+@pytest.mark.parametrize(
+    ("text", "quoted"),
+    [
+        ("[{path: ${PHOTOS}}]", '[{path: "${PHOTOS}"}]'),
+        ("[${PHOTOS}]", '["${PHOTOS}"]'),
+        ("{dir: ${OUT}/x}", '{dir: "${OUT}/x"}'),
+    ],
+)
+def test_a_variable_inside_brackets_or_braces_says_to_quote_it(text, quoted):
+    """Its braces are a flow mapping's to YAML (variables are expanded after parsing): the error was
+    PyYAML's "expected ',' or '}', but got '{'" alone."""
+    with pytest.raises(YamlError, match=r"but got '\{'.*; a \$\{VAR\} inside \[ \] or \{ \} must be quoted"):
+        load_yaml(f"inputs: {text}\n", "m.yaml")
+    assert load_yaml(f"inputs: {quoted}\n", "m.yaml")
