@@ -67,6 +67,15 @@ def test_ablation_pipelines_differ_from_mfs_only_in_their_setting():
     assert synthesis("zerostereo")["inpaint_model"]["model"] == "lama"
 
 
+def test_the_zerostereo_docs_say_what_its_pipeline_does():
+    """docs/synthesis.md said the pipeline does not reproduce the flip-consistency confidence map it turns on."""
+    depth = manifest_module.validate(manifest(Path("in"), Path("out"), pipeline="zerostereo")).as_dict()["depth"]
+    text = " ".join((REPO / "docs" / "synthesis.md").read_text().split())
+    section = text[text.index("ZeroStereo (Wang et al.") :]
+    missing = section[section.index("What it does not reproduce:") :].split(". ")[0]
+    assert depth["flip_consistency"] and "depth.flip_consistency: true" in section and "flip" not in missing
+
+
 def test_overrides_apply_in_order_pipeline_then_section_then_set():
     raw = manifest(Path("in"), Path("out"), synthesis={"fill": "black", "rule": "released"})
     resolved = manifest_module.validate(raw, assignments=["synthesis.rule=width", "synthesis.max_disparity=[0.05, 0.1]"])
