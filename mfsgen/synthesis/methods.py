@@ -117,9 +117,11 @@ def get_method(name: str, *, load: bool = True) -> Method:
     already imported holds is used (online loading: an output folder that names a module never
     imports it, nor makes a module's ``__getattr__`` import one).
     SampleError ``synthesis.unknown_method`` otherwise."""
+    if not isinstance(name, str):  # a list or mapping is no key of METHODS: a TypeError otherwise
+        raise SampleError("synthesis.unknown_method", f"expected a method name (a string), got {name!r}")
     if name in METHODS:
         return METHODS[name]
-    module_name, colon, attribute = str(name).partition(":")
+    module_name, colon, attribute = name.partition(":")
     if not colon:
         raise SampleError(
             "synthesis.unknown_method",
