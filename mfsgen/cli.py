@@ -13,6 +13,7 @@ from typing import Any, NoReturn
 import click
 
 from mfsgen.common import storage
+from mfsgen.common.constants import MAX_THREADS
 from mfsgen.common.failures import Terminated, UsageError, caused_by_ctrl_c, stop_on_sigterm
 from mfsgen.common.imports import ImportPathError, import_modules
 from mfsgen.evaluation.benchmarks import BENCHMARKS, SPLITS
@@ -460,7 +461,9 @@ def eval_command(benchmark: str, root, pred, model, spec, out, error_maps, split
 @click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2")
 @click.option("--max", "limit", type=float, default=60.0, help="Samples above this score are made again.")
 @click.option("--rounds", type=click.IntRange(min=0), default=0, help="Regeneration rounds (0: score only).")
-@click.option("--threads", type=click.IntRange(min=1), default=1, help="ONNX Runtime threads; part of the scores' bytes.")
+@click.option(
+    "--threads", type=click.IntRange(min=1, max=MAX_THREADS), default=1, help="ONNX Runtime threads; part of the scores' bytes."
+)
 def curate_command(out_dir: Path, model: Path, spec, metric: str, limit: float, rounds: int, threads) -> None:
     """Score every sample of OUT with a stereo network; with --rounds, make the failing ones again.
 

@@ -42,6 +42,7 @@ BASE = {"name": "t", "inputs": [{"path": "photos"}]}
         ({"synthesis": {"method": {"a": 1}}}, (), "synthesis.method: expected a method name (a string), got {'a': 1}"),
         ({}, ("synthesis.method=[1]",), "synthesis.method: expected a method name (a string), got [1]"),
         ({"executor": {"backend": "Loky"}}, (), "did you mean `loky`?"),
+        ({"executor": {"threads": 3000000000}}, (), "executor.threads: 3000000000 is greater than the maximum of 1024"),
         ({"inputs": [{"path": "x", "rot": "/data"}]}, (), "inputs[0]: unknown key 'rot' (allowed: column,"),
         ({"pipeline": "mfs_no_sharpn"}, (), "did you mean `mfs_no_sharpen`?"),
         ({"depth": {"spec": {"nromalisation": "none"}}}, (), "did you mean `normalisation`?"),
@@ -346,10 +347,17 @@ def test_a_refused_merge_prints_its_error_alone(built, all_failed, tmp_path):
     assert line == f"mfsgen: error: {tmp_path / 'file'} is a file: --out names the new folder a merge writes"
 
 
-def test_a_curate_bound_out_of_range_is_a_usage_error(built, tmp_path):
+@pytest.mark.parametrize(
+    ("option", "expected"),
+    [
+        (("--max", "-5"), "mfsgen: error: --max must be a finite number >= 0, got -5.0"),
+        (("--threads", "3000000000"), "Invalid value for '--threads': 3000000000 is not in the range 1<=x<=1024."),
+    ],
+)
+def test_a_curate_bound_out_of_range_is_a_usage_error(built, tmp_path, option, expected):
     (tmp_path / "stereo.onnx").write_bytes(b"checked after the bound")
-    line = _one_line(_invoke("curate", built.root, "--model", tmp_path / "stereo.onnx", "--max", "-5"), 2)
-    assert line == "mfsgen: error: --max must be a finite number >= 0, got -5.0"
+    result = _invoke("curate", built.root, "--model", tmp_path / "stereo.onnx", *option)
+    assert result.exit_code == 2 and "Traceback" not in result.output and result.stderr.splitlines()[-1].endswith(expected)
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,7 @@ from typing import Any, Literal
 
 from joblib.externals.loky import cpu_count
 
+from mfsgen.common.constants import MAX_THREADS
 from mfsgen.common.imports import ImportPathError, by_name, import_named, subclass_of
 from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.runner.executors.base import MAX_SHARD_ATTEMPTS, Executor, ExecutorError, ShardTask, WorkerSetup
@@ -52,6 +53,7 @@ class ExecutorSettings:
     threads: int | None = setting(
         None,
         minimum=1,
+        maximum=MAX_THREADS,
         help="ONNX Runtime's threads in every process (null: 1; the networks' floats depend on the count, so it is "
         "part of what the bytes are: resume a run with the same) and OpenCV's per worker (null: the cores divided "
         "among the workers)",
