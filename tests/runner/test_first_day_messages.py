@@ -45,6 +45,8 @@ BASE = {"name": "t", "inputs": [{"path": "photos"}]}
         ({"executor": {"threads": 3000000000}}, (), "executor.threads: 3000000000 is greater than the maximum of 1024"),
         ({"inputs": [{"path": "x", "rot": "/data"}]}, (), "inputs[0]: unknown key 'rot' (allowed: column,"),
         ({"pipeline": "mfs_no_sharpn"}, (), "did you mean `mfs_no_sharpen`?"),
+        ({"pipeline": "x" * 300}, (), f"unknown pipeline '{'x' * 300}'; known: "),
+        ({"pipeline": "x" * 300 + ".yaml"}, (), f"pipeline file {'x' * 300}.yaml does not exist"),
         ({"depth": {"spec": {"nromalisation": "none"}}}, (), "did you mean `normalisation`?"),
         ({}, ("synthesiss.fill=black",), "did you mean `synthesis`?"),
         ({}, ("synthesis.fil=black",), "did you mean `fill`?"),
