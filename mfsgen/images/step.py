@@ -64,6 +64,21 @@ class ImageSettings:
     )
 
 
+def portrait_crop_warning(settings: ImageSettings) -> str | None:
+    """A line when ``min_size`` is taller than wide: stereo training crops are landscape, so it is
+    likely a loader's crop (h, w) written here as it is, which grows every landscape photo until
+    it is that tall ([320, 608] blew 640x480 photos up 1.27x); None otherwise."""
+    width, height = settings.min_size
+    if width >= height:
+        return None
+    return (
+        f"images.min_size [{width}, {height}] is [width, height]: a crop taller than wide; the loaders' crop is "
+        f"(h, w), so crop=({width}, {height}) is min_size [{height}, {width}]. As written, a landscape photo under "
+        f"{height} pixels high grows to {height}, with detail it lacks: write [{height}, {width}] unless a portrait "
+        "crop is meant"
+    )
+
+
 class PreparedImage(NamedTuple):
     """image: (H, W, 3) uint8 RGB at its training size. orig_size: (W, H) of the decoded source,
     as displayed. exif_focal_px: the focal length its EXIF gives, in pixels of ``image`` (None:

@@ -20,7 +20,7 @@ from mfsgen.common.steps import StartUpError, StepResources
 from mfsgen.runner.early import left_out_hints, shard_size_warning, split_folders, splits_hints
 from mfsgen.runner.executors import ExecutorError, effective_jobs, executor_class, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
-from mfsgen.runner.run import cache_dirs, models_problem, resume_problem
+from mfsgen.runner.run import cache_dirs, models_problem, resume_problem, settings_warnings
 from mfsgen.runner.safety import link_problems, output_problems, unowned_problem
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import (
@@ -168,6 +168,7 @@ def check(manifest: ResolvedManifest, overwrite: bool | None = None) -> tuple[st
         sum(count.entries for count in counts), manifest.output.samples_per_shard, effective_jobs(manifest.executor)
     )
     lines += [] if shards is None else [f"# {shards}"]
+    lines += [f"# {warning}" for warning in settings_warnings(manifest)]
     lines += _output_note(manifest)
     lines.append(_threads_note(manifest))
     refusal = _resume_refusal(manifest) if overwrite is False else None

@@ -38,6 +38,7 @@ from mfsgen.common.progress import Bar, progress_bar
 from mfsgen.common.steps import Service, ServiceError, ServiceHandle, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
+from mfsgen.images.step import ImageSettings, portrait_crop_warning
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.early import (
@@ -420,6 +421,13 @@ def models_problem(recorded: Mapping[str, Any], models: Mapping[str, str]) -> st
     )
 
 
+def settings_warnings(manifest: ResolvedManifest) -> list[str]:
+    """What the run's settings alone show to be likely a mistake (`mfsgen validate` prints it
+    too): an images.min_size taller than wide (`portrait_crop_warning`)."""
+    found = [portrait_crop_warning(step.settings) for step in manifest.steps if isinstance(step.settings, ImageSettings)]
+    return [warning for warning in found if warning is not None]
+
+
 def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepared:
     """Check the folder, load the model, list the inputs, write the run's files, and sort the
     shards into those to do and those complete."""
@@ -451,6 +459,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard, after_trial="limit" in recorded),
         *listing_warnings(manifest.inputs, inputs),
         worker_count_warning(run_plan.executor.jobs, run_plan.executor.remote, usable_cores()),
+        *settings_warnings(manifest),
     ):
         if warning is not None:
             log.warning(warning)

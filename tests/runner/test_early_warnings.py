@@ -71,7 +71,9 @@ def test_inputs_upscaled_by_a_min_size_written_height_first_are_named(tmp_path, 
     [line] = upscale_lines(tmp_path / "wrong", caplog, [320, 608])
     assert "4 of its 4 samples are their inputs upscaled, the median 1.52x" in line
     assert "images.min_size [320, 608] looks written height first: it is [width, height]" in line
-    assert not upscale_lines(tmp_path / "right", caplog, [608, 320])
+    [before] = portrait_crop_lines(caplog)  # named before any image too, as validate names it
+    assert before.startswith(PORTRAIT_CROP) and "write [608, 320] unless a portrait crop is meant" in before
+    assert not upscale_lines(tmp_path / "right", caplog, [608, 320]) and not portrait_crop_lines(caplog)
 
 
 def test_inputs_smaller_than_a_landscape_crop_are_named_as_grown_to_it(tmp_path, caplog):
@@ -83,6 +85,28 @@ def test_inputs_smaller_than_a_landscape_crop_are_named_as_grown_to_it(tmp_path,
 def test_one_small_logo_of_a_small_shard_is_no_upscale_warning(tmp_path, caplog):
     """A shard of a photo and a 320x240 logo (grown 1.9x to the default crop): a median of 1.45x, of one file."""
     assert not upscale_lines(tmp_path, caplog, [608, 320], photos=1, logo=True)
+
+
+PORTRAIT_CROP = (
+    "images.min_size [320, 608] is [width, height]: a crop taller than wide; the loaders' crop is (h, w), "
+    "so crop=(320, 608) is min_size [608, 320]"
+)
+
+
+def portrait_crop_lines(caplog) -> list[str]:
+    return [record.getMessage() for record in caplog.records if "a crop taller than wide" in record.getMessage()]
+
+
+@pytest.mark.parametrize(("min_size", "named"), [([320, 608], True), ([608, 320], False), ([320, 320], False)])
+def test_validate_names_a_min_size_taller_than_wide(tmp_path, min_size, named):
+    write_photos(tmp_path / "photos", 1)
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(
+        json.dumps({"name": "t", "inputs": [{"path": str(tmp_path / "photos")}], "images": {"min_size": min_size}})
+    )
+    result = CliRunner().invoke(main, ["validate", str(manifest)])
+    assert result.exit_code == 0, result.output
+    assert (f"# {PORTRAIT_CROP}" in result.stdout) is named
 
 
 def test_a_range_of_fractions_of_a_pixel_is_named_as_no_parallax(photos, tmp_path, caplog):
