@@ -43,6 +43,7 @@ BASE = {"name": "t", "inputs": [{"path": "photos"}]}
         ({}, ("synthesis.method=[1]",), "synthesis.method: expected a method name (a string), got [1]"),
         ({"executor": {"backend": "Loky"}}, (), "did you mean `loky`?"),
         ({"executor": {"threads": 3000000000}}, (), "executor.threads: 3000000000 is greater than the maximum of 1024"),
+        ({"executor": {"n_jobs": 3000000000}}, (), "executor.n_jobs: 3000000000 is greater than the maximum of 2147483647"),
         ({"inputs": [{"path": "x", "rot": "/data"}]}, (), "inputs[0]: unknown key 'rot' (allowed: column,"),
         ({"pipeline": "mfs_no_sharpn"}, (), "did you mean `mfs_no_sharpen`?"),
         ({"pipeline": "x" * 300}, (), f"unknown pipeline '{'x' * 300}'; known: "),

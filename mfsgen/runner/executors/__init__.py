@@ -42,6 +42,10 @@ __all__ = [
 ]
 
 
+# The most workers a run may have: loky's pool counts them in a C int (an OverflowError above it).
+MAX_JOBS = 2**31 - 1
+
+
 @dataclass(frozen=True)
 class ExecutorSettings:
     backend: str = setting(
@@ -49,7 +53,7 @@ class ExecutorSettings:
         pattern=r"^([A-Za-z_]\w*|[A-Za-z_][\w.]*:[A-Za-z_]\w*)$",
         help=f"{', '.join(EXECUTORS)}, or module:Class for an executor of your own (an Executor subclass)",
     )
-    n_jobs: int = setting(-1, minimum=-1, help="workers; -1: all cores (0 is not allowed)")
+    n_jobs: int = setting(-1, minimum=-1, maximum=MAX_JOBS, help="workers; -1: all cores (0 is not allowed)")
     threads: int | None = setting(
         None,
         minimum=1,
