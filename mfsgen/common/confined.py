@@ -17,6 +17,7 @@ device would stream without end.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import os
@@ -50,6 +51,17 @@ class LinkedFolderError(ValueError):
 def kind(mode: int) -> str:
     """What a file of ``st_mode`` ``mode`` is, in words (``"a FIFO (named pipe)"``)."""
     return _KINDS.get(stat.S_IFMT(mode), "not a regular file")
+
+
+def is_file(path: Path) -> bool:
+    """Whether ``path`` is a file; False for a name too long for any file (a part over 255 bytes:
+    ``Path.is_file`` raises OSError there, as it does not for a name merely absent)."""
+    try:
+        return path.is_file()
+    except OSError as error:
+        if error.errno != errno.ENAMETOOLONG:
+            raise
+        return False
 
 
 def open_regular(path: str | os.PathLike[str]) -> io.BufferedReader:

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any, Literal, get_args
 
 from mfsgen.common.atomic import atomic_write_bytes
-from mfsgen.common.confined import check_inside, open_regular, sha256_file
+from mfsgen.common.confined import check_inside, is_file, open_regular, sha256_file
 from mfsgen.common.failures import UsageError
 from mfsgen.common.settings import did_you_mean, setting
 from mfsgen.common.yamlio import load_yaml
@@ -357,7 +357,7 @@ def resolve(model: str, task: Task, override: Any, where: str) -> tuple[Path, st
         (ours_a, word), (others_a, _) = _KINDS[task], _KINDS[other]
         raise ModelSpecError(f"zoo model {model!r} is {others_a} network, not {ours_a} model; {word} models: {', '.join(ours)}")
     path = Path(model).expanduser()
-    if not path.is_file():
+    if not is_file(path):
         raise ModelSpecError(f"{where}.model: {unknown_model(model, task)}")
     return path, model_digest(path), None
 
@@ -381,6 +381,6 @@ def model_problems(model: str, task: Task, where: str) -> list[str]:
     if model in registry:
         path = model_file(model)
         return [] if path.is_file() else [f"{where}: {not_available(registry[model], path)}"]
-    if not Path(model).expanduser().is_file():
+    if not is_file(Path(model).expanduser()):
         return [f"{where}: {unknown_model(model, task)}"]
     return []

@@ -26,7 +26,6 @@ step before it.
 
 from __future__ import annotations
 
-import errno
 import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from typing import Any
 
 import yaml
 
+from mfsgen.common.confined import is_file
 from mfsgen.common.settings import SettingsError, build, did_you_mean
 from mfsgen.common.steps import SAMPLE_FIELDS, Step
 from mfsgen.common.yamlio import YamlError, load_yaml, read_text
@@ -97,29 +97,18 @@ def pipeline_lines() -> list[str]:
     return [*(f"{p.name:<{width}}  {p.description}" for p in found), f"({len(found)} pipelines in {pipelines_dir()})"]
 
 
-def _is_file(path: Path) -> bool:
-    """Whether ``path`` is a file; False for a name too long for any file (a part over 255 bytes:
-    ``Path.is_file`` raises OSError there, as it does not for a name merely absent)."""
-    try:
-        return path.is_file()
-    except OSError as error:
-        if error.errno != errno.ENAMETOOLONG:
-            raise
-        return False
-
-
 def find(name_or_path: str) -> Path:
     """The file of a pipeline name (``mfs``) or path (``my/pipeline.yaml``)."""
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml") or "/" in name_or_path:
-        if not _is_file(path):
+        if not is_file(path):
             shipped = pipelines_dir() / path.name
             # `pipeline: mfs.yaml` for the shipped mfs: relative paths start at the current folder
-            hint = f"; the shipped pipeline of that name is `pipeline: {path.stem}`" if _is_file(shipped) else ""
+            hint = f"; the shipped pipeline of that name is `pipeline: {path.stem}`" if is_file(shipped) else ""
             raise PipelineError(f"pipeline file {path} does not exist{hint}")
         return path
     candidate = pipelines_dir() / f"{name_or_path}.yaml"
-    if not _is_file(candidate):
+    if not is_file(candidate):
         names = [p.stem for p in sorted(pipelines_dir().glob("*.yaml"))]
         raise PipelineError(
             f"unknown pipeline {name_or_path!r}; known: {', '.join(names)} "
@@ -175,7 +164,7 @@ def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: 
             raise PipelineError(f"pipeline {path}: 'extends' makes a cycle through {parent}")
         if len(_seen) >= MAX_EXTENDS:  # read recursively: a longer chain ran out of Python's stack
             raise PipelineError(f"pipeline {path}: 'extends' chains more than {MAX_EXTENDS} pipelines")
-        if not _is_file(parent):
+        if not is_file(parent):
             raise PipelineError(f"pipeline {path}: extends {raw['extends']!r}, which is not a pipeline beside it")
         base = read_pipeline(parent, permission, (*_seen, path.resolve())).steps
     steps = _step_entries(path, raw["steps"]) if "steps" in raw else [(n, dict(v)) for n, v in base]

@@ -4,6 +4,7 @@ their rows, `mfsgen stats` writes its figure into the output folder, and a log g
 from __future__ import annotations
 
 import io
+import json
 import subprocess
 import sys
 
@@ -69,6 +70,24 @@ def test_a_model_file_without_its_spec_points_to_models_inspect(tmp_path):
     manifest.write_text(f"name: x\ninputs: [{{path: {tmp_path / 'photos'}}}]\ndepth: {{model: {model}}}\n")
     result = CliRunner().invoke(main, ["validate", str(manifest)])
     assert result.exit_code != 0 and f"`mfsgen models inspect {model}` prints one to paste" in result.output, result.output
+
+
+@pytest.mark.parametrize("setting", ["depth", "synthesis.inpaint_model"])
+def test_a_model_name_too_long_for_a_file_is_an_unknown_model(tmp_path, setting):
+    """A name over 255 bytes raised OSError (File name too long) in validate's is_file check."""
+    write_photos(tmp_path / "photos", 1)
+    manifest = tmp_path / "m.yaml"
+    model = "x" * 300
+    where = {
+        "depth": {"depth": {"model": model}},
+        "synthesis.inpaint_model": {"synthesis": {"fill": "inpaint_model", "inpaint_model": model}},
+    }
+    manifest.write_text(json.dumps({"name": "x", "inputs": [{"path": str(tmp_path / "photos")}], **where[setting]}))
+    result = CliRunner().invoke(
+        main, ["validate", str(manifest), *(["--pipeline", "mfs_inpaint"] if "inpaint" in setting else [])]
+    )
+    assert result.exit_code == 1 and isinstance(result.exception, SystemExit), result.output
+    assert f"'{model}'" in result.output and "zoo" in result.output, result.output
 
 
 def test_a_tab_in_yaml_says_yaml_indents_with_spaces(tmp_path):
