@@ -20,6 +20,7 @@ import shutil
 import statistics
 from collections import Counter
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -355,6 +356,17 @@ def _scale_warnings(rows: pa.Table, where: str) -> list[str]:
             "read as depth? check depth.spec.output_kind or depth.precomputed.kind"
         ]
     return []
+
+
+def glob_hint(glob: str, path: str) -> str:
+    """Why a glob may match nothing, as written: brace alternatives (a shell's, not pathlib's), or
+    a first folder that repeats the input's own (a glob is relative to ``path``)."""
+    if "{" in glob:  # shells expand '{jpg,png}'; pathlib's glob matches the braces themselves
+        return "; a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg"
+    first, _, rest = glob.partition("/")
+    if rest and first == Path(path.rstrip("/")).name:
+        return f"; a glob is relative to path ({path}): {rest!r} is what it names from there"
+    return ""
 
 
 def left_out_hints(case_only: int, unlisted: Counter[str], linked: Sequence[str] = ()) -> list[str]:

@@ -17,7 +17,7 @@ from typing import Any
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.steps import StartUpError, StepResources
-from mfsgen.runner.early import left_out_hints, shard_size_warning, split_folders, splits_hints
+from mfsgen.runner.early import glob_hint, left_out_hints, shard_size_warning, split_folders, splits_hints
 from mfsgen.runner.executors import ExecutorError, effective_jobs, executor_class, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.run import cache_dirs, models_problem, resume_problem, settings_warnings
@@ -86,7 +86,7 @@ class InputCount:
                 # shells expand '{jpg,png}'; pathlib's glob matches the braces themselves
                 return (
                     f"{self.where}.glob: {self.source['glob']!r} matched nothing in {self.source['path']}"
-                    f"{_glob_hint(self.source['glob'], str(self.source['path']))}{self._hints()}"
+                    f"{glob_hint(self.source['glob'], str(self.source['path']))}{self._hints()}"
                 )
             what = "the list has no entries" if is_list else f"no file ends in {' '.join(IMAGE_EXTENSIONS)}"
             return f"{self.where}.path: {self.source['path']} lists no images ({what}){self._hints()}"
@@ -102,17 +102,6 @@ class InputCount:
                 f"({codes}){hint}; first ruled out: {self.first_failure}"
             )
         return None
-
-
-def _glob_hint(glob: str, path: str) -> str:
-    """Why a glob may match nothing, as written: brace alternatives (a shell's, not pathlib's), or
-    a first folder that repeats the input's own (a glob is relative to ``path``)."""
-    if "{" in glob:  # shells expand '{jpg,png}'; pathlib's glob matches the braces themselves
-        return "; a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg"
-    first, _, rest = glob.partition("/")
-    if rest and first == Path(path.rstrip("/")).name:
-        return f"; a glob is relative to path ({path}): {rest!r} is what it names from there"
-    return ""
 
 
 def count_inputs(manifest: ResolvedManifest, listed: list[InputImage] | None = None) -> list[InputCount]:

@@ -44,6 +44,7 @@ from mfsgen.runner import safety
 from mfsgen.runner.early import (
     changed_inputs_warning,
     first_shard_warnings,
+    glob_hint,
     listing_warnings,
     shard_size_warning,
     worker_count_warning,
@@ -331,7 +332,8 @@ def _list_inputs(run_plan: RunPlan, limit: int | None) -> list[InputImage]:
     if limit is not None:
         inputs = inputs[:limit]
     if not inputs:
-        raise RunError("the manifest's inputs list no images")
+        globs = "".join(glob_hint(src["glob"], str(src["path"])) for src in run_plan.manifest.inputs if "glob" in src)
+        raise RunError(f"the manifest's inputs list no images{globs} (`mfsgen validate MANIFEST` says why of each input)")
     if limit is not None and run_plan.storage.exists(run_plan.layout.index):
         finished = index_stage.read_table(run_plan.layout.index, store=run_plan.storage).num_rows
         if finished != len(inputs):

@@ -576,6 +576,11 @@ def test_a_glob_with_shell_braces_that_matches_nothing_says_so(tmp_path):
         f"mfsgen: error: {tmp_path / 'm.yaml'}: inputs[0].glob: '*.{{jpg,jpeg}}' matched nothing in {tmp_path / 'photos'}; "
         "a glob has no {a,b} alternatives: '*.jp*g' takes .jpg and .jpeg"
     ]
+    ran = invoke("run", str(tmp_path / "m.yaml"), "--no-progress")  # it said "the manifest's inputs list no images" alone
+    assert ran.exit_code == 1 and error_lines(ran) == [
+        "mfsgen: error: the manifest's inputs list no images; a glob has no {a,b} alternatives: '*.jp*g' takes .jpg "
+        "and .jpeg (`mfsgen validate MANIFEST` says why of each input)"
+    ]
 
 
 def test_a_glob_that_repeats_its_input_folder_says_it_is_relative_to_it(tmp_path):
