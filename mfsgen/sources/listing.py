@@ -19,7 +19,8 @@ and one on a NAS a thumbnail sample for every photo.
 Folders and list files may be URLs (``s3://bucket/photos/``, read with the run's
 `mfsgen.common.storage.Storage`). A remote folder is listed once; entries of a remote list are not
 checked one by one (that would be one request per image): a missing one fails when it is read,
-with ``read.missing``.
+with ``read.missing``. A remote list's URL entry of another scheme (a ``file://`` entry of an
+``s3://`` list) is ``list.missing``: a list names images on its own storage only.
 """
 
 from __future__ import annotations
@@ -312,6 +313,7 @@ def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store:
     root, entries = _list_remote(source, store)
     dataset = dataset_name(source)
     protocol = root.split("://", 1)[0]
+    own = storage.absolute(source["path"]).split("://", 1)[0]  # the list's, which its root may not share
     images: list[InputImage] = []
     for entry in entries:
         bad = _bad_entry(entry)
@@ -319,6 +321,10 @@ def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store:
             images.append(InputImage(first + len(images), root, bad[0], dataset, bad[2], bad[1]))
             continue
         absolute = "://" in entry or entry.startswith("/")
+        foreign = _foreign_scheme(entry, own)
+        if foreign is not None:
+            images.append(InputImage(first + len(images), root, entry, dataset, foreign, "list.missing"))
+            continue
         if "://" in entry:
             url = entry
         elif entry.startswith("/"):
@@ -339,6 +345,19 @@ def _remote_inputs(source: Mapping[str, Any], first: int, seen: set[str], store:
         else:  # an absolute entry is its own root
             images.append(InputImage(first + len(images), posixpath.dirname(url), posixpath.basename(url), dataset))
     return images
+
+
+def _foreign_scheme(entry: str, protocol: str) -> str | None:
+    """Why a remote list's URL entry of another scheme than its list's names no image, else None:
+    the list's owner would choose what the run reads (``file:///home/...``: a local file) and
+    where (the output-overlap check sees the manifest's locations, not the list's entries)."""
+    scheme = entry.partition("://")[0] if "://" in entry else None
+    if scheme is None or scheme.lower() == protocol.lower():
+        return None
+    return (
+        f"URL {entry!r} is not a {protocol}:// URL: a {protocol}:// list's entries are paths or URLs "
+        f"on its own storage (list other stores' images in a list of their own)"
+    )
 
 
 def _bad_entry(entry: str) -> tuple[str, str, str] | None:

@@ -810,3 +810,16 @@ def test_validate_and_dry_run_refuse_a_precomputed_pattern_that_finds_no_file(tm
                 "depth.precomputed.pattern: 'disp/{stem}.npy' gives none of the first 2 images a file: photo_00.jpg would "
                 f"read {looked}, which does not exist (a relative pattern starts at the input's root"
             ) in result.output
+
+
+@pytest.mark.parametrize(
+    "entry", ["file:///etc/hostname", "local:///etc/hostname", "FILE:///x.jpg", "simplecache::memory://f/x.jpg"]
+)
+def test_a_remote_list_naming_a_url_of_another_scheme_fails_that_entry(entry):
+    store = Storage.of([("memory://foreign", None)])
+    store.put_bytes("memory://foreign/lists/a.txt", f"{entry}\nmemory://foreign/photos/x.jpg\nx.jpg\n".encode())
+    listed = list_inputs([{"path": "memory://foreign/lists/a.txt"}], store=store)
+    refused, *kept = listed
+    assert (refused.source, refused.error_code) == (entry, "list.missing")
+    assert "is not a memory:// URL" in (refused.error or "")
+    assert [i.error_code for i in kept] == [None, None]
