@@ -29,6 +29,15 @@ CACHE_VERSION = "mfsgen-depth-cache-1"
 # text of the float64 (an EXR float attribute is 32-bit: a cached focal length must equal a fresh one).
 FOCAL_ATTRIBUTE = "mfsgen_focal_px"
 CACHE_COMPRESSION = "none"
+# Bytes an entry may hold beyond its float32 pixels: its header and offset table (a reader's 1 MiB
+# for a member's headers, `mfsgen.shards.members.Member.bound`)
+_CACHE_OVERHEAD_BOUND = 1 << 20
+
+
+def cache_bound(height: int, width: int) -> int:
+    """The most bytes a cached map of an H x W sample holds (uncompressed float32, the largest a
+    run writes): what `mfsgen merge` copies of a part's entry at most."""
+    return 4 * height * width + _CACHE_OVERHEAD_BOUND
 
 
 def cache_key(version: str, model_sha256: str, spec: Mapping[str, Any], image: np.ndarray, extra: bytes = b"") -> str:

@@ -38,7 +38,9 @@ from mfsgen.common import storage
 from mfsgen.common.confined import linked_part
 from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
-from mfsgen.common.storage import Storage
+from mfsgen.common.storage import FileTooLargeError, Storage
+from mfsgen.common.yamlio import YamlError
+from mfsgen.depth.cache import cache_bound
 from mfsgen.loaders.reader import StereoDataset, join_folders, open_dataset, output_folders
 from mfsgen.runner.run import locked_output
 from mfsgen.runner.safety import clear_output, lies_inside, remove_temporaries
@@ -58,7 +60,14 @@ from mfsgen.shards.curation import (
 )
 from mfsgen.shards.layout import LOCK, OutputLayout, is_temporary, is_written, sample_key
 from mfsgen.shards.members import EncodeOptions, decode_member, member
-from mfsgen.shards.records import read_stats, record_problems, summary_counts
+from mfsgen.shards.records import (
+    depth_cache_folders,
+    names_cache_entry,
+    read_stats,
+    record_problems,
+    rows_by_shard,
+    summary_counts,
+)
 from mfsgen.shards.stats import ShardStats
 from mfsgen.shards.writer import ShardWriter
 
@@ -126,12 +135,13 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
             )
         if len(runs) > 1:
             raise MergeError(f"{folder} holds the shards of several runs: run `mfsgen verify {folder}`")
+        by_shard = rows_by_shard(dataset.index)  # the merged shards' parquets are written from them
         for shard, entry in zip(numbers, stats, strict=True):  # the merged records are the parts', shifted
-            problems = record_problems(layout, shard, entry or {})
+            problems = record_problems(layout, shard, entry or {}, by_shard[shard])
             if problems:
                 raise MergeError(f"{folder}: shard {shard}: {'; '.join(problems)}: run `mfsgen verify {folder}`")
         fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
-        _check_depth_cache(folder, dataset.index["depth_cache"].to_pylist())
+        _check_depth_cache(folder, layout, dataset.index)
         curation = _curation_of(folder, layout, dataset.index)
         parts.append(Part(layout, dataset, offset, shard_offset, fingerprint, inputs_sha256, curation))
         positions, shards = dataset.index["index"].to_numpy(), dataset.index["shard"].to_numpy()
@@ -197,12 +207,31 @@ def _check_curations(parts: Sequence[Part]) -> None:
             )
 
 
-def _check_depth_cache(folder: str, paths: Sequence[str | None]) -> None:
-    """MergeError, before anything is written, for a row's depth-cache path inside the folder that
-    is not one mfsgen writes: an index row's path is data, never one that leads out of a folder."""
-    for relative in {path for path in paths if path and "://" not in path and not Path(path).is_absolute()}:
-        if not (relative.startswith("depth_cache/") and is_written(relative)):
-            raise MergeError(f"{folder}: a row's depth_cache {relative!r} is not a depth-cache path mfsgen writes")
+def _check_depth_cache(folder: str, layout: OutputLayout, index: pa.Table) -> None:
+    """MergeError, before anything is written, for a row's depth-cache entry that `mfsgen verify`
+    refuses (`names_cache_entry`: one of the part's own cache or of its run's depth.cache_dir): an
+    index row's path is data, never one that leads out of a folder, and a merged folder keeps a
+    path outside it unchecked (it has no manifest to check it against)."""
+    named = [(row["key"], row["depth_cache"]) for row in index.select(["key", "depth_cache"]).to_pylist() if row["depth_cache"]]
+    if not named:
+        return
+    try:
+        folders = depth_cache_folders(layout)
+    except (OSError, YamlError) as error:
+        raise MergeError(f"{folder}: manifest.resolved.yaml cannot be read ({error}): run `mfsgen verify {folder}`") from None
+    for key, entry in named:
+        if not names_cache_entry(entry, folders):
+            why = "is not an entry of the output's depth cache"
+        elif not _outside(entry) and not is_written(entry):  # a cache_dir inside OUT other than depth_cache/
+            why = "is not in OUT/depth_cache, the only cache folder inside a part that a merge copies"
+        else:
+            continue
+        raise MergeError(f"{folder}: row {key}: depth_cache {entry!r} {why}: run `mfsgen verify {folder}`")
+
+
+def _outside(entry: str) -> bool:
+    """Whether a row's depth-cache entry names a file outside its folder (a URL, an absolute path)."""
+    return "://" in entry or Path(entry).is_absolute()
 
 
 def _check_destination(merged: str, folders: Sequence[str], store: Storage) -> None:
@@ -241,15 +270,23 @@ def _empty_destination(layout: OutputLayout, fingerprint: str) -> None:
 def _copy_depth_cache(part: Part, rows: Sequence[Mapping[str, Any]], merged: OutputLayout) -> None:
     """The depth-cache maps the rows name inside their folder, copied to the same place in MERGED
     (content-keyed names: a map two parts share is the same file)."""
-    for relative in sorted({row["depth_cache"] for row in rows if row["depth_cache"] and "://" not in row["depth_cache"]}):
-        if Path(relative).is_absolute():
-            continue  # a cache outside the folder stays where it is
+    bounds: dict[str, int] = {}
+    for row in rows:  # a cache outside the folder stays where it is
+        if row["depth_cache"] and not _outside(row["depth_cache"]):
+            bound = cache_bound(row["height"] or 0, row["width"] or 0)
+            bounds[row["depth_cache"]] = max(bound, bounds.get(row["depth_cache"], 0))
+    for relative, bound in sorted(bounds.items()):
         if part.layout.is_local and (link := linked_part(storage.local_path(part.layout.root), relative)) is not None:
             why = f"lies through the symbolic link {link}: a merge copies only a part's own files"
             raise MergeError(f"{relative} of {part.layout.root} {why}")
         target = storage.join(merged.root, *relative.split("/"))
         if not merged.storage.exists(target):
-            merged.storage.put_bytes(target, part.layout.storage.read_bytes(storage.join(part.layout.root, *relative.split("/"))))
+            try:  # read at most its bound: a sparse file of gigabytes costs no more
+                data = part.layout.storage.read_bytes(storage.join(part.layout.root, *relative.split("/")), bound)
+            except FileTooLargeError:
+                why = f"holds more than {bound} bytes, more than a float32 map of its rows' size"
+                raise MergeError(f"{relative} of {part.layout.root} {why}: run `mfsgen verify {part.layout.root}`") from None
+            merged.storage.put_bytes(target, data)
 
 
 def _merged_row(row: Mapping[str, Any], part: Part, merged: OutputLayout) -> dict[str, Any]:

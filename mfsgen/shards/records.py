@@ -13,7 +13,9 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
@@ -127,9 +129,18 @@ def complete_shard(layout: OutputLayout, shard: int, identity: Mapping[str, Any]
     return stats
 
 
-def record_problems(layout: OutputLayout, shard: int, stats: Mapping[str, Any]) -> list[str]:
+def rows_by_shard(table: pa.Table) -> dict[int, pa.Table]:
+    """The index's rows of each shard, in input order."""
+    ordered = table.sort_by([("shard", "ascending"), ("index", "ascending")]).replace_schema_metadata(None)
+    column = pc.fill_null(ordered.column("shard"), -1).to_numpy()  # a null shard (a damaged row) groups apart
+    bounds = [0, *np.flatnonzero(column[1:] != column[:-1]) + 1, len(column)]
+    return {int(column[a]): ordered.slice(a, b - a) for a, b in zip(bounds, bounds[1:], strict=False) if b > a}
+
+
+def record_problems(layout: OutputLayout, shard: int, stats: Mapping[str, Any], rows: pa.Table | None = None) -> list[str]:
     """What is wrong with shard `shard` whose stats are ``stats``: its parquet does not read or
-    match its digest, or `shard_problems`. Empty when its records agree."""
+    match its digest, or `shard_problems`; with the index's ``rows`` of the shard (`rows_by_shard`),
+    its parquet holds other rows (an edited index). Empty when its records agree."""
     try:
         tar_bytes: int | None = layout.storage.size(layout.shard_tar(shard))
     except OSError:
@@ -139,7 +150,10 @@ def record_problems(layout: OutputLayout, shard: int, stats: Mapping[str, Any]) 
     except (OSError, pa.ArrowException) as error:
         return [f"its parquet does not read ({error})"]
     digest = index_stage.digest_problem(table)
-    return shard_problems(layout, shard, stats, table, tar_bytes) + ([] if digest is None else [f"its parquet: {digest}"])
+    problems = shard_problems(layout, shard, stats, table, tar_bytes) + ([] if digest is None else [f"its parquet: {digest}"])
+    if rows is not None and index_stage.rows_digest(table.sort_by("index")) != index_stage.rows_digest(rows):
+        problems.append(f"its parquet does not hold the index's rows of shard {shard}")
+    return problems
 
 
 def depth_cache_folders(layout: OutputLayout) -> tuple[str | None, ...]:

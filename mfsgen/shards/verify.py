@@ -34,7 +34,6 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from mfsgen.common import storage
 from mfsgen.common.confined import kind
@@ -54,7 +53,14 @@ from mfsgen.shards.layout import (
 from mfsgen.shards.members import FIELDS, field_column
 from mfsgen.shards.read import MemberReader, SampleReadError, row_fields
 from mfsgen.shards.record import row_mismatches
-from mfsgen.shards.records import depth_cache_folders, names_cache_entry, read_stats, shard_problems, summary_counts
+from mfsgen.shards.records import (
+    depth_cache_folders,
+    names_cache_entry,
+    read_stats,
+    rows_by_shard,
+    shard_problems,
+    summary_counts,
+)
 
 BLOCK = tarfile.BLOCKSIZE
 _REGULAR = (tarfile.REGTYPE, tarfile.AREGTYPE)  # what mfsgen writes: files, no links, no pax records
@@ -445,7 +451,7 @@ def _check_shards(layout: OutputLayout, table: pa.Table, shards: Sequence[int]) 
     except (OSError, ValueError, AttributeError) as error:
         fingerprint = None
         problems.append(Problem("missing_file", f"run.json is missing or unreadable ({error})"))
-    by_shard = _rows_by_shard(table)
+    by_shard = rows_by_shard(table)
     runs = set()
     for shard in shards:
         name = layout.relative(layout.shard_index(shard))
@@ -477,14 +483,6 @@ def _check_shards(layout: OutputLayout, table: pa.Table, shards: Sequence[int]) 
     if (fingerprint is not None and any(run[0] != fingerprint for run in runs)) or len(runs) > 1:
         problems.append(Problem("bad_shard_record", "the shards' stats record other manifests or input lists than run.json's"))
     return problems
-
-
-def _rows_by_shard(table: pa.Table) -> dict[int, pa.Table]:
-    """The index's rows of each shard, in input order."""
-    ordered = table.sort_by([("shard", "ascending"), ("index", "ascending")]).replace_schema_metadata(None)
-    column = pc.fill_null(ordered.column("shard"), -1).to_numpy()  # a null shard (a damaged row) groups apart
-    bounds = [0, *np.flatnonzero(column[1:] != column[:-1]) + 1, len(column)]
-    return {int(column[a]): ordered.slice(a, b - a) for a, b in zip(bounds, bounds[1:], strict=False) if b > a}
 
 
 def _check_summary(layout: OutputLayout, rows: Sequence[Mapping[str, Any]], shards: Sequence[int]) -> list[Problem]:

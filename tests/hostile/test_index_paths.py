@@ -134,3 +134,59 @@ def test_a_depth_cache_entry_named_by_a_chained_url_is_refused_before_anything_i
     with pytest.raises(UnsafePathError, match=re.escape(f"depth_cache {chained!r} is a chained fsspec URL")):
         open_dataset(out).depth(0)
     assert not list((tmp_path / "system_tmp").iterdir())
+
+
+def _cached_parts(tmp_path: Path) -> list[Path]:
+    """Two finished outputs with depth.cache, to merge."""
+    parts = []
+    for name in ("a", "b"):
+        raw = _raw(tmp_path / name, tmp_path / name / "out")
+        raw["depth"] |= {"cache": True}
+        run(manifest_module.validate(raw), progress=False)
+        parts.append(tmp_path / name / "out")
+    return parts
+
+
+def _set_depth_cache(out: Path, entry: str, records: tuple[str, ...] = ("index.parquet", "shards/000000.parquet")) -> None:
+    """Set the first row's depth_cache to ``entry`` in each of ``records`` (the index, its first
+    shard's parquet), each with a fresh digest of its rows (as anyone can write one)."""
+    for name in records:
+        table = pq.read_table(out / name)
+        position = table.column_names.index("depth_cache")
+        column = pa.array([entry, *table["depth_cache"].to_pylist()[1:]])
+        write_table(table.set_column(position, "depth_cache", column), str(out / name))
+
+
+def test_merge_refuses_a_part_whose_row_names_a_depth_cache_outside_it(tmp_path):
+    """verify of the part says bad_row; a merge carried the entry, and the merged folder (whose
+    manifest-less cache check accepts any outside entry) passed verify and opened it."""
+    parts = _cached_parts(tmp_path)
+    name = "/".join(pq.read_table(parts[0] / "index.parquet")["depth_cache"][0].as_py().split("/")[-2:])
+    outside = tmp_path / "victim" / name
+    outside.parent.mkdir(parents=True)
+    outside.write_bytes(b"x")
+    for entry in (str(outside), f"file://{outside}"):
+        _set_depth_cache(parts[0], entry)
+        with pytest.raises(MergeError, match=re.escape(f"row 000000000: depth_cache {entry!r} is not an entry of the output's")):
+            merge(parts, tmp_path / "merged")
+        assert not (tmp_path / "merged" / "index.parquet").exists()
+
+
+def test_merge_copies_no_depth_cache_entry_larger_than_its_rows_map(tmp_path):
+    """A sparse file of 600 MiB under a cache entry's name was read whole and written dense."""
+    parts = _cached_parts(tmp_path)
+    entry = pq.read_table(parts[0] / "index.parquet")["depth_cache"][0].as_py()
+    with open(parts[0] / entry, "r+b") as handle:
+        handle.truncate(600 * 2**20)
+    with pytest.raises(MergeError, match=re.escape(f"{entry} of {parts[0]} holds more than ")):
+        merge(parts, tmp_path / "merged")
+    assert not (tmp_path / "merged" / entry).exists()
+
+
+def test_merge_refuses_a_part_whose_index_holds_other_rows_than_its_shards(tmp_path):
+    """verify of the part says bad_shard_record; a merge wrote the edited rows into the merged
+    shards' parquets, whose verify then passed."""
+    parts = _cached_parts(tmp_path)
+    _set_depth_cache(parts[0], pq.read_table(parts[0] / "index.parquet")["depth_cache"][1].as_py(), ("index.parquet",))
+    with pytest.raises(MergeError, match=re.escape("shard 0: its parquet does not hold the index's rows of shard 0")):
+        merge(parts, tmp_path / "merged")

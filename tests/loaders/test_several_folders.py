@@ -217,13 +217,11 @@ def test_merge_never_writes_where_an_index_row_points(parts, tmp_path):
 
     forged = tmp_path / "forged"
     shutil.copytree(parts[0].parent, forged)
-    index = read_table(forged / "out" / "index.parquet")
-    column = pa.array(["../../escaped.exr"] * len(index), pa.string())
-    write_table(
-        index.set_column(index.schema.get_field_index("depth_cache"), "depth_cache", column),
-        str(forged / "out" / "index.parquet"),
-    )
-    with pytest.raises(MergeError, match="not a depth-cache path"):
+    for records in [forged / "out" / "index.parquet", *(forged / "out" / "shards").glob("*.parquet")]:  # they agree
+        table = read_table(records)
+        column = pa.array(["../../escaped.exr"] * len(table), pa.string())
+        write_table(table.set_column(table.schema.get_field_index("depth_cache"), "depth_cache", column), str(records))
+    with pytest.raises(MergeError, match="row 000000000: depth_cache .../../escaped.exr. is not an entry of the output"):
         merge([forged / "out", parts[1]], tmp_path / "deep" / "er" / "merged")
     assert not (tmp_path / "escaped.exr").exists() and not (tmp_path / "deep").exists()  # refused before writing
 
