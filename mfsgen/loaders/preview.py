@@ -156,7 +156,9 @@ def write_preview(
     count = min(count, len(dataset))
     chosen = np.random.default_rng(seed).choice(len(dataset), size=count, replace=False)
     try:
-        samples = [dataset[int(i)] for i in sorted(chosen)]
+        # each with the members it stores: a sample's extra views may be its own (folders of
+        # several pipelines read as one), not among the fields every sample has
+        samples = [dataset.read(int(i), dataset.stored(int(i))) for i in sorted(chosen)]
     except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
         raise ValueError(f"{error} (`mfsgen verify {out_dir}` checks every sample)") from error
     labels = [row_label(dataset.row(int(i))) for i in sorted(chosen)]

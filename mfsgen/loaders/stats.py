@@ -28,6 +28,7 @@ from mfsgen.loaders.reader import StereoDataset, open_dataset
 from mfsgen.shards.index import ok_count, read_parquet
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import VIEW_MEMBERS, VIEW_STAT_COLUMNS, view_stat_column
+from mfsgen.shards.records import first_gap
 
 QUANTILES = (0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0)
 # index column -> label (unit)
@@ -130,8 +131,11 @@ def compute_stats(
     # whose rows then count by their error text.
     index = read_parquet(path, store=store)
     # only the columns counted: rows of every column took 8 s and 5 GB for 600,000 samples
-    asked = {"status", "dataset", "error_code", "error", "disp_max", *COLUMNS, *VIEW_STAT_COLUMNS, *_rule_columns(keep)}
+    asked = {"key", "status", "dataset", "error_code", "error", "disp_max", *COLUMNS, *VIEW_STAT_COLUMNS, *_rule_columns(keep)}
     rows = index.select([name for name in index.column_names if name in asked]).to_pylist()
+    gap = first_gap(rows)
+    if gap is not None:  # counted by dataset and reason below
+        raise ValueError(f"{path}: {gap}: run `mfsgen verify {root}`")
     ok = [{**r, **_view_holes(r)} for r in rows if r["status"] == "ok"]
     datasets: dict[str, Counter[str]] = {}
     for row in rows:

@@ -49,6 +49,7 @@ from mfsgen.shards.card import part_restrictions, write_merged_card
 from mfsgen.shards.curation import (
     Score,
     curated_ok_rows,
+    done_bound,
     done_summary,
     read_done,
     read_scores,
@@ -62,6 +63,7 @@ from mfsgen.shards.layout import LOCK, OutputLayout, is_temporary, is_written, s
 from mfsgen.shards.members import EncodeOptions, decode_member, member
 from mfsgen.shards.records import (
     depth_cache_folders,
+    first_gap,
     names_cache_entry,
     read_stats,
     record_problems,
@@ -141,6 +143,9 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
             if problems:
                 raise MergeError(f"{folder}: shard {shard}: {'; '.join(problems)}: run `mfsgen verify {folder}`")
         fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
+        gap = first_gap(dataset.index.select(["key", "status", "dataset", "error"]).to_pylist())
+        if gap is not None:  # the merged summary counts rows by dataset and reason
+            raise MergeError(f"{folder}: {gap}: run `mfsgen verify {folder}`")
         _check_depth_cache(folder, layout, dataset.index)
         curation = _curation_of(folder, layout, dataset.index)
         parts.append(Part(layout, dataset, offset, shard_offset, fingerprint, inputs_sha256, curation))
@@ -163,6 +168,7 @@ def _curation_of(folder: str, layout: OutputLayout, index: pa.Table) -> PartCura
     try:
         done = read_done(layout)
         settings, rounds = done["settings"], frozenset(int(entry["round"]) for entry in done["rounds"])
+        done_bound(done)  # the bound the merged rows' curate_keep is made under
     except FileNotFoundError:
         if not rows:
             return None

@@ -122,6 +122,18 @@ def read_done(layout: OutputLayout) -> dict[str, Any]:
     return load_json(layout.storage.read_text(storage.join(layout.curation, "done.json")))  # type: ignore[no-any-return]
 
 
+def done_bound(done: Any) -> tuple[str, float]:
+    """(metric, max) of a done.json (`read_done`): the bound its rows' ``curate_keep`` is made
+    under. ValueError naming what is wrong with one that states none (an edited done.json)."""
+    settings = done.get("settings") if isinstance(done, Mapping) else None
+    metric, limit = (settings.get("metric"), settings.get("max")) if isinstance(settings, Mapping) else (None, None)
+    if metric not in CURATE_METRICS:
+        raise ValueError(f"curate/done.json's settings.metric {metric!r} is none of {', '.join(CURATE_METRICS)}")
+    if isinstance(limit, bool) or not isinstance(limit, (int, float)):
+        raise ValueError(f"curate/done.json's settings.max {limit!r} is no number")
+    return metric, float(limit)
+
+
 def write_done(layout: OutputLayout, summary: Mapping[str, Any]) -> None:
     layout.storage.put_bytes(storage.join(layout.curation, "done.json"), json.dumps(summary, indent=1).encode())
 

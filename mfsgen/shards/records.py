@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -47,6 +47,22 @@ def row_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
+def row_gap(row: Mapping[str, Any]) -> str | None:
+    """What an index row lacks that every row a run writes has (its dataset, a failed row's error),
+    else None: `mfsgen verify` reports it as a bad_row; the commands that count rows by these
+    columns (stats, merge) refuse the output."""
+    if row.get("dataset") is None:
+        return "the row names no dataset"
+    if row.get("status") != index_stage.STATUS_OK and row.get("error") is None:
+        return "a failed row names no error"
+    return None
+
+
+def first_gap(rows: Iterable[Mapping[str, Any]]) -> str | None:
+    """`row_gap` of the first row that has one, naming its key, else None."""
+    return next((f"row {row.get('key')}: {gap}" for row in rows if (gap := row_gap(row)) is not None), None)
+
+
 def summary_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """What a run's summary.json records of its index rows (the runner sums them from the shards'
     stats, which `shard_problems` holds to their rows): images, ok, failed, failures by stage
@@ -54,7 +70,7 @@ def summary_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     counts = row_counts(rows)
     stages: Counter[str] = Counter()
     for reason, n in counts["failures"].items():
-        stages[reason.split(":", 1)[0]] += n
+        stages[(reason or "").split(":", 1)[0]] += n  # a row without its error (an edited index): verify says so
     return {
         "images": len(rows),
         "ok": counts["ok"],

@@ -41,7 +41,7 @@ from mfsgen.common.jsonio import load_json
 from mfsgen.common.progress import progress_bar
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError
-from mfsgen.shards.curation import is_curated, read_done, read_scores, sample_digest, score_file_problems
+from mfsgen.shards.curation import done_bound, is_curated, read_done, read_scores, sample_digest, score_file_problems
 from mfsgen.shards.index import SCHEMA, STATUS_OK, digest_problem, ok_count, read_parquet, read_table, rows_digest
 from mfsgen.shards.layout import (
     CARD,
@@ -57,6 +57,7 @@ from mfsgen.shards.records import (
     depth_cache_folders,
     names_cache_entry,
     read_stats,
+    row_gap,
     rows_by_shard,
     shard_problems,
     summary_counts,
@@ -336,6 +337,7 @@ def _check_records(layout: OutputLayout, table: pa.Table, shards: Sequence[int])
     digest = digest_problem(table)
     problems = [] if digest is None else [Problem("bad_digest", f"index.parquet: {digest}")]
     problems += _check_inputs(layout, rows)
+    problems += [Problem("bad_row", gap, row["key"]) for row in rows if (gap := row_gap(row)) is not None]
     problems += _check_shards(layout, table, shards)
     problems += _check_summary(layout, rows, shards)
     problems += _check_wids(layout, table)
@@ -373,14 +375,7 @@ def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> 
     if problems:
         return problems
     scores = read_scores(layout)
-    try:
-        settings = read_done(layout)["settings"]
-        bound = (settings["metric"], settings["max"])
-    except (OSError, ValueError, KeyError, TypeError):
-        bound = None
-        problems.append(
-            Problem("missing_file", "curate/done.json is missing or unreadable: a curation stopped part-way (rerun it)")
-        )
+    bound, problems = _curation_bound(layout)
     for row in curated:
         score = scores.get((row["index"], sample_digest(row))) if row["status"] == STATUS_OK else None
         if score is None:
@@ -400,6 +395,20 @@ def _check_curation(layout: OutputLayout, rows: Sequence[Mapping[str, Any]]) -> 
                 )
             )
     return problems
+
+
+def _curation_bound(layout: OutputLayout) -> tuple[tuple[str, float] | None, list[Problem]]:
+    """(metric, max) that done.json says a row's ``curate_keep`` is made under, else None and why."""
+    try:
+        done = read_done(layout)
+    except (OSError, ValueError):
+        return None, [
+            Problem("missing_file", "curate/done.json is missing or unreadable: a curation stopped part-way (rerun it)")
+        ]
+    try:
+        return done_bound(done), []
+    except ValueError as error:
+        return None, [Problem("missing_file", f"{error}: the rows' curate_keep is not checked")]
 
 
 def _same_value(value: Any, expected: Any) -> bool:

@@ -294,6 +294,18 @@ def test_done_json_records_the_bound(made, regenerated, scored):
     assert any("done.json" in text for text in problems(stopped, "missing_file"))
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "problem"),
+    [("max", "x", "settings.max 'x' is no number"), ("metric", "nope", "settings.metric 'nope' is none of bad1")],
+)
+def test_a_done_json_stating_no_bound_is_a_problem(made, regenerated, key, value, problem):
+    """An edited bound was a TypeError or KeyError traceback of verify (and a merge of it)."""
+    out = Path(shutil.copytree(regenerated[0], made[0] / f"bound_{key}"))
+    done = json.loads((out / "curate" / "done.json").read_text())
+    (out / "curate" / "done.json").write_text(json.dumps({**done, "settings": {**done["settings"], key: value}}))
+    assert any(problem in text for text in problems(out, "missing_file")), problems(out, "missing_file")
+
+
 def test_scores_that_do_not_match_their_digest_are_refused(made, scored):
     out = Path(shutil.copytree(scored, made[0] / "bad_scores"))
     path = out / "curate" / "round0" / "000000.scores.parquet"

@@ -1,0 +1,64 @@
+"""Index rows edited to lack what every row a run writes has (a failed row's error, a row's
+dataset) are a bad_row of `mfsgen verify` and one error line of the commands that count rows by
+them (stats, merge), and a row of extra views among rows without is drawn by `mfsgen preview`:
+each was a traceback (AttributeError, TypeError, KeyError)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+from click.testing import CliRunner
+
+from mfsgen.cli import main
+from mfsgen.runner import manifest as manifest_module
+from mfsgen.runner.merge import MergeError, merge
+from mfsgen.runner.run import run
+from mfsgen.shards import index as index_stage
+from mfsgen.shards.verify import verify_output
+from tests.hostile.test_links import _raw
+
+
+def _edit_first_row(out: Path, **changes: object) -> None:
+    """Change the first row of the index and of its shard's parquet alike, each with a fresh
+    digest of its rows (as anyone can write one): the records still agree."""
+    for path in (out / "index.parquet", out / "shards" / "000000.parquet"):
+        rows = index_stage.read_parquet(str(path)).to_pylist()
+        index_stage.write_table(index_stage.rows_to_table([{**rows[0], **changes}, *rows[1:]]), str(path))
+
+
+def _bad_rows(out: Path) -> list[str]:
+    return [p.detail for p in verify_output(str(out)).problems if p.kind == "bad_row"]
+
+
+def test_a_failed_row_without_its_error_is_a_bad_row(out):
+    _edit_first_row(out, status="failed")
+    assert "a failed row names no error" in _bad_rows(out)
+
+
+def test_a_row_without_its_dataset_is_a_bad_row_and_stops_stats_in_one_line(out, tmp_path):
+    _edit_first_row(out, dataset=None)
+    assert "the row names no dataset" in _bad_rows(out)
+    result = CliRunner().invoke(main, ["stats", str(out), "--no-pixels", "-o", str(tmp_path / "s.png")])
+    assert result.exit_code == 1 and "row 000000000: the row names no dataset: run `mfsgen verify" in result.stderr, result.output
+
+
+def test_merge_refuses_a_part_with_a_row_without_its_dataset(tmp_path):
+    parts = []
+    for name in ("a", "b"):
+        run(manifest_module.validate(_raw(tmp_path / name, tmp_path / name / "out")), progress=False)
+        parts.append(tmp_path / name / "out")
+    _edit_first_row(parts[0], dataset=None)
+    with pytest.raises(MergeError, match="row 000000000: the row names no dataset"):
+        merge(parts, tmp_path / "merged")
+
+
+def test_preview_draws_a_row_with_extra_views_among_rows_without(out, tmp_path):
+    """A sample's extra view read only where all samples have it (folders of several pipelines
+    read as one): a KeyError for a view only one row has."""
+    row = pq.read_table(out / "index.parquet").to_pylist()[0]
+    _edit_first_row(out, view1_offset=row["left_offset"], view1_size=row["left_size"], view1_sha256=row["left_sha256"])
+    _edit_first_row(out, view1_baseline=2.0)
+    result = CliRunner().invoke(main, ["preview", str(out), "-o", str(tmp_path / "p.png"), "--count", "3"])
+    assert result.exit_code == 0, result.output
