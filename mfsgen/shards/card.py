@@ -412,9 +412,14 @@ def write_merged_card(
         *_counts_section(folder, {}),
         *_loading_section(),
     ]
+    return _write_card(out_dir, folder, lines, bool(reasons), store)
+
+
+def _write_card(out_dir: str, folder: _Folder, lines: list[str], non_commercial: bool, store: Storage) -> str:
+    """Write the card of ``lines`` under its front matter, and the folder's wids index; the card's path."""
     _write_wids(out_dir, folder.name, folder.counts, store)
     path = OutputLayout(out_dir).card
-    front = _front_matter(folder.name, folder.ok, _data_files(folder.counts), bool(reasons))
+    front = _front_matter(folder.name, folder.ok, _data_files(folder.counts), non_commercial)
     store.put_bytes(path, (front + "\n".join(lines)).encode())
     return path
 
@@ -470,8 +475,4 @@ def write_dataset_card(
         + ". mfsgen itself is MIT.",
         "",
     ]
-    _write_wids(out, folder.name, folder.counts, store)
-    path = OutputLayout(out).card
-    front = _front_matter(folder.name, folder.ok, _data_files(folder.counts), bool(reasons))
-    store.put_bytes(path, (front + "\n".join(lines)).encode())
-    return path
+    return _write_card(out, folder, lines, bool(reasons), store)

@@ -44,12 +44,7 @@ def test_a_tar_read_through_a_link_is_refused(out, tmp_path, linked):
 
 
 def test_merge_never_copies_a_depth_cache_entry_through_a_link(tmp_path):
-    parts = []
-    for name in ("a", "b"):
-        raw = _raw(tmp_path / name, tmp_path / name / "out")
-        raw["depth"] |= {"cache": True}
-        run(manifest_module.validate(raw), progress=False)
-        parts.append(tmp_path / name / "out")
+    parts = _cached_parts(tmp_path)
     cache = parts[0] / "depth_cache"
     shutil.move(cache, tmp_path / "elsewhere")
     cache.symlink_to(tmp_path / "elsewhere")
