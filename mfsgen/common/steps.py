@@ -384,9 +384,10 @@ class Step:
     batch of live samples. Subclasses set the class attributes; :meth:`build` makes one.
 
     What the runner needs besides is declared here too: :meth:`problems` (what ``mfsgen
-    validate`` checks on this machine), :meth:`start_up` (what the run's process loads before any
-    image, failing the run there), :meth:`caches` (its cache folders) and :meth:`service` (an
-    object the run's process starts once and hands to every worker)."""
+    validate`` checks on this machine), :meth:`warnings` (what it warns of), :meth:`start_up`
+    (what the run's process loads before any image, failing the run there), :meth:`caches` (its
+    cache folders) and :meth:`service` (an object the run's process starts once and hands to
+    every worker)."""
 
     name: ClassVar[str]
     Settings: ClassVar[type]
@@ -421,6 +422,12 @@ class Step:
     def problems(cls, settings: Any) -> list[str]:
         """What stops these settings from running on this machine (a model not pulled, a missing
         file), one message per problem naming its key (``depth.model: ...``); read-only."""
+        return []
+
+    @classmethod
+    def warnings(cls, settings: Any) -> list[str]:
+        """What these settings alone show to be likely a mistake, though they run (validate prints
+        it, a run logs it before any image), one line each naming its key."""
         return []
 
     @classmethod

@@ -152,6 +152,11 @@ class ImagesStep(SampleStep):
     def build(cls, settings: ImageSettings, resources: StepResources) -> ImagesStep:
         return cls(settings, resources.inputs, resources.storage)
 
+    @classmethod
+    def warnings(cls, settings: ImageSettings) -> list[str]:
+        found = portrait_crop_warning(settings)
+        return [] if found is None else [found]
+
     def process(self, sample: Sample) -> None:
         reduced = self.loader.settings.left_decode == "reduced"
         sample.image, sample.orig_size, sample.exif_focal_px = self.loader.load(self.inputs[sample.index], reduced=reduced)

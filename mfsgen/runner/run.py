@@ -38,7 +38,6 @@ from mfsgen.common.progress import Bar, progress_bar
 from mfsgen.common.steps import Service, ServiceError, ServiceHandle, ServiceSetup, ShardTask, StartUpError, StepResources
 from mfsgen.common.storage import Storage
 from mfsgen.common.yamlio import YamlError, load_yaml
-from mfsgen.images.step import ImageSettings, portrait_crop_warning
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner import safety
 from mfsgen.runner.early import (
@@ -425,9 +424,8 @@ def models_problem(recorded: Mapping[str, Any], models: Mapping[str, str]) -> st
 
 def settings_warnings(manifest: ResolvedManifest) -> list[str]:
     """What the run's settings alone show to be likely a mistake (`mfsgen validate` prints it
-    too): an images.min_size taller than wide (`portrait_crop_warning`)."""
-    found = [portrait_crop_warning(step.settings) for step in manifest.steps if isinstance(step.settings, ImageSettings)]
-    return [warning for warning in found if warning is not None]
+    too): each step's `Step.warnings` of its settings."""
+    return [warning for entry in manifest.steps for warning in entry.step.warnings(entry.settings)]
 
 
 def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepared:
