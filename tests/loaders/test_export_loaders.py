@@ -279,7 +279,7 @@ def test_without_the_right_disparity_member_it_is_computed_and_the_loaders_find_
     samples = {sample["key"]: sample for sample in open_dataset(built.root)}
     summary = export(built.root, tmp_path / "Middlebury2014", "middlebury2014", progress=False)
     assert summary["written"] == 2 and len(summary["notes"]) == 1
-    assert "computed" in summary["notes"][0] and "encode.optional_members: [disp_right.exr]" in summary["notes"][0]
+    assert "computed" in summary["notes"][0] and "'encode.optional_members=[disp_right.exr]'" in summary["notes"][0]
     assert len(torchvision_middlebury2014(tmp_path)) == 2
     export(built.root, tmp_path / "SceneFlow" / "FlyingThings3D", "sceneflow", progress=False)
     for left, right, disparity, disparity_right in torchvision_sceneflow(tmp_path):
