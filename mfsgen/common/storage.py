@@ -256,7 +256,11 @@ class Storage:
             fs, path = self.filesystem(url)
             return bytes(fs.cat_file(path))
         with self.open_file(url) as handle:
-            data = handle.read(-1 if limit is None else limit + 1)
+            want = -1 if limit is None else limit + 1
+            if limit is not None and is_local(url):
+                # read(n) reserves n bytes first: a 1 GB limit cost every 100 KB image an mmap
+                want = min(want, os.fstat(handle.fileno()).st_size + 1)
+            data = handle.read(want)
         if limit is not None and len(data) > limit:
             raise FileTooLargeError(f"{url} holds more than {limit} bytes")
         return bytes(data)
