@@ -34,7 +34,14 @@ from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import field_column
 from mfsgen.shards.read import MemberReader
 from mfsgen.shards.stats import ShardStats
-from mfsgen.sources.listing import LIST_SUFFIXES, InputImage, case_only_files, linked_folders, unlisted_files
+from mfsgen.sources.listing import (
+    LIST_SUFFIXES,
+    InputImage,
+    case_only_files,
+    linked_folders,
+    other_spelling_files,
+    unlisted_files,
+)
 
 # Above this share of failed inputs a shard's failures are the run's problem, not a few bad files.
 MOST_FAILED = 0.9
@@ -369,21 +376,27 @@ def glob_hint(glob: str, path: str) -> str:
     return ""
 
 
-def left_out_hints(case_only: int, unlisted: Counter[str], linked: Sequence[str] = ()) -> list[str]:
-    """What a folder input's walk leaves out that the user may have meant to convert: ``case_only``
-    files its glob misses for letter case alone, ``unlisted`` files of formats no folder is walked
-    for, by extension, ``linked`` folders it does not follow (`mfsgen.sources.listing.case_only_files`,
-    `unlisted_files`, `linked_folders`)."""
+def left_out_hints(source: Mapping[str, Any]) -> list[str]:
+    """What a folder input's walk leaves out that the user may have meant to convert: folders
+    behind links it does not follow, files its glob misses for letter case or for their
+    extension's other spelling, files of formats no folder is walked for
+    (`mfsgen.sources.listing.linked_folders`, `case_only_files`, `other_spelling_files`, `unlisted_files`)."""
     hints = []
-    if linked:
+    if linked := linked_folders(source):
         names = ", ".join(linked[:3]) + (", ..." if len(linked) > 3 else "")
         hints.append(
             f"{len(linked)} linked folders are not walked ({names}): give each as an input of its own, "
             "or list its images in a .txt"
         )
-    if case_only:
+    if case_only := case_only_files(source):
         hints.append(f"{case_only} more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)")
-    if unlisted:
+    if spelt := other_spelling_files(source):
+        kinds = ", ".join(f"{suffix} {n}" for suffix, n in sorted(spelt.items()))
+        hints.append(
+            f"{sum(spelt.values())} more are its format with the extension spelt otherwise ({kinds}): "
+            "a folder without a glob takes every image extension"
+        )
+    if unlisted := unlisted_files(source):
         kinds = ", ".join(f"{suffix} {n}" for suffix, n in sorted(unlisted.items()))
         hints.append(
             f"{sum(unlisted.values())} files of formats a folder is not walked for are left out ({kinds}): "
@@ -437,7 +450,7 @@ def listing_warnings(sources: Sequence[Mapping[str, Any]], inputs: Sequence[Inpu
     for i, source in enumerate(sources):
         folder = str(storage.local_path(source["path"]).absolute()) if storage.is_local(source["path"]) else None
         images = [image for image in inputs if image.root == folder]  # a folder's images have it as their root
-        hints = left_out_hints(case_only_files(source), unlisted_files(source), linked_folders(source))
+        hints = left_out_hints(source)
         hints += splits_hints(split_folders(source, images))
         if hints:
             warnings.append(f"inputs[{i}] {source['path']}: {'; '.join(hints)}")

@@ -28,12 +28,9 @@ from mfsgen.sources.listing import (
     LIST_SUFFIXES,
     IngestError,
     InputImage,
-    case_only_files,
     hidden_files,
-    linked_folders,
     list_inputs,
     pattern_hint,
-    unlisted_files,
 )
 
 
@@ -47,18 +44,14 @@ class InputCount:
     entries: int = 0
     failures: Counter[str] = field(default_factory=Counter)
     error: str | None = None  # the source cannot be listed at all
-    case_only: int = 0  # files of a local folder its glob leaves out for letter case alone
-    # files of a local folder without a glob in formats it is not walked for, by extension
-    unlisted: Counter[str] = field(default_factory=Counter)
-    linked: tuple[str, ...] = ()  # links to folders below a local folder, which its walk does not follow
+    left_out: tuple[str, ...] = ()  # what a local folder's walk leaves out that was likely meant (`left_out_hints`)
     first_failure: str | None = None  # the first entry ruled out and why: ``'a.jpg', file not found``
     hidden: int = 0  # files a local folder's walk passes over as hidden (``._IMG_1.jpg``, ``.thumbnails/``, ``@eaDir/``)
     # a folder's images by the split its sub-folders name (``train2017/``, ``val/``): `split_folders`
     splits: Counter[str] = field(default_factory=Counter)
 
     def _hints(self) -> str:
-        hints = []
-        hints += left_out_hints(self.case_only, self.unlisted, self.linked)
+        hints = list(self.left_out)
         if self.hidden:
             hints.append(
                 f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, __MACOSX/ and @eaDir/)"
@@ -136,9 +129,7 @@ def _count(where: str, source: Mapping[str, Any], images: Sequence[InputImage]) 
         len(images),
         Counter(image.error_code for image in images if image.error_code),
         first_failure=next((f"{image.source!r}, {image.error}" for image in images if image.error_code), None),
-        case_only=case_only_files(source),
-        unlisted=unlisted_files(source),
-        linked=tuple(linked_folders(source)),
+        left_out=tuple(left_out_hints(source)),
         hidden=hidden_files(source),
         splits=split_folders(source, images),
     )

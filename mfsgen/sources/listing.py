@@ -52,6 +52,8 @@ from mfsgen.sources.recipes import RECIPES, RecipeError
 # .jfif, .jpe and .jif are JPEG too (what Windows browsers save web JPEGs as)
 IMAGE_EXTENSIONS: tuple[str, ...] = (".jpg", ".jpeg", ".jfif", ".jpe", ".jif", ".png", ".bmp", ".tif", ".tiff", ".webp")
 IMAGE_EXTENSIONS += (".gif", ".ppm", ".pgm", ".pbm", ".pnm")
+# Spellings of one format's extension: a glob naming one of them leaves the others out.
+SAME_FORMAT_EXTENSIONS: tuple[tuple[str, ...], ...] = ((".jpg", ".jpeg", ".jfif", ".jpe", ".jif"), (".tif", ".tiff"))
 LIST_SUFFIXES = (".txt", ".csv", ".parquet")
 # Phone, camera and web image formats a folder is not walked for (mfsgen does not promise to
 # decode them): `mfsgen validate` counts them, so that a folder of iPhone photos (.heic) beside
@@ -225,14 +227,31 @@ def case_only_files(source: Mapping[str, Any]) -> int:
     """How many files of a local folder input match its glob (a name pattern, as ``*.jpg`` or
     ``**/*.jpg``) when letter case is ignored but not as written: ``IMG_0001.JPG`` for ``*.jpg`` is
     no image of the run."""
+    names, pattern = _glob_names(source)
+    return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
+
+
+def other_spelling_files(source: Mapping[str, Any]) -> Counter[str]:
+    """Files of a local folder input that its glob's extension leaves out for being spelt
+    otherwise (`SAME_FORMAT_EXTENSIONS`), by extension (lower case): ``b.jpeg`` for ``*.jpg``."""
+    names, pattern = _glob_names(source)
+    stem, dot, extension = pattern.lower().rpartition(".")
+    group = next((group for group in SAME_FORMAT_EXTENSIONS if f".{extension}" in group), ())
+    others = [f"{stem}{other}" for other in group if other != f".{extension}"] if dot else []
+    lowered = (name.lower() for name in names)
+    return Counter(Path(name).suffix for name in lowered if any(fnmatch.fnmatchcase(name, other) for other in others))
+
+
+def _glob_names(source: Mapping[str, Any]) -> tuple[list[str], str]:
+    """(the names of a local folder input's visible files, its glob's name pattern) where the
+    glob is one (``*.jpg`` or ``**/*.jpg``, which walks as ``*.jpg`` does); ([], "") otherwise."""
     pattern, path = source.get("glob"), source["path"]
     if pattern is None or not storage.is_local(path) or not storage.local_path(path).is_dir():
-        return 0
+        return [], ""
     *folders, pattern = pattern.split("/")
-    if any(folder != "**" for folder in folders):  # '**/*.jpg' walks as '*.jpg' does; other folders are not compared
-        return 0
-    names = [p.name for p in _visible_files(path)]
-    return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
+    if any(folder != "**" for folder in folders):  # other folders are not compared
+        return [], ""
+    return [p.name for p in _visible_files(path)], pattern
 
 
 def _text_entries(text: str) -> list[str]:

@@ -310,6 +310,28 @@ def test_validate_says_what_a_glob_leaves_out_for_letter_case(tmp_path):
     assert none.exit_code == 1 and f"'*.jpg' matched nothing in {folder}; {hint}" in none.stderr
 
 
+def test_validate_says_what_a_glob_leaves_out_for_the_extension_spelt_otherwise(tmp_path):
+    folder = tmp_path / "photos"
+    (folder / "sub").mkdir(parents=True)
+    jpeg = cv2.imencode(".jpg", photo(0))[1].tobytes()
+    for name in ("a.jpg", "b.jpeg", "sub/c.JPEG", "d.jfif"):
+        (folder / name).write_bytes(jpeg)
+    for name in ("e.png", "f.tiff"):
+        cv2.imwrite(str(folder / name), photo(0))
+
+    def validate(glob: str):
+        manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder), "glob": glob}], tmp_path / "out")
+        return invoke("validate", str(manifest))
+
+    spelt = "more are its format with the extension spelt otherwise"
+    some = validate("**/*.jpg")
+    assert some.exit_code == 0, some.output
+    assert f"{folder}: 1 images; 3 {spelt} (.jfif 1, .jpeg 2): a folder without a glob takes every image extension" in some.stdout
+    tif = validate("*.tif")  # nothing matches: the refusal says it
+    assert tif.exit_code == 1 and f"1 {spelt} (.tiff 1)" in tif.stderr
+    assert spelt not in validate("*.png").stdout and spelt not in validate("*.jp*g").stdout
+
+
 def test_run_dry_run_checks_as_validate_does_and_writes_nothing(tmp_path):
     write_photos(tmp_path / "photos", 2)
     out = tmp_path / "out"
