@@ -90,6 +90,10 @@ class _SampleMaker:
                 f"online mode needs the depth cache, but {reader.root} was made without "
                 "depth.cache: true (its index has no depth_cache paths)"
             )
+        if online and synthesis and len(reader):
+            # a typo in synthesis= fails here, not at the first item of a training job: checked
+            # over the first sample's stored settings, as its item will be
+            online_settings(reader.read(0, ("json",))["provenance"], synthesis)
         if not 0.0 <= flip_probability <= 1.0:
             raise ValueError(f"flip_probability must lie in [0, 1], got {flip_probability}")
         self.reader = reader
@@ -256,12 +260,7 @@ class _SampleMaker:
     def _synthesise(self, position: int, sample: dict[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, Any, bool]:
         """(left, the `SynthesisResult`, whether the input was mirrored) of a fresh synthesis by
         the sample's method (or the one ``synthesis`` names), from the methods registry."""
-        stored = dict(sample["provenance"].get("settings", {}))
-        depth_kind = stored.pop("depth_kind", "inverse_depth")
-        if self.synthesis.get("method", stored.get("method")) != stored.get("method", "mfs"):
-            stored = {}  # another method: its own defaults, not the stored method's settings
-        settings = {**stored, **self.synthesis}
-        method = online_method(settings.get("method", "mfs"))
+        method, typed, depth_kind = online_settings(sample["provenance"], self.synthesis)
         image = sample["left"]
         depth = self.reader.depth(position) if method.uses_depth else None
         mirrored = bool(rng.random() < self.flip_probability)
@@ -269,7 +268,6 @@ class _SampleMaker:
             image = np.ascontiguousarray(image[:, ::-1])
             depth = None if depth is None else np.ascontiguousarray(depth[:, ::-1])
         seed = int(rng.integers(np.iinfo(np.int64).max))
-        typed = build(method.settings, settings, "synthesis")
         result = method.run(image, depth, depth_kind, _OtherSamples(self.reader, position), seed, typed)
         return result.left if result.left is not None else image, result, mirrored
 
@@ -285,6 +283,19 @@ class _OtherSamples:
         n = len(self.reader)
         other = (self.position + int(rng.integers(1, n))) % n if n > 1 else self.position
         return self.reader.read(other, ("left.png",))["left"], self.reader.key(other)
+
+
+def online_settings(provenance: Mapping[str, Any], synthesis: Mapping[str, Any]) -> tuple[Method, Any, str]:
+    """(the method, its typed settings, the depth kind) of a sample's online synthesis: the
+    settings its ``provenance`` records, with ``synthesis``'s given over them (another method than
+    the stored one starts from its own defaults); ValueError for a setting the method refuses."""
+    stored = dict(provenance.get("settings", {}))
+    depth_kind = stored.pop("depth_kind", "inverse_depth")
+    if synthesis.get("method", stored.get("method")) != stored.get("method", "mfs"):
+        stored = {}  # another method: its own defaults, not the stored method's settings
+    settings = {**stored, **synthesis}
+    method = online_method(settings.get("method", "mfs"))
+    return method, build(method.settings, settings, "synthesis"), depth_kind
 
 
 def online_method(name: str) -> Method:

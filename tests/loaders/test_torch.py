@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 
+from mfsgen.common.settings import SettingsError
 from mfsgen.loaders.augment import AugmentSettings
 from mfsgen.loaders.reader import open_dataset
 from mfsgen.loaders.torch import MfsDataset, MfsIterableDataset, MfsMixture
@@ -262,6 +263,16 @@ def test_online_mode_draws_a_fresh_sample_each_epoch(built, tmp_path) -> None:
     without = build_output(tmp_path, n=2, depth_cache=False)
     with pytest.raises(ValueError, match="depth cache"):
         MfsDataset(without.root, online=True)
+
+
+def test_online_settings_a_method_refuses_fail_when_the_dataset_is_made(built) -> None:
+    # not at the first item, minutes into a training job
+    with pytest.raises(SettingsError, match="rul"):
+        MfsDataset(built.root, online=True, synthesis={"rul": "paper"})
+    with pytest.raises(SettingsError, match="max_disparity"):
+        MfsDataset(built.root, online=True, synthesis={"max_disparity": [24.0, 20.0]})
+    with pytest.raises(ValueError, match="online synthesis: .*no_such_method"):
+        MfsDataset(built.root, online=True, synthesis={"method": "no_such_method"})
 
 
 class TinyStereo(nn.Module):
