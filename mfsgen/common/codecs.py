@@ -12,6 +12,7 @@ import re
 import struct
 import zlib
 from collections.abc import Mapping
+from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any
 
@@ -348,14 +349,24 @@ def decode_confidence(data: bytes) -> np.ndarray:
 _PFM_HEADER = re.compile(rb"\A(P[Ff])\s+(\d+)\s+(\d+)\s+([-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?)(?:[ \t]*\r?\n|\s)")
 
 
-def decode_pfm(data: bytes) -> np.ndarray:
-    """PFM bytes -> (H, W) float32, top row first.
+@dataclass(frozen=True)
+class PfmHeader:
+    """What a single-channel PFM's header says: (height, width), its byte order and where the
+    pixels start."""
 
-    PFM: ``Pf`` (1 channel), width, height, scale (negative: little-endian), then raw float32
-    rows from the bottom up. The header lines may end in LF or CRLF (files written on Windows; the
-    Middlebury SDK's and RAFT-Stereo's line-based readers accept both). Raises ValueError for other
-    headers, 3-channel ``PF`` and truncation.
-    """
+    shape: tuple[int, int]
+    little_endian: bool
+    start: int  # bytes of the header
+
+    @property
+    def size(self) -> int:
+        """The bytes of the whole file the header describes."""
+        return self.start + 4 * self.shape[0] * self.shape[1]
+
+
+def pfm_header(data: bytes) -> PfmHeader:
+    """The header at the start of PFM ``data`` (the pixels need not follow). ValueError for
+    another header, 3-channel ``PF``, a zero size or scale."""
     match = _PFM_HEADER.match(data)
     if match is None:
         raise ValueError("not a PFM file: expected 'Pf', width, height and scale in the header")
@@ -364,11 +375,22 @@ def decode_pfm(data: bytes) -> np.ndarray:
         raise ValueError("PFM has 3 channels ('PF'); a depth map must be single-channel ('Pf')")
     if scale == 0 or width == 0 or height == 0:
         raise ValueError(f"PFM header is invalid: {width}x{height}, scale {scale}")
-    expected = width * height * 4
-    body = data[match.end() : match.end() + expected]
-    if len(body) < expected:
-        raise ValueError(f"PFM is truncated: {len(body)} of {expected} pixel bytes")
-    pixels = np.frombuffer(body, "<f4" if scale < 0 else ">f4").reshape(height, width)
+    return PfmHeader((height, width), scale < 0, match.end())
+
+
+def decode_pfm(data: bytes) -> np.ndarray:
+    """PFM bytes -> (H, W) float32, top row first.
+
+    PFM: ``Pf`` (1 channel), width, height, scale (negative: little-endian), then raw float32
+    rows from the bottom up. The header lines may end in LF or CRLF (files written on Windows; the
+    Middlebury SDK's and RAFT-Stereo's line-based readers accept both). Raises ValueError for other
+    headers, 3-channel ``PF`` and truncation.
+    """
+    header = pfm_header(data)
+    body = data[header.start : header.size]
+    if len(body) < header.size - header.start:
+        raise ValueError(f"PFM is truncated: {len(body)} of {header.size - header.start} pixel bytes")
+    pixels = np.frombuffer(body, "<f4" if header.little_endian else ">f4").reshape(header.shape)
     return np.ascontiguousarray(pixels[::-1], dtype=np.float32)
 
 

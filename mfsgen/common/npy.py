@@ -1,11 +1,12 @@
-"""``.npy`` maps from the user's files (predictions, precomputed depth), their header checked
-against the bytes the file holds before anything is allocated.
+"""``.npy`` and ``.pfm`` maps from the user's files (predictions, precomputed depth, benchmarks'
+ground truth), their header checked against the bytes the file holds before anything is allocated.
 
 ``np.load`` allocates what the header declares before it reads: a 128-byte file declaring a
 90000 x 90000 float32 array asks for 30 GiB (an ``.npz`` member too). Here the header is read
 with numpy's own parser and refused, with the reason, when it does not describe a real-valued
 map ((H, W), with any leading 1s as in (1, 1, H, W), or (H, W, 1), of integers or floats),
-declares more than `MAX_PIXELS_LIMIT` pixels, or declares more bytes than there are.
+declares more than `MAX_PIXELS_LIMIT` pixels, or declares more bytes than there are. A PFM file is
+read no further than its header says (a sparse file of gigabytes behind a 128 x 80 header).
 """
 
 from __future__ import annotations
@@ -20,9 +21,12 @@ from typing import IO
 import numpy as np
 from numpy.lib import format as npy_format
 
+from mfsgen.common.codecs import decode_pfm, pfm_header
 from mfsgen.common.confined import open_regular
 from mfsgen.common.constants import MAX_PIXELS_LIMIT
 
+# Bytes a PFM header is looked for in: "Pf", width, height and scale take a few dozen.
+_PFM_HEADER_BYTES = 4096
 _HEADER_READERS = {(1, 0): npy_format.read_array_header_1_0, (2, 0): npy_format.read_array_header_2_0}
 
 
@@ -61,6 +65,23 @@ def read_npy_map(path: Path) -> np.ndarray:
     """`read_map` of an ``.npy`` file."""
     with open_regular(path) as handle:  # a FIFO is refused, not waited on
         return read_map(handle, os.fstat(handle.fileno()).st_size)
+
+
+def read_pfm_map(path: Path) -> np.ndarray:
+    """A ``.pfm`` file -> (H, W) float32 (`mfsgen.common.codecs.decode_pfm`), its header checked
+    against `MAX_PIXELS_LIMIT` and the file's size before its pixels are read; ValueError saying
+    what is wrong with it."""
+    with open_regular(path) as handle:  # a FIFO is refused, not waited on
+        header = pfm_header(handle.read(_PFM_HEADER_BYTES))
+        height, width = header.shape
+        if height * width > MAX_PIXELS_LIMIT:
+            raise ValueError(f"the header declares {width}x{height} pixels, above the {MAX_PIXELS_LIMIT} a map may have")
+        available = os.fstat(handle.fileno()).st_size
+        if header.size > available:
+            declared = f"{width}x{height} ({header.size} bytes)"
+            raise ValueError(f"PFM is truncated: the header declares {declared}, the file holds {available}")
+        handle.seek(0)
+        return decode_pfm(handle.read(header.size))
 
 
 def read_npz_map(path: Path, names: tuple[str, ...]) -> np.ndarray:

@@ -10,8 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mfsgen.common.codecs import decode_exr, decode_pfm
-from mfsgen.common.npy import read_npy_map, read_npz_map
+from mfsgen.common.codecs import decode_exr
+from mfsgen.common.npy import read_npy_map, read_npz_map, read_pfm_map
 from mfsgen.common.opencv_log import quiet_opencv
 from mfsgen.common.steps import InputRecord
 from mfsgen.depth.kinds import DEPTH_KINDS, DepthKind
@@ -99,7 +99,7 @@ def read_depth_file(path: str | os.PathLike[str]) -> np.ndarray:
     elif suffix == ".exr":
         array = decode_exr(path.read_bytes())
     elif suffix == ".pfm":
-        array = decode_pfm(path.read_bytes())
+        array = read_pfm_map(path)
     else:
         raise ValueError(f"unsupported depth file {path.name}; use one of {', '.join(PRECOMPUTED_SUFFIXES)}")
     array = np.asarray(array)

@@ -32,7 +32,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from mfsgen.common.codecs import decode_pfm
+from mfsgen.common.npy import read_pfm_map
 from mfsgen.common.opencv_log import quiet_opencv
 from mfsgen.common.yamlio import YamlError, utf8_text
 
@@ -172,7 +172,7 @@ def read_kitti_disparity(path: Path) -> np.ndarray:
 def read_pfm_disparity(path: Path) -> np.ndarray:
     """Middlebury/ETH3D ``disp0GT.pfm`` -> (H, W) float32 pixels, NaN where it is inf or NaN."""
     try:
-        disparity = decode_pfm(path.read_bytes())
+        disparity = read_pfm_map(path)
     except ValueError as error:
         raise BenchmarkError(f"{path}: {error}") from None
     return np.where(np.isfinite(disparity), disparity, np.float32(np.nan)).astype(np.float32)

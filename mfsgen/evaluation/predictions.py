@@ -16,9 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mfsgen.common.codecs import decode_exr, decode_pfm
+from mfsgen.common.codecs import decode_exr
 from mfsgen.common.confined import open_regular
-from mfsgen.common.npy import read_npy_map
+from mfsgen.common.npy import read_npy_map, read_pfm_map
 from mfsgen.common.opencv_log import quiet_opencv
 
 EXTENSIONS = (".pfm", ".png", ".npy", ".exr")
@@ -38,7 +38,7 @@ def read_prediction(path: Path) -> np.ndarray:
     suffix = path.suffix.lower()
     try:
         if suffix == ".pfm":
-            return decode_pfm(_read(path))
+            return read_pfm_map(path)
         if suffix == ".exr":
             return decode_exr(_read(path))
         if suffix == ".npy":  # the header checked before anything is allocated (mfsgen.common.npy)

@@ -1,4 +1,4 @@
-"""Precomputed depth maps with hostile ``.npy``/``.npz`` headers (issue 31, item 9's attack on the
+"""Precomputed depth maps with hostile ``.npy``/``.npz``/``.pfm`` headers (issue 31, item 9's attack on the
 other reader of ``.npy`` files): a failure row saying what is wrong, nothing allocated that the
 file cannot back, and the run goes on."""
 
@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from numpy.lib import format as npy_format
 
+from mfsgen.common import npy
 from mfsgen.depth.precomputed import read_depth_file
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.run import run
@@ -98,6 +99,41 @@ def test_a_npz_flagged_encrypted_or_of_an_unknown_method_is_damaged(tmp_path, da
     (tmp_path / "map.npz").write_bytes(bytes(data))
     with pytest.raises(ValueError, match=f"map.npz is a damaged .npz archive: .*{message}"):
         read_depth_file(tmp_path / "map.npz")
+
+
+@pytest.mark.parametrize(
+    ("header", "size", "message"),
+    [
+        (b"Pf\n90000 90000\n-1\n", 64, "declares 90000x90000 pixels, above the 268435456"),
+        (b"Pf\n640 400\n-1\n", 64, "PFM is truncated: the header declares 640x400 (1024014 bytes), the file holds 64"),
+    ],
+)
+def test_pfm_depth_headers_are_checked_before_anything_is_allocated(tmp_path, header, size, message):
+    with (tmp_path / "map.pfm").open("wb") as handle:
+        handle.write(header)
+        handle.truncate(size)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        read_depth_file(tmp_path / "map.pfm")
+
+
+def test_a_sparse_pfm_is_read_no_further_than_its_header_says(tmp_path, monkeypatch):
+    """A 128x80 header in front of a file grown sparse to 1.5 GB was read whole."""
+    values = np.arange(80 * 128, dtype="<f4").reshape(80, 128)
+    with (tmp_path / "map.pfm").open("wb") as handle:
+        handle.write(b"Pf\n128 80\n-1\n" + values[::-1].tobytes())
+        handle.truncate(3 * 2**29)
+    read = []
+    real_open = npy.open_regular
+
+    def counting_open(path):
+        handle = real_open(path)
+        original = handle.read
+        handle.read = lambda n=-1: read.append(n) or original(n)  # type: ignore[method-assign]
+        return handle
+
+    monkeypatch.setattr(npy, "open_regular", counting_open)
+    np.testing.assert_array_equal(read_depth_file(tmp_path / "map.pfm"), values)
+    assert read and all(0 <= n <= 4096 + values.nbytes for n in read)
 
 
 def test_in_a_run_each_becomes_a_failure_row_and_the_run_goes_on(tmp_path):
