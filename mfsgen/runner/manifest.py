@@ -357,8 +357,23 @@ def changes(recorded: Any, manifest: ResolvedManifest, shown: int = 3) -> str:
     def shown_value(values: dict[str, Any], key: str) -> str:
         return repr(values[key]) if key in values else "(not set)"
 
-    parts = [f"{key} {shown_value(there, key)} there, {shown_value(here, key)} here" for key in keys[:shown]]
-    return "; ".join(parts) + (f"; {len(keys) - shown} more" if len(keys) > shown else "")
+    def part(key: str) -> str:
+        text = f"{key} {shown_value(there, key)} there, {shown_value(here, key)} here"
+        if _same_local_path(there.get(key), here.get(key)):  # a resume to save, not a run to replace
+            text += f": the same path, written otherwise; write it {there[key]!r} as the run did to resume it"
+        return text
+
+    return "; ".join(map(part, keys[:shown])) + (f"; {len(keys) - shown} more" if len(keys) > shown else "")
+
+
+def _same_local_path(there: Any, here: Any) -> bool:
+    """Whether two manifest values are spellings of one existing local path (``photos`` and
+    ``/data/photos`` from /data, ``photos/`` and ``./photos``): the fingerprint holds paths as
+    written."""
+    if not (isinstance(there, str) and isinstance(here, str)) or not (storage.is_local(there) and storage.is_local(here)):
+        return False
+    first, second = (storage.local_path(value) for value in (there, here))
+    return first.exists() and os.path.abspath(first) == os.path.abspath(second)
 
 
 def redacted(manifest: ResolvedManifest) -> dict[str, Any]:

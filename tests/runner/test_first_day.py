@@ -488,6 +488,26 @@ def test_a_refused_resume_names_the_keys_the_manifest_changed(tmp_path):
     assert bare.exit_code == 1 and f"{out} holds a run of a different manifest; rerun" in bare.stderr
 
 
+def test_a_refused_resume_of_a_path_written_otherwise_says_how_to_resume(tmp_path, monkeypatch):
+    # 'photos' from the manifest's folder, then the same folder by its absolute path: the answer
+    # is to write it as the run did, not --overwrite (which would replace hours of samples)
+    write_photos(tmp_path / "photos", 1)
+    monkeypatch.chdir(tmp_path)
+    first = write_manifest(tmp_path / "m.yaml", [{"path": "photos"}], tmp_path / "out")
+    assert invoke("run", str(first), "--no-progress").exit_code == 0
+    for spelling in (str(tmp_path / "photos"), "./photos/"):
+        again = write_manifest(tmp_path / "m.yaml", [{"path": spelling}], tmp_path / "out")
+        refused = invoke("run", str(again), "--no-progress")
+        assert refused.exit_code == 1
+        assert (
+            f"(inputs[0].path 'photos' there, {spelling!r} here: the same path, written otherwise; "
+            "write it 'photos' as the run did to resume it)"
+        ) in refused.stderr
+    (tmp_path / "elsewhere").mkdir()
+    other = write_manifest(tmp_path / "m.yaml", [{"path": "elsewhere"}], tmp_path / "out")
+    assert "the same path" not in invoke("run", str(other), "--no-progress").stderr
+
+
 def test_a_refused_resume_reads_the_folders_manifest_record_with_a_manifests_checks(tmp_path):
     # someone else's folder: a record of nested aliases (over a million values) is no record to compare, not a
     # message of a million values (nor, nested deeper, hours of expanding them)
