@@ -263,13 +263,14 @@ def pipelines_list() -> None:
 @click.argument("out_dir", type=OUTPUT_FOLDER)
 @click.option("--count", type=click.IntRange(1, 64), default=4, help="Samples to show (at most 64; fewer if the run has fewer).")
 @click.option("--seed", type=int, default=0, help="Which random samples.")
-@click.option("-o", "--output", type=_Path(dir_okay=False, path_type=Path), default=Path("preview.png"))
+@click.option("-o", "--output", type=_Path(dir_okay=False, path_type=Path), help="The sheet (default: OUT_DIR/preview.png).")
 @STORAGE_OPTIONS
-def preview(out_dir: Path, count: int, seed: int, output: Path, storage_options: dict[str, Any]) -> None:
+def preview(out_dir: Path, count: int, seed: int, output: Path | None, storage_options: dict[str, Any]) -> None:
     """Draw random samples of a finished run OUT_DIR into a PNG contact sheet (docs/usage.md)."""
-    from mfsgen.loaders.preview import write_preview
+    from mfsgen.loaders.preview import preview_path, write_preview
 
     try:
+        output = preview_path(out_dir, output)
         shown = write_preview(out_dir, output, count, seed, storage_options)
     except (OSError, ValueError) as error:
         _fail(error, 1)

@@ -13,6 +13,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from mfsgen.common import storage
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.codecs import encode_png
 from mfsgen.common.confined import check_inside
@@ -137,12 +138,24 @@ def extra_views(dataset: StereoDataset, i: int, sample: Mapping[str, Any]) -> di
     return {view.baseline: sample[member(view.image).key] for view in dataset.views(i) if view.image not in standard}
 
 
+def preview_path(out_dir: str | Path, output: Path | None) -> Path:
+    """Where ``mfsgen preview`` draws its sheet: ``output``, or by default the folder's own
+    ``OUT/preview.png`` (what `mfsgen verify` takes for mfsgen's); a UsageError for a folder at a
+    URL without ``output`` (the sheet is written on this machine)."""
+    if output is not None:
+        return output
+    layout = OutputLayout(str(out_dir))
+    if not layout.is_local:
+        raise UsageError(f"{out_dir} is not on this machine: name the sheet's file with --output FILE.png")
+    return storage.local_path(layout.preview_figure)
+
+
 def write_preview(
     out_dir: str | Path, output: Path, count: int, seed: int = 0, storage_options: Mapping[str, Any] | None = None
 ) -> int:
     """Draw ``count`` random successful samples (``seed`` picks them; every sample when the run has
     fewer) of the finished run ``out_dir`` (a folder or a URL, read with ``storage_options``) into
-    the PNG ``output``; returns how many it drew. Raises ValueError / OSError naming the problem
+    the PNG ``output`` (`preview_path`); returns how many it drew. Raises ValueError / OSError naming the problem
     (no successful sample, one that does not read; ``output`` not named .png or inside ``out_dir``
     (`OutputLayout.figure_problem`), a link or a FIFO (`confined.check_inside`), refused before any work)."""
     layout = OutputLayout(str(out_dir))

@@ -46,6 +46,18 @@ def test_preview_command_writes_a_png(tmp_path):
     assert jpeg.exit_code == 2 and "the sheet is a PNG: name it p.png\n" in jpeg.stderr and not (tmp_path / "p.jpg").exists()
 
 
+def test_preview_draws_into_the_folders_own_sheet_by_default(tmp_path, monkeypatch):
+    # not ./preview.png in whatever folder the command was typed in
+    built = build_output(tmp_path / "out", 3)
+    monkeypatch.chdir(tmp_path)
+    result = CliRunner().invoke(main, ["preview", str(built.root), "--count", "2"])
+    assert result.exit_code == 0, result.stderr
+    assert result.stdout == f"{built.root / 'preview.png'}\n" and not (tmp_path / "preview.png").exists()
+    assert (built.root / "preview.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    remote = CliRunner().invoke(main, ["preview", "memory://nowhere/out"])
+    assert remote.exit_code == 2 and "is not on this machine: name the sheet's file with --output FILE.png" in remote.stderr
+
+
 def test_columns_are_titled_and_the_colour_bar_spans_the_disparity_range():
     rng = np.random.default_rng(1)
     samples = [sample(rng), sample(rng)]
