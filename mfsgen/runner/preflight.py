@@ -8,6 +8,7 @@ unrunnable here (a folder on another machine, a zoo model not pulled yet).
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -45,6 +46,7 @@ class InputCount:
     failures: Counter[str] = field(default_factory=Counter)
     error: str | None = None  # the source cannot be listed at all
     left_out: tuple[str, ...] = ()  # what a local folder's walk leaves out that was likely meant (`left_out_hints`)
+    repeated: int = 0  # images an input before it lists too, which the run makes once (photos/, photos/sub/)
     first_failure: str | None = None  # the first entry ruled out and why: ``'a.jpg', file not found``
     hidden: int = 0  # files a local folder's walk passes over as hidden (``._IMG_1.jpg``, ``.thumbnails/``, ``@eaDir/``)
     # a folder's images by the split its sub-folders name (``train2017/``, ``val/``): `split_folders`
@@ -52,6 +54,8 @@ class InputCount:
 
     def _hints(self) -> str:
         hints = list(self.left_out)
+        if self.repeated:
+            hints.append(f"{self.repeated} of them listed by an input before it too, made once (as that input's)")
         if self.hidden:
             hints.append(
                 f"{self.hidden} hidden files passed over (names starting with '.', as macOS's ._*, __MACOSX/ and @eaDir/)"
@@ -102,6 +106,7 @@ def count_inputs(manifest: ResolvedManifest, listed: list[InputImage] | None = N
     (``mfsgen.sources.listing``) but without reading any image; inputs whose path does not exist
     are left out (`problems` names them). ``listed`` gets the images listed."""
     counts = []
+    earlier: set[str] = set()  # the images of the inputs before, as `list_inputs` tells them apart
     for i, source in enumerate(manifest.inputs):
         where, path = f"inputs[{i}]", source["path"]
         if storage.is_local(path) and not storage.local_path(path).exists():
@@ -115,19 +120,28 @@ def count_inputs(manifest: ResolvedManifest, listed: list[InputImage] | None = N
         except Exception as error:  # fsspec backends raise their own types (credentials, network)
             counts.append(InputCount(where, source, error=f"cannot list {path}: {error}"))
             continue
-        counts.append(_count(where, source, images))
+        found = {_identity(image) for image in images if not image.error_code}
+        counts.append(_count(where, source, images, repeated=len(found & earlier)))
+        earlier |= found
         if listed is not None:
             listed += images
     return counts
 
 
-def _count(where: str, source: Mapping[str, Any], images: Sequence[InputImage]) -> InputCount:
-    """The `InputCount` of input ``where`` that lists ``images``."""
+def _identity(image: InputImage) -> str:
+    """What tells an image apart from the others a run lists: its real path, or its URL."""
+    return os.path.realpath(image.path) if storage.is_local(image.path) else image.path
+
+
+def _count(where: str, source: Mapping[str, Any], images: Sequence[InputImage], repeated: int = 0) -> InputCount:
+    """The `InputCount` of input ``where`` that lists ``images``, ``repeated`` of them listed by
+    an input before it."""
     return InputCount(
         where,
         source,
         len(images),
         Counter(image.error_code for image in images if image.error_code),
+        repeated=repeated,
         first_failure=next((f"{image.source!r}, {image.error}" for image in images if image.error_code), None),
         left_out=tuple(left_out_hints(source)),
         hidden=hidden_files(source),

@@ -332,6 +332,20 @@ def test_validate_says_what_a_glob_leaves_out_for_the_extension_spelt_otherwise(
     assert spelt not in validate("*.png").stdout and spelt not in validate("*.jp*g").stdout
 
 
+def test_validate_says_which_images_an_input_before_lists_too(tmp_path):
+    # photos/ and photos/sub/ both given: the run makes each image once, and validate's counts say so
+    write_photos(tmp_path / "photos", 1)
+    write_photos(tmp_path / "photos" / "sub", 2)
+    inputs = [{"path": str(tmp_path / "photos")}, {"path": str(tmp_path / "photos" / "sub")}]
+    result = invoke("validate", str(write_manifest(tmp_path / "m.yaml", inputs, tmp_path / "out")))
+    assert result.exit_code == 0, result.output
+    assert f"# inputs[0] {tmp_path / 'photos'}: 3 images\n" in result.stdout
+    sub = tmp_path / "photos" / "sub"
+    assert f"# inputs[1] {sub}: 2 images; 2 of them listed by an input before it too, made once (as that input's)\n" in result.stdout
+    ran = invoke("run", str(write_manifest(tmp_path / "m.yaml", inputs, tmp_path / "out")), "--no-progress")
+    assert ran.exit_code == 0 and ran.stdout.startswith("3 samples, 0 failed")
+
+
 def test_run_dry_run_checks_as_validate_does_and_writes_nothing(tmp_path):
     write_photos(tmp_path / "photos", 2)
     out = tmp_path / "out"
