@@ -341,7 +341,8 @@ def test_validate_says_which_images_an_input_before_lists_too(tmp_path):
     assert result.exit_code == 0, result.output
     assert f"# inputs[0] {tmp_path / 'photos'}: 3 images\n" in result.stdout
     sub = tmp_path / "photos" / "sub"
-    assert f"# inputs[1] {sub}: 2 images; 2 of them listed by an input before it too, made once (as that input's)\n" in result.stdout
+    repeated = "2 of them listed by an input before it too, made once (as that input's)"
+    assert f"# inputs[1] {sub}: 2 images; {repeated}\n" in result.stdout
     ran = invoke("run", str(write_manifest(tmp_path / "m.yaml", inputs, tmp_path / "out")), "--no-progress")
     assert ran.exit_code == 0 and ran.stdout.startswith("3 samples, 0 failed")
 
