@@ -183,6 +183,7 @@ def test_validate_counts_the_inputs_without_reading_an_image(tmp_path):
     assert f"# inputs[0] {tmp_path / 'photos'}: 3 images\n" in result.stdout
     assert (
         f"# inputs[1] {listing}: 1 images, 2 ruled out by listing (list.missing 1, list.escapes_root 1); "
+        "1 of them listed by an input before it too, made once (as that input's); "  # photo_00.jpg
         f"first ruled out: 'missing.jpg', file not found at {tmp_path / 'photos' / 'missing.jpg'} "
         "(a list's relative entries start at its root)\n"
     ) in result.stdout
