@@ -12,17 +12,29 @@ The footer gives the bound first, by leaf column chunk, so that values in lists 
 too (its number of values, a list's items and nulls included, at their width, and its
 uncompressed size); only when that estimate exceeds it are the text leaf columns read as
 dictionaries (a repeated value once, not once a row) to count the bytes they decode to.
+
+A local file with holes (grown sparse: gigabytes with no disk behind them) is read whole only when
+its footer, read from its tail alone, accounts for its size (`sparse_file_footer`): read whole, it
+would cost that memory, and raise the bound above, which scales with the size.
 """
 
 from __future__ import annotations
 
+import os
+import struct
 from dataclasses import dataclass, field
+from typing import IO
 
 import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 MAX_EXPANSION = 1024
+# Bytes a parquet file may hold besides its column chunks and footer (its magic, a writer's padding
+# or page indexes); a footer may take `MAX_FOOTER_BYTES` (a 600,000-row index's takes a few MB).
+UNACCOUNTED_BYTES = 1 << 20
+MAX_FOOTER_BYTES = 64 << 20
+_MAGIC = b"PAR1"
 MIN_ALLOWED_BYTES = 256 << 20
 # Bytes a row of any column takes at least: an offset (text, lists) or a value, and validity bits.
 _ROW_BYTES = 4
@@ -161,3 +173,33 @@ def check_decoded_size(source: pa.NativeFile, file: pq.ParquetFile, where: str, 
             f"the {allowed / 1e6:,.0f} MB a parquet file of {size:,} bytes may (values repeated, as a parquet bomb "
             "repeats them): refused"
         )
+
+
+def sparse_file_footer(handle: IO[bytes], size: int, where: str) -> pq.FileMetaData | None:
+    """None for a local parquet file open as ``handle`` (``size`` bytes) that has no holes (its
+    bytes are on the disk: reading them costs what writing them did); for one with holes, its
+    footer, read from its tail alone. pa.ArrowInvalid naming ``where`` when the tail is no parquet
+    footer; ValueError for a file of more bytes than its column chunks and footer take
+    (`UNACCOUNTED_BYTES` more). Leaves ``handle`` at an unknown position."""
+    # SEEK_HOLE: the first hole, or the end; one system call, where parsing the footer of a
+    # shard's index costs half a millisecond of every resume's check of it
+    if size < 12 or os.lseek(handle.fileno(), 0, os.SEEK_HOLE) >= size:
+        return None
+    handle.seek(size - 8)
+    tail = handle.read(8)
+    length = struct.unpack("<I", tail[:4])[0]
+    if tail[4:] != _MAGIC or length > min(size - 12, MAX_FOOTER_BYTES):
+        raise pa.ArrowInvalid(f"{where} is no parquet file: no footer at its end")
+    handle.seek(size - 8 - length)
+    try:
+        metadata = pq.read_metadata(pa.BufferReader(handle.read(length) + tail))
+    except (pa.ArrowException, OSError) as error:
+        raise pa.ArrowInvalid(f"{where} is no parquet file: {error}") from None
+    chunks = (metadata.row_group(g).column(c) for g in range(metadata.num_row_groups) for c in range(metadata.num_columns))
+    accounted = len(_MAGIC) + sum(chunk.total_compressed_size for chunk in chunks) + length + 8
+    if size > accounted + UNACCOUNTED_BYTES:
+        raise ValueError(
+            f"{where}: its footer accounts for {accounted:,} of its {size:,} bytes (its column chunks and itself), "
+            "the rest holes (a file grown sparse): refused before it is read"
+        )
+    return metadata

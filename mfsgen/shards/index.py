@@ -24,7 +24,7 @@ import pyarrow.parquet as pq
 
 from mfsgen.common import storage
 from mfsgen.common.jsonio import load_json
-from mfsgen.common.parquet_size import check_decoded_size
+from mfsgen.common.parquet_size import check_decoded_size, sparse_file_footer
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import MEMBERS, VIEW_STAT_COLUMNS, Member, field_column, registered_members
@@ -279,9 +279,10 @@ def read_parquet(
     file's own columns: those of ``schema`` it lacks, as in a file written before they joined
     `SCHEMA`, read as nulls). ValueError for a column of an Arrow extension type (`_extension_name`),
     and for a file that would decode to far more than its size (`check_decoded_size`)."""
-    source = pa.BufferReader(store.read_bytes(path))  # locally too: a FIFO is refused, not waited on
+    data, footer = _parquet_bytes(path, store)
+    source = pa.BufferReader(data)
     try:
-        file = pq.ParquetFile(source)
+        file = pq.ParquetFile(source, metadata=footer)
     except pa.ArrowInvalid as error:  # its words alone name no file
         raise pa.ArrowInvalid(f"{path} is no parquet file: {error}") from None
     check_decoded_size(source, file, str(path), schema)
@@ -308,6 +309,19 @@ def read_parquet(
             kept[_ABSENT_KEY] = json.dumps(absent).encode()
         table = table.replace_schema_metadata(kept or None)
     return table
+
+
+def _parquet_bytes(path: str | os.PathLike[str], store: Storage) -> tuple[bytes, pq.FileMetaData | None]:
+    """A parquet file's bytes and, for a local one with holes, its footer, read first from its
+    tail: one its footer does not account for is refused before it is read (`sparse_file_footer`).
+    Locally too only a regular file: a FIFO is refused, not waited on."""
+    if not storage.is_local(path):
+        return store.read_bytes(path), None
+    with store.open_file(path) as handle:
+        size = os.fstat(handle.fileno()).st_size
+        footer = sparse_file_footer(handle, size, str(path))
+        handle.seek(0)
+        return handle.read(size), footer
 
 
 def merge(shard_tables: Iterable[str], path: str, *, store: Storage = DEFAULT) -> pa.Table:

@@ -125,3 +125,41 @@ def test_an_index_that_is_no_parquet_file_is_named(tmp_path):
         handle.truncate(2**20)
     with pytest.raises(pa.ArrowInvalid, match=f"{built.root / 'index.parquet'} is no parquet file: "):
         open_dataset(built.root)
+
+
+def _grown_sparse(path: Path, hole: int) -> None:
+    """``path``, a parquet file, with a hole of ``hole`` bytes before its footer: still a parquet
+    file every reader opens (its footer locates each column chunk), gigabytes with no disk."""
+    data = path.read_bytes()
+    footer = int.from_bytes(data[-8:-4], "little") + 8
+    with path.open("wb") as handle:
+        handle.write(data[:-footer])
+        handle.seek(hole, 1)
+        handle.write(data[-footer:])
+
+
+def test_an_index_grown_sparse_is_refused_before_it_is_read(out, monkeypatch):
+    """A parquet file with a hole of 3 GB before its footer was read whole by every reader."""
+    index = out / "index.parquet"
+    table = read_parquet(index)
+    _grown_sparse(index, 3 * 10**9)
+    assert pq.read_table(index).num_rows == table.num_rows  # a parquet file pyarrow reads
+    refused = f"{index}: its footer accounts for "
+    for read in (open_dataset, lambda folder: read_table(folder / "index.parquet")):
+        with pytest.raises(ValueError, match=re.escape(refused)):
+            read(out)
+    result = CliRunner().invoke(main, ["verify", str(out), "--no-progress"])
+    assert result.exit_code == 1 and "the rest holes (a file grown sparse): refused before it is read" in result.stderr
+    zeros = out.parent / "zeros.parquet"
+    with zeros.open("wb") as handle:
+        handle.truncate(3 * 10**9)
+    with pytest.raises(pa.ArrowInvalid, match=re.escape(f"{zeros} is no parquet file: no footer at its end")):
+        read_parquet(zeros)
+
+
+def test_a_parquet_file_with_a_hole_its_footer_accounts_for_is_read(out):
+    # a hole of less than UNACCOUNTED_BYTES (a writer's padding, made sparse by a copy) is read
+    index = out / "index.parquet"
+    table = read_parquet(index)
+    _grown_sparse(index, 64 << 10)
+    assert read_parquet(index).equals(table)
