@@ -175,6 +175,15 @@ def check_decoded_size(source: pa.NativeFile, file: pq.ParquetFile, where: str, 
         )
 
 
+def _first_hole(descriptor: int) -> int:
+    """Where the file's first hole starts (its size when it has none); a file system that cannot
+    say (a FUSE mount may refuse SEEK_HOLE) counts as without."""
+    try:
+        return os.lseek(descriptor, 0, os.SEEK_HOLE)
+    except OSError:
+        return 1 << 62
+
+
 def sparse_file_footer(handle: IO[bytes], size: int, where: str) -> pq.FileMetaData | None:
     """None for a local parquet file open as ``handle`` (``size`` bytes) that has no holes (its
     bytes are on the disk: reading them costs what writing them did); for one with holes, its
@@ -183,7 +192,7 @@ def sparse_file_footer(handle: IO[bytes], size: int, where: str) -> pq.FileMetaD
     (`UNACCOUNTED_BYTES` more). Leaves ``handle`` at an unknown position."""
     # SEEK_HOLE: the first hole, or the end; one system call, where parsing the footer of a
     # shard's index costs half a millisecond of every resume's check of it
-    if size < 12 or os.lseek(handle.fileno(), 0, os.SEEK_HOLE) >= size:
+    if size < 12 or _first_hole(handle.fileno()) >= size:
         return None
     handle.seek(size - 8)
     tail = handle.read(8)
