@@ -312,7 +312,10 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
         for i, row in zip(positions, rows, strict=True):
             if row["tar"] is None:
                 continue
-            members = dataset.read_members(i)  # every member, each checked against its SHA-256
+            # every member the sample stores, each checked against its SHA-256: not only those all the
+            # part's samples share (a merged part of other synthesis.views), whose locations the row keeps
+            fields = (*dataset.fields, *(field for field in dataset.stored(i) if field not in dataset.fields))
+            members = dataset.read_members(i, fields)
             provenance = decode_member("json", members["json"]) | {"key": row["key"]}
             members = {**members, "json": json_member.encode(provenance, EncodeOptions())}
             row |= index_stage.member_columns(writer.add(row["key"], members))

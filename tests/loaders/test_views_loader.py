@@ -25,6 +25,7 @@ from mfsgen.loaders.torch import MfsDataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.merge import merge
 from mfsgen.runner.run import run
+from mfsgen.shards.verify import verify_output
 from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
 from tests.helpers.shards import build_output
@@ -352,6 +353,21 @@ def test_an_export_of_merged_runs_with_other_view_sets_takes_each_samples_own_vi
         triplet = [(tmp_path / "tri" / "triplets" / key / f"im{n}.png").read_bytes() for n in range(3)]
         assert triplet == [members["left.png"], members[middle], members["right.png"]]
         assert (tmp_path / "kitti" / "training" / "image_2" / f"{key}_10.png").read_bytes() == members[middle]
+
+
+def test_a_merge_of_a_merged_folder_of_other_view_sets_keeps_every_samples_own_views(out, half, tmp_path):
+    """A merged part whose samples store other views (out's three extra views, half's one) copies
+    each sample's own members, not only those all its samples share: its rows keep their views'
+    locations (they pointed past the new tar's end: 40 missing members, the views lost)."""
+    merge([out, half], tmp_path / "first")
+    merge([tmp_path / "first", half], tmp_path / "again")
+    assert verify_output(tmp_path / "again").ok
+    first, again = open_dataset(tmp_path / "first"), open_dataset(tmp_path / "again")
+    for i in range(len(first)):
+        assert again.stored(i) == first.stored(i)
+        assert json.loads(again.read_members(i, ("json",))["json"])["key"] == again.key(i)
+        ours = {f: m for f, m in first.read_members(i, first.stored(i)).items() if f != "json"}
+        assert {f: m for f, m in again.read_members(i, again.stored(i)).items() if f != "json"} == ours
 
 
 @pytest.mark.parametrize("fmt, pair", [("kitti", (-1.0, 1.0)), (Triplet(), (0.0, 1.0))])
