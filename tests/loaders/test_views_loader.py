@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import shutil
 
 import cv2
 import numpy as np
@@ -25,7 +26,9 @@ from mfsgen.loaders.torch import MfsDataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.merge import merge
 from mfsgen.runner.run import run
+from mfsgen.shards import index as index_stage
 from mfsgen.shards.verify import verify_output
+from mfsgen.shards.writer import ShardWriter
 from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
 from tests.helpers.shards import build_output
@@ -368,6 +371,37 @@ def test_a_merge_of_a_merged_folder_of_other_view_sets_keeps_every_samples_own_v
         assert json.loads(again.read_members(i, ("json",))["json"])["key"] == again.key(i)
         ours = {f: m for f, m in first.read_members(i, first.stored(i)).items() if f != "json"}
         assert {f: m for f, m in again.read_members(i, again.stored(i)).items() if f != "json"} == ours
+
+
+def with_provenance(out, dest, change):
+    """A copy of output ``out`` whose samples of shard 0 have their json member's provenance
+    ``change``d, the index rewritten to match (an edited folder handed over)."""
+    shutil.copytree(out, dest)
+    dataset, rows = open_dataset(dest, status=None), []
+    with ShardWriter(str(dest / "shards" / "000000.tar")) as writer:
+        for i, row in enumerate(dataset.index.to_pylist()):
+            if row["shard"] == 0 and row["tar"]:
+                members = dataset.read_members(i, dataset.stored(i))
+                members["json"] = json.dumps(change(json.loads(members["json"]))).encode()
+                row |= index_stage.member_columns(writer.add(row["key"], members))
+            rows.append(row)
+    index_stage.write_table(index_stage.rows_to_table(rows), str(dest / "index.parquet"))
+
+
+@pytest.mark.parametrize(
+    "change, problem",
+    [
+        (lambda p: p | {"settings": []}, "records no views mfsgen writes"),
+        (lambda p: p | {"settings": p["settings"] | {"views": "x"}}, "records no views mfsgen writes"),
+        (lambda p: p | {"settings": p["settings"] | {"views": [-3, -2, -1, 0.5, 1, 2, 3]}}, "records view 4, whose members"),
+    ],
+)
+def test_a_triplet_export_of_an_edited_provenance_is_one_error_naming_the_sample(out, tmp_path, change, problem):
+    """The triplet's views come from each sample's provenance: one that records no views, or views
+    the sample stores no members of, is an ExportError naming it (an AttributeError, a KeyError)."""
+    with_provenance(out, tmp_path / "edited", change)
+    with pytest.raises(ExportError, match=f"sample 000000000: its provenance {problem}"):
+        export(tmp_path / "edited", tmp_path / "tri", Triplet(), progress=False)
 
 
 @pytest.mark.parametrize("fmt, pair", [("kitti", (-1.0, 1.0)), (Triplet(), (0.0, 1.0))])

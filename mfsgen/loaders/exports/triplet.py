@@ -29,8 +29,8 @@ from mfsgen.common.failures import UsageError
 from mfsgen.loaders.exports.base import ExportError, ExportFormat, SampleFiles
 from mfsgen.loaders.views import PAIR_FIELDS
 from mfsgen.shards.layout import check_key
-from mfsgen.shards.members import VIEW_FIELDS, ViewFields, decode_member, sample_view_fields
-from mfsgen.synthesis.views import DEFAULT_VIEWS, extra_baselines, stored_baseline
+from mfsgen.shards.members import VIEW_FIELDS, VIEW_MEMBERS, ViewFields, decode_member, sample_view_fields
+from mfsgen.synthesis.views import DEFAULT_VIEWS, check_views, extra_baselines, stored_baseline
 
 DEFAULT_TRIPLET = (-1.0, 0.0, 1.0)
 
@@ -85,8 +85,7 @@ class Triplet(ExportFormat):
         return {name: f"triplets/{key}/{name}" for name in [*names, "calib.json"]}
 
     def sample_files(self, key: str, shard: int, members: Mapping[str, bytes]) -> SampleFiles:
-        provenance = decode_member("json", members["json"])
-        slots = dict(enumerate(extra_baselines(provenance.get("settings", {}).get("views", DEFAULT_VIEWS)), 1))
+        slots = _view_slots(key, members)
         left, centre, right = self._chosen(sample_view_fields(slots, tuple(members)))
         paths = self.paths(key, shard, tuple(members))
         files = {paths[f"im{n}.png"]: members[view.image] for n, view in enumerate((left, centre, right))}
@@ -105,3 +104,19 @@ class Triplet(ExportFormat):
 
     def folder_files(self, samples: Sequence[tuple[str, int]], fields: Sequence[str]) -> dict[str, bytes]:
         return {}
+
+
+def _view_slots(key: str, members: Mapping[str, bytes]) -> dict[int, float]:
+    """The baseline of each extra view slot of sample ``key``, as its provenance records the views
+    (``settings.views``); ExportError for a provenance that is no run's (an edited json member,
+    which `mfsgen verify` reports as a bad_row) or names a view whose members the sample lacks."""
+    try:
+        provenance = decode_member("json", members["json"])
+        settings = provenance.get("settings", {})
+        slots = dict(enumerate(extra_baselines(check_views(settings.get("views", DEFAULT_VIEWS))), 1))
+    except (AttributeError, TypeError, ValueError) as error:  # json.JSONDecodeError too
+        raise ExportError(f"sample {key}: its provenance records no views mfsgen writes ({error}): `mfsgen verify` it") from None
+    lacking = [slot for slot in slots if not all(m.field in members for m in VIEW_MEMBERS.get(slot, ()))]
+    if lacking:
+        raise ExportError(f"sample {key}: its provenance records view {lacking[0]}, whose members it lacks: `mfsgen verify` it")
+    return slots
