@@ -307,7 +307,6 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
     its parquet, then its stats."""
     dataset, new_shard = part.dataset, part.shard_offset + shard
     rows = [_merged_row(row, part, merged) for row in dataset.index.take(list(positions)).to_pylist()]
-    json_member = member("json")
     with ShardWriter(merged.shard_tar(new_shard), merged.storage) as writer:
         for i, row in zip(positions, rows, strict=True):
             if row["tar"] is None:
@@ -316,8 +315,7 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
             # part's samples share (a merged part of other synthesis.views), whose locations the row keeps
             fields = (*dataset.fields, *(field for field in dataset.stored(i) if field not in dataset.fields))
             members = dataset.read_members(i, fields)
-            provenance = decode_member("json", members["json"]) | {"key": row["key"]}
-            members = {**members, "json": json_member.encode(provenance, EncodeOptions())}
+            members = {**members, "json": _rekeyed(part, int(i), members["json"], row["key"])}
             row |= index_stage.member_columns(writer.add(row["key"], members))
     if part.curation is not None:
         _merge_scores(part.curation, rows, part.offset, merged, new_shard)
@@ -334,6 +332,21 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
         inputs_sha256=identity["inputs_sha256"],
     )
     merged.storage.put_bytes(merged.shard_stats(new_shard), stats.to_json())
+
+
+def _rekeyed(part: Part, i: int, data: bytes, key: str) -> bytes:
+    """The json member ``data`` of the part's sample at position ``i``, recording its merged
+    ``key``; MergeError naming the sample for one that is no provenance of it (an edited member:
+    the merged key would hide whose it was)."""
+    own, root = part.dataset.key(i), part.layout.root
+    try:
+        provenance = decode_member("json", data)
+    except ValueError as error:  # not JSON, not an object, not UTF-8
+        raise MergeError(f"{root}: sample {own}'s json member does not decode ({error}): run `mfsgen verify {root}`") from None
+    if provenance.get("key", own) != own:
+        found = provenance.get("key")
+        raise MergeError(f"{root}: sample {own}'s json member is the provenance of sample {found!r}: run `mfsgen verify {root}`")
+    return member("json").encode(provenance | {"key": key}, EncodeOptions())
 
 
 def _merge_scores(

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Sequence
+import shutil
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from mfsgen.common.codecs import (
     encode_png,
 )
 from mfsgen.common.settings import to_dict
+from mfsgen.loaders.reader import open_dataset
 from mfsgen.shards.index import (
     STATUS_FAILED,
     STATUS_OK,
@@ -250,3 +252,22 @@ def write_pairs(
         shard_tables.append(path)
     merge(shard_tables, root / "index.parquet")
     return root
+
+
+def with_json_members(out: Path, dest: Path, change: Callable[[bytes], bytes]) -> None:
+    """A copy ``dest`` of output folder ``out`` whose samples of shard 0 have their json member's
+    bytes ``change``d, the index, shard 0's parquet and stats rewritten to match (an edited folder
+    handed over)."""
+    shutil.copytree(out, dest)
+    dataset, rows = open_dataset(dest, status=None), []
+    with ShardWriter(str(dest / "shards" / "000000.tar")) as writer:
+        for i, row in enumerate(dataset.index.to_pylist()):
+            if row["shard"] == 0 and row["tar"]:
+                members = dataset.read_members(i, dataset.stored(i))
+                row |= member_columns(writer.add(row["key"], {**members, "json": change(members["json"])}))
+            rows.append(row)
+    write_table(rows_to_table(rows), str(dest / "index.parquet"))
+    write_table(rows_to_table([row for row in rows if row["shard"] == 0]), str(dest / "shards" / "000000.parquet"))
+    stats = json.loads((dest / "shards" / "000000_stats.json").read_text())
+    stats["tar_bytes"] = (dest / "shards" / "000000.tar").stat().st_size
+    (dest / "shards" / "000000_stats.json").write_text(json.dumps(stats))

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import shutil
 
 import cv2
 import numpy as np
@@ -26,12 +25,10 @@ from mfsgen.loaders.torch import MfsDataset
 from mfsgen.runner import manifest as manifest_module
 from mfsgen.runner.merge import merge
 from mfsgen.runner.run import run
-from mfsgen.shards import index as index_stage
 from mfsgen.shards.verify import verify_output
-from mfsgen.shards.writer import ShardWriter
 from tests.helpers.manifests import folder_run
 from tests.helpers.photos import write_photos
-from tests.helpers.shards import build_output
+from tests.helpers.shards import build_output, with_json_members
 
 VIEWS = [-1.0, 0.5, 1.0, 2.0]
 BASELINES = [-1.0, 0.0, 0.5, 1.0, 2.0]
@@ -373,21 +370,6 @@ def test_a_merge_of_a_merged_folder_of_other_view_sets_keeps_every_samples_own_v
         assert {f: m for f, m in again.read_members(i, again.stored(i)).items() if f != "json"} == ours
 
 
-def with_provenance(out, dest, change):
-    """A copy of output ``out`` whose samples of shard 0 have their json member's provenance
-    ``change``d, the index rewritten to match (an edited folder handed over)."""
-    shutil.copytree(out, dest)
-    dataset, rows = open_dataset(dest, status=None), []
-    with ShardWriter(str(dest / "shards" / "000000.tar")) as writer:
-        for i, row in enumerate(dataset.index.to_pylist()):
-            if row["shard"] == 0 and row["tar"]:
-                members = dataset.read_members(i, dataset.stored(i))
-                members["json"] = json.dumps(change(json.loads(members["json"]))).encode()
-                row |= index_stage.member_columns(writer.add(row["key"], members))
-            rows.append(row)
-    index_stage.write_table(index_stage.rows_to_table(rows), str(dest / "index.parquet"))
-
-
 @pytest.mark.parametrize(
     "change, problem",
     [
@@ -399,7 +381,7 @@ def with_provenance(out, dest, change):
 def test_a_triplet_export_of_an_edited_provenance_is_one_error_naming_the_sample(out, tmp_path, change, problem):
     """The triplet's views come from each sample's provenance: one that records no views, or views
     the sample stores no members of, is an ExportError naming it (an AttributeError, a KeyError)."""
-    with_provenance(out, tmp_path / "edited", change)
+    with_json_members(out, tmp_path / "edited", lambda data: json.dumps(change(json.loads(data))).encode())
     with pytest.raises(ExportError, match=f"sample 000000000: its provenance {problem}"):
         export(tmp_path / "edited", tmp_path / "tri", Triplet(), progress=False)
 
