@@ -47,6 +47,7 @@ from mfsgen.loaders.reader import StereoDataset, open_dataset, output_folders
 from mfsgen.loaders.views import DEFAULT_PAIR, PAIR_FIELDS, pair_fields, pair_members, parse_pair
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.shards.members import SOURCE_BASELINE, VIEW_FIELDS
+from mfsgen.shards.records import first_gap
 from mfsgen.synthesis.views import stored_baseline
 
 RECORD = "mfsgen_export.json"
@@ -241,6 +242,17 @@ def _completed(pool: ProcessPoolExecutor, calls: Iterable[tuple[Any, ...]], ahea
     yield from (future.result() for future in as_completed(pending))
 
 
+def _samples(out_dir: str | Path, dataset: StereoDataset) -> list[tuple[str, int]]:
+    """(key, shard) of every sample, which its files are named by; ExportError for a row that
+    names no shard or lacks what every row a run writes has (`first_gap`), or a key twice."""
+    gap = first_gap(dataset.index.select(["key", "status", "dataset", "shard", "error"]).to_pylist())
+    if gap is not None:
+        raise ExportError(f"{out_dir}: {gap}: run `mfsgen verify {out_dir}`")
+    samples = [(dataset.key(i), int(shard)) for i, shard in enumerate(dataset.index["shard"].to_pylist())]
+    _check_unique_keys(out_dir, [key for key, _ in samples])
+    return samples
+
+
 def _check_unique_keys(out_dir: str | Path, keys: list[str]) -> None:
     """ExportError when two successful rows share a sample key (an edited index: mfsgen numbers
     every input once), whose files would overwrite each other in DEST, one sample lost unsaid."""
@@ -293,8 +305,7 @@ def export(
     if layout.reads(dataset.fields) and pair != DEFAULT_PAIR:
         raise UsageError(f"--pair does not apply to format {layout.name}, which chooses its own views")
     _check_views(dataset, layout, pair)
-    samples = [(dataset.key(i), int(shard)) for i, shard in enumerate(dataset.index["shard"].to_pylist())]
-    _check_unique_keys(out_dir, [key for key, _ in samples])
+    samples = _samples(out_dir, dataset)
     choices = ({} if pair == DEFAULT_PAIR else {"pair": list(pair)}) | layout.choices()
     index_sha256 = hashlib.sha256(dataset.storage.read_bytes(OutputLayout(dataset.root).index)).hexdigest()
     with _exclusive(dest):

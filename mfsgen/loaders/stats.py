@@ -103,6 +103,10 @@ def _column_summaries(ok: Sequence[Mapping[str, Any]], root: str) -> dict[str, A
     return columns
 
 
+# The index columns counted besides the statistics (`first_gap` checks each row has what a run writes).
+_ROW_COLUMNS = ("key", "status", "dataset", "shard", "error_code", "error", "disp_max")
+
+
 def compute_stats(
     out_dir: str | Path,
     *,
@@ -131,7 +135,7 @@ def compute_stats(
     # whose rows then count by their error text.
     index = read_parquet(path, store=store)
     # only the columns counted: rows of every column took 8 s and 5 GB for 600,000 samples
-    asked = {"key", "status", "dataset", "error_code", "error", "disp_max", *COLUMNS, *VIEW_STAT_COLUMNS, *_rule_columns(keep)}
+    asked = {*_ROW_COLUMNS, *COLUMNS, *VIEW_STAT_COLUMNS, *_rule_columns(keep)}
     rows = index.select([name for name in index.column_names if name in asked]).to_pylist()
     gap = first_gap(rows)
     if gap is not None:  # counted by dataset and reason below

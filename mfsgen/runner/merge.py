@@ -126,6 +126,9 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
     for folder in folders:
         layout = OutputLayout(folder, store)
         dataset = open_dataset(folder, status=None, storage_options=store.options(folder))
+        gap = first_gap(dataset.index.select(["key", "status", "dataset", "shard", "error"]).to_pylist())
+        if gap is not None:  # the merged summary counts rows by dataset and reason; shards number the rest
+            raise MergeError(f"{folder}: {gap}: run `mfsgen verify {folder}`")
         numbers = [int(shard) for shard in sorted(set(dataset.index["shard"].to_pylist()))]
         stats = [read_stats(layout, shard) for shard in numbers]
         named = {_run_of(entry) for entry in stats}
@@ -143,9 +146,6 @@ def _parts(folders: Sequence[str], store: Storage) -> list[Part]:
             if problems:
                 raise MergeError(f"{folder}: shard {shard}: {'; '.join(problems)}: run `mfsgen verify {folder}`")
         fingerprint, inputs_sha256 = runs.pop() if runs else ("", "")
-        gap = first_gap(dataset.index.select(["key", "status", "dataset", "error"]).to_pylist())
-        if gap is not None:  # the merged summary counts rows by dataset and reason
-            raise MergeError(f"{folder}: {gap}: run `mfsgen verify {folder}`")
         _check_depth_cache(folder, layout, dataset.index)
         curation = _curation_of(folder, layout, dataset.index)
         parts.append(Part(layout, dataset, offset, shard_offset, fingerprint, inputs_sha256, curation))

@@ -48,11 +48,13 @@ def row_counts(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def row_gap(row: Mapping[str, Any]) -> str | None:
-    """What an index row lacks that every row a run writes has (its dataset, a failed row's error),
+    """What an index row lacks that every row a run writes has (its dataset, its shard, a failed row's error),
     else None: `mfsgen verify` reports it as a bad_row; the commands that count rows by these
     columns (stats, merge) refuse the output."""
     if row.get("dataset") is None:
         return "the row names no dataset"
+    if row.get("shard") is None:  # every path and record of the sample is its shard's
+        return "the row names no shard"
     if row.get("status") != index_stage.STATUS_OK and row.get("error") is None:
         return "a failed row names no error"
     return None

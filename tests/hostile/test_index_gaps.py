@@ -1,7 +1,7 @@
 """Index rows edited to lack what every row a run writes has (a failed row's error, a row's
-dataset) are a bad_row of `mfsgen verify` and one error line of the commands that count rows by
-them (stats, merge), and a row of extra views among rows without is drawn by `mfsgen preview`:
-each was a traceback (AttributeError, TypeError, KeyError)."""
+dataset or shard) are a bad_row of `mfsgen verify` and one error line of the commands that count
+rows by them (stats, merge) or name files by them (export), and a row of extra views among rows
+without is drawn by `mfsgen preview`: each was a traceback (AttributeError, TypeError, KeyError)."""
 
 from __future__ import annotations
 
@@ -52,6 +52,23 @@ def test_merge_refuses_a_part_with_a_row_without_its_dataset(tmp_path):
     _edit_first_row(parts[0], dataset=None)
     with pytest.raises(MergeError, match="row 000000000: the row names no dataset"):
         merge(parts, tmp_path / "merged")
+
+
+@pytest.mark.parametrize("command", ["stats", "export", "merge"])
+def test_a_row_without_its_shard_is_a_bad_row_and_stops_stats_export_and_merge_in_one_line(out, tmp_path, command):
+    """A TypeError in export (int(None)) and merge (None < int) before."""
+    _edit_first_row(out, shard=None)
+    assert "the row names no shard" in _bad_rows(out)
+    other = tmp_path / "b" / "out"
+    if command == "merge":
+        run(manifest_module.validate(_raw(tmp_path / "b", other)), progress=False)
+    args = {
+        "stats": ["stats", str(out), "--no-pixels", "-o", str(tmp_path / "s.png")],
+        "export": ["export", str(out), str(tmp_path / "dest"), "--format", "kitti", "--no-progress"],
+        "merge": ["merge", str(out), str(other), "--out", str(tmp_path / "m"), "--no-progress"],
+    }[command]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 1 and "row 000000000: the row names no shard: run `mfsgen verify" in result.stderr, result.output
 
 
 def test_preview_draws_a_row_with_extra_views_among_rows_without(out, tmp_path):
