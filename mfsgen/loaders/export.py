@@ -118,7 +118,7 @@ def _export_samples(
             # every member: a format's derived files may use one it has no slot for (occ.png)
             views = dataset.views(i)
             # the sample's own view members: merged runs of other synthesis.views store them in other slots
-            members = dataset.read_members(i, fmt.reads(dataset.stored(i)) or pair_fields(views, pair) or _fields(dataset))
+            members = dataset.read_members(i, fmt.reads(dataset.own_fields(i)) or pair_fields(views, pair) or _fields(dataset))
             written = fmt.sample_files(dataset.key(i), int(shards[i]), pair_members(members, views, pair))
             write_files(Path(dest), written, writers)
             files = digests(written.files)

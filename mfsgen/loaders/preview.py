@@ -171,10 +171,10 @@ def write_preview(
     try:
         # each with the members it stores: a sample's extra views may be its own (folders of
         # several pipelines read as one), not among the fields every sample has
-        samples = [dataset.read(int(i), dataset.stored(int(i))) for i in sorted(chosen)]
+        samples = [dataset.read(int(i), dataset.own_fields(int(i))) for i in sorted(chosen)]
+        views = [extra_views(dataset, int(i), sample) for i, sample in zip(sorted(chosen), samples, strict=True)]
     except (OSError, ValueError) as error:  # SampleReadError names the sample, member and tar
         raise ValueError(f"{error} (`mfsgen verify {out_dir}` checks every sample)") from error
     labels = [row_label(dataset.row(int(i))) for i in sorted(chosen)]
-    views = [extra_views(dataset, int(i), sample) for i, sample in zip(sorted(chosen), samples, strict=True)]
     atomic_write_bytes(output, encode_png(contact_sheet(samples, labels=labels, views=views), 6, "opencv"))
     return count

@@ -469,8 +469,13 @@ class StereoDataset:
     def views(self, i: int) -> tuple[ViewFields, ...]:
         """Where each view of sample i is stored, in ascending baseline order: the source (0), the
         right view (1) and the extra views of ``synthesis.views`` (`ViewFields`)."""
-        baselines = self._view_baselines[self._position(i)]
-        extra = {slot: float(b) for slot, b in zip(VIEW_MEMBERS, baselines, strict=True) if np.isfinite(b)}
+        i = self._position(i)
+        extra = {slot: float(b) for slot, b in zip(VIEW_MEMBERS, self._view_baselines[i], strict=True) if np.isfinite(b)}
+        lacking = [slot for slot in extra if VIEW_MEMBERS[slot][0].field not in self.stored(i)]
+        if lacking:  # an edited row: every reader of the view would fail on a member it has no location of
+            image = VIEW_MEMBERS[lacking[0]][0].field
+            problem = f"its index row records view {lacking[0]}'s baseline {extra[lacking[0]]} but no location of it"
+            raise SampleReadError(self._keys[i], image, self._tars[i], None, problem)
         # the sample's own members: read as one with a one-view folder, a many-view sample keeps
         # its right view's disparity (disp_right.exr), which `fields` (those every sample has) lacks
         return sample_view_fields(extra, self.stored(i))
@@ -489,6 +494,12 @@ class StereoDataset:
             views, positions = self.views(int(first)), np.flatnonzero(inverse.ravel() == n)
             layouts[views] = np.union1d(layouts[views], positions) if views in layouts else positions
         return layouts
+
+    def own_fields(self, i: int) -> tuple[str, ...]:
+        """The members sample i is read with where each sample gives its own: `fields` (every
+        sample's, whose lack is a read error naming it) and the others it stores (`stored`: folders
+        of several pipelines read as one, merged runs of other ``synthesis.views``)."""
+        return (*self.fields, *(field for field in self.stored(i) if field not in self.fields))
 
     def stored(self, i: int) -> tuple[str, ...]:
         """The members sample i stores, in `mfsgen.shards.members.all_members` order: `fields` and

@@ -313,8 +313,7 @@ def _merge_shard(part: Part, shard: int, positions: Sequence[int], merged: Outpu
                 continue
             # every member the sample stores, each checked against its SHA-256: not only those all the
             # part's samples share (a merged part of other synthesis.views), whose locations the row keeps
-            fields = (*dataset.fields, *(field for field in dataset.stored(i) if field not in dataset.fields))
-            members = dataset.read_members(i, fields)
+            members = dataset.read_members(i, dataset.own_fields(i))
             members = {**members, "json": _rekeyed(part, int(i), members["json"], row["key"])}
             row |= index_stage.member_columns(writer.add(row["key"], members))
     if part.curation is not None:

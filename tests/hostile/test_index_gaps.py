@@ -1,7 +1,8 @@
 """Index rows edited to lack what every row a run writes has (a failed row's error, a row's
 dataset or shard) are a bad_row of `mfsgen verify` and one error line of the commands that count
-rows by them (stats, merge) or name files by them (export), and a row of extra views among rows
-without is drawn by `mfsgen preview`: each was a traceback (AttributeError, TypeError, KeyError)."""
+rows by them (stats, merge) or name files by them (export), a row of extra views among rows
+without is drawn by `mfsgen preview`, and a row recording a view or member it locates no bytes of
+is one line naming it: each was a traceback (AttributeError, TypeError, KeyError)."""
 
 from __future__ import annotations
 
@@ -79,3 +80,25 @@ def test_preview_draws_a_row_with_extra_views_among_rows_without(out, tmp_path):
     _edit_first_row(out, view1_baseline=2.0)
     result = CliRunner().invoke(main, ["preview", str(out), "-o", str(tmp_path / "p.png"), "--count", "3"])
     assert result.exit_code == 0, result.output
+
+
+@pytest.mark.parametrize("command", ["preview", "export"])
+def test_a_view_baseline_without_its_member_is_one_line_naming_the_sample(out, tmp_path, command):
+    """A view slot whose baseline a row records but whose members it locates none of (a KeyError
+    'view5' in preview; export wrote the other views)."""
+    _edit_first_row(out, view5_baseline=3.0)
+    args = {
+        "preview": ["preview", str(out), "-o", str(tmp_path / "p.png"), "--count", "3"],
+        "export": ["export", str(out), str(tmp_path / "dest"), "--format", "kitti", "--no-progress"],
+    }[command]
+    result = CliRunner().invoke(main, args)
+    expected = "sample 000000000: member 000000000.view5.png in shards/000000.tar: its index row records view 5's baseline"
+    assert result.exit_code == 1 and expected in result.stderr, result.output
+
+
+def test_preview_of_a_row_without_a_standard_members_location_is_one_line_naming_it(out, tmp_path):
+    """A KeyError 'covered' before: the sample was read with the members it locates only."""
+    _edit_first_row(out, mask_offset=None)
+    result = CliRunner().invoke(main, ["preview", str(out), "-o", str(tmp_path / "p.png"), "--count", "3"])
+    assert result.exit_code == 1 and "member 000000000.mask.png in" in result.stderr, result.output
+    assert "no location in its index row" in result.stderr
