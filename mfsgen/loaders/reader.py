@@ -34,6 +34,7 @@ from mfsgen.common import storage
 from mfsgen.common.codecs import decode_confidence, decode_exr, decode_exr_sized, decode_mask
 from mfsgen.common.confined import linked_part
 from mfsgen.common.storage import DEFAULT, Storage
+from mfsgen.depth.cache import cache_bound
 from mfsgen.shards.index import ROWS_DIGEST_KEY, STATUS_FAILED, STATUS_OK, digest_problem, read_table
 from mfsgen.shards.layout import OutputLayout, UnsafePathError, check_depth_cache_entry, sample_key
 from mfsgen.shards.members import (
@@ -532,9 +533,9 @@ class StereoDataset:
         if not self.storage.is_file(path):
             raise FileNotFoundError(f"depth cache of sample {self._keys[i]} is missing: {path}")
         shape = (int(self._shapes[i][0]), int(self._shapes[i][1]))
-        try:
-            return decode_exr_sized(self.storage.read_bytes(path), shape)
-        except ValueError as error:
+        try:  # read at most a float32 map of the row's size: a sparse file of gigabytes costs no more
+            return decode_exr_sized(self.storage.read_bytes(path, cache_bound(*shape)), shape)
+        except ValueError as error:  # FileTooLargeError too
             raise ValueError(f"depth cache {path} of sample {self._keys[i]}: {error}") from None
 
     def _depth_cache_folders(self, folder: str) -> tuple[str | None, ...]:

@@ -178,6 +178,17 @@ def test_merge_copies_no_depth_cache_entry_larger_than_its_rows_map(tmp_path):
     assert not (tmp_path / "merged" / entry).exists()
 
 
+def test_the_reader_reads_no_more_of_a_depth_cache_entry_than_a_map_of_its_rows_size(tmp_path):
+    """The online loader's depth(i) read a sparse file of 600 MiB under an entry's name whole (a
+    MemoryError for one larger than the machine's memory)."""
+    out = _cached_parts(tmp_path)[0]
+    entry = pq.read_table(out / "index.parquet")["depth_cache"][0].as_py()
+    with open(out / entry, "r+b") as handle:
+        handle.truncate(600 * 2**20)
+    with pytest.raises(ValueError, match=re.escape(f"depth cache {out / entry} of sample 000000000: ") + ".* holds more than "):
+        open_dataset(out).depth(0)
+
+
 def test_merge_refuses_a_part_whose_index_holds_other_rows_than_its_shards(tmp_path):
     """verify of the part says bad_shard_record; a merge wrote the edited rows into the merged
     shards' parquets, whose verify then passed."""
