@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from mfsgen.common import storage
-from mfsgen.common.codecs import decode_exr_with_header, encode_exr
+from mfsgen.common.codecs import decode_exr_with_header, encode_exr, stated_sizes
 from mfsgen.common.storage import DEFAULT, Storage
 
 CACHE_VERSION = "mfsgen-depth-cache-1"
@@ -36,7 +36,8 @@ _CACHE_OVERHEAD_BOUND = 1 << 20
 
 def cache_bound(height: int, width: int) -> int:
     """The most bytes a cached map of an H x W sample holds (uncompressed float32, the largest a
-    run writes): what `mfsgen merge` copies of a part's entry at most."""
+    run writes; an inpainting cache's RGB view, a PNG, holds fewer): what `mfsgen merge` copies of
+    a part's entry at most, and what a run or a reader reads of one."""
     return 4 * height * width + _CACHE_OVERHEAD_BOUND
 
 
@@ -61,17 +62,39 @@ def cache_path(cache_dir: str | os.PathLike[str], key: str, suffix: str = ".exr"
     return storage.join(cache_dir, key[:2], f"{key}{suffix}")
 
 
-def load_cached(path: str | os.PathLike[str], store: Storage = DEFAULT) -> np.ndarray | None:
-    """The cached (H, W) float32 map, or None when absent or unreadable (then it is recomputed)."""
-    cached = load_cached_with_focal(path, store)
+def read_entry(path: str | os.PathLike[str], shape: tuple[int, int] | None, store: Storage = DEFAULT) -> bytes | None:
+    """The bytes of cache entry ``path``; None when absent or unreadable, or, for an (H, W)
+    ``shape`` map or image, when it holds more bytes than one (`cache_bound`: a sparse file of
+    gigabytes under an entry's name is not read whole) or its header states another size (a small
+    file may state 16384 x 16384): a cache shared by runs, or an output folder handed over, is
+    anyone's files."""
+    try:
+        data = store.read_bytes(path, None if shape is None else cache_bound(*shape))
+    except (OSError, ValueError):  # FileTooLargeError too
+        return None
+    return data if shape is None or all(size == shape for size in stated_sizes(data)[1]) else None
+
+
+def load_cached(
+    path: str | os.PathLike[str], store: Storage = DEFAULT, shape: tuple[int, int] | None = None
+) -> np.ndarray | None:
+    """The cached (H, W) float32 map (of ``shape``: `read_entry`), or None when absent or
+    unreadable (then it is recomputed)."""
+    cached = load_cached_with_focal(path, store, shape)
     return None if cached is None else cached[0]
 
 
-def load_cached_with_focal(path: str | os.PathLike[str], store: Storage = DEFAULT) -> tuple[np.ndarray, float | None] | None:
-    """(map, focal length in image pixels or None) from the cache; None when absent or unreadable."""
+def load_cached_with_focal(
+    path: str | os.PathLike[str], store: Storage = DEFAULT, shape: tuple[int, int] | None = None
+) -> tuple[np.ndarray, float | None] | None:
+    """(map, focal length in image pixels or None) from the cache (of ``shape``: `read_entry`);
+    None when absent or unreadable."""
+    data = read_entry(path, shape, store)
+    if data is None:
+        return None
     try:
-        depth, header = decode_exr_with_header(store.read_bytes(path))
-    except (OSError, ValueError):
+        depth, header = decode_exr_with_header(data)
+    except ValueError:
         return None
     focal = header.get(FOCAL_ATTRIBUTE)
     return depth, None if focal is None else float(focal)

@@ -137,12 +137,12 @@ class DepthModel(OnnxNetwork[BoundSpec]):
         results: list[DepthPrediction | None] = []
         paths = list(paths) if paths is not None else [self.cache_file(image, cache_dir) for image in images]
         for image, path in zip(images, paths, strict=True):
-            cached = load_cached_with_focal(path, self.storage)
+            cached = load_cached_with_focal(path, self.storage, image.shape[:2])
             if cached is None or cached[0].shape != image.shape[:2]:
                 results.append(None)
                 continue
             depth, focal = cached
-            confidence = load_cached(confidence_path(path), self.storage) if self.flip_consistency else None
+            confidence = load_cached(confidence_path(path), self.storage, depth.shape) if self.flip_consistency else None
             if self.flip_consistency and (confidence is None or confidence.shape != depth.shape):
                 results.append(None)
                 continue

@@ -30,7 +30,7 @@ from mfsgen.common.settings import setting, to_dict
 from mfsgen.common.steps import StepResources
 from mfsgen.common.storage import DEFAULT, Storage
 from mfsgen.depth import zoo
-from mfsgen.depth.cache import cache_key, cache_path
+from mfsgen.depth.cache import cache_key, cache_path, read_entry
 from mfsgen.onnx.network import OnnxNetwork
 from mfsgen.onnx.runtime import create_session, provider_order
 from mfsgen.onnx.sizes import InpaintSize, canvas_size, interpolation
@@ -237,10 +237,13 @@ class InpaintModel(OnnxNetwork[BoundInpaintSpec]):
                 continue
             key = cache_key(CACHE_VERSION, self.sha256, self.bound.spec.to_dict(), image, np.packbits(hole).tobytes())
             path = paths[i] = cache_path(self.cache_dir, key, ".png")
+            data = read_entry(path, image.shape[:2], self.storage)
             try:
-                cached = decode_rgb(self.storage.read_bytes(path))
-            except (OSError, ValueError):
-                continue  # absent or unreadable: inferred again and rewritten
+                cached = None if data is None else decode_rgb(data)
+            except ValueError:
+                cached = None
+            if cached is None:
+                continue  # absent, unreadable or not a view of the image's size: inferred again and rewritten
             results[i] = cached if cached.shape == image.shape else None
         return paths
 

@@ -17,10 +17,10 @@ import onnx
 import pytest
 import yaml
 
-from mfsgen.common.codecs import decode_pfm, encode_exr
+from mfsgen.common.codecs import decode_pfm, encode_exr, encode_png
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
 from mfsgen.depth import zoo
-from mfsgen.depth.cache import cache_path, load_cached, store_cached
+from mfsgen.depth.cache import cache_path, load_cached, read_entry, store_cached
 from mfsgen.depth.inspect import inspect_model, spec_yaml
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model
 from mfsgen.depth.precomputed import (
@@ -428,6 +428,22 @@ def test_cache_skips_inference_and_depends_on_spec(models, tmp_path: Path) -> No
         assert a.inference_size == b.inference_size and a.cache_path == b.cache_path
     other = load(models["da_dynamic"], DA_SPEC | {"normalisation": "half"}, **on)
     assert other.predict(images[:1])[0].cache_path != first[0].cache_path
+
+
+def test_a_cache_entry_is_read_only_as_far_as_a_map_of_its_images_size(tmp_path: Path) -> None:
+    """A run read a shared cache's (or a handed-over folder's) entry whole and decoded what its
+    header stated: a sparse file of gigabytes, a small map stating another size, each recomputed now."""
+    path = tmp_path / "ab" / f"ab{'0' * 62}.exr"
+    values = np.linspace(-1, 3, 20, dtype=np.float32).reshape(4, 5)
+    store_cached(path, values)
+    np.testing.assert_array_equal(load_cached(path, shape=(4, 5)), values)
+    assert load_cached(path, shape=(5, 4)) is None  # its header states 4 x 5
+    with open(path, "r+b") as handle:
+        handle.truncate(600 * 2**20)  # sparse: no disk, but read whole it took 600 MiB
+    assert read_entry(path, (4, 5)) is None and load_cached(path, shape=(4, 5)) is None
+    png = tmp_path / "view.png"
+    png.write_bytes(encode_png(np.zeros((4, 5, 3), np.uint8)))
+    assert read_entry(png, (4, 5)) == png.read_bytes() and read_entry(png, (40, 50)) is None
 
 
 def test_cache_files(tmp_path: Path) -> None:
