@@ -18,6 +18,7 @@ import pyarrow as pa
 
 from mfsgen.common.steps import Sample
 from mfsgen.shards.index import CONFIDENCE_COLUMNS, SCHEMA, SCHEMA_NAMES, STATUS_FAILED, STATUS_OK
+from mfsgen.shards.members import VIEW_STAT_COLUMNS
 
 # Index columns a json does not hold: `from_provenance` takes them from the row it is checked against.
 _ROW_ONLY = ("index", "depth_cache", "confidence")
@@ -186,6 +187,9 @@ def row_mismatches(row: Mapping[str, Any], provenance: Mapping[str, Any]) -> lis
         expected = record.index_row(row["shard"], row["tar"], lambda path: path)
     except (KeyError, TypeError, ValueError, AttributeError) as error:
         return [f"its provenance is not in mfsgen's form ({type(error).__name__}: {error})"]
+    # a view the provenance does not record has no statistics: a row's baseline there is a view the
+    # readers would look for
+    expected |= {name: None for name in VIEW_STAT_COLUMNS if name not in expected and name in row}
     return [
         f"{name} is {row[name]!r}, its provenance records {value!r}"
         for name, value in expected.items()

@@ -102,3 +102,13 @@ def test_preview_of_a_row_without_a_standard_members_location_is_one_line_naming
     result = CliRunner().invoke(main, ["preview", str(out), "-o", str(tmp_path / "p.png"), "--count", "3"])
     assert result.exit_code == 1 and "member 000000000.mask.png in" in result.stderr, result.output
     assert "no location in its index row" in result.stderr
+
+
+def test_a_row_recording_a_view_its_provenance_does_not_is_a_bad_row(tmp_path):
+    """verify compared only the view columns the provenance records: a row's baseline of another
+    view passed it (no problems), and readers looked for that view."""
+    run(manifest_module.validate(_raw(tmp_path / "a", tmp_path / "a" / "out")), progress=False)
+    _edit_first_row(tmp_path / "a" / "out", view1_baseline=3.0)
+    assert _bad_rows(tmp_path / "a" / "out") == [
+        "the index row disagrees with 000000000.json: view1_baseline is 3.0, its provenance records None"
+    ]
