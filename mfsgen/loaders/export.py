@@ -136,8 +136,8 @@ def _check_record(dest: Path, fmt: str, index_sha256: str, choices: Mapping[str,
     path = dest / RECORD
     if path.is_file():
         try:
-            record = load_json(path.read_text())
-        except ValueError as error:
+            record = load_json(storage.DEFAULT.read_text(path))  # a record's size at most: a sparse file is not read whole
+        except ValueError as error:  # FileTooLargeError and UnicodeDecodeError too
             record = error
         if not isinstance(record, dict):
             raise ExportError(f"{path} is not an export record mfsgen writes ({record}): remove {dest} or choose another DEST")

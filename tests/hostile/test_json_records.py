@@ -67,3 +67,15 @@ def test_export_names_a_record_in_dest_it_did_not_write(tmp_path, out, content):
     result = _cli("export", str(out), "--format", "kitti", str(dest), "--no-progress")
     assert result.exit_code == 1, result.output
     assert f"{dest / 'mfsgen_export.json'} is not an export record mfsgen writes" in result.stderr
+
+
+def test_export_reads_no_more_of_a_record_in_dest_than_a_record_holds(tmp_path, out):
+    """A sparse file at the record's name was read whole (of 40 GiB: a MemoryError traceback)."""
+    dest = tmp_path / "dest"
+    dest.mkdir()
+    with open(dest / "mfsgen_export.json", "wb") as handle:
+        handle.truncate(300 * 2**20)
+    result = _cli("export", str(out), "--format", "kitti", str(dest), "--no-progress")
+    assert result.exit_code == 1, result.output
+    assert f"{dest / 'mfsgen_export.json'} is not an export record mfsgen writes" in result.stderr
+    assert "holds more than 268435456 bytes" in result.stderr
