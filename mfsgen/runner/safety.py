@@ -225,10 +225,17 @@ def remove_if_only_lock(layout: OutputLayout) -> None:
 
 
 def check_links(layout: OutputLayout) -> None:
-    """Raise UnsafeOutputError when `link_problems` finds any."""
+    """Raise UnsafeOutputError when `link_problems` finds any, or when a folder holds the name of
+    a record a run, a curation or a merge writes (index.parquet, summary.json, the card,
+    shards/wids.json: replaced by a rename, which a folder refuses, once every shard is done): the
+    command would fail there only after all its work."""
     found = link_problems(layout)
     if found:
         raise UnsafeOutputError(found[0])
+    records = (layout.index, layout.inputs, layout.summary, layout.resolved_manifest, layout.run_marker)
+    for path in (*records, layout.card, layout.shard_list) if layout.is_local else ():
+        if storage.local_path(path).is_dir():  # no link: link_problems refused those
+            raise UnsafeOutputError(f"{path} is a folder: mfsgen writes it as a file of its own; remove it")
 
 
 def check_shared_cache(cache_dir: str, purpose: str, out: str) -> None:

@@ -215,6 +215,19 @@ def test_verify_reports_a_file_at_shards_in_one_line(tmp_path, finished):
     assert "shards is a file, not the folder mfsgen writes there" in result.stdout
 
 
+@pytest.mark.parametrize("name", ["summary.json", "index.parquet", "README.md", "shards/wids.json"])
+def test_a_folder_at_a_record_a_run_writes_last_is_refused_before_any_shard(tmp_path, finished, name):
+    """A run made every shard again, then stopped at the name with a bare 'Is a directory'."""
+    out = Path(shutil.copytree(finished, tmp_path / "out"))
+    for marker in (out / "shards").glob("*_stats.json"):
+        marker.unlink()  # every shard to make again
+    (out / name).unlink()
+    (out / name).mkdir()
+    with pytest.raises(RunError, match=f"{out / name} is a folder: mfsgen writes it as a file of its own; remove it"):
+        run(_manifest(finished.parent, out), progress=False)  # the finished run's manifest: it resumes
+    assert not list((out / "shards").glob("*_stats.json"))
+
+
 def test_verify_reports_a_fifo_at_a_name_curate_writes(tmp_path, finished):
     out = Path(shutil.copytree(finished, tmp_path / "out"))
     (out / "curate" / "round5").mkdir(parents=True)
