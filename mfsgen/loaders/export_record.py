@@ -19,14 +19,18 @@ import json
 import os
 import stat
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import BinaryIO
 
 from mfsgen.common.atomic import atomic_write_bytes, open_in_place
 from mfsgen.common.confined import NotAFileError, open_regular, sha256_file
 from mfsgen.common.jsonio import load_json
 
 WRITTEN = "mfsgen_export.files.jsonl"
+# The most bytes of one line of the record read: a task's line names a few files of each of its
+# samples (`mfsgen.loaders.export.CHUNK`), some hundred bytes each.
+LINE_LIMIT = 16 << 20
 
 Digests = dict[str, tuple[int, str]]  # (size, SHA-256) by path relative to DEST ('/'-separated)
 Recorded = Mapping[str, set[tuple[int, str]]]
@@ -56,15 +60,26 @@ def _lines(dest: Path) -> list[Digests]:
     path = dest / WRITTEN
     if not os.path.lexists(path) or path.is_symlink():  # a link: the export refused it already
         return []
-    with open_regular(path) as handle:
-        text = handle.read()
     found = []
-    for line in text.splitlines():
-        try:
-            found.append({str(name): (int(size), str(digest)) for name, (size, digest) in load_json(line).items()})
-        except (ValueError, TypeError, AttributeError):
-            continue
+    with open_regular(path) as handle:
+        for line in _bounded_lines(handle):
+            try:
+                found.append({str(name): (int(size), str(digest)) for name, (size, digest) in load_json(line).items()})
+            except (ValueError, TypeError, AttributeError):
+                continue
     return found
+
+
+def _bounded_lines(handle: BinaryIO) -> Iterator[bytes]:
+    """The lines of ``handle``, each read no further than `LINE_LIMIT` bytes: a longer one (no
+    task writes one: a sparse file of gigabytes without a line end was read whole) is passed over
+    in chunks of that size, as a line that does not read."""
+    while line := handle.readline(LINE_LIMIT):
+        if line.endswith(b"\n") or len(line) < LINE_LIMIT:
+            yield line
+            continue
+        while (rest := handle.readline(LINE_LIMIT)) and not rest.endswith(b"\n"):
+            pass
 
 
 def read_written(dest: Path) -> Recorded:

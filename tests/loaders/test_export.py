@@ -6,6 +6,7 @@ import errno
 import json
 import os
 import signal
+import tracemalloc
 from pathlib import Path
 
 import cv2
@@ -192,6 +193,24 @@ def test_resume_rewrites_only_incomplete_samples(built, tmp_path):
     assert lost.read_bytes() == first[lost]
     assert (dest / "training/image_2/000000004_10.png").stat().st_ino == kept
     assert json.loads((dest / "mfsgen_export.json").read_text())["complete"] is True
+
+
+def test_resume_reads_a_line_of_the_record_no_further_than_a_task_writes(built, tmp_path):
+    """A record line of 300 MiB without a line end (a sparse file's zeros) after the real ones was
+    read whole: it is passed over in bounded chunks, and the lines before it still count."""
+    dest = tmp_path / "kitti"
+    export(built.root, dest, "kitti", progress=False)
+    with open(dest / "mfsgen_export.files.jsonl", "r+b") as handle:
+        handle.seek(0, os.SEEK_END)
+        handle.truncate(handle.tell() + 300 * 2**20)
+    tracemalloc.start()
+    try:
+        again = export(built.root, dest, "kitti", progress=False)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert again["written"] == 0 and again["skipped"] == 4
+    assert peak < 100 * 2**20, peak
 
 
 def test_resume_removes_what_a_killed_export_was_writing(built, tmp_path):
