@@ -202,12 +202,13 @@ def _write_samples(
     dataset: StereoDataset, dest: Path, fmt: ExportFormat, todo: list[int], jobs: int, bar: Any, pair: tuple[float, float]
 ) -> tuple[int, int]:
     """Write the samples at positions `todo`, in tasks of at most `CHUNK` (fewer so that every
-    worker gets one); returns (written, invalid pixels)."""
+    worker gets one), on no more workers than tasks; returns (written, invalid pixels)."""
     size = max(1, min(CHUNK, -(-len(todo) // jobs)))
     tasks = (dataset.subset(todo[start : start + size]) for start in range(0, len(todo), size))
     calls = ((task, str(dest), fmt, pair) for task in tasks)
     written = invalid = 0
-    with _results(calls, jobs) as results:
+    # `--jobs 100000` started that many processes for 4 samples (the command hung)
+    with _results(calls, max(1, min(jobs, -(-len(todo) // size)))) as results:
         for count, bad, files in results:
             append_written(dest, files)  # once the task's files are all written: a task cut short is redone
             written, invalid = written + count, invalid + bad

@@ -16,6 +16,7 @@ from click.testing import CliRunner
 
 from mfsgen.cli import main
 from mfsgen.common.codecs import encode_exr, encode_png
+from mfsgen.loaders import export as export_module
 from mfsgen.loaders.export import ExportError, export
 from mfsgen.loaders.export_record import WRITTEN
 from mfsgen.loaders.exports.base import right_disparity
@@ -211,6 +212,15 @@ def test_resume_reads_a_line_of_the_record_no_further_than_a_task_writes(built, 
         tracemalloc.stop()
     assert again["written"] == 0 and again["skipped"] == 4
     assert peak < 100 * 2**20, peak
+
+
+def test_an_export_starts_no_more_workers_than_it_has_tasks(built, tmp_path, monkeypatch):
+    """--jobs 100000 started that many processes for four samples (the command hung)."""
+    started = []
+    real = export_module.start_pool
+    monkeypatch.setattr(export_module, "start_pool", lambda jobs, *args: started.append(jobs) or real(jobs, *args))
+    assert export(built.root, tmp_path / "kitti", "kitti", jobs=16, progress=False)["written"] == 4
+    assert started == [4]
 
 
 def test_resume_removes_what_a_killed_export_was_writing(built, tmp_path):
