@@ -519,6 +519,8 @@ def execute(run_plan: RunPlan, prepared: Prepared, bar: Bar) -> Iterator[ShardSt
     completed = False
     try:
         if prepared.tasks:  # before any service works on the shards' images
+            # a worker per task at most: --n-jobs 100000 for 6 shards started that many processes
+            executor.jobs = min(executor.jobs, len(prepared.tasks))
             check_workers(executor, prepared.context, prepared.resources.inputs)
         handles: dict[str, ServiceHandle] = {}
         tasks: Iterable[ShardTask] = prepared.tasks
