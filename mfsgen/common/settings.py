@@ -164,6 +164,8 @@ def describe(error: jsonschema.ValidationError) -> str:
         extra = sorted(set(error.instance) - set(known))
         allowed = ", ".join(sorted(known))
         return f"unknown key {', '.join(map(repr, extra))} (allowed: {allowed}){did_you_mean(extra[0], known)}"
+    if reading := _yaml_reading(error):
+        return f"{error.message}; {reading}"
     if error.validator == "pattern" and "pattern_text" in error.schema:  # a schema's own words for its regex
         return f"{error.instance!r}: {error.schema['pattern_text']}"
     if error.validator == "enum":
@@ -183,6 +185,29 @@ def describe(error: jsonschema.ValidationError) -> str:
         if close:
             return f"{error.message}; {close[0]!r} is there: write `{missing}`"
     return str(error.message)
+
+
+def _yaml_reading(error: jsonschema.ValidationError) -> str:
+    """How to write a value that YAML read as another type than the one written, else "". PyYAML
+    reads YAML 1.1: an unquoted yes/no/on/off is a boolean (``fill: no``), and a number with an
+    exponent is text unless it has a decimal point and a signed exponent (``1e-3``, ``2.5e7``;
+    ``1.0e-3`` is a number), which the schema's own words ("False is not one of ...", "'1e-3' is
+    not of type 'number'") leave unexplained."""
+    value, wanted = error.instance, error.validator_value if error.validator == "type" else None
+    if isinstance(value, bool) and (error.validator == "enum" or wanted == "string"):
+        return f"YAML reads an unquoted yes, no, on, off, true or false as {str(value).lower()}: quote a text ('no')"
+    if not isinstance(value, str) or wanted not in ("number", "integer"):
+        return ""
+    try:
+        number = float(value)
+    except ValueError:
+        return ""
+    if not math.isfinite(number):
+        return ""
+    written = repr(int(number)) if wanted == "integer" and number.is_integer() else repr(number)
+    if "e" in value.lower():
+        return f"YAML reads an exponent as text unless written 1.0e-3 (a decimal point, a sign): write {written}"
+    return f"a number in quotes is text: write {written} without them"
 
 
 def _not_a_list(error: jsonschema.ValidationError) -> str:

@@ -94,3 +94,21 @@ def test_a_missing_key_is_told_the_close_key_of_its_own_name_not_of_another_miss
         "'inputs' is a required property; 'input' is there: write `inputs`",
         "'name' is a required property",
     ]
+
+
+def test_values_yaml_reads_as_another_type_say_how_to_write_them():
+    # PyYAML reads YAML 1.1: `no` is false, and `1e-3` (no decimal point, no exponent sign) is text
+    for values, message in [
+        ({"mode": False}, "ex.mode: False is not one of ['a', 'b']; YAML reads an unquoted yes, no, on, off"),
+        ({"inner": {"path": False}}, "ex.inner.path: False is not of type 'string'; YAML reads an unquoted"),
+        ({"inner": {"path": "p", "scale": "1e-3"}}, "ex.inner.scale: '1e-3' is not of type 'number'; YAML reads an exp"),
+        ({"level": "2e0"}, "ex.level: '2e0' is not of type 'integer'; YAML reads an exponent as text unless written 1.0e-3"),
+        ({"level": "3"}, "ex.level: '3' is not of type 'integer'; a number in quotes is text: write 3 without them"),
+    ]:
+        with pytest.raises(SettingsError) as error:
+            build(Example, values, "ex")
+        assert str(error.value).startswith(message), str(error.value)
+    with pytest.raises(SettingsError, match=r"\(a decimal point, a sign\): write 2$"):  # the integer, as it is meant
+        build(Example, {"level": "2e0"}, "ex")
+    with pytest.raises(SettingsError, match=r"'big' is not of type 'number'$"):  # text that is no number: no hint
+        build(Example, {"inner": {"path": "p", "scale": "big"}}, "ex")
