@@ -426,13 +426,13 @@ class StereoDataset:
         stored_only: leave out those of `fields` that the sample does not store (else an error)."""
         i = self._position(i)
         with self._readers() as reader_of:
-            return self._decode(reader_of(i), i, self.fields if fields is None else fields, stored_only)
+            return self._decode(reader_of(i), i, self._asked(fields), stored_only)
 
     def read_members(self, i: int, fields: Sequence[str] | None = None) -> dict[str, bytes]:
         """Sample i's raw member bytes by field: one seek and one read each (verified if asked)."""
         i = self._position(i)
         with self._readers() as reader_of:
-            fields = self.fields if fields is None else fields
+            fields = self._asked(fields)
             return reader_of(i).read_members(self._row(i, fields), fields)
 
     def iter_samples(
@@ -450,7 +450,7 @@ class StereoDataset:
     ) -> Iterator[tuple[int, dict[str, Any]]]:
         """`iter_samples` yielding (position in this dataset, sample): with ``on_error="skip"``
         the positions left out cannot be told from the samples' order alone."""
-        fields = self.fields if fields is None else fields
+        fields = self._asked(fields)
         with self._readers(sequential=True) as reader_of:
             for i in positions:
                 i = self._position(int(i))
@@ -576,12 +576,19 @@ class StereoDataset:
 
             yield reader_of
 
+    def _asked(self, fields: Sequence[str] | None) -> Sequence[str]:
+        """The member fields a read names (None: all of `fields`); one name alone is refused, as
+        a text is a sequence of letters and would be read as fields 'd', 'i', ..."""
+        if isinstance(fields, str):
+            raise TypeError(f"fields: {fields!r} is one field name; pass a tuple of them: ({fields!r},)")
+        return self.fields if fields is None else fields
+
     def _row(self, i: int, fields: Sequence[str]) -> dict[str, Any]:
         """What the member reader needs of sample i's index row to read its members ``fields``; its
         key is the one in its folder (its tar's member names, its provenance's)."""
         unknown = [field for field in fields if field not in self._locations]
         if unknown:
-            raise ValueError(f"unknown member field {unknown[0]!r}; {self.root} has {list(self._locations)}")
+            raise ValueError(f"unknown member field {unknown[0]!r}; {self.root} has {list(self.stored_fields)}")
         tar, (height, width) = self._tars[i], (int(v) for v in self._shapes[i])
         row: dict[str, Any] = {"key": self._own_keys[i], "tar": tar, "height": height, "width": width}
         row["error"] = None if tar else self.index["error"][i].as_py()

@@ -319,6 +319,8 @@ def _left_of_pair(arrays: Sequence[np.ndarray | None]) -> np.ndarray:
 def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -> tuple[Member, ...]:
     """The standard members ``fields`` (e.g. ``mask.png`` -> item ``covered``) an item carries
     besides its views and disparity, each moved with its view (`MEMBERS`)."""
+    if isinstance(fields, str):  # a text is a sequence of letters: 'm', 'a', ... would be the fields
+        raise TypeError(f"members: {fields!r} is one field name; pass a tuple of them: members=({fields!r},)")
     asked = tuple(member(field) for field in fields)
     for m in asked:
         if m.optional or m.view is None or m.field in OFFLINE_FIELDS:

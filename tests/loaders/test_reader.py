@@ -71,8 +71,17 @@ def test_members_are_the_tar_members(built) -> None:
             assert members[field] == tar.extractfile(f"000000003.{field}").read()
     subset = ds.read(3, ("disp.exr",))
     assert set(subset) == {"key", "index", "disparity"}
-    with pytest.raises(ValueError, match="unknown member field 'depth.exr'"):
+    with pytest.raises(ValueError, match="unknown member field 'depth.exr'") as unknown:
         ds.read(0, ("depth.exr",))
+    assert "has ['left.png', 'right.png', 'disp.exr', 'mask.png', 'json']" in str(unknown.value)  # what it holds
+    # one name alone was read letter by letter ("unknown member field 'd'"), in every read
+    for read in (
+        lambda: ds.read(0, "disp.exr"),
+        lambda: ds.read_members(0, "disp.exr"),
+        lambda: next(ds.iter_samples([0], "disp.exr")),
+    ):
+        with pytest.raises(TypeError, match=r"fields: 'disp.exr' is one field name; pass a tuple of them: \('disp.exr',\)"):
+            read()
 
 
 def test_iteration_goes_shard_by_shard_in_index_order(built) -> None:

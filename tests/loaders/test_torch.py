@@ -345,3 +345,9 @@ def test_samples_smaller_than_the_crop_are_warned_of_once(built) -> None:
         warnings.simplefilter("error")
         ds[1]  # once per folder
         MfsDataset(built.root, augment=CROP)[0]  # a crop the samples hold
+
+
+def test_members_given_as_one_name_are_refused_naming_the_tuple(built) -> None:
+    """`members="mask.png"` was read letter by letter: "unknown member field 'm'"."""
+    with pytest.raises(TypeError, match=r"members: 'mask.png' is one field name; pass a tuple of them: members=\('mask.png',\)"):
+        MfsDataset(built.root, members="mask.png")
