@@ -58,6 +58,14 @@ ItemMode = Literal["dict", "tuple"]
 _SAMPLE_STREAM, _ORDER_STREAM, _MIXTURE_STREAM = 0, 1, 2
 
 
+def _checked_seed(seed: Any) -> int:
+    """``seed`` if it can start the rngs: a non-negative integer. Checked when a dataset is made,
+    as SeedSequence would refuse None or -1 only at the first item, in words about its entropy."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0 (the draws of every sample come from it), got {seed!r}")
+    return int(seed)
+
+
 def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
     """The rng of one sample in one epoch; `index` is the sample's input position."""
     return np.random.default_rng(np.random.SeedSequence([seed, epoch, index, _SAMPLE_STREAM]))
@@ -98,7 +106,7 @@ class _SampleMaker:
             raise ValueError(f"flip_probability must lie in [0, 1], got {flip_probability}")
         self.reader = reader
         self.augment = augment
-        self.seed = seed
+        self.seed = _checked_seed(seed)
         self.online = online
         self.synthesis = dict(synthesis or {})
         self.flip_probability = flip_probability
@@ -568,7 +576,7 @@ class MfsIterableDataset(_Sharded, torch.utils.data.IterableDataset):
     ) -> None:
         items = MfsDataset(data, seed=seed, **options)  # the same items, read in another order
         self.reader, self.maker = items.reader, items.maker
-        self.seed = seed
+        self.seed = items.maker.seed
         self.shuffle = shuffle
         self.drop_last = drop_last
         self.rank = rank
@@ -664,7 +672,7 @@ class MfsMixture(_Sharded, torch.utils.data.IterableDataset):
         self.datasets = list(datasets)
         self.fields = _mixture_fields(self.datasets, fields)
         self.weights = weights / weights.sum()
-        self.seed = seed
+        self.seed = _checked_seed(seed)
         self.length = sum(len(d) for d in self.datasets) if length is None else int(length)
         if self.length < 0:
             raise ValueError(f"length must be >= 0, got {length}")

@@ -351,3 +351,15 @@ def test_members_given_as_one_name_are_refused_naming_the_tuple(built) -> None:
     """`members="mask.png"` was read letter by letter: "unknown member field 'm'"."""
     with pytest.raises(TypeError, match=r"members: 'mask.png' is one field name; pass a tuple of them: members=\('mask.png',\)"):
         MfsDataset(built.root, members="mask.png")
+
+
+@pytest.mark.parametrize("seed", [None, -1, 1.5, True])
+def test_a_seed_that_cannot_start_the_rngs_is_refused_when_the_dataset_is_made(built, seed) -> None:
+    """None and -1 were taken, then failed at the first item ("object of type 'NoneType' has no len()")."""
+    for make in (
+        lambda: MfsDataset(built.root, seed=seed),
+        lambda: MfsIterableDataset(built.root, seed=seed),
+        lambda: MfsMixture([(MfsDataset(built.root), 1.0)], seed=seed),
+    ):
+        with pytest.raises(ValueError, match=rf"seed must be an integer >= 0 \(.*\), got {seed!r}"):
+            make()
