@@ -206,3 +206,42 @@ def test_a_billion_laughs_manifest_is_refused_quickly(tmp_path):
     path.write_text(laughs + "name: t\ninputs: [{path: imgs}]\n")
     with pytest.raises(m.ManifestError, match="aliases expand to more than"):
         m.load(path)
+
+
+@pytest.mark.parametrize(
+    ("source", "says"),
+    [
+        ({"path": "l.txt", "glob": "*.png"}, "inputs[0].glob: picks files of a folder, but l.txt is a list"),
+        ({"path": "imgs", "root": "/data"}, "inputs[0].root: is what a list's relative entries start at, but imgs is a folder"),
+        (
+            {"path": "imgs", "column": "file"},
+            "inputs[0].column: names the path column of a .csv or .parquet list, but imgs is a folder",
+        ),
+        ({"path": "l.txt", "column": "file"}, "but l.txt is a .txt list (one path a line): leave column out"),
+        ({"path": "imgs", "options": {"kitti2015_mapping": "m.txt"}}, "inputs[0].options: are a recipe's"),
+        (
+            {"path": "a", "recipe": "coco2017", "root": "/data"},
+            "inputs[0].root: is what a list's relative entries start at, but a is a recipe",
+        ),
+    ],
+)
+def test_an_input_key_its_kind_of_input_would_ignore_is_refused(source, says):
+    """Each was taken and did nothing: a glob beside a list converted every entry."""
+    with pytest.raises(m.ManifestError) as error:
+        m.validate(minimal(inputs=[source]))
+    assert says in str(error.value), str(error.value)
+
+
+def test_the_input_keys_of_each_kind_are_taken(tmp_path):
+    folder = tmp_path / "photos.txt"  # a folder is walked whatever its name
+    folder.mkdir()
+    for source in (
+        {"path": "imgs", "glob": "*.jpg"},
+        {"path": str(folder), "glob": "*.jpg"},
+        {"path": "l.csv", "column": "file", "root": "/data"},
+        {"path": "s3://b/l.parquet", "column": "file"},
+        {"path": "a", "recipe": "kitti_raw_left", "options": {"kitti2015_mapping": "m.txt"}},
+    ):
+        m.validate(minimal(inputs=[source]))
+    # an output folder's record is the run it made: read as it was written
+    m.validate(minimal(inputs=[{"path": "imgs", "root": "/data"}]), own=False)
