@@ -245,3 +245,13 @@ def test_the_input_keys_of_each_kind_are_taken(tmp_path):
         m.validate(minimal(inputs=[source]))
     # an output folder's record is the run it made: read as it was written
     m.validate(minimal(inputs=[{"path": "imgs", "root": "/data"}]), own=False)
+
+
+@pytest.mark.parametrize("backend", [None, "loky", "sequential"])
+def test_a_cluster_address_beside_a_local_backend_is_refused(backend):
+    """It was ignored: the run went on this machine alone while the user thought it on the cluster."""
+    executor = {"address": "tcp://scheduler:8786"} | ({} if backend is None else {"backend": backend})
+    with pytest.raises(m.ManifestError, match=r"executor\.address: 'tcp://scheduler:8786' names a cluster, but backend"):
+        m.validate(minimal(executor=executor))
+    for joins in ("dask", "ray"):
+        assert m.validate(minimal(executor={"backend": joins, "address": "tcp://scheduler:8786"})).executor.backend == joins

@@ -99,6 +99,13 @@ class ExecutorSettings:
                 f"backend: {self.backend!r} is not one of {', '.join(EXECUTORS)} (or module:Class)"
                 f"{did_you_mean(self.backend, EXECUTORS)}"
             )
+        # an address beside loky was ignored: the run went on this machine alone, as slowly as that is
+        if self.address is not None and self.backend in EXECUTORS and not EXECUTORS[self.backend].joins_address:
+            joining = ", ".join(name for name, cls in EXECUTORS.items() if cls.joins_address)
+            raise ValueError(
+                f"address: {self.address!r} names a cluster, but backend {self.backend!r} runs on this machine: "
+                f"set backend to the cluster's ({joining}), or leave address out"
+            )
 
     def service_modes(self) -> dict[str, str]:
         """The ``executor.<service>`` settings by service name (``{"depth": "auto", ...}``)."""

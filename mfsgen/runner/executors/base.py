@@ -62,6 +62,7 @@ class Executor(ABC, Generic[R]):
     in_process: ClassVar[bool] = False  # tasks run in the run's process (its sessions serve them)
     one_job_here: ClassVar[bool] = True  # with n_jobs 1 the run's process does the work (no pool to start)
     worker_kind: ClassVar[str] = "the workers"  # what `on_every_worker`'s addresses are, for messages
+    joins_address: ClassVar[bool] = False  # executor.address names a cluster it joins (else it is refused)
 
     def __init__(
         self,

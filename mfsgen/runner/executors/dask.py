@@ -53,6 +53,7 @@ def _join(client: Callable[[str], Any], address: str) -> Any:
 
 class DaskExecutor(Executor[R]):
     name = "dask"
+    joins_address = True
     worker_kind = "the Dask workers"
     reports_batches = False
     one_job_here = False  # a cluster (given by address) is used even for one worker

@@ -240,6 +240,7 @@ def _answers_http2(connection: socket.socket) -> bool:
 
 class RayExecutor(Executor[R]):
     name = "ray"
+    joins_address = True
     worker_kind = "the Ray nodes"
     reports_batches = False
     one_job_here = False  # a cluster is used even for one worker
