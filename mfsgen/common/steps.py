@@ -443,6 +443,12 @@ class Step:
         fails the run before any image: raise :class:`StartUpError`."""
 
     @classmethod
+    def check_inputs(cls, settings: Any, inputs: Sequence[InputRecord]) -> None:
+        """Check the settings against the run's listed ``inputs`` (a precomputed pattern that finds
+        none of their files) before any image is read: raise :class:`StartUpError`. A run calls it
+        once they are listed, after :meth:`start_up`, which loads before the listing."""
+
+    @classmethod
     def service(cls, settings: Any, resources: StepResources, setup: ServiceSetup) -> Service | None:
         """The step's service for a run (after :meth:`start_up`, with its resources), or None; a
         mode it cannot have raises ServiceError."""

@@ -74,6 +74,21 @@ def first_file_problem(pattern: str, inputs: Sequence[InputRecord], probes: int 
     )
 
 
+def one_file_problem(pattern: str, inputs: Sequence[InputRecord], probes: int = 5) -> str | None:
+    """What to say when ``pattern`` gives the first ``probes`` inputs listed (two at least) one and
+    the same file (a pattern without a placeholder): the run would fail every image that shares
+    it as depth.ambiguous, found only once its shards are made; else None."""
+    listed = [item for item in inputs if not item.error_code][:probes]
+    paths = {resolve_pattern(pattern, item.path, item.root) for item in listed}
+    if len(listed) < 2 or len(paths) != 1:
+        return None
+    placeholders = ", ".join("{" + field + "}" for field in PATTERN_FIELDS)
+    return (
+        f"{pattern!r} gives each of the first {len(listed)} images the same file, {paths.pop()} (one map cannot be "
+        f"the depth of them all: the run would fail them as depth.ambiguous): name each image's map with {placeholders}"
+    )
+
+
 def read_depth_file(path: str | os.PathLike[str]) -> np.ndarray:
     """A depth map file -> (H, W) float32.
 

@@ -15,12 +15,12 @@ import warnings
 from collections.abc import Sequence
 
 from mfsgen.common.settings import to_dict
-from mfsgen.common.steps import Sample, Service, ServiceSetup, StartUpError, Step, StepResources
+from mfsgen.common.steps import InputRecord, Sample, Service, ServiceSetup, StartUpError, Step, StepResources
 from mfsgen.depth import builtin, zoo
 from mfsgen.depth.depth_pass import depth_service
 from mfsgen.depth.kinds import DepthKind
 from mfsgen.depth.onnx_model import DepthModel, load_depth_model
-from mfsgen.depth.precomputed import first_file_problem
+from mfsgen.depth.precomputed import first_file_problem, one_file_problem
 from mfsgen.depth.settings import PRECOMPUTED, DepthSettings
 from mfsgen.depth.sources import DepthSource, FileSource, NetworkSource, shared_files
 from mfsgen.onnx.tensors import ModelSpecError
@@ -90,12 +90,10 @@ class DepthStep(Step):
     def start_up(cls, settings: DepthSettings, resources: StepResources) -> None:
         """The network, loaded in the run's process: binding the spec to its graph and verifying a
         zoo model's SHA-256 fail here, not once per worker. Precomputed files: a pattern that gives
-        none of the first inputs listed a file (`validate` hands them over), or whose first file does
-        not read, fails here."""
+        none of the first inputs listed a file (`validate` hands them over), or all of them one file,
+        or whose first file does not read, fails here."""
         if settings.precomputed is not None:
-            problem = first_file_problem(settings.precomputed.pattern, resources.inputs)
-            if problem is not None:
-                raise StartUpError(f"depth.precomputed.pattern: {problem}")
+            cls.check_inputs(settings, resources.inputs)  # `validate` hands them over; a run lists them after
             return
         if settings.model == builtin.BUILTIN:
             log.warning(builtin.WARNING)
@@ -103,6 +101,17 @@ class DepthStep(Step):
             network(settings, resources)
         except (ModelSpecError, FileNotFoundError) as error:
             raise StartUpError(f"depth: {error}") from error
+
+    @classmethod
+    def check_inputs(cls, settings: DepthSettings, inputs: Sequence[InputRecord]) -> None:
+        """A precomputed pattern that gives the first inputs listed no file, or all of them one, or
+        whose first file does not read: each would fail every image, found only after its shard."""
+        if settings.precomputed is None:
+            return
+        pattern = settings.precomputed.pattern
+        problem = one_file_problem(pattern, inputs) or first_file_problem(pattern, inputs)
+        if problem is not None:
+            raise StartUpError(f"depth.precomputed.pattern: {problem}")
 
     @classmethod
     def service(cls, settings: DepthSettings, resources: StepResources, setup: ServiceSetup) -> Service:

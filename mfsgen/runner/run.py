@@ -454,6 +454,7 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     if problem is not None:
         raise RunError(f"{run_plan.out} {problem}, rerun with --overwrite to replace the run, or choose another --out")
     inputs = _list_inputs(run_plan, limit)
+    _check_listed(manifest, inputs)
     for warning in (
         shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
         changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard, after_trial="limit" in recorded),
@@ -481,6 +482,16 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
         "%d shards: %d complete, %d to do", len(prepared.tasks) + len(prepared.done), len(prepared.done), len(prepared.tasks)
     )
     return prepared
+
+
+def _check_listed(manifest: ResolvedManifest, inputs: Sequence[InputImage]) -> None:
+    """Each step's check of the listed inputs (`Step.check_inputs`: a precomputed pattern relative
+    to the wrong folder), before anything is written: `start_up` ran before they were listed."""
+    try:
+        for step in manifest.steps:
+            step.step.check_inputs(step.settings, inputs)
+    except StartUpError as error:
+        raise RunError(str(error)) from error
 
 
 def _rewrite_began(context: RunContext, shard: int) -> bool:

@@ -868,6 +868,26 @@ def test_validate_and_dry_run_refuse_a_precomputed_pattern_that_finds_no_file(tm
                 "depth.precomputed.pattern: 'disp/{stem}.npy' gives none of the first 2 images a file: photo_00.jpg would "
                 f"read {looked}, which does not exist (a relative pattern starts at the input's root"
             ) in result.output
+            # the run itself checks too (it ran every image, each failing as depth.missing), writing nothing
+            result = invoke("run", str(manifest), "--no-progress")
+            assert result.exit_code == 1 and "gives none of the first 2 images a file" in result.output
+            assert not (tmp_path / "out").exists()
+
+
+def test_a_precomputed_pattern_that_gives_every_image_one_file_is_refused_before_any_image(tmp_path):
+    """A pattern without a placeholder passed validate; the run failed every image as depth.ambiguous."""
+    write_photos(tmp_path / "img", 2)
+    np.save(tmp_path / "one.npy", np.full((400, 640), 30.0, np.float32))
+    files = {"pattern": str(tmp_path / "one.npy"), "kind": "disparity"}
+    depth = {"model": "precomputed", "precomputed": files}
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "img")}], tmp_path / "out", depth=depth)
+    for command in (["validate", str(manifest)], ["run", str(manifest), "--dry-run"], ["run", str(manifest)]):
+        result = invoke(*command, *(["--no-progress"] if command == ["run", str(manifest)] else []))
+        assert result.exit_code == 1, result.output
+        assert (
+            f"depth.precomputed.pattern: '{tmp_path / 'one.npy'}' gives each of the first 2 images the same file"
+        ) in result.output and "name each image's map with {stem}, {name}, {relpath}" in result.output
+    assert not (tmp_path / "out").exists()
 
 
 @pytest.mark.parametrize(
