@@ -89,6 +89,11 @@ class _SampleMaker:
     ) -> None:
         if item not in ITEM_MODES:
             raise ValueError(f"item must be 'dict' or 'tuple', got {item!r}")
+        if synthesis and not online:  # offline items are the stored samples: the settings would change nothing
+            raise ValueError(
+                f"synthesis={dict(synthesis)!r} sets online mode's synthesis, but online is False: offline items are the "
+                "samples as stored; pass online=True (from an output with depth.cache: true), or run the manifest with them"
+            )
         methods = (
             {str(synthesis.get("method"))} if synthesis and "method" in synthesis else set(reader.index["method"].to_pylist())
         )

@@ -363,3 +363,12 @@ def test_a_seed_that_cannot_start_the_rngs_is_refused_when_the_dataset_is_made(b
     ):
         with pytest.raises(ValueError, match=rf"seed must be an integer >= 0 \(.*\), got {seed!r}"):
             make()
+
+
+def test_synthesis_settings_offline_are_refused(built) -> None:
+    """They were taken and changed nothing: offline items are the stored samples."""
+    with pytest.raises(ValueError, match=r"synthesis=\{'fill': 'black'\} sets online mode's synthesis, but online is False"):
+        MfsDataset(built.root, synthesis={"fill": "black"})
+    with pytest.raises(ValueError, match="pass online=True"):
+        MfsIterableDataset(built.root, synthesis={"fill": "black"})
+    assert len(MfsDataset(built.root, synthesis={})) == len(MfsDataset(built.root))
