@@ -89,6 +89,11 @@ class _SampleMaker:
     ) -> None:
         if item not in ITEM_MODES:
             raise ValueError(f"item must be 'dict' or 'tuple', got {item!r}")
+        if not isinstance(augment, AugmentSettings):  # a dict of its fields failed at the first item
+            raise TypeError(
+                f"augment must be an AugmentSettings, got a {type(augment).__name__}: "
+                "augment=AugmentSettings(crop=(320, 608), ...) (from mfsgen.loaders.augment)"
+            )
         if synthesis and not online:  # offline items are the stored samples: the settings would change nothing
             raise ValueError(
                 f"synthesis={dict(synthesis)!r} sets online mode's synthesis, but online is False: offline items are the "

@@ -372,3 +372,9 @@ def test_synthesis_settings_offline_are_refused(built) -> None:
     with pytest.raises(ValueError, match="pass online=True"):
         MfsIterableDataset(built.root, synthesis={"fill": "black"})
     assert len(MfsDataset(built.root, synthesis={})) == len(MfsDataset(built.root))
+
+
+def test_augment_given_as_a_dict_is_refused_naming_augment_settings(built) -> None:
+    """It failed at the first item with "'dict' object has no attribute 'crop'"."""
+    with pytest.raises(TypeError, match=r"augment must be an AugmentSettings, got a dict: augment=AugmentSettings\(crop="):
+        MfsDataset(built.root, augment={"crop": (32, 64)})
