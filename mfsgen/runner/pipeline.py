@@ -137,6 +137,22 @@ def _step_entries(path: Path, entries: Any) -> list[tuple[str, dict[str, Any]]]:
 MAX_EXTENDS = 64
 
 
+def _extended(path: Path, extends: str) -> Path:
+    """The file a pipeline's ``extends`` names: a path (as `find` takes it), or a name: the
+    pipeline of that name beside it, else the shipped one (a pipeline of one's own, kept with its
+    manifests, writes ``extends: mfs`` as the shipped ones do)."""
+    if "/" in extends:
+        return find(extends)
+    for parent in (path.parent / f"{extends}.yaml", pipelines_dir() / f"{extends}.yaml"):
+        if is_file(parent):
+            return parent
+    names = sorted({p.stem for folder in (path.parent, pipelines_dir()) for p in folder.glob("*.yaml")} - {path.stem})
+    raise PipelineError(
+        f"pipeline {path}: extends {extends!r}, which is neither a pipeline beside it nor a shipped one "
+        f"(`mfsgen pipelines list`){did_you_mean(extends, names)}"
+    )
+
+
 def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: tuple[Path, ...] = ()) -> PipelineFile:
     """Parse one pipeline file and the files it extends (settings are checked by :func:`resolve`);
     ``permission``: the modules whose ``module:Class`` steps may be imported to find their sections."""
@@ -159,13 +175,11 @@ def read_pipeline(path: Path, permission: ImportPermission = NO_IMPORTS, _seen: 
         raise PipelineError(f"pipeline {path}: needs 'steps' or 'extends'")
     base: tuple[tuple[str, dict[str, Any]], ...] = ()
     if "extends" in raw:
-        parent = find(str(raw["extends"])) if "/" in str(raw["extends"]) else path.parent / f"{raw['extends']}.yaml"
+        parent = _extended(path, str(raw["extends"]))
         if parent.resolve() in _seen or parent.resolve() == path.resolve():
             raise PipelineError(f"pipeline {path}: 'extends' makes a cycle through {parent}")
         if len(_seen) >= MAX_EXTENDS:  # read recursively: a longer chain ran out of Python's stack
             raise PipelineError(f"pipeline {path}: 'extends' chains more than {MAX_EXTENDS} pipelines")
-        if not is_file(parent):
-            raise PipelineError(f"pipeline {path}: extends {raw['extends']!r}, which is not a pipeline beside it")
         base = read_pipeline(parent, permission, (*_seen, path.resolve())).steps
     steps = _step_entries(path, raw["steps"]) if "steps" in raw else [(n, dict(v)) for n, v in base]
     changes = raw.get("settings") or {}

@@ -148,6 +148,19 @@ def test_a_pipeline_names_its_steps_and_only_the_settings_it_changes(tmp_path):
         read_pipeline(wrong)
 
 
+def test_a_pipeline_of_ones_own_extends_a_shipped_one_by_name(tmp_path):
+    """`extends: mfs` in a pipeline kept elsewhere was refused ("not a pipeline beside it"): only a
+    copy of mfs.yaml beside it, or the clone's path, reached it."""
+    child = tmp_path / "mine.yaml"
+    child.write_text(yaml.safe_dump({"extends": "mfs_black_fill", "settings": {"synthesis": {"sharpen": False}}}))
+    assert read_pipeline(child).steps[2] == ("synthesis", {"method": "mfs", "fill": "black", "sharpen": False})
+    (tmp_path / "mfs_black_fill.yaml").write_text(yaml.safe_dump({"extends": "mfs"}))  # one beside it comes first
+    assert read_pipeline(child).steps[2] == ("synthesis", {"method": "mfs", "sharpen": False})
+    child.write_text(yaml.safe_dump({"extends": "mfs_blak_fill"}))
+    with pytest.raises(ValueError, match=r"neither a pipeline beside it nor a shipped one .*; did you mean `mfs_black_fill`\?"):
+        read_pipeline(child)
+
+
 def test_a_depth_step_before_a_method_without_depth_is_refused():
     with pytest.raises(
         manifest_module.ManifestError, match="depth: gives depth, depth_kind, depth_info, which no later step uses"
