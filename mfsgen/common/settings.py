@@ -12,6 +12,7 @@ name the key (``synthesis.max_disparity``). Bounds and help text live in each fi
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import difflib
 import math
 import types
@@ -191,11 +192,14 @@ def _yaml_reading(error: jsonschema.ValidationError) -> str:
     """How to write a value that YAML read as another type than the one written, else "". PyYAML
     reads YAML 1.1: an unquoted yes/no/on/off is a boolean (``fill: no``), and a number with an
     exponent is text unless it has a decimal point and a signed exponent (``1e-3``, ``2.5e7``;
-    ``1.0e-3`` is a number), which the schema's own words ("False is not one of ...", "'1e-3' is
-    not of type 'number'") leave unexplained."""
+    ``1.0e-3`` is a number), and an unquoted number or date is one where text is meant (``name:
+    0755`` is 493, ``dir: 2024-01-05`` a date), which the schema's own words ("False is not one of
+    ...", "'1e-3' is not of type 'number'", "493 is not of type 'string'") leave unexplained."""
     value, wanted = error.instance, error.validator_value if error.validator == "type" else None
     if isinstance(value, bool) and (error.validator == "enum" or wanted == "string"):
         return f"YAML reads an unquoted yes, no, on, off, true or false as {str(value).lower()}: quote a text ('no')"
+    if wanted == "string" and isinstance(value, int | float | datetime.date):
+        return "YAML reads an unquoted number or date as one (0755 as 493, 2024-01-05 as a date): quote the text as written"
     if not isinstance(value, str) or wanted not in ("number", "integer"):
         return ""
     try:
