@@ -460,7 +460,13 @@ def eval_command(benchmark: str, root, pred, model, spec, out, error_maps, split
 @click.option("--model", required=True, type=FILE, help="An ONNX stereo network, run as `mfsgen eval --model` runs it.")
 @_STEREO_SPEC
 @click.option("--metric", type=click.Choice(CURATE_METRICS), default="bad2")
-@click.option("--max", "limit", type=float, default=60.0, help="Samples above this score are made again.")
+@click.option(
+    "--max",
+    "limit",
+    type=float,
+    default=60.0,
+    help="Samples above this score are made again (bad1/2/4: % of valid pixels, 0-100; epe: px).",
+)
 @click.option("--rounds", type=click.IntRange(min=0), default=0, help="Regeneration rounds (0: score only).")
 @click.option(
     "--threads", type=click.IntRange(min=1, max=MAX_THREADS), default=1, help="ONNX Runtime threads; part of the scores' bytes."

@@ -122,6 +122,11 @@ class CurateSettings:
             raise ValueError(f"--metric must be one of {', '.join(CURATE_METRICS)}, got {self.metric!r}")
         if not (math.isfinite(self.max) and self.max >= 0):
             raise ValueError(f"--max must be a finite number >= 0, got {self.max}")
+        if self.metric.startswith("bad") and self.max > 100:  # a share: every sample is at or below 100
+            raise ValueError(
+                f"--max {self.max:g} keeps every sample: {self.metric} is a percentage of valid pixels (0-100), "
+                "e.g. --max 60 keeps those with at most 60 % of their pixels off"
+            )
         if self.rounds < 0:
             raise ValueError(f"--rounds must be >= 0, got {self.rounds}")
 

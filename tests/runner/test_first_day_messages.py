@@ -374,6 +374,11 @@ def test_a_refused_merge_prints_its_error_alone(built, all_failed, tmp_path):
     [
         (("--max", "-5"), "mfsgen: error: --max must be a finite number >= 0, got -5.0"),
         (("--threads", "3000000000"), "Invalid value for '--threads': 3000000000 is not in the range 1<=x<=1024."),
+        # a bad-pixel share is 0-100: a bound above it kept every sample (and --rounds remade none)
+        (
+            ("--max", "150"),
+            "bad2 is a percentage of valid pixels (0-100), e.g. --max 60 keeps those with at most 60 % of their pixels off",
+        ),
     ],
 )
 def test_a_curate_bound_out_of_range_is_a_usage_error(built, tmp_path, option, expected):
