@@ -194,7 +194,13 @@ def parse_arguments() -> tuple[argparse.ArgumentParser, argparse.Namespace]:
         help="train on pairs of a many-view output's views (synthesis.views): 'pair' draws a pair of them per item "
         "(multi-baseline training), I,J trains on that pair; each flipped half the time (docs/loader.md, 'Many views')",
     )
-    return parser, parser.parse_args()
+    args = parser.parse_args()
+    # `args.batch_size or default` made --batch-size 0 the default silently; the features are 1/8 size
+    if args.batch_size is not None and args.batch_size < 1:
+        parser.error(f"--batch-size must be at least 1, got {args.batch_size}")
+    if args.crop is not None and any(side < STRIDE or side % STRIDE for side in args.crop):
+        parser.error(f"--crop H W must be multiples of {STRIDE} (the features' stride), got {args.crop[0]} {args.crop[1]}")
+    return parser, args
 
 
 @dataclass

@@ -46,3 +46,22 @@ def test_tiny_training_run(tmp_path):
     assert result.exit_code == 0, result.output
     again = json.loads((tmp_path / "again/middlebury_metrics.json").read_text())
     assert again["images"][0]["epe_all"] == pytest.approx(report["images"][0]["epe_all"], rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    ("given", "says"),
+    [
+        (["--batch-size", "0"], "--batch-size must be at least 1, got 0"),  # it trained with the default batch
+        (["--crop", "100", "100"], "--crop H W must be multiples of 8 (the features' stride), got 100 100"),
+    ],
+)
+def test_arguments_the_help_rules_out_are_refused(monkeypatch, capsys, given, says):
+    from tests.helpers.examples import load_script
+
+    example = load_script("examples/train_stereo.py")
+    monkeypatch.setattr(sys, "argv", ["train_stereo.py", "out/demo", *given])
+    with pytest.raises(SystemExit) as exited:
+        example.parse_arguments()
+    assert exited.value.code == 2 and says in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", ["train_stereo.py", "out/demo", "--batch-size", "1", "--crop", "64", "96"])
+    assert example.parse_arguments()[1].crop == [64, 96]
