@@ -22,7 +22,7 @@ from mfsgen.runner.early import glob_hint, left_out_hints, shard_size_warning, s
 from mfsgen.runner.executors import ExecutorError, effective_jobs, executor_class, network_threads
 from mfsgen.runner.manifest import ResolvedManifest, dump
 from mfsgen.runner.run import cache_dirs, models_problem, resume_problem, settings_warnings
-from mfsgen.runner.safety import link_problems, output_problems, unowned_problem
+from mfsgen.runner.safety import UnsafeOutputError, check_shared_cache, link_problems, output_problems, unowned_problem
 from mfsgen.shards.layout import OutputLayout
 from mfsgen.sources.listing import (
     IMAGE_EXTENSIONS,
@@ -280,6 +280,11 @@ def problems(manifest: ResolvedManifest, counts: list[InputCount] | None = None)
             found.append(problem)
     for step in manifest.steps:
         found += step.step.problems(step.settings)
+        for purpose, folder in step.step.caches(step.settings).items():  # one shared by runs, as a run checks it
+            try:
+                check_shared_cache(folder, purpose, manifest.output.dir or ".") if folder is not None else None
+            except UnsafeOutputError as error:
+                found.append(f"{step.name}.cache_dir: {error}")
     try:  # a backend of one's own (allowed by now): imported as a run imports it
         executor_class(manifest.executor.backend)
     except ExecutorError as error:

@@ -238,11 +238,25 @@ def check_links(layout: OutputLayout) -> None:
             raise UnsafeOutputError(f"{path} is a folder: mfsgen writes it as a file of its own; remove it")
 
 
+def _unwritable(folder: Path) -> str | None:
+    """Why a run could not make and write local ``folder``: the nearest part of it that exists is
+    a file, or a folder this process may not write; None when it could."""
+    existing = next((part for part in (folder, *folder.parents) if part.exists()), None)
+    if existing is None:
+        return None
+    if not existing.is_dir():
+        return f"{existing} is a file, not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is a folder this user may not write"
+    return None
+
+
 def check_shared_cache(cache_dir: str, purpose: str, out: str) -> None:
     """Raise UnsafeOutputError when a cache shared by runs (local; ``depth.cache_dir`` for the
     ``depth`` purpose) holds a symbolic link where a run writes (its ``xx/`` folders and maps):
     the folder itself may be reached through a link, nothing below it, unless it lies inside the
-    output folder ``out``, which a run writes into through no link (every image failed there)."""
+    output folder ``out``, which a run writes into through no link (every image failed there);
+    or when it cannot be made or written (a file in its path)."""
     if not storage.is_local(cache_dir):
         return
     inside = storage.relative_to(storage.absolute(cache_dir), storage.absolute(out)) if storage.is_local(out) else None
@@ -252,6 +266,9 @@ def check_shared_cache(cache_dir: str, purpose: str, out: str) -> None:
             "into its output folder through none; name the folder it leads to, or remove the link"
         )
     root = storage.local_path(cache_dir)
+    unwritable = _unwritable(root)
+    if unwritable is not None:  # else every image fails as depth.unexpected, once its depth is made
+        raise UnsafeOutputError(f"the {purpose} cache {cache_dir}: {unwritable}: name a folder the run can write")
     found = links_below(root, sorted(entry.name for entry in root.iterdir())) if root.is_dir() else []
     if found:
         raise UnsafeOutputError(f"the {purpose} cache: {describe_links(found, root)}; a run writes only inside it: remove them")

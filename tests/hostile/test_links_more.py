@@ -6,7 +6,9 @@ each gets one clear error line."""
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -269,6 +271,21 @@ def test_a_run_refuses_a_link_inside_a_shared_depth_cache(tmp_path, user_folder)
     with pytest.raises(RunError, match=r"the depth cache: .* holds symbolic links where mfsgen writes: ab -> "):
         run(manifest_module.validate(raw), progress=False)
     assert _tree(user_folder) == before
+
+
+def test_a_shared_depth_cache_under_a_file_is_refused_before_any_image(tmp_path):
+    """validate passed it; the run made every image's depth and failed each as depth.unexpected
+    (NotADirectoryError) where it wrote the map."""
+    (tmp_path / "notes.txt").write_text("x")
+    raw = _raw(tmp_path, tmp_path / "out")
+    raw["depth"] |= {"cache": True, "cache_dir": str(tmp_path / "notes.txt" / "cache")}
+    says = f"the depth cache {tmp_path / 'notes.txt' / 'cache'}: {tmp_path / 'notes.txt'} is a file, not a folder"
+    with pytest.raises(RunError, match=re.escape(says)):
+        run(manifest_module.validate(raw), progress=False)
+    assert not (tmp_path / "out").exists()
+    (tmp_path / "m.yaml").write_text(json.dumps(raw))
+    result = CliRunner().invoke(main, ["validate", str(tmp_path / "m.yaml")])
+    assert result.exit_code == 1 and f"depth.cache_dir: {says}: name a folder the run can write" in result.output
 
 
 @pytest.mark.parametrize("kind", ["socket", "device"])
