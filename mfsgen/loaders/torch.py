@@ -334,11 +334,17 @@ def _left_of_pair(arrays: Sequence[np.ndarray | None]) -> np.ndarray:
     return first
 
 
+def _refuse_one_name(names: Sequence[str], argument: str) -> None:
+    """TypeError for one name given where a sequence of names is: a text is a sequence of letters,
+    so ``members="mask.png"`` would be read as the fields 'm', 'a', ..."""
+    if isinstance(names, str):
+        raise TypeError(f"{argument}: {names!r} is one field name; pass a tuple of them: {argument}=({names!r},)")
+
+
 def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -> tuple[Member, ...]:
     """The standard members ``fields`` (e.g. ``mask.png`` -> item ``covered``) an item carries
     besides its views and disparity, each moved with its view (`MEMBERS`)."""
-    if isinstance(fields, str):  # a text is a sequence of letters: 'm', 'a', ... would be the fields
-        raise TypeError(f"members: {fields!r} is one field name; pass a tuple of them: members=({fields!r},)")
+    _refuse_one_name(fields, "members")
     asked = tuple(member(field) for field in fields)
     for m in asked:
         if m.optional or m.view is None or m.field in OFFLINE_FIELDS:
@@ -768,6 +774,7 @@ def _mixture_fields(datasets: Sequence[_Source], fields: Sequence[str] | None) -
     if not present:
         return None
     if fields is not None:
+        _refuse_one_name(fields, "fields")
         for n, have in present:
             missing = [f for f in fields if f not in have]
             if missing:

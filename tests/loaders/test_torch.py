@@ -378,3 +378,9 @@ def test_augment_given_as_a_dict_is_refused_naming_augment_settings(built) -> No
     """It failed at the first item with "'dict' object has no attribute 'crop'"."""
     with pytest.raises(TypeError, match=r"augment must be an AugmentSettings, got a dict: augment=AugmentSettings\(crop="):
         MfsDataset(built.root, augment={"crop": (32, 64)})
+
+
+def test_mixture_fields_given_as_one_name_are_refused(built) -> None:
+    """`fields="left"` was read letter by letter: "source 0 has no ['l', 'e', 'f', 't']"."""
+    with pytest.raises(TypeError, match=r"fields: 'left' is one field name; pass a tuple of them: fields=\('left',\)"):
+        MfsMixture([(MfsDataset(built.root), 1.0)], fields="left")
