@@ -177,7 +177,7 @@ SET = click.option(
     multiple=True,
     metavar="STEP.KEY=VALUE",
     help="Override a pipeline setting, e.g. --set synthesis.fill=black, or one key of a mapping setting, "
-    "--set depth.precomputed.scale=0.00390625 (repeatable; the value is YAML).",
+    "--set depth.precomputed.scale=0.00390625 (repeatable, each key once; the value is YAML).",
 )
 PIPELINE = click.option("--pipeline", metavar="NAME|PATH", help="Instead of the manifest's pipeline (`mfsgen pipelines list`).")
 ALLOW_IMPORT = click.option(

@@ -347,8 +347,15 @@ def resolve(
         sections = [section_of(entry, permission) for entry, _ in merged]
     except (PipelineError, UnknownStep) as error:
         raise SettingsError(str(error)) from error
+    given: dict[tuple[str, ...], str] = {}
     for text in assignments:
         section, path, value = parse_assignment(text, sections)
+        key = (section, *path)
+        if key in given:  # the last would win silently: a sweep's second value undoing its first
+            raise SettingsError(
+                f"--set {text!r}: {'.'.join(key)} is set twice (--set {given[key]!r} before it): give each key once"
+            )
+        given[key] = text
         if section not in sections:
             manifest_only = (
                 f"; {section} is a manifest section, not a step's: set it in the manifest (--n-jobs and --out for the usual two)"

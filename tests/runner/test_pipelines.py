@@ -282,3 +282,16 @@ def test_the_inpaint_pipeline_records_which_fill_made_the_uncovered_pixels(tmp_p
         assert row["fill"] == "inpaint" and 0 < row["filled_fraction"] == pytest.approx(row["hole_fraction"])
         assert sample["provenance"]["stats"]["fill"] == "inpaint"
         assert (~sample["covered"]).mean() == pytest.approx(row["filled_fraction"], abs=1e-6)
+
+
+def test_a_key_set_twice_is_refused_naming_both():
+    """The last value won silently: a sweep script's `--set synthesis.fill=black` undone by a later one."""
+    raw = manifest(Path("in"), Path("out"))
+    with pytest.raises(
+        manifest_module.ManifestError,
+        match=r"--set 'synthesis.fill=background': synthesis.fill is set twice \(--set 'synthesis.fill=black' before it\)",
+    ):
+        manifest_module.validate(raw, assignments=["synthesis.fill=black", "synthesis.fill=background"])
+    # two keys, each once
+    resolved = manifest_module.validate(raw, assignments=["synthesis.max_disparity=[40, 80]", "synthesis.fill=black"])
+    assert resolved.as_dict()["synthesis"]["fill"] == "black"
