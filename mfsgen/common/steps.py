@@ -393,6 +393,10 @@ class Step:
     Settings: ClassVar[type]
     needs: ClassVar[tuple[str, ...]] = ()
     gives: ClassVar[tuple[str, ...]] = ()
+    # Fields the step gives only with a setting, and that setting as a manifest writes it (the
+    # depth step's confidence: ``{"depth_confidence": "flip_consistency: true"}``), so that a step
+    # that needs one says what to set.
+    gives_with: ClassVar[Mapping[str, str]] = {}
     # Settings whose value may name code by import path (synthesis's ``method: my_module:METHOD``):
     # the runner allows that import only where the user allowed the module, as for steps.
     code_settings: ClassVar[tuple[str, ...]] = ()

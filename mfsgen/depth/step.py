@@ -62,13 +62,14 @@ class DepthStep(Step):
     Settings = DepthSettings
     needs = ("image",)
     gives = ("depth", "depth_kind", "depth_info")
+    gives_with = {"depth_confidence": "flip_consistency: true"}
 
     def __init__(self, source: DepthSource) -> None:
         self.source = source
 
     @classmethod
     def requirements(cls, settings: DepthSettings) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        return cls.needs, cls.gives + (("depth_confidence",) if settings.flip_consistency else ())
+        return cls.needs, cls.gives + tuple(cls.gives_with if settings.flip_consistency else ())
 
     @classmethod
     def batch_size(cls, settings: DepthSettings) -> int:

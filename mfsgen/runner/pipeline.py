@@ -307,16 +307,17 @@ def check_order(steps: Sequence[ResolvedStep], pipeline: str) -> None:
     makes geometry without depth). Raises SettingsError naming the step."""
     given: set[str] = set()
     requirements = [step.step.requirements(step.settings) for step in steps]
-    for step, (needs, gives) in zip(steps, requirements, strict=True):
+    for i, (step, (needs, gives)) in enumerate(zip(steps, requirements, strict=True)):
         # a name beyond SAMPLE_FIELDS is an extension field of the user's own (Sample.extra)
         wrong = sorted(str(f) for f in (*needs, *gives) if f not in SAMPLE_FIELDS and not str(f).isidentifier())
         if wrong:
             raise SettingsError(f"{step.name}: declares {', '.join(wrong)}, which are neither sample fields nor identifiers")
         missing = [field for field in needs if field not in given]
         if missing:
+            settable = [f"{s.name}.{s.step.gives_with[f]}" for f in missing for s in steps[:i] if f in s.step.gives_with]
             raise SettingsError(
                 f"{step.name}: needs {', '.join(missing)}, which no step before it gives (pipeline {pipeline}: "
-                f"{' -> '.join(s.name for s in steps)})"
+                f"{' -> '.join(s.name for s in steps)})" + (f"; set {', '.join(settable)}" if settable else "")
             )
         given |= set(gives)
     missing = [field for field in WRITER_NEEDS if field not in given]

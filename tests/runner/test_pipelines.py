@@ -295,3 +295,15 @@ def test_a_key_set_twice_is_refused_naming_both():
     # two keys, each once
     resolved = manifest_module.validate(raw, assignments=["synthesis.max_disparity=[40, 80]", "synthesis.fill=black"])
     assert resolved.as_dict()["synthesis"]["fill"] == "black"
+
+
+def test_a_field_a_step_gives_only_with_a_setting_names_that_setting():
+    """conf.png asked for without flip consistency said only "needs depth_confidence, which no step
+    before it gives", a field name the user never wrote."""
+    raw = manifest(Path("in"), Path("out"))
+    with pytest.raises(
+        manifest_module.ManifestError,
+        match=r"encode: needs depth_confidence, which no step before it gives \(.*\); set depth.flip_consistency: true$",
+    ):
+        manifest_module.validate(raw, assignments=["encode.optional_members=[conf.png]"])
+    manifest_module.validate(raw, assignments=["encode.optional_members=[conf.png]", "depth.flip_consistency=true"])
