@@ -31,7 +31,7 @@ from mfsgen.common import storage
 from mfsgen.runner.manifest import OutputSettings
 from mfsgen.shards import index as index_stage
 from mfsgen.shards.layout import OutputLayout
-from mfsgen.shards.members import field_column
+from mfsgen.shards.members import VIEW_MEMBERS, field_column, view_stat_column
 from mfsgen.shards.read import MemberReader
 from mfsgen.shards.stats import ShardStats
 from mfsgen.sources.listing import (
@@ -225,10 +225,34 @@ def _sample_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
         ]
     return (
         _scale_warnings(rows, where)
+        or _view_warnings(layout, shard, where)
         or _clamped_warnings(layout, shard, rows, where)
         or _upscale_warnings(layout, shard, rows, where)
         or _inverted_warnings(layout, shard, where)
     )
+
+
+def _view_warnings(layout: OutputLayout, shard: int, where: str) -> list[str]:
+    """A line when an extra view (``synthesis.views``) is mostly holes in the shard's samples: its
+    baseline multiplies the drawn disparity, so ``views: [1.0, 100]`` makes a view of the background
+    image alone, in every sample, with no warning of the right views' (theirs are fine)."""
+    columns = [view_stat_column(slot, stat) for slot in VIEW_MEMBERS for stat in ("baseline", "hole_fraction")]
+    rows = index_stage.read_parquet(layout.shard_index(shard), columns=["status", *columns], store=layout.storage)
+    ok = rows.filter(pc.equal(rows["status"], "ok"))
+    holed: dict[float, float] = {}
+    for slot in VIEW_MEMBERS:
+        pairs = ok.select([view_stat_column(slot, "baseline"), view_stat_column(slot, "hole_fraction")]).drop_null()
+        for baseline in set(pairs.column(0).to_pylist()):  # a slot holds one baseline in a run's samples
+            fractions = pairs.filter(pc.equal(pairs.column(0), baseline)).column(1).to_pylist()
+            if statistics.median(fractions) > MOSTLY_HOLES:
+                holed[baseline] = statistics.median(fractions)
+    if not holed:
+        return []
+    listed = ", ".join(f"{baseline:g} (median hole fraction {fraction:.2f})" for baseline, fraction in sorted(holed.items()))
+    return [
+        f"{where}: its extra views at baseline {listed} are mostly holes, each mostly its background image: a view's "
+        "baseline multiplies the drawn disparity (1.0: the right view); check synthesis.views (the shipped ones reach 2.0)"
+    ]
 
 
 def _clamped_warnings(layout: OutputLayout, shard: int, rows: pa.Table, where: str) -> list[str]:

@@ -54,6 +54,18 @@ def test_a_disparity_range_above_the_images_width_is_named_after_the_first_shard
     assert "depth.precomputed.scale" in line  # a KITTI-style map read without its 1/256 reads so too
 
 
+def test_extra_views_that_are_mostly_holes_are_named_after_the_first_shard(photos, tmp_path, caplog):
+    """synthesis.views [1.0, 100] made a view of the background alone in every sample, unwarned: the
+    right views, which the check looked at, were fine."""
+    small_run(photos, tmp_path / "far", {"views": [1.0, 100.0], "max_disparity": [8.0, 14.0]})  # images 96 px wide
+    [line] = first_shard_lines(caplog)
+    assert "its extra views at baseline 100 (median hole fraction 0.9" in line and ") are mostly holes, each" in line
+    assert "check synthesis.views" in line
+    caplog.clear()
+    small_run(photos, tmp_path / "near", {"views": [-1.0, 1.0, 2.0], "max_disparity": [8.0, 14.0]})  # no line
+    assert first_shard_lines(caplog) == []
+
+
 def upscale_lines(tmp_path, caplog, min_size, photos=4, logo=False) -> list[str]:
     """The first-shard lines of a run of ``photos`` 640x400 photos (and a 320x240 logo) at ``min_size``."""
     write_photos(tmp_path / "photos", photos)
