@@ -193,9 +193,13 @@ def _yaml_reading(error: jsonschema.ValidationError) -> str:
     reads YAML 1.1: an unquoted yes/no/on/off is a boolean (``fill: no``), and a number with an
     exponent is text unless it has a decimal point and a signed exponent (``1e-3``, ``2.5e7``;
     ``1.0e-3`` is a number), and an unquoted number or date is one where text is meant (``name:
-    0755`` is 493, ``dir: 2024-01-05`` a date), which the schema's own words ("False is not one of
-    ...", "'1e-3' is not of type 'number'", "493 is not of type 'string'") leave unexplained."""
+    0755`` is 493, ``dir: 2024-01-05`` a date), and a key with no value is null (``inputs:`` with
+    its items not indented under it), which the schema's own words ("False is not one of ...",
+    "'1e-3' is not of type 'number'", "493 is not of type 'string'", "None is not a list: write it
+    in brackets ([None])") leave unexplained or get wrong."""
     value, wanted = error.instance, error.validator_value if error.validator == "type" else None
+    if value is None and error.validator in ("type", "enum"):  # `inputs:` with its list not indented under it
+        return "the key has no value (YAML reads `key:` alone as null): write its value, indented under it or after it"
     if isinstance(value, bool) and (error.validator == "enum" or wanted == "string"):
         return f"YAML reads an unquoted yes, no, on, off, true or false as {str(value).lower()}: quote a text ('no')"
     if wanted == "string" and isinstance(value, int | float | datetime.date):

@@ -105,6 +105,8 @@ def test_values_yaml_reads_as_another_type_say_how_to_write_them():
         ({"inner": {"path": "p", "scale": "1e-3"}}, "ex.inner.scale: '1e-3' is not of type 'number'; YAML reads an exp"),
         ({"level": "2e0"}, "ex.level: '2e0' is not of type 'integer'; YAML reads an exponent as text unless written 1.0e-3"),
         ({"level": "3"}, "ex.level: '3' is not of type 'integer'; a number in quotes is text: write 3 without them"),
+        ({"mode": None}, "ex.mode: None is not one of ['a', 'b']; the key has no value (YAML reads `key:` alone as null)"),
+        ({"size": None}, "ex.size: None is not of type 'array'; the key has no value"),  # was: write it in brackets ([None])
         ({"inner": {"path": 493}}, "ex.inner.path: 493 is not of type 'string'; YAML reads an unquoted number or date as one"),
         (
             {"inner": {"path": datetime.date(2024, 1, 5)}},
