@@ -251,8 +251,6 @@ def validate(
         for i, source in enumerate(manifest["inputs"]):
             if "recipe" in source and "glob" in source:
                 raise ManifestError(f"inputs[{i}].glob: a recipe defines its own file pattern")
-            if own:  # an output folder's record is the run it made, ignored keys and all
-                _check_input_keys(i, source)
         permission = ImportPermission.of([*allow_import, *(manifest.get("allow_import", []) if own else [])])
         chosen, steps = _resolve_steps(manifest, assignments, permission)
         output = build(OutputSettings, manifest.get("output", {}), "output")
@@ -283,30 +281,36 @@ def _input_kind(source: dict[str, Any]) -> str:
     return "list" if Path(path).suffix.lower() in LIST_SUFFIXES and not folder else "folder"
 
 
-def _check_input_keys(i: int, source: dict[str, Any]) -> None:
-    """Refuse a key of input ``i`` that its kind of input would ignore: each did nothing, so a
-    ``glob: "*.png"`` beside a list converted every entry, a ``root`` beside a folder changed nothing."""
-    kind, suffix, path = _input_kind(source), Path(str(source["path"])).suffix.lower(), source["path"]
-    if kind == "list" and "glob" in source:
-        raise ManifestError(
-            f"inputs[{i}].glob: picks files of a folder, but {path} is a list, whose every entry is read: "
-            "leave the glob out and list only the files you want (`find DIR -name '*.png' > list.txt`)"
-        )
-    if kind != "list" and "root" in source:
-        raise ManifestError(
-            f"inputs[{i}].root: is what a list's relative entries start at, but {path} is a {kind}, "
-            "read from its own path: leave root out"
-        )
-    if "column" in source and not (kind == "list" and suffix in (".csv", ".parquet")):
-        what = "a .txt list (one path a line)" if kind == "list" else f"a {kind}"
-        raise ManifestError(
-            f"inputs[{i}].column: names the path column of a .csv or .parquet list, but {path} is {what}: leave column out"
-        )
-    if "options" in source and kind != "recipe":
-        raise ManifestError(
-            f"inputs[{i}].options: are a recipe's (kitti_raw_left's kitti2015_mapping), but this input has no recipe: "
-            "add its recipe or leave options out"
-        )
+def ignored_input_keys(inputs: Sequence[dict[str, Any]]) -> list[str]:
+    """A line for each key of an input that its kind of input ignores: each does nothing, so a
+    ``glob: "*.png"`` beside a list converts every entry, a ``root`` beside a folder changes
+    nothing. Warned of, not refused: a run begun with one resumes only with it (the fingerprint
+    holds it)."""
+    lines = []
+    for i, source in enumerate(inputs):
+        kind, suffix, path = _input_kind(source), Path(str(source["path"])).suffix.lower(), source["path"]
+        if kind == "list" and "glob" in source:
+            lines.append(
+                f"inputs[{i}].glob is ignored: it picks files of a folder, but {path} is a list, whose every entry is "
+                "read: leave the glob out and list only the files you want (`find DIR -name '*.png' > list.txt`)"
+            )
+        if kind != "list" and "root" in source:
+            lines.append(
+                f"inputs[{i}].root is ignored: it is what a list's relative entries start at, but {path} is a {kind}, "
+                "read from its own path: leave root out"
+            )
+        if "column" in source and not (kind == "list" and suffix in (".csv", ".parquet")):
+            what = "a .txt list (one path a line)" if kind == "list" else f"a {kind}"
+            lines.append(
+                f"inputs[{i}].column is ignored: it names the path column of a .csv or .parquet list, but {path} is "
+                f"{what}: leave column out"
+            )
+        if "options" in source and kind != "recipe":
+            lines.append(
+                f"inputs[{i}].options is ignored: they are a recipe's (kitti_raw_left's kitti2015_mapping), but this "
+                "input has no recipe: add its recipe or leave options out"
+            )
+    return lines
 
 
 def _not_a_manifest(path: Path) -> str | None:

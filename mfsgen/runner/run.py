@@ -424,8 +424,9 @@ def models_problem(recorded: Mapping[str, Any], models: Mapping[str, str]) -> st
 
 def settings_warnings(manifest: ResolvedManifest) -> list[str]:
     """What the run's settings alone show to be likely a mistake (`mfsgen validate` prints it
-    too): each step's `Step.warnings` of its settings."""
-    return [warning for entry in manifest.steps for warning in entry.step.warnings(entry.settings)]
+    too): input keys their kind of input ignores, each step's `Step.warnings` of its settings."""
+    steps = [warning for entry in manifest.steps for warning in entry.step.warnings(entry.settings)]
+    return manifest_module.ignored_input_keys(manifest.inputs) + steps
 
 
 def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepared:

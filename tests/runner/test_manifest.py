@@ -4,6 +4,7 @@ from pathlib import Path
 import pytest
 
 from mfsgen.runner import manifest as m
+from mfsgen.runner.run import settings_warnings
 
 
 def minimal(**overrides):
@@ -211,25 +212,25 @@ def test_a_billion_laughs_manifest_is_refused_quickly(tmp_path):
 @pytest.mark.parametrize(
     ("source", "says"),
     [
-        ({"path": "l.txt", "glob": "*.png"}, "inputs[0].glob: picks files of a folder, but l.txt is a list"),
-        ({"path": "imgs", "root": "/data"}, "inputs[0].root: is what a list's relative entries start at, but imgs is a folder"),
+        ({"path": "l.txt", "glob": "*.png"}, "inputs[0].glob is ignored: it picks files of a folder, but l.txt is a list"),
+        ({"path": "imgs", "root": "/data"}, "inputs[0].root is ignored: it is what a list's relative entries start at, but imgs"),
         (
             {"path": "imgs", "column": "file"},
-            "inputs[0].column: names the path column of a .csv or .parquet list, but imgs is a folder",
+            "inputs[0].column is ignored: it names the path column of a .csv or .parquet list, but imgs is a folder",
         ),
         ({"path": "l.txt", "column": "file"}, "but l.txt is a .txt list (one path a line): leave column out"),
-        ({"path": "imgs", "options": {"kitti2015_mapping": "m.txt"}}, "inputs[0].options: are a recipe's"),
+        ({"path": "imgs", "options": {"kitti2015_mapping": "m.txt"}}, "inputs[0].options is ignored: they are a recipe's"),
         (
             {"path": "a", "recipe": "coco2017", "root": "/data"},
-            "inputs[0].root: is what a list's relative entries start at, but a is a recipe",
+            "inputs[0].root is ignored: it is what a list's relative entries start at, but a is a recipe",
         ),
     ],
 )
-def test_an_input_key_its_kind_of_input_would_ignore_is_refused(source, says):
-    """Each was taken and did nothing: a glob beside a list converted every entry."""
-    with pytest.raises(m.ManifestError) as error:
-        m.validate(minimal(inputs=[source]))
-    assert says in str(error.value), str(error.value)
+def test_an_input_key_its_kind_of_input_would_ignore_is_warned_of(source, says):
+    """Each was taken and did nothing: a glob beside a list converted every entry. Warned of (by
+    validate and before a run's first image), not refused: a run begun with one resumes only with it."""
+    warnings = settings_warnings(m.validate(minimal(inputs=[source])))
+    assert any(says in warning for warning in warnings), warnings
 
 
 def test_the_input_keys_of_each_kind_are_taken(tmp_path):
@@ -242,9 +243,7 @@ def test_the_input_keys_of_each_kind_are_taken(tmp_path):
         {"path": "s3://b/l.parquet", "column": "file"},
         {"path": "a", "recipe": "kitti_raw_left", "options": {"kitti2015_mapping": "m.txt"}},
     ):
-        m.validate(minimal(inputs=[source]))
-    # an output folder's record is the run it made: read as it was written
-    m.validate(minimal(inputs=[{"path": "imgs", "root": "/data"}]), own=False)
+        assert not m.ignored_input_keys(m.validate(minimal(inputs=[source])).inputs)
 
 
 @pytest.mark.parametrize("backend", [None, "loky", "sequential"])
