@@ -720,3 +720,25 @@ def test_ray_init_leaves_the_process_s_sigterm_handler_in_place():
         assert signal.getsignal(signal.SIGTERM) is ours
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def test_a_run_starts_no_more_local_workers_than_it_has_shards_to_do(tmp_path, monkeypatch):
+    """--n-jobs 100000 for a few shards started that many worker processes (and hung)."""
+    from mfsgen.runner import manifest as manifest_module
+    from mfsgen.runner.executors import loky
+    from mfsgen.runner.run import run
+    from tests.helpers.manifests import folder_run
+
+    write_photos(tmp_path / "photos", 3)
+    started: list[int] = []
+    real = loky.start_pool
+    monkeypatch.setattr(loky, "start_pool", lambda jobs, *args: started.append(jobs) or real(jobs, *args))
+    raw = folder_run(
+        tmp_path / "photos",
+        tmp_path / "out",
+        2,
+        images={"min_size": [64, 48], "max_long_side": 96},
+        executor={"backend": "loky", "n_jobs": 16},
+    )
+    assert run(manifest_module.validate(raw), progress=False)["ok"] == 3
+    assert started == [2]  # two shards to do
