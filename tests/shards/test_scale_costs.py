@@ -100,8 +100,9 @@ def test_stats_converts_only_the_columns_it_counts(tmp_path, monkeypatch):
     result = stats_module.compute_stats(built.root, pixels=False, keep=["seed>=0"])
     assert result["kept"] == {"seed>=0": 3}
     (_, ok), _ = kept[0]
-    # key: to name an edited row (a failed row without its error, a row without its dataset)
-    asked = {"key", "status", "dataset", "error_code", "error", "disp_max", "seed", *stats_module.COLUMNS, *VIEW_STAT_COLUMNS}
+    # key, shard: to name an edited row (a failed row without its error, one without its dataset or shard)
+    asked = {"key", "shard", "status", "dataset", "error_code", "error", "disp_max", "seed", *stats_module.COLUMNS}
+    asked |= set(VIEW_STAT_COLUMNS)
     assert set(ok[0]) <= asked  # rows of every column took 5 GB for 600,000 samples
 
 
