@@ -66,6 +66,29 @@ def _checked_seed(seed: Any) -> int:
     return int(seed)
 
 
+def _check_online(reader: StereoDataset, online: bool, synthesis: Mapping[str, Any] | None) -> None:
+    """ValueError for ``synthesis`` settings without online mode, online mode over an output
+    without the depth cache its methods read, or settings a method refuses (a typo fails here,
+    not at the first item of a training job: checked over the first sample's stored settings, as
+    its item will be)."""
+    if synthesis and not online:  # offline items are the stored samples: the settings would change nothing
+        raise ValueError(
+            f"synthesis={dict(synthesis)!r} sets online mode's synthesis, but online is False: offline items are the "
+            "samples as stored; pass online=True (from an output with depth.cache: true), or run the manifest with them"
+        )
+    if not online:
+        return
+    methods = {str(synthesis.get("method"))} if synthesis and "method" in synthesis else set(reader.index["method"].to_pylist())
+    uses_depth = any(online_method(name or "mfs").uses_depth for name in methods)
+    if uses_depth and len(reader) and reader.index["depth_cache"].null_count == len(reader):
+        raise ValueError(
+            f"online mode needs the depth cache, but {reader.root} was made without "
+            "depth.cache: true (its index has no depth_cache paths)"
+        )
+    if synthesis and len(reader):
+        online_settings(reader.read(0, ("json",))["provenance"], synthesis)
+
+
 def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
     """The rng of one sample in one epoch; `index` is the sample's input position."""
     return np.random.default_rng(np.random.SeedSequence([seed, epoch, index, _SAMPLE_STREAM]))
@@ -94,24 +117,7 @@ class _SampleMaker:
                 f"augment must be an AugmentSettings, got a {type(augment).__name__}: "
                 "augment=AugmentSettings(crop=(320, 608), ...) (from mfsgen.loaders.augment)"
             )
-        if synthesis and not online:  # offline items are the stored samples: the settings would change nothing
-            raise ValueError(
-                f"synthesis={dict(synthesis)!r} sets online mode's synthesis, but online is False: offline items are the "
-                "samples as stored; pass online=True (from an output with depth.cache: true), or run the manifest with them"
-            )
-        methods = (
-            {str(synthesis.get("method"))} if synthesis and "method" in synthesis else set(reader.index["method"].to_pylist())
-        )
-        uses_depth = any(online_method(name or "mfs").uses_depth for name in methods) if online else False
-        if uses_depth and len(reader) and reader.index["depth_cache"].null_count == len(reader):
-            raise ValueError(
-                f"online mode needs the depth cache, but {reader.root} was made without "
-                "depth.cache: true (its index has no depth_cache paths)"
-            )
-        if online and synthesis and len(reader):
-            # a typo in synthesis= fails here, not at the first item of a training job: checked
-            # over the first sample's stored settings, as its item will be
-            online_settings(reader.read(0, ("json",))["provenance"], synthesis)
+        _check_online(reader, online, synthesis)
         if not 0.0 <= flip_probability <= 1.0:
             raise ValueError(f"flip_probability must lie in [0, 1], got {flip_probability}")
         self.reader = reader
