@@ -3,6 +3,7 @@ fail, `validate` counting the inputs before the run, and tiny images kept out ra
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import re
@@ -286,15 +287,19 @@ def test_every_pixel_of_an_image_within_the_bound_is_unchanged(tmp_path):
     np.testing.assert_array_equal(image, cv2.resize(decoded, (608, 456), interpolation=cv2.INTER_CUBIC))
 
 
+def _validate_glob(tmp_path: Path, folder: Path, glob: str):
+    """`mfsgen validate` of a manifest whose one input is ``folder`` walked with ``glob``."""
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder), "glob": glob}], tmp_path / "out")
+    return invoke("validate", str(manifest))
+
+
 def test_validate_says_what_a_glob_leaves_out_for_letter_case(tmp_path):
     folder = tmp_path / "photos"
     folder.mkdir()
     for name in ("a.jpg", "B.JPG", "c.Jpg"):
         cv2.imwrite(str(folder / name), photo(0))
 
-    def validate(glob: str):
-        manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder), "glob": glob}], tmp_path / "out")
-        return invoke("validate", str(manifest))
+    validate = functools.partial(_validate_glob, tmp_path, folder)
 
     hint = "2 more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)"
     some = validate("*.jpg")
@@ -320,9 +325,7 @@ def test_validate_says_what_a_glob_leaves_out_for_the_extension_spelt_otherwise(
     for name in ("e.png", "f.tiff"):
         cv2.imwrite(str(folder / name), photo(0))
 
-    def validate(glob: str):
-        manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(folder), "glob": glob}], tmp_path / "out")
-        return invoke("validate", str(manifest))
+    validate = functools.partial(_validate_glob, tmp_path, folder)
 
     spelt = "more are its format with the extension spelt otherwise"
     some = validate("**/*.jpg")
