@@ -289,11 +289,14 @@ def main() -> None:
     members = ("mask.png",) if args.loss == "confidence" else ()
     if args.views is not None and members:
         parser.error("--views trains on the views alone: use it with --loss plain")
-    views = None if args.views is None else "pair" if args.views == "pair" else parse_pair(args.views)
-    flip = 0.0 if views is None else 0.5
-    dataset = MfsIterableDataset(
-        args.data, augment=augment, seed=args.seed, members=members, views=views, view_flip_probability=flip
-    )
+    try:  # the loader's words say what is wrong with --views or the folder: a usage error, not a traceback
+        views = None if args.views is None else "pair" if args.views == "pair" else parse_pair(args.views)
+        flip = 0.0 if views is None else 0.5
+        dataset = MfsIterableDataset(
+            args.data, augment=augment, seed=args.seed, members=members, views=views, view_flip_probability=flip
+        )
+    except ValueError as error:
+        parser.error(str(error))
     if len(dataset) == 0 and steps > 0:
         parser.error(f"{args.data} has no successful samples to train on")
     if args.loss == "confidence" and "conf.png" not in dataset.reader.fields:

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tests.helpers.shards import build_output
 
@@ -27,3 +28,18 @@ def test_multi_baseline_training_runs_on_pairs_of_views(tmp_path):
     summary = json.loads((tmp_path / "train/summary.json").read_text())
     assert summary["views"] == "pair" and summary["steps"] == 8
     assert all(np.isfinite(entry["loss"]) for entry in summary["loss"])
+
+
+def test_views_on_an_output_without_them_is_a_usage_error(tmp_path, monkeypatch, capsys):
+    # the loader's refusal, not its traceback
+    from tests.helpers.examples import load_script
+
+    build_output(tmp_path / "data", n=2, size=(96, 64))
+    example = load_script("examples/train_stereo.py")
+    for views, says in (("pair", "views"), ("0,7", "7")):
+        argv = ["train_stereo.py", str(tmp_path / "data"), "--tiny", "--views", views, "--out", str(tmp_path / "train")]
+        monkeypatch.setattr(sys, "argv", argv)
+        with pytest.raises(SystemExit) as exited:
+            example.main()
+        error = capsys.readouterr().err
+        assert exited.value.code == 2 and "train_stereo.py: error:" in error and says in error, error
