@@ -695,9 +695,9 @@ class MfsMixture(_Sharded, torch.utils.data.IterableDataset):
         self.fields = _mixture_fields(self.datasets, fields)
         self.weights = weights / weights.sum()
         self.seed = _checked_seed(seed)
+        if length is not None and (isinstance(length, bool) or int(length) != length or length < 0):
+            raise ValueError(f"length must be a whole number of samples >= 0, got {length!r}")  # 2.5 was cut to 2
         self.length = sum(len(d) for d in self.datasets) if length is None else int(length)
-        if self.length < 0:
-            raise ValueError(f"length must be >= 0, got {length}")
         self.rank = rank
         self.world_size = world_size
         self._start_epochs()

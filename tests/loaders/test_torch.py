@@ -384,3 +384,10 @@ def test_mixture_fields_given_as_one_name_are_refused(built) -> None:
     """`fields="left"` was read letter by letter: "source 0 has no ['l', 'e', 'f', 't']"."""
     with pytest.raises(TypeError, match=r"fields: 'left' is one field name; pass a tuple of them: fields=\('left',\)"):
         MfsMixture([(MfsDataset(built.root), 1.0)], fields="left")
+
+
+@pytest.mark.parametrize("length", [2.5, -1, True, "3"])
+def test_a_mixture_length_that_is_no_whole_count_is_refused(built, length) -> None:
+    with pytest.raises(ValueError, match="length must be a whole number of samples >= 0"):
+        MfsMixture([(MfsDataset(built.root), 1.0)], length=length)  # 2.5 was cut to 2
+    assert len(MfsMixture([(MfsDataset(built.root), 1.0)], length=np.int64(3))) == 3
