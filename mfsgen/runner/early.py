@@ -37,9 +37,8 @@ from mfsgen.shards.stats import ShardStats
 from mfsgen.sources.listing import (
     LIST_SUFFIXES,
     InputImage,
-    case_only_files,
+    glob_misses,
     linked_folders,
-    other_spelling_files,
     unlisted_files,
 )
 
@@ -404,7 +403,7 @@ def left_out_hints(source: Mapping[str, Any]) -> list[str]:
     """What a folder input's walk leaves out that the user may have meant to convert: folders
     behind links it does not follow, files its glob misses for letter case or for their
     extension's other spelling, files of formats no folder is walked for
-    (`mfsgen.sources.listing.linked_folders`, `case_only_files`, `other_spelling_files`, `unlisted_files`)."""
+    (`mfsgen.sources.listing.linked_folders`, `glob_misses`, `unlisted_files`)."""
     hints = []
     if linked := linked_folders(source):
         names = ", ".join(linked[:3]) + (", ..." if len(linked) > 3 else "")
@@ -412,9 +411,10 @@ def left_out_hints(source: Mapping[str, Any]) -> list[str]:
             f"{len(linked)} linked folders are not walked ({names}): give each as an input of its own, "
             "or list its images in a .txt"
         )
-    if case_only := case_only_files(source):
+    case_only, spelt = glob_misses(source)
+    if case_only:
         hints.append(f"{case_only} more match it but for letter case (a glob is case-sensitive: '*.[jJ][pP][gG]' takes both)")
-    if spelt := other_spelling_files(source):
+    if spelt:
         kinds = ", ".join(f"{suffix} {n}" for suffix, n in sorted(spelt.items()))
         hints.append(
             f"{sum(spelt.values())} more are its format with the extension spelt otherwise ({kinds}): "

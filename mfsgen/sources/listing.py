@@ -223,23 +223,19 @@ def linked_folders(source: Mapping[str, Any]) -> list[str]:
     return sorted(p.relative_to(folder).as_posix() for p in visible(folder, folder.rglob("*")) if p.is_symlink() and p.is_dir())
 
 
-def case_only_files(source: Mapping[str, Any]) -> int:
-    """How many files of a local folder input match its glob (a name pattern, as ``*.jpg`` or
-    ``**/*.jpg``) when letter case is ignored but not as written: ``IMG_0001.JPG`` for ``*.jpg`` is
-    no image of the run."""
+def glob_misses(source: Mapping[str, Any]) -> tuple[int, Counter[str]]:
+    """What the glob of a local folder input (a name pattern, as ``*.jpg`` or ``**/*.jpg``) leaves
+    out of its files, in one walk: how many match it when letter case is ignored but not as written
+    (``IMG_0001.JPG`` for ``*.jpg``), and, by extension (lower case), those its extension leaves out
+    for being spelt otherwise (`SAME_FORMAT_EXTENSIONS`: ``b.jpeg`` for ``*.jpg``)."""
     names, pattern = _glob_names(source)
-    return sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
-
-
-def other_spelling_files(source: Mapping[str, Any]) -> Counter[str]:
-    """Files of a local folder input that its glob's extension leaves out for being spelt
-    otherwise (`SAME_FORMAT_EXTENSIONS`), by extension (lower case): ``b.jpeg`` for ``*.jpg``."""
-    names, pattern = _glob_names(source)
+    case_only = sum(fnmatch.fnmatch(name.lower(), pattern.lower()) and not fnmatch.fnmatchcase(name, pattern) for name in names)
     stem, dot, extension = pattern.lower().rpartition(".")
     group = next((group for group in SAME_FORMAT_EXTENSIONS if f".{extension}" in group), ())
     others = [f"{stem}{other}" for other in group if other != f".{extension}"] if dot else []
     lowered = (name.lower() for name in names)
-    return Counter(Path(name).suffix for name in lowered if any(fnmatch.fnmatchcase(name, other) for other in others))
+    spelt = Counter(Path(name).suffix for name in lowered if any(fnmatch.fnmatchcase(name, other) for other in others))
+    return case_only, spelt
 
 
 def _glob_names(source: Mapping[str, Any]) -> tuple[list[str], str]:
