@@ -455,7 +455,9 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     if problem is not None:
         raise RunError(f"{run_plan.out} {problem}, rerun with --overwrite to replace the run, or choose another --out")
     inputs = _list_inputs(run_plan, limit)
-    _check_listed(manifest, inputs)
+    context = run_plan.context(inputs)
+    tasks, done = _sort_shards(context, retry_failed)
+    _check_listed(manifest, inputs, tasks, context.samples_per_shard)
     for warning in (
         shard_size_warning(len(inputs), manifest.output.samples_per_shard, run_plan.executor.jobs),
         changed_inputs_warning(layout, inputs, manifest.output.samples_per_shard, after_trial="limit" in recorded),
@@ -468,29 +470,40 @@ def prepare(run_plan: RunPlan, limit: int | None, retry_failed: bool) -> Prepare
     datasets = _dataset_counts(list(manifest.inputs), inputs, limited=limit is not None)
     _write_run_files(run_plan, inputs, limit, resources.model_digests)
     resources.inputs = tuple(inputs)
-    context = run_plan.context(inputs)
     adopt_process_resources(context, resources)
-    prepared = Prepared(context, resources, services, datasets)
-    for shard in range(math.ceil(len(inputs) / context.samples_per_shard)):
-        stats = shard_is_complete(context, shard)
-        if stats is not None and not (retry_failed and stats.failed):
-            prepared.done.append(stats)
-        elif stats is not None or (retry_failed and _rewrite_began(context, shard)):
-            prepared.tasks.append(ShardTask(shard, redo="failed"))
-        else:
-            prepared.tasks.append(ShardTask(shard, redo="all"))
+    prepared = Prepared(context, resources, services, datasets, tasks, done)
     log.info(
         "%d shards: %d complete, %d to do", len(prepared.tasks) + len(prepared.done), len(prepared.done), len(prepared.tasks)
     )
     return prepared
 
 
-def _check_listed(manifest: ResolvedManifest, inputs: Sequence[InputImage]) -> None:
-    """Each step's check of the listed inputs (`Step.check_inputs`: a precomputed pattern relative
-    to the wrong folder), before anything is written: `start_up` ran before they were listed."""
+def _sort_shards(context: RunContext, retry_failed: bool) -> tuple[list[ShardTask], list[ShardStats]]:
+    """The shards to make (all, or a --retry-failed's failed samples) and the stats of those complete."""
+    tasks: list[ShardTask] = []
+    done: list[ShardStats] = []
+    for shard in range(math.ceil(context.n_inputs / context.samples_per_shard)):
+        stats = shard_is_complete(context, shard)
+        if stats is not None and not (retry_failed and stats.failed):
+            done.append(stats)
+        elif stats is not None or (retry_failed and _rewrite_began(context, shard)):
+            tasks.append(ShardTask(shard, redo="failed"))
+        else:
+            tasks.append(ShardTask(shard, redo="all"))
+    return tasks, done
+
+
+def _check_listed(
+    manifest: ResolvedManifest, inputs: Sequence[InputImage], tasks: Sequence[ShardTask], samples_per_shard: int
+) -> None:
+    """Each step's check of the inputs the run will make (`Step.check_inputs`: a precomputed pattern
+    relative to the wrong folder), before anything is written: `start_up` ran before they were
+    listed. Only the shards to do: a resumed run whose complete shards' maps were since deleted
+    reads none of them."""
+    todo = [item for task in tasks for item in inputs[task.shard * samples_per_shard : (task.shard + 1) * samples_per_shard]]
     try:
         for step in manifest.steps:
-            step.step.check_inputs(step.settings, inputs)
+            step.step.check_inputs(step.settings, todo)
     except StartUpError as error:
         raise RunError(str(error)) from error
 

@@ -893,6 +893,30 @@ def test_a_precomputed_pattern_that_gives_every_image_one_file_is_refused_before
     assert not (tmp_path / "out").exists()
 
 
+def test_a_precomputed_run_resumes_without_the_maps_of_its_complete_shards(tmp_path):
+    """The pattern's check probes the inputs of the shards still to do: a finished run whose maps
+    were deleted was refused on a rerun ('gives none of the first 4 images a file'), and a killed
+    one whose first shards' maps went could not resume."""
+    write_photos(tmp_path / "img", 4)
+    (tmp_path / "disp").mkdir()
+    for i in range(4):
+        np.save(tmp_path / "disp" / f"photo_{i:02d}.npy", np.full((400, 640), 30.0, np.float32))
+    files = {"pattern": str(tmp_path / "disp" / "{stem}.npy"), "kind": "disparity"}
+    depth = {"model": "precomputed", "precomputed": files}
+    manifest = write_manifest(tmp_path / "m.yaml", [{"path": str(tmp_path / "img")}], tmp_path / "out", depth=depth)
+    assert invoke("run", str(manifest), "--no-progress").exit_code == 0
+    for i in range(2):
+        (tmp_path / "disp" / f"photo_{i:02d}.npy").unlink()
+    for shard in (tmp_path / "out" / "shards").glob("000001*"):
+        shard.unlink()  # killed before its second shard: the first's maps are gone, the second's not
+    result = invoke("run", str(manifest), "--no-progress")
+    assert result.exit_code == 0, result.output
+    for i in range(2, 4):
+        (tmp_path / "disp" / f"photo_{i:02d}.npy").unlink()
+    result = invoke("run", str(manifest), "--no-progress")
+    assert result.exit_code == 0, result.output
+
+
 @pytest.mark.parametrize(
     "entry", ["file:///etc/hostname", "local:///etc/hostname", "FILE:///x.jpg", "simplecache::memory://f/x.jpg"]
 )
