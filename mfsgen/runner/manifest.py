@@ -257,6 +257,9 @@ def validate(
         executor = build(ExecutorSettings, manifest.get("executor", {}), "executor")
         if ":" in executor.backend:  # an executor of the user's own is code too
             check_allowed(executor.backend, permission, f"executor.backend {executor.backend!r}")
+        address = executor.address_problem() if own else None  # a record holds what its run was given
+        if address is not None:
+            raise ManifestError(address)
     except (SettingsError, pipelines.PipelineError, UnknownStep) as error:
         raise ManifestError(str(error)) from error
     resolved = ResolvedManifest(

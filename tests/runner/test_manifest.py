@@ -254,3 +254,13 @@ def test_a_cluster_address_beside_a_local_backend_is_refused(backend):
         m.validate(minimal(executor=executor))
     for joins in ("dask", "ray"):
         assert m.validate(minimal(executor={"backend": joins, "address": "tcp://scheduler:8786"})).executor.backend == joins
+
+
+def test_a_record_of_an_address_beside_a_local_backend_reads_and_curate_drops_a_clusters(tmp_path):
+    """The check is a manifest's: an output folder's record (a run of bf7f55f given an address
+    beside loky) reads as it was written, and curate's sequential executor for a Dask run's
+    record (`with_executor(backend="sequential")`, its address kept) was refused."""
+    record = m.validate(minimal(executor={"backend": "loky", "address": "tcp://scheduler:8786"}), own=False)
+    assert record.executor.address == "tcp://scheduler:8786"
+    dask = m.validate(minimal(executor={"backend": "dask", "address": "tcp://scheduler:8786"}), own=False)
+    assert dask.with_executor(backend="sequential", n_jobs=1).executor.backend == "sequential"

@@ -99,13 +99,19 @@ class ExecutorSettings:
                 f"backend: {self.backend!r} is not one of {', '.join(EXECUTORS)} (or module:Class)"
                 f"{did_you_mean(self.backend, EXECUTORS)}"
             )
-        # an address beside loky was ignored: the run went on this machine alone, as slowly as that is
-        if self.address is not None and self.backend in EXECUTORS and not EXECUTORS[self.backend].joins_address:
-            joining = ", ".join(name for name, cls in EXECUTORS.items() if cls.joins_address)
-            raise ValueError(
-                f"address: {self.address!r} names a cluster, but backend {self.backend!r} runs on this machine: "
-                f"set backend to the cluster's ({joining}), or leave address out"
-            )
+
+    def address_problem(self) -> str | None:
+        """What to say of an address beside a backend that joins no cluster (loky: ignored, the run
+        went on this machine alone while its user thought it on the cluster), else None. A user's
+        manifest is checked, not the settings: an output folder's record holds what its run was
+        given (mfsgen took one before), and curate makes samples again with a sequential executor."""
+        if self.address is None or self.backend not in EXECUTORS or EXECUTORS[self.backend].joins_address:
+            return None
+        joining = ", ".join(name for name, cls in EXECUTORS.items() if cls.joins_address)
+        return (
+            f"executor.address: {self.address!r} names a cluster, but backend {self.backend!r} runs on this machine: "
+            f"set backend to the cluster's ({joining}), or leave address out"
+        )
 
     def service_modes(self) -> dict[str, str]:
         """The ``executor.<service>`` settings by service name (``{"depth": "auto", ...}``)."""
