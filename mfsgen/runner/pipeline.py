@@ -352,10 +352,13 @@ def resolve(
     for text in assignments:
         section, path, value = parse_assignment(text, sections)
         key = (section, *path)
-        if key in given:  # the last would win silently: a sweep's second value undoing its first
-            raise SettingsError(
-                f"--set {text!r}: {'.'.join(key)} is set twice (--set {given[key]!r} before it): give each key once"
-            )
+        # the last would win silently: a sweep's second value undoing its first, or a whole mapping
+        # (depth.precomputed={...}) the key set in it before (depth.precomputed.scale)
+        earlier = next((before for before in given if before[: len(key)] == key), None)
+        if earlier is not None:
+            again = "set twice" if earlier == key else f"set after {'.'.join(earlier)}, whose value it replaces"
+            first = given[earlier]
+            raise SettingsError(f"--set {text!r}: {'.'.join(key)} is {again} (--set {first!r} before it): give each key once")
         given[key] = text
         if section not in sections:
             manifest_only = (

@@ -307,3 +307,18 @@ def test_a_field_a_step_gives_only_with_a_setting_names_that_setting():
     ):
         manifest_module.validate(raw, assignments=["encode.optional_members=[conf.png]"])
     manifest_module.validate(raw, assignments=["encode.optional_members=[conf.png]", "depth.flip_consistency=true"])
+
+
+def test_a_mapping_set_after_a_key_of_it_is_refused():
+    """`--set depth.precomputed.scale=0.5 --set 'depth.precomputed={...}'` dropped the scale silently:
+    the mapping replaced it. The key after its mapping changes the mapping, and is taken."""
+    raw = manifest(Path("in"), Path("out"))
+    scale, files = "depth.precomputed.scale=0.5", "depth.precomputed={pattern: '{stem}.npy', kind: depth}"
+    with pytest.raises(
+        manifest_module.ManifestError,
+        match=r"depth.precomputed is set after depth.precomputed.scale, whose value it replaces "
+        r"\(--set 'depth.precomputed.scale=0.5' before it\)",
+    ):
+        manifest_module.validate(raw, assignments=["depth.model=precomputed", scale, files])
+    resolved = manifest_module.validate(raw, assignments=["depth.model=precomputed", files, scale])
+    assert resolved.as_dict()["depth"]["precomputed"]["scale"] == 0.5
