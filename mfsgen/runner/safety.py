@@ -239,10 +239,12 @@ def check_links(layout: OutputLayout) -> None:
 
 
 def _unwritable(folder: Path) -> str | None:
-    """Why a run could not make and write local ``folder``: the nearest part of it that exists is
-    a file, or a folder this process may not write; None when it could."""
+    """Why a run could not make local ``folder``: the nearest part of it that exists is a file, or
+    a folder above it this process may not write; None when it could, or when it exists. A cache
+    that exists may be read-only: one that other runs filled is read, and a run whose maps are all
+    in it writes nothing there."""
     existing = next((part for part in (folder, *folder.parents) if part.exists()), None)
-    if existing is None:
+    if existing is None or existing == folder and existing.is_dir():
         return None
     if not existing.is_dir():
         return f"{existing} is a file, not a folder"

@@ -288,6 +288,28 @@ def test_a_shared_depth_cache_under_a_file_is_refused_before_any_image(tmp_path)
     assert result.exit_code == 1 and f"depth.cache_dir: {says}: name a folder the run can write" in result.output
 
 
+def test_a_read_only_shared_depth_cache_that_holds_every_map_is_read(tmp_path, monkeypatch):
+    """A cache other runs filled, this user may not write: a run whose maps are all in it writes
+    nothing there, and ran (bf7f55f); it was refused as 'a folder this user may not write'. One
+    that must be made below a folder this user may not write is refused still."""
+    raw = _raw(tmp_path, tmp_path / "first")
+    raw["depth"] |= {"cache": True, "cache_dir": str(tmp_path / "shared")}
+    run(manifest_module.validate(raw), progress=False)
+    before = _tree(tmp_path / "shared")
+    real_access = os.access
+
+    def read_only(path, mode, *args, **kwargs):  # the tests run as root, whom os.access lets write anything
+        return not mode & os.W_OK and real_access(path, mode, *args, **kwargs)
+
+    monkeypatch.setattr(os, "access", read_only)
+    raw["output"]["dir"] = str(tmp_path / "second")
+    assert run(manifest_module.validate(raw), progress=False)["failed"] == 0
+    assert _tree(tmp_path / "shared") == before
+    raw["depth"]["cache_dir"], raw["output"]["dir"] = str(tmp_path / "shared" / "new"), str(tmp_path / "third")
+    with pytest.raises(RunError, match=re.escape(f"{tmp_path / 'shared'} is a folder this user may not write")):
+        run(manifest_module.validate(raw), progress=False)
+
+
 @pytest.mark.parametrize("kind", ["socket", "device"])
 def test_a_socket_or_device_where_mfsgen_reads_the_index_is_named(tmp_path, finished, kind):
     out = Path(shutil.copytree(finished, tmp_path / "out"))
