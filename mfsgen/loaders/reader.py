@@ -286,6 +286,14 @@ _DERIVED = (
 )
 
 
+def refuse_one_name(names: Sequence[str] | None, argument: str) -> None:
+    """TypeError for one name given where a sequence of names is (``fields``, the torch loaders'
+    ``members``): a text is a sequence of letters, so ``"mask.png"`` would be read as the fields
+    'm', 'a', ..."""
+    if isinstance(names, str):
+        raise TypeError(f"{argument}: {names!r} is one field name; pass a tuple of them: {argument}=({names!r},)")
+
+
 class StereoDataset:
     """The samples of an output folder selected by an index table.
 
@@ -579,8 +587,7 @@ class StereoDataset:
     def _asked(self, fields: Sequence[str] | None) -> Sequence[str]:
         """The member fields a read names (None: all of `fields`); one name alone is refused, as
         a text is a sequence of letters and would be read as fields 'd', 'i', ..."""
-        if isinstance(fields, str):
-            raise TypeError(f"fields: {fields!r} is one field name; pass a tuple of them: ({fields!r},)")
+        refuse_one_name(fields, "fields")
         return self.fields if fields is None else fields
 
     def _row(self, i: int, fields: Sequence[str]) -> dict[str, Any]:

@@ -34,7 +34,7 @@ import torch.utils.data
 
 from mfsgen.common.settings import build, did_you_mean
 from mfsgen.loaders.augment import AugmentSettings, Extra, augment_pair, augment_views
-from mfsgen.loaders.reader import Folders, StereoDataset, open_dataset
+from mfsgen.loaders.reader import Folders, StereoDataset, open_dataset, refuse_one_name
 from mfsgen.loaders.views import ViewChoice, ViewSelection, arrange_views
 from mfsgen.shards.members import VIEW_FIELDS, Member, member, optional_members
 from mfsgen.synthesis.views import stored_baseline
@@ -340,17 +340,10 @@ def _left_of_pair(arrays: Sequence[np.ndarray | None]) -> np.ndarray:
     return first
 
 
-def _refuse_one_name(names: Sequence[str], argument: str) -> None:
-    """TypeError for one name given where a sequence of names is: a text is a sequence of letters,
-    so ``members="mask.png"`` would be read as the fields 'm', 'a', ..."""
-    if isinstance(names, str):
-        raise TypeError(f"{argument}: {names!r} is one field name; pass a tuple of them: {argument}=({names!r},)")
-
-
 def _asked_members(reader: StereoDataset, fields: Sequence[str], online: bool) -> tuple[Member, ...]:
     """The standard members ``fields`` (e.g. ``mask.png`` -> item ``covered``) an item carries
     besides its views and disparity, each moved with its view (`MEMBERS`)."""
-    _refuse_one_name(fields, "members")
+    refuse_one_name(fields, "members")
     asked = tuple(member(field) for field in fields)
     for m in asked:
         if m.optional or m.view is None or m.field in OFFLINE_FIELDS:
@@ -780,7 +773,7 @@ def _mixture_fields(datasets: Sequence[_Source], fields: Sequence[str] | None) -
     if not present:
         return None
     if fields is not None:
-        _refuse_one_name(fields, "fields")
+        refuse_one_name(fields, "fields")
         for n, have in present:
             missing = [f for f in fields if f not in have]
             if missing:

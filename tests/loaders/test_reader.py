@@ -80,7 +80,8 @@ def test_members_are_the_tar_members(built) -> None:
         lambda: ds.read_members(0, "disp.exr"),
         lambda: next(ds.iter_samples([0], "disp.exr")),
     ):
-        with pytest.raises(TypeError, match=r"fields: 'disp.exr' is one field name; pass a tuple of them: \('disp.exr',\)"):
+        says = r"fields: 'disp.exr' is one field name; pass a tuple of them: fields=\('disp.exr',\)"
+        with pytest.raises(TypeError, match=says):
             read()
 
 
