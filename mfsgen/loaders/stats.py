@@ -45,7 +45,8 @@ COLUMNS = {
     "curate_epe": "curation EPE (px)",
 }
 # `--keep` rules: COLUMN OP VALUE, e.g. curate_bad2<=60 (what open_dataset's `where` would keep)
-KEEP_RULE = re.compile(r"\s*([a-z_0-9]+)\s*(<=|>=|<|>|==)\s*([-+0-9.eE]+)\s*")
+# (VALUE a decimal number as float() reads it: `.`, `e` or `1e5e5` are no rule, not a ValueError)
+KEEP_RULE = re.compile(r"\s*([a-z_0-9]+)\s*(<=|>=|<|>|==)\s*([-+]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][-+]?[0-9]+)?)\s*")
 KEEP_OPERATORS: dict[str, Callable[[np.ndarray, float], np.ndarray]] = {
     "<=": np.less_equal,
     "<": np.less,
@@ -194,6 +195,9 @@ def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:
     column, operator, value = match.groups()
     if ok and column not in ok[0]:
         raise UsageError(f"--keep {rule!r}: the index has no column {column!r}{_near_columns(column, list(ok[0]))}")
+    text = next((r[column] for r in ok if isinstance(r[column], str)), None)
+    if text is not None:  # float() of it is no comparison open_dataset's `where` would make
+        raise UsageError(f"--keep {rule!r}: column {column!r} holds text ({text!r}), not numbers: name a numeric column")
     values = np.array([np.nan if r[column] is None else r[column] for r in ok], dtype=np.float64)
     return int(np.count_nonzero(KEEP_OPERATORS[operator](values, float(value))))
 

@@ -54,3 +54,17 @@ def test_stats_command(built, tmp_path):
 def test_a_keep_rule_naming_no_column_names_the_near_ones(built, rule, says):
     result = CliRunner().invoke(main, ["stats", str(built.root), "--no-pixels", "--keep", rule])
     assert result.exit_code == 2 and f"the index has no column {rule.split('<')[0]!r}{says}" in result.output
+
+
+@pytest.mark.parametrize(
+    ("rule", "says"),
+    [
+        ("dataset<3", "column 'dataset' holds text ('coco'), not numbers"),
+        ("scale<=.", "is not COLUMN OP VALUE"),
+        ("scale<=1e5e5", "is not COLUMN OP VALUE"),
+    ],
+)
+def test_a_keep_rule_on_text_or_without_a_number_is_a_usage_error(built, rule, says):
+    # float() of a text column or of `.` was a bare ValueError ("could not convert string to float"), exit 1
+    result = CliRunner().invoke(main, ["stats", str(built.root), "--no-pixels", "--keep", rule])
+    assert result.exit_code == 2 and says in result.output and "could not convert" not in result.output
