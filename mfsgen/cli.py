@@ -388,7 +388,7 @@ class _ExportFormatType(click.ParamType):
 @click.argument("dest", type=_Path(file_okay=False, path_type=Path))
 @click.option("--jobs", "--n-jobs", type=click.IntRange(min=1), default=1, help="Parallel worker processes.")
 @NO_PROGRESS
-@click.option("--pair", default="0,1", help="I,J (I < J): the baselines of the views written as left and right (0: the source).")
+@click.option("--pair", help="I,J (I < J): the baselines of the views written as left and right (0: the source; default 0,1).")
 @click.option("--triplet", help="--format triplet: the baselines L,C,R of its views (default -1,0,1).")
 @STORAGE_OPTIONS
 def export_command(out_dir: Path, fmt, dest: Path, jobs, no_progress, pair, triplet, storage_options) -> None:

@@ -274,7 +274,7 @@ def export(
     jobs: int = 1,
     progress: bool = True,
     storage_options: Mapping[str, Any] | None = None,
-    pair: tuple[float, float] = DEFAULT_PAIR,
+    pair: tuple[float, float] | None = None,
 ) -> dict[str, Any]:
     """Export the successful samples of output folder `out_dir` (a local path or a URL, read with
     fsspec `storage_options`) to the local folder `dest` in format `fmt` (a registered name,
@@ -287,10 +287,12 @@ def export(
     unknown format, a DEST holding another export or a member the format needs,
     FileNotFoundError for a folder that is not an output. pair: the baselines (I, J) of the two
     views written as the format's left and right (``synthesis.views``;
-    `mfsgen.loaders.views.pair_members`), default the source and the right view.
+    `mfsgen.loaders.views.pair_members`), None: the source and the right view (`DEFAULT_PAIR`,
+    which a format choosing its own views refuses when it is given).
     """
     layout = export_format(fmt)
-    pair = (stored_baseline(pair[0]), stored_baseline(pair[1]))  # as the views are found
+    chosen = pair is not None  # `--pair 0,1` with such a format would be ignored as silently as another pair
+    pair = DEFAULT_PAIR if pair is None else (stored_baseline(pair[0]), stored_baseline(pair[1]))  # as views are found
     if jobs < 1:
         raise ExportError(f"jobs must be at least 1, got {jobs}")
     if not storage.is_local(dest):
@@ -303,7 +305,7 @@ def export(
     notes = _check_members(dataset, layout)
     if pair[0] != SOURCE_BASELINE and layout.synthesised_left_note is not None:
         notes.append(layout.synthesised_left_note)
-    if layout.reads(dataset.fields) and pair != DEFAULT_PAIR:
+    if layout.reads(dataset.fields) and chosen:
         raise UsageError(f"--pair does not apply to format {layout.name}, which chooses its own views")
     _check_views(dataset, layout, pair)
     samples = _samples(out_dir, dataset)
@@ -384,10 +386,10 @@ def _remove_temporaries(dest: Path) -> None:
 
 
 def export_lines(
-    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, pair: str, triplet: str | None, **options: Any
+    out_dir: str | Path, dest: str | Path, fmt: str | ExportFormat, *, pair: str | None, triplet: str | None, **options: Any
 ) -> tuple[str, list[str]]:
     """``mfsgen export``: `export` (``options``: its jobs, progress, storage_options) with the
-    views ``pair`` as typed (``"I,J"``) and, for format triplet only, its baselines ``triplet``
+    views ``pair`` as typed (``"I,J"``; None: not given) and, for format triplet only, its baselines ``triplet``
     (``"L,C,R"``, None: `DEFAULT_TRIPLET`); returns the line it prints and its notes (``"note:
     ..."``, for stderr). Raises what `export`, `parse_pair` and `parse_triplet` raise (ValueError,
     OSError)."""
@@ -396,7 +398,7 @@ def export_lines(
         layout = Triplet(DEFAULT_TRIPLET if triplet is None else parse_triplet(triplet))
     elif triplet is not None:  # it would be ignored: the user meant another format or no --triplet
         raise UsageError(f"--triplet applies to --format triplet only, not {layout.name}: use --pair I,J for its two views")
-    summary = export(out_dir, dest, layout, pair=parse_pair(pair), **options)
+    summary = export(out_dir, dest, layout, pair=None if pair is None else parse_pair(pair), **options)
     invalid = f"; {summary['invalid_pixels']} pixels above 255.996 px marked invalid" if summary["invalid_pixels"] else ""
     line = f"{summary['written']} samples written, {summary['skipped']} already complete, to {dest}{invalid}"
     return line, [f"note: {note}" for note in summary["notes"]]

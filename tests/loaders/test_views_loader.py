@@ -11,8 +11,10 @@ import numpy as np
 import pyarrow.compute as pc
 import pytest
 import torch
+from click.testing import CliRunner
 from torch.utils.data import DataLoader
 
+from mfsgen.cli import main
 from mfsgen.common.codecs import decode_pfm
 from mfsgen.loaders.augment import AugmentSettings, augment_views
 from mfsgen.loaders.export import ExportError, export
@@ -302,6 +304,14 @@ def test_triplets_are_the_views_and_the_centres_disparity(out, tmp_path):
         export(out, tmp_path / "tri2", Triplet((-1.0, 0.25, 1.0)), progress=False)
 
 
+@pytest.mark.parametrize("pair", ["0,1", "-1,1"])
+def test_a_pair_given_to_the_triplet_format_is_refused_even_the_default(out, tmp_path, pair):
+    # `--pair 0,1` was taken for no --pair and ignored: the triplet's views are its own
+    result = CliRunner().invoke(main, ["export", str(out), "--format", "triplet", str(tmp_path / "t"), f"--pair={pair}"])
+    assert result.exit_code == 2 and "--pair does not apply to format triplet" in result.output
+    assert not (tmp_path / "t").exists()
+
+
 def test_the_dataset_card_says_which_view_is_which(out):
     card = (out / "README.md").read_text()
     assert "| -1.0 | left of the source | `view1.png`, `view1_mask.png`, `view1_disp.exr` | `view1_baseline`" in card
@@ -386,7 +396,7 @@ def test_a_triplet_export_of_an_edited_provenance_is_one_error_naming_the_sample
         export(tmp_path / "edited", tmp_path / "tri", Triplet(), progress=False)
 
 
-@pytest.mark.parametrize("fmt, pair", [("kitti", (-1.0, 1.0)), (Triplet(), (0.0, 1.0))])
+@pytest.mark.parametrize("fmt, pair", [("kitti", (-1.0, 1.0)), (Triplet(), None)])
 def test_an_export_of_views_some_samples_lack_is_refused_before_it_writes(out, fmt, pair, tmp_path):
     write_photos(tmp_path / "photos", 1, start_seed=9)
     raw = folder_run(tmp_path / "photos", tmp_path / "one", 1, images={"max_long_side": 160})
