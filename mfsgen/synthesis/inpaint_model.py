@@ -162,7 +162,8 @@ def paste_holes(image: np.ndarray, holes: np.ndarray, filled: np.ndarray, rule: 
     image: (H, W, 3) uint8; holes: (H, W) bool; filled: (h, w, 3) float32 0-255 on the canvas.
     The canvas is brought back to the image (resized for ``fixed``, the padding cropped for
     ``multiple``, where the output must be the canvas' size: ModelSpecError otherwise), rounded
-    and clipped to uint8; every pixel outside ``holes`` stays as it was.
+    and clipped to uint8 (a non-finite value in a hole: ModelSpecError); every pixel outside
+    ``holes`` stays as it was.
     """
     height, width = holes.shape
     if rule.policy == "fixed":
@@ -175,6 +176,11 @@ def paste_holes(image: np.ndarray, holes: np.ndarray, filled: np.ndarray, rule: 
                 f"inpainting output of {filled.shape[1]}x{filled.shape[0]} px is not its input's {canvas[0]}x{canvas[1]}"
             )
         filled = filled[:height, :width]
+    broken = np.count_nonzero(~np.isfinite(filled[holes]).all(axis=-1))
+    if broken:  # cast to uint8, NaN became 0: black holes in an ok sample
+        raise ModelSpecError(
+            f"inpainting output is not finite (NaN, inf) at {broken} of the {np.count_nonzero(holes)} hole pixels"
+        )
     result = image.copy()
     cv2.copyTo(np.clip(np.rint(filled), 0, 255).astype(np.uint8), holes.astype(np.uint8), result)
     return result

@@ -406,6 +406,27 @@ def test_an_output_of_another_size_fails_the_samples_not_the_run(tmp_path) -> No
     assert "is not its input's 128x96" in samples[0].failure.detail
 
 
+@pytest.mark.parametrize("value", [np.nan, np.inf])
+def test_a_network_giving_non_finite_values_in_the_holes_is_an_inpaint_output_error(tmp_path, value) -> None:
+    # cast to uint8, NaN became 0: every sample had black holes and was ok
+    path = om._save(
+        tmp_path / "broken.onnx",
+        [
+            om.helper.make_node("Mul", ["mask", "broken"], ["invented"]),
+            om.helper.make_node("Add", ["image", "invented"], ["output"]),
+        ],
+        [om._image("image", ["b", 3, "h", "w"]), om._image("mask", ["b", 1, "h", "w"])],
+        [om._image("output", ["b", 3, "h", "w"])],
+        [om._scalar("broken", value)],
+    )
+    model = _model(path, {"normalisation": "none", "output_range": "0-1", "size": {"policy": "multiple", "multiple": 1}})
+    image, _ = _scene()
+    holes = np.zeros(image.shape[:2], bool)
+    holes[:, :5] = True
+    with pytest.raises(ModelSpecError, match="not finite \\(NaN, inf\\) at 480 of the 480 hole pixels"):
+        model.fill([image], [holes])
+
+
 @pytest.mark.parametrize("size", [(480, 640), (700, 300), (200, 260), (300, 1400)])
 def test_every_hole_pixel_stays_a_hole_on_the_network_canvas(size) -> None:
     holes = np.zeros(size, bool)
