@@ -34,7 +34,7 @@ from torch.utils.data import DataLoader
 
 from mfsgen.common.atomic import atomic_write_bytes
 from mfsgen.common.constants import IMAGENET_MEAN, IMAGENET_STD
-from mfsgen.evaluation.benchmarks import get_benchmark
+from mfsgen.evaluation.benchmarks import SPLITS, BenchmarkError, get_benchmark
 from mfsgen.evaluation.evaluate import evaluate, model_predictor, write_report
 from mfsgen.evaluation.report import format_table
 from mfsgen.evaluation.scenes import motorcycle
@@ -176,7 +176,7 @@ def parse_arguments() -> tuple[argparse.ArgumentParser, argparse.Namespace]:
     parser.add_argument("--max-disparity", type=int, default=192)
     parser.add_argument("--eval-every", type=float, default=None, help="also evaluate every N training seconds")
     parser.add_argument("--eval-every-steps", type=int, default=None, help="also evaluate every N steps")
-    parser.add_argument("--benchmark", default="middlebury", help="benchmark of --eval-root (default: Motorcycle)")
+    parser.add_argument("--benchmark", default=None, help="benchmark of --eval-root (default: middlebury)")
     parser.add_argument("--eval-root", type=Path, default=None, help="benchmark folder; default: the Motorcycle pair")
     parser.add_argument("--split", default=None, help="val or all (default: all for Motorcycle, else val)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
@@ -195,12 +195,40 @@ def parse_arguments() -> tuple[argparse.ArgumentParser, argparse.Namespace]:
         "(multi-baseline training), I,J trains on that pair; each flipped half the time (docs/loader.md, 'Many views')",
     )
     args = parser.parse_args()
+    check_arguments(parser, args)
+    return parser, args
+
+
+def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse what would fail or be ignored, before any data is read: the evaluation runs after
+    training, so a misspelt --split or a missing --eval-root stopped a run only after its hours."""
     # `args.batch_size or default` made --batch-size 0 the default silently; the features are 1/8 size
     if args.batch_size is not None and args.batch_size < 1:
         parser.error(f"--batch-size must be at least 1, got {args.batch_size}")
     if args.crop is not None and any(side < STRIDE or side % STRIDE for side in args.crop):
         parser.error(f"--crop H W must be multiples of {STRIDE} (the features' stride), got {args.crop[0]} {args.crop[1]}")
-    return parser, args
+    for name, value, least in (("steps", args.steps, 0), ("eval-every-steps", args.eval_every_steps, 1),
+                               ("threads", args.threads, 1), ("max-disparity", args.max_disparity, STRIDE)):  # fmt: skip
+        if value is not None and value < least:
+            parser.error(f"--{name} must be at least {least}, got {value}")
+    for name, value in (("seconds", args.seconds), ("eval-every", args.eval_every), ("lr", args.lr)):
+        if value is not None and not 0 < value < float("inf"):
+            parser.error(f"--{name} must be a positive number, got {value}")
+    if args.split is not None and args.split not in SPLITS:
+        parser.error(f"--split must be one of {', '.join(SPLITS)}, got {args.split!r}")
+    if args.eval_root is None:  # the Motorcycle pair, a middlebury scene of no val split
+        if args.benchmark is not None or args.split == "val":
+            parser.error(f"--{'benchmark' if args.benchmark else 'split val'} applies to --eval-root: without it the "
+                         "Motorcycle pair is evaluated (split all)")  # fmt: skip
+    else:
+        args.benchmark = args.benchmark or "middlebury"
+        try:  # every file the evaluation reads is there
+            get_benchmark(args.benchmark).images(args.eval_root, args.split or "val")
+        except (KeyError, BenchmarkError) as error:
+            parser.error(f"--eval-root {args.eval_root}: {error.args[0]}")
+    data, out = args.data.resolve(), args.out.resolve()
+    if out == data or data in out.parents:  # its summary.json replaced the run's: `mfsgen verify` then fails
+        parser.error(f"--out {args.out} is the data folder {args.data} or inside it: choose a folder outside it")
 
 
 @dataclass

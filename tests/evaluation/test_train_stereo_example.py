@@ -53,6 +53,17 @@ def test_tiny_training_run(tmp_path):
     [
         (["--batch-size", "0"], "--batch-size must be at least 1, got 0"),  # it trained with the default batch
         (["--crop", "100", "100"], "--crop H W must be multiples of 8 (the features' stride), got 100 100"),
+        # these failed only after training (the evaluation), were a traceback, or were ignored
+        (["--steps", "-1"], "--steps must be at least 0, got -1"),
+        (["--lr", "nan"], "--lr must be a positive number, got nan"),
+        (["--max-disparity", "0"], "--max-disparity must be at least 8, got 0"),
+        (["--split", "vall"], "--split must be one of val, all, got 'vall'"),
+        (["--benchmark", "kitti2015"], "--benchmark applies to --eval-root: without it the Motorcycle pair"),
+        (["--eval-root", "no/such/kitti"], "--eval-root no/such/kitti: middlebury: no such folder no/such/kitti"),
+        (["--eval-root", ".", "--benchmark", "kitti2016"], "unknown benchmark 'kitti2016'; known: kitti2015"),
+        # its summary.json replaced the run's
+        (["--out", "out/demo"], "--out out/demo is the data folder out/demo or inside it"),
+        (["--out", "out/demo/train"], "--out out/demo/train is the data folder out/demo or inside it"),
     ],
 )
 def test_arguments_the_help_rules_out_are_refused(monkeypatch, capsys, given, says):
