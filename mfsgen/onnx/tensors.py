@@ -145,6 +145,9 @@ def image_layout(requested: Layout | None, tensor: TensorSignature, role: str = 
     input (its channels on the other axis, or a count other than 3, are refused)."""
     dims = static_dims(tensor)
     layout = requested or layout_of(dims)
+    if layout is None and None not in (dims[1], dims[3]) and 3 not in (dims[1], dims[3]):
+        # no spec.layout helps (a 1-channel mask, a grey image): saying to set one sent users to the next refusal
+        raise ModelSpecError(f"{role} {describe(tensor)} has 3 channels on neither axis 1 nor 3; an RGB model needs 3")
     if layout is None:
         raise ModelSpecError(f"cannot tell the layout of {role} {describe(tensor)}; set spec.layout to nchw or nhwc")
     channel_axis = axes(layout)[0]

@@ -50,6 +50,9 @@ def test_image_layout_refuses_what_contradicts_the_graph() -> None:
         image_layout("nchw", TensorSignature("x", "tensor(float)", (1, 8, 8, 3)))
     with pytest.raises(ModelSpecError, match="has 4 channels; an RGB model needs 3"):
         image_layout("nchw", TensorSignature("x", "tensor(float)", (1, 4, 8, 8)))
+    # an inpainting graph's mask (or a grey model) given as a stereo or depth network: no layout gives 3
+    with pytest.raises(ModelSpecError, match=r"input 'mask' .* has 3 channels on neither axis 1 nor 3; an RGB model"):
+        image_layout(None, TensorSignature("mask", "tensor(float)", ("b", 1, 512, 512)))
 
 
 def test_fixed_sizes_are_checked_against_the_rule() -> None:
