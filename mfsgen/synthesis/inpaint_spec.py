@@ -115,6 +115,11 @@ def _layout(spec: InpaintSpec, image: TensorSignature) -> Layout:
     layout = spec.layout or layout_of(static_dims(image))
     if layout is not None:
         return layout
+    dims = static_dims(image)
+    if None not in (dims[1], dims[3]) and 3 not in (dims[1], dims[3]):  # no spec.layout helps: spec.image is wrong
+        raise ModelSpecError(
+            f"image input {describe(image)} has 3 channels on neither axis 1 nor 3: set spec.image to the graph's RGB input"
+        )
     raise ModelSpecError(f"cannot tell the layout of image input {describe(image)}; set spec.layout to nchw or nhwc")
 
 
@@ -147,6 +152,11 @@ def _image_and_mask(spec: InpaintSpec, inputs: Sequence[TensorSignature]) -> tup
         )
     image = _pick(spec.image, inputs, "image", "an input") or _by_channels(inputs, 3, (1, 3))
     mask = _pick(spec.mask, inputs, "mask", "an input") or _by_channels([t for t in inputs if t is not image], 1, (1, 3))
+    if (spec.image or spec.mask) and (image is None or mask is None or image is mask):  # not a stereo graph: the spec
+        raise ModelSpecError(
+            f"spec.image {spec.image!r} and spec.mask {spec.mask!r} leave no separate image and mask among {names}: "
+            "name the RGB input spec.image and the 1-channel one spec.mask"
+        )
     if image is None or mask is None or image is mask:
         raise ModelSpecError(
             f"cannot tell the image (3 channels) from the mask (1 channel) among the inputs {names}; "

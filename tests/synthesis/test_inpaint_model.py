@@ -111,6 +111,9 @@ def test_names_are_found_by_channels_when_the_spec_gives_none(graphs) -> None:
         ("stereo", {"image": None, "mask": None}, "cannot tell the image .* stereo model"),
         ("to_map", {"output": "depth", "size": {"policy": "multiple"}}, "output 'depth' .* is a one-channel map"),
         ("lama", {"normalisation": "raw255", "image": "pixels"}, "spec.image 'pixels' is not an input of the graph"),
+        # a spec naming the inputs wrongly was told it was a stereo graph, or to set spec.layout
+        ("lama", {"mask": "image"}, "spec.image 'image' and spec.mask 'image' leave no separate image and mask"),
+        ("lama", {"image": "mask", "mask": "image"}, "image input 'mask' .* on neither axis 1 nor 3: set spec.image"),
         ("lama", {"output_range": None}, "floating point: spec.output_range must say"),
         ("lama", {"size": {"policy": "fixed", "size": [256, 256]}}, r"fixed at 512x512 \(WxH\) but spec.size"),
         ("lama", {"size": {"policy": "multiple", "multiple": 8}}, "fixed at 512x512"),
