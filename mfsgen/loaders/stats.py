@@ -157,7 +157,7 @@ def compute_stats(
         "columns": _column_summaries(ok, root),
         "max_disparity": max_disparity,
         "samples_above_max_disparity": above_samples,
-        "kept": {rule: kept_by(rule, ok) for rule in keep},
+        "kept": {rule: kept_by(rule, ok, columns=index.column_names) for rule in keep},
         # the ok samples a rule's column has no value for: all of them before `mfsgen curate` scored any
         "unvalued": {rule: sum(r[_rule_column(rule)] is None for r in ok) for rule in keep},
     }
@@ -184,17 +184,20 @@ def _near_columns(column: str, columns: Sequence[str]) -> str:
     return did_you_mean(column, columns) or (f"; columns with {stem!r}: {', '.join(holding[:4])}" if holding else "")
 
 
-def kept_by(rule: str, ok: Sequence[Mapping[str, Any]]) -> int:
+def kept_by(rule: str, ok: Sequence[Mapping[str, Any]], *, columns: Sequence[str] = ()) -> int:
     """How many of the ok rows ``rule`` (``COLUMN OP VALUE``) keeps; a null value is not kept
-    (as in a pyarrow filter). UsageError for a rule that does not parse or names no column."""
+    (as in a pyarrow filter). UsageError for a rule that does not parse or names no column of
+    ``columns`` (the index's) or the rows: checked also when no row is ok, so a misspelt rule
+    tried on a failed trial run is not "keeps 0 of 0"."""
     match = KEEP_RULE.fullmatch(rule)
     if match is None:
         raise UsageError(
             f"--keep {rule!r} is not COLUMN OP VALUE with OP one of {', '.join(KEEP_OPERATORS)}, e.g. curate_bad2<=60"
         )
     column, operator, value = match.groups()
-    if ok and column not in ok[0]:
-        raise UsageError(f"--keep {rule!r}: the index has no column {column!r}{_near_columns(column, list(ok[0]))}")
+    known = [*columns, *(ok[0] if ok else ())]
+    if column not in known:
+        raise UsageError(f"--keep {rule!r}: the index has no column {column!r}{_near_columns(column, known)}")
     text = next((r[column] for r in ok if isinstance(r[column], str)), None)
     if text is not None:  # float() of it is no comparison open_dataset's `where` would make
         raise UsageError(f"--keep {rule!r}: column {column!r} holds text ({text!r}), not numbers: name a numeric column")

@@ -68,3 +68,11 @@ def test_a_keep_rule_on_text_or_without_a_number_is_a_usage_error(built, rule, s
     # float() of a text column or of `.` was a bare ValueError ("could not convert string to float"), exit 1
     result = CliRunner().invoke(main, ["stats", str(built.root), "--no-pixels", "--keep", rule])
     assert result.exit_code == 2 and says in result.output and "could not convert" not in result.output
+
+
+def test_a_keep_rule_is_checked_against_the_index_when_no_sample_is_ok(tmp_path):
+    # without an ok row to look at, a misspelt column was "keeps 0 of 0 ok samples"
+    failed = build_output(tmp_path / "out", n=2, failed=(0, 1))
+    result = CliRunner().invoke(main, ["stats", str(failed.root), "--no-pixels", "--keep", "hole_fractoin<0.1"])
+    assert result.exit_code == 2 and "the index has no column 'hole_fractoin'; did you mean `hole_fraction`?" in result.output
+    assert compute_stats(failed.root, pixels=False, keep=["hole_fraction<0.1"])["kept"] == {"hole_fraction<0.1": 0}
