@@ -447,7 +447,7 @@ def eval_command(benchmark: str, root, pred, model, spec, out, error_maps, split
     from mfsgen.evaluation.evaluate import check_arguments, eval_lines
     from mfsgen.evaluation.stereo_model import ModelSpecError, StereoSpec
 
-    _usage(ValueError, check_arguments, pred, model, spec, out, error_maps)
+    _usage(ValueError, check_arguments, pred, model, spec, out, error_maps, pred_padding)
     options = {"split": split, "protocol": protocol, "padding": pred_padding, "progress": not no_progress}
     lines = eval_lines(
         benchmark, root, pred, model, _usage(ModelSpecError, StereoSpec.read, spec), out, error_maps=error_maps, **options

@@ -168,15 +168,20 @@ def evaluate(
     }
 
 
-def check_arguments(pred: Path | None, model: Path | None, spec: Path | None, out: Path | None, error_maps: bool) -> None:
+def check_arguments(
+    pred: Path | None, model: Path | None, spec: Path | None, out: Path | None, error_maps: bool, padding: Padding = "none"
+) -> None:
     """ValueError naming the `mfsgen eval` options when ``pred`` (a folder of predictions),
-    ``model`` (an ONNX network), its ``spec`` file, ``out`` and ``error_maps`` do not go together."""
+    ``model`` (an ONNX network), its ``spec`` file, ``out``, ``error_maps`` and the predictions'
+    ``padding`` do not go together."""
     if (pred is None) == (model is None):
         raise ValueError("give exactly one of --pred DIR and --model stereo.onnx")
     if error_maps and out is None:
         raise ValueError("--error-maps writes into --out; give one")
     if model is None and spec is not None:
         raise ValueError("--spec describes a --model; it needs one")
+    if model is not None and padding != "none":  # its output is resized back to the image: nothing to crop
+        raise ValueError("--pred-padding crops the padding of --pred files; a --model's output is resized to the image")
 
 
 def eval_lines(

@@ -118,6 +118,9 @@ def test_usage_and_input_errors(tmp_path, motorcycle_run):
         assert result.exit_code == 2
         assert result.stderr.startswith("mfsgen: error: ")
     assert cli.invoke(main, [*base[:2], "kitti2016", *base[3:], "--pred", str(tmp / "pred")]).exit_code == 2
+    # a --model's output is resized to the image: --pred-padding was ignored
+    result = cli.invoke(main, [*base, "--model", __file__, "--pred-padding", "top-right"])
+    assert result.exit_code == 2 and "--pred-padding crops the padding of --pred files" in result.stderr
     # the paper's split needs all 15 scenes: the first missing file is named
     result = cli.invoke(main, base + ["--pred", str(tmp / "pred")])
     assert result.exit_code == 1
